@@ -1,0 +1,418 @@
+//! The device file: every physical and loop parameter of a device, with units in the key names.
+//!
+//! A device file is TOML (see `devices/gt-5x5.toml`). Parsing rejects unknown and missing keys
+//! (serde), and [`DeviceFile::validate`] rejects out-of-range values with a message that names
+//! the key, the value and the allowed range.
+
+use serde::{Deserialize, Serialize};
+use std::fmt;
+
+/// Why a device file was rejected.
+#[derive(Debug, thiserror::Error)]
+pub enum ParamError {
+    /// The TOML did not parse or did not match the schema (unknown or missing key, wrong type).
+    #[error("device file {origin}: {message}")]
+    Parse {
+        /// Where the text came from (a path or a device name).
+        origin: String,
+        /// The parser's message, which names the key and the line.
+        message: String,
+    },
+    /// A value is outside its physical range.
+    #[error("device file {origin}: `{key}` = {value} is out of range; allowed {min} <= value <= {max}")]
+    OutOfRange {
+        /// Where the text came from.
+        origin: String,
+        /// Dotted key, e.g. `pin.mass_kg`.
+        key: String,
+        /// The offending value.
+        value: f64,
+        /// Smallest allowed value.
+        min: f64,
+        /// Largest allowed value.
+        max: f64,
+    },
+    /// A value is inconsistent with another one.
+    #[error("device file {origin}: {message}")]
+    Inconsistent {
+        /// Where the text came from.
+        origin: String,
+        /// What is inconsistent and what is allowed.
+        message: String,
+    },
+}
+
+/// Identification of the device.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DeviceInfo {
+    /// Short name, e.g. `gt-5x5`.
+    pub name: String,
+    /// One line saying what the device is.
+    pub description: String,
+    /// Number of pin rows of the physical device.
+    pub rows: usize,
+    /// Number of pin columns of the physical device.
+    pub cols: usize,
+}
+
+/// Real-time loop settings.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LoopParams {
+    /// Control period, s (1 ms in the thesis).
+    pub tick_period_s: f64,
+    /// Integration sub-steps of the twin per control tick.
+    pub twin_substeps_per_tick: u32,
+}
+
+/// Hydraulic supply.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SupplyParams {
+    /// Supply reservoir pressure, Pa gauge.
+    pub supply_pressure_pa: f64,
+    /// Return reservoir pressure acting on the top chamber, Pa gauge.
+    pub return_pressure_pa: f64,
+    /// Pressure of the sink selected by a negative duty, Pa gauge.
+    pub sink_pressure_pa: f64,
+    /// Standard deviation of the supply-line pressure sensor noise, Pa.
+    pub line_sensor_noise_std_pa: f64,
+}
+
+/// Working fluid.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FluidParams {
+    /// Density, kg/m³.
+    pub density_kg_per_m3: f64,
+    /// Bulk modulus of the oil itself, Pa.
+    pub bulk_modulus_pa: f64,
+    /// Gauge pressure below which the oil cavitates (floor for chamber pressure), Pa.
+    pub vapour_pressure_pa: f64,
+}
+
+/// One pin: piston, cylinder, chambers.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PinParams {
+    /// Full stroke from the bottom stop to the top stop, m.
+    pub stroke_m: f64,
+    /// Moving mass (brass rod + piston), kg.
+    pub mass_kg: f64,
+    /// Piston area on the supply side (bottom chamber), m².
+    pub bottom_area_m2: f64,
+    /// Annulus area on the return side (top chamber); also the top port area (eq. 4.5), m².
+    pub top_area_m2: f64,
+    /// Viscous friction coefficient, N·s/m.
+    pub viscous_damping_n_s_per_m: f64,
+    /// Coulomb friction force, N.
+    pub coulomb_friction_n: f64,
+    /// Speed over which Coulomb friction is smoothed (tanh), m/s.
+    pub friction_smoothing_speed_m_per_s: f64,
+    /// Oil volume of the bottom chamber and the control adapter, m³.
+    pub chamber_volume_m3: f64,
+    /// Effective bulk modulus of the control-adapter membrane compliance (eq. 4.13), Pa.
+    pub membrane_bulk_modulus_pa: f64,
+    /// Leakage past the piston from the bottom to the top chamber, m³/(Pa·s).
+    pub leakage_m3_per_pa_s: f64,
+    /// Discharge coefficient of the top port (eq. 4.5).
+    pub top_port_discharge_coeff: f64,
+    /// Gravitational acceleration, m/s².
+    pub gravity_m_per_s2: f64,
+}
+
+/// The row valve: a fast on/off solenoid valve under PWM plus a source/sink selector.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ValveParams {
+    /// PWM carrier frequency, Hz.
+    pub pwm_frequency_hz: f64,
+    /// Orifice area when fully open, m².
+    pub orifice_area_m2: f64,
+    /// Discharge coefficient of the path valve → supply (positive duty).
+    pub supply_discharge_coeff: f64,
+    /// Discharge coefficient of the path valve → sink (negative duty).
+    pub sink_discharge_coeff: f64,
+    /// Spool time constant once it moves (eq. 4.10), s.
+    pub spool_time_constant_s: f64,
+    /// Delay from a PWM rising edge until the spool starts to open (coil pull-in), s.
+    pub opening_delay_s: f64,
+    /// Delay from a PWM falling edge until the spool starts to close (drop-out), s.
+    pub closing_delay_s: f64,
+    /// Fraction of the spool lift that uncovers no orifice area (overlap), 0 … 0.9.
+    pub spool_overlap: f64,
+    /// Pressure drop below which orifice flow turns laminar (regularises the square root), Pa.
+    pub laminar_transition_pa: f64,
+}
+
+/// The embedded displacement sensor and its ADC.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SensorParams {
+    /// ADC word length, bits.
+    pub adc_bits: u32,
+    /// Height per ADC count (the sensor's resolution), m.
+    pub resolution_m: f64,
+    /// ADC count at height 0.
+    pub zero_count: f64,
+    /// Standard deviation of the sensor's analogue noise, m.
+    pub noise_std_m: f64,
+}
+
+/// Contact models of the environments.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ContactParams {
+    /// Stiffness of a rigid stop (platform and force sensor), N/m.
+    pub stop_stiffness_n_per_m: f64,
+    /// Damping of a rigid stop, N·s/m.
+    pub stop_damping_n_s_per_m: f64,
+    /// Stiffness of a fingertip pad, N/m.
+    pub finger_stiffness_n_per_m: f64,
+    /// Damping of a fingertip pad, N·s/m.
+    pub finger_damping_n_s_per_m: f64,
+}
+
+/// Seeded pin-to-pin spread of the parameters that differ between real pins (Appendix A).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SpreadParams {
+    /// Seed of the spread: it identifies the physical pins, not a simulation run.
+    pub seed: u64,
+    /// Relative standard deviation of the valve discharge coefficients.
+    pub discharge_coeff_rel_std: f64,
+    /// Relative standard deviation of the Coulomb friction.
+    pub coulomb_friction_rel_std: f64,
+    /// Relative standard deviation of the viscous damping.
+    pub viscous_damping_rel_std: f64,
+    /// Relative standard deviation of the leakage coefficient.
+    pub leakage_rel_std: f64,
+    /// Relative standard deviation of the valve opening delay.
+    pub opening_delay_rel_std: f64,
+}
+
+/// Measured values for one pin that replace the nominal value and its spread.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PinOverride {
+    /// The pin, `[x, y]`.
+    pub pin: [usize; 2],
+    /// Replaces `valve.supply_discharge_coeff`.
+    pub supply_discharge_coeff: Option<f64>,
+    /// Replaces `valve.sink_discharge_coeff`.
+    pub sink_discharge_coeff: Option<f64>,
+    /// Replaces `pin.coulomb_friction_n`.
+    pub coulomb_friction_n: Option<f64>,
+    /// Replaces `pin.viscous_damping_n_s_per_m`.
+    pub viscous_damping_n_s_per_m: Option<f64>,
+    /// Replaces `pin.leakage_m3_per_pa_s`.
+    pub leakage_m3_per_pa_s: Option<f64>,
+    /// Replaces `valve.opening_delay_s`.
+    pub opening_delay_s: Option<f64>,
+}
+
+/// A whole device file.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DeviceFile {
+    /// Identification.
+    pub device: DeviceInfo,
+    /// Loop settings.
+    #[serde(rename = "loop")]
+    pub loop_: LoopParams,
+    /// Hydraulic supply.
+    pub supply: SupplyParams,
+    /// Working fluid.
+    pub fluid: FluidParams,
+    /// Nominal pin.
+    pub pin: PinParams,
+    /// Row valve.
+    pub valve: ValveParams,
+    /// Displacement sensor.
+    pub sensor: SensorParams,
+    /// Contact models.
+    pub contact: ContactParams,
+    /// Pin-to-pin spread.
+    pub spread: SpreadParams,
+    /// Per-pin measured values.
+    #[serde(default)]
+    pub pin_override: Vec<PinOverride>,
+}
+
+struct Checker<'a> {
+    origin: &'a str,
+}
+
+impl Checker<'_> {
+    fn range(&self, key: &str, value: f64, min: f64, max: f64) -> Result<(), ParamError> {
+        // `!(a <= b)` also rejects NaN.
+        if !(value >= min && value <= max) {
+            return Err(ParamError::OutOfRange {
+                origin: self.origin.to_string(),
+                key: key.to_string(),
+                value,
+                min,
+                max,
+            });
+        }
+        Ok(())
+    }
+
+    fn inconsistent(&self, message: String) -> ParamError {
+        ParamError::Inconsistent { origin: self.origin.to_string(), message }
+    }
+}
+
+impl DeviceFile {
+    /// Parse and validate a device file. `origin` names it in error messages.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ParamError> {
+        let file: DeviceFile = toml::from_str(text).map_err(|e| ParamError::Parse {
+            origin: origin.to_string(),
+            message: e.to_string().trim_end().to_string(),
+        })?;
+        file.validate(origin)?;
+        Ok(file)
+    }
+
+    /// Check every value against its physical range and the cross-parameter rules.
+    pub fn validate(&self, origin: &str) -> Result<(), ParamError> {
+        let c = Checker { origin };
+        let d = &self.device;
+        c.range("device.rows", d.rows as f64, 1.0, 1000.0)?;
+        c.range("device.cols", d.cols as f64, 1.0, 1000.0)?;
+
+        let l = &self.loop_;
+        c.range("loop.tick_period_s", l.tick_period_s, 1e-5, 0.1)?;
+        c.range("loop.twin_substeps_per_tick", l.twin_substeps_per_tick as f64, 1.0, 10_000.0)?;
+
+        let s = &self.supply;
+        c.range("supply.supply_pressure_pa", s.supply_pressure_pa, 0.0, 2e6)?;
+        c.range("supply.return_pressure_pa", s.return_pressure_pa, 0.0, 2e6)?;
+        c.range("supply.sink_pressure_pa", s.sink_pressure_pa, -1e5, 2e6)?;
+        c.range("supply.line_sensor_noise_std_pa", s.line_sensor_noise_std_pa, 0.0, 1e5)?;
+        if s.sink_pressure_pa >= s.supply_pressure_pa {
+            return Err(c.inconsistent(format!(
+                "`supply.sink_pressure_pa` ({}) must be below `supply.supply_pressure_pa` ({})",
+                s.sink_pressure_pa, s.supply_pressure_pa
+            )));
+        }
+
+        let f = &self.fluid;
+        c.range("fluid.density_kg_per_m3", f.density_kg_per_m3, 100.0, 20_000.0)?;
+        c.range("fluid.bulk_modulus_pa", f.bulk_modulus_pa, 1e6, 1e11)?;
+        c.range("fluid.vapour_pressure_pa", f.vapour_pressure_pa, -101_325.0, 0.0)?;
+
+        let p = &self.pin;
+        c.range("pin.stroke_m", p.stroke_m, 1e-3, 1.0)?;
+        c.range("pin.mass_kg", p.mass_kg, 1e-4, 10.0)?;
+        c.range("pin.bottom_area_m2", p.bottom_area_m2, 1e-8, 1e-2)?;
+        c.range("pin.top_area_m2", p.top_area_m2, 0.0, 1e-2)?;
+        c.range("pin.viscous_damping_n_s_per_m", p.viscous_damping_n_s_per_m, 0.0, 1e3)?;
+        c.range("pin.coulomb_friction_n", p.coulomb_friction_n, 0.0, 100.0)?;
+        c.range("pin.friction_smoothing_speed_m_per_s", p.friction_smoothing_speed_m_per_s, 1e-5, 0.1)?;
+        c.range("pin.chamber_volume_m3", p.chamber_volume_m3, 1e-9, 1e-3)?;
+        c.range("pin.membrane_bulk_modulus_pa", p.membrane_bulk_modulus_pa, 1e4, 1e11)?;
+        c.range("pin.leakage_m3_per_pa_s", p.leakage_m3_per_pa_s, 0.0, 1e-9)?;
+        c.range("pin.top_port_discharge_coeff", p.top_port_discharge_coeff, 0.01, 1.0)?;
+        c.range("pin.gravity_m_per_s2", p.gravity_m_per_s2, 0.0, 20.0)?;
+        if p.top_area_m2 >= p.bottom_area_m2 {
+            return Err(c.inconsistent(format!(
+                "`pin.top_area_m2` ({}) must be smaller than `pin.bottom_area_m2` ({}): the rod takes up part of the top side",
+                p.top_area_m2, p.bottom_area_m2
+            )));
+        }
+
+        let v = &self.valve;
+        c.range("valve.pwm_frequency_hz", v.pwm_frequency_hz, 1.0, 10_000.0)?;
+        c.range("valve.orifice_area_m2", v.orifice_area_m2, 1e-10, 1e-4)?;
+        c.range("valve.supply_discharge_coeff", v.supply_discharge_coeff, 0.01, 1.0)?;
+        c.range("valve.sink_discharge_coeff", v.sink_discharge_coeff, 0.01, 1.0)?;
+        let period = 1.0 / v.pwm_frequency_hz;
+        c.range("valve.spool_time_constant_s", v.spool_time_constant_s, 1e-6, 0.1)?;
+        c.range("valve.opening_delay_s", v.opening_delay_s, 0.0, period)?;
+        c.range("valve.closing_delay_s", v.closing_delay_s, 0.0, period)?;
+        c.range("valve.spool_overlap", v.spool_overlap, 0.0, 0.9)?;
+        c.range("valve.laminar_transition_pa", v.laminar_transition_pa, 1.0, 1e5)?;
+        if l.tick_period_s > period {
+            return Err(c.inconsistent(format!(
+                "`loop.tick_period_s` ({}) must not exceed the PWM period 1/`valve.pwm_frequency_hz` ({period})",
+                l.tick_period_s
+            )));
+        }
+
+        let sn = &self.sensor;
+        c.range("sensor.adc_bits", sn.adc_bits as f64, 4.0, 24.0)?;
+        c.range("sensor.resolution_m", sn.resolution_m, 1e-7, 1e-2)?;
+        let full_scale = ((1u64 << sn.adc_bits) - 1) as f64;
+        c.range("sensor.zero_count", sn.zero_count, 0.0, full_scale)?;
+        c.range("sensor.noise_std_m", sn.noise_std_m, 0.0, 1e-2)?;
+        if sn.zero_count + p.stroke_m / sn.resolution_m > full_scale {
+            return Err(c.inconsistent(format!(
+                "the stroke ({} m) at `sensor.resolution_m` = {} from `sensor.zero_count` = {} needs more than the {} counts of a {}-bit ADC",
+                p.stroke_m, sn.resolution_m, sn.zero_count, full_scale, sn.adc_bits
+            )));
+        }
+
+        let ct = &self.contact;
+        // Upper limits keep the contact modes well inside the integrator's stability region.
+        c.range("contact.stop_stiffness_n_per_m", ct.stop_stiffness_n_per_m, 1.0, 1e6)?;
+        c.range("contact.stop_damping_n_s_per_m", ct.stop_damping_n_s_per_m, 0.0, 100.0)?;
+        c.range("contact.finger_stiffness_n_per_m", ct.finger_stiffness_n_per_m, 1.0, 1e6)?;
+        c.range("contact.finger_damping_n_s_per_m", ct.finger_damping_n_s_per_m, 0.0, 100.0)?;
+
+        let sp = &self.spread;
+        for (key, value) in [
+            ("spread.discharge_coeff_rel_std", sp.discharge_coeff_rel_std),
+            ("spread.coulomb_friction_rel_std", sp.coulomb_friction_rel_std),
+            ("spread.viscous_damping_rel_std", sp.viscous_damping_rel_std),
+            ("spread.leakage_rel_std", sp.leakage_rel_std),
+            ("spread.opening_delay_rel_std", sp.opening_delay_rel_std),
+        ] {
+            c.range(key, value, 0.0, 0.3)?;
+        }
+
+        for (i, o) in self.pin_override.iter().enumerate() {
+            let [x, y] = o.pin;
+            if x >= d.cols || y >= d.rows {
+                return Err(c.inconsistent(format!(
+                    "`pin_override[{i}].pin` = [{x}, {y}] is outside the {}x{} device (x < {}, y < {})",
+                    d.cols, d.rows, d.cols, d.rows
+                )));
+            }
+            let key = |name: &str| format!("pin_override[{i}].{name}");
+            let checks = [
+                ("supply_discharge_coeff", o.supply_discharge_coeff, 0.01, 1.0),
+                ("sink_discharge_coeff", o.sink_discharge_coeff, 0.01, 1.0),
+                ("coulomb_friction_n", o.coulomb_friction_n, 0.0, 100.0),
+                ("viscous_damping_n_s_per_m", o.viscous_damping_n_s_per_m, 0.0, 1e3),
+                ("leakage_m3_per_pa_s", o.leakage_m3_per_pa_s, 0.0, 1e-9),
+                ("opening_delay_s", o.opening_delay_s, 0.0, period),
+            ];
+            for (name, value, min, max) in checks {
+                if let Some(value) = value {
+                    c.range(&key(name), value, min, max)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Hydraulic capacitance of the bottom chamber, m³/Pa: oil and membrane compliances in
+    /// series (eq. 4.13), `C1 = V (1/βf + 1/βc)`.
+    pub fn bottom_capacitance_m3_per_pa(&self) -> f64 {
+        self.pin.chamber_volume_m3
+            * (1.0 / self.fluid.bulk_modulus_pa + 1.0 / self.pin.membrane_bulk_modulus_pa)
+    }
+
+    /// The override entry of a pin, if the file has one.
+    pub fn override_for(&self, x: usize, y: usize) -> Option<&PinOverride> {
+        self.pin_override.iter().find(|o| o.pin == [x, y])
+    }
+}
+
+impl fmt::Display for DeviceFile {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{} ({}x{}): {}", self.device.name, self.device.cols, self.device.rows, self.device.description)
+    }
+}

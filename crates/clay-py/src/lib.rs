@@ -1,0 +1,417 @@
+//! Python bindings: the module `digital_clay._core`.
+//!
+//! The Python package wraps these in its public API (`digital_clay.Device` and friends); the
+//! names here are the package's private interface. Every array crosses as numpy, in SI units.
+
+use clay_core::control::{OpenLoop, Setpoint};
+use clay_core::params::DeviceFile;
+use clay_core::PinCoord;
+use clay_rt::recorder::{PIN_COLUMNS, ROW_COLUMNS, TICK_COLUMNS};
+use clay_rt::{CommandSender, Counters, JitterReport, RealtimeThread, Runtime, SimDevice, Snapshot};
+use std::sync::Arc;
+use clay_twin::{Environment, Profile, Twin};
+use numpy::{PyArray1, PyArrayMethods};
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+use std::sync::Mutex;
+
+fn value_error(e: impl std::fmt::Display) -> PyErr {
+    PyValueError::new_err(e.to_string())
+}
+
+/// Parse and validate a device file; returns it as JSON text (raises ValueError naming the
+/// key, the value and the allowed range).
+#[pyfunction]
+fn parse_device(text: &str, origin: &str) -> PyResult<String> {
+    let file = DeviceFile::from_toml_str(text, origin).map_err(value_error)?;
+    serde_json::to_string(&file).map_err(value_error)
+}
+
+/// Where the runtime is: owned here (idle) or running on its loop thread.
+enum State {
+    Idle(Box<Runtime<SimDevice>>),
+    Running(RealtimeThread<SimDevice>),
+    Poisoned,
+}
+
+/// A simulated device with its loop (virtual or wall-clock time).
+#[pyclass(module = "digital_clay._core")]
+struct SimRuntime {
+    state: Mutex<State>,
+    rows: usize,
+    cols: usize,
+    models_json: String,
+    sender: CommandSender,
+    snapshot: Arc<Snapshot>,
+    counters: Arc<Counters>,
+}
+
+fn jitter_dict<'py>(py: Python<'py>, r: &JitterReport) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("nominal_period_s", r.nominal_period_s)?;
+    d.set_item("ticks", r.ticks)?;
+    d.set_item("overruns", r.overruns)?;
+    d.set_item("skipped", r.skipped)?;
+    d.set_item("mean_period_s", r.mean_period_s)?;
+    d.set_item("std_period_s", r.std_period_s)?;
+    d.set_item("max_period_s", r.max_period_s)?;
+    d.set_item("p50_lateness_s", r.p50_lateness_s)?;
+    d.set_item("p99_lateness_s", r.p99_lateness_s)?;
+    d.set_item("max_lateness_s", r.max_lateness_s)?;
+    d.set_item("mean_busy_s", r.mean_busy_s)?;
+    d.set_item("max_busy_s", r.max_busy_s)?;
+    Ok(d)
+}
+
+impl SimRuntime {
+    /// Run `f` on the idle runtime; errors if the wall-clock loop owns it.
+    fn with_idle<T>(&self, f: impl FnOnce(&mut Runtime<SimDevice>) -> PyResult<T>) -> PyResult<T> {
+        let mut state = self.state.lock().map_err(|_| PyRuntimeError::new_err("device state lock poisoned"))?;
+        match &mut *state {
+            State::Idle(rt) => f(rt),
+            State::Running(_) => Err(PyRuntimeError::new_err(
+                "the device is running on the wall clock; call stop_realtime() first",
+            )),
+            State::Poisoned => Err(PyRuntimeError::new_err("the device was lost by an earlier failure")),
+        }
+    }
+
+    fn coord(&self, x: usize, y: usize) -> PyResult<PinCoord> {
+        if x >= self.cols || y >= self.rows {
+            return Err(PyValueError::new_err(format!(
+                "pin ({x}, {y}) is outside the {}x{} device: x (column) must be < {}, y (row) < {}",
+                self.cols, self.rows, self.cols, self.rows
+            )));
+        }
+        Ok(PinCoord { x, y })
+    }
+
+    fn set_env(&self, x: usize, y: usize, env: Environment) -> PyResult<()> {
+        let coord = self.coord(x, y)?;
+        self.with_idle(|rt| rt.device_mut().twin_mut().set_environment(coord, env).map_err(value_error))
+    }
+}
+
+#[pymethods]
+impl SimRuntime {
+    /// A simulated device from device-file text.
+    #[new]
+    #[pyo3(signature = (device_toml, origin, rows, cols, seed, period_s=None))]
+    fn new(device_toml: &str, origin: &str, rows: usize, cols: usize, seed: u64, period_s: Option<f64>) -> PyResult<Self> {
+        let file = DeviceFile::from_toml_str(device_toml, origin).map_err(value_error)?;
+        let mut twin = Twin::new(&file, rows, cols, seed).map_err(value_error)?;
+        if let Some(p) = period_s {
+            twin.set_tick_period(p).map_err(value_error)?;
+        }
+        let period = twin.tick_period();
+        let models: Vec<String> = twin
+            .models()
+            .iter()
+            .map(|m| {
+                format!(
+                    "{{\"k_supply\":{},\"k_sink\":{},\"coulomb\":{},\"viscous\":{},\"leakage\":{},\"opening_delay\":{}}}",
+                    m.k_supply, m.k_sink, m.coulomb, m.viscous, m.leakage, m.opening_delay
+                )
+            })
+            .collect();
+        let runtime = Runtime::new(SimDevice::new(twin), Box::new(OpenLoop::new(rows, cols)), period);
+        Ok(Self {
+            sender: runtime.sender(),
+            snapshot: runtime.snapshot(),
+            counters: runtime.counters(),
+            state: Mutex::new(State::Idle(Box::new(runtime))),
+            rows,
+            cols,
+            models_json: format!("[{}]", models.join(",")),
+        })
+    }
+
+    /// Rows of the device.
+    #[getter]
+    fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// Columns of the device.
+    #[getter]
+    fn cols(&self) -> usize {
+        self.cols
+    }
+
+    /// Loop period, s.
+    #[getter]
+    fn period_s(&self) -> PyResult<f64> {
+        self.with_idle(|rt| Ok(rt.period()))
+    }
+
+    /// Device time, s.
+    #[getter]
+    fn time_s(&self) -> PyResult<f64> {
+        self.with_idle(|rt| Ok(rt.device().twin().time()))
+    }
+
+    /// Per-pin resolved parameters that differ between pins, as JSON.
+    fn pin_models_json(&self) -> String {
+        self.models_json.clone()
+    }
+
+    /// Run `ticks` ticks in virtual time (releases the GIL).
+    fn run_ticks(&self, py: Python<'_>, ticks: u64) -> PyResult<()> {
+        self.with_idle(|rt| {
+            py.detach(|| rt.run_virtual(ticks));
+            Ok(())
+        })
+    }
+
+    /// Queue raw signed duties for every row (fractions in [-1, 1]).
+    fn set_row_duty(&self, duty: Vec<f64>) -> PyResult<()> {
+        if duty.len() != self.rows {
+            return Err(PyValueError::new_err(format!(
+                "row_duty needs one value per row: {} given, the device has {} rows",
+                duty.len(),
+                self.rows
+            )));
+        }
+        if let Some((i, d)) = duty.iter().enumerate().find(|(_, d)| !(d.is_finite() && d.abs() <= 1.0)) {
+            return Err(PyValueError::new_err(format!(
+                "row_duty[{i}] = {d} is not allowed: duties are fractions in [-1, 1] (positive = supply, negative = sink)"
+            )));
+        }
+        let sender = &self.sender;
+        for (row, &duty) in duty.iter().enumerate() {
+            sender
+                .send(Setpoint::RowDuty { row, duty })
+                .map_err(|_| PyRuntimeError::new_err("the command queue is full; the loop is not draining it"))?;
+        }
+        Ok(())
+    }
+
+    /// Queue the open/sealed state of every column.
+    fn set_column_open(&self, open: Vec<bool>) -> PyResult<()> {
+        if open.len() != self.cols {
+            return Err(PyValueError::new_err(format!(
+                "column_open needs one value per column: {} given, the device has {} columns",
+                open.len(),
+                self.cols
+            )));
+        }
+        let sender = &self.sender;
+        for (col, &open) in open.iter().enumerate() {
+            sender
+                .send(Setpoint::ColumnOpen { col, open })
+                .map_err(|_| PyRuntimeError::new_err("the command queue is full; the loop is not draining it"))?;
+        }
+        Ok(())
+    }
+
+    /// The last sensor sample (what a controller sees).
+    fn read<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let (time, heights, line) = {
+            let mut state = self.state.lock().map_err(|_| PyRuntimeError::new_err("lock poisoned"))?;
+            match &mut *state {
+                State::Idle(rt) => {
+                    let s = rt.sensors();
+                    (s.time_s, s.heights_m.clone(), s.line_pressure_pa)
+                }
+                State::Running(_) => {
+                    return Err(PyRuntimeError::new_err("read() while running on the wall clock: use snapshot()"));
+                }
+                State::Poisoned => return Err(PyRuntimeError::new_err("the device was lost")),
+            }
+        };
+        let d = PyDict::new(py);
+        d.set_item("time_s", time)?;
+        d.set_item("heights_m", PyArray1::from_vec(py, heights))?;
+        d.set_item("line_pressure_pa", line)?;
+        Ok(d)
+    }
+
+    /// Sample the sensors now, outside the loop (advances nothing).
+    fn sample<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let mut sensors = clay_core::Sensors::new(self.rows * self.cols);
+        self.with_idle(|rt| {
+            rt.device_mut().twin_mut().sense(&mut sensors);
+            Ok(())
+        })?;
+        let d = PyDict::new(py);
+        d.set_item("time_s", sensors.time_s)?;
+        d.set_item("heights_m", PyArray1::from_vec(py, sensors.heights_m))?;
+        d.set_item("line_pressure_pa", sensors.line_pressure_pa)?;
+        Ok(d)
+    }
+
+    /// The twin's true state.
+    fn truth<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let t = self.with_idle(|rt| Ok(rt.device().twin().truth().clone()))?;
+        let d = PyDict::new(py);
+        d.set_item("height_m", PyArray1::from_vec(py, t.height_m))?;
+        d.set_item("velocity_m_per_s", PyArray1::from_vec(py, t.velocity_m_per_s))?;
+        d.set_item("p1_pa", PyArray1::from_vec(py, t.p1_pa))?;
+        d.set_item("p2_pa", PyArray1::from_vec(py, t.p2_pa))?;
+        d.set_item("contact_force_n", PyArray1::from_vec(py, t.contact_force_n))?;
+        d.set_item("spool_opening", PyArray1::from_vec(py, t.spool_opening))?;
+        Ok(d)
+    }
+
+    /// Put every pin at rest at the given heights (m), valves closed.
+    fn reset(&self, heights: Vec<f64>) -> PyResult<()> {
+        let n = self.rows * self.cols;
+        if heights.len() != n {
+            return Err(PyValueError::new_err(format!("reset needs {n} heights, got {}", heights.len())));
+        }
+        let cols = self.cols;
+        self.with_idle(|rt| {
+            for (i, &h) in heights.iter().enumerate() {
+                let coord = PinCoord { x: i % cols, y: i / cols };
+                rt.device_mut().twin_mut().reset_pin(coord, h).map_err(value_error)?;
+            }
+            Ok(())
+        })
+    }
+
+    /// No environment on pin (x, y).
+    fn env_free(&self, x: usize, y: usize) -> PyResult<()> {
+        self.set_env(x, y, Environment::Free)
+    }
+
+    /// A spring on pin (x, y).
+    fn env_spring(&self, x: usize, y: usize, stiffness: f64, engage_height: f64) -> PyResult<()> {
+        self.set_env(x, y, Environment::Spring { stiffness, engage_height })
+    }
+
+    /// A rigid stop over pin (x, y).
+    fn env_stop(&self, x: usize, y: usize, height: f64, stiffness: f64, damping: f64) -> PyResult<()> {
+        self.set_env(x, y, Environment::Stop { height, stiffness, damping })
+    }
+
+    /// A finger following a height profile over pin (x, y).
+    fn env_finger_position(
+        &self,
+        x: usize,
+        y: usize,
+        times: Vec<f64>,
+        heights: Vec<f64>,
+        stiffness: f64,
+        damping: f64,
+    ) -> PyResult<()> {
+        let height = Profile::new(times, heights).map_err(value_error)?;
+        self.set_env(x, y, Environment::FingerPosition { height, stiffness, damping, start: 0.0 })
+    }
+
+    /// A finger pressing with a force profile on pin (x, y).
+    fn env_finger_force(&self, x: usize, y: usize, times: Vec<f64>, forces: Vec<f64>) -> PyResult<()> {
+        let force = Profile::new(times, forces).map_err(value_error)?;
+        self.set_env(x, y, Environment::FingerForce { force, start: 0.0 })
+    }
+
+    /// Turn recording on or off.
+    fn set_recording(&self, on: bool) -> PyResult<()> {
+        self.with_idle(|rt| {
+            rt.set_recording(on);
+            Ok(())
+        })
+    }
+
+    /// Forget the recorded ticks.
+    fn clear_recording(&self) -> PyResult<()> {
+        self.with_idle(|rt| {
+            rt.recorder_mut().clear();
+            Ok(())
+        })
+    }
+
+    /// The recorded ticks as a dict of numpy arrays: per-tick columns 1-D, per-pin and per-row
+    /// columns 2-D `(ticks, pins)` / `(ticks, rows)`.
+    fn recording<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let (rows, pins) = (self.rows, self.rows * self.cols);
+        self.with_idle(|rt| {
+            let rec = rt.recorder();
+            let n = rec.len();
+            let d = PyDict::new(py);
+            for name in TICK_COLUMNS {
+                d.set_item(name, PyArray1::from_slice(py, rec.tick_column(name).unwrap_or(&[])))?;
+            }
+            for name in PIN_COLUMNS {
+                let a = PyArray1::from_slice(py, rec.pin_column(name).unwrap_or(&[]));
+                d.set_item(name, a.reshape([n, pins])?)?;
+            }
+            for name in ROW_COLUMNS {
+                let a = PyArray1::from_slice(py, rec.row_column(name).unwrap_or(&[]));
+                d.set_item(name, a.reshape([n, rows])?)?;
+            }
+            d.set_item("dropped_ticks", rec.dropped())?;
+            Ok(d)
+        })
+    }
+
+    /// Loop counters: ticks, faults, rejected setpoints, overruns, skipped periods.
+    fn counters<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let c = &self.counters;
+        let d = PyDict::new(py);
+        use std::sync::atomic::Ordering::Relaxed;
+        d.set_item("ticks", c.ticks.load(Relaxed))?;
+        d.set_item("faults", c.faults.load(Relaxed))?;
+        d.set_item("rejected", c.rejected.load(Relaxed))?;
+        d.set_item("overruns", c.overruns.load(Relaxed))?;
+        d.set_item("skipped", c.skipped.load(Relaxed))?;
+        Ok(d)
+    }
+
+    /// Start the wall-clock loop on its own thread for at most `ticks` ticks.
+    fn start_realtime(&self, ticks: u64) -> PyResult<()> {
+        let mut state = self.state.lock().map_err(|_| PyRuntimeError::new_err("lock poisoned"))?;
+        match std::mem::replace(&mut *state, State::Poisoned) {
+            State::Idle(rt) => {
+                let thread = RealtimeThread::spawn(*rt, ticks)
+                    .map_err(|e| PyRuntimeError::new_err(format!("could not start the loop thread: {e}")))?;
+                *state = State::Running(thread);
+                Ok(())
+            }
+            other => {
+                *state = other;
+                Err(PyRuntimeError::new_err("the device is already running on the wall clock"))
+            }
+        }
+    }
+
+    /// Whether the wall-clock loop is running.
+    fn is_running(&self) -> PyResult<bool> {
+        let state = self.state.lock().map_err(|_| PyRuntimeError::new_err("lock poisoned"))?;
+        Ok(matches!(&*state, State::Running(t) if !t.is_finished()))
+    }
+
+    /// Stop the wall-clock loop; returns its timing statistics.
+    fn stop_realtime<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let mut state = self.state.lock().map_err(|_| PyRuntimeError::new_err("lock poisoned"))?;
+        match std::mem::replace(&mut *state, State::Poisoned) {
+            State::Running(thread) => {
+                let (rt, report) = py.detach(|| thread.stop());
+                *state = State::Idle(Box::new(rt));
+                jitter_dict(py, &report)
+            }
+            other => {
+                *state = other;
+                Err(PyRuntimeError::new_err("the device is not running on the wall clock"))
+            }
+        }
+    }
+
+    /// The latest heights, duties and time; readable while the wall-clock loop runs.
+    fn snapshot<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let data = self.snapshot.read();
+        let d = PyDict::new(py);
+        d.set_item("time_s", data.time_s)?;
+        d.set_item("heights_m", PyArray1::from_vec(py, data.heights_m))?;
+        d.set_item("row_duty", PyArray1::from_vec(py, data.duty))?;
+        Ok(d)
+    }
+}
+
+/// The compiled core of Digital Clay.
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(parse_device, m)?)?;
+    m.add_class::<SimRuntime>()?;
+    Ok(())
+}

@@ -1,0 +1,12 @@
+//! The Digital Clay runtime: the [`Device`] trait and its backends, the real-time loop with
+//! virtual-time and wall-clock pacing, the command queue in, telemetry and recordings out.
+
+pub mod device;
+pub mod recorder;
+pub mod runtime;
+pub mod telemetry;
+
+pub use device::{Device, SimDevice};
+pub use recorder::Recorder;
+pub use runtime::{CommandSender, Counters, JitterReport, RealtimeThread, Runtime};
+pub use telemetry::{Snapshot, SnapshotData, StatsRing, TickStats};

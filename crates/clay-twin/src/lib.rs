@@ -1,0 +1,451 @@
+//! The physics twin of a Digital Clay device.
+//!
+//! [`Twin`] holds the state of every pin as contiguous arrays and advances it by one control
+//! tick at a time, integrating finer than the tick (`loop.twin_substeps_per_tick`). The row
+//! valve is simulated edge by edge: the 100 Hz PWM comparator, the coil's pull-in and drop-out
+//! delays (which make the dead band and the saturation), and the spool's first-order motion
+//! (eq. 4.10) solved in closed form between switching events. The hydraulic and mechanical
+//! states `(p1, y, v)` are integrated with classical Runge–Kutta between those events, so a
+//! PWM edge never falls inside an integration step.
+//!
+//! Controllers never see this type: they see the twin through the runtime's `Device` trait.
+
+pub mod environment;
+pub mod model;
+
+use clay_core::params::DeviceFile;
+use clay_core::{Commands, PinCoord, Sensors};
+pub use environment::{Environment, Profile, ProfileError};
+pub use model::{Inputs, PinModel};
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use rand_pcg::Pcg64;
+
+/// Events closer than this are the same event, s.
+const EVENT_EPS: f64 = 1e-12;
+
+/// Phase of the PWM carrier at time `t`, in [0, period). A time within [`EVENT_EPS`] of a
+/// period boundary is at the boundary, whatever the rounding of `t / period`.
+fn carrier_phase(t: f64, period: f64) -> f64 {
+    let phase = t - (t / period).floor() * period;
+    if phase >= period - EVENT_EPS || phase < EVENT_EPS {
+        0.0
+    } else {
+        phase
+    }
+}
+
+/// Why a twin could not be built or changed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum TwinError {
+    /// A size is zero or too large, or the drive topology is not simulated.
+    #[error("{0}")]
+    Shape(String),
+    /// A pin coordinate is outside the device.
+    #[error("pin ({x}, {y}) is outside the {cols}x{rows} device (x < {cols}, y < {rows})")]
+    NoSuchPin {
+        /// Column.
+        x: usize,
+        /// Row.
+        y: usize,
+        /// Columns of the twin.
+        cols: usize,
+        /// Rows of the twin.
+        rows: usize,
+    },
+    /// A value is NaN, infinite or outside its range.
+    #[error("{what} = {value} is out of range; allowed {min} <= value <= {max}")]
+    OutOfRange {
+        /// What the value is.
+        what: &'static str,
+        /// The value given.
+        value: f64,
+        /// Smallest allowed.
+        min: f64,
+        /// Largest allowed.
+        max: f64,
+    },
+}
+
+fn check(what: &'static str, value: f64, min: f64, max: f64) -> Result<(), TwinError> {
+    if value >= min && value <= max {
+        Ok(())
+    } else {
+        Err(TwinError::OutOfRange { what, value, min, max })
+    }
+}
+
+/// The true state of every pin, as the twin knows it and a controller cannot.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Truth {
+    /// Height above the bottom stop, m.
+    pub height_m: Vec<f64>,
+    /// Velocity, m/s (up positive).
+    pub velocity_m_per_s: Vec<f64>,
+    /// Bottom-chamber pressure, Pa gauge.
+    pub p1_pa: Vec<f64>,
+    /// Top-chamber pressure, Pa gauge.
+    pub p2_pa: Vec<f64>,
+    /// Downward force of the environment on the pin, N.
+    pub contact_force_n: Vec<f64>,
+    /// Spool opening, 0 … 1.
+    pub spool_opening: Vec<f64>,
+}
+
+/// The twin of a device: `rows × cols` pins with their valves, sensors and environments.
+#[derive(Debug, Clone)]
+pub struct Twin {
+    rows: usize,
+    cols: usize,
+    models: Vec<PinModel>,
+    envs: Vec<Environment>,
+    truth: Truth,
+    /// Valve direction per pin: +1 supply, −1 sink.
+    direction: Vec<f64>,
+    /// PWM comparator output per pin.
+    pwm_high: Vec<bool>,
+    /// Whether the coil currently holds the spool open (after the delays).
+    spool_driven: Vec<bool>,
+    /// Time of the last PWM edge per pin, s.
+    last_edge: Vec<f64>,
+    time: f64,
+    tick: f64,
+    substeps: u32,
+    resolution: f64,
+    zero_count: f64,
+    full_scale: f64,
+    sensor_noise: f64,
+    line_noise: f64,
+    rng: Pcg64,
+}
+
+impl Twin {
+    /// A twin of `rows × cols` pins of the device in `file`, at rest on their bottom stops;
+    /// `seed` drives the sensor noise.
+    ///
+    /// Pins differ as the device file says (spread and overrides). Only independent rows are
+    /// simulated here (`cols == 1`: each row valve drives one pin); the matrix drive of several
+    /// columns sharing a row channel is a separate model.
+    pub fn new(file: &DeviceFile, rows: usize, cols: usize, seed: u64) -> Result<Self, TwinError> {
+        if rows == 0 || cols == 0 || rows * cols > 1_000_000 {
+            return Err(TwinError::Shape(format!(
+                "rows and cols must be at least 1 and rows*cols at most 1000000 (got rows={rows}, cols={cols})"
+            )));
+        }
+        if cols != 1 {
+            return Err(TwinError::Shape(format!(
+                "cols={cols}: this twin simulates independent rows (cols=1, each row valve drives one pin); \
+                 the matrix drive of several columns per row is not simulated yet"
+            )));
+        }
+        let n = rows * cols;
+        // Pins take the parameters of the physical pin with the same id, so a 25x1 twin of a
+        // 5x5 device has the device's 25 pins.
+        let device_cols = file.device.cols;
+        let models: Vec<PinModel> = (0..n)
+            .map(|i| {
+                let physical = PinCoord { x: i % device_cols, y: i / device_cols };
+                PinModel::for_pin(file, physical)
+            })
+            .collect();
+        let full_scale = ((1u64 << file.sensor.adc_bits) - 1) as f64;
+        let mut twin = Self {
+            rows,
+            cols,
+            envs: vec![Environment::Free; n],
+            truth: Truth {
+                height_m: vec![0.0; n],
+                velocity_m_per_s: vec![0.0; n],
+                p1_pa: vec![0.0; n],
+                p2_pa: vec![0.0; n],
+                contact_force_n: vec![0.0; n],
+                spool_opening: vec![0.0; n],
+            },
+            direction: vec![1.0; n],
+            pwm_high: vec![false; n],
+            spool_driven: vec![false; n],
+            last_edge: vec![0.0; n],
+            models,
+            time: 0.0,
+            tick: file.loop_.tick_period_s,
+            substeps: file.loop_.twin_substeps_per_tick,
+            resolution: file.sensor.resolution_m,
+            zero_count: file.sensor.zero_count,
+            full_scale,
+            sensor_noise: file.sensor.noise_std_m,
+            line_noise: file.supply.line_sensor_noise_std_pa,
+            rng: Pcg64::seed_from_u64(seed),
+        };
+        twin.reset_all(0.0);
+        Ok(twin)
+    }
+
+    /// Number of rows.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// Number of columns.
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+
+    /// Number of pins.
+    pub fn pins(&self) -> usize {
+        self.models.len()
+    }
+
+    /// Device time, s.
+    pub fn time(&self) -> f64 {
+        self.time
+    }
+
+    /// Control tick period, s.
+    pub fn tick_period(&self) -> f64 {
+        self.tick
+    }
+
+    /// Change the control tick period, s (must not exceed the PWM period).
+    pub fn set_tick_period(&mut self, period: f64) -> Result<(), TwinError> {
+        let pwm = self.models[0].pwm_period;
+        check("tick period (s)", period, 1e-5, pwm)?;
+        self.tick = period;
+        Ok(())
+    }
+
+    /// The resolved parameters of every pin.
+    pub fn models(&self) -> &[PinModel] {
+        &self.models
+    }
+
+    /// The true state of every pin.
+    pub fn truth(&self) -> &Truth {
+        &self.truth
+    }
+
+    fn index(&self, coord: PinCoord) -> Result<usize, TwinError> {
+        if coord.x >= self.cols || coord.y >= self.rows {
+            return Err(TwinError::NoSuchPin { x: coord.x, y: coord.y, cols: self.cols, rows: self.rows });
+        }
+        Ok(coord.index(self.cols))
+    }
+
+    /// Put one pin at rest at `height` m with its valve closed and its chamber at the
+    /// pressure that holds it.
+    pub fn reset_pin(&mut self, coord: PinCoord, height: f64) -> Result<(), TwinError> {
+        let i = self.index(coord)?;
+        check("height (m)", height, 0.0, self.models[i].stroke)?;
+        self.reset_index(i, height);
+        Ok(())
+    }
+
+    /// Put every pin at rest at `height` m.
+    pub fn reset_all(&mut self, height: f64) {
+        for i in 0..self.pins() {
+            let h = height.clamp(0.0, self.models[i].stroke);
+            self.reset_index(i, h);
+        }
+    }
+
+    fn reset_index(&mut self, i: usize, height: f64) {
+        let m = &self.models[i];
+        let p1 = m.rest_pressure();
+        self.truth.height_m[i] = height;
+        self.truth.velocity_m_per_s[i] = 0.0;
+        self.truth.p1_pa[i] = p1;
+        self.truth.p2_pa[i] = m.top_pressure(p1, 0.0);
+        self.truth.spool_opening[i] = 0.0;
+        self.pwm_high[i] = false;
+        self.spool_driven[i] = false;
+        self.last_edge[i] = self.time;
+        self.truth.contact_force_n[i] = self.envs[i].force(height, 0.0, self.time);
+    }
+
+    /// Set the environment of one pin. Profiles of fingers start at the current time.
+    pub fn set_environment(&mut self, coord: PinCoord, env: Environment) -> Result<(), TwinError> {
+        let i = self.index(coord)?;
+        let stroke = self.models[i].stroke;
+        match &env {
+            Environment::Free => {}
+            Environment::Spring { stiffness, engage_height } => {
+                check("spring stiffness (N/m)", *stiffness, 0.0, 1e5)?;
+                check("spring engage height (m)", *engage_height, 0.0, stroke)?;
+            }
+            Environment::Stop { height, stiffness, damping } => {
+                check("stop height (m)", *height, 0.0, stroke)?;
+                check("stop stiffness (N/m)", *stiffness, 1.0, 1e6)?;
+                check("stop damping (N s/m)", *damping, 0.0, 100.0)?;
+            }
+            Environment::FingerPosition { height, stiffness, damping, .. } => {
+                check("finger stiffness (N/m)", *stiffness, 1.0, 1e6)?;
+                check("finger damping (N s/m)", *damping, 0.0, 100.0)?;
+                check("finger height (m, largest absolute value)", height.max_abs(), 0.0, 1.0)?;
+            }
+            Environment::FingerForce { force, .. } => {
+                check("finger force (N, largest absolute value)", force.max_abs(), 0.0, 50.0)?;
+            }
+        }
+        let env = match env {
+            Environment::FingerPosition { height, stiffness, damping, .. } => {
+                Environment::FingerPosition { height, stiffness, damping, start: self.time }
+            }
+            Environment::FingerForce { force, .. } => Environment::FingerForce { force, start: self.time },
+            other => other,
+        };
+        self.envs[i] = env;
+        Ok(())
+    }
+
+    /// The environment of one pin.
+    pub fn environment(&self, coord: PinCoord) -> Result<&Environment, TwinError> {
+        Ok(&self.envs[self.index(coord)?])
+    }
+
+    /// Sample the sensors at the current time: quantised, noisy heights and line pressure.
+    /// Allocation-free.
+    pub fn sense(&mut self, out: &mut Sensors) {
+        out.time_s = self.time;
+        for (i, h) in out.heights_m.iter_mut().enumerate() {
+            let z: f64 = StandardNormal.sample(&mut self.rng);
+            let analogue = self.truth.height_m[i] + self.sensor_noise * z;
+            let count = (self.zero_count + analogue / self.resolution).round().clamp(0.0, self.full_scale);
+            *h = (count - self.zero_count) * self.resolution;
+        }
+        let z: f64 = StandardNormal.sample(&mut self.rng);
+        out.line_pressure_pa = self.models[0].supply + self.line_noise * z;
+    }
+
+    /// Advance the whole twin by one control tick under `commands`. Allocation-free.
+    ///
+    /// Duties are clamped to [-1, 1]; a NaN duty closes the valve. Row `r` drives pin `r`.
+    pub fn step(&mut self, commands: &Commands) {
+        let t0 = self.time;
+        let t1 = t0 + self.tick;
+        for i in 0..self.pins() {
+            let row = i / self.cols;
+            let col = i % self.cols;
+            let duty = commands.row_duty.get(row).copied().unwrap_or(0.0);
+            let duty = if duty.is_nan() { 0.0 } else { duty.clamp(-1.0, 1.0) };
+            let open = commands.column_open.get(col).copied().unwrap_or(false);
+            self.advance_pin(i, t0, t1, duty, open);
+        }
+        self.time = t1;
+    }
+
+    /// PWM comparator output of pin `i` at time `t` for duty magnitude `d`.
+    fn comparator(&self, i: usize, t: f64, d: f64) -> bool {
+        let period = self.models[i].pwm_period;
+        d >= 1.0 || carrier_phase(t, period) < d * period - EVENT_EPS
+    }
+
+    /// Time of the next PWM edge of pin `i` after `t`, if any.
+    fn next_pwm_edge(&self, i: usize, t: f64, d: f64) -> Option<f64> {
+        let period = self.models[i].pwm_period;
+        let start = t - carrier_phase(t, period);
+        if self.pwm_high[i] {
+            (d < 1.0).then(|| (start + d * period).max(t))
+        } else {
+            (d > 0.0).then_some(start + period)
+        }
+    }
+
+    fn advance_pin(&mut self, i: usize, t0: f64, t1: f64, duty: f64, adapter_open: bool) {
+        if duty > 0.0 {
+            self.direction[i] = 1.0;
+        } else if duty < 0.0 {
+            self.direction[i] = -1.0;
+        }
+        let d = duty.abs();
+        let level = self.comparator(i, t0, d);
+        if level != self.pwm_high[i] {
+            self.pwm_high[i] = level;
+            self.last_edge[i] = t0;
+        }
+        let h = (t1 - t0) / self.substeps as f64;
+        let mut t = t0;
+        for k in 1..=self.substeps {
+            let sub_end = if k == self.substeps { t1 } else { t0 + k as f64 * h };
+            while t < sub_end - EVENT_EPS {
+                let edge = self.next_pwm_edge(i, t, d);
+                let switch = self.pending_switch(i);
+                let mut te = sub_end;
+                if let Some(e) = edge {
+                    te = te.min(e);
+                }
+                if let Some(s) = switch {
+                    te = te.min(s);
+                }
+                let te = te.max(t);
+                if te - t > EVENT_EPS {
+                    self.integrate(i, t, te, adapter_open);
+                }
+                t = te;
+                if edge.is_some_and(|e| e <= t + EVENT_EPS) {
+                    self.pwm_high[i] = !self.pwm_high[i];
+                    self.last_edge[i] = t;
+                }
+                if self.pending_switch(i).is_some_and(|s| s <= t + EVENT_EPS) {
+                    self.spool_driven[i] = self.pwm_high[i];
+                }
+            }
+            t = sub_end;
+        }
+        let y = self.truth.height_m[i];
+        let v = self.truth.velocity_m_per_s[i];
+        self.truth.p2_pa[i] = self.models[i].top_pressure(self.truth.p1_pa[i], v);
+        self.truth.contact_force_n[i] = self.envs[i].force(y, v, t1);
+    }
+
+    /// When the spool drive of pin `i` will follow the PWM level, if it differs from it.
+    fn pending_switch(&self, i: usize) -> Option<f64> {
+        let m = &self.models[i];
+        if self.pwm_high[i] == self.spool_driven[i] {
+            return None;
+        }
+        let delay = if self.pwm_high[i] { m.opening_delay } else { m.closing_delay };
+        Some(self.last_edge[i] + delay)
+    }
+
+    /// Integrate pin `i` from `ta` to `tb` with no valve event in between (one RK4 step; the
+    /// spool opening is exact).
+    fn integrate(&mut self, i: usize, ta: f64, tb: f64, adapter_open: bool) {
+        let m = &self.models[i];
+        let env = &self.envs[i];
+        let h = tb - ta;
+        let target = if self.spool_driven[i] { 1.0 } else { 0.0 };
+        let x0 = self.truth.spool_opening[i];
+        let spool_at = |dt: f64| target + (x0 - target) * (-dt / m.tau_spool).exp();
+        let direction = self.direction[i];
+        let rhs = |dt: f64, p1: f64, y: f64, v: f64| {
+            let input = Inputs {
+                spool: spool_at(dt),
+                direction,
+                adapter_open,
+                external_force: env.force(y, v, ta + dt),
+            };
+            m.derivatives(p1, y, v, &input)
+        };
+        let (p1, y, v) = (self.truth.p1_pa[i], self.truth.height_m[i], self.truth.velocity_m_per_s[i]);
+        let k1 = rhs(0.0, p1, y, v);
+        let k2 = rhs(0.5 * h, p1 + 0.5 * h * k1.dp1, y + 0.5 * h * k1.dy, v + 0.5 * h * k1.dv);
+        let k3 = rhs(0.5 * h, p1 + 0.5 * h * k2.dp1, y + 0.5 * h * k2.dy, v + 0.5 * h * k2.dv);
+        let k4 = rhs(h, p1 + h * k3.dp1, y + h * k3.dy, v + h * k3.dv);
+        let sixth = h / 6.0;
+        let mut p1n = p1 + sixth * (k1.dp1 + 2.0 * k2.dp1 + 2.0 * k3.dp1 + k4.dp1);
+        let mut yn = y + sixth * (k1.dy + 2.0 * k2.dy + 2.0 * k3.dy + k4.dy);
+        let mut vn = v + sixth * (k1.dv + 2.0 * k2.dv + 2.0 * k3.dv + k4.dv);
+        // End stops are inelastic: the pin stops where it meets them.
+        if yn <= 0.0 {
+            yn = 0.0;
+            vn = vn.max(0.0);
+        } else if yn >= m.stroke {
+            yn = m.stroke;
+            vn = vn.min(0.0);
+        }
+        p1n = p1n.max(m.vapour);
+        self.truth.p1_pa[i] = p1n;
+        self.truth.height_m[i] = yn;
+        self.truth.velocity_m_per_s[i] = vn;
+        self.truth.spool_opening[i] = spool_at(h);
+    }
+}

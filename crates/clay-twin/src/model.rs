@@ -1,0 +1,217 @@
+//! One pin's physics: the resolved parameters and the right-hand side of its equations.
+//!
+//! States integrated here: bottom-chamber pressure `p1`, height `y`, velocity `v`. The spool
+//! opening `xv` is solved in closed form by the caller (eq. 4.10 between switching events) and
+//! enters as an input. The top chamber is quasi-static (eq. 4.34, `C2 ≈ 0`): its pressure `p2`
+//! follows algebraically from the flow through the top port (eq. 4.5, 4.12).
+
+use clay_core::params::DeviceFile;
+use clay_core::PinCoord;
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use rand_pcg::Pcg64;
+
+/// Parameters of one pin, in SI units, with the derived flow gains precomputed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PinModel {
+    /// Stroke, m.
+    pub stroke: f64,
+    /// Moving mass, kg.
+    pub mass: f64,
+    /// Bottom piston area, m².
+    pub a1: f64,
+    /// Top annulus (and top port) area, m².
+    pub a2: f64,
+    /// Viscous friction, N·s/m.
+    pub viscous: f64,
+    /// Coulomb friction, N.
+    pub coulomb: f64,
+    /// Coulomb smoothing speed, m/s.
+    pub smoothing_speed: f64,
+    /// Gravity, m/s².
+    pub gravity: f64,
+    /// Bottom-chamber capacitance with the adapter open (oil + membrane), m³/Pa.
+    pub c1_open: f64,
+    /// Bottom-chamber capacitance with the adapter sealed (oil only), m³/Pa.
+    pub c1_sealed: f64,
+    /// Leakage past the piston, m³/(Pa·s).
+    pub leakage: f64,
+    /// Supply pressure, Pa.
+    pub supply: f64,
+    /// Return pressure on the top chamber, Pa.
+    pub ret: f64,
+    /// Sink pressure, Pa.
+    pub sink: f64,
+    /// Cavitation floor, Pa.
+    pub vapour: f64,
+    /// `cd · A_orifice · sqrt(2/ρ)` of the supply path, m³/(s·√Pa).
+    pub k_supply: f64,
+    /// `cd · A_orifice · sqrt(2/ρ)` of the sink path, m³/(s·√Pa).
+    pub k_sink: f64,
+    /// `cd2 · A2 · sqrt(2/ρ)` of the top port, m³/(s·√Pa).
+    pub k_top: f64,
+    /// Laminar transition pressure of the orifice law, Pa.
+    pub laminar: f64,
+    /// Spool time constant, s.
+    pub tau_spool: f64,
+    /// Fraction of the spool lift with no orifice area.
+    pub overlap: f64,
+    /// Pull-in delay, s.
+    pub opening_delay: f64,
+    /// Drop-out delay, s.
+    pub closing_delay: f64,
+    /// PWM period, s.
+    pub pwm_period: f64,
+}
+
+/// Inputs of the right-hand side that are not integrated states.
+#[derive(Debug, Clone, Copy)]
+pub struct Inputs {
+    /// Spool lift, 0 (closed) … 1 (fully lifted).
+    pub spool: f64,
+    /// +1 connects the supply, −1 the sink.
+    pub direction: f64,
+    /// Whether the column's control adapter is open.
+    pub adapter_open: bool,
+    /// Downward force of the environment on the pin, N.
+    pub external_force: f64,
+}
+
+/// Time derivatives of `(p1, y, v)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Derivatives {
+    /// dp1/dt, Pa/s.
+    pub dp1: f64,
+    /// dy/dt, m/s.
+    pub dy: f64,
+    /// dv/dt, m/s².
+    pub dv: f64,
+}
+
+/// Turbulent orifice law `sgn(Δp)·√|Δp|`, made laminar below `laminar` Pa so that its slope
+/// stays finite at Δp = 0.
+#[inline]
+pub fn orifice(dp: f64, laminar: f64) -> f64 {
+    dp / (dp * dp + laminar * laminar).sqrt().sqrt()
+}
+
+impl PinModel {
+    /// The nominal pin of a device file, with the spread and the override of pin `coord`.
+    pub fn for_pin(file: &DeviceFile, coord: PinCoord) -> Self {
+        let p = &file.pin;
+        let v = &file.valve;
+        let id = coord.id(file.device.cols) as u64;
+        // One independent stream per pin id: the spread of a pin does not depend on how many
+        // pins a simulation has.
+        let mut rng = Pcg64::seed_from_u64(file.spread.seed ^ id.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let mut factor = |rel_std: f64| -> f64 {
+            let z: f64 = StandardNormal.sample(&mut rng);
+            (1.0 + rel_std * z.clamp(-3.0, 3.0)).max(0.1)
+        };
+        let s = &file.spread;
+        let cd_factor = factor(s.discharge_coeff_rel_std);
+        let mut supply_cd = (v.supply_discharge_coeff * cd_factor).min(1.0);
+        let mut sink_cd = (v.sink_discharge_coeff * cd_factor).min(1.0);
+        let mut coulomb = p.coulomb_friction_n * factor(s.coulomb_friction_rel_std);
+        let mut viscous = p.viscous_damping_n_s_per_m * factor(s.viscous_damping_rel_std);
+        let mut leakage = p.leakage_m3_per_pa_s * factor(s.leakage_rel_std);
+        let period = 1.0 / v.pwm_frequency_hz;
+        let mut opening_delay = (v.opening_delay_s * factor(s.opening_delay_rel_std)).min(period);
+        if let Some(o) = file.override_for(coord.x, coord.y) {
+            supply_cd = o.supply_discharge_coeff.unwrap_or(supply_cd);
+            sink_cd = o.sink_discharge_coeff.unwrap_or(sink_cd);
+            coulomb = o.coulomb_friction_n.unwrap_or(coulomb);
+            viscous = o.viscous_damping_n_s_per_m.unwrap_or(viscous);
+            leakage = o.leakage_m3_per_pa_s.unwrap_or(leakage);
+            opening_delay = o.opening_delay_s.unwrap_or(opening_delay);
+        }
+        let root = (2.0 / file.fluid.density_kg_per_m3).sqrt();
+        Self {
+            stroke: p.stroke_m,
+            mass: p.mass_kg,
+            a1: p.bottom_area_m2,
+            a2: p.top_area_m2,
+            viscous,
+            coulomb,
+            smoothing_speed: p.friction_smoothing_speed_m_per_s,
+            gravity: p.gravity_m_per_s2,
+            c1_open: file.bottom_capacitance_m3_per_pa(),
+            c1_sealed: p.chamber_volume_m3 / file.fluid.bulk_modulus_pa,
+            leakage,
+            supply: file.supply.supply_pressure_pa,
+            ret: file.supply.return_pressure_pa,
+            sink: file.supply.sink_pressure_pa,
+            vapour: file.fluid.vapour_pressure_pa,
+            k_supply: supply_cd * v.orifice_area_m2 * root,
+            k_sink: sink_cd * v.orifice_area_m2 * root,
+            k_top: p.top_port_discharge_coeff * p.top_area_m2 * root,
+            laminar: v.laminar_transition_pa,
+            tau_spool: v.spool_time_constant_s,
+            overlap: v.spool_overlap,
+            opening_delay,
+            closing_delay: v.closing_delay_s,
+            pwm_period: period,
+        }
+    }
+
+    /// Bottom-chamber pressure that holds the pin at rest with no friction, Pa.
+    pub fn rest_pressure(&self) -> f64 {
+        (self.ret * self.a2 + self.mass * self.gravity) / self.a1
+    }
+
+    /// Top-chamber pressure for a given velocity and bottom pressure (quasi-static top chamber).
+    #[inline]
+    pub fn top_pressure(&self, p1: f64, v: f64) -> f64 {
+        // Flow leaving through the top port: swept annulus volume plus leakage past the piston.
+        let q_top = self.a2 * v + self.leakage * (p1 - self.ret);
+        self.ret + q_top * q_top.abs() / (self.k_top * self.k_top)
+    }
+
+    /// Fraction of the orifice area uncovered at spool lift `lift`: nothing until the lift
+    /// passes the overlap, then linear to fully open.
+    #[inline]
+    pub fn open_fraction(&self, lift: f64) -> f64 {
+        ((lift - self.overlap) / (1.0 - self.overlap)).clamp(0.0, 1.0)
+    }
+
+    /// Flow from the row valve into the bottom chamber, m³/s.
+    #[inline]
+    pub fn valve_flow(&self, p1: f64, input: &Inputs) -> f64 {
+        if !input.adapter_open {
+            return 0.0;
+        }
+        let area = self.open_fraction(input.spool);
+        if input.direction >= 0.0 {
+            self.k_supply * area * orifice(self.supply - p1, self.laminar)
+        } else {
+            -self.k_sink * area * orifice(p1 - self.sink, self.laminar)
+        }
+    }
+
+    /// Right-hand side of the pin's equations (eq. 4.3, 4.4–4.7, 4.11 with 4.13, 4.34).
+    #[inline]
+    pub fn derivatives(&self, p1: f64, y: f64, v: f64, input: &Inputs) -> Derivatives {
+        let at_bottom = y <= 0.0 && v <= 0.0;
+        let at_top = y >= self.stroke && v >= 0.0;
+        let v_free = if at_bottom || at_top { 0.0 } else { v };
+        let p2 = self.top_pressure(p1, v_free);
+        let leak = self.leakage * (p1 - p2);
+        let c1 = if input.adapter_open { self.c1_open } else { self.c1_sealed };
+        let mut dp1 = (self.valve_flow(p1, input) - self.a1 * v_free - leak) / c1;
+        if p1 <= self.vapour && dp1 < 0.0 {
+            dp1 = 0.0;
+        }
+        let force = p1 * self.a1
+            - p2 * self.a2
+            - self.viscous * v_free
+            - self.coulomb * (v_free / self.smoothing_speed).tanh()
+            - self.mass * self.gravity
+            - input.external_force;
+        let mut dv = force / self.mass;
+        // The end stops carry whatever pushes the pin into them.
+        if (at_bottom && dv < 0.0) || (at_top && dv > 0.0) {
+            dv = 0.0;
+        }
+        Derivatives { dp1, dy: v_free, dv }
+    }
+}

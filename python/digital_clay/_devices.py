@@ -1,0 +1,55 @@
+"""Finding and loading device files (``devices/*.toml``)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from . import _core
+
+#: Environment variable naming an extra folder of device files.
+DEVICES_ENV = "DIGITAL_CLAY_DEVICES"
+
+
+def device_dirs() -> list[Path]:
+    """Folders searched for ``<name>.toml``, in order."""
+    dirs = []
+    if os.environ.get(DEVICES_ENV):
+        dirs.append(Path(os.environ[DEVICES_ENV]))
+    here = Path(__file__).resolve().parent
+    dirs.append(here / "devices")  # installed wheel
+    dirs.append(here.parent.parent / "devices")  # source checkout
+    return dirs
+
+
+def device_path(device: str | os.PathLike) -> Path:
+    """The file of a device given by name (``"gt-5x5"``) or by path."""
+    candidate = Path(device)
+    if candidate.suffix == ".toml":
+        if not candidate.is_file():
+            raise FileNotFoundError(f"device file {candidate} does not exist")
+        return candidate
+    for folder in device_dirs():
+        path = folder / f"{device}.toml"
+        if path.is_file():
+            return path
+    known = sorted({p.stem for d in device_dirs() if d.is_dir() for p in d.glob("*.toml")})
+    raise ValueError(f"unknown device {str(device)!r}; known devices: {', '.join(known) or 'none'} "
+                     f"(or give the path of a .toml file)")
+
+
+def load_device_text(device: str | os.PathLike) -> tuple[str, str]:
+    """The TOML text of a device and the name to use for it in messages."""
+    path = device_path(device)
+    return path.read_text(), str(path)
+
+
+def load_device(device: str | os.PathLike = "gt-5x5") -> dict:
+    """Parse and validate a device file; returns its parameters as a nested dict (SI units).
+
+    Raises ``ValueError`` naming the key, the value and the allowed range when the file is
+    wrong, and ``FileNotFoundError`` when it is missing.
+    """
+    text, origin = load_device_text(device)
+    return json.loads(_core.parse_device(text, origin))

@@ -1,0 +1,289 @@
+"""The Python face of a Digital Clay device: :class:`Device`."""
+
+from __future__ import annotations
+
+import json
+import math
+import numbers
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from . import _core
+from ._devices import load_device, load_device_text
+from .recording import Recording
+
+#: Environments accepted by :meth:`Device.set_environment`.
+ENVIRONMENTS = ("free", "spring", "stop", "finger")
+
+
+@dataclass(frozen=True)
+class Reading:
+    """What a controller sees: sensor heights (m, shape ``(rows, cols)``), supply-line
+    pressure (Pa gauge) and device time (s)."""
+
+    time_s: float
+    heights_m: np.ndarray
+    line_pressure_pa: float
+
+
+@dataclass(frozen=True)
+class Truth:
+    """The twin's true state, arrays of shape ``(rows, cols)`` in SI units."""
+
+    height_m: np.ndarray
+    velocity_m_per_s: np.ndarray
+    p1_pa: np.ndarray
+    p2_pa: np.ndarray
+    contact_force_n: np.ndarray
+    spool_opening: np.ndarray
+
+
+def _finite_number(name: str, value, low: float = -math.inf, high: float = math.inf) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a number, got {type(value).__name__}")
+    value = float(value)
+    if not math.isfinite(value) or not (low <= value <= high):
+        raise ValueError(f"{name} = {value} is not allowed; it must be finite and in [{low}, {high}]")
+    return value
+
+
+def _profile(name: str, profile) -> tuple[list[float], list[float]]:
+    """A profile given as a constant or as ``(times_s, values)``."""
+    if isinstance(profile, numbers.Real) and not isinstance(profile, bool):
+        return [0.0], [_finite_number(name, profile)]
+    try:
+        times, values = profile
+        times = np.asarray(times, dtype=float).ravel()
+        values = np.asarray(values, dtype=float).ravel()
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a number or a pair (times_s, values) of equal-length arrays") from None
+    if times.shape != values.shape or times.size == 0:
+        raise ValueError(f"{name}: times and values must be non-empty and of equal length "
+                         f"(got {times.size} and {values.size})")
+    return times.tolist(), values.tolist()
+
+
+class Device:
+    """A Digital Clay device. Today: the simulated twin (:meth:`simulated`).
+
+    Arrays are indexed ``[y, x]`` (row, column), with pin ``(x, y)`` as in the thesis (Fig.
+    3.1). All quantities are SI: m, s, Pa, N; duties are signed fractions.
+    """
+
+    def __init__(self, runtime: "_core.SimRuntime", params: dict, seed: int):
+        self._rt = runtime
+        self._params = params
+        self._seed = seed
+
+    @classmethod
+    def simulated(cls, rows: int = 1, cols: int = 1, device: str = "gt-5x5", seed: int = 0,
+                  period_s: float | None = None) -> "Device":
+        """The physics twin of ``device`` (a name in ``devices/`` or a ``.toml`` path) with
+        ``rows × cols`` pins; ``seed`` drives the sensor noise.
+
+        Today every row valve drives its own pin (``cols=1``); a ``rows × 1`` twin is a set of
+        independent pins, taking the parameters of the device's pins 1, 2, … in order.
+        """
+        for name, value in (("rows", rows), ("cols", cols), ("seed", seed)):
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+                raise TypeError(f"{name} must be an integer, got {type(value).__name__}")
+        if rows < 1 or cols < 1:
+            raise ValueError(f"rows and cols must be at least 1 (got rows={rows}, cols={cols})")
+        if not 0 <= seed < 2**64:
+            raise ValueError(f"seed must be in [0, 2**64), got {seed}")
+        if period_s is not None:
+            period_s = _finite_number("period_s", period_s, 1e-5, 0.01)
+        text, origin = load_device_text(device)
+        params = load_device(device)
+        runtime = _core.SimRuntime(text, origin, int(rows), int(cols), int(seed), period_s)
+        return cls(runtime, params, int(seed))
+
+    # --- shape and parameters -------------------------------------------------------------
+
+    @property
+    def rows(self) -> int:
+        """Number of pin rows (row valves)."""
+        return self._rt.rows
+
+    @property
+    def cols(self) -> int:
+        """Number of pin columns (column valves)."""
+        return self._rt.cols
+
+    @property
+    def pins(self) -> int:
+        """Number of pins."""
+        return self.rows * self.cols
+
+    @property
+    def params(self) -> dict:
+        """The device file's parameters (nested dict, SI units; a copy)."""
+        return json.loads(json.dumps(self._params))
+
+    @property
+    def pin_models(self) -> list[dict]:
+        """Per-pin values that differ between pins (flow gains, friction, leakage, delay)."""
+        return json.loads(self._rt.pin_models_json())
+
+    @property
+    def seed(self) -> int:
+        """Seed of the sensor noise."""
+        return self._seed
+
+    @property
+    def period_s(self) -> float:
+        """Loop period, s."""
+        return self._rt.period_s
+
+    @property
+    def time(self) -> float:
+        """Device time, s."""
+        return self._rt.time_s
+
+    # --- running ------------------------------------------------------------------------
+
+    def run(self, seconds: float) -> None:
+        """Advance virtual time by ``seconds`` (rounded to whole loop periods)."""
+        seconds = _finite_number("seconds", seconds, 0.0, 1e6)
+        self._rt.run_ticks(int(round(seconds / self.period_s)))
+
+    def open_loop(self, row_duty: Sequence[float], column_open: Sequence[bool] | None = None) -> None:
+        """Set raw signed duties of the row valves (fractions in [-1, 1]: positive connects the
+        supply, negative the sink) and, optionally, which columns are open. Takes effect at
+        the next tick."""
+        duty = np.asarray(row_duty, dtype=float).ravel()
+        if duty.size != self.rows:
+            raise ValueError(f"row_duty needs {self.rows} values (one per row), got {duty.size}")
+        self._rt.set_row_duty(duty.tolist())
+        if column_open is not None:
+            opened = [bool(c) for c in column_open]
+            if len(opened) != self.cols:
+                raise ValueError(f"column_open needs {self.cols} values (one per column), got {len(opened)}")
+            self._rt.set_column_open(opened)
+
+    def reset(self, height: float | Sequence[float] = 0.0) -> None:
+        """Put every pin at rest at ``height`` m (a number or one value per pin), valves
+        closed."""
+        h = np.broadcast_to(np.asarray(height, dtype=float), (self.rows, self.cols)).ravel()
+        stroke = self._params["pin"]["stroke_m"]
+        if not np.all(np.isfinite(h)) or h.min() < 0 or h.max() > stroke:
+            raise ValueError(f"heights must be finite and in [0, {stroke}] m")
+        self._rt.reset(h.tolist())
+
+    def set_environment(self, pin: tuple[int, int], kind: str, **kw) -> None:
+        """Put something on pin ``(x, y)``.
+
+        * ``"free"``: nothing.
+        * ``"spring"``: ``stiffness`` (N/m), ``engage_height`` (m, default 0) — Fig. 4.3.
+        * ``"stop"``: ``height`` (m), optional ``stiffness`` (N/m) and ``damping`` (N·s/m),
+          defaults from the device file's ``[contact]`` — Fig. 5.2.
+        * ``"finger"``: either ``height`` (fingertip height, m) or ``force`` (N, pressing
+          down), each a constant or ``(times_s, values)`` interpolated linearly from now;
+          optional ``stiffness``/``damping`` of the pad for ``height``.
+        """
+        x, y = self._pin(pin)
+        contact = self._params["contact"]
+        allowed = {"free": set(), "spring": {"stiffness", "engage_height"},
+                   "stop": {"height", "stiffness", "damping"},
+                   "finger": {"height", "force", "stiffness", "damping"}}
+        if kind not in allowed:
+            raise ValueError(f"kind must be one of {', '.join(ENVIRONMENTS)}; got {kind!r}")
+        unknown = set(kw) - allowed[kind]
+        if unknown:
+            raise TypeError(f"set_environment(kind={kind!r}) takes {sorted(allowed[kind]) or 'no options'}; "
+                            f"got unexpected {sorted(unknown)}")
+        if kind == "free":
+            self._rt.env_free(x, y)
+        elif kind == "spring":
+            if "stiffness" not in kw:
+                raise TypeError("a spring needs stiffness= (N/m)")
+            self._rt.env_spring(x, y, _finite_number("stiffness", kw["stiffness"]),
+                                _finite_number("engage_height", kw.get("engage_height", 0.0)))
+        elif kind == "stop":
+            if "height" not in kw:
+                raise TypeError("a stop needs height= (m above the bottom stop)")
+            self._rt.env_stop(x, y, _finite_number("height", kw["height"]),
+                              _finite_number("stiffness", kw.get("stiffness", contact["stop_stiffness_n_per_m"])),
+                              _finite_number("damping", kw.get("damping", contact["stop_damping_n_s_per_m"])))
+        else:
+            if ("height" in kw) == ("force" in kw):
+                raise TypeError("a finger needs exactly one of height= (m) or force= (N)")
+            if "height" in kw:
+                times, values = _profile("height", kw["height"])
+                self._rt.env_finger_position(
+                    x, y, times, values,
+                    _finite_number("stiffness", kw.get("stiffness", contact["finger_stiffness_n_per_m"])),
+                    _finite_number("damping", kw.get("damping", contact["finger_damping_n_s_per_m"])))
+            else:
+                if "stiffness" in kw or "damping" in kw:
+                    raise TypeError("stiffness/damping apply to a finger given by height=, not force=")
+                times, values = _profile("force", kw["force"])
+                self._rt.env_finger_force(x, y, times, values)
+
+    def _pin(self, pin) -> tuple[int, int]:
+        try:
+            x, y = pin
+        except (TypeError, ValueError):
+            raise TypeError(f"pin must be a pair (x, y) of integers, got {pin!r}") from None
+        for name, v in (("x", x), ("y", y)):
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+                raise TypeError(f"pin {name} must be an integer, got {type(v).__name__}")
+        if not (0 <= x < self.cols and 0 <= y < self.rows):
+            raise ValueError(f"pin ({x}, {y}) is outside the {self.cols}x{self.rows} device "
+                             f"(0 <= x < {self.cols}, 0 <= y < {self.rows})")
+        return int(x), int(y)
+
+    # --- observing ----------------------------------------------------------------------
+
+    def read(self) -> Reading:
+        """Sample the sensors now, as a controller would."""
+        s = self._rt.sample()
+        return Reading(time_s=s["time_s"], heights_m=s["heights_m"].reshape(self.rows, self.cols),
+                       line_pressure_pa=s["line_pressure_pa"])
+
+    def truth(self) -> Truth:
+        """The twin's true state (not available on hardware)."""
+        t = self._rt.truth()
+        return Truth(**{k: v.reshape(self.rows, self.cols) for k, v in t.items()})
+
+    def recording(self) -> Recording:
+        """Every tick recorded so far (columns in SI units)."""
+        cols = self._rt.recording()
+        dropped = int(cols.pop("dropped_ticks"))
+        meta = {"device": self._params["device"]["name"], "rows": self.rows, "cols": self.cols,
+                "seed": self._seed, "period_s": self.period_s, "dropped_ticks": dropped}
+        return Recording(cols, meta)
+
+    def clear_recording(self) -> None:
+        """Forget the recorded ticks."""
+        self._rt.clear_recording()
+
+    def counters(self) -> dict:
+        """Loop counters: ticks, supervisor faults, rejected setpoints, overruns, skipped."""
+        return dict(self._rt.counters())
+
+    # --- wall clock ---------------------------------------------------------------------
+
+    def start_realtime(self, seconds: float = 3600.0) -> None:
+        """Run the loop on its own thread, paced by the wall clock, for at most ``seconds``.
+        Commands (:meth:`open_loop`) still work; :meth:`snapshot` shows the latest state."""
+        seconds = _finite_number("seconds", seconds, 0.0, 1e7)
+        self._rt.start_realtime(int(round(seconds / self.period_s)))
+
+    def stop_realtime(self) -> dict:
+        """Stop the wall-clock loop; returns its timing statistics (period, lateness, busy
+        time, overruns), s."""
+        return dict(self._rt.stop_realtime())
+
+    @property
+    def running(self) -> bool:
+        """Whether the wall-clock loop is running."""
+        return self._rt.is_running()
+
+    def snapshot(self) -> dict:
+        """Latest measured heights (m), row duties and time, safe to call while running."""
+        s = self._rt.snapshot()
+        s["heights_m"] = s["heights_m"].reshape(self.rows, self.cols)
+        return s
