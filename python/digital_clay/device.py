@@ -163,6 +163,17 @@ class Device:
                 raise ValueError(f"column_open needs {self.cols} values (one per column), got {len(opened)}")
             self._rt.set_column_open(opened)
 
+    def play(self, row_duty) -> None:
+        """Run one tick per row of ``row_duty`` (shape ``(ticks, rows)``, signed fractions in
+        [-1, 1]), applying that row's duties at the start of its tick. Advances virtual time by
+        ``ticks × period_s``; the duties of the last tick stay applied."""
+        duty = np.asarray(row_duty, dtype=float)
+        if duty.ndim == 1 and self.rows == 1:
+            duty = duty[:, None]
+        if duty.ndim != 2 or duty.shape[1] != self.rows:
+            raise ValueError(f"row_duty must have shape (ticks, {self.rows}); got {duty.shape}")
+        self._rt.run_duty_profile(duty.ravel().tolist())
+
     def reset(self, height: float | Sequence[float] = 0.0) -> None:
         """Put every pin at rest at ``height`` m (a number or one value per pin), valves
         closed."""

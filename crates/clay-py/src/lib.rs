@@ -164,6 +164,40 @@ impl SimRuntime {
         })
     }
 
+    /// Run one tick per row of `duty` (flattened `(ticks, rows)`, fractions in [-1, 1]),
+    /// applying that row of duties before the tick (releases the GIL).
+    fn run_duty_profile(&self, py: Python<'_>, duty: Vec<f64>) -> PyResult<()> {
+        let rows = self.rows;
+        if duty.len() % rows != 0 {
+            return Err(PyValueError::new_err(format!(
+                "row_duty profile has {} values, not a whole number of ticks of {rows} rows",
+                duty.len()
+            )));
+        }
+        if let Some((i, d)) = duty.iter().enumerate().find(|(_, d)| !(d.is_finite() && d.abs() <= 1.0)) {
+            return Err(PyValueError::new_err(format!(
+                "row_duty[{}, {}] = {d} is not allowed: duties are fractions in [-1, 1]",
+                i / rows,
+                i % rows
+            )));
+        }
+        let sender = self.sender.clone();
+        self.with_idle(|rt| {
+            py.detach(|| {
+                rt.recorder_mut().reserve(duty.len() / rows);
+                for tick in duty.chunks_exact(rows) {
+                    for (row, &duty) in tick.iter().enumerate() {
+                        // The loop drains the queue every tick, so it never holds more than one
+                        // tick of setpoints here.
+                        let _ = sender.send(Setpoint::RowDuty { row, duty });
+                    }
+                    rt.run_virtual(1);
+                }
+            });
+            Ok(())
+        })
+    }
+
     /// Queue raw signed duties for every row (fractions in [-1, 1]).
     fn set_row_duty(&self, duty: Vec<f64>) -> PyResult<()> {
         if duty.len() != self.rows {

@@ -1,0 +1,72 @@
+"""Helpers shared by the experiments: output folders, metrics files, plotting, progress."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # experiments write files; they never open windows
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+#: 25 psi in Pa, and the factor between them.
+PSI = 6894.757
+
+
+def out_dir(path) -> Path:
+    """Create (if needed) and return the output folder."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _clean(value):
+    """JSON-safe copy: numpy scalars and arrays to Python, NaN/inf to None."""
+    if isinstance(value, dict):
+        return {str(k): _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _clean(value.tolist())
+    if isinstance(value, (np.floating, float)):
+        value = float(value)
+        return value if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    return value
+
+
+def write_metrics(folder: Path, metrics: dict) -> Path:
+    """Write ``metrics.json`` (units are in the key names)."""
+    path = folder / "metrics.json"
+    path.write_text(json.dumps(_clean(metrics), indent=2) + "\n")
+    return path
+
+
+def progress(total: int, desc: str, enabled: bool = True) -> tqdm:
+    """A progress bar (to stderr), or a silent one."""
+    return tqdm(total=total, desc=desc, disable=not enabled, unit="step", leave=False)
+
+
+def save_figure(fig, path: Path) -> Path:
+    """Save a figure as PNG and close it."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def linear_fit(x, y):
+    """Least-squares line ``y = slope·x + intercept`` with its r²."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    slope, intercept = np.polyfit(x, y, 1)
+    residual = y - (slope * x + intercept)
+    total = np.sum((y - y.mean()) ** 2)
+    r2 = 1.0 - np.sum(residual**2) / total if total > 0 else float("nan")
+    return float(slope), float(intercept), float(r2)
