@@ -65,7 +65,10 @@ pub struct OpenLoop {
 impl OpenLoop {
     /// All valves closed, all columns open (so that duties move the pins).
     pub fn new(rows: usize, cols: usize) -> Self {
-        Self { duty: vec![0.0; rows], column_open: vec![true; cols] }
+        Self {
+            duty: vec![0.0; rows],
+            column_open: vec![true; cols],
+        }
     }
 
     /// The duties currently applied.
@@ -79,15 +82,25 @@ impl Controller for OpenLoop {
         match *setpoint {
             Setpoint::RowDuty { row, duty } => {
                 let len = self.duty.len();
-                let slot = self.duty.get_mut(row).ok_or(Rejected::OutOfBounds { index: row, len })?;
+                let slot = self
+                    .duty
+                    .get_mut(row)
+                    .ok_or(Rejected::OutOfBounds { index: row, len })?;
                 if !(-1.0..=1.0).contains(&duty) {
-                    return Err(Rejected::OutOfRange { value: duty, min: -1.0, max: 1.0 });
+                    return Err(Rejected::OutOfRange {
+                        value: duty,
+                        min: -1.0,
+                        max: 1.0,
+                    });
                 }
                 *slot = duty;
             }
             Setpoint::ColumnOpen { col, open } => {
                 let len = self.column_open.len();
-                *self.column_open.get_mut(col).ok_or(Rejected::OutOfBounds { index: col, len })? = open;
+                *self
+                    .column_open
+                    .get_mut(col)
+                    .ok_or(Rejected::OutOfBounds { index: col, len })? = open;
             }
             Setpoint::StopAll => self.duty.fill(0.0),
         }
@@ -109,7 +122,12 @@ mod tests {
         let mut c = OpenLoop::new(2, 1);
         c.accept(&Setpoint::RowDuty { row: 1, duty: 0.5 }).unwrap();
         assert!(c.accept(&Setpoint::RowDuty { row: 2, duty: 0.1 }).is_err());
-        assert!(c.accept(&Setpoint::RowDuty { row: 1, duty: f64::NAN }).is_err());
+        assert!(c
+            .accept(&Setpoint::RowDuty {
+                row: 1,
+                duty: f64::NAN
+            })
+            .is_err());
         assert!(c.accept(&Setpoint::RowDuty { row: 1, duty: 1.5 }).is_err());
         assert_eq!(c.duty(), &[0.0, 0.5]);
         let mut out = Commands::safe(2, 1);

@@ -36,7 +36,11 @@ pub struct Sensors {
 impl Sensors {
     /// A zeroed sample for `pins` pins; allocate once, fill every tick.
     pub fn new(pins: usize) -> Self {
-        Self { time_s: 0.0, heights_m: vec![0.0; pins], line_pressure_pa: 0.0 }
+        Self {
+            time_s: 0.0,
+            heights_m: vec![0.0; pins],
+            line_pressure_pa: 0.0,
+        }
     }
 }
 
@@ -53,7 +57,10 @@ pub struct Commands {
 impl Commands {
     /// The safe state: every row valve closed (duty 0), every column sealed.
     pub fn safe(rows: usize, cols: usize) -> Self {
-        Self { row_duty: vec![0.0; rows], column_open: vec![false; cols] }
+        Self {
+            row_duty: vec![0.0; rows],
+            column_open: vec![false; cols],
+        }
     }
 
     /// Enter the safe state in place, without allocating.

@@ -7,13 +7,15 @@ use clay_core::control::{OpenLoop, Setpoint};
 use clay_core::params::DeviceFile;
 use clay_core::PinCoord;
 use clay_rt::recorder::{PIN_COLUMNS, ROW_COLUMNS, TICK_COLUMNS};
-use clay_rt::{CommandSender, Counters, JitterReport, RealtimeThread, Runtime, SimDevice, Snapshot};
-use std::sync::Arc;
+use clay_rt::{
+    CommandSender, Counters, JitterReport, RealtimeThread, Runtime, SimDevice, Snapshot,
+};
 use clay_twin::{Environment, Profile, Twin};
 use numpy::{PyArray1, PyArrayMethods};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
+use std::sync::Arc;
 use std::sync::Mutex;
 
 fn value_error(e: impl std::fmt::Display) -> PyErr {
@@ -67,13 +69,18 @@ fn jitter_dict<'py>(py: Python<'py>, r: &JitterReport) -> PyResult<Bound<'py, Py
 impl SimRuntime {
     /// Run `f` on the idle runtime; errors if the wall-clock loop owns it.
     fn with_idle<T>(&self, f: impl FnOnce(&mut Runtime<SimDevice>) -> PyResult<T>) -> PyResult<T> {
-        let mut state = self.state.lock().map_err(|_| PyRuntimeError::new_err("device state lock poisoned"))?;
+        let mut state = self
+            .state
+            .lock()
+            .map_err(|_| PyRuntimeError::new_err("device state lock poisoned"))?;
         match &mut *state {
             State::Idle(rt) => f(rt),
             State::Running(_) => Err(PyRuntimeError::new_err(
                 "the device is running on the wall clock; call stop_realtime() first",
             )),
-            State::Poisoned => Err(PyRuntimeError::new_err("the device was lost by an earlier failure")),
+            State::Poisoned => Err(PyRuntimeError::new_err(
+                "the device was lost by an earlier failure",
+            )),
         }
     }
 
@@ -89,7 +96,12 @@ impl SimRuntime {
 
     fn set_env(&self, x: usize, y: usize, env: Environment) -> PyResult<()> {
         let coord = self.coord(x, y)?;
-        self.with_idle(|rt| rt.device_mut().twin_mut().set_environment(coord, env).map_err(value_error))
+        self.with_idle(|rt| {
+            rt.device_mut()
+                .twin_mut()
+                .set_environment(coord, env)
+                .map_err(value_error)
+        })
     }
 }
 
@@ -98,7 +110,14 @@ impl SimRuntime {
     /// A simulated device from device-file text.
     #[new]
     #[pyo3(signature = (device_toml, origin, rows, cols, seed, period_s=None))]
-    fn new(device_toml: &str, origin: &str, rows: usize, cols: usize, seed: u64, period_s: Option<f64>) -> PyResult<Self> {
+    fn new(
+        device_toml: &str,
+        origin: &str,
+        rows: usize,
+        cols: usize,
+        seed: u64,
+        period_s: Option<f64>,
+    ) -> PyResult<Self> {
         let file = DeviceFile::from_toml_str(device_toml, origin).map_err(value_error)?;
         let mut twin = Twin::new(&file, rows, cols, seed).map_err(value_error)?;
         if let Some(p) = period_s {
@@ -115,7 +134,11 @@ impl SimRuntime {
                 )
             })
             .collect();
-        let runtime = Runtime::new(SimDevice::new(twin), Box::new(OpenLoop::new(rows, cols)), period);
+        let runtime = Runtime::new(
+            SimDevice::new(twin),
+            Box::new(OpenLoop::new(rows, cols)),
+            period,
+        );
         Ok(Self {
             sender: runtime.sender(),
             snapshot: runtime.snapshot(),
@@ -174,7 +197,11 @@ impl SimRuntime {
                 duty.len()
             )));
         }
-        if let Some((i, d)) = duty.iter().enumerate().find(|(_, d)| !(d.is_finite() && d.abs() <= 1.0)) {
+        if let Some((i, d)) = duty
+            .iter()
+            .enumerate()
+            .find(|(_, d)| !(d.is_finite() && d.abs() <= 1.0))
+        {
             return Err(PyValueError::new_err(format!(
                 "row_duty[{}, {}] = {d} is not allowed: duties are fractions in [-1, 1]",
                 i / rows,
@@ -207,16 +234,20 @@ impl SimRuntime {
                 self.rows
             )));
         }
-        if let Some((i, d)) = duty.iter().enumerate().find(|(_, d)| !(d.is_finite() && d.abs() <= 1.0)) {
+        if let Some((i, d)) = duty
+            .iter()
+            .enumerate()
+            .find(|(_, d)| !(d.is_finite() && d.abs() <= 1.0))
+        {
             return Err(PyValueError::new_err(format!(
                 "row_duty[{i}] = {d} is not allowed: duties are fractions in [-1, 1] (positive = supply, negative = sink)"
             )));
         }
         let sender = &self.sender;
         for (row, &duty) in duty.iter().enumerate() {
-            sender
-                .send(Setpoint::RowDuty { row, duty })
-                .map_err(|_| PyRuntimeError::new_err("the command queue is full; the loop is not draining it"))?;
+            sender.send(Setpoint::RowDuty { row, duty }).map_err(|_| {
+                PyRuntimeError::new_err("the command queue is full; the loop is not draining it")
+            })?;
         }
         Ok(())
     }
@@ -234,7 +265,11 @@ impl SimRuntime {
         for (col, &open) in open.iter().enumerate() {
             sender
                 .send(Setpoint::ColumnOpen { col, open })
-                .map_err(|_| PyRuntimeError::new_err("the command queue is full; the loop is not draining it"))?;
+                .map_err(|_| {
+                    PyRuntimeError::new_err(
+                        "the command queue is full; the loop is not draining it",
+                    )
+                })?;
         }
         Ok(())
     }
@@ -242,14 +277,19 @@ impl SimRuntime {
     /// The last sensor sample (what a controller sees).
     fn read<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let (time, heights, line) = {
-            let mut state = self.state.lock().map_err(|_| PyRuntimeError::new_err("lock poisoned"))?;
+            let mut state = self
+                .state
+                .lock()
+                .map_err(|_| PyRuntimeError::new_err("lock poisoned"))?;
             match &mut *state {
                 State::Idle(rt) => {
                     let s = rt.sensors();
                     (s.time_s, s.heights_m.clone(), s.line_pressure_pa)
                 }
                 State::Running(_) => {
-                    return Err(PyRuntimeError::new_err("read() while running on the wall clock: use snapshot()"));
+                    return Err(PyRuntimeError::new_err(
+                        "read() while running on the wall clock: use snapshot()",
+                    ));
                 }
                 State::Poisoned => return Err(PyRuntimeError::new_err("the device was lost")),
             }
@@ -280,7 +320,10 @@ impl SimRuntime {
         let t = self.with_idle(|rt| Ok(rt.device().twin().truth().clone()))?;
         let d = PyDict::new(py);
         d.set_item("height_m", PyArray1::from_vec(py, t.height_m))?;
-        d.set_item("velocity_m_per_s", PyArray1::from_vec(py, t.velocity_m_per_s))?;
+        d.set_item(
+            "velocity_m_per_s",
+            PyArray1::from_vec(py, t.velocity_m_per_s),
+        )?;
         d.set_item("p1_pa", PyArray1::from_vec(py, t.p1_pa))?;
         d.set_item("p2_pa", PyArray1::from_vec(py, t.p2_pa))?;
         d.set_item("contact_force_n", PyArray1::from_vec(py, t.contact_force_n))?;
@@ -292,13 +335,22 @@ impl SimRuntime {
     fn reset(&self, heights: Vec<f64>) -> PyResult<()> {
         let n = self.rows * self.cols;
         if heights.len() != n {
-            return Err(PyValueError::new_err(format!("reset needs {n} heights, got {}", heights.len())));
+            return Err(PyValueError::new_err(format!(
+                "reset needs {n} heights, got {}",
+                heights.len()
+            )));
         }
         let cols = self.cols;
         self.with_idle(|rt| {
             for (i, &h) in heights.iter().enumerate() {
-                let coord = PinCoord { x: i % cols, y: i / cols };
-                rt.device_mut().twin_mut().reset_pin(coord, h).map_err(value_error)?;
+                let coord = PinCoord {
+                    x: i % cols,
+                    y: i / cols,
+                };
+                rt.device_mut()
+                    .twin_mut()
+                    .reset_pin(coord, h)
+                    .map_err(value_error)?;
             }
             Ok(())
         })
@@ -311,12 +363,34 @@ impl SimRuntime {
 
     /// A spring on pin (x, y).
     fn env_spring(&self, x: usize, y: usize, stiffness: f64, engage_height: f64) -> PyResult<()> {
-        self.set_env(x, y, Environment::Spring { stiffness, engage_height })
+        self.set_env(
+            x,
+            y,
+            Environment::Spring {
+                stiffness,
+                engage_height,
+            },
+        )
     }
 
     /// A rigid stop over pin (x, y).
-    fn env_stop(&self, x: usize, y: usize, height: f64, stiffness: f64, damping: f64) -> PyResult<()> {
-        self.set_env(x, y, Environment::Stop { height, stiffness, damping })
+    fn env_stop(
+        &self,
+        x: usize,
+        y: usize,
+        height: f64,
+        stiffness: f64,
+        damping: f64,
+    ) -> PyResult<()> {
+        self.set_env(
+            x,
+            y,
+            Environment::Stop {
+                height,
+                stiffness,
+                damping,
+            },
+        )
     }
 
     /// A finger following a height profile over pin (x, y).
@@ -330,11 +404,26 @@ impl SimRuntime {
         damping: f64,
     ) -> PyResult<()> {
         let height = Profile::new(times, heights).map_err(value_error)?;
-        self.set_env(x, y, Environment::FingerPosition { height, stiffness, damping, start: 0.0 })
+        self.set_env(
+            x,
+            y,
+            Environment::FingerPosition {
+                height,
+                stiffness,
+                damping,
+                start: 0.0,
+            },
+        )
     }
 
     /// A finger pressing with a force profile on pin (x, y).
-    fn env_finger_force(&self, x: usize, y: usize, times: Vec<f64>, forces: Vec<f64>) -> PyResult<()> {
+    fn env_finger_force(
+        &self,
+        x: usize,
+        y: usize,
+        times: Vec<f64>,
+        forces: Vec<f64>,
+    ) -> PyResult<()> {
         let force = Profile::new(times, forces).map_err(value_error)?;
         self.set_env(x, y, Environment::FingerForce { force, start: 0.0 })
     }
@@ -364,7 +453,10 @@ impl SimRuntime {
             let n = rec.len();
             let d = PyDict::new(py);
             for name in TICK_COLUMNS {
-                d.set_item(name, PyArray1::from_slice(py, rec.tick_column(name).unwrap_or(&[])))?;
+                d.set_item(
+                    name,
+                    PyArray1::from_slice(py, rec.tick_column(name).unwrap_or(&[])),
+                )?;
             }
             for name in PIN_COLUMNS {
                 let a = PyArray1::from_slice(py, rec.pin_column(name).unwrap_or(&[]));
@@ -394,30 +486,42 @@ impl SimRuntime {
 
     /// Start the wall-clock loop on its own thread for at most `ticks` ticks.
     fn start_realtime(&self, ticks: u64) -> PyResult<()> {
-        let mut state = self.state.lock().map_err(|_| PyRuntimeError::new_err("lock poisoned"))?;
+        let mut state = self
+            .state
+            .lock()
+            .map_err(|_| PyRuntimeError::new_err("lock poisoned"))?;
         match std::mem::replace(&mut *state, State::Poisoned) {
             State::Idle(rt) => {
-                let thread = RealtimeThread::spawn(*rt, ticks)
-                    .map_err(|e| PyRuntimeError::new_err(format!("could not start the loop thread: {e}")))?;
+                let thread = RealtimeThread::spawn(*rt, ticks).map_err(|e| {
+                    PyRuntimeError::new_err(format!("could not start the loop thread: {e}"))
+                })?;
                 *state = State::Running(thread);
                 Ok(())
             }
             other => {
                 *state = other;
-                Err(PyRuntimeError::new_err("the device is already running on the wall clock"))
+                Err(PyRuntimeError::new_err(
+                    "the device is already running on the wall clock",
+                ))
             }
         }
     }
 
     /// Whether the wall-clock loop is running.
     fn is_running(&self) -> PyResult<bool> {
-        let state = self.state.lock().map_err(|_| PyRuntimeError::new_err("lock poisoned"))?;
+        let state = self
+            .state
+            .lock()
+            .map_err(|_| PyRuntimeError::new_err("lock poisoned"))?;
         Ok(matches!(&*state, State::Running(t) if !t.is_finished()))
     }
 
     /// Stop the wall-clock loop; returns its timing statistics.
     fn stop_realtime<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let mut state = self.state.lock().map_err(|_| PyRuntimeError::new_err("lock poisoned"))?;
+        let mut state = self
+            .state
+            .lock()
+            .map_err(|_| PyRuntimeError::new_err("lock poisoned"))?;
         match std::mem::replace(&mut *state, State::Poisoned) {
             State::Running(thread) => {
                 let (rt, report) = py.detach(|| thread.stop());
@@ -426,7 +530,9 @@ impl SimRuntime {
             }
             other => {
                 *state = other;
-                Err(PyRuntimeError::new_err("the device is not running on the wall clock"))
+                Err(PyRuntimeError::new_err(
+                    "the device is not running on the wall clock",
+                ))
             }
         }
     }

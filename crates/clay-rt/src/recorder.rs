@@ -7,8 +7,16 @@ use clay_core::{Commands, Sensors};
 use clay_twin::Truth;
 
 /// Per-tick columns, in this order.
-pub const TICK_COLUMNS: [&str; 8] =
-    ["time_s", "line_pressure_pa", "period_s", "read_s", "update_s", "write_s", "skipped", "fault"];
+pub const TICK_COLUMNS: [&str; 8] = [
+    "time_s",
+    "line_pressure_pa",
+    "period_s",
+    "read_s",
+    "update_s",
+    "write_s",
+    "skipped",
+    "fault",
+];
 /// Per-pin columns (one value per pin per tick), in this order. The true states are NaN on
 /// hardware.
 pub const PIN_COLUMNS: [&str; 7] = [
@@ -68,7 +76,11 @@ impl Recorder {
 
     /// Forget every recorded tick (keeps the reserved space).
     pub fn clear(&mut self) {
-        self.tick.iter_mut().chain(self.pin.iter_mut()).chain(self.row.iter_mut()).for_each(Vec::clear);
+        self.tick
+            .iter_mut()
+            .chain(self.pin.iter_mut())
+            .chain(self.row.iter_mut())
+            .for_each(Vec::clear);
         self.len = 0;
         self.dropped = 0;
     }
@@ -148,16 +160,25 @@ impl Recorder {
 
     /// A per-tick column by name.
     pub fn tick_column(&self, name: &str) -> Option<&[f64]> {
-        TICK_COLUMNS.iter().position(|&n| n == name).map(|i| self.tick[i].as_slice())
+        TICK_COLUMNS
+            .iter()
+            .position(|&n| n == name)
+            .map(|i| self.tick[i].as_slice())
     }
 
     /// A per-pin column by name, row-major `[tick][pin]`.
     pub fn pin_column(&self, name: &str) -> Option<&[f64]> {
-        PIN_COLUMNS.iter().position(|&n| n == name).map(|i| self.pin[i].as_slice())
+        PIN_COLUMNS
+            .iter()
+            .position(|&n| n == name)
+            .map(|i| self.pin[i].as_slice())
     }
 
     /// A per-row column by name, row-major `[tick][row]`.
     pub fn row_column(&self, name: &str) -> Option<&[f64]> {
-        ROW_COLUMNS.iter().position(|&n| n == name).map(|i| self.row[i].as_slice())
+        ROW_COLUMNS
+            .iter()
+            .position(|&n| n == name)
+            .map(|i| self.row[i].as_slice())
     }
 }

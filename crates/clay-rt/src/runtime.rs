@@ -160,12 +160,20 @@ impl JitterAccumulator {
             overruns,
             skipped,
             mean_period_s: self.mean,
-            std_period_s: if self.n > 1 { (self.m2 / (self.n - 1) as f64).sqrt() } else { 0.0 },
+            std_period_s: if self.n > 1 {
+                (self.m2 / (self.n - 1) as f64).sqrt()
+            } else {
+                0.0
+            },
             max_period_s: self.max_period,
             p50_lateness_s: self.percentile(0.5),
             p99_lateness_s: self.percentile(0.99),
             max_lateness_s: self.max_lateness,
-            mean_busy_s: if ticks > 0 { self.busy_sum / ticks as f64 } else { 0.0 },
+            mean_busy_s: if ticks > 0 {
+                self.busy_sum / ticks as f64
+            } else {
+                0.0
+            },
             max_busy_s: self.max_busy,
         }
     }
@@ -225,7 +233,9 @@ impl<D: Device> Runtime<D> {
 
     /// A handle that queues setpoints from any thread.
     pub fn sender(&self) -> CommandSender {
-        CommandSender { queue: Arc::clone(&self.queue) }
+        CommandSender {
+            queue: Arc::clone(&self.queue),
+        }
     }
 
     /// The timing ring.
@@ -285,7 +295,11 @@ impl<D: Device> Runtime<D> {
             }
         }
         self.controller.update(&self.sensors, &mut self.commands);
-        let fault = !self.commands.row_duty.iter().all(|d| d.is_finite() && d.abs() <= 1.0);
+        let fault = !self
+            .commands
+            .row_duty
+            .iter()
+            .all(|d| d.is_finite() && d.abs() <= 1.0);
         if fault {
             self.commands.make_safe();
             self.counters.faults.fetch_add(1, Ordering::Relaxed);
@@ -308,9 +322,19 @@ impl<D: Device> Runtime<D> {
         };
         self.device.advance(self.period * (1 + skipped) as f64);
         if self.recording {
-            self.recorder.record(&self.sensors, &self.commands, self.device.truth(), &stats, fault);
+            self.recorder.record(
+                &self.sensors,
+                &self.commands,
+                self.device.truth(),
+                &stats,
+                fault,
+            );
         }
-        self.snapshot.write(self.sensors.time_s, &self.sensors.heights_m, &self.commands.row_duty);
+        self.snapshot.write(
+            self.sensors.time_s,
+            &self.sensors.heights_m,
+            &self.commands.row_duty,
+        );
         self.stats.publish(stats);
         self.tick_index += 1;
         self.counters.ticks.fetch_add(1, Ordering::Relaxed);
@@ -350,9 +374,17 @@ impl<D: Device> Runtime<D> {
             let lateness = (began - deadline).as_secs_f64();
             let measured_period = last_start.map(|s| (began - s).as_secs_f64());
             last_start = Some(began);
-            let stats = self.tick(true, measured_period.unwrap_or(self.period), skipped_pending);
+            let stats = self.tick(
+                true,
+                measured_period.unwrap_or(self.period),
+                skipped_pending,
+            );
             ran += 1;
-            acc.add(measured_period, lateness, stats.read_s + stats.update_s + stats.write_s);
+            acc.add(
+                measured_period,
+                lateness,
+                stats.read_s + stats.update_s + stats.write_s,
+            );
             // Decide the next deadline: late by whole periods → skip them, keep the grid.
             let ended = Instant::now();
             let next = start + period * (k + 1) as u32;
@@ -384,10 +416,12 @@ impl<D: Device + 'static> RealtimeThread<D> {
     pub fn spawn(mut runtime: Runtime<D>, ticks: u64) -> std::io::Result<Self> {
         let stop = Arc::new(AtomicBool::new(false));
         let flag = Arc::clone(&stop);
-        let handle = std::thread::Builder::new().name("clay-rt-loop".into()).spawn(move || {
-            let report = runtime.run_wall_clock(ticks, &flag);
-            (runtime, report)
-        })?;
+        let handle = std::thread::Builder::new()
+            .name("clay-rt-loop".into())
+            .spawn(move || {
+                let report = runtime.run_wall_clock(ticks, &flag);
+                (runtime, report)
+            })?;
         Ok(Self { stop, handle })
     }
 
@@ -399,6 +433,8 @@ impl<D: Device + 'static> RealtimeThread<D> {
     /// Stop the loop and take the runtime back with its timing statistics.
     pub fn stop(self) -> (Runtime<D>, JitterReport) {
         self.stop.store(true, Ordering::Relaxed);
-        self.handle.join().expect("the loop thread does not panic: a tick has no panicking path")
+        self.handle
+            .join()
+            .expect("the loop thread does not panic: a tick has no panicking path")
     }
 }

@@ -33,7 +33,9 @@ pub struct StatsRing {
 impl StatsRing {
     /// A ring that keeps the last `capacity` ticks.
     pub fn new(capacity: usize) -> Self {
-        Self { queue: ArrayQueue::new(capacity.max(1)) }
+        Self {
+            queue: ArrayQueue::new(capacity.max(1)),
+        }
     }
 
     /// Publish one record (lock-free; drops the oldest if full).
@@ -102,8 +104,16 @@ impl Snapshot {
             }
             let data = SnapshotData {
                 time_s: f64::from_bits(self.time_bits.load(Ordering::Acquire)),
-                heights_m: self.heights.iter().map(|a| f64::from_bits(a.load(Ordering::Acquire))).collect(),
-                duty: self.duties.iter().map(|a| f64::from_bits(a.load(Ordering::Acquire))).collect(),
+                heights_m: self
+                    .heights
+                    .iter()
+                    .map(|a| f64::from_bits(a.load(Ordering::Acquire)))
+                    .collect(),
+                duty: self
+                    .duties
+                    .iter()
+                    .map(|a| f64::from_bits(a.load(Ordering::Acquire)))
+                    .collect(),
             };
             if self.sequence.load(Ordering::Acquire) == before {
                 return data;

@@ -34,7 +34,10 @@ impl Profile {
     /// A profile from matching arrays of times (non-decreasing, s) and values.
     pub fn new(times: Vec<f64>, values: Vec<f64>) -> Result<Self, ProfileError> {
         if times.is_empty() || times.len() != values.len() {
-            return Err(ProfileError::Shape { times: times.len(), values: values.len() });
+            return Err(ProfileError::Shape {
+                times: times.len(),
+                values: values.len(),
+            });
         }
         for i in 0..times.len() {
             let bad_order = i > 0 && times[i] < times[i - 1];
@@ -47,7 +50,10 @@ impl Profile {
 
     /// A constant profile.
     pub fn constant(value: f64) -> Self {
-        Self { times: vec![0.0], values: vec![value] }
+        Self {
+            times: vec![0.0],
+            values: vec![value],
+        }
     }
 
     /// Value and rate of change at time `t` (no allocation; binary search).
@@ -122,17 +128,27 @@ impl Environment {
     pub fn force(&self, y: f64, v: f64, t: f64) -> f64 {
         match self {
             Environment::Free => 0.0,
-            Environment::Spring { stiffness, engage_height } => {
-                (stiffness * (y - engage_height)).max(0.0)
-            }
-            Environment::Stop { height, stiffness, damping } => {
+            Environment::Spring {
+                stiffness,
+                engage_height,
+            } => (stiffness * (y - engage_height)).max(0.0),
+            Environment::Stop {
+                height,
+                stiffness,
+                damping,
+            } => {
                 if y > *height {
                     (stiffness * (y - height) + damping * v).max(0.0)
                 } else {
                     0.0
                 }
             }
-            Environment::FingerPosition { height, stiffness, damping, start } => {
+            Environment::FingerPosition {
+                height,
+                stiffness,
+                damping,
+                start,
+            } => {
                 let (tip, tip_rate) = height.sample(t - start);
                 if y > tip {
                     (stiffness * (y - tip) + damping * (v - tip_rate)).max(0.0)
@@ -168,12 +184,19 @@ mod tests {
 
     #[test]
     fn contacts_push_but_never_pull() {
-        let stop = Environment::Stop { height: 0.01, stiffness: 1e4, damping: 10.0 };
+        let stop = Environment::Stop {
+            height: 0.01,
+            stiffness: 1e4,
+            damping: 10.0,
+        };
         assert_eq!(stop.force(0.005, 0.1, 0.0), 0.0);
         assert!(stop.force(0.0101, 0.0, 0.0) > 0.0);
         // Leaving the stop fast: the damper would pull, the contact does not.
         assert_eq!(stop.force(0.01001, -1.0, 0.0), 0.0);
-        let spring = Environment::Spring { stiffness: 100.0, engage_height: 0.02 };
+        let spring = Environment::Spring {
+            stiffness: 100.0,
+            engage_height: 0.02,
+        };
         assert_eq!(spring.force(0.01, 0.0, 0.0), 0.0);
         assert!((spring.force(0.03, 0.0, 0.0) - 1.0).abs() < 1e-12);
     }

@@ -71,7 +71,12 @@ fn check(what: &'static str, value: f64, min: f64, max: f64) -> Result<(), TwinE
     if value >= min && value <= max {
         Ok(())
     } else {
-        Err(TwinError::OutOfRange { what, value, min, max })
+        Err(TwinError::OutOfRange {
+            what,
+            value,
+            min,
+            max,
+        })
     }
 }
 
@@ -108,6 +113,10 @@ pub struct Twin {
     spool_driven: Vec<bool>,
     /// Time of the last PWM edge per pin, s.
     last_edge: Vec<f64>,
+    /// Whether each pin's control adapter was open in the last tick.
+    adapter_open: Vec<bool>,
+    /// Oil pressure trapped on the membrane side when the adapter sealed, Pa.
+    adapter_pressure: Vec<f64>,
     time: f64,
     tick: f64,
     substeps: u32,
@@ -144,7 +153,10 @@ impl Twin {
         let device_cols = file.device.cols;
         let models: Vec<PinModel> = (0..n)
             .map(|i| {
-                let physical = PinCoord { x: i % device_cols, y: i / device_cols };
+                let physical = PinCoord {
+                    x: i % device_cols,
+                    y: i / device_cols,
+                };
                 PinModel::for_pin(file, physical)
             })
             .collect();
@@ -165,6 +177,8 @@ impl Twin {
             pwm_high: vec![false; n],
             spool_driven: vec![false; n],
             last_edge: vec![0.0; n],
+            adapter_open: vec![true; n],
+            adapter_pressure: vec![0.0; n],
             models,
             time: 0.0,
             tick: file.loop_.tick_period_s,
@@ -225,7 +239,12 @@ impl Twin {
 
     fn index(&self, coord: PinCoord) -> Result<usize, TwinError> {
         if coord.x >= self.cols || coord.y >= self.rows {
-            return Err(TwinError::NoSuchPin { x: coord.x, y: coord.y, cols: self.cols, rows: self.rows });
+            return Err(TwinError::NoSuchPin {
+                x: coord.x,
+                y: coord.y,
+                cols: self.cols,
+                rows: self.rows,
+            });
         }
         Ok(coord.index(self.cols))
     }
@@ -258,6 +277,7 @@ impl Twin {
         self.pwm_high[i] = false;
         self.spool_driven[i] = false;
         self.last_edge[i] = self.time;
+        self.adapter_pressure[i] = p1;
         self.truth.contact_force_n[i] = self.envs[i].force(height, 0.0, self.time);
     }
 
@@ -267,29 +287,62 @@ impl Twin {
         let stroke = self.models[i].stroke;
         match &env {
             Environment::Free => {}
-            Environment::Spring { stiffness, engage_height } => {
+            Environment::Spring {
+                stiffness,
+                engage_height,
+            } => {
                 check("spring stiffness (N/m)", *stiffness, 0.0, 1e5)?;
                 check("spring engage height (m)", *engage_height, 0.0, stroke)?;
             }
-            Environment::Stop { height, stiffness, damping } => {
+            Environment::Stop {
+                height,
+                stiffness,
+                damping,
+            } => {
                 check("stop height (m)", *height, 0.0, stroke)?;
                 check("stop stiffness (N/m)", *stiffness, 1.0, 1e6)?;
                 check("stop damping (N s/m)", *damping, 0.0, 100.0)?;
             }
-            Environment::FingerPosition { height, stiffness, damping, .. } => {
+            Environment::FingerPosition {
+                height,
+                stiffness,
+                damping,
+                ..
+            } => {
                 check("finger stiffness (N/m)", *stiffness, 1.0, 1e6)?;
                 check("finger damping (N s/m)", *damping, 0.0, 100.0)?;
-                check("finger height (m, largest absolute value)", height.max_abs(), 0.0, 1.0)?;
+                check(
+                    "finger height (m, largest absolute value)",
+                    height.max_abs(),
+                    0.0,
+                    1.0,
+                )?;
             }
             Environment::FingerForce { force, .. } => {
-                check("finger force (N, largest absolute value)", force.max_abs(), 0.0, 50.0)?;
+                check(
+                    "finger force (N, largest absolute value)",
+                    force.max_abs(),
+                    0.0,
+                    50.0,
+                )?;
             }
         }
         let env = match env {
-            Environment::FingerPosition { height, stiffness, damping, .. } => {
-                Environment::FingerPosition { height, stiffness, damping, start: self.time }
-            }
-            Environment::FingerForce { force, .. } => Environment::FingerForce { force, start: self.time },
+            Environment::FingerPosition {
+                height,
+                stiffness,
+                damping,
+                ..
+            } => Environment::FingerPosition {
+                height,
+                stiffness,
+                damping,
+                start: self.time,
+            },
+            Environment::FingerForce { force, .. } => Environment::FingerForce {
+                force,
+                start: self.time,
+            },
             other => other,
         };
         self.envs[i] = env;
@@ -308,7 +361,9 @@ impl Twin {
         for (i, h) in out.heights_m.iter_mut().enumerate() {
             let z: f64 = StandardNormal.sample(&mut self.rng);
             let analogue = self.truth.height_m[i] + self.sensor_noise * z;
-            let count = (self.zero_count + analogue / self.resolution).round().clamp(0.0, self.full_scale);
+            let count = (self.zero_count + analogue / self.resolution)
+                .round()
+                .clamp(0.0, self.full_scale);
             *h = (count - self.zero_count) * self.resolution;
         }
         let z: f64 = StandardNormal.sample(&mut self.rng);
@@ -325,7 +380,11 @@ impl Twin {
             let row = i / self.cols;
             let col = i % self.cols;
             let duty = commands.row_duty.get(row).copied().unwrap_or(0.0);
-            let duty = if duty.is_nan() { 0.0 } else { duty.clamp(-1.0, 1.0) };
+            let duty = if duty.is_nan() {
+                0.0
+            } else {
+                duty.clamp(-1.0, 1.0)
+            };
             let open = commands.column_open.get(col).copied().unwrap_or(false);
             self.advance_pin(i, t0, t1, duty, open);
         }
@@ -350,6 +409,7 @@ impl Twin {
     }
 
     fn advance_pin(&mut self, i: usize, t0: f64, t1: f64, duty: f64, adapter_open: bool) {
+        self.switch_adapter(i, adapter_open);
         if duty > 0.0 {
             self.direction[i] = 1.0;
         } else if duty < 0.0 {
@@ -364,7 +424,11 @@ impl Twin {
         let h = (t1 - t0) / self.substeps as f64;
         let mut t = t0;
         for k in 1..=self.substeps {
-            let sub_end = if k == self.substeps { t1 } else { t0 + k as f64 * h };
+            let sub_end = if k == self.substeps {
+                t1
+            } else {
+                t0 + k as f64 * h
+            };
             while t < sub_end - EVENT_EPS {
                 let edge = self.next_pwm_edge(i, t, d);
                 let switch = self.pending_switch(i);
@@ -396,13 +460,37 @@ impl Twin {
         self.truth.contact_force_n[i] = self.envs[i].force(y, v, t1);
     }
 
+    /// Seal or open the control adapter of pin `i`. Sealing cuts the membrane's compliance off
+    /// the pin chamber and traps the membrane side at the chamber pressure; opening mixes the
+    /// two volumes again, conserving oil: the chamber pressure jumps to the capacitance-weighted
+    /// mean.
+    fn switch_adapter(&mut self, i: usize, open: bool) {
+        if open == self.adapter_open[i] {
+            return;
+        }
+        let m = &self.models[i];
+        let p1 = self.truth.p1_pa[i];
+        if open {
+            let membrane = m.c1_open - m.c1_sealed;
+            self.truth.p1_pa[i] =
+                (m.c1_sealed * p1 + membrane * self.adapter_pressure[i]) / m.c1_open;
+        } else {
+            self.adapter_pressure[i] = p1;
+        }
+        self.adapter_open[i] = open;
+    }
+
     /// When the spool drive of pin `i` will follow the PWM level, if it differs from it.
     fn pending_switch(&self, i: usize) -> Option<f64> {
         let m = &self.models[i];
         if self.pwm_high[i] == self.spool_driven[i] {
             return None;
         }
-        let delay = if self.pwm_high[i] { m.opening_delay } else { m.closing_delay };
+        let delay = if self.pwm_high[i] {
+            m.opening_delay
+        } else {
+            m.closing_delay
+        };
         Some(self.last_edge[i] + delay)
     }
 
@@ -425,10 +513,24 @@ impl Twin {
             };
             m.derivatives(p1, y, v, &input)
         };
-        let (p1, y, v) = (self.truth.p1_pa[i], self.truth.height_m[i], self.truth.velocity_m_per_s[i]);
+        let (p1, y, v) = (
+            self.truth.p1_pa[i],
+            self.truth.height_m[i],
+            self.truth.velocity_m_per_s[i],
+        );
         let k1 = rhs(0.0, p1, y, v);
-        let k2 = rhs(0.5 * h, p1 + 0.5 * h * k1.dp1, y + 0.5 * h * k1.dy, v + 0.5 * h * k1.dv);
-        let k3 = rhs(0.5 * h, p1 + 0.5 * h * k2.dp1, y + 0.5 * h * k2.dy, v + 0.5 * h * k2.dv);
+        let k2 = rhs(
+            0.5 * h,
+            p1 + 0.5 * h * k1.dp1,
+            y + 0.5 * h * k1.dy,
+            v + 0.5 * h * k1.dv,
+        );
+        let k3 = rhs(
+            0.5 * h,
+            p1 + 0.5 * h * k2.dp1,
+            y + 0.5 * h * k2.dy,
+            v + 0.5 * h * k2.dv,
+        );
         let k4 = rhs(h, p1 + h * k3.dp1, y + h * k3.dy, v + h * k3.dv);
         let sixth = h / 6.0;
         let mut p1n = p1 + sixth * (k1.dp1 + 2.0 * k2.dp1 + 2.0 * k3.dp1 + k4.dp1);

@@ -103,7 +103,8 @@ impl PinModel {
         let id = coord.id(file.device.cols) as u64;
         // One independent stream per pin id: the spread of a pin does not depend on how many
         // pins a simulation has.
-        let mut rng = Pcg64::seed_from_u64(file.spread.seed ^ id.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let mut rng =
+            Pcg64::seed_from_u64(file.spread.seed ^ id.wrapping_mul(0x9E37_79B9_7F4A_7C15));
         let mut factor = |rel_std: f64| -> f64 {
             let z: f64 = StandardNormal.sample(&mut rng);
             (1.0 + rel_std * z.clamp(-3.0, 3.0)).max(0.1)
@@ -196,7 +197,11 @@ impl PinModel {
         let v_free = if at_bottom || at_top { 0.0 } else { v };
         let p2 = self.top_pressure(p1, v_free);
         let leak = self.leakage * (p1 - p2);
-        let c1 = if input.adapter_open { self.c1_open } else { self.c1_sealed };
+        let c1 = if input.adapter_open {
+            self.c1_open
+        } else {
+            self.c1_sealed
+        };
         let mut dp1 = (self.valve_flow(p1, input) - self.a1 * v_free - leak) / c1;
         if p1 <= self.vapour && dp1 < 0.0 {
             dp1 = 0.0;
@@ -212,6 +217,10 @@ impl PinModel {
         if (at_bottom && dv < 0.0) || (at_top && dv > 0.0) {
             dv = 0.0;
         }
-        Derivatives { dp1, dy: v_free, dv }
+        Derivatives {
+            dp1,
+            dy: v_free,
+            dv,
+        }
     }
 }

@@ -1,0 +1,84 @@
+//! A tick of the loop allocates nothing: a counting global allocator watches the loop thread
+//! while it runs ticks over the twin with a finger, recording on.
+
+use clay_core::control::{OpenLoop, Setpoint};
+use clay_core::params::DeviceFile;
+use clay_core::PinCoord;
+use clay_rt::{Runtime, SimDevice};
+use clay_twin::{Environment, Profile, Twin};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+struct Counting;
+
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+thread_local! {
+    static WATCHING: Cell<bool> = const { Cell::new(false) };
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if WATCHING.with(Cell::get) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if WATCHING.with(Cell::get) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn ticks_allocate_nothing() {
+    let file =
+        DeviceFile::from_toml_str(include_str!("../../../devices/gt-5x5.toml"), "gt-5x5").unwrap();
+    let mut twin = Twin::new(&file, 4, 1, 3).unwrap();
+    let finger = Profile::new(vec![0.0, 0.2, 0.4], vec![0.0, 1.0, 0.0]).unwrap();
+    twin.set_environment(
+        PinCoord { x: 0, y: 1 },
+        Environment::FingerForce {
+            force: finger,
+            start: 0.0,
+        },
+    )
+    .unwrap();
+    twin.set_environment(
+        PinCoord { x: 0, y: 2 },
+        Environment::Stop {
+            height: 0.01,
+            stiffness: 3e4,
+            damping: 1.0,
+        },
+    )
+    .unwrap();
+    let mut rt = Runtime::new(SimDevice::new(twin), Box::new(OpenLoop::new(4, 1)), 1e-3);
+    let sender = rt.sender();
+    let ticks = 2000;
+    rt.recorder_mut().reserve(ticks);
+    for (row, duty) in [0.5, 0.3, 0.9, -0.4].into_iter().enumerate() {
+        sender.send(Setpoint::RowDuty { row, duty }).unwrap();
+    }
+    WATCHING.with(|w| w.set(true));
+    // Setpoints arrive while running: the queue is preallocated, pushing allocates nothing.
+    for k in 0..ticks {
+        if k % 100 == 0 {
+            sender
+                .send(Setpoint::RowDuty { row: 0, duty: -0.5 })
+                .unwrap();
+        }
+        rt.run_virtual(1);
+    }
+    WATCHING.with(|w| w.set(false));
+    assert_eq!(rt.recorder().len(), ticks);
+    assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), 0, "ticks allocated");
+}

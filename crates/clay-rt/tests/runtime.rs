@@ -1,0 +1,150 @@
+//! The loop: determinism in virtual time, the supervisor, the overrun policy, timing records.
+
+use clay_core::control::{Controller, OpenLoop, Rejected, Setpoint};
+use clay_core::params::DeviceFile;
+use clay_core::{Commands, Sensors};
+use clay_rt::{Device, RealtimeThread, Runtime, SimDevice};
+use clay_twin::Twin;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+fn device(rows: usize, seed: u64) -> SimDevice {
+    let file =
+        DeviceFile::from_toml_str(include_str!("../../../devices/gt-5x5.toml"), "gt-5x5").unwrap();
+    SimDevice::new(Twin::new(&file, rows, 1, seed).unwrap())
+}
+
+fn recorded_bits(seed: u64) -> Vec<u64> {
+    let mut rt = Runtime::new(device(2, seed), Box::new(OpenLoop::new(2, 1)), 1e-3);
+    let tx = rt.sender();
+    tx.send(Setpoint::RowDuty { row: 0, duty: 0.6 }).unwrap();
+    tx.send(Setpoint::RowDuty { row: 1, duty: 0.3 }).unwrap();
+    rt.run_virtual(300);
+    tx.send(Setpoint::RowDuty { row: 0, duty: -0.4 }).unwrap();
+    rt.run_virtual(300);
+    let rec = rt.recorder();
+    let mut bits = Vec::new();
+    for name in clay_rt::recorder::TICK_COLUMNS {
+        bits.extend(rec.tick_column(name).unwrap().iter().map(|v| v.to_bits()));
+    }
+    for name in clay_rt::recorder::PIN_COLUMNS {
+        bits.extend(rec.pin_column(name).unwrap().iter().map(|v| v.to_bits()));
+    }
+    bits
+}
+
+#[test]
+fn virtual_time_recordings_are_bit_identical_for_a_seed() {
+    assert_eq!(recorded_bits(11), recorded_bits(11));
+    assert_ne!(recorded_bits(11), recorded_bits(12));
+}
+
+/// A controller that fails: it produces NaN duties every other tick.
+struct Broken(u64);
+
+impl Controller for Broken {
+    fn accept(&mut self, _: &Setpoint) -> Result<(), Rejected> {
+        Err(Rejected::OutOfBounds { index: 0, len: 0 })
+    }
+    fn update(&mut self, _: &Sensors, out: &mut Commands) {
+        self.0 += 1;
+        out.row_duty
+            .fill(if self.0 % 2 == 0 { f64::NAN } else { 0.5 });
+        out.column_open.fill(true);
+    }
+}
+
+#[test]
+fn the_supervisor_puts_a_failing_controller_in_the_safe_state() {
+    let mut rt = Runtime::new(device(1, 0), Box::new(Broken(0)), 1e-3);
+    rt.sender().send(Setpoint::StopAll).unwrap();
+    rt.run_virtual(10);
+    let c = rt.counters();
+    assert_eq!(c.faults.load(Ordering::Relaxed), 5);
+    assert_eq!(c.rejected.load(Ordering::Relaxed), 1);
+    let rec = rt.recorder();
+    let duty = rec.row_column("row_duty").unwrap();
+    let fault = rec.tick_column("fault").unwrap();
+    for (d, f) in duty.iter().zip(fault) {
+        assert!(d.is_finite());
+        assert_eq!(*f == 1.0, *d == 0.0, "a faulted tick sends the safe state");
+    }
+    assert!(rt.device().truth().unwrap().p1_pa[0].is_finite());
+}
+
+/// A device whose write takes longer than the period: every tick overruns.
+struct Slow(SimDevice, std::time::Duration);
+
+impl Device for Slow {
+    fn rows(&self) -> usize {
+        self.0.rows()
+    }
+    fn cols(&self) -> usize {
+        self.0.cols()
+    }
+    fn read(&mut self, out: &mut Sensors) {
+        self.0.read(out)
+    }
+    fn write(&mut self, commands: &Commands) {
+        std::thread::sleep(self.1);
+        self.0.write(commands)
+    }
+    fn advance(&mut self, period_s: f64) {
+        self.0.advance(period_s)
+    }
+    fn truth(&self) -> Option<&clay_twin::Truth> {
+        self.0.truth()
+    }
+}
+
+#[test]
+fn overruns_skip_whole_periods_and_device_time_keeps_up() {
+    // Sleeping 3.5 periods in every tick ends each tick at least 2.5 periods after the next
+    // deadline, so at least two whole periods are skipped per tick however the machine is
+    // scheduled; nothing here asserts that a deadline was met.
+    let period = 2e-3;
+    let slow = Slow(
+        device(1, 0),
+        std::time::Duration::from_secs_f64(3.5 * period),
+    );
+    let mut rt = Runtime::new(slow, Box::new(OpenLoop::new(1, 1)), period);
+    let stop = AtomicBool::new(false);
+    let report = rt.run_wall_clock(10, &stop);
+    assert_eq!(report.ticks, 10);
+    assert!(report.overruns >= 9, "{report:?}");
+    assert!(report.skipped >= 18, "{report:?}");
+    // Device time advanced over the skipped periods too: one period per tick plus the skips.
+    let skipped: f64 = rt.recorder().tick_column("skipped").unwrap().iter().sum();
+    let t = rt.device().0.twin().time();
+    assert!(
+        (t - period * (10.0 + skipped)).abs() < 1e-9,
+        "device time {t}"
+    );
+}
+
+#[test]
+fn the_wall_clock_loop_runs_on_its_thread_and_records_its_timing() {
+    let rt = Runtime::new(device(2, 0), Box::new(OpenLoop::new(2, 1)), 1e-3);
+    let tx = rt.sender();
+    let stats = rt.stats();
+    let snapshot = rt.snapshot();
+    let thread = RealtimeThread::spawn(rt, 200).unwrap();
+    tx.send(Setpoint::RowDuty { row: 0, duty: 0.7 }).unwrap();
+    while !thread.is_finished() {
+        let _ = snapshot.read();
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    let (rt, report) = thread.stop();
+    assert_eq!(report.ticks, 200);
+    assert!(report.mean_period_s > 0.0 && report.max_period_s >= report.mean_period_s);
+    assert!(report.p99_lateness_s >= report.p50_lateness_s);
+    let periods = rt.recorder().tick_column("period_s").unwrap();
+    assert_eq!(periods.len(), 200);
+    assert!(rt
+        .recorder()
+        .tick_column("read_s")
+        .unwrap()
+        .iter()
+        .all(|&t| t >= 0.0));
+    assert!(!stats.drain().is_empty());
+    assert!(snapshot.read().duty[0] == 0.7);
+}
