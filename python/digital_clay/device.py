@@ -267,6 +267,10 @@ class Device:
                 "seed": self._seed, "period_s": self.period_s, "dropped_ticks": dropped}
         return Recording(cols, meta)
 
+    def set_recording(self, on: bool) -> None:
+        """Turn recording of ticks on (the default) or off."""
+        self._rt.set_recording(bool(on))
+
     def clear_recording(self) -> None:
         """Forget the recorded ticks."""
         self._rt.clear_recording()

@@ -5,8 +5,8 @@
 //!   by the period each tick, nothing is measured against the wall clock, and the same seed
 //!   gives bit-identical recordings;
 //! * **wall clock** ([`Runtime::run_wall_clock`], or [`RealtimeThread`] on a thread of its
-//!   own): ticks start on absolute deadlines `start + k·period`; the period and the read,
-//!   update and write times are measured every tick.
+//!   own): ticks start on absolute deadlines `start + k·period` (sleep, then spin for the last
+//!   200 µs); the period and the read, update and write times are measured every tick.
 //!
 //! **Overrun policy (wall clock).** A tick that ends after the next deadline is an overrun.
 //! The next tick then starts at once if it is less than one period late; if whole periods were
@@ -366,10 +366,7 @@ impl<D: Device> Runtime<D> {
         let (mut ran, mut overruns, mut skipped_total) = (0u64, 0u64, 0u64);
         while ran < ticks && !stop.load(Ordering::Relaxed) {
             let deadline = start + period * k as u32;
-            let now = Instant::now();
-            if now < deadline {
-                std::thread::sleep(deadline - now);
-            }
+            wait_until(deadline);
             let began = Instant::now();
             let lateness = (began - deadline).as_secs_f64();
             let measured_period = last_start.map(|s| (began - s).as_secs_f64());
@@ -402,6 +399,21 @@ impl<D: Device> Runtime<D> {
             }
         }
         acc.report(ran, overruns, skipped_total)
+    }
+}
+
+/// How long before a deadline the loop stops sleeping and spins: the OS oversleeps by tens
+/// of microseconds, the spin makes up for it at the cost of this much CPU per tick.
+const SPIN_BEFORE_DEADLINE: Duration = Duration::from_micros(200);
+
+/// Sleep, then spin, until `deadline`.
+fn wait_until(deadline: Instant) {
+    let now = Instant::now();
+    if deadline > now + SPIN_BEFORE_DEADLINE {
+        std::thread::sleep(deadline - now - SPIN_BEFORE_DEADLINE);
+    }
+    while Instant::now() < deadline {
+        std::hint::spin_loop();
     }
 }
 

@@ -1,0 +1,121 @@
+"""Benchmark: twin throughput against the straightforward numpy implementation.
+
+Runs the Rust twin (through the Python API, recording off) and the numpy baseline
+(:class:`digital_clay.reference.NumpyTwin`, the same model, fixed-step RK4 vectorised over
+pins) in the same process on the same duty profile, for 1 pin and 25 independent pins, and
+prints pin-steps per second (one pin advanced by one 1 ms tick), × real time, and their ratio.
+Then it runs the wall-clock loop for a few seconds and reports its timing jitter.
+
+    python -m digital_clay.bench [--seconds S] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .device import Device
+from .reference import NumpyTwin, PinConstants
+
+
+def _profile(pins: int, ticks: int, period: float) -> np.ndarray:
+    t = np.arange(ticks)[:, None] * period
+    phase = np.linspace(0, np.pi, pins)[None, :]
+    return 0.6 * np.sin(2 * np.pi * 2.0 * t + phase)
+
+
+def _best_of(repeats: int, fn) -> float:
+    best = np.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def measure(pins: int, twin_seconds: float, baseline_seconds: float) -> dict:
+    """Pin-steps per second of the Rust twin and of the numpy baseline for ``pins`` pins."""
+    dev = Device.simulated(rows=pins, cols=1, seed=0)
+    dev.set_recording(False)
+    period = dev.period_s
+    substeps = dev.params["loop"]["twin_substeps_per_tick"]
+    twin_ticks = int(round(twin_seconds / period))
+    profile = _profile(pins, twin_ticks, period)
+
+    def run_twin():
+        dev.reset(0.024)
+        dev.play(profile)
+
+    twin_wall = _best_of(3, run_twin)
+    constants = [PinConstants.from_device(dev.params, m) for m in dev.pin_models]
+    stacked = constants[0].stacked(constants[1:])
+    base_ticks = int(round(baseline_seconds / period))
+    base_profile = _profile(pins, base_ticks, period)
+
+    def run_baseline():
+        twin = NumpyTwin(stacked, pins, period, substeps, y0=0.024)
+        for row in base_profile:
+            twin.step(row)
+
+    base_wall = _best_of(2, run_baseline)
+    twin_rate = pins * twin_ticks / twin_wall
+    base_rate = pins * base_ticks / base_wall
+    return {
+        "pins": pins,
+        "substeps_per_tick": substeps,
+        "twin_pin_steps_per_s": twin_rate,
+        "twin_x_real_time": twin_ticks * period / twin_wall,
+        "baseline_pin_steps_per_s": base_rate,
+        "baseline_x_real_time": base_ticks * period / base_wall,
+        "ratio": twin_rate / base_rate,
+    }
+
+
+def jitter(seconds: float) -> dict:
+    """Wall-clock loop on one simulated pin: timing statistics, s."""
+    dev = Device.simulated(rows=1, cols=1)
+    dev.start_realtime(seconds=seconds)
+    dev.open_loop([0.4])
+    while dev.running:
+        time.sleep(0.05)
+    return dev.stop_realtime()
+
+
+def main(argv=None) -> int:
+    """Run the benchmark and print its table."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=20.0, help="simulated seconds for the 1-pin twin run")
+    parser.add_argument("--jitter-seconds", type=float, default=3.0)
+    parser.add_argument("--json", default="bench-results/bench.json")
+    args = parser.parse_args(argv)
+    results = [
+        measure(1, args.seconds, 0.5),
+        measure(25, args.seconds / 5, 0.5),
+    ]
+    print(f"twin throughput vs numpy baseline ({platform.processor() or platform.machine()}, "
+          f"{results[0]['substeps_per_tick']} sub-steps per 1 ms tick)")
+    print(f"{'pins':>5} {'twin pin-steps/s':>17} {'× real time':>12} {'numpy pin-steps/s':>18} "
+          f"{'× real time':>12} {'ratio':>8}")
+    for r in results:
+        print(f"{r['pins']:>5} {r['twin_pin_steps_per_s']:>17.4g} {r['twin_x_real_time']:>12.4g} "
+              f"{r['baseline_pin_steps_per_s']:>18.4g} {r['baseline_x_real_time']:>12.4g} {r['ratio']:>7.1f}x")
+    j = jitter(args.jitter_seconds)
+    print(f"wall-clock loop, 1 pin, {j['ticks']} ticks at {j['nominal_period_s'] * 1e3:.1f} ms: "
+          f"mean period {j['mean_period_s'] * 1e3:.4f} ms, std {j['std_period_s'] * 1e6:.1f} us, "
+          f"lateness p50 {j['p50_lateness_s'] * 1e6:.0f} us, p99 {j['p99_lateness_s'] * 1e6:.0f} us, "
+          f"max {j['max_lateness_s'] * 1e6:.0f} us, overruns {j['overruns']}, skipped {j['skipped']}, "
+          f"busy mean {j['mean_busy_s'] * 1e6:.1f} us")
+    path = Path(args.json)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"throughput": results, "jitter": j}, indent=2) + "\n")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,53 @@
+"""The dclay command line, as a user runs it."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+DCLAY = Path(sys.executable).with_name("dclay")
+
+
+def dclay(*args, check=True):
+    return subprocess.run([str(DCLAY), *args], capture_output=True, text=True, check=check, timeout=600)
+
+
+def test_step_writes_plot_and_metrics(tmp_path):
+    out = tmp_path / "step"
+    result = dclay("run", "step", "--out", str(out), "--quiet")
+    assert str(out.resolve()) in result.stdout
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["steady_velocity_up_mm_s"] > 50 and metrics["steady_velocity_down_mm_s"] < -50
+    assert (out / "step.png").stat().st_size > 10_000
+
+
+def test_velocity_duty_sweep_covers_every_pin(tmp_path):
+    out = tmp_path / "sweep"
+    dclay("run", "velocity-duty-sweep", "--out", str(out), "--quiet")
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert len(metrics["pins"]) == 25
+    for pin in metrics["pins"]:
+        for direction in ("up", "down"):
+            fit = pin[direction]
+            assert fit["moving"] and fit["r2"] > 0.98
+            assert 10 <= fit["dead_band_pct"] <= 20
+            assert 0.3 < fit["slope_pct_per_mm_s"] < 0.6
+    assert (out / "velocity_duty_pins.png").is_file() and (out / "velocity_duty_pin1.png").is_file()
+
+
+def test_device_prints_parameters():
+    params = json.loads(dclay("device", "gt-5x5").stdout)
+    assert params["device"]["name"] == "gt-5x5"
+
+
+@pytest.mark.parametrize("args, code, words", [
+    (["run", "nope", "--out", "x"], 2, "invalid choice"),
+    (["run", "step"], 2, "--out"),
+    (["device", "no-such-device"], 2, "unknown device"),
+])
+def test_bad_command_lines(args, code, words):
+    result = dclay(*args, check=False)
+    assert result.returncode == code
+    assert words in result.stderr
