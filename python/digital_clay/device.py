@@ -17,6 +17,11 @@ from .recording import Recording
 #: Environments accepted by :meth:`Device.set_environment`.
 ENVIRONMENTS = ("free", "spring", "stop", "finger")
 
+#: Default controller gains, SI (duty per m, duty per m/s): displacement K_p = 150 /m (90 %
+#: duty at 6 mm error), velocity K_v = 5 s/m (the thesis' 0.5 %/(mm/s)), K_D = 0, the
+#: identified feed-forward ×1, duty limited to ±90 % (thesis 3.4).
+DEFAULT_GAINS = {"kp": 150.0, "kv": 5.0, "kd": 0.0, "ff_scale": 1.0, "duty_limit": 0.9}
+
 
 @dataclass(frozen=True)
 class Reading:
@@ -76,6 +81,9 @@ class Device:
         self._rt = runtime
         self._params = params
         self._seed = seed
+        self._gains = [dict(DEFAULT_GAINS) for _ in range(runtime.rows * runtime.cols)]
+        self._estimator = self.estimators[0] if "lae" not in self.estimators else "lae"
+        self._rt.use_estimator(self._estimator)
 
     @classmethod
     def simulated(cls, rows: int = 1, cols: int = 1, device: str = "gt-5x5", seed: int = 0,
@@ -173,6 +181,91 @@ class Device:
         if duty.ndim != 2 or duty.shape[1] != self.rows:
             raise ValueError(f"row_duty must have shape (ticks, {self.rows}); got {duty.shape}")
         self._rt.run_duty_profile(duty.ravel().tolist())
+
+    # --- cell-level control --------------------------------------------------------------
+
+    @property
+    def estimators(self) -> list[str]:
+        """Names of the velocity estimators that run every tick (each one's estimate is in the
+        recording as ``velocity_estimate_<name>_m_per_s``)."""
+        return list(self._rt.estimator_names())
+
+    @property
+    def estimator(self) -> str:
+        """The estimator whose velocity the closed loops use."""
+        return self._estimator
+
+    def gains(self, pin: tuple[int, int]) -> dict:
+        """The controller gains of a pin (SI)."""
+        x, y = self._pin(pin)
+        return dict(self._gains[x + self.cols * y])
+
+    def track(self, pin: tuple[int, int], displacement=None, velocity=None, seconds: float | None = None,
+              estimator: str | None = None, **gains) -> None:
+        """Control pin ``(x, y)`` in closed loop and advance virtual time.
+
+        Give exactly one of ``displacement`` (target height, m; eq. 3.14 P control) or
+        ``velocity`` (target velocity, m/s; eq. 3.15 feed-forward + P + D). A target is an
+        array with one value per tick, a number (then ``seconds`` is needed), or a callable of
+        the time since the start (s, vectorised over a numpy array; then ``seconds`` too).
+        ``estimator`` picks the velocity estimator the loops use (see :attr:`estimators`);
+        ``kp``, ``kv``, ``kd``, ``ff_scale``, ``duty_limit`` set gains (kept for later calls).
+        The pin stays under control after the call; :meth:`release` returns it to open loop.
+        """
+        x, y = self._pin(pin)
+        index = x + self.cols * y
+        if (displacement is None) == (velocity is None):
+            raise TypeError("track() needs exactly one of displacement= (m) or velocity= (m/s)")
+        mode, profile = ("displacement", displacement) if velocity is None else ("velocity", velocity)
+        unknown = set(gains) - set(DEFAULT_GAINS)
+        if unknown:
+            raise TypeError(f"unknown gain(s) {sorted(unknown)}; gains are {sorted(DEFAULT_GAINS)}")
+        targets = self._targets(mode, profile, seconds)
+        if estimator is not None:
+            if estimator not in self.estimators:
+                raise ValueError(f"unknown estimator {estimator!r}; known: {', '.join(self.estimators)}")
+            self._rt.use_estimator(estimator)
+            self._estimator = estimator
+        if gains:
+            new = dict(self._gains[index])
+            for name, value in gains.items():
+                new[name] = _finite_number(name, value, 0.0)
+            self._rt.set_gains(index, new["kp"], new["kv"], new["kd"], new["ff_scale"], new["duty_limit"])
+            self._gains[index] = new
+        self._rt.run_target_profile(index, mode, targets.tolist())
+
+    def release(self, pin: tuple[int, int]) -> None:
+        """Return a pin to open loop (its row duty applies again)."""
+        x, y = self._pin(pin)
+        self._rt.release(x + self.cols * y)
+
+    def _targets(self, mode: str, profile, seconds) -> np.ndarray:
+        if callable(profile) or isinstance(profile, numbers.Real):
+            if seconds is None:
+                raise TypeError("a constant or callable target needs seconds=")
+            seconds = _finite_number("seconds", seconds, 0.0, 1e6)
+            ticks = int(round(seconds / self.period_s))
+            t = np.arange(ticks) * self.period_s
+            if callable(profile):
+                values = np.asarray(profile(t), dtype=float)
+                if values.shape != t.shape:
+                    values = np.array([float(profile(ti)) for ti in t])
+            else:
+                values = np.full(ticks, float(profile))
+        else:
+            values = np.asarray(profile, dtype=float).ravel()
+            if seconds is not None:
+                raise TypeError("seconds= is only for constant or callable targets; an array sets its own length")
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f"{mode} targets must be finite")
+        if mode == "displacement":
+            stroke = self._params["pin"]["stroke_m"]
+            if values.size and (values.min() < 0 or values.max() > stroke):
+                raise ValueError(f"displacement targets must be in [0, {stroke}] m; got "
+                                 f"[{values.min():.4g}, {values.max():.4g}]")
+        elif values.size and np.abs(values).max() > 1.0:
+            raise ValueError(f"velocity targets must be within ±1 m/s; got up to {np.abs(values).max():.4g}")
+        return values
 
     def reset(self, height: float | Sequence[float] = 0.0) -> None:
         """Put every pin at rest at ``height`` m (a number or one value per pin), valves

@@ -4,11 +4,17 @@
 //! * [`params`]: the device file (physical model, sensor model, loop settings) with its
 //!   validation, shared by the twin, the runtime and the design tools;
 //! * [`io`]: what a controller reads ([`io::Sensors`]) and writes ([`io::Commands`]);
+//! * [`estimators`]: velocity estimators from displacement samples;
 //! * [`control`]: the controller interface and the controllers themselves.
 //!
 //! Units are SI throughout: metres, seconds, pascals, newtons, and duty as a signed fraction.
 
+// Struct-of-arrays loops index several per-pin arrays with one pin index; iterator chains over
+// four or five zipped arrays read worse.
+#![allow(clippy::needless_range_loop)]
+
 pub mod control;
+pub mod estimators;
 pub mod io;
 pub mod params;
 

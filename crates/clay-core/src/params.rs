@@ -214,6 +214,24 @@ pub struct PinOverride {
     pub opening_delay_s: Option<f64>,
 }
 
+/// Per-pin velocity–duty lines `|u| = slope·|v| + offset` for the velocity feed-forward
+/// (eq. 3.15's a1, a2), identified on the device by `dclay design feedforward`. Arrays are in
+/// pin-id order (`1 + x + cols·y`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FeedForward {
+    /// How the values were obtained.
+    pub source: String,
+    /// Duty per m/s going up, s/m.
+    pub up_slope_s_per_m: Vec<f64>,
+    /// Duty at which upward motion starts (fraction).
+    pub up_offset: Vec<f64>,
+    /// Duty magnitude per m/s going down, s/m.
+    pub down_slope_s_per_m: Vec<f64>,
+    /// Duty magnitude at which downward motion starts (fraction).
+    pub down_offset: Vec<f64>,
+}
+
 /// A whole device file.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -240,6 +258,9 @@ pub struct DeviceFile {
     /// Per-pin measured values.
     #[serde(default)]
     pub pin_override: Vec<PinOverride>,
+    /// Identified velocity feed-forward, if the device has been identified.
+    #[serde(default)]
+    pub feedforward: Option<FeedForward>,
 }
 
 struct Checker<'a> {
@@ -490,6 +511,27 @@ impl DeviceFile {
             for (name, value, min, max) in checks {
                 if let Some(value) = value {
                     c.range(&key(name), value, min, max)?;
+                }
+            }
+        }
+        if let Some(ff) = &self.feedforward {
+            let pins = d.rows * d.cols;
+            for (name, values, min, max) in [
+                ("up_slope_s_per_m", &ff.up_slope_s_per_m, 0.1, 100.0),
+                ("up_offset", &ff.up_offset, 0.0, 0.9),
+                ("down_slope_s_per_m", &ff.down_slope_s_per_m, 0.1, 100.0),
+                ("down_offset", &ff.down_offset, 0.0, 0.9),
+            ] {
+                if values.len() != pins {
+                    return Err(c.inconsistent(format!(
+                        "`feedforward.{name}` has {} values; the {}x{} device needs one per pin ({pins})",
+                        values.len(),
+                        d.cols,
+                        d.rows
+                    )));
+                }
+                for (i, &v) in values.iter().enumerate() {
+                    c.range(&format!("feedforward.{name}[{i}]"), v, min, max)?;
                 }
             }
         }

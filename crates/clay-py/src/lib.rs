@@ -3,7 +3,7 @@
 //! The Python package wraps these in its public API (`digital_clay.Device` and friends); the
 //! names here are the package's private interface. Every array crosses as numpy, in SI units.
 
-use clay_core::control::{OpenLoop, Setpoint};
+use clay_core::control::{CellController, Gains, Mode, Setpoint};
 use clay_core::params::DeviceFile;
 use clay_core::PinCoord;
 use clay_rt::recorder::{PIN_COLUMNS, ROW_COLUMNS, TICK_COLUMNS};
@@ -44,6 +44,7 @@ struct SimRuntime {
     rows: usize,
     cols: usize,
     models_json: String,
+    estimators: Vec<String>,
     sender: CommandSender,
     snapshot: Arc<Snapshot>,
     counters: Arc<Counters>,
@@ -82,6 +83,22 @@ impl SimRuntime {
                 "the device was lost by an earlier failure",
             )),
         }
+    }
+
+    fn send(&self, setpoint: Setpoint) -> PyResult<()> {
+        self.sender.send(setpoint).map_err(|_| {
+            PyRuntimeError::new_err("the command queue is full; the loop is not draining it")
+        })
+    }
+
+    fn check_pin(&self, pin: usize) -> PyResult<()> {
+        let pins = self.rows * self.cols;
+        if pin >= pins {
+            return Err(PyValueError::new_err(format!(
+                "pin index {pin} is outside 0..{pins}"
+            )));
+        }
+        Ok(())
     }
 
     fn coord(&self, x: usize, y: usize) -> PyResult<PinCoord> {
@@ -134,11 +151,13 @@ impl SimRuntime {
                 )
             })
             .collect();
-        let runtime = Runtime::new(
-            SimDevice::new(twin),
-            Box::new(OpenLoop::new(rows, cols)),
-            period,
-        );
+        let controller = CellController::for_device(&file, rows, cols, period);
+        let estimators = controller
+            .estimator_names()
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        let runtime = Runtime::new(SimDevice::new(twin), Box::new(controller), period);
         Ok(Self {
             sender: runtime.sender(),
             snapshot: runtime.snapshot(),
@@ -147,6 +166,7 @@ impl SimRuntime {
             rows,
             cols,
             models_json: format!("[{}]", models.join(",")),
+            estimators,
         })
     }
 
@@ -218,6 +238,111 @@ impl SimRuntime {
                         // tick of setpoints here.
                         let _ = sender.send(Setpoint::RowDuty { row, duty });
                     }
+                    rt.run_virtual(1);
+                }
+            });
+            Ok(())
+        })
+    }
+
+    /// Names of the velocity estimators, in bank order.
+    fn estimator_names(&self) -> Vec<String> {
+        self.estimators.clone()
+    }
+
+    /// Use estimator `name` for the closed loops.
+    fn use_estimator(&self, name: &str) -> PyResult<()> {
+        let index = self
+            .estimators
+            .iter()
+            .position(|e| e == name)
+            .ok_or_else(|| {
+                PyValueError::new_err(format!(
+                    "unknown estimator {name:?}; known: {}",
+                    self.estimators.join(", ")
+                ))
+            })?;
+        self.send(Setpoint::UseEstimator { index })
+    }
+
+    /// Set the controller gains of pin `pin` (row-major index).
+    fn set_gains(
+        &self,
+        pin: usize,
+        kp: f64,
+        kv: f64,
+        kd: f64,
+        ff_scale: f64,
+        duty_limit: f64,
+    ) -> PyResult<()> {
+        let gains = Gains {
+            kp,
+            kv,
+            kd,
+            ff_scale,
+            duty_limit,
+        };
+        for (name, v, max) in [
+            ("kp", kp, 1e5),
+            ("kv", kv, 1e4),
+            ("kd", kd, 1e4),
+            ("ff_scale", ff_scale, 10.0),
+            ("duty_limit", duty_limit, 1.0),
+        ] {
+            if !(v.is_finite() && (0.0..=max).contains(&v)) {
+                return Err(PyValueError::new_err(format!(
+                    "{name} = {v} is not allowed; it must be in [0, {max}]"
+                )));
+            }
+        }
+        self.check_pin(pin)?;
+        self.send(Setpoint::Gains { pin, gains })
+    }
+
+    /// Put pin `pin` in open loop (its row duty applies again).
+    fn release(&self, pin: usize) -> PyResult<()> {
+        self.check_pin(pin)?;
+        self.send(Setpoint::Track {
+            pin,
+            mode: Mode::OpenLoop,
+            target: 0.0,
+        })
+    }
+
+    /// Run one tick per target (m for `mode="displacement"`, m/s for `"velocity"`) with pin
+    /// `pin` under closed-loop control (releases the GIL). The pin stays in that mode after.
+    fn run_target_profile(
+        &self,
+        py: Python<'_>,
+        pin: usize,
+        mode: &str,
+        targets: Vec<f64>,
+    ) -> PyResult<()> {
+        self.check_pin(pin)?;
+        let (mode, limit) = match mode {
+            "displacement" => (Mode::Displacement, 1.0),
+            "velocity" => (Mode::Velocity, 1.0),
+            other => {
+                return Err(PyValueError::new_err(format!(
+                    "mode must be \"displacement\" or \"velocity\", got {other:?}"
+                )))
+            }
+        };
+        if let Some((i, t)) = targets
+            .iter()
+            .enumerate()
+            .find(|(_, t)| !(t.is_finite() && t.abs() <= limit))
+        {
+            return Err(PyValueError::new_err(format!(
+                "target[{i}] = {t} is not allowed: targets must be finite and within ±{limit} (m or m/s)"
+            )));
+        }
+        let sender = self.sender.clone();
+        self.with_idle(|rt| {
+            py.detach(|| {
+                rt.recorder_mut().reserve(targets.len());
+                for &target in &targets {
+                    let _ = sender.send(Setpoint::Track { pin, mode, target });
                     rt.run_virtual(1);
                 }
             });
@@ -465,6 +590,10 @@ impl SimRuntime {
             for name in ROW_COLUMNS {
                 let a = PyArray1::from_slice(py, rec.row_column(name).unwrap_or(&[]));
                 d.set_item(name, a.reshape([n, rows])?)?;
+            }
+            for name in rec.channel_names() {
+                let a = PyArray1::from_slice(py, rec.channel(name).unwrap_or(&[]));
+                d.set_item(name, a.reshape([n, pins])?)?;
             }
             d.set_item("dropped_ticks", rec.dropped())?;
             Ok(d)

@@ -3,6 +3,7 @@
 //! dropped rather than grown into.
 
 use crate::telemetry::TickStats;
+use clay_core::control::Channel;
 use clay_core::{Commands, Sensors};
 use clay_twin::Truth;
 
@@ -42,6 +43,8 @@ pub struct Recorder {
     tick: [Vec<f64>; TICK_COLUMNS.len()],
     pin: [Vec<f64>; PIN_COLUMNS.len()],
     row: [Vec<f64>; ROW_COLUMNS.len()],
+    /// Per-pin signals of the controller (estimates, targets), by name.
+    channels: Vec<(String, Vec<f64>)>,
 }
 
 impl Recorder {
@@ -56,7 +59,30 @@ impl Recorder {
             tick: Default::default(),
             pin: Default::default(),
             row: Default::default(),
+            channels: Vec::new(),
         }
+    }
+
+    /// Record these controller channels from now on (clears the recording).
+    pub fn set_channels(&mut self, names: impl IntoIterator<Item = String>) {
+        self.channels = names.into_iter().map(|n| (n, Vec::new())).collect();
+        self.clear();
+        let ticks = self.capacity;
+        self.capacity = 0;
+        self.reserve(ticks);
+    }
+
+    /// Names of the controller channels being recorded.
+    pub fn channel_names(&self) -> impl Iterator<Item = &str> {
+        self.channels.iter().map(|(n, _)| n.as_str())
+    }
+
+    /// A controller channel by name, row-major `[tick][pin]`.
+    pub fn channel(&self, name: &str) -> Option<&[f64]> {
+        self.channels
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, v)| v.as_slice())
     }
 
     /// Make room for `ticks` more ticks (allocates; call between runs).
@@ -70,6 +96,9 @@ impl Recorder {
         }
         for c in &mut self.row {
             c.reserve_exact((total * self.rows).saturating_sub(c.len()));
+        }
+        for (_, c) in &mut self.channels {
+            c.reserve_exact((total * self.pins).saturating_sub(c.len()));
         }
         self.capacity = self.capacity.max(total);
     }
@@ -117,6 +146,7 @@ impl Recorder {
         sensors: &Sensors,
         commands: &Commands,
         truth: Option<&Truth>,
+        channels: &[Channel],
         stats: &TickStats,
         fault: bool,
     ) {
@@ -155,6 +185,9 @@ impl Recorder {
             }
         }
         self.row[0].extend_from_slice(&commands.row_duty);
+        for ((_, column), channel) in self.channels.iter_mut().zip(channels) {
+            column.extend_from_slice(&channel.values);
+        }
         self.len += 1;
     }
 

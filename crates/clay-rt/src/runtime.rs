@@ -200,13 +200,15 @@ impl<D: Device> Runtime<D> {
     pub fn new(device: D, controller: Box<dyn Controller>, period_s: f64) -> Self {
         let (rows, cols) = (device.rows(), device.cols());
         let pins = rows * cols;
+        let mut recorder = Recorder::new(pins, rows);
+        recorder.set_channels(controller.channels().iter().map(|c| c.name.clone()));
         Self {
             device,
             controller,
             sensors: Sensors::new(pins),
             commands: Commands::safe(rows, cols),
             queue: Arc::new(ArrayQueue::new(QUEUE_CAPACITY)),
-            recorder: Recorder::new(pins, rows),
+            recorder,
             recording: true,
             stats: Arc::new(StatsRing::new(4096)),
             snapshot: Arc::new(Snapshot::new(pins, rows)),
@@ -226,8 +228,11 @@ impl<D: Device> Runtime<D> {
         &mut self.device
     }
 
-    /// Replace the controller (between runs).
+    /// Replace the controller (between runs). The recording restarts with the new
+    /// controller's channels.
     pub fn set_controller(&mut self, controller: Box<dyn Controller>) {
+        self.recorder
+            .set_channels(controller.channels().iter().map(|c| c.name.clone()));
         self.controller = controller;
     }
 
@@ -322,10 +327,12 @@ impl<D: Device> Runtime<D> {
         };
         self.device.advance(self.period * (1 + skipped) as f64);
         if self.recording {
+            let channels = self.controller.channels();
             self.recorder.record(
                 &self.sensors,
                 &self.commands,
                 self.device.truth(),
+                channels,
                 &stats,
                 fault,
             );
