@@ -115,7 +115,7 @@ def test_recording_roundtrip(tmp_path):
     back = load_recording(path)
     assert back.meta == rec.meta and back.meta["seed"] == 4
     for name in rec.columns:
-        assert np.array_equal(back[name], rec[name]), name
+        assert np.array_equal(back[name], rec[name], equal_nan=True), name
     schema = pq.read_schema(path)
     assert schema.field("p1_pa").metadata[b"unit"] == b"Pa"
     with pytest.raises(KeyError, match="columns"):

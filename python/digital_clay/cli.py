@@ -2,6 +2,8 @@
 
     dclay run EXPERIMENT [EXPERIMENT ...] --out DIR [--seed N]
     dclay demo [--out DIR]
+    dclay reproduce CHAPTER [CHAPTER ...] --out DIR
+    dclay design feedforward [--device NAME]
     dclay device [NAME]
 """
 
@@ -38,6 +40,25 @@ def _demo(args) -> int:
     return 0
 
 
+def _design(args) -> int:
+    if args.what == "feedforward":
+        from .design import feedforward
+
+        path = feedforward.run(args.device, seed=args.seed)
+        print(f"design feedforward: wrote the [feedforward] block of {path.resolve()}")
+    return 0
+
+
+def _reproduce(args) -> int:
+    from . import reproduce
+
+    for chapter in args.chapter:
+        folder = Path(args.out) / chapter if len(args.chapter) > 1 else Path(args.out)
+        reproduce.get(chapter)(folder, seed=args.seed, show_progress=not args.quiet)
+        print(f"reproduce {chapter}: wrote {(folder / 'report.md').resolve()}")
+    return 0
+
+
 def _device(args) -> int:
     print(json.dumps(load_device(args.name), indent=2))
     return 0
@@ -59,6 +80,20 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--quiet", action="store_true")
     demo.set_defaults(func=_demo)
+    design = sub.add_parser("design", help="offline design tools that write into the device file")
+    design.add_argument("what", choices=["feedforward"], help="feedforward: identify eq. 3.15's a1, a2 per pin")
+    design.add_argument("--device", default="gt-5x5", help="device name or .toml path")
+    design.add_argument("--seed", type=int, default=0)
+    design.set_defaults(func=_design)
+    from .reproduce import CHAPTERS
+
+    reproduce = sub.add_parser("reproduce", help="reproduce the thesis' experiments: plots, tables, report.md")
+    reproduce.add_argument("chapter", nargs="+", choices=sorted(CHAPTERS), metavar="CHAPTER",
+                           help=f"one or more of: {', '.join(sorted(CHAPTERS))}")
+    reproduce.add_argument("--out", required=True)
+    reproduce.add_argument("--seed", type=int, default=0)
+    reproduce.add_argument("--quiet", action="store_true")
+    reproduce.set_defaults(func=_reproduce)
     device = sub.add_parser("device", help="print a device file's parameters (SI units)")
     device.add_argument("name", nargs="?", default="gt-5x5", help="device name or .toml path")
     device.set_defaults(func=_device)

@@ -13,13 +13,18 @@ import pyarrow.parquet as pq
 #: Schema version written into every file.
 FORMAT = "digital-clay-recording/1"
 
-#: Unit of each column (SI; duty and spool opening are fractions).
-UNITS = {
-    "time_s": "s", "line_pressure_pa": "Pa", "period_s": "s", "read_s": "s", "update_s": "s",
-    "write_s": "s", "skipped": "count", "fault": "flag", "sensor_height_m": "m", "true_height_m": "m",
-    "velocity_m_per_s": "m/s", "p1_pa": "Pa", "p2_pa": "Pa", "contact_force_n": "N",
-    "spool_opening": "fraction", "row_duty": "fraction",
-}
+#: Units of the columns whose names do not end in a unit suffix.
+UNITS = {"skipped": "count", "fault": "flag", "spool_opening": "fraction", "row_duty": "fraction",
+         "control_mode": "0 open loop, 1 displacement, 2 velocity"}
+#: Unit suffixes of column names.
+SUFFIXES = (("_m_per_s", "m/s"), ("_pa", "Pa"), ("_n", "N"), ("_m", "m"), ("_s", "s"))
+
+
+def unit_of(column: str) -> str:
+    """The unit of a column, from its name."""
+    if column in UNITS:
+        return UNITS[column]
+    return next((unit for suffix, unit in SUFFIXES if column.endswith(suffix)), "")
 
 
 class Recording:
@@ -59,7 +64,7 @@ class Recording:
                 width = values.shape[1]
                 arrays.append(pa.FixedSizeListArray.from_arrays(pa.array(values.ravel()), width))
             names.append(name)
-        fields = [pa.field(n, a.type, metadata={"unit": UNITS.get(n, "")}) for n, a in zip(names, arrays)]
+        fields = [pa.field(n, a.type, metadata={"unit": unit_of(n)}) for n, a in zip(names, arrays)]
         schema = pa.schema(fields, metadata={"format": FORMAT, "meta": json.dumps(self.meta)})
         table = pa.Table.from_arrays(arrays, schema=schema)
         tmp = path.with_suffix(path.suffix + ".tmp")

@@ -226,17 +226,9 @@ pub struct CellController {
 impl CellController {
     /// A controller for `rows × cols` pins with the given estimators (at least one), the
     /// per-pin feed-forward lines, everything in open loop at zero duty, columns open.
-    pub fn new(
-        rows: usize,
-        cols: usize,
-        estimators: Vec<Box<dyn VelocityEstimator>>,
-        lines: Vec<DutyLine>,
-    ) -> Self {
+    pub fn new(rows: usize, cols: usize, estimators: Vec<Box<dyn VelocityEstimator>>, lines: Vec<DutyLine>) -> Self {
         let pins = rows * cols;
-        assert!(
-            !estimators.is_empty(),
-            "a cell controller needs at least one estimator"
-        );
+        assert!(!estimators.is_empty(), "a cell controller needs at least one estimator");
         assert_eq!(lines.len(), pins, "one feed-forward line per pin");
         let mut channels: Vec<Channel> = estimators
             .iter()
@@ -323,7 +315,7 @@ pub fn duty_lines(file: &DeviceFile, pins: usize) -> Vec<DutyLine> {
 
 /// Default settings of the estimators (DESIGN.md §5 and the cell-level issue):
 /// backward difference + 30 Hz Butterworth; alpha-beta-gamma with α = 0.1; LAE with ζ = 0.707,
-/// ω_b = 2π·50 rad/s; model-aided Kalman with an 8 Hz velocity lag.
+/// ω_b = 2π·50 rad/s; model-aided Kalman with a 10 ms velocity lag.
 pub mod defaults {
     /// Cut-off of the difference filter, Hz.
     pub const DIFFERENCE_CUTOFF_HZ: f64 = 30.0;
@@ -333,21 +325,18 @@ pub mod defaults {
     pub const LAE_ZETA: f64 = 0.707;
     /// Bandwidth of the LAE, rad/s.
     pub const LAE_OMEGA: f64 = 2.0 * std::f64::consts::PI * 50.0;
-    /// Velocity lag of the Kalman model, s (the actuator's ≈8 Hz bandwidth).
-    pub const KALMAN_LAG_S: f64 = 0.02;
-    /// Velocity process noise per step, m/s.
-    pub const KALMAN_VELOCITY_NOISE: f64 = 1.5e-3;
+    /// Velocity lag of the Kalman model, s: the open-loop step's 10–90 % rise of ≈19 ms is
+    /// ≈2.2 time constants (`dclay run step`).
+    pub const KALMAN_LAG_S: f64 = 0.01;
+    /// Velocity process noise per step, m/s (tuned on sine tracking: lowest RMS error with no
+    /// lag, `dclay reproduce ch3`).
+    pub const KALMAN_VELOCITY_NOISE: f64 = 3e-3;
     /// Bias random walk per step, m/s.
     pub const KALMAN_BIAS_NOISE: f64 = 2e-4;
 }
 
 /// The four estimators, in this order: `difference`, `abg`, `lae`, `kalman`.
-pub fn standard_bank(
-    file: &DeviceFile,
-    pins: usize,
-    dt: f64,
-    lines: &[DutyLine],
-) -> Vec<Box<dyn VelocityEstimator>> {
+pub fn standard_bank(file: &DeviceFile, pins: usize, dt: f64, lines: &[DutyLine]) -> Vec<Box<dyn VelocityEstimator>> {
     use crate::estimators::{
         AlphaBetaGamma, FilteredDifference, KalmanSettings, LowAccelerationEstimator, ModelKalman,
     };
@@ -461,9 +450,7 @@ impl Controller for CellController {
             let g = &self.gains[i];
             let duty = match self.mode[i] {
                 Mode::OpenLoop => self.open_duty[i],
-                Mode::Displacement => {
-                    (g.kp * (self.target[i] - heights[i])).clamp(-g.duty_limit, g.duty_limit)
-                }
+                Mode::Displacement => (g.kp * (self.target[i] - heights[i])).clamp(-g.duty_limit, g.duty_limit),
                 Mode::Velocity => {
                     let error = self.target[i] - velocity[i];
                     let u = g.ff_scale * self.lines[i].duty(self.target[i])
@@ -507,12 +494,7 @@ mod tests {
         let mut c = OpenLoop::new(2, 1);
         c.accept(&Setpoint::RowDuty { row: 1, duty: 0.5 }).unwrap();
         assert!(c.accept(&Setpoint::RowDuty { row: 2, duty: 0.1 }).is_err());
-        assert!(c
-            .accept(&Setpoint::RowDuty {
-                row: 1,
-                duty: f64::NAN
-            })
-            .is_err());
+        assert!(c.accept(&Setpoint::RowDuty { row: 1, duty: f64::NAN }).is_err());
         assert!(c.accept(&Setpoint::RowDuty { row: 1, duty: 1.5 }).is_err());
         assert_eq!(c.duty(), &[0.0, 0.5]);
         let mut out = Commands::safe(2, 1);

@@ -166,10 +166,7 @@ impl LowAccelerationEstimator {
         let sigma = zeta * omega;
         let (a1, a2) = if zeta < 1.0 {
             let wd = omega * (1.0 - zeta * zeta).sqrt();
-            (
-                -2.0 * (-sigma * dt).exp() * (wd * dt).cos(),
-                (-2.0 * sigma * dt).exp(),
-            )
+            (-2.0 * (-sigma * dt).exp() * (wd * dt).cos(), (-2.0 * sigma * dt).exp())
         } else {
             // Real poles s = −ζω ± ω√(ζ² − 1).
             let r = omega * (zeta * zeta - 1.0).sqrt();
@@ -297,11 +294,7 @@ impl ModelKalman {
         Self {
             dt,
             phi: (-dt / k.velocity_lag_s).exp(),
-            q: [
-                1e-12,
-                k.velocity_noise_m_per_s.powi(2),
-                k.bias_noise_m_per_s.powi(2),
-            ],
+            q: [1e-12, k.velocity_noise_m_per_s.powi(2), k.bias_noise_m_per_s.powi(2)],
             r: k.sensor_noise_m.powi(2) + k.resolution_m.powi(2) / 12.0,
             stroke: k.stroke_m,
             lines,
@@ -363,11 +356,7 @@ impl VelocityEstimator for ModelKalman {
             let innovation = heights[i] - xp;
             let s = pp[0][0] + self.r;
             let k = [pp[0][0] / s, pp[1][0] / s, pp[2][0] / s];
-            self.s[i] = [
-                xp + k[0] * innovation,
-                vp + k[1] * innovation,
-                d + k[2] * innovation,
-            ];
+            self.s[i] = [xp + k[0] * innovation, vp + k[1] * innovation, d + k[2] * innovation];
             let mut pn = [[0.0; 3]; 3];
             for r in 0..3 {
                 for c in 0..3 {
@@ -436,10 +425,7 @@ mod tests {
             stroke_m: 1.0,
         };
         // With the matching duty, and with a wrong one (the bias absorbs the model error).
-        ramp_is_recovered(
-            &mut ModelKalman::new(vec![line], 1e-3, settings),
-            line.duty(0.037),
-        );
+        ramp_is_recovered(&mut ModelKalman::new(vec![line], 1e-3, settings), line.duty(0.037));
         ramp_is_recovered(&mut ModelKalman::new(vec![line], 1e-3, settings), 0.5);
     }
 

@@ -72,9 +72,7 @@ impl Commands {
     /// Copy another command set of the same shape, without allocating.
     /// Returns `false` (and copies nothing) if the shapes differ.
     pub fn copy_from(&mut self, other: &Commands) -> bool {
-        if self.row_duty.len() != other.row_duty.len()
-            || self.column_open.len() != other.column_open.len()
-        {
+        if self.row_duty.len() != other.row_duty.len() || self.column_open.len() != other.column_open.len() {
             return false;
         }
         self.row_duty.copy_from_slice(&other.row_duty);

@@ -19,9 +19,7 @@ pub enum ParamError {
         message: String,
     },
     /// A value is outside its physical range.
-    #[error(
-        "device file {origin}: `{key}` = {value} is out of range; allowed {min} <= value <= {max}"
-    )]
+    #[error("device file {origin}: `{key}` = {value} is out of range; allowed {min} <= value <= {max}")]
     OutOfRange {
         /// Where the text came from.
         origin: String,
@@ -321,12 +319,7 @@ impl DeviceFile {
         c.range("supply.supply_pressure_pa", s.supply_pressure_pa, 0.0, 2e6)?;
         c.range("supply.return_pressure_pa", s.return_pressure_pa, 0.0, 2e6)?;
         c.range("supply.sink_pressure_pa", s.sink_pressure_pa, -1e5, 2e6)?;
-        c.range(
-            "supply.line_sensor_noise_std_pa",
-            s.line_sensor_noise_std_pa,
-            0.0,
-            1e5,
-        )?;
+        c.range("supply.line_sensor_noise_std_pa", s.line_sensor_noise_std_pa, 0.0, 1e5)?;
         if s.sink_pressure_pa >= s.supply_pressure_pa {
             return Err(c.inconsistent(format!(
                 "`supply.sink_pressure_pa` ({}) must be below `supply.supply_pressure_pa` ({})",
@@ -335,31 +328,16 @@ impl DeviceFile {
         }
 
         let f = &self.fluid;
-        c.range(
-            "fluid.density_kg_per_m3",
-            f.density_kg_per_m3,
-            100.0,
-            20_000.0,
-        )?;
+        c.range("fluid.density_kg_per_m3", f.density_kg_per_m3, 100.0, 20_000.0)?;
         c.range("fluid.bulk_modulus_pa", f.bulk_modulus_pa, 1e6, 1e11)?;
-        c.range(
-            "fluid.vapour_pressure_pa",
-            f.vapour_pressure_pa,
-            -101_325.0,
-            0.0,
-        )?;
+        c.range("fluid.vapour_pressure_pa", f.vapour_pressure_pa, -101_325.0, 0.0)?;
 
         let p = &self.pin;
         c.range("pin.stroke_m", p.stroke_m, 1e-3, 1.0)?;
         c.range("pin.mass_kg", p.mass_kg, 1e-4, 10.0)?;
         c.range("pin.bottom_area_m2", p.bottom_area_m2, 1e-8, 1e-2)?;
         c.range("pin.top_area_m2", p.top_area_m2, 0.0, 1e-2)?;
-        c.range(
-            "pin.viscous_damping_n_s_per_m",
-            p.viscous_damping_n_s_per_m,
-            0.0,
-            1e3,
-        )?;
+        c.range("pin.viscous_damping_n_s_per_m", p.viscous_damping_n_s_per_m, 0.0, 1e3)?;
         c.range("pin.coulomb_friction_n", p.coulomb_friction_n, 0.0, 100.0)?;
         c.range(
             "pin.friction_smoothing_speed_m_per_s",
@@ -368,19 +346,9 @@ impl DeviceFile {
             0.1,
         )?;
         c.range("pin.chamber_volume_m3", p.chamber_volume_m3, 1e-9, 1e-3)?;
-        c.range(
-            "pin.membrane_bulk_modulus_pa",
-            p.membrane_bulk_modulus_pa,
-            1e4,
-            1e11,
-        )?;
+        c.range("pin.membrane_bulk_modulus_pa", p.membrane_bulk_modulus_pa, 1e4, 1e11)?;
         c.range("pin.leakage_m3_per_pa_s", p.leakage_m3_per_pa_s, 0.0, 1e-9)?;
-        c.range(
-            "pin.top_port_discharge_coeff",
-            p.top_port_discharge_coeff,
-            0.01,
-            1.0,
-        )?;
+        c.range("pin.top_port_discharge_coeff", p.top_port_discharge_coeff, 0.01, 1.0)?;
         c.range("pin.gravity_m_per_s2", p.gravity_m_per_s2, 0.0, 20.0)?;
         if p.top_area_m2 >= p.bottom_area_m2 {
             return Err(c.inconsistent(format!(
@@ -392,34 +360,14 @@ impl DeviceFile {
         let v = &self.valve;
         c.range("valve.pwm_frequency_hz", v.pwm_frequency_hz, 1.0, 10_000.0)?;
         c.range("valve.orifice_area_m2", v.orifice_area_m2, 1e-10, 1e-4)?;
-        c.range(
-            "valve.supply_discharge_coeff",
-            v.supply_discharge_coeff,
-            0.01,
-            1.0,
-        )?;
-        c.range(
-            "valve.sink_discharge_coeff",
-            v.sink_discharge_coeff,
-            0.01,
-            1.0,
-        )?;
+        c.range("valve.supply_discharge_coeff", v.supply_discharge_coeff, 0.01, 1.0)?;
+        c.range("valve.sink_discharge_coeff", v.sink_discharge_coeff, 0.01, 1.0)?;
         let period = 1.0 / v.pwm_frequency_hz;
-        c.range(
-            "valve.spool_time_constant_s",
-            v.spool_time_constant_s,
-            1e-6,
-            0.1,
-        )?;
+        c.range("valve.spool_time_constant_s", v.spool_time_constant_s, 1e-6, 0.1)?;
         c.range("valve.opening_delay_s", v.opening_delay_s, 0.0, period)?;
         c.range("valve.closing_delay_s", v.closing_delay_s, 0.0, period)?;
         c.range("valve.spool_overlap", v.spool_overlap, 0.0, 0.9)?;
-        c.range(
-            "valve.laminar_transition_pa",
-            v.laminar_transition_pa,
-            1.0,
-            1e5,
-        )?;
+        c.range("valve.laminar_transition_pa", v.laminar_transition_pa, 1.0, 1e5)?;
         if l.tick_period_s > period {
             return Err(c.inconsistent(format!(
                 "`loop.tick_period_s` ({}) must not exceed the PWM period 1/`valve.pwm_frequency_hz` ({period})",
@@ -442,18 +390,8 @@ impl DeviceFile {
 
         let ct = &self.contact;
         // Upper limits keep the contact modes well inside the integrator's stability region.
-        c.range(
-            "contact.stop_stiffness_n_per_m",
-            ct.stop_stiffness_n_per_m,
-            1.0,
-            1e6,
-        )?;
-        c.range(
-            "contact.stop_damping_n_s_per_m",
-            ct.stop_damping_n_s_per_m,
-            0.0,
-            100.0,
-        )?;
+        c.range("contact.stop_stiffness_n_per_m", ct.stop_stiffness_n_per_m, 1.0, 1e6)?;
+        c.range("contact.stop_damping_n_s_per_m", ct.stop_damping_n_s_per_m, 0.0, 100.0)?;
         c.range(
             "contact.finger_stiffness_n_per_m",
             ct.finger_stiffness_n_per_m,
@@ -470,10 +408,7 @@ impl DeviceFile {
         let sp = &self.spread;
         for (key, value) in [
             ("spread.discharge_coeff_rel_std", sp.discharge_coeff_rel_std),
-            (
-                "spread.coulomb_friction_rel_std",
-                sp.coulomb_friction_rel_std,
-            ),
+            ("spread.coulomb_friction_rel_std", sp.coulomb_friction_rel_std),
             ("spread.viscous_damping_rel_std", sp.viscous_damping_rel_std),
             ("spread.leakage_rel_std", sp.leakage_rel_std),
             ("spread.opening_delay_rel_std", sp.opening_delay_rel_std),
@@ -491,20 +426,10 @@ impl DeviceFile {
             }
             let key = |name: &str| format!("pin_override[{i}].{name}");
             let checks = [
-                (
-                    "supply_discharge_coeff",
-                    o.supply_discharge_coeff,
-                    0.01,
-                    1.0,
-                ),
+                ("supply_discharge_coeff", o.supply_discharge_coeff, 0.01, 1.0),
                 ("sink_discharge_coeff", o.sink_discharge_coeff, 0.01, 1.0),
                 ("coulomb_friction_n", o.coulomb_friction_n, 0.0, 100.0),
-                (
-                    "viscous_damping_n_s_per_m",
-                    o.viscous_damping_n_s_per_m,
-                    0.0,
-                    1e3,
-                ),
+                ("viscous_damping_n_s_per_m", o.viscous_damping_n_s_per_m, 0.0, 1e3),
                 ("leakage_m3_per_pa_s", o.leakage_m3_per_pa_s, 0.0, 1e-9),
                 ("opening_delay_s", o.opening_delay_s, 0.0, period),
             ];
@@ -541,8 +466,7 @@ impl DeviceFile {
     /// Hydraulic capacitance of the bottom chamber, m³/Pa: oil and membrane compliances in
     /// series (eq. 4.13), `C1 = V (1/βf + 1/βc)`.
     pub fn bottom_capacitance_m3_per_pa(&self) -> f64 {
-        self.pin.chamber_volume_m3
-            * (1.0 / self.fluid.bulk_modulus_pa + 1.0 / self.pin.membrane_bulk_modulus_pa)
+        self.pin.chamber_volume_m3 * (1.0 / self.fluid.bulk_modulus_pa + 1.0 / self.pin.membrane_bulk_modulus_pa)
     }
 
     /// The override entry of a pin, if the file has one.
@@ -568,10 +492,7 @@ mod tests {
     const GT_5X5: &str = include_str!("../../../devices/gt-5x5.toml");
 
     fn with(text: &str, from: &str, to: &str) -> String {
-        assert!(
-            text.contains(from),
-            "test setup: {from:?} not in the device file"
-        );
+        assert!(text.contains(from), "test setup: {from:?} not in the device file");
         text.replacen(from, to, 1)
     }
 
@@ -586,62 +507,38 @@ mod tests {
 
     #[test]
     fn unknown_keys_are_rejected_with_their_name() {
-        let text = with(
-            GT_5X5,
-            "mass_kg = 0.01445",
-            "mass_kg = 0.01445\nmass_grams = 14.45",
-        );
-        let err = DeviceFile::from_toml_str(&text, "test")
-            .unwrap_err()
-            .to_string();
+        let text = with(GT_5X5, "mass_kg = 0.01445", "mass_kg = 0.01445\nmass_grams = 14.45");
+        let err = DeviceFile::from_toml_str(&text, "test").unwrap_err().to_string();
         assert!(err.contains("mass_grams"), "{err}");
     }
 
     #[test]
     fn missing_keys_are_rejected_with_their_name() {
         let text = with(GT_5X5, "mass_kg = 0.01445", "");
-        let err = DeviceFile::from_toml_str(&text, "test")
-            .unwrap_err()
-            .to_string();
+        let err = DeviceFile::from_toml_str(&text, "test").unwrap_err().to_string();
         assert!(err.contains("mass_kg"), "{err}");
     }
 
     #[test]
     fn out_of_range_values_name_key_value_and_range() {
         let text = with(GT_5X5, "mass_kg = 0.01445", "mass_kg = -1.0");
-        let err = DeviceFile::from_toml_str(&text, "test")
-            .unwrap_err()
-            .to_string();
+        let err = DeviceFile::from_toml_str(&text, "test").unwrap_err().to_string();
         assert!(
-            err.contains("pin.mass_kg")
-                && err.contains("-1")
-                && err.contains("0.0001 <= value <= 10"),
+            err.contains("pin.mass_kg") && err.contains("-1") && err.contains("0.0001 <= value <= 10"),
             "{err}"
         );
         let text = with(GT_5X5, "spool_overlap = 0.45", "spool_overlap = nan");
-        let err = DeviceFile::from_toml_str(&text, "test")
-            .unwrap_err()
-            .to_string();
-        assert!(
-            err.contains("valve.spool_overlap") && err.contains("NaN"),
-            "{err}"
-        );
+        let err = DeviceFile::from_toml_str(&text, "test").unwrap_err().to_string();
+        assert!(err.contains("valve.spool_overlap") && err.contains("NaN"), "{err}");
     }
 
     #[test]
     fn inconsistent_values_are_rejected() {
         let text = with(GT_5X5, "top_area_m2 = 6.88e-6", "top_area_m2 = 9e-6");
-        let err = DeviceFile::from_toml_str(&text, "test")
-            .unwrap_err()
-            .to_string();
-        assert!(
-            err.contains("top_area_m2") && err.contains("bottom_area_m2"),
-            "{err}"
-        );
+        let err = DeviceFile::from_toml_str(&text, "test").unwrap_err().to_string();
+        assert!(err.contains("top_area_m2") && err.contains("bottom_area_m2"), "{err}");
         let text = format!("{GT_5X5}\n[[pin_override]]\npin = [7, 0]\n");
-        let err = DeviceFile::from_toml_str(&text, "test")
-            .unwrap_err()
-            .to_string();
+        let err = DeviceFile::from_toml_str(&text, "test").unwrap_err().to_string();
         assert!(err.contains("pin_override[0].pin"), "{err}");
     }
 
@@ -649,10 +546,7 @@ mod tests {
     fn overrides_are_found_by_pin() {
         let text = format!("{GT_5X5}\n[[pin_override]]\npin = [1, 2]\ncoulomb_friction_n = 0.08\n");
         let file = DeviceFile::from_toml_str(&text, "test").unwrap();
-        assert_eq!(
-            file.override_for(1, 2).and_then(|o| o.coulomb_friction_n),
-            Some(0.08)
-        );
+        assert_eq!(file.override_for(1, 2).and_then(|o| o.coulomb_friction_n), Some(0.08));
         assert!(file.override_for(0, 0).is_none());
     }
 }

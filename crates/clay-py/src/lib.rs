@@ -7,9 +7,7 @@ use clay_core::control::{CellController, Gains, Mode, Setpoint};
 use clay_core::params::DeviceFile;
 use clay_core::PinCoord;
 use clay_rt::recorder::{PIN_COLUMNS, ROW_COLUMNS, TICK_COLUMNS};
-use clay_rt::{
-    CommandSender, Counters, JitterReport, RealtimeThread, Runtime, SimDevice, Snapshot,
-};
+use clay_rt::{CommandSender, Counters, JitterReport, RealtimeThread, Runtime, SimDevice, Snapshot};
 use clay_twin::{Environment, Profile, Twin};
 use numpy::{PyArray1, PyArrayMethods};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
@@ -28,6 +26,109 @@ fn value_error(e: impl std::fmt::Display) -> PyErr {
 fn parse_device(text: &str, origin: &str) -> PyResult<String> {
     let file = DeviceFile::from_toml_str(text, origin).map_err(value_error)?;
     serde_json::to_string(&file).map_err(value_error)
+}
+
+/// Run one velocity estimator offline over recorded heights (flattened `(ticks, pins)`, m)
+/// and the duties applied before each sample (same shape); returns the velocity estimates,
+/// m/s, same shape. `kind` is `difference` (option `cutoff_hz`), `abg` (`alpha`), `lae`
+/// (`zeta`, `omega_rad_s`) or `kalman` (`lag_s`, `sensor_noise_m`, `resolution_m`,
+/// `velocity_noise_m_per_s`, `bias_noise_m_per_s`, `stroke_m`, and per-pin `up_slope`,
+/// `up_offset`, `down_slope`, `down_offset` lists).
+#[pyfunction]
+#[pyo3(signature = (kind, heights, duty, pins, dt, options))]
+fn estimate_offline(
+    kind: &str,
+    heights: Vec<f64>,
+    duty: Vec<f64>,
+    pins: usize,
+    dt: f64,
+    options: std::collections::HashMap<String, Vec<f64>>,
+) -> PyResult<Vec<f64>> {
+    use clay_core::control::{defaults, THESIS_DUTY_LINE};
+    use clay_core::estimators::*;
+    if pins == 0 || heights.len() % pins != 0 || duty.len() != heights.len() {
+        return Err(PyValueError::new_err(format!(
+            "heights ({}) and duty ({}) must both hold a whole number of ticks of {pins} pins",
+            heights.len(),
+            duty.len()
+        )));
+    }
+    if !(dt.is_finite() && dt > 0.0) {
+        return Err(PyValueError::new_err(format!("dt = {dt} must be a positive number of seconds")));
+    }
+    let scalar = |name: &str, default: f64| -> PyResult<f64> {
+        match options.get(name) {
+            None => Ok(default),
+            Some(v) if v.len() == 1 && v[0].is_finite() => Ok(v[0]),
+            Some(v) => Err(PyValueError::new_err(format!("option {name} must be one finite number, got {v:?}"))),
+        }
+    };
+    let per_pin = |name: &str, default: f64| -> PyResult<Vec<f64>> {
+        match options.get(name) {
+            None => Ok(vec![default; pins]),
+            Some(v) if v.len() == 1 => Ok(vec![v[0]; pins]),
+            Some(v) if v.len() == pins => Ok(v.clone()),
+            Some(v) => Err(PyValueError::new_err(format!("option {name} needs 1 or {pins} values, got {}", v.len()))),
+        }
+    };
+    let mut est: Box<dyn VelocityEstimator> = match kind {
+        "difference" => {
+            let cutoff = scalar("cutoff_hz", defaults::DIFFERENCE_CUTOFF_HZ)?;
+            if !(cutoff > 0.0 && cutoff < 0.5 / dt) {
+                return Err(PyValueError::new_err(format!("cutoff_hz = {cutoff} must be in (0, {})", 0.5 / dt)));
+            }
+            Box::new(FilteredDifference::new(pins, dt, cutoff))
+        }
+        "abg" => {
+            let alpha = scalar("alpha", defaults::ABG_ALPHA)?;
+            if !(alpha > 0.0 && alpha < 1.0) {
+                return Err(PyValueError::new_err(format!("alpha = {alpha} must be in (0, 1)")));
+            }
+            Box::new(AlphaBetaGamma::new(pins, dt, alpha))
+        }
+        "lae" => {
+            let zeta = scalar("zeta", defaults::LAE_ZETA)?;
+            let omega = scalar("omega_rad_s", defaults::LAE_OMEGA)?;
+            if !(zeta > 0.0 && omega > 0.0 && omega * dt < 2.0) {
+                return Err(PyValueError::new_err(format!(
+                    "zeta = {zeta} and omega_rad_s = {omega} must be positive with omega·dt < 2"
+                )));
+            }
+            Box::new(LowAccelerationEstimator::new(pins, dt, zeta, omega))
+        }
+        "kalman" => {
+            let line = THESIS_DUTY_LINE;
+            let (us, uo) = (per_pin("up_slope", line.up_slope)?, per_pin("up_offset", line.up_offset)?);
+            let (ds, dof) = (per_pin("down_slope", line.down_slope)?, per_pin("down_offset", line.down_offset)?);
+            let lines = (0..pins)
+                .map(|i| DutyLine { up_slope: us[i], up_offset: uo[i], down_slope: ds[i], down_offset: dof[i] })
+                .collect();
+            let settings = KalmanSettings {
+                velocity_lag_s: scalar("lag_s", defaults::KALMAN_LAG_S)?,
+                sensor_noise_m: scalar("sensor_noise_m", 1e-4)?,
+                resolution_m: scalar("resolution_m", 2.5e-4)?,
+                velocity_noise_m_per_s: scalar("velocity_noise_m_per_s", defaults::KALMAN_VELOCITY_NOISE)?,
+                bias_noise_m_per_s: scalar("bias_noise_m_per_s", defaults::KALMAN_BIAS_NOISE)?,
+                stroke_m: scalar("stroke_m", 0.048)?,
+            };
+            Box::new(ModelKalman::new(lines, dt, settings))
+        }
+        other => {
+            return Err(PyValueError::new_err(format!(
+                "unknown estimator {other:?}; known: difference, abg, lae, kalman"
+            )))
+        }
+    };
+    let mut out = Vec::with_capacity(heights.len());
+    for (k, (h, u)) in heights.chunks_exact(pins).zip(duty.chunks_exact(pins)).enumerate() {
+        if k == 0 {
+            est.reset(h);
+        } else {
+            est.update(h, u);
+        }
+        out.extend_from_slice(est.velocity());
+    }
+    Ok(out)
 }
 
 /// Where the runtime is: owned here (idle) or running on its loop thread.
@@ -79,24 +180,20 @@ impl SimRuntime {
             State::Running(_) => Err(PyRuntimeError::new_err(
                 "the device is running on the wall clock; call stop_realtime() first",
             )),
-            State::Poisoned => Err(PyRuntimeError::new_err(
-                "the device was lost by an earlier failure",
-            )),
+            State::Poisoned => Err(PyRuntimeError::new_err("the device was lost by an earlier failure")),
         }
     }
 
     fn send(&self, setpoint: Setpoint) -> PyResult<()> {
-        self.sender.send(setpoint).map_err(|_| {
-            PyRuntimeError::new_err("the command queue is full; the loop is not draining it")
-        })
+        self.sender
+            .send(setpoint)
+            .map_err(|_| PyRuntimeError::new_err("the command queue is full; the loop is not draining it"))
     }
 
     fn check_pin(&self, pin: usize) -> PyResult<()> {
         let pins = self.rows * self.cols;
         if pin >= pins {
-            return Err(PyValueError::new_err(format!(
-                "pin index {pin} is outside 0..{pins}"
-            )));
+            return Err(PyValueError::new_err(format!("pin index {pin} is outside 0..{pins}")));
         }
         Ok(())
     }
@@ -152,11 +249,7 @@ impl SimRuntime {
             })
             .collect();
         let controller = CellController::for_device(&file, rows, cols, period);
-        let estimators = controller
-            .estimator_names()
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
+        let estimators = controller.estimator_names().iter().map(|s| s.to_string()).collect();
         let runtime = Runtime::new(SimDevice::new(twin), Box::new(controller), period);
         Ok(Self {
             sender: runtime.sender(),
@@ -252,29 +345,17 @@ impl SimRuntime {
 
     /// Use estimator `name` for the closed loops.
     fn use_estimator(&self, name: &str) -> PyResult<()> {
-        let index = self
-            .estimators
-            .iter()
-            .position(|e| e == name)
-            .ok_or_else(|| {
-                PyValueError::new_err(format!(
-                    "unknown estimator {name:?}; known: {}",
-                    self.estimators.join(", ")
-                ))
-            })?;
+        let index = self.estimators.iter().position(|e| e == name).ok_or_else(|| {
+            PyValueError::new_err(format!(
+                "unknown estimator {name:?}; known: {}",
+                self.estimators.join(", ")
+            ))
+        })?;
         self.send(Setpoint::UseEstimator { index })
     }
 
     /// Set the controller gains of pin `pin` (row-major index).
-    fn set_gains(
-        &self,
-        pin: usize,
-        kp: f64,
-        kv: f64,
-        kd: f64,
-        ff_scale: f64,
-        duty_limit: f64,
-    ) -> PyResult<()> {
+    fn set_gains(&self, pin: usize, kp: f64, kv: f64, kd: f64, ff_scale: f64, duty_limit: f64) -> PyResult<()> {
         let gains = Gains {
             kp,
             kv,
@@ -311,13 +392,7 @@ impl SimRuntime {
 
     /// Run one tick per target (m for `mode="displacement"`, m/s for `"velocity"`) with pin
     /// `pin` under closed-loop control (releases the GIL). The pin stays in that mode after.
-    fn run_target_profile(
-        &self,
-        py: Python<'_>,
-        pin: usize,
-        mode: &str,
-        targets: Vec<f64>,
-    ) -> PyResult<()> {
+    fn run_target_profile(&self, py: Python<'_>, pin: usize, mode: &str, targets: Vec<f64>) -> PyResult<()> {
         self.check_pin(pin)?;
         let (mode, limit) = match mode {
             "displacement" => (Mode::Displacement, 1.0),
@@ -370,9 +445,9 @@ impl SimRuntime {
         }
         let sender = &self.sender;
         for (row, &duty) in duty.iter().enumerate() {
-            sender.send(Setpoint::RowDuty { row, duty }).map_err(|_| {
-                PyRuntimeError::new_err("the command queue is full; the loop is not draining it")
-            })?;
+            sender
+                .send(Setpoint::RowDuty { row, duty })
+                .map_err(|_| PyRuntimeError::new_err("the command queue is full; the loop is not draining it"))?;
         }
         Ok(())
     }
@@ -390,11 +465,7 @@ impl SimRuntime {
         for (col, &open) in open.iter().enumerate() {
             sender
                 .send(Setpoint::ColumnOpen { col, open })
-                .map_err(|_| {
-                    PyRuntimeError::new_err(
-                        "the command queue is full; the loop is not draining it",
-                    )
-                })?;
+                .map_err(|_| PyRuntimeError::new_err("the command queue is full; the loop is not draining it"))?;
         }
         Ok(())
     }
@@ -445,10 +516,7 @@ impl SimRuntime {
         let t = self.with_idle(|rt| Ok(rt.device().twin().truth().clone()))?;
         let d = PyDict::new(py);
         d.set_item("height_m", PyArray1::from_vec(py, t.height_m))?;
-        d.set_item(
-            "velocity_m_per_s",
-            PyArray1::from_vec(py, t.velocity_m_per_s),
-        )?;
+        d.set_item("velocity_m_per_s", PyArray1::from_vec(py, t.velocity_m_per_s))?;
         d.set_item("p1_pa", PyArray1::from_vec(py, t.p1_pa))?;
         d.set_item("p2_pa", PyArray1::from_vec(py, t.p2_pa))?;
         d.set_item("contact_force_n", PyArray1::from_vec(py, t.contact_force_n))?;
@@ -472,10 +540,7 @@ impl SimRuntime {
                     x: i % cols,
                     y: i / cols,
                 };
-                rt.device_mut()
-                    .twin_mut()
-                    .reset_pin(coord, h)
-                    .map_err(value_error)?;
+                rt.device_mut().twin_mut().reset_pin(coord, h).map_err(value_error)?;
             }
             Ok(())
         })
@@ -499,14 +564,7 @@ impl SimRuntime {
     }
 
     /// A rigid stop over pin (x, y).
-    fn env_stop(
-        &self,
-        x: usize,
-        y: usize,
-        height: f64,
-        stiffness: f64,
-        damping: f64,
-    ) -> PyResult<()> {
+    fn env_stop(&self, x: usize, y: usize, height: f64, stiffness: f64, damping: f64) -> PyResult<()> {
         self.set_env(
             x,
             y,
@@ -542,13 +600,7 @@ impl SimRuntime {
     }
 
     /// A finger pressing with a force profile on pin (x, y).
-    fn env_finger_force(
-        &self,
-        x: usize,
-        y: usize,
-        times: Vec<f64>,
-        forces: Vec<f64>,
-    ) -> PyResult<()> {
+    fn env_finger_force(&self, x: usize, y: usize, times: Vec<f64>, forces: Vec<f64>) -> PyResult<()> {
         let force = Profile::new(times, forces).map_err(value_error)?;
         self.set_env(x, y, Environment::FingerForce { force, start: 0.0 })
     }
@@ -578,10 +630,7 @@ impl SimRuntime {
             let n = rec.len();
             let d = PyDict::new(py);
             for name in TICK_COLUMNS {
-                d.set_item(
-                    name,
-                    PyArray1::from_slice(py, rec.tick_column(name).unwrap_or(&[])),
-                )?;
+                d.set_item(name, PyArray1::from_slice(py, rec.tick_column(name).unwrap_or(&[])))?;
             }
             for name in PIN_COLUMNS {
                 let a = PyArray1::from_slice(py, rec.pin_column(name).unwrap_or(&[]));
@@ -621,9 +670,8 @@ impl SimRuntime {
             .map_err(|_| PyRuntimeError::new_err("lock poisoned"))?;
         match std::mem::replace(&mut *state, State::Poisoned) {
             State::Idle(rt) => {
-                let thread = RealtimeThread::spawn(*rt, ticks).map_err(|e| {
-                    PyRuntimeError::new_err(format!("could not start the loop thread: {e}"))
-                })?;
+                let thread = RealtimeThread::spawn(*rt, ticks)
+                    .map_err(|e| PyRuntimeError::new_err(format!("could not start the loop thread: {e}")))?;
                 *state = State::Running(thread);
                 Ok(())
             }
@@ -659,9 +707,7 @@ impl SimRuntime {
             }
             other => {
                 *state = other;
-                Err(PyRuntimeError::new_err(
-                    "the device is not running on the wall clock",
-                ))
+                Err(PyRuntimeError::new_err("the device is not running on the wall clock"))
             }
         }
     }
@@ -681,6 +727,7 @@ impl SimRuntime {
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(parse_device, m)?)?;
+    m.add_function(wrap_pyfunction!(estimate_offline, m)?)?;
     m.add_class::<SimRuntime>()?;
     Ok(())
 }

@@ -79,10 +79,7 @@ impl Recorder {
 
     /// A controller channel by name, row-major `[tick][pin]`.
     pub fn channel(&self, name: &str) -> Option<&[f64]> {
-        self.channels
-            .iter()
-            .find(|(n, _)| n == name)
-            .map(|(_, v)| v.as_slice())
+        self.channels.iter().find(|(n, _)| n == name).map(|(_, v)| v.as_slice())
     }
 
     /// Make room for `ticks` more ticks (allocates; call between runs).
@@ -110,6 +107,7 @@ impl Recorder {
             .chain(self.pin.iter_mut())
             .chain(self.row.iter_mut())
             .for_each(Vec::clear);
+        self.channels.iter_mut().for_each(|(_, c)| c.clear());
         self.len = 0;
         self.dropped = 0;
     }

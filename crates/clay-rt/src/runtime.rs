@@ -169,11 +169,7 @@ impl JitterAccumulator {
             p50_lateness_s: self.percentile(0.5),
             p99_lateness_s: self.percentile(0.99),
             max_lateness_s: self.max_lateness,
-            mean_busy_s: if ticks > 0 {
-                self.busy_sum / ticks as f64
-            } else {
-                0.0
-            },
+            mean_busy_s: if ticks > 0 { self.busy_sum / ticks as f64 } else { 0.0 },
             max_busy_s: self.max_busy,
         }
     }
@@ -300,11 +296,7 @@ impl<D: Device> Runtime<D> {
             }
         }
         self.controller.update(&self.sensors, &mut self.commands);
-        let fault = !self
-            .commands
-            .row_duty
-            .iter()
-            .all(|d| d.is_finite() && d.abs() <= 1.0);
+        let fault = !self.commands.row_duty.iter().all(|d| d.is_finite() && d.abs() <= 1.0);
         if fault {
             self.commands.make_safe();
             self.counters.faults.fetch_add(1, Ordering::Relaxed);
@@ -337,11 +329,8 @@ impl<D: Device> Runtime<D> {
                 fault,
             );
         }
-        self.snapshot.write(
-            self.sensors.time_s,
-            &self.sensors.heights_m,
-            &self.commands.row_duty,
-        );
+        self.snapshot
+            .write(self.sensors.time_s, &self.sensors.heights_m, &self.commands.row_duty);
         self.stats.publish(stats);
         self.tick_index += 1;
         self.counters.ticks.fetch_add(1, Ordering::Relaxed);
@@ -378,17 +367,9 @@ impl<D: Device> Runtime<D> {
             let lateness = (began - deadline).as_secs_f64();
             let measured_period = last_start.map(|s| (began - s).as_secs_f64());
             last_start = Some(began);
-            let stats = self.tick(
-                true,
-                measured_period.unwrap_or(self.period),
-                skipped_pending,
-            );
+            let stats = self.tick(true, measured_period.unwrap_or(self.period), skipped_pending);
             ran += 1;
-            acc.add(
-                measured_period,
-                lateness,
-                stats.read_s + stats.update_s + stats.write_s,
-            );
+            acc.add(measured_period, lateness, stats.read_s + stats.update_s + stats.write_s);
             // Decide the next deadline: late by whole periods → skip them, keep the grid.
             let ended = Instant::now();
             let next = start + period * (k + 1) as u32;
@@ -435,12 +416,10 @@ impl<D: Device + 'static> RealtimeThread<D> {
     pub fn spawn(mut runtime: Runtime<D>, ticks: u64) -> std::io::Result<Self> {
         let stop = Arc::new(AtomicBool::new(false));
         let flag = Arc::clone(&stop);
-        let handle = std::thread::Builder::new()
-            .name("clay-rt-loop".into())
-            .spawn(move || {
-                let report = runtime.run_wall_clock(ticks, &flag);
-                (runtime, report)
-            })?;
+        let handle = std::thread::Builder::new().name("clay-rt-loop".into()).spawn(move || {
+            let report = runtime.run_wall_clock(ticks, &flag);
+            (runtime, report)
+        })?;
         Ok(Self { stop, handle })
     }
 

@@ -40,8 +40,7 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn ticks_allocate_nothing() {
-    let file =
-        DeviceFile::from_toml_str(include_str!("../../../devices/gt-5x5.toml"), "gt-5x5").unwrap();
+    let file = DeviceFile::from_toml_str(include_str!("../../../devices/gt-5x5.toml"), "gt-5x5").unwrap();
     let mut twin = Twin::new(&file, 4, 1, 3).unwrap();
     let finger = Profile::new(vec![0.0, 0.2, 0.4], vec![0.0, 1.0, 0.0]).unwrap();
     twin.set_environment(
@@ -72,9 +71,7 @@ fn ticks_allocate_nothing() {
     // Setpoints arrive while running: the queue is preallocated, pushing allocates nothing.
     for k in 0..ticks {
         if k % 100 == 0 {
-            sender
-                .send(Setpoint::RowDuty { row: 0, duty: -0.5 })
-                .unwrap();
+            sender.send(Setpoint::RowDuty { row: 0, duty: -0.5 }).unwrap();
         }
         rt.run_virtual(1);
     }

@@ -8,8 +8,7 @@ use clay_twin::Twin;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 fn device(rows: usize, seed: u64) -> SimDevice {
-    let file =
-        DeviceFile::from_toml_str(include_str!("../../../devices/gt-5x5.toml"), "gt-5x5").unwrap();
+    let file = DeviceFile::from_toml_str(include_str!("../../../devices/gt-5x5.toml"), "gt-5x5").unwrap();
     SimDevice::new(Twin::new(&file, rows, 1, seed).unwrap())
 }
 
@@ -47,8 +46,7 @@ impl Controller for Broken {
     }
     fn update(&mut self, _: &Sensors, out: &mut Commands) {
         self.0 += 1;
-        out.row_duty
-            .fill(if self.0 % 2 == 0 { f64::NAN } else { 0.5 });
+        out.row_duty.fill(if self.0 % 2 == 0 { f64::NAN } else { 0.5 });
         out.column_open.fill(true);
     }
 }
@@ -102,10 +100,7 @@ fn overruns_skip_whole_periods_and_device_time_keeps_up() {
     // deadline, so at least two whole periods are skipped per tick however the machine is
     // scheduled; nothing here asserts that a deadline was met.
     let period = 2e-3;
-    let slow = Slow(
-        device(1, 0),
-        std::time::Duration::from_secs_f64(3.5 * period),
-    );
+    let slow = Slow(device(1, 0), std::time::Duration::from_secs_f64(3.5 * period));
     let mut rt = Runtime::new(slow, Box::new(OpenLoop::new(1, 1)), period);
     let stop = AtomicBool::new(false);
     let report = rt.run_wall_clock(10, &stop);
@@ -115,10 +110,7 @@ fn overruns_skip_whole_periods_and_device_time_keeps_up() {
     // Device time advanced over the skipped periods too: one period per tick plus the skips.
     let skipped: f64 = rt.recorder().tick_column("skipped").unwrap().iter().sum();
     let t = rt.device().0.twin().time();
-    assert!(
-        (t - period * (10.0 + skipped)).abs() < 1e-9,
-        "device time {t}"
-    );
+    assert!((t - period * (10.0 + skipped)).abs() < 1e-9, "device time {t}");
 }
 
 #[test]
@@ -139,12 +131,7 @@ fn the_wall_clock_loop_runs_on_its_thread_and_records_its_timing() {
     assert!(report.p99_lateness_s >= report.p50_lateness_s);
     let periods = rt.recorder().tick_column("period_s").unwrap();
     assert_eq!(periods.len(), 200);
-    assert!(rt
-        .recorder()
-        .tick_column("read_s")
-        .unwrap()
-        .iter()
-        .all(|&t| t >= 0.0));
+    assert!(rt.recorder().tick_column("read_s").unwrap().iter().all(|&t| t >= 0.0));
     assert!(!stats.drain().is_empty());
     assert!(snapshot.read().duty[0] == 0.7);
 }

@@ -71,12 +71,7 @@ fn check(what: &'static str, value: f64, min: f64, max: f64) -> Result<(), TwinE
     if value >= min && value <= max {
         Ok(())
     } else {
-        Err(TwinError::OutOfRange {
-            what,
-            value,
-            min,
-            max,
-        })
+        Err(TwinError::OutOfRange { what, value, min, max })
     }
 }
 
@@ -311,20 +306,10 @@ impl Twin {
             } => {
                 check("finger stiffness (N/m)", *stiffness, 1.0, 1e6)?;
                 check("finger damping (N s/m)", *damping, 0.0, 100.0)?;
-                check(
-                    "finger height (m, largest absolute value)",
-                    height.max_abs(),
-                    0.0,
-                    1.0,
-                )?;
+                check("finger height (m, largest absolute value)", height.max_abs(), 0.0, 1.0)?;
             }
             Environment::FingerForce { force, .. } => {
-                check(
-                    "finger force (N, largest absolute value)",
-                    force.max_abs(),
-                    0.0,
-                    50.0,
-                )?;
+                check("finger force (N, largest absolute value)", force.max_abs(), 0.0, 50.0)?;
             }
         }
         let env = match env {
@@ -380,11 +365,7 @@ impl Twin {
             let row = i / self.cols;
             let col = i % self.cols;
             let duty = commands.row_duty.get(row).copied().unwrap_or(0.0);
-            let duty = if duty.is_nan() {
-                0.0
-            } else {
-                duty.clamp(-1.0, 1.0)
-            };
+            let duty = if duty.is_nan() { 0.0 } else { duty.clamp(-1.0, 1.0) };
             let open = commands.column_open.get(col).copied().unwrap_or(false);
             self.advance_pin(i, t0, t1, duty, open);
         }
@@ -424,11 +405,7 @@ impl Twin {
         let h = (t1 - t0) / self.substeps as f64;
         let mut t = t0;
         for k in 1..=self.substeps {
-            let sub_end = if k == self.substeps {
-                t1
-            } else {
-                t0 + k as f64 * h
-            };
+            let sub_end = if k == self.substeps { t1 } else { t0 + k as f64 * h };
             while t < sub_end - EVENT_EPS {
                 let edge = self.next_pwm_edge(i, t, d);
                 let switch = self.pending_switch(i);
@@ -472,8 +449,7 @@ impl Twin {
         let p1 = self.truth.p1_pa[i];
         if open {
             let membrane = m.c1_open - m.c1_sealed;
-            self.truth.p1_pa[i] =
-                (m.c1_sealed * p1 + membrane * self.adapter_pressure[i]) / m.c1_open;
+            self.truth.p1_pa[i] = (m.c1_sealed * p1 + membrane * self.adapter_pressure[i]) / m.c1_open;
         } else {
             self.adapter_pressure[i] = p1;
         }
@@ -519,18 +495,8 @@ impl Twin {
             self.truth.velocity_m_per_s[i],
         );
         let k1 = rhs(0.0, p1, y, v);
-        let k2 = rhs(
-            0.5 * h,
-            p1 + 0.5 * h * k1.dp1,
-            y + 0.5 * h * k1.dy,
-            v + 0.5 * h * k1.dv,
-        );
-        let k3 = rhs(
-            0.5 * h,
-            p1 + 0.5 * h * k2.dp1,
-            y + 0.5 * h * k2.dy,
-            v + 0.5 * h * k2.dv,
-        );
+        let k2 = rhs(0.5 * h, p1 + 0.5 * h * k1.dp1, y + 0.5 * h * k1.dy, v + 0.5 * h * k1.dv);
+        let k3 = rhs(0.5 * h, p1 + 0.5 * h * k2.dp1, y + 0.5 * h * k2.dy, v + 0.5 * h * k2.dv);
         let k4 = rhs(h, p1 + h * k3.dp1, y + h * k3.dy, v + h * k3.dv);
         let sixth = h / 6.0;
         let mut p1n = p1 + sixth * (k1.dp1 + 2.0 * k2.dp1 + 2.0 * k3.dp1 + k4.dp1);

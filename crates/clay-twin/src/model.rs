@@ -103,8 +103,7 @@ impl PinModel {
         let id = coord.id(file.device.cols) as u64;
         // One independent stream per pin id: the spread of a pin does not depend on how many
         // pins a simulation has.
-        let mut rng =
-            Pcg64::seed_from_u64(file.spread.seed ^ id.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let mut rng = Pcg64::seed_from_u64(file.spread.seed ^ id.wrapping_mul(0x9E37_79B9_7F4A_7C15));
         let mut factor = |rel_std: f64| -> f64 {
             let z: f64 = StandardNormal.sample(&mut rng);
             (1.0 + rel_std * z.clamp(-3.0, 3.0)).max(0.1)
@@ -217,10 +216,6 @@ impl PinModel {
         if (at_bottom && dv < 0.0) || (at_top && dv > 0.0) {
             dv = 0.0;
         }
-        Derivatives {
-            dp1,
-            dy: v_free,
-            dv,
-        }
+        Derivatives { dp1, dy: v_free, dv }
     }
 }

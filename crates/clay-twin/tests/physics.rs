@@ -18,15 +18,7 @@ fn commands(duty: f64, open: bool) -> Commands {
 
 /// A random open-loop experiment: segments of constant duty, adapter state and finger force.
 fn segments() -> impl Strategy<Value = Vec<(f64, u32, bool, f64)>> {
-    prop::collection::vec(
-        (
-            -1.0f64..=1.0,
-            1u32..40,
-            prop::bool::weighted(0.9),
-            0.0f64..3.0,
-        ),
-        1..12,
-    )
+    prop::collection::vec((-1.0f64..=1.0, 1u32..40, prop::bool::weighted(0.9), 0.0f64..3.0), 1..12)
 }
 
 proptest! {
@@ -86,11 +78,7 @@ fn end_stops_hold_the_pin_inside_the_stroke() {
     assert_eq!(t.height_m[0], twin.models()[0].stroke);
     assert!(t.velocity_m_per_s[0] <= 0.0);
     // Against the top stop the bottom chamber fills to the supply pressure.
-    assert!(
-        (t.p1_pa[0] - twin.models()[0].supply).abs() < 1e3,
-        "p1 {}",
-        t.p1_pa[0]
-    );
+    assert!((t.p1_pa[0] - twin.models()[0].supply).abs() < 1e3, "p1 {}", t.p1_pa[0]);
     for _ in 0..3000 {
         twin.step(&commands(-1.0, true));
     }
@@ -106,10 +94,7 @@ fn a_sealed_pin_holds_its_height_with_a_small_drift() {
         twin.step(&commands(-0.9, false));
     }
     let drift = 0.024 - twin.truth().height_m[0];
-    assert!(
-        (0.0..1e-3).contains(&drift),
-        "drift over a minute {drift} m"
-    );
+    assert!((0.0..1e-3).contains(&drift), "drift over a minute {drift} m");
 }
 
 #[test]

@@ -1,0 +1,17 @@
+"""Reproductions of the thesis' experiments, one module per chapter, each writing a
+``report.md`` with its figures and tables and a ``metrics.json``."""
+
+from __future__ import annotations
+
+import importlib
+from typing import Callable
+
+#: chapter → module under ``digital_clay.experiments``
+CHAPTERS: dict[str, str] = {"ch3": "ch3"}
+
+
+def get(chapter: str) -> Callable:
+    """The ``run(out, seed, show_progress)`` of a chapter."""
+    if chapter not in CHAPTERS:
+        raise ValueError(f"unknown chapter {chapter!r}; known: {', '.join(CHAPTERS)}")
+    return importlib.import_module(f"digital_clay.experiments.{CHAPTERS[chapter]}").run

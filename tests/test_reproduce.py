@@ -1,0 +1,29 @@
+"""`dclay reproduce ch3`: the report, its numbers, and the estimator that beats the LAE."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+DCLAY = Path(sys.executable).with_name("dclay")
+
+
+def test_reproduce_ch3(tmp_path):
+    out = tmp_path / "ch3"
+    subprocess.run([str(DCLAY), "reproduce", "ch3", "--out", str(out), "--quiet"], check=True, timeout=600)
+    report = (out / "report.md").read_text()
+    metrics = json.loads((out / "metrics.json").read_text())
+    for figure in ("fig3_estimators.png", "fig3_8_3_9_displacement.png", "fig3_11_3_13_velocity.png"):
+        assert (out / figure).is_file() and figure in report
+    est = metrics["estimators"]
+    assert set(est) == {"difference", "abg", "lae", "kalman"}
+    # The new estimator beats the LAE: lower error overall and at low speed, with no more lag.
+    assert est["kalman"]["rms_mm_s"] < est["lae"]["rms_mm_s"]
+    assert est["kalman"]["rms_low_speed_mm_s"] < est["lae"]["rms_low_speed_mm_s"]
+    assert est["kalman"]["lag_ms"] <= est["lae"]["lag_ms"]
+    # The report either shows the thesis' order or explains the disagreement with the sweep.
+    thesis = ["lae", "abg", "difference"]
+    twin = [n for n in metrics["estimator_ranking"] if n in thesis]
+    assert twin == thesis or "LAE ω_b / 2π" in report
+    assert metrics["displacement"]["square"]["rise_time_s"] > 0
+    assert len(metrics["velocity"]) == 5
