@@ -54,13 +54,17 @@ fn estimate_offline(
         )));
     }
     if !(dt.is_finite() && dt > 0.0) {
-        return Err(PyValueError::new_err(format!("dt = {dt} must be a positive number of seconds")));
+        return Err(PyValueError::new_err(format!(
+            "dt = {dt} must be a positive number of seconds"
+        )));
     }
     let scalar = |name: &str, default: f64| -> PyResult<f64> {
         match options.get(name) {
             None => Ok(default),
             Some(v) if v.len() == 1 && v[0].is_finite() => Ok(v[0]),
-            Some(v) => Err(PyValueError::new_err(format!("option {name} must be one finite number, got {v:?}"))),
+            Some(v) => Err(PyValueError::new_err(format!(
+                "option {name} must be one finite number, got {v:?}"
+            ))),
         }
     };
     let per_pin = |name: &str, default: f64| -> PyResult<Vec<f64>> {
@@ -68,14 +72,20 @@ fn estimate_offline(
             None => Ok(vec![default; pins]),
             Some(v) if v.len() == 1 => Ok(vec![v[0]; pins]),
             Some(v) if v.len() == pins => Ok(v.clone()),
-            Some(v) => Err(PyValueError::new_err(format!("option {name} needs 1 or {pins} values, got {}", v.len()))),
+            Some(v) => Err(PyValueError::new_err(format!(
+                "option {name} needs 1 or {pins} values, got {}",
+                v.len()
+            ))),
         }
     };
     let mut est: Box<dyn VelocityEstimator> = match kind {
         "difference" => {
             let cutoff = scalar("cutoff_hz", defaults::DIFFERENCE_CUTOFF_HZ)?;
             if !(cutoff > 0.0 && cutoff < 0.5 / dt) {
-                return Err(PyValueError::new_err(format!("cutoff_hz = {cutoff} must be in (0, {})", 0.5 / dt)));
+                return Err(PyValueError::new_err(format!(
+                    "cutoff_hz = {cutoff} must be in (0, {})",
+                    0.5 / dt
+                )));
             }
             Box::new(FilteredDifference::new(pins, dt, cutoff))
         }
@@ -98,10 +108,21 @@ fn estimate_offline(
         }
         "kalman" => {
             let line = THESIS_DUTY_LINE;
-            let (us, uo) = (per_pin("up_slope", line.up_slope)?, per_pin("up_offset", line.up_offset)?);
-            let (ds, dof) = (per_pin("down_slope", line.down_slope)?, per_pin("down_offset", line.down_offset)?);
+            let (us, uo) = (
+                per_pin("up_slope", line.up_slope)?,
+                per_pin("up_offset", line.up_offset)?,
+            );
+            let (ds, dof) = (
+                per_pin("down_slope", line.down_slope)?,
+                per_pin("down_offset", line.down_offset)?,
+            );
             let lines = (0..pins)
-                .map(|i| DutyLine { up_slope: us[i], up_offset: uo[i], down_slope: ds[i], down_offset: dof[i] })
+                .map(|i| DutyLine {
+                    up_slope: us[i],
+                    up_offset: uo[i],
+                    down_slope: ds[i],
+                    down_offset: dof[i],
+                })
                 .collect();
             let settings = KalmanSettings {
                 velocity_lag_s: scalar("lag_s", defaults::KALMAN_LAG_S)?,
