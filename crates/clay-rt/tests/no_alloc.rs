@@ -1,7 +1,8 @@
 //! A tick of the loop allocates nothing: a counting global allocator watches the loop thread
-//! while it runs ticks over the twin with a finger, recording on.
+//! while it runs ticks of the cell controller (every estimator, all control modes) over the
+//! twin with a finger and a stop, recording on.
 
-use clay_core::control::{OpenLoop, Setpoint};
+use clay_core::control::{CellController, Gains, Mode, Setpoint};
 use clay_core::params::DeviceFile;
 use clay_core::PinCoord;
 use clay_rt::{Runtime, SimDevice};
@@ -60,13 +61,20 @@ fn ticks_allocate_nothing() {
         },
     )
     .unwrap();
-    let mut rt = Runtime::new(SimDevice::new(twin), Box::new(OpenLoop::new(4, 1)), 1e-3);
+    // The production controller: every estimator runs, pins in all three modes.
+    let controller = CellController::for_device(&file, 4, 1, 1e-3);
+    let mut rt = Runtime::new(SimDevice::new(twin), Box::new(controller), 1e-3);
     let sender = rt.sender();
     let ticks = 2000;
     rt.recorder_mut().reserve(ticks);
     for (row, duty) in [0.5, 0.3, 0.9, -0.4].into_iter().enumerate() {
         sender.send(Setpoint::RowDuty { row, duty }).unwrap();
     }
+    sender.send(Setpoint::Track { pin: 1, mode: Mode::Displacement, target: 0.02 }).unwrap();
+    sender.send(Setpoint::Track { pin: 2, mode: Mode::Velocity, target: 0.03 }).unwrap();
+    let gains = Gains { kd: 50.0, ..Gains::default() };
+    sender.send(Setpoint::Gains { pin: 2, gains }).unwrap();
+    sender.send(Setpoint::UseEstimator { index: 3 }).unwrap();
     WATCHING.with(|w| w.set(true));
     // Setpoints arrive while running: the queue is preallocated, pushing allocates nothing.
     for k in 0..ticks {
@@ -77,5 +85,6 @@ fn ticks_allocate_nothing() {
     }
     WATCHING.with(|w| w.set(false));
     assert_eq!(rt.recorder().len(), ticks);
+    assert!(rt.recorder().channel("velocity_estimate_kalman_m_per_s").is_some());
     assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), 0, "ticks allocated");
 }
