@@ -27,3 +27,17 @@ def test_reproduce_ch3(tmp_path):
     assert twin == thesis or "LAE ω_b / 2π" in report
     assert metrics["displacement"]["square"]["rise_time_s"] > 0
     assert len(metrics["velocity"]) == 5
+
+
+def test_reproduce_ch4(tmp_path):
+    out = tmp_path / "ch4"
+    subprocess.run([str(DCLAY), "reproduce", "ch4", "--out", str(out), "--quiet"], check=True, timeout=600)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert 6 <= metrics["bandwidth_hz"]["twin"] <= 10
+    ident = metrics["identification"]
+    assert ident["cost_after"] < 0.05 * ident["cost_before"]
+    for shape in ("sine", "square"):
+        rows = metrics["model_comparison"][shape]
+        assert rows["fitted"]["rms_mm_s"] <= rows["initial"]["rms_mm_s"]
+    report = (out / "report.md").read_text()
+    assert "fig4_2_bode.png" in report and (out / "fig4_2_bode.png").is_file()

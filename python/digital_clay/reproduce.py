@@ -7,7 +7,7 @@ import importlib
 from typing import Callable
 
 #: chapter → module under ``digital_clay.experiments``
-CHAPTERS: dict[str, str] = {"ch3": "ch3"}
+CHAPTERS: dict[str, str] = {"ch3": "ch3", "ch4": "ch4"}
 
 
 def get(chapter: str) -> Callable:

@@ -86,7 +86,7 @@ def device_parameters(device: str = "gt-5x5", speed_m_per_s: float = 0.05, pin_m
     x_v = q1 / (k_supply * np.sqrt(dp))
     laminar = valve["laminar_transition_pa"]
     dp2 = max(abs(p2 - pr), laminar)
-    return ParameterSet(
+    linear = ParameterSet(
         name=f"{p['device']['name']} calibrated, linearised at {speed_m_per_s * 1e3:.0f} mm/s up",
         mass_kg=m, area1_m2=a1, area2_m2=a2, damping_n_s_per_m=viscous,
         capacitance1_m3_per_pa=pin["chamber_volume_m3"] * (1 / fluid["bulk_modulus_pa"] + 1 / pin["membrane_bulk_modulus_pa"]),
@@ -99,6 +99,21 @@ def device_parameters(device: str = "gt-5x5", speed_m_per_s: float = 0.05, pin_m
         valve_time_constant_s=valve["spool_time_constant_s"], valve_gain=1.0,
         supply_pa=ps, return_pa=pr,
     )
+    # Input u is the duty past the dead band, u' = (|u| − offset)/(1 − offset) (see
+    # identify.simulate_velocity): choose the valve gain so that the model's DC gain is the
+    # pin's identified velocity–duty line.
+    ff = p.get("feedforward")
+    index = 0 if pin_model is None else pin_model.get("index", 0)
+    slope, offset = (ff["up_slope_s_per_m"][index], ff["up_offset"][index]) if ff else (4.22, 0.1793)
+    dc = float(np.real(control.dcgain(linearize(linear)[0, 0])))
+    return linear.with_values(valve_gain=(1 - offset) / (slope * dc))
+
+
+def dead_band(device: str = "gt-5x5", pin: int = 0) -> float:
+    """The duty offset of a pin's identified velocity–duty line (the dead band the linear model
+    puts in front of its valve), fraction."""
+    ff = load_device(device).get("feedforward")
+    return ff["up_offset"][pin] if ff else 0.1793
 
 
 def linearize(params: ParameterSet, operating_point: dict | None = None, direction: str = "extend",
