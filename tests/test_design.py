@@ -94,7 +94,23 @@ def test_dob_reproduces_eq_5_30_and_eq_5_36():
     pd = control.sample_system(design.plant, 1e-3, method="zoh")
     p = np.array([complex(pd(np.exp(1j * wi))) for wi in w])
     q = sig.freqz(b, a, worN=w)[1]
+    assert design.reflected_zeros.size == 0
     assert np.allclose(qpi * p, q * np.exp(-1j * w * design.delay), rtol=1e-6)
+
+
+def test_dob_of_the_calibrated_pin_has_a_stable_inverse():
+    """The calibrated pin's sampled plant has a zero beyond −1: it is reflected, and the
+    inverse keeps the plant's DC behaviour."""
+    design = dob(device_parameters(), cutoff_hz=30.0, dt=1e-3, valve_input_scale=1.0)
+    assert design.reflected_zeros.size == 1 and abs(design.reflected_zeros[0]) > 1
+    num, den = design.q_inverse_plant
+    assert np.all(np.abs(np.roots(den)) < 1)
+    # At low frequency the stable inverse still undoes the plant: |z^{-d}QP⁻¹·P| → 1.
+    pd = control.sample_system(design.plant, 1e-3, method="zoh")
+    w = np.array([1e-3, 5e-3])
+    qpi = sig.freqz(num, den, worN=w)[1]
+    p = np.array([complex(pd(np.exp(1j * wi))) for wi in w])
+    assert np.allclose(np.abs(qpi * p), 1.0, rtol=2e-2)
 
 
 def test_identify_recovers_known_parameters_from_a_noisy_synthetic_recording():

@@ -41,3 +41,15 @@ def test_reproduce_ch4(tmp_path):
         assert rows["fitted"]["rms_mm_s"] <= rows["initial"]["rms_mm_s"]
     report = (out / "report.md").read_text()
     assert "fig4_2_bode.png" in report and (out / "fig4_2_bode.png").is_file()
+
+
+def test_reproduce_ch5(tmp_path):
+    out = tmp_path / "ch5"
+    subprocess.run([str(DCLAY), "reproduce", "ch5", "--out", str(out), "--quiet"], check=True, timeout=600)
+    metrics = json.loads((out / "metrics.json").read_text())
+    overall = metrics["overall_rms_n"]
+    # The estimator beyond the thesis beats both of the thesis' observers.
+    assert overall["ekf"] < overall["pio"] and overall["ekf"] < overall["dob"]
+    assert overall["ekf"] < 0.2
+    assert set(metrics["errors"]) == {"spring sine", "interaction 1", "interaction 2", "interaction 3"}
+    assert "fig5_26_dob_pio.png" in (out / "report.md").read_text()

@@ -42,10 +42,11 @@ def _demo(args) -> int:
 
 def _design(args) -> int:
     if args.what == "feedforward":
-        from .design import feedforward
-
-        path = feedforward.run(args.device, seed=args.seed)
-        print(f"design feedforward: wrote the [feedforward] block of {path.resolve()}")
+        from .design import feedforward as module
+    else:
+        from .design import observer_gains as module
+    path = module.run(args.device, seed=args.seed)
+    print(f"design {args.what}: wrote the [{args.what}] block of {path.resolve()}")
     return 0
 
 
@@ -81,7 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--quiet", action="store_true")
     demo.set_defaults(func=_demo)
     design = sub.add_parser("design", help="offline design tools that write into the device file")
-    design.add_argument("what", choices=["feedforward"], help="feedforward: identify eq. 3.15's a1, a2 per pin")
+    design.add_argument("what", choices=["feedforward", "observers"],
+                        help="feedforward: identify eq. 3.15's a1, a2 per pin; observers: PIO and DOB gains")
     design.add_argument("--device", default="gt-5x5", help="device name or .toml path")
     design.add_argument("--seed", type=int, default=0)
     design.set_defaults(func=_design)

@@ -2,6 +2,7 @@
 
 use crate::estimators::{DutyLine, VelocityEstimator};
 use crate::io::{Commands, Sensors};
+use crate::observers::{Dob, ForceObserver, NonlinearKalman, PinPhysics, Pio, Validity};
 use crate::params::DeviceFile;
 
 /// A fixed-size message from the API level to the active controller. It crosses the
@@ -210,6 +211,7 @@ pub struct CellController {
     rows: usize,
     cols: usize,
     estimators: Vec<Box<dyn VelocityEstimator>>,
+    observers: Vec<Box<dyn ForceObserver>>,
     selected: usize,
     lines: Vec<DutyLine>,
     mode: Vec<Mode>,
@@ -227,6 +229,18 @@ impl CellController {
     /// A controller for `rows × cols` pins with the given estimators (at least one), the
     /// per-pin feed-forward lines, everything in open loop at zero duty, columns open.
     pub fn new(rows: usize, cols: usize, estimators: Vec<Box<dyn VelocityEstimator>>, lines: Vec<DutyLine>) -> Self {
+        Self::with_observers(rows, cols, estimators, Vec::new(), lines)
+    }
+
+    /// As [`CellController::new`], with force observers that run every tick on the selected
+    /// velocity estimate (their estimates and validity flags are recorded).
+    pub fn with_observers(
+        rows: usize,
+        cols: usize,
+        estimators: Vec<Box<dyn VelocityEstimator>>,
+        observers: Vec<Box<dyn ForceObserver>>,
+        lines: Vec<DutyLine>,
+    ) -> Self {
         let pins = rows * cols;
         assert!(!estimators.is_empty(), "a cell controller needs at least one estimator");
         assert_eq!(lines.len(), pins, "one feed-forward line per pin");
@@ -243,10 +257,21 @@ impl CellController {
                 values: vec![f64::NAN; pins],
             });
         }
+        for o in &observers {
+            channels.push(Channel {
+                name: format!("force_estimate_{}_n", o.name()),
+                values: vec![0.0; pins],
+            });
+            channels.push(Channel {
+                name: format!("force_valid_{}", o.name()),
+                values: vec![0.0; pins],
+            });
+        }
         Self {
             rows,
             cols,
             estimators,
+            observers,
             selected: 0,
             lines,
             mode: vec![Mode::OpenLoop; pins],
@@ -267,7 +292,21 @@ impl CellController {
     pub fn for_device(file: &DeviceFile, rows: usize, cols: usize, dt: f64) -> Self {
         let pins = rows * cols;
         let lines = duty_lines(file, pins);
-        Self::new(rows, cols, standard_bank(file, pins, dt, &lines), lines)
+        let mut observers: Vec<Box<dyn ForceObserver>> = Vec::new();
+        if let Some(design) = &file.observers {
+            let validity = Validity {
+                duty_limit: Gains::default().duty_limit,
+                min_speed: design.valid_min_speed_m_per_s,
+            };
+            observers.push(Box::new(Pio::new(design, lines.clone(), validity)));
+            observers.push(Box::new(Dob::new(design, lines.clone(), validity)));
+            observers.push(Box::new(NonlinearKalman::new(
+                PinPhysics::from_file(file),
+                lines.clone(),
+                dt,
+            )));
+        }
+        Self::with_observers(rows, cols, standard_bank(file, pins, dt, &lines), observers, lines)
     }
 
     /// Names of the estimators, in bank order.
@@ -434,6 +473,9 @@ impl Controller for CellController {
             for e in &mut self.estimators {
                 e.reset(heights);
             }
+            for o in &mut self.observers {
+                o.reset(heights);
+            }
             self.previous_error.fill(0.0);
             self.reset_pending = false;
         } else {
@@ -446,6 +488,9 @@ impl Controller for CellController {
             channel.values.copy_from_slice(est.velocity());
         }
         let velocity = &self.channels[self.selected].values;
+        for o in &mut self.observers {
+            o.update(heights, velocity, &self.pin_duty);
+        }
         for i in 0..heights.len() {
             let g = &self.gains[i];
             let duty = match self.mode[i] {
@@ -463,7 +508,14 @@ impl Controller for CellController {
             self.pin_duty[i] = duty;
         }
         let (targets, rest) = self.channels[n_est..].split_at_mut(1);
-        let (velocities, modes) = rest.split_at_mut(1);
+        let (velocities, rest) = rest.split_at_mut(1);
+        let (modes, observed) = rest.split_at_mut(1);
+        for (pair, o) in observed.chunks_exact_mut(2).zip(&self.observers) {
+            pair[0].values.copy_from_slice(o.force());
+            for (flag, &ok) in pair[1].values.iter_mut().zip(o.valid()) {
+                *flag = if ok { 1.0 } else { 0.0 };
+            }
+        }
         for i in 0..heights.len() {
             let (h, v) = match self.mode[i] {
                 Mode::Displacement => (self.target[i], f64::NAN),

@@ -5,6 +5,7 @@
 //!   validation, shared by the twin, the runtime and the design tools;
 //! * [`io`]: what a controller reads ([`io::Sensors`]) and writes ([`io::Commands`]);
 //! * [`estimators`]: velocity estimators from displacement samples;
+//! * [`observers`]: force observers (PIO, DOB);
 //! * [`control`]: the controller interface and the controllers themselves.
 //!
 //! Units are SI throughout: metres, seconds, pascals, newtons, and duty as a signed fraction.
@@ -16,6 +17,7 @@
 pub mod control;
 pub mod estimators;
 pub mod io;
+pub mod observers;
 pub mod params;
 
 pub use io::{Commands, PinCoord, Sensors};

@@ -230,6 +230,45 @@ pub struct FeedForward {
     pub down_offset: Vec<f64>,
 }
 
+/// Force-observer designs for the device's pins, written by `dclay design observers` from the
+/// linearised calibrated pin model (discrete, at the loop period).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ObserverDesign {
+    /// How the values were obtained.
+    pub source: String,
+    /// Loop period the design is discretised for, s.
+    pub dt_s: f64,
+    /// PIO: Φ of the model (n×n, rows), states `[velocity, p1, …]`.
+    pub pio_phi: Vec<Vec<f64>>,
+    /// PIO: Γ (n), spool-equivalent input.
+    pub pio_gamma: Vec<f64>,
+    /// PIO: F (n), disturbance force input, per N.
+    pub pio_f: Vec<f64>,
+    /// PIO: state-correction gain L1 (n).
+    pub pio_l1: Vec<f64>,
+    /// PIO: disturbance-integral gain L2.
+    pub pio_l2: f64,
+    /// DOB: valve model numerator, powers of z⁻¹.
+    pub dob_valve_num: Vec<f64>,
+    /// DOB: valve model denominator.
+    pub dob_valve_den: Vec<f64>,
+    /// DOB: Q filter numerator.
+    pub dob_q_num: Vec<f64>,
+    /// DOB: Q filter denominator.
+    pub dob_q_den: Vec<f64>,
+    /// DOB: z^{-d}·Q·P⁻¹ numerator (displacement → spool input).
+    pub dob_inverse_num: Vec<f64>,
+    /// DOB: z^{-d}·Q·P⁻¹ denominator.
+    pub dob_inverse_den: Vec<f64>,
+    /// DOB: the delay d, samples.
+    pub dob_delay: u32,
+    /// DOB: force per unit of spool-equivalent disturbance, N.
+    pub dob_force_per_input: f64,
+    /// Speed below which a pin counts as at rest for the validity flag, m/s.
+    pub valid_min_speed_m_per_s: f64,
+}
+
 /// A whole device file.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -259,6 +298,9 @@ pub struct DeviceFile {
     /// Identified velocity feed-forward, if the device has been identified.
     #[serde(default)]
     pub feedforward: Option<FeedForward>,
+    /// Force-observer designs, if designed.
+    #[serde(default)]
+    pub observers: Option<ObserverDesign>,
 }
 
 struct Checker<'a> {
@@ -459,6 +501,38 @@ impl DeviceFile {
                     c.range(&format!("feedforward.{name}[{i}]"), v, min, max)?;
                 }
             }
+        }
+        if let Some(o) = &self.observers {
+            let n = o.pio_gamma.len();
+            let square = o.pio_phi.len() == n && o.pio_phi.iter().all(|r| r.len() == n);
+            if n == 0 || !square || o.pio_f.len() != n || o.pio_l1.len() != n {
+                return Err(c.inconsistent(format!(
+                    "`observers`: pio_phi must be {n}x{n} and pio_f, pio_l1 of length {n} like pio_gamma"
+                )));
+            }
+            let all = o
+                .pio_phi
+                .iter()
+                .flatten()
+                .chain(&o.pio_gamma)
+                .chain(&o.pio_f)
+                .chain(&o.pio_l1)
+                .chain([&o.pio_l2, &o.dob_force_per_input]);
+            if let Some(bad) = all.into_iter().find(|v| !v.is_finite()) {
+                return Err(c.inconsistent(format!("`observers` holds a non-finite value ({bad})")));
+            }
+            for (name, den) in [
+                ("dob_valve_den", &o.dob_valve_den),
+                ("dob_q_den", &o.dob_q_den),
+                ("dob_inverse_den", &o.dob_inverse_den),
+            ] {
+                if den.first().is_none_or(|a0| *a0 == 0.0 || !a0.is_finite()) {
+                    return Err(c.inconsistent(format!("`observers.{name}` must start with a finite, non-zero a0")));
+                }
+            }
+            c.range("observers.dt_s", o.dt_s, 1e-5, 0.1)?;
+            c.range("observers.dob_delay", o.dob_delay as f64, 0.0, 16.0)?;
+            c.range("observers.valid_min_speed_m_per_s", o.valid_min_speed_m_per_s, 0.0, 1.0)?;
         }
         Ok(())
     }

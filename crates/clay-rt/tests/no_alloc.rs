@@ -70,9 +70,24 @@ fn ticks_allocate_nothing() {
     for (row, duty) in [0.5, 0.3, 0.9, -0.4].into_iter().enumerate() {
         sender.send(Setpoint::RowDuty { row, duty }).unwrap();
     }
-    sender.send(Setpoint::Track { pin: 1, mode: Mode::Displacement, target: 0.02 }).unwrap();
-    sender.send(Setpoint::Track { pin: 2, mode: Mode::Velocity, target: 0.03 }).unwrap();
-    let gains = Gains { kd: 50.0, ..Gains::default() };
+    sender
+        .send(Setpoint::Track {
+            pin: 1,
+            mode: Mode::Displacement,
+            target: 0.02,
+        })
+        .unwrap();
+    sender
+        .send(Setpoint::Track {
+            pin: 2,
+            mode: Mode::Velocity,
+            target: 0.03,
+        })
+        .unwrap();
+    let gains = Gains {
+        kd: 50.0,
+        ..Gains::default()
+    };
     sender.send(Setpoint::Gains { pin: 2, gains }).unwrap();
     sender.send(Setpoint::UseEstimator { index: 3 }).unwrap();
     WATCHING.with(|w| w.set(true));

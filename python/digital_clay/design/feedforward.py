@@ -9,15 +9,11 @@ command produces.
 
 from __future__ import annotations
 
-import re
 import tempfile
 from pathlib import Path
 
-from .._devices import device_path
 from ..experiments import velocity_duty
-
-BEGIN = "# BEGIN feedforward: written by `dclay design feedforward`; do not edit by hand"
-END = "# END feedforward"
+from .device_file import toml_array, write_block
 
 
 def identify(device: str = "gt-5x5", seed: int = 0) -> dict:
@@ -38,28 +34,16 @@ def identify(device: str = "gt-5x5", seed: int = 0) -> dict:
 
 
 def block(ff: dict) -> str:
-    """The TOML text of the ``[feedforward]`` block."""
-    def array(values):
-        return "[" + ", ".join(f"{v:.6g}" for v in values) + "]"
-
-    lines = [BEGIN, "[feedforward]", f'source = "{ff["source"]}"']
+    """The TOML text of the ``[feedforward]`` table."""
+    lines = ["[feedforward]", f'source = "{ff["source"]}"']
     for key in ("up_slope_s_per_m", "up_offset", "down_slope_s_per_m", "down_offset"):
-        lines.append(f"{key} = {array(ff[key])}")
-    lines.append(END)
-    return "\n".join(lines) + "\n"
+        lines.append(f"{key} = {toml_array(ff[key])}")
+    return "\n".join(lines)
 
 
 def write(ff: dict, device: str = "gt-5x5") -> Path:
     """Replace (or append) the feed-forward block of the device file."""
-    path = device_path(device)
-    text = path.read_text()
-    pattern = re.compile(re.escape(BEGIN) + r".*?" + re.escape(END) + r"\n?", re.S)
-    if pattern.search(text):
-        text = pattern.sub(lambda _: block(ff), text)
-    else:
-        text = text.rstrip("\n") + "\n\n" + block(ff)
-    path.write_text(text)
-    return path
+    return write_block("feedforward", block(ff), device)
 
 
 def run(device: str = "gt-5x5", seed: int = 0) -> Path:

@@ -197,12 +197,28 @@ class DobDesign:
     #: ``delay`` samples so that it is causal; the input branch uses z^{−delay}·Q to match.
     q_inverse_plant: tuple[np.ndarray, np.ndarray]
     delay: int
+    #: Zeros of the sampled plant outside the unit circle, reflected inside for a stable inverse.
+    reflected_zeros: np.ndarray
     #: Valve model u → x_v, discrete (eq. 5.36).
     valve: tuple[np.ndarray, np.ndarray]
     #: Force (N) per unit of spool-equivalent disturbance at low frequency.
     force_per_input: float
     cutoff_hz: float
     dt: float
+
+
+def _stable_numerator(num) -> tuple[np.ndarray, np.ndarray]:
+    """The plant numerator with its zeros outside the unit circle reflected inside (z → 1/z̄),
+    scaled to keep its DC value: its inverse is then stable. A zero-order hold puts a sampling
+    zero beyond −1 on plants of relative degree ≥ 3; inverting it exactly would diverge."""
+    roots = np.roots(num)
+    outside = np.abs(roots) >= 1.0
+    if not outside.any():
+        return np.asarray(num, float), np.array([])
+    fixed = np.where(outside, 1.0 / np.conj(roots), roots)
+    new = np.real(np.poly(fixed)) * num[0]
+    new *= np.polyval(num, 1.0) / np.polyval(new, 1.0)
+    return new, roots[outside]
 
 
 def dob(params: ParameterSet, cutoff_hz: float = 30.0, dt: float = 1e-3, order: int = 4,
@@ -214,7 +230,8 @@ def dob(params: ParameterSet, cutoff_hz: float = 30.0, dt: float = 1e-3, order: 
     (``scipy.signal.butter``; at 30 Hz and 1 kHz its coefficients are eq. 5.30's). Q·P⁻¹ is Q
     times the inverse of the plant discretised with a zero-order hold; the valve is the ZOH of
     ``K/(τs + 1)`` with input ``u`` scaled by ``valve_input_scale`` (the thesis' duty in %
-    gives eq. 5.36: 0.002175 z⁻¹ / (1 − 0.8187 z⁻¹)).
+    gives eq. 5.36: 0.002175 z⁻¹ / (1 − 0.8187 z⁻¹)). Sampling zeros outside the unit circle
+    are reflected inside before inverting (``reflected_zeros`` lists them).
     """
     if not 0 < cutoff_hz < 0.5 / dt:
         raise ValueError(f"cutoff_hz = {cutoff_hz} must be in (0, {0.5 / dt}) for dt = {dt}")
@@ -228,6 +245,7 @@ def dob(params: ParameterSet, cutoff_hz: float = 30.0, dt: float = 1e-3, order: 
     pn = np.trim_zeros(np.atleast_1d(np.squeeze(pd.num[0][0])), "f")
     pden = np.atleast_1d(np.squeeze(pd.den[0][0]))
     delay = len(pden) - len(pn)
+    pn, reflected = _stable_numerator(pn)
     # In powers of z⁻¹: P = z^{-d}·pn/pden with d = deg(pden) − deg(pn) (a delay); Q·P⁻¹ keeps
     # the delay on Q's side, (qb·pden)/(qa·pn), which is what a causal filter can run.
     num, den = np.polymul(qb, pden), np.polymul(qa, pn)
@@ -240,4 +258,4 @@ def dob(params: ParameterSet, cutoff_hz: float = 30.0, dt: float = 1e-3, order: 
     # frequency one unit of spool input moves the pin like this many newtons.
     force_per_input = float(np.real(control.dcgain(sys[0, 0]) / control.dcgain(sys[0, 1])))
     return DobDesign(plant=plant, q_continuous=q_continuous, q_discrete=(qb, qa), q_inverse_plant=(num, den),
-                     delay=delay, valve=valve, force_per_input=force_per_input, cutoff_hz=cutoff_hz, dt=dt)
+                     delay=delay, reflected_zeros=reflected, valve=valve, force_per_input=force_per_input, cutoff_hz=cutoff_hz, dt=dt)
