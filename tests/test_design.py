@@ -123,9 +123,9 @@ def test_identify_recovers_known_parameters_from_a_noisy_synthetic_recording():
                     {"period_s": 1e-3, "cols": 1})
     fit = ("kf1", "kp1", "damping_n_s_per_m")
     start = truth.with_values(kf1=truth.kf1 * 1.8, kp1=truth.kp1 * 0.5, damping_n_s_per_m=2.5)
-    result = identify(rec, start, fit=fit)
+    result = identify(rec, params=fit, start=start, dead_band=0.0)
     for name in fit:
         assert result.fitted[name] == pytest.approx(getattr(truth, name), rel=0.02), name
     assert result.cost_after < 0.01 * result.cost_before
-    with pytest.raises(ValueError, match="fit must name"):
-        identify(rec, start, fit=("mass",))
+    with pytest.raises(ValueError, match="params must name"):
+        identify(rec, params=("mass",), start=start)

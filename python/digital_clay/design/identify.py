@@ -16,7 +16,8 @@ import numpy as np
 import scipy.linalg as sla
 from scipy.optimize import least_squares
 
-from .models import ParameterSet, linearize
+from .models import ParameterSet, device_parameters, linearize
+from .models import dead_band as model_dead_band
 
 #: Parameters that may be fitted.
 FITTABLE = ("kf1", "kp1", "kf2", "kp2", "damping_n_s_per_m", "capacitance1_m3_per_pa", "leakage1_m3_per_pa_s",
@@ -59,16 +60,25 @@ def simulate_velocity(params: ParameterSet, duty, dt: float, force=None, order: 
     return out
 
 
-def identify(recording, params: ParameterSet, fit=("kf1", "kp1"), pin: int = 0,
-             velocity_column: str = "velocity_m_per_s", order: int = 3, dead_band: float = 0.0,
+def identify(recording, params=("kf1", "kp1"), start: ParameterSet | None = None, pin: int = 0,
+             velocity_column: str = "velocity_m_per_s", order: int = 3, dead_band: float | None = None,
              max_iterations: int = 200) -> Identification:
-    """Fit the parameters named in ``fit`` (see :data:`FITTABLE`) so that the linear model
-    driven by the recording's ``row_duty`` reproduces its ``velocity_column`` for ``pin``.
+    """Fit the parameters named in ``params`` (see :data:`FITTABLE`), starting from ``start``
+    (default: the calibrated device, :func:`~digital_clay.design.models.device_parameters`), so
+    that the linear model driven by the recording's ``row_duty`` (with ``dead_band`` in front of
+    its valve; default: the device's identified one) reproduces its ``velocity_column`` for
+    ``pin``.
     Parameters are fitted in log scale (they span many decades and keep their sign); the
     reported cost is ``Σ (v_model − v_recorded)²`` in (mm/s)², the thesis' units."""
+    fit = tuple(params)
     unknown = set(fit) - set(FITTABLE)
     if unknown or not fit:
-        raise ValueError(f"fit must name some of {', '.join(FITTABLE)}; got {list(fit)}")
+        raise ValueError(f"params must name some of {', '.join(FITTABLE)}; got {list(fit)}")
+    if start is None:
+        start = device_parameters()
+    if dead_band is None:
+        dead_band = model_dead_band()
+    params = start
     duty = np.asarray(recording["row_duty"])[:, pin]
     measured = np.asarray(recording[velocity_column])[:, pin]
     if not np.all(np.isfinite(measured)):

@@ -81,7 +81,7 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     # Start the fit from the unlinearised orifice data (Table 4.2's initial c_d, the twin's
     # orifice): K_f, K_p off by the thesis' initial factors.
     start = params.with_values(kf1=params.kf1 * 3.24, kp1=params.kp1 * 0.236)
-    fit = identify(runs["sine"], start, fit=("kf1", "kp1"), dead_band=db)
+    fit = identify(runs["sine"], params=("kf1", "kp1"), start=start, dead_band=db)
     bar.update(1)
     bar.close()
     comparison = {}
