@@ -1,10 +1,11 @@
 """Benchmark: twin throughput against the straightforward numpy implementation.
 
-Runs the Rust twin (through the Python API, recording off) and the numpy baseline
+Runs the Rust twin alone (stepped directly, no loop) and the numpy baseline
 (:class:`digital_clay.reference.NumpyTwin`, the same model, fixed-step RK4 vectorised over
 pins) in the same process on the same duty profile, for 1 pin and 25 independent pins, and
-prints pin-steps per second (one pin advanced by one 1 ms tick), × real time, and their ratio.
-Then it runs the wall-clock loop for a few seconds and reports its timing jitter.
+prints pin-steps per second (one pin advanced by one 1 ms tick), × real time, and their ratio;
+then the whole loop in virtual time (twin + cell controller) for reference, and the wall-clock
+loop for a few seconds with its timing jitter.
 
     python -m digital_clay.bench [--seconds S] [--json PATH]
 """
@@ -47,11 +48,18 @@ def measure(pins: int, twin_seconds: float, baseline_seconds: float) -> dict:
     twin_ticks = int(round(twin_seconds / period))
     profile = _profile(pins, twin_ticks, period)
 
+    flat = profile.ravel().tolist()
+
     def run_twin():
+        dev.reset(0.024)
+        dev._rt.step_twin_only(flat)
+
+    def run_loop():
         dev.reset(0.024)
         dev.play(profile)
 
     twin_wall = _best_of(3, run_twin)
+    loop_wall = _best_of(3, run_loop)
     constants = [PinConstants.from_device(dev.params, m) for m in dev.pin_models]
     stacked = constants[0].stacked(constants[1:])
     base_ticks = int(round(baseline_seconds / period))
@@ -73,6 +81,8 @@ def measure(pins: int, twin_seconds: float, baseline_seconds: float) -> dict:
         "baseline_pin_steps_per_s": base_rate,
         "baseline_x_real_time": base_ticks * period / base_wall,
         "ratio": twin_rate / base_rate,
+        "loop_pin_steps_per_s": pins * twin_ticks / loop_wall,
+        "loop_x_real_time": twin_ticks * period / loop_wall,
     }
 
 
@@ -104,6 +114,9 @@ def main(argv=None) -> int:
     for r in results:
         print(f"{r['pins']:>5} {r['twin_pin_steps_per_s']:>17.4g} {r['twin_x_real_time']:>12.4g} "
               f"{r['baseline_pin_steps_per_s']:>18.4g} {r['baseline_x_real_time']:>12.4g} {r['ratio']:>7.1f}x")
+    print("whole loop in virtual time (twin + cell controller: 4 velocity estimators, 3 force observers, recording off)")
+    for r in results:
+        print(f"{r['pins']:>5} pins: {r['loop_pin_steps_per_s']:.4g} pin-steps/s, {r['loop_x_real_time']:.4g} x real time")
     j = jitter(args.jitter_seconds)
     print(f"wall-clock loop, 1 pin, {j['ticks']} ticks at {j['nominal_period_s'] * 1e3:.1f} ms: "
           f"mean period {j['mean_period_s'] * 1e3:.4f} ms, std {j['std_period_s'] * 1e6:.1f} us, "

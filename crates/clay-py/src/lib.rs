@@ -446,6 +446,30 @@ impl SimRuntime {
         })
     }
 
+    /// Step the twin alone, bypassing the loop and its controller, one tick per row of `duty`
+    /// (flattened `(ticks, rows)`): what the benchmark measures as twin throughput.
+    fn step_twin_only(&self, py: Python<'_>, duty: Vec<f64>) -> PyResult<()> {
+        let rows = self.rows;
+        if duty.len() % rows != 0 {
+            return Err(PyValueError::new_err(format!(
+                "duty has {} values, not a whole number of ticks of {rows} rows",
+                duty.len()
+            )));
+        }
+        let mut commands = clay_core::Commands::safe(rows, self.cols);
+        commands.column_open.fill(true);
+        self.with_idle(|rt| {
+            let twin = rt.device_mut().twin_mut();
+            py.detach(|| {
+                for tick in duty.chunks_exact(rows) {
+                    commands.row_duty.copy_from_slice(tick);
+                    twin.step(&commands);
+                }
+            });
+            Ok(())
+        })
+    }
+
     /// Queue raw signed duties for every row (fractions in [-1, 1]).
     fn set_row_duty(&self, duty: Vec<f64>) -> PyResult<()> {
         if duty.len() != self.rows {
