@@ -213,6 +213,17 @@ impl VelocityEstimator for LowAccelerationEstimator {
     }
 }
 
+/// Make a covariance matrix exactly symmetric again after an update's rounding.
+pub(crate) fn symmetrize<const N: usize>(p: &mut [[f64; N]; N]) {
+    for r in 0..N {
+        for c in (r + 1)..N {
+            let m = 0.5 * (p[r][c] + p[c][r]);
+            p[r][c] = m;
+            p[c][r] = m;
+        }
+    }
+}
+
 /// Velocity that a duty gives at steady state, from the identified feed-forward line
 /// `|u| = slope·|v| + offset` of one pin (per direction), m/s.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -363,14 +374,7 @@ impl VelocityEstimator for ModelKalman {
                     pn[r][c] = pp[r][c] - k[r] * pp[0][c];
                 }
             }
-            // Keep the covariance symmetric against rounding.
-            for r in 0..3 {
-                for c in (r + 1)..3 {
-                    let m = 0.5 * (pn[r][c] + pn[c][r]);
-                    pn[r][c] = m;
-                    pn[c][r] = m;
-                }
-            }
+            symmetrize(&mut pn);
             self.p[i] = pn;
             self.v[i] = self.s[i][1];
         }

@@ -16,7 +16,7 @@
 //! linear observers cannot see (5.6): the valve closed (duty in the dead band), the duty
 //! saturated, or the pin at rest.
 
-use crate::estimators::DutyLine;
+use crate::estimators::{symmetrize, DutyLine};
 use crate::params::ObserverDesign;
 
 /// A force observer over `pins` pins.
@@ -507,13 +507,7 @@ impl ForceObserver for NonlinearKalman {
                     pn[r][c] = pp[r][c] - k[r] * pp[0][c];
                 }
             }
-            for r in 0..4 {
-                for c in (r + 1)..4 {
-                    let m = 0.5 * (pn[r][c] + pn[c][r]);
-                    pn[r][c] = m;
-                    pn[c][r] = m;
-                }
-            }
+            symmetrize(&mut pn);
             let finite = post.iter().all(|x| x.is_finite()) && pn.iter().flatten().all(|x| x.is_finite());
             if finite {
                 self.s[i] = post;

@@ -100,19 +100,26 @@ def estimators_on_sine(seed: int) -> dict:
     return {"rec": rec, "rows": rows, "lae_sweep": sweep, "estimators": dev.estimators}
 
 
+def track_displacement(shape: str, seed: int, seconds: float):
+    """P control (eq. 3.14) of pin 1 tracking the :data:`SINE` displacement as a sine or a
+    square wave; returns the recording."""
+    centre, amplitude, freq = SINE
+    dev = Device.simulated(rows=1, cols=1, seed=seed)
+    dev.reset(centre)
+    if shape == "sine":
+        profile = lambda t: centre + amplitude * np.sin(2 * np.pi * freq * t)  # noqa: E731
+    else:
+        profile = lambda t: centre + amplitude * np.where((t * freq) % 1.0 < 0.5, 1.0, -1.0)  # noqa: E731
+    dev.track((0, 0), displacement=profile, seconds=seconds)
+    return dev.recording()
+
+
 def displacement_tracking(seed: int) -> dict:
     """P control (eq. 3.14) of a sine and a square displacement."""
     centre, amplitude, freq = SINE
     out = {}
     for shape in ("sine", "square"):
-        dev = Device.simulated(rows=1, cols=1, seed=seed)
-        dev.reset(centre)
-        if shape == "sine":
-            profile = lambda t: centre + amplitude * np.sin(2 * np.pi * freq * t)  # noqa: E731
-        else:
-            profile = lambda t: centre + amplitude * np.where((t * freq) % 1.0 < 0.5, 1.0, -1.0)  # noqa: E731
-        dev.track((0, 0), displacement=profile, seconds=6.0)
-        rec = dev.recording()
+        rec = track_displacement(shape, seed, 6.0)
         t, y, target = rec["time_s"], rec["true_height_m"][:, 0], rec["target_height_m"][:, 0]
         keep = t >= 2.0
         m = {"rms_error_mm": float(np.sqrt(np.mean((y - target)[keep] ** 2)) * 1e3),

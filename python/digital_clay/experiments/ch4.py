@@ -17,27 +17,14 @@ import numpy as np
 
 from ..design.identify import identify, simulate_velocity
 from ..design.models import dead_band, device_parameters, linearize, thesis_table_4_2
-from ..device import Device
 from .calibration import TABLE_4_1, bandwidth_hz, frequency_response
-from .ch3 import SINE, _table
+from .ch3 import SINE, _table, track_displacement
 from .common import out_dir, progress, save_figure, write_metrics
 
 
 def _model_magnitude(params, freqs_hz):
     sys = linearize(params, valve=True)[0, 0]
     return np.abs(np.squeeze(control.frequency_response(sys, 2 * np.pi * np.asarray(freqs_hz)).complex))
-
-
-def _tracking_run(shape: str, seed: int):
-    centre, amplitude, freq = SINE
-    dev = Device.simulated(rows=1, cols=1, seed=seed)
-    dev.reset(centre)
-    if shape == "sine":
-        profile = lambda t: centre + amplitude * np.sin(2 * np.pi * freq * t)  # noqa: E731
-    else:
-        profile = lambda t: centre + amplitude * np.where((t * freq) % 1.0 < 0.5, 1.0, -1.0)  # noqa: E731
-    dev.track((0, 0), displacement=profile, seconds=4.0)
-    return dev.recording()
 
 
 def run(out, seed: int = 0, show_progress: bool = True) -> dict:
@@ -75,7 +62,7 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     db = dead_band()
     runs = {}
     for shape in ("sine", "square"):
-        rec = _tracking_run(shape, seed)
+        rec = track_displacement(shape, seed, 4.0)
         bar.update(1)
         runs[shape] = rec
     # Start the fit from the unlinearised orifice data (Table 4.2's initial c_d, the twin's
