@@ -1,0 +1,255 @@
+"""Shapes for the pin grid: primitives, images and meshes in, STL out.
+
+Every shape is an array of target heights in metres, shape ``(rows, cols)``, indexed
+``[y, x]`` with ``(0, 0)`` the lower-left pin seen from the top-front (thesis Fig. 3.1), and
+within ``[0, stroke]``. ``pitch`` is the distance between neighbouring pin centres, m.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+#: Stroke of the gt-5x5 pins, m: the default upper bound of a shape.
+STROKE_M = 0.048
+
+#: Six-dot Braille cells (dots 1–3 left column top to bottom, 4–6 right), a–z and space.
+_BRAILLE = {
+    "a": "1", "b": "12", "c": "14", "d": "145", "e": "15", "f": "124", "g": "1245", "h": "125", "i": "24",
+    "j": "245", "k": "13", "l": "123", "m": "134", "n": "1345", "o": "135", "p": "1234", "q": "12345",
+    "r": "1235", "s": "234", "t": "2345", "u": "136", "v": "1236", "w": "2456", "x": "1346", "y": "13456",
+    "z": "1356", " ": "",
+}
+
+
+def _grid(rows: int, cols: int):
+    for name, v in (("rows", rows), ("cols", cols)):
+        if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+            raise ValueError(f"{name} must be a positive integer, got {v!r}")
+    y, x = np.mgrid[0:rows, 0:cols].astype(float)
+    return x, y
+
+
+def validate(heights, rows: int | None = None, cols: int | None = None, stroke: float = STROKE_M,
+             clip: bool = False) -> np.ndarray:
+    """Check a height array: shape, finite, within ``[0, stroke]``. With ``clip=True`` values
+    outside the range are clipped instead of rejected (NaN is always rejected)."""
+    h = np.asarray(heights, dtype=float)
+    if h.ndim != 2:
+        raise ValueError(f"heights must be a 2-D array (rows, cols); got shape {h.shape}")
+    if (rows is not None and h.shape[0] != rows) or (cols is not None and h.shape[1] != cols):
+        raise ValueError(f"heights must have shape ({rows}, {cols}); got {h.shape}")
+    if not np.all(np.isfinite(h)):
+        raise ValueError("heights contain NaN or infinite values; every height must be a finite number of metres")
+    if clip:
+        return np.clip(h, 0.0, stroke)
+    if h.min() < 0 or h.max() > stroke:
+        raise ValueError(f"heights must be in [0, {stroke}] m; got [{h.min():.4g}, {h.max():.4g}] "
+                         "(pass clip=True to clip)")
+    return h
+
+
+def plane(rows: int, cols: int, height: float = 0.024) -> np.ndarray:
+    """All pins at one height."""
+    _grid(rows, cols)
+    return validate(np.full((rows, cols), float(height)))
+
+
+def ramp(rows: int, cols: int, low: float = 0.0, high: float = STROKE_M, axis: str = "x") -> np.ndarray:
+    """A linear ramp from ``low`` at the first column (``axis="x"``) or row (``"y"``) to
+    ``high`` at the last."""
+    x, y = _grid(rows, cols)
+    if axis not in ("x", "y"):
+        raise ValueError(f"axis must be 'x' or 'y', got {axis!r}")
+    u = x / max(cols - 1, 1) if axis == "x" else y / max(rows - 1, 1)
+    return validate(low + (high - low) * u)
+
+
+def sphere_cap(rows: int, cols: int, radius_pins: float | None = None, base: float = 0.008,
+               peak: float = 0.040) -> np.ndarray:
+    """A spherical cap centred on the grid, ``peak`` high at its centre and ``base`` at
+    ``radius_pins`` pins from it (default: half the smaller side), ``base`` outside."""
+    x, y = _grid(rows, cols)
+    cx, cy = (cols - 1) / 2, (rows - 1) / 2
+    r0 = radius_pins if radius_pins is not None else max(min(rows, cols) / 2, 1.0)
+    d2 = ((x - cx) ** 2 + (y - cy) ** 2) / r0**2
+    cap = np.sqrt(np.clip(1 - d2, 0, None))
+    return validate(base + (peak - base) * cap)
+
+
+def saddle(rows: int, cols: int, centre: float = 0.024, amplitude: float = 0.016) -> np.ndarray:
+    """A saddle ``centre + amplitude·(u² − v²)`` over the grid normalised to [−1, 1]."""
+    x, y = _grid(rows, cols)
+    u = 2 * x / max(cols - 1, 1) - 1
+    v = 2 * y / max(rows - 1, 1) - 1
+    return validate(centre + amplitude * (u**2 - v**2))
+
+
+def wave(rows: int, cols: int, centre: float = 0.024, amplitude: float = 0.015, wavelength_pins: float = 4.0,
+         axis: str = "x") -> np.ndarray:
+    """A sine wave along ``axis`` with the given wavelength in pins."""
+    x, y = _grid(rows, cols)
+    if axis not in ("x", "y"):
+        raise ValueError(f"axis must be 'x' or 'y', got {axis!r}")
+    u = x if axis == "x" else y
+    return validate(centre + amplitude * np.sin(2 * np.pi * u / wavelength_pins))
+
+
+def checkerboard(rows: int, cols: int, low: float = 0.010, high: float = 0.035) -> np.ndarray:
+    """Alternating heights, ``high`` on the pin (0, 0)."""
+    x, y = _grid(rows, cols)
+    return validate(np.where((x + y) % 2 == 0, high, low))
+
+
+def random(rows: int, cols: int, low: float = 0.005, high: float = 0.043, seed: int = 0) -> np.ndarray:
+    """Uniformly random heights (seeded)."""
+    _grid(rows, cols)
+    return validate(np.random.default_rng(seed).uniform(low, high, (rows, cols)))
+
+
+def braille(text: str, low: float = 0.0, raised: float = 0.010, gap: int = 1) -> np.ndarray:
+    """Six-dot Braille for ``text`` (a–z and space): one 3×2 cell per character, ``gap``
+    pins between cells; rows top to bottom become y from high to low."""
+    cells = []
+    for ch in text.lower():
+        if ch not in _BRAILLE:
+            raise ValueError(f"braille() knows a-z and space; {ch!r} is not one of them")
+        cell = np.zeros((3, 2))
+        for dot in _BRAILLE[ch]:
+            d = int(dot) - 1
+            cell[d % 3, d // 3] = 1
+        cells.append(cell)
+    if not cells:
+        raise ValueError("braille() needs at least one character")
+    pad = np.zeros((3, gap))
+    grid = np.hstack([np.hstack([c, pad]) for c in cells])[:, : -gap or None]
+    return validate(low + (raised - low) * grid[::-1])  # top row of the cell at the largest y
+
+
+def from_image(path: str | os.PathLike, rows: int, cols: int, low: float = 0.0, high: float = STROKE_M,
+               invert: bool = False) -> np.ndarray:
+    """An image as heights: converted to grey, averaged onto the pin grid (box filter), black
+    → ``low`` and white → ``high`` (``invert`` swaps them). The image's top edge is the grid's
+    last row (largest y)."""
+    from PIL import Image, UnidentifiedImageError
+
+    _grid(rows, cols)
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"image {path} does not exist")
+    try:
+        with Image.open(path) as img:
+            grey = img.convert("L").resize((cols, rows), Image.Resampling.BOX)
+    except UnidentifiedImageError:
+        raise ValueError(f"{path} is not an image Pillow can read") from None
+    level = np.asarray(grey, dtype=float)[::-1] / 255.0
+    if invert:
+        level = 1 - level
+    return validate(low + (high - low) * level)
+
+
+def from_mesh(path: str | os.PathLike, rows: int, cols: int, stroke: float = STROKE_M,
+              scale_to_stroke: bool = True) -> np.ndarray:
+    """The top surface of a mesh (STL, OBJ, … as trimesh reads them) ray-cast onto the grid
+    (vertical rays; see :func:`_highest_hit`).
+
+    The mesh's footprint (x, y bounding box) is fitted to the grid and a ray is cast straight
+    down at each pin centre; the pin's height is the highest hit above the mesh's lowest point
+    (0 where a ray misses). Heights are scaled so that the tallest point is the stroke
+    (``scale_to_stroke``), or clipped to it otherwise.
+    """
+    import trimesh
+
+    _grid(rows, cols)
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"mesh {path} does not exist")
+    try:
+        mesh = trimesh.load(path, force="mesh")
+    except Exception as e:  # trimesh raises many types for unreadable files
+        raise ValueError(f"{path} is not a mesh trimesh can read: {e}") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ValueError(f"{path} holds no triangles")
+    (x0, y0, z0), (x1, y1, z1) = mesh.bounds
+    xs = x0 + (np.arange(cols) + 0.5) / cols * (x1 - x0)
+    ys = y0 + (np.arange(rows) + 0.5) / rows * (y1 - y0)
+    gx, gy = np.meshgrid(xs, ys)
+    top = _highest_hit(np.asarray(mesh.triangles), gx.ravel(), gy.ravel(), z0)
+    heights = (top - z0).reshape(rows, cols)
+    if scale_to_stroke and heights.max() > 0:
+        heights = heights * (stroke / heights.max())
+    return validate(np.clip(heights, 0, stroke), stroke=stroke)
+
+
+def _highest_hit(triangles: np.ndarray, px: np.ndarray, py: np.ndarray, floor: float) -> np.ndarray:
+    """Highest z at which a vertical line through each (px, py) meets a triangle (``floor`` if
+    none): a point-in-triangle test in the xy projection, barycentric interpolation of z."""
+    top = np.full(px.shape, floor)
+    for start in range(0, len(triangles), 4096):  # chunks bound the memory to pins × 4096
+        t = triangles[start:start + 4096]
+        a, b, c = t[:, 0], t[:, 1], t[:, 2]
+        det = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
+        keep = np.abs(det) > 1e-18  # triangles seen edge-on from above cannot be hit
+        a, b, c, det = a[keep], b[keep], c[keep], det[keep]
+        dx = px[:, None] - c[None, :, 0]
+        dy = py[:, None] - c[None, :, 1]
+        l1 = ((b[:, 1] - c[:, 1])[None] * dx + (c[:, 0] - b[:, 0])[None] * dy) / det[None]
+        l2 = ((c[:, 1] - a[:, 1])[None] * dx + (a[:, 0] - c[:, 0])[None] * dy) / det[None]
+        l3 = 1 - l1 - l2
+        inside = (l1 >= -1e-12) & (l2 >= -1e-12) & (l3 >= -1e-12)
+        z = l1 * a[None, :, 2] + l2 * b[None, :, 2] + l3 * c[None, :, 2]
+        top = np.maximum(top, np.where(inside, z, -np.inf).max(axis=1, initial=-np.inf))
+    return top
+
+
+def to_stl(heights, pitch: float, path: str | os.PathLike, base: float = 0.002) -> Path:
+    """Write the surface as a closed solid (binary STL), the "save the shape as a CAD model" of
+    thesis ch. 1: the pin tops as a triangulated surface at ``base + height`` over the pin
+    centres (``pitch`` apart), four side walls and a flat bottom at 0. Units: metres; a single
+    pin or a single row works too."""
+    h = validate(heights, stroke=np.inf)
+    if not (np.isfinite(pitch) and pitch > 0) or not (np.isfinite(base) and base > 0):
+        raise ValueError(f"pitch ({pitch}) and base ({base}) must be positive numbers of metres")
+    # Each pin owns a pitch × pitch cell with its top vertex at the cell centre; a ring of
+    # vertices on the block's edge repeats the border pins' heights, so the solid spans
+    # cols·pitch × rows·pitch and from_mesh() reads the same heights back.
+    h = np.pad(h, 1, mode="edge")
+    rows, cols = h.shape
+    xs = np.concatenate([[0.0], np.arange(cols - 2) + 0.5, [cols - 2]]) * pitch
+    ys = np.concatenate([[0.0], np.arange(rows - 2) + 0.5, [rows - 2]]) * pitch
+    x, y = np.meshgrid(xs, ys)
+    top = np.column_stack([x.ravel(), y.ravel(), (base + h).ravel()])
+    bottom = np.column_stack([x.ravel(), y.ravel(), np.zeros(h.size)])
+    vertices = np.vstack([top, bottom])
+    n = h.size
+
+    def idx(r, c, lower=False):
+        return r * cols + c + (n if lower else 0)
+
+    faces = []
+    for r in range(rows - 1):
+        for c in range(cols - 1):
+            a, b, cc, d = idx(r, c), idx(r, c + 1), idx(r + 1, c + 1), idx(r + 1, c)
+            faces += [(a, b, cc), (a, cc, d)]  # top, normal +z (counter-clockwise from above)
+            a, b, cc, d = (i + n for i in (a, b, cc, d))
+            faces += [(a, cc, b), (a, d, cc)]  # bottom, normal −z
+    # The border, walked counter-clockwise seen from above; each edge gets a wall facing out.
+    ring = ([(0, c) for c in range(cols - 1)] + [(r, cols - 1) for r in range(rows - 1)]
+            + [(rows - 1, c) for c in range(cols - 1, 0, -1)] + [(r, 0) for r in range(rows - 1, 0, -1)])
+    for k, (r, c) in enumerate(ring):
+        r2, c2 = ring[(k + 1) % len(ring)]
+        t1, t2, b1, b2 = idx(r, c), idx(r2, c2), idx(r, c, True), idx(r2, c2, True)
+        faces += [(t1, b1, b2), (t1, b2, t2)]
+    tri = vertices[np.asarray(faces)]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    record = np.zeros(len(tri), dtype=[("normal", "<f4", 3), ("vertices", "<f4", (3, 3)), ("attr", "<u2")])
+    record["normal"], record["vertices"] = normals, tri
+    path = Path(path)
+    with open(path, "wb") as f:
+        f.write(b"Digital Clay surface, metres".ljust(80, b" "))
+        f.write(np.uint32(len(tri)).tobytes())
+        f.write(record.tobytes())
+    return path
