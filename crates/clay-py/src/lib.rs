@@ -205,6 +205,29 @@ impl SimRuntime {
         }
     }
 
+    /// A flattened `(ticks, rows)` duty profile: whole ticks, every value a fraction in [-1, 1].
+    fn check_duty_profile(&self, duty: &[f64]) -> PyResult<()> {
+        let rows = self.rows;
+        if duty.len() % rows != 0 {
+            return Err(PyValueError::new_err(format!(
+                "row_duty profile has {} values, not a whole number of ticks of {rows} rows",
+                duty.len()
+            )));
+        }
+        if let Some((i, d)) = duty
+            .iter()
+            .enumerate()
+            .find(|(_, d)| !(d.is_finite() && d.abs() <= 1.0))
+        {
+            return Err(PyValueError::new_err(format!(
+                "row_duty[{}, {}] = {d} is not allowed: duties are fractions in [-1, 1]",
+                i / rows,
+                i % rows
+            )));
+        }
+        Ok(())
+    }
+
     fn send(&self, setpoint: Setpoint) -> PyResult<()> {
         self.sender
             .send(setpoint)
@@ -324,24 +347,8 @@ impl SimRuntime {
     /// Run one tick per row of `duty` (flattened `(ticks, rows)`, fractions in [-1, 1]),
     /// applying that row of duties before the tick (releases the GIL).
     fn run_duty_profile(&self, py: Python<'_>, duty: Vec<f64>) -> PyResult<()> {
+        self.check_duty_profile(&duty)?;
         let rows = self.rows;
-        if duty.len() % rows != 0 {
-            return Err(PyValueError::new_err(format!(
-                "row_duty profile has {} values, not a whole number of ticks of {rows} rows",
-                duty.len()
-            )));
-        }
-        if let Some((i, d)) = duty
-            .iter()
-            .enumerate()
-            .find(|(_, d)| !(d.is_finite() && d.abs() <= 1.0))
-        {
-            return Err(PyValueError::new_err(format!(
-                "row_duty[{}, {}] = {d} is not allowed: duties are fractions in [-1, 1]",
-                i / rows,
-                i % rows
-            )));
-        }
         let sender = self.sender.clone();
         self.with_idle(|rt| {
             py.detach(|| {
@@ -449,13 +456,8 @@ impl SimRuntime {
     /// Step the twin alone, bypassing the loop and its controller, one tick per row of `duty`
     /// (flattened `(ticks, rows)`): what the benchmark measures as twin throughput.
     fn step_twin_only(&self, py: Python<'_>, duty: Vec<f64>) -> PyResult<()> {
+        self.check_duty_profile(&duty)?;
         let rows = self.rows;
-        if duty.len() % rows != 0 {
-            return Err(PyValueError::new_err(format!(
-                "duty has {} values, not a whole number of ticks of {rows} rows",
-                duty.len()
-            )));
-        }
         let mut commands = clay_core::Commands::safe(rows, self.cols);
         commands.column_open.fill(true);
         self.with_idle(|rt| {
