@@ -97,7 +97,7 @@ def test_bad_arguments_say_what_is_allowed(pin, call, error, words):
 
 @pytest.mark.parametrize("kwargs, error", [
     ({"rows": 0}, ValueError), ({"cols": 2.5}, TypeError), ({"seed": -1}, ValueError),
-    ({"device": "nope"}, ValueError), ({"period_s": 0.5}, ValueError), ({"rows": 5, "cols": 5}, ValueError),
+    ({"device": "nope"}, ValueError), ({"period_s": 0.5}, ValueError), ({"rows": 0, "cols": 5}, ValueError),
 ])
 def test_bad_construction(kwargs, error):
     with pytest.raises(error):
@@ -168,3 +168,16 @@ def test_wall_clock_loop_reports_jitter_and_takes_commands():
     assert np.all(rec["period_s"] > 0)
     with pytest.raises(RuntimeError, match="not running"):
         dev.stop_realtime()
+
+
+def test_the_matrix_drive_moves_only_the_open_columns():
+    dev = Device.simulated(rows=5, cols=5, seed=2)
+    dev.open_loop(row_duty=[0.0] * 5, column_open=[False, False, True, False, False])
+    dev.run(0.05)  # adapters follow their column valves after the switching time
+    dev.reset(0.01)
+    dev.open_loop(row_duty=[0.6] * 5)
+    dev.run(0.2)
+    h = dev.truth().height_m
+    assert h.shape == (5, 5)
+    assert np.all(h[:, 2] > 0.02)  # column x = 2 rose
+    assert np.all(np.abs(np.delete(h, 2, axis=1) - 0.01) < 2e-4)  # the sealed ones held

@@ -91,8 +91,10 @@ class Device:
         """The physics twin of ``device`` (a name in ``devices/`` or a ``.toml`` path) with
         ``rows × cols`` pins; ``seed`` drives the sensor noise.
 
-        Today every row valve drives its own pin (``cols=1``); a ``rows × 1`` twin is a set of
-        independent pins, taking the parameters of the device's pins 1, 2, … in order.
+        Row valve ``y`` feeds the pins of row ``y`` whose column adapters are open (matrix
+        drive); with ``cols=1`` every row valve drives its own pin, so a ``rows × 1`` twin is a
+        set of independent pins. Pins take the parameters of the device's pins 1, 2, … in order.
+        The cell controller closes loops on pin ``(0, y)`` of each row.
         """
         for name, value in (("rows", rows), ("cols", cols), ("seed", seed)):
             if isinstance(value, bool) or not isinstance(value, numbers.Integral):

@@ -146,6 +146,16 @@ pub struct ValveParams {
     pub laminar_transition_pa: f64,
 }
 
+/// The column control adapters (membranes sealing each pin from its row channel).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct AdapterParams {
+    /// Hydraulic conductance of an open adapter between the row channel and a pin, m³/(Pa·s).
+    pub conductance_m3_per_pa_s: f64,
+    /// Time from a column valve command until its adapters follow (air valve + membrane), s.
+    pub switching_time_s: f64,
+}
+
 /// The embedded displacement sensor and its ADC.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -286,6 +296,8 @@ pub struct DeviceFile {
     pub pin: PinParams,
     /// Row valve.
     pub valve: ValveParams,
+    /// Column control adapters.
+    pub adapter: AdapterParams,
     /// Displacement sensor.
     pub sensor: SensorParams,
     /// Contact models.
@@ -416,6 +428,15 @@ impl DeviceFile {
                 l.tick_period_s
             )));
         }
+
+        let a = &self.adapter;
+        c.range(
+            "adapter.conductance_m3_per_pa_s",
+            a.conductance_m3_per_pa_s,
+            1e-14,
+            1e-6,
+        )?;
+        c.range("adapter.switching_time_s", a.switching_time_s, 0.0, 1.0)?;
 
         let sn = &self.sensor;
         c.range("sensor.adc_bits", sn.adc_bits as f64, 4.0, 24.0)?;

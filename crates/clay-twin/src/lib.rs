@@ -10,6 +10,9 @@
 //!
 //! Controllers never see this type: they see the twin through the runtime's `Device` trait.
 
+// Struct-of-arrays loops index several per-pin arrays with one pin index.
+#![allow(clippy::needless_range_loop)]
+
 pub mod environment;
 pub mod model;
 
@@ -100,18 +103,32 @@ pub struct Twin {
     models: Vec<PinModel>,
     envs: Vec<Environment>,
     truth: Truth,
-    /// Valve direction per pin: +1 supply, −1 sink.
+    /// Row valve direction: +1 supply, −1 sink.
     direction: Vec<f64>,
-    /// PWM comparator output per pin.
+    /// Row valve PWM comparator output.
     pwm_high: Vec<bool>,
-    /// Whether the coil currently holds the spool open (after the delays).
+    /// Whether the coil currently holds each row's spool open (after the delays).
     spool_driven: Vec<bool>,
-    /// Time of the last PWM edge per pin, s.
+    /// Time of the last PWM edge per row, s.
     last_edge: Vec<f64>,
-    /// Whether each pin's control adapter was open in the last tick.
+    /// Spool lift per row, 0 … 1.
+    spool_lift: Vec<f64>,
+    /// Pressure of each row channel (warm start of its solve), Pa.
+    row_pressure: Vec<f64>,
+    /// Whether each pin's control adapter is open now.
     adapter_open: Vec<bool>,
     /// Oil pressure trapped on the membrane side when the adapter sealed, Pa.
     adapter_pressure: Vec<f64>,
+    /// Last command of each column valve, and when its adapters follow it (s; infinite: done).
+    column_command: Vec<bool>,
+    column_switch_at: Vec<f64>,
+    adapter_conductance: f64,
+    adapter_switching: f64,
+    /// RK4 scratch for one row: per pin, the start state and four stage derivatives.
+    scratch: Vec<[f64; 15]>,
+    /// Stage pressures and flows of one row's pins.
+    stage_p1: Vec<f64>,
+    stage_flow: Vec<f64>,
     time: f64,
     tick: f64,
     substeps: u32,
@@ -127,19 +144,14 @@ impl Twin {
     /// A twin of `rows × cols` pins of the device in `file`, at rest on their bottom stops;
     /// `seed` drives the sensor noise.
     ///
-    /// Pins differ as the device file says (spread and overrides). Only independent rows are
-    /// simulated here (`cols == 1`: each row valve drives one pin); the matrix drive of several
-    /// columns sharing a row channel is a separate model.
+    /// Pins differ as the device file says (spread and overrides). Row valve `r` feeds the row
+    /// channel of the pins `(x, r)`; column valve `x` opens or seals their control adapters.
+    /// With one column each row valve drives one pin (independent pins). A pin takes the
+    /// parameters of the physical pin with its index; a row valve those of its pin `(0, r)`.
     pub fn new(file: &DeviceFile, rows: usize, cols: usize, seed: u64) -> Result<Self, TwinError> {
         if rows == 0 || cols == 0 || rows * cols > 1_000_000 {
             return Err(TwinError::Shape(format!(
                 "rows and cols must be at least 1 and rows*cols at most 1000000 (got rows={rows}, cols={cols})"
-            )));
-        }
-        if cols != 1 {
-            return Err(TwinError::Shape(format!(
-                "cols={cols}: this twin simulates independent rows (cols=1, each row valve drives one pin); \
-                 the matrix drive of several columns per row is not simulated yet"
             )));
         }
         let n = rows * cols;
@@ -168,12 +180,21 @@ impl Twin {
                 contact_force_n: vec![0.0; n],
                 spool_opening: vec![0.0; n],
             },
-            direction: vec![1.0; n],
-            pwm_high: vec![false; n],
-            spool_driven: vec![false; n],
-            last_edge: vec![0.0; n],
+            direction: vec![1.0; rows],
+            pwm_high: vec![false; rows],
+            spool_driven: vec![false; rows],
+            last_edge: vec![0.0; rows],
+            spool_lift: vec![0.0; rows],
+            row_pressure: vec![0.0; rows],
             adapter_open: vec![true; n],
             adapter_pressure: vec![0.0; n],
+            column_command: vec![true; cols],
+            column_switch_at: vec![f64::INFINITY; cols],
+            adapter_conductance: file.adapter.conductance_m3_per_pa_s,
+            adapter_switching: file.adapter.switching_time_s,
+            scratch: vec![[0.0; 15]; cols],
+            stage_p1: vec![0.0; cols],
+            stage_flow: vec![0.0; cols],
             models,
             time: 0.0,
             tick: file.loop_.tick_period_s,
@@ -269,9 +290,12 @@ impl Twin {
         self.truth.p1_pa[i] = p1;
         self.truth.p2_pa[i] = m.top_pressure(p1, 0.0);
         self.truth.spool_opening[i] = 0.0;
-        self.pwm_high[i] = false;
-        self.spool_driven[i] = false;
-        self.last_edge[i] = self.time;
+        let row = i / self.cols;
+        self.pwm_high[row] = false;
+        self.spool_driven[row] = false;
+        self.last_edge[row] = self.time;
+        self.spool_lift[row] = 0.0;
+        self.row_pressure[row] = p1;
         self.adapter_pressure[i] = p1;
         self.truth.contact_force_n[i] = self.envs[i].force(height, 0.0, self.time);
     }
@@ -357,58 +381,73 @@ impl Twin {
 
     /// Advance the whole twin by one control tick under `commands`. Allocation-free.
     ///
-    /// Duties are clamped to [-1, 1]; a NaN duty closes the valve. Row `r` drives pin `r`.
+    /// Duties are clamped to [-1, 1]; a NaN duty closes the valve. A column's adapters follow
+    /// its command `adapter.switching_time_s` after it changes (at tick resolution).
     pub fn step(&mut self, commands: &Commands) {
         let t0 = self.time;
         let t1 = t0 + self.tick;
-        for i in 0..self.pins() {
-            let row = i / self.cols;
-            let col = i % self.cols;
+        for col in 0..self.cols {
+            let command = commands.column_open.get(col).copied().unwrap_or(false);
+            if command != self.column_command[col] {
+                self.column_command[col] = command;
+                self.column_switch_at[col] = t0 + self.adapter_switching;
+            }
+            if t0 + 0.5 * self.tick >= self.column_switch_at[col] {
+                self.column_switch_at[col] = f64::INFINITY;
+                for row in 0..self.rows {
+                    self.switch_adapter(row * self.cols + col, command);
+                }
+            }
+        }
+        for row in 0..self.rows {
             let duty = commands.row_duty.get(row).copied().unwrap_or(0.0);
             let duty = if duty.is_nan() { 0.0 } else { duty.clamp(-1.0, 1.0) };
-            let open = commands.column_open.get(col).copied().unwrap_or(false);
-            self.advance_pin(i, t0, t1, duty, open);
+            self.advance_row(row, t0, t1, duty);
         }
         self.time = t1;
     }
 
-    /// PWM comparator output of pin `i` at time `t` for duty magnitude `d`.
-    fn comparator(&self, i: usize, t: f64, d: f64) -> bool {
-        let period = self.models[i].pwm_period;
+    /// The parameters of row `r`'s valve (those of its pin `(0, r)`).
+    fn valve_model(&self, r: usize) -> &PinModel {
+        &self.models[r * self.cols]
+    }
+
+    /// PWM comparator output of row `r`'s valve at time `t` for duty magnitude `d`.
+    fn comparator(&self, r: usize, t: f64, d: f64) -> bool {
+        let period = self.valve_model(r).pwm_period;
         d >= 1.0 || carrier_phase(t, period) < d * period - EVENT_EPS
     }
 
-    /// Time of the next PWM edge of pin `i` after `t`, if any.
-    fn next_pwm_edge(&self, i: usize, t: f64, d: f64) -> Option<f64> {
-        let period = self.models[i].pwm_period;
+    /// Time of the next PWM edge of row `r`'s valve after `t`, if any.
+    fn next_pwm_edge(&self, r: usize, t: f64, d: f64) -> Option<f64> {
+        let period = self.valve_model(r).pwm_period;
         let start = t - carrier_phase(t, period);
-        if self.pwm_high[i] {
+        if self.pwm_high[r] {
             (d < 1.0).then(|| (start + d * period).max(t))
         } else {
             (d > 0.0).then_some(start + period)
         }
     }
 
-    fn advance_pin(&mut self, i: usize, t0: f64, t1: f64, duty: f64, adapter_open: bool) {
-        self.switch_adapter(i, adapter_open);
+    fn advance_row(&mut self, r: usize, t0: f64, t1: f64, duty: f64) {
         if duty > 0.0 {
-            self.direction[i] = 1.0;
+            self.direction[r] = 1.0;
         } else if duty < 0.0 {
-            self.direction[i] = -1.0;
+            self.direction[r] = -1.0;
         }
         let d = duty.abs();
-        let level = self.comparator(i, t0, d);
-        if level != self.pwm_high[i] {
-            self.pwm_high[i] = level;
-            self.last_edge[i] = t0;
+        let level = self.comparator(r, t0, d);
+        if level != self.pwm_high[r] {
+            self.pwm_high[r] = level;
+            self.last_edge[r] = t0;
         }
         let h = (t1 - t0) / self.substeps as f64;
         let mut t = t0;
         for k in 1..=self.substeps {
             let sub_end = if k == self.substeps { t1 } else { t0 + k as f64 * h };
             while t < sub_end - EVENT_EPS {
-                let edge = self.next_pwm_edge(i, t, d);
-                let switch = self.pending_switch(i);
+                let edge = self.next_pwm_edge(r, t, d);
+                let switch = self.pending_switch(r);
                 let mut te = sub_end;
                 if let Some(e) = edge {
                     te = te.min(e);
@@ -418,23 +457,26 @@ impl Twin {
                 }
                 let te = te.max(t);
                 if te - t > EVENT_EPS {
-                    self.integrate(i, t, te, adapter_open);
+                    self.integrate_row(r, t, te);
                 }
                 t = te;
                 if edge.is_some_and(|e| e <= t + EVENT_EPS) {
-                    self.pwm_high[i] = !self.pwm_high[i];
-                    self.last_edge[i] = t;
+                    self.pwm_high[r] = !self.pwm_high[r];
+                    self.last_edge[r] = t;
                 }
-                if self.pending_switch(i).is_some_and(|s| s <= t + EVENT_EPS) {
-                    self.spool_driven[i] = self.pwm_high[i];
+                if self.pending_switch(r).is_some_and(|s| s <= t + EVENT_EPS) {
+                    self.spool_driven[r] = self.pwm_high[r];
                 }
             }
             t = sub_end;
         }
-        let y = self.truth.height_m[i];
-        let v = self.truth.velocity_m_per_s[i];
-        self.truth.p2_pa[i] = self.models[i].top_pressure(self.truth.p1_pa[i], v);
-        self.truth.contact_force_n[i] = self.envs[i].force(y, v, t1);
+        for i in r * self.cols..(r + 1) * self.cols {
+            let y = self.truth.height_m[i];
+            let v = self.truth.velocity_m_per_s[i];
+            self.truth.p2_pa[i] = self.models[i].top_pressure(self.truth.p1_pa[i], v);
+            self.truth.contact_force_n[i] = self.envs[i].force(y, v, t1);
+            self.truth.spool_opening[i] = self.spool_lift[r];
+        }
     }
 
     /// Seal or open the control adapter of pin `i`. Sealing cuts the membrane's compliance off
@@ -456,64 +498,183 @@ impl Twin {
         self.adapter_open[i] = open;
     }
 
-    /// When the spool drive of pin `i` will follow the PWM level, if it differs from it.
-    fn pending_switch(&self, i: usize) -> Option<f64> {
-        let m = &self.models[i];
-        if self.pwm_high[i] == self.spool_driven[i] {
+    /// When the spool drive of row `r`'s valve will follow the PWM level, if it differs.
+    fn pending_switch(&self, r: usize) -> Option<f64> {
+        let m = self.valve_model(r);
+        if self.pwm_high[r] == self.spool_driven[r] {
             return None;
         }
-        let delay = if self.pwm_high[i] {
+        let delay = if self.pwm_high[r] {
             m.opening_delay
         } else {
             m.closing_delay
         };
-        Some(self.last_edge[i] + delay)
+        Some(self.last_edge[r] + delay)
     }
 
-    /// Integrate pin `i` from `ta` to `tb` with no valve event in between (one RK4 step; the
-    /// spool opening is exact).
-    fn integrate(&mut self, i: usize, ta: f64, tb: f64, adapter_open: bool) {
-        let m = &self.models[i];
-        let env = &self.envs[i];
-        let h = tb - ta;
-        let target = if self.spool_driven[i] { 1.0 } else { 0.0 };
-        let x0 = self.truth.spool_opening[i];
-        let spool_at = |dt: f64| target + (x0 - target) * (-dt / m.tau_spool).exp();
-        let direction = self.direction[i];
-        let rhs = |dt: f64, p1: f64, y: f64, v: f64| {
-            let input = Inputs {
-                spool: spool_at(dt),
-                direction,
-                adapter_open,
-                external_force: env.force(y, v, ta + dt),
-            };
-            m.derivatives(p1, y, v, &input)
-        };
-        let (p1, y, v) = (
-            self.truth.p1_pa[i],
-            self.truth.height_m[i],
-            self.truth.velocity_m_per_s[i],
-        );
-        let k1 = rhs(0.0, p1, y, v);
-        let k2 = rhs(0.5 * h, p1 + 0.5 * h * k1.dp1, y + 0.5 * h * k1.dy, v + 0.5 * h * k1.dv);
-        let k3 = rhs(0.5 * h, p1 + 0.5 * h * k2.dp1, y + 0.5 * h * k2.dy, v + 0.5 * h * k2.dv);
-        let k4 = rhs(h, p1 + h * k3.dp1, y + h * k3.dy, v + h * k3.dv);
-        let sixth = h / 6.0;
-        let mut p1n = p1 + sixth * (k1.dp1 + 2.0 * k2.dp1 + 2.0 * k3.dp1 + k4.dp1);
-        let mut yn = y + sixth * (k1.dy + 2.0 * k2.dy + 2.0 * k3.dy + k4.dy);
-        let mut vn = v + sixth * (k1.dv + 2.0 * k2.dv + 2.0 * k3.dv + k4.dv);
-        // End stops are inelastic: the pin stops where it meets them.
-        if yn <= 0.0 {
-            yn = 0.0;
-            vn = vn.max(0.0);
-        } else if yn >= m.stroke {
-            yn = m.stroke;
-            vn = vn.min(0.0);
+    /// Flows from row `r`'s valve into its pins at pressures `p1` (one per column; only open
+    /// adapters take flow), written into `flows`. One open pin takes the valve's flow directly;
+    /// several share the row channel, whose pressure balances the valve against the adapters.
+    fn row_flows(&mut self, r: usize, lift: f64, p1: &[f64], flows: &mut [f64]) {
+        let cols = self.cols;
+        let base = r * cols;
+        let dir = self.direction[r];
+        let open = (0..cols).filter(|&j| self.adapter_open[base + j]).count();
+        flows.fill(0.0);
+        if open == 0 {
+            return;
         }
-        p1n = p1n.max(m.vapour);
-        self.truth.p1_pa[i] = p1n;
-        self.truth.height_m[i] = yn;
-        self.truth.velocity_m_per_s[i] = vn;
-        self.truth.spool_opening[i] = spool_at(h);
+        let valve = &self.models[base];
+        if open == 1 {
+            let j = (0..cols).find(|&j| self.adapter_open[base + j]).unwrap_or(0);
+            flows[j] = valve.valve_flow(p1[j], lift, dir);
+            self.row_pressure[r] = p1[j];
+            return;
+        }
+        // Σ flows through the open adapters = valve flow: f(p) is strictly decreasing in p.
+        let g = self.adapter_conductance;
+        let (mut lo, mut hi) = (valve.sink.min(valve.supply) - 1e5, valve.supply.max(valve.sink) + 1e5);
+        for j in 0..cols {
+            if self.adapter_open[base + j] {
+                lo = lo.min(p1[j] - 1e5);
+                hi = hi.max(p1[j] + 1e5);
+            }
+        }
+        let balance = |p: f64| {
+            let mut out = 0.0;
+            for j in 0..cols {
+                if self.adapter_open[base + j] {
+                    out += g * (p - p1[j]);
+                }
+            }
+            valve.valve_flow(p, lift, dir) - out
+        };
+        let mut p = self.row_pressure[r].clamp(lo, hi);
+        // Safeguarded Newton: a Newton step inside the bracket, else bisection.
+        let scale = g * open as f64 * (hi - lo);
+        for _ in 0..60 {
+            let f = balance(p);
+            if f.abs() <= 1e-12 * scale {
+                break;
+            }
+            if f > 0.0 {
+                lo = p;
+            } else {
+                hi = p;
+            }
+            let slope = valve.valve_flow_slope(p, lift, dir) - g * open as f64;
+            let newton = p - f / slope;
+            p = if newton >= lo && newton <= hi {
+                newton
+            } else {
+                0.5 * (lo + hi)
+            };
+            if hi - lo < 1e-9 {
+                break;
+            }
+        }
+        self.row_pressure[r] = p;
+        for j in 0..cols {
+            if self.adapter_open[base + j] {
+                flows[j] = g * (p - p1[j]);
+            }
+        }
+    }
+
+    /// Integrate row `r`'s pins from `ta` to `tb` with no valve event in between (one RK4
+    /// step; the spool lift is exact; the row channel is solved at every stage).
+    fn integrate_row(&mut self, r: usize, ta: f64, tb: f64) {
+        let cols = self.cols;
+        let base = r * cols;
+        let h = tb - ta;
+        let (tau, x0) = (self.valve_model(r).tau_spool, self.spool_lift[r]);
+        let target = if self.spool_driven[r] { 1.0 } else { 0.0 };
+        let lift_at = |dt: f64| target + (x0 - target) * (-dt / tau).exp();
+        // Per pin: [p1, y, v] at the start, then the stage derivatives k1..k4 as (dp1, dy, dv).
+        let mut scratch = std::mem::take(&mut self.scratch);
+        let mut p_stage = std::mem::take(&mut self.stage_p1);
+        let mut q_stage = std::mem::take(&mut self.stage_flow);
+        for (j, s) in scratch.iter_mut().enumerate() {
+            let i = base + j;
+            s[0] = self.truth.p1_pa[i];
+            s[1] = self.truth.height_m[i];
+            s[2] = self.truth.velocity_m_per_s[i];
+        }
+        // Classical RK4: stage k evaluates at start + c_k·h·k_{k−1}.
+        for (stage, c) in [0.0, 0.5, 0.5, 1.0].into_iter().enumerate() {
+            let state = |s: &[f64; 15], n: usize| {
+                if stage == 0 {
+                    s[n]
+                } else {
+                    s[n] + c * h * s[3 * stage + n]
+                }
+            };
+            for (j, s) in scratch.iter().enumerate() {
+                p_stage[j] = state(s, 0);
+            }
+            self.row_flows(r, lift_at(c * h), &p_stage, &mut q_stage);
+            for j in 0..cols {
+                let i = base + j;
+                let (p1, y, v) = (state(&scratch[j], 0), state(&scratch[j], 1), state(&scratch[j], 2));
+                let input = Inputs {
+                    valve_flow: q_stage[j],
+                    adapter_open: self.adapter_open[i],
+                    external_force: self.envs[i].force(y, v, ta + c * h),
+                };
+                let d = self.models[i].derivatives(p1, y, v, &input);
+                let k = 3 + 3 * stage;
+                scratch[j][k] = d.dp1;
+                scratch[j][k + 1] = d.dy;
+                scratch[j][k + 2] = d.dv;
+            }
+        }
+        for (j, s) in scratch.iter().enumerate() {
+            let i = base + j;
+            let m = &self.models[i];
+            let sixth = h / 6.0;
+            let combine = |n: usize| s[n] + sixth * (s[3 + n] + 2.0 * s[6 + n] + 2.0 * s[9 + n] + s[12 + n]);
+            let (mut p1n, mut yn, mut vn) = (combine(0), combine(1), combine(2));
+            // End stops are inelastic: the pin stops where it meets them.
+            if yn <= 0.0 {
+                yn = 0.0;
+                vn = vn.max(0.0);
+            } else if yn >= m.stroke {
+                yn = m.stroke;
+                vn = vn.min(0.0);
+            }
+            p1n = p1n.max(m.vapour);
+            self.truth.p1_pa[i] = p1n;
+            self.truth.height_m[i] = yn;
+            self.truth.velocity_m_per_s[i] = vn;
+        }
+        self.scratch = scratch;
+        self.stage_p1 = p_stage;
+        self.stage_flow = q_stage;
+        self.spool_lift[r] = lift_at(h);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_row_channel_conserves_flow() {
+        let file = DeviceFile::from_toml_str(include_str!("../../../devices/gt-5x5.toml"), "gt").unwrap();
+        let mut twin = Twin::new(&file, 1, 3, 0).unwrap();
+        let mut flows = [0.0; 3];
+        for (lift, dir) in [(0.0, 1.0), (0.8, 1.0), (1.0, -1.0)] {
+            twin.direction[0] = dir;
+            twin.row_flows(0, lift, &[94e3, 85e3, 70e3], &mut flows);
+            let total: f64 = flows.iter().sum();
+            let valve = twin.models[0].valve_flow(twin.row_pressure[0], lift, dir);
+            assert!(
+                (total - valve).abs() <= 1e-9 * valve.abs().max(1e-9),
+                "{flows:?} vs valve {valve}"
+            );
+            if lift == 0.0 {
+                assert!(flows[0] < 0.0 && flows[2] > 0.0, "{flows:?}");
+            }
+        }
     }
 }

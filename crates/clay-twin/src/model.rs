@@ -67,10 +67,8 @@ pub struct PinModel {
 /// Inputs of the right-hand side that are not integrated states.
 #[derive(Debug, Clone, Copy)]
 pub struct Inputs {
-    /// Spool lift, 0 (closed) … 1 (fully lifted).
-    pub spool: f64,
-    /// +1 connects the supply, −1 the sink.
-    pub direction: f64,
+    /// Oil flowing into the bottom chamber from the row channel, m³/s.
+    pub valve_flow: f64,
     /// Whether the column's control adapter is open.
     pub adapter_open: bool,
     /// Downward force of the environment on the pin, N.
@@ -174,18 +172,30 @@ impl PinModel {
         ((lift - self.overlap) / (1.0 - self.overlap)).clamp(0.0, 1.0)
     }
 
-    /// Flow from the row valve into the bottom chamber, m³/s.
+    /// Flow through this pin's row valve into a channel at pressure `p`, m³/s, at spool lift
+    /// `lift` with the source selected by `direction` (+1 supply, −1 sink).
     #[inline]
-    pub fn valve_flow(&self, p1: f64, input: &Inputs) -> f64 {
-        if !input.adapter_open {
-            return 0.0;
-        }
-        let area = self.open_fraction(input.spool);
-        if input.direction >= 0.0 {
-            self.k_supply * area * orifice(self.supply - p1, self.laminar)
+    pub fn valve_flow(&self, p: f64, lift: f64, direction: f64) -> f64 {
+        let area = self.open_fraction(lift);
+        if direction >= 0.0 {
+            self.k_supply * area * orifice(self.supply - p, self.laminar)
         } else {
-            -self.k_sink * area * orifice(p1 - self.sink, self.laminar)
+            -self.k_sink * area * orifice(p - self.sink, self.laminar)
         }
+    }
+
+    /// Derivative of [`PinModel::valve_flow`] with respect to the channel pressure (≤ 0).
+    #[inline]
+    pub fn valve_flow_slope(&self, p: f64, lift: f64, direction: f64) -> f64 {
+        let area = self.open_fraction(lift);
+        let dp = if direction >= 0.0 {
+            self.supply - p
+        } else {
+            p - self.sink
+        };
+        let l2 = self.laminar * self.laminar;
+        let slope = (0.5 * dp * dp + l2) / (dp * dp + l2).powf(1.25);
+        -(if direction >= 0.0 { self.k_supply } else { self.k_sink }) * area * slope
     }
 
     /// Right-hand side of the pin's equations (eq. 4.3, 4.4–4.7, 4.11 with 4.13, 4.34).
@@ -201,7 +211,8 @@ impl PinModel {
         } else {
             self.c1_sealed
         };
-        let mut dp1 = (self.valve_flow(p1, input) - self.a1 * v_free - leak) / c1;
+        let q_in = if input.adapter_open { input.valve_flow } else { 0.0 };
+        let mut dp1 = (q_in - self.a1 * v_free - leak) / c1;
         if p1 <= self.vapour && dp1 < 0.0 {
             dp1 = 0.0;
         }

@@ -122,10 +122,7 @@ fn the_same_seed_gives_the_same_sensor_stream() {
 fn bad_arguments_are_errors_not_panics() {
     let file = device();
     assert!(Twin::new(&file, 0, 1, 0).is_err());
-    assert!(
-        Twin::new(&file, 5, 5, 0).is_err(),
-        "matrix drive is not simulated by this twin"
-    );
+    assert!(Twin::new(&file, 5, 5, 0).is_ok(), "the matrix drive is simulated");
     let mut twin = Twin::new(&file, 1, 1, 0).unwrap();
     assert!(twin.reset_pin(PinCoord { x: 1, y: 0 }, 0.0).is_err());
     assert!(twin.reset_pin(PinCoord { x: 0, y: 0 }, 0.1).is_err());
@@ -139,4 +136,92 @@ fn bad_arguments_are_errors_not_panics() {
     // A NaN duty closes the valve rather than poisoning the state.
     twin.step(&commands(f64::NAN, true));
     assert!(twin.truth().p1_pa[0].is_finite());
+}
+
+fn array_commands(duty: &[f64], open: &[bool]) -> Commands {
+    Commands {
+        row_duty: duty.to_vec(),
+        column_open: open.to_vec(),
+    }
+}
+
+#[test]
+fn one_open_column_drives_its_pins_like_independent_pins() {
+    let file = device();
+    let mut array = Twin::new(&file, 5, 5, 0).unwrap();
+    let mut single = Twin::new(&file, 1, 1, 0).unwrap();
+    let open = [true, false, false, false, false];
+    // Let the adapters of columns 1..4 seal, then start both from rest.
+    for _ in 0..20 {
+        array.step(&array_commands(&[0.0; 5], &open));
+        single.step(&commands(0.0, true));
+    }
+    array.reset_all(0.005);
+    single.reset_all(0.005);
+    for _ in 0..200 {
+        array.step(&array_commands(&[0.5; 5], &open));
+        single.step(&commands(0.5, true));
+    }
+    let t = array.truth();
+    // Pin (0, 0) is the same physical pin as the single twin's.
+    assert!((t.height_m[0] - single.truth().height_m[0]).abs() < 1e-9);
+    for row in 0..5 {
+        assert!(t.height_m[row * 5] > 0.012, "open pin of row {row} did not rise");
+        for col in 1..5 {
+            let drift = (t.height_m[row * 5 + col] - 0.005).abs();
+            assert!(drift < 1e-4, "sealed pin ({col}, {row}) moved {drift} m");
+        }
+    }
+}
+
+#[test]
+fn pins_sharing_an_open_row_channel_exchange_oil() {
+    let file = device();
+    let mut twin = Twin::new(&file, 1, 2, 0).unwrap();
+    twin.reset_all(0.020);
+    // Valve closed, both adapters open: pushing pin 0 down raises pin 1 through the channel.
+    twin.set_environment(
+        PinCoord { x: 0, y: 0 },
+        Environment::FingerForce {
+            force: Profile::constant(0.5),
+            start: 0.0,
+        },
+    )
+    .unwrap();
+    for _ in 0..1500 {
+        twin.step(&array_commands(&[0.0], &[true, true]));
+    }
+    let t = twin.truth();
+    assert!(t.height_m[0] < 0.015, "pushed pin {}", t.height_m[0]);
+    assert!(t.height_m[1] > 0.025, "neighbour {}", t.height_m[1]);
+    // Volume is conserved up to leakage: what one pin lost the other gained.
+    let moved = (0.020 - t.height_m[0]) - (t.height_m[1] - 0.020);
+    assert!(moved.abs() < 2e-3, "volume mismatch {moved}");
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 300, ..ProptestConfig::default() })]
+
+    /// The matrix drive stays finite and physical for any duties and column patterns.
+    #[test]
+    fn any_matrix_drive_sequence_keeps_the_states_physical(
+        plan in prop::collection::vec((prop::collection::vec(-1.0f64..=1.0, 3), prop::collection::vec(prop::bool::ANY, 3), 1u32..30), 1..8),
+    ) {
+        let file = device();
+        let mut twin = Twin::new(&file, 3, 3, 1).unwrap();
+        twin.reset_all(0.024);
+        let stroke = twin.models()[0].stroke;
+        for (duty, open, ticks) in plan {
+            for _ in 0..ticks {
+                twin.step(&array_commands(&duty, &open));
+                let t = twin.truth();
+                for i in 0..9 {
+                    prop_assert!(t.height_m[i].is_finite() && t.p1_pa[i].is_finite() && t.velocity_m_per_s[i].is_finite());
+                    prop_assert!((0.0..=stroke).contains(&t.height_m[i]));
+                    prop_assert!(t.velocity_m_per_s[i].abs() < 2.0);
+                    prop_assert!(t.p1_pa[i] >= twin.models()[i].vapour && t.p1_pa[i] < 2e6);
+                }
+            }
+        }
+    }
 }
