@@ -269,6 +269,34 @@ class Device:
             raise ValueError(f"velocity targets must be within ±1 m/s; got up to {np.abs(values).max():.4g}")
         return values
 
+    # --- surface level ---------------------------------------------------------------------
+
+    def display(self, heights, schedule: str = "grouped", clip: bool = False, timeout_s: float = 60.0) -> dict:
+        """Show a shape: ``heights`` (m, shape ``(rows, cols)``, within ``[0, stroke]``) through
+        the matrix drive, advancing virtual time until the refresh is done.
+
+        ``schedule`` is ``"grouped"`` (agreeing columns together, dead-band-compensated P,
+        pipelined adapter switching) or ``"column"`` (the thesis' column by column). Wrong
+        shape, NaN/inf or out-of-range heights raise ``ValueError``; ``clip=True`` clips instead
+        (the clipped values are what is displayed and returned). Returns the time the refresh
+        took (s), the displayed targets and the largest error of the measured surface (m).
+        """
+        from .shapes import validate
+
+        stroke = self._params["pin"]["stroke_m"]
+        target = validate(heights, self.rows, self.cols, stroke=stroke, clip=clip)
+        if schedule not in ("grouped", "column"):
+            raise ValueError(f"schedule must be 'grouped' or 'column', got {schedule!r}")
+        timeout_s = _finite_number("timeout_s", timeout_s, 0.0, 1e5)
+        ticks = self._rt.display(target.ravel().tolist(), schedule, int(round(timeout_s / self.period_s)))
+        measured = self.shape()
+        return {"seconds": ticks * self.period_s, "target_m": target, "clipped": bool(clip),
+                "max_error_m": float(np.max(np.abs(measured - target)))}
+
+    def shape(self) -> np.ndarray:
+        """The measured surface: sensor heights, m, shape ``(rows, cols)``."""
+        return self.read().heights_m
+
     def reset(self, height: float | Sequence[float] = 0.0) -> None:
         """Put every pin at rest at ``height`` m (a number or one value per pin), valves
         closed."""

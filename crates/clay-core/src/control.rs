@@ -50,6 +50,18 @@ pub enum Setpoint {
     /// Restart every estimator from rest at the next measured heights (after the device was
     /// reset).
     ResetEstimators,
+    /// The surface level's target height of one pin, m (taken by the next `Refresh`).
+    DisplayTarget {
+        /// Pin index (row-major).
+        pin: usize,
+        /// Height, m.
+        height: f64,
+    },
+    /// Start a surface refresh to the display targets with a schedule.
+    Refresh {
+        /// How the columns are scheduled.
+        schedule: crate::surface::Schedule,
+    },
 }
 
 /// What a pin's controller does.
@@ -129,6 +141,11 @@ pub trait Controller: Send {
     fn channels(&self) -> &[Channel] {
         &[]
     }
+    /// Whether the controller is in the middle of a task (a surface refresh) that the API
+    /// level may want to wait for.
+    fn busy(&self) -> bool {
+        false
+    }
 }
 
 /// A named per-pin signal of a controller.
@@ -192,6 +209,7 @@ impl Controller for OpenLoop {
                 return Err(Rejected::Unsupported)
             }
             Setpoint::ResetEstimators => {}
+            Setpoint::DisplayTarget { .. } | Setpoint::Refresh { .. } => return Err(Rejected::Unsupported),
         }
         Ok(())
     }
@@ -317,6 +335,16 @@ impl CellController {
     /// The estimator in use.
     pub fn selected(&self) -> usize {
         self.selected
+    }
+
+    /// The velocity estimate the closed loops use, per pin, m/s (as of the last update).
+    pub fn velocity(&self) -> &[f64] {
+        &self.channels[self.selected].values
+    }
+
+    /// The feed-forward duty lines, per pin.
+    pub fn lines(&self) -> &[DutyLine] {
+        &self.lines
     }
 
     fn check_pin(&self, pin: usize) -> Result<(), Rejected> {
@@ -463,6 +491,7 @@ impl Controller for CellController {
                 self.selected = index;
             }
             Setpoint::ResetEstimators => self.reset_pending = true,
+            Setpoint::DisplayTarget { .. } | Setpoint::Refresh { .. } => return Err(Rejected::Unsupported),
         }
         Ok(())
     }

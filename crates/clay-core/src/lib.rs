@@ -6,6 +6,7 @@
 //! * [`io`]: what a controller reads ([`io::Sensors`]) and writes ([`io::Commands`]);
 //! * [`estimators`]: velocity estimators from displacement samples;
 //! * [`observers`]: force observers (PIO, DOB);
+//! * [`surface`]: the surface level (matrix-drive refresh);
 //! * [`control`]: the controller interface and the controllers themselves.
 //!
 //! Units are SI throughout: metres, seconds, pascals, newtons, and duty as a signed fraction.
@@ -19,6 +20,7 @@ pub mod estimators;
 pub mod io;
 pub mod observers;
 pub mod params;
+pub mod surface;
 
 pub use io::{Commands, PinCoord, Sensors};
 pub use params::{DeviceFile, ParamError};

@@ -5,6 +5,7 @@
 
 use clay_core::control::{CellController, Gains, Mode, Setpoint};
 use clay_core::params::DeviceFile;
+use clay_core::surface::{RefreshSettings, Schedule, SurfaceController};
 use clay_core::PinCoord;
 use clay_rt::recorder::{PIN_COLUMNS, ROW_COLUMNS, TICK_COLUMNS};
 use clay_rt::{CommandSender, Counters, JitterReport, RealtimeThread, Runtime, SimDevice, Snapshot};
@@ -292,8 +293,19 @@ impl SimRuntime {
                 )
             })
             .collect();
-        let controller = CellController::for_device(&file, rows, cols, period);
-        let estimators = controller.estimator_names().iter().map(|s| s.to_string()).collect();
+        let cell = CellController::for_device(&file, rows, cols, period);
+        let estimators = cell.estimator_names().iter().map(|s| s.to_string()).collect();
+        let settings = RefreshSettings {
+            tolerance_m: 0.5e-3,
+            kp: Gains::default().kp,
+            kp_column: 450.0,
+            duty_limit: Gains::default().duty_limit,
+            switching_s: file.adapter.switching_time_s,
+            timeout_s: 5.0,
+            dt: period,
+            stroke_m: file.pin.stroke_m,
+        };
+        let controller = SurfaceController::new(cell, rows, cols, settings);
         let runtime = Runtime::new(SimDevice::new(twin), Box::new(controller), period);
         Ok(Self {
             sender: runtime.sender(),
@@ -470,6 +482,33 @@ impl SimRuntime {
             });
             Ok(())
         })
+    }
+
+    /// Display `heights` (flattened `(rows, cols)`, m, within the stroke) with `schedule`
+    /// (`"column"`: the thesis' column by column; `"grouped"`: ours), running virtual time
+    /// until the refresh is done or `max_ticks` passed; returns the ticks run.
+    fn display(&self, py: Python<'_>, heights: Vec<f64>, schedule: &str, max_ticks: u64) -> PyResult<u64> {
+        let pins = self.rows * self.cols;
+        if heights.len() != pins {
+            return Err(PyValueError::new_err(format!(
+                "display needs {pins} heights, got {}",
+                heights.len()
+            )));
+        }
+        let schedule = match schedule {
+            "column" => Schedule::ColumnByColumn,
+            "grouped" => Schedule::Grouped,
+            other => {
+                return Err(PyValueError::new_err(format!(
+                    "schedule must be \"column\" (thesis) or \"grouped\", got {other:?}"
+                )))
+            }
+        };
+        for (pin, &height) in heights.iter().enumerate() {
+            self.send(Setpoint::DisplayTarget { pin, height })?;
+        }
+        self.send(Setpoint::Refresh { schedule })?;
+        self.with_idle(|rt| Ok(py.detach(|| rt.run_until_idle(max_ticks))))
     }
 
     /// Queue raw signed duties for every row (fractions in [-1, 1]).

@@ -112,6 +112,11 @@ impl Recorder {
         self.dropped = 0;
     }
 
+    /// Ticks that fit in the reserved space.
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
     /// Number of recorded ticks.
     pub fn len(&self) -> usize {
         self.len

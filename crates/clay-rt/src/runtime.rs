@@ -30,8 +30,8 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-/// Capacity of the setpoint queue.
-pub const QUEUE_CAPACITY: usize = 4096;
+/// Capacity of the setpoint queue: a whole 100×100 shape's display targets fit, with room.
+pub const QUEUE_CAPACITY: usize = 1 << 15;
 /// Width of one bin of the lateness histogram, s.
 const JITTER_BIN_S: f64 = 10e-6;
 /// Number of bins of the lateness histogram (covers 0 … 20 ms).
@@ -345,6 +345,27 @@ impl<D: Device> Runtime<D> {
         for _ in 0..ticks {
             self.tick(false, self.period, 0);
         }
+    }
+
+    /// Run ticks in virtual time until the controller is no longer busy (at least one tick, at
+    /// most `max_ticks`); returns the ticks run.
+    pub fn run_until_idle(&mut self, max_ticks: u64) -> u64 {
+        let mut ran = 0;
+        while ran < max_ticks {
+            if self.recording && self.recorder.len() >= self.recorder_capacity_hint() {
+                self.recorder.reserve(1000);
+            }
+            self.tick(false, self.period, 0);
+            ran += 1;
+            if !self.controller.busy() {
+                break;
+            }
+        }
+        ran
+    }
+
+    fn recorder_capacity_hint(&self) -> usize {
+        self.recorder.capacity()
     }
 
     /// Run up to `ticks` ticks paced by the wall clock, until `stop` is set. Returns the

@@ -103,3 +103,37 @@ fn ticks_allocate_nothing() {
     assert!(rt.recorder().channel("velocity_estimate_kalman_m_per_s").is_some());
     assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), 0, "ticks allocated");
 }
+
+#[test]
+fn refresh_ticks_allocate_nothing() {
+    use clay_core::surface::{RefreshSettings, Schedule, SurfaceController};
+    let file = DeviceFile::from_toml_str(include_str!("../../../devices/gt-5x5.toml"), "gt-5x5").unwrap();
+    let twin = Twin::new(&file, 3, 3, 5).unwrap();
+    let cell = CellController::for_device(&file, 3, 3, 1e-3);
+    let settings = RefreshSettings {
+        tolerance_m: 0.5e-3,
+        kp: 150.0,
+        kp_column: 450.0,
+        duty_limit: 0.9,
+        switching_s: file.adapter.switching_time_s,
+        timeout_s: 2.0,
+        dt: 1e-3,
+        stroke_m: file.pin.stroke_m,
+    };
+    let controller = SurfaceController::new(cell, 3, 3, settings);
+    let mut rt = Runtime::new(SimDevice::new(twin), Box::new(controller), 1e-3);
+    let sender = rt.sender();
+    rt.recorder_mut().reserve(3000);
+    for schedule in [Schedule::Grouped, Schedule::ColumnByColumn] {
+        for pin in 0..9 {
+            sender.send(Setpoint::DisplayTarget { pin, height: 0.01 + 0.003 * (pin % 3) as f64 }).unwrap();
+        }
+        sender.send(Setpoint::Refresh { schedule }).unwrap();
+        WATCHING.with(|w| w.set(true));
+        for _ in 0..1200 {
+            rt.run_virtual(1);
+        }
+        WATCHING.with(|w| w.set(false));
+    }
+    assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), 0, "refresh ticks allocated");
+}
