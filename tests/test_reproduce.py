@@ -53,3 +53,13 @@ def test_reproduce_ch5(tmp_path):
     assert overall["ekf"] < 0.2
     assert set(metrics["errors"]) == {"spring sine", "interaction 1", "interaction 2", "interaction 3"}
     assert "fig5_26_dob_pio.png" in (out / "report.md").read_text()
+
+
+def test_reproduce_ch7_surface(tmp_path):
+    out = tmp_path / "ch7"
+    subprocess.run([str(DCLAY), "reproduce", "ch7-surface", "--out", str(out), "--quiet"], check=True, timeout=600)
+    results = json.loads((out / "metrics.json").read_text())["results"]
+    for shape in ("random", "sphere cap", "saddle", "ramp", "checkerboard"):
+        assert results[f"{shape}/grouped"]["seconds"] < results[f"{shape}/column"]["seconds"], shape
+        assert results[f"{shape}/grouped"]["max_error_true_mm"] <= 0.5
+    assert (out / "frames.png").is_file()

@@ -86,6 +86,25 @@ def measure(pins: int, twin_seconds: float, baseline_seconds: float) -> dict:
     }
 
 
+def arrays(sizes=((5, 5, 2000), (30, 30, 200), (100, 100, 20))) -> list[dict]:
+    """Ticks per second of square arrays: the twin alone, and the whole loop (twin + surface
+    and cell controllers, recording off), alternate columns open, rows driven by a sine."""
+    out = []
+    for rows, cols, ticks in sizes:
+        dev = Device.simulated(rows=rows, cols=cols, seed=0)
+        dev.set_recording(False)
+        dev.open_loop([0.0] * rows, column_open=[c % 2 == 0 for c in range(cols)])
+        dev.run(0.02)
+        profile = _profile(rows, ticks, dev.period_s)
+        flat = profile.ravel().tolist()
+        twin = _best_of(2, lambda: dev._rt.step_twin_only(flat))
+        loop = _best_of(2, lambda: dev.play(profile))
+        out.append({"rows": rows, "cols": cols, "twin_ticks_per_s": ticks / twin,
+                    "twin_x_real_time": ticks * dev.period_s / twin, "loop_ticks_per_s": ticks / loop,
+                    "loop_x_real_time": ticks * dev.period_s / loop})
+    return out
+
+
 def jitter(seconds: float) -> dict:
     """Wall-clock loop on one simulated pin: timing statistics, s."""
     dev = Device.simulated(rows=1, cols=1)
@@ -117,6 +136,11 @@ def main(argv=None) -> int:
     print("whole loop in virtual time (twin + cell controller: 4 velocity estimators, 3 force observers, recording off)")
     for r in results:
         print(f"{r['pins']:>5} pins: {r['loop_pin_steps_per_s']:.4g} pin-steps/s, {r['loop_x_real_time']:.4g} x real time")
+    grid = arrays()
+    print("square arrays, matrix drive (alternate columns open): ticks per second and x real time")
+    for r in grid:
+        print(f"{r['rows']:>4}x{r['cols']:<4} twin {r['twin_ticks_per_s']:10.4g} ticks/s ({r['twin_x_real_time']:.4g} x RT)   "
+              f"loop {r['loop_ticks_per_s']:10.4g} ticks/s ({r['loop_x_real_time']:.4g} x RT)")
     j = jitter(args.jitter_seconds)
     print(f"wall-clock loop, 1 pin, {j['ticks']} ticks at {j['nominal_period_s'] * 1e3:.1f} ms: "
           f"mean period {j['mean_period_s'] * 1e3:.4f} ms, std {j['std_period_s'] * 1e6:.1f} us, "
@@ -125,7 +149,7 @@ def main(argv=None) -> int:
           f"busy mean {j['mean_busy_s'] * 1e6:.1f} us")
     path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"throughput": results, "jitter": j}, indent=2) + "\n")
+    path.write_text(json.dumps({"throughput": results, "arrays": grid, "jitter": j}, indent=2) + "\n")
     print(f"wrote {path}")
     return 0
 

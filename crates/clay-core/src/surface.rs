@@ -407,9 +407,17 @@ mod tests {
         let mut s = controller(1, 2);
         assert!(s.accept(&Setpoint::DisplayTarget { pin: 2, height: 0.01 }).is_err());
         assert!(s.accept(&Setpoint::DisplayTarget { pin: 0, height: 0.1 }).is_err());
-        assert!(s.accept(&Setpoint::DisplayTarget { pin: 0, height: f64::NAN }).is_err());
+        assert!(s
+            .accept(&Setpoint::DisplayTarget {
+                pin: 0,
+                height: f64::NAN
+            })
+            .is_err());
         assert!(!s.busy());
-        s.accept(&Setpoint::Refresh { schedule: Schedule::Grouped }).unwrap();
+        s.accept(&Setpoint::Refresh {
+            schedule: Schedule::Grouped,
+        })
+        .unwrap();
         assert!(s.busy());
     }
 }

@@ -126,7 +126,12 @@ fn refresh_ticks_allocate_nothing() {
     rt.recorder_mut().reserve(3000);
     for schedule in [Schedule::Grouped, Schedule::ColumnByColumn] {
         for pin in 0..9 {
-            sender.send(Setpoint::DisplayTarget { pin, height: 0.01 + 0.003 * (pin % 3) as f64 }).unwrap();
+            sender
+                .send(Setpoint::DisplayTarget {
+                    pin,
+                    height: 0.01 + 0.003 * (pin % 3) as f64,
+                })
+                .unwrap();
         }
         sender.send(Setpoint::Refresh { schedule }).unwrap();
         WATCHING.with(|w| w.set(true));
