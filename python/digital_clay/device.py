@@ -293,6 +293,22 @@ class Device:
         return {"seconds": ticks * self.period_s, "target_m": target, "clipped": bool(clip),
                 "max_error_m": float(np.max(np.abs(measured - target)))}
 
+    def press(self, center: tuple[float, float], radius_pins: float, height, stiffness: float | None = None,
+              damping: float | None = None) -> list[tuple[int, int]]:
+        """Press a flat fingertip on every pin within ``radius_pins`` of ``center`` (pin
+        coordinates, may be fractional): each of those pins gets a finger following the tip
+        ``height`` (m; a constant or ``(times_s, heights)`` from now). Returns the pins touched;
+        ``set_environment(pin, "free")`` lifts it again."""
+        cx, cy = (_finite_number("center x", center[0]), _finite_number("center y", center[1]))
+        radius = _finite_number("radius_pins", radius_pins, 0.0, 1e4)
+        pins = [(x, y) for y in range(self.rows) for x in range(self.cols) if (x - cx) ** 2 + (y - cy) ** 2 <= radius**2]
+        if not pins:
+            raise ValueError(f"no pin lies within {radius} pins of {center}")
+        kw = {k: v for k, v in (("stiffness", stiffness), ("damping", damping)) if v is not None}
+        for pin in pins:
+            self.set_environment(pin=pin, kind="finger", height=height, **kw)
+        return pins
+
     def shape(self) -> np.ndarray:
         """The measured surface: sensor heights, m, shape ``(rows, cols)``."""
         return self.read().heights_m

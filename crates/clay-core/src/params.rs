@@ -154,6 +154,8 @@ pub struct AdapterParams {
     pub conductance_m3_per_pa_s: f64,
     /// Time from a column valve command until its adapters follow (air valve + membrane), s.
     pub switching_time_s: f64,
+    /// Effective bulk modulus of a sealed adapter (the membrane backed by compressed air), Pa.
+    pub sealed_bulk_modulus_pa: f64,
 }
 
 /// The embedded displacement sensor and its ADC.
@@ -437,6 +439,7 @@ impl DeviceFile {
             1e-6,
         )?;
         c.range("adapter.switching_time_s", a.switching_time_s, 0.0, 1.0)?;
+        c.range("adapter.sealed_bulk_modulus_pa", a.sealed_bulk_modulus_pa, 1e5, 1e11)?;
 
         let sn = &self.sensor;
         c.range("sensor.adc_bits", sn.adc_bits as f64, 4.0, 24.0)?;

@@ -22,6 +22,9 @@
 use crate::control::{CellController, Channel, Controller, Rejected, Setpoint};
 use crate::io::{Commands, Sensors};
 
+/// Sinking speed that marks a touch, m/s.
+const SINK_RATE: f64 = 0.01;
+
 /// How a refresh schedules the columns.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Schedule {
@@ -55,6 +58,8 @@ pub struct RefreshSettings {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Phase {
     Idle,
+    /// A touch on the displayed surface: the hot columns are open under control.
+    Hot,
     /// Waiting for adapters to seal (thesis schedule only).
     Sealing,
     /// Waiting for the group's adapters to open.
@@ -84,6 +89,27 @@ pub struct SurfaceController {
     /// Exponential average of the measured heights (τ ≈ 10 ticks): settling is judged on it,
     /// not on single quantised, noisy samples.
     smoothed: Vec<f64>,
+    /// Its value one tick earlier.
+    smoothed_last: Vec<f64>,
+    /// Exponential average (τ ≈ 20 ticks) of the smoothed height's rate of change, m/s: a touch
+    /// sinks a pin at ≥ 10 mm/s, the sensor noise and the leak drift do not.
+    sink_rate: Vec<f64>,
+    /// Whether a shape is on display (the hot-area processor watches it).
+    displayed: bool,
+    /// Ticks each pin has looked pushed.
+    pushed_ticks: Vec<u32>,
+    /// Pins that reached their target in this refresh: only they can be judged touched.
+    settled_pin: Vec<bool>,
+    /// Pins in the hot area, and ticks since the hot area last looked untouched.
+    hot: Vec<bool>,
+    calm_ticks: u64,
+    /// A refresh interrupted by a touch, resumed after it.
+    interrupted: bool,
+    /// Hot areas detected.
+    touches: u64,
+    /// Recorded channels: the cell controller's, then `hot_area` (1 inside) and
+    /// `hot_area_weight_m` (how far each hot pin is pushed, for the centroid).
+    channels: Vec<Channel>,
     ticks: u64,
     refreshes: u64,
     last_refresh_ticks: u64,
@@ -93,7 +119,6 @@ impl SurfaceController {
     /// Wrap a cell controller for a `rows × cols` device.
     pub fn new(cell: CellController, rows: usize, cols: usize, settings: RefreshSettings) -> Self {
         Self {
-            cell,
             rows,
             cols,
             settings,
@@ -109,9 +134,128 @@ impl SurfaceController {
             settled_ticks: 0,
             open: vec![false; cols],
             smoothed: vec![0.0; rows * cols],
+            smoothed_last: vec![0.0; rows * cols],
+            sink_rate: vec![0.0; rows * cols],
+            displayed: false,
+            pushed_ticks: vec![0; rows * cols],
+            settled_pin: vec![false; rows * cols],
+            hot: vec![false; rows * cols],
+            calm_ticks: 0,
+            interrupted: false,
+            touches: 0,
+            channels: {
+                let mut channels = cell.channels().to_vec();
+                channels.push(Channel {
+                    name: "hot_area".to_string(),
+                    values: vec![0.0; rows * cols],
+                });
+                channels.push(Channel {
+                    name: "hot_area_weight_m".to_string(),
+                    values: vec![0.0; rows * cols],
+                });
+                channels
+            },
             ticks: 0,
             refreshes: 0,
             last_refresh_ticks: 0,
+            cell,
+        }
+    }
+
+    /// Hot areas detected since the controller started.
+    pub fn touches(&self) -> u64 {
+        self.touches
+    }
+
+    /// The hot-area processor (thesis 7.3.2), on a displayed, idle surface: a pin that reached
+    /// its target counts as touched when its smoothed height is more than the tolerance below
+    /// the target and sinking faster than 10 mm/s, for 5 ticks in a row. Returns whether a hot
+    /// area is (still) active.
+    fn watch(&mut self) -> bool {
+        let s = self.settings;
+        let mut any = false;
+        for i in 0..self.target.len() {
+            let below = self.target[i] - self.smoothed[i];
+            let sinking = self.sink_rate[i] < -SINK_RATE;
+            if below > s.tolerance_m && (sinking || self.hot[i]) {
+                self.pushed_ticks[i] = self.pushed_ticks[i].saturating_add(1);
+            } else if below <= 0.7 * s.tolerance_m {
+                self.pushed_ticks[i] = 0;
+            }
+            if self.pushed_ticks[i] >= 5 && !self.hot[i] && self.settled_pin[i] {
+                self.hot[i] = true;
+            }
+            any |= self.hot[i];
+        }
+        any
+    }
+
+    /// Open the hot columns and hold their pins at the shape (the haptic mode of a later
+    /// level will shape this response); release when the touch is over for 100 ms.
+    fn hot_area(&mut self, heights: &[f64], out: &mut Commands) {
+        let s = self.settings;
+        let cols = self.cols;
+        self.open.fill(false);
+        for i in 0..self.hot.len() {
+            if self.hot[i] {
+                self.open[i % cols] = true;
+            }
+        }
+        let lines = self.cell.lines();
+        let mut calm = true;
+        for r in 0..self.rows {
+            // The row valve serves the most pushed hot pin of its row.
+            let mut lead = None;
+            let mut worst = 0.0;
+            for c in 0..cols {
+                let i = r * cols + c;
+                if self.hot[i] && (self.target[i] - self.smoothed[i]).abs() >= worst {
+                    worst = (self.target[i] - self.smoothed[i]).abs();
+                    lead = Some(i);
+                }
+            }
+            // Every open pin of the row shares its channel: stop lifting once any of them
+            // would be lifted past its own target.
+            let overfull = (0..cols).any(|c| {
+                let i = r * cols + c;
+                self.open[c] && self.smoothed[i] - self.target[i] > 0.5 * s.tolerance_m
+            });
+            out.row_duty[r] = match lead {
+                Some(i) => {
+                    let error = self.target[i] - heights[i];
+                    let offset = if error > 0.0 {
+                        lines[i].up_offset
+                    } else {
+                        -lines[i].down_offset
+                    };
+                    let u = s.kp * error + if error.abs() > 0.5 * s.tolerance_m { offset } else { 0.0 };
+                    let u = u.clamp(-s.duty_limit, s.duty_limit);
+                    if u > 0.0 && overfull {
+                        0.0
+                    } else {
+                        u
+                    }
+                }
+                None => 0.0,
+            };
+            if worst > 0.7 * s.tolerance_m {
+                calm = false;
+            }
+        }
+        self.calm_ticks = if calm { self.calm_ticks + 1 } else { 0 };
+        if self.calm_ticks as f64 * s.dt >= 0.1 {
+            self.hot.fill(false);
+            self.pushed_ticks.fill(0);
+            self.open.fill(false);
+            out.row_duty.fill(0.0);
+            self.calm_ticks = 0;
+            if self.interrupted {
+                self.interrupted = false;
+                self.phase = Phase::Opening;
+                self.phase_ticks = u64::MAX;
+            } else {
+                self.phase = Phase::Idle;
+            }
         }
     }
 
@@ -214,8 +358,51 @@ impl SurfaceController {
         }
         self.open.fill(false);
         self.phase = Phase::Idle;
+        self.displayed = true;
         self.refreshes += 1;
         self.last_refresh_ticks = self.ticks;
+    }
+
+    /// Whether a pin of an already refreshed column (sealed, before the current group) is
+    /// being pushed.
+    fn done_columns_touched(&mut self) -> bool {
+        let (a, _) = if self.groups > 0 { self.group_columns() } else { (0, 0) };
+        let mut touched = false;
+        for k in 0..a {
+            let c = self.order[k];
+            for r in 0..self.rows {
+                let i = r * self.cols + c;
+                let below = self.target[i] - self.smoothed[i];
+                let sinking = self.sink_rate[i] < -SINK_RATE;
+                if self.settled_pin[i] && below > self.settings.tolerance_m && sinking {
+                    self.pushed_ticks[i] = self.pushed_ticks[i].saturating_add(1);
+                    if self.pushed_ticks[i] >= 5 {
+                        self.hot[i] = true;
+                        touched = true;
+                    }
+                } else {
+                    self.pushed_ticks[i] = 0;
+                }
+            }
+        }
+        touched
+    }
+
+    /// Copy the cell controller's channels and the hot area into the recorded channels.
+    fn publish(&mut self) {
+        let n = self.channels.len() - 2;
+        for (dst, src) in self.channels[..n].iter_mut().zip(self.cell.channels()) {
+            dst.values.copy_from_slice(&src.values);
+        }
+        let (hot, weight) = self.channels[n..].split_at_mut(1);
+        for i in 0..self.hot.len() {
+            hot[0].values[i] = if self.hot[i] { 1.0 } else { 0.0 };
+            weight[0].values[i] = if self.hot[i] {
+                (self.target[i] - self.smoothed[i]).max(0.0)
+            } else {
+                0.0
+            };
+        }
     }
 
     fn begin_group(&mut self) {
@@ -253,6 +440,10 @@ impl Controller for SurfaceController {
             }
             Setpoint::Refresh { schedule } => {
                 self.schedule = schedule;
+                self.displayed = false;
+                self.hot.fill(false);
+                self.settled_pin.fill(false);
+                self.pushed_ticks.fill(0);
                 self.checking = false;
                 self.ticks = 0;
                 self.groups = 0; // planned on the next update, from the heights then
@@ -263,7 +454,15 @@ impl Controller for SurfaceController {
             }
             Setpoint::StopAll => {
                 self.phase = Phase::Idle;
+                self.displayed = false;
+                self.hot.fill(false);
                 self.open.fill(false);
+                self.cell.accept(setpoint)
+            }
+            Setpoint::RowDuty { .. } | Setpoint::ColumnOpen { .. } | Setpoint::Track { .. } => {
+                // Direct control of valves or pins takes the surface off display.
+                self.displayed = false;
+                self.hot.fill(false);
                 self.cell.accept(setpoint)
             }
             _ => self.cell.accept(setpoint),
@@ -272,17 +471,52 @@ impl Controller for SurfaceController {
 
     fn update(&mut self, sensors: &Sensors, out: &mut Commands) {
         self.cell.update(sensors, out);
-        if self.phase == Phase::Idle {
+        let heights = &sensors.heights_m;
+        self.smoothed_last.copy_from_slice(&self.smoothed);
+        for (m, &h) in self.smoothed.iter_mut().zip(heights) {
+            *m += 0.1 * (h - *m);
+        }
+        let dt = self.settings.dt;
+        for i in 0..self.sink_rate.len() {
+            let rate = (self.smoothed[i] - self.smoothed_last[i]) / dt;
+            self.sink_rate[i] += 0.05 * (rate - self.sink_rate[i]);
+        }
+        self.publish();
+        if self.phase == Phase::Idle && !self.displayed {
             return;
         }
-        let heights = &sensors.heights_m;
+        if self.phase == Phase::Idle || self.phase == Phase::Hot {
+            if self.watch() {
+                if self.phase != Phase::Hot {
+                    self.touches += 1;
+                    self.phase = Phase::Hot;
+                    self.calm_ticks = 0;
+                }
+                out.row_duty.fill(0.0);
+                self.hot_area(heights, out);
+                out.column_open.copy_from_slice(&self.open);
+                self.publish();
+                return;
+            }
+            if self.phase == Phase::Idle {
+                out.row_duty.fill(0.0);
+                out.column_open.fill(false);
+                return;
+            }
+        }
         if self.phase_ticks == u64::MAX {
-            self.smoothed.copy_from_slice(heights);
             self.plan(heights);
             self.begin_group();
         }
-        for (m, &h) in self.smoothed.iter_mut().zip(heights) {
-            *m += 0.1 * (h - *m);
+        // During a refresh, a touch on the columns already done halts it (thesis 7.3.2).
+        if self.phase != Phase::Opening && self.done_columns_touched() {
+            self.interrupted = true;
+            self.touches += 1;
+            self.phase = Phase::Hot;
+            out.row_duty.fill(0.0);
+            self.hot_area(heights, out);
+            out.column_open.copy_from_slice(&self.open);
+            return;
         }
         self.ticks += 1;
         self.phase_ticks += 1;
@@ -290,7 +524,7 @@ impl Controller for SurfaceController {
         let wait = self.switch_ticks();
         out.row_duty.fill(0.0);
         match self.phase {
-            Phase::Idle => {}
+            Phase::Idle | Phase::Hot => {}
             Phase::Sealing => {
                 if self.phase_ticks >= wait {
                     self.set_open_group();
@@ -344,6 +578,13 @@ impl Controller for SurfaceController {
                 };
                 let timed_out = self.phase_ticks as f64 * s.dt > s.timeout_s;
                 if self.settled_ticks >= need.max(1) || timed_out {
+                    let (a, b) = self.group_columns();
+                    for k in a..b {
+                        for r in 0..self.rows {
+                            let i = r * self.cols + self.order[k];
+                            self.settled_pin[i] = (self.target[i] - self.smoothed[i]).abs() <= s.tolerance_m;
+                        }
+                    }
                     out.row_duty.fill(0.0);
                     self.next_group(heights);
                 }
@@ -353,11 +594,12 @@ impl Controller for SurfaceController {
     }
 
     fn channels(&self) -> &[Channel] {
-        self.cell.channels()
+        &self.channels
     }
 
     fn busy(&self) -> bool {
-        self.phase != Phase::Idle
+        // A hot area is the user's, not a task to wait for.
+        !matches!(self.phase, Phase::Idle | Phase::Hot)
     }
 }
 

@@ -32,7 +32,8 @@ pub struct PinModel {
     pub gravity: f64,
     /// Bottom-chamber capacitance with the adapter open (oil + membrane), m³/Pa.
     pub c1_open: f64,
-    /// Bottom-chamber capacitance with the adapter sealed (oil only), m³/Pa.
+    /// Bottom-chamber capacitance with the adapter sealed (oil and the air-backed membrane),
+    /// m³/Pa.
     pub c1_sealed: f64,
     /// Leakage past the piston, m³/(Pa·s).
     pub leakage: f64,
@@ -134,7 +135,8 @@ impl PinModel {
             smoothing_speed: p.friction_smoothing_speed_m_per_s,
             gravity: p.gravity_m_per_s2,
             c1_open: file.bottom_capacitance_m3_per_pa(),
-            c1_sealed: p.chamber_volume_m3 / file.fluid.bulk_modulus_pa,
+            c1_sealed: p.chamber_volume_m3
+                * (1.0 / file.fluid.bulk_modulus_pa + 1.0 / file.adapter.sealed_bulk_modulus_pa),
             leakage,
             supply: file.supply.supply_pressure_pa,
             ret: file.supply.return_pressure_pa,

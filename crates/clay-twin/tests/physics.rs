@@ -89,7 +89,11 @@ fn end_stops_hold_the_pin_inside_the_stroke() {
 fn a_sealed_pin_holds_its_height_with_a_small_drift() {
     let mut twin = Twin::new(&device(), 1, 1, 0).unwrap();
     twin.reset_pin(PinCoord { x: 0, y: 0 }, 0.024).unwrap();
-    // One minute sealed, with the valve trying to drain it: the adapter blocks the flow.
+    // Seal with the valve closed (the adapter follows after its switching time)…
+    for _ in 0..20 {
+        twin.step(&commands(0.0, false));
+    }
+    // …then one minute with the valve trying to drain it: the adapter blocks the flow.
     for _ in 0..60_000 {
         twin.step(&commands(-0.9, false));
     }

@@ -3,7 +3,8 @@
 For a fixed set of shapes (random, sphere cap, saddle, ramp, checkerboard), starting from every
 pin at rest on its bottom stop, the time to display each within ±0.5 mm and the final largest
 error of the true surface, for the thesis' column-by-column refresh and for the grouped schedule,
-with a frame strip of both. (The hot-area processor of 7.3.2 is not part of this report yet.)
+with a frame strip of both; then the hot-area processor (7.3.2): the latency from a fingertip's
+first contact to the hot area, and false contacts over 10 minutes of noisy steady state.
 """
 
 from __future__ import annotations
@@ -27,10 +28,51 @@ SHAPES = {
 SCHEDULES = {"column": "thesis, column by column", "grouped": "grouped (ours)"}
 
 
-def run(out, seed: int = 0, show_progress: bool = True) -> dict:
+def hot_area_latency(seed: int) -> dict:
+    """A flat fingertip descends at 20 mm/s onto the centre of a displayed sphere cap, presses
+    3 mm below the cap's top for 1 s and lifts: latency from first contact to the hot area,
+    the pins in it, its centroid, and the shape error after release."""
+    dev = Device.simulated(rows=5, cols=5, seed=seed)
+    target = shapes.sphere_cap(5, 5)
+    dev.display(target)
+    dev.clear_recording()
+    top = target[2, 2]
+    descend = (0.047 - (top - 0.003)) / 0.02
+    t = [0.0, descend, descend + 1.0, descend + 1.2, descend + 2.5]
+    h = [0.047, top - 0.003, top - 0.003, 0.047, 0.047]
+    dev.press((2, 2), 1.0, height=(t, h))
+    dev.run(t[-1])
+    rec = dev.recording()
+    contact = rec["contact_force_n"].sum(axis=1) > 0
+    hot = rec["hot_area"] > 0
+    k_contact, k_hot = int(np.argmax(contact)), int(np.argmax(hot.any(axis=1)))
+    weight = rec["hot_area_weight_m"][k_hot + 20]
+    ys, xs = np.divmod(np.arange(25), 5)
+    centroid = (float(np.sum(weight * xs) / weight.sum()), float(np.sum(weight * ys) / weight.sum())) if weight.sum() else None
+    return {"latency_s": float(rec["time_s"][k_hot] - rec["time_s"][k_contact]) if hot.any() else None,
+            "hot_pins": [int(i) + 1 for i in np.nonzero(hot.any(axis=0))[0]], "centroid_xy": centroid,
+            "released": bool(not hot[-1].any()),
+            "max_error_after_mm": float(np.max(np.abs(dev.truth().height_m - target)) * 1e3)}
+
+
+def false_contacts(seed: int, seconds: float) -> dict:
+    """A displayed sphere cap left alone: hot-area ticks and the drift of the sealed pins."""
+    dev = Device.simulated(rows=5, cols=5, seed=seed)
+    target = shapes.sphere_cap(5, 5)
+    dev.display(target)
+    dev.clear_recording()
+    dev.run(seconds)
+    rec = dev.recording()
+    hot = rec["hot_area"].any(axis=1)
+    events = int(np.sum(hot[1:] & ~hot[:-1]) + hot[0])
+    return {"seconds": seconds, "false_contacts": events, "hot_ticks": int(hot.sum()),
+            "max_drift_mm": float(np.max(np.abs(dev.truth().height_m - target)) * 1e3)}
+
+
+def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 600.0) -> dict:
     """Run the comparison; write ``report.md``, ``frames.png`` and ``metrics.json``."""
     folder = out_dir(out)
-    bar = progress(len(SHAPES) * len(SCHEDULES), "ch7-surface", show_progress)
+    bar = progress(len(SHAPES) * len(SCHEDULES) + 2, "ch7-surface", show_progress)
     results, frames = {}, {}
     for name, make in SHAPES.items():
         target = make()
@@ -45,6 +87,10 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
             ticks = np.linspace(0, len(rec) - 1, 5).astype(int)
             frames[(name, schedule)] = (rec["time_s"][ticks], rec["true_height_m"][ticks].reshape(-1, 5, 5), target)
             bar.update(1)
+    touch = hot_area_latency(seed)
+    bar.update(1)
+    idle = false_contacts(seed, idle_s)
+    bar.update(1)
     bar.close()
 
     fig, axes = plt.subplots(len(SHAPES) * 2, 6, figsize=(12, 2.0 * len(SHAPES) * 2))
@@ -79,9 +125,24 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
         "sealed, valves closed while adapters switch) and gains from three things: columns whose pins agree row by "
         "row are refreshed together; the dead band is compensated, so a pin is driven until it is inside the "
         "tolerance; and sealing one column and opening the next is one switch.", "",
+        "## Hot-area processor (7.3.2)", "",
+        "A pin that reached its target counts as touched when its smoothed height is more than 0.5 mm below "
+        "the target and sinking faster than 10 mm/s for 5 ticks; the hot columns then open and their pins are "
+        "held at the shape (the place where a haptic mode will plug in); when the area is calm for 100 ms the "
+        "columns seal again (a refresh interrupted by a touch restarts after it).", "",
+        _table(["measure", "value"], [
+            ["latency, first contact → hot area [ms]", f"{touch['latency_s'] * 1e3:.0f}" if touch["latency_s"] is not None else "not detected"],
+            ["pins in the hot area (ids)", ", ".join(map(str, touch["hot_pins"]))],
+            ["centroid (x, y) [pins]", "–" if touch["centroid_xy"] is None else f"({touch['centroid_xy'][0]:.2f}, {touch['centroid_xy'][1]:.2f})"],
+            ["released after the finger lifts", "yes" if touch["released"] else "no"],
+            ["largest shape error after release [mm]", f"{touch['max_error_after_mm']:.2f}"],
+            [f"false contacts in {idle['seconds']:.0f} s of steady state", str(idle["false_contacts"])],
+            [f"largest drift of the sealed shape after {idle['seconds']:.0f} s [mm]", f"{idle['max_drift_mm']:.2f}"],
+        ]), "",
     ]
     (folder / "report.md").write_text("\n".join(report) + "\n")
     metrics = {"experiment": "reproduce-ch7-surface", "seed": seed,
-               "results": {f"{n}/{s}": v for (n, s), v in results.items()}}
+               "results": {f"{n}/{s}": v for (n, s), v in results.items()},
+               "hot_area": touch, "steady_state": idle}
     write_metrics(folder, metrics)
     return metrics
