@@ -57,7 +57,9 @@ def test_display_rejects_bad_shapes_and_keeps_the_surface(heights, words):
 def test_display_can_clip_and_says_so():
     dev = Device.simulated(rows=5, cols=5, seed=0)
     result = dev.display(np.full((5, 5), 0.06), clip=True)
-    assert result["clipped"] and np.all(result["target_m"] == 0.048)
+    assert result["clipped"] == 25 and np.all(result["target_m"] == 0.048)
+    event = dev.recording().meta["events"][-1]
+    assert event["event"] == "display" and event["clip"] and event["pins_clipped"] == 25
     with pytest.raises(ValueError, match="schedule"):
         dev.display(shapes.plane(5, 5), schedule="fast")
 

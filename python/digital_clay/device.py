@@ -82,6 +82,8 @@ class Device:
         self._params = params
         self._seed = seed
         self._gains = [dict(DEFAULT_GAINS) for _ in range(runtime.rows * runtime.cols)]
+        #: API-level events (displays, clipping) kept with the recording's metadata.
+        self._events: list[dict] = []
         self._estimator = self.estimators[0] if "lae" not in self.estimators else "lae"
         self._rt.use_estimator(self._estimator)
 
@@ -278,19 +280,25 @@ class Device:
         ``schedule`` is ``"grouped"`` (agreeing columns together, dead-band-compensated P,
         pipelined adapter switching) or ``"column"`` (the thesis' column by column). Wrong
         shape, NaN/inf or out-of-range heights raise ``ValueError``; ``clip=True`` clips instead
-        (the clipped values are what is displayed and returned). Returns the time the refresh
-        took (s), the displayed targets and the largest error of the measured surface (m).
+        (the clipped values are what is displayed and returned, and the recording's
+        ``meta["events"]`` says how many pins were clipped). Returns the time the refresh took
+        (s), the displayed targets, the number of clipped pins and the largest error of the
+        measured surface (m).
         """
         from .shapes import validate
 
         stroke = self._params["pin"]["stroke_m"]
         target = validate(heights, self.rows, self.cols, stroke=stroke, clip=clip)
+        clipped = int(np.sum(target != np.asarray(heights, dtype=float))) if clip else 0
         if schedule not in ("grouped", "column"):
             raise ValueError(f"schedule must be 'grouped' or 'column', got {schedule!r}")
         timeout_s = _finite_number("timeout_s", timeout_s, 0.0, 1e5)
+        start = self.time
         ticks = self._rt.display(target.ravel().tolist(), schedule, int(round(timeout_s / self.period_s)))
+        self._events.append({"event": "display", "time_s": start, "seconds": ticks * self.period_s,
+                             "schedule": schedule, "clip": bool(clip), "pins_clipped": clipped})
         measured = self.shape()
-        return {"seconds": ticks * self.period_s, "target_m": target, "clipped": bool(clip),
+        return {"seconds": ticks * self.period_s, "target_m": target, "clipped": clipped,
                 "max_error_m": float(np.max(np.abs(measured - target)))}
 
     def press(self, center: tuple[float, float], radius_pins: float, height, stiffness: float | None = None,
@@ -403,7 +411,8 @@ class Device:
         cols = self._rt.recording()
         dropped = int(cols.pop("dropped_ticks"))
         meta = {"device": self._params["device"]["name"], "rows": self.rows, "cols": self.cols,
-                "seed": self._seed, "period_s": self.period_s, "dropped_ticks": dropped}
+                "seed": self._seed, "period_s": self.period_s, "dropped_ticks": dropped,
+                "events": [dict(e) for e in self._events]}
         return Recording(cols, meta)
 
     def set_recording(self, on: bool) -> None:
