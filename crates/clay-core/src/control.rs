@@ -223,8 +223,9 @@ impl Controller for OpenLoop {
 /// The cell level: per-pin open-loop, displacement or velocity control, fed by a bank of
 /// velocity estimators that all run every tick (so a recording holds every estimate).
 ///
-/// Row `r` drives pin `(0, r)`: with one column each row valve has one pin. Choosing which pin
-/// of a row a matrix-driven row valve serves is the surface level's job.
+/// Row `r`'s closed loops act on pin `(0, r)`: with one column each row valve has one pin. On
+/// an array the surface level ([`crate::surface::SurfaceController`]) decides which pins a row
+/// valve serves and overrides the row duties while it refreshes or holds a hot area.
 pub struct CellController {
     rows: usize,
     cols: usize,

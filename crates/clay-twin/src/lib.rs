@@ -8,6 +8,10 @@
 //! states `(p1, y, v)` are integrated with classical Runge–Kutta between those events, so a
 //! PWM edge never falls inside an integration step.
 //!
+//! The matrix drive: row valve `r` feeds a row channel shared by the pins of row `r` whose
+//! column adapters are open; the channel is a quasi-static node (flows balance at every stage).
+//! Column adapters follow their valves after a switching time.
+//!
 //! Controllers never see this type: they see the twin through the runtime's `Device` trait.
 
 // Struct-of-arrays loops index several per-pin arrays with one pin index.
@@ -41,7 +45,7 @@ fn carrier_phase(t: f64, period: f64) -> f64 {
 /// Why a twin could not be built or changed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum TwinError {
-    /// A size is zero or too large, or the drive topology is not simulated.
+    /// A size is zero or too large.
     #[error("{0}")]
     Shape(String),
     /// A pin coordinate is outside the device.
