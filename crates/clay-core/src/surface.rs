@@ -20,10 +20,20 @@
 //! settle within its time-out moves on with the pins where they are.
 
 use crate::control::{CellController, Channel, Controller, Rejected, Setpoint};
+use crate::estimators::DutyLine;
 use crate::io::{Commands, Sensors};
 
 /// Sinking speed that marks a touch, m/s.
 const SINK_RATE: f64 = 0.01;
+
+/// The duty at which a pin starts to move towards an error of this sign (its dead band).
+fn dead_band_offset(error: f64, line: &DutyLine) -> f64 {
+    if error > 0.0 {
+        line.up_offset
+    } else {
+        -line.down_offset
+    }
+}
 
 /// How a refresh schedules the columns.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -223,11 +233,7 @@ impl SurfaceController {
             out.row_duty[r] = match lead {
                 Some(i) => {
                     let error = self.target[i] - heights[i];
-                    let offset = if error > 0.0 {
-                        lines[i].up_offset
-                    } else {
-                        -lines[i].down_offset
-                    };
+                    let offset = dead_band_offset(error, &lines[i]);
                     let u = s.kp * error + if error.abs() > 0.5 * s.tolerance_m { offset } else { 0.0 };
                     let u = u.clamp(-s.duty_limit, s.duty_limit);
                     if u > 0.0 && overfull {
@@ -553,12 +559,7 @@ impl Controller for SurfaceController {
                     let mut u = kp * error;
                     if grouped && error.abs() > 0.5 * s.tolerance_m {
                         // Dead-band compensation: the duty at which this pin starts to move.
-                        let offset = if error > 0.0 {
-                            lines[i].up_offset
-                        } else {
-                            -lines[i].down_offset
-                        };
-                        u += offset;
+                        u += dead_band_offset(error, &lines[i]);
                     }
                     out.row_duty[r] = u.clamp(-s.duty_limit, s.duty_limit);
                     // The group is judged on its lead pins (those driven); the check pass fixes
