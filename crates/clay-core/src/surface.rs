@@ -331,7 +331,7 @@ impl SurfaceController {
     }
 
     /// Begin the refresh's next group, or finish.
-    fn next_group(&mut self, heights: &[f64]) {
+    fn next_group(&mut self) {
         self.group += 1;
         if self.group < self.groups {
             self.begin_group();
@@ -340,7 +340,6 @@ impl SurfaceController {
         // A grouped pass ends with a check: columns left outside the tolerance are redone one
         // by one; the thesis schedule and the check pass itself end here.
         let tol = 0.7 * self.settings.tolerance_m;
-        let _ = heights;
         if self.schedule == Schedule::Grouped && !self.checking {
             let mut bad = 0;
             for c in 0..self.cols {
@@ -587,7 +586,7 @@ impl Controller for SurfaceController {
                         }
                     }
                     out.row_duty.fill(0.0);
-                    self.next_group(heights);
+                    self.next_group();
                 }
             }
         }

@@ -520,15 +520,8 @@ impl SimRuntime {
                 self.rows
             )));
         }
-        if let Some((i, d)) = duty
-            .iter()
-            .enumerate()
-            .find(|(_, d)| !(d.is_finite() && d.abs() <= 1.0))
-        {
-            return Err(PyValueError::new_err(format!(
-                "row_duty[{i}] = {d} is not allowed: duties are fractions in [-1, 1] (positive = supply, negative = sink)"
-            )));
-        }
+        // One tick's worth of duties: the same value rules as a profile.
+        self.check_duty_profile(&duty)?;
         let sender = &self.sender;
         for (row, &duty) in duty.iter().enumerate() {
             sender
@@ -554,33 +547,6 @@ impl SimRuntime {
                 .map_err(|_| PyRuntimeError::new_err("the command queue is full; the loop is not draining it"))?;
         }
         Ok(())
-    }
-
-    /// The last sensor sample (what a controller sees).
-    fn read<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let (time, heights, line) = {
-            let mut state = self
-                .state
-                .lock()
-                .map_err(|_| PyRuntimeError::new_err("lock poisoned"))?;
-            match &mut *state {
-                State::Idle(rt) => {
-                    let s = rt.sensors();
-                    (s.time_s, s.heights_m.clone(), s.line_pressure_pa)
-                }
-                State::Running(_) => {
-                    return Err(PyRuntimeError::new_err(
-                        "read() while running on the wall clock: use snapshot()",
-                    ));
-                }
-                State::Poisoned => return Err(PyRuntimeError::new_err("the device was lost")),
-            }
-        };
-        let d = PyDict::new(py);
-        d.set_item("time_s", time)?;
-        d.set_item("heights_m", PyArray1::from_vec(py, heights))?;
-        d.set_item("line_pressure_pa", line)?;
-        Ok(d)
     }
 
     /// Sample the sensors now, outside the loop (advances nothing).

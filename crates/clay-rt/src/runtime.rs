@@ -352,7 +352,7 @@ impl<D: Device> Runtime<D> {
     pub fn run_until_idle(&mut self, max_ticks: u64) -> u64 {
         let mut ran = 0;
         while ran < max_ticks {
-            if self.recording && self.recorder.len() >= self.recorder_capacity_hint() {
+            if self.recording && self.recorder.len() >= self.recorder.capacity() {
                 self.recorder.reserve(1000);
             }
             self.tick(false, self.period, 0);
@@ -362,10 +362,6 @@ impl<D: Device> Runtime<D> {
             }
         }
         ran
-    }
-
-    fn recorder_capacity_hint(&self) -> usize {
-        self.recorder.capacity()
     }
 
     /// Run up to `ticks` ticks paced by the wall clock, until `stop` is set. Returns the
