@@ -170,6 +170,36 @@ def test_wall_clock_loop_reports_jitter_and_takes_commands():
         dev.stop_realtime()
 
 
+def test_a_running_device_displays_takes_a_finger_and_publishes_its_signals():
+    import time
+
+    dev = Device.simulated(rows=3, cols=3, seed=4)
+    dev.set_recording(False)
+    assert "contact_force_n" in dev.signal_names and "force_estimate_ekf_n" in dev.signal_names
+    dev.start_realtime(seconds=20.0)
+    try:
+        result = dev.display(np.full((3, 3), 0.01))
+        assert result["seconds"] is None  # queued for the running loop
+        deadline = time.monotonic() + 15.0
+        while time.monotonic() < deadline:
+            time.sleep(0.1)
+            snap = dev.snapshot()
+            if not snap["busy"] and np.all(np.abs(snap["heights_m"] - 0.01) < 0.6e-3):
+                break
+        assert np.all(np.abs(snap["heights_m"] - 0.01) < 0.6e-3), snap["heights_m"]
+        assert np.allclose(snap["signals"]["display_target_m"], 0.01)
+        dev.set_environment((1, 1), "finger", force=0.5)  # through the loop's environment queue
+        with pytest.raises(ValueError, match="finger force"):
+            dev.set_environment((0, 0), "finger", force=100.0)
+        time.sleep(0.2)
+        assert dev.snapshot()["signals"]["contact_force_n"][1, 1] == 0.5
+        dev.stop_all()
+        time.sleep(0.1)
+        assert not any(dev.snapshot()["column_open"])
+    finally:
+        dev.stop_realtime()
+
+
 def test_the_matrix_drive_moves_only_the_open_columns():
     dev = Device.simulated(rows=5, cols=5, seed=2)
     dev.open_loop(row_duty=[0.0] * 5, column_open=[False, False, True, False, False])

@@ -275,15 +275,19 @@ class Device:
 
     def display(self, heights, schedule: str = "grouped", clip: bool = False, timeout_s: float = 60.0) -> dict:
         """Show a shape: ``heights`` (m, shape ``(rows, cols)``, within ``[0, stroke]``) through
-        the matrix drive, advancing virtual time until the refresh is done.
+        the matrix drive.
 
         ``schedule`` is ``"grouped"`` (agreeing columns together, dead-band-compensated P,
         pipelined adapter switching) or ``"column"`` (the thesis' column by column). Wrong
         shape, NaN/inf or out-of-range heights raise ``ValueError``; ``clip=True`` clips instead
         (the clipped values are what is displayed and returned, and the recording's
-        ``meta["events"]`` says how many pins were clipped). Returns the time the refresh took
-        (s), the displayed targets, the number of clipped pins and the largest error of the
-        measured surface (m).
+        ``meta["events"]`` says how many pins were clipped).
+
+        In virtual time this advances time until the refresh is done and returns the time it
+        took (s), the displayed targets, the number of clipped pins and the largest error of
+        the measured surface (m). While the wall-clock loop runs (:meth:`start_realtime`) the
+        refresh is queued for the loop and the call returns at once with ``seconds`` and
+        ``max_error_m`` set to ``None``; :meth:`snapshot` shows its progress (``busy``).
         """
         from .shapes import validate
 
@@ -294,12 +298,25 @@ class Device:
             raise ValueError(f"schedule must be 'grouped' or 'column', got {schedule!r}")
         timeout_s = _finite_number("timeout_s", timeout_s, 0.0, 1e5)
         start = self.time
+        event = {"event": "display", "time_s": start, "schedule": schedule, "clip": bool(clip),
+                 "pins_clipped": clipped}
+        if self.running:
+            self._rt.display_queued(target.ravel().tolist(), schedule)
+            self._events.append({**event, "seconds": None})
+            return {"seconds": None, "target_m": target, "clipped": clipped, "max_error_m": None}
         ticks = self._rt.display(target.ravel().tolist(), schedule, int(round(timeout_s / self.period_s)))
-        self._events.append({"event": "display", "time_s": start, "seconds": ticks * self.period_s,
-                             "schedule": schedule, "clip": bool(clip), "pins_clipped": clipped})
+        self._events.append({**event, "seconds": ticks * self.period_s})
         measured = self.shape()
         return {"seconds": ticks * self.period_s, "target_m": target, "clipped": clipped,
                 "max_error_m": float(np.max(np.abs(measured - target)))}
+
+    def stop_all(self) -> None:
+        """The safe state: every row valve closed, every column sealed (the pins hold where
+        they are), the surface level and every pin controller idle. Takes effect at the next
+        tick."""
+        self._rt.stop_all()
+        self._rt.set_column_open([False] * self.cols)
+        self._events.append({"event": "stop_all", "time_s": self.time})
 
     def press(self, center: tuple[float, float], radius_pins: float, height, stiffness: float | None = None,
               damping: float | None = None) -> list[tuple[int, int]]:
@@ -429,11 +446,18 @@ class Device:
 
     # --- wall clock ---------------------------------------------------------------------
 
-    def start_realtime(self, seconds: float = 3600.0) -> None:
+    def start_realtime(self, seconds: float = 3600.0, record_seconds: float = 60.0) -> None:
         """Run the loop on its own thread, paced by the wall clock, for at most ``seconds``.
-        Commands (:meth:`open_loop`) still work; :meth:`snapshot` shows the latest state."""
+
+        Commands (:meth:`open_loop`, :meth:`display`, :meth:`set_environment`, :meth:`press`,
+        :meth:`stop_all`) still work and reach the loop through lock-free queues;
+        :meth:`snapshot` shows the latest state. If recording is on, room for the first
+        ``record_seconds`` is reserved now (a tick never allocates); later ticks are counted as
+        dropped (``recording().meta["dropped_ticks"]``).
+        """
         seconds = _finite_number("seconds", seconds, 0.0, 1e7)
-        self._rt.start_realtime(int(round(seconds / self.period_s)))
+        record_seconds = _finite_number("record_seconds", record_seconds, 0.0, 3600.0)
+        self._rt.start_realtime(int(round(seconds / self.period_s)), int(round(record_seconds / self.period_s)))
 
     def stop_realtime(self) -> dict:
         """Stop the wall-clock loop; returns its timing statistics (period, lateness, busy
@@ -445,8 +469,19 @@ class Device:
         """Whether the wall-clock loop is running."""
         return self._rt.is_running()
 
+    @property
+    def signal_names(self) -> list[str]:
+        """Names (with units) of the per-pin signals in :meth:`snapshot`: the true height and
+        contact force (NaN on hardware), then every controller channel (estimates, targets,
+        force estimates, hot area)."""
+        return list(self._rt.signal_names())
+
     def snapshot(self) -> dict:
-        """Latest measured heights (m), row duties and time, safe to call while running."""
+        """The loop's latest state, safe to call while it runs: ``time_s``, ``heights_m``
+        (``(rows, cols)``), ``line_pressure_pa``, ``row_duty``, ``column_open``, ``busy`` (a
+        refresh under way) and ``signals``, a dict of ``(rows, cols)`` arrays named as
+        :attr:`signal_names`."""
         s = self._rt.snapshot()
         s["heights_m"] = s["heights_m"].reshape(self.rows, self.cols)
+        s["signals"] = {k: v.reshape(self.rows, self.cols) for k, v in s["signals"].items()}
         return s

@@ -117,7 +117,8 @@ pub struct SurfaceController {
     interrupted: bool,
     /// Hot areas detected.
     touches: u64,
-    /// Recorded channels: the cell controller's, then `hot_area` (1 inside) and
+    /// Recorded channels: the cell controller's, then `display_target_m` (the surface's
+    /// target height, NaN when no shape is shown), `hot_area` (1 inside) and
     /// `hot_area_weight_m` (how far each hot pin is pushed, for the centroid).
     channels: Vec<Channel>,
     ticks: u64,
@@ -155,6 +156,10 @@ impl SurfaceController {
             touches: 0,
             channels: {
                 let mut channels = cell.channels().to_vec();
+                channels.push(Channel {
+                    name: "display_target_m".to_string(),
+                    values: vec![f64::NAN; rows * cols],
+                });
                 channels.push(Channel {
                     name: "hot_area".to_string(),
                     values: vec![0.0; rows * cols],
@@ -395,12 +400,15 @@ impl SurfaceController {
 
     /// Copy the cell controller's channels and the hot area into the recorded channels.
     fn publish(&mut self) {
-        let n = self.channels.len() - 2;
+        let n = self.channels.len() - 3;
         for (dst, src) in self.channels[..n].iter_mut().zip(self.cell.channels()) {
             dst.values.copy_from_slice(&src.values);
         }
-        let (hot, weight) = self.channels[n..].split_at_mut(1);
+        let showing = self.displayed || self.phase != Phase::Idle;
+        let (target, rest) = self.channels[n..].split_at_mut(1);
+        let (hot, weight) = rest.split_at_mut(1);
         for i in 0..self.hot.len() {
+            target[0].values[i] = if showing { self.target[i] } else { f64::NAN };
             hot[0].values[i] = if self.hot[i] { 1.0 } else { 0.0 };
             weight[0].values[i] = if self.hot[i] {
                 (self.target[i] - self.smoothed[i]).max(0.0)

@@ -7,6 +7,7 @@ use clay_core::control::{CellController, Gains, Mode, Setpoint};
 use clay_core::params::DeviceFile;
 use clay_core::surface::{RefreshSettings, Schedule, SurfaceController};
 use clay_core::PinCoord;
+use clay_rt::device::EnvironmentSender;
 use clay_rt::recorder::{PIN_COLUMNS, ROW_COLUMNS, TICK_COLUMNS};
 use clay_rt::{CommandSender, Counters, JitterReport, RealtimeThread, Runtime, SimDevice, Snapshot};
 use clay_twin::{Environment, Profile, Twin};
@@ -168,7 +169,9 @@ struct SimRuntime {
     cols: usize,
     models_json: String,
     estimators: Vec<String>,
+    period: f64,
     sender: CommandSender,
+    environments: EnvironmentSender,
     snapshot: Arc<Snapshot>,
     counters: Arc<Counters>,
 }
@@ -253,14 +256,47 @@ impl SimRuntime {
         Ok(PinCoord { x, y })
     }
 
+    /// Install an environment: at once on the idle twin, through the loop's environment queue
+    /// while the wall-clock loop runs (checked here either way).
     fn set_env(&self, x: usize, y: usize, env: Environment) -> PyResult<()> {
         let coord = self.coord(x, y)?;
-        self.with_idle(|rt| {
-            rt.device_mut()
+        let mut state = self
+            .state
+            .lock()
+            .map_err(|_| PyRuntimeError::new_err("device state lock poisoned"))?;
+        match &mut *state {
+            State::Idle(rt) => rt
+                .device_mut()
                 .twin_mut()
                 .set_environment(coord, env)
-                .map_err(value_error)
-        })
+                .map_err(value_error),
+            State::Running(_) => self.environments.send(coord, env).map_err(value_error),
+            State::Poisoned => Err(PyRuntimeError::new_err("the device was lost by an earlier failure")),
+        }
+    }
+
+    /// Queue the display targets (flattened `(rows, cols)`, m) and a refresh with `schedule`.
+    fn queue_refresh(&self, heights: &[f64], schedule: &str) -> PyResult<()> {
+        let pins = self.rows * self.cols;
+        if heights.len() != pins {
+            return Err(PyValueError::new_err(format!(
+                "display needs {pins} heights, got {}",
+                heights.len()
+            )));
+        }
+        let schedule = match schedule {
+            "column" => Schedule::ColumnByColumn,
+            "grouped" => Schedule::Grouped,
+            other => {
+                return Err(PyValueError::new_err(format!(
+                    "schedule must be \"column\" (thesis) or \"grouped\", got {other:?}"
+                )))
+            }
+        };
+        for (pin, &height) in heights.iter().enumerate() {
+            self.send(Setpoint::DisplayTarget { pin, height })?;
+        }
+        self.send(Setpoint::Refresh { schedule })
     }
 }
 
@@ -308,6 +344,8 @@ impl SimRuntime {
         let controller = SurfaceController::new(cell, rows, cols, settings);
         let runtime = Runtime::new(SimDevice::new(twin), Box::new(controller), period);
         Ok(Self {
+            period,
+            environments: runtime.device().environment_sender(),
             sender: runtime.sender(),
             snapshot: runtime.snapshot(),
             counters: runtime.counters(),
@@ -333,14 +371,21 @@ impl SimRuntime {
 
     /// Loop period, s.
     #[getter]
-    fn period_s(&self) -> PyResult<f64> {
-        self.with_idle(|rt| Ok(rt.period()))
+    fn period_s(&self) -> f64 {
+        self.period
     }
 
-    /// Device time, s.
+    /// Device time, s (while the wall-clock loop runs: the time of its latest tick).
     #[getter]
     fn time_s(&self) -> PyResult<f64> {
-        self.with_idle(|rt| Ok(rt.device().twin().time()))
+        let state = self
+            .state
+            .lock()
+            .map_err(|_| PyRuntimeError::new_err("device state lock poisoned"))?;
+        match &*state {
+            State::Idle(rt) => Ok(rt.device().twin().time()),
+            _ => Ok(self.snapshot.read().time_s),
+        }
     }
 
     /// Per-pin resolved parameters that differ between pins, as JSON.
@@ -488,27 +533,19 @@ impl SimRuntime {
     /// (`"column"`: the thesis' column by column; `"grouped"`: ours), running virtual time
     /// until the refresh is done or `max_ticks` passed; returns the ticks run.
     fn display(&self, py: Python<'_>, heights: Vec<f64>, schedule: &str, max_ticks: u64) -> PyResult<u64> {
-        let pins = self.rows * self.cols;
-        if heights.len() != pins {
-            return Err(PyValueError::new_err(format!(
-                "display needs {pins} heights, got {}",
-                heights.len()
-            )));
-        }
-        let schedule = match schedule {
-            "column" => Schedule::ColumnByColumn,
-            "grouped" => Schedule::Grouped,
-            other => {
-                return Err(PyValueError::new_err(format!(
-                    "schedule must be \"column\" (thesis) or \"grouped\", got {other:?}"
-                )))
-            }
-        };
-        for (pin, &height) in heights.iter().enumerate() {
-            self.send(Setpoint::DisplayTarget { pin, height })?;
-        }
-        self.send(Setpoint::Refresh { schedule })?;
+        self.with_idle(|_| Ok(()))?;
+        self.queue_refresh(&heights, schedule)?;
         self.with_idle(|rt| Ok(py.detach(|| rt.run_until_idle(max_ticks))))
+    }
+
+    /// Queue a refresh to `heights` without running time: what the wall-clock loop does next.
+    fn display_queued(&self, heights: Vec<f64>, schedule: &str) -> PyResult<()> {
+        self.queue_refresh(&heights, schedule)
+    }
+
+    /// Every row valve closed, every column sealed, the surface level and every pin idle.
+    fn stop_all(&self) -> PyResult<()> {
+        self.send(Setpoint::StopAll)
     }
 
     /// Queue raw signed duties for every row (fractions in [-1, 1]).
@@ -714,14 +751,18 @@ impl SimRuntime {
         Ok(d)
     }
 
-    /// Start the wall-clock loop on its own thread for at most `ticks` ticks.
-    fn start_realtime(&self, ticks: u64) -> PyResult<()> {
+    /// Start the wall-clock loop on its own thread for at most `ticks` ticks, with room to
+    /// record `record_ticks` of them (if recording is on; later ticks count as dropped).
+    fn start_realtime(&self, ticks: u64, record_ticks: u64) -> PyResult<()> {
         let mut state = self
             .state
             .lock()
             .map_err(|_| PyRuntimeError::new_err("lock poisoned"))?;
         match std::mem::replace(&mut *state, State::Poisoned) {
-            State::Idle(rt) => {
+            State::Idle(mut rt) => {
+                if rt.is_recording() {
+                    rt.recorder_mut().reserve(record_ticks.min(ticks) as usize);
+                }
                 let thread = RealtimeThread::spawn(*rt, ticks)
                     .map_err(|e| PyRuntimeError::new_err(format!("could not start the loop thread: {e}")))?;
                 *state = State::Running(thread);
@@ -764,13 +805,29 @@ impl SimRuntime {
         }
     }
 
-    /// The latest heights, duties and time; readable while the wall-clock loop runs.
+    /// Names of the per-pin signals of [`SimRuntime::snapshot`] (true state, then controller
+    /// channels), with units.
+    fn signal_names(&self) -> Vec<String> {
+        self.snapshot.signal_names().to_vec()
+    }
+
+    /// The latest state of the loop, readable while the wall-clock loop runs: time (s),
+    /// measured heights (m), supply-line pressure (Pa), row duties, open columns, whether a
+    /// refresh is under way, and every per-pin signal by name.
     fn snapshot<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let data = self.snapshot.read();
         let d = PyDict::new(py);
         d.set_item("time_s", data.time_s)?;
+        d.set_item("line_pressure_pa", data.line_pressure_pa)?;
+        d.set_item("busy", data.busy)?;
         d.set_item("heights_m", PyArray1::from_vec(py, data.heights_m))?;
         d.set_item("row_duty", PyArray1::from_vec(py, data.duty))?;
+        d.set_item("column_open", data.column_open)?;
+        let signals = PyDict::new(py);
+        for (name, values) in self.snapshot.signal_names().iter().zip(data.signals) {
+            signals.set_item(name, PyArray1::from_vec(py, values))?;
+        }
+        d.set_item("signals", signals)?;
         Ok(d)
     }
 }

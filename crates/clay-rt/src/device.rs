@@ -1,7 +1,12 @@
 //! The device interface the loop talks to, and the simulated device over the twin.
 
-use clay_core::{Commands, Sensors};
-use clay_twin::{Truth, Twin};
+use clay_core::{Commands, PinCoord, Sensors};
+use clay_twin::{Environment, Truth, Twin, TwinError};
+use crossbeam_queue::ArrayQueue;
+use std::sync::Arc;
+
+/// How many environment changes can wait for the loop at once.
+const ENVIRONMENT_QUEUE_CAPACITY: usize = 1024;
 
 /// A device: something with pins that can be read and commanded once per tick.
 ///
@@ -25,11 +30,38 @@ pub trait Device: Send {
     }
 }
 
-/// A [`Device`] backed by the physics twin.
+/// Environment changes for a running [`SimDevice`]: checked on the caller's thread, installed
+/// by the loop at the start of its next `advance`, and the replaced environments handed back
+/// so that their memory is freed here, never inside a tick.
 #[derive(Debug, Clone)]
+pub struct EnvironmentSender {
+    incoming: Arc<ArrayQueue<(usize, Environment)>>,
+    retired: Arc<ArrayQueue<Environment>>,
+    checker: Arc<Twin>,
+}
+
+impl EnvironmentSender {
+    /// Check `env` for pin `coord` and queue it for the loop. Errors name what was wrong; a
+    /// full queue (the loop is not running) is an error too.
+    pub fn send(&self, coord: PinCoord, env: Environment) -> Result<(), String> {
+        // Free what the loop has replaced since the last call.
+        while self.retired.pop().is_some() {}
+        self.checker
+            .check_environment(coord, &env)
+            .map_err(|e: TwinError| e.to_string())?;
+        let index = coord.y * self.checker.cols() + coord.x;
+        self.incoming
+            .push((index, env))
+            .map_err(|_| "too many environment changes are waiting; the loop is not running".to_string())
+    }
+}
+
+/// A [`Device`] backed by the physics twin.
+#[derive(Debug)]
 pub struct SimDevice {
     twin: Twin,
     commands: Commands,
+    environments: EnvironmentSender,
 }
 
 impl SimDevice {
@@ -37,7 +69,25 @@ impl SimDevice {
     pub fn new(twin: Twin) -> Self {
         let mut commands = Commands::safe(twin.rows(), twin.cols());
         commands.column_open.fill(true);
-        Self { twin, commands }
+        Self::with_commands(twin, commands)
+    }
+
+    fn with_commands(twin: Twin, commands: Commands) -> Self {
+        let environments = EnvironmentSender {
+            incoming: Arc::new(ArrayQueue::new(ENVIRONMENT_QUEUE_CAPACITY)),
+            retired: Arc::new(ArrayQueue::new(ENVIRONMENT_QUEUE_CAPACITY)),
+            checker: Arc::new(twin.clone()),
+        };
+        Self {
+            twin,
+            commands,
+            environments,
+        }
+    }
+
+    /// A handle that changes environments from any thread, also while the loop runs.
+    pub fn environment_sender(&self) -> EnvironmentSender {
+        self.environments.clone()
     }
 
     /// The twin, for setting environments and reading parameters.
@@ -48,6 +98,13 @@ impl SimDevice {
     /// The twin, mutably.
     pub fn twin_mut(&mut self) -> &mut Twin {
         &mut self.twin
+    }
+}
+
+/// A clone has its own environment queue (changes sent to one do not reach the other).
+impl Clone for SimDevice {
+    fn clone(&self) -> Self {
+        Self::with_commands(self.twin.clone(), self.commands.clone())
     }
 }
 
@@ -69,6 +126,12 @@ impl Device for SimDevice {
     }
 
     fn advance(&mut self, period_s: f64) {
+        while let Some((index, env)) = self.environments.incoming.pop() {
+            let old = self.twin.install_environment(index, env);
+            // The retired queue is as large as the incoming one and emptied by every send, so
+            // it has room; if not, the old environment is dropped here.
+            let _ = self.environments.retired.push(old);
+        }
         // The twin steps in whole ticks of its own period; a longer span (skipped ticks of the
         // wall-clock loop) is covered by as many ticks as fit.
         let tick = self.twin.tick_period();

@@ -198,6 +198,7 @@ impl<D: Device> Runtime<D> {
         let pins = rows * cols;
         let mut recorder = Recorder::new(pins, rows);
         recorder.set_channels(controller.channels().iter().map(|c| c.name.clone()));
+        let snapshot = Snapshot::new(pins, rows, cols, controller.channels().iter().map(|c| c.name.clone()));
         Self {
             device,
             controller,
@@ -207,7 +208,7 @@ impl<D: Device> Runtime<D> {
             recorder,
             recording: true,
             stats: Arc::new(StatsRing::new(4096)),
-            snapshot: Arc::new(Snapshot::new(pins, rows)),
+            snapshot: Arc::new(snapshot),
             counters: Arc::new(Counters::default()),
             period: period_s,
             tick_index: 0,
@@ -225,10 +226,16 @@ impl<D: Device> Runtime<D> {
     }
 
     /// Replace the controller (between runs). The recording restarts with the new
-    /// controller's channels.
+    /// controller's channels, and so does the snapshot: take [`Runtime::snapshot`] again.
     pub fn set_controller(&mut self, controller: Box<dyn Controller>) {
-        self.recorder
-            .set_channels(controller.channels().iter().map(|c| c.name.clone()));
+        let names = || controller.channels().iter().map(|c| c.name.clone());
+        self.recorder.set_channels(names());
+        let (pins, rows, cols) = (
+            self.sensors.heights_m.len(),
+            self.commands.row_duty.len(),
+            self.commands.column_open.len(),
+        );
+        self.snapshot = Arc::new(Snapshot::new(pins, rows, cols, names()));
         self.controller = controller;
     }
 
@@ -272,6 +279,11 @@ impl<D: Device> Runtime<D> {
     /// Turn recording on or off.
     pub fn set_recording(&mut self, on: bool) {
         self.recording = on;
+    }
+
+    /// Whether ticks are being recorded.
+    pub fn is_recording(&self) -> bool {
+        self.recording
     }
 
     /// The last sensor sample.
@@ -329,8 +341,13 @@ impl<D: Device> Runtime<D> {
                 fault,
             );
         }
-        self.snapshot
-            .write(self.sensors.time_s, &self.sensors.heights_m, &self.commands.row_duty);
+        self.snapshot.write(
+            &self.sensors,
+            &self.commands,
+            self.controller.busy(),
+            self.device.truth(),
+            self.controller.channels(),
+        );
         self.stats.publish(stats);
         self.tick_index += 1;
         self.counters.ticks.fetch_add(1, Ordering::Relaxed);
@@ -366,10 +383,10 @@ impl<D: Device> Runtime<D> {
 
     /// Run up to `ticks` ticks paced by the wall clock, until `stop` is set. Returns the
     /// timing statistics. Blocks the calling thread.
+    ///
+    /// The recorder is not grown here (a long run would reserve gigabytes): reserve what the
+    /// run may record with [`Recorder::reserve`] first; ticks beyond it count as dropped.
     pub fn run_wall_clock(&mut self, ticks: u64, stop: &AtomicBool) -> JitterReport {
-        if self.recording {
-            self.recorder.reserve(ticks.min(10_000_000) as usize);
-        }
         let period = Duration::from_secs_f64(self.period);
         let mut acc = JitterAccumulator::new(self.period);
         let start = Instant::now();

@@ -1,6 +1,6 @@
 //! A tick of the loop allocates nothing: a counting global allocator watches the loop thread
 //! while it runs ticks of the cell controller (every estimator, all control modes) over the
-//! twin with a finger and a stop, recording on.
+//! twin with a finger and a stop, recording on, while environments change.
 
 use clay_core::control::{CellController, Gains, Mode, Setpoint};
 use clay_core::params::DeviceFile;
@@ -90,11 +90,25 @@ fn ticks_allocate_nothing() {
     };
     sender.send(Setpoint::Gains { pin: 2, gains }).unwrap();
     sender.send(Setpoint::UseEstimator { index: 3 }).unwrap();
+    let environments = rt.device().environment_sender();
+    let mut presses: Vec<Environment> = (0..4)
+        .map(|k| Environment::FingerPosition {
+            height: Profile::new(vec![0.0, 0.05], vec![0.03, 0.01 * k as f64]).unwrap(),
+            stiffness: 2000.0,
+            damping: 2.0,
+            start: 0.0,
+        })
+        .collect();
     WATCHING.with(|w| w.set(true));
     // Setpoints arrive while running: the queue is preallocated, pushing allocates nothing.
     for k in 0..ticks {
         if k % 100 == 0 {
             sender.send(Setpoint::RowDuty { row: 0, duty: -0.5 }).unwrap();
+        }
+        // Environments change while running too: installing one moves it, nothing more.
+        if k % 500 == 250 {
+            let env = presses.pop().unwrap();
+            environments.send(PinCoord { x: 0, y: 3 }, env).unwrap();
         }
         rt.run_virtual(1);
     }

@@ -102,6 +102,7 @@ fn overruns_skip_whole_periods_and_device_time_keeps_up() {
     let period = 2e-3;
     let slow = Slow(device(1, 0), std::time::Duration::from_secs_f64(3.5 * period));
     let mut rt = Runtime::new(slow, Box::new(OpenLoop::new(1, 1)), period);
+    rt.recorder_mut().reserve(10);
     let stop = AtomicBool::new(false);
     let report = rt.run_wall_clock(10, &stop);
     assert_eq!(report.ticks, 10);
@@ -115,7 +116,8 @@ fn overruns_skip_whole_periods_and_device_time_keeps_up() {
 
 #[test]
 fn the_wall_clock_loop_runs_on_its_thread_and_records_its_timing() {
-    let rt = Runtime::new(device(2, 0), Box::new(OpenLoop::new(2, 1)), 1e-3);
+    let mut rt = Runtime::new(device(2, 0), Box::new(OpenLoop::new(2, 1)), 1e-3);
+    rt.recorder_mut().reserve(200);
     let tx = rt.sender();
     let stats = rt.stats();
     let snapshot = rt.snapshot();
@@ -134,4 +136,38 @@ fn the_wall_clock_loop_runs_on_its_thread_and_records_its_timing() {
     assert!(rt.recorder().tick_column("read_s").unwrap().iter().all(|&t| t >= 0.0));
     assert!(!stats.drain().is_empty());
     assert!(snapshot.read().duty[0] == 0.7);
+}
+
+#[test]
+fn a_running_loop_takes_environments_and_publishes_them_in_the_snapshot() {
+    use clay_core::PinCoord;
+    use clay_twin::{Environment, Profile};
+    let rt = Runtime::new(device(2, 0), Box::new(OpenLoop::new(2, 1)), 1e-3);
+    let environments = rt.device().environment_sender();
+    let snapshot = rt.snapshot();
+    let names = snapshot.signal_names().to_vec();
+    let force = names.iter().position(|n| n == "contact_force_n").unwrap();
+    let thread = RealtimeThread::spawn(rt, 100_000).unwrap();
+    let push = Environment::FingerForce {
+        force: Profile::constant(0.8),
+        start: 0.0,
+    };
+    environments.send(PinCoord { x: 0, y: 1 }, push).unwrap();
+    // A bad environment is refused before it reaches the loop, with the rule it broke.
+    let bad = Environment::FingerForce {
+        force: Profile::constant(500.0),
+        start: 0.0,
+    };
+    let err = environments.send(PinCoord { x: 0, y: 0 }, bad).unwrap_err();
+    assert!(err.contains("finger force"), "{err}");
+    assert!(environments.send(PinCoord { x: 3, y: 0 }, Environment::Free).is_err());
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
+    let mut seen = 0.0;
+    while std::time::Instant::now() < deadline && seen == 0.0 {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+        seen = snapshot.read().signals[force][1];
+    }
+    let (rt, _) = thread.stop();
+    assert_eq!(seen, 0.8, "the finger's force reached the snapshot");
+    assert_eq!(rt.device().twin().truth().contact_force_n[0], 0.0);
 }

@@ -304,11 +304,13 @@ impl Twin {
         self.truth.contact_force_n[i] = self.envs[i].force(height, 0.0, self.time);
     }
 
-    /// Set the environment of one pin. Profiles of fingers start at the current time.
-    pub fn set_environment(&mut self, coord: PinCoord, env: Environment) -> Result<(), TwinError> {
+    /// Check an environment for pin `coord` without installing it: the same rules as
+    /// [`Twin::set_environment`], so that a caller on another thread can validate before it
+    /// hands the environment to the loop.
+    pub fn check_environment(&self, coord: PinCoord, env: &Environment) -> Result<(), TwinError> {
         let i = self.index(coord)?;
         let stroke = self.models[i].stroke;
-        match &env {
+        match env {
             Environment::Free => {}
             Environment::Spring {
                 stiffness,
@@ -340,6 +342,22 @@ impl Twin {
                 check("finger force (N, largest absolute value)", force.max_abs(), 0.0, 50.0)?;
             }
         }
+        Ok(())
+    }
+
+    /// Set the environment of one pin. Profiles of fingers start at the current time.
+    pub fn set_environment(&mut self, coord: PinCoord, env: Environment) -> Result<(), TwinError> {
+        self.check_environment(coord, &env)?;
+        let i = self.index(coord)?;
+        self.install_environment(i, env);
+        Ok(())
+    }
+
+    /// Install an already checked environment on pin `index` (row-major) and return the one it
+    /// replaces (or `env` itself if there is no such pin). Moves only: no allocation, no
+    /// deallocation (the caller drops the old one where that is allowed). Profiles of fingers
+    /// start at the current time.
+    pub fn install_environment(&mut self, index: usize, env: Environment) -> Environment {
         let env = match env {
             Environment::FingerPosition {
                 height,
@@ -358,8 +376,10 @@ impl Twin {
             },
             other => other,
         };
-        self.envs[i] = env;
-        Ok(())
+        match self.envs.get_mut(index) {
+            Some(slot) => std::mem::replace(slot, env),
+            None => env,
+        }
     }
 
     /// The environment of one pin.
