@@ -1,7 +1,9 @@
 """The ``dclay`` command line.
 
     dclay run EXPERIMENT [EXPERIMENT ...] --out DIR [--seed N]
-    dclay demo [--out DIR]
+    dclay serve [--device sim|serial:PATH] [--host H] [--port P] [--token T]
+    dclay demo [--port P]          (the simulated 5x5 device with the browser UI)
+    dclay demo --scenario [--out DIR]
     dclay reproduce CHAPTER [CHAPTER ...] --out DIR
     dclay design feedforward [--device NAME]
     dclay device [NAME]
@@ -33,7 +35,23 @@ def _run(args) -> int:
     return 0
 
 
+def _serve(args) -> int:
+    from .server import STATIC_DIR, serve
+
+    if not (STATIC_DIR / "index.html").is_file():
+        print("dclay: the browser UI is not built (run `make web`); serving the API only", file=sys.stderr)
+    origins = tuple(args.allow_origin or ())
+    serve(device=args.device, host=args.host, port=args.port, token=args.token, allowed_origins=origins,
+          record_limit_s=args.record_limit, seed=args.seed,
+          on_ready=lambda url: print(f"Digital Clay is serving {url}  (Ctrl-C stops)", flush=True))
+    print("dclay: stopped; the device was left in its safe state", flush=True)
+    return 0
+
+
 def _demo(args) -> int:
+    if not args.scenario:
+        args.device, args.host, args.token, args.allow_origin, args.record_limit = "sim", "127.0.0.1", None, (), 60.0
+        return _serve(args)
     from .demo import run
 
     run(Path(args.out), seed=args.seed, show_progress=not args.quiet)
@@ -76,8 +94,22 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default 0)")
     run.add_argument("--quiet", action="store_true", help="no progress bars")
     run.set_defaults(func=_run)
-    demo = sub.add_parser("demo", help="a scripted scenario on the simulated device; writes plots and a recording")
-    demo.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    serve = sub.add_parser("serve", help="serve the HTTP/WebSocket API and the browser UI until Ctrl-C")
+    serve.add_argument("--device", default="sim", help="sim (the twin) or serial:PATH (hardware)")
+    serve.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; any other "
+                                                           "needs --token)")
+    serve.add_argument("--port", type=int, default=8765, help="port (default 8765; 0 picks a free one)")
+    serve.add_argument("--token", help="secret every request must carry (Bearer header or ?token=)")
+    serve.add_argument("--allow-origin", action="append", metavar="ORIGIN",
+                       help="another web origin allowed to use the API from a browser (repeatable)")
+    serve.add_argument("--record-limit", type=float, default=60.0, help="longest recording, s (default 60)")
+    serve.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the twin")
+    serve.set_defaults(func=_serve)
+    demo = sub.add_parser("demo", help="the simulated 5x5 device with the browser UI (until Ctrl-C); "
+                                       "--scenario runs the scripted scenario instead")
+    demo.add_argument("--port", type=int, default=8765, help="port of the UI (default 8765)")
+    demo.add_argument("--scenario", action="store_true", help="run the scripted scenario: plots and a recording")
+    demo.add_argument("--out", default="out/demo", help="output folder of --scenario (default out/demo)")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--quiet", action="store_true")
     demo.set_defaults(func=_demo)
@@ -110,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, TypeError, FileNotFoundError) as e:
         print(f"dclay: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        return 130
 
 
 if __name__ == "__main__":

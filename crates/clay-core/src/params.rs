@@ -54,6 +54,8 @@ pub struct DeviceInfo {
     pub rows: usize,
     /// Number of pin columns of the physical device.
     pub cols: usize,
+    /// Distance between neighbouring pin centres, m (for 3D views and STL export).
+    pub pin_pitch_m: f64,
 }
 
 /// Real-time loop settings.
@@ -361,6 +363,7 @@ impl DeviceFile {
         let d = &self.device;
         c.range("device.rows", d.rows as f64, 1.0, 1000.0)?;
         c.range("device.cols", d.cols as f64, 1.0, 1000.0)?;
+        c.range("device.pin_pitch_m", d.pin_pitch_m, 1e-4, 0.1)?;
 
         let l = &self.loop_;
         c.range("loop.tick_period_s", l.tick_period_s, 1e-5, 0.1)?;

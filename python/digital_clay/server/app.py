@@ -1,0 +1,396 @@
+"""The HTTP and WebSocket API over a :class:`DeviceService`, and the browser UI's files.
+
+Rules that hold for every request (:class:`Guard`):
+
+* with a token, every request needs it: ``Authorization: Bearer TOKEN`` or ``?token=TOKEN``
+  (a browser cannot set headers on a WebSocket or a download link);
+* a WebSocket, and any request that changes something, must come from the page's own origin
+  (or one allowed with ``--allow-origin``) when it carries an ``Origin`` header — a page on
+  another site cannot drive the device through the visitor's browser;
+* bodies that change something must say what they are (``application/json``, or
+  ``application/octet-stream`` / an image or STL type for uploads), which also keeps other
+  sites' plain form posts out;
+* bodies and messages are limited in size, and each client in rate.
+
+A refused request gets a JSON error naming the problem; a refused WebSocket message gets an
+``error`` frame and the connection stays open.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import secrets
+import time
+from pathlib import Path
+from urllib.parse import parse_qs
+
+from fastapi import FastAPI, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse, Response
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, ValidationError
+
+from . import protocol as p
+from .service import DeviceService, RequestError
+
+STATIC_DIR = Path(__file__).with_name("static")
+UPLOAD_TYPES = ("application/octet-stream", "image/", "model/stl", "application/sla", "application/vnd.ms-pki.stl")
+
+
+class TokenBucket:
+    """``rate`` events per second on average, ``burst`` at once."""
+
+    def __init__(self, rate: float, burst: float):
+        self.rate, self.burst = rate, burst
+        self.level, self.when = burst, time.monotonic()
+
+    def take(self) -> bool:
+        """Spend one token; False if there is none."""
+        now = time.monotonic()
+        self.level = min(self.burst, self.level + (now - self.when) * self.rate)
+        self.when = now
+        if self.level < 1.0:
+            return False
+        self.level -= 1.0
+        return True
+
+
+def _header(scope, name: bytes) -> str | None:
+    for key, value in scope.get("headers", []):
+        if key == name:
+            return value.decode("latin-1")
+    return None
+
+
+class Guard:
+    """ASGI middleware enforcing the token, the origin, content types, body size and the
+    per-client request rate of changing requests."""
+
+    def __init__(self, app, token: str | None, allowed_origins: tuple[str, ...] = ()):
+        self.app = app
+        self.token = token
+        self.allowed_origins = set(allowed_origins)
+        self.buckets: dict[str, TokenBucket] = {}
+
+    def origin_allowed(self, scope) -> bool:
+        """No Origin (not a browser), the request's own host, or an allowed origin."""
+        origin = _header(scope, b"origin")
+        if origin is None:
+            return True
+        host = _header(scope, b"host")
+        return origin in self.allowed_origins or (host is not None and origin in (f"http://{host}", f"https://{host}"))
+
+    def authorised(self, scope) -> bool:
+        if self.token is None:
+            return True
+        given = None
+        auth = _header(scope, b"authorization")
+        if auth and auth.startswith("Bearer "):
+            given = auth[len("Bearer "):]
+        else:
+            given = parse_qs(scope.get("query_string", b"").decode()).get("token", [None])[0]
+        return given is not None and secrets.compare_digest(given.encode(), self.token.encode())
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] not in ("http", "websocket"):
+            return await self.app(scope, receive, send)
+        if not self.authorised(scope):
+            return await self._refuse(scope, receive, send, 401, "unauthorised",
+                                      "this server needs its token: Authorization: Bearer TOKEN or ?token=TOKEN")
+        if scope["type"] == "websocket":
+            if not self.origin_allowed(scope):
+                return await self._refuse(scope, receive, send, 403, "forbidden_origin",
+                                          f"WebSocket from origin {_header(scope, b'origin')!r} refused")
+            return await self.app(scope, receive, send)
+        method = scope["method"]
+        if method not in ("GET", "HEAD", "OPTIONS"):
+            if not self.origin_allowed(scope):
+                return await self._refuse(scope, receive, send, 403, "forbidden_origin",
+                                          f"requests from origin {_header(scope, b'origin')!r} are refused")
+            client = (scope.get("client") or ("?", 0))[0]
+            bucket = self.buckets.setdefault(client, TokenBucket(p.RATE_PER_S, p.RATE_BURST))
+            if not bucket.take():
+                return await self._refuse(scope, receive, send, 429, "rate_limited",
+                                          f"more than {p.RATE_PER_S:g} requests/s; slow down")
+            upload = scope["path"].startswith("/api/shape/") and scope["path"] != "/api/shape/primitive"
+            limit = p.MAX_UPLOAD_BYTES if upload else p.MAX_JSON_BYTES
+            length = _header(scope, b"content-length")
+            if length is not None and length.isdigit() and int(length) > limit:
+                return await self._refuse(scope, receive, send, 413, "too_large",
+                                          f"the body is {length} bytes; at most {limit} are taken here")
+            kind = (_header(scope, b"content-type") or "").split(";")[0].strip().lower()
+            has_body = length not in (None, "0")
+            if has_body:
+                allowed = UPLOAD_TYPES if upload else ("application/json",)
+                if not any(kind == a or (a.endswith("/") and kind.startswith(a)) for a in allowed):
+                    return await self._refuse(scope, receive, send, 415, "unsupported_media_type",
+                                              f"content type {kind or 'none'!r} is not taken here; "
+                                              f"send {' or '.join(allowed)}")
+            receive = self._limited(receive, limit)
+        return await self.app(scope, receive, send)
+
+    @staticmethod
+    def _limited(receive, limit: int):
+        """Count a streamed body and stop it past ``limit``."""
+        seen = 0
+
+        async def wrapped():
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > limit:
+                    raise _BodyTooLarge(limit)
+            return message
+
+        return wrapped
+
+    async def _refuse(self, scope, receive, send, status: int, error: str, message: str):
+        if scope["type"] == "websocket":
+            await receive()  # the connect message
+            await send({"type": "websocket.close", "code": 1008, "reason": message[:120]})
+            return
+        response = JSONResponse({"error": error, "message": message}, status_code=status)
+        await response(scope, receive, send)
+
+
+class _BodyTooLarge(Exception):
+    def __init__(self, limit: int):
+        super().__init__(f"the body is larger than {limit} bytes")
+        self.limit = limit
+
+
+class Ack(BaseModel):
+    """What a command did."""
+
+    ok: bool = True
+    result: dict = {}
+
+
+class StateResponse(BaseModel):
+    """The device and what it is doing."""
+
+    device: p.DeviceInfo
+    modes: list[p.Choice]
+    materials: list[p.Choice]
+    mode: str
+    material: str
+    shape_mm: list[float]
+    loop: p.LoopHealth
+
+
+def _validation_message(error: ValidationError) -> str:
+    parts = []
+    for e in error.errors()[:5]:
+        where = ".".join(str(x) for x in e["loc"]) or "message"
+        parts.append(f"{where}: {e['msg']}")
+    return "; ".join(parts)
+
+
+def create_app(service: DeviceService, token: str | None = None, allowed_origins: tuple[str, ...] = (),
+               static_dir: Path = STATIC_DIR) -> Guard:
+    """The ASGI application: the API under ``/api``, the UI at ``/``."""
+    app = FastAPI(title="Digital Clay", version=str(p.PROTOCOL_VERSION),
+                  description="Drive a Digital Clay pin array: shapes, modes, the simulated finger, "
+                              "recordings. Live telemetry and commands: WebSocket /api/ws "
+                              "(schema: /api/websocket.schema.json).",
+                  docs_url=None, redoc_url=None, openapi_url="/api/openapi.json")
+
+    @app.exception_handler(RequestError)
+    async def request_error(_request, exc: RequestError):
+        return JSONResponse({"error": exc.kind, "message": str(exc)}, status_code=400)
+
+    @app.exception_handler(_BodyTooLarge)
+    async def too_large(_request, exc: _BodyTooLarge):
+        return JSONResponse({"error": "too_large", "message": str(exc)}, status_code=413)
+
+    async def upload_body(request: Request) -> bytes:
+        return await request.body()
+
+    @app.get("/api/state", response_model=StateResponse, summary="The device, its modes and what it shows")
+    async def state():
+        return StateResponse(device=service.info, modes=service.modes(), materials=service.materials(),
+                             mode=service.mode, material=service.material,
+                             shape_mm=(service.shape_m.ravel() * 1e3).round(4).tolist(), loop=service.loop_health())
+
+    @app.get("/api/telemetry", response_model=p.TelemetryFrame, summary="One telemetry frame (as on the WebSocket)")
+    async def telemetry(x: int = Query(0, ge=0), y: int = Query(0, ge=0)):
+        return service.telemetry(_pin(service, x, y))
+
+    @app.put("/api/shape", response_model=Ack, summary="Display a shape (heights in mm, flat row-major)")
+    async def put_shape(body: p.ShapeBody):
+        return Ack(result=service.display([h * 1e-3 for h in body.heights_mm], body.schedule, body.clip))
+
+    @app.post("/api/shape/primitive", response_model=Ack, summary="Display a library shape")
+    async def post_primitive(body: p.PrimitiveBody):
+        return Ack(result=service.primitive(body.name, body.params, body.schedule))
+
+    @app.post("/api/shape/image", response_model=Ack,
+              summary="Display an image (raw body; dark = low, white = high; invert swaps)")
+    async def post_image(request: Request, invert: bool = False):
+        data = await upload_body(request)
+        return Ack(result=await run_in_threadpool(service.upload, "image", data, invert))
+
+    @app.post("/api/shape/stl", response_model=Ack, summary="Display the top surface of a mesh (raw STL body)")
+    async def post_stl(request: Request):
+        data = await upload_body(request)
+        return Ack(result=await run_in_threadpool(service.upload, "stl", data))
+
+    @app.get("/api/shape.stl", summary="The target or measured surface as a binary STL (m)",
+             response_class=Response)
+    async def get_stl(source: str = "target"):
+        data = await run_in_threadpool(service.stl, source)
+        return Response(data, media_type="model/stl",
+                        headers={"Content-Disposition": f'attachment; filename="digital-clay-{source}.stl"'})
+
+    @app.put("/api/mode", response_model=Ack, summary="Switch mode")
+    async def put_mode(body: p.ModeBody):
+        return Ack(result=service.set_mode(body.mode))
+
+    @app.put("/api/material", response_model=Ack, summary="Choose the material")
+    async def put_material(body: p.MaterialBody):
+        return Ack(result=service.set_material(body.material))
+
+    @app.post("/api/finger", response_model=Ack, summary="Press the simulated fingertip on a pin")
+    async def post_finger(body: p.PressBody):
+        return Ack(result=service.press(body.x, body.y, body.depth_mm, body.radius_pins))
+
+    @app.delete("/api/finger", response_model=Ack, summary="Lift the simulated fingertip")
+    async def delete_finger():
+        return Ack(result=service.release())
+
+    @app.post("/api/recording/start", response_model=Ack, summary="Start recording every tick")
+    async def start_recording():
+        return Ack(result=service.start_recording())
+
+    @app.post("/api/recording/stop", response_model=Ack, summary="Stop recording; keep it for download")
+    async def stop_recording():
+        recording = service.stop_recording()
+        size = await run_in_threadpool(service.keep_recording, recording)
+        return Ack(result={"ticks": len(recording), "bytes": size})
+
+    @app.get("/api/recording.parquet", summary="The last finished recording (Parquet, SI units)",
+             response_class=Response)
+    async def get_recording():
+        data = service.last_recording
+        if data is None:
+            return JSONResponse({"error": "unavailable", "message": "no recording has been finished yet"},
+                                status_code=404)
+        return Response(data, media_type="application/vnd.apache.parquet",
+                        headers={"Content-Disposition": 'attachment; filename="digital-clay.parquet"'})
+
+    @app.get("/api/websocket.schema.json", summary="JSON Schema of the WebSocket messages")
+    async def ws_schema():
+        return JSONResponse(json.loads(p.SCHEMA_PATH.read_text()))
+
+    @app.websocket("/api/ws")
+    async def websocket(ws: WebSocket):
+        await _session(ws, service)
+
+    if (static_dir / "index.html").is_file():
+        app.mount("/", StaticFiles(directory=static_dir, html=True), name="ui")
+    else:
+        @app.get("/", include_in_schema=False)
+        async def not_built():
+            return JSONResponse({"error": "unavailable", "message": "the browser UI is not built: run `make web` "
+                                 "(npm) in the repository"}, status_code=503)
+
+    return Guard(app, token, allowed_origins)
+
+
+def _pin(service: DeviceService, x: int, y: int) -> tuple[int, int]:
+    rows, cols = service.device.rows, service.device.cols
+    if not (0 <= x < cols and 0 <= y < rows):
+        raise RequestError(f"pin ({x}, {y}) is outside the device: 0 <= x < {cols}, 0 <= y < {rows}")
+    return x, y
+
+
+async def _session(ws: WebSocket, service: DeviceService) -> None:
+    """One WebSocket client: telemetry out at its rate, commands in, errors as frames."""
+    await ws.accept()
+    send_lock = asyncio.Lock()
+    subscription = {"rate_hz": 30.0, "pin": (0, 0)}
+    bucket = TokenBucket(p.RATE_PER_S, p.RATE_BURST)
+    pressed = False
+
+    async def send(model: BaseModel):
+        async with send_lock:
+            await ws.send_text(model.model_dump_json())
+
+    async def stream():
+        while True:
+            await send(service.telemetry(subscription["pin"]))
+            await asyncio.sleep(1.0 / subscription["rate_hz"])
+
+    await send(p.HelloFrame(device=service.info, modes=service.modes(), materials=service.materials(),
+                            limits=p.Limits()))
+    streamer = asyncio.create_task(stream())
+    try:
+        while True:
+            message = await ws.receive()
+            if message["type"] == "websocket.disconnect":
+                break
+            raw = message.get("text")
+            if raw is None:
+                raw = (message.get("bytes") or b"").decode("utf-8", errors="replace")
+            if len(raw.encode()) > p.MAX_MESSAGE_BYTES:
+                await send(p.ErrorFrame(error="too_large", message=f"message of {len(raw.encode())} bytes; "
+                                        f"at most {p.MAX_MESSAGE_BYTES} are taken"))
+                continue
+            if not bucket.take():
+                await send(p.ErrorFrame(error="rate_limited", message=f"more than {p.RATE_PER_S:g} messages/s "
+                                        f"(burst {p.RATE_BURST:g}); this one was dropped"))
+                continue
+            try:
+                data = json.loads(raw)
+            except json.JSONDecodeError as e:
+                await send(p.ErrorFrame(error="malformed", message=f"not JSON: {e}"))
+                continue
+            ref = data.get("id") if isinstance(data, dict) and isinstance(data.get("id"), (int, str)) else None
+            try:
+                command = p.client_message.validate_python(data)
+            except ValidationError as e:
+                await send(p.ErrorFrame(id=ref, error="invalid", message=_validation_message(e)))
+                continue
+            try:
+                result = await _dispatch(command, service, subscription)
+            except RequestError as e:
+                await send(p.ErrorFrame(id=ref, error=e.kind, message=str(e)))
+                continue
+            if isinstance(command, p.PressMessage):
+                pressed = True
+            elif isinstance(command, p.ReleaseMessage):
+                pressed = False
+            if isinstance(command, p.PingMessage):
+                await send(p.PongFrame(id=command.id))
+            else:
+                await send(p.AckFrame(id=command.id, result=result))
+    except WebSocketDisconnect:
+        pass
+    finally:
+        streamer.cancel()
+        if pressed:  # a client that goes away lifts its finger
+            service.release()
+
+
+async def _dispatch(command, service: DeviceService, subscription: dict) -> dict:
+    if isinstance(command, p.DisplayMessage):
+        return service.display([h * 1e-3 for h in command.heights_mm], command.schedule, command.clip)
+    if isinstance(command, p.PrimitiveMessage):
+        return service.primitive(command.name, command.params, command.schedule)
+    if isinstance(command, p.ModeMessage):
+        return service.set_mode(command.mode)
+    if isinstance(command, p.MaterialMessage):
+        return service.set_material(command.material)
+    if isinstance(command, p.PressMessage):
+        return service.press(command.x, command.y, command.depth_mm, command.radius_pins)
+    if isinstance(command, p.ReleaseMessage):
+        return service.release()
+    if isinstance(command, p.SubscribeMessage):
+        if not p.MIN_RATE_HZ <= command.rate_hz <= p.MAX_RATE_HZ:
+            raise RequestError(f"rate_hz = {command.rate_hz} must be in [{p.MIN_RATE_HZ:g}, {p.MAX_RATE_HZ:g}]")
+        subscription["pin"] = _pin(service, command.x, command.y)
+        subscription["rate_hz"] = float(command.rate_hz)
+        return {"rate_hz": command.rate_hz, "x": command.x, "y": command.y}
+    return {}

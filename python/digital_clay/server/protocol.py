@@ -1,0 +1,265 @@
+"""The network protocol: request bodies of the HTTP API and the WebSocket messages.
+
+Every message is JSON. Units are labelled in the field names and are the ones a person reads
+(mm, mm/s, N, psi); the device works in SI inside. Arrays of pins are flat, row-major
+(``index = x + cols·y``), as the device's recordings are.
+
+The WebSocket schema (``websocket.schema.json`` beside this file, also served at
+``/api/websocket.schema.json``) is generated from these models by :func:`websocket_schema`;
+a test checks that the committed file matches.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Literal, Union
+
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
+
+#: Version of the message set; a client can refuse a server it does not understand.
+PROTOCOL_VERSION = 1
+#: Largest WebSocket message taken, bytes (a 100×100 shape in mm fits with room).
+MAX_MESSAGE_BYTES = 256 * 1024
+#: Largest JSON request body taken, bytes.
+MAX_JSON_BYTES = 1024 * 1024
+#: Largest upload (image, STL) taken, bytes.
+MAX_UPLOAD_BYTES = 8 * 1024 * 1024
+#: Messages per second a WebSocket client may send on average, and the burst it may send.
+RATE_PER_S = 100.0
+RATE_BURST = 200.0
+#: Telemetry rates a client may ask for, Hz.
+MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 60.0
+
+SCHEMA_PATH = Path(__file__).with_name("websocket.schema.json")
+
+
+class _Message(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    id: int | str | None = Field(None, description="Echoed in the ack or error that answers this message")
+
+
+# --- bodies shared by HTTP and WebSocket ---------------------------------------------------
+
+class ShapeBody(_Message):
+    """A shape to display."""
+
+    heights_mm: list[float] = Field(..., description="Target height of every pin above its bottom stop, mm, "
+                                                     "flat row-major (rows·cols values)")
+    schedule: Literal["grouped", "column"] = Field("grouped", description="grouped: agreeing columns together; "
+                                                                          "column: the thesis' column by column")
+    clip: bool = Field(False, description="clip out-of-stroke heights instead of refusing them")
+
+
+class PrimitiveBody(_Message):
+    """A shape from the library, sized to the device."""
+
+    name: Literal["plane", "ramp", "sphere_cap", "saddle", "wave", "checkerboard", "random"]
+    params: dict[str, float] = Field(default_factory=dict, description="Options of the primitive, in mm for "
+                                                                      "heights and pins for lengths")
+    schedule: Literal["grouped", "column"] = "grouped"
+
+
+class ModeBody(_Message):
+    """The device's mode (see ``GET /api/state`` for the modes this device has)."""
+
+    mode: str
+
+
+class MaterialBody(_Message):
+    """What the surface feels like under a finger (see ``GET /api/state`` for the materials)."""
+
+    material: str
+
+
+class PressBody(_Message):
+    """Press the simulated fingertip on a pin (simulation only)."""
+
+    x: int = Field(..., description="Pin column")
+    y: int = Field(..., description="Pin row")
+    depth_mm: float = Field(..., description="How far the fingertip goes below the pin's top as it was when "
+                                             "this press began, mm, 0–20")
+    radius_pins: float = Field(0.5, description="Fingertip radius, pins (0.5: one pin)")
+
+
+# --- WebSocket: client → server -----------------------------------------------------------
+
+class DisplayMessage(ShapeBody):
+    type: Literal["display"]
+
+
+class PrimitiveMessage(PrimitiveBody):
+    type: Literal["primitive"]
+
+
+class ModeMessage(ModeBody):
+    type: Literal["mode"]
+
+
+class MaterialMessage(MaterialBody):
+    type: Literal["material"]
+
+
+class PressMessage(PressBody):
+    type: Literal["press"]
+
+
+class ReleaseMessage(_Message):
+    """Lift the simulated fingertip."""
+
+    type: Literal["release"]
+
+
+class SubscribeMessage(_Message):
+    """Choose the telemetry rate and the pin whose details each frame carries."""
+
+    type: Literal["subscribe"]
+    rate_hz: float = Field(30.0, description=f"Frames per second, {MIN_RATE_HZ:g}–{MAX_RATE_HZ:g}")
+    x: int = 0
+    y: int = 0
+
+
+class PingMessage(_Message):
+    type: Literal["ping"]
+
+
+ClientMessage = Annotated[Union[DisplayMessage, PrimitiveMessage, ModeMessage, MaterialMessage, PressMessage,
+                                ReleaseMessage, SubscribeMessage, PingMessage], Field(discriminator="type")]
+client_message = TypeAdapter(ClientMessage)
+
+
+# --- WebSocket: server → client -----------------------------------------------------------
+
+class DeviceInfo(BaseModel):
+    name: str
+    rows: int
+    cols: int
+    stroke_mm: float
+    pin_pitch_mm: float
+    period_s: float
+    simulated: bool
+
+
+class Choice(BaseModel):
+    name: str
+    description: str
+
+
+class Limits(BaseModel):
+    max_message_bytes: int = MAX_MESSAGE_BYTES
+    rate_per_s: float = RATE_PER_S
+    rate_burst: float = RATE_BURST
+    min_rate_hz: float = MIN_RATE_HZ
+    max_rate_hz: float = MAX_RATE_HZ
+
+
+class HelloFrame(BaseModel):
+    """First frame of every connection."""
+
+    type: Literal["hello"] = "hello"
+    protocol: int = PROTOCOL_VERSION
+    device: DeviceInfo
+    modes: list[Choice]
+    materials: list[Choice]
+    limits: Limits
+
+
+class PinDetail(BaseModel):
+    """The subscribed pin's signals."""
+
+    x: int
+    y: int
+    height_mm: float
+    target_mm: float | None
+    velocity_mm_s: float
+    force_n: float = Field(..., description="Force estimate (EKF), N, pushing down")
+    force_valid: bool
+    true_force_n: float | None = Field(..., description="The twin's true contact force, N; null on hardware")
+
+
+class LoopHealth(BaseModel):
+    rate_hz: float = Field(..., description="Ticks per second of wall time, measured over the last second")
+    nominal_rate_hz: float
+    ticks: int
+    overruns: int
+    skipped: int
+    faults: int
+    rejected: int
+    running: bool
+
+
+class FingerState(BaseModel):
+    pins: list[list[int]] = Field(..., description="[x, y] of every pin under the fingertip")
+    depth_mm: float
+
+
+class RecordingState(BaseModel):
+    active: bool
+    seconds: float = Field(..., description="Length of the recording under way or of the last one, s")
+    limit_s: float
+    available: bool = Field(..., description="Whether a finished recording can be downloaded")
+
+
+class TelemetryFrame(BaseModel):
+    """The device's state, sent at the subscribed rate. Pin arrays are flat, row-major."""
+
+    type: Literal["telemetry"] = "telemetry"
+    seq: int
+    time_s: float
+    heights_mm: list[float]
+    target_mm: list[float | None] = Field(..., description="Displayed shape; null where none is shown")
+    velocity_mm_s: list[float]
+    force_n: list[float] = Field(..., description="Force estimates (EKF), N")
+    true_force_n: list[float] | None = Field(..., description="True contact forces (simulation), N")
+    contact: list[bool]
+    hot_area: list[bool]
+    supply_psi: float
+    busy: bool = Field(..., description="A surface refresh is under way")
+    mode: str
+    material: str
+    finger: FingerState | None
+    pin: PinDetail
+    loop: LoopHealth
+    recording: RecordingState
+
+
+class AckFrame(BaseModel):
+    type: Literal["ack"] = "ack"
+    id: int | str | None
+    result: dict = Field(default_factory=dict)
+
+
+class ErrorFrame(BaseModel):
+    """A message was refused; the connection stays open."""
+
+    type: Literal["error"] = "error"
+    id: int | str | None = None
+    error: Literal["malformed", "invalid", "too_large", "rate_limited", "unavailable"]
+    message: str = Field(..., description="What was wrong and what is allowed")
+
+
+class PongFrame(BaseModel):
+    type: Literal["pong"] = "pong"
+    id: int | str | None = None
+
+
+ServerMessage = Annotated[Union[HelloFrame, TelemetryFrame, AckFrame, ErrorFrame, PongFrame],
+                          Field(discriminator="type")]
+
+
+def websocket_schema() -> dict:
+    """JSON Schema of both directions of the WebSocket."""
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "Digital Clay WebSocket messages",
+        "description": "Client-to-server commands and server-to-client frames of /api/ws, protocol "
+                       f"version {PROTOCOL_VERSION}. Pin arrays are flat, row-major (index = x + cols*y).",
+        "client_to_server": TypeAdapter(ClientMessage).json_schema(),
+        "server_to_client": TypeAdapter(ServerMessage).json_schema(),
+    }
+
+
+def write_schema(path: Path = SCHEMA_PATH) -> Path:
+    """Write :func:`websocket_schema` to ``path`` (the committed copy by default)."""
+    path.write_text(json.dumps(websocket_schema(), indent=2, sort_keys=True) + "\n")
+    return path

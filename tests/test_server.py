@@ -1,0 +1,299 @@
+"""The HTTP and WebSocket API: what it does and every bad-input rule it enforces."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import time
+
+import numpy as np
+import pytest
+import trimesh
+from fastapi.testclient import TestClient
+from PIL import Image
+from starlette.websockets import WebSocketDisconnect
+
+from digital_clay import load_recording
+from digital_clay.server import DeviceService, create_app, is_loopback, serve
+from digital_clay.server import protocol
+
+PINS = 25
+
+
+@pytest.fixture(scope="module")
+def service():
+    svc = DeviceService.open("sim", seed=3, record_limit_s=5.0)
+    svc.start()
+    yield svc
+    svc.stop()
+
+
+@pytest.fixture(scope="module")
+def client(service):
+    with TestClient(create_app(service)) as c:
+        yield c
+
+
+def wait_for(predicate, client, seconds=15.0):
+    """Poll telemetry until ``predicate(frame)`` holds; returns the last frame."""
+    deadline = time.monotonic() + seconds
+    while True:
+        frame = client.get("/api/telemetry").json()
+        if predicate(frame) or time.monotonic() > deadline:
+            return frame
+        time.sleep(0.1)
+
+
+def receive_until(ws, kind, limit=200):
+    for _ in range(limit):
+        frame = ws.receive_json()
+        if frame["type"] == kind:
+            return frame
+    raise AssertionError(f"no {kind} frame")
+
+
+def test_state_describes_the_device_and_openapi_documents_the_api(client):
+    state = client.get("/api/state").json()
+    assert state["device"]["rows"] == 5 and state["device"]["cols"] == 5
+    assert state["device"]["stroke_mm"] == pytest.approx(48.0)
+    assert {m["name"] for m in state["modes"]} == {"display", "off"}
+    assert state["loop"]["running"]
+    paths = client.get("/api/openapi.json").json()["paths"]
+    for path in ("/api/state", "/api/shape", "/api/shape/primitive", "/api/shape/image", "/api/shape/stl",
+                 "/api/shape.stl", "/api/mode", "/api/material", "/api/finger", "/api/recording/start",
+                 "/api/recording/stop", "/api/recording.parquet", "/api/telemetry"):
+        assert path in paths, path
+
+
+def test_the_committed_websocket_schema_matches_the_protocol(client):
+    committed = json.loads(protocol.SCHEMA_PATH.read_text())
+    assert committed == json.loads(json.dumps(protocol.websocket_schema()))
+    assert client.get("/api/websocket.schema.json").json() == committed
+
+
+def test_a_shape_put_over_http_is_displayed(client):
+    target = np.linspace(5.0, 30.0, PINS)
+    r = client.put("/api/shape", json={"heights_mm": target.tolist()})
+    assert r.status_code == 200, r.text
+    frame = wait_for(lambda f: not f["busy"] and np.max(np.abs(np.array(f["heights_mm"]) - target)) < 0.75, client)
+    assert np.max(np.abs(np.array(frame["heights_mm"]) - target)) < 0.75
+    assert frame["target_mm"] == pytest.approx(target.tolist(), abs=1e-3)
+    assert frame["loop"]["rate_hz"] > 100 and frame["supply_psi"] > 0
+
+
+@pytest.mark.parametrize("body, needle", [
+    ({"heights_mm": [10.0] * 24}, "needs 25 heights"),
+    ({"heights_mm": [10.0] * 24 + [100.0]}, "[0, 0.048]"),
+    ({"heights_mm": [10.0] * 24 + [-1.0]}, "[0, 0.048]"),
+    ({"heights_mm": "flat"}, "heights_mm"),
+    ({"heights_mm": [10.0] * 25, "schedule": "diagonal"}, "schedule"),
+    ({"heights_mm": [10.0] * 25, "colour": "red"}, "colour"),
+])
+def test_bad_shapes_are_refused_with_what_is_allowed(client, body, needle):
+    r = client.put("/api/shape", json=body)
+    assert r.status_code in (400, 422), r.text
+    assert needle in r.text
+
+
+def test_nan_heights_are_refused_and_the_shape_is_kept(client, service):
+    before = service.shape_m.copy()
+    r = client.put("/api/shape", content='{"heights_mm": [NaN' + ", 1.0" * 24 + "]}",
+                   headers={"content-type": "application/json"})
+    assert r.status_code in (400, 422) and ("finite" in r.text or "NaN" in r.text or "nan" in r.text), r.text
+    assert np.array_equal(service.shape_m, before)
+
+
+def test_clipping_is_opt_in(client):
+    r = client.put("/api/shape", json={"heights_mm": [60.0] * PINS, "clip": True})
+    assert r.status_code == 200 and r.json()["result"]["clipped"] == PINS
+    assert max(r.json()["result"]["target_mm"]) == pytest.approx(48.0)
+
+
+def test_bodies_must_say_what_they_are_and_be_small(client):
+    r = client.put("/api/shape", content=json.dumps({"heights_mm": [1.0] * PINS}), headers={"content-type": "text/plain"})
+    assert r.status_code == 415 and "application/json" in r.json()["message"]
+    big = b"{" + b" " * (protocol.MAX_JSON_BYTES + 10) + b"}"
+    r = client.put("/api/shape", content=big, headers={"content-type": "application/json"})
+    assert r.status_code == 413 and "at most" in r.json()["message"]
+    r = client.post("/api/shape/stl", content=b"\0" * (protocol.MAX_UPLOAD_BYTES + 1),
+                    headers={"content-type": "application/octet-stream"})
+    assert r.status_code == 413
+
+
+def test_primitives_and_their_options(client):
+    r = client.post("/api/shape/primitive", json={"name": "sphere_cap", "params": {"peak_mm": 30.0}})
+    assert r.status_code == 200, r.text
+    assert max(r.json()["result"]["target_mm"]) == pytest.approx(30.0, abs=0.5)
+    r = client.post("/api/shape/primitive", json={"name": "sphere_cap", "params": {"height": 3}})
+    assert r.status_code == 400 and "peak_mm" in r.json()["message"]
+    r = client.post("/api/shape/primitive", json={"name": "teapot"})
+    assert r.status_code == 422 and "sphere_cap" in r.text
+
+
+def test_uploads_of_images_and_meshes(client, tmp_path):
+    img = Image.new("L", (50, 50), 0)
+    img.paste(255, (25, 0, 50, 50))  # right half white → right columns high
+    buf = io.BytesIO()
+    img.save(buf, format="PNG")
+    r = client.post("/api/shape/image", content=buf.getvalue(), headers={"content-type": "image/png"})
+    assert r.status_code == 200, r.text
+    target = np.array(r.json()["result"]["target_mm"]).reshape(5, 5)
+    assert target[:, 4].min() > 40 and target[:, 0].max() < 1
+    r = client.post("/api/shape/image", content=b"not a png", headers={"content-type": "image/png"})
+    assert r.status_code == 400 and "image" in r.json()["message"]
+    r = client.post("/api/shape/image", content=b"", headers={"content-type": "image/png"})
+    assert r.status_code == 400 and "empty" in r.json()["message"]
+    stl = client.get("/api/shape.stl").content
+    r = client.post("/api/shape/stl", content=stl, headers={"content-type": "model/stl"})
+    assert r.status_code == 200, r.text
+    r = client.post("/api/shape/stl", content=b"solid nothing\nendsolid\n", headers={"content-type": "model/stl"})
+    assert r.status_code == 400
+
+
+def test_the_stl_download_is_a_closed_solid_of_the_shape(client):
+    client.post("/api/shape/primitive", json={"name": "ramp", "params": {"low_mm": 5, "high_mm": 25}})
+    r = client.get("/api/shape.stl?source=target")
+    assert r.status_code == 200 and r.headers["content-type"] == "model/stl"
+    mesh = trimesh.load(io.BytesIO(r.content), file_type="stl")
+    assert mesh.is_watertight and mesh.is_winding_consistent
+    assert mesh.bounds[1][2] == pytest.approx(0.025 + 0.002, abs=1e-6)  # peak + base, m
+    assert client.get("/api/shape.stl?source=measured").status_code == 200
+    assert client.get("/api/shape.stl?source=dream").status_code == 400
+
+
+def test_modes_and_materials(client):
+    r = client.put("/api/mode", json={"mode": "off"})
+    assert r.status_code == 200
+    assert wait_for(lambda f: f["mode"] == "off", client)["mode"] == "off"
+    r = client.put("/api/mode", json={"mode": "levitate"})
+    assert r.status_code == 400 and "display, off" in r.json()["message"]
+    r = client.put("/api/material", json={"material": "jelly"})
+    assert r.status_code == 400 and "rigid" in r.json()["message"]
+    assert client.put("/api/material", json={"material": "rigid"}).status_code == 200
+    assert client.put("/api/mode", json={"mode": "display"}).status_code == 200
+
+
+def test_the_simulated_finger_presses_and_lifts(client):
+    client.put("/api/shape", json={"heights_mm": [20.0] * PINS})
+    wait_for(lambda f: not f["busy"], client)
+    r = client.post("/api/finger", json={"x": 2, "y": 2, "depth_mm": 2.0})
+    assert r.status_code == 200, r.text
+    frame = wait_for(lambda f: f["contact"][12] and f["true_force_n"][12] > 0.5, client, 5.0)
+    assert frame["contact"][12] and frame["true_force_n"][12] > 0.5
+    assert not frame["contact"][0]
+    for bad in ({"x": 5, "y": 0, "depth_mm": 1}, {"x": 0, "y": 0, "depth_mm": 50}, {"x": 0, "y": 0}):
+        r = client.post("/api/finger", json=bad)
+        assert r.status_code in (400, 422), bad
+    assert client.delete("/api/finger").status_code == 200
+    frame = wait_for(lambda f: not any(f["contact"]), client, 5.0)
+    assert not any(frame["contact"])
+
+
+def test_recordings_start_stop_and_download(client, tmp_path):
+    assert client.get("/api/recording.parquet").status_code == 404
+    assert client.post("/api/recording/stop").status_code == 400
+    assert client.post("/api/recording/start").status_code == 200
+    assert client.post("/api/recording/start").status_code == 400  # one at a time
+    time.sleep(0.3)
+    r = client.post("/api/recording/stop")
+    assert r.status_code == 200 and r.json()["result"]["ticks"] > 100
+    data = client.get("/api/recording.parquet").content
+    (tmp_path / "r.parquet").write_bytes(data)
+    rec = load_recording(tmp_path / "r.parquet")
+    assert len(rec) == r.json()["result"]["ticks"]
+    assert rec["sensor_height_m"].shape[1] == PINS
+    assert wait_for(lambda f: f["loop"]["running"], client)["loop"]["running"]  # the loop runs on
+
+
+def test_the_websocket_streams_and_takes_commands(client):
+    with client.websocket_connect("/api/ws") as ws:
+        hello = ws.receive_json()
+        assert hello["type"] == "hello" and hello["device"]["rows"] == 5 and hello["protocol"] == 1
+        first = receive_until(ws, "telemetry")
+        assert len(first["heights_mm"]) == PINS
+        ws.send_json({"type": "subscribe", "rate_hz": 60, "x": 1, "y": 3, "id": 7})
+        assert receive_until(ws, "ack")["id"] == 7
+        frame = receive_until(ws, "telemetry")
+        assert (frame["pin"]["x"], frame["pin"]["y"]) == (1, 3)
+        ws.send_json({"type": "display", "heights_mm": [12.0] * PINS, "id": "d1"})
+        assert receive_until(ws, "ack")["id"] == "d1"
+        assert receive_until(ws, "telemetry")["target_mm"] == [12.0] * PINS
+        ws.send_json({"type": "press", "x": 0, "y": 0, "depth_mm": 1.5, "id": 9})
+        assert receive_until(ws, "ack")["result"]["pins"] == [[0, 0]]
+        ws.send_json({"type": "release"})
+        receive_until(ws, "ack")
+
+
+@pytest.mark.parametrize("raw, error, needle", [
+    ("{not json", "malformed", "not JSON"),
+    ('{"type": "dance"}', "invalid", "dance"),
+    ('{"type": "display", "heights_mm": [1, 2]}', "invalid", "needs 25 heights"),
+    ('{"type": "press", "x": 9, "y": 0, "depth_mm": 1}', "invalid", "outside the device"),
+    ('{"type": "subscribe", "rate_hz": 500}', "invalid", "rate_hz"),
+    ('{"type": "mode", "mode": "warp"}', "invalid", "modes: display, off"),
+    ('[1, 2, 3]', "invalid", "message"),
+])
+def test_bad_websocket_messages_get_an_error_frame_and_the_connection_stays(client, raw, error, needle):
+    with client.websocket_connect("/api/ws") as ws:
+        ws.send_text(raw)
+        frame = receive_until(ws, "error")
+        assert frame["error"] == error and needle in frame["message"], frame
+        ws.send_json({"type": "ping", "id": 1})
+        assert receive_until(ws, "pong")["id"] == 1
+
+
+def test_websocket_size_and_rate_limits(client):
+    with client.websocket_connect("/api/ws") as ws:
+        ws.send_text(" " * (protocol.MAX_MESSAGE_BYTES + 1))
+        assert receive_until(ws, "error")["error"] == "too_large"
+        for k in range(int(protocol.RATE_BURST) + 50):
+            ws.send_json({"type": "ping", "id": k})
+        kinds = []
+        while len([k for k in kinds if k in ("pong", "error")]) < protocol.RATE_BURST + 50:
+            kinds.append(ws.receive_json()["type"])
+        assert "error" in kinds  # some were refused as rate-limited …
+        time.sleep(0.1)  # the bucket refills at RATE_PER_S …
+        ws.send_json({"type": "ping", "id": "still"})  # … and the connection still works
+        assert any(receive_until(ws, "pong")["id"] == "still" for _ in range(50))
+
+
+def test_websocket_origin_is_checked(client):
+    with client.websocket_connect("/api/ws", headers={"origin": "http://testserver"}) as ws:
+        assert ws.receive_json()["type"] == "hello"
+    with pytest.raises(WebSocketDisconnect) as refused:
+        with client.websocket_connect("/api/ws", headers={"origin": "http://evil.example"}) as ws:
+            ws.receive_json()
+    assert refused.value.code == 1008
+    r = client.put("/api/mode", json={"mode": "display"}, headers={"origin": "http://evil.example"})
+    assert r.status_code == 403
+
+
+def test_a_token_guards_every_request(service):
+    with TestClient(create_app(service, token="s3cret")) as c:
+        assert c.get("/api/state").status_code == 401
+        assert c.get("/").status_code == 401
+        assert c.get("/api/state", headers={"authorization": "Bearer wrong"}).status_code == 401
+        assert c.get("/api/state", headers={"authorization": "Bearer s3cret"}).status_code == 200
+        assert c.get("/api/state?token=s3cret").status_code == 200
+        with pytest.raises(WebSocketDisconnect):
+            with c.websocket_connect("/api/ws") as ws:
+                ws.receive_json()
+        with c.websocket_connect("/api/ws?token=s3cret") as ws:
+            assert ws.receive_json()["type"] == "hello"
+
+
+def test_other_hosts_need_a_token():
+    assert is_loopback("127.0.0.1") and is_loopback("localhost") and is_loopback("::1")
+    assert not is_loopback("0.0.0.0") and not is_loopback("192.0.2.1")
+    with pytest.raises(ValueError, match="--token"):
+        serve(host="0.0.0.0")
+    with pytest.raises(ValueError, match="no hardware backend"):
+        DeviceService.open("serial:/dev/ttyUSB0")
+
+
+def test_telemetry_has_no_nan_and_labels_its_units(client):
+    frame = client.get("/api/telemetry?x=4&y=4").json()
+    for key in ("heights_mm", "velocity_mm_s", "force_n", "true_force_n"):
+        assert all(isinstance(v, float) and math.isfinite(v) for v in frame[key]), key
+    assert client.get("/api/telemetry?x=5&y=0").status_code == 400
