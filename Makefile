@@ -1,11 +1,14 @@
 # Digital Clay — the two commands of the README, plus the benchmark.
 #
-#   make demo   scripted scenario on the simulated device (plots + recording in out/demo)
-#   make test   every test: Rust format/lint/unit/property tests, then the Python suite
+#   make demo   the simulated 5x5 device with the browser UI at http://127.0.0.1:8765/ (Ctrl-C stops)
+#   make test   every test: Rust format/lint/unit/property tests, then the Python suite (API and
+#               browser tests included)
 #   make bench  twin throughput against the numpy baseline
+#   make web    build the browser UI into the Python package
 #
-# Each target sets up what it needs (.venv, Python dependencies, the Rust extension) and is
-# idempotent: the stamps in .stamps/ rebuild only what changed.
+# Each target sets up what it needs (.venv, Python dependencies, the Rust extension, the UI
+# bundle, Debian's chromium for the browser tests) and is idempotent: the stamps in .stamps/
+# rebuild only what changed.
 
 PYTHON ?= python3
 VENV   := .venv
@@ -13,8 +16,12 @@ PY     := $(VENV)/bin/python
 STAMPS := .stamps
 RUST_SOURCES := $(shell find crates -name '*.rs' -o -name Cargo.toml) Cargo.toml $(wildcard Cargo.lock)
 PY_SOURCES := $(shell find python -name '*.py')
+WEB_SOURCES := $(shell find web/src -type f) web/package.json web/package-lock.json web/build.mjs web/tsconfig.json
+UI_BUNDLE := python/digital_clay/server/static/index.html
+# Root installs system packages itself; anyone else through sudo.
+SUDO := $(shell [ "$$(id -u)" -eq 0 ] || echo sudo)
 
-.PHONY: demo test bench rust-test py-test setup clean
+.PHONY: demo test bench rust-test py-test setup web clean
 
 $(STAMPS)/venv:
 	@mkdir -p $(STAMPS)
@@ -28,15 +35,28 @@ $(STAMPS)/install: $(STAMPS)/venv pyproject.toml $(RUST_SOURCES)
 
 setup: $(STAMPS)/install
 
-demo: setup
-	$(VENV)/bin/dclay demo --out out/demo
+$(UI_BUNDLE): $(WEB_SOURCES)
+	cd web && npm ci --no-audit --no-fund --loglevel=error && npm run build
+	@touch $@
+
+web: $(UI_BUNDLE)
+
+# Debian's chromium drives the browser tests (Playwright never downloads a browser here).
+$(STAMPS)/chromium:
+	@mkdir -p $(STAMPS)
+	test -x /usr/bin/chromium || { $(SUDO) apt-get update -qq && \
+		DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq chromium; }
+	@touch $@
+
+demo: setup web
+	$(VENV)/bin/dclay demo
 
 rust-test:
 	cargo fmt --all --check
 	cargo clippy --workspace --all-targets --release -- -D warnings
 	cargo test --workspace --exclude clay-py --release
 
-py-test: setup
+py-test: setup web $(STAMPS)/chromium
 	$(PY) -m pytest -q
 
 test: rust-test py-test
@@ -45,4 +65,4 @@ bench: setup
 	$(PY) -m digital_clay.bench
 
 clean:
-	rm -rf $(STAMPS) $(VENV) target out
+	rm -rf $(STAMPS) $(VENV) target out web/node_modules python/digital_clay/server/static

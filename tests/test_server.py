@@ -182,6 +182,14 @@ def test_the_simulated_finger_presses_and_lifts(client):
     frame = wait_for(lambda f: f["contact"][12] and f["true_force_n"][12] > 0.5, client, 5.0)
     assert frame["contact"][12] and frame["true_force_n"][12] > 0.5
     assert not frame["contact"][0]
+    # The observer sees the duty the surface level really applied: its estimate follows the
+    # finger (true ≈ 0.79 N here, about the most a pin pushes back).
+    estimates = []
+    for _ in range(10):
+        time.sleep(0.05)
+        f = client.get("/api/telemetry?x=2&y=2").json()["pin"]
+        estimates.append(f["force_n"] - f["true_force_n"])
+    assert f["force_valid"] and abs(np.mean(estimates)) < 0.25, estimates
     for bad in ({"x": 5, "y": 0, "depth_mm": 1}, {"x": 0, "y": 0, "depth_mm": 50}, {"x": 0, "y": 0}):
         r = client.post("/api/finger", json=bad)
         assert r.status_code in (400, 422), bad

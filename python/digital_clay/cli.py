@@ -41,9 +41,12 @@ def _serve(args) -> int:
     if not (STATIC_DIR / "index.html").is_file():
         print("dclay: the browser UI is not built (run `make web`); serving the API only", file=sys.stderr)
     origins = tuple(args.allow_origin or ())
-    serve(device=args.device, host=args.host, port=args.port, token=args.token, allowed_origins=origins,
-          record_limit_s=args.record_limit, seed=args.seed,
-          on_ready=lambda url: print(f"Digital Clay is serving {url}  (Ctrl-C stops)", flush=True))
+    try:
+        serve(device=args.device, host=args.host, port=args.port, token=args.token, allowed_origins=origins,
+              record_limit_s=args.record_limit, seed=args.seed,
+              on_ready=lambda url: print(f"Digital Clay is serving {url}  (Ctrl-C stops)", flush=True))
+    except KeyboardInterrupt:
+        pass  # the server has shut down and the loop has stopped (serve's finally) before this
     print("dclay: stopped; the device was left in its safe state", flush=True)
     return 0
 

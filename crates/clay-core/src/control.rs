@@ -239,6 +239,10 @@ pub struct CellController {
     gains: Vec<Gains>,
     previous_error: Vec<f64>,
     pin_duty: Vec<f64>,
+    /// What the valves gave each pin on the last tick: its row's duty if its column was open,
+    /// 0 if sealed. The estimators and observers see this, not what the cell level asked for,
+    /// because the surface level overrides the row duties and the columns.
+    applied_duty: Vec<f64>,
     column_open: Vec<bool>,
     reset_pending: bool,
     channels: Vec<Channel>,
@@ -299,6 +303,7 @@ impl CellController {
             gains: vec![Gains::default(); pins],
             previous_error: vec![0.0; pins],
             pin_duty: vec![0.0; pins],
+            applied_duty: vec![0.0; pins],
             column_open: vec![true; cols],
             reset_pending: true,
             channels,
@@ -441,6 +446,23 @@ fn finite_in(value: f64, min: f64, max: f64) -> Result<f64, Rejected> {
     }
 }
 
+impl CellController {
+    /// Record the commands that were finally sent this tick (a higher level may have replaced
+    /// the cell level's), so that the next tick's estimators and observers see the duty each
+    /// pin really got. Allocation-free.
+    pub fn note_applied(&mut self, commands: &Commands) {
+        let cols = self.cols;
+        for (i, applied) in self.applied_duty.iter_mut().enumerate() {
+            let open = commands.column_open.get(i % cols).copied().unwrap_or(false);
+            *applied = if open {
+                commands.row_duty.get(i / cols).copied().unwrap_or(0.0)
+            } else {
+                0.0
+            };
+        }
+    }
+}
+
 impl Controller for CellController {
     fn accept(&mut self, setpoint: &Setpoint) -> Result<(), Rejected> {
         match *setpoint {
@@ -510,7 +532,7 @@ impl Controller for CellController {
             self.reset_pending = false;
         } else {
             for e in &mut self.estimators {
-                e.update(heights, &self.pin_duty);
+                e.update(heights, &self.applied_duty);
             }
         }
         let n_est = self.estimators.len();
@@ -519,7 +541,7 @@ impl Controller for CellController {
         }
         let velocity = &self.channels[self.selected].values;
         for o in &mut self.observers {
-            o.update(heights, velocity, &self.pin_duty);
+            o.update(heights, velocity, &self.applied_duty);
         }
         for i in 0..heights.len() {
             let g = &self.gains[i];
@@ -560,6 +582,7 @@ impl Controller for CellController {
             *duty = self.pin_duty[r * self.cols];
         }
         out.column_open.copy_from_slice(&self.column_open);
+        self.note_applied(out);
     }
 
     fn channels(&self) -> &[Channel] {
@@ -570,6 +593,19 @@ impl Controller for CellController {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn estimators_see_the_duty_each_pin_really_got() {
+        let difference = crate::estimators::FilteredDifference::new(6, 1e-3, 30.0);
+        let mut cell = CellController::new(2, 3, vec![Box::new(difference)], vec![THESIS_DUTY_LINE; 6]);
+        let commands = Commands {
+            row_duty: vec![0.4, -0.7],
+            column_open: vec![true, false, true],
+        };
+        cell.note_applied(&commands);
+        // Row-major: row 0 then row 1; the sealed middle column gets nothing.
+        assert_eq!(cell.applied_duty, vec![0.4, 0.0, 0.4, -0.7, 0.0, -0.7]);
+    }
 
     #[test]
     fn open_loop_rejects_bad_setpoints_and_keeps_the_old_value() {

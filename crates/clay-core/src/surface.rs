@@ -483,6 +483,24 @@ impl Controller for SurfaceController {
     }
 
     fn update(&mut self, sensors: &Sensors, out: &mut Commands) {
+        self.command(sensors, out);
+        // The estimators and observers must see what the valves got, not what the cell asked.
+        self.cell.note_applied(out);
+    }
+
+    fn channels(&self) -> &[Channel] {
+        &self.channels
+    }
+
+    fn busy(&self) -> bool {
+        // A hot area is the user's, not a task to wait for.
+        !matches!(self.phase, Phase::Idle | Phase::Hot)
+    }
+}
+
+impl SurfaceController {
+    /// This tick's commands: the cell level's, replaced while refreshing or holding a hot area.
+    fn command(&mut self, sensors: &Sensors, out: &mut Commands) {
         self.cell.update(sensors, out);
         let heights = &sensors.heights_m;
         self.smoothed_last.copy_from_slice(&self.smoothed);
@@ -599,15 +617,6 @@ impl Controller for SurfaceController {
             }
         }
         out.column_open.copy_from_slice(&self.open);
-    }
-
-    fn channels(&self) -> &[Channel] {
-        &self.channels
-    }
-
-    fn busy(&self) -> bool {
-        // A hot area is the user's, not a task to wait for.
-        !matches!(self.phase, Phase::Idle | Phase::Hot)
     }
 }
 
