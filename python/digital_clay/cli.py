@@ -35,11 +35,29 @@ def _run(args) -> int:
     return 0
 
 
+def _build_ui(static_dir: Path) -> None:
+    """Build the browser UI from the repository's web/ folder if it is missing (an editable
+    install from a clone); otherwise say that only the API is served."""
+    import shutil
+    import subprocess
+
+    web = Path(__file__).resolve().parents[2] / "web"
+    npm = shutil.which("npm")
+    if (web / "package.json").is_file() and npm:
+        print(f"dclay: building the browser UI in {web} (npm) …", flush=True)
+        for step in (["ci", "--no-audit", "--no-fund", "--loglevel=error"], ["run", "build"]):
+            if subprocess.run([npm, *step], cwd=web).returncode != 0:
+                print(f"dclay: `npm {' '.join(step)}` failed in {web}", file=sys.stderr)
+                break
+    if not (static_dir / "index.html").is_file():
+        print("dclay: the browser UI is not built (run `make web`); serving the API only", file=sys.stderr)
+
+
 def _serve(args) -> int:
     from .server import STATIC_DIR, serve
 
     if not (STATIC_DIR / "index.html").is_file():
-        print("dclay: the browser UI is not built (run `make web`); serving the API only", file=sys.stderr)
+        _build_ui(STATIC_DIR)
     origins = tuple(args.allow_origin or ())
     try:
         serve(device=args.device, host=args.host, port=args.port, token=args.token, allowed_origins=origins,

@@ -205,9 +205,6 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
     async def too_large(_request, exc: _BodyTooLarge):
         return JSONResponse({"error": "too_large", "message": str(exc)}, status_code=413)
 
-    async def upload_body(request: Request) -> bytes:
-        return await request.body()
-
     @app.get("/api/state", response_model=StateResponse, summary="The device, its modes and what it shows")
     async def state():
         return StateResponse(device=service.info, modes=service.modes(), materials=service.materials(),
@@ -229,13 +226,13 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
     @app.post("/api/shape/image", response_model=Ack,
               summary="Display an image (raw body; dark = low, white = high; invert swaps)")
     async def post_image(request: Request, invert: bool = False):
-        data = await upload_body(request)
-        return Ack(result=await run_in_threadpool(service.upload, "image", data, invert))
+        heights = await run_in_threadpool(service.read_upload, "image", await request.body(), invert)
+        return Ack(result=service.display(heights, clip=True))
 
     @app.post("/api/shape/stl", response_model=Ack, summary="Display the top surface of a mesh (raw STL body)")
     async def post_stl(request: Request):
-        data = await upload_body(request)
-        return Ack(result=await run_in_threadpool(service.upload, "stl", data))
+        heights = await run_in_threadpool(service.read_upload, "stl", await request.body())
+        return Ack(result=service.display(heights, clip=True))
 
     @app.get("/api/shape.stl", summary="The target or measured surface as a binary STL (m)",
              response_class=Response)

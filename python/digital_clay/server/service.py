@@ -84,7 +84,7 @@ class DeviceService:
         stroke = device.params["pin"]["stroke_m"]
         self.info = DeviceInfo(name=device.params["device"]["name"], rows=device.rows, cols=device.cols,
                                stroke_mm=stroke * 1e3, pin_pitch_mm=device.params["device"]["pin_pitch_m"] * 1e3,
-                               period_s=device.period_s, simulated=True)
+                               period_s=device.period_s, simulated=True)  # every Device today is the twin
         device.set_recording(False)
 
     @classmethod
@@ -189,8 +189,9 @@ class DeviceService:
             raise RequestError(f"{name}: {e}") from None
         return self.display(heights, schedule=schedule, clip=True)
 
-    def upload(self, kind: str, data: bytes, invert: bool = False) -> dict:
-        """Display an uploaded image (``kind="image"``, dark = low) or mesh (``"stl"``)."""
+    def read_upload(self, kind: str, data: bytes, invert: bool = False) -> np.ndarray:
+        """Heights (m) from an uploaded image (``kind="image"``, dark = low) or mesh
+        (``"stl"``). Touches no device state, so it may run off the event loop."""
         if not data:
             raise RequestError(f"the {kind} upload is empty")
         rows, cols = self.device.rows, self.device.cols
@@ -200,12 +201,10 @@ class DeviceService:
             path.write_bytes(data)
             try:
                 if kind == "image":
-                    heights = shapes.from_image(path, rows, cols, high=stroke, invert=invert)
-                else:
-                    heights = shapes.from_mesh(path, rows, cols, stroke=stroke)
+                    return shapes.from_image(path, rows, cols, high=stroke, invert=invert)
+                return shapes.from_mesh(path, rows, cols, stroke=stroke)
             except (ValueError, TypeError) as e:
                 raise RequestError(str(e)) from None
-        return self.display(heights, clip=True)
 
     def stl(self, source: str) -> bytes:
         """The displayed target (``"target"``) or the measured surface (``"measured"``) as a
