@@ -79,6 +79,14 @@ def put_shape(page, heights_mm):
     assert response.ok, response.text()
 
 
+def download(page, selector, path):
+    """Click a download link and save what it gives to ``path``."""
+    with page.expect_download() as info:
+        page.click(selector)
+    info.value.save_as(path)
+    return path
+
+
 def wait_rendered(page, target, tol_mm=1.0, seconds=20.0):
     deadline = time.monotonic() + seconds
     while True:
@@ -129,18 +137,40 @@ def test_save_shape_as_stl_downloads_a_valid_solid(page, tmp_path):
     page.select_option("#primitive", "sphere_cap")
     page.click("#show-primitive")
     page.wait_for_function("window.digitalClay.latest().target_mm[12] > 30", timeout=10_000)
-    with page.expect_download() as info:
-        page.click("#save-target")
-    path = tmp_path / "shape.stl"
-    info.value.save_as(path)
-    mesh = trimesh.load(path)
+    mesh = trimesh.load(download(page, "#save-target", tmp_path / "shape.stl"))
     assert mesh.is_watertight and mesh.is_winding_consistent
     peak = page.evaluate("Math.max(...window.digitalClay.latest().target_mm)")
     assert mesh.bounds[1][2] == pytest.approx(peak * 1e-3 + 0.002, abs=1e-5)  # top of the cap + base, m
 
 
+def test_an_uploaded_image_becomes_the_shape(page, tmp_path):
+    picture = Image.new("L", (40, 40), 0)
+    picture.paste(255, (0, 20, 40, 40))  # bottom half of the image white → the front rows high
+    path = tmp_path / "half.png"
+    picture.save(path)
+    page.set_input_files("#image-file", str(path))
+    page.wait_for_function("window.digitalClay.latest().target_mm[0] > 40", timeout=10_000)
+    target = np.array(page.evaluate("window.digitalClay.latest().target_mm")).reshape(5, 5)
+    assert target[0].min() > 40 and target[4].max() < 1
+
+
+def test_a_recording_is_started_stopped_and_downloaded_from_the_page(page, tmp_path):
+    from digital_clay import load_recording
+
+    page.click("#record-start")
+    page.wait_for_function("window.digitalClay.latest().recording.active", timeout=10_000)
+    page.wait_for_timeout(500)
+    page.click("#record-stop")
+    page.wait_for_selector("#record-download:not([hidden])", timeout=10_000)
+    recording = load_recording(download(page, "#record-download", tmp_path / "recording.parquet"))
+    assert len(recording) > 200 and recording["sensor_height_m"].shape[1] == 25
+
+
 def test_screenshot_of_the_displayed_shape(page):
-    target = np.array(page.evaluate("window.digitalClay.latest().target_mm"))
+    response = page.request.post("/api/shape/primitive", data=json.dumps({"name": "sphere_cap"}),
+                                 headers={"content-type": "application/json"})
+    assert response.ok, response.text()
+    target = np.array(response.json()["result"]["target_mm"])
     wait_rendered(page, target)
     page.wait_for_timeout(300)
     ARTIFACTS.mkdir(parents=True, exist_ok=True)

@@ -5,7 +5,8 @@ Runs the Rust twin alone (stepped directly, no loop) and the numpy baseline
 pins) in the same process on the same duty profile, for 1 pin and 25 independent pins, and
 prints pin-steps per second (one pin advanced by one 1 ms tick), × real time, and their ratio;
 then the whole loop in virtual time (twin + cell controller) for reference, and the wall-clock
-loop for a few seconds with its timing jitter.
+loop for a few seconds with its timing jitter, and the 5×5 wall-clock loop alone against the
+same loop with a 60 Hz telemetry consumer (what the server adds per client).
 
     python -m digital_clay.bench [--seconds S] [--json PATH]
 """
@@ -115,6 +116,31 @@ def jitter(seconds: float) -> dict:
     return dev.stop_realtime()
 
 
+def served(seconds: float, rate_hz: float = 60.0) -> dict:
+    """The 5×5 wall-clock loop alone, then with a telemetry consumer building frames at
+    ``rate_hz`` (what the server does per client): loop timing of both runs, and the time to
+    build one frame."""
+    from .server import DeviceService
+
+    def run(consumer: bool) -> dict:
+        service = DeviceService(Device.simulated(rows=5, cols=5))
+        service.device.start_realtime(seconds)
+        built, cost = 0, 0.0
+        while service.device.running:
+            if consumer:
+                t0 = time.perf_counter()
+                service.telemetry((2, 2)).model_dump_json()
+                cost += time.perf_counter() - t0
+                built += 1
+            time.sleep(1.0 / rate_hz)
+        report = service.device.stop_realtime()
+        report["frames"] = built
+        report["frame_build_s"] = cost / built if built else 0.0
+        return report
+
+    return {"alone": run(False), "with_telemetry": run(True), "rate_hz": rate_hz}
+
+
 def main(argv=None) -> int:
     """Run the benchmark and print its table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -147,9 +173,21 @@ def main(argv=None) -> int:
           f"lateness p50 {j['p50_lateness_s'] * 1e6:.0f} us, p99 {j['p99_lateness_s'] * 1e6:.0f} us, "
           f"max {j['max_lateness_s'] * 1e6:.0f} us, overruns {j['overruns']}, skipped {j['skipped']}, "
           f"busy mean {j['mean_busy_s'] * 1e6:.1f} us")
+    server = served(args.jitter_seconds)
+    print(f"wall-clock loop, 5x5, alone vs with a {server['rate_hz']:.0f} Hz telemetry consumer "
+          f"(one frame built in {server['with_telemetry']['frame_build_s'] * 1e6:.0f} us):")
+    for name in ("alone", "with_telemetry"):
+        r = server[name]
+        print(f"  {name:>15}: {r['ticks']} ticks, lateness p50 {r['p50_lateness_s'] * 1e6:.0f} us, "
+              f"p99 {r['p99_lateness_s'] * 1e6:.0f} us, overruns {r['overruns']}, skipped {r['skipped']}, "
+              f"busy mean {r['mean_busy_s'] * 1e6:.0f} us")
+    a, b = server["alone"], server["with_telemetry"]
+    print(f"  ratio with/alone: p99 lateness {b['p99_lateness_s'] / max(a['p99_lateness_s'], 1e-9):.2f}, "
+          f"busy {b['mean_busy_s'] / max(a['mean_busy_s'], 1e-12):.2f}")
     path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"throughput": results, "arrays": grid, "jitter": j}, indent=2) + "\n")
+    path.write_text(json.dumps({"throughput": results, "arrays": grid, "jitter": j, "served": server},
+                               indent=2) + "\n")
     print(f"wrote {path}")
     return 0
 
