@@ -51,3 +51,15 @@ def test_bad_command_lines(args, code, words):
     result = dclay(*args, check=False)
     assert result.returncode == code
     assert words in result.stderr
+
+
+@pytest.mark.parametrize("args, needle", [
+    (("serve", "--host", "0.0.0.0"), "--token"),
+    (("serve", "--device", "serial:/dev/ttyUSB0"), "no hardware backend"),
+    (("serve", "--device", "usb"), "sim or serial:PATH"),
+    (("serve", "--port", "70000"), "--port"),
+    (("serve", "--record-limit", "0"), "record_limit_s"),
+])
+def test_serve_refuses_what_it_cannot_do_safely(args, needle):
+    result = dclay(*args, check=False)
+    assert result.returncode == 2 and needle in result.stderr, result.stderr

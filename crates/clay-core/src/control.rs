@@ -243,6 +243,9 @@ pub struct CellController {
     /// 0 if sealed. The estimators and observers see this, not what the cell level asked for,
     /// because the surface level overrides the row duties and the columns.
     applied_duty: Vec<f64>,
+    /// Whether each pin's column was open on the last tick. The observers model a pin
+    /// connected to its row valve, so a sealed pin's force estimate is flagged not valid.
+    connected: Vec<bool>,
     column_open: Vec<bool>,
     reset_pending: bool,
     channels: Vec<Channel>,
@@ -304,6 +307,7 @@ impl CellController {
             previous_error: vec![0.0; pins],
             pin_duty: vec![0.0; pins],
             applied_duty: vec![0.0; pins],
+            connected: vec![true; pins],
             column_open: vec![true; cols],
             reset_pending: true,
             channels,
@@ -452,13 +456,14 @@ impl CellController {
     /// pin really got. Allocation-free.
     pub fn note_applied(&mut self, commands: &Commands) {
         let cols = self.cols;
-        for (i, applied) in self.applied_duty.iter_mut().enumerate() {
+        for (i, (applied, connected)) in self.applied_duty.iter_mut().zip(&mut self.connected).enumerate() {
             let open = commands.column_open.get(i % cols).copied().unwrap_or(false);
             *applied = if open {
                 commands.row_duty.get(i / cols).copied().unwrap_or(0.0)
             } else {
                 0.0
             };
+            *connected = open;
         }
     }
 }
@@ -564,8 +569,8 @@ impl Controller for CellController {
         let (modes, observed) = rest.split_at_mut(1);
         for (pair, o) in observed.chunks_exact_mut(2).zip(&self.observers) {
             pair[0].values.copy_from_slice(o.force());
-            for (flag, &ok) in pair[1].values.iter_mut().zip(o.valid()) {
-                *flag = if ok { 1.0 } else { 0.0 };
+            for ((flag, &ok), &connected) in pair[1].values.iter_mut().zip(o.valid()).zip(&self.connected) {
+                *flag = if ok && connected { 1.0 } else { 0.0 };
             }
         }
         for i in 0..heights.len() {
@@ -605,6 +610,7 @@ mod tests {
         cell.note_applied(&commands);
         // Row-major: row 0 then row 1; the sealed middle column gets nothing.
         assert_eq!(cell.applied_duty, vec![0.4, 0.0, 0.4, -0.7, 0.0, -0.7]);
+        assert_eq!(cell.connected, vec![true, false, true, true, false, true]);
     }
 
     #[test]

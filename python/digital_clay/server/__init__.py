@@ -39,6 +39,8 @@ def serve(device: str = "sim", host: str = "127.0.0.1", port: int = 8765, token:
                          "carry it), or bind 127.0.0.1")
     if not 0 <= port <= 65535:
         raise ValueError(f"--port {port} must be in [0, 65535]")
+    if not 1.0 <= record_limit_s <= 3600.0:
+        raise ValueError(f"--record-limit {record_limit_s}: record_limit_s must be in [1, 3600] s")
     if port == 0:
         with socket.socket() as s:
             s.bind((host, 0))

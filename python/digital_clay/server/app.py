@@ -35,6 +35,8 @@ from . import protocol as p
 from .service import DeviceService, RequestError
 
 STATIC_DIR = Path(__file__).with_name("static")
+#: Clients whose request rate is tracked at once.
+MAX_CLIENTS_TRACKED = 1024
 UPLOAD_TYPES = ("application/octet-stream", "image/", "model/stl", "application/sla", "application/vnd.ms-pki.stl")
 
 
@@ -109,6 +111,8 @@ class Guard:
                 return await self._refuse(scope, receive, send, 403, "forbidden_origin",
                                           f"requests from origin {_header(scope, b'origin')!r} are refused")
             client = (scope.get("client") or ("?", 0))[0]
+            if client not in self.buckets and len(self.buckets) >= MAX_CLIENTS_TRACKED:
+                self.buckets.clear()  # forget idle clients rather than grow without bound
             bucket = self.buckets.setdefault(client, TokenBucket(p.RATE_PER_S, p.RATE_BURST))
             if not bucket.take():
                 return await self._refuse(scope, receive, send, 429, "rate_limited",

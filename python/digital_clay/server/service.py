@@ -320,10 +320,7 @@ class DeviceService:
         velocity = (sig[self._velocity_signal].ravel() if self._velocity_signal
                     else np.zeros_like(heights))
         force = sig["force_estimate_ekf_n"].ravel()
-        # The observers model a pin connected to its row valve: a sealed pin's estimate means
-        # nothing until its column opens again.
-        column_open = np.tile(np.asarray(snap["column_open"], dtype=bool), self.device.rows)
-        valid = (sig["force_valid_ekf"].ravel() > 0.5) & column_open
+        valid = sig["force_valid_ekf"].ravel() > 0.5  # false on sealed pins too
         true_force = sig["contact_force_n"].ravel()
         simulated = bool(np.all(np.isfinite(true_force)))
         contact = true_force > CONTACT_TRUE_N if simulated else (valid & (force > CONTACT_ESTIMATE_N))
