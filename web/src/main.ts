@@ -111,7 +111,7 @@ function showTelemetry(t: Telemetry): void {
     `pin (${p.x}, ${p.y})   height ${fmt(p.height_mm)} mm   target ${fmt(p.target_mm)} mm`,
     `force estimate ${fmt(p.force_n)} N${p.force_valid ? "" : " (not valid)"}` +
       (p.true_force_n !== null ? `   true ${fmt(p.true_force_n)} N` : ""),
-    touching ? "CONTACT" : "no contact",
+    (touching ? "CONTACT" : "no contact") + (t.hot_area[p.x + device!.cols * p.y] ? "   hot area" : ""),
   ];
   if (t.finger) lines.push(`finger pressing ${t.finger.depth_mm.toFixed(1)} mm on ${t.finger.pins.length} pin(s)`);
   const readout = $("readout");
@@ -150,9 +150,18 @@ $("material").addEventListener("change", (e) =>
   run(() => call("PUT", "/api/material", { material: (e.target as HTMLSelectElement).value })));
 $("show-primitive").addEventListener("click", () =>
   run(() => call("POST", "/api/shape/primitive", { name: $<HTMLSelectElement>("primitive").value })));
-$("colour-by").addEventListener("change", (e) => {
-  if (scene) scene.colourBy = (e.target as HTMLSelectElement).value as ColourBy;
-});
+const COLOUR_LEGENDS: Record<ColourBy, string> = {
+  height: "blue at the bottom stop → yellow at full stroke",
+  force: "grey 0 N → red 3 N (true force in simulation, else the estimate)",
+  contact: "orange: in contact",
+  hot: "magenta: in the hot area (held by the surface level)",
+};
+function setColourBy(by: ColourBy): void {
+  if (scene) scene.colourBy = by;
+  $("colour-legend").textContent = COLOUR_LEGENDS[by];
+}
+$("colour-by").addEventListener("change", (e) => setColourBy((e.target as HTMLSelectElement).value as ColourBy));
+setColourBy("height");
 for (const [id, path] of [["image-file", "/api/shape/image"], ["stl-file", "/api/shape/stl"]] as const) {
   $<HTMLInputElement>(id).addEventListener("change", (e) => {
     const file = (e.target as HTMLInputElement).files?.[0];

@@ -6,6 +6,7 @@ import "uplot/dist/uPlot.min.css";
 import type { Telemetry } from "./api";
 
 const WINDOW_S = 10;
+const PLOT_HEIGHT_PX = 140;
 
 interface SeriesSpec {
   label: string;
@@ -55,7 +56,7 @@ export class PinPlots {
       const opts: uPlot.Options = {
         title: spec.title,
         width: Math.max(container.clientWidth - 8, 240),
-        height: 120,
+        height: PLOT_HEIGHT_PX,
         legend: { show: true, live: false },
         cursor: { show: false },
         scales: { x: { time: false } },
@@ -71,7 +72,7 @@ export class PinPlots {
     }
     new ResizeObserver(() => {
       const width = Math.max(container.clientWidth - 8, 240);
-      for (const chart of this.charts) chart.setSize({ width, height: 120 });
+      for (const chart of this.charts) chart.setSize({ width, height: PLOT_HEIGHT_PX });
     }).observe(container);
   }
 
