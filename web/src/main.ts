@@ -31,6 +31,7 @@ function pinXY(index: number): [number, number] {
 
 function select(index: number): void {
   selected = index;
+  if (scene) scene.selected = index;
   const [x, y] = pinXY(index);
   $("selected-pin").textContent = `(${x}, ${y})`;
   plots?.clear();

@@ -19,6 +19,7 @@ const idleColour = new THREE.Color(0x8a94a6);
 const contactColour = new THREE.Color(0xff7a1a);
 const hotColour = new THREE.Color(0xd6336c);
 const forceColour = new THREE.Color(0xe03131);
+const selectedTint = new THREE.Color(0xffffff);
 
 export interface PressEvents {
   /** A drag began on pin `index`. */
@@ -42,6 +43,8 @@ export class PinScene {
   private raycaster = new THREE.Raycaster();
   private dragging: { index: number; startY: number } | null = null;
   colourBy: ColourBy = "height";
+  /** The pin whose details are shown: drawn lighter. */
+  selected = 0;
 
   constructor(private container: HTMLElement, private device: DeviceInfo, private events: PressEvents) {
     const { rows, cols, pin_pitch_mm: pitch, stroke_mm: stroke } = device;
@@ -141,7 +144,8 @@ export class PinScene {
     for (let i = 0; i < n; i++) {
       this.placePin(i, t.heights_mm[i]);
       this.placeGhost(i, t.target_mm[i]);
-      this.pins.setColorAt(i, this.pinColour(t, i));
+      const colour = this.pinColour(t, i);
+      this.pins.setColorAt(i, i === this.selected ? colour.lerp(selectedTint, 0.35) : colour);
     }
     this.pins.instanceMatrix.needsUpdate = true;
     this.ghost.instanceMatrix.needsUpdate = true;
