@@ -71,3 +71,19 @@ def test_a_100x100_array_runs():
     h = dev.truth().height_m
     assert h.shape == (100, 100) and np.all(np.isfinite(h))
     assert h[:, 0].mean() > h[:, 1].mean()  # open columns rise, sealed ones hold
+
+
+def test_a_fingertip_on_the_displayed_surface_is_held_and_its_force_read(tmp_path):
+    from digital_clay.experiments import press
+
+    m = press.run(tmp_path, seed=0, show_progress=False, depths_m=(0.5e-3, 2e-3, 4e-3))
+    light, medium, deep = m["presses"]
+    assert not light["hot_area"] and medium["hot_area"] and deep["hot_area"]
+    # Held at the duty limit, the pin pushes back with what its hydraulics give (≈0.8 N) and
+    # gives way beyond; the EKF reads that force, the pin returns to the shape after the lift.
+    for p in (medium, deep):
+        assert 0.6 < p["true_force_n"] < 1.0
+        assert abs(p["ekf_n"] - p["true_force_n"]) < 0.05
+        assert p["back_within_mm"] < 0.3
+    assert light["sink_mm"] < medium["sink_mm"] < deep["sink_mm"]
+    assert (tmp_path / "press.png").stat().st_size > 20_000

@@ -6,7 +6,9 @@ Registered experiments (``dclay run NAME --out DIR``):
 * ``velocity-duty-sweep`` — thesis Appendix A / Fig. 3.10: velocity against duty for every
   pin, up and down, with the linear fit, dead band and saturation;
 * ``step`` — an open-loop duty step up and down;
-* ``calibration`` — the twin's calibration table against the thesis (DESIGN.md §4).
+* ``calibration`` — the twin's calibration table against the thesis (DESIGN.md §4);
+* ``press`` — a fingertip pressing a displayed surface: sink, push-back force and the force
+  observers' estimates (what the browser UI's drag shows).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ EXPERIMENTS: dict[str, str] = {
     "velocity-duty-sweep": "velocity_duty",
     "step": "step",
     "calibration": "calibration",
+    "press": "press",
 }
 
 
