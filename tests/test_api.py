@@ -200,6 +200,30 @@ def test_a_running_device_displays_takes_a_finger_and_publishes_its_signals():
         dev.stop_realtime()
 
 
+def test_recordings_start_and_stop_while_the_loop_runs_without_a_gap():
+    import time
+
+    dev = Device.simulated(rows=2, cols=2, seed=1)
+    dev.set_recording(False)
+    dev.start_realtime(seconds=20.0)
+    try:
+        dev.start_recording(seconds=5.0)
+        time.sleep(0.3)
+        assert dev.running
+        rec = dev.stop_recording()
+        assert dev.running  # the loop never stopped
+    finally:
+        dev.stop_realtime()
+    assert len(rec) > 100 and rec["sensor_height_m"].shape == (len(rec), 4)
+    gaps = np.diff(rec["time_s"]) - dev.period_s * (1 + rec["skipped"][:-1])
+    assert np.all(np.abs(gaps) < 1e-9)  # every tick in between, once
+    assert "force_estimate_ekf_n" in rec.columns
+    # Idle, the same calls work in virtual time.
+    dev.start_recording(seconds=1.0)
+    dev.run(0.1)
+    assert len(dev.stop_recording()) == 100
+
+
 def test_the_matrix_drive_moves_only_the_open_columns():
     dev = Device.simulated(rows=5, cols=5, seed=2)
     dev.open_loop(row_duty=[0.0] * 5, column_open=[False, False, True, False, False])

@@ -424,8 +424,23 @@ class Device:
         return Truth(**{k: v.reshape(self.rows, self.cols) for k, v in t.items()})
 
     def recording(self) -> Recording:
-        """Every tick recorded so far (columns in SI units)."""
-        cols = self._rt.recording()
+        """Every tick recorded so far (columns in SI units). Not while the wall-clock loop
+        runs: use :meth:`start_recording` / :meth:`stop_recording` then."""
+        return self._as_recording(self._rt.recording())
+
+    def start_recording(self, seconds: float = 60.0) -> None:
+        """Record from the next tick into fresh space for ``seconds`` (later ticks are counted
+        as dropped), forgetting what was recorded before. Works while the wall-clock loop runs,
+        without pausing it."""
+        seconds = _finite_number("seconds", seconds, 0.0, 3600.0)
+        self._rt.swap_recorder(int(round(seconds / self.period_s)), True)
+
+    def stop_recording(self) -> Recording:
+        """Stop recording and return what was recorded (since :meth:`start_recording`, or
+        since the start). Works while the wall-clock loop runs, without pausing it."""
+        return self._as_recording(self._rt.swap_recorder(0, False))
+
+    def _as_recording(self, cols: dict) -> Recording:
         dropped = int(cols.pop("dropped_ticks"))
         meta = {"device": self._params["device"]["name"], "rows": self.rows, "cols": self.cols,
                 "seed": self._seed, "period_s": self.period_s, "dropped_ticks": dropped,

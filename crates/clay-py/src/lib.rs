@@ -9,7 +9,9 @@ use clay_core::surface::{RefreshSettings, Schedule, SurfaceController};
 use clay_core::PinCoord;
 use clay_rt::device::EnvironmentSender;
 use clay_rt::recorder::{PIN_COLUMNS, ROW_COLUMNS, TICK_COLUMNS};
-use clay_rt::{CommandSender, Counters, JitterReport, RealtimeThread, Runtime, SimDevice, Snapshot};
+use clay_rt::{
+    CommandSender, Counters, JitterReport, RealtimeThread, Recorder, RecorderExchange, Runtime, SimDevice, Snapshot,
+};
 use clay_twin::{Environment, Profile, Twin};
 use numpy::{PyArray1, PyArrayMethods};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
@@ -172,6 +174,8 @@ struct SimRuntime {
     period: f64,
     sender: CommandSender,
     environments: EnvironmentSender,
+    recorders: Arc<RecorderExchange>,
+    recorder_channels: Vec<String>,
     snapshot: Arc<Snapshot>,
     counters: Arc<Counters>,
 }
@@ -346,6 +350,8 @@ impl SimRuntime {
         Ok(Self {
             period,
             environments: runtime.device().environment_sender(),
+            recorders: runtime.recorder_exchange(),
+            recorder_channels: runtime.recorder().channel_names().map(str::to_string).collect(),
             sender: runtime.sender(),
             snapshot: runtime.snapshot(),
             counters: runtime.counters(),
@@ -713,29 +719,50 @@ impl SimRuntime {
     /// The recorded ticks as a dict of numpy arrays: per-tick columns 1-D, per-pin and per-row
     /// columns 2-D `(ticks, pins)` / `(ticks, rows)`.
     fn recording<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let (rows, pins) = (self.rows, self.rows * self.cols);
-        self.with_idle(|rt| {
-            let rec = rt.recorder();
-            let n = rec.len();
-            let d = PyDict::new(py);
-            for name in TICK_COLUMNS {
-                d.set_item(name, PyArray1::from_slice(py, rec.tick_column(name).unwrap_or(&[])))?;
+        self.with_idle(|rt| recorder_dict(py, rt.recorder(), self.rows, self.cols))
+    }
+
+    /// Put a fresh recorder with room for `record_ticks` ticks in place — recording into it if
+    /// `on` — and return the old one's ticks (as [`SimRuntime::recording`]). Works while the
+    /// wall-clock loop runs: the loop swaps the recorder at its next tick, so no tick is lost
+    /// and the loop never pauses.
+    fn swap_recorder<'py>(&self, py: Python<'py>, record_ticks: u64, on: bool) -> PyResult<Bound<'py, PyDict>> {
+        let (rows, cols) = (self.rows, self.cols);
+        let fresh = Box::new(Recorder::with_layout(
+            rows * cols,
+            rows,
+            self.recorder_channels.iter().cloned(),
+            record_ticks as usize,
+        ));
+        let mut state = self
+            .state
+            .lock()
+            .map_err(|_| PyRuntimeError::new_err("device state lock poisoned"))?;
+        let old = match &mut *state {
+            State::Idle(rt) => rt.replace_recorder(fresh, on),
+            State::Running(_) => {
+                self.recorders.offer(fresh, on).map_err(|_| {
+                    PyRuntimeError::new_err("a recorder swap is already pending; the loop has not taken it")
+                })?;
+                let exchange = &self.recorders;
+                py.detach(|| {
+                    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(2);
+                    loop {
+                        if let Some(old) = exchange.take() {
+                            return Some(old);
+                        }
+                        if std::time::Instant::now() > deadline {
+                            return None;
+                        }
+                        std::thread::sleep(std::time::Duration::from_micros(500));
+                    }
+                })
+                .ok_or_else(|| PyRuntimeError::new_err("the loop did not take the recorder within 2 s"))?
             }
-            for name in PIN_COLUMNS {
-                let a = PyArray1::from_slice(py, rec.pin_column(name).unwrap_or(&[]));
-                d.set_item(name, a.reshape([n, pins])?)?;
-            }
-            for name in ROW_COLUMNS {
-                let a = PyArray1::from_slice(py, rec.row_column(name).unwrap_or(&[]));
-                d.set_item(name, a.reshape([n, rows])?)?;
-            }
-            for name in rec.channel_names() {
-                let a = PyArray1::from_slice(py, rec.channel(name).unwrap_or(&[]));
-                d.set_item(name, a.reshape([n, pins])?)?;
-            }
-            d.set_item("dropped_ticks", rec.dropped())?;
-            Ok(d)
-        })
+            State::Poisoned => return Err(PyRuntimeError::new_err("the device was lost by an earlier failure")),
+        };
+        drop(state);
+        recorder_dict(py, &old, rows, cols)
     }
 
     /// Loop counters: ticks, faults, rejected setpoints, overruns, skipped periods.
@@ -830,6 +857,29 @@ impl SimRuntime {
         d.set_item("signals", signals)?;
         Ok(d)
     }
+}
+
+/// A recorder's ticks as a dict of numpy arrays (see [`SimRuntime::recording`]).
+fn recorder_dict<'py>(py: Python<'py>, rec: &Recorder, rows: usize, cols: usize) -> PyResult<Bound<'py, PyDict>> {
+    let (n, pins) = (rec.len(), rows * cols);
+    let d = PyDict::new(py);
+    for name in TICK_COLUMNS {
+        d.set_item(name, PyArray1::from_slice(py, rec.tick_column(name).unwrap_or(&[])))?;
+    }
+    for name in PIN_COLUMNS {
+        let a = PyArray1::from_slice(py, rec.pin_column(name).unwrap_or(&[]));
+        d.set_item(name, a.reshape([n, pins])?)?;
+    }
+    for name in ROW_COLUMNS {
+        let a = PyArray1::from_slice(py, rec.row_column(name).unwrap_or(&[]));
+        d.set_item(name, a.reshape([n, rows])?)?;
+    }
+    for name in rec.channel_names() {
+        let a = PyArray1::from_slice(py, rec.channel(name).unwrap_or(&[]));
+        d.set_item(name, a.reshape([n, pins])?)?;
+    }
+    d.set_item("dropped_ticks", rec.dropped())?;
+    Ok(d)
 }
 
 /// The compiled core of Digital Clay.

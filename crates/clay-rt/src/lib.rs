@@ -8,5 +8,5 @@ pub mod telemetry;
 
 pub use device::{Device, SimDevice};
 pub use recorder::Recorder;
-pub use runtime::{CommandSender, Counters, JitterReport, RealtimeThread, Runtime};
+pub use runtime::{CommandSender, Counters, JitterReport, RealtimeThread, RecorderExchange, Runtime};
 pub use telemetry::{Snapshot, SnapshotData, StatsRing, TickStats};

@@ -63,6 +63,15 @@ impl Recorder {
         }
     }
 
+    /// An empty recorder for `pins` pins, `rows` row valves and the named controller channels,
+    /// with room for `ticks` ticks (allocates now, so that recording into it never does).
+    pub fn with_layout(pins: usize, rows: usize, channels: impl IntoIterator<Item = String>, ticks: usize) -> Self {
+        let mut recorder = Self::new(pins, rows);
+        recorder.set_channels(channels);
+        recorder.reserve(ticks);
+        recorder
+    }
+
     /// Record these controller channels from now on (clears the recording).
     pub fn set_channels(&mut self, names: impl IntoIterator<Item = String>) {
         self.channels = names.into_iter().map(|n| (n, Vec::new())).collect();

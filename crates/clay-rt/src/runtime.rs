@@ -52,6 +52,38 @@ pub struct Counters {
     pub skipped: AtomicU64,
 }
 
+/// Hands recorders to and from a running loop: a caller offers a fresh recorder (with its
+/// space reserved, built outside the loop) and whether to record into it; the loop swaps it in
+/// at the start of its next tick and hands the old one back. Only boxes move in the tick.
+#[derive(Debug)]
+pub struct RecorderExchange {
+    incoming: ArrayQueue<(Box<Recorder>, bool)>,
+    outgoing: ArrayQueue<Box<Recorder>>,
+}
+
+impl RecorderExchange {
+    fn new() -> Self {
+        Self {
+            incoming: ArrayQueue::new(1),
+            outgoing: ArrayQueue::new(1),
+        }
+    }
+
+    /// Offer `recorder` to the loop, recording into it if `recording`. Gives it back if a
+    /// swap is still pending (take the previous recorder first).
+    pub fn offer(&self, recorder: Box<Recorder>, recording: bool) -> Result<(), Box<Recorder>> {
+        if !self.outgoing.is_empty() {
+            return Err(recorder);
+        }
+        self.incoming.push((recorder, recording)).map_err(|(r, _)| r)
+    }
+
+    /// The recorder the loop swapped out, once it has.
+    pub fn take(&self) -> Option<Box<Recorder>> {
+        self.outgoing.pop()
+    }
+}
+
 /// The producer side of the setpoint queue: cheap to clone, usable from any thread.
 #[derive(Debug, Clone)]
 pub struct CommandSender {
@@ -182,8 +214,9 @@ pub struct Runtime<D: Device> {
     sensors: Sensors,
     commands: Commands,
     queue: Arc<ArrayQueue<Setpoint>>,
-    recorder: Recorder,
+    recorder: Box<Recorder>,
     recording: bool,
+    exchange: Arc<RecorderExchange>,
     stats: Arc<StatsRing>,
     snapshot: Arc<Snapshot>,
     counters: Arc<Counters>,
@@ -205,8 +238,9 @@ impl<D: Device> Runtime<D> {
             sensors: Sensors::new(pins),
             commands: Commands::safe(rows, cols),
             queue: Arc::new(ArrayQueue::new(QUEUE_CAPACITY)),
-            recorder,
+            recorder: Box::new(recorder),
             recording: true,
+            exchange: Arc::new(RecorderExchange::new()),
             stats: Arc::new(StatsRing::new(4096)),
             snapshot: Arc::new(snapshot),
             counters: Arc::new(Counters::default()),
@@ -266,6 +300,17 @@ impl<D: Device> Runtime<D> {
         self.period
     }
 
+    /// The exchange that swaps recorders while the loop runs (see [`RecorderExchange`]).
+    pub fn recorder_exchange(&self) -> Arc<RecorderExchange> {
+        Arc::clone(&self.exchange)
+    }
+
+    /// Put `recorder` in place now (between runs) and return the old one.
+    pub fn replace_recorder(&mut self, recorder: Box<Recorder>, recording: bool) -> Box<Recorder> {
+        self.recording = recording;
+        std::mem::replace(&mut self.recorder, recorder)
+    }
+
     /// The recorder.
     pub fn recorder(&self) -> &Recorder {
         &self.recorder
@@ -302,6 +347,13 @@ impl<D: Device> Runtime<D> {
         let t0 = measure.then(Instant::now);
         self.device.read(&mut self.sensors);
         let t1 = measure.then(Instant::now);
+        if let Some((fresh, recording)) = self.exchange.incoming.pop() {
+            let old = std::mem::replace(&mut self.recorder, fresh);
+            self.recording = recording;
+            // `offer` refuses while the outgoing slot is full, so there is room; if not, the
+            // old recorder is dropped here rather than lost silently elsewhere.
+            let _ = self.exchange.outgoing.push(old);
+        }
         while let Some(setpoint) = self.queue.pop() {
             if self.controller.accept(&setpoint).is_err() {
                 self.counters.rejected.fetch_add(1, Ordering::Relaxed);

@@ -99,11 +99,18 @@ fn ticks_allocate_nothing() {
             start: 0.0,
         })
         .collect();
+    let exchange = rt.recorder_exchange();
+    let names: Vec<String> = rt.recorder().channel_names().map(str::to_string).collect();
+    let mut fresh = Some(Box::new(clay_rt::Recorder::with_layout(4, 4, names, ticks)));
     WATCHING.with(|w| w.set(true));
     // Setpoints arrive while running: the queue is preallocated, pushing allocates nothing.
     for k in 0..ticks {
         if k % 100 == 0 {
             sender.send(Setpoint::RowDuty { row: 0, duty: -0.5 }).unwrap();
+        }
+        // A recorder swapped in mid-run moves a box, nothing more.
+        if k == 1000 {
+            exchange.offer(fresh.take().unwrap(), true).unwrap();
         }
         // Environments change while running too: installing one moves it, nothing more.
         if k % 500 == 250 {
@@ -113,7 +120,8 @@ fn ticks_allocate_nothing() {
         rt.run_virtual(1);
     }
     WATCHING.with(|w| w.set(false));
-    assert_eq!(rt.recorder().len(), ticks);
+    let first = exchange.take().expect("the loop swapped the recorder");
+    assert_eq!(first.len() + rt.recorder().len(), ticks);
     assert!(rt.recorder().channel("velocity_estimate_kalman_m_per_s").is_some());
     assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), 0, "ticks allocated");
 }

@@ -171,3 +171,53 @@ fn a_running_loop_takes_environments_and_publishes_them_in_the_snapshot() {
     assert_eq!(seen, 0.8, "the finger's force reached the snapshot");
     assert_eq!(rt.device().twin().truth().contact_force_n[0], 0.0);
 }
+
+#[test]
+fn recorders_are_swapped_into_a_running_loop_without_losing_a_tick() {
+    use clay_rt::Recorder;
+    let period = 1e-3;
+    let rt = Runtime::new(device(1, 0), Box::new(OpenLoop::new(1, 1)), period);
+    let exchange = rt.recorder_exchange();
+    let thread = RealtimeThread::spawn(rt, 1_000_000).unwrap();
+    let take = || {
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
+        loop {
+            if let Some(r) = exchange.take() {
+                return r;
+            }
+            assert!(
+                std::time::Instant::now() < deadline,
+                "the loop did not swap the recorder"
+            );
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+    };
+    exchange
+        .offer(Box::new(Recorder::with_layout(1, 1, [], 5000)), true)
+        .unwrap();
+    let initial = take();
+    assert_eq!(
+        initial.len(),
+        0,
+        "the runtime started with recording into no reserved space"
+    );
+    std::thread::sleep(std::time::Duration::from_millis(150));
+    exchange
+        .offer(Box::new(Recorder::with_layout(1, 1, [], 0)), false)
+        .unwrap();
+    // A second offer before the first swap is taken back is refused (and given back).
+    assert!(exchange
+        .offer(Box::new(Recorder::with_layout(1, 1, [], 0)), true)
+        .is_err());
+    let filled = take();
+    let (rt, _) = thread.stop();
+    let times = filled.tick_column("time_s").unwrap();
+    let skipped = filled.tick_column("skipped").unwrap();
+    assert!(times.len() > 50, "recorded {} ticks", times.len());
+    for (k, w) in times.windows(2).enumerate() {
+        let expected = period * (1.0 + skipped[k]);
+        assert!((w[1] - w[0] - expected).abs() < 1e-9, "tick {k}: gap {}", w[1] - w[0]);
+    }
+    assert_eq!(rt.recorder().len(), 0);
+    assert!(!rt.is_recording());
+}

@@ -23,7 +23,7 @@ from ..recording import Recording
 from .protocol import (Choice, DeviceInfo, FingerState, LoopHealth, PinDetail, RecordingState, TelemetryFrame)
 
 PSI = 6894.757293168
-#: Longest wall-clock run of the server's loop, s (restarted whenever a recording starts/stops).
+#: Longest wall-clock run of the server's loop, s.
 RUN_SECONDS = 1e7
 
 #: Modes of the device today. A haptic mode plugs in here with its controller.
@@ -101,9 +101,9 @@ class DeviceService:
     # --- lifecycle -----------------------------------------------------------------------
 
     def start(self) -> None:
-        """Start the wall-clock loop."""
+        """Start the wall-clock loop (not recording: recordings are started on request)."""
         if not self.device.running:
-            self.device.start_realtime(RUN_SECONDS, record_seconds=self.record_limit_s)
+            self.device.start_realtime(RUN_SECONDS, record_seconds=0.0)
 
     def stop(self) -> None:
         """Stop the loop, leaving the device in its safe state."""
@@ -259,30 +259,20 @@ class DeviceService:
     # --- recording -------------------------------------------------------------------------
 
     def start_recording(self) -> dict:
-        """Record every tick from now, up to the record limit (the loop pauses for a moment
-        while the recorder is handed over)."""
+        """Record every tick from now, up to the record limit (the loop runs on throughout)."""
         if self._recording_since is not None:
             raise RequestError("a recording is already under way")
-        dev = self.device
-        dev.stop_realtime()
-        dev.clear_recording()
-        dev.set_recording(True)
-        dev.start_realtime(RUN_SECONDS, record_seconds=self.record_limit_s)
+        self.device.start_recording(self.record_limit_s)
         self._recording_since = time.monotonic()
         return {"limit_s": self.record_limit_s}
 
     def stop_recording(self) -> Recording:
-        """End the recording and keep it for download; returns it."""
+        """End the recording; returns it (keep it for download with :meth:`keep_recording`)."""
         if self._recording_since is None:
             raise RequestError("no recording is under way")
-        dev = self.device
-        dev.stop_realtime()
-        recording = dev.recording()
-        dev.set_recording(False)
-        dev.clear_recording()
-        dev.start_realtime(RUN_SECONDS, record_seconds=self.record_limit_s)
+        recording = self.device.stop_recording()
         self._recording_since = None
-        self._last_recording_s = len(recording) * dev.period_s
+        self._last_recording_s = len(recording) * self.device.period_s
         return recording
 
     def keep_recording(self, recording: Recording) -> int:
