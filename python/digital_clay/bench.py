@@ -6,7 +6,8 @@ pins) in the same process on the same duty profile, for 1 pin and 25 independent
 prints pin-steps per second (one pin advanced by one 1 ms tick), × real time, and their ratio;
 then the whole loop in virtual time (twin + cell controller) for reference, and the wall-clock
 loop for a few seconds with its timing jitter, and the 5×5 wall-clock loop alone against the
-same loop with a 60 Hz telemetry consumer (what the server adds per client).
+same loop with a 60 Hz telemetry consumer (what the server adds per client), and the frame
+rate a WebSocket client of a real ``dclay serve`` receives at 30 and 60 Hz.
 
     python -m digital_clay.bench [--seconds S] [--json PATH]
 """
@@ -141,6 +142,45 @@ def served(seconds: float, rate_hz: float = 60.0) -> dict:
     return {"alone": run(False), "with_telemetry": run(True), "rate_hz": rate_hz}
 
 
+def websocket_rates(seconds: float, rates=(30.0, 60.0)) -> list[dict]:
+    """Telemetry frames per second a WebSocket client of a real ``dclay serve`` receives at
+    each subscribed rate."""
+    import signal
+    import subprocess
+    import sys
+
+    from websockets.sync.client import connect
+
+    proc = subprocess.Popen([sys.executable, "-m", "digital_clay.cli", "serve", "--port", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = ""
+        while "serving" not in line:
+            line = proc.stdout.readline()
+            if not line:
+                raise RuntimeError("dclay serve did not start")
+        url = line.split("serving", 1)[1].split()[0].replace("http://", "ws://") + "api/ws"
+        out = []
+        with connect(url) as ws:
+            for rate in rates:
+                ws.send(json.dumps({"type": "subscribe", "rate_hz": rate}))
+                t0, frames, end = None, 0, None
+                while end is None or time.monotonic() < end:
+                    frame = json.loads(ws.recv())
+                    if frame["type"] != "telemetry":
+                        continue
+                    if t0 is None:  # start counting at the first frame after the ack
+                        t0, end = time.monotonic(), time.monotonic() + seconds
+                        continue
+                    frames += 1
+                elapsed = time.monotonic() - t0
+                out.append({"requested_hz": rate, "received_hz": frames / elapsed, "bytes": len(json.dumps(frame))})
+        return out
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+
+
 def main(argv=None) -> int:
     """Run the benchmark and print its table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -184,9 +224,13 @@ def main(argv=None) -> int:
     a, b = server["alone"], server["with_telemetry"]
     print(f"  ratio with/alone: p99 lateness {b['p99_lateness_s'] / max(a['p99_lateness_s'], 1e-9):.2f}, "
           f"busy {b['mean_busy_s'] / max(a['mean_busy_s'], 1e-12):.2f}")
+    ws = websocket_rates(args.jitter_seconds)
+    print("WebSocket telemetry of a real dclay serve (5x5 twin): " + ", ".join(
+        f"{r['received_hz']:.1f} frames/s for {r['requested_hz']:.0f} requested ({r['bytes']} B/frame)" for r in ws))
     path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"throughput": results, "arrays": grid, "jitter": j, "served": server},
+    path.write_text(json.dumps({"throughput": results, "arrays": grid, "jitter": j, "served": server,
+                                "websocket": ws},
                                indent=2) + "\n")
     print(f"wrote {path}")
     return 0

@@ -320,9 +320,14 @@ async def _session(ws: WebSocket, service: DeviceService) -> None:
             await ws.send_text(model.model_dump_json())
 
     async def stream():
+        # Frames on a grid of absolute times, so that building and sending them does not slow
+        # the rate; a late frame is sent at once and the grid moves on (no burst).
+        loop = asyncio.get_running_loop()
+        due = loop.time()
         while True:
             await send(service.telemetry(subscription["pin"]))
-            await asyncio.sleep(1.0 / subscription["rate_hz"])
+            due = max(due + 1.0 / subscription["rate_hz"], loop.time())
+            await asyncio.sleep(due - loop.time())
 
     await send(p.HelloFrame(device=service.info, modes=service.modes(), materials=service.materials(),
                             limits=p.Limits()))
