@@ -18,6 +18,7 @@ let device: Hello["device"] | null = null;
 let latest: Telemetry | null = null;
 let selected = 0;
 let press: { index: number; depthMm: number; sentAt: number; pending: boolean } | null = null;
+let choices: Record<"mode" | "material", { name: string; description: string }[]> = { mode: [], material: [] };
 
 function showMessage(text: string): void {
   $("message").textContent = text;
@@ -53,6 +54,7 @@ const link = new Link({
       (hello.device.simulated ? " (simulated)" : "");
     fillChoices("mode", hello.modes);
     fillChoices("material", hello.materials);
+    choices = { mode: hello.modes, material: hello.materials };
     if (!scene) {
       scene = new PinScene($("view"), hello.device, {
         start(index) {
@@ -129,6 +131,8 @@ function showTelemetry(t: Telemetry): void {
   $("h-busy").textContent = t.busy ? "under way" : "idle";
   const modeEl = $<HTMLSelectElement>("mode");
   if (document.activeElement !== modeEl) modeEl.value = t.mode;
+  const describe = (kind: "mode" | "material", name: string) => choices[kind].find((c) => c.name === name)?.description ?? "";
+  $("mode-help").textContent = `${describe("mode", t.mode)}. ${describe("material", t.material)}.`;
 
   const r = t.recording;
   $<HTMLButtonElement>("record-start").disabled = r.active;

@@ -33,7 +33,8 @@ MODES = {
 }
 #: Materials today: what a finger feels on the displayed shape.
 MATERIALS = {
-    "rigid": "The surface holds its shape under the finger; the force grows with the push",
+    "rigid": "The surface holds its shape under the finger as far as the pins' hydraulic force allows; "
+             "a harder press pushes it down",
 }
 
 #: Contact threshold on the true contact force (simulation) and on the force estimate, N.
