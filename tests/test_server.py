@@ -305,3 +305,23 @@ def test_telemetry_has_no_nan_and_labels_its_units(client):
     for key in ("heights_mm", "velocity_mm_s", "force_n", "true_force_n"):
         assert all(isinstance(v, float) and math.isfinite(v) for v in frame[key]), key
     assert client.get("/api/telemetry?x=5&y=0").status_code == 400
+
+
+def test_a_loopback_server_takes_only_its_own_host_names(service):
+    with TestClient(create_app(service, allowed_hosts=("127.0.0.1:8765", "localhost:8765"))) as c:
+        ok = c.get("/api/state", headers={"host": "localhost:8765"})
+        assert ok.status_code == 200
+        rebound = c.get("/api/state", headers={"host": "evil.example:8765"})
+        assert rebound.status_code == 403 and rebound.json()["error"] == "forbidden_host"
+        with pytest.raises(WebSocketDisconnect):
+            with c.websocket_connect("/api/ws", headers={"host": "evil.example:8765",
+                                                         "origin": "http://evil.example:8765"}) as ws:
+                ws.receive_json()
+
+
+def test_chunked_bodies_must_say_what_they_are_too(client):
+    def chunks():
+        yield b'{"mode": "display"}'
+
+    r = client.put("/api/mode", content=chunks(), headers={"content-type": "text/plain"})
+    assert r.status_code == 415

@@ -46,7 +46,11 @@ def serve(device: str = "sim", host: str = "127.0.0.1", port: int = 8765, token:
             s.bind((host, 0))
             port = s.getsockname()[1]
     service = DeviceService.open(device, rows=rows, cols=cols, seed=seed, record_limit_s=record_limit_s)
-    app = create_app(service, token=token, allowed_origins=allowed_origins)
+    hosts = None
+    if is_loopback(host):
+        names = {host if ":" not in host else f"[{host}]", "127.0.0.1", "localhost", "[::1]"}
+        hosts = tuple(f"{name}:{port}" for name in names)
+    app = create_app(service, token=token, allowed_origins=allowed_origins, allowed_hosts=hosts)
     # uvicorn's own WebSocket limit sits above ours, so that an oversized message gets our error
     # frame (and only a grossly oversized one closes the connection).
     config = uvicorn.Config(app, host=host, port=port, log_level="warning", ws_max_size=4 * 1024 * 1024,

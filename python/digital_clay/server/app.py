@@ -4,6 +4,9 @@ Rules that hold for every request (:class:`Guard`):
 
 * with a token, every request needs it: ``Authorization: Bearer TOKEN`` or ``?token=TOKEN``
   (a browser cannot set headers on a WebSocket or a download link);
+* on a loopback address, the ``Host`` header must name this server (127.0.0.1, localhost or
+  ::1 with its port), so that a web page whose name was re-pointed at 127.0.0.1 (DNS
+  rebinding) cannot pass as the server's own origin;
 * a WebSocket, and any request that changes something, must come from the page's own origin
   (or one allowed with ``--allow-origin``) when it carries an ``Origin`` header — a page on
   another site cannot drive the device through the visitor's browser;
@@ -69,10 +72,12 @@ class Guard:
     """ASGI middleware enforcing the token, the origin, content types, body size and the
     per-client request rate of changing requests."""
 
-    def __init__(self, app, token: str | None, allowed_origins: tuple[str, ...] = ()):
+    def __init__(self, app, token: str | None, allowed_origins: tuple[str, ...] = (),
+                 allowed_hosts: tuple[str, ...] | None = None):
         self.app = app
         self.token = token
         self.allowed_origins = set(allowed_origins)
+        self.allowed_hosts = None if allowed_hosts is None else {h.lower() for h in allowed_hosts}
         self.buckets: dict[str, TokenBucket] = {}
 
     def origin_allowed(self, scope) -> bool:
@@ -97,6 +102,10 @@ class Guard:
     async def __call__(self, scope, receive, send):
         if scope["type"] not in ("http", "websocket"):
             return await self.app(scope, receive, send)
+        host = (_header(scope, b"host") or "").lower()
+        if self.allowed_hosts is not None and host not in self.allowed_hosts:
+            return await self._refuse(scope, receive, send, 403, "forbidden_host",
+                                      f"Host {host!r} is not this server; use one of {sorted(self.allowed_hosts)}")
         if not self.authorised(scope):
             return await self._refuse(scope, receive, send, 401, "unauthorised",
                                       "this server needs its token: Authorization: Bearer TOKEN or ?token=TOKEN")
@@ -124,7 +133,7 @@ class Guard:
                 return await self._refuse(scope, receive, send, 413, "too_large",
                                           f"the body is {length} bytes; at most {limit} are taken here")
             kind = (_header(scope, b"content-type") or "").split(";")[0].strip().lower()
-            has_body = length not in (None, "0")
+            has_body = length not in (None, "0") or _header(scope, b"transfer-encoding") is not None
             if has_body:
                 allowed = UPLOAD_TYPES if upload else ("application/json",)
                 if not any(kind == a or (a.endswith("/") and kind.startswith(a)) for a in allowed):
@@ -193,8 +202,9 @@ def _validation_message(error: ValidationError) -> str:
 
 
 def create_app(service: DeviceService, token: str | None = None, allowed_origins: tuple[str, ...] = (),
-               static_dir: Path = STATIC_DIR) -> Guard:
-    """The ASGI application: the API under ``/api``, the UI at ``/``."""
+               allowed_hosts: tuple[str, ...] | None = None, static_dir: Path = STATIC_DIR) -> Guard:
+    """The ASGI application: the API under ``/api``, the UI at ``/``. ``allowed_hosts`` (``None``:
+    any) lists the ``Host`` values taken."""
     app = FastAPI(title="Digital Clay", version=str(p.PROTOCOL_VERSION),
                   description="Drive a Digital Clay pin array: shapes, modes, the simulated finger, "
                               "recordings. Live telemetry and commands: WebSocket /api/ws "
@@ -297,7 +307,7 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
             return JSONResponse({"error": "unavailable", "message": "the browser UI is not built: run `make web` "
                                  "(npm) in the repository"}, status_code=503)
 
-    return Guard(app, token, allowed_origins)
+    return Guard(app, token, allowed_origins, allowed_hosts)
 
 
 def _pin(service: DeviceService, x: int, y: int) -> tuple[int, int]:
@@ -325,7 +335,10 @@ async def _session(ws: WebSocket, service: DeviceService) -> None:
         loop = asyncio.get_running_loop()
         due = loop.time()
         while True:
-            await send(service.telemetry(subscription["pin"]))
+            try:
+                await send(service.telemetry(subscription["pin"]))
+            except (WebSocketDisconnect, RuntimeError):
+                return  # the client went away; the receiving side ends the session
             due = max(due + 1.0 / subscription["rate_hz"], loop.time())
             await asyncio.sleep(due - loop.time())
 
