@@ -5,8 +5,9 @@ Every message is JSON. Units are labelled in the field names and are the ones a 
 (``index = x + cols·y``), as the device's recordings are.
 
 The WebSocket schema (``websocket.schema.json`` beside this file, also served at
-``/api/websocket.schema.json``) is generated from these models by :func:`websocket_schema`;
-a test checks that the committed file matches.
+``/api/websocket.schema.json``) is generated from these models by :func:`websocket_schema`
+(``python -m digital_clay.server.protocol`` rewrites it); a test checks that the committed
+file matches.
 """
 
 from __future__ import annotations
@@ -35,6 +36,8 @@ SCHEMA_PATH = Path(__file__).with_name("websocket.schema.json")
 
 
 class _Message(BaseModel):
+    """Fields every client message has."""
+
     model_config = ConfigDict(extra="forbid")
     id: int | str | None = Field(None, description="Echoed in the ack or error that answers this message")
 
@@ -85,22 +88,32 @@ class PressBody(_Message):
 # --- WebSocket: client → server -----------------------------------------------------------
 
 class DisplayMessage(ShapeBody):
+    """Display a shape (see ShapeBody)."""
+
     type: Literal["display"]
 
 
 class PrimitiveMessage(PrimitiveBody):
+    """Display a library shape (see PrimitiveBody)."""
+
     type: Literal["primitive"]
 
 
 class ModeMessage(ModeBody):
+    """Switch mode."""
+
     type: Literal["mode"]
 
 
 class MaterialMessage(MaterialBody):
+    """Choose the material."""
+
     type: Literal["material"]
 
 
 class PressMessage(PressBody):
+    """Press the simulated fingertip (see PressBody)."""
+
     type: Literal["press"]
 
 
@@ -120,6 +133,8 @@ class SubscribeMessage(_Message):
 
 
 class PingMessage(_Message):
+    """Ask for a pong (a liveness check)."""
+
     type: Literal["ping"]
 
 
@@ -131,6 +146,8 @@ client_message = TypeAdapter(ClientMessage)
 # --- WebSocket: server → client -----------------------------------------------------------
 
 class DeviceInfo(BaseModel):
+    """The device: its size, stroke (mm), pin pitch (mm) and loop period (s)."""
+
     name: str
     rows: int
     cols: int
@@ -141,11 +158,15 @@ class DeviceInfo(BaseModel):
 
 
 class Choice(BaseModel):
+    """A mode or material the device has."""
+
     name: str
     description: str
 
 
 class Limits(BaseModel):
+    """What the server takes: message size (bytes), message rate (1/s) and telemetry rates (Hz)."""
+
     max_message_bytes: int = MAX_MESSAGE_BYTES
     rate_per_s: float = RATE_PER_S
     rate_burst: float = RATE_BURST
@@ -178,6 +199,8 @@ class PinDetail(BaseModel):
 
 
 class LoopHealth(BaseModel):
+    """The real-time loop's counters and measured rate."""
+
     rate_hz: float = Field(..., description="Ticks per second of wall time, measured over the last second")
     nominal_rate_hz: float
     ticks: int
@@ -189,11 +212,15 @@ class LoopHealth(BaseModel):
 
 
 class FingerState(BaseModel):
+    """The simulated fingertip, while it presses."""
+
     pins: list[list[int]] = Field(..., description="[x, y] of every pin under the fingertip")
     depth_mm: float
 
 
 class RecordingState(BaseModel):
+    """The recording under way or the last one."""
+
     active: bool
     seconds: float = Field(..., description="Length of the recording under way or of the last one, s")
     limit_s: float
@@ -224,6 +251,8 @@ class TelemetryFrame(BaseModel):
 
 
 class AckFrame(BaseModel):
+    """A command was done; ``result`` says what it did."""
+
     type: Literal["ack"] = "ack"
     id: int | str | None
     result: dict = Field(default_factory=dict)
@@ -239,6 +268,8 @@ class ErrorFrame(BaseModel):
 
 
 class PongFrame(BaseModel):
+    """The answer to a ping."""
+
     type: Literal["pong"] = "pong"
     id: int | str | None = None
 
@@ -263,3 +294,7 @@ def write_schema(path: Path = SCHEMA_PATH) -> Path:
     """Write :func:`websocket_schema` to ``path`` (the committed copy by default)."""
     path.write_text(json.dumps(websocket_schema(), indent=2, sort_keys=True) + "\n")
     return path
+
+
+if __name__ == "__main__":  # python -m digital_clay.server.protocol: rewrite the committed schema
+    print(f"wrote {write_schema()}")
