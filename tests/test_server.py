@@ -69,7 +69,7 @@ def test_state_describes_the_device_and_openapi_documents_the_api(client):
 def test_the_committed_websocket_schema_matches_the_protocol(client):
     committed = json.loads(protocol.SCHEMA_PATH.read_text())
     assert committed == json.loads(json.dumps(protocol.websocket_schema())), \
-        "the protocol changed: run python -m digital_clay.server.protocol and commit the schema"
+        "the protocol changed: run `dclay schema` and commit the schema"
     assert client.get("/api/websocket.schema.json").json() == committed
 
 

@@ -6,6 +6,7 @@
     dclay demo --scenario [--out DIR]
     dclay reproduce CHAPTER [CHAPTER ...] --out DIR
     dclay design feedforward [--device NAME]
+    dclay schema                   (rewrite the WebSocket messages' JSON Schema)
     dclay device [NAME]
 """
 
@@ -99,6 +100,13 @@ def _reproduce(args) -> int:
     return 0
 
 
+def _schema(_args) -> int:
+    from .server.protocol import write_schema
+
+    print(f"schema: wrote {write_schema()}")
+    return 0
+
+
 def _device(args) -> int:
     print(json.dumps(load_device(args.name), indent=2))
     return 0
@@ -149,6 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
     reproduce.add_argument("--seed", type=int, default=0)
     reproduce.add_argument("--quiet", action="store_true")
     reproduce.set_defaults(func=_reproduce)
+    schema = sub.add_parser("schema", help="rewrite the WebSocket schema from the protocol's models")
+    schema.set_defaults(func=_schema)
     device = sub.add_parser("device", help="print a device file's parameters (SI units)")
     device.add_argument("name", nargs="?", default="gt-5x5", help="device name or .toml path")
     device.set_defaults(func=_device)

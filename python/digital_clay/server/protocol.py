@@ -6,7 +6,7 @@ Every message is JSON. Units are labelled in the field names and are the ones a 
 
 The WebSocket schema (``websocket.schema.json`` beside this file, also served at
 ``/api/websocket.schema.json``) is generated from these models by :func:`websocket_schema`
-(``python -m digital_clay.server.protocol`` rewrites it); a test checks that the committed
+(``dclay schema`` rewrites it); a test checks that the committed
 file matches.
 """
 
@@ -295,6 +295,3 @@ def write_schema(path: Path = SCHEMA_PATH) -> Path:
     path.write_text(json.dumps(websocket_schema(), indent=2, sort_keys=True) + "\n")
     return path
 
-
-if __name__ == "__main__":  # python -m digital_clay.server.protocol: rewrite the committed schema
-    print(f"wrote {write_schema()}")
