@@ -8,9 +8,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -20,6 +17,7 @@ import trimesh
 from PIL import Image
 
 from digital_clay.server import STATIC_DIR
+from digital_clay.server.process import ServerProcess
 
 CHROMIUM = "/usr/bin/chromium"
 ARTIFACTS = Path(__file__).resolve().parents[1] / "out" / "test-artifacts"
@@ -33,24 +31,8 @@ def server():
     """``dclay serve`` on a free port; stopped with Ctrl-C (SIGINT) at the end."""
     if not (STATIC_DIR / "index.html").is_file():
         pytest.fail(f"the UI is not built ({STATIC_DIR} has no index.html): run `make web`")
-    proc = subprocess.Popen([sys.executable, "-m", "digital_clay.cli", "serve", "--port", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    url = None
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        if "serving" in line:
-            url = line.split("serving", 1)[1].split()[0]
-            break
-    if url is None:
-        proc.kill()
-        pytest.fail(f"dclay serve did not start: {proc.stdout.read()}")
-    yield {"url": url, "proc": proc}
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=30)
+    with ServerProcess() as served:
+        yield served
 
 
 @pytest.fixture(scope="module")
@@ -62,11 +44,11 @@ def page(server):
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
         page = browser.new_page(viewport={"width": 1400, "height": 800}, accept_downloads=True,
-                                base_url=server["url"].split("?")[0])
+                                base_url=server.url.split("?")[0])
         problems = []
         page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
         page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
-        page.goto(server["url"])
+        page.goto(server.url)
         page.wait_for_function("window.digitalClay && window.digitalClay.latest() !== null", timeout=30_000)
         page.problems = problems
         yield page
@@ -182,7 +164,5 @@ def test_screenshot_of_the_displayed_shape(page):
 
 
 def test_ctrl_c_stops_the_server_cleanly(server, page):
-    proc = server["proc"]
-    proc.send_signal(signal.SIGINT)
-    assert proc.wait(timeout=30) == 0
-    assert "safe state" in proc.stdout.read()
+    assert server.stop() == 0
+    assert "safe state" in server.output

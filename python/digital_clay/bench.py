@@ -145,40 +145,26 @@ def served(seconds: float, rate_hz: float = 60.0) -> dict:
 def websocket_rates(seconds: float, rates=(30.0, 60.0)) -> list[dict]:
     """Telemetry frames per second a WebSocket client of a real ``dclay serve`` receives at
     each subscribed rate."""
-    import signal
-    import subprocess
-    import sys
-
     from websockets.sync.client import connect
 
-    proc = subprocess.Popen([sys.executable, "-m", "digital_clay.cli", "serve", "--port", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        line = ""
-        while "serving" not in line:
-            line = proc.stdout.readline()
-            if not line:
-                raise RuntimeError("dclay serve did not start")
-        url = line.split("serving", 1)[1].split()[0].replace("http://", "ws://") + "api/ws"
-        out = []
-        with connect(url) as ws:
-            for rate in rates:
-                ws.send(json.dumps({"type": "subscribe", "rate_hz": rate}))
-                t0, frames, end = None, 0, None
-                while end is None or time.monotonic() < end:
-                    frame = json.loads(ws.recv())
-                    if frame["type"] != "telemetry":
-                        continue
-                    if t0 is None:  # start counting at the first frame after the ack
-                        t0, end = time.monotonic(), time.monotonic() + seconds
-                        continue
-                    frames += 1
-                elapsed = time.monotonic() - t0
-                out.append({"requested_hz": rate, "received_hz": frames / elapsed, "bytes": len(json.dumps(frame))})
-        return out
-    finally:
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=30)
+    from .server.process import ServerProcess
+
+    out = []
+    with ServerProcess() as server, connect(server.url.replace("http://", "ws://") + "api/ws") as ws:
+        for rate in rates:
+            ws.send(json.dumps({"type": "subscribe", "rate_hz": rate}))
+            t0, frames, end = None, 0, None
+            while end is None or time.monotonic() < end:
+                frame = json.loads(ws.recv())
+                if frame["type"] != "telemetry":
+                    continue
+                if t0 is None:  # start counting at the first frame after the ack
+                    t0, end = time.monotonic(), time.monotonic() + seconds
+                    continue
+                frames += 1
+            out.append({"requested_hz": rate, "received_hz": frames / (time.monotonic() - t0),
+                        "bytes": len(json.dumps(frame))})
+    return out
 
 
 def main(argv=None) -> int:

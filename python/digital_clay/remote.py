@@ -1,0 +1,170 @@
+"""A device served by ``dclay serve`` elsewhere, driven from Python over its network API.
+
+SI units here as in :class:`~digital_clay.Device` (m, N, Pa); the wire speaks mm, N and psi
+(see ``server/protocol.py``), and this module converts at the edge.
+
+    from digital_clay.remote import RemoteDevice
+    dev = RemoteDevice("http://127.0.0.1:8765")
+    dev.display(shapes.sphere_cap(dev.rows, dev.cols))
+    for frame in dev.stream(rate_hz=30, seconds=2.0):
+        print(frame["time_s"], frame["heights_m"].max())
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+import urllib.error
+import urllib.parse
+import urllib.request
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from .recording import Recording, load_recording
+
+PSI = 6894.757293168
+
+
+class RemoteError(RuntimeError):
+    """The server refused a request: ``status`` (HTTP), ``error`` (its code) and its message."""
+
+    def __init__(self, status: int, error: str, message: str):
+        super().__init__(f"{status} {error}: {message}")
+        self.status, self.error, self.message = status, error, message
+
+
+class RemoteDevice:
+    """The network face of a served device."""
+
+    def __init__(self, url: str = "http://127.0.0.1:8765", token: str | None = None, timeout_s: float = 30.0):
+        self.url = url.rstrip("/")
+        self.token = token
+        self.timeout_s = timeout_s
+        state = self.state()
+        self.rows, self.cols = state["device"]["rows"], state["device"]["cols"]
+        self.stroke_m = state["device"]["stroke_mm"] * 1e-3
+
+    # --- HTTP ---------------------------------------------------------------------------
+
+    def _request(self, method: str, path: str, body=None, content_type: str = "application/json",
+                 query: dict | None = None) -> bytes:
+        url = self.url + path + ("?" + urllib.parse.urlencode(query) if query else "")
+        headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
+        data = None
+        if body is not None:
+            data = json.dumps(body).encode() if content_type == "application/json" else body
+            headers["Content-Type"] = content_type
+        request = urllib.request.Request(url, data=data, method=method, headers=headers)
+        try:
+            with urllib.request.urlopen(request, timeout=self.timeout_s) as response:
+                return response.read()
+        except urllib.error.HTTPError as e:
+            text = e.read().decode(errors="replace")
+            try:
+                detail = json.loads(text)
+            except json.JSONDecodeError:
+                detail = {"error": "http", "message": text}
+            message = detail.get("message") or "; ".join(d.get("msg", "") for d in detail.get("detail", []))
+            raise RemoteError(e.code, detail.get("error", "invalid"), message) from None
+
+    def _json(self, method: str, path: str, body=None, **kw) -> dict:
+        return json.loads(self._request(method, path, body, **kw) or b"{}")
+
+    def state(self) -> dict:
+        """The device, its modes and materials, what it shows and its loop health (as served)."""
+        return self._json("GET", "/api/state")
+
+    def display(self, heights_m, schedule: str = "grouped", clip: bool = False) -> np.ndarray:
+        """Show a shape (m, ``(rows, cols)``); returns the displayed targets, m. The refresh runs
+        on the device; :meth:`telemetry` shows its progress (``busy``)."""
+        heights = np.asarray(heights_m, dtype=float)
+        if heights.shape != (self.rows, self.cols):
+            raise ValueError(f"heights must have shape ({self.rows}, {self.cols}); got {heights.shape}")
+        body = {"heights_mm": (heights.ravel() * 1e3).tolist(), "schedule": schedule, "clip": clip}
+        result = self._json("PUT", "/api/shape", body)["result"]
+        return np.array(result["target_mm"]).reshape(self.rows, self.cols) * 1e-3
+
+    def set_mode(self, mode: str) -> None:
+        """Switch mode (``state()["modes"]`` lists them)."""
+        self._json("PUT", "/api/mode", {"mode": mode})
+
+    def set_material(self, material: str) -> None:
+        """Choose the material (``state()["materials"]`` lists them)."""
+        self._json("PUT", "/api/material", {"material": material})
+
+    def press(self, pin: tuple[int, int], depth_m: float, radius_pins: float = 0.5) -> None:
+        """Press the simulated fingertip ``depth_m`` below pin ``(x, y)``'s top."""
+        x, y = pin
+        self._json("POST", "/api/finger", {"x": x, "y": y, "depth_mm": depth_m * 1e3, "radius_pins": radius_pins})
+
+    def release(self) -> None:
+        """Lift the simulated fingertip."""
+        self._json("DELETE", "/api/finger")
+
+    def telemetry(self, pin: tuple[int, int] = (0, 0)) -> dict:
+        """One telemetry frame, with pin arrays as ``(rows, cols)`` numpy arrays in SI units."""
+        return self._si(self._json("GET", "/api/telemetry", query={"x": pin[0], "y": pin[1]}))
+
+    def shape(self) -> np.ndarray:
+        """The measured surface, m, ``(rows, cols)``."""
+        return self.telemetry()["heights_m"]
+
+    def save_stl(self, path, source: str = "target") -> Path:
+        """Save the displayed target (or ``source="measured"``) surface as a binary STL."""
+        path = Path(path)
+        path.write_bytes(self._request("GET", "/api/shape.stl", query={"source": source}))
+        return path
+
+    def record(self, seconds: float) -> Recording:
+        """Record every tick for ``seconds`` of wall time and return the recording."""
+        self._json("POST", "/api/recording/start")
+        try:
+            time.sleep(seconds)
+        finally:
+            self._json("POST", "/api/recording/stop")
+        with tempfile.TemporaryDirectory() as folder:
+            path = Path(folder) / "recording.parquet"
+            path.write_bytes(self._request("GET", "/api/recording.parquet"))
+            return load_recording(path)
+
+    # --- WebSocket ----------------------------------------------------------------------
+
+    def stream(self, rate_hz: float = 30.0, pin: tuple[int, int] = (0, 0),
+               seconds: float | None = None) -> Iterator[dict]:
+        """Telemetry frames (SI, as :meth:`telemetry`) at ``rate_hz`` from the WebSocket, for
+        ``seconds`` (or until the caller stops iterating)."""
+        from websockets.sync.client import connect
+
+        ws_url = self.url.replace("http", "ws", 1) + "/api/ws"
+        if self.token:
+            ws_url += "?" + urllib.parse.urlencode({"token": self.token})
+        end = None if seconds is None else time.monotonic() + seconds
+        with connect(ws_url, open_timeout=self.timeout_s) as ws:
+            ws.send(json.dumps({"type": "subscribe", "rate_hz": rate_hz, "x": pin[0], "y": pin[1]}))
+            while end is None or time.monotonic() < end:
+                frame = json.loads(ws.recv(timeout=self.timeout_s))
+                if frame["type"] == "error":
+                    raise RemoteError(0, frame["error"], frame["message"])
+                if frame["type"] == "telemetry":
+                    yield self._si(frame)
+
+    def _si(self, frame: dict) -> dict:
+        """A telemetry frame with its pin arrays as ``(rows, cols)`` arrays in SI units."""
+        shape = (self.rows, self.cols)
+
+        def grid(values, scale=1.0):
+            return np.array([np.nan if v is None else v for v in values], dtype=float).reshape(shape) * scale
+
+        out = {k: v for k, v in frame.items() if not isinstance(v, list)}
+        out["heights_m"] = grid(frame["heights_mm"], 1e-3)
+        out["target_m"] = grid(frame["target_mm"], 1e-3)
+        out["velocity_m_per_s"] = grid(frame["velocity_mm_s"], 1e-3)
+        out["force_n"] = grid(frame["force_n"])
+        out["true_force_n"] = None if frame["true_force_n"] is None else grid(frame["true_force_n"])
+        out["contact"] = grid(frame["contact"]).astype(bool)
+        out["hot_area"] = grid(frame["hot_area"]).astype(bool)
+        out["supply_pa"] = frame["supply_psi"] * PSI
+        return out

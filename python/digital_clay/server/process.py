@@ -1,0 +1,56 @@
+"""``dclay serve`` in a child process: for notebooks, benchmarks and tests that want a real
+server on this machine.
+
+    with ServerProcess() as server:
+        RemoteDevice(server.url).display(...)
+"""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+
+class ServerProcess:
+    """``dclay serve --port 0 ARGS`` (a free port) started on entry and stopped with Ctrl-C
+    (SIGINT) on exit; ``url`` is the address it printed, ``output`` what it printed after."""
+
+    def __init__(self, *args: str, timeout_s: float = 60.0):
+        self.args = args
+        self.timeout_s = timeout_s
+        self.proc: subprocess.Popen | None = None
+        self.url = ""
+        self.output = ""
+
+    def start(self) -> "ServerProcess":
+        """Start the server and wait until it is listening."""
+        self.proc = subprocess.Popen([sys.executable, "-m", "digital_clay.cli", "serve", "--port", "0", *self.args],
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        deadline = time.monotonic() + self.timeout_s
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if not line:
+                break
+            if "serving" in line:
+                self.url = line.split("serving", 1)[1].split()[0]
+                return self
+        self.proc.kill()
+        raise RuntimeError(f"dclay serve did not start: {self.proc.stdout.read()}")
+
+    def stop(self) -> int:
+        """Ctrl-C the server; returns its exit code."""
+        if self.proc is None:
+            return 0
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+        code = self.proc.wait(timeout=30)
+        self.output = self.proc.stdout.read()
+        return code
+
+    def __enter__(self) -> "ServerProcess":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

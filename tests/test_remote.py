@@ -1,0 +1,63 @@
+"""Driving a served device from Python over the network (digital_clay.remote)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import trimesh
+
+from digital_clay import shapes
+from digital_clay.remote import RemoteDevice, RemoteError
+from digital_clay.server.process import ServerProcess
+
+
+@pytest.fixture(scope="module")
+def remote():
+    with ServerProcess("--token", "t0ken", "--record-limit", "5") as server:
+        yield RemoteDevice(server.url.split("?")[0], token="t0ken")
+
+
+def test_a_remote_device_displays_a_shape_and_streams_it_back_in_si_units(remote):
+    assert (remote.rows, remote.cols) == (5, 5) and remote.stroke_m == pytest.approx(0.048)
+    target = remote.display(shapes.saddle(5, 5))
+    assert target.shape == (5, 5) and np.allclose(target, shapes.saddle(5, 5), atol=1e-6)
+    last = None
+    for frame in remote.stream(rate_hz=30, seconds=15.0):
+        last = frame
+        if not frame["busy"] and np.max(np.abs(frame["heights_m"] - target)) < 0.75e-3:
+            break
+    assert np.max(np.abs(last["heights_m"] - target)) < 0.75e-3
+    assert last["supply_pa"] > 1e5 and last["true_force_n"].shape == (5, 5)
+
+
+def test_a_remote_press_reads_the_force_and_a_recording_comes_back(remote, tmp_path):
+    remote.display(np.full((5, 5), 0.02))
+    deadline = time.monotonic() + 15
+    while remote.telemetry()["busy"] and time.monotonic() < deadline:
+        time.sleep(0.1)
+    remote.press((1, 3), depth_m=0.002)
+    time.sleep(1.0)
+    frame = remote.telemetry(pin=(1, 3))
+    assert frame["contact"][3, 1] and frame["true_force_n"][3, 1] > 0.5
+    assert abs(frame["force_n"][3, 1] - frame["true_force_n"][3, 1]) < 0.25
+    remote.release()
+    recording = remote.record(0.3)
+    assert len(recording) > 100
+    mesh = trimesh.load(remote.save_stl(tmp_path / "plane.stl"))
+    assert mesh.is_watertight
+
+
+def test_remote_refusals_carry_the_servers_message(remote):
+    with pytest.raises(ValueError, match=r"shape \(5, 5\)"):
+        remote.display(np.zeros((4, 4)))
+    with pytest.raises(RemoteError) as refused:
+        remote.display(np.full((5, 5), 0.1))
+    assert refused.value.status == 400 and "0.048" in refused.value.message
+    with pytest.raises(RemoteError) as refused:
+        remote.set_mode("levitate")
+    assert "display, off" in refused.value.message
+    with pytest.raises(RemoteError) as refused:
+        RemoteDevice(remote.url, token="wrong")
+    assert refused.value.status == 401
