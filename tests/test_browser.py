@@ -94,6 +94,8 @@ def test_a_shape_sent_to_the_server_moves_the_rendered_pins(page):
     rendered = wait_rendered(page, target)
     assert np.max(np.abs(rendered - target)) < 1.0, rendered
     assert np.max(np.abs(rendered - before)) > 5.0
+    ghost = np.array(page.evaluate("window.digitalClay.renderedTargetsMm()"), dtype=float)
+    assert np.allclose(ghost, target, atol=1e-3)  # the target surface is drawn as the ghost
 
 
 def test_dragging_a_pin_presses_it_and_shows_contact_and_force(page):
@@ -109,10 +111,17 @@ def test_dragging_a_pin_presses_it_and_shows_contact_and_force(page):
     page.wait_for_function("Number(document.getElementById('readout').dataset.forceN) > 0.3", timeout=10_000)
     text = readout.inner_text()
     assert "pin (2, 2)" in text and "CONTACT" in text and "true" in text and " N" in text
+    page.select_option("#colour-by", "contact")
+    page.wait_for_timeout(300)
+    colours = page.evaluate("window.digitalClay.renderedColours()")
+    r, g, b = (int(colours[12][k:k + 2], 16) for k in (1, 3, 5))
+    assert r > g > b, colours[12]  # the pressed pin is drawn in the contact colour …
+    assert len(set(colours[:12] + colours[13:])) == 1  # … and every other pin alike
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / "ui-press.png"))
     page.mouse.up()
     page.wait_for_function("document.getElementById('readout').dataset.contact === 'false'", timeout=10_000)
+    page.select_option("#colour-by", "height")
 
 
 def test_save_shape_as_stl_downloads_a_valid_solid(page, tmp_path):

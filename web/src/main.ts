@@ -185,6 +185,8 @@ function exposeForTests(): void {
     pinCount: () => scene?.count ?? 0,
     renderedHeightsMm: () => scene?.renderedHeightsMm() ?? [],
     pinScreenPosition: (i: number) => scene?.pinScreenPosition(i),
+    renderedTargetsMm: () => scene?.renderedTargetsMm() ?? [],
+    renderedColours: () => scene?.renderedColours() ?? [],
     latest: () => latest,
   };
 }

@@ -183,6 +183,30 @@ export class PinScene {
     return out;
   }
 
+  /** Drawn ghost heights (the displayed target), mm; null where none is drawn. */
+  renderedTargetsMm(): (number | null)[] {
+    const out: (number | null)[] = [];
+    const m = new THREE.Matrix4();
+    const pos = new THREE.Vector3();
+    const quat = new THREE.Quaternion();
+    const scale = new THREE.Vector3();
+    for (let i = 0; i < this.count; i++) {
+      this.ghost.getMatrixAt(i, m);
+      m.decompose(pos, quat, scale);
+      out.push(scale.y === 0 ? null : pos.y - STUB_MM);
+    }
+    return out;
+  }
+
+  /** Drawn pin colours as "#rrggbb". */
+  renderedColours(): string[] {
+    const c = new THREE.Color();
+    return Array.from({ length: this.count }, (_, i) => {
+      this.pins.getColorAt(i, c);
+      return `#${c.getHexString()}`;
+    });
+  }
+
   /** Page coordinates of the top of pin `i` (for pointing at it). */
   pinScreenPosition(i: number): { x: number; y: number } {
     const p = this.position(i);
