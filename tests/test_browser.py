@@ -124,6 +124,15 @@ def test_dragging_a_pin_presses_it_and_shows_contact_and_force(page):
     page.select_option("#colour-by", "height")
 
 
+def test_the_force_observer_shown_can_be_chosen(page):
+    assert page.locator("#observer option").all_inner_texts() == ["ekf", "dob", "pio"]
+    page.select_option("#observer", "pio")
+    page.wait_for_function("window.digitalClay.latest().observer === 'pio'", timeout=10_000)
+    assert "(PIO)" in page.locator("#readout").inner_text()
+    page.select_option("#observer", "ekf")
+    page.wait_for_function("window.digitalClay.latest().observer === 'ekf'", timeout=10_000)
+
+
 def test_save_shape_as_stl_downloads_a_valid_solid(page, tmp_path):
     page.select_option("#primitive", "sphere_cap")
     page.click("#show-primitive")

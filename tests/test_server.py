@@ -221,10 +221,11 @@ def test_the_websocket_streams_and_takes_commands(client):
         assert hello["type"] == "hello" and hello["device"]["rows"] == 5 and hello["protocol"] == 1
         first = receive_until(ws, "telemetry")
         assert len(first["heights_mm"]) == PINS
-        ws.send_json({"type": "subscribe", "rate_hz": 60, "x": 1, "y": 3, "id": 7})
+        assert hello["observers"][0] == "ekf" and set(hello["observers"]) == {"ekf", "pio", "dob"}
+        ws.send_json({"type": "subscribe", "rate_hz": 60, "x": 1, "y": 3, "observer": "pio", "id": 7})
         assert receive_until(ws, "ack")["id"] == 7
         frame = receive_until(ws, "telemetry")
-        assert (frame["pin"]["x"], frame["pin"]["y"]) == (1, 3)
+        assert (frame["pin"]["x"], frame["pin"]["y"]) == (1, 3) and frame["observer"] == "pio"
         ws.send_json({"type": "display", "heights_mm": [12.0] * PINS, "id": "d1"})
         assert receive_until(ws, "ack")["id"] == "d1"
         assert receive_until(ws, "telemetry")["target_mm"] == [12.0] * PINS
@@ -240,6 +241,7 @@ def test_the_websocket_streams_and_takes_commands(client):
     ('{"type": "display", "heights_mm": [1, 2]}', "invalid", "needs 25 heights"),
     ('{"type": "press", "x": 9, "y": 0, "depth_mm": 1}', "invalid", "outside the device"),
     ('{"type": "subscribe", "rate_hz": 500}', "invalid", "rate_hz"),
+    ('{"type": "subscribe", "observer": "oracle"}', "invalid", "observers: ekf"),
     ('{"type": "mode", "mode": "warp"}', "invalid", "modes: display, off"),
     ('[1, 2, 3]', "invalid", "message"),
 ])
@@ -306,6 +308,8 @@ def test_telemetry_has_no_nan_and_labels_its_units(client):
     for key in ("heights_mm", "velocity_mm_s", "force_n", "true_force_n"):
         assert all(isinstance(v, float) and math.isfinite(v) for v in frame[key]), key
     assert client.get("/api/telemetry?x=5&y=0").status_code == 400
+    assert client.get("/api/telemetry?observer=dob").json()["observer"] == "dob"
+    assert client.get("/api/telemetry?observer=oracle").status_code == 400
 
 
 def test_a_loopback_server_takes_only_its_own_host_names(service):

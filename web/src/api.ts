@@ -22,6 +22,7 @@ export interface Hello {
   device: DeviceInfo;
   modes: Choice[];
   materials: Choice[];
+  observers: string[];
 }
 
 export interface PinDetail {
@@ -48,6 +49,7 @@ export interface Telemetry {
   hot_area: boolean[];
   supply_psi: number;
   busy: boolean;
+  observer: string;
   mode: string;
   material: string;
   finger: { pins: number[][]; depth_mm: number } | null;

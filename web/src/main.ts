@@ -36,7 +36,7 @@ function select(index: number): void {
   const [x, y] = pinXY(index);
   $("selected-pin").textContent = `(${x}, ${y})`;
   plots?.clear();
-  link.send({ type: "subscribe", rate_hz: 30, x, y });
+  link.send({ type: "subscribe", rate_hz: 30, x, y, observer: $<HTMLSelectElement>("observer").value || "ekf" });
 }
 
 function sendPress(): void {
@@ -55,6 +55,7 @@ const link = new Link({
     fillChoices("mode", hello.modes);
     fillChoices("material", hello.materials);
     choices = { mode: hello.modes, material: hello.materials };
+    fillChoices("observer", hello.observers.map((name) => ({ name, description: `${name.toUpperCase()} force observer` })));
     if (!scene) {
       scene = new PinScene($("view"), hello.device, {
         start(index) {
@@ -112,7 +113,7 @@ function showTelemetry(t: Telemetry): void {
   const touching = t.contact[p.x + device!.cols * p.y];
   const lines = [
     `pin (${p.x}, ${p.y})   height ${fmt(p.height_mm)} mm   target ${fmt(p.target_mm)} mm`,
-    `force estimate ${fmt(p.force_n)} N${p.force_valid ? "" : " (not valid)"}` +
+    `force estimate (${t.observer.toUpperCase()}) ${fmt(p.force_n)} N${p.force_valid ? "" : " (not valid)"}` +
       (p.true_force_n !== null ? `   true ${fmt(p.true_force_n)} N` : ""),
     (touching ? "CONTACT" : "no contact") + (t.hot_area[p.x + device!.cols * p.y] ? "   hot area" : ""),
   ];
@@ -165,6 +166,7 @@ function setColourBy(by: ColourBy): void {
   if (scene) scene.colourBy = by;
   $("colour-legend").textContent = COLOUR_LEGENDS[by];
 }
+$("observer").addEventListener("change", () => select(selected));
 $("colour-by").addEventListener("change", (e) => setColourBy((e.target as HTMLSelectElement).value as ColourBy));
 setColourBy("height");
 for (const [id, path] of [["image-file", "/api/shape/image"], ["stl-file", "/api/shape/stl"]] as const) {

@@ -226,8 +226,8 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
                              shape_mm=(service.shape_m.ravel() * 1e3).round(4).tolist(), loop=service.loop_health())
 
     @app.get("/api/telemetry", response_model=p.TelemetryFrame, summary="One telemetry frame (as on the WebSocket)")
-    async def telemetry(x: int = Query(0, ge=0), y: int = Query(0, ge=0)):
-        return service.telemetry(_pin(service, x, y))
+    async def telemetry(x: int = Query(0, ge=0), y: int = Query(0, ge=0), observer: str = "ekf"):
+        return service.telemetry(_pin(service, x, y), observer)
 
     @app.put("/api/shape", response_model=Ack, summary="Display a shape (heights in mm, flat row-major)")
     async def put_shape(body: p.ShapeBody):
@@ -321,7 +321,7 @@ async def _session(ws: WebSocket, service: DeviceService) -> None:
     """One WebSocket client: telemetry out at its rate, commands in, errors as frames."""
     await ws.accept()
     send_lock = asyncio.Lock()
-    subscription = {"rate_hz": 30.0, "pin": (0, 0)}
+    subscription = {"rate_hz": 30.0, "pin": (0, 0), "observer": "ekf"}
     bucket = TokenBucket(p.RATE_PER_S, p.RATE_BURST)
     pressed = False
 
@@ -336,14 +336,14 @@ async def _session(ws: WebSocket, service: DeviceService) -> None:
         due = loop.time()
         while True:
             try:
-                await send(service.telemetry(subscription["pin"]))
+                await send(service.telemetry(subscription["pin"], subscription["observer"]))
             except (WebSocketDisconnect, RuntimeError):
                 return  # the client went away; the receiving side ends the session
             due = max(due + 1.0 / subscription["rate_hz"], loop.time())
             await asyncio.sleep(due - loop.time())
 
     await send(p.HelloFrame(device=service.info, modes=service.modes(), materials=service.materials(),
-                            limits=p.Limits()))
+                            observers=service.observers, limits=p.Limits()))
     streamer = asyncio.create_task(stream())
     try:
         while True:
@@ -409,7 +409,11 @@ async def _dispatch(command, service: DeviceService, subscription: dict) -> dict
     if isinstance(command, p.SubscribeMessage):
         if not p.MIN_RATE_HZ <= command.rate_hz <= p.MAX_RATE_HZ:
             raise RequestError(f"rate_hz = {command.rate_hz} must be in [{p.MIN_RATE_HZ:g}, {p.MAX_RATE_HZ:g}]")
+        if command.observer not in service.observers:
+            raise RequestError(f"observer {command.observer!r} is not available; observers: "
+                               f"{', '.join(service.observers)}")
         subscription["pin"] = _pin(service, command.x, command.y)
         subscription["rate_hz"] = float(command.rate_hz)
-        return {"rate_hz": command.rate_hz, "x": command.x, "y": command.y}
+        subscription["observer"] = command.observer
+        return {"rate_hz": command.rate_hz, "x": command.x, "y": command.y, "observer": command.observer}
     return {}

@@ -130,6 +130,7 @@ class SubscribeMessage(_Message):
     rate_hz: float = Field(30.0, description=f"Frames per second, {MIN_RATE_HZ:g}–{MAX_RATE_HZ:g}")
     x: int = 0
     y: int = 0
+    observer: str = Field("ekf", description="Force observer whose estimates the frames carry (hello lists them)")
 
 
 class PingMessage(_Message):
@@ -182,6 +183,7 @@ class HelloFrame(BaseModel):
     device: DeviceInfo
     modes: list[Choice]
     materials: list[Choice]
+    observers: list[str] = Field(..., description="Force observers a subscription may choose")
     limits: Limits
 
 
@@ -193,7 +195,7 @@ class PinDetail(BaseModel):
     height_mm: float
     target_mm: float | None
     velocity_mm_s: float
-    force_n: float = Field(..., description="Force estimate (EKF), N, pushing down")
+    force_n: float = Field(..., description="Force estimate of the subscribed observer, N, pushing down")
     force_valid: bool
     true_force_n: float | None = Field(..., description="The twin's true contact force, N; null on hardware")
 
@@ -236,12 +238,13 @@ class TelemetryFrame(BaseModel):
     heights_mm: list[float]
     target_mm: list[float | None] = Field(..., description="Displayed shape; null where none is shown")
     velocity_mm_s: list[float]
-    force_n: list[float] = Field(..., description="Force estimates (EKF), N")
+    force_n: list[float] = Field(..., description="Force estimates of the subscribed observer, N")
     true_force_n: list[float] | None = Field(..., description="True contact forces (simulation), N")
     contact: list[bool]
     hot_area: list[bool]
     supply_psi: float
     busy: bool = Field(..., description="A surface refresh is under way")
+    observer: str = Field(..., description="Which force observer force_n comes from")
     mode: str
     material: str
     finger: FingerState | None

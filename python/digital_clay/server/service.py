@@ -302,16 +302,26 @@ class DeviceService:
                           ticks=counters["ticks"], overruns=counters["overruns"], skipped=counters["skipped"],
                           faults=counters["faults"], rejected=counters["rejected"], running=self.device.running)
 
-    def telemetry(self, pin: tuple[int, int] = (0, 0)) -> TelemetryFrame:
-        """The device's state now, with the details of ``pin``."""
+    @property
+    def observers(self) -> list[str]:
+        """Names of the force observers whose estimates telemetry can carry (``ekf`` first)."""
+        names = [n[len("force_estimate_"):-len("_n")] for n in self.device.signal_names
+                 if n.startswith("force_estimate_")]
+        return sorted(names, key=lambda n: (n != "ekf", n))
+
+    def telemetry(self, pin: tuple[int, int] = (0, 0), observer: str = "ekf") -> TelemetryFrame:
+        """The device's state now, with the details of ``pin`` and the force estimates of
+        ``observer`` (see :attr:`observers`)."""
+        if observer not in self.observers:
+            raise RequestError(f"observer {observer!r} is not available; observers: {', '.join(self.observers)}")
         snap = self.device.snapshot()
         sig = snap["signals"]
         heights = snap["heights_m"].ravel()
         target = sig["display_target_m"].ravel()
         velocity = (sig[self._velocity_signal].ravel() if self._velocity_signal
                     else np.zeros_like(heights))
-        force = sig["force_estimate_ekf_n"].ravel()
-        valid = sig["force_valid_ekf"].ravel() > 0.5  # false on sealed pins too
+        force = sig[f"force_estimate_{observer}_n"].ravel()
+        valid = sig[f"force_valid_{observer}"].ravel() > 0.5  # false on sealed pins too
         true_force = sig["contact_force_n"].ravel()
         simulated = bool(np.all(np.isfinite(true_force)))
         contact = true_force > CONTACT_TRUE_N if simulated else (valid & (force > CONTACT_ESTIMATE_N))
@@ -334,6 +344,7 @@ class DeviceService:
             hot_area=(sig["hot_area"].ravel() > 0.5).tolist(),
             supply_psi=round(snap["line_pressure_pa"] / PSI, 3),
             busy=snap["busy"],
+            observer=observer,
             mode=self.mode,
             material=self.material,
             finger=finger,
