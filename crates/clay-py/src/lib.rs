@@ -197,19 +197,29 @@ fn jitter_dict<'py>(py: Python<'py>, r: &JitterReport) -> PyResult<Bound<'py, Py
     Ok(d)
 }
 
+/// The error of a device whose runtime was lost by an earlier failure (a panic while its state
+/// was being handed between Python and the loop thread).
+fn lost_device() -> PyErr {
+    PyRuntimeError::new_err("the device was lost by an earlier failure")
+}
+
 impl SimRuntime {
+    /// The runtime's state, locked (the loop thread never takes this lock).
+    fn lock_state(&self) -> PyResult<std::sync::MutexGuard<'_, State>> {
+        self.state
+            .lock()
+            .map_err(|_| PyRuntimeError::new_err("device state lock poisoned"))
+    }
+
     /// Run `f` on the idle runtime; errors if the wall-clock loop owns it.
     fn with_idle<T>(&self, f: impl FnOnce(&mut Runtime<SimDevice>) -> PyResult<T>) -> PyResult<T> {
-        let mut state = self
-            .state
-            .lock()
-            .map_err(|_| PyRuntimeError::new_err("device state lock poisoned"))?;
+        let mut state = self.lock_state()?;
         match &mut *state {
             State::Idle(rt) => f(rt),
             State::Running(_) => Err(PyRuntimeError::new_err(
                 "the device is running on the wall clock; call stop_realtime() first",
             )),
-            State::Poisoned => Err(PyRuntimeError::new_err("the device was lost by an earlier failure")),
+            State::Poisoned => Err(lost_device()),
         }
     }
 
@@ -264,10 +274,7 @@ impl SimRuntime {
     /// while the wall-clock loop runs (checked here either way).
     fn set_env(&self, x: usize, y: usize, env: Environment) -> PyResult<()> {
         let coord = self.coord(x, y)?;
-        let mut state = self
-            .state
-            .lock()
-            .map_err(|_| PyRuntimeError::new_err("device state lock poisoned"))?;
+        let mut state = self.lock_state()?;
         match &mut *state {
             State::Idle(rt) => rt
                 .device_mut()
@@ -275,7 +282,7 @@ impl SimRuntime {
                 .set_environment(coord, env)
                 .map_err(value_error),
             State::Running(_) => self.environments.send(coord, env).map_err(value_error),
-            State::Poisoned => Err(PyRuntimeError::new_err("the device was lost by an earlier failure")),
+            State::Poisoned => Err(lost_device()),
         }
     }
 
@@ -384,10 +391,7 @@ impl SimRuntime {
     /// Device time, s (while the wall-clock loop runs: the time of its latest tick).
     #[getter]
     fn time_s(&self) -> PyResult<f64> {
-        let state = self
-            .state
-            .lock()
-            .map_err(|_| PyRuntimeError::new_err("device state lock poisoned"))?;
+        let state = self.lock_state()?;
         match &*state {
             State::Idle(rt) => Ok(rt.device().twin().time()),
             _ => Ok(self.snapshot.read().time_s),
@@ -734,10 +738,7 @@ impl SimRuntime {
             self.recorder_channels.iter().cloned(),
             record_ticks as usize,
         ));
-        let mut state = self
-            .state
-            .lock()
-            .map_err(|_| PyRuntimeError::new_err("device state lock poisoned"))?;
+        let mut state = self.lock_state()?;
         let old = match &mut *state {
             State::Idle(rt) => rt.replace_recorder(fresh, on),
             State::Running(_) => {
@@ -759,7 +760,7 @@ impl SimRuntime {
                 })
                 .ok_or_else(|| PyRuntimeError::new_err("the loop did not take the recorder within 2 s"))?
             }
-            State::Poisoned => return Err(PyRuntimeError::new_err("the device was lost by an earlier failure")),
+            State::Poisoned => return Err(lost_device()),
         };
         drop(state);
         recorder_dict(py, &old, rows, cols)
@@ -781,10 +782,7 @@ impl SimRuntime {
     /// Start the wall-clock loop on its own thread for at most `ticks` ticks, with room to
     /// record `record_ticks` of them (if recording is on; later ticks count as dropped).
     fn start_realtime(&self, ticks: u64, record_ticks: u64) -> PyResult<()> {
-        let mut state = self
-            .state
-            .lock()
-            .map_err(|_| PyRuntimeError::new_err("lock poisoned"))?;
+        let mut state = self.lock_state()?;
         match std::mem::replace(&mut *state, State::Poisoned) {
             State::Idle(mut rt) => {
                 if rt.is_recording() {
@@ -806,19 +804,13 @@ impl SimRuntime {
 
     /// Whether the wall-clock loop is running.
     fn is_running(&self) -> PyResult<bool> {
-        let state = self
-            .state
-            .lock()
-            .map_err(|_| PyRuntimeError::new_err("lock poisoned"))?;
+        let state = self.lock_state()?;
         Ok(matches!(&*state, State::Running(t) if !t.is_finished()))
     }
 
     /// Stop the wall-clock loop; returns its timing statistics.
     fn stop_realtime<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let mut state = self
-            .state
-            .lock()
-            .map_err(|_| PyRuntimeError::new_err("lock poisoned"))?;
+        let mut state = self.lock_state()?;
         match std::mem::replace(&mut *state, State::Poisoned) {
             State::Running(thread) => {
                 let (rt, report) = py.detach(|| thread.stop());
