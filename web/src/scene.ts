@@ -30,6 +30,19 @@ export interface PressEvents {
   end(): void;
 }
 
+/** Position and scale of every instance of `mesh`, decomposed from its instance matrices. */
+function instanceTransforms(mesh: THREE.InstancedMesh): { position: THREE.Vector3; scale: THREE.Vector3 }[] {
+  const m = new THREE.Matrix4();
+  const rotation = new THREE.Quaternion();
+  return Array.from({ length: mesh.count }, (_, i) => {
+    const position = new THREE.Vector3();
+    const scale = new THREE.Vector3();
+    mesh.getMatrixAt(i, m);
+    m.decompose(position, rotation, scale);
+    return { position, scale };
+  });
+}
+
 export class PinScene {
   readonly renderer: THREE.WebGLRenderer;
   private scene = new THREE.Scene();
@@ -170,32 +183,12 @@ export class PinScene {
 
   /** Rendered pin heights, mm, read back from the instance transforms. */
   renderedHeightsMm(): number[] {
-    const out: number[] = [];
-    const m = new THREE.Matrix4();
-    const pos = new THREE.Vector3();
-    const quat = new THREE.Quaternion();
-    const scale = new THREE.Vector3();
-    for (let i = 0; i < this.count; i++) {
-      this.pins.getMatrixAt(i, m);
-      m.decompose(pos, quat, scale);
-      out.push(scale.y - STUB_MM);
-    }
-    return out;
+    return instanceTransforms(this.pins).map(({ scale }) => scale.y - STUB_MM);
   }
 
   /** Drawn ghost heights (the displayed target), mm; null where none is drawn. */
   renderedTargetsMm(): (number | null)[] {
-    const out: (number | null)[] = [];
-    const m = new THREE.Matrix4();
-    const pos = new THREE.Vector3();
-    const quat = new THREE.Quaternion();
-    const scale = new THREE.Vector3();
-    for (let i = 0; i < this.count; i++) {
-      this.ghost.getMatrixAt(i, m);
-      m.decompose(pos, quat, scale);
-      out.push(scale.y === 0 ? null : pos.y - STUB_MM);
-    }
-    return out;
+    return instanceTransforms(this.ghost).map(({ position, scale }) => (scale.y === 0 ? null : position.y - STUB_MM));
   }
 
   /** Drawn pin colours as "#rrggbb". */
