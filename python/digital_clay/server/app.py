@@ -227,7 +227,7 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
 
     @app.get("/api/telemetry", response_model=p.TelemetryFrame, summary="One telemetry frame (as on the WebSocket)")
     async def telemetry(x: int = Query(0, ge=0), y: int = Query(0, ge=0), observer: str = "ekf"):
-        return service.telemetry(_pin(service, x, y), observer)
+        return service.telemetry(service.check_pin(x, y), observer)
 
     @app.put("/api/shape", response_model=Ack, summary="Display a shape (heights in mm, flat row-major)")
     async def put_shape(body: p.ShapeBody):
@@ -308,13 +308,6 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
                                  "(npm) in the repository"}, status_code=503)
 
     return Guard(app, token, allowed_origins, allowed_hosts)
-
-
-def _pin(service: DeviceService, x: int, y: int) -> tuple[int, int]:
-    rows, cols = service.device.rows, service.device.cols
-    if not (0 <= x < cols and 0 <= y < rows):
-        raise RequestError(f"pin ({x}, {y}) is outside the device: 0 <= x < {cols}, 0 <= y < {rows}")
-    return x, y
 
 
 async def _session(ws: WebSocket, service: DeviceService) -> None:
@@ -409,11 +402,8 @@ async def _dispatch(command, service: DeviceService, subscription: dict) -> dict
     if isinstance(command, p.SubscribeMessage):
         if not p.MIN_RATE_HZ <= command.rate_hz <= p.MAX_RATE_HZ:
             raise RequestError(f"rate_hz = {command.rate_hz} must be in [{p.MIN_RATE_HZ:g}, {p.MAX_RATE_HZ:g}]")
-        if command.observer not in service.observers:
-            raise RequestError(f"observer {command.observer!r} is not available; observers: "
-                               f"{', '.join(service.observers)}")
-        subscription["pin"] = _pin(service, command.x, command.y)
-        subscription["rate_hz"] = float(command.rate_hz)
-        subscription["observer"] = command.observer
+        observer = service.check_observer(command.observer)
+        pin = service.check_pin(command.x, command.y)
+        subscription.update(observer=observer, pin=pin, rate_hz=float(command.rate_hz))
         return {"rate_hz": command.rate_hz, "x": command.x, "y": command.y, "observer": command.observer}
     return {}

@@ -20,9 +20,9 @@ import numpy as np
 from .. import shapes
 from ..device import Device
 from ..recording import Recording
+from ..units import PSI
 from .protocol import (Choice, DeviceInfo, FingerState, LoopHealth, PinDetail, RecordingState, TelemetryFrame)
 
-PSI = 6894.757293168
 #: Longest wall-clock run of the server's loop, s.
 RUN_SECONDS = 1e7
 
@@ -82,6 +82,9 @@ class DeviceService:
         names = device.signal_names
         estimator = f"velocity_estimate_{device.estimator}_m_per_s"
         self._velocity_signal = estimator if estimator in names else None
+        #: Force observers whose estimates telemetry can carry (``ekf`` first).
+        self.observers = sorted((n[len("force_estimate_"):-len("_n")] for n in names if n.startswith("force_estimate_")),
+                                key=lambda n: (n != "ekf", n))
         stroke = device.params["pin"]["stroke_m"]
         self.info = DeviceInfo(name=device.params["device"]["name"], rows=device.rows, cols=device.cols,
                                stroke_mm=stroke * 1e3, pin_pitch_mm=device.params["device"]["pin_pitch_m"] * 1e3,
@@ -225,9 +228,7 @@ class DeviceService:
         was when the press began (simulation only)."""
         if not self.info.simulated:
             raise RequestError("the finger is simulated: there is none on hardware", kind="unavailable")
-        if not (0 <= x < self.device.cols and 0 <= y < self.device.rows):
-            raise RequestError(f"pin ({x}, {y}) is outside the device: 0 <= x < {self.device.cols}, "
-                               f"0 <= y < {self.device.rows}")
+        self.check_pin(x, y)
         if not (math.isfinite(depth_mm) and 0.0 <= depth_mm <= 20.0):
             raise RequestError(f"depth_mm = {depth_mm} must be in [0, 20] mm")
         if not (math.isfinite(radius_pins) and 0.0 <= radius_pins <= 3.0):
@@ -302,18 +303,24 @@ class DeviceService:
                           ticks=counters["ticks"], overruns=counters["overruns"], skipped=counters["skipped"],
                           faults=counters["faults"], rejected=counters["rejected"], running=self.device.running)
 
-    @property
-    def observers(self) -> list[str]:
-        """Names of the force observers whose estimates telemetry can carry (``ekf`` first)."""
-        names = [n[len("force_estimate_"):-len("_n")] for n in self.device.signal_names
-                 if n.startswith("force_estimate_")]
-        return sorted(names, key=lambda n: (n != "ekf", n))
+    def check_pin(self, x: int, y: int) -> tuple[int, int]:
+        """``(x, y)`` if it is a pin of the device; a :class:`RequestError` saying the range if not."""
+        rows, cols = self.device.rows, self.device.cols
+        if not (0 <= x < cols and 0 <= y < rows):
+            raise RequestError(f"pin ({x}, {y}) is outside the device: 0 <= x < {cols}, 0 <= y < {rows}")
+        return x, y
+
+    def check_observer(self, observer: str) -> str:
+        """``observer`` if telemetry can carry its estimates; a :class:`RequestError` listing them
+        if not."""
+        if observer not in self.observers:
+            raise RequestError(f"observer {observer!r} is not available; observers: {', '.join(self.observers)}")
+        return observer
 
     def telemetry(self, pin: tuple[int, int] = (0, 0), observer: str = "ekf") -> TelemetryFrame:
         """The device's state now, with the details of ``pin`` and the force estimates of
         ``observer`` (see :attr:`observers`)."""
-        if observer not in self.observers:
-            raise RequestError(f"observer {observer!r} is not available; observers: {', '.join(self.observers)}")
+        self.check_observer(observer)
         snap = self.device.snapshot()
         sig = snap["signals"]
         heights = snap["heights_m"].ravel()
