@@ -24,8 +24,7 @@ from typing import Iterator
 import numpy as np
 
 from .recording import Recording, load_recording
-
-PSI = 6894.757293168
+from .units import PSI
 
 
 class RemoteError(RuntimeError):

@@ -13,8 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-#: 25 psi in Pa, and the factor between them.
-PSI = 6894.757
+from ..units import PSI  # noqa: E402,F401  (re-exported: the experiments take it from here)
 
 
 def out_dir(path) -> Path:
