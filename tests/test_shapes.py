@@ -79,9 +79,9 @@ def test_stl_is_a_closed_solid_and_reads_back(tmp_path):
         path = shapes.to_stl(h, pitch=0.01, path=tmp_path / "s.stl", base=0.002)
         mesh = trimesh.load(path)
         assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
-        assert mesh.bounds[1][0] == pytest.approx(h.shape[1] * 0.01, rel=1e-6)
-        # Volume: the pin cells' prisms, up to the triangulation between pin tops.
-        assert mesh.volume == pytest.approx(np.sum(h + 0.002) * 1e-4, rel=0.15)
+        assert mesh.bounds[1][0] == pytest.approx(h.shape[1] * 10.0, rel=1e-6)  # mm
+        # Volume: the pin cells' prisms, up to the triangulation between pin tops (mm³).
+        assert mesh.volume == pytest.approx(np.sum(h + 0.002) * 1e-4 * 1e9, rel=0.15)
         back = shapes.from_mesh(path, *h.shape, scale_to_stroke=False)
         assert np.allclose(back - 0.002, h, atol=1e-6)
     with pytest.raises(ValueError, match="pitch"):
@@ -104,3 +104,48 @@ def test_from_mesh_casts_the_top_surface(tmp_path):
     (tmp_path / "junk.stl").write_text("solid nothing\nendsolid\n")
     with pytest.raises(ValueError):
         shapes.from_mesh(tmp_path / "junk.stl", 5, 5)
+
+
+def test_stl_files_are_in_millimetres_by_default_and_say_so(tmp_path):
+    h = shapes.ramp(5, 5, 0.005, 0.025)
+    path = shapes.to_stl(h, pitch=0.01, path=tmp_path / "mm.stl")
+    header = path.read_bytes()[:80]
+    assert b"units: mm" in header and b"millimetres" in header
+    mesh = trimesh.load(path)
+    assert mesh.bounds[1][0] == pytest.approx(50.0, rel=1e-6)  # a 5×5 part at 10 mm pitch is 50 mm wide
+    assert mesh.bounds[1][2] == pytest.approx(27.0, rel=1e-6)  # 25 mm + the 2 mm base
+    assert np.allclose(shapes.from_mesh(path, 5, 5, scale_to_stroke=False) - 0.002, h, atol=1e-6)
+
+    metres = shapes.to_stl(h, pitch=0.01, path=tmp_path / "m.stl", units="m")
+    assert b"units: m (metres)" in metres.read_bytes()[:80]
+    assert trimesh.load(metres).bounds[1][0] == pytest.approx(0.05, rel=1e-6)
+    assert np.allclose(shapes.from_mesh(metres, 5, 5, scale_to_stroke=False, units="m") - 0.002, h, atol=1e-6)
+    for bad in (lambda: shapes.to_stl(h, 0.01, tmp_path / "x.stl", units="inch"),
+                lambda: shapes.from_mesh(path, 5, 5, units="cm")):
+        with pytest.raises(ValueError, match="'mm', 'm'"):
+            bad()
+
+
+def _icon(mode="RGBA"):
+    """A dark symbol on a transparent white background, as icon themes draw them."""
+    img = Image.new("RGBA", (50, 50), (255, 255, 255, 0))
+    img.paste((46, 52, 54, 255), (10, 10, 40, 40))
+    return img if mode == "RGBA" else img.convert(mode)
+
+
+def test_transparent_pixels_are_the_lowest_height(tmp_path):
+    _icon().save(tmp_path / "icon.png")
+    for invert in (False, True):
+        h = shapes.from_image(tmp_path / "icon.png", rows=5, cols=5, low=0.0, high=0.04, invert=invert)
+        border = np.concatenate([h[0], h[-1], h[:, 0], h[:, -1]])
+        assert np.allclose(border, 0.0, atol=1e-9), (invert, h)  # transparent → low, whatever its colour
+        assert h[2, 2] > 0.004  # the drawn symbol stands up from the field
+    assert shapes.from_image(tmp_path / "icon.png", 5, 5, high=0.04, invert=True)[2, 2] == pytest.approx(
+        0.04 * (1 - 51.0 / 255), abs=1e-3)  # opaque: its grey level, inverted
+    # Half-transparent white is half way up; palette images with a transparent colour follow the rule too.
+    Image.new("RGBA", (10, 10), (255, 255, 255, 128)).save(tmp_path / "half.png")
+    assert np.allclose(shapes.from_image(tmp_path / "half.png", 2, 2, high=0.04), 0.04 * 128 / 255, atol=1e-4)
+    palette = _icon().convert("P")
+    palette.info["transparency"] = palette.getpixel((0, 0))
+    palette.save(tmp_path / "palette.png", transparency=palette.getpixel((0, 0)))
+    assert np.allclose(shapes.from_image(tmp_path / "palette.png", 5, 5, high=0.04)[0], 0.0, atol=1e-9)

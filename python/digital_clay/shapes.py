@@ -3,6 +3,10 @@
 Every shape is an array of target heights in metres, shape ``(rows, cols)``, indexed
 ``[y, x]`` with ``(0, 0)`` the lower-left pin seen from the top-front (thesis Fig. 3.1), and
 within ``[0, stroke]``. ``pitch`` is the distance between neighbouring pin centres, m.
+
+STL files are in millimetres by default (what slicers and CAD tools assume of a unitless STL):
+:func:`to_stl` writes millimetres and says so in the file's header, :func:`from_mesh` reads
+millimetres; ``units="m"`` selects metres in both (:data:`STL_UNITS`).
 """
 
 from __future__ import annotations
@@ -14,6 +18,9 @@ import numpy as np
 
 #: Stroke of the gt-5x5 pins, m: the default upper bound of a shape.
 STROKE_M = 0.048
+
+#: Units a mesh file's coordinates may be in, and the size of one unit in metres.
+STL_UNITS = {"mm": 1e-3, "m": 1.0}
 
 #: Six-dot Braille cells (dots 1–3 left column top to bottom, 4–6 right), a–z and space.
 _BRAILLE = {
@@ -30,6 +37,12 @@ def _grid(rows: int, cols: int):
             raise ValueError(f"{name} must be a positive integer, got {v!r}")
     y, x = np.mgrid[0:rows, 0:cols].astype(float)
     return x, y
+
+
+def _unit_m(units: str) -> float:
+    if units not in STL_UNITS:
+        raise ValueError(f"units must be one of {', '.join(repr(u) for u in STL_UNITS)}; got {units!r}")
+    return STL_UNITS[units]
 
 
 def validate(heights, rows: int | None = None, cols: int | None = None, stroke: float = STROKE_M,
@@ -132,7 +145,13 @@ def from_image(path: str | os.PathLike, rows: int, cols: int, low: float = 0.0, 
                invert: bool = False) -> np.ndarray:
     """An image as heights: converted to grey, averaged onto the pin grid (box filter), black
     → ``low`` and white → ``high`` (``invert`` swaps them). The image's top edge is the grid's
-    last row (largest y)."""
+    last row (largest y).
+
+    Transparency: a transparent pixel is ``low`` whatever its colour, with or without
+    ``invert`` — what is not drawn stays down. A partly transparent pixel lies between ``low``
+    and its grey level's height in proportion to its opacity (the level is grey × opacity, or
+    (1 − grey) × opacity with ``invert``), so an icon drawn on a transparent background stands
+    up from a flat field."""
     from PIL import Image, UnidentifiedImageError
 
     _grid(rows, cols)
@@ -141,28 +160,38 @@ def from_image(path: str | os.PathLike, rows: int, cols: int, low: float = 0.0, 
         raise FileNotFoundError(f"image {path} does not exist")
     try:
         with Image.open(path) as img:
-            grey = img.convert("L").resize((cols, rows), Image.Resampling.BOX)
+            img.load()
+            if img.mode in ("RGBA", "LA", "PA", "La", "RGBa") or "transparency" in img.info:
+                grey, alpha = (np.asarray(band, dtype=np.float32) / 255.0
+                               for band in img.convert("RGBA").convert("LA").split())
+            else:
+                grey = np.asarray(img.convert("L"), dtype=np.float32) / 255.0
+                alpha = np.ones_like(grey)
     except UnidentifiedImageError:
         raise ValueError(f"{path} is not an image Pillow can read") from None
-    level = np.asarray(grey, dtype=float)[::-1] / 255.0
-    if invert:
-        level = 1 - level
+    level = (1.0 - grey if invert else grey) * alpha
+    # Box-average the level (not the grey), so that transparent pixels pull a pin down.
+    level = np.asarray(Image.fromarray(level.astype(np.float32)).resize((cols, rows), Image.Resampling.BOX), dtype=float)
+    level = np.clip(level[::-1], 0.0, 1.0)
     return validate(low + (high - low) * level)
 
 
 def from_mesh(path: str | os.PathLike, rows: int, cols: int, stroke: float = STROKE_M,
-              scale_to_stroke: bool = True) -> np.ndarray:
+              scale_to_stroke: bool = True, units: str = "mm") -> np.ndarray:
     """The top surface of a mesh (STL, OBJ, … as trimesh reads them) ray-cast onto the grid
     (vertical rays; see :func:`_highest_hit`).
 
     The mesh's footprint (x, y bounding box) is fitted to the grid and a ray is cast straight
     down at each pin centre; the pin's height is the highest hit above the mesh's lowest point
     (0 where a ray misses). Heights are scaled so that the tallest point is the stroke
-    (``scale_to_stroke``), or clipped to it otherwise.
+    (``scale_to_stroke``), or clipped to it otherwise. ``units`` is the unit of the file's
+    coordinates, ``"mm"`` (the default, as slicers and CAD tools read STL) or ``"m"``; it matters
+    only without ``scale_to_stroke``. The result is in metres.
     """
     import trimesh
 
     _grid(rows, cols)
+    unit_m = _unit_m(units)
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"mesh {path} does not exist")
@@ -177,7 +206,7 @@ def from_mesh(path: str | os.PathLike, rows: int, cols: int, stroke: float = STR
     ys = y0 + (np.arange(rows) + 0.5) / rows * (y1 - y0)
     gx, gy = np.meshgrid(xs, ys)
     top = _highest_hit(np.asarray(mesh.triangles), gx.ravel(), gy.ravel(), z0)
-    heights = (top - z0).reshape(rows, cols)
+    heights = (top - z0).reshape(rows, cols) * unit_m
     if scale_to_stroke and heights.max() > 0:
         heights = heights * (stroke / heights.max())
     return validate(np.clip(heights, 0, stroke), stroke=stroke)
@@ -204,12 +233,17 @@ def _highest_hit(triangles: np.ndarray, px: np.ndarray, py: np.ndarray, floor: f
     return top
 
 
-def to_stl(heights, pitch: float, path: str | os.PathLike, base: float = 0.002) -> Path:
+def to_stl(heights, pitch: float, path: str | os.PathLike, base: float = 0.002, units: str = "mm") -> Path:
     """Write the surface as a closed solid (binary STL), the "save the shape as a CAD model" of
     thesis ch. 1: the pin tops as a triangulated surface at ``base + height`` over the pin
-    centres (``pitch`` apart), four side walls and a flat bottom at 0. Units: metres; a single
-    pin or a single row works too."""
+    centres (``pitch`` apart), four side walls and a flat bottom at 0; a single pin or a single
+    row works too.
+
+    ``heights``, ``pitch`` and ``base`` are in metres. The file's coordinates are in ``units``:
+    ``"mm"`` by default (slicers and CAD tools read an STL as millimetres), or ``"m"``; the
+    80-byte header names the unit (``Digital Clay surface, units: mm``)."""
     h = validate(heights, stroke=np.inf)
+    unit_m = _unit_m(units)
     if not (np.isfinite(pitch) and pitch > 0) or not (np.isfinite(base) and base > 0):
         raise ValueError(f"pitch ({pitch}) and base ({base}) must be positive numbers of metres")
     # Each pin owns a pitch × pitch cell with its top vertex at the cell centre; a ring of
@@ -242,14 +276,15 @@ def to_stl(heights, pitch: float, path: str | os.PathLike, base: float = 0.002) 
         r2, c2 = ring[(k + 1) % len(ring)]
         t1, t2, b1, b2 = idx(r, c), idx(r2, c2), idx(r, c, True), idx(r2, c2, True)
         faces += [(t1, b1, b2), (t1, b2, t2)]
-    tri = vertices[np.asarray(faces)]
+    tri = vertices[np.asarray(faces)] / unit_m
     normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     record = np.zeros(len(tri), dtype=[("normal", "<f4", 3), ("vertices", "<f4", (3, 3)), ("attr", "<u2")])
     record["normal"], record["vertices"] = normals, tri
     path = Path(path)
     with open(path, "wb") as f:
-        f.write(b"Digital Clay surface, metres".ljust(80, b" "))
+        name = "millimetres" if units == "mm" else "metres"
+        f.write(f"Digital Clay surface, units: {units} ({name})".encode().ljust(80, b" "))
         f.write(np.uint32(len(tri)).tobytes())
         f.write(record.tobytes())
     return path
