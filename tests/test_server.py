@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import tempfile
 import time
 
 import numpy as np
@@ -17,6 +18,7 @@ from starlette.websockets import WebSocketDisconnect
 from digital_clay import load_recording
 from digital_clay.server import DeviceService, create_app, is_loopback, serve
 from digital_clay.server import protocol
+from digital_clay.server.service import LoopWatch
 
 PINS = 25
 
@@ -158,9 +160,155 @@ def test_the_stl_download_is_a_closed_solid_of_the_shape(client):
     assert r.status_code == 200 and r.headers["content-type"] == "model/stl"
     mesh = trimesh.load(io.BytesIO(r.content), file_type="stl")
     assert mesh.is_watertight and mesh.is_winding_consistent
-    assert mesh.bounds[1][2] == pytest.approx(0.025 + 0.002, abs=1e-6)  # peak + base, m
+    assert mesh.bounds[1][2] == pytest.approx(25.0 + 2.0, abs=1e-3)  # peak + base, mm
     assert client.get("/api/shape.stl?source=measured").status_code == 200
     assert client.get("/api/shape.stl?source=dream").status_code == 400
+
+
+def test_stl_files_are_in_millimetres_unless_metres_are_asked_for(client):
+    client.post("/api/shape/primitive", json={"name": "ramp", "params": {"low_mm": 5, "high_mm": 25}})
+    mm = client.get("/api/shape.stl").content
+    assert b"units: mm" in mm[:80]
+    assert trimesh.load(io.BytesIO(mm), file_type="stl").bounds[1][0] == pytest.approx(50.0)  # 5 pins × 10 mm
+    r = client.get("/api/shape.stl?units=m")
+    metres = r.content
+    assert b"units: m " in metres[:80] and "digital-clay-target-m.stl" in r.headers["content-disposition"]
+    assert trimesh.load(io.BytesIO(r.content), file_type="stl").bounds[1][0] == pytest.approx(0.05)
+    r = client.get("/api/shape.stl?units=inch")
+    assert r.status_code == 400 and "units: mm, m" in r.json()["message"]
+    # Uploads read millimetres too (units=m for metres): a file's own heights, unfitted, come back.
+    expected = np.array(client.get("/api/state").json()["shape_mm"])
+    for data, units in ((mm, "mm"), (metres, "m")):
+        r = client.post(f"/api/shape/stl?fit=false&units={units}&offset_mm=-2", content=data,
+                        headers={"content-type": "model/stl"})
+        assert r.status_code == 200, r.text
+        assert np.allclose(r.json()["result"]["target_mm"], expected, atol=1e-3), units  # minus the 2 mm base
+
+
+def test_a_shape_is_refused_while_the_mode_is_off(client, service):
+    client.put("/api/shape", json={"heights_mm": [15.0] * PINS})
+    assert client.put("/api/mode", json={"mode": "off"}).status_code == 200
+    before = service.shape_m.copy()
+    refusals = [
+        client.put("/api/shape", json={"heights_mm": [30.0] * PINS}),
+        client.post("/api/shape/primitive", json={"name": "saddle"}),
+        client.put("/api/shape/pin", json={"x": 0, "y": 0, "height_mm": 30.0}),
+        client.post("/api/shape/image", content=b"anything", headers={"content-type": "image/png"}),
+    ]
+    for r in refusals:
+        assert r.status_code == 409, r.text
+        assert r.json()["error"] == "unavailable" and "switch the mode to 'display'" in r.json()["message"]
+    with client.websocket_connect("/api/ws") as ws:
+        ws.send_json({"type": "display", "heights_mm": [30.0] * PINS, "id": 4})
+        frame = receive_until(ws, "error")
+        assert frame["id"] == 4 and frame["error"] == "unavailable" and "'off'" in frame["message"]
+    assert service.mode == "off" and np.array_equal(service.shape_m, before)
+    assert wait_for(lambda f: f["mode"] == "off", client)["mode"] == "off"
+    # Only an explicit mode change leaves the safe state; it shows the last shape again.
+    assert client.put("/api/mode", json={"mode": "display"}).status_code == 200
+    assert client.put("/api/shape", json={"heights_mm": [30.0] * PINS}).status_code == 200
+
+
+def test_stop_all_lifts_the_finger_and_switches_off(client, service):
+    client.put("/api/shape", json={"heights_mm": [20.0] * PINS})
+    client.post("/api/finger", json={"x": 1, "y": 1, "depth_mm": 2.0})
+    r = client.post("/api/stop")
+    assert r.status_code == 200 and r.json()["result"] == {"mode": "off"}
+    frame = client.get("/api/telemetry").json()
+    assert frame["mode"] == "off" and frame["finger"] is None
+    assert client.put("/api/mode", json={"mode": "display"}).status_code == 200
+    with client.websocket_connect("/api/ws") as ws:
+        ws.send_json({"type": "stop", "id": "s"})
+        assert receive_until(ws, "ack")["result"] == {"mode": "off"}
+    assert service.mode == "off"
+    assert client.put("/api/mode", json={"mode": "display"}).status_code == 200
+
+
+def test_one_pin_of_the_shape_can_be_set(client):
+    client.put("/api/shape", json={"heights_mm": [10.0] * PINS})
+    r = client.put("/api/shape/pin", json={"x": 3, "y": 1, "height_mm": 25.0})
+    assert r.status_code == 200, r.text
+    target = np.array(r.json()["result"]["target_mm"])
+    assert target[3 + 5 * 1] == pytest.approx(25.0) and np.allclose(np.delete(target, 8), 10.0)
+    r = client.put("/api/shape/pin", json={"x": 3, "y": 1, "height_mm": 60.0})
+    assert r.status_code == 400 and "[0, 48] mm" in r.json()["message"]
+    r = client.put("/api/shape/pin", json={"x": 7, "y": 1, "height_mm": 5.0})
+    assert r.status_code == 400 and "outside the device" in r.json()["message"]
+
+
+def test_upload_errors_name_the_users_file_and_never_a_server_path(client):
+    folder = tempfile.gettempdir()
+    cases = [
+        ("/api/shape/stl?name=broken-part.stl", b"solid nothing\nendsolid\n", "model/stl", "broken-part.stl"),
+        ("/api/shape/image?name=C%3A%5Cfakepath%5Choliday.png", b"not a png", "image/png", "holiday.png"),
+        ("/api/shape/stl", b"solid nothing\nendsolid\n", "model/stl", "the uploaded STL"),
+        ("/api/shape/image?name=empty.png", b"", "image/png", "empty.png is empty"),
+    ]
+    for url, body, kind, needle in cases:
+        r = client.post(url, content=body, headers={"content-type": kind})
+        assert r.status_code == 400, r.text
+        message = r.json()["message"]
+        assert needle in message, message
+        assert folder not in message and "upload.stl" not in message and "upload.png" not in message, message
+
+
+def test_upload_options_scale_offset_and_invert(client, tmp_path):
+    img = Image.new("L", (50, 50), 0)
+    img.paste(255, (25, 0, 50, 50))  # right half white
+    buf = io.BytesIO()
+    img.save(buf, format="PNG")
+    r = client.post("/api/shape/image?low_mm=10&high_mm=30&invert=true", content=buf.getvalue(),
+                    headers={"content-type": "image/png"})
+    assert r.status_code == 200, r.text
+    target = np.array(r.json()["result"]["target_mm"]).reshape(5, 5)
+    assert np.allclose(target[:, 0], 30.0, atol=0.1) and np.allclose(target[:, 4], 10.0, atol=0.1)
+    client.post("/api/shape/primitive", json={"name": "ramp", "params": {"low_mm": 0, "high_mm": 20}})
+    stl = client.get("/api/shape.stl").content
+    r = client.post("/api/shape/stl?low_mm=5&high_mm=15", content=stl, headers={"content-type": "model/stl"})
+    fitted = np.array(r.json()["result"]["target_mm"]).reshape(5, 5)
+    assert fitted.max() == pytest.approx(15.0) and fitted[0, 0] < fitted[0, 4]
+    r = client.post("/api/shape/stl?low_mm=5&high_mm=15&invert=true", content=stl, headers={"content-type": "model/stl"})
+    assert np.allclose(np.array(r.json()["result"]["target_mm"]).reshape(5, 5), 20.0 - fitted, atol=1e-6)
+    r = client.post("/api/shape/stl?fit=false&scale=0.5&offset_mm=3", content=stl, headers={"content-type": "model/stl"})
+    assert np.array(r.json()["result"]["target_mm"]).reshape(5, 5)[0, 4] == pytest.approx(3 + 0.5 * 22, abs=1e-3)
+    for query, needle in (("low_mm=30&high_mm=10", "low_mm < high_mm"), ("high_mm=90", "<= 48"),
+                          ("fit=false&scale=0", "scale"), ("units=furlong", "units: mm, m")):
+        r = client.post(f"/api/shape/stl?{query}", content=stl, headers={"content-type": "model/stl"})
+        assert r.status_code == 400 and needle in r.json()["message"], (query, r.text)
+
+
+def test_loop_health_warns_when_the_loop_falls_behind():
+    watch = LoopWatch(1000.0)
+    counters = {"ticks": 0, "overruns": 0, "skipped": 0}
+    t = 0.0
+    for _ in range(30):  # 3 s at the nominal rate
+        t += 0.1
+        counters["ticks"] += 100
+        health = watch.update(t, counters)
+    assert not health["behind"] and health["rate_hz"] == pytest.approx(1000.0)
+    for _ in range(20):  # 2 s at 800 Hz, skipping 20 periods a second
+        t += 0.1
+        counters["ticks"] += 80
+        counters["skipped"] += 2
+        health = watch.update(t, counters)
+    assert health["behind"] and health["rate_hz"] == pytest.approx(800.0)
+    assert health["skipped_recent"] == 40 and 4.9 <= health["window_s"] <= 5.1
+    for _ in range(60):  # healthy again: the warning goes once the window has passed
+        t += 0.1
+        counters["ticks"] += 100
+        health = watch.update(t, counters)
+    assert not health["behind"] and health["skipped_recent"] == 0
+    for _ in range(20):  # late on 5 % of the ticks, none skipped
+        t += 0.1
+        counters["ticks"] += 100
+        counters["overruns"] += 5
+        health = watch.update(t, counters)
+    assert health["behind"] and health["overruns_recent"] >= 100
+
+
+def test_telemetry_carries_the_recent_loop_counts(client):
+    loop = client.get("/api/telemetry").json()["loop"]
+    assert {"overruns_recent", "skipped_recent", "window_s", "behind"} <= set(loop)
 
 
 def test_modes_and_materials(client):

@@ -126,7 +126,7 @@ class Guard:
             if not bucket.take():
                 return await self._refuse(scope, receive, send, 429, "rate_limited",
                                           f"more than {p.RATE_PER_S:g} requests/s; slow down")
-            upload = scope["path"].startswith("/api/shape/") and scope["path"] != "/api/shape/primitive"
+            upload = scope["path"] in ("/api/shape/image", "/api/shape/stl")
             limit = p.MAX_UPLOAD_BYTES if upload else p.MAX_JSON_BYTES
             length = _header(scope, b"content-length")
             if length is not None and length.isdigit() and int(length) > limit:
@@ -213,7 +213,7 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
 
     @app.exception_handler(RequestError)
     async def request_error(_request, exc: RequestError):
-        return JSONResponse({"error": exc.kind, "message": str(exc)}, status_code=400)
+        return JSONResponse({"error": exc.kind, "message": str(exc)}, status_code=exc.status)
 
     @app.exception_handler(_BodyTooLarge)
     async def too_large(_request, exc: _BodyTooLarge):
@@ -237,23 +237,53 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
     async def post_primitive(body: p.PrimitiveBody):
         return Ack(result=service.primitive(body.name, body.params, body.schedule))
 
+    @app.put("/api/shape/pin", response_model=Ack, summary="Set one pin's height in the displayed shape")
+    async def put_pin(body: p.PinHeightBody):
+        return Ack(result=service.set_pin(body.x, body.y, body.height_mm * 1e-3, body.schedule))
+
+    name_query = Query(None, description="The file's own name, quoted in error messages")
+    low_query = Query(0.0, description="Height of black (image) or of the mesh's lowest point (fit), mm")
+    high_query = Query(None, description="Height of white (image) or of the mesh's top (fit), mm; the stroke "
+                                         "by default")
+
     @app.post("/api/shape/image", response_model=Ack,
-              summary="Display an image (raw body; dark = low, white = high; invert swaps)")
-    async def post_image(request: Request, invert: bool = False):
-        heights = await run_in_threadpool(service.read_upload, "image", await request.body(), invert)
+              summary="Display an image (raw body): dark = low, white = high (invert swaps), transparent = low")
+    async def post_image(request: Request, invert: bool = False, low_mm: float = low_query,
+                         high_mm: float | None = high_query, name: str | None = name_query):
+        service.check_display()
+        heights = await run_in_threadpool(lambda data: service.read_upload(
+            "image", data, name, invert=invert, low_mm=low_mm, high_mm=high_mm), await request.body())
         return Ack(result=service.display(heights, clip=True))
 
-    @app.post("/api/shape/stl", response_model=Ack, summary="Display the top surface of a mesh (raw STL body)")
-    async def post_stl(request: Request):
-        heights = await run_in_threadpool(service.read_upload, "stl", await request.body())
+    @app.post("/api/shape/stl", response_model=Ack,
+              summary="Display the top surface of a mesh (raw STL body, mm unless units=m)")
+    async def post_stl(request: Request,
+                       units: str = Query("mm", description="Unit of the file's coordinates: mm or m"),
+                       fit: bool = Query(True, description="Fit the surface to low_mm…high_mm (tallest point "
+                                                           "high); false: offset_mm + scale × height"),
+                       invert: bool = Query(False, description="Upside down: the tallest point lowest"),
+                       low_mm: float = low_query, high_mm: float | None = high_query,
+                       scale: float = Query(1.0, description="Height factor without fit"),
+                       offset_mm: float = Query(0.0, description="Height added without fit, mm"),
+                       name: str | None = name_query):
+        service.check_display()
+        heights = await run_in_threadpool(lambda data: service.read_upload(
+            "stl", data, name, invert=invert, low_mm=low_mm, high_mm=high_mm, units=units, fit=fit, scale=scale,
+            offset_mm=offset_mm), await request.body())
         return Ack(result=service.display(heights, clip=True))
 
-    @app.get("/api/shape.stl", summary="The target or measured surface as a binary STL (m)",
+    @app.get("/api/shape.stl", summary="The target or measured surface as a binary STL (mm unless units=m)",
              response_class=Response)
-    async def get_stl(source: str = "target"):
-        data = await run_in_threadpool(service.stl, source)
-        return Response(data, media_type="model/stl",
-                        headers={"Content-Disposition": f'attachment; filename="digital-clay-{source}.stl"'})
+    async def get_stl(source: str = "target", units: str = Query("mm", description="mm (default) or m")):
+        data = await run_in_threadpool(service.stl, source, units)
+        suffix = "" if units == "mm" else f"-{units}"
+        return Response(data, media_type="model/stl", headers={
+            "Content-Disposition": f'attachment; filename="digital-clay-{source}{suffix}.stl"'})
+
+    @app.post("/api/stop", response_model=Ack,
+              summary="Stop everything: finger lifted, mode off (every valve closed, every column sealed)")
+    async def post_stop():
+        return Ack(result=service.stop_all())
 
     @app.put("/api/mode", response_model=Ack, summary="Switch mode")
     async def put_mode(body: p.ModeBody):
@@ -372,7 +402,7 @@ async def _session(ws: WebSocket, service: DeviceService) -> None:
                 continue
             if isinstance(command, p.PressMessage):
                 pressed = True
-            elif isinstance(command, p.ReleaseMessage):
+            elif isinstance(command, (p.ReleaseMessage, p.StopMessage)):
                 pressed = False
             if isinstance(command, p.PingMessage):
                 await send(p.PongFrame(id=command.id))
@@ -399,6 +429,8 @@ async def _dispatch(command, service: DeviceService, subscription: dict) -> dict
         return service.press(command.x, command.y, command.depth_mm, command.radius_pins)
     if isinstance(command, p.ReleaseMessage):
         return service.release()
+    if isinstance(command, p.StopMessage):
+        return service.stop_all()
     if isinstance(command, p.SubscribeMessage):
         if not p.MIN_RATE_HZ <= command.rate_hz <= p.MAX_RATE_HZ:
             raise RequestError(f"rate_hz = {command.rate_hz} must be in [{p.MIN_RATE_HZ:g}, {p.MAX_RATE_HZ:g}]")

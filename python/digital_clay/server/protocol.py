@@ -63,6 +63,15 @@ class PrimitiveBody(_Message):
     schedule: Literal["grouped", "column"] = "grouped"
 
 
+class PinHeightBody(_Message):
+    """One pin's height in the displayed shape; the other pins keep theirs."""
+
+    x: int = Field(..., description="Pin column")
+    y: int = Field(..., description="Pin row")
+    height_mm: float = Field(..., description="Target height above the bottom stop, mm, within the stroke")
+    schedule: Literal["grouped", "column"] = "grouped"
+
+
 class ModeBody(_Message):
     """The device's mode (see ``GET /api/state`` for the modes this device has)."""
 
@@ -123,6 +132,13 @@ class ReleaseMessage(_Message):
     type: Literal["release"]
 
 
+class StopMessage(_Message):
+    """Stop everything: lift the finger and switch the mode to ``off`` (every valve closed,
+    every column sealed). Shapes are refused until the mode is ``display`` again."""
+
+    type: Literal["stop"]
+
+
 class SubscribeMessage(_Message):
     """Choose the telemetry rate and the pin whose details each frame carries."""
 
@@ -140,7 +156,8 @@ class PingMessage(_Message):
 
 
 ClientMessage = Annotated[Union[DisplayMessage, PrimitiveMessage, ModeMessage, MaterialMessage, PressMessage,
-                                ReleaseMessage, SubscribeMessage, PingMessage], Field(discriminator="type")]
+                                ReleaseMessage, StopMessage, SubscribeMessage, PingMessage],
+                          Field(discriminator="type")]
 client_message = TypeAdapter(ClientMessage)
 
 
@@ -201,16 +218,24 @@ class PinDetail(BaseModel):
 
 
 class LoopHealth(BaseModel):
-    """The real-time loop's counters and measured rate."""
+    """The real-time loop's counters (since it started), its measured rate, and what it did
+    in the last few seconds."""
 
-    rate_hz: float = Field(..., description="Ticks per second of wall time, measured over the last second")
+    rate_hz: float = Field(..., description="Ticks per second of wall time, measured over the last second "
+                                            "(0 until measured)")
     nominal_rate_hz: float
     ticks: int
-    overruns: int
-    skipped: int
+    overruns: int = Field(..., description="Ticks that started late, since the loop started")
+    skipped: int = Field(..., description="Whole periods skipped because the loop was too late, since it started")
     faults: int
     rejected: int
     running: bool
+    overruns_recent: int = Field(0, description="Overruns within the last window_s")
+    skipped_recent: int = Field(0, description="Skipped periods within the last window_s")
+    window_s: float = Field(0.0, description="Wall time the recent counts cover, s (up to 5)")
+    behind: bool = Field(False, description="The loop is falling behind: it skipped periods or ran late on more "
+                                            "than 1 % of its ticks within the window, or runs below 95 % of "
+                                            "its nominal rate")
 
 
 class FingerState(BaseModel):

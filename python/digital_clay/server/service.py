@@ -10,8 +10,10 @@ server's event-loop thread.
 from __future__ import annotations
 
 import math
+import re
 import tempfile
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,13 +43,70 @@ MATERIALS = {
 CONTACT_TRUE_N = 0.02
 CONTACT_ESTIMATE_N = 0.15
 
+#: Wall-clock window over which the loop's recent overruns and skipped periods are counted, s.
+LOOP_WINDOW_S = 5.0
+#: The loop is behind when it runs below this fraction of its nominal rate, skips a period, or
+#: starts more than this fraction of its ticks late (overruns) within the window.
+BEHIND_RATE_FRACTION = 0.95
+BEHIND_OVERRUN_FRACTION = 0.01
+
+#: Longest file name of an upload quoted back in a message, characters.
+MAX_NAME_CHARS = 80
+
 
 class RequestError(ValueError):
-    """A request that was understood but cannot be done; ``kind`` is its error code."""
+    """A request that was understood but cannot be done; ``kind`` is its error code and
+    ``status`` the HTTP status it is answered with."""
 
-    def __init__(self, message: str, kind: str = "invalid"):
+    def __init__(self, message: str, kind: str = "invalid", status: int = 400):
         super().__init__(message)
         self.kind = kind
+        self.status = status
+
+
+class LoopWatch:
+    """The loop's counters over a sliding window of wall time: the tick rate over the last
+    second, the overruns and skipped periods of the last :data:`LOOP_WINDOW_S`, and whether the
+    loop is falling behind (see :data:`BEHIND_RATE_FRACTION`)."""
+
+    def __init__(self, nominal_rate_hz: float):
+        self.nominal_rate_hz = float(nominal_rate_hz)
+        self._samples: deque[tuple[float, int, int, int]] = deque()  # wall time, ticks, overruns, skipped
+
+    def update(self, now: float, counters: dict) -> dict:
+        """Take the counters read at wall time ``now`` (s); returns ``rate_hz``,
+        ``overruns_recent``, ``skipped_recent``, ``window_s`` (the span they were counted
+        over, s) and ``behind``."""
+        sample = (now, int(counters["ticks"]), int(counters["overruns"]), int(counters["skipped"]))
+        if not self._samples or now - self._samples[-1][0] >= 0.1:
+            self._samples.append(sample)
+        while len(self._samples) > 1 and now - self._samples[1][0] >= LOOP_WINDOW_S:
+            self._samples.popleft()
+        t0, ticks0, overruns0, skipped0 = self._samples[0]
+        window = now - t0
+        # The rate over the last second: the newest sample at least a second old, or the oldest.
+        last_second = next((x for x in reversed(self._samples) if now - x[0] >= 1.0), self._samples[0])
+        span = now - last_second[0]
+        rate = (sample[1] - last_second[1]) / span if span >= 0.5 else None
+        overruns = sample[2] - overruns0
+        skipped = sample[3] - skipped0
+        ticks = sample[1] - ticks0
+        behind = (skipped > 0 or (rate is not None and rate < BEHIND_RATE_FRACTION * self.nominal_rate_hz)
+                  or (ticks > 0 and overruns > BEHIND_OVERRUN_FRACTION * ticks))
+        return {"rate_hz": round(rate if rate is not None else 0.0, 1),
+                "overruns_recent": overruns, "skipped_recent": skipped, "window_s": round(window, 2),
+                "behind": bool(behind)}
+
+
+def upload_name(name: str | None, kind: str) -> str:
+    """How a message names an uploaded file: its own base name as the browser gave it (no
+    folders, no control characters, at most :data:`MAX_NAME_CHARS`), or "the uploaded image" /
+    "the uploaded STL"."""
+    if name:
+        name = re.sub(r"[\x00-\x1f\x7f]", "", name.replace("\\", "/").rsplit("/", 1)[-1]).strip()
+    if not name:
+        return "the uploaded image" if kind == "image" else "the uploaded STL"
+    return name if len(name) <= MAX_NAME_CHARS else name[:MAX_NAME_CHARS - 1] + "…"
 
 
 def _mm_or_none(value: float) -> float | None:
@@ -77,7 +136,7 @@ class DeviceService:
         self._recording_since: float | None = None
         self._last_recording: bytes | None = None
         self._last_recording_s = 0.0
-        self._rate = (time.monotonic(), 0, 0.0)  # wall time, ticks, measured rate
+        self._watch = LoopWatch(1.0 / device.period_s)
         self._seq = 0
         names = device.signal_names
         estimator = f"velocity_estimate_{device.estimator}_m_per_s"
@@ -129,7 +188,8 @@ class DeviceService:
         return [Choice(name=k, description=v) for k, v in MATERIALS.items()]
 
     def set_mode(self, mode: str) -> dict:
-        """Switch mode; ``display`` shows the last shape again."""
+        """Switch mode; ``display`` shows the last shape again, ``off`` closes every valve and
+        seals every column (the safe state)."""
         if mode not in MODES:
             raise RequestError(f"mode {mode!r} is not available; modes: {', '.join(MODES)}")
         self.mode = mode
@@ -146,8 +206,26 @@ class DeviceService:
         self.material = material
         return {"material": material}
 
+    def stop_all(self) -> dict:
+        """Everything to the safe state at once: the finger lifted and the mode ``off`` (every
+        valve closed, every column sealed). Shapes are refused until the mode is ``display``
+        again."""
+        self.release()
+        self.set_mode("off")
+        return {"mode": "off"}
+
+    def check_display(self) -> None:
+        """A :class:`RequestError` if the mode does not take shapes (``off`` is the safe state,
+        left only by an explicit mode change)."""
+        if self.mode != "display":
+            raise RequestError(f"the mode is {self.mode!r} (every valve closed, every column sealed), so no "
+                               "shape is shown: switch the mode to 'display' first, which shows the last shape",
+                               kind="unavailable", status=409)
+
     def display(self, heights_m, schedule: str = "grouped", clip: bool = False) -> dict:
-        """Show a shape (m, ``(rows, cols)`` or flat row-major); switches to ``display``."""
+        """Show a shape (m, ``(rows, cols)`` or flat row-major). Refused while the mode is
+        ``off`` (see :meth:`check_display`)."""
+        self.check_display()
         heights = np.asarray(heights_m, dtype=float)
         if heights.ndim == 1 and heights.size == self.device.pins:
             heights = heights.reshape(self.device.rows, self.device.cols)
@@ -159,7 +237,6 @@ class DeviceService:
         except (ValueError, TypeError) as e:
             raise RequestError(str(e)) from None
         self.shape_m = np.array(result["target_m"])
-        self.mode = "display"
         return {"clipped": result["clipped"], "target_mm": (self.shape_m.ravel() * 1e3).round(4).tolist()}
 
     def primitive(self, name: str, params: dict[str, float], schedule: str = "grouped") -> dict:
@@ -193,32 +270,78 @@ class DeviceService:
             raise RequestError(f"{name}: {e}") from None
         return self.display(heights, schedule=schedule, clip=True)
 
-    def read_upload(self, kind: str, data: bytes, invert: bool = False) -> np.ndarray:
-        """Heights (m) from an uploaded image (``kind="image"``, dark = low) or mesh
-        (``"stl"``). Touches no device state, so it may run off the event loop."""
+    def set_pin(self, x: int, y: int, height_m: float, schedule: str = "grouped") -> dict:
+        """Change one pin of the displayed shape to ``height_m`` (m), the others as they are."""
+        self.check_pin(x, y)
+        stroke = self.device.params["pin"]["stroke_m"]
+        if not (math.isfinite(height_m) and 0.0 <= height_m <= stroke):
+            raise RequestError(f"height_mm = {height_m * 1e3:g} must be in [0, {stroke * 1e3:g}] mm")
+        heights = self.shape_m.copy()
+        heights[y, x] = height_m
+        return self.display(heights, schedule=schedule)
+
+    def read_upload(self, kind: str, data: bytes, name: str | None = None, *, invert: bool = False,
+                    low_mm: float = 0.0, high_mm: float | None = None, units: str = "mm", fit: bool = True,
+                    scale: float = 1.0, offset_mm: float = 0.0) -> np.ndarray:
+        """Heights (m) from an uploaded image (``kind="image"``) or mesh (``"stl"``), ``name``
+        being the file's own name (messages quote it, never a server path). Touches no device
+        state, so it may run off the event loop.
+
+        An image maps black → ``low_mm`` and white → ``high_mm`` (the stroke by default;
+        ``invert`` swaps them; transparent pixels are low, see
+        :func:`digital_clay.shapes.from_image`). A mesh's top surface is fitted to
+        ``low_mm``…``high_mm`` (its tallest point high, ``invert`` turns it upside down) with
+        ``fit``; without it, heights are ``offset_mm + scale × height`` in the file's
+        ``units`` (``"mm"`` or ``"m"``), clipped to the stroke when displayed."""
+        label = upload_name(name, kind)
         if not data:
-            raise RequestError(f"the {kind} upload is empty")
+            raise RequestError(f"{label} is empty")
         rows, cols = self.device.rows, self.device.cols
         stroke = self.device.params["pin"]["stroke_m"]
+        high_mm = stroke * 1e3 if high_mm is None else high_mm
+        for key, value in (("low_mm", low_mm), ("high_mm", high_mm), ("scale", scale), ("offset_mm", offset_mm)):
+            if not math.isfinite(value):
+                raise RequestError(f"{key} = {value} must be a finite number")
+        if not 0.0 <= low_mm < high_mm <= stroke * 1e3:
+            raise RequestError(f"low_mm = {low_mm:g} and high_mm = {high_mm:g} must satisfy "
+                               f"0 <= low_mm < high_mm <= {stroke * 1e3:g} (the stroke, mm)")
+        if not 0.0 < scale <= 1e6:
+            raise RequestError(f"scale = {scale:g} must be in (0, 1e6]")
+        if not -stroke * 1e3 <= offset_mm <= stroke * 1e3:
+            raise RequestError(f"offset_mm = {offset_mm:g} must be in [{-stroke * 1e3:g}, {stroke * 1e3:g}] mm")
+        if units not in shapes.STL_UNITS:
+            raise RequestError(f"units {units!r} is not understood; units: {', '.join(shapes.STL_UNITS)}")
+        low, high = low_mm * 1e-3, high_mm * 1e-3
         with tempfile.TemporaryDirectory() as folder:
             path = Path(folder) / ("upload.png" if kind == "image" else "upload.stl")
             path.write_bytes(data)
             try:
                 if kind == "image":
-                    return shapes.from_image(path, rows, cols, high=stroke, invert=invert)
-                return shapes.from_mesh(path, rows, cols, stroke=stroke)
+                    return shapes.from_image(path, rows, cols, low=low, high=high, invert=invert)
+                if fit:
+                    level = shapes.from_mesh(path, rows, cols, stroke=1.0, scale_to_stroke=True)
+                    return low + (high - low) * (1.0 - level if invert else level)
+                heights = shapes.from_mesh(path, rows, cols, stroke=math.inf, scale_to_stroke=False, units=units)
+                if invert:
+                    heights = heights.max() - heights
+                return offset_mm * 1e-3 + scale * heights
             except (ValueError, TypeError) as e:
-                raise RequestError(str(e)) from None
+                # The file is the user's: name it as they did, never by where it lies here.
+                message = str(e).replace(str(path), label).replace(folder, "")
+                raise RequestError(message) from None
 
-    def stl(self, source: str) -> bytes:
+    def stl(self, source: str, units: str = "mm") -> bytes:
         """The displayed target (``"target"``) or the measured surface (``"measured"``) as a
-        binary STL, m."""
+        binary STL in ``units`` (``"mm"``, the default, or ``"m"``; the header names it)."""
         if source not in ("target", "measured"):
             raise RequestError(f"source must be 'target' or 'measured', got {source!r}")
+        if units not in shapes.STL_UNITS:
+            raise RequestError(f"units {units!r} is not understood; units: {', '.join(shapes.STL_UNITS)}")
         heights = self.shape_m if source == "target" else self.device.snapshot()["heights_m"]
         pitch = self.device.params["device"]["pin_pitch_m"]
         with tempfile.TemporaryDirectory() as folder:
-            path = shapes.to_stl(np.clip(heights, 0.0, None), pitch=pitch, path=Path(folder) / "shape.stl")
+            path = shapes.to_stl(np.clip(heights, 0.0, None), pitch=pitch, path=Path(folder) / "shape.stl",
+                                 units=units)
             return path.read_bytes()
 
     # --- the simulated finger -----------------------------------------------------------
@@ -292,16 +415,13 @@ class DeviceService:
     # --- telemetry -----------------------------------------------------------------------
 
     def loop_health(self) -> LoopHealth:
-        """Loop counters and the tick rate measured on the wall clock."""
+        """Loop counters, the tick rate measured on the wall clock and whether the loop is
+        falling behind (:class:`LoopWatch`)."""
         counters = self.device.counters()
-        now = time.monotonic()
-        then, ticks_then, rate = self._rate
-        if now - then >= 0.5:
-            rate = (counters["ticks"] - ticks_then) / (now - then)
-            self._rate = (now, counters["ticks"], rate)
-        return LoopHealth(rate_hz=round(rate, 1), nominal_rate_hz=1.0 / self.device.period_s,
-                          ticks=counters["ticks"], overruns=counters["overruns"], skipped=counters["skipped"],
-                          faults=counters["faults"], rejected=counters["rejected"], running=self.device.running)
+        watched = self._watch.update(time.monotonic(), counters)
+        return LoopHealth(nominal_rate_hz=1.0 / self.device.period_s, ticks=counters["ticks"],
+                          overruns=counters["overruns"], skipped=counters["skipped"], faults=counters["faults"],
+                          rejected=counters["rejected"], running=self.device.running, **watched)
 
     def check_pin(self, x: int, y: int) -> tuple[int, int]:
         """``(x, y)`` if it is a pin of the device; a :class:`RequestError` saying the range if not."""
