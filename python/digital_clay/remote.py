@@ -111,10 +111,11 @@ class RemoteDevice:
         """The measured surface, m, ``(rows, cols)``."""
         return self.telemetry()["heights_m"]
 
-    def save_stl(self, path, source: str = "target") -> Path:
-        """Save the displayed target (or ``source="measured"``) surface as a binary STL."""
+    def save_stl(self, path, source: str = "target", units: str = "mm") -> Path:
+        """Save the displayed target (or ``source="measured"``) surface as a binary STL, in
+        millimetres (``units="m"``: metres; the file's header names the unit)."""
         path = Path(path)
-        path.write_bytes(self._request("GET", "/api/shape.stl", query={"source": source}))
+        path.write_bytes(self._request("GET", "/api/shape.stl", query={"source": source, "units": units}))
         return path
 
     def record(self, seconds: float) -> Recording:
