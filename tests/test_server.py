@@ -478,3 +478,21 @@ def test_chunked_bodies_must_say_what_they_are_too(client):
 
     r = client.put("/api/mode", content=chunks(), headers={"content-type": "text/plain"})
     assert r.status_code == 415
+
+
+def test_hello_lists_the_library_shapes_with_their_options(client):
+    with client.websocket_connect("/api/ws") as ws:
+        hello = ws.receive_json()
+    primitives = {p["name"]: p for p in hello["primitives"]}
+    assert list(primitives)[0] == "sphere_cap" and set(primitives) == set(protocol.PrimitiveBody.model_fields["name"]
+                                                                           .annotation.__args__)
+    cap = {q["name"]: q for q in primitives["sphere_cap"]["params"]}
+    assert cap["peak_mm"]["default"] == 40.0 and cap["peak_mm"]["unit"] == "mm" and cap["peak_mm"]["max"] == 48.0
+    assert cap["radius_pins"]["default"] == 2.5 and cap["radius_pins"]["unit"] == "pins"
+    # Every option offered is taken, with its default.
+    for name, spec in primitives.items():
+        params = {q["name"]: q["default"] for q in spec["params"]}
+        r = client.post("/api/shape/primitive", json={"name": name, "params": params, "schedule": "column"})
+        assert r.status_code == 200, (name, r.text)
+    r = client.post("/api/shape/image?schedule=diagonal", content=b"x", headers={"content-type": "image/png"})
+    assert r.status_code == 422

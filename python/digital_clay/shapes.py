@@ -168,7 +168,8 @@ def from_image(path: str | os.PathLike, rows: int, cols: int, low: float = 0.0, 
                 grey = np.asarray(img.convert("L"), dtype=np.float32) / 255.0
                 alpha = np.ones_like(grey)
     except UnidentifiedImageError:
-        raise ValueError(f"{path} is not an image Pillow can read") from None
+        raise ValueError(f"{path} is not an image in a format that can be read here (PNG, JPEG, GIF, BMP, "
+                         "TIFF, WebP, …)") from None
     level = (1.0 - grey if invert else grey) * alpha
     # Box-average the level (not the grey), so that transparent pixels pull a pin down.
     level = np.asarray(Image.fromarray(level.astype(np.float32)).resize((cols, rows), Image.Resampling.BOX), dtype=float)
@@ -198,7 +199,7 @@ def from_mesh(path: str | os.PathLike, rows: int, cols: int, stroke: float = STR
     try:
         mesh = trimesh.load(path, force="mesh")
     except Exception as e:  # trimesh raises many types for unreadable files
-        raise ValueError(f"{path} is not a mesh trimesh can read: {e}") from None
+        raise ValueError(f"{path} is not a mesh that can be read here (STL, OBJ, PLY, …): {e}") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ValueError(f"{path} holds no triangles")
     (x0, y0, z0), (x1, y1, z1) = mesh.bounds

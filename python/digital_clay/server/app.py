@@ -26,6 +26,7 @@ import json
 import secrets
 import time
 from pathlib import Path
+from typing import Literal
 from urllib.parse import parse_qs
 
 from fastapi import FastAPI, Query, Request, WebSocket, WebSocketDisconnect
@@ -242,6 +243,7 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
         return Ack(result=service.set_pin(body.x, body.y, body.height_mm * 1e-3, body.schedule))
 
     name_query = Query(None, description="The file's own name, quoted in error messages")
+    schedule_query = Query("grouped", description="Refresh schedule: grouped or column (column by column)")
     low_query = Query(0.0, description="Height of black (image) or of the mesh's lowest point (fit), mm")
     high_query = Query(None, description="Height of white (image) or of the mesh's top (fit), mm; the stroke "
                                          "by default")
@@ -249,11 +251,12 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
     @app.post("/api/shape/image", response_model=Ack,
               summary="Display an image (raw body): dark = low, white = high (invert swaps), transparent = low")
     async def post_image(request: Request, invert: bool = False, low_mm: float = low_query,
-                         high_mm: float | None = high_query, name: str | None = name_query):
+                         high_mm: float | None = high_query, name: str | None = name_query,
+                         schedule: Literal["grouped", "column"] = schedule_query):
         service.check_display()
         heights = await run_in_threadpool(lambda data: service.read_upload(
             "image", data, name, invert=invert, low_mm=low_mm, high_mm=high_mm), await request.body())
-        return Ack(result=service.display(heights, clip=True))
+        return Ack(result=service.display(heights, schedule=schedule, clip=True))
 
     @app.post("/api/shape/stl", response_model=Ack,
               summary="Display the top surface of a mesh (raw STL body, mm unless units=m)")
@@ -265,12 +268,13 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
                        low_mm: float = low_query, high_mm: float | None = high_query,
                        scale: float = Query(1.0, description="Height factor without fit"),
                        offset_mm: float = Query(0.0, description="Height added without fit, mm"),
-                       name: str | None = name_query):
+                       name: str | None = name_query,
+                       schedule: Literal["grouped", "column"] = schedule_query):
         service.check_display()
         heights = await run_in_threadpool(lambda data: service.read_upload(
             "stl", data, name, invert=invert, low_mm=low_mm, high_mm=high_mm, units=units, fit=fit, scale=scale,
             offset_mm=offset_mm), await request.body())
-        return Ack(result=service.display(heights, clip=True))
+        return Ack(result=service.display(heights, schedule=schedule, clip=True))
 
     @app.get("/api/shape.stl", summary="The target or measured surface as a binary STL (mm unless units=m)",
              response_class=Response)
@@ -366,7 +370,7 @@ async def _session(ws: WebSocket, service: DeviceService) -> None:
             await asyncio.sleep(due - loop.time())
 
     await send(p.HelloFrame(device=service.info, modes=service.modes(), materials=service.materials(),
-                            observers=service.observers, limits=p.Limits()))
+                            observers=service.observers, primitives=service.primitives(), limits=p.Limits()))
     streamer = asyncio.create_task(stream())
     try:
         while True:

@@ -182,6 +182,24 @@ class Choice(BaseModel):
     description: str
 
 
+class ParamSpec(BaseModel):
+    """One option of a library shape: its name (unit suffix included), unit, default and range."""
+
+    name: str
+    unit: str = Field(..., description="mm, pins, or empty for a plain number")
+    default: float
+    min: float
+    max: float
+    step: float | None = Field(None, description="Granularity (1 for integers), or null for any value")
+
+
+class PrimitiveSpec(BaseModel):
+    """A library shape the device offers and its options."""
+
+    name: str
+    params: list[ParamSpec]
+
+
 class Limits(BaseModel):
     """What the server takes: message size (bytes), message rate (1/s) and telemetry rates (Hz)."""
 
@@ -201,6 +219,7 @@ class HelloFrame(BaseModel):
     modes: list[Choice]
     materials: list[Choice]
     observers: list[str] = Field(..., description="Force observers a subscription may choose")
+    primitives: list[PrimitiveSpec] = Field(default_factory=list, description="Library shapes and their options")
     limits: Limits
 
 

@@ -9,6 +9,7 @@ server's event-loop thread.
 
 from __future__ import annotations
 
+import inspect
 import math
 import re
 import tempfile
@@ -23,7 +24,8 @@ from .. import shapes
 from ..device import Device
 from ..recording import Recording
 from ..units import PSI
-from .protocol import (Choice, DeviceInfo, FingerState, LoopHealth, PinDetail, RecordingState, TelemetryFrame)
+from .protocol import (Choice, DeviceInfo, FingerState, LoopHealth, ParamSpec, PinDetail, PrimitiveSpec,
+                       RecordingState, TelemetryFrame)
 
 #: Longest wall-clock run of the server's loop, s.
 RUN_SECONDS = 1e7
@@ -37,6 +39,18 @@ MODES = {
 MATERIALS = {
     "rigid": "The surface holds its shape under the finger as far as the pins' hydraulic force allows; "
              "a harder press pushes it down",
+}
+
+#: Library shapes in the order offered and the options each takes over the network (heights
+#: in mm, lengths in pins); defaults come from :mod:`digital_clay.shapes`.
+PRIMITIVE_PARAMS = {
+    "sphere_cap": ("peak_mm", "base_mm", "radius_pins"),
+    "saddle": ("centre_mm", "amplitude_mm"),
+    "ramp": ("low_mm", "high_mm"),
+    "wave": ("centre_mm", "amplitude_mm", "wavelength_pins"),
+    "checkerboard": ("low_mm", "high_mm"),
+    "random": ("low_mm", "high_mm", "seed"),
+    "plane": ("height_mm",),
 }
 
 #: Contact threshold on the true contact force (simulation) and on the force estimate, N.
@@ -239,18 +253,35 @@ class DeviceService:
         self.shape_m = np.array(result["target_m"])
         return {"clipped": result["clipped"], "target_mm": (self.shape_m.ravel() * 1e3).round(4).tolist()}
 
-    def primitive(self, name: str, params: dict[str, float], schedule: str = "grouped") -> dict:
-        """Display a library shape; heights in mm and lengths in pins."""
+    def primitives(self) -> list[PrimitiveSpec]:
+        """The library shapes and their options with this device's defaults and ranges."""
         rows, cols = self.device.rows, self.device.cols
-        allowed = {
-            "plane": {"height_mm"},
-            "ramp": {"low_mm", "high_mm"},
-            "sphere_cap": {"radius_pins", "base_mm", "peak_mm"},
-            "saddle": {"centre_mm", "amplitude_mm"},
-            "wave": {"centre_mm", "amplitude_mm", "wavelength_pins"},
-            "checkerboard": {"low_mm", "high_mm"},
-            "random": {"low_mm", "high_mm", "seed"},
-        }[name]
+        stroke_mm = self.device.params["pin"]["stroke_m"] * 1e3
+        specs = []
+        for name, keys in PRIMITIVE_PARAMS.items():
+            signature = inspect.signature(getattr(shapes, name))
+            params = []
+            for key in keys:
+                if key.endswith("_mm"):
+                    params.append(ParamSpec(name=key, unit="mm", default=round(signature.parameters[key[:-3]].default
+                                                                               * 1e3, 3), min=0.0, max=stroke_mm))
+                elif key == "seed":
+                    params.append(ParamSpec(name=key, unit="", default=0, min=0, max=2**32 - 1, step=1))
+                else:
+                    default = signature.parameters[key].default
+                    if default is None:  # sphere_cap's radius: half the smaller side
+                        default = max(min(rows, cols) / 2, 1.0)
+                    params.append(ParamSpec(name=key, unit="pins", default=default, min=0.5,
+                                            max=float(2 * max(rows, cols))))
+            specs.append(PrimitiveSpec(name=name, params=params))
+        return specs
+
+    def primitive(self, name: str, params: dict[str, float], schedule: str = "grouped") -> dict:
+        """Display a library shape; heights in mm and lengths in pins (see :meth:`primitives`)."""
+        rows, cols = self.device.rows, self.device.cols
+        if name not in PRIMITIVE_PARAMS:
+            raise RequestError(f"primitive {name!r} is not in the library; primitives: {', '.join(PRIMITIVE_PARAMS)}")
+        allowed = set(PRIMITIVE_PARAMS[name])
         unknown = set(params) - allowed
         if unknown:
             raise RequestError(f"{name} takes {sorted(allowed)}; got unexpected {sorted(unknown)}")
