@@ -16,6 +16,20 @@ export interface DeviceInfo {
   simulated: boolean;
 }
 
+export interface ParamSpec {
+  name: string;
+  unit: string;
+  default: number;
+  min: number;
+  max: number;
+  step: number | null;
+}
+
+export interface PrimitiveSpec {
+  name: string;
+  params: ParamSpec[];
+}
+
 export interface Hello {
   type: "hello";
   protocol: number;
@@ -23,6 +37,7 @@ export interface Hello {
   modes: Choice[];
   materials: Choice[];
   observers: string[];
+  primitives: PrimitiveSpec[];
 }
 
 export interface PinDetail {
@@ -63,6 +78,10 @@ export interface Telemetry {
     faults: number;
     rejected: number;
     running: boolean;
+    overruns_recent: number;
+    skipped_recent: number;
+    window_s: number;
+    behind: boolean;
   };
   recording: { active: boolean; seconds: number; limit_s: number; available: boolean };
 }
@@ -87,7 +106,14 @@ export function apiUrl(path: string, query: Record<string, string> = {}): string
   return q ? `${path}?${q}` : path;
 }
 
-/** Call the HTTP API; rejects with the server's message when it refuses. */
+/** A refusal of the HTTP API: the server's message, its error code and the HTTP status. */
+export class ApiError extends Error {
+  constructor(message: string, readonly status: number, readonly code: string) {
+    super(message);
+  }
+}
+
+/** Call the HTTP API; rejects with an {@link ApiError} carrying the server's message when it refuses. */
 export async function call(method: string, path: string, body?: unknown, contentType = "application/json"): Promise<any> {
   const headers: Record<string, string> = {};
   if (token) headers["Authorization"] = `Bearer ${token}`;
@@ -96,29 +122,71 @@ export async function call(method: string, path: string, body?: unknown, content
     headers["Content-Type"] = contentType;
     payload = contentType === "application/json" ? JSON.stringify(body) : (body as BodyInit);
   }
-  const response = await fetch(path, { method, headers, body: payload });
+  let response: Response;
+  try {
+    response = await fetch(path, { method, headers, body: payload });
+  } catch {
+    throw new ApiError("the server cannot be reached", 0, "unreachable");
+  }
   const text = await response.text();
-  const data = text ? JSON.parse(text) : {};
+  let data: any = {};
+  try {
+    data = text ? JSON.parse(text) : {};
+  } catch {
+    data = { message: text };
+  }
   if (!response.ok) {
-    const detail = data.message ?? (Array.isArray(data.detail) ? data.detail.map((d: any) => d.msg).join("; ") : text);
-    throw new Error(`${response.status}: ${detail}`);
+    const detail = data.message ??
+      (Array.isArray(data.detail) ? data.detail.map((d: any) => `${d.loc?.slice(-1)[0] ?? "value"}: ${d.msg}`).join("; ") : text);
+    throw new ApiError(String(detail), response.status, data.error ?? "invalid");
   }
   return data;
+}
+
+/** The link's state: connected, or when the next attempt to reconnect is made. */
+export interface LinkStatus {
+  connected: boolean;
+  /** Failed attempts since the link was last up. */
+  attempt: number;
+  /** Delay before the next attempt, ms (0 while connected). */
+  retryInMs: number;
 }
 
 export interface Handlers {
   hello(h: Hello): void;
   telemetry(t: Telemetry): void;
   error(e: ErrorFrame): void;
-  status(connected: boolean): void;
+  status(s: LinkStatus): void;
 }
 
-/** The WebSocket to /api/ws, reconnecting after a drop. */
+/** First and longest delay between attempts to reconnect, ms (doubling in between). */
+const RETRY_FIRST_MS = 1000;
+const RETRY_MAX_MS = 16000;
+/** A connection that brings no frame for this long is taken as lost, ms. */
+const SILENCE_MS = 4000;
+
+/** The WebSocket to /api/ws, reconnecting after a drop with exponential back-off. */
 export class Link {
   private socket: WebSocket | null = null;
   private nextId = 1;
+  private attempt = 0;
+  private timer: number | null = null;
+
+  private lastFrameAt = 0;
 
   constructor(private handlers: Handlers) {
+    this.open();
+    window.setInterval(() => {
+      const socket = this.socket;
+      if (socket?.readyState === WebSocket.OPEN && performance.now() - this.lastFrameAt > SILENCE_MS) socket.close();
+    }, 1000);
+  }
+
+  /** Try again at once instead of waiting for the next attempt. */
+  retryNow(): void {
+    if (this.timer === null) return;
+    clearTimeout(this.timer);
+    this.timer = null;
     this.open();
   }
 
@@ -126,12 +194,23 @@ export class Link {
     const scheme = location.protocol === "https:" ? "wss" : "ws";
     const socket = new WebSocket(`${scheme}://${location.host}${apiUrl("/api/ws")}`);
     this.socket = socket;
-    socket.onopen = () => this.handlers.status(true);
+    socket.onopen = () => {
+      this.attempt = 0;
+      this.lastFrameAt = performance.now();
+      this.handlers.status({ connected: true, attempt: 0, retryInMs: 0 });
+    };
     socket.onclose = () => {
-      this.handlers.status(false);
-      setTimeout(() => this.open(), 1000);
+      if (this.socket !== socket) return;
+      const delay = Math.min(RETRY_FIRST_MS * 2 ** this.attempt, RETRY_MAX_MS);
+      this.attempt += 1;
+      this.handlers.status({ connected: false, attempt: this.attempt, retryInMs: delay });
+      this.timer = window.setTimeout(() => {
+        this.timer = null;
+        this.open();
+      }, delay);
     };
     socket.onmessage = (event) => {
+      this.lastFrameAt = performance.now();
       const frame = JSON.parse(event.data as string) as Frame;
       if (frame.type === "hello") this.handlers.hello(frame);
       else if (frame.type === "telemetry") this.handlers.telemetry(frame);

@@ -1,8 +1,8 @@
-// The Digital Clay page: wires the WebSocket, the 3D view, the panels and the plots.
+// The Digital Clay page: wires the WebSocket, the 3D and top views, the panels and the plots.
 
-import { apiUrl, call, Link, type Hello, type Telemetry } from "./api";
+import { apiUrl, call, Link, type Hello, type LinkStatus, type ParamSpec, type PrimitiveSpec, type Telemetry } from "./api";
 import { PinPlots } from "./plots";
-import { PinScene, type ColourBy } from "./scene";
+import { FORCE_FULL_N, PALETTE, PinScene, pinColour, type ColourBy } from "./scene";
 
 /** Fingertip depth per pixel of downward drag, mm, and its limit (the server's). */
 const DEPTH_MM_PER_PX = 0.05;
@@ -19,11 +19,37 @@ let latest: Telemetry | null = null;
 let selected = 0;
 let press: { index: number; depthMm: number; sentAt: number; pending: boolean } | null = null;
 let choices: Record<"mode" | "material", { name: string; description: string }[]> = { mode: [], material: [] };
+let primitives: PrimitiveSpec[] = [];
+let topView = false;
+let topCells: HTMLElement[] = [];
 
+// --- messages ----------------------------------------------------------------------------
+
+/** Show a message until it is dismissed or replaced by another. */
 function showMessage(text: string): void {
-  $("message").textContent = text;
-  if (text) setTimeout(() => { if ($("message").textContent === text) $("message").textContent = ""; }, 6000);
+  $("message-text").textContent = text;
+  $("message").hidden = false;
 }
+
+function clearMessage(): void {
+  $("message").hidden = true;
+  $("message-text").textContent = "";
+}
+
+$("message-close").addEventListener("click", clearMessage);
+
+async function run(action: () => Promise<unknown>, what?: string): Promise<boolean> {
+  try {
+    await action();
+    return true;
+  } catch (e) {
+    const message = String((e as Error).message ?? e);
+    showMessage(what ? `${what}: ${message}` : message);
+    return false;
+  }
+}
+
+// --- selection and the finger ------------------------------------------------------------
 
 function pinXY(index: number): [number, number] {
   const cols = device!.cols;
@@ -31,11 +57,19 @@ function pinXY(index: number): [number, number] {
 }
 
 function select(index: number): void {
+  const changed = index !== selected;
   selected = index;
-  if (scene) scene.selected = index;
+  if (scene) {
+    scene.selected = index;
+    scene.placeOutline();
+  }
   const [x, y] = pinXY(index);
   $("selected-pin").textContent = `(${x}, ${y})`;
-  plots?.clear();
+  $("set-pin-label").textContent = `(${x}, ${y})`;
+  const target = latest?.target_mm[index];
+  if (target !== null && target !== undefined) $<HTMLInputElement>("pin-height").value = target.toFixed(1);
+  topCells.forEach((cell, i) => cell.classList.toggle("selected", i === index));
+  if (changed) plots?.clear();
   link.send({ type: "subscribe", rate_hz: 30, x, y, observer: $<HTMLSelectElement>("observer").value || "ekf" });
 }
 
@@ -47,6 +81,38 @@ function sendPress(): void {
   press.pending = false;
 }
 
+// --- the link ------------------------------------------------------------------------------
+
+let retryTimer: number | null = null;
+
+function showLink(status: LinkStatus): void {
+  const offline = !status.connected;
+  document.body.classList.toggle("offline", offline);
+  $<HTMLFieldSetElement>("controls").disabled = offline;
+  $("overlay").hidden = !offline;
+  const overlay = $("overlay");
+  overlay.dataset.retryMs = String(status.retryInMs);
+  overlay.dataset.attempt = String(status.attempt);
+  if (retryTimer !== null) clearInterval(retryTimer);
+  retryTimer = null;
+  if (status.connected) {
+    $("link").textContent = "connected";
+    $("link").className = "up";
+    return;
+  }
+  if (press) press = null;
+  const due = performance.now() + status.retryInMs;
+  const tick = () => {
+    const left = Math.max(0, Math.ceil((due - performance.now()) / 1000));
+    $("link").textContent = `disconnected · retrying in ${left} s`;
+    $("link").className = "down";
+    $("overlay-text").textContent = `The view and the numbers are not live; the controls are off. ` +
+      `Reconnecting in ${left} s (attempt ${status.attempt}; the wait doubles each time, up to 16 s).`;
+  };
+  tick();
+  retryTimer = window.setInterval(tick, 250);
+}
+
 const link = new Link({
   hello(hello) {
     device = hello.device;
@@ -56,11 +122,18 @@ const link = new Link({
     fillChoices("material", hello.materials);
     choices = { mode: hello.modes, material: hello.materials };
     fillChoices("observer", hello.observers.map((name) => ({ name, description: `${name.toUpperCase()} force observer` })));
+    setUpShapes(hello);
     if (!scene) {
       scene = new PinScene($("view"), hello.device, {
-        start(index) {
-          if (!device!.simulated) return showMessage("the finger is simulated: there is none on hardware");
+        select(index) {
           select(index);
+        },
+        start(index) {
+          if (!device!.simulated) {
+            showMessage("Pressing needs the simulated finger, and there is none on hardware; a click selects a pin.");
+            return;
+          }
+          if (index !== selected) select(index);
           press = { index, depthMm: 0, sentAt: 0, pending: true };
           sendPress();
         },
@@ -71,11 +144,14 @@ const link = new Link({
           if (performance.now() - press.sentAt > 1000 / PRESS_RATE_HZ) sendPress();
         },
         end() {
+          if (!press) return;
           press = null;
           link.send({ type: "release" });
         },
       });
+      $("view").insertBefore(scene.renderer.domElement, $("topview"));
       plots = new PinPlots($("plots"));
+      buildTopView(hello.device.rows, hello.device.cols);
       exposeForTests();
     }
     select(selected);
@@ -88,52 +164,87 @@ const link = new Link({
     showTelemetry(t);
   },
   error(e) {
-    showMessage(`${e.error}: ${e.message}`);
+    showMessage(e.message);
   },
-  status(connected) {
-    $("link").textContent = connected ? "connected" : "disconnected";
-    $("link").className = connected ? "up" : "down";
-  },
+  status: showLink,
 });
+
+$("reconnect-now").addEventListener("click", () => link.retryNow());
 
 function fillChoices(id: string, choices: { name: string; description: string }[]): void {
   const el = $<HTMLSelectElement>(id);
   const current = el.value;
   el.replaceChildren(...choices.map((c) => new Option(c.name, c.name)));
-  if (current) el.value = current;
+  if (current && choices.some((c) => c.name === current)) el.value = current;
   el.title = choices.map((c) => `${c.name}: ${c.description}`).join("\n");
 }
+
+// --- telemetry -----------------------------------------------------------------------------
 
 function fmt(v: number | null | undefined, digits = 2): string {
   return v === null || v === undefined ? "–" : v.toFixed(digits);
 }
 
+/** Why an observer's estimate is flagged not valid, in words. */
+function whyNotValid(observer: string): string {
+  return observer === "ekf"
+    ? "not valid: the pin's column is sealed, so this observer cannot see its force."
+    : `not valid: the ${observer.toUpperCase()} observer sees force only while the pin moves with its valve open ` +
+      "and not saturated; here the pin is at rest, its valve closed or saturated, or its column sealed.";
+}
+
 function showTelemetry(t: Telemetry): void {
   const p = t.pin;
-  const touching = t.contact[p.x + device!.cols * p.y];
+  const i = p.x + device!.cols * p.y;
+  const touching = t.contact[i];
   const lines = [
     `pin (${p.x}, ${p.y})   height ${fmt(p.height_mm)} mm   target ${fmt(p.target_mm)} mm`,
     `force estimate (${t.observer.toUpperCase()}) ${fmt(p.force_n)} N${p.force_valid ? "" : " (not valid)"}` +
       (p.true_force_n !== null ? `   true ${fmt(p.true_force_n)} N` : ""),
-    (touching ? "CONTACT" : "no contact") + (t.hot_area[p.x + device!.cols * p.y] ? "   hot area" : ""),
+    (touching ? "CONTACT" : "no contact") + (t.hot_area[i] ? "   hot area" : ""),
   ];
   if (t.finger) lines.push(`finger pressing ${t.finger.depth_mm.toFixed(1)} mm on ${t.finger.pins.length} pin(s)`);
   const readout = $("readout");
-  readout.textContent = lines.join("\n");
+  const text = document.createElement("div");
+  text.textContent = lines.join("\n");
+  const parts: Node[] = [text];
+  if (!p.force_valid) {
+    const why = document.createElement("div");
+    why.className = "why";
+    why.textContent = whyNotValid(t.observer);
+    parts.push(why);
+  }
+  readout.replaceChildren(...parts);
   readout.classList.toggle("contact", touching);
   readout.dataset.forceN = String(p.true_force_n ?? p.force_n);
   readout.dataset.contact = String(touching);
 
+  const loop = t.loop;
   $("h-time").textContent = `${t.time_s.toFixed(2)} s`;
-  $("h-rate").textContent = `${t.loop.rate_hz.toFixed(0)} / ${t.loop.nominal_rate_hz.toFixed(0)} Hz`;
-  $("h-overruns").textContent = `${t.loop.overruns} / ${t.loop.skipped}`;
-  $("h-faults").textContent = String(t.loop.faults);
+  $("h-rate").textContent = `${loop.rate_hz.toFixed(0)} / ${loop.nominal_rate_hz.toFixed(0)} Hz`;
+  $("h-overruns").textContent = `${loop.overruns} / ${loop.skipped}`;
+  $("h-faults").textContent = String(loop.faults);
   $("h-supply").textContent = `${t.supply_psi.toFixed(1)} psi`;
   $("h-busy").textContent = t.busy ? "under way" : "idle";
+  $("loop-health").classList.toggle("behind", loop.behind);
+  const warning = $("loop-warning");
+  warning.hidden = !loop.behind;
+  if (loop.behind) {
+    warning.textContent = `The loop is falling behind: ${loop.rate_hz.toFixed(0)} of ${loop.nominal_rate_hz.toFixed(0)} Hz, ` +
+      `${loop.skipped_recent} skipped periods and ${loop.overruns_recent} late ticks in the last ${loop.window_s.toFixed(0)} s. ` +
+      "Control and the plots are less accurate; close other programs or lower the load.";
+  }
+
   const modeEl = $<HTMLSelectElement>("mode");
   if (document.activeElement !== modeEl) modeEl.value = t.mode;
   const describe = (kind: "mode" | "material", name: string) => choices[kind].find((c) => c.name === name)?.description ?? "";
   $("mode-help").textContent = `${describe("mode", t.mode)}. ${describe("material", t.material)}.`;
+  const showing = t.mode === "display";
+  $("mode-off-hint").hidden = showing;
+  for (const el of document.querySelectorAll<HTMLButtonElement | HTMLInputElement>(".shows")) {
+    el.disabled = !showing;
+    el.title = showing ? "" : "The mode is off: choose the mode display to show shapes";
+  }
 
   const r = t.recording;
   $<HTMLButtonElement>("record-start").disabled = r.active;
@@ -141,45 +252,220 @@ function showTelemetry(t: Telemetry): void {
   $("record-status").textContent = r.active ? `recording ${r.seconds.toFixed(1)} s of at most ${r.limit_s} s`
     : r.available ? `last recording ${r.seconds.toFixed(1)} s` : "not recording";
   $("record-download").hidden = !r.available || r.active;
+
+  if (topView) updateTopView(t);
 }
 
-async function run(action: () => Promise<unknown>): Promise<void> {
-  try {
-    await action();
-  } catch (e) {
-    showMessage(String((e as Error).message ?? e));
+// --- the top view ------------------------------------------------------------------------
+
+function buildTopView(rows: number, cols: number): void {
+  const grid = $("topgrid");
+  grid.style.gridTemplateColumns = `repeat(${cols}, auto)`;
+  topCells = Array.from({ length: rows * cols }, (_, i) => {
+    const cell = document.createElement("div");
+    cell.className = "cell";
+    cell.dataset.index = String(i);
+    const [x, y] = [i % cols, Math.floor(i / cols)];
+    cell.title = `pin (${x}, ${y})`;
+    cell.innerHTML = '<span class="h">–</span><span class="t"></span>';
+    cell.addEventListener("click", () => select(i));
+    return cell;
+  });
+  // Seen from above with the front row (y = 0) at the bottom: rows from the last to the first.
+  for (let y = rows - 1; y >= 0; y--) for (let x = 0; x < cols; x++) grid.appendChild(topCells[x + cols * y]);
+}
+
+function updateTopView(t: Telemetry): void {
+  const by = $<HTMLSelectElement>("colour-by").value as ColourBy;
+  topCells.forEach((cell, i) => {
+    const colour = pinColour(t, i, by, device!.stroke_mm);
+    cell.style.background = `#${colour.getHexString()}`;
+    cell.style.color = colour.r * 0.3 + colour.g * 0.59 + colour.b * 0.11 > 0.45 ? "#000" : "#fff";
+    (cell.firstChild as HTMLElement).textContent = t.heights_mm[i].toFixed(1);
+    const target = t.target_mm[i];
+    (cell.lastChild as HTMLElement).textContent = target === null ? "" : `→ ${target.toFixed(1)}`;
+    cell.classList.toggle("selected", i === selected);
+  });
+}
+
+function setTopView(on: boolean): void {
+  topView = on;
+  $("topview").hidden = !on;
+  $("toggle-view").textContent = on ? "3D view" : "Top view (mm)";
+  if (on && latest) updateTopView(latest);
+}
+
+$("toggle-view").addEventListener("click", () => setTopView(!topView));
+$("reset-view").addEventListener("click", () => {
+  setTopView(false);
+  scene?.resetView();
+});
+
+// --- shapes --------------------------------------------------------------------------------
+
+function paramLabel(p: ParamSpec): string {
+  const base = p.unit ? p.name.slice(0, -(p.unit.length + 1)) : p.name;
+  return base.replace(/_/g, " ");
+}
+
+function setUpShapes(hello: Hello): void {
+  primitives = hello.primitives ?? [];
+  const el = $<HTMLSelectElement>("primitive");
+  const current = el.value;
+  el.replaceChildren(...primitives.map((p) => new Option(p.name.replace(/_/g, " "), p.name)));
+  if (current && primitives.some((p) => p.name === current)) el.value = current;
+  showParams();
+  const stroke = hello.device.stroke_mm;
+  for (const id of ["image-low", "image-high", "stl-low", "stl-high", "pin-height"]) $<HTMLInputElement>(id).max = String(stroke);
+  $<HTMLInputElement>("image-high").value = String(stroke);
+  $<HTMLInputElement>("stl-high").value = String(stroke);
+}
+
+function showParams(): void {
+  const spec = primitives.find((p) => p.name === $<HTMLSelectElement>("primitive").value);
+  const box = $("primitive-params");
+  box.replaceChildren();
+  for (const p of spec?.params ?? []) {
+    const id = `param-${p.name}`;
+    const label = document.createElement("label");
+    label.htmlFor = id;
+    label.textContent = paramLabel(p);
+    const input = document.createElement("input");
+    Object.assign(input, { id, type: "number", value: String(p.default), min: String(p.min), max: String(p.max),
+                           step: String(p.step ?? (p.unit === "mm" ? 0.5 : 0.1)) });
+    input.dataset.param = p.name;
+    const cell = document.createElement("span");
+    cell.append(input, p.unit ? ` ${p.unit}` : "");
+    box.append(label, cell);
   }
 }
+
+$("primitive").addEventListener("change", showParams);
+
+function schedule(): string {
+  return $<HTMLSelectElement>("schedule").value;
+}
+
+function numberOf(id: string): number {
+  return Number($<HTMLInputElement>(id).value);
+}
+
+$("show-primitive").addEventListener("click", async () => {
+  const params: Record<string, number> = {};
+  for (const input of $("primitive-params").querySelectorAll<HTMLInputElement>("input")) params[input.dataset.param!] = Number(input.value);
+  const name = $<HTMLSelectElement>("primitive").value;
+  if (await run(() => call("POST", "/api/shape/primitive", { name, params, schedule: schedule() }), `Could not display the ${name.replace(/_/g, " ")}`)) clearMessage();
+});
+
+$("set-pin").addEventListener("click", async () => {
+  const [x, y] = pinXY(selected);
+  const body = { x, y, height_mm: numberOf("pin-height"), schedule: schedule() };
+  if (await run(() => call("PUT", "/api/shape/pin", body), `Could not set pin (${x}, ${y})`)) clearMessage();
+});
+
+$("stl-fit").addEventListener("change", () => {
+  const fit = $<HTMLInputElement>("stl-fit").checked;
+  $("stl-fit-params").hidden = !fit;
+  $("stl-scale-params").hidden = fit;
+});
+
+function uploadQuery(kind: "image" | "stl", file: File): Record<string, string> {
+  const q: Record<string, string> = { name: file.name, schedule: schedule() };
+  if (kind === "image") {
+    Object.assign(q, { low_mm: String(numberOf("image-low")), high_mm: String(numberOf("image-high")),
+                       invert: String($<HTMLInputElement>("image-invert").checked) });
+  } else {
+    const fit = $<HTMLInputElement>("stl-fit").checked;
+    Object.assign(q, { units: $<HTMLSelectElement>("stl-units").value, fit: String(fit),
+                       invert: String($<HTMLInputElement>("stl-invert").checked) });
+    if (fit) Object.assign(q, { low_mm: String(numberOf("stl-low")), high_mm: String(numberOf("stl-high")) });
+    else Object.assign(q, { scale: String(numberOf("stl-scale")), offset_mm: String(numberOf("stl-offset")) });
+  }
+  return q;
+}
+
+for (const [id, kind] of [["image-file", "image"], ["stl-file", "stl"]] as const) {
+  $<HTMLInputElement>(id).addEventListener("change", async (e) => {
+    const input = e.target as HTMLInputElement;
+    const file = input.files?.[0];
+    if (!file) return;
+    const type = file.type || "application/octet-stream";
+    const path = kind === "image" ? "/api/shape/image" : "/api/shape/stl";
+    const ok = await run(() => call("POST", apiUrl(path, uploadQuery(kind, file)), file, type), `Could not display ${file.name}`);
+    input.value = ""; // the same file can be chosen again, and a refused one is not left named
+    if (ok) clearMessage();
+  });
+}
+
+function saveLinks(): void {
+  const units = $<HTMLSelectElement>("save-units").value;
+  for (const source of ["target", "measured"]) {
+    const a = $<HTMLAnchorElement>(`save-${source}`);
+    a.href = apiUrl("/api/shape.stl", { source, units });
+    a.download = `digital-clay-${source}${units === "mm" ? "" : "-m"}.stl`;
+  }
+}
+$("save-units").addEventListener("change", saveLinks);
+saveLinks();
+
+// --- mode, stop, view, recording ---------------------------------------------------------
+
+function stopAll(): void {
+  press = null;
+  run(() => call("POST", "/api/stop"), "Could not stop");
+}
+
+$("stop-all").addEventListener("click", stopAll);
+document.addEventListener("keydown", (e) => {
+  if (e.key === "Escape" && !$<HTMLFieldSetElement>("controls").disabled) stopAll();
+});
 
 $("mode").addEventListener("change", (e) => run(() => call("PUT", "/api/mode", { mode: (e.target as HTMLSelectElement).value })));
 $("material").addEventListener("change", (e) =>
   run(() => call("PUT", "/api/material", { material: (e.target as HTMLSelectElement).value })));
-$("show-primitive").addEventListener("click", () =>
-  run(() => call("POST", "/api/shape/primitive", { name: $<HTMLSelectElement>("primitive").value })));
-const COLOUR_LEGENDS: Record<ColourBy, string> = {
-  height: "blue at the bottom stop → yellow at full stroke",
-  force: "grey 0 N → red 3 N (true force in simulation, else the estimate)",
-  contact: "orange: in contact",
-  hot: "magenta: in the hot area (held by the surface level)",
-};
+
+function swatch(kind: "bar" | "box", background: string): HTMLElement {
+  const el = document.createElement("span");
+  el.className = `swatch ${kind}`;
+  el.style.background = background;
+  return el;
+}
+
+function text(s: string): Text {
+  return document.createTextNode(s);
+}
+
 function setColourBy(by: ColourBy): void {
   if (scene) scene.colourBy = by;
-  $("colour-legend").textContent = COLOUR_LEGENDS[by];
+  const legend = $("colour-legend");
+  const stroke = device?.stroke_mm ?? 48;
+  switch (by) {
+    case "height":
+      legend.replaceChildren(text("0 mm"), swatch("bar", `linear-gradient(to right, ${PALETTE.low}, ${PALETTE.high})`),
+                             text(`${stroke.toFixed(0)} mm (full stroke)`));
+      break;
+    case "force":
+      legend.replaceChildren(text("0 N"), swatch("bar", `linear-gradient(to right, ${PALETTE.idle}, ${PALETTE.force})`),
+                             text(`≥ ${FORCE_FULL_N} N (true force in simulation, else the estimate)`));
+      break;
+    case "contact":
+      legend.replaceChildren(swatch("box", PALETTE.contact), text("in contact"), swatch("box", PALETTE.idle), text("no contact"));
+      break;
+    case "hot":
+      legend.replaceChildren(swatch("box", PALETTE.hot), text("hot area (held by the surface level)"),
+                             swatch("box", PALETTE.idle), text("outside"));
+      break;
+  }
+  legend.dataset.by = by;
+  if (topView && latest) updateTopView(latest);
 }
 $("observer").addEventListener("change", () => select(selected));
 $("colour-by").addEventListener("change", (e) => setColourBy((e.target as HTMLSelectElement).value as ColourBy));
 setColourBy("height");
-for (const [id, path] of [["image-file", "/api/shape/image"], ["stl-file", "/api/shape/stl"]] as const) {
-  $<HTMLInputElement>(id).addEventListener("change", (e) => {
-    const file = (e.target as HTMLInputElement).files?.[0];
-    if (file) run(() => call("POST", path, file, file.type || "application/octet-stream"));
-  });
-}
-$<HTMLAnchorElement>("save-target").href = apiUrl("/api/shape.stl", { source: "target" });
-$<HTMLAnchorElement>("save-measured").href = apiUrl("/api/shape.stl", { source: "measured" });
+
 $<HTMLAnchorElement>("record-download").href = apiUrl("/api/recording.parquet");
-$("record-start").addEventListener("click", () => run(() => call("POST", "/api/recording/start")));
-$("record-stop").addEventListener("click", () => run(() => call("POST", "/api/recording/stop")));
+$("record-start").addEventListener("click", () => run(() => call("POST", "/api/recording/start"), "Could not start recording"));
+$("record-stop").addEventListener("click", () => run(() => call("POST", "/api/recording/stop"), "Could not stop recording"));
 
 /** Hooks for the browser tests: what is drawn, where a pin is on screen. */
 function exposeForTests(): void {
@@ -189,6 +475,9 @@ function exposeForTests(): void {
     pinScreenPosition: (i: number) => scene?.pinScreenPosition(i),
     renderedTargetsMm: () => scene?.renderedTargetsMm() ?? [],
     renderedColours: () => scene?.renderedColours() ?? [],
+    outlinedPin: () => scene?.outlinedPin() ?? null,
+    selectedPin: () => selected,
+    plotAxes: () => plots?.axes() ?? [],
     latest: () => latest,
   };
 }

@@ -11,18 +11,48 @@ export type ColourBy = "height" | "force" | "contact" | "hot";
 /** Stub of a pin at the bottom stop that stays visible, mm. */
 const STUB_MM = 1.5;
 /** Force that saturates the force colour, N. */
-const FORCE_FULL_N = 3.0;
+export const FORCE_FULL_N = 3.0;
+/** Pointer travel, px, below which a press on a pin is a click (select) rather than a drag (press). */
+const CLICK_SLOP_PX = 4;
 
-const lowColour = new THREE.Color(0x2b4c7e);
-const highColour = new THREE.Color(0xf2c14e);
-const idleColour = new THREE.Color(0x8a94a6);
-const contactColour = new THREE.Color(0xff7a1a);
-const hotColour = new THREE.Color(0xd6336c);
-const forceColour = new THREE.Color(0xe03131);
-const selectedTint = new THREE.Color(0xffffff);
+/** The colours of the view, shared with the legend and the top view. */
+export const PALETTE = {
+  low: "#2b4c7e",
+  high: "#f2c14e",
+  idle: "#8a94a6",
+  contact: "#ff7a1a",
+  hot: "#d6336c",
+  force: "#e03131",
+  outline: "#ffffff",
+};
 
-export interface PressEvents {
-  /** A drag began on pin `index`. */
+const lowColour = new THREE.Color(PALETTE.low);
+const highColour = new THREE.Color(PALETTE.high);
+const idleColour = new THREE.Color(PALETTE.idle);
+const contactColour = new THREE.Color(PALETTE.contact);
+const hotColour = new THREE.Color(PALETTE.hot);
+const forceColour = new THREE.Color(PALETTE.force);
+
+/** Colour of pin `i` in frame `t` when colouring by `by` (`stroke_mm`: the full-stroke height). */
+export function pinColour(t: Telemetry, i: number, by: ColourBy, strokeMm: number, out = new THREE.Color()): THREE.Color {
+  switch (by) {
+    case "height":
+      return out.lerpColors(lowColour, highColour, Math.min(Math.max(t.heights_mm[i] / strokeMm, 0), 1));
+    case "force": {
+      const f = t.true_force_n ? t.true_force_n[i] : t.force_n[i];
+      return out.lerpColors(idleColour, forceColour, Math.min(Math.max(f / FORCE_FULL_N, 0), 1));
+    }
+    case "contact":
+      return out.copy(t.contact[i] ? contactColour : idleColour);
+    case "hot":
+      return out.copy(t.hot_area[i] ? hotColour : idleColour);
+  }
+}
+
+export interface PinEvents {
+  /** Pin `index` was clicked (pressed and let go without dragging). */
+  select(index: number): void;
+  /** A downward drag began on pin `index`. */
   start(index: number): void;
   /** The drag went `depthPx` pixels down from where it began. */
   move(depthPx: number): void;
@@ -54,12 +84,13 @@ export class PinScene {
   private matrix = new THREE.Matrix4();
   private colour = new THREE.Color();
   private raycaster = new THREE.Raycaster();
-  private dragging: { index: number; startY: number } | null = null;
+  private outline: THREE.Group;
+  private pointer: { index: number; startX: number; startY: number; id: number; dragging: boolean } | null = null;
   colourBy: ColourBy = "height";
-  /** The pin whose details are shown: drawn lighter. */
+  /** The pin whose details are shown: outlined, in its own colour. */
   selected = 0;
 
-  constructor(private container: HTMLElement, private device: DeviceInfo, private events: PressEvents) {
+  constructor(private container: HTMLElement, private device: DeviceInfo, private events: PinEvents) {
     const { rows, cols, pin_pitch_mm: pitch, stroke_mm: stroke } = device;
     const n = rows * cols;
     this.heights = new Float64Array(n);
@@ -78,6 +109,7 @@ export class PinScene {
     this.controls = new OrbitControls(this.camera, this.renderer.domElement);
     this.controls.target.set(0, stroke * 0.35, 0);
     this.controls.update();
+    this.controls.saveState();
 
     this.scene.add(new THREE.HemisphereLight(0xdde6ff, 0x202020, 1.4));
     const sun = new THREE.DirectionalLight(0xffffff, 2.0);
@@ -103,12 +135,28 @@ export class PinScene {
     this.ghost.instanceMatrix.setUsage(THREE.DynamicDrawUsage);
     this.scene.add(this.ghost);
 
+    // The selected pin's outline: a ring round its top and one round its foot, drawn over the
+    // pins so that it shows from any side without hiding the pin's colour.
+    this.outline = new THREE.Group();
+    for (const y of [0, 1]) {
+      // The top ring shows through whatever stands in front; the foot ring only where it is seen.
+      const material = new THREE.MeshBasicMaterial({ color: PALETTE.outline, depthTest: y === 0, transparent: true, opacity: 0.95 });
+      const ring = new THREE.Mesh(new THREE.TorusGeometry(pitch * 0.43, 0.45, 8, 40), material);
+      ring.rotation.x = Math.PI / 2;
+      ring.position.y = y;
+      ring.name = y ? "top" : "foot";
+      ring.renderOrder = 10;
+      this.outline.add(ring);
+    }
+    this.scene.add(this.outline);
+
     for (let i = 0; i < n; i++) {
       this.placePin(i, 0);
       this.placeGhost(i, null);
       this.pins.setColorAt(i, idleColour);
     }
     this.pins.computeBoundingSphere();
+    this.placeOutline();
 
     const canvas = this.renderer.domElement;
     // Capture phase: a press on a pin is seen before the orbit controls start a rotation.
@@ -151,34 +199,40 @@ export class PinScene {
     this.ghost.setMatrixAt(i, this.matrix);
   }
 
-  /** Show a telemetry frame: heights, the target ghost and the colours. */
+  /** Show a telemetry frame: heights, the target ghost, the colours and the outline. */
   update(t: Telemetry): void {
     const n = this.count;
     for (let i = 0; i < n; i++) {
       this.placePin(i, t.heights_mm[i]);
       this.placeGhost(i, t.target_mm[i]);
-      const colour = this.pinColour(t, i);
-      this.pins.setColorAt(i, i === this.selected ? colour.lerp(selectedTint, 0.35) : colour);
+      this.pins.setColorAt(i, pinColour(t, i, this.colourBy, this.device.stroke_mm, this.colour));
     }
+    this.placeOutline();
     this.pins.instanceMatrix.needsUpdate = true;
     this.ghost.instanceMatrix.needsUpdate = true;
     if (this.pins.instanceColor) this.pins.instanceColor.needsUpdate = true;
     this.pins.computeBoundingSphere();
   }
 
-  private pinColour(t: Telemetry, i: number): THREE.Color {
-    switch (this.colourBy) {
-      case "height":
-        return this.colour.lerpColors(lowColour, highColour, Math.min(Math.max(t.heights_mm[i] / this.device.stroke_mm, 0), 1));
-      case "force": {
-        const f = t.true_force_n ? t.true_force_n[i] : t.force_n[i];
-        return this.colour.lerpColors(idleColour, forceColour, Math.min(Math.max(f / FORCE_FULL_N, 0), 1));
-      }
-      case "contact":
-        return this.colour.copy(t.contact[i] ? contactColour : idleColour);
-      case "hot":
-        return this.colour.copy(t.hot_area[i] ? hotColour : idleColour);
-    }
+  /** Move the outline to the selected pin at its drawn height. */
+  placeOutline(): void {
+    const p = this.position(this.selected);
+    this.outline.position.set(p.x, 0, p.z);
+    this.outline.getObjectByName("top")!.position.y = Math.max(this.heights[this.selected], 0) + STUB_MM;
+    this.outline.getObjectByName("foot")!.position.y = 0.2;
+  }
+
+  /** The pin the outline is drawn round (for tests). */
+  outlinedPin(): number {
+    const { rows, cols, pin_pitch_mm: pitch } = this.device;
+    const x = Math.round(this.outline.position.x / pitch + (cols - 1) / 2);
+    const y = Math.round((rows - 1) / 2 - this.outline.position.z / pitch);
+    return x + cols * y;
+  }
+
+  /** Back to the starting camera. */
+  resetView(): void {
+    this.controls.reset();
   }
 
   /** Rendered pin heights, mm, read back from the instance transforms. */
@@ -217,25 +271,35 @@ export class PinScene {
     return hit?.instanceId ?? null;
   }
 
+  // On a pin, a pointer that lets go within CLICK_SLOP_PX selects the pin; one that goes
+  // further down presses it (the press begins there, so a click never presses).
   private pointerDown(e: PointerEvent): void {
     const index = this.pick(e);
     if (index === null) return; // not on a pin: the orbit controls take it
     this.controls.enabled = false;
-    this.dragging = { index, startY: e.clientY };
+    this.pointer = { index, startX: e.clientX, startY: e.clientY, id: e.pointerId, dragging: false };
     this.renderer.domElement.setPointerCapture(e.pointerId);
-    this.events.start(index);
   }
 
   private pointerMove(e: PointerEvent): void {
-    if (this.dragging) this.events.move(Math.max(0, e.clientY - this.dragging.startY));
+    const p = this.pointer;
+    if (!p) return;
+    if (!p.dragging) {
+      if (e.clientY - p.startY < CLICK_SLOP_PX) return;
+      p.dragging = true;
+      this.events.start(p.index);
+    }
+    this.events.move(Math.max(0, e.clientY - p.startY));
   }
 
   private pointerUp(e: PointerEvent): void {
-    if (!this.dragging) return;
-    this.dragging = null;
+    const p = this.pointer;
+    if (!p) return;
+    this.pointer = null;
     this.controls.enabled = true;
     if (this.renderer.domElement.hasPointerCapture(e.pointerId)) this.renderer.domElement.releasePointerCapture(e.pointerId);
-    this.events.end();
+    if (p.dragging) this.events.end();
+    else if (e.type === "pointerup") this.events.select(p.index);
   }
 
   private resize(): void {
