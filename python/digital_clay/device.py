@@ -17,10 +17,15 @@ from .recording import Recording
 #: Environments accepted by :meth:`Device.set_environment`.
 ENVIRONMENTS = ("free", "spring", "stop", "finger")
 
-#: Default controller gains, SI (duty per m, duty per m/s): displacement K_p = 150 /m (90 %
-#: duty at 6 mm error), velocity K_v = 5 s/m (the thesis' 0.5 %/(mm/s)), K_D = 0, the
-#: identified feed-forward ×1, duty limited to ±90 % (thesis 3.4).
-DEFAULT_GAINS = {"kp": 150.0, "kv": 5.0, "kd": 0.0, "ff_scale": 1.0, "duty_limit": 0.9}
+#: The controller gains, and the keys of the device file's ``[control]`` section that hold
+#: their defaults (SI: duty per m, duty per m/s).
+GAIN_DEFAULT_KEYS = {"kp": "displacement_kp_per_m", "kv": "velocity_kv_s_per_m", "kd": "velocity_kd_s_per_m",
+                     "ff_scale": "feedforward_scale", "duty_limit": "duty_limit"}
+
+
+def default_gains(params: dict) -> dict:
+    """The default controller gains of a device (its file's ``[control]`` section)."""
+    return {gain: float(params["control"][key]) for gain, key in GAIN_DEFAULT_KEYS.items()}
 
 
 @dataclass(frozen=True)
@@ -77,11 +82,13 @@ class Device:
     3.1). All quantities are SI: m, s, Pa, N; duties are signed fractions.
     """
 
-    def __init__(self, runtime: "_core.SimRuntime", params: dict, seed: int):
+    def __init__(self, runtime: "_core.DeviceRuntime", params: dict, seed: int):
+        """Wrap a runtime of any backend (the twin: :meth:`simulated`) with its device file's
+        parameters."""
         self._rt = runtime
         self._params = params
         self._seed = seed
-        self._gains = [dict(DEFAULT_GAINS) for _ in range(runtime.rows * runtime.cols)]
+        self._gains = [default_gains(params) for _ in range(runtime.rows * runtime.cols)]
         #: API-level events (displays, clipping) kept with the recording's metadata.
         self._events: list[dict] = []
         self._estimator = self.estimators[0] if "lae" not in self.estimators else "lae"
@@ -109,7 +116,7 @@ class Device:
             period_s = _finite_number("period_s", period_s, 1e-5, 0.01)
         text, origin = load_device_text(device)
         params = load_device(device)
-        runtime = _core.SimRuntime(text, origin, int(rows), int(cols), int(seed), period_s)
+        runtime = _core.DeviceRuntime.simulated(text, origin, int(rows), int(cols), int(seed), period_s)
         return cls(runtime, params, int(seed))
 
     # --- shape and parameters -------------------------------------------------------------
@@ -221,9 +228,9 @@ class Device:
         if (displacement is None) == (velocity is None):
             raise TypeError("track() needs exactly one of displacement= (m) or velocity= (m/s)")
         mode, profile = ("displacement", displacement) if velocity is None else ("velocity", velocity)
-        unknown = set(gains) - set(DEFAULT_GAINS)
+        unknown = set(gains) - set(GAIN_DEFAULT_KEYS)
         if unknown:
-            raise TypeError(f"unknown gain(s) {sorted(unknown)}; gains are {sorted(DEFAULT_GAINS)}")
+            raise TypeError(f"unknown gain(s) {sorted(unknown)}; gains are {sorted(GAIN_DEFAULT_KEYS)}")
         targets = self._targets(mode, profile, seconds)
         if estimator is not None:
             if estimator not in self.estimators:
@@ -233,7 +240,9 @@ class Device:
         if gains:
             new = dict(self._gains[index])
             for name, value in gains.items():
-                new[name] = _finite_number(name, value, 0.0)
+                if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                    raise TypeError(f"{name} must be a number, got {type(value).__name__}")
+                new[name] = float(value)
             self._rt.set_gains(index, new["kp"], new["kv"], new["kd"], new["ff_scale"], new["duty_limit"])
             self._gains[index] = new
         self._rt.run_target_profile(index, mode, targets.tolist())
@@ -260,15 +269,7 @@ class Device:
             values = np.asarray(profile, dtype=float).ravel()
             if seconds is not None:
                 raise TypeError("seconds= is only for constant or callable targets; an array sets its own length")
-        if not np.all(np.isfinite(values)):
-            raise ValueError(f"{mode} targets must be finite")
-        if mode == "displacement":
-            stroke = self._params["pin"]["stroke_m"]
-            if values.size and (values.min() < 0 or values.max() > stroke):
-                raise ValueError(f"displacement targets must be in [0, {stroke}] m; got "
-                                 f"[{values.min():.4g}, {values.max():.4g}]")
-        elif values.size and np.abs(values).max() > 1.0:
-            raise ValueError(f"velocity targets must be within ±1 m/s; got up to {np.abs(values).max():.4g}")
+        # The loop checks each target's range (the device file's limits) before any runs.
         return values
 
     # --- surface level ---------------------------------------------------------------------

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import _core
+from ._devices import load_device_text
 
 #: The estimators and their options.
 ESTIMATORS = {
@@ -17,11 +18,12 @@ ESTIMATORS = {
 }
 
 
-def estimate_velocity(kind: str, heights, dt: float, duty=None, **options) -> np.ndarray:
+def estimate_velocity(kind: str, heights, dt: float, duty=None, device: str = "gt-5x5", **options) -> np.ndarray:
     """Velocity estimates (m/s) of estimator ``kind`` over ``heights`` (m, shape ``(ticks,)`` or
     ``(ticks, pins)``), sampled every ``dt`` s; ``duty`` (same shape) is the duty applied before
     each sample (only the Kalman filter uses it). Options as in :data:`ESTIMATORS`, SI units;
-    the Kalman filter's duty lines take one value or one per pin."""
+    an option not given takes the loop's setting from ``device``'s file (``[control]``,
+    ``[sensor]``, ``[pin]``); the Kalman filter's duty lines take one value or one per pin."""
     if kind not in ESTIMATORS:
         raise ValueError(f"unknown estimator {kind!r}; known: {', '.join(ESTIMATORS)}")
     unknown = set(options) - set(ESTIMATORS[kind])
@@ -35,5 +37,7 @@ def estimate_velocity(kind: str, heights, dt: float, duty=None, **options) -> np
         raise ValueError(f"heights must have shape (ticks,) or (ticks, pins); got {shape}")
     u = np.zeros_like(h) if duty is None else np.asarray(duty, dtype=float).reshape(h.shape)
     opts = {k: list(np.atleast_1d(np.asarray(v, dtype=float))) for k, v in options.items()}
-    out = _core.estimate_offline(kind, h.ravel().tolist(), u.ravel().tolist(), h.shape[1], float(dt), opts)
+    text, origin = load_device_text(device)
+    out = _core.estimate_offline(text, origin, kind, h.ravel().tolist(), u.ravel().tolist(), h.shape[1], float(dt),
+                                 opts)
     return np.asarray(out).reshape(shape)

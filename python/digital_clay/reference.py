@@ -52,7 +52,7 @@ class PinConstants:
     @classmethod
     def from_device(cls, params: dict, pin_model: dict | None = None) -> "PinConstants":
         """The nominal pin of a parsed device file; ``pin_model`` (one entry of
-        ``SimRuntime.pin_models_json``) replaces the values that differ between pins."""
+        ``DeviceRuntime.pin_models_json``) replaces the values that differ between pins."""
         pin, valve, fluid, supply = params["pin"], params["valve"], params["fluid"], params["supply"]
         root = np.sqrt(2.0 / fluid["density_kg_per_m3"])
         c = cls(

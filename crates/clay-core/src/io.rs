@@ -52,14 +52,31 @@ pub struct Commands {
     pub row_duty: Vec<f64>,
     /// Whether each column's control adapters are open (pins of that column can move).
     pub column_open: Vec<bool>,
+    /// Duty of the supply line's inlet flow valve (pump side), fraction in [0, 1].
+    pub supply_inlet_duty: f64,
+    /// Duty of the supply line's outlet flow valve (vent side), fraction in [0, 1].
+    pub supply_outlet_duty: f64,
 }
 
 impl Commands {
-    /// The safe state: every row valve closed (duty 0), every column sealed.
+    /// The safe state: every row valve closed (duty 0), every column sealed, both supply
+    /// flow valves closed (the line holds its pressure).
     pub fn safe(rows: usize, cols: usize) -> Self {
         Self {
             row_duty: vec![0.0; rows],
             column_open: vec![false; cols],
+            supply_inlet_duty: 0.0,
+            supply_outlet_duty: 0.0,
+        }
+    }
+
+    /// Row duties and column states as given, both supply flow valves closed.
+    pub fn rows_and_columns(row_duty: Vec<f64>, column_open: Vec<bool>) -> Self {
+        Self {
+            row_duty,
+            column_open,
+            supply_inlet_duty: 0.0,
+            supply_outlet_duty: 0.0,
         }
     }
 
@@ -67,6 +84,17 @@ impl Commands {
     pub fn make_safe(&mut self) {
         self.row_duty.fill(0.0);
         self.column_open.fill(false);
+        self.supply_inlet_duty = 0.0;
+        self.supply_outlet_duty = 0.0;
+    }
+
+    /// Whether every value is one a device may be sent: row duties finite in [-1, 1], supply
+    /// duties finite in [0, 1].
+    pub fn is_valid(&self) -> bool {
+        let supply = |d: f64| d.is_finite() && (0.0..=1.0).contains(&d);
+        self.row_duty.iter().all(|d| d.is_finite() && d.abs() <= 1.0)
+            && supply(self.supply_inlet_duty)
+            && supply(self.supply_outlet_duty)
     }
 
     /// Copy another command set of the same shape, without allocating.
@@ -77,6 +105,8 @@ impl Commands {
         }
         self.row_duty.copy_from_slice(&other.row_duty);
         self.column_open.copy_from_slice(&other.column_open);
+        self.supply_inlet_duty = other.supply_inlet_duty;
+        self.supply_outlet_duty = other.supply_outlet_duty;
         true
     }
 }

@@ -1,26 +1,32 @@
-//! Digital Clay cell- and surface-level algorithms, and the vocabulary every layer shares.
+//! Digital Clay's control stack (cell and surface levels), its pin physics, and the vocabulary
+//! every layer shares. No I/O, no threads, no allocation inside a tick.
 //!
-//! This crate holds no I/O, no threads and no allocation inside a tick. It defines
-//! * [`params`]: the device file (physical model, sensor model, loop settings) with its
-//!   validation, shared by the twin, the runtime and the design tools;
-//! * [`io`]: what a controller reads ([`io::Sensors`]) and writes ([`io::Commands`]);
-//! * [`estimators`]: velocity estimators from displacement samples;
-//! * [`observers`]: force observers (PIO, DOB);
-//! * [`surface`]: the surface level (matrix-drive refresh);
-//! * [`control`]: the controller interface and the controllers themselves.
+//! * [`params`]: the device file (physical model, sensor model, loop settings, control
+//!   defaults and limits) with its validation, shared by the twin, the runtime and the tools;
+//! * [`io`]: what a device reads ([`io::Sensors`]) and is sent ([`io::Commands`]);
+//! * [`physics`]: one pin's model, integrated by the twin and reduced by the EKF;
+//! * [`stage`]: the stage trait, the typed signals, the recorded channels, rejections (a leaf);
+//! * [`cell`]: the cell level — estimators, observers, per-pin control;
+//! * [`surface`]: the surface level — refresh planner and hot-area processor;
+//! * [`supervisor`]: the last check of every tick;
+//! * [`pipeline`]: the ordered stages of one tick and the commands routed to them.
 //!
 //! Units are SI throughout: metres, seconds, pascals, newtons, and duty as a signed fraction.
+//! `docs/architecture.md` in the repository describes how the pieces fit.
 
 // Struct-of-arrays loops index several per-pin arrays with one pin index; iterator chains over
 // four or five zipped arrays read worse.
 #![allow(clippy::needless_range_loop)]
 
-pub mod control;
-pub mod estimators;
+pub mod cell;
 pub mod io;
-pub mod observers;
 pub mod params;
+pub mod physics;
+pub mod pipeline;
+pub mod stage;
+pub mod supervisor;
 pub mod surface;
 
 pub use io::{Commands, PinCoord, Sensors};
 pub use params::{DeviceFile, ParamError};
+pub use pipeline::{Command, Pipeline};

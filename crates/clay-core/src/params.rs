@@ -188,6 +188,56 @@ pub struct ContactParams {
     pub finger_damping_n_s_per_m: f64,
 }
 
+/// Control defaults and limits: the one place the cell and surface levels, the bindings and the
+/// Python API take them from.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ControlParams {
+    /// Default displacement P gain (eq. 3.14's K_p), duty per m.
+    pub displacement_kp_per_m: f64,
+    /// Default velocity P gain (eq. 3.15's K_v), duty per m/s.
+    pub velocity_kv_s_per_m: f64,
+    /// Default velocity D gain (eq. 3.15's K_D) on the tick-to-tick change of the velocity
+    /// error, duty per m/s.
+    pub velocity_kd_s_per_m: f64,
+    /// Default multiplier of the identified feed-forward.
+    pub feedforward_scale: f64,
+    /// Default duty magnitude limit of the closed loops.
+    pub duty_limit: f64,
+    /// Largest displacement gain accepted, duty per m.
+    pub max_displacement_kp_per_m: f64,
+    /// Largest velocity P gain accepted, duty per m/s.
+    pub max_velocity_kv_s_per_m: f64,
+    /// Largest velocity D gain accepted, duty per m/s.
+    pub max_velocity_kd_s_per_m: f64,
+    /// Largest feed-forward multiplier accepted.
+    pub max_feedforward_scale: f64,
+    /// Largest velocity target magnitude accepted, m/s.
+    pub max_target_velocity_m_per_s: f64,
+    /// Settling tolerance of a surface refresh, m.
+    pub refresh_tolerance_m: f64,
+    /// P gain of the grouped refresh, duty per m.
+    pub refresh_kp_per_m: f64,
+    /// P gain of the thesis' column-by-column refresh, duty per m.
+    pub column_refresh_kp_per_m: f64,
+    /// A refresh gives up on a column group after this long, s.
+    pub refresh_timeout_s: f64,
+    /// Cut-off of the filtered-difference velocity estimator, Hz.
+    pub difference_cutoff_hz: f64,
+    /// α of the alpha-beta-gamma estimator.
+    pub abg_alpha: f64,
+    /// Damping ratio of the low-acceleration estimator.
+    pub lae_zeta: f64,
+    /// Bandwidth of the low-acceleration estimator, Hz.
+    pub lae_bandwidth_hz: f64,
+    /// Velocity lag of the model-aided Kalman estimator, s.
+    pub kalman_lag_s: f64,
+    /// Velocity process noise per step of the model-aided Kalman estimator, m/s.
+    pub kalman_velocity_noise_m_per_s: f64,
+    /// Bias random walk per step of the model-aided Kalman estimator, m/s.
+    pub kalman_bias_noise_m_per_s: f64,
+}
+
 /// Seeded pin-to-pin spread of the parameters that differ between real pins (Appendix A).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -308,6 +358,8 @@ pub struct DeviceFile {
     pub contact: ContactParams,
     /// Pin-to-pin spread.
     pub spread: SpreadParams,
+    /// Control defaults and limits.
+    pub control: ControlParams,
     /// Per-pin measured values.
     #[serde(default)]
     pub pin_override: Vec<PinOverride>,
@@ -318,6 +370,10 @@ pub struct DeviceFile {
     #[serde(default)]
     pub observers: Option<ObserverDesign>,
 }
+
+/// The reference device's file (`devices/gt-5x5.toml`), embedded once for the Rust tests and
+/// for programs that want the 5×5 prototype without a file at hand.
+pub const GT_5X5_TOML: &str = include_str!("../../../devices/gt-5x5.toml");
 
 struct Checker<'a> {
     origin: &'a str,
@@ -347,6 +403,11 @@ impl Checker<'_> {
 }
 
 impl DeviceFile {
+    /// The reference 5×5 device ([`GT_5X5_TOML`]).
+    pub fn gt_5x5() -> Self {
+        Self::from_toml_str(GT_5X5_TOML, "gt-5x5").expect("the embedded gt-5x5 device file is valid")
+    }
+
     /// Parse and validate a device file. `origin` names it in error messages.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ParamError> {
         let file: DeviceFile = toml::from_str(text).map_err(|e| ParamError::Parse {
@@ -474,6 +535,76 @@ impl DeviceFile {
             100.0,
         )?;
 
+        let k = &self.control;
+        c.range(
+            "control.max_displacement_kp_per_m",
+            k.max_displacement_kp_per_m,
+            0.0,
+            1e7,
+        )?;
+        c.range("control.max_velocity_kv_s_per_m", k.max_velocity_kv_s_per_m, 0.0, 1e6)?;
+        c.range("control.max_velocity_kd_s_per_m", k.max_velocity_kd_s_per_m, 0.0, 1e6)?;
+        c.range("control.max_feedforward_scale", k.max_feedforward_scale, 0.0, 100.0)?;
+        c.range(
+            "control.max_target_velocity_m_per_s",
+            k.max_target_velocity_m_per_s,
+            1e-3,
+            100.0,
+        )?;
+        c.range(
+            "control.displacement_kp_per_m",
+            k.displacement_kp_per_m,
+            0.0,
+            k.max_displacement_kp_per_m,
+        )?;
+        c.range(
+            "control.velocity_kv_s_per_m",
+            k.velocity_kv_s_per_m,
+            0.0,
+            k.max_velocity_kv_s_per_m,
+        )?;
+        c.range(
+            "control.velocity_kd_s_per_m",
+            k.velocity_kd_s_per_m,
+            0.0,
+            k.max_velocity_kd_s_per_m,
+        )?;
+        c.range(
+            "control.feedforward_scale",
+            k.feedforward_scale,
+            0.0,
+            k.max_feedforward_scale,
+        )?;
+        c.range("control.duty_limit", k.duty_limit, 0.0, 1.0)?;
+        c.range("control.refresh_tolerance_m", k.refresh_tolerance_m, 1e-5, 0.01)?;
+        c.range("control.refresh_kp_per_m", k.refresh_kp_per_m, 1.0, 1e5)?;
+        c.range("control.column_refresh_kp_per_m", k.column_refresh_kp_per_m, 1.0, 1e5)?;
+        c.range("control.refresh_timeout_s", k.refresh_timeout_s, 0.01, 600.0)?;
+        // The estimators' own stability limits at the loop's rate.
+        let nyquist = 0.5 / l.tick_period_s;
+        c.range("control.difference_cutoff_hz", k.difference_cutoff_hz, 0.01, nyquist)?;
+        c.range("control.abg_alpha", k.abg_alpha, 1e-6, 1.0)?;
+        c.range("control.lae_zeta", k.lae_zeta, 0.05, 10.0)?;
+        c.range(
+            "control.lae_bandwidth_hz",
+            k.lae_bandwidth_hz,
+            0.01,
+            1.0 / (std::f64::consts::PI * l.tick_period_s),
+        )?;
+        c.range("control.kalman_lag_s", k.kalman_lag_s, l.tick_period_s, 10.0)?;
+        c.range(
+            "control.kalman_velocity_noise_m_per_s",
+            k.kalman_velocity_noise_m_per_s,
+            1e-9,
+            1.0,
+        )?;
+        c.range(
+            "control.kalman_bias_noise_m_per_s",
+            k.kalman_bias_noise_m_per_s,
+            0.0,
+            1.0,
+        )?;
+
         let sp = &self.spread;
         for (key, value) in [
             ("spread.discharge_coeff_rel_std", sp.discharge_coeff_rel_std),
@@ -590,7 +721,7 @@ impl fmt::Display for DeviceFile {
 mod tests {
     use super::*;
 
-    const GT_5X5: &str = include_str!("../../../devices/gt-5x5.toml");
+    const GT_5X5: &str = super::GT_5X5_TOML;
 
     fn with(text: &str, from: &str, to: &str) -> String {
         assert!(text.contains(from), "test setup: {from:?} not in the device file");

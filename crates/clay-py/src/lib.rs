@@ -3,14 +3,16 @@
 //! The Python package wraps these in its public API (`digital_clay.Device` and friends); the
 //! names here are the package's private interface. Every array crosses as numpy, in SI units.
 
-use clay_core::control::{CellController, Gains, Mode, Setpoint};
-use clay_core::params::DeviceFile;
-use clay_core::surface::{RefreshSettings, Schedule, SurfaceController};
-use clay_core::PinCoord;
-use clay_rt::device::EnvironmentSender;
+use clay_core::cell::estimate::EstimateStage;
+use clay_core::cell::{check_target, CellCommand, ControlMode, EstimateCommand, Gains};
+use clay_core::params::{ControlParams, DeviceFile};
+use clay_core::surface::{check_display_target, Schedule, SurfaceCommand};
+use clay_core::{Command, PinCoord, Pipeline};
+use clay_rt::device::{EnvironmentSender, Simulated};
 use clay_rt::recorder::{PIN_COLUMNS, ROW_COLUMNS, TICK_COLUMNS};
 use clay_rt::{
-    CommandSender, Counters, JitterReport, RealtimeThread, Recorder, RecorderExchange, Runtime, SimDevice, Snapshot,
+    CommandSender, Counters, DeviceError, JitterReport, RealtimeThread, Recorder, RecorderExchange, Runtime, SimDevice,
+    Snapshot,
 };
 use clay_twin::{Environment, Profile, Twin};
 use numpy::{PyArray1, PyArrayMethods};
@@ -22,6 +24,15 @@ use std::sync::Mutex;
 
 fn value_error(e: impl std::fmt::Display) -> PyErr {
     PyValueError::new_err(e.to_string())
+}
+
+fn device_error(e: DeviceError) -> PyErr {
+    PyRuntimeError::new_err(e.to_string())
+}
+
+/// The error of a simulation-only operation on a device that is not a simulation.
+fn not_simulated(what: &str) -> PyErr {
+    PyRuntimeError::new_err(format!("{what} needs a simulated device; this device is hardware"))
 }
 
 /// Parse and validate a device file; returns it as JSON text (raises ValueError naming the
@@ -39,8 +50,11 @@ fn parse_device(text: &str, origin: &str) -> PyResult<String> {
 /// `velocity_noise_m_per_s`, `bias_noise_m_per_s`, `stroke_m`, and per-pin `up_slope`,
 /// `up_offset`, `down_slope`, `down_offset` lists).
 #[pyfunction]
-#[pyo3(signature = (kind, heights, duty, pins, dt, options))]
+#[pyo3(signature = (device_toml, origin, kind, heights, duty, pins, dt, options))]
+#[allow(clippy::too_many_arguments)]
 fn estimate_offline(
+    device_toml: &str,
+    origin: &str,
     kind: &str,
     heights: Vec<f64>,
     duty: Vec<f64>,
@@ -48,8 +62,10 @@ fn estimate_offline(
     dt: f64,
     options: std::collections::HashMap<String, Vec<f64>>,
 ) -> PyResult<Vec<f64>> {
-    use clay_core::control::{defaults, THESIS_DUTY_LINE};
-    use clay_core::estimators::*;
+    use clay_core::cell::feedforward::{DutyLine, THESIS_DUTY_LINE};
+    use clay_core::cell::velocity::*;
+    let file = DeviceFile::from_toml_str(device_toml, origin).map_err(value_error)?;
+    let defaults = &file.control;
     if pins == 0 || heights.len() % pins != 0 || duty.len() != heights.len() {
         return Err(PyValueError::new_err(format!(
             "heights ({}) and duty ({}) must both hold a whole number of ticks of {pins} pins",
@@ -84,7 +100,7 @@ fn estimate_offline(
     };
     let mut est: Box<dyn VelocityEstimator> = match kind {
         "difference" => {
-            let cutoff = scalar("cutoff_hz", defaults::DIFFERENCE_CUTOFF_HZ)?;
+            let cutoff = scalar("cutoff_hz", defaults.difference_cutoff_hz)?;
             if !(cutoff > 0.0 && cutoff < 0.5 / dt) {
                 return Err(PyValueError::new_err(format!(
                     "cutoff_hz = {cutoff} must be in (0, {})",
@@ -94,15 +110,15 @@ fn estimate_offline(
             Box::new(FilteredDifference::new(pins, dt, cutoff))
         }
         "abg" => {
-            let alpha = scalar("alpha", defaults::ABG_ALPHA)?;
+            let alpha = scalar("alpha", defaults.abg_alpha)?;
             if !(alpha > 0.0 && alpha < 1.0) {
                 return Err(PyValueError::new_err(format!("alpha = {alpha} must be in (0, 1)")));
             }
             Box::new(AlphaBetaGamma::new(pins, dt, alpha))
         }
         "lae" => {
-            let zeta = scalar("zeta", defaults::LAE_ZETA)?;
-            let omega = scalar("omega_rad_s", defaults::LAE_OMEGA)?;
+            let zeta = scalar("zeta", defaults.lae_zeta)?;
+            let omega = scalar("omega_rad_s", 2.0 * std::f64::consts::PI * defaults.lae_bandwidth_hz)?;
             if !(zeta > 0.0 && omega > 0.0 && omega * dt < 2.0) {
                 return Err(PyValueError::new_err(format!(
                     "zeta = {zeta} and omega_rad_s = {omega} must be positive with omega·dt < 2"
@@ -129,12 +145,12 @@ fn estimate_offline(
                 })
                 .collect();
             let settings = KalmanSettings {
-                velocity_lag_s: scalar("lag_s", defaults::KALMAN_LAG_S)?,
-                sensor_noise_m: scalar("sensor_noise_m", 1e-4)?,
-                resolution_m: scalar("resolution_m", 2.5e-4)?,
-                velocity_noise_m_per_s: scalar("velocity_noise_m_per_s", defaults::KALMAN_VELOCITY_NOISE)?,
-                bias_noise_m_per_s: scalar("bias_noise_m_per_s", defaults::KALMAN_BIAS_NOISE)?,
-                stroke_m: scalar("stroke_m", 0.048)?,
+                velocity_lag_s: scalar("lag_s", defaults.kalman_lag_s)?,
+                sensor_noise_m: scalar("sensor_noise_m", file.sensor.noise_std_m)?,
+                resolution_m: scalar("resolution_m", file.sensor.resolution_m)?,
+                velocity_noise_m_per_s: scalar("velocity_noise_m_per_s", defaults.kalman_velocity_noise_m_per_s)?,
+                bias_noise_m_per_s: scalar("bias_noise_m_per_s", defaults.kalman_bias_noise_m_per_s)?,
+                stroke_m: scalar("stroke_m", file.pin.stroke_m)?,
             };
             Box::new(ModelKalman::new(lines, dt, settings))
         }
@@ -158,22 +174,26 @@ fn estimate_offline(
 
 /// Where the runtime is: owned here (idle) or running on its loop thread.
 enum State {
-    Idle(Box<Runtime<SimDevice>>),
-    Running(RealtimeThread<SimDevice>),
+    Idle(Box<Runtime>),
+    Running(RealtimeThread),
     Poisoned,
 }
 
-/// A simulated device with its loop (virtual or wall-clock time).
+/// A device with its loop (virtual or wall-clock time). The loop and the bindings work with
+/// any backend; the simulation-only methods (truth, environments, reset) raise on hardware.
 #[pyclass(module = "digital_clay._core")]
-struct SimRuntime {
+struct DeviceRuntime {
     state: Mutex<State>,
     rows: usize,
     cols: usize,
     models_json: String,
     estimators: Vec<String>,
     period: f64,
+    control: ControlParams,
+    stroke_m: f64,
     sender: CommandSender,
-    environments: EnvironmentSender,
+    /// The twin's environment queue, on a simulated device.
+    environments: Option<EnvironmentSender>,
     recorders: Arc<RecorderExchange>,
     recorder_channels: Vec<String>,
     snapshot: Arc<Snapshot>,
@@ -203,7 +223,33 @@ fn lost_device() -> PyErr {
     PyRuntimeError::new_err("the device was lost by an earlier failure")
 }
 
-impl SimRuntime {
+impl DeviceRuntime {
+    /// Wrap a runtime (any backend) built from `file`, with the handles Python needs.
+    fn around(
+        runtime: Runtime,
+        models_json: String,
+        estimators: Vec<String>,
+        environments: Option<EnvironmentSender>,
+        file: &DeviceFile,
+    ) -> Self {
+        Self {
+            period: runtime.period(),
+            rows: runtime.device().rows(),
+            cols: runtime.device().cols(),
+            control: file.control.clone(),
+            stroke_m: file.pin.stroke_m,
+            environments,
+            recorders: runtime.recorder_exchange(),
+            recorder_channels: runtime.recorder().channel_names().map(str::to_string).collect(),
+            sender: runtime.sender(),
+            snapshot: runtime.snapshot(),
+            counters: runtime.counters(),
+            state: Mutex::new(State::Idle(Box::new(runtime))),
+            models_json,
+            estimators,
+        }
+    }
+
     /// The runtime's state, locked (the loop thread never takes this lock).
     fn lock_state(&self) -> PyResult<std::sync::MutexGuard<'_, State>> {
         self.state
@@ -212,7 +258,7 @@ impl SimRuntime {
     }
 
     /// Run `f` on the idle runtime; errors if the wall-clock loop owns it.
-    fn with_idle<T>(&self, f: impl FnOnce(&mut Runtime<SimDevice>) -> PyResult<T>) -> PyResult<T> {
+    fn with_idle<T>(&self, f: impl FnOnce(&mut Runtime) -> PyResult<T>) -> PyResult<T> {
         let mut state = self.lock_state()?;
         match &mut *state {
             State::Idle(rt) => f(rt),
@@ -246,9 +292,9 @@ impl SimRuntime {
         Ok(())
     }
 
-    fn send(&self, setpoint: Setpoint) -> PyResult<()> {
+    fn send(&self, command: Command) -> PyResult<()> {
         self.sender
-            .send(setpoint)
+            .send(command)
             .map_err(|_| PyRuntimeError::new_err("the command queue is full; the loop is not draining it"))
     }
 
@@ -277,11 +323,16 @@ impl SimRuntime {
         let mut state = self.lock_state()?;
         match &mut *state {
             State::Idle(rt) => rt
-                .device_mut()
-                .twin_mut()
+                .simulated_mut()
+                .ok_or_else(|| not_simulated("an environment"))?
                 .set_environment(coord, env)
                 .map_err(value_error),
-            State::Running(_) => self.environments.send(coord, env).map_err(value_error),
+            State::Running(_) => self
+                .environments
+                .as_ref()
+                .ok_or_else(|| not_simulated("an environment"))?
+                .send(coord, env)
+                .map_err(value_error),
             State::Poisoned => Err(lost_device()),
         }
     }
@@ -305,18 +356,22 @@ impl SimRuntime {
             }
         };
         for (pin, &height) in heights.iter().enumerate() {
-            self.send(Setpoint::DisplayTarget { pin, height })?;
+            check_display_target(height, self.stroke_m)
+                .map_err(|e| PyValueError::new_err(format!("heights[{pin}]: {e}")))?;
         }
-        self.send(Setpoint::Refresh { schedule })
+        for (pin, &height) in heights.iter().enumerate() {
+            self.send(Command::Surface(SurfaceCommand::DisplayTarget { pin, height }))?;
+        }
+        self.send(Command::Surface(SurfaceCommand::Refresh { schedule }))
     }
 }
 
 #[pymethods]
-impl SimRuntime {
-    /// A simulated device from device-file text.
-    #[new]
+impl DeviceRuntime {
+    /// A simulated device from device-file text: the twin behind the standard pipeline.
+    #[staticmethod]
     #[pyo3(signature = (device_toml, origin, rows, cols, seed, period_s=None))]
-    fn new(
+    fn simulated(
         device_toml: &str,
         origin: &str,
         rows: usize,
@@ -340,34 +395,21 @@ impl SimRuntime {
                 )
             })
             .collect();
-        let cell = CellController::for_device(&file, rows, cols, period);
-        let estimators = cell.estimator_names().iter().map(|s| s.to_string()).collect();
-        let settings = RefreshSettings {
-            tolerance_m: 0.5e-3,
-            kp: Gains::default().kp,
-            kp_column: 450.0,
-            duty_limit: Gains::default().duty_limit,
-            switching_s: file.adapter.switching_time_s,
-            timeout_s: 5.0,
-            dt: period,
-            stroke_m: file.pin.stroke_m,
-        };
-        let controller = SurfaceController::new(cell, rows, cols, settings);
-        let runtime = Runtime::new(SimDevice::new(twin), Box::new(controller), period);
-        Ok(Self {
-            period,
-            environments: runtime.device().environment_sender(),
-            recorders: runtime.recorder_exchange(),
-            recorder_channels: runtime.recorder().channel_names().map(str::to_string).collect(),
-            sender: runtime.sender(),
-            snapshot: runtime.snapshot(),
-            counters: runtime.counters(),
-            state: Mutex::new(State::Idle(Box::new(runtime))),
-            rows,
-            cols,
-            models_json: format!("[{}]", models.join(",")),
+        let pipeline = Pipeline::for_device(&file, rows, cols, period);
+        let estimators = pipeline
+            .stage::<EstimateStage>()
+            .map(|e| e.estimator_names().iter().map(|s| s.to_string()).collect())
+            .unwrap_or_default();
+        let device = SimDevice::new(twin);
+        let environments = Some(device.environment_sender());
+        let runtime = Runtime::new(device, pipeline, period);
+        Ok(Self::around(
+            runtime,
+            format!("[{}]", models.join(",")),
             estimators,
-        })
+            environments,
+            &file,
+        ))
     }
 
     /// Rows of the device.
@@ -393,7 +435,7 @@ impl SimRuntime {
     fn time_s(&self) -> PyResult<f64> {
         let state = self.lock_state()?;
         match &*state {
-            State::Idle(rt) => Ok(rt.device().twin().time()),
+            State::Idle(rt) => Ok(rt.simulated().map_or(self.snapshot.read().time_s, |s| s.twin().time())),
             _ => Ok(self.snapshot.read().time_s),
         }
     }
@@ -405,10 +447,7 @@ impl SimRuntime {
 
     /// Run `ticks` ticks in virtual time (releases the GIL).
     fn run_ticks(&self, py: Python<'_>, ticks: u64) -> PyResult<()> {
-        self.with_idle(|rt| {
-            py.detach(|| rt.run_virtual(ticks));
-            Ok(())
-        })
+        self.with_idle(|rt| py.detach(|| rt.run_virtual(ticks)).map_err(device_error))
     }
 
     /// Run one tick per row of `duty` (flattened `(ticks, rows)`, fractions in [-1, 1]),
@@ -424,12 +463,13 @@ impl SimRuntime {
                     for (row, &duty) in tick.iter().enumerate() {
                         // The loop drains the queue every tick, so it never holds more than one
                         // tick of setpoints here.
-                        let _ = sender.send(Setpoint::RowDuty { row, duty });
+                        let _ = sender.send(Command::Cell(CellCommand::RowDuty { row, duty }));
                     }
-                    rt.run_virtual(1);
+                    rt.run_virtual(1)?;
                 }
-            });
-            Ok(())
+                Ok(())
+            })
+            .map_err(device_error)
         })
     }
 
@@ -446,7 +486,7 @@ impl SimRuntime {
                 self.estimators.join(", ")
             ))
         })?;
-        self.send(Setpoint::UseEstimator { index })
+        self.send(Command::Estimate(EstimateCommand::UseEstimator { index }))
     }
 
     /// Set the controller gains of pin `pin` (row-major index).
@@ -458,65 +498,49 @@ impl SimRuntime {
             ff_scale,
             duty_limit,
         };
-        for (name, v, max) in [
-            ("kp", kp, 1e5),
-            ("kv", kv, 1e4),
-            ("kd", kd, 1e4),
-            ("ff_scale", ff_scale, 10.0),
-            ("duty_limit", duty_limit, 1.0),
-        ] {
-            if !(v.is_finite() && (0.0..=max).contains(&v)) {
-                return Err(PyValueError::new_err(format!(
-                    "{name} = {v} is not allowed; it must be in [0, {max}]"
-                )));
-            }
-        }
+        gains.check(&self.control).map_err(value_error)?;
         self.check_pin(pin)?;
-        self.send(Setpoint::Gains { pin, gains })
+        self.send(Command::Cell(CellCommand::Gains { pin, gains }))
     }
 
     /// Put pin `pin` in open loop (its row duty applies again).
     fn release(&self, pin: usize) -> PyResult<()> {
         self.check_pin(pin)?;
-        self.send(Setpoint::Track {
+        self.send(Command::Cell(CellCommand::Track {
             pin,
-            mode: Mode::OpenLoop,
+            mode: ControlMode::OpenLoop,
             target: 0.0,
-        })
+        }))
     }
 
     /// Run one tick per target (m for `mode="displacement"`, m/s for `"velocity"`) with pin
     /// `pin` under closed-loop control (releases the GIL). The pin stays in that mode after.
     fn run_target_profile(&self, py: Python<'_>, pin: usize, mode: &str, targets: Vec<f64>) -> PyResult<()> {
         self.check_pin(pin)?;
-        let (mode, limit) = match mode {
-            "displacement" => (Mode::Displacement, 1.0),
-            "velocity" => (Mode::Velocity, 1.0),
+        let mode = match mode {
+            "displacement" => ControlMode::Displacement,
+            "velocity" => ControlMode::Velocity,
             other => {
                 return Err(PyValueError::new_err(format!(
                     "mode must be \"displacement\" or \"velocity\", got {other:?}"
                 )))
             }
         };
-        if let Some((i, t)) = targets
-            .iter()
-            .enumerate()
-            .find(|(_, t)| !(t.is_finite() && t.abs() <= limit))
-        {
-            return Err(PyValueError::new_err(format!(
-                "target[{i}] = {t} is not allowed: targets must be finite and within ±{limit} (m or m/s)"
-            )));
+        for (i, &t) in targets.iter().enumerate() {
+            check_target(mode, t, &self.control, self.stroke_m)
+                .map_err(|e| PyValueError::new_err(format!("target[{i}]: {e}")))?;
         }
         let sender = self.sender.clone();
         self.with_idle(|rt| {
             py.detach(|| {
                 rt.recorder_mut().reserve(targets.len());
                 for &target in &targets {
-                    let _ = sender.send(Setpoint::Track { pin, mode, target });
-                    rt.run_virtual(1);
+                    let _ = sender.send(Command::Cell(CellCommand::Track { pin, mode, target }));
+                    rt.run_virtual(1)?;
                 }
-            });
-            Ok(())
+                Ok(())
+            })
+            .map_err(device_error)
         })
     }
 
@@ -528,7 +552,10 @@ impl SimRuntime {
         let mut commands = clay_core::Commands::safe(rows, self.cols);
         commands.column_open.fill(true);
         self.with_idle(|rt| {
-            let twin = rt.device_mut().twin_mut();
+            let twin = rt
+                .simulated_mut()
+                .ok_or_else(|| not_simulated("stepping the twin"))?
+                .twin_mut();
             py.detach(|| {
                 for tick in duty.chunks_exact(rows) {
                     commands.row_duty.copy_from_slice(tick);
@@ -545,7 +572,7 @@ impl SimRuntime {
     fn display(&self, py: Python<'_>, heights: Vec<f64>, schedule: &str, max_ticks: u64) -> PyResult<u64> {
         self.with_idle(|_| Ok(()))?;
         self.queue_refresh(&heights, schedule)?;
-        self.with_idle(|rt| Ok(py.detach(|| rt.run_until_idle(max_ticks))))
+        self.with_idle(|rt| py.detach(|| rt.run_until_idle(max_ticks)).map_err(device_error))
     }
 
     /// Queue a refresh to `heights` without running time: what the wall-clock loop does next.
@@ -555,7 +582,7 @@ impl SimRuntime {
 
     /// Every row valve closed, every column sealed, the surface level and every pin idle.
     fn stop_all(&self) -> PyResult<()> {
-        self.send(Setpoint::StopAll)
+        self.send(Command::StopAll)
     }
 
     /// Queue raw signed duties for every row (fractions in [-1, 1]).
@@ -572,7 +599,7 @@ impl SimRuntime {
         let sender = &self.sender;
         for (row, &duty) in duty.iter().enumerate() {
             sender
-                .send(Setpoint::RowDuty { row, duty })
+                .send(Command::Cell(CellCommand::RowDuty { row, duty }))
                 .map_err(|_| PyRuntimeError::new_err("the command queue is full; the loop is not draining it"))?;
         }
         Ok(())
@@ -590,7 +617,7 @@ impl SimRuntime {
         let sender = &self.sender;
         for (col, &open) in open.iter().enumerate() {
             sender
-                .send(Setpoint::ColumnOpen { col, open })
+                .send(Command::Cell(CellCommand::ColumnOpen { col, open }))
                 .map_err(|_| PyRuntimeError::new_err("the command queue is full; the loop is not draining it"))?;
         }
         Ok(())
@@ -599,10 +626,7 @@ impl SimRuntime {
     /// Sample the sensors now, outside the loop (advances nothing).
     fn sample<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let mut sensors = clay_core::Sensors::new(self.rows * self.cols);
-        self.with_idle(|rt| {
-            rt.device_mut().twin_mut().sense(&mut sensors);
-            Ok(())
-        })?;
+        self.with_idle(|rt| rt.device_mut().read(&mut sensors).map_err(device_error))?;
         let d = PyDict::new(py);
         d.set_item("time_s", sensors.time_s)?;
         d.set_item("heights_m", PyArray1::from_vec(py, sensors.heights_m))?;
@@ -612,7 +636,13 @@ impl SimRuntime {
 
     /// The twin's true state.
     fn truth<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let t = self.with_idle(|rt| Ok(rt.device().twin().truth().clone()))?;
+        let t = self.with_idle(|rt| {
+            Ok(rt
+                .simulated()
+                .ok_or_else(|| not_simulated("the true state"))?
+                .truth()
+                .clone())
+        })?;
         let d = PyDict::new(py);
         d.set_item("height_m", PyArray1::from_vec(py, t.height_m))?;
         d.set_item("velocity_m_per_s", PyArray1::from_vec(py, t.velocity_m_per_s))?;
@@ -634,12 +664,16 @@ impl SimRuntime {
         }
         let cols = self.cols;
         self.with_idle(|rt| {
+            let twin = rt
+                .simulated_mut()
+                .ok_or_else(|| not_simulated("putting pins at rest"))?
+                .twin_mut();
             for (i, &h) in heights.iter().enumerate() {
                 let coord = PinCoord {
                     x: i % cols,
                     y: i / cols,
                 };
-                rt.device_mut().twin_mut().reset_pin(coord, h).map_err(value_error)?;
+                twin.reset_pin(coord, h).map_err(value_error)?;
             }
             Ok(())
         })
@@ -727,7 +761,7 @@ impl SimRuntime {
     }
 
     /// Put a fresh recorder with room for `record_ticks` ticks in place — recording into it if
-    /// `on` — and return the old one's ticks (as [`SimRuntime::recording`]). Works while the
+    /// `on` — and return the old one's ticks (as [`DeviceRuntime::recording`]). Works while the
     /// wall-clock loop runs: the loop swaps the recorder at its next tick, so no tick is lost
     /// and the loop never pauses.
     fn swap_recorder<'py>(&self, py: Python<'py>, record_ticks: u64, on: bool) -> PyResult<Bound<'py, PyDict>> {
@@ -773,6 +807,7 @@ impl SimRuntime {
         use std::sync::atomic::Ordering::Relaxed;
         d.set_item("ticks", c.ticks.load(Relaxed))?;
         d.set_item("faults", c.faults.load(Relaxed))?;
+        d.set_item("device_faults", c.device_faults.load(Relaxed))?;
         d.set_item("rejected", c.rejected.load(Relaxed))?;
         d.set_item("overruns", c.overruns.load(Relaxed))?;
         d.set_item("skipped", c.skipped.load(Relaxed))?;
@@ -824,7 +859,7 @@ impl SimRuntime {
         }
     }
 
-    /// Names of the per-pin signals of [`SimRuntime::snapshot`] (true state, then controller
+    /// Names of the per-pin signals of [`DeviceRuntime::snapshot`] (true state, then controller
     /// channels), with units.
     fn signal_names(&self) -> Vec<String> {
         self.snapshot.signal_names().to_vec()
@@ -851,7 +886,7 @@ impl SimRuntime {
     }
 }
 
-/// A recorder's ticks as a dict of numpy arrays (see [`SimRuntime::recording`]).
+/// A recorder's ticks as a dict of numpy arrays (see [`DeviceRuntime::recording`]).
 fn recorder_dict<'py>(py: Python<'py>, rec: &Recorder, rows: usize, cols: usize) -> PyResult<Bound<'py, PyDict>> {
     let (n, pins) = (rec.len(), rows * cols);
     let d = PyDict::new(py);
@@ -879,6 +914,6 @@ fn recorder_dict<'py>(py: Python<'py>, rec: &Recorder, rows: usize, cols: usize)
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(parse_device, m)?)?;
     m.add_function(wrap_pyfunction!(estimate_offline, m)?)?;
-    m.add_class::<SimRuntime>()?;
+    m.add_class::<DeviceRuntime>()?;
     Ok(())
 }

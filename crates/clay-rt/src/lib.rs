@@ -6,7 +6,7 @@ pub mod recorder;
 pub mod runtime;
 pub mod telemetry;
 
-pub use device::{Device, SimDevice};
+pub use device::{Device, DeviceError, SimDevice, Simulated};
 pub use recorder::Recorder;
-pub use runtime::{CommandSender, Counters, JitterReport, RealtimeThread, RecorderExchange, Runtime};
+pub use runtime::{CommandSender, Counters, FaultPolicy, JitterReport, RealtimeThread, RecorderExchange, Runtime};
 pub use telemetry::{Snapshot, SnapshotData, StatsRing, TickStats};

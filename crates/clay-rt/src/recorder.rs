@@ -3,7 +3,7 @@
 //! dropped rather than grown into.
 
 use crate::telemetry::TickStats;
-use clay_core::control::Channel;
+use clay_core::stage::Channel;
 use clay_core::{Commands, Sensors};
 use clay_twin::Truth;
 
@@ -63,7 +63,7 @@ impl Recorder {
         }
     }
 
-    /// An empty recorder for `pins` pins, `rows` row valves and the named controller channels,
+    /// An empty recorder for `pins` pins, `rows` row valves and the named pipeline channels,
     /// with room for `ticks` ticks (allocates now, so that recording into it never does).
     pub fn with_layout(pins: usize, rows: usize, channels: impl IntoIterator<Item = String>, ticks: usize) -> Self {
         let mut recorder = Self::new(pins, rows);
@@ -72,7 +72,7 @@ impl Recorder {
         recorder
     }
 
-    /// Record these controller channels from now on (clears the recording).
+    /// Record these pipeline channels from now on (clears the recording).
     pub fn set_channels(&mut self, names: impl IntoIterator<Item = String>) {
         self.channels = names.into_iter().map(|n| (n, Vec::new())).collect();
         self.clear();
@@ -81,12 +81,12 @@ impl Recorder {
         self.reserve(ticks);
     }
 
-    /// Names of the controller channels being recorded.
+    /// Names of the pipeline channels being recorded.
     pub fn channel_names(&self) -> impl Iterator<Item = &str> {
         self.channels.iter().map(|(n, _)| n.as_str())
     }
 
-    /// A controller channel by name, row-major `[tick][pin]`.
+    /// A pipeline channel by name, row-major `[tick][pin]`.
     pub fn channel(&self, name: &str) -> Option<&[f64]> {
         self.channels.iter().find(|(n, _)| n == name).map(|(_, v)| v.as_slice())
     }

@@ -1,4 +1,4 @@
-//! The real-time loop: one tick is read → controller → supervisor → write → advance.
+//! The real-time loop: one tick is read → pipeline (stages, supervisor) → write → advance.
 //!
 //! Two pacings share the same tick:
 //! * **virtual time** ([`Runtime::run_virtual`]): ticks run back to back, device time advances
@@ -14,16 +14,21 @@
 //! skipped periods are counted, and a simulated device is advanced over the skipped time under
 //! the last commands so that device time keeps up with the wall clock.
 //!
-//! Setpoints enter through a bounded lock-free queue drained at the start of each tick;
+//! Commands enter through a bounded lock-free queue drained at the start of each tick;
 //! telemetry leaves through a lock-free ring ([`StatsRing`]) and a seqlock [`Snapshot`]. A
-//! command that is not finite or outside [-1, 1] puts the device in its safe state (every
+//! command that is not finite or outside its range puts the device in its safe state (every
 //! valve closed, every column sealed) for that tick and counts a fault; the loop goes on.
+//!
+//! **Device faults** ([`FaultPolicy`]). A failed `read` skips the pipeline for that tick; a
+//! failed `read` or `write` counts a device fault and sends the safe state (best effort: the
+//! link may be the thing that failed, and a hardware device's own watchdog then makes itself
+//! safe). The next tick tries again. After `max_consecutive_failures` failed ticks in a row
+//! the loop halts: the run returns with [`Runtime::halted`] saying why.
 
-use crate::device::Device;
+use crate::device::{Device, DeviceError, Simulated};
 use crate::recorder::Recorder;
 use crate::telemetry::{Snapshot, StatsRing, TickStats};
-use clay_core::control::{Controller, Setpoint};
-use clay_core::{Commands, Sensors};
+use clay_core::{Command, Commands, Pipeline, Sensors};
 use crossbeam_queue::ArrayQueue;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
@@ -44,7 +49,9 @@ pub struct Counters {
     pub ticks: AtomicU64,
     /// Ticks whose commands the supervisor replaced by the safe state.
     pub faults: AtomicU64,
-    /// Setpoints the controller rejected.
+    /// Ticks whose device read or write failed.
+    pub device_faults: AtomicU64,
+    /// Commands the pipeline rejected.
     pub rejected: AtomicU64,
     /// Wall-clock ticks that ended after their deadline.
     pub overruns: AtomicU64,
@@ -84,16 +91,33 @@ impl RecorderExchange {
     }
 }
 
-/// The producer side of the setpoint queue: cheap to clone, usable from any thread.
+/// The producer side of the command queue: cheap to clone, usable from any thread.
 #[derive(Debug, Clone)]
 pub struct CommandSender {
-    queue: Arc<ArrayQueue<Setpoint>>,
+    queue: Arc<ArrayQueue<Command>>,
 }
 
 impl CommandSender {
-    /// Queue one setpoint; gives it back if the queue is full.
-    pub fn send(&self, setpoint: Setpoint) -> Result<(), Setpoint> {
-        self.queue.push(setpoint)
+    /// Queue one command; gives it back if the queue is full.
+    pub fn send(&self, command: Command) -> Result<(), Command> {
+        self.queue.push(command)
+    }
+}
+
+/// What the loop does when the device fails (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FaultPolicy {
+    /// Failed ticks in a row after which the loop halts.
+    pub max_consecutive_failures: u32,
+}
+
+impl Default for FaultPolicy {
+    /// 100 ticks: a tenth of a second at 1 kHz, longer than a USB hiccup and short enough that
+    /// a lost device is reported before anyone wonders.
+    fn default() -> Self {
+        Self {
+            max_consecutive_failures: 100,
+        }
     }
 }
 
@@ -207,13 +231,14 @@ impl JitterAccumulator {
     }
 }
 
-/// The loop with its device, controller, queue, telemetry and recorder.
-pub struct Runtime<D: Device> {
-    device: D,
-    controller: Box<dyn Controller>,
+/// The loop with its device, pipeline, queue, telemetry and recorder.
+pub struct Runtime {
+    device: Box<dyn Device>,
+    pipeline: Pipeline,
     sensors: Sensors,
     commands: Commands,
-    queue: Arc<ArrayQueue<Setpoint>>,
+    safe: Commands,
+    queue: Arc<ArrayQueue<Command>>,
     recorder: Box<Recorder>,
     recording: bool,
     exchange: Arc<RecorderExchange>,
@@ -222,21 +247,33 @@ pub struct Runtime<D: Device> {
     counters: Arc<Counters>,
     period: f64,
     tick_index: u64,
+    policy: FaultPolicy,
+    started: bool,
+    consecutive_failures: u32,
+    halted: Option<DeviceError>,
 }
 
-impl<D: Device> Runtime<D> {
-    /// A loop of period `period_s` over `device` with `controller`.
-    pub fn new(device: D, controller: Box<dyn Controller>, period_s: f64) -> Self {
+impl Runtime {
+    /// A loop of period `period_s` over `device` with `pipeline` (built for the device's
+    /// rows and columns). The device is started by the first run.
+    pub fn new(device: impl Device + 'static, pipeline: Pipeline, period_s: f64) -> Self {
         let (rows, cols) = (device.rows(), device.cols());
+        assert_eq!(
+            (pipeline.rows(), pipeline.cols()),
+            (rows, cols),
+            "the pipeline is built for the device's rows and columns"
+        );
         let pins = rows * cols;
+        let names = || pipeline.channels().iter().map(|c| c.name.clone());
         let mut recorder = Recorder::new(pins, rows);
-        recorder.set_channels(controller.channels().iter().map(|c| c.name.clone()));
-        let snapshot = Snapshot::new(pins, rows, cols, controller.channels().iter().map(|c| c.name.clone()));
+        recorder.set_channels(names());
+        let snapshot = Snapshot::new(pins, rows, cols, names());
         Self {
-            device,
-            controller,
+            device: Box::new(device),
+            pipeline,
             sensors: Sensors::new(pins),
             commands: Commands::safe(rows, cols),
+            safe: Commands::safe(rows, cols),
             queue: Arc::new(ArrayQueue::new(QUEUE_CAPACITY)),
             recorder: Box::new(recorder),
             recording: true,
@@ -246,34 +283,78 @@ impl<D: Device> Runtime<D> {
             counters: Arc::new(Counters::default()),
             period: period_s,
             tick_index: 0,
+            policy: FaultPolicy::default(),
+            started: false,
+            consecutive_failures: 0,
+            halted: None,
         }
     }
 
     /// The device.
-    pub fn device(&self) -> &D {
-        &self.device
+    pub fn device(&self) -> &dyn Device {
+        &*self.device
     }
 
     /// The device, mutably (between runs).
-    pub fn device_mut(&mut self) -> &mut D {
-        &mut self.device
+    pub fn device_mut(&mut self) -> &mut dyn Device {
+        &mut *self.device
     }
 
-    /// Replace the controller (between runs). The recording restarts with the new
-    /// controller's channels, and so does the snapshot: take [`Runtime::snapshot`] again.
-    pub fn set_controller(&mut self, controller: Box<dyn Controller>) {
-        let names = || controller.channels().iter().map(|c| c.name.clone());
-        self.recorder.set_channels(names());
-        let (pins, rows, cols) = (
-            self.sensors.heights_m.len(),
-            self.commands.row_duty.len(),
-            self.commands.column_open.len(),
-        );
-        self.snapshot = Arc::new(Snapshot::new(pins, rows, cols, names()));
-        self.controller = controller;
+    /// The simulation behind the device, if it is one.
+    pub fn simulated(&self) -> Option<&dyn Simulated> {
+        self.device.as_simulated()
     }
 
-    /// A handle that queues setpoints from any thread.
+    /// The simulation behind the device, mutably (between runs), if it is one.
+    pub fn simulated_mut(&mut self) -> Option<&mut dyn Simulated> {
+        self.device.as_simulated_mut()
+    }
+
+    /// The pipeline.
+    pub fn pipeline(&self) -> &Pipeline {
+        &self.pipeline
+    }
+
+    /// Set the device-fault policy.
+    pub fn set_fault_policy(&mut self, policy: FaultPolicy) {
+        self.policy = policy;
+    }
+
+    /// Why the loop halted, if the fault policy stopped it. A halted loop runs no tick until
+    /// [`Runtime::clear_halt`].
+    pub fn halted(&self) -> Option<&DeviceError> {
+        self.halted.as_ref()
+    }
+
+    /// Forget a halt (after the cause was dealt with): the next run starts the device again.
+    pub fn clear_halt(&mut self) {
+        self.halted = None;
+        self.consecutive_failures = 0;
+        self.started = false;
+    }
+
+    /// Start the device if it is not started (done by every run).
+    pub fn start(&mut self) -> Result<(), DeviceError> {
+        if let Some(e) = &self.halted {
+            return Err(e.clone());
+        }
+        if !self.started {
+            self.device.start()?;
+            self.started = true;
+        }
+        Ok(())
+    }
+
+    /// Stop the device: it goes to its safe state. The next run starts it again.
+    pub fn stop(&mut self) -> Result<(), DeviceError> {
+        if !self.started {
+            return Ok(());
+        }
+        self.started = false;
+        self.device.stop()
+    }
+
+    /// A handle that queues commands from any thread.
     pub fn sender(&self) -> CommandSender {
         CommandSender {
             queue: Arc::clone(&self.queue),
@@ -341,11 +422,21 @@ impl<D: Device> Runtime<D> {
         &self.commands
     }
 
-    /// One tick. `clock` is `Some(last_start)` to measure durations on the wall clock.
-    /// Allocation-free once the recorder has reserved space.
+    /// Count a failed device operation; halt after too many failed ticks in a row.
+    fn device_failed(&mut self, error: DeviceError) {
+        self.counters.device_faults.fetch_add(1, Ordering::Relaxed);
+        self.consecutive_failures += 1;
+        if self.consecutive_failures >= self.policy.max_consecutive_failures {
+            self.halted = Some(error);
+        }
+    }
+
+    /// One tick. `measure` times its parts on the wall clock. Allocation-free once the
+    /// recorder has reserved space (a device error's message may allocate: that tick is lost
+    /// anyway).
     fn tick(&mut self, measure: bool, period_s: f64, skipped: u32) -> TickStats {
         let t0 = measure.then(Instant::now);
-        self.device.read(&mut self.sensors);
+        let read = self.device.read(&mut self.sensors);
         let t1 = measure.then(Instant::now);
         if let Some((fresh, recording)) = self.exchange.incoming.pop() {
             let old = std::mem::replace(&mut self.recorder, fresh);
@@ -354,19 +445,40 @@ impl<D: Device> Runtime<D> {
             // old recorder is dropped here rather than lost silently elsewhere.
             let _ = self.exchange.outgoing.push(old);
         }
-        while let Some(setpoint) = self.queue.pop() {
-            if self.controller.accept(&setpoint).is_err() {
+        while let Some(command) = self.queue.pop() {
+            if self.pipeline.accept(&command).is_err() {
                 self.counters.rejected.fetch_add(1, Ordering::Relaxed);
             }
         }
-        self.controller.update(&self.sensors, &mut self.commands);
-        let fault = !self.commands.row_duty.iter().all(|d| d.is_finite() && d.abs() <= 1.0);
-        if fault {
+        let read_ok = match read {
+            Ok(()) => true,
+            Err(e) => {
+                self.device_failed(e);
+                false
+            }
+        };
+        let fault = if read_ok {
+            let fault = self.pipeline.update(&self.sensors, &mut self.commands);
+            if fault {
+                self.counters.faults.fetch_add(1, Ordering::Relaxed);
+            }
+            fault
+        } else {
+            // No fresh sensors: no control, safe state.
             self.commands.make_safe();
-            self.counters.faults.fetch_add(1, Ordering::Relaxed);
-        }
+            true
+        };
         let t2 = measure.then(Instant::now);
-        self.device.write(&self.commands);
+        match self.device.write(&self.commands) {
+            Ok(()) if read_ok => self.consecutive_failures = 0,
+            Ok(()) => {}
+            Err(e) => {
+                if read_ok {
+                    self.device_failed(e);
+                }
+                let _ = self.device.write(&self.safe);
+            }
+        }
         let t3 = measure.then(Instant::now);
         let secs = |a: Option<Instant>, b: Option<Instant>| match (a, b) {
             (Some(a), Some(b)) => (b - a).as_secs_f64(),
@@ -382,13 +494,13 @@ impl<D: Device> Runtime<D> {
             skipped,
         };
         self.device.advance(self.period * (1 + skipped) as f64);
+        let truth = self.device.as_simulated().map(|s| s.truth());
         if self.recording {
-            let channels = self.controller.channels();
             self.recorder.record(
                 &self.sensors,
                 &self.commands,
-                self.device.truth(),
-                channels,
+                truth,
+                self.pipeline.channels(),
                 &stats,
                 fault,
             );
@@ -396,9 +508,9 @@ impl<D: Device> Runtime<D> {
         self.snapshot.write(
             &self.sensors,
             &self.commands,
-            self.controller.busy(),
-            self.device.truth(),
-            self.controller.channels(),
+            self.pipeline.busy(),
+            truth,
+            self.pipeline.channels(),
         );
         self.stats.publish(stats);
         self.tick_index += 1;
@@ -406,19 +518,26 @@ impl<D: Device> Runtime<D> {
         stats
     }
 
-    /// Run `ticks` ticks in virtual time (as fast as possible, deterministic).
-    pub fn run_virtual(&mut self, ticks: u64) {
+    /// Run `ticks` ticks in virtual time (as fast as possible, deterministic). Errors if the
+    /// device could not start or the fault policy halted the loop (the ticks before count).
+    pub fn run_virtual(&mut self, ticks: u64) -> Result<(), DeviceError> {
+        self.start()?;
         if self.recording {
             self.recorder.reserve(ticks as usize);
         }
         for _ in 0..ticks {
             self.tick(false, self.period, 0);
+            if let Some(e) = &self.halted {
+                return Err(e.clone());
+            }
         }
+        Ok(())
     }
 
-    /// Run ticks in virtual time until the controller is no longer busy (at least one tick, at
+    /// Run ticks in virtual time until the pipeline is no longer busy (at least one tick, at
     /// most `max_ticks`); returns the ticks run.
-    pub fn run_until_idle(&mut self, max_ticks: u64) -> u64 {
+    pub fn run_until_idle(&mut self, max_ticks: u64) -> Result<u64, DeviceError> {
+        self.start()?;
         let mut ran = 0;
         while ran < max_ticks {
             if self.recording && self.recorder.len() >= self.recorder.capacity() {
@@ -426,11 +545,14 @@ impl<D: Device> Runtime<D> {
             }
             self.tick(false, self.period, 0);
             ran += 1;
-            if !self.controller.busy() {
+            if let Some(e) = &self.halted {
+                return Err(e.clone());
+            }
+            if !self.pipeline.busy() {
                 break;
             }
         }
-        ran
+        Ok(ran)
     }
 
     /// Run up to `ticks` ticks paced by the wall clock, until `stop` is set. Returns the
@@ -440,13 +562,16 @@ impl<D: Device> Runtime<D> {
     /// run may record with [`Recorder::reserve`] first; ticks beyond it count as dropped.
     pub fn run_wall_clock(&mut self, ticks: u64, stop: &AtomicBool) -> JitterReport {
         let period = Duration::from_secs_f64(self.period);
+        if self.start().is_err() {
+            return JitterAccumulator::new(self.period).report(0, 0, 0);
+        }
         let mut acc = JitterAccumulator::new(self.period);
         let start = Instant::now();
         let mut k: u64 = 0; // index of the deadline of the next tick on the grid
         let mut last_start: Option<Instant> = None;
         let mut skipped_pending = 0u32;
         let (mut ran, mut overruns, mut skipped_total) = (0u64, 0u64, 0u64);
-        while ran < ticks && !stop.load(Ordering::Relaxed) {
+        while ran < ticks && !stop.load(Ordering::Relaxed) && self.halted.is_none() {
             let deadline = start + period * k as u32;
             wait_until(deadline);
             let began = Instant::now();
@@ -492,14 +617,14 @@ fn wait_until(deadline: Instant) {
 }
 
 /// A [`Runtime`] running on a thread of its own, paced by the wall clock.
-pub struct RealtimeThread<D: Device + 'static> {
+pub struct RealtimeThread {
     stop: Arc<AtomicBool>,
-    handle: JoinHandle<(Runtime<D>, JitterReport)>,
+    handle: JoinHandle<(Runtime, JitterReport)>,
 }
 
-impl<D: Device + 'static> RealtimeThread<D> {
+impl RealtimeThread {
     /// Start the loop for at most `ticks` ticks.
-    pub fn spawn(mut runtime: Runtime<D>, ticks: u64) -> std::io::Result<Self> {
+    pub fn spawn(mut runtime: Runtime, ticks: u64) -> std::io::Result<Self> {
         let stop = Arc::new(AtomicBool::new(false));
         let flag = Arc::clone(&stop);
         let handle = std::thread::Builder::new().name("clay-rt-loop".into()).spawn(move || {
@@ -515,7 +640,7 @@ impl<D: Device + 'static> RealtimeThread<D> {
     }
 
     /// Stop the loop and take the runtime back with its timing statistics.
-    pub fn stop(self) -> (Runtime<D>, JitterReport) {
+    pub fn stop(self) -> (Runtime, JitterReport) {
         self.stop.store(true, Ordering::Relaxed);
         self.handle
             .join()

@@ -1,7 +1,7 @@
 //! Telemetry that leaves the loop without ever blocking it: a ring of per-tick timing records
 //! and a seqlock snapshot of the latest pin state.
 
-use clay_core::control::Channel;
+use clay_core::stage::Channel;
 use clay_core::{Commands, Sensors};
 use clay_twin::Truth;
 use crossbeam_queue::ArrayQueue;
@@ -19,7 +19,7 @@ pub struct TickStats {
     pub period_s: f64,
     /// Time spent reading the sensors, s.
     pub read_s: f64,
-    /// Time spent in the controller and supervisor, s.
+    /// Time spent in the pipeline (stages and supervisor), s.
     pub update_s: f64,
     /// Time spent writing the commands, s.
     pub write_s: f64,
@@ -53,11 +53,11 @@ impl StatsRing {
 }
 
 /// Per-pin signals of the snapshot that come from the device's true state (NaN on hardware),
-/// ahead of the controller's channels.
+/// ahead of the pipeline's channels.
 pub const TRUTH_SIGNALS: [&str; 2] = ["true_height_m", "contact_force_n"];
 
 /// The latest state of the loop — sensors, commands, the device's true state where known and
-/// every controller channel — written by the loop and read by anyone, with no lock: a sequence
+/// every pipeline channel — written by the loop and read by anyone, with no lock: a sequence
 /// counter tells a reader whether it raced a write (then it retries). This is what a 30–60 Hz
 /// consumer (a UI, a network client) reads; it never slows the loop.
 #[derive(Debug)]
@@ -81,7 +81,7 @@ pub struct SnapshotData {
     pub time_s: f64,
     /// Measured supply-line pressure, Pa gauge.
     pub line_pressure_pa: f64,
-    /// Whether the controller was in the middle of a task (a surface refresh).
+    /// Whether the pipeline was in the middle of a task (a surface refresh).
     pub busy: bool,
     /// Measured heights, m.
     pub heights_m: Vec<f64>,

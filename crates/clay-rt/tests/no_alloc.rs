@@ -1,10 +1,12 @@
 //! A tick of the loop allocates nothing: a counting global allocator watches the loop thread
-//! while it runs ticks of the cell controller (every estimator, all control modes) over the
-//! twin with a finger and a stop, recording on, while environments change.
+//! while it runs ticks of the pipeline (every estimator and observer, all control modes, then
+//! the whole stack with the surface level refreshing) over the twin with a finger and a stop,
+//! recording on, while environments change.
 
-use clay_core::control::{CellController, Gains, Mode, Setpoint};
+use clay_core::cell::{CellCommand, ControlMode, EstimateCommand, Gains};
 use clay_core::params::DeviceFile;
-use clay_core::PinCoord;
+use clay_core::surface::{Schedule, SurfaceCommand};
+use clay_core::{Command, PinCoord, Pipeline};
 use clay_rt::{Runtime, SimDevice};
 use clay_twin::{Environment, Profile, Twin};
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -41,7 +43,7 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn ticks_allocate_nothing() {
-    let file = DeviceFile::from_toml_str(include_str!("../../../devices/gt-5x5.toml"), "gt-5x5").unwrap();
+    let file = DeviceFile::gt_5x5();
     let mut twin = Twin::new(&file, 4, 1, 3).unwrap();
     let finger = Profile::new(vec![0.0, 0.2, 0.4], vec![0.0, 1.0, 0.0]).unwrap();
     twin.set_environment(
@@ -61,36 +63,40 @@ fn ticks_allocate_nothing() {
         },
     )
     .unwrap();
-    // The production controller: every estimator runs, pins in all three modes.
-    let controller = CellController::for_device(&file, 4, 1, 1e-3);
-    let mut rt = Runtime::new(SimDevice::new(twin), Box::new(controller), 1e-3);
+    // The cell level of the production stack: every estimator runs, pins in all three modes.
+    let pipeline = Pipeline::cell_only(&file, 4, 1, 1e-3);
+    let mut rt = Runtime::new(SimDevice::new(twin), pipeline, 1e-3);
     let sender = rt.sender();
     let ticks = 2000;
     rt.recorder_mut().reserve(ticks);
     for (row, duty) in [0.5, 0.3, 0.9, -0.4].into_iter().enumerate() {
-        sender.send(Setpoint::RowDuty { row, duty }).unwrap();
+        sender.send(Command::Cell(CellCommand::RowDuty { row, duty })).unwrap();
     }
     sender
-        .send(Setpoint::Track {
+        .send(Command::Cell(CellCommand::Track {
             pin: 1,
-            mode: Mode::Displacement,
+            mode: ControlMode::Displacement,
             target: 0.02,
-        })
+        }))
         .unwrap();
     sender
-        .send(Setpoint::Track {
+        .send(Command::Cell(CellCommand::Track {
             pin: 2,
-            mode: Mode::Velocity,
+            mode: ControlMode::Velocity,
             target: 0.03,
-        })
+        }))
         .unwrap();
     let gains = Gains {
         kd: 50.0,
-        ..Gains::default()
+        ..Gains::defaults(&file.control)
     };
-    sender.send(Setpoint::Gains { pin: 2, gains }).unwrap();
-    sender.send(Setpoint::UseEstimator { index: 3 }).unwrap();
-    let environments = rt.device().environment_sender();
+    sender
+        .send(Command::Cell(CellCommand::Gains { pin: 2, gains }))
+        .unwrap();
+    sender
+        .send(Command::Estimate(EstimateCommand::UseEstimator { index: 3 }))
+        .unwrap();
+    let environments = rt.simulated().expect("a simulated device").environment_sender();
     let mut presses: Vec<Environment> = (0..4)
         .map(|k| Environment::FingerPosition {
             height: Profile::new(vec![0.0, 0.05], vec![0.03, 0.01 * k as f64]).unwrap(),
@@ -106,7 +112,9 @@ fn ticks_allocate_nothing() {
     // Setpoints arrive while running: the queue is preallocated, pushing allocates nothing.
     for k in 0..ticks {
         if k % 100 == 0 {
-            sender.send(Setpoint::RowDuty { row: 0, duty: -0.5 }).unwrap();
+            sender
+                .send(Command::Cell(CellCommand::RowDuty { row: 0, duty: -0.5 }))
+                .unwrap();
         }
         // A recorder swapped in mid-run moves a box, nothing more.
         if k == 1000 {
@@ -117,7 +125,7 @@ fn ticks_allocate_nothing() {
             let env = presses.pop().unwrap();
             environments.send(PinCoord { x: 0, y: 3 }, env).unwrap();
         }
-        rt.run_virtual(1);
+        rt.run_virtual(1).unwrap();
     }
     WATCHING.with(|w| w.set(false));
     let first = exchange.take().expect("the loop swapped the recorder");
@@ -128,37 +136,27 @@ fn ticks_allocate_nothing() {
 
 #[test]
 fn refresh_ticks_allocate_nothing() {
-    use clay_core::surface::{RefreshSettings, Schedule, SurfaceController};
-    let file = DeviceFile::from_toml_str(include_str!("../../../devices/gt-5x5.toml"), "gt-5x5").unwrap();
+    let file = DeviceFile::gt_5x5();
     let twin = Twin::new(&file, 3, 3, 5).unwrap();
-    let cell = CellController::for_device(&file, 3, 3, 1e-3);
-    let settings = RefreshSettings {
-        tolerance_m: 0.5e-3,
-        kp: 150.0,
-        kp_column: 450.0,
-        duty_limit: 0.9,
-        switching_s: file.adapter.switching_time_s,
-        timeout_s: 2.0,
-        dt: 1e-3,
-        stroke_m: file.pin.stroke_m,
-    };
-    let controller = SurfaceController::new(cell, 3, 3, settings);
-    let mut rt = Runtime::new(SimDevice::new(twin), Box::new(controller), 1e-3);
+    // The whole production stack: estimate → surface → control → supervisor.
+    let mut rt = Runtime::new(SimDevice::new(twin), Pipeline::for_device(&file, 3, 3, 1e-3), 1e-3);
     let sender = rt.sender();
     rt.recorder_mut().reserve(3000);
     for schedule in [Schedule::Grouped, Schedule::ColumnByColumn] {
         for pin in 0..9 {
             sender
-                .send(Setpoint::DisplayTarget {
+                .send(Command::Surface(SurfaceCommand::DisplayTarget {
                     pin,
                     height: 0.01 + 0.003 * (pin % 3) as f64,
-                })
+                }))
                 .unwrap();
         }
-        sender.send(Setpoint::Refresh { schedule }).unwrap();
+        sender
+            .send(Command::Surface(SurfaceCommand::Refresh { schedule }))
+            .unwrap();
         WATCHING.with(|w| w.set(true));
         for _ in 0..1200 {
-            rt.run_virtual(1);
+            rt.run_virtual(1).unwrap();
         }
         WATCHING.with(|w| w.set(false));
     }

@@ -1,25 +1,30 @@
-//! The loop: determinism in virtual time, the supervisor, the overrun policy, timing records.
+//! The loop: determinism in virtual time, the supervisor, the device-fault policy, the
+//! overrun policy, timing records.
 
-use clay_core::control::{Controller, OpenLoop, Rejected, Setpoint};
+use clay_core::cell::CellCommand;
 use clay_core::params::DeviceFile;
-use clay_core::{Commands, Sensors};
-use clay_rt::{Device, RealtimeThread, Runtime, SimDevice};
+use clay_core::stage::{NoCommand, Rejected, Stage, Tick};
+use clay_core::{Command, Commands, Pipeline, Sensors};
+use clay_rt::{Device, DeviceError, FaultPolicy, RealtimeThread, Runtime, SimDevice, Simulated};
 use clay_twin::Twin;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 fn device(rows: usize, seed: u64) -> SimDevice {
-    let file = DeviceFile::from_toml_str(include_str!("../../../devices/gt-5x5.toml"), "gt-5x5").unwrap();
+    let file = DeviceFile::gt_5x5();
     SimDevice::new(Twin::new(&file, rows, 1, seed).unwrap())
 }
 
 fn recorded_bits(seed: u64) -> Vec<u64> {
-    let mut rt = Runtime::new(device(2, seed), Box::new(OpenLoop::new(2, 1)), 1e-3);
+    let mut rt = Runtime::new(device(2, seed), Pipeline::open_loop(2, 1), 1e-3);
     let tx = rt.sender();
-    tx.send(Setpoint::RowDuty { row: 0, duty: 0.6 }).unwrap();
-    tx.send(Setpoint::RowDuty { row: 1, duty: 0.3 }).unwrap();
-    rt.run_virtual(300);
-    tx.send(Setpoint::RowDuty { row: 0, duty: -0.4 }).unwrap();
-    rt.run_virtual(300);
+    tx.send(Command::Cell(CellCommand::RowDuty { row: 0, duty: 0.6 }))
+        .unwrap();
+    tx.send(Command::Cell(CellCommand::RowDuty { row: 1, duty: 0.3 }))
+        .unwrap();
+    rt.run_virtual(300).unwrap();
+    tx.send(Command::Cell(CellCommand::RowDuty { row: 0, duty: -0.4 }))
+        .unwrap();
+    rt.run_virtual(300).unwrap();
     let rec = rt.recorder();
     let mut bits = Vec::new();
     for name in clay_rt::recorder::TICK_COLUMNS {
@@ -37,25 +42,36 @@ fn virtual_time_recordings_are_bit_identical_for_a_seed() {
     assert_ne!(recorded_bits(11), recorded_bits(12));
 }
 
-/// A controller that fails: it produces NaN duties every other tick.
+/// A stage that fails: it produces NaN duties every other tick.
 struct Broken(u64);
 
-impl Controller for Broken {
-    fn accept(&mut self, _: &Setpoint) -> Result<(), Rejected> {
-        Err(Rejected::OutOfBounds { index: 0, len: 0 })
+impl Stage for Broken {
+    type Command = NoCommand;
+    fn name(&self) -> &'static str {
+        "broken"
     }
-    fn update(&mut self, _: &Sensors, out: &mut Commands) {
+    fn accept(&mut self, command: &NoCommand) -> Result<(), Rejected> {
+        match *command {}
+    }
+    fn update(&mut self, tick: &mut Tick<'_>) {
         self.0 += 1;
-        out.row_duty.fill(if self.0 % 2 == 0 { f64::NAN } else { 0.5 });
-        out.column_open.fill(true);
+        tick.commands
+            .row_duty
+            .fill(if self.0 % 2 == 0 { f64::NAN } else { 0.5 });
+        tick.commands.column_open.fill(true);
     }
 }
 
 #[test]
-fn the_supervisor_puts_a_failing_controller_in_the_safe_state() {
-    let mut rt = Runtime::new(device(1, 0), Box::new(Broken(0)), 1e-3);
-    rt.sender().send(Setpoint::StopAll).unwrap();
-    rt.run_virtual(10);
+fn the_supervisor_puts_a_failing_stage_in_the_safe_state() {
+    let mut pipeline = Pipeline::new(1, 1);
+    pipeline.push(Broken(0));
+    let mut rt = Runtime::new(device(1, 0), pipeline, 1e-3);
+    // No stage of this pipeline takes cell commands.
+    rt.sender()
+        .send(Command::Cell(CellCommand::RowDuty { row: 0, duty: 0.1 }))
+        .unwrap();
+    rt.run_virtual(10).unwrap();
     let c = rt.counters();
     assert_eq!(c.faults.load(Ordering::Relaxed), 5);
     assert_eq!(c.rejected.load(Ordering::Relaxed), 1);
@@ -66,7 +82,100 @@ fn the_supervisor_puts_a_failing_controller_in_the_safe_state() {
         assert!(d.is_finite());
         assert_eq!(*f == 1.0, *d == 0.0, "a faulted tick sends the safe state");
     }
-    assert!(rt.device().truth().unwrap().p1_pa[0].is_finite());
+    assert!(rt.simulated().unwrap().truth().p1_pa[0].is_finite());
+}
+
+/// A device whose reads fail from tick `fail_from` on, for `failures` ticks.
+struct Flaky {
+    inner: SimDevice,
+    tick: u64,
+    fail_from: u64,
+    failures: u64,
+    written: Vec<Commands>,
+}
+
+impl Device for Flaky {
+    fn rows(&self) -> usize {
+        self.inner.rows()
+    }
+    fn cols(&self) -> usize {
+        self.inner.cols()
+    }
+    fn start(&mut self) -> Result<(), DeviceError> {
+        self.inner.start()
+    }
+    fn stop(&mut self) -> Result<(), DeviceError> {
+        self.inner.stop()
+    }
+    fn read(&mut self, out: &mut Sensors) -> Result<(), DeviceError> {
+        self.tick += 1;
+        if self.tick > self.fail_from && self.tick <= self.fail_from + self.failures {
+            return Err(DeviceError::Timeout(0.002));
+        }
+        self.inner.read(out)
+    }
+    fn write(&mut self, commands: &Commands) -> Result<(), DeviceError> {
+        self.written.push(commands.clone());
+        self.inner.write(commands)
+    }
+    fn advance(&mut self, period_s: f64) {
+        self.inner.advance(period_s)
+    }
+}
+
+fn flaky(fail_from: u64, failures: u64) -> Flaky {
+    Flaky {
+        inner: device(1, 0),
+        tick: 0,
+        fail_from,
+        failures,
+        written: Vec::new(),
+    }
+}
+
+#[test]
+fn a_failed_read_sends_the_safe_state_and_the_loop_retries_on_the_next_tick() {
+    let mut rt = Runtime::new(flaky(5, 3), Pipeline::open_loop(1, 1), 1e-3);
+    rt.sender()
+        .send(Command::Cell(CellCommand::RowDuty { row: 0, duty: 0.6 }))
+        .unwrap();
+    rt.run_virtual(20).unwrap();
+    let c = rt.counters();
+    assert_eq!(c.device_faults.load(Ordering::Relaxed), 3);
+    assert!(rt.halted().is_none());
+    let fault = rt.recorder().tick_column("fault").unwrap();
+    let duty = rt.recorder().row_column("row_duty").unwrap();
+    for k in 0..20 {
+        let failed = (5..8).contains(&k);
+        assert_eq!(fault[k] == 1.0, failed, "tick {k}");
+        // The failed ticks send the safe state; the ones after carry on with the command.
+        assert_eq!(duty[k], if failed { 0.0 } else { 0.6 }, "tick {k}");
+    }
+}
+
+#[test]
+fn too_many_failed_ticks_in_a_row_halt_the_loop_with_the_cause() {
+    let mut rt = Runtime::new(flaky(2, 1000), Pipeline::open_loop(1, 1), 1e-3);
+    rt.set_fault_policy(FaultPolicy {
+        max_consecutive_failures: 10,
+    });
+    let err = rt.run_virtual(100).unwrap_err();
+    assert_eq!(err, DeviceError::Timeout(0.002));
+    assert_eq!(
+        rt.counters().ticks.load(Ordering::Relaxed),
+        12,
+        "2 good ticks, 10 failed, then halt"
+    );
+    assert_eq!(rt.halted(), Some(&err));
+    // A halted loop runs nothing until the halt is cleared.
+    assert!(rt.run_virtual(1).is_err());
+    rt.clear_halt();
+    assert!(rt.run_virtual(100).is_err(), "still failing");
+    assert_eq!(
+        rt.counters().ticks.load(Ordering::Relaxed),
+        22,
+        "halted again after 10 more"
+    );
 }
 
 /// A device whose write takes longer than the period: every tick overruns.
@@ -79,18 +188,24 @@ impl Device for Slow {
     fn cols(&self) -> usize {
         self.0.cols()
     }
-    fn read(&mut self, out: &mut Sensors) {
+    fn start(&mut self) -> Result<(), DeviceError> {
+        self.0.start()
+    }
+    fn stop(&mut self) -> Result<(), DeviceError> {
+        self.0.stop()
+    }
+    fn read(&mut self, out: &mut Sensors) -> Result<(), DeviceError> {
         self.0.read(out)
     }
-    fn write(&mut self, commands: &Commands) {
+    fn write(&mut self, commands: &Commands) -> Result<(), DeviceError> {
         std::thread::sleep(self.1);
         self.0.write(commands)
     }
     fn advance(&mut self, period_s: f64) {
         self.0.advance(period_s)
     }
-    fn truth(&self) -> Option<&clay_twin::Truth> {
-        self.0.truth()
+    fn as_simulated(&self) -> Option<&dyn Simulated> {
+        Some(&self.0)
     }
 }
 
@@ -101,7 +216,7 @@ fn overruns_skip_whole_periods_and_device_time_keeps_up() {
     // scheduled; nothing here asserts that a deadline was met.
     let period = 2e-3;
     let slow = Slow(device(1, 0), std::time::Duration::from_secs_f64(3.5 * period));
-    let mut rt = Runtime::new(slow, Box::new(OpenLoop::new(1, 1)), period);
+    let mut rt = Runtime::new(slow, Pipeline::open_loop(1, 1), period);
     rt.recorder_mut().reserve(10);
     let stop = AtomicBool::new(false);
     let report = rt.run_wall_clock(10, &stop);
@@ -110,19 +225,20 @@ fn overruns_skip_whole_periods_and_device_time_keeps_up() {
     assert!(report.skipped >= 18, "{report:?}");
     // Device time advanced over the skipped periods too: one period per tick plus the skips.
     let skipped: f64 = rt.recorder().tick_column("skipped").unwrap().iter().sum();
-    let t = rt.device().0.twin().time();
+    let t = rt.simulated().unwrap().twin().time();
     assert!((t - period * (10.0 + skipped)).abs() < 1e-9, "device time {t}");
 }
 
 #[test]
 fn the_wall_clock_loop_runs_on_its_thread_and_records_its_timing() {
-    let mut rt = Runtime::new(device(2, 0), Box::new(OpenLoop::new(2, 1)), 1e-3);
+    let mut rt = Runtime::new(device(2, 0), Pipeline::open_loop(2, 1), 1e-3);
     rt.recorder_mut().reserve(200);
     let tx = rt.sender();
     let stats = rt.stats();
     let snapshot = rt.snapshot();
     let thread = RealtimeThread::spawn(rt, 200).unwrap();
-    tx.send(Setpoint::RowDuty { row: 0, duty: 0.7 }).unwrap();
+    tx.send(Command::Cell(CellCommand::RowDuty { row: 0, duty: 0.7 }))
+        .unwrap();
     while !thread.is_finished() {
         let _ = snapshot.read();
         std::thread::sleep(std::time::Duration::from_millis(5));
@@ -142,8 +258,8 @@ fn the_wall_clock_loop_runs_on_its_thread_and_records_its_timing() {
 fn a_running_loop_takes_environments_and_publishes_them_in_the_snapshot() {
     use clay_core::PinCoord;
     use clay_twin::{Environment, Profile};
-    let rt = Runtime::new(device(2, 0), Box::new(OpenLoop::new(2, 1)), 1e-3);
-    let environments = rt.device().environment_sender();
+    let rt = Runtime::new(device(2, 0), Pipeline::open_loop(2, 1), 1e-3);
+    let environments = rt.simulated().unwrap().environment_sender();
     let snapshot = rt.snapshot();
     let names = snapshot.signal_names().to_vec();
     let force = names.iter().position(|n| n == "contact_force_n").unwrap();
@@ -169,14 +285,14 @@ fn a_running_loop_takes_environments_and_publishes_them_in_the_snapshot() {
     }
     let (rt, _) = thread.stop();
     assert_eq!(seen, 0.8, "the finger's force reached the snapshot");
-    assert_eq!(rt.device().twin().truth().contact_force_n[0], 0.0);
+    assert_eq!(rt.simulated().unwrap().truth().contact_force_n[0], 0.0);
 }
 
 #[test]
 fn recorders_are_swapped_into_a_running_loop_without_losing_a_tick() {
     use clay_rt::Recorder;
     let period = 1e-3;
-    let rt = Runtime::new(device(1, 0), Box::new(OpenLoop::new(1, 1)), period);
+    let rt = Runtime::new(device(1, 0), Pipeline::open_loop(1, 1), period);
     let exchange = rt.recorder_exchange();
     let thread = RealtimeThread::spawn(rt, 1_000_000).unwrap();
     let take = || {

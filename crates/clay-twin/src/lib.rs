@@ -1,46 +1,35 @@
-//! The physics twin of a Digital Clay device.
+//! The physics twin of a Digital Clay device, split by what it models:
+//!
+//! * [`valve`]: each row valve's PWM, coil delays and spool (event scheduling);
+//! * [`row_channel`]: the matrix drive's row channels (node solve) and the RK4 integration of
+//!   the pins' `(p1, y, v)` between valve events;
+//! * [`clay_core::physics`]: one pin's parameters and equations (shared with the estimators);
+//! * [`sensor`]: the displacement sensors and the line pressure sensor;
+//! * [`supply`]: the supply line feeding the row valves;
+//! * [`environment`]: what touches the pins (springs, stops, fingers).
 //!
 //! [`Twin`] holds the state of every pin as contiguous arrays and advances it by one control
-//! tick at a time, integrating finer than the tick (`loop.twin_substeps_per_tick`). The row
-//! valve is simulated edge by edge: the 100 Hz PWM comparator, the coil's pull-in and drop-out
-//! delays (which make the dead band and the saturation), and the spool's first-order motion
-//! (eq. 4.10) solved in closed form between switching events. The hydraulic and mechanical
-//! states `(p1, y, v)` are integrated with classical Runge–Kutta between those events, so a
-//! PWM edge never falls inside an integration step.
-//!
-//! The matrix drive: row valve `r` feeds a row channel shared by the pins of row `r` whose
-//! column adapters are open; the channel is a quasi-static node (flows balance at every stage).
-//! Column adapters follow their valves after a switching time.
-//!
-//! Controllers never see this type: they see the twin through the runtime's `Device` trait.
+//! tick at a time, integrating finer than the tick (`loop.twin_substeps_per_tick`), with every
+//! PWM edge and coil switch on a step boundary. Column adapters follow their valves after a
+//! switching time. Controllers never see this type: they see the twin through the runtime's
+//! `Device` trait.
 
 // Struct-of-arrays loops index several per-pin arrays with one pin index.
 #![allow(clippy::needless_range_loop)]
 
 pub mod environment;
-pub mod model;
+mod row_channel;
+mod sensor;
+pub mod supply;
+mod valve;
 
 use clay_core::params::DeviceFile;
+pub use clay_core::physics::{Inputs, PinModel};
 use clay_core::{Commands, PinCoord, Sensors};
 pub use environment::{Environment, Profile, ProfileError};
-pub use model::{Inputs, PinModel};
-use rand::SeedableRng;
-use rand_distr::{Distribution, StandardNormal};
-use rand_pcg::Pcg64;
-
-/// Events closer than this are the same event, s.
-const EVENT_EPS: f64 = 1e-12;
-
-/// Phase of the PWM carrier at time `t`, in [0, period). A time within [`EVENT_EPS`] of a
-/// period boundary is at the boundary, whatever the rounding of `t / period`.
-fn carrier_phase(t: f64, period: f64) -> f64 {
-    let phase = t - (t / period).floor() * period;
-    if phase >= period - EVENT_EPS || phase < EVENT_EPS {
-        0.0
-    } else {
-        phase
-    }
-}
+use row_channel::{Row, RowChannels, ValveDrive};
+pub use supply::Supply;
+use valve::{RowValve, EVENT_EPS};
 
 /// Why a twin could not be built or changed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -107,18 +96,10 @@ pub struct Twin {
     models: Vec<PinModel>,
     envs: Vec<Environment>,
     truth: Truth,
-    /// Row valve direction: +1 supply, −1 sink.
-    direction: Vec<f64>,
-    /// Row valve PWM comparator output.
-    pwm_high: Vec<bool>,
-    /// Whether the coil currently holds each row's spool open (after the delays).
-    spool_driven: Vec<bool>,
-    /// Time of the last PWM edge per row, s.
-    last_edge: Vec<f64>,
-    /// Spool lift per row, 0 … 1.
-    spool_lift: Vec<f64>,
-    /// Pressure of each row channel (warm start of its solve), Pa.
-    row_pressure: Vec<f64>,
+    /// The row valves.
+    valves: Vec<RowValve>,
+    /// The row channels and the integrator's scratch.
+    channels: RowChannels,
     /// Whether each pin's control adapter is open now.
     adapter_open: Vec<bool>,
     /// Oil pressure trapped on the membrane side when the adapter sealed, Pa.
@@ -126,22 +107,12 @@ pub struct Twin {
     /// Last command of each column valve, and when its adapters follow it (s; infinite: done).
     column_command: Vec<bool>,
     column_switch_at: Vec<f64>,
-    adapter_conductance: f64,
     adapter_switching: f64,
-    /// RK4 scratch for one row: per pin, the start state and four stage derivatives.
-    scratch: Vec<[f64; 15]>,
-    /// Stage pressures and flows of one row's pins.
-    stage_p1: Vec<f64>,
-    stage_flow: Vec<f64>,
     time: f64,
     tick: f64,
     substeps: u32,
-    resolution: f64,
-    zero_count: f64,
-    full_scale: f64,
-    sensor_noise: f64,
-    line_noise: f64,
-    rng: Pcg64,
+    sensors: sensor::Sensors,
+    supply: Supply,
 }
 
 impl Twin {
@@ -171,7 +142,6 @@ impl Twin {
                 PinModel::for_pin(file, physical)
             })
             .collect();
-        let full_scale = ((1u64 << file.sensor.adc_bits) - 1) as f64;
         let mut twin = Self {
             rows,
             cols,
@@ -184,31 +154,19 @@ impl Twin {
                 contact_force_n: vec![0.0; n],
                 spool_opening: vec![0.0; n],
             },
-            direction: vec![1.0; rows],
-            pwm_high: vec![false; rows],
-            spool_driven: vec![false; rows],
-            last_edge: vec![0.0; rows],
-            spool_lift: vec![0.0; rows],
-            row_pressure: vec![0.0; rows],
+            valves: (0..rows).map(|r| RowValve::new(&models[r * cols])).collect(),
+            channels: RowChannels::new(rows, cols, file.adapter.conductance_m3_per_pa_s),
             adapter_open: vec![true; n],
             adapter_pressure: vec![0.0; n],
             column_command: vec![true; cols],
             column_switch_at: vec![f64::INFINITY; cols],
-            adapter_conductance: file.adapter.conductance_m3_per_pa_s,
             adapter_switching: file.adapter.switching_time_s,
-            scratch: vec![[0.0; 15]; cols],
-            stage_p1: vec![0.0; cols],
-            stage_flow: vec![0.0; cols],
             models,
             time: 0.0,
             tick: file.loop_.tick_period_s,
             substeps: file.loop_.twin_substeps_per_tick,
-            resolution: file.sensor.resolution_m,
-            zero_count: file.sensor.zero_count,
-            full_scale,
-            sensor_noise: file.sensor.noise_std_m,
-            line_noise: file.supply.line_sensor_noise_std_pa,
-            rng: Pcg64::seed_from_u64(seed),
+            sensors: sensor::Sensors::new(file, seed),
+            supply: Supply::new(file),
         };
         twin.reset_all(0.0);
         Ok(twin)
@@ -295,11 +253,8 @@ impl Twin {
         self.truth.p2_pa[i] = m.top_pressure(p1, 0.0);
         self.truth.spool_opening[i] = 0.0;
         let row = i / self.cols;
-        self.pwm_high[row] = false;
-        self.spool_driven[row] = false;
-        self.last_edge[row] = self.time;
-        self.spool_lift[row] = 0.0;
-        self.row_pressure[row] = p1;
+        self.valves[row].reset(self.time);
+        self.channels.pressure[row] = p1;
         self.adapter_pressure[i] = p1;
         self.truth.contact_force_n[i] = self.envs[i].force(height, 0.0, self.time);
     }
@@ -391,16 +346,14 @@ impl Twin {
     /// Allocation-free.
     pub fn sense(&mut self, out: &mut Sensors) {
         out.time_s = self.time;
-        for (i, h) in out.heights_m.iter_mut().enumerate() {
-            let z: f64 = StandardNormal.sample(&mut self.rng);
-            let analogue = self.truth.height_m[i] + self.sensor_noise * z;
-            let count = (self.zero_count + analogue / self.resolution)
-                .round()
-                .clamp(0.0, self.full_scale);
-            *h = (count - self.zero_count) * self.resolution;
-        }
-        let z: f64 = StandardNormal.sample(&mut self.rng);
-        out.line_pressure_pa = self.models[0].supply + self.line_noise * z;
+        out.line_pressure_pa = self
+            .sensors
+            .sample(&self.truth.height_m, self.supply.pressure(), &mut out.heights_m);
+    }
+
+    /// The supply line.
+    pub fn supply(&self) -> &Supply {
+        &self.supply
     }
 
     /// Advance the whole twin by one control tick under `commands`. Allocation-free.
@@ -428,50 +381,22 @@ impl Twin {
             let duty = if duty.is_nan() { 0.0 } else { duty.clamp(-1.0, 1.0) };
             self.advance_row(row, t0, t1, duty);
         }
+        self.supply.step(commands, 0.0, self.tick);
         self.time = t1;
     }
 
-    /// The parameters of row `r`'s valve (those of its pin `(0, r)`).
-    fn valve_model(&self, r: usize) -> &PinModel {
-        &self.models[r * self.cols]
-    }
-
-    /// PWM comparator output of row `r`'s valve at time `t` for duty magnitude `d`.
-    fn comparator(&self, r: usize, t: f64, d: f64) -> bool {
-        let period = self.valve_model(r).pwm_period;
-        d >= 1.0 || carrier_phase(t, period) < d * period - EVENT_EPS
-    }
-
-    /// Time of the next PWM edge of row `r`'s valve after `t`, if any.
-    fn next_pwm_edge(&self, r: usize, t: f64, d: f64) -> Option<f64> {
-        let period = self.valve_model(r).pwm_period;
-        let start = t - carrier_phase(t, period);
-        if self.pwm_high[r] {
-            (d < 1.0).then(|| (start + d * period).max(t))
-        } else {
-            (d > 0.0).then_some(start + period)
-        }
-    }
-
+    /// Advance row `r` from `t0` to `t1` under `duty`: sub-steps of the tick, each split at
+    /// the valve's PWM edges and coil switches.
     fn advance_row(&mut self, r: usize, t0: f64, t1: f64, duty: f64) {
-        if duty > 0.0 {
-            self.direction[r] = 1.0;
-        } else if duty < 0.0 {
-            self.direction[r] = -1.0;
-        }
-        let d = duty.abs();
-        let level = self.comparator(r, t0, d);
-        if level != self.pwm_high[r] {
-            self.pwm_high[r] = level;
-            self.last_edge[r] = t0;
-        }
+        let d = self.valves[r].command(t0, duty);
         let h = (t1 - t0) / self.substeps as f64;
         let mut t = t0;
         for k in 1..=self.substeps {
             let sub_end = if k == self.substeps { t1 } else { t0 + k as f64 * h };
             while t < sub_end - EVENT_EPS {
-                let edge = self.next_pwm_edge(r, t, d);
-                let switch = self.pending_switch(r);
+                let valve = &self.valves[r];
+                let edge = valve.next_pwm_edge(t, d);
+                let switch = valve.pending_switch();
                 let mut te = sub_end;
                 if let Some(e) = edge {
                     te = te.min(e);
@@ -484,12 +409,12 @@ impl Twin {
                     self.integrate_row(r, t, te);
                 }
                 t = te;
+                let valve = &mut self.valves[r];
                 if edge.is_some_and(|e| e <= t + EVENT_EPS) {
-                    self.pwm_high[r] = !self.pwm_high[r];
-                    self.last_edge[r] = t;
+                    valve.toggle_pwm(t);
                 }
-                if self.pending_switch(r).is_some_and(|s| s <= t + EVENT_EPS) {
-                    self.spool_driven[r] = self.pwm_high[r];
+                if valve.pending_switch().is_some_and(|s| s <= t + EVENT_EPS) {
+                    valve.follow_pwm();
                 }
             }
             t = sub_end;
@@ -499,7 +424,7 @@ impl Twin {
             let v = self.truth.velocity_m_per_s[i];
             self.truth.p2_pa[i] = self.models[i].top_pressure(self.truth.p1_pa[i], v);
             self.truth.contact_force_n[i] = self.envs[i].force(y, v, t1);
-            self.truth.spool_opening[i] = self.spool_lift[r];
+            self.truth.spool_opening[i] = self.valves[r].lift;
         }
     }
 
@@ -522,183 +447,25 @@ impl Twin {
         self.adapter_open[i] = open;
     }
 
-    /// When the spool drive of row `r`'s valve will follow the PWM level, if it differs.
-    fn pending_switch(&self, r: usize) -> Option<f64> {
-        let m = self.valve_model(r);
-        if self.pwm_high[r] == self.spool_driven[r] {
-            return None;
-        }
-        let delay = if self.pwm_high[r] {
-            m.opening_delay
-        } else {
-            m.closing_delay
-        };
-        Some(self.last_edge[r] + delay)
-    }
-
-    /// Flows from row `r`'s valve into its pins at pressures `p1` (one per column; only open
-    /// adapters take flow), written into `flows`. One open pin takes the valve's flow directly;
-    /// several share the row channel, whose pressure balances the valve against the adapters.
-    fn row_flows(&mut self, r: usize, lift: f64, p1: &[f64], flows: &mut [f64]) {
-        let cols = self.cols;
-        let base = r * cols;
-        let dir = self.direction[r];
-        let open = (0..cols).filter(|&j| self.adapter_open[base + j]).count();
-        flows.fill(0.0);
-        if open == 0 {
-            return;
-        }
-        let valve = &self.models[base];
-        if open == 1 {
-            let j = (0..cols).find(|&j| self.adapter_open[base + j]).unwrap_or(0);
-            flows[j] = valve.valve_flow(p1[j], lift, dir);
-            self.row_pressure[r] = p1[j];
-            return;
-        }
-        // Σ flows through the open adapters = valve flow: f(p) is strictly decreasing in p.
-        let g = self.adapter_conductance;
-        let (mut lo, mut hi) = (valve.sink.min(valve.supply) - 1e5, valve.supply.max(valve.sink) + 1e5);
-        for j in 0..cols {
-            if self.adapter_open[base + j] {
-                lo = lo.min(p1[j] - 1e5);
-                hi = hi.max(p1[j] + 1e5);
-            }
-        }
-        let balance = |p: f64| {
-            let mut out = 0.0;
-            for j in 0..cols {
-                if self.adapter_open[base + j] {
-                    out += g * (p - p1[j]);
-                }
-            }
-            valve.valve_flow(p, lift, dir) - out
-        };
-        let mut p = self.row_pressure[r].clamp(lo, hi);
-        // Safeguarded Newton: a Newton step inside the bracket, else bisection.
-        let scale = g * open as f64 * (hi - lo);
-        for _ in 0..60 {
-            let f = balance(p);
-            if f.abs() <= 1e-12 * scale {
-                break;
-            }
-            if f > 0.0 {
-                lo = p;
-            } else {
-                hi = p;
-            }
-            let slope = valve.valve_flow_slope(p, lift, dir) - g * open as f64;
-            let newton = p - f / slope;
-            p = if newton >= lo && newton <= hi {
-                newton
-            } else {
-                0.5 * (lo + hi)
-            };
-            if hi - lo < 1e-9 {
-                break;
-            }
-        }
-        self.row_pressure[r] = p;
-        for j in 0..cols {
-            if self.adapter_open[base + j] {
-                flows[j] = g * (p - p1[j]);
-            }
-        }
-    }
-
-    /// Integrate row `r`'s pins from `ta` to `tb` with no valve event in between (one RK4
-    /// step; the spool lift is exact; the row channel is solved at every stage).
+    /// Integrate row `r`'s pins from `ta` to `tb`, no valve event in between.
     fn integrate_row(&mut self, r: usize, ta: f64, tb: f64) {
-        let cols = self.cols;
-        let base = r * cols;
+        let span = r * self.cols..(r + 1) * self.cols;
+        let valve = &self.valves[r];
+        let drive = ValveDrive {
+            direction: valve.direction,
+            supply: self.supply.pressure(),
+        };
+        let row = Row {
+            models: &self.models[span.clone()],
+            envs: &self.envs[span.clone()],
+            adapter_open: &self.adapter_open[span.clone()],
+            p1: &mut self.truth.p1_pa[span.clone()],
+            height: &mut self.truth.height_m[span.clone()],
+            velocity: &mut self.truth.velocity_m_per_s[span],
+        };
         let h = tb - ta;
-        let (tau, x0) = (self.valve_model(r).tau_spool, self.spool_lift[r]);
-        let target = if self.spool_driven[r] { 1.0 } else { 0.0 };
-        let lift_at = |dt: f64| target + (x0 - target) * (-dt / tau).exp();
-        // Per pin: [p1, y, v] at the start, then the stage derivatives k1..k4 as (dp1, dy, dv).
-        let mut scratch = std::mem::take(&mut self.scratch);
-        let mut p_stage = std::mem::take(&mut self.stage_p1);
-        let mut q_stage = std::mem::take(&mut self.stage_flow);
-        for (j, s) in scratch.iter_mut().enumerate() {
-            let i = base + j;
-            s[0] = self.truth.p1_pa[i];
-            s[1] = self.truth.height_m[i];
-            s[2] = self.truth.velocity_m_per_s[i];
-        }
-        // Classical RK4: stage k evaluates at start + c_k·h·k_{k−1}.
-        for (stage, c) in [0.0, 0.5, 0.5, 1.0].into_iter().enumerate() {
-            let state = |s: &[f64; 15], n: usize| {
-                if stage == 0 {
-                    s[n]
-                } else {
-                    s[n] + c * h * s[3 * stage + n]
-                }
-            };
-            for (j, s) in scratch.iter().enumerate() {
-                p_stage[j] = state(s, 0);
-            }
-            self.row_flows(r, lift_at(c * h), &p_stage, &mut q_stage);
-            for j in 0..cols {
-                let i = base + j;
-                let (p1, y, v) = (state(&scratch[j], 0), state(&scratch[j], 1), state(&scratch[j], 2));
-                let input = Inputs {
-                    valve_flow: q_stage[j],
-                    adapter_open: self.adapter_open[i],
-                    external_force: self.envs[i].force(y, v, ta + c * h),
-                };
-                let d = self.models[i].derivatives(p1, y, v, &input);
-                let k = 3 + 3 * stage;
-                scratch[j][k] = d.dp1;
-                scratch[j][k + 1] = d.dy;
-                scratch[j][k + 2] = d.dv;
-            }
-        }
-        for (j, s) in scratch.iter().enumerate() {
-            let i = base + j;
-            let m = &self.models[i];
-            let sixth = h / 6.0;
-            let combine = |n: usize| s[n] + sixth * (s[3 + n] + 2.0 * s[6 + n] + 2.0 * s[9 + n] + s[12 + n]);
-            let (mut p1n, mut yn, mut vn) = (combine(0), combine(1), combine(2));
-            // End stops are inelastic: the pin stops where it meets them.
-            if yn <= 0.0 {
-                yn = 0.0;
-                vn = vn.max(0.0);
-            } else if yn >= m.stroke {
-                yn = m.stroke;
-                vn = vn.min(0.0);
-            }
-            p1n = p1n.max(m.vapour);
-            self.truth.p1_pa[i] = p1n;
-            self.truth.height_m[i] = yn;
-            self.truth.velocity_m_per_s[i] = vn;
-        }
-        self.scratch = scratch;
-        self.stage_p1 = p_stage;
-        self.stage_flow = q_stage;
-        self.spool_lift[r] = lift_at(h);
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_row_channel_conserves_flow() {
-        let file = DeviceFile::from_toml_str(include_str!("../../../devices/gt-5x5.toml"), "gt").unwrap();
-        let mut twin = Twin::new(&file, 1, 3, 0).unwrap();
-        let mut flows = [0.0; 3];
-        for (lift, dir) in [(0.0, 1.0), (0.8, 1.0), (1.0, -1.0)] {
-            twin.direction[0] = dir;
-            twin.row_flows(0, lift, &[94e3, 85e3, 70e3], &mut flows);
-            let total: f64 = flows.iter().sum();
-            let valve = twin.models[0].valve_flow(twin.row_pressure[0], lift, dir);
-            assert!(
-                (total - valve).abs() <= 1e-9 * valve.abs().max(1e-9),
-                "{flows:?} vs valve {valve}"
-            );
-            if lift == 0.0 {
-                assert!(flows[0] < 0.0 && flows[2] > 0.0, "{flows:?}");
-            }
-        }
+        self.channels.integrate(r, row, drive, ta, h, |dt| valve.lift_after(dt));
+        let lift = self.valves[r].lift_after(h);
+        self.valves[r].lift = lift;
     }
 }

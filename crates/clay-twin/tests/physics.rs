@@ -6,14 +6,11 @@ use clay_twin::{Environment, Profile, Twin};
 use proptest::prelude::*;
 
 fn device() -> DeviceFile {
-    DeviceFile::from_toml_str(include_str!("../../../devices/gt-5x5.toml"), "gt-5x5").unwrap()
+    DeviceFile::gt_5x5()
 }
 
 fn commands(duty: f64, open: bool) -> Commands {
-    Commands {
-        row_duty: vec![duty],
-        column_open: vec![open],
-    }
+    Commands::rows_and_columns(vec![duty], vec![open])
 }
 
 /// A random open-loop experiment: segments of constant duty, adapter state and finger force.
@@ -60,7 +57,7 @@ proptest! {
                 // hydraulic stiffness k = A1²/C.
                 let k_sealed = m.a1 * m.a1 / m.c1_sealed;
                 let hammer = fastest * (m.mass * k_sealed).sqrt();
-                let ceiling = m.supply + (2.0 * max_force + m.mass * m.gravity + hammer) / m.a1;
+                let ceiling = twin.supply().pressure() + (2.0 * max_force + m.mass * m.gravity + hammer) / m.a1;
                 prop_assert!(p1 >= m.vapour && p1 <= ceiling, "p1 {p1} outside [{}, {ceiling}]", m.vapour);
                 prop_assert!(sensors.heights_m[0].is_finite());
             }
@@ -78,7 +75,7 @@ fn end_stops_hold_the_pin_inside_the_stroke() {
     assert_eq!(t.height_m[0], twin.models()[0].stroke);
     assert!(t.velocity_m_per_s[0] <= 0.0);
     // Against the top stop the bottom chamber fills to the supply pressure.
-    assert!((t.p1_pa[0] - twin.models()[0].supply).abs() < 1e3, "p1 {}", t.p1_pa[0]);
+    assert!((t.p1_pa[0] - twin.supply().pressure()).abs() < 1e3, "p1 {}", t.p1_pa[0]);
     for _ in 0..3000 {
         twin.step(&commands(-1.0, true));
     }
@@ -109,10 +106,7 @@ fn the_same_seed_gives_the_same_sensor_stream() {
         let mut out = Vec::new();
         for k in 0..500 {
             let duty = if k < 250 { 0.6 } else { -0.3 };
-            twin.step(&Commands {
-                row_duty: vec![duty, 0.4, -0.2],
-                column_open: vec![true],
-            });
+            twin.step(&Commands::rows_and_columns(vec![duty, 0.4, -0.2], vec![true]));
             twin.sense(&mut s);
             out.extend(s.heights_m.iter().map(|h| h.to_bits()));
         }
@@ -143,10 +137,7 @@ fn bad_arguments_are_errors_not_panics() {
 }
 
 fn array_commands(duty: &[f64], open: &[bool]) -> Commands {
-    Commands {
-        row_duty: duty.to_vec(),
-        column_open: open.to_vec(),
-    }
+    Commands::rows_and_columns(duty.to_vec(), open.to_vec())
 }
 
 #[test]

@@ -1,15 +1,30 @@
-//! One pin's physics: the resolved parameters and the right-hand side of its equations.
+//! One pin's physics: the resolved parameters and the right-hand side of its equations. The
+//! twin integrates this model; the extended Kalman filter of the cell level uses the same
+//! parameters (of the nominal pin) in its reduced model, so the two cannot drift apart.
+//!
+//! The supply pressure is not a parameter of the pin: it is an input (the supply line's
+//! pressure at this instant), so that a dynamic supply line feeds every pin.
 //!
 //! States integrated here: bottom-chamber pressure `p1`, height `y`, velocity `v`. The spool
 //! opening `xv` is solved in closed form by the caller (eq. 4.10 between switching events) and
 //! enters as an input. The top chamber is quasi-static (eq. 4.34, `C2 ≈ 0`): its pressure `p2`
 //! follows algebraically from the flow through the top port (eq. 4.5, 4.12).
 
-use clay_core::params::DeviceFile;
-use clay_core::PinCoord;
+use crate::io::PinCoord;
+use crate::params::DeviceFile;
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg64;
+
+/// The per-pin values that differ between pins, resolved (spread and overrides applied).
+struct Resolved {
+    supply_cd: f64,
+    sink_cd: f64,
+    coulomb: f64,
+    viscous: f64,
+    leakage: f64,
+    opening_delay: f64,
+}
 
 /// Parameters of one pin, in SI units, with the derived flow gains precomputed.
 #[derive(Debug, Clone, PartialEq)]
@@ -37,8 +52,6 @@ pub struct PinModel {
     pub c1_sealed: f64,
     /// Leakage past the piston, m³/(Pa·s).
     pub leakage: f64,
-    /// Supply pressure, Pa.
-    pub supply: f64,
     /// Return pressure on the top chamber, Pa.
     pub ret: f64,
     /// Sink pressure, Pa.
@@ -95,6 +108,24 @@ pub fn orifice(dp: f64, laminar: f64) -> f64 {
 }
 
 impl PinModel {
+    /// The nominal pin of a device file: no spread, no override (what a model-based estimator
+    /// assumes of every pin).
+    pub fn nominal(file: &DeviceFile) -> Self {
+        let p = &file.pin;
+        let v = &file.valve;
+        Self::build(
+            file,
+            Resolved {
+                supply_cd: v.supply_discharge_coeff,
+                sink_cd: v.sink_discharge_coeff,
+                coulomb: p.coulomb_friction_n,
+                viscous: p.viscous_damping_n_s_per_m,
+                leakage: p.leakage_m3_per_pa_s,
+                opening_delay: v.opening_delay_s,
+            },
+        )
+    }
+
     /// The nominal pin of a device file, with the spread and the override of pin `coord`.
     pub fn for_pin(file: &DeviceFile, coord: PinCoord) -> Self {
         let p = &file.pin;
@@ -124,7 +155,32 @@ impl PinModel {
             leakage = o.leakage_m3_per_pa_s.unwrap_or(leakage);
             opening_delay = o.opening_delay_s.unwrap_or(opening_delay);
         }
+        Self::build(
+            file,
+            Resolved {
+                supply_cd,
+                sink_cd,
+                coulomb,
+                viscous,
+                leakage,
+                opening_delay,
+            },
+        )
+    }
+
+    fn build(file: &DeviceFile, r: Resolved) -> Self {
+        let p = &file.pin;
+        let v = &file.valve;
+        let period = 1.0 / v.pwm_frequency_hz;
         let root = (2.0 / file.fluid.density_kg_per_m3).sqrt();
+        let Resolved {
+            supply_cd,
+            sink_cd,
+            coulomb,
+            viscous,
+            leakage,
+            opening_delay,
+        } = r;
         Self {
             stroke: p.stroke_m,
             mass: p.mass_kg,
@@ -138,7 +194,6 @@ impl PinModel {
             c1_sealed: p.chamber_volume_m3
                 * (1.0 / file.fluid.bulk_modulus_pa + 1.0 / file.adapter.sealed_bulk_modulus_pa),
             leakage,
-            supply: file.supply.supply_pressure_pa,
             ret: file.supply.return_pressure_pa,
             sink: file.supply.sink_pressure_pa,
             vapour: file.fluid.vapour_pressure_pa,
@@ -175,12 +230,13 @@ impl PinModel {
     }
 
     /// Flow through this pin's row valve into a channel at pressure `p`, m³/s, at spool lift
-    /// `lift` with the source selected by `direction` (+1 supply, −1 sink).
+    /// `lift` with the source selected by `direction` (+1 the supply line at `supply` Pa, −1
+    /// the sink).
     #[inline]
-    pub fn valve_flow(&self, p: f64, lift: f64, direction: f64) -> f64 {
+    pub fn valve_flow(&self, supply: f64, p: f64, lift: f64, direction: f64) -> f64 {
         let area = self.open_fraction(lift);
         if direction >= 0.0 {
-            self.k_supply * area * orifice(self.supply - p, self.laminar)
+            self.k_supply * area * orifice(supply - p, self.laminar)
         } else {
             -self.k_sink * area * orifice(p - self.sink, self.laminar)
         }
@@ -188,13 +244,9 @@ impl PinModel {
 
     /// Derivative of [`PinModel::valve_flow`] with respect to the channel pressure (≤ 0).
     #[inline]
-    pub fn valve_flow_slope(&self, p: f64, lift: f64, direction: f64) -> f64 {
+    pub fn valve_flow_slope(&self, supply: f64, p: f64, lift: f64, direction: f64) -> f64 {
         let area = self.open_fraction(lift);
-        let dp = if direction >= 0.0 {
-            self.supply - p
-        } else {
-            p - self.sink
-        };
+        let dp = if direction >= 0.0 { supply - p } else { p - self.sink };
         let l2 = self.laminar * self.laminar;
         let slope = (0.5 * dp * dp + l2) / (dp * dp + l2).powf(1.25);
         -(if direction >= 0.0 { self.k_supply } else { self.k_sink }) * area * slope

@@ -1,5 +1,6 @@
-//! The device interface the loop talks to, and the simulated device over the twin.
+//! The simulated device: the physics twin behind the [`Device`] trait.
 
+use super::{Device, DeviceError, Simulated};
 use clay_core::{Commands, PinCoord, Sensors};
 use clay_twin::{Environment, Truth, Twin, TwinError};
 use crossbeam_queue::ArrayQueue;
@@ -7,28 +8,6 @@ use std::sync::Arc;
 
 /// How many environment changes can wait for the loop at once.
 const ENVIRONMENT_QUEUE_CAPACITY: usize = 1024;
-
-/// A device: something with pins that can be read and commanded once per tick.
-///
-/// Implementations must not allocate or block in `read`, `write` or `advance`.
-pub trait Device: Send {
-    /// Number of row valves.
-    fn rows(&self) -> usize;
-    /// Number of column valves.
-    fn cols(&self) -> usize;
-    /// Sample the sensors into `out` (sized by [`Sensors::new`] for `rows * cols` pins).
-    fn read(&mut self, out: &mut Sensors);
-    /// Apply the commands to the valves.
-    fn write(&mut self, commands: &Commands);
-    /// Let one period pass under the last commands. A simulated device integrates its physics
-    /// over it; hardware does nothing (time passes by itself and the loop's clock waits).
-    fn advance(&mut self, period_s: f64);
-    /// The true state, where the device knows it (a simulation); `None` for hardware.
-    /// Only the recorder looks at it: controllers never do.
-    fn truth(&self) -> Option<&Truth> {
-        None
-    }
-}
 
 /// Environment changes for a running [`SimDevice`]: checked on the caller's thread, installed
 /// by the loop at the start of its next `advance`, and the replaced environments handed back
@@ -84,21 +63,6 @@ impl SimDevice {
             environments,
         }
     }
-
-    /// A handle that changes environments from any thread, also while the loop runs.
-    pub fn environment_sender(&self) -> EnvironmentSender {
-        self.environments.clone()
-    }
-
-    /// The twin, for setting environments and reading parameters.
-    pub fn twin(&self) -> &Twin {
-        &self.twin
-    }
-
-    /// The twin, mutably.
-    pub fn twin_mut(&mut self) -> &mut Twin {
-        &mut self.twin
-    }
 }
 
 /// A clone has its own environment queue (changes sent to one do not reach the other).
@@ -117,12 +81,24 @@ impl Device for SimDevice {
         self.twin.cols()
     }
 
-    fn read(&mut self, out: &mut Sensors) {
-        self.twin.sense(out);
+    /// The twin needs no preparation.
+    fn start(&mut self) -> Result<(), DeviceError> {
+        Ok(())
     }
 
-    fn write(&mut self, commands: &Commands) {
+    /// The twin keeps its state; the loop's last commands were already sent.
+    fn stop(&mut self) -> Result<(), DeviceError> {
+        Ok(())
+    }
+
+    fn read(&mut self, out: &mut Sensors) -> Result<(), DeviceError> {
+        self.twin.sense(out);
+        Ok(())
+    }
+
+    fn write(&mut self, commands: &Commands) -> Result<(), DeviceError> {
         self.commands.copy_from(commands);
+        Ok(())
     }
 
     fn advance(&mut self, period_s: f64) {
@@ -141,7 +117,33 @@ impl Device for SimDevice {
         }
     }
 
-    fn truth(&self) -> Option<&Truth> {
-        Some(self.twin.truth())
+    fn as_simulated(&self) -> Option<&dyn Simulated> {
+        Some(self)
+    }
+
+    fn as_simulated_mut(&mut self) -> Option<&mut dyn Simulated> {
+        Some(self)
+    }
+}
+
+impl Simulated for SimDevice {
+    fn truth(&self) -> &Truth {
+        self.twin.truth()
+    }
+
+    fn twin(&self) -> &Twin {
+        &self.twin
+    }
+
+    fn twin_mut(&mut self) -> &mut Twin {
+        &mut self.twin
+    }
+
+    fn environment_sender(&self) -> EnvironmentSender {
+        self.environments.clone()
+    }
+
+    fn set_environment(&mut self, coord: PinCoord, env: Environment) -> Result<(), String> {
+        self.twin.set_environment(coord, env).map_err(|e| e.to_string())
     }
 }

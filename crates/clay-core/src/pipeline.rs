@@ -1,0 +1,289 @@
+//! The tick pipeline: an ordered list of stages run every tick, then the supervisor.
+//!
+//! A tick: every stage in registration order reads the sensors and the [`Signals`] earlier
+//! stages published, publishes its own, writes its part of the [`Commands`] and its recorded
+//! channels; the [`Supervisor`] then checks the commands; finally the commands actually sent
+//! are noted in the signals for the next tick's estimators. The standard order is
+//! estimate → surface → (haptic) → control → (supply) → supervisor
+//! ([`Pipeline::for_device`]). A new stage is a type implementing [`Stage`] in its own module
+//! plus one [`Pipeline::push`]; a new level's commands are one variant of [`Command`] and one
+//! [`Route`] impl here.
+//!
+//! Commands reach the stages of their level: [`Command::Cell`] goes to every stage whose
+//! `Stage::Command` is [`CellCommand`], and so on. Loop-wide commands become [`LoopEvent`]s
+//! that every stage hears. A command no stage takes is [`Rejected::Unsupported`].
+
+use crate::cell::control::ControlStage;
+use crate::cell::estimate::EstimateStage;
+use crate::cell::feedforward::duty_lines;
+use crate::cell::open_loop::OpenLoop;
+use crate::cell::{CellCommand, EstimateCommand};
+use crate::io::{Commands, Sensors};
+use crate::params::DeviceFile;
+use crate::stage::{Channel, Channels, LoopEvent, NoCommand, Rejected, Signals, Stage, Tick};
+use crate::supervisor::Supervisor;
+use crate::surface::{RefreshSettings, SurfaceCommand, SurfaceStage};
+use std::any::Any;
+
+/// A message from the API level to the loop. It crosses the lock-free command queue, so it
+/// stays `Copy` and allocation-free.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Command {
+    /// Every level idle, every row valve closed (the columns as they are).
+    StopAll,
+    /// The device was put at rest: restart every estimate from the next measured heights.
+    Reset,
+    /// A command of the cell level's estimate stage.
+    Estimate(EstimateCommand),
+    /// A command of the cell level's control stage.
+    Cell(CellCommand),
+    /// A command of the surface level.
+    Surface(SurfaceCommand),
+}
+
+/// How [`Command`] finds the commands of one level: `Some` for that level's variant.
+pub trait Route<C> {
+    /// This command as a command of level `C`, if it is one.
+    fn route(&self) -> Option<&C>;
+}
+
+impl Route<NoCommand> for Command {
+    fn route(&self) -> Option<&NoCommand> {
+        None
+    }
+}
+
+impl Route<EstimateCommand> for Command {
+    fn route(&self) -> Option<&EstimateCommand> {
+        match self {
+            Command::Estimate(c) => Some(c),
+            _ => None,
+        }
+    }
+}
+
+impl Route<CellCommand> for Command {
+    fn route(&self) -> Option<&CellCommand> {
+        match self {
+            Command::Cell(c) => Some(c),
+            _ => None,
+        }
+    }
+}
+
+impl Route<SurfaceCommand> for Command {
+    fn route(&self) -> Option<&SurfaceCommand> {
+        match self {
+            Command::Surface(c) => Some(c),
+            _ => None,
+        }
+    }
+}
+
+/// A stage with its command type erased, as the pipeline holds it.
+trait PipelineStage: Send {
+    fn route(&mut self, command: &Command) -> Option<Result<(), Rejected>>;
+    fn on_event(&mut self, event: LoopEvent);
+    fn update(&mut self, tick: &mut Tick<'_>);
+    fn busy(&self) -> bool;
+    fn as_any(&self) -> &dyn Any;
+}
+
+impl<S> PipelineStage for S
+where
+    S: Stage + 'static,
+    Command: Route<S::Command>,
+{
+    fn route(&mut self, command: &Command) -> Option<Result<(), Rejected>> {
+        let own: Option<&S::Command> = command.route();
+        own.map(|c| self.accept(c))
+    }
+
+    fn on_event(&mut self, event: LoopEvent) {
+        Stage::on_event(self, event)
+    }
+
+    fn update(&mut self, tick: &mut Tick<'_>) {
+        Stage::update(self, tick)
+    }
+
+    fn busy(&self) -> bool {
+        Stage::busy(self)
+    }
+
+    fn as_any(&self) -> &dyn Any {
+        self
+    }
+}
+
+/// The ordered stages of one loop, their channels and signals, and the supervisor.
+pub struct Pipeline {
+    rows: usize,
+    cols: usize,
+    stages: Vec<Box<dyn PipelineStage>>,
+    channels: Channels,
+    signals: Signals,
+    supervisor: Supervisor,
+}
+
+impl Pipeline {
+    /// A pipeline with no stage for a `rows × cols` device (every tick sends what the
+    /// commands held before: build it up with [`Pipeline::push`]).
+    pub fn new(rows: usize, cols: usize) -> Self {
+        Self {
+            rows,
+            cols,
+            stages: Vec::new(),
+            channels: Channels::new(rows * cols),
+            signals: Signals::new(rows, cols),
+            supervisor: Supervisor::default(),
+        }
+    }
+
+    /// The standard stack of a device file: estimate → surface → control → supervisor, with
+    /// the file's estimators, observers, feed-forward lines and `[control]` settings. Pin `i`
+    /// takes the parameters of the device's pin `i`. The bindings, the tests and the
+    /// experiments all build their loop here.
+    pub fn for_device(file: &DeviceFile, rows: usize, cols: usize, dt: f64) -> Self {
+        let mut p = Self::new(rows, cols);
+        let pins = rows * cols;
+        let lines = duty_lines(file, pins);
+        let estimate = EstimateStage::for_device(file, pins, dt, &lines, p.channels_mut());
+        p.push(estimate);
+        let surface = SurfaceStage::new(
+            rows,
+            cols,
+            RefreshSettings::for_device(file, dt),
+            lines.clone(),
+            p.channels_mut(),
+        );
+        p.push(surface);
+        let control = ControlStage::new(rows, cols, &file.control, file.pin.stroke_m, lines, p.channels_mut());
+        p.push(control);
+        p
+    }
+
+    /// The cell level alone (estimate → control → supervisor): pins under per-pin control
+    /// with no surface level above them.
+    pub fn cell_only(file: &DeviceFile, rows: usize, cols: usize, dt: f64) -> Self {
+        let mut p = Self::new(rows, cols);
+        let pins = rows * cols;
+        let lines = duty_lines(file, pins);
+        let estimate = EstimateStage::for_device(file, pins, dt, &lines, p.channels_mut());
+        p.push(estimate);
+        let control = ControlStage::new(rows, cols, &file.control, file.pin.stroke_m, lines, p.channels_mut());
+        p.push(control);
+        p
+    }
+
+    /// Raw duties straight to the valves (then the supervisor).
+    pub fn open_loop(rows: usize, cols: usize) -> Self {
+        let mut p = Self::new(rows, cols);
+        p.push(OpenLoop::new(rows, cols));
+        p
+    }
+
+    /// The channel registry, for building a stage that registers its channels (before the
+    /// stage is pushed).
+    pub fn channels_mut(&mut self) -> &mut Channels {
+        &mut self.channels
+    }
+
+    /// Append a stage: it runs after the stages already there, before the supervisor.
+    pub fn push<S>(&mut self, stage: S)
+    where
+        S: Stage + 'static,
+        Command: Route<S::Command>,
+    {
+        self.stages.push(Box::new(stage));
+    }
+
+    /// Rows of the device.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// Columns of the device.
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+
+    /// The first stage of type `S`, if there is one (for setup code and tests).
+    pub fn stage<S: 'static>(&self) -> Option<&S> {
+        self.stages.iter().find_map(|s| s.as_any().downcast_ref::<S>())
+    }
+
+    /// Take a command (between ticks, on the loop thread).
+    pub fn accept(&mut self, command: &Command) -> Result<(), Rejected> {
+        let event = match command {
+            Command::StopAll => Some(LoopEvent::StopAll),
+            Command::Reset => Some(LoopEvent::Reset),
+            _ => None,
+        };
+        if let Some(event) = event {
+            for s in &mut self.stages {
+                s.on_event(event);
+            }
+            return Ok(());
+        }
+        if let Command::Cell(CellCommand::RowDuty { .. } | CellCommand::ColumnOpen { .. } | CellCommand::Track { .. }) =
+            command
+        {
+            for s in &mut self.stages {
+                s.on_event(LoopEvent::DirectControl);
+            }
+        }
+        // Every stage of the level hears it; the first refusal is the answer.
+        let (mut taken, mut refusal) = (false, None);
+        for s in &mut self.stages {
+            if let Some(result) = s.route(command) {
+                taken = true;
+                if let Err(e) = result {
+                    refusal.get_or_insert(e);
+                }
+            }
+        }
+        match (taken, refusal) {
+            (false, _) => Err(Rejected::Unsupported),
+            (true, Some(e)) => Err(e),
+            (true, None) => Ok(()),
+        }
+    }
+
+    /// One tick: every stage in order, then the supervisor. Returns whether the supervisor
+    /// had to replace the commands by the safe state. Allocation-free.
+    pub fn update(&mut self, sensors: &Sensors, out: &mut Commands) -> bool {
+        for stage in &mut self.stages {
+            let mut tick = Tick {
+                sensors,
+                signals: &mut self.signals,
+                channels: &mut self.channels,
+                commands: out,
+            };
+            stage.update(&mut tick);
+        }
+        let fault = self.supervisor.check(out);
+        self.signals.note_applied(out);
+        fault
+    }
+
+    /// The recorded channels, in registration order.
+    pub fn channels(&self) -> &[Channel] {
+        self.channels.as_slice()
+    }
+
+    /// The signals the stages published on the last tick.
+    pub fn signals(&self) -> &Signals {
+        &self.signals
+    }
+
+    /// Whether a stage is in the middle of a task the API level may wait for.
+    pub fn busy(&self) -> bool {
+        self.stages.iter().any(|s| s.busy())
+    }
+
+    /// Ticks the supervisor made safe.
+    pub fn faults(&self) -> u64 {
+        self.supervisor.faults()
+    }
+}

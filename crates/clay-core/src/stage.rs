@@ -1,0 +1,228 @@
+//! The vocabulary every control level shares: the [`Stage`] trait the tick pipeline runs, the
+//! typed [`Signals`] stages publish to each other, the recorded [`Channels`] with their
+//! handles, loop-wide [`LoopEvent`]s and the [`Rejected`] error.
+//!
+//! This module is a leaf: it imports no level. Each level defines its own command type in its
+//! own module; the pipeline (`crate::pipeline`) routes a command to the stages of its level.
+//! See `docs/architecture.md` for one tick through the pipeline.
+
+use crate::io::{Commands, Sensors};
+
+/// Why a stage refused a command.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum Rejected {
+    /// The index is outside the device.
+    #[error("index {index} is outside 0..{len}")]
+    OutOfBounds {
+        /// The index given.
+        index: usize,
+        /// How many there are.
+        len: usize,
+    },
+    /// No stage of the pipeline takes this kind of command (its level is not in the loop, or
+    /// this stage does not implement that command).
+    #[error("no stage of this loop takes this command")]
+    Unsupported,
+    /// The value is NaN, infinite or outside its range.
+    #[error("{what} = {value} is not allowed; it must be finite and in [{min}, {max}]")]
+    OutOfRange {
+        /// What the value is, with its unit.
+        what: &'static str,
+        /// The value given.
+        value: f64,
+        /// Smallest allowed.
+        min: f64,
+        /// Largest allowed.
+        max: f64,
+    },
+}
+
+/// `value` if it is finite and in `[min, max]`, else the rejection that names `what`.
+pub fn finite_in(what: &'static str, value: f64, min: f64, max: f64) -> Result<f64, Rejected> {
+    if value.is_finite() && (min..=max).contains(&value) {
+        Ok(value)
+    } else {
+        Err(Rejected::OutOfRange { what, value, min, max })
+    }
+}
+
+/// `index` if it is below `len`, else the rejection that says so.
+pub fn check_index(index: usize, len: usize) -> Result<usize, Rejected> {
+    if index < len {
+        Ok(index)
+    } else {
+        Err(Rejected::OutOfBounds { index, len })
+    }
+}
+
+/// Events every stage hears, whatever its level.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LoopEvent {
+    /// Stop everything: every level idle, every row valve closed.
+    StopAll,
+    /// The device was put at rest at new heights: restart every estimate from the next
+    /// measured heights.
+    Reset,
+    /// A command of the cell level took direct control of valves or pins (raw duty, column
+    /// state, a tracked pin): a higher level's task on the surface is over.
+    DirectControl,
+}
+
+/// The command type of a stage that takes none.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NoCommand {}
+
+/// A named per-pin signal, recorded every tick and shown in the telemetry.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Channel {
+    /// Column name in recordings, with its unit.
+    pub name: String,
+    /// One value per pin.
+    pub values: Vec<f64>,
+}
+
+/// Handle of a registered channel: an index, so that no tick looks a name up.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ChannelHandle(usize);
+
+/// The recorded per-pin channels of a pipeline, registered once when the stages are built.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Channels {
+    pins: usize,
+    channels: Vec<Channel>,
+}
+
+impl Channels {
+    /// An empty registry for `pins` pins.
+    pub fn new(pins: usize) -> Self {
+        Self {
+            pins,
+            channels: Vec::new(),
+        }
+    }
+
+    /// Register a channel of `name` (with its unit), every pin starting at `initial`.
+    pub fn register(&mut self, name: impl Into<String>, initial: f64) -> ChannelHandle {
+        self.channels.push(Channel {
+            name: name.into(),
+            values: vec![initial; self.pins],
+        });
+        ChannelHandle(self.channels.len() - 1)
+    }
+
+    /// The values of a channel.
+    pub fn get(&self, handle: ChannelHandle) -> &[f64] {
+        &self.channels[handle.0].values
+    }
+
+    /// The values of a channel, to write.
+    pub fn get_mut(&mut self, handle: ChannelHandle) -> &mut [f64] {
+        &mut self.channels[handle.0].values
+    }
+
+    /// Every channel, in registration order.
+    pub fn as_slice(&self) -> &[Channel] {
+        &self.channels
+    }
+
+    /// The handle of the channel called `name`, if any (for setup code, never in a tick).
+    pub fn find(&self, name: &str) -> Option<ChannelHandle> {
+        self.channels.iter().position(|c| c.name == name).map(ChannelHandle)
+    }
+}
+
+/// Typed per-tick signals that stages publish for the stages after them. Sized once; every
+/// tick overwrites them in place.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Signals {
+    /// Rows of the device.
+    pub rows: usize,
+    /// Columns of the device.
+    pub cols: usize,
+    /// The duty each pin got from the valves on the last tick: its row's duty if its column
+    /// was open, 0 if sealed (the commands finally sent, after every stage and the supervisor).
+    pub applied_duty: Vec<f64>,
+    /// Whether each pin's column was open on the last tick.
+    pub connected: Vec<bool>,
+    /// The velocity estimate the controllers use, m/s (published by the estimate stage).
+    pub velocity: Vec<f64>,
+    /// Force of the environment on each pin from the preferred force observer, N, positive
+    /// pushing down (published by the estimate stage).
+    pub force: Vec<f64>,
+    /// Whether [`Signals::force`] is valid on each pin.
+    pub force_valid: Vec<bool>,
+    /// Pins of the hot area (published by the surface stage).
+    pub hot: Vec<bool>,
+    /// The surface's target height of each pin, m; NaN where no shape is shown.
+    pub display_target: Vec<f64>,
+    /// Whether a stage already wrote this tick's row duties and column states and owns them
+    /// (the surface while it refreshes, holds a shape or serves a hot area): the cell
+    /// controllers after it leave them alone.
+    pub valves_owned: bool,
+}
+
+impl Signals {
+    /// Signals of a `rows × cols` device, every pin at rest and connected.
+    pub fn new(rows: usize, cols: usize) -> Self {
+        let pins = rows * cols;
+        Self {
+            rows,
+            cols,
+            applied_duty: vec![0.0; pins],
+            connected: vec![true; pins],
+            velocity: vec![0.0; pins],
+            force: vec![0.0; pins],
+            force_valid: vec![false; pins],
+            hot: vec![false; pins],
+            display_target: vec![f64::NAN; pins],
+            valves_owned: false,
+        }
+    }
+
+    /// Note the commands finally sent this tick, for the next tick's estimators. No allocation.
+    pub fn note_applied(&mut self, commands: &Commands) {
+        let cols = self.cols;
+        for (i, (applied, connected)) in self.applied_duty.iter_mut().zip(&mut self.connected).enumerate() {
+            let open = commands.column_open.get(i % cols).copied().unwrap_or(false);
+            *applied = if open {
+                commands.row_duty.get(i / cols).copied().unwrap_or(0.0)
+            } else {
+                0.0
+            };
+            *connected = open;
+        }
+    }
+}
+
+/// What a stage sees and writes in one tick.
+pub struct Tick<'a> {
+    /// This tick's sensors.
+    pub sensors: &'a Sensors,
+    /// What earlier stages published this tick (and the applied commands of the last one).
+    pub signals: &'a mut Signals,
+    /// The recorded channels; a stage writes those it registered.
+    pub channels: &'a mut Channels,
+    /// This tick's commands, written stage by stage.
+    pub commands: &'a mut Commands,
+}
+
+/// One stage of the tick pipeline. `update` runs every tick and must not allocate, lock,
+/// block or panic.
+pub trait Stage: Send {
+    /// The commands of this stage's level ([`NoCommand`] if it takes none).
+    type Command: Copy + 'static;
+    /// Short name, for errors and docs.
+    fn name(&self) -> &'static str;
+    /// Take a command of this stage's level (between ticks, on the loop thread). A stage that
+    /// does not implement one of its level's commands says [`Rejected::Unsupported`].
+    fn accept(&mut self, command: &Self::Command) -> Result<(), Rejected>;
+    /// Hear a loop-wide event.
+    fn on_event(&mut self, _event: LoopEvent) {}
+    /// This tick: read the sensors and earlier stages' signals, publish, write commands.
+    fn update(&mut self, tick: &mut Tick<'_>);
+    /// Whether the stage is in the middle of a task (a surface refresh) that the API level may
+    /// want to wait for.
+    fn busy(&self) -> bool {
+        false
+    }
+}

@@ -1,0 +1,284 @@
+//! The hot-area processor (thesis 7.3.2): finds the pins a finger pushes on a displayed
+//! surface, opens their columns and serves them, and releases them when the touch is over.
+//!
+//! A pin that reached its target counts as touched when its smoothed height is more than the
+//! tolerance below the target and sinking faster than 10 mm/s, for 5 ticks in a row. While a
+//! hot area is active, each row valve serves the most pushed hot pin of its row and holds it
+//! at the shape (the haptic level will shape this response); the area is released when every
+//! hot pin has been back within 70 % of the tolerance for 100 ms.
+
+use super::{dead_band_offset, RefreshSettings};
+use crate::cell::feedforward::DutyLine;
+use crate::io::Commands;
+
+/// Sinking speed that marks a touch, m/s.
+const SINK_RATE: f64 = 0.01;
+/// Ticks a pin must look pushed before it is taken as touched.
+const PUSHED_TICKS: u32 = 5;
+/// How long a hot area must be calm before it is released, s.
+const CALM_S: f64 = 0.1;
+
+/// The state of the hot-area processor, per pin.
+#[derive(Debug, Clone)]
+pub struct HotArea {
+    /// Exponential average of the measured heights (τ ≈ 10 ticks): touches and settling are
+    /// judged on it, not on single quantised, noisy samples.
+    pub(super) smoothed: Vec<f64>,
+    /// Its value one tick earlier.
+    smoothed_last: Vec<f64>,
+    /// Exponential average (τ ≈ 20 ticks) of the smoothed height's rate of change, m/s: a touch
+    /// sinks a pin at ≥ 10 mm/s, the sensor noise and the leak drift do not.
+    sink_rate: Vec<f64>,
+    /// Ticks each pin has looked pushed.
+    pushed_ticks: Vec<u32>,
+    /// Pins that reached their target in this refresh: only they can be judged touched.
+    pub(super) settled_pin: Vec<bool>,
+    /// Pins in the hot area.
+    pub(super) hot: Vec<bool>,
+    /// Ticks since the hot area last looked untouched.
+    calm_ticks: u64,
+    /// Hot areas detected.
+    pub(super) touches: u64,
+}
+
+impl HotArea {
+    /// A processor for `pins` pins, nothing touched.
+    pub fn new(pins: usize) -> Self {
+        Self {
+            smoothed: vec![0.0; pins],
+            smoothed_last: vec![0.0; pins],
+            sink_rate: vec![0.0; pins],
+            pushed_ticks: vec![0; pins],
+            settled_pin: vec![false; pins],
+            hot: vec![false; pins],
+            calm_ticks: 0,
+            touches: 0,
+        }
+    }
+
+    /// Take this tick's measured heights into the smoothed heights and sink rates.
+    pub fn observe(&mut self, heights: &[f64], dt: f64) {
+        self.smoothed_last.copy_from_slice(&self.smoothed);
+        for (m, &h) in self.smoothed.iter_mut().zip(heights) {
+            *m += 0.1 * (h - *m);
+        }
+        for i in 0..self.sink_rate.len() {
+            let rate = (self.smoothed[i] - self.smoothed_last[i]) / dt;
+            self.sink_rate[i] += 0.05 * (rate - self.sink_rate[i]);
+        }
+    }
+
+    /// Forget every touch (a new refresh, a stop, direct control).
+    pub fn clear(&mut self) {
+        self.hot.fill(false);
+        self.pushed_ticks.fill(0);
+    }
+
+    /// Start a new hot area (counts a touch and restarts the calm timer).
+    pub fn begin(&mut self) {
+        self.touches += 1;
+        self.calm_ticks = 0;
+    }
+
+    /// How far pin `i` is pushed below its target, m (0 outside the hot area), for the centroid.
+    pub fn weight(&self, i: usize, target: f64) -> f64 {
+        if self.hot[i] {
+            (target - self.smoothed[i]).max(0.0)
+        } else {
+            0.0
+        }
+    }
+
+    /// Watch a displayed, idle surface for touches. Returns whether a hot area is (still)
+    /// active.
+    pub fn watch(&mut self, target: &[f64], tolerance: f64) -> bool {
+        let mut any = false;
+        for i in 0..target.len() {
+            let below = target[i] - self.smoothed[i];
+            let sinking = self.sink_rate[i] < -SINK_RATE;
+            if below > tolerance && (sinking || self.hot[i]) {
+                self.pushed_ticks[i] = self.pushed_ticks[i].saturating_add(1);
+            } else if below <= 0.7 * tolerance {
+                self.pushed_ticks[i] = 0;
+            }
+            if self.pushed_ticks[i] >= PUSHED_TICKS && !self.hot[i] && self.settled_pin[i] {
+                self.hot[i] = true;
+            }
+            any |= self.hot[i];
+        }
+        any
+    }
+
+    /// During a refresh: whether a settled pin of the columns `done` (already refreshed and
+    /// sealed) is being pushed; such pins join the hot area.
+    pub fn touched_in(&mut self, done: &[usize], rows: usize, cols: usize, target: &[f64], tolerance: f64) -> bool {
+        let mut touched = false;
+        for &c in done {
+            for r in 0..rows {
+                let i = r * cols + c;
+                let below = target[i] - self.smoothed[i];
+                let sinking = self.sink_rate[i] < -SINK_RATE;
+                if self.settled_pin[i] && below > tolerance && sinking {
+                    self.pushed_ticks[i] = self.pushed_ticks[i].saturating_add(1);
+                    if self.pushed_ticks[i] >= PUSHED_TICKS {
+                        self.hot[i] = true;
+                        touched = true;
+                    }
+                } else {
+                    self.pushed_ticks[i] = 0;
+                }
+            }
+        }
+        touched
+    }
+
+    /// Open the hot columns (into `open`) and hold their pins at the shape: each row valve
+    /// serves the most pushed hot pin of its row. Returns `true` when the touch has been over
+    /// for [`CALM_S`]: the area is then released (nothing hot, every column sealed, valves
+    /// closed).
+    pub fn hold(
+        &mut self,
+        heights: &[f64],
+        target: &[f64],
+        lines: &[DutyLine],
+        s: &RefreshSettings,
+        open: &mut [bool],
+        out: &mut Commands,
+    ) -> bool {
+        let cols = open.len();
+        let rows = out.row_duty.len();
+        open.fill(false);
+        for i in 0..self.hot.len() {
+            if self.hot[i] {
+                open[i % cols] = true;
+            }
+        }
+        let mut calm = true;
+        for r in 0..rows {
+            let mut lead = None;
+            let mut worst = 0.0;
+            for c in 0..cols {
+                let i = r * cols + c;
+                if self.hot[i] && (target[i] - self.smoothed[i]).abs() >= worst {
+                    worst = (target[i] - self.smoothed[i]).abs();
+                    lead = Some(i);
+                }
+            }
+            // Every open pin of the row shares its channel: stop lifting once any of them
+            // would be lifted past its own target.
+            let overfull = (0..cols).any(|c| {
+                let i = r * cols + c;
+                open[c] && self.smoothed[i] - target[i] > 0.5 * s.tolerance_m
+            });
+            out.row_duty[r] = match lead {
+                Some(i) => {
+                    let error = target[i] - heights[i];
+                    let offset = dead_band_offset(error, &lines[i]);
+                    let u = s.kp * error + if error.abs() > 0.5 * s.tolerance_m { offset } else { 0.0 };
+                    let u = u.clamp(-s.duty_limit, s.duty_limit);
+                    if u > 0.0 && overfull {
+                        0.0
+                    } else {
+                        u
+                    }
+                }
+                None => 0.0,
+            };
+            if worst > 0.7 * s.tolerance_m {
+                calm = false;
+            }
+        }
+        self.calm_ticks = if calm { self.calm_ticks + 1 } else { 0 };
+        if self.calm_ticks as f64 * s.dt >= CALM_S {
+            self.clear();
+            open.fill(false);
+            out.row_duty.fill(0.0);
+            self.calm_ticks = 0;
+            return true;
+        }
+        false
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cell::feedforward::THESIS_DUTY_LINE;
+
+    fn settings() -> RefreshSettings {
+        RefreshSettings {
+            tolerance_m: 0.5e-3,
+            kp: 150.0,
+            kp_column: 450.0,
+            duty_limit: 0.9,
+            switching_s: 0.01,
+            timeout_s: 1.0,
+            dt: 1e-3,
+            stroke_m: 0.048,
+        }
+    }
+
+    /// Feed `ticks` ticks of heights from `height(k)` to the processor.
+    fn feed(area: &mut HotArea, ticks: usize, height: impl Fn(usize) -> [f64; 2]) {
+        for k in 0..ticks {
+            area.observe(&height(k), 1e-3);
+        }
+    }
+
+    #[test]
+    fn a_fast_push_on_a_settled_pin_is_a_touch_and_noise_is_not() {
+        let target = [0.02, 0.02];
+        let mut area = HotArea::new(2);
+        area.settled_pin.fill(true);
+        feed(&mut area, 500, |_| target);
+        // Pin 0 pushed down at 20 mm/s; pin 1 dithers by one sensor count.
+        let mut hot = false;
+        for k in 0..100 {
+            let h0 = (0.02 - 0.02 * k as f64 * 1e-3).max(0.015);
+            let h1 = 0.02 + if k % 2 == 0 { 0.25e-3 } else { 0.0 };
+            area.observe(&[h0, h1], 1e-3);
+            hot |= area.watch(&target, 0.5e-3);
+        }
+        assert!(hot && area.hot[0], "the pushed pin is taken as touched");
+        assert!(!area.hot[1], "one sensor count of noise is no touch");
+        assert!(area.weight(0, target[0]) > 1e-3);
+        assert_eq!(area.weight(1, target[1]), 0.0);
+    }
+
+    #[test]
+    fn an_unsettled_pin_is_never_touched() {
+        let target = [0.02, 0.02];
+        let mut area = HotArea::new(2);
+        feed(&mut area, 500, |_| target);
+        for k in 0..100 {
+            let h = (0.02 - 0.02 * k as f64 * 1e-3).max(0.015);
+            area.observe(&[h, h], 1e-3);
+            assert!(!area.watch(&target, 0.5e-3));
+        }
+    }
+
+    #[test]
+    fn holding_serves_the_hot_column_and_releases_when_calm() {
+        let s = settings();
+        let target = [0.02, 0.02];
+        let mut area = HotArea::new(2);
+        area.hot[1] = true;
+        feed(&mut area, 200, |_| [0.02, 0.015]);
+        let mut out = Commands::safe(1, 2);
+        let mut open = [false; 2];
+        let lines = [THESIS_DUTY_LINE; 2];
+        assert!(!area.hold(&[0.02, 0.015], &target, &lines, &s, &mut open, &mut out));
+        assert_eq!(open, [false, true], "only the hot column opens");
+        assert!(
+            out.row_duty[0] > 0.5,
+            "the row lifts the pushed pin: {}",
+            out.row_duty[0]
+        );
+        // Back at the shape: released after 100 ms of calm.
+        feed(&mut area, 200, |_| target);
+        let released = (0..200).any(|_| area.hold(&target, &target, &lines, &s, &mut open, &mut out));
+        assert!(released);
+        assert_eq!(open, [false, false]);
+        assert!(area.hot.iter().all(|&h| !h));
+    }
+}

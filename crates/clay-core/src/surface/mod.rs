@@ -1,0 +1,388 @@
+//! The surface level: showing a whole shape through the matrix drive (thesis 7.3).
+//!
+//! Row valves drive rows; column valves open or seal whole columns. A refresh therefore works
+//! column group by column group: open the group's adapters, drive every row to the group's
+//! targets, and seal before moving on ([`refresh`]). On a displayed surface the hot-area
+//! processor ([`hot_area`]) finds a touch and serves the touched pins.
+//!
+//! * [`Schedule::ColumnByColumn`] — the thesis' method: one column at a time under P control
+//!   (eq. 3.14); settled when every pin of the column is within ±0.5 mm for 50 ms; seal, wait
+//!   for the adapters, open the next column, wait again.
+//! * [`Schedule::Grouped`] — ours, within the same valve constraints: columns whose pins agree
+//!   row by row are refreshed together, the P law adds the pin's dead-band offset, a group is
+//!   done when its pins are within tolerance for 10 ms, sealing one group and opening the next
+//!   is one command, and a final check pass redoes any column left outside the tolerance.
+//!
+//! Safety: targets are checked against the stroke; a column is open only while its rows are
+//! under control or their valves are closed (duty 0 during every switch); a refresh that does
+//! not settle within its time-out moves on with the pins where they are. While the surface
+//! shows a shape, refreshes it or serves a hot area it owns the valves
+//! ([`crate::stage::Signals::valves_owned`]); otherwise the cell level's commands pass.
+
+pub mod hot_area;
+pub mod refresh;
+
+use crate::cell::feedforward::DutyLine;
+use crate::params::DeviceFile;
+use crate::stage::{check_index, finite_in, ChannelHandle, Channels, LoopEvent, Rejected, Stage, Tick};
+use hot_area::HotArea;
+use refresh::{Phase, Refresh};
+
+/// Commands of the surface level.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SurfaceCommand {
+    /// The target height of one pin, m (taken by the next `Refresh`).
+    DisplayTarget {
+        /// Pin index (row-major).
+        pin: usize,
+        /// Height, m.
+        height: f64,
+    },
+    /// Start a surface refresh to the display targets with a schedule.
+    Refresh {
+        /// How the columns are scheduled.
+        schedule: Schedule,
+    },
+}
+
+/// How a refresh schedules the columns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Schedule {
+    /// The thesis' column-by-column method.
+    ColumnByColumn = 0,
+    /// Agreeing columns together, dead-band-compensated P, pipelined switching.
+    Grouped = 1,
+}
+
+/// Settings of the refresh and of the hot-area processor's hold.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RefreshSettings {
+    /// Settling tolerance, m (±0.5 mm in the thesis).
+    pub tolerance_m: f64,
+    /// P gain of the grouped schedule, duty per m.
+    pub kp: f64,
+    /// P gain of the thesis' column-by-column schedule, duty per m.
+    pub kp_column: f64,
+    /// Duty limit.
+    pub duty_limit: f64,
+    /// Adapter switching time to wait for, s.
+    pub switching_s: f64,
+    /// Give up on a group after this long, s.
+    pub timeout_s: f64,
+    /// Loop period, s.
+    pub dt: f64,
+    /// Stroke, m.
+    pub stroke_m: f64,
+}
+
+impl RefreshSettings {
+    /// The settings of a device file's `[control]` section, at loop period `dt`.
+    pub fn for_device(file: &DeviceFile, dt: f64) -> Self {
+        let k = &file.control;
+        Self {
+            tolerance_m: k.refresh_tolerance_m,
+            kp: k.refresh_kp_per_m,
+            kp_column: k.column_refresh_kp_per_m,
+            duty_limit: k.duty_limit,
+            switching_s: file.adapter.switching_time_s,
+            timeout_s: k.refresh_timeout_s,
+            dt,
+            stroke_m: file.pin.stroke_m,
+        }
+    }
+}
+
+/// Check one display target: a finite height within the stroke.
+pub fn check_display_target(height: f64, stroke_m: f64) -> Result<f64, Rejected> {
+    finite_in("display height (m)", height, 0.0, stroke_m)
+}
+
+/// The duty at which a pin starts to move towards an error of this sign (its dead band).
+fn dead_band_offset(error: f64, line: &DutyLine) -> f64 {
+    if error > 0.0 {
+        line.up_offset
+    } else {
+        -line.down_offset
+    }
+}
+
+/// The surface stage: the refresh and the hot-area processor over one shape.
+pub struct SurfaceStage {
+    rows: usize,
+    cols: usize,
+    settings: RefreshSettings,
+    lines: Vec<DutyLine>,
+    target: Vec<f64>,
+    open: Vec<bool>,
+    /// Whether a shape is on display (the hot-area processor watches it).
+    displayed: bool,
+    /// A refresh interrupted by a touch, resumed after it.
+    interrupted: bool,
+    refresh: Refresh,
+    hot_area: HotArea,
+    /// `display_target_m` (NaN when no shape is shown), `hot_area` (1 inside) and
+    /// `hot_area_weight_m` (how far each hot pin is pushed, for the centroid).
+    target_channel: ChannelHandle,
+    hot_channel: ChannelHandle,
+    weight_channel: ChannelHandle,
+}
+
+impl SurfaceStage {
+    /// A surface stage for a `rows × cols` device with the pins' duty lines.
+    pub fn new(
+        rows: usize,
+        cols: usize,
+        settings: RefreshSettings,
+        lines: Vec<DutyLine>,
+        channels: &mut Channels,
+    ) -> Self {
+        let pins = rows * cols;
+        Self {
+            rows,
+            cols,
+            settings,
+            lines,
+            target: vec![0.0; pins],
+            open: vec![false; cols],
+            displayed: false,
+            interrupted: false,
+            refresh: Refresh::new(cols),
+            hot_area: HotArea::new(pins),
+            target_channel: channels.register("display_target_m", f64::NAN),
+            hot_channel: channels.register("hot_area", 0.0),
+            weight_channel: channels.register("hot_area_weight_m", 0.0),
+        }
+    }
+
+    /// Hot areas detected since the stage started.
+    pub fn touches(&self) -> u64 {
+        self.hot_area.touches
+    }
+
+    /// Ticks the last completed refresh took.
+    pub fn last_refresh_ticks(&self) -> u64 {
+        self.refresh.last_refresh_ticks
+    }
+
+    /// Refreshes completed.
+    pub fn refreshes(&self) -> u64 {
+        self.refresh.refreshes
+    }
+
+    /// Publish the target, the hot area and its weights (channels and signals).
+    fn publish(&self, tick: &mut Tick<'_>) {
+        let showing = self.displayed || self.refresh.phase != Phase::Idle;
+        for i in 0..self.target.len() {
+            let target = if showing { self.target[i] } else { f64::NAN };
+            let hot = self.hot_area.hot[i];
+            tick.channels.get_mut(self.target_channel)[i] = target;
+            tick.channels.get_mut(self.hot_channel)[i] = if hot { 1.0 } else { 0.0 };
+            tick.channels.get_mut(self.weight_channel)[i] = self.hot_area.weight(i, self.target[i]);
+            tick.signals.display_target[i] = target;
+            tick.signals.hot[i] = hot;
+        }
+    }
+
+    /// Serve the hot area; when it is released, resume an interrupted refresh or go idle.
+    fn hold(&mut self, heights: &[f64], tick: &mut Tick<'_>) {
+        let out = &mut *tick.commands;
+        out.row_duty.fill(0.0);
+        let released = self
+            .hot_area
+            .hold(heights, &self.target, &self.lines, &self.settings, &mut self.open, out);
+        if released {
+            self.refresh.phase = if std::mem::take(&mut self.interrupted) {
+                Phase::Planning
+            } else {
+                Phase::Idle
+            };
+        }
+        out.column_open.copy_from_slice(&self.open);
+        tick.signals.valves_owned = true;
+    }
+}
+
+impl Stage for SurfaceStage {
+    type Command = SurfaceCommand;
+
+    fn name(&self) -> &'static str {
+        "surface"
+    }
+
+    fn accept(&mut self, command: &SurfaceCommand) -> Result<(), Rejected> {
+        match *command {
+            SurfaceCommand::DisplayTarget { pin, height } => {
+                let pin = check_index(pin, self.target.len())?;
+                self.target[pin] = check_display_target(height, self.settings.stroke_m)?;
+            }
+            SurfaceCommand::Refresh { schedule } => {
+                self.displayed = false;
+                self.hot_area.clear();
+                self.hot_area.settled_pin.fill(false);
+                self.open.fill(false);
+                self.refresh.request(schedule);
+            }
+        }
+        Ok(())
+    }
+
+    fn on_event(&mut self, event: LoopEvent) {
+        match event {
+            LoopEvent::StopAll => {
+                self.refresh.phase = Phase::Idle;
+                self.displayed = false;
+                self.hot_area.hot.fill(false);
+                self.open.fill(false);
+            }
+            // Direct control of valves or pins takes the surface off display.
+            LoopEvent::DirectControl => {
+                self.displayed = false;
+                self.hot_area.hot.fill(false);
+            }
+            LoopEvent::Reset => {}
+        }
+    }
+
+    fn update(&mut self, tick: &mut Tick<'_>) {
+        let sensors = tick.sensors;
+        let heights = &sensors.heights_m;
+        let s = self.settings;
+        tick.signals.valves_owned = false;
+        self.hot_area.observe(heights, s.dt);
+        self.publish(tick);
+        let phase = self.refresh.phase;
+        if phase == Phase::Idle && !self.displayed {
+            return;
+        }
+        if phase == Phase::Idle || phase == Phase::Hot {
+            if self.hot_area.watch(&self.target, s.tolerance_m) {
+                if phase != Phase::Hot {
+                    self.hot_area.begin();
+                    self.refresh.phase = Phase::Hot;
+                }
+                self.hold(heights, tick);
+                self.publish(tick);
+                return;
+            }
+            if phase == Phase::Idle {
+                // A shape on display holds: valves closed, every column sealed.
+                tick.commands.row_duty.fill(0.0);
+                tick.commands.column_open.fill(false);
+                tick.signals.valves_owned = true;
+                return;
+            }
+        }
+        if self.refresh.phase == Phase::Planning {
+            self.refresh.plan(&self.target, heights, self.rows, s.tolerance_m);
+            self.refresh.begin_group(&mut self.open);
+        }
+        // During a refresh, a touch on the columns already done halts it (thesis 7.3.2).
+        if self.refresh.phase != Phase::Opening {
+            let done = self.refresh.done_columns();
+            if self
+                .hot_area
+                .touched_in(done, self.rows, self.cols, &self.target, s.tolerance_m)
+            {
+                self.interrupted = true;
+                self.hot_area.touches += 1;
+                self.refresh.phase = Phase::Hot;
+                self.hold(heights, tick);
+                return;
+            }
+        }
+        let finished = self.refresh.step(
+            &s,
+            &self.target,
+            heights,
+            &self.hot_area.smoothed,
+            &self.lines,
+            &mut self.hot_area.settled_pin,
+            &mut self.open,
+            &mut tick.commands.row_duty,
+        );
+        if finished {
+            self.displayed = true;
+        }
+        tick.commands.column_open.copy_from_slice(&self.open);
+        tick.signals.valves_owned = true;
+    }
+
+    fn busy(&self) -> bool {
+        // A hot area is the user's, not a task to wait for.
+        !matches!(self.refresh.phase, Phase::Idle | Phase::Hot)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cell::feedforward::THESIS_DUTY_LINE;
+
+    fn settings() -> RefreshSettings {
+        RefreshSettings {
+            tolerance_m: 0.5e-3,
+            kp: 150.0,
+            kp_column: 450.0,
+            duty_limit: 0.9,
+            switching_s: 0.01,
+            timeout_s: 1.0,
+            dt: 1e-3,
+            stroke_m: 0.048,
+        }
+    }
+
+    #[test]
+    fn agreeing_columns_are_grouped_and_the_thesis_schedule_is_not() {
+        let mut r = Refresh::new(4);
+        // Columns 0 and 2 agree in every row, 1 and 3 too.
+        let target = [0.01, 0.02, 0.01, 0.02, 0.03, 0.04, 0.03, 0.04];
+        r.request(Schedule::Grouped);
+        r.plan(&target, &[0.0; 8], 2, 0.5e-3);
+        assert_eq!(r.groups, 2);
+        assert_eq!(&r.order[..], &[0, 2, 1, 3]);
+        r.request(Schedule::ColumnByColumn);
+        r.plan(&target, &[0.0; 8], 2, 0.5e-3);
+        assert_eq!(r.groups, 4);
+        // Present heights that differ split a group even when the targets agree.
+        r.request(Schedule::Grouped);
+        r.plan(&target, &[0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.0, 0.0], 2, 0.5e-3);
+        assert_eq!(r.groups, 3);
+    }
+
+    #[test]
+    fn bad_targets_are_rejected_and_a_refresh_is_busy_until_planned_and_done() {
+        let mut channels = Channels::new(2);
+        let mut s = SurfaceStage::new(1, 2, settings(), vec![THESIS_DUTY_LINE; 2], &mut channels);
+        assert!(s
+            .accept(&SurfaceCommand::DisplayTarget { pin: 2, height: 0.01 })
+            .is_err());
+        assert!(s
+            .accept(&SurfaceCommand::DisplayTarget { pin: 0, height: 0.1 })
+            .is_err());
+        let nan = SurfaceCommand::DisplayTarget {
+            pin: 0,
+            height: f64::NAN,
+        };
+        assert!(matches!(s.accept(&nan), Err(Rejected::OutOfRange { .. })));
+        assert!(!s.busy());
+        s.accept(&SurfaceCommand::Refresh {
+            schedule: Schedule::Grouped,
+        })
+        .unwrap();
+        assert!(s.busy());
+        assert_eq!(s.refresh.phase, Phase::Planning);
+    }
+
+    #[test]
+    fn a_column_schedule_seals_before_it_opens_the_next_column() {
+        let mut r = Refresh::new(2);
+        r.request(Schedule::ColumnByColumn);
+        r.plan(&[0.01, 0.02], &[0.0, 0.0], 1, 0.5e-3);
+        let mut open = [false; 2];
+        r.begin_group(&mut open);
+        assert_eq!((r.phase, open), (Phase::Opening, [true, false]));
+        r.group = 1;
+        r.begin_group(&mut open);
+        assert_eq!((r.phase, open), (Phase::Sealing, [false, false]));
+    }
+}

@@ -1,0 +1,263 @@
+//! The row channels of the matrix drive: row valve `r` feeds a channel shared by the pins of
+//! row `r` whose column adapters are open. The channel is a quasi-static node (its flows
+//! balance at every integration stage); the pins' `(p1, y, v)` are integrated with classical
+//! Runge–Kutta between valve events.
+
+use crate::environment::Environment;
+use clay_core::physics::{Inputs, PinModel};
+
+/// The pins of one row as the integrator sees them: parameters, environments, adapter states
+/// and the integrated states, each a slice over the row's columns.
+pub(crate) struct Row<'a> {
+    /// The row's pins; `models[0]` also carries the row valve's flow parameters.
+    pub models: &'a [PinModel],
+    /// Their environments.
+    pub envs: &'a [Environment],
+    /// Whether each pin's adapter is open.
+    pub adapter_open: &'a [bool],
+    /// Bottom-chamber pressures, Pa.
+    pub p1: &'a mut [f64],
+    /// Heights, m.
+    pub height: &'a mut [f64],
+    /// Velocities, m/s.
+    pub velocity: &'a mut [f64],
+}
+
+/// The valve's side of one integration step.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct ValveDrive {
+    /// Source selected: +1 supply, −1 sink.
+    pub direction: f64,
+    /// Supply-line pressure, Pa.
+    pub supply: f64,
+}
+
+/// The channels' pressures and the integrator's scratch, sized once for a row.
+#[derive(Debug, Clone)]
+pub(crate) struct RowChannels {
+    /// Hydraulic conductance of an open adapter, m³/(Pa·s).
+    conductance: f64,
+    /// Pressure of each row channel (warm start of its solve), Pa.
+    pub pressure: Vec<f64>,
+    /// Per pin of a row: the start state and four stage derivatives.
+    scratch: Vec<[f64; 15]>,
+    /// Stage pressures and flows of one row's pins.
+    stage_p1: Vec<f64>,
+    stage_flow: Vec<f64>,
+}
+
+impl RowChannels {
+    /// Channels for `rows` rows of `cols` pins with adapters of `conductance`.
+    pub fn new(rows: usize, cols: usize, conductance: f64) -> Self {
+        Self {
+            conductance,
+            pressure: vec![0.0; rows],
+            scratch: vec![[0.0; 15]; cols],
+            stage_p1: vec![0.0; cols],
+            stage_flow: vec![0.0; cols],
+        }
+    }
+
+    /// Flows from row `r`'s valve into its pins at pressures `p1` (only open adapters take
+    /// flow), written into `flows`. One open pin takes the valve's flow directly; several share
+    /// the row channel, whose pressure balances the valve against the adapters.
+    #[cfg(test)]
+    #[allow(clippy::too_many_arguments)]
+    pub fn flows(
+        &mut self,
+        r: usize,
+        valve: &PinModel,
+        drive: ValveDrive,
+        adapter_open: &[bool],
+        lift: f64,
+        p1: &[f64],
+        flows: &mut [f64],
+    ) {
+        row_flows(
+            &mut self.pressure[r],
+            self.conductance,
+            valve,
+            drive,
+            adapter_open,
+            lift,
+            p1,
+            flows,
+        );
+    }
+
+    /// Integrate row `r`'s pins over `h` s from `ta`, with no valve event in between (one RK4
+    /// step; the spool lift `lift_at(dt)` is exact; the row channel is solved at every stage).
+    pub fn integrate(
+        &mut self,
+        r: usize,
+        row: Row<'_>,
+        drive: ValveDrive,
+        ta: f64,
+        h: f64,
+        lift_at: impl Fn(f64) -> f64,
+    ) {
+        let cols = row.models.len();
+        let scratch = &mut self.scratch;
+        let (p_stage, q_stage) = (&mut self.stage_p1, &mut self.stage_flow);
+        // Per pin: [p1, y, v] at the start, then the stage derivatives k1..k4 as (dp1, dy, dv).
+        for (j, s) in scratch.iter_mut().enumerate() {
+            s[0] = row.p1[j];
+            s[1] = row.height[j];
+            s[2] = row.velocity[j];
+        }
+        // Classical RK4: stage k evaluates at start + c_k·h·k_{k−1}.
+        for (stage, c) in [0.0, 0.5, 0.5, 1.0].into_iter().enumerate() {
+            let state = |s: &[f64; 15], n: usize| {
+                if stage == 0 {
+                    s[n]
+                } else {
+                    s[n] + c * h * s[3 * stage + n]
+                }
+            };
+            for (j, s) in scratch.iter().enumerate() {
+                p_stage[j] = state(s, 0);
+            }
+            row_flows(
+                &mut self.pressure[r],
+                self.conductance,
+                &row.models[0],
+                drive,
+                row.adapter_open,
+                lift_at(c * h),
+                p_stage,
+                q_stage,
+            );
+            for j in 0..cols {
+                let (p1, y, v) = (state(&scratch[j], 0), state(&scratch[j], 1), state(&scratch[j], 2));
+                let input = Inputs {
+                    valve_flow: q_stage[j],
+                    adapter_open: row.adapter_open[j],
+                    external_force: row.envs[j].force(y, v, ta + c * h),
+                };
+                let d = row.models[j].derivatives(p1, y, v, &input);
+                let k = 3 + 3 * stage;
+                scratch[j][k] = d.dp1;
+                scratch[j][k + 1] = d.dy;
+                scratch[j][k + 2] = d.dv;
+            }
+        }
+        for (j, s) in scratch.iter().enumerate() {
+            let m = &row.models[j];
+            let sixth = h / 6.0;
+            let combine = |n: usize| s[n] + sixth * (s[3 + n] + 2.0 * s[6 + n] + 2.0 * s[9 + n] + s[12 + n]);
+            let (mut p1n, mut yn, mut vn) = (combine(0), combine(1), combine(2));
+            // End stops are inelastic: the pin stops where it meets them.
+            if yn <= 0.0 {
+                yn = 0.0;
+                vn = vn.max(0.0);
+            } else if yn >= m.stroke {
+                yn = m.stroke;
+                vn = vn.min(0.0);
+            }
+            p1n = p1n.max(m.vapour);
+            row.p1[j] = p1n;
+            row.height[j] = yn;
+            row.velocity[j] = vn;
+        }
+    }
+}
+
+/// The row channel's node solve (see [`RowChannels::flows`]); `pressure` is the channel's
+/// pressure, warm start in and solution out.
+#[allow(clippy::too_many_arguments)]
+fn row_flows(
+    pressure: &mut f64,
+    g: f64,
+    valve: &PinModel,
+    drive: ValveDrive,
+    adapter_open: &[bool],
+    lift: f64,
+    p1: &[f64],
+    flows: &mut [f64],
+) {
+    let cols = adapter_open.len();
+    let (dir, supply) = (drive.direction, drive.supply);
+    let open = adapter_open.iter().filter(|&&o| o).count();
+    flows.fill(0.0);
+    if open == 0 {
+        return;
+    }
+    if open == 1 {
+        let j = adapter_open.iter().position(|&o| o).unwrap_or(0);
+        flows[j] = valve.valve_flow(supply, p1[j], lift, dir);
+        *pressure = p1[j];
+        return;
+    }
+    // Σ flows through the open adapters = valve flow: f(p) is strictly decreasing in p.
+    let (mut lo, mut hi) = (valve.sink.min(supply) - 1e5, supply.max(valve.sink) + 1e5);
+    for j in 0..cols {
+        if adapter_open[j] {
+            lo = lo.min(p1[j] - 1e5);
+            hi = hi.max(p1[j] + 1e5);
+        }
+    }
+    let balance = |p: f64| {
+        let mut out = 0.0;
+        for j in 0..cols {
+            if adapter_open[j] {
+                out += g * (p - p1[j]);
+            }
+        }
+        valve.valve_flow(supply, p, lift, dir) - out
+    };
+    let mut p = pressure.clamp(lo, hi);
+    // Safeguarded Newton: a Newton step inside the bracket, else bisection.
+    let scale = g * open as f64 * (hi - lo);
+    for _ in 0..60 {
+        let f = balance(p);
+        if f.abs() <= 1e-12 * scale {
+            break;
+        }
+        if f > 0.0 {
+            lo = p;
+        } else {
+            hi = p;
+        }
+        let slope = valve.valve_flow_slope(supply, p, lift, dir) - g * open as f64;
+        let newton = p - f / slope;
+        p = if newton >= lo && newton <= hi {
+            newton
+        } else {
+            0.5 * (lo + hi)
+        };
+        if hi - lo < 1e-9 {
+            break;
+        }
+    }
+    *pressure = p;
+    for j in 0..cols {
+        if adapter_open[j] {
+            flows[j] = g * (p - p1[j]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clay_core::params::DeviceFile;
+
+    #[test]
+    fn the_row_channel_conserves_flow() {
+        let file = DeviceFile::gt_5x5();
+        let valve = PinModel::nominal(&file);
+        let supply = file.supply.supply_pressure_pa;
+        let mut channels = RowChannels::new(1, 3, file.adapter.conductance_m3_per_pa_s);
+        let mut flows = [0.0; 3];
+        for (lift, direction) in [(0.0, 1.0), (0.8, 1.0), (1.0, -1.0)] {
+            let drive = ValveDrive { direction, supply };
+            channels.flows(0, &valve, drive, &[true; 3], lift, &[94e3, 85e3, 70e3], &mut flows);
+            let total: f64 = flows.iter().sum();
+            let q = valve.valve_flow(supply, channels.pressure[0], lift, direction);
+            assert!((total - q).abs() <= 1e-9 * q.abs().max(1e-9), "{flows:?} vs valve {q}");
+            if lift == 0.0 {
+                assert!(flows[0] < 0.0 && flows[2] > 0.0, "{flows:?}");
+            }
+        }
+    }
+}

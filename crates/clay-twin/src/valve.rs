@@ -1,0 +1,128 @@
+//! A row valve: the 100 Hz PWM comparator, the coil's pull-in and drop-out delays (which make
+//! the dead band and the saturation), and the spool's first-order motion (eq. 4.10), solved in
+//! closed form between switching events. The twin integrates the hydraulics between the events
+//! this module schedules, so a PWM edge never falls inside an integration step.
+
+use clay_core::physics::PinModel;
+
+/// Events closer than this are the same event, s.
+pub(crate) const EVENT_EPS: f64 = 1e-12;
+
+/// Phase of the PWM carrier at time `t`, in [0, period). A time within [`EVENT_EPS`] of a
+/// period boundary is at the boundary, whatever the rounding of `t / period`.
+fn carrier_phase(t: f64, period: f64) -> f64 {
+    let phase = t - (t / period).floor() * period;
+    if phase >= period - EVENT_EPS || phase < EVENT_EPS {
+        0.0
+    } else {
+        phase
+    }
+}
+
+/// One row valve's parameters and state.
+#[derive(Debug, Clone)]
+pub(crate) struct RowValve {
+    pwm_period: f64,
+    opening_delay: f64,
+    closing_delay: f64,
+    tau_spool: f64,
+    /// Source selected: +1 supply, −1 sink.
+    pub direction: f64,
+    /// PWM comparator output.
+    pub pwm_high: bool,
+    /// Whether the coil currently holds the spool open (after the delays).
+    pub spool_driven: bool,
+    /// Time of the last PWM edge, s.
+    pub last_edge: f64,
+    /// Spool lift, 0 … 1.
+    pub lift: f64,
+}
+
+impl RowValve {
+    /// A closed valve with the valve parameters of `model` (the row's pin `(0, r)`).
+    pub fn new(model: &PinModel) -> Self {
+        Self {
+            pwm_period: model.pwm_period,
+            opening_delay: model.opening_delay,
+            closing_delay: model.closing_delay,
+            tau_spool: model.tau_spool,
+            direction: 1.0,
+            pwm_high: false,
+            spool_driven: false,
+            last_edge: 0.0,
+            lift: 0.0,
+        }
+    }
+
+    /// Closed and at rest at time `t`.
+    pub fn reset(&mut self, t: f64) {
+        self.pwm_high = false;
+        self.spool_driven = false;
+        self.last_edge = t;
+        self.lift = 0.0;
+    }
+
+    /// Take a new signed duty at the start of a tick at `t0`: select the source (a zero duty
+    /// keeps the last one) and set the comparator. Returns the duty magnitude.
+    pub fn command(&mut self, t0: f64, duty: f64) -> f64 {
+        if duty > 0.0 {
+            self.direction = 1.0;
+        } else if duty < 0.0 {
+            self.direction = -1.0;
+        }
+        let d = duty.abs();
+        let level = self.comparator(t0, d);
+        if level != self.pwm_high {
+            self.pwm_high = level;
+            self.last_edge = t0;
+        }
+        d
+    }
+
+    /// PWM comparator output at time `t` for duty magnitude `d`.
+    fn comparator(&self, t: f64, d: f64) -> bool {
+        d >= 1.0 || carrier_phase(t, self.pwm_period) < d * self.pwm_period - EVENT_EPS
+    }
+
+    /// Time of the next PWM edge after `t`, if any.
+    pub fn next_pwm_edge(&self, t: f64, d: f64) -> Option<f64> {
+        let period = self.pwm_period;
+        let start = t - carrier_phase(t, period);
+        if self.pwm_high {
+            (d < 1.0).then(|| (start + d * period).max(t))
+        } else {
+            (d > 0.0).then_some(start + period)
+        }
+    }
+
+    /// When the spool drive will follow the PWM level, if it differs (after the delay).
+    pub fn pending_switch(&self) -> Option<f64> {
+        if self.pwm_high == self.spool_driven {
+            return None;
+        }
+        let delay = if self.pwm_high {
+            self.opening_delay
+        } else {
+            self.closing_delay
+        };
+        Some(self.last_edge + delay)
+    }
+
+    /// Flip the PWM output at an edge at time `t`.
+    pub fn toggle_pwm(&mut self, t: f64) {
+        self.pwm_high = !self.pwm_high;
+        self.last_edge = t;
+    }
+
+    /// The coil's delay has passed: the spool drive follows the PWM level.
+    pub fn follow_pwm(&mut self) {
+        self.spool_driven = self.pwm_high;
+    }
+
+    /// The spool lift `dt` after the present (closed-form first-order motion towards the
+    /// driven end).
+    pub fn lift_after(&self, dt: f64) -> f64 {
+        let target = if self.spool_driven { 1.0 } else { 0.0 };
+        target + (self.lift - target) * (-dt / self.tau_spool).exp()
+    }
+}
