@@ -1,6 +1,8 @@
 """The browser UI, driven by Playwright in Debian's headless Chromium against a real
 ``dclay serve`` process: it loads cleanly, draws the 25 pins, follows a shape, shows a finger's
-contact and force, and downloads a valid STL. The screenshot is kept in out/test-artifacts/.
+contact and force, selects a pin by a click, stops everything, shows readable plots, the top
+view, the loop's health and the errors of uploads, and downloads a valid STL. Screenshots are
+kept in out/test-artifacts/.
 """
 
 from __future__ import annotations
@@ -36,23 +38,37 @@ def server():
 
 
 @pytest.fixture(scope="module")
-def page(server):
+def browser():
     if not os.path.exists(CHROMIUM):
         pytest.fail(f"{CHROMIUM} is missing: the setup installs Debian's chromium (apt-get install chromium)")
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
-        page = browser.new_page(viewport={"width": 1400, "height": 800}, accept_downloads=True,
-                                base_url=server.url.split("?")[0])
-        problems = []
-        page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
-        page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
-        page.goto(server.url)
-        page.wait_for_function("window.digitalClay && window.digitalClay.latest() !== null", timeout=30_000)
-        page.problems = problems
-        yield page
+        yield browser
         browser.close()
+
+
+def open_page(browser, url, before=None):
+    """A page of the UI at ``url``, loaded and showing telemetry; ``before(page)`` runs before it
+    loads (to route its traffic). ``page.problems`` collects console errors."""
+    page = browser.new_page(viewport={"width": 1400, "height": 800}, accept_downloads=True, base_url=url.split("?")[0])
+    problems = []
+    page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
+    page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+    if before is not None:
+        before(page)
+    page.goto(url)
+    page.wait_for_function("window.digitalClay && window.digitalClay.latest() !== null", timeout=30_000)
+    page.problems = problems
+    return page
+
+
+@pytest.fixture(scope="module")
+def page(server, browser):
+    page = open_page(browser, server.url)
+    yield page
+    page.close()
 
 
 def put_shape(page, heights_mm):
@@ -137,10 +153,17 @@ def test_save_shape_as_stl_downloads_a_valid_solid(page, tmp_path):
     page.select_option("#primitive", "sphere_cap")
     page.click("#show-primitive")
     page.wait_for_function("window.digitalClay.latest().target_mm[12] > 30", timeout=10_000)
-    mesh = trimesh.load(download(page, "#save-target", tmp_path / "shape.stl"))
+    path = download(page, "#save-target", tmp_path / "shape.stl")
+    mesh = trimesh.load(path)
     assert mesh.is_watertight and mesh.is_winding_consistent
     peak = page.evaluate("Math.max(...window.digitalClay.latest().target_mm)")
-    assert mesh.bounds[1][2] == pytest.approx(peak * 1e-3 + 0.002, abs=1e-5)  # top of the cap + base, m
+    assert mesh.bounds[1][2] == pytest.approx(peak + 2.0, abs=1e-2)  # top of the cap + base, mm
+    assert mesh.bounds[1][0] == pytest.approx(50.0, abs=1e-3)  # 5 pins at 10 mm: 50 mm, as a slicer reads it
+    assert b"units: mm" in path.read_bytes()[:80]
+    page.select_option("#save-units", "m")
+    metres = trimesh.load(download(page, "#save-target", tmp_path / "shape-m.stl"))
+    assert metres.bounds[1][0] == pytest.approx(0.05, abs=1e-6)
+    page.select_option("#save-units", "mm")
 
 
 def test_an_uploaded_image_becomes_the_shape(page, tmp_path):
@@ -164,6 +187,277 @@ def test_a_recording_is_started_stopped_and_downloaded_from_the_page(page, tmp_p
     page.wait_for_selector("#record-download:not([hidden])", timeout=10_000)
     recording = load_recording(download(page, "#record-download", tmp_path / "recording.parquet"))
     assert len(recording) > 200 and recording["sensor_height_m"].shape[1] == 25
+
+
+def latest(page, key=None):
+    frame = page.evaluate("window.digitalClay.latest()")
+    return frame if key is None else frame[key]
+
+
+def settle(page, heights_mm):
+    put_shape(page, heights_mm)
+    wait_rendered(page, np.asarray(heights_mm, dtype=float))
+    page.wait_for_function("!window.digitalClay.latest().busy", timeout=20_000)
+
+
+def shoot(page, name):
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / name))
+
+
+#: Smallest span of each plot's y axis, in the unit on the axis.
+MIN_SPANS = {"Height": ("mm", 2.0), "Velocity estimate": ("mm/s", 10.0), "Force": ("N", 0.5),
+             "Supply pressure": ("psi", 1.0)}
+
+
+def test_plots_have_labelled_ticks_units_and_sensible_spans(page):
+    settle(page, [20.0] * 25)  # every pin at rest: the sensor flickers by its 0.25 mm step
+    for pin in (1, 0):  # selecting another pin starts the plots afresh: only the pin at rest is on them
+        page.mouse.click(**page.evaluate(f"window.digitalClay.pinScreenPosition({pin})"))
+        page.wait_for_function(f"window.digitalClay.latest().pin.x === {pin}", timeout=10_000)
+    page.wait_for_timeout(2500)
+    axes = page.evaluate("window.digitalClay.plotAxes()")
+    assert [a["title"] for a in axes] == list(MIN_SPANS)
+    frame = latest(page)
+    for axis in axes:
+        unit, span = MIN_SPANS[axis["title"]]
+        assert axis["label"] == unit, axis
+        assert len(axis["ticks"]) >= 3, axis  # at least three labelled ticks
+        assert axis["max"] - axis["min"] >= span - 1e-9, axis
+    height = axes[0]
+    assert height["max"] - height["min"] <= 5.0  # a pin at rest is not blown up …
+    assert height["min"] <= frame["pin"]["height_mm"] <= height["max"]  # … and its data is on the plot
+    force = axes[2]
+    assert force["max"] - force["min"] <= 5.0, force  # not 0–100 N for forces near 0 N
+    shoot(page, "ui-plots.png")
+
+
+def test_a_click_selects_a_pin_without_pressing_it(page):
+    settle(page, [20.0] * 25)
+    page.mouse.click(**page.evaluate("window.digitalClay.pinScreenPosition(7)"))  # pin (2, 1)
+    page.wait_for_function("window.digitalClay.latest().pin.x === 2 && window.digitalClay.latest().pin.y === 1",
+                           timeout=10_000)
+    assert page.locator("#selected-pin").inner_text() == "(2, 1)"
+    for _ in range(5):
+        assert latest(page, "finger") is None and not any(latest(page, "contact"))
+        page.wait_for_timeout(200)
+    assert page.evaluate("window.digitalClay.outlinedPin()") == 7
+
+
+def test_the_selected_pin_is_outlined_and_keeps_its_colour(page):
+    settle(page, [20.0] * 25)
+    page.mouse.click(**page.evaluate("window.digitalClay.pinScreenPosition(12)"))
+    page.wait_for_function("window.digitalClay.latest().pin.x === 2 && window.digitalClay.latest().pin.y === 2",
+                           timeout=10_000)
+    page.wait_for_timeout(300)
+    # Heights and colours as drawn, read together (one frame).
+    heights, colours = page.evaluate("[window.digitalClay.renderedHeightsMm(), window.digitalClay.renderedColours()]")
+    heights = np.round(heights, 3)
+    same = [i for i in range(25) if i != 12 and heights[i] == heights[12]]
+    assert same and all(colours[i] == colours[12] for i in same), (colours, heights)  # no tint on the selected pin
+    assert page.evaluate("window.digitalClay.outlinedPin()") == 12
+
+
+def test_reset_view_brings_the_camera_back(page):
+    camera = page.evaluate("window.digitalClay.cameraView()")
+    start = page.evaluate("window.digitalClay.pinScreenPosition(0)")
+    box = page.locator("#view canvas").bounding_box()
+    corner = (box["x"] + 40, box["y"] + box["height"] - 40)  # empty floor: the drag orbits
+    page.mouse.move(*corner)
+    page.mouse.down()
+    page.mouse.move(corner[0] + 150, corner[1] - 40, steps=8)
+    page.mouse.up()
+    page.wait_for_timeout(300)
+    moved = page.evaluate("window.digitalClay.pinScreenPosition(0)")
+    assert abs(moved["x"] - start["x"]) + abs(moved["y"] - start["y"]) > 20
+    page.click("#reset-view")
+    page.wait_for_timeout(300)
+    assert page.evaluate("window.digitalClay.cameraView()") == pytest.approx(camera, abs=1e-6)
+
+
+def test_disabled_buttons_look_disabled(page):
+    stop, start = page.locator("#record-stop"), page.locator("#record-start")
+    assert stop.is_disabled() and start.is_enabled()
+    style = "e => { const s = getComputedStyle(e); return [Number(s.opacity), s.cursor]; }"
+    assert stop.evaluate(style)[0] < 0.6 and stop.evaluate(style)[1] == "not-allowed"
+    assert start.evaluate(style) == [1, "pointer"]
+
+
+def test_the_colour_legend_is_a_swatch_with_its_range(page):
+    legend = page.locator("#colour-legend")
+    bar = legend.locator(".swatch")
+    assert bar.count() == 1
+    gradient = bar.evaluate("e => getComputedStyle(e).backgroundImage")
+    assert "rgb(43, 76, 126)" in gradient and "rgb(242, 193, 78)" in gradient  # the view's low and high colours
+    assert "0 mm" in legend.inner_text() and "48 mm" in legend.inner_text()
+    page.select_option("#colour-by", "contact")
+    assert legend.locator(".swatch").first.evaluate("e => getComputedStyle(e).backgroundColor") == "rgb(255, 122, 26)"
+    assert "in contact" in legend.inner_text()
+    page.select_option("#colour-by", "height")
+
+
+def test_not_valid_is_explained_where_it_appears(page):
+    settle(page, [20.0] * 25)
+    page.select_option("#observer", "pio")
+    page.wait_for_function("window.digitalClay.latest().observer === 'pio' && !window.digitalClay.latest().pin.force_valid",
+                           timeout=10_000)
+    page.wait_for_timeout(200)
+    readout = page.locator("#readout")
+    assert "(not valid)" in readout.inner_text()
+    why = readout.locator(".why").inner_text()
+    assert why.startswith("not valid:") and "at rest" in why and "valve" in why
+    page.select_option("#observer", "ekf")
+    page.wait_for_function("window.digitalClay.latest().observer === 'ekf'", timeout=10_000)
+
+
+def test_stop_all_switches_off_and_shapes_are_refused_until_display_is_chosen(page):
+    settle(page, [20.0] * 25)
+    page.click("#stop-all")
+    page.wait_for_function("window.digitalClay.latest().mode === 'off'", timeout=10_000)
+    assert page.locator("#mode-off-hint").is_visible()
+    assert page.locator("#show-primitive").is_disabled() and page.locator("#image-file").is_disabled()
+    before = np.array(page.evaluate("window.digitalClay.renderedHeightsMm()"))
+    r = page.request.put("/api/shape", data=json.dumps({"heights_mm": [35.0] * 25}),
+                         headers={"content-type": "application/json"})
+    assert r.status == 409 and "switch the mode to 'display'" in r.json()["message"]
+    page.wait_for_timeout(1500)
+    after = np.array(page.evaluate("window.digitalClay.renderedHeightsMm()"))
+    assert np.max(np.abs(after - before)) < 1.0  # the pins did not move
+    assert latest(page, "mode") == "off"
+    shoot(page, "ui-off.png")
+    page.select_option("#mode", "display")
+    page.wait_for_function("window.digitalClay.latest().mode === 'display'", timeout=10_000)
+    assert page.locator("#show-primitive").is_enabled() and not page.locator("#mode-off-hint").is_visible()
+    page.keyboard.press("Escape")  # Esc stops everything too
+    page.wait_for_function("window.digitalClay.latest().mode === 'off'", timeout=10_000)
+    page.select_option("#mode", "display")
+    page.wait_for_function("window.digitalClay.latest().mode === 'display'", timeout=10_000)
+
+
+def test_an_upload_error_names_the_file_and_stays_until_dismissed(page):
+    page.set_input_files("#stl-file", files=[{"name": "broken-part.stl", "mimeType": "model/stl",
+                                              "buffer": b"solid nothing\nendsolid\n"}])
+    message = page.locator("#message")
+    message.wait_for(state="visible", timeout=10_000)
+    text = message.inner_text()
+    assert "broken-part.stl" in text and "holds no triangles" in text, text
+    assert "/tmp" not in text and "upload.stl" not in text and "400" not in text, text
+    assert page.locator("#stl-file").evaluate("e => e.value") == ""  # the refused file is not left named
+    shoot(page, "ui-upload-error.png")
+    page.wait_for_timeout(7000)
+    assert message.is_visible() and "broken-part.stl" in message.inner_text()  # still there
+    page.click("#message-close")
+    assert not message.is_visible()
+    # The browser logs the refused upload (400) as a console error: that one was asked for.
+    page.problems[:] = [p for p in page.problems if "status of 400" not in p]
+
+
+def test_library_shapes_take_their_options_and_the_refresh_schedule(page):
+    page.select_option("#primitive", "ramp")
+    page.fill("#param-low_mm", "10")
+    page.fill("#param-high_mm", "30")
+    page.select_option("#schedule", "column")
+    page.click("#show-primitive")
+    page.wait_for_function("window.digitalClay.latest().target_mm[4] === 30", timeout=10_000)
+    target = np.array(latest(page, "target_mm")).reshape(5, 5)
+    assert np.allclose(target[:, 0], 10.0) and np.allclose(target[:, 4], 30.0)
+    page.select_option("#schedule", "grouped")
+    page.select_option("#primitive", "sphere_cap")
+    labels = page.locator("#primitive-params label").all_inner_texts()
+    assert labels == ["peak", "base", "radius"] and page.input_value("#param-peak_mm") == "40"
+
+
+def test_one_pin_height_can_be_set(page):
+    settle(page, [10.0] * 25)
+    page.mouse.click(**page.evaluate("window.digitalClay.pinScreenPosition(3)"))  # pin (3, 0)
+    page.wait_for_function("window.digitalClay.latest().pin.x === 3", timeout=10_000)
+    page.fill("#pin-height", "30")
+    page.click("#set-pin")
+    page.wait_for_function("window.digitalClay.latest().target_mm[3] === 30", timeout=10_000)
+    target = np.array(latest(page, "target_mm"))
+    assert np.allclose(np.delete(target, 3), 10.0)
+
+
+def test_image_and_mesh_uploads_take_their_options(page, tmp_path):
+    picture = Image.new("L", (40, 40), 0)
+    picture.paste(255, (0, 20, 40, 40))  # bottom half white → the front rows
+    picture.save(tmp_path / "half.png")
+    page.fill("#image-low", "10")
+    page.fill("#image-high", "30")
+    page.check("#image-invert")
+    page.set_input_files("#image-file", str(tmp_path / "half.png"))
+    page.wait_for_function("window.digitalClay.latest().target_mm[0] === 10", timeout=10_000)
+    target = np.array(latest(page, "target_mm")).reshape(5, 5)
+    assert np.allclose(target[0], 10.0, atol=0.1) and np.allclose(target[4], 30.0, atol=0.1)
+    page.uncheck("#image-invert")
+    page.fill("#image-low", "0")
+    page.fill("#image-high", "48")
+    # A downloaded STL (mm) comes back as it was when read unfitted, less its 2 mm base.
+    shape = latest(page, "target_mm")
+    stl = download(page, "#save-target", tmp_path / "shape.stl")
+    page.uncheck("#stl-fit")
+    page.fill("#stl-offset", "-2")
+    put_shape(page, [5.0] * 25)
+    page.set_input_files("#stl-file", str(stl))
+    page.wait_for_function("window.digitalClay.latest().target_mm[0] !== 5", timeout=10_000)
+    assert np.allclose(latest(page, "target_mm"), shape, atol=1e-3)
+    page.fill("#stl-offset", "0")
+    page.check("#stl-fit")
+
+
+def test_the_top_view_shows_each_pins_height_in_mm(page):
+    settle(page, list(np.linspace(2.0, 40.0, 25)))
+    page.click("#toggle-view")
+    cells = page.locator("#topgrid .cell")
+    assert cells.count() == 25
+    page.wait_for_timeout(500)
+    assert cells.first.get_attribute("data-index") == "20"  # the back row (y = 4) on top, x from the left
+    frame = latest(page)
+    for i in (0, 12, 24):
+        shown = float(page.locator(f"#topgrid .cell[data-index='{i}'] .h").inner_text())
+        assert shown == pytest.approx(frame["heights_mm"][i], abs=0.6), i
+    assert "mm" in page.locator("#topview").inner_text()
+    page.locator("#topgrid .cell[data-index='6']").click()
+    page.wait_for_function("window.digitalClay.latest().pin.x === 1 && window.digitalClay.latest().pin.y === 1",
+                           timeout=10_000)
+    assert "selected" in page.locator("#topgrid .cell[data-index='6']").get_attribute("class")
+    shoot(page, "ui-top-view.png")
+    page.click("#toggle-view")
+    assert not page.locator("#topview").is_visible()
+
+
+def _with_loop(loop: dict):
+    """Route the page's WebSocket through the test, overriding the loop health of every frame."""
+    def route(page):
+        def handler(ws):
+            server = ws.connect_to_server()
+
+            def forward(message):
+                frame = json.loads(message)
+                if frame.get("type") == "telemetry":
+                    frame["loop"].update(loop)
+                ws.send(json.dumps(frame))
+            server.on_message(forward)
+        page.route_web_socket("**/api/ws*", handler)
+    return route
+
+
+def test_a_loop_that_falls_behind_shows_a_warning_with_its_counts(server, browser):
+    behind = open_page(browser, server.url, _with_loop({"behind": True, "rate_hz": 812.0, "skipped_recent": 940,
+                                                       "overruns_recent": 37, "window_s": 5.0}))
+    warning = behind.locator("#loop-warning")
+    warning.wait_for(state="visible", timeout=10_000)
+    text = warning.inner_text()
+    assert "falling behind" in text and "812 of 1000 Hz" in text and "940 skipped" in text and "37 late" in text
+    colour = behind.locator("#h-rate").evaluate("e => getComputedStyle(e).color")
+    assert colour == "rgb(255, 176, 32)", colour  # the counts turn amber
+    behind.locator("aside").first.evaluate("e => e.scrollTop = e.scrollHeight")
+    shoot(behind, "ui-loop-behind.png")
+    behind.close()
+    healthy = open_page(browser, server.url, _with_loop({"behind": False, "skipped_recent": 0, "overruns_recent": 0}))
+    healthy.wait_for_timeout(500)
+    assert not healthy.locator("#loop-warning").is_visible()
+    healthy.close()
 
 
 def test_screenshot_of_the_displayed_shape(page):
