@@ -436,7 +436,10 @@ function text(s: string): Text {
 }
 
 function setColourBy(by: ColourBy): void {
-  if (scene) scene.colourBy = by;
+  if (scene) {
+    scene.colourBy = by;
+    if (latest) scene.update(latest); // recolour now, not at the next frame
+  }
   const legend = $("colour-legend");
   const stroke = device?.stroke_mm ?? 48;
   switch (by) {
@@ -476,6 +479,7 @@ function exposeForTests(): void {
     renderedTargetsMm: () => scene?.renderedTargetsMm() ?? [],
     renderedColours: () => scene?.renderedColours() ?? [],
     outlinedPin: () => scene?.outlinedPin() ?? null,
+    cameraView: () => scene?.cameraView() ?? [],
     selectedPin: () => selected,
     plotAxes: () => plots?.axes() ?? [],
     latest: () => latest,

@@ -230,6 +230,11 @@ export class PinScene {
     return x + cols * y;
   }
 
+  /** The camera's position and the point it looks at, mm (for tests). */
+  cameraView(): number[] {
+    return [...this.camera.position.toArray(), ...this.controls.target.toArray()];
+  }
+
   /** Back to the starting camera. */
   resetView(): void {
     this.controls.reset();
