@@ -1,0 +1,60 @@
+"""The browser UI when its server goes away: a clear disconnected state (overlay, controls
+off, the link marked), reconnection with growing waits, and everything live again when a server
+is back on the same address. Its own server, so that stopping it spares the other tests'."""
+
+from __future__ import annotations
+
+import os
+from urllib.parse import urlparse
+
+import pytest
+
+from digital_clay.server import STATIC_DIR
+from digital_clay.server.process import ServerProcess
+from test_browser import ARTIFACTS, CHROMIUM, CHROMIUM_ARGS, open_page
+
+
+def test_a_stopped_server_shows_a_disconnected_state_and_the_page_reconnects():
+    if not (STATIC_DIR / "index.html").is_file():
+        pytest.fail(f"the UI is not built ({STATIC_DIR} has no index.html): run `make web`")
+    if not os.path.exists(CHROMIUM):
+        pytest.fail(f"{CHROMIUM} is missing: the setup installs Debian's chromium (apt-get install chromium)")
+    from playwright.sync_api import sync_playwright
+
+    server = ServerProcess().start()
+    port = urlparse(server.url).port
+    again = None
+    try:
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+            page = open_page(browser, server.url)
+            overlay = page.locator("#overlay")
+            assert not overlay.is_visible() and page.locator("#stop-all").is_enabled()
+
+            assert server.stop() == 0
+            overlay.wait_for(state="visible", timeout=15_000)
+            assert "Disconnected" in overlay.inner_text() and "Reconnecting in" in overlay.inner_text()
+            assert page.locator("#link").inner_text().startswith("disconnected")
+            for control in ("#stop-all", "#mode", "#show-primitive", "#record-start", "#image-file", "#pin-height"):
+                assert page.locator(control).is_disabled(), control
+            assert page.locator("body").get_attribute("class") == "offline"  # the view and the numbers dimmed
+            # Back-off: each failed attempt waits twice as long as the last.
+            page.wait_for_function("Number(document.getElementById('overlay').dataset.attempt) >= 3", timeout=30_000)
+            assert int(overlay.get_attribute("data-retry-ms")) >= 4000
+            ARTIFACTS.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(ARTIFACTS / "ui-disconnected.png"))
+
+            again = ServerProcess("--port", str(port)).start()  # the last --port wins
+            page.click("#reconnect-now")
+            page.wait_for_function("document.getElementById('link').textContent === 'connected'", timeout=30_000)
+            overlay.wait_for(state="hidden", timeout=5_000)
+            assert page.locator("#stop-all").is_enabled() and page.locator("#record-start").is_enabled()
+            seq = page.evaluate("window.digitalClay.latest().seq")
+            page.wait_for_function(f"window.digitalClay.latest().seq > {seq}", timeout=10_000)  # frames flow again
+            problems = [p for p in page.problems if "ERR_CONNECTION_REFUSED" not in p and "WebSocket" not in p]
+            assert problems == []
+            browser.close()
+    finally:
+        server.stop()
+        if again is not None:
+            again.stop()
