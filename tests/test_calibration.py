@@ -1,4 +1,4 @@
-"""The calibration table of DESIGN.md §4: every behaviour a single pin can show, measured on
+"""The calibration table (docs/calibration.md): every behaviour a single pin can show, measured on
 the twin with the thesis' protocol, printed beside the thesis value, within tolerance."""
 
 from digital_clay.experiments import calibration

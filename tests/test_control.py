@@ -47,7 +47,7 @@ def test_release_returns_to_open_loop(pin):
     (dict(displacement=0.01, velocity=0.01, seconds=1), TypeError, "exactly one"),
     (dict(displacement=0.01), TypeError, "seconds"),
     (dict(displacement=0.1, seconds=0.1), ValueError, "[0, 0.048]"),
-    (dict(velocity=5.0, seconds=0.1), ValueError, "±1 m/s"),
+    (dict(velocity=5.0, seconds=0.1), ValueError, "velocity target (m/s) = 5 is not allowed; it must be finite and in [-1, 1]"),
     (dict(displacement=[0.01, float("nan")]), ValueError, "finite"),
     (dict(displacement=0.01, seconds=0.1, estimator="magic"), ValueError, "known: difference"),
     (dict(displacement=0.01, seconds=0.1, kq=1), TypeError, "unknown gain"),

@@ -137,6 +137,12 @@ class Device:
         return self.rows * self.cols
 
     @property
+    def is_simulated(self) -> bool:
+        """Whether this device is a simulation (the twin): only then are :meth:`truth`,
+        :meth:`set_environment`, :meth:`press` and :meth:`reset` available."""
+        return self._rt.is_simulated
+
+    @property
     def params(self) -> dict:
         """The device file's parameters (nested dict, SI units; a copy)."""
         return json.loads(json.dumps(self._params))

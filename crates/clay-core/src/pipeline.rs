@@ -145,32 +145,26 @@ impl Pipeline {
     /// takes the parameters of the device's pin `i`. The bindings, the tests and the
     /// experiments all build their loop here.
     pub fn for_device(file: &DeviceFile, rows: usize, cols: usize, dt: f64) -> Self {
-        let mut p = Self::new(rows, cols);
-        let pins = rows * cols;
-        let lines = duty_lines(file, pins);
-        let estimate = EstimateStage::for_device(file, pins, dt, &lines, p.channels_mut());
-        p.push(estimate);
-        let surface = SurfaceStage::new(
-            rows,
-            cols,
-            RefreshSettings::for_device(file, dt),
-            lines.clone(),
-            p.channels_mut(),
-        );
-        p.push(surface);
-        let control = ControlStage::new(rows, cols, &file.control, file.pin.stroke_m, lines, p.channels_mut());
-        p.push(control);
-        p
+        Self::standard(file, rows, cols, dt, true)
     }
 
     /// The cell level alone (estimate → control → supervisor): pins under per-pin control
     /// with no surface level above them.
     pub fn cell_only(file: &DeviceFile, rows: usize, cols: usize, dt: f64) -> Self {
+        Self::standard(file, rows, cols, dt, false)
+    }
+
+    fn standard(file: &DeviceFile, rows: usize, cols: usize, dt: f64, surface: bool) -> Self {
         let mut p = Self::new(rows, cols);
         let pins = rows * cols;
         let lines = duty_lines(file, pins);
         let estimate = EstimateStage::for_device(file, pins, dt, &lines, p.channels_mut());
         p.push(estimate);
+        if surface {
+            let settings = RefreshSettings::for_device(file, dt);
+            let stage = SurfaceStage::new(rows, cols, settings, lines.clone(), p.channels_mut());
+            p.push(stage);
+        }
         let control = ControlStage::new(rows, cols, &file.control, file.pin.stroke_m, lines, p.channels_mut());
         p.push(control);
         p

@@ -412,6 +412,12 @@ impl DeviceRuntime {
         ))
     }
 
+    /// Whether the device is a simulation (truth, environments and reset are available).
+    #[getter]
+    fn is_simulated(&self) -> bool {
+        self.environments.is_some()
+    }
+
     /// Rows of the device.
     #[getter]
     fn rows(&self) -> usize {

@@ -58,33 +58,6 @@ impl RowChannels {
         }
     }
 
-    /// Flows from row `r`'s valve into its pins at pressures `p1` (only open adapters take
-    /// flow), written into `flows`. One open pin takes the valve's flow directly; several share
-    /// the row channel, whose pressure balances the valve against the adapters.
-    #[cfg(test)]
-    #[allow(clippy::too_many_arguments)]
-    pub fn flows(
-        &mut self,
-        r: usize,
-        valve: &PinModel,
-        drive: ValveDrive,
-        adapter_open: &[bool],
-        lift: f64,
-        p1: &[f64],
-        flows: &mut [f64],
-    ) {
-        row_flows(
-            &mut self.pressure[r],
-            self.conductance,
-            valve,
-            drive,
-            adapter_open,
-            lift,
-            p1,
-            flows,
-        );
-    }
-
     /// Integrate row `r`'s pins over `h` s from `ta`, with no valve event in between (one RK4
     /// step; the spool lift `lift_at(dt)` is exact; the row channel is solved at every stage).
     pub fn integrate(
@@ -162,8 +135,10 @@ impl RowChannels {
     }
 }
 
-/// The row channel's node solve (see [`RowChannels::flows`]); `pressure` is the channel's
-/// pressure, warm start in and solution out.
+/// Flows from a row valve into its pins at pressures `p1` (only open adapters take flow),
+/// written into `flows`. One open pin takes the valve's flow directly; several share the row
+/// channel, whose pressure `pressure` (warm start in, solution out) balances the valve against
+/// the adapters of conductance `g`.
 #[allow(clippy::too_many_arguments)]
 fn row_flows(
     pressure: &mut f64,
@@ -247,13 +222,14 @@ mod tests {
         let file = DeviceFile::gt_5x5();
         let valve = PinModel::nominal(&file);
         let supply = file.supply.supply_pressure_pa;
-        let mut channels = RowChannels::new(1, 3, file.adapter.conductance_m3_per_pa_s);
-        let mut flows = [0.0; 3];
+        let g = file.adapter.conductance_m3_per_pa_s;
+        let (mut pressure, mut flows) = (0.0, [0.0; 3]);
         for (lift, direction) in [(0.0, 1.0), (0.8, 1.0), (1.0, -1.0)] {
             let drive = ValveDrive { direction, supply };
-            channels.flows(0, &valve, drive, &[true; 3], lift, &[94e3, 85e3, 70e3], &mut flows);
+            let p1 = [94e3, 85e3, 70e3];
+            row_flows(&mut pressure, g, &valve, drive, &[true; 3], lift, &p1, &mut flows);
             let total: f64 = flows.iter().sum();
-            let q = valve.valve_flow(supply, channels.pressure[0], lift, direction);
+            let q = valve.valve_flow(supply, pressure, lift, direction);
             assert!((total - q).abs() <= 1e-9 * q.abs().max(1e-9), "{flows:?} vs valve {q}");
             if lift == 0.0 {
                 assert!(flows[0] < 0.0 && flows[2] > 0.0, "{flows:?}");

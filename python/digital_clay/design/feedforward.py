@@ -12,14 +12,14 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
-from ..experiments import velocity_duty
+from ..experiments import velocity_duty_sweep
 from .device_file import toml_array, write_block
 
 
 def identify(device: str = "gt-5x5", seed: int = 0) -> dict:
     """Run the sweep on every pin and return the feed-forward arrays (pin-id order, SI)."""
     with tempfile.TemporaryDirectory() as out:
-        metrics = velocity_duty.run(out, seed=seed, show_progress=False, device=device)
+        metrics = velocity_duty_sweep.run(out, seed=seed, show_progress=False, device=device)
     ff = {"up_slope_s_per_m": [], "up_offset": [], "down_slope_s_per_m": [], "down_offset": []}
     for pin in metrics["pins"]:
         for direction in ("up", "down"):
@@ -28,8 +28,8 @@ def identify(device: str = "gt-5x5", seed: int = 0) -> dict:
                 raise ValueError(f"pin {pin['pin_id']} did not move {direction} in the sweep: cannot identify it")
             ff[f"{direction}_slope_s_per_m"].append(10.0 * fit["slope_pct_per_mm_s"])
             ff[f"{direction}_offset"].append(fit["intercept_pct"] / 100.0)
-    ff["source"] = (f"velocity-duty sweep on the twin (seed {seed}, {len(velocity_duty.DEFAULT_DUTIES)} duties, "
-                    f"window {velocity_duty.WINDOW_M[0] * 1e3:.0f}-{velocity_duty.WINDOW_M[1] * 1e3:.0f} mm)")
+    ff["source"] = (f"velocity-duty sweep on the twin (seed {seed}, {len(velocity_duty_sweep.DEFAULT_DUTIES)} duties, "
+                    f"window {velocity_duty_sweep.WINDOW_M[0] * 1e3:.0f}-{velocity_duty_sweep.WINDOW_M[1] * 1e3:.0f} mm)")
     return ff
 
 

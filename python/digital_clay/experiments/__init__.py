@@ -6,7 +6,7 @@ Registered experiments (``dclay run NAME --out DIR``):
 * ``velocity-duty-sweep`` — thesis Appendix A / Fig. 3.10: velocity against duty for every
   pin, up and down, with the linear fit, dead band and saturation;
 * ``step`` — an open-loop duty step up and down;
-* ``calibration`` — the twin's calibration table against the thesis (DESIGN.md §4);
+* ``calibration`` — the twin's calibration table against the thesis (docs/calibration.md);
 * ``press`` — a fingertip pressing a displayed surface: sink, push-back force and the force
   observers' estimates (what the browser UI's drag shows).
 """
@@ -16,13 +16,11 @@ from __future__ import annotations
 import importlib
 from typing import Callable
 
-#: name → module (each has ``run(out, seed=0, show_progress=True) -> dict``)
-EXPERIMENTS: dict[str, str] = {
-    "velocity-duty-sweep": "velocity_duty",
-    "step": "step",
-    "calibration": "calibration",
-    "press": "press",
-}
+#: name → module: the module is the name with ``-`` as ``_`` (each has
+#: ``run(out, seed=0, show_progress=True) -> dict``). The thesis' chapters (``ch3`` …,
+#: :mod:`digital_clay.reproduce`) live here under the same rule.
+EXPERIMENTS: dict[str, str] = {name: name.replace("-", "_")
+                               for name in ("velocity-duty-sweep", "step", "calibration", "press")}
 
 
 def get(name: str) -> Callable:

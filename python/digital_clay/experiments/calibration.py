@@ -1,4 +1,4 @@
-"""The twin's calibration against what the device measurably did (DESIGN.md §4).
+"""The twin's calibration against what the device measurably did (docs/calibration.md).
 
 Each row measures one behaviour on the twin with the thesis' protocol and sets it beside the
 thesis value, with the tolerance the twin must meet. ``dclay run calibration`` writes the table
@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from ..device import Device
-from . import velocity_duty
+from . import velocity_duty_sweep
 from .common import PSI, linear_fit, out_dir, progress, save_figure, write_metrics
 
 #: Table 4.1: frequency (Hz), duty amplitude (%), velocity magnitude (mm/s).
@@ -131,14 +131,14 @@ def run(out, seed: int = 0, show_progress: bool = True, device: str = "gt-5x5") 
     and ``metrics.json``."""
     folder = out_dir(out)
     freqs = TABLE_4_1[:, 0]
-    duties = velocity_duty.DEFAULT_DUTIES
+    duties = velocity_duty_sweep.DEFAULT_DUTIES
     bar = progress(2 * len(duties) + len(freqs) + len(TABLE_5_1) + 3, "calibration", show_progress)
 
     dev = Device.simulated(rows=1, cols=1, device=device, seed=seed)
     stroke = dev.params["pin"]["stroke_m"]
-    up = velocity_duty.measure_speeds(dev, duties, +1, bar)[:, 0]
-    down = velocity_duty.measure_speeds(dev, duties, -1, bar)[:, 0]
-    fit_up, fit_down = velocity_duty.analyse(duties, up), velocity_duty.analyse(duties, down)
+    up = velocity_duty_sweep.measure_speeds(dev, duties, +1, bar)[:, 0]
+    down = velocity_duty_sweep.measure_speeds(dev, duties, -1, bar)[:, 0]
+    fit_up, fit_down = velocity_duty_sweep.analyse(duties, up), velocity_duty_sweep.analyse(duties, down)
     # The resolution the sensor shows: the smallest step between distinct readings.
     dev.reset(0.0)
     dev.play(np.full(400, 0.5))

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..device import Device
 from ..estimation import estimate_velocity
-from .common import out_dir, progress, save_figure, write_metrics
+from .common import markdown_table, out_dir, progress, save_figure, write_metrics
 
 #: The centre, amplitude (m) and frequency (Hz) of the displacement sine.
 SINE = (0.024, 0.010, 0.5)
@@ -167,12 +167,6 @@ def _fmt(value, spec):
     return "–" if value is None or not np.isfinite(value) else format(value, spec)
 
 
-def _table(header, rows):
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
-    return "\n".join(lines)
-
-
 def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     """Run the chapter and write ``report.md``, its figures and ``metrics.json``."""
     folder = out_dir(out)
@@ -239,7 +233,7 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
         "compares with the true velocity averaged over one 10 ms PWM period (the 100 Hz ripple no estimator can "
         "see); the lag is the shift that best aligns estimate and truth.",
         "",
-        _table(["estimator", "RMS [mm/s]", "RMS low speed [mm/s]", "RMS vs PWM average [mm/s]", "peak [mm/s]",
+        markdown_table(["estimator", "RMS [mm/s]", "RMS low speed [mm/s]", "RMS vs PWM average [mm/s]", "peak [mm/s]",
                 "lag [ms]"],
                [[n, f"{r['rms_mm_s']:.2f}", f"{r['rms_low_speed_mm_s']:.2f}", f"{r['rms_vs_pwm_average_mm_s']:.2f}",
                  f"{r['peak_mm_s']:.1f}", f"{r['lag_ms']:.0f}"] for n, r in sorted(est["rows"].items(),
@@ -257,7 +251,7 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
             "ω_b = 2π·50 rad/s it passes much of the 0.25 mm quantisation noise; the same samples through LAEs of "
             "other bandwidths give:",
             "",
-            _table(["LAE ω_b / 2π [Hz]", "RMS [mm/s]", "lag [ms]"],
+            markdown_table(["LAE ω_b / 2π [Hz]", "RMS [mm/s]", "lag [ms]"],
                    [[hz, f"{r['rms_mm_s']:.2f}", f"{r['lag_ms']:.0f}"] for hz, r in est["lae_sweep"].items()]),
             "",
             f"At {best_lae[0]} Hz the LAE reaches {best_lae[1]['rms_mm_s']:.2f} mm/s. The thesis' discrete gains "
@@ -277,7 +271,7 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
         f"K_p = 150 /m (90 % duty at 6 mm error), duty limited to ±90 %. Square wave ±{SINE[1] * 1e3:.0f} mm at "
         f"{SINE[2]} Hz; step metrics averaged over the steps after the first two.",
         "",
-        _table(["target", "RMS error [mm]", "rise time 10–90 % [s]", "overshoot [%]", "steady-state error [mm]",
+        markdown_table(["target", "RMS error [mm]", "rise time 10–90 % [s]", "overshoot [%]", "steady-state error [mm]",
                 "peak speed [mm/s]", "time at duty limit [%]"],
                [[shape, f"{m['rms_error_mm']:.2f}", _fmt(m.get("rise_time_s"), ".3f"),
                  _fmt(m.get("overshoot_pct"), ".1f"), _fmt(m.get("steady_state_error_mm"), ".2f"),
@@ -297,7 +291,7 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
         "(`dclay design feedforward`); step metrics on the PWM-averaged true velocity, averaged over six steps; "
         "the D term acts on the tick-to-tick change of the velocity error.",
         "",
-        _table(["gains", "estimator", "RMS error [mm/s]", "rise time [s]", "overshoot [%]", "steady-state error [mm/s]",
+        markdown_table(["gains", "estimator", "RMS error [mm/s]", "rise time [s]", "overshoot [%]", "steady-state error [mm/s]",
                 "time at duty limit [%]"],
                [[label, c["estimator"], f"{c['metrics']['rms_error_mm_s']:.1f}", f"{c['metrics']['rise_time_s']:.3f}",
                  f"{c['metrics']['overshoot_pct']:.0f}", f"{c['metrics']['steady_state_error_mm_s']:.1f}",

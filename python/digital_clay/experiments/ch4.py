@@ -18,8 +18,8 @@ import numpy as np
 from ..design.identify import identify, simulate_velocity
 from ..design.models import dead_band, device_parameters, linearize, thesis_table_4_2
 from .calibration import TABLE_4_1, bandwidth_hz, frequency_response
-from .ch3 import SINE, _table, track_displacement
-from .common import out_dir, progress, save_figure, write_metrics
+from .ch3 import SINE, track_displacement
+from .common import markdown_table, out_dir, progress, save_figure, write_metrics
 
 
 def _model_magnitude(params, freqs_hz):
@@ -94,10 +94,10 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
         "# Thesis chapter 4 on the twin", "", f"Produced by `dclay reproduce ch4` (seed {seed}).", "",
         "## Frequency response (Table 4.1, Fig. 4.2)", "",
         "Sine duty of 40 % around zero on pin 1 at mid-stroke; velocity magnitude of the fundamental.", "",
-        _table(["frequency [Hz]", "twin [mm/s]", "twin [dB rel.]", "device (Table 4.1) [dB rel.]"],
+        markdown_table(["frequency [Hz]", "twin [mm/s]", "twin [dB rel.]", "device (Table 4.1) [dB rel.]"],
                [[f"{f:.2f}", f"{m * 1e3:.1f}", f"{20 * np.log10(m / twin[0]):.1f}", f"{20 * np.log10(d / thesis[0]):.1f}"]
                 for f, m, d in zip(freqs, twin, thesis)]), "",
-        _table(["source", "−3 dB bandwidth [Hz]"], [[k, f"{v:.1f}"] for k, v in bandwidths.items()]), "",
+        markdown_table(["source", "−3 dB bandwidth [Hz]"], [[k, f"{v:.1f}"] for k, v in bandwidths.items()]), "",
         "![bode](fig4_2_bode.png)", "",
         f"The linear models are faster than the device: Table 4.2's slowest pole is its valve (−200 s⁻¹, "
         f"{bandwidths['Table 4.2 fitted']:.0f} Hz), and the calibrated model's hydraulic–mass resonance gives "
@@ -111,7 +111,7 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
         f"sine run: cost {fit.cost_before:.4g} → {fit.cost_after:.4g} (mm/s)² in {fit.iterations} evaluations; "
         f"K_f1 {fit.initial['kf1']:.4g} → {fit.fitted['kf1']:.4g}, K_p1 {fit.initial['kp1']:.4g} → "
         f"{fit.fitted['kp1']:.4g}.", "",
-        _table(["run", "model", "RMS velocity error [mm/s]"],
+        markdown_table(["run", "model", "RMS velocity error [mm/s]"],
                [[shape, label, f"{r['rms_mm_s']:.2f}"] for shape, rows in comparison.items() for label, r in rows.items()]),
         "", "![model](fig4_6_4_9_model.png)", "",
     ]

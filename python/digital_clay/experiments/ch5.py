@@ -20,8 +20,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from ..device import Device
-from .ch3 import _table
-from .common import out_dir, progress, save_figure, write_metrics
+from .common import markdown_table, out_dir, progress, save_figure, write_metrics
 
 #: Observers in the recording, in report order.
 OBSERVERS = ("pio", "dob", "ekf")
@@ -126,9 +125,9 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
         "the DOB are the thesis' linear observers designed on the calibrated pin (`dclay design observers`); "
         "their *valid* region excludes the dead band, the saturated duty and the pin at rest (thesis 5.6). "
         "`ekf` is the extended Kalman filter on the nonlinear model (beyond the thesis).", "",
-        _table(["experiment", "observer", "RMS [N]", "peak [N]", "RMS valid [N]", "peak valid [N]", "valid [%]"], rows),
+        markdown_table(["experiment", "observer", "RMS [N]", "peak [N]", "RMS valid [N]", "peak valid [N]", "valid [%]"], rows),
         "",
-        _table(["observer", "RMS over all experiments [N]"], [[n, f"{v:.3f}"] for n, v in overall.items()]), "",
+        markdown_table(["observer", "RMS over all experiments [N]"], [[n, f"{v:.3f}"] for n, v in overall.items()]), "",
     ]
     for name, fig in figures.items():
         report += [f"![{name}]({fig})", ""]

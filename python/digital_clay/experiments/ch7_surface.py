@@ -14,8 +14,7 @@ import numpy as np
 
 from .. import shapes
 from ..device import Device
-from .ch3 import _table
-from .common import out_dir, progress, save_figure, write_metrics
+from .common import markdown_table, out_dir, progress, save_figure, write_metrics
 
 #: The shapes of the comparison.
 SHAPES = {
@@ -117,7 +116,7 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 600.0) -
         f"5×5 twin, seed {seed}, every pin starting on its bottom stop; produced by `dclay reproduce ch7-surface`. "
         "Time until the refresh reports done (all pins settled within ±0.5 mm, all columns sealed); error of the "
         "true surface at the end.", "",
-        _table(["shape", "thesis [s]", "thesis max error [mm]", "grouped [s]", "grouped max error [mm]", "speed-up"], rows),
+        markdown_table(["shape", "thesis [s]", "thesis max error [mm]", "grouped [s]", "grouped max error [mm]", "speed-up"], rows),
         "", "![frames](frames.png)", "",
         "The thesis' method refreshes one column at a time with P control (its gain must beat the 18 % dead band "
         "inside ±0.5 mm, 450 /m here), waits 50 ms of settling, and switches the column valves one after the other. "
@@ -130,7 +129,7 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 600.0) -
         "the target and sinking faster than 10 mm/s for 5 ticks; the hot columns then open and their pins are "
         "held at the shape (the place where a haptic mode will plug in); when the area is calm for 100 ms the "
         "columns seal again (a refresh interrupted by a touch restarts after it).", "",
-        _table(["measure", "value"], [
+        markdown_table(["measure", "value"], [
             ["latency, first contact → hot area [ms]", f"{touch['latency_s'] * 1e3:.0f}" if touch["latency_s"] is not None else "not detected"],
             ["pins in the hot area (ids)", ", ".join(map(str, touch["hot_pins"]))],
             ["centroid (x, y) [pins]", "–" if touch["centroid_xy"] is None else f"({touch['centroid_xy'][0]:.2f}, {touch['centroid_xy'][1]:.2f})"],

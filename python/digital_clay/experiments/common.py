@@ -69,3 +69,10 @@ def linear_fit(x, y):
     total = np.sum((y - y.mean()) ** 2)
     r2 = 1.0 - np.sum(residual**2) / total if total > 0 else float("nan")
     return float(slope), float(intercept), float(r2)
+
+
+def markdown_table(header, rows) -> str:
+    """A Markdown table of ``header`` and ``rows`` (cells formatted with ``str``)."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)

@@ -206,16 +206,7 @@ mod tests {
     use crate::cell::feedforward::THESIS_DUTY_LINE;
 
     fn settings() -> RefreshSettings {
-        RefreshSettings {
-            tolerance_m: 0.5e-3,
-            kp: 150.0,
-            kp_column: 450.0,
-            duty_limit: 0.9,
-            switching_s: 0.01,
-            timeout_s: 1.0,
-            dt: 1e-3,
-            stroke_m: 0.048,
-        }
+        RefreshSettings::for_device(&crate::params::DeviceFile::gt_5x5(), 1e-3)
     }
 
     /// Feed `ticks` ticks of heights from `height(k)` to the processor.
