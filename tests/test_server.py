@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient
 from PIL import Image
 from starlette.websockets import WebSocketDisconnect
 
-from digital_clay import load_recording
+from digital_clay import Device, load_recording
 from digital_clay.server import DeviceService, create_app, is_loopback, serve
 from digital_clay.server import protocol
 from digital_clay.server.service import LoopWatch
@@ -496,3 +496,38 @@ def test_hello_lists_the_library_shapes_with_their_options(client):
         assert r.status_code == 200, (name, r.text)
     r = client.post("/api/shape/image?schedule=diagonal", content=b"x", headers={"content-type": "image/png"})
     assert r.status_code == 422
+
+
+def test_a_recording_comes_back_as_frames_for_a_replay(client, tmp_path):
+    client.put("/api/shape", json={"heights_mm": [12.0] * PINS})
+    client.post("/api/recording/start")
+    time.sleep(0.6)
+    client.post("/api/recording/stop")
+    parquet = client.get("/api/recording.parquet").content
+    r = client.post("/api/replay?name=run-7.parquet&rate_hz=20", content=parquet,
+                    headers={"content-type": "application/vnd.apache.parquet"})
+    assert r.status_code == 200, r.text
+    replay = r.json()
+    n = len(replay["time_s"])
+    assert replay["name"] == "run-7.parquet" and replay["rows"] == 5 and replay["rate_hz"] == 20
+    assert replay["time_s"][0] == 0 and np.all(np.diff(replay["time_s"]) > 0)
+    assert n == pytest.approx(replay["duration_s"] * 20 + 1, abs=2)
+    for key in ("heights_mm", "target_mm", "force_n", "contact", "hot_area"):
+        assert len(replay[key]) == n and len(replay[key][0]) == PINS, key
+    assert np.allclose(np.array(replay["target_mm"], dtype=float), 12.0)  # mm, as displayed
+    (tmp_path / "r.parquet").write_bytes(parquet)
+    rec = load_recording(tmp_path / "r.parquet")
+    assert np.allclose(replay["heights_mm"][0], rec["sensor_height_m"][0] * 1e3, atol=1e-3)
+    last = client.get("/api/recording/replay").json()
+    assert last["name"] == "the last recording" and last["ticks"] == replay["ticks"]
+    for body, needle in ((b"PAR1 not really", "run-7.parquet is not a Parquet file"), (b"", "run-7.parquet is empty")):
+        r = client.post("/api/replay?name=run-7.parquet", content=body, headers={"content-type": "application/octet-stream"})
+        assert r.status_code == 400 and needle in r.json()["message"], r.text
+        assert tempfile.gettempdir() not in r.json()["message"]
+    with_other_grid = tmp_path / "one.parquet"
+    one = Device.simulated(rows=1, cols=1)
+    one.run(0.05)
+    one.recording().save(with_other_grid)
+    r = client.post("/api/replay?name=one.parquet", content=with_other_grid.read_bytes(),
+                    headers={"content-type": "application/octet-stream"})
+    assert r.status_code == 400 and "1×1 device; this one is 5×5" in r.json()["message"]

@@ -42,6 +42,7 @@ STATIC_DIR = Path(__file__).with_name("static")
 #: Clients whose request rate is tracked at once.
 MAX_CLIENTS_TRACKED = 1024
 UPLOAD_TYPES = ("application/octet-stream", "image/", "model/stl", "application/sla", "application/vnd.ms-pki.stl")
+REPLAY_TYPES = ("application/octet-stream", "application/vnd.apache.parquet", "application/x-parquet")
 
 
 class TokenBucket:
@@ -127,8 +128,9 @@ class Guard:
             if not bucket.take():
                 return await self._refuse(scope, receive, send, 429, "rate_limited",
                                           f"more than {p.RATE_PER_S:g} requests/s; slow down")
-            upload = scope["path"] in ("/api/shape/image", "/api/shape/stl")
-            limit = p.MAX_UPLOAD_BYTES if upload else p.MAX_JSON_BYTES
+            replay = scope["path"] == "/api/replay"
+            upload = replay or scope["path"] in ("/api/shape/image", "/api/shape/stl")
+            limit = p.MAX_REPLAY_BYTES if replay else p.MAX_UPLOAD_BYTES if upload else p.MAX_JSON_BYTES
             length = _header(scope, b"content-length")
             if length is not None and length.isdigit() and int(length) > limit:
                 return await self._refuse(scope, receive, send, 413, "too_large",
@@ -136,7 +138,7 @@ class Guard:
             kind = (_header(scope, b"content-type") or "").split(";")[0].strip().lower()
             has_body = length not in (None, "0") or _header(scope, b"transfer-encoding") is not None
             if has_body:
-                allowed = UPLOAD_TYPES if upload else ("application/json",)
+                allowed = REPLAY_TYPES if replay else UPLOAD_TYPES if upload else ("application/json",)
                 if not any(kind == a or (a.endswith("/") and kind.startswith(a)) for a in allowed):
                     return await self._refuse(scope, receive, send, 415, "unsupported_media_type",
                                               f"content type {kind or 'none'!r} is not taken here; "
@@ -324,6 +326,19 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
                                 status_code=404)
         return Response(data, media_type="application/vnd.apache.parquet",
                         headers={"Content-Disposition": 'attachment; filename="digital-clay.parquet"'})
+
+    @app.post("/api/replay", summary="A recording (raw Parquet body) as frames for replay in the UI (mm, N)")
+    async def post_replay(request: Request, name: str | None = Query(None, description="The file's own name"),
+                          rate_hz: float = Query(30.0, description="Frames per second of recording time, 1–60")):
+        return await run_in_threadpool(service.replay, await request.body(), name, rate_hz)
+
+    @app.get("/api/recording/replay", summary="The last finished recording as frames for replay in the UI (mm, N)")
+    async def get_replay(rate_hz: float = Query(30.0, description="Frames per second of recording time, 1–60")):
+        data = service.last_recording
+        if data is None:
+            return JSONResponse({"error": "unavailable", "message": "no recording has been finished yet: start and "
+                                 "stop one first"}, status_code=404)
+        return await run_in_threadpool(service.replay, data, "the last recording", rate_hz)
 
     @app.get("/api/websocket.schema.json", summary="JSON Schema of the WebSocket messages")
     async def ws_schema():

@@ -26,6 +26,10 @@ MAX_MESSAGE_BYTES = 256 * 1024
 MAX_JSON_BYTES = 1024 * 1024
 #: Largest upload (image, STL) taken, bytes.
 MAX_UPLOAD_BYTES = 8 * 1024 * 1024
+#: Largest recording (Parquet) taken for a replay, bytes (a minute of a 5×5 device is ≈150 MB).
+MAX_REPLAY_BYTES = 512 * 1024 * 1024
+#: Most frames a replay carries (its rate is lowered for long recordings to stay within).
+MAX_REPLAY_FRAMES = 20_000
 #: Messages per second a WebSocket client may send on average, and the burst it may send.
 RATE_PER_S = 100.0
 RATE_BURST = 200.0

@@ -10,6 +10,7 @@ server's event-loop thread.
 from __future__ import annotations
 
 import inspect
+import json
 import math
 import re
 import tempfile
@@ -114,12 +115,12 @@ class LoopWatch:
 
 def upload_name(name: str | None, kind: str) -> str:
     """How a message names an uploaded file: its own base name as the browser gave it (no
-    folders, no control characters, at most :data:`MAX_NAME_CHARS`), or "the uploaded image" /
-    "the uploaded STL"."""
+    folders, no control characters, at most :data:`MAX_NAME_CHARS`), or "the uploaded image",
+    "the uploaded STL" or "the uploaded recording" by ``kind``."""
     if name:
         name = re.sub(r"[\x00-\x1f\x7f]", "", name.replace("\\", "/").rsplit("/", 1)[-1]).strip()
     if not name:
-        return "the uploaded image" if kind == "image" else "the uploaded STL"
+        return {"image": "the uploaded image", "recording": "the uploaded recording"}.get(kind, "the uploaded STL")
     return name if len(name) <= MAX_NAME_CHARS else name[:MAX_NAME_CHARS - 1] + "…"
 
 
@@ -437,6 +438,84 @@ class DeviceService:
         with tempfile.TemporaryDirectory() as folder:
             self._last_recording = recording.save(Path(folder) / "recording.parquet").read_bytes()
         return len(self._last_recording)
+
+    def replay(self, data: bytes, name: str | None = None, rate_hz: float = 30.0) -> dict:
+        """A recording (Parquet bytes, as :meth:`Recording.save` writes them) as frames for a
+        replay: at most ``rate_hz`` per second of recording time (fewer for a long one, at most
+        :data:`~digital_clay.server.protocol.MAX_REPLAY_FRAMES`), with each frame's time (s),
+        heights and displayed target (mm, null where none), force (N: the true force in
+        simulation, else the EKF estimate), contact and hot area, flat row-major. Touches no
+        device state, so it may run off the event loop."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        from ..recording import FORMAT
+        from .protocol import MAX_REPLAY_FRAMES
+
+        label = upload_name(name, "recording")
+        if not data:
+            raise RequestError(f"{label} is empty")
+        if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 60.0):
+            raise RequestError(f"rate_hz = {rate_hz} must be in [1, 60]")
+        with tempfile.TemporaryDirectory() as folder:
+            path = Path(folder) / "replay.parquet"
+            path.write_bytes(data)
+            try:
+                schema = pq.read_schema(path)
+            except (pa.ArrowInvalid, OSError):
+                raise RequestError(f"{label} is not a Parquet file; a replay takes a recording saved by "
+                                   "Digital Clay (Download (Parquet))") from None
+            meta = schema.metadata or {}
+            if meta.get(b"format") != FORMAT.encode():
+                raise RequestError(f"{label} is a Parquet file but not a Digital Clay recording")
+            info = json.loads(meta.get(b"meta", b"{}"))
+            rows, cols = info.get("rows"), info.get("cols")
+            if (rows, cols) != (self.device.rows, self.device.cols):
+                raise RequestError(f"{label} was recorded on a {cols}×{rows} device; this one is "
+                                   f"{self.device.cols}×{self.device.rows}")
+            wanted = ["time_s", "sensor_height_m", "display_target_m", "contact_force_n", "force_estimate_ekf_n",
+                      "hot_area"]
+            present = [c for c in wanted if c in schema.names]
+            if "time_s" not in present or "sensor_height_m" not in present:
+                raise RequestError(f"{label} has no time_s or sensor_height_m column")
+            table = pq.read_table(path, columns=present)
+
+        def column(name):
+            if name not in table.column_names:
+                return None
+            col = table.column(name).combine_chunks()
+            if pa.types.is_fixed_size_list(col.type):
+                return col.flatten().to_numpy().reshape(len(col), col.type.list_size)
+            return col.to_numpy()
+
+        time_s = column("time_s")
+        if len(time_s) == 0:
+            raise RequestError(f"{label} holds no ticks")
+        duration = float(time_s[-1] - time_s[0])
+        rate = min(rate_hz, MAX_REPLAY_FRAMES / max(duration, 1e-9))
+        grid = time_s[0] + np.arange(0.0, duration + 0.5 / rate, 1.0 / rate)
+        pick = np.unique(np.clip(np.searchsorted(time_s, grid), 0, len(time_s) - 1))
+        heights = column("sensor_height_m")[pick]
+        target = column("display_target_m")
+        force = column("contact_force_n")
+        if force is None or not np.all(np.isfinite(force[pick])):
+            force = column("force_estimate_ekf_n")
+        force = np.zeros_like(heights) if force is None else force[pick]
+        hot = column("hot_area")
+
+        def mm(values):
+            return [[None if not math.isfinite(v) else round(v * 1e3, 3) for v in row] for row in values.tolist()]
+
+        return {
+            "name": label, "rows": rows, "cols": cols, "duration_s": round(duration, 6), "rate_hz": round(rate, 3),
+            "ticks": int(len(time_s)),
+            "time_s": [round(t, 6) for t in (time_s[pick] - time_s[0]).tolist()],
+            "heights_mm": (heights * 1e3).round(3).tolist(),
+            "target_mm": mm(target[pick]) if target is not None else [[None] * heights.shape[1]] * len(pick),
+            "force_n": np.nan_to_num(force).round(4).tolist(),
+            "contact": (np.nan_to_num(force) > CONTACT_TRUE_N).tolist(),
+            "hot_area": ((hot[pick] > 0.5) if hot is not None else np.zeros_like(heights, dtype=bool)).tolist(),
+        }
 
     @property
     def last_recording(self) -> bytes | None:
