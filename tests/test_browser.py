@@ -460,6 +460,52 @@ def test_a_loop_that_falls_behind_shows_a_warning_with_its_counts(server, browse
     healthy.close()
 
 
+def test_a_recording_is_replayed_in_the_view_with_a_timeline(page, tmp_path):
+    settle(page, [5.0] * 25)
+    page.click("#record-start")
+    page.wait_for_function("window.digitalClay.latest().recording.active", timeout=10_000)
+    put_shape(page, list(np.linspace(5.0, 40.0, 25)))  # the pins move during the recording
+    page.wait_for_timeout(2500)
+    page.click("#record-stop")
+    page.wait_for_selector("#replay-last:enabled", timeout=10_000)
+    page.click("#replay-last")
+    page.locator("#timeline").wait_for(state="visible", timeout=20_000)
+    assert "REPLAY" in page.locator("#readout").inner_text()
+    start = np.array(page.evaluate("window.digitalClay.renderedHeightsMm()"))
+    assert np.allclose(start, 5.0, atol=1.0), start  # the first frame: the pins as they were
+    # Scrub to the end: the drawn pins are the recording's, not the live device's.
+    page.evaluate("""() => { const s = document.getElementById('replay-slider'); s.value = '1000';
+                             s.dispatchEvent(new Event('input')); }""")
+    state = page.evaluate("window.digitalClay.replayState()")
+    drawn = np.array(page.evaluate("window.digitalClay.renderedHeightsMm()"))
+    assert np.allclose(drawn, state["heightsMm"], atol=1e-6) and drawn.max() > 30
+    put_shape(page, [20.0] * 25)  # the live device moves on; the replay holds still
+    page.wait_for_timeout(1500)
+    assert np.allclose(page.evaluate("window.digitalClay.renderedHeightsMm()"), state["heightsMm"], atol=1e-6)
+    page.evaluate("""() => { const s = document.getElementById('replay-slider'); s.value = '0';
+                             s.dispatchEvent(new Event('input')); }""")
+    page.click("#replay-play")
+    page.wait_for_function("window.digitalClay.replayState().time_s > 0.5", timeout=10_000)
+    assert "Pause" in page.locator("#replay-play").inner_text()
+    shoot(page, "ui-replay.png")
+    page.click("#replay-play")
+    page.click("#replay-exit")
+    assert not page.locator("#timeline").is_visible()
+    wait_rendered(page, np.full(25, 20.0))  # live again
+    # A recording file replays too; a file that is not one is named in the error.
+    saved = download(page, "#record-download", tmp_path / "run.parquet")
+    page.set_input_files("#replay-file", str(saved))
+    page.locator("#timeline").wait_for(state="visible", timeout=20_000)
+    assert "run.parquet" in page.locator("#readout").inner_text()
+    page.click("#replay-exit")
+    page.set_input_files("#replay-file", files=[{"name": "notes.parquet", "mimeType": "application/octet-stream",
+                                                "buffer": b"not parquet"}])
+    page.locator("#message").wait_for(state="visible", timeout=10_000)
+    assert "notes.parquet is not a Parquet file" in page.locator("#message").inner_text()
+    page.click("#message-close")
+    page.problems[:] = [p for p in page.problems if "status of 400" not in p]
+
+
 def test_screenshot_of_the_displayed_shape(page):
     response = page.request.post("/api/shape/primitive", data=json.dumps({"name": "sphere_cap"}),
                                  headers={"content-type": "application/json"})

@@ -23,6 +23,19 @@ let primitives: PrimitiveSpec[] = [];
 let topView = false;
 let topCells: HTMLElement[] = [];
 
+/** A recording as frames (POST /api/replay), shown in the view instead of the live device. */
+interface Replay {
+  name: string;
+  duration_s: number;
+  time_s: number[];
+  heights_mm: number[][];
+  target_mm: (number | null)[][];
+  force_n: number[][];
+  contact: boolean[][];
+  hot_area: boolean[][];
+}
+let replay: { data: Replay; t: number; index: number; playing: boolean; last: number } | null = null;
+
 // --- messages ----------------------------------------------------------------------------
 
 /** Show a message until it is dismissed or replaced by another. */
@@ -70,6 +83,7 @@ function select(index: number): void {
   if (target !== null && target !== undefined) $<HTMLInputElement>("pin-height").value = target.toFixed(1);
   topCells.forEach((cell, i) => cell.classList.toggle("selected", i === index));
   if (changed) plots?.clear();
+  if (replay) showReplayFrame();
   link.send({ type: "subscribe", rate_hz: 30, x, y, observer: $<HTMLSelectElement>("observer").value || "ekf" });
 }
 
@@ -129,6 +143,10 @@ const link = new Link({
           select(index);
         },
         start(index) {
+          if (replay) {
+            showMessage("A recording is being replayed: choose Back to live to press pins.");
+            return;
+          }
           if (!device!.simulated) {
             showMessage("Pressing needs the simulated finger, and there is none on hardware; a click selects a pin.");
             return;
@@ -159,7 +177,7 @@ const link = new Link({
   telemetry(t) {
     latest = t;
     if (press?.pending && performance.now() - press.sentAt > 1000 / PRESS_RATE_HZ) sendPress();
-    scene?.update(t);
+    if (!replay) scene?.update(t);
     plots?.push(t);
     showTelemetry(t);
   },
@@ -194,6 +212,8 @@ function whyNotValid(observer: string): string {
 }
 
 function showTelemetry(t: Telemetry): void {
+  showHealth(t);
+  if (replay) return; // the view and the readout show the replay
   const p = t.pin;
   const i = p.x + device!.cols * p.y;
   const touching = t.contact[i];
@@ -218,7 +238,11 @@ function showTelemetry(t: Telemetry): void {
   readout.classList.toggle("contact", touching);
   readout.dataset.forceN = String(p.true_force_n ?? p.force_n);
   readout.dataset.contact = String(touching);
+  if (topView) updateTopView(t);
+}
 
+/** The panels that always follow the live device: loop health, mode, recording. */
+function showHealth(t: Telemetry): void {
   const loop = t.loop;
   $("h-time").textContent = `${t.time_s.toFixed(2)} s`;
   $("h-rate").textContent = `${loop.rate_hz.toFixed(0)} / ${loop.nominal_rate_hz.toFixed(0)} Hz`;
@@ -252,8 +276,7 @@ function showTelemetry(t: Telemetry): void {
   $("record-status").textContent = r.active ? `recording ${r.seconds.toFixed(1)} s of at most ${r.limit_s} s`
     : r.available ? `last recording ${r.seconds.toFixed(1)} s` : "not recording";
   $("record-download").hidden = !r.available || r.active;
-
-  if (topView) updateTopView(t);
+  $<HTMLButtonElement>("replay-last").disabled = !r.available || r.active;
 }
 
 // --- the top view ------------------------------------------------------------------------
@@ -292,8 +315,120 @@ function setTopView(on: boolean): void {
   topView = on;
   $("topview").hidden = !on;
   $("toggle-view").textContent = on ? "3D view" : "Top view (mm)";
-  if (on && latest) updateTopView(latest);
+  const frame = shownFrame();
+  if (on && frame) updateTopView(frame);
 }
+
+/** The frame the view shows: the replay's, or the latest live one. */
+function shownFrame(): Telemetry | null {
+  if (!replay || !latest) return latest;
+  const r = replay.data, k = replay.index;
+  return { ...latest, heights_mm: r.heights_mm[k], target_mm: r.target_mm[k], force_n: r.force_n[k], true_force_n: r.force_n[k],
+           contact: r.contact[k], hot_area: r.hot_area[k], time_s: r.time_s[k] };
+}
+
+// --- replay of a recording -----------------------------------------------------------------
+
+function startReplay(data: Replay): void {
+  if (press) {
+    press = null;
+    link.send({ type: "release" });
+  }
+  replay = { data, t: 0, index: 0, playing: false, last: 0 };
+  document.body.classList.add("replaying");
+  $("timeline").hidden = false;
+  $("plots-note").hidden = false;
+  showReplayFrame();
+}
+
+function stopReplay(): void {
+  replay = null;
+  document.body.classList.remove("replaying");
+  $("timeline").hidden = true;
+  $("plots-note").hidden = true;
+  if (latest) {
+    scene?.update(latest);
+    showTelemetry(latest);
+  }
+}
+
+/** The last frame at or before time `t`, s. */
+function frameAt(times: number[], t: number): number {
+  let lo = 0, hi = times.length - 1;
+  while (lo < hi) {
+    const mid = (lo + hi + 1) >> 1;
+    if (times[mid] <= t) lo = mid;
+    else hi = mid - 1;
+  }
+  return lo;
+}
+
+function showReplayFrame(): void {
+  if (!replay) return;
+  const r = replay.data;
+  replay.index = frameAt(r.time_s, replay.t);
+  const frame = shownFrame()!;
+  scene?.update(frame);
+  if (topView) updateTopView(frame);
+  $<HTMLInputElement>("replay-slider").value = String(Math.round((replay.t / Math.max(r.duration_s, 1e-9)) * 1000));
+  $("replay-time").textContent = `${replay.t.toFixed(2)} / ${r.duration_s.toFixed(2)} s`;
+  $("replay-play").textContent = replay.playing ? "❚❚ Pause" : "▶ Play";
+  const i = selected, k = replay.index;
+  const [x, y] = pinXY(i);
+  const title = document.createElement("div");
+  title.className = "replay";
+  title.textContent = `REPLAY of ${r.name} at ${replay.t.toFixed(2)} s`;
+  const body = document.createElement("div");
+  body.textContent = [
+    `pin (${x}, ${y})   height ${fmt(r.heights_mm[k][i])} mm   target ${fmt(r.target_mm[k][i])} mm`,
+    `force ${fmt(r.force_n[k][i])} N   ${r.contact[k][i] ? "CONTACT" : "no contact"}${r.hot_area[k][i] ? "   hot area" : ""}`,
+  ].join("\n");
+  $("readout").replaceChildren(title, body);
+}
+
+function playStep(now: number): void {
+  if (!replay || !replay.playing) return;
+  const speed = Number($<HTMLSelectElement>("replay-speed").value);
+  replay.t = Math.min(replay.t + ((now - replay.last) / 1000) * speed, replay.data.duration_s);
+  replay.last = now;
+  if (replay.t >= replay.data.duration_s) replay.playing = false;
+  showReplayFrame();
+  if (replay.playing) requestAnimationFrame(playStep);
+}
+
+function togglePlay(): void {
+  if (!replay) return;
+  if (!replay.playing && replay.t >= replay.data.duration_s) replay.t = 0; // from the start again
+  replay.playing = !replay.playing;
+  replay.last = performance.now();
+  showReplayFrame();
+  if (replay.playing) requestAnimationFrame(playStep);
+}
+
+$("replay-play").addEventListener("click", togglePlay);
+$("replay-exit").addEventListener("click", stopReplay);
+$("replay-slider").addEventListener("input", (e) => {
+  if (!replay) return;
+  replay.t = (Number((e.target as HTMLInputElement).value) / 1000) * replay.data.duration_s;
+  showReplayFrame();
+});
+document.addEventListener("keydown", (e) => {
+  if (e.key === " " && replay && !(e.target instanceof HTMLInputElement || e.target instanceof HTMLSelectElement)) {
+    e.preventDefault();
+    togglePlay();
+  }
+});
+$("replay-last").addEventListener("click", () =>
+  run(async () => startReplay(await call("GET", "/api/recording/replay")), "Could not replay the last recording"));
+$<HTMLInputElement>("replay-file").addEventListener("change", async (e) => {
+  const input = e.target as HTMLInputElement;
+  const file = input.files?.[0];
+  if (!file) return;
+  const ok = await run(async () => startReplay(await call("POST", apiUrl("/api/replay", { name: file.name }), file,
+                                                          "application/octet-stream")), `Could not replay ${file.name}`);
+  input.value = "";
+  if (ok) clearMessage();
+});
 
 $("toggle-view").addEventListener("click", () => setTopView(!topView));
 $("reset-view").addEventListener("click", () => {
@@ -438,7 +573,8 @@ function text(s: string): Text {
 function setColourBy(by: ColourBy): void {
   if (scene) {
     scene.colourBy = by;
-    if (latest) scene.update(latest); // recolour now, not at the next frame
+    const frame = shownFrame();
+    if (frame) scene.update(frame); // recolour now, not at the next frame
   }
   const legend = $("colour-legend");
   const stroke = device?.stroke_mm ?? 48;
@@ -460,7 +596,8 @@ function setColourBy(by: ColourBy): void {
       break;
   }
   legend.dataset.by = by;
-  if (topView && latest) updateTopView(latest);
+  const frame = shownFrame();
+  if (topView && frame) updateTopView(frame);
 }
 $("observer").addEventListener("change", () => select(selected));
 $("colour-by").addEventListener("change", (e) => setColourBy((e.target as HTMLSelectElement).value as ColourBy));
@@ -482,6 +619,8 @@ function exposeForTests(): void {
     cameraView: () => scene?.cameraView() ?? [],
     selectedPin: () => selected,
     plotAxes: () => plots?.axes() ?? [],
+    replayState: () => replay && { time_s: replay.t, index: replay.index, playing: replay.playing,
+                                   frameTimeS: replay.data.time_s[replay.index], heightsMm: replay.data.heights_mm[replay.index] },
     latest: () => latest,
   };
 }
