@@ -426,6 +426,24 @@ def test_the_top_view_shows_each_pins_height_in_mm(page):
     assert not page.locator("#topview").is_visible()
 
 
+def test_heights_can_be_painted_with_a_brush_in_the_top_view(page):
+    settle(page, [10.0] * 25)
+    page.click("#toggle-view")
+    page.check("#paint")
+    page.fill("#brush-height", "30")
+    first = page.locator("#topgrid .cell[data-index='0']").bounding_box()
+    last = page.locator("#topgrid .cell[data-index='2']").bounding_box()
+    page.mouse.move(first["x"] + first["width"] / 2, first["y"] + first["height"] / 2)
+    page.mouse.down()
+    page.mouse.move(last["x"] + last["width"] / 2, last["y"] + last["height"] / 2, steps=10)
+    page.mouse.up()
+    page.wait_for_function("window.digitalClay.latest().target_mm[1] === 30", timeout=10_000)
+    target = np.array(latest(page, "target_mm"))
+    assert np.allclose(target[:3], 30.0) and np.allclose(target[3:], 10.0), target  # the front row's first three
+    page.uncheck("#paint")
+    page.click("#toggle-view")
+
+
 def _with_loop(loop: dict):
     """Route the page's WebSocket through the test, overriding the loop health of every frame."""
     def route(page):

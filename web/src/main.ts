@@ -291,12 +291,49 @@ function buildTopView(rows: number, cols: number): void {
     const [x, y] = [i % cols, Math.floor(i / cols)];
     cell.title = `pin (${x}, ${y})`;
     cell.innerHTML = '<span class="h">–</span><span class="t"></span>';
-    cell.addEventListener("click", () => select(i));
+    cell.addEventListener("pointerdown", (e) => {
+      if (!$<HTMLInputElement>("paint").checked) return;
+      e.preventDefault();
+      painted = new Map();
+      paint(i);
+    });
+    cell.addEventListener("pointerenter", () => {
+      if (painted) paint(i);
+    });
+    cell.addEventListener("click", () => {
+      if (!$<HTMLInputElement>("paint").checked) select(i);
+    });
     return cell;
   });
   // Seen from above with the front row (y = 0) at the bottom: rows from the last to the first.
   for (let y = rows - 1; y >= 0; y--) for (let x = 0; x < cols; x++) grid.appendChild(topCells[x + cols * y]);
 }
+
+/** Pins painted by the brush in the drag under way, and their heights, mm. */
+let painted: Map<number, number> | null = null;
+
+function paint(i: number): void {
+  const height = numberOf("brush-height");
+  painted!.set(i, height);
+  topCells[i].classList.add("painted");
+  (topCells[i].lastChild as HTMLElement).textContent = `→ ${height.toFixed(1)}`;
+}
+
+/** Display the shape with the painted pins changed (the others keep their target, or their height where none). */
+async function finishPainting(): Promise<void> {
+  const strokes = painted;
+  painted = null;
+  for (const cell of topCells) cell.classList.remove("painted");
+  if (!strokes || !latest) return;
+  const heights = latest.target_mm.map((t, i) => strokes.get(i) ?? t ?? Math.max(latest!.heights_mm[i], 0));
+  if (await run(() => call("PUT", "/api/shape", { heights_mm: heights, schedule: schedule() }), "Could not display the painted shape")) {
+    clearMessage();
+  }
+}
+
+document.addEventListener("pointerup", () => {
+  if (painted) finishPainting();
+});
 
 function updateTopView(t: Telemetry): void {
   const by = $<HTMLSelectElement>("colour-by").value as ColourBy;
@@ -305,7 +342,7 @@ function updateTopView(t: Telemetry): void {
     cell.style.background = `#${colour.getHexString()}`;
     cell.style.color = colour.r * 0.3 + colour.g * 0.59 + colour.b * 0.11 > 0.45 ? "#000" : "#fff";
     (cell.firstChild as HTMLElement).textContent = t.heights_mm[i].toFixed(1);
-    const target = t.target_mm[i];
+    const target = painted?.get(i) ?? t.target_mm[i];
     (cell.lastChild as HTMLElement).textContent = target === null ? "" : `→ ${target.toFixed(1)}`;
     cell.classList.toggle("selected", i === selected);
   });
@@ -431,6 +468,7 @@ $<HTMLInputElement>("replay-file").addEventListener("change", async (e) => {
 });
 
 $("toggle-view").addEventListener("click", () => setTopView(!topView));
+$("paint").addEventListener("change", () => $("topgrid").classList.toggle("painting", $<HTMLInputElement>("paint").checked));
 $("reset-view").addEventListener("click", () => {
   setTopView(false);
   scene?.resetView();
@@ -451,7 +489,7 @@ function setUpShapes(hello: Hello): void {
   if (current && primitives.some((p) => p.name === current)) el.value = current;
   showParams();
   const stroke = hello.device.stroke_mm;
-  for (const id of ["image-low", "image-high", "stl-low", "stl-high", "pin-height"]) $<HTMLInputElement>(id).max = String(stroke);
+  for (const id of ["image-low", "image-high", "stl-low", "stl-high", "pin-height", "brush-height"]) $<HTMLInputElement>(id).max = String(stroke);
   $<HTMLInputElement>("image-high").value = String(stroke);
   $<HTMLInputElement>("stl-high").value = String(stroke);
 }
