@@ -155,21 +155,23 @@ impl Stage for EstimateStage {
             .velocity
             .copy_from_slice(self.estimators[self.selected].velocity());
         for o in &mut self.observers {
-            o.update(heights, &signals.velocity, &signals.applied_duty);
+            o.update(heights, &signals.velocity, &signals.applied_duty, &signals.connected);
         }
-        // The observers model a pin connected to its row valve: a sealed pin's estimate is
-        // flagged not valid.
+        // The linear observers model a pin connected to its row valve: their estimates of a
+        // sealed pin are flagged not valid. The EKF models the sealed adapter too.
         for (&(force, valid), o) in self.force_channels.iter().zip(&self.observers) {
             tick.channels.get_mut(force).copy_from_slice(o.force());
+            let sealed_ok = o.sees_sealed_pins();
             let flags = tick.channels.get_mut(valid);
             for ((flag, &ok), &connected) in flags.iter_mut().zip(o.valid()).zip(&signals.connected) {
-                *flag = if ok && connected { 1.0 } else { 0.0 };
+                *flag = if ok && (connected || sealed_ok) { 1.0 } else { 0.0 };
             }
         }
         if let Some(o) = self.observers.last() {
             signals.force.copy_from_slice(o.force());
+            let sealed_ok = o.sees_sealed_pins();
             for ((flag, &ok), &connected) in signals.force_valid.iter_mut().zip(o.valid()).zip(&signals.connected) {
-                *flag = ok && connected;
+                *flag = ok && (connected || sealed_ok);
             }
         }
     }

@@ -2,10 +2,13 @@
 //! surface, opens their columns and serves them, and releases them when the touch is over.
 //!
 //! A pin that reached its target counts as touched when its smoothed height is more than the
-//! tolerance below the target and sinking faster than 10 mm/s, for 5 ticks in a row. While a
-//! hot area is active, each row valve serves the most pushed hot pin of its row and holds it
-//! at the shape (the haptic level will shape this response); the area is released when every
-//! hot pin has been back within 70 % of the tolerance for 100 ms.
+//! tolerance below the target and, for 5 ticks in a row, either sinking faster than 10 mm/s (a
+//! quick press, seen at once) or pushed down by more than 0.3 N according to the force
+//! estimate (a press at any speed: a sealed pin sinks into its adapter's compliance, ≈2 mm per
+//! newton, while the leak's drift of a few µm/s carries no force). While a hot area is active,
+//! each row valve serves the most pushed hot pin of its row and holds it at the shape (the
+//! haptic level will shape this response); the area is released when every hot pin has been
+//! back within 70 % of the tolerance, with its force estimate under 0.15 N, for 100 ms.
 
 use super::{dead_band_offset, RefreshSettings};
 use crate::cell::feedforward::DutyLine;
@@ -13,10 +16,15 @@ use crate::io::Commands;
 
 /// Sinking speed that marks a touch, m/s.
 const SINK_RATE: f64 = 0.01;
+/// Force estimate that marks a push, N (pushing down).
+const PUSH_ON_N: f64 = 0.3;
+/// Force estimate under which a hot pin counts as let go, N: the hysteresis below
+/// [`PUSH_ON_N`] keeps the estimate's noise (±0.1 N at rest) from toggling a touch.
+const PUSH_OFF_N: f64 = 0.15;
 /// Ticks a pin must look pushed before it is taken as touched.
 const PUSHED_TICKS: u32 = 5;
 /// How long a hot area must be calm before it is released, s.
-const CALM_S: f64 = 0.1;
+const CALM_S: f64 = 0.3;
 
 /// The state of the hot-area processor, per pin.
 #[derive(Debug, Clone)]
@@ -89,14 +97,15 @@ impl HotArea {
         }
     }
 
-    /// Watch a displayed, idle surface for touches. Returns whether a hot area is (still)
-    /// active.
-    pub fn watch(&mut self, target: &[f64], tolerance: f64) -> bool {
+    /// Watch a displayed, idle surface for touches, with the force estimates (N, pushing down)
+    /// and their validity. Returns whether a hot area is (still) active.
+    pub fn watch(&mut self, target: &[f64], tolerance: f64, force: &[f64], force_valid: &[bool]) -> bool {
         let mut any = false;
         for i in 0..target.len() {
             let below = target[i] - self.smoothed[i];
             let sinking = self.sink_rate[i] < -SINK_RATE;
-            if below > tolerance && (sinking || self.hot[i]) {
+            let pressing = force_valid[i] && force[i] > PUSH_ON_N;
+            if below > tolerance && (sinking || pressing || self.hot[i]) {
                 self.pushed_ticks[i] = self.pushed_ticks[i].saturating_add(1);
             } else if below <= 0.7 * tolerance {
                 self.pushed_ticks[i] = 0;
@@ -134,14 +143,18 @@ impl HotArea {
 
     /// Open the hot columns (into `open`) and hold their pins at the shape: each row valve
     /// serves the most pushed hot pin of its row. Returns `true` when the touch has been over
-    /// for [`CALM_S`]: the area is then released (nothing hot, every column sealed, valves
+    /// for [`CALM_S`] (every hot pin at the shape and its force estimate, where valid, under
+    /// [`PUSH_OFF_N`]): the area is then released (nothing hot, every column sealed, valves
     /// closed).
+    #[allow(clippy::too_many_arguments)]
     pub fn hold(
         &mut self,
         heights: &[f64],
         target: &[f64],
         lines: &[DutyLine],
         s: &RefreshSettings,
+        force: &[f64],
+        force_valid: &[bool],
         open: &mut [bool],
         out: &mut Commands,
     ) -> bool {
@@ -187,6 +200,13 @@ impl HotArea {
             if worst > 0.7 * s.tolerance_m {
                 calm = false;
             }
+            let held = (0..cols).any(|c| {
+                let i = r * cols + c;
+                self.hot[i] && force_valid[i] && force[i] > PUSH_OFF_N
+            });
+            if held {
+                calm = false;
+            }
         }
         self.calm_ticks = if calm { self.calm_ticks + 1 } else { 0 };
         if self.calm_ticks as f64 * s.dt >= CALM_S {
@@ -228,12 +248,37 @@ mod tests {
             let h0 = (0.02 - 0.02 * k as f64 * 1e-3).max(0.015);
             let h1 = 0.02 + if k % 2 == 0 { 0.25e-3 } else { 0.0 };
             area.observe(&[h0, h1], 1e-3);
-            hot |= area.watch(&target, 0.5e-3);
+            hot |= area.watch(&target, 0.5e-3, &[0.0; 2], &[true; 2]);
         }
         assert!(hot && area.hot[0], "the pushed pin is taken as touched");
         assert!(!area.hot[1], "one sensor count of noise is no touch");
         assert!(area.weight(0, target[0]) > 1e-3);
         assert_eq!(area.weight(1, target[1]), 0.0);
+    }
+
+    #[test]
+    fn a_slow_push_is_a_touch_by_its_force_and_the_leak_drift_is_not() {
+        let target = [0.02, 0.02];
+        let mut area = HotArea::new(2);
+        area.settled_pin.fill(true);
+        feed(&mut area, 500, |_| target);
+        // Both pins creep 2 mm down at 0.5 mm/s; only pin 0 carries a force.
+        let mut hot = false;
+        for k in 0..4000 {
+            let h = 0.02 - (0.5e-3 * k as f64 * 1e-3).min(2e-3);
+            area.observe(&[h, h], 1e-3);
+            hot |= area.watch(&target, 0.5e-3, &[0.6, 0.05], &[true; 2]);
+        }
+        assert!(hot && area.hot[0], "the slow push is a touch");
+        assert!(!area.hot[1], "a sink without force is no touch");
+        // Without a valid estimate a slow sink is not taken as a touch.
+        let mut blind = HotArea::new(1);
+        blind.settled_pin.fill(true);
+        for k in 0..4000 {
+            let h = 0.02 - (0.5e-3 * k as f64 * 1e-3).min(2e-3);
+            blind.observe(&[h], 1e-3);
+            assert!(!blind.watch(&[0.02], 0.5e-3, &[0.6], &[false]));
+        }
     }
 
     #[test]
@@ -244,7 +289,7 @@ mod tests {
         for k in 0..100 {
             let h = (0.02 - 0.02 * k as f64 * 1e-3).max(0.015);
             area.observe(&[h, h], 1e-3);
-            assert!(!area.watch(&target, 0.5e-3));
+            assert!(!area.watch(&target, 0.5e-3, &[1.0; 2], &[true; 2]));
         }
     }
 
@@ -258,16 +303,31 @@ mod tests {
         let mut out = Commands::safe(1, 2);
         let mut open = [false; 2];
         let lines = [THESIS_DUTY_LINE; 2];
-        assert!(!area.hold(&[0.02, 0.015], &target, &lines, &s, &mut open, &mut out));
+        let (no_force, valid) = ([0.0; 2], [true; 2]);
+        assert!(!area.hold(
+            &[0.02, 0.015],
+            &target,
+            &lines,
+            &s,
+            &no_force,
+            &valid,
+            &mut open,
+            &mut out
+        ));
         assert_eq!(open, [false, true], "only the hot column opens");
         assert!(
             out.row_duty[0] > 0.5,
             "the row lifts the pushed pin: {}",
             out.row_duty[0]
         );
-        // Back at the shape: released after 100 ms of calm.
+        // Back at the shape but still pressed: held, however long.
         feed(&mut area, 200, |_| target);
-        let released = (0..200).any(|_| area.hold(&target, &target, &lines, &s, &mut open, &mut out));
+        let pressed = [0.0, 0.5];
+        let held = (0..500).all(|_| !area.hold(&target, &target, &lines, &s, &pressed, &valid, &mut open, &mut out));
+        assert!(held, "a pin held at the shape against a push stays hot");
+        // Let go: released after 300 ms of calm.
+        let released =
+            (0..400).any(|_| area.hold(&target, &target, &lines, &s, &no_force, &valid, &mut open, &mut out));
         assert!(released);
         assert_eq!(open, [false, false]);
         assert!(area.hot.iter().all(|&h| !h));

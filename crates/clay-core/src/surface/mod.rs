@@ -186,10 +186,18 @@ impl SurfaceStage {
     /// Serve the hot area; when it is released, resume an interrupted refresh or go idle.
     fn hold(&mut self, heights: &[f64], tick: &mut Tick<'_>) {
         let out = &mut *tick.commands;
+        let signals = &*tick.signals;
         out.row_duty.fill(0.0);
-        let released = self
-            .hot_area
-            .hold(heights, &self.target, &self.lines, &self.settings, &mut self.open, out);
+        let released = self.hot_area.hold(
+            heights,
+            &self.target,
+            &self.lines,
+            &self.settings,
+            &signals.force,
+            &signals.force_valid,
+            &mut self.open,
+            out,
+        );
         if released {
             self.refresh.phase = if std::mem::take(&mut self.interrupted) {
                 Phase::Planning
@@ -255,7 +263,8 @@ impl Stage for SurfaceStage {
             return;
         }
         if phase == Phase::Idle || phase == Phase::Hot {
-            if self.hot_area.watch(&self.target, s.tolerance_m) {
+            let (force, valid) = (&tick.signals.force, &tick.signals.force_valid);
+            if self.hot_area.watch(&self.target, s.tolerance_m, force, valid) {
                 if phase != Phase::Hot {
                     self.hot_area.begin();
                     self.refresh.phase = Phase::Hot;

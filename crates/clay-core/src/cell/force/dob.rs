@@ -107,7 +107,7 @@ impl ForceObserver for Dob {
         self.valid.fill(false);
     }
 
-    fn update(&mut self, heights: &[f64], velocity: &[f64], applied_duty: &[f64]) {
+    fn update(&mut self, heights: &[f64], velocity: &[f64], applied_duty: &[f64], _connected: &[bool]) {
         let d = self.delay_len;
         for i in 0..self.force.len() {
             let u = applied_duty.get(i).copied().unwrap_or(0.0);

@@ -32,13 +32,18 @@ pub trait ForceObserver: Send {
     fn name(&self) -> &'static str;
     /// Start over at rest at the given heights.
     fn reset(&mut self, heights: &[f64]);
-    /// Take this tick's heights (m), velocity estimates (m/s) and the duties applied over the
-    /// last period.
-    fn update(&mut self, heights: &[f64], velocity: &[f64], applied_duty: &[f64]);
+    /// Take this tick's heights (m), velocity estimates (m/s), the duties applied over the
+    /// last period and whether each pin's adapter was open (connected to its row valve).
+    fn update(&mut self, heights: &[f64], velocity: &[f64], applied_duty: &[f64], connected: &[bool]);
     /// Finger-force estimate of every pin, N (down positive).
     fn force(&self) -> &[f64];
     /// Whether each estimate is inside the region where the method can see.
     fn valid(&self) -> &[bool];
+    /// Whether the method models a sealed pin (adapter closed); if not, its estimates of
+    /// sealed pins are flagged not valid.
+    fn sees_sealed_pins(&self) -> bool {
+        false
+    }
 }
 
 /// Spool-equivalent input of duty `u` for a pin with duty line `line`: 0 in the dead band.
@@ -98,7 +103,7 @@ mod tests {
             o.reset(&[0.02, 0.0]);
             // At rest with the valve closed nothing is pushing.
             for _ in 0..500 {
-                o.update(&[0.02, 0.0], &[0.0, 0.0], &[0.0, 0.0]);
+                o.update(&[0.02, 0.0], &[0.0, 0.0], &[0.0, 0.0], &[true, true]);
             }
             assert!(
                 o.force().iter().all(|f| f.abs() < 0.05),
@@ -113,7 +118,7 @@ mod tests {
                 let r = (seed >> 11) as f64 / (1u64 << 53) as f64;
                 let h = [0.048 * r, if k % 2 == 0 { 0.0 } else { 0.048 }];
                 let u = [2.0 * r - 1.0, if k % 3 == 0 { 1.0 } else { -1.0 }];
-                o.update(&h, &[r - 0.5, 0.1], &u);
+                o.update(&h, &[r - 0.5, 0.1], &u, &[k % 7 != 0, k % 5 != 0]);
                 assert!(o.force().iter().all(|f| f.is_finite()), "{} went non-finite", o.name());
             }
         }

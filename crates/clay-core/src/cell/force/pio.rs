@@ -55,7 +55,7 @@ impl ForceObserver for Pio {
         self.valid.fill(false);
     }
 
-    fn update(&mut self, _heights: &[f64], velocity: &[f64], applied_duty: &[f64]) {
+    fn update(&mut self, _heights: &[f64], velocity: &[f64], applied_duty: &[f64], _connected: &[bool]) {
         let n = self.n;
         for i in 0..self.force.len() {
             let u = applied_duty.get(i).copied().unwrap_or(0.0);
