@@ -162,7 +162,7 @@ class DeviceService:
         stroke = device.params["pin"]["stroke_m"]
         self.info = DeviceInfo(name=device.params["device"]["name"], rows=device.rows, cols=device.cols,
                                stroke_mm=stroke * 1e3, pin_pitch_mm=device.params["device"]["pin_pitch_m"] * 1e3,
-                               period_s=device.period_s, simulated=True)  # every Device today is the twin
+                               period_s=device.period_s, simulated=device.is_simulated)
         device.set_recording(False)
 
     @classmethod
