@@ -1,7 +1,7 @@
 """The twin against a tight-tolerance Radau solution of the same equations.
 
 Tolerances: height 1 µm (1/250 of the sensor's 0.25 mm resolution), velocity 10 µm/s,
-bottom pressure 5 Pa, spool lift 1e-9. The reference integrates between the valve's switching
+bottom pressure 5 Pa, spool lift 1e-9, supply-line pressure 5 Pa. The reference integrates between the valve's switching
 events with rtol = 1e-10 (digital_clay.reference).
 """
 
@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 
 import digital_clay
-from digital_clay.reference import PinConstants, simulate_reference
+from digital_clay.reference import LineConstants, PinConstants, simulate_reference
 
-TOLERANCES = {"height_m": 1e-6, "velocity_m_per_s": 1e-5, "p1_pa": 5.0, "spool_opening": 1e-9}
+TOLERANCES = {"height_m": 1e-6, "velocity_m_per_s": 1e-5, "p1_pa": 5.0, "spool_opening": 1e-9,
+              "line_pressure_pa": 5.0}
 COLUMNS = {"height_m": "true_height_m", "velocity_m_per_s": "velocity_m_per_s", "p1_pa": "p1_pa",
-           "spool_opening": "spool_opening"}
+           "spool_opening": "spool_opening", "line_pressure_pa": "true_line_pressure_pa"}
 
 CASES = {
     "step": (0.010, np.r_[np.zeros(20), np.full(200, 0.6)]),
@@ -30,11 +31,13 @@ def test_twin_matches_radau_reference(case):
     dev.reset(y0)
     dev.play(duties)
     rec = dev.recording()
-    ref = simulate_reference(constants, duties, dev.period_s, y0)
+    # The pin draws from the supply line (its source valve open), as in the twin.
+    ref = simulate_reference(constants, duties, dev.period_s, y0, line=LineConstants.from_device(dev.params))
     # The pin must actually move in the case, or the comparison proves little.
     assert np.ptp(ref["height_m"]) > 5e-3
     for key, column in COLUMNS.items():
-        error = np.max(np.abs(rec[column][:, 0] - ref[key]))
+        twin = rec[column] if rec[column].ndim == 1 else rec[column][:, 0]
+        error = np.max(np.abs(twin - ref[key]))
         assert error <= TOLERANCES[key], f"{case}: {key} differs by {error:.3g} (tolerance {TOLERANCES[key]})"
 
 

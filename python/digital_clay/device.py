@@ -48,6 +48,8 @@ class Truth:
     p2_pa: np.ndarray
     contact_force_n: np.ndarray
     spool_opening: np.ndarray
+    #: Supply-line pressure, Pa gauge.
+    line_pressure_pa: float = float("nan")
 
 
 def _finite_number(name: str, value, low: float = -math.inf, high: float = math.inf) -> float:
@@ -317,6 +319,42 @@ class Device:
         return {"seconds": ticks * self.period_s, "target_m": target, "clipped": clipped,
                 "max_error_m": float(np.max(np.abs(measured - target)))}
 
+    # --- supply level ---------------------------------------------------------------------
+
+    #: The supply-pressure controllers: the thesis' law (eq. 6.12-6.15) and ours.
+    SUPPLY_CONTROLLERS = ("default", "thesis")
+
+    def set_supply_pressure(self, pa, controller: str = "default") -> None:
+        """Regulate the supply line's pressure: ``pa`` is a setpoint (Pa gauge) or a profile
+        ``(times_s, pa)`` from now (linear between points, the last one held). ``controller``
+        is ``"default"`` (ours: the line model inverted, fast and robust) or ``"thesis"`` (the
+        thesis' feed-forward inlet + PI outlet law). Setpoints must lie between the pressure
+        that holds the pins and the regulator's (``params["supply_line"]["holding_pressure_pa"]``
+        … ``params["supply"]["supply_pressure_pa"]``); a bad setpoint or profile raises
+        ``ValueError``/``TypeError`` and the present setpoint stays. Takes effect at the next
+        tick; :meth:`release_supply` puts the line back on its regulator."""
+        if controller not in self.SUPPLY_CONTROLLERS:
+            raise ValueError(f"controller must be one of {', '.join(self.SUPPLY_CONTROLLERS)}, got {controller!r}")
+        times, values = _profile("supply pressure (Pa)", pa)
+        self._rt.set_supply_profile(times, values, controller)
+        self._events.append({"event": "supply_pressure", "time_s": self.time, "controller": controller,
+                             "points": len(values)})
+
+    def reset_supply(self, pa: float) -> None:
+        """Put the simulated supply line at ``pa`` (Pa gauge), its flow valves at rest — for
+        experiments that start from a vented line (``0``)."""
+        self._rt.reset_supply(_finite_number("line pressure (Pa)", pa, -1e5, 1e6))
+
+    def release_supply(self) -> None:
+        """Stop regulating: the supply line goes back on its regulator (source valve open)."""
+        self._rt.release_supply()
+
+    def set_pump_lost(self, lost: bool = True) -> None:
+        """Simulate a loss of the pump's pressure (or, with ``False``, its return). The
+        supervisor reports it (``snapshot()["supply_lost"]``, the recording's ``supply_lost``
+        column, ``counters()["supply_lost"]``)."""
+        self._rt.set_pump_lost(bool(lost))
+
     def stop_all(self) -> None:
         """The safe state: every row valve closed, every column sealed (the pins hold where
         they are), the surface level and every pin controller idle. Takes effect at the next
@@ -428,7 +466,8 @@ class Device:
     def truth(self) -> Truth:
         """The twin's true state (not available on hardware)."""
         t = self._rt.truth()
-        return Truth(**{k: v.reshape(self.rows, self.cols) for k, v in t.items()})
+        line = float(t.pop("line_pressure_pa"))
+        return Truth(**{k: v.reshape(self.rows, self.cols) for k, v in t.items()}, line_pressure_pa=line)
 
     def recording(self) -> Recording:
         """Every tick recorded so far (columns in SI units). Not while the wall-clock loop

@@ -99,16 +99,53 @@ class PinConstants:
         return (self.ret * self.a2 + self.mass * self.gravity) / self.a1
 
 
+@dataclass
+class LineConstants:
+    """The supply line with its source valve open (the state the twin starts in): the
+    regulator's pressure, the source valve's flow gain, the line's oil and the damper's air."""
+
+    pump: float
+    atmosphere: float
+    oil_capacitance: float
+    air_volume: float
+    polytropic: float
+    k_source: float
+    laminar: float
+
+    @classmethod
+    def from_device(cls, params: dict) -> "LineConstants":
+        """The line of a parsed device file."""
+        line, fluid = params["supply_line"], params["fluid"]
+        root = np.sqrt(2.0 / fluid["density_kg_per_m3"])
+        return cls(
+            pump=params["supply"]["supply_pressure_pa"],
+            atmosphere=line["atmospheric_pressure_pa"],
+            oil_capacitance=line["line_volume_m3"] / fluid["bulk_modulus_pa"],
+            air_volume=line["damper_air_volume_m3"],
+            polytropic=line["damper_polytropic_index"],
+            k_source=line["source_valve_discharge_coeff"] * line["source_valve_orifice_area_m2"] * root,
+            laminar=params["valve"]["laminar_transition_pa"],
+        )
+
+    def capacitance(self, p):
+        """Compliance of the line at gauge pressure ``p``, m³/Pa (oil + polytropic air)."""
+        absolute = max(p + self.atmosphere, 0.05 * self.atmosphere)
+        air = self.air_volume * (self.atmosphere / absolute) ** (1.0 / self.polytropic)
+        return self.oil_capacitance + air / (self.polytropic * absolute)
+
+
 def orifice(dp, laminar):
     """``sgn(dp) sqrt|dp|``, laminar below ``laminar`` Pa."""
     return dp / np.sqrt(np.sqrt(dp * dp + laminar * laminar))
 
 
-def derivatives(c: PinConstants, p1, y, v, spool, direction, external_force=0.0):
-    """Time derivatives of (p1, y, v) — eq. 4.3, 4.4–4.7, 4.11 with 4.13 and 4.34.
+def derivatives(c: PinConstants, p1, y, v, spool, direction, external_force=0.0, supply=None):
+    """Time derivatives of (p1, y, v) — eq. 4.3, 4.4–4.7, 4.11 with 4.13 and 4.34 — with the
+    valve fed at ``supply`` Pa (the pin's constant supply if not given).
 
     Works on scalars and on numpy arrays over pins alike.
     """
+    supply = c.supply if supply is None else supply
     resting = ((y <= 0) & (v <= 0)) | ((y >= c.stroke) & (v >= 0))
     v_free = np.where(resting, 0.0, v)
     q_top = c.a2 * v_free + c.leakage * (p1 - c.ret)
@@ -116,7 +153,7 @@ def derivatives(c: PinConstants, p1, y, v, spool, direction, external_force=0.0)
     area = np.clip((spool - c.overlap) / (1.0 - c.overlap), 0.0, 1.0)
     q_valve = np.where(
         direction >= 0,
-        c.k_supply * area * orifice(c.supply - p1, c.laminar),
+        c.k_supply * area * orifice(supply - p1, c.laminar),
         -c.k_sink * area * orifice(p1 - c.sink, c.laminar),
     )
     dp1 = (q_valve - c.a1 * v_free - c.leakage * (p1 - p2)) / c.c1
@@ -171,17 +208,21 @@ def valve_segments(duties, tick: float, c: PinConstants, t0: float = 0.0):
                 driven = high
 
 
-def simulate_reference(c: PinConstants, duties, tick: float, y0: float, rtol: float = 1e-10):
-    """Integrate one free pin from rest at ``y0`` under per-tick ``duties`` with Radau.
+def simulate_reference(c: PinConstants, duties, tick: float, y0: float, rtol: float = 1e-10,
+                       line: LineConstants | None = None):
+    """Integrate one free pin from rest at ``y0`` under per-tick ``duties`` with Radau; with
+    ``line``, the pin draws from that supply line (its pressure a fourth state, from the
+    regulator's) instead of a constant supply.
 
     Returns a dict of arrays sampled at the end of every tick: ``height_m``,
-    ``velocity_m_per_s``, ``p1_pa``, ``spool_opening``.
+    ``velocity_m_per_s``, ``p1_pa``, ``spool_opening`` and, with a line, ``line_pressure_pa``.
     """
     duties = np.asarray(duties, dtype=float)
-    state = np.array([c.rest_pressure(), y0, 0.0])
+    state = np.array([c.rest_pressure(), y0, 0.0, line.pump if line else c.supply])
     spool = 0.0
-    out = {k: np.empty(len(duties)) for k in ("height_m", "velocity_m_per_s", "p1_pa", "spool_opening")}
-    atol = np.array([1e-3, 1e-12, 1e-10])
+    keys = ("height_m", "velocity_m_per_s", "p1_pa", "spool_opening", "line_pressure_pa")
+    out = {k: np.empty(len(duties)) for k in keys}
+    atol = np.array([1e-3, 1e-12, 1e-10, 1e-3])
     tick_ends = (np.arange(len(duties)) + 1) * tick
     next_tick = 0
     for ta, tb, driven, direction in valve_segments(duties, tick, c):
@@ -192,13 +233,21 @@ def simulate_reference(c: PinConstants, duties, tick: float, y0: float, rtol: fl
             return target + (x0 - target) * np.exp(-(t - ta) / c.tau)
 
         def rhs(t, s, spool_at=spool_at, direction=direction):
-            return np.array(derivatives(c, s[0], s[1], s[2], spool_at(t), direction), dtype=float)
+            x = spool_at(t)
+            dp1, dy, dv = derivatives(c, s[0], s[1], s[2], x, direction, supply=s[3])
+            if line is None:
+                return np.array([dp1, dy, dv, 0.0], dtype=float)
+            area = np.clip((x - c.overlap) / (1.0 - c.overlap), 0.0, 1.0)
+            drawn = c.k_supply * area * orifice(s[3] - s[0], c.laminar) if direction >= 0 else 0.0
+            fed = line.k_source * orifice(line.pump - s[3], line.laminar)
+            return np.array([dp1, dy, dv, (fed - drawn) / line.capacitance(s[3])], dtype=float)
 
         sol = solve_ivp(rhs, (ta, tb), state, method="Radau", rtol=rtol, atol=atol)
         state = sol.y[:, -1]
         spool = spool_at(tb)
         while next_tick < len(tick_ends) and abs(tick_ends[next_tick] - tb) < 1e-12:
-            out["p1_pa"][next_tick], out["height_m"][next_tick], out["velocity_m_per_s"][next_tick] = state
+            (out["p1_pa"][next_tick], out["height_m"][next_tick], out["velocity_m_per_s"][next_tick],
+             out["line_pressure_pa"][next_tick]) = state
             out["spool_opening"][next_tick] = spool
             next_tick += 1
     return out

@@ -56,27 +56,33 @@ pub struct Commands {
     pub supply_inlet_duty: f64,
     /// Duty of the supply line's outlet flow valve (vent side), fraction in [0, 1].
     pub supply_outlet_duty: f64,
+    /// Whether the large source-selection valve from the regulator is open (the line then
+    /// sits at the regulator's pressure; closed while a pressure controller regulates).
+    pub supply_source_open: bool,
+    /// Whether the large vent valve is open (dumps the line).
+    pub supply_vent_open: bool,
 }
 
 impl Commands {
-    /// The safe state: every row valve closed (duty 0), every column sealed, both supply
-    /// flow valves closed (the line holds its pressure).
+    /// The safe state: every row valve closed (duty 0), every column sealed, the supply line
+    /// on its regulator (source valve open, flow valves and vent closed).
     pub fn safe(rows: usize, cols: usize) -> Self {
         Self {
             row_duty: vec![0.0; rows],
             column_open: vec![false; cols],
             supply_inlet_duty: 0.0,
             supply_outlet_duty: 0.0,
+            supply_source_open: true,
+            supply_vent_open: false,
         }
     }
 
-    /// Row duties and column states as given, both supply flow valves closed.
+    /// Row duties and column states as given, the supply line on its regulator.
     pub fn rows_and_columns(row_duty: Vec<f64>, column_open: Vec<bool>) -> Self {
         Self {
             row_duty,
             column_open,
-            supply_inlet_duty: 0.0,
-            supply_outlet_duty: 0.0,
+            ..Self::safe(0, 0)
         }
     }
 
@@ -86,6 +92,8 @@ impl Commands {
         self.column_open.fill(false);
         self.supply_inlet_duty = 0.0;
         self.supply_outlet_duty = 0.0;
+        self.supply_source_open = true;
+        self.supply_vent_open = false;
     }
 
     /// Whether every value is one a device may be sent: row duties finite in [-1, 1], supply
@@ -107,6 +115,8 @@ impl Commands {
         self.column_open.copy_from_slice(&other.column_open);
         self.supply_inlet_duty = other.supply_inlet_duty;
         self.supply_outlet_duty = other.supply_outlet_duty;
+        self.supply_source_open = other.supply_source_open;
+        self.supply_vent_open = other.supply_vent_open;
         true
     }
 }

@@ -8,6 +8,7 @@
 //! * [`stage`]: the stage trait, the typed signals, the recorded channels, rejections (a leaf);
 //! * [`cell`]: the cell level — estimators, observers, per-pin control;
 //! * [`surface`]: the surface level — refresh planner and hot-area processor;
+//! * [`supply`]: the supply level — the supply line's pressure control;
 //! * [`supervisor`]: the last check of every tick;
 //! * [`pipeline`]: the ordered stages of one tick and the commands routed to them.
 //!
@@ -25,6 +26,7 @@ pub mod physics;
 pub mod pipeline;
 pub mod stage;
 pub mod supervisor;
+pub mod supply;
 pub mod surface;
 
 pub use io::{Commands, PinCoord, Sensors};

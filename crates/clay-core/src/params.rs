@@ -82,6 +82,57 @@ pub struct SupplyParams {
     pub line_sensor_noise_std_pa: f64,
 }
 
+/// The supply line between the pump's regulator and the row valves (thesis ch. 6): its volume,
+/// the air pulse damper, the inlet and outlet flow valves (pairs of micro-miniature valves in
+/// parallel, each pair one variable orifice), the large source-selection valves, and the line
+/// pressure sensor with its calibration (Appendix B).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SupplyLineParams {
+    /// Pressure of the vent the outlet valves open to, Pa gauge.
+    pub vent_pressure_pa: f64,
+    /// Atmospheric pressure, Pa (absolute), for the damper's air.
+    pub atmospheric_pressure_pa: f64,
+    /// Oil volume of the line (tubing, channel blocks), m³.
+    pub line_volume_m3: f64,
+    /// Air trapped in the pulse damper, at atmospheric pressure, m³ (0: no damper).
+    pub damper_air_volume_m3: f64,
+    /// Polytropic index of the damper's air (1 isothermal, 1.4 adiabatic).
+    pub damper_polytropic_index: f64,
+    /// Micro-miniature valves in parallel on each side (inlet, outlet).
+    pub micro_valves_per_side: u32,
+    /// Orifice area of one micro-miniature valve, m².
+    pub micro_valve_orifice_area_m2: f64,
+    /// Discharge coefficient of a micro-miniature valve on the supply line.
+    pub micro_valve_discharge_coeff: f64,
+    /// PWM frequency of the flow valves, Hz.
+    pub micro_valve_pwm_frequency_hz: f64,
+    /// Pull-in delay of a flow valve's coil, s.
+    pub micro_valve_opening_delay_s: f64,
+    /// Drop-out delay of a flow valve's coil, s.
+    pub micro_valve_closing_delay_s: f64,
+    /// Spool time constant of a flow valve, s.
+    pub micro_valve_spool_time_constant_s: f64,
+    /// Fraction of a flow valve's lift that uncovers no area.
+    pub micro_valve_spool_overlap: f64,
+    /// Orifice area of a large source-selection valve (on/off), m².
+    pub source_valve_orifice_area_m2: f64,
+    /// Discharge coefficient of a source-selection valve.
+    pub source_valve_discharge_coeff: f64,
+    /// Time constant of a source-selection valve's stroke, s.
+    pub source_valve_time_constant_s: f64,
+    /// Lowest line pressure that holds the pins up against the return, Pa gauge.
+    pub holding_pressure_pa: f64,
+    /// Line sensor output at zero pressure, V (least-squares fit of Appendix B).
+    pub sensor_offset_v: f64,
+    /// Line sensor sensitivity, V per Pa (least-squares fit of Appendix B).
+    pub sensor_slope_v_per_pa: f64,
+    /// ADC word length of the line sensor, bits.
+    pub sensor_adc_bits: u32,
+    /// ADC full scale, V.
+    pub sensor_adc_full_scale_v: f64,
+}
+
 /// Working fluid.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -238,6 +289,35 @@ pub struct ControlParams {
     pub kalman_bias_noise_m_per_s: f64,
 }
 
+/// The supply-pressure controllers' settings (thesis 6.2 and ours).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SupplyControlParams {
+    /// Points of the running average on the line sensor (Fig. 6.17).
+    pub running_average_points: u32,
+    /// The thesis' feed-forward gain K_ff: inlet duty in % per psi of the setpoint (eq. 6.12).
+    pub thesis_kff_percent_per_psi: f64,
+    /// The thesis' proportional gain K_P: outlet duty in % per unit of error (eq. 6.13).
+    pub thesis_kp_percent: f64,
+    /// The thesis' integral gain K_I: outlet duty in % per unit of error per tick (eq. 6.13).
+    pub thesis_ki_percent_per_tick: f64,
+    /// The unit of error the thesis' K_P and K_I act on, Pa (its acquisition's count).
+    pub thesis_error_unit_pa: f64,
+    /// Duty below which a flow valve passes nothing (its dead band).
+    pub flow_valve_dead_band: f64,
+    /// Duty above which a flow valve is fully open (its saturation).
+    pub flow_valve_saturation: f64,
+    /// Closed-loop bandwidth of the model-based law, rad/s.
+    pub model_bandwidth_rad_per_s: f64,
+    /// Integral (disturbance) corner of the model-based law, rad/s.
+    pub model_integral_rad_per_s: f64,
+    /// Fraction of the valves' flow a setpoint step may ask for (the reference's ramp).
+    pub model_step_flow_fraction: f64,
+    /// How long the line may stay under the holding pressure with the supply open before the
+    /// supervisor reports the pump lost, s.
+    pub pump_loss_after_s: f64,
+}
+
 /// Seeded pin-to-pin spread of the parameters that differ between real pins (Appendix A).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -344,6 +424,8 @@ pub struct DeviceFile {
     pub loop_: LoopParams,
     /// Hydraulic supply.
     pub supply: SupplyParams,
+    /// The supply line.
+    pub supply_line: SupplyLineParams,
     /// Working fluid.
     pub fluid: FluidParams,
     /// Nominal pin.
@@ -360,6 +442,8 @@ pub struct DeviceFile {
     pub spread: SpreadParams,
     /// Control defaults and limits.
     pub control: ControlParams,
+    /// Supply-pressure control.
+    pub supply_control: SupplyControlParams,
     /// Per-pin measured values.
     #[serde(default)]
     pub pin_override: Vec<PinOverride>,
@@ -446,6 +530,115 @@ impl DeviceFile {
                 s.sink_pressure_pa, s.supply_pressure_pa
             )));
         }
+
+        let sl = &self.supply_line;
+        c.range(
+            "supply_line.vent_pressure_pa",
+            sl.vent_pressure_pa,
+            -1e5,
+            s.supply_pressure_pa,
+        )?;
+        c.range(
+            "supply_line.atmospheric_pressure_pa",
+            sl.atmospheric_pressure_pa,
+            5e4,
+            1.2e5,
+        )?;
+        c.range("supply_line.line_volume_m3", sl.line_volume_m3, 1e-8, 1e-2)?;
+        c.range("supply_line.damper_air_volume_m3", sl.damper_air_volume_m3, 0.0, 1e-3)?;
+        c.range(
+            "supply_line.damper_polytropic_index",
+            sl.damper_polytropic_index,
+            1.0,
+            1.4,
+        )?;
+        c.range(
+            "supply_line.micro_valves_per_side",
+            sl.micro_valves_per_side as f64,
+            1.0,
+            16.0,
+        )?;
+        c.range(
+            "supply_line.micro_valve_orifice_area_m2",
+            sl.micro_valve_orifice_area_m2,
+            1e-10,
+            1e-4,
+        )?;
+        c.range(
+            "supply_line.micro_valve_discharge_coeff",
+            sl.micro_valve_discharge_coeff,
+            0.01,
+            1.0,
+        )?;
+        c.range(
+            "supply_line.micro_valve_pwm_frequency_hz",
+            sl.micro_valve_pwm_frequency_hz,
+            1.0,
+            10_000.0,
+        )?;
+        let flow_period = 1.0 / sl.micro_valve_pwm_frequency_hz;
+        c.range(
+            "supply_line.micro_valve_opening_delay_s",
+            sl.micro_valve_opening_delay_s,
+            0.0,
+            flow_period,
+        )?;
+        c.range(
+            "supply_line.micro_valve_closing_delay_s",
+            sl.micro_valve_closing_delay_s,
+            0.0,
+            flow_period,
+        )?;
+        c.range(
+            "supply_line.micro_valve_spool_time_constant_s",
+            sl.micro_valve_spool_time_constant_s,
+            1e-6,
+            0.1,
+        )?;
+        c.range(
+            "supply_line.micro_valve_spool_overlap",
+            sl.micro_valve_spool_overlap,
+            0.0,
+            0.9,
+        )?;
+        c.range(
+            "supply_line.source_valve_orifice_area_m2",
+            sl.source_valve_orifice_area_m2,
+            1e-10,
+            1e-3,
+        )?;
+        c.range(
+            "supply_line.source_valve_discharge_coeff",
+            sl.source_valve_discharge_coeff,
+            0.01,
+            1.0,
+        )?;
+        c.range(
+            "supply_line.source_valve_time_constant_s",
+            sl.source_valve_time_constant_s,
+            1e-5,
+            0.5,
+        )?;
+        c.range(
+            "supply_line.holding_pressure_pa",
+            sl.holding_pressure_pa,
+            0.0,
+            s.supply_pressure_pa,
+        )?;
+        c.range("supply_line.sensor_offset_v", sl.sensor_offset_v, -10.0, 10.0)?;
+        c.range(
+            "supply_line.sensor_slope_v_per_pa",
+            sl.sensor_slope_v_per_pa,
+            1e-9,
+            1e-2,
+        )?;
+        c.range("supply_line.sensor_adc_bits", sl.sensor_adc_bits as f64, 4.0, 24.0)?;
+        c.range(
+            "supply_line.sensor_adc_full_scale_v",
+            sl.sensor_adc_full_scale_v,
+            0.1,
+            100.0,
+        )?;
 
         let f = &self.fluid;
         c.range("fluid.density_kg_per_m3", f.density_kg_per_m3, 100.0, 20_000.0)?;
@@ -605,6 +798,64 @@ impl DeviceFile {
             1.0,
         )?;
 
+        let sc = &self.supply_control;
+        c.range(
+            "supply_control.running_average_points",
+            sc.running_average_points as f64,
+            1.0,
+            64.0,
+        )?;
+        c.range(
+            "supply_control.thesis_kff_percent_per_psi",
+            sc.thesis_kff_percent_per_psi,
+            0.0,
+            100.0,
+        )?;
+        c.range("supply_control.thesis_kp_percent", sc.thesis_kp_percent, 0.0, 100.0)?;
+        c.range(
+            "supply_control.thesis_ki_percent_per_tick",
+            sc.thesis_ki_percent_per_tick,
+            0.0,
+            10.0,
+        )?;
+        c.range(
+            "supply_control.thesis_error_unit_pa",
+            sc.thesis_error_unit_pa,
+            1e-3,
+            1e5,
+        )?;
+        c.range("supply_control.flow_valve_dead_band", sc.flow_valve_dead_band, 0.0, 0.9)?;
+        c.range(
+            "supply_control.flow_valve_saturation",
+            sc.flow_valve_saturation,
+            sc.flow_valve_dead_band + 0.01,
+            1.0,
+        )?;
+        c.range(
+            "supply_control.model_bandwidth_rad_per_s",
+            sc.model_bandwidth_rad_per_s,
+            0.1,
+            0.3 / l.tick_period_s,
+        )?;
+        c.range(
+            "supply_control.model_integral_rad_per_s",
+            sc.model_integral_rad_per_s,
+            0.0,
+            sc.model_bandwidth_rad_per_s,
+        )?;
+        c.range(
+            "supply_control.model_step_flow_fraction",
+            sc.model_step_flow_fraction,
+            0.05,
+            1.0,
+        )?;
+        c.range(
+            "supply_control.pump_loss_after_s",
+            sc.pump_loss_after_s,
+            l.tick_period_s,
+            10.0,
+        )?;
+
         let sp = &self.spread;
         for (key, value) in [
             ("spread.discharge_coeff_rel_std", sp.discharge_coeff_rel_std),
@@ -759,7 +1010,7 @@ mod tests {
             err.contains("pin.mass_kg") && err.contains("-1") && err.contains("0.0001 <= value <= 10"),
             "{err}"
         );
-        let text = with(GT_5X5, "spool_overlap = 0.45", "spool_overlap = nan");
+        let text = with(GT_5X5, "\nspool_overlap = 0.45", "\nspool_overlap = nan");
         let err = DeviceFile::from_toml_str(&text, "test").unwrap_err().to_string();
         assert!(err.contains("valve.spool_overlap") && err.contains("NaN"), "{err}");
     }

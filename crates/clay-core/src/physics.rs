@@ -284,3 +284,81 @@ impl PinModel {
         Derivatives { dp1, dy: v_free, dv }
     }
 }
+
+/// The supply line's parameters, resolved: the line's compliance (oil and the air pulse damper)
+/// and the flow laws of its valves (thesis eq. 6.1–6.2, 6.9). The twin integrates it; the
+/// model-based pressure controller inverts it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SupplyLineModel {
+    /// The regulator's pressure, Pa gauge.
+    pub pump: f64,
+    /// The vent's pressure, Pa gauge.
+    pub vent: f64,
+    /// Atmospheric pressure, Pa absolute.
+    pub atmosphere: f64,
+    /// Compliance of the line's oil, m³/Pa.
+    pub oil_capacitance: f64,
+    /// Air in the damper at atmospheric pressure, m³.
+    pub air_volume: f64,
+    /// Polytropic index of that air.
+    pub polytropic: f64,
+    /// `cd · A · sqrt(2/ρ)` of one side's micro-valve pair fully open, m³/(s·√Pa).
+    pub k_flow: f64,
+    /// The same of a source-selection valve.
+    pub k_source: f64,
+    /// Fraction of a flow valve's lift that uncovers no area.
+    pub overlap: f64,
+    /// Stroke time constant of the source-selection valves, s.
+    pub source_tau: f64,
+    /// Laminar transition of the orifice law, Pa.
+    pub laminar: f64,
+}
+
+impl SupplyLineModel {
+    /// The supply line of a device file.
+    pub fn from_file(file: &DeviceFile) -> Self {
+        let sl = &file.supply_line;
+        let root = (2.0 / file.fluid.density_kg_per_m3).sqrt();
+        Self {
+            pump: file.supply.supply_pressure_pa,
+            vent: sl.vent_pressure_pa,
+            atmosphere: sl.atmospheric_pressure_pa,
+            oil_capacitance: sl.line_volume_m3 / file.fluid.bulk_modulus_pa,
+            air_volume: sl.damper_air_volume_m3,
+            polytropic: sl.damper_polytropic_index,
+            k_flow: sl.micro_valves_per_side as f64
+                * sl.micro_valve_discharge_coeff
+                * sl.micro_valve_orifice_area_m2
+                * root,
+            k_source: sl.source_valve_discharge_coeff * sl.source_valve_orifice_area_m2 * root,
+            overlap: sl.micro_valve_spool_overlap,
+            source_tau: sl.source_valve_time_constant_s,
+            laminar: file.valve.laminar_transition_pa,
+        }
+    }
+
+    /// Compliance of the line at gauge pressure `p`, m³/Pa: the oil's plus the damper's air,
+    /// `V_air / (n·p_abs)` with `V_air = V0·(p_atm/p_abs)^(1/n)`.
+    pub fn capacitance(&self, p: f64) -> f64 {
+        let absolute = (p + self.atmosphere).max(0.05 * self.atmosphere);
+        let air = self.air_volume * (self.atmosphere / absolute).powf(1.0 / self.polytropic);
+        self.oil_capacitance + air / (self.polytropic * absolute)
+    }
+
+    /// Fraction of a flow valve's orifice uncovered at spool lift `lift`.
+    pub fn open_fraction(&self, lift: f64) -> f64 {
+        ((lift - self.overlap) / (1.0 - self.overlap)).clamp(0.0, 1.0)
+    }
+
+    /// Flow through the inlet pair at open fraction `a` from the regulator at `pump` into the
+    /// line at `p`, m³/s (eq. 6.1).
+    pub fn inlet_flow(&self, pump: f64, p: f64, a: f64) -> f64 {
+        self.k_flow * a * orifice(pump - p, self.laminar)
+    }
+
+    /// Flow through the outlet pair at open fraction `a` from the line at `p` to the vent,
+    /// m³/s (eq. 6.2).
+    pub fn outlet_flow(&self, p: f64, a: f64) -> f64 {
+        self.k_flow * a * orifice(p - self.vent, self.laminar)
+    }
+}

@@ -22,6 +22,7 @@ use crate::io::{Commands, Sensors};
 use crate::params::DeviceFile;
 use crate::stage::{Channel, Channels, LoopEvent, NoCommand, Rejected, Signals, Stage, Tick};
 use crate::supervisor::Supervisor;
+use crate::supply::{SupplyCommand, SupplyStage};
 use crate::surface::{RefreshSettings, SurfaceCommand, SurfaceStage};
 use std::any::Any;
 
@@ -39,6 +40,8 @@ pub enum Command {
     Cell(CellCommand),
     /// A command of the surface level.
     Surface(SurfaceCommand),
+    /// A command of the supply level.
+    Supply(SupplyCommand),
 }
 
 /// How [`Command`] finds the commands of one level: `Some` for that level's variant.
@@ -66,6 +69,15 @@ impl Route<CellCommand> for Command {
     fn route(&self) -> Option<&CellCommand> {
         match self {
             Command::Cell(c) => Some(c),
+            _ => None,
+        }
+    }
+}
+
+impl Route<SupplyCommand> for Command {
+    fn route(&self) -> Option<&SupplyCommand> {
+        match self {
+            Command::Supply(c) => Some(c),
             _ => None,
         }
     }
@@ -140,7 +152,8 @@ impl Pipeline {
         }
     }
 
-    /// The standard stack of a device file: estimate → surface → control → supervisor, with
+    /// The standard stack of a device file: estimate → surface → control → supply →
+    /// supervisor, with
     /// the file's estimators, observers, feed-forward lines and `[control]` settings. Pin `i`
     /// takes the parameters of the device's pin `i`. The bindings, the tests and the
     /// experiments all build their loop here.
@@ -148,8 +161,8 @@ impl Pipeline {
         Self::standard(file, rows, cols, dt, true)
     }
 
-    /// The cell level alone (estimate → control → supervisor): pins under per-pin control
-    /// with no surface level above them.
+    /// The cell level alone (estimate → control → supply → supervisor): pins under per-pin
+    /// control with no surface level above them.
     pub fn cell_only(file: &DeviceFile, rows: usize, cols: usize, dt: f64) -> Self {
         Self::standard(file, rows, cols, dt, false)
     }
@@ -165,8 +178,16 @@ impl Pipeline {
             let stage = SurfaceStage::new(rows, cols, settings, lines.clone(), p.channels_mut());
             p.push(stage);
         }
-        let control = ControlStage::new(rows, cols, &file.control, file.pin.stroke_m, lines, p.channels_mut());
+        let control = ControlStage::new(
+            rows,
+            cols,
+            &file.control,
+            file.pin.stroke_m,
+            lines.clone(),
+            p.channels_mut(),
+        );
         p.push(control);
+        p.push(SupplyStage::for_device(file, rows, cols, &lines, dt));
         p
     }
 

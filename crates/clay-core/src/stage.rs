@@ -155,6 +155,14 @@ pub struct Signals {
     pub hot: Vec<bool>,
     /// The surface's target height of each pin, m; NaN where no shape is shown.
     pub display_target: Vec<f64>,
+    /// The supply line's pressure as the supply stage filtered it, Pa gauge (NaN without a
+    /// supply stage); from the last tick for the stages before it.
+    pub line_pressure_pa: f64,
+    /// The supply line's setpoint, Pa gauge (NaN while the line is on its regulator).
+    pub supply_target_pa: f64,
+    /// Whether the supply line has stayed under the holding pressure while fed: the pump is
+    /// lost.
+    pub supply_lost: bool,
     /// Whether a stage already wrote this tick's row duties and column states and owns them
     /// (the surface while it refreshes, holds a shape or serves a hot area): the cell
     /// controllers after it leave them alone.
@@ -175,6 +183,9 @@ impl Signals {
             force_valid: vec![false; pins],
             hot: vec![false; pins],
             display_target: vec![f64::NAN; pins],
+            line_pressure_pa: f64::NAN,
+            supply_target_pa: f64::NAN,
+            supply_lost: false,
             valves_owned: false,
         }
     }

@@ -6,6 +6,7 @@
 use clay_core::cell::estimate::EstimateStage;
 use clay_core::cell::{check_target, CellCommand, ControlMode, EstimateCommand, Gains};
 use clay_core::params::{ControlParams, DeviceFile};
+use clay_core::supply::{check_supply_setpoint, SupplyCommand, SupplyLaw, PROFILE_CAPACITY};
 use clay_core::surface::{check_display_target, Schedule, SurfaceCommand};
 use clay_core::{Command, PinCoord, Pipeline};
 use clay_rt::device::{EnvironmentSender, Simulated};
@@ -191,6 +192,8 @@ struct DeviceRuntime {
     period: f64,
     control: ControlParams,
     stroke_m: f64,
+    /// The device file, for the checks that need more of it (supply setpoints).
+    file: DeviceFile,
     sender: CommandSender,
     /// The twin's environment queue, on a simulated device.
     environments: Option<EnvironmentSender>,
@@ -238,6 +241,7 @@ impl DeviceRuntime {
             cols: runtime.device().cols(),
             control: file.control.clone(),
             stroke_m: file.pin.stroke_m,
+            file: file.clone(),
             environments,
             recorders: runtime.recorder_exchange(),
             recorder_channels: runtime.recorder().channel_names().map(str::to_string).collect(),
@@ -586,6 +590,78 @@ impl DeviceRuntime {
         self.queue_refresh(&heights, schedule)
     }
 
+    /// Regulate the supply line along `times` (s from now, non-decreasing) and `pa` (Pa
+    /// gauge, within what holds the pins and the regulator's pressure) with `law` (`"thesis"`
+    /// or `"default"`). Checked whole before any of it is queued: on an error the present
+    /// setpoint stays.
+    fn set_supply_profile(&self, times: Vec<f64>, pa: Vec<f64>, law: &str) -> PyResult<()> {
+        let law = match law {
+            "thesis" => SupplyLaw::Thesis,
+            "default" => SupplyLaw::ModelBased,
+            other => {
+                return Err(PyValueError::new_err(format!(
+                    "controller must be \"thesis\" or \"default\", got {other:?}"
+                )))
+            }
+        };
+        if times.is_empty() || times.len() != pa.len() || times.len() > PROFILE_CAPACITY {
+            return Err(PyValueError::new_err(format!(
+                "a supply profile needs 1 to {PROFILE_CAPACITY} (time, pressure) points of equal count; got {} times and {} pressures",
+                times.len(),
+                pa.len()
+            )));
+        }
+        let mut last = 0.0;
+        for (i, (&t, &p)) in times.iter().zip(&pa).enumerate() {
+            if !(t.is_finite() && t >= last) {
+                return Err(PyValueError::new_err(format!(
+                    "profile time[{i}] = {t} s: times must be finite, from 0 and non-decreasing"
+                )));
+            }
+            last = t;
+            check_supply_setpoint(p, &self.file).map_err(|e| PyValueError::new_err(format!("pressure[{i}]: {e}")))?;
+        }
+        for (&time_s, &pa) in times.iter().zip(&pa) {
+            self.send(Command::Supply(SupplyCommand::ProfilePoint { time_s, pa }))?;
+        }
+        self.send(Command::Supply(SupplyCommand::Start { law }))
+    }
+
+    /// Stop regulating the supply line: it goes back on its regulator.
+    fn release_supply(&self) -> PyResult<()> {
+        self.send(Command::Supply(SupplyCommand::Release))
+    }
+
+    /// Simulate a loss of the pump's pressure (`lost=True`) or its return (between runs).
+    fn set_pump_lost(&self, lost: bool) -> PyResult<()> {
+        self.with_idle(|rt| {
+            rt.simulated_mut()
+                .ok_or_else(|| not_simulated("a pump fault"))?
+                .twin_mut()
+                .supply_mut()
+                .set_pump_lost(lost);
+            Ok(())
+        })
+    }
+
+    /// Put the supply line at `pa` (Pa gauge) with its flow valves at rest (between runs).
+    fn reset_supply(&self, pa: f64) -> PyResult<()> {
+        if !(pa.is_finite() && (-1e5..=1e6).contains(&pa)) {
+            return Err(PyValueError::new_err(format!(
+                "line pressure {pa} Pa is not allowed: it must be finite and in [-1e5, 1e6]"
+            )));
+        }
+        self.with_idle(|rt| {
+            let twin = rt
+                .simulated_mut()
+                .ok_or_else(|| not_simulated("resetting the supply line"))?
+                .twin_mut();
+            let time = twin.time();
+            twin.supply_mut().reset(pa, time);
+            Ok(())
+        })
+    }
+
     /// Every row valve closed, every column sealed, the surface level and every pin idle.
     fn stop_all(&self) -> PyResult<()> {
         self.send(Command::StopAll)
@@ -656,6 +732,7 @@ impl DeviceRuntime {
         d.set_item("p2_pa", PyArray1::from_vec(py, t.p2_pa))?;
         d.set_item("contact_force_n", PyArray1::from_vec(py, t.contact_force_n))?;
         d.set_item("spool_opening", PyArray1::from_vec(py, t.spool_opening))?;
+        d.set_item("line_pressure_pa", t.line_pressure_pa)?;
         Ok(d)
     }
 
@@ -814,6 +891,7 @@ impl DeviceRuntime {
         d.set_item("ticks", c.ticks.load(Relaxed))?;
         d.set_item("faults", c.faults.load(Relaxed))?;
         d.set_item("device_faults", c.device_faults.load(Relaxed))?;
+        d.set_item("supply_lost", c.supply_lost.load(Relaxed))?;
         d.set_item("rejected", c.rejected.load(Relaxed))?;
         d.set_item("overruns", c.overruns.load(Relaxed))?;
         d.set_item("skipped", c.skipped.load(Relaxed))?;
@@ -879,6 +957,8 @@ impl DeviceRuntime {
         let d = PyDict::new(py);
         d.set_item("time_s", data.time_s)?;
         d.set_item("line_pressure_pa", data.line_pressure_pa)?;
+        d.set_item("supply_target_pa", data.supply_target_pa)?;
+        d.set_item("supply_lost", data.supply_lost)?;
         d.set_item("busy", data.busy)?;
         d.set_item("heights_m", PyArray1::from_vec(py, data.heights_m))?;
         d.set_item("row_duty", PyArray1::from_vec(py, data.duty))?;

@@ -3,12 +3,12 @@
 //! dropped rather than grown into.
 
 use crate::telemetry::TickStats;
-use clay_core::stage::Channel;
+use clay_core::stage::{Channel, Signals};
 use clay_core::{Commands, Sensors};
 use clay_twin::Truth;
 
 /// Per-tick columns, in this order.
-pub const TICK_COLUMNS: [&str; 8] = [
+pub const TICK_COLUMNS: [&str; 14] = [
     "time_s",
     "line_pressure_pa",
     "period_s",
@@ -17,6 +17,12 @@ pub const TICK_COLUMNS: [&str; 8] = [
     "write_s",
     "skipped",
     "fault",
+    "true_line_pressure_pa",
+    "supply_target_pa",
+    "supply_inlet_duty",
+    "supply_outlet_duty",
+    "supply_source_open",
+    "supply_lost",
 ];
 /// Per-pin columns (one value per pin per tick), in this order. The true states are NaN on
 /// hardware.
@@ -151,14 +157,16 @@ impl Recorder {
         self.rows
     }
 
-    /// Append one tick: the sensors and commands of the tick, and the true state after it.
-    /// Never allocates.
+    /// Append one tick: the sensors and commands of the tick, the signals the pipeline
+    /// published, and the true state after it. Never allocates.
+    #[allow(clippy::too_many_arguments)]
     pub fn record(
         &mut self,
         sensors: &Sensors,
         commands: &Commands,
         truth: Option<&Truth>,
         channels: &[Channel],
+        signals: &Signals,
         stats: &TickStats,
         fault: bool,
     ) {
@@ -175,6 +183,12 @@ impl Recorder {
             stats.write_s,
             f64::from(stats.skipped),
             if fault { 1.0 } else { 0.0 },
+            truth.map_or(f64::NAN, |t| t.line_pressure_pa),
+            signals.supply_target_pa,
+            commands.supply_inlet_duty,
+            commands.supply_outlet_duty,
+            if commands.supply_source_open { 1.0 } else { 0.0 },
+            if signals.supply_lost { 1.0 } else { 0.0 },
         ];
         for (c, v) in self.tick.iter_mut().zip(values) {
             c.push(v);

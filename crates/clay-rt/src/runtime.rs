@@ -51,6 +51,8 @@ pub struct Counters {
     pub faults: AtomicU64,
     /// Ticks whose device read or write failed.
     pub device_faults: AtomicU64,
+    /// Ticks the supervisor reported the pump lost.
+    pub supply_lost: AtomicU64,
     /// Commands the pipeline rejected.
     pub rejected: AtomicU64,
     /// Wall-clock ticks that ended after their deadline.
@@ -501,9 +503,13 @@ impl Runtime {
                 &self.commands,
                 truth,
                 self.pipeline.channels(),
+                self.pipeline.signals(),
                 &stats,
                 fault,
             );
+        }
+        if self.pipeline.signals().supply_lost {
+            self.counters.supply_lost.fetch_add(1, Ordering::Relaxed);
         }
         self.snapshot.write(
             &self.sensors,
@@ -511,6 +517,7 @@ impl Runtime {
             self.pipeline.busy(),
             truth,
             self.pipeline.channels(),
+            self.pipeline.signals(),
         );
         self.stats.publish(stats);
         self.tick_index += 1;

@@ -1,7 +1,7 @@
 //! Telemetry that leaves the loop without ever blocking it: a ring of per-tick timing records
 //! and a seqlock snapshot of the latest pin state.
 
-use clay_core::stage::Channel;
+use clay_core::stage::{Channel, Signals};
 use clay_core::{Commands, Sensors};
 use clay_twin::Truth;
 use crossbeam_queue::ArrayQueue;
@@ -65,6 +65,8 @@ pub struct Snapshot {
     sequence: AtomicU64,
     time_bits: AtomicU64,
     line_pressure_bits: AtomicU64,
+    supply_target_bits: AtomicU64,
+    supply_lost: AtomicU64,
     busy: AtomicU64,
     heights: Vec<AtomicU64>,
     duties: Vec<AtomicU64>,
@@ -81,6 +83,10 @@ pub struct SnapshotData {
     pub time_s: f64,
     /// Measured supply-line pressure, Pa gauge.
     pub line_pressure_pa: f64,
+    /// The supply line's setpoint, Pa gauge (NaN while it is on its regulator).
+    pub supply_target_pa: f64,
+    /// Whether the supervisor reports the pump lost.
+    pub supply_lost: bool,
     /// Whether the pipeline was in the middle of a task (a surface refresh).
     pub busy: bool,
     /// Measured heights, m.
@@ -106,6 +112,8 @@ impl Snapshot {
             sequence: AtomicU64::new(0),
             time_bits: AtomicU64::new(0),
             line_pressure_bits: AtomicU64::new(0),
+            supply_target_bits: AtomicU64::new(f64::NAN.to_bits()),
+            supply_lost: AtomicU64::new(0),
             busy: AtomicU64::new(0),
             heights: atomics(pins),
             duties: atomics(rows),
@@ -130,6 +138,7 @@ impl Snapshot {
         busy: bool,
         truth: Option<&Truth>,
         channels: &[Channel],
+        signals: &Signals,
     ) {
         let store = |slots: &[AtomicU64], values: &[f64]| {
             for (slot, v) in slots.iter().zip(values) {
@@ -142,6 +151,9 @@ impl Snapshot {
         self.line_pressure_bits
             .store(sensors.line_pressure_pa.to_bits(), Ordering::Release);
         self.busy.store(busy as u64, Ordering::Release);
+        self.supply_target_bits
+            .store(signals.supply_target_pa.to_bits(), Ordering::Release);
+        self.supply_lost.store(signals.supply_lost as u64, Ordering::Release);
         store(&self.heights, &sensors.heights_m);
         store(&self.duties, &commands.row_duty);
         for (slot, &open) in self.columns_open.iter().zip(&commands.column_open) {
@@ -188,6 +200,8 @@ impl Snapshot {
             let data = SnapshotData {
                 time_s: f64::from_bits(self.time_bits.load(Ordering::Acquire)),
                 line_pressure_pa: f64::from_bits(self.line_pressure_bits.load(Ordering::Acquire)),
+                supply_target_pa: f64::from_bits(self.supply_target_bits.load(Ordering::Acquire)),
+                supply_lost: self.supply_lost.load(Ordering::Acquire) != 0,
                 busy: self.busy.load(Ordering::Acquire) != 0,
                 heights_m: load(&self.heights),
                 duty: load(&self.duties),

@@ -29,7 +29,7 @@ use clay_core::{Commands, PinCoord, Sensors};
 pub use environment::{Environment, Profile, ProfileError};
 use row_channel::{Row, RowChannels, ValveDrive};
 pub use supply::Supply;
-use valve::{RowValve, EVENT_EPS};
+use valve::{PwmValve, EVENT_EPS};
 
 /// Why a twin could not be built or changed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -86,6 +86,8 @@ pub struct Truth {
     pub contact_force_n: Vec<f64>,
     /// Spool opening, 0 … 1.
     pub spool_opening: Vec<f64>,
+    /// Supply-line pressure, Pa gauge.
+    pub line_pressure_pa: f64,
 }
 
 /// The twin of a device: `rows × cols` pins with their valves, sensors and environments.
@@ -97,7 +99,9 @@ pub struct Twin {
     envs: Vec<Environment>,
     truth: Truth,
     /// The row valves.
-    valves: Vec<RowValve>,
+    valves: Vec<PwmValve>,
+    /// This tick's duty magnitude of each row valve.
+    magnitude: Vec<f64>,
     /// The row channels and the integrator's scratch.
     channels: RowChannels,
     /// Whether each pin's control adapter is open now.
@@ -153,8 +157,10 @@ impl Twin {
                 p2_pa: vec![0.0; n],
                 contact_force_n: vec![0.0; n],
                 spool_opening: vec![0.0; n],
+                line_pressure_pa: file.supply.supply_pressure_pa,
             },
-            valves: (0..rows).map(|r| RowValve::new(&models[r * cols])).collect(),
+            valves: (0..rows).map(|r| PwmValve::new(&models[r * cols])).collect(),
+            magnitude: vec![0.0; rows],
             channels: RowChannels::new(rows, cols, file.adapter.conductance_m3_per_pa_s),
             adapter_open: vec![true; n],
             adapter_pressure: vec![0.0; n],
@@ -356,6 +362,11 @@ impl Twin {
         &self.supply
     }
 
+    /// The supply line, mutably (faults, resets between runs).
+    pub fn supply_mut(&mut self) -> &mut Supply {
+        &mut self.supply
+    }
+
     /// Advance the whole twin by one control tick under `commands`. Allocation-free.
     ///
     /// Duties are clamped to [-1, 1]; a NaN duty closes the valve. A column's adapters follow
@@ -376,56 +387,69 @@ impl Twin {
                 }
             }
         }
+        // Every row valve takes its duty at the tick's start.
         for row in 0..self.rows {
             let duty = commands.row_duty.get(row).copied().unwrap_or(0.0);
             let duty = if duty.is_nan() { 0.0 } else { duty.clamp(-1.0, 1.0) };
-            self.advance_row(row, t0, t1, duty);
+            self.magnitude[row] = self.valves[row].command(t0, duty);
         }
-        self.supply.step(commands, 0.0, self.tick);
+        self.supply.command(commands, t0);
+        // Sub-step by sub-step: every row at the line's pressure of the sub-step's start, then
+        // the line under the flow the rows drew over it (operator splitting at 50 µs).
+        let h = self.tick / self.substeps as f64;
+        for k in 1..=self.substeps {
+            let ta = t0 + (k - 1) as f64 * h;
+            let tb = if k == self.substeps { t1 } else { t0 + k as f64 * h };
+            let mut drawn = 0.0;
+            for row in 0..self.rows {
+                drawn += self.advance_row(row, ta, tb);
+            }
+            self.supply.advance(ta, tb, drawn / (tb - ta));
+        }
+        for r in 0..self.rows {
+            for i in r * self.cols..(r + 1) * self.cols {
+                let y = self.truth.height_m[i];
+                let v = self.truth.velocity_m_per_s[i];
+                self.truth.p2_pa[i] = self.models[i].top_pressure(self.truth.p1_pa[i], v);
+                self.truth.contact_force_n[i] = self.envs[i].force(y, v, t1);
+                self.truth.spool_opening[i] = self.valves[r].lift;
+            }
+        }
+        self.truth.line_pressure_pa = self.supply.pressure();
         self.time = t1;
     }
 
-    /// Advance row `r` from `t0` to `t1` under `duty`: sub-steps of the tick, each split at
-    /// the valve's PWM edges and coil switches.
-    fn advance_row(&mut self, r: usize, t0: f64, t1: f64, duty: f64) {
-        let d = self.valves[r].command(t0, duty);
-        let h = (t1 - t0) / self.substeps as f64;
-        let mut t = t0;
-        for k in 1..=self.substeps {
-            let sub_end = if k == self.substeps { t1 } else { t0 + k as f64 * h };
-            while t < sub_end - EVENT_EPS {
-                let valve = &self.valves[r];
-                let edge = valve.next_pwm_edge(t, d);
-                let switch = valve.pending_switch();
-                let mut te = sub_end;
-                if let Some(e) = edge {
-                    te = te.min(e);
-                }
-                if let Some(s) = switch {
-                    te = te.min(s);
-                }
-                let te = te.max(t);
-                if te - t > EVENT_EPS {
-                    self.integrate_row(r, t, te);
-                }
-                t = te;
-                let valve = &mut self.valves[r];
-                if edge.is_some_and(|e| e <= t + EVENT_EPS) {
-                    valve.toggle_pwm(t);
-                }
-                if valve.pending_switch().is_some_and(|s| s <= t + EVENT_EPS) {
-                    valve.follow_pwm();
-                }
+    /// Advance row `r` over one sub-step from `ta` to `tb` under its valve's duty, split at the
+    /// valve's PWM edges and coil switches. Returns the volume drawn from the supply, m³.
+    fn advance_row(&mut self, r: usize, ta: f64, tb: f64) -> f64 {
+        let mut drawn = 0.0;
+        let d = self.magnitude[r];
+        let mut t = ta;
+        while t < tb - EVENT_EPS {
+            let valve = &self.valves[r];
+            let edge = valve.next_pwm_edge(t, d);
+            let switch = valve.pending_switch();
+            let mut te = tb;
+            if let Some(e) = edge {
+                te = te.min(e);
             }
-            t = sub_end;
+            if let Some(s) = switch {
+                te = te.min(s);
+            }
+            let te = te.max(t);
+            if te - t > EVENT_EPS {
+                drawn += self.integrate_row(r, t, te);
+            }
+            t = te;
+            let valve = &mut self.valves[r];
+            if edge.is_some_and(|e| e <= t + EVENT_EPS) {
+                valve.toggle_pwm(t);
+            }
+            if valve.pending_switch().is_some_and(|s| s <= t + EVENT_EPS) {
+                valve.follow_pwm();
+            }
         }
-        for i in r * self.cols..(r + 1) * self.cols {
-            let y = self.truth.height_m[i];
-            let v = self.truth.velocity_m_per_s[i];
-            self.truth.p2_pa[i] = self.models[i].top_pressure(self.truth.p1_pa[i], v);
-            self.truth.contact_force_n[i] = self.envs[i].force(y, v, t1);
-            self.truth.spool_opening[i] = self.valves[r].lift;
-        }
+        drawn
     }
 
     /// Seal or open the control adapter of pin `i`. Sealing cuts the membrane's compliance off
@@ -447,8 +471,9 @@ impl Twin {
         self.adapter_open[i] = open;
     }
 
-    /// Integrate row `r`'s pins from `ta` to `tb`, no valve event in between.
-    fn integrate_row(&mut self, r: usize, ta: f64, tb: f64) {
+    /// Integrate row `r`'s pins from `ta` to `tb`, no valve event in between; returns the
+    /// volume drawn from the supply, m³.
+    fn integrate_row(&mut self, r: usize, ta: f64, tb: f64) -> f64 {
         let span = r * self.cols..(r + 1) * self.cols;
         let valve = &self.valves[r];
         let drive = ValveDrive {
@@ -464,8 +489,9 @@ impl Twin {
             velocity: &mut self.truth.velocity_m_per_s[span],
         };
         let h = tb - ta;
-        self.channels.integrate(r, row, drive, ta, h, |dt| valve.lift_after(dt));
+        let drawn = self.channels.integrate(r, row, drive, ta, h, |dt| valve.lift_after(dt));
         let lift = self.valves[r].lift_after(h);
         self.valves[r].lift = lift;
+        drawn
     }
 }

@@ -60,6 +60,8 @@ impl RowChannels {
 
     /// Integrate row `r`'s pins over `h` s from `ta`, with no valve event in between (one RK4
     /// step; the spool lift `lift_at(dt)` is exact; the row channel is solved at every stage).
+    /// Returns the volume the row valve drew from the supply line over the step, m³ (0 while
+    /// it is switched to the sink).
     pub fn integrate(
         &mut self,
         r: usize,
@@ -68,7 +70,7 @@ impl RowChannels {
         ta: f64,
         h: f64,
         lift_at: impl Fn(f64) -> f64,
-    ) {
+    ) -> f64 {
         let cols = row.models.len();
         let scratch = &mut self.scratch;
         let (p_stage, q_stage) = (&mut self.stage_p1, &mut self.stage_flow);
@@ -78,8 +80,9 @@ impl RowChannels {
             s[1] = row.height[j];
             s[2] = row.velocity[j];
         }
+        let mut drawn = 0.0;
         // Classical RK4: stage k evaluates at start + c_k·h·k_{k−1}.
-        for (stage, c) in [0.0, 0.5, 0.5, 1.0].into_iter().enumerate() {
+        for (stage, (c, weight)) in [(0.0, 1.0), (0.5, 2.0), (0.5, 2.0), (1.0, 1.0)].into_iter().enumerate() {
             let state = |s: &[f64; 15], n: usize| {
                 if stage == 0 {
                     s[n]
@@ -100,6 +103,9 @@ impl RowChannels {
                 p_stage,
                 q_stage,
             );
+            if drive.direction > 0.0 {
+                drawn += weight * h / 6.0 * q_stage.iter().sum::<f64>();
+            }
             for j in 0..cols {
                 let (p1, y, v) = (state(&scratch[j], 0), state(&scratch[j], 1), state(&scratch[j], 2));
                 let input = Inputs {
@@ -132,6 +138,7 @@ impl RowChannels {
             row.height[j] = yn;
             row.velocity[j] = vn;
         }
+        drawn
     }
 }
 

@@ -13,6 +13,11 @@ pub(crate) struct Sensors {
     zero_count: f64,
     full_scale: f64,
     noise: f64,
+    /// Line sensor: output at 0 Pa (V), V per Pa, ADC volts per count, count range, noise (V).
+    line_offset: f64,
+    line_slope: f64,
+    line_volts_per_count: f64,
+    line_full_scale: f64,
     line_noise: f64,
     rng: Pcg64,
 }
@@ -25,13 +30,19 @@ impl Sensors {
             zero_count: file.sensor.zero_count,
             full_scale: ((1u64 << file.sensor.adc_bits) - 1) as f64,
             noise: file.sensor.noise_std_m,
-            line_noise: file.supply.line_sensor_noise_std_pa,
+            line_offset: file.supply_line.sensor_offset_v,
+            line_slope: file.supply_line.sensor_slope_v_per_pa,
+            line_volts_per_count: file.supply_line.sensor_adc_full_scale_v
+                / ((1u64 << file.supply_line.sensor_adc_bits) - 1) as f64,
+            line_full_scale: ((1u64 << file.supply_line.sensor_adc_bits) - 1) as f64,
+            line_noise: file.supply.line_sensor_noise_std_pa * file.supply_line.sensor_slope_v_per_pa,
             rng: Pcg64::seed_from_u64(seed),
         }
     }
 
     /// Measured heights of the true `heights` (m) into `out`, then the measured line pressure
-    /// of the true `line_pressure` (Pa). Allocation-free.
+    /// of the true `line_pressure` (Pa): the sensor's voltage with its noise through the ADC,
+    /// converted back to Pa with the calibration. Allocation-free.
     pub fn sample(&mut self, heights: &[f64], line_pressure: f64, out: &mut [f64]) -> f64 {
         for (h, &truth) in out.iter_mut().zip(heights) {
             let z: f64 = StandardNormal.sample(&mut self.rng);
@@ -42,6 +53,10 @@ impl Sensors {
             *h = (count - self.zero_count) * self.resolution;
         }
         let z: f64 = StandardNormal.sample(&mut self.rng);
-        line_pressure + self.line_noise * z
+        let volts = self.line_offset + self.line_slope * line_pressure + self.line_noise * z;
+        let count = (volts / self.line_volts_per_count)
+            .round()
+            .clamp(0.0, self.line_full_scale);
+        (count * self.line_volts_per_count - self.line_offset) / self.line_slope
     }
 }

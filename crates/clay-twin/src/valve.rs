@@ -1,4 +1,4 @@
-//! A row valve: the 100 Hz PWM comparator, the coil's pull-in and drop-out delays (which make
+//! An on/off valve under PWM (the row valves, the supply line's flow valves): the PWM comparator, the coil's pull-in and drop-out delays (which make
 //! the dead band and the saturation), and the spool's first-order motion (eq. 4.10), solved in
 //! closed form between switching events. The twin integrates the hydraulics between the events
 //! this module schedules, so a PWM edge never falls inside an integration step.
@@ -19,9 +19,9 @@ fn carrier_phase(t: f64, period: f64) -> f64 {
     }
 }
 
-/// One row valve's parameters and state.
+/// One PWM valve's parameters and state.
 #[derive(Debug, Clone)]
-pub(crate) struct RowValve {
+pub(crate) struct PwmValve {
     pwm_period: f64,
     opening_delay: f64,
     closing_delay: f64,
@@ -38,14 +38,24 @@ pub(crate) struct RowValve {
     pub lift: f64,
 }
 
-impl RowValve {
-    /// A closed valve with the valve parameters of `model` (the row's pin `(0, r)`).
+impl PwmValve {
+    /// A closed row valve with the valve parameters of `model` (the row's pin `(0, r)`).
     pub fn new(model: &PinModel) -> Self {
+        Self::closed(
+            model.pwm_period,
+            model.opening_delay,
+            model.closing_delay,
+            model.tau_spool,
+        )
+    }
+
+    /// A closed valve: PWM period, coil pull-in and drop-out delays, spool time constant (s).
+    pub fn closed(pwm_period: f64, opening_delay: f64, closing_delay: f64, tau_spool: f64) -> Self {
         Self {
-            pwm_period: model.pwm_period,
-            opening_delay: model.opening_delay,
-            closing_delay: model.closing_delay,
-            tau_spool: model.tau_spool,
+            pwm_period,
+            opening_delay,
+            closing_delay,
+            tau_spool,
             direction: 1.0,
             pwm_high: false,
             spool_driven: false,

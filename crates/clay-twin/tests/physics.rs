@@ -158,8 +158,14 @@ fn one_open_column_drives_its_pins_like_independent_pins() {
         single.step(&commands(0.5, true));
     }
     let t = array.truth();
-    // Pin (0, 0) is the same physical pin as the single twin's.
-    assert!((t.height_m[0] - single.truth().height_m[0]).abs() < 1e-9);
+    // Pin (0, 0) is the same physical pin as the single twin's; five rows drawing from the one
+    // supply line pull its pressure down a little more than one does, so it rises a little less.
+    let (rise_array, rise_single) = (t.height_m[0] - 0.005, single.truth().height_m[0] - 0.005);
+    assert!(
+        rise_array <= rise_single && rise_array > 0.97 * rise_single,
+        "array {rise_array} vs single {rise_single}"
+    );
+    assert!(t.line_pressure_pa < single.truth().line_pressure_pa);
     for row in 0..5 {
         assert!(t.height_m[row * 5] > 0.012, "open pin of row {row} did not rise");
         for col in 1..5 {

@@ -155,6 +155,9 @@ impl Stage for EstimateStage {
             .velocity
             .copy_from_slice(self.estimators[self.selected].velocity());
         for o in &mut self.observers {
+            if signals.line_pressure_pa.is_finite() {
+                o.set_supply_pressure(signals.line_pressure_pa);
+            }
             o.update(heights, &signals.velocity, &signals.applied_duty, &signals.connected);
         }
         // The linear observers model a pin connected to its row valve: their estimates of a

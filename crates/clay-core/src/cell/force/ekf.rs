@@ -12,8 +12,11 @@ use crate::physics::{orifice, PinModel};
 pub struct EkfModel {
     /// The nominal pin.
     pub pin: PinModel,
-    /// Supply-line pressure, Pa gauge.
+    /// Supply-line pressure now, Pa gauge (the measured line pressure where known).
     pub supply: f64,
+    /// Supply pressure at which the pins' duty lines were identified, Pa gauge: the valve
+    /// openings are read from the lines at it.
+    pub line_supply: f64,
     /// Measurement variance of the height sensor (noise + quantisation), m².
     pub measurement_variance: f64,
 }
@@ -24,6 +27,7 @@ impl EkfModel {
         Self {
             pin: PinModel::nominal(file),
             supply: file.supply.supply_pressure_pa,
+            line_supply: file.supply.supply_pressure_pa,
             measurement_variance: file.sensor.noise_std_m.powi(2) + file.sensor.resolution_m.powi(2) / 12.0,
         }
     }
@@ -40,7 +44,7 @@ impl EkfModel {
         let rest = m.ret * m.a2 + m.mass * m.gravity;
         if v > 0.0 {
             let p1 = (rest + m.coulomb + m.viscous * v) / m.a1;
-            q / (m.k_supply * orifice(self.supply - p1, m.laminar).max(1e-3))
+            q / (m.k_supply * orifice(self.line_supply - p1, m.laminar).max(1e-3))
         } else {
             let p1 = (rest - m.coulomb - m.viscous * v.abs()) / m.a1;
             q / (m.k_sink * orifice(p1 - m.sink, m.laminar).max(1e-3))
@@ -286,5 +290,9 @@ impl ForceObserver for NonlinearKalman {
 
     fn sees_sealed_pins(&self) -> bool {
         true
+    }
+
+    fn set_supply_pressure(&mut self, pa: f64) {
+        self.model.supply = pa;
     }
 }

@@ -39,6 +39,9 @@ pub trait ForceObserver: Send {
     fn force(&self) -> &[f64];
     /// Whether each estimate is inside the region where the method can see.
     fn valid(&self) -> &[bool];
+    /// The supply line's measured pressure, Pa gauge, for methods that model the valve's
+    /// flow from it (called before each update when it is known).
+    fn set_supply_pressure(&mut self, _pa: f64) {}
     /// Whether the method models a sealed pin (adapter closed); if not, its estimates of
     /// sealed pins are flagged not valid.
     fn sees_sealed_pins(&self) -> bool {

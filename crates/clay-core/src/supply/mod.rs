@@ -1,0 +1,334 @@
+//! The supply level (thesis ch. 6): the supply line's pressure, regulated with the inlet and
+//! outlet flow valves from the one line pressure sensor.
+//!
+//! While no setpoint is given the line sits on its regulator (the large source-selection valve
+//! open, the flow valves closed). A setpoint — a constant or a profile of `(time, pressure)`
+//! points — closes the source valve and hands the flow valves to one of two laws:
+//!
+//! * [`thesis::ThesisLaw`] — eq. 6.12–6.15: inlet duty proportional to the setpoint, outlet
+//!   duty PI on the running-average pressure while the line is above the setpoint;
+//! * [`model_based::ModelBasedLaw`] — ours: the line model inverted (the flow the line needs
+//!   is its compliance times the rate wanted plus what the rows draw), each valve's flow–duty
+//!   line inverted, and a first-order error law with an integral on the unknown draw.
+//!
+//! The sensor is smoothed by a running average (Fig. 6.17) before either law sees it; its
+//! filtered value and the setpoint are published for the other stages (the EKF takes the line
+//! pressure from here).
+
+pub mod model_based;
+pub mod thesis;
+
+use crate::cell::feedforward::DutyLine;
+use crate::params::DeviceFile;
+use crate::physics::SupplyLineModel;
+use crate::stage::{finite_in, LoopEvent, Rejected, Stage, Tick};
+use model_based::ModelBasedLaw;
+use thesis::ThesisLaw;
+
+/// Points a pressure profile may hold.
+pub const PROFILE_CAPACITY: usize = 1 << 14;
+
+/// Which law regulates the line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SupplyLaw {
+    /// The thesis' feed-forward inlet + PI outlet law (eq. 6.12–6.15).
+    Thesis = 0,
+    /// Ours: model inversion with a first-order error law (the default).
+    ModelBased = 1,
+}
+
+/// Commands of the supply level.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SupplyCommand {
+    /// Append a point to the next profile: `time_s` after its start, `pa` gauge.
+    ProfilePoint {
+        /// Time from the profile's start, s (non-decreasing).
+        time_s: f64,
+        /// Setpoint, Pa gauge.
+        pa: f64,
+    },
+    /// Start regulating along the points given since the last start (the last point holds
+    /// after the end) with `law`.
+    Start {
+        /// The law.
+        law: SupplyLaw,
+    },
+    /// Stop regulating: the line goes back on its regulator.
+    Release,
+}
+
+/// The setpoints a line can hold: at least the holding pressure (lower, the pins fall), at
+/// most the regulator's pressure (the inlet cannot push past it).
+pub fn check_supply_setpoint(pa: f64, file: &DeviceFile) -> Result<f64, Rejected> {
+    finite_in(
+        "supply pressure setpoint (Pa)",
+        pa,
+        file.supply_line.holding_pressure_pa,
+        file.supply.supply_pressure_pa,
+    )
+}
+
+/// What a law sees each tick.
+#[derive(Debug, Clone, Copy)]
+pub struct LawInput {
+    /// Setpoint now, Pa.
+    pub target: f64,
+    /// Filtered measured line pressure, Pa.
+    pub measured: f64,
+    /// Flow the rows are expected to draw from the line this tick, m³/s.
+    pub row_draw: f64,
+    /// Loop period, s.
+    pub dt: f64,
+}
+
+/// What a law commands: the flow valves' duties, fractions in [0, 1].
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct FlowDuties {
+    /// Inlet pair.
+    pub inlet: f64,
+    /// Outlet pair.
+    pub outlet: f64,
+}
+
+/// A running average over the last `n` samples (fixed capacity, no allocation per sample).
+#[derive(Debug, Clone)]
+struct RunningAverage {
+    samples: [f64; 64],
+    n: usize,
+    filled: usize,
+    next: usize,
+    sum: f64,
+}
+
+impl RunningAverage {
+    fn new(n: usize) -> Self {
+        Self {
+            samples: [0.0; 64],
+            n: n.clamp(1, 64),
+            filled: 0,
+            next: 0,
+            sum: 0.0,
+        }
+    }
+
+    fn push(&mut self, x: f64) -> f64 {
+        if self.filled == self.n {
+            self.sum -= self.samples[self.next];
+        } else {
+            self.filled += 1;
+        }
+        self.samples[self.next] = x;
+        self.sum += x;
+        self.next = (self.next + 1) % self.n;
+        self.sum / self.filled as f64
+    }
+}
+
+/// The supply stage: the setpoint profile, the filter and the two laws.
+pub struct SupplyStage {
+    file_pump: f64,
+    holding: f64,
+    dt: f64,
+    average: RunningAverage,
+    pending: Vec<(f64, f64)>,
+    profile: Vec<(f64, f64)>,
+    started_at: Option<f64>,
+    law: SupplyLaw,
+    thesis: ThesisLaw,
+    model: ModelBasedLaw,
+    /// Per row: the velocity–duty line of its pin `(0, r)`, to estimate what the row draws.
+    row_lines: Vec<DutyLine>,
+    bottom_area: f64,
+    /// Ticks the line has been under the holding pressure while fed.
+    starved_ticks: u64,
+    starved_limit: u64,
+}
+
+impl SupplyStage {
+    /// The supply stage of a device file for a device with `rows` rows whose pins have
+    /// `lines` (row-major, `cols` per row), at loop period `dt`.
+    pub fn for_device(file: &DeviceFile, rows: usize, cols: usize, lines: &[DutyLine], dt: f64) -> Self {
+        let sc = &file.supply_control;
+        let line = SupplyLineModel::from_file(file);
+        Self {
+            file_pump: file.supply.supply_pressure_pa,
+            holding: file.supply_line.holding_pressure_pa,
+            dt,
+            average: RunningAverage::new(sc.running_average_points as usize),
+            pending: Vec::with_capacity(PROFILE_CAPACITY),
+            profile: Vec::with_capacity(PROFILE_CAPACITY),
+            started_at: None,
+            law: SupplyLaw::ModelBased,
+            thesis: ThesisLaw::new(file),
+            model: ModelBasedLaw::new(file, line),
+            row_lines: (0..rows).map(|r| lines[r * cols]).collect(),
+            bottom_area: file.pin.bottom_area_m2,
+            starved_ticks: 0,
+            starved_limit: (sc.pump_loss_after_s / dt).ceil() as u64,
+        }
+    }
+
+    /// The setpoint at `t` s into the profile (linear between points, the last one after).
+    fn target_at(&self, t: f64) -> f64 {
+        let p = &self.profile;
+        match p.iter().position(|&(time, _)| time > t) {
+            None => p.last().map_or(f64::NAN, |&(_, pa)| pa),
+            Some(0) => p[0].1,
+            Some(k) => {
+                let ((t0, p0), (t1, p1)) = (p[k - 1], p[k]);
+                p0 + (p1 - p0) * (t - t0) / (t1 - t0)
+            }
+        }
+    }
+
+    /// The flow the rows draw from the line at these duties, m³/s: each row valve open to the
+    /// supply moves its pins at its line's speed.
+    fn row_draw(&self, row_duty: &[f64], column_open: &[bool]) -> f64 {
+        if !column_open.iter().any(|&o| o) {
+            return 0.0;
+        }
+        row_duty
+            .iter()
+            .zip(&self.row_lines)
+            .filter(|(&u, _)| u > 0.0)
+            .map(|(&u, line)| self.bottom_area * line.velocity(u))
+            .sum()
+    }
+}
+
+impl Stage for SupplyStage {
+    type Command = SupplyCommand;
+
+    fn name(&self) -> &'static str {
+        "supply"
+    }
+
+    fn accept(&mut self, command: &SupplyCommand) -> Result<(), Rejected> {
+        match *command {
+            SupplyCommand::ProfilePoint { time_s, pa } => {
+                let last = self.pending.last().map_or(0.0, |&(t, _)| t);
+                finite_in("profile time (s)", time_s, last, 1e6)?;
+                finite_in("supply pressure setpoint (Pa)", pa, self.holding, self.file_pump)?;
+                if self.pending.len() == PROFILE_CAPACITY {
+                    return Err(Rejected::OutOfBounds {
+                        index: PROFILE_CAPACITY,
+                        len: PROFILE_CAPACITY,
+                    });
+                }
+                self.pending.push((time_s, pa));
+            }
+            SupplyCommand::Start { law } => {
+                if self.pending.is_empty() {
+                    return Err(Rejected::OutOfBounds { index: 0, len: 0 });
+                }
+                // Swap, so that no allocation happens: both vectors keep their capacity.
+                std::mem::swap(&mut self.profile, &mut self.pending);
+                self.pending.clear();
+                if self.started_at.is_none() || self.law != law {
+                    self.thesis.reset();
+                    self.model.reset();
+                }
+                self.law = law;
+                self.started_at = Some(f64::NAN); // taken at the next tick
+            }
+            SupplyCommand::Release => {
+                self.started_at = None;
+                self.pending.clear();
+            }
+        }
+        Ok(())
+    }
+
+    fn on_event(&mut self, event: LoopEvent) {
+        if event == LoopEvent::StopAll {
+            self.started_at = None;
+            self.pending.clear();
+        }
+    }
+
+    fn update(&mut self, tick: &mut Tick<'_>) {
+        let measured = self.average.push(tick.sensors.line_pressure_pa);
+        tick.signals.line_pressure_pa = measured;
+        let out = &mut *tick.commands;
+        // The supervisor's pump-loss watch: fed (source open or inlet driven) yet under the
+        // holding pressure for too long.
+        let fed = out.supply_source_open || out.supply_inlet_duty > 0.0 || self.started_at.is_some();
+        self.starved_ticks = if fed && measured < self.holding {
+            self.starved_ticks + 1
+        } else {
+            0
+        };
+        tick.signals.supply_lost = self.starved_ticks >= self.starved_limit;
+        let Some(start) = self.started_at else {
+            tick.signals.supply_target_pa = f64::NAN;
+            out.supply_source_open = true;
+            out.supply_vent_open = false;
+            out.supply_inlet_duty = 0.0;
+            out.supply_outlet_duty = 0.0;
+            return;
+        };
+        let now = tick.sensors.time_s;
+        let start = if start.is_nan() {
+            self.started_at = Some(now);
+            now
+        } else {
+            start
+        };
+        let target = self.target_at(now - start);
+        let input = LawInput {
+            target,
+            measured,
+            row_draw: self.row_draw(&out.row_duty, &out.column_open),
+            dt: self.dt,
+        };
+        let duties = match self.law {
+            SupplyLaw::Thesis => self.thesis.update(&input),
+            SupplyLaw::ModelBased => self.model.update(&input),
+        };
+        tick.signals.supply_target_pa = target;
+        out.supply_source_open = false;
+        out.supply_vent_open = false;
+        out.supply_inlet_duty = duties.inlet;
+        out.supply_outlet_duty = duties.outlet;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::params::DeviceFile;
+
+    #[test]
+    fn the_running_average_is_the_mean_of_the_last_points() {
+        let mut a = RunningAverage::new(3);
+        assert_eq!(a.push(3.0), 3.0);
+        assert_eq!(a.push(6.0), 4.5);
+        assert_eq!(a.push(9.0), 6.0);
+        assert_eq!(a.push(12.0), 9.0);
+    }
+
+    #[test]
+    fn setpoints_outside_what_holds_the_pins_are_refused_and_profiles_interpolate() {
+        let file = DeviceFile::gt_5x5();
+        let lines = vec![crate::cell::feedforward::THESIS_DUTY_LINE; 2];
+        let mut s = SupplyStage::for_device(&file, 2, 1, &lines, 1e-3);
+        let point = |time_s, pa| SupplyCommand::ProfilePoint { time_s, pa };
+        assert!(s.accept(&point(0.0, 50e3)).is_err(), "under the holding pressure");
+        assert!(s.accept(&point(0.0, 300e3)).is_err(), "over the regulator");
+        assert!(s.accept(&point(0.0, f64::NAN)).is_err());
+        assert!(
+            s.accept(&SupplyCommand::Start { law: SupplyLaw::Thesis }).is_err(),
+            "no points"
+        );
+        s.accept(&point(0.0, 100e3)).unwrap();
+        s.accept(&point(1.0, 150e3)).unwrap();
+        assert!(s.accept(&point(0.5, 120e3)).is_err(), "time goes forward");
+        s.accept(&SupplyCommand::Start {
+            law: SupplyLaw::ModelBased,
+        })
+        .unwrap();
+        assert_eq!(s.target_at(0.5), 125e3);
+        assert_eq!(s.target_at(5.0), 150e3);
+        assert_eq!(s.target_at(0.0), 100e3);
+    }
+}

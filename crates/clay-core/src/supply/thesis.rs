@@ -1,0 +1,58 @@
+//! The thesis' supply-pressure law (eq. 6.12–6.15): the inlet duty is proportional to the
+//! setpoint; while the line is at or above the setpoint the outlet duty is a PI law on the
+//! error, never more than the inlet's; below it the outlet is shut (the integral holds) and the
+//! line builds up.
+
+use super::{FlowDuties, LawInput};
+use crate::params::DeviceFile;
+
+/// Pa per psi.
+const PSI: f64 = 6894.757293168361;
+
+/// The thesis' feed-forward inlet + PI outlet law.
+#[derive(Debug, Clone)]
+pub struct ThesisLaw {
+    kff: f64,
+    kp: f64,
+    ki: f64,
+    unit: f64,
+    integral: f64,
+}
+
+impl ThesisLaw {
+    /// The law with the device file's gains.
+    pub fn new(file: &DeviceFile) -> Self {
+        let sc = &file.supply_control;
+        Self {
+            kff: sc.thesis_kff_percent_per_psi / 100.0,
+            kp: sc.thesis_kp_percent / 100.0,
+            ki: sc.thesis_ki_percent_per_tick / 100.0,
+            unit: sc.thesis_error_unit_pa,
+            integral: 0.0,
+        }
+    }
+
+    /// Forget the integral.
+    pub fn reset(&mut self) {
+        self.integral = 0.0;
+    }
+
+    /// This tick's duties.
+    pub fn update(&mut self, input: &LawInput) -> FlowDuties {
+        let feedforward = (self.kff * input.target / PSI).clamp(0.0, 1.0);
+        // Error = desired − pressure, in the unit the gains were tuned in; summed per tick.
+        let error = (input.target - input.measured) / self.unit;
+        // The PI branch (eq. 6.13) runs only while the line is at or above the setpoint; below
+        // it the outlet is shut (eq. 6.14) and the integral holds.
+        let feedback = if error <= 0.0 {
+            self.integral += error;
+            (-(self.kp * error + self.ki * self.integral)).clamp(0.0, feedforward)
+        } else {
+            0.0
+        };
+        FlowDuties {
+            inlet: feedforward,
+            outlet: feedback,
+        }
+    }
+}
