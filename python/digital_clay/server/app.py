@@ -31,6 +31,8 @@ from urllib.parse import parse_qs
 
 from fastapi import FastAPI, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
+from fastapi.exception_handlers import request_validation_exception_handler
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ValidationError
@@ -193,10 +195,11 @@ class StateResponse(BaseModel):
     mode: str
     material: str
     shape_mm: list[float]
+    supply: p.SupplyState
     loop: p.LoopHealth
 
 
-def _validation_message(error: ValidationError) -> str:
+def _validation_message(error: ValidationError | RequestValidationError) -> str:
     parts = []
     for e in error.errors()[:5]:
         where = ".".join(str(x) for x in e["loc"]) or "message"
@@ -218,6 +221,14 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
     async def request_error(_request, exc: RequestError):
         return JSONResponse({"error": exc.kind, "message": str(exc)}, status_code=exc.status)
 
+    @app.exception_handler(RequestValidationError)
+    async def invalid_request(request: Request, exc: RequestValidationError):
+        # A malformed supply setpoint is a 400 that says what is taken, in psi; elsewhere FastAPI's 422.
+        if request.url.path == "/api/supply":
+            return JSONResponse({"error": "invalid", "message": f"{_validation_message(exc)}; {_supply_usage(service)}"},
+                                status_code=400)
+        return await request_validation_exception_handler(request, exc)
+
     @app.exception_handler(_BodyTooLarge)
     async def too_large(_request, exc: _BodyTooLarge):
         return JSONResponse({"error": "too_large", "message": str(exc)}, status_code=413)
@@ -226,7 +237,8 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
     async def state():
         return StateResponse(device=service.info, modes=service.modes(), materials=service.materials(),
                              mode=service.mode, material=service.material,
-                             shape_mm=(service.shape_m.ravel() * 1e3).round(4).tolist(), loop=service.loop_health())
+                             shape_mm=(service.shape_m.ravel() * 1e3).round(4).tolist(), supply=service.supply_state(),
+                             loop=service.loop_health())
 
     @app.get("/api/telemetry", response_model=p.TelemetryFrame, summary="One telemetry frame (as on the WebSocket)")
     async def telemetry(x: int = Query(0, ge=0), y: int = Query(0, ge=0), observer: str = "ekf"):
@@ -299,6 +311,23 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
     async def put_material(body: p.MaterialBody):
         return Ack(result=service.set_material(body.material))
 
+    @app.get("/api/supply", response_model=p.SupplyState,
+             summary="The supply line: pressure, setpoint and controller (psi), pump lost, what a setpoint may be")
+    async def get_supply():
+        return service.supply_state()
+
+    @app.put("/api/supply", response_model=Ack,
+             summary="Regulate the supply line's pressure at a setpoint (psi gauge) with a controller",
+             responses={400: {"description": "Malformed body, setpoint out of range or not finite, or unknown "
+                                             "controller; the present setpoint stays"},
+                        409: {"description": "The mode is off (the line stays on its regulator)"}})
+    async def put_supply(body: p.SupplyBody):
+        return Ack(result=service.set_supply(body.psi, body.controller))
+
+    @app.delete("/api/supply", response_model=Ack, summary="Stop regulating: the supply line goes back on its regulator")
+    async def delete_supply():
+        return Ack(result=service.release_supply())
+
     @app.post("/api/finger", response_model=Ack, summary="Press the simulated fingertip on a pin")
     async def post_finger(body: p.PressBody):
         return Ack(result=service.press(body.x, body.y, body.depth_mm, body.radius_pins))
@@ -359,6 +388,15 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
     return Guard(app, token, allowed_origins, allowed_hosts)
 
 
+def _supply_usage(service: DeviceService) -> str:
+    """What a supply setpoint body takes."""
+    spec = service.supply_spec()
+    names = [f'"{c.name}"' for c in spec.controllers]
+    names[0] += " (if omitted)"
+    return (f'send {{"psi": a number in [{spec.min_psi:.2f}, {spec.max_psi:.2f}] psi (gauge), "controller": '
+            f'{" or ".join(names)}}}')
+
+
 async def _session(ws: WebSocket, service: DeviceService) -> None:
     """One WebSocket client: telemetry out at its rate, commands in, errors as frames."""
     await ws.accept()
@@ -385,7 +423,8 @@ async def _session(ws: WebSocket, service: DeviceService) -> None:
             await asyncio.sleep(due - loop.time())
 
     await send(p.HelloFrame(device=service.info, modes=service.modes(), materials=service.materials(),
-                            observers=service.observers, primitives=service.primitives(), limits=p.Limits()))
+                            observers=service.observers, primitives=service.primitives(),
+                            supply=service.supply_spec(), limits=p.Limits()))
     streamer = asyncio.create_task(stream())
     try:
         while True:
@@ -412,7 +451,10 @@ async def _session(ws: WebSocket, service: DeviceService) -> None:
             try:
                 command = p.client_message.validate_python(data)
             except ValidationError as e:
-                await send(p.ErrorFrame(id=ref, error="invalid", message=_validation_message(e)))
+                message = _validation_message(e)
+                if isinstance(data, dict) and data.get("type") == "supply":
+                    message = f"{message}; {_supply_usage(service)}"
+                await send(p.ErrorFrame(id=ref, error="invalid", message=message))
                 continue
             try:
                 result = await _dispatch(command, service, subscription)
@@ -450,6 +492,10 @@ async def _dispatch(command, service: DeviceService, subscription: dict) -> dict
         return service.release()
     if isinstance(command, p.StopMessage):
         return service.stop_all()
+    if isinstance(command, p.SupplyMessage):
+        return service.set_supply(command.psi, command.controller)
+    if isinstance(command, p.SupplyReleaseMessage):
+        return service.release_supply()
     if isinstance(command, p.SubscribeMessage):
         if not p.MIN_RATE_HZ <= command.rate_hz <= p.MAX_RATE_HZ:
             raise RequestError(f"rate_hz = {command.rate_hz} must be in [{p.MIN_RATE_HZ:g}, {p.MAX_RATE_HZ:g}]")

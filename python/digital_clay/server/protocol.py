@@ -98,6 +98,16 @@ class PressBody(_Message):
     radius_pins: float = Field(0.5, description="Fingertip radius, pins (0.5: one pin)")
 
 
+class SupplyBody(_Message):
+    """Regulate the supply line's pressure at a setpoint (see ``hello.supply`` or ``GET /api/supply``
+    for the controllers and the allowed range)."""
+
+    psi: float = Field(..., strict=True, description="Setpoint, psi gauge, within the range the device allows "
+                                        "(hello.supply.min_psi–max_psi)")
+    controller: str = Field("default", description="default: the line model inverted (fast, robust); "
+                                                   "thesis: the thesis' feed-forward inlet + PI outlet law")
+
+
 # --- WebSocket: client → server -----------------------------------------------------------
 
 class DisplayMessage(ShapeBody):
@@ -130,6 +140,18 @@ class PressMessage(PressBody):
     type: Literal["press"]
 
 
+class SupplyMessage(SupplyBody):
+    """Regulate the supply line's pressure (see SupplyBody)."""
+
+    type: Literal["supply"]
+
+
+class SupplyReleaseMessage(_Message):
+    """Stop regulating the supply line: it goes back on its regulator."""
+
+    type: Literal["supply_release"]
+
+
 class ReleaseMessage(_Message):
     """Lift the simulated fingertip."""
 
@@ -160,7 +182,8 @@ class PingMessage(_Message):
 
 
 ClientMessage = Annotated[Union[DisplayMessage, PrimitiveMessage, ModeMessage, MaterialMessage, PressMessage,
-                                ReleaseMessage, StopMessage, SubscribeMessage, PingMessage],
+                                ReleaseMessage, StopMessage, SupplyMessage, SupplyReleaseMessage, SubscribeMessage,
+                                PingMessage],
                           Field(discriminator="type")]
 client_message = TypeAdapter(ClientMessage)
 
@@ -204,6 +227,27 @@ class PrimitiveSpec(BaseModel):
     params: list[ParamSpec]
 
 
+class SupplySpec(BaseModel):
+    """What the supply line's pressure control takes: its controllers and the setpoints allowed,
+    psi gauge (from the pressure that holds the pins to the regulator's)."""
+
+    controllers: list[Choice] = Field(..., description="Controllers a setpoint may name (the first is the default)")
+    min_psi: float = Field(..., description="Lowest setpoint taken, psi gauge")
+    max_psi: float = Field(..., description="Highest setpoint taken, psi gauge")
+
+
+class SupplyState(SupplySpec):
+    """The supply line now: its pressure, the setpoint and controller while it is regulated, and
+    whether the pump is reported lost."""
+
+    pressure_psi: float = Field(..., description="Measured line pressure, psi gauge")
+    target_psi: float | None = Field(..., description="Setpoint now, psi gauge; null when not regulating "
+                                                      "(the line is on its regulator)")
+    controller: str | None = Field(..., description="Controller in use; null when not regulating")
+    lost: bool = Field(..., description="The supervisor reports the pump lost: the line is fed but stays under "
+                                        "the pressure that holds the pins")
+
+
 class Limits(BaseModel):
     """What the server takes: message size (bytes), message rate (1/s) and telemetry rates (Hz)."""
 
@@ -224,6 +268,7 @@ class HelloFrame(BaseModel):
     materials: list[Choice]
     observers: list[str] = Field(..., description="Force observers a subscription may choose")
     primitives: list[PrimitiveSpec] = Field(default_factory=list, description="Library shapes and their options")
+    supply: SupplySpec = Field(..., description="The supply-pressure controllers and the setpoints allowed")
     limits: Limits
 
 
@@ -290,7 +335,13 @@ class TelemetryFrame(BaseModel):
     true_force_n: list[float] | None = Field(..., description="True contact forces (simulation), N")
     contact: list[bool]
     hot_area: list[bool]
-    supply_psi: float
+    supply_psi: float = Field(..., description="Measured supply-line pressure, psi gauge")
+    supply_target_psi: float | None = Field(..., description="Supply-pressure setpoint now, psi gauge; null when "
+                                                             "not regulating (the line is on its regulator)")
+    supply_controller: str | None = Field(..., description="Supply-pressure controller in use; null when not "
+                                                           "regulating")
+    supply_lost: bool = Field(..., description="The supervisor reports the pump lost: the line is fed but stays "
+                                               "under the pressure that holds the pins")
     busy: bool = Field(..., description="A surface refresh is under way")
     observer: str = Field(..., description="Which force observer force_n comes from")
     mode: str

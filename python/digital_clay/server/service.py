@@ -26,7 +26,7 @@ from ..device import Device
 from ..recording import Recording
 from ..units import PSI
 from .protocol import (Choice, DeviceInfo, FingerState, LoopHealth, ParamSpec, PinDetail, PrimitiveSpec,
-                       RecordingState, TelemetryFrame)
+                       RecordingState, SupplySpec, SupplyState, TelemetryFrame)
 
 #: Longest wall-clock run of the server's loop, s.
 RUN_SECONDS = 1e7
@@ -40,6 +40,12 @@ MODES = {
 MATERIALS = {
     "rigid": "The surface holds its shape under the finger as far as the pins' hydraulic force allows; "
              "a harder press pushes it down",
+}
+
+#: What each supply-pressure controller of the device is (:attr:`Device.SUPPLY_CONTROLLERS`).
+SUPPLY_CONTROLLERS = {
+    "default": "The line model inverted: fast and robust",
+    "thesis": "The thesis' law: feed-forward on the inlet, PI on the outlet (eq. 6.12-6.15)",
 }
 
 #: Library shapes in the order offered and the options each takes over the network (heights
@@ -160,6 +166,11 @@ class DeviceService:
         self.observers = sorted((n[len("force_estimate_"):-len("_n")] for n in names if n.startswith("force_estimate_")),
                                 key=lambda n: (n != "ekf", n))
         stroke = device.params["pin"]["stroke_m"]
+        #: Supply setpoints taken, psi gauge: the device's range (Pa) rounded inwards to 0.01 psi,
+        #: so that both ends as written are taken.
+        self.supply_min_psi = math.ceil(device.params["supply_line"]["holding_pressure_pa"] / PSI * 100 - 1e-9) / 100
+        self.supply_max_psi = math.floor(device.params["supply"]["supply_pressure_pa"] / PSI * 100 + 1e-9) / 100
+        self._supply_controller: str | None = None
         self.info = DeviceInfo(name=device.params["device"]["name"], rows=device.rows, cols=device.cols,
                                stroke_mm=stroke * 1e3, pin_pitch_mm=device.params["device"]["pin_pitch_m"] * 1e3,
                                period_s=device.period_s, simulated=device.is_simulated)
@@ -210,6 +221,7 @@ class DeviceService:
         self.mode = mode
         if mode == "off":
             self.device.stop_all()
+            self.release_supply()
         else:
             self.device.display(self.shape_m)
         return {"mode": mode}
@@ -375,6 +387,59 @@ class DeviceService:
             path = shapes.to_stl(np.clip(heights, 0.0, None), pitch=pitch, path=Path(folder) / "shape.stl",
                                  units=units)
             return path.read_bytes()
+
+    # --- the supply line -------------------------------------------------------------------
+
+    def supply_spec(self) -> SupplySpec:
+        """The supply-pressure controllers and the setpoints taken, psi."""
+        controllers = [Choice(name=c, description=SUPPLY_CONTROLLERS.get(c, f"the {c} controller"))
+                       for c in self.device.SUPPLY_CONTROLLERS]
+        return SupplySpec(controllers=controllers, min_psi=self.supply_min_psi, max_psi=self.supply_max_psi)
+
+    def _supply_now(self, snap: dict) -> tuple[float | None, str | None, bool]:
+        """Setpoint (psi, None when not regulating), controller in use and the pump-lost flag,
+        from a snapshot. A stop (STOP ALL, the mode off) releases the line inside the loop, so
+        the snapshot says whether it is regulated."""
+        target = float(snap.get("supply_target_pa", math.nan))
+        regulating = math.isfinite(target)
+        return (round(target / PSI, 3) if regulating else None, self._supply_controller if regulating else None,
+                bool(snap.get("supply_lost", False)))
+
+    def supply_state(self) -> SupplyState:
+        """The supply line now (see :class:`SupplyState`)."""
+        snap = self.device.snapshot()
+        target, controller, lost = self._supply_now(snap)
+        return SupplyState(**self.supply_spec().model_dump(), pressure_psi=round(snap["line_pressure_pa"] / PSI, 3),
+                           target_psi=target, controller=controller, lost=lost)
+
+    def set_supply(self, psi: float, controller: str = "default") -> dict:
+        """Regulate the supply line at ``psi`` (gauge) with ``controller``. A bad setpoint or
+        controller is refused and the present setpoint stays; refused while the mode is ``off``
+        (the safe state keeps the line on its regulator)."""
+        controllers = self.device.SUPPLY_CONTROLLERS
+        if controller not in controllers:
+            raise RequestError(f"supply controller {controller!r} is not available; controllers: "
+                               f"{', '.join(controllers)}")
+        if isinstance(psi, bool) or not isinstance(psi, (int, float)) or not math.isfinite(psi) \
+                or not self.supply_min_psi <= psi <= self.supply_max_psi:
+            raise RequestError(f"psi = {psi} is not allowed: the supply setpoint must be a finite number of psi "
+                               f"(gauge) in [{self.supply_min_psi:.2f}, {self.supply_max_psi:.2f}] psi, from the "
+                               "pressure that holds the pins to the regulator's")
+        if self.mode != "display":
+            raise RequestError(f"the mode is {self.mode!r} (the safe state: the supply line stays on its regulator): "
+                               "switch the mode to 'display' first", kind="unavailable", status=409)
+        try:
+            self.device.set_supply_pressure(float(psi) * PSI, controller=controller)
+        except (ValueError, TypeError) as e:
+            raise RequestError(f"{e} (allowed: [{self.supply_min_psi:.2f}, {self.supply_max_psi:.2f}] psi)") from None
+        self._supply_controller = controller
+        return {"target_psi": float(psi), "controller": controller}
+
+    def release_supply(self) -> dict:
+        """Stop regulating: the supply line goes back on its regulator."""
+        self.device.release_supply()
+        self._supply_controller = None
+        return {"target_psi": None, "controller": None}
 
     # --- the simulated finger -----------------------------------------------------------
 
@@ -564,6 +629,7 @@ class DeviceService:
         contact = true_force > CONTACT_TRUE_N if simulated else (valid & (force > CONTACT_ESTIMATE_N))
         x, y = pin
         i = x + self.device.cols * y
+        supply_target, supply_controller, supply_lost = self._supply_now(snap)
         self._seq += 1
         recording_s = (time.monotonic() - self._recording_since if self._recording_since is not None
                        else self._last_recording_s)
@@ -580,6 +646,9 @@ class DeviceService:
             contact=contact.tolist(),
             hot_area=(sig["hot_area"].ravel() > 0.5).tolist(),
             supply_psi=round(snap["line_pressure_pa"] / PSI, 3),
+            supply_target_psi=supply_target,
+            supply_controller=supply_controller,
+            supply_lost=supply_lost,
             busy=snap["busy"],
             observer=observer,
             mode=self.mode,
