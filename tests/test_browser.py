@@ -444,8 +444,9 @@ def test_heights_can_be_painted_with_a_brush_in_the_top_view(page):
     page.click("#toggle-view")
 
 
-def _with_loop(loop: dict):
-    """Route the page's WebSocket through the test, overriding the loop health of every frame."""
+def _with_frames(change):
+    """Route the page's WebSocket through the test, ``change(frame)`` rewriting every telemetry
+    frame on its way to the page."""
     def route(page):
         def handler(ws):
             server = ws.connect_to_server()
@@ -453,11 +454,16 @@ def _with_loop(loop: dict):
             def forward(message):
                 frame = json.loads(message)
                 if frame.get("type") == "telemetry":
-                    frame["loop"].update(loop)
+                    change(frame)
                 ws.send(json.dumps(frame))
             server.on_message(forward)
         page.route_web_socket("**/api/ws*", handler)
     return route
+
+
+def _with_loop(loop: dict):
+    """Route the page's WebSocket through the test, overriding the loop health of every frame."""
+    return _with_frames(lambda frame: frame["loop"].update(loop))
 
 
 def test_a_loop_that_falls_behind_shows_a_warning_with_its_counts(server, browser):
@@ -522,6 +528,85 @@ def test_a_recording_is_replayed_in_the_view_with_a_timeline(page, tmp_path):
     assert "notes.parquet is not a Parquet file" in page.locator("#message").inner_text()
     page.click("#message-close")
     page.problems[:] = [p for p in page.problems if "status of 400" not in p]
+
+
+def _supply_on_plot(page):
+    """The newest line pressure and setpoint on the supply-pressure plot, psi."""
+    return page.evaluate("window.digitalClay.plotLatest()")["Supply pressure"]
+
+
+def test_the_supply_pressure_is_set_from_the_page_and_drawn_with_its_setpoint(page):
+    page.wait_for_function("window.digitalClay.latest().mode === 'display'", timeout=10_000)
+    assert page.locator("#supply-range").inner_text() == "12.00–25.00"
+    assert page.locator("#supply-controller option").all_inner_texts() == ["default", "thesis"]
+    assert page.locator("#supply-release").is_disabled()  # nothing to release yet
+    page.fill("#supply-psi", "18")
+    page.select_option("#supply-controller", "default")
+    page.click("#supply-apply")
+    page.wait_for_function("window.digitalClay.latest().supply_target_psi === 18", timeout=10_000)
+    deadline = time.monotonic() + 15.0
+    while True:  # the line reaches the setpoint within 1 psi, on the plot and in the readout
+        on_plot = _supply_on_plot(page)
+        readout = float(page.locator("#h-supply").inner_text().split(" psi")[0])
+        if (on_plot["setpoint"] == 18 and abs(on_plot["line"] - 18) < 1 and abs(readout - 18) < 1) \
+                or time.monotonic() > deadline:
+            break
+        page.wait_for_timeout(200)
+    assert on_plot["setpoint"] == 18 and abs(on_plot["line"] - 18) < 1, on_plot
+    assert abs(readout - 18) < 1 and "→ 18.0" in page.locator("#h-supply").inner_text()
+    page.wait_for_timeout(1000)  # the setpoint is on the plot's axis
+    axis = next(a for a in page.evaluate("window.digitalClay.plotAxes()") if a["title"] == "Supply pressure")
+    assert axis["min"] <= 18 <= axis["max"] and axis["max"] - axis["min"] <= 12, axis
+    assert "regulating at 18.00 psi (default)" in page.locator("#supply-status").inner_text()
+    assert page.locator("#supply-release").is_enabled()
+    page.locator("#plots").evaluate("e => e.parentElement.scrollTop = e.parentElement.scrollHeight")
+    page.locator("aside").first.evaluate("e => e.scrollTop = 0")
+    shoot(page, "ui-supply.png")
+    page.locator("#plots").evaluate("e => e.parentElement.scrollTop = 0")
+
+    # Out of range: the server's message says what is taken, and the setpoint stays.
+    page.fill("#supply-psi", "40")
+    page.click("#supply-apply")
+    page.locator("#message").wait_for(state="visible", timeout=10_000)
+    message = page.locator("#message").inner_text()
+    assert "Could not set the supply pressure" in message and "[12.00, 25.00] psi" in message, message
+    page.wait_for_timeout(300)
+    assert latest(page, "supply_target_psi") == 18 and latest(page, "supply_controller") == "default"
+    page.click("#message-close")
+
+    page.fill("#supply-psi", "15")
+    page.select_option("#supply-controller", "thesis")
+    page.press("#supply-psi", "Enter")
+    page.wait_for_function("window.digitalClay.latest().supply_controller === 'thesis' && "
+                           "window.digitalClay.latest().supply_target_psi === 15", timeout=10_000)
+    page.click("#supply-release")
+    page.wait_for_function("window.digitalClay.latest().supply_target_psi === null", timeout=10_000)
+    page.wait_for_function("window.digitalClay.plotLatest()['Supply pressure'].setpoint === null", timeout=10_000)
+    assert "not regulating" in page.locator("#supply-status").inner_text()
+    assert not page.locator("#pump-warning").is_visible()
+    page.problems[:] = [p for p in page.problems if "status of 400" not in p]
+
+
+def test_a_lost_pump_shows_a_warning_over_the_view(server, browser):
+    def lose_pump(frame):
+        frame.update(supply_lost=True, supply_psi=3.2)
+    lost = open_page(browser, server.url, _with_frames(lose_pump))
+    warning = lost.locator("#pump-warning")
+    warning.wait_for(state="visible", timeout=10_000)
+    text = warning.inner_text()
+    assert "PUMP LOST" in text and "3.2 psi" in text and "below 12.0 psi" in text, text
+    box, view = warning.bounding_box(), lost.locator("#view").bounding_box()
+    assert box["y"] - view["y"] < 20 and box["width"] > 0.9 * view["width"] - 20  # across the top of the view
+    readout = lost.locator("#readout").bounding_box()
+    assert readout["y"] >= box["y"] + box["height"]  # and hides nothing
+    assert "PUMP LOST" in lost.locator("#h-supply").inner_text()
+    colour = lost.locator("#h-supply").evaluate("e => getComputedStyle(e).color")
+    assert colour == "rgb(255, 107, 107)", colour
+    shoot(lost, "ui-pump-lost.png")
+    lost.click("#toggle-view")  # the top view does not hide it either
+    assert warning.is_visible()
+    assert lost.problems == []
+    lost.close()
 
 
 def test_screenshot_of_the_displayed_shape(page):

@@ -35,7 +35,8 @@ def test_a_stopped_server_shows_a_disconnected_state_and_the_page_reconnects():
             overlay.wait_for(state="visible", timeout=15_000)
             assert "Disconnected" in overlay.inner_text() and "Reconnecting in" in overlay.inner_text()
             assert page.locator("#link").inner_text().startswith("disconnected")
-            for control in ("#stop-all", "#mode", "#show-primitive", "#record-start", "#image-file", "#pin-height"):
+            for control in ("#stop-all", "#mode", "#show-primitive", "#record-start", "#image-file", "#pin-height",
+                            "#supply-psi", "#supply-controller", "#supply-apply", "#supply-release"):
                 assert page.locator(control).is_disabled(), control
             assert page.locator("body").get_attribute("class") == "offline"  # the view and the numbers dimmed
             # Back-off: each failed attempt waits twice as long as the last.

@@ -30,6 +30,13 @@ export interface PrimitiveSpec {
   params: ParamSpec[];
 }
 
+/** The supply-pressure controllers and the setpoints taken, psi gauge. */
+export interface SupplySpec {
+  controllers: Choice[];
+  min_psi: number;
+  max_psi: number;
+}
+
 export interface Hello {
   type: "hello";
   protocol: number;
@@ -38,6 +45,7 @@ export interface Hello {
   materials: Choice[];
   observers: string[];
   primitives: PrimitiveSpec[];
+  supply: SupplySpec;
 }
 
 export interface PinDetail {
@@ -63,6 +71,11 @@ export interface Telemetry {
   contact: boolean[];
   hot_area: boolean[];
   supply_psi: number;
+  /** Supply-pressure setpoint, psi; null when the line is on its regulator. */
+  supply_target_psi: number | null;
+  supply_controller: string | null;
+  /** The supervisor reports the pump lost. */
+  supply_lost: boolean;
   busy: boolean;
   observer: string;
   mode: string;

@@ -137,6 +137,7 @@ const link = new Link({
     choices = { mode: hello.modes, material: hello.materials };
     fillChoices("observer", hello.observers.map((name) => ({ name, description: `${name.toUpperCase()} force observer` })));
     setUpShapes(hello);
+    setUpSupply(hello);
     if (!scene) {
       scene = new PinScene($("view"), hello.device, {
         select(index) {
@@ -248,7 +249,7 @@ function showHealth(t: Telemetry): void {
   $("h-rate").textContent = `${loop.rate_hz.toFixed(0)} / ${loop.nominal_rate_hz.toFixed(0)} Hz`;
   $("h-overruns").textContent = `${loop.overruns} / ${loop.skipped}`;
   $("h-faults").textContent = String(loop.faults);
-  $("h-supply").textContent = `${t.supply_psi.toFixed(1)} psi`;
+  showSupply(t);
   $("h-busy").textContent = t.busy ? "under way" : "idle";
   $("loop-health").classList.toggle("behind", loop.behind);
   const warning = $("loop-warning");
@@ -278,6 +279,60 @@ function showHealth(t: Telemetry): void {
   $("record-download").hidden = !r.available || r.active;
   $<HTMLButtonElement>("replay-last").disabled = !r.available || r.active;
 }
+
+// --- the supply line -----------------------------------------------------------------------
+
+let supplySpec: Hello["supply"] | null = null;
+
+function setUpSupply(hello: Hello): void {
+  supplySpec = hello.supply;
+  fillChoices("supply-controller", hello.supply.controllers);
+  const input = $<HTMLInputElement>("supply-psi");
+  input.min = String(hello.supply.min_psi);
+  input.max = String(hello.supply.max_psi);
+  $("supply-range").textContent = `${hello.supply.min_psi.toFixed(2)}–${hello.supply.max_psi.toFixed(2)}`;
+  input.title = `Supply-line pressure to hold, psi gauge: ${hello.supply.min_psi.toFixed(2)} (holds the pins) to ` +
+    `${hello.supply.max_psi.toFixed(2)} (the regulator's)`;
+}
+
+function showSupply(t: Telemetry): void {
+  const target = t.supply_target_psi;
+  $("h-supply").textContent = `${t.supply_psi.toFixed(1)} psi` + (target !== null ? ` → ${target.toFixed(1)}` : "") +
+    (t.supply_lost ? " · PUMP LOST" : "");
+  $("loop-health").classList.toggle("pump-lost", t.supply_lost);
+  const status = $("supply-status");
+  status.textContent = target !== null
+    ? `regulating at ${target.toFixed(2)} psi (${t.supply_controller ?? "?"}); line ${t.supply_psi.toFixed(2)} psi`
+    : `not regulating: the line is on its regulator (${t.supply_psi.toFixed(2)} psi)`;
+  status.classList.toggle("regulating", target !== null);
+  const apply = $<HTMLButtonElement>("supply-apply");
+  apply.disabled = t.mode !== "display";
+  apply.title = apply.disabled ? "The mode is off (the safe state keeps the line on its regulator): choose the mode display first"
+    : "Regulate the supply line at the setpoint with the controller chosen";
+  $<HTMLButtonElement>("supply-release").disabled = target === null;
+  const warning = $("pump-warning");
+  warning.hidden = !t.supply_lost;
+  document.body.classList.toggle("pump-lost", t.supply_lost);
+  if (t.supply_lost) {
+    const hold = supplySpec ? `${supplySpec.min_psi.toFixed(1)} psi` : "the holding pressure";
+    warning.replaceChildren(Object.assign(document.createElement("b"), { textContent: "PUMP LOST" }),
+      text(` · The supply line is fed but stays at ${t.supply_psi.toFixed(1)} psi, below ${hold} (what holds the pins up): ` +
+           "pins cannot rise or hold a shape. Check the pump and the supply line."));
+  }
+}
+
+async function applySupply(): Promise<void> {
+  const body = { psi: numberOf("supply-psi"), controller: $<HTMLSelectElement>("supply-controller").value || "default" };
+  if (await run(() => call("PUT", "/api/supply", body), "Could not set the supply pressure")) clearMessage();
+}
+
+$("supply-apply").addEventListener("click", applySupply);
+$("supply-psi").addEventListener("keydown", (e) => {
+  if (e.key === "Enter" && !$<HTMLButtonElement>("supply-apply").disabled) applySupply();
+});
+$("supply-release").addEventListener("click", async () => {
+  if (await run(() => call("DELETE", "/api/supply"), "Could not release the supply line")) clearMessage();
+});
 
 // --- the top view ------------------------------------------------------------------------
 
@@ -657,6 +712,7 @@ function exposeForTests(): void {
     cameraView: () => scene?.cameraView() ?? [],
     selectedPin: () => selected,
     plotAxes: () => plots?.axes() ?? [],
+    plotLatest: () => plots?.latest() ?? {},
     replayState: () => replay && { time_s: replay.t, index: replay.index, playing: replay.playing,
                                    frameTimeS: replay.data.time_s[replay.index], heightsMm: replay.data.heights_mm[replay.index] },
     latest: () => latest,

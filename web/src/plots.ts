@@ -17,6 +17,8 @@ const MAX_TICKS = 7;
 interface SeriesSpec {
   label: string;
   colour: string;
+  /** Dash pattern, px (a solid line without). */
+  dash?: number[];
   pick(t: Telemetry): number | null;
 }
 
@@ -62,7 +64,10 @@ const CHARTS: ChartSpec[] = [
     unit: "psi",
     minSpan: 1,
     floor: 0,
-    series: [{ label: "supply", colour: "#74c0fc", pick: (t) => t.supply_psi }],
+    series: [
+      { label: "line", colour: "#74c0fc", pick: (t) => t.supply_psi },
+      { label: "setpoint", colour: "#f783ac", dash: [6, 4], pick: (t) => t.supply_target_psi },
+    ],
   },
 ];
 
@@ -156,7 +161,8 @@ export class PinPlots {
               return splits.map((v) => v.toFixed(d));
             } },
         ],
-        series: [{ label: "t, s" }, ...spec.series.map((s) => ({ label: s.label, stroke: s.colour, width: 1.5, spanGaps: false }))],
+        series: [{ label: "t, s" }, ...spec.series.map((s) => ({ label: s.label, stroke: s.colour, width: 1.5, spanGaps: false,
+                                                                     ...(s.dash ? { dash: s.dash } : {}) }))],
       };
       const data = [[], ...spec.series.map(() => [])] as (number | null)[][];
       this.data.push(data);
@@ -185,6 +191,17 @@ export class PinPlots {
       if (drop > 0) for (const column of data) column.splice(0, drop);
       this.charts[c].setData(data as uPlot.AlignedData);
     });
+  }
+
+  /** The newest value of every series, by plot title and series label (for tests). */
+  latest(): Record<string, Record<string, number | null>> {
+    const out: Record<string, Record<string, number | null>> = {};
+    CHARTS.forEach((spec, c) => {
+      const data = this.data[c];
+      const n = data[0].length;
+      out[spec.title] = Object.fromEntries(spec.series.map((s, k) => [s.label, n ? data[k + 1][n - 1] : null]));
+    });
+    return out;
   }
 
   /** What each plot's y axis shows: title, unit label, range and the tick labels drawn (for tests). */
