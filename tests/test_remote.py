@@ -61,3 +61,26 @@ def test_remote_refusals_carry_the_servers_message(remote):
     with pytest.raises(RemoteError) as refused:
         RemoteDevice(remote.url, token="wrong")
     assert refused.value.status == 401
+
+
+def test_a_remote_supply_setpoint_in_pascals(remote):
+    from digital_clay.units import PSI
+
+    remote.set_supply_pressure(16.0 * PSI, controller="thesis")
+    deadline = time.monotonic() + 15
+    while True:
+        frame = remote.telemetry()
+        if (frame["supply_target_pa"] == pytest.approx(16.0 * PSI, abs=10)
+                and abs(frame["supply_pa"] - 16.0 * PSI) < PSI) or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
+    assert frame["supply_target_pa"] == pytest.approx(16.0 * PSI, abs=10) and frame["supply_controller"] == "thesis"
+    assert abs(frame["supply_pa"] - 16.0 * PSI) < PSI and frame["supply_lost"] is False
+    with pytest.raises(RemoteError) as refused:
+        remote.set_supply_pressure(50.0 * PSI)
+    assert refused.value.status == 400 and "[12.00, 25.00] psi" in refused.value.message
+    remote.release_supply()
+    deadline = time.monotonic() + 5
+    while not np.isnan(remote.telemetry()["supply_target_pa"]) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert np.isnan(remote.telemetry()["supply_target_pa"])

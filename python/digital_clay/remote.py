@@ -103,8 +103,19 @@ class RemoteDevice:
         """Lift the simulated fingertip."""
         self._json("DELETE", "/api/finger")
 
+    def set_supply_pressure(self, pa: float, controller: str = "default") -> None:
+        """Regulate the supply line at ``pa`` (Pa gauge) with ``controller``
+        (``state()["supply"]`` lists the controllers and the range, in psi)."""
+        self._json("PUT", "/api/supply", {"psi": float(pa) / PSI, "controller": controller})
+
+    def release_supply(self) -> None:
+        """Stop regulating: the supply line goes back on its regulator."""
+        self._json("DELETE", "/api/supply")
+
     def telemetry(self, pin: tuple[int, int] = (0, 0)) -> dict:
-        """One telemetry frame, with pin arrays as ``(rows, cols)`` numpy arrays in SI units."""
+        """One telemetry frame, with pin arrays as ``(rows, cols)`` numpy arrays in SI units, and
+        the supply line's ``supply_pa`` and ``supply_target_pa`` (Pa; NaN when not regulating)
+        besides ``supply_controller`` and ``supply_lost``."""
         return self._si(self._json("GET", "/api/telemetry", query={"x": pin[0], "y": pin[1]}))
 
     def shape(self) -> np.ndarray:
@@ -167,4 +178,6 @@ class RemoteDevice:
         out["contact"] = grid(frame["contact"]).astype(bool)
         out["hot_area"] = grid(frame["hot_area"]).astype(bool)
         out["supply_pa"] = frame["supply_psi"] * PSI
+        target = frame.get("supply_target_psi")
+        out["supply_target_pa"] = float("nan") if target is None else target * PSI
         return out
