@@ -27,7 +27,7 @@ def test_parameters_are_visible_from_python():
     ("mass_kg = 0.01445", "mass_kg = 0.01445\nmass_g = 14.45", ["mass_g"]),
     ("mass_kg = 0.01445", "", ["mass_kg"]),
     ("mass_kg = 0.01445", "mass_kg = 50.0", ["pin.mass_kg", "50", "<= value <= 10"]),
-    ("closing_delay_s = 0.5e-3", "closing_delay_s = -1e-3", ["valve.closing_delay_s", "-0.001"]),
+    ("\nclosing_delay_s = 0.5e-3", "\nclosing_delay_s = -1e-3", ["valve.closing_delay_s", "-0.001"]),
     ("adc_bits = 12", "adc_bits = \"twelve\"", ["adc_bits"]),
 ])
 def test_bad_files_name_the_key(tmp_path, old, new, words):

@@ -67,3 +67,20 @@ def test_reproduce_ch7_surface(tmp_path):
     assert metrics["steady_state"]["false_contacts"] == 0 and metrics["steady_state"]["seconds"] >= 600
     assert metrics["hot_area"]["latency_s"] is not None and metrics["hot_area"]["latency_s"] < 0.1
     assert metrics["hot_area"]["released"]
+
+
+def test_reproduce_ch6(tmp_path):
+    out = tmp_path / "ch6"
+    subprocess.run([str(DCLAY), "reproduce", "ch6", "--out", str(out), "--quiet"], check=True, timeout=600)
+    metrics = json.loads((out / "metrics.json").read_text())
+    report = (out / "report.md").read_text()
+    for figure in ("fig6_6_flow_duty.png", "fig6_15_6_18_ripple.png", "fig6_20_6_21_steps.png",
+                   "fig6_22_6_24_sines.png", "fig6_refresh_disturbance.png"):
+        assert (out / figure).is_file() and figure in report
+    # Both controllers side by side on every step and sine, and the sweep as a table.
+    for controller in ("thesis", "default"):
+        assert set(metrics["steps"][controller]) == {"15", "18", "21", "23"}
+        assert set(metrics["sines"][controller]) == {"1", "4"}
+    assert len(metrics["robustness"]) == 10 and "Robustness" in report
+    assert metrics["ripple"]["with damper"]["true_ripple_psi"] < metrics["ripple"]["without damper"]["true_ripple_psi"]
+    assert metrics["pump_loss"]["reported"]

@@ -45,6 +45,32 @@ def load_device_text(device: str | os.PathLike) -> tuple[str, str]:
     return path.read_text(), str(path)
 
 
+def with_overrides(text: str, overrides: dict) -> str:
+    """Device-file text with some values replaced: ``overrides`` maps dotted keys
+    (``"supply_line.damper_air_volume_m3"``) to numbers. Raises ``KeyError`` naming a key the
+    file does not have."""
+    import re
+
+    lines = text.splitlines(keepends=True)
+    for dotted, value in overrides.items():
+        section, _, key = dotted.rpartition(".")
+        current, done = "", False
+        for i, line in enumerate(lines):
+            header = re.match(r"\s*\[([^\]]+)\]", line)
+            if header:
+                current = header.group(1).strip()
+                continue
+            if current == section and re.match(rf"\s*{re.escape(key)}\s*=", line):
+                number = value if isinstance(value, int) and not isinstance(value, bool) else float(value)
+                comment = line[line.index("#"):] if "#" in line else ""
+                lines[i] = f"{key} = {number!r}  {comment}" if comment else f"{key} = {number!r}\n"
+                done = True
+                break
+        if not done:
+            raise KeyError(f"the device file has no key {dotted!r} to override")
+    return "".join(lines)
+
+
 def load_device(device: str | os.PathLike = "gt-5x5") -> dict:
     """Parse and validate a device file; returns its parameters as a nested dict (SI units).
 

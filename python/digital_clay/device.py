@@ -98,7 +98,7 @@ class Device:
 
     @classmethod
     def simulated(cls, rows: int = 1, cols: int = 1, device: str = "gt-5x5", seed: int = 0,
-                  period_s: float | None = None) -> "Device":
+                  period_s: float | None = None, twin_overrides: dict | None = None) -> "Device":
         """The physics twin of ``device`` (a name in ``devices/`` or a ``.toml`` path) with
         ``rows × cols`` pins; ``seed`` drives the sensor noise.
 
@@ -106,6 +106,11 @@ class Device:
         drive); with ``cols=1`` every row valve drives its own pin, so a ``rows × 1`` twin is a
         set of independent pins. Pins take the parameters of the device's pins 1, 2, … in order.
         The cell controller closes loops on pin ``(0, y)`` of each row.
+
+        ``twin_overrides`` (dotted device-file keys to values, e.g.
+        ``{"pin.coulomb_friction_n": 0.065}``) changes the twin's parameters only: the
+        controllers and estimators keep the device file's, as they would on a real device
+        that differs from its model.
         """
         for name, value in (("rows", rows), ("cols", cols), ("seed", seed)):
             if isinstance(value, bool) or not isinstance(value, numbers.Integral):
@@ -118,7 +123,12 @@ class Device:
             period_s = _finite_number("period_s", period_s, 1e-5, 0.01)
         text, origin = load_device_text(device)
         params = load_device(device)
-        runtime = _core.DeviceRuntime.simulated(text, origin, int(rows), int(cols), int(seed), period_s)
+        twin_text = None
+        if twin_overrides:
+            from ._devices import with_overrides
+
+            twin_text = with_overrides(text, twin_overrides)
+        runtime = _core.DeviceRuntime.simulated(text, origin, int(rows), int(cols), int(seed), period_s, twin_text)
         return cls(runtime, params, int(seed))
 
     # --- shape and parameters -------------------------------------------------------------
@@ -332,10 +342,14 @@ class Device:
         that holds the pins and the regulator's (``params["supply_line"]["holding_pressure_pa"]``
         … ``params["supply"]["supply_pressure_pa"]``); a bad setpoint or profile raises
         ``ValueError``/``TypeError`` and the present setpoint stays. Takes effect at the next
-        tick; :meth:`release_supply` puts the line back on its regulator."""
+        tick; :meth:`release_supply` (and :meth:`stop_all`) put the line back on its
+        regulator."""
         if controller not in self.SUPPLY_CONTROLLERS:
             raise ValueError(f"controller must be one of {', '.join(self.SUPPLY_CONTROLLERS)}, got {controller!r}")
-        times, values = _profile("supply pressure (Pa)", pa)
+        if isinstance(pa, numbers.Real) and not isinstance(pa, bool):
+            times, values = [0.0], [float(pa)]  # the loop checks the value (NaN included)
+        else:
+            times, values = _profile("supply pressure (Pa)", pa)
         self._rt.set_supply_profile(times, values, controller)
         self._events.append({"event": "supply_pressure", "time_s": self.time, "controller": controller,
                              "points": len(values)})
@@ -344,6 +358,15 @@ class Device:
         """Put the simulated supply line at ``pa`` (Pa gauge), its flow valves at rest — for
         experiments that start from a vented line (``0``)."""
         self._rt.reset_supply(_finite_number("line pressure (Pa)", pa, -1e5, 1e6))
+
+    def drive_supply(self, inlet: float = 0.0, outlet: float = 0.0, source: bool = False, vent: bool = False) -> None:
+        """Drive the supply line's valves directly (bench tests): the inlet and outlet flow
+        valves' duties (fractions in [0, 1]) and the large source and vent valves."""
+        self._rt.set_supply_open_loop(float(inlet), float(outlet), bool(source), bool(vent))
+
+    def supply_flow_volumes(self) -> tuple[float, float]:
+        """Volumes the simulated inlet and outlet flow valves have passed so far, m³."""
+        return tuple(self._rt.supply_flow_volumes())
 
     def release_supply(self) -> None:
         """Stop regulating: the supply line goes back on its regulator (source valve open)."""
@@ -357,8 +380,8 @@ class Device:
 
     def stop_all(self) -> None:
         """The safe state: every row valve closed, every column sealed (the pins hold where
-        they are), the surface level and every pin controller idle. Takes effect at the next
-        tick."""
+        they are), the surface level and every pin controller idle, the supply line back on
+        its regulator (a pressure setpoint is released). Takes effect at the next tick."""
         self._rt.stop_all()
         self._rt.set_column_open([False] * self.cols)
         self._events.append({"event": "stop_all", "time_s": self.time})

@@ -120,7 +120,7 @@ class LineConstants:
         return cls(
             pump=params["supply"]["supply_pressure_pa"],
             atmosphere=line["atmospheric_pressure_pa"],
-            oil_capacitance=line["line_volume_m3"] / fluid["bulk_modulus_pa"],
+            oil_capacitance=line["line_volume_m3"] / line["line_bulk_modulus_pa"],
             air_volume=line["damper_air_volume_m3"],
             polytropic=line["damper_polytropic_index"],
             k_source=line["source_valve_discharge_coeff"] * line["source_valve_orifice_area_m2"] * root,

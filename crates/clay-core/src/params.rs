@@ -95,6 +95,8 @@ pub struct SupplyLineParams {
     pub atmospheric_pressure_pa: f64,
     /// Oil volume of the line (tubing, channel blocks), m³.
     pub line_volume_m3: f64,
+    /// Effective bulk modulus of the line: the oil with the tubing's give, Pa.
+    pub line_bulk_modulus_pa: f64,
     /// Air trapped in the pulse damper, at atmospheric pressure, m³ (0: no damper).
     pub damper_air_volume_m3: f64,
     /// Polytropic index of the damper's air (1 isothermal, 1.4 adiabatic).
@@ -545,6 +547,7 @@ impl DeviceFile {
             1.2e5,
         )?;
         c.range("supply_line.line_volume_m3", sl.line_volume_m3, 1e-8, 1e-2)?;
+        c.range("supply_line.line_bulk_modulus_pa", sl.line_bulk_modulus_pa, 1e5, 1e11)?;
         c.range("supply_line.damper_air_volume_m3", sl.damper_air_volume_m3, 0.0, 1e-3)?;
         c.range(
             "supply_line.damper_polytropic_index",

@@ -296,7 +296,7 @@ pub struct SupplyLineModel {
     pub vent: f64,
     /// Atmospheric pressure, Pa absolute.
     pub atmosphere: f64,
-    /// Compliance of the line's oil, m³/Pa.
+    /// Compliance of the line's oil and tubing, m³/Pa.
     pub oil_capacitance: f64,
     /// Air in the damper at atmospheric pressure, m³.
     pub air_volume: f64,
@@ -323,7 +323,7 @@ impl SupplyLineModel {
             pump: file.supply.supply_pressure_pa,
             vent: sl.vent_pressure_pa,
             atmosphere: sl.atmospheric_pressure_pa,
-            oil_capacitance: sl.line_volume_m3 / file.fluid.bulk_modulus_pa,
+            oil_capacitance: sl.line_volume_m3 / sl.line_bulk_modulus_pa,
             air_volume: sl.damper_air_volume_m3,
             polytropic: sl.damper_polytropic_index,
             k_flow: sl.micro_valves_per_side as f64

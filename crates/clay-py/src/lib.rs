@@ -372,9 +372,11 @@ impl DeviceRuntime {
 
 #[pymethods]
 impl DeviceRuntime {
-    /// A simulated device from device-file text: the twin behind the standard pipeline.
+    /// A simulated device from device-file text: the twin behind the standard pipeline. With
+    /// `twin_toml`, the twin is built from that file instead (the controllers keep theirs), to
+    /// run the controllers against a plant their model does not match.
     #[staticmethod]
-    #[pyo3(signature = (device_toml, origin, rows, cols, seed, period_s=None))]
+    #[pyo3(signature = (device_toml, origin, rows, cols, seed, period_s=None, twin_toml=None))]
     fn simulated(
         device_toml: &str,
         origin: &str,
@@ -382,9 +384,14 @@ impl DeviceRuntime {
         cols: usize,
         seed: u64,
         period_s: Option<f64>,
+        twin_toml: Option<&str>,
     ) -> PyResult<Self> {
         let file = DeviceFile::from_toml_str(device_toml, origin).map_err(value_error)?;
-        let mut twin = Twin::new(&file, rows, cols, seed).map_err(value_error)?;
+        let plant = match twin_toml {
+            Some(text) => DeviceFile::from_toml_str(text, &format!("{origin} (twin)")).map_err(value_error)?,
+            None => file.clone(),
+        };
+        let mut twin = Twin::new(&plant, rows, cols, seed).map_err(value_error)?;
         if let Some(p) = period_s {
             twin.set_tick_period(p).map_err(value_error)?;
         }
@@ -625,6 +632,36 @@ impl DeviceRuntime {
             self.send(Command::Supply(SupplyCommand::ProfilePoint { time_s, pa }))?;
         }
         self.send(Command::Supply(SupplyCommand::Start { law }))
+    }
+
+    /// Drive the supply line's valves directly: flow-valve duties (fractions in [0, 1]) and
+    /// the source and vent valves.
+    fn set_supply_open_loop(&self, inlet: f64, outlet: f64, source: bool, vent: bool) -> PyResult<()> {
+        for (name, d) in [("inlet duty", inlet), ("outlet duty", outlet)] {
+            if !(d.is_finite() && (0.0..=1.0).contains(&d)) {
+                return Err(PyValueError::new_err(format!(
+                    "{name} = {d} is not allowed: duties are fractions in [0, 1]"
+                )));
+            }
+        }
+        self.send(Command::Supply(SupplyCommand::OpenLoop {
+            inlet,
+            outlet,
+            source,
+            vent,
+        }))
+    }
+
+    /// Volumes the inlet and outlet flow valves have passed since the start, m³.
+    fn supply_flow_volumes(&self) -> PyResult<(f64, f64)> {
+        self.with_idle(|rt| {
+            Ok(rt
+                .simulated()
+                .ok_or_else(|| not_simulated("the supply's flow meters"))?
+                .twin()
+                .supply()
+                .flow_volumes())
+        })
     }
 
     /// Stop regulating the supply line: it goes back on its regulator.

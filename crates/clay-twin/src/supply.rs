@@ -44,6 +44,9 @@ pub struct Supply {
     d_out: f64,
     source_target: f64,
     vent_target: f64,
+    /// Volumes passed by the inlet and the outlet flow valves since the start, m³.
+    inlet_volume: f64,
+    outlet_volume: f64,
 }
 
 impl Supply {
@@ -64,7 +67,9 @@ impl Supply {
             pressure: model.pump,
             model,
             inlet: valve(),
-            outlet: valve(),
+            // The two pairs run on separate timers: the outlet's carrier half a period later
+            // (in phase, their pulses would cancel and hide the line's ripple).
+            outlet: valve().with_carrier_offset(0.5 / sl.micro_valve_pwm_frequency_hz),
             source_lift: 1.0,
             vent_lift: 0.0,
             pump_available: 1.0,
@@ -72,6 +77,8 @@ impl Supply {
             d_out: 0.0,
             source_target: 1.0,
             vent_target: 0.0,
+            inlet_volume: 0.0,
+            outlet_volume: 0.0,
         }
     }
 
@@ -83,6 +90,12 @@ impl Supply {
     /// The regulator's pressure as it is now (0 after a pump loss), Pa gauge.
     pub fn pump_pressure(&self) -> f64 {
         self.model.pump * self.pump_available
+    }
+
+    /// Volumes the inlet and the outlet flow valves have passed since the start, m³ (what a
+    /// flow meter on each would read).
+    pub fn flow_volumes(&self) -> (f64, f64) {
+        (self.inlet_volume, self.outlet_volume)
     }
 
     /// Simulate a loss of pump pressure (`lost`) or its return.
@@ -173,12 +186,25 @@ impl Supply {
             q / self.model.capacitance(p)
         };
         let p = self.pressure;
+        let pump = self.pump_pressure();
+        let m = &self.model;
+        let flows = |p: f64, dt: f64| {
+            (
+                m.inlet_flow(pump, p, m.open_fraction(self.inlet.lift_after(dt))),
+                m.outlet_flow(p, m.open_fraction(self.outlet.lift_after(dt))),
+            )
+        };
+        let (in0, out0) = flows(p, 0.0);
         let k1 = rate(p, 0.0);
         let k2 = rate(p + 0.5 * h * k1, 0.5 * h);
         let k3 = rate(p + 0.5 * h * k2, 0.5 * h);
         let k4 = rate(p + h * k3, h);
         // The line cannot be pulled below the oil's vapour pressure (it cavitates first).
         self.pressure = (p + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)).max(-0.9 * self.model.atmosphere);
+        // The flow meters of the bench tests (trapezoid over the step).
+        let (in1, out1) = flows(self.pressure, h);
+        self.inlet_volume += 0.5 * h * (in0 + in1);
+        self.outlet_volume += 0.5 * h * (out0 + out1);
         self.inlet.lift = self.inlet.lift_after(h);
         self.outlet.lift = self.outlet.lift_after(h);
         self.source_lift = first_order(s0, source_target, h);

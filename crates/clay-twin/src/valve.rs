@@ -23,6 +23,8 @@ fn carrier_phase(t: f64, period: f64) -> f64 {
 #[derive(Debug, Clone)]
 pub(crate) struct PwmValve {
     pwm_period: f64,
+    /// Where this valve's carrier starts within the period, s (valves on separate timers).
+    carrier_offset: f64,
     opening_delay: f64,
     closing_delay: f64,
     tau_spool: f64,
@@ -53,6 +55,7 @@ impl PwmValve {
     pub fn closed(pwm_period: f64, opening_delay: f64, closing_delay: f64, tau_spool: f64) -> Self {
         Self {
             pwm_period,
+            carrier_offset: 0.0,
             opening_delay,
             closing_delay,
             tau_spool,
@@ -62,6 +65,12 @@ impl PwmValve {
             last_edge: 0.0,
             lift: 0.0,
         }
+    }
+
+    /// The same valve on a carrier shifted by `offset` s.
+    pub fn with_carrier_offset(mut self, offset: f64) -> Self {
+        self.carrier_offset = offset;
+        self
     }
 
     /// Closed and at rest at time `t`.
@@ -91,13 +100,13 @@ impl PwmValve {
 
     /// PWM comparator output at time `t` for duty magnitude `d`.
     fn comparator(&self, t: f64, d: f64) -> bool {
-        d >= 1.0 || carrier_phase(t, self.pwm_period) < d * self.pwm_period - EVENT_EPS
+        d >= 1.0 || carrier_phase(t - self.carrier_offset, self.pwm_period) < d * self.pwm_period - EVENT_EPS
     }
 
     /// Time of the next PWM edge after `t`, if any.
     pub fn next_pwm_edge(&self, t: f64, d: f64) -> Option<f64> {
         let period = self.pwm_period;
-        let start = t - carrier_phase(t, period);
+        let start = t - carrier_phase(t - self.carrier_offset, period);
         if self.pwm_high {
             (d < 1.0).then(|| (start + d * period).max(t))
         } else {

@@ -111,7 +111,13 @@ def run(out, seed: int = 0, show_progress: bool = True, duties=None, device: str
     probe = Device.simulated(rows=1, cols=1, device=device, seed=seed)
     info = probe.params["device"]
     pins = info["rows"] * info["cols"]
-    dev = Device.simulated(rows=pins, cols=1, device=device, seed=seed)
+    # Appendix A measured the pins one at a time, each on the full regulator pressure. All of
+    # them at once would draw up to ~35 mL/s through the one supply line and pull its pressure
+    # down; the source valve opened a hundred times wider keeps the line at the regulator's
+    # pressure, so that one pass gives every pin's own line.
+    area = probe.params["supply_line"]["source_valve_orifice_area_m2"]
+    dev = Device.simulated(rows=pins, cols=1, device=device, seed=seed,
+                           twin_overrides={"supply_line.source_valve_orifice_area_m2": 100 * area})
     bar = progress(2 * len(duties), "velocity-duty sweep", show_progress)
     up = measure_speeds(dev, duties, +1, bar)
     down = measure_speeds(dev, duties, -1, bar)

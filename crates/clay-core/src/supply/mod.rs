@@ -55,6 +55,18 @@ pub enum SupplyCommand {
     },
     /// Stop regulating: the line goes back on its regulator.
     Release,
+    /// Drive the supply's valves directly (bench tests, the flow–duty study): flow-valve
+    /// duties, fractions in [0, 1], and the source and vent valves.
+    OpenLoop {
+        /// Inlet pair's duty.
+        inlet: f64,
+        /// Outlet pair's duty.
+        outlet: f64,
+        /// Source valve open.
+        source: bool,
+        /// Vent valve open.
+        vent: bool,
+    },
 }
 
 /// The setpoints a line can hold: at least the holding pressure (lower, the pins fall), at
@@ -133,12 +145,17 @@ pub struct SupplyStage {
     pending: Vec<(f64, f64)>,
     profile: Vec<(f64, f64)>,
     started_at: Option<f64>,
+    /// Direct valve commands (inlet, outlet, source, vent), while not regulating.
+    open_loop: Option<(f64, f64, bool, bool)>,
     law: SupplyLaw,
     thesis: ThesisLaw,
     model: ModelBasedLaw,
     /// Per row: the velocity–duty line of its pin `(0, r)`, to estimate what the row draws.
     row_lines: Vec<DutyLine>,
     bottom_area: f64,
+    /// Chamber pressure that holds a pin at rest, Pa: a row's flow scales with the square
+    /// root of the line's pressure above it.
+    rest_pressure: f64,
     /// Ticks the line has been under the holding pressure while fed.
     starved_ticks: u64,
     starved_limit: u64,
@@ -158,11 +175,13 @@ impl SupplyStage {
             pending: Vec::with_capacity(PROFILE_CAPACITY),
             profile: Vec::with_capacity(PROFILE_CAPACITY),
             started_at: None,
+            open_loop: None,
             law: SupplyLaw::ModelBased,
             thesis: ThesisLaw::new(file),
             model: ModelBasedLaw::new(file, line),
             row_lines: (0..rows).map(|r| lines[r * cols]).collect(),
             bottom_area: file.pin.bottom_area_m2,
+            rest_pressure: crate::physics::PinModel::nominal(file).rest_pressure(),
             starved_ticks: 0,
             starved_limit: (sc.pump_loss_after_s / dt).ceil() as u64,
         }
@@ -181,18 +200,22 @@ impl SupplyStage {
         }
     }
 
-    /// The flow the rows draw from the line at these duties, m³/s: each row valve open to the
-    /// supply moves its pins at its line's speed.
-    fn row_draw(&self, row_duty: &[f64], column_open: &[bool]) -> f64 {
+    /// The flow the rows draw from the line at these duties with the line at `line_pa`, m³/s:
+    /// each row valve open to the supply moves its pins at its duty line's speed, identified
+    /// at the regulator's pressure and scaled by the orifice law to the line's pressure.
+    fn row_draw(&self, row_duty: &[f64], column_open: &[bool], line_pa: f64) -> f64 {
         if !column_open.iter().any(|&o| o) {
             return 0.0;
         }
-        row_duty
+        let drop = |p: f64| (p - self.rest_pressure).max(0.0);
+        let scale = (drop(line_pa) / drop(self.file_pump).max(1.0)).sqrt();
+        let at_regulator: f64 = row_duty
             .iter()
             .zip(&self.row_lines)
             .filter(|(&u, _)| u > 0.0)
             .map(|(&u, line)| self.bottom_area * line.velocity(u))
-            .sum()
+            .sum();
+        scale * at_regulator
     }
 }
 
@@ -229,11 +252,24 @@ impl Stage for SupplyStage {
                     self.model.reset();
                 }
                 self.law = law;
+                self.open_loop = None;
                 self.started_at = Some(f64::NAN); // taken at the next tick
             }
             SupplyCommand::Release => {
                 self.started_at = None;
+                self.open_loop = None;
                 self.pending.clear();
+            }
+            SupplyCommand::OpenLoop {
+                inlet,
+                outlet,
+                source,
+                vent,
+            } => {
+                let inlet = finite_in("inlet duty", inlet, 0.0, 1.0)?;
+                let outlet = finite_in("outlet duty", outlet, 0.0, 1.0)?;
+                self.started_at = None;
+                self.open_loop = Some((inlet, outlet, source, vent));
             }
         }
         Ok(())
@@ -242,6 +278,7 @@ impl Stage for SupplyStage {
     fn on_event(&mut self, event: LoopEvent) {
         if event == LoopEvent::StopAll {
             self.started_at = None;
+            self.open_loop = None;
             self.pending.clear();
         }
     }
@@ -261,10 +298,11 @@ impl Stage for SupplyStage {
         tick.signals.supply_lost = self.starved_ticks >= self.starved_limit;
         let Some(start) = self.started_at else {
             tick.signals.supply_target_pa = f64::NAN;
-            out.supply_source_open = true;
-            out.supply_vent_open = false;
-            out.supply_inlet_duty = 0.0;
-            out.supply_outlet_duty = 0.0;
+            let (inlet, outlet, source, vent) = self.open_loop.unwrap_or((0.0, 0.0, true, false));
+            out.supply_source_open = source;
+            out.supply_vent_open = vent;
+            out.supply_inlet_duty = inlet;
+            out.supply_outlet_duty = outlet;
             return;
         };
         let now = tick.sensors.time_s;
@@ -278,7 +316,7 @@ impl Stage for SupplyStage {
         let input = LawInput {
             target,
             measured,
-            row_draw: self.row_draw(&out.row_duty, &out.column_open),
+            row_draw: self.row_draw(&out.row_duty, &out.column_open, measured),
             dt: self.dt,
         };
         let duties = match self.law {

@@ -15,7 +15,7 @@ use crate::params::DeviceFile;
 use crate::physics::SupplyLineModel;
 
 /// The integral runs while the error is under this fraction of the setpoint.
-const INTEGRAL_BAND: f64 = 0.02;
+const INTEGRAL_BAND: f64 = 0.1;
 
 /// The model-based law.
 #[derive(Debug, Clone)]

@@ -1,0 +1,434 @@
+"""Thesis chapter 6 on the twin: the supply line and its pressure control.
+
+* the flow–duty study of the flow valves (Fig. 6.6–6.8): flow against duty for the inlet and
+  the outlet pairs, linear above a dead band;
+* the pulse damper (Fig. 6.15–6.18): the line's ripple with both flow valves at 50 % duty,
+  with and without the damper, before and after the 10-point running average;
+* both controllers side by side (Fig. 6.19–6.24): 15/18/21/23 psi steps (rise, settling,
+  overshoot), 1 Hz and 4 Hz sines (amplitude error, phase lag, what is left that is not the
+  sine), and the thesis' law with raised gains;
+* robustness: every line parameter (volume, damper air, valve flow gains, valve delays, pump
+  pressure) off by ±30 % in the twin while the controllers keep the device file's values;
+* the refresh disturbance: the 5×5 shows a sphere cap from flat while the line is held at
+  18 psi — how far the rows' draw pulls the line off its setpoint;
+* the pump lost: how soon the supervisor reports it.
+"""
+
+from __future__ import annotations
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from .. import shapes
+from ..device import Device
+from .common import PSI, markdown_table, out_dir, progress, save_figure, write_metrics
+
+CONTROLLERS = {"thesis": "thesis (eq. 6.12–6.15)", "default": "ours (model inversion)"}
+STEPS_PSI = (15.0, 18.0, 21.0, 23.0)
+SINE_CENTRE_PSI, SINE_AMPLITUDE_PSI = 18.0, 3.0
+#: Line parameters swept ±30 % (dotted device-file keys; delays move together).
+SWEPT = {
+    "line volume": ("supply_line.line_volume_m3",),
+    "damper air": ("supply_line.damper_air_volume_m3",),
+    "valve flow gain": ("supply_line.micro_valve_discharge_coeff",),
+    "valve delays": ("supply_line.micro_valve_opening_delay_s", "supply_line.micro_valve_closing_delay_s"),
+    "pump pressure": ("supply.supply_pressure_pa",),
+}
+
+
+def _line(dev: Device, controller: str, setpoint, seconds: float, start_psi: float = 0.0) -> dict:
+    """Regulate ``setpoint`` (Pa, or a profile) for ``seconds`` from a line at ``start_psi``."""
+    dev.run(0.05)
+    dev.reset_supply(start_psi * PSI)
+    dev.clear_recording()
+    dev.set_supply_pressure(setpoint, controller=controller)
+    dev.run(seconds)
+    rec = dev.recording()
+    return {"t": rec["time_s"] - rec["time_s"][0], "p": rec["true_line_pressure_pa"],
+            "measured": rec["line_pressure_pa"], "inlet": rec["supply_inlet_duty"],
+            "outlet": rec["supply_outlet_duty"]}
+
+
+def pwm_mean(p, window=10):
+    """The line pressure averaged over one PWM period (10 ticks): the 100 Hz ripple of the
+    flow valves removed, what a step response is judged on."""
+    kernel = np.ones(window) / window
+    return np.r_[np.full(window - 1, p[0]), np.convolve(p, kernel, mode="valid")]
+
+
+def step_metrics(t, p, target, start=0.0) -> dict:
+    """Rise time 10–90 %, settling time to ±2 % of the setpoint (inf if it never stays),
+    overshoot (% of the step) and the final error (Pa), on the PWM-period mean of the line
+    pressure ``p`` (the valves' 100 Hz ripple, ±0.35 psi with the damper, is not a response)."""
+    p = pwm_mean(p)
+    span = target - start
+    above = np.nonzero(p >= start + 0.9 * span)[0]
+    low = np.nonzero(p >= start + 0.1 * span)[0]
+    rise = float(t[above[0]] - t[low[0]]) if len(above) and len(low) else float("inf")
+    outside = np.abs(p - target) > 0.02 * target
+    settle = float(t[np.nonzero(outside)[0][-1]]) if outside.any() else 0.0
+    if outside[-1]:
+        settle = float("inf")
+    return {"rise_s": rise, "settle_s": settle, "overshoot_pct": float(max(0.0, (p.max() - target) / span * 100)),
+            "final_error_pa": float(p[-1] - target)}
+
+
+def sine_metrics(t, p, hz, centre, amplitude, skip_s=1.0) -> dict:
+    """Least-squares sine at ``hz`` through the pressure after ``skip_s``: amplitude error (%
+    of the asked amplitude), phase lag (deg), and the RMS of what is left (Pa) — large when
+    the loop oscillates at its own frequency."""
+    keep = t >= skip_s
+    tt, pp = t[keep], p[keep]
+    basis = np.column_stack([np.ones_like(tt), np.sin(2 * np.pi * hz * tt), np.cos(2 * np.pi * hz * tt)])
+    coef, *_ = np.linalg.lstsq(basis, pp, rcond=None)
+    amp = float(np.hypot(coef[1], coef[2]))
+    lag = float(-np.degrees(np.arctan2(coef[2], coef[1])))
+    residual = pp - basis @ coef
+    return {"amplitude_error_pct": abs(amp / amplitude - 1) * 100, "phase_lag_deg": lag,
+            "residual_rms_pa": float(np.sqrt(np.mean(residual**2))), "centre_error_pa": float(coef[0] - centre)}
+
+
+def sine_profile(hz, seconds, centre_pa, amplitude_pa, points_per_cycle=50):
+    """The ``(times_s, pa)`` profile of a sine."""
+    t = np.arange(0.0, seconds, 1.0 / (hz * points_per_cycle))
+    return t, centre_pa + amplitude_pa * np.sin(2 * np.pi * hz * t)
+
+
+def run_step(controller: str, psi: float, seed: int = 0, twin_overrides=None, seconds: float = 4.0, **kw) -> dict:
+    """A step of the setpoint from a vented line to ``psi``; the trace and its metrics."""
+    dev = Device.simulated(rows=1, cols=1, seed=seed, twin_overrides=twin_overrides, **kw)
+    trace = _line(dev, controller, psi * PSI, seconds)
+    return {**step_metrics(trace["t"], trace["p"], psi * PSI), "trace": trace}
+
+
+def run_sine(controller: str, hz: float, seed: int = 0, twin_overrides=None, seconds: float = 3.0,
+             centre_psi: float = SINE_CENTRE_PSI, amplitude_psi: float = SINE_AMPLITUDE_PSI, **kw) -> dict:
+    """A sine of the setpoint (18 ± 3 psi unless told); the trace and its metrics."""
+    dev = Device.simulated(rows=1, cols=1, seed=seed, twin_overrides=twin_overrides, **kw)
+    centre, amplitude = centre_psi * PSI, amplitude_psi * PSI
+    trace = _line(dev, controller, sine_profile(hz, seconds + 1.0, centre, amplitude), seconds, start_psi=centre_psi)
+    return {**sine_metrics(trace["t"], trace["p"], hz, centre, amplitude), "trace": trace}
+
+
+def flow_duty(seed: int = 0) -> dict:
+    """Flow of each flow-valve pair against duty at the full regulator-to-vent drop: the inlet
+    with the vent valve open (line ≈ 0 psi), the outlet with the source valve open (line ≈ the
+    regulator's pressure); each point the flow meter's volume over 0.5 s after 0.2 s."""
+    duties = np.round(np.arange(0.0, 1.0001, 0.05), 3)
+    out = {}
+    for side in ("inlet", "outlet"):
+        flows = []
+        for d in duties:
+            dev = Device.simulated(rows=1, cols=1, seed=seed)
+            if side == "inlet":
+                dev.drive_supply(inlet=float(d), vent=True)
+            else:
+                dev.drive_supply(outlet=float(d), source=True)
+            dev.run(0.2)
+            before = dev.supply_flow_volumes()[0 if side == "inlet" else 1]
+            dev.run(0.5)
+            flows.append((dev.supply_flow_volumes()[0 if side == "inlet" else 1] - before) / 0.5)
+        flows = np.array(flows)
+        top = flows.max()
+        moving = np.nonzero(flows > 0.02 * top)[0]
+        full = np.nonzero(flows >= 0.98 * top)[0]
+        dead_band = float(duties[moving[0] - 1]) if len(moving) and moving[0] > 0 else 0.0
+        saturation = float(duties[full[0]]) if len(full) else 1.0
+        linear = (duties > dead_band + 0.04) & (duties < saturation - 0.04)
+        slope, intercept = np.polyfit(duties[linear], flows[linear], 1)
+        fit = slope * duties[linear] + intercept
+        r2 = 1 - np.sum((flows[linear] - fit) ** 2) / np.sum((flows[linear] - flows[linear].mean()) ** 2)
+        out[side] = {"duty": duties.tolist(), "flow_ml_s": (flows * 1e6).tolist(), "dead_band": dead_band,
+                     "saturation": saturation, "max_flow_ml_s": float(top * 1e6), "linear_r2": float(r2),
+                     "zero_flow_duty": float(-intercept / slope)}
+    return out
+
+
+def ripple(seed: int = 0) -> dict:
+    """Both flow valves at 50 % duty, the source valve shut (Fig. 6.15): the line's ripple
+    (peak to peak over the last second) true, measured, and after the 10-point running
+    average, with the damper and without it."""
+    out = {}
+    for name, overrides in (("with damper", None), ("without damper", {"supply_line.damper_air_volume_m3": 0.0})):
+        dev = Device.simulated(rows=1, cols=1, seed=seed, twin_overrides=overrides)
+        dev.drive_supply(inlet=0.5, outlet=0.5)
+        dev.run(2.0)
+        dev.clear_recording()
+        dev.run(1.0)
+        rec = dev.recording()
+        n = int(dev.params["supply_control"]["running_average_points"])
+        averaged = np.convolve(rec["line_pressure_pa"], np.ones(n) / n, mode="valid")
+        out[name] = {"mean_psi": float(rec["true_line_pressure_pa"].mean() / PSI),
+                     "true_ripple_psi": float(np.ptp(rec["true_line_pressure_pa"]) / PSI),
+                     "measured_ripple_psi": float(np.ptp(rec["line_pressure_pa"]) / PSI),
+                     "averaged_ripple_psi": float(np.ptp(averaged) / PSI),
+                     "trace": {"t": rec["time_s"] - rec["time_s"][0], "p": rec["true_line_pressure_pa"],
+                               "averaged": np.r_[np.full(n - 1, np.nan), averaged]}}
+    return out
+
+
+def robustness(seed: int = 0) -> list[dict]:
+    """The model-based law with each line parameter ±30 % off in the twin only: 15 psi step
+    and 1 Hz / 4 Hz sines. With the pump 30 % down (17.5 psi) the 18 ± 3 psi sine is above
+    what the regulator can feed, so that case tracks 14.5 ± 2 psi instead."""
+    base = Device.simulated(rows=1, cols=1).params
+    rows = []
+    for name, keys in SWEPT.items():
+        for factor in (0.7, 1.3):
+            overrides = {}
+            for key in keys:
+                section, field = key.split(".")
+                overrides[key] = base[section][field] * factor
+            step = run_step("default", 15.0, seed, overrides, seconds=2.0)
+            sine = {"centre_psi": 14.5, "amplitude_psi": 2.0} if name == "pump pressure" and factor < 1 else {}
+            sines = {hz: run_sine("default", hz, seed, overrides, seconds=2.0, **sine) for hz in (1.0, 4.0)}
+            rows.append({"parameter": name, "factor": factor, "sine": sine or {"centre_psi": SINE_CENTRE_PSI,
+                                                                                  "amplitude_psi": SINE_AMPLITUDE_PSI},
+                         "settle_s": step["settle_s"],
+                         "overshoot_pct": step["overshoot_pct"], "rise_s": step["rise_s"],
+                         "sine_1hz_error_pct": sines[1.0]["amplitude_error_pct"],
+                         "sine_4hz_error_pct": sines[4.0]["amplitude_error_pct"],
+                         "residual_4hz_psi": sines[4.0]["residual_rms_pa"] / PSI})
+    return rows
+
+
+def refresh_disturbance(seed: int = 0, setpoint_psi: float = 18.0) -> dict:
+    """The 5×5 shows a sphere cap from flat while the line is held at ``setpoint_psi`` by each
+    controller (and, for comparison, left on its regulator): the line's largest deviation."""
+    out = {}
+    for controller in ("default", "thesis", "regulator"):
+        dev = Device.simulated(rows=5, cols=5, seed=seed)
+        if controller != "regulator":
+            dev.set_supply_pressure(setpoint_psi * PSI, controller=controller)
+            dev.run(3.0)
+        target = setpoint_psi * PSI if controller != "regulator" else dev.truth().line_pressure_pa
+        dev.clear_recording()
+        result = dev.display(shapes.sphere_cap(5, 5))
+        rec = dev.recording()
+        p = rec["true_line_pressure_pa"]
+        out[controller] = {"max_deviation_psi": float(np.max(np.abs(p - target)) / PSI),
+                           "refresh_s": result["seconds"], "max_error_mm": result["max_error_m"] * 1e3,
+                           "trace": {"t": rec["time_s"] - rec["time_s"][0], "p": p}}
+    return out
+
+
+def pump_loss(seed: int = 0) -> dict:
+    """The pump lost while the line sits on its regulator: when the supervisor says so."""
+    dev = Device.simulated(rows=1, cols=1, seed=seed)
+    dev.run(0.2)
+    dev.set_pump_lost(True)
+    dev.clear_recording()
+    dev.run(2.0)
+    rec = dev.recording()
+    lost = rec["supply_lost"] > 0
+    under = rec["line_pressure_pa"] < dev.params["supply_line"]["holding_pressure_pa"]
+    return {"reported": bool(lost.any()),
+            "under_holding_after_s": float(rec["time_s"][np.argmax(under)] - rec["time_s"][0]) if under.any() else None,
+            "reported_after_s": float(rec["time_s"][np.argmax(lost)] - rec["time_s"][0]) if lost.any() else None}
+
+
+def _plot_steps(folder, steps):
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    for ax, (controller, label) in zip(axes, CONTROLLERS.items()):
+        for psi in STEPS_PSI:
+            tr = steps[controller][psi]["trace"]
+            ax.plot(tr["t"], tr["p"] / PSI, label=f"{psi:.0f} psi")
+            ax.axhline(psi, color="0.8", lw=0.8)
+        ax.set_title(label)
+        ax.set_xlabel("time [s]")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("line pressure [psi]")
+    axes[1].legend()
+    return save_figure(fig, folder / "fig6_20_6_21_steps.png")
+
+
+def _plot_sines(folder, sines):
+    fig, axes = plt.subplots(2, 2, figsize=(11, 6), sharey=True)
+    for row, hz in enumerate((1.0, 4.0)):
+        for col, (controller, label) in enumerate(CONTROLLERS.items()):
+            tr = sines[controller][hz]["trace"]
+            t_ref, p_ref = sine_profile(hz, tr["t"][-1] + 1.0, SINE_CENTRE_PSI * PSI, SINE_AMPLITUDE_PSI * PSI)
+            ax = axes[row, col]
+            ax.plot(t_ref, p_ref / PSI, color="0.6", lw=1, label="setpoint")
+            ax.plot(tr["t"], tr["p"] / PSI, label="line")
+            ax.set_xlim(0, tr["t"][-1])
+            ax.set_title(f"{label}, {hz:.0f} Hz")
+            ax.grid(alpha=0.3)
+            if col == 0:
+                ax.set_ylabel("line pressure [psi]")
+            if row == 1:
+                ax.set_xlabel("time [s]")
+    axes[0, 1].legend()
+    return save_figure(fig, folder / "fig6_22_6_24_sines.png")
+
+
+def _plot_flow_duty(folder, study):
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for side, s in study.items():
+        ax.plot(np.array(s["duty"]) * 100, s["flow_ml_s"], "o-", label=f"{side} pair")
+    ax.set_xlabel("PWM duty [%]")
+    ax.set_ylabel("flow [mL/s]")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return save_figure(fig, folder / "fig6_6_flow_duty.png")
+
+
+def _plot_ripple(folder, rip):
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, (name, r) in zip(axes, rip.items()):
+        tr = r["trace"]
+        ax.plot(tr["t"], tr["p"] / PSI, lw=0.8, label="line (true)")
+        ax.plot(tr["t"], tr["averaged"] / PSI, lw=1.5, label="10-point running average")
+        ax.set_title(name)
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("line pressure [psi]")
+        ax.set_xlim(0, 0.3)
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    return save_figure(fig, folder / "fig6_15_6_18_ripple.png")
+
+
+def _plot_refresh(folder, dist, setpoint_psi=18.0):
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, d in dist.items():
+        tr = d["trace"]
+        ax.plot(tr["t"], tr["p"] / PSI, label=f"{name}: ±{d['max_deviation_psi']:.2f} psi")
+    ax.axhline(setpoint_psi, color="0.7", lw=0.8)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("line pressure [psi]")
+    ax.set_title("5×5 sphere-cap refresh from flat")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return save_figure(fig, folder / "fig6_refresh_disturbance.png")
+
+
+def _fmt(x, digits=3):
+    return "∞" if x == float("inf") else f"{x:.{digits}g}"
+
+
+def run(out, seed: int = 0, show_progress: bool = True) -> dict:
+    """Run the chapter and write ``report.md``, its figures and ``metrics.json``."""
+    folder = out_dir(out)
+    bar = progress(8, "ch6", show_progress)
+    study = flow_duty(seed)
+    bar.update(1)
+    rip = ripple(seed)
+    bar.update(1)
+    steps = {c: {psi: run_step(c, psi, seed) for psi in STEPS_PSI} for c in CONTROLLERS}
+    bar.update(1)
+    sines = {c: {hz: run_sine(c, hz, seed) for hz in (1.0, 4.0)} for c in CONTROLLERS}
+    bar.update(1)
+    # The thesis' law with its gains raised (Fig. 6.23): K_ff 4.5, K_P ×3, on the same twin.
+    dev = Device.simulated(rows=1, cols=1, seed=seed, device=_raised_gains_device(folder))
+    trace = _line(dev, "thesis", 15.0 * PSI, 4.0)
+    tail = trace["t"] >= 3.0
+    raised = {"oscillation_psi": float(np.ptp(trace["p"][tail]) / PSI), **step_metrics(trace["t"], trace["p"], 15.0 * PSI),
+              "trace": trace}
+    bar.update(1)
+    sweep = robustness(seed)
+    bar.update(1)
+    dist = refresh_disturbance(seed)
+    bar.update(1)
+    loss = pump_loss(seed)
+    bar.update(1)
+    bar.close()
+
+    figures = [_plot_flow_duty(folder, study), _plot_ripple(folder, rip), _plot_steps(folder, steps),
+               _plot_sines(folder, sines), _plot_refresh(folder, dist)]
+    strip = lambda d: {k: v for k, v in d.items() if k != "trace"}  # noqa: E731
+    nominal = {"step_15psi": strip(steps["default"][15.0]), "sine_1hz": strip(sines["default"][1.0]),
+               "sine_4hz": strip(sines["default"][4.0])}
+    worst = {
+        "settle_s": max(r["settle_s"] for r in sweep),
+        "overshoot_pct": max(r["overshoot_pct"] for r in sweep),
+        "sine_1hz_error_pct": max(r["sine_1hz_error_pct"] for r in sweep),
+        "sine_4hz_error_pct": max(r["sine_4hz_error_pct"] for r in sweep),
+    }
+    metrics = {
+        "flow_duty": study,
+        "ripple": {k: strip(v) for k, v in rip.items()},
+        "steps": {c: {f"{psi:.0f}": strip(v) for psi, v in s.items()} for c, s in steps.items()},
+        "sines": {c: {f"{hz:.0f}": strip(v) for hz, v in s.items()} for c, s in sines.items()},
+        "thesis_raised_gains": strip(raised),
+        "robustness": sweep,
+        "robustness_worst": worst,
+        "robustness_nominal": nominal,
+        "refresh_disturbance": {k: strip(v) for k, v in dist.items()},
+        "pump_loss": loss,
+    }
+    write_metrics(folder, metrics)
+
+    step_rows = [[f"{psi:.0f}", CONTROLLERS[c], _fmt(steps[c][psi]["rise_s"]), _fmt(steps[c][psi]["settle_s"]),
+                  f"{steps[c][psi]['overshoot_pct']:.1f}", f"{steps[c][psi]['final_error_pa'] / PSI:+.2f}"]
+                 for psi in STEPS_PSI for c in CONTROLLERS]
+    sine_rows = [[f"{hz:.0f}", CONTROLLERS[c], f"{sines[c][hz]['amplitude_error_pct']:.1f}",
+                  f"{sines[c][hz]['phase_lag_deg']:.0f}", f"{sines[c][hz]['residual_rms_pa'] / PSI:.2f}"]
+                 for hz in (1.0, 4.0) for c in CONTROLLERS]
+    sweep_rows = [[r["parameter"], f"{r['factor']:.1f}×", _fmt(r["rise_s"]), _fmt(r["settle_s"]),
+                   f"{r['overshoot_pct']:.1f}", f"{r['sine_1hz_error_pct']:.1f}", f"{r['sine_4hz_error_pct']:.1f}"]
+                  for r in sweep]
+    lines = [
+        "# Thesis chapter 6 on the twin: the supply line and its pressure control", "",
+        "Every number below is measured on the twin by `dclay reproduce ch6` (seed "
+        f"{seed}); the line's sizes not in the thesis are calibrated to its Fig. 6.20 "
+        "(`devices/gt-5x5.toml`, `[supply_line]`).", "",
+        "## Flow–duty study (Fig. 6.6–6.8)", "",
+        f"![flow against duty]({figures[0].name})", "",
+        markdown_table(["pair", "dead band [%]", "saturation [%]", "max flow [mL/s]", "r² of the linear part"],
+                       [[s, f"{v['dead_band'] * 100:.0f}", f"{v['saturation'] * 100:.0f}", f"{v['max_flow_ml_s']:.1f}",
+                         f"{v['linear_r2']:.4f}"] for s, v in study.items()]), "",
+        "The model-based law inverts this line (dead band and saturation in "
+        "`[supply_control]`).", "",
+        "## The pulse damper and the running average (Fig. 6.15–6.18)", "",
+        f"![ripple]({figures[1].name})", "",
+        markdown_table(["line", "mean [psi]", "ripple true [psi p-p]", "measured [psi p-p]",
+                        "10-point average [psi p-p]"],
+                       [[k, f"{v['mean_psi']:.1f}", f"{v['true_ripple_psi']:.2f}", f"{v['measured_ripple_psi']:.2f}",
+                         f"{v['averaged_ripple_psi']:.2f}"] for k, v in rip.items()]), "",
+        "## Steps (Fig. 6.20–6.21)", "",
+        f"![steps]({figures[2].name})", "",
+        markdown_table(["setpoint [psi]", "controller", "rise 10–90 % [s]", "settling ±2 % [s]", "overshoot [%]",
+                        "final error [psi]"], step_rows), "",
+        f"The thesis' law with raised gains (K_ff 4.5, K_P ×3, Fig. 6.23): still "
+        f"{raised['oscillation_psi']:.2f} psi peak to peak after 3 s (settling {_fmt(raised['settle_s'])} s).", "",
+        "## Sines (Fig. 6.22, 6.24)", "",
+        f"![sines]({figures[3].name})", "",
+        markdown_table(["frequency [Hz]", "controller", "amplitude error [%]", "phase lag [deg]",
+                        "what is not the sine, RMS [psi]"], sine_rows), "",
+        "## Robustness: the twin's line ±30 % off the controller's model (ours)", "",
+        markdown_table(["parameter", "factor", "rise [s]", "settling [s]", "overshoot [%]", "1 Hz error [%]",
+                        "4 Hz error [%]"], sweep_rows), "",
+        "With the pump 30 % down (17.5 psi) the sines track 14.5 ± 2 psi: 18 ± 3 psi is above what "
+        "that regulator can feed, whatever the controller.", "",
+        f"Worst case: settling {_fmt(worst['settle_s'])} s, overshoot {worst['overshoot_pct']:.1f} %, "
+        f"sine amplitude error {worst['sine_1hz_error_pct']:.1f} % at 1 Hz and {worst['sine_4hz_error_pct']:.1f} % "
+        f"at 4 Hz (nominal: {_fmt(nominal['step_15psi']['settle_s'])} s, {nominal['step_15psi']['overshoot_pct']:.1f} %, "
+        f"{nominal['sine_1hz']['amplitude_error_pct']:.1f} %, {nominal['sine_4hz']['amplitude_error_pct']:.1f} %).", "",
+        "## The rows' draw: a 5×5 refresh at 18 psi", "",
+        f"![refresh disturbance]({figures[4].name})", "",
+        markdown_table(["line", "largest deviation [psi]", "refresh to ±0.5 mm [s]", "largest pin error [mm]"],
+                       [[k, f"{v['max_deviation_psi']:.2f}", f"{v['refresh_s']:.2f}", f"{v['max_error_mm']:.2f}"]
+                        for k, v in dist.items()]), "",
+        "## The pump lost", "",
+        f"The line fell under the holding pressure {_fmt(loss['under_holding_after_s'] or float('inf'))} s after the "
+        f"pump was lost; the supervisor reported it {_fmt(loss['reported_after_s'] or float('inf'))} s after.", "",
+        "## Not modelled", "",
+        "The water hammer of pulsing the large outlet valve (Fig. 6.9–6.11) needs the line's "
+        "inertance, which the lumped line does not have: the twin shows the micro valves' "
+        "ripple and the damper's effect on it, not the large valves' spikes.",
+    ]
+    (folder / "report.md").write_text("\n".join(lines) + "\n")
+    return metrics
+
+
+def _raised_gains_device(folder):
+    """The device file with the thesis' gains raised (Fig. 6.23: K_ff 4.5, K_P ×3), written
+    into the report's folder; returns its path."""
+    from .._devices import load_device_text, with_overrides
+
+    text, _ = load_device_text("gt-5x5")
+    text = with_overrides(text, {"supply_control.thesis_kff_percent_per_psi": 4.5,
+                                 "supply_control.thesis_kp_percent": 0.06})
+    path = folder / "gt-5x5-thesis-raised-gains.toml"
+    path.write_text(text)
+    return path

@@ -1,0 +1,98 @@
+"""The supply line and its pressure control: the targets on the twin, with the twin's line
+off from the controllers' model, the rows' draw, bad setpoints and a lost pump."""
+
+import math
+
+import numpy as np
+import pytest
+
+from digital_clay import Device
+from digital_clay.experiments import ch6
+from digital_clay.units import PSI
+
+
+def test_the_default_law_settles_a_15_psi_step_in_under_0_3_s_without_overshoot():
+    step = ch6.run_step("default", 15.0, seconds=2.0)
+    assert step["settle_s"] < 0.3 and step["overshoot_pct"] < 5.0, step
+    assert abs(step["final_error_pa"]) < 0.02 * 15 * PSI
+
+
+@pytest.mark.parametrize("hz", [1.0, 4.0])
+def test_the_default_law_tracks_sines_within_ten_percent(hz):
+    sine = ch6.run_sine("default", hz, seconds=2.0)
+    assert sine["amplitude_error_pct"] < 10.0, sine
+
+
+def test_the_thesis_law_has_the_character_of_its_figures():
+    # Fig. 6.20: rise ≈0.25 s, settling ≈2–2.5 s; Fig. 6.23: raised gains do not settle.
+    step = ch6.run_step("thesis", 15.0, seconds=4.0)
+    assert 0.15 < step["rise_s"] < 0.35 and 1.0 < step["settle_s"] < 3.0, step
+    ours = ch6.run_step("default", 15.0, seconds=2.0)
+    assert ours["settle_s"] < step["settle_s"] / 5
+
+
+def test_the_default_law_stays_within_twice_its_targets_with_the_line_30_percent_off(tmp_path):
+    rows = ch6.robustness()
+    assert len(rows) == 2 * len(ch6.SWEPT)
+    for r in rows:
+        assert r["settle_s"] < 0.6 and r["overshoot_pct"] < 10.0, r
+        assert r["sine_1hz_error_pct"] < 20.0 and r["sine_4hz_error_pct"] < 20.0, r
+
+
+def test_a_full_refresh_keeps_the_line_within_one_psi():
+    dist = ch6.refresh_disturbance()
+    assert dist["default"]["max_deviation_psi"] < 1.0, dist["default"]["max_deviation_psi"]
+    assert dist["default"]["max_error_mm"] <= 0.5 + 1e-9  # the sensor reads in 0.25 mm counts
+
+
+@pytest.mark.parametrize("setpoint, error, words", [
+    (float("nan"), ValueError, "supply pressure setpoint (Pa)"),
+    (50e3, ValueError, "supply pressure setpoint (Pa) = 50000"),
+    (300e3, ValueError, "must be finite and in [82700, 172400]"),
+    (([0.0, 1.0], [100e3]), ValueError, "equal length"),
+    (([0.0, 1.0, 0.5], [100e3, 110e3, 120e3]), ValueError, "non-decreasing"),
+    ("high", TypeError, "a pair (times_s, values)"),
+])
+def test_bad_setpoints_are_refused_and_the_present_one_stays(setpoint, error, words):
+    dev = Device.simulated(rows=1, cols=1)
+    dev.set_supply_pressure(18 * PSI)
+    dev.run(0.5)
+    with pytest.raises(error) as err:
+        dev.set_supply_pressure(setpoint)
+    assert words in str(err.value), str(err.value)
+    with pytest.raises(ValueError, match="controller must be one of default, thesis"):
+        dev.set_supply_pressure(18 * PSI, controller="pid")
+    dev.run(0.5)
+    assert dev.snapshot()["supply_target_pa"] == pytest.approx(18 * PSI)
+    assert abs(dev.truth().line_pressure_pa - 18 * PSI) < 0.5 * PSI
+
+
+def test_releasing_puts_the_line_back_on_its_regulator():
+    dev = Device.simulated(rows=1, cols=1)
+    dev.set_supply_pressure(15 * PSI)
+    dev.run(1.0)
+    assert abs(dev.truth().line_pressure_pa - 15 * PSI) < 0.5 * PSI
+    dev.release_supply()
+    dev.run(1.0)
+    assert math.isnan(dev.snapshot()["supply_target_pa"])
+    assert dev.truth().line_pressure_pa > 24 * PSI
+
+
+def test_a_lost_pump_is_reported_by_the_supervisor():
+    loss = ch6.pump_loss()
+    assert loss["reported"] and loss["reported_after_s"] < 0.5, loss
+    dev = Device.simulated(rows=1, cols=1)
+    dev.run(1.0)
+    assert dev.counters()["supply_lost"] == 0, "no false alarm on a healthy line"
+
+
+def test_the_flow_valves_are_linear_above_their_dead_band():
+    study = ch6.flow_duty()
+    params = Device.simulated().params["supply_control"]
+    for side in ("inlet", "outlet"):
+        s = study[side]
+        assert s["linear_r2"] > 0.99
+        # The model-based law's flow-duty line agrees with the measured one.
+        assert abs(s["zero_flow_duty"] - params["flow_valve_dead_band"]) < 0.05, s
+        flows = np.array(s["flow_ml_s"])
+        assert np.all(np.diff(flows) >= -1e-3), "flow never falls as the duty rises"
