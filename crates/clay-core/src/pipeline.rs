@@ -169,6 +169,8 @@ impl Pipeline {
 
     fn standard(file: &DeviceFile, rows: usize, cols: usize, dt: f64, surface: bool) -> Self {
         let mut p = Self::new(rows, cols);
+        let starved = (file.supply_control.pump_loss_after_s / dt).ceil() as u64;
+        p.supervisor = Supervisor::with_pump_watch(file.supply_line.holding_pressure_pa, starved);
         let pins = rows * cols;
         let lines = duty_lines(file, pins);
         let estimate = EstimateStage::for_device(file, pins, dt, &lines, p.channels_mut());
@@ -178,14 +180,7 @@ impl Pipeline {
             let stage = SurfaceStage::new(rows, cols, settings, lines.clone(), p.channels_mut());
             p.push(stage);
         }
-        let control = ControlStage::new(
-            rows,
-            cols,
-            &file.control,
-            file.pin.stroke_m,
-            lines.clone(),
-            p.channels_mut(),
-        );
+        let control = ControlStage::new(file, rows, cols, lines.clone(), p.channels_mut());
         p.push(control);
         p.push(SupplyStage::for_device(file, rows, cols, &lines, dt));
         p
@@ -277,7 +272,7 @@ impl Pipeline {
             };
             stage.update(&mut tick);
         }
-        let fault = self.supervisor.check(out);
+        let fault = self.supervisor.check(&mut self.signals, out);
         self.signals.note_applied(out);
         fault
     }

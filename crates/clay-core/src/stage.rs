@@ -161,7 +161,7 @@ pub struct Signals {
     /// The supply line's setpoint, Pa gauge (NaN while the line is on its regulator).
     pub supply_target_pa: f64,
     /// Whether the supply line has stayed under the holding pressure while fed: the pump is
-    /// lost.
+    /// lost (set by the supervisor).
     pub supply_lost: bool,
     /// Whether a stage already wrote this tick's row duties and column states and owns them
     /// (the surface while it refreshes, holds a shape or serves a hot area): the cell

@@ -126,6 +126,35 @@ def threshold_pressures(device: str, seed: int, duty: float = 0.2) -> dict:
     return out
 
 
+#: Appendix B: the ASCX100DN's output (V, average of five readings) at each pressure (psi).
+APPENDIX_B = np.array([[0, 0.410], [5, 0.839], [10, 1.180], [15, 1.535], [20, 1.911], [25, 2.279],
+                       [30, 2.627], [35, 3.008], [40, 3.340]])
+
+
+def supply_line_behaviour(device: str, seed: int) -> dict:
+    """The supply line's calibrated behaviours: the line sensor's transfer (its counts read
+    back at 0 and 25 psi), a flow-valve pair's full flow, the ripple of the flow valves at 50 %
+    without and with the damper, and the thesis' law on a 15 psi step."""
+    from . import ch6
+
+    dev = Device.simulated(rows=1, cols=1, device=device, seed=seed)
+    line = dev.params["supply_line"]
+    fit_slope, fit_offset = np.polyfit(APPENDIX_B[:, 0], APPENDIX_B[:, 1], 1)
+    # The line sensor's counts, converted back with the calibration, read the regulator.
+    dev.run(0.2)
+    read_back = float(np.mean(dev.recording()["line_pressure_pa"][-100:]))
+    study = ch6.flow_duty(seed)
+    ripple = ch6.ripple(seed)
+    step = ch6.run_step("thesis", 15.0, seed, seconds=4.0, device=device)
+    return {"sensor_offset_v": line["sensor_offset_v"], "fit_offset_v": float(fit_offset),
+            "sensor_slope_v_per_psi": line["sensor_slope_v_per_pa"] * PSI, "fit_slope_v_per_psi": float(fit_slope),
+            "read_back_psi": read_back / PSI, "regulator_psi": dev.params["supply"]["supply_pressure_pa"] / PSI,
+            "flow_ml_s": study["inlet"]["max_flow_ml_s"],
+            "ripple_no_damper_psi": ripple["without damper"]["true_ripple_psi"],
+            "ripple_damper_psi": ripple["with damper"]["true_ripple_psi"],
+            "thesis_rise_s": step["rise_s"], "thesis_settle_s": step["settle_s"]}
+
+
 def run(out, seed: int = 0, show_progress: bool = True, device: str = "gt-5x5") -> dict:
     """Measure every row of the calibration table; write ``calibration.md``, ``bandwidth.png``
     and ``metrics.json``."""
@@ -153,6 +182,7 @@ def run(out, seed: int = 0, show_progress: bool = True, device: str = "gt-5x5") 
     bar.update(1)
     thresholds = threshold_pressures(device, seed)
     bar.update(2)
+    line = supply_line_behaviour(device, seed)
     bar.close()
 
     symmetry = fit_down["slope_pct_per_mm_s"] / fit_up["slope_pct_per_mm_s"]
@@ -180,6 +210,24 @@ def run(out, seed: int = 0, show_progress: bool = True, device: str = "gt-5x5") 
         Row("impact force linearity in duty r²", r2_f, "≈0.98 (Fig. 5.3)", "≥ 0.9", r2_f >= 0.9, ""),
         Row("lift-off pressure (10 psi return)", thresholds["lift_off_psi"], "≈12 (7.2.2)", "11–13",
             11 <= thresholds["lift_off_psi"] <= 13, "psi"),
+        Row("line sensor offset (device file)", line["sensor_offset_v"],
+            f"{line['fit_offset_v']:.4f} (Appendix B fit)", "±1 mV",
+            abs(line["sensor_offset_v"] - line["fit_offset_v"]) <= 1e-3, "V"),
+        Row("line sensor slope (device file)", line["sensor_slope_v_per_psi"],
+            f"{line['fit_slope_v_per_psi']:.5f} (Appendix B fit)", "±0.5 %",
+            abs(line["sensor_slope_v_per_psi"] / line["fit_slope_v_per_psi"] - 1) <= 0.005, "V/psi"),
+        Row("line sensor reads the regulator back", line["read_back_psi"], f"{line['regulator_psi']:.1f}",
+            "±0.1 psi", abs(line["read_back_psi"] - line["regulator_psi"]) <= 0.1, "psi"),
+        Row("flow valve pair at full duty, 25 psi drop", line["flow_ml_s"], "≈2×6 (6.1.4)", "10–14",
+            10 <= line["flow_ml_s"] <= 14, "mL/s"),
+        Row("line ripple, flow valves at 50 %, no damper", line["ripple_no_damper_psi"], "≈11 (Fig. 6.15)", "6–15",
+            6 <= line["ripple_no_damper_psi"] <= 15, "psi"),
+        Row("line ripple, same, with the pulse damper", line["ripple_damper_psi"], "<2, ≈1 (6.1.4)", "0.3–2",
+            0.3 <= line["ripple_damper_psi"] <= 2, "psi"),
+        Row("thesis' law, 15 psi step: rise 10–90 %", line["thesis_rise_s"], "≈0.25 (Fig. 6.20)", "0.15–0.35",
+            0.15 <= line["thesis_rise_s"] <= 0.35, "s"),
+        Row("thesis' law, 15 psi step: settling ±2 %", line["thesis_settle_s"], "≈2–2.5 (Fig. 6.20)", "1.5–3",
+            1.5 <= line["thesis_settle_s"] <= 3, "s"),
     ]
 
     fig, ax = plt.subplots(figsize=(6.5, 4.2))

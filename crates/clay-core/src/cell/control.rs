@@ -5,10 +5,16 @@
 //! an array the surface stage decides which pins a row valve serves; while it owns the valves
 //! ([`crate::stage::Signals::valves_owned`]) this stage still runs its laws (their state stays
 //! continuous) but writes no command.
+//!
+//! The feed-forward lines were identified at the regulator's pressure; with the supply line
+//! regulated lower, a duty lifts a pin slower by the orifice law (the square root of the drop
+//! from the line to the chamber), so an upward target speed is looked up on the line as the
+//! speed it would take at the regulator's pressure.
 
 use super::feedforward::DutyLine;
 use super::{check_target, CellCommand, ControlMode, Gains};
-use crate::params::ControlParams;
+use crate::params::{ControlParams, DeviceFile};
+use crate::physics::PinModel;
 use crate::stage::{check_index, finite_in, ChannelHandle, Channels, LoopEvent, Rejected, Stage, Tick};
 
 /// Per-pin closed loops and raw duties.
@@ -18,6 +24,10 @@ pub struct ControlStage {
     params: ControlParams,
     stroke_m: f64,
     lines: Vec<DutyLine>,
+    /// The regulator's pressure the lines were identified at, and the chamber pressure that
+    /// holds a pin, Pa.
+    line_supply: f64,
+    rest_pressure: f64,
     mode: Vec<ControlMode>,
     target: Vec<f64>,
     open_duty: Vec<f64>,
@@ -33,14 +43,9 @@ pub struct ControlStage {
 impl ControlStage {
     /// Controllers for `rows × cols` pins with their feed-forward lines: everything in open
     /// loop at zero duty, columns open, the device file's default gains.
-    pub fn new(
-        rows: usize,
-        cols: usize,
-        params: &ControlParams,
-        stroke_m: f64,
-        lines: Vec<DutyLine>,
-        channels: &mut Channels,
-    ) -> Self {
+    pub fn new(file: &DeviceFile, rows: usize, cols: usize, lines: Vec<DutyLine>, channels: &mut Channels) -> Self {
+        let params = &file.control;
+        let stroke_m = file.pin.stroke_m;
         let pins = rows * cols;
         assert_eq!(lines.len(), pins, "one feed-forward line per pin");
         Self {
@@ -49,6 +54,8 @@ impl ControlStage {
             params: params.clone(),
             stroke_m,
             lines,
+            line_supply: file.supply.supply_pressure_pa,
+            rest_pressure: PinModel::nominal(file).rest_pressure(),
             mode: vec![ControlMode::OpenLoop; pins],
             target: vec![0.0; pins],
             open_duty: vec![0.0; pins],
@@ -119,6 +126,15 @@ impl Stage for ControlStage {
     fn update(&mut self, tick: &mut Tick<'_>) {
         let heights = &tick.sensors.heights_m;
         let velocity = &tick.signals.velocity;
+        // How much faster than at the regulator's pressure a duty lifts a pin now (≤ 1 when
+        // the line is regulated lower; 1 without a measured line pressure).
+        let line = tick.signals.line_pressure_pa;
+        let lift_scale = if line.is_finite() {
+            let drop = |p: f64| (p - self.rest_pressure).max(0.0);
+            (drop(line) / drop(self.line_supply).max(1.0)).sqrt().clamp(0.05, 2.0)
+        } else {
+            1.0
+        };
         for i in 0..heights.len() {
             let g = &self.gains[i];
             let duty = match self.mode[i] {
@@ -126,9 +142,13 @@ impl Stage for ControlStage {
                 ControlMode::Displacement => (g.kp * (self.target[i] - heights[i])).clamp(-g.duty_limit, g.duty_limit),
                 ControlMode::Velocity => {
                     let error = self.target[i] - velocity[i];
-                    let u = g.ff_scale * self.lines[i].duty(self.target[i])
-                        + g.kv * error
-                        + g.kd * (error - self.previous_error[i]);
+                    let speed = if self.target[i] > 0.0 {
+                        self.target[i] / lift_scale
+                    } else {
+                        self.target[i]
+                    };
+                    let u =
+                        g.ff_scale * self.lines[i].duty(speed) + g.kv * error + g.kd * (error - self.previous_error[i]);
                     self.previous_error[i] = error;
                     u.clamp(-g.duty_limit, g.duty_limit)
                 }

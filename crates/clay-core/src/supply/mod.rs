@@ -156,9 +156,6 @@ pub struct SupplyStage {
     /// Chamber pressure that holds a pin at rest, Pa: a row's flow scales with the square
     /// root of the line's pressure above it.
     rest_pressure: f64,
-    /// Ticks the line has been under the holding pressure while fed.
-    starved_ticks: u64,
-    starved_limit: u64,
 }
 
 impl SupplyStage {
@@ -182,8 +179,6 @@ impl SupplyStage {
             row_lines: (0..rows).map(|r| lines[r * cols]).collect(),
             bottom_area: file.pin.bottom_area_m2,
             rest_pressure: crate::physics::PinModel::nominal(file).rest_pressure(),
-            starved_ticks: 0,
-            starved_limit: (sc.pump_loss_after_s / dt).ceil() as u64,
         }
     }
 
@@ -287,15 +282,6 @@ impl Stage for SupplyStage {
         let measured = self.average.push(tick.sensors.line_pressure_pa);
         tick.signals.line_pressure_pa = measured;
         let out = &mut *tick.commands;
-        // The supervisor's pump-loss watch: fed (source open or inlet driven) yet under the
-        // holding pressure for too long.
-        let fed = out.supply_source_open || out.supply_inlet_duty > 0.0 || self.started_at.is_some();
-        self.starved_ticks = if fed && measured < self.holding {
-            self.starved_ticks + 1
-        } else {
-            0
-        };
-        tick.signals.supply_lost = self.starved_ticks >= self.starved_limit;
         let Some(start) = self.started_at else {
             tick.signals.supply_target_pa = f64::NAN;
             let (inlet, outlet, source, vent) = self.open_loop.unwrap_or((0.0, 0.0, true, false));
