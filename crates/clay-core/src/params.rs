@@ -307,7 +307,8 @@ pub struct SupplyControlParams {
     pub thesis_error_unit_pa: f64,
     /// Duty below which a flow valve passes nothing (its dead band).
     pub flow_valve_dead_band: f64,
-    /// Duty above which a flow valve is fully open (its saturation).
+    /// Duty at which a flow valve's flow–duty line, extended from its linear part, reaches
+    /// the valve's full flow (past 1 when the valve saturates abruptly near full duty).
     pub flow_valve_saturation: f64,
     /// Closed-loop bandwidth of the model-based law, rad/s.
     pub model_bandwidth_rad_per_s: f64,
@@ -832,7 +833,7 @@ impl DeviceFile {
             "supply_control.flow_valve_saturation",
             sc.flow_valve_saturation,
             sc.flow_valve_dead_band + 0.01,
-            1.0,
+            2.0,
         )?;
         c.range(
             "supply_control.model_bandwidth_rad_per_s",

@@ -57,20 +57,26 @@ def pwm_mean(p, window=10):
 
 
 def step_metrics(t, p, target, start=0.0) -> dict:
-    """Rise time 10–90 %, settling time to ±2 % of the setpoint (inf if it never stays),
-    overshoot (% of the step) and the final error (Pa), on the PWM-period mean of the line
+    """Rise time 10–90 %, settling times to ±2 % and ±5 % of the setpoint (inf if it never
+    stays), overshoot (% of the step), the final error and the swing over the last
+    second (Pa), on the PWM-period mean of the line
     pressure ``p`` (the valves' 100 Hz ripple, ±0.35 psi with the damper, is not a response)."""
     p = pwm_mean(p)
     span = target - start
     above = np.nonzero(p >= start + 0.9 * span)[0]
     low = np.nonzero(p >= start + 0.1 * span)[0]
     rise = float(t[above[0]] - t[low[0]]) if len(above) and len(low) else float("inf")
-    outside = np.abs(p - target) > 0.02 * target
-    settle = float(t[np.nonzero(outside)[0][-1]]) if outside.any() else 0.0
-    if outside[-1]:
-        settle = float("inf")
+    def settling(band):
+        outside = np.abs(p - target) > band * target
+        if outside[-1]:
+            return float("inf")
+        return float(t[np.nonzero(outside)[0][-1]]) if outside.any() else 0.0
+
+    settle, settle_5 = settling(0.02), settling(0.05)
+    tail = t >= t[-1] - 1.0
     return {"rise_s": rise, "settle_s": settle, "overshoot_pct": float(max(0.0, (p.max() - target) / span * 100)),
-            "final_error_pa": float(p[-1] - target)}
+            "final_error_pa": float(p[-1] - target), "limit_cycle_pa": float(np.ptp(p[tail])),
+            "settle_5pct_s": settle_5}
 
 
 def sine_metrics(t, p, hz, centre, amplitude, skip_s=1.0) -> dict:
@@ -94,7 +100,7 @@ def sine_profile(hz, seconds, centre_pa, amplitude_pa, points_per_cycle=50):
     return t, centre_pa + amplitude_pa * np.sin(2 * np.pi * hz * t)
 
 
-def run_step(controller: str, psi: float, seed: int = 0, twin_overrides=None, seconds: float = 4.0, **kw) -> dict:
+def run_step(controller: str, psi: float, seed: int = 0, twin_overrides=None, seconds: float = 10.0, **kw) -> dict:
     """A step of the setpoint from a vented line to ``psi``; the trace and its metrics."""
     dev = Device.simulated(rows=1, cols=1, seed=seed, twin_overrides=twin_overrides, **kw)
     trace = _line(dev, controller, psi * PSI, seconds)
@@ -163,6 +169,7 @@ def ripple(seed: int = 0) -> dict:
                      "measured_ripple_psi": float(np.ptp(rec["line_pressure_pa"]) / PSI),
                      "averaged_ripple_psi": float(np.ptp(averaged) / PSI),
                      "trace": {"t": rec["time_s"] - rec["time_s"][0], "p": rec["true_line_pressure_pa"],
+                               "measured": rec["line_pressure_pa"],
                                "averaged": np.r_[np.full(n - 1, np.nan), averaged]}}
     return out
 
@@ -264,8 +271,13 @@ def _plot_sines(folder, sines):
 
 def _plot_flow_duty(folder, study):
     fig, ax = plt.subplots(figsize=(6, 4))
-    for side, s in study.items():
-        ax.plot(np.array(s["duty"]) * 100, s["flow_ml_s"], "o-", label=f"{side} pair")
+    for (side, s), marker in zip(study.items(), ("o", "x")):
+        duty = np.array(s["duty"])
+        ax.plot(duty * 100, s["flow_ml_s"], marker, label=f"{side} pair")
+        zero, flows = s["zero_flow_duty"], np.array(s["flow_ml_s"])
+        linear = (duty > zero) & (flows < 0.9 * s["max_flow_ml_s"])
+        slope = np.polyfit(duty[linear], flows[linear], 1)[0]
+        ax.plot([zero * 100, 100], [0, slope * (1 - zero)], "--", lw=0.8, label=f"{side}: linear fit")
     ax.set_xlabel("PWM duty [%]")
     ax.set_ylabel("flow [mL/s]")
     ax.grid(alpha=0.3)
@@ -274,10 +286,11 @@ def _plot_flow_duty(folder, study):
 
 
 def _plot_ripple(folder, rip):
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     for ax, (name, r) in zip(axes, rip.items()):
         tr = r["trace"]
         ax.plot(tr["t"], tr["p"] / PSI, lw=0.8, label="line (true)")
+        ax.plot(tr["t"], tr["measured"] / PSI, lw=0.6, alpha=0.7, label="sensor (before the average)")
         ax.plot(tr["t"], tr["averaged"] / PSI, lw=1.5, label="10-point running average")
         ax.set_title(name)
         ax.set_xlabel("time [s]")
@@ -320,10 +333,8 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     bar.update(1)
     # The thesis' law with its gains raised (Fig. 6.23): K_ff 4.5, K_P ×3, on the same twin.
     dev = Device.simulated(rows=1, cols=1, seed=seed, device=_raised_gains_device(folder))
-    trace = _line(dev, "thesis", 15.0 * PSI, 4.0)
-    tail = trace["t"] >= 3.0
-    raised = {"oscillation_psi": float(np.ptp(trace["p"][tail]) / PSI), **step_metrics(trace["t"], trace["p"], 15.0 * PSI),
-              "trace": trace}
+    trace = _line(dev, "thesis", 15.0 * PSI, 10.0)
+    raised = {**step_metrics(trace["t"], trace["p"], 15.0 * PSI), "trace": trace}
     bar.update(1)
     sweep = robustness(seed)
     bar.update(1)
@@ -359,7 +370,8 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     write_metrics(folder, metrics)
 
     step_rows = [[f"{psi:.0f}", CONTROLLERS[c], _fmt(steps[c][psi]["rise_s"]), _fmt(steps[c][psi]["settle_s"]),
-                  f"{steps[c][psi]['overshoot_pct']:.1f}", f"{steps[c][psi]['final_error_pa'] / PSI:+.2f}"]
+                  _fmt(steps[c][psi]["settle_5pct_s"]), f"{steps[c][psi]['overshoot_pct']:.1f}",
+                  f"{steps[c][psi]['limit_cycle_pa'] / PSI:.2f}"]
                  for psi in STEPS_PSI for c in CONTROLLERS]
     sine_rows = [[f"{hz:.0f}", CONTROLLERS[c], f"{sines[c][hz]['amplitude_error_pct']:.1f}",
                   f"{sines[c][hz]['phase_lag_deg']:.0f}", f"{sines[c][hz]['residual_rms_pa'] / PSI:.2f}"]
@@ -378,7 +390,9 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
                        [[s, f"{v['dead_band'] * 100:.0f}", f"{v['saturation'] * 100:.0f}", f"{v['max_flow_ml_s']:.1f}",
                          f"{v['linear_r2']:.4f}"] for s, v in study.items()]), "",
         "The model-based law inverts this line (dead band and saturation in "
-        "`[supply_control]`).", "",
+        "`[supply_control]`). The 10-point running average spans exactly one 100 Hz PWM period, "
+        "so it removes the flow valves' ripple whatever the damper: the damper is there for the "
+        "line the rows see, not for the sensor.", "",
         "## The pulse damper and the running average (Fig. 6.15–6.18)", "",
         f"![ripple]({figures[1].name})", "",
         markdown_table(["line", "mean [psi]", "ripple true [psi p-p]", "measured [psi p-p]",
@@ -387,10 +401,17 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
                          f"{v['averaged_ripple_psi']:.2f}"] for k, v in rip.items()]), "",
         "## Steps (Fig. 6.20–6.21)", "",
         f"![steps]({figures[2].name})", "",
-        markdown_table(["setpoint [psi]", "controller", "rise 10–90 % [s]", "settling ±2 % [s]", "overshoot [%]",
-                        "final error [psi]"], step_rows), "",
-        f"The thesis' law with raised gains (K_ff 4.5, K_P ×3, Fig. 6.23): still "
-        f"{raised['oscillation_psi']:.2f} psi peak to peak after 3 s (settling {_fmt(raised['settle_s'])} s).", "",
+        markdown_table(["setpoint [psi]", "controller", "rise 10–90 % [s]", "settling ±2 % [s]",
+                        "settling ±5 % [s]", "overshoot [%]", "swing at the end [psi p-p]"], step_rows), "",
+        "Settling is judged on the PWM-period mean of the line (the valves' own 100 Hz ripple is "
+        "not a response) over 10 s; the last column is what the mean still swings by in the last "
+        "second. The thesis' law rises as Fig. 6.20 does (≈0.25 s) and is within ±5 % before 1 s, "
+        "but then hunts instead of settling in ≈2 s as the figure does: its outlet duty sits at the "
+        "flow valve's dead band, opening and shutting it, and the swing (±2–3 %) keeps leaving the "
+        "±2 % band — the low stability margin its section 6.2 reports, shown here as a limit "
+        "cycle. Ours settles to ±2 % for good.", "",
+        f"The thesis' law with raised gains (K_ff 4.5, K_P ×3, Fig. 6.23): settling {_fmt(raised['settle_s'])} s, "
+        f"a swing of {raised['limit_cycle_pa'] / PSI:.2f} psi peak to peak at the end.", "",
         "## Sines (Fig. 6.22, 6.24)", "",
         f"![sines]({figures[3].name})", "",
         markdown_table(["frequency [Hz]", "controller", "amplitude error [%]", "phase lag [deg]",

@@ -89,6 +89,8 @@ pub struct LawInput {
     pub measured: f64,
     /// Flow the rows are expected to draw from the line this tick, m³/s.
     pub row_draw: f64,
+    /// The regulator's pressure as last seen on the line, Pa.
+    pub pump: f64,
     /// Loop period, s.
     pub dt: f64,
 }
@@ -156,6 +158,9 @@ pub struct SupplyStage {
     /// Chamber pressure that holds a pin at rest, Pa: a row's flow scales with the square
     /// root of the line's pressure above it.
     rest_pressure: f64,
+    /// The regulator's pressure, learned from the line while it sits on the regulator with
+    /// nothing drawing (the device file's value until then), Pa.
+    pump_estimate: f64,
 }
 
 impl SupplyStage {
@@ -179,6 +184,7 @@ impl SupplyStage {
             row_lines: (0..rows).map(|r| lines[r * cols]).collect(),
             bottom_area: file.pin.bottom_area_m2,
             rest_pressure: crate::physics::PinModel::nominal(file).rest_pressure(),
+            pump_estimate: file.supply.supply_pressure_pa,
         }
     }
 
@@ -284,6 +290,10 @@ impl Stage for SupplyStage {
         let out = &mut *tick.commands;
         let Some(start) = self.started_at else {
             tick.signals.supply_target_pa = f64::NAN;
+            let drawing = self.row_draw(&out.row_duty, &out.column_open, measured) > 0.0;
+            if self.open_loop.is_none() && !drawing && measured.is_finite() && measured > self.holding {
+                self.pump_estimate = measured;
+            }
             let (inlet, outlet, source, vent) = self.open_loop.unwrap_or((0.0, 0.0, true, false));
             out.supply_source_open = source;
             out.supply_vent_open = vent;
@@ -303,6 +313,7 @@ impl Stage for SupplyStage {
             target,
             measured,
             row_draw: self.row_draw(&out.row_duty, &out.column_open, measured),
+            pump: self.pump_estimate,
             dt: self.dt,
         };
         let duties = match self.law {

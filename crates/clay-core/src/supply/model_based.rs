@@ -70,7 +70,8 @@ impl ModelBasedLaw {
             self.reference = p;
         }
         // Ramp the reference towards the setpoint no faster than the valves can follow.
-        let up = self.step_fraction * line.inlet_flow(line.pump, p, 1.0) / c;
+        let pump = input.pump;
+        let up = self.step_fraction * line.inlet_flow(pump, p, 1.0) / c;
         let down = self.step_fraction * line.outlet_flow(p, 1.0) / c;
         let previous = self.reference;
         let step = (input.target - previous).clamp(-down * input.dt, up * input.dt);
@@ -80,7 +81,7 @@ impl ModelBasedLaw {
         let wanted = c * (rate + self.bandwidth * (error + self.integral_corner * self.integral));
         let net = wanted + input.row_draw;
         let (a_in, a_out) = if net >= 0.0 {
-            (net / line.inlet_flow(line.pump, p, 1.0).max(1e-12), 0.0)
+            (net / line.inlet_flow(pump, p, 1.0).max(1e-12), 0.0)
         } else {
             (0.0, -net / line.outlet_flow(p, 1.0).max(1e-12))
         };

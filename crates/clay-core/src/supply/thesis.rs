@@ -1,7 +1,6 @@
 //! The thesis' supply-pressure law (eq. 6.12–6.15): the inlet duty is proportional to the
 //! setpoint; while the line is at or above the setpoint the outlet duty is a PI law on the
-//! error, never more than the inlet's; below it the outlet is shut (the integral holds) and the
-//! line builds up.
+//! error, never more than the inlet's; below it the outlet is shut and the line builds up.
 
 use super::{FlowDuties, LawInput};
 use crate::params::DeviceFile;
@@ -42,10 +41,11 @@ impl ThesisLaw {
         let feedforward = (self.kff * input.target / PSI).clamp(0.0, 1.0);
         // Error = desired − pressure, in the unit the gains were tuned in; summed per tick.
         let error = (input.target - input.measured) / self.unit;
-        // The PI branch (eq. 6.13) runs only while the line is at or above the setpoint; below
-        // it the outlet is shut (eq. 6.14) and the integral holds.
+        // The integral sums every tick's error but never goes positive: what the line spends
+        // under the setpoint winds the outlet's integral back down, never past shut (the
+        // thesis' law opens the outlet only above the setpoint, eq. 6.13-6.14).
+        self.integral = (self.integral + error).min(0.0);
         let feedback = if error <= 0.0 {
-            self.integral += error;
             (-(self.kp * error + self.ki * self.integral)).clamp(0.0, feedforward)
         } else {
             0.0
