@@ -19,6 +19,7 @@ from digital_clay import Device, load_recording
 from digital_clay.server import DeviceService, create_app, is_loopback, serve
 from digital_clay.server import protocol
 from digital_clay.server.service import LoopWatch
+from server_helpers import receive_until, wait_for
 
 PINS = 25
 
@@ -37,22 +38,6 @@ def client(service):
         yield c
 
 
-def wait_for(predicate, client, seconds=15.0):
-    """Poll telemetry until ``predicate(frame)`` holds; returns the last frame."""
-    deadline = time.monotonic() + seconds
-    while True:
-        frame = client.get("/api/telemetry").json()
-        if predicate(frame) or time.monotonic() > deadline:
-            return frame
-        time.sleep(0.1)
-
-
-def receive_until(ws, kind, limit=200):
-    for _ in range(limit):
-        frame = ws.receive_json()
-        if frame["type"] == kind:
-            return frame
-    raise AssertionError(f"no {kind} frame")
 
 
 def test_state_describes_the_device_and_openapi_documents_the_api(client):

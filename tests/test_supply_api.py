@@ -12,6 +12,7 @@ from fastapi.testclient import TestClient
 
 from digital_clay.server import DeviceService, create_app
 from digital_clay.units import PSI
+from server_helpers import receive_until, wait_for
 
 
 @pytest.fixture(scope="module")
@@ -28,22 +29,6 @@ def client(service):
         yield c
 
 
-def wait_for(predicate, client, seconds=10.0):
-    """Poll telemetry until ``predicate(frame)`` holds; returns the last frame."""
-    deadline = time.monotonic() + seconds
-    while True:
-        frame = client.get("/api/telemetry").json()
-        if predicate(frame) or time.monotonic() > deadline:
-            return frame
-        time.sleep(0.1)
-
-
-def receive_until(ws, kind, limit=400):
-    for _ in range(limit):
-        frame = ws.receive_json()
-        if frame["type"] == kind:
-            return frame
-    raise AssertionError(f"no {kind} frame")
 
 
 def put_supply(client, body):
