@@ -129,6 +129,11 @@ pub struct SupplyLineParams {
     pub sensor_offset_v: f64,
     /// Line sensor sensitivity, V per Pa (least-squares fit of Appendix B).
     pub sensor_slope_v_per_pa: f64,
+    /// The line sensor's measured transfer (Appendix B): pressures, Pa gauge, increasing …
+    pub sensor_table_pa: Vec<f64>,
+    /// … and its output at each, V. The twin's sensor follows this table; counts are
+    /// converted back with the fitted offset and slope, as a host would.
+    pub sensor_table_v: Vec<f64>,
     /// ADC word length of the line sensor, bits.
     pub sensor_adc_bits: u32,
     /// ADC full scale, V.
@@ -637,6 +642,16 @@ impl DeviceFile {
             1e-2,
         )?;
         c.range("supply_line.sensor_adc_bits", sl.sensor_adc_bits as f64, 4.0, 24.0)?;
+        let (tp, tv) = (&sl.sensor_table_pa, &sl.sensor_table_v);
+        let increasing = tp.windows(2).all(|w| w[1] > w[0]) && tv.windows(2).all(|w| w[1] > w[0]);
+        let finite = tp.iter().chain(tv).all(|x| x.is_finite());
+        if tp.len() < 2 || tp.len() != tv.len() || !increasing || !finite {
+            return Err(c.inconsistent(format!(
+                "`supply_line.sensor_table_pa` and `sensor_table_v` must be equally long (at least 2), finite and increasing; got {} and {} values",
+                tp.len(),
+                tv.len()
+            )));
+        }
         c.range(
             "supply_line.sensor_adc_full_scale_v",
             sl.sensor_adc_full_scale_v,

@@ -19,6 +19,9 @@ pub(crate) struct Sensors {
     line_volts_per_count: f64,
     line_full_scale: f64,
     line_noise: f64,
+    /// The line sensor's true transfer: pressures (Pa) and outputs (V).
+    line_table_pa: Vec<f64>,
+    line_table_v: Vec<f64>,
     rng: Pcg64,
 }
 
@@ -36,8 +39,19 @@ impl Sensors {
                 / ((1u64 << file.supply_line.sensor_adc_bits) - 1) as f64,
             line_full_scale: ((1u64 << file.supply_line.sensor_adc_bits) - 1) as f64,
             line_noise: file.supply.line_sensor_noise_std_pa * file.supply_line.sensor_slope_v_per_pa,
+            line_table_pa: file.supply_line.sensor_table_pa.clone(),
+            line_table_v: file.supply_line.sensor_table_v.clone(),
             rng: Pcg64::seed_from_u64(seed),
         }
+    }
+
+    /// The line sensor's output at `p` Pa: its table, linear between points and extended with
+    /// the end segments' slopes.
+    fn line_volts(&self, p: f64) -> f64 {
+        let (tp, tv) = (&self.line_table_pa, &self.line_table_v);
+        let n = tp.len();
+        let k = tp[1..n - 1].iter().take_while(|&&x| x <= p).count();
+        tv[k] + (tv[k + 1] - tv[k]) * (p - tp[k]) / (tp[k + 1] - tp[k])
     }
 
     /// Measured heights of the true `heights` (m) into `out`, then the measured line pressure
@@ -53,7 +67,7 @@ impl Sensors {
             *h = (count - self.zero_count) * self.resolution;
         }
         let z: f64 = StandardNormal.sample(&mut self.rng);
-        let volts = self.line_offset + self.line_slope * line_pressure + self.line_noise * z;
+        let volts = self.line_volts(line_pressure) + self.line_noise * z;
         let count = (volts / self.line_volts_per_count)
             .round()
             .clamp(0.0, self.line_full_scale);

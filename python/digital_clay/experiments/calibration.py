@@ -126,7 +126,8 @@ def threshold_pressures(device: str, seed: int, duty: float = 0.2) -> dict:
     return out
 
 
-#: Appendix B: the ASCX100DN's output (V, average of five readings) at each pressure (psi).
+#: Appendix B: the ASCX100DN's output (V, average of five readings) at each pressure (psi),
+#: as in the device file's ``sensor_table_*``.
 APPENDIX_B = np.array([[0, 0.410], [5, 0.839], [10, 1.180], [15, 1.535], [20, 1.911], [25, 2.279],
                        [30, 2.627], [35, 3.008], [40, 3.340]])
 
@@ -216,8 +217,8 @@ def run(out, seed: int = 0, show_progress: bool = True, device: str = "gt-5x5") 
         Row("line sensor slope (device file)", line["sensor_slope_v_per_psi"],
             f"{line['fit_slope_v_per_psi']:.5f} (Appendix B fit)", "±0.5 %",
             abs(line["sensor_slope_v_per_psi"] / line["fit_slope_v_per_psi"] - 1) <= 0.005, "V/psi"),
-        Row("line sensor reads the regulator back", line["read_back_psi"], f"{line['regulator_psi']:.1f}",
-            "±0.1 psi", abs(line["read_back_psi"] - line["regulator_psi"]) <= 0.1, "psi"),
+        Row("line sensor reads the regulator back (fit vs table)", line["read_back_psi"],
+            f"{line['regulator_psi']:.1f}", "±0.3 psi", abs(line["read_back_psi"] - line["regulator_psi"]) <= 0.3, "psi"),
         Row("flow valve pair at full duty, 25 psi drop", line["flow_ml_s"], "≈2×6 (6.1.4)", "10–14",
             10 <= line["flow_ml_s"] <= 14, "mL/s"),
         Row("line ripple, flow valves at 50 %, no damper", line["ripple_no_damper_psi"], "≈11 (Fig. 6.15)", "6–15",
