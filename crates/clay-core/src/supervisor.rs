@@ -3,11 +3,18 @@
 //! valve closed, every column sealed) and a fault is counted; the loop goes on.
 //!
 //! It also watches the supply: a line that stays under the holding pressure while it is fed
-//! (the source valve open or the inlet driven) for longer than a set time has lost its pump,
+//! (the source valve open or the inlet driven), or that a regulator holds more than a margin
+//! under its setpoint with the inlet wide open, for longer than a set time has lost its pump,
 //! and the supervisor says so in [`Signals::supply_lost`] until the pressure comes back.
 
 use crate::io::Commands;
 use crate::stage::Signals;
+
+/// An inlet duty at or above this is the inlet wide open.
+const WIDE_OPEN_DUTY: f64 = 0.95;
+/// How far under its setpoint a line may stay with its inlet wide open before the pump counts
+/// as lost, Pa (1 psi).
+const STARVED_MARGIN_PA: f64 = 6894.757;
 
 /// Checks each tick's commands and the supply, and counts the ticks it made safe.
 #[derive(Debug, Clone, Default)]
@@ -34,7 +41,10 @@ impl Supervisor {
         if let Some((holding, limit)) = self.pump_watch {
             let fed = commands.supply_source_open || commands.supply_inlet_duty > 0.0;
             let p = signals.line_pressure_pa;
-            self.starved_ticks = if fed && p.is_finite() && p < holding {
+            let target = signals.supply_target_pa;
+            let short =
+                target.is_finite() && commands.supply_inlet_duty >= WIDE_OPEN_DUTY && p < target - STARVED_MARGIN_PA;
+            self.starved_ticks = if fed && p.is_finite() && (p < holding || short) {
                 self.starved_ticks + 1
             } else {
                 0
@@ -52,5 +62,40 @@ impl Supervisor {
     /// Ticks made safe so far.
     pub fn faults(&self) -> u64 {
         self.faults
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tick(s: &mut Supervisor, signals: &mut Signals, line_pa: f64, target_pa: f64, inlet: f64) -> bool {
+        let mut commands = Commands::safe(1, 1);
+        commands.supply_source_open = target_pa.is_nan();
+        commands.supply_inlet_duty = inlet;
+        signals.line_pressure_pa = line_pa;
+        signals.supply_target_pa = target_pa;
+        s.check(signals, &mut commands);
+        signals.supply_lost
+    }
+
+    #[test]
+    fn a_lost_pump_is_reported_under_the_holding_pressure_or_short_of_the_setpoint() {
+        let (holding, after) = (82.7e3, 200);
+        let mut s = Supervisor::with_pump_watch(holding, after);
+        let mut signals = Signals::new(1, 1);
+        // Healthy: on the regulator at 25 psi, then regulated at 18 psi.
+        assert!(!(0..1000).any(|_| tick(&mut s, &mut signals, 172e3, f64::NAN, 0.0)));
+        assert!(!(0..1000).any(|_| tick(&mut s, &mut signals, 124e3, 124e3, 0.6)));
+        // The regulator under the holding pressure: reported after 200 ticks, not before.
+        let first = (0..400).position(|_| tick(&mut s, &mut signals, 50e3, f64::NAN, 0.0));
+        assert_eq!(first, Some(after as usize - 1));
+        // The pressure back: the report clears.
+        assert!(!tick(&mut s, &mut signals, 172e3, f64::NAN, 0.0));
+        // Regulating 20 psi with the inlet wide open and the line stuck at 16 psi: reported.
+        let short = (0..400).position(|_| tick(&mut s, &mut signals, 110e3, 138e3, 1.0));
+        assert_eq!(short, Some(after as usize - 1));
+        // The same shortfall with the inlet not saturated is the loop's business, not a fault.
+        assert!(!tick(&mut s, &mut signals, 110e3, 138e3, 0.5));
     }
 }
