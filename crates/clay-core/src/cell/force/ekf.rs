@@ -100,6 +100,9 @@ pub struct NonlinearKalman {
     trapped: Vec<f64>,
 }
 
+/// A pin measured within this of an end stop rests on it, m (two sensor counts).
+const END_STOP_BAND_M: f64 = 0.5e-3;
+
 /// Prior variance of the force state at a (re)start, N².
 const FORCE_PRIOR_VARIANCE: f64 = 1.0;
 
@@ -276,7 +279,11 @@ impl ForceObserver for NonlinearKalman {
                 self.p[i] = pn;
             }
             self.force[i] = self.s[i][3];
-            self.valid[i] = finite;
+            // On an end stop the stop carries whatever pushes the pin into it: no force is seen
+            // there (and a reading a count past the stop cannot be explained by any force).
+            let y = heights[i];
+            let on_stop = y <= END_STOP_BAND_M || y >= self.model.pin.stroke - END_STOP_BAND_M;
+            self.valid[i] = finite && !on_stop;
         }
     }
 
