@@ -6,7 +6,7 @@
 use clay_core::cell::estimate::EstimateStage;
 use clay_core::cell::{check_target, CellCommand, ControlMode, EstimateCommand, Gains};
 use clay_core::params::{ControlParams, DeviceFile};
-use clay_core::supply::{check_supply_setpoint, SupplyCommand, SupplyLaw, PROFILE_CAPACITY};
+use clay_core::supply::{check_flow_duties, ProfileLimits, SupplyCommand, SupplyLaw, PROFILE_CAPACITY};
 use clay_core::surface::{check_display_target, Schedule, SurfaceCommand};
 use clay_core::{Command, PinCoord, Pipeline};
 use clay_rt::device::{EnvironmentSender, Simulated};
@@ -192,8 +192,8 @@ struct DeviceRuntime {
     period: f64,
     control: ControlParams,
     stroke_m: f64,
-    /// The device file, for the checks that need more of it (supply setpoints).
-    file: DeviceFile,
+    /// What a supply profile may ask.
+    supply_limits: ProfileLimits,
     sender: CommandSender,
     /// The twin's environment queue, on a simulated device.
     environments: Option<EnvironmentSender>,
@@ -241,7 +241,7 @@ impl DeviceRuntime {
             cols: runtime.device().cols(),
             control: file.control.clone(),
             stroke_m: file.pin.stroke_m,
-            file: file.clone(),
+            supply_limits: ProfileLimits::for_device(file),
             environments,
             recorders: runtime.recorder_exchange(),
             recorder_channels: runtime.recorder().channel_names().map(str::to_string).collect(),
@@ -620,13 +620,10 @@ impl DeviceRuntime {
         }
         let mut last = 0.0;
         for (i, (&t, &p)) in times.iter().zip(&pa).enumerate() {
-            if !(t.is_finite() && t >= last) {
-                return Err(PyValueError::new_err(format!(
-                    "profile time[{i}] = {t} s: times must be finite, from 0 and non-decreasing"
-                )));
-            }
+            self.supply_limits
+                .check_point(last, t, p)
+                .map_err(|e| PyValueError::new_err(format!("profile point {i}: {e}")))?;
             last = t;
-            check_supply_setpoint(p, &self.file).map_err(|e| PyValueError::new_err(format!("pressure[{i}]: {e}")))?;
         }
         for (&time_s, &pa) in times.iter().zip(&pa) {
             self.send(Command::Supply(SupplyCommand::ProfilePoint { time_s, pa }))?;
@@ -637,13 +634,7 @@ impl DeviceRuntime {
     /// Drive the supply line's valves directly: flow-valve duties (fractions in [0, 1]) and
     /// the source and vent valves.
     fn set_supply_open_loop(&self, inlet: f64, outlet: f64, source: bool, vent: bool) -> PyResult<()> {
-        for (name, d) in [("inlet duty", inlet), ("outlet duty", outlet)] {
-            if !(d.is_finite() && (0.0..=1.0).contains(&d)) {
-                return Err(PyValueError::new_err(format!(
-                    "{name} = {d} is not allowed: duties are fractions in [0, 1]"
-                )));
-            }
-        }
+        check_flow_duties(inlet, outlet).map_err(value_error)?;
         self.send(Command::Supply(SupplyCommand::OpenLoop {
             inlet,
             outlet,

@@ -103,8 +103,9 @@ impl Supply {
         self.pump_available = if lost { 0.0 } else { 1.0 };
     }
 
-    /// Put the line at pressure `p` (Pa gauge) with every valve at rest as `commands` leave
-    /// them (for experiments that start from a known line state).
+    /// Put the line at pressure `p` (Pa gauge) at time `time` s with both flow valves closed
+    /// and at rest (for experiments that start from a known line state); the source and vent
+    /// valves stay as they are.
     pub fn reset(&mut self, p: f64, time: f64) {
         self.pressure = p;
         self.inlet.reset(time);

@@ -170,11 +170,11 @@ impl Stage for EstimateStage {
                 *flag = if ok && (connected || sealed_ok) { 1.0 } else { 0.0 };
             }
         }
-        if let Some(o) = self.observers.last() {
-            signals.force.copy_from_slice(o.force());
-            let sealed_ok = o.sees_sealed_pins();
-            for ((flag, &ok), &connected) in signals.force_valid.iter_mut().zip(o.valid()).zip(&signals.connected) {
-                *flag = ok && (connected || sealed_ok);
+        // The preferred (last) observer's estimate and flags, as recorded, for the later stages.
+        if let Some(&(force, valid)) = self.force_channels.last() {
+            signals.force.copy_from_slice(tick.channels.get(force));
+            for (flag, &recorded) in signals.force_valid.iter_mut().zip(tick.channels.get(valid)) {
+                *flag = recorded == 1.0;
             }
         }
     }

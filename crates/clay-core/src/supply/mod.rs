@@ -69,15 +69,46 @@ pub enum SupplyCommand {
     },
 }
 
-/// The setpoints a line can hold: at least the holding pressure (lower, the pins fall), at
-/// most the regulator's pressure (the inlet cannot push past it).
-pub fn check_supply_setpoint(pa: f64, file: &DeviceFile) -> Result<f64, Rejected> {
-    finite_in(
-        "supply pressure setpoint (Pa)",
-        pa,
-        file.supply_line.holding_pressure_pa,
-        file.supply.supply_pressure_pa,
-    )
+/// Longest supply profile, s.
+const MAX_PROFILE_S: f64 = 1e6;
+
+/// What a supply profile may ask: setpoints at least the holding pressure (lower, the pins
+/// fall), at most the regulator's pressure (the inlet cannot push past it).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProfileLimits {
+    /// The holding pressure, Pa gauge.
+    pub holding_pa: f64,
+    /// The regulator's pressure, Pa gauge.
+    pub pump_pa: f64,
+}
+
+impl ProfileLimits {
+    /// The limits of a device file.
+    pub fn for_device(file: &DeviceFile) -> Self {
+        Self {
+            holding_pa: file.supply_line.holding_pressure_pa,
+            pump_pa: file.supply.supply_pressure_pa,
+        }
+    }
+
+    /// Check a profile point at `time_s` after one at `last_time_s` (0 for the first).
+    pub fn check_point(&self, last_time_s: f64, time_s: f64, pa: f64) -> Result<(), Rejected> {
+        finite_in(
+            "profile time (s, from 0, non-decreasing)",
+            time_s,
+            last_time_s,
+            MAX_PROFILE_S,
+        )?;
+        finite_in("supply pressure setpoint (Pa)", pa, self.holding_pa, self.pump_pa)?;
+        Ok(())
+    }
+}
+
+/// Check the flow valves' duties of [`SupplyCommand::OpenLoop`]: fractions in [0, 1].
+pub fn check_flow_duties(inlet: f64, outlet: f64) -> Result<(), Rejected> {
+    finite_in("inlet duty", inlet, 0.0, 1.0)?;
+    finite_in("outlet duty", outlet, 0.0, 1.0)?;
+    Ok(())
 }
 
 /// What a law sees each tick.
@@ -140,8 +171,7 @@ impl RunningAverage {
 
 /// The supply stage: the setpoint profile, the filter and the two laws.
 pub struct SupplyStage {
-    file_pump: f64,
-    holding: f64,
+    limits: ProfileLimits,
     dt: f64,
     average: RunningAverage,
     pending: Vec<(f64, f64)>,
@@ -170,8 +200,7 @@ impl SupplyStage {
         let sc = &file.supply_control;
         let line = SupplyLineModel::from_file(file);
         Self {
-            file_pump: file.supply.supply_pressure_pa,
-            holding: file.supply_line.holding_pressure_pa,
+            limits: ProfileLimits::for_device(file),
             dt,
             average: RunningAverage::new(sc.running_average_points as usize),
             pending: Vec::with_capacity(PROFILE_CAPACITY),
@@ -209,7 +238,7 @@ impl SupplyStage {
             return 0.0;
         }
         let drop = |p: f64| (p - self.rest_pressure).max(0.0);
-        let scale = (drop(line_pa) / drop(self.file_pump).max(1.0)).sqrt();
+        let scale = (drop(line_pa) / drop(self.limits.pump_pa).max(1.0)).sqrt();
         let at_regulator: f64 = row_duty
             .iter()
             .zip(&self.row_lines)
@@ -231,8 +260,7 @@ impl Stage for SupplyStage {
         match *command {
             SupplyCommand::ProfilePoint { time_s, pa } => {
                 let last = self.pending.last().map_or(0.0, |&(t, _)| t);
-                finite_in("profile time (s)", time_s, last, 1e6)?;
-                finite_in("supply pressure setpoint (Pa)", pa, self.holding, self.file_pump)?;
+                self.limits.check_point(last, time_s, pa)?;
                 if self.pending.len() == PROFILE_CAPACITY {
                     return Err(Rejected::OutOfBounds {
                         index: PROFILE_CAPACITY,
@@ -267,8 +295,7 @@ impl Stage for SupplyStage {
                 source,
                 vent,
             } => {
-                let inlet = finite_in("inlet duty", inlet, 0.0, 1.0)?;
-                let outlet = finite_in("outlet duty", outlet, 0.0, 1.0)?;
+                check_flow_duties(inlet, outlet)?;
                 self.started_at = None;
                 self.open_loop = Some((inlet, outlet, source, vent));
             }
@@ -291,7 +318,7 @@ impl Stage for SupplyStage {
         let Some(start) = self.started_at else {
             tick.signals.supply_target_pa = f64::NAN;
             let drawing = self.row_draw(&out.row_duty, &out.column_open, measured) > 0.0;
-            if self.open_loop.is_none() && !drawing && measured.is_finite() && measured > self.holding {
+            if self.open_loop.is_none() && !drawing && measured.is_finite() && measured > self.limits.holding_pa {
                 self.pump_estimate = measured;
             }
             let (inlet, outlet, source, vent) = self.open_loop.unwrap_or((0.0, 0.0, true, false));
