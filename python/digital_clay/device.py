@@ -15,7 +15,11 @@ from ._devices import load_device, load_device_text
 from .recording import Recording
 
 #: Environments accepted by :meth:`Device.set_environment`.
-ENVIRONMENTS = ("free", "spring", "stop", "finger")
+ENVIRONMENTS = ("free", "spring", "stop", "finger", "hand")
+
+#: The hand of :meth:`Device.set_environment` ``"hand"``: a fingertip of 20 g (with the share
+#: of the hand that moves with it), its pad, and the hand's damping (SI).
+HAND_DEFAULTS = {"mass": 0.02, "stiffness": 1000.0, "damping": 1.5, "hand_damping": 1.0}
 
 #: The controller gains, and the keys of the device file's ``[control]`` section that hold
 #: their defaults (SI: duty per m, duty per m/s).
@@ -87,6 +91,7 @@ class Device:
     def __init__(self, runtime: "_core.DeviceRuntime", params: dict, seed: int):
         """Wrap a runtime of any backend (the twin: :meth:`simulated`) with its device file's
         parameters."""
+        self._mode = {"name": "rigid", "params": {}}
         self._rt = runtime
         self._params = params
         self._seed = seed
@@ -329,6 +334,43 @@ class Device:
         return {"seconds": ticks * self.period_s, "target_m": target, "clipped": clipped,
                 "max_error_m": float(np.max(np.abs(measured - target)))}
 
+    # --- haptic level ---------------------------------------------------------------------
+
+    def set_mode(self, name: str, **params) -> None:
+        """Choose how touched pins answer a finger: ``"rigid"`` (hold the shape), ``"admittance"``
+        (the force estimate drives each pin's material), ``"impedance"`` (force from depth
+        through the supply pressure) or ``"shaping"`` (mould by hand). ``params`` are the mode's
+        parameters by name, SI (see :data:`digital_clay.haptics.MODES`; flags as bools), the
+        rest at their defaults. A wrong name or a value out of range raises ``ValueError``
+        naming the allowed range, and the present mode stays."""
+        from . import haptics
+
+        values = haptics.parameter_values("mode", haptics.MODES, name, params)
+        self._rt.set_haptic_mode(name, values)
+        self._mode = {"name": name, "params": haptics.named(haptics.MODES, name, values)}
+        self._events.append({"event": "mode", "time_s": self.time, **self._mode})
+
+    @property
+    def mode(self) -> dict:
+        """The haptic mode in force: ``{"name", "params"}``."""
+        return dict(self._mode)
+
+    def set_material(self, name: str, region: tuple[int, int, int, int] | None = None, **params) -> None:
+        """Give pins a material, rendered by the admittance mode: ``"elastic"``, ``"viscous"``,
+        ``"plastic"``, ``"clay"``, ``"creep"`` or ``"buckling"`` with its parameters by name, SI
+        (see :data:`digital_clay.haptics.MATERIALS`). ``region`` is ``(x, y, width, height)`` in
+        pins (default: the whole surface). Errors as :meth:`set_mode`; nothing changes on one."""
+        from . import haptics
+
+        values = haptics.parameter_values("material", haptics.MATERIALS, name, params)
+        x, y, w, h = (0, 0, self.cols, self.rows) if region is None else region
+        for label, v in (("x", x), ("y", y), ("width", w), ("height", h)):
+            if not isinstance(v, numbers.Integral) or v < 0:
+                raise ValueError(f"region {label} must be a non-negative whole number of pins, got {v!r}")
+        self._rt.set_material(name, values, int(y), int(x), int(h), int(w))
+        self._events.append({"event": "material", "time_s": self.time, "name": name, "region": [x, y, w, h],
+                             "params": haptics.named(haptics.MATERIALS, name, values)})
+
     # --- supply level ---------------------------------------------------------------------
 
     #: The supply-pressure controllers: the thesis' law (eq. 6.12-6.15) and ours.
@@ -425,12 +467,17 @@ class Device:
         * ``"finger"``: either ``height`` (fingertip height, m) or ``force`` (N, pressing
           down), each a constant or ``(times_s, values)`` interpolated linearly from now;
           optional ``stiffness``/``damping`` of the pad for ``height``.
+        * ``"hand"``: a human finger: the hand pushes a fingertip ``mass`` (kg) with ``force``
+          (N, down; negative lifts; a constant or ``(times_s, values)``) through its pad
+          (``stiffness`` N/m, ``damping`` N·s/m), the hand damped by ``hand_damping`` N·s/m
+          (defaults :data:`HAND_DEFAULTS`). The fingertip starts at rest on the pin.
         """
         x, y = self._pin(pin)
         contact = self._params["contact"]
         allowed = {"free": set(), "spring": {"stiffness", "engage_height"},
                    "stop": {"height", "stiffness", "damping"},
-                   "finger": {"height", "force", "stiffness", "damping"}}
+                   "finger": {"height", "force", "stiffness", "damping"},
+                   "hand": {"force", *HAND_DEFAULTS}}
         if kind not in allowed:
             raise ValueError(f"kind must be one of {', '.join(ENVIRONMENTS)}; got {kind!r}")
         unknown = set(kw) - allowed[kind]
@@ -439,6 +486,13 @@ class Device:
                             f"got unexpected {sorted(unknown)}")
         if kind == "free":
             self._rt.env_free(x, y)
+        elif kind == "hand":
+            if "force" not in kw:
+                raise TypeError("a hand needs force= (N, pressing down)")
+            times, values = _profile("force", kw["force"])
+            opts = {k: _finite_number(k, kw.get(k, v)) for k, v in HAND_DEFAULTS.items()}
+            self._rt.env_hand(x, y, times, values, opts["mass"], opts["stiffness"], opts["damping"],
+                              opts["hand_damping"])
         elif kind == "spring":
             if "stiffness" not in kw:
                 raise TypeError("a spring needs stiffness= (N/m)")

@@ -20,6 +20,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod cell;
+pub mod haptic;
 pub mod io;
 pub mod params;
 pub mod physics;

@@ -18,6 +18,7 @@ use crate::cell::estimate::EstimateStage;
 use crate::cell::feedforward::duty_lines;
 use crate::cell::open_loop::OpenLoop;
 use crate::cell::{CellCommand, EstimateCommand};
+use crate::haptic::{HapticCommand, HapticStage};
 use crate::io::{Commands, Sensors};
 use crate::params::DeviceFile;
 use crate::stage::{Channel, Channels, LoopEvent, NoCommand, Rejected, Signals, Stage, Tick};
@@ -42,6 +43,8 @@ pub enum Command {
     Surface(SurfaceCommand),
     /// A command of the supply level.
     Supply(SupplyCommand),
+    /// A command of the haptic level.
+    Haptic(HapticCommand),
 }
 
 /// How [`Command`] finds the commands of one level: `Some` for that level's variant.
@@ -78,6 +81,15 @@ impl Route<SupplyCommand> for Command {
     fn route(&self) -> Option<&SupplyCommand> {
         match self {
             Command::Supply(c) => Some(c),
+            _ => None,
+        }
+    }
+}
+
+impl Route<HapticCommand> for Command {
+    fn route(&self) -> Option<&HapticCommand> {
+        match self {
+            Command::Haptic(c) => Some(c),
             _ => None,
         }
     }
@@ -152,7 +164,7 @@ impl Pipeline {
         }
     }
 
-    /// The standard stack of a device file: estimate → surface → control → supply →
+    /// The standard stack of a device file: estimate → surface → haptic → control → supply →
     /// supervisor, with
     /// the file's estimators, observers, feed-forward lines and `[control]` settings. Pin `i`
     /// takes the parameters of the device's pin `i`. The bindings, the tests and the
@@ -179,6 +191,8 @@ impl Pipeline {
             let settings = RefreshSettings::for_device(file, dt);
             let stage = SurfaceStage::new(rows, cols, settings, lines.clone(), p.channels_mut());
             p.push(stage);
+            let haptic = HapticStage::new(file, rows, cols, dt, lines.clone(), p.channels_mut());
+            p.push(haptic);
         }
         let control = ControlStage::new(file, rows, cols, lines.clone(), p.channels_mut());
         p.push(control);

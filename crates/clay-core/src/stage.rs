@@ -160,6 +160,16 @@ pub struct Signals {
     pub line_pressure_pa: f64,
     /// The supply line's setpoint, Pa gauge (NaN while the line is on its regulator).
     pub supply_target_pa: f64,
+    /// A pressure the haptic stage asks of the supply line this tick, Pa gauge (NaN: none).
+    /// While finite it overrides any supply profile; the supply stage clamps it to what holds
+    /// the pins and what the pump gives.
+    pub supply_request_pa: f64,
+    /// Whether [`Signals::supply_request_pa`] is to be regulated with the thesis' law (else
+    /// the model-based one).
+    pub supply_request_thesis: bool,
+    /// New rest heights the haptic stage gives the displayed shape (a moulded or yielded pin),
+    /// m; NaN where unchanged. The surface stage adopts them on the next tick.
+    pub moulded_target: Vec<f64>,
     /// Whether the supply line has stayed under the holding pressure while fed: the pump is
     /// lost (set by the supervisor).
     pub supply_lost: bool,
@@ -185,6 +195,9 @@ impl Signals {
             display_target: vec![f64::NAN; pins],
             line_pressure_pa: f64::NAN,
             supply_target_pa: f64::NAN,
+            supply_request_pa: f64::NAN,
+            supply_request_thesis: false,
+            moulded_target: vec![f64::NAN; pins],
             supply_lost: false,
             valves_owned: false,
         }

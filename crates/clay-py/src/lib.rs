@@ -5,6 +5,9 @@
 
 use clay_core::cell::estimate::EstimateStage;
 use clay_core::cell::{check_target, CellCommand, ControlMode, EstimateCommand, Gains};
+use clay_core::haptic::catalog::{Kind, MATERIALS, MODES};
+use clay_core::haptic::material::MaterialSpec;
+use clay_core::haptic::{HapticCommand, ModeSpec, Region};
 use clay_core::params::{ControlParams, DeviceFile};
 use clay_core::supply::{check_flow_duties, ProfileLimits, SupplyCommand, SupplyLaw, PROFILE_CAPACITY};
 use clay_core::surface::{check_display_target, Schedule, SurfaceCommand};
@@ -34,6 +37,40 @@ fn device_error(e: DeviceError) -> PyErr {
 /// The error of a simulation-only operation on a device that is not a simulation.
 fn not_simulated(what: &str) -> PyErr {
     PyRuntimeError::new_err(format!("{what} needs a simulated device; this device is hardware"))
+}
+
+/// The haptic modes and materials with their parameters (name, unit, default, min, max, doc),
+/// as JSON text: `{"modes": [...], "materials": [...]}`.
+#[pyfunction]
+fn haptic_catalog() -> String {
+    let kinds = |table: &[Kind]| {
+        table
+            .iter()
+            .map(|k| {
+                let params: Vec<_> = k
+                    .params
+                    .iter()
+                    .map(|p| {
+                        serde_json::json!({"name": p.name, "unit": p.unit, "default": p.default,
+                                           "min": p.min, "max": p.max, "doc": p.doc})
+                    })
+                    .collect();
+                serde_json::json!({"name": k.name, "doc": k.doc, "params": params})
+            })
+            .collect::<Vec<_>>()
+    };
+    serde_json::json!({"modes": kinds(MODES), "materials": kinds(MATERIALS)}).to_string()
+}
+
+/// The error for a mode or material the catalog refused.
+fn catalog_error(what: &str, name: &str, table: &[Kind], e: clay_core::stage::Rejected) -> PyErr {
+    match e {
+        clay_core::stage::Rejected::Unsupported => {
+            let names: Vec<_> = table.iter().map(|k| k.name).collect();
+            PyValueError::new_err(format!("unknown {what} {name:?}; {what}s: {}", names.join(", ")))
+        }
+        other => PyValueError::new_err(format!("{what} {name:?}: {other}")),
+    }
 }
 
 /// Parse and validate a device file; returns it as JSON text (raises ValueError naming the
@@ -655,6 +692,41 @@ impl DeviceRuntime {
         })
     }
 
+    /// Render touches with haptic mode `name` and its parameter `values` (SI, in the order of
+    /// `haptic_catalog()`'s entry; flags 0/1). Checked here: on an error the mode stays.
+    fn set_haptic_mode(&self, name: &str, values: Vec<f64>) -> PyResult<()> {
+        let mode =
+            ModeSpec::from_values(name, &values, self.stroke_m).map_err(|e| catalog_error("mode", name, MODES, e))?;
+        self.send(Command::Haptic(HapticCommand::SetMode(mode)))
+    }
+
+    /// Give the pins of rows `row..row+rows`, columns `col..col+cols` material `name` with
+    /// its parameter `values` (SI, in the catalog's order). Checked here.
+    #[allow(clippy::too_many_arguments)]
+    fn set_material(
+        &self,
+        name: &str,
+        values: Vec<f64>,
+        row: usize,
+        col: usize,
+        rows: usize,
+        cols: usize,
+    ) -> PyResult<()> {
+        let material =
+            MaterialSpec::from_values(name, &values).map_err(|e| catalog_error("material", name, MATERIALS, e))?;
+        if rows == 0 || cols == 0 || row + rows > self.rows || col + cols > self.cols {
+            return Err(PyValueError::new_err(format!(
+                "region rows {row}..{} x columns {col}..{} is not on the {}x{} device",
+                row + rows,
+                col + cols,
+                self.rows,
+                self.cols
+            )));
+        }
+        let region = Region { row, col, rows, cols };
+        self.send(Command::Haptic(HapticCommand::SetMaterial { region, material }))
+    }
+
     /// Stop regulating the supply line: it goes back on its regulator.
     fn release_supply(&self) -> PyResult<()> {
         self.send(Command::Supply(SupplyCommand::Release))
@@ -849,6 +921,38 @@ impl DeviceRuntime {
         self.set_env(x, y, Environment::FingerForce { force, start: 0.0 })
     }
 
+    /// A hand pressing a fingertip of `mass` kg through a pad of `stiffness` N/m and
+    /// `damping` N·s/m on pin (x, y) with a force profile (N, down; negative lifts), the hand
+    /// damped by `hand_damping` N·s/m.
+    #[allow(clippy::too_many_arguments)]
+    fn env_hand(
+        &self,
+        x: usize,
+        y: usize,
+        times: Vec<f64>,
+        forces: Vec<f64>,
+        mass: f64,
+        stiffness: f64,
+        damping: f64,
+        hand_damping: f64,
+    ) -> PyResult<()> {
+        let force = Profile::new(times, forces).map_err(value_error)?;
+        self.set_env(
+            x,
+            y,
+            Environment::Hand {
+                force,
+                start: 0.0,
+                mass,
+                stiffness,
+                damping,
+                hand_damping,
+                tip: 0.0,
+                tip_rate: 0.0,
+            },
+        )
+    }
+
     /// Turn recording on or off.
     fn set_recording(&self, on: bool) -> PyResult<()> {
         self.with_idle(|rt| {
@@ -1027,6 +1131,7 @@ fn recorder_dict<'py>(py: Python<'py>, rec: &Recorder, rows: usize, cols: usize)
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(parse_device, m)?)?;
+    m.add_function(wrap_pyfunction!(haptic_catalog, m)?)?;
     m.add_function(wrap_pyfunction!(estimate_offline, m)?)?;
     m.add_class::<DeviceRuntime>()?;
     Ok(())

@@ -120,6 +120,28 @@ pub enum Environment {
         /// Device time at which the profile starts, s.
         start: f64,
     },
+    /// A human finger: the hand pushes a fingertip mass with a force following a profile (N,
+    /// downward; negative lifts it), the hand's own damping slows it, and the fingertip pad (a
+    /// spring-damper) touches the pin while the pin is above the tip. The fingertip's state is
+    /// advanced after every integration sub-step ([`Environment::advance`]).
+    Hand {
+        /// The hand's force on the fingertip over time, N (down).
+        force: Profile,
+        /// Device time at which the profile starts, s.
+        start: f64,
+        /// Fingertip (and the share of the hand that moves with it) mass, kg.
+        mass: f64,
+        /// Pad stiffness, N/m.
+        stiffness: f64,
+        /// Pad damping, N·s/m.
+        damping: f64,
+        /// The hand's damping to the ground, N·s/m.
+        hand_damping: f64,
+        /// Height of the pad's underside, m.
+        tip: f64,
+        /// Its velocity, m/s (up).
+        tip_rate: f64,
+    },
 }
 
 impl Environment {
@@ -157,6 +179,40 @@ impl Environment {
                 }
             }
             Environment::FingerForce { force, start } => force.sample(t - start).0.max(0.0),
+            Environment::Hand {
+                stiffness,
+                damping,
+                tip,
+                tip_rate,
+                ..
+            } => {
+                if y > *tip {
+                    (stiffness * (y - tip) + damping * (v - tip_rate)).max(0.0)
+                } else {
+                    0.0
+                }
+            }
+        }
+    }
+
+    /// Advance the environment's own state over `h` s ending at `t`, with the pin at height `y`
+    /// moving at `v` (semi-implicit Euler on the fingertip; a no-op for stateless environments).
+    #[inline]
+    pub fn advance(&mut self, y: f64, v: f64, h: f64, t: f64) {
+        let pad = self.force(y, v, t);
+        if let Environment::Hand {
+            force,
+            start,
+            mass,
+            hand_damping,
+            tip,
+            tip_rate,
+            ..
+        } = self
+        {
+            let push = force.sample(t - *start).0;
+            *tip_rate = (*tip_rate + h * (pad - push) / *mass) / (1.0 + h * *hand_damping / *mass);
+            *tip += h * *tip_rate;
         }
     }
 }
@@ -164,6 +220,30 @@ impl Environment {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_hand_pressing_a_spring_settles_where_the_pad_carries_the_push() {
+        // The "pin" is a 300 N/m spring about 20 mm; the hand pushes 0.6 N.
+        let mut hand = Environment::Hand {
+            force: Profile::constant(0.6),
+            start: 0.0,
+            mass: 0.05,
+            stiffness: 2000.0,
+            damping: 2.0,
+            hand_damping: 2.0,
+            tip: 0.020,
+            tip_rate: 0.0,
+        };
+        let (mut y, mut v, h) = (0.020, 0.0, 5e-5);
+        for n in 0..200_000 {
+            let f = hand.force(y, v, n as f64 * h);
+            v += h * (-f - 300.0 * (y - 0.020) - 0.5 * v) / 0.015;
+            y += h * v;
+            hand.advance(y, v, h, (n + 1) as f64 * h);
+        }
+        assert!((hand.force(y, v, 10.0) - 0.6).abs() < 1e-3);
+        assert!((y - (0.020 - 0.6 / 300.0)).abs() < 1e-5);
+    }
 
     #[test]
     fn profile_interpolates_and_holds_its_ends() {

@@ -302,6 +302,20 @@ impl Twin {
             Environment::FingerForce { force, .. } => {
                 check("finger force (N, largest absolute value)", force.max_abs(), 0.0, 50.0)?;
             }
+            Environment::Hand {
+                force,
+                mass,
+                stiffness,
+                damping,
+                hand_damping,
+                ..
+            } => {
+                check("hand force (N, largest absolute value)", force.max_abs(), 0.0, 50.0)?;
+                check("fingertip mass (kg)", *mass, 1e-3, 5.0)?;
+                check("fingertip pad stiffness (N/m)", *stiffness, 1.0, 1e5)?;
+                check("fingertip pad damping (N s/m)", *damping, 0.0, 100.0)?;
+                check("hand damping (N s/m)", *hand_damping, 0.0, 100.0)?;
+            }
         }
         Ok(())
     }
@@ -334,6 +348,24 @@ impl Twin {
             Environment::FingerForce { force, .. } => Environment::FingerForce {
                 force,
                 start: self.time,
+            },
+            // The fingertip starts at rest, just touching the pin.
+            Environment::Hand {
+                force,
+                mass,
+                stiffness,
+                damping,
+                hand_damping,
+                ..
+            } => Environment::Hand {
+                force,
+                start: self.time,
+                mass,
+                stiffness,
+                damping,
+                hand_damping,
+                tip: self.truth.height_m.get(index).copied().unwrap_or(0.0),
+                tip_rate: 0.0,
             },
             other => other,
         };
@@ -405,6 +437,9 @@ impl Twin {
                 drawn += self.advance_row(row, ta, tb);
             }
             self.supply.advance(ta, tb, drawn / (tb - ta));
+            for (i, env) in self.envs.iter_mut().enumerate() {
+                env.advance(self.truth.height_m[i], self.truth.velocity_m_per_s[i], tb - ta, tb);
+            }
         }
         for r in 0..self.rows {
             for i in r * self.cols..(r + 1) * self.cols {

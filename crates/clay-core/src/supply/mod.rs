@@ -191,6 +191,9 @@ pub struct SupplyStage {
     /// The regulator's pressure, learned from the line while it sits on the regulator with
     /// nothing drawing (the device file's value until then), Pa.
     pump_estimate: f64,
+    /// The law regulating a haptic mode's pressure request, while one is asked for
+    /// ([`crate::stage::Signals::supply_request_pa`]).
+    request: Option<SupplyLaw>,
 }
 
 impl SupplyStage {
@@ -214,6 +217,7 @@ impl SupplyStage {
             bottom_area: file.pin.bottom_area_m2,
             rest_pressure: crate::physics::PinModel::nominal(file).rest_pressure(),
             pump_estimate: file.supply.supply_pressure_pa,
+            request: None,
         }
     }
 
@@ -228,6 +232,27 @@ impl SupplyStage {
                 p0 + (p1 - p0) * (t - t0) / (t1 - t0)
             }
         }
+    }
+
+    /// Drive the flow valves with `law` towards `target` Pa from the filtered `measured` Pa.
+    fn regulate(&mut self, target: f64, law: SupplyLaw, measured: f64, tick: &mut Tick<'_>) {
+        let out = &mut *tick.commands;
+        let input = LawInput {
+            target,
+            measured,
+            row_draw: self.row_draw(&out.row_duty, &out.column_open, measured),
+            pump: self.pump_estimate,
+            dt: self.dt,
+        };
+        let duties = match law {
+            SupplyLaw::Thesis => self.thesis.update(&input),
+            SupplyLaw::ModelBased => self.model.update(&input),
+        };
+        tick.signals.supply_target_pa = target;
+        out.supply_source_open = false;
+        out.supply_vent_open = false;
+        out.supply_inlet_duty = duties.inlet;
+        out.supply_outlet_duty = duties.outlet;
     }
 
     /// The flow the rows draw from the line at these duties with the line at `line_pa`, m³/s:
@@ -314,6 +339,27 @@ impl Stage for SupplyStage {
     fn update(&mut self, tick: &mut Tick<'_>) {
         let measured = self.average.push(tick.sensors.line_pressure_pa);
         tick.signals.line_pressure_pa = measured;
+        // A haptic mode rendering through the line pressure overrides the profile while it asks.
+        let request = tick.signals.supply_request_pa;
+        if request.is_finite() {
+            let law = if tick.signals.supply_request_thesis {
+                SupplyLaw::Thesis
+            } else {
+                SupplyLaw::ModelBased
+            };
+            if self.request != Some(law) {
+                self.thesis.reset();
+                self.model.reset();
+                self.request = Some(law);
+            }
+            let target = request.clamp(self.limits.holding_pa, self.limits.pump_pa);
+            self.regulate(target, law, measured, tick);
+            return;
+        }
+        if self.request.take().is_some() {
+            self.thesis.reset();
+            self.model.reset();
+        }
         let out = &mut *tick.commands;
         let Some(start) = self.started_at else {
             tick.signals.supply_target_pa = f64::NAN;
@@ -336,25 +382,9 @@ impl Stage for SupplyStage {
             start
         };
         let target = self.target_at(now - start);
-        let input = LawInput {
-            target,
-            measured,
-            row_draw: self.row_draw(&out.row_duty, &out.column_open, measured),
-            pump: self.pump_estimate,
-            dt: self.dt,
-        };
-        let duties = match self.law {
-            SupplyLaw::Thesis => self.thesis.update(&input),
-            SupplyLaw::ModelBased => self.model.update(&input),
-        };
-        tick.signals.supply_target_pa = target;
-        out.supply_source_open = false;
-        out.supply_vent_open = false;
-        out.supply_inlet_duty = duties.inlet;
-        out.supply_outlet_duty = duties.outlet;
+        self.regulate(target, self.law, measured, tick);
     }
 }
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -199,7 +199,12 @@ impl SurfaceStage {
             out,
         );
         if released {
-            self.refresh.phase = if std::mem::take(&mut self.interrupted) {
+            // Pins the touch moulded but could not drive (sealed columns) are refreshed now.
+            let tolerance = self.settings.tolerance_m;
+            let off_shape =
+                (0..self.target.len()).any(|i| (self.target[i] - self.hot_area.smoothed[i]).abs() > tolerance);
+            let interrupted = std::mem::take(&mut self.interrupted);
+            self.refresh.phase = if interrupted || off_shape {
                 Phase::Planning
             } else {
                 Phase::Idle
@@ -256,6 +261,12 @@ impl Stage for SurfaceStage {
         let heights = &sensors.heights_m;
         let s = self.settings;
         tick.signals.valves_owned = false;
+        // Rest heights the haptic level moved (a moulded or yielded pin) become the shape.
+        for (target, &moulded) in self.target.iter_mut().zip(&tick.signals.moulded_target) {
+            if moulded.is_finite() {
+                *target = moulded.clamp(0.0, s.stroke_m);
+            }
+        }
         self.hot_area.observe(heights, s.dt);
         self.publish(tick);
         let phase = self.refresh.phase;

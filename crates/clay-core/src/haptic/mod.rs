@@ -1,0 +1,719 @@
+//! The haptic level (thesis ch. 7): how the pins of the hot area answer a finger.
+//!
+//! The surface stage finds the touched pins (the hot area) and opens their columns; this stage,
+//! right after it, decides what the touched pins render and drives their rows:
+//!
+//! * [`ModeSpec::Rigid`] — the surface holds its shape (the surface stage's own hold; this stage
+//!   stays out of the way). Closing a valve is the stiffest and a physically passive rendering.
+//! * [`ModeSpec::Admittance`] (7.2.1) — the force estimate drives each pin's virtual body
+//!   ([`material`]) every tick and the row valve tracks the body's height and speed. The
+//!   thesis' scheme, which held a velocity command for a computed time while its loop slept,
+//!   is emulated as the reference (`thesis_scheme`), without stalling this loop.
+//! * [`ModeSpec::Impedance`] (7.2.2) — the deepest hot pin's row valve is opened to the supply
+//!   line and the line's pressure is set to `p_hold + (k·e + b·ė)/A1` for its depth `e` below
+//!   the shape, low-pass filtered, within [holding pressure, maximum]: the finger feels the
+//!   line pressure on the piston. The line is one for every row, so only one stiffness can be
+//!   rendered this way at a time: hot pins of other rows are rendered by admittance with the
+//!   same stiffness and damping.
+//! * [`ModeSpec::Shaping`] (7.2.3) — a pin pushed faster than `push_speed` goes compliant (a
+//!   soft admittance spring towards the shaping height); held still below `still_speed` for
+//!   `hold_s` it takes its height as its new rest height, which the surface adopts as the shape.
+//!   Each row valve renders its own pin, so every finger on the array moulds at once.
+//!
+//! Materials are chosen per region ([`HapticCommand::SetMaterial`]) and rendered by the
+//! admittance mode. A yielding material (plastic, clay) changes the rest heights: the stage
+//! publishes them in [`Signals::moulded_target`] and the surface adopts them; pins it cannot
+//! drive during the touch (neighbours in sealed columns) are refreshed when the touch ends.
+//!
+//! A row channel is one hydraulic node: the open pins of a row share its pressure, so a row
+//! valve renders one pin at a time (the most displaced of its row's rendered pins). Neighbour
+//! coupling is therefore felt along the touched columns, where each row has its own valve.
+//!
+//! Optional time-domain passivity ([`passivity`]): the observer watches the pin's port (force
+//! on it, its velocity) and its damping is applied physically: it slows the admittance body
+//! (the row valve throttles) or throttles the impedance row's valve.
+
+pub mod catalog;
+pub mod material;
+pub mod passivity;
+
+use crate::cell::feedforward::DutyLine;
+use crate::params::DeviceFile;
+use crate::physics::PinModel;
+use crate::stage::{ChannelHandle, Channels, LoopEvent, Rejected, Signals, Stage, Tick};
+use crate::surface::RefreshSettings;
+use material::{Elastic, MaterialSpec, VirtualBodies};
+use passivity::PassivityController;
+
+/// How the hot area answers a finger.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ModeSpec {
+    /// Hold the shape (the surface stage's hold).
+    Rigid,
+    /// The force estimate drives each pin's material.
+    Admittance {
+        /// Virtual mass of each pin's body, kg.
+        mass_kg: f64,
+        /// Emulate the thesis' sleep-and-hold scheme instead of integrating every tick.
+        thesis_scheme: bool,
+        /// Time-domain passivity control on each rendered pin.
+        passivity: bool,
+    },
+    /// Force through the supply line's pressure.
+    Impedance {
+        /// Rendered stiffness, N/m.
+        stiffness: f64,
+        /// Rendered damping, N·s/m.
+        damping: f64,
+        /// Corner of the pressure request's second-order low-pass, Hz.
+        filter_hz: f64,
+        /// Regulate the line with the thesis' law (else the model-based one).
+        thesis_law: bool,
+        /// Time-domain passivity control, applied by throttling the row valve.
+        passivity: bool,
+        /// Largest pressure asked, Pa gauge (the thesis used 23 psi).
+        max_pressure_pa: f64,
+    },
+    /// Mould the surface by hand.
+    Shaping {
+        /// Below this speed a pin counts as held still, m/s.
+        still_speed: f64,
+        /// Held still this long, a pin takes its height, s.
+        hold_s: f64,
+        /// A push faster than this moves a set pin on, m/s.
+        push_speed: f64,
+        /// Stiffness of a compliant pin's spring towards the shaping height, N/m.
+        stiffness: f64,
+        /// The height a pin moved on goes back to (the thesis' equilibrium), m.
+        rest_m: f64,
+    },
+}
+
+impl ModeSpec {
+    /// The mode's name in the API.
+    pub fn name(&self) -> &'static str {
+        match self {
+            ModeSpec::Rigid => "rigid",
+            ModeSpec::Admittance { .. } => "admittance",
+            ModeSpec::Impedance { .. } => "impedance",
+            ModeSpec::Shaping { .. } => "shaping",
+        }
+    }
+}
+
+/// A rectangle of pins.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Region {
+    /// First row.
+    pub row: usize,
+    /// First column.
+    pub col: usize,
+    /// Rows in the region.
+    pub rows: usize,
+    /// Columns in the region.
+    pub cols: usize,
+}
+
+/// Commands of the haptic level.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum HapticCommand {
+    /// Render touches with this mode from now on (a touch in progress ends).
+    SetMode(ModeSpec),
+    /// The pins of `region` take `material`.
+    SetMaterial {
+        /// Where.
+        region: Region,
+        /// What.
+        material: MaterialSpec,
+    },
+}
+
+/// Cut-off of the force estimate's low-pass before it drives a body, Hz.
+const FORCE_FILTER_HZ: f64 = 20.0;
+/// The same in shaping, Hz.
+const SHAPING_FORCE_FILTER_HZ: f64 = 4.0;
+/// Force under which a pin counts as not pushed, N (the estimate's noise at rest is ≈0.1 N
+/// peak; filtered, a few hundredths).
+const FORCE_DEAD_ZONE_N: f64 = 0.03;
+/// The thesis' admittance scheme: a velocity phase starts when the pin sinks faster than this
+/// (`ve < -5000` µm/s), m/s.
+const THESIS_SINK_SPEED: f64 = 5e-3;
+/// The thesis' sleep is a tenth of the computed time (`tau = |ttau|·1e8` ns).
+const THESIS_SLEEP_FRACTION: f64 = 0.1;
+/// Fastest speed the thesis' scheme asks, m/s (what the valves give at the duty limit).
+const THESIS_MAX_SPEED: f64 = 0.2;
+/// The window over which a freed pin must move less than `still_speed` times it, s.
+const STILL_WINDOW_S: f64 = 0.2;
+/// After a pin is set, pushes are not taken as freeing it for this long, s.
+const SET_REFRACTORY_S: f64 = 0.3;
+/// Stiffness of a set pin in shaping, N/m: firm, but a quick push still moves it.
+const SET_STIFFNESS: f64 = 300.0;
+/// Virtual mass of the bodies of the impedance and shaping modes, kg.
+const SHAPING_MASS: f64 = 0.02;
+/// Largest damping the passivity controller may add to a body, N·s/m.
+const MAX_ADDED_DAMPING: f64 = 20.0;
+/// Equivalent damping of a wide-open row valve for the impedance throttle, N·s/m: adding `α`
+/// scales the valve's duty by `B/(B + α)`.
+const VALVE_DAMPING: f64 = 5.0;
+
+/// Shaping state of one pin.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Shaping {
+    /// At its rest height, firm.
+    Set,
+    /// Moving with the finger.
+    Compliant,
+}
+
+/// The haptic stage.
+pub struct HapticStage {
+    rows: usize,
+    cols: usize,
+    settings: RefreshSettings,
+    lines: Vec<DutyLine>,
+    mode: ModeSpec,
+    material: Vec<MaterialSpec>,
+    /// Whether a touch is being rendered.
+    episode: bool,
+    /// Rest height of each pin during a touch, m (the shape, moved by yield and moulding).
+    rest: Vec<f64>,
+    bodies: VirtualBodies,
+    /// The filtered force each pin's body is driven by, N (down).
+    force: Vec<f64>,
+    /// Exponentially smoothed heights, m, and their smoothed rate of change, m/s.
+    smoothed: Vec<f64>,
+    rate: Vec<f64>,
+    passivity: Vec<PassivityController>,
+    /// The thesis' scheme: time left in the held velocity phase, s, and its speed, m/s (up).
+    hold_left: Vec<f64>,
+    held_speed: Vec<f64>,
+    shaping: Vec<Shaping>,
+    /// How long each freed pin has stayed within its still band, s, and the band's centre, m.
+    still_s: Vec<f64>,
+    anchor: Vec<f64>,
+    /// The impedance pressure request's two filter states, Pa.
+    pressure_filter: [f64; 2],
+    /// Pin constants for the impedance force: bottom area m², return force and weight, N.
+    bottom_area: f64,
+    top_load_n: f64,
+    holding_pa: f64,
+    pump_pa: f64,
+    target_channel: ChannelHandle,
+    force_channel: ChannelHandle,
+}
+
+impl HapticStage {
+    /// A haptic stage for a device file's `rows × cols` pins (rigid, the default material).
+    pub fn new(
+        file: &DeviceFile,
+        rows: usize,
+        cols: usize,
+        dt: f64,
+        lines: Vec<DutyLine>,
+        channels: &mut Channels,
+    ) -> Self {
+        let pins = rows * cols;
+        let pin = PinModel::nominal(file);
+        Self {
+            rows,
+            cols,
+            settings: RefreshSettings::for_device(file, dt),
+            lines,
+            mode: ModeSpec::Rigid,
+            material: vec![MaterialSpec::default(); pins],
+            episode: false,
+            rest: vec![0.0; pins],
+            bodies: VirtualBodies::new(pins),
+            force: vec![0.0; pins],
+            smoothed: vec![0.0; pins],
+            rate: vec![0.0; pins],
+            passivity: vec![PassivityController::new(MAX_ADDED_DAMPING); pins],
+            hold_left: vec![0.0; pins],
+            held_speed: vec![0.0; pins],
+            shaping: vec![Shaping::Set; pins],
+            still_s: vec![0.0; pins],
+            anchor: vec![0.0; pins],
+            pressure_filter: [0.0; 2],
+            bottom_area: file.pin.bottom_area_m2,
+            top_load_n: pin.rest_pressure() * file.pin.bottom_area_m2,
+            holding_pa: file.supply_line.holding_pressure_pa,
+            pump_pa: file.supply.supply_pressure_pa,
+            target_channel: channels.register("haptic_target_m", f64::NAN),
+            force_channel: channels.register("haptic_force_n", 0.0),
+        }
+    }
+
+    /// The mode in force.
+    pub fn mode(&self) -> ModeSpec {
+        self.mode
+    }
+
+    /// The material of pin `i`.
+    pub fn material(&self, i: usize) -> MaterialSpec {
+        self.material[i]
+    }
+
+    /// Energy the passivity controllers have dissipated, J.
+    pub fn dissipated_j(&self) -> f64 {
+        self.passivity.iter().map(|p| p.dissipated_j).sum()
+    }
+
+    fn end_episode(&mut self) {
+        self.episode = false;
+        self.bodies.clear();
+        self.force.fill(0.0);
+        self.hold_left.fill(0.0);
+        self.shaping.fill(Shaping::Set);
+        self.still_s.fill(0.0);
+        self.pressure_filter = [f64::NAN; 2];
+        for p in &mut self.passivity {
+            p.reset();
+        }
+    }
+
+    fn begin_episode(&mut self, signals: &Signals, heights: &[f64]) {
+        self.end_episode();
+        self.episode = true;
+        self.rest.copy_from_slice(&signals.display_target);
+        self.smoothed.copy_from_slice(heights);
+        self.rate.fill(0.0);
+        // Every pin starts set at the shape, long past its refractory time.
+        self.still_s.fill(SET_REFRACTORY_S);
+    }
+
+    /// The material pin `i` renders in this mode.
+    fn material_of(&self, i: usize) -> MaterialSpec {
+        match self.mode {
+            ModeSpec::Impedance { stiffness, damping, .. } => MaterialSpec::Elastic(Elastic {
+                stiffness,
+                damping: damping.max(0.05),
+                coupling: 0.0,
+            }),
+            ModeSpec::Shaping { stiffness, .. } => {
+                let k = if self.shaping[i] == Shaping::Set {
+                    SET_STIFFNESS
+                } else {
+                    stiffness
+                };
+                // Critically damped with the shaping body's mass: a moulded pin does not ring.
+                let damping = 2.0 * (k * SHAPING_MASS).sqrt();
+                MaterialSpec::Elastic(Elastic {
+                    stiffness: k,
+                    damping,
+                    coupling: 0.0,
+                })
+            }
+            _ => self.material[i],
+        }
+    }
+
+    /// Sum of the neighbours' deflections and how many neighbours pin `i` has.
+    fn neighbours(&self, i: usize) -> (f64, usize) {
+        let (r, c) = (i / self.cols, i % self.cols);
+        let mut sum = 0.0;
+        let mut n = 0;
+        let mut add = |j: usize| {
+            sum += self.bodies.x[j];
+            n += 1;
+        };
+        if r > 0 {
+            add(i - self.cols);
+        }
+        if r + 1 < self.rows {
+            add(i + self.cols);
+        }
+        if c > 0 {
+            add(i - 1);
+        }
+        if c + 1 < self.cols {
+            add(i + 1);
+        }
+        (sum, n)
+    }
+
+    /// Give `amount` m of rest height to pin `i`'s neighbours (what a clay pin lost).
+    fn spread(&mut self, i: usize, amount: f64) {
+        let (r, c) = (i / self.cols, i % self.cols);
+        let mut targets = [usize::MAX; 4];
+        let mut n = 0;
+        if r > 0 {
+            targets[n] = i - self.cols;
+            n += 1;
+        }
+        if r + 1 < self.rows {
+            targets[n] = i + self.cols;
+            n += 1;
+        }
+        if c > 0 {
+            targets[n] = i - 1;
+            n += 1;
+        }
+        if c + 1 < self.cols {
+            targets[n] = i + 1;
+            n += 1;
+        }
+        for &j in &targets[..n] {
+            if self.rest[j].is_finite() {
+                self.rest[j] = (self.rest[j] + amount / n as f64).min(self.settings.stroke_m);
+            }
+        }
+    }
+
+    /// Integrate every pin's body one tick (and the rest heights of yielding materials).
+    fn integrate(&mut self, mass: f64, passivity: bool, velocity: &[f64]) {
+        let dt = self.settings.dt;
+        for i in 0..self.rest.len() {
+            if !self.rest[i].is_finite() {
+                continue;
+            }
+            let spec = self.material_of(i);
+            let m = spec.material();
+            let extra = if passivity {
+                self.passivity[i].observe(self.force[i], -velocity[i], dt)
+            } else {
+                0.0
+            };
+            let (pull, n) = self.neighbours(i);
+            self.bodies.step(i, m, self.force[i], mass, extra, pull, n, dt);
+            let sink = m.flow_rate(self.force[i]) * dt;
+            if sink > 0.0 {
+                let sink = sink.min(self.rest[i]);
+                self.rest[i] -= sink;
+                if m.conserves_volume() {
+                    self.spread(i, sink);
+                }
+            }
+        }
+    }
+
+    /// The height pin `i` should be at, m, and its speed, m/s (up).
+    fn desired(&self, i: usize) -> (f64, f64) {
+        let y = (self.rest[i] - self.bodies.x[i]).clamp(0.0, self.settings.stroke_m);
+        (y, -self.bodies.v[i])
+    }
+
+    /// Duty that tracks height `y_d` at speed `v_d` for pin `i` at measured height `y`.
+    fn track_duty(&self, i: usize, y_d: f64, v_d: f64, y: f64) -> f64 {
+        let s = &self.settings;
+        let line = &self.lines[i];
+        let error = y_d - y;
+        let feed = line.duty(v_d);
+        let offset = if feed == 0.0 && error.abs() > 0.5 * s.tolerance_m {
+            if error > 0.0 {
+                line.up_offset
+            } else {
+                -line.down_offset
+            }
+        } else {
+            0.0
+        };
+        (feed + s.kp * error + offset).clamp(-s.duty_limit, s.duty_limit)
+    }
+
+    /// The thesis' admittance scheme for pin `i`: a velocity phase held for a tenth of
+    /// `|Displace/VDesired|` once the pin sinks, else displacement control to `Eq − F/k`.
+    fn thesis_duty(&mut self, i: usize, y: f64, velocity: f64) -> (f64, f64) {
+        let dt = self.settings.dt;
+        if self.hold_left[i] > 0.0 {
+            self.hold_left[i] -= dt;
+            return (self.lines[i].duty(self.held_speed[i]), f64::NAN);
+        }
+        let m = self.material_of(i);
+        let (k, b) = (m.material().stiffness(), m.material().damping().max(1e-4));
+        let force = self.force[i];
+        let displace = (self.rest[i] - force / k).clamp(0.0, self.settings.stroke_m);
+        let sink_speed = force / b;
+        if velocity < -THESIS_SINK_SPEED && sink_speed > 0.0 {
+            self.held_speed[i] = -sink_speed.min(THESIS_MAX_SPEED);
+            self.hold_left[i] = (THESIS_SLEEP_FRACTION * (displace / sink_speed)).abs().min(0.5);
+            (self.lines[i].duty(self.held_speed[i]), displace)
+        } else {
+            (self.track_duty(i, displace, 0.0, y), displace)
+        }
+    }
+
+    /// Drive every row that has a rendered pin (except `skip`): its valve serves the rendered
+    /// pin furthest from where it should be.
+    fn drive_rows(&mut self, tick: &mut Tick<'_>, skip: Option<usize>, thesis: bool) {
+        for r in 0..self.rows {
+            if Some(r) == skip {
+                continue;
+            }
+            let mut lead = None;
+            let mut worst = -1.0;
+            for c in 0..self.cols {
+                let i = r * self.cols + c;
+                if !tick.commands.column_open[c] || !self.rest[i].is_finite() {
+                    continue;
+                }
+                let rendered = tick.signals.hot[i] || self.bodies.x[i].abs() > 0.25 * self.settings.tolerance_m;
+                let miss = (self.desired(i).0 - self.smoothed[i]).abs();
+                if rendered && miss > worst {
+                    worst = miss;
+                    lead = Some(i);
+                }
+            }
+            let Some(i) = lead else { continue };
+            // Tracked on the smoothed heights: single quantised samples would dither the valve.
+            let y = self.smoothed[i];
+            let (duty, shown) = if thesis && tick.signals.hot[i] {
+                self.thesis_duty(i, y, tick.signals.velocity[i])
+            } else {
+                let (y_d, v_d) = self.desired(i);
+                (self.track_duty(i, y_d, v_d, y), y_d)
+            };
+            tick.commands.row_duty[r] = duty;
+            tick.channels.get_mut(self.target_channel)[i] = shown;
+        }
+    }
+
+    /// Shaping: a quick push frees a set pin, a still pin takes its height.
+    fn shape(&mut self, signals: &mut Signals, still_speed: f64, hold_s: f64, push_speed: f64, rest_m: f64) {
+        let dt = self.settings.dt;
+        let tolerance = self.settings.tolerance_m;
+        for i in 0..self.rest.len() {
+            if !signals.hot[i] || !self.rest[i].is_finite() {
+                continue;
+            }
+            let v = self.rate[i];
+            match self.shaping[i] {
+                Shaping::Set => {
+                    // Freed by a quick push that also took it clearly below its rest height,
+                    // not by the pin settling into the finger's force just after it was set.
+                    self.still_s[i] += dt;
+                    let pushed = v < -push_speed && self.rest[i] - self.smoothed[i] > 2.0 * tolerance;
+                    if pushed && self.still_s[i] > SET_REFRACTORY_S {
+                        self.shaping[i] = Shaping::Compliant;
+                        self.still_s[i] = 0.0;
+                        // Keep the pin where it is: the body takes up the jump in rest height.
+                        self.bodies.x[i] += rest_m - self.rest[i];
+                        self.rest[i] = rest_m;
+                    }
+                }
+                Shaping::Compliant => {
+                    // Held still: the smoothed height stays within a band of the speed over
+                    // `STILL_WINDOW_S` (a fingertip trembles; the quantised reading toggles).
+                    if (self.smoothed[i] - self.anchor[i]).abs() > still_speed * STILL_WINDOW_S {
+                        self.anchor[i] = self.smoothed[i];
+                        self.still_s[i] = 0.0;
+                    } else {
+                        self.still_s[i] += dt;
+                    }
+                    if self.still_s[i] >= hold_s && self.bodies.x[i].abs() > tolerance {
+                        self.rest[i] = self.smoothed[i].clamp(0.0, self.settings.stroke_m);
+                        self.bodies.x[i] = 0.0;
+                        self.bodies.v[i] = 0.0;
+                        self.shaping[i] = Shaping::Set;
+                        self.still_s[i] = 0.0;
+                    }
+                }
+            }
+        }
+    }
+
+    /// Impedance: the deepest hot pin's row opens to the line, whose pressure renders the
+    /// stiffness. Returns that row.
+    #[allow(clippy::too_many_arguments)]
+    fn impedance(
+        &mut self,
+        tick: &mut Tick<'_>,
+        stiffness: f64,
+        damping: f64,
+        filter_hz: f64,
+        thesis_law: bool,
+        passivity: bool,
+        max_pressure_pa: f64,
+    ) -> Option<usize> {
+        let dt = self.settings.dt;
+        let mut lead = None;
+        let mut deepest = f64::NEG_INFINITY;
+        for i in 0..self.rest.len() {
+            if tick.signals.hot[i] && self.rest[i].is_finite() {
+                let depth = self.rest[i] - self.smoothed[i];
+                if depth > deepest {
+                    deepest = depth;
+                    lead = Some(i);
+                }
+            }
+        }
+        let i = lead?;
+        let depth = deepest.max(0.0);
+        let sink_speed = -tick.signals.velocity[i];
+        let p_max = max_pressure_pa.min(self.pump_pa).max(self.holding_pa);
+        let raw = self.holding_pa + (stiffness * depth + damping * sink_speed.max(0.0)) / self.bottom_area;
+        let raw = raw.clamp(self.holding_pa, p_max);
+        // Second-order (two equal first-order) low-pass on the request, as the thesis did.
+        let a = 1.0 - (-2.0 * std::f64::consts::PI * filter_hz * dt).exp();
+        if !self.pressure_filter[0].is_finite() {
+            self.pressure_filter = [raw; 2];
+        }
+        self.pressure_filter[0] += a * (raw - self.pressure_filter[0]);
+        self.pressure_filter[1] += a * (self.pressure_filter[0] - self.pressure_filter[1]);
+        tick.signals.supply_request_pa = self.pressure_filter[1];
+        tick.signals.supply_request_thesis = thesis_law;
+        let r = i / self.cols;
+        let duty = if depth > 0.5 * self.settings.tolerance_m {
+            let throttle = if passivity {
+                let line = tick.signals.line_pressure_pa;
+                let rendered = if line.is_finite() {
+                    line * self.bottom_area - self.top_load_n
+                } else {
+                    0.0
+                };
+                let alpha = self.passivity[i].observe(rendered, sink_speed, dt);
+                VALVE_DAMPING / (VALVE_DAMPING + alpha)
+            } else {
+                1.0
+            };
+            self.settings.duty_limit * throttle
+        } else {
+            self.track_duty(i, self.rest[i], 0.0, self.smoothed[i])
+        };
+        tick.commands.row_duty[r] = duty;
+        tick.channels.get_mut(self.target_channel)[i] = self.rest[i];
+        Some(r)
+    }
+}
+
+impl Stage for HapticStage {
+    type Command = HapticCommand;
+
+    fn name(&self) -> &'static str {
+        "haptic"
+    }
+
+    fn accept(&mut self, command: &HapticCommand) -> Result<(), Rejected> {
+        match *command {
+            HapticCommand::SetMode(mode) => {
+                mode.check(self.settings.stroke_m)?;
+                self.mode = mode;
+                self.end_episode();
+            }
+            HapticCommand::SetMaterial { region, material } => {
+                material.check()?;
+                let fits = |start: usize, len: usize, of: usize| len > 0 && start < of && len <= of - start;
+                if !fits(region.row, region.rows, self.rows) {
+                    return Err(Rejected::OutOfBounds {
+                        index: region.row + region.rows,
+                        len: self.rows,
+                    });
+                }
+                if !fits(region.col, region.cols, self.cols) {
+                    return Err(Rejected::OutOfBounds {
+                        index: region.col + region.cols,
+                        len: self.cols,
+                    });
+                }
+                for r in region.row..region.row + region.rows {
+                    for c in region.col..region.col + region.cols {
+                        self.material[r * self.cols + c] = material;
+                    }
+                }
+                self.end_episode();
+            }
+        }
+        Ok(())
+    }
+
+    fn on_event(&mut self, _event: LoopEvent) {
+        self.end_episode();
+    }
+
+    fn update(&mut self, tick: &mut Tick<'_>) {
+        tick.signals.supply_request_pa = f64::NAN;
+        tick.signals.moulded_target.fill(f64::NAN);
+        tick.channels.get_mut(self.target_channel).fill(f64::NAN);
+        let touched = tick.signals.hot.iter().any(|&h| h);
+        if self.mode == ModeSpec::Rigid || !touched || !tick.signals.valves_owned {
+            if self.episode {
+                self.end_episode();
+            }
+            tick.channels.get_mut(self.force_channel).fill(0.0);
+            return;
+        }
+        if !self.episode {
+            self.begin_episode(tick.signals, &tick.sensors.heights_m);
+        }
+        let dt = self.settings.dt;
+        // A freed pin in shaping is soft: the estimate's noise over its stiffness would wander
+        // it, so its force is filtered harder.
+        let cutoff = if matches!(self.mode, ModeSpec::Shaping { .. }) {
+            SHAPING_FORCE_FILTER_HZ
+        } else {
+            FORCE_FILTER_HZ
+        };
+        let a = 1.0 - (-2.0 * std::f64::consts::PI * cutoff * dt).exp();
+        for i in 0..self.force.len() {
+            let signals = &*tick.signals;
+            // On an end stop the estimate is not valid: the push is taken as unchanged.
+            if signals.hot[i] && !signals.force_valid[i] {
+                continue;
+            }
+            let raw = if signals.hot[i] && signals.force[i] > FORCE_DEAD_ZONE_N {
+                signals.force[i]
+            } else {
+                0.0
+            };
+            self.force[i] += a * (raw - self.force[i]);
+        }
+        for i in 0..self.smoothed.len() {
+            let step = 0.1 * (tick.sensors.heights_m[i] - self.smoothed[i]);
+            self.smoothed[i] += step;
+            self.rate[i] += 0.05 * (step / dt - self.rate[i]);
+        }
+        tick.channels.get_mut(self.force_channel).copy_from_slice(&self.force);
+        match self.mode {
+            ModeSpec::Rigid => {}
+            ModeSpec::Admittance {
+                mass_kg,
+                thesis_scheme,
+                passivity,
+            } => {
+                self.integrate(mass_kg, passivity, &tick.signals.velocity);
+                self.drive_rows(tick, None, thesis_scheme);
+            }
+            ModeSpec::Impedance {
+                stiffness,
+                damping,
+                filter_hz,
+                thesis_law,
+                passivity,
+                max_pressure_pa,
+            } => {
+                self.integrate(SHAPING_MASS, false, &tick.signals.velocity);
+                let row = self.impedance(
+                    tick,
+                    stiffness,
+                    damping,
+                    filter_hz,
+                    thesis_law,
+                    passivity,
+                    max_pressure_pa,
+                );
+                self.drive_rows(tick, row, false);
+            }
+            ModeSpec::Shaping {
+                still_speed,
+                hold_s,
+                push_speed,
+                rest_m,
+                ..
+            } => {
+                self.shape(tick.signals, still_speed, hold_s, push_speed, rest_m);
+                self.integrate(SHAPING_MASS, false, &tick.signals.velocity);
+                self.drive_rows(tick, None, false);
+            }
+        }
+        let targets = &tick.signals.display_target;
+        for (moulded, (&rest, &shown)) in tick
+            .signals
+            .moulded_target
+            .iter_mut()
+            .zip(self.rest.iter().zip(targets))
+        {
+            if rest.is_finite() && (rest - shown).abs() > 1e-7 {
+                *moulded = rest;
+            }
+        }
+    }
+}

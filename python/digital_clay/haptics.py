@@ -1,0 +1,53 @@
+"""The haptic modes and materials: what a touched pin renders.
+
+The catalog comes from the Rust core (one table for the checks, this API, the server and the
+UI): every mode and material with its parameters, units (SI; flags are 0/1), defaults and
+allowed ranges. :meth:`digital_clay.Device.set_mode` and :meth:`~digital_clay.Device.set_material`
+take the parameters by name.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+from . import _core
+
+_CATALOG = json.loads(_core.haptic_catalog())
+
+#: Mode name → ``{"doc", "params": [{"name", "unit", "default", "min", "max", "doc"}]}``.
+MODES: dict[str, dict] = {k["name"]: k for k in _CATALOG["modes"]}
+#: Material name → the same.
+MATERIALS: dict[str, dict] = {k["name"]: k for k in _CATALOG["materials"]}
+
+
+def parameter_values(kind: str, table: dict[str, dict], name: str, params: dict) -> list[float]:
+    """The values of ``name``'s parameters in the catalog's order, ``params`` over the
+    defaults (booleans as 0/1). Unknown names raise ``ValueError``/``TypeError`` saying what is
+    allowed; the ranges are checked by the core, which names the parameter and its range."""
+    if name not in table:
+        raise ValueError(f"unknown {kind} {name!r}; {kind}s: {', '.join(table)}")
+    spec = table[name]["params"]
+    allowed = [p["name"] for p in spec]
+    unknown = sorted(set(params) - set(allowed))
+    if unknown:
+        raise TypeError(f"{kind} {name!r} takes {allowed or 'no parameters'}; got unexpected {unknown}")
+    values = []
+    for p in spec:
+        v = params.get(p["name"], p["default"])
+        if isinstance(v, bool):
+            v = 1.0 if v else 0.0
+        try:
+            v = float(v)
+        except (TypeError, ValueError):
+            raise ValueError(f"{kind} {name!r}: {p['name']} must be a number ({p['unit']}), got {v!r}") from None
+        if not math.isfinite(v):
+            raise ValueError(f"{kind} {name!r}: {p['name']} = {v} is not allowed; it must be finite and in "
+                             f"[{p['min']}, {p['max']}] {p['unit']}")
+        values.append(v)
+    return values
+
+
+def named(table: dict[str, dict], name: str, values: list[float]) -> dict:
+    """``{parameter: value}`` for ``values`` in the catalog's order (flags as bools)."""
+    return {p["name"]: (bool(v) if p["unit"] == "flag" else v) for p, v in zip(table[name]["params"], values)}
