@@ -84,3 +84,32 @@ def test_reproduce_ch6(tmp_path):
     assert len(metrics["robustness"]) == 10 and "Robustness" in report
     assert metrics["ripple"]["with damper"]["true_ripple_psi"] < metrics["ripple"]["without damper"]["true_ripple_psi"]
     assert metrics["pump_loss"]["reported"]
+
+
+def test_reproduce_ch7_haptics(tmp_path):
+    out = tmp_path / "ch7h"
+    subprocess.run([str(DCLAY), "reproduce", "ch7", "--out", str(out), "--quiet"], check=True, timeout=600)
+    report = (out / "report.md").read_text()
+    metrics = json.loads((out / "metrics.json").read_text())
+    for figure in ("fig7_1_7_3_admittance.png", "fig7_4_7_7_impedance.png", "fig7_materials.png",
+                   "fig7_z_width.png", "fig7_moulding.png"):
+        assert (out / figure).is_file() and figure in report
+    assert (out / "moulded.stl").stat().st_size > 84
+    # Admittance renders its spring within 15 % where it is held, and ours is the smooth one.
+    for k in ("15_n_per_m", "60_n_per_m"):
+        assert abs(metrics["admittance"][k]["ours"]["secant_n_per_m"] / float(k.split("_")[0]) - 1) < 0.15
+    assert all(r <= 0.25 for r in metrics["admittance_ripple_ratio_ours_to_thesis"].values())
+    # Impedance at 30 N/m (ours, slow) within 15 %; 300 N/m held within 15 % too.
+    assert abs(metrics["impedance_30_n_per_m"]["slow"]["default"]["secant_n_per_m"] / 30 - 1) < 0.15
+    assert abs(metrics["impedance_300_n_per_m"]["secant_n_per_m"] / 300 - 1) < 0.15
+    # Every material and every Z-width case ran; the stiffest stable rendering is at least 300 N/m.
+    assert set(metrics["materials"]) == {"elastic", "viscous", "plastic", "clay", "creep", "buckling"}
+    assert metrics["materials"]["plastic"]["permanent_set_m"] > 1e-3
+    assert metrics["materials"]["elastic"]["permanent_set_m"] < 0.5e-3
+    assert metrics["materials"]["clay"]["neighbours_change_m"] > 1e-3
+    assert metrics["z_width_summary"]["impedance"]["stiffest_stable_n_per_m"] >= 300
+    assert metrics["z_width_summary"]["admittance"]["stiffest_stable_n_per_m"] >= 300
+    # The moulded cross: every touched pin kept a dent, the rest stayed.
+    assert all(d > 2e-3 for d in metrics["moulding"]["dent_depth_m"].values())
+    assert metrics["moulding"]["untouched_max_change_m"] < 1e-3
+    assert len(metrics["model_error"]) == 9

@@ -7,7 +7,7 @@ import importlib
 from typing import Callable
 
 #: chapter → module under ``digital_clay.experiments``
-CHAPTERS: dict[str, str] = {name: name.replace("-", "_") for name in ("ch3", "ch4", "ch5", "ch6", "ch7-surface")}
+CHAPTERS: dict[str, str] = {name: name.replace("-", "_") for name in ("ch3", "ch4", "ch5", "ch6", "ch7", "ch7-surface")}
 
 
 def get(chapter: str) -> Callable:

@@ -162,3 +162,87 @@ fn refresh_ticks_allocate_nothing() {
     }
     assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), 0, "refresh ticks allocated");
 }
+
+#[test]
+fn haptic_ticks_allocate_nothing() {
+    use clay_core::haptic::catalog::{MATERIALS, MODES};
+    use clay_core::haptic::material::MaterialSpec;
+    use clay_core::haptic::{HapticCommand, ModeSpec, Region};
+    let file = DeviceFile::gt_5x5();
+    let twin = Twin::new(&file, 3, 3, 5).unwrap();
+    let mut rt = Runtime::new(SimDevice::new(twin), Pipeline::for_device(&file, 3, 3, 1e-3), 1e-3);
+    let sender = rt.sender();
+    rt.recorder_mut().reserve(3 * 4 * 2500);
+    for pin in 0..9 {
+        sender
+            .send(Command::Surface(SurfaceCommand::DisplayTarget { pin, height: 0.02 }))
+            .unwrap();
+    }
+    sender
+        .send(Command::Surface(SurfaceCommand::Refresh {
+            schedule: Schedule::Grouped,
+        }))
+        .unwrap();
+    for _ in 0..1500 {
+        rt.run_virtual(1).unwrap();
+    }
+    let environments = rt.simulated().expect("a simulated device").environment_sender();
+    let defaults = |k: &clay_core::haptic::catalog::Kind| k.params.iter().map(|p| p.default).collect::<Vec<_>>();
+    // Every mode, and under admittance every material, with hands pressing two pins of one
+    // column and one of another (the focus moves), then lifting.
+    let mut runs: Vec<(ModeSpec, MaterialSpec)> = Vec::new();
+    for mode in MODES.iter().skip(1) {
+        let m = ModeSpec::from_values(mode.name, &defaults(mode), file.pin.stroke_m).unwrap();
+        let materials: Vec<_> = if mode.name == "admittance" {
+            MATERIALS.iter().collect()
+        } else {
+            vec![&MATERIALS[0]]
+        };
+        for material in materials {
+            runs.push((
+                m,
+                MaterialSpec::from_values(material.name, &defaults(material)).unwrap(),
+            ));
+        }
+    }
+    for (mode, material) in runs {
+        sender.send(Command::Haptic(HapticCommand::SetMode(mode))).unwrap();
+        let region = Region {
+            row: 0,
+            col: 0,
+            rows: 3,
+            cols: 3,
+        };
+        sender
+            .send(Command::Haptic(HapticCommand::SetMaterial { region, material }))
+            .unwrap();
+        let press = |peak: f64| Environment::Hand {
+            force: Profile::new(vec![0.0, 0.3, 1.2, 1.5], vec![0.0, peak, peak, -0.5]).unwrap(),
+            start: 0.0,
+            mass: 0.02,
+            stiffness: 1000.0,
+            damping: 1.5,
+            hand_damping: 1.0,
+            tip: 0.0,
+            tip_rate: 0.0,
+        };
+        let mut hands = vec![
+            (PinCoord { x: 1, y: 0 }, press(0.4)),
+            (PinCoord { x: 1, y: 2 }, press(0.3)),
+            (PinCoord { x: 2, y: 1 }, press(0.6)),
+        ];
+        WATCHING.with(|w| w.set(true));
+        for k in 0..2500 {
+            if k % 200 == 0 {
+                if let Some((pin, hand)) = hands.pop() {
+                    environments.send(pin, hand).unwrap();
+                }
+            }
+            rt.run_virtual(1).unwrap();
+        }
+        WATCHING.with(|w| w.set(false));
+    }
+    assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), 0, "haptic ticks allocated");
+    let twin = rt.simulated().expect("a simulated device").twin();
+    assert!(twin.truth().height_m.iter().all(|h| h.is_finite()));
+}

@@ -62,7 +62,7 @@ pub const MODES: &[Kind] = &[
         name: "admittance",
         doc: "The force estimate drives each pin's material every tick; the row valve tracks it.",
         params: &[
-            p("mass", "kg", 0.02, 0.005, 1.0, "virtual mass of each pin's body"),
+            p("mass", "kg", 0.05, 0.005, 1.0, "virtual mass of each pin's body"),
             flag(
                 "thesis_scheme",
                 "emulate the thesis' sleep-and-hold velocity phases (jerky; the reference)",
@@ -79,10 +79,10 @@ pub const MODES: &[Kind] = &[
             p(
                 "filter_hz",
                 "Hz",
-                5.0,
+                20.0,
                 0.1,
                 100.0,
-                "corner of the pressure request's low-pass",
+                "corner of the pressure request's low-pass (slower adds lag: 5 Hz is unstable past ~100 N/m)",
             ),
             flag(
                 "thesis_law",
@@ -157,7 +157,14 @@ pub const MATERIALS: &[Kind] = &[
         doc: "A spring; coupled to the neighbours, a press dents them too.",
         params: &[
             p("stiffness", "N/m", 60.0, 1e-3, MAX_STIFFNESS, "spring"),
-            p("damping", "N s/m", 1.5, 0.0, MAX_DAMPING, "dashpot"),
+            p(
+                "damping",
+                "N s/m",
+                3.5,
+                0.0,
+                MAX_DAMPING,
+                "dashpot (3.5: critical with the 50 g body)",
+            ),
             p(
                 "coupling",
                 "1",
@@ -172,7 +179,7 @@ pub const MATERIALS: &[Kind] = &[
         name: "viscous",
         doc: "Sinks while pushed and creeps back slowly.",
         params: &[
-            p("damping", "N s/m", 5.0, 0.05, MAX_DAMPING, "dashpot"),
+            p("damping", "N s/m", 60.0, 0.05, MAX_DAMPING, "dashpot"),
             p("stiffness", "N/m", 5.0, 0.0, MAX_STIFFNESS, "weak return spring"),
         ],
     },
@@ -181,9 +188,16 @@ pub const MATERIALS: &[Kind] = &[
         doc: "Elastic up to a yield force, then it flows and keeps the dent.",
         params: &[
             p("stiffness", "N/m", 100.0, 1e-3, MAX_STIFFNESS, "spring below yield"),
-            p("damping", "N s/m", 1.5, 0.0, MAX_DAMPING, "dashpot"),
-            p("yield_force", "N", 0.3, 0.0, 10.0, "force past which it flows"),
-            p("flow_damping", "N s/m", 5.0, 0.1, 1e4, "how slowly it flows past yield"),
+            p("damping", "N s/m", 4.5, 0.0, MAX_DAMPING, "dashpot"),
+            p("yield_force", "N", 0.25, 0.0, 10.0, "force past which it flows"),
+            p(
+                "flow_damping",
+                "N s/m",
+                50.0,
+                0.1,
+                1e4,
+                "how slowly it flows past yield",
+            ),
         ],
     },
     Kind {
@@ -191,9 +205,16 @@ pub const MATERIALS: &[Kind] = &[
         doc: "Plastic, with its volume kept: what is pressed down rises around it.",
         params: &[
             p("stiffness", "N/m", 100.0, 1e-3, MAX_STIFFNESS, "spring below yield"),
-            p("damping", "N s/m", 1.5, 0.0, MAX_DAMPING, "dashpot"),
-            p("yield_force", "N", 0.3, 0.0, 10.0, "force past which it flows"),
-            p("flow_damping", "N s/m", 5.0, 0.1, 1e4, "how slowly it flows past yield"),
+            p("damping", "N s/m", 4.5, 0.0, MAX_DAMPING, "dashpot"),
+            p("yield_force", "N", 0.25, 0.0, 10.0, "force past which it flows"),
+            p(
+                "flow_damping",
+                "N s/m",
+                50.0,
+                0.1,
+                1e4,
+                "how slowly it flows past yield",
+            ),
         ],
     },
     Kind {
@@ -201,7 +222,7 @@ pub const MATERIALS: &[Kind] = &[
         doc: "Gives way more the longer it is held; recovers when let go.",
         params: &[
             p("stiffness", "N/m", 100.0, 1e-3, MAX_STIFFNESS, "instant spring"),
-            p("damping", "N s/m", 1.5, 0.0, MAX_DAMPING, "dashpot"),
+            p("damping", "N s/m", 4.5, 0.0, MAX_DAMPING, "dashpot"),
             p(
                 "creep_stiffness",
                 "N/m",
@@ -218,8 +239,8 @@ pub const MATERIALS: &[Kind] = &[
         doc: "Stiff up to a buckling force, then it snaps through to a softer branch.",
         params: &[
             p("stiffness", "N/m", 200.0, 1e-3, MAX_STIFFNESS, "spring before buckling"),
-            p("damping", "N s/m", 1.5, 0.0, MAX_DAMPING, "dashpot"),
-            p("buckle_force", "N", 0.5, 0.01, 10.0, "force at which it buckles"),
+            p("damping", "N s/m", 6.3, 0.0, MAX_DAMPING, "dashpot"),
+            p("buckle_force", "N", 0.3, 0.01, 10.0, "force at which it buckles"),
             p("collapse", "m", 0.006, 1e-4, 0.05, "travel of the snap"),
             p(
                 "residual_force",

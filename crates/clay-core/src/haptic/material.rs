@@ -250,12 +250,12 @@ pub enum MaterialSpec {
 }
 
 impl Default for MaterialSpec {
-    /// A 60 N/m spring (the thesis' stiffer admittance example, 0.06 N/mm), damped to
-    /// ζ ≈ 0.7 with the default 20 g body.
+    /// A 60 N/m spring (the thesis' stiffer admittance example, 0.06 N/mm), critically damped
+    /// with the default 50 g body.
     fn default() -> Self {
         MaterialSpec::Elastic(Elastic {
             stiffness: 60.0,
-            damping: 1.5,
+            damping: 3.5,
             coupling: 0.0,
         })
     }

@@ -25,9 +25,14 @@
 //! publishes them in [`Signals::moulded_target`] and the surface adopts them; pins it cannot
 //! drive during the touch (neighbours in sealed columns) are refreshed when the touch ends.
 //!
-//! A row channel is one hydraulic node: the open pins of a row share its pressure, so a row
-//! valve renders one pin at a time (the most displaced of its row's rendered pins). Neighbour
-//! coupling is therefore felt along the touched columns, where each row has its own valve.
+//! The matrix drive decides what can be rendered at once. A row channel is one hydraulic node:
+//! every open pin of a row shares its pressure, so with two columns open an active row valve
+//! would move both of its open pins alike. The stage therefore opens one *focus* column — the
+//! column of the most pushed hot pin — and renders each of its pins with that pin's own row
+//! valve; hot pins of other columns stay sealed (the sealed adapter's compliance, rigid-like)
+//! until the focus moves to them (sealing first, for the adapters' switching time). Several
+//! fingers on one column are rendered at once; fingers on different columns take turns.
+//! Neighbour coupling is likewise felt along the focus column.
 //!
 //! Optional time-domain passivity ([`passivity`]): the observer watches the pin's port (force
 //! on it, its velocity) and its damping is applied physically: it slows the admittance body
@@ -130,6 +135,12 @@ pub enum HapticCommand {
 
 /// Cut-off of the force estimate's low-pass before it drives a body, Hz.
 const FORCE_FILTER_HZ: f64 = 20.0;
+/// A push elsewhere must exceed the focus column's by this much to move the focus, N.
+const FOCUS_HYSTERESIS_N: f64 = 0.1;
+/// Time over which a held push fades while its estimate is not valid (an end stop), s.
+const INVALID_FORCE_FADE_S: f64 = 0.5;
+/// Speed of a body above which its pin is driven past the valve's dead band, m/s.
+const MOVING_SPEED: f64 = 2e-3;
 /// The same in shaping, Hz.
 const SHAPING_FORCE_FILTER_HZ: f64 = 4.0;
 /// Force under which a pin counts as not pushed, N (the estimate's noise at rest is ≈0.1 N
@@ -142,14 +153,14 @@ const THESIS_SINK_SPEED: f64 = 5e-3;
 const THESIS_SLEEP_FRACTION: f64 = 0.1;
 /// Fastest speed the thesis' scheme asks, m/s (what the valves give at the duty limit).
 const THESIS_MAX_SPEED: f64 = 0.2;
-/// The window over which a freed pin must move less than `still_speed` times it, s.
+/// The window over which a freed pin's speed is averaged to judge it still, s.
 const STILL_WINDOW_S: f64 = 0.2;
 /// After a pin is set, pushes are not taken as freeing it for this long, s.
 const SET_REFRACTORY_S: f64 = 0.3;
 /// Stiffness of a set pin in shaping, N/m: firm, but a quick push still moves it.
 const SET_STIFFNESS: f64 = 300.0;
 /// Virtual mass of the bodies of the impedance and shaping modes, kg.
-const SHAPING_MASS: f64 = 0.02;
+const SHAPING_MASS: f64 = 0.05;
 /// Largest damping the passivity controller may add to a body, N·s/m.
 const MAX_ADDED_DAMPING: f64 = 20.0;
 /// Equivalent damping of a wide-open row valve for the impedance throttle, N·s/m: adding `α`
@@ -188,9 +199,13 @@ pub struct HapticStage {
     hold_left: Vec<f64>,
     held_speed: Vec<f64>,
     shaping: Vec<Shaping>,
-    /// How long each freed pin has stayed within its still band, s, and the band's centre, m.
+    /// How long each freed pin has been held still, s, and its speed averaged over
+    /// [`STILL_WINDOW_S`], m/s.
     still_s: Vec<f64>,
-    anchor: Vec<f64>,
+    slow_rate: Vec<f64>,
+    /// The column whose pins are rendered, and the time left before it opens, s.
+    focus: Option<usize>,
+    switch_left_s: f64,
     /// The impedance pressure request's two filter states, Pa.
     pressure_filter: [f64; 2],
     /// Pin constants for the impedance force: bottom area m², return force and weight, N.
@@ -232,7 +247,9 @@ impl HapticStage {
             held_speed: vec![0.0; pins],
             shaping: vec![Shaping::Set; pins],
             still_s: vec![0.0; pins],
-            anchor: vec![0.0; pins],
+            slow_rate: vec![0.0; pins],
+            focus: None,
+            switch_left_s: 0.0,
             pressure_filter: [0.0; 2],
             bottom_area: file.pin.bottom_area_m2,
             top_load_n: pin.rest_pressure() * file.pin.bottom_area_m2,
@@ -266,6 +283,8 @@ impl HapticStage {
         self.shaping.fill(Shaping::Set);
         self.still_s.fill(0.0);
         self.pressure_filter = [f64::NAN; 2];
+        self.focus = None;
+        self.switch_left_s = 0.0;
         for p in &mut self.passivity {
             p.reset();
         }
@@ -277,6 +296,7 @@ impl HapticStage {
         self.rest.copy_from_slice(&signals.display_target);
         self.smoothed.copy_from_slice(heights);
         self.rate.fill(0.0);
+        self.slow_rate.fill(0.0);
         // Every pin starts set at the shape, long past its refractory time.
         self.still_s.fill(SET_REFRACTORY_S);
     }
@@ -369,7 +389,9 @@ impl HapticStage {
             let spec = self.material_of(i);
             let m = spec.material();
             let extra = if passivity {
-                self.passivity[i].observe(self.force[i], -velocity[i], dt)
+                let (x, v) = (self.bodies.x[i], self.bodies.v[i]);
+                let stored = 0.5 * m.stiffness() * x * x + 0.5 * mass * v * v;
+                self.passivity[i].observe(self.force[i], -velocity[i], stored, dt)
             } else {
                 0.0
             };
@@ -392,22 +414,23 @@ impl HapticStage {
         (y, -self.bodies.v[i])
     }
 
-    /// Duty that tracks height `y_d` at speed `v_d` for pin `i` at measured height `y`.
+    /// Duty that tracks height `y_d` at speed `v_d` for pin `i` at measured height `y`: P on
+    /// the error plus the speed through the duty line's slope, and the line's dead-band offset
+    /// in the direction of that drive only while the pin is meant to move (a body at rest has a
+    /// speed that flickers about zero; its offset would chatter the valve by twice the offset).
     fn track_duty(&self, i: usize, y_d: f64, v_d: f64, y: f64) -> f64 {
         let s = &self.settings;
         let line = &self.lines[i];
         let error = y_d - y;
-        let feed = line.duty(v_d);
-        let offset = if feed == 0.0 && error.abs() > 0.5 * s.tolerance_m {
-            if error > 0.0 {
-                line.up_offset
-            } else {
-                -line.down_offset
-            }
-        } else {
-            0.0
+        let slope = if v_d > 0.0 { line.up_slope } else { line.down_slope };
+        let drive = s.kp * error + slope * v_d;
+        let moving = v_d.abs() > MOVING_SPEED || error.abs() > 0.5 * s.tolerance_m;
+        let offset = match (moving, drive > 0.0) {
+            (false, _) => 0.0,
+            (true, true) => line.up_offset,
+            (true, false) => -line.down_offset,
         };
-        (feed + s.kp * error + offset).clamp(-s.duty_limit, s.duty_limit)
+        (drive + offset).clamp(-s.duty_limit, s.duty_limit)
     }
 
     /// The thesis' admittance scheme for pin `i`: a velocity phase held for a tenth of
@@ -423,7 +446,10 @@ impl HapticStage {
         let force = self.force[i];
         let displace = (self.rest[i] - force / k).clamp(0.0, self.settings.stroke_m);
         let sink_speed = force / b;
-        if velocity < -THESIS_SINK_SPEED && sink_speed > 0.0 {
+        // As written, the scheme stays in its velocity phase while the pin sinks, which runs
+        // it to the stop under any push; the phase is taken only above `Displace`, which is
+        // what its hold time `Displace/VDesired` is meant for.
+        if velocity < -THESIS_SINK_SPEED && sink_speed > 0.0 && y > displace {
             self.held_speed[i] = -sink_speed.min(THESIS_MAX_SPEED);
             self.hold_left[i] = (THESIS_SLEEP_FRACTION * (displace / sink_speed)).abs().min(0.5);
             (self.lines[i].duty(self.held_speed[i]), displace)
@@ -467,6 +493,51 @@ impl HapticStage {
         }
     }
 
+    /// Open the focus column only (see the module docs: with one row valve per row, only one
+    /// column's pins can each follow their own law at a time). The focus is the column of the
+    /// most pushed hot pin; it moves when another column's push is clearly larger or its own
+    /// has no hot pin left, sealing every column for the adapters' switching time first.
+    /// Returns whether the focus column is open (`false` while switching: valves closed).
+    fn focus_column(&mut self, tick: &mut Tick<'_>) -> bool {
+        let mut best: Option<(usize, f64)> = None;
+        let mut in_focus = f64::NEG_INFINITY;
+        for i in 0..self.force.len() {
+            if !tick.signals.hot[i] {
+                continue;
+            }
+            // The push, with the depth as a tie-break for pins whose estimate is not valid.
+            let push = self.force[i] + (self.rest[i] - self.smoothed[i]).max(0.0);
+            if best.is_none_or(|(_, p)| push > p) {
+                best = Some((i % self.cols, push));
+            }
+            if Some(i % self.cols) == self.focus {
+                in_focus = in_focus.max(push);
+            }
+        }
+        if let Some((column, push)) = best {
+            let keep = self.focus.is_some() && push < in_focus + FOCUS_HYSTERESIS_N;
+            if !keep && self.focus != Some(column) {
+                self.focus = Some(column);
+                self.switch_left_s = self.settings.switching_s;
+            }
+        }
+        tick.commands.column_open.fill(false);
+        if self.switch_left_s > 0.0 {
+            self.switch_left_s -= self.settings.dt;
+            tick.commands.row_duty.fill(0.0);
+            return false;
+        }
+        if let Some(c) = self.focus {
+            tick.commands.column_open[c] = true;
+        }
+        // Rows with no rendered pin keep their valves closed: their pins in the focus column
+        // hold where they are.
+        for r in 0..self.rows {
+            tick.commands.row_duty[r] = 0.0;
+        }
+        true
+    }
+
     /// Shaping: a quick push frees a set pin, a still pin takes its height.
     fn shape(&mut self, signals: &mut Signals, still_speed: f64, hold_s: f64, push_speed: f64, rest_m: f64) {
         let dt = self.settings.dt;
@@ -491,10 +562,10 @@ impl HapticStage {
                     }
                 }
                 Shaping::Compliant => {
-                    // Held still: the smoothed height stays within a band of the speed over
-                    // `STILL_WINDOW_S` (a fingertip trembles; the quantised reading toggles).
-                    if (self.smoothed[i] - self.anchor[i]).abs() > still_speed * STILL_WINDOW_S {
-                        self.anchor[i] = self.smoothed[i];
+                    // Held still: the speed averaged over `STILL_WINDOW_S` stays under the
+                    // threshold (a fingertip trembles; one quantised count is 0.25 mm).
+                    self.slow_rate[i] += dt / STILL_WINDOW_S * (self.rate[i] - self.slow_rate[i]);
+                    if self.slow_rate[i].abs() > still_speed {
                         self.still_s[i] = 0.0;
                     } else {
                         self.still_s[i] += dt;
@@ -528,7 +599,7 @@ impl HapticStage {
         let mut lead = None;
         let mut deepest = f64::NEG_INFINITY;
         for i in 0..self.rest.len() {
-            if tick.signals.hot[i] && self.rest[i].is_finite() {
+            if tick.signals.hot[i] && tick.commands.column_open[i % self.cols] && self.rest[i].is_finite() {
                 let depth = self.rest[i] - self.smoothed[i];
                 if depth > deepest {
                     deepest = depth;
@@ -552,7 +623,10 @@ impl HapticStage {
         tick.signals.supply_request_pa = self.pressure_filter[1];
         tick.signals.supply_request_thesis = thesis_law;
         let r = i / self.cols;
-        let duty = if depth > 0.5 * self.settings.tolerance_m {
+        // The row is open to the line once the pin is pressed below its shape, so that it
+        // feels the line's pressure at every depth; at or above the shape it is held there (the
+        // holding pressure lifts a free pin slowly, and a touch ends only at the shape).
+        let duty = if depth > 0.25 * self.settings.tolerance_m {
             let throttle = if passivity {
                 let line = tick.signals.line_pressure_pa;
                 let rendered = if line.is_finite() {
@@ -560,7 +634,8 @@ impl HapticStage {
                 } else {
                     0.0
                 };
-                let alpha = self.passivity[i].observe(rendered, sink_speed, dt);
+                let stored = 0.5 * stiffness * depth * depth;
+                let alpha = self.passivity[i].observe(rendered, sink_speed, stored, dt);
                 VALVE_DAMPING / (VALVE_DAMPING + alpha)
             } else {
                 1.0
@@ -645,8 +720,10 @@ impl Stage for HapticStage {
         let a = 1.0 - (-2.0 * std::f64::consts::PI * cutoff * dt).exp();
         for i in 0..self.force.len() {
             let signals = &*tick.signals;
-            // On an end stop the estimate is not valid: the push is taken as unchanged.
+            // On an end stop the estimate is not valid: the push is taken to fade slowly, so
+            // that a pin held on the stop stays down and a pin let go there comes back up.
             if signals.hot[i] && !signals.force_valid[i] {
+                self.force[i] *= 1.0 - dt / INVALID_FORCE_FADE_S;
                 continue;
             }
             let raw = if signals.hot[i] && signals.force[i] > FORCE_DEAD_ZONE_N {
@@ -662,6 +739,9 @@ impl Stage for HapticStage {
             self.rate[i] += 0.05 * (step / dt - self.rate[i]);
         }
         tick.channels.get_mut(self.force_channel).copy_from_slice(&self.force);
+        if !self.focus_column(tick) {
+            return;
+        }
         match self.mode {
             ModeSpec::Rigid => {}
             ModeSpec::Admittance {

@@ -8,9 +8,18 @@
 //! admittance target is physical dissipation (a pressure command that arrives late is not,
 //! which is why the observer watches the port, not the command).
 //!
+//! A rendered spring *stores* what the user put in, and gives it back when let go; a plain
+//! observer counts that store as a reserve and lets an oscillation spend it before it acts.
+//! The observer therefore follows the reference energy of the rendering (Ryu et al. 2005):
+//! it acts when the energy put in falls below what the virtual spring and mass hold now.
+//!
 //! Guards: no action below [`MIN_SPEED`] (the quantised, filtered velocity estimate is noise
 //! there and `1/v²` explodes), `α` capped at what the valve can add, and the observer forgets
 //! only the energy it stored, never the energy it owes, after a long calm.
+
+/// Energy the port may owe before the controller acts, J: the sampled sum and the stored
+/// energy differ by a few µJ on a lossless spring (the rectangle rule, the estimates' noise).
+pub const ENERGY_SLACK_J: f64 = 2e-5;
 
 /// Speed under which the controller does not act, m/s (≈ 2 mm/s, a few counts per 100 ms).
 pub const MIN_SPEED: f64 = 2e-3;
@@ -45,17 +54,19 @@ impl PassivityController {
         self.damping = 0.0;
     }
 
-    /// One sample of `dt` s: the user's `force` (N, down) at `velocity` (m/s, down). Returns
-    /// the damping to add for this sample, N·s/m (0 while the port is passive).
-    pub fn observe(&mut self, force: f64, velocity: f64, dt: f64) -> f64 {
-        if !(force.is_finite() && velocity.is_finite()) {
+    /// One sample of `dt` s: the user's `force` (N, down) at `velocity` (m/s, down), with
+    /// `stored_j` J held by the rendering now (½k·x² + ½m·v² of a virtual body; 0 for none).
+    /// Returns the damping to add for this sample, N·s/m (0 while the port is passive).
+    pub fn observe(&mut self, force: f64, velocity: f64, stored_j: f64, dt: f64) -> f64 {
+        if !(force.is_finite() && velocity.is_finite() && stored_j.is_finite()) {
             self.damping = 0.0;
             return 0.0;
         }
         self.energy_j += dt * force * velocity;
         let speed2 = velocity * velocity;
-        self.damping = if self.energy_j < 0.0 && velocity.abs() >= MIN_SPEED {
-            (-self.energy_j / (dt * speed2)).min(self.max_damping)
+        let owed = stored_j.max(0.0) - self.energy_j - ENERGY_SLACK_J;
+        self.damping = if owed > 0.0 && velocity.abs() >= MIN_SPEED {
+            (owed / (dt * speed2)).min(self.max_damping)
         } else {
             0.0
         };
@@ -84,9 +95,9 @@ mod tests {
                 * std::f64::consts::PI
                 * (2.0 * std::f64::consts::PI * t).cos()
                 * (2.0 * std::f64::consts::PI * t).sin().signum();
-            worst = worst.max(pc.observe(k * x, v, dt));
+            worst = worst.max(pc.observe(k * x, v, 0.5 * k * x * x, dt));
         }
-        assert!(worst < 1.0, "a lossless spring needs little damping: {worst}");
+        assert_eq!(worst, 0.0, "a lossless spring needs no damping");
         // The same spring rendered 50 ms late generates energy: the controller acts and
         // keeps the port's energy from going (far) negative.
         let mut pc = PassivityController::new(50.0);
@@ -97,7 +108,7 @@ mod tests {
         let mut acted = false;
         for n in lag..4000 {
             let v = (xs[n] - xs[n - 1]) / dt;
-            acted |= pc.observe(k * xs[n - lag], v, dt) > 0.0;
+            acted |= pc.observe(k * xs[n - lag], v, 0.5 * k * xs[n] * xs[n], dt) > 0.0;
             assert!(pc.damping <= 50.0);
         }
         assert!(acted);
@@ -108,8 +119,8 @@ mod tests {
     fn slow_or_invalid_samples_never_divide_by_a_tiny_speed() {
         let mut pc = PassivityController::new(50.0);
         pc.energy_j = -1.0;
-        assert_eq!(pc.observe(0.0, 1e-5, 1e-3), 0.0);
-        assert_eq!(pc.observe(f64::NAN, 0.1, 1e-3), 0.0);
-        assert!(pc.observe(0.0, 0.01, 1e-3) <= 50.0);
+        assert_eq!(pc.observe(0.0, 1e-5, 0.0, 1e-3), 0.0);
+        assert_eq!(pc.observe(f64::NAN, 0.1, 0.0, 1e-3), 0.0);
+        assert!(pc.observe(0.0, 0.01, 0.0, 1e-3) <= 50.0);
     }
 }

@@ -3,12 +3,12 @@
 //!
 //! A pin that reached its target counts as touched when its smoothed height is more than the
 //! tolerance below the target and, for 5 ticks in a row, either sinking faster than 10 mm/s (a
-//! quick press, seen at once) or pushed down by more than 0.3 N according to the force
+//! quick press, seen at once) or pushed down by more than 0.25 N according to the force
 //! estimate (a press at any speed: a sealed pin sinks into its adapter's compliance, ≈2 mm per
 //! newton, while the leak's drift of a few µm/s carries no force). While a hot area is active,
 //! each row valve serves the most pushed hot pin of its row and holds it at the shape (the
 //! haptic level will shape this response); the area is released when every hot pin has been
-//! back within 70 % of the tolerance, with its force estimate under 0.15 N, for 100 ms.
+//! back within 70 % of the tolerance, with its force estimate under 0.12 N, for 300 ms.
 
 use super::{dead_band_offset, RefreshSettings};
 use crate::cell::feedforward::DutyLine;
@@ -17,10 +17,10 @@ use crate::io::Commands;
 /// Sinking speed that marks a touch, m/s.
 const SINK_RATE: f64 = 0.01;
 /// Force estimate that marks a push, N (pushing down).
-const PUSH_ON_N: f64 = 0.3;
+const PUSH_ON_N: f64 = 0.25;
 /// Force estimate under which a hot pin counts as let go, N: the hysteresis below
 /// [`PUSH_ON_N`] keeps the estimate's noise (±0.1 N at rest) from toggling a touch.
-const PUSH_OFF_N: f64 = 0.15;
+const PUSH_OFF_N: f64 = 0.12;
 /// Ticks a pin must look pushed before it is taken as touched.
 const PUSHED_TICKS: u32 = 5;
 /// How long a hot area must be calm before it is released, s.

@@ -1,0 +1,121 @@
+"""The haptic level through the Python API: modes and materials, their checks, and what a hand
+feels on the twin (thesis ch. 7). The chapter's numbers are in `dclay reproduce ch7`."""
+
+import math
+
+import numpy as np
+import pytest
+
+import digital_clay as dc
+from digital_clay import haptics
+from digital_clay.experiments import ch7
+
+
+def displayed(rows=1, cols=1, height=ch7.REST_M, **kw):
+    dev = dc.Device.simulated(rows=rows, cols=cols, seed=0, **kw)
+    dev.display(np.full((rows, cols), height))
+    dev.run(0.2)
+    return dev
+
+
+def test_the_catalog_lists_every_mode_and_material_with_units_and_ranges():
+    assert set(haptics.MODES) == {"rigid", "admittance", "impedance", "shaping"}
+    assert set(haptics.MATERIALS) == {"elastic", "viscous", "plastic", "clay", "creep", "buckling"}
+    for kind in (*haptics.MODES.values(), *haptics.MATERIALS.values()):
+        assert kind["doc"]
+        for p in kind["params"]:
+            assert p["unit"] and p["min"] <= p["default"] <= p["max"], p
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda d: d.set_mode("fluid"), "unknown mode 'fluid'; modes: rigid, admittance"),
+    (lambda d: d.set_mode("impedance", stiffness=-5.0), "stiffness = -5 is not allowed; it must be finite and in [1, 3000]"),
+    (lambda d: d.set_mode("impedance", stiffness=math.nan), "stiffness = nan is not allowed"),
+    (lambda d: d.set_mode("shaping", rest=0.2), "rest = 0.2 is not allowed; it must be finite and in [0, 0.048]"),
+    (lambda d: d.set_material("plastic", yield_force=50.0), "yield_force = 50 is not allowed"),
+    (lambda d: d.set_material("elastic", region=(4, 0, 2, 1)), "region rows 0..1 x columns 4..6 is not on the 1x5"),
+])
+def test_bad_modes_and_materials_are_refused_and_the_mode_stays(call, message):
+    dev = dc.Device.simulated(rows=1, cols=5)
+    dev.set_mode("admittance", mass=0.1)
+    with pytest.raises(ValueError) as err:
+        call(dev)
+    assert message in str(err.value)
+    assert dev.mode == {"name": "admittance", "params": {"mass": 0.1, "thesis_scheme": False, "passivity": False}}
+    with pytest.raises(TypeError, match="takes .*'stiffness'.*unexpected \\['stifness'\\]"):
+        dev.set_mode("impedance", stifness=3.0)
+
+
+def test_admittance_renders_its_spring_and_lets_go():
+    """A hand pressing 0.6 N on a 60 N/m admittance sinks the pin 10 mm (within 15 %) and the
+    pin comes back to its shape when the hand lifts."""
+    dev = displayed()
+    dev.set_material("elastic", stiffness=60.0)
+    dev.set_mode("admittance")
+    trace = ch7._press(dev, (0, 0), ch7.press_profile(0.6), 6.5)
+    fit = ch7.stiffness_fit(trace)
+    assert abs(fit["secant_n_per_m"] / 60.0 - 1) < 0.15, fit
+    assert np.all(np.isfinite(trace["y"]))
+    assert abs(dev.shape()[0, 0] - ch7.REST_M) <= 0.5e-3
+    assert trace["hot"][-1] == 0, "the touch is released"
+
+
+def test_impedance_renders_through_the_line_and_gives_the_line_back():
+    dev = displayed()
+    dev.set_mode("impedance", stiffness=30.0)
+    trace = ch7._press(dev, (0, 0), ch7.press_profile(0.5, ramp_s=2.0), 7.2)
+    fit = ch7.stiffness_fit(trace, offset_n=ch7.holding_force(dev.params))
+    assert abs(fit["secant_n_per_m"] / 30.0 - 1) < 0.15, fit
+    touched = trace["hot"] > 0.5
+    # While touched the line is regulated between the holding pressure and 23 psi; after the
+    # touch it goes back on its regulator.
+    asked = trace["request"][touched]
+    assert np.nanmin(asked) >= 82.7e3 - 1 and np.nanmax(asked) <= 158.6e3 + 1
+    assert np.isnan(trace["request"][-1])
+
+
+def test_shaping_keeps_a_pin_where_the_hand_held_it_and_the_stl_shows_it(tmp_path):
+    dev = displayed(height=0.020)
+    dev.set_mode("shaping")
+    ch7._press(dev, (0, 0), ch7.mould_profile(0.25), 5.5)
+    kept = dev.shape()[0, 0]
+    assert 0.006 < kept < 0.016, kept
+    dev.run(2.0)
+    assert abs(dev.shape()[0, 0] - kept) <= 0.5e-3, "a moulded pin stays"
+    path = dc.shapes.to_stl(dev.shape(), dev.params["device"]["pin_pitch_m"], tmp_path / "mould.stl")
+    assert path.stat().st_size > 84
+
+
+def test_a_plastic_pin_keeps_a_set_and_clay_gives_its_volume_to_the_neighbours():
+    plastic = ch7.material("plastic")
+    clay = ch7.material("clay")
+    assert plastic["permanent_set_m"] > 2e-3
+    assert abs(plastic["neighbours_change_m"]) < 0.5e-3
+    assert clay["neighbours_change_m"] > 1e-3, "what is pressed down rises around it"
+
+
+def test_with_the_twin_off_the_model_the_force_estimate_stays_within_a_tenth_of_a_newton():
+    """Model error, both ways: the twin's friction, membrane and orifices off by 30 % while
+    the estimator keeps the device file's values."""
+    for key, scale in (("pin.coulomb_friction_n", 1.3), ("pin.membrane_bulk_modulus_pa", 0.7),
+                       ("valve.supply_discharge_coeff", 1.3)):
+        section, name = key.split(".")
+        value = dc.Device.simulated().params[section][name] * scale
+        err = ch7.force_estimate_error({key: value})
+        assert err["sealed"] < 0.1 and err["moving"] < 0.15, (key, err)
+
+
+def test_switching_mode_during_a_touch_ends_it_safely():
+    dev = displayed(rows=2, cols=2)
+    dev.set_material("elastic", stiffness=60.0)
+    dev.set_mode("admittance")
+    dev.set_environment((0, 0), "hand", force=0.5)
+    dev.run(1.0)
+    dev.set_mode("impedance", stiffness=100.0)
+    dev.run(1.0)
+    dev.set_mode("rigid")
+    dev.set_environment((0, 0), "hand", force=-0.5)
+    dev.run(1.5)
+    heights = dev.shape()
+    assert np.all(np.isfinite(heights))
+    assert np.max(np.abs(heights - ch7.REST_M)) <= 0.75e-3
