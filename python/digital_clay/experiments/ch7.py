@@ -148,10 +148,11 @@ def admittance(k: float, thesis_scheme: bool, seed: int = 0, twin_overrides=None
 # --- impedance -------------------------------------------------------------------------------
 
 def impedance(k: float, ramp_s: float, law: str = "default", seed: int = 0, twin_overrides=None,
-              damping: float = 0.0, passivity: bool = False, peak_n: float = 0.5) -> dict:
+              damping: float = 0.0, passivity: bool = False, peak_n: float = 0.5, filter_hz: float = 20.0) -> dict:
     """One press on a pin rendering ``k`` N/m through the supply pressure."""
     dev = _device(seed=seed, twin_overrides=twin_overrides)
-    dev.set_mode("impedance", stiffness=k, damping=damping, thesis_law=(law == "thesis"), passivity=passivity)
+    dev.set_mode("impedance", stiffness=k, damping=damping, thesis_law=(law == "thesis"), passivity=passivity,
+                 filter_hz=filter_hz)
     trace = _press(dev, (0, 0), press_profile(peak_n, ramp_s=ramp_s), 2 * ramp_s + 3.2)
     fit = stiffness_fit(trace, offset_n=holding_force(dev.params))
     contact = trace["hot"] > 0.5
@@ -172,6 +173,42 @@ def pressure_sweep_holds_the_pin(seed: int = 0) -> dict:
             "pressure_ptp_psi": float(np.ptp(rec["true_line_pressure_pa"][500:]) / PSI),
             "t": rec["time_s"] - rec["time_s"][0], "y": rec["true_height_m"][:, 0],
             "p": rec["true_line_pressure_pa"]}
+
+
+def several_fingers(seed: int = 0) -> dict:
+    """Two fingers on one column of a 3×1 (rows 0 and 2), each on its own row valve:
+
+    * impedance at 60 N/m: the deeper pin gets the line's pressure, the other is rendered by
+      admittance at the same stiffness (the line is one for every row);
+    * admittance with two materials: 40 N/m on the top pin, 150 N/m on the bottom one.
+
+    Returns each finger's held rendered stiffness."""
+    out = {}
+    for label in ("impedance 60 N/m", "admittance 40 / 150 N/m"):
+        dev = _device(rows=3, cols=1, seed=seed)
+        if label.startswith("impedance"):
+            dev.set_mode("impedance", stiffness=60.0)
+            wanted = (60.0, 60.0)
+        else:
+            dev.set_material("elastic", region=(0, 0, 1, 1), stiffness=40.0, damping=critical_damping(40.0))
+            dev.set_material("elastic", region=(0, 2, 1, 1), stiffness=150.0, damping=critical_damping(150.0))
+            dev.set_mode("admittance")
+            wanted = (40.0, 150.0)
+        dev.clear_recording()
+        dev.set_environment((0, 0), "hand", force=press_profile(0.5))
+        dev.set_environment((0, 2), "hand", force=press_profile(0.4))
+        dev.run(6.5)
+        rec = dev.recording()
+        fingers = []
+        for pin, k in zip((0, 2), wanted):
+            trace = {"y": rec["true_height_m"][:, pin], "f": rec["contact_force_n"][:, pin],
+                     "hot": rec["hot_area"][:, pin]}
+            offset = holding_force(dev.params) if label.startswith("impedance") and pin == 0 else 0.0
+            fit = stiffness_fit(trace, offset_n=offset)
+            fingers.append({"pin_row": pin, "wanted_n_per_m": k, "held_n_per_m": fit["secant_n_per_m"],
+                            "error_pct": (fit["secant_n_per_m"] / k - 1) * 100})
+        out[label] = fingers
+    return out
 
 
 # --- shaping ---------------------------------------------------------------------------------
@@ -426,6 +463,10 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     imp = {speed: {law: impedance(30.0, ramp, law, seed) for law in ("thesis", "default")}
            for speed, ramp in (("slow", 2.0), ("fast", 0.3))}
     imp_300 = impedance(300.0, 1.5, "default", seed, peak_n=0.5)
+    # Fig. 7.6 and 7.7: the thesis' law under a quick press with the request unfiltered and
+    # through the thesis-like 5 Hz filter.
+    thesis_filters = {f"{hz:g} Hz": impedance(30.0, 0.3, "thesis", seed, filter_hz=hz) for hz in (100.0, 5.0)}
+    fingers = several_fingers(seed)
     bar.update()
     single = shaping_single(seed)
     mould = moulding(folder, seed)
@@ -454,6 +495,8 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
         "admittance_ripple_ratio_ours_to_thesis": ripple_ratio,
         "impedance_30_n_per_m": {s: {law: strip(r) for law, r in v.items()} for s, v in imp.items()},
         "impedance_300_n_per_m": strip(imp_300),
+        "impedance_thesis_law_fast_press_by_filter": {k: strip(r) for k, r in thesis_filters.items()},
+        "several_fingers": fingers,
         "pressure_sweep": {k: v for k, v in sweep.items() if k.endswith(("_m", "_psi"))},
         "shaping_single_moulded_height_m": single["moulded_height_m"],
         "moulding": {k: v for k, v in mould.items() if k != "surface_m"} | {"surface_m": mould["surface_m"]},
@@ -516,6 +559,22 @@ depth), how far the line is from the pressure asked (RMS while touched), the for
                  "line error [psi RMS]", "force ripple [mN RMS]"], imp_rows)}
 
 At 300 N/m (ours): held {_f(imp_300['secant_n_per_m'])} N/m, slope {_f(imp_300['stiffness_n_per_m'])} N/m.
+
+The thesis' law under the quick press, the request unfiltered and low-passed (Fig. 7.6, 7.7):
+{"; ".join(f"{k}: line error {_f(r['pressure_rms_error_pa'] / PSI)} psi RMS, force ripple {_f(r['ripple_n'] * 1e3)} mN" for k, r in thesis_filters.items())}.
+
+### Several fingers
+
+One supply line serves every row, so impedance renders one stiffness at a time: the deepest
+hot pin gets the line, the other fingers of the focus column are rendered by admittance at
+the same stiffness, and materials (admittance) give each region its own. Two fingers on one
+column (rows 0 and 2 of a 3×1):
+
+{markdown_table(["case", "finger (row)", "wanted [N/m]", "held [N/m]", "error [%]"],
+                [[label, f["pin_row"], _f(f["wanted_n_per_m"]), _f(f["held_n_per_m"]), _f(f["error_pct"], 2)]
+                 for label, fs in fingers.items() for f in fs])}
+
+Fingers on different columns take turns: the focus column is the most pushed one's.
 
 ![impedance]({figures[1].name})
 

@@ -206,6 +206,8 @@ pub struct HapticStage {
     /// The column whose pins are rendered, and the time left before it opens, s.
     focus: Option<usize>,
     switch_left_s: f64,
+    /// The pin the line's pressure renders in impedance.
+    impedance_lead: Option<usize>,
     /// The impedance pressure request's two filter states, Pa.
     pressure_filter: [f64; 2],
     /// Pin constants for the impedance force: bottom area m², return force and weight, N.
@@ -250,6 +252,7 @@ impl HapticStage {
             slow_rate: vec![0.0; pins],
             focus: None,
             switch_left_s: 0.0,
+            impedance_lead: None,
             pressure_filter: [0.0; 2],
             bottom_area: file.pin.bottom_area_m2,
             top_load_n: pin.rest_pressure() * file.pin.bottom_area_m2,
@@ -285,6 +288,7 @@ impl HapticStage {
         self.pressure_filter = [f64::NAN; 2];
         self.focus = None;
         self.switch_left_s = 0.0;
+        self.impedance_lead = None;
         for p in &mut self.passivity {
             p.reset();
         }
@@ -607,8 +611,17 @@ impl HapticStage {
                 }
             }
         }
+        // The line stays with the finger it renders for as long as that pin is touched:
+        // moving the line between fingers would shake both.
+        let lead = match self.impedance_lead {
+            Some(current) if tick.signals.hot[current] && tick.commands.column_open[current % self.cols] => {
+                Some(current)
+            }
+            _ => lead,
+        };
+        self.impedance_lead = lead;
         let i = lead?;
-        let depth = deepest.max(0.0);
+        let depth = (self.rest[i] - self.smoothed[i]).max(0.0);
         let sink_speed = -tick.signals.velocity[i];
         let p_max = max_pressure_pa.min(self.pump_pa).max(self.holding_pa);
         let raw = self.holding_pa + (stiffness * depth + damping * sink_speed.max(0.0)) / self.bottom_area;
