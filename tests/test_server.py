@@ -303,8 +303,8 @@ def test_modes_and_materials(client):
     r = client.put("/api/mode", json={"mode": "levitate"})
     assert r.status_code == 400 and "display, off" in r.json()["message"]
     r = client.put("/api/material", json={"material": "jelly"})
-    assert r.status_code == 400 and "rigid" in r.json()["message"]
-    assert client.put("/api/material", json={"material": "rigid"}).status_code == 200
+    assert r.status_code == 400 and "elastic, viscous" in r.json()["message"]
+    assert client.put("/api/material", json={"material": "elastic"}).status_code == 200
     assert client.put("/api/mode", json={"mode": "display"}).status_code == 200
 
 

@@ -35,7 +35,7 @@ from fastapi.exception_handlers import request_validation_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel, Field, ValidationError
 
 from . import protocol as p
 from .service import DeviceService, RequestError
@@ -190,10 +190,12 @@ class StateResponse(BaseModel):
     """The device and what it is doing."""
 
     device: p.DeviceInfo
-    modes: list[p.Choice]
-    materials: list[p.Choice]
-    mode: str
-    material: str
+    modes: list[p.Choice] = Field(..., description="The surface's modes")
+    haptic_modes: list[p.HapticChoice] = Field(..., description="The haptic modes, with their parameters (SI)")
+    materials: list[p.HapticChoice] = Field(..., description="The materials, with their parameters (SI)")
+    mode: str = Field(..., description="The surface's mode: display or off")
+    haptic: p.HapticState = Field(..., description="The haptic mode in force and the surface's materials")
+    material: str = Field(..., description="The material last given")
     shape_mm: list[float]
     supply: p.SupplyState
     loop: p.LoopHealth
@@ -227,6 +229,10 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
         if request.url.path == "/api/supply":
             return JSONResponse({"error": "invalid", "message": f"{_validation_message(exc)}; {_supply_usage(service)}"},
                                 status_code=400)
+        usage = _haptic_usage(request.url.path)
+        if usage:
+            return JSONResponse({"error": "invalid", "message": f"{_validation_message(exc)}; {usage}"},
+                                status_code=400)
         return await request_validation_exception_handler(request, exc)
 
     @app.exception_handler(_BodyTooLarge)
@@ -235,8 +241,9 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
 
     @app.get("/api/state", response_model=StateResponse, summary="The device, its modes and what it shows")
     async def state():
-        return StateResponse(device=service.info, modes=service.modes(), materials=service.materials(),
-                             mode=service.mode, material=service.material,
+        return StateResponse(device=service.info, modes=service.modes(), haptic_modes=service.haptic_modes(),
+                             materials=service.materials(), mode=service.mode, haptic=service.haptic_state(),
+                             material=service.material,
                              shape_mm=(service.shape_m.ravel() * 1e3).round(4).tolist(), supply=service.supply_state(),
                              loop=service.loop_health())
 
@@ -303,13 +310,30 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
     async def post_stop():
         return Ack(result=service.stop_all())
 
-    @app.put("/api/mode", response_model=Ack, summary="Switch mode")
+    @app.put("/api/mode", response_model=Ack, summary="Switch the surface's mode (display or off)")
     async def put_mode(body: p.ModeBody):
         return Ack(result=service.set_mode(body.mode))
 
-    @app.put("/api/material", response_model=Ack, summary="Choose the material")
+    @app.get("/api/haptic", response_model=p.HapticInfo,
+             summary="The haptic modes and materials with their parameters (SI), and those in force")
+    async def get_haptic():
+        return service.haptic_info()
+
+    @app.put("/api/haptic", response_model=Ack,
+             summary="Choose the haptic mode with its parameters (SI, by name; the rest at their defaults)",
+             responses={400: {"description": "Unknown mode or parameter, a value not finite or out of its range, "
+                                             "or a malformed body; the mode in force stays"}})
+    async def put_haptic(body: p.HapticBody):
+        return Ack(result=service.set_haptic_mode(body.mode, body.params))
+
+    @app.put("/api/material", response_model=Ack,
+             summary="Give a material with its parameters (SI) to the whole surface or a region of pins",
+             responses={400: {"description": "Unknown material or parameter, a value not finite or out of its "
+                                             "range, a region off the device, or a malformed body; nothing "
+                                             "changes"}})
     async def put_material(body: p.MaterialBody):
-        return Ack(result=service.set_material(body.material))
+        region = None if body.region is None else body.region.model_dump()
+        return Ack(result=service.set_material(body.material, body.params, region))
 
     @app.get("/api/supply", response_model=p.SupplyState,
              summary="The supply line: pressure, setpoint and controller (psi), pump lost, what a setpoint may be")
@@ -328,11 +352,13 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
     async def delete_supply():
         return Ack(result=service.release_supply())
 
-    @app.post("/api/finger", response_model=Ack, summary="Press the simulated fingertip on a pin")
+    @app.post("/api/finger", response_model=Ack,
+              summary="Press the simulated fingertip on a pin, to a depth (depth_mm) or with a force (force_n)")
     async def post_finger(body: p.PressBody):
-        return Ack(result=service.press(body.x, body.y, body.depth_mm, body.radius_pins))
+        return Ack(result=service.press(body.x, body.y, body.depth_mm, body.radius_pins, body.force_n))
 
-    @app.delete("/api/finger", response_model=Ack, summary="Lift the simulated fingertip")
+    @app.delete("/api/finger", response_model=Ack,
+                summary="Lift the simulated fingertip (a force press lifts with a negative force, then frees the pins)")
     async def delete_finger():
         return Ack(result=service.release())
 
@@ -397,6 +423,20 @@ def _supply_usage(service: DeviceService) -> str:
             f'{" or ".join(names)}}}')
 
 
+def _haptic_usage(path_or_type: str) -> str | None:
+    """What a haptic mode or material body takes (for a malformed one), or None for others."""
+    from .. import haptics
+
+    if path_or_type in ("/api/haptic", "haptic"):
+        return (f'send {{"mode": one of {", ".join(haptics.MODES)}, "params": {{name: value in SI units, flags '
+                'true/false}}}}; GET /api/haptic lists each mode\'s parameters with their units and ranges')
+    if path_or_type in ("/api/material", "material"):
+        return (f'send {{"material": one of {", ".join(haptics.MATERIALS)}, "params": {{name: value in SI units}}, '
+                '"region": {"x", "y", "width", "height"} in pins (the whole surface if omitted)}; GET /api/haptic '
+                'lists each material\'s parameters with their units and ranges')
+    return None
+
+
 async def _session(ws: WebSocket, service: DeviceService) -> None:
     """One WebSocket client: telemetry out at its rate, commands in, errors as frames."""
     await ws.accept()
@@ -422,7 +462,8 @@ async def _session(ws: WebSocket, service: DeviceService) -> None:
             due = max(due + 1.0 / subscription["rate_hz"], loop.time())
             await asyncio.sleep(due - loop.time())
 
-    await send(p.HelloFrame(device=service.info, modes=service.modes(), materials=service.materials(),
+    await send(p.HelloFrame(device=service.info, modes=service.modes(), haptic_modes=service.haptic_modes(),
+                            materials=service.materials(),
                             observers=service.observers, primitives=service.primitives(),
                             supply=service.supply_spec(), limits=p.Limits()))
     streamer = asyncio.create_task(stream())
@@ -454,6 +495,8 @@ async def _session(ws: WebSocket, service: DeviceService) -> None:
                 message = _validation_message(e)
                 if isinstance(data, dict) and data.get("type") == "supply":
                     message = f"{message}; {_supply_usage(service)}"
+                elif isinstance(data, dict) and _haptic_usage(str(data.get("type"))):
+                    message = f"{message}; {_haptic_usage(str(data.get('type')))}"
                 await send(p.ErrorFrame(id=ref, error="invalid", message=message))
                 continue
             try:
@@ -484,10 +527,13 @@ async def _dispatch(command, service: DeviceService, subscription: dict) -> dict
         return service.primitive(command.name, command.params, command.schedule)
     if isinstance(command, p.ModeMessage):
         return service.set_mode(command.mode)
+    if isinstance(command, p.HapticMessage):
+        return service.set_haptic_mode(command.mode, command.params)
     if isinstance(command, p.MaterialMessage):
-        return service.set_material(command.material)
+        region = None if command.region is None else command.region.model_dump()
+        return service.set_material(command.material, command.params, region)
     if isinstance(command, p.PressMessage):
-        return service.press(command.x, command.y, command.depth_mm, command.radius_pins)
+        return service.press(command.x, command.y, command.depth_mm, command.radius_pins, command.force_n)
     if isinstance(command, p.ReleaseMessage):
         return service.release()
     if isinstance(command, p.StopMessage):

@@ -16,7 +16,7 @@ import json
 from pathlib import Path
 from typing import Annotated, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, TypeAdapter
 
 #: Version of the message set; a client can refuse a server it does not understand.
 PROTOCOL_VERSION = 1
@@ -35,6 +35,12 @@ RATE_PER_S = 100.0
 RATE_BURST = 200.0
 #: Telemetry rates a client may ask for, Hz.
 MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 60.0
+#: Deepest fingertip travel of a depth press, mm, and the largest push of a force press, N.
+MAX_PRESS_DEPTH_MM = 20.0
+MAX_PRESS_FORCE_N = 3.0
+
+#: A haptic parameter's value: a number in the catalog's SI unit, or true/false for a flag.
+HapticValue = Union[StrictFloat, StrictBool]
 
 SCHEMA_PATH = Path(__file__).with_name("websocket.schema.json")
 
@@ -77,24 +83,56 @@ class PinHeightBody(_Message):
 
 
 class ModeBody(_Message):
-    """The device's mode (see ``GET /api/state`` for the modes this device has)."""
+    """The surface's mode: ``display`` (show and hold the shape) or ``off`` (the safe state); see
+    ``GET /api/state``. How a touched pin answers a finger is the haptic mode (HapticBody)."""
 
     mode: str
 
 
-class MaterialBody(_Message):
-    """What the surface feels like under a finger (see ``GET /api/state`` for the materials)."""
+class HapticBody(_Message):
+    """The haptic mode: how touched pins answer a finger (``hello.haptic_modes`` or
+    ``GET /api/haptic`` list the modes with their parameters, units, defaults and ranges)."""
 
-    material: str
+    mode: str = Field(..., description="rigid, admittance, impedance or shaping")
+    params: dict[str, HapticValue] = Field(default_factory=dict, description=(
+        "The mode's parameters by name, in SI units as the catalog lists them (m, m/s, s, kg, N/m, N s/m, Pa, "
+        "Hz); flags as true/false. Parameters left out take their defaults"))
+
+
+class RegionBody(BaseModel):
+    """A rectangle of pins: columns x … x + width − 1, rows y … y + height − 1."""
+
+    model_config = ConfigDict(extra="forbid")
+    x: int = Field(..., description="First column")
+    y: int = Field(..., description="First row")
+    width: int = Field(..., description="Columns, at least 1")
+    height: int = Field(..., description="Rows, at least 1")
+
+
+class MaterialBody(_Message):
+    """What pins feel like under a finger, rendered by the haptic mode ``admittance``
+    (``hello.materials`` or ``GET /api/haptic`` list the materials with their parameters)."""
+
+    material: str = Field(..., description="elastic, viscous, plastic, clay, creep or buckling")
+    params: dict[str, HapticValue] = Field(default_factory=dict, description=(
+        "The material's parameters by name, in SI units as the catalog lists them (N/m, N s/m, N, m, s); "
+        "parameters left out take their defaults"))
+    region: RegionBody | None = Field(None, description="The pins that take it; the whole surface if omitted")
 
 
 class PressBody(_Message):
-    """Press the simulated fingertip on a pin (simulation only)."""
+    """Press the simulated fingertip on a pin (simulation only): to a depth (the fingertip goes
+    where it is told, however hard the pin pushes back) or with a force (a human finger: the
+    hand pushes a fingertip mass through its pad). Give exactly one of ``depth_mm`` and
+    ``force_n``."""
 
     x: int = Field(..., description="Pin column")
     y: int = Field(..., description="Pin row")
-    depth_mm: float = Field(..., description="How far the fingertip goes below the pin's top as it was when "
-                                             "this press began, mm, 0–20")
+    depth_mm: float | None = Field(None, description="How far the fingertip goes below the pin's top as it was "
+                                                     f"when this press began, mm, 0–{MAX_PRESS_DEPTH_MM:g}")
+    force_n: float | None = Field(None, description=f"How hard the finger pushes down, N, 0–{MAX_PRESS_FORCE_N:g}, "
+                                                    "shared by the pins under the fingertip; a release lifts it "
+                                                    "with a negative force, then frees the pins")
     radius_pins: float = Field(0.5, description="Fingertip radius, pins (0.5: one pin)")
 
 
@@ -123,13 +161,19 @@ class PrimitiveMessage(PrimitiveBody):
 
 
 class ModeMessage(ModeBody):
-    """Switch mode."""
+    """Switch the surface's mode."""
 
     type: Literal["mode"]
 
 
+class HapticMessage(HapticBody):
+    """Choose the haptic mode and its parameters (see HapticBody)."""
+
+    type: Literal["haptic"]
+
+
 class MaterialMessage(MaterialBody):
-    """Choose the material."""
+    """Give pins a material (see MaterialBody)."""
 
     type: Literal["material"]
 
@@ -181,9 +225,9 @@ class PingMessage(_Message):
     type: Literal["ping"]
 
 
-ClientMessage = Annotated[Union[DisplayMessage, PrimitiveMessage, ModeMessage, MaterialMessage, PressMessage,
-                                ReleaseMessage, StopMessage, SupplyMessage, SupplyReleaseMessage, SubscribeMessage,
-                                PingMessage],
+ClientMessage = Annotated[Union[DisplayMessage, PrimitiveMessage, ModeMessage, HapticMessage, MaterialMessage,
+                                PressMessage, ReleaseMessage, StopMessage, SupplyMessage, SupplyReleaseMessage,
+                                SubscribeMessage, PingMessage],
                           Field(discriminator="type")]
 client_message = TypeAdapter(ClientMessage)
 
@@ -207,6 +251,58 @@ class Choice(BaseModel):
 
     name: str
     description: str
+
+
+class HapticParamSpec(BaseModel):
+    """One parameter of a haptic mode or material, from the core's catalog (SI)."""
+
+    name: str
+    unit: str = Field(..., description="SI unit (m, m/s, s, kg, N, N/m, N s/m, Pa, Hz, 1 for a fraction); flag: "
+                                       "a boolean, true/false")
+    default: float
+    min: float
+    max: float
+    doc: str = Field(..., description="What it does")
+
+
+class HapticChoice(Choice):
+    """A haptic mode or a material, with its parameters."""
+
+    params: list[HapticParamSpec]
+
+
+class Region(BaseModel):
+    """A rectangle of pins: columns x … x + width − 1, rows y … y + height − 1."""
+
+    x: int
+    y: int
+    width: int
+    height: int
+
+
+class MaterialState(BaseModel):
+    """A material given to a region of pins, with all its parameters (SI)."""
+
+    material: str
+    params: dict[str, float | bool]
+    region: Region
+
+
+class HapticState(BaseModel):
+    """The haptic mode in force with all its parameters (SI; flags as booleans), and the materials
+    of the surface: regions in the order they were given, each later one over the earlier ones
+    where they overlap (only regions still felt somewhere are kept)."""
+
+    mode: str
+    params: dict[str, float | bool]
+    regions: list[MaterialState]
+
+
+class HapticInfo(HapticState):
+    """The haptic modes and materials the device has (with their parameters) and those in force."""
+
+    modes: list[HapticChoice]
+    materials: list[HapticChoice]
 
 
 class ParamSpec(BaseModel):
@@ -249,13 +345,16 @@ class SupplyState(SupplySpec):
 
 
 class Limits(BaseModel):
-    """What the server takes: message size (bytes), message rate (1/s) and telemetry rates (Hz)."""
+    """What the server takes: message size (bytes), message rate (1/s), telemetry rates (Hz) and
+    the simulated finger's deepest press (mm) and largest push (N)."""
 
     max_message_bytes: int = MAX_MESSAGE_BYTES
     rate_per_s: float = RATE_PER_S
     rate_burst: float = RATE_BURST
     min_rate_hz: float = MIN_RATE_HZ
     max_rate_hz: float = MAX_RATE_HZ
+    max_press_depth_mm: float = MAX_PRESS_DEPTH_MM
+    max_press_force_n: float = MAX_PRESS_FORCE_N
 
 
 class HelloFrame(BaseModel):
@@ -264,8 +363,10 @@ class HelloFrame(BaseModel):
     type: Literal["hello"] = "hello"
     protocol: int = PROTOCOL_VERSION
     device: DeviceInfo
-    modes: list[Choice]
-    materials: list[Choice]
+    modes: list[Choice] = Field(..., description="The surface's modes: display, off")
+    haptic_modes: list[HapticChoice] = Field(..., description="How touched pins answer a finger, with parameters")
+    materials: list[HapticChoice] = Field(..., description="What pins feel like (in the admittance mode), with "
+                                                           "parameters")
     observers: list[str] = Field(..., description="Force observers a subscription may choose")
     primitives: list[PrimitiveSpec] = Field(default_factory=list, description="Library shapes and their options")
     supply: SupplySpec = Field(..., description="The supply-pressure controllers and the setpoints allowed")
@@ -283,6 +384,13 @@ class PinDetail(BaseModel):
     force_n: float = Field(..., description="Force estimate of the subscribed observer, N, pushing down")
     force_valid: bool
     true_force_n: float | None = Field(..., description="The twin's true contact force, N; null on hardware")
+    shape_mm: float = Field(..., description="The pin's height in the shape last displayed, as it was asked for "
+                                             "(a moulded pin's target_mm moves, this does not), mm")
+    haptic_target_mm: float | None = Field(None, description="Height the haptic mode renders the pin at, mm; null "
+                                                             "when it renders none")
+    haptic_force_n: float = Field(0.0, description="Force the haptic mode takes as the finger's (its filtered "
+                                                   "estimate), N, down")
+    material: str = Field("", description="The pin's material")
 
 
 class LoopHealth(BaseModel):
@@ -307,10 +415,13 @@ class LoopHealth(BaseModel):
 
 
 class FingerState(BaseModel):
-    """The simulated fingertip, while it presses."""
+    """The simulated fingertip, while it presses: to a depth or with a force."""
 
     pins: list[list[int]] = Field(..., description="[x, y] of every pin under the fingertip")
-    depth_mm: float
+    depth_mm: float | None = Field(..., description="Fingertip travel asked below the pin's top as it was when "
+                                                    "the press began, mm; null for a force press")
+    force_n: float | None = Field(None, description="The finger's push, N (all pins together); null for a depth "
+                                                    "press")
 
 
 class RecordingState(BaseModel):
@@ -342,10 +453,11 @@ class TelemetryFrame(BaseModel):
                                                            "regulating")
     supply_lost: bool = Field(..., description="The supervisor reports the pump lost: the line is fed but stays "
                                                "under the pressure that holds the pins")
-    busy: bool = Field(..., description="A surface refresh is under way")
+    busy: bool = Field(..., description="A surface refresh is under way (or asked for and not yet taken by the loop)")
     observer: str = Field(..., description="Which force observer force_n comes from")
-    mode: str
-    material: str
+    mode: str = Field(..., description="The surface's mode: display or off")
+    material: str = Field(..., description="The material last given (haptic.regions has every region)")
+    haptic: HapticState
     finger: FingerState | None
     pin: PinDetail
     loop: LoopHealth

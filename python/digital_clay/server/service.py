@@ -9,6 +9,7 @@ server's event-loop thread.
 
 from __future__ import annotations
 
+import asyncio
 import inspect
 import json
 import math
@@ -21,26 +22,28 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import shapes
+from .. import haptics, shapes
 from ..device import Device
 from ..recording import Recording
 from ..units import PSI
-from .protocol import (Choice, DeviceInfo, FingerState, LoopHealth, ParamSpec, PinDetail, PrimitiveSpec,
-                       RecordingState, SupplySpec, SupplyState, TelemetryFrame)
+from .protocol import (MAX_PRESS_DEPTH_MM, MAX_PRESS_FORCE_N, Choice, DeviceInfo, FingerState, HapticChoice,
+                       HapticInfo, HapticParamSpec, HapticState, LoopHealth, MaterialState, ParamSpec, PinDetail,
+                       PrimitiveSpec, RecordingState, Region, SupplySpec, SupplyState, TelemetryFrame)
 
 #: Longest wall-clock run of the server's loop, s.
 RUN_SECONDS = 1e7
 
-#: Modes of the device today. A haptic mode plugs in here with its controller.
+#: The surface's modes. How a touched pin answers a finger is the haptic mode
+#: (:data:`digital_clay.haptics.MODES`), with its materials (:data:`digital_clay.haptics.MATERIALS`).
 MODES = {
-    "display": "Show the shape and hold it: a touched area is held at the shape (hot-area processor)",
+    "display": "Show the shape and hold it: a touched area is rendered by the haptic mode (hot-area processor)",
     "off": "Every valve closed and every column sealed: the pins stay where they are",
 }
-#: Materials today: what a finger feels on the displayed shape.
-MATERIALS = {
-    "rigid": "The surface holds its shape under the finger as far as the pins' hydraulic force allows; "
-             "a harder press pushes it down",
-}
+
+#: A force press's release: the hand lifts with this force (N, up) for this long (s), then the
+#: pins are freed.
+LIFT_FORCE_N = 0.3
+LIFT_S = 0.25
 
 #: What each supply-pressure controller of the device is (:attr:`Device.SUPPLY_CONTROLLERS`).
 SUPPLY_CONTROLLERS = {
@@ -139,6 +142,23 @@ class _Finger:
     pins: list[tuple[int, int]]
     top_m: float
     depth_m: float
+    radius_pins: float = 0.5
+    #: The hand's push (N, all pins together) of a force press; None for a depth press.
+    force_n: float | None = None
+
+
+def _catalog(table: dict[str, dict], stroke_m: float | None = None) -> list[HapticChoice]:
+    """The catalog's entries as the network lists them; heights of a mode (unit m) end at the
+    stroke (``stroke_m``), which the core enforces."""
+    out = []
+    for name, entry in table.items():
+        params = []
+        for q in entry["params"]:
+            high = min(q["max"], stroke_m) if stroke_m is not None and q["unit"] == "m" else q["max"]
+            params.append(HapticParamSpec(name=q["name"], unit=q["unit"], default=q["default"], min=q["min"],
+                                          max=high, doc=q["doc"]))
+        out.append(HapticChoice(name=name, description=entry["doc"], params=params))
+    return out
 
 
 class DeviceService:
@@ -151,9 +171,18 @@ class DeviceService:
         self.device = device
         self.record_limit_s = float(record_limit_s)
         self.mode = "display"
-        self.material = "rigid"
         self.shape_m = np.zeros((device.rows, device.cols))
         self._finger: _Finger | None = None
+        #: Pins lifted by a released force press, and when they are freed (monotonic s).
+        self._lifting: dict[tuple[int, int], float] = {}
+        #: Materials given, in order (the core starts every pin on the default elastic one), and
+        #: the index of the one each pin has.
+        default = haptics.MATERIALS["elastic"]
+        self._regions: list[MaterialState] = [MaterialState(
+            material="elastic", params=haptics.named(haptics.MATERIALS, "elastic", [q["default"] for q in default["params"]]),
+            region=Region(x=0, y=0, width=device.cols, height=device.rows))]
+        self._material_of = np.zeros((device.rows, device.cols), dtype=int)
+        self._refresh_asked_s = -math.inf
         self._recording_since: float | None = None
         self._last_recording: bytes | None = None
         self._last_recording_s = 0.0
@@ -196,6 +225,7 @@ class DeviceService:
 
     def stop(self) -> None:
         """Stop the loop, leaving the device in its safe state."""
+        self._free_lifted(force=True)
         if self.device.running:
             self.device.stop_all()
             time.sleep(5 * self.device.period_s)
@@ -205,17 +235,21 @@ class DeviceService:
 
     @staticmethod
     def modes() -> list[Choice]:
-        """The modes the device has."""
+        """The surface's modes."""
         return [Choice(name=k, description=v) for k, v in MODES.items()]
 
+    def haptic_modes(self) -> list[HapticChoice]:
+        """The haptic modes the device has, with their parameters (SI)."""
+        return _catalog(haptics.MODES, self.device.params["pin"]["stroke_m"])
+
     @staticmethod
-    def materials() -> list[Choice]:
-        """The materials the device has."""
-        return [Choice(name=k, description=v) for k, v in MATERIALS.items()]
+    def materials() -> list[HapticChoice]:
+        """The materials the device has, with their parameters (SI)."""
+        return _catalog(haptics.MATERIALS)
 
     def set_mode(self, mode: str) -> dict:
-        """Switch mode; ``display`` shows the last shape again, ``off`` closes every valve and
-        seals every column (the safe state)."""
+        """Switch the surface's mode; ``display`` shows the last shape again, ``off`` closes every
+        valve and seals every column (the safe state). The haptic mode is kept either way."""
         if mode not in MODES:
             raise RequestError(f"mode {mode!r} is not available; modes: {', '.join(MODES)}")
         self.mode = mode
@@ -224,14 +258,89 @@ class DeviceService:
             self.release_supply()
         else:
             self.device.display(self.shape_m)
+            self._asked_refresh()
         return {"mode": mode}
 
-    def set_material(self, material: str) -> dict:
-        """Choose the material."""
-        if material not in MATERIALS:
-            raise RequestError(f"material {material!r} is not available; materials: {', '.join(MATERIALS)}")
-        self.material = material
-        return {"material": material}
+    # --- the haptic level -------------------------------------------------------------------
+
+    @staticmethod
+    def _values(kind: str, table: dict[str, dict], name: str, params: dict) -> dict:
+        """``params`` checked where the core does not: a flag must be true/false (or 1/0). An
+        unknown name is left for the core to refuse."""
+        if name not in table:
+            return params
+        units = {q["name"]: q["unit"] for q in table[name]["params"]}
+        for key, value in params.items():
+            if units.get(key) == "flag" and not (isinstance(value, bool) or value in (0, 1)):
+                raise RequestError(f"{kind} {name!r}: {key} is a flag: true or false (or 1/0), got {value!r}")
+            if units.get(key) not in (None, "flag") and isinstance(value, bool):
+                raise RequestError(f"{kind} {name!r}: {key} is a number ({units[key]}), got {value!r}")
+        return params
+
+    @staticmethod
+    def _refused(error: Exception, table: dict[str, dict], name: str) -> RequestError:
+        """The core's refusal as a request error, with the unit of the parameter it names."""
+        message = str(error)
+        match = re.search(r":\s*(\w+) = \S+ is not allowed", message)
+        units = {q["name"]: q["unit"] for q in table.get(name, {}).get("params", [])}
+        if match and match.group(1) in units and message.rstrip().endswith("]"):
+            message = f"{message.rstrip()} {units[match.group(1)]}"
+        return RequestError(message)
+
+    def haptic_state(self) -> HapticState:
+        """The haptic mode in force with its parameters, and the materials of the surface."""
+        mode = self.device.mode
+        return HapticState(mode=mode["name"], params=mode["params"], regions=list(self._regions))
+
+    def haptic_info(self) -> HapticInfo:
+        """The haptic catalog and what is in force (see :class:`HapticInfo`)."""
+        return HapticInfo(**self.haptic_state().model_dump(), modes=self.haptic_modes(), materials=self.materials())
+
+    def set_haptic_mode(self, mode: str, params: dict | None = None) -> dict:
+        """Render touches with haptic ``mode`` and its ``params`` (SI by name, flags as bools;
+        the rest at their defaults). A bad name or value is refused with the core's message and
+        the mode in force stays."""
+        params = self._values("haptic mode", haptics.MODES, mode, dict(params or {}))
+        try:
+            self.device.set_mode(mode, **params)
+        except (ValueError, TypeError) as e:
+            raise self._refused(e, haptics.MODES, mode) from None
+        now = self.device.mode
+        return {"mode": now["name"], "params": now["params"]}
+
+    @property
+    def material(self) -> str:
+        """The material last given."""
+        return self._regions[-1].material
+
+    def set_material(self, material: str, params: dict | None = None, region: dict | None = None) -> dict:
+        """Give the pins of ``region`` (``{"x", "y", "width", "height"}`` in pins; the whole
+        surface by default) ``material`` with its ``params`` (SI by name). Refused with the
+        core's message on a bad name or value; nothing changes then."""
+        params = self._values("material", haptics.MATERIALS, material, dict(params or {}))
+        rows, cols = self.device.rows, self.device.cols
+        if region is None:
+            x, y, w, h = 0, 0, cols, rows
+        else:
+            x, y, w, h = (region[k] for k in ("x", "y", "width", "height"))
+            if not (0 <= x < cols and 0 <= y < rows and w >= 1 and h >= 1 and x + w <= cols and y + h <= rows):
+                raise RequestError(f"region x={x}, y={y}, width={w}, height={h} is not on the device: it needs "
+                                   f"0 <= x, x + width <= {cols}, 0 <= y, y + height <= {rows}, width and height "
+                                   "at least 1 (pins)")
+        try:
+            self.device.set_material(material, region=(x, y, w, h), **params)
+        except (ValueError, TypeError) as e:
+            raise self._refused(e, haptics.MATERIALS, material) from None
+        values = haptics.parameter_values("material", haptics.MATERIALS, material, params)
+        given = MaterialState(material=material, params=haptics.named(haptics.MATERIALS, material, values),
+                              region=Region(x=x, y=y, width=w, height=h))
+        self._regions.append(given)
+        self._material_of[y:y + h, x:x + w] = len(self._regions) - 1
+        # Keep only the regions still felt somewhere (at most one per pin).
+        kept = sorted(set(self._material_of.ravel().tolist()))
+        self._regions = [self._regions[k] for k in kept]
+        self._material_of = np.searchsorted(kept, self._material_of)
+        return {"material": material, "params": given.params, "region": given.region.model_dump()}
 
     def stop_all(self) -> dict:
         """Everything to the safe state at once: the finger lifted and the mode ``off`` (every
@@ -263,8 +372,17 @@ class DeviceService:
             result = self.device.display(heights, schedule=schedule, clip=clip)
         except (ValueError, TypeError) as e:
             raise RequestError(str(e)) from None
+        self._asked_refresh()
         self.shape_m = np.array(result["target_m"])
         return {"clipped": result["clipped"], "target_mm": (self.shape_m.ravel() * 1e3).round(4).tolist()}
+
+    def _asked_refresh(self) -> None:
+        """Note that a refresh was queued: until the loop has taken it, telemetry says busy."""
+        self._refresh_asked_s = float(self.device.snapshot()["time_s"])
+
+    def _busy(self, snap: dict) -> bool:
+        """A refresh under way, or queued and not yet taken by the loop (a few ticks)."""
+        return bool(snap["busy"]) or snap["time_s"] < self._refresh_asked_s + 3 * self.device.period_s
 
     def primitives(self) -> list[PrimitiveSpec]:
         """The library shapes and their options with this device's defaults and ranges."""
@@ -443,25 +561,49 @@ class DeviceService:
 
     # --- the simulated finger -----------------------------------------------------------
 
-    def press(self, x: int, y: int, depth_mm: float, radius_pins: float = 0.5) -> dict:
-        """Press the fingertip centred on pin (x, y), ``depth_mm`` below the pin's top as it
-        was when the press began (simulation only)."""
+    def press(self, x: int, y: int, depth_mm: float | None = None, radius_pins: float = 0.5,
+              force_n: float | None = None) -> dict:
+        """Press the fingertip centred on pin (x, y) (simulation only), either ``depth_mm``
+        below the pin's top as it was when the press began (the fingertip goes where it is
+        told), or pushing with ``force_n`` N (a human finger, the twin's ``hand``: a fingertip
+        mass pushed by the hand through its pad; the force is shared by the pins under the
+        fingertip). Pressing the same pin again moves the fingertip or changes the force."""
         if not self.info.simulated:
             raise RequestError("the finger is simulated: there is none on hardware", kind="unavailable")
         self.check_pin(x, y)
-        if not (math.isfinite(depth_mm) and 0.0 <= depth_mm <= 20.0):
-            raise RequestError(f"depth_mm = {depth_mm} must be in [0, 20] mm")
+        if (depth_mm is None) == (force_n is None):
+            raise RequestError(f"a press takes exactly one of depth_mm (fingertip travel, mm, in [0, "
+                               f"{MAX_PRESS_DEPTH_MM:g}]) or force_n (the finger's push, N, in [0, "
+                               f"{MAX_PRESS_FORCE_N:g}])")
+        if depth_mm is not None and not (math.isfinite(depth_mm) and 0.0 <= depth_mm <= MAX_PRESS_DEPTH_MM):
+            raise RequestError(f"depth_mm = {depth_mm} must be in [0, {MAX_PRESS_DEPTH_MM:g}] mm")
+        if force_n is not None and not (math.isfinite(force_n) and 0.0 <= force_n <= MAX_PRESS_FORCE_N):
+            raise RequestError(f"force_n = {force_n} must be in [0, {MAX_PRESS_FORCE_N:g}] N (pushing down)")
         if not (math.isfinite(radius_pins) and 0.0 <= radius_pins <= 3.0):
             raise RequestError(f"radius_pins = {radius_pins} must be in [0, 3]")
-        centre_pins = None
+        self._free_lifted()
+        by_force = force_n is not None
         finger = self._finger
-        if finger is None or finger.pins[0] != (x, y):
-            self.release()
+        if (finger is None or finger.pins[0] != (x, y) or finger.radius_pins != radius_pins
+                or (finger.force_n is not None) != by_force):
+            self.release(lift=finger is not None and finger.force_n is not None and finger.pins[0] != (x, y))
             heights = self.device.snapshot()["heights_m"]
             centre_pins = [(px, py) for py in range(self.device.rows) for px in range(self.device.cols)
                            if (px - x) ** 2 + (py - y) ** 2 <= radius_pins ** 2]
             top = float(max(heights[py, px] for px, py in centre_pins))
-            finger = _Finger(pins=[(x, y)] + [p for p in centre_pins if p != (x, y)], top_m=top, depth_m=0.0)
+            finger = _Finger(pins=[(x, y)] + [p for p in centre_pins if p != (x, y)], top_m=top, depth_m=0.0,
+                             radius_pins=radius_pins)
+        for pin in finger.pins:
+            self._lifting.pop(pin, None)
+        if by_force:
+            # Each change puts a new hand on the pins (its fingertip at rest on them): only a
+            # change of force is sent, so repeated presses do not restart it.
+            if finger.force_n != force_n:
+                for pin in finger.pins:
+                    self.device.set_environment(pin, "hand", force=force_n / len(finger.pins))
+            finger.force_n = float(force_n)
+            self._finger = finger
+            return {"pins": [list(p) for p in finger.pins], "force_n": finger.force_n}
         finger.depth_m = depth_mm * 1e-3
         # The pad starts at the pin top: a positive height keeps the fingertip above the floor.
         height = max(finger.top_m - finger.depth_m, 0.0)
@@ -470,13 +612,34 @@ class DeviceService:
         self._finger = finger
         return {"pins": [list(p) for p in finger.pins], "fingertip_mm": round(height * 1e3, 4)}
 
-    def release(self) -> dict:
-        """Lift the fingertip."""
-        if self._finger is not None:
-            for pin in self._finger.pins:
+    def release(self, lift: bool = True) -> dict:
+        """Lift the fingertip. A force press lifts: the hand pulls up with
+        :data:`LIFT_FORCE_N` for :data:`LIFT_S`, then the pins are freed (``lift=False``: freed
+        at once); a depth press frees its pins at once."""
+        finger, self._finger = self._finger, None
+        if finger is None:
+            return {}
+        if finger.force_n is None or not lift:
+            for pin in finger.pins:
                 self.device.set_environment(pin, "free")
-        self._finger = None
-        return {}
+            return {"freed": [list(p) for p in finger.pins]}
+        due = time.monotonic() + LIFT_S
+        for pin in finger.pins:
+            self.device.set_environment(pin, "hand", force=-LIFT_FORCE_N)
+            self._lifting[pin] = due
+        try:
+            asyncio.get_running_loop().call_later(LIFT_S + 0.01, self._free_lifted)
+        except RuntimeError:
+            pass  # no event loop here: freed by the next press, release or telemetry
+        return {"lifting": [list(p) for p in finger.pins], "free_in_s": LIFT_S}
+
+    def _free_lifted(self, force: bool = False) -> None:
+        """Free the pins whose lift is over (every lifted pin with ``force``)."""
+        now = time.monotonic()
+        for pin, due in list(self._lifting.items()):
+            if force or now >= due:
+                del self._lifting[pin]
+                self.device.set_environment(pin, "free")
 
     # --- recording -------------------------------------------------------------------------
 
@@ -616,6 +779,8 @@ class DeviceService:
         """The device's state now, with the details of ``pin`` and the force estimates of
         ``observer`` (see :attr:`observers`)."""
         self.check_observer(observer)
+        if self._lifting:
+            self._free_lifted()
         snap = self.device.snapshot()
         sig = snap["signals"]
         heights = snap["heights_m"].ravel()
@@ -633,8 +798,12 @@ class DeviceService:
         self._seq += 1
         recording_s = (time.monotonic() - self._recording_since if self._recording_since is not None
                        else self._last_recording_s)
-        finger = (None if self._finger is None else
-                  FingerState(pins=[list(p) for p in self._finger.pins], depth_mm=self._finger.depth_m * 1e3))
+        f = self._finger
+        finger = (None if f is None else
+                  FingerState(pins=[list(p) for p in f.pins], force_n=f.force_n,
+                              depth_mm=None if f.force_n is not None else round(f.depth_m * 1e3, 4)))
+        haptic_target = sig["haptic_target_m"].ravel() if "haptic_target_m" in sig else np.full_like(heights, np.nan)
+        haptic_force = sig["haptic_force_n"].ravel() if "haptic_force_n" in sig else np.zeros_like(heights)
         return TelemetryFrame(
             seq=self._seq,
             time_s=snap["time_s"],
@@ -649,15 +818,20 @@ class DeviceService:
             supply_target_psi=supply_target,
             supply_controller=supply_controller,
             supply_lost=supply_lost,
-            busy=snap["busy"],
+            busy=self._busy(snap),
             observer=observer,
             mode=self.mode,
             material=self.material,
+            haptic=self.haptic_state(),
             finger=finger,
             pin=PinDetail(x=x, y=y, height_mm=round(heights[i] * 1e3, 4), target_mm=_mm_or_none(target[i]),
                           velocity_mm_s=round(float(velocity[i]) * 1e3, 3), force_n=round(float(force[i]), 4),
                           force_valid=bool(valid[i]),
-                          true_force_n=round(float(true_force[i]), 4) if simulated else None),
+                          true_force_n=round(float(true_force[i]), 4) if simulated else None,
+                          shape_mm=round(float(self.shape_m.ravel()[i]) * 1e3, 4),
+                          haptic_target_mm=_mm_or_none(float(haptic_target[i])),
+                          haptic_force_n=round(float(haptic_force[i]), 4),
+                          material=self._regions[self._material_of.ravel()[i]].material),
             loop=self.loop_health(),
             recording=RecordingState(active=self._recording_since is not None, seconds=round(recording_s, 3),
                                      limit_s=self.record_limit_s, available=self._last_recording is not None),
