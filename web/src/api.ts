@@ -30,6 +30,35 @@ export interface PrimitiveSpec {
   params: ParamSpec[];
 }
 
+/** One parameter of a haptic mode or material, from the core's catalog: SI units ("flag": a boolean). */
+export interface HapticParam {
+  name: string;
+  unit: string;
+  default: number;
+  min: number;
+  max: number;
+  doc: string;
+}
+
+/** A haptic mode or material with its parameters. */
+export interface HapticChoice extends Choice {
+  params: HapticParam[];
+}
+
+/** A material given to a rectangle of pins, with all its parameters (SI). */
+export interface MaterialState {
+  material: string;
+  params: Record<string, number | boolean>;
+  region: { x: number; y: number; width: number; height: number };
+}
+
+/** The haptic mode in force with its parameters (SI), and the materials by region (later over earlier). */
+export interface HapticState {
+  mode: string;
+  params: Record<string, number | boolean>;
+  regions: MaterialState[];
+}
+
 /** The supply-pressure controllers and the setpoints taken, psi gauge. */
 export interface SupplySpec {
   controllers: Choice[];
@@ -41,11 +70,14 @@ export interface Hello {
   type: "hello";
   protocol: number;
   device: DeviceInfo;
+  /** The surface's modes: display, off. */
   modes: Choice[];
-  materials: Choice[];
+  haptic_modes: HapticChoice[];
+  materials: HapticChoice[];
   observers: string[];
   primitives: PrimitiveSpec[];
   supply: SupplySpec;
+  limits: { max_press_depth_mm: number; max_press_force_n: number; [key: string]: number };
 }
 
 export interface PinDetail {
@@ -57,6 +89,12 @@ export interface PinDetail {
   force_n: number;
   force_valid: boolean;
   true_force_n: number | null;
+  /** The pin's height in the shape last displayed, as asked for (moulding moves target_mm, not this), mm. */
+  shape_mm: number;
+  /** Height the haptic mode renders the pin at, mm; null when it renders none. */
+  haptic_target_mm: number | null;
+  haptic_force_n: number;
+  material: string;
 }
 
 export interface Telemetry {
@@ -78,9 +116,12 @@ export interface Telemetry {
   supply_lost: boolean;
   busy: boolean;
   observer: string;
+  /** The surface's mode: display or off. */
   mode: string;
   material: string;
-  finger: { pins: number[][]; depth_mm: number } | null;
+  haptic: HapticState;
+  /** The simulated finger: pressing to a depth (depth_mm) or with a force (force_n, N). */
+  finger: { pins: number[][]; depth_mm: number | null; force_n: number | null } | null;
   pin: PinDetail;
   loop: {
     rate_hz: number;

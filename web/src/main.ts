@@ -1,14 +1,18 @@
 // The Digital Clay page: wires the WebSocket, the 3D and top views, the panels and the plots.
 
 import { apiUrl, call, Link, type Hello, type LinkStatus, type ParamSpec, type PrimitiveSpec, type Telemetry } from "./api";
+import { ForceDepthPlot } from "./forceplot";
+import { HapticPanel } from "./haptics";
 import { PinPlots } from "./plots";
 import { FORCE_FULL_N, PALETTE, PinScene, pinColour, type ColourBy } from "./scene";
 
 /** Fingertip depth per pixel of downward drag, mm, and its limit (the server's). */
 const DEPTH_MM_PER_PX = 0.05;
 const MAX_DEPTH_MM = 20;
-/** Fastest rate at which a drag sends presses, Hz. */
+/** Fastest rate at which a drag (or the force slider) sends presses, Hz. */
 const PRESS_RATE_HZ = 30;
+/** Largest force the finger's slider offers, N (the server takes up to its limit). */
+const SLIDER_MAX_N = 1.5;
 
 const $ = <T extends HTMLElement = HTMLElement>(id: string) => document.getElementById(id) as T;
 
@@ -17,8 +21,11 @@ let plots: PinPlots | null = null;
 let device: Hello["device"] | null = null;
 let latest: Telemetry | null = null;
 let selected = 0;
-let press: { index: number; depthMm: number; sentAt: number; pending: boolean } | null = null;
-let choices: Record<"mode" | "material", { name: string; description: string }[]> = { mode: [], material: [] };
+/** The finger this page presses with: to a depth (a drag in the rigid mode) or with a force (a drag
+ * in the other haptic modes, or the finger panel's Press). */
+let press: { index: number; kind: "depth" | "force"; depthMm: number; forceN: number; sentAt: number; pending: boolean } | null = null;
+let fdPlot: ForceDepthPlot | null = null;
+let modeChoices: { name: string; description: string }[] = [];
 let primitives: PrimitiveSpec[] = [];
 let topView = false;
 let topCells: HTMLElement[] = [];
@@ -82,7 +89,11 @@ function select(index: number): void {
   const target = latest?.target_mm[index];
   if (target !== null && target !== undefined) $<HTMLInputElement>("pin-height").value = target.toFixed(1);
   topCells.forEach((cell, i) => cell.classList.toggle("selected", i === index));
-  if (changed) plots?.clear();
+  if (changed) {
+    plots?.clear();
+    fdPlot?.clear();
+  }
+  $("press-toggle").textContent = latest?.finger ? "Lift the finger" : `Press pin (${x}, ${y})`;
   if (replay) showReplayFrame();
   link.send({ type: "subscribe", rate_hz: 30, x, y, observer: $<HTMLSelectElement>("observer").value || "ekf" });
 }
@@ -90,9 +101,29 @@ function select(index: number): void {
 function sendPress(): void {
   if (!press) return;
   const [x, y] = pinXY(press.index);
-  link.send({ type: "press", x, y, depth_mm: press.depthMm });
+  link.send(press.kind === "force" ? { type: "press", x, y, force_n: press.forceN } : { type: "press", x, y, depth_mm: press.depthMm });
   press.sentAt = performance.now();
   press.pending = false;
+}
+
+/** The finger's force on the slider, N. */
+function sliderForce(): number {
+  return Number($<HTMLInputElement>("press-force").value);
+}
+
+/** Whether a press should push with a force: in every haptic mode but rigid (which holds the shape). */
+function pressesByForce(): boolean {
+  return (latest?.haptic.mode ?? "rigid") !== "rigid";
+}
+
+function startForcePress(index: number): void {
+  press = { index, kind: "force", depthMm: 0, forceN: sliderForce(), sentAt: 0, pending: true };
+  sendPress();
+}
+
+function lift(): void {
+  press = null;
+  link.send({ type: "release" });
 }
 
 // --- the link ------------------------------------------------------------------------------
@@ -103,6 +134,7 @@ function showLink(status: LinkStatus): void {
   const offline = !status.connected;
   document.body.classList.toggle("offline", offline);
   $<HTMLFieldSetElement>("controls").disabled = offline;
+  $<HTMLFieldSetElement>("finger-panel").disabled = offline || !device?.simulated;
   $("overlay").hidden = !offline;
   const overlay = $("overlay");
   overlay.dataset.retryMs = String(status.retryInMs);
@@ -133,8 +165,12 @@ const link = new Link({
     $("device-name").textContent = `${hello.device.name} · ${hello.device.cols}×${hello.device.rows}` +
       (hello.device.simulated ? " (simulated)" : "");
     fillChoices("mode", hello.modes);
-    fillChoices("material", hello.materials);
-    choices = { mode: hello.modes, material: hello.materials };
+    modeChoices = hello.modes;
+    haptic.setUp(hello);
+    const slider = $<HTMLInputElement>("press-force");
+    slider.max = String(Math.min(SLIDER_MAX_N, hello.limits?.max_press_force_n ?? SLIDER_MAX_N));
+    $<HTMLFieldSetElement>("finger-panel").disabled = !hello.device.simulated;
+    if (!hello.device.simulated) $("press-state").textContent = "no simulated finger on hardware";
     fillChoices("observer", hello.observers.map((name) => ({ name, description: `${name.toUpperCase()} force observer` })));
     setUpShapes(hello);
     setUpSupply(hello);
@@ -153,23 +189,27 @@ const link = new Link({
             return;
           }
           if (index !== selected) select(index);
-          press = { index, depthMm: 0, sentAt: 0, pending: true };
+          if (pressesByForce()) {
+            startForcePress(index);
+            return;
+          }
+          press = { index, kind: "depth", depthMm: 0, forceN: 0, sentAt: 0, pending: true };
           sendPress();
         },
         move(depthPx) {
-          if (!press) return;
+          if (!press || press.kind !== "depth") return;
           press.depthMm = Math.min(depthPx * DEPTH_MM_PER_PX, MAX_DEPTH_MM);
           press.pending = true;
           if (performance.now() - press.sentAt > 1000 / PRESS_RATE_HZ) sendPress();
         },
         end() {
           if (!press) return;
-          press = null;
-          link.send({ type: "release" });
+          lift();
         },
       });
       $("view").insertBefore(scene.renderer.domElement, $("topview"));
       plots = new PinPlots($("plots"));
+      fdPlot = new ForceDepthPlot($("fd-plot"));
       buildTopView(hello.device.rows, hello.device.cols);
       exposeForTests();
     }
@@ -180,6 +220,9 @@ const link = new Link({
     if (press?.pending && performance.now() - press.sentAt > 1000 / PRESS_RATE_HZ) sendPress();
     if (!replay) scene?.update(t);
     plots?.push(t);
+    fdPlot?.push(t);
+    haptic.update(t);
+    showFinger(t);
     showTelemetry(t);
   },
   error(e) {
@@ -224,7 +267,13 @@ function showTelemetry(t: Telemetry): void {
       (p.true_force_n !== null ? `   true ${fmt(p.true_force_n)} N` : ""),
     (touching ? "CONTACT" : "no contact") + (t.hot_area[i] ? "   hot area" : ""),
   ];
-  if (t.finger) lines.push(`finger pressing ${t.finger.depth_mm.toFixed(1)} mm on ${t.finger.pins.length} pin(s)`);
+  if (p.haptic_target_mm !== null) {
+    lines.push(`haptic (${t.haptic.mode}): renders ${fmt(p.haptic_target_mm)} mm, takes ${fmt(p.haptic_force_n)} N`);
+  }
+  if (t.finger) {
+    const how = t.finger.force_n !== null ? `pushing ${t.finger.force_n.toFixed(2)} N` : `pressing ${fmt(t.finger.depth_mm, 1)} mm`;
+    lines.push(`finger ${how} on ${t.finger.pins.length} pin(s)`);
+  }
   const readout = $("readout");
   const text = document.createElement("div");
   text.textContent = lines.join("\n");
@@ -262,8 +311,7 @@ function showHealth(t: Telemetry): void {
 
   const modeEl = $<HTMLSelectElement>("mode");
   if (document.activeElement !== modeEl) modeEl.value = t.mode;
-  const describe = (kind: "mode" | "material", name: string) => choices[kind].find((c) => c.name === name)?.description ?? "";
-  $("mode-help").textContent = `${describe("mode", t.mode)}. ${describe("material", t.material)}.`;
+  $("mode-help").textContent = `${modeChoices.find((c) => c.name === t.mode)?.description ?? ""}.`;
   const showing = t.mode === "display";
   $("mode-off-hint").hidden = showing;
   for (const el of document.querySelectorAll<HTMLButtonElement | HTMLInputElement>(".shows")) {
@@ -649,8 +697,68 @@ document.addEventListener("keydown", (e) => {
 });
 
 $("mode").addEventListener("change", (e) => run(() => call("PUT", "/api/mode", { mode: (e.target as HTMLSelectElement).value })));
-$("material").addEventListener("change", (e) =>
-  run(() => call("PUT", "/api/material", { material: (e.target as HTMLSelectElement).value })));
+
+// --- haptics and the finger ------------------------------------------------------------------
+
+const haptic = new HapticPanel({
+  async apply(method, path, body, what) {
+    const ok = await run(() => call(method, path, body), what);
+    if (ok) clearMessage();
+    return ok;
+  },
+  message: showMessage,
+  selected: () => pinXY(selected),
+});
+
+/** The finger panel: the Press/Lift button and what the finger does, from the server's state. */
+function showFinger(t: Telemetry): void {
+  const f = t.finger;
+  const [x, y] = pinXY(selected);
+  const button = $("press-toggle");
+  button.textContent = f ? "Lift the finger" : `Press pin (${x}, ${y})`;
+  button.classList.toggle("pressing", f !== null);
+  $("finger-panel").classList.toggle("pressing", f !== null);
+  const state = $("press-state");
+  if (f) {
+    const [fx, fy] = f.pins[0];
+    state.textContent = f.force_n !== null ? `pushing ${f.force_n.toFixed(2)} N on pin (${fx}, ${fy})`
+      : `pressing ${fmt(f.depth_mm, 1)} mm into pin (${fx}, ${fy})`;
+    state.className = "pending";
+  } else {
+    state.textContent = device?.simulated ? "not pressing" : "no simulated finger on hardware";
+    state.className = "dim";
+  }
+}
+
+$("press-toggle").addEventListener("click", () => {
+  if (replay) {
+    showMessage("A recording is being replayed: choose Back to live to press pins.");
+    return;
+  }
+  if (latest?.finger || press) lift();
+  else startForcePress(selected);
+});
+
+function showSliderForce(): void {
+  $("press-force-value").textContent = `${sliderForce().toFixed(2)} N`;
+}
+
+$("press-force").addEventListener("input", () => {
+  showSliderForce();
+  if (press?.kind !== "force") return;
+  press.forceN = sliderForce();
+  press.pending = true;
+  if (performance.now() - press.sentAt > 1000 / PRESS_RATE_HZ) sendPress();
+});
+$("press-force").addEventListener("change", () => {
+  showSliderForce();
+  if (press?.kind !== "force") return;
+  press.forceN = sliderForce();
+  sendPress(); // the value let go at is always sent
+});
+showSliderForce();
+$("fd-clear").addEventListener("click", () => fdPlot?.clear());
+$<HTMLAnchorElement>("save-moulded").href = apiUrl("/api/shape.stl", { source: "measured" });
 
 function swatch(kind: "bar" | "box", background: string): HTMLElement {
   const el = document.createElement("span");
@@ -713,6 +821,7 @@ function exposeForTests(): void {
     selectedPin: () => selected,
     plotAxes: () => plots?.axes() ?? [],
     plotLatest: () => plots?.latest() ?? {},
+    forcePlot: () => fdPlot?.state() ?? null,
     replayState: () => replay && { time_s: replay.t, index: replay.index, playing: replay.playing,
                                    frameTimeS: replay.data.time_s[replay.index], heightsMm: replay.data.heights_mm[replay.index] },
     latest: () => latest,

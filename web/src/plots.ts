@@ -95,7 +95,7 @@ export function ticks(min: number, max: number): number[] {
 }
 
 /** Decimals that show a step exactly. */
-function decimals(step: number): number {
+export function decimals(step: number): number {
   for (let d = 0; d < 6; d++) if (Math.abs(Math.round(step * 10 ** d) - step * 10 ** d) < 1e-6) return d;
   return 6;
 }
