@@ -84,3 +84,23 @@ def test_a_remote_supply_setpoint_in_pascals(remote):
     while not np.isnan(remote.telemetry()["supply_target_pa"]) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert np.isnan(remote.telemetry()["supply_target_pa"])
+
+
+def test_a_remote_haptic_mode_material_and_force_press(remote):
+    mode = remote.set_haptic_mode("admittance", mass=0.03, passivity=True)
+    assert mode["mode"] == "admittance" and mode["params"]["mass"] == 0.03 and mode["params"]["passivity"] is True
+    material = remote.set_material("clay", region=(1, 1, 2, 2), yield_force=0.4)
+    assert material["region"] == {"x": 1, "y": 1, "width": 2, "height": 2}
+    assert remote.haptic()["regions"][-1]["params"]["yield_force"] == 0.4
+    with pytest.raises(RemoteError) as refused:
+        remote.set_haptic_mode("shaping", hold_s=-1)
+    assert refused.value.status == 400 and "hold_s" in str(refused.value)
+    assert remote.haptic()["mode"] == "admittance"  # the mode stays
+    remote.set_haptic_mode("rigid")
+    remote.press((2, 2), force_n=0.3)
+    time.sleep(0.5)
+    frame = remote.telemetry(pin=(2, 2))
+    assert frame["finger"]["force_n"] == 0.3 and frame["true_force_n"][2, 2] == pytest.approx(0.3, abs=0.05)
+    remote.release()
+    with pytest.raises(RemoteError):
+        remote.press((2, 2))

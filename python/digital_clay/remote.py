@@ -87,20 +87,41 @@ class RemoteDevice:
         return np.array(result["target_mm"]).reshape(self.rows, self.cols) * 1e-3
 
     def set_mode(self, mode: str) -> None:
-        """Switch mode (``state()["modes"]`` lists them)."""
+        """Switch the surface's mode, ``display`` or ``off`` (``state()["modes"]`` lists them)."""
         self._json("PUT", "/api/mode", {"mode": mode})
 
-    def set_material(self, material: str) -> None:
-        """Choose the material (``state()["materials"]`` lists them)."""
-        self._json("PUT", "/api/material", {"material": material})
+    def set_haptic_mode(self, name: str, **params) -> dict:
+        """Render touches with haptic mode ``name`` and its parameters by name, SI (flags as
+        bools; ``state()["haptic_modes"]`` lists them with units and ranges); returns the mode
+        in force with every parameter."""
+        return self._json("PUT", "/api/haptic", {"mode": name, "params": params})["result"]
 
-    def press(self, pin: tuple[int, int], depth_m: float, radius_pins: float = 0.5) -> None:
-        """Press the simulated fingertip ``depth_m`` below pin ``(x, y)``'s top."""
+    def set_material(self, name: str, region: tuple[int, int, int, int] | None = None, **params) -> dict:
+        """Give the pins of ``region`` (``(x, y, width, height)`` in pins; all by default)
+        material ``name`` with its parameters by name, SI (``state()["materials"]`` lists them)."""
+        body = {"material": name, "params": params}
+        if region is not None:
+            body["region"] = dict(zip(("x", "y", "width", "height"), (int(v) for v in region)))
+        return self._json("PUT", "/api/material", body)["result"]
+
+    def haptic(self) -> dict:
+        """The haptic mode in force, its parameters and the materials by region (SI)."""
+        return self._json("GET", "/api/haptic")
+
+    def press(self, pin: tuple[int, int], depth_m: float | None = None, radius_pins: float = 0.5,
+              force_n: float | None = None) -> None:
+        """Press the simulated fingertip on pin ``(x, y)``: ``depth_m`` below the pin's top, or
+        pushing with ``force_n`` N (a hand: what a person does); exactly one of them."""
         x, y = pin
-        self._json("POST", "/api/finger", {"x": x, "y": y, "depth_mm": depth_m * 1e3, "radius_pins": radius_pins})
+        body = {"x": x, "y": y, "radius_pins": radius_pins}
+        if depth_m is not None:
+            body["depth_mm"] = depth_m * 1e3
+        if force_n is not None:
+            body["force_n"] = force_n
+        self._json("POST", "/api/finger", body)
 
     def release(self) -> None:
-        """Lift the simulated fingertip."""
+        """Lift the simulated fingertip (a force press lifts, then frees the pins)."""
         self._json("DELETE", "/api/finger")
 
     def set_supply_pressure(self, pa: float, controller: str = "default") -> None:
