@@ -2,6 +2,7 @@
 //! virtual-time and wall-clock pacing, the command queue in, telemetry and recordings out.
 
 pub mod device;
+pub mod emulator;
 pub mod recorder;
 pub mod runtime;
 pub mod telemetry;

@@ -578,9 +578,13 @@ impl Runtime {
         let mut last_start: Option<Instant> = None;
         let mut skipped_pending = 0u32;
         let (mut ran, mut overruns, mut skipped_total) = (0u64, 0u64, 0u64);
+        let self_paced = self.device.paces_itself();
         while ran < ticks && !stop.load(Ordering::Relaxed) && self.halted.is_none() {
             let deadline = start + period * k as u32;
-            wait_until(deadline);
+            // Hardware streaming at its own rate paces the loop through `read`.
+            if !self_paced {
+                wait_until(deadline);
+            }
             let began = Instant::now();
             let lateness = (began - deadline).as_secs_f64();
             let measured_period = last_start.map(|s| (began - s).as_secs_f64());
@@ -591,7 +595,9 @@ impl Runtime {
             // Decide the next deadline: late by whole periods → skip them, keep the grid.
             let ended = Instant::now();
             let next = start + period * (k + 1) as u32;
-            if ended > next {
+            if self_paced {
+                k += 1;
+            } else if ended > next {
                 overruns += 1;
                 self.counters.overruns.fetch_add(1, Ordering::Relaxed);
                 let behind = ((ended - next).as_secs_f64() / self.period).floor() as u64;

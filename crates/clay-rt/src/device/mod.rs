@@ -11,13 +11,17 @@
 //! Operations only a simulation has (environments, the true state, putting pins at rest) are
 //! behind [`Simulated`], reached with [`Device::as_simulated`]: hardware returns `None`.
 //!
-//! Backends: [`sim::SimDevice`] (the physics twin).
+//! Backends: [`sim::SimDevice`] (the physics twin) and [`serial::SerialDevice`] (a device on a
+//! serial port, in the `clay-link` protocol; `crate::emulator` runs the twin behind it).
 
+pub mod counts;
+pub mod serial;
 pub mod sim;
 
 use clay_core::{Commands, PinCoord, Sensors};
 use clay_twin::{Environment, Truth, Twin};
 
+pub use serial::{LinkHealth, SerialDevice};
 pub use sim::{EnvironmentSender, SimDevice};
 
 /// Why a device operation failed.
@@ -59,6 +63,11 @@ pub trait Device: Send {
     /// Let one period pass under the last commands. A simulated device integrates its physics
     /// over it; hardware does nothing (time passes by itself and the loop's clock waits).
     fn advance(&mut self, period_s: f64);
+    /// Whether `read` waits for the device's own tick (hardware streaming at its rate): the
+    /// wall-clock loop then runs a tick per sample instead of sleeping to its own deadlines.
+    fn paces_itself(&self) -> bool {
+        false
+    }
     /// The simulation behind this device, if it is one.
     fn as_simulated(&self) -> Option<&dyn Simulated> {
         None
