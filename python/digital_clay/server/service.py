@@ -175,9 +175,10 @@ class DeviceService:
         self._finger: _Finger | None = None
         #: Pins lifted by a released force press, and when they are freed (monotonic s).
         self._lifting: dict[tuple[int, int], float] = {}
-        #: Materials given, in order (the core starts every pin on the default elastic one), and
-        #: the index of the one each pin has.
+        #: Materials given, in order, and the index of the one each pin has. Every pin starts on
+        #: the catalog's elastic material, given here so that what is reported is what is in force.
         default = haptics.MATERIALS["elastic"]
+        device.set_material("elastic")
         self._regions: list[MaterialState] = [MaterialState(
             material="elastic", params=haptics.named(haptics.MATERIALS, "elastic", [q["default"] for q in default["params"]]),
             region=Region(x=0, y=0, width=device.cols, height=device.rows))]
