@@ -2,6 +2,8 @@
 
     dclay run EXPERIMENT [EXPERIMENT ...] --out DIR [--seed N]
     dclay serve [--device sim|serial:PATH] [--host H] [--port P] [--token T]
+    dclay emulate --pty [--device NAME] [--drop-rate R] [--corrupt-rate R] [--delay-ms MS] ...
+    dclay link-budget [--sizes N ...] [--rate HZ]
     dclay demo [--port P]          (the simulated 5x5 device with the browser UI)
     dclay demo --scenario [--out DIR]
     dclay reproduce CHAPTER [CHAPTER ...] --out DIR
@@ -112,6 +114,55 @@ def _device(args) -> int:
     return 0
 
 
+def _emulate(args) -> int:
+    """Run the twin behind the device protocol on a pseudo-terminal until Ctrl-C."""
+    import time
+
+    from . import _core
+    from ._devices import load_device, load_device_text
+
+    if not args.pty:
+        raise ValueError("dclay emulate needs --pty (the only transport the emulator has)")
+    params = load_device(args.device)
+    rows = args.rows or params["device"]["rows"]
+    cols = args.cols or params["device"]["cols"]
+    text, origin = load_device_text(args.device)
+    emulator = _core.Emulator(text, origin, rows, cols, args.seed)
+    emulator.inject(drop_rate=args.drop_rate, corrupt_rate=args.corrupt_rate, delay_s=args.delay_ms * 1e-3,
+                    stall_s=args.stall_s, stuck_pin=args.stuck_pin, railed_pin=args.railed_pin,
+                    pump_lost=args.pump_lost)
+    print(emulator.path, flush=True)
+    print(f"dclay emulate: {params['device']['name']} {rows}x{cols} behind {emulator.path}; "
+          f"open it with --device serial:{emulator.path}. Ctrl-C stops.", file=sys.stderr, flush=True)
+    try:
+        while True:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        stats = emulator.stats()
+        emulator.stop()
+        print(f"dclay emulate: {stats['ticks']} ticks, {stats['commands']} commands applied, "
+              f"{stats['bad_frames']} bad frames refused, watchdog trips {stats['watchdog_trips']}",
+              file=sys.stderr)
+    return 0
+
+
+def _link_budget(args) -> int:
+    """Print the bytes per tick and what each link carries."""
+    from . import _core
+    from .experiments.common import markdown_table
+
+    rows = []
+    for n in args.sizes:
+        up, down, links = _core.link_budget(n, n, args.rate)
+        rows.append([f"{n}x{n}", up, down, f"{up * args.rate / 1e6:.3f}",
+                     *[f"{u * 100:.0f} %" + (" (tiles)" if u > 1 else "") for _, _, _, u in links]])
+    names = [name for name, _, _, _ in _core.link_budget(1, 1, args.rate)[2]]
+    print(markdown_table(["array", "up [B/tick]", "down [B/tick]", f"up at {args.rate:g} Hz [MB/s]", *names], rows))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``dclay``."""
     parser = argparse.ArgumentParser(prog="dclay", description="Digital Clay: run experiments on the twin.")
@@ -159,6 +210,25 @@ def build_parser() -> argparse.ArgumentParser:
     reproduce.set_defaults(func=_reproduce)
     schema = sub.add_parser("schema", help="rewrite the WebSocket schema from the protocol's models")
     schema.set_defaults(func=_schema)
+    emulate = sub.add_parser("emulate", help="the twin behind the device protocol on a pseudo-terminal (prints "
+                                             "its path) until Ctrl-C, with faults to inject")
+    emulate.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal")
+    emulate.add_argument("--device", default="gt-5x5", help="device name or .toml path")
+    emulate.add_argument("--rows", type=int, help="rows (default: the device file's)")
+    emulate.add_argument("--cols", type=int, help="columns (default: the device file's)")
+    emulate.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
+    emulate.add_argument("--drop-rate", type=float, default=0.0, help="fraction of outgoing frames dropped")
+    emulate.add_argument("--corrupt-rate", type=float, default=0.0, help="fraction of outgoing frames with a byte flipped")
+    emulate.add_argument("--delay-ms", type=float, default=0.0, help="delay added to every outgoing frame, ms")
+    emulate.add_argument("--stall-s", type=float, default=0.0, help="send nothing for this long at the start, s")
+    emulate.add_argument("--stuck-pin", type=int, help="a height sensor stuck at its last count (row-major index)")
+    emulate.add_argument("--railed-pin", type=int, help="a height sensor at its top rail (row-major index)")
+    emulate.add_argument("--pump-lost", action="store_true", help="the pump's pressure lost")
+    emulate.set_defaults(func=_emulate)
+    budget = sub.add_parser("link-budget", help="bytes per tick of the device protocol and what each link carries")
+    budget.add_argument("--sizes", type=int, nargs="+", default=[5, 30, 100], help="square array sizes (default 5 30 100)")
+    budget.add_argument("--rate", type=float, default=1000.0, help="ticks per second (default 1000)")
+    budget.set_defaults(func=_link_budget)
     device = sub.add_parser("device", help="print a device file's parameters (SI units)")
     device.add_argument("name", nargs="?", default="gt-5x5", help="device name or .toml path")
     device.set_defaults(func=_device)

@@ -136,6 +136,56 @@ class Device:
         runtime = _core.DeviceRuntime.simulated(text, origin, int(rows), int(cols), int(seed), period_s, twin_text)
         return cls(runtime, params, int(seed))
 
+    @classmethod
+    def serial(cls, path: str, device: str = "gt-5x5", rows: int | None = None, cols: int | None = None,
+               baud: int = 1_000_000, reconnect_s: float = 3.0) -> "Device":
+        """A Digital Clay device on serial port ``path`` (USB CDC or UART; ``dclay emulate --pty``
+        gives one backed by the twin), in the protocol of ``docs/protocol.md``. ``device`` is its
+        device file (calibration, control defaults); ``rows``/``cols`` default to the file's.
+
+        The port is opened and the handshake run now: a missing port, a port with no Digital
+        Clay behind it, another protocol version or frame schema, or another array size raise
+        ``RuntimeError`` saying which. The loop then runs at the device's own tick (``run``
+        takes real time). A dropped link is retried for ``reconnect_s`` in the safe state
+        before the loop halts. Methods that need the simulation (``truth``, environments,
+        ``reset``) say so.
+
+        Between calls in virtual time (``run``, ``display``, ``track``) no command is sent, so
+        the device's watchdog (20 ms) puts it in its safe state and latches; the next such call
+        clears a watchdog latch (an explicit resume) — an emergency stop or a sensor fault stays
+        latched until :meth:`clear_device_fault`. For continuous service use
+        :meth:`start_realtime`, which feeds it every tick."""
+        params = load_device(device)
+        rows = params["device"]["rows"] if rows is None else rows
+        cols = params["device"]["cols"] if cols is None else cols
+        for name, value in (("rows", rows), ("cols", cols), ("baud", baud)):
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        text, origin = load_device_text(device)
+        runtime = _core.DeviceRuntime.serial(text, origin, str(path), int(rows), int(cols), int(baud),
+                                             _finite_number("reconnect_s", reconnect_s, 0.0, 600.0))
+        return cls(runtime, params, 0)
+
+    def _resume(self) -> None:
+        """Before ticks in virtual time on a serial device: clear a latch the watchdog set
+        while the host was between calls."""
+        health = self._rt.link_health()
+        if health and health["status"]["watchdog"] and not health["status"]["estop"]:
+            self._rt.clear_device_fault()
+
+    def link_health(self) -> dict | None:
+        """The serial link's health (``None`` on a simulated device): ``frames``, ``frames_lost``,
+        ``crc_errors``, ``malformed``, ``latency_ms`` and ``latency_max_ms`` (a command's send
+        to the first sensor frame that says it was applied), ``timeouts``, ``reconnects``, the
+        device's ``status`` flags, and the ``faults`` it reported (each with ``time_s``,
+        ``fault``, ``pin``)."""
+        return self._rt.link_health()
+
+    def clear_device_fault(self) -> None:
+        """Clear the latched fault of a device on a serial link (after a watchdog trip or an
+        emergency stop); the next command carries the request."""
+        self._rt.clear_device_fault()
+
     # --- shape and parameters -------------------------------------------------------------
 
     @property
@@ -189,6 +239,7 @@ class Device:
     def run(self, seconds: float) -> None:
         """Advance virtual time by ``seconds`` (rounded to whole loop periods)."""
         seconds = _finite_number("seconds", seconds, 0.0, 1e6)
+        self._resume()
         self._rt.run_ticks(int(round(seconds / self.period_s)))
 
     def open_loop(self, row_duty: Sequence[float], column_open: Sequence[bool] | None = None) -> None:
@@ -268,6 +319,7 @@ class Device:
                 new[name] = float(value)
             self._rt.set_gains(index, new["kp"], new["kv"], new["kd"], new["ff_scale"], new["duty_limit"])
             self._gains[index] = new
+        self._resume()
         self._rt.run_target_profile(index, mode, targets.tolist())
 
     def release(self, pin: tuple[int, int]) -> None:
@@ -328,6 +380,7 @@ class Device:
             self._rt.display_queued(target.ravel().tolist(), schedule)
             self._events.append({**event, "seconds": None})
             return {"seconds": None, "target_m": target, "clipped": clipped, "max_error_m": None}
+        self._resume()
         ticks = self._rt.display(target.ravel().tolist(), schedule, int(round(timeout_s / self.period_s)))
         self._events.append({**event, "seconds": ticks * self.period_s})
         measured = self.shape()

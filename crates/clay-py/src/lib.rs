@@ -12,11 +12,12 @@ use clay_core::params::{ControlParams, DeviceFile};
 use clay_core::supply::{check_flow_duties, ProfileLimits, SupplyCommand, SupplyLaw, PROFILE_CAPACITY};
 use clay_core::surface::{check_display_target, Schedule, SurfaceCommand};
 use clay_core::{Command, PinCoord, Pipeline};
-use clay_rt::device::{EnvironmentSender, Simulated};
+use clay_rt::device::{EnvironmentSender, LinkHealth, SerialDevice, Simulated};
+use clay_rt::emulator::{Emulator, Injection};
 use clay_rt::recorder::{PIN_COLUMNS, ROW_COLUMNS, TICK_COLUMNS};
 use clay_rt::{
-    CommandSender, Counters, DeviceError, JitterReport, RealtimeThread, Recorder, RecorderExchange, Runtime, SimDevice,
-    Snapshot,
+    CommandSender, Counters, DeviceError, FaultPolicy, JitterReport, RealtimeThread, Recorder, RecorderExchange,
+    Runtime, SimDevice, Snapshot,
 };
 use clay_twin::{Environment, Profile, Twin};
 use numpy::{PyArray1, PyArrayMethods};
@@ -234,6 +235,9 @@ struct DeviceRuntime {
     sender: CommandSender,
     /// The twin's environment queue, on a simulated device.
     environments: Option<EnvironmentSender>,
+    /// The link's health, on a device behind a serial link, and the faults drained from it.
+    link: Option<Arc<LinkHealth>>,
+    link_faults: Mutex<Vec<(f64, &'static str, Option<usize>)>>,
     recorders: Arc<RecorderExchange>,
     recorder_channels: Vec<String>,
     snapshot: Arc<Snapshot>,
@@ -280,6 +284,8 @@ impl DeviceRuntime {
             stroke_m: file.pin.stroke_m,
             supply_limits: ProfileLimits::for_device(file),
             environments,
+            link: None,
+            link_faults: Mutex::new(Vec::new()),
             recorders: runtime.recorder_exchange(),
             recorder_channels: runtime.recorder().channel_names().map(str::to_string).collect(),
             sender: runtime.sender(),
@@ -458,6 +464,111 @@ impl DeviceRuntime {
             environments,
             &file,
         ))
+    }
+
+    /// A device on serial port `path` speaking the Digital Clay protocol, described by the
+    /// device-file text, expected to be `rows × cols`, behind the standard pipeline. Opens the
+    /// port and runs the handshake now: a missing port, a port with no Digital Clay behind it,
+    /// another protocol version, schema or array size raise `RuntimeError` saying which.
+    #[staticmethod]
+    #[pyo3(signature = (device_toml, origin, path, rows, cols, baud=1_000_000, reconnect_s=3.0))]
+    fn serial(
+        device_toml: &str,
+        origin: &str,
+        path: &str,
+        rows: usize,
+        cols: usize,
+        baud: u32,
+        reconnect_s: f64,
+    ) -> PyResult<Self> {
+        let file = DeviceFile::from_toml_str(device_toml, origin).map_err(value_error)?;
+        if rows == 0 || cols == 0 || rows > 1024 || cols > 1024 {
+            return Err(PyValueError::new_err(format!(
+                "rows and cols must be in 1..=1024, got {rows}x{cols}"
+            )));
+        }
+        if !(reconnect_s.is_finite() && (0.0..=600.0).contains(&reconnect_s)) {
+            return Err(PyValueError::new_err(format!(
+                "reconnect_s = {reconnect_s} must be finite and in [0, 600] s"
+            )));
+        }
+        let period = file.loop_.tick_period_s;
+        let device = SerialDevice::new(&file, path, rows, cols, baud);
+        let link = device.health();
+        let pipeline = Pipeline::for_device(&file, rows, cols, period);
+        let estimators = pipeline
+            .stage::<EstimateStage>()
+            .map(|e| e.estimator_names().iter().map(|s| s.to_string()).collect())
+            .unwrap_or_default();
+        let mut runtime = Runtime::new(device, pipeline, period);
+        // A dropped link is retried for `reconnect_s` (in the safe state) before the loop halts.
+        runtime.set_fault_policy(FaultPolicy {
+            max_consecutive_failures: ((reconnect_s / period).ceil() as u32).max(1),
+        });
+        runtime.start().map_err(device_error)?;
+        let mut me = Self::around(runtime, "[]".to_string(), estimators, None, &file);
+        me.link = Some(link);
+        Ok(me)
+    }
+
+    /// The serial link's health (`None` for a simulated device): frames, lost frames, CRC and
+    /// other refused frames, round-trip latency (ms, last and largest), timeouts, reconnects,
+    /// the device's status flags, and every fault it reported so far.
+    fn link_health<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyDict>>> {
+        use clay_link::messages::status;
+        use std::sync::atomic::Ordering::Relaxed;
+        let Some(h) = &self.link else { return Ok(None) };
+        let d = PyDict::new(py);
+        d.set_item("frames", h.frames.load(Relaxed))?;
+        d.set_item("frames_lost", h.lost.load(Relaxed))?;
+        d.set_item("crc_errors", h.crc_errors.load(Relaxed))?;
+        d.set_item("malformed", h.malformed.load(Relaxed))?;
+        d.set_item("latency_ms", h.latency_us.load(Relaxed) as f64 * 1e-3)?;
+        d.set_item("latency_max_ms", h.latency_max_us.load(Relaxed) as f64 * 1e-3)?;
+        d.set_item("timeouts", h.timeouts.load(Relaxed))?;
+        d.set_item("reconnects", h.reconnects.load(Relaxed))?;
+        let bits = h.status.load(Relaxed) as u16;
+        let flags = PyDict::new(py);
+        for (name, bit) in [
+            ("armed", status::ARMED),
+            ("fault_latched", status::FAULT_LATCHED),
+            ("watchdog", status::WATCHDOG),
+            ("estop", status::ESTOP),
+            ("pump_lost", status::PUMP_LOST),
+            ("sensor_fault", status::SENSOR_FAULT),
+        ] {
+            flags.set_item(name, bits & bit != 0)?;
+        }
+        d.set_item("status", flags)?;
+        let mut log = self
+            .link_faults
+            .lock()
+            .map_err(|_| PyRuntimeError::new_err("fault log lock poisoned"))?;
+        while let Some(f) = h.faults.pop() {
+            log.push((f.time_s, f.what, f.pin));
+        }
+        let faults: Vec<_> = log
+            .iter()
+            .map(|&(t, what, pin)| {
+                let f = PyDict::new(py);
+                f.set_item("time_s", t)?;
+                f.set_item("fault", what)?;
+                f.set_item("pin", pin)?;
+                Ok(f)
+            })
+            .collect::<PyResult<_>>()?;
+        d.set_item("faults", faults)?;
+        Ok(Some(d))
+    }
+
+    /// Ask the device behind a serial link to clear its latched fault (with the next command).
+    fn clear_device_fault(&self) -> PyResult<()> {
+        let h = self
+            .link
+            .as_ref()
+            .ok_or_else(|| PyRuntimeError::new_err("clearing a device fault needs a device on a serial link"))?;
+        h.clear_requested.store(true, std::sync::atomic::Ordering::Relaxed);
+        Ok(())
     }
 
     /// Whether the device is a simulation (truth, environments and reset are available).
@@ -1128,11 +1239,185 @@ fn recorder_dict<'py>(py: Python<'py>, rec: &Recorder, rows: usize, cols: usize)
 }
 
 /// The compiled core of Digital Clay.
+/// The twin behind the Digital Clay protocol on a pseudo-terminal (`dclay emulate`).
+#[pyclass(name = "Emulator")]
+struct PyEmulator {
+    inner: Mutex<Option<Emulator>>,
+    path: String,
+    rows: usize,
+    cols: usize,
+}
+
+#[pymethods]
+impl PyEmulator {
+    /// Start the twin of the device-file text (`rows × cols`, noise seed `seed`) behind a new
+    /// pseudo-terminal; its path is `path`.
+    #[new]
+    fn new(device_toml: &str, origin: &str, rows: usize, cols: usize, seed: u64) -> PyResult<Self> {
+        let file = DeviceFile::from_toml_str(device_toml, origin).map_err(value_error)?;
+        let emulator = Emulator::start_pty(&file, rows, cols, seed).map_err(PyRuntimeError::new_err)?;
+        Ok(Self {
+            path: emulator.path().to_string(),
+            inner: Mutex::new(Some(emulator)),
+            rows,
+            cols,
+        })
+    }
+
+    /// The pseudo-terminal a host opens.
+    #[getter]
+    fn path(&self) -> String {
+        self.path.clone()
+    }
+
+    /// Inject faults (replacing those injected before): `drop_rate` and `corrupt_rate`
+    /// (fractions of outgoing frames), `delay_s` (added to every frame), `stall_s` (send nothing
+    /// for this long from now), `stuck_pin` / `railed_pin` (row-major index), `pump_lost`.
+    #[pyo3(signature = (drop_rate=0.0, corrupt_rate=0.0, delay_s=0.0, stall_s=0.0, stuck_pin=None, railed_pin=None, pump_lost=false))]
+    #[allow(clippy::too_many_arguments)]
+    fn inject(
+        &self,
+        drop_rate: f64,
+        corrupt_rate: f64,
+        delay_s: f64,
+        stall_s: f64,
+        stuck_pin: Option<usize>,
+        railed_pin: Option<usize>,
+        pump_lost: bool,
+    ) -> PyResult<()> {
+        for (what, v, max) in [
+            ("drop_rate", drop_rate, 1.0),
+            ("corrupt_rate", corrupt_rate, 1.0),
+            ("delay_s", delay_s, 10.0),
+            ("stall_s", stall_s, 600.0),
+        ] {
+            if !(v.is_finite() && (0.0..=max).contains(&v)) {
+                return Err(PyValueError::new_err(format!(
+                    "{what} = {v} must be finite and in [0, {max}]"
+                )));
+            }
+        }
+        let pins = self.rows * self.cols;
+        for (what, pin) in [("stuck_pin", stuck_pin), ("railed_pin", railed_pin)] {
+            if pin.is_some_and(|p| p >= pins) {
+                return Err(PyValueError::new_err(format!(
+                    "{what} must be a pin index in 0..{pins}"
+                )));
+            }
+        }
+        let guard = self
+            .inner
+            .lock()
+            .map_err(|_| PyRuntimeError::new_err("emulator lock poisoned"))?;
+        let emulator = guard
+            .as_ref()
+            .ok_or_else(|| PyRuntimeError::new_err("the emulator is stopped"))?;
+        emulator.inject(Injection {
+            drop_rate,
+            corrupt_rate,
+            delay_s,
+            stall_s,
+            stuck_pin,
+            railed_pin,
+            pump_lost,
+        });
+        Ok(())
+    }
+
+    /// A hand pressing pin (x, y) of the emulated twin with a force profile (N, down).
+    fn press(&self, x: usize, y: usize, times: Vec<f64>, forces: Vec<f64>) -> PyResult<()> {
+        let force = Profile::new(times, forces).map_err(value_error)?;
+        let guard = self
+            .inner
+            .lock()
+            .map_err(|_| PyRuntimeError::new_err("emulator lock poisoned"))?;
+        let emulator = guard
+            .as_ref()
+            .ok_or_else(|| PyRuntimeError::new_err("the emulator is stopped"))?;
+        let hand = Environment::Hand {
+            force,
+            start: 0.0,
+            mass: 0.02,
+            stiffness: 1000.0,
+            damping: 1.5,
+            hand_damping: 1.0,
+            tip: 0.0,
+            tip_rate: 0.0,
+        };
+        emulator
+            .environments()
+            .send(PinCoord { x, y }, hand)
+            .map_err(PyValueError::new_err)
+    }
+
+    /// What the emulator has done: ticks, commands applied, refused frames, frames sent /
+    /// dropped / corrupted, armed, the latched fault, watchdog trips, whether it is safe.
+    fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let guard = self
+            .inner
+            .lock()
+            .map_err(|_| PyRuntimeError::new_err("emulator lock poisoned"))?;
+        let emulator = guard
+            .as_ref()
+            .ok_or_else(|| PyRuntimeError::new_err("the emulator is stopped"))?;
+        let s = emulator.stats();
+        let d = PyDict::new(py);
+        d.set_item("ticks", s.ticks)?;
+        d.set_item("commands", s.commands)?;
+        d.set_item("bad_frames", s.bad_frames)?;
+        d.set_item("sent", s.sent)?;
+        d.set_item("dropped", s.dropped)?;
+        d.set_item("corrupted", s.corrupted)?;
+        d.set_item("armed", s.armed)?;
+        d.set_item("latched", s.latched.map(clay_link::messages::fault::name))?;
+        d.set_item("watchdog_trips", s.watchdog_trips)?;
+        d.set_item("last_trip_s", s.last_trip_s)?;
+        d.set_item("last_command_s", s.last_command_s)?;
+        d.set_item("safe", s.safe)?;
+        Ok(d)
+    }
+
+    /// Stop the emulator and close its pseudo-terminal.
+    fn stop(&self) -> PyResult<()> {
+        let mut guard = self
+            .inner
+            .lock()
+            .map_err(|_| PyRuntimeError::new_err("emulator lock poisoned"))?;
+        if let Some(mut e) = guard.take() {
+            e.stop();
+        }
+        Ok(())
+    }
+}
+
+/// Bytes per tick up and down for `rows × cols` (COBS framing included), and for each link of
+/// the budget its name, usable bytes per second, the basis of that figure and the fraction of
+/// it the array uses at `rate_hz`.
+#[pyfunction]
+fn link_budget(rows: usize, cols: usize, rate_hz: f64) -> (usize, usize, Vec<(String, f64, String, f64)>) {
+    use clay_link::budget::{bytes_per_tick, utilisation, LINKS};
+    let (up, down) = bytes_per_tick(rows, cols);
+    let links = LINKS
+        .iter()
+        .map(|l| {
+            (
+                l.name.to_string(),
+                l.bytes_per_s,
+                l.basis.to_string(),
+                utilisation(rows, cols, rate_hz, l),
+            )
+        })
+        .collect();
+    (up, down, links)
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(parse_device, m)?)?;
     m.add_function(wrap_pyfunction!(haptic_catalog, m)?)?;
     m.add_function(wrap_pyfunction!(estimate_offline, m)?)?;
     m.add_class::<DeviceRuntime>()?;
+    m.add_class::<PyEmulator>()?;
+    m.add_function(wrap_pyfunction!(link_budget, m)?)?;
     Ok(())
 }

@@ -213,8 +213,14 @@ class DeviceService:
         if spec == "sim":
             return cls(Device.simulated(rows=rows, cols=cols, seed=seed), **kw)
         if spec.startswith("serial:"):
-            raise ValueError(f"--device {spec}: no hardware backend exists yet (the runtime has the simulated "
-                             "device only); use --device sim")
+            path = spec[len("serial:"):]
+            if not path:
+                raise ValueError("--device serial:PATH needs the port's path, e.g. serial:/dev/ttyACM0")
+            try:
+                device = Device.serial(path, rows=rows, cols=cols)
+            except RuntimeError as e:
+                raise ValueError(f"--device {spec}: {e}") from None
+            return cls(device, **kw)
         raise ValueError(f"--device {spec!r} is not understood; use sim or serial:PATH")
 
     # --- lifecycle -----------------------------------------------------------------------

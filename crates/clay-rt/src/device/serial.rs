@@ -76,6 +76,8 @@ pub struct LinkHealth {
     pub reconnects: AtomicU64,
     /// The device's last status bits ([`clay_link::messages::status`]).
     pub status: AtomicU64,
+    /// Set by any thread to have the next command clear the device's latched fault.
+    pub clear_requested: std::sync::atomic::AtomicBool,
     /// The faults reported since a reader last drained them (the oldest are dropped past
     /// 64): lock-free, so the loop never waits on a reader.
     pub faults: ArrayQueue<FaultRecord>,
@@ -93,6 +95,7 @@ impl Default for LinkHealth {
             timeouts: AtomicU64::new(0),
             reconnects: AtomicU64::new(0),
             status: AtomicU64::new(0),
+            clear_requested: std::sync::atomic::AtomicBool::new(false),
             faults: ArrayQueue::new(FAULT_LOG),
         }
     }
@@ -362,25 +365,44 @@ impl Device for SerialDevice {
         let deadline = Instant::now() + READ_TIMEOUT;
         let pins = self.rows * self.cols;
         loop {
-            let mut got: Option<(u32, u64, messages::SensorHeader)> = None;
+            let mut got: Option<messages::SensorHeader> = None;
             let mut faults: [Option<Fault>; 4] = [None; 4];
             let mut counts = std::mem::take(&mut self.counts);
             let mut bad_sensor = false;
+            // Every frame the device sends takes the next number of its sequence: a gap is a
+            // frame lost (counted for every frame that arrived, not only the newest taken).
+            let (mut last_seq, mut lost, mut received) = (self.last_device_seq, 0u64, 0u64);
+            let mut note = |seq: u32| {
+                if let Some(last) = last_seq {
+                    lost += (seq.wrapping_sub(last).saturating_sub(1) as u64).min(1 << 20);
+                }
+                last_seq = Some(seq);
+            };
             self.pump(|kind, seq, payload| match kind {
-                Kind::Sensor => match messages::read_sensor(payload, &mut counts[..pins]) {
-                    Ok(h) => got = Some((seq, 0, h)),
-                    Err(_) => bad_sensor = true,
-                },
+                Kind::Sensor => {
+                    note(seq);
+                    match messages::read_sensor(payload, &mut counts[..pins]) {
+                        Ok(h) => {
+                            received += 1;
+                            got = Some(h);
+                        }
+                        Err(_) => bad_sensor = true,
+                    }
+                }
                 Kind::Fault => {
+                    note(seq);
                     if let Ok(f) = Fault::read(payload) {
                         if let Some(slot) = faults.iter_mut().find(|s| s.is_none()) {
                             *slot = Some(f);
                         }
                     }
                 }
-                _ => {}
+                _ => note(seq),
             })?;
             self.counts = counts;
+            self.last_device_seq = last_seq;
+            self.health.lost.fetch_add(lost, Ordering::Relaxed);
+            self.health.frames.fetch_add(received, Ordering::Relaxed);
             if bad_sensor {
                 self.health.malformed.fetch_add(1, Ordering::Relaxed);
             }
@@ -389,15 +411,7 @@ impl Device for SerialDevice {
                 let t = self.since_open();
                 self.health.log(t, fault::name(f.code), pin);
             }
-            if let Some((seq, _, header)) = got {
-                if let Some(last) = self.last_device_seq {
-                    // Replies (capabilities, faults) share the device's sequence: a gap of
-                    // more than one frame is a loss.
-                    let gap = seq.wrapping_sub(last).saturating_sub(1) as u64;
-                    self.health.lost.fetch_add(gap.min(1 << 20), Ordering::Relaxed);
-                }
-                self.last_device_seq = Some(seq);
-                self.health.frames.fetch_add(1, Ordering::Relaxed);
+            if let Some(header) = got {
                 self.health.status.store(header.status as u64, Ordering::Relaxed);
                 if let Some(sent) = self.sent_at[header.last_command as usize % SENT_RING].take() {
                     let us = sent.elapsed().as_micros() as u64;
@@ -437,7 +451,8 @@ impl Device for SerialDevice {
             inlet: messages::fraction_to_wire(commands.supply_inlet_duty),
             outlet: messages::fraction_to_wire(commands.supply_outlet_duty),
         };
-        if std::mem::take(&mut self.pending_clear) {
+        let asked = self.health.clear_requested.swap(false, Ordering::Relaxed);
+        if std::mem::take(&mut self.pending_clear) || asked {
             self.send(Kind::ClearFault, |_| {})?;
         }
         let duty = std::mem::take(&mut self.duty);
