@@ -1390,11 +1390,15 @@ impl PyEmulator {
     }
 }
 
+/// One link of the budget: name, usable bytes per second, the basis of that figure, the
+/// fraction of it used.
+type LinkRow = (String, f64, String, f64);
+
 /// Bytes per tick up and down for `rows × cols` (COBS framing included), and for each link of
 /// the budget its name, usable bytes per second, the basis of that figure and the fraction of
 /// it the array uses at `rate_hz`.
 #[pyfunction]
-fn link_budget(rows: usize, cols: usize, rate_hz: f64) -> (usize, usize, Vec<(String, f64, String, f64)>) {
+fn link_budget(rows: usize, cols: usize, rate_hz: f64) -> (usize, usize, Vec<LinkRow>) {
     use clay_link::budget::{bytes_per_tick, utilisation, LINKS};
     let (up, down) = bytes_per_tick(rows, cols);
     let links = LINKS
