@@ -63,3 +63,10 @@ def test_bad_command_lines(args, code, words):
 def test_serve_refuses_what_it_cannot_do_safely(args, needle):
     result = dclay(*args, check=False)
     assert result.returncode == 2 and needle in result.stderr, result.stderr
+
+
+def test_link_budget_prints_the_table_of_the_protocol_arithmetic():
+    out = subprocess.run([str(DCLAY), "link-budget", "--sizes", "5", "100"], capture_output=True, text=True,
+                         check=True).stdout
+    assert "| 5x5 | 79 | 37 |" in out
+    assert "100x100" in out and "tiles" in out

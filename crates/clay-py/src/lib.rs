@@ -527,6 +527,7 @@ impl DeviceRuntime {
         d.set_item("latency_max_ms", h.latency_max_us.load(Relaxed) as f64 * 1e-3)?;
         d.set_item("timeouts", h.timeouts.load(Relaxed))?;
         d.set_item("reconnects", h.reconnects.load(Relaxed))?;
+        d.set_item("sensor_rejects", h.sensor_rejects.load(Relaxed))?;
         let bits = h.status.load(Relaxed) as u16;
         let flags = PyDict::new(py);
         for (name, bit) in [

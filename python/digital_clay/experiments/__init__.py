@@ -8,7 +8,9 @@ Registered experiments (``dclay run NAME --out DIR``):
 * ``step`` — an open-loop duty step up and down;
 * ``calibration`` — the twin's calibration table against the thesis (docs/calibration.md);
 * ``press`` — a fingertip pressing a displayed surface: sink, push-back force and the force
-  observers' estimates (what the browser UI's drag shows).
+  observers' estimates (what the browser UI's drag shows);
+* ``link`` — the hardware link through the emulator: latency, jitter, the sphere cap against the
+  twin, and what each injected fault does (``docs/protocol.md``).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from typing import Callable
 #: ``run(out, seed=0, show_progress=True) -> dict``). The thesis' chapters (``ch3`` …,
 #: :mod:`digital_clay.reproduce`) live here under the same rule.
 EXPERIMENTS: dict[str, str] = {name: name.replace("-", "_")
-                               for name in ("velocity-duty-sweep", "step", "calibration", "press")}
+                               for name in ("velocity-duty-sweep", "step", "calibration", "press", "link")}
 
 
 def get(name: str) -> Callable:

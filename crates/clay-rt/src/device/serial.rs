@@ -74,6 +74,8 @@ pub struct LinkHealth {
     pub timeouts: AtomicU64,
     /// Successful reconnects.
     pub reconnects: AtomicU64,
+    /// Height readings at a rail, replaced by the pin's last good one.
+    pub sensor_rejects: AtomicU64,
     /// The device's last status bits ([`clay_link::messages::status`]).
     pub status: AtomicU64,
     /// Set by any thread to have the next command clear the device's latched fault.
@@ -94,6 +96,7 @@ impl Default for LinkHealth {
             latency_max_us: AtomicU64::new(0),
             timeouts: AtomicU64::new(0),
             reconnects: AtomicU64::new(0),
+            sensor_rejects: AtomicU64::new(0),
             status: AtomicU64::new(0),
             clear_requested: std::sync::atomic::AtomicBool::new(false),
             faults: ArrayQueue::new(FAULT_LOG),
@@ -119,6 +122,10 @@ pub struct SerialDevice {
     writer: FrameWriter,
     rx: Vec<u8>,
     counts: Vec<u16>,
+    /// Each pin's last height read off its rails, m.
+    last_good: Vec<f64>,
+    /// Whether a railed reading has been logged.
+    railed: bool,
     duty: Vec<i16>,
     seq: u32,
     last_device_seq: Option<u32>,
@@ -149,6 +156,8 @@ impl SerialDevice {
             writer: FrameWriter::new(max_payload),
             rx: vec![0; 1 << 16],
             counts: vec![0; rows * cols],
+            last_good: vec![0.0; rows * cols],
+            railed: false,
             duty: vec![0; rows],
             seq: 0,
             last_device_seq: None,
@@ -418,8 +427,23 @@ impl Device for SerialDevice {
                     self.health.latency_us.store(us, Ordering::Relaxed);
                     self.health.latency_max_us.fetch_max(us, Ordering::Relaxed);
                 }
-                for (h, &c) in out.heights_m.iter_mut().zip(&self.counts) {
-                    *h = self.cal.height_m(c);
+                // A count at a rail is no height (a broken wire, a shorted sensor): the pin keeps
+                // its last good reading, and the first such sample is logged.
+                let rail = self.cal.full_scale();
+                for ((h, good), &c) in out.heights_m.iter_mut().zip(&mut self.last_good).zip(&self.counts) {
+                    if c == 0 || c == rail {
+                        if !self.railed {
+                            self.railed = true;
+                            let t = self.opened.elapsed().as_secs_f64();
+                            self.health
+                                .log(t, "a height reading at its rail: the last good one is used", None);
+                        }
+                        self.health.sensor_rejects.fetch_add(1, Ordering::Relaxed);
+                        *h = *good;
+                    } else {
+                        *h = self.cal.height_m(c);
+                        *good = *h;
+                    }
                 }
                 out.line_pressure_pa = self.cal.line_pa(header.line_count);
                 out.time_s = self.since_open();
