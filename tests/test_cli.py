@@ -55,7 +55,7 @@ def test_bad_command_lines(args, code, words):
 
 @pytest.mark.parametrize("args, needle", [
     (("serve", "--host", "0.0.0.0"), "--token"),
-    (("serve", "--device", "serial:/dev/ttyUSB0"), "no hardware backend"),
+    (("serve", "--device", "serial:/dev/ttyUSB0"), "no such port: /dev/ttyUSB0"),
     (("serve", "--device", "usb"), "sim or serial:PATH"),
     (("serve", "--port", "70000"), "--port"),
     (("serve", "--record-limit", "0"), "record_limit_s"),

@@ -432,7 +432,7 @@ def test_other_hosts_need_a_token():
     assert not is_loopback("0.0.0.0") and not is_loopback("192.0.2.1")
     with pytest.raises(ValueError, match="--token"):
         serve(host="0.0.0.0")
-    with pytest.raises(ValueError, match="no hardware backend"):
+    with pytest.raises(ValueError, match="no such port"):
         DeviceService.open("serial:/dev/ttyUSB0")
 
 

@@ -44,6 +44,8 @@ STATIC_DIR = Path(__file__).with_name("static")
 #: Clients whose request rate is tracked at once.
 MAX_CLIENTS_TRACKED = 1024
 UPLOAD_TYPES = ("application/octet-stream", "image/", "model/stl", "application/sla", "application/vnd.ms-pki.stl")
+#: How long a request to clear a device fault waits for the device to report it cleared, s.
+CLEAR_WAIT_S = 0.5
 REPLAY_TYPES = ("application/octet-stream", "application/vnd.apache.parquet", "application/x-parquet")
 
 
@@ -199,6 +201,8 @@ class StateResponse(BaseModel):
     shape_mm: list[float]
     supply: p.SupplyState
     loop: p.LoopHealth
+    link: p.LinkHealth | None = Field(None, description="The serial link and the device's status flags; null for "
+                                                        "the twin")
 
 
 def _validation_message(error: ValidationError | RequestValidationError) -> str:
@@ -245,7 +249,7 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
                              materials=service.materials(), mode=service.mode, haptic=service.haptic_state(),
                              material=service.material,
                              shape_mm=(service.shape_m.ravel() * 1e3).round(4).tolist(), supply=service.supply_state(),
-                             loop=service.loop_health())
+                             loop=service.loop_health(), link=service.link_health())
 
     @app.get("/api/telemetry", response_model=p.TelemetryFrame, summary="One telemetry frame (as on the WebSocket)")
     async def telemetry(x: int = Query(0, ge=0), y: int = Query(0, ge=0), observer: str = "ekf"):
@@ -351,6 +355,26 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
     @app.delete("/api/supply", response_model=Ack, summary="Stop regulating: the supply line goes back on its regulator")
     async def delete_supply():
         return Ack(result=service.release_supply())
+
+    @app.post("/api/device/clear-fault", response_model=Ack,
+              summary="Clear the latched fault of a device on a serial link (watchdog, emergency stop)",
+              responses={409: {"description": "The device is the twin (it has no device faults), or the loop is not "
+                                              "running"}})
+    async def clear_fault():
+        asked = service.clear_device_fault()
+        # The loop's next command carries the request; the device's frames then say what it did.
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + CLEAR_WAIT_S
+        while True:
+            link = service.link_health()
+            if not link.status.fault_latched or loop.time() >= deadline:
+                break
+            await asyncio.sleep(0.02)
+        result = {**asked, "fault_latched": link.status.fault_latched, "status": link.status.model_dump()}
+        if link.status.fault_latched:
+            result["message"] = ("the device still reports a latched fault: an emergency stop stays latched until it "
+                                 "is released, and a fault whose cause remains latches again")
+        return Ack(result=result)
 
     @app.post("/api/finger", response_model=Ack,
               summary="Press the simulated fingertip on a pin, to a depth (depth_mm) or with a force (force_n)")

@@ -39,6 +39,9 @@ MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 60.0
 MAX_PRESS_DEPTH_MM = 20.0
 MAX_PRESS_FORCE_N = 3.0
 
+#: Faults of a device's log that telemetry carries (the newest; ``faults_total`` counts them all).
+LINK_FAULTS_SHOWN = 8
+
 #: A haptic parameter's value: a number in the catalog's SI unit, or true/false for a flag.
 HapticValue = Union[StrictFloat, StrictBool]
 
@@ -244,6 +247,8 @@ class DeviceInfo(BaseModel):
     pin_pitch_mm: float
     period_s: float
     simulated: bool
+    port: str | None = Field(None, description="The serial port of a device on a link (serial:PATH); null for the "
+                                               "twin")
 
 
 class Choice(BaseModel):
@@ -414,6 +419,48 @@ class LoopHealth(BaseModel):
                                             "its nominal rate")
 
 
+class DeviceStatus(BaseModel):
+    """The status flags a device on a serial link sends with every frame."""
+
+    armed: bool = Field(..., description="The device is armed: it applies the commands it is sent")
+    fault_latched: bool = Field(..., description="A fault put the device in its safe state (every valve closed) "
+                                                 "and it stays there until the fault is cleared")
+    watchdog: bool = Field(..., description="The latched fault is the watchdog's: no valid command came in time")
+    estop: bool = Field(..., description="The emergency stop is pressed or latched")
+    pump_lost: bool = Field(..., description="The device reports the pump's pressure lost")
+    sensor_fault: bool = Field(..., description="A height sensor is stuck or at its rail")
+
+
+class DeviceFault(BaseModel):
+    """A fault the device reported, or one the host saw on the link."""
+
+    time_s: float = Field(..., description="When the host logged it, s since the port was opened (the clock of "
+                                           "time_s)")
+    fault: str = Field(..., description="What it was")
+    pin: int | None = Field(None, description="The pin concerned (row-major index x + cols·y), or null")
+
+
+class LinkHealth(BaseModel):
+    """The serial link to a device and what the device reports (counts since the port was opened)."""
+
+    receiving: bool = Field(..., description="Frames arrived within the last 0.25 s; while false the link is down "
+                                             "and the status flags are the last ones received")
+    frames: int = Field(..., description="Frames received from the device")
+    frames_lost: int = Field(..., description="Frames missing from the sequence (dropped on the link)")
+    crc_errors: int = Field(..., description="Frames refused for a bad CRC")
+    malformed: int = Field(..., description="Frames refused for anything but their CRC (framing, "
+                                               "length, layout)")
+    latency_ms: float = Field(..., description="A command's send to the first frame that says it was applied, ms "
+                                               "(the last)")
+    latency_max_ms: float = Field(..., description="The largest latency seen, ms")
+    timeouts: int = Field(..., description="Reads that waited too long for a frame")
+    reconnects: int = Field(..., description="Times the link was lost and opened again")
+    status: DeviceStatus
+    faults: list[DeviceFault] = Field(..., description=f"The newest faults reported (at most {LINK_FAULTS_SHOWN}), "
+                                                       "oldest first")
+    faults_total: int = Field(..., description="Faults reported since the port was opened")
+
+
 class FingerState(BaseModel):
     """The simulated fingertip, while it presses: to a depth or with a force."""
 
@@ -462,6 +509,8 @@ class TelemetryFrame(BaseModel):
     pin: PinDetail
     loop: LoopHealth
     recording: RecordingState
+    link: LinkHealth | None = Field(None, description="The serial link and the device's status flags; null for the "
+                                                      "twin")
 
 
 class AckFrame(BaseModel):

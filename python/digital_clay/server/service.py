@@ -26,9 +26,10 @@ from .. import haptics, shapes
 from ..device import Device
 from ..recording import Recording
 from ..units import PSI
-from .protocol import (MAX_PRESS_DEPTH_MM, MAX_PRESS_FORCE_N, Choice, DeviceInfo, FingerState, HapticChoice,
-                       HapticInfo, HapticParamSpec, HapticState, LoopHealth, MaterialState, ParamSpec, PinDetail,
-                       PrimitiveSpec, RecordingState, Region, SupplySpec, SupplyState, TelemetryFrame)
+from .protocol import (LINK_FAULTS_SHOWN, MAX_PRESS_DEPTH_MM, MAX_PRESS_FORCE_N, Choice, DeviceFault, DeviceInfo,
+                       DeviceStatus, FingerState, HapticChoice, HapticInfo, HapticParamSpec, HapticState, LinkHealth,
+                       LoopHealth, MaterialState, ParamSpec, PinDetail, PrimitiveSpec, RecordingState, Region,
+                       SupplySpec, SupplyState, TelemetryFrame)
 
 #: Longest wall-clock run of the server's loop, s.
 RUN_SECONDS = 1e7
@@ -76,6 +77,11 @@ BEHIND_OVERRUN_FRACTION = 0.01
 
 #: Longest file name of an upload quoted back in a message, characters.
 MAX_NAME_CHARS = 80
+
+#: How long the start waits for a device on a serial link to report its watchdog's latch, s.
+RESUME_WAIT_S = 0.5
+#: A link that brought no frame for this long is reported as not receiving, s.
+LINK_SILENT_S = 0.25
 
 
 class RequestError(ValueError):
@@ -163,9 +169,10 @@ def _catalog(table: dict[str, dict], stroke_m: float | None = None) -> list[Hapt
 
 class DeviceService:
     """A device running on the wall clock with the state the network sees: the shape on
-    display, the mode, the material, the simulated finger and the recording."""
+    display, the mode, the material, the simulated finger and the recording. ``port`` names
+    the serial port of a device on a link."""
 
-    def __init__(self, device: Device, record_limit_s: float = 60.0):
+    def __init__(self, device: Device, record_limit_s: float = 60.0, port: str | None = None):
         if not math.isfinite(record_limit_s) or not 1.0 <= record_limit_s <= 3600.0:
             raise ValueError(f"record_limit_s = {record_limit_s} must be in [1, 3600] s")
         self.device = device
@@ -189,6 +196,9 @@ class DeviceService:
         self._last_recording_s = 0.0
         self._watch = LoopWatch(1.0 / device.period_s)
         self._seq = 0
+        self._started = False
+        #: The link's frame count last seen and when it last changed (monotonic s).
+        self._frames_seen = (-1, time.monotonic())
         names = device.signal_names
         estimator = f"velocity_estimate_{device.estimator}_m_per_s"
         self._velocity_signal = estimator if estimator in names else None
@@ -203,7 +213,8 @@ class DeviceService:
         self._supply_controller: str | None = None
         self.info = DeviceInfo(name=device.params["device"]["name"], rows=device.rows, cols=device.cols,
                                stroke_mm=stroke * 1e3, pin_pitch_mm=device.params["device"]["pin_pitch_m"] * 1e3,
-                               period_s=device.period_s, simulated=device.is_simulated)
+                               period_s=device.period_s, simulated=device.is_simulated,
+                               port=None if device.is_simulated else port)
         device.set_recording(False)
 
     @classmethod
@@ -220,15 +231,47 @@ class DeviceService:
                 device = Device.serial(path, rows=rows, cols=cols)
             except RuntimeError as e:
                 raise ValueError(f"--device {spec}: {e}") from None
-            return cls(device, **kw)
+            return cls(device, port=path, **kw)
         raise ValueError(f"--device {spec!r} is not understood; use sim or serial:PATH")
 
     # --- lifecycle -----------------------------------------------------------------------
 
     def start(self) -> None:
-        """Start the wall-clock loop (not recording: recordings are started on request)."""
+        """Start the wall-clock loop (not recording: recordings are started on request). A
+        device on a serial link resumes from its watchdog (see :meth:`_resume`)."""
         if not self.device.running:
             self.device.start_realtime(RUN_SECONDS, record_seconds=0.0)
+            self._started = True
+            if not self.info.simulated:
+                self._resume()
+
+    def check_running(self) -> None:
+        """A :class:`RequestError` (409) once the started loop has stopped (on a serial link:
+        the link was lost and not restored in time), since nothing would carry a command to the
+        device."""
+        if not self._started or self.device.running:
+            return
+        if self.info.simulated:
+            why = "the loop has stopped"
+        else:
+            failed = self.device.counters().get("device_faults", 0)
+            why = (f"the loop has stopped: the link to the device on {self.info.port} was lost and not restored in "
+                   f"time ({failed} ticks could not read or write it); the device's watchdog holds it in its safe "
+                   "state")
+        raise RequestError(f"{why}. Restart the server once the device is back", kind="unavailable", status=409)
+
+    def _resume(self) -> None:
+        """Clear the watchdog latch of a device on a serial link that tripped while its port was
+        opened and the loop did not feed it yet (or while no host ran), as :meth:`Device.run`
+        does when it resumes: the loop feeds it from now on. Only a watchdog latch, never an
+        emergency stop; the trip stays in the device's fault log."""
+        deadline = time.monotonic() + RESUME_WAIT_S
+        while time.monotonic() < deadline:
+            status = self.device.link_health()["status"]
+            if status["watchdog"] and not status["estop"]:
+                self.device.clear_device_fault()
+                return
+            time.sleep(0.01)
 
     def stop(self) -> None:
         """Stop the loop, leaving the device in its safe state."""
@@ -259,6 +302,7 @@ class DeviceService:
         valve and seals every column (the safe state). The haptic mode is kept either way."""
         if mode not in MODES:
             raise RequestError(f"mode {mode!r} is not available; modes: {', '.join(MODES)}")
+        self.check_running()
         self.mode = mode
         if mode == "off":
             self.device.stop_all()
@@ -308,6 +352,7 @@ class DeviceService:
         the rest at their defaults). A bad name or value is refused with the core's message and
         the mode in force stays."""
         params = self._values("haptic mode", haptics.MODES, mode, dict(params or {}))
+        self.check_running()
         try:
             self.device.set_mode(mode, **params)
         except (ValueError, TypeError) as e:
@@ -334,6 +379,7 @@ class DeviceService:
                 raise RequestError(f"region x={x}, y={y}, width={w}, height={h} is not on the device: it needs "
                                    f"0 <= x, x + width <= {cols}, 0 <= y, y + height <= {rows}, width and height "
                                    "at least 1 (pins)")
+        self.check_running()
         try:
             self.device.set_material(material, region=(x, y, w, h), **params)
         except (ValueError, TypeError) as e:
@@ -352,7 +398,12 @@ class DeviceService:
     def stop_all(self) -> dict:
         """Everything to the safe state at once: the finger lifted and the mode ``off`` (every
         valve closed, every column sealed). Shapes are refused until the mode is ``display``
-        again."""
+        again. Once the loop has stopped the device is in its safe state already: only the mode
+        changes."""
+        if self._started and not self.device.running:
+            self._finger = None
+            self.mode = "off"
+            return {"mode": "off", "loop": "stopped"}
         self.release()
         self.set_mode("off")
         return {"mode": "off"}
@@ -369,6 +420,7 @@ class DeviceService:
         """Show a shape (m, ``(rows, cols)`` or flat row-major). Refused while the mode is
         ``off`` (see :meth:`check_display`)."""
         self.check_display()
+        self.check_running()
         heights = np.asarray(heights_m, dtype=float)
         if heights.ndim == 1 and heights.size == self.device.pins:
             heights = heights.reshape(self.device.rows, self.device.cols)
@@ -553,6 +605,7 @@ class DeviceService:
         if self.mode != "display":
             raise RequestError(f"the mode is {self.mode!r} (the safe state: the supply line stays on its regulator): "
                                "switch the mode to 'display' first", kind="unavailable", status=409)
+        self.check_running()
         try:
             self.device.set_supply_pressure(float(psi) * PSI, controller=controller)
         except (ValueError, TypeError) as e:
@@ -562,6 +615,7 @@ class DeviceService:
 
     def release_supply(self) -> dict:
         """Stop regulating: the supply line goes back on its regulator."""
+        self.check_running()
         self.device.release_supply()
         self._supply_controller = None
         return {"target_psi": None, "controller": None}
@@ -578,6 +632,7 @@ class DeviceService:
         if not self.info.simulated:
             raise RequestError("the finger is simulated: there is none on hardware", kind="unavailable")
         self.check_pin(x, y)
+        self.check_running()
         if (depth_mm is None) == (force_n is None):
             raise RequestError(f"a press takes exactly one of depth_mm (fingertip travel, mm, in [0, "
                                f"{MAX_PRESS_DEPTH_MM:g}]) or force_n (the finger's push, N, in [0, "
@@ -654,6 +709,7 @@ class DeviceService:
         """Record every tick from now, up to the record limit (the loop runs on throughout)."""
         if self._recording_since is not None:
             raise RequestError("a recording is already under way")
+        self.check_running()
         self.device.start_recording(self.record_limit_s)
         self._recording_since = time.monotonic()
         return {"limit_s": self.record_limit_s}
@@ -662,6 +718,7 @@ class DeviceService:
         """End the recording; returns it (keep it for download with :meth:`keep_recording`)."""
         if self._recording_since is None:
             raise RequestError("no recording is under way")
+        self.check_running()
         recording = self.device.stop_recording()
         self._recording_since = None
         self._last_recording_s = len(recording) * self.device.period_s
@@ -768,6 +825,39 @@ class DeviceService:
                           overruns=counters["overruns"], skipped=counters["skipped"], faults=counters["faults"],
                           rejected=counters["rejected"], running=self.device.running, **watched)
 
+    def link_health(self) -> LinkHealth | None:
+        """The serial link's counters, the device's status flags and its newest faults (at most
+        :data:`LINK_FAULTS_SHOWN`); None for the twin."""
+        health = self.device.link_health()
+        if health is None:
+            return None
+        faults = health["faults"]
+        now = time.monotonic()
+        if health["frames"] != self._frames_seen[0]:
+            self._frames_seen = (health["frames"], now)
+        return LinkHealth(
+            receiving=now - self._frames_seen[1] < LINK_SILENT_S,
+            frames=health["frames"], frames_lost=health["frames_lost"], crc_errors=health["crc_errors"],
+            malformed=health["malformed"], latency_ms=round(health["latency_ms"], 3),
+            latency_max_ms=round(health["latency_max_ms"], 3), timeouts=health["timeouts"],
+            reconnects=health["reconnects"], status=DeviceStatus(**health["status"]),
+            faults=[DeviceFault(time_s=round(f["time_s"], 4), fault=f["fault"], pin=f["pin"])
+                    for f in faults[-LINK_FAULTS_SHOWN:]],
+            faults_total=len(faults))
+
+    def clear_device_fault(self) -> dict:
+        """Ask a device on a serial link to clear its latched fault (the loop's next command
+        carries the request). Refused (409) on the twin, which has no device faults, and while
+        the loop is not running (nothing would carry it)."""
+        if self.info.simulated:
+            raise RequestError("the simulated device (the twin) has no device fault to clear: clearing a latched "
+                               "fault is for a device on a serial link (dclay serve --device serial:PATH)",
+                               kind="unavailable", status=409)
+        self.check_running()
+        latched = self.device.link_health()["status"]["fault_latched"]
+        self.device.clear_device_fault()
+        return {"requested": True, "was_latched": bool(latched)}
+
     def check_pin(self, x: int, y: int) -> tuple[int, int]:
         """``(x, y)`` if it is a pin of the device; a :class:`RequestError` saying the range if not."""
         rows, cols = self.device.rows, self.device.cols
@@ -842,4 +932,5 @@ class DeviceService:
             loop=self.loop_health(),
             recording=RecordingState(active=self._recording_since is not None, seconds=round(recording_s, 3),
                                      limit_s=self.record_limit_s, available=self._last_recording is not None),
+            link=self.link_health(),
         )
