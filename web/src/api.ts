@@ -14,6 +14,8 @@ export interface DeviceInfo {
   pin_pitch_mm: number;
   period_s: number;
   simulated: boolean;
+  /** The serial port of a device on a link; null for the twin. */
+  port: string | null;
 }
 
 export interface ParamSpec {
@@ -97,6 +99,41 @@ export interface PinDetail {
   material: string;
 }
 
+/** The status flags a device on a serial link sends with every frame. */
+export interface DeviceStatus {
+  armed: boolean;
+  fault_latched: boolean;
+  watchdog: boolean;
+  estop: boolean;
+  pump_lost: boolean;
+  sensor_fault: boolean;
+}
+
+/** A fault the device reported (or the host saw on the link); `pin` is row-major, or null. */
+export interface DeviceFault {
+  time_s: number;
+  fault: string;
+  pin: number | null;
+}
+
+/** The serial link to a device (counts since the port was opened) and what the device reports. */
+export interface LinkHealth {
+  /** Frames arrived within the last 0.25 s; while false the flags are the last ones received. */
+  receiving: boolean;
+  frames: number;
+  frames_lost: number;
+  crc_errors: number;
+  malformed: number;
+  latency_ms: number;
+  latency_max_ms: number;
+  timeouts: number;
+  reconnects: number;
+  status: DeviceStatus;
+  /** The newest faults, oldest first. */
+  faults: DeviceFault[];
+  faults_total: number;
+}
+
 export interface Telemetry {
   type: "telemetry";
   seq: number;
@@ -138,6 +175,8 @@ export interface Telemetry {
     behind: boolean;
   };
   recording: { active: boolean; seconds: number; limit_s: number; available: boolean };
+  /** The serial link and the device's status flags; null (or absent) for the twin. */
+  link?: LinkHealth | null;
 }
 
 export interface ErrorFrame {

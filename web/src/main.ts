@@ -1,6 +1,7 @@
 // The Digital Clay page: wires the WebSocket, the 3D and top views, the panels and the plots.
 
 import { apiUrl, call, Link, type Hello, type LinkStatus, type ParamSpec, type PrimitiveSpec, type Telemetry } from "./api";
+import { LinkPanel } from "./devicelink";
 import { ForceDepthPlot } from "./forceplot";
 import { HapticPanel } from "./haptics";
 import { PinPlots } from "./plots";
@@ -135,6 +136,7 @@ function showLink(status: LinkStatus): void {
   document.body.classList.toggle("offline", offline);
   $<HTMLFieldSetElement>("controls").disabled = offline;
   $<HTMLFieldSetElement>("finger-panel").disabled = offline || !device?.simulated;
+  deviceLink.setOffline(offline);
   $("overlay").hidden = !offline;
   const overlay = $("overlay");
   overlay.dataset.retryMs = String(status.retryInMs);
@@ -163,7 +165,8 @@ const link = new Link({
   hello(hello) {
     device = hello.device;
     $("device-name").textContent = `${hello.device.name} · ${hello.device.cols}×${hello.device.rows}` +
-      (hello.device.simulated ? " (simulated)" : "");
+      (hello.device.simulated ? " (simulated)" : " (serial link)");
+    deviceLink.setUp(hello.device);
     fillChoices("mode", hello.modes);
     modeChoices = hello.modes;
     haptic.setUp(hello);
@@ -222,8 +225,10 @@ const link = new Link({
     plots?.push(t);
     fdPlot?.push(t);
     haptic.update(t);
+    deviceLink.update(t);
     showFinger(t);
     showTelemetry(t);
+    placeAlerts();
   },
   error(e) {
     showMessage(e.message);
@@ -367,6 +372,12 @@ function showSupply(t: Telemetry): void {
       text(` · The supply line is fed but stays at ${t.supply_psi.toFixed(1)} psi, below ${hold} (what holds the pins up): ` +
            "pins cannot rise or hold a shape. Check the pump and the supply line."));
   }
+}
+
+/** Keep the readout and the view's tools below the warnings across the top of the view. */
+function placeAlerts(): void {
+  const height = $("alerts").offsetHeight;
+  $("view").style.setProperty("--alerts-h", height ? `${height + 6}px` : "0px");
 }
 
 async function applySupply(): Promise<void> {
@@ -708,6 +719,19 @@ const haptic = new HapticPanel({
   },
   message: showMessage,
   selected: () => pinXY(selected),
+});
+
+const deviceLink = new LinkPanel({
+  async clearFault() {
+    try {
+      const answer = await call("POST", "/api/device/clear-fault");
+      return answer.result ?? {};
+    } catch (e) {
+      showMessage(`Could not clear the device's fault: ${String((e as Error).message ?? e)}`);
+      return null;
+    }
+  },
+  message: showMessage,
 });
 
 /** The finger panel: the Press/Lift button and what the finger does, from the server's state. */
