@@ -92,6 +92,8 @@ class Device:
         """Wrap a runtime of any backend (the twin: :meth:`simulated`) with its device file's
         parameters."""
         self._mode = {"name": "rigid", "params": {}}
+        #: The file a recording streams to, while one does.
+        self._stream = None
         self._rt = runtime
         self._params = params
         self._seed = seed
@@ -604,17 +606,78 @@ class Device:
         runs: use :meth:`start_recording` / :meth:`stop_recording` then."""
         return self._as_recording(self._rt.recording())
 
-    def start_recording(self, seconds: float = 60.0) -> None:
+    def start_recording(self, seconds: float = 60.0, path=None, chunk_s: float = 1.0) -> None:
         """Record from the next tick into fresh space for ``seconds`` (later ticks are counted
         as dropped), forgetting what was recorded before. Works while the wall-clock loop runs,
-        without pausing it."""
-        seconds = _finite_number("seconds", seconds, 0.0, 3600.0)
-        self._rt.swap_recorder(int(round(seconds / self.period_s)), True)
+        without pausing it.
+
+        With ``path``, the recording streams to that file as it is taken instead: every
+        ``chunk_s`` the loop's recorder is swapped (at a tick boundary, no tick lost) and the
+        chunk written and synced to disk, with the run's events (and a serial device's faults)
+        beside it (:class:`digital_clay.recording.RecordingStream`), until
+        :meth:`stop_recording`; a process killed mid-run leaves a file that
+        :func:`digital_clay.load_recording` reads with at most the last chunk missing. In
+        virtual time a chunk is written between calls that advance time."""
+        if self._stream is not None:
+            raise RuntimeError(f"a recording is already streaming to {self._stream.path}; stop it first")
+        if path is None:
+            seconds = _finite_number("seconds", seconds, 0.0, 3600.0)
+            self._rt.swap_recorder(int(round(seconds / self.period_s)), True)
+            return
+        import threading
+
+        from .recording import RecordingStream
+
+        chunk_s = _finite_number("chunk_s", chunk_s, 0.05, 60.0)
+        meta = {"device": self._params["device"]["name"], "rows": self.rows, "cols": self.cols, "seed": self._seed,
+                "period_s": self.period_s, "chunk_s": chunk_s, "events": []}
+        self._stream = RecordingStream(path, meta)
+        self._stream_chunk_s = chunk_s
+        self._stream_events = len(self._events)
+        self._stream_stop = threading.Event()
+        self._rt.swap_recorder(self._chunk_ticks(), True)
+        self._stream_thread = threading.Thread(target=self._stream_loop, name="recording-stream", daemon=True)
+        self._stream_thread.start()
+
+    def _chunk_ticks(self) -> int:
+        # Room for three chunks: the writer may be late by a chunk or two.
+        return int(round(3 * self._stream_chunk_s / self.period_s))
+
+    def _stream_loop(self) -> None:
+        while not self._stream_stop.wait(self._stream_chunk_s):
+            self._write_chunk(True)
+
+    def _write_chunk(self, on: bool, stream=None) -> None:
+        stream = stream or self._stream
+        cols = self._rt.swap_recorder(self._chunk_ticks() if on else 0, on)
+        dropped = int(cols.pop("dropped_ticks"))
+        events = [dict(e) for e in self._events[self._stream_events:]]
+        self._stream_events += len(events)
+        health = self._rt.link_health()
+        if health:
+            seen = getattr(self, "_stream_faults", 0)
+            events += [{"event": "device_fault", **f} for f in health["faults"][seen:]]
+            self._stream_faults = len(health["faults"])
+        events.append({"event": "chunk", "ticks": int(len(cols["time_s"])), "dropped_ticks": dropped,
+                       "counters": self.counters()})
+        stream.append(cols, events)
 
     def stop_recording(self) -> Recording:
         """Stop recording and return what was recorded (since :meth:`start_recording`, or
-        since the start). Works while the wall-clock loop runs, without pausing it."""
-        return self._as_recording(self._rt.swap_recorder(0, False))
+        since the start). Works while the wall-clock loop runs, without pausing it. A streamed
+        recording writes its last chunk, closes its file and is read back from it."""
+        if self._stream is None:
+            return self._as_recording(self._rt.swap_recorder(0, False))
+        from .recording import load_recording
+
+        self._stream_stop.set()
+        self._stream_thread.join()
+        stream, self._stream = self._stream, None
+        try:
+            self._write_chunk(False, stream)
+        finally:
+            stream.close()
+        return load_recording(stream.path)
 
     def _as_recording(self, cols: dict) -> Recording:
         dropped = int(cols.pop("dropped_ticks"))

@@ -1,10 +1,13 @@
-"""Recordings: every tick of a run, as columns, saved as Parquet with a schema."""
+"""Recordings: every tick of a run, as columns, saved as Parquet with a schema — or streamed
+to disk in chunks while they are taken (:class:`RecordingStream`), so that a process killed
+mid-run leaves a file that reads back with at most its last chunk missing."""
 
 from __future__ import annotations
 
 import json
 import os
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 import pyarrow as pa
@@ -12,6 +15,10 @@ import pyarrow.parquet as pq
 
 #: Schema version written into every file.
 FORMAT = "digital-clay-recording/1"
+#: The same, for a recording streamed in chunks (an Arrow IPC stream, one batch per chunk).
+STREAM_FORMAT = "digital-clay-recording-stream/1"
+#: An Arrow IPC stream starts with the continuation marker.
+_STREAM_MAGIC = b"\xff\xff\xff\xff"
 
 #: Units of the columns whose names do not end in a unit suffix.
 UNITS = {"skipped": "count", "fault": "flag", "spool_opening": "fraction", "row_duty": "fraction",
@@ -55,40 +62,29 @@ class Recording:
         """Write as Parquet (per-pin columns as fixed-size lists), with the metadata and units
         in the schema."""
         path = Path(path)
-        arrays, names = [], []
-        for name, values in self.columns.items():
-            values = np.asarray(values, dtype=float)
-            if values.ndim == 1:
-                arrays.append(pa.array(values))
-            else:
-                width = values.shape[1]
-                arrays.append(pa.FixedSizeListArray.from_arrays(pa.array(values.ravel()), width))
-            names.append(name)
-        fields = [pa.field(n, a.type, metadata={"unit": unit_of(n)}) for n, a in zip(names, arrays)]
-        schema = pa.schema(fields, metadata={"format": FORMAT, "meta": json.dumps(self.meta)})
-        table = pa.Table.from_arrays(arrays, schema=schema)
+        table = _table(self.columns, {"format": FORMAT, "meta": json.dumps(self.meta)})
         tmp = path.with_suffix(path.suffix + ".tmp")
         pq.write_table(table, tmp)
         os.replace(tmp, path)  # a crash mid-write never leaves a half file under the real name
         return path
 
 
-def load_recording(path: str | os.PathLike) -> Recording:
-    """Read a recording written by :meth:`Recording.save`.
+def _table(columns: dict, metadata: dict) -> pa.Table:
+    """Columns as an Arrow table: per-pin and per-row columns as fixed-size lists, each field
+    with its unit."""
+    arrays, names = [], []
+    for name, values in columns.items():
+        values = np.asarray(values, dtype=float)
+        if values.ndim == 1:
+            arrays.append(pa.array(values))
+        else:
+            arrays.append(pa.FixedSizeListArray.from_arrays(pa.array(values.ravel()), values.shape[1]))
+        names.append(name)
+    fields = [pa.field(n, a.type, metadata={"unit": unit_of(n)}) for n, a in zip(names, arrays)]
+    return pa.Table.from_arrays(arrays, schema=pa.schema(fields, metadata=metadata))
 
-    Raises ``FileNotFoundError`` if the file is missing and ``ValueError`` if it is not a
-    Digital Clay recording.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"recording {path} does not exist")
-    try:
-        table = pq.read_table(path)
-    except (pa.ArrowInvalid, OSError) as e:
-        raise ValueError(f"{path} is not a readable Parquet file: {e}") from None
-    meta = table.schema.metadata or {}
-    if meta.get(b"format") != FORMAT.encode():
-        raise ValueError(f"{path} is not a Digital Clay recording (expected format {FORMAT!r} in its schema)")
+
+def _columns(table: pa.Table) -> dict[str, np.ndarray]:
     columns = {}
     for name in table.column_names:
         col = table.column(name).combine_chunks()
@@ -96,4 +92,107 @@ def load_recording(path: str | os.PathLike) -> Recording:
             columns[name] = col.flatten().to_numpy().reshape(len(col), col.type.list_size)
         else:
             columns[name] = col.to_numpy()
-    return Recording(columns, json.loads(meta[b"meta"]))
+    return columns
+
+
+class RecordingStream:
+    """A recording written to disk chunk by chunk as it is taken: an Arrow IPC stream (one
+    record batch per chunk, flushed and synced to disk before the next), and beside it
+    ``<path>.events.jsonl`` with the run's events (displays, mode changes, device and link
+    faults, the loop's counters per chunk), one JSON object per line, synced likewise. A
+    process killed at any moment leaves both readable up to the last chunk written
+    (:func:`load_recording`)."""
+
+    def __init__(self, path: str | os.PathLike, meta: dict):
+        self.path = Path(path)
+        self.events_path = self.path.with_name(self.path.name + ".events.jsonl")
+        self.meta = dict(meta)
+        self._file = open(self.path, "wb")
+        self._events = open(self.events_path, "w", encoding="utf-8")
+        self._writer: pa.ipc.RecordBatchStreamWriter | None = None
+        self.chunks = 0
+        self.ticks = 0
+
+    def append(self, columns: dict, events: Iterable[dict] = ()) -> None:
+        """Write one chunk of ticks (and events) and sync both files."""
+        for event in events:
+            self._events.write(json.dumps(event) + "\n")
+        self._events.flush()
+        os.fsync(self._events.fileno())
+        if not len(columns.get("time_s", ())):
+            return
+        table = _table(columns, {"format": STREAM_FORMAT, "meta": json.dumps(self.meta)})
+        if self._writer is None:
+            self._writer = pa.ipc.new_stream(self._file, table.schema)
+        for batch in table.to_batches():
+            self._writer.write_batch(batch)
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self.chunks += 1
+        self.ticks += table.num_rows
+
+    def close(self) -> None:
+        """End the stream (its end marker) and close both files."""
+        if self._writer is not None:
+            self._writer.close()
+        self._file.close()
+        self._events.close()
+
+
+def _load_stream(path: Path) -> Recording:
+    """Read a streamed recording: every complete chunk (a chunk cut short by a crash is left
+    out, and counted in ``meta["chunks_lost"]``), and its events."""
+    batches, lost = [], 0
+    with open(path, "rb") as f:
+        try:
+            reader = pa.ipc.open_stream(f)
+        except (pa.ArrowInvalid, OSError) as e:
+            raise ValueError(f"{path} is not a readable recording stream: {e}") from None
+        schema = reader.schema
+        while True:
+            try:
+                batches.append(reader.read_next_batch())
+            except StopIteration:
+                break
+            except (pa.ArrowInvalid, OSError):
+                lost = 1  # the last chunk, cut short
+                break
+    meta_raw = schema.metadata or {}
+    if meta_raw.get(b"format") != STREAM_FORMAT.encode():
+        raise ValueError(f"{path} is not a Digital Clay recording stream (expected format {STREAM_FORMAT!r})")
+    meta = json.loads(meta_raw[b"meta"])
+    table = pa.Table.from_batches(batches, schema=schema)
+    events_path = path.with_name(path.name + ".events.jsonl")
+    events = []
+    if events_path.is_file():
+        for line in events_path.read_text(encoding="utf-8").splitlines():
+            try:
+                events.append(json.loads(line))
+            except json.JSONDecodeError:
+                break  # a line cut short by a crash
+    meta["events"] = list(meta.get("events", [])) + events
+    meta["chunks"], meta["chunks_lost"] = len(batches), lost
+    return Recording(_columns(table), meta)
+
+
+def load_recording(path: str | os.PathLike) -> Recording:
+    """Read a recording written by :meth:`Recording.save` or streamed by
+    :class:`RecordingStream` (told apart by their first bytes).
+
+    Raises ``FileNotFoundError`` if the file is missing and ``ValueError`` if it is not a
+    Digital Clay recording.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"recording {path} does not exist")
+    with open(path, "rb") as f:
+        if f.read(4) == _STREAM_MAGIC:
+            return _load_stream(path)
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowInvalid, OSError) as e:
+        raise ValueError(f"{path} is not a readable Parquet file: {e}") from None
+    meta = table.schema.metadata or {}
+    if meta.get(b"format") != FORMAT.encode():
+        raise ValueError(f"{path} is not a Digital Clay recording (expected format {FORMAT!r} in its schema)")
+    return Recording(_columns(table), json.loads(meta[b"meta"]))

@@ -1099,7 +1099,20 @@ impl DeviceRuntime {
             self.recorder_channels.iter().cloned(),
             record_ticks as usize,
         ));
-        let mut state = self.lock_state()?;
+        // Another thread (a recording streaming its chunks) may call this while a run in
+        // virtual time holds the state: wait for it without holding the GIL, which that run
+        // needs to return.
+        let mut state = loop {
+            match self.state.try_lock() {
+                Ok(guard) => break guard,
+                Err(std::sync::TryLockError::WouldBlock) => {
+                    py.detach(|| std::thread::sleep(std::time::Duration::from_micros(500)))
+                }
+                Err(std::sync::TryLockError::Poisoned(_)) => {
+                    return Err(PyRuntimeError::new_err("device state lock poisoned"))
+                }
+            }
+        };
         let old = match &mut *state {
             State::Idle(rt) => rt.replace_recorder(fresh, on),
             State::Running(_) => {

@@ -1,0 +1,78 @@
+"""Recordings that stream to disk as they are taken: a killed process loses at most the last
+chunk, and the run's events and the device's faults travel with the ticks."""
+
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import digital_clay as dc
+from digital_clay import _core, load_recording
+from digital_clay._devices import load_device_text
+
+
+def test_a_recording_killed_mid_run_reads_back_up_to_its_last_chunk(tmp_path):
+    path = tmp_path / "run.arrows"
+    script = (
+        "import digital_clay as dc, numpy as np, time\n"
+        "d = dc.Device.simulated(rows=3, cols=3)\n"
+        "d.start_realtime(60, record_seconds=0)\n"
+        f"d.start_recording(path={str(path)!r}, chunk_s=0.25)\n"
+        "d.display(np.full((3, 3), 0.02))\n"
+        "print('recording', flush=True)\n"
+        "time.sleep(60)\n")
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "recording"
+    started = time.time()
+    time.sleep(1.5)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    ran = time.time() - started
+    rec = load_recording(path)
+    t = rec["time_s"]
+    # At most the last chunk (0.25 s) and the one being written are missing, and no chunk is
+    # missing inside (the wall-clock loop may skip a period or two under load; those are
+    # counted in the `skipped` column, not lost).
+    assert t[-1] - t[0] >= ran - 0.25 - 0.35, (t[-1] - t[0], ran)
+    steps = np.diff(t)
+    assert steps.min() > 0 and steps.max() < 0.02, steps.max()
+    assert rec.meta["chunks_lost"] <= 1
+    events = [e["event"] for e in rec.meta["events"]]
+    assert "display" in events and "chunk" in events
+    assert rec["sensor_height_m"].shape[1] == 9
+
+
+def test_a_streamed_recording_carries_the_faults_a_serial_device_reported(tmp_path):
+    text, origin = load_device_text("gt-5x5")
+    em = _core.Emulator(text, origin, 1, 2, 0)
+    try:
+        dev = dc.Device.serial(em.path, rows=1, cols=2)
+        path = tmp_path / "link.arrows"
+        dev.start_recording(path=path, chunk_s=0.1)
+        em.inject(railed_pin=1)
+        dev.run(0.3)
+        rec = dev.stop_recording()
+    finally:
+        em.stop()
+    faults = [e for e in rec.meta["events"] if e["event"] == "device_fault"]
+    assert any("rail" in f["fault"] for f in faults), rec.meta["events"]
+    assert len(rec) >= 250
+    assert np.all(np.isfinite(rec["sensor_height_m"]))
+
+
+def test_bad_recording_files_and_a_second_stream_say_what_is_wrong(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        load_recording(tmp_path / "none.arrows")
+    junk = tmp_path / "junk.arrows"
+    junk.write_bytes(b"\xff\xff\xff\xffnot arrow at all")
+    with pytest.raises(ValueError, match="not a readable recording stream"):
+        load_recording(junk)
+    dev = dc.Device.simulated()
+    dev.start_recording(path=tmp_path / "a.arrows", chunk_s=0.1)
+    with pytest.raises(RuntimeError, match="already streaming"):
+        dev.start_recording(path=tmp_path / "b.arrows")
+    dev.run(0.2)
+    assert len(dev.stop_recording()) == 200
