@@ -89,6 +89,12 @@ def test_injected_faults_are_detected_counted_and_the_watchdog_makes_the_device_
         assert health["crc_errors"] + health["malformed"] > 10, "corrupted frames are refused"
         stats = em.stats()
         assert stats["dropped"] > 10 and stats["corrupted"] > 10
+        # A stuck sensor on a driven pin is caught by the host.
+        em.inject(stuck_pin=0)
+        dev.open_loop([0.6], column_open=[True, False])
+        dev.run(0.3)
+        assert any("stuck" in f["fault"] and f["pin"] == 0 for f in dev.link_health()["faults"])
+        dev.open_loop([0.0], column_open=[True, True])
         # A railed sensor is reported by the device and logged by the host.
         em.inject(railed_pin=1)
         dev.run(0.2)

@@ -126,6 +126,13 @@ pub struct SerialDevice {
     last_good: Vec<f64>,
     /// Whether a railed reading has been logged.
     railed: bool,
+    /// Per pin: ticks it has been driven (its row valve open past half duty, its column open)
+    /// with its count unchanged, and whether that was logged as a stuck sensor.
+    driven_still: Vec<u32>,
+    stuck_logged: Vec<bool>,
+    /// The duty each pin got from the last command, and its count before this sample.
+    pin_duty: Vec<f64>,
+    previous_counts: Vec<u16>,
     duty: Vec<i16>,
     seq: u32,
     last_device_seq: Option<u32>,
@@ -158,6 +165,10 @@ impl SerialDevice {
             counts: vec![0; rows * cols],
             last_good: vec![0.0; rows * cols],
             railed: false,
+            driven_still: vec![0; rows * cols],
+            stuck_logged: vec![false; rows * cols],
+            pin_duty: vec![0.0; rows * cols],
+            previous_counts: vec![0; rows * cols],
             duty: vec![0; rows],
             seq: 0,
             last_device_seq: None,
@@ -445,6 +456,7 @@ impl Device for SerialDevice {
                         *good = *h;
                     }
                 }
+                self.watch_for_stuck_sensors();
                 out.line_pressure_pa = self.cal.line_pa(header.line_count);
                 out.time_s = self.since_open();
                 return Ok(());
@@ -475,6 +487,14 @@ impl Device for SerialDevice {
             inlet: messages::fraction_to_wire(commands.supply_inlet_duty),
             outlet: messages::fraction_to_wire(commands.supply_outlet_duty),
         };
+        for (i, d) in self.pin_duty.iter_mut().enumerate() {
+            let open = commands.column_open.get(i % self.cols).copied().unwrap_or(false);
+            *d = if open {
+                commands.row_duty.get(i / self.cols).copied().unwrap_or(0.0)
+            } else {
+                0.0
+            };
+        }
         let asked = self.health.clear_requested.swap(false, Ordering::Relaxed);
         if std::mem::take(&mut self.pending_clear) || asked {
             self.send(Kind::ClearFault, |_| {})?;
@@ -496,7 +516,39 @@ impl Device for SerialDevice {
     }
 }
 
+/// A pin driven this hard whose count does not change…
+const STUCK_DUTY: f64 = 0.5;
+/// …for this many samples in a row (at least 15 mm of travel at that duty) has a stuck sensor.
+const STUCK_SAMPLES: u32 = 100;
+
 impl SerialDevice {
+    /// Log a height sensor as stuck when its pin is driven hard for [`STUCK_SAMPLES`] samples
+    /// without its count moving (a pin driven that hard moves a count every few ms, unless it
+    /// sits on an end stop, where a full-scale or zero count is expected).
+    fn watch_for_stuck_sensors(&mut self) {
+        let rail = self.cal.full_scale();
+        for i in 0..self.counts.len() {
+            let c = self.counts[i];
+            let at_stop = c <= self.cal.height_count(0.0) || c == rail;
+            let driven = self.pin_duty[i].abs() > STUCK_DUTY && !at_stop;
+            self.driven_still[i] = if driven && c == self.previous_counts[i] {
+                self.driven_still[i].saturating_add(1)
+            } else {
+                0
+            };
+            if self.driven_still[i] >= STUCK_SAMPLES && !self.stuck_logged[i] {
+                self.stuck_logged[i] = true;
+                let t = self.opened.elapsed().as_secs_f64();
+                self.health.log(
+                    t,
+                    "a height sensor is stuck: its pin was driven and its count did not move",
+                    Some(i),
+                );
+            }
+            self.previous_counts[i] = c;
+        }
+    }
+
     /// Whether the device reports a latched fault now.
     pub fn fault_latched(&self) -> bool {
         self.health.status.load(Ordering::Relaxed) as u16 & status::FAULT_LATCHED != 0
