@@ -76,3 +76,26 @@ def test_bad_recording_files_and_a_second_stream_say_what_is_wrong(tmp_path):
         dev.start_recording(path=tmp_path / "b.arrows")
     dev.run(0.2)
     assert len(dev.stop_recording()) == 200
+
+
+def test_a_server_killed_while_recording_leaves_its_recording_readable(tmp_path):
+    import json as _json
+    import urllib.request
+
+    from digital_clay.server.process import ServerProcess
+
+    server = ServerProcess("--record-dir", str(tmp_path)).start()
+    try:
+        req = urllib.request.Request(server.url.rstrip("/") + "/api/recording/start", method="POST")
+        with urllib.request.urlopen(req, timeout=10) as r:
+            started = _json.loads(r.read())["result"]
+        time.sleep(2.6)
+        server.proc.send_signal(signal.SIGKILL)
+        server.proc.wait(timeout=10)
+    finally:
+        if server.proc.poll() is None:
+            server.proc.kill()
+    rec = load_recording(started["path"])
+    # Chunks of 1 s: the killed server loses at most the chunk it was taking.
+    assert rec["time_s"][-1] - rec["time_s"][0] >= 1.0
+    assert rec.meta["device"] == "gt-5x5"

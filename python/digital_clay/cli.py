@@ -64,7 +64,7 @@ def _serve(args) -> int:
     origins = tuple(args.allow_origin or ())
     try:
         serve(device=args.device, host=args.host, port=args.port, token=args.token, allowed_origins=origins,
-              record_limit_s=args.record_limit, seed=args.seed,
+              record_limit_s=args.record_limit, seed=args.seed, record_dir=args.record_dir,
               on_ready=lambda url: print(f"Digital Clay is serving {url}  (Ctrl-C stops)", flush=True))
     except KeyboardInterrupt:
         pass  # the server has shut down and the loop has stopped (serve's finally) before this
@@ -75,6 +75,7 @@ def _serve(args) -> int:
 def _demo(args) -> int:
     if not args.scenario:
         args.device, args.host, args.token, args.allow_origin, args.record_limit = "sim", "127.0.0.1", None, (), 60.0
+        args.record_dir = None
         return _serve(args)
     from .demo import run
 
@@ -183,6 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--allow-origin", action="append", metavar="ORIGIN",
                        help="another web origin allowed to use the API from a browser (repeatable)")
     serve.add_argument("--record-limit", type=float, default=60.0, help="longest recording, s (default 60)")
+    serve.add_argument("--record-dir", help="where recordings stream to disk as they are taken (default: a new "
+                                            "temporary folder)")
     serve.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the twin")
     serve.set_defaults(func=_serve)
     demo = sub.add_parser("demo", help="the simulated 5x5 device with the browser UI (until Ctrl-C); "

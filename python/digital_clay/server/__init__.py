@@ -28,7 +28,7 @@ def is_loopback(host: str) -> bool:
 
 def serve(device: str = "sim", host: str = "127.0.0.1", port: int = 8765, token: str | None = None,
           allowed_origins: tuple[str, ...] = (), record_limit_s: float = 60.0, seed: int = 0,
-          rows: int = 5, cols: int = 5, on_ready=None) -> None:
+          rows: int = 5, cols: int = 5, on_ready=None, record_dir: str | None = None) -> None:
     """Run the server until interrupted (Ctrl-C / SIGTERM), then stop the loop with the device
     in its safe state. Any host that is not loopback needs a ``token``. ``port=0`` picks a
     free port; ``on_ready(url)`` is called once it is listening."""
@@ -45,7 +45,8 @@ def serve(device: str = "sim", host: str = "127.0.0.1", port: int = 8765, token:
         with socket.socket() as s:
             s.bind((host, 0))
             port = s.getsockname()[1]
-    service = DeviceService.open(device, rows=rows, cols=cols, seed=seed, record_limit_s=record_limit_s)
+    service = DeviceService.open(device, rows=rows, cols=cols, seed=seed, record_limit_s=record_limit_s,
+                                 record_dir=record_dir)
     hosts = None
     if is_loopback(host):
         names = {host if ":" not in host else f"[{host}]", "127.0.0.1", "localhost", "[::1]"}

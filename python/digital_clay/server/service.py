@@ -13,6 +13,7 @@ import asyncio
 import inspect
 import json
 import math
+import os
 import re
 import tempfile
 import time
@@ -172,10 +173,15 @@ class DeviceService:
     display, the mode, the material, the simulated finger and the recording. ``port`` names
     the serial port of a device on a link."""
 
-    def __init__(self, device: Device, record_limit_s: float = 60.0, port: str | None = None):
+    def __init__(self, device: Device, record_limit_s: float = 60.0, port: str | None = None,
+                 record_dir: str | os.PathLike | None = None):
         if not math.isfinite(record_limit_s) or not 1.0 <= record_limit_s <= 3600.0:
             raise ValueError(f"record_limit_s = {record_limit_s} must be in [1, 3600] s")
         self.device = device
+        #: Where recordings stream as they are taken (a crash or a kill leaves them readable).
+        self.record_dir = Path(record_dir) if record_dir else Path(tempfile.mkdtemp(prefix="dclay-recordings-"))
+        self.record_dir.mkdir(parents=True, exist_ok=True)
+        self._recording_path: Path | None = None
         self.record_limit_s = float(record_limit_s)
         self.mode = "display"
         self.shape_m = np.zeros((device.rows, device.cols))
@@ -710,9 +716,11 @@ class DeviceService:
         if self._recording_since is not None:
             raise RequestError("a recording is already under way")
         self.check_running()
-        self.device.start_recording(self.record_limit_s)
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        self._recording_path = self.record_dir / f"recording-{stamp}-{self._seq}.arrows"
+        self.device.start_recording(path=self._recording_path, chunk_s=1.0)
         self._recording_since = time.monotonic()
-        return {"limit_s": self.record_limit_s}
+        return {"limit_s": self.record_limit_s, "path": str(self._recording_path)}
 
     def stop_recording(self) -> Recording:
         """End the recording; returns it (keep it for download with :meth:`keep_recording`)."""
@@ -721,6 +729,10 @@ class DeviceService:
         self.check_running()
         recording = self.device.stop_recording()
         self._recording_since = None
+        limit = int(round(self.record_limit_s / self.device.period_s))
+        if len(recording) > limit:  # the stream keeps everything; the download keeps the limit
+            recording = Recording({k: v[:limit] for k, v in recording.columns.items()},
+                                  {**recording.meta, "dropped_ticks": len(recording) - limit})
         self._last_recording_s = len(recording) * self.device.period_s
         return recording
 
