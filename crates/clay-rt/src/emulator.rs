@@ -116,7 +116,11 @@ impl Emulator {
         let flag = stop.clone();
         let thread = std::thread::Builder::new()
             .name("clay-emulator".into())
-            .spawn(move || firmware.run(&flag))
+            .spawn(move || {
+                // A firmware has a core of its own; the emulated one asks for the next best.
+                let _ = crate::realtime::raise_priority();
+                firmware.run(&flag)
+            })
             .expect("the emulator thread starts");
         Self {
             path,

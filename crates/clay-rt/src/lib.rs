@@ -3,6 +3,7 @@
 
 pub mod device;
 pub mod emulator;
+pub mod realtime;
 pub mod recorder;
 pub mod runtime;
 pub mod telemetry;

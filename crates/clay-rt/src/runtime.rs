@@ -641,6 +641,12 @@ impl RealtimeThread {
         let stop = Arc::new(AtomicBool::new(false));
         let flag = Arc::clone(&stop);
         let handle = std::thread::Builder::new().name("clay-rt-loop".into()).spawn(move || {
+            // Hardware waits on its link every tick and must feed the device's watchdog: ask
+            // for real-time scheduling where the system grants it (the twin's loop computes
+            // all the time and stays an ordinary thread, so that it never starves a core).
+            if runtime.device().paces_itself() {
+                let _ = crate::realtime::raise_priority();
+            }
             let report = runtime.run_wall_clock(ticks, &flag);
             (runtime, report)
         })?;
