@@ -78,7 +78,7 @@ mod tests {
         for count in [0u16, 16, 100, 4095] {
             assert_eq!(cal.height_count(cal.height_m(count)), count);
         }
-        assert_eq!(cal.height_count(1.0), 4095);
+        assert_eq!(cal.height_count(2.0), 4095, "past the ADC's 1.02 m range");
         assert_eq!(cal.height_count(-1.0), 0);
         for count in [100u16, 1000, 2000] {
             assert_eq!(cal.line_count(cal.line_pa(count)), count);
