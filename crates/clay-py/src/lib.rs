@@ -297,11 +297,20 @@ impl DeviceRuntime {
         }
     }
 
-    /// The runtime's state, locked (the loop thread never takes this lock).
+    /// The runtime's state, locked (the loop thread never takes this lock). A run in virtual
+    /// time holds it and needs the GIL to return; so waiting for it never holds the GIL.
     fn lock_state(&self) -> PyResult<std::sync::MutexGuard<'_, State>> {
-        self.state
-            .lock()
-            .map_err(|_| PyRuntimeError::new_err("device state lock poisoned"))
+        loop {
+            match self.state.try_lock() {
+                Ok(guard) => return Ok(guard),
+                Err(std::sync::TryLockError::WouldBlock) => {
+                    Python::attach(|py| py.detach(|| std::thread::sleep(std::time::Duration::from_micros(200))))
+                }
+                Err(std::sync::TryLockError::Poisoned(_)) => {
+                    return Err(PyRuntimeError::new_err("device state lock poisoned"))
+                }
+            }
+        }
     }
 
     /// Run `f` on the idle runtime; errors if the wall-clock loop owns it.
@@ -1099,26 +1108,25 @@ impl DeviceRuntime {
             self.recorder_channels.iter().cloned(),
             record_ticks as usize,
         ));
-        // Another thread (a recording streaming its chunks) may call this while a run in
-        // virtual time holds the state: wait for it without holding the GIL, which that run
-        // needs to return.
-        let mut state = loop {
-            match self.state.try_lock() {
-                Ok(guard) => break guard,
-                Err(std::sync::TryLockError::WouldBlock) => {
-                    py.detach(|| std::thread::sleep(std::time::Duration::from_micros(500)))
+        // Take the old recorder at once when idle; when the loop runs, offer the fresh one and
+        // wait for the loop to swap it with neither the state lock nor the GIL held, so that
+        // other threads (a recording streaming its chunks, the server) carry on meanwhile.
+        let taken = {
+            let mut state = self.lock_state()?;
+            match &mut *state {
+                State::Idle(rt) => Some(rt.replace_recorder(fresh, on)),
+                State::Running(_) => {
+                    self.recorders.offer(fresh, on).map_err(|_| {
+                        PyRuntimeError::new_err("a recorder swap is already pending; the loop has not taken it")
+                    })?;
+                    None
                 }
-                Err(std::sync::TryLockError::Poisoned(_)) => {
-                    return Err(PyRuntimeError::new_err("device state lock poisoned"))
-                }
+                State::Poisoned => return Err(lost_device()),
             }
         };
-        let old = match &mut *state {
-            State::Idle(rt) => rt.replace_recorder(fresh, on),
-            State::Running(_) => {
-                self.recorders.offer(fresh, on).map_err(|_| {
-                    PyRuntimeError::new_err("a recorder swap is already pending; the loop has not taken it")
-                })?;
+        let old = match taken {
+            Some(old) => old,
+            None => {
                 let exchange = &self.recorders;
                 py.detach(|| {
                     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(2);
@@ -1134,9 +1142,7 @@ impl DeviceRuntime {
                 })
                 .ok_or_else(|| PyRuntimeError::new_err("the loop did not take the recorder within 2 s"))?
             }
-            State::Poisoned => return Err(lost_device()),
         };
-        drop(state);
         recorder_dict(py, &old, rows, cols)
     }
 
