@@ -141,3 +141,36 @@ def test_emulate_and_serve_run_together_and_a_killed_host_leaves_the_device_safe
         out, err = emu.communicate(timeout=10)
     assert emu.returncode == 0, err
     assert "watchdog trips 1" in err or "watchdog trips 2" in err, err
+
+
+def test_a_dropped_link_is_reconnected_when_the_port_comes_back(tmp_path):
+    """The port as a stable name (a symlink, as udev gives a USB device): the device goes away
+    — the host keeps the loop in the safe state, retrying — and comes back on another
+    pseudo-terminal behind the same name; the host reconnects and the handshake is redone."""
+    link = tmp_path / "ttyClay"
+    first = emulator(rows=1, cols=2)
+    link.symlink_to(first.path)
+    dev = dc.Device.serial(str(link), rows=1, cols=2, reconnect_s=5.0)
+    dev.start_realtime(30.0, record_seconds=0.0)
+    second = None
+    try:
+        time.sleep(0.3)
+        first.stop()  # the device is unplugged
+        time.sleep(0.3)
+        second = emulator(rows=1, cols=2, seed=1)
+        link.unlink()
+        link.symlink_to(second.path)  # and plugged in again
+        deadline = time.time() + 5.0
+        while time.time() < deadline and dev.link_health()["reconnects"] == 0:
+            time.sleep(0.05)
+        health = dev.link_health()
+        assert health["reconnects"] >= 1, health
+        assert any(f["fault"] == "link restored" for f in health["faults"])
+        frames = health["frames"]
+        time.sleep(0.3)
+        assert dev.link_health()["frames"] > frames + 100, "frames flow again"
+        assert dev.running
+    finally:
+        dev.stop_realtime()
+        if second is not None:
+            second.stop()

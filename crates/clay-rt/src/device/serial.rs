@@ -398,10 +398,14 @@ impl Device for SerialDevice {
                 }
                 last_seq = Some(seq);
             };
-            self.pump(|kind, seq, payload| match kind {
+            let pumped = self.pump(|kind, seq, payload| match kind {
                 Kind::Sensor => {
                     note(seq);
-                    match messages::read_sensor(payload, &mut counts[..pins]) {
+                    let Some(slots) = counts.get_mut(..pins) else {
+                        bad_sensor = true;
+                        return;
+                    };
+                    match messages::read_sensor(payload, slots) {
                         Ok(h) => {
                             received += 1;
                             got = Some(h);
@@ -418,8 +422,10 @@ impl Device for SerialDevice {
                     }
                 }
                 _ => note(seq),
-            })?;
+            });
+            // The buffer goes back before any error is passed on: a later read needs it whole.
             self.counts = counts;
+            pumped?;
             self.last_device_seq = last_seq;
             self.health.lost.fetch_add(lost, Ordering::Relaxed);
             self.health.frames.fetch_add(received, Ordering::Relaxed);
