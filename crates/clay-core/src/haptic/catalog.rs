@@ -150,6 +150,21 @@ pub const MODES: &[Kind] = &[
     },
 ];
 
+/// The parameters of plastic and of clay (clay is plastic with its volume kept).
+const PLASTIC_PARAMS: &[Param] = &[
+    p("stiffness", "N/m", 100.0, 1e-3, MAX_STIFFNESS, "spring below yield"),
+    p("damping", "N s/m", 4.5, 0.0, MAX_DAMPING, "dashpot"),
+    p("yield_force", "N", 0.25, 0.0, 10.0, "force past which it flows"),
+    p(
+        "flow_damping",
+        "N s/m",
+        50.0,
+        0.1,
+        1e4,
+        "how slowly it flows past yield",
+    ),
+];
+
 /// The materials.
 pub const MATERIALS: &[Kind] = &[
     Kind {
@@ -186,36 +201,12 @@ pub const MATERIALS: &[Kind] = &[
     Kind {
         name: "plastic",
         doc: "Elastic up to a yield force, then it flows and keeps the dent.",
-        params: &[
-            p("stiffness", "N/m", 100.0, 1e-3, MAX_STIFFNESS, "spring below yield"),
-            p("damping", "N s/m", 4.5, 0.0, MAX_DAMPING, "dashpot"),
-            p("yield_force", "N", 0.25, 0.0, 10.0, "force past which it flows"),
-            p(
-                "flow_damping",
-                "N s/m",
-                50.0,
-                0.1,
-                1e4,
-                "how slowly it flows past yield",
-            ),
-        ],
+        params: PLASTIC_PARAMS,
     },
     Kind {
         name: "clay",
         doc: "Plastic, with its volume kept: what is pressed down rises around it.",
-        params: &[
-            p("stiffness", "N/m", 100.0, 1e-3, MAX_STIFFNESS, "spring below yield"),
-            p("damping", "N s/m", 4.5, 0.0, MAX_DAMPING, "dashpot"),
-            p("yield_force", "N", 0.25, 0.0, 10.0, "force past which it flows"),
-            p(
-                "flow_damping",
-                "N s/m",
-                50.0,
-                0.1,
-                1e4,
-                "how slowly it flows past yield",
-            ),
-        ],
+        params: PLASTIC_PARAMS,
     },
     Kind {
         name: "creep",
