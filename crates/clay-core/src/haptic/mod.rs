@@ -331,52 +331,35 @@ impl HapticStage {
         }
     }
 
+    /// Pin `i`'s grid neighbours (up, down, left, right, those that exist) and their count.
+    fn grid_neighbours(&self, i: usize) -> ([usize; 4], usize) {
+        let (r, c) = (i / self.cols, i % self.cols);
+        let mut found = [usize::MAX; 4];
+        let mut n = 0;
+        for (exists, j) in [
+            (r > 0, i.wrapping_sub(self.cols)),
+            (r + 1 < self.rows, i + self.cols),
+            (c > 0, i.wrapping_sub(1)),
+            (c + 1 < self.cols, i + 1),
+        ] {
+            if exists {
+                found[n] = j;
+                n += 1;
+            }
+        }
+        (found, n)
+    }
+
     /// Sum of the neighbours' deflections and how many neighbours pin `i` has.
     fn neighbours(&self, i: usize) -> (f64, usize) {
-        let (r, c) = (i / self.cols, i % self.cols);
-        let mut sum = 0.0;
-        let mut n = 0;
-        let mut add = |j: usize| {
-            sum += self.bodies.x[j];
-            n += 1;
-        };
-        if r > 0 {
-            add(i - self.cols);
-        }
-        if r + 1 < self.rows {
-            add(i + self.cols);
-        }
-        if c > 0 {
-            add(i - 1);
-        }
-        if c + 1 < self.cols {
-            add(i + 1);
-        }
-        (sum, n)
+        let (found, n) = self.grid_neighbours(i);
+        (found[..n].iter().map(|&j| self.bodies.x[j]).sum(), n)
     }
 
     /// Give `amount` m of rest height to pin `i`'s neighbours (what a clay pin lost).
     fn spread(&mut self, i: usize, amount: f64) {
-        let (r, c) = (i / self.cols, i % self.cols);
-        let mut targets = [usize::MAX; 4];
-        let mut n = 0;
-        if r > 0 {
-            targets[n] = i - self.cols;
-            n += 1;
-        }
-        if r + 1 < self.rows {
-            targets[n] = i + self.cols;
-            n += 1;
-        }
-        if c > 0 {
-            targets[n] = i - 1;
-            n += 1;
-        }
-        if c + 1 < self.cols {
-            targets[n] = i + 1;
-            n += 1;
-        }
-        for &j in &targets[..n] {
+        let (found, n) = self.grid_neighbours(i);
+        for &j in &found[..n] {
             if self.rest[j].is_finite() {
                 self.rest[j] = (self.rest[j] + amount / n as f64).min(self.settings.stroke_m);
             }
