@@ -22,10 +22,24 @@ def wait_for(predicate, client, seconds=15.0):
         time.sleep(0.1)
 
 
+def receive_frame(ws) -> dict:
+    """The next WebSocket frame of a test client's session as a dict: JSON text as it is, binary
+    telemetry decoded (``protocol.decode_server_message``)."""
+    from starlette.websockets import WebSocketDisconnect
+
+    from digital_clay.server.protocol import decode_server_message
+
+    message = ws.receive()
+    for key in ("bytes", "text"):
+        if message.get(key) is not None:
+            return decode_server_message(message[key])
+    raise WebSocketDisconnect(code=message.get("code", 1000), reason=message.get("reason", ""))
+
+
 def receive_until(ws, kind, limit=400):
     """Read WebSocket frames until one of type ``kind`` (fails after ``limit`` frames)."""
     for _ in range(limit):
-        frame = ws.receive_json()
+        frame = receive_frame(ws)
         if frame["type"] == kind:
             return frame
     raise AssertionError(f"no {kind} frame")

@@ -18,7 +18,7 @@ import pytest
 import trimesh
 from PIL import Image
 
-from digital_clay.server import STATIC_DIR
+from digital_clay.server import STATIC_DIR, protocol
 from digital_clay.server.process import ServerProcess
 
 CHROMIUM = "/usr/bin/chromium"
@@ -445,17 +445,20 @@ def test_heights_can_be_painted_with_a_brush_in_the_top_view(page):
 
 
 def _with_frames(change):
-    """Route the page's WebSocket through the test, ``change(frame)`` rewriting every telemetry
-    frame on its way to the page."""
+    """Route the page's WebSocket through the test, ``change(frame)`` rewriting the JSON trailer
+    of every (binary) telemetry frame on its way to the page."""
     def route(page):
         def handler(ws):
             server = ws.connect_to_server()
 
             def forward(message):
-                frame = json.loads(message)
-                if frame.get("type") == "telemetry":
-                    change(frame)
-                ws.send(json.dumps(frame))
+                if isinstance(message, str):  # hello, ack, error, pong
+                    ws.send(message)
+                    return
+                at = protocol.trailer_offset(message)  # telemetry: the pin arrays, then its JSON trailer
+                frame = json.loads(message[at:])
+                change(frame)
+                ws.send(bytes(message[:at]) + json.dumps(frame).encode())
             server.on_message(forward)
         page.route_web_socket("**/api/ws*", handler)
     return route

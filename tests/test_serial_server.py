@@ -13,6 +13,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from digital_clay.server import DeviceService, create_app
+from digital_clay.server.protocol import decode_server_message
 from server_helpers import emulated_server
 
 
@@ -52,13 +53,13 @@ def test_the_websocket_says_which_port_and_streams_the_link(served):
         assert hello["device"]["port"] == served.path and hello["device"]["simulated"] is False
         frames = []
         while len(frames) < 3:
-            frame = json.loads(ws.recv(timeout=10))
+            frame = decode_server_message(ws.recv(timeout=10))
             if frame["type"] == "telemetry":
                 frames.append(frame)
         assert all(f["link"]["status"]["armed"] for f in frames)
         assert frames[-1]["link"]["frames"] > frames[0]["link"]["frames"]
         ws.send(json.dumps({"type": "press", "x": 2, "y": 2, "depth_mm": 2.0, "id": 7}))
-        while (answer := json.loads(ws.recv(timeout=10)))["type"] == "telemetry":
+        while (answer := decode_server_message(ws.recv(timeout=10)))["type"] == "telemetry":
             pass
         assert answer["type"] == "error" and answer["id"] == 7 and answer["error"] == "unavailable"
         assert "simulated" in answer["message"] and "hardware" in answer["message"]

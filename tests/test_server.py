@@ -19,7 +19,7 @@ from digital_clay import Device, load_recording
 from digital_clay.server import DeviceService, create_app, is_loopback, serve
 from digital_clay.server import protocol
 from digital_clay.server.service import LoopWatch
-from server_helpers import receive_until, wait_for
+from server_helpers import receive_frame, receive_until, wait_for
 
 PINS = 25
 
@@ -361,11 +361,60 @@ def test_the_websocket_streams_and_takes_commands(client):
         assert (frame["pin"]["x"], frame["pin"]["y"]) == (1, 3) and frame["observer"] == "pio"
         ws.send_json({"type": "display", "heights_mm": [12.0] * PINS, "id": "d1"})
         assert receive_until(ws, "ack")["id"] == "d1"
-        assert receive_until(ws, "telemetry")["target_mm"] == [12.0] * PINS
+        assert receive_until(ws, "telemetry")["target_mm"].tolist() == [12.0] * PINS
         ws.send_json({"type": "press", "x": 0, "y": 0, "depth_mm": 1.5, "id": 9})
         assert receive_until(ws, "ack")["result"]["pins"] == [[0, 0]]
         ws.send_json({"type": "release"})
         receive_until(ws, "ack")
+
+
+def test_websocket_telemetry_is_binary_with_16_bit_pin_arrays_and_a_json_trailer(client, service):
+    client.put("/api/shape", json={"heights_mm": [12.3] * PINS})
+    with client.websocket_connect("/api/ws") as ws:
+        assert ws.receive_json()["type"] == "hello"
+        message = ws.receive()
+        while message.get("bytes") is None:  # the first telemetry after the hello
+            message = ws.receive()
+    data = message["bytes"]
+    header = protocol.TELEMETRY_HEADER.unpack_from(data)
+    magic, version, size, seq, rows, cols, mask, height_lsb, velocity_lsb, force_lsb = header
+    assert (magic, version, size, rows, cols) == (b"DCTF", 1, 32, 5, 5)
+    assert mask == 0b111111 and height_lsb == 2000 and velocity_lsb == 20_000 and force_lsb == 1000  # nm, nm/s, µN
+    arrays = protocol.telemetry_bytes(5, 5)
+    assert arrays == 32 + 5 * 2 * PINS + PINS  # five int16 arrays and the flags byte
+    trailer = json.loads(data[arrays:])
+    assert trailer["type"] == "telemetry" and trailer["seq"] == seq and "heights_mm" not in trailer
+    frame = protocol.decode_telemetry(data)
+    assert frame["target_mm"].tolist() == [12.3] * PINS  # a count of 2 µm decodes exactly
+    assert frame["heights_mm"].dtype == np.float64 and frame["contact"].dtype == bool
+    as_json = client.get("/api/telemetry").json()
+    assert np.allclose(frame["heights_mm"], as_json["heights_mm"], atol=1.0)  # another instant, same scale
+    # The same frame over HTTP for a client that asks for it binary.
+    r = client.get("/api/telemetry?x=1&y=2", headers={"accept": "application/octet-stream"})
+    assert r.headers["content-type"] == "application/octet-stream"
+    assert protocol.decode_telemetry(r.content)["pin"]["y"] == 2
+    for bad, needle in ((b"", "32-byte header"), (b"JUNK" + data[4:], "not a telemetry message"),
+                        (data[:40], "cut short in heights_mm"), (data[:arrays] + b"{", "not JSON")):
+        with pytest.raises(ValueError, match=needle):
+            protocol.decode_telemetry(bad)
+
+
+def test_binary_telemetry_clips_and_marks_missing_values():
+    pins = protocol.PinArrays(heights_m=np.array([-0.00025, 0.1, np.nan]), target_m=np.array([np.nan, 0.048, 0.0]),
+                              velocity_m_per_s=np.array([0.0, -5.0, 0.001]), force_n=np.array([0.5, 40.0, -0.001]),
+                              true_force_n=None, contact=np.array([True, False, False]),
+                              hot_area=np.array([False, True, False]), force_valid=np.array([False, False, True]))
+    trailer = protocol.TelemetryTrailer.model_construct(seq=7)
+    data = protocol.encode_telemetry(trailer, 1, 3, pins, protocol.height_lsb_nm(0.048))
+    assert len(data) == protocol.telemetry_bytes(1, 3, simulated=False) + len(trailer.model_dump_json())
+    frame = protocol.decode_telemetry(data)
+    assert frame["heights_mm"][0] == -0.25 and frame["heights_mm"][1] == pytest.approx(65.534)  # clipped to ±32767
+    assert math.isnan(frame["heights_mm"][2]) and math.isnan(frame["target_mm"][0]) and frame["target_mm"][1] == 48.0
+    assert frame["velocity_mm_s"].tolist() == [0.0, -655.34, 1.0] and frame["force_n"].tolist() == [0.5, 32.767, -0.001]
+    assert frame["true_force_n"] is None and frame["contact"].tolist() == [True, False, False]
+    assert frame["hot_area"].tolist() == [False, True, False] and frame["force_valid"].tolist() == [False, False, True]
+    with pytest.raises(ValueError, match="does not fit"):
+        protocol.height_lsb_nm(10.0)
 
 
 @pytest.mark.parametrize("raw, error, needle", [
@@ -395,7 +444,7 @@ def test_websocket_size_and_rate_limits(client):
             ws.send_json({"type": "ping", "id": k})
         kinds = []
         while len([k for k in kinds if k in ("pong", "error")]) < protocol.RATE_BURST + 50:
-            kinds.append(ws.receive_json()["type"])
+            kinds.append(receive_frame(ws)["type"])
         assert "error" in kinds  # some were refused as rate-limited …
         time.sleep(0.1)  # the bucket refills at RATE_PER_S …
         ws.send_json({"type": "ping", "id": "still"})  # … and the connection still works

@@ -24,6 +24,7 @@ from typing import Iterator
 import numpy as np
 
 from .recording import Recording, load_recording
+from .server.protocol import decode_server_message, decode_telemetry
 from .units import PSI
 
 
@@ -49,9 +50,11 @@ class RemoteDevice:
     # --- HTTP ---------------------------------------------------------------------------
 
     def _request(self, method: str, path: str, body=None, content_type: str = "application/json",
-                 query: dict | None = None) -> bytes:
+                 query: dict | None = None, accept: str | None = None) -> bytes:
         url = self.url + path + ("?" + urllib.parse.urlencode(query) if query else "")
         headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
+        if accept:
+            headers["Accept"] = accept
         data = None
         if body is not None:
             data = json.dumps(body).encode() if content_type == "application/json" else body
@@ -136,8 +139,11 @@ class RemoteDevice:
     def telemetry(self, pin: tuple[int, int] = (0, 0)) -> dict:
         """One telemetry frame, with pin arrays as ``(rows, cols)`` numpy arrays in SI units, and
         the supply line's ``supply_pa`` and ``supply_target_pa`` (Pa; NaN when not regulating)
-        besides ``supply_controller`` and ``supply_lost``."""
-        return self._si(self._json("GET", "/api/telemetry", query={"x": pin[0], "y": pin[1]}))
+        besides ``supply_controller`` and ``supply_lost``. Fetched binary (as the WebSocket
+        sends it), which stays small on large arrays."""
+        data = self._request("GET", "/api/telemetry", query={"x": pin[0], "y": pin[1]},
+                             accept="application/octet-stream")
+        return self._si(decode_telemetry(data))
 
     def shape(self) -> np.ndarray:
         """The measured surface, m, ``(rows, cols)``."""
@@ -177,20 +183,21 @@ class RemoteDevice:
         with connect(ws_url, open_timeout=self.timeout_s) as ws:
             ws.send(json.dumps({"type": "subscribe", "rate_hz": rate_hz, "x": pin[0], "y": pin[1]}))
             while end is None or time.monotonic() < end:
-                frame = json.loads(ws.recv(timeout=self.timeout_s))
+                frame = decode_server_message(ws.recv(timeout=self.timeout_s))
                 if frame["type"] == "error":
                     raise RemoteError(0, frame["error"], frame["message"])
                 if frame["type"] == "telemetry":
                     yield self._si(frame)
 
     def _si(self, frame: dict) -> dict:
-        """A telemetry frame with its pin arrays as ``(rows, cols)`` arrays in SI units."""
+        """A decoded telemetry frame (:func:`~digital_clay.server.protocol.decode_telemetry`)
+        with its pin arrays as ``(rows, cols)`` arrays in SI units."""
         shape = (self.rows, self.cols)
 
         def grid(values, scale=1.0):
-            return np.array([np.nan if v is None else v for v in values], dtype=float).reshape(shape) * scale
+            return np.asarray(values, dtype=float).reshape(shape) * scale
 
-        out = {k: v for k, v in frame.items() if not isinstance(v, list)}
+        out = {k: v for k, v in frame.items() if not isinstance(v, (list, np.ndarray))}
         out["heights_m"] = grid(frame["heights_mm"], 1e-3)
         out["target_m"] = grid(frame["target_mm"], 1e-3)
         out["velocity_m_per_s"] = grid(frame["velocity_mm_s"], 1e-3)
@@ -198,6 +205,8 @@ class RemoteDevice:
         out["true_force_n"] = None if frame["true_force_n"] is None else grid(frame["true_force_n"])
         out["contact"] = grid(frame["contact"]).astype(bool)
         out["hot_area"] = grid(frame["hot_area"]).astype(bool)
+        if "force_valid" in frame:  # binary frames carry it per pin
+            out["force_valid"] = grid(frame["force_valid"]).astype(bool)
         out["supply_pa"] = frame["supply_psi"] * PSI
         target = frame.get("supply_target_psi")
         out["supply_target_pa"] = float("nan") if target is None else target * PSI

@@ -1,5 +1,6 @@
 // Talking to the device's server: HTTP calls and the WebSocket (messages as in
-// python/digital_clay/server/websocket.schema.json). Pin arrays are flat, row-major.
+// python/digital_clay/server/websocket.schema.json; telemetry comes binary, docs/websocket.md).
+// Pin arrays are flat, row-major.
 
 export interface Choice {
   name: string;
@@ -134,17 +135,33 @@ export interface LinkHealth {
   faults_total: number;
 }
 
-export interface Telemetry {
+/** Every pin's signals in a telemetry frame, flat row-major (index x + cols·y), decoded from the
+ * binary message by {@link decodeTelemetry}. */
+export interface PinArrays {
+  /** Measured heights, mm; NaN where the sensor gives no reading. */
+  heights_mm: Float64Array;
+  /** Displayed shape, mm; NaN where none is shown. */
+  target_mm: Float64Array;
+  velocity_mm_s: Float64Array;
+  /** Force estimates of the subscribed observer, N, pushing down. */
+  force_n: Float64Array;
+  /** The twin's true contact forces, N; null on hardware. */
+  true_force_n: Float64Array | null;
+  /** 1 where the pin is in contact, else 0. */
+  contact: Uint8Array;
+  /** 1 where the pin is in the hot area, else 0. */
+  hot_area: Uint8Array;
+  /** 1 where the force estimate is valid, else 0. */
+  force_valid: Uint8Array;
+}
+
+/** A telemetry frame: the binary message's pin arrays and its JSON trailer. */
+export interface Telemetry extends PinArrays {
   type: "telemetry";
   seq: number;
   time_s: number;
-  heights_mm: number[];
-  target_mm: (number | null)[];
-  velocity_mm_s: number[];
-  force_n: number[];
-  true_force_n: number[] | null;
-  contact: boolean[];
-  hot_area: boolean[];
+  rows: number;
+  cols: number;
   supply_psi: number;
   /** Supply-pressure setpoint, psi; null when the line is on its regulator. */
   supply_target_psi: number | null;
@@ -186,7 +203,78 @@ export interface ErrorFrame {
   message: string;
 }
 
-type Frame = Hello | Telemetry | ErrorFrame | { type: "ack" | "pong"; id: number | string | null; result?: object };
+type Frame = Hello | ErrorFrame | { type: "ack" | "pong"; id: number | string | null; result?: object };
+
+// --- binary telemetry (docs/websocket.md; protocol.encode_telemetry on the server) ------------
+
+/** "DCTF" read as a little-endian uint32. */
+const TELEMETRY_MAGIC = 0x46544344;
+const TELEMETRY_VERSION = 1;
+const HEADER_BYTES = 32;
+/** The count that stands for "no value". */
+const NO_VALUE = -32768;
+const LITTLE_ENDIAN = new Uint8Array(new Uint16Array([1]).buffer)[0] === 1;
+
+/** `n` little-endian int16 values at `offset` (a view where the platform is little-endian). */
+function int16s(buffer: ArrayBuffer, offset: number, n: number): Int16Array {
+  if (LITTLE_ENDIAN) return new Int16Array(buffer, offset, n);
+  const view = new DataView(buffer, offset, 2 * n);
+  return Int16Array.from({ length: n }, (_, i) => view.getInt16(2 * i, true));
+}
+
+/** Decode a binary telemetry message: header, int16 pin arrays (count × scale, the scales in
+ * millionths of mm, mm/s and N), flags, JSON trailer. Throws an Error saying what is wrong. */
+export function decodeTelemetry(buffer: ArrayBuffer): Telemetry {
+  if (buffer.byteLength < HEADER_BYTES) throw new Error(`telemetry message of ${buffer.byteLength} bytes: too short`);
+  const h = new DataView(buffer);
+  if (h.getUint32(0, true) !== TELEMETRY_MAGIC) throw new Error("binary message is not telemetry (no DCTF magic)");
+  const version = h.getUint16(4, true);
+  if (version !== TELEMETRY_VERSION) throw new Error(`binary telemetry version ${version} is not understood (this page reads ${TELEMETRY_VERSION})`);
+  let offset = h.getUint16(6, true);
+  const rows = h.getUint16(12, true), cols = h.getUint16(14, true), mask = h.getUint32(16, true);
+  const heightLsb = h.getUint32(20, true), velocityLsb = h.getUint32(24, true), forceLsb = h.getUint32(28, true);
+  const n = rows * cols;
+  const need = (bytes: number, what: string) => {
+    if (offset + bytes > buffer.byteLength) throw new Error(`telemetry message of ${buffer.byteLength} bytes is cut short in ${what}`);
+  };
+  const values = (bit: number, scale: number, what: string): Float64Array | null => {
+    if (!((mask >> bit) & 1)) return null;
+    need(2 * n, what);
+    const counts = int16s(buffer, offset, n);
+    offset += 2 * n;
+    const out = new Float64Array(n);
+    for (let i = 0; i < n; i++) out[i] = counts[i] === NO_VALUE ? NaN : (counts[i] * scale) / 1e6;
+    return out;
+  };
+  const heights = values(0, heightLsb, "heights"), target = values(1, heightLsb, "targets");
+  const velocity = values(2, velocityLsb, "velocities"), force = values(3, forceLsb, "forces");
+  const trueForce = values(4, forceLsb, "true forces");
+  if (!heights || !target || !velocity || !force || !((mask >> 5) & 1)) throw new Error(`telemetry without the pin arrays the page draws (field mask ${mask})`);
+  need(n, "flags");
+  const flags = new Uint8Array(buffer, offset, n);
+  offset += n;
+  const contact = new Uint8Array(n), hot = new Uint8Array(n), valid = new Uint8Array(n);
+  for (let i = 0; i < n; i++) {
+    contact[i] = flags[i] & 1;
+    hot[i] = (flags[i] >> 1) & 1;
+    valid[i] = (flags[i] >> 2) & 1;
+  }
+  const trailer = JSON.parse(new TextDecoder().decode(new Uint8Array(buffer, offset)));
+  return { ...trailer, rows, cols, heights_mm: heights, target_mm: target, velocity_mm_s: velocity, force_n: force,
+           true_force_n: trueForce, contact, hot_area: hot, force_valid: valid };
+}
+
+/** What the link has received: telemetry messages and their bytes, since it was made. */
+export interface TelemetryStats {
+  frames: number;
+  bytes: number;
+  /** Size of the last telemetry message, bytes. */
+  lastBytes: number;
+  /** Time spent decoding them, ms in all. */
+  decodeMs: number;
+  /** Time spent showing them (the page's handler: the view, the panels, the plots), ms in all. */
+  handleMs: number;
+}
 
 /** The token the page was opened with (`?token=`), passed on to every request. */
 const token = new URLSearchParams(location.search).get("token");
@@ -266,6 +354,9 @@ export class Link {
   private timer: number | null = null;
 
   private lastFrameAt = 0;
+  private lastDecodeError = "";
+  /** Telemetry received so far (for the loop-health panel and the tests). */
+  readonly stats: TelemetryStats = { frames: 0, bytes: 0, lastBytes: 0, decodeMs: 0, handleMs: 0 };
 
   constructor(private handlers: Handlers) {
     this.open();
@@ -302,11 +393,32 @@ export class Link {
         this.open();
       }, delay);
     };
+    socket.binaryType = "arraybuffer";
     socket.onmessage = (event) => {
       this.lastFrameAt = performance.now();
+      if (event.data instanceof ArrayBuffer) {
+        // Telemetry is binary; a frame that does not decode is reported once per cause and skipped.
+        let frame: Telemetry;
+        const start = performance.now();
+        try {
+          frame = decodeTelemetry(event.data);
+        } catch (e) {
+          const message = `telemetry not understood: ${(e as Error).message}`;
+          if (message !== this.lastDecodeError) this.handlers.error({ type: "error", id: null, error: "malformed", message });
+          this.lastDecodeError = message;
+          return;
+        }
+        this.stats.frames += 1;
+        this.stats.bytes += event.data.byteLength;
+        this.stats.lastBytes = event.data.byteLength;
+        const decoded = performance.now();
+        this.stats.decodeMs += decoded - start;
+        this.handlers.telemetry(frame);
+        this.stats.handleMs += performance.now() - decoded;
+        return;
+      }
       const frame = JSON.parse(event.data as string) as Frame;
       if (frame.type === "hello") this.handlers.hello(frame);
-      else if (frame.type === "telemetry") this.handlers.telemetry(frame);
       else if (frame.type === "error") this.handlers.error(frame);
     };
   }

@@ -1,10 +1,11 @@
 // The Digital Clay page: wires the WebSocket, the 3D and top views, the panels and the plots.
 
-import { apiUrl, call, Link, type Hello, type LinkStatus, type ParamSpec, type PrimitiveSpec, type Telemetry } from "./api";
+import { apiUrl, call, Link, type Hello, type LinkStatus, type ParamSpec, type PinArrays, type PrimitiveSpec, type Telemetry } from "./api";
 import { LinkPanel } from "./devicelink";
 import { ForceDepthPlot } from "./forceplot";
 import { HapticPanel } from "./haptics";
 import { PinPlots } from "./plots";
+import { Color } from "three";
 import { FORCE_FULL_N, PALETTE, PinScene, pinColour, type ColourBy } from "./scene";
 
 /** Fingertip depth per pixel of downward drag, mm, and its limit (the server's). */
@@ -29,7 +30,10 @@ let fdPlot: ForceDepthPlot | null = null;
 let modeChoices: { name: string; description: string }[] = [];
 let primitives: PrimitiveSpec[] = [];
 let topView = false;
+/** The top view's pins as DOM cells with their numbers (small arrays), or none (a canvas draws them). */
 let topCells: HTMLElement[] = [];
+/** Arrays up to this many pins get the top view's numbered cells; larger ones a canvas. */
+const TOP_CELLS_MAX_PINS = 100;
 
 /** A recording as frames (POST /api/replay), shown in the view instead of the live device. */
 interface Replay {
@@ -42,7 +46,20 @@ interface Replay {
   contact: boolean[][];
   hot_area: boolean[][];
 }
-let replay: { data: Replay; t: number; index: number; playing: boolean; last: number } | null = null;
+let replay: { data: Replay; frames: PinArrays[]; t: number; index: number; playing: boolean; last: number } | null = null;
+
+/** A replay's frames as the pin arrays live frames have (NaN where there is no target). */
+function replayFrames(r: Replay): PinArrays[] {
+  return r.time_s.map((_, k) => {
+    const force = Float64Array.from(r.force_n[k]);
+    return {
+      heights_mm: Float64Array.from(r.heights_mm[k]), target_mm: Float64Array.from(r.target_mm[k], (v) => v ?? NaN),
+      velocity_mm_s: new Float64Array(force.length), force_n: force, true_force_n: force,
+      contact: Uint8Array.from(r.contact[k], Number), hot_area: Uint8Array.from(r.hot_area[k], Number),
+      force_valid: new Uint8Array(force.length),
+    };
+  });
+}
 
 // --- messages ----------------------------------------------------------------------------
 
@@ -88,8 +105,9 @@ function select(index: number): void {
   $("selected-pin").textContent = `(${x}, ${y})`;
   $("set-pin-label").textContent = `(${x}, ${y})`;
   const target = latest?.target_mm[index];
-  if (target !== null && target !== undefined) $<HTMLInputElement>("pin-height").value = target.toFixed(1);
+  if (target !== undefined && Number.isFinite(target)) $<HTMLInputElement>("pin-height").value = target.toFixed(1);
   topCells.forEach((cell, i) => cell.classList.toggle("selected", i === index));
+  if (topView && !topCells.length && shownFrame()) updateTopView(shownFrame()!);
   if (changed) {
     plots?.clear();
     fdPlot?.clear();
@@ -228,6 +246,7 @@ const link = new Link({
     deviceLink.update(t);
     showFinger(t);
     showTelemetry(t);
+    showTelemetryRate();
     placeAlerts();
   },
   error(e) {
@@ -249,7 +268,7 @@ function fillChoices(id: string, choices: { name: string; description: string }[
 // --- telemetry -----------------------------------------------------------------------------
 
 function fmt(v: number | null | undefined, digits = 2): string {
-  return v === null || v === undefined ? "–" : v.toFixed(digits);
+  return v === null || v === undefined || !Number.isFinite(v) ? "–" : v.toFixed(digits);
 }
 
 /** Why an observer's estimate is flagged not valid, in words. */
@@ -265,7 +284,7 @@ function showTelemetry(t: Telemetry): void {
   if (replay) return; // the view and the readout show the replay
   const p = t.pin;
   const i = p.x + device!.cols * p.y;
-  const touching = t.contact[i];
+  const touching = t.contact[i] === 1;
   const lines = [
     `pin (${p.x}, ${p.y})   height ${fmt(p.height_mm)} mm   target ${fmt(p.target_mm)} mm`,
     `force estimate (${t.observer.toUpperCase()}) ${fmt(p.force_n)} N${p.force_valid ? "" : " (not valid)"}` +
@@ -294,6 +313,22 @@ function showTelemetry(t: Telemetry): void {
   readout.dataset.forceN = String(p.true_force_n ?? p.force_n);
   readout.dataset.contact = String(touching);
   if (topView) updateTopView(t);
+}
+
+/** Telemetry frames counted at the start of the present one-second window, and the rate of the last. */
+const telemetryWindow = { at: 0, frames: 0, rate: 0 };
+
+/** The telemetry row of the health panel: frames per second received and the last frame's size. */
+function showTelemetryRate(): void {
+  const now = performance.now();
+  const stats = link.stats;
+  if (now - telemetryWindow.at >= 1000) {
+    if (telemetryWindow.at > 0) telemetryWindow.rate = ((stats.frames - telemetryWindow.frames) * 1000) / (now - telemetryWindow.at);
+    telemetryWindow.at = now;
+    telemetryWindow.frames = stats.frames;
+  }
+  const kb = stats.lastBytes / 1024;
+  $("h-telemetry").textContent = `${telemetryWindow.rate.toFixed(0)} /s · ${kb < 10 ? kb.toFixed(1) : kb.toFixed(0)} kB`;
 }
 
 /** The panels that always follow the live device: loop health, mode, recording. */
@@ -395,8 +430,65 @@ $("supply-release").addEventListener("click", async () => {
 
 // --- the top view ------------------------------------------------------------------------
 
+// Small arrays show each pin as a cell with its height and target in mm; larger ones as one
+// canvas, a square of the pin's colour each (numbers drawn where a square is large enough, and
+// the pin under the pointer named below it), so that a 100×100 array adds no 10,000 elements.
+// Both select a pin by a click and paint by a drag.
+
+/** The pin under a pointer on the top view's canvas, or null. */
+function canvasPin(e: PointerEvent): number | null {
+  const canvas = $<HTMLCanvasElement>("topcanvas");
+  const rect = canvas.getBoundingClientRect();
+  const { rows, cols } = device!;
+  const x = Math.floor(((e.clientX - rect.left) / rect.width) * cols);
+  const y = rows - 1 - Math.floor(((e.clientY - rect.top) / rect.height) * rows); // front row at the bottom
+  return x >= 0 && x < cols && y >= 0 && y < rows ? x + cols * y : null;
+}
+
+function topPointerDown(i: number, e: PointerEvent): void {
+  if (!$<HTMLInputElement>("paint").checked) return;
+  e.preventDefault();
+  painted = new Map();
+  paint(i);
+}
+
+function topPointerEnter(i: number): void {
+  if (painted && !painted.has(i)) paint(i);
+}
+
+function topClick(i: number): void {
+  if (!$<HTMLInputElement>("paint").checked) select(i);
+}
+
 function buildTopView(rows: number, cols: number): void {
   const grid = $("topgrid");
+  if (rows * cols > TOP_CELLS_MAX_PINS) {
+    grid.hidden = true;
+    const canvas = document.createElement("canvas");
+    canvas.id = "topcanvas";
+    grid.after(canvas);
+    $("topview-axis").textContent = "seen from above · coloured as in the 3D view · x → · front row (y = 0) at the bottom · " +
+      "point at a pin for its height in mm";
+    canvas.addEventListener("pointerdown", (e) => {
+      const i = canvasPin(e);
+      if (i !== null) topPointerDown(i, e);
+    });
+    canvas.addEventListener("pointermove", (e) => {
+      const i = canvasPin(e);
+      hovered = i;
+      if (i !== null) topPointerEnter(i);
+      showHovered();
+    });
+    canvas.addEventListener("pointerleave", () => {
+      hovered = null;
+      showHovered();
+    });
+    canvas.addEventListener("click", (e) => {
+      const i = canvasPin(e as PointerEvent);
+      if (i !== null) topClick(i);
+    });
+    return;
+  }
   grid.style.gridTemplateColumns = `repeat(${cols}, auto)`;
   topCells = Array.from({ length: rows * cols }, (_, i) => {
     const cell = document.createElement("div");
@@ -405,18 +497,9 @@ function buildTopView(rows: number, cols: number): void {
     const [x, y] = [i % cols, Math.floor(i / cols)];
     cell.title = `pin (${x}, ${y})`;
     cell.innerHTML = '<span class="h">–</span><span class="t"></span>';
-    cell.addEventListener("pointerdown", (e) => {
-      if (!$<HTMLInputElement>("paint").checked) return;
-      e.preventDefault();
-      painted = new Map();
-      paint(i);
-    });
-    cell.addEventListener("pointerenter", () => {
-      if (painted) paint(i);
-    });
-    cell.addEventListener("click", () => {
-      if (!$<HTMLInputElement>("paint").checked) select(i);
-    });
+    cell.addEventListener("pointerdown", (e) => topPointerDown(i, e));
+    cell.addEventListener("pointerenter", () => topPointerEnter(i));
+    cell.addEventListener("click", () => topClick(i));
     return cell;
   });
   // Seen from above with the front row (y = 0) at the bottom: rows from the last to the first.
@@ -425,12 +508,19 @@ function buildTopView(rows: number, cols: number): void {
 
 /** Pins painted by the brush in the drag under way, and their heights, mm. */
 let painted: Map<number, number> | null = null;
+/** The pin under the pointer on the top view's canvas. */
+let hovered: number | null = null;
 
 function paint(i: number): void {
   const height = numberOf("brush-height");
   painted!.set(i, height);
-  topCells[i].classList.add("painted");
-  (topCells[i].lastChild as HTMLElement).textContent = `→ ${height.toFixed(1)}`;
+  if (topCells.length) {
+    topCells[i].classList.add("painted");
+    (topCells[i].lastChild as HTMLElement).textContent = `→ ${height.toFixed(1)}`;
+  } else {
+    const frame = shownFrame();
+    if (frame) updateTopView(frame);
+  }
 }
 
 /** Display the shape with the painted pins changed (the others keep their target, or their height where none). */
@@ -439,7 +529,8 @@ async function finishPainting(): Promise<void> {
   painted = null;
   for (const cell of topCells) cell.classList.remove("painted");
   if (!strokes || !latest) return;
-  const heights = latest.target_mm.map((t, i) => strokes.get(i) ?? t ?? Math.max(latest!.heights_mm[i], 0));
+  const now = latest;
+  const heights = Array.from(now.target_mm, (t, i) => strokes.get(i) ?? (Number.isFinite(t) ? t : Math.max(now.heights_mm[i], 0)));
   if (await run(() => call("PUT", "/api/shape", { heights_mm: heights, schedule: schedule() }), "Could not display the painted shape")) {
     clearMessage();
   }
@@ -449,17 +540,84 @@ document.addEventListener("pointerup", () => {
   if (painted) finishPainting();
 });
 
-function updateTopView(t: Telemetry): void {
+/** A painted pin's colour on the canvas: the height colours at the brush height. */
+const BRUSH_LOW = new Color(PALETTE.low);
+const BRUSH_HIGH = new Color(PALETTE.high);
+
+/** The top view canvas's one-pixel-a-pin image, scaled up without smoothing. */
+let topPixels: { canvas: HTMLCanvasElement; image: ImageData } | null = null;
+
+function updateTopView(t: PinArrays): void {
   const by = $<HTMLSelectElement>("colour-by").value as ColourBy;
+  if (!topCells.length) {
+    drawTopCanvas(t, by);
+    showHovered();
+    return;
+  }
   topCells.forEach((cell, i) => {
     const colour = pinColour(t, i, by, device!.stroke_mm);
     cell.style.background = `#${colour.getHexString()}`;
     cell.style.color = colour.r * 0.3 + colour.g * 0.59 + colour.b * 0.11 > 0.45 ? "#000" : "#fff";
-    (cell.firstChild as HTMLElement).textContent = t.heights_mm[i].toFixed(1);
+    (cell.firstChild as HTMLElement).textContent = fmt(t.heights_mm[i], 1);
     const target = painted?.get(i) ?? t.target_mm[i];
-    (cell.lastChild as HTMLElement).textContent = target === null ? "" : `→ ${target.toFixed(1)}`;
+    (cell.lastChild as HTMLElement).textContent = Number.isFinite(target) ? `→ ${target.toFixed(1)}` : "";
     cell.classList.toggle("selected", i === selected);
   });
+}
+
+/** Draw the pins on the top view's canvas: a square each, as large as the view allows. */
+function drawTopCanvas(t: PinArrays, by: ColourBy): void {
+  const { rows, cols, stroke_mm: stroke } = device!;
+  const canvas = $<HTMLCanvasElement>("topcanvas");
+  const view = $("view");
+  const cell = Math.max(1, Math.floor(Math.min((view.clientWidth * 0.9) / cols, (view.clientHeight * 0.8) / rows)));
+  if (canvas.width !== cell * cols || canvas.height !== cell * rows) {
+    canvas.width = cell * cols;
+    canvas.height = cell * rows;
+  }
+  if (!topPixels) {
+    const small = document.createElement("canvas");
+    small.width = cols;
+    small.height = rows;
+    topPixels = { canvas: small, image: new ImageData(cols, rows) };
+  }
+  const data = topPixels.image.data;
+  const colour = new Color();
+  for (let i = 0; i < rows * cols; i++) {
+    const x = i % cols, y = Math.floor(i / cols);
+    const k = 4 * (x + cols * (rows - 1 - y)); // front row at the bottom
+    const paintedHere = painted?.get(i);
+    const c = paintedHere !== undefined ? colour.lerpColors(BRUSH_LOW, BRUSH_HIGH, Math.min(Math.max(paintedHere / stroke, 0), 1))
+      : pinColour(t, i, by, stroke, colour);
+    data[k] = c.r * 255;
+    data[k + 1] = c.g * 255;
+    data[k + 2] = c.b * 255;
+    data[k + 3] = 255;
+  }
+  topPixels.canvas.getContext("2d")!.putImageData(topPixels.image, 0, 0);
+  const ctx = canvas.getContext("2d")!;
+  ctx.imageSmoothingEnabled = false;
+  ctx.drawImage(topPixels.canvas, 0, 0, canvas.width, canvas.height);
+  // The selected pin: a white frame, at least a few pixels across.
+  const [sx, sy] = pinXY(selected);
+  const pad = Math.max(2, cell * 0.15);
+  ctx.strokeStyle = PALETTE.outline;
+  ctx.lineWidth = Math.max(1.5, cell * 0.12);
+  ctx.strokeRect(sx * cell - pad, (rows - 1 - sy) * cell - pad, cell + 2 * pad, cell + 2 * pad);
+}
+
+/** Name the pin under the pointer on the top view's canvas, with its height and target in mm. */
+function showHovered(): void {
+  const el = $("topview-hover");
+  const frame = shownFrame();
+  if (hovered === null || !frame) {
+    el.textContent = "\u00a0";
+    return;
+  }
+  const [x, y] = pinXY(hovered);
+  const target = painted?.get(hovered) ?? frame.target_mm[hovered];
+  el.textContent = `pin (${x}, ${y}): ${fmt(frame.heights_mm[hovered], 1)} mm` +
+    (Number.isFinite(target) ? ` → ${target.toFixed(1)} mm` : "") + (frame.contact[hovered] ? " · contact" : "");
 }
 
 function setTopView(on: boolean): void {
@@ -473,9 +631,7 @@ function setTopView(on: boolean): void {
 /** The frame the view shows: the replay's, or the latest live one. */
 function shownFrame(): Telemetry | null {
   if (!replay || !latest) return latest;
-  const r = replay.data, k = replay.index;
-  return { ...latest, heights_mm: r.heights_mm[k], target_mm: r.target_mm[k], force_n: r.force_n[k], true_force_n: r.force_n[k],
-           contact: r.contact[k], hot_area: r.hot_area[k], time_s: r.time_s[k] };
+  return { ...latest, ...replay.frames[replay.index], time_s: replay.data.time_s[replay.index] };
 }
 
 // --- replay of a recording -----------------------------------------------------------------
@@ -485,7 +641,7 @@ function startReplay(data: Replay): void {
     press = null;
     link.send({ type: "release" });
   }
-  replay = { data, t: 0, index: 0, playing: false, last: 0 };
+  replay = { data, frames: replayFrames(data), t: 0, index: 0, playing: false, last: 0 };
   document.body.classList.add("replaying");
   $("timeline").hidden = false;
   $("plots-note").hidden = false;
@@ -524,15 +680,15 @@ function showReplayFrame(): void {
   $<HTMLInputElement>("replay-slider").value = String(Math.round((replay.t / Math.max(r.duration_s, 1e-9)) * 1000));
   $("replay-time").textContent = `${replay.t.toFixed(2)} / ${r.duration_s.toFixed(2)} s`;
   $("replay-play").textContent = replay.playing ? "❚❚ Pause" : "▶ Play";
-  const i = selected, k = replay.index;
+  const i = selected, f = replay.frames[replay.index];
   const [x, y] = pinXY(i);
   const title = document.createElement("div");
   title.className = "replay";
   title.textContent = `REPLAY of ${r.name} at ${replay.t.toFixed(2)} s`;
   const body = document.createElement("div");
   body.textContent = [
-    `pin (${x}, ${y})   height ${fmt(r.heights_mm[k][i])} mm   target ${fmt(r.target_mm[k][i])} mm`,
-    `force ${fmt(r.force_n[k][i])} N   ${r.contact[k][i] ? "CONTACT" : "no contact"}${r.hot_area[k][i] ? "   hot area" : ""}`,
+    `pin (${x}, ${y})   height ${fmt(f.heights_mm[i])} mm   target ${fmt(f.target_mm[i])} mm`,
+    `force ${fmt(f.force_n[i])} N   ${f.contact[i] ? "CONTACT" : "no contact"}${f.hot_area[i] ? "   hot area" : ""}`,
   ].join("\n");
   $("readout").replaceChildren(title, body);
 }
@@ -832,6 +988,15 @@ $<HTMLAnchorElement>("record-download").href = apiUrl("/api/recording.parquet");
 $("record-start").addEventListener("click", () => run(() => call("POST", "/api/recording/start"), "Could not start recording"));
 $("record-stop").addEventListener("click", () => run(() => call("POST", "/api/recording/stop"), "Could not stop recording"));
 
+/** A telemetry frame with its pin arrays as plain arrays (null where there is no value). */
+function plainFrame(t: Telemetry): Record<string, unknown> {
+  const plain = (a: ArrayLike<number> | null, bool = false) =>
+    a && Array.from(a, (v) => (bool ? v === 1 : Number.isFinite(v) ? v : null));
+  return { ...t, heights_mm: plain(t.heights_mm), target_mm: plain(t.target_mm), velocity_mm_s: plain(t.velocity_mm_s),
+           force_n: plain(t.force_n), true_force_n: plain(t.true_force_n), contact: plain(t.contact, true),
+           hot_area: plain(t.hot_area, true), force_valid: plain(t.force_valid, true) };
+}
+
 /** Hooks for the browser tests: what is drawn, where a pin is on screen. */
 function exposeForTests(): void {
   (window as any).digitalClay = {
@@ -848,6 +1013,11 @@ function exposeForTests(): void {
     forcePlot: () => fdPlot?.state() ?? null,
     replayState: () => replay && { time_s: replay.t, index: replay.index, playing: replay.playing,
                                    frameTimeS: replay.data.time_s[replay.index], heightsMm: replay.data.heights_mm[replay.index] },
-    latest: () => latest,
+    /** The latest frame as the JSON telemetry has it: plain arrays, null where there is no value. */
+    latest: () => latest && plainFrame(latest),
+    /** Telemetry received: frames, bytes, the last frame's size, decoding and showing time (ms). */
+    telemetryStats: () => ({ ...link.stats }),
+    /** Frames the 3D view has rendered, and the time spent in them, ms. */
+    renderStats: () => scene?.renderStats() ?? { frames: 0, ms: 0, calls: 0 },
   };
 }

@@ -1,10 +1,16 @@
 // The pins in 3D: one instanced mesh for the pins, one for the ghost of the target surface.
 // Scene units are millimetres; pin (x, y) stands at X = x·pitch, Z = −y·pitch (row 0 nearest
 // the viewer), heights go up +Y.
+//
+// Sized for 100×100 pins: a frame writes only the instance values that changed (a pin's height
+// is one number of its matrix, its colour three) straight into the instance buffers, uploads
+// only the range that changed, allocates nothing, and draws the pins in one call; the cylinders
+// have fewer sides on large arrays; a pin is picked by intersecting the pointer's ray with the
+// pins' cylinders directly, not through the meshes' triangles.
 
 import * as THREE from "three";
 import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
-import type { DeviceInfo, Telemetry } from "./api";
+import type { DeviceInfo, PinArrays } from "./api";
 
 export type ColourBy = "height" | "force" | "contact" | "hot";
 
@@ -34,13 +40,13 @@ const hotColour = new THREE.Color(PALETTE.hot);
 const forceColour = new THREE.Color(PALETTE.force);
 
 /** Colour of pin `i` in frame `t` when colouring by `by` (`stroke_mm`: the full-stroke height). */
-export function pinColour(t: Telemetry, i: number, by: ColourBy, strokeMm: number, out = new THREE.Color()): THREE.Color {
+export function pinColour(t: PinArrays, i: number, by: ColourBy, strokeMm: number, out = new THREE.Color()): THREE.Color {
   switch (by) {
     case "height":
-      return out.lerpColors(lowColour, highColour, Math.min(Math.max(t.heights_mm[i] / strokeMm, 0), 1));
+      return out.lerpColors(lowColour, highColour, Math.min(Math.max(t.heights_mm[i] / strokeMm, 0), 1) || 0);
     case "force": {
       const f = t.true_force_n ? t.true_force_n[i] : t.force_n[i];
-      return out.lerpColors(idleColour, forceColour, Math.min(Math.max(f / FORCE_FULL_N, 0), 1));
+      return out.lerpColors(idleColour, forceColour, Math.min(Math.max(f / FORCE_FULL_N, 0), 1) || 0);
     }
     case "contact":
       return out.copy(t.contact[i] ? contactColour : idleColour);
@@ -60,17 +66,30 @@ export interface PinEvents {
   end(): void;
 }
 
-/** Position and scale of every instance of `mesh`, decomposed from its instance matrices. */
-function instanceTransforms(mesh: THREE.InstancedMesh): { position: THREE.Vector3; scale: THREE.Vector3 }[] {
-  const m = new THREE.Matrix4();
-  const rotation = new THREE.Quaternion();
-  return Array.from({ length: mesh.count }, (_, i) => {
-    const position = new THREE.Vector3();
-    const scale = new THREE.Vector3();
-    mesh.getMatrixAt(i, m);
-    m.decompose(position, rotation, scale);
-    return { position, scale };
-  });
+/** Sides of a pin's cylinder: fewer on large arrays, where a pin is a few pixels wide. */
+function cylinderSides(pins: number): number {
+  return pins > 2500 ? 8 : pins > 400 ? 12 : 24;
+}
+
+/** The changed span of an instance attribute within one frame, uploaded alone. */
+class DirtyRange {
+  lo = Infinity;
+  hi = -1;
+
+  mark(i: number): void {
+    if (i < this.lo) this.lo = i;
+    if (i > this.hi) this.hi = i;
+  }
+
+  /** Queue the changed items (`itemSize` numbers each) of `attribute` for upload, and start over. */
+  flush(attribute: THREE.BufferAttribute, itemSize: number): void {
+    if (this.hi < 0) return;
+    attribute.clearUpdateRanges();
+    attribute.addUpdateRange(this.lo * itemSize, (this.hi - this.lo + 1) * itemSize);
+    attribute.needsUpdate = true;
+    this.lo = Infinity;
+    this.hi = -1;
+  }
 }
 
 export class PinScene {
@@ -80,12 +99,25 @@ export class PinScene {
   private controls: OrbitControls;
   private pins: THREE.InstancedMesh;
   private ghost: THREE.InstancedMesh;
+  /** Drawn heights, mm (what each pin's matrix holds, less the stub). */
   private heights: Float64Array;
+  /** Each pin's base, mm. */
+  private baseX: Float32Array;
+  private baseZ: Float32Array;
+  private pinMatrices: Float32Array;
+  private ghostMatrices: Float32Array;
+  private pinColours: Float32Array;
+  private pinsDirty = new DirtyRange();
+  private ghostDirty = new DirtyRange();
+  private coloursDirty = new DirtyRange();
   private matrix = new THREE.Matrix4();
   private colour = new THREE.Color();
   private raycaster = new THREE.Raycaster();
+  private ndc = new THREE.Vector2();
   private outline: THREE.Group;
   private pointer: { index: number; startX: number; startY: number; id: number; dragging: boolean } | null = null;
+  /** Frames rendered, and the time spent in the renderer's calls, ms. */
+  private rendered = { frames: 0, ms: 0 };
   colourBy: ColourBy = "height";
   /** The pin whose details are shown: outlined, in its own colour. */
   selected = 0;
@@ -123,13 +155,14 @@ export class PinScene {
     plate.position.y = -2;
     this.scene.add(plate);
 
-    const body = new THREE.CylinderGeometry(pitch * 0.36, pitch * 0.36, 1, 24);
+    const sides = cylinderSides(n);
+    const body = new THREE.CylinderGeometry(pitch * 0.36, pitch * 0.36, 1, sides);
     body.translate(0, 0.5, 0); // base at y = 0, so that a y-scale is the pin's height
     this.pins = new THREE.InstancedMesh(body, new THREE.MeshStandardMaterial({ roughness: 0.45, metalness: 0.1 }), n);
     this.pins.instanceMatrix.setUsage(THREE.DynamicDrawUsage);
     this.scene.add(this.pins);
 
-    const disc = new THREE.CylinderGeometry(pitch * 0.44, pitch * 0.44, 0.6, 24);
+    const disc = new THREE.CylinderGeometry(pitch * 0.44, pitch * 0.44, 0.6, sides);
     const ghostMaterial = new THREE.MeshBasicMaterial({ color: 0xbfe3ff, transparent: true, opacity: 0.35, depthWrite: false });
     this.ghost = new THREE.InstancedMesh(disc, ghostMaterial, n);
     this.ghost.instanceMatrix.setUsage(THREE.DynamicDrawUsage);
@@ -141,7 +174,8 @@ export class PinScene {
     for (const y of [0, 1]) {
       // The top ring shows through whatever stands in front; the foot ring only where it is seen.
       const material = new THREE.MeshBasicMaterial({ color: PALETTE.outline, depthTest: y === 0, transparent: true, opacity: 0.95 });
-      const ring = new THREE.Mesh(new THREE.TorusGeometry(pitch * 0.43, 0.45, 8, 40), material);
+      // A tube of a pixel or two at the starting distance, however large the array.
+      const ring = new THREE.Mesh(new THREE.TorusGeometry(pitch * 0.43, Math.max(0.45, span / 400), 8, 40), material);
       ring.rotation.x = Math.PI / 2;
       ring.position.y = y;
       ring.name = y ? "top" : "foot";
@@ -150,12 +184,27 @@ export class PinScene {
     }
     this.scene.add(this.outline);
 
+    // Every instance starts at the bottom stop without a target; later frames change single numbers.
+    this.baseX = new Float32Array(n);
+    this.baseZ = new Float32Array(n);
     for (let i = 0; i < n; i++) {
-      this.placePin(i, 0);
-      this.placeGhost(i, null);
+      const x = i % cols, y = Math.floor(i / cols);
+      this.baseX[i] = (x - (cols - 1) / 2) * pitch;
+      this.baseZ[i] = ((rows - 1) / 2 - y) * pitch;
+      this.matrix.makeScale(1, STUB_MM, 1).setPosition(this.baseX[i], 0, this.baseZ[i]);
+      this.pins.setMatrixAt(i, this.matrix);
+      this.matrix.makeScale(0, 0, 0).setPosition(this.baseX[i], STUB_MM, this.baseZ[i]); // no target: nothing drawn
+      this.ghost.setMatrixAt(i, this.matrix);
       this.pins.setColorAt(i, idleColour);
     }
-    this.pins.computeBoundingSphere();
+    this.pinMatrices = this.pins.instanceMatrix.array as Float32Array;
+    this.ghostMatrices = this.ghost.instanceMatrix.array as Float32Array;
+    this.pinColours = this.pins.instanceColor!.array as Float32Array;
+    this.pins.instanceColor!.setUsage(THREE.DynamicDrawUsage);
+    // Fixed bounds: the array at full stroke (recomputing them would walk every instance each frame).
+    const bounds = new THREE.Sphere(new THREE.Vector3(0, (stroke + STUB_MM) / 2, 0), radius + pitch);
+    this.pins.boundingSphere = bounds;
+    this.ghost.boundingSphere = bounds.clone();
     this.placeOutline();
 
     const canvas = this.renderer.domElement;
@@ -166,7 +215,18 @@ export class PinScene {
     canvas.addEventListener("pointercancel", (e) => this.pointerUp(e));
     new ResizeObserver(() => this.resize()).observe(container);
     this.resize();
-    this.renderer.setAnimationLoop(() => this.renderer.render(this.scene, this.camera));
+    this.renderer.setAnimationLoop(() => {
+      const start = performance.now();
+      this.renderer.render(this.scene, this.camera);
+      this.rendered.frames += 1;
+      this.rendered.ms += performance.now() - start;
+    });
+  }
+
+  /** Frames rendered so far, the time spent issuing them, ms, and the draw calls of the last
+   * frame (for tests and measurements). */
+  renderStats(): { frames: number; ms: number; calls: number } {
+    return { ...this.rendered, calls: this.renderer.info.render.calls };
   }
 
   /** Number of pins drawn. */
@@ -174,51 +234,49 @@ export class PinScene {
     return this.pins.count;
   }
 
-  /** World position of pin `i`'s base. */
-  private position(i: number): THREE.Vector3 {
-    const { rows, cols, pin_pitch_mm: pitch } = this.device;
-    const x = i % cols;
-    const y = Math.floor(i / cols);
-    return new THREE.Vector3((x - (cols - 1) / 2) * pitch, 0, ((rows - 1) / 2 - y) * pitch);
-  }
-
-  private placePin(i: number, heightMm: number): void {
-    const p = this.position(i);
-    this.heights[i] = heightMm;
-    this.matrix.makeScale(1, Math.max(heightMm, 0) + STUB_MM, 1).setPosition(p);
-    this.pins.setMatrixAt(i, this.matrix);
-  }
-
-  private placeGhost(i: number, targetMm: number | null): void {
-    const p = this.position(i);
-    if (targetMm === null) {
-      this.matrix.makeScale(0, 0, 0); // no target on this pin: nothing drawn
-    } else {
-      this.matrix.makeTranslation(p.x, targetMm + STUB_MM, p.z);
-    }
-    this.ghost.setMatrixAt(i, this.matrix);
-  }
-
-  /** Show a telemetry frame: heights, the target ghost, the colours and the outline. */
-  update(t: Telemetry): void {
+  /** Show a telemetry frame: heights, the target ghost, the colours and the outline. Only
+   * what changed is written and uploaded. */
+  update(t: PinArrays): void {
     const n = this.count;
+    const stroke = this.device.stroke_mm;
+    const pins = this.pinMatrices, ghost = this.ghostMatrices, colours = this.pinColours;
     for (let i = 0; i < n; i++) {
-      this.placePin(i, t.heights_mm[i]);
-      this.placeGhost(i, t.target_mm[i]);
-      this.pins.setColorAt(i, pinColour(t, i, this.colourBy, this.device.stroke_mm, this.colour));
+      const h = t.heights_mm[i];
+      const drawn = Number.isFinite(h) ? Math.max(h, 0) : 0;
+      if (drawn !== this.heights[i]) {
+        this.heights[i] = drawn;
+        pins[16 * i + 5] = drawn + STUB_MM; // the y scale
+        this.pinsDirty.mark(i);
+      }
+      const target = t.target_mm[i];
+      const shown = Number.isFinite(target) ? 1 : 0; // no target on this pin: a disc of no size
+      const y = shown ? target + STUB_MM : STUB_MM;
+      const g = 16 * i;
+      if (ghost[g] !== shown || ghost[g + 13] !== Math.fround(y)) {
+        ghost[g] = ghost[g + 5] = ghost[g + 10] = shown;
+        ghost[g + 13] = y;
+        this.ghostDirty.mark(i);
+      }
+      const c = pinColour(t, i, this.colourBy, stroke, this.colour);
+      const k = 3 * i;
+      if (colours[k] !== Math.fround(c.r) || colours[k + 1] !== Math.fround(c.g) || colours[k + 2] !== Math.fround(c.b)) {
+        colours[k] = c.r;
+        colours[k + 1] = c.g;
+        colours[k + 2] = c.b;
+        this.coloursDirty.mark(i);
+      }
     }
+    this.pinsDirty.flush(this.pins.instanceMatrix, 16);
+    this.ghostDirty.flush(this.ghost.instanceMatrix, 16);
+    this.coloursDirty.flush(this.pins.instanceColor!, 3);
     this.placeOutline();
-    this.pins.instanceMatrix.needsUpdate = true;
-    this.ghost.instanceMatrix.needsUpdate = true;
-    if (this.pins.instanceColor) this.pins.instanceColor.needsUpdate = true;
-    this.pins.computeBoundingSphere();
   }
 
   /** Move the outline to the selected pin at its drawn height. */
   placeOutline(): void {
-    const p = this.position(this.selected);
-    this.outline.position.set(p.x, 0, p.z);
-    this.outline.getObjectByName("top")!.position.y = Math.max(this.heights[this.selected], 0) + STUB_MM;
+    const i = this.selected;
+    this.outline.position.set(this.baseX[i], 0, this.baseZ[i]);
+    this.outline.getObjectByName("top")!.position.y = this.heights[i] + STUB_MM;
     this.outline.getObjectByName("foot")!.position.y = 0.2;
   }
 
@@ -240,40 +298,64 @@ export class PinScene {
     this.controls.reset();
   }
 
-  /** Rendered pin heights, mm, read back from the instance transforms. */
+  /** Rendered pin heights, mm, read back from the instance matrices. */
   renderedHeightsMm(): number[] {
-    return instanceTransforms(this.pins).map(({ scale }) => scale.y - STUB_MM);
+    return Array.from({ length: this.count }, (_, i) => this.pinMatrices[16 * i + 5] - STUB_MM);
   }
 
   /** Drawn ghost heights (the displayed target), mm; null where none is drawn. */
   renderedTargetsMm(): (number | null)[] {
-    return instanceTransforms(this.ghost).map(({ position, scale }) => (scale.y === 0 ? null : position.y - STUB_MM));
+    const m = this.ghostMatrices;
+    return Array.from({ length: this.count }, (_, i) => (m[16 * i + 5] === 0 ? null : m[16 * i + 13] - STUB_MM));
   }
 
   /** Drawn pin colours as "#rrggbb". */
   renderedColours(): string[] {
-    const c = new THREE.Color();
-    return Array.from({ length: this.count }, (_, i) => {
-      this.pins.getColorAt(i, c);
-      return `#${c.getHexString()}`;
-    });
+    return Array.from({ length: this.count }, (_, i) => `#${this.colour.fromArray(this.pinColours, 3 * i).getHexString()}`);
   }
 
   /** Page coordinates of the top of pin `i` (for pointing at it). */
   pinScreenPosition(i: number): { x: number; y: number } {
-    const p = this.position(i);
-    p.y = this.heights[i] + STUB_MM * 0.5;
+    const p = new THREE.Vector3(this.baseX[i], this.heights[i] + STUB_MM * 0.5, this.baseZ[i]);
     p.project(this.camera);
     const rect = this.renderer.domElement.getBoundingClientRect();
     return { x: rect.left + ((p.x + 1) / 2) * rect.width, y: rect.top + ((1 - p.y) / 2) * rect.height };
   }
 
+  /** The pin under the pointer: the nearest whose cell-wide cylinder (a pin owns its cell, so
+   * there are no gaps to miss on a dense array) the pointer's ray enters, through its side or
+   * its top; null if none. O(pins) arithmetic, no triangles. */
   private pick(e: PointerEvent): number | null {
     const rect = this.renderer.domElement.getBoundingClientRect();
-    const ndc = new THREE.Vector2(((e.clientX - rect.left) / rect.width) * 2 - 1, -((e.clientY - rect.top) / rect.height) * 2 + 1);
-    this.raycaster.setFromCamera(ndc, this.camera);
-    const hit = this.raycaster.intersectObject(this.pins, false)[0];
-    return hit?.instanceId ?? null;
+    this.ndc.set(((e.clientX - rect.left) / rect.width) * 2 - 1, -((e.clientY - rect.top) / rect.height) * 2 + 1);
+    this.raycaster.setFromCamera(this.ndc, this.camera);
+    const { origin: o, direction: d } = this.raycaster.ray;
+    const r = this.device.pin_pitch_mm * 0.5;
+    const a = d.x * d.x + d.z * d.z;
+    let best: number | null = null;
+    let nearest = Infinity;
+    for (let i = 0; i < this.count; i++) {
+      const top = this.heights[i] + STUB_MM;
+      const ox = o.x - this.baseX[i], oz = o.z - this.baseZ[i];
+      const b = d.x * ox + d.z * oz;
+      const c = ox * ox + oz * oz - r * r;
+      const disc = b * b - a * c;
+      if (disc < 0 || a === 0) continue;
+      const tSide = (-b - Math.sqrt(disc)) / a; // where the ray enters the infinite cylinder
+      let hit = Infinity;
+      const ySide = o.y + tSide * d.y;
+      if (tSide > 0 && ySide >= 0 && ySide <= top) hit = tSide;
+      else if (d.y < 0) {
+        const tTop = (top - o.y) / d.y;
+        const px = ox + tTop * d.x, pz = oz + tTop * d.z;
+        if (tTop > 0 && px * px + pz * pz <= r * r) hit = tTop;
+      }
+      if (hit < nearest) {
+        nearest = hit;
+        best = i;
+      }
+    }
+    return best;
   }
 
   // On a pin, a pointer that lets go within CLICK_SLOP_PX selects the pin; one that goes

@@ -28,10 +28,12 @@ def is_loopback(host: str) -> bool:
 
 def serve(device: str = "sim", host: str = "127.0.0.1", port: int = 8765, token: str | None = None,
           allowed_origins: tuple[str, ...] = (), record_limit_s: float = 60.0, seed: int = 0,
-          rows: int = 5, cols: int = 5, on_ready=None, record_dir: str | None = None) -> None:
+          rows: int | None = None, cols: int | None = None, on_ready=None, record_dir: str | None = None) -> None:
     """Run the server until interrupted (Ctrl-C / SIGTERM), then stop the loop with the device
-    in its safe state. Any host that is not loopback needs a ``token``. ``port=0`` picks a
-    free port; ``on_ready(url)`` is called once it is listening."""
+    in its safe state. ``device`` is ``sim``, a device name (``gt-100x100``) or
+    ``serial:PATH`` (see :meth:`DeviceService.open`; ``rows``/``cols`` default to its device
+    file's). Any host that is not loopback needs a ``token``. ``port=0`` picks a free port;
+    ``on_ready(url)`` is called once it is listening."""
     import uvicorn
 
     if not is_loopback(host) and not token:

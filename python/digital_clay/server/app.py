@@ -16,7 +16,9 @@ Rules that hold for every request (:class:`Guard`):
 * bodies and messages are limited in size, and each client in rate.
 
 A refused request gets a JSON error naming the problem; a refused WebSocket message gets an
-``error`` frame and the connection stays open.
+``error`` frame and the connection stays open. The WebSocket's telemetry is binary (header,
+16-bit pin arrays, JSON trailer: ``protocol.encode_telemetry``, ``docs/websocket.md``); every
+other message is JSON text.
 """
 
 from __future__ import annotations
@@ -251,9 +253,16 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
                              shape_mm=(service.shape_m.ravel() * 1e3).round(4).tolist(), supply=service.supply_state(),
                              loop=service.loop_health(), link=service.link_health())
 
-    @app.get("/api/telemetry", response_model=p.TelemetryFrame, summary="One telemetry frame (as on the WebSocket)")
-    async def telemetry(x: int = Query(0, ge=0), y: int = Query(0, ge=0), observer: str = "ekf"):
-        return service.telemetry(service.check_pin(x, y), observer)
+    @app.get("/api/telemetry", response_model=p.TelemetryFrame,
+             summary="One telemetry frame: JSON, or binary as on the WebSocket with Accept: application/octet-stream",
+             responses={200: {"content": {"application/octet-stream": {}},
+                              "description": "JSON (TelemetryFrame), or the WebSocket's binary telemetry message "
+                                             "(docs/websocket.md) when the request accepts application/octet-stream"}})
+    async def telemetry(request: Request, x: int = Query(0, ge=0), y: int = Query(0, ge=0), observer: str = "ekf"):
+        pin = service.check_pin(x, y)
+        if "application/octet-stream" in (request.headers.get("accept") or ""):
+            return Response(service.telemetry_binary(pin, observer), media_type="application/octet-stream")
+        return service.telemetry(pin, observer)
 
     @app.put("/api/shape", response_model=Ack, summary="Display a shape (heights in mm, flat row-major)")
     async def put_shape(body: p.ShapeBody):
@@ -473,14 +482,20 @@ async def _session(ws: WebSocket, service: DeviceService) -> None:
         async with send_lock:
             await ws.send_text(model.model_dump_json())
 
+    async def send_telemetry():
+        frame = service.telemetry_binary(subscription["pin"], subscription["observer"])
+        async with send_lock:
+            await ws.send_bytes(frame)
+
     async def stream():
         # Frames on a grid of absolute times, so that building and sending them does not slow
-        # the rate; a late frame is sent at once and the grid moves on (no burst).
+        # the rate; a late frame is sent at once and the grid moves on (no burst). Telemetry is
+        # binary (protocol.encode_telemetry); everything else is JSON text.
         loop = asyncio.get_running_loop()
         due = loop.time()
         while True:
             try:
-                await send(service.telemetry(subscription["pin"], subscription["observer"]))
+                await send_telemetry()
             except (WebSocketDisconnect, RuntimeError):
                 return  # the client went away; the receiving side ends the session
             due = max(due + 1.0 / subscription["rate_hz"], loop.time())

@@ -1,6 +1,9 @@
 """The network protocol: request bodies of the HTTP API and the WebSocket messages.
 
-Every message is JSON. Units are labelled in the field names and are the ones a person reads
+Every message is JSON but telemetry on the WebSocket, which is binary: a fixed header, every
+pin's signals as 16-bit integers, then the rest of the frame as a JSON trailer
+(:func:`encode_telemetry`, :func:`decode_telemetry`; the byte layout is in
+``docs/websocket.md``). Units are labelled in the field names and are the ones a person reads
 (mm, mm/s, N, psi); the device works in SI inside. Arrays of pins are flat, row-major
 (``index = x + cols·y``), as the device's recordings are.
 
@@ -13,9 +16,13 @@ file matches.
 from __future__ import annotations
 
 import json
+import math
+import struct
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal, Union
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, TypeAdapter
 
 #: Version of the message set; a client can refuse a server it does not understand.
@@ -480,19 +487,14 @@ class RecordingState(BaseModel):
     available: bool = Field(..., description="Whether a finished recording can be downloaded")
 
 
-class TelemetryFrame(BaseModel):
-    """The device's state, sent at the subscribed rate. Pin arrays are flat, row-major."""
+class TelemetryTrailer(BaseModel):
+    """The device's state without its pin arrays: the JSON trailer of a binary telemetry
+    message on the WebSocket (the pin arrays come before it as 16-bit integers, see
+    :func:`encode_telemetry`)."""
 
     type: Literal["telemetry"] = "telemetry"
-    seq: int
-    time_s: float
-    heights_mm: list[float]
-    target_mm: list[float | None] = Field(..., description="Displayed shape; null where none is shown")
-    velocity_mm_s: list[float]
-    force_n: list[float] = Field(..., description="Force estimates of the subscribed observer, N")
-    true_force_n: list[float] | None = Field(..., description="True contact forces (simulation), N")
-    contact: list[bool]
-    hot_area: list[bool]
+    seq: int = Field(..., description="Frame number (also in the binary header)")
+    time_s: float = Field(..., description="Device time of the snapshot, s")
     supply_psi: float = Field(..., description="Measured supply-line pressure, psi gauge")
     supply_target_psi: float | None = Field(..., description="Supply-pressure setpoint now, psi gauge; null when "
                                                              "not regulating (the line is on its regulator)")
@@ -511,6 +513,20 @@ class TelemetryFrame(BaseModel):
     recording: RecordingState
     link: LinkHealth | None = Field(None, description="The serial link and the device's status flags; null for the "
                                                       "twin")
+
+
+class TelemetryFrame(TelemetryTrailer):
+    """The device's state as JSON (``GET /api/telemetry``): the trailer's fields and every
+    pin's signals as JSON arrays, flat, row-major. The WebSocket sends the same frame binary
+    (:func:`encode_telemetry`)."""
+
+    heights_mm: list[float] = Field(..., description="Measured heights, mm")
+    target_mm: list[float | None] = Field(..., description="Displayed shape; null where none is shown")
+    velocity_mm_s: list[float]
+    force_n: list[float] = Field(..., description="Force estimates of the subscribed observer, N")
+    true_force_n: list[float] | None = Field(..., description="True contact forces (simulation), N")
+    contact: list[bool]
+    hot_area: list[bool]
 
 
 class AckFrame(BaseModel):
@@ -537,8 +553,217 @@ class PongFrame(BaseModel):
     id: int | str | None = None
 
 
-ServerMessage = Annotated[Union[HelloFrame, TelemetryFrame, AckFrame, ErrorFrame, PongFrame],
+ServerMessage = Annotated[Union[HelloFrame, TelemetryTrailer, AckFrame, ErrorFrame, PongFrame],
                           Field(discriminator="type")]
+
+
+# --- WebSocket: binary telemetry ------------------------------------------------------------
+#
+# One binary message per telemetry frame (little-endian):
+#   header (TELEMETRY_HEADER, 32 bytes) | pin arrays, in the order of PIN_ARRAYS, those whose
+#   bit is set in the header's field mask | JSON trailer (UTF-8, a TelemetryTrailer) to the end.
+# docs/websocket.md has the table; websocket_schema() carries it as "binary_telemetry".
+
+#: First four bytes of a binary telemetry message.
+TELEMETRY_MAGIC = b"DCTF"
+#: Version of the binary layout; a decoder refuses others.
+TELEMETRY_VERSION = 1
+#: magic, version, header bytes, seq, rows, cols, field mask, height LSB (nm), velocity LSB
+#: (nm/s), force LSB (µN).
+TELEMETRY_HEADER = struct.Struct("<4sHHIHHIIII")
+#: The 16-bit count that stands for "no value" (no reading, no target, not finite); counts
+#: beyond ±32767 are clipped there.
+NO_VALUE = -0x8000
+MAX_COUNT = 0x7FFF
+#: Fixed scales of the signed arrays: velocity 20 µm/s (±655 mm/s), force 1 mN (±32.8 N).
+VELOCITY_LSB_NM_PER_S = 20_000
+FORCE_LSB_UN = 1_000
+#: Height scales a server may choose, nm: the finest with which the stroke fits in 32767 counts
+#: (:func:`height_lsb_nm`; 2 µm for strokes up to 65.5 mm, so ±65.5 mm: a reading just under
+#: the bottom stop stays negative).
+HEIGHT_LSB_CHOICES_NM = (1_000, 2_000, 5_000, 10_000, 20_000, 50_000, 100_000)
+#: Bits of the per-pin flags byte.
+FLAG_CONTACT, FLAG_HOT_AREA, FLAG_FORCE_VALID = 1, 2, 4
+
+
+@dataclass(frozen=True)
+class PinArraySpec:
+    """One per-pin array of a binary telemetry message: its bit in the header's field mask,
+    the key it decodes to (unit in the name), its little-endian type and the header scale its
+    counts are multiplied by (None for the flags)."""
+
+    bit: int
+    name: str
+    dtype: str
+    scale: str | None
+    doc: str
+
+
+PIN_ARRAYS = (
+    PinArraySpec(0, "heights_mm", "<i2", "height", "Measured height above the bottom stop; -32768: no reading"),
+    PinArraySpec(1, "target_mm", "<i2", "height", "Displayed target height; -32768: none shown"),
+    PinArraySpec(2, "velocity_mm_s", "<i2", "velocity", "Velocity estimate, up positive; -32768: none"),
+    PinArraySpec(3, "force_n", "<i2", "force", "Force estimate of the subscribed observer, pushing down positive; "
+                                                "-32768: none"),
+    PinArraySpec(4, "true_force_n", "<i2", "force", "The twin's true contact force (simulation only; absent on "
+                                                     "hardware)"),
+    PinArraySpec(5, "flags", "u1", None, "bit 0: contact, bit 1: hot area, bit 2: force estimate valid"),
+)
+
+
+@dataclass
+class PinArrays:
+    """Every pin's signals, flat row-major, SI: what a telemetry frame carries per pin."""
+
+    heights_m: np.ndarray
+    #: NaN where no target is shown.
+    target_m: np.ndarray
+    velocity_m_per_s: np.ndarray
+    force_n: np.ndarray
+    #: None on hardware.
+    true_force_n: np.ndarray | None
+    contact: np.ndarray
+    hot_area: np.ndarray
+    force_valid: np.ndarray
+
+
+def height_lsb_nm(stroke_m: float) -> int:
+    """The height scale of a device with this stroke (m), nm: the finest of
+    :data:`HEIGHT_LSB_CHOICES_NM` that holds the stroke in :data:`MAX_COUNT` counts."""
+    for lsb in HEIGHT_LSB_CHOICES_NM:
+        if stroke_m <= MAX_COUNT * lsb * 1e-9:
+            return lsb
+    raise ValueError(f"a stroke of {stroke_m} m does not fit binary telemetry (at most "
+                     f"{MAX_COUNT * HEIGHT_LSB_CHOICES_NM[-1] * 1e-9:g} m)")
+
+
+def _counts(values: np.ndarray, lsb_si: float) -> np.ndarray:
+    """SI values as signed 16-bit counts of ``lsb_si``, rounded and clipped to ±32767; a value
+    that is not finite is :data:`NO_VALUE`."""
+    scaled = np.asarray(values, dtype=np.float64) / lsb_si
+    finite = np.isfinite(scaled)
+    out = np.clip(np.rint(np.where(finite, scaled, 0.0)), -MAX_COUNT, MAX_COUNT).astype("<i2")
+    out[~finite] = NO_VALUE
+    return out
+
+
+def encode_telemetry(trailer: TelemetryTrailer, rows: int, cols: int, pins: PinArrays, height_lsb: int) -> bytes:
+    """A binary telemetry message: the header, ``pins`` as signed 16-bit counts (heights and
+    targets of ``height_lsb`` nm, velocity of :data:`VELOCITY_LSB_NM_PER_S`, forces of
+    :data:`FORCE_LSB_UN`) and flags, then ``trailer`` as JSON."""
+    n = rows * cols
+    parts = [_counts(pins.heights_m, height_lsb * 1e-9), _counts(pins.target_m, height_lsb * 1e-9),
+             _counts(pins.velocity_m_per_s, VELOCITY_LSB_NM_PER_S * 1e-9), _counts(pins.force_n, FORCE_LSB_UN * 1e-6)]
+    mask = 0b1111
+    if pins.true_force_n is not None:
+        parts.append(_counts(pins.true_force_n, FORCE_LSB_UN * 1e-6))
+        mask |= 1 << 4
+    flags = (np.asarray(pins.contact, bool) * FLAG_CONTACT | np.asarray(pins.hot_area, bool) * FLAG_HOT_AREA
+             | np.asarray(pins.force_valid, bool) * FLAG_FORCE_VALID).astype("u1")
+    parts.append(flags)
+    mask |= 1 << 5
+    if any(len(a) != n for a in parts):
+        raise ValueError(f"every pin array needs rows*cols = {n} values")
+    header = TELEMETRY_HEADER.pack(TELEMETRY_MAGIC, TELEMETRY_VERSION, TELEMETRY_HEADER.size, trailer.seq & 0xFFFFFFFF,
+                                   rows, cols, mask, height_lsb, VELOCITY_LSB_NM_PER_S, FORCE_LSB_UN)
+    return b"".join([header, *(a.tobytes() for a in parts), trailer.model_dump_json().encode()])
+
+
+def telemetry_bytes(rows: int, cols: int, simulated: bool = True) -> int:
+    """Bytes of a binary telemetry message without its JSON trailer."""
+    arrays = [a for a in PIN_ARRAYS if simulated or a.name != "true_force_n"]
+    return TELEMETRY_HEADER.size + rows * cols * sum(np.dtype(a.dtype).itemsize for a in arrays)
+
+
+def _header(data: bytes) -> tuple:
+    """The header of a binary telemetry message, checked; ``ValueError`` if it is not one."""
+    if len(data) < TELEMETRY_HEADER.size:
+        raise ValueError(f"a binary telemetry message has a {TELEMETRY_HEADER.size}-byte header; got {len(data)} bytes")
+    header = TELEMETRY_HEADER.unpack_from(data)
+    magic, version, header_bytes = header[:3]
+    if magic != TELEMETRY_MAGIC:
+        raise ValueError(f"not a telemetry message: starts with {magic!r}, not {TELEMETRY_MAGIC!r}")
+    if version != TELEMETRY_VERSION or header_bytes < TELEMETRY_HEADER.size:
+        raise ValueError(f"binary telemetry version {version} (header {header_bytes} bytes) is not understood; "
+                         f"this decoder reads version {TELEMETRY_VERSION}")
+    return header
+
+
+def trailer_offset(data: bytes) -> int:
+    """Where the JSON trailer of a binary telemetry message starts, bytes (after the header and
+    the pin arrays its field mask announces)."""
+    _, _, header_bytes, _, rows, cols, mask = _header(data)[:7]
+    return header_bytes + rows * cols * sum(np.dtype(a.dtype).itemsize for a in PIN_ARRAYS if mask >> a.bit & 1)
+
+
+def decode_telemetry(data: bytes) -> dict:
+    """A binary telemetry message as the JSON frame's fields (see :class:`TelemetryFrame`): the
+    trailer's, plus ``rows`` and ``cols`` and every pin array as a flat numpy array in the wire's
+    units (``heights_mm``, ``target_mm``: mm; ``velocity_mm_s``; ``force_n``, ``true_force_n``:
+    N, None if absent; NaN where there is no value) and ``contact``, ``hot_area``,
+    ``force_valid`` as booleans. Raises ``ValueError`` saying what is wrong with a message that
+    is not one."""
+    data = bytes(data)
+    _, _, header_bytes, seq, rows, cols, mask, h_lsb, v_lsb, f_lsb = _header(data)
+    n = rows * cols
+    # Each scale is in millionths of the wire's unit: nm of mm, nm/s of mm/s, µN of N.
+    scales = {"height": h_lsb, "velocity": v_lsb, "force": f_lsb}
+    out: dict = {"rows": rows, "cols": cols, "true_force_n": None}
+    offset = header_bytes
+    for spec in PIN_ARRAYS:
+        if not mask >> spec.bit & 1:
+            continue
+        dtype = np.dtype(spec.dtype)
+        end = offset + n * dtype.itemsize
+        if end > len(data):
+            raise ValueError(f"telemetry message of {len(data)} bytes is cut short in {spec.name} "
+                             f"({rows}x{cols} pins need {end} bytes up to there)")
+        raw = np.frombuffer(data, dtype, n, offset)
+        offset = end
+        if spec.scale is None:
+            out["contact"] = (raw & FLAG_CONTACT) > 0
+            out["hot_area"] = (raw & FLAG_HOT_AREA) > 0
+            out["force_valid"] = (raw & FLAG_FORCE_VALID) > 0
+            continue
+        # An integer count times an integer scale, divided once: 12 mm decodes as exactly 12.0.
+        values = raw.astype(np.float64) * scales[spec.scale] / 1e6
+        values[raw == NO_VALUE] = math.nan
+        out[spec.name] = values
+    try:
+        trailer = json.loads(data[offset:])
+    except ValueError as e:
+        raise ValueError(f"the telemetry message's JSON trailer is not JSON: {e}") from None
+    if seq != trailer.get("seq", seq) & 0xFFFFFFFF:
+        raise ValueError(f"header seq {seq} and trailer seq {trailer.get('seq')} differ")
+    return {**trailer, **out}
+
+
+def decode_server_message(data: str | bytes) -> dict:
+    """A message the server sent on the WebSocket as a dict: a text message is JSON (hello, ack,
+    error, pong), a binary one is telemetry (:func:`decode_telemetry`)."""
+    if isinstance(data, str):
+        return json.loads(data)
+    return decode_telemetry(data)
+
+
+def binary_telemetry_schema() -> dict:
+    """The binary telemetry layout as data (for the schema file and clients)."""
+    fields = ["magic (4 bytes, b'DCTF')", "version (uint16)", "header_bytes (uint16)", "seq (uint32)", "rows (uint16)",
+              "cols (uint16)", "field_mask (uint32: bit k set = PIN_ARRAYS[k] follows)", "height_lsb_nm (uint32)",
+              "velocity_lsb_nm_per_s (uint32)", "force_lsb_un (uint32)"]
+    return {
+        "description": "Telemetry on the WebSocket is one binary message per frame, little-endian: the header, "
+                       "then each pin array whose bit is set in field_mask (rows*cols values each, flat row-major, "
+                       "in bit order), then the JSON trailer (UTF-8, server_to_client 'telemetry') to the end. "
+                       "A value is its count times its scale (nm: 1e-6 mm, nm/s: 1e-6 mm/s, uN: 1e-6 N); "
+                       "-32768 is no value. "
+                       "See docs/websocket.md.",
+        "magic": TELEMETRY_MAGIC.decode(), "version": TELEMETRY_VERSION, "header_bytes": TELEMETRY_HEADER.size,
+        "header": fields,
+        "arrays": [{"bit": a.bit, "name": a.name, "type": {"<i2": "int16", "u1": "uint8"}[a.dtype],
+                    "scale": {"height": "height_lsb_nm", "velocity": "velocity_lsb_nm_per_s",
+                              "force": "force_lsb_un", None: None}[a.scale], "doc": a.doc} for a in PIN_ARRAYS],
+    }
 
 
 def websocket_schema() -> dict:
@@ -550,6 +775,7 @@ def websocket_schema() -> dict:
                        f"version {PROTOCOL_VERSION}. Pin arrays are flat, row-major (index = x + cols*y).",
         "client_to_server": TypeAdapter(ClientMessage).json_schema(),
         "server_to_client": TypeAdapter(ServerMessage).json_schema(),
+        "binary_telemetry": binary_telemetry_schema(),
     }
 
 

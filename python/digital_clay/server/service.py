@@ -24,13 +24,15 @@ from pathlib import Path
 import numpy as np
 
 from .. import haptics, shapes
+from .._devices import load_device
 from ..device import Device
 from ..recording import Recording
 from ..units import PSI
 from .protocol import (LINK_FAULTS_SHOWN, MAX_PRESS_DEPTH_MM, MAX_PRESS_FORCE_N, Choice, DeviceFault, DeviceInfo,
                        DeviceStatus, FingerState, HapticChoice, HapticInfo, HapticParamSpec, HapticState, LinkHealth,
                        LoopHealth, MaterialState, ParamSpec, PinDetail, PrimitiveSpec, RecordingState, Region,
-                       SupplySpec, SupplyState, TelemetryFrame)
+                       PinArrays, SupplySpec, SupplyState, TelemetryFrame, TelemetryTrailer, encode_telemetry,
+                       height_lsb_nm)
 
 #: Longest wall-clock run of the server's loop, s.
 RUN_SECONDS = 1e7
@@ -221,14 +223,16 @@ class DeviceService:
                                stroke_mm=stroke * 1e3, pin_pitch_mm=device.params["device"]["pin_pitch_m"] * 1e3,
                                period_s=device.period_s, simulated=device.is_simulated,
                                port=None if device.is_simulated else port)
+        #: The height scale of binary telemetry, nm per count (the stroke fits in 16 bits).
+        self.height_lsb_nm = height_lsb_nm(stroke)
         device.set_recording(False)
 
     @classmethod
-    def open(cls, spec: str = "sim", rows: int = 5, cols: int = 5, seed: int = 0, **kw) -> "DeviceService":
-        """A service over the device named by ``spec``: ``sim`` (the twin) or
-        ``serial:PATH`` (hardware)."""
-        if spec == "sim":
-            return cls(Device.simulated(rows=rows, cols=cols, seed=seed), **kw)
+    def open(cls, spec: str = "sim", rows: int | None = None, cols: int | None = None, seed: int = 0,
+             **kw) -> "DeviceService":
+        """A service over the device named by ``spec``: ``sim`` (the twin of the gt-5x5), the
+        name of a device file (``gt-100x100``, or a ``.toml`` path; its twin, of the file's size)
+        or ``serial:PATH`` (hardware). ``rows``/``cols`` default to the device file's."""
         if spec.startswith("serial:"):
             path = spec[len("serial:"):]
             if not path:
@@ -238,7 +242,14 @@ class DeviceService:
             except RuntimeError as e:
                 raise ValueError(f"--device {spec}: {e}") from None
             return cls(device, port=path, **kw)
-        raise ValueError(f"--device {spec!r} is not understood; use sim or serial:PATH")
+        name = "gt-5x5" if spec == "sim" else spec
+        try:
+            size = load_device(name)["device"]
+        except (ValueError, FileNotFoundError) as e:
+            raise ValueError(f"--device {spec!r} is not understood: {e}; use sim, a device name or "
+                             "serial:PATH") from None
+        return cls(Device.simulated(rows=rows or size["rows"], cols=cols or size["cols"], device=name, seed=seed),
+                   **kw)
 
     # --- lifecycle -----------------------------------------------------------------------
 
@@ -884,9 +895,10 @@ class DeviceService:
             raise RequestError(f"observer {observer!r} is not available; observers: {', '.join(self.observers)}")
         return observer
 
-    def telemetry(self, pin: tuple[int, int] = (0, 0), observer: str = "ekf") -> TelemetryFrame:
-        """The device's state now, with the details of ``pin`` and the force estimates of
-        ``observer`` (see :attr:`observers`)."""
+    def telemetry_parts(self, pin: tuple[int, int] = (0, 0), observer: str = "ekf") -> tuple[TelemetryTrailer, PinArrays]:
+        """The device's state now: everything but the pin arrays (with the details of ``pin``
+        and the force estimates of ``observer``, see :attr:`observers`) and every pin's signals
+        (SI). :meth:`telemetry` and :meth:`telemetry_binary` put them on the wire."""
         self.check_observer(observer)
         if self._lifting:
             self._free_lifted()
@@ -911,18 +923,11 @@ class DeviceService:
         finger = (None if f is None else
                   FingerState(pins=[list(p) for p in f.pins], force_n=f.force_n,
                               depth_mm=None if f.force_n is not None else round(f.depth_m * 1e3, 4)))
-        haptic_target = sig["haptic_target_m"].ravel() if "haptic_target_m" in sig else np.full_like(heights, np.nan)
-        haptic_force = sig["haptic_force_n"].ravel() if "haptic_force_n" in sig else np.zeros_like(heights)
-        return TelemetryFrame(
+        haptic_target = float(sig["haptic_target_m"].ravel()[i]) if "haptic_target_m" in sig else math.nan
+        haptic_force = float(sig["haptic_force_n"].ravel()[i]) if "haptic_force_n" in sig else 0.0
+        trailer = TelemetryTrailer(
             seq=self._seq,
             time_s=snap["time_s"],
-            heights_mm=(heights * 1e3).round(4).tolist(),
-            target_mm=[_mm_or_none(t) for t in target],
-            velocity_mm_s=(velocity * 1e3).round(3).tolist(),
-            force_n=force.round(4).tolist(),
-            true_force_n=true_force.round(4).tolist() if simulated else None,
-            contact=contact.tolist(),
-            hot_area=(sig["hot_area"].ravel() > 0.5).tolist(),
             supply_psi=round(snap["line_pressure_pa"] / PSI, 3),
             supply_target_psi=supply_target,
             supply_controller=supply_controller,
@@ -938,11 +943,37 @@ class DeviceService:
                           force_valid=bool(valid[i]),
                           true_force_n=round(float(true_force[i]), 4) if simulated else None,
                           shape_mm=round(float(self.shape_m.ravel()[i]) * 1e3, 4),
-                          haptic_target_mm=_mm_or_none(float(haptic_target[i])),
-                          haptic_force_n=round(float(haptic_force[i]), 4),
+                          haptic_target_mm=_mm_or_none(haptic_target),
+                          haptic_force_n=round(haptic_force, 4),
                           material=self._regions[self._material_of.ravel()[i]].material),
             loop=self.loop_health(),
             recording=RecordingState(active=self._recording_since is not None, seconds=round(recording_s, 3),
                                      limit_s=self.record_limit_s, available=self._last_recording is not None),
             link=self.link_health(),
         )
+        pins = PinArrays(heights_m=heights, target_m=target, velocity_m_per_s=velocity, force_n=force,
+                         true_force_n=true_force if simulated else None, contact=contact,
+                         hot_area=sig["hot_area"].ravel() > 0.5, force_valid=valid)
+        return trailer, pins
+
+    def telemetry(self, pin: tuple[int, int] = (0, 0), observer: str = "ekf") -> TelemetryFrame:
+        """The device's state now as JSON (``GET /api/telemetry``): :meth:`telemetry_parts` with
+        the pin arrays as lists in mm, mm/s and N."""
+        trailer, pins = self.telemetry_parts(pin, observer)
+        return TelemetryFrame(
+            **dict(trailer),
+            heights_mm=(pins.heights_m * 1e3).round(4).tolist(),
+            target_mm=[_mm_or_none(t) for t in pins.target_m],
+            velocity_mm_s=(pins.velocity_m_per_s * 1e3).round(3).tolist(),
+            force_n=pins.force_n.round(4).tolist(),
+            true_force_n=None if pins.true_force_n is None else pins.true_force_n.round(4).tolist(),
+            contact=pins.contact.tolist(),
+            hot_area=pins.hot_area.tolist(),
+        )
+
+    def telemetry_binary(self, pin: tuple[int, int] = (0, 0), observer: str = "ekf") -> bytes:
+        """The device's state now as a binary telemetry message (the WebSocket's; see
+        :func:`~digital_clay.server.protocol.encode_telemetry`), heights in units of
+        :attr:`height_lsb_nm`."""
+        trailer, pins = self.telemetry_parts(pin, observer)
+        return encode_telemetry(trailer, self.device.rows, self.device.cols, pins, self.height_lsb_nm)
