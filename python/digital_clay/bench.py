@@ -142,29 +142,42 @@ def served(seconds: float, rate_hz: float = 60.0) -> dict:
     return {"alone": run(False), "with_telemetry": run(True), "rate_hz": rate_hz}
 
 
-def websocket_rates(seconds: float, rates=(30.0, 60.0)) -> list[dict]:
-    """Telemetry frames per second a WebSocket client of a real ``dclay serve`` receives at
-    each subscribed rate."""
+def websocket_rates(seconds: float, rates=(30.0, 60.0), devices=("sim", "gt-100x100")) -> list[dict]:
+    """Telemetry frames per second a WebSocket client of a real ``dclay serve --device D``
+    receives at each subscribed rate, with the mean size of a (binary) telemetry message,
+    bytes, and the data rate, bytes/s."""
     from websockets.sync.client import connect
 
     from .server.process import ServerProcess
 
     out = []
-    with ServerProcess() as server, connect(server.url.replace("http://", "ws://") + "api/ws") as ws:
-        for rate in rates:
-            ws.send(json.dumps({"type": "subscribe", "rate_hz": rate}))
-            t0, frames, end = None, 0, None
-            while end is None or time.monotonic() < end:
-                frame = json.loads(ws.recv())
-                if frame["type"] != "telemetry":
-                    continue
-                if t0 is None:  # start counting at the first frame after the ack
-                    t0, end = time.monotonic(), time.monotonic() + seconds
-                    continue
-                frames += 1
-            out.append({"requested_hz": rate, "received_hz": frames / (time.monotonic() - t0),
-                        "bytes": len(json.dumps(frame))})
+    for device in devices:
+        with ServerProcess("--device", device) as server, \
+                connect(server.url.replace("http://", "ws://") + "api/ws", max_size=None) as ws:
+            for rate in rates:
+                ws.send(json.dumps({"type": "subscribe", "rate_hz": rate}))
+                t0, frames, size, end = None, 0, 0, None
+                while end is None or time.monotonic() < end:
+                    raw = ws.recv()
+                    if isinstance(raw, str):  # hello, ack: telemetry is the binary messages
+                        continue
+                    if t0 is None:  # start counting at the first frame after the ack
+                        t0, end = time.monotonic(), time.monotonic() + seconds
+                        continue
+                    frames += 1
+                    size += len(raw)
+                hz = frames / (time.monotonic() - t0)
+                out.append({"device": device, "requested_hz": rate, "received_hz": hz,
+                            "bytes": size // max(frames, 1), "bytes_per_s": hz * size / max(frames, 1)})
     return out
+
+
+def print_websocket(ws: list[dict]) -> None:
+    """Print :func:`websocket_rates`' table."""
+    print("WebSocket telemetry (binary) of a real dclay serve:")
+    for r in ws:
+        print(f"  {r['device']:>12}: {r['received_hz']:.1f} frames/s for {r['requested_hz']:.0f} requested, "
+              f"{r['bytes']} B/frame, {r['bytes_per_s'] / 1e6:.2f} MB/s")
 
 
 def main(argv=None) -> int:
@@ -173,7 +186,12 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=20.0, help="simulated seconds for the 1-pin twin run")
     parser.add_argument("--jitter-seconds", type=float, default=3.0)
     parser.add_argument("--json", default="bench-results/bench.json")
+    parser.add_argument("--websocket-only", action="store_true",
+                        help="only the WebSocket part: telemetry rates and bytes per frame at 5x5 and 100x100")
     args = parser.parse_args(argv)
+    if args.websocket_only:
+        print_websocket(websocket_rates(args.jitter_seconds))
+        return 0
     results = [
         measure(1, args.seconds, 0.5),
         measure(25, args.seconds / 5, 0.5),
@@ -211,8 +229,7 @@ def main(argv=None) -> int:
     print(f"  ratio with/alone: p99 lateness {b['p99_lateness_s'] / max(a['p99_lateness_s'], 1e-9):.2f}, "
           f"busy {b['mean_busy_s'] / max(a['mean_busy_s'], 1e-12):.2f}")
     ws = websocket_rates(args.jitter_seconds)
-    print("WebSocket telemetry of a real dclay serve (5x5 twin): " + ", ".join(
-        f"{r['received_hz']:.1f} frames/s for {r['requested_hz']:.0f} requested ({r['bytes']} B/frame)" for r in ws))
+    print_websocket(ws)
     path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps({"throughput": results, "arrays": grid, "jitter": j, "served": server,

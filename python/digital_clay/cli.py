@@ -1,7 +1,7 @@
 """The ``dclay`` command line.
 
     dclay run EXPERIMENT [EXPERIMENT ...] --out DIR [--seed N]
-    dclay serve [--device sim|serial:PATH] [--host H] [--port P] [--token T]
+    dclay serve [--device sim|NAME|serial:PATH] [--host H] [--port P] [--token T]
     dclay emulate --pty [--device NAME] [--drop-rate R] [--corrupt-rate R] [--delay-ms MS] ...
     dclay link-budget [--sizes N ...] [--rate HZ]
     dclay demo [--port P]          (the simulated 5x5 device with the browser UI)
@@ -176,7 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no progress bars")
     run.set_defaults(func=_run)
     serve = sub.add_parser("serve", help="serve the HTTP/WebSocket API and the browser UI until Ctrl-C")
-    serve.add_argument("--device", default="sim", help="sim (the twin) or serial:PATH (hardware)")
+    serve.add_argument("--device", default="sim", help="sim (the twin of the gt-5x5), a device name (e.g. gt-100x100: "
+                                                       "its twin) or serial:PATH (hardware)")
     serve.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; any other "
                                                            "needs --token)")
     serve.add_argument("--port", type=int, default=8765, help="port (default 8765; 0 picks a free one)")
