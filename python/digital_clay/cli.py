@@ -8,6 +8,7 @@
     dclay demo --scenario [--out DIR]
     dclay reproduce CHAPTER [CHAPTER ...] --out DIR
     dclay design feedforward [--device NAME]
+    dclay design grid --from gt-5x5 --rows 100 --cols 100 --name gt-100x100
     dclay schema                   (rewrite the WebSocket messages' JSON Schema)
     dclay device [NAME]
 """
@@ -84,6 +85,14 @@ def _demo(args) -> int:
 
 
 def _design(args) -> int:
+    if args.what == "grid":
+        from .design.device_file import write_scaled_device
+
+        if args.rows is None or args.cols is None or args.name is None:
+            raise SystemExit("design grid needs --rows, --cols and --name")
+        path = write_scaled_device(args.source, args.name, args.rows, args.cols)
+        print(f"design grid: wrote {path.resolve()}")
+        return 0
     if args.what == "feedforward":
         from .design import feedforward as module
     else:
@@ -198,10 +207,15 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--quiet", action="store_true")
     demo.set_defaults(func=_demo)
     design = sub.add_parser("design", help="offline design tools that write into the device file")
-    design.add_argument("what", choices=["feedforward", "observers"],
-                        help="feedforward: identify eq. 3.15's a1, a2 per pin; observers: PIO and DOB gains")
+    design.add_argument("what", choices=["feedforward", "observers", "grid"],
+                        help="feedforward: identify eq. 3.15's a1, a2 per pin; observers: PIO and DOB gains; "
+                             "grid: a device file for another array size with the same pins")
     design.add_argument("--device", default="gt-5x5", help="device name or .toml path")
     design.add_argument("--seed", type=int, default=0)
+    design.add_argument("--from", dest="source", default="gt-5x5", help="grid: the device whose pins to use")
+    design.add_argument("--rows", type=int, help="grid: rows of the new device")
+    design.add_argument("--cols", type=int, help="grid: columns of the new device")
+    design.add_argument("--name", help="grid: name of the new device (devices/NAME.toml)")
     design.set_defaults(func=_design)
     from .reproduce import CHAPTERS
 

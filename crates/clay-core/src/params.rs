@@ -66,6 +66,15 @@ pub struct LoopParams {
     pub tick_period_s: f64,
     /// Integration sub-steps of the twin per control tick.
     pub twin_substeps_per_tick: u32,
+    /// A sealed pin with nothing touching it that moves slower than this takes one linearly
+    /// implicit step per tick instead of the sub-steps, m/s; 0 integrates every pin on its
+    /// row's sub-steps (the reference the shortcut is tested against).
+    #[serde(default = "default_quiet_speed")]
+    pub twin_quiet_speed_m_per_s: f64,
+}
+
+fn default_quiet_speed() -> f64 {
+    2e-5
 }
 
 /// Hydraulic supply.
@@ -526,6 +535,7 @@ impl DeviceFile {
             1.0,
             10_000.0,
         )?;
+        c.range("loop.twin_quiet_speed_m_per_s", l.twin_quiet_speed_m_per_s, 0.0, 1e-2)?;
 
         let s = &self.supply;
         c.range("supply.supply_pressure_pa", s.supply_pressure_pa, 0.0, 2e6)?;

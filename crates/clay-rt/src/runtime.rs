@@ -233,6 +233,15 @@ impl JitterAccumulator {
     }
 }
 
+/// Pins whose every signal the loop publishes to its snapshot on every tick. A larger array
+/// publishes less often (its snapshot holds ~40 values per pin, most of the tick's memory
+/// traffic at 100×100), but at least every [`MAX_SNAPSHOT_EVERY`] ticks: 100 Hz at 1 ms, more
+/// than a display or a client polls.
+pub const SNAPSHOT_PIN_BUDGET: usize = 1024;
+
+/// The longest the snapshot goes unpublished, in ticks.
+pub const MAX_SNAPSHOT_EVERY: usize = 10;
+
 /// The loop with its device, pipeline, queue, telemetry and recorder.
 pub struct Runtime {
     device: Box<dyn Device>,
@@ -246,6 +255,9 @@ pub struct Runtime {
     exchange: Arc<RecorderExchange>,
     stats: Arc<StatsRing>,
     snapshot: Arc<Snapshot>,
+    /// The snapshot is published every this many ticks (see [`SNAPSHOT_PIN_BUDGET`]) and at
+    /// the end of every run.
+    snapshot_every: u64,
     counters: Arc<Counters>,
     period: f64,
     tick_index: u64,
@@ -282,6 +294,7 @@ impl Runtime {
             exchange: Arc::new(RecorderExchange::new()),
             stats: Arc::new(StatsRing::new(4096)),
             snapshot: Arc::new(snapshot),
+            snapshot_every: (pins / SNAPSHOT_PIN_BUDGET).clamp(1, MAX_SNAPSHOT_EVERY) as u64,
             counters: Arc::new(Counters::default()),
             period: period_s,
             tick_index: 0,
@@ -511,18 +524,25 @@ impl Runtime {
         if self.pipeline.signals().supply_lost {
             self.counters.supply_lost.fetch_add(1, Ordering::Relaxed);
         }
-        self.snapshot.write(
-            &self.sensors,
-            &self.commands,
-            self.pipeline.busy(),
-            truth,
-            self.pipeline.channels(),
-            self.pipeline.signals(),
-        );
+        if self.tick_index % self.snapshot_every == 0 {
+            self.publish_snapshot();
+        }
         self.stats.publish(stats);
         self.tick_index += 1;
         self.counters.ticks.fetch_add(1, Ordering::Relaxed);
         stats
+    }
+
+    /// Publish the loop's state now to its snapshot.
+    fn publish_snapshot(&self) {
+        self.snapshot.write(
+            &self.sensors,
+            &self.commands,
+            self.pipeline.busy(),
+            self.device.as_simulated().map(|s| s.truth()),
+            self.pipeline.channels(),
+            self.pipeline.signals(),
+        );
     }
 
     /// Run `ticks` ticks in virtual time (as fast as possible, deterministic). Errors if the
@@ -532,13 +552,16 @@ impl Runtime {
         if self.recording {
             self.recorder.reserve(ticks as usize);
         }
+        let mut result = Ok(());
         for _ in 0..ticks {
             self.tick(false, self.period, 0);
             if let Some(e) = &self.halted {
-                return Err(e.clone());
+                result = Err(e.clone());
+                break;
             }
         }
-        Ok(())
+        self.publish_snapshot();
+        result
     }
 
     /// Run ticks in virtual time until the pipeline is no longer busy (at least one tick, at
@@ -546,6 +569,7 @@ impl Runtime {
     pub fn run_until_idle(&mut self, max_ticks: u64) -> Result<u64, DeviceError> {
         self.start()?;
         let mut ran = 0;
+        let mut result = Ok(());
         while ran < max_ticks {
             if self.recording && self.recorder.len() >= self.recorder.capacity() {
                 self.recorder.reserve(1000);
@@ -553,13 +577,15 @@ impl Runtime {
             self.tick(false, self.period, 0);
             ran += 1;
             if let Some(e) = &self.halted {
-                return Err(e.clone());
+                result = Err(e.clone());
+                break;
             }
             if !self.pipeline.busy() {
                 break;
             }
         }
-        Ok(ran)
+        self.publish_snapshot();
+        result.map(|()| ran)
     }
 
     /// Run up to `ticks` ticks paced by the wall clock, until `stop` is set. Returns the
@@ -610,6 +636,7 @@ impl Runtime {
                 k += 1;
             }
         }
+        self.publish_snapshot();
         acc.report(ran, overruns, skipped_total)
     }
 }

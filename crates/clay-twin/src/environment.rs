@@ -3,6 +3,10 @@
 //! Every environment returns the downward force it puts on the pin, in newtons, from the pin's
 //! height and velocity and the time. Contacts are unilateral: they push, never pull.
 
+/// How far above a pin a spring or a stop must be for the pin to count as untouched, m: a
+/// quiet pin moves far less than this in a tick.
+pub const CLEARANCE_M: f64 = 1e-3;
+
 /// A piecewise-linear profile of time (s, from the moment the environment was set) to a value.
 /// Before the first point it holds the first value, after the last point the last value.
 #[derive(Debug, Clone, PartialEq)]
@@ -192,6 +196,18 @@ impl Environment {
                     0.0
                 }
             }
+        }
+    }
+
+    /// Whether this environment cannot touch a pin at height `y` m within the next tick: it
+    /// has no dynamics of its own and is more than [`CLEARANCE_M`] above the pin (free space,
+    /// a spring or a stop not engaged). Fingers and hands never are.
+    pub fn is_clear_of(&self, y: f64) -> bool {
+        match self {
+            Environment::Free => true,
+            Environment::Spring { engage_height, .. } => y + CLEARANCE_M < *engage_height,
+            Environment::Stop { height, .. } => y + CLEARANCE_M < *height,
+            _ => false,
         }
     }
 

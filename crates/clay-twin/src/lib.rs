@@ -18,6 +18,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod environment;
+mod pin_step;
 mod row_channel;
 mod sensor;
 pub mod supply;
@@ -27,6 +28,7 @@ use clay_core::params::DeviceFile;
 pub use clay_core::physics::{Inputs, PinModel};
 use clay_core::{Commands, PinCoord, Sensors};
 pub use environment::{Environment, Profile, ProfileError};
+use pin_step::PinState;
 use row_channel::{Row, RowChannels, ValveDrive};
 pub use supply::Supply;
 use valve::{PwmValve, EVENT_EPS};
@@ -112,6 +114,19 @@ pub struct Twin {
     column_command: Vec<bool>,
     column_switch_at: Vec<f64>,
     adapter_switching: f64,
+    /// The columns whose adapters are open now, and every column (the row integrator's
+    /// member lists at reduced and at full fidelity).
+    open_columns: Vec<usize>,
+    all_columns: Vec<usize>,
+    /// A sealed, untouched pin slower than this is integrated lazily, m/s (the device file's;
+    /// 0: every pin on its row's sub-steps).
+    quiet_speed: f64,
+    /// Every pin on its row's sub-steps, whatever `quiet_speed` says.
+    full: bool,
+    /// Per pin: ticks of quiet time not yet integrated (0: the pin is integrated to now).
+    owed: Vec<u32>,
+    /// Ticks stepped since the twin was built (staggers the quiet pins' steps).
+    ticks: u64,
     time: f64,
     tick: f64,
     substeps: u32,
@@ -167,6 +182,12 @@ impl Twin {
             column_command: vec![true; cols],
             column_switch_at: vec![f64::INFINITY; cols],
             adapter_switching: file.adapter.switching_time_s,
+            open_columns: (0..cols).collect(),
+            all_columns: (0..cols).collect(),
+            quiet_speed: file.loop_.twin_quiet_speed_m_per_s,
+            full: false,
+            owed: vec![0; n],
+            ticks: 0,
             models,
             time: 0.0,
             tick: file.loop_.tick_period_s,
@@ -211,12 +232,39 @@ impl Twin {
         Ok(())
     }
 
+    /// Integrate every pin on its row's sub-steps, quiet or not (`true`), or sealed pins on
+    /// their own and quiet ones lazily in implicit steps (`false`, the default unless the
+    /// device file's `loop.twin_quiet_speed_m_per_s` is 0). The full-fidelity integration is
+    /// the reference the shortcuts are tested against.
+    pub fn set_full_fidelity(&mut self, full: bool) {
+        self.full = full;
+    }
+
+    /// Whether every pin is integrated on its row's sub-steps (see [`Twin::set_full_fidelity`]).
+    pub fn full_fidelity(&self) -> bool {
+        self.full || self.quiet_speed == 0.0
+    }
+
+    /// Integration sub-steps per tick of the pins on their rows' sub-steps.
+    pub fn substeps(&self) -> u32 {
+        self.substeps
+    }
+
+    /// Change the integration sub-steps per tick (1 … 10000).
+    pub fn set_substeps(&mut self, substeps: u32) -> Result<(), TwinError> {
+        check("sub-steps per tick", substeps as f64, 1.0, 10_000.0)?;
+        self.substeps = substeps;
+        Ok(())
+    }
+
     /// The resolved parameters of every pin.
     pub fn models(&self) -> &[PinModel] {
         &self.models
     }
 
-    /// The true state of every pin.
+    /// The true state of every pin. A quiet pin (sealed, untouched, creeping) is integrated
+    /// every few ticks ([`Twin::set_full_fidelity`]): its state may lag the present by up to
+    /// 9 ticks, nanometres at its speed.
     pub fn truth(&self) -> &Truth {
         &self.truth
     }
@@ -251,6 +299,7 @@ impl Twin {
     }
 
     fn reset_index(&mut self, i: usize, height: f64) {
+        self.owed[i] = 0;
         let m = &self.models[i];
         let p1 = m.rest_pressure();
         self.truth.height_m[i] = height;
@@ -333,6 +382,9 @@ impl Twin {
     /// deallocation (the caller drops the old one where that is allowed). Profiles of fingers
     /// start at the current time.
     pub fn install_environment(&mut self, index: usize, env: Environment) -> Environment {
+        if index < self.pins() {
+            self.catch_up(index);
+        }
         let env = match env {
             Environment::FingerPosition {
                 height,
@@ -406,6 +458,7 @@ impl Twin {
     pub fn step(&mut self, commands: &Commands) {
         let t0 = self.time;
         let t1 = t0 + self.tick;
+        let mut switched = false;
         for col in 0..self.cols {
             let command = commands.column_open.get(col).copied().unwrap_or(false);
             if command != self.column_command[col] {
@@ -417,7 +470,15 @@ impl Twin {
                 for row in 0..self.rows {
                     self.switch_adapter(row * self.cols + col, command);
                 }
+                switched = true;
             }
+        }
+        if switched {
+            // Adapters switch by column: row 0's are every row's. (Capacity is `cols`: no
+            // allocation.)
+            let open = &self.adapter_open[..self.cols];
+            self.open_columns.clear();
+            self.open_columns.extend((0..self.cols).filter(|&c| open[c]));
         }
         // Every row valve takes its duty at the tick's start.
         for row in 0..self.rows {
@@ -437,9 +498,20 @@ impl Twin {
                 drawn += self.advance_row(row, ta, tb);
             }
             self.supply.advance(ta, tb, drawn / (tb - ta));
-            for (i, env) in self.envs.iter_mut().enumerate() {
-                env.advance(self.truth.height_m[i], self.truth.velocity_m_per_s[i], tb - ta, tb);
+            let members = if self.full_fidelity() {
+                &self.all_columns
+            } else {
+                &self.open_columns
+            };
+            for row in 0..self.rows {
+                for &c in members {
+                    let i = row * self.cols + c;
+                    self.envs[i].advance(self.truth.height_m[i], self.truth.velocity_m_per_s[i], tb - ta, tb);
+                }
             }
+        }
+        if !self.full_fidelity() {
+            self.step_sealed_pins(t0, h);
         }
         for r in 0..self.rows {
             for i in r * self.cols..(r + 1) * self.cols {
@@ -452,6 +524,76 @@ impl Twin {
         }
         self.truth.line_pressure_pa = self.supply.pressure();
         self.time = t1;
+        self.ticks += 1;
+    }
+
+    /// Advance every sealed pin over the tick from `t0` on its own (it takes no oil from its
+    /// row): a quiet one with nothing near it in one implicit step, any other on the sub-steps
+    /// of `h` s, its environment advanced after each as the row's pins' are.
+    ///
+    /// A quiet pin is integrated lazily: it owes the ticks since its last step and takes them
+    /// in one implicit step every [`pin_step::QUIET_STRIDE`] ticks (at its own phase), or as
+    /// soon as something changes it (its adapter, its environment).
+    fn step_sealed_pins(&mut self, t0: f64, h: f64) {
+        let stride = pin_step::QUIET_STRIDE as u64;
+        for i in 0..self.pins() {
+            if self.adapter_open[i] {
+                continue;
+            }
+            let clear = self.envs[i].is_clear_of(self.truth.height_m[i]);
+            let due = (self.ticks + i as u64) % stride == 0;
+            if self.owed[i] > 0 {
+                if clear {
+                    // This tick is owed too.
+                    self.owed[i] += 1;
+                    if due {
+                        self.catch_up(i);
+                    }
+                    continue;
+                }
+                // Something reached the pin: integrate what it owes up to this tick's start.
+                self.catch_up(i);
+            }
+            let m = &self.models[i];
+            let mut s = self.pin_state(i);
+            if clear && pin_step::is_quiet(m, s, self.quiet_speed, self.tick) {
+                self.owed[i] = 1;
+                if due {
+                    self.catch_up(i);
+                }
+                continue;
+            }
+            for k in 0..self.substeps {
+                let ta = t0 + k as f64 * h;
+                let env = &self.envs[i];
+                s = pin_step::rk4_sealed(m, s, ta, h, |y, v, t| env.force(y, v, t));
+                self.envs[i].advance(s.y, s.v, h, ta + h);
+            }
+            self.set_pin_state(i, s);
+        }
+    }
+
+    /// Integrate the quiet time pin `i` owes in one implicit step.
+    fn catch_up(&mut self, i: usize) {
+        let owed = std::mem::take(&mut self.owed[i]);
+        if owed > 0 {
+            let s = pin_step::quiet_step(&self.models[i], self.pin_state(i), owed as f64 * self.tick);
+            self.set_pin_state(i, s);
+        }
+    }
+
+    fn pin_state(&self, i: usize) -> PinState {
+        PinState {
+            p1: self.truth.p1_pa[i],
+            y: self.truth.height_m[i],
+            v: self.truth.velocity_m_per_s[i],
+        }
+    }
+
+    fn set_pin_state(&mut self, i: usize, s: PinState) {
+        self.truth.p1_pa[i] = s.p1;
+        self.truth.height_m[i] = s.y;
+        self.truth.velocity_m_per_s[i] = s.v;
     }
 
     /// Advance row `r` over one sub-step from `ta` to `tb` under its valve's duty, split at the
@@ -495,6 +637,7 @@ impl Twin {
         if open == self.adapter_open[i] {
             return;
         }
+        self.catch_up(i);
         let m = &self.models[i];
         let p1 = self.truth.p1_pa[i];
         if open {
@@ -524,7 +667,17 @@ impl Twin {
             velocity: &mut self.truth.velocity_m_per_s[span],
         };
         let h = tb - ta;
-        let drawn = self.channels.integrate(r, row, drive, ta, h, |dt| valve.lift_after(dt));
+        let members = if self.full || self.quiet_speed == 0.0 {
+            &self.all_columns
+        } else {
+            &self.open_columns
+        };
+        let drawn = if members.is_empty() {
+            0.0
+        } else {
+            self.channels
+                .integrate(r, row, members, drive, ta, h, |dt| valve.lift_after(dt))
+        };
         let lift = self.valves[r].lift_after(h);
         self.valves[r].lift = lift;
         drawn

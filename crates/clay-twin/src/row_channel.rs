@@ -4,6 +4,7 @@
 //! Runge–Kutta between valve events.
 
 use crate::environment::Environment;
+use crate::pin_step::PinState;
 use clay_core::physics::{Inputs, PinModel};
 
 /// The pins of one row as the integrator sees them: parameters, environments, adapter states
@@ -62,20 +63,23 @@ impl RowChannels {
     /// step; the spool lift `lift_at(dt)` is exact; the row channel is solved at every stage).
     /// Returns the volume the row valve drew from the supply line over the step, m³ (0 while
     /// it is switched to the sink).
+    #[allow(clippy::too_many_arguments)]
     pub fn integrate(
         &mut self,
         r: usize,
         row: Row<'_>,
+        members: &[usize],
         drive: ValveDrive,
         ta: f64,
         h: f64,
         lift_at: impl Fn(f64) -> f64,
     ) -> f64 {
-        let cols = row.models.len();
-        let scratch = &mut self.scratch;
-        let (p_stage, q_stage) = (&mut self.stage_p1, &mut self.stage_flow);
-        // Per pin: [p1, y, v] at the start, then the stage derivatives k1..k4 as (dp1, dy, dv).
-        for (j, s) in scratch.iter_mut().enumerate() {
+        let n = members.len();
+        let scratch = &mut self.scratch[..n];
+        let (p_stage, q_stage) = (&mut self.stage_p1[..n], &mut self.stage_flow[..n]);
+        // Per member pin (column members[k]): [p1, y, v] at the start, then the stage
+        // derivatives k1..k4 as (dp1, dy, dv).
+        for (s, &j) in scratch.iter_mut().zip(members) {
             s[0] = row.p1[j];
             s[1] = row.height[j];
             s[2] = row.velocity[j];
@@ -99,6 +103,7 @@ impl RowChannels {
                 &row.models[0],
                 drive,
                 row.adapter_open,
+                members,
                 lift_at(c * h),
                 p_stage,
                 q_stage,
@@ -106,46 +111,42 @@ impl RowChannels {
             if drive.direction > 0.0 {
                 drawn += weight * h / 6.0 * q_stage.iter().sum::<f64>();
             }
-            for j in 0..cols {
-                let (p1, y, v) = (state(&scratch[j], 0), state(&scratch[j], 1), state(&scratch[j], 2));
+            for (k, &j) in members.iter().enumerate() {
+                let (p1, y, v) = (state(&scratch[k], 0), state(&scratch[k], 1), state(&scratch[k], 2));
                 let input = Inputs {
-                    valve_flow: q_stage[j],
+                    valve_flow: q_stage[k],
                     adapter_open: row.adapter_open[j],
                     external_force: row.envs[j].force(y, v, ta + c * h),
                 };
                 let d = row.models[j].derivatives(p1, y, v, &input);
-                let k = 3 + 3 * stage;
-                scratch[j][k] = d.dp1;
-                scratch[j][k + 1] = d.dy;
-                scratch[j][k + 2] = d.dv;
+                let at = 3 + 3 * stage;
+                scratch[k][at] = d.dp1;
+                scratch[k][at + 1] = d.dy;
+                scratch[k][at + 2] = d.dv;
             }
         }
-        for (j, s) in scratch.iter().enumerate() {
-            let m = &row.models[j];
+        for (s, &j) in scratch.iter().zip(members) {
             let sixth = h / 6.0;
             let combine = |n: usize| s[n] + sixth * (s[3 + n] + 2.0 * s[6 + n] + 2.0 * s[9 + n] + s[12 + n]);
-            let (mut p1n, mut yn, mut vn) = (combine(0), combine(1), combine(2));
-            // End stops are inelastic: the pin stops where it meets them.
-            if yn <= 0.0 {
-                yn = 0.0;
-                vn = vn.max(0.0);
-            } else if yn >= m.stroke {
-                yn = m.stroke;
-                vn = vn.min(0.0);
+            let next = PinState {
+                p1: combine(0),
+                y: combine(1),
+                v: combine(2),
             }
-            p1n = p1n.max(m.vapour);
-            row.p1[j] = p1n;
-            row.height[j] = yn;
-            row.velocity[j] = vn;
+            .settled(&row.models[j]);
+            row.p1[j] = next.p1;
+            row.height[j] = next.y;
+            row.velocity[j] = next.v;
         }
         drawn
     }
 }
 
-/// Flows from a row valve into its pins at pressures `p1` (only open adapters take flow),
-/// written into `flows`. One open pin takes the valve's flow directly; several share the row
-/// channel, whose pressure `pressure` (warm start in, solution out) balances the valve against
-/// the adapters of conductance `g`.
+/// Flows from a row valve into the member pins (columns `members`, at pressures `p1`, one
+/// per member; only open adapters take flow), written into `flows` (one per member). One open
+/// pin takes the valve's flow directly; several share the row channel, whose pressure
+/// `pressure` (warm start in, solution out) balances the valve against the adapters of
+/// conductance `g`.
 #[allow(clippy::too_many_arguments)]
 fn row_flows(
     pressure: &mut f64,
@@ -153,40 +154,40 @@ fn row_flows(
     valve: &PinModel,
     drive: ValveDrive,
     adapter_open: &[bool],
+    members: &[usize],
     lift: f64,
     p1: &[f64],
     flows: &mut [f64],
 ) {
-    let cols = adapter_open.len();
     let (dir, supply) = (drive.direction, drive.supply);
-    let open = adapter_open.iter().filter(|&&o| o).count();
+    let is_open = |k: usize| adapter_open[members[k]];
+    let n = members.len();
+    let open = (0..n).filter(|&k| is_open(k)).count();
     flows.fill(0.0);
     if open == 0 {
         return;
     }
     if open == 1 {
-        let j = adapter_open.iter().position(|&o| o).unwrap_or(0);
-        flows[j] = valve.valve_flow(supply, p1[j], lift, dir);
-        *pressure = p1[j];
+        let k = (0..n).position(is_open).unwrap_or(0);
+        flows[k] = valve.valve_flow(supply, p1[k], lift, dir);
+        *pressure = p1[k];
         return;
     }
     // Σ flows through the open adapters = valve flow: f(p) is strictly decreasing in p.
     let (mut lo, mut hi) = (valve.sink.min(supply) - 1e5, supply.max(valve.sink) + 1e5);
-    for j in 0..cols {
-        if adapter_open[j] {
-            lo = lo.min(p1[j] - 1e5);
-            hi = hi.max(p1[j] + 1e5);
+    let (mut p_min, mut sum_p1) = (f64::INFINITY, 0.0);
+    let mut p_max = f64::NEG_INFINITY;
+    for k in 0..n {
+        if is_open(k) {
+            p_min = p_min.min(p1[k]);
+            p_max = p_max.max(p1[k]);
+            sum_p1 += p1[k];
         }
     }
-    let balance = |p: f64| {
-        let mut out = 0.0;
-        for j in 0..cols {
-            if adapter_open[j] {
-                out += g * (p - p1[j]);
-            }
-        }
-        valve.valve_flow(supply, p, lift, dir) - out
-    };
+    lo = lo.min(p_min - 1e5);
+    hi = hi.max(p_max + 1e5);
+    // Σ g·(p − p1) over the open pins is g·(open·p − Σp1).
+    let balance = |p: f64| valve.valve_flow(supply, p, lift, dir) - g * (open as f64 * p - sum_p1);
     let mut p = pressure.clamp(lo, hi);
     // Safeguarded Newton: a Newton step inside the bracket, else bisection.
     let scale = g * open as f64 * (hi - lo);
@@ -212,9 +213,9 @@ fn row_flows(
         }
     }
     *pressure = p;
-    for j in 0..cols {
-        if adapter_open[j] {
-            flows[j] = g * (p - p1[j]);
+    for k in 0..n {
+        if is_open(k) {
+            flows[k] = g * (p - p1[k]);
         }
     }
 }
@@ -234,7 +235,17 @@ mod tests {
         for (lift, direction) in [(0.0, 1.0), (0.8, 1.0), (1.0, -1.0)] {
             let drive = ValveDrive { direction, supply };
             let p1 = [94e3, 85e3, 70e3];
-            row_flows(&mut pressure, g, &valve, drive, &[true; 3], lift, &p1, &mut flows);
+            row_flows(
+                &mut pressure,
+                g,
+                &valve,
+                drive,
+                &[true; 3],
+                &[0, 1, 2],
+                lift,
+                &p1,
+                &mut flows,
+            );
             let total: f64 = flows.iter().sum();
             let q = valve.valve_flow(supply, pressure, lift, direction);
             assert!((total - q).abs() <= 1e-9 * q.abs().max(1e-9), "{flows:?} vs valve {q}");

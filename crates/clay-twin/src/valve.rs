@@ -142,6 +142,10 @@ impl PwmValve {
     /// driven end).
     pub fn lift_after(&self, dt: f64) -> f64 {
         let target = if self.spool_driven { 1.0 } else { 0.0 };
+        if self.lift == target {
+            // At rest at its end (most valves, most of the time): no exponential to take.
+            return target;
+        }
         target + (self.lift - target) * (-dt / self.tau_spool).exp()
     }
 }

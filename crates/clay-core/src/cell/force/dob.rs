@@ -1,6 +1,6 @@
 //! Inverse-plant disturbance observer (thesis eq. 5.30–5.36).
 
-use super::{spool_equivalent, ForceObserver, Validity};
+use super::{linked, spool_equivalent, ForceObserver, Link, Validity};
 use crate::cell::feedforward::DutyLine;
 use crate::params::ObserverDesign;
 
@@ -38,8 +38,11 @@ impl Iir {
     fn step(&mut self, pin: usize, input: f64) -> f64 {
         let o = self.order();
         let (x, y) = (&mut self.x[pin * o..(pin + 1) * o], &mut self.y[pin * o..(pin + 1) * o]);
-        x.copy_within(0..o - 1, 1);
-        y.copy_within(0..o - 1, 1);
+        // Shift the histories by hand: for these few values a loop beats a memmove call.
+        for k in (1..o).rev() {
+            x[k] = x[k - 1];
+            y[k] = y[k - 1];
+        }
         x[0] = input;
         let mut acc = 0.0;
         for (k, b) in self.b.iter().enumerate() {
@@ -68,6 +71,8 @@ pub struct Dob {
     validity: Validity,
     force: Vec<f64>,
     valid: Vec<bool>,
+    /// Whether each pin was connected on the last tick.
+    was_connected: Vec<bool>,
 }
 
 impl Dob {
@@ -86,7 +91,18 @@ impl Dob {
             validity,
             force: vec![0.0; pins],
             valid: vec![false; pins],
+            was_connected: vec![true; pins],
         }
+    }
+
+    /// Pin `i` at rest at height `h`: the inverse plant sees a constant (its output is 0), no
+    /// input has been applied.
+    fn settle_pin(&mut self, i: usize, h: f64) {
+        self.valve.settle(i, 0.0, 0.0);
+        self.q.settle(i, 0.0, 0.0);
+        self.inverse.settle(i, h, 0.0);
+        let d = self.delay_len;
+        self.delay[i * d..(i + 1) * d].fill(0.0);
     }
 }
 
@@ -97,19 +113,26 @@ impl ForceObserver for Dob {
 
     fn reset(&mut self, heights: &[f64]) {
         for (i, &h) in heights.iter().enumerate() {
-            self.valve.settle(i, 0.0, 0.0);
-            self.q.settle(i, 0.0, 0.0);
-            // A pin at rest at height h: the inverse plant sees a constant (its output is 0).
-            self.inverse.settle(i, h, 0.0);
+            self.settle_pin(i, h);
         }
-        self.delay.fill(0.0);
         self.force.fill(0.0);
         self.valid.fill(false);
+        self.was_connected.fill(true);
     }
 
-    fn update(&mut self, heights: &[f64], velocity: &[f64], applied_duty: &[f64], _connected: &[bool]) {
+    fn update(&mut self, heights: &[f64], velocity: &[f64], applied_duty: &[f64], connected: &[bool]) {
         let d = self.delay_len;
         for i in 0..self.force.len() {
+            // A sealed pin is outside the model; it restarts at rest when it reconnects.
+            match linked(i, connected, &mut self.was_connected) {
+                Link::Sealed => {
+                    self.force[i] = 0.0;
+                    self.valid[i] = false;
+                    continue;
+                }
+                Link::Reconnected => self.settle_pin(i, heights[i]),
+                Link::Connected => {}
+            }
             let u = applied_duty.get(i).copied().unwrap_or(0.0);
             let spool = self.valve.step(i, spool_equivalent(u, &self.lines[i]));
             let mut filtered = self.q.step(i, spool);

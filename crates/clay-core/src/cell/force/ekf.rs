@@ -4,7 +4,7 @@ use super::ForceObserver;
 use crate::cell::feedforward::DutyLine;
 use crate::cell::velocity::symmetrize;
 use crate::params::DeviceFile;
-use crate::physics::{orifice, PinModel};
+use crate::physics::{fast_tanh, orifice, PinModel};
 
 /// The reduced pin model of [`NonlinearKalman`]: the nominal pin's [`PinModel`] (the same
 /// parameters the twin integrates), the supply pressure it assumes, and the sensor's variance.
@@ -66,14 +66,80 @@ impl EkfModel {
             -m.k_sink * a * orifice(p1 - m.sink, m.laminar)
         };
         let dp1 = (q - m.a1 * v_free - m.leakage * (p1 - m.ret)) / c1;
-        let force =
-            p1 * m.a1 - m.ret * m.a2 - m.viscous * v_free - m.coulomb * (v_free / 5e-3).tanh() - m.mass * m.gravity - f;
+        let force = p1 * m.a1
+            - m.ret * m.a2
+            - m.viscous * v_free
+            - m.coulomb * fast_tanh(v_free / 5e-3)
+            - m.mass * m.gravity
+            - f;
         let mut dv = force / m.mass;
         if (y <= 0.0 && v <= 0.0 && dv < 0.0) || (y >= m.stroke && v >= 0.0 && dv > 0.0) {
             dv = 0.0;
         }
         [v_free, dv, dp1, 0.0]
     }
+
+    /// The Jacobian of [`EkfModel::derivatives`] with respect to `[y, v, p1, F]` (rows: the
+    /// derivatives, columns: the states), on the same branch (resting on a stop or free).
+    fn jacobian(&self, s: &[f64; 4], a: f64, dir: f64, c1: f64) -> [[f64; 4]; 4] {
+        let m = &self.pin;
+        let [y, v, p1, _] = *s;
+        let resting = (y <= 0.0 && v <= 0.0) || (y >= m.stroke && v >= 0.0);
+        let l2 = m.laminar * m.laminar;
+        let slope = |dp: f64| (0.5 * dp * dp + l2) / (dp * dp + l2).powf(1.25);
+        let dq_dp1 = if a == 0.0 {
+            0.0
+        } else if dir >= 0.0 {
+            -m.k_supply * a * slope(self.supply - p1)
+        } else {
+            -m.k_sink * a * slope(p1 - m.sink)
+        };
+        let mut j = [[0.0; 4]; 4];
+        j[2][2] = (dq_dp1 - m.leakage) / c1;
+        j[1][2] = m.a1 / m.mass;
+        j[1][3] = -1.0 / m.mass;
+        if !resting {
+            let t = fast_tanh(v / 5e-3);
+            j[0][1] = 1.0;
+            j[2][1] = -m.a1 / c1;
+            j[1][1] = (-m.viscous - m.coulomb / 5e-3 * (1.0 - t * t)) / m.mass;
+        }
+        // Pushed into a stop, the stop carries the pin: its acceleration stays 0.
+        let d = self.derivatives(s, a, dir, c1);
+        if d[1] == 0.0 && ((y <= 0.0 && v <= 0.0) || (y >= m.stroke && v >= 0.0)) {
+            j[1] = [0.0; 4];
+        }
+        j
+    }
+}
+
+fn identity() -> [[f64; 4]; 4] {
+    let mut m = [[0.0; 4]; 4];
+    for (k, row) in m.iter_mut().enumerate() {
+        row[k] = 1.0;
+    }
+    m
+}
+
+/// `m ← I + h·m`.
+fn scale_add_identity(m: &mut [[f64; 4]; 4], h: f64) {
+    for (k, row) in m.iter_mut().enumerate() {
+        for x in row.iter_mut() {
+            *x *= h;
+        }
+        row[k] += 1.0;
+    }
+}
+
+/// `a·b` of 4×4 matrices.
+fn matmul(a: &[[f64; 4]; 4], b: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
+    let mut out = [[0.0; 4]; 4];
+    for r in 0..4 {
+        for c in 0..4 {
+            out[r][c] = a[r][0] * b[0][c] + a[r][1] * b[1][c] + a[r][2] * b[2][c] + a[r][3] * b[3][c];
+        }
+    }
+    out
 }
 
 /// Beyond the thesis (5.6): an extended Kalman filter on the nonlinear pin model with the
@@ -98,7 +164,46 @@ pub struct NonlinearKalman {
     was_connected: Vec<bool>,
     /// The pressure the membrane side trapped when each pin's adapter sealed, Pa.
     trapped: Vec<f64>,
+    /// Per sealed pin: its measured height averaged over the last ticks (m), that average and
+    /// the force estimate (N) when its filter's calm began, how many ticks the calm has
+    /// lasted, and whether the filter is dormant (see
+    /// [`DORMANT_AFTER_TICKS`]).
+    sealed_mean: Vec<f64>,
+    force_mean: Vec<f64>,
+    anchor: Vec<f64>,
+    calm_ticks: Vec<u32>,
+    calm_force: Vec<f64>,
+    dormant: Vec<bool>,
+    /// Whether settled sealed pins may go dormant (on by default).
+    may_sleep: bool,
 }
+
+/// A sealed pin whose filter has been calm this many ticks (velocity estimate under
+/// [`DORMANT_SPEED_M_PER_S`], averaged force estimate within [`CALM_FORCE_N`] and averaged
+/// height within half [`WAKE_M`] of where the calm began)
+/// leaves its filter dormant: state and covariance are kept as they are, and only the averaged
+/// height is watched. A sealed, untouched pin's filter does nothing but follow sensor noise, and
+/// on a large array that is most pins; the filter wakes, from where it stopped, as soon as the
+/// average moves [`WAKE_M`] from where it was when the filter went dormant (a push of ≈25 mN
+/// on the sealed compliance, or the leak's creep after some 15 s).
+pub const DORMANT_AFTER_TICKS: u32 = 500;
+
+/// How far the averaged measurement of a dormant pin may move, m. The average's noise is
+/// ≈0.008 mm (the sensor's 0.12 mm with quantisation, over ≈128 ticks), so the move has
+/// σ ≈ 0.011 mm: noise alone wakes a dormant pin about once in four hours (4.4σ once per
+/// ≈0.13 s window), its creep every ≈15 s.
+pub const WAKE_M: f64 = 0.05e-3;
+
+/// Weight of each new reading in a sealed pin's averaged height (≈128 ticks).
+const SEALED_MEAN_WEIGHT: f64 = 1.0 / 128.0;
+
+/// A filter is calm only while its velocity estimate is under this, m/s.
+const DORMANT_SPEED_M_PER_S: f64 = 1e-3;
+
+/// ... and its force estimate, averaged like the height, stays within this of where the calm
+/// began, N (the estimate itself follows the sensor's noise by ≈10 mN; a slow press, or the
+/// estimate still converging after one, moves the average further within the calm time).
+const CALM_FORCE_N: f64 = 0.01;
 
 /// A pin measured within this of an end stop rests on it, m (two sensor counts).
 const END_STOP_BAND_M: f64 = 0.5e-3;
@@ -137,7 +242,26 @@ impl NonlinearKalman {
             valid: vec![true; pins],
             was_connected: vec![true; pins],
             trapped: vec![0.0; pins],
+            sealed_mean: vec![0.0; pins],
+            force_mean: vec![0.0; pins],
+            anchor: vec![0.0; pins],
+            calm_ticks: vec![0; pins],
+            calm_force: vec![0.0; pins],
+            dormant: vec![false; pins],
+            may_sleep: true,
         }
+    }
+
+    /// The same filter with dormancy on (the default) or off (every pin filtered every tick:
+    /// the reference dormancy is tested against).
+    pub fn with_dormancy(mut self, on: bool) -> Self {
+        self.may_sleep = on;
+        self
+    }
+
+    /// Whether each pin's filter is dormant now (sealed, settled, untouched).
+    pub fn dormant(&self) -> &[bool] {
+        &self.dormant
     }
 
     /// Restart pin `i`'s filter at rest at height `h` with chamber pressure `p1`, force 0.
@@ -156,18 +280,31 @@ impl NonlinearKalman {
         self.p[i] = p0;
     }
 
-    /// One tick of the model from state `s` (RK2 sub-steps).
-    fn propagate(&self, s: &[f64; 4], a: f64, dir: f64, c1: f64) -> [f64; 4] {
+    /// One tick of the model from state `s` (RK2 sub-steps), and the Jacobian of that tick's
+    /// map: the sub-steps' tangents chained, `∂x₁/∂x₀ = Π (I + h·J(mid)·(I + h/2·J(x)))`,
+    /// exact for the discrete map (a height clamped at a stop has no sensitivity).
+    fn propagate(&self, s: &[f64; 4], a: f64, dir: f64, c1: f64) -> ([f64; 4], [[f64; 4]; 4]) {
         let h = self.dt / self.substeps as f64;
         let mut x = *s;
+        let mut tangent = identity();
         for _ in 0..self.substeps {
             let k1 = self.model.derivatives(&x, a, dir, c1);
             let mid = [0, 1, 2, 3].map(|j| x[j] + 0.5 * h * k1[j]);
             let k2 = self.model.derivatives(&mid, a, dir, c1);
+            // d(mid)/dx = I + h/2·J(x); d(next)/dx = I + h·J(mid)·d(mid)/dx.
+            let mut dmid = self.model.jacobian(&x, a, dir, c1);
+            scale_add_identity(&mut dmid, 0.5 * h);
+            let mut step = matmul(&self.model.jacobian(&mid, a, dir, c1), &dmid);
+            scale_add_identity(&mut step, h);
             x = [0, 1, 2, 3].map(|j| x[j] + h * k2[j]);
-            x[0] = x[0].clamp(0.0, self.model.pin.stroke);
+            let clamped = x[0].clamp(0.0, self.model.pin.stroke);
+            if clamped != x[0] {
+                step[0] = [0.0; 4];
+            }
+            x[0] = clamped;
+            tangent = matmul(&step, &tangent);
         }
-        x
+        (x, tangent)
     }
 }
 
@@ -185,11 +322,11 @@ impl ForceObserver for NonlinearKalman {
         self.was_connected.fill(true);
         self.force.fill(0.0);
         self.valid.fill(true);
+        self.dormant.fill(false);
+        self.calm_ticks.fill(0);
     }
 
     fn update(&mut self, heights: &[f64], _velocity: &[f64], applied_duty: &[f64], connected: &[bool]) {
-        // Finite-difference steps for the Jacobian, per state.
-        const STEP: [f64; 4] = [1e-6, 1e-4, 10.0, 1e-3];
         let m = &self.model.pin;
         let (c_open, c_sealed) = (m.c1_open, m.c1_sealed);
         let (rest, friction_band) = (m.rest_pressure(), m.coulomb / m.a1);
@@ -211,38 +348,41 @@ impl ForceObserver for NonlinearKalman {
                     self.restart_with(i, [heights[i], 0.0, rest, 0.0], at_rest_variances);
                     // The membrane side traps the chamber's pressure as the adapter seals.
                     self.trapped[i] = self.s[i][2];
+                    self.calm_ticks[i] = 0;
+                    self.calm_force[i] = 0.0;
+                    self.force_mean[i] = 0.0;
+                    self.sealed_mean[i] = heights[i];
+                    self.anchor[i] = heights[i];
                 } else {
                     // Opening mixes the two volumes again, conserving oil (as the twin does).
                     self.s[i][2] = (c_sealed * self.s[i][2] + (c_open - c_sealed) * self.trapped[i]) / c_open;
                 }
                 self.was_connected[i] = !sealed;
+                self.dormant[i] = false;
+            }
+            if sealed {
+                self.sealed_mean[i] += SEALED_MEAN_WEIGHT * (heights[i] - self.sealed_mean[i]);
+                if self.dormant[i] {
+                    if (self.sealed_mean[i] - self.anchor[i]).abs() < WAKE_M {
+                        continue;
+                    }
+                    self.dormant[i] = false;
+                    self.calm_ticks[i] = 0;
+                    self.calm_force[i] = self.force_mean[i];
+                    self.anchor[i] = self.sealed_mean[i];
+                }
             }
             let u = applied_duty.get(i).copied().unwrap_or(0.0);
             let a = self.model.opening(u, &self.lines[i]);
             let dir = if u < 0.0 { -1.0 } else { 1.0 };
             let c1 = if sealed { c_sealed } else { c_open };
-            let s = self.s[i];
-            let pred = self.propagate(&s, a, dir, c1);
-            let mut f = [[0.0; 4]; 4];
-            for c in 0..4 {
-                let mut sp = s;
-                sp[c] += STEP[c];
-                let moved = self.propagate(&sp, a, dir, c1);
-                for r in 0..4 {
-                    f[r][c] = (moved[r] - pred[r]) / STEP[c];
-                }
-            }
-            let p = &self.p[i];
+            let (pred, f) = self.propagate(&self.s[i], a, dir, c1);
+            // P⁻ = F·P·Fᵀ + Q.
+            let fp = matmul(&f, &self.p[i]);
             let mut pp = [[0.0; 4]; 4];
             for r in 0..4 {
                 for c in 0..4 {
-                    let mut acc = 0.0;
-                    for k in 0..4 {
-                        for l in 0..4 {
-                            acc += f[r][k] * p[k][l] * f[c][l];
-                        }
-                    }
-                    pp[r][c] = acc;
+                    pp[r][c] = fp[r][0] * f[c][0] + fp[r][1] * f[c][1] + fp[r][2] * f[c][2] + fp[r][3] * f[c][3];
                 }
                 pp[r][r] += self.q[r];
             }
@@ -284,6 +424,21 @@ impl ForceObserver for NonlinearKalman {
             let y = heights[i];
             let on_stop = y <= END_STOP_BAND_M || y >= self.model.pin.stroke - END_STOP_BAND_M;
             self.valid[i] = finite && !on_stop;
+            if sealed {
+                self.force_mean[i] += SEALED_MEAN_WEIGHT * (self.s[i][3] - self.force_mean[i]);
+                let calm = self.s[i][1].abs() < DORMANT_SPEED_M_PER_S
+                    && (self.force_mean[i] - self.calm_force[i]).abs() < CALM_FORCE_N
+                    && (self.sealed_mean[i] - self.anchor[i]).abs() < 0.5 * WAKE_M;
+                if calm {
+                    self.calm_ticks[i] += 1;
+                } else {
+                    self.calm_ticks[i] = 0;
+                    self.calm_force[i] = self.force_mean[i];
+                    self.anchor[i] = self.sealed_mean[i];
+                }
+                // The anchor stays where the calm began: the average has not left it since.
+                self.dormant[i] = self.may_sleep && self.calm_ticks[i] >= DORMANT_AFTER_TICKS;
+            }
         }
     }
 
@@ -301,5 +456,128 @@ impl ForceObserver for NonlinearKalman {
 
     fn set_supply_pressure(&mut self, pa: f64) {
         self.model.supply = pa;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The chained tangent of a tick against central finite differences of the tick's map,
+    /// for free pins moving up and down, valve open and closed, adapter open and sealed.
+    #[test]
+    fn the_tick_jacobian_matches_finite_differences() {
+        let file = DeviceFile::gt_5x5();
+        let ekf = NonlinearKalman::new(
+            EkfModel::from_file(&file),
+            vec![crate::cell::feedforward::THESIS_DUTY_LINE],
+            1e-3,
+        );
+        let m = &ekf.model.pin;
+        const STEP: [f64; 4] = [1e-7, 1e-5, 1.0, 1e-4];
+        for (state, a, dir, c1) in [
+            ([0.02, 0.05, 95e3, 0.0], 0.4, 1.0, m.c1_open),
+            ([0.02, -0.08, 60e3, 0.3], 0.7, -1.0, m.c1_open),
+            ([0.01, 0.0005, 76e3, 0.1], 0.0, 1.0, m.c1_sealed),
+            ([0.03, 0.01, 80e3, -0.2], 0.2, 1.0, m.c1_open),
+        ] {
+            let (_, f) = ekf.propagate(&state, a, dir, c1);
+            for c in 0..4 {
+                let (mut up, mut down) = (state, state);
+                up[c] += STEP[c];
+                down[c] -= STEP[c];
+                let (xu, _) = ekf.propagate(&up, a, dir, c1);
+                let (xd, _) = ekf.propagate(&down, a, dir, c1);
+                for r in 0..4 {
+                    let fd = (xu[r] - xd[r]) / (2.0 * STEP[c]);
+                    let scale = fd.abs().max(f[r][c].abs()).max(1e-9 * STEP[r] / STEP[c]);
+                    assert!(
+                        (fd - f[r][c]).abs() <= 1e-4 * scale + 1e-12,
+                        "state {state:?}: d x{r} / d x{c}: tangent {} vs finite difference {fd}",
+                        f[r][c]
+                    );
+                }
+            }
+        }
+    }
+
+    /// A deterministic stand-in for the sensor: heights with ≈0.1 mm noise, quantised.
+    fn reading(h: f64, k: u64) -> f64 {
+        let mut x = k.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD1B5_4A32_D192_ED03;
+        x ^= x >> 31;
+        x = x.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        x ^= x >> 29;
+        let u = (x >> 11) as f64 / (1u64 << 53) as f64;
+        let noise = 0.17e-3 * (u - 0.5) * 2.0; // uniform, σ ≈ 0.1 mm
+        ((h + noise) / 0.25e-3).round() * 0.25e-3
+    }
+
+    #[test]
+    fn a_settled_sealed_pin_sleeps_through_noise_and_wakes_to_a_press_as_an_awake_filter_sees_it() {
+        let file = DeviceFile::gt_5x5();
+        let lines = vec![crate::cell::feedforward::THESIS_DUTY_LINE];
+        let new =
+            |sleep: bool| NonlinearKalman::new(EkfModel::from_file(&file), lines.clone(), 1e-3).with_dormancy(sleep);
+        let (mut sleepy, mut awake) = (new(true), new(false));
+        let h0 = 0.020;
+        for f in [&mut sleepy, &mut awake] {
+            f.reset(&[h0]);
+        }
+        let (mut wakes, mut asleep, mut woke_to_press) = (0, 0, None);
+        let (mut worst, mut hold_sum, mut hold_n): (f64, f64, f64) = (0.0, 0.0, 0.0);
+        for k in 0..12_000u64 {
+            let t = k as f64 * 1e-3;
+            // Untouched for 8 s, then a press ramping 0.33 N/s sinks the sealed pin
+            // (≈480 N/m) at ≈0.7 mm/s for 1.5 s.
+            let push = ((t - 8.0) / 1.5).clamp(0.0, 1.0) * 0.5;
+            let h = [reading(h0 - push / 480.0, k)];
+            let was = sleepy.dormant()[0];
+            sleepy.update(&h, &[0.0], &[0.0], &[false]);
+            awake.update(&h, &[0.0], &[0.0], &[false]);
+            if was && !sleepy.dormant()[0] {
+                if t < 8.0 {
+                    wakes += 1;
+                } else {
+                    woke_to_press = woke_to_press.or(Some(t));
+                }
+            }
+            if t > 2.0 && t < 8.0 {
+                assert!(awake.dormant().iter().all(|d| !d));
+            }
+            if (3.0..8.0).contains(&t) && sleepy.dormant()[0] {
+                asleep += 1;
+            }
+            let gap = (sleepy.force()[0] - awake.force()[0]).abs();
+            if push > 0.05 {
+                worst = worst.max(gap);
+            }
+            if t > 10.5 {
+                hold_sum += awake.force()[0];
+                hold_n += 1.0;
+            }
+        }
+        assert!(wakes == 0, "noise woke the filter {wakes} times");
+        assert!(
+            asleep == 5000,
+            "settled, untouched, sealed: dormant {asleep} of the last 5000 ticks"
+        );
+        // 25 mN on the sealed compliance, seen through the ≈0.13 s average.
+        let woke = woke_to_press.expect("a press wakes the filter");
+        assert!(woke < 8.3, "the press woke the filter only at {woke} s");
+        // Until the average sees the press the dormant filter's estimate stays where it slept;
+        // woken, it converges to the awake filter's at the sealed filter's own pace.
+        assert!(
+            worst < 0.06,
+            "dormant and awake filters differ by {worst} N during the press"
+        );
+        // Held, the dormant filter sleeps again on an estimate within the awake filter's own
+        // wander (≈10 mN) of its mean.
+        let held = hold_sum / hold_n;
+        let asleep_at = sleepy.force()[0];
+        assert!(sleepy.dormant()[0], "a steady press on a sealed pin is calm again");
+        assert!(
+            (asleep_at - held).abs() < 0.02,
+            "asleep at {asleep_at} N, the awake filter averages {held} N"
+        );
     }
 }

@@ -60,6 +60,31 @@ pub fn spool_equivalent(u: f64, line: &DutyLine) -> f64 {
     }
 }
 
+/// Where a pin stands with its row valve this tick, for the linear observers: their model is a
+/// pin connected to its valve, so they skip a sealed pin (estimate 0, not valid; on a large
+/// array most pins are sealed) and restart it at rest when it reconnects.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Link {
+    /// Adapter open, as on the last tick.
+    Connected,
+    /// Adapter open again after being sealed.
+    Reconnected,
+    /// Adapter sealed.
+    Sealed,
+}
+
+/// Pin `i`'s [`Link`] from this tick's `connected` flags (a missing flag counts as connected),
+/// remembering it in `was_connected`.
+pub(crate) fn linked(i: usize, connected: &[bool], was_connected: &mut [bool]) -> Link {
+    let now = connected.get(i).copied().unwrap_or(true);
+    let before = std::mem::replace(&mut was_connected[i], now);
+    match (before, now) {
+        (_, false) => Link::Sealed,
+        (false, true) => Link::Reconnected,
+        (true, true) => Link::Connected,
+    }
+}
+
 /// The region where the linear observers can see (thesis 5.6).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Validity {

@@ -1,6 +1,6 @@
 //! Proportional-integral observer (thesis eq. 5.23).
 
-use super::{spool_equivalent, ForceObserver, Validity};
+use super::{linked, spool_equivalent, ForceObserver, Link, Validity};
 use crate::cell::feedforward::DutyLine;
 use crate::params::ObserverDesign;
 
@@ -20,6 +20,8 @@ pub struct Pio {
     scratch: Vec<f64>,
     force: Vec<f64>,
     valid: Vec<bool>,
+    /// Whether each pin was connected on the last tick.
+    was_connected: Vec<bool>,
 }
 
 impl Pio {
@@ -40,6 +42,7 @@ impl Pio {
             scratch: vec![0.0; n],
             force: vec![0.0; pins],
             valid: vec![false; pins],
+            was_connected: vec![true; pins],
         }
     }
 }
@@ -53,11 +56,22 @@ impl ForceObserver for Pio {
         self.states.fill(0.0);
         self.force.fill(0.0);
         self.valid.fill(false);
+        self.was_connected.fill(true);
     }
 
-    fn update(&mut self, _heights: &[f64], velocity: &[f64], applied_duty: &[f64], _connected: &[bool]) {
+    fn update(&mut self, _heights: &[f64], velocity: &[f64], applied_duty: &[f64], connected: &[bool]) {
         let n = self.n;
         for i in 0..self.force.len() {
+            // A sealed pin is outside the model; it restarts at rest when it reconnects.
+            match linked(i, connected, &mut self.was_connected) {
+                Link::Sealed => {
+                    self.force[i] = 0.0;
+                    self.valid[i] = false;
+                    continue;
+                }
+                Link::Reconnected => self.states[i * n..(i + 1) * n].fill(0.0),
+                Link::Connected => {}
+            }
             let u = applied_duty.get(i).copied().unwrap_or(0.0);
             let input = spool_equivalent(u, &self.lines[i]);
             let x = &self.states[i * n..(i + 1) * n];

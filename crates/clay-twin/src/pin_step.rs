@@ -1,0 +1,221 @@
+//! Integrating one sealed pin on its own. A pin whose control adapter is sealed takes no oil
+//! from its row channel, so it is independent of the row valve, the other pins and the supply
+//! line: it needs neither the row's event splitting nor the channel solve.
+//!
+//! * [`rk4_sealed`]: classical Runge–Kutta over a sub-step (a sealed pin that moves, or that
+//!   something touches);
+//! * [`quiet_step`]: one linearly implicit (Rosenbrock–Euler) step over a whole tick, with the
+//!   analytic Jacobian, for a sealed pin at rest or creeping with its leakage and nothing
+//!   touching it. The smoothed Coulomb friction makes such a pin stiff (≈7000 s⁻¹ below the
+//!   smoothing speed), too stiff for an explicit step of 1 ms; the implicit step is L-stable
+//!   and exact to first order, and over a tick a quiet pin moves nanometres.
+
+use clay_core::physics::{fast_tanh, Inputs, PinModel};
+
+/// The integrated state of one pin: bottom-chamber pressure (Pa), height (m), velocity (m/s).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct PinState {
+    pub p1: f64,
+    pub y: f64,
+    pub v: f64,
+}
+
+impl PinState {
+    /// The state after a step, with the end stops and the cavitation floor applied: end stops
+    /// are inelastic (the pin stops where it meets them).
+    pub fn settled(self, m: &PinModel) -> Self {
+        let (mut y, mut v) = (self.y, self.v);
+        if y <= 0.0 {
+            y = 0.0;
+            v = v.max(0.0);
+        } else if y >= m.stroke {
+            y = m.stroke;
+            v = v.min(0.0);
+        }
+        Self {
+            p1: self.p1.max(m.vapour),
+            y,
+            v,
+        }
+    }
+}
+
+fn sealed(external_force: f64) -> Inputs {
+    Inputs {
+        valve_flow: 0.0,
+        adapter_open: false,
+        external_force,
+    }
+}
+
+/// One classical RK4 step of `h` s of a sealed pin from `s` at time `t`, the environment's
+/// force given by `force(y, v, t)`.
+pub(crate) fn rk4_sealed(m: &PinModel, s: PinState, t: f64, h: f64, force: impl Fn(f64, f64, f64) -> f64) -> PinState {
+    let f = |x: [f64; 3], tc: f64| {
+        let d = m.derivatives(x[0], x[1], x[2], &sealed(force(x[1], x[2], tc)));
+        [d.dp1, d.dy, d.dv]
+    };
+    let x0 = [s.p1, s.y, s.v];
+    let at = |k: [f64; 3], c: f64| [x0[0] + c * k[0], x0[1] + c * k[1], x0[2] + c * k[2]];
+    let k1 = f(x0, t);
+    let k2 = f(at(k1, 0.5 * h), t + 0.5 * h);
+    let k3 = f(at(k2, 0.5 * h), t + 0.5 * h);
+    let k4 = f(at(k3, h), t + h);
+    let n = |j: usize| x0[j] + h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j]);
+    PinState {
+        p1: n(0),
+        y: n(1),
+        v: n(2),
+    }
+    .settled(m)
+}
+
+/// Whether a sealed pin at `s` with no force on it is quiet enough for [`quiet_step`]: slower
+/// than `speed` m/s and accelerating by less than that per tick of `tick` s (a pin that
+/// just sealed while moving, or that a push left ringing, is not).
+pub(crate) fn is_quiet(m: &PinModel, s: PinState, speed: f64, tick: f64) -> bool {
+    if s.v.abs() >= speed {
+        return false;
+    }
+    let d = m.derivatives(s.p1, s.y, s.v, &sealed(0.0));
+    d.dv.abs() * tick < speed
+}
+
+/// Ticks a quiet pin goes between its implicit steps: it is integrated every this many ticks
+/// over all of them at once (staggered by pin, so that every tick steps a tenth of the quiet
+/// pins). At the leak's creep of ≈3 µm/s its state lags the tick by nanometres.
+pub(crate) const QUIET_STRIDE: u32 = 10;
+
+/// One linearly implicit Euler step of `h` s of a sealed, untouched pin:
+/// `x₁ = x₀ + h·(I − h·J)⁻¹·f(x₀)` with `J` the analytic Jacobian of the pin's equations
+/// (sealed adapter, top chamber quasi-static). A pin resting on an end stop keeps its height
+/// and only its chamber pressure changes (the leak).
+pub(crate) fn quiet_step(m: &PinModel, s: PinState, h: f64) -> PinState {
+    let PinState { p1, y, v } = s;
+    let d = m.derivatives(p1, y, v, &sealed(0.0));
+    let c1 = m.c1_sealed;
+    // Top chamber: p2 = ret + q|q|/k², q = a2·v + L·(p1 − ret); leak = L·(p1 − p2).
+    let on_stop = d.dy == 0.0;
+    let v_free = if on_stop { 0.0 } else { v };
+    let q = m.a2 * v_free + m.leakage * (p1 - m.ret);
+    let dp2_dq = 2.0 * q.abs() / (m.k_top * m.k_top);
+    let (dp2_dp1, dp2_dv) = (dp2_dq * m.leakage, dp2_dq * m.a2);
+    let dleak_dp1 = m.leakage * (1.0 - dp2_dp1);
+    let j_pp = -dleak_dp1 / c1;
+    if on_stop && d.dv == 0.0 {
+        // On a stop that carries the pin: only the pressure moves.
+        let p1n = p1 + h * d.dp1 / (1.0 - h * j_pp);
+        return PinState { p1: p1n, y, v: 0.0 }.settled(m);
+    }
+    let dleak_dv = -m.leakage * dp2_dv;
+    let sech2 = {
+        let t = fast_tanh(v / m.smoothing_speed);
+        1.0 - t * t
+    };
+    // Rows (dp1, dy, dv), columns (p1, y, v); the free pin's force does not depend on y.
+    let j_pv = (-m.a1 - dleak_dv) / c1;
+    let j_vp = (m.a1 - m.a2 * dp2_dp1) / m.mass;
+    let j_vv = (-m.a2 * dp2_dv - m.viscous - m.coulomb / m.smoothing_speed * sech2) / m.mass;
+    // (I − hJ)·δ = h·f with J = [[j_pp, 0, j_pv], [0, 0, 1], [j_vp, 0, j_vv]]: the y row
+    // decouples (δy = h·(dy + δv)), leaving a 2×2 system in (δp1, δv).
+    let (a, b) = (1.0 - h * j_pp, -h * j_pv);
+    let (c, e) = (-h * j_vp, 1.0 - h * j_vv);
+    let (r1, r2) = (h * d.dp1, h * d.dv);
+    let det = a * e - b * c;
+    let dp = (r1 * e - b * r2) / det;
+    let dv = (a * r2 - c * r1) / det;
+    PinState {
+        p1: p1 + dp,
+        y: y + h * (d.dy + dv),
+        v: v + dv,
+    }
+    .settled(m)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clay_core::params::DeviceFile;
+
+    /// The sealed pin's equations stepped with RK4 at 5 µs: the reference for the quiet step.
+    fn reference(m: &PinModel, mut s: PinState, seconds: f64) -> PinState {
+        let h = 5e-6;
+        for k in 0..(seconds / h).round() as usize {
+            s = rk4_sealed(m, s, k as f64 * h, h, |_, _, _| 0.0);
+        }
+        s
+    }
+
+    #[test]
+    fn the_quiet_step_follows_a_creeping_pin_within_a_nanometre_per_second() {
+        let file = DeviceFile::gt_5x5();
+        let m = PinModel::nominal(&file);
+        // Mid-stroke, at rest, the chamber a little off the pressure that holds it: the pin
+        // settles on its friction and then creeps with the leak.
+        for offset in [0.0, 500.0, -500.0] {
+            let start = PinState {
+                p1: m.rest_pressure() + offset,
+                y: 0.02,
+                v: 0.0,
+            };
+            let mut quiet = start;
+            for _ in 0..1000 {
+                quiet = quiet_step(&m, quiet, 1e-3);
+            }
+            let exact = reference(&m, start, 1.0);
+            assert!(
+                (quiet.y - exact.y).abs() < 1e-9,
+                "offset {offset}: {quiet:?} vs {exact:?}"
+            );
+            assert!(
+                (quiet.p1 - exact.p1).abs() < 5.0,
+                "offset {offset}: {quiet:?} vs {exact:?}"
+            );
+            assert!(quiet.v.abs() < 1e-4);
+        }
+    }
+
+    #[test]
+    fn a_pin_on_its_bottom_stop_stays_there_and_its_chamber_leaks() {
+        let file = DeviceFile::gt_5x5();
+        let m = PinModel::nominal(&file);
+        let start = PinState {
+            p1: m.rest_pressure(),
+            y: 0.0,
+            v: 0.0,
+        };
+        let mut s = start;
+        for _ in 0..10_000 {
+            s = quiet_step(&m, s, 1e-3);
+            assert!(s.p1.is_finite() && s.y == 0.0 && s.v == 0.0, "{s:?}");
+        }
+        let exact = reference(&m, start, 10.0);
+        assert!(s.p1 < start.p1, "the leak lowers the chamber");
+        assert!(
+            (s.p1 - exact.p1).abs() < 1e-3 * (start.p1 - exact.p1).abs().max(1.0),
+            "{s:?} vs {exact:?}"
+        );
+    }
+
+    #[test]
+    fn a_moving_or_pushed_pin_is_not_quiet() {
+        let file = DeviceFile::gt_5x5();
+        let m = PinModel::nominal(&file);
+        let rest = PinState {
+            p1: m.rest_pressure(),
+            y: 0.02,
+            v: 0.0,
+        };
+        assert!(is_quiet(&m, rest, 1e-4, 1e-3));
+        assert!(!is_quiet(&m, PinState { v: 2e-4, ..rest }, 1e-4, 1e-3));
+        assert!(!is_quiet(
+            &m,
+            PinState {
+                p1: rest.p1 + 5e3,
+                ..rest
+            },
+            1e-4,
+            1e-3
+        ));
+    }
+}

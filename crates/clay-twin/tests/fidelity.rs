@@ -1,0 +1,110 @@
+//! The twin's shortcuts against its full-fidelity integration. The control stack runs on a
+//! twin with the shortcuts; a second twin integrating every pin on its row's sub-steps gets the
+//! same commands every tick (so the two differ by integration error alone, not by feedback), and
+//! their true heights and contact forces are compared throughout.
+
+use clay_core::params::DeviceFile;
+use clay_core::surface::{Schedule, SurfaceCommand};
+use clay_core::{Command, Commands, PinCoord, Pipeline, Sensors};
+use clay_twin::{Environment, Profile, Twin};
+
+/// Largest height (m) and contact-force (N) differences over a run.
+#[derive(Debug, Default)]
+struct Gap {
+    height_m: f64,
+    force_n: f64,
+}
+
+/// Run the 5×5 stack for `ticks` on a twin with the shortcuts and compare it with a
+/// full-fidelity twin under the same commands; `setup` runs on both twins first and `script`
+/// may change the environment of both at tick `k`.
+fn compare(
+    ticks: usize,
+    shape: impl Fn(usize, usize) -> f64,
+    script: impl Fn(usize, &mut Twin),
+    refine: Option<u32>,
+) -> Gap {
+    let file = DeviceFile::gt_5x5();
+    let (rows, cols) = (5, 5);
+    let mut fast = Twin::new(&file, rows, cols, 3).unwrap();
+    let mut full = Twin::new(&file, rows, cols, 3).unwrap();
+    assert!(!fast.full_fidelity());
+    if let Ok(n) = std::env::var("FAST_SUBSTEPS") {
+        fast.set_substeps(n.parse().unwrap()).unwrap();
+    }
+    full.set_full_fidelity(true);
+    if let Some(substeps) = refine {
+        full.set_substeps(substeps).unwrap();
+    }
+    let mut pipeline = Pipeline::for_device(&file, rows, cols, fast.tick_period());
+    for y in 0..rows {
+        for x in 0..cols {
+            let c = Command::Surface(SurfaceCommand::DisplayTarget {
+                pin: y * cols + x,
+                height: shape(x, y),
+            });
+            pipeline.accept(&c).unwrap();
+        }
+    }
+    pipeline
+        .accept(&Command::Surface(SurfaceCommand::Refresh {
+            schedule: Schedule::Grouped,
+        }))
+        .unwrap();
+    let mut sensors = Sensors::new(rows * cols);
+    let mut out = Commands::safe(rows, cols);
+    let mut gap = Gap::default();
+    for k in 0..ticks {
+        script(k, &mut fast);
+        script(k, &mut full);
+        fast.sense(&mut sensors);
+        pipeline.update(&sensors, &mut out);
+        fast.step(&out);
+        full.step(&out);
+        let (a, b) = (fast.truth(), full.truth());
+        for i in 0..rows * cols {
+            gap.height_m = gap.height_m.max((a.height_m[i] - b.height_m[i]).abs());
+            gap.force_n = gap.force_n.max((a.contact_force_n[i] - b.contact_force_n[i]).abs());
+        }
+    }
+    eprintln!("GAP {gap:?}");
+    gap
+}
+
+fn sphere_cap(x: usize, y: usize) -> f64 {
+    let r2 = (x as f64 - 2.0).powi(2) + (y as f64 - 2.0).powi(2);
+    0.008 + 0.02 * (1.0 - r2 / 9.0).max(0.0)
+}
+
+#[test]
+fn a_refresh_to_the_sphere_cap_stays_within_a_micrometre_of_the_full_integration() {
+    let gap = compare(3000, sphere_cap, |_, _| {}, None);
+    assert!(gap.height_m < 1e-6, "{gap:?}");
+}
+
+#[test]
+fn a_press_on_a_displayed_shape_stays_within_a_micrometre_and_a_millinewton() {
+    // The cap is displayed (about 1.5 s), then a hand presses pin (2, 1) with 0.6 N for a
+    // second and lifts off; the hot area opens its column and holds it.
+    let hand = |k: usize, twin: &mut Twin| {
+        let pin = PinCoord { x: 2, y: 1 };
+        if k == 2500 {
+            let env = Environment::Hand {
+                force: Profile::new(vec![0.0, 0.05, 1.0, 1.05], vec![0.0, 0.6, 0.6, -0.2]).unwrap(),
+                start: 0.0,
+                mass: 0.02,
+                stiffness: 1000.0,
+                damping: 1.5,
+                hand_damping: 1.0,
+                tip: 0.0,
+                tip_rate: 0.0,
+            };
+            twin.set_environment(pin, env).unwrap();
+        }
+        if k == 3700 {
+            twin.set_environment(pin, Environment::Free).unwrap();
+        }
+    };
+    let gap = compare(5000, sphere_cap, hand, None);
+    assert!(gap.height_m < 1e-6 && gap.force_n < 1e-3, "{gap:?}");
+}
