@@ -589,9 +589,10 @@ function drawTopCanvas(t: PinArrays, by: ColourBy): void {
     const paintedHere = painted?.get(i);
     const c = paintedHere !== undefined ? colour.lerpColors(BRUSH_LOW, BRUSH_HIGH, Math.min(Math.max(paintedHere / stroke, 0), 1))
       : pinColour(t, i, by, stroke, colour);
-    data[k] = c.r * 255;
-    data[k + 1] = c.g * 255;
-    data[k + 2] = c.b * 255;
+    const hex = c.getHex(); // sRGB, as the cells and the legend show it (c.r, g, b are linear)
+    data[k] = (hex >> 16) & 255;
+    data[k + 1] = (hex >> 8) & 255;
+    data[k + 2] = hex & 255;
     data[k + 3] = 255;
   }
   topPixels.canvas.getContext("2d")!.putImageData(topPixels.image, 0, 0);
@@ -1019,5 +1020,7 @@ function exposeForTests(): void {
     telemetryStats: () => ({ ...link.stats }),
     /** Frames the 3D view has rendered, and the time spent in them, ms. */
     renderStats: () => scene?.renderStats() ?? { frames: 0, ms: 0, calls: 0 },
+    /** Render the next frame whether or not anything changed. */
+    invalidate: () => scene?.invalidate(),
   };
 }

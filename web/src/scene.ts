@@ -4,9 +4,10 @@
 //
 // Sized for 100×100 pins: a frame writes only the instance values that changed (a pin's height
 // is one number of its matrix, its colour three) straight into the instance buffers, uploads
-// only the range that changed, allocates nothing, and draws the pins in one call; the cylinders
-// have fewer sides on large arrays; a pin is picked by intersecting the pointer's ray with the
-// pins' cylinders directly, not through the meshes' triangles.
+// only the range that changed, allocates nothing, and draws the pins in one call; large arrays
+// draw square columns (10 triangles a pin); a frame is rendered only when something changed;
+// a pin is picked by intersecting the pointer's ray with the pins' cells directly, not through
+// the meshes' triangles.
 
 import * as THREE from "three";
 import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
@@ -66,9 +67,26 @@ export interface PinEvents {
   end(): void;
 }
 
-/** Sides of a pin's cylinder: fewer on large arrays, where a pin is a few pixels wide. */
-function cylinderSides(pins: number): number {
-  return pins > 2500 ? 8 : pins > 400 ? 12 : 24;
+/** Arrays above this many pins draw a pin as a square column and its target as a square (a few
+ * pixels wide either way): 10 and 2 triangles instead of a cylinder's 96 and a disc's. */
+const LARGE_ARRAY_PINS = 2500;
+
+/** A pin's body, base at y = 0 and 1 mm tall (a y-scale is the pin's height), `width` mm across:
+ * a cylinder, or on large arrays a square column without the bottom face no one sees. */
+function pinGeometry(width: number, pins: number): THREE.BufferGeometry {
+  if (pins <= LARGE_ARRAY_PINS) return new THREE.CylinderGeometry(width / 2, width / 2, 1, pins > 400 ? 12 : 24).translate(0, 0.5, 0);
+  const box = new THREE.BoxGeometry(width, 1, width).translate(0, 0.5, 0);
+  const index = Array.from(box.index!.array);
+  box.setIndex([...index.slice(0, 18), ...index.slice(24)]); // faces +x, −x, +y, (−y dropped), +z, −z
+  box.clearGroups();
+  return box;
+}
+
+/** The target's mark, `width` mm across, its top 0.3 mm over the target: a disc, or on large
+ * arrays a square. */
+function ghostGeometry(width: number, pins: number): THREE.BufferGeometry {
+  if (pins <= LARGE_ARRAY_PINS) return new THREE.CylinderGeometry(width / 2, width / 2, 0.6, pins > 400 ? 12 : 24);
+  return new THREE.PlaneGeometry(width, width).rotateX(-Math.PI / 2).translate(0, 0.3, 0);
 }
 
 /** The changed span of an instance attribute within one frame, uploaded alone. */
@@ -81,14 +99,16 @@ class DirtyRange {
     if (i > this.hi) this.hi = i;
   }
 
-  /** Queue the changed items (`itemSize` numbers each) of `attribute` for upload, and start over. */
-  flush(attribute: THREE.BufferAttribute, itemSize: number): void {
-    if (this.hi < 0) return;
+  /** Queue the changed items (`itemSize` numbers each) of `attribute` for upload, and start
+   * over; whether anything changed. */
+  flush(attribute: THREE.BufferAttribute, itemSize: number): boolean {
+    if (this.hi < 0) return false;
     attribute.clearUpdateRanges();
     attribute.addUpdateRange(this.lo * itemSize, (this.hi - this.lo + 1) * itemSize);
     attribute.needsUpdate = true;
     this.lo = Infinity;
     this.hi = -1;
+    return true;
   }
 }
 
@@ -118,6 +138,8 @@ export class PinScene {
   private pointer: { index: number; startX: number; startY: number; id: number; dragging: boolean } | null = null;
   /** Frames rendered, and the time spent in the renderer's calls, ms. */
   private rendered = { frames: 0, ms: 0 };
+  /** Whether the next animation frame renders. */
+  private needsRender = true;
   colourBy: ColourBy = "height";
   /** The pin whose details are shown: outlined, in its own colour. */
   selected = 0;
@@ -155,17 +177,15 @@ export class PinScene {
     plate.position.y = -2;
     this.scene.add(plate);
 
-    const sides = cylinderSides(n);
-    const body = new THREE.CylinderGeometry(pitch * 0.36, pitch * 0.36, 1, sides);
-    body.translate(0, 0.5, 0); // base at y = 0, so that a y-scale is the pin's height
-    this.pins = new THREE.InstancedMesh(body, new THREE.MeshStandardMaterial({ roughness: 0.45, metalness: 0.1 }), n);
+    this.pins = new THREE.InstancedMesh(pinGeometry(pitch * 0.72, n),
+                                        new THREE.MeshStandardMaterial({ roughness: 0.45, metalness: 0.1 }), n);
     this.pins.instanceMatrix.setUsage(THREE.DynamicDrawUsage);
     this.scene.add(this.pins);
 
-    const disc = new THREE.CylinderGeometry(pitch * 0.44, pitch * 0.44, 0.6, sides);
     const ghostMaterial = new THREE.MeshBasicMaterial({ color: 0xbfe3ff, transparent: true, opacity: 0.35, depthWrite: false });
-    this.ghost = new THREE.InstancedMesh(disc, ghostMaterial, n);
+    this.ghost = new THREE.InstancedMesh(ghostGeometry(pitch * 0.88, n), ghostMaterial, n);
     this.ghost.instanceMatrix.setUsage(THREE.DynamicDrawUsage);
+    this.ghost.visible = false; // until a pin has a target
     this.scene.add(this.ghost);
 
     // The selected pin's outline: a ring round its top and one round its foot, drawn over the
@@ -215,7 +235,12 @@ export class PinScene {
     canvas.addEventListener("pointercancel", (e) => this.pointerUp(e));
     new ResizeObserver(() => this.resize()).observe(container);
     this.resize();
+    // A frame is rendered when something in it changed (a telemetry frame that moved or
+    // recoloured a pin, the camera, the selection, the size), at most once per animation frame.
+    this.controls.addEventListener("change", () => (this.needsRender = true));
     this.renderer.setAnimationLoop(() => {
+      if (!this.needsRender) return;
+      this.needsRender = false;
       const start = performance.now();
       this.renderer.render(this.scene, this.camera);
       this.rendered.frames += 1;
@@ -227,6 +252,12 @@ export class PinScene {
    * frame (for tests and measurements). */
   renderStats(): { frames: number; ms: number; calls: number } {
     return { ...this.rendered, calls: this.renderer.info.render.calls };
+  }
+
+  /** Render the next animation frame even if nothing changed (for measurements: a frame in which
+   * every pin moved costs the same). */
+  invalidate(): void {
+    this.needsRender = true;
   }
 
   /** Number of pins drawn. */
@@ -266,18 +297,29 @@ export class PinScene {
         this.coloursDirty.mark(i);
       }
     }
-    this.pinsDirty.flush(this.pins.instanceMatrix, 16);
-    this.ghostDirty.flush(this.ghost.instanceMatrix, 16);
-    this.coloursDirty.flush(this.pins.instanceColor!, 3);
+    // Without any target the ghost is not drawn at all (its instances would still cost vertices).
+    let anyTarget = false;
+    for (let i = 0; i < n && !anyTarget; i++) anyTarget = ghost[16 * i] !== 0;
+    if (this.ghost.visible !== anyTarget) {
+      this.ghost.visible = anyTarget;
+      this.needsRender = true;
+    }
+    this.needsRender ||= this.pinsDirty.flush(this.pins.instanceMatrix, 16);
+    this.needsRender ||= this.ghostDirty.flush(this.ghost.instanceMatrix, 16);
+    this.needsRender ||= this.coloursDirty.flush(this.pins.instanceColor!, 3);
     this.placeOutline();
   }
 
   /** Move the outline to the selected pin at its drawn height. */
   placeOutline(): void {
     const i = this.selected;
+    const top = this.outline.getObjectByName("top")!;
+    const y = this.heights[i] + STUB_MM;
+    if (this.outline.position.x === this.baseX[i] && this.outline.position.z === this.baseZ[i] && top.position.y === y) return;
     this.outline.position.set(this.baseX[i], 0, this.baseZ[i]);
-    this.outline.getObjectByName("top")!.position.y = this.heights[i] + STUB_MM;
+    top.position.y = y;
     this.outline.getObjectByName("foot")!.position.y = 0.2;
+    this.needsRender = true;
   }
 
   /** The pin the outline is drawn round (for tests). */
@@ -296,6 +338,7 @@ export class PinScene {
   /** Back to the starting camera. */
   resetView(): void {
     this.controls.reset();
+    this.needsRender = true;
   }
 
   /** Rendered pin heights, mm, read back from the instance matrices. */
@@ -395,5 +438,6 @@ export class PinScene {
     this.renderer.setSize(w, h, false);
     this.camera.aspect = w / h;
     this.camera.updateProjectionMatrix();
+    this.needsRender = true;
   }
 }
