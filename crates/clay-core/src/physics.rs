@@ -76,6 +76,12 @@ pub struct PinModel {
     pub closing_delay: f64,
     /// PWM period, s.
     pub pwm_period: f64,
+    /// Reciprocals the right-hand side multiplies by instead of dividing (it runs at every
+    /// integration stage of every pin): 1/mass, 1/C1 open and sealed, 1/k_top².
+    inv_mass: f64,
+    inv_c1_open: f64,
+    inv_c1_sealed: f64,
+    inv_k_top2: f64,
 }
 
 /// Inputs of the right-hand side that are not integrated states.
@@ -103,8 +109,13 @@ pub struct Derivatives {
 /// `tanh(x)` through one `exp`: `1 − 2/(e^{2x} + 1)`, within a few ulps of `f64::tanh` in
 /// absolute terms and about three times faster (the smoothed Coulomb friction evaluates it at
 /// every integration stage of every pin).
+/// Beyond |x| = 20 the formula rounds to ±1 exactly, so the `exp` is skipped (a pin moving
+/// faster than 20 smoothing speeds is in full Coulomb friction).
 #[inline]
 pub fn fast_tanh(x: f64) -> f64 {
+    if x.abs() >= 20.0 {
+        return x.signum();
+    }
     1.0 - 2.0 / ((2.0 * x).exp() + 1.0)
 }
 
@@ -189,6 +200,10 @@ impl PinModel {
             leakage,
             opening_delay,
         } = r;
+        let c1_open = file.bottom_capacitance_m3_per_pa();
+        let c1_sealed =
+            p.chamber_volume_m3 * (1.0 / file.fluid.bulk_modulus_pa + 1.0 / file.adapter.sealed_bulk_modulus_pa);
+        let k_top = p.top_port_discharge_coeff * p.top_area_m2 * root;
         Self {
             stroke: p.stroke_m,
             mass: p.mass_kg,
@@ -198,22 +213,25 @@ impl PinModel {
             coulomb,
             smoothing_speed: p.friction_smoothing_speed_m_per_s,
             gravity: p.gravity_m_per_s2,
-            c1_open: file.bottom_capacitance_m3_per_pa(),
-            c1_sealed: p.chamber_volume_m3
-                * (1.0 / file.fluid.bulk_modulus_pa + 1.0 / file.adapter.sealed_bulk_modulus_pa),
+            c1_open,
+            c1_sealed,
             leakage,
             ret: file.supply.return_pressure_pa,
             sink: file.supply.sink_pressure_pa,
             vapour: file.fluid.vapour_pressure_pa,
             k_supply: supply_cd * v.orifice_area_m2 * root,
             k_sink: sink_cd * v.orifice_area_m2 * root,
-            k_top: p.top_port_discharge_coeff * p.top_area_m2 * root,
+            k_top,
             laminar: v.laminar_transition_pa,
             tau_spool: v.spool_time_constant_s,
             overlap: v.spool_overlap,
             opening_delay,
             closing_delay: v.closing_delay_s,
             pwm_period: period,
+            inv_mass: 1.0 / p.mass_kg,
+            inv_c1_open: 1.0 / c1_open,
+            inv_c1_sealed: 1.0 / c1_sealed,
+            inv_k_top2: 1.0 / (k_top * k_top),
         }
     }
 
@@ -227,7 +245,7 @@ impl PinModel {
     pub fn top_pressure(&self, p1: f64, v: f64) -> f64 {
         // Flow leaving through the top port: swept annulus volume plus leakage past the piston.
         let q_top = self.a2 * v + self.leakage * (p1 - self.ret);
-        self.ret + q_top * q_top.abs() / (self.k_top * self.k_top)
+        self.ret + q_top * q_top.abs() * self.inv_k_top2
     }
 
     /// Fraction of the orifice area uncovered at spool lift `lift`: nothing until the lift
@@ -268,13 +286,13 @@ impl PinModel {
         let v_free = if at_bottom || at_top { 0.0 } else { v };
         let p2 = self.top_pressure(p1, v_free);
         let leak = self.leakage * (p1 - p2);
-        let c1 = if input.adapter_open {
-            self.c1_open
+        let inv_c1 = if input.adapter_open {
+            self.inv_c1_open
         } else {
-            self.c1_sealed
+            self.inv_c1_sealed
         };
         let q_in = if input.adapter_open { input.valve_flow } else { 0.0 };
-        let mut dp1 = (q_in - self.a1 * v_free - leak) / c1;
+        let mut dp1 = (q_in - self.a1 * v_free - leak) * inv_c1;
         if p1 <= self.vapour && dp1 < 0.0 {
             dp1 = 0.0;
         }
@@ -284,7 +302,7 @@ impl PinModel {
             - self.coulomb * fast_tanh(v_free / self.smoothing_speed)
             - self.mass * self.gravity
             - input.external_force;
-        let mut dv = force / self.mass;
+        let mut dv = force * self.inv_mass;
         // The end stops carry whatever pushes the pin into them.
         if (at_bottom && dv < 0.0) || (at_top && dv > 0.0) {
             dv = 0.0;
@@ -380,6 +398,11 @@ mod tests {
             assert!((super::fast_tanh(x) - x.tanh()).abs() < 1e-15, "x = {x}");
         }
         assert_eq!(super::fast_tanh(1e6), 1.0);
+        // The shortcut past |x| = 20 gives what the formula would.
+        for x in [20.0, 25.0, 300.0] {
+            assert_eq!(super::fast_tanh(x), 1.0 - 2.0 / ((2.0f64 * x).exp() + 1.0));
+            assert_eq!(super::fast_tanh(-x), 1.0 - 2.0 / ((-2.0f64 * x).exp() + 1.0));
+        }
         assert_eq!(super::fast_tanh(-1e6), -1.0);
         assert!(super::fast_tanh(f64::NAN).is_nan());
     }

@@ -20,6 +20,7 @@
 pub mod environment;
 mod pin_step;
 mod row_channel;
+mod rows;
 mod sensor;
 pub mod supply;
 mod valve;
@@ -28,10 +29,26 @@ use clay_core::params::DeviceFile;
 pub use clay_core::physics::{Inputs, PinModel};
 use clay_core::{Commands, PinCoord, Sensors};
 pub use environment::{Environment, Profile, ProfileError};
-use pin_step::PinState;
-use row_channel::{Row, RowChannels, ValveDrive};
+use row_channel::RowScratch;
+use rows::{Block, OwnTick, SubStep};
 pub use supply::Supply;
-use valve::{PwmValve, EVENT_EPS};
+use valve::PwmValve;
+
+/// Arrays of at least this many pins advance their rows in parallel blocks, one per thread of
+/// the global pool; smaller ones on the calling thread (a fork–join costs microseconds).
+pub const PARALLEL_MIN_PINS: usize = 2048;
+
+/// A sub-step forks its rows between threads only when at least this many pins are driven on
+/// them (each costs ≈0.15 µs a sub-step; a fork–join a few µs).
+pub const PARALLEL_MIN_DRIVEN_PINS: usize = 256;
+
+fn parallel_blocks(rows: usize, cols: usize) -> usize {
+    if rows * cols >= PARALLEL_MIN_PINS {
+        rayon::current_num_threads().clamp(1, rows)
+    } else {
+        1
+    }
+}
 
 /// Why a twin could not be built or changed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -104,8 +121,16 @@ pub struct Twin {
     valves: Vec<PwmValve>,
     /// This tick's duty magnitude of each row valve.
     magnitude: Vec<f64>,
-    /// The row channels and the integrator's scratch.
-    channels: RowChannels,
+    /// Pressure of each row channel (warm start of its solve), Pa.
+    channel_pressure: Vec<f64>,
+    /// Hydraulic conductance of an open adapter, m³/(Pa·s).
+    conductance: f64,
+    /// The integrator's scratch, one per block of rows advanced in parallel.
+    scratch: Vec<RowScratch>,
+    /// Volume each row drew from the supply over the last sub-step, m³.
+    drawn: Vec<f64>,
+    /// Whether each row's only open pin is on its own this tick (its valve stays shut).
+    isolated: Vec<bool>,
     /// Whether each pin's control adapter is open now.
     adapter_open: Vec<bool>,
     /// Oil pressure trapped on the membrane side when the adapter sealed, Pa.
@@ -176,7 +201,11 @@ impl Twin {
             },
             valves: (0..rows).map(|r| PwmValve::new(&models[r * cols])).collect(),
             magnitude: vec![0.0; rows],
-            channels: RowChannels::new(rows, cols, file.adapter.conductance_m3_per_pa_s),
+            channel_pressure: vec![0.0; rows],
+            conductance: file.adapter.conductance_m3_per_pa_s,
+            scratch: vec![RowScratch::new(cols); parallel_blocks(rows, cols)],
+            drawn: vec![0.0; rows],
+            isolated: vec![false; rows],
             adapter_open: vec![true; n],
             adapter_pressure: vec![0.0; n],
             column_command: vec![true; cols],
@@ -309,7 +338,7 @@ impl Twin {
         self.truth.spool_opening[i] = 0.0;
         let row = i / self.cols;
         self.valves[row].reset(self.time);
-        self.channels.pressure[row] = p1;
+        self.channel_pressure[row] = p1;
         self.adapter_pressure[i] = p1;
         self.truth.contact_force_n[i] = self.envs[i].force(height, 0.0, self.time);
     }
@@ -490,28 +519,68 @@ impl Twin {
         // Sub-step by sub-step: every row at the line's pressure of the sub-step's start, then
         // the line under the flow the rows drew over it (operator splitting at 50 µs).
         let h = self.tick / self.substeps as f64;
-        for k in 1..=self.substeps {
-            let ta = t0 + (k - 1) as f64 * h;
-            let tb = if k == self.substeps { t1 } else { t0 + k as f64 * h };
-            let mut drawn = 0.0;
-            for row in 0..self.rows {
-                drawn += self.advance_row(row, ta, tb);
-            }
-            self.supply.advance(ta, tb, drawn / (tb - ta));
-            let members = if self.full_fidelity() {
-                &self.all_columns
-            } else {
-                &self.open_columns
-            };
-            for row in 0..self.rows {
-                for &c in members {
-                    let i = row * self.cols + c;
-                    self.envs[i].advance(self.truth.height_m[i], self.truth.velocity_m_per_s[i], tb - ta, tb);
+        let full = self.full_fidelity();
+        // A row whose valve stays shut all tick (no PWM, or pulses shorter than the pull-in
+        // delay) with one open pin moves no oil: that pin goes on its own with the sealed ones.
+        // Pins of rows that drive again first take the quiet time they owe.
+        for r in 0..self.rows {
+            self.isolated[r] = !full
+                && self.open_columns.len() == 1
+                && self.valves[r].stays_shut(t0, t1, self.magnitude[r], self.models[r * self.cols].overlap);
+            if !self.isolated[r] {
+                for k in 0..self.open_columns.len() {
+                    self.catch_up(r * self.cols + self.open_columns[k]);
                 }
             }
         }
-        if !self.full_fidelity() {
-            self.step_sealed_pins(t0, h);
+        // Borrowed out for the sub-steps (moves, no allocation), put back after.
+        let members = std::mem::take(if full {
+            &mut self.all_columns
+        } else {
+            &mut self.open_columns
+        });
+        for k in 1..=self.substeps {
+            let ta = t0 + (k - 1) as f64 * h;
+            let tb = if k == self.substeps { t1 } else { t0 + k as f64 * h };
+            let sub = SubStep {
+                ta,
+                tb,
+                supply: self.supply.pressure(),
+                conductance: self.conductance,
+                members: &members,
+            };
+            // Fork only for enough work: a handful of driven pins is quicker on one thread.
+            let driven = members.len() * self.isolated.iter().filter(|&&i| !i).count();
+            let (block, scratch) = self.blocks();
+            let scratch = if driven >= PARALLEL_MIN_DRIVEN_PINS {
+                scratch
+            } else {
+                &mut scratch[..1]
+            };
+            block.for_each_block(scratch, &|b: &mut Block<'_>, s: &mut RowScratch| {
+                b.advance_rows(&sub, s)
+            });
+            let drawn: f64 = self.drawn.iter().sum();
+            self.supply.advance(ta, tb, drawn / (tb - ta));
+        }
+        if full {
+            self.all_columns = members;
+        } else {
+            self.open_columns = members;
+        }
+        if !full {
+            let own = OwnTick {
+                t0,
+                tick: self.tick,
+                h,
+                substeps: self.substeps,
+                quiet_speed: self.quiet_speed,
+                ticks: self.ticks,
+            };
+            let (block, scratch) = self.blocks();
+            block.for_each_block(scratch, &|b: &mut Block<'_>, _: &mut RowScratch| {
+                b.step_on_their_own(&own)
+            });
         }
         for r in 0..self.rows {
             for i in r * self.cols..(r + 1) * self.cols {
@@ -527,106 +596,37 @@ impl Twin {
         self.ticks += 1;
     }
 
-    /// Advance every sealed pin over the tick from `t0` on its own (it takes no oil from its
-    /// row): a quiet one with nothing near it in one implicit step, any other on the sub-steps
-    /// of `h` s, its environment advanced after each as the row's pins' are.
-    ///
-    /// A quiet pin is integrated lazily: it owes the ticks since its last step and takes them
-    /// in one implicit step every [`pin_step::QUIET_STRIDE`] ticks (at its own phase), or as
-    /// soon as something changes it (its adapter, its environment).
-    fn step_sealed_pins(&mut self, t0: f64, h: f64) {
-        let stride = pin_step::QUIET_STRIDE as u64;
-        for i in 0..self.pins() {
-            if self.adapter_open[i] {
-                continue;
-            }
-            let clear = self.envs[i].is_clear_of(self.truth.height_m[i]);
-            let due = (self.ticks + i as u64) % stride == 0;
-            if self.owed[i] > 0 {
-                if clear {
-                    // This tick is owed too.
-                    self.owed[i] += 1;
-                    if due {
-                        self.catch_up(i);
-                    }
-                    continue;
-                }
-                // Something reached the pin: integrate what it owes up to this tick's start.
-                self.catch_up(i);
-            }
-            let m = &self.models[i];
-            let mut s = self.pin_state(i);
-            if clear && pin_step::is_quiet(m, s, self.quiet_speed, self.tick) {
-                self.owed[i] = 1;
-                if due {
-                    self.catch_up(i);
-                }
-                continue;
-            }
-            for k in 0..self.substeps {
-                let ta = t0 + k as f64 * h;
-                let env = &self.envs[i];
-                s = pin_step::rk4_sealed(m, s, ta, h, |y, v, t| env.force(y, v, t));
-                self.envs[i].advance(s.y, s.v, h, ta + h);
-            }
-            self.set_pin_state(i, s);
-        }
+    /// The whole twin as one block of rows, with the scratch of its parallel blocks.
+    fn blocks(&mut self) -> (Block<'_>, &mut [RowScratch]) {
+        let block = Block {
+            first_row: 0,
+            cols: self.cols,
+            models: &self.models,
+            adapter_open: &self.adapter_open,
+            magnitude: &self.magnitude,
+            isolated: &self.isolated,
+            envs: &mut self.envs,
+            valves: &mut self.valves,
+            channel_pressure: &mut self.channel_pressure,
+            p1: &mut self.truth.p1_pa,
+            height: &mut self.truth.height_m,
+            velocity: &mut self.truth.velocity_m_per_s,
+            owed: &mut self.owed,
+            drawn: &mut self.drawn,
+        };
+        (block, &mut self.scratch)
     }
 
-    /// Integrate the quiet time pin `i` owes in one implicit step.
+    /// Integrate the quiet time pin `i` owes (see [`Block::step_sealed`]).
     fn catch_up(&mut self, i: usize) {
-        let owed = std::mem::take(&mut self.owed[i]);
-        if owed > 0 {
-            let s = pin_step::quiet_step(&self.models[i], self.pin_state(i), owed as f64 * self.tick);
-            self.set_pin_state(i, s);
-        }
-    }
-
-    fn pin_state(&self, i: usize) -> PinState {
-        PinState {
-            p1: self.truth.p1_pa[i],
-            y: self.truth.height_m[i],
-            v: self.truth.velocity_m_per_s[i],
-        }
-    }
-
-    fn set_pin_state(&mut self, i: usize, s: PinState) {
-        self.truth.p1_pa[i] = s.p1;
-        self.truth.height_m[i] = s.y;
-        self.truth.velocity_m_per_s[i] = s.v;
-    }
-
-    /// Advance row `r` over one sub-step from `ta` to `tb` under its valve's duty, split at the
-    /// valve's PWM edges and coil switches. Returns the volume drawn from the supply, m³.
-    fn advance_row(&mut self, r: usize, ta: f64, tb: f64) -> f64 {
-        let mut drawn = 0.0;
-        let d = self.magnitude[r];
-        let mut t = ta;
-        while t < tb - EVENT_EPS {
-            let valve = &self.valves[r];
-            let edge = valve.next_pwm_edge(t, d);
-            let switch = valve.pending_switch();
-            let mut te = tb;
-            if let Some(e) = edge {
-                te = te.min(e);
-            }
-            if let Some(s) = switch {
-                te = te.min(s);
-            }
-            let te = te.max(t);
-            if te - t > EVENT_EPS {
-                drawn += self.integrate_row(r, t, te);
-            }
-            t = te;
-            let valve = &mut self.valves[r];
-            if edge.is_some_and(|e| e <= t + EVENT_EPS) {
-                valve.toggle_pwm(t);
-            }
-            if valve.pending_switch().is_some_and(|s| s <= t + EVENT_EPS) {
-                valve.follow_pwm();
-            }
-        }
-        drawn
+        let t = &mut self.truth;
+        rows::catch_up(
+            &self.models[i],
+            self.adapter_open[i],
+            &mut self.owed[i],
+            [&mut t.p1_pa[i], &mut t.height_m[i], &mut t.velocity_m_per_s[i]],
+            self.tick,
+        );
     }
 
     /// Seal or open the control adapter of pin `i`. Sealing cuts the membrane's compliance off
@@ -647,39 +647,5 @@ impl Twin {
             self.adapter_pressure[i] = p1;
         }
         self.adapter_open[i] = open;
-    }
-
-    /// Integrate row `r`'s pins from `ta` to `tb`, no valve event in between; returns the
-    /// volume drawn from the supply, m³.
-    fn integrate_row(&mut self, r: usize, ta: f64, tb: f64) -> f64 {
-        let span = r * self.cols..(r + 1) * self.cols;
-        let valve = &self.valves[r];
-        let drive = ValveDrive {
-            direction: valve.direction,
-            supply: self.supply.pressure(),
-        };
-        let row = Row {
-            models: &self.models[span.clone()],
-            envs: &self.envs[span.clone()],
-            adapter_open: &self.adapter_open[span.clone()],
-            p1: &mut self.truth.p1_pa[span.clone()],
-            height: &mut self.truth.height_m[span.clone()],
-            velocity: &mut self.truth.velocity_m_per_s[span],
-        };
-        let h = tb - ta;
-        let members = if self.full || self.quiet_speed == 0.0 {
-            &self.all_columns
-        } else {
-            &self.open_columns
-        };
-        let drawn = if members.is_empty() {
-            0.0
-        } else {
-            self.channels
-                .integrate(r, row, members, drive, ta, h, |dt| valve.lift_after(dt))
-        };
-        let lift = self.valves[r].lift_after(h);
-        self.valves[r].lift = lift;
-        drawn
     }
 }

@@ -1,11 +1,13 @@
-//! Integrating one sealed pin on its own. A pin whose control adapter is sealed takes no oil
-//! from its row channel, so it is independent of the row valve, the other pins and the supply
-//! line: it needs neither the row's event splitting nor the channel solve.
+//! Integrating one pin on its own. A pin whose control adapter is sealed takes no oil from its
+//! row channel, and neither does the only open pin of a row whose valve stays closed: either
+//! is independent of the row valve, the other pins and the supply line, and needs neither the
+//! row's event splitting nor the channel solve. Its chamber has the sealed or the open
+//! adapter's compliance.
 //!
-//! * [`rk4_sealed`]: classical Runge–Kutta over a sub-step (a sealed pin that moves, or that
+//! * [`rk4_no_flow`]: classical Runge–Kutta over a sub-step (such a pin that moves, or that
 //!   something touches);
-//! * [`quiet_step`]: one linearly implicit (Rosenbrock–Euler) step over a whole tick, with the
-//!   analytic Jacobian, for a sealed pin at rest or creeping with its leakage and nothing
+//! * [`quiet_step`]: one linearly implicit (Rosenbrock–Euler) step over one or more ticks,
+//!   with the analytic Jacobian, for such a pin at rest or creeping with its leakage and nothing
 //!   touching it. The smoothed Coulomb friction makes such a pin stiff (≈7000 s⁻¹ below the
 //!   smoothing speed), too stiff for an explicit step of 1 ms; the implicit step is L-stable
 //!   and exact to first order, and over a tick a quiet pin moves nanometres.
@@ -40,19 +42,27 @@ impl PinState {
     }
 }
 
-fn sealed(external_force: f64) -> Inputs {
+/// No flow in, the adapter `open` or sealed, the environment's `external_force`.
+fn no_flow(open: bool, external_force: f64) -> Inputs {
     Inputs {
         valve_flow: 0.0,
-        adapter_open: false,
+        adapter_open: open,
         external_force,
     }
 }
 
-/// One classical RK4 step of `h` s of a sealed pin from `s` at time `t`, the environment's
-/// force given by `force(y, v, t)`.
-pub(crate) fn rk4_sealed(m: &PinModel, s: PinState, t: f64, h: f64, force: impl Fn(f64, f64, f64) -> f64) -> PinState {
+/// One classical RK4 step of `h` s of a pin taking no flow (adapter `open` or sealed) from `s`
+/// at time `t`, the environment's force given by `force(y, v, t)`.
+pub(crate) fn rk4_no_flow(
+    m: &PinModel,
+    open: bool,
+    s: PinState,
+    t: f64,
+    h: f64,
+    force: impl Fn(f64, f64, f64) -> f64,
+) -> PinState {
     let f = |x: [f64; 3], tc: f64| {
-        let d = m.derivatives(x[0], x[1], x[2], &sealed(force(x[1], x[2], tc)));
+        let d = m.derivatives(x[0], x[1], x[2], &no_flow(open, force(x[1], x[2], tc)));
         [d.dp1, d.dy, d.dv]
     };
     let x0 = [s.p1, s.y, s.v];
@@ -70,14 +80,14 @@ pub(crate) fn rk4_sealed(m: &PinModel, s: PinState, t: f64, h: f64, force: impl 
     .settled(m)
 }
 
-/// Whether a sealed pin at `s` with no force on it is quiet enough for [`quiet_step`]: slower
-/// than `speed` m/s and accelerating by less than that per tick of `tick` s (a pin that
-/// just sealed while moving, or that a push left ringing, is not).
-pub(crate) fn is_quiet(m: &PinModel, s: PinState, speed: f64, tick: f64) -> bool {
+/// Whether a pin taking no flow (adapter `open` or sealed) at `s` with no force on it is quiet
+/// enough for [`quiet_step`]: slower than `speed` m/s and accelerating by less than that per
+/// tick of `tick` s (a pin that just sealed while moving, or that a push left ringing, is not).
+pub(crate) fn is_quiet(m: &PinModel, open: bool, s: PinState, speed: f64, tick: f64) -> bool {
     if s.v.abs() >= speed {
         return false;
     }
-    let d = m.derivatives(s.p1, s.y, s.v, &sealed(0.0));
+    let d = m.derivatives(s.p1, s.y, s.v, &no_flow(open, 0.0));
     d.dv.abs() * tick < speed
 }
 
@@ -86,14 +96,15 @@ pub(crate) fn is_quiet(m: &PinModel, s: PinState, speed: f64, tick: f64) -> bool
 /// pins). At the leak's creep of ≈3 µm/s its state lags the tick by nanometres.
 pub(crate) const QUIET_STRIDE: u32 = 10;
 
-/// One linearly implicit Euler step of `h` s of a sealed, untouched pin:
+/// One linearly implicit Euler step of `h` s of an untouched pin taking no flow (adapter
+/// `open` or sealed):
 /// `x₁ = x₀ + h·(I − h·J)⁻¹·f(x₀)` with `J` the analytic Jacobian of the pin's equations
 /// (sealed adapter, top chamber quasi-static). A pin resting on an end stop keeps its height
 /// and only its chamber pressure changes (the leak).
-pub(crate) fn quiet_step(m: &PinModel, s: PinState, h: f64) -> PinState {
+pub(crate) fn quiet_step(m: &PinModel, open: bool, s: PinState, h: f64) -> PinState {
     let PinState { p1, y, v } = s;
-    let d = m.derivatives(p1, y, v, &sealed(0.0));
-    let c1 = m.c1_sealed;
+    let d = m.derivatives(p1, y, v, &no_flow(open, 0.0));
+    let c1 = if open { m.c1_open } else { m.c1_sealed };
     // Top chamber: p2 = ret + q|q|/k², q = a2·v + L·(p1 − ret); leak = L·(p1 − p2).
     let on_stop = d.dy == 0.0;
     let v_free = if on_stop { 0.0 } else { v };
@@ -141,7 +152,7 @@ mod tests {
     fn reference(m: &PinModel, mut s: PinState, seconds: f64) -> PinState {
         let h = 5e-6;
         for k in 0..(seconds / h).round() as usize {
-            s = rk4_sealed(m, s, k as f64 * h, h, |_, _, _| 0.0);
+            s = rk4_no_flow(m, false, s, k as f64 * h, h, |_, _, _| 0.0);
         }
         s
     }
@@ -160,7 +171,7 @@ mod tests {
             };
             let mut quiet = start;
             for _ in 0..1000 {
-                quiet = quiet_step(&m, quiet, 1e-3);
+                quiet = quiet_step(&m, false, quiet, 1e-3);
             }
             let exact = reference(&m, start, 1.0);
             assert!(
@@ -186,7 +197,7 @@ mod tests {
         };
         let mut s = start;
         for _ in 0..10_000 {
-            s = quiet_step(&m, s, 1e-3);
+            s = quiet_step(&m, false, s, 1e-3);
             assert!(s.p1.is_finite() && s.y == 0.0 && s.v == 0.0, "{s:?}");
         }
         let exact = reference(&m, start, 10.0);
@@ -206,10 +217,11 @@ mod tests {
             y: 0.02,
             v: 0.0,
         };
-        assert!(is_quiet(&m, rest, 1e-4, 1e-3));
-        assert!(!is_quiet(&m, PinState { v: 2e-4, ..rest }, 1e-4, 1e-3));
+        assert!(is_quiet(&m, false, rest, 1e-4, 1e-3));
+        assert!(!is_quiet(&m, false, PinState { v: 2e-4, ..rest }, 1e-4, 1e-3));
         assert!(!is_quiet(
             &m,
+            false,
             PinState {
                 p1: rest.p1 + 5e3,
                 ..rest

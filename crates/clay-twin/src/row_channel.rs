@@ -33,13 +33,9 @@ pub(crate) struct ValveDrive {
     pub supply: f64,
 }
 
-/// The channels' pressures and the integrator's scratch, sized once for a row.
+/// The integrator's scratch for one row at a time, sized once for a row (one per thread).
 #[derive(Debug, Clone)]
-pub(crate) struct RowChannels {
-    /// Hydraulic conductance of an open adapter, m³/(Pa·s).
-    conductance: f64,
-    /// Pressure of each row channel (warm start of its solve), Pa.
-    pub pressure: Vec<f64>,
+pub(crate) struct RowScratch {
     /// Per pin of a row: the start state and four stage derivatives.
     scratch: Vec<[f64; 15]>,
     /// Stage pressures and flows of one row's pins.
@@ -47,26 +43,27 @@ pub(crate) struct RowChannels {
     stage_flow: Vec<f64>,
 }
 
-impl RowChannels {
-    /// Channels for `rows` rows of `cols` pins with adapters of `conductance`.
-    pub fn new(rows: usize, cols: usize, conductance: f64) -> Self {
+impl RowScratch {
+    /// Scratch for rows of `cols` pins.
+    pub fn new(cols: usize) -> Self {
         Self {
-            conductance,
-            pressure: vec![0.0; rows],
             scratch: vec![[0.0; 15]; cols],
             stage_p1: vec![0.0; cols],
             stage_flow: vec![0.0; cols],
         }
     }
 
-    /// Integrate row `r`'s pins over `h` s from `ta`, with no valve event in between (one RK4
+    /// Integrate a row's pins over `h` s from `ta`, with no valve event in between (one RK4
     /// step; the spool lift `lift_at(dt)` is exact; the row channel is solved at every stage).
     /// Returns the volume the row valve drew from the supply line over the step, m³ (0 while
     /// it is switched to the sink).
+    /// `pressure` is the row channel's (warm start in, solution out), `g` the conductance of
+    /// an open adapter, m³/(Pa·s).
     #[allow(clippy::too_many_arguments)]
     pub fn integrate(
         &mut self,
-        r: usize,
+        pressure: &mut f64,
+        g: f64,
         row: Row<'_>,
         members: &[usize],
         drive: ValveDrive,
@@ -98,8 +95,8 @@ impl RowChannels {
                 p_stage[j] = state(s, 0);
             }
             row_flows(
-                &mut self.pressure[r],
-                self.conductance,
+                pressure,
+                g,
                 &row.models[0],
                 drive,
                 row.adapter_open,

@@ -138,6 +138,55 @@ impl PwmValve {
         self.spool_driven = self.pwm_high;
     }
 
+    /// The next PWM edge or coil switch after `t` at duty magnitude `d`, or `tb` if none
+    /// comes before it.
+    pub fn next_event(&self, t: f64, d: f64, tb: f64) -> f64 {
+        let mut te = tb;
+        if let Some(e) = self.next_pwm_edge(t, d) {
+            te = te.min(e);
+        }
+        if let Some(s) = self.pending_switch() {
+            te = te.min(s);
+        }
+        te.max(t)
+    }
+
+    /// Take the events due at `t` (duty magnitude `d`): a PWM edge, then the coil following
+    /// the PWM if its delay has passed.
+    pub fn take_events(&mut self, t: f64, d: f64, edge_from: f64) {
+        if self.next_pwm_edge(edge_from, d).is_some_and(|e| e <= t + EVENT_EPS) {
+            self.toggle_pwm(t);
+        }
+        if self.pending_switch().is_some_and(|s| s <= t + EVENT_EPS) {
+            self.follow_pwm();
+        }
+    }
+
+    /// Run the valve's events from `t0` to `t1` at duty magnitude `d` if it passes no oil
+    /// throughout: the coil never pulls the spool in (no PWM, or pulses shorter than the
+    /// pull-in delay) and the spool, falling back, is within the `overlap` of its lift that
+    /// uncovers no orifice. Returns whether it did; if not, the valve is left as it was.
+    pub fn stays_shut(&mut self, t0: f64, t1: f64, d: f64, overlap: f64) -> bool {
+        if self.spool_driven || self.lift > overlap {
+            return false;
+        }
+        let mut dry = self.clone();
+        let mut t = t0;
+        while t < t1 - EVENT_EPS {
+            let te = dry.next_event(t, d, t1);
+            let from = t;
+            t = te;
+            dry.take_events(t, d, from);
+            if dry.spool_driven {
+                return false;
+            }
+        }
+        // Never driven: the spool falls back in closed form.
+        dry.lift = self.lift_after(t1 - t0);
+        *self = dry;
+        true
+    }
+
     /// The spool lift `dt` after the present (closed-form first-order motion towards the
     /// driven end).
     pub fn lift_after(&self, dt: f64) -> f64 {

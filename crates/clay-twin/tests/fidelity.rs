@@ -108,3 +108,50 @@ fn a_press_on_a_displayed_shape_stays_within_a_micrometre_and_a_millinewton() {
     let gap = compare(5000, sphere_cap, hand, None);
     assert!(gap.height_m < 1e-6 && gap.force_n < 1e-3, "{gap:?}");
 }
+
+/// A 64×64 twin (advanced in parallel blocks) under a refresh-like drive: every column open in
+/// turn, rows driven by a sine, a hand on one pin.
+fn drive_large(threads: usize) -> Vec<u64> {
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+    pool.install(|| {
+        let file = DeviceFile::gt_5x5();
+        let (rows, cols) = (64, 64);
+        let mut twin = Twin::new(&file, rows, cols, 9).unwrap();
+        twin.reset_all(0.01);
+        let hand = Environment::Hand {
+            force: Profile::constant(0.4),
+            start: 0.0,
+            mass: 0.02,
+            stiffness: 1000.0,
+            damping: 1.5,
+            hand_damping: 1.0,
+            tip: 0.0,
+            tip_rate: 0.0,
+        };
+        twin.set_environment(PinCoord { x: 40, y: 20 }, hand).unwrap();
+        let mut commands = Commands::safe(rows, cols);
+        for k in 0..300 {
+            for (c, open) in commands.column_open.iter_mut().enumerate() {
+                *open = (c + k / 30) % 8 == 0;
+            }
+            for (r, duty) in commands.row_duty.iter_mut().enumerate() {
+                *duty = 0.7 * (0.05 * k as f64 + 0.3 * r as f64).sin();
+            }
+            twin.step(&commands);
+        }
+        let t = twin.truth();
+        let mut bits: Vec<u64> = [&t.height_m, &t.velocity_m_per_s, &t.p1_pa, &t.contact_force_n]
+            .iter()
+            .flat_map(|v| v.iter().map(|x| x.to_bits()))
+            .collect();
+        bits.push(t.line_pressure_pa.to_bits());
+        bits
+    })
+}
+
+#[test]
+fn a_large_twin_gives_the_same_bits_whatever_the_number_of_threads() {
+    let one = drive_large(1);
+    assert_eq!(one, drive_large(2));
+    assert_eq!(one, drive_large(3));
+}
