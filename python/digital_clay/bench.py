@@ -9,7 +9,7 @@ loop for a few seconds with its timing jitter, and the 5×5 wall-clock loop alon
 same loop with a 60 Hz telemetry consumer (what the server adds per client), and the frame
 rate a WebSocket client of a real ``dclay serve`` receives at 30 and 60 Hz.
 
-    python -m digital_clay.bench [--seconds S] [--json PATH]
+    python -m digital_clay.bench [--seconds S] [--json PATH] [--scaling-only | --websocket-only]
 """
 
 from __future__ import annotations
@@ -88,23 +88,164 @@ def measure(pins: int, twin_seconds: float, baseline_seconds: float) -> dict:
     }
 
 
-def arrays(sizes=((5, 5, 2000), (30, 30, 200), (100, 100, 20))) -> list[dict]:
-    """Ticks per second of square arrays: the twin alone, and the whole loop (twin + surface
-    and cell controllers, recording off), alternate columns open, rows driven by a sine."""
-    out = []
-    for rows, cols, ticks in sizes:
-        dev = Device.simulated(rows=rows, cols=cols, seed=0)
-        dev.set_recording(False)
-        dev.open_loop([0.0] * rows, column_open=[c % 2 == 0 for c in range(cols)])
+#: Array sizes of the scaling curve (square), and the device file each uses (the same pins).
+SCALING_SIZES = (5, 10, 30, 100, 200)
+
+
+def _scaled_device(n: int) -> Device:
+    name = {30: "gt-30x30", 100: "gt-100x100"}.get(n, "gt-5x5")
+    dev = Device.simulated(rows=n, cols=n, device=name, seed=0)
+    dev.set_recording(False)
+    return dev
+
+
+def _profile_ticks(dev: Device, ticks: int) -> dict:
+    ran, total, device, pipeline = dev._rt.run_ticks_profiled(ticks)
+    pins = dev.pins
+    return {"ticks": ran, "twin_ns_per_pin_tick": device / ran / pins * 1e9,
+            "stack_ns_per_pin_tick": pipeline / ran / pins * 1e9,
+            "total_ns_per_pin_tick": total / ran / pins * 1e9,
+            "x_real_time": ran * dev.period_s / total}
+
+
+def scenario(n: int, kind: str, ticks: int, full_fidelity: bool = False) -> dict:
+    """One point of the scaling curve: an ``n × n`` array in the virtual-time loop (recording
+    off), ``ticks`` ticks timed after a set-up:
+
+    * ``"press"``: a flat shape at 10 mm on display (every column sealed), settled for a second,
+      then a hand pressing the centre pin with 0.5 N (the hot area opens its column);
+    * ``"refresh"``: from that flat shape, the first ``ticks`` of the refresh to the sphere cap;
+    * ``"driven"``: every other column open and every row valve driven at ±50 % (the worst
+      case: half the pins on their rows' sub-steps).
+
+    ``full_fidelity`` integrates every pin on its row's sub-steps (the twin's reference)."""
+    from . import shapes
+
+    name = {30: "gt-30x30", 100: "gt-100x100"}.get(n, "gt-5x5")
+    overrides = {"loop.twin_quiet_speed_m_per_s": 0.0} if full_fidelity else None
+    dev = Device.simulated(rows=n, cols=n, device=name, seed=0, twin_overrides=overrides)
+    dev.set_recording(False)
+    if kind == "driven":
+        dev.open_loop([0.5 if r % 2 else -0.5 for r in range(n)], column_open=[c % 2 == 0 for c in range(n)])
         dev.run(0.02)
-        profile = _profile(rows, ticks, dev.period_s)
-        flat = profile.ravel().tolist()
-        twin = _best_of(2, lambda: dev._rt.step_twin_only(flat))
-        loop = _best_of(2, lambda: dev.play(profile))
-        out.append({"rows": rows, "cols": cols, "twin_ticks_per_s": ticks / twin,
-                    "twin_x_real_time": ticks * dev.period_s / twin, "loop_ticks_per_s": ticks / loop,
-                    "loop_x_real_time": ticks * dev.period_s / loop})
+    else:
+        dev.reset(0.01)
+        dev.display(np.full((n, n), 0.01))
+        if kind == "press":
+            dev.run(1.0)
+            dev.set_environment((n // 2, n // 2), "hand", force=0.5)
+            dev.run(0.2)
+        else:
+            dev._rt.display_queued(shapes.sphere_cap(n, n).ravel().tolist(), "grouped")
+    out = _profile_ticks(dev, ticks)
+    out.update({"rows": n, "cols": n, "pins": n * n, "scenario": kind, "full_fidelity": full_fidelity})
     return out
+
+
+def numpy_baseline(pins: int, ticks: int) -> float:
+    """ns per pin-tick of the numpy twin (independent pins, fixed-step RK4 vectorised over
+    pins, the device's sub-steps) for ``pins`` pins."""
+    dev = Device.simulated(rows=1, cols=1, seed=0)
+    substeps = dev.params["loop"]["twin_substeps_per_tick"]
+    c = PinConstants.from_device(dev.params, dev.pin_models[0])
+    twin = NumpyTwin(c, pins, dev.period_s, substeps, y0=0.024)
+    profile = _profile(pins, ticks, dev.period_s)
+    wall = _best_of(2, lambda: [twin.step(row) for row in profile])
+    return wall / ticks / pins * 1e9
+
+
+def memory_bandwidth_gb_s(megabytes: int = 256) -> float:
+    """Copy bandwidth of this machine, GB/s (read + write counted), measured with numpy."""
+    a = np.ones(megabytes * 2**20 // 8)
+    b = np.empty_like(a)
+    wall = _best_of(3, lambda: np.copyto(b, a))
+    return 2 * a.nbytes / wall / 1e9
+
+
+def scaling(sizes=SCALING_SIZES) -> dict:
+    """The scaling curve: ns per pin-tick of the twin, the control stack and the whole tick
+    against the pin count, in the press, refresh and driven scenarios; the twin at full
+    fidelity beside it (what the shortcuts buy); the numpy baseline at each size; and the
+    floors this machine puts under it (its copy bandwidth against the bytes a tick writes per
+    pin)."""
+    points, full, baseline = [], [], []
+    for n in sizes:
+        pins = n * n
+        ticks = int(np.clip(4_000_000 // pins, 60, 2000))
+        for kind in ("press", "refresh", "driven"):
+            points.append(scenario(n, kind, ticks))
+        if n <= 100:
+            full.append(scenario(n, "press", max(30, ticks // 10), full_fidelity=True))
+        baseline.append({"pins": pins, "numpy_ns_per_pin_tick": numpy_baseline(pins, 5 if pins > 5000 else 20)})
+    dev = _scaled_device(5)
+    per_pin_channels = len([name for name in dev.signal_names])
+    bandwidth = memory_bandwidth_gb_s()
+    # Every tick writes each per-pin channel once (8 B) and the recorder is off; reading the
+    # states back costs as much again.
+    bytes_per_pin_tick = 2 * 8 * per_pin_channels
+    return {"points": points, "full_fidelity": full, "numpy": baseline,
+            "per_pin_channels": per_pin_channels, "bandwidth_gb_s": bandwidth,
+            "bytes_per_pin_tick": bytes_per_pin_tick,
+            "bandwidth_floor_ns_per_pin_tick": bytes_per_pin_tick / bandwidth}
+
+
+def print_scaling(r: dict) -> None:
+    """The scaling table."""
+    numpy_by_pins = {b["pins"]: b["numpy_ns_per_pin_tick"] for b in r["numpy"]}
+    full = {p["pins"]: p for p in r["full_fidelity"]}
+    print("scaling: ns per pin-tick in the virtual-time loop (twin = sensing + integration; stack = every "
+          "stage; whole tick), × real time, and the numpy twin at the same pin count")
+    print(f"{'array':>8} {'scenario':>8} {'twin':>8} {'stack':>8} {'tick':>8} {'x RT':>7} {'numpy':>8} "
+          f"{'numpy/twin':>10}")
+    for p in r["points"]:
+        numpy_ns = numpy_by_pins[p["pins"]]
+        print(f"{p['rows']:>4}x{p['cols']:<3} {p['scenario']:>8} {p['twin_ns_per_pin_tick']:8.1f} "
+              f"{p['stack_ns_per_pin_tick']:8.1f} {p['total_ns_per_pin_tick']:8.1f} {p['x_real_time']:7.3g} "
+              f"{numpy_ns:8.0f} {numpy_ns / p['twin_ns_per_pin_tick']:9.1f}x")
+    print("the twin at full fidelity (every pin on its row's sub-steps), press scenario:")
+    for p in r["points"]:
+        if p["scenario"] == "press" and p["pins"] in full:
+            f = full[p["pins"]]
+            print(f"{p['rows']:>4}x{p['cols']:<3} twin {f['twin_ns_per_pin_tick']:8.1f} ns/pin-tick "
+                  f"({f['twin_ns_per_pin_tick'] / p['twin_ns_per_pin_tick']:.1f}x the shortcuts' "
+                  f"{p['twin_ns_per_pin_tick']:.1f}), whole tick {f['x_real_time']:.3g} x RT")
+    print(f"floor: {r['per_pin_channels']} per-pin channels written and read each tick = "
+          f"{r['bytes_per_pin_tick']} B/pin-tick at {r['bandwidth_gb_s']:.1f} GB/s copy bandwidth = "
+          f"{r['bandwidth_floor_ns_per_pin_tick']:.1f} ns/pin-tick")
+
+
+def plot_scaling(r: dict, path: Path) -> None:
+    """ns per pin-tick against the pin count (log–log)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    for kind, style in (("press", "o-"), ("refresh", "s-"), ("driven", "^-")):
+        pts = [p for p in r["points"] if p["scenario"] == kind]
+        pins = [p["pins"] for p in pts]
+        ax.plot(pins, [p["total_ns_per_pin_tick"] for p in pts], style, label=f"whole tick, {kind}")
+        ax.plot(pins, [p["twin_ns_per_pin_tick"] for p in pts], style, alpha=0.4, label=f"twin, {kind}")
+    full = r["full_fidelity"]
+    ax.plot([f["pins"] for f in full], [f["twin_ns_per_pin_tick"] for f in full], "x--", color="grey",
+            label="twin at full fidelity, press")
+    ax.plot([b["pins"] for b in r["numpy"]], [b["numpy_ns_per_pin_tick"] for b in r["numpy"]], "d:", color="k",
+            label="numpy twin (baseline)")
+    pins = [b["pins"] for b in r["numpy"]]
+    ax.plot(pins, [1e6 / p for p in pins], "-", color="tab:red", lw=0.8, label="real time (1 ms per tick)")
+    ax.axhline(r["bandwidth_floor_ns_per_pin_tick"], color="tab:red", ls=":", lw=0.8,
+               label="memory-bandwidth floor")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("pins")
+    ax.set_ylabel("ns per pin-tick")
+    ax.set_title("Digital Clay loop cost per pin against array size")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def jitter(seconds: float) -> dict:
@@ -188,9 +329,20 @@ def main(argv=None) -> int:
     parser.add_argument("--json", default="bench-results/bench.json")
     parser.add_argument("--websocket-only", action="store_true",
                         help="only the WebSocket part: telemetry rates and bytes per frame at 5x5 and 100x100")
+    parser.add_argument("--scaling-only", action="store_true",
+                        help="only the scaling curve: ns per pin-tick from 5x5 to 200x200 (table, plot, JSON)")
     args = parser.parse_args(argv)
     if args.websocket_only:
         print_websocket(websocket_rates(args.jitter_seconds))
+        return 0
+    if args.scaling_only:
+        grid = scaling()
+        print_scaling(grid)
+        path = Path(args.json).with_name("scaling.json")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(grid, indent=2) + "\n")
+        plot_scaling(grid, path.with_suffix(".png"))
+        print(f"wrote {path} and {path.with_suffix('.png')}")
         return 0
     results = [
         measure(1, args.seconds, 0.5),
@@ -206,11 +358,12 @@ def main(argv=None) -> int:
     print("whole loop in virtual time (twin + cell controller: 4 velocity estimators, 3 force observers, recording off)")
     for r in results:
         print(f"{r['pins']:>5} pins: {r['loop_pin_steps_per_s']:.4g} pin-steps/s, {r['loop_x_real_time']:.4g} x real time")
-    grid = arrays()
-    print("square arrays, matrix drive (alternate columns open): ticks per second and x real time")
-    for r in grid:
-        print(f"{r['rows']:>4}x{r['cols']:<4} twin {r['twin_ticks_per_s']:10.4g} ticks/s ({r['twin_x_real_time']:.4g} x RT)   "
-              f"loop {r['loop_ticks_per_s']:10.4g} ticks/s ({r['loop_x_real_time']:.4g} x RT)")
+    grid = scaling()
+    print_scaling(grid)
+    plot_path = Path(args.json).with_name("scaling.png")  # the same plot as --scaling-only
+    plot_path.parent.mkdir(parents=True, exist_ok=True)
+    plot_scaling(grid, plot_path)
+    print(f"wrote {plot_path}")
     j = jitter(args.jitter_seconds)
     print(f"wall-clock loop, 1 pin, {j['ticks']} ticks at {j['nominal_period_s'] * 1e3:.1f} ms: "
           f"mean period {j['mean_period_s'] * 1e3:.4f} ms, std {j['std_period_s'] * 1e6:.1f} us, "
@@ -232,7 +385,7 @@ def main(argv=None) -> int:
     print_websocket(ws)
     path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"throughput": results, "arrays": grid, "jitter": j, "served": server,
+    path.write_text(json.dumps({"throughput": results, "scaling": grid, "jitter": j, "served": server,
                                 "websocket": ws},
                                indent=2) + "\n")
     print(f"wrote {path}")

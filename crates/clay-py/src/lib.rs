@@ -348,10 +348,27 @@ impl DeviceRuntime {
         Ok(())
     }
 
+    /// Queue a command for the loop. A full queue (a large display queues a command per pin)
+    /// is drained into the pipeline at once when the loop is idle, and waited on for up to 2 s
+    /// while the wall-clock loop runs (it drains the queue every tick).
     fn send(&self, command: Command) -> PyResult<()> {
-        self.sender
-            .send(command)
-            .map_err(|_| PyRuntimeError::new_err("the command queue is full; the loop is not draining it"))
+        let mut command = command;
+        for _ in 0..2000 {
+            match self.sender.send(command) {
+                Ok(()) => return Ok(()),
+                Err(back) => command = back,
+            }
+            if let Ok(mut state) = self.lock_state() {
+                if let State::Idle(rt) = &mut *state {
+                    rt.drain_commands();
+                    continue;
+                }
+            }
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        Err(PyRuntimeError::new_err(
+            "the command queue is full; the loop is not draining it",
+        ))
     }
 
     fn check_pin(&self, pin: usize) -> PyResult<()> {
@@ -623,6 +640,14 @@ impl DeviceRuntime {
     /// Run `ticks` ticks in virtual time (releases the GIL).
     fn run_ticks(&self, py: Python<'_>, ticks: u64) -> PyResult<()> {
         self.with_idle(|rt| py.detach(|| rt.run_virtual(ticks)).map_err(device_error))
+    }
+
+    /// Run `ticks` ticks in virtual time timing their parts (releases the GIL): returns
+    /// `(ticks, total_s, device_s, pipeline_s)`, the device's part being the twin's sensing
+    /// and integration.
+    fn run_ticks_profiled(&self, py: Python<'_>, ticks: u64) -> PyResult<(u64, f64, f64, f64)> {
+        let p = self.with_idle(|rt| py.detach(|| rt.run_virtual_profiled(ticks)).map_err(device_error))?;
+        Ok((p.ticks, p.total_s, p.device_s, p.pipeline_s))
     }
 
     /// Run one tick per row of `duty` (flattened `(ticks, rows)`, fractions in [-1, 1]),

@@ -10,5 +10,7 @@ pub mod telemetry;
 
 pub use device::{Device, DeviceError, SimDevice, Simulated};
 pub use recorder::Recorder;
-pub use runtime::{CommandSender, Counters, FaultPolicy, JitterReport, RealtimeThread, RecorderExchange, Runtime};
+pub use runtime::{
+    CommandSender, Counters, FaultPolicy, JitterReport, RealtimeThread, RecorderExchange, Runtime, TickProfile,
+};
 pub use telemetry::{Snapshot, SnapshotData, StatsRing, TickStats};

@@ -242,6 +242,19 @@ pub const SNAPSHOT_PIN_BUDGET: usize = 1024;
 /// The longest the snapshot goes unpublished, in ticks.
 pub const MAX_SNAPSHOT_EVERY: usize = 10;
 
+/// Where the time of [`Runtime::run_virtual_profiled`] went, s.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct TickProfile {
+    /// Ticks run.
+    pub ticks: u64,
+    /// Wall time of the whole run.
+    pub total_s: f64,
+    /// In the device: reading its sensors, writing its commands, advancing it (the twin).
+    pub device_s: f64,
+    /// In the pipeline: every stage and the supervisor.
+    pub pipeline_s: f64,
+}
+
 /// The loop with its device, pipeline, queue, telemetry and recorder.
 pub struct Runtime {
     device: Box<dyn Device>,
@@ -460,11 +473,7 @@ impl Runtime {
             // old recorder is dropped here rather than lost silently elsewhere.
             let _ = self.exchange.outgoing.push(old);
         }
-        while let Some(command) = self.queue.pop() {
-            if self.pipeline.accept(&command).is_err() {
-                self.counters.rejected.fetch_add(1, Ordering::Relaxed);
-            }
-        }
+        self.drain_commands();
         let read_ok = match read {
             Ok(()) => true,
             Err(e) => {
@@ -499,6 +508,8 @@ impl Runtime {
             (Some(a), Some(b)) => (b - a).as_secs_f64(),
             _ => 0.0,
         };
+        self.device.advance(self.period * (1 + skipped) as f64);
+        let t4 = measure.then(Instant::now);
         let stats = TickStats {
             tick: self.tick_index,
             time_s: self.sensors.time_s,
@@ -506,9 +517,9 @@ impl Runtime {
             read_s: secs(t0, t1),
             update_s: secs(t1, t2),
             write_s: secs(t2, t3),
+            advance_s: secs(t3, t4),
             skipped,
         };
-        self.device.advance(self.period * (1 + skipped) as f64);
         let truth = self.device.as_simulated().map(|s| s.truth());
         if self.recording {
             self.recorder.record(
@@ -531,6 +542,16 @@ impl Runtime {
         self.tick_index += 1;
         self.counters.ticks.fetch_add(1, Ordering::Relaxed);
         stats
+    }
+
+    /// Hand every queued command to the pipeline now (each tick starts so; between runs, a
+    /// producer that filled the queue makes room this way).
+    pub fn drain_commands(&mut self) {
+        while let Some(command) = self.queue.pop() {
+            if self.pipeline.accept(&command).is_err() {
+                self.counters.rejected.fetch_add(1, Ordering::Relaxed);
+            }
+        }
     }
 
     /// Publish the loop's state now to its snapshot.
@@ -562,6 +583,26 @@ impl Runtime {
         }
         self.publish_snapshot();
         result
+    }
+
+    /// Run `ticks` ticks in virtual time as [`Runtime::run_virtual`] does, timing each tick's
+    /// parts: what the benchmark reports per pin.
+    pub fn run_virtual_profiled(&mut self, ticks: u64) -> Result<TickProfile, DeviceError> {
+        self.start()?;
+        let mut profile = TickProfile::default();
+        let start = Instant::now();
+        for _ in 0..ticks {
+            let s = self.tick(true, self.period, 0);
+            profile.ticks += 1;
+            profile.device_s += s.read_s + s.write_s + s.advance_s;
+            profile.pipeline_s += s.update_s;
+            if let Some(e) = &self.halted {
+                return Err(e.clone());
+            }
+        }
+        profile.total_s = start.elapsed().as_secs_f64();
+        self.publish_snapshot();
+        Ok(profile)
     }
 
     /// Run ticks in virtual time until the pipeline is no longer busy (at least one tick, at

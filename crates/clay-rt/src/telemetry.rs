@@ -23,6 +23,9 @@ pub struct TickStats {
     pub update_s: f64,
     /// Time spent writing the commands, s.
     pub write_s: f64,
+    /// Time spent advancing the device to the next tick (a twin integrating; nothing for
+    /// hardware), s.
+    pub advance_s: f64,
     /// Periods skipped after this tick because it ended more than one period late.
     pub skipped: u32,
 }

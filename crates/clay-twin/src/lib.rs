@@ -577,8 +577,10 @@ impl Twin {
                 quiet_speed: self.quiet_speed,
                 ticks: self.ticks,
             };
+            // On one thread: mostly quiet pins owing a tick (a few ns each), less than a
+            // fork–join costs on this kind of machine.
             let (block, scratch) = self.blocks();
-            block.for_each_block(scratch, &|b: &mut Block<'_>, _: &mut RowScratch| {
+            block.for_each_block(&mut scratch[..1], &|b: &mut Block<'_>, _: &mut RowScratch| {
                 b.step_on_their_own(&own)
             });
         }

@@ -283,11 +283,20 @@ impl NonlinearKalman {
     /// One tick of the model from state `s` (RK2 sub-steps), and the Jacobian of that tick's
     /// map: the sub-steps' tangents chained, `∂x₁/∂x₀ = Π (I + h·J(mid)·(I + h/2·J(x)))`,
     /// exact for the discrete map (a height clamped at a stop has no sensitivity).
+    ///
+    /// A sealed pin takes one sub-step: with no flow its stiffest mode is the smoothed
+    /// friction (≈700 s⁻¹ at the filter's 5 mm/s smoothing), well inside RK2's stability at 1 ms,
+    /// and its hydraulic mode (≈30 Hz) is resolved; a driven pin's orifice law needs the five.
     fn propagate(&self, s: &[f64; 4], a: f64, dir: f64, c1: f64) -> ([f64; 4], [[f64; 4]; 4]) {
-        let h = self.dt / self.substeps as f64;
+        let substeps = if a == 0.0 && c1 == self.model.pin.c1_sealed {
+            1
+        } else {
+            self.substeps
+        };
+        let h = self.dt / substeps as f64;
         let mut x = *s;
         let mut tangent = identity();
-        for _ in 0..self.substeps {
+        for _ in 0..substeps {
             let k1 = self.model.derivatives(&x, a, dir, c1);
             let mid = [0, 1, 2, 3].map(|j| x[j] + 0.5 * h * k1[j]);
             let k2 = self.model.derivatives(&mid, a, dir, c1);
@@ -524,7 +533,7 @@ mod tests {
             f.reset(&[h0]);
         }
         let (mut wakes, mut asleep, mut woke_to_press) = (0, 0, None);
-        let (mut worst, mut hold_sum, mut hold_n): (f64, f64, f64) = (0.0, 0.0, 0.0);
+        let (mut worst, mut hold_sum, mut hold_sq, mut hold_n): (f64, f64, f64, f64) = (0.0, 0.0, 0.0, 0.0);
         for k in 0..12_000u64 {
             let t = k as f64 * 1e-3;
             // Untouched for 8 s, then a press ramping 0.33 N/s sinks the sealed pin
@@ -553,6 +562,7 @@ mod tests {
             }
             if t > 10.5 {
                 hold_sum += awake.force()[0];
+                hold_sq += awake.force()[0].powi(2);
                 hold_n += 1.0;
             }
         }
@@ -571,13 +581,14 @@ mod tests {
             "dormant and awake filters differ by {worst} N during the press"
         );
         // Held, the dormant filter sleeps again on an estimate within the awake filter's own
-        // wander (≈10 mN) of its mean.
+        // wander of its mean (3 σ).
         let held = hold_sum / hold_n;
+        let wander = (hold_sq / hold_n - held * held).max(0.0).sqrt();
         let asleep_at = sleepy.force()[0];
         assert!(sleepy.dormant()[0], "a steady press on a sealed pin is calm again");
         assert!(
-            (asleep_at - held).abs() < 0.02,
-            "asleep at {asleep_at} N, the awake filter averages {held} N"
+            (asleep_at - held).abs() < 3.0 * wander + 0.005,
+            "asleep at {asleep_at} N, the awake filter averages {held} N (σ {wander} N)"
         );
     }
 }
