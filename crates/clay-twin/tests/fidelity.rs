@@ -155,3 +155,30 @@ fn a_large_twin_gives_the_same_bits_whatever_the_number_of_threads() {
     assert_eq!(one, drive_large(2));
     assert_eq!(one, drive_large(3));
 }
+
+#[test]
+fn an_idle_array_with_every_column_open_stays_within_a_micrometre_when_a_row_drives() {
+    // Never displayed: every adapter open, the valves shut. The quiet rows go on their own;
+    // after 1 s row 2 drives for 0.3 s and shares its channel with its five open pins.
+    let file = DeviceFile::gt_5x5();
+    let mut fast = Twin::new(&file, 5, 5, 4).unwrap();
+    let mut full = Twin::new(&file, 5, 5, 4).unwrap();
+    full.set_full_fidelity(true);
+    for t in [&mut fast, &mut full] {
+        t.reset_all(0.01);
+    }
+    let mut commands = Commands::safe(5, 5);
+    commands.column_open.fill(true);
+    let mut gap: f64 = 0.0;
+    for k in 0..2000 {
+        commands.row_duty[2] = if (1000..1300).contains(&k) { 0.5 } else { 0.0 };
+        fast.step(&commands);
+        full.step(&commands);
+        for (a, b) in fast.truth().height_m.iter().zip(&full.truth().height_m) {
+            gap = gap.max((a - b).abs());
+        }
+    }
+    eprintln!("row 2 {:?} gap {gap}", &full.truth().height_m[10..15]);
+    assert!(full.truth().height_m[12] > 0.012, "row 2 moved up");
+    assert!(gap < 1e-6, "heights differ by {gap} m");
+}

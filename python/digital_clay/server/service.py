@@ -97,6 +97,11 @@ class RequestError(ValueError):
         self.status = status
 
 
+#: Arrays of at least this many pins start served with every column sealed (see
+#: :meth:`DeviceService.open`).
+LARGE_ARRAY_PINS = 2048
+
+
 class LoopWatch:
     """The loop's counters over a sliding window of wall time: the tick rate over the last
     second, the overruns and skipped periods of the last :data:`LOOP_WINDOW_S`, and whether the
@@ -248,8 +253,14 @@ class DeviceService:
         except (ValueError, FileNotFoundError) as e:
             raise ValueError(f"--device {spec!r} is not understood: {e}; use sim, a device name or "
                              "serial:PATH") from None
-        return cls(Device.simulated(rows=rows or size["rows"], cols=cols or size["cols"], device=name, seed=seed),
-                   **kw)
+        device = Device.simulated(rows=rows or size["rows"], cols=cols or size["cols"], device=name, seed=seed)
+        if device.pins >= LARGE_ARRAY_PINS:
+            # A fresh twin's pins sit on open adapters, every row sharing its channel, which
+            # the twin integrates at full fidelity (≈25 ms a tick at 100×100). Sealed, at rest,
+            # they cost nanometres of creep: the loop keeps real time until a shape is shown.
+            device.open_loop([0.0] * device.rows, column_open=[False] * device.cols)
+            device.run(0.05)
+        return cls(device, **kw)
 
     # --- lifecycle -----------------------------------------------------------------------
 

@@ -435,8 +435,9 @@ impl ForceObserver for NonlinearKalman {
             self.valid[i] = finite && !on_stop;
             if sealed {
                 self.force_mean[i] += SEALED_MEAN_WEIGHT * (self.s[i][3] - self.force_mean[i]);
+                // On a stop the force is not seen (and not valid): it may wander there.
                 let calm = self.s[i][1].abs() < DORMANT_SPEED_M_PER_S
-                    && (self.force_mean[i] - self.calm_force[i]).abs() < CALM_FORCE_N
+                    && (on_stop || (self.force_mean[i] - self.calm_force[i]).abs() < CALM_FORCE_N)
                     && (self.sealed_mean[i] - self.anchor[i]).abs() < 0.5 * WAKE_M;
                 if calm {
                     self.calm_ticks[i] += 1;
