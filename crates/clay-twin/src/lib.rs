@@ -38,10 +38,6 @@ use valve::PwmValve;
 /// the global pool; smaller ones on the calling thread (a fork–join costs microseconds).
 pub const PARALLEL_MIN_PINS: usize = 2048;
 
-/// Fraction of the quiet speed under which open pins sharing a shut row's channel count as
-/// quiet.
-pub const SHARED_QUIET: f64 = 0.25;
-
 /// A sub-step forks its rows between threads only when at least this many pins are driven on
 /// them (each costs ≈0.15 µs a sub-step; a fork–join a few µs).
 pub const PARALLEL_MIN_DRIVEN_PINS: usize = 256;
@@ -526,14 +522,12 @@ impl Twin {
         let full = self.full_fidelity();
         // A row whose valve stays shut all tick (no PWM, or pulses shorter than the pull-in
         // delay) moves no oil through its valve. With one open pin, that pin goes on its own
-        // with the sealed ones. With several, they share the channel and exchange oil; only if
-        // every one of them is quiet and untouched (settled together, so what they exchange is
-        // nil) do they go on their own too. Pins of rows that drive again first take the quiet
-        // time they owe.
+        // with the sealed ones. Several open pins share the channel and exchange oil even at
+        // rest (their leaks differ: ≈1 µm in a second), so they stay on the sub-steps. Pins of
+        // rows that drive again first take the quiet time they owe.
         for r in 0..self.rows {
-            let alone = self.open_columns.len() == 1 || self.open_pins_quiet(r);
             self.isolated[r] = !full
-                && alone
+                && self.open_columns.len() == 1
                 && self.valves[r].stays_shut(t0, t1, self.magnitude[r], self.models[r * self.cols].overlap);
             if !self.isolated[r] {
                 for k in 0..self.open_columns.len() {
@@ -625,23 +619,6 @@ impl Twin {
             drawn: &mut self.drawn,
         };
         (block, &mut self.scratch)
-    }
-
-    /// Whether every open pin of row `r` is quiet and untouched (owing quiet time, or quiet
-    /// now at [`SHARED_QUIET`] of the quiet speed: pins sharing a channel creep together over
-    /// the open adapter's softer compliance, and what they would exchange must be nil).
-    fn open_pins_quiet(&self, r: usize) -> bool {
-        self.open_columns.iter().all(|&c| {
-            let i = r * self.cols + c;
-            let s = pin_step::PinState {
-                p1: self.truth.p1_pa[i],
-                y: self.truth.height_m[i],
-                v: self.truth.velocity_m_per_s[i],
-            };
-            self.envs[i].is_clear_of(s.y)
-                && (self.owed[i] > 0
-                    || pin_step::is_quiet(&self.models[i], true, s, SHARED_QUIET * self.quiet_speed, self.tick))
-        })
     }
 
     /// Integrate the quiet time pin `i` owes (see [`Block::step_on_their_own`]).

@@ -158,8 +158,9 @@ fn a_large_twin_gives_the_same_bits_whatever_the_number_of_threads() {
 
 #[test]
 fn an_idle_array_with_every_column_open_stays_within_a_micrometre_when_a_row_drives() {
-    // Never displayed: every adapter open, the valves shut. The quiet rows go on their own;
-    // after 1 s row 2 drives for 0.3 s and shares its channel with its five open pins.
+    // Never displayed: every adapter open, the valves shut, each row's pins sharing their
+    // channel (and exchanging the oil their different leaks leave); after 1 s row 2 drives
+    // for 0.3 s.
     let file = DeviceFile::gt_5x5();
     let mut fast = Twin::new(&file, 5, 5, 4).unwrap();
     let mut full = Twin::new(&file, 5, 5, 4).unwrap();
@@ -178,7 +179,6 @@ fn an_idle_array_with_every_column_open_stays_within_a_micrometre_when_a_row_dri
             gap = gap.max((a - b).abs());
         }
     }
-    eprintln!("row 2 {:?} gap {gap}", &full.truth().height_m[10..15]);
     assert!(full.truth().height_m[12] > 0.012, "row 2 moved up");
     assert!(gap < 1e-6, "heights differ by {gap} m");
 }
