@@ -251,8 +251,8 @@ class DeviceService:
         try:
             size = load_device(name)["device"]
         except (ValueError, FileNotFoundError) as e:
-            raise ValueError(f"--device {spec!r} is not understood: {e}; use sim, a device name or "
-                             "serial:PATH") from None
+            raise ValueError(f"--device {spec!r} is not understood: {e}; use sim or serial:PATH, or a device "
+                             "name (devices/NAME.toml)") from None
         device = Device.simulated(rows=rows or size["rows"], cols=cols or size["cols"], device=name, seed=seed)
         if device.pins >= LARGE_ARRAY_PINS:
             # A fresh twin's pins sit on open adapters, every row sharing its channel, which

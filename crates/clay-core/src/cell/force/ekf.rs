@@ -197,6 +197,11 @@ pub const WAKE_M: f64 = 0.05e-3;
 /// Weight of each new reading in a sealed pin's averaged height (≈128 ticks).
 const SEALED_MEAN_WEIGHT: f64 = 1.0 / 128.0;
 
+/// A filter sleeps only on an estimate under this, N: one that explains the leak's creep of a
+/// pin that leaks more than the model's as a growing push keeps filtering (a frozen estimate
+/// that large would stand for a touch).
+const DORMANT_FORCE_N: f64 = 0.1;
+
 /// A filter is calm only while its velocity estimate is under this, m/s.
 const DORMANT_SPEED_M_PER_S: f64 = 1e-3;
 
@@ -437,7 +442,9 @@ impl ForceObserver for NonlinearKalman {
                 self.force_mean[i] += SEALED_MEAN_WEIGHT * (self.s[i][3] - self.force_mean[i]);
                 // On a stop the force is not seen (and not valid): it may wander there.
                 let calm = self.s[i][1].abs() < DORMANT_SPEED_M_PER_S
-                    && (on_stop || (self.force_mean[i] - self.calm_force[i]).abs() < CALM_FORCE_N)
+                    && (on_stop
+                        || ((self.force_mean[i] - self.calm_force[i]).abs() < CALM_FORCE_N
+                            && self.force_mean[i].abs() < DORMANT_FORCE_N))
                     && (self.sealed_mean[i] - self.anchor[i]).abs() < 0.5 * WAKE_M;
                 if calm {
                     self.calm_ticks[i] += 1;
@@ -581,15 +588,15 @@ mod tests {
             worst < 0.06,
             "dormant and awake filters differ by {worst} N during the press"
         );
-        // Held, the dormant filter sleeps again on an estimate within the awake filter's own
-        // wander of its mean (3 σ).
+        // Held, the filter stays awake (a steady push is a touch, not a pin at rest) and
+        // reads what the awake filter reads, within that filter's own wander (3 σ).
         let held = hold_sum / hold_n;
         let wander = (hold_sq / hold_n - held * held).max(0.0).sqrt();
-        let asleep_at = sleepy.force()[0];
-        assert!(sleepy.dormant()[0], "a steady press on a sealed pin is calm again");
+        let now = sleepy.force()[0];
+        assert!(!sleepy.dormant()[0], "a held push keeps the filter awake");
         assert!(
-            (asleep_at - held).abs() < 3.0 * wander + 0.005,
-            "asleep at {asleep_at} N, the awake filter averages {held} N (σ {wander} N)"
+            (now - held).abs() < 3.0 * wander + 0.005,
+            "{now} N, the awake filter averages {held} N (σ {wander} N)"
         );
     }
 }
