@@ -153,6 +153,37 @@ def wait_moved(page, condition: str, since_s: float, what: str, wall_s: float = 
         raise
 
 
+def test_a_pin_is_picked_and_pressed_at_100x100(page):
+    centre = COLS // 2 + COLS * (ROWS // 2)
+    page.mouse.click(**page.evaluate(f"window.digitalClay.pinScreenPosition({centre})"))
+    page.wait_for_function(f"window.digitalClay.latest().pin.x === {COLS // 2} && "
+                           f"window.digitalClay.latest().pin.y === {ROWS // 2}", timeout=30_000)
+    assert page.evaluate("window.digitalClay.outlinedPin()") == centre
+    since = device_time(page)
+    # A pin to press into: a 10×10 patch 20 mm up around it (ten columns refresh together).
+    patch = [20.0 if abs(i % COLS - COLS // 2) < 5 and abs(i // COLS - ROWS // 2) < 5 else 0.0 for i in range(PINS)]
+    api(page, "PUT", "/api/shape", {"heights_mm": patch})
+    wait_moved(page, f"window.digitalClay.latest().heights_mm[{centre}] > 15", since, "the pins did not rise yet",
+               wall_s=120.0)
+    top = page.evaluate(f"window.digitalClay.latest().heights_mm[{centre}]")
+    spot = page.evaluate(f"window.digitalClay.pinScreenPosition({centre})")
+    since = device_time(page)
+    page.mouse.move(spot["x"], spot["y"])
+    page.mouse.down()
+    page.mouse.move(spot["x"], spot["y"] + 100, steps=8)  # 100 px: 5 mm of fingertip travel
+    try:
+        page.wait_for_function("window.digitalClay.latest().finger !== null", timeout=30_000)
+        assert page.evaluate("window.digitalClay.latest().finger.pins") == [[COLS // 2, ROWS // 2]]
+        page.screenshot(path=str(ARTIFACTS / "ui-100x100-press.png"))
+        # The fingertip pushes the pin down as the loop runs.
+        wait_moved(page, f"window.digitalClay.latest().heights_mm[{centre}] < {top - 1.0} || "
+                         "document.getElementById('readout').dataset.contact === 'true'", since, "the pin did not sink yet")
+        page.screenshot(path=str(ARTIFACTS / "ui-100x100-press.png"))
+    finally:
+        page.mouse.up()
+    page.wait_for_function("window.digitalClay.latest().finger === null", timeout=30_000)
+
+
 def test_a_shape_displayed_at_100x100_is_drawn_and_the_pins_follow_it(page):
     before = rendered(page)
     since = device_time(page)
@@ -172,37 +203,6 @@ def test_a_shape_displayed_at_100x100_is_drawn_and_the_pins_follow_it(page):
     page.screenshot(path=str(ARTIFACTS / "ui-100x100-sphere-cap.png"))
 
 
-def test_a_pin_is_picked_and_pressed_at_100x100(page):
-    centre = COLS // 2 + COLS * (ROWS // 2)
-    page.mouse.click(**page.evaluate(f"window.digitalClay.pinScreenPosition({centre})"))
-    page.wait_for_function(f"window.digitalClay.latest().pin.x === {COLS // 2} && "
-                           f"window.digitalClay.latest().pin.y === {ROWS // 2}", timeout=10_000)
-    assert page.evaluate("window.digitalClay.outlinedPin()") == centre
-    since = device_time(page)
-    # A pin to press into: a 10×10 patch 20 mm up around it (ten columns refresh together).
-    patch = [20.0 if abs(i % COLS - COLS // 2) < 5 and abs(i // COLS - ROWS // 2) < 5 else 0.0 for i in range(PINS)]
-    api(page, "PUT", "/api/shape", {"heights_mm": patch})
-    wait_moved(page, f"window.digitalClay.latest().heights_mm[{centre}] > 15", since, "the pins did not rise yet",
-               wall_s=120.0)
-    top = page.evaluate(f"window.digitalClay.latest().heights_mm[{centre}]")
-    spot = page.evaluate(f"window.digitalClay.pinScreenPosition({centre})")
-    since = device_time(page)
-    page.mouse.move(spot["x"], spot["y"])
-    page.mouse.down()
-    page.mouse.move(spot["x"], spot["y"] + 100, steps=8)  # 100 px: 5 mm of fingertip travel
-    try:
-        page.wait_for_function("window.digitalClay.latest().finger !== null", timeout=10_000)
-        assert page.evaluate("window.digitalClay.latest().finger.pins") == [[COLS // 2, ROWS // 2]]
-        page.screenshot(path=str(ARTIFACTS / "ui-100x100-press.png"))
-        # The fingertip pushes the pin down as the loop runs.
-        wait_moved(page, f"window.digitalClay.latest().heights_mm[{centre}] < {top - 1.0} || "
-                         "document.getElementById('readout').dataset.contact === 'true'", since, "the pin did not sink yet")
-        page.screenshot(path=str(ARTIFACTS / "ui-100x100-press.png"))
-    finally:
-        page.mouse.up()
-    page.wait_for_function("window.digitalClay.latest().finger === null", timeout=10_000)
-
-
 def test_the_top_view_draws_10000_pins_on_one_canvas_and_names_the_pin_pointed_at(page):
     page.click("#toggle-view")
     assert page.locator("#topgrid .cell").count() == 0 and page.locator("#topcanvas").is_visible()
@@ -213,6 +213,6 @@ def test_the_top_view_draws_10000_pins_on_one_canvas_and_names_the_pin_pointed_a
     assert page.locator("#topview-hover").inner_text().startswith("pin (10, 0):")
     page.mouse.click(box["x"] + box["width"] * 20.5 / COLS, box["y"] + box["height"] * (1 - 30.5 / ROWS))
     page.wait_for_function("window.digitalClay.latest().pin.x === 20 && window.digitalClay.latest().pin.y === 30",
-                           timeout=10_000)
+                           timeout=30_000)
     page.screenshot(path=str(ARTIFACTS / "ui-100x100-top.png"))
     page.click("#toggle-view")

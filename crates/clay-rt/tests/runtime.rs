@@ -210,7 +210,7 @@ impl Device for Slow {
 }
 
 #[test]
-fn overruns_skip_whole_periods_and_device_time_keeps_up() {
+fn overruns_skip_whole_periods_and_a_twin_catches_up_a_few_ticks_at_most() {
     // Sleeping 3.5 periods in every tick ends each tick at least 2.5 periods after the next
     // deadline, so at least two whole periods are skipped per tick however the machine is
     // scheduled; nothing here asserts that a deadline was met.
@@ -223,10 +223,22 @@ fn overruns_skip_whole_periods_and_device_time_keeps_up() {
     assert_eq!(report.ticks, 10);
     assert!(report.overruns >= 9, "{report:?}");
     assert!(report.skipped >= 18, "{report:?}");
-    // Device time advanced over the skipped periods too: one period per tick plus the skips.
-    let skipped: f64 = rt.recorder().tick_column("skipped").unwrap().iter().sum();
+    // Device time advanced over the skipped periods too, in whole ticks of the twin (1 ms),
+    // but by at most MAX_CATCH_UP_TICKS a loop tick: a twin slower than the wall clock runs in
+    // slow motion rather than falling further behind with every catch-up.
+    let twin_tick = rt.simulated().unwrap().twin().tick_period();
+    let expected: f64 = rt
+        .recorder()
+        .tick_column("skipped")
+        .unwrap()
+        .iter()
+        .map(|&s| {
+            ((period * (1.0 + s) / twin_tick).round()).min(clay_rt::device::MAX_CATCH_UP_TICKS as f64) * twin_tick
+        })
+        .sum();
     let t = rt.simulated().unwrap().twin().time();
-    assert!((t - period * (10.0 + skipped)).abs() < 1e-9, "device time {t}");
+    assert!(expected < period * 10.0 * 2.0, "the cap bounds the catch-up");
+    assert!((t - expected).abs() < 1e-9, "device time {t}, expected {expected}");
 }
 
 #[test]

@@ -22,7 +22,7 @@ use clay_core::{Commands, PinCoord, Sensors};
 use clay_twin::{Environment, Truth, Twin};
 
 pub use serial::{LinkHealth, SerialDevice};
-pub use sim::{EnvironmentSender, SimDevice};
+pub use sim::{EnvironmentSender, SimDevice, MAX_CATCH_UP_TICKS};
 
 /// Why a device operation failed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

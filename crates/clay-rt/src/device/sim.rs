@@ -109,9 +109,12 @@ impl Device for SimDevice {
             let _ = self.environments.retired.push(old);
         }
         // The twin steps in whole ticks of its own period; a longer span (skipped ticks of the
-        // wall-clock loop) is covered by as many ticks as fit.
+        // wall-clock loop) is covered by as many ticks as fit, up to MAX_CATCH_UP_TICKS: a twin
+        // slower than real time would otherwise fall further behind with every catch-up (each
+        // one makes the next tick later still). Beyond that the twin runs in slow motion, its
+        // time behind the wall clock.
         let tick = self.twin.tick_period();
-        let n = (period_s / tick).round().max(1.0) as u64;
+        let n = ((period_s / tick).round().max(1.0) as u64).min(MAX_CATCH_UP_TICKS);
         for _ in 0..n {
             self.twin.step(&self.commands);
         }
@@ -125,6 +128,10 @@ impl Device for SimDevice {
         Some(self)
     }
 }
+
+/// The most ticks a simulated device integrates to cover the periods a late wall-clock loop
+/// skipped.
+pub const MAX_CATCH_UP_TICKS: u64 = 3;
 
 impl Simulated for SimDevice {
     fn truth(&self) -> &Truth {
