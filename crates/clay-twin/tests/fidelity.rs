@@ -17,25 +17,23 @@ struct Gap {
 
 /// Run the 5×5 stack for `ticks` on a twin with the shortcuts and compare it with a
 /// full-fidelity twin under the same commands; `setup` runs on both twins first and `script`
-/// may change the environment of both at tick `k`.
+/// may change the environment of both at tick `k`; `fast_substeps` gives the twin with the
+/// shortcuts fewer sub-steps than the device file's.
 fn compare(
     ticks: usize,
     shape: impl Fn(usize, usize) -> f64,
     script: impl Fn(usize, &mut Twin),
-    refine: Option<u32>,
+    fast_substeps: Option<u32>,
 ) -> Gap {
     let file = DeviceFile::gt_5x5();
     let (rows, cols) = (5, 5);
     let mut fast = Twin::new(&file, rows, cols, 3).unwrap();
     let mut full = Twin::new(&file, rows, cols, 3).unwrap();
     assert!(!fast.full_fidelity());
-    if let Ok(n) = std::env::var("FAST_SUBSTEPS") {
-        fast.set_substeps(n.parse().unwrap()).unwrap();
+    if let Some(substeps) = fast_substeps {
+        fast.set_substeps(substeps).unwrap();
     }
     full.set_full_fidelity(true);
-    if let Some(substeps) = refine {
-        full.set_substeps(substeps).unwrap();
-    }
     let mut pipeline = Pipeline::for_device(&file, rows, cols, fast.tick_period());
     for y in 0..rows {
         for x in 0..cols {
@@ -67,13 +65,38 @@ fn compare(
             gap.force_n = gap.force_n.max((a.contact_force_n[i] - b.contact_force_n[i]).abs());
         }
     }
-    eprintln!("GAP {gap:?}");
     gap
 }
 
 fn sphere_cap(x: usize, y: usize) -> f64 {
     let r2 = (x as f64 - 2.0).powi(2) + (y as f64 - 2.0).powi(2);
     0.008 + 0.02 * (1.0 - r2 / 9.0).max(0.0)
+}
+
+/// A hand (20 g fingertip, 1000 N/m pad) pushing with `force`, N.
+fn hand(force: Profile) -> Environment {
+    Environment::Hand {
+        force,
+        start: 0.0,
+        mass: 0.02,
+        stiffness: 1000.0,
+        damping: 1.5,
+        hand_damping: 1.0,
+        tip: 0.0,
+        tip_rate: 0.0,
+    }
+}
+
+/// A hand presses pin (2, 1) with 0.6 N for a second from tick 2500 and lifts off.
+fn pressing(k: usize, twin: &mut Twin) {
+    let pin = PinCoord { x: 2, y: 1 };
+    if k == 2500 {
+        let push = Profile::new(vec![0.0, 0.05, 1.0, 1.05], vec![0.0, 0.6, 0.6, -0.2]).unwrap();
+        twin.set_environment(pin, hand(push)).unwrap();
+    }
+    if k == 3700 {
+        twin.set_environment(pin, Environment::Free).unwrap();
+    }
 }
 
 #[test]
@@ -86,27 +109,20 @@ fn a_refresh_to_the_sphere_cap_stays_within_a_micrometre_of_the_full_integration
 fn a_press_on_a_displayed_shape_stays_within_a_micrometre_and_a_millinewton() {
     // The cap is displayed (about 1.5 s), then a hand presses pin (2, 1) with 0.6 N for a
     // second and lifts off; the hot area opens its column and holds it.
-    let hand = |k: usize, twin: &mut Twin| {
-        let pin = PinCoord { x: 2, y: 1 };
-        if k == 2500 {
-            let env = Environment::Hand {
-                force: Profile::new(vec![0.0, 0.05, 1.0, 1.05], vec![0.0, 0.6, 0.6, -0.2]).unwrap(),
-                start: 0.0,
-                mass: 0.02,
-                stiffness: 1000.0,
-                damping: 1.5,
-                hand_damping: 1.0,
-                tip: 0.0,
-                tip_rate: 0.0,
-            };
-            twin.set_environment(pin, env).unwrap();
-        }
-        if k == 3700 {
-            twin.set_environment(pin, Environment::Free).unwrap();
-        }
-    };
-    let gap = compare(5000, sphere_cap, hand, None);
+    let gap = compare(5000, sphere_cap, pressing, None);
     assert!(gap.height_m < 1e-6 && gap.force_n < 1e-3, "{gap:?}");
+}
+
+/// The refresh and the press with 10 sub-steps on the driven pins instead of 20: prints the
+/// gaps (`cargo test --release -p clay-twin --test fidelity -- --ignored --nocapture`); they
+/// miss the 1 µm bound, which is why driven pins keep 20.
+#[test]
+#[ignore = "a measurement, not a check"]
+fn fewer_sub_steps_on_the_driven_pins_miss_the_bound() {
+    let refresh = compare(3000, sphere_cap, |_, _| {}, Some(10));
+    let pressed = compare(5000, sphere_cap, pressing, Some(10));
+    println!("10 sub-steps: refresh {refresh:?}, press {pressed:?}");
+    assert!(refresh.height_m > 1e-6 || pressed.height_m > 1e-6);
 }
 
 /// A 64×64 twin (advanced in parallel blocks) under a refresh-like drive: every column open in
@@ -118,17 +134,8 @@ fn drive_large(threads: usize) -> Vec<u64> {
         let (rows, cols) = (64, 64);
         let mut twin = Twin::new(&file, rows, cols, 9).unwrap();
         twin.reset_all(0.01);
-        let hand = Environment::Hand {
-            force: Profile::constant(0.4),
-            start: 0.0,
-            mass: 0.02,
-            stiffness: 1000.0,
-            damping: 1.5,
-            hand_damping: 1.0,
-            tip: 0.0,
-            tip_rate: 0.0,
-        };
-        twin.set_environment(PinCoord { x: 40, y: 20 }, hand).unwrap();
+        twin.set_environment(PinCoord { x: 40, y: 20 }, hand(Profile::constant(0.4)))
+            .unwrap();
         let mut commands = Commands::safe(rows, cols);
         for k in 0..300 {
             for (c, open) in commands.column_open.iter_mut().enumerate() {
