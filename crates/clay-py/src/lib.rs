@@ -1379,16 +1379,7 @@ impl PyEmulator {
         let emulator = guard
             .as_ref()
             .ok_or_else(|| PyRuntimeError::new_err("the emulator is stopped"))?;
-        let hand = Environment::Hand {
-            force,
-            start: 0.0,
-            mass: 0.02,
-            stiffness: 1000.0,
-            damping: 1.5,
-            hand_damping: 1.0,
-            tip: 0.0,
-            tip_rate: 0.0,
-        };
+        let hand = Environment::hand(force);
         emulator
             .environments()
             .send(PinCoord { x, y }, hand)

@@ -216,16 +216,8 @@ fn haptic_ticks_allocate_nothing() {
         sender
             .send(Command::Haptic(HapticCommand::SetMaterial { region, material }))
             .unwrap();
-        let press = |peak: f64| Environment::Hand {
-            force: Profile::new(vec![0.0, 0.3, 1.2, 1.5], vec![0.0, peak, peak, -0.5]).unwrap(),
-            start: 0.0,
-            mass: 0.02,
-            stiffness: 1000.0,
-            damping: 1.5,
-            hand_damping: 1.0,
-            tip: 0.0,
-            tip_rate: 0.0,
-        };
+        let press =
+            |peak: f64| Environment::hand(Profile::new(vec![0.0, 0.3, 1.2, 1.5], vec![0.0, peak, peak, -0.5]).unwrap());
         let mut hands = vec![
             (PinCoord { x: 1, y: 0 }, press(0.4)),
             (PinCoord { x: 1, y: 2 }, press(0.3)),

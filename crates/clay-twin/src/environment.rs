@@ -149,6 +149,22 @@ pub enum Environment {
 }
 
 impl Environment {
+    /// A hand pushing with `force` (N, down) through the standard fingertip: 20 g, a pad of
+    /// 1000 N/m and 1.5 N·s/m, the hand damped by 1 N·s/m (the Python API's `HAND_DEFAULTS`).
+    /// The fingertip starts at rest where the pin is when it is installed.
+    pub fn hand(force: Profile) -> Self {
+        Environment::Hand {
+            force,
+            start: 0.0,
+            mass: 0.02,
+            stiffness: 1000.0,
+            damping: 1.5,
+            hand_damping: 1.0,
+            tip: 0.0,
+            tip_rate: 0.0,
+        }
+    }
+
     /// Downward force on a pin at height `y` (m) moving at `v` (m/s) at device time `t` (s).
     #[inline]
     pub fn force(&self, y: f64, v: f64, t: f64) -> f64 {

@@ -535,6 +535,8 @@ impl Twin {
                 }
             }
         }
+        // Fork only for enough work: a handful of driven pins is quicker on one thread.
+        let driven_rows = self.isolated.iter().filter(|&&i| !i).count();
         // Borrowed out for the sub-steps (moves, no allocation), put back after.
         let members = std::mem::take(if full {
             &mut self.all_columns
@@ -551,10 +553,8 @@ impl Twin {
                 conductance: self.conductance,
                 members: &members,
             };
-            // Fork only for enough work: a handful of driven pins is quicker on one thread.
-            let driven = members.len() * self.isolated.iter().filter(|&&i| !i).count();
             let (block, scratch) = self.blocks();
-            let scratch = if driven >= PARALLEL_MIN_DRIVEN_PINS {
+            let scratch = if members.len() * driven_rows >= PARALLEL_MIN_DRIVEN_PINS {
                 scratch
             } else {
                 &mut scratch[..1]

@@ -73,26 +73,12 @@ fn sphere_cap(x: usize, y: usize) -> f64 {
     0.008 + 0.02 * (1.0 - r2 / 9.0).max(0.0)
 }
 
-/// A hand (20 g fingertip, 1000 N/m pad) pushing with `force`, N.
-fn hand(force: Profile) -> Environment {
-    Environment::Hand {
-        force,
-        start: 0.0,
-        mass: 0.02,
-        stiffness: 1000.0,
-        damping: 1.5,
-        hand_damping: 1.0,
-        tip: 0.0,
-        tip_rate: 0.0,
-    }
-}
-
 /// A hand presses pin (2, 1) with 0.6 N for a second from tick 2500 and lifts off.
 fn pressing(k: usize, twin: &mut Twin) {
     let pin = PinCoord { x: 2, y: 1 };
     if k == 2500 {
         let push = Profile::new(vec![0.0, 0.05, 1.0, 1.05], vec![0.0, 0.6, 0.6, -0.2]).unwrap();
-        twin.set_environment(pin, hand(push)).unwrap();
+        twin.set_environment(pin, Environment::hand(push)).unwrap();
     }
     if k == 3700 {
         twin.set_environment(pin, Environment::Free).unwrap();
@@ -134,7 +120,7 @@ fn drive_large(threads: usize) -> Vec<u64> {
         let (rows, cols) = (64, 64);
         let mut twin = Twin::new(&file, rows, cols, 9).unwrap();
         twin.reset_all(0.01);
-        twin.set_environment(PinCoord { x: 40, y: 20 }, hand(Profile::constant(0.4)))
+        twin.set_environment(PinCoord { x: 40, y: 20 }, Environment::hand(Profile::constant(0.4)))
             .unwrap();
         let mut commands = Commands::safe(rows, cols);
         for k in 0..300 {

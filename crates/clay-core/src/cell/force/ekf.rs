@@ -80,8 +80,9 @@ impl EkfModel {
     }
 
     /// The Jacobian of [`EkfModel::derivatives`] with respect to `[y, v, p1, F]` (rows: the
-    /// derivatives, columns: the states), on the same branch (resting on a stop or free).
-    fn jacobian(&self, s: &[f64; 4], a: f64, dir: f64, c1: f64) -> [[f64; 4]; 4] {
+    /// derivatives, columns: the states), on the same branch (resting on a stop or free);
+    /// `d` is the derivatives at `s`, already computed by the caller.
+    fn jacobian(&self, s: &[f64; 4], d: &[f64; 4], a: f64, dir: f64, c1: f64) -> [[f64; 4]; 4] {
         let m = &self.pin;
         let [y, v, p1, _] = *s;
         let resting = (y <= 0.0 && v <= 0.0) || (y >= m.stroke && v >= 0.0);
@@ -105,7 +106,6 @@ impl EkfModel {
             j[1][1] = (-m.viscous - m.coulomb / 5e-3 * (1.0 - t * t)) / m.mass;
         }
         // Pushed into a stop, the stop carries the pin: its acceleration stays 0.
-        let d = self.derivatives(s, a, dir, c1);
         if d[1] == 0.0 && ((y <= 0.0 && v <= 0.0) || (y >= m.stroke && v >= 0.0)) {
             j[1] = [0.0; 4];
         }
@@ -306,9 +306,9 @@ impl NonlinearKalman {
             let mid = [0, 1, 2, 3].map(|j| x[j] + 0.5 * h * k1[j]);
             let k2 = self.model.derivatives(&mid, a, dir, c1);
             // d(mid)/dx = I + h/2·J(x); d(next)/dx = I + h·J(mid)·d(mid)/dx.
-            let mut dmid = self.model.jacobian(&x, a, dir, c1);
+            let mut dmid = self.model.jacobian(&x, &k1, a, dir, c1);
             scale_add_identity(&mut dmid, 0.5 * h);
-            let mut step = matmul(&self.model.jacobian(&mid, a, dir, c1), &dmid);
+            let mut step = matmul(&self.model.jacobian(&mid, &k2, a, dir, c1), &dmid);
             scale_add_identity(&mut step, h);
             x = [0, 1, 2, 3].map(|j| x[j] + h * k2[j]);
             let clamped = x[0].clamp(0.0, self.model.pin.stroke);
