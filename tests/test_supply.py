@@ -98,3 +98,19 @@ def test_the_flow_valves_are_linear_above_their_dead_band():
         assert abs(s["zero_flow_duty"] - params["flow_valve_dead_band"]) < 0.05, s
         flows = np.array(s["flow_ml_s"])
         assert np.all(np.diff(flows) >= -1e-3), "flow never falls as the duty rises"
+
+
+def test_pulsing_the_large_vent_valve_hammers_at_the_valve_and_shakes_a_pin():
+    hammer = ch6.water_hammer(seconds=0.5)
+    shut, pulsed, bare, _ = (hammer[k] for k in ch6.HAMMER_CASES)
+    # The source pulsed against a shut vent: the line sits at the regulator (the thesis' finding).
+    assert shut["line_ptp_psi"] < 0.05 and shut["force_ptp_n"] < 0.01, shut
+    # The vent pulsed: its column overshoots the regulator when it shuts and falls far below
+    # it when it opens; without the pipe there is nothing above the regulator.
+    assert pulsed["valve_end_max_psi"] > pulsed["regulator_psi"] + 2.0, pulsed
+    assert pulsed["valve_end_min_psi"] < 0.5 * pulsed["regulator_psi"], pulsed
+    assert bare["valve_end_max_psi"] <= bare["regulator_psi"] + 0.05, bare
+    # A pin held up on the line feels the pulsing (Fig. 6.11).
+    assert pulsed["force_ptp_n"] > 0.05, pulsed
+    for case in hammer.values():
+        assert all(np.isfinite(case["trace"][k]).all() for k in ("line", "valve", "force"))

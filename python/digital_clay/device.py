@@ -54,6 +54,8 @@ class Truth:
     spool_opening: np.ndarray
     #: Supply-line pressure, Pa gauge.
     line_pressure_pa: float = float("nan")
+    #: Pressure at the large vent valve's end of its pipe, Pa gauge (its water hammer).
+    vent_valve_pressure_pa: float = float("nan")
 
 
 def _finite_number(name: str, value, low: float = -math.inf, high: float = math.inf) -> float:
@@ -599,7 +601,9 @@ class Device:
         """The twin's true state (not available on hardware)."""
         t = self._rt.truth()
         line = float(t.pop("line_pressure_pa"))
-        return Truth(**{k: v.reshape(self.rows, self.cols) for k, v in t.items()}, line_pressure_pa=line)
+        vent = float(t.pop("vent_valve_pressure_pa"))
+        return Truth(**{k: v.reshape(self.rows, self.cols) for k, v in t.items()},
+                     line_pressure_pa=line, vent_valve_pressure_pa=vent)
 
     def recording(self) -> Recording:
         """Every tick recorded so far (columns in SI units). Not while the wall-clock loop

@@ -132,6 +132,13 @@ pub struct SupplyLineParams {
     pub source_valve_discharge_coeff: f64,
     /// Time constant of a source-selection valve's stroke, s.
     pub source_valve_time_constant_s: f64,
+    /// Length of the pipe from the line to the large outlet (vent) valve, m; 0 puts the valve
+    /// on the line itself. The oil column in it is what hammers when that valve is pulsed.
+    pub vent_pipe_length_m: f64,
+    /// Inner diameter of that pipe, m.
+    pub vent_pipe_diameter_m: f64,
+    /// Dynamic viscosity of the oil, Pa·s (the pipe's laminar friction).
+    pub vent_pipe_oil_viscosity_pa_s: f64,
     /// Lowest line pressure that holds the pins up against the return, Pa gauge.
     pub holding_pressure_pa: f64,
     /// Line sensor output at zero pressure, V (least-squares fit of Appendix B).
@@ -638,6 +645,21 @@ impl DeviceFile {
             1e-5,
             0.5,
         )?;
+        c.range("supply_line.vent_pipe_length_m", sl.vent_pipe_length_m, 0.0, 10.0)?;
+        c.range("supply_line.vent_pipe_diameter_m", sl.vent_pipe_diameter_m, 1e-4, 0.05)?;
+        c.range(
+            "supply_line.vent_pipe_oil_viscosity_pa_s",
+            sl.vent_pipe_oil_viscosity_pa_s,
+            1e-4,
+            10.0,
+        )?;
+        let pipe_volume = sl.vent_pipe_length_m * std::f64::consts::PI * sl.vent_pipe_diameter_m.powi(2) / 4.0;
+        if pipe_volume >= 0.5 * sl.line_volume_m3 {
+            return Err(c.inconsistent(format!(
+                "the vent pipe ({pipe_volume:.3e} m³) must hold less than half of `supply_line.line_volume_m3` ({:.3e} m³), of which it is a part",
+                sl.line_volume_m3
+            )));
+        }
         c.range(
             "supply_line.holding_pressure_pa",
             sl.holding_pressure_pa,

@@ -338,6 +338,44 @@ pub struct SupplyLineModel {
     pub source_tau: f64,
     /// Laminar transition of the orifice law, Pa.
     pub laminar: f64,
+    /// The pipe to the large outlet (vent) valve, if the valve is not on the line itself.
+    pub vent_pipe: Option<VentPipe>,
+}
+
+/// The pipe from the line to the large outlet (vent) valve, lumped: the inertance and the
+/// laminar friction of its oil column, and the compliance of its oil at the valve's end. Its
+/// oil is part of the line's volume. Closing the valve on a moving column raises the valve-end
+/// pressure (the water hammer); opening it drops the pressure as the column accelerates.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VentPipe {
+    /// `ρ·ℓ/A`, Pa·s²/m³.
+    pub inertance: f64,
+    /// Hagen–Poiseuille `128·μ·ℓ/(π·d⁴)`, Pa·s/m³.
+    pub resistance: f64,
+    /// `V_pipe/β` of the line, m³/Pa.
+    pub capacitance: f64,
+}
+
+impl VentPipe {
+    /// The pipe of a device file's line (None when its length is 0).
+    pub fn from_file(file: &DeviceFile) -> Option<Self> {
+        let sl = &file.supply_line;
+        let (length, d) = (sl.vent_pipe_length_m, sl.vent_pipe_diameter_m);
+        if length <= 0.0 {
+            return None;
+        }
+        let area = std::f64::consts::PI * d * d / 4.0;
+        Some(Self {
+            inertance: file.fluid.density_kg_per_m3 * length / area,
+            resistance: 128.0 * sl.vent_pipe_oil_viscosity_pa_s * length / (std::f64::consts::PI * d.powi(4)),
+            capacitance: area * length / sl.line_bulk_modulus_pa,
+        })
+    }
+
+    /// Undamped natural frequency of the oil column against its own compliance, rad/s.
+    pub fn natural_frequency(&self) -> f64 {
+        1.0 / (self.inertance * self.capacitance).sqrt()
+    }
 }
 
 impl SupplyLineModel {
@@ -360,10 +398,12 @@ impl SupplyLineModel {
             overlap: sl.micro_valve_spool_overlap,
             source_tau: sl.source_valve_time_constant_s,
             laminar: file.valve.laminar_transition_pa,
+            vent_pipe: VentPipe::from_file(file),
         }
     }
 
-    /// Compliance of the line at gauge pressure `p`, m³/Pa: the oil's plus the damper's air,
+    /// Compliance of the line at gauge pressure `p`, m³/Pa (the vent pipe's oil included):
+    /// the oil's plus the damper's air,
     /// `V_air / (n·p_abs)` with `V_air = V0·(p_atm/p_abs)^(1/n)`.
     pub fn capacitance(&self, p: f64) -> f64 {
         let absolute = (p + self.atmosphere).max(0.05 * self.atmosphere);

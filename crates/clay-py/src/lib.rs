@@ -979,6 +979,7 @@ impl DeviceRuntime {
         d.set_item("contact_force_n", PyArray1::from_vec(py, t.contact_force_n))?;
         d.set_item("spool_opening", PyArray1::from_vec(py, t.spool_opening))?;
         d.set_item("line_pressure_pa", t.line_pressure_pa)?;
+        d.set_item("vent_valve_pressure_pa", t.vent_valve_pressure_pa)?;
         Ok(d)
     }
 

@@ -8,7 +8,7 @@ use clay_core::{Commands, Sensors};
 use clay_twin::Truth;
 
 /// Per-tick columns, in this order.
-pub const TICK_COLUMNS: [&str; 14] = [
+pub const TICK_COLUMNS: [&str; 15] = [
     "time_s",
     "line_pressure_pa",
     "period_s",
@@ -23,6 +23,7 @@ pub const TICK_COLUMNS: [&str; 14] = [
     "supply_outlet_duty",
     "supply_source_open",
     "supply_lost",
+    "true_vent_valve_pressure_pa",
 ];
 /// Per-pin columns (one value per pin per tick), in this order. The true states are NaN on
 /// hardware.
@@ -189,6 +190,7 @@ impl Recorder {
             commands.supply_outlet_duty,
             if commands.supply_source_open { 1.0 } else { 0.0 },
             if signals.supply_lost { 1.0 } else { 0.0 },
+            truth.map_or(f64::NAN, |t| t.vent_valve_pressure_pa),
         ];
         for (c, v) in self.tick.iter_mut().zip(values) {
             c.push(v);

@@ -107,6 +107,9 @@ pub struct Truth {
     pub spool_opening: Vec<f64>,
     /// Supply-line pressure, Pa gauge.
     pub line_pressure_pa: f64,
+    /// Pressure at the large outlet (vent) valve's end of its pipe, Pa gauge: the line's
+    /// while the pipe's oil column rests; its water hammer while the valve is pulsed.
+    pub vent_valve_pressure_pa: f64,
 }
 
 /// The twin of a device: `rows × cols` pins with their valves, sensors and environments.
@@ -198,6 +201,7 @@ impl Twin {
                 contact_force_n: vec![0.0; n],
                 spool_opening: vec![0.0; n],
                 line_pressure_pa: file.supply.supply_pressure_pa,
+                vent_valve_pressure_pa: file.supply.supply_pressure_pa,
             },
             valves: (0..rows).map(|r| PwmValve::new(&models[r * cols])).collect(),
             magnitude: vec![0.0; rows],
@@ -596,6 +600,7 @@ impl Twin {
             }
         }
         self.truth.line_pressure_pa = self.supply.pressure();
+        self.truth.vent_valve_pressure_pa = self.supply.valve_end_pressure();
         self.time = t1;
         self.ticks += 1;
     }

@@ -15,6 +15,13 @@
 //! * the **rows' draw**: every row valve open to the supply takes its flow from this line, so a
 //!   refresh that lifts many pins at once pulls the pressure down for every row.
 //!
+//! * the **vent pipe**: the large outlet valve at the end of a pipe whose oil column has
+//!   inertance (the thesis' water hammer, Fig. 6.9–6.11). While that valve is shut and the
+//!   column at rest the pipe's oil is simply part of the line's compliance; once the valve
+//!   moves, the column's flow and the valve-end pressure are two more states, integrated on
+//!   5 µs steps (the valve end, with its small compliance, is stiff next to the 50 µs
+//!   sub-step).
+//!
 //! The continuity equation `C(p)·dp/dt = q_in + q_source − q_out − q_vent − q_rows` is
 //! integrated with RK4 between the flow valves' switching events, like the rows. Within each
 //! 50 µs sub-step the rows are integrated first at the line pressure of the sub-step's start
@@ -24,7 +31,7 @@
 
 use crate::valve::{PwmValve, EVENT_EPS};
 use clay_core::params::DeviceFile;
-use clay_core::physics::{orifice, SupplyLineModel};
+use clay_core::physics::{orifice, SupplyLineModel, VentPipe};
 use clay_core::Commands;
 
 /// The supply line's state.
@@ -47,7 +54,19 @@ pub struct Supply {
     /// Volumes passed by the inlet and the outlet flow valves since the start, m³.
     inlet_volume: f64,
     outlet_volume: f64,
+    /// The vent pipe's column: moving (its states integrated) or at rest with the line.
+    pipe_moving: bool,
+    /// Flow along the vent pipe, line to valve, m³/s.
+    pipe_flow: f64,
+    /// Pressure at the vent valve's end of the pipe, Pa gauge.
+    valve_end_pressure: f64,
 }
+
+/// Longest step of the line while the vent pipe's column moves, s.
+const PIPE_STEP_S: f64 = 5e-6;
+/// The column is at rest again below this flow (m³/s) and pressure difference (Pa).
+const PIPE_REST_FLOW: f64 = 1e-10;
+const PIPE_REST_PA: f64 = 1.0;
 
 impl Supply {
     /// The line of a device file, charged to the regulator's pressure with the source valve
@@ -79,6 +98,19 @@ impl Supply {
             vent_target: 0.0,
             inlet_volume: 0.0,
             outlet_volume: 0.0,
+            pipe_moving: false,
+            pipe_flow: 0.0,
+            valve_end_pressure: 0.0,
+        }
+    }
+
+    /// Pressure at the vent valve's end of its pipe, Pa gauge (the line's, while the column
+    /// rests).
+    pub fn valve_end_pressure(&self) -> f64 {
+        if self.pipe_moving {
+            self.valve_end_pressure
+        } else {
+            self.pressure
         }
     }
 
@@ -108,20 +140,27 @@ impl Supply {
     /// valves stay as they are.
     pub fn reset(&mut self, p: f64, time: f64) {
         self.pressure = p;
+        self.pipe_moving = false;
+        self.pipe_flow = 0.0;
         self.inlet.reset(time);
         self.outlet.reset(time);
     }
 
     /// Net flow into the line at pressure `p` with flow-valve lifts `inlet_lift`,
-    /// `outlet_lift` and source/vent valve lifts `source`, `vent`, m³/s, less the rows' draw.
-    fn net_flow(&self, p: f64, inlet_lift: f64, outlet_lift: f64, source: f64, vent: f64, rows: f64) -> f64 {
+    /// `outlet_lift` and source valve lift `source`, m³/s, less the rows' draw and `vented`,
+    /// what leaves towards the vent valve.
+    fn net_flow(&self, p: f64, inlet_lift: f64, outlet_lift: f64, source: f64, vented: f64, rows: f64) -> f64 {
         let m = &self.model;
         let pump = self.pump_pressure();
         let q_in = m.inlet_flow(pump, p, m.open_fraction(inlet_lift));
         let q_out = m.outlet_flow(p, m.open_fraction(outlet_lift));
         let q_source = m.k_source * source * orifice(pump - p, m.laminar);
-        let q_vent = m.k_source * vent * orifice(p - m.vent, m.laminar);
-        q_in + q_source - q_out - q_vent - rows
+        q_in + q_source - q_out - vented - rows
+    }
+
+    /// Flow through the vent valve at lift `vent` with `p` Pa on its line side, m³/s.
+    fn vent_flow(&self, p: f64, vent: f64) -> f64 {
+        self.model.k_source * vent * orifice(p - self.model.vent, self.model.laminar)
     }
 
     /// Take a tick's commands at its start `t0` (flow valves' duties, source and vent valves).
@@ -168,25 +207,74 @@ impl Supply {
         }
     }
 
-    /// One RK4 step of the line pressure from `ta` to `tb` (no valve event in between; the
-    /// spools and the source valves move in closed form).
+    /// Advance the line from `ta` to `tb` (no valve event in between; the spools and the
+    /// source valves move in closed form): one RK4 step while the vent pipe's column rests,
+    /// else RK4 steps of at most [`PIPE_STEP_S`] on the line, the column and the valve end.
     fn integrate(&mut self, ta: f64, tb: f64, source_target: f64, vent_target: f64, row_flow: f64) {
-        let h = tb - ta;
+        let pipe = self.model.vent_pipe;
+        if pipe.is_some() && !self.pipe_moving && (vent_target > 0.0 || self.vent_lift > 0.0) {
+            self.pipe_moving = true;
+            self.pipe_flow = 0.0;
+            self.valve_end_pressure = self.pressure;
+        }
+        let steps = match pipe {
+            Some(_) if self.pipe_moving => ((tb - ta) / PIPE_STEP_S).ceil().max(1.0) as usize,
+            _ => 1,
+        };
+        let h = (tb - ta) / steps as f64;
+        for _ in 0..steps {
+            self.rk4_step(h, source_target, vent_target, row_flow, pipe);
+        }
+        if let Some(pipe) = pipe {
+            let at_rest = vent_target == 0.0
+                && self.vent_lift < 1e-9
+                && self.pipe_flow.abs() < PIPE_REST_FLOW
+                && (self.valve_end_pressure - self.pressure).abs() < PIPE_REST_PA;
+            if self.pipe_moving && at_rest {
+                // The column joins the line: the two oil volumes share one pressure.
+                let line = self.model.capacitance(self.pressure) - pipe.capacitance;
+                self.pressure =
+                    (line * self.pressure + pipe.capacitance * self.valve_end_pressure) / (line + pipe.capacitance);
+                self.pipe_moving = false;
+                self.pipe_flow = 0.0;
+                self.vent_lift = 0.0;
+            }
+        }
+    }
+
+    /// One RK4 step of `h` s.
+    fn rk4_step(&mut self, h: f64, source_target: f64, vent_target: f64, row_flow: f64, pipe: Option<VentPipe>) {
         let tau = self.model.source_tau;
         let (s0, v0) = (self.source_lift, self.vent_lift);
         let first_order = |x0: f64, target: f64, dt: f64| target + (x0 - target) * (-dt / tau).exp();
-        let rate = |p: f64, dt: f64| {
-            let q = self.net_flow(
+        let moving = pipe.filter(|_| self.pipe_moving);
+        // Rates of (line pressure, column flow, valve-end pressure).
+        let rate = |x: [f64; 3], dt: f64| -> [f64; 3] {
+            let (p, q, pv) = (x[0], x[1], x[2]);
+            let vent = first_order(v0, vent_target, dt);
+            let (vented, line_c) = match moving {
+                Some(pipe) => (q, self.model.capacitance(p) - pipe.capacitance),
+                None => (self.vent_flow(p, vent), self.model.capacitance(p)),
+            };
+            let q_net = self.net_flow(
                 p,
                 self.inlet.lift_after(dt),
                 self.outlet.lift_after(dt),
                 first_order(s0, source_target, dt),
-                first_order(v0, vent_target, dt),
+                vented,
                 row_flow,
             );
-            q / self.model.capacitance(p)
+            match moving {
+                Some(pipe) => [
+                    q_net / line_c,
+                    (p - pv - pipe.resistance * q) / pipe.inertance,
+                    (q - self.vent_flow(pv, vent)) / pipe.capacitance,
+                ],
+                None => [q_net / line_c, 0.0, 0.0],
+            }
         };
-        let p = self.pressure;
+        let axpy = |x: [f64; 3], a: f64, k: [f64; 3]| [x[0] + a * k[0], x[1] + a * k[1], x[2] + a * k[2]];
+        let x = [self.pressure, self.pipe_flow, self.valve_end_pressure];
         let pump = self.pump_pressure();
         let m = &self.model;
         let flows = |p: f64, dt: f64| {
@@ -195,13 +283,19 @@ impl Supply {
                 m.outlet_flow(p, m.open_fraction(self.outlet.lift_after(dt))),
             )
         };
-        let (in0, out0) = flows(p, 0.0);
-        let k1 = rate(p, 0.0);
-        let k2 = rate(p + 0.5 * h * k1, 0.5 * h);
-        let k3 = rate(p + 0.5 * h * k2, 0.5 * h);
-        let k4 = rate(p + h * k3, h);
+        let (in0, out0) = flows(x[0], 0.0);
+        let k1 = rate(x, 0.0);
+        let k2 = rate(axpy(x, 0.5 * h, k1), 0.5 * h);
+        let k3 = rate(axpy(x, 0.5 * h, k2), 0.5 * h);
+        let k4 = rate(axpy(x, h, k3), h);
+        let next = |i: usize| x[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
         // The line cannot be pulled below the oil's vapour pressure (it cavitates first).
-        self.pressure = (p + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)).max(-0.9 * self.model.atmosphere);
+        let floor = -0.9 * self.model.atmosphere;
+        self.pressure = next(0).max(floor);
+        if moving.is_some() {
+            self.pipe_flow = next(1);
+            self.valve_end_pressure = next(2).max(floor);
+        }
         // The flow meters of the bench tests (trapezoid over the step).
         let (in1, out1) = flows(self.pressure, h);
         self.inlet_volume += 0.5 * h * (in0 + in1);
@@ -210,5 +304,149 @@ impl Supply {
         self.outlet.lift = self.outlet.lift_after(h);
         self.source_lift = first_order(s0, source_target, h);
         self.vent_lift = first_order(v0, vent_target, h);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const PSI: f64 = 6894.757293168361;
+
+    /// Run `supply` for `ticks` 1 ms ticks of 50 µs sub-steps, with `commands(tick)`, calling
+    /// `watch` after every sub-step.
+    fn drive(
+        supply: &mut Supply,
+        ticks: usize,
+        commands: impl Fn(usize) -> Commands,
+        mut watch: impl FnMut(usize, &Supply),
+    ) {
+        let h = 5e-5;
+        for tick in 0..ticks {
+            let t0 = tick as f64 * 1e-3;
+            supply.command(&commands(tick), t0);
+            for k in 0..20 {
+                supply.advance(t0 + k as f64 * h, t0 + (k + 1) as f64 * h, 0.0);
+                watch(tick, supply);
+            }
+        }
+    }
+
+    fn large_valves(source: bool, vent: bool) -> Commands {
+        let mut c = Commands::safe(1, 1);
+        c.supply_source_open = source;
+        c.supply_vent_open = vent;
+        c
+    }
+
+    #[test]
+    fn with_the_vent_shut_the_pipe_is_part_of_the_line() {
+        // The flow valves pulsing, the vent never opened: the pipe's column never moves and the
+        // line is what it is without a pipe, to the bit.
+        let with_pipe = DeviceFile::gt_5x5();
+        let mut without = with_pipe.clone();
+        without.supply_line.vent_pipe_length_m = 0.0;
+        let pulsing = |_| {
+            let mut c = large_valves(false, false);
+            c.supply_inlet_duty = 0.6;
+            c.supply_outlet_duty = 0.4;
+            c
+        };
+        let (mut a, mut b) = (Supply::new(&with_pipe), Supply::new(&without));
+        drive(&mut a, 300, pulsing, |_, _| {});
+        drive(&mut b, 300, pulsing, |_, _| {});
+        assert!(!a.pipe_moving);
+        assert_eq!(a.pressure(), b.pressure());
+        assert_eq!(a.valve_end_pressure(), a.pressure());
+    }
+
+    #[test]
+    fn an_open_vent_settles_to_the_series_orifice_and_pipe_friction() {
+        // Source and vent open together: the line settles where the source's flow equals the
+        // vent's, the pipe losing R·q on the way (solved here by bisection, independently of
+        // the integrator).
+        let file = DeviceFile::gt_5x5();
+        let mut s = Supply::new(&file);
+        drive(&mut s, 400, |_| large_valves(true, true), |_, _| {});
+        let m = SupplyLineModel::from_file(&file);
+        let pipe = m.vent_pipe.unwrap();
+        let vent_flow = |pv: f64| m.k_source * orifice(pv - m.vent, m.laminar);
+        // For a valve-end pressure pv the pipe needs p = pv + R·q(pv); find the pv at which the
+        // source delivers q(pv) at that p.
+        let mismatch = |pv: f64| {
+            let q = vent_flow(pv);
+            m.k_source * orifice(m.pump - (pv + pipe.resistance * q), m.laminar) - q
+        };
+        let (mut lo, mut hi) = (0.0, m.pump);
+        for _ in 0..200 {
+            let mid = 0.5 * (lo + hi);
+            if mismatch(mid) > 0.0 {
+                lo = mid
+            } else {
+                hi = mid
+            }
+        }
+        let pv = 0.5 * (lo + hi);
+        let p = pv + pipe.resistance * vent_flow(pv);
+        assert!(
+            (s.valve_end_pressure() - pv).abs() < 1.0,
+            "{} vs {pv}",
+            s.valve_end_pressure()
+        );
+        assert!((s.pressure() - p).abs() < 1.0, "{} vs {p}", s.pressure());
+        assert!((s.pipe_flow - vent_flow(pv)).abs() < 1e-4 * vent_flow(pv));
+    }
+
+    #[test]
+    fn shutting_the_vent_on_a_moving_column_hammers_within_its_energy() {
+        // The line held by the open source, the vent pulsed at 20 Hz (30 %), no damper: each
+        // time the vent shuts, the column's flow piles up at the valve and its pressure
+        // overshoots the regulator's. The overshoot is bounded by the column's kinetic
+        // energy turned into the valve end's compression, Δp ≤ q·√(L/C).
+        let mut file = DeviceFile::gt_5x5();
+        file.supply_line.damper_air_volume_m3 = 0.0;
+        let pipe = VentPipe::from_file(&file).unwrap();
+        let mut s = Supply::new(&file);
+        let (mut peak, mut low, mut line_peak, mut flow_max) = (f64::MIN, f64::MAX, f64::MIN, 0.0f64);
+        drive(
+            &mut s,
+            1000,
+            |tick| large_valves(true, tick % 50 < 15),
+            |tick, s| {
+                if tick >= 500 {
+                    peak = peak.max(s.valve_end_pressure());
+                    low = low.min(s.valve_end_pressure());
+                    line_peak = line_peak.max(s.pressure());
+                    flow_max = flow_max.max(s.pipe_flow.abs());
+                }
+                assert!(s.pressure().is_finite() && s.valve_end_pressure().is_finite());
+            },
+        );
+        let pump = s.pump_pressure();
+        let bound = flow_max * (pipe.inertance / pipe.capacitance).sqrt();
+        assert!(
+            peak > pump + 1.0 * PSI,
+            "the valve end overshoots the regulator: {:.2} psi",
+            peak / PSI
+        );
+        assert!(
+            peak < pump + bound,
+            "{:.2} psi over, bound {:.2}",
+            (peak - pump) / PSI,
+            bound / PSI
+        );
+        assert!(
+            line_peak < pump + 0.1 * PSI,
+            "the open source holds the line: {:.2} psi",
+            line_peak / PSI
+        );
+        assert!(
+            low < 0.5 * pump,
+            "opening the vent drops the valve end: {:.2} psi",
+            low / PSI
+        );
+        // The column comes to rest once the vent stays shut, and joins the line.
+        drive(&mut s, 400, |_| large_valves(true, false), |_, _| {});
+        assert!(!s.pipe_moving);
     }
 }

@@ -2,6 +2,9 @@
 
 * the flow–duty study of the flow valves (Fig. 6.6–6.8): flow against duty for the inlet and
   the outlet pairs, linear above a dead band;
+* the water hammer (Fig. 6.9–6.11): the large source and vent valves pulsed at 20 Hz as the
+  flow valves were first meant to be, the vent pipe's column hammering at the valve, the force
+  a pin pressed on a platform feels, against the micro-valve pairs at 100 Hz;
 * the pulse damper (Fig. 6.15–6.18): the line's ripple with both flow valves at 50 % duty,
   with and without the damper, before and after the 10-point running average;
 * both controllers side by side (Fig. 6.19–6.24): 15/18/21/23 psi steps (rise, settling,
@@ -147,6 +150,51 @@ def flow_duty(seed: int = 0) -> dict:
         out[side] = {"duty": duties.tolist(), "flow_ml_s": (flows * 1e6).tolist(), "dead_band": dead_band,
                      "saturation": saturation, "max_flow_ml_s": float(top * 1e6), "linear_r2": float(r2),
                      "zero_flow_duty": float(-intercept / slope)}
+    return out
+
+
+#: Cases of the water-hammer study: (what is pulsed, source duty, vent duty, flow-valve duties,
+#: twin overrides). Large valves at 20 Hz (Fig. 6.8's frequency), flow valves at their 100 Hz.
+HAMMER_CASES = {
+    "large valves: source pulsed, vent shut": (0.5, 0.0, None, {}),
+    "large valves: source open, vent pulsed": (1.0, 0.3, None, {}),
+    "the same, vent valve on the line (no pipe)": (1.0, 0.3, None, {"supply_line.vent_pipe_length_m": 0.0}),
+    "micro pairs: inlet 60 %, outlet 40 %": (0.0, 0.0, (0.6, 0.4), {}),
+}
+HAMMER_PWM_HZ = 20.0
+
+
+def water_hammer(seed: int = 0, seconds: float = 1.0) -> dict:
+    """Fig. 6.9–6.11 without the damper (it came later): the line pressure at the sensor, the
+    pressure at the vent valve's end of its pipe, and the force of a pin held up against a
+    platform 10 mm above its bottom with its row valve wide open to the line."""
+    out = {}
+    ticks = int(round(1e3 / HAMMER_PWM_HZ))
+    for name, (source, vent, flow, extra) in HAMMER_CASES.items():
+        dev = Device.simulated(rows=1, cols=1, seed=seed,
+                               twin_overrides={"supply_line.damper_air_volume_m3": 0.0, **extra})
+        dev.set_environment((0, 0), "stop", height=0.010)
+        dev.open_loop([1.0], [True])
+        dev.run(0.5)
+        dev.clear_recording()
+        if flow is not None:
+            dev.drive_supply(inlet=flow[0], outlet=flow[1])
+            dev.run(seconds)
+        else:
+            on_source, on_vent = round(source * ticks), round(vent * ticks)
+            for _ in range(int(round(seconds * HAMMER_PWM_HZ))):
+                for phase in range(ticks):
+                    dev.drive_supply(source=phase < on_source, vent=phase < on_vent)
+                    dev.run(dev.period_s)
+        rec = dev.recording()
+        line, valve, force = (rec["true_line_pressure_pa"], rec["true_vent_valve_pressure_pa"],
+                              rec["contact_force_n"][:, 0])
+        pump = dev.params["supply"]["supply_pressure_pa"]
+        out[name] = {"line_mean_psi": float(line.mean() / PSI), "line_ptp_psi": float(np.ptp(line) / PSI),
+                     "valve_end_max_psi": float(valve.max() / PSI), "valve_end_min_psi": float(valve.min() / PSI),
+                     "regulator_psi": float(pump / PSI),
+                     "force_mean_n": float(force.mean()), "force_ptp_n": float(np.ptp(force)),
+                     "trace": {"t": rec["time_s"] - rec["time_s"][0], "line": line, "valve": valve, "force": force}}
     return out
 
 
@@ -301,6 +349,52 @@ def _plot_ripple(folder, rip):
     return save_figure(fig, folder / "fig6_15_6_18_ripple.png")
 
 
+def _hammer_text(hammer) -> list[str]:
+    """What the water-hammer table shows, in words, with its numbers."""
+    shut, pulsed, bare, micro = (hammer[k] for k in HAMMER_CASES)
+    return [
+        "The large vent valve sits at the end of a pipe (`vent_pipe_*` in `[supply_line]`; its "
+        "sizes are assumed, the thesis gives none). Each time it shuts, the oil column running "
+        "towards it piles up at the valve: the pressure there overshoots the "
+        f"{pulsed['regulator_psi']:.0f} psi regulator by {pulsed['valve_end_max_psi'] - pulsed['regulator_psi']:.1f} psi; "
+        f"each time it opens, the valve end falls to {pulsed['valve_end_min_psi']:.1f} psi while the column is jerked "
+        "into motion. Pulsing the source valve with the vent shut moves nothing "
+        f"({shut['line_ptp_psi']:.2f} psi p-p), as the thesis found.",
+        "",
+        "What this lumped column does not reproduce: the spikes in the line's own pressure of "
+        "Fig. 6.9–6.10. Here the open source valve holds the line, and the line's sensor sees "
+        f"{pulsed['line_ptp_psi']:.1f} psi p-p, less than the {bare['line_ptp_psi']:.1f} psi of the same "
+        "valve without its pipe (the pipe's friction slows the venting). The thesis blames air "
+        "in the line for the violence of its spikes; the twin's line has none outside the "
+        "damper, and one inertance with one compliance gives the hammer's mechanism and its size "
+        "at the valve, not travelling waves. Nor does the swing a pin feels favour the micro "
+        f"pairs without the damper: {micro['force_ptp_n']:.2f} N p-p against {pulsed['force_ptp_n']:.2f} N, "
+        f"their 100 Hz ripple being the line's own ({micro['line_ptp_psi']:.1f} psi p-p). What the "
+        "micro pairs buy is what the sections below measure: a flow-duty line to invert, 100 Hz "
+        "PWM, no column at their valves, and with the damper a sub-psi line.",
+    ]
+
+
+def _plot_hammer(folder, hammer):
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    for name, h in hammer.items():
+        tr = h["trace"]
+        (line,) = axes[0].plot(tr["t"], tr["line"] / PSI, lw=1.0, label=f"{name}: line")
+        if np.ptp(tr["valve"] - tr["line"]) > 0.01 * PSI:
+            axes[0].plot(tr["t"], tr["valve"] / PSI, lw=0.8, ls="--", color=line.get_color(),
+                         label=f"{name}: at the vent valve")
+        axes[1].plot(tr["t"], tr["force"], lw=1.0, color=line.get_color(), label=name)
+    axes[0].set_ylabel("pressure [psi]")
+    axes[0].set_title("Pulsing the large valves at 20 Hz against the micro pairs at 100 Hz (no damper)")
+    axes[0].legend(fontsize=7, loc="lower left")
+    axes[1].set_ylabel("pin force on the platform [N]")
+    axes[1].set_xlabel("time [s]")
+    axes[1].set_xlim(0, 0.2)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    return save_figure(fig, folder / "fig6_9_6_11_water_hammer.png")
+
+
 def _plot_refresh(folder, dist, setpoint_psi=18.0):
     fig, ax = plt.subplots(figsize=(7, 4))
     for name, d in dist.items():
@@ -322,8 +416,10 @@ def _fmt(x, digits=3):
 def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     """Run the chapter and write ``report.md``, its figures and ``metrics.json``."""
     folder = out_dir(out)
-    bar = progress(8, "ch6", show_progress)
+    bar = progress(9, "ch6", show_progress)
     study = flow_duty(seed)
+    bar.update(1)
+    hammer = water_hammer(seed)
     bar.update(1)
     rip = ripple(seed)
     bar.update(1)
@@ -345,7 +441,7 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     bar.close()
 
     figures = [_plot_flow_duty(folder, study), _plot_ripple(folder, rip), _plot_steps(folder, steps),
-               _plot_sines(folder, sines), _plot_refresh(folder, dist)]
+               _plot_sines(folder, sines), _plot_refresh(folder, dist), _plot_hammer(folder, hammer)]
     strip = lambda d: {k: v for k, v in d.items() if k != "trace"}  # noqa: E731
     nominal = {"step_15psi": strip(steps["default"][15.0]), "sine_1hz": strip(sines["default"][1.0]),
                "sine_4hz": strip(sines["default"][4.0])}
@@ -357,6 +453,7 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     }
     metrics = {
         "flow_duty": study,
+        "water_hammer": {k: strip(v) for k, v in hammer.items()},
         "ripple": {k: strip(v) for k, v in rip.items()},
         "steps": {c: {f"{psi:.0f}": strip(v) for psi, v in s.items()} for c, s in steps.items()},
         "sines": {c: {f"{hz:.0f}": strip(v) for hz, v in s.items()} for c, s in sines.items()},
@@ -393,6 +490,14 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
         "`[supply_control]`). The 10-point running average spans exactly one 100 Hz PWM period, "
         "so it removes the flow valves' ripple whatever the damper: the damper is there for the "
         "line the rows see, not for the sensor.", "",
+        "## The water hammer of the large valves (Fig. 6.9–6.11)", "",
+        f"![water hammer]({figures[5].name})", "",
+        markdown_table(["pulsed", "line mean [psi]", "line [psi p-p]", "at the vent valve [psi, min–max]",
+                        "pin force mean [N]", "pin force [N p-p]"],
+                       [[k, f"{v['line_mean_psi']:.1f}", f"{v['line_ptp_psi']:.2f}",
+                         f"{v['valve_end_min_psi']:.1f}–{v['valve_end_max_psi']:.1f}",
+                         f"{v['force_mean_n']:.2f}", f"{v['force_ptp_n']:.2f}"] for k, v in hammer.items()]), "",
+        *_hammer_text(hammer), "",
         "## The pulse damper and the running average (Fig. 6.15–6.18)", "",
         f"![ripple]({figures[1].name})", "",
         markdown_table(["line", "mean [psi]", "ripple true [psi p-p]", "measured [psi p-p]",
@@ -433,10 +538,6 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
         "## The pump lost", "",
         f"The line fell under the holding pressure {_fmt(loss['under_holding_after_s'] or float('inf'))} s after the "
         f"pump was lost; the supervisor reported it {_fmt(loss['reported_after_s'] or float('inf'))} s after.", "",
-        "## Not modelled", "",
-        "The water hammer of pulsing the large outlet valve (Fig. 6.9–6.11) needs the line's "
-        "inertance, which the lumped line does not have: the twin shows the micro valves' "
-        "ripple and the damper's effect on it, not the large valves' spikes.",
     ]
     (folder / "report.md").write_text("\n".join(lines) + "\n")
     return metrics
