@@ -79,6 +79,15 @@ def test_a_remote_supply_setpoint_in_pascals(remote):
     with pytest.raises(RemoteError) as refused:
         remote.set_supply_pressure(50.0 * PSI)
     assert refused.value.status == 400 and "[12.00, 25.00] psi" in refused.value.message
+    # A profile: held at 17 psi after a 0.2 s ramp.
+    remote.set_supply_pressure(([0.0, 0.2], [16.0 * PSI, 17.0 * PSI]))
+    deadline = time.monotonic() + 15
+    while remote.telemetry()["supply_target_pa"] != pytest.approx(17.0 * PSI, abs=10) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert remote.telemetry()["supply_target_pa"] == pytest.approx(17.0 * PSI, abs=10)
+    with pytest.raises(RemoteError) as refused:
+        remote.set_supply_pressure(([0.0, 0.2], [16.0 * PSI, 30.0 * PSI]))
+    assert refused.value.status == 400 and "profile_psi[1]" in refused.value.message
     remote.release_supply()
     deadline = time.monotonic() + 5
     while not np.isnan(remote.telemetry()["supply_target_pa"]) and time.monotonic() < deadline:

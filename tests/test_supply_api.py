@@ -94,7 +94,14 @@ RANGE = "[12.00, 25.00] psi"
     ({"psi": "18"}, ["psi", RANGE]),
     ({"psi": True}, ["psi", RANGE]),
     ({"psi": None}, ["psi", RANGE]),
-    ({"controller": "default"}, ["psi", "Field required", RANGE]),
+    ({"controller": "default"}, ["either psi", "neither", RANGE]),
+    ({"psi": 18, "times_s": [0, 1], "profile_psi": [15, 18]}, ["either psi", "both"]),
+    ({"times_s": [0, 1], "profile_psi": [15]}, ["as many times_s as profile_psi", "2 and 1"]),
+    ({"times_s": [0, 1], "profile_psi": [15, 30]}, ["profile_psi[1] = 30", RANGE]),
+    ({"times_s": [1, 0.5], "profile_psi": [15, 16]}, ["times_s[1] = 0.5", "non-decreasing"]),
+    ({"times_s": [-1], "profile_psi": [15]}, ["times_s[0] = -1", "from 0"]),
+    ('{"times_s": [0, NaN], "profile_psi": [15, 16]}', ["times_s[1] = nan"]),
+    ({"times_s": ["0"], "profile_psi": [15]}, ["times_s", RANGE]),
     ({"psi": 18, "controller": "pid"}, ["'pid'", "default, thesis"]),
     ({"psi": 18, "controller": 3}, ["controller", '"default" (if omitted) or "thesis"']),
     ({"psi": 18, "pa": 124000}, ["pa", RANGE]),
@@ -182,3 +189,16 @@ def test_telemetry_reports_a_lost_pump():
             assert not math.isnan(frame["supply_psi"])
     finally:
         svc.stop()
+
+
+def test_a_profile_is_followed_point_by_point_over_http(client):
+    # 14 → 20 psi over 1 s, then held: the telemetry's setpoint walks along the ramp.
+    r = put_supply(client, {"times_s": [0.0, 1.0], "profile_psi": [14.0, 20.0]})
+    assert r.status_code == 200, r.text
+    assert r.json()["result"] == {"points": 2, "duration_s": 1.0, "first_psi": 14.0, "last_psi": 20.0,
+                                  "controller": "default"}
+    mid = wait_for(lambda f: f["supply_target_psi"] is not None and 15.0 < f["supply_target_psi"] < 19.0, client)
+    assert 15.0 < mid["supply_target_psi"] < 19.0
+    end = wait_for(lambda f: f["supply_target_psi"] == 20.0 and abs(f["supply_psi"] - 20.0) < 0.5, client)
+    assert abs(end["supply_psi"] - 20.0) < 0.5, end
+    client.delete("/api/supply")

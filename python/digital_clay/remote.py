@@ -13,6 +13,7 @@ SI units here as in :class:`~digital_clay.Device` (m, N, Pa); the wire speaks mm
 from __future__ import annotations
 
 import json
+import numbers
 import tempfile
 import time
 import urllib.error
@@ -127,10 +128,16 @@ class RemoteDevice:
         """Lift the simulated fingertip (a force press lifts, then frees the pins)."""
         self._json("DELETE", "/api/finger")
 
-    def set_supply_pressure(self, pa: float, controller: str = "default") -> None:
-        """Regulate the supply line at ``pa`` (Pa gauge) with ``controller``
+    def set_supply_pressure(self, pa, controller: str = "default") -> None:
+        """Regulate the supply line at ``pa`` (Pa gauge), or along a profile ``(times_s, pa)``
+        from now, with ``controller``, as :meth:`Device.set_supply_pressure` does
         (``state()["supply"]`` lists the controllers and the range, in psi)."""
-        self._json("PUT", "/api/supply", {"psi": float(pa) / PSI, "controller": controller})
+        if isinstance(pa, numbers.Real) and not isinstance(pa, bool):
+            body = {"psi": float(pa) / PSI}
+        else:
+            times, values = pa
+            body = {"times_s": [float(t) for t in times], "profile_psi": [float(v) / PSI for v in values]}
+        self._json("PUT", "/api/supply", {**body, "controller": controller})
 
     def release_supply(self) -> None:
         """Stop regulating: the supply line goes back on its regulator."""

@@ -354,12 +354,12 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
         return service.supply_state()
 
     @app.put("/api/supply", response_model=Ack,
-             summary="Regulate the supply line's pressure at a setpoint (psi gauge) with a controller",
+             summary="Regulate the supply line's pressure at a setpoint or along a profile (psi gauge) with a controller",
              responses={400: {"description": "Malformed body, setpoint out of range or not finite, or unknown "
                                              "controller; the present setpoint stays"},
                         409: {"description": "The mode is off (the line stays on its regulator)"}})
     async def put_supply(body: p.SupplyBody):
-        return Ack(result=service.set_supply(body.psi, body.controller))
+        return Ack(result=service.set_supply(body.psi, body.controller, body.times_s, body.profile_psi))
 
     @app.delete("/api/supply", response_model=Ack, summary="Stop regulating: the supply line goes back on its regulator")
     async def delete_supply():
@@ -453,7 +453,8 @@ def _supply_usage(service: DeviceService) -> str:
     names = [f'"{c.name}"' for c in spec.controllers]
     names[0] += " (if omitted)"
     return (f'send {{"psi": a number in [{spec.min_psi:.2f}, {spec.max_psi:.2f}] psi (gauge), "controller": '
-            f'{" or ".join(names)}}}')
+            f'{" or ".join(names)}}}, or a profile: "times_s" (s from now, non-decreasing) with "profile_psi" '
+            '(one setpoint per time) instead of "psi"')
 
 
 def _haptic_usage(path_or_type: str) -> str | None:
@@ -578,7 +579,7 @@ async def _dispatch(command, service: DeviceService, subscription: dict) -> dict
     if isinstance(command, p.StopMessage):
         return service.stop_all()
     if isinstance(command, p.SupplyMessage):
-        return service.set_supply(command.psi, command.controller)
+        return service.set_supply(command.psi, command.controller, command.times_s, command.profile_psi)
     if isinstance(command, p.SupplyReleaseMessage):
         return service.release_supply()
     if isinstance(command, p.SubscribeMessage):

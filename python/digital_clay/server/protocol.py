@@ -45,6 +45,8 @@ MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 60.0
 #: Deepest fingertip travel of a depth press, mm, and the largest push of a force press, N.
 MAX_PRESS_DEPTH_MM = 20.0
 MAX_PRESS_FORCE_N = 3.0
+#: Points a supply-pressure profile may hold (the supply stage's capacity).
+SUPPLY_PROFILE_POINTS = 16384
 
 #: Faults of a device's log that telemetry carries (the newest; ``faults_total`` counts them all).
 LINK_FAULTS_SHOWN = 8
@@ -147,11 +149,17 @@ class PressBody(_Message):
 
 
 class SupplyBody(_Message):
-    """Regulate the supply line's pressure at a setpoint (see ``hello.supply`` or ``GET /api/supply``
-    for the controllers and the allowed range)."""
+    """Regulate the supply line's pressure at a setpoint, or along a profile of setpoints (see
+    ``hello.supply`` or ``GET /api/supply`` for the controllers and the allowed range)."""
 
-    psi: float = Field(..., strict=True, description="Setpoint, psi gauge, within the range the device allows "
-                                        "(hello.supply.min_psi–max_psi)")
+    psi: float | None = Field(None, strict=True, description="Setpoint, psi gauge, within the range the device "
+                                                             "allows (hello.supply.min_psi–max_psi)")
+    times_s: list[Annotated[float, Field(strict=True)]] | None = Field(
+        None, max_length=SUPPLY_PROFILE_POINTS,
+        description="Instead of psi, a profile: times from now, s, from 0 and non-decreasing (with profile_psi; "
+                    "linear between points, the last one held)")
+    profile_psi: list[Annotated[float, Field(strict=True)]] | None = Field(
+        None, max_length=SUPPLY_PROFILE_POINTS, description="The profile's setpoints, psi gauge, one per time")
     controller: str = Field("default", description="default: the line model inverted (fast, robust); "
                                                    "thesis: the thesis' feed-forward inlet + PI outlet law")
 
