@@ -100,17 +100,17 @@ def test_the_flow_valves_are_linear_above_their_dead_band():
         assert np.all(np.diff(flows) >= -1e-3), "flow never falls as the duty rises"
 
 
-def test_pulsing_the_large_vent_valve_hammers_at_the_valve_and_shakes_a_pin():
+def test_pulsing_the_large_valves_hammers_the_line_beyond_the_regulator_and_the_vent():
     hammer = ch6.water_hammer(seconds=0.5)
-    shut, pulsed, bare, _ = (hammer[k] for k in ch6.HAMMER_CASES)
+    shut, pulsed, bare, micro = (hammer[k] for k in ch6.HAMMER_CASES)
     # The source pulsed against a shut vent: the line sits at the regulator (the thesis' finding).
     assert shut["line_ptp_psi"] < 0.05 and shut["force_ptp_n"] < 0.01, shut
-    # The vent pulsed: its column overshoots the regulator when it shuts and falls far below
-    # it when it opens; without the pipe there is nothing above the regulator.
+    # Both at 50 %: the column pulls the line under the vent and piles up over the regulator at
+    # the valve; without the pipe the line stays between the two.
+    assert pulsed["line_min_psi"] < -1.0, pulsed
     assert pulsed["valve_end_max_psi"] > pulsed["regulator_psi"] + 2.0, pulsed
-    assert pulsed["valve_end_min_psi"] < 0.5 * pulsed["regulator_psi"], pulsed
-    assert bare["valve_end_max_psi"] <= bare["regulator_psi"] + 0.05, bare
-    # A pin held up on the line feels the pulsing (Fig. 6.11).
-    assert pulsed["force_ptp_n"] > 0.05, pulsed
+    assert bare["line_min_psi"] > -0.1 and bare["valve_end_max_psi"] <= bare["regulator_psi"] + 0.05, bare
+    # Section 6.1.4: 27 psi with the large valves, 11 with the micro pairs.
+    assert 24.0 < pulsed["line_ptp_psi"] < 32.0 and 9.0 < micro["line_ptp_psi"] < 13.0, (pulsed, micro)
     for case in hammer.values():
         assert all(np.isfinite(case["trace"][k]).all() for k in ("line", "valve", "force"))

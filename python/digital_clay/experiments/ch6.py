@@ -153,21 +153,24 @@ def flow_duty(seed: int = 0) -> dict:
     return out
 
 
-#: Cases of the water-hammer study: (what is pulsed, source duty, vent duty, flow-valve duties,
-#: twin overrides). Large valves at 20 Hz (Fig. 6.8's frequency), flow valves at their 100 Hz.
+#: Cases of the water-hammer study: (source duty, vent duty, flow-valve duties, twin
+#: overrides). The large valves at 20 Hz (Fig. 6.8's frequency), the source at the start of
+#: each period and the vent at its end; the flow valves at their 100 Hz. Section 6.1.4 gives
+#: the line's fluctuation at 50 % duty: 27 psi with the large valves, 11 psi with the pairs.
 HAMMER_CASES = {
     "large valves: source pulsed, vent shut": (0.5, 0.0, None, {}),
-    "large valves: source open, vent pulsed": (1.0, 0.3, None, {}),
-    "the same, vent valve on the line (no pipe)": (1.0, 0.3, None, {"supply_line.vent_pipe_length_m": 0.0}),
-    "micro pairs: inlet 60 %, outlet 40 %": (0.0, 0.0, (0.6, 0.4), {}),
+    "large valves: both at 50 %": (0.5, 0.5, None, {}),
+    "the same, vent valve on the line (no pipe)": (0.5, 0.5, None, {"supply_line.vent_pipe_length_m": 0.0}),
+    "micro pairs: both at 50 %": (0.0, 0.0, (0.5, 0.5), {}),
 }
 HAMMER_PWM_HZ = 20.0
 
 
-def water_hammer(seed: int = 0, seconds: float = 1.0) -> dict:
+def water_hammer(seed: int = 0, seconds: float = 1.0, settle_s: float = 0.5) -> dict:
     """Fig. 6.9–6.11 without the damper (it came later): the line pressure at the sensor, the
     pressure at the vent valve's end of its pipe, and the force of a pin held up against a
-    platform 10 mm above its bottom with its row valve wide open to the line."""
+    platform 10 mm above its bottom with its row valve wide open to the line, over ``seconds``
+    after ``settle_s`` of pulsing."""
     out = {}
     ticks = int(round(1e3 / HAMMER_PWM_HZ))
     for name, (source, vent, flow, extra) in HAMMER_CASES.items():
@@ -176,21 +179,26 @@ def water_hammer(seed: int = 0, seconds: float = 1.0) -> dict:
         dev.set_environment((0, 0), "stop", height=0.010)
         dev.open_loop([1.0], [True])
         dev.run(0.5)
-        dev.clear_recording()
         if flow is not None:
             dev.drive_supply(inlet=flow[0], outlet=flow[1])
+            dev.run(settle_s)
+            dev.clear_recording()
             dev.run(seconds)
         else:
             on_source, on_vent = round(source * ticks), round(vent * ticks)
-            for _ in range(int(round(seconds * HAMMER_PWM_HZ))):
+            periods = int(round(settle_s * HAMMER_PWM_HZ))
+            for k in range(periods + int(round(seconds * HAMMER_PWM_HZ))):
+                if k == periods:
+                    dev.clear_recording()
                 for phase in range(ticks):
-                    dev.drive_supply(source=phase < on_source, vent=phase < on_vent)
+                    dev.drive_supply(source=phase < on_source, vent=phase >= ticks - on_vent)
                     dev.run(dev.period_s)
         rec = dev.recording()
         line, valve, force = (rec["true_line_pressure_pa"], rec["true_vent_valve_pressure_pa"],
                               rec["contact_force_n"][:, 0])
         pump = dev.params["supply"]["supply_pressure_pa"]
         out[name] = {"line_mean_psi": float(line.mean() / PSI), "line_ptp_psi": float(np.ptp(line) / PSI),
+                     "line_min_psi": float(line.min() / PSI),
                      "valve_end_max_psi": float(valve.max() / PSI), "valve_end_min_psi": float(valve.min() / PSI),
                      "regulator_psi": float(pump / PSI),
                      "force_mean_n": float(force.mean()), "force_ptp_n": float(np.ptp(force)),
@@ -354,24 +362,28 @@ def _hammer_text(hammer) -> list[str]:
     shut, pulsed, bare, micro = (hammer[k] for k in HAMMER_CASES)
     return [
         "The large vent valve sits at the end of a pipe (`vent_pipe_*` in `[supply_line]`; its "
-        "sizes are assumed, the thesis gives none). Each time it shuts, the oil column running "
-        "towards it piles up at the valve: the pressure there overshoots the "
-        f"{pulsed['regulator_psi']:.0f} psi regulator by {pulsed['valve_end_max_psi'] - pulsed['regulator_psi']:.1f} psi; "
-        f"each time it opens, the valve end falls to {pulsed['valve_end_min_psi']:.1f} psi while the column is jerked "
-        "into motion. Pulsing the source valve with the vent shut moves nothing "
-        f"({shut['line_ptp_psi']:.2f} psi p-p), as the thesis found.",
+        "sizes are assumed, the thesis gives none). Each time it opens, the valve end falls to the "
+        "vent and the oil column is jerked into motion; it keeps running after the source shuts "
+        f"and pulls the line down to {pulsed['line_min_psi']:.1f} psi, below the vent's 0 (the "
+        "\"massive pressure drop\" of section 6.1.3). Each time the vent shuts, the column piles up "
+        f"at the valve: {pulsed['valve_end_max_psi'] - pulsed['regulator_psi']:.1f} psi over the "
+        f"{pulsed['regulator_psi']:.0f} psi regulator there. The line swings "
+        f"{pulsed['line_ptp_psi']:.1f} psi peak to peak against the thesis' 27 psi; the same valve on "
+        f"the line, without the column, could swing only between the vent and the regulator "
+        f"({bare['line_ptp_psi']:.1f} psi). The micro pairs at the same duties swing "
+        f"{micro['line_ptp_psi']:.1f} psi (the thesis: 11), and the damper (next section) takes that "
+        "down. Pulsing the source with the vent shut moves nothing "
+        f"({shut['line_ptp_psi']:.2f} psi), as the thesis found.",
         "",
-        "What this lumped column does not reproduce: the spikes in the line's own pressure of "
-        "Fig. 6.9–6.10. Here the open source valve holds the line, and the line's sensor sees "
-        f"{pulsed['line_ptp_psi']:.1f} psi p-p, less than the {bare['line_ptp_psi']:.1f} psi of the same "
-        "valve without its pipe (the pipe's friction slows the venting). The thesis blames air "
-        "in the line for the violence of its spikes; the twin's line has none outside the "
-        "damper, and one inertance with one compliance gives the hammer's mechanism and its size "
-        "at the valve, not travelling waves. Nor does the swing a pin feels favour the micro "
-        f"pairs without the damper: {micro['force_ptp_n']:.2f} N p-p against {pulsed['force_ptp_n']:.2f} N, "
-        f"their 100 Hz ripple being the line's own ({micro['line_ptp_psi']:.1f} psi p-p). What the "
-        "micro pairs buy is what the sections below measure: a flow-duty line to invert, 100 Hz "
-        "PWM, no column at their valves, and with the damper a sub-psi line.",
+        "The pin force (Fig. 6.11) is that of a pin held up against a platform 10 mm above its "
+        f"bottom with its row valve wide open: it swings {pulsed['force_ptp_n']:.2f} N peak to peak "
+        f"under the large valves and {micro['force_ptp_n']:.2f} N under the micro pairs. Where the "
+        "line falls under what holds the pin there, the pin leaves the platform and the force "
+        "drops to 0 (the valve without its pipe lets the line sit longer at the vent: "
+        f"{bare['force_ptp_n']:.2f} N), so the swing says how far the pin is let go, not how hard it "
+        "is hit. The lumped column (one inertance, one compliance, laminar friction) "
+        "gives the hammer's mechanism and size, not the pipe's travelling waves, nor the air the "
+        "thesis found in its line.",
     ]
 
 
