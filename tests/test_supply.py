@@ -24,18 +24,25 @@ def test_the_default_law_tracks_sines_within_ten_percent(hz):
 
 
 def test_the_thesis_law_has_the_character_of_its_figures():
-    # Fig. 6.20: rise ≈0.25 s; the low margin of 6.2: it hunts around the setpoint (its outlet at
-    # the flow valve's dead band) and does not hold ±2 % within 5 s, where ours settles for good.
+    # Fig. 6.20: rise ≈0.25 s, settled in ≈2 s (its integral wound up over the rise keeps the
+    # outlet shut until the overshoot unwinds it); the low margin of 6.2: on/off about the
+    # setpoint it hunts at the outlet's dead band and never holds ±2 %, where ours settles for
+    # good without switching either valve off.
     step = ch6.run_step("thesis", 15.0)
     assert 0.15 < step["rise_s"] < 0.35, step
+    assert 1.0 < step["settle_5pct_s"] < 3.0, step
     assert step["settle_s"] > 5.0 and step["limit_cycle_pa"] > 0.3 * PSI, step
     ours = ch6.run_step("default", 15.0)
-    assert ours["settle_s"] < 0.3 and ours["limit_cycle_pa"] < 0.2 * PSI, ours
+    assert ours["settle_s"] < 0.3 and ours["overshoot_pct"] < 5.0 and ours["limit_cycle_pa"] < 0.1 * PSI, ours
+    hold = ours["trace"]["t"] > 5.0
+    for valve in ("inlet", "outlet"):
+        assert np.all(ours["trace"][valve][hold] > 0.0), f"the {valve} never shuts while the line is held"
 
 
 def test_the_default_law_stays_within_twice_its_targets_with_the_line_30_percent_off(tmp_path):
-    rows = ch6.robustness()
-    assert len(rows) == 2 * len(ch6.SWEPT)
+    # One parameter at a time, and all of them off at once (every corner).
+    rows = ch6.robustness() + ch6.robustness_corners()
+    assert len(rows) == 2 * len(ch6.SWEPT) + 2 ** len(ch6.SWEPT)
     for r in rows:
         assert r["settle_s"] < 0.6 and r["overshoot_pct"] < 10.0, r
         assert r["sine_1hz_error_pct"] < 20.0 and r["sine_4hz_error_pct"] < 20.0, r

@@ -331,12 +331,21 @@ pub struct SupplyControlParams {
     /// Duty at which a flow valve's flow–duty line, extended from its linear part, reaches
     /// the valve's full flow (past 1 when the valve saturates abruptly near full duty).
     pub flow_valve_saturation: f64,
+    /// Highest duty on the linear part of a flow valve's line; past it the valve jumps to its
+    /// full flow (its off-time is shorter than the coil's drop-out), so a law asks for either.
+    pub flow_valve_linear_max_duty: f64,
     /// Closed-loop bandwidth of the model-based law, rad/s.
     pub model_bandwidth_rad_per_s: f64,
     /// Integral (disturbance) corner of the model-based law, rad/s.
     pub model_integral_rad_per_s: f64,
     /// Fraction of the valves' flow a setpoint step may ask for (the reference's ramp).
     pub model_step_flow_fraction: f64,
+    /// Flow kept through both flow valves at once, as a fraction of the smaller one's full
+    /// flow, so that neither valve shuts and reopens at its dead band while the line is held.
+    pub model_bias_flow_fraction: f64,
+    /// Time constant over which the reference eases into a setpoint that holds still, s (the
+    /// valves' and the sensor average's latency; 0: a plain ramp).
+    pub model_approach_time_s: f64,
     /// How long the line may stay under the holding pressure with the supply open before the
     /// supervisor reports the pump lost, s.
     pub pump_loss_after_s: f64,
@@ -883,6 +892,12 @@ impl DeviceFile {
             2.0,
         )?;
         c.range(
+            "supply_control.flow_valve_linear_max_duty",
+            sc.flow_valve_linear_max_duty,
+            sc.flow_valve_dead_band + 0.01,
+            1.0,
+        )?;
+        c.range(
             "supply_control.model_bandwidth_rad_per_s",
             sc.model_bandwidth_rad_per_s,
             0.1,
@@ -899,6 +914,18 @@ impl DeviceFile {
             sc.model_step_flow_fraction,
             0.05,
             1.0,
+        )?;
+        c.range(
+            "supply_control.model_approach_time_s",
+            sc.model_approach_time_s,
+            0.0,
+            1.0,
+        )?;
+        c.range(
+            "supply_control.model_bias_flow_fraction",
+            sc.model_bias_flow_fraction,
+            0.0,
+            0.5,
         )?;
         c.range(
             "supply_control.pump_loss_after_s",

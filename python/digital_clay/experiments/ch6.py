@@ -19,6 +19,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import matplotlib.pyplot as plt
 import numpy as np
 
@@ -42,7 +44,11 @@ SWEPT = {
 def _line(dev: Device, controller: str, setpoint, seconds: float, start_psi: float = 0.0) -> dict:
     """Regulate ``setpoint`` (Pa, or a profile) for ``seconds`` from a line at ``start_psi``."""
     dev.run(0.05)
+    # The line at the start pressure with every valve of the line shut, for long enough that
+    # the sensor's running average reads it too (a law starts its reference from there).
     dev.reset_supply(start_psi * PSI)
+    dev.drive_supply()
+    dev.run(0.05)
     dev.clear_recording()
     dev.set_supply_pressure(setpoint, controller=controller)
     dev.run(seconds)
@@ -230,28 +236,39 @@ def ripple(seed: int = 0) -> dict:
     return out
 
 
-def robustness(seed: int = 0) -> list[dict]:
-    """The model-based law with each line parameter ±30 % off in the twin only: 15 psi step
+def _off_model(seed: int, factors: dict[str, float]) -> dict:
+    """The model-based law with the twin's line parameters scaled by ``factors`` (a name of
+    :data:`SWEPT` to its factor) while the controller keeps the device file's: a 15 psi step
     and 1 Hz / 4 Hz sines. With the pump 30 % down (17.5 psi) the 18 ± 3 psi sine is above
-    what the regulator can feed, so that case tracks 14.5 ± 2 psi instead."""
+    what the regulator can feed, so such cases track 14.5 ± 2 psi instead."""
     base = Device.simulated(rows=1, cols=1).params
+    overrides = {}
+    for name, factor in factors.items():
+        for key in SWEPT[name]:
+            section, field = key.split(".")
+            overrides[key] = base[section][field] * factor
+    step = run_step("default", 15.0, seed, overrides, seconds=2.0)
+    sine = {"centre_psi": 14.5, "amplitude_psi": 2.0} if factors.get("pump pressure", 1.0) < 1 else {}
+    sines = {hz: run_sine("default", hz, seed, overrides, seconds=2.0, **sine) for hz in (1.0, 4.0)}
+    return {"sine": sine or {"centre_psi": SINE_CENTRE_PSI, "amplitude_psi": SINE_AMPLITUDE_PSI},
+            "settle_s": step["settle_s"], "overshoot_pct": step["overshoot_pct"], "rise_s": step["rise_s"],
+            "sine_1hz_error_pct": sines[1.0]["amplitude_error_pct"],
+            "sine_4hz_error_pct": sines[4.0]["amplitude_error_pct"],
+            "residual_4hz_psi": sines[4.0]["residual_rms_pa"] / PSI}
+
+
+def robustness(seed: int = 0) -> list[dict]:
+    """Each line parameter of :data:`SWEPT` ±30 % off in the twin only, one at a time."""
+    return [{"parameter": name, "factor": factor, **_off_model(seed, {name: factor})}
+            for name in SWEPT for factor in (0.7, 1.3)]
+
+
+def robustness_corners(seed: int = 0) -> list[dict]:
+    """Every line parameter of :data:`SWEPT` ±30 % off at once: all 2⁵ corners."""
     rows = []
-    for name, keys in SWEPT.items():
-        for factor in (0.7, 1.3):
-            overrides = {}
-            for key in keys:
-                section, field = key.split(".")
-                overrides[key] = base[section][field] * factor
-            step = run_step("default", 15.0, seed, overrides, seconds=2.0)
-            sine = {"centre_psi": 14.5, "amplitude_psi": 2.0} if name == "pump pressure" and factor < 1 else {}
-            sines = {hz: run_sine("default", hz, seed, overrides, seconds=2.0, **sine) for hz in (1.0, 4.0)}
-            rows.append({"parameter": name, "factor": factor, "sine": sine or {"centre_psi": SINE_CENTRE_PSI,
-                                                                                  "amplitude_psi": SINE_AMPLITUDE_PSI},
-                         "settle_s": step["settle_s"],
-                         "overshoot_pct": step["overshoot_pct"], "rise_s": step["rise_s"],
-                         "sine_1hz_error_pct": sines[1.0]["amplitude_error_pct"],
-                         "sine_4hz_error_pct": sines[4.0]["amplitude_error_pct"],
-                         "residual_4hz_psi": sines[4.0]["residual_rms_pa"] / PSI})
+    for corner in itertools.product((0.7, 1.3), repeat=len(SWEPT)):
+        factors = dict(zip(SWEPT, corner))
+        rows.append({"factors": factors, **_off_model(seed, factors)})
     return rows
 
 
@@ -379,9 +396,9 @@ def _hammer_text(hammer) -> list[str]:
         f"bottom with its row valve wide open: it swings {pulsed['force_ptp_n']:.2f} N peak to peak "
         f"under the large valves and {micro['force_ptp_n']:.2f} N under the micro pairs. Where the "
         "line falls under what holds the pin there, the pin leaves the platform and the force "
-        "drops to 0 (the valve without its pipe lets the line sit longer at the vent: "
-        f"{bare['force_ptp_n']:.2f} N), so the swing says how far the pin is let go, not how hard it "
-        "is hit. The lumped column (one inertance, one compliance, laminar friction) "
+        "drops to 0; when the line comes back the pin is thrown against the platform again (the "
+        f"{bare['force_ptp_n']:.2f} N spikes of the valve without its pipe, whose line comes back "
+        "sharper). The lumped column (one inertance, one compliance, laminar friction) "
         "gives the hammer's mechanism and size, not the pipe's travelling waves, nor the air the "
         "thesis found in its line.",
     ]
@@ -445,6 +462,7 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     raised = {**step_metrics(trace["t"], trace["p"], 15.0 * PSI), "trace": trace}
     bar.update(1)
     sweep = robustness(seed)
+    corners = robustness_corners(seed)
     bar.update(1)
     dist = refresh_disturbance(seed)
     bar.update(1)
@@ -457,12 +475,9 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     strip = lambda d: {k: v for k, v in d.items() if k != "trace"}  # noqa: E731
     nominal = {"step_15psi": strip(steps["default"][15.0]), "sine_1hz": strip(sines["default"][1.0]),
                "sine_4hz": strip(sines["default"][4.0])}
-    worst = {
-        "settle_s": max(r["settle_s"] for r in sweep),
-        "overshoot_pct": max(r["overshoot_pct"] for r in sweep),
-        "sine_1hz_error_pct": max(r["sine_1hz_error_pct"] for r in sweep),
-        "sine_4hz_error_pct": max(r["sine_4hz_error_pct"] for r in sweep),
-    }
+    judged = ("settle_s", "overshoot_pct", "sine_1hz_error_pct", "sine_4hz_error_pct")
+    worst = {k: max(r[k] for r in sweep) for k in judged}
+    worst_corners = {k: max(r[k] for r in corners) for k in judged}
     metrics = {
         "flow_duty": study,
         "water_hammer": {k: strip(v) for k, v in hammer.items()},
@@ -472,6 +487,8 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
         "thesis_raised_gains": strip(raised),
         "robustness": sweep,
         "robustness_worst": worst,
+        "robustness_corners": corners,
+        "robustness_corners_worst": worst_corners,
         "robustness_nominal": nominal,
         "refresh_disturbance": {k: strip(v) for k, v in dist.items()},
         "pump_loss": loss,
@@ -488,6 +505,12 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     sweep_rows = [[r["parameter"], f"{r['factor']:.1f}×", _fmt(r["rise_s"]), _fmt(r["settle_s"]),
                    f"{r['overshoot_pct']:.1f}", f"{r['sine_1hz_error_pct']:.1f}", f"{r['sine_4hz_error_pct']:.1f}"]
                   for r in sweep]
+    # The corners that come nearest each limit.
+    nearest = sorted({max(range(len(corners)), key=lambda i, k=k: corners[i][k]) for k in judged})
+    corner_rows = [[", ".join(f"{name} {f:.1f}×" for name, f in r["factors"].items()), _fmt(r["rise_s"]),
+                    _fmt(r["settle_s"]), f"{r['overshoot_pct']:.1f}", f"{r['sine_1hz_error_pct']:.1f}",
+                    f"{r['sine_4hz_error_pct']:.1f}"]
+                   for r in (corners[i] for i in nearest)]
     lines = [
         "# Thesis chapter 6 on the twin: the supply line and its pressure control", "",
         "Every number below is measured on the twin by `dclay reproduce ch6` (seed "
@@ -522,26 +545,40 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
                         "settling ±5 % [s]", "overshoot [%]", "swing at the end [psi p-p]"], step_rows), "",
         "Settling is judged on the PWM-period mean of the line (the valves' own 100 Hz ripple is "
         "not a response) over 10 s; the last column is what the mean still swings by in the last "
-        "second. The thesis' law rises as Fig. 6.20 does (≈0.25 s) and is within ±5 % before 1 s, "
-        "but then hunts instead of settling in ≈2 s as the figure does: its outlet duty sits at the "
-        "flow valve's dead band, opening and shutting it, and the swing (±2–3 %) keeps leaving the "
-        "±2 % band — the low stability margin its section 6.2 reports, shown here as a limit "
-        "cycle. Ours settles to ±2 % for good.", "",
-        f"The thesis' law with raised gains (K_ff 4.5, K_P ×3, Fig. 6.23): settling {_fmt(raised['settle_s'])} s, "
-        f"a swing of {raised['limit_cycle_pa'] / PSI:.2f} psi peak to peak at the end.", "",
+        "second. Every step starts from a vented line held with its valves shut (so that the "
+        "sensor's running average reads it too). The thesis' law rises as Fig. 6.20 does "
+        f"(≈0.25 s) and settles to ±5 % in {_fmt(steps['thesis'][15.0]['settle_5pct_s'])} s at 15 psi (the figure: "
+        "≈2–2.5 s). Its integral runs on every error, as eq. 6.13 writes it: it winds up while the "
+        "line rises, so the outlet stays shut past the setpoint until the overshoot has unwound "
+        "it. It never holds ±2 %: its outlet is on/off about the setpoint (eq. 6.14), and with "
+        "the flow valve's dead band that leaves a limit cycle of ±2–3 % — the low stability margin "
+        "its section 6.2 reports. Ours eases its reference into the setpoint (the valves and the "
+        "sensor's average answer ≈10 ms late), keeps a small bias flow through both valves so "
+        "that neither shuts and reopens at its dead band, and settles to ±2 % for good.", "",
+        "The thesis' law with raised gains (K_ff 4.5, K_P ×3, Fig. 6.23): "
+        + (f"settled to ±5 % in {_fmt(raised['settle_5pct_s'])} s" if raised["settle_5pct_s"] < 9.0
+           else "never settles to ±5 % in 10 s")
+        + f", a swing of {raised['limit_cycle_pa'] / PSI:.2f} psi peak to peak at the end.", "",
         "## Sines (Fig. 6.22, 6.24)", "",
         f"![sines]({figures[3].name})", "",
         markdown_table(["frequency [Hz]", "controller", "amplitude error [%]", "phase lag [deg]",
                         "what is not the sine, RMS [psi]"], sine_rows), "",
         "## Robustness: the twin's line ±30 % off the controller's model (ours)", "",
+        "One parameter at a time:", "",
         markdown_table(["parameter", "factor", "rise [s]", "settling [s]", "overshoot [%]", "1 Hz error [%]",
                         "4 Hz error [%]"], sweep_rows), "",
         "With the pump 30 % down (17.5 psi) the sines track 14.5 ± 2 psi: 18 ± 3 psi is above what "
         "that regulator can feed, whatever the controller.", "",
-        f"Worst case: settling {_fmt(worst['settle_s'])} s, overshoot {worst['overshoot_pct']:.1f} %, "
+        f"Worst case one at a time: settling {_fmt(worst['settle_s'])} s, overshoot {worst['overshoot_pct']:.1f} %, "
         f"sine amplitude error {worst['sine_1hz_error_pct']:.1f} % at 1 Hz and {worst['sine_4hz_error_pct']:.1f} % "
         f"at 4 Hz (nominal: {_fmt(nominal['step_15psi']['settle_s'])} s, {nominal['step_15psi']['overshoot_pct']:.1f} %, "
         f"{nominal['sine_1hz']['amplitude_error_pct']:.1f} %, {nominal['sine_4hz']['amplitude_error_pct']:.1f} %).", "",
+        f"All of them off at once, every one of the {len(corners)} corners: worst settling "
+        f"{_fmt(worst_corners['settle_s'])} s, overshoot {worst_corners['overshoot_pct']:.1f} %, sine amplitude error "
+        f"{worst_corners['sine_1hz_error_pct']:.1f} % at 1 Hz and {worst_corners['sine_4hz_error_pct']:.1f} % at 4 Hz "
+        "(`metrics.json` has them all). The corners that come nearest each limit:", "",
+        markdown_table(["corner", "rise [s]", "settling [s]", "overshoot [%]", "1 Hz error [%]", "4 Hz error [%]"],
+                       corner_rows), "",
         "## The rows' draw: a 5×5 refresh at 18 psi", "",
         f"![refresh disturbance]({figures[4].name})", "",
         markdown_table(["line", "largest deviation [psi]", "refresh to ±0.5 mm [s]", "largest pin error [mm]"],

@@ -17,6 +17,8 @@ pub struct EstimateStage {
     observers: Vec<Box<dyn ForceObserver>>,
     selected: usize,
     reset_pending: bool,
+    /// Sensor time of the last update, s (NaN before the first).
+    last_time_s: f64,
     velocity_channels: Vec<ChannelHandle>,
     /// Per observer: its force estimate (N) and validity flag (1/0) channels.
     force_channels: Vec<(ChannelHandle, ChannelHandle)>,
@@ -49,6 +51,7 @@ impl EstimateStage {
             observers,
             selected: 0,
             reset_pending: true,
+            last_time_s: f64::NAN,
             velocity_channels,
             force_channels,
         }
@@ -154,10 +157,13 @@ impl Stage for EstimateStage {
         signals
             .velocity
             .copy_from_slice(self.estimators[self.selected].velocity());
+        let elapsed = tick.sensors.time_s - self.last_time_s;
+        self.last_time_s = tick.sensors.time_s;
         for o in &mut self.observers {
             if signals.line_pressure_pa.is_finite() {
                 o.set_supply_pressure(signals.line_pressure_pa);
             }
+            o.set_elapsed(if elapsed > 0.0 { elapsed } else { f64::NAN });
             o.update(heights, &signals.velocity, &signals.applied_duty, &signals.connected);
         }
         // The linear observers model a pin connected to its row valve: their estimates of a

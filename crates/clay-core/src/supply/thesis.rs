@@ -1,6 +1,8 @@
 //! The thesis' supply-pressure law (eq. 6.12–6.15): the inlet duty is proportional to the
 //! setpoint; while the line is at or above the setpoint the outlet duty is a PI law on the
 //! error, never more than the inlet's; below it the outlet is shut and the line builds up.
+//! Read literally: the integral runs on every error, and the outlet is on/off about the
+//! setpoint, which around the outlet valve's dead band leaves a small limit cycle.
 
 use super::{FlowDuties, LawInput};
 use crate::params::DeviceFile;
@@ -41,10 +43,12 @@ impl ThesisLaw {
         let feedforward = (self.kff * input.target / PSI).clamp(0.0, 1.0);
         // Error = desired − pressure, in the unit the gains were tuned in; summed per tick.
         let error = (input.target - input.measured) / self.unit;
-        // The integral sums every tick's error but never goes positive: what the line spends
-        // under the setpoint winds the outlet's integral back down, never past shut (the
-        // thesis' law opens the outlet only above the setpoint, eq. 6.13-6.14).
-        self.integral = (self.integral + error).min(0.0);
+        // The integral is eq. 6.13's ∫Error dt over every tick, below the setpoint too: it
+        // winds up while the line rises, keeps the outlet shut past the setpoint until the
+        // overshoot has unwound it — the slow settling of Fig. 6.20 — and then balances the
+        // inlet. Bounded only where it alone would ask more than a full duty.
+        let bound = 1.0 / self.ki.max(1e-30);
+        self.integral = (self.integral + error).clamp(-bound, bound);
         let feedback = if error <= 0.0 {
             (-(self.kp * error + self.ki * self.integral)).clamp(0.0, feedforward)
         } else {

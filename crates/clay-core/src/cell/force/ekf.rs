@@ -154,6 +154,8 @@ pub struct NonlinearKalman {
     model: EkfModel,
     lines: Vec<DutyLine>,
     dt: f64,
+    /// Time the next prediction spans, s: `dt` unless the sensors' clock says otherwise.
+    elapsed: f64,
     substeps: u32,
     q: [f64; 4],
     s: Vec<[f64; 4]>,
@@ -226,6 +228,10 @@ const SEALED_FORCE_NOISE_N: f64 = 0.002;
 /// uncertainty (±30 % of ≈2e-11 m³/s into the sealed compliance) adds in a tick.
 const CLOSED_PRESSURE_NOISE_PA: f64 = 50.0;
 
+/// Longest prediction the filter takes in one update, in loop periods (a wall-clock loop
+/// catches up at most three; a longer gap is a jump of the clock, predicted as this).
+const MAX_ELAPSED_PERIODS: f64 = 5.0;
+
 /// Process noise per step of [`NonlinearKalman`]: height (m), velocity (m/s), pressure (Pa),
 /// force (N).
 pub const EKF_PROCESS_NOISE: [f64; 4] = [1e-6, 2e-3, 300.0, 0.02];
@@ -239,6 +245,7 @@ impl NonlinearKalman {
             model,
             lines,
             dt,
+            elapsed: dt,
             substeps: 5,
             q,
             s: vec![[0.0; 4]; pins],
@@ -298,7 +305,7 @@ impl NonlinearKalman {
         } else {
             self.substeps
         };
-        let h = self.dt / substeps as f64;
+        let h = self.elapsed / substeps as f64;
         let mut x = *s;
         let mut tangent = identity();
         for _ in 0..substeps {
@@ -344,6 +351,8 @@ impl ForceObserver for NonlinearKalman {
         let m = &self.model.pin;
         let (c_open, c_sealed) = (m.c1_open, m.c1_sealed);
         let (rest, friction_band) = (m.rest_pressure(), m.coulomb / m.a1);
+        // The process noise is per period: a prediction over several takes as much more.
+        let periods = self.elapsed / self.dt;
         let at_rest_variances = [
             self.model.measurement_variance,
             1e-8,
@@ -398,19 +407,19 @@ impl ForceObserver for NonlinearKalman {
                 for c in 0..4 {
                     pp[r][c] = fp[r][0] * f[c][0] + fp[r][1] * f[c][1] + fp[r][2] * f[c][2] + fp[r][3] * f[c][3];
                 }
-                pp[r][r] += self.q[r];
+                pp[r][r] += self.q[r] * periods;
             }
             // With no flow in (valve closed or adapter sealed) the chamber's oil is known but
             // for the leak: the pressure follows the height through the compliance, and a
             // static push shows as a sink into it. Its process noise is the flow's; without
             // flow a random walk would let the pressure and the force drift together.
             if a == 0.0 || sealed {
-                pp[2][2] += CLOSED_PRESSURE_NOISE_PA * CLOSED_PRESSURE_NOISE_PA - self.q[2];
+                pp[2][2] += (CLOSED_PRESSURE_NOISE_PA * CLOSED_PRESSURE_NOISE_PA - self.q[2]) * periods;
             }
             // A sealed pin sees a push only through its sink, a count (0.25 mm) per ≈0.12 N:
             // the force walks slower there, or the sensor's dither would walk it too.
             if sealed {
-                pp[3][3] += SEALED_FORCE_NOISE_N * SEALED_FORCE_NOISE_N - self.q[3];
+                pp[3][3] += (SEALED_FORCE_NOISE_N * SEALED_FORCE_NOISE_N - self.q[3]) * periods;
             }
             let innovation = heights[i] - pred[0];
             let sv = pp[0][0] + self.model.measurement_variance;
@@ -473,6 +482,15 @@ impl ForceObserver for NonlinearKalman {
 
     fn set_supply_pressure(&mut self, pa: f64) {
         self.model.supply = pa;
+    }
+
+    fn set_elapsed(&mut self, seconds: f64) {
+        // A clock that stood still or jumped (a reset, a replay) is not a period to predict over.
+        self.elapsed = if seconds.is_finite() {
+            seconds.clamp(0.5 * self.dt, MAX_ELAPSED_PERIODS * self.dt)
+        } else {
+            self.dt
+        };
     }
 }
 
@@ -598,5 +616,51 @@ mod tests {
             (now - held).abs() < 3.0 * wander + 0.005,
             "{now} N, the awake filter averages {held} N (σ {wander} N)"
         );
+    }
+
+    #[test]
+    fn a_loop_that_hands_samples_several_periods_apart_is_predicted_over_them() {
+        // A pin driven up at 50 % duty, integrated finely on the filter's own model with no
+        // force: sampled every period, or every third (a wall-clock loop catching up), the
+        // filter told the elapsed time reads no force; predicting one period per sample it
+        // mistakes the unpredicted rise for a lifting force.
+        let file = DeviceFile::gt_5x5();
+        let model = EkfModel::from_file(&file);
+        let line = crate::cell::feedforward::THESIS_DUTY_LINE;
+        let (u, h0) = (0.5, 0.010);
+        let mut truth = [h0, 0.0, model.pin.rest_pressure(), 0.0];
+        let a = model.opening(u, &line);
+        let c1 = model.pin.c1_open;
+        let new = || {
+            let mut f = NonlinearKalman::new(model.clone(), vec![line], 1e-3).with_dormancy(false);
+            f.reset(&[h0]);
+            f
+        };
+        let (mut every, mut told, mut untold) = (new(), new(), new());
+        let (mut worst_every, mut worst_told, mut worst_untold) = (0.0f64, 0.0f64, 0.0f64);
+        let fine = 1e-5;
+        for k in 1..=150u64 {
+            for _ in 0..100 {
+                let d = model.derivatives(&truth, a, 1.0, c1);
+                let mid = [0, 1, 2, 3].map(|j| truth[j] + 0.5 * fine * d[j]);
+                let d = model.derivatives(&mid, a, 1.0, c1);
+                truth = [0, 1, 2, 3].map(|j| truth[j] + fine * d[j]);
+            }
+            let h = [truth[0]];
+            every.update(&h, &[0.0], &[u], &[true]);
+            if k % 3 == 0 {
+                told.set_elapsed(3e-3);
+                told.update(&h, &[0.0], &[u], &[true]);
+                untold.update(&h, &[0.0], &[u], &[true]);
+            }
+            if k > 30 {
+                worst_every = worst_every.max(every.force()[0].abs());
+                worst_told = worst_told.max(told.force()[0].abs());
+                worst_untold = worst_untold.max(untold.force()[0].abs());
+            }
+        }
+        assert!(truth[0] > h0 + 0.005, "the pin rose {} mm", (truth[0] - h0) * 1e3);
+        assert!(worst_every < 0.05 && worst_told < 0.1, "{worst_every} / {worst_told} N");
+        assert!(worst_untold > 3.0 * worst_told.max(0.02), "{worst_untold} N");
     }
 }

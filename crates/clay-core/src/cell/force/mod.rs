@@ -42,6 +42,10 @@ pub trait ForceObserver: Send {
     /// The supply line's measured pressure, Pa gauge, for methods that model the valve's
     /// flow from it (called before each update when it is known).
     fn set_supply_pressure(&mut self, _pa: f64) {}
+    /// Time since the last update, s, as the sensors' clock measured it (called before each
+    /// update), for methods that integrate a model over it: a wall-clock loop that fell
+    /// behind hands the pipeline one sample for several periods of the device.
+    fn set_elapsed(&mut self, _seconds: f64) {}
     /// Whether the method models a sealed pin (adapter closed); if not, its estimates of
     /// sealed pins are flagged not valid.
     fn sees_sealed_pins(&self) -> bool {
