@@ -64,7 +64,10 @@ def test_reproduce_ch7_surface(tmp_path):
         assert results[f"{shape}/grouped"]["max_error_true_mm"] <= 0.5
     assert (out / "frames.png").is_file()
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["steady_state"]["false_contacts"] == 0 and metrics["steady_state"]["seconds"] >= 600
+    assert metrics["steady_state"]["false_contacts"] == 0 and metrics["steady_state"]["seconds"] >= 3600
+    # An hour on: the shape kept within ±0.5 mm by maintenance passes, lost without them.
+    assert metrics["steady_state"]["max_drift_mm"] < 0.5 and metrics["steady_state"]["maintenances"] > 0
+    assert metrics["steady_state_without_maintenance"]["max_drift_mm"] > 1.0
     assert metrics["hot_area"]["latency_s"] is not None and metrics["hot_area"]["latency_s"] < 0.1
     assert metrics["hot_area"]["released"]
 

@@ -1,5 +1,8 @@
 """The surface level on the 5×5 twin: displaying shapes through the matrix drive."""
 
+import re
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -87,3 +90,56 @@ def test_a_fingertip_on_the_displayed_surface_is_held_and_its_force_read(tmp_pat
         assert p["back_within_mm"] < 0.3
     assert light["sink_mm"] < medium["sink_mm"] < deep["sink_mm"]
     assert (tmp_path / "press.png").stat().st_size > 20_000
+
+
+def _held_shape(device=None, minutes=3.0, leak_factor=10.0):
+    """A sphere cap displayed on a 5×5 twin whose pins leak ``leak_factor`` times the device
+    file's (the drift of an hour in a few minutes), run for ``minutes`` with recording off:
+    the largest true error sampled every 2 s, the valve activity and maintenance passes."""
+    params = Device.simulated().params
+    leak = {"pin.leakage_m3_per_pa_s": params["pin"]["leakage_m3_per_pa_s"] * leak_factor}
+    dev = Device.simulated(rows=5, cols=5, twin_overrides=leak, **({"device": device} if device else {}))
+    target = shapes.sphere_cap(5, 5)
+    dev.display(target)
+    dev.set_recording(False)
+    before = dev.counters()
+    worst = 0.0
+    for _ in range(int(minutes * 30)):
+        dev.run(2.0)
+        worst = max(worst, float(np.abs(dev.truth().height_m - target).max()))
+    after = dev.counters()
+    return worst, {k: after[k] - before[k] for k in ("maintenances", "column_switches", "row_valve_ticks")}, dev
+
+
+def test_a_displayed_shape_keeps_within_tolerance_by_refreshing_drifted_columns(tmp_path):
+    worst, activity, _ = _held_shape()
+    assert worst < 0.5e-3, f"the shape drifted {worst * 1e3:.2f} mm"
+    assert activity["maintenances"] > 0 and activity["column_switches"] >= 2 * activity["maintenances"], activity
+    # Without maintenance the same leak takes the shape out of its tolerance (until pins sink far
+    # enough for the hot-area processor to take them for touched and hold them).
+    text = (Path(__file__).parents[1] / "devices" / "gt-5x5.toml").read_text()
+    off = tmp_path / "no-maintenance.toml"
+    off.write_text(re.sub(r"(?m)^maintain_threshold_m = .*$", "maintain_threshold_m = 0.0", text))
+    drift, idle, _ = _held_shape(device=str(off))
+    assert drift > 0.75e-3 and idle["maintenances"] == 0, (drift, idle)
+
+
+def test_a_touch_in_progress_is_not_disturbed_by_maintenance():
+    # Pins leaking three times the device file's: in the 40 s a finger rests on the cap the
+    # untouched columns drift past the maintenance threshold, yet no pass starts until it lifts.
+    params = Device.simulated().params
+    leak = {"pin.leakage_m3_per_pa_s": params["pin"]["leakage_m3_per_pa_s"] * 3.0}
+    dev = Device.simulated(rows=5, cols=5, twin_overrides=leak)
+    dev.set_mode("rigid")
+    target = shapes.sphere_cap(5, 5)
+    dev.display(target)
+    dev.set_recording(False)
+    dev.press((2, 2), 0.5, height=target[2, 2] - 0.002)
+    dev.run(0.5)
+    before = dev.counters()["maintenances"]
+    dev.run(40.0)
+    assert dev.counters()["maintenances"] == before, "no maintenance pass while the surface is touched"
+    dev.set_environment((2, 2), "free")
+    dev.run(40.0)
+    assert dev.counters()["maintenances"] > before, "the passes resume once the touch is over"
+    assert np.abs(dev.truth().height_m - target).max() < 0.5e-3

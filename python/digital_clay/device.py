@@ -699,7 +699,10 @@ class Device:
         self._rt.clear_recording()
 
     def counters(self) -> dict:
-        """Loop counters: ticks, supervisor faults, rejected setpoints, overruns, skipped."""
+        """Loop counters: ticks, supervisor faults, rejected setpoints, overruns, skipped;
+        valve activity (``column_switches``: column valves opened or sealed; ``row_valve_ticks``:
+        ticks × row valves driving), ``maintenances`` (passes that refreshed the drifted
+        columns of a displayed shape) and ``hot_areas`` (touches the surface found)."""
         return dict(self._rt.counters())
 
     # --- wall clock ---------------------------------------------------------------------

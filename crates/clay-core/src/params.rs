@@ -296,6 +296,9 @@ pub struct ControlParams {
     pub column_refresh_kp_per_m: f64,
     /// A refresh gives up on a column group after this long, s.
     pub refresh_timeout_s: f64,
+    /// A displayed shape's column whose pins drifted (leakage) further than this from their
+    /// targets is refreshed on its own, m (0: never).
+    pub maintain_threshold_m: f64,
     /// Cut-off of the filtered-difference velocity estimator, Hz.
     pub difference_cutoff_hz: f64,
     /// α of the alpha-beta-gamma estimator.
@@ -833,6 +836,12 @@ impl DeviceFile {
         c.range("control.refresh_kp_per_m", k.refresh_kp_per_m, 1.0, 1e5)?;
         c.range("control.column_refresh_kp_per_m", k.column_refresh_kp_per_m, 1.0, 1e5)?;
         c.range("control.refresh_timeout_s", k.refresh_timeout_s, 0.01, 600.0)?;
+        c.range(
+            "control.maintain_threshold_m",
+            k.maintain_threshold_m,
+            0.0,
+            k.refresh_tolerance_m,
+        )?;
         // The estimators' own stability limits at the loop's rate.
         let nyquist = 0.5 / l.tick_period_s;
         c.range("control.difference_cutoff_hz", k.difference_cutoff_hz, 0.01, nyquist)?;

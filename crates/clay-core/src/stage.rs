@@ -177,6 +177,8 @@ pub struct Signals {
     /// (the surface while it refreshes, holds a shape or serves a hot area): the cell
     /// controllers after it leave them alone.
     pub valves_owned: bool,
+    /// Whether the surface started a maintenance pass on a displayed shape this tick.
+    pub maintenance_started: bool,
 }
 
 impl Signals {
@@ -200,6 +202,7 @@ impl Signals {
             moulded_target: vec![f64::NAN; pins],
             supply_lost: false,
             valves_owned: false,
+            maintenance_started: false,
         }
     }
 

@@ -1184,6 +1184,10 @@ impl DeviceRuntime {
         d.set_item("rejected", c.rejected.load(Relaxed))?;
         d.set_item("overruns", c.overruns.load(Relaxed))?;
         d.set_item("skipped", c.skipped.load(Relaxed))?;
+        d.set_item("column_switches", c.column_switches.load(Relaxed))?;
+        d.set_item("row_valve_ticks", c.row_valve_ticks.load(Relaxed))?;
+        d.set_item("maintenances", c.maintenances.load(Relaxed))?;
+        d.set_item("hot_areas", c.hot_areas.load(Relaxed))?;
         Ok(d)
     }
 

@@ -59,6 +59,14 @@ pub struct Counters {
     pub overruns: AtomicU64,
     /// Wall-clock periods skipped.
     pub skipped: AtomicU64,
+    /// Valve activity: column valves switched (each opening or sealing counts one) …
+    pub column_switches: AtomicU64,
+    /// … and row-valve ticks spent driving (a row valve with a non-zero duty for one tick).
+    pub row_valve_ticks: AtomicU64,
+    /// Maintenance passes the surface started on a displayed shape.
+    pub maintenances: AtomicU64,
+    /// Hot areas the surface found (ticks on which one began).
+    pub hot_areas: AtomicU64,
 }
 
 /// Hands recorders to and from a running loop: a caller offers a fresh recorder (with its
@@ -278,6 +286,10 @@ pub struct Runtime {
     started: bool,
     consecutive_failures: u32,
     halted: Option<DeviceError>,
+    /// The column valves' states as last written, for the valve-activity counters.
+    last_column_open: Vec<bool>,
+    /// Whether a hot area was active on the last tick.
+    was_hot: bool,
 }
 
 impl Runtime {
@@ -315,7 +327,28 @@ impl Runtime {
             started: false,
             consecutive_failures: 0,
             halted: None,
+            last_column_open: vec![false; cols],
+            was_hot: false,
         }
+    }
+
+    /// Count this tick's valve activity: column valves that switched, row valves driving.
+    fn count_valve_activity(&mut self) {
+        let switched = self
+            .commands
+            .column_open
+            .iter()
+            .zip(&self.last_column_open)
+            .filter(|(a, b)| a != b)
+            .count();
+        self.last_column_open.copy_from_slice(&self.commands.column_open);
+        let driving = self.commands.row_duty.iter().filter(|&&u| u != 0.0).count();
+        self.counters
+            .column_switches
+            .fetch_add(switched as u64, Ordering::Relaxed);
+        self.counters
+            .row_valve_ticks
+            .fetch_add(driving as u64, Ordering::Relaxed);
     }
 
     /// The device.
@@ -535,6 +568,16 @@ impl Runtime {
         if self.pipeline.signals().supply_lost {
             self.counters.supply_lost.fetch_add(1, Ordering::Relaxed);
         }
+        let signals = self.pipeline.signals();
+        if signals.maintenance_started {
+            self.counters.maintenances.fetch_add(1, Ordering::Relaxed);
+        }
+        let hot = signals.hot.iter().any(|&h| h);
+        if hot && !self.was_hot {
+            self.counters.hot_areas.fetch_add(1, Ordering::Relaxed);
+        }
+        self.was_hot = hot;
+        self.count_valve_activity();
         if self.tick_index % self.snapshot_every == 0 {
             self.publish_snapshot();
         }

@@ -54,24 +54,44 @@ def hot_area_latency(seed: int) -> dict:
             "max_error_after_mm": float(np.max(np.abs(dev.truth().height_m - target)) * 1e3)}
 
 
-def false_contacts(seed: int, seconds: float) -> dict:
-    """A displayed sphere cap left alone: hot-area ticks and the drift of the sealed pins."""
-    dev = Device.simulated(rows=5, cols=5, seed=seed)
+def false_contacts(seed: int, seconds: float, device: str | None = None, sample_s: float = 10.0) -> dict:
+    """A displayed sphere cap left alone for ``seconds`` (recording off): hot areas found
+    (false contacts), the largest error of the true surface sampled every ``sample_s``, and
+    what keeping the shape cost in valve activity (maintenance passes, column switches,
+    row-valve time). ``device`` is a device file (the maintenance threshold is the
+    controller's)."""
+    dev = Device.simulated(rows=5, cols=5, seed=seed, **({"device": device} if device else {}))
     target = shapes.sphere_cap(5, 5)
     dev.display(target)
-    dev.clear_recording()
-    dev.run(seconds)
-    rec = dev.recording()
-    hot = rec["hot_area"].any(axis=1)
-    events = int(np.sum(hot[1:] & ~hot[:-1]) + hot[0])
-    return {"seconds": seconds, "false_contacts": events, "hot_ticks": int(hot.sum()),
-            "max_drift_mm": float(np.max(np.abs(dev.truth().height_m - target)) * 1e3)}
+    dev.set_recording(False)
+    before = dev.counters()
+    worst = 0.0
+    for _ in range(int(round(seconds / sample_s))):
+        dev.run(sample_s)
+        worst = max(worst, float(np.max(np.abs(dev.truth().height_m - target))))
+    after = dev.counters()
+    moved = {k: after[k] - before[k] for k in ("hot_areas", "maintenances", "column_switches", "row_valve_ticks")}
+    return {"seconds": seconds, "false_contacts": moved["hot_areas"], "max_drift_mm": worst * 1e3,
+            "final_error_mm": float(np.max(np.abs(dev.truth().height_m - target)) * 1e3),
+            "maintenances": moved["maintenances"], "column_switches": moved["column_switches"],
+            "row_valve_s": moved["row_valve_ticks"] * dev.period_s,
+            "row_valve_fraction": moved["row_valve_ticks"] / (seconds / dev.period_s * dev.rows)}
 
 
-def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 600.0) -> dict:
+def _without_maintenance(folder) -> str:
+    """The device file with maintenance off, written into the report's folder."""
+    from .._devices import load_device_text, with_overrides
+
+    text, _ = load_device_text("gt-5x5")
+    path = folder / "gt-5x5-no-maintenance.toml"
+    path.write_text(with_overrides(text, {"control.maintain_threshold_m": 0.0}))
+    return str(path)
+
+
+def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) -> dict:
     """Run the comparison; write ``report.md``, ``frames.png`` and ``metrics.json``."""
     folder = out_dir(out)
-    bar = progress(len(SHAPES) * len(SCHEDULES) + 2, "ch7-surface", show_progress)
+    bar = progress(len(SHAPES) * len(SCHEDULES) + 3, "ch7-surface", show_progress)
     results, frames = {}, {}
     for name, make in SHAPES.items():
         target = make()
@@ -89,6 +109,8 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 600.0) -
     touch = hot_area_latency(seed)
     bar.update(1)
     idle = false_contacts(seed, idle_s)
+    bar.update(1)
+    unkept = false_contacts(seed, idle_s, device=_without_maintenance(folder))
     bar.update(1)
     bar.close()
 
@@ -136,12 +158,24 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 600.0) -
             ["released after the finger lifts", "yes" if touch["released"] else "no"],
             ["largest shape error after release [mm]", f"{touch['max_error_after_mm']:.2f}"],
             [f"false contacts in {idle['seconds']:.0f} s of steady state", str(idle["false_contacts"])],
-            [f"largest drift of the sealed shape after {idle['seconds']:.0f} s [mm]", f"{idle['max_drift_mm']:.2f}"],
         ]), "",
+        "## A shape that keeps", "",
+        "Sealed pins sink with the leak. While nothing touches a displayed shape, a column whose pins' "
+        "0.5 s average drifted more than `control.maintain_threshold_m` (0.3 mm) from their targets for "
+        "0.2 s is refreshed on its own, to half that drift; a touch suspends it. The sphere cap left "
+        f"alone for {idle['seconds'] / 60:.0f} minutes (true surface sampled every 10 s):", "",
+        markdown_table(["", "largest error [mm]", "at the end [mm]", "maintenance passes", "column switches",
+                        "row valves driving [s]", "false contacts"], [
+            [name, f"{r['max_drift_mm']:.2f}", f"{r['final_error_mm']:.2f}", str(r["maintenances"]),
+             str(r["column_switches"]), f"{r['row_valve_s']:.1f} ({100 * r['row_valve_fraction']:.2f} % of the "
+             "time of every row)", str(r["false_contacts"])]
+            for name, r in (("with maintenance", idle), ("without", unkept))]), "",
+        f"Without it the shape sinks {unkept['max_drift_mm']:.1f} mm in the hour; with it the shape stays "
+        f"within {idle['max_drift_mm']:.2f} mm for {idle['maintenances']} passes of about one column each.", "",
     ]
     (folder / "report.md").write_text("\n".join(report) + "\n")
     metrics = {"experiment": "reproduce-ch7-surface", "seed": seed,
                "results": {f"{n}/{s}": v for (n, s), v in results.items()},
-               "hot_area": touch, "steady_state": idle}
+               "hot_area": touch, "steady_state": idle, "steady_state_without_maintenance": unkept}
     write_metrics(folder, metrics)
     return metrics

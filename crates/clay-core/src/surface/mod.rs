@@ -13,6 +13,11 @@
 //!   done when its pins are within tolerance for 10 ms, sealing one group and opening the next
 //!   is one command, and a final check pass redoes any column left outside the tolerance.
 //!
+//! A displayed shape keeps: sealed pins sink with the leak, so while nothing touches the
+//! surface, a column whose pins' slow average drifted past `maintain_threshold_m` from their
+//! targets for [`DRIFT_CONFIRM_S`] is refreshed on its own (a maintenance pass of the grouped
+//! schedule over the drifted columns only).
+//!
 //! Safety: targets are checked against the stroke; a column is open only while its rows are
 //! under control or their valves are closed (duty 0 during every switch); a refresh that does
 //! not settle within its time-out moves on with the pins where they are. While the surface
@@ -54,6 +59,12 @@ pub enum Schedule {
     Grouped = 1,
 }
 
+/// Time constant of the slow average a maintenance pass judges drift on, s (the sensor's
+/// 0.1 mm noise and 0.25 mm counts average out; the leak's few µm/s do not).
+const DRIFT_AVERAGE_S: f64 = 0.5;
+/// How long a column must look drifted before it is refreshed, s.
+const DRIFT_CONFIRM_S: f64 = 0.2;
+
 /// Settings of the refresh and of the hot-area processor's hold.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RefreshSettings {
@@ -73,6 +84,8 @@ pub struct RefreshSettings {
     pub dt: f64,
     /// Stroke, m.
     pub stroke_m: f64,
+    /// Drift of a displayed column that calls for its maintenance pass, m (0: never).
+    pub maintain_threshold_m: f64,
 }
 
 impl RefreshSettings {
@@ -88,6 +101,7 @@ impl RefreshSettings {
             timeout_s: k.refresh_timeout_s,
             dt,
             stroke_m: file.pin.stroke_m,
+            maintain_threshold_m: k.maintain_threshold_m,
         }
     }
 }
@@ -120,6 +134,12 @@ pub struct SurfaceStage {
     interrupted: bool,
     refresh: Refresh,
     hot_area: HotArea,
+    /// Slow average of the measured heights, m (what drift is judged on), and per column
+    /// whether it drifted; ticks the drift has lasted; maintenance passes started.
+    drift_mean: Vec<f64>,
+    drifted: Vec<bool>,
+    drift_ticks: u64,
+    maintenances: u64,
     /// `display_target_m` (NaN when no shape is shown), `hot_area` (1 inside) and
     /// `hot_area_weight_m` (how far each hot pin is pushed, for the centroid).
     target_channel: ChannelHandle,
@@ -148,6 +168,10 @@ impl SurfaceStage {
             interrupted: false,
             refresh: Refresh::new(cols),
             hot_area: HotArea::new(pins),
+            drift_mean: vec![0.0; pins],
+            drifted: vec![false; cols],
+            drift_ticks: 0,
+            maintenances: 0,
             target_channel: channels.register("display_target_m", f64::NAN),
             hot_channel: channels.register("hot_area", 0.0),
             weight_channel: channels.register("hot_area_weight_m", 0.0),
@@ -164,9 +188,47 @@ impl SurfaceStage {
         self.refresh.last_refresh_ticks
     }
 
-    /// Refreshes completed.
+    /// Refreshes completed (maintenance passes included).
     pub fn refreshes(&self) -> u64 {
         self.refresh.refreshes
+    }
+
+    /// Maintenance passes started since the stage started.
+    pub fn maintenances(&self) -> u64 {
+        self.maintenances
+    }
+
+    /// Follow the slow average of the heights; on a displayed shape at rest, start a
+    /// maintenance pass over the columns that drifted. Returns whether one started.
+    fn watch_drift(&mut self, heights: &[f64], resting: bool) -> bool {
+        let s = self.settings;
+        if !resting || s.maintain_threshold_m <= 0.0 {
+            // Moving pins are not drift: the average restarts from where they stop.
+            self.drift_mean.copy_from_slice(&self.hot_area.smoothed);
+            self.drift_ticks = 0;
+            return false;
+        }
+        let a = (s.dt / DRIFT_AVERAGE_S).min(1.0);
+        for (m, &h) in self.drift_mean.iter_mut().zip(heights) {
+            *m += a * (h - *m);
+        }
+        let mut any = false;
+        for c in 0..self.cols {
+            let off = (0..self.rows).any(|r| {
+                let i = r * self.cols + c;
+                (self.drift_mean[i] - self.target[i]).abs() > s.maintain_threshold_m
+            });
+            self.drifted[c] = off;
+            any |= off;
+        }
+        self.drift_ticks = if any { self.drift_ticks + 1 } else { 0 };
+        if (self.drift_ticks as f64) * s.dt < DRIFT_CONFIRM_S {
+            return false;
+        }
+        self.drift_ticks = 0;
+        self.maintenances += 1;
+        self.refresh.request_columns(Schedule::Grouped, &self.drifted);
+        true
     }
 
     /// Publish the target, the hot area and its weights (channels and signals).
@@ -261,6 +323,7 @@ impl Stage for SurfaceStage {
         let heights = &sensors.heights_m;
         let s = self.settings;
         tick.signals.valves_owned = false;
+        tick.signals.maintenance_started = false;
         // Rest heights the haptic level moved (a moulded or yielded pin) become the shape.
         for (target, &moulded) in self.target.iter_mut().zip(&tick.signals.moulded_target) {
             if moulded.is_finite() {
@@ -282,15 +345,21 @@ impl Stage for SurfaceStage {
                 }
                 self.hold(heights, tick);
                 self.publish(tick);
+                self.watch_drift(heights, false);
                 return;
             }
-            if phase == Phase::Idle {
+            let maintain = phase == Phase::Idle && self.watch_drift(heights, true);
+            tick.signals.maintenance_started = maintain;
+            if phase == Phase::Idle && !maintain {
                 // A shape on display holds: valves closed, every column sealed.
                 tick.commands.row_duty.fill(0.0);
                 tick.commands.column_open.fill(false);
                 tick.signals.valves_owned = true;
                 return;
             }
+        }
+        if self.refresh.phase != Phase::Idle {
+            self.watch_drift(heights, false);
         }
         if self.refresh.phase == Phase::Planning {
             self.refresh.plan(&self.target, heights, self.rows, s.tolerance_m);

@@ -45,6 +45,11 @@ pub struct Refresh {
     pub(super) refreshes: u64,
     /// Ticks the last completed refresh took.
     pub(super) last_refresh_ticks: u64,
+    /// The columns this refresh covers (all of them, but for a maintenance pass).
+    pub(super) only: Vec<bool>,
+    /// Whether this is a maintenance pass: its pins settle to half the drift that called it
+    /// (with the dead band compensated that close), so that the next pass is a drift away.
+    pub(super) maintenance: bool,
 }
 
 impl Refresh {
@@ -63,11 +68,26 @@ impl Refresh {
             ticks: 0,
             refreshes: 0,
             last_refresh_ticks: 0,
+            only: vec![true; cols],
+            maintenance: false,
         }
     }
 
     /// Ask for a refresh with `schedule`: planned on the next tick from the heights then.
     pub fn request(&mut self, schedule: Schedule) {
+        self.only.fill(true);
+        self.maintenance = false;
+        self.restart(schedule);
+    }
+
+    /// Ask for a refresh of only the columns marked in `columns` (a maintenance pass).
+    pub fn request_columns(&mut self, schedule: Schedule, columns: &[bool]) {
+        self.only.copy_from_slice(columns);
+        self.maintenance = true;
+        self.restart(schedule);
+    }
+
+    fn restart(&mut self, schedule: Schedule) {
         self.schedule = schedule;
         self.checking = false;
         self.ticks = 0;
@@ -79,12 +99,16 @@ impl Refresh {
     /// leads a group; unplaced columns that agree with it in every row (targets and heights
     /// within half the tolerance) join it — under the grouped schedule, outside the check pass.
     pub fn plan(&mut self, target: &[f64], heights: &[f64], rows: usize, tolerance: f64) {
-        let cols = self.order.len();
         let half = 0.5 * tolerance;
         self.groups = 0;
         let mut placed = 0;
-        for c in 0..cols {
-            self.order[c] = c;
+        // The covered columns first, in order; only they are planned.
+        let mut cols = 0;
+        for c in 0..self.only.len() {
+            if self.only[c] {
+                self.order[cols] = c;
+                cols += 1;
+            }
         }
         while placed < cols {
             let lead = self.order[placed];
@@ -160,7 +184,7 @@ impl Refresh {
         let tol = 0.7 * tolerance;
         if self.schedule == Schedule::Grouped && !self.checking {
             let mut bad = 0;
-            for c in 0..cols {
+            for c in (0..cols).filter(|&c| self.only[c]) {
                 let off = (0..rows).any(|r| (smoothed[r * cols + c] - target[r * cols + c]).abs() > tol);
                 if off {
                     self.order[bad] = c;
@@ -228,6 +252,14 @@ impl Refresh {
                 let (a, _) = self.group_columns();
                 let lead = self.order[a];
                 let grouped = self.schedule == Schedule::Grouped;
+                // How close the dead band is compensated and the group judged settled.
+                let (compensate, settle) = if self.maintenance {
+                    (0.25 * s.maintain_threshold_m, 0.5 * s.maintain_threshold_m)
+                } else if grouped {
+                    (0.5 * s.tolerance_m, 0.7 * s.tolerance_m)
+                } else {
+                    (f64::INFINITY, s.tolerance_m)
+                };
                 let mut settled = true;
                 for r in 0..rows {
                     let i = r * cols + lead;
@@ -236,7 +268,7 @@ impl Refresh {
                     // (0.18 duty at < 0.5 mm); ours compensates the dead band instead.
                     let kp = if grouped { s.kp } else { s.kp_column };
                     let mut u = kp * error;
-                    if grouped && error.abs() > 0.5 * s.tolerance_m {
+                    if error.abs() > compensate {
                         u += dead_band_offset(error, &lines[i]);
                     }
                     row_duty[r] = u.clamp(-s.duty_limit, s.duty_limit);
@@ -244,8 +276,7 @@ impl Refresh {
                     // pins of the group that friction spread left behind. Ours settles inside
                     // 70 % of the tolerance, so that the true surface is within it despite the
                     // sensor's quantisation; the thesis' uses the tolerance itself.
-                    let tol = if grouped { 0.7 * s.tolerance_m } else { s.tolerance_m };
-                    if (target[i] - smoothed[i]).abs() > tol {
+                    if (target[i] - smoothed[i]).abs() > settle {
                         settled = false;
                     }
                 }
