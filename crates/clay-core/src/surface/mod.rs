@@ -465,4 +465,23 @@ mod tests {
         r.begin_group(&mut open);
         assert_eq!((r.phase, open), (Phase::Sealing, [false, false]));
     }
+
+    #[test]
+    fn a_maintenance_pass_plans_only_the_drifted_columns() {
+        let mut r = Refresh::new(4);
+        let target = [0.01, 0.02, 0.01, 0.02];
+        r.request_columns(Schedule::Grouped, &[false, true, false, true]);
+        r.plan(&target, &[0.0; 4], 1, 0.5e-3);
+        // Columns 1 and 3 agree: one group of the two; 0 and 2 are left alone.
+        assert_eq!(r.groups, 1);
+        assert_eq!(&r.order[..2], &[1, 3]);
+        let mut open = [false; 4];
+        r.begin_group(&mut open);
+        assert_eq!(open, [false, true, false, true]);
+        // A full refresh covers every column again.
+        r.request(Schedule::Grouped);
+        r.plan(&target, &[0.0; 4], 1, 0.5e-3);
+        assert_eq!(r.groups, 2);
+        assert!(!r.maintenance);
+    }
 }
