@@ -2,6 +2,9 @@
 
     dclay run EXPERIMENT [EXPERIMENT ...] --out DIR [--seed N]
     dclay serve [--device sim|NAME|serial:PATH] [--host H] [--port P] [--token T]
+                [--net-name NAME [--listen EP] [--connect EP] [--mirror PEER] ...]   (on Zenoh)
+    dclay link A B [--delay-ms MS] [--loss F]      (two served twins mirroring each other's touches)
+    dclay tiles [--grid 2x2] [--tile 20x20]        (tiles in their own processes, one UI over them)
     dclay emulate --pty [--device NAME] [--drop-rate R] [--corrupt-rate R] [--delay-ms MS] ...
     dclay link-budget [--sizes N ...] [--rate HZ]
     dclay demo [--port P]          (the simulated 5x5 device with the browser UI)
@@ -57,15 +60,42 @@ def _build_ui(static_dir: Path) -> None:
         print("dclay: the browser UI is not built (run `make web`); serving the API only", file=sys.stderr)
 
 
+def _net_node(args):
+    """The ``attach`` hook that puts the served device on Zenoh (``--net-name``), or None."""
+    net_options = (args.listen, args.connect, args.mirror, args.link_delay_ms, args.link_loss)
+    if args.net_name is None:
+        if any(net_options):
+            raise ValueError("--listen, --connect, --mirror, --link-delay-ms and --link-loss need --net-name NAME "
+                             "(the device's name on Zenoh)")
+        return None
+    from .net.node import LinkShim, NetNode
+    from .net.session import NetConfig
+
+    config = NetConfig(mode=args.zenoh_mode, listen=list(args.listen or []), connect=list(args.connect or []))
+    shim = LinkShim(delay_s=(args.link_delay_ms or 0.0) * 1e-3, loss=args.link_loss or 0.0, seed=args.seed)
+
+    def attach(service, loop):
+        node = NetNode(service, args.net_name, config, mirror=tuple(args.mirror or ()), heights_hz=args.heights_hz,
+                       shim=shim)
+        detach = node.attach(service, loop)
+        print(f"dclay: on Zenoh as clay/{args.net_name} (listen {config.listen or '-'}, connect "
+              f"{config.connect or '-'}, mirroring {list(node.mirror) or '-'})", flush=True)
+        return detach
+
+    return attach
+
+
 def _serve(args) -> int:
     from .server import STATIC_DIR, serve
 
     if not (STATIC_DIR / "index.html").is_file():
         _build_ui(STATIC_DIR)
     origins = tuple(args.allow_origin or ())
+    attach = _net_node(args)
     try:
         serve(device=args.device, host=args.host, port=args.port, token=args.token, allowed_origins=origins,
               record_limit_s=args.record_limit, seed=args.seed, record_dir=args.record_dir,
+              rows=args.rows, cols=args.cols, attach=attach,
               on_ready=lambda url: print(f"Digital Clay is serving {url}  (Ctrl-C stops)", flush=True))
     except KeyboardInterrupt:
         pass  # the server has shut down and the loop has stopped (serve's finally) before this
@@ -73,10 +103,25 @@ def _serve(args) -> int:
     return 0
 
 
+def _link(args) -> int:
+    from .net.launch import run_link
+
+    return run_link(args.names[0], args.names[1], device=args.device, ports=tuple(args.ports),
+                    endpoint=args.endpoint, delay_ms=args.delay_ms, loss=args.loss)
+
+
+def _tiles(args) -> int:
+    from .net.launch import parse_size, run_tiles
+
+    return run_tiles(args.name, parse_size(args.grid, "--grid"), parse_size(args.tile, "--tile"), port=args.port,
+                     endpoint=args.endpoint, dead_after_s=args.dead_after_s, spawn=not args.no_spawn)
+
+
 def _demo(args) -> int:
     if not args.scenario:
         args.device, args.host, args.token, args.allow_origin, args.record_limit = "sim", "127.0.0.1", None, (), 60.0
-        args.record_dir = None
+        args.record_dir = args.rows = args.cols = args.net_name = None
+        args.listen = args.connect = args.mirror = args.link_delay_ms = args.link_loss = None
         return _serve(args)
     from .demo import run
 
@@ -197,7 +242,43 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--record-dir", help="where recordings stream to disk as they are taken (default: a new "
                                             "temporary folder)")
     serve.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the twin")
+    serve.add_argument("--rows", type=int, help="rows of the twin (default: the device file's)")
+    serve.add_argument("--cols", type=int, help="columns of the twin (default: the device file's)")
+    net = serve.add_argument_group("Zenoh (docs/network.md)")
+    net.add_argument("--net-name", metavar="NAME", help="put the device on Zenoh as clay/NAME/... (state, commands, "
+                                                        "capabilities)")
+    net.add_argument("--zenoh-mode", default="peer", choices=["peer", "client"],
+                     help="peer (default: no router, multicast scouting off) or client (through a router: --connect)")
+    net.add_argument("--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on, e.g. "
+                                                                           "tcp/127.0.0.1:7447 (repeatable)")
+    net.add_argument("--connect", "--peer", action="append", metavar="ENDPOINT",
+                     help="endpoint of a peer or router to connect to (repeatable)")
+    net.add_argument("--mirror", action="append", metavar="PEER", help="render the touches of device PEER on this "
+                                                                       "one (repeatable)")
+    net.add_argument("--heights-hz", type=float, default=30.0, help="rate of state/heights, Hz (default 30)")
+    net.add_argument("--link-delay-ms", type=float, help="shim: handle what comes from peers this much later, ms")
+    net.add_argument("--link-loss", type=float, help="shim: drop this fraction of what comes from peers")
     serve.set_defaults(func=_serve)
+    link = sub.add_parser("link", help="two served twins, A and B, each with its own UI, mirroring each other's "
+                                       "touches over Zenoh (until Ctrl-C)")
+    link.add_argument("names", nargs=2, metavar="NAME", help="the two devices' names on Zenoh")
+    link.add_argument("--device", default="sim", help="device of both twins (default sim: the gt-5x5)")
+    link.add_argument("--ports", type=int, nargs=2, default=[8765, 8766], help="HTTP ports of A and B")
+    link.add_argument("--endpoint", help="Zenoh endpoint A listens on (default: a free tcp/127.0.0.1 port)")
+    link.add_argument("--delay-ms", type=float, default=0.0, help="shim delay on what each receives, ms")
+    link.add_argument("--loss", type=float, default=0.0, help="shim loss on what each receives, fraction")
+    link.set_defaults(func=_link)
+    tiles = sub.add_parser("tiles", help="one logical array of tiles, each its own dclay serve process, composed "
+                                         "by a coordinator with one UI (until Ctrl-C)")
+    tiles.add_argument("--grid", default="2x2", help="tiles, ROWSxCOLS (default 2x2)")
+    tiles.add_argument("--tile", default="20x20", help="pins of a tile, ROWSxCOLS (default 20x20)")
+    tiles.add_argument("--name", default="array", help="the array's name; tiles are NAME-R-C")
+    tiles.add_argument("--port", type=int, default=8765, help="HTTP port of the coordinator's UI")
+    tiles.add_argument("--endpoint", help="Zenoh endpoint the coordinator listens on (default: a free port)")
+    tiles.add_argument("--dead-after-s", type=float, default=0.5,
+                       help="a tile silent this long is reported lost (default 0.5 s)")
+    tiles.add_argument("--no-spawn", action="store_true", help="do not start the tiles (they run elsewhere)")
+    tiles.set_defaults(func=_tiles)
     demo = sub.add_parser("demo", help="the simulated 5x5 device with the browser UI (until Ctrl-C); "
                                        "--scenario runs the scripted scenario instead")
     demo.add_argument("--port", type=int, default=8765, help="port of the UI (default 8765)")

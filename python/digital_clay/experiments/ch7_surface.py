@@ -12,7 +12,7 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
-from .. import shapes
+from .. import refresh_bound, shapes
 from ..device import Device
 from .common import markdown_table, out_dir, progress, save_figure, write_metrics
 
@@ -25,6 +25,37 @@ SHAPES = {
     "checkerboard": lambda: shapes.checkerboard(5, 5),
 }
 SCHEDULES = {"column": "thesis, column by column", "grouped": "grouped (ours)"}
+#: Array sizes of the scaling study (the sphere cap from flat).
+SCALING_SIZES = (5, 10, 20, 30)
+
+
+def smoothness(rec, start, target, cols: int) -> dict:
+    """How the refresh looks: the largest height step between neighbouring pins (along rows
+    and columns) at any tick beyond the larger of the start's and the target's own, m, and
+    how many pins moved more than half a millimetre against their final direction."""
+    h = rec["true_height_m"].reshape(len(rec), -1, cols)
+    steps = max(float(np.abs(np.diff(h, axis=1)).max()), float(np.abs(np.diff(h, axis=2)).max()))
+    own = max(float(np.abs(np.diff(s, axis=a)).max()) for s in (start, target) for a in (0, 1))
+    direction = np.sign(target - start)
+    wrong = ((h - start[None]) * direction[None]).min(axis=0) < -0.5e-3
+    return {"neighbour_step_m": steps, "neighbour_step_beyond_m": max(0.0, steps - own),
+            "pins_against_direction": int(wrong.sum())}
+
+
+def scaling(seed: int, sizes=SCALING_SIZES) -> list[dict]:
+    """The sphere cap from flat on N×N arrays of the device's pins with the grouped schedule,
+    against the volume bound of each size."""
+    rows = []
+    for n in sizes:
+        dev = Device.simulated(rows=n, cols=n, seed=seed)
+        dev.set_recording(False)
+        target = shapes.sphere_cap(n, n)
+        result = dev.display(target)
+        bound = refresh_bound.volume_bound(np.zeros((n, n)), target, dev.params,
+                                           refresh_bound.best_row_flow(cols=n, seed=seed))
+        rows.append({"n": n, "seconds": result["seconds"], "bound_s": bound["seconds"],
+                     "ratio": result["seconds"] / bound["seconds"], "limited_by": bound["limited_by"]})
+    return rows
 
 
 def hot_area_latency(seed: int) -> dict:
@@ -91,17 +122,23 @@ def _without_maintenance(folder) -> str:
 def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) -> dict:
     """Run the comparison; write ``report.md``, ``frames.png`` and ``metrics.json``."""
     folder = out_dir(out)
-    bar = progress(len(SHAPES) * len(SCHEDULES) + 3, "ch7-surface", show_progress)
+    bar = progress(len(SHAPES) * len(SCHEDULES) + 4, "ch7-surface", show_progress)
     results, frames = {}, {}
+    params = Device.simulated(rows=5, cols=5, seed=seed).params
+    flow = refresh_bound.best_row_flow(cols=5, seed=seed)
     for name, make in SHAPES.items():
         target = make()
+        bound = refresh_bound.volume_bound(np.zeros((5, 5)), target, params, flow)
         for schedule in SCHEDULES:
             dev = Device.simulated(rows=5, cols=5, seed=seed)
+            start = dev.truth().height_m
             r = dev.display(target, schedule=schedule)
             truth = dev.truth().height_m
-            results[(name, schedule)] = {"seconds": r["seconds"], "max_error_true_mm": float(np.max(np.abs(truth - target)) * 1e3),
-                                         "max_error_measured_mm": r["max_error_m"] * 1e3}
             rec = dev.recording()
+            results[(name, schedule)] = {"seconds": r["seconds"], "max_error_true_mm": float(np.max(np.abs(truth - target)) * 1e3),
+                                         "max_error_measured_mm": r["max_error_m"] * 1e3,
+                                         "bound_s": bound["seconds"], "bound_ratio": r["seconds"] / bound["seconds"],
+                                         **smoothness(rec, start, target, 5)}
             # Frames of the true surface at five instants of the refresh.
             ticks = np.linspace(0, len(rec) - 1, 5).astype(int)
             frames[(name, schedule)] = (rec["time_s"][ticks], rec["true_height_m"][ticks].reshape(-1, 5, 5), target)
@@ -111,6 +148,8 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) 
     idle = false_contacts(seed, idle_s)
     bar.update(1)
     unkept = false_contacts(seed, idle_s, device=_without_maintenance(folder))
+    bar.update(1)
+    scale = scaling(seed)
     bar.update(1)
     bar.close()
 
@@ -128,11 +167,23 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) 
         row[0].text(-1.5, 2, f"{name}\n{schedule}", fontsize=7, ha="right", va="center")
     save_figure(fig, folder / "frames.png")
 
-    rows = []
+    rows, bound_rows = [], []
     for name in SHAPES:
         col, grp = results[(name, "column")], results[(name, "grouped")]
         rows.append([name, f"{col['seconds']:.2f}", f"{col['max_error_true_mm']:.2f}", f"{grp['seconds']:.2f}",
                      f"{grp['max_error_true_mm']:.2f}", f"{col['seconds'] / grp['seconds']:.2f}×"])
+        bound_rows.append([name, f"{grp['bound_s']:.2f}", f"{col['bound_ratio']:.2f}×", f"{grp['bound_ratio']:.2f}×",
+                           f"{col['neighbour_step_beyond_m'] * 1e3:.1f} / {grp['neighbour_step_beyond_m'] * 1e3:.1f}",
+                           f"{col['pins_against_direction']} / {grp['pins_against_direction']}"])
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ns = [r["n"] for r in scale]
+    ax.plot(ns, [r["seconds"] for r in scale], "o-", label="grouped (ours)")
+    ax.plot(ns, [r["bound_s"] for r in scale], "s--", label="volume bound")
+    ax.set_xlabel("array size N (N×N pins)")
+    ax.set_ylabel("sphere-cap refresh from flat [s]")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    save_figure(fig, folder / "refresh_scaling.png")
     report = [
         "# Thesis 7.3 on the twin: surface refresh", "",
         f"5×5 twin, seed {seed}, every pin starting on its bottom stop; produced by `dclay reproduce ch7-surface`. "
@@ -140,6 +191,25 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) 
         "true surface at the end.", "",
         markdown_table(["shape", "thesis [s]", "thesis max error [mm]", "grouped [s]", "grouped max error [mm]", "speed-up"], rows),
         "", "![frames](frames.png)", "",
+        "## Against the physical limit", "",
+        f"A row valve at the {params['control']['duty_limit'] * 100:.0f} % duty limit passes at most "
+        f"{flow.up_m3_per_s * 1e6:.2f} mL/s up and {flow.down_m3_per_s * 1e6:.2f} mL/s down (measured on the twin with "
+        f"{flow.open_pins} of its pins open: {flow.travel_up_m_per_s * 1e3:.0f} mm/s of summed pin travel), shared by its "
+        "open pins, and connects its channel to the supply or to the sink, never both; the rows work in parallel. "
+        "No schedule can then beat the slowest row's volume over that flow (or the whole rise over the supply line's "
+        "source valve) plus one opening and one sealing of the column valves: the volume bound "
+        "(`digital_clay.refresh_bound`). The smoothness columns give, thesis / grouped, the largest height step "
+        "between neighbouring pins during the refresh beyond the start's and the target's own, and the pins that "
+        "moved more than 0.5 mm against their final direction.", "",
+        markdown_table(["shape", "bound [s]", "thesis / bound", "grouped / bound", "extra neighbour step [mm]",
+                        "pins against direction"], bound_rows), "",
+        "The sphere cap from flat on N×N arrays of the same pins (grouped), against the bound of each size"
+        + next((f"; from {r['n']}×{r['n']} on the supply line's source valve, not the row valves, sets the bound:"
+                for r in scale if r["limited_by"] == "supply line"), ":"), "",
+        markdown_table(["N", "grouped [s]", "bound [s]", "ratio", "bound set by"],
+                       [[str(r["n"]), f"{r['seconds']:.2f}", f"{r['bound_s']:.2f}", f"{r['ratio']:.2f}×", r["limited_by"]]
+                        for r in scale]), "",
+        "![refresh time against N](refresh_scaling.png)", "",
         "The thesis' method refreshes one column at a time with P control (its gain must beat the 18 % dead band "
         "inside ±0.5 mm, 450 /m here), waits 50 ms of settling, and switches the column valves one after the other. "
         "The grouped schedule keeps every matrix-drive constraint (one row valve per row, whole columns open or "
@@ -176,6 +246,9 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) 
     (folder / "report.md").write_text("\n".join(report) + "\n")
     metrics = {"experiment": "reproduce-ch7-surface", "seed": seed,
                "results": {f"{n}/{s}": v for (n, s), v in results.items()},
-               "hot_area": touch, "steady_state": idle, "steady_state_without_maintenance": unkept}
+               "hot_area": touch, "steady_state": idle, "steady_state_without_maintenance": unkept,
+               "row_flow": {"up_m3_per_s": flow.up_m3_per_s, "down_m3_per_s": flow.down_m3_per_s,
+                            "open_pins": flow.open_pins},
+               "scaling": scale}
     write_metrics(folder, metrics)
     return metrics

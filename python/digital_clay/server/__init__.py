@@ -28,12 +28,16 @@ def is_loopback(host: str) -> bool:
 
 def serve(device: str = "sim", host: str = "127.0.0.1", port: int = 8765, token: str | None = None,
           allowed_origins: tuple[str, ...] = (), record_limit_s: float = 60.0, seed: int = 0,
-          rows: int | None = None, cols: int | None = None, on_ready=None, record_dir: str | None = None) -> None:
+          rows: int | None = None, cols: int | None = None, on_ready=None, record_dir: str | None = None,
+          attach=None, service: DeviceService | None = None) -> None:
     """Run the server until interrupted (Ctrl-C / SIGTERM), then stop the loop with the device
     in its safe state. ``device`` is ``sim``, a device name (``gt-100x100``) or
     ``serial:PATH`` (see :meth:`DeviceService.open`; ``rows``/``cols`` default to its device
     file's). Any host that is not loopback needs a ``token``. ``port=0`` picks a free port;
-    ``on_ready(url)`` is called once it is listening."""
+    ``on_ready(url)`` is called once it is listening. ``attach(service, loop)``, if given, is
+    called on the server's event loop before it listens (e.g. to put the device on Zenoh,
+    :mod:`digital_clay.net`) and returns a callable called at shutdown. ``service`` serves an
+    existing :class:`DeviceService` instead of opening ``device``."""
     import uvicorn
 
     if not is_loopback(host) and not token:
@@ -47,8 +51,9 @@ def serve(device: str = "sim", host: str = "127.0.0.1", port: int = 8765, token:
         with socket.socket() as s:
             s.bind((host, 0))
             port = s.getsockname()[1]
-    service = DeviceService.open(device, rows=rows, cols=cols, seed=seed, record_limit_s=record_limit_s,
-                                 record_dir=record_dir)
+    if service is None:
+        service = DeviceService.open(device, rows=rows, cols=cols, seed=seed, record_limit_s=record_limit_s,
+                                     record_dir=record_dir)
     hosts = None
     if is_loopback(host):
         names = {host if ":" not in host else f"[{host}]", "127.0.0.1", "localhost", "[::1]"}
@@ -75,6 +80,18 @@ def serve(device: str = "sim", host: str = "127.0.0.1", port: int = 8765, token:
                     on_ready(url)
 
             threading.Thread(target=announce, daemon=True).start()
-        server.run()
+        if attach is None:
+            server.run()
+        else:
+            import asyncio
+
+            async def attached():
+                detach = attach(service, asyncio.get_running_loop())
+                try:
+                    await server.serve()
+                finally:
+                    detach()
+
+            asyncio.run(attached())
     finally:
         service.stop()

@@ -1,0 +1,396 @@
+"""A served device on Zenoh: :class:`NetNode` publishes a :class:`DeviceService`'s state,
+takes commands, answers queries and mirrors the touches of peer devices.
+
+Nothing here enters the 1 kHz loop. The node's own thread reads the loop's lock-free snapshot
+(:meth:`Device.snapshot`, ≈15 µs at 5×5) at ``poll_hz`` and publishes from it; everything that
+changes the device (a shape, the mode, a mirrored touch) is handed to the server's event loop
+(``loop.call_soon_threadsafe``), the thread every other service call runs on, and reaches the
+loop through its lock-free queues as the server's own commands do.
+
+**Mirroring without an echo.** A node publishes on ``state/touch`` only the touches it *owns*:
+pins its own surface took as touched (the hot area, or a pin more than
+:data:`TOUCH_DEPTH_M` below its shape while no refresh runs) that were not put there by a
+peer. A node that mirrors peer ``B`` takes B's touches and presses its own pins by as much
+(the twin's fingertip); those pins are owned by B, so they are never published back, and stay
+masked for :data:`RELEASE_HOLDOFF_S` after B lets go (while they rise back to the shape). The
+whole set is sent on every change and at :data:`TOUCH_KEEPALIVE_S` while any is held (and once
+empty after a release), so a lost best-effort payload is repaired by the next; a peer silent
+for ``peer_timeout_s`` has its touches released.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import random
+import threading
+import time
+from collections import deque
+
+import numpy as np
+
+from . import wire
+from .session import Keys, NetConfig, publisher
+
+#: A pin this far below its shape (m), while no refresh runs, is a touch.
+TOUCH_DEPTH_M = 1.0e-3
+#: A hot-area pin is a touch once this far below its shape (m).
+HOT_DEPTH_M = 0.3e-3
+#: Depth changes smaller than this (m) do not make a new touch payload.
+TOUCH_RESOLUTION_M = 0.1e-3
+#: While touches are held (and once after the last is released) the set is resent this often, s.
+TOUCH_KEEPALIVE_S = 0.1
+#: A mirrored pin stays masked from the node's own touches this long after its release, s.
+RELEASE_HOLDOFF_S = 1.0
+#: A mirrored pin counts as moved once this far below its shape (m) (latency events).
+MOVED_DEPTH_M = 0.5e-3
+#: Latency events kept for the stats query.
+EVENTS_KEPT = 400
+
+
+class LinkShim:
+    """Delay and loss added, in Python, to what a node receives from its peers (state and
+    commands alike): each payload is dropped with probability ``loss`` (a seeded generator), and
+    the rest are handled ``delay_s`` after they arrived (the event loop's timer). This stands
+    for a long or lossy network on loopback; Zenoh itself carries every payload as usual."""
+
+    def __init__(self, delay_s: float = 0.0, loss: float = 0.0, seed: int = 0):
+        if not (np.isfinite(delay_s) and 0.0 <= delay_s <= 10.0):
+            raise ValueError(f"link delay {delay_s} s must be in [0, 10] s")
+        if not (np.isfinite(loss) and 0.0 <= loss < 1.0):
+            raise ValueError(f"link loss {loss} must be a fraction in [0, 1)")
+        self.delay_s, self.loss = float(delay_s), float(loss)
+        self._rng = random.Random(seed)
+        self._lock = threading.Lock()
+
+    def drops(self) -> bool:
+        """Whether the next payload is lost."""
+        if self.loss == 0.0:
+            return False
+        with self._lock:
+            return self._rng.random() < self.loss
+
+
+class NetNode:
+    """``service`` on Zenoh as device ``name`` (see :mod:`digital_clay.net.session` for the
+    keys). ``mirror`` names peer devices whose touches this one renders. Rates in Hz; the
+    heights go out at ``heights_hz``, the status at ``status_hz``, and the snapshot is read at
+    ``poll_hz`` (touches go out as soon as a poll sees them change)."""
+
+    def __init__(self, service, name: str, config: NetConfig | None = None, mirror: tuple[str, ...] = (),
+                 heights_hz: float = 30.0, status_hz: float = 5.0, poll_hz: float = 200.0,
+                 shim: LinkShim | None = None, peer_timeout_s: float = 1.0):
+        for label, rate, high in (("heights_hz", heights_hz, 200.0), ("status_hz", status_hz, 50.0),
+                                  ("poll_hz", poll_hz, 1000.0)):
+            if not (np.isfinite(rate) and 0.1 <= rate <= high):
+                raise ValueError(f"{label} = {rate} must be in [0.1, {high:g}] Hz")
+        if not (np.isfinite(peer_timeout_s) and 0.1 <= peer_timeout_s <= 60.0):
+            raise ValueError(f"peer_timeout_s = {peer_timeout_s} must be in [0.1, 60] s")
+        self.service = service
+        self.keys = Keys(name)
+        self.config = config or NetConfig()
+        self.mirror = tuple(Keys(m).name for m in mirror)
+        if name in self.mirror:
+            raise ValueError(f"device {name!r} cannot mirror itself")
+        self.heights_hz, self.status_hz, self.poll_hz = heights_hz, status_hz, poll_hz
+        self.shim = shim or LinkShim()
+        self.peer_timeout_s = peer_timeout_s
+        self.counters = wire.Counters()
+        self.epoch = random.getrandbits(32)
+        self._seq: dict[str, int] = {}
+        dev = service.device
+        self.rows, self.cols = dev.rows, dev.cols
+        self.lsb_nm = wire.height_lsb_nm(dev.params["pin"]["stroke_m"])
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._session = None
+        self._declared: list = []
+        self._pubs: dict = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        #: Mirrored touches applied here: pin -> (owner, depth m, fingertip height m).
+        self._remote: dict[tuple[int, int], tuple[str, float, float]] = {}
+        #: Pins masked from this node's own touches (mirrored now or released recently): pin -> until (monotonic s).
+        self._masked: dict[tuple[int, int], float] = {}
+        self._mirror_lock = threading.Lock()
+        self._peer_seen: dict[str, float] = {}
+        self._moved_logged: set[tuple[int, int]] = set()
+        self._owned: dict[tuple[int, int], wire.Touch] = {}
+        self.events: deque = deque(maxlen=EVENTS_KEPT)
+        self._events_lock = threading.Lock()
+
+    # --- lifecycle -----------------------------------------------------------------------
+
+    def start(self, loop: asyncio.AbstractEventLoop) -> "NetNode":
+        """Open the session, declare the keys and start publishing; commands are handed to
+        ``loop`` (the server's event loop)."""
+        import zenoh
+
+        self._loop = loop
+        self._session = session = self.config.open()
+        k = self.keys
+        for key in (k.heights, k.touch, k.status):
+            self._pubs[key] = publisher(session, key)
+        self._declared.append(session.declare_subscriber(k.shape, self._on_shape))
+        self._declared.append(session.declare_subscriber(k.mode, self._on_mode))
+        self._declared.append(session.declare_subscriber(f"{k.touch.rsplit('/', 2)[0]}/cmd/touch",
+                                                         lambda s: self._on_touch(s, "cmd")))
+        for peer in self.mirror:
+            self._declared.append(session.declare_subscriber(Keys(peer).touch,
+                                                             lambda s, peer=peer: self._on_touch(s, peer)))
+        self._declared.append(session.declare_queryable(k.capabilities, self._on_capabilities))
+        self._declared.append(session.declare_queryable(k.stats, self._on_stats))
+        self._declared.append(session.liveliness().declare_token(k.alive))
+        self._zenoh = zenoh
+        self._thread = threading.Thread(target=self._run, name=f"net-{k.name}", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        """Stop publishing, withdraw the keys and close the session."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        session, self._session = self._session, None
+        if session is not None:
+            for d in self._declared:
+                try:
+                    d.undeclare()
+                except Exception:  # noqa: BLE001 - a session closing under us; close() below ends it anyway
+                    pass
+            self._declared.clear()
+            session.close()
+
+    def attach(self, service, loop):
+        """The ``attach`` hook of :func:`digital_clay.server.serve`: start on the server's loop
+        and return :meth:`close`."""
+        self.start(loop)
+        return self.close
+
+    # --- publishing (the node's thread) --------------------------------------------------------
+
+    def _next(self, key: str) -> int:
+        self._seq[key] = self._seq.get(key, 0) + 1
+        return self._seq[key]
+
+    def _log(self, event: str, pin, **values) -> None:
+        with self._events_lock:
+            self.events.append({"event": event, "pin": list(pin) if pin is not None else None,
+                                "t_ns": time.time_ns(), **values})
+
+    def _run(self) -> None:
+        period = 1.0 / self.poll_hz
+        next_heights = next_status = next_touch = 0.0
+        due = time.monotonic()
+        dev = self.service.device
+        while not self._stop.is_set():
+            now = time.monotonic()
+            try:
+                snap = dev.snapshot()
+                if now >= next_heights:
+                    next_heights = now + 1.0 / self.heights_hz
+                    self._pubs[self.keys.heights].put(wire.encode_heights(
+                        self.epoch, self._next(self.keys.heights), snap["time_s"], snap["heights_m"], self.lsb_nm))
+                changed = self._touches(snap, now)
+                if changed or (now >= next_touch and (self._owned or changed is None)):
+                    next_touch = now + TOUCH_KEEPALIVE_S
+                    self._publish_touches(snap["time_s"])
+                if now >= next_status:
+                    next_status = now + 1.0 / self.status_hz
+                    self._pubs[self.keys.status].put(wire.encode_json(
+                        wire.KIND_STATUS, self.epoch, self._next(self.keys.status), self.status(snap)))
+                self._expire_peers(now)
+            except Exception as e:  # noqa: BLE001 - the node must outlive one bad publish
+                self.counters.count("rejected", f"publishing: {e}")
+                if self._session is None:
+                    return
+            due = max(due + period, time.monotonic())
+            self._stop.wait(max(due - time.monotonic(), 0.0))
+
+    def _touches(self, snap: dict, now: float) -> bool | None:
+        """Update the touches this node owns from the snapshot; True if the set or a depth
+        changed, None if the last touch was just released."""
+        sig = snap["signals"]
+        depth = sig["display_target_m"] - snap["heights_m"]
+        finite = np.isfinite(depth)
+        depth = np.where(finite, depth, 0.0)
+        hot = sig["hot_area"] > 0.5
+        touched = (hot & (depth > HOT_DEPTH_M)) | ((depth > TOUCH_DEPTH_M) & (not snap["busy"]))
+        force = sig["force_estimate_ekf_n"]
+        with self._mirror_lock:
+            masked = {p for p, until in self._masked.items() if p in self._remote or now < until}
+            for p in [p for p in self._masked if p not in masked]:
+                del self._masked[p]
+            remote = list(self._remote)
+        for (x, y) in remote:
+            if depth[y, x] > MOVED_DEPTH_M and (x, y) not in self._moved_logged:
+                self._moved_logged.add((x, y))
+                self._log("remote_moved", (x, y), depth_m=float(depth[y, x]))
+        owned = {}
+        for y, x in zip(*np.nonzero(touched)):
+            pin = (int(x), int(y))
+            if pin not in masked:
+                owned[pin] = wire.Touch(pin[0], pin[1], float(depth[y, x]), float(force[y, x]))
+        old = self._owned
+        for pin in owned.keys() - old.keys():
+            self._log("touch_start", pin, depth_m=owned[pin].depth_m)
+        changed = owned.keys() != old.keys() or any(
+            abs(owned[p].depth_m - old[p].depth_m) >= TOUCH_RESOLUTION_M for p in owned)
+        self._owned = owned
+        if old and not owned:
+            return None
+        return changed
+
+    def _publish_touches(self, time_s: float) -> None:
+        key = self.keys.touch
+        self._pubs[key].put(wire.encode_touch(self.epoch, self._next(key), time_s, list(self._owned.values())))
+
+    def status(self, snap: dict | None = None) -> dict:
+        """What ``state/status`` carries (SI): name, size, device time, loop counters, mode, busy,
+        the touches owned and mirrored, and the receive counters."""
+        snap = snap if snap is not None else self.service.device.snapshot()
+        counters = self.service.device.counters()
+        return {"name": self.keys.name, "rows": self.rows, "cols": self.cols, "time_s": snap["time_s"],
+                "ticks": counters["ticks"], "overruns": counters["overruns"], "running": self.service.device.running,
+                "mode": self.service.mode, "busy": bool(snap["busy"]), "owned": len(self._owned),
+                "mirrored": len(self._remote), "received": self.counters.as_dict()}
+
+    def capabilities(self) -> dict:
+        """What the ``capabilities`` queryable answers (SI)."""
+        dev = self.service.device
+        k = self.keys
+        return {"name": k.name, "rows": self.rows, "cols": self.cols, "stroke_m": dev.params["pin"]["stroke_m"],
+                "pin_pitch_m": dev.params["device"]["pin_pitch_m"], "period_s": dev.period_s,
+                "simulated": dev.is_simulated, "wire_version": wire.WIRE_VERSION, "height_lsb_nm": self.lsb_nm,
+                "mirror": list(self.mirror),
+                "keys": {"heights": k.heights, "touch": k.touch, "status": k.status, "shape": k.shape,
+                         "mode": k.mode, "stats": k.stats, "alive": k.alive}}
+
+    def stats(self) -> dict:
+        """What the ``stats`` queryable answers: receive counters and the latency events
+        (``touch_start``: a touch this node owns began; ``remote_received``/``remote_applied``/
+        ``remote_moved``: a mirrored touch arrived, was given to the loop, moved the pin), wall
+        clock in ns."""
+        with self._events_lock:
+            events = list(self.events)
+        return {"name": self.keys.name, "counters": self.counters.as_dict(), "events": events,
+                "owned": [[t.x, t.y, t.depth_m] for t in self._owned.values()],
+                "mirrored": self._mirrored()}
+
+    def _mirrored(self) -> list:
+        with self._mirror_lock:
+            return [[p[0], p[1], v[0], v[1]] for p, v in self._remote.items()]
+
+    # --- queries and commands (Zenoh's threads) ------------------------------------------------
+
+    def _reply_json(self, query, kind: int, body: dict) -> None:
+        query.reply(query.key_expr, wire.encode_json(kind, self.epoch, 0, body))
+
+    def _on_capabilities(self, query) -> None:
+        self._reply_json(query, wire.KIND_CAPABILITIES, self.capabilities())
+
+    def _on_stats(self, query) -> None:
+        self._reply_json(query, wire.KIND_STATUS, self.stats())
+
+    def _hand(self, fn, *args) -> None:
+        """Run ``fn(*args)`` on the event loop, after the shim's delay."""
+        loop = self._loop
+        if loop is None or loop.is_closed():
+            return
+        if self.shim.delay_s > 0:
+            loop.call_soon_threadsafe(loop.call_later, self.shim.delay_s, fn, *args)
+        else:
+            loop.call_soon_threadsafe(fn, *args)
+
+    def _take(self, sample, expect: int) -> wire.Message | None:
+        key = str(sample.key_expr)
+        message = self.counters.take(key, sample.payload.to_bytes(), expect)
+        if message is not None and self.shim.drops():
+            self.counters.count("dropped")
+            return None
+        return message
+
+    def _on_shape(self, sample) -> None:
+        message = self._take(sample, wire.KIND_SHAPE)
+        if message is not None:
+            self._hand(self._do, "shape", lambda: self.service.display(message.body.heights_m,
+                                                                       schedule=message.body.schedule, clip=True))
+
+    def _on_mode(self, sample) -> None:
+        message = self._take(sample, wire.KIND_MODE)
+        if message is not None:
+            mode = message.body.get("mode")
+            self._hand(self._do, "mode", lambda: self.service.set_mode(str(mode)))
+
+    def _do(self, what: str, fn) -> None:
+        try:
+            fn()
+        except (ValueError, TypeError) as e:  # RequestError is a ValueError
+            self.counters.count("rejected", f"cmd/{what}: {e}")
+
+    def _on_touch(self, sample, owner: str) -> None:
+        message = self._take(sample, wire.KIND_TOUCH)
+        if message is None:
+            return
+        recv_ns = time.time_ns()
+        self._peer_seen[owner] = time.monotonic()
+        with self._mirror_lock:
+            known = {p for p, v in self._remote.items() if v[0] == owner}
+        for t in message.body:
+            if (t.x, t.y) not in known:
+                self._log("remote_received", (t.x, t.y), owner=owner, sent_ns=message.sent_ns, recv_ns=recv_ns,
+                          seq=message.seq)
+        self._hand(self._apply, owner, message.body)
+
+    # --- mirrored touches (the event loop) ------------------------------------------------------
+
+    def _apply(self, owner: str, touches: list[wire.Touch]) -> None:
+        """Render ``owner``'s touches: press each pin by its depth, free the pins it let go."""
+        with self._mirror_lock:
+            self._apply_locked(owner, touches)
+
+    def _apply_locked(self, owner: str, touches: list[wire.Touch]) -> None:
+        service = self.service
+        dev = service.device
+        if not dev.is_simulated:
+            self.counters.count("rejected", "mirrored touches are rendered by the twin's fingertip; this device is "
+                                            "not simulated")
+            return
+        now = time.monotonic()
+        wanted = {}
+        for t in touches:
+            if not (0 <= t.x < self.cols and 0 <= t.y < self.rows):
+                self.counters.count("rejected", f"touch at pin ({t.x}, {t.y}) is outside this {self.cols}×{self.rows} "
+                                                "device")
+                continue
+            wanted[(t.x, t.y)] = t
+        local = set(service._finger.pins) if service._finger is not None else set()
+        for pin, (who, _depth, _height) in list(self._remote.items()):
+            if who == owner and pin not in wanted:
+                del self._remote[pin]
+                self._masked[pin] = now + RELEASE_HOLDOFF_S
+                self._moved_logged.discard(pin)
+                if pin not in local:
+                    dev.set_environment(pin, "free")
+        for pin, t in wanted.items():
+            if pin in local:
+                continue  # a local press wins over a peer's on the same pin
+            held = self._remote.get(pin)
+            if held is not None and held[0] != owner:
+                continue  # another peer owns it
+            shape = float(service.shape_m[pin[1], pin[0]])
+            height = max(shape - max(t.depth_m, 0.0), 0.0)
+            self._masked[pin] = now + RELEASE_HOLDOFF_S
+            if held is None or abs(held[2] - height) >= TOUCH_RESOLUTION_M / 2:
+                dev.set_environment(pin, "finger", height=height)
+                if held is None:
+                    self._log("remote_applied", pin, owner=owner, height_m=height)
+            self._remote[pin] = (owner, t.depth_m, height)
+
+    def _expire_peers(self, now: float) -> None:
+        """Release the touches of peers silent for longer than ``peer_timeout_s``."""
+        for owner, seen in list(self._peer_seen.items()):
+            if now - seen > self.peer_timeout_s:
+                del self._peer_seen[owner]
+                with self._mirror_lock:
+                    holds = any(v[0] == owner for v in self._remote.values())
+                if holds:
+                    self._hand(self._apply, owner, [])
