@@ -102,6 +102,9 @@ def publisher(session, key: str):
         reliability=zenoh.Reliability.RELIABLE if q["reliable"] else zenoh.Reliability.BEST_EFFORT)
 
 
+#: Where a peer listens when no endpoint is given: loopback, a free port.
+DEFAULT_LISTEN = "tcp/127.0.0.1:0"
+
 _ENDPOINT = re.compile(r"^(tcp|udp|quic|tls|ws|unixsock-stream)/\S+$")
 
 
@@ -134,7 +137,9 @@ class NetConfig:
         config.insert_json5("mode", json.dumps(self.mode))
         config.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
         if self.mode != "client":
-            config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+            # A peer listens somewhere even when not told, so that others (told of it by gossip)
+            # can reach it: peers do not forward for each other.
+            config.insert_json5("listen/endpoints", json.dumps(list(self.listen) or [DEFAULT_LISTEN]))
         config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         return config
 
