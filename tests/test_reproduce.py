@@ -68,6 +68,18 @@ def test_reproduce_ch7_surface(tmp_path):
     # An hour on: the shape kept within ±0.5 mm by maintenance passes, lost without them.
     assert metrics["steady_state"]["max_drift_mm"] < 0.5 and metrics["steady_state"]["maintenances"] > 0
     assert metrics["steady_state_without_maintenance"]["max_drift_mm"] > 1.0
+    # Every schedule against the volume bound, which none beats; the scaling table; the
+    # animations; the per-pin-valve alternative faster on every shape.
+    for key, r in results.items():
+        assert r["bound_ratio"] > 1.0 and r["pins_against_direction"] >= 0, key
+    assert [r["n"] for r in metrics["scaling"]] == [5, 10, 20, 30]
+    assert all(r["ratio"] > 1.0 for r in metrics["scaling"])
+    assert {r["content"] for r in metrics["moving_shapes"]} == {"travelling wave", "pulsing cap", "turning saddle"}
+    for shape, r in metrics["per_pin"]["refresh"].items():
+        assert r["seconds"] < results[f"{shape}/grouped"]["seconds"] and r["max_error_true_mm"] <= 0.5, shape
+    report = (out / "report.md").read_text()
+    for section in ("Against the physical limit", "A shape that keeps", "Moving shapes", "per-pin-valve"):
+        assert section in report, section
     assert metrics["hot_area"]["latency_s"] is not None and metrics["hot_area"]["latency_s"] < 0.1
     assert metrics["hot_area"]["released"]
 

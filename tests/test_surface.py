@@ -143,3 +143,46 @@ def test_a_touch_in_progress_is_not_disturbed_by_maintenance():
     dev.run(40.0)
     assert dev.counters()["maintenances"] > before, "the passes resume once the touch is over"
     assert np.abs(dev.truth().height_m - target).max() < 0.5e-3
+
+
+def test_an_animation_is_played_at_the_rate_the_matrix_drive_allows():
+    dev = Device.simulated(rows=5, cols=5)
+    ys, xs = np.mgrid[0:5, 0:5]
+    frames = np.stack([0.024 + 0.004 * np.sin(2 * np.pi * (xs / 4.0 - 0.3 * k)) for k in range(3)])
+    dev.display(frames[0])
+    dev.clear_recording()
+    start = dev.time
+    slow = dev.play_shapes(frames, fps=1.0)
+    assert slow["complete"] == 3 and slow["achieved_fps"] == pytest.approx(1.0)
+    assert all(0 < s < 1.0 for s in slow["refresh_s"]) and slow["rms_error_m"] < 3e-3
+    assert dev.time == pytest.approx(start + 3.0, abs=2e-3), "the animation lasts its frames' time"
+    # 30 fps is beyond the matrix drive: frames are superseded, none complete.
+    fast = dev.play_shapes(np.repeat(frames, 10, axis=0), fps=30.0)
+    assert fast["complete"] < fast["frames"] // 3
+
+
+@pytest.mark.parametrize("frames, words", [
+    (np.zeros((2, 4, 5)), "shape (n, 5, 5)"),
+    (np.zeros((0, 5, 5)), "n ≥ 1"),
+    (np.full((1, 5, 5), np.nan), "finite"),
+])
+def test_play_shapes_refuses_bad_frames_before_anything_moves(frames, words):
+    dev = Device.simulated(rows=5, cols=5)
+    t0 = dev.time
+    with pytest.raises(ValueError, match=re.escape(words)):
+        dev.play_shapes(frames, fps=2.0)
+    with pytest.raises(ValueError, match="fps"):
+        dev.play_shapes(np.zeros((1, 5, 5)), fps=0.0)
+    assert dev.time == t0
+
+
+def test_per_pin_valves_refresh_a_shape_several_times_faster_than_the_matrix_drive():
+    from digital_clay.experiments.ch7_surface import per_pin_device
+
+    target = shapes.sphere_cap(5, 5)
+    matrix = Device.simulated(rows=5, cols=5)
+    per_pin = per_pin_device()
+    t_matrix = matrix.display(target)["seconds"]
+    t_pin = per_pin.display(target.reshape(25, 1))["seconds"]
+    assert t_matrix > 2.5 * t_pin, (t_matrix, t_pin)
+    assert np.abs(per_pin.truth().height_m.reshape(5, 5) - target).max() < 0.5e-3

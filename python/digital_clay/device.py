@@ -391,6 +391,58 @@ class Device:
         return {"seconds": ticks * self.period_s, "target_m": target, "clipped": clipped,
                 "max_error_m": float(np.max(np.abs(measured - target)))}
 
+    def play_shapes(self, frames, fps: float, schedule: str = "grouped") -> dict:
+        """Show an animation: ``frames`` (m, shape ``(n, rows, cols)``) at ``fps`` frames per
+        second, in virtual time, through the matrix drive at the rate it allows.
+
+        Each frame is due at ``k / fps`` s from now; its refresh starts when it is due and gets
+        until the next frame is due (a refresh that has not finished by then is superseded by
+        the next frame, from wherever the pins are). Returns the frames asked, how many were
+        shown complete (their refresh done within their period), the achieved rate of complete
+        frames, each frame's refresh time (``None`` if superseded), and — on the twin, with
+        recording on — the RMS and largest error of the true surface against the frame due at
+        every tick, m. Bad frames raise ``ValueError`` before anything moves."""
+        from .shapes import validate
+
+        if self.running:
+            raise RuntimeError("play_shapes runs in virtual time: stop the wall-clock loop (stop_realtime) first")
+        fps = _finite_number("fps", fps, 1e-3, 1.0 / self.period_s)
+        frames = np.asarray(frames, dtype=float)
+        if frames.ndim != 3 or frames.shape[1:] != (self.rows, self.cols) or len(frames) == 0:
+            raise ValueError(f"frames must be an array of shape (n, {self.rows}, {self.cols}) with n ≥ 1, "
+                             f"got {frames.shape}")
+        stroke = self._params["pin"]["stroke_m"]
+        frames = np.stack([validate(f, self.rows, self.cols, stroke=stroke) for f in frames])
+        period = 1.0 / fps
+        start = self.time
+        first_tick = len(self.recording()) if self.is_simulated else 0
+        refresh_s: list[float | None] = []
+        for k, frame in enumerate(frames):
+            due = start + k * period
+            if self.time < due - 0.5 * self.period_s:
+                self.run(due - self.time)
+            left = start + (k + 1) * period - self.time
+            r = self.display(frame, schedule=schedule, timeout_s=max(left, self.period_s))
+            done = r["seconds"] is not None and r["seconds"] < left - 0.5 * self.period_s
+            refresh_s.append(r["seconds"] if done else None)
+        end = start + len(frames) * period
+        if self.time < end - 0.5 * self.period_s:
+            self.run(end - self.time)
+        complete = sum(s is not None for s in refresh_s)
+        out = {"frames": len(frames), "fps": fps, "complete": complete,
+               "achieved_fps": complete / (len(frames) * period), "refresh_s": refresh_s,
+               "rms_error_m": None, "max_error_m": None}
+        if self.is_simulated:
+            rec = self.recording()
+            if len(rec) > first_tick:
+                t = rec["time_s"][first_tick:] - start
+                due = np.clip(np.floor(t / period + 1e-9).astype(int), 0, len(frames) - 1)
+                truth = rec["true_height_m"][first_tick:].reshape(-1, self.rows, self.cols)
+                err = truth - frames[due]
+                out["rms_error_m"] = float(np.sqrt(np.mean(err**2)))
+                out["max_error_m"] = float(np.abs(err).max())
+        return out
+
     # --- haptic level ---------------------------------------------------------------------
 
     def set_mode(self, name: str, **params) -> None:

@@ -58,19 +58,21 @@ def scaling(seed: int, sizes=SCALING_SIZES) -> list[dict]:
     return rows
 
 
-def hot_area_latency(seed: int) -> dict:
+def hot_area_latency(seed: int, per_pin: bool = False, radius_pins: float = 1.0) -> dict:
     """A flat fingertip descends at 20 mm/s onto the centre of a displayed sphere cap, presses
     3 mm below the cap's top for 1 s and lifts: latency from first contact to the hot area,
-    the pins in it, its centroid, and the shape error after release."""
-    dev = Device.simulated(rows=5, cols=5, seed=seed)
+    the pins in it, its centroid, and the shape error after release. ``per_pin``: on the
+    per-pin-valve layout (:func:`per_pin_device`), the finger on the centre pin only."""
+    dev = per_pin_device(seed) if per_pin else Device.simulated(rows=5, cols=5, seed=seed)
     target = shapes.sphere_cap(5, 5)
-    dev.display(target)
+    dev.display(target.reshape(dev.rows, dev.cols))
     dev.clear_recording()
     top = target[2, 2]
     descend = (0.047 - (top - 0.003)) / 0.02
     t = [0.0, descend, descend + 1.0, descend + 1.2, descend + 2.5]
     h = [0.047, top - 0.003, top - 0.003, 0.047, 0.047]
-    dev.press((2, 2), 1.0, height=(t, h))
+    centre = (0, 12) if per_pin else (2, 2)
+    dev.press(centre, 0.5 if per_pin else radius_pins, height=(t, h))
     dev.run(t[-1])
     rec = dev.recording()
     contact = rec["contact_force_n"].sum(axis=1) > 0
@@ -82,7 +84,71 @@ def hot_area_latency(seed: int) -> dict:
     return {"latency_s": float(rec["time_s"][k_hot] - rec["time_s"][k_contact]) if hot.any() else None,
             "hot_pins": [int(i) + 1 for i in np.nonzero(hot.any(axis=0))[0]], "centroid_xy": centroid,
             "released": bool(not hot[-1].any()),
-            "max_error_after_mm": float(np.max(np.abs(dev.truth().height_m - target)) * 1e3)}
+            "max_error_after_mm": float(np.max(np.abs(dev.truth().height_m.reshape(5, 5) - target)) * 1e3)}
+
+
+def _moving_summary(moving: list[dict]) -> str:
+    """The fastest asked rate at which each animation still shows every frame complete."""
+    parts = []
+    for name in dict.fromkeys(r["content"] for r in moving):
+        full = [r["fps"] for r in moving if r["content"] == name and r["complete"] == r["frames"]]
+        best = min((r for r in moving if r["content"] == name), key=lambda r: r["rms_error_mm"])
+        parts.append(f"{name}: every frame complete up to {max(full):g} fps" if full else
+                     f"{name}: no rate shows every frame complete")
+        parts[-1] += f", least RMS error {best['rms_error_mm']:.2f} mm at {best['fps']:g} fps"
+    return ("On the 5×5 matrix drive — " + "; ".join(parts) + ". A refresh of a changed frame costs the column "
+            "switching, the settling and the groups one after the other, whatever the change's size, so the "
+            "matrix drive shows smooth content at about a frame a second, not the ≈30 fps of shape displays with "
+            "a driver per pin.")
+
+
+def per_pin_device(seed: int = 0) -> Device:
+    """The per-pin-valve alternative of the 5×5: every pin on a valve of its own — 25 rows
+    of one pin each, one column always open — run by the same controllers. Shapes are the
+    5×5's, flattened row-major into its 25×1 layout."""
+    return Device.simulated(rows=25, cols=1, seed=seed)
+
+
+#: Animations of the moving-shapes study, ±5 mm about mid-stroke over 3 s: a wave travelling
+#: along x at 0.3 Hz, a cap pulsing at 0.3 Hz, a saddle turning a tenth of a turn per second
+#: (none a whole number of cycles per frame at the rates asked).
+def _animation(name: str, fps: float, seconds: float = 3.0, n: int = 5) -> np.ndarray:
+    ys, xs = np.mgrid[0:n, 0:n] - (n - 1) / 2.0
+    frames = []
+    for k in range(int(round(seconds * fps))):
+        t = k / fps
+        if name == "travelling wave":
+            h = 0.005 * np.sin(2 * np.pi * (xs / 4.0 - 0.3 * t))
+        elif name == "pulsing cap":
+            h = 0.005 * np.sin(2 * np.pi * 0.3 * t) * (1.0 - (xs**2 + ys**2) / (2 * ((n - 1) / 2.0) ** 2))
+        else:  # turning saddle
+            a = 0.2 * np.pi * t
+            u, v = xs * np.cos(a) + ys * np.sin(a), -xs * np.sin(a) + ys * np.cos(a)
+            h = 0.005 * (u**2 - v**2) / ((n - 1) / 2.0) ** 2
+        frames.append(0.024 + h)
+    return np.stack(frames)
+
+
+ANIMATIONS = ("travelling wave", "pulsing cap", "turning saddle")
+ANIMATION_FPS = (1.0, 2.0, 5.0, 10.0, 30.0)
+
+
+def moving_shapes(seed: int, per_pin: bool = False, contents=ANIMATIONS, rates=ANIMATION_FPS) -> list[dict]:
+    """Each animation played at each frame rate from its first frame (already displayed):
+    frames shown complete, the achieved rate of complete frames, and the true surface's RMS
+    and largest error against the frame due."""
+    rows = []
+    for name in contents:
+        for fps in rates:
+            dev = per_pin_device(seed) if per_pin else Device.simulated(rows=5, cols=5, seed=seed)
+            frames = _animation(name, fps).reshape(-1, dev.rows, dev.cols)
+            dev.display(frames[0])
+            dev.clear_recording()
+            r = dev.play_shapes(frames, fps)
+            rows.append({"content": name, "fps": fps, "complete": r["complete"], "frames": r["frames"],
+                         "achieved_fps": r["achieved_fps"], "rms_error_mm": r["rms_error_m"] * 1e3,
+                         "max_error_mm": r["max_error_m"] * 1e3})
+    return rows
 
 
 def false_contacts(seed: int, seconds: float, device: str | None = None, sample_s: float = 10.0) -> dict:
@@ -122,7 +188,7 @@ def _without_maintenance(folder) -> str:
 def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) -> dict:
     """Run the comparison; write ``report.md``, ``frames.png`` and ``metrics.json``."""
     folder = out_dir(out)
-    bar = progress(len(SHAPES) * len(SCHEDULES) + 4, "ch7-surface", show_progress)
+    bar = progress(len(SHAPES) * len(SCHEDULES) + 7, "ch7-surface", show_progress)
     results, frames = {}, {}
     params = Device.simulated(rows=5, cols=5, seed=seed).params
     flow = refresh_bound.best_row_flow(cols=5, seed=seed)
@@ -150,6 +216,22 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) 
     unkept = false_contacts(seed, idle_s, device=_without_maintenance(folder))
     bar.update(1)
     scale = scaling(seed)
+    bar.update(1)
+    moving = moving_shapes(seed)
+    bar.update(1)
+    # The per-pin-valve alternative: the same shapes, the travelling wave, the same touch.
+    per_pin = {}
+    for name, make in SHAPES.items():
+        dev = per_pin_device(seed)
+        dev.set_recording(False)
+        target = make()
+        r = dev.display(target.reshape(25, 1))
+        per_pin[name] = {"seconds": r["seconds"],
+                         "max_error_true_mm": float(np.abs(dev.truth().height_m.reshape(5, 5) - target).max() * 1e3)}
+    per_pin_moving = moving_shapes(seed, per_pin=True, contents=("travelling wave",))
+    bar.update(1)
+    touch_one = hot_area_latency(seed, radius_pins=0.5)
+    touch_per_pin = hot_area_latency(seed, per_pin=True)
     bar.update(1)
     bar.close()
 
@@ -216,6 +298,39 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) 
         "sealed, valves closed while adapters switch) and gains from three things: columns whose pins agree row by "
         "row are refreshed together; the dead band is compensated, so a pin is driven until it is inside the "
         "tolerance; and sealing one column and opening the next is one switch.", "",
+        "## Moving shapes", "",
+        "`Device.play_shapes(frames, fps)`: each frame's refresh (grouped) starts when the frame is due and has "
+        "until the next one; one not done by then is superseded from wherever the pins are. Three animations of "
+        "±5 mm about mid-stroke (`_animation` in this experiment), each from its first frame; complete = frames "
+        "whose refresh finished within their period; the errors are the true surface's against the frame due, "
+        "over every tick.", "",
+        markdown_table(["content", "asked [fps]", "complete", "complete frames per s", "RMS error [mm]",
+                        "largest error [mm]"],
+                       [[r["content"], f"{r['fps']:g}", f"{r['complete']}/{r['frames']}", f"{r['achieved_fps']:.2f}",
+                         f"{r['rms_error_mm']:.2f}", f"{r['max_error_mm']:.2f}"] for r in moving]), "",
+        _moving_summary(moving), "",
+        "## The per-pin-valve alternative", "",
+        "Every pin on a valve of its own (no matrix drive) is, to the same controllers, a device of 25 rows of one "
+        "pin each with its one column always open (`per_pin_device`): every pin is driven at once. Same pins, "
+        "same valves, same shapes:", "",
+        markdown_table(["shape", "matrix, grouped [s]", "per-pin valves [s]", "faster by", "per-pin max error [mm]"],
+                       [[name, f"{results[(name, 'grouped')]['seconds']:.2f}", f"{per_pin[name]['seconds']:.2f}",
+                         f"{results[(name, 'grouped')]['seconds'] / per_pin[name]['seconds']:.1f}×",
+                         f"{per_pin[name]['max_error_true_mm']:.2f}"] for name in SHAPES]), "",
+        markdown_table(["travelling wave", *[f"{r['fps']:g} fps" for r in per_pin_moving]], [
+            ["matrix: RMS error [mm]", *[f"{r['rms_error_mm']:.2f}" for r in moving if r["content"] == "travelling wave"]],
+            ["per-pin: RMS error [mm]", *[f"{r['rms_error_mm']:.2f}" for r in per_pin_moving]],
+            ["matrix: complete frames per s", *[f"{r['achieved_fps']:.2f}" for r in moving
+                                                if r["content"] == "travelling wave"]],
+            ["per-pin: complete frames per s", *[f"{r['achieved_fps']:.2f}" for r in per_pin_moving]]]), "",
+        markdown_table(["a finger on the cap's centre pin", "matrix", "per-pin valves"], [
+            ["latency, first contact → hot area [ms]",
+             *[f"{x['latency_s'] * 1e3:.0f}" if x["latency_s"] is not None else "not detected"
+               for x in (touch_one, touch_per_pin)]],
+            ["largest shape error after release [mm]",
+             *[f"{x['max_error_after_mm']:.2f}" for x in (touch_one, touch_per_pin)]]]), "",
+        "The matrix drive needs 2N valves for N² pins (10 here, 200 at 100×100) where per-pin valves need N² "
+        "(25, 10 000); what the extra valves buy is the speed-up above, and animations that track.", "",
         "## Hot-area processor (7.3.2)", "",
         "A pin that reached its target counts as touched when its smoothed height is more than 0.5 mm below "
         "the target and sinking faster than 10 mm/s for 5 ticks; the hot columns then open and their pins are "
@@ -249,6 +364,8 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) 
                "hot_area": touch, "steady_state": idle, "steady_state_without_maintenance": unkept,
                "row_flow": {"up_m3_per_s": flow.up_m3_per_s, "down_m3_per_s": flow.down_m3_per_s,
                             "open_pins": flow.open_pins},
-               "scaling": scale}
+               "scaling": scale, "moving_shapes": moving,
+               "per_pin": {"refresh": per_pin, "moving_shapes": per_pin_moving,
+                           "touch": touch_per_pin, "touch_matrix_one_pin": touch_one}}
     write_metrics(folder, metrics)
     return metrics
