@@ -4,7 +4,6 @@ Every child is stopped (Ctrl-C, then killed if it does not exit) however the par
 
 from __future__ import annotations
 
-import contextlib
 import signal
 import subprocess
 import sys
@@ -26,45 +25,53 @@ def parse_size(text: str, option: str) -> tuple[int, int]:
 
 
 class Child:
-    """``python -m digital_clay.cli ARGS`` in a child process; :meth:`wait_for` reads its output
-    until a line contains a text. Stopped with SIGINT, then SIGKILL after ``grace_s``."""
+    """``python -m digital_clay.cli ARGS`` in a child process; its output is read by a thread
+    and :meth:`wait_for` waits for a line containing a text. Stopped with SIGINT, then SIGKILL
+    after a grace time."""
 
     def __init__(self, *args: str, label: str = "child"):
+        import queue
+        import threading
+
         self.label = label
         self.args = args
         self.proc = subprocess.Popen([sys.executable, "-m", "digital_clay.cli", *args], stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, text=True, bufsize=1)
         self.lines: list[str] = []
+        self._queue: queue.Queue = queue.Queue()
+        self._seen = 0
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line)
+            self._queue.put(line)
+        self._queue.put(None)
 
     def wait_for(self, text: str, timeout_s: float = 60.0) -> str:
-        """The first output line containing ``text``; ``RuntimeError`` with the output if the child
-        ends or ``timeout_s`` passes first."""
-        import selectors
+        """The first line not yet waited for that contains ``text``; ``RuntimeError`` with the
+        output if the child ends or ``timeout_s`` passes first."""
+        import queue
 
         deadline = time.monotonic() + timeout_s
-        sel = selectors.DefaultSelector()
-        sel.register(self.proc.stdout, selectors.EVENT_READ)
-        try:
-            while time.monotonic() < deadline:
-                if not sel.select(timeout=max(0.0, min(0.5, deadline - time.monotonic()))):
-                    continue
-                line = self.proc.stdout.readline()
-                if not line:
-                    break
-                self.lines.append(line)
-                if text in line:
-                    return line
-        finally:
-            sel.close()
+        while time.monotonic() < deadline:
+            try:
+                line = self._queue.get(timeout=max(0.0, min(0.5, deadline - time.monotonic())))
+            except queue.Empty:
+                continue
+            if line is None:
+                break
+            if text in line:
+                return line
         self.stop(grace_s=2.0)
         raise RuntimeError(f"{self.label} did not print {text!r} within {timeout_s:g} s; its output:\n"
                            + "".join(self.lines[-40:]))
 
     @property
     def url(self) -> str:
-        """The URL a ``dclay serve`` child printed."""
+        """The URL a ``dclay serve`` or ``dclay tiles`` child printed."""
         for line in self.lines:
-            if "serving" in line:
+            if line.startswith("Digital Clay is serving"):
                 return line.split("serving", 1)[1].split()[0]
         raise RuntimeError(f"{self.label} has not printed its URL")
 
@@ -83,10 +90,6 @@ class Child:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(timeout=10)
-        with contextlib.suppress(Exception):
-            rest = self.proc.stdout.read()
-            if rest:
-                self.lines.append(rest)
         return self.proc.returncode
 
 

@@ -13,8 +13,8 @@ pins its own surface took as touched (the hot area, or a pin more than
 peer. A node that mirrors peer ``B`` takes B's touches and presses its own pins by as much
 (the twin's fingertip); those pins are owned by B, so they are never published back, and stay
 masked for :data:`RELEASE_HOLDOFF_S` after B lets go (while they rise back to the shape). The
-whole set is sent on every change and at :data:`TOUCH_KEEPALIVE_S` while any is held (and once
-empty after a release), so a lost best-effort payload is repaired by the next; a peer silent
+whole set is sent on every change and at :data:`TOUCH_KEEPALIVE_S` while any is held (and, empty,
+on :data:`EMPTY_RESENDS` keepalives after a release), so a lost best-effort payload is repaired by the next; a peer silent
 for ``peer_timeout_s`` has its touches released.
 """
 
@@ -39,6 +39,9 @@ HOT_DEPTH_M = 0.3e-3
 TOUCH_RESOLUTION_M = 0.1e-3
 #: While touches are held (and once after the last is released) the set is resent this often, s.
 TOUCH_KEEPALIVE_S = 0.1
+#: An empty set (every touch released) is sent again on this many keepalives, so that one
+#: lost payload does not leave a peer pressing.
+EMPTY_RESENDS = 3
 #: A mirrored pin stays masked from the node's own touches this long after its release, s.
 RELEASE_HOLDOFF_S = 1.0
 #: A mirrored pin counts as moved once this far below its shape (m) (latency events).
@@ -131,7 +134,7 @@ class NetNode:
             self._pubs[key] = publisher(session, key)
         self._declared.append(session.declare_subscriber(k.shape, self._on_shape))
         self._declared.append(session.declare_subscriber(k.mode, self._on_mode))
-        self._declared.append(session.declare_subscriber(f"{k.touch.rsplit('/', 2)[0]}/cmd/touch",
+        self._declared.append(session.declare_subscriber(k.touch_cmd,
                                                          lambda s: self._on_touch(s, "cmd")))
         for peer in self.mirror:
             self._declared.append(session.declare_subscriber(Keys(peer).touch,
@@ -179,6 +182,7 @@ class NetNode:
     def _run(self) -> None:
         period = 1.0 / self.poll_hz
         next_heights = next_status = next_touch = 0.0
+        empty_resends = 0
         due = time.monotonic()
         dev = self.service.device
         while not self._stop.is_set():
@@ -190,7 +194,11 @@ class NetNode:
                     self._pubs[self.keys.heights].put(wire.encode_heights(
                         self.epoch, self._next(self.keys.heights), snap["time_s"], snap["heights_m"], self.lsb_nm))
                 changed = self._touches(snap, now)
-                if changed or (now >= next_touch and (self._owned or changed is None)):
+                if changed is None:  # the last touch released: say so now and on the next keepalives
+                    empty_resends = EMPTY_RESENDS
+                if changed is None or changed or (now >= next_touch and (self._owned or empty_resends > 0)):
+                    if not self._owned and changed is not None and not changed:
+                        empty_resends -= 1
                     next_touch = now + TOUCH_KEEPALIVE_S
                     self._publish_touches(snap["time_s"])
                 if now >= next_status:
@@ -262,7 +270,7 @@ class NetNode:
                 "simulated": dev.is_simulated, "wire_version": wire.WIRE_VERSION, "height_lsb_nm": self.lsb_nm,
                 "mirror": list(self.mirror),
                 "keys": {"heights": k.heights, "touch": k.touch, "status": k.status, "shape": k.shape,
-                         "mode": k.mode, "stats": k.stats, "alive": k.alive}}
+                         "mode": k.mode, "touch_cmd": k.touch_cmd, "stats": k.stats, "alive": k.alive}}
 
     def stats(self) -> dict:
         """What the ``stats`` queryable answers: receive counters and the latency events

@@ -7,6 +7,7 @@ Keys, per device ``NAME`` (a single key chunk: letters, digits, ``-`` and ``_``)
     clay/NAME/state/status    status (JSON)                    reliable, data priority, block
     clay/NAME/cmd/shape       a shape to display (SHAPE)       reliable, interactive-high priority, block
     clay/NAME/cmd/mode        the surface's mode (JSON)        reliable, interactive-high priority, block
+    clay/NAME/cmd/touch       presses to render (TOUCH)        best effort, real-time priority, express, drop
     clay/NAME/capabilities    queryable: rows, cols, stroke, pitch, keys (JSON)
     clay/NAME/stats           queryable: the node's counters and latency events (JSON)
     clay/NAME/alive           liveliness token while the node runs
@@ -66,6 +67,10 @@ class Keys:
         return f"{PREFIX}/{self.name}/cmd/mode"
 
     @property
+    def touch_cmd(self) -> str:
+        return f"{PREFIX}/{self.name}/cmd/touch"
+
+    @property
     def capabilities(self) -> str:
         return f"{PREFIX}/{self.name}/capabilities"
 
@@ -85,6 +90,7 @@ QOS = {
     "state/status": {"reliable": True, "priority": "DATA", "express": False, "congestion": "BLOCK"},
     "cmd/shape": {"reliable": True, "priority": "INTERACTIVE_HIGH", "express": False, "congestion": "BLOCK"},
     "cmd/mode": {"reliable": True, "priority": "INTERACTIVE_HIGH", "express": False, "congestion": "BLOCK"},
+    "cmd/touch": {"reliable": False, "priority": "REAL_TIME", "express": True, "congestion": "DROP"},
 }
 
 
