@@ -4,7 +4,7 @@
     python -m digital_clay.net.bench tiles [--grid 2x2 --tile 3x3]          # lost-tile detection and rejoin
 
 **Link.** Two ``dclay serve`` processes (A, B: gt-5x5 twins, a 20 mm plane displayed) mirror
-each other over Zenoh on loopback; each trial presses a pin 5 mm with the fingertip (over
+each other over Zenoh on loopback; each trial presses a pin 5 mm with the fingertip for 0.4 s (over
 HTTP) on one and waits for the pin to move 0.5 mm on the other, alternating A→B and B→A. The
 parts come from the nodes' own latency events (wall clock, one machine):
 
@@ -36,6 +36,8 @@ from .session import Keys, NetConfig
 
 PLANE_M = 0.020
 DEPTH_M = 5e-3
+#: How long a press is held, s.
+HOLD_S = 0.4
 CONDITIONS = [("loopback", 0.0, 0.0), ("delay 20 ms", 20.0, 0.0), ("delay 50 ms", 50.0, 0.0),
               ("delay 100 ms", 100.0, 0.0), ("loss 20 %", 0.0, 0.2)]
 
@@ -62,6 +64,9 @@ def press_trial(session, remotes: dict, names: tuple[str, str], pin, timeout_s: 
             break
         time.sleep(0.05)
     stats_src = query(session, Keys(src).stats)
+    # A press is held a while, as a person's is (one let go before the surface takes it as a
+    # touch, ≈35 ms, leaves the sealed pin where the fingertip put it).
+    time.sleep(max(0.0, HOLD_S - (time.monotonic() - (deadline - timeout_s))))
     remotes[src].release()
     if not moved:
         raise TimeoutError(f"a press on {src} at pin {pin} did not move the pin on {dst} within {timeout_s:g} s; "
@@ -78,14 +83,28 @@ def press_trial(session, remotes: dict, names: tuple[str, str], pin, timeout_s: 
             "echo": echo}
 
 
-def wait_released(session, names, timeout_s: float = 5.0) -> None:
-    """Wait until neither device owns or mirrors a touch, and the release hold-off is over."""
+def wait_released(session, remotes: dict, timeout_s: float = 20.0) -> int:
+    """Wait until neither device owns or mirrors a touch, and the release hold-off is over.
+    A pressed pin that has not come back to the shape 1.5 s after the release (the surface
+    sometimes leaves a released sealed pin down, see docs/network.md) is put back by showing
+    the plane again on its device; returns how many times that was needed."""
     deadline = time.monotonic() + timeout_s
+    since = time.monotonic()
+    redisplays = 0
     while time.monotonic() < deadline:
-        states = [query(session, Keys(n).stats) for n in names]
+        states = [query(session, Keys(n).stats) for n in remotes]
         if all(s and not s["owned"] and not s["mirrored"] for s in states):
             time.sleep(1.1)  # RELEASE_HOLDOFF_S: the mirrored pin back at its shape
-            return
+            return redisplays
+        if time.monotonic() - since > 1.5:
+            since = time.monotonic()
+            for name, s in zip(remotes, states):
+                if s and s["owned"]:
+                    remotes[name].release()
+                    r = remotes[name]
+                    r.display(np.full((r.rows, r.cols), PLANE_M))
+                    wait_idle(r)
+                    redisplays += 1
         time.sleep(0.1)
     raise TimeoutError(f"touches still held {timeout_s:g} s after the release: {states}")
 
@@ -104,12 +123,12 @@ def measure_link(delay_ms: float = 0.0, loss: float = 0.0, trials: int = 6, seed
             wait_idle(r)
         session = NetConfig(connect=[endpoint]).open()
         time.sleep(0.5)
-        pins = [(2, 2), (1, 3), (3, 1), (2, 0), (0, 2), (4, 4)]
+        pins = [(2, 2), (1, 3), (3, 1), (1, 1), (3, 3), (2, 3)]
         results = []
         for k in range(trials):
             names = ("bench-a", "bench-b") if k % 2 == 0 else ("bench-b", "bench-a")
             results.append(press_trial(session, remotes, names, pins[k % len(pins)]))
-            wait_released(session, remotes)
+            results[-1]["redisplays"] = wait_released(session, remotes)
         counters = {n: query(session, Keys(n).stats)["counters"] for n in remotes}
     finally:
         if session is not None:
@@ -126,18 +145,19 @@ def summary(row: dict) -> dict:
     out["total_max_ms"] = 1e3 * max(t["total_s"] for t in row["trials"])
     out["echoes"] = sum(t["echo"] for t in row["trials"])
     out["dropped"] = sum(c["dropped"] for c in row["counters"].values())
+    out["redisplays"] = sum(t.get("redisplays", 0) for t in row["trials"])
     return out
 
 
 def link_table(rows: list[tuple[str, dict]]) -> str:
     """The latency table as Markdown."""
-    lines = ["| link | detect | network | shim + hand-off | render | total (median) | total (max) | echoes | dropped |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| link | detect | network | shim + hand-off | render | total (median) | total (max) | echoes | dropped | pin re-shown |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for label, row in rows:
         s = summary(row)
         lines.append(f"| {label} | {s['detect_ms']:.1f} | {s['network_ms']:.2f} | {s['handoff_ms']:.1f} | "
                      f"{s['render_ms']:.1f} | {s['total_ms']:.1f} | {s['total_max_ms']:.1f} | {s['echoes']} | "
-                     f"{s['dropped']} |")
+                     f"{s['dropped']} | {s['redisplays']} |")
     return "\n".join(lines)
 
 

@@ -8,11 +8,12 @@ changes the device (a shape, the mode, a mirrored touch) is handed to the server
 loop through its lock-free queues as the server's own commands do.
 
 **Mirroring without an echo.** A node publishes on ``state/touch`` only the touches it *owns*:
-pins its own surface took as touched (the hot area, or a pin more than
-:data:`TOUCH_DEPTH_M` below its shape while no refresh runs) that were not put there by a
-peer. A node that mirrors peer ``B`` takes B's touches and presses its own pins by as much
+pins more than :data:`TOUCH_DEPTH_M` below their shape that its own surface took as touched
+(the hot area) or that sank while no refresh runs, until they are back within
+:data:`TOUCH_END_DEPTH_M`, and that were not put there by a peer. A node that mirrors peer ``B`` takes B's touches and presses its own pins by as much
 (the twin's fingertip); those pins are owned by B, so they are never published back, and stay
-masked for :data:`RELEASE_HOLDOFF_S` after B lets go (while they rise back to the shape). The
+masked for :data:`RELEASE_HOLDOFF_S` after B lets go (longer, up to :data:`MASK_MAX_S`, while
+they are not back at the shape). The
 whole set is sent on every change and at :data:`TOUCH_KEEPALIVE_S` while any is held (and, empty,
 on :data:`EMPTY_RESENDS` keepalives after a release), so a lost best-effort payload is repaired by the next; a peer silent
 for ``peer_timeout_s`` has its touches released.
@@ -31,10 +32,14 @@ import numpy as np
 from . import wire
 from .session import Keys, NetConfig, publisher
 
-#: A pin this far below its shape (m), while no refresh runs, is a touch.
+#: A touch starts on a pin this far below its shape (m; four sensor counts) that the surface
+#: took as touched (its hot area) or that sank while no refresh runs.
 TOUCH_DEPTH_M = 1.0e-3
-#: A hot-area pin is a touch once this far below its shape (m).
-HOT_DEPTH_M = 0.3e-3
+#: A touch goes on while its pin is this far below its shape (m).
+TOUCH_END_DEPTH_M = 0.5e-3
+#: A released mirrored pin still this far below its shape (m) stays masked up to this long
+#: after its hold-off, s (it is not this node's touch while it rises back).
+MASK_MAX_S = 5.0
 #: Depth changes smaller than this (m) do not make a new touch payload.
 TOUCH_RESOLUTION_M = 0.1e-3
 #: While touches are held (and once after the last is released) the set is resent this often, s.
@@ -221,10 +226,15 @@ class NetNode:
         finite = np.isfinite(depth)
         depth = np.where(finite, depth, 0.0)
         hot = sig["hot_area"] > 0.5
-        touched = (hot & (depth > HOT_DEPTH_M)) | ((depth > TOUCH_DEPTH_M) & (not snap["busy"]))
+        starts = (depth > TOUCH_DEPTH_M) & (hot | (not snap["busy"]))
+        goes_on = depth > TOUCH_END_DEPTH_M
+        touched = starts.copy()
+        for (x, y) in self._owned:
+            touched[y, x] |= goes_on[y, x]
         force = sig["force_estimate_ekf_n"]
         with self._mirror_lock:
-            masked = {p for p, until in self._masked.items() if p in self._remote or now < until}
+            masked = {p for p, until in self._masked.items()
+                      if p in self._remote or now < until or (goes_on[p[1], p[0]] and now < until + MASK_MAX_S)}
             for p in [p for p in self._masked if p not in masked]:
                 del self._masked[p]
             remote = list(self._remote)

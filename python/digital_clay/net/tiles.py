@@ -485,3 +485,93 @@ def serve_tiles(name: str, grid, tile, port: int = 8765, endpoint: str | None = 
         device.close()
     print("dclay tiles: stopped", flush=True)
     return 0
+
+
+#: A tile's area is taken as showing the shape once every pin is within this of it, m.
+SHAPE_TOLERANCE_M = 1.0e-3
+
+
+def _area_error(device: TiledDevice, tile: Tile | None = None) -> float:
+    """The largest |height − shape| over ``tile`` (every tile if None), m; inf if a pin is unknown."""
+    h = device.snapshot()["heights_m"]
+    err = np.abs(h - device.shape_m)
+    if tile is not None:
+        err = err[tile.y0:tile.y0 + tile.rows, tile.x0:tile.x0 + tile.cols]
+    return float(np.max(np.where(np.isfinite(err), err, np.inf)))
+
+
+def _until(predicate, timeout_s: float, what: str, step_s: float = 0.005) -> float:
+    """Wait until ``predicate()``; the seconds it took. ``TimeoutError`` naming ``what``."""
+    start = time.monotonic()
+    while not predicate():
+        if time.monotonic() - start > timeout_s:
+            raise TimeoutError(f"{what} did not happen within {timeout_s:g} s")
+        time.sleep(step_s)
+    return time.monotonic() - start
+
+
+def bench_tiles(grid=(2, 2), tile=(3, 3), kills: int = 3, dead_after_s: float = 0.5) -> dict:
+    """Tiles in their own processes under an in-process coordinator: the time a shape across
+    the tiles takes to show, then, ``kills`` times, a tile killed (SIGKILL: detection, the others
+    going on, its process started again: rejoin and its area back at the shape), and a tile hung
+    (SIGSTOP: detection by silence, then SIGCONT: rejoin)."""
+    import os
+    import signal
+
+    from .. import shapes
+
+    endpoint = free_endpoint()
+    device = TiledDevice("bt", grid, tile, NetConfig(listen=[endpoint]), dead_after_s=dead_after_s)
+    device.start_realtime()
+    children = {}
+    rows = []
+    try:
+        children = spawn_tiles("bt", grid, tile, endpoint)
+        _until(lambda: all(t.alive for t in device.tiles), 30, "every tile joining")
+        target = shapes.sphere_cap(device.rows, device.cols, peak=0.030, base=0.010)
+        device.display(target, clip=True)
+        shape_s = _until(lambda: _area_error(device) < SHAPE_TOLERANCE_M, 60, "the shape across the tiles", 0.05)
+        shape_err = _area_error(device)
+        for k in range(kills):
+            victim = device.tiles[(k + 1) % len(device.tiles)]
+            others = [t for t in device.tiles if t is not victim]
+            frames = device.heights_frames
+            t0 = time.monotonic()
+            children[victim.name].kill()
+            detect_s = _until(lambda: not victim.alive, 10, f"{victim.name}'s loss being seen")
+            time.sleep(0.3)
+            others_ok = all(t.alive for t in others) and max(_area_error(device, t) for t in others) < SHAPE_TOLERANCE_M
+            others_ok = others_ok and device.heights_frames > frames
+            t1 = time.monotonic()
+            children[victim.name] = spawn_tile(victim.name, tile, endpoint, tile_device(tile))
+            rejoin_s = _until(lambda: victim.alive, 60, f"{victim.name} rejoining")
+            restored_s = _until(lambda: _area_error(device, victim) < SHAPE_TOLERANCE_M, 60,
+                                f"{victim.name}'s area back at the shape", 0.02)
+            rows.append({"how": "SIGKILL", "tile": victim.name, "detect_s": detect_s, "others_ok": others_ok,
+                         "rejoin_s": rejoin_s, "restored_s": rejoin_s + restored_s, "since_kill_s": t1 - t0})
+        victim = device.tiles[0]
+        pid = children[victim.name].proc.pid
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            detect_s = _until(lambda: not victim.alive, 10, f"{victim.name}'s silence being seen")
+            others_ok = all(t.alive for t in device.tiles if t is not victim)
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        rejoin_s = _until(lambda: victim.alive, 30, f"{victim.name} rejoining after SIGCONT")
+        restored_s = _until(lambda: _area_error(device, victim) < SHAPE_TOLERANCE_M, 60,
+                            f"{victim.name}'s area back at the shape", 0.02)
+        rows.append({"how": "SIGSTOP / SIGCONT", "tile": victim.name, "detect_s": detect_s, "others_ok": others_ok,
+                     "rejoin_s": rejoin_s, "restored_s": rejoin_s + restored_s})
+    finally:
+        for child in children.values():
+            child.stop(grace_s=5.0)
+        device.stop_realtime()
+    lines = [f"{grid[0]}×{grid[1]} tiles of {tile[0]}×{tile[1]} pins; a sphere cap (10–30 mm) across them showed within "
+             f"{SHAPE_TOLERANCE_M * 1e3:g} mm after {shape_s:.2f} s (largest error {shape_err * 1e3:.2f} mm); "
+             f"silence limit {dead_after_s:g} s", "",
+             "| failure | tile | detected after | others going on | rejoined after | its area at the shape after |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['how']} | {r['tile']} | {r['detect_s'] * 1e3:.0f} ms | {'yes' if r['others_ok'] else 'NO'} | "
+                     f"{r['rejoin_s']:.2f} s | {r['restored_s']:.2f} s |")
+    return {"shape_s": shape_s, "shape_error_m": shape_err, "failures": rows, "table": "\n".join(lines)}

@@ -1,0 +1,57 @@
+"""Two served twins mirror each other's presses over Zenoh on loopback, both ways, without an
+echo, within a stated latency."""
+
+import time
+
+import numpy as np
+import pytest
+
+from digital_clay.net.bench import press_trial, wait_released
+from digital_clay.net.launch import query, start_link, wait_idle
+from digital_clay.net.session import Keys, NetConfig
+
+#: A press on one side moves the pin on the other within this (press request → pin 0.5 mm
+#: down; measured ≈15 ms on loopback, docs/network.md), s.
+MIRROR_LATENCY_S = 0.25
+
+
+@pytest.fixture(scope="module")
+def link():
+    from digital_clay.remote import RemoteDevice
+
+    a, b, endpoint = start_link("test-a", "test-b")
+    session = None
+    try:
+        remotes = {"test-a": RemoteDevice(a.url), "test-b": RemoteDevice(b.url)}
+        for r in remotes.values():
+            r.display(np.full((5, 5), 0.02))
+        for r in remotes.values():
+            wait_idle(r)
+        session = NetConfig(connect=[endpoint]).open()
+        yield session, remotes
+    finally:
+        if session is not None:
+            session.close()
+        codes = (b.stop(), a.stop())
+    assert codes == (0, 0), "".join(a.lines[-10:] + b.lines[-10:])
+
+
+@pytest.mark.parametrize("names,pin", [(("test-a", "test-b"), (2, 2)), (("test-b", "test-a"), (1, 3))])
+def test_press_is_mirrored_without_echo(link, names, pin):
+    session, remotes = link
+    trial = press_trial(session, remotes, names, pin)
+    assert trial["total_s"] < MIRROR_LATENCY_S, trial
+    assert not trial["echo"], f"{names[1]} took the mirrored pin as its own touch: {trial}"
+    wait_released(session, remotes)
+    # Released on both sides, and the mirrored pin is back at its shape.
+    heights = remotes[names[1]].telemetry()["heights_m"]
+    assert abs(heights[pin[1], pin[0]] - 0.02) < 1e-3, heights
+
+
+def test_untouched_pins_stay_and_nothing_is_owned_at_rest(link):
+    session, remotes = link
+    time.sleep(0.3)
+    for name in remotes:
+        stats = query(session, Keys(name).stats)
+        assert stats["owned"] == [] and stats["mirrored"] == [], stats
+        assert stats["counters"]["malformed"] == 0 and stats["counters"]["foreign_version"] == 0
