@@ -186,3 +186,21 @@ def test_per_pin_valves_refresh_a_shape_several_times_faster_than_the_matrix_dri
     t_pin = per_pin.display(target.reshape(25, 1))["seconds"]
     assert t_matrix > 2.5 * t_pin, (t_matrix, t_pin)
     assert np.abs(per_pin.truth().height_m.reshape(5, 5) - target).max() < 0.5e-3
+
+
+@pytest.mark.parametrize("schedule", ["gradual", "approximate-gradual"])
+def test_the_gradual_schedules_show_the_shape_with_smaller_steps_between_neighbours(schedule):
+    from digital_clay.experiments.ch7_surface import smoothness
+
+    target = shapes.sphere_cap(5, 5)
+    steps = {}
+    for s in ("grouped", schedule):
+        dev = Device.simulated(rows=5, cols=5)
+        start = dev.truth().height_m
+        r = dev.display(target, schedule=s)
+        assert np.abs(dev.truth().height_m - target).max() < 0.5e-3, s
+        steps[s] = smoothness(dev.recording(), start, target, 5)["neighbour_step_beyond_m"]
+        assert r["seconds"] > 0
+    assert steps[schedule] < 0.5 * steps["grouped"], steps
+    with pytest.raises(ValueError, match="approximate-gradual"):
+        Device.simulated(rows=5, cols=5).display(target, schedule="levels")

@@ -83,6 +83,10 @@ def _profile(name: str, profile) -> tuple[list[float], list[float]]:
     return times.tolist(), values.tolist()
 
 
+#: The refresh schedules :meth:`Device.display` takes.
+SCHEDULES = ("grouped", "column", "gradual", "approximate-gradual")
+
+
 class Device:
     """A Digital Clay device. Today: the simulated twin (:meth:`simulated`).
 
@@ -358,7 +362,10 @@ class Device:
         the matrix drive.
 
         ``schedule`` is ``"grouped"`` (agreeing columns together, dead-band-compensated P,
-        pipelined adapter switching) or ``"column"`` (the thesis' column by column). Wrong
+        pipelined adapter switching), ``"column"`` (the thesis' column by column),
+        ``"gradual"`` (through intermediate surfaces, every pin moving the same fraction of its
+        way each pass, each pass grouped) or ``"approximate-gradual"`` (every pin moving the
+        same step each pass, so that more columns agree). Wrong
         shape, NaN/inf or out-of-range heights raise ``ValueError``; ``clip=True`` clips instead
         (the clipped values are what is displayed and returned, and the recording's
         ``meta["events"]`` says how many pins were clipped).
@@ -374,8 +381,8 @@ class Device:
         stroke = self._params["pin"]["stroke_m"]
         target = validate(heights, self.rows, self.cols, stroke=stroke, clip=clip)
         clipped = int(np.sum(target != np.asarray(heights, dtype=float))) if clip else 0
-        if schedule not in ("grouped", "column"):
-            raise ValueError(f"schedule must be 'grouped' or 'column', got {schedule!r}")
+        if schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {', '.join(SCHEDULES)}, got {schedule!r}")
         timeout_s = _finite_number("timeout_s", timeout_s, 0.0, 1e5)
         start = self.time
         event = {"event": "display", "time_s": start, "schedule": schedule, "clip": bool(clip),

@@ -422,9 +422,11 @@ impl DeviceRuntime {
         let schedule = match schedule {
             "column" => Schedule::ColumnByColumn,
             "grouped" => Schedule::Grouped,
+            "gradual" => Schedule::Gradual,
+            "approximate-gradual" => Schedule::ApproximateGradual,
             other => {
                 return Err(PyValueError::new_err(format!(
-                    "schedule must be \"column\" (thesis) or \"grouped\", got {other:?}"
+                    "schedule must be \"column\" (thesis), \"grouped\", \"gradual\" or \"approximate-gradual\", got {other:?}"
                 )))
             }
         };

@@ -141,8 +141,14 @@ fn refresh_ticks_allocate_nothing() {
     // The whole production stack: estimate → surface → control → supervisor.
     let mut rt = Runtime::new(SimDevice::new(twin), Pipeline::for_device(&file, 3, 3, 1e-3), 1e-3);
     let sender = rt.sender();
-    rt.recorder_mut().reserve(3000);
-    for schedule in [Schedule::Grouped, Schedule::ColumnByColumn] {
+    let schedules = [
+        Schedule::Grouped,
+        Schedule::ColumnByColumn,
+        Schedule::Gradual,
+        Schedule::ApproximateGradual,
+    ];
+    rt.recorder_mut().reserve(1200 * schedules.len());
+    for schedule in schedules {
         for pin in 0..9 {
             sender
                 .send(Command::Surface(SurfaceCommand::DisplayTarget {

@@ -24,7 +24,10 @@ SHAPES = {
     "ramp": lambda: shapes.ramp(5, 5),
     "checkerboard": lambda: shapes.checkerboard(5, 5),
 }
-SCHEDULES = {"column": "thesis, column by column", "grouped": "grouped (ours)"}
+SCHEDULES = {"column": "thesis, column by column", "grouped": "grouped (ours)",
+             "gradual": "gradual (4 intermediate surfaces)", "approximate-gradual": "approximate-gradual (4 equal steps)"}
+#: The schedules whose refreshes the frame strip shows.
+FRAMED = ("column", "grouped")
 #: Array sizes of the scaling study (the sphere cap from flat).
 SCALING_SIZES = (5, 10, 20, 30)
 
@@ -206,8 +209,9 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) 
                                          "bound_s": bound["seconds"], "bound_ratio": r["seconds"] / bound["seconds"],
                                          **smoothness(rec, start, target, 5)}
             # Frames of the true surface at five instants of the refresh.
-            ticks = np.linspace(0, len(rec) - 1, 5).astype(int)
-            frames[(name, schedule)] = (rec["time_s"][ticks], rec["true_height_m"][ticks].reshape(-1, 5, 5), target)
+            if schedule in FRAMED:
+                ticks = np.linspace(0, len(rec) - 1, 5).astype(int)
+                frames[(name, schedule)] = (rec["time_s"][ticks], rec["true_height_m"][ticks].reshape(-1, 5, 5), target)
             bar.update(1)
     touch = hot_area_latency(seed)
     bar.update(1)
@@ -235,7 +239,7 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) 
     bar.update(1)
     bar.close()
 
-    fig, axes = plt.subplots(len(SHAPES) * 2, 6, figsize=(12, 2.0 * len(SHAPES) * 2))
+    fig, axes = plt.subplots(len(SHAPES) * len(FRAMED), 6, figsize=(12, 2.0 * len(SHAPES) * len(FRAMED)))
     for k, (name, schedule) in enumerate(frames):
         times, surfaces, target = frames[(name, schedule)]
         row = axes[k]
@@ -254,9 +258,10 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) 
         col, grp = results[(name, "column")], results[(name, "grouped")]
         rows.append([name, f"{col['seconds']:.2f}", f"{col['max_error_true_mm']:.2f}", f"{grp['seconds']:.2f}",
                      f"{grp['max_error_true_mm']:.2f}", f"{col['seconds'] / grp['seconds']:.2f}×"])
-        bound_rows.append([name, f"{grp['bound_s']:.2f}", f"{col['bound_ratio']:.2f}×", f"{grp['bound_ratio']:.2f}×",
-                           f"{col['neighbour_step_beyond_m'] * 1e3:.1f} / {grp['neighbour_step_beyond_m'] * 1e3:.1f}",
-                           f"{col['pins_against_direction']} / {grp['pins_against_direction']}"])
+        every = [results[(name, s)] for s in SCHEDULES]
+        bound_rows.append([name, f"{grp['bound_s']:.2f}", *[f"{r['bound_ratio']:.2f}×" for r in every],
+                           " / ".join(f"{r['neighbour_step_beyond_m'] * 1e3:.1f}" for r in every),
+                           " / ".join(str(r["pins_against_direction"]) for r in every)])
     fig, ax = plt.subplots(figsize=(6, 4))
     ns = [r["n"] for r in scale]
     ax.plot(ns, [r["seconds"] for r in scale], "o-", label="grouped (ours)")
@@ -280,11 +285,15 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) 
         "open pins, and connects its channel to the supply or to the sink, never both; the rows work in parallel. "
         "No schedule can then beat the slowest row's volume over that flow (or the whole rise over the supply line's "
         "source valve) plus one opening and one sealing of the column valves: the volume bound "
-        "(`digital_clay.refresh_bound`). The smoothness columns give, thesis / grouped, the largest height step "
-        "between neighbouring pins during the refresh beyond the start's and the target's own, and the pins that "
-        "moved more than 0.5 mm against their final direction.", "",
-        markdown_table(["shape", "bound [s]", "thesis / bound", "grouped / bound", "extra neighbour step [mm]",
-                        "pins against direction"], bound_rows), "",
+        "(`digital_clay.refresh_bound`). The smoothness columns give, for thesis / grouped / gradual / "
+        "approximate-gradual, the largest height step between neighbouring pins during the refresh beyond the "
+        "start's and the target's own, and the pins that moved more than 0.5 mm against their final direction. "
+        "The gradual schedules go through four intermediate surfaces, each a grouped refresh: every pin a quarter "
+        "of its way each pass (gradual), or the same step, a quarter of the largest move, so that pins of a row with "
+        "the same way to go agree (approximate-gradual). They buy a smoother picture with time.", "",
+        markdown_table(["shape", "bound [s]", "thesis / bound", "grouped / bound", "gradual / bound",
+                        "approx.-gradual / bound", "extra neighbour step [mm]", "pins against direction"],
+                       bound_rows), "",
         "The sphere cap from flat on N×N arrays of the same pins (grouped), against the bound of each size"
         + next((f"; from {r['n']}×{r['n']} on the supply line's source valve, not the row valves, sets the bound:"
                 for r in scale if r["limited_by"] == "supply line"), ":"), "",

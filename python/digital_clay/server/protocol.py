@@ -57,6 +57,10 @@ HapticValue = Union[StrictFloat, StrictBool]
 SCHEMA_PATH = Path(__file__).with_name("websocket.schema.json")
 
 
+#: How a refresh schedules the columns (see ``Device.display``).
+Schedule = Literal["grouped", "column", "gradual", "approximate-gradual"]
+
+
 class _Message(BaseModel):
     """Fields every client message has."""
 
@@ -71,8 +75,10 @@ class ShapeBody(_Message):
 
     heights_mm: list[float] = Field(..., description="Target height of every pin above its bottom stop, mm, "
                                                      "flat row-major (rows·cols values)")
-    schedule: Literal["grouped", "column"] = Field("grouped", description="grouped: agreeing columns together; "
-                                                                          "column: the thesis' column by column")
+    schedule: Schedule = Field("grouped", description="grouped: agreeing columns together; column: the thesis' "
+                                                       "column by column; gradual: through intermediate surfaces, "
+                                                       "every pin a fraction of its way each pass; "
+                                                       "approximate-gradual: every pin the same step each pass")
     clip: bool = Field(False, description="clip out-of-stroke heights instead of refusing them")
 
 
@@ -82,7 +88,7 @@ class PrimitiveBody(_Message):
     name: Literal["plane", "ramp", "sphere_cap", "saddle", "wave", "checkerboard", "random"]
     params: dict[str, float] = Field(default_factory=dict, description="Options of the primitive, in mm for "
                                                                       "heights and pins for lengths")
-    schedule: Literal["grouped", "column"] = "grouped"
+    schedule: Schedule = "grouped"
 
 
 class PinHeightBody(_Message):
@@ -91,7 +97,7 @@ class PinHeightBody(_Message):
     x: int = Field(..., description="Pin column")
     y: int = Field(..., description="Pin row")
     height_mm: float = Field(..., description="Target height above the bottom stop, mm, within the stroke")
-    schedule: Literal["grouped", "column"] = "grouped"
+    schedule: Schedule = "grouped"
 
 
 class ModeBody(_Message):

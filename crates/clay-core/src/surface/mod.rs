@@ -57,6 +57,24 @@ pub enum Schedule {
     ColumnByColumn = 0,
     /// Agreeing columns together, dead-band-compensated P, pipelined switching.
     Grouped = 1,
+    /// Gradual: [`GRADUAL_PASSES`] intermediate surfaces, each pin moving the same fraction
+    /// of its way every pass (a smoother picture, every pin always on its way), each pass a
+    /// grouped refresh.
+    Gradual = 2,
+    /// Approximate-gradual: every pass moves each pin by the same step (a
+    /// [`GRADUAL_PASSES`]th of the largest move) or what is left of its way, so that pins of
+    /// a row with the same way to go agree and more columns are grouped.
+    ApproximateGradual = 3,
+}
+
+/// Intermediate surfaces of the gradual schedules.
+pub const GRADUAL_PASSES: usize = 4;
+
+impl Schedule {
+    /// Whether the schedule goes through intermediate surfaces.
+    pub fn is_gradual(self) -> bool {
+        matches!(self, Schedule::Gradual | Schedule::ApproximateGradual)
+    }
 }
 
 /// Time constant of the slow average a maintenance pass judges drift on, s (the sensor's
@@ -134,6 +152,12 @@ pub struct SurfaceStage {
     interrupted: bool,
     refresh: Refresh,
     hot_area: HotArea,
+    /// A gradual refresh: its schedule, the heights it started from, the pass under way
+    /// (1-based) and that pass's targets (what the grouped passes refresh to).
+    gradual: Option<Schedule>,
+    start: Vec<f64>,
+    pass: usize,
+    pass_target: Vec<f64>,
     /// Slow average of the measured heights, m (what drift is judged on), and per column
     /// whether it drifted; ticks the drift has lasted; maintenance passes started.
     drift_mean: Vec<f64>,
@@ -168,6 +192,10 @@ impl SurfaceStage {
             interrupted: false,
             refresh: Refresh::new(cols),
             hot_area: HotArea::new(pins),
+            gradual: None,
+            start: vec![0.0; pins],
+            pass: 0,
+            pass_target: vec![0.0; pins],
             drift_mean: vec![0.0; pins],
             drifted: vec![false; cols],
             drift_ticks: 0,
@@ -191,6 +219,27 @@ impl SurfaceStage {
     /// Refreshes completed (maintenance passes included).
     pub fn refreshes(&self) -> u64 {
         self.refresh.refreshes
+    }
+
+    /// Fill the current pass's targets of a gradual refresh from its start and the shape.
+    fn set_pass_target(&mut self) {
+        let k = self.pass.min(GRADUAL_PASSES) as f64 / GRADUAL_PASSES as f64;
+        let largest = self
+            .start
+            .iter()
+            .zip(&self.target)
+            .fold(0.0f64, |m, (s, t)| m.max((t - s).abs()));
+        let step = k * largest;
+        let approximate = self.gradual == Some(Schedule::ApproximateGradual);
+        for ((p, &s), &t) in self.pass_target.iter_mut().zip(&self.start).zip(&self.target) {
+            *p = if self.pass >= GRADUAL_PASSES {
+                t
+            } else if approximate {
+                s + (t - s).clamp(-step, step)
+            } else {
+                s + k * (t - s)
+            };
+        }
     }
 
     /// Maintenance passes started since the stage started.
@@ -295,7 +344,15 @@ impl Stage for SurfaceStage {
                 self.hot_area.clear();
                 self.hot_area.settled_pin.fill(false);
                 self.open.fill(false);
-                self.refresh.request(schedule);
+                // A gradual refresh is a sequence of grouped passes (started at planning).
+                self.gradual = schedule.is_gradual().then_some(schedule);
+                self.pass = 0;
+                let inner = if schedule.is_gradual() {
+                    Schedule::Grouped
+                } else {
+                    schedule
+                };
+                self.refresh.request(inner);
             }
         }
         Ok(())
@@ -362,7 +419,16 @@ impl Stage for SurfaceStage {
             self.watch_drift(heights, false);
         }
         if self.refresh.phase == Phase::Planning {
-            self.refresh.plan(&self.target, heights, self.rows, s.tolerance_m);
+            if self.gradual.is_some() && self.pass == 0 {
+                self.start.copy_from_slice(&self.hot_area.smoothed);
+                self.pass = 1;
+            }
+            if self.gradual.is_some() {
+                self.set_pass_target();
+            } else {
+                self.pass_target.copy_from_slice(&self.target);
+            }
+            self.refresh.plan(&self.pass_target, heights, self.rows, s.tolerance_m);
             self.refresh.begin_group(&mut self.open);
         }
         // During a refresh, a touch on the columns already done halts it (thesis 7.3.2).
@@ -370,7 +436,7 @@ impl Stage for SurfaceStage {
             let done = self.refresh.done_columns();
             if self
                 .hot_area
-                .touched_in(done, self.rows, self.cols, &self.target, s.tolerance_m)
+                .touched_in(done, self.rows, self.cols, &self.pass_target, s.tolerance_m)
             {
                 self.interrupted = true;
                 self.hot_area.touches += 1;
@@ -381,7 +447,7 @@ impl Stage for SurfaceStage {
         }
         let finished = self.refresh.step(
             &s,
-            &self.target,
+            &self.pass_target,
             heights,
             &self.hot_area.smoothed,
             &self.lines,
@@ -389,7 +455,12 @@ impl Stage for SurfaceStage {
             &mut self.open,
             &mut tick.commands.row_duty,
         );
-        if finished {
+        if finished && self.gradual.is_some() && self.pass < GRADUAL_PASSES {
+            // On to the next intermediate surface.
+            self.pass += 1;
+            self.refresh.request(Schedule::Grouped);
+        } else if finished {
+            self.gradual = None;
             self.displayed = true;
         }
         tick.commands.column_open.copy_from_slice(&self.open);
@@ -483,5 +554,32 @@ mod tests {
         r.plan(&target, &[0.0; 4], 1, 0.5e-3);
         assert_eq!(r.groups, 2);
         assert!(!r.maintenance);
+    }
+
+    #[test]
+    fn gradual_passes_move_every_pin_part_of_its_way_and_end_on_the_shape() {
+        let mut channels = Channels::new(3);
+        let mut s = SurfaceStage::new(1, 3, settings(), vec![THESIS_DUTY_LINE; 3], &mut channels);
+        s.start.copy_from_slice(&[0.0, 0.010, 0.020]);
+        s.target.copy_from_slice(&[0.020, 0.010, 0.0]);
+        // Gradual: a quarter of each pin's way per pass.
+        s.gradual = Some(Schedule::Gradual);
+        s.pass = 1;
+        s.set_pass_target();
+        assert_eq!(s.pass_target, [0.005, 0.010, 0.015]);
+        // Approximate-gradual: the same step for every pin (a quarter of the largest move),
+        // capped at what is left.
+        s.target.copy_from_slice(&[0.020, 0.012, 0.0]);
+        s.gradual = Some(Schedule::ApproximateGradual);
+        s.pass = 2;
+        s.set_pass_target();
+        let expected = [0.010, 0.012, 0.010];
+        for (a, b) in s.pass_target.iter().zip(expected) {
+            assert!((a - b).abs() < 1e-15, "{:?}", s.pass_target);
+        }
+        // The last pass is the shape itself.
+        s.pass = GRADUAL_PASSES;
+        s.set_pass_target();
+        assert_eq!(s.pass_target, s.target);
     }
 }
