@@ -500,9 +500,10 @@ def _area_error(device: TiledDevice, tile: Tile | None = None) -> float:
     return float(np.max(np.where(np.isfinite(err), err, np.inf)))
 
 
-def _until(predicate, timeout_s: float, what: str, step_s: float = 0.005) -> float:
-    """Wait until ``predicate()``; the seconds it took. ``TimeoutError`` naming ``what``."""
-    start = time.monotonic()
+def _until(predicate, timeout_s: float, what: str, step_s: float = 0.005, since: float | None = None) -> float:
+    """Wait until ``predicate()``; the seconds since ``since`` (monotonic s; now by default).
+    ``TimeoutError`` naming ``what``."""
+    start = time.monotonic() if since is None else since
     while not predicate():
         if time.monotonic() - start > timeout_s:
             raise TimeoutError(f"{what} did not happen within {timeout_s:g} s")
@@ -538,30 +539,32 @@ def bench_tiles(grid=(2, 2), tile=(3, 3), kills: int = 3, dead_after_s: float = 
             frames = device.heights_frames
             t0 = time.monotonic()
             children[victim.name].kill()
-            detect_s = _until(lambda: not victim.alive, 10, f"{victim.name}'s loss being seen")
+            detect_s = _until(lambda: not victim.alive, 10, f"{victim.name}'s loss being seen", since=t0)
             time.sleep(0.3)
             others_ok = all(t.alive for t in others) and max(_area_error(device, t) for t in others) < SHAPE_TOLERANCE_M
             others_ok = others_ok and device.heights_frames > frames
             t1 = time.monotonic()
             children[victim.name] = spawn_tile(victim.name, tile, endpoint, tile_device(tile))
-            rejoin_s = _until(lambda: victim.alive, 60, f"{victim.name} rejoining")
+            rejoin_s = _until(lambda: victim.alive, 60, f"{victim.name} rejoining", since=t1)
             restored_s = _until(lambda: _area_error(device, victim) < SHAPE_TOLERANCE_M, 60,
-                                f"{victim.name}'s area back at the shape", 0.02)
+                                f"{victim.name}'s area back at the shape", 0.02, since=t1)
             rows.append({"how": "SIGKILL", "tile": victim.name, "detect_s": detect_s, "others_ok": others_ok,
-                         "rejoin_s": rejoin_s, "restored_s": rejoin_s + restored_s, "since_kill_s": t1 - t0})
+                         "rejoin_s": rejoin_s, "restored_s": restored_s})
         victim = device.tiles[0]
         pid = children[victim.name].proc.pid
+        t0 = time.monotonic()
         os.kill(pid, signal.SIGSTOP)
         try:
-            detect_s = _until(lambda: not victim.alive, 10, f"{victim.name}'s silence being seen")
+            detect_s = _until(lambda: not victim.alive, 10, f"{victim.name}'s silence being seen", since=t0)
             others_ok = all(t.alive for t in device.tiles if t is not victim)
         finally:
+            t1 = time.monotonic()
             os.kill(pid, signal.SIGCONT)
-        rejoin_s = _until(lambda: victim.alive, 30, f"{victim.name} rejoining after SIGCONT")
+        rejoin_s = _until(lambda: victim.alive, 30, f"{victim.name} rejoining after SIGCONT", since=t1)
         restored_s = _until(lambda: _area_error(device, victim) < SHAPE_TOLERANCE_M, 60,
-                            f"{victim.name}'s area back at the shape", 0.02)
+                            f"{victim.name}'s area back at the shape", 0.02, since=t1)
         rows.append({"how": "SIGSTOP / SIGCONT", "tile": victim.name, "detect_s": detect_s, "others_ok": others_ok,
-                     "rejoin_s": rejoin_s, "restored_s": rejoin_s + restored_s})
+                     "rejoin_s": rejoin_s, "restored_s": restored_s})
     finally:
         for child in children.values():
             child.stop(grace_s=5.0)
@@ -569,7 +572,8 @@ def bench_tiles(grid=(2, 2), tile=(3, 3), kills: int = 3, dead_after_s: float = 
     lines = [f"{grid[0]}×{grid[1]} tiles of {tile[0]}×{tile[1]} pins; a sphere cap (10–30 mm) across them showed within "
              f"{SHAPE_TOLERANCE_M * 1e3:g} mm after {shape_s:.2f} s (largest error {shape_err * 1e3:.2f} mm); "
              f"silence limit {dead_after_s:g} s", "",
-             "| failure | tile | detected after | others going on | rejoined after | its area at the shape after |",
+             "| failure | tile | detected after | others going on | rejoined after (from restart / SIGCONT) | "
+             "its area at the shape after |",
              "|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['how']} | {r['tile']} | {r['detect_s'] * 1e3:.0f} ms | {'yes' if r['others_ok'] else 'NO'} | "
