@@ -61,6 +61,18 @@ def test_shape_across_tiles_then_a_lost_tile_and_its_rejoin(tiles):
 
     _until(lambda: error() < TOLERANCE_M, 60, f"the shape within {TOLERANCE_M * 1e3:g} mm on every tile", 0.2)
 
+    # A press through the coordinator reaches its tile: pin (4, 1) is tile tt-0-1's (1, 1).
+    remote.press((4, 1), 5e-3)
+    _until(lambda: remote.telemetry()["heights_m"][1, 4] < target[1, 4] - 1e-3, 2.0,
+           "the pressed pin 1 mm down on its tile", 0.01)
+    assert remote.telemetry()["hot_area"][1, 4]
+    time.sleep(0.4)
+    remote.release()
+    # (A released sealed pin may stay where the fingertip left it: the surface's, not the
+    # network's, docs/network.md; the shape is shown again before the failure below.)
+    remote.display(target)
+    _until(lambda: error() < TOLERANCE_M, 30, "the shape back on every tile after the press", 0.1)
+
     lost_area = np.s_[0:3, 3:6]                      # tt-0-1: rows 0-2, columns 3-5
     os.kill(pids["tt-0-1"], signal.SIGKILL)
     detect = _until(lambda: np.all(np.isnan(remote.telemetry()["heights_m"][lost_area])), DETECT_S,

@@ -288,12 +288,12 @@ class TiledDevice:
         return self._started_at is not None and self._session is not None
 
     def counters(self) -> dict:
-        """The coordinator's counters: ``ticks`` of its clock (the tiles' loops count their own:
-        :meth:`tile_states`), the tiles' overruns summed."""
+        """The coordinator's counters: ``ticks`` of its own clock in the tiles' period, ``faults``
+        the tiles lost so far, ``rejected`` the payloads refused. Each tile's loop reports its own
+        ticks and overruns (its status, :meth:`tile_states`, and its own server)."""
         elapsed = 0.0 if self._started_at is None else time.monotonic() - self._started_at
-        overruns = sum(int(t.status.get("overruns", 0)) for t in self.tiles if t.alive)
         return {"ticks": int(elapsed / self.period_s), "faults": self.losses, "device_faults": 0, "supply_lost": 0,
-                "rejected": self.counters_rx.rejected, "overruns": overruns, "skipped": 0}
+                "rejected": self.counters_rx.rejected, "overruns": 0, "skipped": 0}
 
     def snapshot(self) -> dict:
         """The whole array from the tiles' latest state: heights (NaN over a lost tile), the shape
@@ -308,6 +308,10 @@ class TiledDevice:
                 for touch in t.touches:
                     hot[t.y0 + touch.y, t.x0 + touch.x] = 1.0
                     force[t.y0 + touch.y, t.x0 + touch.x] = touch.force_n if math.isfinite(touch.force_n) else 0.0
+                if t.alive:  # the coordinator's own presses (the tile renders them as a peer's)
+                    for p in t.pressed:
+                        if p != "_sent":
+                            hot[t.y0 + p[1], t.x0 + p[0]] = 1.0
                 busy = busy or (t.alive and bool(t.status.get("busy", False)))
         zeros = np.zeros((self.rows, self.cols))
         return {"time_s": 0.0 if self._started_at is None else time.monotonic() - self._started_at,
@@ -419,12 +423,13 @@ class TiledDevice:
                     "faults": faults}
 
     def tile_states(self) -> list[dict]:
-        """Each tile: name, place (x0, y0, rows, cols), alive, seconds since it was last heard, and
-        when it was lost (monotonic s) if it is."""
+        """Each tile: name, place (x0, y0, rows, cols), alive, seconds since it was last heard,
+        when it was lost (monotonic s) if it is, and its loop's ticks and overruns (its status)."""
         now = time.monotonic()
         with self._lock:
             return [{"name": t.name, "x0": t.x0, "y0": t.y0, "rows": t.rows, "cols": t.cols, "alive": t.alive,
-                     "silent_s": now - t.last_seen, "lost_at": t.lost_at} for t in self.tiles]
+                     "silent_s": now - t.last_seen, "lost_at": t.lost_at, "ticks": t.status.get("ticks"),
+                     "overruns": t.status.get("overruns")} for t in self.tiles]
 
 
 def spawn_tiles(name: str, grid, tile, endpoint: str, device: str | None = None):
