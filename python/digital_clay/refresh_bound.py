@@ -108,3 +108,20 @@ def volume_bound(start_m, target_m, params: dict, flow: RowFlow) -> dict:
     return {"seconds": max(rows_s, supply) + switching, "rows_s": rows_s, "supply_s": supply,
             "switching_s": switching, "limiting_row": int(np.argmax(per_row)),
             "limited_by": "supply line" if supply > rows_s else "row valve"}
+
+
+def valves_for(seconds: float, start_m, target_m, params: dict, flow: RowFlow) -> dict:
+    """How much larger the row valves' and the supply's source valve's orifices would have to
+    be for the volume bound of this refresh to be ``seconds`` (flow taken proportional to the
+    orifice area at the same pressures: a first-order answer). Returns both factors and the
+    row valve's orifice area they give, m²."""
+    bound = volume_bound(start_m, target_m, params, flow)
+    available = seconds - bound["switching_s"]
+    if available <= 0:
+        raise ValueError(f"{seconds} s is not longer than the column switching alone ({bound['switching_s']} s)")
+    rows = max(1.0, bound["rows_s"] / available)
+    supply = max(1.0, bound["supply_s"] / available)
+    return {"row_valve_factor": rows, "source_valve_factor": supply,
+            "row_valve_area_m2": rows * params["valve"]["orifice_area_m2"],
+            "source_valve_area_m2": supply * params["supply_line"]["source_valve_orifice_area_m2"],
+            "bound_now_s": bound["seconds"]}

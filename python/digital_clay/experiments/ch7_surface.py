@@ -220,6 +220,10 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) 
     unkept = false_contacts(seed, idle_s, device=_without_maintenance(folder))
     bar.update(1)
     scale = scaling(seed)
+    big = shapes.sphere_cap(100, 100)
+    big_flow = refresh_bound.best_row_flow(cols=100, seed=seed)
+    big_bound = refresh_bound.volume_bound(np.zeros((100, 100)), big, params, big_flow)
+    big_valves = refresh_bound.valves_for(5.0, np.zeros((100, 100)), big, params, big_flow)
     bar.update(1)
     moving = moving_shapes(seed)
     bar.update(1)
@@ -301,6 +305,13 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) 
                        [[str(r["n"]), f"{r['seconds']:.2f}", f"{r['bound_s']:.2f}", f"{r['ratio']:.2f}×", r["limited_by"]]
                         for r in scale]), "",
         "![refresh time against N](refresh_scaling.png)", "",
+        f"A 100×100 array of these pins (no refresh run, the bound only): the sphere cap from flat needs at least "
+        f"{big_bound['seconds']:.1f} s — {big_bound['rows_s']:.1f} s for its slowest row at "
+        f"{big_flow.travel_up_m_per_s * 1e3:.0f} mm/s of summed travel, {big_bound['supply_s']:.1f} s for the whole rise "
+        "through the supply's source valve. To refresh it in 5 s, the row valves would need "
+        f"{big_valves['row_valve_factor']:.1f}× their orifice ({big_valves['row_valve_area_m2'] * 1e6:.2f} mm²) and the "
+        f"source valve {big_valves['source_valve_factor']:.0f}× its own ({big_valves['source_valve_area_m2'] * 1e6:.0f} mm²; "
+        "flow taken proportional to area at the same pressures).", "",
         "The thesis' method refreshes one column at a time with P control (its gain must beat the 18 % dead band "
         "inside ±0.5 mm, 450 /m here), waits 50 ms of settling, and switches the column valves one after the other. "
         "The grouped schedule keeps every matrix-drive constraint (one row valve per row, whole columns open or "
@@ -374,6 +385,7 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) 
                "row_flow": {"up_m3_per_s": flow.up_m3_per_s, "down_m3_per_s": flow.down_m3_per_s,
                             "open_pins": flow.open_pins},
                "scaling": scale, "moving_shapes": moving,
+               "bound_100x100": {**big_bound, **big_valves},
                "per_pin": {"refresh": per_pin, "moving_shapes": per_pin_moving,
                            "touch": touch_per_pin, "touch_matrix_one_pin": touch_one}}
     write_metrics(folder, metrics)
