@@ -129,3 +129,18 @@ def test_served_node_counts_and_ignores_malformed_payloads():
             session.close()
         code = node.stop()
     assert code == 0, "".join(node.lines[-20:])
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["serve", "--mirror", "b"], "need --net-name"),
+    (["serve", "--net-name", "a/b"], "device name"),
+    (["serve", "--net-name", "a", "--listen", "7447"], "endpoint"),
+    (["serve", "--net-name", "a", "--link-loss", "1.5"], "link loss"),
+    (["link", "same", "same"], "different names"),
+    (["tiles", "--grid", "2by2"], "ROWSxCOLS"),
+])
+def test_bad_network_options_are_refused_with_a_message(argv, message, capsys):
+    from digital_clay import cli
+
+    assert cli.main(argv) == 2
+    assert message in capsys.readouterr().err

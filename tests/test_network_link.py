@@ -55,3 +55,30 @@ def test_untouched_pins_stay_and_nothing_is_owned_at_rest(link):
         stats = query(session, Keys(name).stats)
         assert stats["owned"] == [] and stats["mirrored"] == [], stats
         assert stats["counters"]["malformed"] == 0 and stats["counters"]["foreign_version"] == 0
+
+
+def test_dclay_link_serves_both_and_stops_cleanly():
+    """``dclay link A B`` serves two twins that mirror each other, and Ctrl-C stops both."""
+    from digital_clay.net.launch import Child
+    from digital_clay.remote import RemoteDevice
+
+    child = Child("link", "cli-a", "cli-b", "--ports", "0", "0", label="dclay link")
+    session = None
+    try:
+        line = child.wait_for("dclay link:", 90)
+        url_a = line.split("cli-a at ", 1)[1].split(",")[0]
+        url_b = line.split("cli-b at ", 1)[1].split()[0]
+        endpoint = line.split("(Zenoh ", 1)[1].split(")")[0]
+        a, b = RemoteDevice(url_a), RemoteDevice(url_b)
+        for r in (a, b):
+            r.display(np.full((5, 5), 0.02))
+        for r in (a, b):
+            wait_idle(r)
+        session = NetConfig(connect=[endpoint]).open()
+        trial = press_trial(session, {"cli-a": a, "cli-b": b}, ("cli-a", "cli-b"), (2, 2))
+        assert trial["total_s"] < MIRROR_LATENCY_S and not trial["echo"], trial
+    finally:
+        if session is not None:
+            session.close()
+        code = child.stop(grace_s=20.0)
+    assert code == 0, "".join(child.lines[-20:])

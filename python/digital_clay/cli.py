@@ -71,6 +71,10 @@ def _net_node(args):
     from .net.node import LinkShim, NetNode
     from .net.session import NetConfig
 
+    from .net.session import check_name
+
+    for name in [args.net_name, *(args.mirror or [])]:
+        check_name(name)
     config = NetConfig(mode=args.zenoh_mode, listen=list(args.listen or []), connect=list(args.connect or []))
     shim = LinkShim(delay_s=(args.link_delay_ms or 0.0) * 1e-3, loss=args.link_loss or 0.0, seed=args.seed)
 
