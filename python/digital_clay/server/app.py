@@ -323,6 +323,23 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
     async def post_stop():
         return Ack(result=service.stop_all())
 
+    @app.post("/api/animation", response_model=Ack,
+              summary="Play an animation: frames (mm) at a frame rate, through the matrix drive at the rate it allows",
+              responses={400: {"description": "Malformed frames, a frame out of the stroke or not finite, an fps out "
+                                              "of range"},
+                         409: {"description": "The mode is off"}})
+    async def post_animation(body: p.AnimationBody):
+        frames = [[v * 1e-3 for v in frame] for frame in body.frames_mm]
+        return Ack(result=service.play_animation(frames, body.fps, body.loop, body.schedule))
+
+    @app.get("/api/animation", summary="The animation playing: frames, fps, the frame shown, frames shown and complete")
+    async def get_animation():
+        return service.animation_state()
+
+    @app.delete("/api/animation", response_model=Ack, summary="Stop the animation (the last frame shown stays)")
+    async def delete_animation():
+        return Ack(result=service.stop_animation())
+
     @app.put("/api/mode", response_model=Ack, summary="Switch the surface's mode (display or off)")
     async def put_mode(body: p.ModeBody):
         return Ack(result=service.set_mode(body.mode))

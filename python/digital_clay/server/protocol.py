@@ -82,6 +82,17 @@ class ShapeBody(_Message):
     clip: bool = Field(False, description="clip out-of-stroke heights instead of refusing them")
 
 
+class AnimationBody(_Message):
+    """An animation to play: frames shown one after the other through the matrix drive."""
+
+    frames_mm: list[list[float]] = Field(..., description="Every frame's target heights above the bottom stop, mm, "
+                                                          "flat row-major (rows·cols values each)")
+    fps: float = Field(..., strict=True, description="Frames per second asked (0.1–60); a frame whose refresh has not "
+                                                     "finished when the next is due is superseded by it")
+    loop: bool = Field(False, description="start over after the last frame (until stopped)")
+    schedule: Schedule = "grouped"
+
+
 class PrimitiveBody(_Message):
     """A shape from the library, sized to the device."""
 

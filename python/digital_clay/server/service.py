@@ -16,6 +16,7 @@ import math
 import os
 import re
 import tempfile
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -303,6 +304,7 @@ class DeviceService:
 
     def stop(self) -> None:
         """Stop the loop, leaving the device in its safe state."""
+        self.stop_animation()
         self._free_lifted(force=True)
         if self.device.running:
             self.device.stop_all()
@@ -331,6 +333,8 @@ class DeviceService:
         if mode not in MODES:
             raise RequestError(f"mode {mode!r} is not available; modes: {', '.join(MODES)}")
         self.check_running()
+        # An animation ends first, so that no frame is queued after the safe state.
+        self.stop_animation()
         self.mode = mode
         if mode == "off":
             self.device.stop_all()
@@ -445,10 +449,11 @@ class DeviceService:
                                kind="unavailable", status=409)
 
     def display(self, heights_m, schedule: str = "grouped", clip: bool = False) -> dict:
-        """Show a shape (m, ``(rows, cols)`` or flat row-major). Refused while the mode is
-        ``off`` (see :meth:`check_display`)."""
+        """Show a shape (m, ``(rows, cols)`` or flat row-major), ending an animation. Refused
+        while the mode is ``off`` (see :meth:`check_display`)."""
         self.check_display()
         self.check_running()
+        self.stop_animation()
         heights = np.asarray(heights_m, dtype=float)
         if heights.ndim == 1 and heights.size == self.device.pins:
             heights = heights.reshape(self.device.rows, self.device.cols)
@@ -462,6 +467,91 @@ class DeviceService:
         self._asked_refresh()
         self.shape_m = np.array(result["target_m"])
         return {"clipped": result["clipped"], "target_mm": (self.shape_m.ravel() * 1e3).round(4).tolist()}
+
+    # --- animations ---------------------------------------------------------------------
+
+    #: Most frames an animation may hold, and the frame rates it may ask.
+    MAX_ANIMATION_FRAMES = 10_000
+    ANIMATION_FPS = (0.1, 60.0)
+
+    def play_animation(self, frames_m, fps: float, loop: bool = False, schedule: str = "grouped") -> dict:
+        """Play ``frames_m`` (m, ``(n, rows, cols)`` or ``(n, pins)`` row-major) at ``fps`` on
+        the running loop, as :meth:`Device.play_shapes` does in virtual time: each frame is
+        queued when due and supersedes a refresh that has not finished (``loop`` starts over
+        at the end). Every frame is checked before the first is shown; refused while the mode
+        is ``off``. A new animation, a shape, STOP ALL or the mode ``off`` ends it."""
+        self.check_display()
+        self.check_running()
+        lo, hi = self.ANIMATION_FPS
+        if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) or not lo <= fps <= hi:
+            raise RequestError(f"fps = {fps} is not allowed: an animation plays at {lo:g} to {hi:g} frames per second")
+        rows, cols = self.device.rows, self.device.cols
+        try:
+            frames = np.asarray(frames_m, dtype=float)
+        except ValueError:
+            raise RequestError(f"an animation's frames must all hold {rows * cols} heights (row-major)") from None
+        if frames.ndim == 2 and frames.shape[1] == rows * cols:
+            frames = frames.reshape(-1, rows, cols)
+        if frames.ndim != 3 or frames.shape[1:] != (rows, cols) or not 1 <= len(frames) <= self.MAX_ANIMATION_FRAMES:
+            raise RequestError(f"an animation needs 1 to {self.MAX_ANIMATION_FRAMES} frames of {rows * cols} heights "
+                               f"each ({rows} rows × {cols} columns, row-major), got an array of shape {frames.shape}")
+        stroke = self.device.params["pin"]["stroke_m"]
+        for k, frame in enumerate(frames):
+            try:
+                shapes.validate(frame, rows, cols, stroke=stroke)
+            except ValueError as e:
+                raise RequestError(f"frame {k}: {e}") from None
+        from ..device import SCHEDULES
+
+        if schedule not in SCHEDULES:
+            raise RequestError(f"schedule must be one of {', '.join(SCHEDULES)}, got {schedule!r}")
+        self.stop_animation()
+        stop = threading.Event()
+        state = {"frames": len(frames), "fps": float(fps), "loop": bool(loop), "frame": 0, "shown": 0, "complete": 0,
+                 "playing": True}
+        thread = threading.Thread(target=self._animate, args=(frames, float(fps), bool(loop), schedule, stop, state),
+                                  name="dclay-animation", daemon=True)
+        self._animation = (thread, stop, state)
+        thread.start()
+        return {"frames": len(frames), "fps": float(fps), "loop": bool(loop), "seconds": len(frames) / fps}
+
+    def _animate(self, frames, fps, loop, schedule, stop, state) -> None:
+        """The animation's thread: queue each frame when due; a frame counts complete when no
+        refresh is under way at the next frame's time."""
+        period, t0, k = 1.0 / fps, time.monotonic(), 0
+        try:
+            while not stop.is_set() and self.mode == "display" and self.device.running:
+                index = k % len(frames)
+                if k > 0 and not self._busy(self.device.snapshot()):
+                    state["complete"] += 1
+                if k >= len(frames) and not loop:
+                    break
+                self.device.display(frames[index], schedule=schedule)
+                self._asked_refresh()
+                self.shape_m = np.array(frames[index])
+                state["frame"], state["shown"] = index, state["shown"] + 1
+                k += 1
+                stop.wait(max(0.0, t0 + k * period - time.monotonic()))
+        finally:
+            state["playing"] = False
+
+    def stop_animation(self) -> dict:
+        """End the animation playing, if any (the last frame queued stays)."""
+        animation = getattr(self, "_animation", None)
+        if animation is None:
+            return {"playing": False}
+        thread, stop, state = animation
+        stop.set()
+        if thread is not threading.current_thread():
+            thread.join(timeout=2.0)
+        self._animation = None
+        return {**state, "playing": False}
+
+    def animation_state(self) -> dict:
+        """The animation playing (frames, fps, the frame shown, frames shown and complete), or
+        ``{"playing": False}``."""
+        animation = getattr(self, "_animation", None)
+        return {"playing": False} if animation is None else dict(animation[2])
 
     def _asked_refresh(self) -> None:
         """Note that a refresh was queued: until the loop has taken it, telemetry says busy."""
