@@ -1,7 +1,6 @@
 """Zenoh payloads and a served node on loopback: malformed and foreign-version payloads are
 counted and ignored, never crash the node, and good commands still work after them."""
 
-import json
 import struct
 import time
 

@@ -130,10 +130,19 @@ class NetNode:
     def start(self, loop: asyncio.AbstractEventLoop) -> "NetNode":
         """Open the session, declare the keys and start publishing; commands are handed to
         ``loop`` (the server's event loop)."""
-        import zenoh
-
         self._loop = loop
         self._session = session = self.config.open()
+        try:
+            self._declare(session)
+        except BaseException:
+            self.close()
+            raise
+        self._thread = threading.Thread(target=self._run, name=f"net-{self.keys.name}", daemon=True)
+        self._thread.start()
+        return self
+
+    def _declare(self, session) -> None:
+        """Declare the publishers, subscribers, queryables and the liveliness token."""
         k = self.keys
         for key in (k.heights, k.touch, k.status):
             self._pubs[key] = publisher(session, key)
@@ -147,10 +156,6 @@ class NetNode:
         self._declared.append(session.declare_queryable(k.capabilities, self._on_capabilities))
         self._declared.append(session.declare_queryable(k.stats, self._on_stats))
         self._declared.append(session.liveliness().declare_token(k.alive))
-        self._zenoh = zenoh
-        self._thread = threading.Thread(target=self._run, name=f"net-{k.name}", daemon=True)
-        self._thread.start()
-        return self
 
     def close(self) -> None:
         """Stop publishing, withdraw the keys and close the session."""
@@ -212,7 +217,7 @@ class NetNode:
                         wire.KIND_STATUS, self.epoch, self._next(self.keys.status), self.status(snap)))
                 self._expire_peers(now)
             except Exception as e:  # noqa: BLE001 - the node must outlive one bad publish
-                self.counters.count("rejected", f"publishing: {e}")
+                self.counters.count("send_errors", f"publishing: {e}")
                 if self._session is None:
                     return
             due = max(due + period, time.monotonic())

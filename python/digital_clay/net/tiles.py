@@ -435,8 +435,6 @@ class TiledDevice:
 def spawn_tiles(name: str, grid, tile, endpoint: str, device: str | None = None):
     """Start every tile (``dclay serve --net-name NAME-R-C``) connected to ``endpoint``; returns
     the :class:`~digital_clay.net.launch.Child` processes by tile name."""
-    from .launch import Child
-
     device = device or tile_device(tile)
     children = {}
     try:

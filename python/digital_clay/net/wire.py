@@ -241,7 +241,8 @@ class Counters:
     (taken), ``malformed`` and ``foreign_version`` (ignored), ``stale`` (an older or repeated
     sequence number of the sender's epoch, ignored), ``gaps`` (payloads missing from a sender's
     sequence, lost or late), ``dropped`` (taken off by the link shim), ``rejected`` (well formed
-    but refused by the device, e.g. a shape of the wrong size)."""
+    but refused by the device, e.g. a shape of the wrong size), ``send_errors`` (payloads this
+    node failed to publish)."""
 
     received: int = 0
     malformed: int = 0
@@ -250,6 +251,7 @@ class Counters:
     gaps: int = 0
     dropped: int = 0
     rejected: int = 0
+    send_errors: int = 0
     last_error: str = ""
     _last: dict = field(default_factory=dict, repr=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
@@ -291,4 +293,4 @@ class Counters:
         """The counts as a dict."""
         with self._lock:
             return {k: getattr(self, k) for k in ("received", "malformed", "foreign_version", "stale", "gaps",
-                                                  "dropped", "rejected", "last_error")}
+                                                  "dropped", "rejected", "send_errors", "last_error")}
