@@ -367,6 +367,20 @@ def test_library_shapes_take_their_options_and_the_refresh_schedule(page):
     assert labels == ["peak", "base", "radius"] and page.input_value("#param-peak_mm") == "40"
 
 
+def test_an_animation_plays_from_the_page_and_stops(page):
+    page.fill("#anim-amplitude", "4")
+    page.fill("#anim-fps", "2")
+    assert page.evaluate("document.querySelector('#anim-fps').checkValidity()"), "the frame rate field takes 2 fps"
+    page.click("#anim-play")
+    page.wait_for_function("document.querySelector('#anim-state').textContent.includes('shown')", timeout=10_000)
+    # The target shown follows the frames: a wave of ±4 mm about 24 mm along x.
+    page.wait_for_function("Math.max(...window.digitalClay.latest().target_mm) > 26", timeout=10_000)
+    target = np.array(latest(page, "target_mm")).reshape(5, 5)
+    assert 19.9 <= target.min() and target.max() <= 28.1 and np.allclose(target, target[0])
+    page.click("#anim-stop")
+    page.wait_for_function("document.querySelector('#anim-state').textContent === 'stopped'", timeout=10_000)
+
+
 def test_one_pin_height_can_be_set(page):
     settle(page, [10.0] * 25)
     page.mouse.click(**page.evaluate("window.digitalClay.pinScreenPosition(3)"))  # pin (3, 0)

@@ -801,6 +801,60 @@ $("show-primitive").addEventListener("click", async () => {
   if (await run(() => call("POST", "/api/shape/primitive", { name, params, schedule: schedule() }), `Could not display the ${name.replace(/_/g, " ")}`)) clearMessage();
 });
 
+// --- animation: a travelling wave, looped on the server ------------------------------------
+
+/** Largest number of heights an animation request carries (keeps the body well under the
+ * server's 1 MB JSON limit on large arrays). */
+const ANIMATION_MAX_VALUES = 60_000;
+
+/** One cycle of a wave travelling along x (a wavelength of 4 pins) about mid-stroke, in
+ * `frames` frames: looped, it moves without a jump. */
+function travellingWave(rows: number, cols: number, frames: number, amplitudeMm: number): number[][] {
+  const out: number[][] = [];
+  for (let k = 0; k < frames; k++) {
+    const frame: number[] = [];
+    for (let y = 0; y < rows; y++)
+      for (let x = 0; x < cols; x++) frame.push(Math.round((24 + amplitudeMm * Math.sin(2 * Math.PI * (x / 4 - k / frames))) * 1000) / 1000);
+    out.push(frame);
+  }
+  return out;
+}
+
+let animationPoll: number | null = null;
+
+async function showAnimationState(): Promise<void> {
+  try {
+    const s = (await call("GET", "/api/animation")) as { playing: boolean; frame?: number; frames?: number; shown?: number; complete?: number };
+    $("anim-state").textContent = s.playing
+      ? `frame ${(s.frame ?? 0) + 1}/${s.frames}, ${s.shown} shown, ${s.complete} complete`
+      : "stopped";
+    if (!s.playing && animationPoll !== null) {
+      clearInterval(animationPoll);
+      animationPoll = null;
+    }
+  } catch {
+    $("anim-state").textContent = "";
+  }
+}
+
+$("anim-play").addEventListener("click", async () => {
+  if (!device) return;
+  const fps = numberOf("anim-fps");
+  const pins = device.rows * device.cols;
+  // About three seconds a cycle, fewer frames where the array is large.
+  const frames = Math.max(2, Math.min(Math.round(3 * fps), Math.floor(ANIMATION_MAX_VALUES / pins)));
+  const body = { frames_mm: travellingWave(device.rows, device.cols, frames, numberOf("anim-amplitude")), fps, loop: true, schedule: schedule() };
+  if (await run(() => call("POST", "/api/animation", body), "Could not play the animation")) {
+    clearMessage();
+    if (animationPoll === null) animationPoll = window.setInterval(showAnimationState, 1000);
+    await showAnimationState();
+  }
+});
+
+$("anim-stop").addEventListener("click", async () => {
+  if (await run(() => call("DELETE", "/api/animation"), "Could not stop the animation")) await showAnimationState();
+});
+
 $("set-pin").addEventListener("click", async () => {
   const [x, y] = pinXY(selected);
   const body = { x, y, height_mm: numberOf("pin-height"), schedule: schedule() };
