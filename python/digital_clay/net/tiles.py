@@ -403,7 +403,8 @@ class TiledDevice:
     def link_health(self) -> dict:
         """The tiles as the UI's device-link panel shows a serial link: heights payloads as frames,
         their gaps as lost frames, the last network latency, the losses as timeouts, the rejoins
-        as reconnects, a latched fault while a tile is lost, and one fault per loss."""
+        as reconnects, a latched fault while a tile is lost (the UI's banner then names the newest
+        fault: the lost tile), and one fault per loss and rejoin."""
         with self._lock:
             lost = [t for t in self.tiles if not t.alive]
             start = self._started_at or time.monotonic()
@@ -418,7 +419,7 @@ class TiledDevice:
             return {"frames": self.heights_frames, "frames_lost": rx["gaps"], "crc_errors": 0,
                     "malformed": rx["malformed"] + rx["foreign_version"], "latency_ms": self.latency_ms,
                     "latency_max_ms": self.latency_max_ms, "timeouts": self.losses, "reconnects": self.rejoins,
-                    "status": {"armed": not lost, "fault_latched": bool(lost), "watchdog": bool(lost), "estop": False,
+                    "status": {"armed": not lost, "fault_latched": bool(lost), "watchdog": False, "estop": False,
                                "pump_lost": False, "sensor_fault": False},
                     "faults": faults}
 
