@@ -48,9 +48,11 @@ NO_HEIGHT = 0xFFFF
 TOUCH_HEAD = struct.Struct("<dH")
 #: One touch: pin x, pin y, depth below its shape (m), force (N, NaN if unknown).
 TOUCH_ENTRY = struct.Struct("<HHff")
-#: Shape body: rows, cols, schedule (0 grouped, 1 column), then rows·cols f32 heights (m).
+#: Shape body: rows, cols, schedule (an index into :data:`SCHEDULES`), then rows·cols f32
+#: heights (m).
 SHAPE_HEAD = struct.Struct("<HHB")
-SCHEDULES = ("grouped", "column")
+#: The refresh schedules by their number on the wire (new ones are only ever appended).
+SCHEDULES = ("grouped", "column", "gradual", "approximate-gradual")
 #: The largest array a payload may describe (pins), so a forged size cannot ask for gigabytes.
 MAX_PINS = 1 << 20
 #: The most touches one payload carries.
@@ -140,7 +142,7 @@ def encode_touch(epoch: int, seq: int, time_s: float, touches: list[Touch]) -> b
 
 
 def encode_shape(epoch: int, seq: int, heights_m: np.ndarray, schedule: str = "grouped") -> bytes:
-    """A shape command: heights (m, 2-D) as f32 and the schedule (``grouped`` or ``column``)."""
+    """A shape command: heights (m, 2-D) as f32 and the schedule (one of :data:`SCHEDULES`)."""
     h = np.asarray(heights_m, dtype=np.float64)
     if h.ndim != 2 or h.size > MAX_PINS:
         raise ValueError(f"a shape must be a 2-D array of at most {MAX_PINS} pins, got shape {h.shape}")
