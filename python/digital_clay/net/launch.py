@@ -24,10 +24,19 @@ def parse_size(text: str, option: str) -> tuple[int, int]:
     return rows, cols
 
 
+def _die_with_parent() -> None:
+    """In a child before it runs: ask Linux to send it SIGTERM (a clean stop for ``dclay
+    serve``) when its parent dies, so that no tile or served twin outlives a killed parent."""
+    import ctypes
+
+    PR_SET_PDEATHSIG = 1
+    ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
 class Child:
     """``python -m digital_clay.cli ARGS`` in a child process; its output is read by a thread
     and :meth:`wait_for` waits for a line containing a text. Stopped with SIGINT, then SIGKILL
-    after a grace time."""
+    after a grace time; on Linux it is sent SIGTERM if its parent dies first."""
 
     def __init__(self, *args: str, label: str = "child"):
         import queue
@@ -36,7 +45,8 @@ class Child:
         self.label = label
         self.args = args
         self.proc = subprocess.Popen([sys.executable, "-m", "digital_clay.cli", *args], stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True, bufsize=1)
+                                     stderr=subprocess.STDOUT, text=True, bufsize=1,
+                                     preexec_fn=_die_with_parent if sys.platform == "linux" else None)
         self.lines: list[str] = []
         self._queue: queue.Queue = queue.Queue()
         self._seen = 0
@@ -63,7 +73,7 @@ class Child:
                 break
             if text in line:
                 return line
-        self.stop(grace_s=2.0)
+        self.stop(grace_s=15.0)
         raise RuntimeError(f"{self.label} did not print {text!r} within {timeout_s:g} s; its output:\n"
                            + "".join(self.lines[-40:]))
 
