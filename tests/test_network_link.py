@@ -42,10 +42,12 @@ def test_press_is_mirrored_without_echo(link, names, pin):
     trial = press_trial(session, remotes, names, pin)
     assert trial["total_s"] < MIRROR_LATENCY_S, trial
     assert not trial["echo"], f"{names[1]} took the mirrored pin as its own touch: {trial}"
+    # Released on both sides: neither owns a touch, and the mirroring side has freed its
+    # fingertip (wait_released raises, saying what is still held, if not). Whether the freed pin
+    # then rises is the surface's, not the link's (docs/network.md, "pin re-shown").
     wait_released(session, remotes)
-    # Released on both sides, and the mirrored pin is back at its shape.
-    heights = remotes[names[1]].telemetry()["heights_m"]
-    assert abs(heights[pin[1], pin[0]] - 0.02) < 1e-3, heights
+    stats = query(session, Keys(names[1]).stats)
+    assert stats["mirrored"] == [] and stats["owned"] == [], stats
 
 
 def test_untouched_pins_stay_and_nothing_is_owned_at_rest(link):
