@@ -121,3 +121,61 @@ def test_pulsing_the_large_valves_hammers_the_line_beyond_the_regulator_and_the_
     assert 24.0 < pulsed["line_ptp_psi"] < 32.0 and 9.0 < micro["line_ptp_psi"] < 13.0, (pulsed, micro)
     for case in hammer.values():
         assert all(np.isfinite(case["trace"][k]).all() for k in ("line", "valve", "force"))
+
+
+def test_a_setpoint_right_after_a_release_is_reached():
+    # Released, the line climbs back to its regulator; a setpoint given while it climbs must not
+    # take the climbing line for the regulator's pressure (the ramp would then stall).
+    for gap_s in (0.002, 0.005, 0.01, 0.05):
+        dev = Device.simulated(rows=1, cols=1)
+        dev.set_supply_pressure(14 * PSI)
+        dev.run(1.0)
+        dev.release_supply()
+        dev.run(gap_s)
+        dev.set_supply_pressure(20 * PSI)
+        dev.run(1.0)
+        assert abs(dev.truth().line_pressure_pa - 20 * PSI) < 0.4 * PSI, (gap_s, dev.truth().line_pressure_pa / PSI)
+
+
+def test_the_lowest_setpoint_holds_without_a_false_pump_alarm():
+    dev = Device.simulated(rows=1, cols=1)
+    low = dev.params["supply_line"]["holding_pressure_pa"]
+    dev.set_supply_pressure(low)
+    dev.run(3.0)
+    assert dev.counters()["supply_lost"] == 0
+    assert abs(dev.truth().line_pressure_pa - low) < 0.5 * PSI
+
+
+@pytest.mark.parametrize("controller", ["default", "thesis"])
+def test_a_pump_lost_while_regulating_is_reported_and_the_line_sealed(controller):
+    dev = Device.simulated(rows=1, cols=1)
+    dev.set_supply_pressure(18 * PSI, controller=controller)
+    dev.run(1.0)
+    dev.set_pump_lost(True)
+    dev.run(1.0)
+    assert dev.counters()["supply_lost"] > 0
+    # Sealed: no valve of the line open, the oil kept instead of drained into the dead pump.
+    dev.clear_recording()
+    dev.run(1.0)
+    rec = dev.recording()
+    assert np.all(rec["supply_inlet_duty"] == 0) and np.all(rec["supply_outlet_duty"] == 0)
+    assert np.all(rec["supply_source_open"] == 0) and np.all(rec["supply_lost"] == 1)
+    held = rec["true_line_pressure_pa"]
+    assert np.ptp(held) < 0.2 * PSI, "the sealed line holds its pressure"
+    # A new supply command (the pump back) clears it.
+    dev.set_pump_lost(False)
+    dev.set_supply_pressure(18 * PSI, controller=controller)
+    dev.run(2.0)
+    assert abs(dev.truth().line_pressure_pa - 18 * PSI) < 1.0 * PSI
+    assert dev.recording()["supply_lost"][-1] == 0
+
+
+def test_raising_the_thesis_gains_keeps_an_oscillation_that_grows_with_them(tmp_path):
+    # Fig. 6.23: K_ff 4.5, K_P ×3 — an oscillation that does not die out, larger than at the
+    # thesis' own gains (bounded on the twin by the valves' saturation).
+    nominal = ch6.run_step("thesis", 15.0)
+    dev = Device.simulated(rows=1, cols=1, device=ch6._raised_gains_device(tmp_path))
+    trace = ch6._line(dev, "thesis", 15.0 * PSI, 10.0)
+    raised = ch6.step_metrics(trace["t"], trace["p"], 15.0 * PSI)
+    assert raised["settle_5pct_s"] == math.inf, raised
+    assert raised["limit_cycle_pa"] > 1.5 * nominal["limit_cycle_pa"], (raised, nominal)

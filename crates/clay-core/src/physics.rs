@@ -340,6 +340,8 @@ pub struct SupplyLineModel {
     pub laminar: f64,
     /// The pipe to the large outlet (vent) valve, if the valve is not on the line itself.
     pub vent_pipe: Option<VentPipe>,
+    /// Gauge pressure below which the oil cavitates, Pa (the line cannot be pulled under it).
+    pub vapour: f64,
 }
 
 /// The pipe from the line to the large outlet (vent) valve, lumped: the inertance and the
@@ -399,6 +401,7 @@ impl SupplyLineModel {
             source_tau: sl.source_valve_time_constant_s,
             laminar: file.valve.laminar_transition_pa,
             vent_pipe: VentPipe::from_file(file),
+            vapour: file.fluid.vapour_pressure_pa,
         }
     }
 

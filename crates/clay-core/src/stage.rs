@@ -173,6 +173,9 @@ pub struct Signals {
     /// Whether the supply line has stayed under the holding pressure while fed: the pump is
     /// lost (set by the supervisor).
     pub supply_lost: bool,
+    /// Whether the supply stage holds the line sealed after a lost pump (set by it; the
+    /// supervisor keeps reporting the loss meanwhile).
+    pub supply_loss_held: bool,
     /// Whether a stage already wrote this tick's row duties and column states and owns them
     /// (the surface while it refreshes, holds a shape or serves a hot area): the cell
     /// controllers after it leave them alone.
@@ -201,6 +204,7 @@ impl Signals {
             supply_request_thesis: false,
             moulded_target: vec![f64::NAN; pins],
             supply_lost: false,
+            supply_loss_held: false,
             valves_owned: false,
             maintenance_started: false,
         }

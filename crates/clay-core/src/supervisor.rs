@@ -5,7 +5,9 @@
 //! It also watches the supply: a line that stays under the holding pressure while it is fed
 //! (the source valve open or the inlet driven), or that a regulator holds more than a margin
 //! under its setpoint with the inlet wide open, for longer than a set time has lost its pump,
-//! and the supervisor says so in [`Signals::supply_lost`] until the pressure comes back.
+//! and the supervisor says so in [`Signals::supply_lost`] until the pressure comes back — or,
+//! once the supply stage has sealed the line against the dead pump
+//! ([`Signals::supply_loss_held`]), until a new supply command.
 
 use crate::io::Commands;
 use crate::stage::Signals;
@@ -16,6 +18,15 @@ const WIDE_OPEN_DUTY: f64 = 0.95;
 /// as lost, Pa (1 psi).
 const STARVED_MARGIN_PA: f64 = 6894.757;
 
+/// How far under the holding pressure a fed line must fall before the pump counts as lost,
+/// Pa (1 psi): a line regulated at the lowest setpoint (the holding pressure itself) rides its
+/// sensor's noise and the regulator's ripple around it.
+pub const PUMP_LOSS_MARGIN_PA: f64 = 6894.757;
+/// A low line that has risen this much since it was first seen low is filling, not starved,
+/// Pa (0.5 psi): a step from a vented line spends its first tenths of a second under the
+/// holding pressure.
+const FILLING_PA: f64 = 3447.4;
+
 /// Checks each tick's commands and the supply, and counts the ticks it made safe.
 #[derive(Debug, Clone, Default)]
 pub struct Supervisor {
@@ -23,14 +34,16 @@ pub struct Supervisor {
     /// The pump watch: the holding pressure (Pa) and how many ticks under it mean a lost pump.
     pump_watch: Option<(f64, u64)>,
     starved_ticks: u64,
+    /// The line's pressure when it was last seen starting to starve (or filling), Pa.
+    starved_from: f64,
 }
 
 impl Supervisor {
-    /// A supervisor that also watches the supply line: under `holding_pa` for `ticks` ticks
-    /// while fed means the pump is lost.
+    /// A supervisor that also watches the supply line: more than [`PUMP_LOSS_MARGIN_PA`]
+    /// under `holding_pa` for `ticks` ticks while fed means the pump is lost.
     pub fn with_pump_watch(holding_pa: f64, ticks: u64) -> Self {
         Self {
-            pump_watch: Some((holding_pa, ticks.max(1))),
+            pump_watch: Some((holding_pa - PUMP_LOSS_MARGIN_PA, ticks.max(1))),
             ..Self::default()
         }
     }
@@ -44,12 +57,15 @@ impl Supervisor {
             let target = signals.supply_target_pa;
             let short =
                 target.is_finite() && commands.supply_inlet_duty >= WIDE_OPEN_DUTY && p < target - STARVED_MARGIN_PA;
-            self.starved_ticks = if fed && p.is_finite() && (p < holding || short) {
-                self.starved_ticks + 1
+            let starving = fed && p.is_finite() && (p < holding || short);
+            if !starving || self.starved_ticks == 0 || p > self.starved_from + FILLING_PA {
+                // Not starving, or starting to, or filling: count from here.
+                self.starved_from = p;
+                self.starved_ticks = u64::from(starving);
             } else {
-                0
-            };
-            signals.supply_lost = self.starved_ticks >= limit;
+                self.starved_ticks += 1;
+            }
+            signals.supply_lost = self.starved_ticks >= limit || signals.supply_loss_held;
         }
         if commands.is_valid() {
             return false;

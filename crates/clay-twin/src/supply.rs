@@ -290,7 +290,7 @@ impl Supply {
         let k4 = rate(axpy(x, h, k3), h);
         let next = |i: usize| x[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
         // The line cannot be pulled below the oil's vapour pressure (it cavitates first).
-        let floor = -0.9 * self.model.atmosphere;
+        let floor = self.model.vapour;
         self.pressure = next(0).max(floor);
         if moving.is_some() {
             self.pipe_flow = next(1);

@@ -43,11 +43,14 @@ SWEPT = {
 
 def _line(dev: Device, controller: str, setpoint, seconds: float, start_psi: float = 0.0) -> dict:
     """Regulate ``setpoint`` (Pa, or a profile) for ``seconds`` from a line at ``start_psi``."""
-    dev.run(0.05)
-    # The line at the start pressure with every valve of the line shut, for long enough that
-    # the sensor's running average reads it too (a law starts its reference from there).
-    dev.reset_supply(start_psi * PSI)
+    # On the regulator long enough for the supply stage to learn its pressure; then every
+    # valve of the line shut (the source valve takes its 5 ms stroke), the line put at the
+    # start pressure and left there until the sensor's running average reads it too (a law
+    # starts its reference from there).
+    dev.run(0.3)
     dev.drive_supply()
+    dev.run(0.03)
+    dev.reset_supply(start_psi * PSI)
     dev.run(0.05)
     dev.clear_recording()
     dev.set_supply_pressure(setpoint, controller=controller)
@@ -65,11 +68,17 @@ def pwm_mean(p, window=10):
     return np.r_[np.full(window - 1, p[0]), np.convolve(p, kernel, mode="valid")]
 
 
-def step_metrics(t, p, target, start=0.0) -> dict:
-    """Rise time 10–90 %, settling times to ±2 % and ±5 % of the setpoint (inf if it never
-    stays), overshoot (% of the step), the final error and the swing over the last
-    second (Pa), on the PWM-period mean of the line
-    pressure ``p`` (the valves' 100 Hz ripple, ±0.35 psi with the damper, is not a response)."""
+#: A step has settled into a band only if it stays there for at least this long at the end, s.
+SETTLED_HOLD_S = 1.0
+
+
+def step_metrics(t, p, target, start=None) -> dict:
+    """Rise time 10–90 % (from ``start``, the line's first sample if not given), settling times
+    to ±2 % and ±5 % of the setpoint (inf unless the line stays in the band for the last
+    :data:`SETTLED_HOLD_S`), overshoot (% of the step), the final error and the swing over the
+    last second (Pa), on the PWM-period mean of the line pressure ``p`` (the valves' 100 Hz
+    ripple, ±0.35 psi with the damper, is not a response)."""
+    start = float(p[0]) if start is None else start
     p = pwm_mean(p)
     span = target - start
     above = np.nonzero(p >= start + 0.9 * span)[0]
@@ -77,9 +86,10 @@ def step_metrics(t, p, target, start=0.0) -> dict:
     rise = float(t[above[0]] - t[low[0]]) if len(above) and len(low) else float("inf")
     def settling(band):
         outside = np.abs(p - target) > band * target
-        if outside[-1]:
-            return float("inf")
-        return float(t[np.nonzero(outside)[0][-1]]) if outside.any() else 0.0
+        if not outside.any():
+            return 0.0
+        last = float(t[np.nonzero(outside)[0][-1]])
+        return float("inf") if last > t[-1] - SETTLED_HOLD_S else last
 
     settle, settle_5 = settling(0.02), settling(0.05)
     tail = t >= t[-1] - 1.0
@@ -307,18 +317,28 @@ def pump_loss(seed: int = 0) -> dict:
             "reported_after_s": float(rec["time_s"][np.argmax(lost)] - rec["time_s"][0]) if lost.any() else None}
 
 
-def _plot_steps(folder, steps):
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
-    for ax, (controller, label) in zip(axes, CONTROLLERS.items()):
-        for psi in STEPS_PSI:
-            tr = steps[controller][psi]["trace"]
-            ax.plot(tr["t"], tr["p"] / PSI, label=f"{psi:.0f} psi")
-            ax.axhline(psi, color="0.8", lw=0.8)
-        ax.set_title(label)
-        ax.set_xlabel("time [s]")
-        ax.grid(alpha=0.3)
-    axes[0].set_ylabel("line pressure [psi]")
-    axes[1].legend()
+def _plot_steps(folder, steps, raised=None):
+    """Both laws' steps over the 10 s (top) and their first half second (bottom), where ours
+    does all it does; the thesis' law with raised gains dashed beside its 15 psi step."""
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharey=True)
+    for col, (controller, label) in enumerate(CONTROLLERS.items()):
+        for row, span in enumerate((None, 0.5)):
+            ax = axes[row, col]
+            for psi in STEPS_PSI:
+                tr = steps[controller][psi]["trace"]
+                ax.plot(tr["t"], tr["p"] / PSI, lw=0.9, label=f"{psi:.0f} psi")
+                ax.axhline(psi, color="0.8", lw=0.8)
+            if controller == "thesis" and raised is not None:
+                ax.plot(raised["trace"]["t"], raised["trace"]["p"] / PSI, "k--", lw=0.7,
+                        label="15 psi, gains raised (Fig. 6.23)")
+            ax.set_title(label if span is None else f"{label}: the first {span:g} s")
+            if span is not None:
+                ax.set_xlim(0, span)
+            ax.set_xlabel("time [s]")
+            ax.grid(alpha=0.3)
+        axes[0, col].legend(fontsize=7, loc="lower right")
+    for row in range(2):
+        axes[row, 0].set_ylabel("line pressure [psi]")
     return save_figure(fig, folder / "fig6_20_6_21_steps.png")
 
 
@@ -390,7 +410,10 @@ def _hammer_text(hammer) -> list[str]:
         f"({bare['line_ptp_psi']:.1f} psi). The micro pairs at the same duties swing "
         f"{micro['line_ptp_psi']:.1f} psi (the thesis: 11), and the damper (next section) takes that "
         "down. Pulsing the source with the vent shut moves nothing "
-        f"({shut['line_ptp_psi']:.2f} psi), as the thesis found.",
+        f"({shut['line_ptp_psi']:.2f} psi), as the thesis found. What the twin does not show: the hammer "
+        "reaching the line as spikes above the regulator (the line's own peak stays at the regulator; the "
+        "overshoot is at the valve), nor pins shaken harder by the hammer than by the valve without its pipe "
+        "(see the force column).",
         "",
         "The pin force (Fig. 6.11) is that of a pin held up against a platform 10 mm above its "
         f"bottom with its row valve wide open: it swings {pulsed['force_ptp_n']:.2f} N peak to peak "
@@ -413,6 +436,7 @@ def _plot_hammer(folder, hammer):
             axes[0].plot(tr["t"], tr["valve"] / PSI, lw=0.8, ls="--", color=line.get_color(),
                          label=f"{name}: at the vent valve")
         axes[1].plot(tr["t"], tr["force"], lw=1.0, color=line.get_color(), label=name)
+    axes[1].legend(fontsize=7, loc="upper right")
     axes[0].set_ylabel("pressure [psi]")
     axes[0].set_title("Pulsing the large valves at 20 Hz against the micro pairs at 100 Hz (no damper)")
     axes[0].legend(fontsize=7, loc="lower left")
@@ -432,7 +456,8 @@ def _plot_refresh(folder, dist, setpoint_psi=18.0):
     ax.axhline(setpoint_psi, color="0.7", lw=0.8)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("line pressure [psi]")
-    ax.set_title("5×5 sphere-cap refresh from flat")
+    ax.set_title(f"5×5 sphere-cap refresh from flat, the line held at {setpoint_psi:g} psi\n"
+                 "(regulator: the line left on its regulator, for comparison)", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend()
     return save_figure(fig, folder / "fig6_refresh_disturbance.png")
@@ -470,7 +495,7 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     bar.update(1)
     bar.close()
 
-    figures = [_plot_flow_duty(folder, study), _plot_ripple(folder, rip), _plot_steps(folder, steps),
+    figures = [_plot_flow_duty(folder, study), _plot_ripple(folder, rip), _plot_steps(folder, steps, raised),
                _plot_sines(folder, sines), _plot_refresh(folder, dist), _plot_hammer(folder, hammer)]
     strip = lambda d: {k: v for k, v in d.items() if k != "trace"}  # noqa: E731
     nominal = {"step_15psi": strip(steps["default"][15.0]), "sine_1hz": strip(sines["default"][1.0]),
@@ -500,7 +525,8 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
                   f"{steps[c][psi]['limit_cycle_pa'] / PSI:.2f}"]
                  for psi in STEPS_PSI for c in CONTROLLERS]
     sine_rows = [[f"{hz:.0f}", CONTROLLERS[c], f"{sines[c][hz]['amplitude_error_pct']:.1f}",
-                  f"{sines[c][hz]['phase_lag_deg']:.0f}", f"{sines[c][hz]['residual_rms_pa'] / PSI:.2f}"]
+                  f"{sines[c][hz]['phase_lag_deg']:.0f}", f"{sines[c][hz]['centre_error_pa'] / PSI:+.2f}",
+                  f"{sines[c][hz]['residual_rms_pa'] / PSI:.2f}"]
                  for hz in (1.0, 4.0) for c in CONTROLLERS]
     sweep_rows = [[r["parameter"], f"{r['factor']:.1f}×", _fmt(r["rise_s"]), _fmt(r["settle_s"]),
                    f"{r['overshoot_pct']:.1f}", f"{r['sine_1hz_error_pct']:.1f}", f"{r['sine_4hz_error_pct']:.1f}"]
@@ -555,14 +581,21 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
         "its section 6.2 reports. Ours eases its reference into the setpoint (the valves and the "
         "sensor's average answer ≈10 ms late), keeps a small bias flow through both valves so "
         "that neither shuts and reopens at its dead band, and settles to ±2 % for good.", "",
-        "The thesis' law with raised gains (K_ff 4.5, K_P ×3, Fig. 6.23): "
+        "Two features of the thesis' traces: after some 6 s its outlet duty reaches its clamp (the "
+        "inlet's duty, eq. 6.15), and its mean and swing step up a little and stay; the 23 psi step "
+        "runs into the 25 psi regulator, which clips its overshoot.", "",
+        "The thesis' law with raised gains (K_ff 4.5, K_P ×3, Fig. 6.23, dashed in the figure): "
         + (f"settled to ±5 % in {_fmt(raised['settle_5pct_s'])} s" if raised["settle_5pct_s"] < 9.0
            else "never settles to ±5 % in 10 s")
-        + f", a swing of {raised['limit_cycle_pa'] / PSI:.2f} psi peak to peak at the end.", "",
+        + f", a sustained oscillation of {raised['limit_cycle_pa'] / PSI:.2f} psi peak to peak at the end, "
+        f"{raised['limit_cycle_pa'] / steps['thesis'][15.0]['limit_cycle_pa']:.1f}× that at the thesis' gains. On this "
+        "twin the law does not diverge — the valves' saturation bounds the oscillation — so \"unstable\" here means "
+        "an oscillation that does not die out and grows with the gains, and at 4 Hz (below) a sine whose amplitude "
+        "the law no longer follows.", "",
         "## Sines (Fig. 6.22, 6.24)", "",
         f"![sines]({figures[3].name})", "",
         markdown_table(["frequency [Hz]", "controller", "amplitude error [%]", "phase lag [deg]",
-                        "what is not the sine, RMS [psi]"], sine_rows), "",
+                        "centre offset [psi]", "what is not the sine, RMS [psi]"], sine_rows), "",
         "## Robustness: the twin's line ±30 % off the controller's model (ours)", "",
         "One parameter at a time:", "",
         markdown_table(["parameter", "factor", "rise [s]", "settling [s]", "overshoot [%]", "1 Hz error [%]",

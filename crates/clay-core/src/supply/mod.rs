@@ -11,6 +11,11 @@
 //!   is its compliance times the rate wanted plus what the rows draw), each valve's flow–duty
 //!   line inverted, and a first-order error law with an integral on the unknown draw.
 //!
+//! The regulator's pressure is learned from the line once it has sat on the regulator, still,
+//! for a while. When the supervisor reports the pump lost, every valve of the line is shut and
+//! stays shut (the oil in the line keeps the pins up instead of draining back into a dead
+//! pump) until the next supply command.
+//!
 //! The sensor is smoothed by a running average (Fig. 6.17) before either law sees it; its
 //! filtered value and the setpoint are published for the other stages (the EKF takes the line
 //! pressure from here).
@@ -24,6 +29,13 @@ use crate::physics::SupplyLineModel;
 use crate::stage::{finite_in, LoopEvent, Rejected, Stage, Tick};
 use model_based::ModelBasedLaw;
 use thesis::ThesisLaw;
+
+/// The line must have sat on its regulator this long before its pressure is taken as the
+/// regulator's, s …
+const LEARN_AFTER_S: f64 = 0.2;
+/// … and moved less than this over the last [`STEADY_TICKS`] ticks, Pa.
+const STEADY_PA: f64 = 200.0;
+const STEADY_TICKS: u64 = 50;
 
 /// Points a pressure profile may hold.
 pub const PROFILE_CAPACITY: usize = 1 << 14;
@@ -194,6 +206,15 @@ pub struct SupplyStage {
     /// The law regulating a haptic mode's pressure request, while one is asked for
     /// ([`crate::stage::Signals::supply_request_pa`]).
     request: Option<SupplyLaw>,
+    /// Ticks the line has sat on its regulator, and its filtered pressure `STEADY_TICKS` ago
+    /// with whether it has moved since (the pump is learned only from a still line).
+    regulator_ticks: u64,
+    steady_reference: f64,
+    steady: bool,
+    /// The line sealed after a lost pump, until the next supply command; and whether a
+    /// command has just released it (the loss reported on the last tick is then stale).
+    loss_held: bool,
+    loss_cleared: bool,
 }
 
 impl SupplyStage {
@@ -218,6 +239,11 @@ impl SupplyStage {
             rest_pressure: crate::physics::PinModel::nominal(file).rest_pressure(),
             pump_estimate: file.supply.supply_pressure_pa,
             request: None,
+            regulator_ticks: 0,
+            steady_reference: f64::NAN,
+            steady: false,
+            loss_held: false,
+            loss_cleared: false,
         }
     }
 
@@ -282,6 +308,11 @@ impl Stage for SupplyStage {
     }
 
     fn accept(&mut self, command: &SupplyCommand) -> Result<(), Rejected> {
+        if !matches!(command, SupplyCommand::ProfilePoint { .. }) && self.loss_held {
+            // A new supply command is the user's answer to a lost pump: the watch starts over.
+            self.loss_held = false;
+            self.loss_cleared = true;
+        }
         match *command {
             SupplyCommand::ProfilePoint { time_s, pa } => {
                 let last = self.pending.last().map_or(0.0, |&(t, _)| t);
@@ -339,6 +370,26 @@ impl Stage for SupplyStage {
     fn update(&mut self, tick: &mut Tick<'_>) {
         let measured = self.average.push(tick.sensors.line_pressure_pa);
         tick.signals.line_pressure_pa = measured;
+        // A lost pump (reported last tick): seal the line, and keep it sealed.
+        if std::mem::take(&mut self.loss_cleared) {
+            tick.signals.supply_lost = false;
+        }
+        if tick.signals.supply_lost && !self.loss_held {
+            self.loss_held = true;
+            self.started_at = None;
+            self.open_loop = None;
+        }
+        tick.signals.supply_loss_held = self.loss_held;
+        if self.loss_held {
+            let out = &mut *tick.commands;
+            tick.signals.supply_target_pa = f64::NAN;
+            out.supply_source_open = false;
+            out.supply_vent_open = false;
+            out.supply_inlet_duty = 0.0;
+            out.supply_outlet_duty = 0.0;
+            self.regulator_ticks = 0;
+            return;
+        }
         // A haptic mode rendering through the line pressure overrides the profile while it asks.
         let request = tick.signals.supply_request_pa;
         if request.is_finite() {
@@ -353,6 +404,7 @@ impl Stage for SupplyStage {
                 self.request = Some(law);
             }
             let target = request.clamp(self.limits.holding_pa, self.limits.pump_pa);
+            self.regulator_ticks = 0;
             self.regulate(target, law, measured, tick);
             return;
         }
@@ -364,7 +416,14 @@ impl Stage for SupplyStage {
         let Some(start) = self.started_at else {
             tick.signals.supply_target_pa = f64::NAN;
             let drawing = self.row_draw(&out.row_duty, &out.column_open, measured) > 0.0;
-            if self.open_loop.is_none() && !drawing && measured.is_finite() && measured > self.limits.holding_pa {
+            let on_regulator = self.open_loop.is_none() && !drawing && measured.is_finite();
+            self.regulator_ticks = if on_regulator { self.regulator_ticks + 1 } else { 0 };
+            if self.regulator_ticks % STEADY_TICKS == 1 {
+                self.steady = (measured - self.steady_reference).abs() < STEADY_PA;
+                self.steady_reference = measured;
+            }
+            let settled = self.regulator_ticks as f64 * self.dt >= LEARN_AFTER_S && self.steady;
+            if on_regulator && settled && measured > self.limits.holding_pa {
                 self.pump_estimate = measured;
             }
             let (inlet, outlet, source, vent) = self.open_loop.unwrap_or((0.0, 0.0, true, false));
@@ -374,6 +433,7 @@ impl Stage for SupplyStage {
             out.supply_outlet_duty = outlet;
             return;
         };
+        self.regulator_ticks = 0;
         let now = tick.sensors.time_s;
         let start = if start.is_nan() {
             self.started_at = Some(now);
