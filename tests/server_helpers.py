@@ -144,3 +144,27 @@ def emulated_server(*emulate_args: str):
             except subprocess.TimeoutExpired:
                 emulator.kill()
                 emulator.communicate()
+
+
+def served_fixtures(seed: int, **open_kw):
+    """Module-scoped ``service`` (a started :class:`DeviceService` of the simulated 5×5 with
+    ``seed``; ``open_kw`` go to :meth:`DeviceService.open`) and ``client`` (a test client of its
+    app) fixtures. Assign both at module level: ``service, client = served_fixtures(3)``."""
+    import pytest
+    from fastapi.testclient import TestClient
+
+    from digital_clay.server import DeviceService, create_app
+
+    @pytest.fixture(scope="module")
+    def service():
+        svc = DeviceService.open("sim", seed=seed, **open_kw)
+        svc.start()
+        yield svc
+        svc.stop()
+
+    @pytest.fixture(scope="module")
+    def client(service):
+        with TestClient(create_app(service)) as c:
+            yield c
+
+    return service, client

@@ -7,23 +7,11 @@ import time
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
-from digital_clay.server import DeviceService, create_app
-
-
-@pytest.fixture(scope="module")
-def service():
-    svc = DeviceService.open("sim", seed=7)
-    svc.start()
-    yield svc
-    svc.stop()
+from server_helpers import served_fixtures
 
 
-@pytest.fixture(scope="module")
-def client(service):
-    with TestClient(create_app(service)) as c:
-        yield c
+service, client = served_fixtures(7)
 
 
 def _wave(frames: int, amplitude_mm: float = 5.0) -> list[list[float]]:

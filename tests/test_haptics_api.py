@@ -13,30 +13,17 @@ import time
 import numpy as np
 import pytest
 import trimesh
-from fastapi.testclient import TestClient
 
 from digital_clay import haptics
-from digital_clay.server import DeviceService, create_app
 from digital_clay.server.protocol import MAX_PRESS_FORCE_N
 from digital_clay.server.service import LIFT_S
-from server_helpers import receive_until, wait_for
+from server_helpers import receive_until, served_fixtures, wait_for
 
 PINS = 25
 CENTRE = 12  # pin (2, 2)
 
 
-@pytest.fixture(scope="module")
-def service():
-    svc = DeviceService.open("sim", seed=11)
-    svc.start()
-    yield svc
-    svc.stop()
-
-
-@pytest.fixture(scope="module")
-def client(service):
-    with TestClient(create_app(service)) as c:
-        yield c
+service, client = served_fixtures(11)
 
 
 def put(client, path, body):

@@ -19,23 +19,12 @@ from digital_clay import Device, load_recording
 from digital_clay.server import DeviceService, create_app, is_loopback, serve
 from digital_clay.server import protocol
 from digital_clay.server.service import LoopWatch
-from server_helpers import receive_frame, receive_until, wait_for
+from server_helpers import receive_frame, receive_until, served_fixtures, wait_for
 
 PINS = 25
 
 
-@pytest.fixture(scope="module")
-def service():
-    svc = DeviceService.open("sim", seed=3, record_limit_s=5.0)
-    svc.start()
-    yield svc
-    svc.stop()
-
-
-@pytest.fixture(scope="module")
-def client(service):
-    with TestClient(create_app(service)) as c:
-        yield c
+service, client = served_fixtures(3, record_limit_s=5.0)
 
 
 

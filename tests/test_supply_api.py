@@ -12,21 +12,10 @@ from fastapi.testclient import TestClient
 
 from digital_clay.server import DeviceService, create_app
 from digital_clay.units import PSI
-from server_helpers import receive_until, wait_for
+from server_helpers import receive_until, served_fixtures, wait_for
 
 
-@pytest.fixture(scope="module")
-def service():
-    svc = DeviceService.open("sim", seed=5)
-    svc.start()
-    yield svc
-    svc.stop()
-
-
-@pytest.fixture(scope="module")
-def client(service):
-    with TestClient(create_app(service)) as c:
-        yield c
+service, client = served_fixtures(5)
 
 
 

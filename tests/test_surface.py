@@ -93,26 +93,18 @@ def test_a_fingertip_on_the_displayed_surface_is_held_and_its_force_read(tmp_pat
 
 
 def _held_shape(device=None, minutes=3.0, leak_factor=10.0):
-    """A sphere cap displayed on a 5×5 twin whose pins leak ``leak_factor`` times the device
-    file's (the drift of an hour in a few minutes), run for ``minutes`` with recording off:
-    the largest true error sampled every 2 s, the valve activity and maintenance passes."""
+    """The sphere cap held for ``minutes`` on a 5×5 twin whose pins leak ``leak_factor`` times
+    the device file's (the drift of an hour in a few minutes): ch7-surface's steady-state run."""
+    from digital_clay.experiments.ch7_surface import false_contacts
+
     params = Device.simulated().params
     leak = {"pin.leakage_m3_per_pa_s": params["pin"]["leakage_m3_per_pa_s"] * leak_factor}
-    dev = Device.simulated(rows=5, cols=5, twin_overrides=leak, **({"device": device} if device else {}))
-    target = shapes.sphere_cap(5, 5)
-    dev.display(target)
-    dev.set_recording(False)
-    before = dev.counters()
-    worst = 0.0
-    for _ in range(int(minutes * 30)):
-        dev.run(2.0)
-        worst = max(worst, float(np.abs(dev.truth().height_m - target).max()))
-    after = dev.counters()
-    return worst, {k: after[k] - before[k] for k in ("maintenances", "column_switches", "row_valve_ticks")}, dev
+    r = false_contacts(0, minutes * 60.0, device=device, sample_s=2.0, twin_overrides=leak)
+    return r["max_drift_mm"] * 1e-3, r
 
 
 def test_a_displayed_shape_keeps_within_tolerance_by_refreshing_drifted_columns(tmp_path):
-    worst, activity, _ = _held_shape()
+    worst, activity = _held_shape()
     assert worst < 0.5e-3, f"the shape drifted {worst * 1e3:.2f} mm"
     assert activity["maintenances"] > 0 and activity["column_switches"] >= 2 * activity["maintenances"], activity
     # Without maintenance the same leak takes the shape out of its tolerance (until pins sink far
@@ -120,7 +112,7 @@ def test_a_displayed_shape_keeps_within_tolerance_by_refreshing_drifted_columns(
     text = (Path(__file__).parents[1] / "devices" / "gt-5x5.toml").read_text()
     off = tmp_path / "no-maintenance.toml"
     off.write_text(re.sub(r"(?m)^maintain_threshold_m = .*$", "maintain_threshold_m = 0.0", text))
-    drift, idle, _ = _held_shape(device=str(off))
+    drift, idle = _held_shape(device=str(off))
     assert drift > 0.75e-3 and idle["maintenances"] == 0, (drift, idle)
 
 

@@ -154,13 +154,15 @@ def moving_shapes(seed: int, per_pin: bool = False, contents=ANIMATIONS, rates=A
     return rows
 
 
-def false_contacts(seed: int, seconds: float, device: str | None = None, sample_s: float = 10.0) -> dict:
+def false_contacts(seed: int, seconds: float, device: str | None = None, sample_s: float = 10.0,
+                   twin_overrides: dict | None = None) -> dict:
     """A displayed sphere cap left alone for ``seconds`` (recording off): hot areas found
     (false contacts), the largest error of the true surface sampled every ``sample_s``, and
     what keeping the shape cost in valve activity (maintenance passes, column switches,
     row-valve time). ``device`` is a device file (the maintenance threshold is the
-    controller's)."""
-    dev = Device.simulated(rows=5, cols=5, seed=seed, **({"device": device} if device else {}))
+    controller's); ``twin_overrides`` set the twin off it (a leakier pin, say)."""
+    dev = Device.simulated(rows=5, cols=5, seed=seed, twin_overrides=twin_overrides,
+                           **({"device": device} if device else {}))
     target = shapes.sphere_cap(5, 5)
     dev.display(target)
     dev.set_recording(False)
