@@ -176,6 +176,9 @@ pub struct Signals {
     /// Whether the supply stage holds the line sealed after a lost pump (set by it; the
     /// supervisor keeps reporting the loss meanwhile).
     pub supply_loss_held: bool,
+    /// Whether the supply's valves are driven directly (bench tests): the pump watch stands
+    /// down, since a vented line with its inlet open is then what was asked.
+    pub supply_open_loop: bool,
     /// Whether a stage already wrote this tick's row duties and column states and owns them
     /// (the surface while it refreshes, holds a shape or serves a hot area): the cell
     /// controllers after it leave them alone.
@@ -205,6 +208,7 @@ impl Signals {
             moulded_target: vec![f64::NAN; pins],
             supply_lost: false,
             supply_loss_held: false,
+            supply_open_loop: false,
             valves_owned: false,
             maintenance_started: false,
         }

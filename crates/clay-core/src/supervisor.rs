@@ -52,7 +52,7 @@ impl Supervisor {
     /// Watches the supply line's pressure the supply stage published in `signals`.
     pub fn check(&mut self, signals: &mut Signals, commands: &mut Commands) -> bool {
         if let Some((holding, limit)) = self.pump_watch {
-            let fed = commands.supply_source_open || commands.supply_inlet_duty > 0.0;
+            let fed = !signals.supply_open_loop && (commands.supply_source_open || commands.supply_inlet_duty > 0.0);
             let p = signals.line_pressure_pa;
             let target = signals.supply_target_pa;
             let short =

@@ -370,6 +370,7 @@ impl Stage for SupplyStage {
     fn update(&mut self, tick: &mut Tick<'_>) {
         let measured = self.average.push(tick.sensors.line_pressure_pa);
         tick.signals.line_pressure_pa = measured;
+        tick.signals.supply_open_loop = self.open_loop.is_some() && self.started_at.is_none();
         // A lost pump (reported last tick): seal the line, and keep it sealed.
         if std::mem::take(&mut self.loss_cleared) {
             tick.signals.supply_lost = false;

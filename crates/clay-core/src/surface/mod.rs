@@ -15,8 +15,9 @@
 //!
 //! A displayed shape keeps: sealed pins sink with the leak, so while nothing touches the
 //! surface, a column whose pins' slow average drifted past `maintain_threshold_m` from their
-//! targets for [`DRIFT_CONFIRM_S`] is refreshed on its own (a maintenance pass of the grouped
-//! schedule over the drifted columns only).
+//! targets for [`DRIFT_CONFIRM_S`], slower than [`DRIFT_RATE_MAX_M_PER_S`] (a pin sinking
+//! faster is being pressed, which is the hot-area processor's), is refreshed on its own (a
+//! maintenance pass of the grouped schedule over the drifted columns only).
 //!
 //! Safety: targets are checked against the stroke; a column is open only while its rows are
 //! under control or their valves are closed (duty 0 during every switch); a refresh that does
@@ -82,6 +83,12 @@ impl Schedule {
 const DRIFT_AVERAGE_S: f64 = 0.5;
 /// How long a column must look drifted before it is refreshed, s.
 const DRIFT_CONFIRM_S: f64 = 0.2;
+/// A pin whose slow average moves faster than this is being pressed or moved, not drifting,
+/// m/s: the leak sinks a sealed pin a few µm/s (tens at ten times the device file's leak), the
+/// slowest press a person makes some 500 µm/s (which is the hot-area processor's to take).
+const DRIFT_RATE_MAX_M_PER_S: f64 = 1e-4;
+/// The drift rate is measured over this long, s.
+const DRIFT_RATE_S: f64 = 0.2;
 
 /// Settings of the refresh and of the hot-area processor's hold.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -161,8 +168,14 @@ pub struct SurfaceStage {
     /// Slow average of the measured heights, m (what drift is judged on), and per column
     /// whether it drifted; ticks the drift has lasted; maintenance passes started.
     drift_mean: Vec<f64>,
+    /// The slow average as it was at the start of the current rate span, and its rate over
+    /// the last span, m/s.
+    drift_anchor: Vec<f64>,
+    drift_rate: Vec<f64>,
     drifted: Vec<bool>,
     drift_ticks: u64,
+    /// Ticks the displayed shape has been at rest (no refresh, no touch).
+    rest_ticks: u64,
     maintenances: u64,
     /// `display_target_m` (NaN when no shape is shown), `hot_area` (1 inside) and
     /// `hot_area_weight_m` (how far each hot pin is pushed, for the centroid).
@@ -197,8 +210,11 @@ impl SurfaceStage {
             pass: 0,
             pass_target: vec![0.0; pins],
             drift_mean: vec![0.0; pins],
+            drift_anchor: vec![0.0; pins],
+            drift_rate: vec![0.0; pins],
             drifted: vec![false; cols],
             drift_ticks: 0,
+            rest_ticks: 0,
             maintenances: 0,
             target_channel: channels.register("display_target_m", f64::NAN),
             hot_channel: channels.register("hot_area", 0.0),
@@ -254,18 +270,41 @@ impl SurfaceStage {
         if !resting || s.maintain_threshold_m <= 0.0 {
             // Moving pins are not drift: the average restarts from where they stop.
             self.drift_mean.copy_from_slice(&self.hot_area.smoothed);
+            self.drift_anchor.copy_from_slice(&self.hot_area.smoothed);
+            self.drift_rate.fill(f64::INFINITY);
             self.drift_ticks = 0;
+            self.rest_ticks = 0;
             return false;
         }
         let a = (s.dt / DRIFT_AVERAGE_S).min(1.0);
         for (m, &h) in self.drift_mean.iter_mut().zip(heights) {
             *m += a * (h - *m);
         }
+        self.rest_ticks += 1;
+        let span = (DRIFT_RATE_S / s.dt).round().max(1.0) as u64;
+        if self.rest_ticks % span == 0 {
+            // The rate is judged only once the average has caught up with where the pins stopped.
+            let caught_up = self.rest_ticks as f64 * s.dt > 3.0 * DRIFT_AVERAGE_S;
+            for ((rate, anchor), &m) in self
+                .drift_rate
+                .iter_mut()
+                .zip(&mut self.drift_anchor)
+                .zip(&self.drift_mean)
+            {
+                *rate = if caught_up {
+                    (m - *anchor) / DRIFT_RATE_S
+                } else {
+                    f64::INFINITY
+                };
+                *anchor = m;
+            }
+        }
         let mut any = false;
         for c in 0..self.cols {
             let off = (0..self.rows).any(|r| {
                 let i = r * self.cols + c;
                 (self.drift_mean[i] - self.target[i]).abs() > s.maintain_threshold_m
+                    && self.drift_rate[i].abs() < DRIFT_RATE_MAX_M_PER_S
             });
             self.drifted[c] = off;
             any |= off;
