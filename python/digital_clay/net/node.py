@@ -30,7 +30,7 @@ from collections import deque
 import numpy as np
 
 from . import wire
-from .session import Keys, NetConfig, publisher
+from .session import Keys, NetConfig, close_session, publisher
 
 #: A touch starts on a pin this far below its shape (m; four sensor counts) that the surface
 #: took as touched (its hot area) or that sank while no refresh runs.
@@ -163,14 +163,7 @@ class NetNode:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
         session, self._session = self._session, None
-        if session is not None:
-            for d in self._declared:
-                try:
-                    d.undeclare()
-                except Exception:  # noqa: BLE001 - a session closing under us; close() below ends it anyway
-                    pass
-            self._declared.clear()
-            session.close()
+        close_session(session, self._declared)
 
     def attach(self, service, loop):
         """The ``attach`` hook of :func:`digital_clay.server.serve`: start on the server's loop

@@ -94,6 +94,20 @@ QOS = {
 }
 
 
+def close_session(session, declared: list) -> None:
+    """Withdraw what was declared on ``session`` (publishers, subscribers, queryables, tokens;
+    ``declared`` is emptied) and close it. ``session`` may be ``None`` (already closed)."""
+    if session is None:
+        return
+    for d in declared:
+        try:
+            d.undeclare()
+        except Exception:  # noqa: BLE001 - a session closing under us; close() below ends it anyway
+            pass
+    declared.clear()
+    session.close()
+
+
 def publisher(session, key: str):
     """A publisher on ``key`` with its QoS (:data:`QOS`, by the key's ending)."""
     import zenoh

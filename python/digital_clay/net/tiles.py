@@ -27,7 +27,7 @@ import numpy as np
 
 from .._devices import load_device
 from . import wire
-from .session import Keys, NetConfig, free_endpoint, publisher
+from .session import Keys, NetConfig, close_session, free_endpoint, publisher
 
 #: How often the coordinator checks for silent tiles and resends held presses, s.
 WATCH_PERIOD_S = 0.02
@@ -145,13 +145,7 @@ class TiledDevice:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
         session, self._session = self._session, None
-        if session is not None:
-            for d in self._declared:
-                try:
-                    d.undeclare()
-                except Exception:  # noqa: BLE001 - closing anyway
-                    pass
-            session.close()
+        close_session(session, self._declared)
 
     def _next(self, key: str) -> int:
         self._seq[key] = self._seq.get(key, 0) + 1
