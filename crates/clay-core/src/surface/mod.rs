@@ -211,7 +211,7 @@ impl SurfaceStage {
             pass_target: vec![0.0; pins],
             drift_mean: vec![0.0; pins],
             drift_anchor: vec![0.0; pins],
-            drift_rate: vec![0.0; pins],
+            drift_rate: vec![f64::INFINITY; pins],
             drifted: vec![false; cols],
             drift_ticks: 0,
             rest_ticks: 0,
@@ -268,13 +268,17 @@ impl SurfaceStage {
     fn watch_drift(&mut self, heights: &[f64], resting: bool) -> bool {
         let s = self.settings;
         if !resting || s.maintain_threshold_m <= 0.0 {
-            // Moving pins are not drift: the average restarts from where they stop.
-            self.drift_mean.copy_from_slice(&self.hot_area.smoothed);
-            self.drift_anchor.copy_from_slice(&self.hot_area.smoothed);
-            self.drift_rate.fill(f64::INFINITY);
+            // Moving pins are not drift: the watch starts over when they come to rest.
             self.drift_ticks = 0;
             self.rest_ticks = 0;
             return false;
+        }
+        if self.rest_ticks == 0 {
+            // A new rest: the average starts from the pins where they stopped, and no rate is
+            // known until it has caught up (once per rest, not every tick of a refresh).
+            self.drift_mean.copy_from_slice(&self.hot_area.smoothed);
+            self.drift_anchor.copy_from_slice(&self.hot_area.smoothed);
+            self.drift_rate.fill(f64::INFINITY);
         }
         let a = (s.dt / DRIFT_AVERAGE_S).min(1.0);
         for (m, &h) in self.drift_mean.iter_mut().zip(heights) {
