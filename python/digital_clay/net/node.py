@@ -159,11 +159,8 @@ class NetNode:
 
     def close(self) -> None:
         """Stop publishing, withdraw the keys and close the session."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
         session, self._session = self._session, None
-        close_session(session, self._declared)
+        close_session(session, self._declared, self._stop, self._thread)
 
     def attach(self, service, loop):
         """The ``attach`` hook of :func:`digital_clay.server.serve`: start on the server's loop

@@ -94,9 +94,14 @@ QOS = {
 }
 
 
-def close_session(session, declared: list) -> None:
-    """Withdraw what was declared on ``session`` (publishers, subscribers, queryables, tokens;
-    ``declared`` is emptied) and close it. ``session`` may be ``None`` (already closed)."""
+def close_session(session, declared: list, stop=None, thread=None) -> None:
+    """Stop a worker (set ``stop``, join ``thread``; either may be ``None``), withdraw what was
+    declared on ``session`` (publishers, subscribers, queryables, tokens; ``declared`` is
+    emptied) and close it. ``session`` may be ``None`` (already closed)."""
+    if stop is not None:
+        stop.set()
+    if thread is not None:
+        thread.join(timeout=2.0)
     if session is None:
         return
     for d in declared:

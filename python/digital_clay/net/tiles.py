@@ -141,11 +141,8 @@ class TiledDevice:
 
     def close(self) -> None:
         """Stop following the tiles and close the session."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
         session, self._session = self._session, None
-        close_session(session, self._declared)
+        close_session(session, self._declared, self._stop, self._thread)
 
     def _next(self, key: str) -> int:
         self._seq[key] = self._seq.get(key, 0) + 1
