@@ -153,6 +153,8 @@ pub struct Twin {
     full: bool,
     /// Per pin: ticks of quiet time not yet integrated (0: the pin is integrated to now).
     owed: Vec<u32>,
+    /// The step each pin on its own proposes for its next Dormand–Prince step, s.
+    own_step: Vec<f64>,
     /// Ticks stepped since the twin was built (staggers the quiet pins' steps).
     ticks: u64,
     time: f64,
@@ -220,6 +222,7 @@ impl Twin {
             quiet_speed: file.loop_.twin_quiet_speed_m_per_s,
             full: false,
             owed: vec![0; n],
+            own_step: vec![file.loop_.tick_period_s / 4.0; n],
             ticks: 0,
             models,
             time: 0.0,
@@ -592,11 +595,17 @@ impl Twin {
         }
         for r in 0..self.rows {
             for i in r * self.cols..(r + 1) * self.cols {
+                self.truth.spool_opening[i] = self.valves[r].lift;
+                // A pin that has owed its ticks since before this one has not moved, and its
+                // environment has not changed (installing one catches the pin up): what was
+                // computed for it stands.
+                if self.owed[i] > 1 {
+                    continue;
+                }
                 let y = self.truth.height_m[i];
                 let v = self.truth.velocity_m_per_s[i];
                 self.truth.p2_pa[i] = self.models[i].top_pressure(self.truth.p1_pa[i], v);
                 self.truth.contact_force_n[i] = self.envs[i].force(y, v, t1);
-                self.truth.spool_opening[i] = self.valves[r].lift;
             }
         }
         self.truth.line_pressure_pa = self.supply.pressure();
@@ -621,6 +630,7 @@ impl Twin {
             height: &mut self.truth.height_m,
             velocity: &mut self.truth.velocity_m_per_s,
             owed: &mut self.owed,
+            own_step: &mut self.own_step,
             drawn: &mut self.drawn,
         };
         (block, &mut self.scratch)

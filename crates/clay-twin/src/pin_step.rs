@@ -6,6 +6,9 @@
 //!
 //! * [`rk4_no_flow`]: classical Runge–Kutta over a sub-step (such a pin that moves, or that
 //!   something touches);
+//! * [`dopri_no_flow`]: Dormand–Prince 5(4) with its own step size, kept from tick to tick, for
+//!   such a pin that moves with nothing touching it (one that has just sealed while moving, or
+//!   that a push has left ringing): a few steps a tick where the fixed sub-steps take twenty;
 //! * [`quiet_step`]: one linearly implicit (Rosenbrock–Euler) step over one or more ticks,
 //!   with the analytic Jacobian, for such a pin at rest or creeping with its leakage and nothing
 //!   touching it. The smoothed Coulomb friction makes such a pin stiff (≈7000 s⁻¹ below the
@@ -78,6 +81,134 @@ pub(crate) fn rk4_no_flow(
         v: n(2),
     }
     .settled(m)
+}
+
+/// Height error a [`dopri_no_flow`] step may make, m: a ten-thousandth of the micrometre the
+/// twin's shortcuts are held to against its full integration.
+pub(crate) const OWN_TOLERANCE_M: f64 = 1e-10;
+
+/// Dormand–Prince 5(4) tableau (autonomous: no nodes needed): the stages, the fifth-order weights (also the last stage:
+/// first same as last) and the difference to the embedded fourth-order ones.
+const DP_A: [[f64; 6]; 6] = [
+    [0.2, 0.0, 0.0, 0.0, 0.0, 0.0],
+    [3.0 / 40.0, 9.0 / 40.0, 0.0, 0.0, 0.0, 0.0],
+    [44.0 / 45.0, -56.0 / 15.0, 32.0 / 9.0, 0.0, 0.0, 0.0],
+    [
+        19372.0 / 6561.0,
+        -25360.0 / 2187.0,
+        64448.0 / 6561.0,
+        -212.0 / 729.0,
+        0.0,
+        0.0,
+    ],
+    [
+        9017.0 / 3168.0,
+        -355.0 / 33.0,
+        46732.0 / 5247.0,
+        49.0 / 176.0,
+        -5103.0 / 18656.0,
+        0.0,
+    ],
+    [
+        35.0 / 384.0,
+        0.0,
+        500.0 / 1113.0,
+        125.0 / 192.0,
+        -2187.0 / 6784.0,
+        11.0 / 84.0,
+    ],
+];
+const DP_E: [f64; 7] = [
+    71.0 / 57600.0,
+    0.0,
+    -71.0 / 16695.0,
+    71.0 / 1920.0,
+    -17253.0 / 339200.0,
+    22.0 / 525.0,
+    -1.0 / 40.0,
+];
+
+/// Integrate a pin taking no flow (adapter `open` or sealed) with nothing touching it from `s`
+/// over `span` s with Dormand–Prince 5(4), starting with the step `h` it proposed last time and
+/// leaving there the one it proposes next. The local error is held to [`OWN_TOLERANCE_M`] in
+/// height, and to what moves the height as much in the pressure (its chamber's compliance over
+/// the bore) and the velocity (over a millisecond). The end stops and the cavitation floor are
+/// applied after every accepted step, as after an RK4 sub-step. At most `max_steps` steps (the
+/// last one takes what is left): a pin that would need more is not one this is for.
+pub(crate) fn dopri_no_flow(
+    m: &PinModel,
+    open: bool,
+    mut s: PinState,
+    span: f64,
+    h: &mut f64,
+    max_steps: u32,
+) -> PinState {
+    let c1 = if open { m.c1_open } else { m.c1_sealed };
+    let inv_tolerance = [
+        c1 / (OWN_TOLERANCE_M * m.a1),
+        1.0 / OWN_TOLERANCE_M,
+        1.0 / (OWN_TOLERANCE_M * 1e3),
+    ];
+    let f = |x: &[f64; 3]| {
+        let d = m.derivatives(x[0], x[1], x[2], &no_flow(open, 0.0));
+        [d.dp1, d.dy, d.dv]
+    };
+    let combine = |x0: &[f64; 3], step: f64, w: &[f64], k: &[[f64; 3]; 7]| {
+        let mut x = *x0;
+        for (n, xn) in x.iter_mut().enumerate() {
+            *xn += step * w.iter().zip(k).map(|(wi, ki)| wi * ki[n]).sum::<f64>();
+        }
+        x
+    };
+    let mut k = [[0.0; 3]; 7];
+    let mut x0 = [s.p1, s.y, s.v];
+    k[0] = f(&x0);
+    let (mut left, mut steps) = (span, 0);
+    // Rounding leaves a span's end a few ulps away: no step for that.
+    while left > span * 1e-12 {
+        let last = steps + 1 >= max_steps || *h >= left;
+        let step = if last { left } else { *h };
+        for j in 0..6 {
+            let x = combine(&x0, step, &DP_A[j][..=j], &k);
+            k[j + 1] = f(&x);
+        }
+        // Stage 7's argument is the fifth-order solution (first same as last).
+        let x1 = combine(&x0, step, &DP_A[5], &k);
+        let err = ((0..3)
+            .map(|n| {
+                let e = step * DP_E.iter().zip(&k).map(|(ei, ki)| ei * ki[n]).sum::<f64>();
+                (e * inv_tolerance[n]).powi(2)
+            })
+            .sum::<f64>()
+            / 3.0)
+            .sqrt();
+        let grow = if err > 0.0 {
+            (0.9 * err.powf(-0.2)).clamp(0.2, 5.0)
+        } else {
+            5.0
+        };
+        if err <= 1.0 || steps + 1 >= max_steps {
+            let next = PinState {
+                p1: x1[0],
+                y: x1[1],
+                v: x1[2],
+            }
+            .settled(m);
+            x0 = [next.p1, next.y, next.v];
+            // A stop or the vapour floor changed the state: its derivative is not stage 7's.
+            k[0] = if x0 == x1 { k[6] } else { f(&x0) };
+            s = next;
+            left -= step;
+            steps += 1;
+            // A last step cut short by the span's end says nothing about the next one.
+            if !(last && err <= 1.0 && grow >= 1.0) {
+                *h = step * grow;
+            }
+        } else {
+            *h = step * grow;
+        }
+    }
+    s
 }
 
 /// Whether a pin taking no flow (adapter `open` or sealed) at `s` with no force on it is quiet
@@ -183,6 +314,51 @@ mod tests {
                 "offset {offset}: {quiet:?} vs {exact:?}"
             );
             assert!(quiet.v.abs() < 1e-4);
+        }
+    }
+
+    #[test]
+    fn dormand_prince_follows_a_pin_sealed_while_moving_within_ten_nanometres() {
+        let file = DeviceFile::gt_5x5();
+        let m = PinModel::nominal(&file);
+        // Sealed at 100 mm/s up and down, open at 50 mm/s, and at rest off balance: a second
+        // in ticks of 1 ms, against RK4 at 5 µs.
+        let rest = m.rest_pressure();
+        for (open, v, offset) in [
+            (false, 0.1, 0.0),
+            (false, -0.1, 0.0),
+            (true, 0.05, 0.0),
+            (false, 0.0, 3e3),
+        ] {
+            let start = PinState {
+                p1: rest + offset,
+                y: 0.02,
+                v,
+            };
+            let (mut s, mut h, mut worst) = (start, 2.5e-4, 0.0_f64);
+            let mut exact = start;
+            let (mut fixed, mut worst_fixed) = (start, 0.0_f64);
+            for tick in 0..1000 {
+                s = dopri_no_flow(&m, open, s, 1e-3, &mut h, 64);
+                for k in 0..200 {
+                    let t = tick as f64 * 1e-3 + k as f64 * 5e-6;
+                    exact = rk4_no_flow(&m, open, exact, t, 5e-6, |_, _, _| 0.0);
+                }
+                for k in 0..20 {
+                    let t = tick as f64 * 1e-3 + k as f64 * 5e-5;
+                    fixed = rk4_no_flow(&m, open, fixed, t, 5e-5, |_, _, _| 0.0);
+                }
+                worst = worst.max((s.y - exact.y).abs());
+                worst_fixed = worst_fixed.max((fixed.y - exact.y).abs());
+                assert!(s.p1.is_finite() && s.y.is_finite() && s.v.is_finite(), "{s:?}");
+            }
+            // Measured: under 5 nm sealed while moving (the cavitation floor and the friction's
+            // stiff knee are not smooth), 0.03 nm otherwise; the fixed sub-steps 0.4 nm.
+            assert!(
+                worst < 1e-8,
+                "open {open}, v {v}, offset {offset}: {worst:e} m (fixed sub-steps {worst_fixed:e} m)"
+            );
+            assert!(h > 0.0 && h.is_finite());
         }
     }
 

@@ -11,6 +11,10 @@ use crate::row_channel::{Row, RowScratch, ValveDrive};
 use crate::valve::{PwmValve, EVENT_EPS};
 use clay_core::physics::PinModel;
 
+/// Most Dormand–Prince steps a pin on its own takes in a tick (a pin just sealed at full speed
+/// takes a handful; the fixed sub-steps cost as much as 13).
+const OWN_MAX_STEPS: u32 = 64;
+
 /// What every row of a sub-step shares.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct SubStep<'a> {
@@ -57,6 +61,8 @@ pub(crate) struct Block<'a> {
     pub height: &'a mut [f64],
     pub velocity: &'a mut [f64],
     pub owed: &'a mut [u32],
+    /// The step each pin on its own proposed for its next Dormand–Prince step, s.
+    pub own_step: &'a mut [f64],
     pub drawn: &'a mut [f64],
 }
 
@@ -79,6 +85,7 @@ impl<'a> Block<'a> {
         let (h_a, h_b) = self.height.split_at_mut(pins);
         let (v_a, v_b) = self.velocity.split_at_mut(pins);
         let (owed_a, owed_b) = self.owed.split_at_mut(pins);
+        let (step_a, step_b) = self.own_step.split_at_mut(pins);
         let (drawn_a, drawn_b) = self.drawn.split_at_mut(rows);
         (
             Block {
@@ -95,6 +102,7 @@ impl<'a> Block<'a> {
                 height: h_a,
                 velocity: v_a,
                 owed: owed_a,
+                own_step: step_a,
                 drawn: drawn_a,
             },
             Block {
@@ -111,6 +119,7 @@ impl<'a> Block<'a> {
                 height: h_b,
                 velocity: v_b,
                 owed: owed_b,
+                own_step: step_b,
                 drawn: drawn_b,
             },
         )
@@ -239,11 +248,16 @@ impl<'a> Block<'a> {
                 }
                 continue;
             }
-            for n in 0..k.substeps {
-                let ta = k.t0 + n as f64 * k.h;
-                let env = &self.envs[i];
-                s = pin_step::rk4_no_flow(m, open, s, ta, k.h, |y, v, t| env.force(y, v, t));
-                self.envs[i].advance(s.y, s.v, k.h, ta + k.h);
+            if clear {
+                // Nothing touches it (a stateless environment, not engaged): its own steps.
+                s = pin_step::dopri_no_flow(m, open, s, k.tick, &mut self.own_step[i], OWN_MAX_STEPS);
+            } else {
+                for n in 0..k.substeps {
+                    let ta = k.t0 + n as f64 * k.h;
+                    let env = &self.envs[i];
+                    s = pin_step::rk4_no_flow(m, open, s, ta, k.h, |y, v, t| env.force(y, v, t));
+                    self.envs[i].advance(s.y, s.v, k.h, ta + k.h);
+                }
             }
             self.set_state(i, s);
         }

@@ -34,7 +34,10 @@ pub struct ModelKalman {
     stroke: f64,
     lines: Vec<DutyLine>,
     s: Vec<[f64; 3]>,
-    p: Vec<[[f64; 3]; 3]>,
+    /// The covariance, one for every pin: the filter is linear and time-invariant (the duty
+    /// enters the state, not the covariance) and every pin starts from the same one, so the
+    /// Riccati recursion is the same for all of them and runs once a tick.
+    p: [[f64; 3]; 3],
     v: Vec<f64>,
 }
 
@@ -51,7 +54,7 @@ impl ModelKalman {
             stroke: k.stroke_m,
             lines,
             s: vec![[0.0; 3]; pins],
-            p: vec![[[0.0; 3]; 3]; pins],
+            p: [[0.0; 3]; 3],
             v: vec![0.0; pins],
         }
     }
@@ -67,16 +70,43 @@ impl VelocityEstimator for ModelKalman {
     }
 
     fn reset(&mut self, heights: &[f64]) {
-        let p0 = self.initial_covariance();
         for (i, &h) in heights.iter().enumerate() {
             self.s[i] = [h, 0.0, 0.0];
-            self.p[i] = p0;
         }
+        self.p = self.initial_covariance();
         self.v.fill(0.0);
     }
 
     fn update(&mut self, heights: &[f64], applied_duty: &[f64]) {
         let (t, phi) = (self.dt, self.phi);
+        let g = 1.0 - phi;
+        // The covariance and gain of this tick, shared by every pin: P⁻ = F·P·Fᵀ + Q with
+        // F = [[1, T, 0], [0, φ, 1−φ], [0, 0, 1]], then the update with y = x + n.
+        let f = [[1.0, t, 0.0], [0.0, phi, g], [0.0, 0.0, 1.0]];
+        let p = &self.p;
+        let mut fp = [[0.0; 3]; 3];
+        for r in 0..3 {
+            for c in 0..3 {
+                fp[r][c] = f[r][0] * p[0][c] + f[r][1] * p[1][c] + f[r][2] * p[2][c];
+            }
+        }
+        let mut pp = [[0.0; 3]; 3];
+        for r in 0..3 {
+            for c in 0..3 {
+                pp[r][c] = fp[r][0] * f[c][0] + fp[r][1] * f[c][1] + fp[r][2] * f[c][2];
+            }
+            pp[r][r] += self.q[r];
+        }
+        let s = pp[0][0] + self.r;
+        let k = [pp[0][0] / s, pp[1][0] / s, pp[2][0] / s];
+        let mut pn = [[0.0; 3]; 3];
+        for r in 0..3 {
+            for c in 0..3 {
+                pn[r][c] = pp[r][c] - k[r] * pp[0][c];
+            }
+        }
+        symmetrize(&mut pn);
+        self.p = pn;
         for i in 0..heights.len() {
             let [x, v, d] = self.s[i];
             let u = applied_duty.get(i).copied().unwrap_or(0.0);
@@ -85,38 +115,10 @@ impl VelocityEstimator for ModelKalman {
             if (x <= 0.0 && drive < 0.0) || (x >= self.stroke && drive > 0.0) {
                 drive = 0.0;
             }
-            // Prediction: s' = F s + G drive with F = [[1, T, 0], [0, φ, 1−φ], [0, 0, 1]].
-            let g = 1.0 - phi;
             let xp = x + t * v;
             let vp = phi * v + g * drive;
-            let f = [[1.0, t, 0.0], [0.0, phi, g], [0.0, 0.0, 1.0]];
-            let p = &self.p[i];
-            let mut fp = [[0.0; 3]; 3];
-            for r in 0..3 {
-                for c in 0..3 {
-                    fp[r][c] = f[r][0] * p[0][c] + f[r][1] * p[1][c] + f[r][2] * p[2][c];
-                }
-            }
-            let mut pp = [[0.0; 3]; 3];
-            for r in 0..3 {
-                for c in 0..3 {
-                    pp[r][c] = fp[r][0] * f[c][0] + fp[r][1] * f[c][1] + fp[r][2] * f[c][2];
-                }
-                pp[r][r] += self.q[r];
-            }
-            // Update with y = x + n.
             let innovation = heights[i] - xp;
-            let s = pp[0][0] + self.r;
-            let k = [pp[0][0] / s, pp[1][0] / s, pp[2][0] / s];
             self.s[i] = [xp + k[0] * innovation, vp + k[1] * innovation, d + k[2] * innovation];
-            let mut pn = [[0.0; 3]; 3];
-            for r in 0..3 {
-                for c in 0..3 {
-                    pn[r][c] = pp[r][c] - k[r] * pp[0][c];
-                }
-            }
-            symmetrize(&mut pn);
-            self.p[i] = pn;
             self.v[i] = self.s[i][1];
         }
     }
