@@ -17,6 +17,16 @@ they are not back at the shape). The
 whole set is sent on every change and at :data:`TOUCH_KEEPALIVE_S` while any is held (and, empty,
 on :data:`EMPTY_RESENDS` keepalives after a release), so a lost best-effort payload is repaired by the next; a peer silent
 for ``peer_timeout_s`` has its touches released.
+
+**The force half: model-mediated teleoperation** (:mod:`.force`). A node with ``probe``
+(the remote site, B) renders its peers' touches not by pressing its pins but by raising them
+by the touch's depth into whatever is on them (on the twin, its environment: a spring, a
+stop), fits per pin the stiffness and contact height of what they press from their heights and
+force estimates, and publishes that model on ``state/environment``. A node with
+``render_from`` (the operator's site, A) renders a peer's model locally in the admittance mode
+(an elastic material per pin, with the passivity controller on), so its own loop stays passive
+whatever the delay; model updates reach the material by the energy-consistent rule of
+:class:`~digital_clay.net.force.ModelRenderer`.
 """
 
 from __future__ import annotations
@@ -29,7 +39,7 @@ from collections import deque
 
 import numpy as np
 
-from . import wire
+from . import force, wire
 from .session import Keys, NetConfig, close_session, publisher
 
 #: A touch starts on a pin this far below its shape (m; four sensor counts) that the surface
@@ -53,6 +63,14 @@ RELEASE_HOLDOFF_S = 1.0
 MOVED_DEPTH_M = 0.5e-3
 #: Latency events kept for the stats query.
 EVENTS_KEPT = 400
+#: A probing node raises a pin again once its wanted raise moved this far from the shown one, m.
+PROBE_STEP_M = 0.5e-3
+#: …at most this often, s (each raise is a refresh of the pin's column).
+PROBE_MIN_S = 0.1
+#: A probing node refits its pins' models this often, s…
+FIT_S = 0.05
+#: …and sends its models on every change and this often while it holds any, s.
+ENVIRONMENT_KEEPALIVE_S = 0.2
 
 
 class LinkShim:
@@ -82,11 +100,19 @@ class NetNode:
     """``service`` on Zenoh as device ``name`` (see :mod:`digital_clay.net.session` for the
     keys). ``mirror`` names peer devices whose touches this one renders. Rates in Hz; the
     heights go out at ``heights_hz``, the status at ``status_hz``, and the snapshot is read at
-    ``poll_hz`` (touches go out as soon as a poll sees them change)."""
+    ``poll_hz`` (touches go out as soon as a poll sees them change).
+
+    The force half (:mod:`.force`): ``probe`` renders the mirrored peers' touches by raising
+    the pins into their environment and publishes the fitted model; ``render_from`` names peers
+    whose model this node renders by admittance, starting from ``prior_stiffness`` (N/m);
+    ``environment_spring`` ``(stiffness N/m, engage height m)`` puts that spring on every pin
+    of the twin when the node starts (the remote environment to feel)."""
 
     def __init__(self, service, name: str, config: NetConfig | None = None, mirror: tuple[str, ...] = (),
                  heights_hz: float = 30.0, status_hz: float = 5.0, poll_hz: float = 200.0,
-                 shim: LinkShim | None = None, peer_timeout_s: float = 1.0):
+                 shim: LinkShim | None = None, peer_timeout_s: float = 1.0, probe: bool = False,
+                 render_from: tuple[str, ...] = (), prior_stiffness: float = 100.0,
+                 environment_spring: tuple[float, float] | None = None):
         for label, rate, high in (("heights_hz", heights_hz, 200.0), ("status_hz", status_hz, 50.0),
                                   ("poll_hz", poll_hz, 1000.0)):
             if not (np.isfinite(rate) and 0.1 <= rate <= high):
@@ -124,6 +150,31 @@ class NetNode:
         self._owned: dict[tuple[int, int], wire.Touch] = {}
         self.events: deque = deque(maxlen=EVENTS_KEPT)
         self._events_lock = threading.Lock()
+        # --- the force half
+        self.probe = bool(probe)
+        self.render_from = tuple(Keys(m).name for m in render_from)
+        if name in self.render_from:
+            raise ValueError(f"device {name!r} cannot render its own environment")
+        if environment_spring is not None:
+            k, engage = (float(v) for v in environment_spring)
+            lo, hi = force.STIFFNESS_RANGE_N_PER_M
+            stroke = dev.params["pin"]["stroke_m"]
+            if not (np.isfinite(k) and lo <= k <= hi and np.isfinite(engage) and 0.0 <= engage <= stroke):
+                raise ValueError(f"environment spring {k:g} N/m at {engage:g} m: the stiffness must be in "
+                                 f"[{lo:g}, {hi:g}] N/m and the height in [0, {stroke:g}] m")
+            if not dev.is_simulated:
+                raise ValueError("an environment spring is put on the twin; this device is not simulated")
+            environment_spring = (k, engage)
+        self.environment_spring = environment_spring
+        self.estimator = force.EnvironmentEstimator(dev.params["pin"]["coulomb_friction_n"]) if self.probe else None
+        self.renderer = force.ModelRenderer(prior_stiffness) if self.render_from else None
+        self._render_lock = threading.Lock()
+        #: Probing: pin -> the raise wanted (m), and the raise last shown.
+        self._probe_want: dict[tuple[int, int], float] = {}
+        self._probe_shown: dict[tuple[int, int], float] = {}
+        self._probe_last = -np.inf
+        self._probe_pending = None
+        self._models: list[wire.EnvironmentModel] = []
 
     # --- lifecycle -----------------------------------------------------------------------
 
@@ -137,14 +188,33 @@ class NetNode:
         except BaseException:
             self.close()
             raise
+        if self.renderer is not None or self.environment_spring is not None:
+            loop.call_soon_threadsafe(self._setup_force)
         self._thread = threading.Thread(target=self._run, name=f"net-{self.keys.name}", daemon=True)
         self._thread.start()
         return self
 
+    def _setup_force(self) -> None:
+        """On the event loop: the twin's environment spring, and the operator's rendering
+        (admittance with the passivity controller, every pin at the prior stiffness)."""
+        dev = self.service.device
+        try:
+            if self.environment_spring is not None:
+                k, engage = self.environment_spring
+                for y in range(self.rows):
+                    for x in range(self.cols):
+                        dev.set_environment((x, y), "spring", stiffness=k, engage_height=engage)
+            if self.renderer is not None:
+                self.service.set_haptic_mode("admittance", {"passivity": True})
+                k = self.renderer.prior
+                self.service.set_material("elastic", {"stiffness": k, "damping": force.critical_damping(k)})
+        except (ValueError, TypeError) as e:
+            self.counters.count("rejected", f"force rendering set-up: {e}")
+
     def _declare(self, session) -> None:
         """Declare the publishers, subscribers, queryables and the liveliness token."""
         k = self.keys
-        for key in (k.heights, k.touch, k.status):
+        for key in (k.heights, k.touch, k.status) + ((k.environment,) if self.probe else ()):
             self._pubs[key] = publisher(session, key)
         self._declared.append(session.declare_subscriber(k.shape, self._on_shape))
         self._declared.append(session.declare_subscriber(k.mode, self._on_mode))
@@ -153,6 +223,9 @@ class NetNode:
         for peer in self.mirror:
             self._declared.append(session.declare_subscriber(Keys(peer).touch,
                                                              lambda s, peer=peer: self._on_touch(s, peer)))
+        for peer in self.render_from:
+            self._declared.append(session.declare_subscriber(Keys(peer).environment,
+                                                             lambda s, peer=peer: self._on_environment(s, peer)))
         self._declared.append(session.declare_queryable(k.capabilities, self._on_capabilities))
         self._declared.append(session.declare_queryable(k.stats, self._on_stats))
         self._declared.append(session.liveliness().declare_token(k.alive))
@@ -181,7 +254,7 @@ class NetNode:
 
     def _run(self) -> None:
         period = 1.0 / self.poll_hz
-        next_heights = next_status = next_touch = 0.0
+        next_heights = next_status = next_touch = next_fit = next_env = 0.0
         empty_resends = 0
         due = time.monotonic()
         dev = self.service.device
@@ -205,6 +278,17 @@ class NetNode:
                     next_status = now + 1.0 / self.status_hz
                     self._pubs[self.keys.status].put(wire.encode_json(
                         wire.KIND_STATUS, self.epoch, self._next(self.keys.status), self.status(snap)))
+                if self.estimator is not None:
+                    self._sample(snap)
+                    if now >= next_fit:
+                        next_fit = now + FIT_S
+                        if self._fit() or (self._models and now >= next_env):
+                            next_env = now + ENVIRONMENT_KEEPALIVE_S
+                            key = self.keys.environment
+                            self._pubs[key].put(wire.encode_environment(self.epoch, self._next(key), snap["time_s"],
+                                                                        self._models))
+                if self.renderer is not None:
+                    self._render_step(snap, now)
                 self._expire_peers(now)
             except Exception as e:  # noqa: BLE001 - the node must outlive one bad publish
                 self.counters.count("send_errors", f"publishing: {e}")
@@ -252,6 +336,46 @@ class NetNode:
             return None
         return changed
 
+    # --- the force half (the node's thread) ------------------------------------------------------
+
+    def _sample(self, snap: dict) -> None:
+        """Feed the estimator the probed pins whose column is open (a sealed pin's force estimate
+        is relative to the moment it sealed) and whose estimate is valid."""
+        sig = snap["signals"]
+        with self._mirror_lock:
+            pins = list(self._probe_want)
+        speed = sig.get("velocity_estimate_kalman_m_per_s")
+        for (x, y) in pins:
+            if snap["column_open"][x] and sig["force_valid_ekf"][y, x] > 0.5:
+                v = float(speed[y, x]) if speed is not None else 0.0
+                self.estimator.add((x, y), float(snap["heights_m"][y, x]), float(sig["force_estimate_ekf_n"][y, x]), v)
+
+    def _fit(self) -> bool:
+        """Refit the probed pins; True if a model changed (then :attr:`_models` is new)."""
+        with self._mirror_lock:
+            pins = list(self._probe_want)
+        changed = False
+        for pin in pins:
+            if self.estimator.update(pin):
+                changed = True
+        if changed:
+            self._models = self.estimator.models(self.service.shape_m)
+        return changed
+
+    def _render_step(self, snap: dict, now: float) -> None:
+        """Render the peer's model where it changed, once nothing is pressed (the rule of
+        :class:`~digital_clay.net.force.ModelRenderer`)."""
+        sig = snap["signals"]
+        # Pressed: a touch the surface took (its hot area). A pin left below its shape after a
+        # release stores nothing: nobody presses it, and its haptic episode has ended.
+        pressed = bool((sig["hot_area"] > 0.5).any())
+        with self._render_lock:
+            changes = self.renderer.step(pressed)
+        loop = self._loop
+        if changes and loop is not None and not loop.is_closed():
+            # Local: the shim stands for the network, not for this device's own loop.
+            loop.call_soon_threadsafe(self._set_stiffness, changes)
+
     def _publish_touches(self, time_s: float) -> None:
         key = self.keys.touch
         self._pubs[key].put(wire.encode_touch(self.epoch, self._next(key), time_s, list(self._owned.values())))
@@ -275,7 +399,24 @@ class NetNode:
                 "simulated": dev.is_simulated, "wire_version": wire.WIRE_VERSION, "height_lsb_nm": self.lsb_nm,
                 "mirror": list(self.mirror),
                 "keys": {"heights": k.heights, "touch": k.touch, "status": k.status, "shape": k.shape,
-                         "mode": k.mode, "touch_cmd": k.touch_cmd, "stats": k.stats, "alive": k.alive}}
+                         "mode": k.mode, "touch_cmd": k.touch_cmd, "stats": k.stats, "alive": k.alive,
+                         "environment": k.environment},
+                "probe": self.probe, "render_from": list(self.render_from)}
+
+    def environment(self) -> dict:
+        """The force half's state (SI): the models this node estimated (``estimated``: x, y,
+        N/m, m, N, samples) and, rendering a peer's, each pin's model and rendered stiffness
+        (``rendered``: x, y, model N/m, rendered N/m) and how many polls held a change back because
+        a pin was pressed (``deferred``)."""
+        out = {"estimated": [[m.x, m.y, m.stiffness_n_per_m, m.contact_m, m.rms_n, m.samples]
+                             for m in self._models]}
+        if self.renderer is not None:
+            with self._render_lock:
+                r = self.renderer
+                out["rendered"] = [[p[0], p[1], k, r.rendered.get(p, r.prior)] for p, k in sorted(r.target.items())]
+                out["deferred"] = r.deferred
+                out["prior_n_per_m"] = r.prior
+        return out
 
     def stats(self) -> dict:
         """What the ``stats`` queryable answers: receive counters and the latency events
@@ -286,7 +427,7 @@ class NetNode:
             events = list(self.events)
         return {"name": self.keys.name, "counters": self.counters.as_dict(), "events": events,
                 "owned": [[t.x, t.y, t.depth_m] for t in self._owned.values()],
-                "mirrored": self._mirrored()}
+                "mirrored": self._mirrored(), "environment": self.environment()}
 
     def _mirrored(self) -> list:
         with self._mirror_lock:
@@ -333,6 +474,40 @@ class NetNode:
             mode = message.body.get("mode")
             self._hand(self._do, "mode", lambda: self.service.set_mode(str(mode)))
 
+    def _on_environment(self, sample, peer: str) -> None:
+        """A peer's environment model: each pin's entry checked (a bad one is counted as
+        rejected, with its reason, and never reaches the device), the rest rendered."""
+        message = self._take(sample, wire.KIND_ENVIRONMENT)
+        if message is None:
+            return
+        good = []
+        for m in message.body:
+            reason = force.check_model(m, self.rows, self.cols)
+            if reason is None:
+                good.append(m)
+            else:
+                self.counters.count("rejected", f"{Keys(peer).environment}: {reason}")
+        if good:
+            self._hand(self._take_models, peer, good)
+
+    def _take_models(self, peer: str, models: list[wire.EnvironmentModel]) -> None:
+        with self._render_lock:
+            new = [m for m in models if (m.x, m.y) not in self.renderer.target]
+            self.renderer.take(models)
+        for m in new:
+            self._log("model_received", (m.x, m.y), owner=peer, stiffness_n_per_m=m.stiffness_n_per_m)
+
+    def _set_stiffness(self, changes: dict) -> None:
+        """On the event loop: give each pin its elastic material's new stiffness."""
+        for (x, y), k in changes.items():
+            try:
+                self.service.set_material("elastic", {"stiffness": k, "damping": force.critical_damping(k)},
+                                          region={"x": x, "y": y, "width": 1, "height": 1})
+            except (ValueError, TypeError) as e:
+                self.counters.count("rejected", f"rendering pin ({x}, {y}) at {k:g} N/m: {e}")
+                continue
+            self._log("model_applied", (x, y), stiffness_n_per_m=k)
+
     def _do(self, what: str, fn) -> None:
         try:
             fn()
@@ -363,6 +538,9 @@ class NetNode:
     def _apply_locked(self, owner: str, touches: list[wire.Touch]) -> None:
         service = self.service
         dev = service.device
+        if self.probe:
+            self._probe(owner, touches)
+            return
         if not dev.is_simulated:
             self.counters.count("rejected", "mirrored touches are rendered by the twin's fingertip; this device is "
                                             "not simulated")
@@ -397,6 +575,72 @@ class NetNode:
                 if held is None:
                     self._log("remote_applied", pin, owner=owner, height_m=height)
             self._remote[pin] = (owner, t.depth_m, height)
+
+    # --- probing the remote environment (the event loop) -------------------------------------
+
+    def _probe(self, owner: str, touches: list[wire.Touch]) -> None:
+        """Render ``owner``'s touches by raising the pins by their depth into their
+        environment (the operator's push is the remote pin's reach)."""
+        now = time.monotonic()
+        stroke = self.service.device.params["pin"]["stroke_m"]
+        wanted = {}
+        for t in touches:
+            if not (0 <= t.x < self.cols and 0 <= t.y < self.rows):
+                self.counters.count("rejected", f"touch at pin ({t.x}, {t.y}) is outside this {self.cols}×{self.rows} "
+                                                "device")
+                continue
+            wanted[(t.x, t.y)] = t
+        for pin, (who, _depth, _height) in list(self._remote.items()):
+            if who == owner and pin not in wanted:
+                del self._remote[pin]
+                self._probe_want.pop(pin, None)
+                self._masked[pin] = now + RELEASE_HOLDOFF_S
+                self._moved_logged.discard(pin)
+        for pin, t in wanted.items():
+            held = self._remote.get(pin)
+            if held is not None and held[0] != owner:
+                continue
+            shape = float(self.service.shape_m[pin[1], pin[0]])
+            raise_m = float(np.clip(t.depth_m, 0.0, stroke - shape))
+            if held is None:
+                self._log("remote_applied", pin, owner=owner, height_m=shape + raise_m)
+            self._remote[pin] = (owner, t.depth_m, shape + raise_m)
+            self._masked[pin] = now + RELEASE_HOLDOFF_S
+            self._probe_want[pin] = raise_m
+        self._schedule_probe()
+
+    def _schedule_probe(self) -> None:
+        moved = (self._probe_want.keys() != self._probe_shown.keys() or any(
+            abs(d - self._probe_shown[p]) >= PROBE_STEP_M for p, d in self._probe_want.items()))
+        if not moved or self._probe_pending is not None:
+            return
+        wait = self._probe_last + PROBE_MIN_S - time.monotonic()
+        if wait <= 0:
+            self._probe_show_locked()
+        else:
+            self._probe_pending = self._loop.call_later(wait, self._probe_show)
+
+    def _probe_show(self) -> None:
+        with self._mirror_lock:
+            self._probe_pending = None
+            self._probe_show_locked()
+
+    def _probe_show_locked(self) -> None:
+        """Show the shape with the probed pins raised (one refresh of their columns)."""
+        service = self.service
+        if service.mode != "display":
+            self.counters.count("rejected", "probing the environment needs the mode 'display'")
+            return
+        heights = service.shape_m.copy()
+        for (x, y), d in self._probe_want.items():
+            heights[y, x] += d
+        try:
+            service.device.display(heights, clip=True)
+        except (ValueError, TypeError) as e:
+            self.counters.count("rejected", f"probing the environment: {e}")
+            return
+        self._probe_shown = dict(self._probe_want)
+        self._probe_last = time.monotonic()
 
     def _expire_peers(self, now: float) -> None:
         """Release the touches of peers silent for longer than ``peer_timeout_s``."""

@@ -5,6 +5,7 @@ Keys, per device ``NAME`` (a single key chunk: letters, digits, ``-`` and ``_``)
     clay/NAME/state/heights   heights (wire.KIND_HEIGHTS)      best effort, real-time priority, express, drop
     clay/NAME/state/touch     touches the device owns (TOUCH)  best effort, real-time priority, express, drop
     clay/NAME/state/status    status (JSON)                    reliable, data priority, block
+    clay/NAME/state/environment  what its pins press (ENVIRONMENT)  reliable, data-high priority, block
     clay/NAME/cmd/shape       a shape to display (SHAPE)       reliable, interactive-high priority, block
     clay/NAME/cmd/mode        the surface's mode (JSON)        reliable, interactive-high priority, block
     clay/NAME/cmd/touch       presses to render (TOUCH)        best effort, real-time priority, express, drop
@@ -59,6 +60,11 @@ class Keys:
         return f"{PREFIX}/{self.name}/state/status"
 
     @property
+    def environment(self) -> str:
+        """The environment model the device estimated of what its pins press against."""
+        return f"{PREFIX}/{self.name}/state/environment"
+
+    @property
     def shape(self) -> str:
         return f"{PREFIX}/{self.name}/cmd/shape"
 
@@ -88,6 +94,7 @@ QOS = {
     "state/heights": {"reliable": False, "priority": "REAL_TIME", "express": True, "congestion": "DROP"},
     "state/touch": {"reliable": False, "priority": "REAL_TIME", "express": True, "congestion": "DROP"},
     "state/status": {"reliable": True, "priority": "DATA", "express": False, "congestion": "BLOCK"},
+    "state/environment": {"reliable": True, "priority": "DATA_HIGH", "express": False, "congestion": "BLOCK"},
     "cmd/shape": {"reliable": True, "priority": "INTERACTIVE_HIGH", "express": False, "congestion": "BLOCK"},
     "cmd/mode": {"reliable": True, "priority": "INTERACTIVE_HIGH", "express": False, "congestion": "BLOCK"},
     "cmd/touch": {"reliable": False, "priority": "REAL_TIME", "express": True, "congestion": "DROP"},

@@ -37,8 +37,9 @@ KIND_STATUS = 3
 KIND_SHAPE = 4
 KIND_MODE = 5
 KIND_CAPABILITIES = 6
+KIND_ENVIRONMENT = 7
 KINDS = {KIND_HEIGHTS: "heights", KIND_TOUCH: "touch", KIND_STATUS: "status", KIND_SHAPE: "shape",
-         KIND_MODE: "mode", KIND_CAPABILITIES: "capabilities"}
+         KIND_MODE: "mode", KIND_CAPABILITIES: "capabilities", KIND_ENVIRONMENT: "environment"}
 
 #: Heights body: device time (s), rows, cols, the count's size (nm), then rows·cols u16 counts.
 HEIGHTS_HEAD = struct.Struct("<dHHf")
@@ -53,6 +54,11 @@ TOUCH_ENTRY = struct.Struct("<HHff")
 SHAPE_HEAD = struct.Struct("<HHB")
 #: The refresh schedules by their number on the wire (new ones are only ever appended).
 SCHEDULES = ("grouped", "column", "gradual", "approximate-gradual")
+#: Environment body: device time (s) and the number of pins modelled, then one ENVIRONMENT_ENTRY each.
+ENVIRONMENT_HEAD = struct.Struct("<dH")
+#: One pin's environment model: pin x, pin y, stiffness (N/m), contact height above the
+#: sender's shape (m), the fit's RMS residual (N), the samples it rests on.
+ENVIRONMENT_ENTRY = struct.Struct("<HHfffH")
 #: The largest array a payload may describe (pins), so a forged size cannot ask for gigabytes.
 MAX_PINS = 1 << 20
 #: The most touches one payload carries.
@@ -70,7 +76,8 @@ class ForeignVersion(WireError):
 @dataclass
 class Message:
     """A decoded payload: its header and body (``body`` by kind: :class:`Heights`,
-    ``list[Touch]`` for touches, a dict for JSON kinds, :class:`Shape`)."""
+    ``list[Touch]`` for touches, ``list[EnvironmentModel]`` for environments, a dict for JSON
+    kinds, :class:`Shape`)."""
 
     kind: int
     epoch: int
@@ -96,6 +103,20 @@ class Touch:
     y: int
     depth_m: float
     force_n: float = float("nan")
+
+
+@dataclass(frozen=True)
+class EnvironmentModel:
+    """What a remote device's pin at ``(x, y)`` presses against, as it estimated it: a spring
+    of ``stiffness_n_per_m`` (N/m) engaged ``contact_m`` above the pin's shape (m; negative:
+    below it), fitted with an RMS residual of ``rms_n`` (N) over ``samples`` samples."""
+
+    x: int
+    y: int
+    stiffness_n_per_m: float
+    contact_m: float
+    rms_n: float
+    samples: int
 
 
 @dataclass
@@ -141,6 +162,15 @@ def encode_touch(epoch: int, seq: int, time_s: float, touches: list[Touch]) -> b
     return header(KIND_TOUCH, epoch, seq) + TOUCH_HEAD.pack(time_s, len(touches)) + body
 
 
+def encode_environment(epoch: int, seq: int, time_s: float, models: list[EnvironmentModel]) -> bytes:
+    """An environment payload: every pin's model the sender holds now (empty: none)."""
+    if len(models) > MAX_TOUCHES:
+        raise ValueError(f"at most {MAX_TOUCHES} pin models fit a payload, got {len(models)}")
+    body = b"".join(ENVIRONMENT_ENTRY.pack(m.x, m.y, m.stiffness_n_per_m, m.contact_m, m.rms_n,
+                                           min(int(m.samples), 0xFFFF)) for m in models)
+    return header(KIND_ENVIRONMENT, epoch, seq) + ENVIRONMENT_HEAD.pack(time_s, len(models)) + body
+
+
 def encode_shape(epoch: int, seq: int, heights_m: np.ndarray, schedule: str = "grouped") -> bytes:
     """A shape command: heights (m, 2-D) as f32 and the schedule (one of :data:`SCHEDULES`)."""
     h = np.asarray(heights_m, dtype=np.float64)
@@ -181,6 +211,8 @@ def decode(data: bytes | bytearray | memoryview, expect: int | None = None) -> M
         parsed = _touches(body)
     elif kind == KIND_SHAPE:
         parsed = _shape(body)
+    elif kind == KIND_ENVIRONMENT:
+        parsed = _environment(body)
     else:
         try:
             parsed = json.loads(bytes(body).decode("utf-8"))
@@ -219,6 +251,25 @@ def _touches(body: memoryview) -> list[Touch]:
         if not np.isfinite(depth):
             raise WireError(f"touch {k} at pin ({x}, {y}) has a depth that is not finite")
         out.append(Touch(x, y, float(depth), float(force)))
+    return out
+
+
+def _environment(body: memoryview) -> list[EnvironmentModel]:
+    if len(body) < ENVIRONMENT_HEAD.size:
+        raise WireError(f"an environment body has a {ENVIRONMENT_HEAD.size}-byte head; got {len(body)} bytes")
+    _time_s, n = ENVIRONMENT_HEAD.unpack_from(body)
+    size = ENVIRONMENT_HEAD.size + n * ENVIRONMENT_ENTRY.size
+    if n > MAX_TOUCHES or len(body) != size:
+        raise WireError(f"an environment body of {n} pins needs {size} bytes (at most {MAX_TOUCHES} pins); "
+                        f"got {len(body)}")
+    out = []
+    for k in range(n):
+        x, y, stiffness, contact, rms, samples = ENVIRONMENT_ENTRY.unpack_from(
+            body, ENVIRONMENT_HEAD.size + k * ENVIRONMENT_ENTRY.size)
+        for label, value in (("stiffness", stiffness), ("contact height", contact), ("residual", rms)):
+            if not np.isfinite(value):
+                raise WireError(f"environment model {k} at pin ({x}, {y}) has a {label} that is not finite")
+        out.append(EnvironmentModel(x, y, float(stiffness), float(contact), float(rms), int(samples)))
     return out
 
 

@@ -1,0 +1,188 @@
+"""The force half of a link: model-mediated teleoperation (``docs/network.md``).
+
+Direct force reflection through a delayed channel is passive only if the device dissipates
+more than ``K·(T/2 + T_d)`` (Hulin et al. 2014): at ``T_d = 0.1 s`` a 300 N/m rendering needs
+≈30 N·s/m, far more than a pin has. So the force of the remote environment is not sent; a
+*model* of it is:
+
+* on the remote device (B), :class:`EnvironmentEstimator` fits, per pin, the environment's
+  stiffness and contact height from the pin's measured height and its force estimate (the
+  EKF's, ``force_estimate_ekf_n``) while the pin is driven into it;
+* on the operator's device (A), :class:`ModelRenderer` renders that model locally with the
+  haptic stage (admittance, an elastic material per pin, the passivity controller on), so A's
+  loop is as passive as any local rendering whatever the delay. A model update reaches the
+  material only while no pin of A is touched (:meth:`ModelRenderer.step`): a released pin
+  stores no spring energy, so the change injects none (``½·Δk·x²`` with ``x = 0``). A stiffer
+  model on a pressed pin would inject ``½·Δk·x²``; the core also ends the haptic episode on
+  every material change (every pressed pin's rendering starts over), so the rule waits for
+  the release rather than stepping the stiffness under the finger.
+
+SI throughout: m, N, N/m, s.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import wire
+
+#: The stiffness a model may carry, N/m (the elastic material's range).
+STIFFNESS_RANGE_N_PER_M = (1.0, 3000.0)
+#: The contact height a model may carry, relative to the pin's shape, m.
+CONTACT_RANGE_M = (-0.05, 0.05)
+#: The largest residual a model may carry, N.
+MAX_RMS_N = 10.0
+#: A sample counts as contact once the force estimate is above this, N (the EKF's noise is
+#: ≈0.05 N RMS; the haptic stage's dead zone is 0.03 N).
+CONTACT_FORCE_N = 0.04
+#: Samples a pin's fit keeps (the newest), at the node's 200 Hz poll: 3 s.
+WINDOW_SAMPLES = 600
+#: A fit needs this many contact samples…
+MIN_SAMPLES = 30
+#: …spread over at least this much height, m (four sensor counts).
+MIN_SPAN_M = 1.0e-3
+#: The pin's speed above which its Coulomb friction is taken off the force estimate, m/s.
+FRICTION_SPEED_M_PER_S = 2e-3
+#: A change of the rendered stiffness smaller than this fraction is not made.
+MIN_CHANGE = 0.02
+#: The admittance mode's virtual body, kg (the catalog's default), for critical damping.
+BODY_MASS_KG = 0.05
+
+
+def check_model(m: wire.EnvironmentModel, rows: int, cols: int) -> str | None:
+    """Why model ``m`` cannot be rendered on a ``rows``×``cols`` device (None if it can): a pin
+    off the device, a stiffness, contact height or residual out of range."""
+    lo, hi = STIFFNESS_RANGE_N_PER_M
+    if not (0 <= m.x < cols and 0 <= m.y < rows):
+        return f"environment model at pin ({m.x}, {m.y}) is outside this {cols}×{rows} device"
+    if not (np.isfinite(m.stiffness_n_per_m) and lo <= m.stiffness_n_per_m <= hi):
+        return (f"environment model at pin ({m.x}, {m.y}): stiffness {m.stiffness_n_per_m:g} N/m is outside "
+                f"[{lo:g}, {hi:g}] N/m")
+    if not (np.isfinite(m.contact_m) and CONTACT_RANGE_M[0] <= m.contact_m <= CONTACT_RANGE_M[1]):
+        return (f"environment model at pin ({m.x}, {m.y}): contact height {m.contact_m:g} m is outside "
+                f"[{CONTACT_RANGE_M[0]:g}, {CONTACT_RANGE_M[1]:g}] m")
+    if not (np.isfinite(m.rms_n) and 0.0 <= m.rms_n <= MAX_RMS_N):
+        return f"environment model at pin ({m.x}, {m.y}): residual {m.rms_n:g} N is outside [0, {MAX_RMS_N:g}] N"
+    return None
+
+
+def critical_damping(k: float, mass: float = BODY_MASS_KG) -> float:
+    """The damping, N·s/m, that makes the admittance body of ``mass`` kg on a spring of ``k``
+    N/m critically damped."""
+    return float(2.0 * np.sqrt(k * mass))
+
+
+@dataclass
+class _Fit:
+    stiffness: float
+    contact: float
+    rms: float
+    samples: int
+
+
+class EnvironmentEstimator:
+    """Per-pin windowed least squares of what a pin presses against (the remote side).
+
+    Each sample is the pin's measured height ``h`` (m), the force estimate ``F̂`` (N, down on
+    the pin) and the pin's speed (m/s). Only samples in contact (``F̂`` above
+    :data:`CONTACT_FORCE_N`) taken while the pin's column is open (a sealed pin's estimate is
+    relative to the moment it sealed) count; the pin's Coulomb friction ``friction_n`` (the
+    controllers' value) is taken off while it moves. The fit is ``F = k·(h − h_c)`` over the
+    newest :data:`WINDOW_SAMPLES`: stiffness ``k`` and contact height ``h_c``, given once there
+    are :data:`MIN_SAMPLES` spread over :data:`MIN_SPAN_M`."""
+
+    def __init__(self, friction_n: float = 0.0):
+        if not (np.isfinite(friction_n) and friction_n >= 0.0):
+            raise ValueError(f"friction_n = {friction_n} must be a non-negative number of newtons")
+        self.friction_n = float(friction_n)
+        self._samples: dict[tuple[int, int], deque] = {}
+        self._fits: dict[tuple[int, int], _Fit] = {}
+
+    def add(self, pin: tuple[int, int], height_m: float, force_n: float, speed_m_per_s: float) -> None:
+        """One sample of ``pin`` (taken while its column is open and its estimate valid)."""
+        if not (np.isfinite(height_m) and np.isfinite(force_n)):
+            return
+        v = speed_m_per_s if np.isfinite(speed_m_per_s) else 0.0
+        # Moving up, friction pulls down as the environment does: the estimate reads it too.
+        f = force_n - (np.sign(v) * self.friction_n if abs(v) > FRICTION_SPEED_M_PER_S else 0.0)
+        if f < CONTACT_FORCE_N:
+            return
+        self._samples.setdefault(pin, deque(maxlen=WINDOW_SAMPLES)).append((height_m, f))
+
+    def update(self, pin: tuple[int, int]) -> bool:
+        """Refit ``pin``; True if it has a (new) model."""
+        samples = self._samples.get(pin)
+        if not samples or len(samples) < MIN_SAMPLES:
+            return False
+        data = np.asarray(samples)
+        h, f = data[:, 0], data[:, 1]
+        if np.ptp(h) < MIN_SPAN_M:
+            return False
+        slope, intercept = np.polyfit(h, f, 1)
+        lo, hi = STIFFNESS_RANGE_N_PER_M
+        if not (np.isfinite(slope) and lo <= slope <= hi):
+            return False
+        contact = -intercept / slope
+        rms = float(np.sqrt(np.mean((f - (slope * h + intercept)) ** 2)))
+        self._fits[pin] = _Fit(float(slope), float(contact), rms, len(samples))
+        return True
+
+    def models(self, shape_m: np.ndarray) -> list[wire.EnvironmentModel]:
+        """Every pin's model, its contact height relative to ``shape_m`` (m, ``(rows, cols)``)."""
+        out = []
+        for (x, y), fit in sorted(self._fits.items()):
+            contact = float(np.clip(fit.contact - shape_m[y, x], *CONTACT_RANGE_M))
+            out.append(wire.EnvironmentModel(x, y, fit.stiffness, contact, fit.rms, fit.samples))
+        return out
+
+    def stiffness(self, pin: tuple[int, int]) -> float | None:
+        """The pin's fitted stiffness, N/m, or None."""
+        fit = self._fits.get(pin)
+        return fit.stiffness if fit else None
+
+
+class ModelRenderer:
+    """The operator's side: which stiffness each pin renders, following the remote model by
+    the energy-consistent rule: changes only while nothing is pressed. ``prior_n_per_m`` is
+    what a pin renders before any model.
+
+    :meth:`step` is called at the node's poll and returns the changes to make, ``{pin:
+    stiffness}``; the caller gives each pin's elastic material that stiffness (critically
+    damped for the admittance body)."""
+
+    def __init__(self, prior_n_per_m: float = 100.0):
+        lo, hi = STIFFNESS_RANGE_N_PER_M
+        if not (np.isfinite(prior_n_per_m) and lo <= prior_n_per_m <= hi):
+            raise ValueError(f"prior stiffness {prior_n_per_m} N/m must be in [{lo:g}, {hi:g}] N/m")
+        self.prior = float(prior_n_per_m)
+        #: Pin → the remote model's stiffness, N/m.
+        self.target: dict[tuple[int, int], float] = {}
+        #: Pin → the stiffness rendered now, N/m.
+        self.rendered: dict[tuple[int, int], float] = {}
+        #: Model changes held back because a pin was pressed (counted once per poll).
+        self.deferred = 0
+
+    def take(self, models: list[wire.EnvironmentModel]) -> None:
+        """A new remote model (checked already)."""
+        for m in models:
+            self.target[(m.x, m.y)] = float(m.stiffness_n_per_m)
+
+    def pending(self) -> dict[tuple[int, int], float]:
+        """The model changes not rendered yet, ``{pin: stiffness}``."""
+        return {p: k for p, k in self.target.items()
+                if abs(k - self.rendered.get(p, self.prior)) >= MIN_CHANGE * self.rendered.get(p, self.prior)}
+
+    def step(self, pressed: bool) -> dict[tuple[int, int], float]:
+        """The stiffness changes due now: every pending one if nothing is ``pressed`` (no pin
+        in a touch), else none."""
+        changes = self.pending()
+        if not changes:
+            return {}
+        if pressed:
+            self.deferred += 1
+            return {}
+        self.rendered.update(changes)
+        return changes
