@@ -4,6 +4,7 @@
     dclay serve [--device sim|NAME|serial:PATH] [--host H] [--port P] [--token T]
                 [--net-name NAME [--listen EP] [--connect EP] [--mirror PEER] ...]   (on Zenoh)
     dclay link A B [--delay-ms MS] [--loss F]      (two served twins mirroring each other's touches)
+    dclay link A B --force [--remote-spring N_PER_M]   (B's environment felt on A)
     dclay tiles [--grid 2x2] [--tile 20x20]        (tiles in their own processes, one UI over them)
     dclay emulate --pty [--device NAME] [--drop-rate R] [--corrupt-rate R] [--delay-ms MS] ...
     dclay link-budget [--sizes N ...] [--rate HZ]
@@ -62,7 +63,9 @@ def _build_ui(static_dir: Path) -> None:
 
 def _net_node(args):
     """The ``attach`` hook that puts the served device on Zenoh (``--net-name``), or None."""
-    net_options = (args.listen, args.connect, args.mirror, args.link_delay_ms, args.link_loss)
+    net_options = (args.listen, args.connect, args.mirror, args.link_delay_ms, args.link_loss,
+                   getattr(args, "remote_environment", False), getattr(args, "render_environment", None),
+                   getattr(args, "environment_spring", None))
     if args.net_name is None:
         if any(net_options):
             raise ValueError("--listen, --connect, --mirror, --link-delay-ms and --link-loss need --net-name NAME "
@@ -73,14 +76,19 @@ def _net_node(args):
 
     from .net.session import check_name
 
-    for name in [args.net_name, *(args.mirror or [])]:
+    for name in [args.net_name, *(args.mirror or []), *(args.render_environment or [])]:
         check_name(name)
+    if args.remote_environment and not args.mirror:
+        raise ValueError("--remote-environment raises this device's pins by a peer's touches: it needs --mirror PEER")
     config = NetConfig(mode=args.zenoh_mode, listen=list(args.listen or []), connect=list(args.connect or []))
     shim = LinkShim(delay_s=(args.link_delay_ms or 0.0) * 1e-3, loss=args.link_loss or 0.0, seed=args.seed)
 
     def attach(service, loop):
+        spring = (None if args.environment_spring is None
+                  else (args.environment_spring, args.environment_height_mm * 1e-3))
         node = NetNode(service, args.net_name, config, mirror=tuple(args.mirror or ()), heights_hz=args.heights_hz,
-                       shim=shim)
+                       shim=shim, probe=args.remote_environment, render_from=tuple(args.render_environment or ()),
+                       environment_spring=spring)
         detach = node.attach(service, loop)
         print(f"dclay: on Zenoh as clay/{args.net_name} (listen {config.listen or '-'}, connect "
               f"{config.connect or '-'}, mirroring {list(node.mirror) or '-'})", flush=True)
@@ -111,7 +119,8 @@ def _link(args) -> int:
     from .net.launch import run_link
 
     return run_link(args.names[0], args.names[1], device=args.device, ports=tuple(args.ports),
-                    endpoint=args.endpoint, delay_ms=args.delay_ms, loss=args.loss)
+                    endpoint=args.endpoint, delay_ms=args.delay_ms, loss=args.loss,
+                    remote_spring=args.remote_spring if args.force else None)
 
 
 def _tiles(args) -> int:
@@ -126,6 +135,7 @@ def _demo(args) -> int:
         args.device, args.host, args.token, args.allow_origin, args.record_limit = "sim", "127.0.0.1", None, (), 60.0
         args.record_dir = args.rows = args.cols = args.net_name = None
         args.listen = args.connect = args.mirror = args.link_delay_ms = args.link_loss = None
+        args.remote_environment, args.render_environment, args.environment_spring = False, None, None
         return _serve(args)
     from .demo import run
 
@@ -262,6 +272,15 @@ def build_parser() -> argparse.ArgumentParser:
     net.add_argument("--heights-hz", type=float, default=30.0, help="rate of state/heights, Hz (default 30)")
     net.add_argument("--link-delay-ms", type=float, help="shim: handle what comes from peers this much later, ms")
     net.add_argument("--link-loss", type=float, help="shim: drop this fraction of what comes from peers")
+    net.add_argument("--remote-environment", action="store_true",
+                     help="the remote site: raise the pins by the mirrored peer's touches into what is on them, fit "
+                          "its stiffness and publish it on state/environment")
+    net.add_argument("--render-environment", action="append", metavar="PEER",
+                     help="the operator's site: render PEER's environment model by admittance (repeatable)")
+    net.add_argument("--environment-spring", type=float, metavar="N_PER_M",
+                     help="on the twin: a spring of this stiffness on every pin (the remote environment), N/m")
+    net.add_argument("--environment-height-mm", type=float, default=20.0,
+                     help="where --environment-spring engages, mm above the bottom stop (default 20)")
     serve.set_defaults(func=_serve)
     link = sub.add_parser("link", help="two served twins, A and B, each with its own UI, mirroring each other's "
                                        "touches over Zenoh (until Ctrl-C)")
@@ -271,6 +290,11 @@ def build_parser() -> argparse.ArgumentParser:
     link.add_argument("--endpoint", help="Zenoh endpoint A listens on (default: a free tcp/127.0.0.1 port)")
     link.add_argument("--delay-ms", type=float, default=0.0, help="shim delay on what each receives, ms")
     link.add_argument("--loss", type=float, default=0.0, help="shim loss on what each receives, fraction")
+    link.add_argument("--force", action="store_true",
+                      help="the remote-manipulator case: A's touches drive B's pins into B's environment and A renders "
+                           "B's fitted stiffness (display a 20 mm plane on both)")
+    link.add_argument("--remote-spring", type=float, default=200.0,
+                      help="with --force: the spring on B's twin, N/m, engaged at 20 mm (default 200)")
     link.set_defaults(func=_link)
     tiles = sub.add_parser("tiles", help="one logical array of tiles, each its own dclay serve process, composed "
                                          "by a coordinator with one UI (until Ctrl-C)")

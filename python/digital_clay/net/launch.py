@@ -132,9 +132,13 @@ def wait_idle(remote, timeout_s: float = 30.0) -> None:
 
 
 def start_link(a: str, b: str, device: str = "sim", ports: tuple[int, int] = (0, 0), endpoint: str | None = None,
-               delay_ms: float = 0.0, loss: float = 0.0, seed: int = 0) -> tuple[Child, Child, str]:
+               delay_ms: float = 0.0, loss: float = 0.0, seed: int = 0,
+               remote_spring: float | None = None) -> tuple[Child, Child, str]:
     """A and B served, A listening on ``endpoint`` and B connecting to it, each mirroring the
-    other, the shim's delay and loss on what each receives. Returns both and the endpoint."""
+    other, the shim's delay and loss on what each receives. Returns both and the endpoint.
+    With ``remote_spring`` (N/m): the force half instead — B's twin has that spring on every
+    pin (engaged at 20 mm), B raises its pins by A's touches and publishes the fitted model,
+    and A renders it (A does not mirror B)."""
     Keys(a), Keys(b)
     if a == b:
         raise ValueError(f"the two devices need different names, got {a!r} twice")
@@ -145,11 +149,13 @@ def start_link(a: str, b: str, device: str = "sim", ports: tuple[int, int] = (0,
         shim += ["--link-delay-ms", str(delay_ms)]
     if loss:
         shim += ["--link-loss", str(loss)]
-    first = serve_child(a, "--device", device, "--listen", endpoint, "--mirror", b, "--seed", str(seed), *shim,
+    role_a = ["--mirror", b] if remote_spring is None else ["--render-environment", b]
+    role_b = [] if remote_spring is None else ["--remote-environment", "--environment-spring", str(remote_spring)]
+    first = serve_child(a, "--device", device, "--listen", endpoint, *role_a, "--seed", str(seed), *shim,
                         port=ports[0])
     try:
         second = serve_child(b, "--device", device, "--connect", endpoint, "--mirror", a, "--seed",
-                             str(seed + 1), *shim, port=ports[1])
+                             str(seed + 1), *role_b, *shim, port=ports[1])
     except BaseException:
         first.stop()
         raise
@@ -157,11 +163,14 @@ def start_link(a: str, b: str, device: str = "sim", ports: tuple[int, int] = (0,
 
 
 def run_link(a: str, b: str, device: str = "sim", ports: tuple[int, int] = (8765, 8766), endpoint: str | None = None,
-             delay_ms: float = 0.0, loss: float = 0.0) -> int:
-    """``dclay link A B``: serve both until Ctrl-C."""
-    first, second, endpoint = start_link(a, b, device, ports, endpoint, delay_ms, loss)
-    print(f"dclay link: {a} at {first.url}, {b} at {second.url} (Zenoh {endpoint}); a press on one shows on the "
-          "other. Ctrl-C stops.", flush=True)
+             delay_ms: float = 0.0, loss: float = 0.0, remote_spring: float | None = None) -> int:
+    """``dclay link A B``: serve both until Ctrl-C (``remote_spring``: the force half, see
+    :func:`start_link`)."""
+    first, second, endpoint = start_link(a, b, device, ports, endpoint, delay_ms, loss, remote_spring=remote_spring)
+    what = ("a press on one shows on the other" if remote_spring is None else
+            f"a press on {a} drives {b}'s pins into its {remote_spring:g} N/m spring and {a} renders what {b} fits")
+    print(f"dclay link: {a} at {first.url}, {b} at {second.url} (Zenoh {endpoint}); {what}. Ctrl-C stops.",
+          flush=True)
     try:
         while first.proc.poll() is None and second.proc.poll() is None:
             time.sleep(0.5)
