@@ -274,7 +274,9 @@ impl PinModel {
         let area = self.open_fraction(lift);
         let dp = if direction >= 0.0 { supply - p } else { p - self.sink };
         let l2 = self.laminar * self.laminar;
-        let slope = (0.5 * dp * dp + l2) / (dp * dp + l2).powf(1.25);
+        // (dp² + l²)^1.25 as s·s^¼: two square roots instead of a power.
+        let pow_1_25 = |s: f64| s * s.sqrt().sqrt();
+        let slope = (0.5 * dp * dp + l2) / pow_1_25(dp * dp + l2);
         -(if direction >= 0.0 { self.k_supply } else { self.k_sink }) * area * slope
     }
 
@@ -410,6 +412,10 @@ impl SupplyLineModel {
     /// `V_air / (n·p_abs)` with `V_air = V0·(p_atm/p_abs)^(1/n)`.
     pub fn capacitance(&self, p: f64) -> f64 {
         let absolute = (p + self.atmosphere).max(0.05 * self.atmosphere);
+        if self.polytropic == 1.0 {
+            // Isothermal air (the device file's): V0·p_atm/p_abs², one division, no power.
+            return self.oil_capacitance + self.air_volume * self.atmosphere / (absolute * absolute);
+        }
         let air = self.air_volume * (self.atmosphere / absolute).powf(1.0 / self.polytropic);
         self.oil_capacitance + air / (self.polytropic * absolute)
     }
@@ -422,12 +428,19 @@ impl SupplyLineModel {
     /// Flow through the inlet pair at open fraction `a` from the regulator at `pump` into the
     /// line at `p`, m³/s (eq. 6.1).
     pub fn inlet_flow(&self, pump: f64, p: f64, a: f64) -> f64 {
+        // A shut valve (most of the time) takes no square root.
+        if a == 0.0 {
+            return 0.0;
+        }
         self.k_flow * a * orifice(pump - p, self.laminar)
     }
 
     /// Flow through the outlet pair at open fraction `a` from the line at `p` to the vent,
     /// m³/s (eq. 6.2).
     pub fn outlet_flow(&self, p: f64, a: f64) -> f64 {
+        if a == 0.0 {
+            return 0.0;
+        }
         self.k_flow * a * orifice(p - self.vent, self.laminar)
     }
 }

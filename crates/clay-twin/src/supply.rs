@@ -154,12 +154,19 @@ impl Supply {
         let pump = self.pump_pressure();
         let q_in = m.inlet_flow(pump, p, m.open_fraction(inlet_lift));
         let q_out = m.outlet_flow(p, m.open_fraction(outlet_lift));
-        let q_source = m.k_source * source * orifice(pump - p, m.laminar);
+        let q_source = if source == 0.0 {
+            0.0
+        } else {
+            m.k_source * source * orifice(pump - p, m.laminar)
+        };
         q_in + q_source - q_out - vented - rows
     }
 
     /// Flow through the vent valve at lift `vent` with `p` Pa on its line side, m³/s.
     fn vent_flow(&self, p: f64, vent: f64) -> f64 {
+        if vent == 0.0 {
+            return 0.0;
+        }
         self.model.k_source * vent * orifice(p - self.model.vent, self.model.laminar)
     }
 
@@ -246,7 +253,14 @@ impl Supply {
     fn rk4_step(&mut self, h: f64, source_target: f64, vent_target: f64, row_flow: f64, pipe: Option<VentPipe>) {
         let tau = self.model.source_tau;
         let (s0, v0) = (self.source_lift, self.vent_lift);
-        let first_order = |x0: f64, target: f64, dt: f64| target + (x0 - target) * (-dt / tau).exp();
+        // A source or vent valve at rest at its end (most of the time) takes no exponential.
+        let first_order = |x0: f64, target: f64, dt: f64| {
+            if x0 == target {
+                target
+            } else {
+                target + (x0 - target) * (-dt / tau).exp()
+            }
+        };
         let moving = pipe.filter(|_| self.pipe_moving);
         // Rates of (line pressure, column flow, valve-end pressure).
         let rate = |x: [f64; 3], dt: f64| -> [f64; 3] {

@@ -2,7 +2,6 @@
 
 use super::ForceObserver;
 use crate::cell::feedforward::DutyLine;
-use crate::cell::velocity::symmetrize;
 use crate::params::DeviceFile;
 use crate::physics::{fast_tanh, orifice, PinModel};
 
@@ -55,7 +54,9 @@ impl EkfModel {
     /// chamber's capacitance `c1` (adapter open or sealed). Reduced from the twin's equations:
     /// the top chamber at the return pressure, leakage to it, Coulomb friction smoothed over
     /// 5 mm/s (the filter steps at 0.2 ms, not the twin's 50 µs).
-    fn derivatives(&self, s: &[f64; 4], a: f64, dir: f64, c1: f64) -> [f64; 4] {
+    /// Also returns the smoothed friction's `tanh(v/5 mm/s)` at `s` (0 on a stop), which
+    /// [`EkfModel::jacobian`] needs again.
+    fn derivatives_and_friction(&self, s: &[f64; 4], a: f64, dir: f64, c1: f64) -> ([f64; 4], f64) {
         let m = &self.pin;
         let [y, v, p1, f] = *s;
         let resting = (y <= 0.0 && v <= 0.0) || (y >= m.stroke && v >= 0.0);
@@ -66,28 +67,29 @@ impl EkfModel {
             -m.k_sink * a * orifice(p1 - m.sink, m.laminar)
         };
         let dp1 = (q - m.a1 * v_free - m.leakage * (p1 - m.ret)) / c1;
-        let force = p1 * m.a1
-            - m.ret * m.a2
-            - m.viscous * v_free
-            - m.coulomb * fast_tanh(v_free / 5e-3)
-            - m.mass * m.gravity
-            - f;
+        let friction = fast_tanh(v_free / 5e-3);
+        let force = p1 * m.a1 - m.ret * m.a2 - m.viscous * v_free - m.coulomb * friction - m.mass * m.gravity - f;
         let mut dv = force / m.mass;
         if (y <= 0.0 && v <= 0.0 && dv < 0.0) || (y >= m.stroke && v >= 0.0 && dv > 0.0) {
             dv = 0.0;
         }
-        [v_free, dv, dp1, 0.0]
+        ([v_free, dv, dp1, 0.0], friction)
     }
 
-    /// The Jacobian of [`EkfModel::derivatives`] with respect to `[y, v, p1, F]` (rows: the
+    /// The Jacobian of [`EkfModel::derivatives_and_friction`] with respect to `[y, v, p1, F]` (rows: the
     /// derivatives, columns: the states), on the same branch (resting on a stop or free);
-    /// `d` is the derivatives at `s`, already computed by the caller.
-    fn jacobian(&self, s: &[f64; 4], d: &[f64; 4], a: f64, dir: f64, c1: f64) -> [[f64; 4]; 4] {
+    /// `d` and `friction` are the derivatives and the friction's `tanh` at `s`, already
+    /// computed by the caller ([`EkfModel::derivatives_and_friction`]).
+    fn jacobian(&self, s: &[f64; 4], d: &[f64; 4], friction: f64, a: f64, dir: f64, c1: f64) -> [[f64; 4]; 4] {
         let m = &self.pin;
         let [y, v, p1, _] = *s;
         let resting = (y <= 0.0 && v <= 0.0) || (y >= m.stroke && v >= 0.0);
         let l2 = m.laminar * m.laminar;
-        let slope = |dp: f64| (0.5 * dp * dp + l2) / (dp * dp + l2).powf(1.25);
+        // (dp² + l²)^1.25 as s·s^¼: two square roots instead of a power.
+        let slope = |dp: f64| {
+            let s = dp * dp + l2;
+            (0.5 * dp * dp + l2) / (s * s.sqrt().sqrt())
+        };
         let dq_dp1 = if a == 0.0 {
             0.0
         } else if dir >= 0.0 {
@@ -100,7 +102,8 @@ impl EkfModel {
         j[1][2] = m.a1 / m.mass;
         j[1][3] = -1.0 / m.mass;
         if !resting {
-            let t = fast_tanh(v / 5e-3);
+            // Off a stop the friction's argument is `v` itself.
+            let t = friction;
             j[0][1] = 1.0;
             j[2][1] = -m.a1 / c1;
             j[1][1] = (-m.viscous - m.coulomb / 5e-3 * (1.0 - t * t)) / m.mass;
@@ -296,26 +299,23 @@ impl NonlinearKalman {
     /// map: the sub-steps' tangents chained, `∂x₁/∂x₀ = Π (I + h·J(mid)·(I + h/2·J(x)))`,
     /// exact for the discrete map (a height clamped at a stop has no sensitivity).
     ///
-    /// A sealed pin takes one sub-step: with no flow its stiffest mode is the smoothed
-    /// friction (≈700 s⁻¹ at the filter's 5 mm/s smoothing), well inside RK2's stability at 1 ms,
-    /// and its hydraulic mode (≈30 Hz) is resolved; a driven pin's orifice law needs the five.
+    /// A pin taking no flow (sealed, or its valve closed) takes one sub-step: its stiffest mode
+    /// is then the smoothed friction (≈700 s⁻¹ at the filter's 5 mm/s smoothing), well inside
+    /// RK2's stability at 1 ms, and its hydraulic mode (≈30 Hz sealed, slower with the
+    /// membrane's compliance) is resolved; the orifice law of a pin taking flow needs the five.
     fn propagate(&self, s: &[f64; 4], a: f64, dir: f64, c1: f64) -> ([f64; 4], [[f64; 4]; 4]) {
-        let substeps = if a == 0.0 && c1 == self.model.pin.c1_sealed {
-            1
-        } else {
-            self.substeps
-        };
+        let substeps = if a == 0.0 { 1 } else { self.substeps };
         let h = self.elapsed / substeps as f64;
         let mut x = *s;
         let mut tangent = identity();
-        for _ in 0..substeps {
-            let k1 = self.model.derivatives(&x, a, dir, c1);
+        for n in 0..substeps {
+            let (k1, t1) = self.model.derivatives_and_friction(&x, a, dir, c1);
             let mid = [0, 1, 2, 3].map(|j| x[j] + 0.5 * h * k1[j]);
-            let k2 = self.model.derivatives(&mid, a, dir, c1);
+            let (k2, t2) = self.model.derivatives_and_friction(&mid, a, dir, c1);
             // d(mid)/dx = I + h/2·J(x); d(next)/dx = I + h·J(mid)·d(mid)/dx.
-            let mut dmid = self.model.jacobian(&x, &k1, a, dir, c1);
+            let mut dmid = self.model.jacobian(&x, &k1, t1, a, dir, c1);
             scale_add_identity(&mut dmid, 0.5 * h);
-            let mut step = matmul(&self.model.jacobian(&mid, &k2, a, dir, c1), &dmid);
+            let mut step = matmul(&self.model.jacobian(&mid, &k2, t2, a, dir, c1), &dmid);
             scale_add_identity(&mut step, h);
             x = [0, 1, 2, 3].map(|j| x[j] + h * k2[j]);
             let clamped = x[0].clamp(0.0, self.model.pin.stroke);
@@ -323,7 +323,7 @@ impl NonlinearKalman {
                 step[0] = [0.0; 4];
             }
             x[0] = clamped;
-            tangent = matmul(&step, &tangent);
+            tangent = if n == 0 { step } else { matmul(&step, &tangent) };
         }
         (x, tangent)
     }
@@ -402,10 +402,12 @@ impl ForceObserver for NonlinearKalman {
             let (pred, f) = self.propagate(&self.s[i], a, dir, c1);
             // P⁻ = F·P·Fᵀ + Q.
             let fp = matmul(&f, &self.p[i]);
+            // Symmetric: the upper triangle, mirrored.
             let mut pp = [[0.0; 4]; 4];
             for r in 0..4 {
-                for c in 0..4 {
+                for c in r..4 {
                     pp[r][c] = fp[r][0] * f[c][0] + fp[r][1] * f[c][1] + fp[r][2] * f[c][2] + fp[r][3] * f[c][3];
+                    pp[c][r] = pp[r][c];
                 }
                 pp[r][r] += self.q[r] * periods;
             }
@@ -429,13 +431,14 @@ impl ForceObserver for NonlinearKalman {
                 post[r] = pred[r] + k[r] * innovation;
             }
             post[0] = post[0].clamp(0.0, self.model.pin.stroke);
+            // P = (I − K·H)·P⁻, symmetric: the upper triangle, mirrored.
             let mut pn = [[0.0; 4]; 4];
             for r in 0..4 {
-                for c in 0..4 {
-                    pn[r][c] = pp[r][c] - k[r] * pp[0][c];
+                for c in r..4 {
+                    pn[r][c] = pp[r][c] - 0.5 * (k[r] * pp[0][c] + k[c] * pp[0][r]);
+                    pn[c][r] = pn[r][c];
                 }
             }
-            symmetrize(&mut pn);
             let finite = post.iter().all(|x| x.is_finite()) && pn.iter().flatten().all(|x| x.is_finite());
             if finite {
                 self.s[i] = post;
@@ -641,9 +644,9 @@ mod tests {
         let fine = 1e-5;
         for k in 1..=150u64 {
             for _ in 0..100 {
-                let d = model.derivatives(&truth, a, 1.0, c1);
+                let d = model.derivatives_and_friction(&truth, a, 1.0, c1).0;
                 let mid = [0, 1, 2, 3].map(|j| truth[j] + 0.5 * fine * d[j]);
-                let d = model.derivatives(&mid, a, 1.0, c1);
+                let d = model.derivatives_and_friction(&mid, a, 1.0, c1).0;
                 truth = [0, 1, 2, 3].map(|j| truth[j] + fine * d[j]);
             }
             let h = [truth[0]];
