@@ -91,6 +91,9 @@ def measure(pins: int, twin_seconds: float, baseline_seconds: float) -> dict:
 #: Array sizes of the scaling curve (square), and the device file each uses (the same pins).
 SCALING_SIZES = (5, 10, 30, 100, 200)
 
+#: The scaling curve's scenarios (:func:`scenario`).
+SCENARIOS = ("press", "refresh", "refresh-at-rest", "driven")
+
 
 def _scaled_device(n: int) -> Device:
     name = {30: "gt-30x30", 100: "gt-100x100"}.get(n, "gt-5x5")
@@ -114,7 +117,11 @@ def scenario(n: int, kind: str, ticks: int, full_fidelity: bool = False) -> dict
 
     * ``"press"``: a flat shape at 10 mm on display (every column sealed), settled for a second,
       then a hand pressing the centre pin with 0.5 N (the hot area opens its column);
-    * ``"refresh"``: from that flat shape, the first ``ticks`` of the refresh to the sphere cap;
+    * ``"refresh"``: from that flat shape, the first ``ticks`` of the refresh to the sphere cap,
+      started as soon as the flat display has finished (every pin's force filter has just
+      restarted at its seal and is still converging: the worst start of a refresh);
+    * ``"refresh-at-rest"``: the same after the flat shape has rested for a second (the filters
+      of the settled pins asleep), the common case of a new shape on a device at rest;
     * ``"driven"``: every other column open and every row valve driven at ±50 % (the worst
       case: half the pins on their rows' sub-steps).
 
@@ -136,6 +143,8 @@ def scenario(n: int, kind: str, ticks: int, full_fidelity: bool = False) -> dict
             dev.set_environment((n // 2, n // 2), "hand", force=0.5)
             dev.run(0.2)
         else:
+            if kind == "refresh-at-rest":
+                dev.run(1.0)
             dev._rt.display_queued(shapes.sphere_cap(n, n).ravel().tolist(), "grouped")
     out = _profile_ticks(dev, ticks)
     out.update({"rows": n, "cols": n, "pins": n * n, "scenario": kind, "full_fidelity": full_fidelity})
@@ -172,7 +181,7 @@ def scaling(sizes=SCALING_SIZES) -> dict:
     for n in sizes:
         pins = n * n
         ticks = int(np.clip(4_000_000 // pins, 60, 2000))
-        for kind in ("press", "refresh", "driven"):
+        for kind in SCENARIOS:
             points.append(scenario(n, kind, ticks))
         if n <= 100:
             full.append(scenario(n, "press", max(30, ticks // 10), full_fidelity=True))
@@ -195,11 +204,11 @@ def print_scaling(r: dict) -> None:
     full = {p["pins"]: p for p in r["full_fidelity"]}
     print("scaling: ns per pin-tick in the virtual-time loop (twin = sensing + integration; stack = every "
           "stage; whole tick), × real time, and the numpy twin at the same pin count")
-    print(f"{'array':>8} {'scenario':>8} {'twin':>8} {'stack':>8} {'tick':>8} {'x RT':>7} {'numpy':>8} "
+    print(f"{'array':>8} {'scenario':>15} {'twin':>8} {'stack':>8} {'tick':>8} {'x RT':>7} {'numpy':>8} "
           f"{'numpy/twin':>10}")
     for p in r["points"]:
         numpy_ns = numpy_by_pins[p["pins"]]
-        print(f"{p['rows']:>4}x{p['cols']:<3} {p['scenario']:>8} {p['twin_ns_per_pin_tick']:8.1f} "
+        print(f"{p['rows']:>4}x{p['cols']:<3} {p['scenario']:>15} {p['twin_ns_per_pin_tick']:8.1f} "
               f"{p['stack_ns_per_pin_tick']:8.1f} {p['total_ns_per_pin_tick']:8.1f} {p['x_real_time']:7.3g} "
               f"{numpy_ns:8.0f} {numpy_ns / p['twin_ns_per_pin_tick']:9.1f}x")
     print("the twin at full fidelity (every pin on its row's sub-steps), press scenario:")
@@ -222,7 +231,7 @@ def plot_scaling(r: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
-    for kind, style in (("press", "o-"), ("refresh", "s-"), ("driven", "^-")):
+    for kind, style in zip(SCENARIOS, ("o-", "s-", "v-", "^-")):
         pts = [p for p in r["points"] if p["scenario"] == kind]
         pins = [p["pins"] for p in pts]
         ax.plot(pins, [p["total_ns_per_pin_tick"] for p in pts], style, label=f"whole tick, {kind}")

@@ -78,7 +78,7 @@ pub struct PinModel {
     pub pwm_period: f64,
     /// Reciprocals the right-hand side multiplies by instead of dividing (it runs at every
     /// integration stage of every pin): 1/mass, 1/C1 open and sealed, 1/k_top².
-    inv_mass: f64,
+    pub(crate) inv_mass: f64,
     inv_c1_open: f64,
     inv_c1_sealed: f64,
     inv_k_top2: f64,
@@ -278,6 +278,19 @@ impl PinModel {
         let pow_1_25 = |s: f64| s * s.sqrt().sqrt();
         let slope = (0.5 * dp * dp + l2) / pow_1_25(dp * dp + l2);
         -(if direction >= 0.0 { self.k_supply } else { self.k_sink }) * area * slope
+    }
+
+    /// `1/c1` for a bottom-chamber compliance `c1` (the open or the sealed one, precomputed;
+    /// any other divided out).
+    #[inline]
+    pub(crate) fn inv_c1(&self, c1: f64) -> f64 {
+        if c1 == self.c1_sealed {
+            self.inv_c1_sealed
+        } else if c1 == self.c1_open {
+            self.inv_c1_open
+        } else {
+            1.0 / c1
+        }
     }
 
     /// Right-hand side of the pin's equations (eq. 4.3, 4.4–4.7, 4.11 with 4.13, 4.34).

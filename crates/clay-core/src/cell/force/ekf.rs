@@ -5,6 +5,10 @@ use crate::cell::feedforward::DutyLine;
 use crate::params::DeviceFile;
 use crate::physics::{fast_tanh, orifice, PinModel};
 
+/// The filter's Coulomb friction is smoothed over 5 mm/s (the twin's is sharper): the
+/// reciprocal of that speed, s/m.
+const INV_SMOOTHING_S_PER_M: f64 = 1.0 / 5e-3;
+
 /// The reduced pin model of [`NonlinearKalman`]: the nominal pin's [`PinModel`] (the same
 /// parameters the twin integrates), the supply pressure it assumes, and the sensor's variance.
 #[derive(Debug, Clone, PartialEq)]
@@ -66,10 +70,10 @@ impl EkfModel {
         } else {
             -m.k_sink * a * orifice(p1 - m.sink, m.laminar)
         };
-        let dp1 = (q - m.a1 * v_free - m.leakage * (p1 - m.ret)) / c1;
-        let friction = fast_tanh(v_free / 5e-3);
+        let dp1 = (q - m.a1 * v_free - m.leakage * (p1 - m.ret)) * m.inv_c1(c1);
+        let friction = fast_tanh(v_free * INV_SMOOTHING_S_PER_M);
         let force = p1 * m.a1 - m.ret * m.a2 - m.viscous * v_free - m.coulomb * friction - m.mass * m.gravity - f;
-        let mut dv = force / m.mass;
+        let mut dv = force * m.inv_mass;
         if (y <= 0.0 && v <= 0.0 && dv < 0.0) || (y >= m.stroke && v >= 0.0 && dv > 0.0) {
             dv = 0.0;
         }
@@ -97,16 +101,18 @@ impl EkfModel {
         } else {
             -m.k_sink * a * slope(p1 - m.sink)
         };
+        // Multiplied by the reciprocals: this runs twice a sub-step for every pin awake.
+        let (inv_c1, inv_mass) = (m.inv_c1(c1), m.inv_mass);
         let mut j = [[0.0; 4]; 4];
-        j[2][2] = (dq_dp1 - m.leakage) / c1;
-        j[1][2] = m.a1 / m.mass;
-        j[1][3] = -1.0 / m.mass;
+        j[2][2] = (dq_dp1 - m.leakage) * inv_c1;
+        j[1][2] = m.a1 * inv_mass;
+        j[1][3] = -inv_mass;
         if !resting {
             // Off a stop the friction's argument is `v` itself.
             let t = friction;
             j[0][1] = 1.0;
-            j[2][1] = -m.a1 / c1;
-            j[1][1] = (-m.viscous - m.coulomb / 5e-3 * (1.0 - t * t)) / m.mass;
+            j[2][1] = -m.a1 * inv_c1;
+            j[1][1] = (-m.viscous - m.coulomb * INV_SMOOTHING_S_PER_M * (1.0 - t * t)) * inv_mass;
         }
         // Pushed into a stop, the stop carries the pin: its acceleration stays 0.
         if d[1] == 0.0 && ((y <= 0.0 && v <= 0.0) || (y >= m.stroke && v >= 0.0)) {
@@ -145,6 +151,48 @@ fn matmul(a: &[[f64; 4]; 4], b: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
     out
 }
 
+/// One pin's filter: its state `[y, v, p1, F]` and covariance, and what its sealing and its
+/// dormancy keep.
+#[derive(Debug, Clone, Copy, Default)]
+struct PinFilter {
+    s: [f64; 4],
+    p: [[f64; 4]; 4],
+    /// Whether the pin's adapter was open on the last tick.
+    was_connected: bool,
+    /// The pressure the membrane side trapped when the adapter sealed, Pa.
+    trapped: f64,
+    /// Sealed: the measured height averaged over the last ticks (m), the force estimate
+    /// averaged the same way (N), that height and that force when the calm began, and how
+    /// many ticks the calm has lasted (see [`DORMANT_AFTER_TICKS`]).
+    sealed_mean: f64,
+    force_mean: f64,
+    anchor: f64,
+    calm_force: f64,
+    calm_ticks: u32,
+}
+
+/// What every pin's update shares in a tick: the chamber's compliances (adapter open and
+/// sealed, m³/Pa), the pressure that holds a pin (Pa), the periods the prediction spans and
+/// the variances a freshly sealed pin restarts with.
+struct TickConstants {
+    c_open: f64,
+    c_sealed: f64,
+    rest: f64,
+    periods: f64,
+    at_rest_variances: [f64; 4],
+}
+
+impl PinFilter {
+    /// Restart at `state` with independent errors of `variances`.
+    fn restart_with(&mut self, state: [f64; 4], variances: [f64; 4]) {
+        self.s = state;
+        self.p = [[0.0; 4]; 4];
+        for (j, var) in variances.into_iter().enumerate() {
+            self.p[j][j] = var;
+        }
+    }
+}
+
 /// Beyond the thesis (5.6): an extended Kalman filter on the nonlinear pin model with the
 /// environment force as a random-walk state, `[y, v, p1, F]`, measuring the height. Because it
 /// carries the bottom-chamber pressure through the orifice law and the membrane compliance, it
@@ -161,23 +209,10 @@ pub struct NonlinearKalman {
     elapsed: f64,
     substeps: u32,
     q: [f64; 4],
-    s: Vec<[f64; 4]>,
-    p: Vec<[[f64; 4]; 4]>,
+    filters: Vec<PinFilter>,
     force: Vec<f64>,
     valid: Vec<bool>,
-    /// Whether each pin's adapter was open on the last tick.
-    was_connected: Vec<bool>,
-    /// The pressure the membrane side trapped when each pin's adapter sealed, Pa.
-    trapped: Vec<f64>,
-    /// Per sealed pin: its measured height averaged over the last ticks (m), that average and
-    /// the force estimate (N) when its filter's calm began, how many ticks the calm has
-    /// lasted, and whether the filter is dormant (see
-    /// [`DORMANT_AFTER_TICKS`]).
-    sealed_mean: Vec<f64>,
-    force_mean: Vec<f64>,
-    anchor: Vec<f64>,
-    calm_ticks: Vec<u32>,
-    calm_force: Vec<f64>,
+    /// Whether each pin's filter is dormant (see [`DORMANT_AFTER_TICKS`]).
     dormant: Vec<bool>,
     /// Whether settled sealed pins may go dormant (on by default).
     may_sleep: bool,
@@ -251,17 +286,15 @@ impl NonlinearKalman {
             elapsed: dt,
             substeps: 5,
             q,
-            s: vec![[0.0; 4]; pins],
-            p: vec![[[0.0; 4]; 4]; pins],
+            filters: vec![
+                PinFilter {
+                    was_connected: true,
+                    ..PinFilter::default()
+                };
+                pins
+            ],
             force: vec![0.0; pins],
             valid: vec![true; pins],
-            was_connected: vec![true; pins],
-            trapped: vec![0.0; pins],
-            sealed_mean: vec![0.0; pins],
-            force_mean: vec![0.0; pins],
-            anchor: vec![0.0; pins],
-            calm_ticks: vec![0; pins],
-            calm_force: vec![0.0; pins],
             dormant: vec![false; pins],
             may_sleep: true,
         }
@@ -282,29 +315,26 @@ impl NonlinearKalman {
     /// Restart pin `i`'s filter at rest at height `h` with chamber pressure `p1`, force 0.
     fn restart(&mut self, i: usize, h: f64, p1: f64) {
         let variances = [self.model.measurement_variance, 1e-4, 1e8, FORCE_PRIOR_VARIANCE];
-        self.restart_with(i, [h, 0.0, p1, 0.0], variances);
-    }
-
-    /// Restart pin `i`'s filter at `state` with independent errors of `variances`.
-    fn restart_with(&mut self, i: usize, state: [f64; 4], variances: [f64; 4]) {
-        self.s[i] = state;
-        let mut p0 = [[0.0; 4]; 4];
-        for (j, var) in variances.into_iter().enumerate() {
-            p0[j][j] = var;
-        }
-        self.p[i] = p0;
+        self.filters[i].restart_with([h, 0.0, p1, 0.0], variances);
     }
 
     /// One tick of the model from state `s` (RK2 sub-steps), and the Jacobian of that tick's
     /// map: the sub-steps' tangents chained, `∂x₁/∂x₀ = Π (I + h·J(mid)·(I + h/2·J(x)))`,
     /// exact for the discrete map (a height clamped at a stop has no sensitivity).
     ///
-    /// A pin taking no flow (sealed, or its valve closed) takes one sub-step: its stiffest mode
-    /// is then the smoothed friction (≈700 s⁻¹ at the filter's 5 mm/s smoothing), well inside
-    /// RK2's stability at 1 ms, and its hydraulic mode (≈30 Hz sealed, slower with the
-    /// membrane's compliance) is resolved; the orifice law of a pin taking flow needs the five.
+    /// A pin taking no flow has no orifice law to resolve: its stiffest mode is the smoothed
+    /// friction (≈700 s⁻¹ at the filter's 5 mm/s smoothing), inside RK2's stability at 1 ms,
+    /// and its hydraulic mode (≈30 Hz sealed, slower with the membrane's compliance) is
+    /// resolved. A sealed pin, at rest but for a push, takes one sub-step; an open pin with its
+    /// valve closed, which a hand may be moulding, two (the friction mode's decay per step is
+    /// then within 1 % of the exact one, 10 % with one step: one step changed what shaping
+    /// keeps of a press); a pin taking flow, the five its orifice law needs.
     fn propagate(&self, s: &[f64; 4], a: f64, dir: f64, c1: f64) -> ([f64; 4], [[f64; 4]; 4]) {
-        let substeps = if a == 0.0 { 1 } else { self.substeps };
+        let substeps = match (a == 0.0, c1 == self.model.pin.c1_sealed) {
+            (true, true) => 1,
+            (true, false) => 2,
+            _ => self.substeps,
+        };
         let h = self.elapsed / substeps as f64;
         let mut x = *s;
         let mut tangent = identity();
@@ -327,6 +357,133 @@ impl NonlinearKalman {
         }
         (x, tangent)
     }
+
+    /// One tick of pin `i`'s filter `pin`: its outputs (force estimate, whether it is valid,
+    /// whether the filter is dormant) from its reading (height, applied duty, adapter open).
+    fn update_pin(
+        &self,
+        i: usize,
+        pin: &mut PinFilter,
+        (force, valid, dormant): (&mut f64, &mut bool, &mut bool),
+        (height, duty, connected): (f64, f64, bool),
+        tick: &TickConstants,
+    ) {
+        let TickConstants {
+            c_open,
+            c_sealed,
+            rest,
+            periods,
+            ..
+        } = *tick;
+        let sealed = !connected;
+        if sealed == pin.was_connected {
+            if sealed {
+                // The surface level seals a pin once it settled untouched; whatever the
+                // flow model's error while the pin was driven left in the state is dropped:
+                // restart at rest, the chamber at the pressure that holds the pin (within
+                // its friction band), no force. From here a push shows as a sink into the
+                // sealed compliance (A1²/C1 ≈ 480 N/m: 2 mm, 8 sensor counts per newton).
+                pin.restart_with([height, 0.0, rest, 0.0], tick.at_rest_variances);
+                // The membrane side traps the chamber's pressure as the adapter seals.
+                pin.trapped = pin.s[2];
+                pin.calm_ticks = 0;
+                pin.calm_force = 0.0;
+                pin.force_mean = 0.0;
+                pin.sealed_mean = height;
+                pin.anchor = height;
+            } else {
+                // Opening mixes the two volumes again, conserving oil (as the twin does).
+                pin.s[2] = (c_sealed * pin.s[2] + (c_open - c_sealed) * pin.trapped) / c_open;
+            }
+            pin.was_connected = !sealed;
+            *dormant = false;
+        }
+        if sealed {
+            pin.sealed_mean += SEALED_MEAN_WEIGHT * (height - pin.sealed_mean);
+            if *dormant {
+                if (pin.sealed_mean - pin.anchor).abs() < WAKE_M {
+                    return;
+                }
+                *dormant = false;
+                pin.calm_ticks = 0;
+                pin.calm_force = pin.force_mean;
+                pin.anchor = pin.sealed_mean;
+            }
+        }
+        let u = duty;
+        let a = self.model.opening(u, &self.lines[i]);
+        let dir = if u < 0.0 { -1.0 } else { 1.0 };
+        let c1 = if sealed { c_sealed } else { c_open };
+        let (pred, f) = self.propagate(&pin.s, a, dir, c1);
+        // P⁻ = F·P·Fᵀ + Q.
+        let fp = matmul(&f, &pin.p);
+        // Symmetric: the upper triangle, mirrored.
+        let mut pp = [[0.0; 4]; 4];
+        for r in 0..4 {
+            for c in r..4 {
+                pp[r][c] = fp[r][0] * f[c][0] + fp[r][1] * f[c][1] + fp[r][2] * f[c][2] + fp[r][3] * f[c][3];
+                pp[c][r] = pp[r][c];
+            }
+            pp[r][r] += self.q[r] * periods;
+        }
+        // With no flow in (valve closed or adapter sealed) the chamber's oil is known but
+        // for the leak: the pressure follows the height through the compliance, and a
+        // static push shows as a sink into it. Its process noise is the flow's; without
+        // flow a random walk would let the pressure and the force drift together.
+        if a == 0.0 || sealed {
+            pp[2][2] += (CLOSED_PRESSURE_NOISE_PA * CLOSED_PRESSURE_NOISE_PA - self.q[2]) * periods;
+        }
+        // A sealed pin sees a push only through its sink, a count (0.25 mm) per ≈0.12 N:
+        // the force walks slower there, or the sensor's dither would walk it too.
+        if sealed {
+            pp[3][3] += (SEALED_FORCE_NOISE_N * SEALED_FORCE_NOISE_N - self.q[3]) * periods;
+        }
+        let innovation = height - pred[0];
+        let sv = pp[0][0] + self.model.measurement_variance;
+        let k = [pp[0][0] / sv, pp[1][0] / sv, pp[2][0] / sv, pp[3][0] / sv];
+        let mut post = [0.0; 4];
+        for r in 0..4 {
+            post[r] = pred[r] + k[r] * innovation;
+        }
+        post[0] = post[0].clamp(0.0, self.model.pin.stroke);
+        // P = (I − K·H)·P⁻, symmetric: the upper triangle, mirrored.
+        let mut pn = [[0.0; 4]; 4];
+        for r in 0..4 {
+            for c in r..4 {
+                pn[r][c] = pp[r][c] - 0.5 * (k[r] * pp[0][c] + k[c] * pp[0][r]);
+                pn[c][r] = pn[r][c];
+            }
+        }
+        let finite = post.iter().all(|x| x.is_finite()) && pn.iter().flatten().all(|x| x.is_finite());
+        if finite {
+            pin.s = post;
+            pin.p = pn;
+        }
+        *force = pin.s[3];
+        // On an end stop the stop carries whatever pushes the pin into it: no force is seen
+        // there (and a reading a count past the stop cannot be explained by any force).
+        let y = height;
+        let on_stop = y <= END_STOP_BAND_M || y >= self.model.pin.stroke - END_STOP_BAND_M;
+        *valid = finite && !on_stop;
+        if sealed {
+            pin.force_mean += SEALED_MEAN_WEIGHT * (pin.s[3] - pin.force_mean);
+            // On a stop the force is not seen (and not valid): it may wander there.
+            let calm = pin.s[1].abs() < DORMANT_SPEED_M_PER_S
+                && (on_stop
+                    || ((pin.force_mean - pin.calm_force).abs() < CALM_FORCE_N
+                        && pin.force_mean.abs() < DORMANT_FORCE_N))
+                && (pin.sealed_mean - pin.anchor).abs() < 0.5 * WAKE_M;
+            if calm {
+                pin.calm_ticks += 1;
+            } else {
+                pin.calm_ticks = 0;
+                pin.calm_force = pin.force_mean;
+                pin.anchor = pin.sealed_mean;
+            }
+            // The anchor stays where the calm began: the average has not left it since.
+            *dormant = self.may_sleep && pin.calm_ticks >= DORMANT_AFTER_TICKS;
+        }
+    }
 }
 
 impl ForceObserver for NonlinearKalman {
@@ -338,137 +495,50 @@ impl ForceObserver for NonlinearKalman {
         let rest = self.model.pin.rest_pressure();
         for (i, &h) in heights.iter().enumerate() {
             self.restart(i, h, rest);
-            self.trapped[i] = rest;
+            self.filters[i].trapped = rest;
         }
-        self.was_connected.fill(true);
+        for f in &mut self.filters {
+            f.was_connected = true;
+            f.calm_ticks = 0;
+        }
         self.force.fill(0.0);
         self.valid.fill(true);
         self.dormant.fill(false);
-        self.calm_ticks.fill(0);
     }
 
     fn update(&mut self, heights: &[f64], _velocity: &[f64], applied_duty: &[f64], connected: &[bool]) {
         let m = &self.model.pin;
-        let (c_open, c_sealed) = (m.c1_open, m.c1_sealed);
-        let (rest, friction_band) = (m.rest_pressure(), m.coulomb / m.a1);
-        // The process noise is per period: a prediction over several takes as much more.
-        let periods = self.elapsed / self.dt;
-        let at_rest_variances = [
-            self.model.measurement_variance,
-            1e-8,
-            friction_band * friction_band,
-            SEALED_FORCE_PRIOR_N * SEALED_FORCE_PRIOR_N,
-        ];
-        for i in 0..self.force.len() {
-            let sealed = !connected.get(i).copied().unwrap_or(true);
-            if sealed == self.was_connected[i] {
-                if sealed {
-                    // The surface level seals a pin once it settled untouched; whatever the
-                    // flow model's error while the pin was driven left in the state is dropped:
-                    // restart at rest, the chamber at the pressure that holds the pin (within
-                    // its friction band), no force. From here a push shows as a sink into the
-                    // sealed compliance (A1²/C1 ≈ 480 N/m: 2 mm, 8 sensor counts per newton).
-                    self.restart_with(i, [heights[i], 0.0, rest, 0.0], at_rest_variances);
-                    // The membrane side traps the chamber's pressure as the adapter seals.
-                    self.trapped[i] = self.s[i][2];
-                    self.calm_ticks[i] = 0;
-                    self.calm_force[i] = 0.0;
-                    self.force_mean[i] = 0.0;
-                    self.sealed_mean[i] = heights[i];
-                    self.anchor[i] = heights[i];
-                } else {
-                    // Opening mixes the two volumes again, conserving oil (as the twin does).
-                    self.s[i][2] = (c_sealed * self.s[i][2] + (c_open - c_sealed) * self.trapped[i]) / c_open;
-                }
-                self.was_connected[i] = !sealed;
-                self.dormant[i] = false;
-            }
-            if sealed {
-                self.sealed_mean[i] += SEALED_MEAN_WEIGHT * (heights[i] - self.sealed_mean[i]);
-                if self.dormant[i] {
-                    if (self.sealed_mean[i] - self.anchor[i]).abs() < WAKE_M {
-                        continue;
-                    }
-                    self.dormant[i] = false;
-                    self.calm_ticks[i] = 0;
-                    self.calm_force[i] = self.force_mean[i];
-                    self.anchor[i] = self.sealed_mean[i];
-                }
-            }
-            let u = applied_duty.get(i).copied().unwrap_or(0.0);
-            let a = self.model.opening(u, &self.lines[i]);
-            let dir = if u < 0.0 { -1.0 } else { 1.0 };
-            let c1 = if sealed { c_sealed } else { c_open };
-            let (pred, f) = self.propagate(&self.s[i], a, dir, c1);
-            // P⁻ = F·P·Fᵀ + Q.
-            let fp = matmul(&f, &self.p[i]);
-            // Symmetric: the upper triangle, mirrored.
-            let mut pp = [[0.0; 4]; 4];
-            for r in 0..4 {
-                for c in r..4 {
-                    pp[r][c] = fp[r][0] * f[c][0] + fp[r][1] * f[c][1] + fp[r][2] * f[c][2] + fp[r][3] * f[c][3];
-                    pp[c][r] = pp[r][c];
-                }
-                pp[r][r] += self.q[r] * periods;
-            }
-            // With no flow in (valve closed or adapter sealed) the chamber's oil is known but
-            // for the leak: the pressure follows the height through the compliance, and a
-            // static push shows as a sink into it. Its process noise is the flow's; without
-            // flow a random walk would let the pressure and the force drift together.
-            if a == 0.0 || sealed {
-                pp[2][2] += (CLOSED_PRESSURE_NOISE_PA * CLOSED_PRESSURE_NOISE_PA - self.q[2]) * periods;
-            }
-            // A sealed pin sees a push only through its sink, a count (0.25 mm) per ≈0.12 N:
-            // the force walks slower there, or the sensor's dither would walk it too.
-            if sealed {
-                pp[3][3] += (SEALED_FORCE_NOISE_N * SEALED_FORCE_NOISE_N - self.q[3]) * periods;
-            }
-            let innovation = heights[i] - pred[0];
-            let sv = pp[0][0] + self.model.measurement_variance;
-            let k = [pp[0][0] / sv, pp[1][0] / sv, pp[2][0] / sv, pp[3][0] / sv];
-            let mut post = [0.0; 4];
-            for r in 0..4 {
-                post[r] = pred[r] + k[r] * innovation;
-            }
-            post[0] = post[0].clamp(0.0, self.model.pin.stroke);
-            // P = (I − K·H)·P⁻, symmetric: the upper triangle, mirrored.
-            let mut pn = [[0.0; 4]; 4];
-            for r in 0..4 {
-                for c in r..4 {
-                    pn[r][c] = pp[r][c] - 0.5 * (k[r] * pp[0][c] + k[c] * pp[0][r]);
-                    pn[c][r] = pn[r][c];
-                }
-            }
-            let finite = post.iter().all(|x| x.is_finite()) && pn.iter().flatten().all(|x| x.is_finite());
-            if finite {
-                self.s[i] = post;
-                self.p[i] = pn;
-            }
-            self.force[i] = self.s[i][3];
-            // On an end stop the stop carries whatever pushes the pin into it: no force is seen
-            // there (and a reading a count past the stop cannot be explained by any force).
-            let y = heights[i];
-            let on_stop = y <= END_STOP_BAND_M || y >= self.model.pin.stroke - END_STOP_BAND_M;
-            self.valid[i] = finite && !on_stop;
-            if sealed {
-                self.force_mean[i] += SEALED_MEAN_WEIGHT * (self.s[i][3] - self.force_mean[i]);
-                // On a stop the force is not seen (and not valid): it may wander there.
-                let calm = self.s[i][1].abs() < DORMANT_SPEED_M_PER_S
-                    && (on_stop
-                        || ((self.force_mean[i] - self.calm_force[i]).abs() < CALM_FORCE_N
-                            && self.force_mean[i].abs() < DORMANT_FORCE_N))
-                    && (self.sealed_mean[i] - self.anchor[i]).abs() < 0.5 * WAKE_M;
-                if calm {
-                    self.calm_ticks[i] += 1;
-                } else {
-                    self.calm_ticks[i] = 0;
-                    self.calm_force[i] = self.force_mean[i];
-                    self.anchor[i] = self.sealed_mean[i];
-                }
-                // The anchor stays where the calm began: the average has not left it since.
-                self.dormant[i] = self.may_sleep && self.calm_ticks[i] >= DORMANT_AFTER_TICKS;
-            }
+        let friction_band = m.coulomb / m.a1;
+        let tick = TickConstants {
+            c_open: m.c1_open,
+            c_sealed: m.c1_sealed,
+            rest: m.rest_pressure(),
+            // The process noise is per period: a prediction over several takes as much more.
+            periods: self.elapsed / self.dt,
+            at_rest_variances: [
+                self.model.measurement_variance,
+                1e-8,
+                friction_band * friction_band,
+                SEALED_FORCE_PRIOR_N * SEALED_FORCE_PRIOR_N,
+            ],
+        };
+        // Borrowed out for the update (moves, no allocation) and put back after, so that the
+        // settings can be read while each pin's filter changes.
+        let mut filters = std::mem::take(&mut self.filters);
+        let (mut force, mut valid, mut dormant) = (
+            std::mem::take(&mut self.force),
+            std::mem::take(&mut self.valid),
+            std::mem::take(&mut self.dormant),
+        );
+        for (i, pin) in filters.iter_mut().enumerate() {
+            let reading = (
+                heights[i],
+                applied_duty.get(i).copied().unwrap_or(0.0),
+                connected.get(i).copied().unwrap_or(true),
+            );
+            self.update_pin(i, pin, (&mut force[i], &mut valid[i], &mut dormant[i]), reading, &tick);
         }
+        (self.filters, self.force, self.valid, self.dormant) = (filters, force, valid, dormant);
     }
 
     fn force(&self) -> &[f64] {
