@@ -57,6 +57,39 @@ def test_validate_names_the_problem(heights, words):
     assert shapes.validate(np.full((2, 2), 0.1), clip=True).max() == shapes.STROKE_M
 
 
+def test_an_image_folder_is_an_animation_in_file_name_order(tmp_path):
+    # Three frames, a bright bar moving left to right, saved out of order; a text file ignored.
+    for k in (2, 0, 1):
+        img = np.zeros((10, 30), dtype=np.uint8)
+        img[:, 10 * k:10 * k + 10] = 255
+        Image.fromarray(img).save(tmp_path / f"frame{k:02d}.png")
+    (tmp_path / "notes.txt").write_text("not a frame")
+    frames = shapes.frames_from_images(tmp_path, rows=2, cols=3, low=0.0, high=0.04)
+    assert frames.shape == (3, 2, 3)
+    assert [int(np.argmax(f[0])) for f in frames] == [0, 1, 2]
+    assert np.allclose(frames.max(axis=(1, 2)), 0.04) and np.allclose(frames.min(axis=(1, 2)), 0.0)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        shapes.frames_from_images(tmp_path / "missing", 2, 3)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="holds no images"):
+        shapes.frames_from_images(tmp_path / "empty", 2, 3)
+
+
+def test_frames_are_checked_one_by_one_and_may_come_flat():
+    good = np.full((2, 3, 4), 0.01)
+    assert shapes.validate_frames(good.reshape(2, 12), 3, 4).shape == (2, 3, 4)
+    bad = good.copy()
+    bad[1, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="frame 1"):
+        shapes.validate_frames(bad, 3, 4)
+    with pytest.raises(ValueError, match=r"shape \(2, 4, 3\)"):
+        shapes.validate_frames(np.full((2, 4, 3), 0.01), 3, 4)
+    with pytest.raises(ValueError, match="1 to 1 frames"):
+        shapes.validate_frames(good, 3, 4, max_frames=1)
+    with pytest.raises(ValueError, match="must all hold 12 heights"):
+        shapes.validate_frames([[0.01] * 12, [0.01] * 11], 3, 4)
+
+
 def test_from_image(tmp_path):
     grad = np.tile(np.linspace(0, 255, 50).astype(np.uint8), (40, 1))
     grad[:20] = 255  # top half white

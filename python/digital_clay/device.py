@@ -399,8 +399,8 @@ class Device:
                 "max_error_m": float(np.max(np.abs(measured - target)))}
 
     def play_shapes(self, frames, fps: float, schedule: str = "grouped") -> dict:
-        """Show an animation: ``frames`` (m, shape ``(n, rows, cols)``) at ``fps`` frames per
-        second, in virtual time, through the matrix drive at the rate it allows.
+        """Show an animation: ``frames`` (m, shape ``(n, rows, cols)``; from a folder of images:
+        :func:`digital_clay.shapes.frames_from_images`) at ``fps`` frames per second, in virtual time, through the matrix drive at the rate it allows.
 
         Each frame is due at ``k / fps`` s from now; its refresh starts when it is due and gets
         until the next frame is due (a refresh that has not finished by then is superseded by
@@ -409,17 +409,12 @@ class Device:
         frames, each frame's refresh time (``None`` if superseded), and — on the twin, with
         recording on — the RMS and largest error of the true surface against the frame due at
         every tick, m. Bad frames raise ``ValueError`` before anything moves."""
-        from .shapes import validate
+        from .shapes import validate_frames
 
         if self.running:
             raise RuntimeError("play_shapes runs in virtual time: stop the wall-clock loop (stop_realtime) first")
         fps = _finite_number("fps", fps, 1e-3, 1.0 / self.period_s)
-        frames = np.asarray(frames, dtype=float)
-        if frames.ndim != 3 or frames.shape[1:] != (self.rows, self.cols) or len(frames) == 0:
-            raise ValueError(f"frames must be an array of shape (n, {self.rows}, {self.cols}) with n ≥ 1, "
-                             f"got {frames.shape}")
-        stroke = self._params["pin"]["stroke_m"]
-        frames = np.stack([validate(f, self.rows, self.cols, stroke=stroke) for f in frames])
+        frames = validate_frames(frames, self.rows, self.cols, stroke=self._params["pin"]["stroke_m"])
         period = 1.0 / fps
         start = self.time
         first_tick = len(self.recording()) if self.is_simulated else 0

@@ -64,6 +64,49 @@ def validate(heights, rows: int | None = None, cols: int | None = None, stroke: 
     return h
 
 
+def validate_frames(frames, rows: int, cols: int, stroke: float = STROKE_M, max_frames: int | None = None) -> np.ndarray:
+    """An animation's frames as an array of shape ``(n, rows, cols)``, m: each frame checked
+    as :func:`validate` checks a shape. Frames may also come flat, ``(n, rows·cols)`` row-major.
+    Raises ``ValueError`` saying which frame is wrong and why, or what shape was expected."""
+    most = f"1 to {max_frames}" if max_frames else "at least 1"
+    try:
+        arr = np.asarray(frames, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"an animation's frames must all hold {rows * cols} heights ({rows} rows × {cols} "
+                         "columns)") from None
+    if arr.ndim == 2 and arr.shape[1] == rows * cols:
+        arr = arr.reshape(-1, rows, cols)
+    if arr.ndim != 3 or arr.shape[1:] != (rows, cols) or len(arr) == 0 or (max_frames and len(arr) > max_frames):
+        raise ValueError(f"an animation needs {most} frames of {rows} rows × {cols} columns (or {rows * cols} "
+                         f"heights each, row-major), got an array of shape {arr.shape}")
+    checked = []
+    for k, frame in enumerate(arr):
+        try:
+            checked.append(validate(frame, rows, cols, stroke=stroke))
+        except ValueError as e:
+            raise ValueError(f"frame {k}: {e}") from None
+    return np.stack(checked)
+
+
+def frames_from_images(folder: str | os.PathLike, rows: int, cols: int, low: float = 0.0, high: float = STROKE_M,
+                       invert: bool = False) -> np.ndarray:
+    """Every image of ``folder`` (PNG, JPEG, GIF, BMP, TIFF, WebP), in the order of their file
+    names, as the frames of an animation (``(n, rows, cols)``, m), each converted as
+    :func:`from_image` converts one. Raises ``FileNotFoundError`` for a missing folder and
+    ``ValueError`` for one with no images or an image that cannot be read (naming it)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"image folder {folder} does not exist")
+    paths = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    if not paths:
+        raise ValueError(f"{folder} holds no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
+    return np.stack([from_image(p, rows, cols, low=low, high=high, invert=invert) for p in paths])
+
+
+#: File suffixes :func:`frames_from_images` takes as images.
+IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".gif", ".bmp", ".tif", ".tiff", ".webp"})
+
+
 def plane(rows: int, cols: int, height: float = 0.024) -> np.ndarray:
     """All pins at one height."""
     _grid(rows, cols)

@@ -485,22 +485,12 @@ class DeviceService:
         lo, hi = self.ANIMATION_FPS
         if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) or not lo <= fps <= hi:
             raise RequestError(f"fps = {fps} is not allowed: an animation plays at {lo:g} to {hi:g} frames per second")
-        rows, cols = self.device.rows, self.device.cols
         try:
-            frames = np.asarray(frames_m, dtype=float)
-        except ValueError:
-            raise RequestError(f"an animation's frames must all hold {rows * cols} heights (row-major)") from None
-        if frames.ndim == 2 and frames.shape[1] == rows * cols:
-            frames = frames.reshape(-1, rows, cols)
-        if frames.ndim != 3 or frames.shape[1:] != (rows, cols) or not 1 <= len(frames) <= self.MAX_ANIMATION_FRAMES:
-            raise RequestError(f"an animation needs 1 to {self.MAX_ANIMATION_FRAMES} frames of {rows * cols} heights "
-                               f"each ({rows} rows × {cols} columns, row-major), got an array of shape {frames.shape}")
-        stroke = self.device.params["pin"]["stroke_m"]
-        for k, frame in enumerate(frames):
-            try:
-                shapes.validate(frame, rows, cols, stroke=stroke)
-            except ValueError as e:
-                raise RequestError(f"frame {k}: {e}") from None
+            frames = shapes.validate_frames(frames_m, self.device.rows, self.device.cols,
+                                            stroke=self.device.params["pin"]["stroke_m"],
+                                            max_frames=self.MAX_ANIMATION_FRAMES)
+        except ValueError as e:
+            raise RequestError(str(e)) from None
         from ..device import SCHEDULES
 
         if schedule not in SCHEDULES:
