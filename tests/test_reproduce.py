@@ -57,7 +57,9 @@ def test_reproduce_ch5(tmp_path):
 
 def test_reproduce_ch7_surface(tmp_path):
     out = tmp_path / "ch7"
-    subprocess.run([str(DCLAY), "reproduce", "ch7-surface", "--out", str(out), "--quiet"], check=True, timeout=600)
+    # --quick: the 100×100 refresh (some 2 min) is the report's, not every test run's.
+    subprocess.run([str(DCLAY), "reproduce", "ch7-surface", "--out", str(out), "--quiet", "--quick"], check=True,
+                   timeout=600)
     results = json.loads((out / "metrics.json").read_text())["results"]
     for shape in ("random", "sphere cap", "saddle", "ramp", "checkerboard"):
         assert results[f"{shape}/grouped"]["seconds"] < results[f"{shape}/column"]["seconds"], shape

@@ -166,7 +166,8 @@ def _reproduce(args) -> int:
 
     for chapter in args.chapter:
         folder = Path(args.out) / chapter if len(args.chapter) > 1 else Path(args.out)
-        reproduce.get(chapter)(folder, seed=args.seed, show_progress=not args.quiet)
+        options = {"quick": True} if args.quick and chapter in reproduce.QUICK else {}
+        reproduce.get(chapter)(folder, seed=args.seed, show_progress=not args.quiet, **options)
         print(f"reproduce {chapter}: wrote {(folder / 'report.md').resolve()}")
     return 0
 
@@ -332,6 +333,8 @@ def build_parser() -> argparse.ArgumentParser:
     reproduce.add_argument("chapter", nargs="+", choices=sorted(CHAPTERS), metavar="CHAPTER",
                            help=f"one or more of: {', '.join(sorted(CHAPTERS))}")
     reproduce.add_argument("--out", required=True)
+    reproduce.add_argument("--quick", action="store_true",
+                           help="leave out the longest runs (ch7-surface: the 100x100 refresh, some 2 min)")
     reproduce.add_argument("--seed", type=int, default=0)
     reproduce.add_argument("--quiet", action="store_true")
     reproduce.set_defaults(func=_reproduce)

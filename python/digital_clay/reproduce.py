@@ -9,6 +9,9 @@ from typing import Callable
 #: chapter → module under ``digital_clay.experiments``
 CHAPTERS: dict[str, str] = {name: name.replace("-", "_") for name in ("ch3", "ch4", "ch5", "ch6", "ch7", "ch7-surface")}
 
+#: The chapters whose ``run`` takes ``quick=True`` (leave out the longest runs).
+QUICK = ("ch7-surface",)
+
 
 def get(chapter: str) -> Callable:
     """The ``run(out, seed, show_progress)`` of a chapter."""

@@ -9,6 +9,8 @@ first contact to the hot area, and false contacts over 10 minutes of noisy stead
 
 from __future__ import annotations
 
+import time
+
 import matplotlib.pyplot as plt
 import numpy as np
 
@@ -30,6 +32,9 @@ SCHEDULES = {"column": "thesis, column by column", "grouped": "grouped (ours)",
 FRAMED = ("column", "grouped")
 #: Array sizes of the scaling study (the sphere cap from flat).
 SCALING_SIZES = (5, 10, 20, 30)
+#: ... and the size it adds unless asked to be quick (a refresh of some 1.5–2 simulated minutes
+#: that the loop runs at about real time).
+LARGE_SIZE = 100
 
 
 def smoothness(rec, start, target, cols: int) -> dict:
@@ -50,14 +55,18 @@ def scaling(seed: int, sizes=SCALING_SIZES) -> list[dict]:
     against the volume bound of each size."""
     rows = []
     for n in sizes:
-        dev = Device.simulated(rows=n, cols=n, seed=seed)
+        # The same pins on every grid (the 100×100's device file is the 5×5's regenerated).
+        dev = Device.simulated(rows=n, cols=n, seed=seed, device="gt-100x100" if n == 100 else "gt-5x5")
         dev.set_recording(False)
         target = shapes.sphere_cap(n, n)
-        result = dev.display(target)
         bound = refresh_bound.volume_bound(np.zeros((n, n)), target, dev.params,
                                            refresh_bound.best_row_flow(cols=n, seed=seed))
+        t0 = time.perf_counter()
+        result = dev.display(target, timeout_s=max(60.0, 5.0 * bound["seconds"]))
+        wall = time.perf_counter() - t0
         rows.append({"n": n, "seconds": result["seconds"], "bound_s": bound["seconds"],
-                     "ratio": result["seconds"] / bound["seconds"], "limited_by": bound["limited_by"]})
+                     "ratio": result["seconds"] / bound["seconds"], "limited_by": bound["limited_by"],
+                     "max_error_mm": result["max_error_m"] * 1e3, "wall_s": wall})
     return rows
 
 
@@ -190,8 +199,9 @@ def _without_maintenance(folder) -> str:
     return str(path)
 
 
-def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) -> dict:
-    """Run the comparison; write ``report.md``, ``frames.png`` and ``metrics.json``."""
+def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, quick: bool = False) -> dict:
+    """Run the comparison; write ``report.md``, ``frames.png`` and ``metrics.json``. ``quick``
+    leaves the 100×100 refresh out of the scaling study (its bound is still given)."""
     folder = out_dir(out)
     bar = progress(len(SHAPES) * len(SCHEDULES) + 7, "ch7-surface", show_progress)
     results, frames = {}, {}
@@ -221,7 +231,7 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) 
     bar.update(1)
     unkept = false_contacts(seed, idle_s, device=_without_maintenance(folder))
     bar.update(1)
-    scale = scaling(seed)
+    scale = scaling(seed, SCALING_SIZES if quick else SCALING_SIZES + (LARGE_SIZE,))
     big = shapes.sphere_cap(100, 100)
     big_flow = refresh_bound.best_row_flow(cols=100, seed=seed)
     big_bound = refresh_bound.volume_bound(np.zeros((100, 100)), big, params, big_flow)
@@ -303,11 +313,16 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0) 
         "The sphere cap from flat on N×N arrays of the same pins (grouped), against the bound of each size"
         + next((f"; from {r['n']}×{r['n']} on the supply line's source valve, not the row valves, sets the bound:"
                 for r in scale if r["limited_by"] == "supply line"), ":"), "",
-        markdown_table(["N", "grouped [s]", "bound [s]", "ratio", "bound set by"],
-                       [[str(r["n"]), f"{r['seconds']:.2f}", f"{r['bound_s']:.2f}", f"{r['ratio']:.2f}×", r["limited_by"]]
+        markdown_table(["N", "grouped [s]", "bound [s]", "ratio", "bound set by", "largest error [mm]",
+                        "simulated at [× real time]"],
+                       [[str(r["n"]), f"{r['seconds']:.2f}", f"{r['bound_s']:.2f}", f"{r['ratio']:.2f}×", r["limited_by"],
+                         f"{r['max_error_mm']:.2f}", f"{r['seconds'] / r['wall_s']:.2f}"]
                         for r in scale]), "",
+        "(The last column is the whole loop, twin and control stack, in virtual time on this machine: the refresh's "
+        "simulated seconds over the wall-clock seconds it took.)", "",
         "![refresh time against N](refresh_scaling.png)", "",
-        f"A 100×100 array of these pins (no refresh run, the bound only): the sphere cap from flat needs at least "
+        f"A 100×100 array of these pins{'' if any(r['n'] == 100 for r in scale) else ' (its refresh left out: --quick)'}: "
+        f"the sphere cap from flat needs at least "
         f"{big_bound['seconds']:.1f} s — {big_bound['rows_s']:.1f} s for its slowest row at "
         f"{big_flow.travel_up_m_per_s * 1e3:.0f} mm/s of summed travel, {big_bound['supply_s']:.1f} s for the whole rise "
         "through the supply's source valve. To refresh it in 5 s, the row valves would need "
