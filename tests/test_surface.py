@@ -154,8 +154,8 @@ def test_an_animation_is_played_at_the_rate_the_matrix_drive_allows():
 
 
 @pytest.mark.parametrize("frames, words", [
-    (np.zeros((2, 4, 5)), "shape (n, 5, 5)"),
-    (np.zeros((0, 5, 5)), "n ≥ 1"),
+    (np.zeros((2, 4, 5)), "frames of 5 rows × 5 columns"),
+    (np.zeros((0, 5, 5)), "one or more frames"),
     (np.full((1, 5, 5), np.nan), "finite"),
 ])
 def test_play_shapes_refuses_bad_frames_before_anything_moves(frames, words):

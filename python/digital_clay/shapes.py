@@ -68,7 +68,7 @@ def validate_frames(frames, rows: int, cols: int, stroke: float = STROKE_M, max_
     """An animation's frames as an array of shape ``(n, rows, cols)``, m: each frame checked
     as :func:`validate` checks a shape. Frames may also come flat, ``(n, rows·cols)`` row-major.
     Raises ``ValueError`` saying which frame is wrong and why, or what shape was expected."""
-    most = f"1 to {max_frames}" if max_frames else "at least 1"
+    most = f"1 to {max_frames}" if max_frames else "one or more"
     try:
         arr = np.asarray(frames, dtype=float)
     except (TypeError, ValueError):

@@ -26,6 +26,12 @@ const PUSHED_TICKS: u32 = 5;
 /// How long a hot area must be calm before it is released, s.
 const CALM_S: f64 = 0.3;
 
+/// Whether a pin whose smoothed height is `smoothed` (m), moving at `sink_rate` (m/s), is at
+/// rest on its `target` within `tolerance`: only such a pin can be judged touched.
+pub(super) fn is_settled(target: f64, smoothed: f64, sink_rate: f64, tolerance: f64) -> bool {
+    (target - smoothed).abs() <= tolerance && sink_rate.abs() < SINK_RATE
+}
+
 /// The state of the hot-area processor, per pin.
 #[derive(Debug, Clone)]
 pub struct HotArea {
@@ -36,10 +42,11 @@ pub struct HotArea {
     smoothed_last: Vec<f64>,
     /// Exponential average (τ ≈ 20 ticks) of the smoothed height's rate of change, m/s: a touch
     /// sinks a pin at ≥ 10 mm/s, the sensor noise and the leak drift do not.
-    sink_rate: Vec<f64>,
+    pub(super) sink_rate: Vec<f64>,
     /// Ticks each pin has looked pushed.
     pushed_ticks: Vec<u32>,
-    /// Pins that reached their target in this refresh: only they can be judged touched.
+    /// Pins that came to rest on their target in this refresh (or since, on the displayed
+    /// surface): only they can be judged touched.
     pub(super) settled_pin: Vec<bool>,
     /// Pins in the hot area.
     pub(super) hot: Vec<bool>,
@@ -102,6 +109,9 @@ impl HotArea {
     pub fn watch(&mut self, target: &[f64], tolerance: f64, force: &[f64], force_valid: &[bool]) -> bool {
         let mut any = false;
         for i in 0..target.len() {
+            if !self.settled_pin[i] {
+                self.settled_pin[i] = is_settled(target[i], self.smoothed[i], self.sink_rate[i], tolerance);
+            }
             let below = target[i] - self.smoothed[i];
             let sinking = self.sink_rate[i] < -SINK_RATE;
             let pressing = force_valid[i] && force[i] > PUSH_ON_N;
@@ -125,6 +135,10 @@ impl HotArea {
         for &c in done {
             for r in 0..rows {
                 let i = r * cols + c;
+                if !self.settled_pin[i] {
+                    // A pin sealed while still coasting is judged once it has come to rest.
+                    self.settled_pin[i] = is_settled(target[i], self.smoothed[i], self.sink_rate[i], tolerance);
+                }
                 let below = target[i] - self.smoothed[i];
                 let sinking = self.sink_rate[i] < -SINK_RATE;
                 if self.settled_pin[i] && below > tolerance && sinking {
@@ -282,15 +296,66 @@ mod tests {
     }
 
     #[test]
-    fn an_unsettled_pin_is_never_touched() {
+    fn a_pin_the_refresh_left_off_its_shape_is_never_touched() {
+        // Both pins rest 3 mm under their target (a refresh that did not get them there),
+        // then sink fast and are pushed.
         let target = [0.02, 0.02];
         let mut area = HotArea::new(2);
-        feed(&mut area, 500, |_| target);
+        feed(&mut area, 500, |_| [0.017, 0.017]);
         for k in 0..100 {
-            let h = (0.02 - 0.02 * k as f64 * 1e-3).max(0.015);
+            let h = (0.017 - 0.02 * k as f64 * 1e-3).max(0.012);
             area.observe(&[h, h], 1e-3);
             assert!(!area.watch(&target, 0.5e-3, &[1.0; 2], &[true; 2]));
         }
+    }
+
+    /// A pin driven down at 15 mm/s, sealed `sealed_above` m above its 20 mm target while still
+    /// moving and coasting `coast` m further: the processor after the coast, and the height.
+    fn coast(sealed_above: f64, coast: f64, tolerance: f64) -> (HotArea, f64) {
+        let target = [0.02];
+        let mut area = HotArea::new(1);
+        let mut h = 0.02 + sealed_above + 0.6e-3;
+        for _ in 0..300 {
+            area.observe(&[h], 1e-3);
+        }
+        for _ in 0..40 {
+            h -= 15e-6;
+            area.observe(&[h], 1e-3);
+        }
+        area.settled_pin[0] = is_settled(target[0], area.smoothed[0], area.sink_rate[0], tolerance);
+        assert!(!area.settled_pin[0], "still moving when sealed: not settled");
+        for k in 0..300 {
+            if k < 40 {
+                h -= coast / 20.0 * (1.0 - k as f64 / 40.0);
+            }
+            area.observe(&[h], 1e-3);
+            assert!(
+                !area.touched_in(&[0], 1, 1, &target, tolerance),
+                "tick {k}: the coast is no touch"
+            );
+        }
+        (area, h)
+    }
+
+    #[test]
+    fn a_pin_sealed_while_coasting_is_no_touch_and_is_judged_once_at_rest() {
+        // What a pin of a group does when the group's lead pins have settled: sealed 0.3 mm
+        // above its target and coasting 0.9 mm, past the tolerance, it is no touch (it was one
+        // when "settled" was judged on its height alone) and, off its shape, never settles.
+        let (target, tolerance) = ([0.02], 0.5e-3);
+        let (area, _) = coast(0.3e-3, 0.9e-3, tolerance);
+        assert!(!area.settled_pin[0]);
+        // Coasting 0.5 mm, it comes to rest within the tolerance: settled, and a push on it is
+        // a touch.
+        let (mut area, mut h) = coast(0.3e-3, 0.5e-3, tolerance);
+        assert!(area.settled_pin[0], "at rest within the tolerance: settled");
+        let mut touched = false;
+        for _ in 0..100 {
+            h -= 20e-6;
+            area.observe(&[h], 1e-3);
+            touched |= area.touched_in(&[0], 1, 1, &target, tolerance);
+        }
+        assert!(touched, "a fast push on the rested pin is a touch");
     }
 
     #[test]

@@ -384,6 +384,7 @@ impl Stage for SurfaceStage {
             }
             SurfaceCommand::Refresh { schedule } => {
                 self.displayed = false;
+                self.interrupted = false;
                 self.hot_area.clear();
                 self.hot_area.settled_pin.fill(false);
                 self.open.fill(false);
@@ -405,6 +406,7 @@ impl Stage for SurfaceStage {
         match event {
             LoopEvent::StopAll => {
                 self.refresh.phase = Phase::Idle;
+                self.interrupted = false;
                 self.displayed = false;
                 self.hot_area.hot.fill(false);
                 self.open.fill(false);
@@ -412,6 +414,7 @@ impl Stage for SurfaceStage {
             // Direct control of valves or pins takes the surface off display.
             LoopEvent::DirectControl => {
                 self.displayed = false;
+                self.interrupted = false;
                 self.hot_area.hot.fill(false);
             }
             LoopEvent::Reset => {}
@@ -493,6 +496,7 @@ impl Stage for SurfaceStage {
             &self.pass_target,
             heights,
             &self.hot_area.smoothed,
+            &self.hot_area.sink_rate,
             &self.lines,
             &mut self.hot_area.settled_pin,
             &mut self.open,
@@ -511,8 +515,9 @@ impl Stage for SurfaceStage {
     }
 
     fn busy(&self) -> bool {
-        // A hot area is the user's, not a task to wait for.
-        !matches!(self.refresh.phase, Phase::Idle | Phase::Hot)
+        // A hot area is the user's, not a task to wait for; but a refresh it interrupted is
+        // still to finish (it resumes when the touch ends): a display waits for it.
+        !matches!(self.refresh.phase, Phase::Idle | Phase::Hot) || self.interrupted
     }
 }
 

@@ -5,6 +5,7 @@
 //! switches the column valves in parallel and ends with a check pass that redoes, column by
 //! column, any column a group left outside the tolerance.
 
+use super::hot_area::is_settled;
 use super::{dead_band_offset, RefreshSettings, Schedule};
 use crate::cell::feedforward::DutyLine;
 
@@ -210,7 +211,8 @@ impl Refresh {
     }
 
     /// One tick of the refresh's phases: wait for the adapters, or drive the group's lead pins
-    /// (P law, with dead-band compensation under our schedule) and judge whether it settled.
+    /// (P law, with dead-band compensation under our schedule) and judge whether it settled
+    /// (`smoothed` heights and their `sink_rate`, m/s, from the hot-area processor).
     /// Writes the row duties into `row_duty` (zero while switching). Returns `true` when the
     /// whole refresh is complete.
     #[allow(clippy::too_many_arguments)]
@@ -220,6 +222,7 @@ impl Refresh {
         target: &[f64],
         heights: &[f64],
         smoothed: &[f64],
+        sink_rate: &[f64],
         lines: &[DutyLine],
         settled_pin: &mut [bool],
         open: &mut [bool],
@@ -292,7 +295,10 @@ impl Refresh {
                     for k in a..b {
                         for r in 0..rows {
                             let i = r * cols + self.order[k];
-                            settled_pin[i] = (target[i] - smoothed[i]).abs() <= s.tolerance_m;
+                            // Only a pin at rest on its shape can later be taken as pushed:
+                            // one of the group still coasting when it seals (the lead pins
+                            // judge the group) would sink past the tolerance on its own.
+                            settled_pin[i] = is_settled(target[i], smoothed[i], sink_rate[i], s.tolerance_m);
                         }
                     }
                     row_duty.fill(0.0);
