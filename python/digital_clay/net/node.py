@@ -546,13 +546,7 @@ class NetNode:
                                             "not simulated")
             return
         now = time.monotonic()
-        wanted = {}
-        for t in touches:
-            if not (0 <= t.x < self.cols and 0 <= t.y < self.rows):
-                self.counters.count("rejected", f"touch at pin ({t.x}, {t.y}) is outside this {self.cols}×{self.rows} "
-                                                "device")
-                continue
-            wanted[(t.x, t.y)] = t
+        wanted = self._on_device(touches)
         local = set(service._finger.pins) if service._finger is not None else set()
         for pin, (who, _depth, _height) in list(self._remote.items()):
             if who == owner and pin not in wanted:
@@ -576,13 +570,8 @@ class NetNode:
                     self._log("remote_applied", pin, owner=owner, height_m=height)
             self._remote[pin] = (owner, t.depth_m, height)
 
-    # --- probing the remote environment (the event loop) -------------------------------------
-
-    def _probe(self, owner: str, touches: list[wire.Touch]) -> None:
-        """Render ``owner``'s touches by raising the pins by their depth into their
-        environment (the operator's push is the remote pin's reach)."""
-        now = time.monotonic()
-        stroke = self.service.device.params["pin"]["stroke_m"]
+    def _on_device(self, touches: list[wire.Touch]) -> dict:
+        """The touches on this device's pins, by pin; any other is counted as rejected."""
         wanted = {}
         for t in touches:
             if not (0 <= t.x < self.cols and 0 <= t.y < self.rows):
@@ -590,6 +579,16 @@ class NetNode:
                                                 "device")
                 continue
             wanted[(t.x, t.y)] = t
+        return wanted
+
+    # --- probing the remote environment (the event loop) -------------------------------------
+
+    def _probe(self, owner: str, touches: list[wire.Touch]) -> None:
+        """Render ``owner``'s touches by raising the pins by their depth into their
+        environment (the operator's push is the remote pin's reach)."""
+        now = time.monotonic()
+        stroke = self.service.device.params["pin"]["stroke_m"]
+        wanted = self._on_device(touches)
         for pin, (who, _depth, _height) in list(self._remote.items()):
             if who == owner and pin not in wanted:
                 del self._remote[pin]
