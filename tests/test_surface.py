@@ -196,3 +196,38 @@ def test_the_gradual_schedules_show_the_shape_with_smaller_steps_between_neighbo
     assert steps[schedule] < 0.5 * steps["grouped"], steps
     with pytest.raises(ValueError, match="approximate-gradual"):
         Device.simulated(rows=5, cols=5).display(target, schedule="levels")
+
+
+def test_a_refresh_a_touch_interrupts_stays_busy_and_finishes_after_it():
+    """A hand pressing a pin of a column already refreshed halts the refresh (thesis 7.3.2):
+    the device stays busy (a display waits) through the touch, and the refresh resumes and
+    finishes once the hand has gone; STOP ALL ends a halted refresh."""
+    for stop in (False, True):
+        dev = Device.simulated(rows=5, cols=5, seed=0)
+        dev.set_recording(False)
+        target = shapes.sphere_cap(5, 5)
+        dev._rt.display_queued(target.ravel().tolist(), "grouped")
+        was_open = False
+        for _ in range(200):
+            dev.run(0.01)
+            open_now = bool(dev.snapshot()["column_open"][0])
+            if was_open and not open_now:
+                break
+            was_open |= open_now
+        assert was_open and dev.snapshot()["busy"], "column 0 refreshed, the refresh goes on"
+        dev.set_environment((0, 2), "hand", force=0.6)
+        dev.run(0.5)
+        assert dev.counters()["hot_areas"] == 1
+        assert dev.snapshot()["busy"], "halted by the touch, the refresh is still to finish"
+        if stop:
+            dev.stop_all()
+            dev.run(0.05)
+            assert not dev.snapshot()["busy"], "STOP ALL ends it"
+            continue
+        dev.set_environment((0, 2), "free")
+        for _ in range(100):
+            dev.run(0.1)
+            if not dev.snapshot()["busy"]:
+                break
+        assert not dev.snapshot()["busy"], "resumed and finished"
+        assert np.abs(dev.truth().height_m - target).max() < 0.5e-3

@@ -173,7 +173,7 @@ def memory_bandwidth_gb_s(megabytes: int = 256) -> float:
 
 def scaling(sizes=SCALING_SIZES) -> dict:
     """The scaling curve: ns per pin-tick of the twin, the control stack and the whole tick
-    against the pin count, in the press, refresh and driven scenarios; the twin at full
+    against the pin count, in the scenarios of :data:`SCENARIOS` (:func:`scenario`); the twin at full
     fidelity beside it (what the shortcuts buy); the numpy baseline at each size; and the
     floors this machine puts under it (its copy bandwidth against the bytes a tick writes per
     pin)."""

@@ -399,8 +399,9 @@ class Device:
                 "max_error_m": float(np.max(np.abs(measured - target)))}
 
     def play_shapes(self, frames, fps: float, schedule: str = "grouped") -> dict:
-        """Show an animation: ``frames`` (m, shape ``(n, rows, cols)``; from a folder of images:
-        :func:`digital_clay.shapes.frames_from_images`) at ``fps`` frames per second, in virtual time, through the matrix drive at the rate it allows.
+        """Show an animation: ``frames`` (m, shape ``(n, rows, cols)`` or ``(n, rows·cols)``
+        row-major; from a folder of images: :func:`digital_clay.shapes.frames_from_images`) at
+        ``fps`` frames per second, in virtual time, through the matrix drive at the rate it allows.
 
         Each frame is due at ``k / fps`` s from now; its refresh starts when it is due and gets
         until the next frame is due (a refresh that has not finished by then is superseded by

@@ -97,7 +97,9 @@ def frames_from_images(folder: str | os.PathLike, rows: int, cols: int, low: flo
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"image folder {folder} does not exist")
-    paths = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    # Hidden files (a desktop's ._name.png metadata, say) are not frames.
+    paths = sorted(p for p in folder.iterdir()
+                   if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_SUFFIXES)
     if not paths:
         raise ValueError(f"{folder} holds no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
     return np.stack([from_image(p, rows, cols, low=low, high=high, invert=invert) for p in paths])
@@ -213,6 +215,8 @@ def from_image(path: str | os.PathLike, rows: int, cols: int, low: float = 0.0, 
     except UnidentifiedImageError:
         raise ValueError(f"{path} is not an image in a format that can be read here (PNG, JPEG, GIF, BMP, "
                          "TIFF, WebP, …)") from None
+    except OSError as e:
+        raise ValueError(f"{path} cannot be read as an image (truncated or damaged?): {e}") from None
     level = (1.0 - grey if invert else grey) * alpha
     # Box-average the level (not the grey), so that transparent pixels pull a pin down.
     level = np.asarray(Image.fromarray(level.astype(np.float32)).resize((cols, rows), Image.Resampling.BOX), dtype=float)

@@ -336,6 +336,7 @@ impl Twin {
 
     fn reset_index(&mut self, i: usize, height: f64) {
         self.owed[i] = 0;
+        self.own_step[i] = 0.25 * self.tick;
         let m = &self.models[i];
         let p1 = m.rest_pressure();
         self.truth.height_m[i] = height;

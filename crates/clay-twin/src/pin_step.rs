@@ -4,8 +4,8 @@
 //! row's event splitting nor the channel solve. Its chamber has the sealed or the open
 //! adapter's compliance.
 //!
-//! * [`rk4_no_flow`]: classical Runge–Kutta over a sub-step (such a pin that moves, or that
-//!   something touches);
+//! * [`rk4_no_flow`]: classical Runge–Kutta over a sub-step (such a pin that something
+//!   touches);
 //! * [`dopri_no_flow`]: Dormand–Prince 5(4) with its own step size, kept from tick to tick, for
 //!   such a pin that moves with nothing touching it (one that has just sealed while moving, or
 //!   that a push has left ringing): a few steps a tick where the fixed sub-steps take twenty;
@@ -133,8 +133,12 @@ const DP_E: [f64; 7] = [
 /// leaving there the one it proposes next. The local error is held to [`OWN_TOLERANCE_M`] in
 /// height, and to what moves the height as much in the pressure (its chamber's compliance over
 /// the bore) and the velocity (over a millisecond). The end stops and the cavitation floor are
-/// applied after every accepted step, as after an RK4 sub-step. At most `max_steps` steps (the
-/// last one takes what is left): a pin that would need more is not one this is for.
+/// applied after every accepted step, as after an RK4 sub-step.
+///
+/// Bounded work: at most `max_steps` attempts, accepted or rejected (a step whose error is not
+/// finite is rejected and shrunk); whatever of the span is left then is covered by `fallback`
+/// classical RK4 sub-steps, as a pin on the fixed sub-steps would be. The proposed step stays
+/// within `[span·10⁻⁶, span]` and starts again from a quarter of the span if it is not finite.
 pub(crate) fn dopri_no_flow(
     m: &PinModel,
     open: bool,
@@ -142,6 +146,7 @@ pub(crate) fn dopri_no_flow(
     span: f64,
     h: &mut f64,
     max_steps: u32,
+    fallback: u32,
 ) -> PinState {
     let c1 = if open { m.c1_open } else { m.c1_sealed };
     let inv_tolerance = [
@@ -160,13 +165,21 @@ pub(crate) fn dopri_no_flow(
         }
         x
     };
+    let (h_min, h_max) = (span * 1e-6, span);
+    if !h.is_finite() {
+        *h = 0.25 * span;
+    }
+    *h = h.clamp(h_min, h_max);
     let mut k = [[0.0; 3]; 7];
     let mut x0 = [s.p1, s.y, s.v];
     k[0] = f(&x0);
-    let (mut left, mut steps) = (span, 0);
+    let mut left = span;
     // Rounding leaves a span's end a few ulps away: no step for that.
-    while left > span * 1e-12 {
-        let last = steps + 1 >= max_steps || *h >= left;
+    for _ in 0..max_steps {
+        if left <= span * 1e-12 {
+            return s;
+        }
+        let last = *h >= left;
         let step = if last { left } else { *h };
         for j in 0..6 {
             let x = combine(&x0, step, &DP_A[j][..=j], &k);
@@ -182,30 +195,41 @@ pub(crate) fn dopri_no_flow(
             .sum::<f64>()
             / 3.0)
             .sqrt();
+        if !err.is_finite() || err > 1.0 {
+            let shrink = if err.is_finite() {
+                (0.9 * err.powf(-0.2)).max(0.2)
+            } else {
+                0.2
+            };
+            *h = (step * shrink).clamp(h_min, h_max);
+            continue;
+        }
         let grow = if err > 0.0 {
             (0.9 * err.powf(-0.2)).clamp(0.2, 5.0)
         } else {
             5.0
         };
-        if err <= 1.0 || steps + 1 >= max_steps {
-            let next = PinState {
-                p1: x1[0],
-                y: x1[1],
-                v: x1[2],
-            }
-            .settled(m);
-            x0 = [next.p1, next.y, next.v];
-            // A stop or the vapour floor changed the state: its derivative is not stage 7's.
-            k[0] = if x0 == x1 { k[6] } else { f(&x0) };
-            s = next;
-            left -= step;
-            steps += 1;
-            // A last step cut short by the span's end says nothing about the next one.
-            if !(last && err <= 1.0 && grow >= 1.0) {
-                *h = step * grow;
-            }
-        } else {
-            *h = step * grow;
+        let next = PinState {
+            p1: x1[0],
+            y: x1[1],
+            v: x1[2],
+        }
+        .settled(m);
+        x0 = [next.p1, next.y, next.v];
+        // A stop or the vapour floor changed the state: its derivative is not stage 7's.
+        k[0] = if x0 == x1 { k[6] } else { f(&x0) };
+        s = next;
+        left -= step;
+        // A last step cut short by the span's end says nothing against a longer next one.
+        if !(last && grow >= 1.0) {
+            *h = (step * grow).clamp(h_min, h_max);
+        }
+    }
+    if left > span * 1e-12 {
+        let n = fallback.max(1);
+        let sub = left / n as f64;
+        for _ in 0..n {
+            s = rk4_no_flow(m, open, s, 0.0, sub, |_, _, _| 0.0);
         }
     }
     s
@@ -339,7 +363,7 @@ mod tests {
             let mut exact = start;
             let (mut fixed, mut worst_fixed) = (start, 0.0_f64);
             for tick in 0..1000 {
-                s = dopri_no_flow(&m, open, s, 1e-3, &mut h, 64);
+                s = dopri_no_flow(&m, open, s, 1e-3, &mut h, 64, 20);
                 for k in 0..200 {
                     let t = tick as f64 * 1e-3 + k as f64 * 5e-6;
                     exact = rk4_no_flow(&m, open, exact, t, 5e-6, |_, _, _| 0.0);
@@ -360,6 +384,40 @@ mod tests {
             );
             assert!(h > 0.0 && h.is_finite());
         }
+    }
+
+    #[test]
+    fn dormand_prince_ends_every_tick_on_bad_states_and_steps() {
+        let file = DeviceFile::gt_5x5();
+        let m = PinModel::nominal(&file);
+        let rest = PinState {
+            p1: m.rest_pressure(),
+            y: 0.02,
+            v: 0.0,
+        };
+        // A NaN state is carried, not looped on; a NaN, zero or huge proposed step is mended.
+        let nan = PinState { v: f64::NAN, ..rest };
+        let mut h = 2.5e-4;
+        let out = dopri_no_flow(&m, false, nan, 1e-3, &mut h, 64, 20);
+        assert!(out.v.is_nan() || out.y.is_nan() || out.p1.is_nan());
+        assert!(h.is_finite() && h > 0.0 && h <= 1e-3, "{h}");
+        for bad in [f64::NAN, 0.0, -1.0, 1e9] {
+            let mut h = bad;
+            let moving = PinState { v: 0.1, ..rest };
+            let out = dopri_no_flow(&m, false, moving, 1e-3, &mut h, 64, 20);
+            assert!(
+                out.y.is_finite() && out.v.is_finite() && out.p1.is_finite(),
+                "{bad}: {out:?}"
+            );
+            assert!((1e-9..=1e-3).contains(&h), "{bad}: {h}");
+        }
+        // Two attempts are not enough for a pin sealed at 100 mm/s: the rest of the tick goes
+        // on RK4 sub-steps, as close as a full integration.
+        let moving = PinState { v: 0.1, ..rest };
+        let (mut h_short, mut h_full) = (1e-3, 2.5e-4);
+        let short = dopri_no_flow(&m, false, moving, 1e-3, &mut h_short, 2, 20);
+        let full = dopri_no_flow(&m, false, moving, 1e-3, &mut h_full, 64, 20);
+        assert!((short.y - full.y).abs() < 1e-8, "{short:?} vs {full:?}");
     }
 
     #[test]

@@ -11,9 +11,10 @@ use crate::row_channel::{Row, RowScratch, ValveDrive};
 use crate::valve::{PwmValve, EVENT_EPS};
 use clay_core::physics::PinModel;
 
-/// Most Dormand–Prince steps a pin on its own takes in a tick (a pin just sealed at full speed
-/// takes a handful; the fixed sub-steps cost as much as 13).
-const OWN_MAX_STEPS: u32 = 64;
+/// Most Dormand–Prince attempts a pin on its own makes in a tick (a pin just sealed at full
+/// speed takes a handful; the fixed sub-steps cost as much as 13): what is left of the tick
+/// then goes on the fixed sub-steps.
+const OWN_MAX_STEPS: u32 = 32;
 
 /// What every row of a sub-step shares.
 #[derive(Debug, Clone, Copy)]
@@ -215,8 +216,9 @@ impl<'a> Block<'a> {
     /// Advance every pin of the block that takes no flow this tick (sealed, or the only open
     /// pin of a row whose valve stays shut) over the tick on its own: a quiet one with nothing
     /// near it lazily, in one implicit step every [`QUIET_STRIDE`] ticks at its own phase (or
-    /// as soon as something reaches it), any other on the sub-steps, its environment advanced
-    /// after each as the rows' pins' are.
+    /// as soon as something reaches it), one that moves with nothing near it on Dormand–Prince
+    /// steps of its own size, and one that something touches on the sub-steps, its environment
+    /// advanced after each as the rows' pins' are.
     pub fn step_on_their_own(&mut self, k: &OwnTick) {
         let stride = QUIET_STRIDE as u64;
         let first = self.first_row * self.cols;
@@ -250,7 +252,7 @@ impl<'a> Block<'a> {
             }
             if clear {
                 // Nothing touches it (a stateless environment, not engaged): its own steps.
-                s = pin_step::dopri_no_flow(m, open, s, k.tick, &mut self.own_step[i], OWN_MAX_STEPS);
+                s = pin_step::dopri_no_flow(m, open, s, k.tick, &mut self.own_step[i], OWN_MAX_STEPS, k.substeps);
             } else {
                 for n in 0..k.substeps {
                     let ta = k.t0 + n as f64 * k.h;

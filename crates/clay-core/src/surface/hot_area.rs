@@ -1,7 +1,8 @@
 //! The hot-area processor (thesis 7.3.2): finds the pins a finger pushes on a displayed
 //! surface, opens their columns and serves them, and releases them when the touch is over.
 //!
-//! A pin that reached its target counts as touched when its smoothed height is more than the
+//! A pin that reached its target (and was not still sinking when its column sealed, see
+//! [`is_settled`]) counts as touched when its smoothed height is more than the
 //! tolerance below the target and, for 5 ticks in a row, either sinking faster than 10 mm/s (a
 //! quick press, seen at once) or pushed down by more than 0.25 N according to the force
 //! estimate (a press at any speed: a sealed pin sinks into its adapter's compliance, ≈2 mm per
@@ -26,10 +27,12 @@ const PUSHED_TICKS: u32 = 5;
 /// How long a hot area must be calm before it is released, s.
 const CALM_S: f64 = 0.3;
 
-/// Whether a pin whose smoothed height is `smoothed` (m), moving at `sink_rate` (m/s), is at
-/// rest on its `target` within `tolerance`: only such a pin can be judged touched.
+/// Whether a pin whose smoothed height is `smoothed` (m), changing at `sink_rate` (m/s), is on
+/// its `target` within `tolerance` and not sinking as a touch would sink it: only such a pin
+/// can be judged touched. (A pin still sinking when its column seals, driven down, would go on
+/// sinking past the tolerance on its own; one still rising cannot pass for a touch.)
 pub(super) fn is_settled(target: f64, smoothed: f64, sink_rate: f64, tolerance: f64) -> bool {
-    (target - smoothed).abs() <= tolerance && sink_rate.abs() < SINK_RATE
+    (target - smoothed).abs() <= tolerance && sink_rate > -SINK_RATE
 }
 
 /// The state of the hot-area processor, per pin.
@@ -323,7 +326,7 @@ mod tests {
             area.observe(&[h], 1e-3);
         }
         area.settled_pin[0] = is_settled(target[0], area.smoothed[0], area.sink_rate[0], tolerance);
-        assert!(!area.settled_pin[0], "still moving when sealed: not settled");
+        assert!(!area.settled_pin[0], "still sinking when sealed: not settled");
         for k in 0..300 {
             if k < 40 {
                 h -= coast / 20.0 * (1.0 - k as f64 / 40.0);

@@ -412,10 +412,14 @@ impl Stage for SurfaceStage {
                 self.open.fill(false);
             }
             // Direct control of valves or pins takes the surface off display.
+            // Any refresh or hot area in progress ends: the valves are the direct commands'.
             LoopEvent::DirectControl => {
                 self.displayed = false;
                 self.interrupted = false;
-                self.hot_area.hot.fill(false);
+                self.refresh.phase = Phase::Idle;
+                self.gradual = None;
+                self.open.fill(false);
+                self.hot_area.clear();
             }
             LoopEvent::Reset => {}
         }

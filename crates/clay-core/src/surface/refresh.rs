@@ -295,9 +295,9 @@ impl Refresh {
                     for k in a..b {
                         for r in 0..rows {
                             let i = r * cols + self.order[k];
-                            // Only a pin at rest on its shape can later be taken as pushed:
-                            // one of the group still coasting when it seals (the lead pins
-                            // judge the group) would sink past the tolerance on its own.
+                            // Only a pin on its shape and not sinking can later be taken as
+                            // pushed: one of the group still driven down when it seals (the
+                            // lead pins judge the group) would sink past the tolerance on its own.
                             settled_pin[i] = is_settled(target[i], smoothed[i], sink_rate[i], s.tolerance_m);
                         }
                     }

@@ -328,11 +328,14 @@ impl NonlinearKalman {
     /// resolved. A sealed pin, at rest but for a push, takes one sub-step; an open pin with its
     /// valve closed, which a hand may be moulding, two (the friction mode's decay per step is
     /// then within 1 % of the exact one, 10 % with one step: one step changed what shaping
-    /// keeps of a press); a pin taking flow, the five its orifice law needs.
+    /// keeps of a press); a pin taking flow, the five its orifice law needs. A prediction over
+    /// several periods takes as many times the sub-steps of a pin taking no flow.
     fn propagate(&self, s: &[f64; 4], a: f64, dir: f64, c1: f64) -> ([f64; 4], [[f64; 4]; 4]) {
+        // Per period predicted (a wall-clock loop may hand samples up to five periods apart).
+        let periods = (self.elapsed / self.dt).ceil().max(1.0) as u32;
         let substeps = match (a == 0.0, c1 == self.model.pin.c1_sealed) {
-            (true, true) => 1,
-            (true, false) => 2,
+            (true, true) => periods,
+            (true, false) => 2 * periods,
             _ => self.substeps,
         };
         let h = self.elapsed / substeps as f64;
