@@ -76,6 +76,8 @@ def test_reproduce_ch7_surface(tmp_path):
         assert r["bound_ratio"] > 1.0 and r["pins_against_direction"] >= 0, key
     assert [r["n"] for r in metrics["scaling"]] == [5, 10, 20, 30]
     assert all(r["ratio"] > 1.0 for r in metrics["scaling"])
+    assert [r["shape"] for r in metrics["shapes_at_scale"]] == ["random", "image"]
+    assert all(r["ratio"] > 1.0 and r["max_error_mm"] < 1.0 for r in metrics["shapes_at_scale"])
     assert {r["content"] for r in metrics["moving_shapes"]} == {"travelling wave", "pulsing cap", "turning saddle"}
     for shape, r in metrics["per_pin"]["refresh"].items():
         assert r["seconds"] < results[f"{shape}/grouped"]["seconds"] and r["max_error_true_mm"] <= 0.5, shape

@@ -70,6 +70,40 @@ def scaling(seed: int, sizes=SCALING_SIZES) -> list[dict]:
     return rows
 
 
+#: Size of the study of other shapes at scale.
+SHAPES_AT_SCALE_SIZE = 30
+
+
+def _test_image(folder, n: int):
+    """An image to display on an ``n``×``n`` array (a ring and a bar on a dark field), written
+    to ``folder / "scale_image.png"`` and read back as heights."""
+    from PIL import Image, ImageDraw
+
+    img = Image.new("L", (8 * n, 8 * n), 0)
+    draw = ImageDraw.Draw(img)
+    draw.ellipse((n, n, 6 * n, 6 * n), outline=255, width=n)
+    draw.rectangle((5 * n, 2 * n, 7 * n, 7 * n), fill=160)
+    path = folder / "scale_image.png"
+    img.save(path)
+    return shapes.from_image(path, n, n, low=0.005, high=0.040)
+
+
+def shapes_at_scale(seed: int, folder, n: int = SHAPES_AT_SCALE_SIZE) -> list[dict]:
+    """A random surface and an image from flat on an ``n``×``n`` array (grouped), against
+    their volume bounds, as :func:`scaling` does the sphere cap."""
+    rows = []
+    for name, target in (("random", shapes.random(n, n, seed=1)), ("image", _test_image(folder, n))):
+        dev = Device.simulated(rows=n, cols=n, seed=seed)
+        dev.set_recording(False)
+        bound = refresh_bound.volume_bound(np.zeros((n, n)), target, dev.params,
+                                           refresh_bound.best_row_flow(cols=n, seed=seed))
+        result = dev.display(target, timeout_s=max(60.0, 5.0 * bound["seconds"]))
+        rows.append({"shape": name, "n": n, "seconds": result["seconds"], "bound_s": bound["seconds"],
+                     "ratio": result["seconds"] / bound["seconds"], "limited_by": bound["limited_by"],
+                     "max_error_mm": result["max_error_m"] * 1e3})
+    return rows
+
+
 def hot_area_latency(seed: int, per_pin: bool = False, radius_pins: float = 1.0) -> dict:
     """A flat fingertip descends at 20 mm/s onto the centre of a displayed sphere cap, presses
     3 mm below the cap's top for 1 s and lifts: latency from first contact to the hot area,
@@ -232,6 +266,7 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, 
     unkept = false_contacts(seed, idle_s, device=_without_maintenance(folder))
     bar.update(1)
     scale = scaling(seed, SCALING_SIZES if quick else SCALING_SIZES + (LARGE_SIZE,))
+    other_shapes = shapes_at_scale(seed, folder)
     big = shapes.sphere_cap(100, 100)
     big_flow = refresh_bound.best_row_flow(cols=100, seed=seed)
     big_bound = refresh_bound.volume_bound(np.zeros((100, 100)), big, params, big_flow)
@@ -320,6 +355,12 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, 
                         for r in scale]), "",
         "(The last column is the whole loop, twin and control stack, in virtual time on this machine: the refresh's "
         "simulated seconds over the wall-clock seconds it took.)", "",
+        f"Other shapes from flat on {SHAPES_AT_SCALE_SIZE}×{SHAPES_AT_SCALE_SIZE} (grouped; the image is "
+        "`scale_image.png`, black 5 mm, white 40 mm). Columns of a random surface never agree, so the grouped schedule "
+        "refreshes them one by one:", "",
+        markdown_table(["shape", "grouped [s]", "bound [s]", "ratio", "bound set by", "largest error [mm]"],
+                       [[r["shape"], f"{r['seconds']:.2f}", f"{r['bound_s']:.2f}", f"{r['ratio']:.2f}×", r["limited_by"],
+                         f"{r['max_error_mm']:.2f}"] for r in other_shapes]), "",
         "![refresh time against N](refresh_scaling.png)", "",
         f"A 100×100 array of these pins{'' if any(r['n'] == 100 for r in scale) else ' (its refresh left out: --quick)'}: "
         f"the sphere cap from flat needs at least "
@@ -401,7 +442,7 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, 
                "hot_area": touch, "steady_state": idle, "steady_state_without_maintenance": unkept,
                "row_flow": {"up_m3_per_s": flow.up_m3_per_s, "down_m3_per_s": flow.down_m3_per_s,
                             "open_pins": flow.open_pins},
-               "scaling": scale, "moving_shapes": moving,
+               "scaling": scale, "shapes_at_scale": other_shapes, "moving_shapes": moving,
                "bound_100x100": {**big_bound, **big_valves},
                "per_pin": {"refresh": per_pin, "moving_shapes": per_pin_moving,
                            "touch": touch_per_pin, "touch_matrix_one_pin": touch_one}}
