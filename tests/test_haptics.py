@@ -119,3 +119,27 @@ def test_switching_mode_during_a_touch_ends_it_safely():
     heights = dev.shape()
     assert np.all(np.isfinite(heights))
     assert np.max(np.abs(heights - ch7.REST_M)) <= 0.75e-3
+
+
+def test_new_parameters_of_a_pressed_pins_material_keep_the_touch_and_take_effect():
+    """A hand holds 0.4 N on a 60 N/m admittance pin; the stiffness is raised to 80 N/m in
+    four steps during the press: the pin rises smoothly to the stiffer spring's depth (no
+    restart of the rendering: no jump), and a change of material ends the touch's rendering
+    as before."""
+    dev = displayed()
+    dev.set_material("elastic", stiffness=60.0)
+    dev.set_mode("admittance")
+    dev.set_environment((0, 0), "hand", force=0.4)
+    dev.run(2.0)
+    soft = ch7.REST_M - dev.truth().height_m[0, 0]
+    start = len(dev.recording())
+    for k in (65.0, 70.0, 75.0, 80.0):
+        dev.set_material("elastic", stiffness=k)
+        dev.run(0.25)
+    dev.run(2.0)
+    stiff = ch7.REST_M - dev.truth().height_m[0, 0]
+    y = dev.recording()["true_height_m"][start:].reshape(-1)
+    assert abs(soft * 60.0 / 0.4 - 1) < 0.2 and abs(stiff * 80.0 / 0.4 - 1) < 0.2, (soft, stiff)
+    # 1 ms ticks: the largest step of the true height over 10 ms, against the 1.7 mm it rises.
+    assert np.max(np.abs(y[10:] - y[:-10])) < 0.5e-3, "no jump where the stiffness changed"
+    assert np.max(y) < ch7.REST_M - 0.5 * stiff, "the touch was kept: the pin never sprang back to the shape"

@@ -124,7 +124,9 @@ pub struct Region {
 pub enum HapticCommand {
     /// Render touches with this mode from now on (a touch in progress ends).
     SetMode(ModeSpec),
-    /// The pins of `region` take `material`.
+    /// The pins of `region` take `material`. New parameters of the material a pin already
+    /// has keep a touch in progress (its virtual body goes on under them: the caller limits
+    /// what a stiffness step under a pressed pin adds, ½·Δk·x²); another material ends it.
     SetMaterial {
         /// Where.
         region: Region,
@@ -675,12 +677,17 @@ impl Stage for HapticStage {
                         len: self.cols,
                     });
                 }
+                let mut same_kind = true;
                 for r in region.row..region.row + region.rows {
                     for c in region.col..region.col + region.cols {
-                        self.material[r * self.cols + c] = material;
+                        let pin = &mut self.material[r * self.cols + c];
+                        same_kind &= std::mem::discriminant(pin) == std::mem::discriminant(&material);
+                        *pin = material;
                     }
                 }
-                self.end_episode();
+                if !same_kind {
+                    self.end_episode();
+                }
             }
         }
         Ok(())
