@@ -61,8 +61,9 @@ py-test: setup web $(STAMPS)/chromium
 
 test: rust-test py-test
 
+# numpy's OpenBLAS threads spin after each call and would take the second core from the loop's.
 bench: setup
-	$(PY) -m digital_clay.bench
+	OPENBLAS_NUM_THREADS=1 $(PY) -m digital_clay.bench
 
 clean:
 	rm -rf $(STAMPS) $(VENV) target out web/node_modules python/digital_clay/server/static
