@@ -126,6 +126,25 @@ pub fn orifice(dp: f64, laminar: f64) -> f64 {
     dp / (dp * dp + laminar * laminar).sqrt().sqrt()
 }
 
+/// Slope of [`orifice`] with respect to `dp`: `(dp²/2 + l²) / (dp² + l²)^1.25`, the power taken
+/// as `s·s^¼` (two square roots).
+#[inline]
+pub fn orifice_slope(dp: f64, laminar: f64) -> f64 {
+    let l2 = laminar * laminar;
+    let s = dp * dp + l2;
+    (0.5 * dp * dp + l2) / (s * s.sqrt().sqrt())
+}
+
+/// Flow through a valve passing `k` (m³/(s·√Pa)) fully open at `opening` (0–1) across `dp` Pa:
+/// `k·opening·orifice(dp)`, and no square root for a shut valve (most valves, most of the time).
+#[inline]
+pub fn valve_orifice_flow(k: f64, opening: f64, dp: f64, laminar: f64) -> f64 {
+    if opening == 0.0 {
+        return 0.0;
+    }
+    k * opening * orifice(dp, laminar)
+}
+
 impl PinModel {
     /// The nominal pin of a device file: no spread, no override (what a model-based estimator
     /// assumes of every pin).
@@ -273,11 +292,7 @@ impl PinModel {
     pub fn valve_flow_slope(&self, supply: f64, p: f64, lift: f64, direction: f64) -> f64 {
         let area = self.open_fraction(lift);
         let dp = if direction >= 0.0 { supply - p } else { p - self.sink };
-        let l2 = self.laminar * self.laminar;
-        // (dp² + l²)^1.25 as s·s^¼: two square roots instead of a power.
-        let pow_1_25 = |s: f64| s * s.sqrt().sqrt();
-        let slope = (0.5 * dp * dp + l2) / pow_1_25(dp * dp + l2);
-        -(if direction >= 0.0 { self.k_supply } else { self.k_sink }) * area * slope
+        -(if direction >= 0.0 { self.k_supply } else { self.k_sink }) * area * orifice_slope(dp, self.laminar)
     }
 
     /// `1/c1` for a bottom-chamber compliance `c1` (the open or the sealed one, precomputed;
@@ -441,20 +456,13 @@ impl SupplyLineModel {
     /// Flow through the inlet pair at open fraction `a` from the regulator at `pump` into the
     /// line at `p`, m³/s (eq. 6.1).
     pub fn inlet_flow(&self, pump: f64, p: f64, a: f64) -> f64 {
-        // A shut valve (most of the time) takes no square root.
-        if a == 0.0 {
-            return 0.0;
-        }
-        self.k_flow * a * orifice(pump - p, self.laminar)
+        valve_orifice_flow(self.k_flow, a, pump - p, self.laminar)
     }
 
     /// Flow through the outlet pair at open fraction `a` from the line at `p` to the vent,
     /// m³/s (eq. 6.2).
     pub fn outlet_flow(&self, p: f64, a: f64) -> f64 {
-        if a == 0.0 {
-            return 0.0;
-        }
-        self.k_flow * a * orifice(p - self.vent, self.laminar)
+        valve_orifice_flow(self.k_flow, a, p - self.vent, self.laminar)
     }
 }
 

@@ -31,7 +31,7 @@
 
 use crate::valve::{PwmValve, EVENT_EPS};
 use clay_core::params::DeviceFile;
-use clay_core::physics::{orifice, SupplyLineModel, VentPipe};
+use clay_core::physics::{valve_orifice_flow, SupplyLineModel, VentPipe};
 use clay_core::Commands;
 
 /// The supply line's state.
@@ -154,20 +154,13 @@ impl Supply {
         let pump = self.pump_pressure();
         let q_in = m.inlet_flow(pump, p, m.open_fraction(inlet_lift));
         let q_out = m.outlet_flow(p, m.open_fraction(outlet_lift));
-        let q_source = if source == 0.0 {
-            0.0
-        } else {
-            m.k_source * source * orifice(pump - p, m.laminar)
-        };
+        let q_source = valve_orifice_flow(m.k_source, source, pump - p, m.laminar);
         q_in + q_source - q_out - vented - rows
     }
 
     /// Flow through the vent valve at lift `vent` with `p` Pa on its line side, m³/s.
     fn vent_flow(&self, p: f64, vent: f64) -> f64 {
-        if vent == 0.0 {
-            return 0.0;
-        }
-        self.model.k_source * vent * orifice(p - self.model.vent, self.model.laminar)
+        valve_orifice_flow(self.model.k_source, vent, p - self.model.vent, self.model.laminar)
     }
 
     /// Take a tick's commands at its start `t0` (flow valves' duties, source and vent valves).
@@ -324,6 +317,7 @@ impl Supply {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use clay_core::physics::orifice;
 
     const PSI: f64 = 6894.757293168361;
 

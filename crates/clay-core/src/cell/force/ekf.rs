@@ -3,7 +3,7 @@
 use super::ForceObserver;
 use crate::cell::feedforward::DutyLine;
 use crate::params::DeviceFile;
-use crate::physics::{fast_tanh, orifice, PinModel};
+use crate::physics::{fast_tanh, orifice, orifice_slope, PinModel};
 
 /// The filter's Coulomb friction is smoothed over 5 mm/s (the twin's is sharper): the
 /// reciprocal of that speed, s/m.
@@ -88,18 +88,12 @@ impl EkfModel {
         let m = &self.pin;
         let [y, v, p1, _] = *s;
         let resting = (y <= 0.0 && v <= 0.0) || (y >= m.stroke && v >= 0.0);
-        let l2 = m.laminar * m.laminar;
-        // (dp² + l²)^1.25 as s·s^¼: two square roots instead of a power.
-        let slope = |dp: f64| {
-            let s = dp * dp + l2;
-            (0.5 * dp * dp + l2) / (s * s.sqrt().sqrt())
-        };
         let dq_dp1 = if a == 0.0 {
             0.0
         } else if dir >= 0.0 {
-            -m.k_supply * a * slope(self.supply - p1)
+            -m.k_supply * a * orifice_slope(self.supply - p1, m.laminar)
         } else {
-            -m.k_sink * a * slope(p1 - m.sink)
+            -m.k_sink * a * orifice_slope(p1 - m.sink, m.laminar)
         };
         // Multiplied by the reciprocals: this runs twice a sub-step for every pin awake.
         let (inv_c1, inv_mass) = (m.inv_c1(c1), m.inv_mass);
