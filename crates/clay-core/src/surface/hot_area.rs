@@ -107,14 +107,20 @@ impl HotArea {
         }
     }
 
+    /// Count pin `i` settled once it rests on its `target` (see [`is_settled`]): a pin sealed
+    /// while still coasting is judged from then on.
+    fn settle_if_rested(&mut self, i: usize, target: f64, tolerance: f64) {
+        if !self.settled_pin[i] {
+            self.settled_pin[i] = is_settled(target, self.smoothed[i], self.sink_rate[i], tolerance);
+        }
+    }
+
     /// Watch a displayed, idle surface for touches, with the force estimates (N, pushing down)
     /// and their validity. Returns whether a hot area is (still) active.
     pub fn watch(&mut self, target: &[f64], tolerance: f64, force: &[f64], force_valid: &[bool]) -> bool {
         let mut any = false;
         for i in 0..target.len() {
-            if !self.settled_pin[i] {
-                self.settled_pin[i] = is_settled(target[i], self.smoothed[i], self.sink_rate[i], tolerance);
-            }
+            self.settle_if_rested(i, target[i], tolerance);
             let below = target[i] - self.smoothed[i];
             let sinking = self.sink_rate[i] < -SINK_RATE;
             let pressing = force_valid[i] && force[i] > PUSH_ON_N;
@@ -138,10 +144,7 @@ impl HotArea {
         for &c in done {
             for r in 0..rows {
                 let i = r * cols + c;
-                if !self.settled_pin[i] {
-                    // A pin sealed while still coasting is judged once it has come to rest.
-                    self.settled_pin[i] = is_settled(target[i], self.smoothed[i], self.sink_rate[i], tolerance);
-                }
+                self.settle_if_rested(i, target[i], tolerance);
                 let below = target[i] - self.smoothed[i];
                 let sinking = self.sink_rate[i] < -SINK_RATE;
                 if self.settled_pin[i] && below > tolerance && sinking {

@@ -404,19 +404,13 @@ impl Stage for SurfaceStage {
 
     fn on_event(&mut self, event: LoopEvent) {
         match event {
-            LoopEvent::StopAll => {
+            // STOP ALL, or direct control of valves or pins: the surface is off display, and any
+            // refresh or hot area in progress ends (the valves are the safe state's, or the
+            // direct commands').
+            LoopEvent::StopAll | LoopEvent::DirectControl => {
                 self.refresh.phase = Phase::Idle;
                 self.interrupted = false;
                 self.displayed = false;
-                self.hot_area.hot.fill(false);
-                self.open.fill(false);
-            }
-            // Direct control of valves or pins takes the surface off display.
-            // Any refresh or hot area in progress ends: the valves are the direct commands'.
-            LoopEvent::DirectControl => {
-                self.displayed = false;
-                self.interrupted = false;
-                self.refresh.phase = Phase::Idle;
                 self.gradual = None;
                 self.open.fill(false);
                 self.hot_area.clear();
