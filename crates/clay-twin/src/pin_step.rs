@@ -303,6 +303,22 @@ mod tests {
     use super::*;
     use clay_core::params::DeviceFile;
 
+    /// The 5×5 device file's nominal pin.
+    fn nominal() -> PinModel {
+        PinModel::nominal(&DeviceFile::gt_5x5())
+    }
+
+    /// The nominal pin, and a state of it at rest at height `y` m on the pressure that holds it.
+    fn nominal_at_rest(y: f64) -> (PinModel, PinState) {
+        let m = nominal();
+        let rest = PinState {
+            p1: m.rest_pressure(),
+            y,
+            v: 0.0,
+        };
+        (m, rest)
+    }
+
     /// The sealed pin's equations stepped with RK4 at 5 µs: the reference for the quiet step.
     fn reference(m: &PinModel, mut s: PinState, seconds: f64) -> PinState {
         let h = 5e-6;
@@ -314,8 +330,7 @@ mod tests {
 
     #[test]
     fn the_quiet_step_follows_a_creeping_pin_within_a_nanometre_per_second() {
-        let file = DeviceFile::gt_5x5();
-        let m = PinModel::nominal(&file);
+        let m = nominal();
         // Mid-stroke, at rest, the chamber a little off the pressure that holds it: the pin
         // settles on its friction and then creeps with the leak.
         for offset in [0.0, 500.0, -500.0] {
@@ -343,8 +358,7 @@ mod tests {
 
     #[test]
     fn dormand_prince_follows_a_pin_sealed_while_moving_within_ten_nanometres() {
-        let file = DeviceFile::gt_5x5();
-        let m = PinModel::nominal(&file);
+        let m = nominal();
         // Sealed at 100 mm/s up and down, open at 50 mm/s, and at rest off balance: a second
         // in ticks of 1 ms, against RK4 at 5 µs.
         let rest = m.rest_pressure();
@@ -388,13 +402,7 @@ mod tests {
 
     #[test]
     fn dormand_prince_ends_every_tick_on_bad_states_and_steps() {
-        let file = DeviceFile::gt_5x5();
-        let m = PinModel::nominal(&file);
-        let rest = PinState {
-            p1: m.rest_pressure(),
-            y: 0.02,
-            v: 0.0,
-        };
+        let (m, rest) = nominal_at_rest(0.02);
         // A NaN state is carried, not looped on; a NaN, zero or huge proposed step is mended.
         let nan = PinState { v: f64::NAN, ..rest };
         let mut h = 2.5e-4;
@@ -422,13 +430,7 @@ mod tests {
 
     #[test]
     fn a_pin_on_its_bottom_stop_stays_there_and_its_chamber_leaks() {
-        let file = DeviceFile::gt_5x5();
-        let m = PinModel::nominal(&file);
-        let start = PinState {
-            p1: m.rest_pressure(),
-            y: 0.0,
-            v: 0.0,
-        };
+        let (m, start) = nominal_at_rest(0.0);
         let mut s = start;
         for _ in 0..10_000 {
             s = quiet_step(&m, false, s, 1e-3);
@@ -444,13 +446,7 @@ mod tests {
 
     #[test]
     fn a_moving_or_pushed_pin_is_not_quiet() {
-        let file = DeviceFile::gt_5x5();
-        let m = PinModel::nominal(&file);
-        let rest = PinState {
-            p1: m.rest_pressure(),
-            y: 0.02,
-            v: 0.0,
-        };
+        let (m, rest) = nominal_at_rest(0.02);
         assert!(is_quiet(&m, false, rest, 1e-4, 1e-3));
         assert!(!is_quiet(&m, false, PinState { v: 2e-4, ..rest }, 1e-4, 1e-3));
         assert!(!is_quiet(
