@@ -50,24 +50,27 @@ def smoothness(rec, start, target, cols: int) -> dict:
             "pins_against_direction": int(wrong.sum())}
 
 
+def _refresh_from_flat(n: int, target: np.ndarray, seed: int) -> dict:
+    """``target`` from flat on an ``n``×``n`` array of the device's pins (grouped), against its
+    volume bound: the refresh's time, the bound and their ratio, what sets the bound, the
+    largest measured error at the end (mm) and the wall-clock time it took (s)."""
+    # The same pins on every grid (the 100×100's device file is the 5×5's regenerated).
+    dev = Device.simulated(rows=n, cols=n, seed=seed, device="gt-100x100" if n == 100 else "gt-5x5")
+    dev.set_recording(False)
+    bound = refresh_bound.volume_bound(np.zeros((n, n)), target, dev.params,
+                                       refresh_bound.best_row_flow(cols=n, seed=seed))
+    t0 = time.perf_counter()
+    result = dev.display(target, timeout_s=max(60.0, 5.0 * bound["seconds"]))
+    wall = time.perf_counter() - t0
+    return {"n": n, "seconds": result["seconds"], "bound_s": bound["seconds"],
+            "ratio": result["seconds"] / bound["seconds"], "limited_by": bound["limited_by"],
+            "max_error_mm": result["max_error_m"] * 1e3, "wall_s": wall}
+
+
 def scaling(seed: int, sizes=SCALING_SIZES) -> list[dict]:
     """The sphere cap from flat on N×N arrays of the device's pins with the grouped schedule,
-    against the volume bound of each size."""
-    rows = []
-    for n in sizes:
-        # The same pins on every grid (the 100×100's device file is the 5×5's regenerated).
-        dev = Device.simulated(rows=n, cols=n, seed=seed, device="gt-100x100" if n == 100 else "gt-5x5")
-        dev.set_recording(False)
-        target = shapes.sphere_cap(n, n)
-        bound = refresh_bound.volume_bound(np.zeros((n, n)), target, dev.params,
-                                           refresh_bound.best_row_flow(cols=n, seed=seed))
-        t0 = time.perf_counter()
-        result = dev.display(target, timeout_s=max(60.0, 5.0 * bound["seconds"]))
-        wall = time.perf_counter() - t0
-        rows.append({"n": n, "seconds": result["seconds"], "bound_s": bound["seconds"],
-                     "ratio": result["seconds"] / bound["seconds"], "limited_by": bound["limited_by"],
-                     "max_error_mm": result["max_error_m"] * 1e3, "wall_s": wall})
-    return rows
+    against the volume bound of each size (:func:`_refresh_from_flat`)."""
+    return [_refresh_from_flat(n, shapes.sphere_cap(n, n), seed) for n in sizes]
 
 
 #: Size of the study of other shapes at scale.
@@ -91,17 +94,8 @@ def _test_image(folder, n: int):
 def shapes_at_scale(seed: int, folder, n: int = SHAPES_AT_SCALE_SIZE) -> list[dict]:
     """A random surface and an image from flat on an ``n``×``n`` array (grouped), against
     their volume bounds, as :func:`scaling` does the sphere cap."""
-    rows = []
-    for name, target in (("random", shapes.random(n, n, seed=1)), ("image", _test_image(folder, n))):
-        dev = Device.simulated(rows=n, cols=n, seed=seed)
-        dev.set_recording(False)
-        bound = refresh_bound.volume_bound(np.zeros((n, n)), target, dev.params,
-                                           refresh_bound.best_row_flow(cols=n, seed=seed))
-        result = dev.display(target, timeout_s=max(60.0, 5.0 * bound["seconds"]))
-        rows.append({"shape": name, "n": n, "seconds": result["seconds"], "bound_s": bound["seconds"],
-                     "ratio": result["seconds"] / bound["seconds"], "limited_by": bound["limited_by"],
-                     "max_error_mm": result["max_error_m"] * 1e3})
-    return rows
+    return [{"shape": name, **_refresh_from_flat(n, target, seed)}
+            for name, target in (("random", shapes.random(n, n, seed=1)), ("image", _test_image(folder, n)))]
 
 
 def hot_area_latency(seed: int, per_pin: bool = False, radius_pins: float = 1.0) -> dict:
