@@ -1,5 +1,5 @@
 """The browser UI at 100×100 pins (``dclay serve --device gt-100x100``), in Debian's headless
-Chromium with software WebGL: 10,000 pins in one instanced mesh, the render frame rate counted
+Chromium with software WebGL: 10,000 pins in one merged mesh, the render frame rate counted
 with requestAnimationFrame in the page, the binary telemetry's frames per second and bytes per
 frame as the page receives them (and the same at 5×5), what each costs the page (decoding,
 showing, rendering), a shape displayed and a pin pressed from the page, and the top view without
@@ -10,7 +10,6 @@ out/test-artifacts/.
 from __future__ import annotations
 
 import json
-import os
 
 import numpy as np
 import pytest
@@ -28,14 +27,15 @@ MEASURE_S = 5.0
 #: takes most of one; see the printed numbers and docs/performance.md): animation frames per
 #: second of the page as it runs (a frame is rendered when a telemetry frame changed
 #: something, which at 100×100 is every frame: sensor noise), and renders per second when
-#: every frame is drawn anew, at 100×100 and at 5×5 (the 5×5 measured while the 100×100 server
-#: still runs). The goal is 30 frames per second; a GPU reaches it.
-PAGE_FPS_FLOOR = 1.0
-RENDER_FPS_FLOOR_100 = 1.0
+#: every frame is drawn anew, at 100×100 (measured 14–18) and at 5×5 (the 5×5 measured while
+#: the 100×100 server still runs). The goal is 30 frames per second, which a GPU reaches; the
+#: floors are about half what is measured here, so that a loaded machine does not fail them.
+PAGE_FPS_FLOOR = 7.0
+RENDER_FPS_FLOOR_100 = 7.0
 RENDER_FPS_FLOOR_5 = 1.0
-#: Telemetry frames per second the page must take in of the 30 it subscribes to: at 100×100 the
-#: page's rendering starves its own message handling on this machine; at 5×5 it does not.
-TELEMETRY_FPS_FLOOR_100 = 2.0
+#: Telemetry frames per second the page must take in of the 30 it subscribes to (measured
+#: 20–31 at 100×100, where the page's rendering shares its thread with its message handling).
+TELEMETRY_FPS_FLOOR_100 = 10.0
 TELEMETRY_FPS_FLOOR = 20.0
 #: Device time the loop must run for a test to ask the pins to have moved, s.
 MOVE_DEVICE_S = 2.0
@@ -103,7 +103,7 @@ def page(server, browser):  # noqa: F811
     page.close()
 
 
-def test_10000_pins_are_drawn_in_one_instanced_mesh(page):
+def test_10000_pins_are_drawn_in_one_mesh(page):
     assert page.evaluate("window.digitalClay.pinCount()") == PINS
     assert page.locator("#device-name").inner_text().startswith("gt-100x100 · 100×100")
     page.wait_for_timeout(500)
@@ -132,7 +132,7 @@ def test_the_rates_at_5x5_for_comparison(browser):  # noqa: F811
         finally:
             page.close()
     assert protocol.telemetry_bytes(5, 5) <= rates["bytes_per_frame"] < 4_000
-    assert rates["telemetry_fps"] >= TELEMETRY_FPS_FLOOR and rates["raf_fps"] >= PAGE_FPS_FLOOR, rates
+    assert rates["telemetry_fps"] >= TELEMETRY_FPS_FLOOR and rates["raf_fps"] >= RENDER_FPS_FLOOR_5, rates
     assert worst["renders_per_s"] >= RENDER_FPS_FLOOR_5, worst
 
 
@@ -154,15 +154,6 @@ def wait_moved(page, condition: str, since_s: float, what: str, wall_s: float = 
         raise
 
 
-#: Picking, pressing and hovering at 100×100 need the page to take input while it renders 10,000
-#: pins with software GL and the device's loop holds real time: on two cores it does not
-#: (measured: the page takes tens of seconds to see a click). They run where there are more.
-NEEDS_CORES = pytest.mark.skipif((os.cpu_count() or 1) < 4, reason="the 100x100 page takes input too slowly "
-                                 "on fewer than 4 cores (software GL and the real-time loop share them); the same "
-                                 "interactions are tested at 5x5 in test_browser.py")
-
-
-@NEEDS_CORES
 def test_a_pin_is_picked_and_pressed_at_100x100(page):
     centre = COLS // 2 + COLS * (ROWS // 2)
     page.mouse.click(**page.evaluate(f"window.digitalClay.pinScreenPosition({centre})"))
@@ -176,21 +167,22 @@ def test_a_pin_is_picked_and_pressed_at_100x100(page):
     wait_moved(page, f"window.digitalClay.latest().heights_mm[{centre}] > 15", since, "the pins did not rise yet",
                wall_s=120.0)
     top = page.evaluate(f"window.digitalClay.latest().heights_mm[{centre}]")
-    # The press goes through the API the page's drag uses (the drag itself is tested on the
-    # 5×5 in test_browser.py: here the page shares two cores with software GL and the loop and
-    # takes its input too slowly for a test to wait on); what is checked is that the array
-    # takes it and the page shows it.
+    # Pressed by dragging down on the pin in the page, as on the 5×5.
     since = device_time(page)
-    api(page, "POST", "/api/finger", {"x": COLS // 2, "y": ROWS // 2, "depth_mm": 5.0})
+    spot = page.evaluate(f"window.digitalClay.pinScreenPosition({centre})")
+    page.mouse.move(spot["x"], spot["y"])
+    page.mouse.down()
+    page.mouse.move(spot["x"], spot["y"] + 100, steps=6)  # 100 px ≈ 5 mm of fingertip travel
     page.wait_for_function("window.digitalClay.latest().finger !== null", timeout=30_000)
     assert page.evaluate("window.digitalClay.latest().finger.pins") == [[COLS // 2, ROWS // 2]]
     # The fingertip pushes the pin down as the loop runs.
     wait_moved(page, f"window.digitalClay.latest().heights_mm[{centre}] < {top - 1.0} || "
                      "document.getElementById('readout').dataset.contact === 'true'", since, "the pin did not sink yet")
     page.screenshot(path=str(ARTIFACTS / "ui-100x100-press.png"))
-    # Lifted, the fingertip rises back over the pin's return; the page shows the finger until
+    # Let go, the fingertip rises back over the pin's return; the page shows the finger until
     # the pin is free (checked on the 5×5, where the return takes a fraction of a second).
-    assert api(page, "DELETE", "/api/finger")["ok"]
+    page.mouse.up()
+    page.wait_for_function("window.digitalClay.latest().finger === null", timeout=60_000)
 
 
 def test_a_shape_displayed_at_100x100_is_drawn_and_the_pins_follow_it(page):
@@ -205,14 +197,14 @@ def test_a_shape_displayed_at_100x100_is_drawn_and_the_pins_follow_it(page):
     assert np.allclose(ghost, target, atol=2e-3)  # the target surface is drawn, to the telemetry's 2 µm
     page.screenshot(path=str(ARTIFACTS / "ui-100x100-sphere-cap.png"))
     # The refresh runs on the device's loop: the drawn pins rise towards the shape.
-    wait_moved(page, f"window.digitalClay.renderedHeightsMm().filter((h) => h > 3).length > {PINS // 20}",
-               device_time(page), "the pins did not rise yet")
+    page.evaluate("(before) => { window.heightsBefore = before; }", before.tolist())
+    wait_moved(page, "window.digitalClay.renderedHeightsMm().filter((h, i) => h - window.heightsBefore[i] > 3).length"
+                     f" > {PINS // 20}", device_time(page), "the pins did not rise yet")
     moved = rendered(page) - before
     assert np.sum(moved > 3.0) > PINS // 20, np.sum(moved > 3.0)
     page.screenshot(path=str(ARTIFACTS / "ui-100x100-sphere-cap.png"))
 
 
-@NEEDS_CORES
 def test_the_top_view_draws_10000_pins_on_one_canvas_and_names_the_pin_pointed_at(page):
     page.click("#toggle-view")
     assert page.locator("#topgrid .cell").count() == 0 and page.locator("#topcanvas").is_visible()

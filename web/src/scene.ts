@@ -1,13 +1,14 @@
-// The pins in 3D: one instanced mesh for the pins, one for the ghost of the target surface.
+// The pins in 3D: one mesh for the pins, one for the ghost of the target surface. Small arrays
+// draw each pin as an instance of a cylinder; large ones (10,000 pins) as one merged surface of
+// pin tops, which software WebGL draws several times faster (see `SurfacePins`).
 // Scene units are millimetres; pin (x, y) stands at X = x·pitch, Z = −y·pitch (row 0 nearest
 // the viewer), heights go up +Y.
 //
-// Sized for 100×100 pins: a frame writes only the instance values that changed (a pin's height
-// is one number of its matrix, its colour three) straight into the instance buffers, uploads
-// only the range that changed, allocates nothing, and draws the pins in one call; large arrays
-// draw square columns (10 triangles a pin); a frame is rendered only when something changed;
-// a pin is picked by intersecting the pointer's ray with the pins' cells directly, not through
-// the meshes' triangles.
+// Sized for 100×100 pins: a frame writes only the values that changed (a pin's height, its
+// colour) straight into the vertex or instance buffers, uploads only the range that changed,
+// allocates nothing, and draws the pins in one call; a frame is rendered only when something
+// changed; a pin is picked by intersecting the pointer's ray with the pins' cells directly, not
+// through the meshes' triangles.
 
 import * as THREE from "three";
 import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
@@ -67,26 +68,403 @@ export interface PinEvents {
   end(): void;
 }
 
-/** Arrays above this many pins draw a pin as a square column and its target as a square (a few
- * pixels wide either way): 10 and 2 triangles instead of a cylinder's 96 and a disc's. */
+/** Arrays above this many pins are drawn as one merged surface of pin tops (see
+ * `SurfacePins`) instead of instanced cylinders. */
 const LARGE_ARRAY_PINS = 2500;
 
-/** A pin's body, base at y = 0 and 1 mm tall (a y-scale is the pin's height), `width` mm across:
- * a cylinder, or on large arrays a square column without the bottom face no one sees. */
-function pinGeometry(width: number, pins: number): THREE.BufferGeometry {
-  if (pins <= LARGE_ARRAY_PINS) return new THREE.CylinderGeometry(width / 2, width / 2, 1, pins > 400 ? 12 : 24).translate(0, 0.5, 0);
-  const box = new THREE.BoxGeometry(width, 1, width).translate(0, 0.5, 0);
-  const index = Array.from(box.index!.array);
-  box.setIndex([...index.slice(0, 18), ...index.slice(24)]); // faces +x, −x, +y, (−y dropped), +z, −z
-  box.clearGroups();
-  return box;
+/** How the pins and the target's ghost are drawn: what `PinScene` writes into per pin, and reads
+ * back for tests. Heights are drawn heights, mm, stub included. */
+interface PinBodies {
+  /** The meshes to add to the scene. */
+  readonly objects: THREE.Mesh[];
+  /** Set pin `i`'s drawn height; whether it changed. */
+  setHeight(i: number, mm: number): boolean;
+  /** Set pin `i`'s colour; whether it changed. */
+  setColour(i: number, c: THREE.Color): boolean;
+  /** Set pin `i`'s target mark at `mm`, or none (null); whether it changed. */
+  setTarget(i: number, mm: number | null): boolean;
+  /** Whether any pin has a target mark. */
+  anyTarget(): boolean;
+  /** Show or hide the ghost. */
+  showGhost(shown: boolean): void;
+  /** Queue what changed since the last call for upload; whether anything did. */
+  flush(): boolean;
+  /** Drawn height of pin `i`, mm, stub included. */
+  height(i: number): number;
+  /** Drawn target of pin `i`, mm, stub included, or null. */
+  target(i: number): number | null;
+  /** Drawn colour of pin `i`. */
+  colour(i: number, out: THREE.Color): THREE.Color;
 }
 
-/** The target's mark, `width` mm across, its top 0.3 mm over the target: a disc, or on large
- * arrays a square. */
-function ghostGeometry(width: number, pins: number): THREE.BufferGeometry {
-  if (pins <= LARGE_ARRAY_PINS) return new THREE.CylinderGeometry(width / 2, width / 2, 0.6, pins > 400 ? 12 : 24);
-  return new THREE.PlaneGeometry(width, width).rotateX(-Math.PI / 2).translate(0, 0.3, 0);
+/** Pins as instances of one cylinder, and the target as instances of one disc: the look of a
+ * small array, one draw call each (a pin's height is one number of its matrix, its colour three). */
+class InstancedPins implements PinBodies {
+  readonly objects: THREE.Mesh[];
+  private pins: THREE.InstancedMesh;
+  private ghost: THREE.InstancedMesh;
+  private pinMatrices: Float32Array;
+  private ghostMatrices: Float32Array;
+  private pinColours: Float32Array;
+  private pinsDirty = new DirtyRange();
+  private ghostDirty = new DirtyRange();
+  private coloursDirty = new DirtyRange();
+
+  constructor(baseX: Float32Array, baseZ: Float32Array, pitch: number) {
+    const n = baseX.length;
+    const segments = n > 400 ? 12 : 24;
+    const body = new THREE.CylinderGeometry(pitch * 0.36, pitch * 0.36, 1, segments).translate(0, 0.5, 0);
+    this.pins = new THREE.InstancedMesh(body, new THREE.MeshStandardMaterial({ roughness: 0.45, metalness: 0.1 }), n);
+    this.pins.instanceMatrix.setUsage(THREE.DynamicDrawUsage);
+    const disc = new THREE.CylinderGeometry(pitch * 0.44, pitch * 0.44, 0.6, segments);
+    this.ghost = new THREE.InstancedMesh(disc, ghostMaterial(false), n);
+    this.ghost.instanceMatrix.setUsage(THREE.DynamicDrawUsage);
+    this.ghost.visible = false; // until a pin has a target
+    const matrix = new THREE.Matrix4();
+    for (let i = 0; i < n; i++) {
+      this.pins.setMatrixAt(i, matrix.makeScale(1, STUB_MM, 1).setPosition(baseX[i], 0, baseZ[i]));
+      this.ghost.setMatrixAt(i, matrix.makeScale(0, 0, 0).setPosition(baseX[i], STUB_MM, baseZ[i])); // no target: nothing drawn
+      this.pins.setColorAt(i, idleColour);
+    }
+    this.pinMatrices = this.pins.instanceMatrix.array as Float32Array;
+    this.ghostMatrices = this.ghost.instanceMatrix.array as Float32Array;
+    this.pinColours = this.pins.instanceColor!.array as Float32Array;
+    this.pins.instanceColor!.setUsage(THREE.DynamicDrawUsage);
+    this.objects = [this.pins, this.ghost];
+  }
+
+  setHeight(i: number, mm: number): boolean {
+    if (this.pinMatrices[16 * i + 5] === Math.fround(mm)) return false;
+    this.pinMatrices[16 * i + 5] = mm; // the y scale
+    this.pinsDirty.mark(i);
+    return true;
+  }
+
+  setColour(i: number, c: THREE.Color): boolean {
+    if (!writeColour(this.pinColours, 3 * i, 1, c)) return false;
+    this.coloursDirty.mark(i);
+    return true;
+  }
+
+  setTarget(i: number, mm: number | null): boolean {
+    const g = this.ghostMatrices, k = 16 * i;
+    const shown = mm === null ? 0 : 1; // no target on this pin: a disc of no size
+    const y = mm === null ? STUB_MM : mm;
+    if (g[k] === shown && g[k + 13] === Math.fround(y)) return false;
+    g[k] = g[k + 5] = g[k + 10] = shown;
+    g[k + 13] = y;
+    this.ghostDirty.mark(i);
+    return true;
+  }
+
+  anyTarget(): boolean {
+    for (let i = 0; i < this.pins.count; i++) if (this.ghostMatrices[16 * i] !== 0) return true;
+    return false;
+  }
+
+  showGhost(shown: boolean): void {
+    this.ghost.visible = shown;
+  }
+
+  flush(): boolean {
+    const pins = this.pinsDirty.flush(this.pins.instanceMatrix, 16);
+    const ghost = this.ghostDirty.flush(this.ghost.instanceMatrix, 16);
+    return this.coloursDirty.flush(this.pins.instanceColor!, 3) || pins || ghost;
+  }
+
+  height(i: number): number {
+    return this.pinMatrices[16 * i + 5];
+  }
+
+  target(i: number): number | null {
+    return this.ghostMatrices[16 * i + 5] === 0 ? null : this.ghostMatrices[16 * i + 13];
+  }
+
+  colour(i: number, out: THREE.Color): THREE.Color {
+    return out.fromArray(this.pinColours, 3 * i);
+  }
+}
+
+/** Height difference between neighbouring pins, mm, below which no wall is drawn between them:
+ * two counts of the height sensor, so that sensor noise on a flat surface draws none. What shows
+ * through the crack left by a smaller step is the dark line the grid draws there anyway. */
+const SURFACE_WALL_MIN_MM = 0.55;
+
+/**
+ * Pins of a large array as one merged, flat-shaded mesh: each pin's top is a square filling its
+ * cell at its height, a wall joins it to a neighbour at a different height, a skirt joins the
+ * array's edge to the plate, and a dark line at each cell's edge (drawn by the fragment shader)
+ * shows the pins as a grid where the surface is flat.
+ *
+ * Why not instances: software WebGL (SwiftShader, what a machine without a GPU renders with)
+ * pays for every instance and every triangle drawn, and the columns' sides, which mostly hide
+ * each other, were most of them; 10,000 instanced columns drew at 3–4 frames a second on a
+ * 2-core machine (docs/performance.md has this surface's figures). One draw call either way.
+ * A pin owns four vertices (its top's corners, 3 numbers each): its height is the y of all four,
+ * its colour theirs; the walls are an index list rebuilt when heights change.
+ */
+class SurfacePins implements PinBodies {
+  readonly objects: THREE.Mesh[];
+  private positions: Float32Array;
+  private colours: Float32Array;
+  private ghostPositions: Float32Array;
+  /** The tops, the skirt, then the walls drawn now (`wallsFrom` on). */
+  private index: Uint32Array;
+  private wallsFrom: number;
+  private surface: THREE.Mesh;
+  private ghost: THREE.Mesh;
+  private heightsDirty = new DirtyRange();
+  private coloursDirty = new DirtyRange();
+  private ghostDirty = new DirtyRange();
+  /** Each pin's drawn target, mm, stub included; NaN where none. */
+  private targets: Float32Array;
+  private targetCount = 0;
+
+  constructor(private baseX: Float32Array, private baseZ: Float32Array, private rows: number, private cols: number,
+              private pitch: number) {
+    const n = rows * cols;
+    const half = pitch / 2;
+    // Corners 0..3 of a pin: (−x, front), (+x, front), (+x, back), (−x, back); the front is +z.
+    const cx = [-half, half, half, -half], cz = [half, half, -half, -half];
+    // The skirt's feet: two vertices on the plate for each border edge of the array.
+    const feet = 4 * (rows + cols);
+    this.positions = new Float32Array(12 * n + 3 * feet);
+    this.colours = new Float32Array(12 * n + 3 * feet);
+    for (let i = 0; i < n; i++) {
+      for (let c = 0; c < 4; c++) {
+        this.positions.set([baseX[i] + cx[c], STUB_MM, baseZ[i] + cz[c]], 12 * i + 3 * c);
+        idleColour.toArray(this.colours, 12 * i + 3 * c);
+      }
+    }
+    // At most: a top per pin, a skirt quad per border edge, a wall per pair of neighbours.
+    this.index = new Uint32Array(6 * n + 6 * (feet / 2) + 6 * (2 * n - rows - cols));
+    let end = 0;
+    const quad = (a: number, b: number, c: number, d: number) => {
+      this.index.set([a, b, c, a, c, d], end);
+      end += 6;
+    };
+    for (let i = 0; i < n; i++) quad(4 * i, 4 * i + 1, 4 * i + 2, 4 * i + 3);
+    // The skirt: each border pin's outer edge down to feet of its own on the plate.
+    let foot = 4 * n;
+    const skirt = (top0: number, top1: number) => {
+      for (const t of [top0, top1]) {
+        this.positions.set([this.positions[3 * t], 0, this.positions[3 * t + 2]], 3 * foot);
+        skirtColour.toArray(this.colours, 3 * foot);
+        foot += 1;
+      }
+      quad(top0, top1, foot - 1, foot - 2);
+    };
+    const corner = (x: number, y: number, c: number) => 4 * (x + cols * y) + c;
+    for (let x = 0; x < cols; x++) {
+      skirt(corner(x, 0, 0), corner(x, 0, 1));
+      skirt(corner(x, rows - 1, 2), corner(x, rows - 1, 3));
+    }
+    for (let y = 0; y < rows; y++) {
+      skirt(corner(0, y, 3), corner(0, y, 0));
+      skirt(corner(cols - 1, y, 1), corner(cols - 1, y, 2));
+    }
+    this.wallsFrom = end;
+    const geometry = new THREE.BufferGeometry();
+    geometry.setAttribute("position", new THREE.BufferAttribute(this.positions, 3).setUsage(THREE.DynamicDrawUsage));
+    geometry.setAttribute("color", new THREE.BufferAttribute(this.colours, 3).setUsage(THREE.DynamicDrawUsage));
+    geometry.setIndex(new THREE.BufferAttribute(this.index, 1).setUsage(THREE.DynamicDrawUsage));
+    geometry.setDrawRange(0, end);
+    this.surface = new THREE.Mesh(geometry, surfaceMaterial(baseX[0], baseZ[0], pitch));
+
+    // The target: a square over each pin that has one, collapsed to a point on a pin without.
+    this.targets = new Float32Array(n).fill(NaN);
+    this.ghostPositions = new Float32Array(12 * n);
+    const ghostIndex = new Uint32Array(6 * n);
+    for (let i = 0; i < n; i++) {
+      this.placeTarget(i, STUB_MM, 0);
+      ghostIndex.set([4 * i, 4 * i + 1, 4 * i + 2, 4 * i, 4 * i + 2, 4 * i + 3], 6 * i);
+    }
+    const ghostGeometry = new THREE.BufferGeometry();
+    ghostGeometry.setAttribute("position", new THREE.BufferAttribute(this.ghostPositions, 3).setUsage(THREE.DynamicDrawUsage));
+    ghostGeometry.setIndex(new THREE.BufferAttribute(ghostIndex, 1));
+    this.ghost = new THREE.Mesh(ghostGeometry, ghostMaterial(true));
+    this.ghost.visible = false; // until a pin has a target
+    this.objects = [this.surface, this.ghost];
+  }
+
+  /** Place pin `i`'s target square at height `y`, mm, `half` mm either way of its centre (0: none drawn). */
+  private placeTarget(i: number, y: number, half: number): void {
+    const g = this.ghostPositions, x = this.baseX[i], z = this.baseZ[i];
+    for (let c = 0; c < 4; c++) {
+      const k = 12 * i + 3 * c;
+      g[k] = x + (c === 0 || c === 3 ? -half : half);
+      g[k + 1] = y;
+      g[k + 2] = z + (c < 2 ? half : -half);
+    }
+  }
+
+  /** List a wall between every two neighbours whose heights differ by `SURFACE_WALL_MIN_MM` or
+   * more, after the tops and the skirt; the new end of the index list. */
+  private listWalls(): number {
+    const { rows, cols, positions: p, index } = this;
+    let end = this.wallsFrom;
+    const wall = (a: number, b: number, c: number, d: number) => {
+      index[end] = a; index[end + 1] = b; index[end + 2] = c;
+      index[end + 3] = a; index[end + 4] = c; index[end + 5] = d;
+      end += 6;
+    };
+    for (let y = 0; y < rows; y++) {
+      for (let x = 0; x < cols; x++) {
+        const i = x + cols * y, h = p[12 * i + 1];
+        // To the right: this pin's corners 1, 2 and the next one's 0, 3 stand on one line.
+        if (x + 1 < cols && Math.abs(p[12 * (i + 1) + 1] - h) >= SURFACE_WALL_MIN_MM) {
+          wall(4 * i + 1, 4 * (i + 1), 4 * (i + 1) + 3, 4 * i + 2);
+        }
+        // Behind: this pin's corners 3, 2 and the one behind's 0, 1.
+        if (y + 1 < rows && Math.abs(p[12 * (i + cols) + 1] - h) >= SURFACE_WALL_MIN_MM) {
+          wall(4 * i + 3, 4 * i + 2, 4 * (i + cols) + 1, 4 * (i + cols));
+        }
+      }
+    }
+    return end;
+  }
+
+  setHeight(i: number, mm: number): boolean {
+    const p = this.positions, k = 12 * i + 1;
+    if (p[k] === Math.fround(mm)) return false;
+    p[k] = p[k + 3] = p[k + 6] = p[k + 9] = mm;
+    this.heightsDirty.mark(i);
+    return true;
+  }
+
+  setColour(i: number, c: THREE.Color): boolean {
+    if (!writeColour(this.colours, 12 * i, 4, c)) return false;
+    this.coloursDirty.mark(i);
+    return true;
+  }
+
+  setTarget(i: number, mm: number | null): boolean {
+    const was = this.targets[i];
+    if (mm === null ? Number.isNaN(was) : was === Math.fround(mm)) return false;
+    this.targetCount += (mm === null ? 0 : 1) - (Number.isNaN(was) ? 0 : 1);
+    this.targets[i] = mm ?? NaN;
+    // Just over a pin that reached it, a little narrower than the pin's top.
+    if (mm === null) this.placeTarget(i, STUB_MM, 0);
+    else this.placeTarget(i, mm + 0.3, (this.pitch * 0.8) / 2);
+    this.ghostDirty.mark(i);
+    return true;
+  }
+
+  anyTarget(): boolean {
+    return this.targetCount > 0;
+  }
+
+  showGhost(shown: boolean): void {
+    this.ghost.visible = shown;
+  }
+
+  flush(): boolean {
+    const geometry = this.surface.geometry;
+    const attribute = (g: THREE.BufferGeometry, name: string) => g.getAttribute(name) as THREE.BufferAttribute;
+    const heights = this.heightsDirty.flush(attribute(geometry, "position"), 12);
+    if (heights) {
+      const end = this.listWalls();
+      const index = geometry.getIndex()!;
+      index.clearUpdateRanges();
+      index.addUpdateRange(this.wallsFrom, end - this.wallsFrom);
+      index.needsUpdate = true;
+      geometry.setDrawRange(0, end);
+    }
+    const colours = this.coloursDirty.flush(attribute(geometry, "color"), 12);
+    return this.ghostDirty.flush(attribute(this.ghost.geometry, "position"), 12) || heights || colours;
+  }
+
+  height(i: number): number {
+    return this.positions[12 * i + 1];
+  }
+
+  target(i: number): number | null {
+    return Number.isNaN(this.targets[i]) ? null : this.targets[i];
+  }
+
+  colour(i: number, out: THREE.Color): THREE.Color {
+    return out.fromArray(this.colours, 12 * i);
+  }
+}
+
+/** The scene's lights, shared by the small arrays' standard materials (as scene lights) and the
+ * large array's own shader (as uniforms). */
+const LIGHTS = {
+  sky: new THREE.Color(0xdde6ff),
+  ground: new THREE.Color(0x202020),
+  hemisphere: 1.4,
+  sun: new THREE.Color(0xffffff),
+  sunIntensity: 2.0,
+  /** Towards the sun, per unit of the array's span (the sun moves with the array's size). */
+  sunFrom: new THREE.Vector3(1, 2, 1.5),
+};
+
+/**
+ * The large array's material: diffuse light from the scene's sky, ground and sun on the pins'
+ * vertex colours, as a Lambert material would give, with two things a stock material does not do
+ * cheaply: the normal of each fragment is its triangle's (from screen-space derivatives, so the
+ * corners shared by tops and walls need no normals, and a wall is lit whichever of its two pins
+ * is the higher), and a dark rim round each pin's cell draws the pins as a grid. About the cost
+ * of an unlit material a fragment, which is what software WebGL is short of.
+ */
+function surfaceMaterial(originX: number, originZ: number, pitch: number): THREE.ShaderMaterial {
+  return new THREE.ShaderMaterial({
+    vertexColors: true,
+    side: THREE.DoubleSide,
+    uniforms: {
+      cellOrigin: { value: new THREE.Vector2(originX, originZ) },
+      cellPitch: { value: pitch },
+      sky: { value: LIGHTS.sky.clone().multiplyScalar(LIGHTS.hemisphere) },
+      ground: { value: LIGHTS.ground.clone().multiplyScalar(LIGHTS.hemisphere) },
+      sun: { value: LIGHTS.sun.clone().multiplyScalar(LIGHTS.sunIntensity) },
+      sunFrom: { value: LIGHTS.sunFrom.clone().normalize() },
+    },
+    vertexShader: `
+      uniform vec2 cellOrigin;
+      uniform float cellPitch;
+      varying vec3 vColour;
+      varying vec3 vWorld;
+      varying vec2 vCell;
+      void main() {
+        vColour = color;
+        vWorld = position; // the surface stands at the scene's origin
+        vCell = (position.xz - cellOrigin) / cellPitch;
+        gl_Position = projectionMatrix * modelViewMatrix * vec4(position, 1.0);
+      }`,
+    fragmentShader: `
+      uniform vec3 sky;
+      uniform vec3 ground;
+      uniform vec3 sun;
+      uniform vec3 sunFrom;
+      varying vec3 vColour;
+      varying vec3 vWorld;
+      varying vec2 vCell;
+      void main() {
+        vec3 normal = normalize(cross(dFdx(vWorld), dFdy(vWorld)));
+        if (dot(normal, cameraPosition - vWorld) < 0.0) normal = -normal;
+        vec3 light = mix(ground, sky, 0.5 * normal.y + 0.5) + sun * max(dot(normal, sunFrom), 0.0);
+        vec2 fromCentre = abs(vCell - floor(vCell + 0.5)) * 2.0; // 0 at a pin's centre, 1 at its cell's edge
+        float rim = smoothstep(0.72, 0.84, max(fromCentre.x, fromCentre.y));
+        gl_FragColor = vec4(vColour * light * (1.0 - 0.45 * rim) / 3.14159265, 1.0);
+        #include <colorspace_fragment>
+      }`,
+  });
+}
+
+/** The plate-coloured skirt round a large array. */
+const skirtColour = new THREE.Color(0x3a4150);
+
+/** The target's see-through material (`bothSides`: for the flat squares of a large array). */
+function ghostMaterial(bothSides: boolean): THREE.Material {
+  return new THREE.MeshBasicMaterial({ color: 0xbfe3ff, transparent: true, opacity: 0.35, depthWrite: false,
+                                       side: bothSides ? THREE.DoubleSide : THREE.FrontSide });
+}
+
+/** Write `c` into `count` consecutive RGB triples of `colours` from `offset`; whether it changed. */
+function writeColour(colours: Float32Array, offset: number, count: number, c: THREE.Color): boolean {
+  if (colours[offset] === Math.fround(c.r) && colours[offset + 1] === Math.fround(c.g) && colours[offset + 2] === Math.fround(c.b)) return false;
+  for (let k = 0; k < count; k++) c.toArray(colours, offset + 3 * k);
+  return true;
 }
 
 /** The changed span of an instance attribute within one frame, uploaded alone. */
@@ -117,20 +495,12 @@ export class PinScene {
   private scene = new THREE.Scene();
   private camera: THREE.PerspectiveCamera;
   private controls: OrbitControls;
-  private pins: THREE.InstancedMesh;
-  private ghost: THREE.InstancedMesh;
-  /** Drawn heights, mm (what each pin's matrix holds, less the stub). */
+  private bodies: PinBodies;
+  /** Drawn heights, mm (what each pin's body shows, less the stub). */
   private heights: Float64Array;
   /** Each pin's base, mm. */
   private baseX: Float32Array;
   private baseZ: Float32Array;
-  private pinMatrices: Float32Array;
-  private ghostMatrices: Float32Array;
-  private pinColours: Float32Array;
-  private pinsDirty = new DirtyRange();
-  private ghostDirty = new DirtyRange();
-  private coloursDirty = new DirtyRange();
-  private matrix = new THREE.Matrix4();
   private colour = new THREE.Color();
   private raycaster = new THREE.Raycaster();
   private ndc = new THREE.Vector2();
@@ -140,6 +510,8 @@ export class PinScene {
   private rendered = { frames: 0, ms: 0 };
   /** Whether the next animation frame renders. */
   private needsRender = true;
+  /** Whether the target's ghost is drawn. */
+  private ghostShown = false;
   colourBy: ColourBy = "height";
   /** The pin whose details are shown: outlined, in its own colour. */
   selected = 0;
@@ -148,7 +520,9 @@ export class PinScene {
     const { rows, cols, pin_pitch_mm: pitch, stroke_mm: stroke } = device;
     const n = rows * cols;
     this.heights = new Float64Array(n);
-    this.renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+    // Multisampling costs software WebGL about half its frame rate on a large array, whose pins
+    // are a few pixels wide anyway (the bevels' shading softens their edges).
+    this.renderer = new THREE.WebGLRenderer({ antialias: n <= LARGE_ARRAY_PINS, preserveDrawingBuffer: true });
     this.renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
     container.appendChild(this.renderer.domElement);
     this.scene.background = new THREE.Color(0x14171c);
@@ -165,9 +539,9 @@ export class PinScene {
     this.controls.update();
     this.controls.saveState();
 
-    this.scene.add(new THREE.HemisphereLight(0xdde6ff, 0x202020, 1.4));
-    const sun = new THREE.DirectionalLight(0xffffff, 2.0);
-    sun.position.set(span, span * 2, span * 1.5);
+    this.scene.add(new THREE.HemisphereLight(LIGHTS.sky, LIGHTS.ground, LIGHTS.hemisphere));
+    const sun = new THREE.DirectionalLight(LIGHTS.sun, LIGHTS.sunIntensity);
+    sun.position.copy(LIGHTS.sunFrom).multiplyScalar(span);
     this.scene.add(sun);
 
     const plate = new THREE.Mesh(
@@ -176,17 +550,6 @@ export class PinScene {
     );
     plate.position.y = -2;
     this.scene.add(plate);
-
-    this.pins = new THREE.InstancedMesh(pinGeometry(pitch * 0.72, n),
-                                        new THREE.MeshStandardMaterial({ roughness: 0.45, metalness: 0.1 }), n);
-    this.pins.instanceMatrix.setUsage(THREE.DynamicDrawUsage);
-    this.scene.add(this.pins);
-
-    const ghostMaterial = new THREE.MeshBasicMaterial({ color: 0xbfe3ff, transparent: true, opacity: 0.35, depthWrite: false });
-    this.ghost = new THREE.InstancedMesh(ghostGeometry(pitch * 0.88, n), ghostMaterial, n);
-    this.ghost.instanceMatrix.setUsage(THREE.DynamicDrawUsage);
-    this.ghost.visible = false; // until a pin has a target
-    this.scene.add(this.ghost);
 
     // The selected pin's outline: a ring round its top and one round its foot, drawn over the
     // pins so that it shows from any side without hiding the pin's colour.
@@ -204,27 +567,23 @@ export class PinScene {
     }
     this.scene.add(this.outline);
 
-    // Every instance starts at the bottom stop without a target; later frames change single numbers.
+    // Every pin starts at the bottom stop without a target; later frames change single numbers.
     this.baseX = new Float32Array(n);
     this.baseZ = new Float32Array(n);
     for (let i = 0; i < n; i++) {
       const x = i % cols, y = Math.floor(i / cols);
       this.baseX[i] = (x - (cols - 1) / 2) * pitch;
       this.baseZ[i] = ((rows - 1) / 2 - y) * pitch;
-      this.matrix.makeScale(1, STUB_MM, 1).setPosition(this.baseX[i], 0, this.baseZ[i]);
-      this.pins.setMatrixAt(i, this.matrix);
-      this.matrix.makeScale(0, 0, 0).setPosition(this.baseX[i], STUB_MM, this.baseZ[i]); // no target: nothing drawn
-      this.ghost.setMatrixAt(i, this.matrix);
-      this.pins.setColorAt(i, idleColour);
     }
-    this.pinMatrices = this.pins.instanceMatrix.array as Float32Array;
-    this.ghostMatrices = this.ghost.instanceMatrix.array as Float32Array;
-    this.pinColours = this.pins.instanceColor!.array as Float32Array;
-    this.pins.instanceColor!.setUsage(THREE.DynamicDrawUsage);
-    // Fixed bounds: the array at full stroke (recomputing them would walk every instance each frame).
+    this.bodies = n > LARGE_ARRAY_PINS ? new SurfacePins(this.baseX, this.baseZ, rows, cols, pitch)
+                                        : new InstancedPins(this.baseX, this.baseZ, pitch);
+    // Fixed bounds: the array at full stroke (recomputing them would walk every pin each frame).
     const bounds = new THREE.Sphere(new THREE.Vector3(0, (stroke + STUB_MM) / 2, 0), radius + pitch);
-    this.pins.boundingSphere = bounds;
-    this.ghost.boundingSphere = bounds.clone();
+    for (const body of this.bodies.objects) {
+      body.geometry.boundingSphere = bounds;
+      if (body instanceof THREE.InstancedMesh) body.boundingSphere = bounds;
+      this.scene.add(body);
+    }
     this.placeOutline();
 
     const canvas = this.renderer.domElement;
@@ -262,7 +621,7 @@ export class PinScene {
 
   /** Number of pins drawn. */
   get count(): number {
-    return this.pins.count;
+    return this.heights.length;
   }
 
   /** Show a telemetry frame: heights, the target ghost, the colours and the outline. Only
@@ -270,43 +629,24 @@ export class PinScene {
   update(t: PinArrays): void {
     const n = this.count;
     const stroke = this.device.stroke_mm;
-    const pins = this.pinMatrices, ghost = this.ghostMatrices, colours = this.pinColours;
+    const bodies = this.bodies;
     for (let i = 0; i < n; i++) {
       const h = t.heights_mm[i];
       const drawn = Number.isFinite(h) ? Math.max(h, 0) : 0;
-      if (drawn !== this.heights[i]) {
-        this.heights[i] = drawn;
-        pins[16 * i + 5] = drawn + STUB_MM; // the y scale
-        this.pinsDirty.mark(i);
-      }
+      this.heights[i] = drawn;
+      bodies.setHeight(i, drawn + STUB_MM);
       const target = t.target_mm[i];
-      const shown = Number.isFinite(target) ? 1 : 0; // no target on this pin: a disc of no size
-      const y = shown ? target + STUB_MM : STUB_MM;
-      const g = 16 * i;
-      if (ghost[g] !== shown || ghost[g + 13] !== Math.fround(y)) {
-        ghost[g] = ghost[g + 5] = ghost[g + 10] = shown;
-        ghost[g + 13] = y;
-        this.ghostDirty.mark(i);
-      }
-      const c = pinColour(t, i, this.colourBy, stroke, this.colour);
-      const k = 3 * i;
-      if (colours[k] !== Math.fround(c.r) || colours[k + 1] !== Math.fround(c.g) || colours[k + 2] !== Math.fround(c.b)) {
-        colours[k] = c.r;
-        colours[k + 1] = c.g;
-        colours[k + 2] = c.b;
-        this.coloursDirty.mark(i);
-      }
+      bodies.setTarget(i, Number.isFinite(target) ? target + STUB_MM : null);
+      bodies.setColour(i, pinColour(t, i, this.colourBy, stroke, this.colour));
     }
-    // Without any target the ghost is not drawn at all (its instances would still cost vertices).
-    let anyTarget = false;
-    for (let i = 0; i < n && !anyTarget; i++) anyTarget = ghost[16 * i] !== 0;
-    if (this.ghost.visible !== anyTarget) {
-      this.ghost.visible = anyTarget;
+    // Without any target the ghost is not drawn at all (its pins would still cost vertices).
+    const anyTarget = bodies.anyTarget();
+    if (this.ghostShown !== anyTarget) {
+      this.ghostShown = anyTarget;
+      bodies.showGhost(anyTarget);
       this.needsRender = true;
     }
-    this.needsRender ||= this.pinsDirty.flush(this.pins.instanceMatrix, 16);
-    this.needsRender ||= this.ghostDirty.flush(this.ghost.instanceMatrix, 16);
-    this.needsRender ||= this.coloursDirty.flush(this.pins.instanceColor!, 3);
+    this.needsRender ||= bodies.flush();
     this.placeOutline();
   }
 
@@ -341,20 +681,22 @@ export class PinScene {
     this.needsRender = true;
   }
 
-  /** Rendered pin heights, mm, read back from the instance matrices. */
+  /** Rendered pin heights, mm, read back from what is drawn. */
   renderedHeightsMm(): number[] {
-    return Array.from({ length: this.count }, (_, i) => this.pinMatrices[16 * i + 5] - STUB_MM);
+    return Array.from({ length: this.count }, (_, i) => this.bodies.height(i) - STUB_MM);
   }
 
   /** Drawn ghost heights (the displayed target), mm; null where none is drawn. */
   renderedTargetsMm(): (number | null)[] {
-    const m = this.ghostMatrices;
-    return Array.from({ length: this.count }, (_, i) => (m[16 * i + 5] === 0 ? null : m[16 * i + 13] - STUB_MM));
+    return Array.from({ length: this.count }, (_, i) => {
+      const y = this.bodies.target(i);
+      return y === null ? null : y - STUB_MM;
+    });
   }
 
   /** Drawn pin colours as "#rrggbb". */
   renderedColours(): string[] {
-    return Array.from({ length: this.count }, (_, i) => `#${this.colour.fromArray(this.pinColours, 3 * i).getHexString()}`);
+    return Array.from({ length: this.count }, (_, i) => `#${this.bodies.colour(i, this.colour).getHexString()}`);
   }
 
   /** Page coordinates of the top of pin `i` (for pointing at it). */
