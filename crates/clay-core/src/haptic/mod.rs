@@ -155,8 +155,12 @@ const THESIS_SINK_SPEED: f64 = 5e-3;
 const THESIS_SLEEP_FRACTION: f64 = 0.1;
 /// Fastest speed the thesis' scheme asks, m/s (what the valves give at the duty limit).
 const THESIS_MAX_SPEED: f64 = 0.2;
-/// The window over which a freed pin's speed is averaged to judge it still, s.
-const STILL_WINDOW_S: f64 = 0.2;
+/// The window over which a freed pin's speed is averaged to judge it still, s. A freed pin
+/// under a steady hand trembles at its soft body's natural frequency (≈4 Hz at the default
+/// 30 N/m), driven by the force estimate's noise, by about a millimetre: averaged over 0.5 s
+/// that tremble's speed falls under the still threshold, where over 0.2 s it kept a held pin
+/// from ever counting as still.
+const STILL_WINDOW_S: f64 = 0.5;
 /// After a pin is set, pushes are not taken as freeing it for this long, s.
 const SET_REFRACTORY_S: f64 = 0.3;
 /// Stiffness of a set pin in shaping, N/m: firm, but a quick push still moves it.

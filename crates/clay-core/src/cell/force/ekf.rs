@@ -163,6 +163,20 @@ struct PinFilter {
     anchor: f64,
     calm_force: f64,
     calm_ticks: u32,
+    /// Sealed settled and untouched, and not asleep since: a calm of
+    /// [`SETTLED_SEAL_CALM_TICKS`] is enough.
+    sealed_settled: bool,
+}
+
+impl PinFilter {
+    /// The calm ticks a calm that begins now already counts.
+    fn calm_start(&self) -> u32 {
+        if self.sealed_settled {
+            DORMANT_AFTER_TICKS - SETTLED_SEAL_CALM_TICKS
+        } else {
+            0
+        }
+    }
 }
 
 /// What every pin's update shares in a tick: the chamber's compliances (adapter open and
@@ -174,6 +188,7 @@ struct TickConstants {
     rest: f64,
     periods: f64,
     at_rest_variances: [f64; 4],
+    touched: bool,
 }
 
 impl PinFilter {
@@ -210,6 +225,9 @@ pub struct NonlinearKalman {
     dormant: Vec<bool>,
     /// Whether settled sealed pins may go dormant (on by default).
     may_sleep: bool,
+    /// Whether any pin of the array was touched on the last tick: then a pin sealed settled
+    /// calms fully too (the hot area and the haptic stage read sealed pins' estimates).
+    touched: bool,
 }
 
 /// A sealed pin whose filter has been calm this many ticks (velocity estimate under
@@ -221,6 +239,15 @@ pub struct NonlinearKalman {
 /// average moves [`WAKE_M`] from where it was when the filter went dormant (a push of ≈25 mN
 /// on the sealed compliance, or the leak's creep after some 15 s).
 pub const DORMANT_AFTER_TICKS: u32 = 500;
+
+/// The calm, in ticks, after which the filter of a pin sealed settled and untouched (seen at
+/// rest and without a force while open) sleeps: the averaged height's time constant.
+pub const SETTLED_SEAL_CALM_TICKS: u32 = 128;
+
+/// An open pin counts as at rest when sealed under this velocity estimate, m/s: the open
+/// filter's estimate wanders by ≈1 mm/s on the sensor's noise alone. A pin still moving
+/// moves its averaged height, which keeps it from calming, or wakes it.
+const SETTLED_SEAL_SPEED_M_PER_S: f64 = 5e-3;
 
 /// How far the averaged measurement of a dormant pin may move, m. The average's noise is
 /// ≈0.008 mm (the sensor's 0.12 mm with quantisation, over ≈128 ticks), so the move has
@@ -278,6 +305,7 @@ impl NonlinearKalman {
             lines,
             dt,
             elapsed: dt,
+            touched: false,
             substeps: 5,
             q,
             filters: vec![
@@ -375,19 +403,30 @@ impl NonlinearKalman {
         let sealed = !connected;
         if sealed == pin.was_connected {
             if sealed {
-                // The surface level seals a pin once it settled untouched; whatever the
-                // flow model's error while the pin was driven left in the state is dropped:
-                // restart at rest, the chamber at the pressure that holds the pin (within
-                // its friction band), no force. From here a push shows as a sink into the
-                // sealed compliance (A1²/C1 ≈ 480 N/m: 2 mm, 8 sensor counts per newton).
+                // Seen open, at rest and without a force: the pin is sealed settled and
+                // untouched (as the surface level seals a refreshed pin).
+                let settled =
+                    !tick.touched && pin.s[1].abs() < SETTLED_SEAL_SPEED_M_PER_S && pin.s[3].abs() < DORMANT_FORCE_N;
+                let filtered_height = pin.s[0];
+                // Whatever the flow model's error while the pin was driven left in the state
+                // is dropped: restart at rest, the chamber at the pressure that holds the pin
+                // (within its friction band), no force. From here a push shows as a sink into
+                // the sealed compliance (A1²/C1 ≈ 480 N/m: 2 mm, 8 sensor counts per newton).
                 pin.restart_with([height, 0.0, rest, 0.0], tick.at_rest_variances);
                 // The membrane side traps the chamber's pressure as the adapter seals.
                 pin.trapped = pin.s[2];
-                pin.calm_ticks = 0;
+                // A restarted filter knows no force but its prior of none, so on a pin sealed
+                // settled and untouched it can only follow the sensor's noise until the pin
+                // sinks: it sleeps once the averaged height has had its own time constant to
+                // settle (started from the filter's height, not one noisy reading), not after
+                // the full calm a pin sealed moving or pushed needs.
+                pin.sealed_settled = settled;
+                pin.calm_ticks = pin.calm_start();
+                let watched = if settled { filtered_height } else { height };
                 pin.calm_force = 0.0;
                 pin.force_mean = 0.0;
-                pin.sealed_mean = height;
-                pin.anchor = height;
+                pin.sealed_mean = watched;
+                pin.anchor = watched;
             } else {
                 // Opening mixes the two volumes again, conserving oil (as the twin does).
                 pin.s[2] = (c_sealed * pin.s[2] + (c_open - c_sealed) * pin.trapped) / c_open;
@@ -473,12 +512,13 @@ impl NonlinearKalman {
             if calm {
                 pin.calm_ticks += 1;
             } else {
-                pin.calm_ticks = 0;
+                pin.calm_ticks = pin.calm_start();
                 pin.calm_force = pin.force_mean;
                 pin.anchor = pin.sealed_mean;
             }
             // The anchor stays where the calm began: the average has not left it since.
             *dormant = self.may_sleep && pin.calm_ticks >= DORMANT_AFTER_TICKS;
+            pin.sealed_settled &= !*dormant;
         }
     }
 }
@@ -497,6 +537,7 @@ impl ForceObserver for NonlinearKalman {
         for f in &mut self.filters {
             f.was_connected = true;
             f.calm_ticks = 0;
+            f.sealed_settled = false;
         }
         self.force.fill(0.0);
         self.valid.fill(true);
@@ -518,6 +559,7 @@ impl ForceObserver for NonlinearKalman {
                 friction_band * friction_band,
                 SEALED_FORCE_PRIOR_N * SEALED_FORCE_PRIOR_N,
             ],
+            touched: self.touched,
         };
         // Borrowed out for the update (moves, no allocation) and put back after, so that the
         // settings can be read while each pin's filter changes.
@@ -552,6 +594,10 @@ impl ForceObserver for NonlinearKalman {
 
     fn set_supply_pressure(&mut self, pa: f64) {
         self.model.supply = pa;
+    }
+
+    fn set_touched(&mut self, touched: bool) {
+        self.touched = touched;
     }
 
     fn set_elapsed(&mut self, seconds: f64) {
@@ -685,6 +731,39 @@ mod tests {
         assert!(
             (now - held).abs() < 3.0 * wander + 0.005,
             "{now} N, the awake filter averages {held} N (σ {wander} N)"
+        );
+    }
+
+    /// Ticks from the seal until the filter sleeps (None: not within 2 s), for a pin open at
+    /// rest for 0.3 s whose filter sees `force` N just before the seal.
+    fn ticks_to_sleep_after_a_seal(force: f64) -> Option<u32> {
+        let file = DeviceFile::gt_5x5();
+        let lines = vec![crate::cell::feedforward::THESIS_DUTY_LINE];
+        let mut f = NonlinearKalman::new(EkfModel::from_file(&file), lines, 1e-3);
+        let h0 = 0.015;
+        f.reset(&[h0]);
+        for k in 0..300u64 {
+            f.update(&[reading(h0, k)], &[0.0], &[0.0], &[true]);
+        }
+        f.filters[0].s[3] = force;
+        (0..2000u32).find(|&k| {
+            f.update(&[reading(h0, 300 + k as u64)], &[0.0], &[0.0], &[false]);
+            f.dormant()[0]
+        })
+    }
+
+    #[test]
+    fn a_pin_sealed_settled_and_untouched_sleeps_within_the_averages_time_and_a_pushed_one_calms_first() {
+        let settled = ticks_to_sleep_after_a_seal(0.0).expect("a settled pin's filter sleeps");
+        assert!(
+            settled <= 2 * SETTLED_SEAL_CALM_TICKS,
+            "sealed settled, asleep after {settled} ticks"
+        );
+        // Seen pushed while open: the restarted filter takes the full calm before it sleeps.
+        let pushed = ticks_to_sleep_after_a_seal(0.3).expect("an untouched pin's filter sleeps in the end");
+        assert!(
+            pushed >= DORMANT_AFTER_TICKS,
+            "sealed pushed, asleep after {pushed} ticks"
         );
     }
 

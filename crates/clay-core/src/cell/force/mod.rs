@@ -46,6 +46,9 @@ pub trait ForceObserver: Send {
     /// update), for methods that integrate a model over it: a wall-clock loop that fell
     /// behind hands the pipeline one sample for several periods of the device.
     fn set_elapsed(&mut self, _seconds: f64) {}
+    /// Whether any pin of the array was in a hot area (touched) on the last tick (called
+    /// before each update), for methods that take shortcuts only while nothing is touched.
+    fn set_touched(&mut self, _touched: bool) {}
     /// Whether the method models a sealed pin (adapter closed); if not, its estimates of
     /// sealed pins are flagged not valid.
     fn sees_sealed_pins(&self) -> bool {
