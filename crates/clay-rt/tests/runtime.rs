@@ -342,8 +342,11 @@ fn recorders_are_swapped_into_a_running_loop_without_losing_a_tick() {
     let times = filled.tick_column("time_s").unwrap();
     let skipped = filled.tick_column("skipped").unwrap();
     assert!(times.len() > 50, "recorded {} ticks", times.len());
+    // A tick that followed skipped periods advanced the twin over them too, up to the catch-up
+    // cap (a loop stalled by a loaded machine skips more).
+    let cap = clay_rt::device::MAX_CATCH_UP_TICKS as f64;
     for (k, w) in times.windows(2).enumerate() {
-        let expected = period * (1.0 + skipped[k]);
+        let expected = period * (1.0 + skipped[k]).min(cap);
         assert!((w[1] - w[0] - expected).abs() < 1e-9, "tick {k}: gap {}", w[1] - w[0]);
     }
     assert_eq!(rt.recorder().len(), 0);
