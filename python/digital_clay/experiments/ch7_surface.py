@@ -260,7 +260,7 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, 
     unkept = false_contacts(seed, idle_s, device=_without_maintenance(folder))
     bar.update(1)
     scale = scaling(seed, SCALING_SIZES if quick else SCALING_SIZES + (LARGE_SIZE,))
-    other_shapes = shapes_at_scale(seed, folder)
+    other_shapes = shapes_at_scale(seed, folder) + ([] if quick else shapes_at_scale(seed, folder, LARGE_SIZE))
     big = shapes.sphere_cap(100, 100)
     big_flow = refresh_bound.best_row_flow(cols=100, seed=seed)
     big_bound = refresh_bound.volume_bound(np.zeros((100, 100)), big, params, big_flow)
@@ -349,12 +349,14 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, 
                         for r in scale]), "",
         "(The last column is the whole loop, twin and control stack, in virtual time on this machine: the refresh's "
         "simulated seconds over the wall-clock seconds it took.)", "",
-        f"Other shapes from flat on {SHAPES_AT_SCALE_SIZE}×{SHAPES_AT_SCALE_SIZE} (grouped; the image is "
-        "`scale_image.png`, black 5 mm, white 40 mm). Columns of a random surface never agree, so the grouped schedule "
-        "refreshes them one by one:", "",
-        markdown_table(["shape", "grouped [s]", "bound [s]", "ratio", "bound set by", "largest error [mm]"],
-                       [[r["shape"], f"{r['seconds']:.2f}", f"{r['bound_s']:.2f}", f"{r['ratio']:.2f}×", r["limited_by"],
-                         f"{r['max_error_mm']:.2f}"] for r in other_shapes]), "",
+        f"Other shapes from flat on {SHAPES_AT_SCALE_SIZE}×{SHAPES_AT_SCALE_SIZE}"
+        f"{'' if quick else f' and {LARGE_SIZE}×{LARGE_SIZE}'} (grouped; the image is "
+        "`scale_image.png`, black 5 mm, white 40 mm, resampled to the array). Columns of a random surface never agree, "
+        "so the grouped schedule refreshes them one by one; the largest error is measured (one reading of every pin, "
+        "noise and quantisation included):", "",
+        markdown_table(["shape", "N", "grouped [s]", "bound [s]", "ratio", "bound set by", "largest error [mm]"],
+                       [[r["shape"], str(r["n"]), f"{r['seconds']:.2f}", f"{r['bound_s']:.2f}", f"{r['ratio']:.2f}×",
+                         r["limited_by"], f"{r['max_error_mm']:.2f}"] for r in other_shapes]), "",
         "![refresh time against N](refresh_scaling.png)", "",
         f"A 100×100 array of these pins{'' if any(r['n'] == 100 for r in scale) else ' (its refresh left out: --quick)'}: "
         f"the sphere cap from flat needs at least "
