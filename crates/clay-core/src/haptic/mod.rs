@@ -161,6 +161,11 @@ const THESIS_MAX_SPEED: f64 = 0.2;
 /// that tremble's speed falls under the still threshold, where over 0.2 s it kept a held pin
 /// from ever counting as still.
 const STILL_WINDOW_S: f64 = 0.5;
+/// The most periods one tick of the stage stands for: a wall-clock loop that fell behind hands
+/// the pipeline one sample for several periods, and the bodies, filters and timers advance over
+/// what the sensors' clock measured, up to this (the twin catches up as many; the bodies'
+/// explicit spring step stays stable to 8 ms at the stiffest material).
+const MAX_STEP_PERIODS: f64 = 3.0;
 /// After a pin is set, pushes are not taken as freeing it for this long, s.
 const SET_REFRACTORY_S: f64 = 0.3;
 /// Stiffness of a set pin in shaping, N/m: firm, but a quick push still moves it.
@@ -223,6 +228,10 @@ pub struct HapticStage {
     pump_pa: f64,
     target_channel: ChannelHandle,
     force_channel: ChannelHandle,
+    /// The time this tick stands for, s (see [`MAX_STEP_PERIODS`]), and the sensors' clock at
+    /// the last tick, s.
+    step_s: f64,
+    last_time_s: f64,
 }
 
 impl HapticStage {
@@ -266,7 +275,23 @@ impl HapticStage {
             pump_pa: file.supply.supply_pressure_pa,
             target_channel: channels.register("haptic_target_m", f64::NAN),
             force_channel: channels.register("haptic_force_n", 0.0),
+            step_s: dt,
+            last_time_s: f64::NAN,
         }
+    }
+
+    /// Take the sensors' clock: the time since the last tick, within [½, [`MAX_STEP_PERIODS`]]
+    /// periods, is what the bodies, filters and timers advance by this tick (one period at the
+    /// first tick, or when the clock stood still or went back: a reset, a replay).
+    fn take_clock(&mut self, time_s: f64) {
+        let dt = self.settings.dt;
+        let elapsed = time_s - self.last_time_s;
+        self.last_time_s = time_s;
+        self.step_s = if elapsed.is_finite() && elapsed > 0.0 {
+            elapsed.clamp(0.5 * dt, MAX_STEP_PERIODS * dt)
+        } else {
+            dt
+        };
     }
 
     /// The mode in force.
@@ -374,7 +399,7 @@ impl HapticStage {
 
     /// Integrate every pin's body one tick (and the rest heights of yielding materials).
     fn integrate(&mut self, mass: f64, passivity: bool, velocity: &[f64]) {
-        let dt = self.settings.dt;
+        let dt = self.step_s;
         for i in 0..self.rest.len() {
             if !self.rest[i].is_finite() {
                 continue;
@@ -429,7 +454,7 @@ impl HapticStage {
     /// The thesis' admittance scheme for pin `i`: a velocity phase held for a tenth of
     /// `|Displace/VDesired|` once the pin sinks, else displacement control to `Eq − F/k`.
     fn thesis_duty(&mut self, i: usize, y: f64, velocity: f64) -> (f64, f64) {
-        let dt = self.settings.dt;
+        let dt = self.step_s;
         if self.hold_left[i] > 0.0 {
             self.hold_left[i] -= dt;
             return (self.lines[i].duty(self.held_speed[i]), f64::NAN);
@@ -516,7 +541,7 @@ impl HapticStage {
         }
         tick.commands.column_open.fill(false);
         if self.switch_left_s > 0.0 {
-            self.switch_left_s -= self.settings.dt;
+            self.switch_left_s -= self.step_s;
             tick.commands.row_duty.fill(0.0);
             return false;
         }
@@ -533,7 +558,7 @@ impl HapticStage {
 
     /// Shaping: a quick push frees a set pin, a still pin takes its height.
     fn shape(&mut self, signals: &mut Signals, still_speed: f64, hold_s: f64, push_speed: f64, rest_m: f64) {
-        let dt = self.settings.dt;
+        let dt = self.step_s;
         let tolerance = self.settings.tolerance_m;
         for i in 0..self.rest.len() {
             if !signals.hot[i] || !self.rest[i].is_finite() {
@@ -588,7 +613,7 @@ impl HapticStage {
         passivity: bool,
         max_pressure_pa: f64,
     ) -> Option<usize> {
-        let dt = self.settings.dt;
+        let dt = self.step_s;
         let mut lead = None;
         let mut deepest = f64::NEG_INFINITY;
         for i in 0..self.rest.len() {
@@ -702,6 +727,7 @@ impl Stage for HapticStage {
     }
 
     fn update(&mut self, tick: &mut Tick<'_>) {
+        self.take_clock(tick.sensors.time_s);
         tick.signals.supply_request_pa = f64::NAN;
         tick.signals.moulded_target.fill(f64::NAN);
         tick.channels.get_mut(self.target_channel).fill(f64::NAN);
@@ -716,7 +742,7 @@ impl Stage for HapticStage {
         if !self.episode {
             self.begin_episode(tick.signals, &tick.sensors.heights_m);
         }
-        let dt = self.settings.dt;
+        let dt = self.step_s;
         // A freed pin in shaping is soft: the estimate's noise over its stiffness would wander
         // it, so its force is filtered harder.
         let cutoff = if matches!(self.mode, ModeSpec::Shaping { .. }) {
@@ -802,5 +828,77 @@ impl Stage for HapticStage {
                 *moulded = rest;
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cell::feedforward::THESIS_DUTY_LINE;
+    use crate::io::{Commands, Sensors};
+    use crate::stage::{Channels, Signals, Stage, Tick};
+
+    /// The depth, m, the admittance body of one pin pushed with a steady 0.3 N has reached
+    /// after `seconds`, the stage ticked every `periods` periods of 1 ms (the sensors' clock
+    /// advancing that much between ticks, as a wall-clock loop that fell behind hands them).
+    fn depth_after(seconds: f64, periods: u32) -> f64 {
+        let file = DeviceFile::gt_5x5();
+        let dt = 1e-3;
+        let mut channels = Channels::new(1);
+        let mut stage = HapticStage::new(&file, 1, 1, dt, vec![THESIS_DUTY_LINE], &mut channels);
+        stage
+            .accept(&HapticCommand::SetMode(ModeSpec::Admittance {
+                mass_kg: 0.05,
+                thesis_scheme: false,
+                passivity: false,
+            }))
+            .unwrap();
+        let mut signals = Signals::new(1, 1);
+        signals.display_target[0] = 0.020;
+        signals.hot[0] = true;
+        signals.force[0] = 0.3;
+        signals.force_valid[0] = true;
+        signals.valves_owned = true;
+        let mut sensors = Sensors::new(1);
+        sensors.heights_m[0] = 0.020;
+        let mut commands = Commands::safe(1, 1);
+        let ticks = (seconds / (periods as f64 * dt)).round() as u32;
+        for k in 0..=ticks {
+            sensors.time_s = (k * periods) as f64 * dt;
+            let mut tick = Tick {
+                sensors: &sensors,
+                signals: &mut signals,
+                channels: &mut channels,
+                commands: &mut commands,
+            };
+            stage.update(&mut tick);
+        }
+        stage.bodies.x[0]
+    }
+
+    #[test]
+    fn a_tick_that_stands_for_several_periods_advances_the_bodies_over_them() {
+        // Every period, or every third (one sample for three periods): the same depth after
+        // 60 ms, to the step size's own error; a stage that took each tick for one period
+        // would be at the 20 ms depth, which this test tells apart.
+        let every = depth_after(0.060, 1);
+        let third = depth_after(0.060, 3);
+        let one_period_each = depth_after(0.020, 1);
+        assert!(every > 0.0, "the push moves the body down: {every} m");
+        assert!(
+            (third - every).abs() < 0.1 * every,
+            "every third period {third} m, every period {every} m"
+        );
+        assert!(
+            (one_period_each - every).abs() > 0.3 * every,
+            "20 ms {one_period_each} m against 60 ms {every} m: the test cannot tell them apart"
+        );
+        // A clock that does not advance (a replay) counts one period; one that jumps counts
+        // at most MAX_STEP_PERIODS.
+        let jumped = depth_after(0.060, 30);
+        assert!(
+            jumped < every,
+            "a 30-period jump takes at most 3 periods a tick: {jumped} m"
+        );
     }
 }
