@@ -126,12 +126,6 @@ def threshold_pressures(device: str, seed: int, duty: float = 0.2) -> dict:
     return out
 
 
-#: Appendix B: the ASCX100DN's output (V, average of five readings) at each pressure (psi),
-#: as in the device file's ``sensor_table_*``.
-APPENDIX_B = np.array([[0, 0.410], [5, 0.839], [10, 1.180], [15, 1.535], [20, 1.911], [25, 2.279],
-                       [30, 2.627], [35, 3.008], [40, 3.340]])
-
-
 def supply_line_behaviour(device: str, seed: int) -> dict:
     """The supply line's calibrated behaviours: the line sensor's transfer (its counts read
     back at 0 and 25 psi), a flow-valve pair's full flow, the ripple of the flow valves at 50 %
@@ -140,7 +134,10 @@ def supply_line_behaviour(device: str, seed: int) -> dict:
 
     dev = Device.simulated(rows=1, cols=1, device=device, seed=seed)
     line = dev.params["supply_line"]
-    fit_slope, fit_offset = np.polyfit(APPENDIX_B[:, 0], APPENDIX_B[:, 1], 1)
+    # Appendix B, as the device file carries it: the line sensor's output (V, average of five
+    # readings) at each pressure; its least-squares line against the file's calibration.
+    table_psi = np.asarray(line["sensor_table_pa"]) / PSI
+    fit_slope, fit_offset = np.polyfit(table_psi, np.asarray(line["sensor_table_v"]), 1)
     # The line sensor's counts, converted back with the calibration, read the regulator.
     dev.run(0.2)
     read_back = float(np.mean(dev.recording()["line_pressure_pa"][-100:]))
