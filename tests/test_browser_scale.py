@@ -27,14 +27,14 @@ MEASURE_S = 5.0
 #: takes most of one; see the printed numbers and docs/performance.md): animation frames per
 #: second of the page as it runs (a frame is rendered when a telemetry frame changed
 #: something, which at 100×100 is every frame: sensor noise), and renders per second when
-#: every frame is drawn anew, at 100×100 (measured 14–18) and at 5×5 (the 5×5 measured while
+#: every frame is drawn anew, at 100×100 (measured 13–18) and at 5×5 (the 5×5 measured while
 #: the 100×100 server still runs). The goal is 30 frames per second, which a GPU reaches; the
 #: floors are about half what is measured here, so that a loaded machine does not fail them.
 PAGE_FPS_FLOOR = 7.0
 RENDER_FPS_FLOOR_100 = 7.0
 RENDER_FPS_FLOOR_5 = 1.0
 #: Telemetry frames per second the page must take in of the 30 it subscribes to (measured
-#: 20–31 at 100×100, where the page's rendering shares its thread with its message handling).
+#: 17–40 at 100×100 over 5 s windows, where the page's rendering shares its thread with its message handling).
 TELEMETRY_FPS_FLOOR_100 = 10.0
 TELEMETRY_FPS_FLOOR = 20.0
 #: Device time the loop must run for a test to ask the pins to have moved, s.

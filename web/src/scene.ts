@@ -1,12 +1,13 @@
 // The pins in 3D: one mesh for the pins, one for the ghost of the target surface. Small arrays
-// draw each pin as an instance of a cylinder; large ones (10,000 pins) as one merged surface of
-// pin tops, which software WebGL draws several times faster (see `SurfacePins`).
+// draw each pin as an instance of a cylinder; arrays of more than 2,500 pins as one merged
+// surface of pin tops, which software WebGL draws several times faster (see `SurfacePins`).
 // Scene units are millimetres; pin (x, y) stands at X = x·pitch, Z = −y·pitch (row 0 nearest
 // the viewer), heights go up +Y.
 //
 // Sized for 100×100 pins: a frame writes only the values that changed (a pin's height, its
 // colour) straight into the vertex or instance buffers, uploads only the range that changed,
-// allocates nothing, and draws the pins in one call; a frame is rendered only when something
+// allocates nothing of its own (three.js keeps a small object per uploaded range), and draws
+// the pins in one call; a frame is rendered only when something
 // changed; a pin is picked by intersecting the pointer's ray with the pins' cells directly, not
 // through the meshes' triangles.
 
@@ -186,8 +187,10 @@ class InstancedPins implements PinBodies {
 }
 
 /** Height difference between neighbouring pins, mm, below which no wall is drawn between them:
- * two counts of the height sensor, so that sensor noise on a flat surface draws none. What shows
- * through the crack left by a smaller step is the dark line the grid draws there anyway. */
+ * just over two counts of the height sensor (readings come in 0.25 mm steps, so a wall stands
+ * where neighbours differ by three counts or more), so that noise of a count either way on a
+ * flat surface draws none. What shows through the crack left by a smaller step is the dark line
+ * the grid draws there anyway. */
 const SURFACE_WALL_MIN_MM = 0.55;
 
 /**
@@ -239,10 +242,7 @@ class SurfacePins implements PinBodies {
     // At most: a top per pin, a skirt quad per border edge, a wall per pair of neighbours.
     this.index = new Uint32Array(6 * n + 6 * (feet / 2) + 6 * (2 * n - rows - cols));
     let end = 0;
-    const quad = (a: number, b: number, c: number, d: number) => {
-      this.index.set([a, b, c, a, c, d], end);
-      end += 6;
-    };
+    const quad = (a: number, b: number, c: number, d: number) => (end = this.writeQuad(end, a, b, c, d));
     for (let i = 0; i < n; i++) quad(4 * i, 4 * i + 1, 4 * i + 2, 4 * i + 3);
     // The skirt: each border pin's outer edge down to feet of its own on the plate.
     let foot = 4 * n;
@@ -301,27 +301,30 @@ class SurfacePins implements PinBodies {
   /** List a wall between every two neighbours whose heights differ by `SURFACE_WALL_MIN_MM` or
    * more, after the tops and the skirt; the new end of the index list. */
   private listWalls(): number {
-    const { rows, cols, positions: p, index } = this;
+    const { rows, cols, positions: p } = this;
     let end = this.wallsFrom;
-    const wall = (a: number, b: number, c: number, d: number) => {
-      index[end] = a; index[end + 1] = b; index[end + 2] = c;
-      index[end + 3] = a; index[end + 4] = c; index[end + 5] = d;
-      end += 6;
-    };
     for (let y = 0; y < rows; y++) {
       for (let x = 0; x < cols; x++) {
         const i = x + cols * y, h = p[12 * i + 1];
         // To the right: this pin's corners 1, 2 and the next one's 0, 3 stand on one line.
         if (x + 1 < cols && Math.abs(p[12 * (i + 1) + 1] - h) >= SURFACE_WALL_MIN_MM) {
-          wall(4 * i + 1, 4 * (i + 1), 4 * (i + 1) + 3, 4 * i + 2);
+          end = this.writeQuad(end, 4 * i + 1, 4 * (i + 1), 4 * (i + 1) + 3, 4 * i + 2);
         }
         // Behind: this pin's corners 3, 2 and the one behind's 0, 1.
         if (y + 1 < rows && Math.abs(p[12 * (i + cols) + 1] - h) >= SURFACE_WALL_MIN_MM) {
-          wall(4 * i + 3, 4 * i + 2, 4 * (i + cols) + 1, 4 * (i + cols));
+          end = this.writeQuad(end, 4 * i + 3, 4 * i + 2, 4 * (i + cols) + 1, 4 * (i + cols));
         }
       }
     }
     return end;
+  }
+
+  /** Write the quad a–b–c–d (two triangles) into the index list at `at`; the end after it. */
+  private writeQuad(at: number, a: number, b: number, c: number, d: number): number {
+    const index = this.index;
+    index[at] = a; index[at + 1] = b; index[at + 2] = c;
+    index[at + 3] = a; index[at + 4] = c; index[at + 5] = d;
+    return at + 6;
   }
 
   setHeight(i: number, mm: number): boolean {
@@ -360,18 +363,21 @@ class SurfacePins implements PinBodies {
 
   flush(): boolean {
     const geometry = this.surface.geometry;
-    const attribute = (g: THREE.BufferGeometry, name: string) => g.getAttribute(name) as THREE.BufferAttribute;
-    const heights = this.heightsDirty.flush(attribute(geometry, "position"), 12);
+    const heights = this.heightsDirty.flush(geometry.getAttribute("position") as THREE.BufferAttribute, 12);
     if (heights) {
       const end = this.listWalls();
-      const index = geometry.getIndex()!;
-      index.clearUpdateRanges();
-      index.addUpdateRange(this.wallsFrom, end - this.wallsFrom);
-      index.needsUpdate = true;
+      // Only a non-empty wall list is uploaded (a range of length 0 would upload the whole rest).
+      if (end > this.wallsFrom) {
+        const index = geometry.getIndex()!;
+        index.clearUpdateRanges();
+        index.addUpdateRange(this.wallsFrom, end - this.wallsFrom);
+        index.needsUpdate = true;
+      }
       geometry.setDrawRange(0, end);
     }
-    const colours = this.coloursDirty.flush(attribute(geometry, "color"), 12);
-    return this.ghostDirty.flush(attribute(this.ghost.geometry, "position"), 12) || heights || colours;
+    const colours = this.coloursDirty.flush(geometry.getAttribute("color") as THREE.BufferAttribute, 12);
+    const ghost = this.ghostDirty.flush(this.ghost.geometry.getAttribute("position") as THREE.BufferAttribute, 12);
+    return heights || colours || ghost;
   }
 
   height(i: number): number {
@@ -404,8 +410,9 @@ const LIGHTS = {
  * vertex colours, as a Lambert material would give, with two things a stock material does not do
  * cheaply: the normal of each fragment is its triangle's (from screen-space derivatives, so the
  * corners shared by tops and walls need no normals, and a wall is lit whichever of its two pins
- * is the higher), and a dark rim round each pin's cell draws the pins as a grid. About the cost
- * of an unlit material a fragment, which is what software WebGL is short of.
+ * is the higher), and a dark rim round each pin's cell draws the pins as a grid. The walls and
+ * the skirt lie on cells' edges, so the rim darkens them too, like the sides of a crevice. It
+ * costs what three.js's Lambert material with the same lights does (measured: no difference).
  */
 function surfaceMaterial(originX: number, originZ: number, pitch: number): THREE.ShaderMaterial {
   return new THREE.ShaderMaterial({
@@ -467,7 +474,7 @@ function writeColour(colours: Float32Array, offset: number, count: number, c: TH
   return true;
 }
 
-/** The changed span of an instance attribute within one frame, uploaded alone. */
+/** The changed span of an instance or vertex attribute within one frame, uploaded alone. */
 class DirtyRange {
   lo = Infinity;
   hi = -1;
@@ -521,7 +528,7 @@ export class PinScene {
     const n = rows * cols;
     this.heights = new Float64Array(n);
     // Multisampling costs software WebGL about half its frame rate on a large array, whose pins
-    // are a few pixels wide anyway (the bevels' shading softens their edges).
+    // are a few pixels wide anyway (the grid's dark rims soften their edges).
     this.renderer = new THREE.WebGLRenderer({ antialias: n <= LARGE_ARRAY_PINS, preserveDrawingBuffer: true });
     this.renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
     container.appendChild(this.renderer.domElement);
@@ -646,7 +653,9 @@ export class PinScene {
       bodies.showGhost(anyTarget);
       this.needsRender = true;
     }
-    this.needsRender ||= bodies.flush();
+    // Flushed every frame: what changed is uploaded even when a render is already due.
+    const changed = bodies.flush();
+    this.needsRender ||= changed;
     this.placeOutline();
   }
 
@@ -707,36 +716,30 @@ export class PinScene {
     return { x: rect.left + ((p.x + 1) / 2) * rect.width, y: rect.top + ((1 - p.y) / 2) * rect.height };
   }
 
-  /** The pin under the pointer: the nearest whose cell-wide cylinder (a pin owns its cell, so
-   * there are no gaps to miss on a dense array) the pointer's ray enters, through its side or
-   * its top; null if none. O(pins) arithmetic, no triangles. */
+  /** The pin under the pointer: the nearest whose cell (a pin owns its square of the grid, so
+   * there are no gaps to miss on a dense array), from the plate to the pin's top, the pointer's
+   * ray enters; null if none. O(pins) arithmetic (a slab test per pin), no triangles. */
   private pick(e: PointerEvent): number | null {
     const rect = this.renderer.domElement.getBoundingClientRect();
     this.ndc.set(((e.clientX - rect.left) / rect.width) * 2 - 1, -((e.clientY - rect.top) / rect.height) * 2 + 1);
     this.raycaster.setFromCamera(this.ndc, this.camera);
     const { origin: o, direction: d } = this.raycaster.ray;
     const r = this.device.pin_pitch_mm * 0.5;
-    const a = d.x * d.x + d.z * d.z;
+    // Where the ray is within [lo, hi] along one axis: [enter, leave] in ray lengths.
+    const slab = (origin: number, dir: number, lo: number, hi: number): [number, number] => {
+      if (dir === 0) return origin >= lo && origin <= hi ? [-Infinity, Infinity] : [Infinity, -Infinity];
+      const t1 = (lo - origin) / dir, t2 = (hi - origin) / dir;
+      return t1 < t2 ? [t1, t2] : [t2, t1];
+    };
     let best: number | null = null;
     let nearest = Infinity;
     for (let i = 0; i < this.count; i++) {
-      const top = this.heights[i] + STUB_MM;
-      const ox = o.x - this.baseX[i], oz = o.z - this.baseZ[i];
-      const b = d.x * ox + d.z * oz;
-      const c = ox * ox + oz * oz - r * r;
-      const disc = b * b - a * c;
-      if (disc < 0 || a === 0) continue;
-      const tSide = (-b - Math.sqrt(disc)) / a; // where the ray enters the infinite cylinder
-      let hit = Infinity;
-      const ySide = o.y + tSide * d.y;
-      if (tSide > 0 && ySide >= 0 && ySide <= top) hit = tSide;
-      else if (d.y < 0) {
-        const tTop = (top - o.y) / d.y;
-        const px = ox + tTop * d.x, pz = oz + tTop * d.z;
-        if (tTop > 0 && px * px + pz * pz <= r * r) hit = tTop;
-      }
-      if (hit < nearest) {
-        nearest = hit;
+      const [x0, x1] = slab(o.x, d.x, this.baseX[i] - r, this.baseX[i] + r);
+      const [z0, z1] = slab(o.z, d.z, this.baseZ[i] - r, this.baseZ[i] + r);
+      const [y0, y1] = slab(o.y, d.y, 0, this.heights[i] + STUB_MM);
+      const enter = Math.max(x0, z0, y0), leave = Math.min(x1, z1, y1);
+      if (leave >= Math.max(enter, 0) && enter < nearest) {
+        nearest = enter;
         best = i;
       }
     }
