@@ -157,31 +157,35 @@ struct PinFilter {
     trapped: f64,
     /// Sealed: the measured height averaged over the last ticks (m), the force estimate
     /// averaged the same way (N), that height and that force when the calm began, and how
-    /// many ticks the calm has lasted (see [`DORMANT_AFTER_TICKS`]).
+    /// many ticks the calm has lasted (see [`PinFilter::calm_needed`]).
     sealed_mean: f64,
     force_mean: f64,
     anchor: f64,
     calm_force: f64,
     calm_ticks: u32,
-    /// Sealed settled and untouched, and not asleep since: a calm of
-    /// [`SETTLED_SEAL_CALM_TICKS`] is enough.
+    /// Sealed settled (seen open, at rest and without a force) while nothing was touched, and
+    /// neither touched, nor moving or pushed, nor asleep since.
     sealed_settled: bool,
+    /// Whether the filter has run with the adapter open since its last reset.
+    seen_open: bool,
 }
 
 impl PinFilter {
-    /// The calm ticks a calm that begins now already counts.
-    fn calm_start(&self) -> u32 {
+    /// The calm, in ticks, after which the sealed filter sleeps: [`SETTLED_SEAL_CALM_TICKS`]
+    /// for a pin sealed settled, else [`DORMANT_AFTER_TICKS`].
+    fn calm_needed(&self) -> u32 {
         if self.sealed_settled {
-            DORMANT_AFTER_TICKS - SETTLED_SEAL_CALM_TICKS
+            SETTLED_SEAL_CALM_TICKS
         } else {
-            0
+            DORMANT_AFTER_TICKS
         }
     }
 }
 
 /// What every pin's update shares in a tick: the chamber's compliances (adapter open and
-/// sealed, m³/Pa), the pressure that holds a pin (Pa), the periods the prediction spans and
-/// the variances a freshly sealed pin restarts with.
+/// sealed, m³/Pa), the pressure that holds a pin (Pa), the periods the prediction spans, the
+/// variances a freshly sealed pin restarts with, and whether the array is touched (see
+/// [`TOUCH_LATCH_TICKS`]).
 struct TickConstants {
     c_open: f64,
     c_sealed: f64,
@@ -225,9 +229,12 @@ pub struct NonlinearKalman {
     dormant: Vec<bool>,
     /// Whether settled sealed pins may go dormant (on by default).
     may_sleep: bool,
-    /// Whether any pin of the array was touched on the last tick: then a pin sealed settled
-    /// calms fully too (the hot area and the haptic stage read sealed pins' estimates).
+    /// Whether any pin of the array was touched within the last [`TOUCH_LATCH_TICKS`] ticks:
+    /// then every sealed pin calms fully (the hot area and the haptic stage read sealed pins'
+    /// estimates, and a hand just lifted may have left a push under its release threshold).
     touched: bool,
+    /// Ticks since the last tick on which a pin was touched.
+    untouched_ticks: u32,
 }
 
 /// A sealed pin whose filter has been calm this many ticks (velocity estimate under
@@ -243,6 +250,9 @@ pub const DORMANT_AFTER_TICKS: u32 = 500;
 /// The calm, in ticks, after which the filter of a pin sealed settled and untouched (seen at
 /// rest and without a force while open) sleeps: the averaged height's time constant.
 pub const SETTLED_SEAL_CALM_TICKS: u32 = 128;
+
+/// Ticks after the last touched tick during which the array still counts as touched.
+pub const TOUCH_LATCH_TICKS: u32 = DORMANT_AFTER_TICKS;
 
 /// An open pin counts as at rest when sealed under this velocity estimate, m/s: the open
 /// filter's estimate wanders by ≈1 mm/s on the sensor's noise alone. A pin still moving
@@ -306,6 +316,7 @@ impl NonlinearKalman {
             dt,
             elapsed: dt,
             touched: false,
+            untouched_ticks: u32::MAX,
             substeps: 5,
             q,
             filters: vec![
@@ -403,10 +414,12 @@ impl NonlinearKalman {
         let sealed = !connected;
         if sealed == pin.was_connected {
             if sealed {
-                // Seen open, at rest and without a force: the pin is sealed settled and
-                // untouched (as the surface level seals a refreshed pin).
-                let settled =
-                    !tick.touched && pin.s[1].abs() < SETTLED_SEAL_SPEED_M_PER_S && pin.s[3].abs() < DORMANT_FORCE_N;
+                // Seen open, at rest and without a force, nothing touched: the pin is sealed
+                // settled and untouched (as the surface level seals a refreshed pin).
+                let settled = !tick.touched
+                    && pin.seen_open
+                    && pin.s[1].abs() < SETTLED_SEAL_SPEED_M_PER_S
+                    && pin.s[3].abs() < DORMANT_FORCE_N;
                 let filtered_height = pin.s[0];
                 // Whatever the flow model's error while the pin was driven left in the state
                 // is dropped: restart at rest, the chamber at the pressure that holds the pin
@@ -421,7 +434,7 @@ impl NonlinearKalman {
                 // settle (started from the filter's height, not one noisy reading), not after
                 // the full calm a pin sealed moving or pushed needs.
                 pin.sealed_settled = settled;
-                pin.calm_ticks = pin.calm_start();
+                pin.calm_ticks = 0;
                 let watched = if settled { filtered_height } else { height };
                 pin.calm_force = 0.0;
                 pin.force_mean = 0.0;
@@ -434,7 +447,10 @@ impl NonlinearKalman {
             pin.was_connected = !sealed;
             *dormant = false;
         }
+        pin.seen_open |= !sealed;
         if sealed {
+            // A touch anywhere: the full calm from here on.
+            pin.sealed_settled &= !tick.touched;
             pin.sealed_mean += SEALED_MEAN_WEIGHT * (height - pin.sealed_mean);
             if *dormant {
                 if (pin.sealed_mean - pin.anchor).abs() < WAKE_M {
@@ -512,12 +528,16 @@ impl NonlinearKalman {
             if calm {
                 pin.calm_ticks += 1;
             } else {
-                pin.calm_ticks = pin.calm_start();
+                // Moving or pushed, a pin sealed settled was not: the full calm. (Its averaged
+                // height leaving the anchor alone is the average still settling.)
+                let still = pin.s[1].abs() < SETTLED_SEAL_SPEED_M_PER_S && pin.force_mean.abs() < DORMANT_FORCE_N;
+                pin.sealed_settled &= still;
+                pin.calm_ticks = 0;
                 pin.calm_force = pin.force_mean;
                 pin.anchor = pin.sealed_mean;
             }
             // The anchor stays where the calm began: the average has not left it since.
-            *dormant = self.may_sleep && pin.calm_ticks >= DORMANT_AFTER_TICKS;
+            *dormant = self.may_sleep && pin.calm_ticks >= pin.calm_needed();
             pin.sealed_settled &= !*dormant;
         }
     }
@@ -538,6 +558,7 @@ impl ForceObserver for NonlinearKalman {
             f.was_connected = true;
             f.calm_ticks = 0;
             f.sealed_settled = false;
+            f.seen_open = false;
         }
         self.force.fill(0.0);
         self.valid.fill(true);
@@ -597,7 +618,12 @@ impl ForceObserver for NonlinearKalman {
     }
 
     fn set_touched(&mut self, touched: bool) {
-        self.touched = touched;
+        self.untouched_ticks = if touched {
+            0
+        } else {
+            self.untouched_ticks.saturating_add(1)
+        };
+        self.touched = self.untouched_ticks < TOUCH_LATCH_TICKS;
     }
 
     fn set_elapsed(&mut self, seconds: f64) {
@@ -735,18 +761,21 @@ mod tests {
     }
 
     /// Ticks from the seal until the filter sleeps (None: not within 2 s), for a pin open at
-    /// rest for 0.3 s whose filter sees `force` N just before the seal.
-    fn ticks_to_sleep_after_a_seal(force: f64) -> Option<u32> {
+    /// rest for 0.3 s whose filter sees `force` N just before the seal, the array `touched`
+    /// (another pin) throughout or not.
+    fn ticks_to_sleep_after_a_seal(force: f64, touched: bool) -> Option<u32> {
         let file = DeviceFile::gt_5x5();
         let lines = vec![crate::cell::feedforward::THESIS_DUTY_LINE];
         let mut f = NonlinearKalman::new(EkfModel::from_file(&file), lines, 1e-3);
         let h0 = 0.015;
         f.reset(&[h0]);
         for k in 0..300u64 {
+            f.set_touched(touched);
             f.update(&[reading(h0, k)], &[0.0], &[0.0], &[true]);
         }
         f.filters[0].s[3] = force;
         (0..2000u32).find(|&k| {
+            f.set_touched(touched);
             f.update(&[reading(h0, 300 + k as u64)], &[0.0], &[0.0], &[false]);
             f.dormant()[0]
         })
@@ -754,16 +783,22 @@ mod tests {
 
     #[test]
     fn a_pin_sealed_settled_and_untouched_sleeps_within_the_averages_time_and_a_pushed_one_calms_first() {
-        let settled = ticks_to_sleep_after_a_seal(0.0).expect("a settled pin's filter sleeps");
+        let settled = ticks_to_sleep_after_a_seal(0.0, false).expect("a settled pin's filter sleeps");
         assert!(
-            settled <= 2 * SETTLED_SEAL_CALM_TICKS,
+            (SETTLED_SEAL_CALM_TICKS - 1..=2 * SETTLED_SEAL_CALM_TICKS).contains(&settled),
             "sealed settled, asleep after {settled} ticks"
         );
         // Seen pushed while open: the restarted filter takes the full calm before it sleeps.
-        let pushed = ticks_to_sleep_after_a_seal(0.3).expect("an untouched pin's filter sleeps in the end");
+        let pushed = ticks_to_sleep_after_a_seal(0.3, false).expect("an untouched pin's filter sleeps in the end");
         assert!(
-            pushed >= DORMANT_AFTER_TICKS,
+            pushed >= DORMANT_AFTER_TICKS - 1,
             "sealed pushed, asleep after {pushed} ticks"
+        );
+        // Sealed settled while another pin is touched: the full calm too.
+        let touched = ticks_to_sleep_after_a_seal(0.0, true).expect("the filter sleeps in the end");
+        assert!(
+            touched >= DORMANT_AFTER_TICKS - 1,
+            "sealed settled during a touch, asleep after {touched} ticks"
         );
     }
 
