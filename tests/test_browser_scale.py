@@ -192,9 +192,16 @@ def test_a_shape_displayed_at_100x100_is_drawn_and_the_pins_follow_it(page):
     # The loop takes the shape at its next tick and publishes it as the displayed target.
     wait_moved(page, f"window.digitalClay.latest().target_mm[{PINS // 2 + COLS // 2}] > 25", since,
                "the loop did not take the shape yet")
-    target = np.array(page.evaluate("window.digitalClay.latest().target_mm"), dtype=float)
-    ghost = np.array(page.evaluate("window.digitalClay.renderedTargetsMm()"), dtype=float)
-    assert np.allclose(ghost, target, atol=2e-3)  # the target surface is drawn, to the telemetry's 2 µm
+    # One frame's target, the ghost drawn from it and the pins drawn with it.
+    target, ghost, drawn = (np.array(a, dtype=float) for a in page.evaluate(
+        "[window.digitalClay.latest().target_mm, window.digitalClay.renderedTargetsMm(),"
+        " window.digitalClay.renderedHeightsMm()]"))
+    marked = ~np.isnan(ghost)
+    # The target is drawn, to the telemetry's 2 µm, over every pin away from it (on a large
+    # array only there), which right after the shape was given is most of them.
+    assert np.allclose(ghost[marked], target[marked], atol=2e-3)
+    assert marked[np.abs(drawn - target) > 0.5 + 1e-3].all()
+    assert marked.sum() > PINS // 2, marked.sum()
     page.screenshot(path=str(ARTIFACTS / "ui-100x100-sphere-cap.png"))
     # The refresh runs on the device's loop: the drawn pins rise towards the shape.
     page.evaluate("(before) => { window.heightsBefore = before; }", before.tolist())

@@ -240,8 +240,12 @@ const link = new Link({
     latest = t;
     if (press?.pending && performance.now() - press.sentAt > 1000 / PRESS_RATE_HZ) sendPress();
     if (!replay) scene?.update(t);
-    plots?.push(t);
-    fdPlot?.push(t);
+    // The plots follow the selected pin: frames still about the last one (the subscription
+    // changes a round trip later) would join two pins' histories.
+    if (t.pin.x + device!.cols * t.pin.y === selected) {
+      plots?.push(t);
+      fdPlot?.push(t);
+    }
     haptic.update(t);
     deviceLink.update(t);
     showFinger(t);

@@ -461,6 +461,10 @@ function surfaceMaterial(originX: number, originZ: number, pitch: number): THREE
 /** The plate-coloured skirt round a large array. */
 const skirtColour = new THREE.Color(0x3a4150);
 
+/** How far a pin of a large array may be from its target without its ghost drawn, mm: the
+ * refresh's tolerance. */
+const GHOST_TOLERANCE_MM = 0.5;
+
 /** The target's see-through material (`bothSides`: for the flat squares of a large array). */
 function ghostMaterial(bothSides: boolean): THREE.Material {
   return new THREE.MeshBasicMaterial({ color: 0xbfe3ff, transparent: true, opacity: 0.35, depthWrite: false,
@@ -517,8 +521,9 @@ export class PinScene {
   private rendered = { frames: 0, ms: 0 };
   /** Whether the next animation frame renders. */
   private needsRender = true;
-  /** Whether the target's ghost is drawn. */
+  /** Whether the target's ghost is drawn, and whether only over pins away from it. */
   private ghostShown = false;
+  private ghostOffTargetOnly: boolean;
   colourBy: ColourBy = "height";
   /** The pin whose details are shown: outlined, in its own colour. */
   selected = 0;
@@ -542,6 +547,8 @@ export class PinScene {
     this.camera = new THREE.PerspectiveCamera(fov, 1, 1, distance * 10);
     this.camera.position.set(0.35, 0.6, 0.72).normalize().multiplyScalar(distance);
     this.controls = new OrbitControls(this.camera, this.renderer.domElement);
+    // The camera stays above the plate: from below there is nothing but its underside.
+    this.controls.maxPolarAngle = THREE.MathUtils.degToRad(85);
     this.controls.target.set(0, stroke * 0.35, 0);
     this.controls.update();
     this.controls.saveState();
@@ -584,6 +591,7 @@ export class PinScene {
     }
     this.bodies = n > LARGE_ARRAY_PINS ? new SurfacePins(this.baseX, this.baseZ, rows, cols, pitch)
                                         : new InstancedPins(this.baseX, this.baseZ, pitch);
+    this.ghostOffTargetOnly = n > LARGE_ARRAY_PINS;
     // Fixed bounds: the array at full stroke (recomputing them would walk every pin each frame).
     const bounds = new THREE.Sphere(new THREE.Vector3(0, (stroke + STUB_MM) / 2, 0), radius + pitch);
     for (const body of this.bodies.objects) {
@@ -642,8 +650,11 @@ export class PinScene {
       const drawn = Number.isFinite(h) ? Math.max(h, 0) : 0;
       this.heights[i] = drawn;
       bodies.setHeight(i, drawn + STUB_MM);
+      // A large array's ghost marks only the pins away from their target (by more than the
+      // refresh's tolerance): over 10,000 pins that reached it, it would only pale the view.
       const target = t.target_mm[i];
-      bodies.setTarget(i, Number.isFinite(target) ? target + STUB_MM : null);
+      const marked = Number.isFinite(target) && (!this.ghostOffTargetOnly || Math.abs(drawn - target) > GHOST_TOLERANCE_MM);
+      bodies.setTarget(i, marked ? target + STUB_MM : null);
       bodies.setColour(i, pinColour(t, i, this.colourBy, stroke, this.colour));
     }
     // Without any target the ghost is not drawn at all (its pins would still cost vertices).
