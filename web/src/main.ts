@@ -275,12 +275,19 @@ function fmt(v: number | null | undefined, digits = 2): string {
   return v === null || v === undefined || !Number.isFinite(v) ? "–" : v.toFixed(digits);
 }
 
-/** Why an observer's estimate is flagged not valid, in words. */
-function whyNotValid(observer: string): string {
-  return observer === "ekf"
-    ? "not valid: the pin's column is sealed, so this observer cannot see its force."
-    : `not valid: the ${observer.toUpperCase()} observer sees force only while the pin moves with its valve open ` +
+/** Height from an end stop within which the EKF sees no force, mm (two sensor counts). */
+const END_STOP_BAND_MM = 0.5;
+
+/** Why an observer's estimate of a pin at `heightMm` is flagged not valid, in words. */
+function whyNotValid(observer: string, heightMm: number): string {
+  if (observer !== "ekf") {
+    return `not valid: the ${observer.toUpperCase()} observer sees force only while the pin moves with its valve open ` +
       "and not saturated; here the pin is at rest, its valve closed or saturated, or its column sealed.";
+  }
+  const onStop = heightMm <= END_STOP_BAND_MM || heightMm >= device!.stroke_mm - END_STOP_BAND_MM;
+  return onStop
+    ? "not valid: the pin rests on an end stop, which takes whatever pushes it, so no force shows in its motion."
+    : "not valid: the estimate could not be computed from this reading.";
 }
 
 function showTelemetry(t: Telemetry): void {
@@ -309,7 +316,7 @@ function showTelemetry(t: Telemetry): void {
   if (!p.force_valid) {
     const why = document.createElement("div");
     why.className = "why";
-    why.textContent = whyNotValid(t.observer);
+    why.textContent = whyNotValid(t.observer, p.height_mm);
     parts.push(why);
   }
   readout.replaceChildren(...parts);

@@ -10,6 +10,8 @@ import "uplot/dist/uPlot.min.css";
 import type { Telemetry } from "./api";
 
 const WINDOW_S = 10;
+/** Time between two frames, s, beyond which a plot's lines break (the page asks for 30/s). */
+const GAP_S = 0.25;
 const PLOT_HEIGHT_PX = 165;
 /** Most ticks on a y axis (at least three are always drawn). */
 const MAX_TICKS = 7;
@@ -179,10 +181,16 @@ export class PinPlots {
     for (const data of this.data) for (const column of data) column.length = 0;
   }
 
-  /** Append one frame and redraw. */
+  /** Append one frame and redraw; after a gap in the frames (a page that fell behind, a
+   * paused loop) the lines break rather than join across it. */
   push(t: Telemetry): void {
     CHARTS.forEach((spec, c) => {
       const data = this.data[c];
+      const last = data[0].length ? (data[0][data[0].length - 1] as number) : NaN;
+      if (t.time_s - last > GAP_S) {
+        data[0].push(0.5 * (last + t.time_s));
+        for (let k = 1; k < data.length; k++) data[k].push(null);
+      }
       data[0].push(t.time_s);
       spec.series.forEach((s, k) => data[k + 1].push(s.pick(t)));
       const cutoff = t.time_s - WINDOW_S;

@@ -571,8 +571,11 @@ export class PinScene {
     for (const y of [0, 1]) {
       // The top ring shows through whatever stands in front; the foot ring only where it is seen.
       const material = new THREE.MeshBasicMaterial({ color: PALETTE.outline, depthTest: y === 0, transparent: true, opacity: 0.95 });
-      // A tube of a pixel or two at the starting distance, however large the array.
-      const ring = new THREE.Mesh(new THREE.TorusGeometry(pitch * 0.43, Math.max(0.45, span / 400), 8, 40), material);
+      // A tube of a pixel or two at the starting distance, however large the array; round a
+      // pin of a large array the ring is wider than the pin (a sixtieth of the array), or it
+      // would be a dot a few pixels across.
+      const ring = new THREE.Mesh(new THREE.TorusGeometry(Math.max(pitch * 0.43, span / 60), Math.max(0.45, span / 400), 8, 40),
+                                  material);
       ring.rotation.x = Math.PI / 2;
       ring.position.y = y;
       ring.name = y ? "top" : "foot";
