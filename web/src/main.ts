@@ -307,7 +307,8 @@ function showTelemetry(t: Telemetry): void {
   }
   if (t.finger) {
     const how = t.finger.force_n !== null ? `pushing ${t.finger.force_n.toFixed(2)} N` : `pressing ${fmt(t.finger.depth_mm, 1)} mm`;
-    lines.push(`finger ${how} on ${t.finger.pins.length} pin(s)`);
+    const n = t.finger.pins.length;
+    lines.push(`finger ${how} on ${n} pin${n === 1 ? "" : "s"}`);
   }
   const readout = $("readout");
   const text = document.createElement("div");
@@ -967,8 +968,9 @@ function showFinger(t: Telemetry): void {
   const state = $("press-state");
   if (f) {
     const [fx, fy] = f.pins[0];
+    // A drag in the rigid mode presses by depth; the slider's force is the button's push.
     state.textContent = f.force_n !== null ? `pushing ${f.force_n.toFixed(2)} N on pin (${fx}, ${fy})`
-      : `pressing ${fmt(f.depth_mm, 1)} mm into pin (${fx}, ${fy})`;
+      : `pressing ${fmt(f.depth_mm, 1)} mm into pin (${fx}, ${fy}) by the drag (the force above is the button's)`;
     state.className = "pending";
   } else {
     state.textContent = device?.simulated ? "not pressing" : "no simulated finger on hardware";
