@@ -6,7 +6,7 @@ import { ForceDepthPlot } from "./forceplot";
 import { HapticPanel } from "./haptics";
 import { PinPlots } from "./plots";
 import { Color } from "three";
-import { FORCE_FULL_N, PALETTE, PinScene, pinColour, type ColourBy } from "./scene";
+import { FORCE_FULL_N, PALETTE, PinScene, REFRESH_TOLERANCE_MM, pinColour, type ColourBy } from "./scene";
 
 /** Fingertip depth per pixel of downward drag, mm, and its limit (the server's). */
 const DEPTH_MM_PER_PX = 0.05;
@@ -343,6 +343,19 @@ function showTelemetryRate(): void {
   $("h-telemetry").textContent = `${telemetryWindow.rate.toFixed(0)} /s · ${kb < 10 ? kb.toFixed(1) : kb.toFixed(0)} kB`;
 }
 
+/** How many pins with a target stand within the refresh's tolerance of it, as "k of n pins
+ * on target" (a refresh then checks and redoes the columns it left outside it). */
+function onTarget(t: Telemetry): string {
+  let on = 0, asked = 0;
+  for (let i = 0; i < t.target_mm.length; i++) {
+    const target = t.target_mm[i];
+    if (!Number.isFinite(target)) continue;
+    asked += 1;
+    if (Math.abs(t.heights_mm[i] - target) <= REFRESH_TOLERANCE_MM) on += 1;
+  }
+  return `${on.toLocaleString("en")} of ${asked.toLocaleString("en")} pins on target`;
+}
+
 /** The panels that always follow the live device: loop health, mode, recording. */
 function showHealth(t: Telemetry): void {
   const loop = t.loop;
@@ -351,7 +364,7 @@ function showHealth(t: Telemetry): void {
   $("h-overruns").textContent = `${loop.overruns} / ${loop.skipped}`;
   $("h-faults").textContent = String(loop.faults);
   showSupply(t);
-  $("h-busy").textContent = t.busy ? "under way" : "idle";
+  $("h-busy").textContent = t.busy ? `under way · ${onTarget(t)}` : "idle";
   $("loop-health").classList.toggle("behind", loop.behind);
   const warning = $("loop-warning");
   warning.hidden = !loop.behind;

@@ -461,9 +461,9 @@ function surfaceMaterial(originX: number, originZ: number, pitch: number): THREE
 /** The plate-coloured skirt round a large array. */
 const skirtColour = new THREE.Color(0x3a4150);
 
-/** How far a pin of a large array may be from its target without its ghost drawn, mm: the
- * refresh's tolerance. */
-const GHOST_TOLERANCE_MM = 0.5;
+/** The refresh's tolerance, mm (the device file's `refresh_tolerance_m`): a pin of a large
+ * array this close to its target has no ghost drawn. */
+export const REFRESH_TOLERANCE_MM = 0.5;
 
 /** The target's see-through material (`bothSides`: for the flat squares of a large array). */
 function ghostMaterial(bothSides: boolean): THREE.Material {
@@ -656,7 +656,7 @@ export class PinScene {
       // A large array's ghost marks only the pins away from their target (by more than the
       // refresh's tolerance): over 10,000 pins that reached it, it would only pale the view.
       const target = t.target_mm[i];
-      const marked = Number.isFinite(target) && (!this.ghostOffTargetOnly || Math.abs(drawn - target) > GHOST_TOLERANCE_MM);
+      const marked = Number.isFinite(target) && (!this.ghostOffTargetOnly || Math.abs(drawn - target) > REFRESH_TOLERANCE_MM);
       bodies.setTarget(i, marked ? target + STUB_MM : null);
       bodies.setColour(i, pinColour(t, i, this.colourBy, stroke, this.colour));
     }
