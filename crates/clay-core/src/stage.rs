@@ -153,6 +153,9 @@ pub struct Signals {
     pub force_valid: Vec<bool>,
     /// Pins of the hot area (published by the surface stage).
     pub hot: Vec<bool>,
+    /// Whether any pin is in the hot area: the array is touched (published with
+    /// [`Signals::hot`]).
+    pub touched: bool,
     /// The surface's target height of each pin, m; NaN where no shape is shown.
     pub display_target: Vec<f64>,
     /// The supply line's pressure as the supply stage filtered it, Pa gauge (NaN without a
@@ -200,6 +203,7 @@ impl Signals {
             force: vec![0.0; pins],
             force_valid: vec![false; pins],
             hot: vec![false; pins],
+            touched: false,
             display_target: vec![f64::NAN; pins],
             line_pressure_pa: f64::NAN,
             supply_target_pa: f64::NAN,

@@ -159,13 +159,12 @@ impl Stage for EstimateStage {
             .copy_from_slice(self.estimators[self.selected].velocity());
         let elapsed = tick.sensors.time_s - self.last_time_s;
         self.last_time_s = tick.sensors.time_s;
-        let touched = signals.hot.iter().any(|&hot| hot);
         for o in &mut self.observers {
             if signals.line_pressure_pa.is_finite() {
                 o.set_supply_pressure(signals.line_pressure_pa);
             }
             o.set_elapsed(if elapsed > 0.0 { elapsed } else { f64::NAN });
-            o.set_touched(touched);
+            o.set_touched(signals.touched);
             o.update(heights, &signals.velocity, &signals.applied_duty, &signals.connected);
         }
         // The linear observers model a pin connected to its row valve: their estimates of a

@@ -731,8 +731,7 @@ impl Stage for HapticStage {
         tick.signals.supply_request_pa = f64::NAN;
         tick.signals.moulded_target.fill(f64::NAN);
         tick.channels.get_mut(self.target_channel).fill(f64::NAN);
-        let touched = tick.signals.hot.iter().any(|&h| h);
-        if self.mode == ModeSpec::Rigid || !touched || !tick.signals.valves_owned {
+        if self.mode == ModeSpec::Rigid || !tick.signals.touched || !tick.signals.valves_owned {
             if self.episode {
                 self.end_episode();
             }
@@ -856,6 +855,7 @@ mod tests {
         let mut signals = Signals::new(1, 1);
         signals.display_target[0] = 0.020;
         signals.hot[0] = true;
+        signals.touched = true;
         signals.force[0] = 0.3;
         signals.force_valid[0] = true;
         signals.valves_owned = true;

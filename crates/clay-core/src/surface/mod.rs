@@ -326,6 +326,7 @@ impl SurfaceStage {
     /// Publish the target, the hot area and its weights (channels and signals).
     fn publish(&self, tick: &mut Tick<'_>) {
         let showing = self.displayed || self.refresh.phase != Phase::Idle;
+        tick.signals.touched = false;
         for i in 0..self.target.len() {
             let target = if showing { self.target[i] } else { f64::NAN };
             let hot = self.hot_area.hot[i];
@@ -334,6 +335,7 @@ impl SurfaceStage {
             tick.channels.get_mut(self.weight_channel)[i] = self.hot_area.weight(i, self.target[i]);
             tick.signals.display_target[i] = target;
             tick.signals.hot[i] = hot;
+            tick.signals.touched |= hot;
         }
     }
 
