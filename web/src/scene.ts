@@ -78,16 +78,15 @@ const LARGE_ARRAY_PINS = 2500;
 interface PinBodies {
   /** The meshes to add to the scene. */
   readonly objects: THREE.Mesh[];
-  /** Set pin `i`'s drawn height; whether it changed. */
-  setHeight(i: number, mm: number): boolean;
-  /** Set pin `i`'s colour; whether it changed. */
-  setColour(i: number, c: THREE.Color): boolean;
-  /** Set pin `i`'s target mark at `mm`, or none (null); whether it changed. */
-  setTarget(i: number, mm: number | null): boolean;
-  /** Whether any pin has a target mark. */
-  anyTarget(): boolean;
-  /** Show or hide the ghost. */
-  showGhost(shown: boolean): void;
+  /** Set pin `i`'s drawn height (marked for upload if it changed). */
+  setHeight(i: number, mm: number): void;
+  /** Set pin `i`'s colour (marked for upload if it changed). */
+  setColour(i: number, c: THREE.Color): void;
+  /** Set pin `i`'s target mark at `mm`, or none (null) (marked for upload if it changed). */
+  setTarget(i: number, mm: number | null): void;
+  /** Draw the ghost only while some pin has a target mark (without any, its pins would still
+   * cost vertices); whether that changed. */
+  showGhostIfAnyTarget(): boolean;
   /** Queue what changed since the last call for upload; whether anything did. */
   flush(): boolean;
   /** Drawn height of pin `i`, mm, stub included. */
@@ -110,6 +109,8 @@ class InstancedPins implements PinBodies {
   private pinsDirty = new DirtyRange();
   private ghostDirty = new DirtyRange();
   private coloursDirty = new DirtyRange();
+  /** Pins with a target mark. */
+  private targetCount = 0;
 
   constructor(baseX: Float32Array, baseZ: Float32Array, pitch: number) {
     const n = baseX.length;
@@ -134,37 +135,29 @@ class InstancedPins implements PinBodies {
     this.objects = [this.pins, this.ghost];
   }
 
-  setHeight(i: number, mm: number): boolean {
-    if (this.pinMatrices[16 * i + 5] === Math.fround(mm)) return false;
+  setHeight(i: number, mm: number): void {
+    if (this.pinMatrices[16 * i + 5] === Math.fround(mm)) return;
     this.pinMatrices[16 * i + 5] = mm; // the y scale
     this.pinsDirty.mark(i);
-    return true;
   }
 
-  setColour(i: number, c: THREE.Color): boolean {
-    if (!writeColour(this.pinColours, 3 * i, 1, c)) return false;
-    this.coloursDirty.mark(i);
-    return true;
+  setColour(i: number, c: THREE.Color): void {
+    if (writeColour(this.pinColours, 3 * i, 1, c)) this.coloursDirty.mark(i);
   }
 
-  setTarget(i: number, mm: number | null): boolean {
+  setTarget(i: number, mm: number | null): void {
     const g = this.ghostMatrices, k = 16 * i;
     const shown = mm === null ? 0 : 1; // no target on this pin: a disc of no size
     const y = mm === null ? STUB_MM : mm;
-    if (g[k] === shown && g[k + 13] === Math.fround(y)) return false;
+    if (g[k] === shown && g[k + 13] === Math.fround(y)) return;
+    this.targetCount += shown - g[k];
     g[k] = g[k + 5] = g[k + 10] = shown;
     g[k + 13] = y;
     this.ghostDirty.mark(i);
-    return true;
   }
 
-  anyTarget(): boolean {
-    for (let i = 0; i < this.pins.count; i++) if (this.ghostMatrices[16 * i] !== 0) return true;
-    return false;
-  }
-
-  showGhost(shown: boolean): void {
-    this.ghost.visible = shown;
+  showGhostIfAnyTarget(): boolean {
+    return showIf(this.ghost, this.targetCount > 0);
   }
 
   flush(): boolean {
@@ -327,38 +320,30 @@ class SurfacePins implements PinBodies {
     return at + 6;
   }
 
-  setHeight(i: number, mm: number): boolean {
+  setHeight(i: number, mm: number): void {
     const p = this.positions, k = 12 * i + 1;
-    if (p[k] === Math.fround(mm)) return false;
+    if (p[k] === Math.fround(mm)) return;
     p[k] = p[k + 3] = p[k + 6] = p[k + 9] = mm;
     this.heightsDirty.mark(i);
-    return true;
   }
 
-  setColour(i: number, c: THREE.Color): boolean {
-    if (!writeColour(this.colours, 12 * i, 4, c)) return false;
-    this.coloursDirty.mark(i);
-    return true;
+  setColour(i: number, c: THREE.Color): void {
+    if (writeColour(this.colours, 12 * i, 4, c)) this.coloursDirty.mark(i);
   }
 
-  setTarget(i: number, mm: number | null): boolean {
+  setTarget(i: number, mm: number | null): void {
     const was = this.targets[i];
-    if (mm === null ? Number.isNaN(was) : was === Math.fround(mm)) return false;
+    if (mm === null ? Number.isNaN(was) : was === Math.fround(mm)) return;
     this.targetCount += (mm === null ? 0 : 1) - (Number.isNaN(was) ? 0 : 1);
     this.targets[i] = mm ?? NaN;
     // Just over a pin that reached it, a little narrower than the pin's top.
     if (mm === null) this.placeTarget(i, STUB_MM, 0);
     else this.placeTarget(i, mm + 0.3, (this.pitch * 0.8) / 2);
     this.ghostDirty.mark(i);
-    return true;
   }
 
-  anyTarget(): boolean {
-    return this.targetCount > 0;
-  }
-
-  showGhost(shown: boolean): void {
-    this.ghost.visible = shown;
+  showGhostIfAnyTarget(): boolean {
+    return showIf(this.ghost, this.targetCount > 0);
   }
 
   flush(): boolean {
@@ -471,6 +456,13 @@ function ghostMaterial(bothSides: boolean): THREE.Material {
                                        side: bothSides ? THREE.DoubleSide : THREE.FrontSide });
 }
 
+/** Make `object` visible or not; whether that changed. */
+function showIf(object: THREE.Object3D, visible: boolean): boolean {
+  if (object.visible === visible) return false;
+  object.visible = visible;
+  return true;
+}
+
 /** Write `c` into `count` consecutive RGB triples of `colours` from `offset`; whether it changed. */
 function writeColour(colours: Float32Array, offset: number, count: number, c: THREE.Color): boolean {
   if (colours[offset] === Math.fround(c.r) && colours[offset + 1] === Math.fround(c.g) && colours[offset + 2] === Math.fround(c.b)) return false;
@@ -521,8 +513,7 @@ export class PinScene {
   private rendered = { frames: 0, ms: 0 };
   /** Whether the next animation frame renders. */
   private needsRender = true;
-  /** Whether the target's ghost is drawn, and whether only over pins away from it. */
-  private ghostShown = false;
+  /** Whether the target's ghost is drawn only over pins away from it (a large array). */
   private ghostOffTargetOnly: boolean;
   colourBy: ColourBy = "height";
   /** The pin whose details are shown: outlined, in its own colour. */
@@ -660,16 +651,10 @@ export class PinScene {
       bodies.setTarget(i, marked ? target + STUB_MM : null);
       bodies.setColour(i, pinColour(t, i, this.colourBy, stroke, this.colour));
     }
-    // Without any target the ghost is not drawn at all (its pins would still cost vertices).
-    const anyTarget = bodies.anyTarget();
-    if (this.ghostShown !== anyTarget) {
-      this.ghostShown = anyTarget;
-      bodies.showGhost(anyTarget);
-      this.needsRender = true;
-    }
     // Flushed every frame: what changed is uploaded even when a render is already due.
+    const shown = bodies.showGhostIfAnyTarget();
     const changed = bodies.flush();
-    this.needsRender ||= changed;
+    this.needsRender ||= shown || changed;
     this.placeOutline();
   }
 
