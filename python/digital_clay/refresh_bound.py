@@ -125,3 +125,141 @@ def valves_for(seconds: float, start_m, target_m, params: dict, flow: RowFlow) -
             "row_valve_area_m2": rows * params["valve"]["orifice_area_m2"],
             "source_valve_area_m2": supply * params["supply_line"]["source_valve_orifice_area_m2"],
             "bound_now_s": bound["seconds"]}
+
+
+def row_flows(device: str = "gt-5x5", cols: int = 5, seed: int = 0) -> list[RowFlow]:
+    """A row valve's flow at the duty limit with 1, 2, … ``cols`` pins open (:func:`row_flow`),
+    in that order: what the matrix bound shares among a row's open pins."""
+    return [row_flow(device, n, seed) for n in range(1, cols + 1)]
+
+
+#: Most columns for which :func:`matrix_bound` tries every set of open columns (2^N − 1 of them).
+MATRIX_BOUND_MAX_COLS = 8
+
+
+def matrix_bound(start_m, target_m, params: dict, flows: list[RowFlow], switching_per_phase: bool = False) -> dict:
+    """The least time a refresh from ``start_m`` to ``target_m`` (m, ``(rows, cols)``) can take
+    through the matrix drive itself, not only through its row valves: a tighter bound than
+    :func:`volume_bound` where the shape's rows disagree.
+
+    A refresh is a sequence of phases. In a phase one set ``S`` of columns is open and every
+    row valve moves the open pins of its row together, all by the same amount ``d_r`` (up or
+    down): its flow ``flows[|S| − 1]`` is shared equally by them, so the phase lasts at least
+    ``|S|·|d_r| / travel(|S|)`` for every row. The phases must add up to every pin's way
+    (``Σ_{S∋c} d_{S,r} = Δh_rc``). The least total time over every set of columns is a linear
+    programme (HiGHS, through :func:`scipy.optimize.linprog`); the order of the phases does not
+    change it. Plus, as in :func:`volume_bound`, one opening and one sealing of the columns.
+
+    With ``switching_per_phase`` the column valves' switching time is charged for every phase
+    (a mixed-integer programme, :func:`scipy.optimize.milp`): the ideal time of the best plan
+    an optimising planner could execute, rather than a bound.
+
+    It is a bound under two idealisations: the row's flow is shared equally by its open pins
+    (pins of different friction or load share it unequally, which no schedule can choose), and
+    pins move at once at the flow's speed (no acceleration, no approach, no settling). Returns
+    the time (s), the phases (open columns, seconds, each row's move in m) and the size of the
+    search; only up to :data:`MATRIX_BOUND_MAX_COLS` columns.
+    """
+    from itertools import combinations
+
+    from scipy.optimize import Bounds, LinearConstraint, milp
+    from scipy.sparse import coo_matrix
+
+    start, target = np.asarray(start_m, dtype=float), np.asarray(target_m, dtype=float)
+    if start.shape != target.shape or start.ndim != 2:
+        raise ValueError(f"start and target must be equal (rows, cols) arrays, got {start.shape} and {target.shape}")
+    rows, cols = target.shape
+    if not 1 <= cols <= MATRIX_BOUND_MAX_COLS:
+        raise ValueError(f"the matrix bound tries every set of open columns: at most {MATRIX_BOUND_MAX_COLS} "
+                         f"columns, got {cols}")
+    if len(flows) < cols:
+        raise ValueError(f"need the row flow with 1 … {cols} pins open, got {len(flows)} flows")
+    way = target - start
+    sets = [s for n in range(1, cols + 1) for s in combinations(range(cols), n)]
+    n_sets = len(sets)
+    # Variables: per set its time τ, per set and row the rise p and the fall q of its open pins
+    # (the move is p − q), and with switching per phase whether the set is used.
+    tau = lambda k: k  # noqa: E731
+    rise = lambda k, r: n_sets + 2 * (k * rows + r)  # noqa: E731
+    fall = lambda k, r: n_sets + 2 * (k * rows + r) + 1  # noqa: E731
+    used = lambda k: n_sets * (1 + 2 * rows) + k  # noqa: E731
+    n_vars = n_sets * (1 + 2 * rows) + (n_sets if switching_per_phase else 0)
+    entries, lo, hi = [], [], []
+    constraint = 0
+    for r in range(rows):  # every pin's way
+        for c in range(cols):
+            for k, s in enumerate(sets):
+                if c in s:
+                    entries += [(constraint, rise(k, r), 1.0), (constraint, fall(k, r), -1.0)]
+            lo.append(way[r, c])
+            hi.append(way[r, c])
+            constraint += 1
+    for k, s in enumerate(sets):  # the row valves' shared flow
+        f = flows[len(s) - 1]
+        for r in range(rows):
+            entries += [(constraint, rise(k, r), len(s) / f.travel_up_m_per_s),
+                        (constraint, fall(k, r), len(s) / f.travel_down_m_per_s), (constraint, tau(k), -1.0)]
+            lo.append(-np.inf)
+            hi.append(0.0)
+            constraint += 1
+    switching = params["adapter"]["switching_time_s"]
+    cost = np.zeros(n_vars)
+    cost[:n_sets] = 1.0
+    integrality = np.zeros(n_vars)
+    if switching_per_phase:
+        # A phase used costs one switching of the columns; a phase not used takes no time.
+        longest = float(np.abs(way).max() * rows * cols / flows[0].travel_down_m_per_s) + 1.0
+        for k in range(n_sets):
+            entries += [(constraint, tau(k), 1.0), (constraint, used(k), -longest)]
+            lo.append(-np.inf)
+            hi.append(0.0)
+            constraint += 1
+        cost[n_sets * (1 + 2 * rows):] = switching
+        integrality[n_sets * (1 + 2 * rows):] = 1
+    i, j, v = zip(*entries)
+    a = coo_matrix((v, (i, j)), shape=(constraint, n_vars)).tocsr()
+    upper = np.full(n_vars, np.inf)
+    if switching_per_phase:
+        upper[n_sets * (1 + 2 * rows):] = 1.0
+    result = milp(cost, constraints=LinearConstraint(a, lo, hi), integrality=integrality,
+                  bounds=Bounds(np.zeros(n_vars), upper), options={"time_limit": 60.0})
+    if result.x is None:
+        raise RuntimeError(f"the matrix bound's programme found no solution: {result.message}")
+    x = result.x
+    phases = [{"columns": list(s), "seconds": float(x[tau(k)]),
+               "row_moves_m": [float(x[rise(k, r)] - x[fall(k, r)]) for r in range(rows)]}
+              for k, s in enumerate(sets) if x[tau(k)] > 1e-9]
+    moving = float(sum(p["seconds"] for p in phases))
+    # One opening and one sealing, or (per phase) one switching per phase and the last sealing.
+    switches = (len(phases) + 1) if switching_per_phase else 2
+    return {"seconds": moving + switches * switching, "moving_s": moving, "switching_s": switches * switching,
+            "phases": phases, "column_sets": n_sets, "optimal": bool(result.status == 0)}
+
+
+def grouped_ideal(start_m, target_m, params: dict, flows: list[RowFlow]) -> dict:
+    """The time the grouped schedule's own plan would take under :func:`matrix_bound`'s
+    idealisations (equal sharing, no approach or settling): its groups (the first column not
+    yet placed leads, the columns agreeing with it in every row within half the tolerance
+    join) one after the other, each for its slowest row, with one switching of the columns
+    per group and the last sealing. Against :func:`matrix_bound` with switching per phase it
+    says how much a better plan could gain; against the measured refresh, how much the
+    execution (approach, settling, the check pass) costs."""
+    start, target = np.asarray(start_m, dtype=float), np.asarray(target_m, dtype=float)
+    rows, cols = target.shape
+    half = 0.5 * params["control"]["refresh_tolerance_m"]
+    way = target - start
+    left, groups = list(range(cols)), []
+    while left:
+        lead = left[0]
+        group = [c for c in left if np.all(np.abs(target[:, c] - target[:, lead]) <= half)
+                 and np.all(np.abs(start[:, c] - start[:, lead]) <= half)]
+        left = [c for c in left if c not in group]
+        groups.append(group)
+    moving = 0.0
+    for group in groups:
+        f = flows[len(group) - 1]
+        d = way[:, group[0]]
+        per_row = len(group) * np.where(d > 0, d / f.travel_up_m_per_s, -d / f.travel_down_m_per_s)
+        moving += float(per_row.max())
+    switching = (len(groups) + 1) * params["adapter"]["switching_time_s"]
+    return {"seconds": moving + switching, "moving_s": moving, "switching_s": switching, "groups": groups}

@@ -235,9 +235,16 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, 
     results, frames = {}, {}
     params = Device.simulated(rows=5, cols=5, seed=seed).params
     flow = refresh_bound.best_row_flow(cols=5, seed=seed)
+    flows = refresh_bound.row_flows(cols=5, seed=seed)
+    plans = {}
     for name, make in SHAPES.items():
         target = make()
-        bound = refresh_bound.volume_bound(np.zeros((5, 5)), target, params, flow)
+        flat = np.zeros((5, 5))
+        bound = refresh_bound.volume_bound(flat, target, params, flow)
+        plans[name] = {"volume_bound_s": bound["seconds"],
+                       "matrix_bound": refresh_bound.matrix_bound(flat, target, params, flows),
+                       "best_plan": refresh_bound.matrix_bound(flat, target, params, flows, switching_per_phase=True),
+                       "grouped_plan": refresh_bound.grouped_ideal(flat, target, params, flows)}
         for schedule in SCHEDULES:
             dev = Device.simulated(rows=5, cols=5, seed=seed)
             start = dev.truth().height_m
@@ -307,6 +314,16 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, 
         bound_rows.append([name, f"{grp['bound_s']:.2f}", *[f"{r['bound_ratio']:.2f}×" for r in every],
                            " / ".join(f"{r['neighbour_step_beyond_m'] * 1e3:.1f}" for r in every),
                            " / ".join(str(r["pins_against_direction"]) for r in every)])
+    plan_rows = []
+    for name in SHAPES:
+        p, grp = plans[name], results[(name, "grouped")]
+        plan_rows.append([name, f"{p['volume_bound_s']:.2f}", f"{p['matrix_bound']['seconds']:.2f}",
+                          f"{p['matrix_bound']['seconds'] / p['volume_bound_s']:.2f}×",
+                          f"{p['best_plan']['seconds']:.2f} ({len(p['best_plan']['phases'])})",
+                          f"{p['grouped_plan']['seconds']:.2f} ({len(p['grouped_plan']['groups'])})",
+                          f"{p['grouped_plan']['seconds'] / p['best_plan']['seconds']:.2f}×",
+                          f"{grp['seconds']:.2f}", f"{grp['seconds'] / p['grouped_plan']['seconds']:.2f}×",
+                          f"{grp['seconds'] / p['matrix_bound']['seconds']:.2f}×"])
     fig, ax = plt.subplots(figsize=(6, 4))
     ns = [r["n"] for r in scale]
     ax.plot(ns, [r["seconds"] for r in scale], "o-", label="grouped (ours)")
@@ -339,6 +356,21 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, 
         markdown_table(["shape", "bound [s]", "thesis / bound", "grouped / bound", "gradual / bound",
                         "approx.-gradual / bound", "extra neighbour step [mm]", "pins against direction"],
                        bound_rows), "",
+        "### The matrix drive's own bound, and what a better plan could gain", "",
+        "The volume bound lets every row valve run flat out all the time. Through the matrix it cannot always: the "
+        "open columns are shared by every row, and a row valve moves all its open pins together. Take a refresh as "
+        "phases, each with one set of columns open and each row moving its open pins by one amount, its valve's "
+        "flow (measured with 1 … 5 pins open) shared equally by them; over every set of columns, the least total "
+        "time is a linear programme (`refresh_bound.matrix_bound`, HiGHS): the matrix bound. Charging the column "
+        "valves' switching for every phase turns it into a mixed-integer programme whose answer is the best plan "
+        "an optimising planner could execute, in its ideal time (phases in brackets). The grouped schedule's own "
+        "plan (its groups, one after another), priced the same way, says how much of the gap is the plan; the "
+        "measured refresh over it, how much is the execution (each group's acceleration, approach, settling and "
+        "the check pass). All times from flat, with one opening and one sealing (the bounds) or one switching per "
+        "phase (the plans).", "",
+        markdown_table(["shape", "volume bound [s]", "matrix bound [s]", "matrix / volume", "best plan, ideal [s]",
+                        "grouped plan, ideal [s]", "grouped plan / best plan", "grouped measured [s]",
+                        "measured / own plan", "measured / matrix bound"], plan_rows), "",
         "The sphere cap from flat on N×N arrays of the same pins (grouped), against the bound of each size"
         + next((f"; from {r['n']}×{r['n']} on the supply line's source valve, not the row valves, sets the bound:"
                 for r in scale if r["limited_by"] == "supply line"), ":"), "",
@@ -435,6 +467,7 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, 
     (folder / "report.md").write_text("\n".join(report) + "\n")
     metrics = {"experiment": "reproduce-ch7-surface", "seed": seed,
                "results": {f"{n}/{s}": v for (n, s), v in results.items()},
+               "plans": plans,
                "hot_area": touch, "steady_state": idle, "steady_state_without_maintenance": unkept,
                "row_flow": {"up_m3_per_s": flow.up_m3_per_s, "down_m3_per_s": flow.down_m3_per_s,
                             "open_pins": flow.open_pins},

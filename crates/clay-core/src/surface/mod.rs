@@ -573,6 +573,52 @@ mod tests {
     }
 
     #[test]
+    fn a_groups_gain_is_per_open_pin_of_its_rows() {
+        // Two agreeing columns share each row valve: the lead pin's error drives the row with
+        // twice a single column's gain, so that it approaches its target as fast.
+        let s = settings();
+        let (rows, cols) = (1, 3);
+        let target = [0.002, 0.002, 0.030];
+        let heights = [0.0; 3];
+        let lines = [THESIS_DUTY_LINE; 3];
+        let duty_of_first_drive = |r: &mut Refresh| {
+            let (mut open, mut settled, mut duty) = ([false; 3], [false; 3], [0.0; 1]);
+            r.begin_group(&mut open);
+            let zeros = [0.0; 3];
+            loop {
+                r.step(
+                    &s,
+                    &target,
+                    &heights,
+                    &heights,
+                    &zeros,
+                    &lines,
+                    &mut settled,
+                    &mut open,
+                    &mut duty,
+                );
+                if r.phase == Phase::Driving && duty[0] != 0.0 {
+                    return (duty[0], open);
+                }
+            }
+        };
+        let mut r = Refresh::new(cols);
+        r.request(Schedule::Grouped);
+        r.plan(&target, &heights, rows, s.tolerance_m);
+        let (pair, open) = duty_of_first_drive(&mut r);
+        assert_eq!(open, [true, true, false]);
+        let offset = THESIS_DUTY_LINE.up_offset;
+        assert!((pair - (2.0 * s.kp * 0.002 + offset)).abs() < 1e-12, "{pair}");
+        // The column alone (the check pass, one column at a time) gets the single gain.
+        r.request(Schedule::Grouped);
+        r.checking = true;
+        r.plan(&target, &heights, rows, s.tolerance_m);
+        let (alone, open) = duty_of_first_drive(&mut r);
+        assert_eq!(open, [true, false, false]);
+        assert!((alone - (s.kp * 0.002 + offset)).abs() < 1e-12, "{alone}");
+    }
+
+    #[test]
     fn a_column_schedule_seals_before_it_opens_the_next_column() {
         let mut r = Refresh::new(2);
         r.request(Schedule::ColumnByColumn);

@@ -252,8 +252,9 @@ impl Refresh {
                 false
             }
             Phase::Driving => {
-                let (a, _) = self.group_columns();
+                let (a, b) = self.group_columns();
                 let lead = self.order[a];
+                let width = (b - a) as f64;
                 let grouped = self.schedule == Schedule::Grouped;
                 // How close the dead band is compensated and the group judged settled.
                 let (compensate, settle) = if self.maintenance {
@@ -268,8 +269,10 @@ impl Refresh {
                     let i = r * cols + lead;
                     let error = target[i] - heights[i];
                     // The thesis' P gain must beat the dead band inside the tolerance by itself
-                    // (0.18 duty at < 0.5 mm); ours compensates the dead band instead.
-                    let kp = if grouped { s.kp } else { s.kp_column };
+                    // (0.18 duty at < 0.5 mm); ours compensates the dead band instead, and its
+                    // gain is per pin of the group: the row valve's flow is shared by them, so
+                    // the lead pin approaches its target as fast as a column alone would.
+                    let kp = if grouped { s.kp * width } else { s.kp_column };
                     let mut u = kp * error;
                     if error.abs() > compensate {
                         u += dead_band_offset(error, &lines[i]);
