@@ -474,6 +474,14 @@ impl Stage for SurfaceStage {
             } else {
                 self.pass_target.copy_from_slice(&self.target);
             }
+            self.refresh.skip_columns_on_target(
+                &self.pass_target,
+                &self.hot_area.smoothed,
+                &self.hot_area.sink_rate,
+                self.rows,
+                s.tolerance_m,
+                &mut self.hot_area.settled_pin,
+            );
             self.refresh.plan(&self.pass_target, heights, self.rows, s.tolerance_m);
             self.refresh.begin_group(&mut self.open);
         }
@@ -616,6 +624,47 @@ mod tests {
         let (alone, open) = duty_of_first_drive(&mut r);
         assert_eq!(open, [true, false, false]);
         assert!((alone - (s.kp * 0.002 + offset)).abs() < 1e-12, "{alone}");
+    }
+
+    #[test]
+    fn columns_on_their_targets_are_left_out_of_a_grouped_refresh() {
+        let s = settings();
+        let (rows, cols) = (2, 3);
+        // Column 1 already stands on its targets (within 70 % of the tolerance).
+        let target = [0.010, 0.004, 0.020, 0.010, 0.004, 0.020];
+        let heights = [0.0, 0.0042, 0.0, 0.0, 0.0038, 0.0];
+        let still = [0.0; 6];
+        let mut settled = [false; 6];
+        let mut r = Refresh::new(cols);
+        r.request(Schedule::Grouped);
+        r.skip_columns_on_target(&target, &heights, &still, rows, s.tolerance_m, &mut settled);
+        r.plan(&target, &heights, rows, s.tolerance_m);
+        assert_eq!((r.groups, &r.order[..2]), (2, &[0, 2][..]));
+        assert_eq!(settled, [false, true, false, false, true, false]);
+        // The thesis' schedule refreshes every column.
+        r.request(Schedule::ColumnByColumn);
+        r.skip_columns_on_target(&target, &heights, &still, rows, s.tolerance_m, &mut settled);
+        r.plan(&target, &heights, rows, s.tolerance_m);
+        assert_eq!(r.groups, 3);
+        // A shape already shown: nothing opens, and the refresh completes on its first tick.
+        r.request(Schedule::Grouped);
+        r.skip_columns_on_target(&target, &target, &still, rows, s.tolerance_m, &mut settled);
+        r.plan(&target, &target, rows, s.tolerance_m);
+        let (mut open, mut duty) = ([false; 3], [0.0; 2]);
+        r.begin_group(&mut open);
+        let lines = [THESIS_DUTY_LINE; 6];
+        let done = r.step(
+            &s,
+            &target,
+            &target,
+            &target,
+            &still,
+            &lines,
+            &mut settled,
+            &mut open,
+            &mut duty,
+        );
+        assert!(done && open == [false; 3] && r.phase == Phase::Idle);
     }
 
     #[test]

@@ -135,6 +135,37 @@ impl Refresh {
         self.group = 0;
     }
 
+    /// Leave out of a grouped refresh the columns whose pins all stand on their targets already
+    /// (within the check pass' 70 % of the `tolerance`, on the `smoothed` heights): opening one
+    /// only to judge it settled costs a switching and a settling. Their pins count as settled
+    /// where not sinking (`sink_rate`, m/s), as a refreshed group's do. The thesis' schedule
+    /// refreshes every column, and a maintenance pass the columns that drifted.
+    pub fn skip_columns_on_target(
+        &mut self,
+        target: &[f64],
+        smoothed: &[f64],
+        sink_rate: &[f64],
+        rows: usize,
+        tolerance: f64,
+        settled_pin: &mut [bool],
+    ) {
+        // A maintenance pass is called by drift inside that band, and settles closer.
+        if self.schedule != Schedule::Grouped || self.checking || self.maintenance {
+            return;
+        }
+        let cols = self.only.len();
+        for c in 0..cols {
+            let on_target = (0..rows).all(|r| (smoothed[r * cols + c] - target[r * cols + c]).abs() <= 0.7 * tolerance);
+            if self.only[c] && on_target {
+                self.only[c] = false;
+                for r in 0..rows {
+                    let i = r * cols + c;
+                    settled_pin[i] = is_settled(target[i], smoothed[i], sink_rate[i], tolerance);
+                }
+            }
+        }
+    }
+
     /// The range of `order` that the current group holds.
     pub fn group_columns(&self) -> (usize, usize) {
         let start = if self.group == 0 {
@@ -153,6 +184,9 @@ impl Refresh {
 
     fn set_open_group(&self, open: &mut [bool]) {
         open.fill(false);
+        if self.groups == 0 {
+            return;
+        }
         let (a, b) = self.group_columns();
         for k in a..b {
             open[self.order[k]] = true;
@@ -243,6 +277,11 @@ impl Refresh {
                     self.phase_ticks = 0;
                 }
                 false
+            }
+            Phase::Opening if self.groups == 0 => {
+                // Nothing to refresh: every column was on its target.
+                self.group = 0;
+                self.next_group(smoothed, target, rows, s.tolerance_m, open)
             }
             Phase::Opening => {
                 if self.phase_ticks >= wait {
