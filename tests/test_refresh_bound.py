@@ -121,3 +121,17 @@ def test_the_grouped_plan_groups_agreeing_columns_and_prices_each_group_by_its_s
     g = refresh_bound.grouped_ideal(np.zeros((2, 3)), target, params, FLOWS)
     assert g["groups"] == [[0, 2], [1]]
     assert g["seconds"] == pytest.approx(2 * 0.010 / 0.170 + 0.020 / 0.150 + 3 * switching, rel=1e-12)
+
+
+def test_a_refresh_plan_orders_its_phases_inside_the_stroke_and_ends_on_the_shape():
+    params = Device.simulated().params
+    start, target = np.zeros((3, 4)), np.array([[0.010, 0.020, 0.020, 0.010], [0.0, 0.010, 0.030, 0.0],
+                                                 [0.040, 0.0, 0.0, 0.040]])
+    plan = refresh_bound.plan_refresh(start, target, params, FLOWS, phase_overhead_s=0.04)
+    stroke = params["pin"]["stroke_m"]
+    for phase in plan["phases"]:
+        assert phase["targets_m"].min() >= 0 and phase["targets_m"].max() <= stroke
+    np.testing.assert_allclose(plan["phases"][-1]["targets_m"], target, atol=1e-9)
+    # Never worse than the grouped schedule's plan priced the same way.
+    grouped = refresh_bound.grouped_ideal(start, target, params, FLOWS)
+    assert plan["seconds"] <= grouped["seconds"] + 0.04 * len(grouped["groups"]) + 1e-9

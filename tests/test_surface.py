@@ -231,3 +231,24 @@ def test_a_refresh_a_touch_interrupts_stays_busy_and_finishes_after_it():
                 break
         assert not dev.snapshot()["busy"], "resumed and finished"
         assert np.abs(dev.truth().height_m - target).max() < 0.5e-3
+
+
+def test_the_planned_schedule_follows_its_plan_and_ends_on_the_shape():
+    target = shapes.sphere_cap(5, 5)
+    dev = Device.simulated(rows=5, cols=5)
+    r = dev.display(target, schedule="planned")
+    assert np.abs(dev.truth().height_m - target).max() < 0.5e-3
+    event = dev.recording().meta["events"][-1]
+    assert event["schedule"] == "planned" and event["phases"] >= 2
+    # The first phase opens the plan's widest set of columns, all moving at once.
+    rec = dev.recording()
+    h = rec["true_height_m"].reshape(len(rec), 5, 5)
+    moving = np.abs(np.diff(h, axis=0)).max(axis=1) > 1e-5  # (ticks, cols): a column's pins move
+    first = moving[np.argmax(moving.any(axis=1))]
+    assert first.sum() >= 3, first
+    # Shown again, only what the sensor sees off the shape is planned: a tenth of the time.
+    again = dev.display(target, schedule="planned")
+    assert again["seconds"] < 0.1 * r["seconds"] and np.abs(dev.truth().height_m - target).max() < 0.5e-3
+    # The plan tries every set of columns: refused on a wider array, with what to use instead.
+    with pytest.raises(ValueError, match="at most 8 columns.*grouped"):
+        Device.simulated(rows=2, cols=9).display(np.full((2, 9), 0.01), schedule="planned")

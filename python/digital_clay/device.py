@@ -84,7 +84,7 @@ def _profile(name: str, profile) -> tuple[list[float], list[float]]:
 
 
 #: The refresh schedules :meth:`Device.display` takes.
-SCHEDULES = ("grouped", "column", "gradual", "approximate-gradual")
+SCHEDULES = ("grouped", "column", "gradual", "approximate-gradual", "planned")
 
 
 class Device:
@@ -103,6 +103,10 @@ class Device:
         self._rt = runtime
         self._params = params
         self._seed = seed
+        #: The device file's name or path (what the planned refresh measures its row flows on).
+        self._device_file = "gt-5x5"
+        #: Those flows, once measured.
+        self._row_flows = None
         self._gains = [default_gains(params) for _ in range(runtime.rows * runtime.cols)]
         #: API-level events (displays, clipping) kept with the recording's metadata.
         self._events: list[dict] = []
@@ -142,7 +146,9 @@ class Device:
 
             twin_text = with_overrides(text, twin_overrides)
         runtime = _core.DeviceRuntime.simulated(text, origin, int(rows), int(cols), int(seed), period_s, twin_text)
-        return cls(runtime, params, int(seed))
+        dev = cls(runtime, params, int(seed))
+        dev._device_file = device
+        return dev
 
     @classmethod
     def serial(cls, path: str, device: str = "gt-5x5", rows: int | None = None, cols: int | None = None,
@@ -172,7 +178,9 @@ class Device:
         text, origin = load_device_text(device)
         runtime = _core.DeviceRuntime.serial(text, origin, str(path), int(rows), int(cols), int(baud),
                                              _finite_number("reconnect_s", reconnect_s, 0.0, 600.0))
-        return cls(runtime, params, 0)
+        dev = cls(runtime, params, 0)
+        dev._device_file = device
+        return dev
 
     def _resume(self) -> None:
         """Before ticks in virtual time on a serial device: clear a latch the watchdog set
@@ -364,8 +372,11 @@ class Device:
         ``schedule`` is ``"grouped"`` (agreeing columns together, dead-band-compensated P,
         pipelined adapter switching), ``"column"`` (the thesis' column by column),
         ``"gradual"`` (through intermediate surfaces, every pin moving the same fraction of its
-        way each pass, each pass grouped) or ``"approximate-gradual"`` (every pin moving the
-        same step each pass, so that more columns agree). Wrong
+        way each pass, each pass grouped), ``"approximate-gradual"`` (every pin moving the
+        same step each pass, so that more columns agree) or ``"planned"`` (the optimising
+        planner: the best sequence of column sets and row moves for this refresh, from the
+        present measured heights, by :func:`digital_clay.refresh_bound.plan_refresh`, then a
+        grouped correction; arrays of up to eight columns). Wrong
         shape, NaN/inf or out-of-range heights raise ``ValueError``; ``clip=True`` clips instead
         (the clipped values are what is displayed and returned, and the recording's
         ``meta["events"]`` says how many pins were clipped).
@@ -387,6 +398,8 @@ class Device:
         start = self.time
         event = {"event": "display", "time_s": start, "schedule": schedule, "clip": bool(clip),
                  "pins_clipped": clipped}
+        if schedule == "planned":
+            event["phases"] = self._plan(target)
         if self.running:
             self._rt.display_queued(target.ravel().tolist(), schedule)
             self._events.append({**event, "seconds": None})
@@ -397,6 +410,26 @@ class Device:
         measured = self.shape()
         return {"seconds": ticks * self.period_s, "target_m": target, "clipped": clipped,
                 "max_error_m": float(np.max(np.abs(measured - target)))}
+
+    def _plan(self, target) -> int:
+        """Plan a refresh from the present measured heights to ``target`` and give the plan
+        to the loop; returns its number of phases."""
+        from . import refresh_bound
+
+        if self.cols > refresh_bound.MATRIX_BOUND_MAX_COLS:
+            raise ValueError(f"the planned schedule searches every set of open columns: at most "
+                             f"{refresh_bound.MATRIX_BOUND_MAX_COLS} columns, this device has {self.cols}; "
+                             "use \"grouped\"")
+        if self._row_flows is None:
+            # The flows of the device file's model, not of this device: a plan is made on the model.
+            self._row_flows = refresh_bound.row_flows(self._device_file, cols=self.cols)
+        plan = refresh_bound.plan_refresh(self.shape(), target, self._params, self._row_flows)
+        phases = plan["phases"]
+        if not phases:
+            # Already on the shape: a one-phase plan of no move, and the correction judges it.
+            phases = [{"columns": [], "row_moves_m": [0.0] * self.rows}]
+        self._rt.set_plan([p["columns"] for p in phases], [p["row_moves_m"] for p in phases])
+        return len(phases)
 
     def play_shapes(self, frames, fps: float, schedule: str = "grouped") -> dict:
         """Show an animation: ``frames`` (m, shape ``(n, rows, cols)`` or ``(n, rows·cols)``

@@ -15,6 +15,9 @@ what holds a pin), measured on the twin of the device by :func:`row_flow`.
 
 from __future__ import annotations
 
+import os
+import sys
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -127,17 +130,36 @@ def valves_for(seconds: float, start_m, target_m, params: dict, flow: RowFlow) -
             "bound_now_s": bound["seconds"]}
 
 
+@contextmanager
+def _solver_quiet():
+    """Keep the solver's own prints off standard output: HiGHS writes a debugging line to the
+    process' stdout for some mixed-integer programmes, whatever its display option."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def row_flows(device: str = "gt-5x5", cols: int = 5, seed: int = 0) -> list[RowFlow]:
     """A row valve's flow at the duty limit with 1, 2, … ``cols`` pins open (:func:`row_flow`),
     in that order: what the matrix bound shares among a row's open pins."""
     return [row_flow(device, n, seed) for n in range(1, cols + 1)]
 
 
+#: Relative gap at which the plan's search stops: a plan within 1 % of the best.
+MIP_GAP = 0.01
+
 #: Most columns for which :func:`matrix_bound` tries every set of open columns (2^N − 1 of them).
 MATRIX_BOUND_MAX_COLS = 8
 
 
-def matrix_bound(start_m, target_m, params: dict, flows: list[RowFlow], switching_per_phase: bool = False) -> dict:
+def matrix_bound(start_m, target_m, params: dict, flows: list[RowFlow], switching_per_phase: bool = False,
+                 phase_overhead_s: float = 0.0, time_limit_s: float = 60.0, column_sets=None) -> dict:
     """The least time a refresh from ``start_m`` to ``target_m`` (m, ``(rows, cols)``) can take
     through the matrix drive itself, not only through its row valves: a tighter bound than
     :func:`volume_bound` where the shape's rows disagree.
@@ -152,7 +174,12 @@ def matrix_bound(start_m, target_m, params: dict, flows: list[RowFlow], switchin
 
     With ``switching_per_phase`` the column valves' switching time is charged for every phase
     (a mixed-integer programme, :func:`scipy.optimize.milp`): the ideal time of the best plan
-    an optimising planner could execute, rather than a bound.
+    an optimising planner could execute, rather than a bound; ``phase_overhead_s`` charges
+    each phase that much more (what a phase costs beyond its ideal flow time: the pins'
+    acceleration and deceleration, the settling), so that the plan weighs a phase's real cost.
+    The search stops within :data:`MIP_GAP` of the best plan, or after ``time_limit_s`` with
+    the best found (``optimal`` says whether it was proven within the gap). ``column_sets``
+    (tuples of column indices) restricts the search to those sets: then it is no bound.
 
     It is a bound under two idealisations: the row's flow is shared equally by its open pins
     (pins of different friction or load share it unequally, which no schedule can choose), and
@@ -175,7 +202,10 @@ def matrix_bound(start_m, target_m, params: dict, flows: list[RowFlow], switchin
     if len(flows) < cols:
         raise ValueError(f"need the row flow with 1 … {cols} pins open, got {len(flows)} flows")
     way = target - start
-    sets = [s for n in range(1, cols + 1) for s in combinations(range(cols), n)]
+    if column_sets is None:
+        sets = [s for n in range(1, cols + 1) for s in combinations(range(cols), n)]
+    else:
+        sets = sorted({tuple(sorted(s)) for s in column_sets if len(s) > 0}, key=lambda s: (len(s), s))
     n_sets = len(sets)
     # Variables: per set its time τ, per set and row the rise p and the fall q of its open pins
     # (the move is p − q), and with switching per phase whether the set is used.
@@ -214,15 +244,17 @@ def matrix_bound(start_m, target_m, params: dict, flows: list[RowFlow], switchin
             lo.append(-np.inf)
             hi.append(0.0)
             constraint += 1
-        cost[n_sets * (1 + 2 * rows):] = switching
+        cost[n_sets * (1 + 2 * rows):] = switching + phase_overhead_s
         integrality[n_sets * (1 + 2 * rows):] = 1
     i, j, v = zip(*entries)
     a = coo_matrix((v, (i, j)), shape=(constraint, n_vars)).tocsr()
     upper = np.full(n_vars, np.inf)
     if switching_per_phase:
         upper[n_sets * (1 + 2 * rows):] = 1.0
-    result = milp(cost, constraints=LinearConstraint(a, lo, hi), integrality=integrality,
-                  bounds=Bounds(np.zeros(n_vars), upper), options={"time_limit": 60.0})
+    with _solver_quiet():
+        result = milp(cost, constraints=LinearConstraint(a, lo, hi), integrality=integrality,
+                      bounds=Bounds(np.zeros(n_vars), upper),
+                      options={"time_limit": time_limit_s, "mip_rel_gap": MIP_GAP})
     if result.x is None:
         raise RuntimeError(f"the matrix bound's programme found no solution: {result.message}")
     x = result.x
@@ -232,8 +264,61 @@ def matrix_bound(start_m, target_m, params: dict, flows: list[RowFlow], switchin
     moving = float(sum(p["seconds"] for p in phases))
     # One opening and one sealing, or (per phase) one switching per phase and the last sealing.
     switches = (len(phases) + 1) if switching_per_phase else 2
-    return {"seconds": moving + switches * switching, "moving_s": moving, "switching_s": switches * switching,
+    overhead = len(phases) * phase_overhead_s if switching_per_phase else 0.0
+    return {"seconds": moving + switches * switching + overhead, "moving_s": moving,
+            "switching_s": switches * switching, "overhead_s": overhead,
             "phases": phases, "column_sets": n_sets, "optimal": bool(result.status == 0)}
+
+
+#: What a phase of a refresh costs beyond its ideal flow time, s: a pin takes ≈ 25 ms to reach
+#: its speed from rest and ≈ 25 ms to stop (the valve's PWM and the fluid's inertia), and a
+#: phase is judged settled after 10 ms inside the band, on heights smoothed over ≈ 10 ms; the
+#: grouped schedule's refreshes of `dclay reproduce ch7-surface` measure 40–70 ms per group
+#: beyond their ideal plan.
+PHASE_OVERHEAD_S = 0.045
+
+
+def plan_refresh(start_m, target_m, params: dict, flows: list[RowFlow], phase_overhead_s: float = PHASE_OVERHEAD_S,
+                 time_limit_s: float = 10.0) -> dict:
+    """The plan a ``"planned"`` refresh executes: the best plan of :func:`matrix_bound` (each
+    phase charged its switching and ``phase_overhead_s``) over the column sets named below,
+    its phases in an order that keeps
+    every pin inside its stroke at every phase's end, the widest phases first (a shape rising
+    from flat then grows level by level). Returns :func:`matrix_bound`'s answer with the phases
+    in that order and each phase's targets (m, ``(rows, cols)``). Where no order can keep every
+    pin inside (the plan moves some pin against its way to gain flow elsewhere), the phase that
+    leaves it least goes next, and its targets are clipped to the stroke: a pin stops on its end
+    stop, and the refresh's correction takes it to its shape."""
+    start = np.asarray(start_m, dtype=float)
+    # Pins already within the refresh's check of their targets have no way to go: the
+    # sensor's quantisation is no work for the plan.
+    target = np.asarray(target_m, dtype=float)
+    done = np.abs(target - start) <= 0.7 * params["control"]["refresh_tolerance_m"]
+    target_m = np.where(done, start, target)
+    # The search runs over the sets the matrix bound uses (a linear programme, fast) and the
+    # grouped schedule's groups and single columns (so that the plan is never worse than
+    # either): a few dozen sets rather than every one of them.
+    bound = matrix_bound(start, target_m, params, flows)
+    sets = [tuple(p["columns"]) for p in bound["phases"]]
+    sets += [tuple(g) for g in grouped_ideal(start, target_m, params, flows)["groups"]]
+    sets += [(c,) for c in range(start.shape[1])]
+    plan = matrix_bound(start, target_m, params, flows, switching_per_phase=True,
+                        phase_overhead_s=phase_overhead_s, time_limit_s=time_limit_s, column_sets=sets)
+    stroke = params["pin"]["stroke_m"]
+    heights, left, ordered = start.copy(), list(plan["phases"]), []
+    def outside(phase) -> float:
+        moved = heights.copy()
+        moved[:, phase["columns"]] += np.asarray(phase["row_moves_m"])[:, None]
+        return float(max(0.0, -moved.min(), moved.max() - stroke))
+
+    while left:
+        # Python's sort is stable: among phases that stay inside, the widest first.
+        phase = min(sorted(left, key=lambda p: (-len(p["columns"]), -p["seconds"])), key=outside)
+        heights[:, phase["columns"]] += np.asarray(phase["row_moves_m"])[:, None]
+        heights = np.clip(heights, 0.0, stroke)
+        ordered.append({**phase, "targets_m": heights.copy()})
+        left.remove(phase)
+    return {**plan, "phases": ordered}
 
 
 def grouped_ideal(start_m, target_m, params: dict, flows: list[RowFlow]) -> dict:

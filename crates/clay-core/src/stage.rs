@@ -23,6 +23,9 @@ pub enum Rejected {
     /// this stage does not implement that command).
     #[error("no stage of this loop takes this command")]
     Unsupported,
+    /// A planned refresh was asked for with no plan given.
+    #[error("a planned refresh needs its phases first (none was given since the last refresh)")]
+    NoPlan,
     /// The value is NaN, infinite or outside its range.
     #[error("{what} = {value} is not allowed; it must be finite and in [{min}, {max}]")]
     OutOfRange {

@@ -10,7 +10,7 @@ use clay_core::haptic::material::MaterialSpec;
 use clay_core::haptic::{HapticCommand, ModeSpec, Region};
 use clay_core::params::{ControlParams, DeviceFile};
 use clay_core::supply::{check_flow_duties, ProfileLimits, SupplyCommand, SupplyLaw, PROFILE_CAPACITY};
-use clay_core::surface::{check_display_target, Schedule, SurfaceCommand};
+use clay_core::surface::{check_display_target, Schedule, SurfaceCommand, MAX_PLAN_PHASES};
 use clay_core::{Command, PinCoord, Pipeline};
 use clay_rt::device::{EnvironmentSender, LinkHealth, SerialDevice, Simulated};
 use clay_rt::emulator::{Emulator, Injection};
@@ -424,9 +424,10 @@ impl DeviceRuntime {
             "grouped" => Schedule::Grouped,
             "gradual" => Schedule::Gradual,
             "approximate-gradual" => Schedule::ApproximateGradual,
+            "planned" => Schedule::Planned,
             other => {
                 return Err(PyValueError::new_err(format!(
-                    "schedule must be \"column\" (thesis), \"grouped\", \"gradual\" or \"approximate-gradual\", got {other:?}"
+                    "schedule must be \"column\" (thesis), \"grouped\", \"gradual\", \"approximate-gradual\" or \"planned\", got {other:?}"
                 )))
             }
         };
@@ -775,6 +776,48 @@ impl DeviceRuntime {
         self.with_idle(|_| Ok(()))?;
         self.queue_refresh(&heights, schedule)?;
         self.with_idle(|rt| py.detach(|| rt.run_until_idle(max_ticks)).map_err(device_error))
+    }
+
+    /// Give the plan of the next `"planned"` refresh: per phase the columns it opens and each
+    /// row's move (m, one per row). Checked whole before any of it is sent.
+    fn set_plan(&self, columns: Vec<Vec<usize>>, moves: Vec<Vec<f64>>) -> PyResult<()> {
+        if columns.len() != moves.len() || columns.is_empty() || columns.len() > MAX_PLAN_PHASES {
+            return Err(PyValueError::new_err(format!(
+                "a plan needs 1 to {MAX_PLAN_PHASES} phases, each with its columns and its rows' moves (got {} and {})",
+                columns.len(),
+                moves.len()
+            )));
+        }
+        for (k, (open, rows)) in columns.iter().zip(&moves).enumerate() {
+            if let Some(c) = open.iter().find(|&&c| c >= self.cols) {
+                return Err(PyValueError::new_err(format!(
+                    "phase {k}: column {c} is outside 0..{}",
+                    self.cols
+                )));
+            }
+            if rows.len() != self.rows {
+                return Err(PyValueError::new_err(format!(
+                    "phase {k}: {} row moves given, the device has {} rows",
+                    rows.len(),
+                    self.rows
+                )));
+            }
+            if let Some(m) = rows.iter().find(|m| !m.is_finite() || m.abs() > self.stroke_m) {
+                return Err(PyValueError::new_err(format!(
+                    "phase {k}: a row's move of {m} m is not finite within ±{} m",
+                    self.stroke_m
+                )));
+            }
+        }
+        for (phase, (open, rows)) in columns.iter().zip(&moves).enumerate() {
+            for &column in open {
+                self.send(Command::Surface(SurfaceCommand::PlanOpen { phase, column }))?;
+            }
+            for (row, &move_m) in rows.iter().enumerate() {
+                self.send(Command::Surface(SurfaceCommand::PlanMove { phase, row, move_m }))?;
+            }
+        }
+        Ok(())
     }
 
     /// Queue a refresh to `heights` without running time: what the wall-clock loop does next.

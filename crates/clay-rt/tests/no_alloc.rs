@@ -146,9 +146,28 @@ fn refresh_ticks_allocate_nothing() {
         Schedule::ColumnByColumn,
         Schedule::Gradual,
         Schedule::ApproximateGradual,
+        Schedule::Planned,
     ];
     rt.recorder_mut().reserve(1200 * schedules.len());
     for schedule in schedules {
+        if schedule == Schedule::Planned {
+            // Two phases: every column up 5 mm, then the last column 3 mm more.
+            for column in 0..3 {
+                sender
+                    .send(Command::Surface(SurfaceCommand::PlanOpen { phase: 0, column }))
+                    .unwrap();
+            }
+            sender
+                .send(Command::Surface(SurfaceCommand::PlanOpen { phase: 1, column: 2 }))
+                .unwrap();
+            for row in 0..3 {
+                for (phase, move_m) in [(0, 0.005), (1, 0.003)] {
+                    sender
+                        .send(Command::Surface(SurfaceCommand::PlanMove { phase, row, move_m }))
+                        .unwrap();
+                }
+            }
+        }
         for pin in 0..9 {
             sender
                 .send(Command::Surface(SurfaceCommand::DisplayTarget {

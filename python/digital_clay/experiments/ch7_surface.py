@@ -27,7 +27,8 @@ SHAPES = {
     "checkerboard": lambda: shapes.checkerboard(5, 5),
 }
 SCHEDULES = {"column": "thesis, column by column", "grouped": "grouped (ours)",
-             "gradual": "gradual (4 intermediate surfaces)", "approximate-gradual": "approximate-gradual (4 equal steps)"}
+             "gradual": "gradual (4 intermediate surfaces)", "approximate-gradual": "approximate-gradual (4 equal steps)",
+             "planned": "planned (optimising: column sets and row moves from a mixed-integer programme)"}
 #: The schedules whose refreshes the frame strip shows.
 FRAMED = ("column", "grouped")
 #: Array sizes of the scaling study (the sphere cap from flat).
@@ -48,6 +49,28 @@ def smoothness(rec, start, target, cols: int) -> dict:
     wrong = ((h - start[None]) * direction[None]).min(axis=0) < -0.5e-3
     return {"neighbour_step_m": steps, "neighbour_step_beyond_m": max(0.0, steps - own),
             "pins_against_direction": int(wrong.sum())}
+
+
+def row_sharing(seed: int, duties=(0.9, 0.5)) -> dict:
+    """How unequally a row valve's flow is shared by its open pins: every column of the 5×5
+    open, every row valve held at each duty for 0.12 s from 10 mm; per row the spread (standard
+    deviation over mean) of its five pins' travel, smallest and largest over the rows."""
+    dev = Device.simulated(rows=5, cols=5, seed=seed)
+    dev.set_recording(False)
+    out = {}
+    for duty in duties:
+        dev.reset(0.010)
+        dev.open_loop([0.0] * 5, [True] * 5)
+        dev.run(0.05)
+        before = dev.truth().height_m.copy()
+        dev.open_loop([duty] * 5)
+        dev.run(0.12)
+        dev.open_loop([0.0] * 5)
+        dev.run(0.05)
+        moved = (dev.truth().height_m - before).reshape(5, 5)
+        spread = moved.std(axis=1) / moved.mean(axis=1)
+        out[f"{duty:.1f}"] = {"min": float(spread.min()), "max": float(spread.max())}
+    return out
 
 
 def _refresh_from_flat(n: int, target: np.ndarray, seed: int) -> dict:
@@ -314,6 +337,7 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, 
         bound_rows.append([name, f"{grp['bound_s']:.2f}", *[f"{r['bound_ratio']:.2f}×" for r in every],
                            " / ".join(f"{r['neighbour_step_beyond_m'] * 1e3:.1f}" for r in every),
                            " / ".join(str(r["pins_against_direction"]) for r in every)])
+    sharing = row_sharing(seed)
     plan_rows = []
     for name in SHAPES:
         p, grp = plans[name], results[(name, "grouped")]
@@ -348,13 +372,14 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, 
         "No schedule can then beat the slowest row's volume over that flow (or the whole rise over the supply line's "
         "source valve) plus one opening and one sealing of the column valves: the volume bound "
         "(`digital_clay.refresh_bound`). The smoothness columns give, for thesis / grouped / gradual / "
-        "approximate-gradual, the largest height step between neighbouring pins during the refresh beyond the "
+        "approximate-gradual / planned, the largest height step between neighbouring pins during the refresh beyond the "
         "start's and the target's own, and the pins that moved more than 0.5 mm against their final direction. "
         "The gradual schedules go through four intermediate surfaces, each a grouped refresh: every pin a quarter "
         "of its way each pass (gradual), or the same step, a quarter of the largest move, so that pins of a row with "
         "the same way to go agree (approximate-gradual). They buy a smoother picture with time.", "",
         markdown_table(["shape", "bound [s]", "thesis / bound", "grouped / bound", "gradual / bound",
-                        "approx.-gradual / bound", "extra neighbour step [mm]", "pins against direction"],
+                        "approx.-gradual / bound", "planned / bound", "extra neighbour step [mm]",
+                        "pins against direction"],
                        bound_rows), "",
         "### The matrix drive's own bound, and what a better plan could gain", "",
         "The volume bound lets every row valve run flat out all the time. Through the matrix it cannot always: the "
@@ -371,6 +396,21 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, 
         markdown_table(["shape", "volume bound [s]", "matrix bound [s]", "matrix / volume", "best plan, ideal [s]",
                         "grouped plan, ideal [s]", "grouped plan / best plan", "grouped measured [s]",
                         "measured / own plan", "measured / matrix bound"], plan_rows), "",
+        "The planned schedule executes such a plan (`refresh_bound.plan_refresh`: the phases of the matrix "
+        "bound's solution, the grouped groups and the single columns as candidates, each phase charged its "
+        f"switching and {refresh_bound.PHASE_OVERHEAD_S * 1e3:.0f} ms for the pins' acceleration, deceleration and "
+        "settling; the widest phases first), each phase driving every row on the mean error of its open pins, "
+        "then a grouped refresh to the shape corrects what the phases left. Its measured times are in the table "
+        "above. It loses to the grouped schedule because the plan's pins do not share a row's flow equally: "
+        "with every column open, the five pins of a row travel "
+        + ", ".join(f"{100 * v['min']:.0f}–{100 * v['max']:.0f} % apart at {float(d) * 100:.0f} % duty"
+                    for d, v in sharing.items())
+        + " (standard deviation over mean, per row; friction and orifices differ from pin to pin, and the "
+        "calibrated velocity-duty lines, measured one pin at a time, do not predict the split). The grouped "
+        "schedule meets the same spread inside a group, but its group's pins have one target row by row and the "
+        "row is driven until its lead pin is there; a plan's phase drives each row on the mean of pins bound for "
+        "different heights, so every phase leaves each pin off by its share of the spread, phases add to it, "
+        "and the correction then redoes, group by group, every column left outside the tolerance.", "",
         "The sphere cap from flat on N×N arrays of the same pins (grouped), against the bound of each size"
         + next((f"; from {r['n']}×{r['n']} on the supply line's source valve, not the row valves, sets the bound:"
                 for r in scale if r["limited_by"] == "supply line"), ":"), "",
@@ -467,7 +507,7 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, 
     (folder / "report.md").write_text("\n".join(report) + "\n")
     metrics = {"experiment": "reproduce-ch7-surface", "seed": seed,
                "results": {f"{n}/{s}": v for (n, s), v in results.items()},
-               "plans": plans,
+               "plans": plans, "row_sharing": sharing,
                "hot_area": touch, "steady_state": idle, "steady_state_without_maintenance": unkept,
                "row_flow": {"up_m3_per_s": flow.up_m3_per_s, "down_m3_per_s": flow.down_m3_per_s,
                             "open_pins": flow.open_pins},

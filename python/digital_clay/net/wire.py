@@ -53,7 +53,7 @@ TOUCH_ENTRY = struct.Struct("<HHff")
 #: heights (m).
 SHAPE_HEAD = struct.Struct("<HHB")
 #: The refresh schedules by their number on the wire (new ones are only ever appended).
-SCHEDULES = ("grouped", "column", "gradual", "approximate-gradual")
+SCHEDULES = ("grouped", "column", "gradual", "approximate-gradual", "planned")
 #: Environment body: device time (s) and the number of pins modelled, then one ENVIRONMENT_ENTRY each.
 ENVIRONMENT_HEAD = struct.Struct("<dH")
 #: One pin's environment model: pin x, pin y, stiffness (N/m), contact height above the

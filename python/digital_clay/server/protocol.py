@@ -58,7 +58,7 @@ SCHEMA_PATH = Path(__file__).with_name("websocket.schema.json")
 
 
 #: How a refresh schedules the columns (see ``Device.display``).
-Schedule = Literal["grouped", "column", "gradual", "approximate-gradual"]
+Schedule = Literal["grouped", "column", "gradual", "approximate-gradual", "planned"]
 
 
 class _Message(BaseModel):
@@ -78,7 +78,9 @@ class ShapeBody(_Message):
     schedule: Schedule = Field("grouped", description="grouped: agreeing columns together; column: the thesis' "
                                                        "column by column; gradual: through intermediate surfaces, "
                                                        "every pin a fraction of its way each pass; "
-                                                       "approximate-gradual: every pin the same step each pass")
+                                                       "approximate-gradual: every pin the same step each pass; "
+                                                       "planned: the optimising planner's column sets and row "
+                                                       "moves, then a grouped correction (up to 8 columns)")
     clip: bool = Field(False, description="clip out-of-stroke heights instead of refusing them")
 
 

@@ -44,6 +44,22 @@ pub enum SurfaceCommand {
         /// Height, m.
         height: f64,
     },
+    /// Open `column` in phase `phase` of the plan of the next [`Schedule::Planned`] refresh.
+    PlanOpen {
+        /// Phase, 0-based, below [`MAX_PLAN_PHASES`].
+        phase: usize,
+        /// Column index.
+        column: usize,
+    },
+    /// In phase `phase` of the plan, move the open pins of `row` by `move_m` (m, up positive).
+    PlanMove {
+        /// Phase, 0-based, below [`MAX_PLAN_PHASES`].
+        phase: usize,
+        /// Row index.
+        row: usize,
+        /// How far the row's open pins move in the phase, m.
+        move_m: f64,
+    },
     /// Start a surface refresh to the display targets with a schedule.
     Refresh {
         /// How the columns are scheduled.
@@ -66,7 +82,16 @@ pub enum Schedule {
     /// [`GRADUAL_PASSES`]th of the largest move) or what is left of its way, so that pins of
     /// a row with the same way to go agree and more columns are grouped.
     ApproximateGradual = 3,
+    /// A plan given phase by phase ([`SurfaceCommand::PlanOpen`], [`SurfaceCommand::PlanMove`]),
+    /// for example the best plan of the matrix bound: each phase opens its set of columns at
+    /// once and moves each row's open pins by the row's amount (every row driven on the mean
+    /// error of its open pins); a grouped refresh to the shape then corrects what the phases
+    /// left (pins share a row's flow unequally). The plan is used once.
+    Planned = 4,
 }
+
+/// Most phases a planned refresh can have.
+pub const MAX_PLAN_PHASES: usize = 32;
 
 /// Intermediate surfaces of the gradual schedules.
 pub const GRADUAL_PASSES: usize = 4;
@@ -162,6 +187,14 @@ pub struct SurfaceStage {
     /// A gradual refresh: its schedule, the heights it started from, the pass under way
     /// (1-based) and that pass's targets (what the grouped passes refresh to).
     gradual: Option<Schedule>,
+    /// The plan of the next (or the running) planned refresh: per phase which columns open
+    /// (`cols` each) and each row's move (`rows` each), m; phases given; whether a planned
+    /// refresh is running (its pass `k` ≤ `plan_phases` is phase `k − 1`, the one after them
+    /// the correction).
+    plan_open: Vec<bool>,
+    plan_move: Vec<f64>,
+    plan_phases: usize,
+    planned: bool,
     start: Vec<f64>,
     pass: usize,
     pass_target: Vec<f64>,
@@ -206,6 +239,10 @@ impl SurfaceStage {
             refresh: Refresh::new(cols),
             hot_area: HotArea::new(pins),
             gradual: None,
+            plan_open: vec![false; MAX_PLAN_PHASES * cols],
+            plan_move: vec![0.0; MAX_PLAN_PHASES * rows],
+            plan_phases: 0,
+            planned: false,
             start: vec![0.0; pins],
             pass: 0,
             pass_target: vec![0.0; pins],
@@ -256,6 +293,38 @@ impl SurfaceStage {
                 s + k * (t - s)
             };
         }
+    }
+
+    /// Add the current phase's moves to the pass targets (each phase's targets are the last
+    /// phase's, its open columns moved by their rows' amounts).
+    fn set_phase_target(&mut self) {
+        let k = self.pass - 1;
+        let stroke = self.settings.stroke_m;
+        for r in 0..self.rows {
+            let d = self.plan_move[k * self.rows + r];
+            for c in 0..self.cols {
+                if self.plan_open[k * self.cols + c] {
+                    let i = r * self.cols + c;
+                    self.pass_target[i] = (self.pass_target[i] + d).clamp(0.0, stroke);
+                }
+            }
+        }
+    }
+
+    /// A plan command while a planned refresh runs starts a new plan: the running refresh
+    /// stops after its present phase (the display that gives the plan restarts it).
+    fn start_plan_if_used(&mut self) {
+        if self.planned {
+            self.end_plan();
+        }
+    }
+
+    /// Forget the plan (used, or its refresh stopped).
+    fn end_plan(&mut self) {
+        self.planned = false;
+        self.plan_phases = 0;
+        self.plan_open.fill(false);
+        self.plan_move.fill(0.0);
     }
 
     /// Maintenance passes started since the stage started.
@@ -384,7 +453,30 @@ impl Stage for SurfaceStage {
                 let pin = check_index(pin, self.target.len())?;
                 self.target[pin] = check_display_target(height, self.settings.stroke_m)?;
             }
+            SurfaceCommand::PlanOpen { phase, column } => {
+                let phase = check_index(phase, MAX_PLAN_PHASES)?;
+                let column = check_index(column, self.cols)?;
+                self.start_plan_if_used();
+                self.plan_open[phase * self.cols + column] = true;
+                self.plan_phases = self.plan_phases.max(phase + 1);
+            }
+            SurfaceCommand::PlanMove { phase, row, move_m } => {
+                let phase = check_index(phase, MAX_PLAN_PHASES)?;
+                let row = check_index(row, self.rows)?;
+                let stroke = self.settings.stroke_m;
+                let move_m = finite_in("planned move (m)", move_m, -stroke, stroke)?;
+                self.start_plan_if_used();
+                self.plan_move[phase * self.rows + row] = move_m;
+                self.plan_phases = self.plan_phases.max(phase + 1);
+            }
             SurfaceCommand::Refresh { schedule } => {
+                if schedule == Schedule::Planned && (self.plan_phases == 0 || self.planned) {
+                    return Err(Rejected::NoPlan);
+                }
+                if self.planned {
+                    // Another refresh supersedes a planned one: its plan is not resumed.
+                    self.end_plan();
+                }
                 self.displayed = false;
                 self.interrupted = false;
                 self.hot_area.clear();
@@ -392,13 +484,18 @@ impl Stage for SurfaceStage {
                 self.open.fill(false);
                 // A gradual refresh is a sequence of grouped passes (started at planning).
                 self.gradual = schedule.is_gradual().then_some(schedule);
+                self.planned = schedule == Schedule::Planned;
                 self.pass = 0;
-                let inner = if schedule.is_gradual() {
-                    Schedule::Grouped
+                if self.planned {
+                    self.refresh.request_phase(&self.plan_open[..self.cols]);
                 } else {
-                    schedule
-                };
-                self.refresh.request(inner);
+                    let inner = if schedule.is_gradual() {
+                        Schedule::Grouped
+                    } else {
+                        schedule
+                    };
+                    self.refresh.request(inner);
+                }
             }
         }
         Ok(())
@@ -414,6 +511,7 @@ impl Stage for SurfaceStage {
                 self.interrupted = false;
                 self.displayed = false;
                 self.gradual = None;
+                self.end_plan();
                 self.open.fill(false);
                 self.hot_area.clear();
             }
@@ -465,12 +563,15 @@ impl Stage for SurfaceStage {
             self.watch_drift(heights, false);
         }
         if self.refresh.phase == Phase::Planning {
-            if self.gradual.is_some() && self.pass == 0 {
+            if (self.gradual.is_some() || self.planned) && self.pass == 0 {
                 self.start.copy_from_slice(&self.hot_area.smoothed);
+                self.pass_target.copy_from_slice(&self.start);
                 self.pass = 1;
             }
             if self.gradual.is_some() {
                 self.set_pass_target();
+            } else if self.planned && self.pass <= self.plan_phases {
+                self.set_phase_target();
             } else {
                 self.pass_target.copy_from_slice(&self.target);
             }
@@ -514,7 +615,18 @@ impl Stage for SurfaceStage {
             // On to the next intermediate surface.
             self.pass += 1;
             self.refresh.request(Schedule::Grouped);
+        } else if finished && self.planned && self.pass < self.plan_phases {
+            // On to the plan's next phase.
+            self.pass += 1;
+            let k = self.pass - 1;
+            self.refresh
+                .request_phase(&self.plan_open[k * self.cols..(k + 1) * self.cols]);
+        } else if finished && self.planned && self.pass == self.plan_phases {
+            // The correction: a grouped refresh to the shape (columns on it are left out).
+            self.pass += 1;
+            self.refresh.request(Schedule::Grouped);
         } else if finished {
+            self.end_plan();
             self.gradual = None;
             self.displayed = true;
         }
@@ -665,6 +777,54 @@ mod tests {
             &mut duty,
         );
         assert!(done && open == [false; 3] && r.phase == Phase::Idle);
+    }
+
+    #[test]
+    fn a_planned_refresh_takes_its_plan_once_and_moves_each_phases_columns_by_their_rows() {
+        let mut channels = Channels::new(6);
+        let mut s = SurfaceStage::new(2, 3, settings(), vec![THESIS_DUTY_LINE; 6], &mut channels);
+        let planned = SurfaceCommand::Refresh {
+            schedule: Schedule::Planned,
+        };
+        assert_eq!(s.accept(&planned), Err(Rejected::NoPlan));
+        let open = |phase, column| SurfaceCommand::PlanOpen { phase, column };
+        let mv = |phase, row, move_m| SurfaceCommand::PlanMove { phase, row, move_m };
+        assert!(matches!(
+            s.accept(&open(MAX_PLAN_PHASES, 0)),
+            Err(Rejected::OutOfBounds { .. })
+        ));
+        assert!(matches!(s.accept(&open(0, 3)), Err(Rejected::OutOfBounds { .. })));
+        assert!(matches!(s.accept(&mv(0, 2, 0.0)), Err(Rejected::OutOfBounds { .. })));
+        assert!(matches!(
+            s.accept(&mv(0, 0, f64::NAN)),
+            Err(Rejected::OutOfRange { .. })
+        ));
+        // Phase 0: every column, row 0 up 10 mm, row 1 up 4 mm; phase 1: column 2, row 0 up 5.
+        for c in 0..3 {
+            s.accept(&open(0, c)).unwrap();
+        }
+        s.accept(&open(1, 2)).unwrap();
+        s.accept(&mv(0, 0, 0.010)).unwrap();
+        s.accept(&mv(0, 1, 0.004)).unwrap();
+        s.accept(&mv(1, 0, 0.005)).unwrap();
+        s.accept(&planned).unwrap();
+        assert!(s.planned && s.busy());
+        assert_eq!(&s.refresh.only[..], &[true, true, true]);
+        // A plan is used once: another planned refresh needs a new one.
+        assert_eq!(s.accept(&planned), Err(Rejected::NoPlan));
+        s.pass_target.copy_from_slice(&[0.0, 0.001, 0.0, 0.0, 0.0, 0.002]);
+        s.pass = 1;
+        s.set_phase_target();
+        assert_eq!(s.pass_target, [0.010, 0.011, 0.010, 0.004, 0.004, 0.006]);
+        s.pass = 2;
+        s.set_phase_target();
+        assert_eq!(s.pass_target, [0.010, 0.011, 0.015, 0.004, 0.004, 0.006]);
+        // Another schedule supersedes it and forgets the plan.
+        s.accept(&SurfaceCommand::Refresh {
+            schedule: Schedule::Grouped,
+        })
+        .unwrap();
+        assert!(!s.planned && s.plan_phases == 0);
     }
 
     #[test]

@@ -88,6 +88,14 @@ impl Refresh {
         self.restart(schedule);
     }
 
+    /// Ask for one phase of a planned refresh: the marked `columns` open together, each row
+    /// driven on the mean error of its open pins (no grouping, no check pass).
+    pub fn request_phase(&mut self, columns: &[bool]) {
+        self.only.copy_from_slice(columns);
+        self.maintenance = false;
+        self.restart(Schedule::Planned);
+    }
+
     fn restart(&mut self, schedule: Schedule) {
         self.schedule = schedule;
         self.checking = false;
@@ -110,6 +118,15 @@ impl Refresh {
                 self.order[cols] = c;
                 cols += 1;
             }
+        }
+        if self.schedule == Schedule::Planned {
+            // A phase of a plan: its columns are one group.
+            if cols > 0 {
+                self.group_end[0] = cols;
+                self.groups = 1;
+            }
+            self.group = 0;
+            return;
         }
         while placed < cols {
             let lead = self.order[placed];
@@ -294,7 +311,8 @@ impl Refresh {
                 let (a, b) = self.group_columns();
                 let lead = self.order[a];
                 let width = (b - a) as f64;
-                let grouped = self.schedule == Schedule::Grouped;
+                let planned = self.schedule == Schedule::Planned;
+                let grouped = self.schedule == Schedule::Grouped || planned;
                 // How close the dead band is compensated and the group judged settled.
                 let (compensate, settle) = if self.maintenance {
                     (0.25 * s.maintain_threshold_m, 0.5 * s.maintain_threshold_m)
@@ -306,7 +324,19 @@ impl Refresh {
                 let mut settled = true;
                 for r in 0..rows {
                     let i = r * cols + lead;
-                    let error = target[i] - heights[i];
+                    let (error, left) = if planned {
+                        // The phase's pins need not agree: the row is driven on their mean.
+                        let mean = |h: &[f64]| {
+                            self.order[a..b]
+                                .iter()
+                                .map(|&c| target[r * cols + c] - h[r * cols + c])
+                                .sum::<f64>()
+                                / width
+                        };
+                        (mean(heights), mean(smoothed))
+                    } else {
+                        (target[i] - heights[i], target[i] - smoothed[i])
+                    };
                     // The thesis' P gain must beat the dead band inside the tolerance by itself
                     // (0.18 duty at < 0.5 mm); ours compensates the dead band instead, and its
                     // gain is per pin of the group: the row valve's flow is shared by them, so
@@ -321,7 +351,7 @@ impl Refresh {
                     // pins of the group that friction spread left behind. Ours settles inside
                     // 70 % of the tolerance, so that the true surface is within it despite the
                     // sensor's quantisation; the thesis' uses the tolerance itself.
-                    if (target[i] - smoothed[i]).abs() > settle {
+                    if left.abs() > settle {
                         settled = false;
                     }
                 }
