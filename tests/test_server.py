@@ -59,6 +59,14 @@ def test_a_shape_put_over_http_is_displayed(client):
     assert frame["loop"]["rate_hz"] > 100 and frame["supply_psi"] > 0
 
 
+def test_a_planned_refresh_over_http_reaches_the_shape(client):
+    target = np.linspace(5.0, 30.0, PINS)
+    r = client.put("/api/shape", json={"heights_mm": target.tolist(), "schedule": "planned"})
+    assert r.status_code == 200, r.text
+    frame = wait_for(lambda f: not f["busy"] and np.max(np.abs(np.array(f["heights_mm"]) - target)) < 0.75, client)
+    assert np.max(np.abs(np.array(frame["heights_mm"]) - target)) < 0.75
+
+
 @pytest.mark.parametrize("body, needle", [
     ({"heights_mm": [10.0] * 24}, "needs 25 heights"),
     ({"heights_mm": [10.0] * 24 + [100.0]}, "[0, 0.048]"),
@@ -117,6 +125,16 @@ def test_uploads_of_images_and_meshes(client, tmp_path):
     assert r.status_code == 200, r.text
     target = np.array(r.json()["result"]["target_mm"]).reshape(5, 5)
     assert target[:, 4].min() > 40 and target[:, 0].max() < 1
+    # Converted only (an animation's frame): the heights come back and nothing is displayed.
+    img.paste(0, (25, 0, 50, 50))
+    buf = io.BytesIO()
+    img.save(buf, format="PNG")
+    r = client.post("/api/shape/image?show=false&low_mm=5&high_mm=20", content=buf.getvalue(),
+                    headers={"content-type": "image/png"})
+    assert r.status_code == 200, r.text
+    assert r.json()["result"]["heights_mm"] == [5.0] * PINS
+    shown = np.array(client.get("/api/state").json()["shape_mm"]).reshape(5, 5)
+    assert shown[:, 4].min() > 40, "a conversion leaves the displayed shape alone"
     r = client.post("/api/shape/image", content=b"not a png", headers={"content-type": "image/png"})
     assert r.status_code == 400 and "image" in r.json()["message"]
     r = client.post("/api/shape/image", content=b"", headers={"content-type": "image/png"})

@@ -423,7 +423,8 @@ class Device:
         if self._row_flows is None:
             # The flows of the device file's model, not of this device: a plan is made on the model.
             self._row_flows = refresh_bound.row_flows(self._device_file, cols=self.cols)
-        plan = refresh_bound.plan_refresh(self.shape(), target, self._params, self._row_flows)
+        heights = self.snapshot()["heights_m"] if self.running else self.shape()
+        plan = refresh_bound.plan_refresh(heights, target, self._params, self._row_flows)
         phases = plan["phases"]
         if not phases:
             # Already on the shape: a one-phase plan of no move, and the correction judges it.

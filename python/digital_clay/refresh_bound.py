@@ -270,11 +270,10 @@ def matrix_bound(start_m, target_m, params: dict, flows: list[RowFlow], switchin
             "phases": phases, "column_sets": n_sets, "optimal": bool(result.status == 0)}
 
 
-#: What a phase of a refresh costs beyond its ideal flow time, s: a pin takes ≈ 25 ms to reach
-#: its speed from rest and ≈ 25 ms to stop (the valve's PWM and the fluid's inertia), and a
-#: phase is judged settled after 10 ms inside the band, on heights smoothed over ≈ 10 ms; the
-#: grouped schedule's refreshes of `dclay reproduce ch7-surface` measure 40–70 ms per group
-#: beyond their ideal plan.
+#: What a phase of a refresh costs beyond its ideal flow time, s, as the planner weighs it: a
+#: pin takes ≈ 25 ms to reach its speed from rest and as long to stop, and a phase is judged
+#: settled after 10 ms inside the band; a lone pin's refresh measures ≈ 33 ms over its flow
+#: time and switching (`dclay reproduce ch7-surface`), a phase of pins sharing rows more.
 PHASE_OVERHEAD_S = 0.045
 
 

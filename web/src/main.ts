@@ -862,13 +862,45 @@ async function showAnimationState(): Promise<void> {
   }
 }
 
+$("anim-source").addEventListener("change", () => {
+  const images = $<HTMLSelectElement>("anim-source").value === "images";
+  for (const el of document.querySelectorAll<HTMLElement>(".anim-wave")) el.hidden = images;
+  for (const el of document.querySelectorAll<HTMLElement>(".anim-images")) el.hidden = !images;
+});
+
+/** The chosen images as frames (mm, flat row-major), in file-name order (numbers counted as
+ * numbers: frame2 before frame10), each mapped by the server as the Image section says. */
+async function imageFrames(pins: number): Promise<number[][]> {
+  const files = Array.from($<HTMLInputElement>("anim-images").files ?? [])
+    .sort((a, b) => a.name.localeCompare(b.name, undefined, { numeric: true }));
+  if (files.length < 2) throw new Error(`choose two or more images (${files.length} chosen)`);
+  const most = Math.floor(ANIMATION_MAX_VALUES / pins);
+  if (files.length > most) throw new Error(`${files.length} images chosen; at most ${most} frames are taken on this array`);
+  const frames: number[][] = [];
+  for (const file of files) {
+    const query = { ...uploadQuery("image", file), show: "false" };
+    const answer = await call("POST", apiUrl("/api/shape/image", query), file, file.type || "application/octet-stream");
+    frames.push(answer.result.heights_mm);
+  }
+  return frames;
+}
+
 $("anim-play").addEventListener("click", async () => {
   if (!device) return;
   const fps = numberOf("anim-fps");
   const pins = device.rows * device.cols;
   // About three seconds a cycle, fewer frames where the array is large.
   const frames = Math.max(2, Math.min(Math.round(3 * fps), Math.floor(ANIMATION_MAX_VALUES / pins)));
-  const body = { frames_mm: travellingWave(device.rows, device.cols, frames, numberOf("anim-amplitude")), fps, loop: true, schedule: schedule() };
+  const source = $<HTMLSelectElement>("anim-source").value;
+  let framesMm: number[][];
+  if (source === "images") {
+    let read: number[][] | null = null;
+    if (!(await run(async () => { read = await imageFrames(pins); }, "Could not read the animation's images"))) return;
+    framesMm = read!;
+  } else {
+    framesMm = travellingWave(device.rows, device.cols, frames, numberOf("anim-amplitude"));
+  }
+  const body = { frames_mm: framesMm, fps, loop: true, schedule: schedule() };
   if (await run(() => call("POST", "/api/animation", body), "Could not play the animation")) {
     clearMessage();
     if (animationPoll === null) animationPoll = window.setInterval(showAnimationState, 1000);

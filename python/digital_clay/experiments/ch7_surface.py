@@ -73,6 +73,21 @@ def row_sharing(seed: int, duties=(0.9, 0.5)) -> dict:
     return out
 
 
+def lone_pin_overhead(seed: int, moves_mm=(4, 12, 24, 36)) -> list[dict]:
+    """What one phase costs beyond its flow time at the least: a single pin (a 1×1 device)
+    refreshed from its bottom stop by each move (grouped), against the move over one open
+    pin's flow plus an opening and a sealing of its column."""
+    flow = refresh_bound.row_flow(open_pins=1, seed=seed)
+    out = []
+    for mm in moves_mm:
+        dev = Device.simulated(rows=1, cols=1, seed=seed)
+        dev.set_recording(False)
+        seconds = dev.display(np.full((1, 1), mm * 1e-3))["seconds"]
+        ideal = mm * 1e-3 / flow.travel_up_m_per_s + 2 * dev.params["adapter"]["switching_time_s"]
+        out.append({"move_mm": mm, "seconds": seconds, "ideal_s": ideal, "overhead_s": seconds - ideal})
+    return out
+
+
 def _refresh_from_flat(n: int, target: np.ndarray, seed: int) -> dict:
     """``target`` from flat on an ``n``×``n`` array of the device's pins (grouped), against its
     volume bound: the refresh's time, the bound and their ratio, what sets the bound, the
@@ -338,6 +353,7 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, 
                            " / ".join(f"{r['neighbour_step_beyond_m'] * 1e3:.1f}" for r in every),
                            " / ".join(str(r["pins_against_direction"]) for r in every)])
     sharing = row_sharing(seed)
+    lone = lone_pin_overhead(seed)
     plan_rows = []
     for name in SHAPES:
         p, grp = plans[name], results[(name, "grouped")]
@@ -396,6 +412,13 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, 
         markdown_table(["shape", "volume bound [s]", "matrix bound [s]", "matrix / volume", "best plan, ideal [s]",
                         "grouped plan, ideal [s]", "grouped plan / best plan", "grouped measured [s]",
                         "measured / own plan", "measured / matrix bound"], plan_rows), "",
+        "What a phase costs beyond its flow time at the least: a lone pin refreshed from its bottom stop "
+        "(a 1×1 device, grouped) against its move over one open pin's flow and an opening and a sealing — "
+        "the pin takes some 25 ms to reach its speed and as long to stop, and is judged settled after 10 ms "
+        "inside the band:", "",
+        markdown_table(["move [mm]", "measured [s]", "flow and switching [s]", "overhead [ms]"],
+                       [[str(r["move_mm"]), f"{r['seconds']:.3f}", f"{r['ideal_s']:.3f}", f"{r['overhead_s'] * 1e3:.0f}"]
+                        for r in lone]), "",
         "The planned schedule executes such a plan (`refresh_bound.plan_refresh`: the phases of the matrix "
         "bound's solution, the grouped groups and the single columns as candidates, each phase charged its "
         f"switching and {refresh_bound.PHASE_OVERHEAD_S * 1e3:.0f} ms for the pins' acceleration, deceleration and "
@@ -507,7 +530,7 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, 
     (folder / "report.md").write_text("\n".join(report) + "\n")
     metrics = {"experiment": "reproduce-ch7-surface", "seed": seed,
                "results": {f"{n}/{s}": v for (n, s), v in results.items()},
-               "plans": plans, "row_sharing": sharing,
+               "plans": plans, "row_sharing": sharing, "lone_pin_overhead": lone,
                "hot_area": touch, "steady_state": idle, "steady_state_without_maintenance": unkept,
                "row_flow": {"up_m3_per_s": flow.up_m3_per_s, "down_m3_per_s": flow.down_m3_per_s,
                             "open_pins": flow.open_pins},

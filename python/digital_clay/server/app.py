@@ -28,9 +28,9 @@ import json
 import secrets
 import time
 from pathlib import Path
-from typing import Literal
 from urllib.parse import parse_qs
 
+import numpy as np
 from fastapi import FastAPI, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exception_handlers import request_validation_exception_handler
@@ -266,18 +266,21 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
 
     @app.put("/api/shape", response_model=Ack, summary="Display a shape (heights in mm, flat row-major)")
     async def put_shape(body: p.ShapeBody):
-        return Ack(result=service.display([h * 1e-3 for h in body.heights_mm], body.schedule, body.clip))
+        return Ack(result=await _displaying(body.schedule, service.display, [h * 1e-3 for h in body.heights_mm],
+                                            body.schedule, body.clip))
 
     @app.post("/api/shape/primitive", response_model=Ack, summary="Display a library shape")
     async def post_primitive(body: p.PrimitiveBody):
-        return Ack(result=service.primitive(body.name, body.params, body.schedule))
+        return Ack(result=await _displaying(body.schedule, service.primitive, body.name, body.params, body.schedule))
 
     @app.put("/api/shape/pin", response_model=Ack, summary="Set one pin's height in the displayed shape")
     async def put_pin(body: p.PinHeightBody):
-        return Ack(result=service.set_pin(body.x, body.y, body.height_mm * 1e-3, body.schedule))
+        return Ack(result=await _displaying(body.schedule, service.set_pin, body.x, body.y, body.height_mm * 1e-3,
+                                            body.schedule))
 
     name_query = Query(None, description="The file's own name, quoted in error messages")
-    schedule_query = Query("grouped", description="Refresh schedule: grouped or column (column by column)")
+    schedule_query = Query("grouped", description="Refresh schedule: grouped, column (the thesis' column by "
+                                                  "column), gradual, approximate-gradual or planned")
     low_query = Query(0.0, description="Height of black (image) or of the mesh's lowest point (fit), mm")
     high_query = Query(None, description="Height of white (image) or of the mesh's top (fit), mm; the stroke "
                                          "by default")
@@ -286,11 +289,17 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
               summary="Display an image (raw body): dark = low, white = high (invert swaps), transparent = low")
     async def post_image(request: Request, invert: bool = False, low_mm: float = low_query,
                          high_mm: float | None = high_query, name: str | None = name_query,
-                         schedule: Literal["grouped", "column"] = schedule_query):
-        service.check_display()
+                         schedule: p.Schedule = schedule_query,
+                         show: bool = Query(True, description="false: only convert, returning the heights "
+                                                              "(heights_mm, flat row-major) without displaying "
+                                                              "them (an animation's frames)")):
+        if show:
+            service.check_display()
         heights = await run_in_threadpool(lambda data: service.read_upload(
             "image", data, name, invert=invert, low_mm=low_mm, high_mm=high_mm), await request.body())
-        return Ack(result=service.display(heights, schedule=schedule, clip=True))
+        if not show:
+            return Ack(result={"heights_mm": [round(float(h) * 1e3, 4) for h in np.ravel(heights)]})
+        return Ack(result=await _displaying(schedule, service.display, heights, schedule, True))
 
     @app.post("/api/shape/stl", response_model=Ack,
               summary="Display the top surface of a mesh (raw STL body, mm unless units=m)")
@@ -303,12 +312,12 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
                        scale: float = Query(1.0, description="Height factor without fit"),
                        offset_mm: float = Query(0.0, description="Height added without fit, mm"),
                        name: str | None = name_query,
-                       schedule: Literal["grouped", "column"] = schedule_query):
+                       schedule: p.Schedule = schedule_query):
         service.check_display()
         heights = await run_in_threadpool(lambda data: service.read_upload(
             "stl", data, name, invert=invert, low_mm=low_mm, high_mm=high_mm, units=units, fit=fit, scale=scale,
             offset_mm=offset_mm), await request.body())
-        return Ack(result=service.display(heights, schedule=schedule, clip=True))
+        return Ack(result=await _displaying(schedule, service.display, heights, schedule, True))
 
     @app.get("/api/shape.stl", summary="The target or measured surface as a binary STL (mm unless units=m)",
              response_class=Response)
@@ -577,11 +586,21 @@ async def _session(ws: WebSocket, service: DeviceService) -> None:
             service.release()
 
 
+async def _displaying(schedule: str, show, *args):
+    """Call ``show(*args)`` (a display of the service): on the event loop, or, for the planned
+    schedule, whose plan is a search of up to seconds, on a worker thread, so that telemetry and
+    other requests go on meanwhile."""
+    if schedule == "planned":
+        return await run_in_threadpool(show, *args)
+    return show(*args)
+
+
 async def _dispatch(command, service: DeviceService, subscription: dict) -> dict:
     if isinstance(command, p.DisplayMessage):
-        return service.display([h * 1e-3 for h in command.heights_mm], command.schedule, command.clip)
+        return await _displaying(command.schedule, service.display, [h * 1e-3 for h in command.heights_mm],
+                                 command.schedule, command.clip)
     if isinstance(command, p.PrimitiveMessage):
-        return service.primitive(command.name, command.params, command.schedule)
+        return await _displaying(command.schedule, service.primitive, command.name, command.params, command.schedule)
     if isinstance(command, p.ModeMessage):
         return service.set_mode(command.mode)
     if isinstance(command, p.HapticMessage):
