@@ -381,6 +381,35 @@ def test_an_animation_plays_from_the_page_and_stops(page):
     page.wait_for_function("document.querySelector('#anim-state').textContent === 'stopped'", timeout=10_000)
 
 
+def test_an_animation_plays_from_a_set_of_images_in_file_name_order(page):
+    def png(level: int) -> bytes:
+        buf = io.BytesIO()
+        Image.new("L", (10, 10), level).save(buf, format="PNG")
+        return buf.getvalue()
+
+    page.select_option("#anim-source", "images")
+    assert page.is_hidden("#anim-amplitude") and page.is_visible("#anim-images")
+    page.fill("#image-low", "10")
+    page.fill("#image-high", "30")
+    # frame2 comes before frame10 (numbers in names are counted as numbers).
+    page.set_input_files("#anim-images", [
+        {"name": "frame10.png", "mimeType": "image/png", "buffer": png(255)},
+        {"name": "frame2.png", "mimeType": "image/png", "buffer": png(0)},
+    ])
+    page.fill("#anim-fps", "1")
+    page.click("#anim-play")
+    page.wait_for_function("document.querySelector('#anim-state').textContent.includes('/2,')", timeout=10_000)
+    # The first frame is the black image: every pin at 10 mm.
+    page.wait_for_function("window.digitalClay.latest().target_mm.every((t) => Math.abs(t - 10) < 0.01)", timeout=10_000)
+    page.wait_for_function("window.digitalClay.latest().target_mm.every((t) => Math.abs(t - 30) < 0.01)", timeout=10_000)
+    page.click("#anim-stop")
+    page.wait_for_function("document.querySelector('#anim-state').textContent === 'stopped'", timeout=10_000)
+    # One image is no animation: said, and nothing is sent.
+    page.set_input_files("#anim-images", [{"name": "one.png", "mimeType": "image/png", "buffer": png(0)}])
+    page.click("#anim-play")
+    page.wait_for_function("document.querySelector('#message').textContent.includes('two or more images')", timeout=5_000)
+
+
 def test_one_pin_height_can_be_set(page):
     settle(page, [10.0] * 25)
     page.mouse.click(**page.evaluate("window.digitalClay.pinScreenPosition(3)"))  # pin (3, 0)
@@ -645,31 +674,3 @@ def test_ctrl_c_stops_the_server_cleanly(server, page):
     assert server.stop() == 0
     assert "safe state" in server.output
 
-
-def test_an_animation_plays_from_a_set_of_images_in_file_name_order(page):
-    def png(level: int) -> bytes:
-        buf = io.BytesIO()
-        Image.new("L", (10, 10), level).save(buf, format="PNG")
-        return buf.getvalue()
-
-    page.select_option("#anim-source", "images")
-    assert page.is_hidden("#anim-amplitude") and page.is_visible("#anim-images")
-    page.fill("#image-low", "10")
-    page.fill("#image-high", "30")
-    # frame2 comes before frame10 (numbers in names are counted as numbers).
-    page.set_input_files("#anim-images", [
-        {"name": "frame10.png", "mimeType": "image/png", "buffer": png(255)},
-        {"name": "frame2.png", "mimeType": "image/png", "buffer": png(0)},
-    ])
-    page.fill("#anim-fps", "1")
-    page.click("#anim-play")
-    page.wait_for_function("document.querySelector('#anim-state').textContent.includes('/2,')", timeout=10_000)
-    # The first frame is the black image: every pin at 10 mm.
-    page.wait_for_function("window.digitalClay.latest().target_mm.every((t) => Math.abs(t - 10) < 0.01)", timeout=10_000)
-    page.wait_for_function("window.digitalClay.latest().target_mm.every((t) => Math.abs(t - 30) < 0.01)", timeout=10_000)
-    page.click("#anim-stop")
-    page.wait_for_function("document.querySelector('#anim-state').textContent === 'stopped'", timeout=10_000)
-    # One image is no animation: said, and nothing is sent.
-    page.set_input_files("#anim-images", [{"name": "one.png", "mimeType": "image/png", "buffer": png(0)}])
-    page.click("#anim-play")
-    page.wait_for_function("document.querySelector('#message').textContent.includes('two or more images')", timeout=5_000)

@@ -103,6 +103,20 @@ def page(server, browser):  # noqa: F811
     page.close()
 
 
+def test_the_rates_at_5x5_for_comparison(browser):  # noqa: F811
+    # First in the module: the 100×100 server (a module fixture) is not running yet to load the machine.
+    with ServerProcess() as small:
+        page = open_page(browser, small.url)
+        try:
+            rates = measure(page, "5x5", continuous=False)
+            worst = measure(page, "5x5", continuous=True)
+        finally:
+            page.close()
+    assert protocol.telemetry_bytes(5, 5) <= rates["bytes_per_frame"] < 4_000
+    assert rates["telemetry_fps"] >= TELEMETRY_FPS_FLOOR and rates["raf_fps"] >= RENDER_FPS_FLOOR_5, rates
+    assert worst["renders_per_s"] >= RENDER_FPS_FLOOR_5, worst
+
+
 def test_10000_pins_are_drawn_in_one_mesh(page):
     assert page.evaluate("window.digitalClay.pinCount()") == PINS
     assert page.locator("#device-name").inner_text().startswith("gt-100x100 · 100×100")
@@ -121,19 +135,6 @@ def test_the_page_renders_and_receives_binary_telemetry_fast_enough(page):
     assert rates["raf_fps"] >= PAGE_FPS_FLOOR, rates
     worst = measure(page, "100x100", continuous=True)  # every frame drawn anew: what the GPU allows
     assert worst["renders_per_s"] >= RENDER_FPS_FLOOR_100, worst
-
-
-def test_the_rates_at_5x5_for_comparison(browser):  # noqa: F811
-    with ServerProcess() as small:
-        page = open_page(browser, small.url)
-        try:
-            rates = measure(page, "5x5", continuous=False)
-            worst = measure(page, "5x5", continuous=True)
-        finally:
-            page.close()
-    assert protocol.telemetry_bytes(5, 5) <= rates["bytes_per_frame"] < 4_000
-    assert rates["telemetry_fps"] >= TELEMETRY_FPS_FLOOR and rates["raf_fps"] >= RENDER_FPS_FLOOR_5, rates
-    assert worst["renders_per_s"] >= RENDER_FPS_FLOOR_5, worst
 
 
 def device_time(page) -> float:

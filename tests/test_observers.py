@@ -16,8 +16,11 @@ def test_committed_observer_designs_are_what_the_design_command_produces():
     for key, value in fresh.items():
         if key == "source":
             continue
-        expected = np.vectorize(lambda v: float(f"{v:.{observer_gains.DIGITS}g}"))(np.asarray(value, float))
-        assert np.array_equal(np.asarray(committed[key], float), expected), key
+        # The same design to well within what any gain needs (1e-6 relative); the last of the
+        # written digits follow the linear-algebra libraries' rounding, which differs between
+        # releases of numpy and scipy.
+        np.testing.assert_allclose(np.asarray(committed[key], float), np.asarray(value, float), rtol=1e-6,
+                                   atol=1e-12, err_msg=key)
 
 
 def test_every_observer_is_recorded_with_its_flag(pin):

@@ -59,10 +59,17 @@ fn the_stack_over_the_emulated_link_shows_the_same_shape_as_over_the_twin() {
     let wall = t0.elapsed().as_secs_f64();
     // Both reach the shape within the refresh tolerance; the link's command lag (one to two
     // device ticks) costs at most a fifth more time.
-    over_link.run_virtual(20).unwrap();
-    let sensed = over_link.sensors().heights_m.clone();
+    // (Judged on 50 readings' mean, as the refresh judges its smoothed heights: one reading
+    // carries the sensor's 0.25 mm counts and noise on top.)
+    let mut sensed = [0.0; ROWS * COLS];
+    for _ in 0..50 {
+        over_link.run_virtual(1).unwrap();
+        for (s, &h) in sensed.iter_mut().zip(&over_link.sensors().heights_m) {
+            *s += h / 50.0;
+        }
+    }
     for (i, (&h, &t)) in sensed.iter().zip(&cap()).enumerate() {
-        assert!((h - t).abs() <= 0.75e-3, "pin {i}: {h} vs {t}");
+        assert!((h - t).abs() <= 0.6e-3, "pin {i}: {h} vs {t}");
     }
     assert!(
         (link_ticks as f64) < 1.2 * twin_ticks as f64 + 100.0,

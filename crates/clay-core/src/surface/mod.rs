@@ -828,6 +828,38 @@ mod tests {
     }
 
     #[test]
+    fn the_check_pass_waits_for_its_pins_to_rest() {
+        let s = settings();
+        let target = [0.010];
+        let lines = [THESIS_DUTY_LINE];
+        let ticks_to_finish = |rate: f64| {
+            let mut r = Refresh::new(1);
+            r.request(Schedule::Grouped);
+            r.checking = true;
+            r.plan(&target, &target, 1, s.tolerance_m);
+            let (mut open, mut settled, mut duty) = ([false], [false], [0.0]);
+            r.begin_group(&mut open);
+            (1..=200).find(|_| {
+                r.step(
+                    &s,
+                    &target,
+                    &target,
+                    &target,
+                    &[rate],
+                    &lines,
+                    &mut settled,
+                    &mut open,
+                    &mut duty,
+                )
+            })
+        };
+        // On its target and at rest: done after the opening and 10 ms inside the band.
+        assert!(ticks_to_finish(0.0).is_some_and(|t| t < 30));
+        // On its target but still coasting at 20 mm/s: not done.
+        assert_eq!(ticks_to_finish(0.02), None);
+    }
+
+    #[test]
     fn a_column_schedule_seals_before_it_opens_the_next_column() {
         let mut r = Refresh::new(2);
         r.request(Schedule::ColumnByColumn);

@@ -9,6 +9,9 @@ use super::hot_area::is_settled;
 use super::{dead_band_offset, RefreshSettings, Schedule};
 use crate::cell::feedforward::DutyLine;
 
+/// Fastest a pin of the check pass may still move (its smoothed rate) and count as settled, m/s.
+const CHECK_AT_REST_M_PER_S: f64 = 0.01;
+
 /// Where a refresh is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Phase {
@@ -351,7 +354,10 @@ impl Refresh {
                     // pins of the group that friction spread left behind. Ours settles inside
                     // 70 % of the tolerance, so that the true surface is within it despite the
                     // sensor's quantisation; the thesis' uses the tolerance itself.
-                    if left.abs() > settle {
+                    // The check pass has the last word: its pins must also be at rest, or a
+                    // pin sealed while still coasting (behind a link's lag) ends off its shape.
+                    let moving = self.checking && sink_rate[i].abs() > CHECK_AT_REST_M_PER_S;
+                    if left.abs() > settle || moving {
                         settled = false;
                     }
                 }
