@@ -487,12 +487,25 @@ def test_heights_can_be_painted_with_a_brush_in_the_top_view(page):
     page.click("#toggle-view")
 
 
+#: Telemetry rate a routed page subscribes at: each frame makes a round trip through this
+#: process, which a loaded machine cannot keep up with at the page's 30 Hz.
+ROUTED_RATE_HZ = 5.0
+
+
 def _with_frames(change):
     """Route the page's WebSocket through the test, ``change(frame)`` rewriting the JSON trailer
-    of every (binary) telemetry frame on its way to the page."""
+    of every (binary) telemetry frame on its way to the page (at :data:`ROUTED_RATE_HZ`)."""
     def route(page):
         def handler(ws):
             server = ws.connect_to_server()
+
+            def from_page(message):
+                if isinstance(message, str) and '"subscribe"' in message:
+                    asked = json.loads(message)
+                    asked["rate_hz"] = min(asked.get("rate_hz", ROUTED_RATE_HZ), ROUTED_RATE_HZ)
+                    message = json.dumps(asked)
+                server.send(message)
+            ws.on_message(from_page)
 
             def forward(message):
                 if isinstance(message, str):  # hello, ack, error, pong

@@ -51,6 +51,26 @@ def smoothness(rec, start, target, cols: int) -> dict:
             "pins_against_direction": int(wrong.sum())}
 
 
+#: The twin made unlike the controllers' model: more friction on every pin, smaller row
+#: valve orifices (a plant the calibration does not match).
+MODEL_ERROR = {"pin.coulomb_friction_n": 0.065, "valve.supply_discharge_coeff": 0.149,
+               "valve.sink_discharge_coeff": 0.175}
+
+
+def under_model_error(seed: int, overrides=MODEL_ERROR) -> dict:
+    """The grouped schedule on every test shape with the twin's parameters off from the
+    controllers' (:data:`MODEL_ERROR`): seconds and the true surface's largest error, mm."""
+    out = {}
+    for name, make in SHAPES.items():
+        target = make()
+        dev = Device.simulated(rows=5, cols=5, seed=seed, twin_overrides=overrides)
+        dev.set_recording(False)
+        r = dev.display(target)
+        out[name] = {"seconds": r["seconds"],
+                     "max_error_true_mm": float(np.abs(dev.truth().height_m - target).max() * 1e3)}
+    return out
+
+
 def row_sharing(seed: int, duties=(0.9, 0.5)) -> dict:
     """How unequally a row valve's flow is shared by its open pins: every column of the 5×5
     open, every row valve held at each duty for 0.12 s from 10 mm; per row the spread (standard
@@ -353,6 +373,7 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, 
                            " / ".join(f"{r['neighbour_step_beyond_m'] * 1e3:.1f}" for r in every),
                            " / ".join(str(r["pins_against_direction"]) for r in every)])
     sharing = row_sharing(seed)
+    mismatched = under_model_error(seed)
     lone = lone_pin_overhead(seed)
     plan_rows = []
     for name in SHAPES:
@@ -412,6 +433,15 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, 
         markdown_table(["shape", "volume bound [s]", "matrix bound [s]", "matrix / volume", "best plan, ideal [s]",
                         "grouped plan, ideal [s]", "grouped plan / best plan", "grouped measured [s]",
                         "measured / own plan", "measured / matrix bound"], plan_rows), "",
+        "The same grouped refreshes with the twin unlike the controllers' model (Coulomb friction "
+        f"{MODEL_ERROR['pin.coulomb_friction_n']} N instead of the file's {params['pin']['coulomb_friction_n']} N, "
+        f"the row valves' discharge coefficients {MODEL_ERROR['valve.supply_discharge_coeff']} and "
+        f"{MODEL_ERROR['valve.sink_discharge_coeff']} instead of {params['valve']['supply_discharge_coeff']} and "
+        f"{params['valve']['sink_discharge_coeff']}): the times against the model's bound above.", "",
+        markdown_table(["shape", "model = twin [s]", "twin off the model [s]", "its / bound", "largest error [mm]"],
+                       [[name, f"{results[(name, 'grouped')]['seconds']:.2f}", f"{r['seconds']:.2f}",
+                         f"{r['seconds'] / plans[name]['volume_bound_s']:.2f}×", f"{r['max_error_true_mm']:.2f}"]
+                        for name, r in mismatched.items()]), "",
         "What a phase costs beyond its flow time at the least: a lone pin refreshed from its bottom stop "
         "(a 1×1 device, grouped) against its move over one open pin's flow and an opening and a sealing — "
         "the pin takes some 25 ms to reach its speed and as long to stop, and is judged settled after 10 ms "
@@ -531,6 +561,7 @@ def run(out, seed: int = 0, show_progress: bool = True, idle_s: float = 3600.0, 
     metrics = {"experiment": "reproduce-ch7-surface", "seed": seed,
                "results": {f"{n}/{s}": v for (n, s), v in results.items()},
                "plans": plans, "row_sharing": sharing, "lone_pin_overhead": lone,
+               "grouped_under_model_error": mismatched,
                "hot_area": touch, "steady_state": idle, "steady_state_without_maintenance": unkept,
                "row_flow": {"up_m3_per_s": flow.up_m3_per_s, "down_m3_per_s": flow.down_m3_per_s,
                             "open_pins": flow.open_pins},
