@@ -45,23 +45,64 @@ def test_out_of_range_models_are_refused_with_a_reason():
 
 @pytest.mark.parametrize("k", [60.0, 200.0])
 def test_estimator_recovers_a_spring_from_noisy_samples(k):
-    """A spring engaged at 20 mm sampled with the EKF's noise (0.05 N RMS) and a pin moving up
-    against its friction: the fit is within 15 %."""
+    """A spring engaged at 20 mm sampled with 0.05 N of noise on the line's force and a pin
+    rising against its friction (0.05 N): the fit is within 15 % and the contact within 1.5 mm."""
     rng = np.random.default_rng(0)
-    est = force.EnvironmentEstimator(friction_n=0.05)
+    est = force.EnvironmentEstimator(friction_n=0.05, stroke_m=0.0508)
     for h in np.linspace(0.0205, 0.025, 400):
-        est.add((2, 2), h, k * (h - 0.020) + 0.05 + rng.normal(0, 0.05), 0.01)
+        est.add((2, 2), h, k * (h - 0.020) + 0.05 + rng.normal(0, 0.05), 0.005)
     assert est.update((2, 2))
     assert est.stiffness((2, 2)) == pytest.approx(k, rel=0.15)
     (m,) = est.models(np.full((5, 5), 0.020))
     assert abs(m.contact_m) < 1.5e-3
 
 
-def test_estimator_gives_no_model_without_a_spread_of_heights():
+def test_estimator_takes_the_friction_against_the_last_motion():
+    """Up into the spring (friction down: the line pushes k·x + f), a rest, back down (friction
+    up: k·x − f), a rest: with the friction's sign following the last motion the fit is the
+    spring within 2 % and its contact within 0.1 mm; taken always as rising it would read the
+    descent 2·f low."""
+    k, f, contact = 100.0, 0.05, 0.020
+    est = force.EnvironmentEstimator(friction_n=f, stroke_m=0.0508)
+    for h in np.linspace(0.021, 0.026, 50):
+        est.add((1, 1), h, k * (h - contact) + f, 0.004)
+    for _ in range(50):
+        est.add((1, 1), 0.026, k * 0.006 + f, 0.0)
+    for h in np.linspace(0.026, 0.022, 50):
+        est.add((1, 1), h, k * (h - contact) - f, -0.004)
+    for _ in range(50):
+        est.add((1, 1), 0.022, k * 0.002 - f, 0.0)
+    assert est.update((1, 1))
+    assert est.stiffness((1, 1)) == pytest.approx(k, rel=0.02)
+    (m,) = est.models(np.full((5, 5), contact))
+    assert abs(m.contact_m) < 0.1e-3
+
+
+def test_estimator_leaves_out_fast_and_end_stop_samples():
+    """Samples faster than the quasi-static bound, or on the stroke's top (the stop carries the
+    force), change nothing."""
+    k, stroke = 100.0, 0.0508
+    est = force.EnvironmentEstimator(friction_n=0.0, stroke_m=stroke)
+    for h in np.linspace(0.021, 0.026, 100):
+        est.add((0, 0), h, k * (h - 0.020), 0.0)
+    for h in np.linspace(0.021, 0.026, 100):
+        est.add((0, 0), h, 0.7, 0.05)                      # 50 mm/s: the flow's, not the spring's
+    for _ in range(100):
+        est.add((0, 0), stroke - 0.2e-3, 0.7, 0.0)          # on the stop
+    assert est.update((0, 0))
+    assert est.stiffness((0, 0)) == pytest.approx(k, rel=1e-6)
+
+
+def test_estimator_gives_no_model_without_a_spread_of_heights_or_with_too_much_noise():
     est = force.EnvironmentEstimator()
     for _ in range(200):
         est.add((0, 0), 0.021, 0.3, 0.0)
     assert not est.update((0, 0)) and est.stiffness((0, 0)) is None
+    # 0.3 N of noise over 1.2 mm of 60 N/m (0.07 N): the slope is not known within 15 %.
+    rng = np.random.default_rng(1)
+    for h in np.linspace(0.0205, 0.0217, 300):
+        est.add((1, 0), h, 0.1 + 60.0 * (h - 0.0205) + rng.normal(0, 0.3), 0.0)
+    assert not est.update((1, 0)) and est.stiffness((1, 0)) is None
 
 
 def test_renderer_changes_the_material_only_once_nothing_is_pressed():
@@ -116,3 +157,25 @@ def test_a_node_counts_and_ignores_bad_environment_payloads():
                        for m in materials), materials
         finally:
             session.close()
+
+
+def test_b_pushes_its_pin_into_a_soft_spring_with_as_force_and_a_renders_the_fit():
+    """The remote-manipulator case end to end on loopback, with a 60 N/m spring (the softest
+    of the bench, where the force observer could not identify it): a 0.4 N press on A pushes B's
+    pin into B's spring; B's fit is within 20 % of the spring, reaches A at the release, and A's
+    second press holds within 25 % of it."""
+    from digital_clay.net.bench import ForceLink, force_metrics
+
+    k = 60.0
+    with ForceLink(k, names=("fs-a", "fs-b")) as link:
+        first = link.press(0.4)
+        assert np.nanmax(first["y"]) > 0, "the press was recorded"
+        fit = link.node_b.estimator.stiffness((2, 2))
+        assert fit == pytest.approx(k, rel=0.2), fit
+        deadline = time.monotonic() + 3.0
+        while (2, 2) not in link.node_a.renderer.rendered and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert link.node_a.renderer.rendered.get((2, 2)) == pytest.approx(k, rel=0.2)
+        second = link.press(0.4)
+    held = force_metrics(second, k)["held_n_per_m"]
+    assert held == pytest.approx(k, rel=0.25), held

@@ -480,6 +480,32 @@ class Device:
                 out["max_error_m"] = float(np.abs(err).max())
         return out
 
+    def push(self, pin: tuple[int, int], force_n: float) -> None:
+        """Push ``pin`` (x, y) up with ``force_n`` N on whatever is on it, through the supply
+        line: its column alone open, its row valve open to the line once the line has come to
+        the pressure for that force (``force + the load that holds a pin + its friction``, over
+        the piston's area). For the remote end of a link, which presses its environment with
+        the operator's force and reads what it pressed from where the pin stops
+        (``signals["push_force_n"]`` is the line's force on the pin beyond what holds it, NaN
+        elsewhere). Takes effect on a displayed shape at rest and lasts until
+        :meth:`end_push`, a push of another pin, or a display; meanwhile the device does not
+        look for touches or keep its shape. A force outside ``[0, push_limits["max_force_n"]]``
+        or a pin off the device raises ``ValueError``."""
+        x, y = self._pin(pin)
+        self._rt.push(y, x, float(force_n))
+
+    def end_push(self) -> None:
+        """End a push: the line goes back on its regulator and the pushed pin's column is
+        refreshed back to the shape."""
+        self._rt.end_push()
+
+    @property
+    def push_limits(self) -> dict:
+        """How a push works here (SI): ``max_force_n``, ``bottom_area_m2``, ``top_load_n``
+        (what the line holds on a pin at rest), ``friction_n``, and the line's range ``min_pa``
+        … ``max_pa``."""
+        return dict(self._rt.push_limits())
+
     # --- haptic level ---------------------------------------------------------------------
 
     def set_mode(self, name: str, **params) -> None:

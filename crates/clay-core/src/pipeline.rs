@@ -24,7 +24,7 @@ use crate::params::DeviceFile;
 use crate::stage::{Channel, Channels, LoopEvent, NoCommand, Rejected, Signals, Stage, Tick};
 use crate::supervisor::Supervisor;
 use crate::supply::{SupplyCommand, SupplyStage};
-use crate::surface::{RefreshSettings, SurfaceCommand, SurfaceStage};
+use crate::surface::{PushLimits, RefreshSettings, SurfaceCommand, SurfaceStage};
 use std::any::Any;
 
 /// A message from the API level to the loop. It crosses the lock-free command queue, so it
@@ -189,7 +189,8 @@ impl Pipeline {
         p.push(estimate);
         if surface {
             let settings = RefreshSettings::for_device(file, dt);
-            let stage = SurfaceStage::new(rows, cols, settings, lines.clone(), p.channels_mut());
+            let stage = SurfaceStage::new(rows, cols, settings, lines.clone(), p.channels_mut())
+                .with_push(PushLimits::for_device(file));
             p.push(stage);
             let haptic = HapticStage::new(file, rows, cols, dt, lines.clone(), p.channels_mut());
             p.push(haptic);

@@ -10,7 +10,7 @@ use clay_core::haptic::material::MaterialSpec;
 use clay_core::haptic::{HapticCommand, ModeSpec, Region};
 use clay_core::params::{ControlParams, DeviceFile};
 use clay_core::supply::{check_flow_duties, ProfileLimits, SupplyCommand, SupplyLaw, PROFILE_CAPACITY};
-use clay_core::surface::{check_display_target, Schedule, SurfaceCommand, MAX_PLAN_PHASES};
+use clay_core::surface::{check_display_target, PushLimits, Schedule, SurfaceCommand, MAX_PLAN_PHASES};
 use clay_core::{Command, PinCoord, Pipeline};
 use clay_rt::device::{EnvironmentSender, LinkHealth, SerialDevice, Simulated};
 use clay_rt::emulator::{Emulator, Injection};
@@ -232,6 +232,8 @@ struct DeviceRuntime {
     stroke_m: f64,
     /// What a supply profile may ask.
     supply_limits: ProfileLimits,
+    /// How a push turns a force into the line's pressure.
+    push_limits: PushLimits,
     sender: CommandSender,
     /// The twin's environment queue, on a simulated device.
     environments: Option<EnvironmentSender>,
@@ -283,6 +285,7 @@ impl DeviceRuntime {
             control: file.control.clone(),
             stroke_m: file.pin.stroke_m,
             supply_limits: ProfileLimits::for_device(file),
+            push_limits: PushLimits::for_device(file),
             environments,
             link: None,
             link_faults: Mutex::new(Vec::new()),
@@ -776,6 +779,43 @@ impl DeviceRuntime {
         self.with_idle(|_| Ok(()))?;
         self.queue_refresh(&heights, schedule)?;
         self.with_idle(|rt| py.detach(|| rt.run_until_idle(max_ticks)).map_err(device_error))
+    }
+
+    /// Push pin (`row`, `col`) up with `force_n` N on what is on it, through the supply line
+    /// (see `SurfaceCommand::Push`); the force is checked before it is sent.
+    fn push(&self, row: usize, col: usize, force_n: f64) -> PyResult<()> {
+        if row >= self.rows || col >= self.cols {
+            return Err(PyValueError::new_err(format!(
+                "pin ({col}, {row}) is outside this {}×{} device",
+                self.cols, self.rows
+            )));
+        }
+        let max = self.push_limits.max_force_n();
+        clay_core::stage::finite_in("push force (N)", force_n, 0.0, max)
+            .map_err(|e| PyValueError::new_err(e.to_string()))?;
+        self.send(Command::Surface(SurfaceCommand::Push {
+            pin: row * self.cols + col,
+            force_n,
+        }))
+    }
+
+    /// End the push: the pushed pin's column is refreshed back to the shape.
+    fn end_push(&self) -> PyResult<()> {
+        self.send(Command::Surface(SurfaceCommand::EndPush))
+    }
+
+    /// How a push works on this device (SI): the largest force, the piston's area, the load
+    /// the line holds at rest, the friction and the line's range.
+    fn push_limits<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let l = &self.push_limits;
+        let d = PyDict::new(py);
+        d.set_item("max_force_n", l.max_force_n())?;
+        d.set_item("bottom_area_m2", l.bottom_area_m2)?;
+        d.set_item("top_load_n", l.top_load_n)?;
+        d.set_item("friction_n", l.friction_n)?;
+        d.set_item("min_pa", l.min_pa)?;
+        d.set_item("max_pa", l.max_pa)?;
+        Ok(d)
     }
 
     /// Give the plan of the next `"planned"` refresh: per phase the columns it opens and each

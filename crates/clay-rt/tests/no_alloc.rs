@@ -148,7 +148,7 @@ fn refresh_ticks_allocate_nothing() {
         Schedule::ApproximateGradual,
         Schedule::Planned,
     ];
-    rt.recorder_mut().reserve(1200 * schedules.len());
+    rt.recorder_mut().reserve(1200 * schedules.len() + 4200);
     for schedule in schedules {
         if schedule == Schedule::Planned {
             // Two phases: every column up 5 mm, then the last column 3 mm more.
@@ -185,6 +185,19 @@ fn refresh_ticks_allocate_nothing() {
         }
         WATCHING.with(|w| w.set(false));
     }
+    // A push of the middle pin through the line, and its end (its column refreshed back).
+    rt.run_virtual(3000).unwrap();
+    sender
+        .send(Command::Surface(SurfaceCommand::Push { pin: 4, force_n: 0.3 }))
+        .unwrap();
+    WATCHING.with(|w| w.set(true));
+    for k in 0..1200 {
+        if k == 600 {
+            sender.send(Command::Surface(SurfaceCommand::EndPush)).unwrap();
+        }
+        rt.run_virtual(1).unwrap();
+    }
+    WATCHING.with(|w| w.set(false));
     assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), 0, "refresh ticks allocated");
 }
 

@@ -5,9 +5,14 @@ more than ``K·(T/2 + T_d)`` (Hulin et al. 2014): at ``T_d = 0.1 s`` a 300 N/m r
 ≈30 N·s/m, far more than a pin has. So the force of the remote environment is not sent; a
 *model* of it is:
 
-* on the remote device (B), :class:`EnvironmentEstimator` fits, per pin, the environment's
-  stiffness and contact height from the pin's measured height and its force estimate (the
-  EKF's, ``force_estimate_ekf_n``) while the pin is driven into it;
+* on the remote device (B), the operator's lead touch pushes B's pin up into the
+  environment with the operator's force, through the supply line's pressure
+  (:meth:`Device.push`), and :class:`EnvironmentEstimator` fits the environment's stiffness and
+  contact height from where the pin stops and the line's force on it. The force comes from a
+  pressure (the line's sensor times the piston's area, less what holds the pin and its
+  friction), not from a force observer: at the 0.1–0.5 N of a soft environment the EKF's
+  estimate through short refresh moves is of the size of its own noise and of the friction
+  band, and restarts at every seal;
 * on the operator's device (A), :class:`ModelRenderer` renders that model locally with the
   haptic stage (admittance, an elastic material per pin, the passivity controller on), so A's
   loop is as passive as any local rendering whatever the delay. A model update reaches the
@@ -35,8 +40,7 @@ STIFFNESS_RANGE_N_PER_M = (1.0, 3000.0)
 CONTACT_RANGE_M = (-0.05, 0.05)
 #: The largest residual a model may carry, N.
 MAX_RMS_N = 10.0
-#: A sample counts as contact once the force estimate is above this, N (the EKF's noise is
-#: ≈0.05 N RMS; the haptic stage's dead zone is 0.03 N).
+#: A sample counts as contact once the force on the environment is above this, N.
 CONTACT_FORCE_N = 0.04
 #: Samples a pin's fit keeps (the newest), at the node's 200 Hz poll: 3 s.
 WINDOW_SAMPLES = 600
@@ -44,8 +48,15 @@ WINDOW_SAMPLES = 600
 MIN_SAMPLES = 30
 #: …spread over at least this much height, m (four sensor counts).
 MIN_SPAN_M = 1.0e-3
-#: The pin's speed above which its Coulomb friction is taken off the force estimate, m/s.
+#: The pin's speed above which it counts as moving (its friction's sign follows), m/s.
 FRICTION_SPEED_M_PER_S = 2e-3
+#: Samples of a pin faster than this are not quasi-static (the line's force then also drives
+#: the flow through the row valve) and are left out, m/s.
+MAX_SAMPLE_SPEED_M_PER_S = 10e-3
+#: Samples this close to the stroke's top are on the end stop (which carries the force), m.
+END_STOP_BAND_M = 0.5e-3
+#: A fit is given only while its stiffness' standard error is below this fraction of it.
+MAX_RELATIVE_ERROR = 0.15
 #: A change of the rendered stiffness smaller than this fraction is not made.
 MIN_CHANGE = 0.02
 #: The admittance mode's virtual body, kg (the catalog's default), for critical damping.
@@ -84,30 +95,41 @@ class _Fit:
 
 
 class EnvironmentEstimator:
-    """Per-pin windowed least squares of what a pin presses against (the remote side).
+    """Per-pin windowed least squares of what a pushed pin presses against (the remote side).
 
-    Each sample is the pin's measured height ``h`` (m), the force estimate ``F̂`` (N, down on
-    the pin) and the pin's speed (m/s). Only samples in contact (``F̂`` above
-    :data:`CONTACT_FORCE_N`) taken while the pin's column is open (a sealed pin's estimate is
-    relative to the moment it sealed) count; the pin's Coulomb friction ``friction_n`` (the
-    controllers' value) is taken off while it moves. The fit is ``F = k·(h − h_c)`` over the
-    newest :data:`WINDOW_SAMPLES`: stiffness ``k`` and contact height ``h_c``, given once there
-    are :data:`MIN_SAMPLES` spread over :data:`MIN_SPAN_M`."""
+    Each sample is the pin's measured height ``h`` (m), the line's force up on it beyond what
+    holds it at rest (N, ``signals["push_force_n"]``) and the pin's speed (m/s). The force on
+    the environment is that less the pin's Coulomb friction ``friction_n`` (the controllers'
+    value) against its last motion: a pin that rose into the environment stops with friction
+    holding it down, one that sank back with friction holding it up. Samples faster than
+    :data:`MAX_SAMPLE_SPEED_M_PER_S`, on the stroke's top ``stroke_m`` or below
+    :data:`CONTACT_FORCE_N` are left out. The fit is ``F = k·(h − h_c)`` over the newest
+    :data:`WINDOW_SAMPLES`: stiffness ``k`` and contact height ``h_c``, given once there are
+    :data:`MIN_SAMPLES` spread over :data:`MIN_SPAN_M` and ``k``'s standard error is within
+    :data:`MAX_RELATIVE_ERROR` of it."""
 
-    def __init__(self, friction_n: float = 0.0):
+    def __init__(self, friction_n: float = 0.0, stroke_m: float = np.inf):
         if not (np.isfinite(friction_n) and friction_n >= 0.0):
             raise ValueError(f"friction_n = {friction_n} must be a non-negative number of newtons")
+        if not stroke_m > END_STOP_BAND_M:
+            raise ValueError(f"stroke_m = {stroke_m} must be a length above {END_STOP_BAND_M} m")
         self.friction_n = float(friction_n)
+        self.stroke_m = float(stroke_m)
         self._samples: dict[tuple[int, int], deque] = {}
         self._fits: dict[tuple[int, int], _Fit] = {}
+        #: Pin → the sign of its last motion (+1 up): a push starts by rising.
+        self._direction: dict[tuple[int, int], float] = {}
 
     def add(self, pin: tuple[int, int], height_m: float, force_n: float, speed_m_per_s: float) -> None:
-        """One sample of ``pin`` (taken while its column is open and its estimate valid)."""
+        """One sample of ``pin`` (taken while it is pushed with its row valve open to the line)."""
         if not (np.isfinite(height_m) and np.isfinite(force_n)):
             return
         v = speed_m_per_s if np.isfinite(speed_m_per_s) else 0.0
-        # Moving up, friction pulls down as the environment does: the estimate reads it too.
-        f = force_n - (np.sign(v) * self.friction_n if abs(v) > FRICTION_SPEED_M_PER_S else 0.0)
+        if abs(v) > FRICTION_SPEED_M_PER_S:
+            self._direction[pin] = float(np.sign(v))
+        if abs(v) > MAX_SAMPLE_SPEED_M_PER_S or height_m >= self.stroke_m - END_STOP_BAND_M:
+            return
+        f = force_n - self._direction.get(pin, 1.0) * self.friction_n
         if f < CONTACT_FORCE_N:
             return
         self._samples.setdefault(pin, deque(maxlen=WINDOW_SAMPLES)).append((height_m, f))
@@ -125,8 +147,14 @@ class EnvironmentEstimator:
         lo, hi = STIFFNESS_RANGE_N_PER_M
         if not (np.isfinite(slope) and lo <= slope <= hi):
             return False
+        residual = f - (slope * h + intercept)
+        # The slope's standard error: the residuals' over the heights' spread.
+        spread = float(np.sum((h - h.mean()) ** 2))
+        slope_se = float(np.sqrt(np.sum(residual ** 2) / max(len(h) - 2, 1) / spread))
+        if slope_se > MAX_RELATIVE_ERROR * slope:
+            return False
         contact = -intercept / slope
-        rms = float(np.sqrt(np.mean((f - (slope * h + intercept)) ** 2)))
+        rms = float(np.sqrt(np.mean(residual ** 2)))
         self._fits[pin] = _Fit(float(slope), float(contact), rms, len(samples))
         return True
 

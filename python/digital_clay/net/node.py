@@ -19,10 +19,11 @@ on :data:`EMPTY_RESENDS` keepalives after a release), so a lost best-effort payl
 for ``peer_timeout_s`` has its touches released.
 
 **The force half: model-mediated teleoperation** (:mod:`.force`). A node with ``probe``
-(the remote site, B) renders its peers' touches not by pressing its pins but by raising them
-by the touch's depth into whatever is on them (on the twin, its environment: a spring, a
-stop), fits per pin the stiffness and contact height of what they press from their heights and
-force estimates, and publishes that model on ``state/environment``. A node with
+(the remote site, B) renders its peers' touches not by pressing its pins but by pushing the
+lead touch's pin up into whatever is on it (on the twin, its environment: a spring, a stop)
+with the touch's force, through the supply line's pressure (:meth:`Device.push`); it fits the
+stiffness and contact height of what the pin presses from where it stops and the line's
+force on it, and publishes that model on ``state/environment``. A node with
 ``render_from`` (the operator's site, A) renders a peer's model locally in the admittance mode
 (an elastic material per pin, with the passivity controller on), so its own loop stays passive
 whatever the delay; model updates reach the material by the energy-consistent rule of
@@ -63,10 +64,15 @@ RELEASE_HOLDOFF_S = 1.0
 MOVED_DEPTH_M = 0.5e-3
 #: Latency events kept for the stats query.
 EVENTS_KEPT = 400
-#: A probing node raises a pin again once its wanted raise moved this far from the shown one, m.
-PROBE_STEP_M = 0.5e-3
-#: …at most this often, s (each raise is a refresh of the pin's column).
-PROBE_MIN_S = 0.1
+#: A probing node changes its push once the touch's force moved this far from the pushed one, N.
+PUSH_STEP_N = 0.01
+#: …moving the pushed force towards the touch's at most this fast, N/s, every PUSH_TICK_S: the
+#: pin then rises into the environment quasi-statically (0.4 N/s is 7 mm/s into 60 N/m), so
+#: that every height it passes is a sample of the environment's law, not one jump to the hold.
+PUSH_RAMP_N_PER_S = 0.4
+PUSH_TICK_S = 0.02
+#: A touch without a force estimate is pushed with its depth times this, N/m.
+PUSH_FALLBACK_N_PER_M = 100.0
 #: A probing node refits its pins' models this often, s…
 FIT_S = 0.05
 #: …and sends its models on every change and this often while it holds any, s.
@@ -102,8 +108,8 @@ class NetNode:
     heights go out at ``heights_hz``, the status at ``status_hz``, and the snapshot is read at
     ``poll_hz`` (touches go out as soon as a poll sees them change).
 
-    The force half (:mod:`.force`): ``probe`` renders the mirrored peers' touches by raising
-    the pins into their environment and publishes the fitted model; ``render_from`` names peers
+    The force half (:mod:`.force`): ``probe`` renders the mirrored peers' lead touch by pushing
+    its pin into its environment with the touch's force and publishes the fitted model; ``render_from`` names peers
     whose model this node renders by admittance, starting from ``prior_stiffness`` (N/m);
     ``environment_spring`` ``(stiffness N/m, engage height m)`` puts that spring on every pin
     of the twin when the node starts (the remote environment to feel)."""
@@ -166,14 +172,15 @@ class NetNode:
                 raise ValueError("an environment spring is put on the twin; this device is not simulated")
             environment_spring = (k, engage)
         self.environment_spring = environment_spring
-        self.estimator = force.EnvironmentEstimator(dev.params["pin"]["coulomb_friction_n"]) if self.probe else None
+        self.estimator = (force.EnvironmentEstimator(dev.params["pin"]["coulomb_friction_n"], dev.params["pin"]["stroke_m"])
+                          if self.probe else None)
         self.renderer = force.ModelRenderer(prior_stiffness) if self.render_from else None
         self._render_lock = threading.Lock()
-        #: Probing: pin -> the raise wanted (m), and the raise last shown.
-        self._probe_want: dict[tuple[int, int], float] = {}
-        self._probe_shown: dict[tuple[int, int], float] = {}
-        self._probe_last = -np.inf
-        self._probe_pending = None
+        #: Probing: the pin pushed and the force asked now (N), or None; the force the lead
+        #: touch asks (the ramp's end), and the ramp's timer.
+        self._pushing: tuple[tuple[int, int], float] | None = None
+        self._push_goal: tuple[tuple[int, int], float] | None = None
+        self._push_timer = None
         self._models: list[wire.EnvironmentModel] = []
 
     # --- lifecycle -----------------------------------------------------------------------
@@ -339,25 +346,24 @@ class NetNode:
     # --- the force half (the node's thread) ------------------------------------------------------
 
     def _sample(self, snap: dict) -> None:
-        """Feed the estimator the probed pins whose column is open (a sealed pin's force estimate
-        is relative to the moment it sealed) and whose estimate is valid."""
+        """Feed the estimator the pushed pin: its height, the line's force on it (NaN until its
+        row valve is open to the line) and its speed."""
+        pushing = self._pushing
+        if pushing is None:
+            return
+        (x, y), _f = pushing
         sig = snap["signals"]
-        with self._mirror_lock:
-            pins = list(self._probe_want)
+        line_force = float(sig["push_force_n"][y, x])
+        if not np.isfinite(line_force):
+            return
         speed = sig.get("velocity_estimate_kalman_m_per_s")
-        for (x, y) in pins:
-            if snap["column_open"][x] and sig["force_valid_ekf"][y, x] > 0.5:
-                v = float(speed[y, x]) if speed is not None else 0.0
-                self.estimator.add((x, y), float(snap["heights_m"][y, x]), float(sig["force_estimate_ekf_n"][y, x]), v)
+        v = float(speed[y, x]) if speed is not None else 0.0
+        self.estimator.add((x, y), float(snap["heights_m"][y, x]), line_force, v)
 
     def _fit(self) -> bool:
         """Refit the probed pins; True if a model changed (then :attr:`_models` is new)."""
-        with self._mirror_lock:
-            pins = list(self._probe_want)
-        changed = False
-        for pin in pins:
-            if self.estimator.update(pin):
-                changed = True
+        pushing = self._pushing
+        changed = pushing is not None and self.estimator.update(pushing[0])
         if changed:
             self._models = self.estimator.models(self.service.shape_m)
         return changed
@@ -584,62 +590,76 @@ class NetNode:
     # --- probing the remote environment (the event loop) -------------------------------------
 
     def _probe(self, owner: str, touches: list[wire.Touch]) -> None:
-        """Render ``owner``'s touches by raising the pins by their depth into their
-        environment (the operator's push is the remote pin's reach)."""
+        """Render ``owner``'s touches by pushing the lead one's pin (the deepest touch held
+        here) up into its environment with that touch's force (the operator's push is the
+        remote pin's push). One pin at a time: the push sets the one supply line's pressure."""
         now = time.monotonic()
-        stroke = self.service.device.params["pin"]["stroke_m"]
         wanted = self._on_device(touches)
         for pin, (who, _depth, _height) in list(self._remote.items()):
             if who == owner and pin not in wanted:
                 del self._remote[pin]
-                self._probe_want.pop(pin, None)
                 self._masked[pin] = now + RELEASE_HOLDOFF_S
                 self._moved_logged.discard(pin)
+        forces = {}
         for pin, t in wanted.items():
             held = self._remote.get(pin)
             if held is not None and held[0] != owner:
                 continue
             shape = float(self.service.shape_m[pin[1], pin[0]])
-            raise_m = float(np.clip(t.depth_m, 0.0, stroke - shape))
+            f = t.force_n if np.isfinite(t.force_n) else PUSH_FALLBACK_N_PER_M * max(t.depth_m, 0.0)
+            forces[pin] = f
             if held is None:
-                self._log("remote_applied", pin, owner=owner, height_m=shape + raise_m)
-            self._remote[pin] = (owner, t.depth_m, shape + raise_m)
+                self._log("remote_applied", pin, owner=owner, height_m=shape, force_n=f)
+            self._remote[pin] = (owner, t.depth_m, shape)
             self._masked[pin] = now + RELEASE_HOLDOFF_S
-            self._probe_want[pin] = raise_m
-        self._schedule_probe()
+        lead = max(self._remote, key=lambda p: self._remote[p][1], default=None)
+        if lead is None:
+            self._push(None, 0.0)
+        elif lead in forces:
+            self._push(lead, forces[lead])
 
-    def _schedule_probe(self) -> None:
-        moved = (self._probe_want.keys() != self._probe_shown.keys() or any(
-            abs(d - self._probe_shown[p]) >= PROBE_STEP_M for p, d in self._probe_want.items()))
-        if not moved or self._probe_pending is not None:
+    def _push(self, pin, force_n: float) -> None:
+        """Push ``pin`` towards ``force_n`` N (within the device's range), or end the push
+        (None). The pushed force follows at :data:`PUSH_RAMP_N_PER_S`; another pin starts from
+        none."""
+        if pin is None:
+            self._push_goal = None
+            if self._push_timer is not None:
+                self._push_timer.cancel()
+                self._push_timer = None
+            if self._pushing is not None:
+                self._pushing = None
+                self.service.device.end_push()
             return
-        wait = self._probe_last + PROBE_MIN_S - time.monotonic()
-        if wait <= 0:
-            self._probe_show_locked()
-        else:
-            self._probe_pending = self._loop.call_later(wait, self._probe_show)
-
-    def _probe_show(self) -> None:
-        with self._mirror_lock:
-            self._probe_pending = None
-            self._probe_show_locked()
-
-    def _probe_show_locked(self) -> None:
-        """Show the shape with the probed pins raised (one refresh of their columns)."""
-        service = self.service
-        if service.mode != "display":
+        if self.service.mode != "display":
             self.counters.count("rejected", "probing the environment needs the mode 'display'")
             return
-        heights = service.shape_m.copy()
-        for (x, y), d in self._probe_want.items():
-            heights[y, x] += d
-        try:
-            service.device.display(heights, clip=True)
-        except (ValueError, TypeError) as e:
-            self.counters.count("rejected", f"probing the environment: {e}")
-            return
-        self._probe_shown = dict(self._probe_want)
-        self._probe_last = time.monotonic()
+        self._push_goal = (pin, float(np.clip(force_n, 0.0, self.service.device.push_limits["max_force_n"])))
+        if self._push_timer is None:  # (called under the mirror lock, which the step takes)
+            self._push_timer = self._loop.call_soon(self._push_step)
+
+    def _push_step(self) -> None:
+        """One step of the ramp (the event loop's timer, every :data:`PUSH_TICK_S`)."""
+        with self._mirror_lock:
+            self._push_timer = None
+            goal = self._push_goal
+            if goal is None:
+                return
+            pin, target = goal
+            same = self._pushing is not None and self._pushing[0] == pin
+            current = self._pushing[1] if same else 0.0
+            if same and abs(target - current) < PUSH_STEP_N:
+                return  # within the dead band: the touch's force estimate's noise
+            step = PUSH_RAMP_N_PER_S * PUSH_TICK_S
+            f = current + float(np.clip(target - current, -step, step))
+            try:
+                self.service.device.push(pin, f)
+            except (ValueError, RuntimeError) as e:
+                self.counters.count("rejected", f"probing the environment: {e}")
+                return
+            self._pushing = (pin, f)
+            if f != target:
+                self._push_timer = self._loop.call_later(PUSH_TICK_S, self._push_step)
 
     def _expire_peers(self, now: float) -> None:
         """Release the touches of peers silent for longer than ``peer_timeout_s``."""

@@ -19,6 +19,11 @@
 //! faster is being pressed, which is the hot-area processor's), is refreshed on its own (a
 //! maintenance pass of the grouped schedule over the drifted columns only).
 //!
+//! A displayed surface can also push one pin up through the supply line
+//! ([`SurfaceCommand::Push`]): the remote end of a link presses what is on that pin with a
+//! force set by the line's pressure, and reads what it pressed from where the pin stops
+//! (see [`PushLimits`]).
+//!
 //! Safety: targets are checked against the stroke; a column is open only while its rows are
 //! under control or their valves are closed (duty 0 during every switch); a refresh that does
 //! not settle within its time-out moves on with the pins where they are. While the surface
@@ -65,6 +70,83 @@ pub enum SurfaceCommand {
         /// How the columns are scheduled.
         schedule: Schedule,
     },
+    /// Push pin `pin` up with `force_n` on whatever is on it (N, net of the pin's weight, its
+    /// top chamber's load and its friction while it rises), through the supply line's pressure:
+    /// its column alone open, its row valve open to the line once the line is at the pressure
+    /// asked. It takes effect on a displayed shape at rest (not during a refresh) and lasts
+    /// until [`SurfaceCommand::EndPush`], a new push (of another pin or force) or a refresh.
+    /// While it lasts the hot-area processor and the maintenance passes are off: the pin is
+    /// the push's.
+    Push {
+        /// Pin index (row-major).
+        pin: usize,
+        /// The force on what the pin presses, N (0 … [`PushLimits::max_force_n`]).
+        force_n: f64,
+    },
+    /// End a push: the line goes back on its regulator and the pushed pin's column is
+    /// refreshed back to the shape.
+    EndPush,
+}
+
+/// How a push turns a force into the line's pressure (from the device file's nominal pin).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PushLimits {
+    /// Piston area on the supply side, m².
+    pub bottom_area_m2: f64,
+    /// The load the line holds on a pin at rest: its weight and its top chamber's return
+    /// pressure, N.
+    pub top_load_n: f64,
+    /// The pin's Coulomb friction, N (a rising pin loses it).
+    pub friction_n: f64,
+    /// The line's range, Pa gauge: what holds the pins … the pump's.
+    pub min_pa: f64,
+    /// See `min_pa`.
+    pub max_pa: f64,
+}
+
+impl PushLimits {
+    /// The limits of a device file's nominal pin and supply line.
+    pub fn for_device(file: &DeviceFile) -> Self {
+        let pin = crate::physics::PinModel::nominal(file);
+        Self {
+            bottom_area_m2: file.pin.bottom_area_m2,
+            top_load_n: pin.rest_pressure() * file.pin.bottom_area_m2,
+            friction_n: file.pin.coulomb_friction_n,
+            min_pa: file.supply_line.holding_pressure_pa,
+            max_pa: file.supply.supply_pressure_pa,
+        }
+    }
+
+    /// The line pressure that pushes with `force_n`, Pa gauge (within the line's range).
+    pub fn pressure_for(&self, force_n: f64) -> f64 {
+        ((force_n + self.top_load_n + self.friction_n) / self.bottom_area_m2).clamp(self.min_pa, self.max_pa)
+    }
+
+    /// The largest force a push can ask, N.
+    pub fn max_force_n(&self) -> f64 {
+        (self.max_pa * self.bottom_area_m2 - self.top_load_n - self.friction_n).max(0.0)
+    }
+
+    /// The force up the line at `line_pa` puts on a pin beyond what holds it at rest, N
+    /// (friction not taken off).
+    pub fn force_at(&self, line_pa: f64) -> f64 {
+        line_pa * self.bottom_area_m2 - self.top_load_n
+    }
+}
+
+/// A push's row valve opens once the line is within this of the pressure asked, Pa (the pin
+/// must not see the pump's pressure on the way down to it).
+const PUSH_LINE_TOLERANCE_PA: f64 = 2.0e3;
+
+/// A push in progress.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Push {
+    pin: usize,
+    pressure_pa: f64,
+    /// Ticks since the push took effect (its column switching first).
+    ticks: u64,
+    /// Whether its row valve is open to the line.
+    open: bool,
 }
 
 /// How a refresh schedules the columns.
@@ -215,6 +297,12 @@ pub struct SurfaceStage {
     target_channel: ChannelHandle,
     hot_channel: ChannelHandle,
     weight_channel: ChannelHandle,
+    /// How a push asks the line (none: pushes are not taken), the push in progress, and
+    /// `push_force_n` (the line's force on the pushed pin beyond what holds it, N, once its
+    /// row valve is open; NaN elsewhere and otherwise).
+    push_limits: Option<PushLimits>,
+    push: Option<Push>,
+    push_channel: ChannelHandle,
 }
 
 impl SurfaceStage {
@@ -256,6 +344,58 @@ impl SurfaceStage {
             target_channel: channels.register("display_target_m", f64::NAN),
             hot_channel: channels.register("hot_area", 0.0),
             weight_channel: channels.register("hot_area_weight_m", 0.0),
+            push_limits: None,
+            push: None,
+            push_channel: channels.register("push_force_n", f64::NAN),
+        }
+    }
+
+    /// Take pushes ([`SurfaceCommand::Push`]) with these limits.
+    pub fn with_push(mut self, limits: PushLimits) -> Self {
+        self.push_limits = Some(limits);
+        self
+    }
+
+    /// End a push: the pushed pin's column is refreshed back to the shape (if a shape is on
+    /// display and no refresh runs).
+    fn end_push(&mut self) {
+        let Some(push) = self.push.take() else {
+            return;
+        };
+        if push.ticks > 0 && self.displayed && self.refresh.phase == Phase::Idle {
+            self.drifted.fill(false);
+            self.drifted[push.pin % self.cols] = true;
+            self.refresh.request_columns(Schedule::Grouped, &self.drifted);
+        }
+    }
+
+    /// Push the pin: its column alone open, its row valve open to the line once the line is at
+    /// the pressure asked, every other valve closed.
+    fn drive_push(&mut self, tick: &mut Tick<'_>) {
+        let Some(push) = self.push.as_mut() else {
+            return;
+        };
+        let (row, col) = (push.pin / self.cols, push.pin % self.cols);
+        push.ticks += 1;
+        let line = tick.signals.line_pressure_pa;
+        let switched = push.ticks as f64 * self.settings.dt >= self.settings.switching_s;
+        if switched && line.is_finite() && (line - push.pressure_pa).abs() < PUSH_LINE_TOLERANCE_PA {
+            push.open = true;
+        }
+        let out = &mut *tick.commands;
+        out.row_duty.fill(0.0);
+        if push.open {
+            out.row_duty[row] = self.settings.duty_limit;
+        }
+        self.open.fill(false);
+        self.open[col] = true;
+        out.column_open.copy_from_slice(&self.open);
+        tick.signals.supply_request_pa = push.pressure_pa;
+        tick.signals.supply_request_thesis = false;
+        tick.signals.valves_owned = true;
+        // The line's force is the pin's once its row valve is open to it.
+        if let (Some(limits), true) = (self.push_limits, push.open) {
+            tick.channels.get_mut(self.push_channel)[push.pin] = limits.force_at(line);
         }
     }
 
@@ -469,10 +609,32 @@ impl Stage for SurfaceStage {
                 self.plan_move[phase * self.rows + row] = move_m;
                 self.plan_phases = self.plan_phases.max(phase + 1);
             }
+            SurfaceCommand::Push { pin, force_n } => {
+                let limits = self.push_limits.ok_or(Rejected::Unsupported)?;
+                let pin = check_index(pin, self.target.len())?;
+                let force_n = finite_in("push force (N)", force_n, 0.0, limits.max_force_n())?;
+                let pressure_pa = limits.pressure_for(force_n);
+                match self.push.as_mut() {
+                    // The same pin, another force: the line follows, the valves stay.
+                    Some(push) if push.pin == pin => push.pressure_pa = pressure_pa,
+                    _ => {
+                        self.end_push();
+                        self.push = Some(Push {
+                            pin,
+                            pressure_pa,
+                            ticks: 0,
+                            open: false,
+                        });
+                    }
+                }
+            }
+            SurfaceCommand::EndPush => self.end_push(),
             SurfaceCommand::Refresh { schedule } => {
                 if schedule == Schedule::Planned && (self.plan_phases == 0 || self.planned) {
                     return Err(Rejected::NoPlan);
                 }
+                // A refresh ends a push (its column is refreshed with the rest).
+                self.push = None;
                 if self.planned {
                     // Another refresh supersedes a planned one: its plan is not resumed.
                     self.end_plan();
@@ -512,6 +674,7 @@ impl Stage for SurfaceStage {
                 self.displayed = false;
                 self.gradual = None;
                 self.end_plan();
+                self.push = None;
                 self.open.fill(false);
                 self.hot_area.clear();
             }
@@ -525,6 +688,9 @@ impl Stage for SurfaceStage {
         let s = self.settings;
         tick.signals.valves_owned = false;
         tick.signals.maintenance_started = false;
+        // The line is asked for by this stage's push or the haptic stage's impedance, each tick.
+        tick.signals.supply_request_pa = f64::NAN;
+        tick.channels.get_mut(self.push_channel).fill(f64::NAN);
         // Rest heights the haptic level moved (a moulded or yielded pin) become the shape.
         for (target, &moulded) in self.target.iter_mut().zip(&tick.signals.moulded_target) {
             if moulded.is_finite() {
@@ -535,6 +701,12 @@ impl Stage for SurfaceStage {
         self.publish(tick);
         let phase = self.refresh.phase;
         if phase == Phase::Idle && !self.displayed {
+            return;
+        }
+        if phase == Phase::Idle && self.displayed && self.push.is_some() {
+            // The pushed pin is the push's: no hot area, no maintenance while it lasts.
+            self.drive_push(tick);
+            self.watch_drift(heights, false);
             return;
         }
         if phase == Phase::Idle || phase == Phase::Hot {
@@ -690,6 +862,89 @@ mod tests {
         .unwrap();
         assert!(s.busy());
         assert_eq!(s.refresh.phase, Phase::Planning);
+    }
+
+    #[test]
+    fn a_push_opens_its_pins_column_and_row_to_the_line_once_the_line_is_at_its_pressure() {
+        use crate::io::{Commands, Sensors};
+        use crate::stage::Signals;
+        let file = crate::params::DeviceFile::gt_5x5();
+        let limits = PushLimits::for_device(&file);
+        let (rows, cols) = (2, 3);
+        let mut channels = Channels::new(rows * cols);
+        let mut s = SurfaceStage::new(rows, cols, settings(), vec![THESIS_DUTY_LINE; 6], &mut channels);
+        let push = SurfaceCommand::Push { pin: 4, force_n: 0.3 };
+        // Without limits (a stage built without them) a push is not taken.
+        assert_eq!(s.accept(&push), Err(Rejected::Unsupported));
+        let mut s = s.with_push(limits);
+        for bad in [f64::NAN, -0.1, limits.max_force_n() + 0.01] {
+            let cmd = SurfaceCommand::Push { pin: 4, force_n: bad };
+            assert!(matches!(s.accept(&cmd), Err(Rejected::OutOfRange { .. })), "{bad}");
+        }
+        assert!(s.accept(&SurfaceCommand::Push { pin: 6, force_n: 0.3 }).is_err());
+        s.target.fill(0.02);
+        s.displayed = true;
+        s.accept(&push).unwrap();
+        let asked = limits.pressure_for(0.3);
+        // The force, its pin's load and its friction over the piston: 0.3 N is ≈115 kPa here.
+        let expected = (0.3 + limits.top_load_n + limits.friction_n) / limits.bottom_area_m2;
+        assert!((asked - expected).abs() < 1e-9 && asked > limits.min_pa && asked < limits.max_pa);
+        let mut sensors = Sensors::new(6);
+        sensors.heights_m.fill(0.02);
+        let mut signals = Signals::new(rows, cols);
+        let mut commands = Commands::safe(rows, cols);
+        let handle = channels.find("push_force_n").unwrap();
+        let mut tick_with = |s: &mut SurfaceStage, line: f64, channels: &mut Channels| {
+            signals.line_pressure_pa = line;
+            let mut tick = Tick {
+                sensors: &sensors,
+                signals: &mut signals,
+                channels,
+                commands: &mut commands,
+            };
+            s.update(&mut tick);
+            (
+                tick.commands.row_duty.clone(),
+                tick.commands.column_open.clone(),
+                tick.signals.supply_request_pa,
+            )
+        };
+        // The line still at the pump's pressure: the column opens, the row valve waits.
+        for _ in 0..50 {
+            let (duty, open, request) = tick_with(&mut s, limits.max_pa, &mut channels);
+            assert_eq!((duty, open), (vec![0.0, 0.0], vec![false, true, false]));
+            assert_eq!(request, asked);
+            assert!(channels.get(handle).iter().all(|f| f.is_nan()));
+        }
+        // At the pressure asked (after the adapter's switching), the pin's row opens to it.
+        let (duty, open, _) = tick_with(&mut s, asked + 500.0, &mut channels);
+        assert_eq!(
+            (duty, open),
+            (vec![0.0, settings().duty_limit], vec![false, true, false])
+        );
+        let line_force = channels.get(handle)[4];
+        assert!((line_force - ((asked + 500.0) * limits.bottom_area_m2 - limits.top_load_n)).abs() < 1e-12);
+        assert!(channels
+            .get(handle)
+            .iter()
+            .enumerate()
+            .all(|(i, f)| i == 4 || f.is_nan()));
+        // No hot area while pushing, whatever the pins read.
+        assert!(!s.hot_area.hot.iter().any(|&h| h));
+        // The end: the line goes back to its regulator, the pushed column alone is refreshed.
+        s.accept(&SurfaceCommand::EndPush).unwrap();
+        assert_eq!(s.refresh.phase, Phase::Planning);
+        assert_eq!(&s.drifted[..], &[false, true, false]);
+        let (_, _, request) = tick_with(&mut s, asked, &mut channels);
+        assert!(request.is_nan() && s.push.is_none());
+        // A refresh ends a push too.
+        s.refresh.phase = Phase::Idle;
+        s.accept(&push).unwrap();
+        s.accept(&SurfaceCommand::Refresh {
+            schedule: Schedule::Grouped,
+        })
+        .unwrap();
+        assert!(s.push.is_none());
     }
 
     #[test]
