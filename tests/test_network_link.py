@@ -84,3 +84,32 @@ def test_dclay_link_serves_both_and_stops_cleanly():
             session.close()
         code = child.stop(grace_s=20.0)
     assert code == 0, "".join(child.lines[-20:])
+
+
+def test_two_clients_mirror_a_press_through_a_router():
+    """``dclay router`` routes for two ``dclay serve --zenoh-mode client`` that reach each other
+    only through it: a press on one is mirrored on the other within the same latency, no echo."""
+    from digital_clay.net.launch import Child, serve_child
+    from digital_clay.net.session import free_endpoint
+    from digital_clay.remote import RemoteDevice
+
+    endpoint = free_endpoint()
+    router = Child("router", "--listen", endpoint, label="dclay router")
+    children, session = [], None
+    try:
+        router.wait_for("dclay router:", 30)
+        for name, peer in (("rt-a", "rt-b"), ("rt-b", "rt-a")):
+            children.append(serve_child(name, "--zenoh-mode", "client", "--connect", endpoint, "--mirror", peer))
+        remotes = {name: RemoteDevice(c.url) for name, c in zip(("rt-a", "rt-b"), children)}
+        for r in remotes.values():
+            r.display(np.full((5, 5), 0.02))
+        for r in remotes.values():
+            wait_idle(r)
+        session = NetConfig(mode="client", connect=[endpoint]).open()
+        trial = press_trial(session, remotes, ("rt-a", "rt-b"), (2, 2))
+        assert trial["total_s"] < MIRROR_LATENCY_S and not trial["echo"], trial
+    finally:
+        if session is not None:
+            session.close()
+        codes = [c.stop() for c in children] + [router.stop()]
+    assert codes == [0, 0, 0], "".join(router.lines[-10:] + [line for c in children for line in c.lines[-10:]])

@@ -79,7 +79,7 @@ def _net_node(args):
     for name in [args.net_name, *(args.mirror or []), *(args.render_environment or [])]:
         check_name(name)
     if args.remote_environment and not args.mirror:
-        raise ValueError("--remote-environment raises this device's pins by a peer's touches: it needs --mirror PEER")
+        raise ValueError("--remote-environment pushes this device's pins by a peer's touches: it needs --mirror PEER")
     config = NetConfig(mode=args.zenoh_mode, listen=list(args.listen or []), connect=list(args.connect or []))
     shim = LinkShim(delay_s=(args.link_delay_ms or 0.0) * 1e-3, loss=args.link_loss or 0.0, seed=args.seed)
 
@@ -121,6 +121,25 @@ def _link(args) -> int:
     return run_link(args.names[0], args.names[1], device=args.device, ports=tuple(args.ports),
                     endpoint=args.endpoint, delay_ms=args.delay_ms, loss=args.loss,
                     remote_spring=args.remote_spring if args.force else None)
+
+
+def _router(args) -> int:
+    import threading
+
+    from .net.session import NetConfig, free_endpoint
+
+    config = NetConfig(mode="router", listen=list(args.listen or [free_endpoint()]))
+    session = config.open()
+    print(f"dclay router: routing on {', '.join(config.listen)} (clients: dclay serve --zenoh-mode client "
+          f"--connect {config.listen[0]}; Ctrl-C stops)", flush=True)
+    try:
+        threading.Event().wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        session.close()
+    print("dclay router: stopped", flush=True)
+    return 0
 
 
 def _tiles(args) -> int:
@@ -262,8 +281,9 @@ def build_parser() -> argparse.ArgumentParser:
     net = serve.add_argument_group("Zenoh (docs/network.md)")
     net.add_argument("--net-name", metavar="NAME", help="put the device on Zenoh as clay/NAME/... (state, commands, "
                                                         "capabilities)")
-    net.add_argument("--zenoh-mode", default="peer", choices=["peer", "client"],
-                     help="peer (default: no router, multicast scouting off) or client (through a router: --connect)")
+    net.add_argument("--zenoh-mode", default="peer", choices=["peer", "client", "router"],
+                     help="peer (default: no router, multicast scouting off), client (through a router: --connect) "
+                          "or router (this device routes for clients that connect to its --listen)")
     net.add_argument("--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on, e.g. "
                                                                            "tcp/127.0.0.1:7447 (repeatable)")
     net.add_argument("--connect", "--peer", action="append", metavar="ENDPOINT",
@@ -274,8 +294,9 @@ def build_parser() -> argparse.ArgumentParser:
     net.add_argument("--link-delay-ms", type=float, help="shim: handle what comes from peers this much later, ms")
     net.add_argument("--link-loss", type=float, help="shim: drop this fraction of what comes from peers")
     net.add_argument("--remote-environment", action="store_true",
-                     help="the remote site: raise the pins by the mirrored peer's touches into what is on them, fit "
-                          "its stiffness and publish it on state/environment")
+                     help="the remote site: push the pin of the mirrored peer's touch into what is on it with the "
+                          "touch's force (through the supply line), fit its stiffness and publish it on "
+                          "state/environment")
     net.add_argument("--render-environment", action="append", metavar="PEER",
                      help="the operator's site: render PEER's environment model by admittance (repeatable)")
     net.add_argument("--environment-spring", type=float, metavar="N_PER_M",
@@ -297,6 +318,10 @@ def build_parser() -> argparse.ArgumentParser:
     link.add_argument("--remote-spring", type=float, default=200.0,
                       help="with --force: the spring on B's twin, N/m, engaged at 20 mm (default 200)")
     link.set_defaults(func=_link)
+    router = sub.add_parser("router", help="a Zenoh router for devices in client mode (until Ctrl-C)")
+    router.add_argument("--listen", action="append", metavar="ENDPOINT",
+                        help="endpoint to route on, e.g. tcp/127.0.0.1:7447 (repeatable; default: a free loopback port)")
+    router.set_defaults(func=_router)
     tiles = sub.add_parser("tiles", help="one logical array of tiles, each its own dclay serve process, composed "
                                          "by a coordinator with one UI (until Ctrl-C)")
     tiles.add_argument("--grid", default="2x2", help="tiles, ROWSxCOLS (default 2x2)")

@@ -177,6 +177,8 @@ def link_table(rows: list[tuple[str, dict]]) -> str:
 #: The force link's pressed pin (x, y), and how the hand presses it (s).
 FORCE_PIN = (2, 2)
 FORCE_RAMP_S, FORCE_HOLD_S = 1.0, 2.5
+#: How long after the first press's lift the bench waits for the model to reach A's material, s.
+MODEL_WAIT_S = 6.0
 #: The last part of the hold the held stiffness and the oscillation are measured over, s.
 FORCE_TAIL_S = 1.0
 FORCE_SPRINGS = (60.0, 200.0)
@@ -328,12 +330,15 @@ def measure_force(k_env: float, delay_ms: float = 0.0, loss: float = 0.0, twin_o
     """One cell of the force table: two presses on A against B's spring of ``k_env`` N/m. The
     first finds the spring (A renders its prior meanwhile: the model reaches A's material at
     the release); the second is measured. ``converge_s``: from the first press's contact until
-    B's fit stays within 10 % of its final value."""
+    B's fit stays within 10 % of its final value; ``model_after_s``: from the hand's lift until
+    the model is A's material (A's hot area clears only once its pin is back at the shape),
+    NaN if not within :data:`MODEL_WAIT_S`."""
     with ForceLink(k_env, delay_ms, loss, twin_overrides_b, seed=seed) as link:
         first = link.press(force_peak_n(k_env))
-        deadline = time.monotonic() + 2.0
-        while FORCE_PIN not in link.node_a.renderer.rendered and time.monotonic() < deadline:
-            time.sleep(0.05)
+        lifted = time.monotonic()
+        while FORCE_PIN not in link.node_a.renderer.rendered and time.monotonic() < lifted + MODEL_WAIT_S:
+            time.sleep(0.02)
+        model_after = time.monotonic() - lifted if FORCE_PIN in link.node_a.renderer.rendered else float("nan")
         time.sleep(0.3)
         model_on_a = link.node_a.renderer.rendered.get(FORCE_PIN)
         second = link.press(force_peak_n(k_env))
@@ -348,18 +353,20 @@ def measure_force(k_env: float, delay_ms: float = 0.0, loss: float = 0.0, twin_o
         converge = float(max(t[min(ok_from, len(t) - 1)] - t[contact[0]], 0.0))
     first_m = force_metrics(first, k_env)
     return {**m, "converge_s": converge, "first_press_held_n_per_m": first_m["held_n_per_m"],
-            "first_press_ptp_m": first_m["ptp_m"], "model_on_a_n_per_m": model_on_a, "delay_ms": delay_ms,
+            "first_press_ptp_m": first_m["ptp_m"], "model_on_a_n_per_m": model_on_a, "model_after_s": model_after,
+            "delay_ms": delay_ms,
             "loss": loss, "counters": counters}
 
 
 def force_table(rows: list[dict]) -> str:
     """The force table as Markdown."""
-    lines = ["| B's twin | link | spring | B's fit | fit settled after | A renders, 2nd press (held) | error | "
-             "pin p-p | stable | 1st press (prior) held | 1st press p-p |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| B's twin | link | spring | B's fit | fit settled after | model on A after the lift | "
+             "A renders, 2nd press (held) | error | pin p-p | stable | 1st press (prior) held | 1st press p-p |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['twin']} | {r['link']} | {r['k_env_n_per_m']:.0f} N/m | {r['estimated_n_per_m']:.0f} N/m | "
-                     f"{r['converge_s']:.2f} s | {r['held_n_per_m']:.1f} N/m | {r['error_pct']:+.0f} % | "
+                     f"{r['converge_s']:.2f} s | {r['model_after_s']:.2f} s | {r['held_n_per_m']:.1f} N/m | "
+                     f"{r['error_pct']:+.0f} % | "
                      f"{r['ptp_m'] * 1e3:.2f} mm | {'yes' if r['ptp_m'] <= 0.25e-3 else 'no'} | "
                      f"{r['first_press_held_n_per_m']:.1f} N/m | {r['first_press_ptp_m'] * 1e3:.2f} mm |")
     return "\n".join(lines)
