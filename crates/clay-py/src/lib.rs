@@ -809,12 +809,16 @@ impl DeviceRuntime {
     fn push_limits<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let l = &self.push_limits;
         let d = PyDict::new(py);
-        d.set_item("max_force_n", l.max_force_n())?;
-        d.set_item("bottom_area_m2", l.bottom_area_m2)?;
-        d.set_item("top_load_n", l.top_load_n)?;
-        d.set_item("friction_n", l.friction_n)?;
-        d.set_item("min_pa", l.min_pa)?;
-        d.set_item("max_pa", l.max_pa)?;
+        for (name, value) in [
+            ("max_force_n", l.max_force_n()),
+            ("bottom_area_m2", l.bottom_area_m2),
+            ("top_load_n", l.top_load_n),
+            ("friction_n", l.friction_n),
+            ("min_pa", l.min_pa),
+            ("max_pa", l.max_pa),
+        ] {
+            d.set_item(name, value)?;
+        }
         Ok(d)
     }
 

@@ -19,13 +19,15 @@ parts come from the nodes' own latency events (wall clock, one machine):
 
 **Force.** The remote-manipulator case (:mod:`.force`): A and B in one process (two twins,
 two services, two nodes over Zenoh on loopback, the same shim); B's twin has a spring of known
-stiffness on every pin, engaged at its 20 mm plane; a hand presses A's pin (2, 2) (ramp
-1.5 s, held 3 s); B raises its pin by A's depth into the spring, fits the spring and sends the
-model; A renders it by admittance. For each row: what A renders (the true force over the depth
+stiffness on every pin, engaged at its 20 mm plane; a hand presses A's pin (2, 2) twice (ramp
+1 s, held 2.5 s); B pushes its pin into the spring with A's force through the supply line, fits
+the spring and sends the model; A renders it by admittance from its release on. For each row:
+B's fit and how long after first contact it settled, how long after the first press's lift the
+model became A's material, what A renders in the second press (the true force over the depth
 over the last second of the hold, as ``reproduce ch7``'s held stiffness) against the spring,
-the time from first contact until A's rendered stiffness stays within 10 % of its final value,
 the held pin's peak-to-peak height over that second (detrended; stable ≤ one count, 0.25 mm),
-and B's own fit.
+and the first press (A's prior). Then the baseline: A alone rendering the true spring locally
+with the same press, over twin seeds (what the haptic level gives, whatever the link).
 
 Rows: loopback, then the Python-level shim (:class:`~digital_clay.net.node.LinkShim`, on
 every payload either side receives) at 20, 50 and 100 ms of delay and 20 % loss. Each trial
@@ -182,6 +184,8 @@ MODEL_WAIT_S = 6.0
 #: The last part of the hold the held stiffness and the oscillation are measured over, s.
 FORCE_TAIL_S = 1.0
 FORCE_SPRINGS = (60.0, 200.0)
+#: Twin seeds of the local baseline.
+LOCAL_SEEDS = 6
 FORCE_CONDITIONS = [("loopback", 0.0, 0.0), ("delay 20 ms", 20.0, 0.0), ("delay 50 ms", 50.0, 0.0),
                     ("delay 100 ms", 100.0, 0.0), ("loss 20 %", 0.0, 0.2)]
 
@@ -358,6 +362,47 @@ def measure_force(k_env: float, delay_ms: float = 0.0, loss: float = 0.0, twin_o
             "loss": loss, "counters": counters}
 
 
+def measure_local(k_env: float, seed: int = 0, rate_hz: float = 200.0) -> dict:
+    """The baseline of a force row: A alone (no link) rendering the spring's true stiffness
+    with the same admittance set-up, critically damped, and the same press (in virtual time):
+    what the haptic level gives at best, whatever the link."""
+    from ..device import Device
+    from .force import BODY_MASS_KG, critical_damping
+
+    dev = Device.simulated(5, 5, seed=seed)
+    dev.display(np.full((5, 5), PLANE_M))
+    dev.set_mode("admittance", mass=BODY_MASS_KG, passivity=True)
+    dev.set_material("elastic", stiffness=k_env, damping=critical_damping(k_env))
+    peak = force_peak_n(k_env)
+    end = FORCE_RAMP_S + FORCE_HOLD_S
+    dev.set_environment(FORCE_PIN, "hand", force=([0.0, FORCE_RAMP_S, end], [0.0, peak, peak]))
+    x, y = FORCE_PIN
+    rows = []
+    for i in range(int(round(end * rate_hz))):
+        dev.run(1.0 / rate_hz)
+        truth = dev.truth()
+        rows.append(((i + 1) / rate_hz, truth.height_m[y, x], truth.contact_force_n[y, x]))
+    a = np.array(rows)
+    n = len(a)
+    trace = {"t": a[:, 0], "y": a[:, 1], "f": a[:, 2], "hold_end_s": end,
+             "rendered": np.full(n, k_env), "estimated": np.full(n, np.nan)}
+    m = force_metrics(trace, k_env)
+    return {"k_env_n_per_m": k_env, "seed": seed, "held_n_per_m": m["held_n_per_m"], "ptp_m": m["ptp_m"]}
+
+
+def local_table(rows: list[dict]) -> str:
+    """The local baseline as Markdown: per spring, the held stiffness and the p-p over seeds."""
+    lines = ["| spring | seeds | A renders locally (held) | pin p-p |", "|---|---|---|---|"]
+    for k in sorted({r["k_env_n_per_m"] for r in rows}):
+        these = [r for r in rows if r["k_env_n_per_m"] == k]
+        held = [r["held_n_per_m"] for r in these]
+        ptp = [r["ptp_m"] * 1e3 for r in these]
+        lines.append(f"| {k:.0f} N/m | {len(these)} | {min(held):.1f}–{max(held):.1f} N/m "
+                     f"({(min(held) / k - 1) * 100:+.0f}…{(max(held) / k - 1) * 100:+.0f} %) | "
+                     f"{min(ptp):.2f}–{max(ptp):.2f} mm |")
+    return "\n".join(lines)
+
+
 def force_table(rows: list[dict]) -> str:
     """The force table as Markdown."""
     lines = ["| B's twin | link | spring | B's fit | fit settled after | model on A after the lift | "
@@ -411,9 +456,13 @@ def main(argv: list[str] | None = None) -> int:
               f"A's pin {FORCE_PIN} for {FORCE_RAMP_S:g} s up and {FORCE_HOLD_S:g} s held; the last "
               f"{FORCE_TAIL_S:g} s measured)\n")
         print(force_table(rows))
+        local = [measure_local(k, seed) for k in FORCE_SPRINGS for seed in range(LOCAL_SEEDS)]
+        print(f"\nThe baseline: A alone rendering the true spring locally (no link), the same press, "
+              f"twin seeds 0–{LOCAL_SEEDS - 1}\n")
+        print(local_table(local))
         if args.out:
             with open(args.out, "w") as f:
-                json.dump(rows, f, indent=1)
+                json.dump({"link": rows, "local": local}, f, indent=1)
         return 0
     if args.what == "link":
         if args.trials < 1:

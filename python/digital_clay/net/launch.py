@@ -137,8 +137,8 @@ def start_link(a: str, b: str, device: str = "sim", ports: tuple[int, int] = (0,
     """A and B served, A listening on ``endpoint`` and B connecting to it, each mirroring the
     other, the shim's delay and loss on what each receives. Returns both and the endpoint.
     With ``remote_spring`` (N/m): the force half instead — B's twin has that spring on every
-    pin (engaged at 20 mm), B raises its pins by A's touches and publishes the fitted model,
-    and A renders it (A does not mirror B)."""
+    pin (engaged at 20 mm), B pushes the pin of A's touch into it with A's force and
+    publishes the fitted model, and A renders it (A does not mirror B)."""
     Keys(a), Keys(b)
     if a == b:
         raise ValueError(f"the two devices need different names, got {a!r} twice")
