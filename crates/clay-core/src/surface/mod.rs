@@ -451,9 +451,10 @@ impl SurfaceStage {
         }
     }
 
-    /// A plan command while a planned refresh runs starts a new plan: the running refresh
-    /// stops after its present phase (the display that gives the plan restarts it).
-    fn start_plan_if_used(&mut self) {
+    /// Forget the plan of a planned refresh that is running: a new plan command starts a new
+    /// plan (the running refresh stops after its present phase, and the display that gives the
+    /// plan restarts it), and another refresh supersedes it.
+    fn drop_running_plan(&mut self) {
         if self.planned {
             self.end_plan();
         }
@@ -596,7 +597,7 @@ impl Stage for SurfaceStage {
             SurfaceCommand::PlanOpen { phase, column } => {
                 let phase = check_index(phase, MAX_PLAN_PHASES)?;
                 let column = check_index(column, self.cols)?;
-                self.start_plan_if_used();
+                self.drop_running_plan();
                 self.plan_open[phase * self.cols + column] = true;
                 self.plan_phases = self.plan_phases.max(phase + 1);
             }
@@ -605,7 +606,7 @@ impl Stage for SurfaceStage {
                 let row = check_index(row, self.rows)?;
                 let stroke = self.settings.stroke_m;
                 let move_m = finite_in("planned move (m)", move_m, -stroke, stroke)?;
-                self.start_plan_if_used();
+                self.drop_running_plan();
                 self.plan_move[phase * self.rows + row] = move_m;
                 self.plan_phases = self.plan_phases.max(phase + 1);
             }
@@ -635,10 +636,7 @@ impl Stage for SurfaceStage {
                 }
                 // A refresh ends a push (its column is refreshed with the rest).
                 self.push = None;
-                if self.planned {
-                    // Another refresh supersedes a planned one: its plan is not resumed.
-                    self.end_plan();
-                }
+                self.drop_running_plan();
                 self.displayed = false;
                 self.interrupted = false;
                 self.hot_area.clear();

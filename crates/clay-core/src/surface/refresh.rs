@@ -12,6 +12,14 @@ use crate::cell::feedforward::DutyLine;
 /// Fastest a pin of the check pass may still move (its smoothed rate) and count as settled, m/s.
 const CHECK_AT_REST_M_PER_S: f64 = 0.01;
 
+/// Whether a pin of column `c` is off its target by more than the check pass takes: 70 % of
+/// the `tolerance`, on the `smoothed` heights (so that the true surface is within it despite
+/// the sensor's quantisation).
+fn column_off(c: usize, smoothed: &[f64], target: &[f64], rows: usize, tolerance: f64) -> bool {
+    let cols = smoothed.len() / rows;
+    (0..rows).any(|r| (smoothed[r * cols + c] - target[r * cols + c]).abs() > 0.7 * tolerance)
+}
+
 /// Where a refresh is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Phase {
@@ -175,8 +183,7 @@ impl Refresh {
         }
         let cols = self.only.len();
         for c in 0..cols {
-            let on_target = (0..rows).all(|r| (smoothed[r * cols + c] - target[r * cols + c]).abs() <= 0.7 * tolerance);
-            if self.only[c] && on_target {
+            if self.only[c] && !column_off(c, smoothed, target, rows, tolerance) {
                 self.only[c] = false;
                 for r in 0..rows {
                     let i = r * cols + c;
@@ -236,12 +243,10 @@ impl Refresh {
             self.begin_group(open);
             return false;
         }
-        let tol = 0.7 * tolerance;
         if self.schedule == Schedule::Grouped && !self.checking {
             let mut bad = 0;
             for c in (0..cols).filter(|&c| self.only[c]) {
-                let off = (0..rows).any(|r| (smoothed[r * cols + c] - target[r * cols + c]).abs() > tol);
-                if off {
+                if column_off(c, smoothed, target, rows, tolerance) {
                     self.order[bad] = c;
                     bad += 1;
                 }
