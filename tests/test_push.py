@@ -85,3 +85,23 @@ def test_a_bad_push_is_refused_with_what_is_allowed_and_the_shape_stays(pin, f, 
     assert np.isnan(dev.snapshot()["signals"]["push_force_n"]).all()
     assert np.abs(dev.truth().height_m - PLANE_M).max() < 0.5e-3
     assert 0.5 < dev.push_limits["max_force_n"] < 1.0
+
+
+def test_a_push_needs_a_shape_on_display():
+    dev = Device.simulated(5, 5, seed=0)
+    with pytest.raises(ValueError, match="shape on display"):
+        dev.push(PIN, 0.2)
+
+
+def test_a_push_on_a_lost_pump_ends_counted_and_the_pins_stay():
+    """With the pump lost the push cannot press anything: the device ends it (counted in
+    ``push_failures``), publishes no line force, and every pin stays at the shape."""
+    dev = Device.simulated(5, 5, seed=0)
+    dev.display(np.full((5, 5), PLANE_M))
+    dev.set_pump_lost(True)
+    dev.run(1.0)
+    dev.push(PIN, 0.3)
+    dev.run(3.0)
+    assert dev.counters()["push_failures"] >= 1
+    assert np.isnan(dev.snapshot()["signals"]["push_force_n"]).all()
+    assert np.abs(dev.truth().height_m - PLANE_M).max() < 0.5e-3

@@ -487,16 +487,23 @@ class Device:
         the piston's area). For the remote end of a link, which presses its environment with
         the operator's force and reads what it pressed from where the pin stops
         (``signals["push_force_n"]`` is the line's force on the pin beyond what holds it, NaN
-        elsewhere). Takes effect on a displayed shape at rest and lasts until
-        :meth:`end_push`, a push of another pin, or a display; meanwhile the device does not
-        look for touches or keep its shape. A force outside ``[0, push_limits["max_force_n"]]``
-        or a pin off the device raises ``ValueError``."""
+        elsewhere). Needs a shape on display (``ValueError`` otherwise), takes effect once it
+        is at rest and lasts until :meth:`end_push`, a push of another pin, a display, STOP
+        ALL, or a failure (the pump lost, or the line not at the push's pressure within 2 s:
+        ``counters()["push_failures"]`` counts them); meanwhile the device does not look for
+        touches or keep its shape. Another force for the same pin only changes the line's
+        pressure. A force outside ``[0, push_limits["max_force_n"]]`` or a pin off the device
+        raises ``ValueError``."""
         x, y = self._pin(pin)
+        snap = self.snapshot()
+        # Before its first tick the loop has published nothing: no shape is shown either.
+        if snap["time_s"] <= 0.0 or np.isnan(snap["signals"]["display_target_m"]).all():
+            raise ValueError("a push needs a shape on display; display one first")
         self._rt.push(y, x, float(force_n))
 
     def end_push(self) -> None:
-        """End a push: the line goes back on its regulator and the pushed pin's column is
-        refreshed back to the shape."""
+        """End a push: the line goes back to what it did before (its regulator, or a supply
+        profile in progress) and the pushed pin's column is refreshed back to the shape."""
         self._rt.end_push()
 
     @property
@@ -817,7 +824,9 @@ class Device:
         """Loop counters: ticks, supervisor faults, rejected setpoints, overruns, skipped;
         valve activity (``column_switches``: column valves opened or sealed; ``row_valve_ticks``:
         ticks × row valves driving), ``maintenances`` (passes that refreshed the drifted
-        columns of a displayed shape) and ``hot_areas`` (touches the surface found)."""
+        columns of a displayed shape), ``hot_areas`` (touches the surface found) and
+        ``push_failures`` (pushes ended because the pump was lost or the line did not come to
+        the push's pressure within 2 s)."""
         return dict(self._rt.counters())
 
     # --- wall clock ---------------------------------------------------------------------

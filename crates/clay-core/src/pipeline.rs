@@ -278,6 +278,8 @@ impl Pipeline {
     /// One tick: every stage in order, then the supervisor. Returns whether the supervisor
     /// had to replace the commands by the safe state. Allocation-free.
     pub fn update(&mut self, sensors: &Sensors, out: &mut Commands) -> bool {
+        // A request of the line lasts one tick: whoever wants it asks again.
+        self.signals.supply_request_pa = f64::NAN;
         for stage in &mut self.stages {
             let mut tick = Tick {
                 sensors,

@@ -23,6 +23,9 @@ pub enum Rejected {
     /// this stage does not implement that command).
     #[error("no stage of this loop takes this command")]
     Unsupported,
+    /// A push was asked for with no shape on display (nothing to push against the shape of).
+    #[error("a push needs a shape on display; display one first")]
+    NotDisplayed,
     /// A planned refresh was asked for with no plan given.
     #[error("a planned refresh needs its phases first (none was given since the last refresh)")]
     NoPlan,
@@ -166,7 +169,8 @@ pub struct Signals {
     pub line_pressure_pa: f64,
     /// The supply line's setpoint, Pa gauge (NaN while the line is on its regulator).
     pub supply_target_pa: f64,
-    /// A pressure the haptic stage asks of the supply line this tick, Pa gauge (NaN: none).
+    /// A pressure a stage asks of the supply line this tick (the haptic stage's impedance, the
+    /// surface stage's push), Pa gauge (NaN: none; the pipeline clears it before each tick).
     /// While finite it overrides any supply profile; the supply stage clamps it to what holds
     /// the pins and what the pump gives.
     pub supply_request_pa: f64,
@@ -191,6 +195,9 @@ pub struct Signals {
     pub valves_owned: bool,
     /// Whether the surface started a maintenance pass on a displayed shape this tick.
     pub maintenance_started: bool,
+    /// Whether the surface stage ended a push on this tick because it could not go on (the
+    /// pump lost, or the line not at the push's pressure in time).
+    pub push_failed: bool,
 }
 
 impl Signals {
@@ -218,6 +225,7 @@ impl Signals {
             supply_open_loop: false,
             valves_owned: false,
             maintenance_started: false,
+            push_failed: false,
         }
     }
 

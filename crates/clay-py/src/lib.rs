@@ -1276,6 +1276,7 @@ impl DeviceRuntime {
         d.set_item("column_switches", c.column_switches.load(Relaxed))?;
         d.set_item("row_valve_ticks", c.row_valve_ticks.load(Relaxed))?;
         d.set_item("maintenances", c.maintenances.load(Relaxed))?;
+        d.set_item("push_failures", c.push_failures.load(Relaxed))?;
         d.set_item("hot_areas", c.hot_areas.load(Relaxed))?;
         Ok(d)
     }

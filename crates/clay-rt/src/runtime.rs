@@ -67,6 +67,9 @@ pub struct Counters {
     pub maintenances: AtomicU64,
     /// Hot areas the surface found (ticks on which one began).
     pub hot_areas: AtomicU64,
+    /// Pushes the surface ended because they could not go on (the pump lost, or the line not
+    /// at the push's pressure in time).
+    pub push_failures: AtomicU64,
 }
 
 /// Hands recorders to and from a running loop: a caller offers a fresh recorder (with its
@@ -571,6 +574,9 @@ impl Runtime {
         let signals = self.pipeline.signals();
         if signals.maintenance_started {
             self.counters.maintenances.fetch_add(1, Ordering::Relaxed);
+        }
+        if signals.push_failed {
+            self.counters.push_failures.fetch_add(1, Ordering::Relaxed);
         }
         let hot = signals.hot.iter().any(|&h| h);
         if hot && !self.was_hot {

@@ -120,6 +120,10 @@ class EnvironmentEstimator:
         #: Pin → the sign of its last motion (+1 up): a push starts by rising.
         self._direction: dict[tuple[int, int], float] = {}
 
+    def start(self, pin: tuple[int, int]) -> None:
+        """A new push of ``pin``: it starts by rising (its samples so far stay in the window)."""
+        self._direction[pin] = 1.0
+
     def add(self, pin: tuple[int, int], height_m: float, force_n: float, speed_m_per_s: float) -> None:
         """One sample of ``pin`` (taken while it is pushed with its row valve open to the line)."""
         if not (np.isfinite(height_m) and np.isfinite(force_n)):

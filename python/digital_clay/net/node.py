@@ -71,6 +71,9 @@ PUSH_STEP_N = 0.01
 #: that every height it passes is a sample of the environment's law, not one jump to the hold.
 PUSH_RAMP_N_PER_S = 0.4
 PUSH_TICK_S = 0.02
+#: While a touch is held the push is sent again this often, s, so that one the device ended
+#: (a display, STOP ALL, a lost pump) comes back once the device can push again.
+PUSH_KEEPALIVE_S = 0.2
 #: A touch without a force estimate is pushed with its depth times this, N/m.
 PUSH_FALLBACK_N_PER_M = 100.0
 #: A probing node refits its pins' models this often, s…
@@ -181,6 +184,8 @@ class NetNode:
         self._pushing: tuple[tuple[int, int], float] | None = None
         self._push_goal: tuple[tuple[int, int], float] | None = None
         self._push_timer = None
+        self._push_sent = -np.inf
+        self._push_failures = 0
         self._models: list[wire.EnvironmentModel] = []
 
     # --- lifecycle -----------------------------------------------------------------------
@@ -238,9 +243,18 @@ class NetNode:
         self._declared.append(session.liveliness().declare_token(k.alive))
 
     def close(self) -> None:
-        """Stop publishing, withdraw the keys and close the session."""
+        """Stop publishing, withdraw the keys and close the session; a push in progress ends
+        (the pushed pin's column is refreshed back)."""
         session, self._session = self._session, None
         close_session(session, self._declared, self._stop, self._thread)
+        with self._mirror_lock:
+            self._push_goal = None  # a pending ramp step finds no goal and stops
+            pushing, self._pushing = self._pushing, None
+        if pushing is not None:
+            try:
+                self.service.device.end_push()
+            except (ValueError, RuntimeError):
+                pass  # the device has stopped: its pins are in their safe state already
 
     def attach(self, service, loop):
         """The ``attach`` hook of :func:`digital_clay.server.serve`: start on the server's loop
@@ -621,45 +635,63 @@ class NetNode:
     def _push(self, pin, force_n: float) -> None:
         """Push ``pin`` towards ``force_n`` N (within the device's range), or end the push
         (None). The pushed force follows at :data:`PUSH_RAMP_N_PER_S`; another pin starts from
-        none."""
+        none. Called under the mirror lock, which the ramp's step takes: the step is scheduled."""
         if pin is None:
             self._push_goal = None
-            if self._push_timer is not None:
-                self._push_timer.cancel()
-                self._push_timer = None
             if self._pushing is not None:
                 self._pushing = None
-                self.service.device.end_push()
+                try:
+                    self.service.device.end_push()
+                except (ValueError, RuntimeError) as e:
+                    self.counters.count("rejected", f"ending the push: {e}")
             return
         if self.service.mode != "display":
             self.counters.count("rejected", "probing the environment needs the mode 'display'")
             return
+        if self._pushing is None or self._pushing[0] != pin:
+            self.estimator.start(pin)
+            self._push_failures = self.service.device.counters()["push_failures"]
+        elif self._push_goal is None:
+            return  # the device gave this push up (see _push_step): not again for this touch
         self._push_goal = (pin, float(np.clip(force_n, 0.0, self.service.device.push_limits["max_force_n"])))
-        if self._push_timer is None:  # (called under the mirror lock, which the step takes)
+        if self._push_timer is None:
             self._push_timer = self._loop.call_soon(self._push_step)
 
     def _push_step(self) -> None:
-        """One step of the ramp (the event loop's timer, every :data:`PUSH_TICK_S`)."""
+        """One step of the ramp (the event loop's timer, every :data:`PUSH_TICK_S` while a
+        touch is held): the pushed force moves towards the touch's, sent on a change and every
+        :data:`PUSH_KEEPALIVE_S`."""
         with self._mirror_lock:
             self._push_timer = None
             goal = self._push_goal
             if goal is None:
                 return
             pin, target = goal
+            failures = self.service.device.counters()["push_failures"]
+            if failures != self._push_failures:
+                # The device ended the push (its pump lost, or its line not at the pressure):
+                # not again until another pin leads.
+                self._push_failures = failures
+                self._push_goal = None
+                self.counters.count("rejected", "probing the environment: the device ended the push (its pump lost "
+                                                "or its supply line not at the push's pressure)")
+                return
             same = self._pushing is not None and self._pushing[0] == pin
             current = self._pushing[1] if same else 0.0
             if same and abs(target - current) < PUSH_STEP_N:
-                return  # within the dead band: the touch's force estimate's noise
+                target = current  # within the dead band: the touch's force estimate's noise
             step = PUSH_RAMP_N_PER_S * PUSH_TICK_S
             f = current + float(np.clip(target - current, -step, step))
-            try:
-                self.service.device.push(pin, f)
-            except (ValueError, RuntimeError) as e:
-                self.counters.count("rejected", f"probing the environment: {e}")
-                return
-            self._pushing = (pin, f)
-            if f != target:
-                self._push_timer = self._loop.call_later(PUSH_TICK_S, self._push_step)
+            now = time.monotonic()
+            if not same or f != current or now - self._push_sent >= PUSH_KEEPALIVE_S:
+                try:
+                    self.service.device.push(pin, f)
+                except (ValueError, RuntimeError) as e:
+                    self.counters.count("rejected", f"probing the environment: {e}")
+                else:
+                    self._pushing = (pin, f)
+                    self._push_sent = now
+            self._push_timer = self._loop.call_later(PUSH_TICK_S, self._push_step)
 
     def _expire_peers(self, now: float) -> None:
         """Release the touches of peers silent for longer than ``peer_timeout_s``."""

@@ -73,18 +73,22 @@ pub enum SurfaceCommand {
     /// Push pin `pin` up with `force_n` on whatever is on it (N, net of the pin's weight, its
     /// top chamber's load and its friction while it rises), through the supply line's pressure:
     /// its column alone open, its row valve open to the line once the line is at the pressure
-    /// asked. It takes effect on a displayed shape at rest (not during a refresh) and lasts
-    /// until [`SurfaceCommand::EndPush`], a new push (of another pin or force) or a refresh.
-    /// While it lasts the hot-area processor and the maintenance passes are off: the pin is
-    /// the push's.
+    /// asked. It needs a shape on display ([`Rejected::NotDisplayed`]), takes effect once the
+    /// shape is at rest (after a refresh in progress) and lasts until
+    /// [`SurfaceCommand::EndPush`], a push of another pin (another force for the same pin
+    /// only changes the pressure), a refresh, STOP ALL, or a failure: the pump lost, or the line
+    /// not within [`PUSH_LINE_TOLERANCE_PA`] of the pressure within [`PUSH_OPEN_TIMEOUT_S`]
+    /// (the pin's column is then refreshed back, and [`crate::stage::Signals::push_failed`] says so). While
+    /// it lasts the hot-area processor and the maintenance passes are off: the pin is the
+    /// push's.
     Push {
         /// Pin index (row-major).
         pin: usize,
         /// The force on what the pin presses, N (0 … [`PushLimits::max_force_n`]).
         force_n: f64,
     },
-    /// End a push: the line goes back on its regulator and the pushed pin's column is
-    /// refreshed back to the shape.
+    /// End a push: the line goes back to what it did before (its regulator, or a supply
+    /// profile in progress) and the pushed pin's column is refreshed back to the shape.
     EndPush,
 }
 
@@ -122,9 +126,10 @@ impl PushLimits {
         ((force_n + self.top_load_n + self.friction_n) / self.bottom_area_m2).clamp(self.min_pa, self.max_pa)
     }
 
-    /// The largest force a push can ask, N.
+    /// The largest force a push can ask, N: at the pump's pressure less the tolerance the
+    /// line must come within before the row valve opens.
     pub fn max_force_n(&self) -> f64 {
-        (self.max_pa * self.bottom_area_m2 - self.top_load_n - self.friction_n).max(0.0)
+        ((self.max_pa - PUSH_LINE_TOLERANCE_PA) * self.bottom_area_m2 - self.top_load_n - self.friction_n).max(0.0)
     }
 
     /// The force up the line at `line_pa` puts on a pin beyond what holds it at rest, N
@@ -136,7 +141,10 @@ impl PushLimits {
 
 /// A push's row valve opens once the line is within this of the pressure asked, Pa (the pin
 /// must not see the pump's pressure on the way down to it).
-const PUSH_LINE_TOLERANCE_PA: f64 = 2.0e3;
+pub const PUSH_LINE_TOLERANCE_PA: f64 = 2.0e3;
+/// A push whose line has not come to its pressure within this ends, s (the supply line
+/// settles a step in ≈0.1–0.3 s).
+pub const PUSH_OPEN_TIMEOUT_S: f64 = 2.0;
 
 /// A push in progress.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -367,6 +375,16 @@ impl SurfaceStage {
             self.drifted[push.pin % self.cols] = true;
             self.refresh.request_columns(Schedule::Grouped, &self.drifted);
         }
+    }
+
+    /// Whether the push in progress must end: the pump is lost, or the line has not come to
+    /// the push's pressure within [`PUSH_OPEN_TIMEOUT_S`].
+    fn push_cannot_go_on(&self, tick: &Tick<'_>) -> bool {
+        let Some(push) = self.push else {
+            return false;
+        };
+        let late = !push.open && push.ticks >= (PUSH_OPEN_TIMEOUT_S / self.settings.dt).round() as u64;
+        tick.signals.supply_lost || late
     }
 
     /// Push the pin: its column alone open, its row valve open to the line once the line is at
@@ -614,6 +632,9 @@ impl Stage for SurfaceStage {
                 let limits = self.push_limits.ok_or(Rejected::Unsupported)?;
                 let pin = check_index(pin, self.target.len())?;
                 let force_n = finite_in("push force (N)", force_n, 0.0, limits.max_force_n())?;
+                if !self.displayed && self.refresh.phase == Phase::Idle {
+                    return Err(Rejected::NotDisplayed);
+                }
                 let pressure_pa = limits.pressure_for(force_n);
                 match self.push.as_mut() {
                     // The same pin, another force: the line follows, the valves stay.
@@ -686,8 +707,7 @@ impl Stage for SurfaceStage {
         let s = self.settings;
         tick.signals.valves_owned = false;
         tick.signals.maintenance_started = false;
-        // The line is asked for by this stage's push or the haptic stage's impedance, each tick.
-        tick.signals.supply_request_pa = f64::NAN;
+        tick.signals.push_failed = false;
         tick.channels.get_mut(self.push_channel).fill(f64::NAN);
         // Rest heights the haptic level moved (a moulded or yielded pin) become the shape.
         for (target, &moulded) in self.target.iter_mut().zip(&tick.signals.moulded_target) {
@@ -702,10 +722,22 @@ impl Stage for SurfaceStage {
             return;
         }
         if phase == Phase::Idle && self.displayed && self.push.is_some() {
-            // The pushed pin is the push's: no hot area, no maintenance while it lasts.
-            self.drive_push(tick);
-            self.watch_drift(heights, false);
-            return;
+            if self.push_cannot_go_on(tick) {
+                // This tick holds (valves closed, columns sealed); from the next its column is
+                // refreshed back.
+                self.end_push();
+                tick.signals.push_failed = true;
+                tick.commands.row_duty.fill(0.0);
+                tick.commands.column_open.fill(false);
+                self.open.fill(false);
+                tick.signals.valves_owned = true;
+                return;
+            } else {
+                // The pushed pin is the push's: no hot area, no maintenance while it lasts.
+                self.drive_push(tick);
+                self.watch_drift(heights, false);
+                return;
+            }
         }
         if phase == Phase::Idle || phase == Phase::Hot {
             let (force, valid) = (&tick.signals.force, &tick.signals.force_valid);
@@ -862,60 +894,80 @@ mod tests {
         assert_eq!(s.refresh.phase, Phase::Planning);
     }
 
+    /// One tick of a surface stage with the line at `line` Pa: the row duties, the open columns
+    /// and the line pressure asked.
+    fn tick_surface(
+        s: &mut SurfaceStage,
+        sensors: &crate::io::Sensors,
+        signals: &mut crate::stage::Signals,
+        channels: &mut Channels,
+        line: f64,
+    ) -> (Vec<f64>, Vec<bool>, f64) {
+        let mut commands = crate::io::Commands::safe(s.rows, s.cols);
+        signals.line_pressure_pa = line;
+        // As the pipeline does before every tick.
+        signals.supply_request_pa = f64::NAN;
+        let mut tick = Tick {
+            sensors,
+            signals,
+            channels,
+            commands: &mut commands,
+        };
+        s.update(&mut tick);
+        let request = tick.signals.supply_request_pa;
+        (commands.row_duty, commands.column_open, request)
+    }
+
+    /// A 2×3 stage with pushes, a 20 mm plane on display, and its sensors and signals.
+    fn pushing_stage() -> (
+        SurfaceStage,
+        Channels,
+        crate::io::Sensors,
+        crate::stage::Signals,
+        PushLimits,
+    ) {
+        let limits = PushLimits::for_device(&crate::params::DeviceFile::gt_5x5());
+        let mut channels = Channels::new(6);
+        let mut s = SurfaceStage::new(2, 3, settings(), vec![THESIS_DUTY_LINE; 6], &mut channels).with_push(limits);
+        s.target.fill(0.02);
+        s.displayed = true;
+        let mut sensors = crate::io::Sensors::new(6);
+        sensors.heights_m.fill(0.02);
+        (s, channels, sensors, crate::stage::Signals::new(2, 3), limits)
+    }
+
     #[test]
     fn a_push_opens_its_pins_column_and_row_to_the_line_once_the_line_is_at_its_pressure() {
-        use crate::io::{Commands, Sensors};
-        use crate::stage::Signals;
-        let file = crate::params::DeviceFile::gt_5x5();
-        let limits = PushLimits::for_device(&file);
-        let (rows, cols) = (2, 3);
-        let mut channels = Channels::new(rows * cols);
-        let mut s = SurfaceStage::new(rows, cols, settings(), vec![THESIS_DUTY_LINE; 6], &mut channels);
+        let (mut s, mut channels, mut sensors, mut signals, limits) = pushing_stage();
         let push = SurfaceCommand::Push { pin: 4, force_n: 0.3 };
         // Without limits (a stage built without them) a push is not taken.
-        assert_eq!(s.accept(&push), Err(Rejected::Unsupported));
-        let mut s = s.with_push(limits);
+        let mut bare_channels = Channels::new(6);
+        let mut bare = SurfaceStage::new(2, 3, settings(), vec![THESIS_DUTY_LINE; 6], &mut bare_channels);
+        assert_eq!(bare.accept(&push), Err(Rejected::Unsupported));
         for bad in [f64::NAN, -0.1, limits.max_force_n() + 0.01] {
             let cmd = SurfaceCommand::Push { pin: 4, force_n: bad };
             assert!(matches!(s.accept(&cmd), Err(Rejected::OutOfRange { .. })), "{bad}");
         }
         assert!(s.accept(&SurfaceCommand::Push { pin: 6, force_n: 0.3 }).is_err());
-        s.target.fill(0.02);
+        // Nothing on display: nothing to push against.
+        s.displayed = false;
+        assert_eq!(s.accept(&push), Err(Rejected::NotDisplayed));
         s.displayed = true;
         s.accept(&push).unwrap();
         let asked = limits.pressure_for(0.3);
-        // The force, its pin's load and its friction over the piston: 0.3 N is ≈115 kPa here.
+        // The force, its pin's load and its friction over the piston: 0.3 N is ≈119 kPa here.
         let expected = (0.3 + limits.top_load_n + limits.friction_n) / limits.bottom_area_m2;
         assert!((asked - expected).abs() < 1e-9 && asked > limits.min_pa && asked < limits.max_pa);
-        let mut sensors = Sensors::new(6);
-        sensors.heights_m.fill(0.02);
-        let mut signals = Signals::new(rows, cols);
-        let mut commands = Commands::safe(rows, cols);
         let handle = channels.find("push_force_n").unwrap();
-        let mut tick_with = |s: &mut SurfaceStage, line: f64, channels: &mut Channels| {
-            signals.line_pressure_pa = line;
-            let mut tick = Tick {
-                sensors: &sensors,
-                signals: &mut signals,
-                channels,
-                commands: &mut commands,
-            };
-            s.update(&mut tick);
-            (
-                tick.commands.row_duty.clone(),
-                tick.commands.column_open.clone(),
-                tick.signals.supply_request_pa,
-            )
-        };
         // The line still at the pump's pressure: the column opens, the row valve waits.
         for _ in 0..50 {
-            let (duty, open, request) = tick_with(&mut s, limits.max_pa, &mut channels);
+            let (duty, open, request) = tick_surface(&mut s, &sensors, &mut signals, &mut channels, limits.max_pa);
             assert_eq!((duty, open), (vec![0.0, 0.0], vec![false, true, false]));
             assert_eq!(request, asked);
             assert!(channels.get(handle).iter().all(|f| f.is_nan()));
         }
         // At the pressure asked (after the adapter's switching), the pin's row opens to it.
-        let (duty, open, _) = tick_with(&mut s, asked + 500.0, &mut channels);
+        let (duty, open, _) = tick_surface(&mut s, &sensors, &mut signals, &mut channels, asked + 500.0);
         assert_eq!(
             (duty, open),
             (vec![0.0, settings().duty_limit], vec![false, true, false])
@@ -927,15 +979,27 @@ mod tests {
             .iter()
             .enumerate()
             .all(|(i, f)| i == 4 || f.is_nan()));
-        // No hot area while pushing, whatever the pins read.
+        // A hand pressing pin 1 5 mm down with 0.5 N: no hot area while pushing.
+        sensors.heights_m[1] = 0.015;
+        signals.force[1] = 0.5;
+        signals.force_valid.fill(true);
+        for _ in 0..200 {
+            let (duty, open, _) = tick_surface(&mut s, &sensors, &mut signals, &mut channels, asked);
+            assert_eq!(
+                (duty, open),
+                (vec![0.0, settings().duty_limit], vec![false, true, false])
+            );
+        }
         assert!(!s.hot_area.hot.iter().any(|&h| h));
-        // The end: the line goes back to its regulator, the pushed column alone is refreshed.
+        sensors.heights_m[1] = 0.02;
+        signals.force[1] = 0.0;
+        // The end: the line goes back to what it did, the pushed column alone is refreshed.
         s.accept(&SurfaceCommand::EndPush).unwrap();
         assert_eq!(s.refresh.phase, Phase::Planning);
         assert_eq!(&s.drifted[..], &[false, true, false]);
-        let (_, _, request) = tick_with(&mut s, asked, &mut channels);
+        let (_, _, request) = tick_surface(&mut s, &sensors, &mut signals, &mut channels, asked);
         assert!(request.is_nan() && s.push.is_none());
-        // A refresh ends a push too.
+        // A refresh ends a push, and so does STOP ALL.
         s.refresh.phase = Phase::Idle;
         s.accept(&push).unwrap();
         s.accept(&SurfaceCommand::Refresh {
@@ -943,6 +1007,39 @@ mod tests {
         })
         .unwrap();
         assert!(s.push.is_none());
+        s.accept(&push).unwrap();
+        s.on_event(LoopEvent::StopAll);
+        assert!(s.push.is_none());
+    }
+
+    #[test]
+    fn a_push_ends_on_a_lost_pump_or_a_line_that_does_not_come_to_its_pressure() {
+        let (mut s, mut channels, sensors, mut signals, limits) = pushing_stage();
+        let push = SurfaceCommand::Push { pin: 4, force_n: 0.3 };
+        let asked = limits.pressure_for(0.3);
+        // The line stays at the pump's pressure: the row valve never opens, and after the
+        // time-out the push ends, said on that tick, every valve closed.
+        s.accept(&push).unwrap();
+        let timeout_ticks = (PUSH_OPEN_TIMEOUT_S / settings().dt).round() as usize;
+        for _ in 0..timeout_ticks {
+            let (duty, _, _) = tick_surface(&mut s, &sensors, &mut signals, &mut channels, limits.max_pa);
+            assert_eq!(duty, vec![0.0, 0.0]);
+            assert!(!signals.push_failed);
+        }
+        let (duty, open, request) = tick_surface(&mut s, &sensors, &mut signals, &mut channels, limits.max_pa);
+        assert!(signals.push_failed && s.push.is_none() && request.is_nan());
+        assert_eq!((duty, open), (vec![0.0, 0.0], vec![false; 3]));
+        // A lost pump ends a push that was open to the line.
+        s.refresh.phase = Phase::Idle;
+        s.accept(&push).unwrap();
+        for _ in 0..100 {
+            tick_surface(&mut s, &sensors, &mut signals, &mut channels, asked);
+        }
+        assert!(s.push.is_some_and(|p| p.open));
+        signals.supply_lost = true;
+        let (duty, open, _) = tick_surface(&mut s, &sensors, &mut signals, &mut channels, asked);
+        assert!(signals.push_failed && s.push.is_none());
+        assert_eq!((duty, open), (vec![0.0, 0.0], vec![false; 3]));
     }
 
     #[test]
