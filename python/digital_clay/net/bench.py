@@ -194,7 +194,7 @@ def force_peak_n(k_env: float) -> float:
     """The hand's push for a spring of ``k_env`` N/m, N: ≈4 mm deep, at least 0.4 N (a push of
     0.3 N on A's sealed pin is taken as a touch in some presses only: the EKF sees it through a
     0.6 mm sink into the sealed compliance) and at most 0.5 N (B's pin cannot push much more
-    than 0.74 N up at the supply pressure)."""
+    than 0.72 N up at the supply pressure)."""
     return float(min(0.5, max(0.4, k_env * 4e-3)))
 
 
