@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import time
 
 import numpy as np
 import pytest
@@ -74,6 +75,19 @@ def clear_a_late_host(served, page) -> bool:
     page.click("#clear-fault")
     page.wait_for_function("document.getElementById('device-link').dataset.latched === 'false'", timeout=10_000)
     return True
+
+
+def unlatched_for_a_while(served, page, quiet_s: float = 0.5, attempts: int = 5) -> None:
+    """Clear late-host trips (:func:`clear_a_late_host`) until the device has stayed unlatched
+    for ``quiet_s``: the load that made one late can make the next, and a device that latched
+    again before a test provokes its own trip reports no new fault for it (a latch is reported
+    once)."""
+    for _ in range(attempts):
+        clear_a_late_host(served, page)
+        time.sleep(quiet_s)
+        if not latched(page) and not served.telemetry()["link"]["status"]["fault_latched"]:
+            return
+    raise AssertionError(f"the device latched again after {attempts} clears: {served.telemetry()['link']}")
 
 
 def display(served, page, send, target, attempts=3):
@@ -157,7 +171,7 @@ def test_a_shape_displayed_from_the_page_shows_in_the_view_and_the_readouts(serv
 
 
 def test_a_stalled_host_latches_the_watchdog_in_red_until_clear_fault(served, page):
-    clear_a_late_host(served, page)
+    unlatched_for_a_while(served, page)
     trips = served.telemetry()["link"]["faults_total"]
     served.stall_host(0.2)  # the loop feeds the device nothing for ten times its watchdog
     page.wait_for_function("document.getElementById('device-link').dataset.latched === 'true'", timeout=10_000)
