@@ -167,22 +167,31 @@ def test_a_pin_is_picked_and_pressed_at_100x100(page):
     api(page, "PUT", "/api/shape", {"heights_mm": patch})
     wait_moved(page, f"window.digitalClay.latest().heights_mm[{centre}] > 15", since, "the pins did not rise yet",
                wall_s=120.0)
+    # The patch's refresh over and the view drawing what the telemetry says: a pin a few
+    # pixels wide is pointed at where it is drawn (a loaded machine draws frames late).
+    page.wait_for_function("!window.digitalClay.latest().busy", timeout=60_000)
+    page.wait_for_function(f"Math.abs(window.digitalClay.renderedHeightsMm()[{centre}] - "
+                           f"window.digitalClay.latest().heights_mm[{centre}]) < 0.5", timeout=30_000)
     top = page.evaluate(f"window.digitalClay.latest().heights_mm[{centre}]")
     # Pressed by dragging down on the pin in the page, as on the 5×5.
     since = device_time(page)
     spot = page.evaluate(f"window.digitalClay.pinScreenPosition({centre})")
     page.mouse.move(spot["x"], spot["y"])
     page.mouse.down()
-    page.mouse.move(spot["x"], spot["y"] + 100, steps=6)  # 100 px ≈ 5 mm of fingertip travel
-    page.wait_for_function("window.digitalClay.latest().finger !== null", timeout=30_000)
-    assert page.evaluate("window.digitalClay.latest().finger.pins") == [[COLS // 2, ROWS // 2]]
-    # The fingertip pushes the pin down as the loop runs.
-    wait_moved(page, f"window.digitalClay.latest().heights_mm[{centre}] < {top - 1.0} || "
-                     "document.getElementById('readout').dataset.contact === 'true'", since, "the pin did not sink yet")
-    page.screenshot(path=str(ARTIFACTS / "ui-100x100-press.png"))
-    # Let go, the fingertip rises back over the pin's return; the page shows the finger until
-    # the pin is free (checked on the 5×5, where the return takes a fraction of a second).
-    page.mouse.up()
+    try:
+        page.mouse.move(spot["x"], spot["y"] + 100, steps=6)  # 100 px ≈ 5 mm of fingertip travel
+        page.wait_for_function("window.digitalClay.latest().finger !== null", timeout=30_000)
+        assert page.evaluate("window.digitalClay.latest().finger.pins") == [[COLS // 2, ROWS // 2]]
+        # The fingertip pushes the pin down as the loop runs.
+        wait_moved(page, f"window.digitalClay.latest().heights_mm[{centre}] < {top - 1.0} || "
+                         "document.getElementById('readout').dataset.contact === 'true'", since,
+                   "the pin did not sink yet")
+        page.screenshot(path=str(ARTIFACTS / "ui-100x100-press.png"))
+    finally:
+        # Let go (also after a failure, so the next test's page is not mid-drag): the fingertip
+        # rises back over the pin's return; the page shows the finger until the pin is free
+        # (checked on the 5×5, where the return takes a fraction of a second).
+        page.mouse.up()
     page.wait_for_function("window.digitalClay.latest().finger === null", timeout=60_000)
 
 
