@@ -248,13 +248,7 @@ class NetNode:
         session, self._session = self._session, None
         close_session(session, self._declared, self._stop, self._thread)
         with self._mirror_lock:
-            self._push_goal = None  # a pending ramp step finds no goal and stops
-            pushing, self._pushing = self._pushing, None
-        if pushing is not None:
-            try:
-                self.service.device.end_push()
-            except (ValueError, RuntimeError):
-                pass  # the device has stopped: its pins are in their safe state already
+            self._push(None, 0.0)  # a pending ramp step finds no goal and stops
 
     def attach(self, service, loop):
         """The ``attach`` hook of :func:`digital_clay.server.serve`: start on the server's loop

@@ -377,6 +377,14 @@ impl SurfaceStage {
         }
     }
 
+    /// A shape on display holds: every row valve closed, every column sealed.
+    fn seal(&mut self, tick: &mut Tick<'_>) {
+        tick.commands.row_duty.fill(0.0);
+        tick.commands.column_open.fill(false);
+        self.open.fill(false);
+        tick.signals.valves_owned = true;
+    }
+
     /// Whether the push in progress must end: the pump is lost, or the line has not come to
     /// the push's pressure within [`PUSH_OPEN_TIMEOUT_S`].
     fn push_cannot_go_on(&self, tick: &Tick<'_>) -> bool {
@@ -721,23 +729,18 @@ impl Stage for SurfaceStage {
         if phase == Phase::Idle && !self.displayed {
             return;
         }
-        if phase == Phase::Idle && self.displayed && self.push.is_some() {
+        if phase == Phase::Idle && self.push.is_some() {
             if self.push_cannot_go_on(tick) {
-                // This tick holds (valves closed, columns sealed); from the next its column is
-                // refreshed back.
+                // This tick holds; from the next the pushed column is refreshed back.
                 self.end_push();
                 tick.signals.push_failed = true;
-                tick.commands.row_duty.fill(0.0);
-                tick.commands.column_open.fill(false);
-                self.open.fill(false);
-                tick.signals.valves_owned = true;
-                return;
+                self.seal(tick);
             } else {
                 // The pushed pin is the push's: no hot area, no maintenance while it lasts.
                 self.drive_push(tick);
                 self.watch_drift(heights, false);
-                return;
             }
+            return;
         }
         if phase == Phase::Idle || phase == Phase::Hot {
             let (force, valid) = (&tick.signals.force, &tick.signals.force_valid);
@@ -754,10 +757,7 @@ impl Stage for SurfaceStage {
             let maintain = phase == Phase::Idle && self.watch_drift(heights, true);
             tick.signals.maintenance_started = maintain;
             if phase == Phase::Idle && !maintain {
-                // A shape on display holds: valves closed, every column sealed.
-                tick.commands.row_duty.fill(0.0);
-                tick.commands.column_open.fill(false);
-                tick.signals.valves_owned = true;
+                self.seal(tick);
                 return;
             }
         }
