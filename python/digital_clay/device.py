@@ -115,7 +115,8 @@ class Device:
 
     @classmethod
     def simulated(cls, rows: int = 1, cols: int = 1, device: str = "gt-5x5", seed: int = 0,
-                  period_s: float | None = None, twin_overrides: dict | None = None) -> "Device":
+                  period_s: float | None = None, twin_overrides: dict | None = None,
+                  twin: str | None = None) -> "Device":
         """The physics twin of ``device`` (a name in ``devices/`` or a ``.toml`` path) with
         ``rows × cols`` pins; ``seed`` drives the sensor noise.
 
@@ -127,7 +128,11 @@ class Device:
         ``twin_overrides`` (dotted device-file keys to values, e.g.
         ``{"pin.coulomb_friction_n": 0.065}``) changes the twin's parameters only: the
         controllers and estimators keep the device file's, as they would on a real device
-        that differs from its model.
+        that differs from its model. ``twin`` (a device name or ``.toml`` path) gives the twin
+        a device file of its own (the overrides then apply to it): e.g. the controllers on a
+        calibrated file (``dclay calibrate``) and the twin on the unit it was taken from. The
+        twin never reads a file's ``[calibration]`` or ``[feedforward]``: those are the
+        controllers' model.
         """
         for name, value in (("rows", rows), ("cols", cols), ("seed", seed)):
             if isinstance(value, bool) or not isinstance(value, numbers.Integral):
@@ -141,10 +146,13 @@ class Device:
         text, origin = load_device_text(device)
         params = load_device(device)
         twin_text = None
+        if twin is not None:
+            twin_text, _ = load_device_text(twin)
+            load_device(twin)  # a bad twin file is refused naming it
         if twin_overrides:
             from ._devices import with_overrides
 
-            twin_text = with_overrides(text, twin_overrides)
+            twin_text = with_overrides(text if twin_text is None else twin_text, twin_overrides)
         runtime = _core.DeviceRuntime.simulated(text, origin, int(rows), int(cols), int(seed), period_s, twin_text)
         dev = cls(runtime, params, int(seed))
         dev._device_file = device
@@ -201,6 +209,25 @@ class Device:
         """Clear the latched fault of a device on a serial link (after a watchdog trip or an
         emergency stop); the next command carries the request."""
         self._rt.clear_device_fault()
+
+    # --- calibration ------------------------------------------------------------------------
+
+    def calibrate(self, out=None, show_progress: bool = False, leak_hold_s: float = 20.0):
+        """Identify every pin of this device (:func:`digital_clay.calibrate.calibrate`: no hand
+        work; about 80 s of device time on the 5×5) and return the
+        :class:`~digital_clay.calibrate.Calibration`. With ``out`` (a ``.toml`` path) also write
+        the calibrated device file there, atomically; open it with ``Device.simulated(device=out,
+        twin=...)`` or ``Device.serial(path, device=out)`` so that the controllers run this
+        unit's own model. The device is left safe (columns sealed, valves shut, line on its
+        regulator) even if the run is interrupted, and an interrupted run writes nothing."""
+        from .calibrate import calibrate, write_calibrated
+
+        result = calibrate(self, show_progress=show_progress, leak_hold_s=leak_hold_s)
+        if out is not None:
+            source = f"{'twin' if self.is_simulated else 'serial link'} of {self._device_file}"
+            write_calibrated(result, self._device_file, out, source)
+        self._events.append({"event": "calibrate", "time_s": self.time, "faults": len(result.faults)})
+        return result
 
     # --- shape and parameters -------------------------------------------------------------
 

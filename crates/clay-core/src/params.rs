@@ -410,6 +410,166 @@ pub struct FeedForward {
     pub down_offset: Vec<f64>,
 }
 
+/// Version of the calibration routine whose files this code reads (`dclay calibrate`): a
+/// calibration taken by another version measured its values differently and is refused.
+pub const CALIBRATION_ROUTINE_VERSION: u32 = 1;
+
+/// What `dclay calibrate` identified on the unit itself, pin by pin: the controllers' model of
+/// each pin (the twin never reads it). Per-pin arrays are in pin-id order (`1 + x + cols·y`),
+/// SI units; each `*_stderr` array is the standard error of the array it follows (`inf` where
+/// a value could not be identified and the nominal one stands).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Calibration {
+    /// When it was taken (UTC, RFC 3339).
+    pub taken: String,
+    /// Version of the routine that took it ([`CALIBRATION_ROUTINE_VERSION`]).
+    pub routine_version: u32,
+    /// What it was taken on (the device, its link).
+    pub source: String,
+    /// Rows of the calibrated array.
+    pub rows: usize,
+    /// Columns of the calibrated array.
+    pub cols: usize,
+    /// Device time the routine took, s.
+    pub device_time_s: f64,
+    /// Wall time the routine took, s.
+    pub wall_time_s: f64,
+    /// Sensor reading on the bottom stop, counts.
+    pub sensor_zero_count: Vec<f64>,
+    /// Its standard error, counts.
+    pub sensor_zero_count_stderr: Vec<f64>,
+    /// Sensor reading on the top stop, counts.
+    pub sensor_top_count: Vec<f64>,
+    /// Its standard error, counts.
+    pub sensor_top_count_stderr: Vec<f64>,
+    /// Discharge coefficient of the pin's row valve to the supply.
+    pub supply_discharge_coeff: Vec<f64>,
+    /// Its standard error.
+    pub supply_discharge_coeff_stderr: Vec<f64>,
+    /// Discharge coefficient of the pin's row valve to the sink.
+    pub sink_discharge_coeff: Vec<f64>,
+    /// Its standard error.
+    pub sink_discharge_coeff_stderr: Vec<f64>,
+    /// Pull-in delay of the pin's row valve, s.
+    pub opening_delay_s: Vec<f64>,
+    /// Its standard error, s.
+    pub opening_delay_s_stderr: Vec<f64>,
+    /// Coulomb friction, N.
+    pub coulomb_friction_n: Vec<f64>,
+    /// Its standard error, N.
+    pub coulomb_friction_n_stderr: Vec<f64>,
+    /// Viscous damping, N·s/m.
+    pub viscous_damping_n_s_per_m: Vec<f64>,
+    /// Its standard error, N·s/m.
+    pub viscous_damping_n_s_per_m_stderr: Vec<f64>,
+    /// Leakage past the piston, m³/(Pa·s).
+    pub leakage_m3_per_pa_s: Vec<f64>,
+    /// Its standard error, m³/(Pa·s).
+    pub leakage_m3_per_pa_s_stderr: Vec<f64>,
+    /// How many pins were open for each column of the row-flow tables.
+    pub row_flow_open_pins: Vec<usize>,
+    /// Each row valve's flow at the duty limit upwards with that many pins open, m³/s (rows ×
+    /// counts).
+    pub row_flow_up_m3_per_s: Vec<Vec<f64>>,
+    /// The same downwards, m³/s.
+    pub row_flow_down_m3_per_s: Vec<Vec<f64>>,
+    /// The supply line's pressure on its regulator, Pa gauge.
+    pub regulator_pressure_pa: f64,
+    /// The line sensor's reading with the line vented (a true 0 Pa gauge), Pa.
+    pub line_vented_reading_pa: f64,
+    /// Pins the routine could not identify, `[x, y]` (they keep the nominal values).
+    pub faulty_pins: Vec<[usize; 2]>,
+    /// Why, one line per faulty pin.
+    pub faults: Vec<String>,
+}
+
+impl Calibration {
+    /// The per-pin arrays with their keys and allowed ranges.
+    fn arrays(&self) -> [(&'static str, &Vec<f64>, &Vec<f64>, f64, f64); 8] {
+        [
+            ("sensor_zero_count", &self.sensor_zero_count, &self.sensor_zero_count_stderr, 0.0, 65535.0),
+            ("sensor_top_count", &self.sensor_top_count, &self.sensor_top_count_stderr, 0.0, 65535.0),
+            ("supply_discharge_coeff", &self.supply_discharge_coeff, &self.supply_discharge_coeff_stderr, 0.01, 1.0),
+            ("sink_discharge_coeff", &self.sink_discharge_coeff, &self.sink_discharge_coeff_stderr, 0.01, 1.0),
+            ("opening_delay_s", &self.opening_delay_s, &self.opening_delay_s_stderr, 0.0, 0.1),
+            ("coulomb_friction_n", &self.coulomb_friction_n, &self.coulomb_friction_n_stderr, 0.0, 100.0),
+            ("viscous_damping_n_s_per_m", &self.viscous_damping_n_s_per_m, &self.viscous_damping_n_s_per_m_stderr, 0.0, 1e3),
+            ("leakage_m3_per_pa_s", &self.leakage_m3_per_pa_s, &self.leakage_m3_per_pa_s_stderr, 0.0, 1e-9),
+        ]
+    }
+
+    fn validate(&self, device: &DeviceInfo, c: &Checker<'_>) -> Result<(), ParamError> {
+        if self.routine_version != CALIBRATION_ROUTINE_VERSION {
+            return Err(c.inconsistent(format!(
+                "`calibration.routine_version` = {} was taken by another version of the routine; this one reads \
+                 version {CALIBRATION_ROUTINE_VERSION} (run `dclay calibrate` again)",
+                self.routine_version
+            )));
+        }
+        if (self.rows, self.cols) != (device.rows, device.cols) {
+            return Err(c.inconsistent(format!(
+                "`calibration` is of a {}x{} array; this device is {}x{} (a calibration of another unit)",
+                self.cols, self.rows, device.cols, device.rows
+            )));
+        }
+        let pins = device.rows * device.cols;
+        for (name, values, errors, min, max) in self.arrays() {
+            for (what, list) in [(name.to_string(), values), (format!("{name}_stderr"), errors)] {
+                if list.len() != pins {
+                    return Err(c.inconsistent(format!(
+                        "`calibration.{what}` has {} values; the {}x{} device needs one per pin ({pins})",
+                        list.len(),
+                        device.cols,
+                        device.rows
+                    )));
+                }
+            }
+            for (i, (&v, &e)) in values.iter().zip(errors).enumerate() {
+                c.range(&format!("calibration.{name}[{i}]"), v, min, max)?;
+                // A standard error is non-negative; `inf` marks a value not identified.
+                if e.is_nan() || e < 0.0 {
+                    return Err(c.inconsistent(format!(
+                        "`calibration.{name}_stderr[{i}]` = {e}; a standard error is >= 0 (inf: not identified)"
+                    )));
+                }
+            }
+        }
+        let counts = self.row_flow_open_pins.len();
+        for (name, table) in [
+            ("row_flow_up_m3_per_s", &self.row_flow_up_m3_per_s),
+            ("row_flow_down_m3_per_s", &self.row_flow_down_m3_per_s),
+        ] {
+            if table.len() != device.rows || table.iter().any(|r| r.len() != counts) {
+                return Err(c.inconsistent(format!(
+                    "`calibration.{name}` must have {} rows of {counts} flows (one per entry of row_flow_open_pins)",
+                    device.rows
+                )));
+            }
+            for (r, row) in table.iter().enumerate() {
+                for (k, &q) in row.iter().enumerate() {
+                    c.range(&format!("calibration.{name}[{r}][{k}]"), q, 0.0, 1e-3)?;
+                }
+            }
+        }
+        if let Some(&n) = self.row_flow_open_pins.iter().find(|&&n| n == 0 || n > device.cols) {
+            return Err(c.inconsistent(format!(
+                "`calibration.row_flow_open_pins` holds {n}; a row has 1 to {} pins",
+                device.cols
+            )));
+        }
+        c.range("calibration.regulator_pressure_pa", self.regulator_pressure_pa, 0.0, 1e7)?;
+        c.range("calibration.line_vented_reading_pa", self.line_vented_reading_pa, -1e6, 1e6)?;
+        if let Some(p) = self.faulty_pins.iter().find(|p| p[0] >= device.cols || p[1] >= device.rows) {
+            return Err(c.inconsistent(format!(
+                "`calibration.faulty_pins` holds [{}, {}], outside the {}x{} device",
+                p[0], p[1], device.cols, device.rows
+            )));
+        }
+        Ok(())
+    }
+}
+
 /// Force-observer designs for the device's pins, written by `dclay design observers` from the
 /// linearised calibrated pin model (discrete, at the loop period).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -489,6 +649,10 @@ pub struct DeviceFile {
     /// Force-observer designs, if designed.
     #[serde(default)]
     pub observers: Option<ObserverDesign>,
+    /// The unit's own calibration (`dclay calibrate`), if it has been calibrated: the
+    /// controllers' per-pin model; the twin does not read it.
+    #[serde(default)]
+    pub calibration: Option<Calibration>,
 }
 
 /// The reference device's file (`devices/gt-5x5.toml`), embedded once for the Rust tests and
@@ -997,6 +1161,9 @@ impl DeviceFile {
                     c.range(&format!("feedforward.{name}[{i}]"), v, min, max)?;
                 }
             }
+        }
+        if let Some(cal) = &self.calibration {
+            cal.validate(d, &c)?;
         }
         if let Some(o) = &self.observers {
             let n = o.pio_gamma.len();

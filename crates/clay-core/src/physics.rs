@@ -26,6 +26,20 @@ struct Resolved {
     opening_delay: f64,
 }
 
+impl Resolved {
+    /// The device file's nominal values.
+    fn nominal(file: &DeviceFile) -> Self {
+        Self {
+            supply_cd: file.valve.supply_discharge_coeff,
+            sink_cd: file.valve.sink_discharge_coeff,
+            coulomb: file.pin.coulomb_friction_n,
+            viscous: file.pin.viscous_damping_n_s_per_m,
+            leakage: file.pin.leakage_m3_per_pa_s,
+            opening_delay: file.valve.opening_delay_s,
+        }
+    }
+}
+
 /// Parameters of one pin, in SI units, with the derived flow gains precomputed.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PinModel {
@@ -147,21 +161,26 @@ pub fn valve_orifice_flow(k: f64, opening: f64, dp: f64, laminar: f64) -> f64 {
 
 impl PinModel {
     /// The nominal pin of a device file: no spread, no override (what a model-based estimator
-    /// assumes of every pin).
+    /// assumes of every pin of a unit not calibrated).
     pub fn nominal(file: &DeviceFile) -> Self {
-        let p = &file.pin;
-        let v = &file.valve;
-        Self::build(
-            file,
-            Resolved {
-                supply_cd: v.supply_discharge_coeff,
-                sink_cd: v.sink_discharge_coeff,
-                coulomb: p.coulomb_friction_n,
-                viscous: p.viscous_damping_n_s_per_m,
-                leakage: p.leakage_m3_per_pa_s,
-                opening_delay: v.opening_delay_s,
-            },
-        )
+        Self::build(file, Resolved::nominal(file))
+    }
+
+    /// The controllers' model of pin `index` (pin-id order, as the feed-forward's lines): the
+    /// nominal pin with the values the unit's calibration (`dclay calibrate`) identified for
+    /// it, or the nominal pin where the file has no calibration or none for that pin. Unlike
+    /// [`PinModel::for_pin`] it never reads the spread: that is the twin's truth.
+    pub fn calibrated(file: &DeviceFile, index: usize) -> Self {
+        let mut r = Resolved::nominal(file);
+        if let Some(cal) = file.calibration.as_ref().filter(|c| index < c.coulomb_friction_n.len()) {
+            r.supply_cd = cal.supply_discharge_coeff[index];
+            r.sink_cd = cal.sink_discharge_coeff[index];
+            r.coulomb = cal.coulomb_friction_n[index];
+            r.viscous = cal.viscous_damping_n_s_per_m[index];
+            r.leakage = cal.leakage_m3_per_pa_s[index];
+            r.opening_delay = cal.opening_delay_s[index].min(1.0 / file.valve.pwm_frequency_hz);
+        }
+        Self::build(file, r)
     }
 
     /// The nominal pin of a device file, with the spread and the override of pin `coord`.

@@ -88,8 +88,9 @@ impl EstimateStage {
             };
             observers.push(Box::new(Pio::new(design, lines.to_vec(), validity)));
             observers.push(Box::new(Dob::new(design, lines.to_vec(), validity)));
-            observers.push(Box::new(NonlinearKalman::new(
-                EkfModel::from_file(file),
+            // Each pin on its own model: a calibrated unit's pins differ.
+            observers.push(Box::new(NonlinearKalman::per_pin(
+                EkfModel::per_pin(file, lines.len()),
                 lines.to_vec(),
                 dt,
             )));

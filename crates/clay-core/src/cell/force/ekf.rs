@@ -27,8 +27,18 @@ pub struct EkfModel {
 impl EkfModel {
     /// The nominal pin of a device file at the file's supply pressure.
     pub fn from_file(file: &DeviceFile) -> Self {
+        Self::with_pin(file, PinModel::nominal(file))
+    }
+
+    /// The controllers' model of each of a device's first `pins` pins
+    /// ([`PinModel::calibrated`]: the unit's calibration where it has one).
+    pub fn per_pin(file: &DeviceFile, pins: usize) -> Vec<Self> {
+        (0..pins).map(|i| Self::with_pin(file, PinModel::calibrated(file, i))).collect()
+    }
+
+    fn with_pin(file: &DeviceFile, pin: PinModel) -> Self {
         Self {
-            pin: PinModel::nominal(file),
+            pin,
             supply: file.supply.supply_pressure_pa,
             line_supply: file.supply.supply_pressure_pa,
             measurement_variance: file.sensor.noise_std_m.powi(2) + file.sensor.resolution_m.powi(2) / 12.0,
@@ -215,7 +225,8 @@ impl PinFilter {
 /// friction band.
 #[derive(Debug, Clone)]
 pub struct NonlinearKalman {
-    model: EkfModel,
+    /// Each pin's model (one per pin: a calibrated unit's pins differ).
+    models: Vec<EkfModel>,
     lines: Vec<DutyLine>,
     dt: f64,
     /// Time the next prediction spans, s: `dt` unless the sensors' clock says otherwise.
@@ -306,12 +317,19 @@ const MAX_ELAPSED_PERIODS: f64 = 5.0;
 pub const EKF_PROCESS_NOISE: [f64; 4] = [1e-6, 2e-3, 300.0, 0.02];
 
 impl NonlinearKalman {
-    /// For pins with the given duty lines, stepping every `dt` s.
+    /// For pins with the given duty lines, each on the same model, stepping every `dt` s.
     pub fn new(model: EkfModel, lines: Vec<DutyLine>, dt: f64) -> Self {
+        let models = vec![model; lines.len()];
+        Self::per_pin(models, lines, dt)
+    }
+
+    /// For pins each with its own model and duty line (equal lengths), stepping every `dt` s.
+    pub fn per_pin(models: Vec<EkfModel>, lines: Vec<DutyLine>, dt: f64) -> Self {
+        assert_eq!(models.len(), lines.len(), "one model per duty line");
         let pins = lines.len();
         let q = EKF_PROCESS_NOISE.map(|x| x * x);
         Self {
-            model,
+            models,
             lines,
             dt,
             elapsed: dt,
@@ -347,7 +365,7 @@ impl NonlinearKalman {
 
     /// Restart pin `i`'s filter at rest at height `h` with chamber pressure `p1`, force 0.
     fn restart(&mut self, i: usize, h: f64, p1: f64) {
-        let variances = [self.model.measurement_variance, 1e-4, 1e8, FORCE_PRIOR_VARIANCE];
+        let variances = [self.models[i].measurement_variance, 1e-4, 1e8, FORCE_PRIOR_VARIANCE];
         self.filters[i].restart_with([h, 0.0, p1, 0.0], variances);
     }
 
@@ -363,10 +381,10 @@ impl NonlinearKalman {
     /// then within 1 % of the exact one, 10 % with one step: one step changed what shaping
     /// keeps of a press); a pin taking flow, the five its orifice law needs. A prediction over
     /// several periods takes as many times the sub-steps of a pin taking no flow.
-    fn propagate(&self, s: &[f64; 4], a: f64, dir: f64, c1: f64) -> ([f64; 4], [[f64; 4]; 4]) {
+    fn propagate(&self, model: &EkfModel, s: &[f64; 4], a: f64, dir: f64, c1: f64) -> ([f64; 4], [[f64; 4]; 4]) {
         // Per period predicted (a wall-clock loop may hand samples up to five periods apart).
         let periods = (self.elapsed / self.dt).ceil().max(1.0) as u32;
-        let substeps = match (a == 0.0, c1 == self.model.pin.c1_sealed) {
+        let substeps = match (a == 0.0, c1 == model.pin.c1_sealed) {
             (true, true) => periods,
             (true, false) => 2 * periods,
             _ => self.substeps,
@@ -375,16 +393,16 @@ impl NonlinearKalman {
         let mut x = *s;
         let mut tangent = identity();
         for n in 0..substeps {
-            let (k1, t1) = self.model.derivatives_and_friction(&x, a, dir, c1);
+            let (k1, t1) = model.derivatives_and_friction(&x, a, dir, c1);
             let mid = [0, 1, 2, 3].map(|j| x[j] + 0.5 * h * k1[j]);
-            let (k2, t2) = self.model.derivatives_and_friction(&mid, a, dir, c1);
+            let (k2, t2) = model.derivatives_and_friction(&mid, a, dir, c1);
             // d(mid)/dx = I + h/2·J(x); d(next)/dx = I + h·J(mid)·d(mid)/dx.
-            let mut dmid = self.model.jacobian(&x, &k1, t1, a, dir, c1);
+            let mut dmid = model.jacobian(&x, &k1, t1, a, dir, c1);
             scale_add_identity(&mut dmid, 0.5 * h);
-            let mut step = matmul(&self.model.jacobian(&mid, &k2, t2, a, dir, c1), &dmid);
+            let mut step = matmul(&model.jacobian(&mid, &k2, t2, a, dir, c1), &dmid);
             scale_add_identity(&mut step, h);
             x = [0, 1, 2, 3].map(|j| x[j] + h * k2[j]);
-            let clamped = x[0].clamp(0.0, self.model.pin.stroke);
+            let clamped = x[0].clamp(0.0, model.pin.stroke);
             if clamped != x[0] {
                 step[0] = [0.0; 4];
             }
@@ -411,6 +429,11 @@ impl NonlinearKalman {
             periods,
             ..
         } = *tick;
+        let model = &self.models[i];
+        // This pin's friction band: the chamber's pressure at rest is known within it.
+        let band = model.pin.coulomb / model.pin.a1;
+        let mut at_rest_variances = tick.at_rest_variances;
+        at_rest_variances[2] = band * band;
         let sealed = !connected;
         if sealed == pin.was_connected {
             if sealed {
@@ -425,7 +448,7 @@ impl NonlinearKalman {
                 // is dropped: restart at rest, the chamber at the pressure that holds the pin
                 // (within its friction band), no force. From here a push shows as a sink into
                 // the sealed compliance (A1²/C1 ≈ 480 N/m: 2 mm, 8 sensor counts per newton).
-                pin.restart_with([height, 0.0, rest, 0.0], tick.at_rest_variances);
+                pin.restart_with([height, 0.0, rest, 0.0], at_rest_variances);
                 // The membrane side traps the chamber's pressure as the adapter seals.
                 pin.trapped = pin.s[2];
                 // A restarted filter knows no force but its prior of none, so on a pin sealed
@@ -463,10 +486,10 @@ impl NonlinearKalman {
             }
         }
         let u = duty;
-        let a = self.model.opening(u, &self.lines[i]);
+        let a = model.opening(u, &self.lines[i]);
         let dir = if u < 0.0 { -1.0 } else { 1.0 };
         let c1 = if sealed { c_sealed } else { c_open };
-        let (pred, f) = self.propagate(&pin.s, a, dir, c1);
+        let (pred, f) = self.propagate(model, &pin.s, a, dir, c1);
         // P⁻ = F·P·Fᵀ + Q.
         let fp = matmul(&f, &pin.p);
         // Symmetric: the upper triangle, mirrored.
@@ -491,13 +514,13 @@ impl NonlinearKalman {
             pp[3][3] += (SEALED_FORCE_NOISE_N * SEALED_FORCE_NOISE_N - self.q[3]) * periods;
         }
         let innovation = height - pred[0];
-        let sv = pp[0][0] + self.model.measurement_variance;
+        let sv = pp[0][0] + model.measurement_variance;
         let k = [pp[0][0] / sv, pp[1][0] / sv, pp[2][0] / sv, pp[3][0] / sv];
         let mut post = [0.0; 4];
         for r in 0..4 {
             post[r] = pred[r] + k[r] * innovation;
         }
-        post[0] = post[0].clamp(0.0, self.model.pin.stroke);
+        post[0] = post[0].clamp(0.0, model.pin.stroke);
         // P = (I − K·H)·P⁻, symmetric: the upper triangle, mirrored.
         let mut pn = [[0.0; 4]; 4];
         for r in 0..4 {
@@ -515,7 +538,7 @@ impl NonlinearKalman {
         // On an end stop the stop carries whatever pushes the pin into it: no force is seen
         // there (and a reading a count past the stop cannot be explained by any force).
         let y = height;
-        let on_stop = y <= END_STOP_BAND_M || y >= self.model.pin.stroke - END_STOP_BAND_M;
+        let on_stop = y <= END_STOP_BAND_M || y >= model.pin.stroke - END_STOP_BAND_M;
         *valid = finite && !on_stop;
         if sealed {
             pin.force_mean += SEALED_MEAN_WEIGHT * (pin.s[3] - pin.force_mean);
@@ -549,8 +572,8 @@ impl ForceObserver for NonlinearKalman {
     }
 
     fn reset(&mut self, heights: &[f64]) {
-        let rest = self.model.pin.rest_pressure();
         for (i, &h) in heights.iter().enumerate() {
+            let rest = self.models[i].pin.rest_pressure();
             self.restart(i, h, rest);
             self.filters[i].trapped = rest;
         }
@@ -566,7 +589,12 @@ impl ForceObserver for NonlinearKalman {
     }
 
     fn update(&mut self, heights: &[f64], _velocity: &[f64], applied_duty: &[f64], connected: &[bool]) {
-        let m = &self.model.pin;
+        // The chamber's compliances and the resting pressure are the nominal pin's on every
+        // pin (the calibration identifies friction, leakage and flows, not the membranes).
+        let Some(first) = self.models.first() else {
+            return;
+        };
+        let m = &first.pin;
         let friction_band = m.coulomb / m.a1;
         let tick = TickConstants {
             c_open: m.c1_open,
@@ -575,7 +603,7 @@ impl ForceObserver for NonlinearKalman {
             // The process noise is per period: a prediction over several takes as much more.
             periods: self.elapsed / self.dt,
             at_rest_variances: [
-                self.model.measurement_variance,
+                first.measurement_variance,
                 1e-8,
                 friction_band * friction_band,
                 SEALED_FORCE_PRIOR_N * SEALED_FORCE_PRIOR_N,
@@ -614,7 +642,9 @@ impl ForceObserver for NonlinearKalman {
     }
 
     fn set_supply_pressure(&mut self, pa: f64) {
-        self.model.supply = pa;
+        for m in &mut self.models {
+            m.supply = pa;
+        }
     }
 
     fn set_touched(&mut self, touched: bool) {
@@ -650,7 +680,8 @@ mod tests {
             vec![crate::cell::feedforward::THESIS_DUTY_LINE],
             1e-3,
         );
-        let m = &ekf.model.pin;
+        let model = &ekf.models[0];
+        let m = &model.pin;
         const STEP: [f64; 4] = [1e-7, 1e-5, 1.0, 1e-4];
         for (state, a, dir, c1) in [
             ([0.02, 0.05, 95e3, 0.0], 0.4, 1.0, m.c1_open),
@@ -658,13 +689,13 @@ mod tests {
             ([0.01, 0.0005, 76e3, 0.1], 0.0, 1.0, m.c1_sealed),
             ([0.03, 0.01, 80e3, -0.2], 0.2, 1.0, m.c1_open),
         ] {
-            let (_, f) = ekf.propagate(&state, a, dir, c1);
+            let (_, f) = ekf.propagate(model, &state, a, dir, c1);
             for c in 0..4 {
                 let (mut up, mut down) = (state, state);
                 up[c] += STEP[c];
                 down[c] -= STEP[c];
-                let (xu, _) = ekf.propagate(&up, a, dir, c1);
-                let (xd, _) = ekf.propagate(&down, a, dir, c1);
+                let (xu, _) = ekf.propagate(model, &up, a, dir, c1);
+                let (xd, _) = ekf.propagate(model, &down, a, dir, c1);
                 for r in 0..4 {
                     let fd = (xu[r] - xd[r]) / (2.0 * STEP[c]);
                     let scale = fd.abs().max(f[r][c].abs()).max(1e-9 * STEP[r] / STEP[c]);

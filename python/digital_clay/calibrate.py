@@ -1,0 +1,713 @@
+"""Automatic calibration of a unit: identify every pin of the device it runs on.
+
+The routine drives the device only through what a controller has — row duties, column valves,
+the supply line's setpoint, the pins' height sensors and the line's pressure sensor — so it
+runs the same on the twin, on a twin off the controllers' model and on hardware behind the
+serial link. It never reads the twin's true state.
+
+Pins are identified one column at a time, every row in parallel: a row valve feeds the open
+pins of its row, so with one column open each row valve drives one pin and its flow is that
+pin's alone (docs/calibration.md, "Calibrating a unit"). The leak test runs on every pin at
+once (every column sealed).
+
+Per pin it measures:
+
+* the sensor's readings at the bottom and top stops (its zero and its span, in counts);
+* the up and down velocity–duty lines ``|u| = slope·|v| + offset`` (eq. 3.15's feed-forward;
+  the offset is the valve's dead band), and from the dead band's shift against the nominal
+  pin's, the row valve's pull-in delay;
+* the supply and sink flow gains, from the speed with the valve held open;
+* Coulomb and viscous friction, from the speed of a pin lifted by a slowly rising line pressure
+  (``A1·(p1 − p_lift) = b·v``, with ``p1`` the line pressure less the valve's and the adapter's
+  drop at that flow);
+* the leakage, from the drift of a sealed pin;
+
+per row valve its flow at the duty limit with 1 … N pins open; and of the supply line the
+regulator's pressure and the line sensor's reading when vented. Values the routine cannot
+excite without an outside load (the sealed adapter's and the membrane's compliance, the pulse
+damper's volume, the flow valves' curves) keep the device file's nominal values, and the file
+says so.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+import os
+import re
+import tempfile
+import time as _time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+#: Version of the routine, written with each calibration: a file from another version of the
+#: routine is refused (its values were measured differently).
+ROUTINE_VERSION = 1
+
+#: Duties of the velocity–duty lines (fractions). 1.0 holds the valve open: the flow gains.
+LINE_DUTIES = (0.35, 0.5, 0.7, 0.9)
+#: Window of the stroke over which a speed is measured, m (clear of both stops).
+SPEED_WINDOW_M = (0.010, 0.038)
+#: The friction test's line pressures: the holding pressure and levels this far apart above
+#: it, each held this long after settling (s). A pin lifts at ~8 mm/s per kPa over its
+#: lift-off pressure, so that 4 levels fit in the stroke of all but the loosest pins.
+STAIR_LEVELS = 4
+STAIR_STEP_PA = 3e3
+STAIR_SETTLE_S = 0.06
+STAIR_HOLD_S = 0.16
+#: Slowest speed that counts as lifted, m/s.
+FRICTION_MIN_SPEED_M_PER_S = 0.002
+#: How long every pin is held sealed for the leak test, s, and the first part not used (the
+#: seal's transient).
+LEAK_HOLD_S = 20.0
+LEAK_SKIP_S = 1.0
+#: Height of the leak test's flat surface, m.
+LEAK_HEIGHT_M = 0.024
+#: Largest flow through the supply line's source valve the routine asks at once, m³/s: rows
+#: are driven in batches below it so that the line stays at the regulator's pressure.
+MAX_BATCH_FLOW_M3_PER_S = 12e-6
+
+
+class CalibrationError(ValueError):
+    """A calibration file that does not fit the device, or a value out of its range."""
+
+
+@dataclass
+class PinFault:
+    """A pin the routine could not identify: which and why."""
+
+    pin: tuple[int, int]
+    reason: str
+
+
+@dataclass
+class Calibration:
+    """What :func:`calibrate` measured. Per-pin arrays are in pin-id order (``1 + x + cols·y``),
+    SI units; each ``*_stderr`` is the standard error of the value beside it."""
+
+    device: str
+    rows: int
+    cols: int
+    taken: str
+    device_time_s: float = 0.0
+    wall_time_s: float = 0.0
+    values: dict = field(default_factory=dict)
+    stderr: dict = field(default_factory=dict)
+    row_flow_up_m3_per_s: list = field(default_factory=list)
+    row_flow_down_m3_per_s: list = field(default_factory=list)
+    row_flow_open_pins: list = field(default_factory=list)
+    supply: dict = field(default_factory=dict)
+    faults: list = field(default_factory=list)
+
+    def feedforward(self) -> dict:
+        """The calibrated velocity–duty lines as the device file's ``[feedforward]`` arrays."""
+        return {key: self.values[key] for key in FEEDFORWARD_KEYS}
+
+
+#: The per-pin values a calibration holds, each with its ``_stderr`` twin, and their ranges
+#: (SI). The controllers read them (crates/clay-core/src/params.rs ``Calibration``).
+PIN_KEYS = {
+    "sensor_zero_count": (0.0, 4095.0),
+    "sensor_top_count": (0.0, 4095.0),
+    "up_slope_s_per_m": (0.1, 100.0),
+    "up_offset": (0.0, 0.9),
+    "down_slope_s_per_m": (0.1, 100.0),
+    "down_offset": (0.0, 0.9),
+    "supply_discharge_coeff": (0.01, 1.0),
+    "sink_discharge_coeff": (0.01, 1.0),
+    "opening_delay_s": (0.0, 0.01),
+    "coulomb_friction_n": (0.0, 1.0),
+    "viscous_damping_n_s_per_m": (0.0, 100.0),
+    "leakage_m3_per_pa_s": (0.0, 1e-12),
+}
+FEEDFORWARD_KEYS = ("up_slope_s_per_m", "up_offset", "down_slope_s_per_m", "down_offset")
+
+
+# --- sampling ------------------------------------------------------------------------------
+
+def _drive(dev, duties, open_columns) -> None:
+    dev.open_loop(list(map(float, duties)), [bool(c) for c in open_columns])
+
+
+def _sample(dev, seconds: float, until=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Read the sensors every tick for ``seconds`` (or until ``until(heights)`` is true):
+    times (s), heights (ticks × pins, m) and line pressures (Pa)."""
+    ticks = max(1, int(round(seconds / dev.period_s)))
+    times, heights, lines = np.empty(ticks), np.empty((ticks, dev.pins)), np.empty(ticks)
+    n = 0
+    for n in range(ticks):
+        dev.run(dev.period_s)
+        r = dev.read()
+        times[n], lines[n] = r.time_s, r.line_pressure_pa
+        heights[n] = r.heights_m.ravel()
+        if until is not None and n % 10 == 9 and until(heights[n]):
+            break
+    return times[:n + 1], heights[:n + 1], lines[:n + 1]
+
+
+def _slope(t: np.ndarray, h: np.ndarray) -> tuple[float, float]:
+    """Least-squares slope of ``h(t)`` and its standard error."""
+    if t.size < 3:
+        return math.nan, math.inf
+    tc = t - t.mean()
+    sxx = float(tc @ tc)
+    slope = float(tc @ (h - h.mean())) / sxx
+    resid = h - h.mean() - slope * tc
+    return slope, math.sqrt(float(resid @ resid) / (t.size - 2) / sxx)
+
+
+def _line_fit(x: np.ndarray, y: np.ndarray) -> tuple[float, float, np.ndarray]:
+    """``y = a·x + b`` by least squares: ``a``, ``b`` and their 2×2 covariance."""
+    design = np.column_stack([x, np.ones_like(x)])
+    coef, *_ = np.linalg.lstsq(design, y, rcond=None)
+    dof = max(1, x.size - 2)
+    resid = y - design @ coef
+    sigma2 = float(resid @ resid) / dof
+    cov = sigma2 * np.linalg.inv(design.T @ design)
+    return float(coef[0]), float(coef[1]), cov
+
+
+@dataclass
+class _Model:
+    """The nominal numbers the routine's analysis needs (SI), from the device file."""
+
+    area: float
+    top_area: float
+    rest_pa: float
+    return_pa: float
+    orifice_k_per_cd: float
+    adapter_conductance: float
+    laminar_pa: float
+    supply_pa: float
+    sink_pa: float
+    holding_pa: float
+    stroke: float
+    resolution: float
+    zero_count: float
+    nominal_opening_delay: float
+    pwm_period: float
+
+    @classmethod
+    def of(cls, params: dict) -> "_Model":
+        p, v, s = params["pin"], params["valve"], params["supply"]
+        rest = (s["return_pressure_pa"] * p["top_area_m2"] + p["mass_kg"] * p["gravity_m_per_s2"]) / p["bottom_area_m2"]
+        return cls(area=p["bottom_area_m2"], top_area=p["top_area_m2"], rest_pa=rest,
+                   return_pa=s["return_pressure_pa"],
+                   orifice_k_per_cd=v["orifice_area_m2"] * math.sqrt(2.0 / params["fluid"]["density_kg_per_m3"]),
+                   adapter_conductance=params["adapter"]["conductance_m3_per_pa_s"],
+                   laminar_pa=v["laminar_transition_pa"],
+                   supply_pa=s["supply_pressure_pa"], sink_pa=s["sink_pressure_pa"],
+                   holding_pa=params["supply_line"]["holding_pressure_pa"], stroke=p["stroke_m"],
+                   resolution=params["sensor"]["resolution_m"], zero_count=params["sensor"]["zero_count"],
+                   nominal_opening_delay=v["opening_delay_s"], pwm_period=1.0 / v["pwm_frequency_hz"])
+
+    def drop_pa(self, flow: np.ndarray, k: float) -> np.ndarray:
+        """Pressure lost across the row valve (gain ``k``) at ``flow`` m³/s into one open pin
+        (one open pin takes the valve's flow directly): the orifice law with its laminar
+        region, ``q = k·Δp/(Δp² + l²)^¼``, solved for ``Δp``."""
+        s = np.abs(np.asarray(flow, dtype=float)) / k
+        dp = s * s
+        for _ in range(30):
+            dp = s * (dp * dp + self.laminar_pa**2) ** 0.25
+        return np.sign(flow) * dp
+
+
+# --- the experiments ------------------------------------------------------------------------
+
+def _speeds(t, h, direction: int) -> tuple[np.ndarray, np.ndarray]:
+    """Speed (m/s, ≥ 0) of each pin across the window, and its standard error; NaN where the
+    pin did not cross it."""
+    lo, hi = SPEED_WINDOW_M
+    speed, err = np.full(h.shape[1], np.nan), np.full(h.shape[1], np.inf)
+    for i in range(h.shape[1]):
+        inside = (h[:, i] >= lo) & (h[:, i] <= hi)
+        if inside.sum() >= 20 and np.ptp(h[inside, i]) >= 0.6 * (hi - lo):
+            s, e = _slope(t[inside], h[inside, i])
+            if direction * s > 0:
+                speed[i], err[i] = abs(s), e
+    return speed, err
+
+
+def _travel(dev, model, rows_on, column, duty, direction):
+    """Drive the pins of ``column`` in rows ``rows_on`` across the stroke at ``duty``; returns
+    the recorded times and heights of those pins."""
+    duties = np.zeros(dev.rows)
+    duties[rows_on] = direction * duty
+    opened = np.arange(dev.cols) == column
+    _drive(dev, duties, opened)
+    pins = np.asarray(rows_on) * dev.cols + column
+    end = model.stroke - 0.003 if direction > 0 else 0.003
+    # The slowest line duty crosses the stroke in ~1.3 s; a pin in its dead band never does.
+    limit = 0.4 + 2.0 * model.stroke / max(0.02, 0.25 * (duty - 0.15))
+
+    def arrived(h):
+        hp = h[pins]
+        return bool(np.all(hp >= end) if direction > 0 else np.all(hp <= end))
+
+    t, h, _ = _sample(dev, min(limit, 4.0), until=arrived)
+    _drive(dev, np.zeros(dev.rows), opened)
+    return t, h[:, pins]
+
+
+def _row_batches(rows: int, flow_per_row: float) -> list[np.ndarray]:
+    """Rows in batches whose flow together stays under :data:`MAX_BATCH_FLOW_M3_PER_S`."""
+    size = max(1, int(MAX_BATCH_FLOW_M3_PER_S // max(flow_per_row, 1e-12)))
+    return [np.arange(start, min(rows, start + size)) for start in range(0, rows, size)]
+
+
+def _column(dev, model, column: int, out: dict, bar) -> None:
+    """Identify the pins of one column (every row, in batches the supply can feed)."""
+    rows = dev.rows
+    pins = np.arange(rows) * dev.cols + column
+    full_flow = model.area * 0.2  # a pin at full duty, ~0.2 m/s
+    batches = _row_batches(rows, full_flow)
+    duties = [*LINE_DUTIES, 1.0]
+    speeds = {d: np.full((len(duties), rows), np.nan) for d in (+1, -1)}
+    speed_err = {d: np.full((len(duties), rows), np.inf) for d in (+1, -1)}
+    line_at = {d: np.full(len(duties), np.nan) for d in (+1, -1)}
+    for batch in batches:
+        # Every pin of the batch to the bottom: its sensor's zero.
+        _drive(dev, np.where(np.isin(np.arange(rows), batch), -0.9, 0.0), np.arange(dev.cols) == column)
+        t, h, _ = _sample(dev, 0.6)
+        bottom = h[-150:, pins[batch]].mean(axis=0)
+        out["sensor_zero_count"][pins[batch]] = model.zero_count + bottom / model.resolution
+        out["sensor_zero_count_stderr"][pins[batch]] = h[-150:, pins[batch]].std(axis=0) / model.resolution / math.sqrt(150)
+        for k, duty in enumerate(duties):
+            for direction in (+1, -1):
+                t, h = _travel(dev, model, batch, column, duty, direction)
+                s, e = _speeds(t, h, direction)
+                speeds[direction][k, batch], speed_err[direction][k, batch] = s, e
+                if direction > 0 and duty == 0.9:
+                    # Held on the top stop: the sensor's span.
+                    _drive(dev, np.where(np.isin(np.arange(rows), batch), 0.9, 0.0), np.arange(dev.cols) == column)
+                    _, ht, _ = _sample(dev, 0.15)
+                    out["sensor_top_count"][pins[batch]] = model.zero_count + ht[-100:, pins[batch]].mean(axis=0) / model.resolution
+                    out["sensor_top_count_stderr"][pins[batch]] = ht[-100:, pins[batch]].std(axis=0) / model.resolution / 10.0
+                    t, h = _travel(dev, model, batch, column, duty, direction)
+                if bar is not None:
+                    bar.update(1)
+        _friction_stairs(dev, model, batch, column, out)
+    for r in range(rows):
+        i = pins[r]
+        for direction, name in ((+1, "up"), (-1, "down")):
+            v, e = speeds[direction][:len(LINE_DUTIES), r], speed_err[direction][:len(LINE_DUTIES), r]
+            ok = np.isfinite(v)
+            if ok.sum() < 3:
+                out["_faults"].append(PinFault((column, r), f"did not cross its stroke {name} at {int(ok.sum())} of "
+                                                            f"{len(LINE_DUTIES)} duties"))
+                continue
+            # |u| = slope·|v| + offset, fitted on the measured speeds.
+            a, b, cov = _line_fit(v[ok], np.asarray(LINE_DUTIES)[ok])
+            out[f"{name}_slope_s_per_m"][i], out[f"{name}_offset"][i] = a, b
+            out[f"{name}_slope_s_per_m_stderr"][i] = math.sqrt(cov[0, 0])
+            out[f"{name}_offset_stderr"][i] = math.sqrt(cov[1, 1])
+            out[f"_{name}_full_speed"][i] = speeds[direction][-1, r]
+
+
+def _friction_stairs(dev, model, batch, column, out) -> None:
+    """Lift the batch's pins by the line pressure with their row valves held open, the line
+    held at a few levels above the holding pressure: at each level every moving pin's speed
+    is the slope of its height over the level. :func:`_analyse_friction` fits them."""
+    rows = dev.rows
+    opened = np.arange(dev.cols) == column
+    on = np.isin(np.arange(rows), batch)
+    pins = np.asarray(batch) * dev.cols + column
+    _drive(dev, np.where(on, -0.9, 0.0), opened)
+    _sample(dev, 0.4)
+    _drive(dev, np.zeros(rows), opened)
+    dev.set_supply_pressure(model.holding_pa)
+    _sample(dev, 0.3)
+    _drive(dev, np.where(on, 1.0, 0.0), opened)
+    for level in range(STAIR_LEVELS):
+        dev.set_supply_pressure(model.holding_pa + level * STAIR_STEP_PA)
+        _sample(dev, STAIR_SETTLE_S)
+        t, h, line = _sample(dev, STAIR_HOLD_S)
+        p = float(line.mean())
+        for j, i in enumerate(pins):
+            hp = h[:, i]
+            inside = (hp > 0.003) & (hp < model.stroke - 0.003)
+            if inside.sum() < 50:
+                continue
+            v, err = _slope(t[inside], hp[inside])
+            if v > FRICTION_MIN_SPEED_M_PER_S:
+                out["_stairs"][i].append((p, v, err))
+        if np.all(h[-1, pins] >= model.stroke - 0.003):
+            break
+    dev.release_supply()
+    _drive(dev, np.where(on, -0.9, 0.0), opened)
+    _sample(dev, 0.4)
+    _drive(dev, np.zeros(rows), opened)
+
+
+def _analyse_friction(model, out, pins) -> None:
+    """``b·v = A1·(p1 − p_lift)`` per pin over its stair levels, with ``p1`` the line's
+    pressure less the row valve's and the adapter's drop at the pin's flow (the valve's gain
+    as identified, else the nominal one); ``f_c = A1·(p_lift − p_rest)``, ``p_rest`` the
+    pressure that holds the (weighed) pin against the return."""
+    for i in pins:
+        stairs = out["_stairs"][i]
+        if len(stairs) < 2:
+            out["_faults"].append(PinFault(_coord(i, out["_cols"]), f"lifted at {len(stairs)} of the friction "
+                                                                    f"test's pressures (needs 2)"))
+            continue
+        p, v, err = (np.array(c) for c in zip(*stairs))
+        cd = out["supply_discharge_coeff"][i]
+        k = (cd if np.isfinite(cd) else out["_nominal_supply_cd"]) * model.orifice_k_per_cd
+        p1 = p - model.drop_pa(model.area * v, k)
+        # v = a·p1 + c, a = A1/b, c = −A1·p_lift/b.
+        a, c, cov = _line_fit(p1, v)
+        if a <= 0:
+            out["_faults"].append(PinFault(_coord(i, out["_cols"]), "its speed did not rise with the line pressure"))
+            continue
+        if len(stairs) == 2:
+            # No residual left: the speeds' own errors and the line's regulation (~100 Pa).
+            dp = p1[1] - p1[0]
+            sa2 = (err @ err) / dp**2 + (a * 100.0) ** 2 * 2 / dp**2
+            cov = np.array([[sa2, -sa2 * p1.mean()], [-sa2 * p1.mean(), sa2 * p1.mean() ** 2 + err.mean() ** 2]])
+        b = model.area / a
+        p_lift = -c / a
+        grad = np.array([c / a**2, -1.0 / a])
+        out["viscous_damping_n_s_per_m"][i] = b
+        out["viscous_damping_n_s_per_m_stderr"][i] = model.area / a**2 * math.sqrt(cov[0, 0])
+        out["coulomb_friction_n"][i] = (p_lift - model.rest_pa) * model.area
+        out["coulomb_friction_n_stderr"][i] = math.sqrt(max(float(grad @ cov @ grad), 0.0)) * model.area
+
+
+def _coord(pin_index: int, cols: int) -> tuple[int, int]:
+    return pin_index % cols, pin_index // cols
+
+
+def _flow_gains(model, out, pins) -> None:
+    """Supply and sink flow gains from the speeds with the valve held open: the flow
+    ``A1·v`` through ``k·√Δp``, with the chamber's pressure from the pin's identified friction."""
+    for i in pins:
+        fc = out["coulomb_friction_n"][i]
+        b = out["viscous_damping_n_s_per_m"][i]
+        fc = fc if np.isfinite(fc) else 0.05
+        b = b if np.isfinite(b) else 1.0
+        for name, direction in (("supply", +1), ("sink", -1)):
+            v = out[f"_{'up' if direction > 0 else 'down'}_full_speed"][i]
+            if not np.isfinite(v):
+                continue
+            q = model.area * v
+            p1 = model.rest_pa + direction * (fc + b * v) / model.area
+            across = model.supply_pa - p1 if direction > 0 else p1 - model.sink_pa
+            if across <= 0:
+                continue
+            cd = q * (across**2 + model.laminar_pa**2) ** 0.25 / across / model.orifice_k_per_cd
+            out[f"{name}_discharge_coeff"][i] = cd
+            # The speed is measured to a fraction of a per cent; the chamber's pressure carries
+            # the friction's error into Δp.
+            dp_err = (out["coulomb_friction_n_stderr"][i] + v * out["viscous_damping_n_s_per_m_stderr"][i]) / model.area
+            out[f"{name}_discharge_coeff_stderr"][i] = cd * 0.5 * (dp_err / across) if np.isfinite(dp_err) else math.inf
+
+
+def _leak_test(dev, model, out, bar, hold_s: float) -> None:
+    """Every pin sealed at mid-stroke: the drift is the leak past the piston,
+    ``A1·v = −L·(p1 − p_return)`` with ``p1`` the pressure that holds the pin."""
+    shown = dev.display(np.full((dev.rows, dev.cols), LEAK_HEIGHT_M))
+
+    _sample(dev, LEAK_SKIP_S)
+    ticks = int(round(hold_s / dev.period_s))
+    # Running sums of the regression of each pin's height on time (no per-tick storage).
+    n = 0
+    st = stt = 0.0
+    sh = np.zeros(dev.pins)
+    sth = np.zeros(dev.pins)
+    shh = np.zeros(dev.pins)
+    t0 = dev.time
+    chunk = max(1, ticks // 20)
+    for k in range(ticks):
+        dev.run(dev.period_s)
+        r = dev.read()
+        t = r.time_s - t0
+        h = r.heights_m.ravel()
+        n += 1
+        st += t
+        stt += t * t
+        sh += h
+        sth += t * h
+        shh += h * h
+        if bar is not None and k % chunk == chunk - 1:
+            bar.update(1)
+    sxx = stt - st * st / n
+    slope = (sth - st * sh / n) / sxx
+    syy = shh - sh * sh / n
+    resid = np.maximum(syy - slope**2 * sxx, 0.0)
+    err = np.sqrt(resid / (n - 2) / sxx)
+    # The pressure across the piston's leak: what holds the pin, less the return's.
+    head = model.rest_pa - model.return_pa
+    leak = -slope * model.area / head
+    out["leakage_m3_per_pa_s"][:] = np.maximum(leak, 0.0)
+    out["leakage_m3_per_pa_s_stderr"][:] = err * model.area / head
+
+
+def _open_counts(cols: int) -> list[int]:
+    """How many open pins the row flows are measured with: each count up to 8 columns, then
+    the powers of two and the whole row."""
+    if cols <= 8:
+        return list(range(1, cols + 1))
+    return sorted({n for n in (1, 2, 4, 8, 16, 32, 64, 128, 256, 512) if n < cols} | {cols})
+
+
+def _row_flows(dev, model, bar) -> tuple[list, list, list]:
+    """Each row valve's flow at the duty limit with 1 … N pins open (the first N columns):
+    the open pins' summed ``A1·v`` across the speed window."""
+    counts = _open_counts(dev.cols)
+    up = np.full((dev.rows, len(counts)), np.nan)
+    down = np.full((dev.rows, len(counts)), np.nan)
+    limit = dev.params["control"]["duty_limit"]
+    for k, n_open in enumerate(counts):
+        opened = np.arange(dev.cols) < n_open
+        for batch in _row_batches(dev.rows, model.area * 0.2):
+            on = np.isin(np.arange(dev.rows), batch)
+            for direction, table in ((+1, up), (-1, down)):
+                _drive(dev, np.where(on, -direction * 0.9, 0.0), opened)
+                _sample(dev, 0.8 if n_open > 2 else 0.5)
+                _drive(dev, np.where(on, direction * limit, 0.0), opened)
+                pins = (batch[:, None] * dev.cols + np.arange(n_open)[None, :]).ravel()
+                end = model.stroke - 0.003 if direction > 0 else 0.003
+                t, h, _ = _sample(dev, 0.4 + 0.06 * n_open * model.stroke / 0.048 * 4,
+                                  until=lambda hh: bool(np.all(hh[pins] >= end) if direction > 0 else np.all(hh[pins] <= end)))
+                s, _ = _speeds(t, h[:, pins], direction)
+                per_row = np.nan_to_num(s.reshape(len(batch), n_open)).sum(axis=1) * model.area
+                table[batch, k] = per_row
+        if bar is not None:
+            bar.update(1)
+    _drive(dev, np.zeros(dev.rows), np.zeros(dev.cols, bool))
+    return up.tolist(), down.tolist(), counts
+
+
+def _supply_readings(dev) -> dict:
+    """The regulator's pressure (the line with its source valve open, nothing drawing) and the
+    line sensor's reading with the line vented (a true 0 Pa gauge)."""
+    dev.release_supply()
+    _drive(dev, np.zeros(dev.rows), np.zeros(dev.cols, bool))
+    _, _, line = _sample(dev, 0.5)
+    regulator = float(line[-300:].mean())
+    regulator_err = float(line[-300:].std() / math.sqrt(300))
+    vented = math.nan
+    try:
+        dev.drive_supply(vent=True)
+        _, _, line = _sample(dev, 0.6)
+        vented = float(line[-200:].mean())
+    finally:
+        dev.release_supply()
+        _sample(dev, 0.5)
+    return {"regulator_pressure_pa": regulator, "regulator_pressure_pa_stderr": regulator_err,
+            "vented_reading_pa": vented}
+
+
+_NOMINAL_OFFSET: dict = {}
+
+
+def _nominal_up_offset(device: str, model: _Model) -> float:
+    """The dead band (up line's offset) of the device file's nominal pin (no spread),
+    measured once on its twin: the reference against which a pin's offset gives its delay."""
+    if device in _NOMINAL_OFFSET:
+        return _NOMINAL_OFFSET[device]
+    from .device import Device
+
+    zero = {f"spread.{k}": 0.0 for k in ("discharge_coeff_rel_std", "coulomb_friction_rel_std",
+                                         "viscous_damping_rel_std", "leakage_rel_std", "opening_delay_rel_std")}
+    probe = Device.simulated(1, 1, device=device, seed=0, twin_overrides=zero)
+    probe.set_recording(False)
+    speeds = []
+    for duty in LINE_DUTIES:
+        probe.open_loop([-0.9])
+        _sample(probe, 0.5)
+        t, h = _travel(probe, model, [0], 0, duty, +1)
+        speeds.append(_speeds(t, h, +1)[0][0])
+    _, offset, _ = _line_fit(np.asarray(speeds), np.asarray(LINE_DUTIES))
+    _NOMINAL_OFFSET[device] = offset
+    return offset
+
+
+# --- the routine ------------------------------------------------------------------------------
+
+def calibrate(dev, show_progress: bool = False, leak_hold_s: float = LEAK_HOLD_S) -> Calibration:
+    """Identify every pin of ``dev`` (a :class:`digital_clay.Device` of any backend) and return
+    the :class:`Calibration`; ``leak_hold_s`` is how long every pin is held sealed for the leak
+    test (the leak's error falls as its power −1.5). The device is left safe whatever happens
+    (every column sealed, the row valves shut, the line on its regulator), Ctrl-C included; a
+    pin that cannot be identified is listed in ``faults`` with the reason and keeps the
+    nominal values."""
+    from .experiments.common import progress
+
+    leak_hold_s = float(leak_hold_s)
+    if not 2.0 <= leak_hold_s <= 3600.0:
+        raise ValueError(f"leak_hold_s = {leak_hold_s} is not allowed; it must be in [2, 3600] s")
+    model = _Model.of(dev.params)
+    pins = dev.pins
+    out: dict = {"_faults": [], "_cols": dev.cols, "_stairs": [[] for _ in range(pins)],
+                 "_nominal_supply_cd": dev.params["valve"]["supply_discharge_coeff"]}
+    for key in PIN_KEYS:
+        out[key] = np.full(pins, np.nan)
+        out[f"{key}_stderr"] = np.full(pins, np.inf)
+    out["_up_full_speed"] = np.full(pins, np.nan)
+    out["_down_full_speed"] = np.full(pins, np.nan)
+    start_wall, start_time = _time.perf_counter(), dev.time
+    row_flow_counts = len(_open_counts(dev.cols))
+    bar = progress(dev.cols * 2 * (len(LINE_DUTIES) + 1) + row_flow_counts + 20, "calibrate", show_progress)
+    try:
+        dev.set_recording(False)
+        for column in range(dev.cols):
+            _column(dev, model, column, out, bar)
+        every = np.arange(pins)
+        # The friction's chamber pressure needs the valve's gain and the gain's needs the
+        # friction: two passes, from the nominal gain.
+        for _ in range(2):
+            _analyse_friction(model, out, every)
+            _flow_gains(model, out, every)
+        up, down, open_counts = _row_flows(dev, model, bar)
+        _leak_test(dev, model, out, bar, leak_hold_s)
+        supply = _supply_readings(dev)
+    finally:
+        _make_safe(dev)
+        dev.set_recording(True)
+        bar.close()
+    nominal_offset = _nominal_up_offset(dev._device_file, model)
+    out["opening_delay_s"][:] = np.clip(model.nominal_opening_delay + (out["up_offset"] - nominal_offset) * model.pwm_period,
+                                        0.0, model.pwm_period)
+    out["opening_delay_s_stderr"][:] = out["up_offset_stderr"] * model.pwm_period
+    # A fault is reported once per pin and cause.
+    faults, seen = [], set()
+    for f in out["_faults"]:
+        if (f.pin, f.reason) not in seen:
+            seen.add((f.pin, f.reason))
+            faults.append(f)
+    return Calibration(device=dev.params["device"]["name"], rows=dev.rows, cols=dev.cols,
+                       taken=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+                       device_time_s=dev.time - start_time, wall_time_s=_time.perf_counter() - start_wall,
+                       values={k: out[k].tolist() for k in PIN_KEYS},
+                       stderr={k: out[f"{k}_stderr"].tolist() for k in PIN_KEYS},
+                       row_flow_up_m3_per_s=up, row_flow_down_m3_per_s=down,
+                       row_flow_open_pins=open_counts, supply=supply, faults=faults)
+
+
+def _make_safe(dev) -> None:
+    """Columns sealed, row valves shut, the line back on its regulator."""
+    try:
+        dev.release_supply()
+        dev.open_loop([0.0] * dev.rows, [False] * dev.cols)
+        dev.run(dev.period_s)
+    except Exception:  # noqa: BLE001 - the device may be the thing that failed; try each step
+        pass
+
+
+# --- the calibrated device file ------------------------------------------------------------------
+
+def _nominal_values(params: dict) -> dict:
+    """Each per-pin key's nominal value in the device file (what an unidentified pin keeps)."""
+    p, v, s = params["pin"], params["valve"], params["sensor"]
+    ff = params.get("feedforward") or {}
+    return {
+        "sensor_zero_count": s["zero_count"],
+        "sensor_top_count": s["zero_count"] + p["stroke_m"] / s["resolution_m"],
+        "supply_discharge_coeff": v["supply_discharge_coeff"],
+        "sink_discharge_coeff": v["sink_discharge_coeff"],
+        "opening_delay_s": v["opening_delay_s"],
+        "coulomb_friction_n": p["coulomb_friction_n"],
+        "viscous_damping_n_s_per_m": p["viscous_damping_n_s_per_m"],
+        "leakage_m3_per_pa_s": p["leakage_m3_per_pa_s"],
+        # The feed-forward's lines fall back to the file's own, else the thesis' line.
+        **{key: ff.get(key) or default for key, default in (("up_slope_s_per_m", 4.22), ("up_offset", 0.1793),
+                                                             ("down_slope_s_per_m", 4.22), ("down_offset", 0.1793))},
+    }
+
+
+def calibration_block(cal: Calibration, params: dict, source: str) -> str:
+    """The TOML text of the ``[calibration]`` table of ``cal`` (values out of their range or
+    not identified replaced by the nominal ones, their errors ``inf``)."""
+    from .design.device_file import toml_array
+
+    nominal = _nominal_values(params)
+    lines = ["[calibration]",
+             f'taken = "{cal.taken}"',
+             f"routine_version = {ROUTINE_VERSION}",
+             f'source = "{_toml_string(source)}"',
+             f"rows = {cal.rows}", f"cols = {cal.cols}",
+             f"device_time_s = {cal.device_time_s:.6g}", f"wall_time_s = {cal.wall_time_s:.6g}"]
+    for key in PIN_KEYS:
+        if key in FEEDFORWARD_KEYS:
+            continue
+        values, errors = clean_values(cal, key, nominal)
+        lines.append(f"{key} = {toml_array(values)}")
+        lines.append(f"{key}_stderr = {toml_array(errors)}")
+    lines.append(f"row_flow_open_pins = [{', '.join(str(n) for n in cal.row_flow_open_pins)}]")
+    for name, table in (("row_flow_up_m3_per_s", cal.row_flow_up_m3_per_s),
+                        ("row_flow_down_m3_per_s", cal.row_flow_down_m3_per_s)):
+        lines.append(f"{name} = {toml_array(np.nan_to_num(np.asarray(table, float)))}")
+    lines.append(f"regulator_pressure_pa = {cal.supply.get('regulator_pressure_pa', math.nan):.6g}")
+    vented = cal.supply.get("vented_reading_pa", math.nan)
+    lines.append(f"line_vented_reading_pa = {vented if math.isfinite(vented) else 0.0:.6g}")
+    faulty = sorted({f.pin for f in cal.faults})
+    lines.append(f"faulty_pins = [{', '.join(f'[{x}, {y}]' for x, y in faulty)}]")
+    lines.append("faults = [" + ", ".join(f'"{_toml_string(f"pin ({f.pin[0]}, {f.pin[1]}): {f.reason}")}"'
+                                          for f in cal.faults) + "]")
+    return "\n".join(lines)
+
+
+def clean_values(cal: Calibration, key: str, nominal: dict) -> tuple[list, list]:
+    """A per-pin key's values and errors as the file holds them: a value not identified (NaN)
+    or outside its range (:data:`PIN_KEYS`) is the nominal one, with an infinite error."""
+    lo, hi = PIN_KEYS[key]
+    values = np.asarray(cal.values[key], dtype=float)
+    errors = np.asarray(cal.stderr[key], dtype=float)
+    fallback = np.broadcast_to(np.asarray(nominal[key], dtype=float), values.shape)
+    bad = ~np.isfinite(values) | (values < lo) | (values > hi) | np.isnan(errors)
+    return np.where(bad, fallback, values).tolist(), np.where(bad, np.inf, errors).tolist()
+
+
+def _toml_string(text: str) -> str:
+    return text.replace("\\", "\\\\").replace('"', '\\"')
+
+
+def calibrated_text(cal: Calibration, device_text: str, params: dict, source: str) -> str:
+    """The device file's text with the calibration in it: its ``[feedforward]`` block replaced
+    by the calibrated lines and a ``[calibration]`` block (each between its markers; the rest
+    of the file, comments included, as it was)."""
+    from .design.device_file import begin_marker, end_marker
+    from .design.feedforward import block as feedforward_block
+
+    nominal = _nominal_values(params)
+    ff = {key: clean_values(cal, key, nominal)[0] for key in FEEDFORWARD_KEYS}
+    ff["source"] = f"dclay calibrate, {cal.taken}: velocity-duty lines on the unit ({_toml_string(source)})"
+    text = device_text
+    for name, body in (("feedforward", feedforward_block(ff)), ("calibration", calibration_block(cal, params, source))):
+        marker = begin_marker(name) if name == "feedforward" else \
+            "# BEGIN calibration: written by `dclay calibrate`; do not edit by hand"
+        block = f"{marker}\n{body.rstrip()}\n{end_marker(name)}\n"
+        pattern = re.compile(r"# BEGIN " + re.escape(name) + r":.*?" + re.escape(end_marker(name)) + r"\n?", re.S)
+        text = pattern.sub(lambda _: block, text) if pattern.search(text) else text.rstrip("\n") + "\n\n" + block
+    return text
+
+
+def write_calibrated(cal: Calibration, device: str, out: str | os.PathLike, source: str) -> Path:
+    """Write the calibrated device file ``out`` (``device``'s file with the calibration in it),
+    atomically: a file of the same name is replaced only once the new one is whole and has
+    been read back and validated by the loop's own parser."""
+    from . import _core
+    from ._devices import load_device, load_device_text
+
+    text, _ = load_device_text(device)
+    new = calibrated_text(cal, text, load_device(device), source)
+    out = Path(out)
+    if out.suffix != ".toml":
+        raise ValueError(f"the calibrated device file must end in .toml, got {out}")
+    # Refused here, before anything is written, if any value is out of its range.
+    _core.parse_device(new, str(out))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(new)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return out
