@@ -40,7 +40,7 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field, ValidationError
 
 from . import protocol as p
-from .service import DeviceService, RequestError
+from .service import DeviceService, RequestError, upload_name
 
 STATIC_DIR = Path(__file__).with_name("static")
 #: Clients whose request rate is tracked at once.
@@ -146,9 +146,9 @@ class Guard:
             if has_body:
                 allowed = REPLAY_TYPES if replay else UPLOAD_TYPES if upload else ("application/json",)
                 if not any(kind == a or (a.endswith("/") and kind.startswith(a)) for a in allowed):
-                    return await self._refuse(scope, receive, send, 415, "unsupported_media_type",
-                                              f"content type {kind or 'none'!r} is not taken here; "
-                                              f"send {' or '.join(allowed)}")
+                    message = (_not_a_file(scope) if upload else None) or \
+                        f"content type {kind or 'none'!r} is not taken here; send {' or '.join(allowed)}"
+                    return await self._refuse(scope, receive, send, 415, "unsupported_media_type", message)
             receive = self._limited(receive, limit)
         return await self.app(scope, receive, send)
 
@@ -175,6 +175,24 @@ class Guard:
             return
         response = JSONResponse({"error": error, "message": message}, status_code=status)
         await response(scope, receive, send)
+
+
+#: What each upload takes, as a person choosing a file reads it.
+UPLOAD_KINDS = {
+    "/api/shape/image": ("image", "is not an image: choose a PNG, JPEG, GIF, BMP, TIFF or WebP file"),
+    "/api/shape/stl": ("stl", "is not an STL file: choose a mesh saved as STL (.stl)"),
+    "/api/replay": ("recording", "is not a recording: choose a Parquet file saved by Start/Stop recording"),
+}
+
+
+def _not_a_file(scope) -> str | None:
+    """An upload of a type its endpoint does not take, said of the file (by the name the page
+    gave it) rather than of its content type."""
+    kind = UPLOAD_KINDS.get(scope.get("path", ""))
+    if kind is None:
+        return None
+    name = parse_qs(scope.get("query_string", b"").decode(errors="replace")).get("name", [None])[0]
+    return f"{upload_name(name, kind[0])} {kind[1]}"
 
 
 class _BodyTooLarge(Exception):
@@ -321,11 +339,15 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
 
     @app.get("/api/shape.stl", summary="The target or measured surface as a binary STL (mm unless units=m)",
              response_class=Response)
-    async def get_stl(source: str = "target", units: str = Query("mm", description="mm (default) or m")):
+    async def get_stl(source: str = "target", units: str = Query("mm", description="mm (default) or m"),
+                      filename: str | None = Query(None, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,100}\.stl$",
+                                                   description="The name to save the file under (the page "
+                                                               "dates it); digital-clay-SOURCE.stl by default")):
         data = await run_in_threadpool(service.stl, source, units)
         suffix = "" if units == "mm" else f"-{units}"
+        name = filename or f"digital-clay-{source}{suffix}.stl"
         return Response(data, media_type="model/stl", headers={
-            "Content-Disposition": f'attachment; filename="digital-clay-{source}{suffix}.stl"'})
+            "Content-Disposition": f'attachment; filename="{name}"'})
 
     @app.post("/api/stop", response_model=Ack,
               summary="Stop everything: finger lifted, mode off (every valve closed, every column sealed)")

@@ -148,6 +148,54 @@ def upload_name(name: str | None, kind: str) -> str:
     return name if len(name) <= MAX_NAME_CHARS else name[:MAX_NAME_CHARS - 1] + "…"
 
 
+def _mm(value_m: float) -> str:
+    """A height in metres written in mm, as a person reads it (60 mm, 23.75 mm, nan)."""
+    return f"{value_m * 1e3:.6g}" if math.isfinite(value_m) else str(value_m)
+
+
+def heights_problem(heights_m: np.ndarray, stroke_m: float, cols: int, finite_only: bool = False,
+                    field: str = "heights_mm", where: str = "") -> str | None:
+    """What is wrong with the heights of a shape (m, flat row-major or ``(rows, cols)``), in mm
+    and naming the first pin at fault (pin (x, y), ``field[i]``), or None: a height that is not
+    a finite number, or (unless ``finite_only``) one outside the stroke. ``where`` is put before
+    the pin ("frame 2, ")."""
+    flat = np.asarray(heights_m, dtype=float).ravel()
+    stroke = f"[0, {stroke_m * 1e3:g}] mm (the stroke)"
+    bad = np.flatnonzero(~np.isfinite(flat))
+    if bad.size:
+        i = int(bad[0])
+        return (f"{where}pin ({i % cols}, {i // cols}) ({field}[{i}]) is not a number ({flat[i]}): every height is a "
+                f"number of mm in {stroke}")
+    if finite_only:
+        return None
+    out = np.flatnonzero((flat < 0.0) | (flat > stroke_m))
+    if out.size:
+        i = int(out[0])
+        more = f"; {out.size} of {flat.size} pins are outside it" if out.size > 1 else ""
+        return (f"{where}pin ({i % cols}, {i // cols}) ({field}[{i}]) = {_mm(flat[i])} mm is outside the stroke: "
+                f"every height must be in {stroke}{more}")
+    return None
+
+
+#: The range a shape function of :mod:`digital_clay.shapes` refuses, as it says it (metres).
+_SHAPE_RANGE = re.compile(r"heights must be in \[0, [^\]]+\] m; got \[([^,\]]+), ([^\]]+)\]")
+
+
+def _looks_like_stl(data: bytes) -> bool:
+    """Whether ``data`` is an STL file: binary (an 80-byte header, a triangle count, 50 bytes a
+    triangle, to the byte) or text beginning with ``solid``."""
+    if len(data) >= 84 and 84 + 50 * int.from_bytes(data[80:84], "little") == len(data):
+        return True
+    head = data[:512].lstrip()
+    if not head[:5].lower() == b"solid":
+        return False
+    try:
+        head.decode("ascii")
+    except UnicodeDecodeError:
+        return False
+    return True
+
+
 def _mm_or_none(value: float) -> float | None:
     return None if not math.isfinite(value) else round(value * 1e3, 4)
 
@@ -188,6 +236,8 @@ class DeviceService:
         self.device = device
         #: Where recordings stream as they are taken (a crash or a kill leaves them readable).
         self.record_dir = Path(record_dir) if record_dir else Path(tempfile.mkdtemp(prefix="dclay-recordings-"))
+        #: Whether the operator chose the folder (``--record-dir``): only then is its path told to clients.
+        self._record_dir_chosen = bool(record_dir)
         self.record_dir.mkdir(parents=True, exist_ok=True)
         self._recording_path: Path | None = None
         self.record_limit_s = float(record_limit_s)
@@ -460,6 +510,9 @@ class DeviceService:
         elif heights.shape != (self.device.rows, self.device.cols):
             raise RequestError(f"a shape needs {self.device.pins} heights ({self.device.rows} rows × "
                                f"{self.device.cols} columns, row-major), got {heights.size}")
+        problem = heights_problem(heights, self.device.params["pin"]["stroke_m"], self.device.cols, finite_only=clip)
+        if problem:
+            raise RequestError(problem)
         try:
             result = self.device.display(heights, schedule=schedule, clip=clip)
         except (ValueError, TypeError) as e:
@@ -485,12 +538,24 @@ class DeviceService:
         lo, hi = self.ANIMATION_FPS
         if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) or not lo <= fps <= hi:
             raise RequestError(f"fps = {fps} is not allowed: an animation plays at {lo:g} to {hi:g} frames per second")
+        stroke = self.device.params["pin"]["stroke_m"]
         try:
-            frames = shapes.validate_frames(frames_m, self.device.rows, self.device.cols,
-                                            stroke=self.device.params["pin"]["stroke_m"],
+            frames = shapes.validate_frames(frames_m, self.device.rows, self.device.cols, stroke=stroke,
                                             max_frames=self.MAX_ANIMATION_FRAMES)
         except ValueError as e:
-            raise RequestError(str(e)) from None
+            # A frame's heights are refused in mm, as they were sent; the shape of the frames as it is.
+            message = str(e)
+            try:
+                arr = np.asarray(frames_m, dtype=float).reshape(-1, self.device.pins)
+            except (TypeError, ValueError):
+                arr = None
+            if arr is not None and (m := re.match(r"frame (\d+): ", message)) and int(m.group(1)) < len(arr):
+                k = int(m.group(1))
+                problem = heights_problem(arr[k], stroke, self.device.cols, field=f"frames_mm[{k}]",
+                                          where=f"frame {k}, ")
+                if problem:
+                    message = problem
+            raise RequestError(message) from None
         from ..device import SCHEDULES
 
         if schedule not in SCHEDULES:
@@ -584,9 +649,18 @@ class DeviceService:
         if unknown:
             raise RequestError(f"{name} takes {sorted(allowed)}; got unexpected {sorted(unknown)}")
         kw = {}
+        what = name.replace("_", " ")
+        spec = {q.name: q for s in self.primitives() if s.name == name for q in s.params}
         for key, value in params.items():
+            q = spec[key]
+            label = key[:-len(q.unit) - 1].replace("_", " ") if q.unit and key.endswith("_" + q.unit) else key
+            unit = f" {q.unit}" if q.unit else ""
             if not math.isfinite(value):
-                raise RequestError(f"{name}: {key} = {value} must be finite")
+                raise RequestError(f"{what}: {label} ({key}) = {value} is not a number: it takes a number in "
+                                   f"[{q.min:g}, {q.max:g}]{unit}")
+            if not q.min <= value <= q.max:
+                raise RequestError(f"{what}: {label} = {value:g}{unit} is not allowed: it takes [{q.min:g}, "
+                                   f"{q.max:g}]{unit} ({key})")
             if key.endswith("_mm"):
                 kw[key[:-3]] = value * 1e-3
             elif key == "seed":
@@ -596,7 +670,15 @@ class DeviceService:
         try:
             heights = getattr(shapes, name)(rows, cols, **kw)
         except (ValueError, TypeError) as e:
-            raise RequestError(f"{name}: {e}") from None
+            message = str(e)
+            reach = _SHAPE_RANGE.search(message)
+            if reach:  # the options together leave the stroke: said in mm, as they were given
+                lo, hi = (float(v) for v in reach.groups())
+                stroke_mm = self.device.params["pin"]["stroke_m"] * 1e3
+                given = ", ".join(f"{k[:-3].replace('_', ' ')} {v:g} mm" for k, v in params.items() if k.endswith("_mm"))
+                message = (f"these options ({given or 'the defaults'}) give heights from {_mm(lo)} to {_mm(hi)} mm, "
+                           f"outside the stroke: every height must be in [0, {stroke_mm:g}] mm")
+            raise RequestError(f"{what}: {message}") from None
         return self.display(heights, schedule=schedule, clip=True)
 
     def set_pin(self, x: int, y: int, height_m: float, schedule: str = "grouped") -> dict:
@@ -604,7 +686,8 @@ class DeviceService:
         self.check_pin(x, y)
         stroke = self.device.params["pin"]["stroke_m"]
         if not (math.isfinite(height_m) and 0.0 <= height_m <= stroke):
-            raise RequestError(f"height_mm = {height_m * 1e3:g} must be in [0, {stroke * 1e3:g}] mm")
+            raise RequestError(f"height_mm = {_mm(height_m)} mm is not allowed: a pin's height must be in "
+                               f"[0, {stroke * 1e3:g}] mm (the stroke)")
         heights = self.shape_m.copy()
         heights[y, x] = height_m
         return self.display(heights, schedule=schedule)
@@ -641,6 +724,9 @@ class DeviceService:
         if units not in shapes.STL_UNITS:
             raise RequestError(f"units {units!r} is not understood; units: {', '.join(shapes.STL_UNITS)}")
         low, high = low_mm * 1e-3, high_mm * 1e-3
+        if kind == "stl" and not _looks_like_stl(data):
+            raise RequestError(f"{label} is not an STL file: an STL mesh is binary (a triangle count, then 50 bytes a "
+                               "triangle) or text beginning with \"solid\"; choose a mesh saved as STL")
         with tempfile.TemporaryDirectory() as folder:
             path = Path(folder) / ("upload.png" if kind == "image" else "upload.stl")
             path.write_bytes(data)
@@ -657,6 +743,9 @@ class DeviceService:
             except (ValueError, TypeError) as e:
                 # The file is the user's: name it as they did, never by where it lies here.
                 message = str(e).replace(str(path), label).replace(folder, "")
+                if kind == "stl" and "is not a mesh that can be read here" in message:
+                    # What the mesh reader tripped on is its own business, not the user's.
+                    message = f"{label} is not an STL file that can be read here (damaged, or another format)"
                 raise RequestError(message) from None
 
     def stl(self, source: str, units: str = "mm") -> bytes:
@@ -848,7 +937,10 @@ class DeviceService:
         self._recording_path = self.record_dir / f"recording-{stamp}-{self._seq}.arrows"
         self.device.start_recording(path=self._recording_path, chunk_s=1.0)
         self._recording_since = time.monotonic()
-        return {"limit_s": self.record_limit_s, "path": str(self._recording_path)}
+        started = {"limit_s": self.record_limit_s, "file": self._recording_path.name}
+        if self._record_dir_chosen:  # the operator's own folder; a temporary one is nobody's business
+            started["path"] = str(self._recording_path)
+        return started
 
     def stop_recording(self) -> Recording:
         """End the recording; returns it (keep it for download with :meth:`keep_recording`)."""
