@@ -57,13 +57,22 @@ STAIR_LEVELS = 4
 STAIR_STEP_PA = 3e3
 STAIR_SETTLE_S = 0.06
 STAIR_HOLD_S = 0.16
+#: The line sensor's departure from its least-squares calibration line near the holding
+#: pressure, Pa (Appendix B's table against its line), and the relative error of the row
+#: valve's drop as modelled: the systematic parts of the friction's standard errors.
+LINE_SENSOR_PA = 150.0
+VALVE_DROP_REL = 0.3
+#: The flow gains' model term: the full-open speed is read through the valve's laminar law
+#: and the chamber pressure the identified friction gives; on the twin this leaves a bias of
+#: up to ~10 % (docs/calibration.md), stated as part of the standard error.
+FLOW_GAIN_MODEL_REL = 0.08
 #: Slowest speed that counts as lifted, m/s.
 FRICTION_MIN_SPEED_M_PER_S = 0.002
 #: How long every pin is held sealed for the leak test, s, and the first part not used (the
 #: seal's transient).
 LEAK_HOLD_S = 20.0
-LEAK_SKIP_S = 1.0
-#: Height of the leak test's flat surface, m.
+LEAK_SKIP_S = 2.0
+#: Height the leak test parks the pins at, m (a nominal pin's; each pin parks near it).
 LEAK_HEIGHT_M = 0.024
 #: Largest flow through the supply line's source valve the routine asks at once, m³/s: rows
 #: are driven in batches below it so that the line stays at the regulator's pressure.
@@ -369,10 +378,18 @@ def _analyse_friction(model, out, pins) -> None:
         b = model.area / a
         p_lift = -c / a
         grad = np.array([c / a**2, -1.0 / a])
+        # Beside the fit's own error, two model terms the residuals cannot show: the line
+        # sensor's departure from its calibration line near the holding pressure
+        # (LINE_SENSOR_PA) and the valve drop's model (VALVE_DROP_REL of the drop), which
+        # grows with the speed and so also tilts the fitted slope.
+        drop = p - p1
+        var_lift = float(grad @ cov @ grad) + LINE_SENSOR_PA**2 + (VALVE_DROP_REL * drop.mean()) ** 2
+        tilt = VALVE_DROP_REL * np.ptp(drop) / max(np.ptp(p1), 1.0)
+        var_b = (model.area / a**2) ** 2 * cov[0, 0] + (b * tilt) ** 2
         out["viscous_damping_n_s_per_m"][i] = b
-        out["viscous_damping_n_s_per_m_stderr"][i] = model.area / a**2 * math.sqrt(cov[0, 0])
+        out["viscous_damping_n_s_per_m_stderr"][i] = math.sqrt(var_b)
         out["coulomb_friction_n"][i] = (p_lift - model.rest_pa) * model.area
-        out["coulomb_friction_n_stderr"][i] = math.sqrt(max(float(grad @ cov @ grad), 0.0)) * model.area
+        out["coulomb_friction_n_stderr"][i] = math.sqrt(max(var_lift, 0.0)) * model.area
 
 
 def _coord(pin_index: int, cols: int) -> tuple[int, int]:
@@ -401,47 +418,61 @@ def _flow_gains(model, out, pins) -> None:
             # The speed is measured to a fraction of a per cent; the chamber's pressure carries
             # the friction's error into Δp.
             dp_err = (out["coulomb_friction_n_stderr"][i] + v * out["viscous_damping_n_s_per_m_stderr"][i]) / model.area
-            out[f"{name}_discharge_coeff_stderr"][i] = cd * 0.5 * (dp_err / across) if np.isfinite(dp_err) else math.inf
+            stat = 0.5 * dp_err / across if np.isfinite(dp_err) else math.inf
+            out[f"{name}_discharge_coeff_stderr"][i] = cd * math.hypot(stat, FLOW_GAIN_MODEL_REL)
 
 
 def _leak_test(dev, model, out, bar, hold_s: float) -> None:
     """Every pin sealed at mid-stroke: the drift is the leak past the piston,
     ``A1·v = −L·(p1 − p_return)`` with ``p1`` the pressure that holds the pin."""
-    shown = dev.display(np.full((dev.rows, dev.cols), LEAK_HEIGHT_M))
-
+    _park(dev, model)
     _sample(dev, LEAK_SKIP_S)
-    ticks = int(round(hold_s / dev.period_s))
-    # Running sums of the regression of each pin's height on time (no per-tick storage).
-    n = 0
-    st = stt = 0.0
-    sh = np.zeros(dev.pins)
-    sth = np.zeros(dev.pins)
-    shh = np.zeros(dev.pins)
+    # Heights averaged over 0.1 s blocks: the slope's error from the blocks' scatter holds
+    # whatever the readings' correlation within a block (the quantiser's, the noise's).
+    block = max(1, int(round(0.1 / dev.period_s)))
+    blocks = max(3, int(round(hold_s / dev.period_s)) // block)
+    means = np.zeros((blocks, dev.pins))
+    times = np.zeros(blocks)
     t0 = dev.time
-    chunk = max(1, ticks // 20)
-    for k in range(ticks):
-        dev.run(dev.period_s)
-        r = dev.read()
-        t = r.time_s - t0
-        h = r.heights_m.ravel()
-        n += 1
-        st += t
-        stt += t * t
-        sh += h
-        sth += t * h
-        shh += h * h
-        if bar is not None and k % chunk == chunk - 1:
+    chunk = max(1, blocks // 20)
+    for b in range(blocks):
+        for _ in range(block):
+            dev.run(dev.period_s)
+            r = dev.read()
+            times[b] += r.time_s - t0
+            means[b] += r.heights_m.ravel()
+        if bar is not None and b % chunk == chunk - 1:
             bar.update(1)
-    sxx = stt - st * st / n
-    slope = (sth - st * sh / n) / sxx
-    syy = shh - sh * sh / n
-    resid = np.maximum(syy - slope**2 * sxx, 0.0)
-    err = np.sqrt(resid / (n - 2) / sxx)
+    times /= block
+    means /= block
+    tc = times - times.mean()
+    sxx = float(tc @ tc)
+    slope = tc @ (means - means.mean(axis=0)) / sxx
+    resid = means - means.mean(axis=0) - np.outer(tc, slope)
+    err = np.sqrt((resid**2).sum(axis=0) / (blocks - 2) / sxx)
     # The pressure across the piston's leak: what holds the pin, less the return's.
     head = model.rest_pa - model.return_pa
     leak = -slope * model.area / head
     out["leakage_m3_per_pa_s"][:] = np.maximum(leak, 0.0)
     out["leakage_m3_per_pa_s_stderr"][:] = err * model.area / head
+
+
+def _park(dev, model) -> None:
+    """Every pin sealed near mid-stroke, a column at a time: down to the bottom, up at half
+    duty for the time that takes a nominal pin to :data:`LEAK_HEIGHT_M`, sealed. Not a
+    displayed shape, so that no maintenance pass moves a pin while its drift is measured."""
+    closed = np.zeros(dev.cols, bool)
+    rise_s = LEAK_HEIGHT_M / ((0.5 - 0.18) / 4.2)
+    for column in range(dev.cols):
+        opened = np.arange(dev.cols) == column
+        for batch in _row_batches(dev.rows, model.area * 0.2):
+            on = np.isin(np.arange(dev.rows), batch)
+            _drive(dev, np.where(on, -0.9, 0.0), opened)
+            _sample(dev, 0.4)
+            _drive(dev, np.where(on, 0.5, 0.0), opened)
+            _sample(dev, rise_s)
+            _drive(dev, np.zeros(dev.rows), opened)
+        _drive(dev, np.zeros(dev.rows), closed)
 
 
 def _open_counts(cols: int) -> list[int]:

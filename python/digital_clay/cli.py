@@ -11,6 +11,7 @@
     dclay demo [--port P]          (the simulated 5x5 device with the browser UI)
     dclay demo --scenario [--out DIR]
     dclay reproduce CHAPTER [CHAPTER ...] --out DIR
+    dclay calibrate --device NAME|PATH|serial:PATH --out unit.toml [--twin FILE] [--twin-set KEY=VALUE ...]
     dclay design feedforward [--device NAME]
     dclay design grid --from gt-5x5 --rows 100 --cols 100 --name gt-100x100
     dclay schema                   (rewrite the WebSocket messages' JSON Schema)
@@ -203,6 +204,40 @@ def _device(args) -> int:
     return 0
 
 
+def _calibrate(args) -> int:
+    """Identify every pin of a device and write its calibrated device file."""
+    from .device import Device
+
+    out = Path(args.out)
+    if out.suffix != ".toml":
+        raise ValueError(f"--out must name a .toml file, got {args.out}")
+    if args.device.startswith("serial:"):
+        if args.twin or args.twin_set:
+            raise ValueError("--twin and --twin-set are for a simulated device, not serial:PATH")
+        dev = Device.serial(args.device[len("serial:"):], device=args.file)
+        base = args.file
+    else:
+        overrides = {}
+        for item in args.twin_set or []:
+            key, sep, value = item.partition("=")
+            if not sep:
+                raise ValueError(f"--twin-set takes KEY=VALUE (a dotted device-file key), got {item!r}")
+            overrides[key.strip()] = int(value) if value.strip().lstrip("-").isdigit() else float(value)
+        params = load_device(args.device)
+        rows, cols = params["device"]["rows"], params["device"]["cols"]
+        dev = Device.simulated(rows, cols, device=args.device, seed=args.seed, twin=args.twin,
+                               twin_overrides=overrides or None)
+        base = args.device
+    print(f"dclay calibrate: {dev.rows}x{dev.cols} pins of {base}; every column in turn, then every pin sealed "
+          f"{args.leak_hold_s:g} s for the leak", file=sys.stderr, flush=True)
+    cal = dev.calibrate(out=out, show_progress=not args.quiet, leak_hold_s=args.leak_hold_s)
+    print(f"dclay calibrate: wrote {out.resolve()} in {cal.device_time_s:.1f} s of device time, "
+          f"{cal.wall_time_s:.1f} s wall time")
+    for fault in cal.faults:
+        print(f"  pin ({fault.pin[0]}, {fault.pin[1]}) not identified: {fault.reason} (keeps its nominal values)")
+    return 0
+
+
 def _emulate(args) -> int:
     """Run the twin behind the device protocol on a pseudo-terminal until Ctrl-C."""
     import time
@@ -384,6 +419,21 @@ def build_parser() -> argparse.ArgumentParser:
     budget.add_argument("--sizes", type=int, nargs="+", default=[5, 30, 100], help="square array sizes (default 5 30 100)")
     budget.add_argument("--rate", type=float, default=1000.0, help="ticks per second (default 1000)")
     budget.set_defaults(func=_link_budget)
+    cal = sub.add_parser("calibrate", help="identify every pin of a device (no hand work) and write a device file "
+                                           "with its calibration, which the controllers then run on")
+    cal.add_argument("--device", required=True, help="a device name or .toml path (its twin), or serial:PATH")
+    cal.add_argument("--out", required=True, help="the calibrated device file to write (.toml); replaced only "
+                                                  "once the new one is whole")
+    cal.add_argument("--twin", metavar="FILE", help="a device file for the twin alone (a unit off the controllers' "
+                                                    "model)")
+    cal.add_argument("--twin-set", action="append", metavar="KEY=VALUE",
+                     help="change one of the twin's values, e.g. pin.coulomb_friction_n=0.065 (repeatable)")
+    cal.add_argument("--file", default="gt-5x5", help="the device file of a serial:PATH device (default gt-5x5)")
+    cal.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the twin")
+    cal.add_argument("--leak-hold-s", type=float, default=20.0, help="how long every pin is held sealed for the "
+                                                                     "leak test, s (default 20)")
+    cal.add_argument("--quiet", action="store_true", help="no progress bar")
+    cal.set_defaults(func=_calibrate)
     device = sub.add_parser("device", help="print a device file's parameters (SI units)")
     device.add_argument("name", nargs="?", default="gt-5x5", help="device name or .toml path")
     device.set_defaults(func=_device)

@@ -22,7 +22,8 @@ from typing import Callable
 #: ``run(out, seed=0, show_progress=True) -> dict``). The thesis' chapters (``ch3`` …,
 #: :mod:`digital_clay.reproduce`) live here under the same rule.
 EXPERIMENTS: dict[str, str] = {name: name.replace("-", "_")
-                               for name in ("velocity-duty-sweep", "step", "calibration", "press", "link")}
+                               for name in ("velocity-duty-sweep", "step", "calibration", "press", "link",
+                                                "unit-calibration")}
 
 
 def get(name: str) -> Callable:
