@@ -68,6 +68,10 @@ def _per_pin(dev: Device, mode: str) -> list[dict]:
     results = []
     for y in range(dev.rows):
         for x in range(dev.cols):
+            # A pump-loss latch left by one pin's press is cleared by a new supply command
+            # before the next (each pin is measured on its own), and counted.
+            dev.release_supply()
+            lost = dev.counters()["supply_lost"]
             _flat(dev)
             if mode == "impedance":
                 dev.set_mode("impedance", stiffness=IMPEDANCE_K)
@@ -86,7 +90,8 @@ def _per_pin(dev: Device, mode: str) -> list[dict]:
             err = trace["ekf"][sel] - trace["f"][sel]
             results.append({"pin": [x, y], "rendered_n_per_m": fit["secant_n_per_m"],
                             "oscillation_pp_m": float(np.ptp(trace["y"][hold])) if hold.any() else math.nan,
-                            "ekf_error_n": float(np.sqrt(np.mean(err**2))) if err.size else math.nan})
+                            "ekf_error_n": float(np.sqrt(np.mean(err**2))) if err.size else math.nan,
+                            "pump_loss_flagged": dev.counters()["supply_lost"] > lost})
             dev.run(0.5)
     dev.set_mode("rigid")
     return results
@@ -116,6 +121,7 @@ def _figures(device: str, overrides: dict, seed: int) -> dict:
         "admittance_rendered_n_per_m": _spread(k_adm),
         "admittance_pins_within": int((np.abs(k_adm / ADMITTANCE_K - 1) <= ADMITTANCE_TOLERANCE).sum()),
         "ekf_error_n": _spread([r["ekf_error_n"] for r in adm]),
+        "pump_loss_flagged_pins": int(sum(r["pump_loss_flagged"] for r in imp + adm)),
         "pins": {"impedance": imp, "admittance": adm},
     }
 
@@ -194,7 +200,8 @@ def report(metrics: dict) -> str:
             rows.append([name if when == "before" else "", when, f"{f['sphere_cap_refresh_s']:.2f}",
                          _mmm(f["impedance_rendered_n_per_m"]), _mmm(f["impedance_oscillation_pp_mm"]),
                          f"{f['impedance_pins_within']}/25", _mmm(f["admittance_rendered_n_per_m"]),
-                         f"{f['admittance_pins_within']}/25", _mmm(f["ekf_error_n"])])
+                         f"{f['admittance_pins_within']}/25", _mmm(f["ekf_error_n"]),
+                         str(f["pump_loss_flagged_pins"])])
     acc_rows = []
     for name, u in metrics["units"].items():
         for key, a in u["calibration"]["accuracy"].items():
@@ -209,13 +216,18 @@ def report(metrics: dict) -> str:
 on the device file's nominal model, "after" on the file `Device.calibrate` wrote for that unit.
 Each pin is pressed alone on a flat {REST_M * 1e3:.0f} mm surface. Figures are min / median / max over the 25 pins.
 
+Impedance runs at the mode's defaults (the request filtered at 60 Hz, our line law with each
+pin's stabilising damping). A press during which the supervisor flagged the pump as lost (a
+line held under its setpoint with the inlet wide open) is counted; its latch is cleared before
+the next pin.
+
 Targets: impedance at {t['impedance_k_n_per_m']:g} N/m within {t['impedance_tolerance']:.0%} with under
 {t['oscillation_limit_mm']} mm peak to peak; admittance at {t['admittance_k_n_per_m']:g} N/m within
 {t['admittance_tolerance']:.0%}.
 
 {markdown_table(["unit", "model", "sphere cap [s]", "impedance k held [N/m]", "oscillation p-p [mm]",
                  "impedance pins within", "admittance k held [N/m]", "admittance pins within",
-                 "EKF error [N RMS]"], rows)}
+                 "EKF error [N RMS]", "presses flagged as a lost pump"], rows)}
 
 ## The calibration's accuracy against the twin's truth
 

@@ -79,10 +79,10 @@ pub const MODES: &[Kind] = &[
             p(
                 "filter_hz",
                 "Hz",
-                20.0,
+                60.0,
                 0.1,
                 100.0,
-                "corner of the pressure request's low-pass (slower adds lag: 5 Hz is unstable past ~100 N/m)",
+                "corner of the pressure request's low-pass (slower adds lag: 5 Hz is unstable past ~100 N/m; faster passes the sensor's counts to the line)",
             ),
             flag(
                 "thesis_law",

@@ -219,6 +219,10 @@ pub struct HapticStage {
     switch_left_s: f64,
     /// The pin the line's pressure renders in impedance.
     impedance_lead: Option<usize>,
+    /// Each pin's own viscous damping (the unit's calibration, else the nominal pin's), N·s/m.
+    pin_damping: Vec<f64>,
+    /// The model-based line regulator's lag, s (the reciprocal of its bandwidth).
+    regulator_lag_s: f64,
     /// The impedance pressure request's two filter states, Pa.
     pressure_filter: [f64; 2],
     /// Pin constants for the impedance force: bottom area m², return force and weight, N.
@@ -269,6 +273,8 @@ impl HapticStage {
             switch_left_s: 0.0,
             impedance_lead: None,
             pressure_filter: [0.0; 2],
+            pin_damping: (0..pins).map(|i| PinModel::calibrated(file, i).viscous).collect(),
+            regulator_lag_s: 1.0 / file.supply_control.model_bandwidth_rad_per_s,
             bottom_area: file.pin.bottom_area_m2,
             top_load_n: pin.rest_pressure() * file.pin.bottom_area_m2,
             holding_pa: file.supply_line.holding_pressure_pa,
@@ -638,7 +644,17 @@ impl HapticStage {
         let depth = (self.rest[i] - self.smoothed[i]).max(0.0);
         let sink_speed = -tick.signals.velocity[i];
         let p_max = max_pressure_pa.min(self.pump_pa).max(self.holding_pa);
-        let raw = self.holding_pa + (stiffness * depth + damping * sink_speed.max(0.0)) / self.bottom_area;
+        // A stiffness rendered through a lagging pressure is stable only while the pin's
+        // damping exceeds K·τ/2 (τ: the request's two filter poles and the regulator); our law
+        // adds what this pin's own damping lacks (docs/haptics.md), the thesis' law nothing.
+        let lag = 2.0 / (2.0 * std::f64::consts::PI * filter_hz) + self.regulator_lag_s;
+        let stabilising = if thesis_law {
+            0.0
+        } else {
+            (0.5 * stiffness * lag - self.pin_damping[i]).max(0.0)
+        };
+        let raw =
+            self.holding_pa + (stiffness * depth + (damping + stabilising) * sink_speed.max(0.0)) / self.bottom_area;
         let raw = raw.clamp(self.holding_pa, p_max);
         // Second-order (two equal first-order) low-pass on the request, as the thesis did.
         let a = 1.0 - (-2.0 * std::f64::consts::PI * filter_hz * dt).exp();
