@@ -72,6 +72,8 @@ export interface SupplySpec {
 export interface Hello {
   type: "hello";
   protocol: number;
+  /** The server's session, new each time the server starts. */
+  session: string;
   device: DeviceInfo;
   /** The surface's modes: display, off. */
   modes: Choice[];

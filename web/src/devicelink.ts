@@ -34,9 +34,18 @@ export class LinkPanel {
   private clearing = false;
   private rate: { time_s: number; frames: number; perSecond: number | null } | null = null;
   private flags = new Map<keyof DeviceStatus, HTMLElement>();
+  /** The chip that says no frames come: the flags beside it are then only the last ones heard. */
+  private linkChip: HTMLElement;
 
   constructor(private hooks: LinkPanelHooks) {
     const box = $("dl-flags");
+    this.linkChip = document.createElement("span");
+    this.linkChip.className = "flag bad";
+    this.linkChip.dataset.flag = "link";
+    this.linkChip.textContent = "NO LINK";
+    this.linkChip.title = "No frames come from the device: the flags beside are the last ones it sent, not its state now";
+    this.linkChip.hidden = true;
+    box.append(this.linkChip);
     for (const f of FLAGS) {
       const chip = document.createElement("span");
       chip.className = "flag";
@@ -98,11 +107,21 @@ export class LinkPanel {
     }
     panel.hidden = false;
     const s = link.status;
+    const stale = !link.receiving;
+    this.linkChip.hidden = !stale;
     for (const f of FLAGS) {
       const chip = this.flags.get(f.key)!;
       const on = s[f.key];
-      chip.textContent = on ? f.on : f.off;
       chip.dataset.on = String(on);
+      if (stale) {
+        // Nothing comes from the device: what it last said, greyed, not its state now.
+        chip.textContent = `${on ? f.on : f.off} (last known)`;
+        chip.className = "flag stale";
+        chip.title = `${f.title}. The link is down: this is the last status the device sent.`;
+        continue;
+      }
+      chip.textContent = on ? f.on : f.off;
+      chip.title = f.title;
       // Armed is good and disarmed a warning; every other flag is bad when set.
       const tone = f.bad ? (on ? "bad" : "ok") : on ? "good" : "warn";
       chip.className = `flag ${tone}`;

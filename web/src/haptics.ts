@@ -3,6 +3,7 @@
 // (mm, mm/s, g, psi; N/m and N·s/m as they are) and convert at the edge.
 
 import type { HapticChoice, HapticParam, HapticState, Hello, Telemetry } from "./api";
+import { readNumber } from "./fields";
 
 const PSI_PA = 6894.757;
 
@@ -89,7 +90,8 @@ function buildParams(box: HTMLElement, prefix: string, spec: HapticChoice | unde
   }
 }
 
-/** The parameters in `box` in SI, or the name of one left empty. */
+/** The parameters in `box` in SI, or what is wrong with one ("mass needs a number", one out of
+ * its range in the unit shown). */
 function readParams(box: HTMLElement, spec: HapticChoice | undefined): Record<string, number | boolean> | string {
   const out: Record<string, number | boolean> = {};
   for (const input of box.querySelectorAll<HTMLInputElement>("input[data-param]")) {
@@ -98,8 +100,12 @@ function readParams(box: HTMLElement, spec: HapticChoice | undefined): Record<st
       out[p.name] = input.checked;
       continue;
     }
-    if (input.value.trim() === "" || !Number.isFinite(Number(input.value))) return label(p.name, p.unit);
-    out[p.name] = Number(input.value) / viewOf(p.unit).scale;
+    const view = viewOf(p.unit);
+    try {
+      out[p.name] = readNumber(input, label(p.name, p.unit), view.unit === "fraction" ? "" : view.unit) / view.scale;
+    } catch (e) {
+      return (e as Error).message;
+    }
   }
   return out;
 }
@@ -178,7 +184,7 @@ export class HapticPanel {
     const mode = $<HTMLSelectElement>("haptic-mode").value;
     const params = readParams($("haptic-params"), this.spec("mode", mode));
     if (typeof params === "string") {
-      this.hooks.message(`Could not set the haptic mode ${mode}: ${params} needs a number`);
+      this.hooks.message(`Could not set the haptic mode ${mode}: ${params}`);
       return;
     }
     await this.hooks.apply("PUT", "/api/haptic", { mode, params }, `Could not set the haptic mode ${mode}`);
@@ -191,8 +197,8 @@ export class HapticPanel {
       return { x, y, width: 1, height: 1 };
     }
     if (which === "rect") {
-      const n = (id: string) => Math.round(Number($<HTMLInputElement>(id).value));
-      return { x: n("region-x"), y: n("region-y"), width: n("region-w"), height: n("region-h") };
+      const n = (id: string, name: string) => Math.round(readNumber($<HTMLInputElement>(id), `the rectangle's ${name}`, "pins"));
+      return { x: n("region-x", "x"), y: n("region-y", "y"), width: n("region-w", "width"), height: n("region-h", "height") };
     }
     return null;
   }
@@ -201,10 +207,16 @@ export class HapticPanel {
     const material = $<HTMLSelectElement>("material").value;
     const params = readParams($("material-params"), this.spec("material", material));
     if (typeof params === "string") {
-      this.hooks.message(`Could not give the material ${material}: ${params} needs a number`);
+      this.hooks.message(`Could not give the material ${material}: ${params}`);
       return;
     }
-    const region = this.region();
+    let region: ReturnType<HapticPanel["region"]>;
+    try {
+      region = this.region();
+    } catch (e) {
+      this.hooks.message(`Could not give the material ${material}: ${(e as Error).message}`);
+      return;
+    }
     await this.hooks.apply("PUT", "/api/material", region ? { material, params, region } : { material, params },
                            `Could not give the material ${material}`);
   }

@@ -2,6 +2,7 @@
 
 import { apiUrl, call, Link, type Hello, type LinkStatus, type ParamSpec, type PinArrays, type PrimitiveSpec, type Telemetry } from "./api";
 import { LinkPanel } from "./devicelink";
+import { readNumber } from "./fields";
 import { ForceDepthPlot } from "./forceplot";
 import { HapticPanel } from "./haptics";
 import { PinPlots } from "./plots";
@@ -28,6 +29,8 @@ let selected = 0;
 let press: { index: number; kind: "depth" | "force"; depthMm: number; forceN: number; sentAt: number; pending: boolean } | null = null;
 let fdPlot: ForceDepthPlot | null = null;
 let modeChoices: { name: string; description: string }[] = [];
+/** The server session the page last said hello to (a new one restarts the device's clock). */
+let session: string | null = null;
 let primitives: PrimitiveSpec[] = [];
 let topView = false;
 /** The top view's pins as DOM cells with their numbers (small arrays), or none (a canvas draws them). */
@@ -63,15 +66,69 @@ function replayFrames(r: Replay): PinArrays[] {
 
 // --- messages ----------------------------------------------------------------------------
 
-/** Show a message until it is dismissed or replaced by another. */
-function showMessage(text: string): void {
+/** Show a message until it is dismissed or replaced by another; a `note` (a shape shown, with
+ * something to know about it) is drawn as a warning rather than an error. */
+function showMessage(text: string, note = false): void {
   $("message-text").textContent = text;
+  $("message").classList.toggle("note", note);
   $("message").hidden = false;
 }
 
 function clearMessage(): void {
   $("message").hidden = true;
   $("message-text").textContent = "";
+}
+
+/** How each number field of the page is named in messages: its label, and the unit it is in. */
+const FIELDS: Record<string, { name: string; unit: string; digits?: number }> = {
+  "pin-height": { name: "height", unit: "mm" },
+  "brush-height": { name: "brush height", unit: "mm" },
+  "anim-amplitude": { name: "amplitude", unit: "mm" },
+  "anim-fps": { name: "frame rate", unit: "fps" },
+  "supply-psi": { name: "setpoint", unit: "psi", digits: 2 },
+  "image-low": { name: "black at", unit: "mm" },
+  "image-high": { name: "white at", unit: "mm" },
+  "stl-low": { name: "lowest at", unit: "mm" },
+  "stl-high": { name: "top at", unit: "mm" },
+  "stl-scale": { name: "scale", unit: "×" },
+  "stl-offset": { name: "offset", unit: "mm" },
+};
+
+/** The number in the field `id`, read as {@link readNumber} reads it, named as {@link FIELDS} says. */
+function numberOf(id: string): number {
+  const f = FIELDS[id] ?? { name: id, unit: "" };
+  return readNumber($<HTMLInputElement>(id), f.name, f.unit, f.digits);
+}
+
+/** `low` must be below `high` (two fields of a range, named by their labels). */
+function ordered(lowId: string, highId: string): [number, number] {
+  const low = numberOf(lowId), high = numberOf(highId);
+  if (!(low < high)) {
+    throw new Error(`${FIELDS[lowId].name} (${low} mm) must be below ${FIELDS[highId].name} (${high} mm)`);
+  }
+  return [low, high];
+}
+
+/** What a display answered: the pins it clipped to the stroke are said (with a hint for the
+ * source), else the last message goes. The same for every source of a shape. */
+function displayed(answer: any, subject: string, hint = ""): void {
+  const clipped = Number(answer?.result?.clipped ?? 0);
+  if (!(clipped > 0) || !device) {
+    clearMessage();
+    return;
+  }
+  const pins = device.rows * device.cols;
+  showMessage(`Displayed ${subject} with ${clipped} of ${pins} pin${pins === 1 ? "" : "s"} clipped to the stroke ` +
+              `(0–${device.stroke_mm.toFixed(0)} mm): the shape asks for heights the pins cannot reach.${hint ? ` ${hint}` : ""}`, true);
+}
+
+/** Send a shape (`request` returns the server's answer) and say what came of it: refused (the
+ * error under `refused`) or shown ({@link displayed}). */
+async function showShape(request: () => Promise<any>, refused: string, subject: string, hint = ""): Promise<boolean> {
+  let answer: any = null;
+  const ok = await run(async () => { answer = await request(); }, refused);
+  if (ok) displayed(answer, subject, hint);
+  return ok;
 }
 
 $("message-close").addEventListener("click", clearMessage);
@@ -181,6 +238,12 @@ function showLink(status: LinkStatus): void {
 
 const link = new Link({
   hello(hello) {
+    if (session !== null && hello.session !== session) {
+      // Another run of the server: its device time starts again, and the plots with it.
+      plots?.clear();
+      fdPlot?.clear();
+    }
+    session = hello.session;
     device = hello.device;
     $("device-name").textContent = `${hello.device.name} · ${hello.device.cols}×${hello.device.rows}` +
       (hello.device.simulated ? " (simulated)" : " (serial link)");
@@ -441,8 +504,10 @@ function placeAlerts(): void {
 }
 
 async function applySupply(): Promise<void> {
-  const body = { psi: numberOf("supply-psi"), controller: $<HTMLSelectElement>("supply-controller").value || "default" };
-  if (await run(() => call("PUT", "/api/supply", body), "Could not set the supply pressure")) clearMessage();
+  const controller = $<HTMLSelectElement>("supply-controller").value || "default";
+  if (await run(() => call("PUT", "/api/supply", { psi: numberOf("supply-psi"), controller }), "Could not set the supply pressure")) {
+    clearMessage();
+  }
 }
 
 $("supply-apply").addEventListener("click", applySupply);
@@ -473,6 +538,12 @@ function canvasPin(e: PointerEvent): number | null {
 function topPointerDown(i: number, e: PointerEvent): void {
   if (!$<HTMLInputElement>("paint").checked) return;
   e.preventDefault();
+  try {
+    brush = numberOf("brush-height");
+  } catch (error) {
+    showMessage(`Could not paint: ${(error as Error).message}`);
+    return;
+  }
   painted = new Map();
   paint(i);
 }
@@ -533,11 +604,13 @@ function buildTopView(rows: number, cols: number): void {
 
 /** Pins painted by the brush in the drag under way, and their heights, mm. */
 let painted: Map<number, number> | null = null;
+/** The brush height of the drag under way, mm (read from its field when the drag starts). */
+let brush = 0;
 /** The pin under the pointer on the top view's canvas. */
 let hovered: number | null = null;
 
 function paint(i: number): void {
-  const height = numberOf("brush-height");
+  const height = brush;
   painted!.set(i, height);
   if (topCells.length) {
     topCells[i].classList.add("painted");
@@ -556,9 +629,8 @@ async function finishPainting(): Promise<void> {
   if (!strokes || !latest) return;
   const now = latest;
   const heights = Array.from(now.target_mm, (t, i) => strokes.get(i) ?? (Number.isFinite(t) ? t : Math.max(now.heights_mm[i], 0)));
-  if (await run(() => call("PUT", "/api/shape", { heights_mm: heights, schedule: schedule() }), "Could not display the painted shape")) {
-    clearMessage();
-  }
+  await showShape(() => call("PUT", "/api/shape", { heights_mm: heights, schedule: schedule() }),
+                  "Could not display the painted shape", "the painted shape");
 }
 
 document.addEventListener("pointerup", () => {
@@ -788,6 +860,7 @@ function setUpShapes(hello: Hello): void {
   for (const id of ["image-low", "image-high", "stl-low", "stl-high", "pin-height", "brush-height"]) $<HTMLInputElement>(id).max = String(stroke);
   $<HTMLInputElement>("image-high").value = String(stroke);
   $<HTMLInputElement>("stl-high").value = String(stroke);
+  Object.assign($<HTMLInputElement>("stl-offset"), { min: String(-stroke), max: String(stroke) });
 }
 
 function showParams(): void {
@@ -815,15 +888,18 @@ function schedule(): string {
   return $<HTMLSelectElement>("schedule").value;
 }
 
-function numberOf(id: string): number {
-  return Number($<HTMLInputElement>(id).value);
-}
-
 $("show-primitive").addEventListener("click", async () => {
-  const params: Record<string, number> = {};
-  for (const input of $("primitive-params").querySelectorAll<HTMLInputElement>("input")) params[input.dataset.param!] = Number(input.value);
   const name = $<HTMLSelectElement>("primitive").value;
-  if (await run(() => call("POST", "/api/shape/primitive", { name, params, schedule: schedule() }), `Could not display the ${name.replace(/_/g, " ")}`)) clearMessage();
+  const spec = primitives.find((p) => p.name === name);
+  const what = `the ${name.replace(/_/g, " ")}`;
+  await showShape(() => {
+    const params: Record<string, number> = {};
+    for (const input of $("primitive-params").querySelectorAll<HTMLInputElement>("input")) {
+      const p = spec?.params.find((q) => q.name === input.dataset.param);
+      params[input.dataset.param!] = readNumber(input, p ? paramLabel(p) : input.dataset.param!, p?.unit ?? "");
+    }
+    return call("POST", "/api/shape/primitive", { name, params, schedule: schedule() });
+  }, `Could not display ${what}`, what);
 });
 
 // --- animation: a travelling wave, looped on the server ------------------------------------
@@ -887,7 +963,11 @@ async function imageFrames(pins: number): Promise<number[][]> {
 
 $("anim-play").addEventListener("click", async () => {
   if (!device) return;
-  const fps = numberOf("anim-fps");
+  let fps = 0, amplitude = 0;
+  if (!(await run(async () => {
+    fps = numberOf("anim-fps");
+    if ($<HTMLSelectElement>("anim-source").value !== "images") amplitude = numberOf("anim-amplitude");
+  }, "Could not play the animation"))) return;
   const pins = device.rows * device.cols;
   // About three seconds a cycle, fewer frames where the array is large.
   const frames = Math.max(2, Math.min(Math.round(3 * fps), Math.floor(ANIMATION_MAX_VALUES / pins)));
@@ -898,7 +978,7 @@ $("anim-play").addEventListener("click", async () => {
     if (!(await run(async () => { read = await imageFrames(pins); }, "Could not read the animation's images"))) return;
     framesMm = read!;
   } else {
-    framesMm = travellingWave(device.rows, device.cols, frames, numberOf("anim-amplitude"));
+    framesMm = travellingWave(device.rows, device.cols, frames, amplitude);
   }
   const body = { frames_mm: framesMm, fps, loop: true, schedule: schedule() };
   if (await run(() => call("POST", "/api/animation", body), "Could not play the animation")) {
@@ -914,8 +994,8 @@ $("anim-stop").addEventListener("click", async () => {
 
 $("set-pin").addEventListener("click", async () => {
   const [x, y] = pinXY(selected);
-  const body = { x, y, height_mm: numberOf("pin-height"), schedule: schedule() };
-  if (await run(() => call("PUT", "/api/shape/pin", body), `Could not set pin (${x}, ${y})`)) clearMessage();
+  await showShape(() => call("PUT", "/api/shape/pin", { x, y, height_mm: numberOf("pin-height"), schedule: schedule() }),
+                  `Could not set pin (${x}, ${y})`, `pin (${x}, ${y})`);
 });
 
 $("stl-fit").addEventListener("change", () => {
@@ -927,14 +1007,18 @@ $("stl-fit").addEventListener("change", () => {
 function uploadQuery(kind: "image" | "stl", file: File): Record<string, string> {
   const q: Record<string, string> = { name: file.name, schedule: schedule() };
   if (kind === "image") {
-    Object.assign(q, { low_mm: String(numberOf("image-low")), high_mm: String(numberOf("image-high")),
-                       invert: String($<HTMLInputElement>("image-invert").checked) });
+    const [low, high] = ordered("image-low", "image-high");
+    Object.assign(q, { low_mm: String(low), high_mm: String(high), invert: String($<HTMLInputElement>("image-invert").checked) });
   } else {
     const fit = $<HTMLInputElement>("stl-fit").checked;
     Object.assign(q, { units: $<HTMLSelectElement>("stl-units").value, fit: String(fit),
                        invert: String($<HTMLInputElement>("stl-invert").checked) });
-    if (fit) Object.assign(q, { low_mm: String(numberOf("stl-low")), high_mm: String(numberOf("stl-high")) });
-    else Object.assign(q, { scale: String(numberOf("stl-scale")), offset_mm: String(numberOf("stl-offset")) });
+    if (fit) {
+      const [low, high] = ordered("stl-low", "stl-high");
+      Object.assign(q, { low_mm: String(low), high_mm: String(high) });
+    } else {
+      Object.assign(q, { scale: String(numberOf("stl-scale")), offset_mm: String(numberOf("stl-offset")) });
+    }
   }
   return q;
 }
@@ -946,21 +1030,36 @@ for (const [id, kind] of [["image-file", "image"], ["stl-file", "stl"]] as const
     if (!file) return;
     const type = file.type || "application/octet-stream";
     const path = kind === "image" ? "/api/shape/image" : "/api/shape/stl";
-    const ok = await run(() => call("POST", apiUrl(path, uploadQuery(kind, file)), file, type), `Could not display ${file.name}`);
+    const hint = kind === "stl" && !$<HTMLInputElement>("stl-fit").checked
+      ? "With fit height off, check the file units (mm or m), the scale and the offset; fit height fits a mesh to the stroke."
+      : "";
+    await showShape(() => call("POST", apiUrl(path, uploadQuery(kind, file)), file, type), `Could not display ${file.name}`,
+                    file.name, hint);
     input.value = ""; // the same file can be chosen again, and a refused one is not left named
-    if (ok) clearMessage();
   });
+}
+
+/** The local date and time as a file name takes it: 2025-03-14-093015. */
+function fileStamp(when = new Date()): string {
+  const two = (n: number) => String(n).padStart(2, "0");
+  return `${when.getFullYear()}-${two(when.getMonth() + 1)}-${two(when.getDate())}-` +
+    `${two(when.getHours())}${two(when.getMinutes())}${two(when.getSeconds())}`;
+}
+
+/** Point a download link at the surface `source` as STL, named for what it is and when it was saved. */
+function stlLink(a: HTMLAnchorElement, source: string, what: string, units: string): void {
+  const filename = `digital-clay-${what}-${fileStamp()}${units === "mm" ? "" : `-${units}`}.stl`;
+  a.href = apiUrl("/api/shape.stl", { source, units, filename });
+  a.download = filename;
 }
 
 function saveLinks(): void {
   const units = $<HTMLSelectElement>("save-units").value;
-  for (const source of ["target", "measured"]) {
-    const a = $<HTMLAnchorElement>(`save-${source}`);
-    a.href = apiUrl("/api/shape.stl", { source, units });
-    a.download = `digital-clay-${source}${units === "mm" ? "" : "-m"}.stl`;
-  }
+  for (const source of ["target", "measured"]) stlLink($<HTMLAnchorElement>(`save-${source}`), source, source, units);
 }
 $("save-units").addEventListener("change", saveLinks);
+// Named when clicked (before the browser follows the link), so the time is the save's.
+for (const source of ["target", "measured"]) $(`save-${source}`).addEventListener("click", saveLinks);
 saveLinks();
 
 // --- mode, stop, view, recording ---------------------------------------------------------
@@ -1051,7 +1150,9 @@ $("press-force").addEventListener("change", () => {
 });
 showSliderForce();
 $("fd-clear").addEventListener("click", () => fdPlot?.clear());
-$<HTMLAnchorElement>("save-moulded").href = apiUrl("/api/shape.stl", { source: "measured" });
+const mouldedLink = () => stlLink($<HTMLAnchorElement>("save-moulded"), "measured", "moulded", "mm");
+$("save-moulded").addEventListener("click", mouldedLink);
+mouldedLink();
 
 function swatch(kind: "bar" | "box", background: string): HTMLElement {
   const el = document.createElement("span");
@@ -1123,6 +1224,7 @@ function exposeForTests(): void {
     selectedPin: () => selected,
     plotAxes: () => plots?.axes() ?? [],
     plotLatest: () => plots?.latest() ?? {},
+    plotTime: () => plots?.time() ?? null,
     forcePlot: () => fdPlot?.state() ?? null,
     replayState: () => replay && { time_s: replay.t, index: replay.index, playing: replay.playing,
                                    frameTimeS: replay.data.time_s[replay.index], heightsMm: replay.data.heights_mm[replay.index] },

@@ -184,6 +184,9 @@ export class PinPlots {
   /** Append one frame and redraw; after a gap in the frames (a page that fell behind, a
    * paused loop) the lines break rather than join across it. */
   push(t: Telemetry): void {
+    // Device time that went back (a server restarted, a device reset) starts the history afresh.
+    const times = this.data[0][0];
+    if (times.length && t.time_s < (times[times.length - 1] as number)) this.clear();
     CHARTS.forEach((spec, c) => {
       const data = this.data[c];
       const last = data[0].length ? (data[0][data[0].length - 1] as number) : NaN;
@@ -210,6 +213,14 @@ export class PinPlots {
       out[spec.title] = Object.fromEntries(spec.series.map((s, k) => [s.label, n ? data[k + 1][n - 1] : null]));
     });
     return out;
+  }
+
+  /** The first and last device time on the plots and the time axis drawn, s (for tests). */
+  time(): { first: number | null; last: number | null; axis_min: number | null; axis_max: number | null } {
+    const times = this.data[0][0] as number[];
+    const x = this.charts[0].scales.x;
+    return { first: times.length ? times[0] : null, last: times.length ? times[times.length - 1] : null,
+             axis_min: x.min ?? null, axis_max: x.max ?? null };
   }
 
   /** What each plot's y axis shows: title, unit label, range and the tick labels drawn (for tests). */

@@ -550,7 +550,8 @@ async def _session(ws: WebSocket, service: DeviceService) -> None:
             due = max(due + 1.0 / subscription["rate_hz"], loop.time())
             await asyncio.sleep(due - loop.time())
 
-    await send(p.HelloFrame(device=service.info, modes=service.modes(), haptic_modes=service.haptic_modes(),
+    await send(p.HelloFrame(session=service.session, device=service.info, modes=service.modes(),
+                            haptic_modes=service.haptic_modes(),
                             materials=service.materials(),
                             observers=service.observers, primitives=service.primitives(),
                             supply=service.supply_spec(), limits=p.Limits()))

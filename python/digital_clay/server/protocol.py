@@ -401,6 +401,9 @@ class HelloFrame(BaseModel):
 
     type: Literal["hello"] = "hello"
     protocol: int = PROTOCOL_VERSION
+    session: str = Field("", description="The server's session, new each time the server starts: a client that "
+                                         "reconnects to another session knows the device's clock and state "
+                                         "started again")
     device: DeviceInfo
     modes: list[Choice] = Field(..., description="The surface's modes: display, off")
     haptic_modes: list[HapticChoice] = Field(..., description="How touched pins answer a finger, with parameters")

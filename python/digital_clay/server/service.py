@@ -15,6 +15,7 @@ import json
 import math
 import os
 import re
+import secrets
 import tempfile
 import threading
 import time
@@ -259,6 +260,8 @@ class DeviceService:
         self._last_recording: bytes | None = None
         self._last_recording_s = 0.0
         self._watch = LoopWatch(1.0 / device.period_s)
+        #: This server's session, new each time it starts (the hello tells clients).
+        self.session = secrets.token_hex(8)
         self._seq = 0
         self._started = False
         #: The link's frame count last seen and when it last changed (monotonic s).
