@@ -33,15 +33,14 @@ def test_each_identified_value_is_near_the_twins_truth_within_its_stated_error(c
     assert cal.faults == []
     acc = accuracy(cal, dev)
     # Median relative error over the 25 pins, and the bound on the worst pin (fractions).
-    bounds = {"coulomb_friction_n": (0.15, 0.35), "viscous_damping_n_s_per_m": (0.25, 0.5),
-              "leakage_m3_per_pa_s": (0.12, 0.35), "opening_delay_s": (0.12, 0.25),
-              "supply_discharge_coeff": (0.15, 0.25), "sink_discharge_coeff": (0.12, 0.25)}
+    bounds = {"coulomb_friction_n": (0.08, 0.3), "viscous_damping_n_s_per_m": (0.1, 0.35),
+              "leakage_m3_per_pa_s": (0.06, 0.15), "opening_delay_s": (0.04, 0.1),
+              "supply_discharge_coeff": (0.04, 0.1), "sink_discharge_coeff": (0.04, 0.1)}
     for key, (median, worst) in bounds.items():
         rel = acc[key]["relative_error"]
         assert rel["median"] <= median and rel["max"] <= worst, (key, rel)
-        # The stated standard errors are honest: most pins within two of them of the truth
-        # (the leak's, from 0.1 s blocks of a 20 s drift, run ~1.2x optimistic: 18 of 25).
-        assert acc[key]["within_2_stderr"] >= (16 if key == "leakage_m3_per_pa_s" else 20), (key, acc[key])
+        # The stated standard errors are honest: most pins within two of them of the truth.
+        assert acc[key]["within_2_stderr"] >= 21, (key, acc[key])
 
 
 def test_sensor_stops_and_duty_lines_are_measured(calibrated):

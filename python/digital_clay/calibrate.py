@@ -46,8 +46,16 @@ import numpy as np
 #: routine is refused (its values were measured differently).
 ROUTINE_VERSION = 1
 
-#: Duties of the velocity–duty lines (fractions). 1.0 holds the valve open: the flow gains.
-LINE_DUTIES = (0.35, 0.5, 0.7, 0.9)
+#: Duties of the velocity–duty lines (fractions), from just past the dead band: the line is
+#: fitted on those up to :data:`LINE_FIT_MAX_DUTY`, where the controllers hold and correct
+#: (the speed bends towards the dead band; a line through the fast duties alone misses it by
+#: ~3 points). 0.9 gives the top stop; 1.0, the valve held open, the flow gains.
+LINE_DUTIES = (0.25, 0.3, 0.4, 0.55, 0.7, 0.9)
+LINE_FIT_MAX_DUTY = 0.7
+#: Slow runs stop this far past the speed window instead of at the stop, m (time saved; the
+#: next run's pins start that far outside the window, enough to be at speed when slow).
+SLOW_RUN_MARGIN_M = 0.0015
+SLOW_RUN_MAX_DUTY = 0.4
 #: Window of the stroke over which a speed is measured, m (clear of both stops).
 SPEED_WINDOW_M = (0.010, 0.038)
 #: The friction test's line pressures: the holding pressure and levels this far apart above
@@ -61,17 +69,22 @@ STAIR_HOLD_S = 0.16
 #: pressure, Pa (Appendix B's table against its line), and the relative error of the row
 #: valve's drop as modelled: the systematic parts of the friction's standard errors.
 LINE_SENSOR_PA = 150.0
-VALVE_DROP_REL = 0.3
-#: The flow gains' model term: the full-open speed is read through the valve's laminar law
-#: and the chamber pressure the identified friction gives; on the twin this leaves a bias of
-#: up to ~10 % (docs/calibration.md), stated as part of the standard error.
-FLOW_GAIN_MODEL_REL = 0.08
+VALVE_DROP_REL = 0.15
+#: The flow gains' model term: the full-open speed is read through the valve's orifice law
+#: (with its laminar region) and the chamber pressure the identified friction gives; on the
+#: twins this leaves errors of a few per cent (docs/calibration.md), stated as part of the
+#: standard error.
+FLOW_GAIN_MODEL_REL = 0.03
 #: Slowest speed that counts as lifted, m/s.
 FRICTION_MIN_SPEED_M_PER_S = 0.002
 #: How long every pin is held sealed for the leak test, s, and the first part not used (the
 #: seal's transient).
 LEAK_HOLD_S = 20.0
 LEAK_SKIP_S = 2.0
+#: The leak's model term, relative: the pressure across the piston is the holding pressure's
+#: less the return's, known to a few per cent (the friction band a creeping pin sits in, the
+#: seal's slow transient), stated as part of its standard error.
+LEAK_MODEL_REL = 0.03
 #: Height the leak test parks the pins at, m (a nominal pin's; each pin parks near it).
 LEAK_HEIGHT_M = 0.024
 #: Largest flow through the supply line's source valve the routine asks at once, m³/s: rows
@@ -140,20 +153,96 @@ def _drive(dev, duties, open_columns) -> None:
     dev.open_loop(list(map(float, duties)), [bool(c) for c in open_columns])
 
 
-def _sample(dev, seconds: float, until=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Read the sensors every tick for ``seconds`` (or until ``until(heights)`` is true):
-    times (s), heights (ticks × pins, m) and line pressures (Pa)."""
+def _sample(dev, seconds: float, until=None, pins=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Read the sensors every tick for ``seconds`` (or until ``until(heights)`` is true, on
+    every pin's heights): times (s), the heights of ``pins`` (indices; default every pin;
+    ticks × pins, m) and line pressures (Pa). ``pins=[]`` keeps no heights (a wait)."""
     ticks = max(1, int(round(seconds / dev.period_s)))
-    times, heights, lines = np.empty(ticks), np.empty((ticks, dev.pins)), np.empty(ticks)
+    kept = np.arange(dev.pins) if pins is None else np.asarray(pins, dtype=int)
+    times, heights, lines = np.empty(ticks), np.empty((ticks, kept.size)), np.empty(ticks)
+    watch = _WATCHES.get(id(dev))
     n = 0
     for n in range(ticks):
         dev.run(dev.period_s)
         r = dev.read()
+        now = r.heights_m.ravel()
         times[n], lines[n] = r.time_s, r.line_pressure_pa
-        heights[n] = r.heights_m.ravel()
-        if until is not None and n % 10 == 9 and until(heights[n]):
+        heights[n] = now[kept]
+        if watch is not None:
+            watch.tick(r.time_s, now)
+        if until is not None and n % 10 == 9 and until(now):
             break
     return times[:n + 1], heights[:n + 1], lines[:n + 1]
+
+
+class LeakWatch:
+    """The leak test, run beside everything else: every pin parked and sealed drifts with its
+    leak while the other columns are calibrated (sealed adapters feel nothing of the row valves
+    or the line). Each pin's heights are averaged over 0.1 s blocks while it is watched, in up
+    to two segments (before its own column's turn and after it is parked again); the drift is
+    the slope common to both, each with its own intercept. Running sums only: no per-tick
+    storage, whatever the array's size."""
+
+    BLOCK_S = 0.1
+    SEGMENTS = 2
+
+    def __init__(self, pins: int, period_s: float):
+        self.block = max(1, int(round(self.BLOCK_S / period_s)))
+        self.watching_from = np.full(pins, np.inf)  # device time from which a pin is watched
+        self.segment = np.full(pins, -1)
+        self.acc_t = np.zeros(pins)
+        self.acc_h = np.zeros(pins)
+        self.count = 0
+        # Per segment and pin: blocks, Σt, Σh, Σt², Σth, Σh² of the block means.
+        self.sums = np.zeros((self.SEGMENTS, 6, pins))
+
+    def start(self, pins, now_s: float) -> None:
+        """Watch ``pins`` (indices) from ``LEAK_SKIP_S`` after ``now_s`` (the seal's transient), in
+        a new segment."""
+        pins = np.asarray(pins)
+        self.segment[pins] = np.minimum(self.segment[pins] + 1, self.SEGMENTS - 1)
+        self.watching_from[pins] = now_s + LEAK_SKIP_S
+
+    def stop(self, pins) -> None:
+        """Stop watching ``pins`` (their column is about to move)."""
+        self.watching_from[np.asarray(pins)] = np.inf
+
+    def tick(self, time_s: float, heights: np.ndarray) -> None:
+        self.acc_t += time_s
+        self.acc_h += heights
+        self.count += 1
+        if self.count < self.block:
+            return
+        t, h = self.acc_t / self.count, self.acc_h / self.count
+        watched = (self.watching_from <= time_s - self.BLOCK_S) & (self.segment >= 0)
+        for seg in range(self.SEGMENTS):
+            on = watched & (self.segment == seg)
+            if on.any():
+                tt, hh = t[on], h[on]
+                self.sums[seg][:, on] += np.vstack([np.ones_like(hh), tt, hh, tt * tt, tt * hh, hh * hh])
+        self.acc_t[:] = 0.0
+        self.acc_h[:] = 0.0
+        self.count = 0
+
+    def drift(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each pin's drift (m/s), its standard error, and the time it was watched (s)."""
+        n, st, sh, stt, sth, shh = self.sums.transpose(1, 0, 2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            safe = np.maximum(n, 1.0)
+            sxx = np.where(n > 1, stt - st * st / safe, 0.0).sum(axis=0)
+            sxy = np.where(n > 1, sth - st * sh / safe, 0.0).sum(axis=0)
+            syy = np.where(n > 1, shh - sh * sh / safe, 0.0).sum(axis=0)
+            slope = sxy / sxx
+            dof = n.sum(axis=0) - (n > 1).sum(axis=0) - 1
+            resid = np.maximum(syy - slope * sxy, 0.0)
+            err = np.sqrt(resid / np.maximum(dof, 1) / sxx)
+        watched = n.sum(axis=0) * self.BLOCK_S
+        bad = ~(sxx > 0) | (dof < 3)
+        return np.where(bad, np.nan, slope), np.where(bad, np.inf, err), watched
+
+
+#: The leak watch of each device being calibrated (by ``id``): :func:`_sample` feeds it.
+_WATCHES: dict[int, LeakWatch] = {}
 
 
 def _slope(t: np.ndarray, h: np.ndarray) -> tuple[float, float]:
@@ -241,13 +330,15 @@ def _speeds(t, h, direction: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _travel(dev, model, rows_on, column, duty, direction):
     """Drive the pins of ``column`` in rows ``rows_on`` across the stroke at ``duty``; returns
-    the recorded times and heights of those pins."""
+    the recorded times, the heights of those pins and the line's pressure."""
     duties = np.zeros(dev.rows)
     duties[rows_on] = direction * duty
     opened = np.arange(dev.cols) == column
     _drive(dev, duties, opened)
     pins = np.asarray(rows_on) * dev.cols + column
     end = model.stroke - 0.003 if direction > 0 else 0.003
+    if duty <= SLOW_RUN_MAX_DUTY:
+        end = SPEED_WINDOW_M[1] + SLOW_RUN_MARGIN_M if direction > 0 else SPEED_WINDOW_M[0] - SLOW_RUN_MARGIN_M
     # The slowest line duty crosses the stroke in ~1.3 s; a pin in its dead band never does.
     limit = 0.4 + 2.0 * model.stroke / max(0.02, 0.25 * (duty - 0.15))
 
@@ -255,9 +346,9 @@ def _travel(dev, model, rows_on, column, duty, direction):
         hp = h[pins]
         return bool(np.all(hp >= end) if direction > 0 else np.all(hp <= end))
 
-    t, h, _ = _sample(dev, min(limit, 4.0), until=arrived)
+    t, h, line = _sample(dev, min(limit, 4.0), until=arrived, pins=pins)
     _drive(dev, np.zeros(dev.rows), opened)
-    return t, h[:, pins]
+    return t, h, line
 
 
 def _row_batches(rows: int, flow_per_row: float) -> list[np.ndarray]:
@@ -279,33 +370,38 @@ def _column(dev, model, column: int, out: dict, bar) -> None:
     for batch in batches:
         # Every pin of the batch to the bottom: its sensor's zero.
         _drive(dev, np.where(np.isin(np.arange(rows), batch), -0.9, 0.0), np.arange(dev.cols) == column)
-        t, h, _ = _sample(dev, 0.6)
-        bottom = h[-150:, pins[batch]].mean(axis=0)
+        t, h, _ = _sample(dev, 0.6, pins=pins[batch])
+        bottom = h[-150:].mean(axis=0)
         out["sensor_zero_count"][pins[batch]] = model.zero_count + bottom / model.resolution
-        out["sensor_zero_count_stderr"][pins[batch]] = h[-150:, pins[batch]].std(axis=0) / model.resolution / math.sqrt(150)
+        out["sensor_zero_count_stderr"][pins[batch]] = h[-150:].std(axis=0) / model.resolution / math.sqrt(150)
         for k, duty in enumerate(duties):
             for direction in (+1, -1):
-                t, h = _travel(dev, model, batch, column, duty, direction)
+                t, h, line = _travel(dev, model, batch, column, duty, direction)
                 s, e = _speeds(t, h, direction)
                 speeds[direction][k, batch], speed_err[direction][k, batch] = s, e
+                if direction > 0 and duty == 1.0:
+                    # The line sags under the batch's full flow: the valve's drop is from what
+                    # the line measured while the pins crossed the window.
+                    inside = np.any((h >= SPEED_WINDOW_M[0]) & (h <= SPEED_WINDOW_M[1]), axis=1)
+                    out["_full_line_pa"][pins[batch]] = line[inside].mean() if inside.any() else model.supply_pa
                 if direction > 0 and duty == 0.9:
                     # Held on the top stop: the sensor's span.
                     _drive(dev, np.where(np.isin(np.arange(rows), batch), 0.9, 0.0), np.arange(dev.cols) == column)
-                    _, ht, _ = _sample(dev, 0.15)
-                    out["sensor_top_count"][pins[batch]] = model.zero_count + ht[-100:, pins[batch]].mean(axis=0) / model.resolution
-                    out["sensor_top_count_stderr"][pins[batch]] = ht[-100:, pins[batch]].std(axis=0) / model.resolution / 10.0
-                    t, h = _travel(dev, model, batch, column, duty, direction)
+                    _, ht, _ = _sample(dev, 0.15, pins=pins[batch])
+                    out["sensor_top_count"][pins[batch]] = model.zero_count + ht[-100:].mean(axis=0) / model.resolution
+                    out["sensor_top_count_stderr"][pins[batch]] = ht[-100:].std(axis=0) / model.resolution / 10.0
                 if bar is not None:
                     bar.update(1)
         _friction_stairs(dev, model, batch, column, out)
     for r in range(rows):
         i = pins[r]
         for direction, name in ((+1, "up"), (-1, "down")):
+            fitted = np.asarray(LINE_DUTIES) <= LINE_FIT_MAX_DUTY
             v, e = speeds[direction][:len(LINE_DUTIES), r], speed_err[direction][:len(LINE_DUTIES), r]
-            ok = np.isfinite(v)
+            ok = np.isfinite(v) & fitted
             if ok.sum() < 3:
                 out["_faults"].append(PinFault((column, r), f"did not cross its stroke {name} at {int(ok.sum())} of "
-                                                            f"{len(LINE_DUTIES)} duties"))
+                                                            f"{int(fitted.sum())} duties"))
                 continue
             # |u| = slope·|v| + offset, fitted on the measured speeds.
             a, b, cov = _line_fit(v[ok], np.asarray(LINE_DUTIES)[ok])
@@ -324,29 +420,29 @@ def _friction_stairs(dev, model, batch, column, out) -> None:
     on = np.isin(np.arange(rows), batch)
     pins = np.asarray(batch) * dev.cols + column
     _drive(dev, np.where(on, -0.9, 0.0), opened)
-    _sample(dev, 0.4)
+    _sample(dev, 0.4, pins=[])
     _drive(dev, np.zeros(rows), opened)
     dev.set_supply_pressure(model.holding_pa)
-    _sample(dev, 0.3)
+    _sample(dev, 0.3, pins=[])
     _drive(dev, np.where(on, 1.0, 0.0), opened)
     for level in range(STAIR_LEVELS):
         dev.set_supply_pressure(model.holding_pa + level * STAIR_STEP_PA)
-        _sample(dev, STAIR_SETTLE_S)
-        t, h, line = _sample(dev, STAIR_HOLD_S)
+        _sample(dev, STAIR_SETTLE_S, pins=[])
+        t, h, line = _sample(dev, STAIR_HOLD_S, pins=pins)
         p = float(line.mean())
         for j, i in enumerate(pins):
-            hp = h[:, i]
+            hp = h[:, j]
             inside = (hp > 0.003) & (hp < model.stroke - 0.003)
             if inside.sum() < 50:
                 continue
             v, err = _slope(t[inside], hp[inside])
             if v > FRICTION_MIN_SPEED_M_PER_S:
                 out["_stairs"][i].append((p, v, err))
-        if np.all(h[-1, pins] >= model.stroke - 0.003):
+        if np.all(h[-1] >= model.stroke - 0.003):
             break
     dev.release_supply()
     _drive(dev, np.where(on, -0.9, 0.0), opened)
-    _sample(dev, 0.4)
+    _sample(dev, 0.4, pins=[])
     _drive(dev, np.zeros(rows), opened)
 
 
@@ -410,7 +506,7 @@ def _flow_gains(model, out, pins) -> None:
                 continue
             q = model.area * v
             p1 = model.rest_pa + direction * (fc + b * v) / model.area
-            across = model.supply_pa - p1 if direction > 0 else p1 - model.sink_pa
+            across = out["_full_line_pa"][i] - p1 if direction > 0 else p1 - model.sink_pa
             if across <= 0:
                 continue
             cd = q * (across**2 + model.laminar_pa**2) ** 0.25 / across / model.orifice_k_per_cd
@@ -422,57 +518,36 @@ def _flow_gains(model, out, pins) -> None:
             out[f"{name}_discharge_coeff_stderr"][i] = cd * math.hypot(stat, FLOW_GAIN_MODEL_REL)
 
 
-def _leak_test(dev, model, out, bar, hold_s: float) -> None:
-    """Every pin sealed at mid-stroke: the drift is the leak past the piston,
-    ``A1·v = −L·(p1 − p_return)`` with ``p1`` the pressure that holds the pin."""
-    _park(dev, model)
-    _sample(dev, LEAK_SKIP_S)
-    # Heights averaged over 0.1 s blocks: the slope's error from the blocks' scatter holds
-    # whatever the readings' correlation within a block (the quantiser's, the noise's).
-    block = max(1, int(round(0.1 / dev.period_s)))
-    blocks = max(3, int(round(hold_s / dev.period_s)) // block)
-    means = np.zeros((blocks, dev.pins))
-    times = np.zeros(blocks)
-    t0 = dev.time
-    chunk = max(1, blocks // 20)
-    for b in range(blocks):
-        for _ in range(block):
-            dev.run(dev.period_s)
-            r = dev.read()
-            times[b] += r.time_s - t0
-            means[b] += r.heights_m.ravel()
-        if bar is not None and b % chunk == chunk - 1:
-            bar.update(1)
-    times /= block
-    means /= block
-    tc = times - times.mean()
-    sxx = float(tc @ tc)
-    slope = tc @ (means - means.mean(axis=0)) / sxx
-    resid = means - means.mean(axis=0) - np.outer(tc, slope)
-    err = np.sqrt((resid**2).sum(axis=0) / (blocks - 2) / sxx)
-    # The pressure across the piston's leak: what holds the pin, less the return's.
+def _leak_from(watch: LeakWatch, model, out) -> None:
+    """Each pin's leak from its drift while parked and sealed: ``A1·v = −L·(p_rest − p_return)``,
+    ``p_rest`` the pressure that holds the (weighed) pin."""
+    slope, err, watched = watch.drift()
     head = model.rest_pa - model.return_pa
-    leak = -slope * model.area / head
-    out["leakage_m3_per_pa_s"][:] = np.maximum(leak, 0.0)
-    out["leakage_m3_per_pa_s_stderr"][:] = err * model.area / head
+    out["leakage_m3_per_pa_s"][:] = np.maximum(-slope * model.area / head, 0.0)
+    leak = out["leakage_m3_per_pa_s"]
+    out["leakage_m3_per_pa_s_stderr"][:] = np.hypot(err * model.area / head, LEAK_MODEL_REL * leak)
+    out["_leak_watched_s"] = watched
 
 
-def _park(dev, model) -> None:
-    """Every pin sealed near mid-stroke, a column at a time: down to the bottom, up at half
-    duty for the time that takes a nominal pin to :data:`LEAK_HEIGHT_M`, sealed. Not a
-    displayed shape, so that no maintenance pass moves a pin while its drift is measured."""
+def _park(dev, model, columns, watch: LeakWatch | None = None) -> None:
+    """The pins of ``columns`` sealed near mid-stroke, a column at a time: down to the bottom,
+    up at half duty for the time that takes a nominal pin to :data:`LEAK_HEIGHT_M`, sealed —
+    and watched for the leak from then on. Not a displayed shape, so that no maintenance pass
+    moves a pin while its drift is measured."""
     closed = np.zeros(dev.cols, bool)
     rise_s = LEAK_HEIGHT_M / ((0.5 - 0.18) / 4.2)
-    for column in range(dev.cols):
+    for column in columns:
         opened = np.arange(dev.cols) == column
         for batch in _row_batches(dev.rows, model.area * 0.2):
             on = np.isin(np.arange(dev.rows), batch)
             _drive(dev, np.where(on, -0.9, 0.0), opened)
-            _sample(dev, 0.4)
+            _sample(dev, 0.4, pins=[])
             _drive(dev, np.where(on, 0.5, 0.0), opened)
-            _sample(dev, rise_s)
+            _sample(dev, rise_s, pins=[])
             _drive(dev, np.zeros(dev.rows), opened)
         _drive(dev, np.zeros(dev.rows), closed)
+        if watch is not None:
+            watch.start(np.arange(dev.rows) * dev.cols + column, dev.time)
 
 
 def _open_counts(cols: int) -> list[int]:
@@ -496,13 +571,13 @@ def _row_flows(dev, model, bar) -> tuple[list, list, list]:
             on = np.isin(np.arange(dev.rows), batch)
             for direction, table in ((+1, up), (-1, down)):
                 _drive(dev, np.where(on, -direction * 0.9, 0.0), opened)
-                _sample(dev, 0.8 if n_open > 2 else 0.5)
+                _sample(dev, 0.8 if n_open > 2 else 0.5, pins=[])
                 _drive(dev, np.where(on, direction * limit, 0.0), opened)
                 pins = (batch[:, None] * dev.cols + np.arange(n_open)[None, :]).ravel()
                 end = model.stroke - 0.003 if direction > 0 else 0.003
-                t, h, _ = _sample(dev, 0.4 + 0.06 * n_open * model.stroke / 0.048 * 4,
+                t, h, _ = _sample(dev, 0.4 + 0.06 * n_open * model.stroke / 0.048 * 4, pins=pins,
                                   until=lambda hh: bool(np.all(hh[pins] >= end) if direction > 0 else np.all(hh[pins] <= end)))
-                s, _ = _speeds(t, h[:, pins], direction)
+                s, _ = _speeds(t, h, direction)
                 per_row = np.nan_to_num(s.reshape(len(batch), n_open)).sum(axis=1) * model.area
                 table[batch, k] = per_row
         if bar is not None:
@@ -516,17 +591,19 @@ def _supply_readings(dev) -> dict:
     line sensor's reading with the line vented (a true 0 Pa gauge)."""
     dev.release_supply()
     _drive(dev, np.zeros(dev.rows), np.zeros(dev.cols, bool))
-    _, _, line = _sample(dev, 0.5)
+    _, _, line = _sample(dev, 0.5, pins=[])
     regulator = float(line[-300:].mean())
     regulator_err = float(line[-300:].std() / math.sqrt(300))
     vented = math.nan
     try:
         dev.drive_supply(vent=True)
-        _, _, line = _sample(dev, 0.6)
+        _, _, line = _sample(dev, 0.6, pins=[])
         vented = float(line[-200:].mean())
+    except (RuntimeError, ValueError):
+        pass  # a link without bench control of the supply valves: no vented reading
     finally:
         dev.release_supply()
-        _sample(dev, 0.5)
+        _sample(dev, 0.5, pins=[])
     return {"regulator_pressure_pa": regulator, "regulator_pressure_pa_stderr": regulator_err,
             "vented_reading_pa": vented}
 
@@ -548,10 +625,11 @@ def _nominal_up_offset(device: str, model: _Model) -> float:
     speeds = []
     for duty in LINE_DUTIES:
         probe.open_loop([-0.9])
-        _sample(probe, 0.5)
-        t, h = _travel(probe, model, [0], 0, duty, +1)
+        _sample(probe, 0.5, pins=[])
+        t, h, _ = _travel(probe, model, [0], 0, duty, +1)
         speeds.append(_speeds(t, h, +1)[0][0])
-    _, offset, _ = _line_fit(np.asarray(speeds), np.asarray(LINE_DUTIES))
+    fitted = np.asarray(LINE_DUTIES) <= LINE_FIT_MAX_DUTY
+    _, offset, _ = _line_fit(np.asarray(speeds)[fitted], np.asarray(LINE_DUTIES)[fitted])
     _NOMINAL_OFFSET[device] = offset
     return offset
 
@@ -579,23 +657,38 @@ def calibrate(dev, show_progress: bool = False, leak_hold_s: float = LEAK_HOLD_S
         out[f"{key}_stderr"] = np.full(pins, np.inf)
     out["_up_full_speed"] = np.full(pins, np.nan)
     out["_down_full_speed"] = np.full(pins, np.nan)
+    out["_full_line_pa"] = np.full(pins, model.supply_pa)
     start_wall, start_time = _time.perf_counter(), dev.time
     row_flow_counts = len(_open_counts(dev.cols))
     bar = progress(dev.cols * 2 * (len(LINE_DUTIES) + 1) + row_flow_counts + 20, "calibrate", show_progress)
     try:
         dev.set_recording(False)
+        # The row flows move every column; then every pin is parked and sealed, and drifts
+        # with its leak while the columns take their turns (each parked again after its own).
+        up, down, open_counts = _row_flows(dev, model, bar)
+        watch = _WATCHES[id(dev)] = LeakWatch(pins, dev.period_s)
+        _park(dev, model, range(dev.cols), watch)
         for column in range(dev.cols):
+            column_pins = np.arange(dev.rows) * dev.cols + column
+            watch.stop(column_pins)
             _column(dev, model, column, out, bar)
+            _park(dev, model, [column], watch)
+        # Every pin watched for at least ``leak_hold_s`` (the last column's only since the
+        # first park), then the supply's own readings (the sealed pins feel nothing of them).
+        watched = watch.drift()[2]
+        remaining = leak_hold_s - float(np.min(watched))
+        if remaining > 0:
+            _sample(dev, remaining + LeakWatch.BLOCK_S, pins=[])
+        supply = _supply_readings(dev)
+        _leak_from(watch, model, out)
         every = np.arange(pins)
         # The friction's chamber pressure needs the valve's gain and the gain's needs the
         # friction: two passes, from the nominal gain.
         for _ in range(2):
             _analyse_friction(model, out, every)
             _flow_gains(model, out, every)
-        up, down, open_counts = _row_flows(dev, model, bar)
-        _leak_test(dev, model, out, bar, leak_hold_s)
-        supply = _supply_readings(dev)
     finally:
+        _WATCHES.pop(id(dev), None)
         _make_safe(dev)
         dev.set_recording(True)
         bar.close()
