@@ -31,11 +31,12 @@ def calibrated(tmp_path_factory):
 def test_each_identified_value_is_near_the_twins_truth_within_its_stated_error(calibrated):
     dev, cal, _ = calibrated
     assert cal.faults == []
-    acc = accuracy(cal, dev)
+    acc = accuracy(cal, dev, OFF_MODEL)
     # Median relative error over the 25 pins, and the bound on the worst pin (fractions).
     bounds = {"coulomb_friction_n": (0.08, 0.3), "viscous_damping_n_s_per_m": (0.1, 0.35),
               "leakage_m3_per_pa_s": (0.06, 0.15), "opening_delay_s": (0.04, 0.1),
-              "supply_discharge_coeff": (0.04, 0.1), "sink_discharge_coeff": (0.04, 0.1)}
+              "supply_discharge_coeff": (0.04, 0.1), "sink_discharge_coeff": (0.04, 0.1),
+              "membrane_bulk_modulus_pa": (0.15, 0.3)}
     for key, (median, worst) in bounds.items():
         rel = acc[key]["relative_error"]
         assert rel["median"] <= median and rel["max"] <= worst, (key, rel)
@@ -60,7 +61,7 @@ def test_sensor_stops_and_duty_lines_are_measured(calibrated):
     assert cal.row_flow_open_pins == [1, 2, 3, 4, 5]
     assert np.all(np.diff(up, axis=1) > 0) and np.all(up[:, -1] < 1.3 * up[:, 0])
     assert abs(cal.supply["regulator_pressure_pa"] - params["supply"]["supply_pressure_pa"]) < 3e3
-    assert 60 <= cal.device_time_s <= 120
+    assert 60 <= cal.device_time_s <= 200
 
 
 def test_the_calibrated_file_is_what_the_controllers_read(calibrated):

@@ -21,12 +21,14 @@ Per pin it measures:
   (``A1·(p1 − p_lift) = b·v``, with ``p1`` the line pressure less the valve's and the adapter's
   drop at that flow);
 * the leakage, from the drift of a sealed pin;
+* the open membrane's compliance, from how long a vented pin takes to lift off its bottom
+  stop with its valve held open (matched against the same test on a twin of the pin's
+  identified model);
 
 per row valve its flow at the duty limit with 1 … N pins open; and of the supply line the
 regulator's pressure and the line sensor's reading when vented. Values the routine cannot
-excite without an outside load (the sealed adapter's and the membrane's compliance, the pulse
-damper's volume, the flow valves' curves) keep the device file's nominal values, and the file
-says so.
+excite without an outside load (the sealed adapter's compliance) or does not measure yet (the
+pulse damper's volume, the flow valves' curves) keep the device file's nominal values.
 """
 
 from __future__ import annotations
@@ -50,8 +52,11 @@ ROUTINE_VERSION = 1
 #: fitted on those up to :data:`LINE_FIT_MAX_DUTY`, where the controllers hold and correct
 #: (the speed bends towards the dead band; a line through the fast duties alone misses it by
 #: ~3 points). 0.9 gives the top stop; 1.0, the valve held open, the flow gains.
-LINE_DUTIES = (0.25, 0.3, 0.4, 0.55, 0.7, 0.9)
+LINE_DUTIES = (0.2, 0.22, 0.25, 0.4, 0.55, 0.7, 0.9)
 LINE_FIT_MAX_DUTY = 0.7
+#: The slowest duties (~10 mm/s) are timed over the lower part of the window only.
+TOE_MAX_DUTY = 0.22
+TOE_WINDOW_M = (0.010, 0.020)
 #: Slow runs stop this far past the speed window instead of at the stop, m (time saved; the
 #: next run's pins start that far outside the window, enough to be at speed when slow).
 SLOW_RUN_MARGIN_M = 0.0015
@@ -85,6 +90,17 @@ LEAK_SKIP_S = 2.0
 #: less the return's, known to a few per cent (the friction band a creeping pin sits in, the
 #: seal's slow transient), stated as part of its standard error.
 LEAK_MODEL_REL = 0.03
+#: The membrane's lift-off test: the height a pin must rise, m (three counts: clear of the
+#: sensor's noise on the stop), its repeats, the reading's timing error, s, and the softer
+#: membrane of the reference twin (a fraction of the nominal bulk modulus).
+LIFT_OFF_M = 0.75e-3
+LIFT_OFF_REPEATS = 2
+LIFT_OFF_TIMING_S = 1e-3
+MEMBRANE_PROBE_FACTOR = 0.6
+#: The membrane's model term, relative: the reference twin is the pin's model with its
+#: identified values, not the pin; on the off-model twins it reads the membrane 5–15 % soft
+#: (docs/calibration.md), stated as part of the standard error.
+MEMBRANE_MODEL_REL = 0.12
 #: Height the leak test parks the pins at, m (a nominal pin's; each pin parks near it).
 LEAK_HEIGHT_M = 0.024
 #: Largest flow through the supply line's source valve the routine asks at once, m³/s: rows
@@ -143,6 +159,7 @@ PIN_KEYS = {
     "coulomb_friction_n": (0.0, 1.0),
     "viscous_damping_n_s_per_m": (0.0, 100.0),
     "leakage_m3_per_pa_s": (0.0, 1e-12),
+    "membrane_bulk_modulus_pa": (1e5, 1e9),
 }
 FEEDFORWARD_KEYS = ("up_slope_s_per_m", "up_offset", "down_slope_s_per_m", "down_offset")
 
@@ -314,10 +331,10 @@ class _Model:
 
 # --- the experiments ------------------------------------------------------------------------
 
-def _speeds(t, h, direction: int) -> tuple[np.ndarray, np.ndarray]:
-    """Speed (m/s, ≥ 0) of each pin across the window, and its standard error; NaN where the
-    pin did not cross it."""
-    lo, hi = SPEED_WINDOW_M
+def _speeds(t, h, direction: int, window=SPEED_WINDOW_M) -> tuple[np.ndarray, np.ndarray]:
+    """Speed (m/s, ≥ 0) of each pin across ``window`` (m), and its standard error; NaN where
+    the pin did not cross it."""
+    lo, hi = window
     speed, err = np.full(h.shape[1], np.nan), np.full(h.shape[1], np.inf)
     for i in range(h.shape[1]):
         inside = (h[:, i] >= lo) & (h[:, i] <= hi)
@@ -337,14 +354,23 @@ def _travel(dev, model, rows_on, column, duty, direction):
     _drive(dev, duties, opened)
     pins = np.asarray(rows_on) * dev.cols + column
     end = model.stroke - 0.003 if direction > 0 else 0.003
+    window = TOE_WINDOW_M if duty <= TOE_MAX_DUTY else SPEED_WINDOW_M
     if duty <= SLOW_RUN_MAX_DUTY:
-        end = SPEED_WINDOW_M[1] + SLOW_RUN_MARGIN_M if direction > 0 else SPEED_WINDOW_M[0] - SLOW_RUN_MARGIN_M
+        end = window[1] + SLOW_RUN_MARGIN_M if direction > 0 else window[0] - SLOW_RUN_MARGIN_M
     # The slowest line duty crosses the stroke in ~1.3 s; a pin in its dead band never does.
     limit = 0.4 + 2.0 * model.stroke / max(0.02, 0.25 * (duty - 0.15))
 
+    start = None
+    ticks = [0]
+
     def arrived(h):
+        nonlocal start
         hp = h[pins]
-        return bool(np.all(hp >= end) if direction > 0 else np.all(hp <= end))
+        start = hp.copy() if start is None else start
+        ticks[0] += 10
+        # Pins that have not moved a millimetre in 0.8 s are in their dead band.
+        stalled = ticks[0] * dev.period_s >= 0.8 and bool(np.all(np.abs(hp - start) < 1e-3))
+        return stalled or bool(np.all(hp >= end) if direction > 0 else np.all(hp <= end))
 
     t, h, line = _sample(dev, min(limit, 4.0), until=arrived, pins=pins)
     _drive(dev, np.zeros(dev.rows), opened)
@@ -377,7 +403,7 @@ def _column(dev, model, column: int, out: dict, bar) -> None:
         for k, duty in enumerate(duties):
             for direction in (+1, -1):
                 t, h, line = _travel(dev, model, batch, column, duty, direction)
-                s, e = _speeds(t, h, direction)
+                s, e = _speeds(t, h, direction, TOE_WINDOW_M if duty <= TOE_MAX_DUTY else SPEED_WINDOW_M)
                 speeds[direction][k, batch], speed_err[direction][k, batch] = s, e
                 if direction > 0 and duty == 1.0:
                     # The line sags under the batch's full flow: the valve's drop is from what
@@ -393,6 +419,7 @@ def _column(dev, model, column: int, out: dict, bar) -> None:
                 if bar is not None:
                     bar.update(1)
         _friction_stairs(dev, model, batch, column, out)
+        out["_lift_off_s"][pins[batch]] = _lift_off(dev, model, batch, column)
     for r in range(rows):
         i = pins[r]
         for direction, name in ((+1, "up"), (-1, "down")):
@@ -444,6 +471,86 @@ def _friction_stairs(dev, model, batch, column, out) -> None:
     _drive(dev, np.where(on, -0.9, 0.0), opened)
     _sample(dev, 0.4, pins=[])
     _drive(dev, np.zeros(rows), opened)
+
+
+def _lift_off(dev, model, batch, column) -> np.ndarray:
+    """How long the batch's pins take, from rest on the bottom stop with their chambers vented,
+    to rise :data:`LIFT_OFF_M` once their row valves are held open (the mean of
+    :data:`LIFT_OFF_REPEATS`): the chamber must fill to the lifting pressure first, through the
+    valve, into the open membrane's compliance. NaN where a pin did not rise."""
+    rows = dev.rows
+    opened = np.arange(dev.cols) == column
+    on = np.isin(np.arange(rows), batch)
+    pins = np.asarray(batch) * dev.cols + column
+    times = []
+    for _ in range(LIFT_OFF_REPEATS):
+        _drive(dev, np.where(on, -1.0, 0.0), opened)
+        _sample(dev, 0.5, pins=[])
+        _drive(dev, np.where(on, 1.0, 0.0), opened)
+        start = dev.time
+        t, h, _ = _sample(dev, 0.12, pins=pins)
+        crossed = np.full(len(batch), np.nan)
+        for j in range(len(batch)):
+            above = np.flatnonzero(h[:, j] >= LIFT_OFF_M)
+            if above.size and above[0] > 0:
+                k = above[0]
+                # Linear between the samples either side of the threshold.
+                f = (LIFT_OFF_M - h[k - 1, j]) / max(h[k, j] - h[k - 1, j], 1e-9)
+                crossed[j] = t[k - 1] + f * (t[k] - t[k - 1]) - start
+        times.append(crossed)
+    _drive(dev, np.where(on, -0.9, 0.0), opened)
+    _sample(dev, 0.4, pins=[])
+    _drive(dev, np.zeros(rows), opened)
+    return np.nanmean(np.array(times), axis=0) if np.isfinite(times).any() else np.full(len(batch), np.nan)
+
+
+def _membranes(dev, model, out, bar) -> None:
+    """Each pin's membrane from its lift-off time: the same lift-off on a twin of the batch's
+    pins with their identified values (their spread off), at the nominal membrane and at a
+    softer one; the pin's membrane is where its measured time falls between the two, linear in
+    the compliance ``1/β``. A model-matching estimate: it holds as far as the rest of the pin's
+    model does."""
+    from .device import Device
+    from ._devices import load_device_text, with_overrides
+
+    text, _ = load_device_text(dev._device_file)
+    zero = {f"spread.{k}": 0.0 for k in ("discharge_coeff_rel_std", "coulomb_friction_rel_std",
+                                         "viscous_damping_rel_std", "leakage_rel_std", "opening_delay_rel_std")}
+    nominal = dev.params["pin"]["membrane_bulk_modulus_pa"]
+    softer = MEMBRANE_PROBE_FACTOR * nominal
+    for column in range(dev.cols):
+        for batch in _row_batches(dev.rows, model.area * 0.2):
+            pins = np.asarray(batch) * dev.cols + column
+            ref = {}
+            for beta in (nominal, softer):
+                twin = with_overrides(text, {**zero, "pin.membrane_bulk_modulus_pa": beta})
+                for j, i in enumerate(pins):
+                    twin += f"\n[[pin_override]]\npin = [0, {j}]\n" + "".join(
+                        f"{key} = {float(out[key][i])!r}\n" for key in
+                        ("supply_discharge_coeff", "sink_discharge_coeff", "coulomb_friction_n",
+                         "viscous_damping_n_s_per_m", "opening_delay_s") if np.isfinite(out[key][i]))
+                probe = Device(_core_simulated(twin, len(batch)), dev.params, 0)
+                probe.set_recording(False)
+                ref[beta] = _lift_off(probe, model, np.arange(len(batch)), 0)
+            t_nom, t_soft, t_meas = ref[nominal], ref[softer], out["_lift_off_s"][pins]
+            slope = (t_soft - t_nom) / (1.0 / softer - 1.0 / nominal)
+            compliance = 1.0 / nominal + (t_meas - t_nom) / slope
+            ok = np.isfinite(compliance) & (compliance > 0) & (slope > 0)
+            out["membrane_bulk_modulus_pa"][pins] = np.where(ok, 1.0 / np.where(ok, compliance, 1.0), np.nan)
+            # The lift-off's timing is read to ~1 ms (a tick); the repeats' spread shows more.
+            stat = (LIFT_OFF_TIMING_S / np.abs(slope)) / np.where(ok, compliance, 1.0) ** 2
+            beta = out["membrane_bulk_modulus_pa"][pins]
+            out["membrane_bulk_modulus_pa_stderr"][pins] = np.where(ok, np.hypot(stat, MEMBRANE_MODEL_REL * beta), np.inf)
+        if bar is not None:
+            bar.update(1)
+
+
+def _core_simulated(twin_text: str, rows: int):
+    """A ``rows × 1`` twin of ``twin_text`` (independent pins, each its own valve) with the
+    same text for its controllers."""
+    from . import _core
+
+    return _core.DeviceRuntime.simulated(twin_text, "calibration reference", rows, 1, 0, None, None)
 
 
 def _analyse_friction(model, out, pins) -> None:
@@ -627,7 +734,7 @@ def _nominal_up_offset(device: str, model: _Model) -> float:
         probe.open_loop([-0.9])
         _sample(probe, 0.5, pins=[])
         t, h, _ = _travel(probe, model, [0], 0, duty, +1)
-        speeds.append(_speeds(t, h, +1)[0][0])
+        speeds.append(_speeds(t, h, +1, TOE_WINDOW_M if duty <= TOE_MAX_DUTY else SPEED_WINDOW_M)[0][0])
     fitted = np.asarray(LINE_DUTIES) <= LINE_FIT_MAX_DUTY
     _, offset, _ = _line_fit(np.asarray(speeds)[fitted], np.asarray(LINE_DUTIES)[fitted])
     _NOMINAL_OFFSET[device] = offset
@@ -658,6 +765,7 @@ def calibrate(dev, show_progress: bool = False, leak_hold_s: float = LEAK_HOLD_S
     out["_up_full_speed"] = np.full(pins, np.nan)
     out["_down_full_speed"] = np.full(pins, np.nan)
     out["_full_line_pa"] = np.full(pins, model.supply_pa)
+    out["_lift_off_s"] = np.full(pins, np.nan)
     start_wall, start_time = _time.perf_counter(), dev.time
     row_flow_counts = len(_open_counts(dev.cols))
     bar = progress(dev.cols * 2 * (len(LINE_DUTIES) + 1) + row_flow_counts + 20, "calibrate", show_progress)
@@ -687,15 +795,13 @@ def calibrate(dev, show_progress: bool = False, leak_hold_s: float = LEAK_HOLD_S
         for _ in range(2):
             _analyse_friction(model, out, every)
             _flow_gains(model, out, every)
+        _delays(model, out, _nominal_up_offset(dev._device_file, model))
+        _membranes(dev, model, out, bar)
     finally:
         _WATCHES.pop(id(dev), None)
         _make_safe(dev)
         dev.set_recording(True)
         bar.close()
-    nominal_offset = _nominal_up_offset(dev._device_file, model)
-    out["opening_delay_s"][:] = np.clip(model.nominal_opening_delay + (out["up_offset"] - nominal_offset) * model.pwm_period,
-                                        0.0, model.pwm_period)
-    out["opening_delay_s_stderr"][:] = out["up_offset_stderr"] * model.pwm_period
     # A fault is reported once per pin and cause.
     faults, seen = [], set()
     for f in out["_faults"]:
@@ -709,6 +815,14 @@ def calibrate(dev, show_progress: bool = False, leak_hold_s: float = LEAK_HOLD_S
                        stderr={k: out[f"{k}_stderr"].tolist() for k in PIN_KEYS},
                        row_flow_up_m3_per_s=up, row_flow_down_m3_per_s=down,
                        row_flow_open_pins=open_counts, supply=supply, faults=faults)
+
+
+def _delays(model, out, nominal_offset: float) -> None:
+    """Each valve's pull-in delay from its dead band's shift against the nominal pin's: a
+    later pull-in shortens every pulse's open time by as much."""
+    out["opening_delay_s"][:] = np.clip(model.nominal_opening_delay + (out["up_offset"] - nominal_offset) * model.pwm_period,
+                                        0.0, model.pwm_period)
+    out["opening_delay_s_stderr"][:] = out["up_offset_stderr"] * model.pwm_period
 
 
 def _make_safe(dev) -> None:
@@ -736,6 +850,7 @@ def _nominal_values(params: dict) -> dict:
         "coulomb_friction_n": p["coulomb_friction_n"],
         "viscous_damping_n_s_per_m": p["viscous_damping_n_s_per_m"],
         "leakage_m3_per_pa_s": p["leakage_m3_per_pa_s"],
+        "membrane_bulk_modulus_pa": p["membrane_bulk_modulus_pa"],
         # The feed-forward's lines fall back to the file's own, else the thesis' line.
         **{key: ff.get(key) or default for key, default in (("up_slope_s_per_m", 4.22), ("up_offset", 0.1793),
                                                              ("down_slope_s_per_m", 4.22), ("down_offset", 0.1793))},

@@ -467,6 +467,11 @@ pub struct Calibration {
     pub leakage_m3_per_pa_s: Vec<f64>,
     /// Its standard error, m³/(Pa·s).
     pub leakage_m3_per_pa_s_stderr: Vec<f64>,
+    /// Bulk modulus of the open control adapter's membrane (the chamber's compliance while
+    /// the column is open), Pa.
+    pub membrane_bulk_modulus_pa: Vec<f64>,
+    /// Its standard error, Pa.
+    pub membrane_bulk_modulus_pa_stderr: Vec<f64>,
     /// How many pins were open for each column of the row-flow tables.
     pub row_flow_open_pins: Vec<usize>,
     /// Each row valve's flow at the duty limit upwards with that many pins open, m³/s (rows ×
@@ -486,7 +491,7 @@ pub struct Calibration {
 
 impl Calibration {
     /// The per-pin arrays with their keys and allowed ranges.
-    fn arrays(&self) -> [(&'static str, &Vec<f64>, &Vec<f64>, f64, f64); 8] {
+    fn arrays(&self) -> [(&'static str, &Vec<f64>, &Vec<f64>, f64, f64); 9] {
         [
             ("sensor_zero_count", &self.sensor_zero_count, &self.sensor_zero_count_stderr, 0.0, 65535.0),
             ("sensor_top_count", &self.sensor_top_count, &self.sensor_top_count_stderr, 0.0, 65535.0),
@@ -496,6 +501,7 @@ impl Calibration {
             ("coulomb_friction_n", &self.coulomb_friction_n, &self.coulomb_friction_n_stderr, 0.0, 100.0),
             ("viscous_damping_n_s_per_m", &self.viscous_damping_n_s_per_m, &self.viscous_damping_n_s_per_m_stderr, 0.0, 1e3),
             ("leakage_m3_per_pa_s", &self.leakage_m3_per_pa_s, &self.leakage_m3_per_pa_s_stderr, 0.0, 1e-9),
+            ("membrane_bulk_modulus_pa", &self.membrane_bulk_modulus_pa, &self.membrane_bulk_modulus_pa_stderr, 1e4, 1e10),
         ]
     }
 

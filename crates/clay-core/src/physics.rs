@@ -24,6 +24,8 @@ struct Resolved {
     viscous: f64,
     leakage: f64,
     opening_delay: f64,
+    /// Bulk modulus of the open control adapter's membrane, Pa.
+    membrane: f64,
 }
 
 impl Resolved {
@@ -36,6 +38,7 @@ impl Resolved {
             viscous: file.pin.viscous_damping_n_s_per_m,
             leakage: file.pin.leakage_m3_per_pa_s,
             opening_delay: file.valve.opening_delay_s,
+            membrane: file.pin.membrane_bulk_modulus_pa,
         }
     }
 }
@@ -179,6 +182,7 @@ impl PinModel {
             r.viscous = cal.viscous_damping_n_s_per_m[index];
             r.leakage = cal.leakage_m3_per_pa_s[index];
             r.opening_delay = cal.opening_delay_s[index].min(1.0 / file.valve.pwm_frequency_hz);
+            r.membrane = cal.membrane_bulk_modulus_pa[index];
         }
         Self::build(file, r)
     }
@@ -221,6 +225,7 @@ impl PinModel {
                 viscous,
                 leakage,
                 opening_delay,
+                membrane: p.membrane_bulk_modulus_pa,
             },
         )
     }
@@ -237,8 +242,10 @@ impl PinModel {
             viscous,
             leakage,
             opening_delay,
+            membrane,
         } = r;
-        let c1_open = file.bottom_capacitance_m3_per_pa();
+        // C1 = V (1/βf + 1/βc), eq. 4.13 (the file's own is `bottom_capacitance_m3_per_pa`).
+        let c1_open = p.chamber_volume_m3 * (1.0 / file.fluid.bulk_modulus_pa + 1.0 / membrane);
         let c1_sealed =
             p.chamber_volume_m3 * (1.0 / file.fluid.bulk_modulus_pa + 1.0 / file.adapter.sealed_bulk_modulus_pa);
         let k_top = p.top_port_discharge_coeff * p.top_area_m2 * root;
@@ -271,6 +278,44 @@ impl PinModel {
             inv_c1_sealed: 1.0 / c1_sealed,
             inv_k_top2: 1.0 / (k_top * k_top),
         }
+    }
+
+    /// Mean opening of the row valve (fraction of its orifice) over a PWM period at duty
+    /// magnitude `u`, in the valve's periodic steady state: the coil drives the spool from the
+    /// pull-in delay after the rising edge to the drop-out delay after the falling edge, the
+    /// spool lifts and falls with its time constant, and passes no flow within its overlap.
+    /// Closed form; what the valve's timing alone makes of a duty (its dead band, its toe and
+    /// its saturation), for a model that needs the flow at low duties.
+    pub fn mean_opening(&self, u: f64) -> f64 {
+        let (t, tau, o) = (self.pwm_period, self.tau_spool, self.overlap);
+        let u = u.abs().min(1.0);
+        if u >= 1.0 {
+            return 1.0;
+        }
+        // The coil holds the spool for `driven` of each period (none for a pulse shorter than
+        // the pull-in delay; all of it when the gap is shorter than the drop-out delay).
+        let width = u * t;
+        if width <= self.opening_delay {
+            return 0.0;
+        }
+        if t - width <= self.closing_delay {
+            return 1.0;
+        }
+        let driven = (width + self.closing_delay - self.opening_delay).min(t);
+        // Periodic lift: peak `l1` at the end of the drive, `l0` at its start.
+        let l1 = (1.0 - (-driven / tau).exp()) / (1.0 - (-t / tau).exp());
+        let l0 = l1 * (-(t - driven) / tau).exp();
+        if l1 <= o {
+            return 0.0;
+        }
+        // Rising: above the overlap from `t1` to the end of the drive.
+        let t1 = if l0 >= o { 0.0 } else { -tau * ((1.0 - o) / (1.0 - l0)).ln() };
+        let rise = (1.0 - o) * (driven - t1) - (1.0 - l0) * tau * ((-t1 / tau).exp() - (-driven / tau).exp());
+        // Falling: above the overlap for `t2` after the drive ends (or the whole gap).
+        let gap = t - driven;
+        let t2 = (tau * (l1 / o).ln()).min(gap);
+        let fall = l1 * tau * (1.0 - (-t2 / tau).exp()) - o * t2;
+        ((rise + fall) / ((1.0 - o) * t)).clamp(0.0, 1.0)
     }
 
     /// Bottom-chamber pressure that holds the pin at rest with no friction, Pa.
@@ -501,5 +546,41 @@ mod tests {
         }
         assert_eq!(super::fast_tanh(-1e6), -1.0);
         assert!(super::fast_tanh(f64::NAN).is_nan());
+    }
+
+    /// The closed-form mean opening against the spool's first-order lift integrated finely
+    /// over many PWM periods (the periodic steady state reached), at duties across the dead
+    /// band, the toe, the linear part and the saturation.
+    #[test]
+    fn the_mean_opening_matches_the_spool_integrated_over_its_periods() {
+        let file = crate::params::DeviceFile::gt_5x5();
+        let pin = super::PinModel::nominal(&file);
+        let (t, tau, o) = (pin.pwm_period, pin.tau_spool, pin.overlap);
+        let steps = 20_000;
+        let h = t / steps as f64;
+        for k in 0..=40 {
+            let u = k as f64 / 40.0;
+            let (mut lift, mut sum) = (0.0f64, 0.0);
+            for period in 0..30 {
+                for n in 0..steps {
+                    let now = (n as f64 + 0.5) * h;
+                    // The coil holds the spool from the pull-in delay after the rising edge
+                    // to the drop-out delay after the falling one (which may fall in the next
+                    // period); a pulse shorter than the pull-in never drives it.
+                    let (w, on, off) = (u * t, pin.opening_delay, u * t + pin.closing_delay);
+                    let driven = u >= 1.0
+                        || t - w <= pin.closing_delay
+                        || (w > on && ((now >= on && now < off) || now < off - t));
+                    let target = if driven { 1.0 } else { 0.0 };
+                    lift += (target - lift) * (1.0 - (-h / tau).exp());
+                    if period == 29 {
+                        sum += ((lift - o) / (1.0 - o)).clamp(0.0, 1.0);
+                    }
+                }
+            }
+            let numeric = sum / steps as f64;
+            let closed = pin.mean_opening(u);
+            assert!((closed - numeric).abs() < 2e-3, "u = {u}: closed form {closed}, integrated {numeric}");
+        }
     }
 }

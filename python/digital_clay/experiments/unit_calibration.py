@@ -126,13 +126,16 @@ def _figures(device: str, overrides: dict, seed: int) -> dict:
     }
 
 
-def accuracy(cal, dev: Device) -> dict:
+def accuracy(cal, dev: Device, twin_overrides: dict | None = None) -> dict:
     """Each identified value against the twin's truth (``dev.pin_models``): the relative error
     and the error in units of the stated standard error, min / median / max over the pins.
     The row valve's values (flow gains, pull-in delay) are the row's valve: the twin's row
     valve is its first pin's."""
     truth_pins = dev.pin_models
     params = dev.params
+    # The membrane has no spread: the twin's is its file's (or its override's).
+    params_twin_membrane = (twin_overrides or {}).get("pin.membrane_bulk_modulus_pa",
+                                                      params["pin"]["membrane_bulk_modulus_pa"])
     k_per_cd = params["valve"]["orifice_area_m2"] * math.sqrt(2.0 / params["fluid"]["density_kg_per_m3"])
     valve_of = [truth_pins[(i // dev.cols) * dev.cols] for i in range(dev.pins)]
     truth = {
@@ -142,6 +145,7 @@ def accuracy(cal, dev: Device) -> dict:
         "supply_discharge_coeff": [m["k_supply"] / k_per_cd for m in valve_of],
         "sink_discharge_coeff": [m["k_sink"] / k_per_cd for m in valve_of],
         "opening_delay_s": [m["opening_delay"] for m in valve_of],
+        "membrane_bulk_modulus_pa": [params_twin_membrane] * dev.pins,
     }
     out = {}
     for key, true in truth.items():
@@ -174,7 +178,7 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
         units[name] = {"overrides": overrides, "before": before, "after": after,
                        "calibration": {"device_time_s": cal.device_time_s, "wall_time_s": cal.wall_time_s,
                                        "faults": [f"pin {f.pin}: {f.reason}" for f in cal.faults],
-                                       "accuracy": accuracy(cal, dev), "file": path.name}}
+                                       "accuracy": accuracy(cal, dev, overrides), "file": path.name}}
     bar.close()
     metrics = {"experiment": "unit-calibration", "seed": seed, "units": units,
                "targets": {"impedance_k_n_per_m": IMPEDANCE_K, "impedance_tolerance": IMPEDANCE_TOLERANCE,

@@ -22,7 +22,15 @@ pub struct EkfModel {
     pub line_supply: f64,
     /// Measurement variance of the height sensor (noise + quantisation), m².
     pub measurement_variance: f64,
+    /// The row valve's mean opening at duties `0, 1/N, … 1` ([`PinModel::mean_opening`]) for a
+    /// calibrated pin, whose valve timing was measured: the opening is then read from the
+    /// valve itself, not from the pin's straight duty line (which misses the slow toe just past
+    /// the dead band where a pressed pin's valve works). `None`: from the duty line.
+    pub valve_openings: Option<[f64; VALVE_TABLE_POINTS]>,
 }
+
+/// Points of [`EkfModel::valve_openings`] (duty steps of 1/32).
+pub const VALVE_TABLE_POINTS: usize = 33;
 
 impl EkfModel {
     /// The nominal pin of a device file at the file's supply pressure.
@@ -31,9 +39,21 @@ impl EkfModel {
     }
 
     /// The controllers' model of each of a device's first `pins` pins
-    /// ([`PinModel::calibrated`]: the unit's calibration where it has one).
+    /// ([`PinModel::calibrated`]: the unit's calibration where it has one, with the valve's
+    /// measured timing behind its openings).
     pub fn per_pin(file: &DeviceFile, pins: usize) -> Vec<Self> {
-        (0..pins).map(|i| Self::with_pin(file, PinModel::calibrated(file, i))).collect()
+        let calibrated = file.calibration.is_some();
+        (0..pins)
+            .map(|i| {
+                let mut model = Self::with_pin(file, PinModel::calibrated(file, i));
+                if calibrated {
+                    let pin = &model.pin;
+                    let n = (VALVE_TABLE_POINTS - 1) as f64;
+                    model.valve_openings = Some(std::array::from_fn(|k| pin.mean_opening(k as f64 / n)));
+                }
+                model
+            })
+            .collect()
     }
 
     fn with_pin(file: &DeviceFile, pin: PinModel) -> Self {
@@ -42,12 +62,21 @@ impl EkfModel {
             supply: file.supply.supply_pressure_pa,
             line_supply: file.supply.supply_pressure_pa,
             measurement_variance: file.sensor.noise_std_m.powi(2) + file.sensor.resolution_m.powi(2) / 12.0,
+            valve_openings: None,
         }
     }
 
-    /// Average valve opening (fraction of the orifice) that gives duty `u` its steady free
-    /// speed on the pin's duty line: the valve's PWM, delays and dead band in one number.
+    /// Average valve opening (fraction of the orifice) at duty `u`: from the valve's measured
+    /// timing where the pin is calibrated ([`EkfModel::valve_openings`]), else the opening that
+    /// gives `u` its steady free speed on the pin's duty line (the valve's PWM, delays and dead
+    /// band in one number).
     fn opening(&self, u: f64, line: &DutyLine) -> f64 {
+        if let Some(table) = &self.valve_openings {
+            let x = u.abs().min(1.0) * (VALVE_TABLE_POINTS - 1) as f64;
+            let k = (x as usize).min(VALVE_TABLE_POINTS - 2);
+            let f = x - k as f64;
+            return table[k] + f * (table[k + 1] - table[k]);
+        }
         let m = &self.pin;
         let v = line.velocity(u);
         if v == 0.0 {
