@@ -728,8 +728,7 @@ class DeviceService:
             raise RequestError(f"units {units!r} is not understood; units: {', '.join(shapes.STL_UNITS)}")
         low, high = low_mm * 1e-3, high_mm * 1e-3
         if kind == "stl" and not _looks_like_stl(data):
-            raise RequestError(f"{label} is not an STL file: an STL mesh is binary (a triangle count, then 50 bytes a "
-                               "triangle) or text beginning with \"solid\"; choose a mesh saved as STL")
+            raise RequestError(f"{label} is not an STL file: choose a mesh saved as STL (binary or text)")
         with tempfile.TemporaryDirectory() as folder:
             path = Path(folder) / ("upload.png" if kind == "image" else "upload.stl")
             path.write_bytes(data)
