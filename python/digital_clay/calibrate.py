@@ -108,8 +108,10 @@ LEAK_HEIGHT_M = 0.024
 MAX_BATCH_FLOW_M3_PER_S = 12e-6
 
 
-class CalibrationError(ValueError):
-    """A calibration file that does not fit the device, or a value out of its range."""
+#: Twin overrides that take the pin-to-pin spread away: the device file's nominal pin (the
+#: reference the routine's model-matching estimates are read against).
+NO_SPREAD = {f"spread.{k}": 0.0 for k in ("discharge_coeff_rel_std", "coulomb_friction_rel_std",
+                                          "viscous_damping_rel_std", "leakage_rel_std", "opening_delay_rel_std")}
 
 
 @dataclass
@@ -293,7 +295,6 @@ class _Model:
     rest_pa: float
     return_pa: float
     orifice_k_per_cd: float
-    adapter_conductance: float
     laminar_pa: float
     supply_pa: float
     sink_pa: float
@@ -311,7 +312,6 @@ class _Model:
         return cls(area=p["bottom_area_m2"], top_area=p["top_area_m2"], rest_pa=rest,
                    return_pa=s["return_pressure_pa"],
                    orifice_k_per_cd=v["orifice_area_m2"] * math.sqrt(2.0 / params["fluid"]["density_kg_per_m3"]),
-                   adapter_conductance=params["adapter"]["conductance_m3_per_pa_s"],
                    laminar_pa=v["laminar_transition_pa"],
                    supply_pa=s["supply_pressure_pa"], sink_pa=s["sink_pressure_pa"],
                    holding_pa=params["supply_line"]["holding_pressure_pa"], stroke=p["stroke_m"],
@@ -514,8 +514,6 @@ def _membranes(dev, model, out, bar) -> None:
     from ._devices import load_device_text, with_overrides
 
     text, _ = load_device_text(dev._device_file)
-    zero = {f"spread.{k}": 0.0 for k in ("discharge_coeff_rel_std", "coulomb_friction_rel_std",
-                                         "viscous_damping_rel_std", "leakage_rel_std", "opening_delay_rel_std")}
     nominal = dev.params["pin"]["membrane_bulk_modulus_pa"]
     softer = MEMBRANE_PROBE_FACTOR * nominal
     for column in range(dev.cols):
@@ -523,7 +521,7 @@ def _membranes(dev, model, out, bar) -> None:
             pins = np.asarray(batch) * dev.cols + column
             ref = {}
             for beta in (nominal, softer):
-                twin = with_overrides(text, {**zero, "pin.membrane_bulk_modulus_pa": beta})
+                twin = with_overrides(text, {**NO_SPREAD, "pin.membrane_bulk_modulus_pa": beta})
                 for j, i in enumerate(pins):
                     twin += f"\n[[pin_override]]\npin = [0, {j}]\n" + "".join(
                         f"{key} = {float(out[key][i])!r}\n" for key in
@@ -725,9 +723,7 @@ def _nominal_up_offset(device: str, model: _Model) -> float:
         return _NOMINAL_OFFSET[device]
     from .device import Device
 
-    zero = {f"spread.{k}": 0.0 for k in ("discharge_coeff_rel_std", "coulomb_friction_rel_std",
-                                         "viscous_damping_rel_std", "leakage_rel_std", "opening_delay_rel_std")}
-    probe = Device.simulated(1, 1, device=device, seed=0, twin_overrides=zero)
+    probe = Device.simulated(1, 1, device=device, seed=0, twin_overrides=NO_SPREAD)
     probe.set_recording(False)
     speeds = []
     for duty in LINE_DUTIES:
