@@ -489,19 +489,76 @@ pub struct Calibration {
     pub faults: Vec<String>,
 }
 
+/// One per-pin array of a [`Calibration`]: its key, values, standard errors and allowed range.
+type CalibrationArray<'a> = (&'static str, &'a Vec<f64>, &'a Vec<f64>, f64, f64);
+
 impl Calibration {
     /// The per-pin arrays with their keys and allowed ranges.
-    fn arrays(&self) -> [(&'static str, &Vec<f64>, &Vec<f64>, f64, f64); 9] {
+    fn arrays(&self) -> [CalibrationArray<'_>; 9] {
         [
-            ("sensor_zero_count", &self.sensor_zero_count, &self.sensor_zero_count_stderr, 0.0, 65535.0),
-            ("sensor_top_count", &self.sensor_top_count, &self.sensor_top_count_stderr, 0.0, 65535.0),
-            ("supply_discharge_coeff", &self.supply_discharge_coeff, &self.supply_discharge_coeff_stderr, 0.01, 1.0),
-            ("sink_discharge_coeff", &self.sink_discharge_coeff, &self.sink_discharge_coeff_stderr, 0.01, 1.0),
-            ("opening_delay_s", &self.opening_delay_s, &self.opening_delay_s_stderr, 0.0, 0.1),
-            ("coulomb_friction_n", &self.coulomb_friction_n, &self.coulomb_friction_n_stderr, 0.0, 100.0),
-            ("viscous_damping_n_s_per_m", &self.viscous_damping_n_s_per_m, &self.viscous_damping_n_s_per_m_stderr, 0.0, 1e3),
-            ("leakage_m3_per_pa_s", &self.leakage_m3_per_pa_s, &self.leakage_m3_per_pa_s_stderr, 0.0, 1e-9),
-            ("membrane_bulk_modulus_pa", &self.membrane_bulk_modulus_pa, &self.membrane_bulk_modulus_pa_stderr, 1e4, 1e10),
+            (
+                "sensor_zero_count",
+                &self.sensor_zero_count,
+                &self.sensor_zero_count_stderr,
+                0.0,
+                65535.0,
+            ),
+            (
+                "sensor_top_count",
+                &self.sensor_top_count,
+                &self.sensor_top_count_stderr,
+                0.0,
+                65535.0,
+            ),
+            (
+                "supply_discharge_coeff",
+                &self.supply_discharge_coeff,
+                &self.supply_discharge_coeff_stderr,
+                0.01,
+                1.0,
+            ),
+            (
+                "sink_discharge_coeff",
+                &self.sink_discharge_coeff,
+                &self.sink_discharge_coeff_stderr,
+                0.01,
+                1.0,
+            ),
+            (
+                "opening_delay_s",
+                &self.opening_delay_s,
+                &self.opening_delay_s_stderr,
+                0.0,
+                0.1,
+            ),
+            (
+                "coulomb_friction_n",
+                &self.coulomb_friction_n,
+                &self.coulomb_friction_n_stderr,
+                0.0,
+                100.0,
+            ),
+            (
+                "viscous_damping_n_s_per_m",
+                &self.viscous_damping_n_s_per_m,
+                &self.viscous_damping_n_s_per_m_stderr,
+                0.0,
+                1e3,
+            ),
+            (
+                "leakage_m3_per_pa_s",
+                &self.leakage_m3_per_pa_s,
+                &self.leakage_m3_per_pa_s_stderr,
+                0.0,
+                1e-9,
+            ),
+            (
+                "membrane_bulk_modulus_pa",
+                &self.membrane_bulk_modulus_pa,
+                &self.membrane_bulk_modulus_pa_stderr,
+                1e4,
+                1e10,
+            ),
         ]
     }
 
@@ -564,9 +621,23 @@ impl Calibration {
                 device.cols
             )));
         }
-        c.range("calibration.regulator_pressure_pa", self.regulator_pressure_pa, 0.0, 1e7)?;
-        c.range("calibration.line_vented_reading_pa", self.line_vented_reading_pa, -1e6, 1e6)?;
-        if let Some(p) = self.faulty_pins.iter().find(|p| p[0] >= device.cols || p[1] >= device.rows) {
+        c.range(
+            "calibration.regulator_pressure_pa",
+            self.regulator_pressure_pa,
+            0.0,
+            1e7,
+        )?;
+        c.range(
+            "calibration.line_vented_reading_pa",
+            self.line_vented_reading_pa,
+            -1e6,
+            1e6,
+        )?;
+        if let Some(p) = self
+            .faulty_pins
+            .iter()
+            .find(|p| p[0] >= device.cols || p[1] >= device.rows)
+        {
             return Err(c.inconsistent(format!(
                 "`calibration.faulty_pins` holds [{}, {}], outside the {}x{} device",
                 p[0], p[1], device.cols, device.rows

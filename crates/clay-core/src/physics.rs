@@ -309,7 +309,11 @@ impl PinModel {
             return 0.0;
         }
         // Rising: above the overlap from `t1` to the end of the drive.
-        let t1 = if l0 >= o { 0.0 } else { -tau * ((1.0 - o) / (1.0 - l0)).ln() };
+        let t1 = if l0 >= o {
+            0.0
+        } else {
+            -tau * ((1.0 - o) / (1.0 - l0)).ln()
+        };
         let rise = (1.0 - o) * (driven - t1) - (1.0 - l0) * tau * ((-t1 / tau).exp() - (-driven / tau).exp());
         // Falling: above the overlap for `t2` after the drive ends (or the whole gap).
         let gap = t - driven;
@@ -580,7 +584,10 @@ mod tests {
             }
             let numeric = sum / steps as f64;
             let closed = pin.mean_opening(u);
-            assert!((closed - numeric).abs() < 2e-3, "u = {u}: closed form {closed}, integrated {numeric}");
+            assert!(
+                (closed - numeric).abs() < 2e-3,
+                "u = {u}: closed form {closed}, integrated {numeric}"
+            );
         }
     }
 }
