@@ -16,16 +16,36 @@ import pytest
 from PIL import Image
 
 from digital_clay import shapes
-from test_browser import (_with_frames, browser, latest, open_page, page, put_shape, server,  # noqa: F401 (fixtures)
-                          settle, shoot)
+from test_browser import (ROUTED_RATE_HZ, _with_frames, browser, latest, open_page, put_shape,  # noqa: F401
+                          server, shoot)
 
-#: The sensor's resolution, mm: a target within it is the same target.
-COUNT_MM = 0.25
 
+def _gentle(page):
+    """Route the page's WebSocket so that it subscribes at :data:`ROUTED_RATE_HZ` (frames from the
+    server pass through untouched): these tests are about forms and messages, and a page that
+    draws 30 frames a second on a loaded machine answers its clicks late."""
+    def handler(ws):
+        server = ws.connect_to_server()
+
+        def from_page(message):
+            if isinstance(message, str) and '"subscribe"' in message:
+                asked = json.loads(message)
+                asked["rate_hz"] = min(asked.get("rate_hz", ROUTED_RATE_HZ), ROUTED_RATE_HZ)
+                message = json.dumps(asked)
+            server.send(message)
+        ws.on_message(from_page)
+    page.route_web_socket("**/api/ws*", handler)
+
+
+@pytest.fixture(scope="module")
+def page(server, browser):  # noqa: F811 (the shared page, at a gentler telemetry rate)
+    page = open_page(browser, server.url, _gentle)
+    yield page
+    page.close()
 
 def _message(page) -> str:
     box = page.locator("#message")
-    box.wait_for(state="visible", timeout=10_000)
+    box.wait_for(state="visible", timeout=20_000)
     return page.locator("#message-text").inner_text()
 
 
@@ -71,9 +91,8 @@ def _png(level: int = 128) -> bytes:
 
 
 def test_empty_or_non_finite_number_fields_are_named_and_nothing_is_sent(page):
-    settle(page, [10.0] * 25)
-    page.mouse.click(**page.evaluate("window.digitalClay.pinScreenPosition(3)"))  # pin (3, 0)
-    page.wait_for_function("window.digitalClay.latest().pin.x === 3", timeout=10_000)
+    put_shape(page, [10.0] * 25)
+    page.wait_for_function("window.digitalClay.latest().target_mm.every((t) => t === 10)", timeout=30_000)
     page.select_option("#primitive", "sphere_cap")
 
     def field(selector, value, then, expected):
@@ -98,7 +117,7 @@ def test_empty_or_non_finite_number_fields_are_named_and_nothing_is_sent(page):
     stl = shapes.to_stl(np.full((5, 5), 0.02), pitch=0.01, path=_tmp_stl())
 
     texts = [
-        field("#pin-height", "", click("#set-pin"), "Could not set pin (3, 0): height needs a number"),
+        field("#pin-height", "", click("#set-pin"), "Could not set pin (0, 0): height needs a number"),
         field("#pin-height", "1e400", click("#set-pin"), "height needs a number"),
         field("#param-peak_mm", "", click("#show-primitive"), "Could not display the sphere cap: peak needs a number"),
         field("#anim-amplitude", "", click("#anim-play"), "amplitude needs a number"),
@@ -148,7 +167,7 @@ def test_haptic_parameters_out_of_range_are_refused_in_the_units_shown(page):
 
 
 def test_a_clipped_upload_says_how_many_pins_were_clipped(page):
-    settle(page, [10.0] * 25)
+    put_shape(page, [10.0] * 25)
     _dismiss(page)
     stl = shapes.to_stl(np.full((5, 5), 0.020), pitch=0.010, path=_tmp_stl())  # a 22 mm block, in mm
     page.select_option("#stl-units", "m")  # read as metres: 22 m tall
@@ -156,14 +175,14 @@ def test_a_clipped_upload_says_how_many_pins_were_clipped(page):
     page.set_input_files("#stl-file", files=[{"name": "block.stl", "mimeType": "model/stl", "buffer": stl.read_bytes()}])
     text = _message(page)
     assert "block.stl" in text and "25 of 25 pins" in text and "clipped" in text and "0–48 mm" in text, text
-    page.wait_for_function("window.digitalClay.latest().target_mm.every((t) => t === 48)", timeout=10_000)
+    page.wait_for_function("window.digitalClay.latest().target_mm.every((t) => t === 48)", timeout=30_000)
     shoot(page, "ui-clipped.png")
     _dismiss(page)
     page.select_option("#stl-units", "mm")
     page.check("#stl-fit")
     # A shape that fits says nothing.
     page.set_input_files("#stl-file", files=[{"name": "block.stl", "mimeType": "model/stl", "buffer": stl.read_bytes()}])
-    page.wait_for_function("window.digitalClay.latest().target_mm.every((t) => t === 48)", timeout=10_000)
+    page.wait_for_function("window.digitalClay.latest().target_mm.every((t) => t === 48)", timeout=30_000)
     page.wait_for_timeout(500)
     assert not page.locator("#message").is_visible()
 
@@ -260,10 +279,14 @@ def test_a_recording_start_does_not_answer_with_a_server_path(page):
 
 
 def test_an_auto_filled_height_is_not_outlined_as_invalid(page):
-    settle(page, [23.7] * 25)
-    page.mouse.click(**page.evaluate("window.digitalClay.pinScreenPosition(6)"))
+    put_shape(page, [23.7] * 25)
+    page.wait_for_function("window.digitalClay.latest().target_mm.every((t) => t === 23.7)", timeout=30_000)
+    _dismiss(page)
+    page.click("#toggle-view")  # the top view's cells select a pin wherever the pins are on their way
+    page.locator("#topgrid .cell[data-index='6']").click()  # selecting fills the height in
     page.wait_for_function("window.digitalClay.latest().pin.x === 1 && window.digitalClay.latest().pin.y === 1",
-                           timeout=10_000)
+                           timeout=30_000)
+    page.click("#toggle-view")
     assert page.input_value("#pin-height") == "23.7"
     invalid = page.evaluate("[...document.querySelectorAll('input[type=number]')]"
                             ".filter((e) => !e.checkValidity()).map((e) => e.id)")
