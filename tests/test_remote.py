@@ -54,7 +54,7 @@ def test_remote_refusals_carry_the_servers_message(remote):
         remote.display(np.zeros((4, 4)))
     with pytest.raises(RemoteError) as refused:
         remote.display(np.full((5, 5), 0.1))
-    assert refused.value.status == 400 and "0.048" in refused.value.message
+    assert refused.value.status == 400 and "[0, 48] mm" in refused.value.message
     with pytest.raises(RemoteError) as refused:
         remote.set_mode("levitate")
     assert "display, off" in refused.value.message

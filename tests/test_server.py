@@ -69,8 +69,8 @@ def test_a_planned_refresh_over_http_reaches_the_shape(client):
 
 @pytest.mark.parametrize("body, needle", [
     ({"heights_mm": [10.0] * 24}, "needs 25 heights"),
-    ({"heights_mm": [10.0] * 24 + [100.0]}, "[0, 0.048]"),
-    ({"heights_mm": [10.0] * 24 + [-1.0]}, "[0, 0.048]"),
+    ({"heights_mm": [10.0] * 24 + [100.0]}, "[0, 48] mm"),
+    ({"heights_mm": [10.0] * 24 + [-1.0]}, "[0, 48] mm"),
     ({"heights_mm": "flat"}, "heights_mm"),
     ({"heights_mm": [10.0] * 25, "schedule": "diagonal"}, "schedule"),
     ({"heights_mm": [10.0] * 25, "colour": "red"}, "colour"),

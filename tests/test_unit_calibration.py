@@ -160,3 +160,29 @@ def test_dclay_calibrate_writes_a_device_file_for_an_off_model_twin(tmp_path, ca
     assert 1.35e-3 < np.median(delays) < 1.65e-3
     assert main(["calibrate", "--device", "gt-5x5", "--out", str(tmp_path / "x.txt")]) == 2
     assert main(["calibrate", "--device", "gt-5x5", "--out", str(out), "--twin-set", "nokey"]) == 2
+
+
+def test_the_planned_refresh_plans_on_the_units_own_row_flows(calibrated):
+    from digital_clay import refresh_bound, shapes
+
+    _, _, path = calibrated
+    params = load_device(path)
+    flows = refresh_bound.calibrated_row_flows(params, 5, 5)
+    assert [f.open_pins for f in flows] == [1, 2, 3, 4, 5]
+    # Measured on the unit at the duty limit: near what the nominal twin's row passes, and more
+    # with more pins open.
+    nominal = refresh_bound.row_flows("gt-5x5", cols=5)
+    for mine, model in zip(flows, nominal):
+        assert mine.up_m3_per_s == pytest.approx(model.up_m3_per_s, rel=0.15)
+    assert all(a.up_m3_per_s < b.up_m3_per_s for a, b in zip(flows, flows[1:]))
+    assert refresh_bound.calibrated_row_flows(params, 4, 5) is None
+    assert refresh_bound.calibrated_row_flows(load_device("gt-5x5"), 5, 5) is None
+    # A planned refresh on the unit's own flows ends on the shape (the grouped correction's
+    # tolerance, a count beside) about as fast as one planned on the model's.
+    times = []
+    for device in (str(path), "gt-5x5"):
+        unit = Device.simulated(5, 5, device=device, twin="gt-5x5", twin_overrides=OFF_MODEL)
+        result = unit.display(shapes.sphere_cap(5, 5), schedule="planned")
+        assert result["max_error_m"] <= 0.75e-3 + 1e-12
+        times.append(result["seconds"])
+    assert times[0] <= 1.25 * times[1], times

@@ -448,8 +448,10 @@ class Device:
                              f"{refresh_bound.MATRIX_BOUND_MAX_COLS} columns, this device has {self.cols}; "
                              "use \"grouped\"")
         if self._row_flows is None:
-            # The flows of the device file's model, not of this device: a plan is made on the model.
-            self._row_flows = refresh_bound.row_flows(self._device_file, cols=self.cols)
+            # A calibrated unit's own flows (each count's median over the rows); else the flows
+            # of the device file's model, measured on its twin.
+            self._row_flows = (refresh_bound.calibrated_row_flows(self._params, self.rows, self.cols)
+                               or refresh_bound.row_flows(self._device_file, cols=self.cols))
         heights = self.snapshot()["heights_m"] if self.running else self.shape()
         plan = refresh_bound.plan_refresh(heights, target, self._params, self._row_flows)
         phases = plan["phases"]

@@ -151,6 +151,23 @@ def row_flows(device: str = "gt-5x5", cols: int = 5, seed: int = 0) -> list[RowF
     return [row_flow(device, n, seed) for n in range(1, cols + 1)]
 
 
+def calibrated_row_flows(params: dict, rows: int, cols: int) -> list[RowFlow] | None:
+    """The row flows a unit's calibration measured (``dclay calibrate``), as
+    :func:`row_flows` gives them — 1, 2, … ``cols`` pins open, each count's median over the
+    rows — or ``None`` where the device file has none for this array (not calibrated, another
+    size, or not every count measured)."""
+    cal = params.get("calibration")
+    if not cal or (cal["rows"], cal["cols"]) != (rows, cols) or cal["row_flow_open_pins"] != list(range(1, cols + 1)):
+        return None
+    up = np.median(np.asarray(cal["row_flow_up_m3_per_s"], dtype=float), axis=0)
+    down = np.median(np.asarray(cal["row_flow_down_m3_per_s"], dtype=float), axis=0)
+    if not (np.all(up > 0) and np.all(down > 0)):
+        return None
+    area = params["pin"]["bottom_area_m2"]
+    return [RowFlow(up_m3_per_s=float(u), down_m3_per_s=float(d), open_pins=n, pin_area_m2=area)
+            for n, u, d in zip(range(1, cols + 1), up, down)]
+
+
 #: Relative gap at which the plan's search stops: a plan within 1 % of the best.
 MIP_GAP = 0.01
 
