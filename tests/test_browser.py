@@ -7,6 +7,8 @@ kept in out/test-artifacts/.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import io
 import json
 import os
@@ -28,19 +30,29 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--use-angle=swiftshader", "--
                  "--disable-dev-shm-usage"]
 
 
+def require_ui() -> None:
+    """Fail, saying what to run, where the UI bundle is not built."""
+    if not (STATIC_DIR / "index.html").is_file():
+        pytest.fail(f"the UI is not built ({STATIC_DIR} has no index.html): run `make web`")
+
+
+def require_chromium() -> None:
+    """Fail, saying what installs it, where Debian's chromium is missing."""
+    if not os.path.exists(CHROMIUM):
+        pytest.fail(f"{CHROMIUM} is missing: the setup installs Debian's chromium (apt-get install chromium)")
+
+
 @pytest.fixture(scope="module")
 def server():
     """``dclay serve`` on a free port; stopped with Ctrl-C (SIGINT) at the end."""
-    if not (STATIC_DIR / "index.html").is_file():
-        pytest.fail(f"the UI is not built ({STATIC_DIR} has no index.html): run `make web`")
+    require_ui()
     with ServerProcess() as served:
         yield served
 
 
 @pytest.fixture(scope="module")
 def browser():
-    if not os.path.exists(CHROMIUM):
-        pytest.fail(f"{CHROMIUM} is missing: the setup installs Debian's chromium (apt-get install chromium)")
+    require_chromium()
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:
@@ -492,6 +504,30 @@ def test_heights_can_be_painted_with_a_brush_in_the_top_view(page):
 ROUTED_RATE_HZ = 5.0
 
 
+def at_routed_rate(message):
+    """A message from the page on its way to the server, its telemetry subscription capped at
+    :data:`ROUTED_RATE_HZ`."""
+    if isinstance(message, str) and '"subscribe"' in message:
+        asked = json.loads(message)
+        asked["rate_hz"] = min(asked.get("rate_hz", ROUTED_RATE_HZ), ROUTED_RATE_HZ)
+        return json.dumps(asked)
+    return message
+
+
+@contextmanager
+def launched_page(url: str):
+    """Debian's chromium, headless, with the page at ``url`` open (:func:`open_page`)."""
+    require_chromium()
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        try:
+            yield open_page(browser, url)
+        finally:
+            browser.close()
+
+
 def _with_frames(change):
     """Route the page's WebSocket through the test, ``change(frame)`` rewriting the JSON trailer
     of every (binary) telemetry frame on its way to the page (at :data:`ROUTED_RATE_HZ`)."""
@@ -499,13 +535,7 @@ def _with_frames(change):
         def handler(ws):
             server = ws.connect_to_server()
 
-            def from_page(message):
-                if isinstance(message, str) and '"subscribe"' in message:
-                    asked = json.loads(message)
-                    asked["rate_hz"] = min(asked.get("rate_hz", ROUTED_RATE_HZ), ROUTED_RATE_HZ)
-                    message = json.dumps(asked)
-                server.send(message)
-            ws.on_message(from_page)
+            ws.on_message(lambda message: server.send(at_routed_rate(message)))
 
             def forward(message):
                 if isinstance(message, str):  # hello, ack, error, pong

@@ -4,30 +4,19 @@ is back on the same address. Its own server, so that stopping it spares the othe
 
 from __future__ import annotations
 
-import os
 from urllib.parse import urlparse
 
-import pytest
-
-from digital_clay.server import STATIC_DIR
 from digital_clay.server.process import ServerProcess
-from test_browser import ARTIFACTS, CHROMIUM, CHROMIUM_ARGS, open_page
+from test_browser import ARTIFACTS, launched_page, require_ui
 
 
 def test_a_stopped_server_shows_a_disconnected_state_and_the_page_reconnects():
-    if not (STATIC_DIR / "index.html").is_file():
-        pytest.fail(f"the UI is not built ({STATIC_DIR} has no index.html): run `make web`")
-    if not os.path.exists(CHROMIUM):
-        pytest.fail(f"{CHROMIUM} is missing: the setup installs Debian's chromium (apt-get install chromium)")
-    from playwright.sync_api import sync_playwright
-
+    require_ui()
     server = ServerProcess().start()
     port = urlparse(server.url).port
     again = None
     try:
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
-            page = open_page(browser, server.url)
+        with launched_page(server.url) as page:
             overlay = page.locator("#overlay")
             assert not overlay.is_visible() and page.locator("#stop-all").is_enabled()
 
@@ -54,7 +43,6 @@ def test_a_stopped_server_shows_a_disconnected_state_and_the_page_reconnects():
             page.wait_for_function(f"window.digitalClay.latest().seq > {seq}", timeout=10_000)  # frames flow again
             problems = [p for p in page.problems if "ERR_CONNECTION_REFUSED" not in p and "WebSocket" not in p]
             assert problems == []
-            browser.close()
     finally:
         server.stop()
         if again is not None:

@@ -8,32 +8,28 @@ are kept in out/test-artifacts/."""
 from __future__ import annotations
 
 import json
-import os
 import re
 import time
 
 import numpy as np
 import pytest
 
-from digital_clay.server import STATIC_DIR
 from server_helpers import emulated_server
-from test_browser import ARTIFACTS, CHROMIUM, CHROMIUM_ARGS, open_page, wait_rendered
+from test_browser import ARTIFACTS, CHROMIUM, CHROMIUM_ARGS, open_page, require_chromium, require_ui, wait_rendered
 
 RED = "rgb(179, 38, 30)"  # a latched fault's chip and button
 
 
 @pytest.fixture(scope="module")
 def served():
-    if not (STATIC_DIR / "index.html").is_file():
-        pytest.fail(f"the UI is not built ({STATIC_DIR} has no index.html): run `make web`")
+    require_ui()
     with emulated_server() as served:
         yield served
 
 
 @pytest.fixture(scope="module")
 def browser():
-    if not os.path.exists(CHROMIUM):
-        pytest.fail(f"{CHROMIUM} is missing: the setup installs Debian's chromium (apt-get install chromium)")
+    require_chromium()
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:

@@ -16,24 +16,17 @@ import pytest
 from PIL import Image
 
 from digital_clay import shapes
-from test_browser import (ROUTED_RATE_HZ, _with_frames, browser, latest, open_page, put_shape,  # noqa: F401
+from test_browser import (_with_frames, at_routed_rate, browser, latest, open_page, put_shape,  # noqa: F401
                           server, shoot)
 
 
 def _gentle(page):
-    """Route the page's WebSocket so that it subscribes at :data:`ROUTED_RATE_HZ` (frames from the
+    """Route the page's WebSocket so that it subscribes at the routed rate (frames from the
     server pass through untouched): these tests are about forms and messages, and a page that
     draws 30 frames a second on a loaded machine answers its clicks late."""
     def handler(ws):
         server = ws.connect_to_server()
-
-        def from_page(message):
-            if isinstance(message, str) and '"subscribe"' in message:
-                asked = json.loads(message)
-                asked["rate_hz"] = min(asked.get("rate_hz", ROUTED_RATE_HZ), ROUTED_RATE_HZ)
-                message = json.dumps(asked)
-            server.send(message)
-        ws.on_message(from_page)
+        ws.on_message(lambda message: server.send(at_routed_rate(message)))
     page.route_web_socket("**/api/ws*", handler)
 
 

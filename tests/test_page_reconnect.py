@@ -4,33 +4,22 @@ servers, so that stopping one spares the other tests'."""
 
 from __future__ import annotations
 
-import os
 from urllib.parse import urlparse
 
-import pytest
-
-from digital_clay.server import STATIC_DIR
 from digital_clay.server.process import ServerProcess
-from test_browser import ARTIFACTS, CHROMIUM, CHROMIUM_ARGS, open_page
+from test_browser import ARTIFACTS, launched_page, require_ui
 
 #: Device time the first session runs before it is stopped, s (more than the new one will have).
 FIRST_SESSION_S = 14.0
 
 
 def test_the_plots_restart_their_time_axis_on_a_new_server_session():
-    if not (STATIC_DIR / "index.html").is_file():
-        pytest.fail(f"the UI is not built ({STATIC_DIR} has no index.html): run `make web`")
-    if not os.path.exists(CHROMIUM):
-        pytest.fail(f"{CHROMIUM} is missing: the setup installs Debian's chromium (apt-get install chromium)")
-    from playwright.sync_api import sync_playwright
-
+    require_ui()
     server = ServerProcess().start()
     port = urlparse(server.url).port
     again = None
     try:
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
-            page = open_page(browser, server.url)
+        with launched_page(server.url) as page:
             page.wait_for_function(f"window.digitalClay.latest().time_s > {FIRST_SESSION_S}", timeout=60_000)
             old = page.evaluate("window.digitalClay.plotTime()")
             assert old["last"] > FIRST_SESSION_S, old
@@ -50,7 +39,6 @@ def test_the_plots_restart_their_time_axis_on_a_new_server_session():
             assert plotted["axis_max"] <= now + 1.0 and plotted["axis_min"] >= plotted["first"] - 1.0, plotted
             ARTIFACTS.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(ARTIFACTS / "ui-plots-after-restart.png"))
-            browser.close()
     finally:
         server.stop()
         if again is not None:
