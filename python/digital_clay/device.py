@@ -83,6 +83,11 @@ def _profile(name: str, profile) -> tuple[list[float], list[float]]:
     return times.tolist(), values.tolist()
 
 
+#: The memory a recording kept in memory may take by default, bytes: a virtual-time run keeps
+#: the newest ticks that fit (the oldest are forgotten), a wall-clock run reserves no more (later
+#: ticks are counted as dropped). :meth:`Device.configure_recording` changes it.
+RECORD_BUDGET_BYTES = 1 << 30
+
 #: The refresh schedules :meth:`Device.display` takes.
 SCHEDULES = ("grouped", "column", "gradual", "approximate-gradual", "planned")
 
@@ -112,6 +117,7 @@ class Device:
         self._events: list[dict] = []
         self._estimator = self.estimators[0] if "lae" not in self.estimators else "lae"
         self._rt.use_estimator(self._estimator)
+        self.configure_recording()
 
     @classmethod
     def simulated(cls, rows: int = 1, cols: int = 1, device: str = "gt-5x5", seed: int = 0,
@@ -481,7 +487,6 @@ class Device:
         frames = validate_frames(frames, self.rows, self.cols, stroke=self._params["pin"]["stroke_m"])
         period = 1.0 / fps
         start = self.time
-        first_tick = len(self.recording()) if self.is_simulated else 0
         refresh_s: list[float | None] = []
         for k, frame in enumerate(frames):
             due = start + k * period
@@ -500,10 +505,11 @@ class Device:
                "rms_error_m": None, "max_error_m": None}
         if self.is_simulated:
             rec = self.recording()
-            if len(rec) > first_tick:
-                t = rec["time_s"][first_tick:] - start
+            since = rec["time_s"] >= start - 0.5 * self.period_s  # the ticks of this animation
+            if since.any():
+                t = rec["time_s"][since] - start
                 due = np.clip(np.floor(t / period + 1e-9).astype(int), 0, len(frames) - 1)
-                truth = rec["true_height_m"][first_tick:].reshape(-1, self.rows, self.cols)
+                truth = rec["true_height_m"][since].reshape(-1, self.rows, self.cols)
                 err = truth - frames[due]
                 out["rms_error_m"] = float(np.sqrt(np.mean(err**2)))
                 out["max_error_m"] = float(np.abs(err).max())
@@ -777,7 +783,7 @@ class Device:
             raise RuntimeError(f"a recording is already streaming to {self._stream.path}; stop it first")
         if path is None:
             seconds = _finite_number("seconds", seconds, 0.0, 3600.0)
-            self._rt.swap_recorder(int(round(seconds / self.period_s)), True)
+            self._rt.swap_recorder(int(round(seconds / (self.period_s * self._record_every))), True)
             return
         import threading
 
@@ -785,7 +791,7 @@ class Device:
 
         chunk_s = _finite_number("chunk_s", chunk_s, 0.05, 60.0)
         meta = {"device": self._params["device"]["name"], "rows": self.rows, "cols": self.cols, "seed": self._seed,
-                "period_s": self.period_s, "chunk_s": chunk_s, "events": []}
+                "period_s": self.period_s, "every": self._record_every, "chunk_s": chunk_s, "events": []}
         self._stream = RecordingStream(path, meta)
         self._stream_chunk_s = chunk_s
         self._stream_events = len(self._events)
@@ -796,7 +802,7 @@ class Device:
 
     def _chunk_ticks(self) -> int:
         # Room for three chunks: the writer may be late by a chunk or two.
-        return int(round(3 * self._stream_chunk_s / self.period_s))
+        return int(round(3 * self._stream_chunk_s / (self.period_s * self._record_every)))
 
     def _stream_loop(self) -> None:
         while not self._stream_stop.wait(self._stream_chunk_s):
@@ -806,6 +812,8 @@ class Device:
         stream = stream or self._stream
         cols = self._rt.swap_recorder(self._chunk_ticks() if on else 0, on)
         dropped = int(cols.pop("dropped_ticks"))
+        cols.pop("forgotten_ticks")
+        cols.pop("every")
         events = [dict(e) for e in self._events[self._stream_events:]]
         self._stream_events += len(events)
         health = self._rt.link_health()
@@ -825,6 +833,15 @@ class Device:
             return self._as_recording(self._rt.swap_recorder(0, False))
         from .recording import load_recording
 
+        return load_recording(self.stop_streaming())
+
+    def stop_streaming(self):
+        """Stop a recording streamed to a file (:meth:`start_recording` with ``path``): write its
+        last chunk and close the file, without reading it back (a long recording need not fit
+        in memory: :func:`digital_clay.recording.stream_to_parquet` converts it a chunk at a
+        time). Returns the file's path."""
+        if self._stream is None:
+            raise RuntimeError("no recording is streaming to a file (start_recording(path=...) starts one)")
         self._stream_stop.set()
         self._stream_thread.join()
         stream, self._stream = self._stream, None
@@ -832,18 +849,63 @@ class Device:
             self._write_chunk(False, stream)
         finally:
             stream.close()
-        return load_recording(stream.path)
+        return stream.path
 
     def _as_recording(self, cols: dict) -> Recording:
         dropped = int(cols.pop("dropped_ticks"))
+        forgotten = int(cols.pop("forgotten_ticks"))
+        every = int(cols.pop("every"))
         meta = {"device": self._params["device"]["name"], "rows": self.rows, "cols": self.cols,
                 "seed": self._seed, "period_s": self.period_s, "dropped_ticks": dropped,
+                "forgotten_ticks": forgotten, "every": every,
                 "events": [dict(e) for e in self._events]}
         return Recording(cols, meta)
 
     def set_recording(self, on: bool) -> None:
         """Turn recording of ticks on (the default) or off."""
         self._rt.set_recording(bool(on))
+
+    def configure_recording(self, channels: Sequence[str] | None = None, every: int = 1,
+                            window_s: float | None = None, budget_bytes: int = RECORD_BUDGET_BYTES) -> dict:
+        """Choose what recordings keep, so that their memory stays bounded however long a run
+        lasts and however large the array: the controller ``channels`` (names of
+        :attr:`signal_names`, all if ``None``; the twin's and sensors' per-pin columns are
+        always kept), one tick in ``every``, and at most ``window_s`` seconds of recorded
+        ticks in memory (by default as many as ``budget_bytes`` holds). In virtual time the
+        newest window is kept and older ticks are forgotten (``recording().meta
+        ["forgotten_ticks"]``); on the wall clock no more than the window is reserved and later
+        ticks are counted as dropped, unless the recording streams to a file
+        (:meth:`start_recording` with ``path``). Starts the recording afresh; returns
+        :attr:`recording_cost`."""
+        if isinstance(every, bool) or not isinstance(every, numbers.Integral) or not 1 <= every <= 1_000_000:
+            raise ValueError(f"every = {every!r} must be an integer in [1, 1000000] (record one tick in every)")
+        if isinstance(budget_bytes, bool) or not isinstance(budget_bytes, numbers.Integral) or budget_bytes < 1 << 20:
+            raise ValueError(f"budget_bytes = {budget_bytes!r} must be an integer of at least 1 MiB")
+        if channels is not None:
+            channels = [str(c) for c in channels]
+        window = None
+        if window_s is not None:
+            window_s = _finite_number("window_s", window_s, self.period_s * every, 1e7)
+            window = max(1, int(round(window_s / (self.period_s * every))))
+        self._rt.set_record_layout(channels, int(every), window, int(budget_bytes))
+        return self.recording_cost
+
+    @property
+    def _record_every(self) -> int:
+        return int(self._rt.record_layout()["every"])
+
+    @property
+    def recording_cost(self) -> dict:
+        """What a recording takes with the present :meth:`configure_recording`:
+        ``bytes_per_tick`` (one recorded tick, bytes), ``bytes_per_s`` (a second of device time,
+        bytes), ``rate_hz`` (recorded ticks per second), ``every``, ``window_s`` (the seconds
+        of device time kept in memory) and ``channels``."""
+        layout = self._rt.record_layout()
+        rate = 1.0 / (self.period_s * layout["every"])
+        window = layout["window_ticks"]
+        return {"bytes_per_tick": layout["bytes_per_tick"], "bytes_per_s": layout["bytes_per_tick"] * rate,
+                "rate_hz": rate, "every": layout["every"],
+                "window_s": None if window is None else window / rate, "channels": list(layout["channels"])}
 
     def clear_recording(self) -> None:
         """Forget the recorded ticks."""
@@ -871,7 +933,8 @@ class Device:
         """
         seconds = _finite_number("seconds", seconds, 0.0, 1e7)
         record_seconds = _finite_number("record_seconds", record_seconds, 0.0, 3600.0)
-        self._rt.start_realtime(int(round(seconds / self.period_s)), int(round(record_seconds / self.period_s)))
+        self._rt.start_realtime(int(round(seconds / self.period_s)),
+                                int(round(record_seconds / (self.period_s * self._record_every))))
 
     def stop_realtime(self) -> dict:
         """Stop the wall-clock loop; returns its timing statistics (period, lateness, busy

@@ -139,29 +139,8 @@ class RecordingStream:
         self._events.close()
 
 
-def _load_stream(path: Path) -> Recording:
-    """Read a streamed recording: every complete chunk (a chunk cut short by a crash is left
-    out, and counted in ``meta["chunks_lost"]``), and its events."""
-    batches, lost = [], 0
-    with open(path, "rb") as f:
-        try:
-            reader = pa.ipc.open_stream(f)
-        except (pa.ArrowInvalid, OSError) as e:
-            raise ValueError(f"{path} is not a readable recording stream: {e}") from None
-        schema = reader.schema
-        while True:
-            try:
-                batches.append(reader.read_next_batch())
-            except StopIteration:
-                break
-            except (pa.ArrowInvalid, OSError):
-                lost = 1  # the last chunk, cut short
-                break
-    meta_raw = schema.metadata or {}
-    if meta_raw.get(b"format") != STREAM_FORMAT.encode():
-        raise ValueError(f"{path} is not a Digital Clay recording stream (expected format {STREAM_FORMAT!r})")
-    meta = json.loads(meta_raw[b"meta"])
-    table = pa.Table.from_batches(batches, schema=schema)
+def _stream_events(path: Path) -> list[dict]:
+    """The events beside a streamed recording (a line cut short by a crash ends them)."""
     events_path = path.with_name(path.name + ".events.jsonl")
     events = []
     if events_path.is_file():
@@ -169,8 +148,78 @@ def _load_stream(path: Path) -> Recording:
             try:
                 events.append(json.loads(line))
             except json.JSONDecodeError:
-                break  # a line cut short by a crash
-    meta["events"] = list(meta.get("events", [])) + events
+                break
+    return events
+
+
+def _stream_batches(path: Path):
+    """The schema of a streamed recording and a generator of its complete chunks; the
+    generator returns (``StopIteration.value``) 1 if the last chunk was cut short by a crash."""
+    f = open(path, "rb")
+    try:
+        reader = pa.ipc.open_stream(f)
+    except (pa.ArrowInvalid, OSError) as e:
+        f.close()
+        raise ValueError(f"{path} is not a readable recording stream: {e}") from None
+    if (reader.schema.metadata or {}).get(b"format") != STREAM_FORMAT.encode():
+        f.close()
+        raise ValueError(f"{path} is not a Digital Clay recording stream (expected format {STREAM_FORMAT!r})")
+
+    def chunks():
+        with f:
+            while True:
+                try:
+                    yield reader.read_next_batch()
+                except StopIteration:
+                    return 0
+                except (pa.ArrowInvalid, OSError):
+                    return 1  # the last chunk, cut short
+
+    return reader.schema, chunks()
+
+
+def stream_to_parquet(src: str | os.PathLike, dst: str | os.PathLike, max_ticks: int | None = None) -> int:
+    """Convert a streamed recording to a Parquet recording (as :meth:`Recording.save` writes,
+    its events in the metadata) one chunk at a time — it is read twice, once to count its
+    ticks — so that memory stays at a chunk whatever the recording's length. Keeps at most
+    ``max_ticks`` ticks (the later ones are counted in ``meta["dropped_ticks"]``). Returns the
+    ticks written."""
+    src, dst = Path(src), Path(dst)
+    schema, chunks = _stream_batches(src)
+    total = sum(batch.num_rows for batch in chunks)
+    meta = json.loads(schema.metadata[b"meta"])
+    meta["events"] = list(meta.get("events", [])) + _stream_events(src)
+    keep = total if max_ticks is None else min(total, int(max_ticks))
+    meta["dropped_ticks"] = int(meta.get("dropped_ticks", 0)) + total - keep
+    schema = schema.with_metadata({"format": FORMAT, "meta": json.dumps(meta)})
+    tmp = dst.with_suffix(dst.suffix + ".tmp")
+    written = 0
+    _, chunks = _stream_batches(src)
+    with pq.ParquetWriter(tmp, schema) as writer:
+        for batch in chunks:
+            if written >= keep:
+                break
+            batch = batch.slice(0, keep - written)
+            writer.write_table(pa.Table.from_batches([batch]).cast(schema))
+            written += batch.num_rows
+    os.replace(tmp, dst)  # a crash mid-write never leaves a half file under the real name
+    return written
+
+
+def _load_stream(path: Path) -> Recording:
+    """Read a streamed recording: every complete chunk (a chunk cut short by a crash is left
+    out, and counted in ``meta["chunks_lost"]``), and its events."""
+    schema, chunks = _stream_batches(path)
+    batches = []
+    while True:
+        try:
+            batches.append(next(chunks))
+        except StopIteration as end:
+            lost = end.value or 0
+            break
+    meta = json.loads(schema.metadata[b"meta"])
+    table = pa.Table.from_batches(batches, schema=schema)
+    meta["events"] = list(meta.get("events", [])) + _stream_events(path)
     meta["chunks"], meta["chunks_lost"] = len(batches), lost
     return Recording(_columns(table), meta)
 

@@ -193,7 +193,8 @@ export interface Telemetry extends PinArrays {
     window_s: number;
     behind: boolean;
   };
-  recording: { active: boolean; seconds: number; limit_s: number; available: boolean };
+  /** The recording under way or the last one; what a recording takes (a large array records one tick in several). */
+  recording: { active: boolean; seconds: number; limit_s: number; available: boolean; rate_hz: number; bytes_per_s: number };
   /** The serial link and the device's status flags; null (or absent) for the twin. */
   link?: LinkHealth | null;
 }

@@ -419,6 +419,17 @@ function onTarget(t: Telemetry): string {
   return `${on.toLocaleString("en")} of ${asked.toLocaleString("en")} pins on target`;
 }
 
+/** A recording's tick rate as the page says it: "every tick (1000 Hz)" or "3.8 Hz". */
+function recordRate(hz: number, tickHz: number): string {
+  return Math.abs(hz / tickHz - 1) < 1e-6 ? `every tick (${hz.toFixed(0)} Hz)` : `${hz < 10 ? hz.toFixed(1) : hz.toFixed(0)} Hz`;
+}
+
+/** Bytes as MB (10^6), one decimal under 10. */
+function megabytes(bytes: number): string {
+  const mb = bytes / 1e6;
+  return `${mb < 10 ? mb.toFixed(1) : mb.toFixed(0)} MB`;
+}
+
 /** The panels that always follow the live device: loop health, mode, recording. */
 function showHealth(t: Telemetry): void {
   const loop = t.loop;
@@ -450,8 +461,9 @@ function showHealth(t: Telemetry): void {
   const r = t.recording;
   $<HTMLButtonElement>("record-start").disabled = r.active;
   $<HTMLButtonElement>("record-stop").disabled = !r.active;
-  $("record-status").textContent = r.active ? `recording ${r.seconds.toFixed(1)} s of at most ${r.limit_s} s`
+  const state = r.active ? `recording ${r.seconds.toFixed(1)} s of at most ${r.limit_s} s`
     : r.available ? `last recording ${r.seconds.toFixed(1)} s` : "not recording";
+  $("record-status").textContent = `${state} · records ${recordRate(r.rate_hz, t.loop.nominal_rate_hz)}, ${megabytes(r.bytes_per_s)}/s`;
   $("record-download").hidden = !r.available || r.active;
   $<HTMLButtonElement>("replay-last").disabled = !r.available || r.active;
 }

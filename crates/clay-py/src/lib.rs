@@ -14,7 +14,7 @@ use clay_core::surface::{check_display_target, PushLimits, Schedule, SurfaceComm
 use clay_core::{Command, PinCoord, Pipeline};
 use clay_rt::device::{EnvironmentSender, LinkHealth, SerialDevice, Simulated};
 use clay_rt::emulator::{Emulator, Injection};
-use clay_rt::recorder::{PIN_COLUMNS, ROW_COLUMNS, TICK_COLUMNS};
+use clay_rt::recorder::{RecordLayout, PIN_COLUMNS, ROW_COLUMNS, TICK_COLUMNS};
 use clay_rt::{
     CommandSender, Counters, DeviceError, FaultPolicy, JitterReport, RealtimeThread, Recorder, RecorderExchange,
     Runtime, SimDevice, Snapshot,
@@ -241,7 +241,8 @@ struct DeviceRuntime {
     link: Option<Arc<LinkHealth>>,
     link_faults: Mutex<Vec<(f64, &'static str, Option<usize>)>>,
     recorders: Arc<RecorderExchange>,
-    recorder_channels: Vec<String>,
+    /// What fresh recorders keep (the channels, one tick in how many, the window).
+    record_layout: Mutex<RecordLayout>,
     snapshot: Arc<Snapshot>,
     counters: Arc<Counters>,
 }
@@ -290,7 +291,7 @@ impl DeviceRuntime {
             link: None,
             link_faults: Mutex::new(Vec::new()),
             recorders: runtime.recorder_exchange(),
-            recorder_channels: runtime.recorder().channel_names().map(str::to_string).collect(),
+            record_layout: Mutex::new(runtime.recorder().layout().clone()),
             sender: runtime.sender(),
             snapshot: runtime.snapshot(),
             counters: runtime.counters(),
@@ -326,6 +327,14 @@ impl DeviceRuntime {
             )),
             State::Poisoned => Err(lost_device()),
         }
+    }
+
+    /// What fresh recorders keep.
+    fn layout(&self) -> PyResult<RecordLayout> {
+        self.record_layout
+            .lock()
+            .map(|l| l.clone())
+            .map_err(|_| PyRuntimeError::new_err("record layout lock poisoned"))
     }
 
     /// A flattened `(ticks, rows)` duty profile: whole ticks, every value a fraction in [-1, 1].
@@ -1197,6 +1206,70 @@ impl DeviceRuntime {
         })
     }
 
+    /// Choose what recorders keep from now on: the pipeline `channels` (all if `None`), one tick
+    /// in `every`, and in virtual time at most `window_ticks` recorded ticks (the oldest are
+    /// forgotten; by default as many as `budget_bytes` holds). Nothing changes if any of them is
+    /// refused. Between runs the recording starts afresh with it; while the wall-clock loop
+    /// runs it applies from the next recorder swapped in.
+    #[pyo3(signature = (channels, every, window_ticks, budget_bytes))]
+    fn set_record_layout(
+        &self,
+        channels: Option<Vec<String>>,
+        every: u32,
+        window_ticks: Option<usize>,
+        budget_bytes: usize,
+    ) -> PyResult<()> {
+        if every == 0 {
+            return Err(PyValueError::new_err(
+                "every must be at least 1 (record one tick in every)",
+            ));
+        }
+        let mut layout = self.layout()?;
+        layout.select(channels.as_deref()).map_err(PyValueError::new_err)?;
+        layout.set_every(every);
+        let per_tick = layout.bytes_per_tick(self.rows * self.cols, self.rows);
+        let budget_ticks = (budget_bytes / per_tick).max(1);
+        let window = window_ticks.unwrap_or(budget_ticks).max(1);
+        if window > budget_ticks {
+            return Err(PyValueError::new_err(format!(
+                "a window of {window} recorded ticks takes {:.0} MiB, over the budget of {:.0} MiB; record fewer \
+                 channels, one tick in more, or raise the budget",
+                (window * per_tick) as f64 / 1048576.0,
+                budget_bytes as f64 / 1048576.0
+            )));
+        }
+        layout.set_window(Some(window));
+        *self
+            .record_layout
+            .lock()
+            .map_err(|_| PyRuntimeError::new_err("record layout lock poisoned"))? = layout.clone();
+        let mut state = self.lock_state()?;
+        if let State::Idle(rt) = &mut *state {
+            let on = rt.is_recording();
+            rt.replace_recorder(
+                Box::new(Recorder::with_layout(self.rows * self.cols, self.rows, &layout, 0)),
+                on,
+            );
+        }
+        Ok(())
+    }
+
+    /// What recorders keep: `channels` (the recorded pipeline channels), `every`,
+    /// `window_ticks` (None: no window) and `bytes_per_tick` (the memory one recorded tick
+    /// takes, bytes).
+    fn record_layout<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let layout = self.layout()?;
+        let d = PyDict::new(py);
+        d.set_item("channels", layout.recorded().collect::<Vec<_>>())?;
+        d.set_item("every", layout.every())?;
+        d.set_item("window_ticks", layout.window())?;
+        d.set_item(
+            "bytes_per_tick",
+            layout.bytes_per_tick(self.rows * self.cols, self.rows),
+        )?;
+        Ok(d)
+    }
+
     /// Forget the recorded ticks.
     fn clear_recording(&self) -> PyResult<()> {
         self.with_idle(|rt| {
@@ -1220,7 +1293,7 @@ impl DeviceRuntime {
         let fresh = Box::new(Recorder::with_layout(
             rows * cols,
             rows,
-            self.recorder_channels.iter().cloned(),
+            &self.layout()?,
             record_ticks as usize,
         ));
         // Take the old recorder at once when idle; when the loop runs, offer the fresh one and
@@ -1375,6 +1448,8 @@ fn recorder_dict<'py>(py: Python<'py>, rec: &Recorder, rows: usize, cols: usize)
         d.set_item(name, a.reshape([n, pins])?)?;
     }
     d.set_item("dropped_ticks", rec.dropped())?;
+    d.set_item("forgotten_ticks", rec.forgotten())?;
+    d.set_item("every", rec.layout().every())?;
     Ok(d)
 }
 

@@ -9,7 +9,7 @@ pub mod runtime;
 pub mod telemetry;
 
 pub use device::{Device, DeviceError, SimDevice, Simulated};
-pub use recorder::Recorder;
+pub use recorder::{RecordLayout, Recorder};
 pub use runtime::{
     CommandSender, Counters, FaultPolicy, JitterReport, RealtimeThread, RecorderExchange, Runtime, TickProfile,
 };

@@ -1,6 +1,9 @@
 //! Columnar recording of ticks into buffers reserved before the run, so that recording never
 //! allocates inside a tick. When the reserved space is full, further ticks are counted as
-//! dropped rather than grown into.
+//! dropped rather than grown into. A [`RecordLayout`] chooses what is kept: which pipeline
+//! channels, one tick in how many, and — for runs in virtual time — a window of the latest
+//! ticks beyond which the oldest are forgotten, so that memory stays bounded however long a
+//! run lasts.
 
 use crate::telemetry::TickStats;
 use clay_core::stage::{Channel, Signals};
@@ -39,81 +42,203 @@ pub const PIN_COLUMNS: [&str; 7] = [
 /// Per-row columns (one value per row valve per tick).
 pub const ROW_COLUMNS: [&str; 1] = ["row_duty"];
 
+/// What a recorder keeps: the pipeline channels it records, one tick in how many, and how many
+/// recorded ticks a virtual-time run keeps at most.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordLayout {
+    /// Every pipeline channel, in the pipeline's order, and whether it is recorded.
+    channels: Vec<(String, bool)>,
+    /// Record one tick in `every` (1: every tick).
+    every: u32,
+    /// The most recorded ticks a virtual-time run keeps (the oldest are forgotten beyond it);
+    /// `None` keeps every tick.
+    window: Option<usize>,
+}
+
+impl RecordLayout {
+    /// Every channel of `names` recorded, every tick, no window.
+    pub fn all(names: impl IntoIterator<Item = String>) -> Self {
+        Self {
+            channels: names.into_iter().map(|n| (n, true)).collect(),
+            every: 1,
+            window: None,
+        }
+    }
+
+    /// Record only the channels named in `names` (every channel if `None`). Errors naming the
+    /// unknown ones and the channels there are.
+    pub fn select(&mut self, names: Option<&[String]>) -> Result<(), String> {
+        if let Some(names) = names {
+            let unknown: Vec<&str> = names
+                .iter()
+                .filter(|n| !self.channels.iter().any(|(c, _)| c == *n))
+                .map(String::as_str)
+                .collect();
+            if !unknown.is_empty() {
+                let known: Vec<&str> = self.channels.iter().map(|(c, _)| c.as_str()).collect();
+                return Err(format!(
+                    "unknown channels {}; the pipeline's channels are {}",
+                    unknown.join(", "),
+                    known.join(", ")
+                ));
+            }
+        }
+        for (name, on) in &mut self.channels {
+            *on = names.is_none_or(|names| names.contains(name));
+        }
+        Ok(())
+    }
+
+    /// Record one tick in `every` (at least 1).
+    pub fn set_every(&mut self, every: u32) {
+        self.every = every.max(1);
+    }
+
+    /// Keep at most `window` recorded ticks in virtual-time runs (`None`: keep all).
+    pub fn set_window(&mut self, window: Option<usize>) {
+        self.window = window.map(|w| w.max(1));
+    }
+
+    /// One tick in how many is recorded.
+    pub fn every(&self) -> u32 {
+        self.every
+    }
+
+    /// The most recorded ticks a virtual-time run keeps.
+    pub fn window(&self) -> Option<usize> {
+        self.window
+    }
+
+    /// Names of the recorded channels.
+    pub fn recorded(&self) -> impl Iterator<Item = &str> {
+        self.channels.iter().filter(|(_, on)| *on).map(|(n, _)| n.as_str())
+    }
+
+    /// Memory one recorded tick takes for `pins` pins and `rows` row valves, bytes.
+    pub fn bytes_per_tick(&self, pins: usize, rows: usize) -> usize {
+        let per_pin = PIN_COLUMNS.len() + self.recorded().count();
+        std::mem::size_of::<f64>() * (TICK_COLUMNS.len() + per_pin * pins + ROW_COLUMNS.len() * rows)
+    }
+}
+
 /// The recorded ticks.
 #[derive(Debug, Clone)]
 pub struct Recorder {
     pins: usize,
     rows: usize,
+    layout: RecordLayout,
     capacity: usize,
     len: usize,
     dropped: u64,
+    /// Recorded ticks forgotten to keep the window.
+    forgotten: u64,
+    /// Ticks since the last one recorded (for `every`).
+    phase: u32,
     tick: [Vec<f64>; TICK_COLUMNS.len()],
     pin: [Vec<f64>; PIN_COLUMNS.len()],
     row: [Vec<f64>; ROW_COLUMNS.len()],
-    /// Per-pin signals of the controller (estimates, targets), by name.
-    channels: Vec<(String, Vec<f64>)>,
+    /// Per-pin signals of the controller (estimates, targets), one slot per pipeline channel
+    /// in its order: `None` for the channels not recorded.
+    channels: Vec<Option<Vec<f64>>>,
 }
 
 impl Recorder {
     /// An empty recorder for `pins` pins and `rows` row valves.
     pub fn new(pins: usize, rows: usize) -> Self {
-        Self {
+        Self::with_layout(pins, rows, &RecordLayout::all([]), 0)
+    }
+
+    /// An empty recorder for `pins` pins, `rows` row valves and `layout`, with room for
+    /// `ticks` recorded ticks (allocates now, so that recording into it never does).
+    pub fn with_layout(pins: usize, rows: usize, layout: &RecordLayout, ticks: usize) -> Self {
+        let mut recorder = Self {
             pins,
             rows,
+            layout: layout.clone(),
             capacity: 0,
             len: 0,
             dropped: 0,
+            forgotten: 0,
+            phase: 0,
             tick: Default::default(),
             pin: Default::default(),
             row: Default::default(),
-            channels: Vec::new(),
-        }
-    }
-
-    /// An empty recorder for `pins` pins, `rows` row valves and the named pipeline channels,
-    /// with room for `ticks` ticks (allocates now, so that recording into it never does).
-    pub fn with_layout(pins: usize, rows: usize, channels: impl IntoIterator<Item = String>, ticks: usize) -> Self {
-        let mut recorder = Self::new(pins, rows);
-        recorder.set_channels(channels);
+            channels: layout.channels.iter().map(|(_, on)| on.then(Vec::new)).collect(),
+        };
         recorder.reserve(ticks);
         recorder
     }
 
-    /// Record these pipeline channels from now on (clears the recording).
-    pub fn set_channels(&mut self, names: impl IntoIterator<Item = String>) {
-        self.channels = names.into_iter().map(|n| (n, Vec::new())).collect();
-        self.clear();
-        let ticks = self.capacity;
-        self.capacity = 0;
-        self.reserve(ticks);
+    /// What this recorder keeps.
+    pub fn layout(&self) -> &RecordLayout {
+        &self.layout
     }
 
     /// Names of the pipeline channels being recorded.
     pub fn channel_names(&self) -> impl Iterator<Item = &str> {
-        self.channels.iter().map(|(n, _)| n.as_str())
+        self.layout.recorded()
     }
 
-    /// A pipeline channel by name, row-major `[tick][pin]`.
+    /// A recorded pipeline channel by name, row-major `[tick][pin]`.
     pub fn channel(&self, name: &str) -> Option<&[f64]> {
-        self.channels.iter().find(|(n, _)| n == name).map(|(_, v)| v.as_slice())
+        self.layout
+            .channels
+            .iter()
+            .zip(&self.channels)
+            .find(|((n, _), _)| n == name)
+            .and_then(|(_, c)| c.as_deref())
     }
 
-    /// Make room for `ticks` more ticks (allocates; call between runs).
+    /// Make room for `ticks` more recorded ticks (allocates; call between runs). With a window,
+    /// never beyond it.
     pub fn reserve(&mut self, ticks: usize) {
-        let total = self.len + ticks;
-        for c in &mut self.tick {
-            c.reserve_exact(total.saturating_sub(c.len()));
+        let mut total = self.len + ticks;
+        if let Some(window) = self.layout.window {
+            total = total.min(window);
         }
-        for c in &mut self.pin {
-            c.reserve_exact((total * self.pins).saturating_sub(c.len()));
-        }
-        for c in &mut self.row {
-            c.reserve_exact((total * self.rows).saturating_sub(c.len()));
-        }
-        for (_, c) in &mut self.channels {
-            c.reserve_exact((total * self.pins).saturating_sub(c.len()));
-        }
+        let pins = self.pins;
+        let rows = self.rows;
+        let grow = |c: &mut Vec<f64>, per_tick: usize| c.reserve_exact((total * per_tick).saturating_sub(c.len()));
+        self.tick.iter_mut().for_each(|c| grow(c, 1));
+        self.pin.iter_mut().for_each(|c| grow(c, pins));
+        self.row.iter_mut().for_each(|c| grow(c, rows));
+        self.channels.iter_mut().flatten().for_each(|c| grow(c, pins));
         self.capacity = self.capacity.max(total);
+    }
+
+    /// Between ticks of a virtual-time run: make room for the next `ticks` ticks run and
+    /// return how many of them to run before asking again. Without a window this reserves
+    /// them all; with one, it forgets the oldest recorded ticks (a quarter of the window at a
+    /// time, so the copying stays a few times the recorded bytes) to keep the newest.
+    pub fn make_room(&mut self, ticks: u64) -> u64 {
+        let every = u64::from(self.layout.every);
+        let Some(window) = self.layout.window else {
+            self.reserve(ticks.div_ceil(every) as usize);
+            return ticks;
+        };
+        let step = window.div_ceil(4);
+        let run = ticks.min(step as u64 * every);
+        let needed = (run.div_ceil(every) as usize).min(window);
+        if self.len + needed > window {
+            self.forget_oldest((self.len + needed - window).max(step.min(self.len)));
+        }
+        self.reserve(needed);
+        run
+    }
+
+    /// Forget the `ticks` oldest recorded ticks (keeps the reserved space).
+    fn forget_oldest(&mut self, ticks: usize) {
+        let ticks = ticks.min(self.len);
+        let (pins, rows) = (self.pins, self.rows);
+        self.tick.iter_mut().for_each(|c| drop(c.drain(..ticks)));
+        self.pin.iter_mut().for_each(|c| drop(c.drain(..ticks * pins)));
+        self.row.iter_mut().for_each(|c| drop(c.drain(..ticks * rows)));
+        self.channels
+            .iter_mut()
+            .flatten()
+            .for_each(|c| drop(c.drain(..ticks * pins)));
+        self.len -= ticks;
+        self.forgotten += ticks as u64;
     }
 
     /// Forget every recorded tick (keeps the reserved space).
@@ -122,13 +247,15 @@ impl Recorder {
             .iter_mut()
             .chain(self.pin.iter_mut())
             .chain(self.row.iter_mut())
+            .chain(self.channels.iter_mut().flatten())
             .for_each(Vec::clear);
-        self.channels.iter_mut().for_each(|(_, c)| c.clear());
         self.len = 0;
         self.dropped = 0;
+        self.forgotten = 0;
+        self.phase = 0;
     }
 
-    /// Ticks that fit in the reserved space.
+    /// Recorded ticks that fit in the reserved space.
     pub fn capacity(&self) -> usize {
         self.capacity
     }
@@ -143,9 +270,20 @@ impl Recorder {
         self.len == 0
     }
 
-    /// Ticks that found no reserved space and were not recorded.
+    /// Ticks due to be recorded that found no reserved space and were not.
     pub fn dropped(&self) -> u64 {
         self.dropped
+    }
+
+    /// Recorded ticks forgotten to keep within the window.
+    pub fn forgotten(&self) -> u64 {
+        self.forgotten
+    }
+
+    /// Memory the recorded ticks take, bytes (the reserved space is
+    /// [`RecordLayout::bytes_per_tick`] × [`Recorder::capacity`]).
+    pub fn bytes(&self) -> usize {
+        self.layout.bytes_per_tick(self.pins, self.rows) * self.len
     }
 
     /// Number of pins per tick.
@@ -171,6 +309,11 @@ impl Recorder {
         stats: &TickStats,
         fault: bool,
     ) {
+        let due = self.phase == 0;
+        self.phase = (self.phase + 1) % self.layout.every;
+        if !due {
+            return;
+        }
         if self.len >= self.capacity {
             self.dropped += 1;
             return;
@@ -213,8 +356,10 @@ impl Recorder {
             }
         }
         self.row[0].extend_from_slice(&commands.row_duty);
-        for ((_, column), channel) in self.channels.iter_mut().zip(channels) {
-            column.extend_from_slice(&channel.values);
+        for (column, channel) in self.channels.iter_mut().zip(channels) {
+            if let Some(column) = column {
+                column.extend_from_slice(&channel.values);
+            }
         }
         self.len += 1;
     }

@@ -26,7 +26,7 @@
 //! the loop halts: the run returns with [`Runtime::halted`] saying why.
 
 use crate::device::{Device, DeviceError, Simulated};
-use crate::recorder::Recorder;
+use crate::recorder::{RecordLayout, Recorder};
 use crate::telemetry::{Snapshot, StatsRing, TickStats};
 use clay_core::{Command, Commands, Pipeline, Sensors};
 use crossbeam_queue::ArrayQueue;
@@ -307,8 +307,7 @@ impl Runtime {
         );
         let pins = rows * cols;
         let names = || pipeline.channels().iter().map(|c| c.name.clone());
-        let mut recorder = Recorder::new(pins, rows);
-        recorder.set_channels(names());
+        let recorder = Recorder::with_layout(pins, rows, &RecordLayout::all(names()), 0);
         let snapshot = Snapshot::new(pins, rows, cols, names());
         Self {
             device: Box::new(device),
@@ -619,16 +618,23 @@ impl Runtime {
     /// device could not start or the fault policy halted the loop (the ticks before count).
     pub fn run_virtual(&mut self, ticks: u64) -> Result<(), DeviceError> {
         self.start()?;
-        if self.recording {
-            self.recorder.reserve(ticks as usize);
-        }
+        let mut left = ticks;
         let mut result = Ok(());
-        for _ in 0..ticks {
-            self.tick(false, self.period, 0);
-            if let Some(e) = &self.halted {
-                result = Err(e.clone());
-                break;
+        'run: while left > 0 {
+            // Room is made between ticks (a window forgets its oldest ticks here), never in one.
+            let run = if self.recording {
+                self.recorder.make_room(left)
+            } else {
+                left
+            };
+            for _ in 0..run {
+                self.tick(false, self.period, 0);
+                if let Some(e) = &self.halted {
+                    result = Err(e.clone());
+                    break 'run;
+                }
             }
+            left -= run;
         }
         self.publish_snapshot();
         result
@@ -662,7 +668,7 @@ impl Runtime {
         let mut result = Ok(());
         while ran < max_ticks {
             if self.recording && self.recorder.len() >= self.recorder.capacity() {
-                self.recorder.reserve(1000);
+                self.recorder.make_room(1000);
             }
             self.tick(false, self.period, 0);
             ran += 1;

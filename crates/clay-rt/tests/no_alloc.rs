@@ -106,8 +106,8 @@ fn ticks_allocate_nothing() {
         })
         .collect();
     let exchange = rt.recorder_exchange();
-    let names: Vec<String> = rt.recorder().channel_names().map(str::to_string).collect();
-    let mut fresh = Some(Box::new(clay_rt::Recorder::with_layout(4, 4, names, ticks)));
+    let layout = rt.recorder().layout().clone();
+    let mut fresh = Some(Box::new(clay_rt::Recorder::with_layout(4, 4, &layout, ticks)));
     WATCHING.with(|w| w.set(true));
     // Setpoints arrive while running: the queue is preallocated, pushing allocates nothing.
     for k in 0..ticks {

@@ -302,7 +302,7 @@ fn a_running_loop_takes_environments_and_publishes_them_in_the_snapshot() {
 
 #[test]
 fn recorders_are_swapped_into_a_running_loop_without_losing_a_tick() {
-    use clay_rt::Recorder;
+    use clay_rt::{RecordLayout, Recorder};
     let period = 1e-3;
     let rt = Runtime::new(device(1, 0), Pipeline::open_loop(1, 1), period);
     let exchange = rt.recorder_exchange();
@@ -321,7 +321,10 @@ fn recorders_are_swapped_into_a_running_loop_without_losing_a_tick() {
         }
     };
     exchange
-        .offer(Box::new(Recorder::with_layout(1, 1, [], 5000)), true)
+        .offer(
+            Box::new(Recorder::with_layout(1, 1, &RecordLayout::all([]), 5000)),
+            true,
+        )
         .unwrap();
     let initial = take();
     assert_eq!(
@@ -331,11 +334,11 @@ fn recorders_are_swapped_into_a_running_loop_without_losing_a_tick() {
     );
     std::thread::sleep(std::time::Duration::from_millis(150));
     exchange
-        .offer(Box::new(Recorder::with_layout(1, 1, [], 0)), false)
+        .offer(Box::new(Recorder::with_layout(1, 1, &RecordLayout::all([]), 0)), false)
         .unwrap();
     // A second offer before the first swap is taken back is refused (and given back).
     assert!(exchange
-        .offer(Box::new(Recorder::with_layout(1, 1, [], 0)), true)
+        .offer(Box::new(Recorder::with_layout(1, 1, &RecordLayout::all([]), 0)), true)
         .is_err());
     let filled = take();
     let (rt, _) = thread.stop();
@@ -351,4 +354,70 @@ fn recorders_are_swapped_into_a_running_loop_without_losing_a_tick() {
     }
     assert_eq!(rt.recorder().len(), 0);
     assert!(!rt.is_recording());
+}
+
+/// A run of `ticks` ticks on two open-loop pins, recorded with `layout`.
+fn recorded_with(layout: &clay_rt::RecordLayout, ticks: u64) -> Runtime {
+    let mut rt = Runtime::new(device(2, 3), Pipeline::open_loop(2, 1), 1e-3);
+    let rows = rt.recorder().rows();
+    let pins = rt.recorder().pins();
+    rt.replace_recorder(Box::new(clay_rt::Recorder::with_layout(pins, rows, layout, 0)), true);
+    let tx = rt.sender();
+    for k in 0..ticks / 100 {
+        let duty = if k % 2 == 0 { 0.5 } else { -0.3 };
+        tx.send(Command::Cell(CellCommand::RowDuty { row: 0, duty })).unwrap();
+        rt.run_virtual(100).unwrap();
+    }
+    rt
+}
+
+#[test]
+fn a_window_keeps_the_newest_ticks_exactly_and_bounds_the_memory() {
+    let everything = recorded_with(&clay_rt::RecordLayout::all([]), 5000);
+    let mut layout = clay_rt::RecordLayout::all([]);
+    layout.set_window(Some(700));
+    let windowed = recorded_with(&layout, 5000);
+    let (all, kept) = (everything.recorder(), windowed.recorder());
+    assert_eq!(all.len(), 5000);
+    assert!(kept.len() <= 700 && kept.len() >= 700 * 3 / 4, "kept {}", kept.len());
+    assert!(kept.capacity() <= 700, "reserved {} ticks", kept.capacity());
+    assert_eq!(kept.forgotten() as usize + kept.len(), 5000);
+    for name in clay_rt::recorder::PIN_COLUMNS {
+        let (a, k) = (all.pin_column(name).unwrap(), kept.pin_column(name).unwrap());
+        let a = &a[a.len() - k.len()..];
+        assert!(
+            a.iter().zip(k).all(|(x, y)| x.to_bits() == y.to_bits()),
+            "{name} differs"
+        );
+    }
+    assert_eq!(
+        all.tick_column("time_s").unwrap().last(),
+        kept.tick_column("time_s").unwrap().last()
+    );
+}
+
+#[test]
+fn one_tick_in_every_is_recorded_from_the_first() {
+    let everything = recorded_with(&clay_rt::RecordLayout::all([]), 1000);
+    let mut layout = clay_rt::RecordLayout::all([]);
+    layout.set_every(7);
+    let decimated = recorded_with(&layout, 1000);
+    let all = everything.recorder().tick_column("time_s").unwrap();
+    let some = decimated.recorder().tick_column("time_s").unwrap();
+    let expected: Vec<f64> = all.iter().copied().step_by(7).collect();
+    assert_eq!(some, expected.as_slice());
+}
+
+#[test]
+fn a_layout_records_only_the_channels_chosen_and_names_the_unknown() {
+    let names = ["a_m".to_string(), "b_n".to_string()];
+    let mut layout = clay_rt::RecordLayout::all(names.clone());
+    let err = layout.select(Some(&["c".to_string()])).unwrap_err();
+    assert!(err.contains("unknown channels c") && err.contains("a_m, b_n"), "{err}");
+    layout.select(Some(&names[1..])).unwrap();
+    assert_eq!(layout.recorded().collect::<Vec<_>>(), ["b_n"]);
+    let full = clay_rt::RecordLayout::all(names);
+    assert_eq!(full.bytes_per_tick(4, 2) - layout.bytes_per_tick(4, 2), 8 * 4);
+    let rec = clay_rt::Recorder::with_layout(4, 2, &layout, 10);
+    assert!(rec.channel("a_m").is_none() && rec.channel("b_n").is_some());
 }

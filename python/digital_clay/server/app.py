@@ -35,7 +35,7 @@ from fastapi import FastAPI, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exception_handlers import request_validation_exception_handler
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field, ValidationError
 
@@ -449,19 +449,17 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
 
     @app.post("/api/recording/stop", response_model=Ack, summary="Stop recording; keep it for download")
     async def stop_recording():
-        recording = service.stop_recording()
-        size = await run_in_threadpool(service.keep_recording, recording)
-        return Ack(result={"ticks": len(recording), "bytes": size})
+        stream = service.stop_recording()
+        return Ack(result=await run_in_threadpool(service.keep_recording, stream))
 
     @app.get("/api/recording.parquet", summary="The last finished recording (Parquet, SI units)",
              response_class=Response)
     async def get_recording():
-        data = service.last_recording
-        if data is None:
+        path = service.last_recording
+        if path is None:
             return JSONResponse({"error": "unavailable", "message": "no recording has been finished yet"},
                                 status_code=404)
-        return Response(data, media_type="application/vnd.apache.parquet",
-                        headers={"Content-Disposition": 'attachment; filename="digital-clay.parquet"'})
+        return FileResponse(path, media_type="application/vnd.apache.parquet", filename="digital-clay.parquet")
 
     @app.post("/api/replay", summary="A recording (raw Parquet body) as frames for replay in the UI (mm, N)")
     async def post_replay(request: Request, name: str | None = Query(None, description="The file's own name"),
@@ -470,11 +468,11 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
 
     @app.get("/api/recording/replay", summary="The last finished recording as frames for replay in the UI (mm, N)")
     async def get_replay(rate_hz: float = Query(30.0, description="Frames per second of recording time, 1–60")):
-        data = service.last_recording
-        if data is None:
+        path = service.last_recording
+        if path is None:
             return JSONResponse({"error": "unavailable", "message": "no recording has been finished yet: start and "
                                  "stop one first"}, status_code=404)
-        return await run_in_threadpool(service.replay, data, "the last recording", rate_hz)
+        return await run_in_threadpool(lambda: service.replay(path.read_bytes(), "the last recording", rate_hz))
 
     @app.get("/api/websocket.schema.json", summary="JSON Schema of the WebSocket messages")
     async def ws_schema():

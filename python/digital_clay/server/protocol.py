@@ -515,6 +515,8 @@ class RecordingState(BaseModel):
     seconds: float = Field(..., description="Length of the recording under way or of the last one, s")
     limit_s: float
     available: bool = Field(..., description="Whether a finished recording can be downloaded")
+    rate_hz: float = Field(..., description="Ticks recorded per second (a large array records one tick in several)")
+    bytes_per_s: float = Field(..., description="What a second of recording takes, bytes (before compression)")
 
 
 class TelemetryTrailer(BaseModel):

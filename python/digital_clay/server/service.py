@@ -102,6 +102,13 @@ class RequestError(ValueError):
 #: Arrays of at least this many pins start served with every column sealed (see
 #: :meth:`DeviceService.open`).
 LARGE_ARRAY_PINS = 2048
+#: The most a served recording takes per second, bytes: a large array records one tick in as
+#: many as keeps it under this (the page shows the rate before a recording starts).
+RECORD_BYTES_PER_S = 8 << 20
+#: Arrays with more pins than this record only what a replay shows, beside the per-pin columns.
+RECORD_ALL_CHANNELS_PINS = 400
+#: The controller channels a large array's recording keeps (those the page's replay draws).
+REPLAY_CHANNELS = ("display_target_m", "force_estimate_ekf_n", "hot_area")
 
 
 class LoopWatch:
@@ -257,8 +264,10 @@ class DeviceService:
         self._material_of = np.zeros((device.rows, device.cols), dtype=int)
         self._refresh_asked_s = -math.inf
         self._recording_since: float | None = None
-        self._last_recording: bytes | None = None
+        #: The last finished recording, as a Parquet file in the record folder.
+        self._last_recording: Path | None = None
         self._last_recording_s = 0.0
+        self.recording_cost = self._configure_recording()
         self._watch = LoopWatch(1.0 / device.period_s)
         #: This server's session, new each time it starts (the hello tells clients).
         self.session = secrets.token_hex(8)
@@ -930,40 +939,65 @@ class DeviceService:
 
     # --- recording -------------------------------------------------------------------------
 
+    def _configure_recording(self) -> dict:
+        """Choose what a served recording keeps: every channel on a small array; on a large one
+        only what a replay draws, and one tick in as many as keeps it within
+        :data:`RECORD_BYTES_PER_S`. Returns the device's recording cost."""
+        names = self.device.signal_names
+        channels = None
+        if self.device.pins > RECORD_ALL_CHANNELS_PINS:
+            channels = [c for c in REPLAY_CHANNELS if c in names]
+        cost = self.device.configure_recording(channels=channels)
+        every = max(1, math.ceil(cost["bytes_per_s"] / RECORD_BYTES_PER_S))
+        return self.device.configure_recording(channels=channels, every=every) if every > 1 else cost
+
     def start_recording(self) -> dict:
-        """Record every tick from now, up to the record limit (the loop runs on throughout)."""
+        """Record from now, up to the record limit, streaming to a file in the record folder
+        (the loop runs on throughout; memory stays at a few chunks whatever the length)."""
         if self._recording_since is not None:
             raise RequestError("a recording is already under way")
         self.check_running()
         stamp = time.strftime("%Y%m%d-%H%M%S")
+        self._seq += 1
         self._recording_path = self.record_dir / f"recording-{stamp}-{self._seq}.arrows"
         self.device.start_recording(path=self._recording_path, chunk_s=1.0)
         self._recording_since = time.monotonic()
-        started = {"limit_s": self.record_limit_s, "file": self._recording_path.name}
+        cost = self.recording_cost
+        started = {"limit_s": self.record_limit_s, "file": self._recording_path.name,
+                   "rate_hz": cost["rate_hz"], "bytes_per_s": cost["bytes_per_s"]}
         if self._record_dir_chosen:  # the operator's own folder; a temporary one is nobody's business
             started["path"] = str(self._recording_path)
         return started
 
-    def stop_recording(self) -> Recording:
-        """End the recording; returns it (keep it for download with :meth:`keep_recording`)."""
+    def stop_recording(self) -> Path:
+        """End the recording (at once: its last chunk is written and its file closed); returns
+        the streamed file, to keep for download with :meth:`keep_recording`."""
         if self._recording_since is None:
             raise RequestError("no recording is under way")
         self.check_running()
-        recording = self.device.stop_recording()
+        path = self.device.stop_streaming()
         self._recording_since = None
-        limit = int(round(self.record_limit_s / self.device.period_s))
-        if len(recording) > limit:  # the stream keeps everything; the download keeps the limit
-            recording = Recording({k: v[:limit] for k, v in recording.columns.items()},
-                                  {**recording.meta, "dropped_ticks": len(recording) - limit})
-        self._last_recording_s = len(recording) * self.device.period_s
-        return recording
+        return path
 
-    def keep_recording(self, recording: Recording) -> int:
-        """Serialise a finished recording to Parquet for download (slow: call it off the event
-        loop); returns its size, bytes."""
-        with tempfile.TemporaryDirectory() as folder:
-            self._last_recording = recording.save(Path(folder) / "recording.parquet").read_bytes()
-        return len(self._last_recording)
+    def keep_recording(self, stream: Path) -> dict:
+        """Convert a finished stream to Parquet for download, a chunk at a time (slow for a long
+        one: call it off the event loop), keeping the record limit; returns its ``ticks`` and
+        ``bytes``. In a temporary record folder the stream is removed once converted."""
+        from ..recording import stream_to_parquet
+
+        cost = self.recording_cost
+        if stream.stat().st_size == 0:  # the loop ran no tick while recording
+            return {"ticks": 0, "bytes": 0}
+        limit = int(round(self.record_limit_s * cost["rate_hz"]))
+        out = stream.with_suffix(".parquet")
+        ticks = stream_to_parquet(stream, out, max_ticks=limit)
+        if not self._record_dir_chosen:
+            for leftover in (stream, stream.with_name(stream.name + ".events.jsonl"), self._last_recording):
+                if leftover is not None and leftover != out:
+                    leftover.unlink(missing_ok=True)
+        self._last_recording = out
+        self._last_recording_s = ticks / cost["rate_hz"]
+        return {"ticks": ticks, "bytes": out.stat().st_size}
 
     def replay(self, data: bytes, name: str | None = None, rate_hz: float = 30.0) -> dict:
         """A recording (Parquet bytes, as :meth:`Recording.save` writes them) as frames for a
@@ -1044,8 +1078,8 @@ class DeviceService:
         }
 
     @property
-    def last_recording(self) -> bytes | None:
-        """The last finished recording as Parquet bytes, if any."""
+    def last_recording(self) -> Path | None:
+        """The last finished recording's Parquet file, if any."""
         return self._last_recording
 
     # --- telemetry -----------------------------------------------------------------------
@@ -1159,7 +1193,9 @@ class DeviceService:
                           material=self._regions[self._material_of.ravel()[i]].material),
             loop=self.loop_health(),
             recording=RecordingState(active=self._recording_since is not None, seconds=round(recording_s, 3),
-                                     limit_s=self.record_limit_s, available=self._last_recording is not None),
+                                     limit_s=self.record_limit_s, available=self._last_recording is not None,
+                                     rate_hz=round(self.recording_cost["rate_hz"], 3),
+                                     bytes_per_s=round(self.recording_cost["bytes_per_s"])),
             link=self.link_health(),
         )
         pins = PinArrays(heights_m=heights, target_m=target, velocity_m_per_s=velocity, force_n=force,
