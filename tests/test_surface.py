@@ -252,3 +252,17 @@ def test_the_planned_schedule_follows_its_plan_and_ends_on_the_shape():
     # The plan tries every set of columns: refused on a wider array, with what to use instead.
     with pytest.raises(ValueError, match="at most 8 columns.*grouped"):
         Device.simulated(rows=2, cols=9).display(np.full((2, 9), 0.01), schedule="planned")
+
+
+def test_a_refresh_cut_off_by_its_timeout_says_so():
+    dev = Device.simulated(3, 3)
+    with pytest.warns(RuntimeWarning, match=r"did not finish within timeout_s = 0.05 s .* mm off"):
+        r = dev.display(np.full((3, 3), 0.03), timeout_s=0.05)
+    assert r["done"] is False and r["max_error_m"] > 0.01
+    finished = dev.display(np.full((3, 3), 0.03))
+    assert finished["done"] is True
+
+
+def test_the_default_refresh_timeout_grows_with_the_columns():
+    assert Device.simulated(5, 5).display_timeout_s() == 60.0
+    assert Device.simulated(2, 30).display_timeout_s() == 110.0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import numbers
+import warnings
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -398,7 +399,7 @@ class Device:
 
     # --- surface level ---------------------------------------------------------------------
 
-    def display(self, heights, schedule: str = "grouped", clip: bool = False, timeout_s: float = 60.0) -> dict:
+    def display(self, heights, schedule: str = "grouped", clip: bool = False, timeout_s: float | None = None) -> dict:
         """Show a shape: ``heights`` (m, shape ``(rows, cols)``, within ``[0, stroke]``) through
         the matrix drive.
 
@@ -414,11 +415,15 @@ class Device:
         (the clipped values are what is displayed and returned, and the recording's
         ``meta["events"]`` says how many pins were clipped).
 
-        In virtual time this advances time until the refresh is done and returns the time it
-        took (s), the displayed targets, the number of clipped pins and the largest error of
-        the measured surface (m). While the wall-clock loop runs (:meth:`start_realtime`) the
-        refresh is queued for the loop and the call returns at once with ``seconds`` and
-        ``max_error_m`` set to ``None``; :meth:`snapshot` shows its progress (``busy``).
+        In virtual time this advances time until the refresh is done, or for at most
+        ``timeout_s`` of device time (by default :meth:`display_timeout_s`, which grows with the
+        number of columns), and returns the time it took (s), ``done`` (whether the refresh
+        finished: a refresh cut off by the timeout also warns, ``RuntimeWarning``, with how far
+        off the surface is), the displayed targets, the number of clipped pins and the largest
+        error of the measured surface (m). While the wall-clock loop runs
+        (:meth:`start_realtime`) the refresh is queued for the loop and the call returns at once
+        with ``seconds``, ``done`` and ``max_error_m`` set to ``None``; :meth:`snapshot` shows
+        its progress (``busy``).
         """
         from .shapes import validate
 
@@ -427,7 +432,7 @@ class Device:
         clipped = int(np.sum(target != np.asarray(heights, dtype=float))) if clip else 0
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {', '.join(SCHEDULES)}, got {schedule!r}")
-        timeout_s = _finite_number("timeout_s", timeout_s, 0.0, 1e5)
+        timeout_s = self.display_timeout_s() if timeout_s is None else _finite_number("timeout_s", timeout_s, 0.0, 1e5)
         start = self.time
         event = {"event": "display", "time_s": start, "schedule": schedule, "clip": bool(clip),
                  "pins_clipped": clipped}
@@ -436,13 +441,24 @@ class Device:
         if self.running:
             self._rt.display_queued(target.ravel().tolist(), schedule)
             self._events.append({**event, "seconds": None})
-            return {"seconds": None, "target_m": target, "clipped": clipped, "max_error_m": None}
+            return {"seconds": None, "done": None, "target_m": target, "clipped": clipped, "max_error_m": None}
         self._resume()
         ticks = self._rt.display(target.ravel().tolist(), schedule, int(round(timeout_s / self.period_s)))
-        self._events.append({**event, "seconds": ticks * self.period_s})
-        measured = self.shape()
-        return {"seconds": ticks * self.period_s, "target_m": target, "clipped": clipped,
-                "max_error_m": float(np.max(np.abs(measured - target)))}
+        done = not self._rt.snapshot()["busy"]
+        self._events.append({**event, "seconds": ticks * self.period_s, "done": done})
+        error = float(np.max(np.abs(self.shape() - target)))
+        if not done:
+            warnings.warn(f"the refresh did not finish within timeout_s = {timeout_s:g} s of device time: the "
+                          f"surface is up to {error * 1e3:.1f} mm off its target; display again with a longer "
+                          "timeout_s, or run() on to let it finish", RuntimeWarning, stacklevel=2)
+        return {"seconds": ticks * self.period_s, "done": done, "target_m": target, "clipped": clipped,
+                "max_error_m": error}
+
+    def display_timeout_s(self) -> float:
+        """The default longest refresh of :meth:`display` in virtual time, s: 60 s, and 2 s more
+        for every column beyond five (the matrix drive refreshes a row's pins a column group at
+        a time, so a refresh grows with the columns): 250 s on the gt-100x100."""
+        return 60.0 + 2.0 * max(0, self.cols - 5)
 
     def _plan(self, target) -> int:
         """Plan a refresh from the present measured heights to ``target`` and give the plan
@@ -493,7 +509,9 @@ class Device:
             if self.time < due - 0.5 * self.period_s:
                 self.run(due - self.time)
             left = start + (k + 1) * period - self.time
-            r = self.display(frame, schedule=schedule, timeout_s=max(left, self.period_s))
+            with warnings.catch_warnings():  # a frame cut off by the next one is counted, not warned of
+                warnings.simplefilter("ignore", RuntimeWarning)
+                r = self.display(frame, schedule=schedule, timeout_s=max(left, self.period_s))
             done = r["seconds"] is not None and r["seconds"] < left - 0.5 * self.period_s
             refresh_s.append(r["seconds"] if done else None)
         end = start + len(frames) * period
