@@ -130,7 +130,7 @@ def test_a_refused_parameter_shows_the_servers_message_and_the_mode_stays(page):
     message = page.locator("#message")
     message.wait_for(state="visible", timeout=10_000)
     text = message.inner_text()
-    assert "Could not set the haptic mode shaping" in text and "hold_s = 100" in text and "] s" in text, text
+    assert "Could not set the haptic mode shaping" in text and "hold = 100 s" in text and "] s" in text, text
     page.wait_for_timeout(300)
     assert latest(page)["haptic"]["mode"] == "rigid"
     page.click("#message-close")

@@ -382,6 +382,16 @@ class TiledDevice:
     def start_recording(self, *args, **kw):
         raise ValueError("recordings are taken per tile (each tile's own server)")
 
+    def configure_recording(self, *args, **kw) -> dict:
+        """Nothing is recorded here (each tile records its own): the cost is nothing."""
+        return self.recording_cost
+
+    @property
+    def recording_cost(self) -> dict:
+        """What a recording on the coordinator takes: nothing, it records none."""
+        return {"bytes_per_tick": 0, "bytes_per_s": 0.0, "rate_hz": 0.0, "every": 1, "window_s": None,
+                "channels": []}
+
     def release_supply(self) -> None:
         """Each tile's line stays on its regulator."""
 
