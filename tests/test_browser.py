@@ -14,6 +14,7 @@ import json
 import os
 import time
 from pathlib import Path
+from urllib.parse import urlparse
 
 import numpy as np
 import pytest
@@ -526,6 +527,27 @@ def launched_page(url: str):
             yield open_page(browser, url)
         finally:
             browser.close()
+
+
+@contextmanager
+def page_on_a_restartable_server():
+    """A page on a server of its own, the server, and ``restart()``: a new server on the same
+    port, for tests of the page across its server's restart (the test stops the first). Every
+    server started is stopped at the end."""
+    require_ui()
+    servers = [ServerProcess().start()]
+    port = urlparse(servers[0].url).port
+
+    def restart() -> ServerProcess:
+        servers.append(ServerProcess("--port", str(port)).start())  # the last --port wins
+        return servers[-1]
+
+    try:
+        with launched_page(servers[0].url) as page:
+            yield page, servers[0], restart
+    finally:
+        for server in servers:
+            server.stop()
 
 
 def _with_frames(change):

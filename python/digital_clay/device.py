@@ -425,6 +425,10 @@ class Device:
         with ``seconds``, ``done`` and ``max_error_m`` set to ``None``; :meth:`snapshot` shows
         its progress (``busy``).
         """
+        return self._refresh(heights, schedule, clip, timeout_s, warn_if_cut_off=True)
+
+    def _refresh(self, heights, schedule: str, clip: bool, timeout_s: float | None, warn_if_cut_off: bool) -> dict:
+        """:meth:`display`, warning of a refresh cut off by its timeout if ``warn_if_cut_off``."""
         from .shapes import validate
 
         stroke = self._params["pin"]["stroke_m"]
@@ -447,10 +451,10 @@ class Device:
         done = not self._rt.snapshot()["busy"]
         self._events.append({**event, "seconds": ticks * self.period_s, "done": done})
         error = float(np.max(np.abs(self.shape() - target)))
-        if not done:
+        if warn_if_cut_off and not done:
             warnings.warn(f"the refresh did not finish within timeout_s = {timeout_s:g} s of device time: the "
                           f"surface is up to {error * 1e3:.1f} mm off its target; display again with a longer "
-                          "timeout_s, or run() on to let it finish", RuntimeWarning, stacklevel=2)
+                          "timeout_s, or run() on to let it finish", RuntimeWarning, stacklevel=3)
         return {"seconds": ticks * self.period_s, "done": done, "target_m": target, "clipped": clipped,
                 "max_error_m": error}
 
@@ -509,9 +513,8 @@ class Device:
             if self.time < due - 0.5 * self.period_s:
                 self.run(due - self.time)
             left = start + (k + 1) * period - self.time
-            with warnings.catch_warnings():  # a frame cut off by the next one is counted, not warned of
-                warnings.simplefilter("ignore", RuntimeWarning)
-                r = self.display(frame, schedule=schedule, timeout_s=max(left, self.period_s))
+            # A frame cut off by the next one is counted, not warned of.
+            r = self._refresh(frame, schedule, False, max(left, self.period_s), warn_if_cut_off=False)
             done = r["seconds"] is not None and r["seconds"] < left - 0.5 * self.period_s
             refresh_s.append(r["seconds"] if done else None)
         end = start + len(frames) * period
@@ -801,7 +804,7 @@ class Device:
             raise RuntimeError(f"a recording is already streaming to {self._stream.path}; stop it first")
         if path is None:
             seconds = _finite_number("seconds", seconds, 0.0, 3600.0)
-            self._rt.swap_recorder(int(round(seconds / (self.period_s * self._record_every))), True)
+            self._rt.swap_recorder(self._recorded_ticks(seconds), True)
             return
         import threading
 
@@ -809,7 +812,7 @@ class Device:
 
         chunk_s = _finite_number("chunk_s", chunk_s, 0.05, 60.0)
         meta = {"device": self._params["device"]["name"], "rows": self.rows, "cols": self.cols, "seed": self._seed,
-                "period_s": self.period_s, "every": self._record_every, "chunk_s": chunk_s, "events": []}
+                "period_s": self.period_s, "every": self.recording_cost["every"], "chunk_s": chunk_s, "events": []}
         self._stream = RecordingStream(path, meta)
         self._stream_chunk_s = chunk_s
         self._stream_events = len(self._events)
@@ -820,7 +823,7 @@ class Device:
 
     def _chunk_ticks(self) -> int:
         # Room for three chunks: the writer may be late by a chunk or two.
-        return int(round(3 * self._stream_chunk_s / (self.period_s * self._record_every)))
+        return self._recorded_ticks(3 * self._stream_chunk_s)
 
     def _stream_loop(self) -> None:
         while not self._stream_stop.wait(self._stream_chunk_s):
@@ -908,9 +911,9 @@ class Device:
         self._rt.set_record_layout(channels, int(every), window, int(budget_bytes))
         return self.recording_cost
 
-    @property
-    def _record_every(self) -> int:
-        return int(self._rt.record_layout()["every"])
+    def _recorded_ticks(self, seconds: float) -> int:
+        """The ticks a recording of ``seconds`` of device time holds (one in ``every``)."""
+        return int(round(seconds / (self.period_s * self.recording_cost["every"])))
 
     @property
     def recording_cost(self) -> dict:
@@ -951,8 +954,7 @@ class Device:
         """
         seconds = _finite_number("seconds", seconds, 0.0, 1e7)
         record_seconds = _finite_number("record_seconds", record_seconds, 0.0, 3600.0)
-        self._rt.start_realtime(int(round(seconds / self.period_s)),
-                                int(round(record_seconds / (self.period_s * self._record_every))))
+        self._rt.start_realtime(int(round(seconds / self.period_s)), self._recorded_ticks(record_seconds))
 
     def stop_realtime(self) -> dict:
         """Stop the wall-clock loop; returns its timing statistics (period, lateness, busy

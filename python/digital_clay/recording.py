@@ -200,7 +200,7 @@ def stream_to_parquet(src: str | os.PathLike, dst: str | os.PathLike, max_ticks:
             if written >= keep:
                 break
             batch = batch.slice(0, keep - written)
-            writer.write_table(pa.Table.from_batches([batch]).cast(schema))
+            writer.write_batch(batch)
             written += batch.num_rows
     os.replace(tmp, dst)  # a crash mid-write never leaves a half file under the real name
     return written

@@ -329,12 +329,16 @@ impl DeviceRuntime {
         }
     }
 
-    /// What fresh recorders keep.
-    fn layout(&self) -> PyResult<RecordLayout> {
+    /// What fresh recorders keep, locked.
+    fn lock_layout(&self) -> PyResult<std::sync::MutexGuard<'_, RecordLayout>> {
         self.record_layout
             .lock()
-            .map(|l| l.clone())
             .map_err(|_| PyRuntimeError::new_err("record layout lock poisoned"))
+    }
+
+    /// What fresh recorders keep.
+    fn layout(&self) -> PyResult<RecordLayout> {
+        Ok(self.lock_layout()?.clone())
     }
 
     /// A flattened `(ticks, rows)` duty profile: whole ticks, every value a fraction in [-1, 1].
@@ -1239,10 +1243,7 @@ impl DeviceRuntime {
             )));
         }
         layout.set_window(Some(window));
-        *self
-            .record_layout
-            .lock()
-            .map_err(|_| PyRuntimeError::new_err("record layout lock poisoned"))? = layout.clone();
+        *self.lock_layout()? = layout.clone();
         let mut state = self.lock_state()?;
         if let State::Idle(rt) = &mut *state {
             let on = rt.is_recording();

@@ -280,12 +280,6 @@ impl Recorder {
         self.forgotten
     }
 
-    /// Memory the recorded ticks take, bytes (the reserved space is
-    /// [`RecordLayout::bytes_per_tick`] × [`Recorder::capacity`]).
-    pub fn bytes(&self) -> usize {
-        self.layout.bytes_per_tick(self.pins, self.rows) * self.len
-    }
-
     /// Number of pins per tick.
     pub fn pins(&self) -> usize {
         self.pins

@@ -28,7 +28,6 @@ import numpy as np
 from .. import haptics, shapes
 from .._devices import load_device
 from ..device import Device
-from ..recording import Recording
 from ..units import PSI
 from .protocol import (LINK_FAULTS_SHOWN, MAX_PRESS_DEPTH_MM, MAX_PRESS_FORCE_N, Choice, DeviceFault, DeviceInfo,
                        DeviceStatus, FingerState, HapticChoice, HapticInfo, HapticParamSpec, HapticState, LinkHealth,
@@ -958,7 +957,6 @@ class DeviceService:
             raise RequestError("a recording is already under way")
         self.check_running()
         stamp = time.strftime("%Y%m%d-%H%M%S")
-        self._seq += 1
         self._recording_path = self.record_dir / f"recording-{stamp}-{self._seq}.arrows"
         self.device.start_recording(path=self._recording_path, chunk_s=1.0)
         self._recording_since = time.monotonic()
