@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import linregress
 
 #: Version of the routine, written with each calibration: a file from another version of the
 #: routine is refused (its values were measured differently).
@@ -265,14 +266,11 @@ _WATCHES: dict[int, LeakWatch] = {}
 
 
 def _slope(t: np.ndarray, h: np.ndarray) -> tuple[float, float]:
-    """Least-squares slope of ``h(t)`` and its standard error."""
+    """Least-squares slope of ``h(t)`` and its standard error (NaN, inf from under 3 points)."""
     if t.size < 3:
         return math.nan, math.inf
-    tc = t - t.mean()
-    sxx = float(tc @ tc)
-    slope = float(tc @ (h - h.mean())) / sxx
-    resid = h - h.mean() - slope * tc
-    return slope, math.sqrt(float(resid @ resid) / (t.size - 2) / sxx)
+    fit = linregress(t, h)
+    return float(fit.slope), float(fit.stderr)
 
 
 def _line_fit(x: np.ndarray, y: np.ndarray) -> tuple[float, float, np.ndarray]:
