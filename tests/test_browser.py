@@ -448,17 +448,15 @@ def test_image_and_mesh_uploads_take_their_options(page, tmp_path):
     page.uncheck("#image-invert")
     page.fill("#image-low", "0")
     page.fill("#image-high", "48")
-    # A downloaded STL (mm) comes back as it was when read unfitted, less its 2 mm base.
+    # A downloaded STL comes back as it was, with the page's defaults.
     shape = latest(page, "target_mm")
     stl = download(page, "#save-target", tmp_path / "shape.stl")
-    page.uncheck("#stl-fit")
-    page.fill("#stl-offset", "-2")
     put_shape(page, [5.0] * 25)
     page.set_input_files("#stl-file", str(stl))
     page.wait_for_function("window.digitalClay.latest().target_mm[0] !== 5", timeout=10_000)
     assert np.allclose(latest(page, "target_mm"), shape, atol=1e-3)
-    page.fill("#stl-offset", "0")
-    page.check("#stl-fit")
+    page.locator("#stl-heights").scroll_into_view_if_needed()
+    shoot(page, "ui-stl-as-saved.png")
 
 
 def test_the_top_view_shows_each_pins_height_in_mm(page):

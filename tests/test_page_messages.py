@@ -163,8 +163,8 @@ def test_a_clipped_upload_says_how_many_pins_were_clipped(page):
     put_shape(page, [10.0] * 25)
     _dismiss(page)
     stl = shapes.to_stl(np.full((5, 5), 0.020), pitch=0.010, path=_tmp_stl())  # a 22 mm block, in mm
-    page.select_option("#stl-units", "m")  # read as metres: 22 m tall
-    page.uncheck("#stl-fit")
+    page.select_option("#stl-units", "m")  # read as metres: 20 m tall
+    page.select_option("#stl-heights", "scale")
     page.set_input_files("#stl-file", files=[{"name": "block.stl", "mimeType": "model/stl", "buffer": stl.read_bytes()}])
     text = _message(page)
     assert "block.stl" in text and "25 of 25 pins" in text and "clipped" in text and "0–48 mm" in text, text
@@ -172,10 +172,10 @@ def test_a_clipped_upload_says_how_many_pins_were_clipped(page):
     shoot(page, "ui-clipped.png")
     _dismiss(page)
     page.select_option("#stl-units", "mm")
-    page.check("#stl-fit")
-    # A shape that fits says nothing.
+    page.select_option("#stl-heights", "auto")
+    # A shape that fits says nothing (a saved surface: at its own 20 mm).
     page.set_input_files("#stl-file", files=[{"name": "block.stl", "mimeType": "model/stl", "buffer": stl.read_bytes()}])
-    page.wait_for_function("window.digitalClay.latest().target_mm.every((t) => t === 48)", timeout=30_000)
+    page.wait_for_function("window.digitalClay.latest().target_mm.every((t) => t === 20)", timeout=30_000)
     page.wait_for_timeout(500)
     assert not page.locator("#message").is_visible()
 

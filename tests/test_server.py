@@ -168,13 +168,35 @@ def test_stl_files_are_in_millimetres_unless_metres_are_asked_for(client):
     assert trimesh.load(io.BytesIO(r.content), file_type="stl").bounds[1][0] == pytest.approx(0.05)
     r = client.get("/api/shape.stl?units=inch")
     assert r.status_code == 400 and "units: mm, m" in r.json()["message"]
-    # Uploads read millimetres too (units=m for metres): a file's own heights, unfitted, come back.
+    # Uploads read millimetres too (units=m for metres): a file's own heights, unfitted, come back
+    # (less the base its header names).
     expected = np.array(client.get("/api/state").json()["shape_mm"])
     for data, units in ((mm, "mm"), (metres, "m")):
-        r = client.post(f"/api/shape/stl?fit=false&units={units}&offset_mm=-2", content=data,
+        r = client.post(f"/api/shape/stl?fit=false&units={units}", content=data,
                         headers={"content-type": "model/stl"})
         assert r.status_code == 200, r.text
-        assert np.allclose(r.json()["result"]["target_mm"], expected, atol=1e-3), units  # minus the 2 mm base
+        assert np.allclose(r.json()["result"]["target_mm"], expected, atol=1e-3), units
+
+
+def test_a_saved_surface_uploaded_again_is_the_same_surface_by_default(client):
+    """An 8–40 mm cap saved as STL (mm or m) and uploaded with the defaults comes back within a
+    sensor count; another program's mesh is still fitted to the stroke."""
+    client.post("/api/shape/primitive", json={"name": "sphere_cap", "params": {"base_mm": 8, "peak_mm": 40}})
+    target = np.array(client.get("/api/state").json()["shape_mm"])
+    assert target.min() == pytest.approx(8.0, abs=0.01) and target.max() == pytest.approx(40.0, abs=0.01)
+    count_mm = 48.0 / 4096  # one count of the 12-bit sensor over the stroke
+    for units in ("mm", "m"):
+        saved = client.get(f"/api/shape.stl?units={units}").content
+        client.put("/api/shape", json={"heights_mm": [5.0] * PINS})
+        r = client.post("/api/shape/stl", content=saved, headers={"content-type": "model/stl"})
+        assert r.status_code == 200, r.text
+        back = np.array(r.json()["result"]["target_mm"])
+        assert np.max(np.abs(back - target)) <= count_mm, (units, back - target)
+        client.post("/api/shape/primitive", json={"name": "sphere_cap", "params": {"base_mm": 8, "peak_mm": 40}})
+    # The same mesh without the header that names it (another program's STL) is fitted.
+    other = b"exported by a CAD program".ljust(80, b" ") + saved[80:]
+    r = client.post("/api/shape/stl", content=other, headers={"content-type": "model/stl"})
+    assert max(r.json()["result"]["target_mm"]) == pytest.approx(48.0, abs=1e-3)
 
 
 def test_a_shape_is_refused_while_the_mode_is_off(client, service):
@@ -256,17 +278,19 @@ def test_upload_options_scale_offset_and_invert(client, tmp_path):
     assert np.allclose(target[:, 0], 30.0, atol=0.1) and np.allclose(target[:, 4], 10.0, atol=0.1)
     client.post("/api/shape/primitive", json={"name": "ramp", "params": {"low_mm": 0, "high_mm": 20}})
     stl = client.get("/api/shape.stl").content
-    r = client.post("/api/shape/stl?low_mm=5&high_mm=15", content=stl, headers={"content-type": "model/stl"})
+    r = client.post("/api/shape/stl?fit=true&low_mm=5&high_mm=15", content=stl, headers={"content-type": "model/stl"})
     fitted = np.array(r.json()["result"]["target_mm"]).reshape(5, 5)
     assert fitted.max() == pytest.approx(15.0) and fitted[0, 0] < fitted[0, 4]
-    r = client.post("/api/shape/stl?low_mm=5&high_mm=15&invert=true", content=stl, headers={"content-type": "model/stl"})
+    r = client.post("/api/shape/stl?fit=true&low_mm=5&high_mm=15&invert=true", content=stl, headers={"content-type": "model/stl"})
     assert np.allclose(np.array(r.json()["result"]["target_mm"]).reshape(5, 5), 20.0 - fitted, atol=1e-6)
     r = client.post("/api/shape/stl?fit=false&scale=0.5&offset_mm=3", content=stl, headers={"content-type": "model/stl"})
-    assert np.array(r.json()["result"]["target_mm"]).reshape(5, 5)[0, 4] == pytest.approx(3 + 0.5 * 22, abs=1e-3)
+    assert np.array(r.json()["result"]["target_mm"]).reshape(5, 5)[0, 4] == pytest.approx(3 + 0.5 * 20, abs=1e-3)
     for query, needle in (("low_mm=30&high_mm=10", "low_mm < high_mm"), ("high_mm=90", "<= 48"),
                           ("fit=false&scale=0", "scale"), ("units=furlong", "units: mm, m")):
         r = client.post(f"/api/shape/stl?{query}", content=stl, headers={"content-type": "model/stl"})
         assert r.status_code == 400 and needle in r.json()["message"], (query, r.text)
+    r = client.post("/api/shape/stl?fit=maybe", content=stl, headers={"content-type": "model/stl"})
+    assert r.status_code == 422 and "'auto', 'true' or 'false'" in r.text, r.text
 
 
 def test_loop_health_warns_when_the_loop_falls_behind():

@@ -115,8 +115,8 @@ def test_stl_is_a_closed_solid_and_reads_back(tmp_path):
         assert mesh.bounds[1][0] == pytest.approx(h.shape[1] * 10.0, rel=1e-6)  # mm
         # Volume: the pin cells' prisms, up to the triangulation between pin tops (mm³).
         assert mesh.volume == pytest.approx(np.sum(h + 0.002) * 1e-4 * 1e9, rel=0.15)
-        back = shapes.from_mesh(path, *h.shape, scale_to_stroke=False)
-        assert np.allclose(back - 0.002, h, atol=1e-6)
+        back = shapes.from_mesh(path, *h.shape)  # a saved surface: its own heights, less its base
+        assert np.allclose(back, h, atol=1e-6)
     with pytest.raises(ValueError, match="pitch"):
         shapes.to_stl(h, pitch=-1, path=tmp_path / "x.stl")
 
@@ -147,12 +147,13 @@ def test_stl_files_are_in_millimetres_by_default_and_say_so(tmp_path):
     mesh = trimesh.load(path)
     assert mesh.bounds[1][0] == pytest.approx(50.0, rel=1e-6)  # a 5×5 part at 10 mm pitch is 50 mm wide
     assert mesh.bounds[1][2] == pytest.approx(27.0, rel=1e-6)  # 25 mm + the 2 mm base
-    assert np.allclose(shapes.from_mesh(path, 5, 5, scale_to_stroke=False) - 0.002, h, atol=1e-6)
+    assert np.allclose(shapes.from_mesh(path, 5, 5, scale_to_stroke=False), h, atol=1e-6)
 
     metres = shapes.to_stl(h, pitch=0.01, path=tmp_path / "m.stl", units="m")
     assert b"units: m (metres)" in metres.read_bytes()[:80]
     assert trimesh.load(metres).bounds[1][0] == pytest.approx(0.05, rel=1e-6)
-    assert np.allclose(shapes.from_mesh(metres, 5, 5, scale_to_stroke=False, units="m") - 0.002, h, atol=1e-6)
+    assert np.allclose(shapes.from_mesh(metres, 5, 5, scale_to_stroke=False, units="m"), h, atol=1e-6)
+    assert np.allclose(shapes.from_mesh(metres, 5, 5), h, atol=1e-6)  # the header's units by default
     for bad in (lambda: shapes.to_stl(h, 0.01, tmp_path / "x.stl", units="inch"),
                 lambda: shapes.from_mesh(path, 5, 5, units="cm")):
         with pytest.raises(ValueError, match="'mm', 'm'"):
@@ -182,3 +183,15 @@ def test_transparent_pixels_are_the_lowest_height(tmp_path):
     palette.info["transparency"] = palette.getpixel((0, 0))
     palette.save(tmp_path / "palette.png", transparency=palette.getpixel((0, 0)))
     assert np.allclose(shapes.from_image(tmp_path / "palette.png", 5, 5, high=0.04)[0], 0.0, atol=1e-9)
+
+
+def test_a_saved_surface_names_its_units_and_base_and_other_meshes_are_fitted(tmp_path):
+    h = shapes.sphere_cap(5, 5, base=0.008, peak=0.040)
+    path = shapes.to_stl(h, pitch=0.01, path=tmp_path / "cap.stl", base=0.003)
+    assert shapes.saved_surface(path) == shapes.SavedSurface(units="mm", base=3.0)
+    assert np.allclose(shapes.from_mesh(path, 5, 5), h, atol=1e-6)
+    assert shapes.from_mesh(path, 5, 5, scale_to_stroke=True).max() == pytest.approx(shapes.STROKE_M)
+    # The same solid written by another program: no header of ours, so fitted to the stroke.
+    trimesh.load(path).export(tmp_path / "other.stl")
+    assert shapes.saved_surface(tmp_path / "other.stl") is None
+    assert shapes.from_mesh(tmp_path / "other.stl", 5, 5).max() == pytest.approx(shapes.STROKE_M)

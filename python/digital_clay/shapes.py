@@ -6,12 +6,16 @@ within ``[0, stroke]``. ``pitch`` is the distance between neighbouring pin centr
 
 STL files are in millimetres by default (what slicers and CAD tools assume of a unitless STL):
 :func:`to_stl` writes millimetres and says so in the file's header, :func:`from_mesh` reads
-millimetres; ``units="m"`` selects metres in both (:data:`STL_UNITS`).
+millimetres; ``units="m"`` selects metres in both (:data:`STL_UNITS`). The header of a surface
+saved by :func:`to_stl` also names its base, so that :func:`from_mesh` reads such a file back at
+the heights it was saved with (:func:`saved_surface`).
 """
 
 from __future__ import annotations
 
 import os
+import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +41,31 @@ def _grid(rows: int, cols: int):
             raise ValueError(f"{name} must be a positive integer, got {v!r}")
     y, x = np.mgrid[0:rows, 0:cols].astype(float)
     return x, y
+
+
+#: How :func:`to_stl` names a file's units and base in its 80-byte header.
+_SAVED_HEADER = re.compile(rb"^Digital Clay surface, units: (mm|m) \([a-z]+\), base: ([0-9.eE+-]+) (?:mm|m)")
+
+
+@dataclass(frozen=True)
+class SavedSurface:
+    """What the header of a surface saved by :func:`to_stl` says of it."""
+
+    #: The unit of the file's coordinates, a key of :data:`STL_UNITS`.
+    units: str
+    #: The solid base under the pin tops, in the file's units.
+    base: float
+
+
+def saved_surface(path: str | os.PathLike) -> SavedSurface | None:
+    """The units and base a Digital Clay surface was saved with (:func:`to_stl`), or ``None`` for
+    any other file (another program's STL, an OBJ, a text STL)."""
+    with open(path, "rb") as f:
+        match = _SAVED_HEADER.match(f.read(80))
+    if match is None:
+        return None
+    base = float(match.group(2))
+    return SavedSurface(units=match.group(1).decode(), base=base) if np.isfinite(base) and base >= 0 else None
 
 
 def _unit_m(units: str) -> float:
@@ -225,24 +254,30 @@ def from_image(path: str | os.PathLike, rows: int, cols: int, low: float = 0.0, 
 
 
 def from_mesh(path: str | os.PathLike, rows: int, cols: int, stroke: float = STROKE_M,
-              scale_to_stroke: bool = True, units: str = "mm") -> np.ndarray:
+              scale_to_stroke: bool | None = None, units: str | None = None) -> np.ndarray:
     """The top surface of a mesh (STL, OBJ, … as trimesh reads them) ray-cast onto the grid
     (vertical rays; see :func:`_highest_hit`).
 
     The mesh's footprint (x, y bounding box) is fitted to the grid and a ray is cast straight
     down at each pin centre; the pin's height is the highest hit above the mesh's lowest point
-    (0 where a ray misses). Heights are scaled so that the tallest point is the stroke
-    (``scale_to_stroke``), or clipped to it otherwise. ``units`` is the unit of the file's
-    coordinates, ``"mm"`` (the default, as slicers and CAD tools read STL) or ``"m"``; it matters
-    only without ``scale_to_stroke``. The result is in metres.
+    (0 where a ray misses), less the base of a surface saved by :func:`to_stl`
+    (:func:`saved_surface`). With ``scale_to_stroke`` heights are scaled so that the tallest
+    point is the stroke; without it they are clipped to the stroke. By default (``None``) a saved
+    surface is read at its own heights and any other mesh is scaled, so that a surface saved and
+    read again is the same surface. ``units`` is the unit of the file's coordinates, ``"mm"`` or
+    ``"m"``; by default the one a saved surface names, else ``"mm"`` (as slicers and CAD tools
+    read STL); it matters only without ``scale_to_stroke``. The result is in metres.
     """
     import trimesh
 
     _grid(rows, cols)
-    unit_m = _unit_m(units)
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"mesh {path} does not exist")
+    saved = saved_surface(path)
+    unit_m = _unit_m(units if units is not None else saved.units if saved else "mm")
+    if scale_to_stroke is None:
+        scale_to_stroke = saved is None
     try:
         mesh = trimesh.load(path, force="mesh")
     except Exception as e:  # trimesh raises many types for unreadable files
@@ -254,7 +289,8 @@ def from_mesh(path: str | os.PathLike, rows: int, cols: int, stroke: float = STR
     ys = y0 + (np.arange(rows) + 0.5) / rows * (y1 - y0)
     gx, gy = np.meshgrid(xs, ys)
     top = _highest_hit(np.asarray(mesh.triangles), gx.ravel(), gy.ravel(), z0)
-    heights = (top - z0).reshape(rows, cols) * unit_m
+    base = saved.base if saved else 0.0
+    heights = np.clip(top - z0 - base, 0.0, None).reshape(rows, cols) * unit_m
     if scale_to_stroke and heights.max() > 0:
         heights = heights * (stroke / heights.max())
     return validate(np.clip(heights, 0, stroke), stroke=stroke)
@@ -289,7 +325,8 @@ def to_stl(heights, pitch: float, path: str | os.PathLike, base: float = 0.002, 
 
     ``heights``, ``pitch`` and ``base`` are in metres. The file's coordinates are in ``units``:
     ``"mm"`` by default (slicers and CAD tools read an STL as millimetres), or ``"m"``; the
-    80-byte header names the unit (``Digital Clay surface, units: mm``)."""
+    80-byte header names the unit and the base (``Digital Clay surface, units: mm
+    (millimetres), base: 2 mm``), which :func:`from_mesh` reads to give the heights back."""
     h = validate(heights, stroke=np.inf)
     unit_m = _unit_m(units)
     if not (np.isfinite(pitch) and pitch > 0) or not (np.isfinite(base) and base > 0):
@@ -332,7 +369,8 @@ def to_stl(heights, pitch: float, path: str | os.PathLike, base: float = 0.002, 
     path = Path(path)
     with open(path, "wb") as f:
         name = "millimetres" if units == "mm" else "metres"
-        f.write(f"Digital Clay surface, units: {units} ({name})".encode().ljust(80, b" "))
+        f.write(f"Digital Clay surface, units: {units} ({name}), base: {base / unit_m:.9g} {units}"
+                .encode().ljust(80, b" "))
         f.write(np.uint32(len(tri)).tobytes())
         f.write(record.tobytes())
     return path

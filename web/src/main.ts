@@ -1010,10 +1010,16 @@ $("set-pin").addEventListener("click", async () => {
                   `Could not set pin (${x}, ${y})`, `pin (${x}, ${y})`);
 });
 
-$("stl-fit").addEventListener("change", () => {
-  const fit = $<HTMLInputElement>("stl-fit").checked;
-  $("stl-fit-params").hidden = !fit;
-  $("stl-scale-params").hidden = fit;
+/** How an uploaded mesh's heights are read: "auto" (a surface saved here at its own heights,
+ * any other mesh fitted), "fit" (fitted to lowest…top) or "scale" (scale × height + offset). */
+function stlHeights(): "auto" | "fit" | "scale" {
+  return $<HTMLSelectElement>("stl-heights").value as "auto" | "fit" | "scale";
+}
+
+$("stl-heights").addEventListener("change", () => {
+  const scaled = stlHeights() === "scale";
+  $("stl-fit-params").hidden = scaled;
+  $("stl-scale-params").hidden = !scaled;
 });
 
 function uploadQuery(kind: "image" | "stl", file: File): Record<string, string> {
@@ -1022,10 +1028,11 @@ function uploadQuery(kind: "image" | "stl", file: File): Record<string, string> 
     const [low, high] = ordered("image-low", "image-high");
     Object.assign(q, { low_mm: String(low), high_mm: String(high), invert: String($<HTMLInputElement>("image-invert").checked) });
   } else {
-    const fit = $<HTMLInputElement>("stl-fit").checked;
-    Object.assign(q, { units: $<HTMLSelectElement>("stl-units").value, fit: String(fit),
+    const heights = stlHeights();
+    Object.assign(q, { units: $<HTMLSelectElement>("stl-units").value,
+                       fit: heights === "auto" ? "auto" : String(heights === "fit"),
                        invert: String($<HTMLInputElement>("stl-invert").checked) });
-    if (fit) {
+    if (heights !== "scale") {
       const [low, high] = ordered("stl-low", "stl-high");
       Object.assign(q, { low_mm: String(low), high_mm: String(high) });
     } else {
@@ -1042,8 +1049,8 @@ for (const [id, kind] of [["image-file", "image"], ["stl-file", "stl"]] as const
     if (!file) return;
     const type = file.type || "application/octet-stream";
     const path = kind === "image" ? "/api/shape/image" : "/api/shape/stl";
-    const hint = kind === "stl" && !$<HTMLInputElement>("stl-fit").checked
-      ? "With fit height off, check the file units (mm or m), the scale and the offset; fit height fits a mesh to the stroke."
+    const hint = kind === "stl" && stlHeights() === "scale"
+      ? "With heights scaled, check the file units (mm or m), the scale and the offset; fitted heights fit a mesh to the stroke."
       : "";
     await showShape(() => call("POST", apiUrl(path, uploadQuery(kind, file)), file, type), `Could not display ${file.name}`,
                     file.name, hint);

@@ -28,6 +28,7 @@ import json
 import secrets
 import time
 from pathlib import Path
+from typing import Literal
 from urllib.parse import parse_qs
 
 import numpy as np
@@ -323,8 +324,10 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
               summary="Display the top surface of a mesh (raw STL body, mm unless units=m)")
     async def post_stl(request: Request,
                        units: str = Query("mm", description="Unit of the file's coordinates: mm or m"),
-                       fit: bool = Query(True, description="Fit the surface to low_mm…high_mm (tallest point "
-                                                           "high); false: offset_mm + scale × height"),
+                       fit: Literal["auto", "true", "false"] = Query(
+                           "auto", description="true: fit the surface to low_mm…high_mm (tallest point high); "
+                                               "false: offset_mm + scale × height; auto: a surface saved by "
+                                               "Digital Clay at its own heights, any other mesh fitted"),
                        invert: bool = Query(False, description="Upside down: the tallest point lowest"),
                        low_mm: float = low_query, high_mm: float | None = high_query,
                        scale: float = Query(1.0, description="Height factor without fit"),
@@ -333,7 +336,8 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
                        schedule: p.Schedule = schedule_query):
         service.check_display()
         heights = await run_in_threadpool(lambda data: service.read_upload(
-            "stl", data, name, invert=invert, low_mm=low_mm, high_mm=high_mm, units=units, fit=fit, scale=scale,
+            "stl", data, name, invert=invert, low_mm=low_mm, high_mm=high_mm, units=units,
+            fit=fit if fit == "auto" else fit == "true", scale=scale,
             offset_mm=offset_mm), await request.body())
         return Ack(result=await _displaying(schedule, service.display, heights, schedule, True))
 

@@ -704,8 +704,8 @@ class DeviceService:
         return self.display(heights, schedule=schedule)
 
     def read_upload(self, kind: str, data: bytes, name: str | None = None, *, invert: bool = False,
-                    low_mm: float = 0.0, high_mm: float | None = None, units: str = "mm", fit: bool = True,
-                    scale: float = 1.0, offset_mm: float = 0.0) -> np.ndarray:
+                    low_mm: float = 0.0, high_mm: float | None = None, units: str = "mm",
+                    fit: bool | str = "auto", scale: float = 1.0, offset_mm: float = 0.0) -> np.ndarray:
         """Heights (m) from an uploaded image (``kind="image"``) or mesh (``"stl"``), ``name``
         being the file's own name (messages quote it, never a server path). Touches no device
         state, so it may run off the event loop.
@@ -714,8 +714,11 @@ class DeviceService:
         ``invert`` swaps them; transparent pixels are low, see
         :func:`digital_clay.shapes.from_image`). A mesh's top surface is fitted to
         ``low_mm``…``high_mm`` (its tallest point high, ``invert`` turns it upside down) with
-        ``fit``; without it, heights are ``offset_mm + scale × height`` in the file's
-        ``units`` (``"mm"`` or ``"m"``), clipped to the stroke when displayed."""
+        ``fit=True``; with ``fit=False`` heights are ``offset_mm + scale × height`` in the file's
+        ``units`` (``"mm"`` or ``"m"``), clipped to the stroke when displayed. ``fit="auto"`` (the
+        default) reads a surface saved by Digital Clay at the heights it was saved with (its
+        header names its units and base, :func:`digital_clay.shapes.saved_surface`) and fits any
+        other mesh."""
         label = upload_name(name, kind)
         if not data:
             raise RequestError(f"{label} is empty")
@@ -734,6 +737,8 @@ class DeviceService:
             raise RequestError(f"offset_mm = {offset_mm:g} must be in [{-stroke * 1e3:g}, {stroke * 1e3:g}] mm")
         if units not in shapes.STL_UNITS:
             raise RequestError(f"units {units!r} is not understood; units: {', '.join(shapes.STL_UNITS)}")
+        if fit not in (True, False, "auto"):
+            raise RequestError(f"fit = {fit!r} is not understood; fit: auto, true, false")
         low, high = low_mm * 1e-3, high_mm * 1e-3
         if kind == "stl" and not _looks_like_stl(data):
             raise RequestError(f"{label} is not an STL file: choose a mesh saved as STL (binary or text)")
@@ -743,13 +748,16 @@ class DeviceService:
             try:
                 if kind == "image":
                     return shapes.from_image(path, rows, cols, low=low, high=high, invert=invert)
-                if fit:
+                as_saved = fit == "auto" and shapes.saved_surface(path) is not None
+                if fit and not as_saved:
                     level = shapes.from_mesh(path, rows, cols, stroke=1.0, scale_to_stroke=True)
                     return low + (high - low) * (1.0 - level if invert else level)
-                heights = shapes.from_mesh(path, rows, cols, stroke=math.inf, scale_to_stroke=False, units=units)
+                # A saved surface is read in the units its header names, at its own heights.
+                heights = shapes.from_mesh(path, rows, cols, stroke=math.inf, scale_to_stroke=False,
+                                           units=None if as_saved else units)
                 if invert:
                     heights = heights.max() - heights
-                return offset_mm * 1e-3 + scale * heights
+                return heights if as_saved else offset_mm * 1e-3 + scale * heights
             except (ValueError, TypeError) as e:
                 # The file is the user's: name it as they did, never by where it lies here.
                 message = str(e).replace(str(path), label).replace(folder, "")
