@@ -143,3 +143,59 @@ def test_new_parameters_of_a_pressed_pins_material_keep_the_touch_and_take_effec
     # 1 ms ticks: the largest step of the true height over 10 ms, against the 1.7 mm it rises.
     assert np.max(np.abs(y[10:] - y[:-10])) < 0.5e-3, "no jump where the stiffness changed"
     assert np.max(y) < ch7.REST_M - 0.5 * stiff, "the touch was kept: the pin never sprang back to the shape"
+
+
+def test_rigid_seals_a_pressed_pin_so_it_holds_far_more_than_the_line_and_comes_back():
+    """Rigid is the stiffest the device can be: a push over what the line holds on an open
+    column (≈0.84 N, which used to sink the pin to the bottom) is held by the sealed adapter's
+    compliance on every pin, here and on a unit whose adapters are 30 % softer, and each pin is
+    back at the shape once let go. Measured against the model's sealed stiffness."""
+    for overrides, stiffness_ratio in ((None, (0.85, 1.15)), (ch7.RIGID_OFF_MODEL, (0.6, 0.85))):
+        r = ch7.rigid_every_pin(seed=0, twin_overrides=overrides)
+        assert r["line_holds_n"] < ch7.RIGID_FORCES_N[0], "the pushes are over what the line holds"
+        k = r["model_stiffness_n_per_m"]
+        low, high = stiffness_ratio
+        assert low * k <= r["stiffness_n_per_m"]["min"] and r["stiffness_n_per_m"]["max"] <= high * k, r
+        assert r["depth_m"]["3_n"]["max"] < 0.012, r  # 3 N: ~6–9 mm, far from the 30 mm to the stop
+        assert r["off_shape_after_m"]["max"] <= 0.5e-3, r  # back within the refresh tolerance
+
+
+def test_every_mode_states_the_largest_push_it_resists_on_the_device():
+    dev = dc.Device.simulated(rows=1, cols=1)
+    limits = dev.push_limits
+    line = limits["max_pa"] * limits["bottom_area_m2"] - limits["top_load_n"] + limits["friction_n"]
+    rigid = haptics.resistance("rigid", limits)
+    assert rigid["max_force_n"] is None and rigid["stiffness_n_per_m"] == pytest.approx(limits["sealed_stiffness_n_per_m"])
+    assert "any push" in rigid["text"] and "mm per newton" in rigid["text"]
+    for mode in ("admittance", "shaping"):
+        assert haptics.resistance(mode, limits)["max_force_n"] == pytest.approx(line)
+    impedance = haptics.resistance("impedance", limits, {"max_pressure": 120e3})
+    assert impedance["max_force_n"] == pytest.approx(120e3 * limits["bottom_area_m2"] - limits["top_load_n"]
+                                                     + limits["friction_n"])
+    assert "16 psi" in haptics.resistance("impedance", limits, {"max_pressure": 110.3e3})["text"]
+    with pytest.raises(ValueError, match="modes: rigid"):
+        haptics.resistance("stiff", limits)
+
+
+@pytest.mark.parametrize("force_n, lift_n", [(0.4, None), (0.4, -0.3), (1.0, None)])
+def test_shaping_keeps_a_dent_held_still_down_to_the_bottom_stop_when_the_hand_lifts(force_n, lift_n):
+    """A hand pressing the middle pin steadily for 6 s (0.4 N: a dent; 1 N: to the bottom stop)
+    and lifting at once (or pulling up, as the page's release does): the pin keeps the height it
+    was held still at. The rebound of the lift used to be taken for a quick push, which freed
+    the pin to spring back to the shaping height (20 mm)."""
+    dev = dc.Device.simulated(rows=5, cols=5, seed=0)
+    dev.display(np.full((5, 5), 0.030))
+    dev.set_mode("shaping")
+    dev.run(0.5)
+    dev.set_environment((2, 2), "hand", force=force_n)
+    dev.run(6.0)
+    held = dev.shape()[2, 2]
+    if lift_n is not None:
+        dev.set_environment((2, 2), "hand", force=lift_n)
+        dev.run(0.25)
+    dev.set_environment((2, 2), "free")
+    dev.run(3.0)
+    kept, target = dev.shape()[2, 2], dev.snapshot()["signals"]["display_target_m"][2, 2]
+    # Held still under the set pin's 300 N/m, the pin sits force/300 below the height it set at.
+    assert abs(kept - held) <= force_n / 300.0 + 0.5e-3, (held, kept)
+    assert abs(target - kept) <= 0.5e-3, (target, kept)

@@ -75,6 +75,14 @@ def test_hello_state_and_get_haptic_list_the_modes_and_materials_with_their_para
     assert rest["unit"] == "m" and rest["max"] == pytest.approx(stroke) and rest["doc"]
     assert {q["unit"] for q in modes["admittance"]} >= {"kg", "flag"}
     assert hello["limits"]["max_press_force_n"] == MAX_PRESS_FORCE_N
+    # Each mode says the largest push it resists on this device.
+    for listing in (hello, state, info):
+        key = "modes" if listing is info else "haptic_modes"
+        resists = {m["name"]: m for m in listing[key]}
+        assert resists["rigid"]["max_force_n"] is None and resists["rigid"]["stiffness_n_per_m"] > 100
+        assert "mm per newton" in resists["rigid"]["resists"]
+        assert 0.5 < resists["admittance"]["max_force_n"] < 1.5 and "psi" in resists["admittance"]["resists"]
+        assert all(m["resists"] for m in listing[key]) and all(m["resists"] is None for m in listing["materials"])
     paths = client.get("/api/openapi.json").json()["paths"]
     assert "put" in paths["/api/haptic"] and "get" in paths["/api/haptic"] and "put" in paths["/api/material"]
 

@@ -565,8 +565,8 @@ class Device:
     @property
     def push_limits(self) -> dict:
         """How a push works here (SI): ``max_force_n``, ``bottom_area_m2``, ``top_load_n``
-        (what the line holds on a pin at rest), ``friction_n``, and the line's range ``min_pa``
-        … ``max_pa``."""
+        (what the line holds on a pin at rest), ``friction_n``, the line's range ``min_pa``
+        … ``max_pa``, and ``sealed_stiffness_n_per_m``, a sealed pin's (the rigid mode's)."""
         return dict(self._rt.push_limits())
 
     # --- haptic level ---------------------------------------------------------------------

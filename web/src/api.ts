@@ -46,6 +46,10 @@ export interface HapticParam {
 /** A haptic mode or material with its parameters. */
 export interface HapticChoice extends Choice {
   params: HapticParam[];
+  /** A mode: the largest push a touched pin resists on this device, in words. */
+  resists?: string | null;
+  /** A mode: the push beyond which a touched pin gives way, N (null in rigid). */
+  max_force_n?: number | null;
 }
 
 /** A material given to a rectangle of pins, with all its parameters (SI). */

@@ -258,7 +258,7 @@ export class HapticPanel {
 
   private showHelp(): void {
     const mode = this.spec("mode", $<HTMLSelectElement>("haptic-mode").value);
-    $("haptic-help").textContent = mode?.description ?? "";
+    $("haptic-help").textContent = [mode?.description, mode?.resists].filter(Boolean).join(" ");
     const material = this.spec("material", $<HTMLSelectElement>("material").value);
     const inForce = this.state?.mode;
     const felt = inForce === "admittance" ? "Felt now: the haptic mode is admittance."

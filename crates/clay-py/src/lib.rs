@@ -818,7 +818,7 @@ impl DeviceRuntime {
     }
 
     /// How a push works on this device (SI): the largest force, the piston's area, the load
-    /// the line holds at rest, the friction and the line's range.
+    /// the line holds at rest, the friction, the line's range and a sealed pin's stiffness.
     fn push_limits<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let l = &self.push_limits;
         let d = PyDict::new(py);
@@ -829,6 +829,7 @@ impl DeviceRuntime {
             ("friction_n", l.friction_n),
             ("min_pa", l.min_pa),
             ("max_pa", l.max_pa),
+            ("sealed_stiffness_n_per_m", l.sealed_stiffness_n_per_m),
         ] {
             d.set_item(name, value)?;
         }

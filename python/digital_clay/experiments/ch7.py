@@ -364,6 +364,50 @@ def model_error(seed: int = 0, show_progress: bool = True) -> list[dict]:
 
 # --- plots and report ------------------------------------------------------------------------
 
+#: An off-model unit for the rigid figures: another spread, its sealed adapters 30 % softer,
+#: friction and leak 30 % more than the controllers' device file says.
+RIGID_OFF_MODEL = {"spread.seed": 99, "adapter.sealed_bulk_modulus_pa": 2.1e7, "pin.coulomb_friction_n": 0.065,
+                   "pin.leakage_m3_per_pa_s": 3.9e-15}
+#: The pushes the rigid mode is measured under, N (the line alone holds ≈0.84 N).
+RIGID_FORCES_N = (1.0, 3.0)
+
+
+def rigid_every_pin(seed: int = 0, twin_overrides=None) -> dict:
+    """The rigid mode on every pin of a 5×5 plane at 30 mm: each pin pressed by a hand with
+    each of :data:`RIGID_FORCES_N` (0.3 s ramp, held 1.5 s), then let go for 1.5 s. Returns,
+    over the pins (min, median, max): the depth held at each push (m), the stiffness between
+    the two pushes (N/m) against the model's sealed stiffness, and how far each pin ended from
+    the shape after it was let go (m)."""
+    from .. import haptics
+
+    dev = Device.simulated(5, 5, seed=seed, twin_overrides=twin_overrides)
+    dev.display(np.full((5, 5), REST_M))
+    dev.set_mode("rigid")
+    dev.run(0.2)
+    depth = {f: np.zeros((5, 5)) for f in RIGID_FORCES_N}
+    after = np.zeros((5, 5))
+    for y in range(5):
+        for x in range(5):
+            for f in RIGID_FORCES_N:
+                dev.set_environment((x, y), "hand", force=([0.0, 0.3, 1.8], [0.0, f, f]))
+                dev.run(1.8)
+                depth[f][y, x] = REST_M - dev.truth().height_m[y, x]
+                dev.set_environment((x, y), "free")
+                dev.run(1.5)
+                after[y, x] = max(after[y, x], abs(dev.truth().height_m[y, x] - REST_M))
+    low, high = RIGID_FORCES_N
+    stiffness = (high - low) / (depth[high] - depth[low])
+
+    def spread(a):
+        return {"min": float(np.min(a)), "median": float(np.median(a)), "max": float(np.max(a))}
+
+    return {"depth_m": {f"{f:g}_n": spread(d) for f, d in depth.items()},
+            "stiffness_n_per_m": spread(stiffness),
+            "model_stiffness_n_per_m": dev.push_limits["sealed_stiffness_n_per_m"],
+            "line_holds_n": haptics.resistance("admittance", dev.push_limits)["max_force_n"],
+            "off_shape_after_m": spread(after)}
+
+
 def _plot_admittance(folder, runs):
     fig, axes = plt.subplots(2, 2, figsize=(11, 6.5))
     for col, k in enumerate((15.0, 60.0)):
@@ -449,6 +493,11 @@ def _plot_moulding(folder, mould):
     return save_figure(fig, folder / "fig7_moulding.png")
 
 
+def _mmm(spread: dict, scale: float = 1.0) -> str:
+    """A min / median / max over the pins, scaled (e.g. 1e3 for mm)."""
+    return " / ".join(_f(spread[k] * scale) for k in ("min", "median", "max"))
+
+
 def _f(x, digits=3):
     return "–" if x is None or not np.isfinite(x) else f"{x:.{digits}g}"
 
@@ -472,6 +521,7 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     mould = moulding(folder, seed)
     gallery = {name: material(name, seed) for name in GALLERY}
     coupled = material("elastic", seed, coupling=0.5)
+    rigid = {"own twin": rigid_every_pin(seed), "off-model": rigid_every_pin(seed, RIGID_OFF_MODEL)}
     bar.update()
     bar.close()
     grid = z_width(seed, show_progress)
@@ -502,6 +552,7 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
         "moulding": {k: v for k, v in mould.items() if k != "surface_m"} | {"surface_m": mould["surface_m"]},
         "materials": {name: strip(r) for name, r in gallery.items()},
         "elastic_coupled_0_5": strip(coupled),
+        "rigid": rigid,
         "z_width": {label: [[c for c in row] for row in rows] for label, rows in grid.items()},
         "z_width_summary": z_summary,
         "model_error": errors,
@@ -597,6 +648,19 @@ is still creeping back):
 {markdown_table(["material", "deepest [mm]", "left [mm]", "neighbours' mean change [mm]"], mat_rows)}
 
 ![materials]({figures[2].name})
+
+## Rigid
+
+Every pin of a 5×5 plane at 30 mm pressed by a hand, one at a time, with {" and ".join(f"{f:g}" for f in RIGID_FORCES_N)} N
+(held 1.5 s), then let go for 1.5 s. A touched pin is sealed under the finger; the line alone, the
+column open, holds {_f(rigid["own twin"]["line_holds_n"])} N before the pin gives way to the bottom. Over the
+pins, min / median / max; the model's sealed stiffness is {_f(rigid["own twin"]["model_stiffness_n_per_m"])} N/m
+(the off-model unit: another spread, its sealed adapters 30 % softer, friction and leak +30 %):
+
+{markdown_table(["unit", *[f"depth at {f:g} N [mm]" for f in RIGID_FORCES_N], "stiffness [N/m]",
+                 "off the shape after [mm]"],
+                [[unit, *[_mmm(r["depth_m"][f"{f:g}_n"], 1e3) for f in RIGID_FORCES_N],
+                  _mmm(r["stiffness_n_per_m"]), _mmm(r["off_shape_after_m"], 1e3)] for unit, r in rigid.items()])}
 
 ## Z-width
 

@@ -308,6 +308,11 @@ class HapticChoice(Choice):
     """A haptic mode or a material, with its parameters."""
 
     params: list[HapticParamSpec]
+    resists: str | None = Field(None, description="A mode: the largest push a touched pin resists on this device, "
+                                                  "in words (null for a material)")
+    max_force_n: float | None = Field(None, description="A mode: the push beyond which a touched pin gives way, N "
+                                                        "(null in rigid, which has none short of the bottom stop)")
+    stiffness_n_per_m: float | None = Field(None, description="Rigid: the sealed pin's stiffness, N/m")
 
 
 class Region(BaseModel):

@@ -380,8 +380,14 @@ class DeviceService:
         return [Choice(name=k, description=v) for k, v in MODES.items()]
 
     def haptic_modes(self) -> list[HapticChoice]:
-        """The haptic modes the device has, with their parameters (SI)."""
-        return _catalog(haptics.MODES, self.device.params["pin"]["stroke_m"])
+        """The haptic modes the device has, with their parameters (SI) and the largest push each
+        resists on this device (:func:`digital_clay.haptics.resistance`)."""
+        modes = _catalog(haptics.MODES, self.device.params["pin"]["stroke_m"])
+        limits = getattr(self.device, "push_limits", None)  # a tiled coordinator has no line of its own
+        for mode in modes if limits is not None else ():
+            r = haptics.resistance(mode.name, limits)
+            mode.resists, mode.max_force_n, mode.stiffness_n_per_m = r["text"], r["max_force_n"], r["stiffness_n_per_m"]
+        return modes
 
     @staticmethod
     def materials() -> list[HapticChoice]:

@@ -55,7 +55,7 @@ pub const MAX_PARAMS: usize = 6;
 pub const MODES: &[Kind] = &[
     Kind {
         name: "rigid",
-        doc: "The surface holds its shape under the finger (valves closed: the stiffest, passive rendering).",
+        doc: "The surface holds its shape under the finger: each touched pin is sealed (the stiffest, passive rendering) and brought back once let go.",
         params: &[],
     },
     Kind {

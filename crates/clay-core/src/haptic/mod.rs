@@ -3,8 +3,9 @@
 //! The surface stage finds the touched pins (the hot area) and opens their columns; this stage,
 //! right after it, decides what the touched pins render and drives their rows:
 //!
-//! * [`ModeSpec::Rigid`] — the surface holds its shape (the surface stage's own hold; this stage
-//!   stays out of the way). Closing a valve is the stiffest and a physically passive rendering.
+//! * [`ModeSpec::Rigid`] — the surface holds its shape: the touched pins are sealed under the
+//!   finger (the sealed adapter's compliance, the stiffest the device can be and physically
+//!   passive) and opened to the surface stage's own hold once let go ([`rigid`]).
 //! * [`ModeSpec::Admittance`] (7.2.1) — the force estimate drives each pin's virtual body
 //!   ([`material`]) every tick and the row valve tracks the body's height and speed. The
 //!   thesis' scheme, which held a velocity command for a computed time while its loop slept,
@@ -41,6 +42,7 @@
 pub mod catalog;
 pub mod material;
 pub mod passivity;
+pub mod rigid;
 
 use crate::cell::feedforward::DutyLine;
 use crate::params::DeviceFile;
@@ -49,6 +51,7 @@ use crate::stage::{ChannelHandle, Channels, LoopEvent, Rejected, Signals, Stage,
 use crate::surface::RefreshSettings;
 use material::{Elastic, MaterialSpec, VirtualBodies};
 use passivity::PassivityController;
+use rigid::RigidHold;
 
 /// How the hot area answers a finger.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -168,6 +171,10 @@ const STILL_WINDOW_S: f64 = 0.5;
 const MAX_STEP_PERIODS: f64 = 3.0;
 /// After a pin is set, pushes are not taken as freeing it for this long, s.
 const SET_REFRACTORY_S: f64 = 0.3;
+/// Force estimate, raw and filtered, over which a set pin in shaping is being pushed, N: a
+/// finger's quick push (0.3–0.5 N) is well over it, the estimate of a pin rebounding as the
+/// finger lifts is not.
+const FREEING_FORCE_N: f64 = 0.15;
 /// Stiffness of a set pin in shaping, N/m: firm, but a quick push still moves it.
 const SET_STIFFNESS: f64 = 300.0;
 /// Virtual mass of the bodies of the impedance and shaping modes, kg.
@@ -206,6 +213,10 @@ pub struct HapticStage {
     smoothed: Vec<f64>,
     rate: Vec<f64>,
     passivity: Vec<PassivityController>,
+    /// The rigid mode's seals under the finger, and whether it has published any in
+    /// `Signals::sealed_hold` (cleared once the mode or the touch ends).
+    rigid: RigidHold,
+    rigid_published: bool,
     /// The thesis' scheme: time left in the held velocity phase, s, and its speed, m/s (up).
     hold_left: Vec<f64>,
     held_speed: Vec<f64>,
@@ -264,6 +275,8 @@ impl HapticStage {
             smoothed: vec![0.0; pins],
             rate: vec![0.0; pins],
             passivity: vec![PassivityController::new(MAX_ADDED_DAMPING); pins],
+            rigid: RigidHold::new(rows, cols),
+            rigid_published: false,
             hold_left: vec![0.0; pins],
             held_speed: vec![0.0; pins],
             shaping: vec![Shaping::Set; pins],
@@ -326,6 +339,7 @@ impl HapticStage {
         self.focus = None;
         self.switch_left_s = 0.0;
         self.impedance_lead = None;
+        self.rigid.clear();
         for p in &mut self.passivity {
             p.reset();
         }
@@ -574,9 +588,13 @@ impl HapticStage {
             match self.shaping[i] {
                 Shaping::Set => {
                     // Freed by a quick push that also took it clearly below its rest height,
-                    // not by the pin settling into the finger's force just after it was set.
+                    // not by the pin settling into the finger's force just after it was set,
+                    // nor by its own rebound when the finger lifts (the valve pulling it back
+                    // down is as quick as a push): a push is there only while the force says so.
                     self.still_s[i] += dt;
-                    let pushed = v < -push_speed && self.rest[i] - self.smoothed[i] > 2.0 * tolerance;
+                    let pushing =
+                        signals.force_valid[i] && signals.force[i] > FREEING_FORCE_N && self.force[i] > FREEING_FORCE_N;
+                    let pushed = pushing && v < -push_speed && self.rest[i] - self.smoothed[i] > 2.0 * tolerance;
                     if pushed && self.still_s[i] > SET_REFRACTORY_S {
                         self.shaping[i] = Shaping::Compliant;
                         self.still_s[i] = 0.0;
@@ -594,7 +612,10 @@ impl HapticStage {
                     } else {
                         self.still_s[i] += dt;
                     }
-                    if self.still_s[i] >= hold_s && self.bodies.x[i].abs() > tolerance {
+                    // Where the pin is, not where its body is: on the bottom stop the push's
+                    // estimate is not valid and fades, and the body with it, while the finger
+                    // still holds the pin down.
+                    if self.still_s[i] >= hold_s && (self.smoothed[i] - self.rest[i]).abs() > tolerance {
                         self.rest[i] = self.smoothed[i].clamp(0.0, self.settings.stroke_m);
                         self.bodies.x[i] = 0.0;
                         self.bodies.v[i] = 0.0;
@@ -746,7 +767,11 @@ impl Stage for HapticStage {
         self.take_clock(tick.sensors.time_s);
         tick.signals.moulded_target.fill(f64::NAN);
         tick.channels.get_mut(self.target_channel).fill(f64::NAN);
-        if self.mode == ModeSpec::Rigid || !tick.signals.touched || !tick.signals.valves_owned {
+        if self.rigid_published && (self.mode != ModeSpec::Rigid || !tick.signals.touched) {
+            tick.signals.sealed_hold.fill(false);
+            self.rigid_published = false;
+        }
+        if !tick.signals.touched || !tick.signals.valves_owned {
             if self.episode {
                 self.end_episode();
             }
@@ -757,6 +782,26 @@ impl Stage for HapticStage {
             self.begin_episode(tick.signals, &tick.sensors.heights_m);
         }
         let dt = self.step_s;
+        for i in 0..self.smoothed.len() {
+            let step = 0.1 * (tick.sensors.heights_m[i] - self.smoothed[i]);
+            self.smoothed[i] += step;
+            self.rate[i] += 0.05 * (step / dt - self.rate[i]);
+        }
+        if self.mode == ModeSpec::Rigid {
+            self.rest.copy_from_slice(&tick.signals.display_target);
+            self.rigid_published = true;
+            self.rigid.hold(
+                tick.signals,
+                &self.rest,
+                &self.smoothed,
+                &self.rate,
+                &self.settings,
+                dt,
+                tick.commands,
+            );
+            tick.channels.get_mut(self.force_channel).fill(0.0);
+            return;
+        }
         // A freed pin in shaping is soft: the estimate's noise over its stiffness would wander
         // it, so its force is filtered harder.
         let cutoff = if matches!(self.mode, ModeSpec::Shaping { .. }) {
@@ -779,11 +824,6 @@ impl Stage for HapticStage {
                 0.0
             };
             self.force[i] += a * (raw - self.force[i]);
-        }
-        for i in 0..self.smoothed.len() {
-            let step = 0.1 * (tick.sensors.heights_m[i] - self.smoothed[i]);
-            self.smoothed[i] += step;
-            self.rate[i] += 0.05 * (step / dt - self.rate[i]);
         }
         tick.channels.get_mut(self.force_channel).copy_from_slice(&self.force);
         if !self.focus_column(tick) {

@@ -106,6 +106,9 @@ pub struct PushLimits {
     pub min_pa: f64,
     /// See `min_pa`.
     pub max_pa: f64,
+    /// A sealed pin's stiffness, N/m: the trapped oil and the sealed adapter's compliance
+    /// (`A1² / C1,sealed`), what the rigid mode renders.
+    pub sealed_stiffness_n_per_m: f64,
 }
 
 impl PushLimits {
@@ -118,6 +121,7 @@ impl PushLimits {
             friction_n: file.pin.coulomb_friction_n,
             min_pa: file.supply_line.holding_pressure_pa,
             max_pa: file.supply.supply_pressure_pa,
+            sealed_stiffness_n_per_m: file.pin.bottom_area_m2.powi(2) / pin.c1_sealed,
         }
     }
 
@@ -587,6 +591,7 @@ impl SurfaceStage {
             &self.settings,
             &signals.force,
             &signals.force_valid,
+            &signals.sealed_hold,
             &mut self.open,
             out,
         );
