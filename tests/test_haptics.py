@@ -199,3 +199,26 @@ def test_shaping_keeps_a_dent_held_still_down_to_the_bottom_stop_when_the_hand_l
     # Held still under the set pin's 300 N/m, the pin sits force/300 below the height it set at.
     assert abs(kept - held) <= force_n / 300.0 + 0.5e-3, (held, kept)
     assert abs(target - kept) <= 0.5e-3, (target, kept)
+
+
+def test_a_finger_keeps_its_force_estimate_while_its_column_waits_for_the_focus():
+    """Admittance renders one column at a time: a harder finger on the next column takes the
+    focus and seals the first finger's column with its push on it. The force estimate must not
+    fall to nothing there (a sealed push makes no sink to see; it fell to ≈0.03 N and the pin
+    stopped sinking for good), and once the focus is back the pin sinks on under its finger."""
+    dev = dc.Device.simulated(rows=5, cols=5, seed=0)
+    dev.display(np.full((5, 5), 0.030))
+    dev.set_mode("admittance")
+    dev.set_material("viscous")
+    dev.run(0.5)
+    dev.clear_recording()
+    dev.set_environment((2, 2), "hand", force=0.4)
+    dev.run(1.0)
+    dev.set_environment((3, 2), "hand", force=([0, 0.1], [0, 0.8]))  # takes the focus
+    dev.run(2.0)
+    waiting = dev.recording().pin("force_estimate_ekf_n", 2, 2)[-1500:]  # its column sealed
+    assert np.all(np.abs(waiting - 0.4) < 0.15), (waiting.min(), waiting.max())
+    before = dev.truth().height_m[2, 2]
+    dev.set_environment((3, 2), "free")
+    dev.run(1.0)
+    assert dev.truth().height_m[2, 2] < before - 5e-3, "the viscous pin sinks on under its finger"

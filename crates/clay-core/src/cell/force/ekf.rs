@@ -330,6 +330,13 @@ const FORCE_PRIOR_VARIANCE: f64 = 1.0;
 /// Standard deviation of the force prior when a settled pin is sealed, N (its friction band).
 const SEALED_FORCE_PRIOR_N: f64 = 0.05;
 
+/// Standard deviation of the force prior when a pin is sealed under a push, N: the push
+/// estimated while it was driven, within the flow model's error.
+const SEALED_PUSH_PRIOR_N: f64 = 0.15;
+
+/// Largest push a touched pin's estimate is carried through a seal with, N (a finger's).
+const MAX_SEALED_PUSH_N: f64 = 3.0;
+
 /// Process noise per step of the force on a sealed pin, N.
 const SEALED_FORCE_NOISE_N: f64 = 0.002;
 
@@ -477,7 +484,20 @@ impl NonlinearKalman {
                 // is dropped: restart at rest, the chamber at the pressure that holds the pin
                 // (within its friction band), no force. From here a push shows as a sink into
                 // the sealed compliance (A1²/C1 ≈ 480 N/m: 2 mm, 8 sensor counts per newton).
-                pin.restart_with([height, 0.0, rest, 0.0], at_rest_variances);
+                // But a push already on a touched pin as it seals (a finger rendered by the
+                // haptic level when its focus moves to another column) makes no such sink: it
+                // is kept, the chamber at the pressure that balances it, with a wider prior, or
+                // the estimate would read none for as long as the finger stays. (Untouched, the
+                // estimate at the seal is the flow model's transient, not a push.)
+                let push = if tick.touched && pin.s[3] > DORMANT_FORCE_N {
+                    pin.s[3].min(MAX_SEALED_PUSH_N)
+                } else {
+                    0.0
+                };
+                if push > 0.0 {
+                    at_rest_variances[3] = SEALED_PUSH_PRIOR_N * SEALED_PUSH_PRIOR_N;
+                }
+                pin.restart_with([height, 0.0, rest + push / model.pin.a1, push], at_rest_variances);
                 // The membrane side traps the chamber's pressure as the adapter seals.
                 pin.trapped = pin.s[2];
                 // A restarted filter knows no force but its prior of none, so on a pin sealed
@@ -488,8 +508,8 @@ impl NonlinearKalman {
                 pin.sealed_settled = settled;
                 pin.calm_ticks = 0;
                 let watched = if settled { filtered_height } else { height };
-                pin.calm_force = 0.0;
-                pin.force_mean = 0.0;
+                pin.calm_force = push;
+                pin.force_mean = push;
                 pin.sealed_mean = watched;
                 pin.anchor = watched;
             } else {
