@@ -239,3 +239,83 @@ def test_the_top_view_draws_10000_pins_on_one_canvas_and_names_the_pin_pointed_a
                            timeout=30_000)
     page.screenshot(path=str(ARTIFACTS / "ui-100x100-top.png"))
     page.click("#toggle-view")
+
+
+#: Longest a click on STOP ALL or the end of a drag may wait before the page acts on it at
+#: 100×100 while a refresh runs, s (the page used to take 10 s and more: its input queued behind
+#: telemetry frames it drew one by one).
+INPUT_LATENCY_S = 1.5
+
+HOOK_SENDS_JS = """() => {
+  if (window.__sent) return;
+  window.__sent = [];
+  const send = WebSocket.prototype.send;
+  WebSocket.prototype.send = function (data) {
+    try { window.__sent.push(JSON.parse(data).type); } catch (e) { /* binary: not ours */ }
+    return send.call(this, data);
+  };
+}"""
+
+
+def test_stop_all_and_the_end_of_a_drag_act_at_once_under_load(page):
+    """While 10,000 pins refresh and telemetry streams in, STOP ALL reaches the server and the end
+    of a drag sends its release within :data:`INPUT_LATENCY_S` of the click (wall time)."""
+    import time
+
+    api(page, "PUT", "/api/mode", {"mode": "display"})
+    api(page, "POST", "/api/shape/primitive", {"name": "sphere_cap", "params": {}})
+    page.wait_for_timeout(3000)  # the refresh under way, frames streaming
+    page.evaluate(HOOK_SENDS_JS)
+    box = page.locator("#stop-all").bounding_box()
+    start = time.monotonic()
+    with page.expect_request("**/api/stop", timeout=60_000):
+        page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    stop_s = time.monotonic() - start
+    api(page, "PUT", "/api/mode", {"mode": "display"})
+    api(page, "POST", "/api/shape/primitive", {"name": "plane", "params": {"height_mm": 20}})
+    page.wait_for_timeout(3000)
+    centre = COLS // 2 + COLS * (ROWS // 2)
+    spot = page.evaluate(f"window.digitalClay.pinScreenPosition({centre})")
+    page.mouse.move(spot["x"], spot["y"])
+    page.mouse.down()
+    page.mouse.move(spot["x"], spot["y"] + 60, steps=4)
+    start = time.monotonic()
+    page.mouse.up()
+    page.wait_for_function("window.__sent.includes('release')", timeout=60_000, polling=20)
+    release_s = time.monotonic() - start
+    print(f"\n100x100 under a refresh: STOP ALL sent after {stop_s * 1e3:.0f} ms, a drag's release after "
+          f"{release_s * 1e3:.0f} ms")
+    api(page, "POST", "/api/stop")
+    api(page, "PUT", "/api/mode", {"mode": "display"})
+    assert stop_s < INPUT_LATENCY_S and release_s < INPUT_LATENCY_S, (stop_s, release_s)
+
+
+def test_a_refresh_shows_its_state_progress_and_time_left_at_once(page):
+    """Display at 100×100: the page says the refresh is queued or under way as soon as the
+    request returns (it read "idle", or the last shape's count, for 12–14 s), with a progress
+    bar, the pins on target and, once it has made progress, the time left at its pace."""
+    import time
+
+    api(page, "POST", "/api/stop")  # the mode off: nothing under way
+    page.wait_for_function("window.digitalClay.latest().refresh.state === 'idle'", timeout=30_000)
+    api(page, "PUT", "/api/mode", {"mode": "display"})
+    page.wait_for_timeout(3000)  # the page past its first frames of the shape shown again
+    start = time.monotonic()
+    api(page, "POST", "/api/shape/primitive", {"name": "sphere_cap", "params": {"peak_mm": 41}})
+    asked = time.monotonic() - start
+    centre = COLS // 2 + COLS * (ROWS // 2)
+    new_shape = f"Math.abs(window.digitalClay.latest().target_mm[{centre}] - 41) < 0.01"
+    page.wait_for_function(f"{new_shape} && ['queued', 'refreshing'].includes("
+                           "document.getElementById('refresh-status').dataset.state)", timeout=30_000, polling=50)
+    shown = time.monotonic() - start
+    page.wait_for_function("window.digitalClay.latest().refresh.eta_s !== null", timeout=120_000)
+    page.wait_for_function("!document.getElementById('refresh-bar').hidden", timeout=10_000)
+    text = page.locator("#refresh-text").inner_text()
+    print(f"\n100x100 display: the request took {asked * 1e3:.0f} ms, the page said so after {shown * 1e3:.0f} ms; "
+          f"then: {text}")
+    assert shown - asked < 2.0, (asked, shown)
+    assert "refreshing" in text and "of 10,000 pins on target" in text and "left at this pace" in text, text
+    page.locator("#refresh-status").scroll_into_view_if_needed()
+    page.screenshot(path=str(ARTIFACTS / "ui-100x100-refresh-progress.png"))
+    api(page, "POST", "/api/stop")
+    api(page, "PUT", "/api/mode", {"mode": "display"})

@@ -145,34 +145,29 @@ def test_new_parameters_of_a_pressed_pins_material_keep_the_touch_and_take_effec
     assert np.max(y) < ch7.REST_M - 0.5 * stiff, "the touch was kept: the pin never sprang back to the shape"
 
 
-def test_rigid_seals_a_pressed_pin_so_it_holds_far_more_than_the_line_and_comes_back():
-    """Rigid is the stiffest the device can be: a push over what the line holds on an open
-    column (≈0.84 N, which used to sink the pin to the bottom) is held by the sealed adapter's
-    compliance on every pin, here and on a unit whose adapters are 30 % softer, and each pin is
-    back at the shape once let go. Measured against the model's sealed stiffness."""
-    for overrides, stiffness_ratio in ((None, (0.85, 1.15)), (ch7.RIGID_OFF_MODEL, (0.6, 0.85))):
-        r = ch7.rigid_every_pin(seed=0, twin_overrides=overrides)
-        assert r["line_holds_n"] < ch7.RIGID_FORCES_N[0], "the pushes are over what the line holds"
-        k = r["model_stiffness_n_per_m"]
-        low, high = stiffness_ratio
-        assert low * k <= r["stiffness_n_per_m"]["min"] and r["stiffness_n_per_m"]["max"] <= high * k, r
-        assert r["depth_m"]["3_n"]["max"] < 0.012, r  # 3 N: ~6–9 mm, far from the 30 mm to the stop
-        assert r["off_shape_after_m"]["max"] <= 0.5e-3, r  # back within the refresh tolerance
+def test_rigid_holds_every_pin_up_to_about_the_push_it_states_and_each_comes_back():
+    """The push the rigid mode states it resists (the line's pressure on the piston) against
+    where every pin of a 5×5 gives way under a slowly growing push, on the own twin: the median
+    within 15 % of it (the hold's lag lets some pins give way earlier, which the figure shows),
+    and every pin back at the shape after the lift."""
+    r = ch7.rigid_every_pin(seed=0)
+    assert 0.85 <= r["gives_way_over_stated"]["median"] <= 1.15, r
+    assert r["gives_way_over_stated"]["max"] <= 1.2, r
+    assert r["off_shape_after_m"]["max"] <= 0.5e-3, r
 
 
 def test_every_mode_states_the_largest_push_it_resists_on_the_device():
     dev = dc.Device.simulated(rows=1, cols=1)
     limits = dev.push_limits
     line = limits["max_pa"] * limits["bottom_area_m2"] - limits["top_load_n"] + limits["friction_n"]
-    rigid = haptics.resistance("rigid", limits)
-    assert rigid["max_force_n"] is None and rigid["stiffness_n_per_m"] == pytest.approx(limits["sealed_stiffness_n_per_m"])
-    assert "any push" in rigid["text"] and "mm per newton" in rigid["text"]
-    for mode in ("admittance", "shaping"):
-        assert haptics.resistance(mode, limits)["max_force_n"] == pytest.approx(line)
+    for mode in ("rigid", "admittance", "shaping"):
+        r = haptics.resistance(mode, limits)
+        assert r["max_force_n"] == pytest.approx(line) and "25 psi" in r["text"] and "N per pin" in r["text"], r
     impedance = haptics.resistance("impedance", limits, {"max_pressure": 120e3})
     assert impedance["max_force_n"] == pytest.approx(120e3 * limits["bottom_area_m2"] - limits["top_load_n"]
                                                      + limits["friction_n"])
     assert "16 psi" in haptics.resistance("impedance", limits, {"max_pressure": 110.3e3})["text"]
+    assert limits["sealed_stiffness_n_per_m"] > 100
     with pytest.raises(ValueError, match="modes: rigid"):
         haptics.resistance("stiff", limits)
 

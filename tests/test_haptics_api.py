@@ -79,8 +79,7 @@ def test_hello_state_and_get_haptic_list_the_modes_and_materials_with_their_para
     for listing in (hello, state, info):
         key = "modes" if listing is info else "haptic_modes"
         resists = {m["name"]: m for m in listing[key]}
-        assert resists["rigid"]["max_force_n"] is None and resists["rigid"]["stiffness_n_per_m"] > 100
-        assert "mm per newton" in resists["rigid"]["resists"]
+        assert 0.5 < resists["rigid"]["max_force_n"] < 1.5 and "Holds the shape up to" in resists["rigid"]["resists"]
         assert 0.5 < resists["admittance"]["max_force_n"] < 1.5 and "psi" in resists["admittance"]["resists"]
         assert all(m["resists"] for m in listing[key]) and all(m["resists"] is None for m in listing["materials"])
     paths = client.get("/api/openapi.json").json()["paths"]

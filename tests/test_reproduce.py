@@ -132,7 +132,7 @@ def test_reproduce_ch7_haptics(tmp_path):
     assert all(d > 2e-3 for d in metrics["moulding"]["dent_depth_m"].values())
     assert metrics["moulding"]["untouched_max_change_m"] < 1e-3
     assert len(metrics["model_error"]) == 9
-    # Rigid: every pin held by its seal near the model's stiffness, and back at the shape after.
+    # Rigid: where every pin gives way against the push the mode states, and back after.
     rigid = metrics["rigid"]["own twin"]
-    assert "## Rigid" in report and rigid["stiffness_n_per_m"]["min"] > 0.85 * rigid["model_stiffness_n_per_m"]
+    assert "## Rigid" in report and 0.85 <= rigid["gives_way_over_stated"]["median"] <= 1.15
     assert rigid["off_shape_after_m"]["max"] <= 0.5e-3

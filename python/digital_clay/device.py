@@ -566,7 +566,7 @@ class Device:
     def push_limits(self) -> dict:
         """How a push works here (SI): ``max_force_n``, ``bottom_area_m2``, ``top_load_n``
         (what the line holds on a pin at rest), ``friction_n``, the line's range ``min_pa``
-        … ``max_pa``, and ``sealed_stiffness_n_per_m``, a sealed pin's (the rigid mode's)."""
+        … ``max_pa``, and ``sealed_stiffness_n_per_m``, a sealed pin's."""
         return dict(self._rt.push_limits())
 
     # --- haptic level ---------------------------------------------------------------------

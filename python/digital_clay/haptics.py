@@ -57,35 +57,22 @@ def resistance(mode: str, push_limits: dict, params: dict | None = None) -> dict
     """The largest push a touched pin resists in ``mode`` on a device, from its
     :attr:`~digital_clay.Device.push_limits` (``params``: the mode's, the defaults otherwise).
 
-    Returns ``{"max_force_n", "stiffness_n_per_m", "text"}``: ``max_force_n`` is the push beyond
-    which the pin gives way (``None`` in rigid, which has none short of the bottom stop) and
-    ``stiffness_n_per_m`` the rigid mode's (the sealed pin's; ``None`` elsewhere). The modes
-    that drive a pin through its row valve resist at most the line's pressure on the piston,
-    less the load that holds the pin at rest, plus its friction (which opposes the sinking)."""
+    Returns ``{"max_force_n", "text"}``: the push beyond which the pin gives way, N, and the
+    same in words for the UI. Every mode holds or drives a touched pin through its row valve
+    with the column open, so it resists at most the line's pressure on the piston, less the
+    load that holds the pin at rest, plus its friction (which opposes the sinking); impedance
+    at its largest pressure, the others at the line's."""
     from .units import PSI
 
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}; modes: {', '.join(MODES)}")
     values = named(MODES, mode, parameter_values("mode", MODES, mode, params or {}))
     area, load, friction = push_limits["bottom_area_m2"], push_limits["top_load_n"], push_limits["friction_n"]
-
-    def at(pressure_pa: float) -> float:
-        return max(0.0, pressure_pa * area - load + friction)
-
-    line = push_limits["max_pa"]
-    if mode == "rigid":
-        k = push_limits["sealed_stiffness_n_per_m"]
-        return {"max_force_n": None, "stiffness_n_per_m": k,
-                "text": f"Resists any push: the pin is sealed under the finger, {1e3 / k:.1f} mm per newton "
-                        f"({k:.0f} N/m), down to the bottom stop."}
-    if mode == "impedance":
-        pressure = min(values["max_pressure"], line)
-        force = at(pressure)
-        text = (f"Renders up to {force:.2f} N per pin (its largest pressure, {pressure / PSI:.0f} psi, on the "
-                "piston); a harder push sinks the pin.")
-    else:
-        force = at(line)
-        what = "Holds a set pin" if mode == "shaping" else "Renders the material"
-        text = (f"{what} up to {force:.2f} N per pin (the line's {line / PSI:.0f} psi on the piston); a harder "
-                "push sinks the pin.")
-    return {"max_force_n": force, "stiffness_n_per_m": None, "text": text}
+    pressure = min(values["max_pressure"], push_limits["max_pa"]) if mode == "impedance" else push_limits["max_pa"]
+    force = max(0.0, pressure * area - load + friction)
+    what = {"rigid": "Holds the shape", "admittance": "Renders the material", "impedance": "Renders its spring",
+            "shaping": "Holds a set pin"}[mode]
+    whose = "its largest pressure" if mode == "impedance" else "the line's"
+    return {"max_force_n": force,
+            "text": f"{what} up to {force:.2f} N per pin ({whose} {pressure / PSI:.0f} psi on the piston); a harder "
+                    "push sinks the pin."}

@@ -43,12 +43,24 @@ export interface HapticParam {
   doc: string;
 }
 
+/** A refresh's state: idle, queued (asked, not yet taken by the loop), planning (the planned
+ * schedule's search) or refreshing; the pins within the refresh's tolerance of their target;
+ * the device time it has run, s; and, once it has made progress, an estimate of the time left
+ * at its pace so far, s. */
+export interface RefreshProgress {
+  state: "idle" | "queued" | "planning" | "refreshing";
+  on_target: number;
+  pins: number;
+  elapsed_s: number;
+  eta_s: number | null;
+}
+
 /** A haptic mode or material with its parameters. */
 export interface HapticChoice extends Choice {
   params: HapticParam[];
   /** A mode: the largest push a touched pin resists on this device, in words. */
   resists?: string | null;
-  /** A mode: the push beyond which a touched pin gives way, N (null in rigid). */
+  /** A mode: the push beyond which a touched pin gives way, N. */
   max_force_n?: number | null;
 }
 
@@ -175,6 +187,8 @@ export interface Telemetry extends PinArrays {
   /** The supervisor reports the pump lost. */
   supply_lost: boolean;
   busy: boolean;
+  /** What the surface's refresh is doing, with its progress. */
+  refresh: RefreshProgress;
   observer: string;
   /** The surface's mode: display or off. */
   mode: string;
@@ -422,6 +436,9 @@ export class Link {
         this.stats.decodeMs += decoded - start;
         this.handlers.telemetry(frame);
         this.stats.handleMs += performance.now() - decoded;
+        // Say it was taken: the server then keeps at most two frames on their way, so a page
+        // that falls behind gets the newest state, not seconds of queued frames.
+        this.send({ type: "seen", seq: frame.seq });
         return;
       }
       const frame = JSON.parse(event.data as string) as Frame;

@@ -30,6 +30,8 @@ export class ForceDepthPlot {
   private status = document.createElement("div");
   private legend = document.createElement("div");
   private points: Point[] = [];
+  /** Whether frames were pushed since the last {@link show}. */
+  private stale = false;
   private pin: [number, number] | null = null;
   private pressing = false;
   private until: number | null = null;
@@ -88,6 +90,13 @@ export class ForceDepthPlot {
       this.points.push({ depth: p.shape_mm - p.height_mm, trueF: p.true_force_n, est: p.force_n });
       if (this.points.length > MAX_POINTS) this.points.splice(0, this.points.length - MAX_POINTS);
     }
+    this.stale = true;
+  }
+
+  /** Show what was pushed since the last call (once per animation frame). */
+  show(): void {
+    if (!this.stale) return;
+    this.stale = false;
     this.showStatus();
     this.draw();
   }

@@ -1,6 +1,6 @@
 // The Digital Clay page: wires the WebSocket, the 3D and top views, the panels and the plots.
 
-import { apiUrl, call, Link, type Hello, type LinkStatus, type ParamSpec, type PinArrays, type PrimitiveSpec, type Telemetry } from "./api";
+import { apiUrl, call, Link, type Hello, type LinkStatus, type ParamSpec, type PinArrays, type PrimitiveSpec, type RefreshProgress, type Telemetry } from "./api";
 import { LinkPanel } from "./devicelink";
 import { readNumber } from "./fields";
 import { ForceDepthPlot } from "./forceplot";
@@ -302,25 +302,48 @@ const link = new Link({
   telemetry(t) {
     latest = t;
     if (press?.pending && performance.now() - press.sentAt > 1000 / PRESS_RATE_HZ) sendPress();
-    if (!replay) scene?.update(t);
     // The plots follow the selected pin: frames still about the last one (the subscription
     // changes a round trip later) would join two pins' histories.
     if (t.pin.x + device!.cols * t.pin.y === selected) {
       plots?.push(t);
       fdPlot?.push(t);
     }
-    haptic.update(t);
-    deviceLink.update(t);
-    showFinger(t);
-    showTelemetry(t);
-    showTelemetryRate();
-    placeAlerts();
+    showWhenDrawn(t);
   },
   error(e) {
     showMessage(e.message);
   },
   status: showLink,
 });
+
+/** The newest telemetry frame not yet shown, and whether an animation frame is asked for it. */
+let unshown: Telemetry | null = null;
+let showAsked = false;
+
+/** Show telemetry once per animation frame, the newest frame only: frames that come faster
+ * than the page draws them (10,000 pins on a slow machine) are recorded by the plots but not
+ * each drawn, so that a click (STOP ALL, the end of a drag) never waits behind a queue of
+ * frames to draw. */
+function showWhenDrawn(t: Telemetry): void {
+  unshown = t;
+  if (showAsked) return;
+  showAsked = true;
+  requestAnimationFrame(() => {
+    showAsked = false;
+    const frame = unshown;
+    unshown = null;
+    if (!frame) return;
+    if (!replay) scene?.update(frame);
+    plots?.draw();
+    fdPlot?.show();
+    haptic.update(frame);
+    deviceLink.update(frame);
+    showFinger(frame);
+    showTelemetry(frame);
+    showTelemetryRate();
+    placeAlerts();
+  });
+}
 
 $("reconnect-now").addEventListener("click", () => link.retryNow());
 
@@ -419,6 +442,30 @@ function onTarget(t: Telemetry): string {
   return `${on.toLocaleString("en")} of ${asked.toLocaleString("en")} pins on target`;
 }
 
+/** Seconds as the page says a wait: "12 s", "2 min 5 s". */
+function duration(s: number): string {
+  if (s < 60) return `${Math.max(1, Math.round(s))} s`;
+  const m = Math.floor(s / 60);
+  return `${m} min ${Math.round(s - 60 * m)} s`;
+}
+
+/** The refresh's state under the schedule: a progress bar and what it does, with the time left. */
+function showRefresh(r: RefreshProgress): void {
+  const box = $("refresh-status");
+  box.dataset.state = r.state;
+  const bar = $<HTMLProgressElement>("refresh-bar");
+  bar.hidden = r.state !== "refreshing";
+  bar.value = r.pins ? r.on_target / r.pins : 0;
+  const pins = `${r.on_target.toLocaleString("en")} of ${r.pins.toLocaleString("en")} pins on target`;
+  const text = r.state === "queued" ? "refresh: queued, starting"
+    : r.state === "planning" ? "refresh: planning the refresh (the optimising planner's search)…"
+    : r.state === "refreshing"
+      ? `refreshing · ${pins} · ${duration(r.elapsed_s)} so far` +
+        (r.eta_s !== null ? ` · about ${duration(r.eta_s)} left at this pace` : "")
+      : `refresh: idle · ${pins}`;
+  $("refresh-text").textContent = text;
+}
+
 /** A recording's tick rate as the page says it: "every tick (1000 Hz)" or "3.8 Hz". */
 function recordRate(hz: number, tickHz: number): string {
   return Math.abs(hz / tickHz - 1) < 1e-6 ? `every tick (${hz.toFixed(0)} Hz)` : `${hz < 10 ? hz.toFixed(1) : hz.toFixed(0)} Hz`;
@@ -439,6 +486,7 @@ function showHealth(t: Telemetry): void {
   $("h-faults").textContent = String(loop.faults);
   showSupply(t);
   $("h-busy").textContent = t.busy ? `under way · ${onTarget(t)}` : "idle";
+  if (t.refresh) showRefresh(t.refresh);
   $("loop-health").classList.toggle("behind", loop.behind);
   const warning = $("loop-warning");
   warning.hidden = !loop.behind;

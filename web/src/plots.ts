@@ -136,6 +136,8 @@ export function axisRange(lo: number | null, hi: number | null, minSpan: number,
 export class PinPlots {
   private charts: uPlot[] = [];
   private data: (number | null)[][][] = [];
+  /** Whether frames were pushed since the last draw. */
+  private stale = false;
 
   constructor(container: HTMLElement) {
     CHARTS.forEach((spec, c) => {
@@ -179,10 +181,11 @@ export class PinPlots {
   /** Forget the history (another pin was selected). */
   clear(): void {
     for (const data of this.data) for (const column of data) column.length = 0;
+    this.stale = true;
   }
 
-  /** Append one frame and redraw; after a gap in the frames (a page that fell behind, a
-   * paused loop) the lines break rather than join across it. */
+  /** Append one frame (drawn by the next {@link draw}); after a gap in the frames (a page that
+   * fell behind, a paused loop) the lines break rather than join across it. */
   push(t: Telemetry): void {
     // Device time that went back (a server restarted, a device reset) starts the history afresh.
     const times = this.data[0][0];
@@ -200,8 +203,16 @@ export class PinPlots {
       let drop = 0;
       while (drop < data[0].length && (data[0][drop] as number) < cutoff) drop++;
       if (drop > 0) for (const column of data) column.splice(0, drop);
-      this.charts[c].setData(data as uPlot.AlignedData);
     });
+    this.stale = true;
+  }
+
+  /** Draw what was pushed since the last draw (once per animation frame, however many frames
+   * came: drawing each of them would keep the page's input waiting behind its plots). */
+  draw(): void {
+    if (!this.stale) return;
+    this.stale = false;
+    this.charts.forEach((chart, c) => chart.setData(this.data[c] as uPlot.AlignedData));
   }
 
   /** The newest value of every series, by plot title and series label (for tests). */

@@ -180,10 +180,6 @@ pub struct Signals {
     /// New rest heights the haptic stage gives the displayed shape (a moulded or yielded pin),
     /// m; NaN where unchanged. The surface stage adopts them on the next tick.
     pub moulded_target: Vec<f64>,
-    /// Touched pins the haptic stage keeps sealed under the finger (the rigid mode): the
-    /// surface's hold leaves their columns closed and serves the other pins of their rows. Read
-    /// by the surface stage on the next tick.
-    pub sealed_hold: Vec<bool>,
     /// Whether the supply line has stayed under the holding pressure while fed: the pump is
     /// lost (set by the supervisor).
     pub supply_lost: bool,
@@ -224,7 +220,6 @@ impl Signals {
             supply_request_pa: f64::NAN,
             supply_request_thesis: false,
             moulded_target: vec![f64::NAN; pins],
-            sealed_hold: vec![false; pins],
             supply_lost: false,
             supply_loss_held: false,
             supply_open_loop: false,

@@ -364,48 +364,50 @@ def model_error(seed: int = 0, show_progress: bool = True) -> list[dict]:
 
 # --- plots and report ------------------------------------------------------------------------
 
-#: An off-model unit for the rigid figures: another spread, its sealed adapters 30 % softer,
-#: friction and leak 30 % more than the controllers' device file says.
-RIGID_OFF_MODEL = {"spread.seed": 99, "adapter.sealed_bulk_modulus_pa": 2.1e7, "pin.coulomb_friction_n": 0.065,
-                   "pin.leakage_m3_per_pa_s": 3.9e-15}
-#: The pushes the rigid mode is measured under, N (the line alone holds ≈0.84 N).
-RIGID_FORCES_N = (1.0, 3.0)
+#: An off-model unit for the rigid figures: another spread, friction and leak 30 % more and
+#: flows 20 % less than the controllers' device file says.
+RIGID_OFF_MODEL = {"spread.seed": 99, "pin.coulomb_friction_n": 0.065, "pin.leakage_m3_per_pa_s": 3.9e-15,
+                   "valve.supply_discharge_coeff": 0.14, "valve.sink_discharge_coeff": 0.165}
+#: The rigid figures' press: a hand's push ramped to this over :data:`RIGID_RAMP_S`, N.
+RIGID_PEAK_N = 1.5
+RIGID_RAMP_S = 3.0
+#: A pin this far below its shape has given way, m.
+RIGID_GIVEN_WAY_M = 2e-3
 
 
 def rigid_every_pin(seed: int = 0, twin_overrides=None) -> dict:
-    """The rigid mode on every pin of a 5×5 plane at 30 mm: each pin pressed by a hand with
-    each of :data:`RIGID_FORCES_N` (0.3 s ramp, held 1.5 s), then let go for 1.5 s. Returns,
-    over the pins (min, median, max): the depth held at each push (m), the stiffness between
-    the two pushes (N/m) against the model's sealed stiffness, and how far each pin ended from
-    the shape after it was let go (m)."""
+    """The rigid mode on every pin of a 5×5 plane at 30 mm: each pin pressed by a hand whose
+    push ramps to :data:`RIGID_PEAK_N` over :data:`RIGID_RAMP_S` (slowly, so the hold keeps up),
+    then let go for 2 s. Returns, over the pins (min, median, max): the push at which the pin
+    gave way (first :data:`RIGID_GIVEN_WAY_M` below its shape), N, and its ratio to what the
+    mode states it resists (:func:`digital_clay.haptics.resistance`); the depth at half that
+    push, m; and how far each pin ended from the shape after it was let go, m."""
     from .. import haptics
 
     dev = Device.simulated(5, 5, seed=seed, twin_overrides=twin_overrides)
     dev.display(np.full((5, 5), REST_M))
     dev.set_mode("rigid")
     dev.run(0.2)
-    depth = {f: np.zeros((5, 5)) for f in RIGID_FORCES_N}
-    after = np.zeros((5, 5))
+    stated = haptics.resistance("rigid", dev.push_limits)["max_force_n"]
+    gave_way, half_depth, after = (np.full((5, 5), np.nan) for _ in range(3))
     for y in range(5):
         for x in range(5):
-            for f in RIGID_FORCES_N:
-                dev.set_environment((x, y), "hand", force=([0.0, 0.3, 1.8], [0.0, f, f]))
-                dev.run(1.8)
-                depth[f][y, x] = REST_M - dev.truth().height_m[y, x]
-                dev.set_environment((x, y), "free")
-                dev.run(1.5)
-                after[y, x] = max(after[y, x], abs(dev.truth().height_m[y, x] - REST_M))
-    low, high = RIGID_FORCES_N
-    stiffness = (high - low) / (depth[high] - depth[low])
+            trace = _press(dev, (x, y), ([0.0, RIGID_RAMP_S], [0.0, RIGID_PEAK_N]), RIGID_RAMP_S)
+            depth = REST_M - trace["y"]
+            down = np.flatnonzero(depth > RIGID_GIVEN_WAY_M)
+            gave_way[y, x] = trace["f"][down[0]] if down.size else np.inf
+            half = np.flatnonzero(trace["f"] >= 0.5 * stated)
+            half_depth[y, x] = depth[half[0]] if half.size else np.nan
+            dev.set_environment((x, y), "free")
+            dev.run(2.0)
+            after[y, x] = abs(dev.truth().height_m[y, x] - REST_M)
 
     def spread(a):
         return {"min": float(np.min(a)), "median": float(np.median(a)), "max": float(np.max(a))}
 
-    return {"depth_m": {f"{f:g}_n": spread(d) for f, d in depth.items()},
-            "stiffness_n_per_m": spread(stiffness),
-            "model_stiffness_n_per_m": dev.push_limits["sealed_stiffness_n_per_m"],
-            "line_holds_n": haptics.resistance("admittance", dev.push_limits)["max_force_n"],
-            "off_shape_after_m": spread(after)}
+    return {"gives_way_n": spread(gave_way), "gives_way_over_stated": spread(gave_way / stated),
+            "stated_n": stated, "depth_at_half_m": spread(half_depth), "off_shape_after_m": spread(after),
+            "sealed_stiffness_n_per_m": dev.push_limits["sealed_stiffness_n_per_m"]}
 
 
 def _plot_admittance(folder, runs):
@@ -651,16 +653,21 @@ is still creeping back):
 
 ## Rigid
 
-Every pin of a 5×5 plane at 30 mm pressed by a hand, one at a time, with {" and ".join(f"{f:g}" for f in RIGID_FORCES_N)} N
-(held 1.5 s), then let go for 1.5 s. A touched pin is sealed under the finger; the line alone, the
-column open, holds {_f(rigid["own twin"]["line_holds_n"])} N before the pin gives way to the bottom. Over the
-pins, min / median / max; the model's sealed stiffness is {_f(rigid["own twin"]["model_stiffness_n_per_m"])} N/m
-(the off-model unit: another spread, its sealed adapters 30 % softer, friction and leak +30 %):
+Every pin of a 5×5 plane at 30 mm pressed by a hand, one at a time, its push ramped to {RIGID_PEAK_N:g} N over
+{RIGID_RAMP_S:g} s, then let go for 2 s. The hold keeps a touched pin at the shape through its row valve, as far as
+the line's pressure on the piston holds: the mode states {_f(rigid["own twin"]["stated_n"])} N. "Gives way" is the
+push at which the pin was first {RIGID_GIVEN_WAY_M * 1e3:g} mm below its shape. Over the pins, min / median / max
+(the off-model unit: another spread, friction and leak +30 %, flows −20 %):
 
-{markdown_table(["unit", *[f"depth at {f:g} N [mm]" for f in RIGID_FORCES_N], "stiffness [N/m]",
+{markdown_table(["unit", "gives way at [N]", "over the stated push", "depth at half the stated push [mm]",
                  "off the shape after [mm]"],
-                [[unit, *[_mmm(r["depth_m"][f"{f:g}_n"], 1e3) for f in RIGID_FORCES_N],
-                  _mmm(r["stiffness_n_per_m"]), _mmm(r["off_shape_after_m"], 1e3)] for unit, r in rigid.items()])}
+                [[unit, _mmm(r["gives_way_n"]), _mmm(r["gives_way_over_stated"]), _mmm(r["depth_at_half_m"], 1e3),
+                  _mmm(r["off_shape_after_m"], 1e3)] for unit, r in rigid.items()])}
+
+A sealed column would resist any push, at {_f(rigid["own twin"]["sealed_stiffness_n_per_m"])} N/m (the trapped
+oil and the sealed adapter), but the rigid mode does not seal under a finger: the device has no sensor of the
+chamber's pressure, and the force estimate of a sealed pin cannot see a push it was sealed under, so a seal
+could not tell when to let go (see docs/haptics.md).
 
 ## Z-width
 

@@ -24,6 +24,7 @@ other message is JSON text.
 from __future__ import annotations
 
 import asyncio
+import collections
 import json
 import secrets
 import time
@@ -521,6 +522,17 @@ def _haptic_usage(path_or_type: str) -> str | None:
     return None
 
 
+def _seen_seq(raw: str) -> int | None:
+    """The seq of a well-formed ``seen`` message (:class:`protocol.SeenMessage`), else None
+    (every other message, a malformed ``seen`` included, takes the commands' path)."""
+    if '"seen"' not in raw or len(raw) > 200:
+        return None
+    try:
+        return p.SeenMessage.model_validate_json(raw).seq
+    except ValidationError:
+        return None
+
+
 async def _session(ws: WebSocket, service: DeviceService) -> None:
     """One WebSocket client: telemetry out at its rate, commands in, errors as frames."""
     await ws.accept()
@@ -528,13 +540,19 @@ async def _session(ws: WebSocket, service: DeviceService) -> None:
     subscription = {"rate_hz": 30.0, "pin": (0, 0), "observer": "ekf"}
     bucket = TokenBucket(p.RATE_PER_S, p.RATE_BURST)
     pressed = False
+    # The seqs of the frames sent and not yet seen, once the client says what it has seen.
+    unseen: collections.deque[int] | None = None
 
     async def send(model: BaseModel):
         async with send_lock:
             await ws.send_text(model.model_dump_json())
 
     async def send_telemetry():
+        if unseen is not None and len(unseen) >= p.FRAMES_IN_FLIGHT:
+            return  # the client is behind: the next frame it gets is the newest, not a backlog
         frame = service.telemetry_binary(subscription["pin"], subscription["observer"])
+        if unseen is not None:
+            unseen.append(service.telemetry_seq)
         async with send_lock:
             await ws.send_bytes(frame)
 
@@ -566,6 +584,13 @@ async def _session(ws: WebSocket, service: DeviceService) -> None:
             raw = message.get("text")
             if raw is None:
                 raw = (message.get("bytes") or b"").decode("utf-8", errors="replace")
+            seen = _seen_seq(raw)
+            if seen is not None:
+                if unseen is None:
+                    unseen = collections.deque()
+                while unseen and unseen[0] <= seen:
+                    unseen.popleft()
+                continue
             if len(raw.encode()) > p.MAX_MESSAGE_BYTES:
                 await send(p.ErrorFrame(error="too_large", message=f"message of {len(raw.encode())} bytes; "
                                         f"at most {p.MAX_MESSAGE_BYTES} are taken"))

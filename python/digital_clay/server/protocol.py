@@ -262,9 +262,25 @@ class PingMessage(_Message):
     type: Literal["ping"]
 
 
+#: Telemetry frames a client that says what it has seen may have unseen at once: the server
+#: skips a frame rather than queue a third, so a client that falls behind gets the newest state,
+#: never a backlog of old ones.
+FRAMES_IN_FLIGHT = 2
+
+
+class SeenMessage(_Message):
+    """The client has taken telemetry frame ``seq`` (sent for every binary frame). From the first
+    one on, the server keeps at most FRAMES_IN_FLIGHT frames unseen by this client, skipping
+    frames while it is behind; a client that never sends it gets every frame. Not answered, and
+    not counted against the message rate."""
+
+    type: Literal["seen"]
+    seq: int = Field(..., ge=0, description="The seq of the telemetry frame taken")
+
+
 ClientMessage = Annotated[Union[DisplayMessage, PrimitiveMessage, ModeMessage, HapticMessage, MaterialMessage,
                                 PressMessage, ReleaseMessage, StopMessage, SupplyMessage, SupplyReleaseMessage,
-                                SubscribeMessage, PingMessage],
+                                SubscribeMessage, PingMessage, SeenMessage],
                           Field(discriminator="type")]
 client_message = TypeAdapter(ClientMessage)
 
@@ -311,8 +327,7 @@ class HapticChoice(Choice):
     resists: str | None = Field(None, description="A mode: the largest push a touched pin resists on this device, "
                                                   "in words (null for a material)")
     max_force_n: float | None = Field(None, description="A mode: the push beyond which a touched pin gives way, N "
-                                                        "(null in rigid, which has none short of the bottom stop)")
-    stiffness_n_per_m: float | None = Field(None, description="Rigid: the sealed pin's stiffness, N/m")
+                                                        "(null for a material)")
 
 
 class Region(BaseModel):
@@ -524,6 +539,20 @@ class RecordingState(BaseModel):
     bytes_per_s: float = Field(..., description="What a second of recording takes, bytes (before compression)")
 
 
+class RefreshProgress(BaseModel):
+    """What the surface's refresh is doing, with its progress."""
+
+    state: Literal["idle", "queued", "planning", "refreshing"] = Field(
+        ..., description="idle; queued (asked, not yet taken by the loop); planning (the planned schedule's "
+                         "search, before the refresh is queued); refreshing")
+    on_target: int = Field(..., description="Pins within the refresh's tolerance of their target")
+    pins: int = Field(..., description="Pins with a target")
+    elapsed_s: float = Field(..., description="Device time since the refresh was asked, s (0 when idle)")
+    eta_s: float | None = Field(..., description="Time left at the pace so far, s: the pins still off target over "
+                                                 "the rate at which pins came on target; null until it has made "
+                                                 "progress")
+
+
 class TelemetryTrailer(BaseModel):
     """The device's state without its pin arrays: the JSON trailer of a binary telemetry
     message on the WebSocket (the pin arrays come before it as 16-bit integers, see
@@ -540,6 +569,7 @@ class TelemetryTrailer(BaseModel):
     supply_lost: bool = Field(..., description="The supervisor reports the pump lost: the line is fed but stays "
                                                "under the pressure that holds the pins")
     busy: bool = Field(..., description="A surface refresh is under way (or asked for and not yet taken by the loop)")
+    refresh: RefreshProgress
     observer: str = Field(..., description="Which force observer force_n comes from")
     mode: str = Field(..., description="The surface's mode: display or off")
     material: str = Field(..., description="The material last given (haptic.regions has every region)")

@@ -31,7 +31,8 @@ from ..device import Device
 from ..units import PSI
 from .protocol import (LINK_FAULTS_SHOWN, MAX_PRESS_DEPTH_MM, MAX_PRESS_FORCE_N, Choice, DeviceFault, DeviceInfo,
                        DeviceStatus, FingerState, HapticChoice, HapticInfo, HapticParamSpec, HapticState, LinkHealth,
-                       LoopHealth, MaterialState, ParamSpec, PinDetail, PrimitiveSpec, RecordingState, Region,
+                       LoopHealth, MaterialState, ParamSpec, PinDetail, PrimitiveSpec, RecordingState,
+                       RefreshProgress, Region,
                        PinArrays, SupplySpec, SupplyState, TelemetryFrame, TelemetryTrailer, encode_telemetry,
                        height_lsb_nm)
 
@@ -262,6 +263,10 @@ class DeviceService:
             region=Region(x=0, y=0, width=device.cols, height=device.rows))]
         self._material_of = np.zeros((device.rows, device.cols), dtype=int)
         self._refresh_asked_s = -math.inf
+        #: Pins on target when the refresh under way was taken by the loop (its progress is
+        #: counted from there), and whether a planned refresh is being planned.
+        self._refresh_on_at_ask: int | None = None
+        self._planning = False
         self._recording_since: float | None = None
         #: The last finished recording, as a Parquet file in the record folder.
         self._last_recording: Path | None = None
@@ -386,7 +391,7 @@ class DeviceService:
         limits = getattr(self.device, "push_limits", None)  # a tiled coordinator has no line of its own
         for mode in modes if limits is not None else ():
             r = haptics.resistance(mode.name, limits)
-            mode.resists, mode.max_force_n, mode.stiffness_n_per_m = r["text"], r["max_force_n"], r["stiffness_n_per_m"]
+            mode.resists, mode.max_force_n = r["text"], r["max_force_n"]
         return modes
 
     @staticmethod
@@ -530,10 +535,14 @@ class DeviceService:
         problem = heights_problem(heights, self.device.params["pin"]["stroke_m"], self.device.cols, finite_only=clip)
         if problem:
             raise RequestError(problem)
+        # The planned schedule searches for its plan first (seconds on a wide array).
+        self._planning = schedule == "planned"
         try:
             result = self.device.display(heights, schedule=schedule, clip=clip)
         except (ValueError, TypeError) as e:
             raise RequestError(str(e)) from None
+        finally:
+            self._planning = False
         self._asked_refresh()
         self.shape_m = np.array(result["target_m"])
         return {"clipped": result["clipped"], "target_mm": (self.shape_m.ravel() * 1e3).round(4).tolist()}
@@ -625,9 +634,37 @@ class DeviceService:
         animation = getattr(self, "_animation", None)
         return {"playing": False} if animation is None else dict(animation[2])
 
+    @property
+    def telemetry_seq(self) -> int:
+        """The seq of the last telemetry frame built."""
+        return self._seq
+
     def _asked_refresh(self) -> None:
         """Note that a refresh was queued: until the loop has taken it, telemetry says busy."""
-        self._refresh_asked_s = float(self.device.snapshot()["time_s"])
+        snap = self.device.snapshot()
+        self._refresh_asked_s = float(snap["time_s"])
+        self._refresh_on_at_ask = None  # counted on the first frame that sees the new target
+
+    def _refresh_progress(self, snap: dict, heights, target) -> RefreshProgress:
+        """The refresh's state and progress for telemetry (see :class:`RefreshProgress`)."""
+        asked = np.isfinite(target)
+        tolerance = self.device.params["control"]["refresh_tolerance_m"]
+        on = int(np.count_nonzero(asked & (np.abs(heights - target) <= tolerance)))
+        pins = int(np.count_nonzero(asked))
+        if self._planning:
+            return RefreshProgress(state="planning", on_target=on, pins=pins, elapsed_s=0.0, eta_s=None)
+        now = float(snap["time_s"])
+        if not snap["busy"]:
+            queued = now < self._refresh_asked_s + 3 * self.device.period_s
+            return RefreshProgress(state="queued" if queued else "idle", on_target=on, pins=pins, elapsed_s=0.0,
+                                   eta_s=None)
+        if self._refresh_on_at_ask is None:
+            self._refresh_on_at_ask = on
+        elapsed = max(0.0, now - self._refresh_asked_s)
+        done = on - self._refresh_on_at_ask
+        eta = (pins - on) * elapsed / done if done > 0 and elapsed >= 0.5 else None
+        return RefreshProgress(state="refreshing", on_target=on, pins=pins, elapsed_s=round(elapsed, 2),
+                               eta_s=None if eta is None else round(eta, 1))
 
     def _busy(self, snap: dict) -> bool:
         """A refresh under way, or queued and not yet taken by the loop (a few ticks)."""
@@ -1190,6 +1227,7 @@ class DeviceService:
             supply_controller=supply_controller,
             supply_lost=supply_lost,
             busy=self._busy(snap),
+            refresh=self._refresh_progress(snap, heights, target),
             observer=observer,
             mode=self.mode,
             material=self.material,

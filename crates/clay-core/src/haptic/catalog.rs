@@ -55,7 +55,7 @@ pub const MAX_PARAMS: usize = 6;
 pub const MODES: &[Kind] = &[
     Kind {
         name: "rigid",
-        doc: "The surface holds its shape under the finger: each touched pin is sealed (the stiffest, passive rendering) and brought back once let go.",
+        doc: "The surface holds its shape under the finger: each touched pin is held at it by its row valve, as far as the line's pressure holds.",
         params: &[],
     },
     Kind {

@@ -3,9 +3,9 @@
 //! The surface stage finds the touched pins (the hot area) and opens their columns; this stage,
 //! right after it, decides what the touched pins render and drives their rows:
 //!
-//! * [`ModeSpec::Rigid`] — the surface holds its shape: the touched pins are sealed under the
-//!   finger (the sealed adapter's compliance, the stiffest the device can be and physically
-//!   passive) and opened to the surface stage's own hold once let go ([`rigid`]).
+//! * [`ModeSpec::Rigid`] — the surface holds its shape (the surface stage's own hold; this stage
+//!   stays out of the way): each touched pin is held at the shape by its row valve, up to what
+//!   the line's pressure on its piston holds.
 //! * [`ModeSpec::Admittance`] (7.2.1) — the force estimate drives each pin's virtual body
 //!   ([`material`]) every tick and the row valve tracks the body's height and speed. The
 //!   thesis' scheme, which held a velocity command for a computed time while its loop slept,
@@ -42,7 +42,6 @@
 pub mod catalog;
 pub mod material;
 pub mod passivity;
-pub mod rigid;
 
 use crate::cell::feedforward::DutyLine;
 use crate::params::DeviceFile;
@@ -51,7 +50,6 @@ use crate::stage::{ChannelHandle, Channels, LoopEvent, Rejected, Signals, Stage,
 use crate::surface::RefreshSettings;
 use material::{Elastic, MaterialSpec, VirtualBodies};
 use passivity::PassivityController;
-use rigid::RigidHold;
 
 /// How the hot area answers a finger.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -213,10 +211,6 @@ pub struct HapticStage {
     smoothed: Vec<f64>,
     rate: Vec<f64>,
     passivity: Vec<PassivityController>,
-    /// The rigid mode's seals under the finger, and whether it has published any in
-    /// `Signals::sealed_hold` (cleared once the mode or the touch ends).
-    rigid: RigidHold,
-    rigid_published: bool,
     /// The thesis' scheme: time left in the held velocity phase, s, and its speed, m/s (up).
     hold_left: Vec<f64>,
     held_speed: Vec<f64>,
@@ -275,8 +269,6 @@ impl HapticStage {
             smoothed: vec![0.0; pins],
             rate: vec![0.0; pins],
             passivity: vec![PassivityController::new(MAX_ADDED_DAMPING); pins],
-            rigid: RigidHold::new(rows, cols),
-            rigid_published: false,
             hold_left: vec![0.0; pins],
             held_speed: vec![0.0; pins],
             shaping: vec![Shaping::Set; pins],
@@ -339,7 +331,6 @@ impl HapticStage {
         self.focus = None;
         self.switch_left_s = 0.0;
         self.impedance_lead = None;
-        self.rigid.clear();
         for p in &mut self.passivity {
             p.reset();
         }
@@ -767,11 +758,7 @@ impl Stage for HapticStage {
         self.take_clock(tick.sensors.time_s);
         tick.signals.moulded_target.fill(f64::NAN);
         tick.channels.get_mut(self.target_channel).fill(f64::NAN);
-        if self.rigid_published && (self.mode != ModeSpec::Rigid || !tick.signals.touched) {
-            tick.signals.sealed_hold.fill(false);
-            self.rigid_published = false;
-        }
-        if !tick.signals.touched || !tick.signals.valves_owned {
+        if self.mode == ModeSpec::Rigid || !tick.signals.touched || !tick.signals.valves_owned {
             if self.episode {
                 self.end_episode();
             }
@@ -782,26 +769,6 @@ impl Stage for HapticStage {
             self.begin_episode(tick.signals, &tick.sensors.heights_m);
         }
         let dt = self.step_s;
-        for i in 0..self.smoothed.len() {
-            let step = 0.1 * (tick.sensors.heights_m[i] - self.smoothed[i]);
-            self.smoothed[i] += step;
-            self.rate[i] += 0.05 * (step / dt - self.rate[i]);
-        }
-        if self.mode == ModeSpec::Rigid {
-            self.rest.copy_from_slice(&tick.signals.display_target);
-            self.rigid_published = true;
-            self.rigid.hold(
-                tick.signals,
-                &self.rest,
-                &self.smoothed,
-                &self.rate,
-                &self.settings,
-                dt,
-                tick.commands,
-            );
-            tick.channels.get_mut(self.force_channel).fill(0.0);
-            return;
-        }
         // A freed pin in shaping is soft: the estimate's noise over its stiffness would wander
         // it, so its force is filtered harder.
         let cutoff = if matches!(self.mode, ModeSpec::Shaping { .. }) {
@@ -824,6 +791,11 @@ impl Stage for HapticStage {
                 0.0
             };
             self.force[i] += a * (raw - self.force[i]);
+        }
+        for i in 0..self.smoothed.len() {
+            let step = 0.1 * (tick.sensors.heights_m[i] - self.smoothed[i]);
+            self.smoothed[i] += step;
+            self.rate[i] += 0.05 * (step / dt - self.rate[i]);
         }
         tick.channels.get_mut(self.force_channel).copy_from_slice(&self.force);
         if !self.focus_column(tick) {

@@ -162,8 +162,7 @@ impl HotArea {
     }
 
     /// Open the hot columns (into `open`) and hold their pins at the shape: each row valve
-    /// serves the most pushed hot pin of its row; a pin the haptic level keeps sealed
-    /// (`sealed`) keeps its column closed and is not served. Returns `true` when the touch has been over
+    /// serves the most pushed hot pin of its row. Returns `true` when the touch has been over
     /// for [`CALM_S`] (every hot pin at the shape and its force estimate, where valid, under
     /// [`PUSH_OFF_N`]): the area is then released (nothing hot, every column sealed, valves
     /// closed).
@@ -176,7 +175,6 @@ impl HotArea {
         s: &RefreshSettings,
         force: &[f64],
         force_valid: &[bool],
-        sealed: &[bool],
         open: &mut [bool],
         out: &mut Commands,
     ) -> bool {
@@ -184,13 +182,8 @@ impl HotArea {
         let rows = out.row_duty.len();
         open.fill(false);
         for i in 0..self.hot.len() {
-            if self.hot[i] && !sealed[i] {
+            if self.hot[i] {
                 open[i % cols] = true;
-            }
-        }
-        for i in 0..self.hot.len() {
-            if self.hot[i] && sealed[i] {
-                open[i % cols] = false;
             }
         }
         let mut calm = true;
@@ -199,13 +192,9 @@ impl HotArea {
             let mut worst = 0.0;
             for c in 0..cols {
                 let i = r * cols + c;
-                let miss = (target[i] - self.smoothed[i]).abs();
-                if self.hot[i] && open[c] && miss >= worst {
-                    worst = miss;
+                if self.hot[i] && (target[i] - self.smoothed[i]).abs() >= worst {
+                    worst = (target[i] - self.smoothed[i]).abs();
                     lead = Some(i);
-                }
-                if self.hot[i] && !open[c] && miss > 0.7 * s.tolerance_m {
-                    calm = false; // a sealed pin still pressed in
                 }
             }
             // Every open pin of the row shares its channel: stop lifting once any of them
@@ -393,7 +382,6 @@ mod tests {
             &s,
             &no_force,
             &valid,
-            &[false; 2],
             &mut open,
             &mut out
         ));
@@ -406,34 +394,11 @@ mod tests {
         // Back at the shape but still pressed: held, however long.
         feed(&mut area, 200, |_| target);
         let pressed = [0.0, 0.5];
-        let held = (0..500).all(|_| {
-            !area.hold(
-                &target,
-                &target,
-                &lines,
-                &s,
-                &pressed,
-                &valid,
-                &[false; 2],
-                &mut open,
-                &mut out,
-            )
-        });
+        let held = (0..500).all(|_| !area.hold(&target, &target, &lines, &s, &pressed, &valid, &mut open, &mut out));
         assert!(held, "a pin held at the shape against a push stays hot");
         // Let go: released after 300 ms of calm.
-        let released = (0..400).any(|_| {
-            area.hold(
-                &target,
-                &target,
-                &lines,
-                &s,
-                &no_force,
-                &valid,
-                &[false; 2],
-                &mut open,
-                &mut out,
-            )
-        });
+        let released =
+            (0..400).any(|_| area.hold(&target, &target, &lines, &s, &no_force, &valid, &mut open, &mut out));
         assert!(released);
         assert_eq!(open, [false, false]);
         assert!(area.hot.iter().all(|&h| !h));

@@ -107,7 +107,7 @@ pub struct PushLimits {
     /// See `min_pa`.
     pub max_pa: f64,
     /// A sealed pin's stiffness, N/m: the trapped oil and the sealed adapter's compliance
-    /// (`A1² / C1,sealed`), what the rigid mode renders.
+    /// (`A1² / C1,sealed`), what a sealed column resists a push with.
     pub sealed_stiffness_n_per_m: f64,
 }
 
@@ -591,7 +591,6 @@ impl SurfaceStage {
             &self.settings,
             &signals.force,
             &signals.force_valid,
-            &signals.sealed_hold,
             &mut self.open,
             out,
         );

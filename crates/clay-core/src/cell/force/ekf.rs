@@ -334,6 +334,10 @@ const SEALED_FORCE_PRIOR_N: f64 = 0.05;
 /// estimated while it was driven, within the flow model's error.
 const SEALED_PUSH_PRIOR_N: f64 = 0.15;
 
+/// Smallest estimate carried through a seal as a push, N: the hot area's touch threshold, well
+/// over what a pin sealed at rest, with nothing on it, reads.
+const SEALED_PUSH_MIN_N: f64 = 0.25;
+
 /// Largest push a touched pin's estimate is carried through a seal with, N (a finger's).
 const MAX_SEALED_PUSH_N: f64 = 3.0;
 
@@ -489,7 +493,7 @@ impl NonlinearKalman {
                 // is kept, the chamber at the pressure that balances it, with a wider prior, or
                 // the estimate would read none for as long as the finger stays. (Untouched, the
                 // estimate at the seal is the flow model's transient, not a push.)
-                let push = if tick.touched && pin.s[3] > DORMANT_FORCE_N {
+                let push = if tick.touched && pin.s[3] > SEALED_PUSH_MIN_N {
                     pin.s[3].min(MAX_SEALED_PUSH_N)
                 } else {
                     0.0
