@@ -548,6 +548,21 @@ def page_on_a_restartable_server():
             server.stop()
 
 
+def reconnect_now(page) -> None:
+    """Press "Reconnect now" once the page shows it, unless the page's own retry reconnected
+    first (a loaded machine restarts a server slowly enough for a retry to come due), and wait
+    until the page is connected again."""
+    connected = "document.getElementById('link').textContent === 'connected'"
+    page.wait_for_function(f"{connected} || (document.getElementById('reconnect-now').offsetParent !== null)",
+                           timeout=30_000)
+    if not page.evaluate(connected):
+        try:
+            page.click("#reconnect-now", timeout=5_000)
+        except Exception:  # hidden meanwhile: the retry got there first
+            pass
+    page.wait_for_function(connected, timeout=30_000)
+
+
 def _with_frames(change):
     """Route the page's WebSocket through the test, ``change(frame)`` rewriting the JSON trailer
     of every (binary) telemetry frame on its way to the page (at :data:`ROUTED_RATE_HZ`)."""

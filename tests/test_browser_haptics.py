@@ -100,7 +100,7 @@ def test_the_panel_lists_the_haptic_modes_and_materials_with_units_and_ranges(pa
     assert "rigid" in page.locator("#haptic-now").inner_text()
     # Every mode's help says the largest push it resists on this device.
     for mode, needle in (("rigid", "Holds the shape up to"), ("admittance", "N per pin"), ("impedance", "psi"),
-                         ("shaping", "Holds a set pin up to")):
+                         ("shaping", "A set pin is firm up to")):
         page.select_option("#haptic-mode", mode)
         assert needle in page.locator("#haptic-help").inner_text(), mode
     page.select_option("#haptic-mode", "shaping")

@@ -4,7 +4,7 @@ is back on the same address. Its own server, so that stopping it spares the othe
 
 from __future__ import annotations
 
-from test_browser import ARTIFACTS, page_on_a_restartable_server
+from test_browser import ARTIFACTS, page_on_a_restartable_server, reconnect_now
 
 
 def test_a_stopped_server_shows_a_disconnected_state_and_the_page_reconnects():
@@ -27,8 +27,7 @@ def test_a_stopped_server_shows_a_disconnected_state_and_the_page_reconnects():
         page.screenshot(path=str(ARTIFACTS / "ui-disconnected.png"))
 
         restart()
-        page.click("#reconnect-now")
-        page.wait_for_function("document.getElementById('link').textContent === 'connected'", timeout=30_000)
+        reconnect_now(page)
         overlay.wait_for(state="hidden", timeout=5_000)
         assert page.locator("#stop-all").is_enabled() and page.locator("#record-start").is_enabled()
         seq = page.evaluate("window.digitalClay.latest().seq")

@@ -213,7 +213,7 @@ def test_a_shape_displayed_at_100x100_is_drawn_and_the_pins_follow_it(page):
     assert marked[np.abs(drawn - target) > 0.5 + 1e-3].all()
     assert marked.sum() > PINS // 2, marked.sum()
     # The loop-health panel counts the pins on target while the refresh runs.
-    page.wait_for_function("/under way · [0-9,]+ of 10,000 pins on target/.test("
+    page.wait_for_function("/(queued|planning|refreshing) · [0-9,]+ of 10,000 pins on target/.test("
                            "document.getElementById('h-busy').textContent)", timeout=30_000)
     page.screenshot(path=str(ARTIFACTS / "ui-100x100-sphere-cap.png"))
     # The refresh runs on the device's loop: the drawn pins rise towards the shape.

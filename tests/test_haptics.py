@@ -185,6 +185,9 @@ def test_shaping_keeps_a_dent_held_still_down_to_the_bottom_stop_when_the_hand_l
     dev.set_environment((2, 2), "hand", force=force_n)
     dev.run(6.0)
     held = dev.shape()[2, 2]
+    assert held < 0.030 - 5e-3, f"no dent was made ({held * 1e3:.2f} mm)"
+    if force_n >= 1.0:
+        assert held < 1e-3, f"a firm press takes the pin to the bottom stop ({held * 1e3:.2f} mm)"
     if lift_n is not None:
         dev.set_environment((2, 2), "hand", force=lift_n)
         dev.run(0.25)
@@ -217,3 +220,18 @@ def test_a_finger_keeps_its_force_estimate_while_its_column_waits_for_the_focus(
     dev.set_environment((3, 2), "free")
     dev.run(1.0)
     assert dev.truth().height_m[2, 2] < before - 5e-3, "the viscous pin sinks on under its finger"
+
+
+def test_untouched_pins_sealed_while_another_is_pressed_read_no_push():
+    """A push is carried through a seal only on a pin in the hot area: a refresh that seals its
+    columns while a finger holds another pin leaves the untouched pins' estimates near none."""
+    dev = dc.Device.simulated(rows=5, cols=5, seed=0)
+    dev.display(np.full((5, 5), 0.020))
+    dev.set_environment((0, 0), "hand", force=0.5)
+    dev.run(1.0)
+    dev.display(dc.shapes.sphere_cap(5, 5))  # every other column refreshed and sealed meanwhile
+    dev.run(1.0)
+    force = dev.snapshot()["signals"]["force_estimate_ekf_n"]
+    untouched = np.ones((5, 5), bool)
+    untouched[0, 0] = False
+    assert np.max(np.abs(force[untouched])) < 0.15, np.round(force, 3)

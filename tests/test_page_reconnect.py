@@ -4,7 +4,7 @@ servers, so that stopping one spares the other tests'."""
 
 from __future__ import annotations
 
-from test_browser import ARTIFACTS, page_on_a_restartable_server
+from test_browser import ARTIFACTS, page_on_a_restartable_server, reconnect_now
 
 #: Device time the first session runs before it is stopped, s (more than the new one will have).
 FIRST_SESSION_S = 14.0
@@ -19,8 +19,7 @@ def test_the_plots_restart_their_time_axis_on_a_new_server_session():
         assert server.stop() == 0
         page.locator("#overlay").wait_for(state="visible", timeout=15_000)
         restart()
-        page.click("#reconnect-now")
-        page.wait_for_function("document.getElementById('link').textContent === 'connected'", timeout=30_000)
+        reconnect_now(page)
         seq = page.evaluate("window.digitalClay.latest().seq")
         page.wait_for_function(f"window.digitalClay.latest().seq > {seq} + 20", timeout=20_000)
         now = page.evaluate("window.digitalClay.latest().time_s")

@@ -290,7 +290,12 @@ def test_upload_options_scale_offset_and_invert(client, tmp_path):
         r = client.post(f"/api/shape/stl?{query}", content=stl, headers={"content-type": "model/stl"})
         assert r.status_code == 400 and needle in r.json()["message"], (query, r.text)
     r = client.post("/api/shape/stl?fit=maybe", content=stl, headers={"content-type": "model/stl"})
-    assert r.status_code == 422 and "'auto', 'true' or 'false'" in r.text, r.text
+    assert r.status_code == 400 and "fit: auto, true or false" in r.json()["message"], r.text
+    for spelling, scaled in (("1", False), ("False", True), ("off", True), ("yes", False)):
+        r = client.post(f"/api/shape/stl?fit={spelling}&scale=0.5", content=stl, headers={"content-type": "model/stl"})
+        assert r.status_code == 200, (spelling, r.text)
+        top = np.array(r.json()["result"]["target_mm"]).reshape(5, 5)[0, 4]
+        assert top == pytest.approx(10.0 if scaled else 48.0, abs=1e-3), (spelling, top)
 
 
 def test_loop_health_warns_when_the_loop_falls_behind():
@@ -596,3 +601,49 @@ def test_a_recording_comes_back_as_frames_for_a_replay(client, tmp_path):
     r = client.post("/api/replay?name=one.parquet", content=with_other_grid.read_bytes(),
                     headers={"content-type": "application/octet-stream"})
     assert r.status_code == 400 and "1×1 device; this one is 5×5" in r.json()["message"]
+
+
+def test_a_client_that_says_what_it_has_seen_has_at_most_two_frames_on_their_way(client):
+    """Flow control: once a client acknowledges frames (``seen``), the server sends the next only
+    while fewer than two are unseen, and forgets an unseen frame after a second (one the client
+    could not decode); a malformed ``seen`` is refused like any bad message."""
+    import time
+
+    from digital_clay.server import protocol
+
+    with client.websocket_connect("/api/ws") as ws:
+        receive_until(ws, "hello")
+        first = receive_until(ws, "telemetry")
+        ws.send_json({"type": "seen", "seq": first["seq"]})
+        gaps, last = [], time.monotonic()
+        for _ in range(protocol.FRAMES_IN_FLIGHT + 1):  # none of them seen
+            receive_until(ws, "telemetry")
+            now = time.monotonic()
+            gaps.append(now - last)
+            last = now
+        # Two more come at the rate (one may have been on its way already); the next waits
+        # until the unseen ones are forgotten.
+        assert gaps[-1] > 0.6 * protocol.UNSEEN_FORGOTTEN_S, gaps
+        ws.send_json({"type": "seen", "seq": -1})
+        error = receive_until(ws, "error")
+        assert error["error"] == "invalid" and "seq" in error["message"], error
+
+
+def test_telemetry_says_what_the_refresh_does_with_its_progress(client):
+    with client.websocket_connect("/api/ws") as ws:
+        receive_until(ws, "hello")
+        client.put("/api/shape", json={"heights_mm": [17.3] * PINS})  # not a shape other tests show
+        states, eta = set(), None
+        for _ in range(600):
+            t = receive_until(ws, "telemetry")
+            r = t["refresh"]
+            states.add(r["state"])
+            assert r["pins"] in (0, PINS) and 0 <= r["on_target"] <= r["pins"]  # 0: no shape shown yet
+            if r["state"] == "refreshing":
+                assert r["elapsed_s"] >= 0
+                eta = eta if r["eta_s"] is None else r["eta_s"]
+            if r["state"] == "idle" and "refreshing" in states:
+                break
+        # (a raw reading of a settled pin may stand a count past the tolerance the refresh judged on its average)
+        assert "refreshing" in states and r["state"] == "idle" and r["on_target"] >= PINS - 2, (states, r)
+        assert eta is not None and eta >= 0, eta

@@ -70,9 +70,11 @@ def resistance(mode: str, push_limits: dict, params: dict | None = None) -> dict
     area, load, friction = push_limits["bottom_area_m2"], push_limits["top_load_n"], push_limits["friction_n"]
     pressure = min(values["max_pressure"], push_limits["max_pa"]) if mode == "impedance" else push_limits["max_pa"]
     force = max(0.0, pressure * area - load + friction)
-    what = {"rigid": "Holds the shape", "admittance": "Renders the material", "impedance": "Renders its spring",
-            "shaping": "Holds a set pin"}[mode]
-    whose = "its largest pressure" if mode == "impedance" else "the line's"
-    return {"max_force_n": force,
-            "text": f"{what} up to {force:.2f} N per pin ({whose} {pressure / PSI:.0f} psi on the piston); a harder "
-                    "push sinks the pin."}
+    source = "its largest pressure" if mode == "impedance" else "the line's"
+    whose = f"{source} {pressure / PSI:.0f} psi on the piston"
+    if mode == "shaping":
+        text = f"A set pin is firm up to {force:.2f} N per pin ({whose}); a quick push frees it to be moulded."
+    else:
+        what = {"rigid": "Holds the shape", "admittance": "Renders the material", "impedance": "Renders its spring"}[mode]
+        text = f"{what} up to {force:.2f} N per pin ({whose}); a harder push sinks the pin."
+    return {"max_force_n": force, "text": text}

@@ -64,7 +64,10 @@ def saved_surface(path: str | os.PathLike) -> SavedSurface | None:
         match = _SAVED_HEADER.match(f.read(80))
     if match is None:
         return None
-    base = float(match.group(2))
+    try:
+        base = float(match.group(2))
+    except ValueError:  # a header that only looks like ours
+        return None
     return SavedSurface(units=match.group(1).decode(), base=base) if np.isfinite(base) and base >= 0 else None
 
 

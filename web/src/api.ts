@@ -434,11 +434,15 @@ export class Link {
         this.stats.lastBytes = event.data.byteLength;
         const decoded = performance.now();
         this.stats.decodeMs += decoded - start;
-        this.handlers.telemetry(frame);
+        try {
+          this.handlers.telemetry(frame);
+        } finally {
+          // Say it was taken (even if showing it failed): the server then keeps at most two
+          // frames on their way, so a page that falls behind gets the newest state, not
+          // seconds of queued frames.
+          this.send({ type: "seen", seq: frame.seq });
+        }
         this.stats.handleMs += performance.now() - decoded;
-        // Say it was taken: the server then keeps at most two frames on their way, so a page
-        // that falls behind gets the newest state, not seconds of queued frames.
-        this.send({ type: "seen", seq: frame.seq });
         return;
       }
       const frame = JSON.parse(event.data as string) as Frame;

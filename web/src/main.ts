@@ -444,9 +444,9 @@ function onTarget(t: Telemetry): string {
 
 /** Seconds as the page says a wait: "12 s", "2 min 5 s". */
 function duration(s: number): string {
-  if (s < 60) return `${Math.max(1, Math.round(s))} s`;
-  const m = Math.floor(s / 60);
-  return `${m} min ${Math.round(s - 60 * m)} s`;
+  const whole = Math.max(1, Math.round(s));
+  if (whole < 60) return `${whole} s`;
+  return `${Math.floor(whole / 60)} min ${whole % 60} s`;
 }
 
 /** The refresh's state under the schedule: a progress bar and what it does, with the time left. */
@@ -485,8 +485,14 @@ function showHealth(t: Telemetry): void {
   $("h-overruns").textContent = `${loop.overruns} / ${loop.skipped}`;
   $("h-faults").textContent = String(loop.faults);
   showSupply(t);
-  $("h-busy").textContent = t.busy ? `under way · ${onTarget(t)}` : "idle";
-  if (t.refresh) showRefresh(t.refresh);
+  if (t.refresh) {
+    const r = t.refresh;
+    $("h-busy").textContent = r.state === "idle" ? "idle" : `${r.state} · ${r.on_target.toLocaleString("en")} of ` +
+      `${r.pins.toLocaleString("en")} pins on target`;
+    showRefresh(r);
+  } else {
+    $("h-busy").textContent = t.busy ? `under way · ${onTarget(t)}` : "idle";
+  }
   $("loop-health").classList.toggle("behind", loop.behind);
   const warning = $("loop-warning");
   warning.hidden = !loop.behind;

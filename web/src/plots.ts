@@ -182,6 +182,7 @@ export class PinPlots {
   clear(): void {
     for (const data of this.data) for (const column of data) column.length = 0;
     this.stale = true;
+    this.draw(); // at once: no frame may come to draw it (a link down, a replay)
   }
 
   /** Append one frame (drawn by the next {@link draw}); after a gap in the frames (a page that

@@ -30,7 +30,8 @@ import numpy as np
 
 from .. import shapes
 from ..device import Device
-from .common import PSI, linear_fit, markdown_table, out_dir, progress, save_figure, write_metrics
+from .common import (PSI, linear_fit, markdown_table, min_median_max, out_dir, progress, save_figure, spread,
+                     write_metrics)
 
 #: The display height of the single-pin experiments, m (mid-stroke: room to press).
 REST_M = 0.030
@@ -402,11 +403,10 @@ def rigid_every_pin(seed: int = 0, twin_overrides=None) -> dict:
             dev.run(2.0)
             after[y, x] = abs(dev.truth().height_m[y, x] - REST_M)
 
-    def spread(a):
-        return {"min": float(np.min(a)), "median": float(np.median(a)), "max": float(np.max(a))}
-
+    # A pin that held the whole ramp counts in neither spread but in held_to_peak.
     return {"gives_way_n": spread(gave_way), "gives_way_over_stated": spread(gave_way / stated),
-            "stated_n": stated, "depth_at_half_m": spread(half_depth), "off_shape_after_m": spread(after),
+            "held_to_peak": int(np.sum(np.isinf(gave_way))), "stated_n": stated,
+            "depth_at_half_m": spread(half_depth), "off_shape_after_m": spread(after),
             "sealed_stiffness_n_per_m": dev.push_limits["sealed_stiffness_n_per_m"]}
 
 
@@ -493,11 +493,6 @@ def _plot_moulding(folder, mould):
     ax.set_xlabel("column")
     ax.set_ylabel("row")
     return save_figure(fig, folder / "fig7_moulding.png")
-
-
-def _mmm(spread: dict, scale: float = 1.0) -> str:
-    """A min / median / max over the pins, scaled (e.g. 1e3 for mm)."""
-    return " / ".join(_f(spread[k] * scale) for k in ("min", "median", "max"))
 
 
 def _f(x, digits=3):
@@ -659,10 +654,11 @@ the line's pressure on the piston holds: the mode states {_f(rigid["own twin"]["
 push at which the pin was first {RIGID_GIVEN_WAY_M * 1e3:g} mm below its shape. Over the pins, min / median / max
 (the off-model unit: another spread, friction and leak +30 %, flows −20 %):
 
-{markdown_table(["unit", "gives way at [N]", "over the stated push", "depth at half the stated push [mm]",
-                 "off the shape after [mm]"],
-                [[unit, _mmm(r["gives_way_n"]), _mmm(r["gives_way_over_stated"]), _mmm(r["depth_at_half_m"], 1e3),
-                  _mmm(r["off_shape_after_m"], 1e3)] for unit, r in rigid.items()])}
+{markdown_table(["unit", "gives way at [N]", "over the stated push", f"held to {RIGID_PEAK_N:g} N [pins]",
+                 "depth at half the stated push [mm]", "off the shape after [mm]"],
+                [[unit, min_median_max(r["gives_way_n"]), min_median_max(r["gives_way_over_stated"]),
+                  r["held_to_peak"], min_median_max(r["depth_at_half_m"], 1e3),
+                  min_median_max(r["off_shape_after_m"], 1e3)] for unit, r in rigid.items()])}
 
 A sealed column would resist any push, at {_f(rigid["own twin"]["sealed_stiffness_n_per_m"])} N/m (the trapped
 oil and the sealed adapter), but the rigid mode does not seal under a finger: the device has no sensor of the

@@ -76,3 +76,20 @@ def markdown_table(header, rows) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
     return "\n".join(lines)
+
+
+def spread(values) -> dict:
+    """``{"min", "median", "max"}`` of the finite values (a figure over every pin); ``None``
+    each when there is none."""
+    v = np.asarray([x for x in np.ravel(np.asarray(values, dtype=object)) if x is not None and np.isfinite(x)], float)
+    if v.size == 0:
+        return {"min": None, "median": None, "max": None}
+    return {"min": float(v.min()), "median": float(np.median(v)), "max": float(v.max())}
+
+
+def min_median_max(d: dict, scale: float = 1.0, digits: int = 3) -> str:
+    """A :func:`spread` as the reports write it, "min / median / max", scaled (1e3 for mm);
+    "–" when it is empty."""
+    if d["median"] is None:
+        return "–"
+    return " / ".join(f"{d[k] * scale:.{digits}g}" for k in ("min", "median", "max"))

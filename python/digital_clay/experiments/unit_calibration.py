@@ -29,7 +29,7 @@ import numpy as np
 from .. import shapes
 from ..device import Device
 from .ch7 import REST_M, _press, critical_damping, holding_force, press_profile, stiffness_fit
-from .common import markdown_table, out_dir, progress, write_metrics
+from .common import markdown_table, min_median_max, out_dir, progress, spread, write_metrics
 
 #: The units: name → twin overrides (dotted device-file keys, on the gt-5x5's file).
 UNITS: dict[str, dict] = {
@@ -97,13 +97,6 @@ def _per_pin(dev: Device, mode: str) -> list[dict]:
     return results
 
 
-def _spread(values) -> dict:
-    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], float)
-    if v.size == 0:
-        return {"min": None, "median": None, "max": None}
-    return {"min": float(v.min()), "median": float(np.median(v)), "max": float(v.max())}
-
-
 def _figures(device: str, overrides: dict, seed: int) -> dict:
     dev = _unit(device, overrides, seed)
     cap = dev.display(shapes.sphere_cap(dev.rows, dev.cols))
@@ -115,12 +108,12 @@ def _figures(device: str, overrides: dict, seed: int) -> dict:
     imp_ok = (np.abs(k_imp / IMPEDANCE_K - 1) <= IMPEDANCE_TOLERANCE) & (osc <= OSCILLATION_LIMIT_M)
     return {
         "sphere_cap_refresh_s": cap["seconds"],
-        "impedance_rendered_n_per_m": _spread(k_imp),
-        "impedance_oscillation_pp_mm": _spread(osc * 1e3),
+        "impedance_rendered_n_per_m": spread(k_imp),
+        "impedance_oscillation_pp_mm": spread(osc * 1e3),
         "impedance_pins_within": int(imp_ok.sum()),
-        "admittance_rendered_n_per_m": _spread(k_adm),
+        "admittance_rendered_n_per_m": spread(k_adm),
         "admittance_pins_within": int((np.abs(k_adm / ADMITTANCE_K - 1) <= ADMITTANCE_TOLERANCE).sum()),
-        "ekf_error_n": _spread([r["ekf_error_n"] for r in adm]),
+        "ekf_error_n": spread([r["ekf_error_n"] for r in adm]),
         "pump_loss_flagged_pins": int(sum(r["pump_loss_flagged"] for r in imp + adm)),
         "pins": {"impedance": imp, "admittance": adm},
     }
@@ -154,7 +147,7 @@ def accuracy(cal, dev: Device, twin_overrides: dict | None = None) -> dict:
         err = np.asarray(cal.stderr[key], float)
         rel = np.abs(value / true - 1)
         z = np.abs(value - true) / err
-        out[key] = {"relative_error": _spread(rel), "error_in_stderr": _spread(z),
+        out[key] = {"relative_error": spread(rel), "error_in_stderr": spread(z),
                     "within_2_stderr": int(np.sum(z <= 2.0))}
     return out
 
@@ -189,12 +182,6 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     return metrics
 
 
-def _mmm(d: dict, scale: float = 1.0, digits: int = 3) -> str:
-    if d["median"] is None:
-        return "–"
-    return " / ".join(f"{d[k] * scale:.{digits}g}" for k in ("min", "median", "max"))
-
-
 def report(metrics: dict) -> str:
     """The before/after table and the calibration's accuracy, as Markdown."""
     rows = []
@@ -202,15 +189,15 @@ def report(metrics: dict) -> str:
         for when in ("before", "after"):
             f = u[when]
             rows.append([name if when == "before" else "", when, f"{f['sphere_cap_refresh_s']:.2f}",
-                         _mmm(f["impedance_rendered_n_per_m"]), _mmm(f["impedance_oscillation_pp_mm"]),
-                         f"{f['impedance_pins_within']}/25", _mmm(f["admittance_rendered_n_per_m"]),
-                         f"{f['admittance_pins_within']}/25", _mmm(f["ekf_error_n"]),
+                         min_median_max(f["impedance_rendered_n_per_m"]), min_median_max(f["impedance_oscillation_pp_mm"]),
+                         f"{f['impedance_pins_within']}/25", min_median_max(f["admittance_rendered_n_per_m"]),
+                         f"{f['admittance_pins_within']}/25", min_median_max(f["ekf_error_n"]),
                          str(f["pump_loss_flagged_pins"])])
     acc_rows = []
     for name, u in metrics["units"].items():
         for key, a in u["calibration"]["accuracy"].items():
-            acc_rows.append([name if key == "coulomb_friction_n" else "", key, _mmm(a["relative_error"], 100, 2),
-                             _mmm(a["error_in_stderr"], 1, 2), f"{a['within_2_stderr']}/25"])
+            acc_rows.append([name if key == "coulomb_friction_n" else "", key, min_median_max(a["relative_error"], 100, 2),
+                             min_median_max(a["error_in_stderr"], 1, 2), f"{a['within_2_stderr']}/25"])
     times = [[name, f"{u['calibration']['device_time_s']:.1f}", f"{u['calibration']['wall_time_s']:.1f}",
               "; ".join(u["calibration"]["faults"]) or "none"] for name, u in metrics["units"].items()]
     t = metrics["targets"]

@@ -29,7 +29,6 @@ import json
 import secrets
 import time
 from pathlib import Path
-from typing import Literal
 from urllib.parse import parse_qs
 
 import numpy as np
@@ -325,10 +324,12 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
               summary="Display the top surface of a mesh (raw STL body, mm unless units=m)")
     async def post_stl(request: Request,
                        units: str = Query("mm", description="Unit of the file's coordinates: mm or m"),
-                       fit: Literal["auto", "true", "false"] = Query(
+                       fit: str = Query(
                            "auto", description="true: fit the surface to low_mm…high_mm (tallest point high); "
-                                               "false: offset_mm + scale × height; auto: a surface saved by "
-                                               "Digital Clay at its own heights, any other mesh fitted"),
+                                               "false: offset_mm + scale × height, in the file's units as "
+                                               "`units` says (less the base a Digital Clay surface names); auto: a "
+                                               "surface saved by Digital Clay at its own heights and units, any "
+                                               "other mesh fitted. true/false also as 1/0, yes/no, on/off"),
                        invert: bool = Query(False, description="Upside down: the tallest point lowest"),
                        low_mm: float = low_query, high_mm: float | None = high_query,
                        scale: float = Query(1.0, description="Height factor without fit"),
@@ -338,7 +339,7 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
         service.check_display()
         heights = await run_in_threadpool(lambda data: service.read_upload(
             "stl", data, name, invert=invert, low_mm=low_mm, high_mm=high_mm, units=units,
-            fit=fit if fit == "auto" else fit == "true", scale=scale,
+            fit=_fit_choice(fit), scale=scale,
             offset_mm=offset_mm), await request.body())
         return Ack(result=await _displaying(schedule, service.display, heights, schedule, True))
 
@@ -522,10 +523,23 @@ def _haptic_usage(path_or_type: str) -> str | None:
     return None
 
 
+def _fit_choice(fit: str) -> bool | str:
+    """The ``fit`` query of a mesh upload: ``"auto"``, or a boolean in any of its usual
+    spellings; anything else is refused naming what is taken."""
+    value = fit.strip().lower()
+    if value == "auto":
+        return "auto"
+    if value in ("true", "1", "yes", "on"):
+        return True
+    if value in ("false", "0", "no", "off"):
+        return False
+    raise RequestError(f"fit = {fit!r} is not understood; fit: auto, true or false")
+
+
 def _seen_seq(raw: str) -> int | None:
     """The seq of a well-formed ``seen`` message (:class:`protocol.SeenMessage`), else None
     (every other message, a malformed ``seen`` included, takes the commands' path)."""
-    if '"seen"' not in raw or len(raw) > 200:
+    if '"seen"' not in raw or len(raw) > p.MAX_MESSAGE_BYTES:
         return None
     try:
         return p.SeenMessage.model_validate_json(raw).seq
@@ -540,19 +554,23 @@ async def _session(ws: WebSocket, service: DeviceService) -> None:
     subscription = {"rate_hz": 30.0, "pin": (0, 0), "observer": "ekf"}
     bucket = TokenBucket(p.RATE_PER_S, p.RATE_BURST)
     pressed = False
-    # The seqs of the frames sent and not yet seen, once the client says what it has seen.
-    unseen: collections.deque[int] | None = None
+    # The frames sent and not yet seen (seq, when sent), once the client says what it has seen.
+    unseen: collections.deque[tuple[int, float]] | None = None
 
     async def send(model: BaseModel):
         async with send_lock:
             await ws.send_text(model.model_dump_json())
 
     async def send_telemetry():
-        if unseen is not None and len(unseen) >= p.FRAMES_IN_FLIGHT:
-            return  # the client is behind: the next frame it gets is the newest, not a backlog
+        now = time.monotonic()
+        if unseen is not None:
+            while unseen and now - unseen[0][1] > p.UNSEEN_FORGOTTEN_S:
+                unseen.popleft()  # lost on the way (or not decodable): not waited for any longer
+            if len(unseen) >= p.FRAMES_IN_FLIGHT:
+                return  # the client is behind: the next frame it gets is the newest, not a backlog
         frame = service.telemetry_binary(subscription["pin"], subscription["observer"])
         if unseen is not None:
-            unseen.append(service.telemetry_seq)
+            unseen.append((service.telemetry_seq, now))
         async with send_lock:
             await ws.send_bytes(frame)
 
@@ -588,7 +606,7 @@ async def _session(ws: WebSocket, service: DeviceService) -> None:
             if seen is not None:
                 if unseen is None:
                     unseen = collections.deque()
-                while unseen and unseen[0] <= seen:
+                while unseen and unseen[0][0] <= seen:
                     unseen.popleft()
                 continue
             if len(raw.encode()) > p.MAX_MESSAGE_BYTES:

@@ -266,13 +266,18 @@ class PingMessage(_Message):
 #: skips a frame rather than queue a third, so a client that falls behind gets the newest state,
 #: never a backlog of old ones.
 FRAMES_IN_FLIGHT = 2
+#: A frame unseen this long is taken as lost (a frame the client could not decode), s: the
+#: client is not held up by it for longer.
+UNSEEN_FORGOTTEN_S = 1.0
 
 
 class SeenMessage(_Message):
     """The client has taken telemetry frame ``seq`` (sent for every binary frame). From the first
     one on, the server keeps at most FRAMES_IN_FLIGHT frames unseen by this client, skipping
-    frames while it is behind; a client that never sends it gets every frame. Not answered, and
-    not counted against the message rate."""
+    frames while it is behind (a frame unseen for UNSEEN_FORGOTTEN_S is taken as lost); a client
+    that never sends it gets every frame. Not answered, and not counted against the message
+    rate. With two frames in flight a client gets at most two frames per round trip: the 30 Hz
+    default needs a round trip under 66 ms."""
 
     type: Literal["seen"]
     seq: int = Field(..., ge=0, description="The seq of the telemetry frame taken")

@@ -266,7 +266,10 @@ class DeviceService:
         #: Pins on target when the refresh under way was taken by the loop (its progress is
         #: counted from there), and whether a planned refresh is being planned.
         self._refresh_on_at_ask: int | None = None
-        self._planning = False
+        self._was_busy = False
+        #: Planned displays searching for their plans (worker threads), under its lock.
+        self._planning = 0
+        self._planning_lock = threading.Lock()
         self._recording_since: float | None = None
         #: The last finished recording, as a Parquet file in the record folder.
         self._last_recording: Path | None = None
@@ -389,8 +392,11 @@ class DeviceService:
         resists on this device (:func:`digital_clay.haptics.resistance`)."""
         modes = _catalog(haptics.MODES, self.device.params["pin"]["stroke_m"])
         limits = getattr(self.device, "push_limits", None)  # a tiled coordinator has no line of its own
+        in_force = self.haptic_state()
         for mode in modes if limits is not None else ():
-            r = haptics.resistance(mode.name, limits)
+            # The mode in force with its parameters (impedance's largest pressure), the others at their defaults.
+            params = in_force.params if in_force.mode == mode.name else None
+            r = haptics.resistance(mode.name, limits, params)
             mode.resists, mode.max_force_n = r["text"], r["max_force_n"]
         return modes
 
@@ -535,14 +541,20 @@ class DeviceService:
         problem = heights_problem(heights, self.device.params["pin"]["stroke_m"], self.device.cols, finite_only=clip)
         if problem:
             raise RequestError(problem)
-        # The planned schedule searches for its plan first (seconds on a wide array).
-        self._planning = schedule == "planned"
+        # The planned schedule searches for its plan first (seconds on a wide array, on a worker
+        # thread): telemetry says so meanwhile.
+        planned = schedule == "planned"
+        if planned:
+            with self._planning_lock:
+                self._planning += 1
         try:
             result = self.device.display(heights, schedule=schedule, clip=clip)
         except (ValueError, TypeError) as e:
             raise RequestError(str(e)) from None
         finally:
-            self._planning = False
+            if planned:
+                with self._planning_lock:
+                    self._planning -= 1
         self._asked_refresh()
         self.shape_m = np.array(result["target_m"])
         return {"clipped": result["clipped"], "target_mm": (self.shape_m.ravel() * 1e3).round(4).tolist()}
@@ -642,8 +654,8 @@ class DeviceService:
     def _asked_refresh(self) -> None:
         """Note that a refresh was queued: until the loop has taken it, telemetry says busy."""
         snap = self.device.snapshot()
-        self._refresh_asked_s = float(snap["time_s"])
         self._refresh_on_at_ask = None  # counted on the first frame that sees the new target
+        self._refresh_asked_s = float(snap["time_s"])
 
     def _refresh_progress(self, snap: dict, heights, target) -> RefreshProgress:
         """The refresh's state and progress for telemetry (see :class:`RefreshProgress`)."""
@@ -651,15 +663,25 @@ class DeviceService:
         tolerance = self.device.params["control"]["refresh_tolerance_m"]
         on = int(np.count_nonzero(asked & (np.abs(heights - target) <= tolerance)))
         pins = int(np.count_nonzero(asked))
-        if self._planning:
+        if self._planning > 0:
             return RefreshProgress(state="planning", on_target=on, pins=pins, elapsed_s=0.0, eta_s=None)
         now = float(snap["time_s"])
+        queued = now < self._refresh_asked_s + 3 * self.device.period_s
         if not snap["busy"]:
-            queued = now < self._refresh_asked_s + 3 * self.device.period_s
+            self._was_busy = False
             return RefreshProgress(state="queued" if queued else "idle", on_target=on, pins=pins, elapsed_s=0.0,
                                    eta_s=None)
+        if not self._was_busy and not queued and self._refresh_on_at_ask is not None:
+            # Busy with nothing asked: the loop's own pass (a drifted column's maintenance, a
+            # refresh after a touch) counts from now.
+            self._refresh_asked_s, self._refresh_on_at_ask = now, None
+        self._was_busy = True
+        if self._refresh_on_at_ask is None and np.array_equal(asked, np.isfinite(self.shape_m.ravel())) and \
+                np.allclose(target[asked], self.shape_m.ravel()[asked], atol=1e-9):
+            self._refresh_on_at_ask = on  # the first frame of the new target
         if self._refresh_on_at_ask is None:
-            self._refresh_on_at_ask = on
+            return RefreshProgress(state="refreshing", on_target=on, pins=pins,
+                                   elapsed_s=round(max(0.0, now - self._refresh_asked_s), 2), eta_s=None)
         elapsed = max(0.0, now - self._refresh_asked_s)
         done = on - self._refresh_on_at_ask
         eta = (pins - on) * elapsed / done if done > 0 and elapsed >= 0.5 else None

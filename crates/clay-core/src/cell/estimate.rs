@@ -166,6 +166,7 @@ impl Stage for EstimateStage {
             }
             o.set_elapsed(if elapsed > 0.0 { elapsed } else { f64::NAN });
             o.set_touched(signals.touched);
+            o.set_hot(&signals.hot);
             o.update(heights, &signals.velocity, &signals.applied_duty, &signals.connected);
         }
         // The linear observers model a pin connected to its row valve: their estimates of a

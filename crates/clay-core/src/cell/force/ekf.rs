@@ -275,6 +275,8 @@ pub struct NonlinearKalman {
     touched: bool,
     /// Ticks since the last tick on which a pin was touched.
     untouched_ticks: u32,
+    /// Which pins were in the hot area on the last tick.
+    hot: Vec<bool>,
 }
 
 /// A sealed pin whose filter has been calm this many ticks (velocity estimate under
@@ -375,6 +377,7 @@ impl NonlinearKalman {
             elapsed: dt,
             touched: false,
             untouched_ticks: u32::MAX,
+            hot: vec![false; pins],
             substeps: 5,
             q,
             filters: vec![
@@ -488,12 +491,13 @@ impl NonlinearKalman {
                 // is dropped: restart at rest, the chamber at the pressure that holds the pin
                 // (within its friction band), no force. From here a push shows as a sink into
                 // the sealed compliance (A1²/C1 ≈ 480 N/m: 2 mm, 8 sensor counts per newton).
-                // But a push already on a touched pin as it seals (a finger rendered by the
-                // haptic level when its focus moves to another column) makes no such sink: it
-                // is kept, the chamber at the pressure that balances it, with a wider prior, or
-                // the estimate would read none for as long as the finger stays. (Untouched, the
-                // estimate at the seal is the flow model's transient, not a push.)
-                let push = if tick.touched && pin.s[3] > SEALED_PUSH_MIN_N {
+                // But a push already on a touched pin (one in the hot area) as it seals (a finger
+                // rendered by the haptic level when its focus moves to another column) makes no
+                // such sink: it is kept, the chamber at the pressure that balances it, with a
+                // wider prior, or the estimate would read none for as long as the finger stays.
+                // (On a pin not touched, the estimate at the seal is the flow model's
+                // transient, not a push.)
+                let push = if self.hot[i] && pin.s[3] > SEALED_PUSH_MIN_N {
                     pin.s[3].min(MAX_SEALED_PUSH_N)
                 } else {
                     0.0
@@ -697,6 +701,12 @@ impl ForceObserver for NonlinearKalman {
     fn set_supply_pressure(&mut self, pa: f64) {
         for m in &mut self.models {
             m.supply = pa;
+        }
+    }
+
+    fn set_hot(&mut self, hot: &[bool]) {
+        if hot.len() == self.hot.len() {
+            self.hot.copy_from_slice(hot);
         }
     }
 

@@ -49,6 +49,9 @@ pub trait ForceObserver: Send {
     /// Whether any pin of the array was in a hot area (touched) on the last tick (called
     /// before each update), for methods that take shortcuts only while nothing is touched.
     fn set_touched(&mut self, _touched: bool) {}
+    /// Which pins were in the hot area on the last tick (called before each update), for
+    /// methods that treat a touched pin's estimate apart.
+    fn set_hot(&mut self, _hot: &[bool]) {}
     /// Whether the method models a sealed pin (adapter closed); if not, its estimates of
     /// sealed pins are flagged not valid.
     fn sees_sealed_pins(&self) -> bool {
