@@ -647,3 +647,23 @@ def test_telemetry_says_what_the_refresh_does_with_its_progress(client):
         # (a raw reading of a settled pin may stand a count past the tolerance the refresh judged on its average)
         assert "refreshing" in states and r["state"] == "idle" and r["on_target"] >= PINS - 2, (states, r)
         assert eta is not None and eta >= 0, eta
+
+
+def test_a_recording_stops_at_the_record_limit_and_is_kept(client, service, tmp_path):
+    """Left running, a recording stops at the server's record limit (5 s here) and is kept for
+    download; a recording stopped by hand before its limit is not stopped again by the timer."""
+    assert client.post("/api/recording/start").status_code == 200
+    stream = service.recording_stream
+    assert stream is not None
+    deadline = time.monotonic() + service.record_limit_s + 10.0
+    while service.recording_stream is not None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert service.recording_stream is None, "still recording past its limit"
+    state = wait_for(lambda f: f["recording"]["available"] and not f["recording"]["active"], client)["recording"]
+    assert 0.9 * service.record_limit_s <= state["seconds"] <= service.record_limit_s + 0.5, state
+    (tmp_path / "r.parquet").write_bytes(client.get("/api/recording.parquet").content)
+    assert len(load_recording(tmp_path / "r.parquet")) > 0
+    # A stop by hand, then a new recording: the first one's timer leaves the second alone.
+    assert client.post("/api/recording/start").status_code == 200
+    assert client.post("/api/recording/stop").status_code == 200
+    assert service.stop_recording_at_limit(stream) is None

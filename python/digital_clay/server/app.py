@@ -449,9 +449,23 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
     async def delete_finger():
         return Ack(result=service.release())
 
-    @app.post("/api/recording/start", response_model=Ack, summary="Start recording every tick")
+    limit_stops: set[asyncio.Task] = set()  # held here: the event loop keeps only weak references
+
+    async def stop_at_limit(stream: Path):
+        # The recording ends at its limit even if no one asks: its stream would grow on disk.
+        await asyncio.sleep(service.record_limit_s)
+        ended = service.stop_recording_at_limit(stream)
+        if ended is not None:
+            await run_in_threadpool(service.keep_recording, ended)
+
+    @app.post("/api/recording/start", response_model=Ack,
+              summary="Start recording (at the rate the array allows); it stops at the record limit")
     async def start_recording():
-        return Ack(result=service.start_recording())
+        started = service.start_recording()
+        task = asyncio.create_task(stop_at_limit(service.recording_stream))
+        limit_stops.add(task)
+        task.add_done_callback(limit_stops.discard)
+        return Ack(result=started)
 
     @app.post("/api/recording/stop", response_model=Ack, summary="Stop recording; keep it for download")
     async def stop_recording():

@@ -271,6 +271,7 @@ class DeviceService:
         self._planning = 0
         self._planning_lock = threading.Lock()
         self._recording_since: float | None = None
+        self._recordings_started = 0
         #: The last finished recording, as a Parquet file in the record folder.
         self._last_recording: Path | None = None
         self._last_recording_s = 0.0
@@ -1025,12 +1026,14 @@ class DeviceService:
 
     def start_recording(self) -> dict:
         """Record from now, up to the record limit, streaming to a file in the record folder
-        (the loop runs on throughout; memory stays at a few chunks whatever the length)."""
+        (the loop runs on throughout; memory stays at a few chunks whatever the length). The
+        server stops it at the limit (:meth:`stop_recording_at_limit`)."""
         if self._recording_since is not None:
             raise RequestError("a recording is already under way")
         self.check_running()
         stamp = time.strftime("%Y%m%d-%H%M%S")
-        self._recording_path = self.record_dir / f"recording-{stamp}-{self._seq}.arrows"
+        self._recordings_started += 1  # the file names a recording apart from any other, even in one second
+        self._recording_path = self.record_dir / f"recording-{stamp}-{self._recordings_started}.arrows"
         self.device.start_recording(path=self._recording_path, chunk_s=1.0)
         self._recording_since = time.monotonic()
         cost = self.recording_cost
@@ -1049,6 +1052,18 @@ class DeviceService:
         path = self.device.stop_streaming()
         self._recording_since = None
         return path
+
+    def stop_recording_at_limit(self, stream: Path) -> Path | None:
+        """End the recording streaming to ``stream`` if it is still the one under way (its
+        record limit reached); ``None`` if it was stopped (and perhaps another started) since."""
+        if self._recording_since is None or self._recording_path != stream:
+            return None
+        return self.stop_recording()
+
+    @property
+    def recording_stream(self) -> Path | None:
+        """The file the recording under way streams to, or ``None``."""
+        return self._recording_path if self._recording_since is not None else None
 
     def keep_recording(self, stream: Path) -> dict:
         """Convert a finished stream to Parquet for download, a chunk at a time (slow for a long
