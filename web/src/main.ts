@@ -7,7 +7,7 @@ import { ForceDepthPlot } from "./forceplot";
 import { HapticPanel } from "./haptics";
 import { PinPlots } from "./plots";
 import { Color } from "three";
-import { FORCE_FULL_N, PALETTE, PinScene, REFRESH_TOLERANCE_MM, pinColour, type ColourBy } from "./scene";
+import { FORCE_FULL_N, PALETTE, PinScene, pinColour, type ColourBy } from "./scene";
 
 /** Fingertip depth per pixel of downward drag, mm, and its limit (the server's). */
 const DEPTH_MM_PER_PX = 0.05;
@@ -429,19 +429,6 @@ function showTelemetryRate(): void {
   $("h-telemetry").textContent = `${telemetryWindow.rate.toFixed(0)} /s · ${kb < 10 ? kb.toFixed(1) : kb.toFixed(0)} kB`;
 }
 
-/** How many pins with a target stand within the refresh's tolerance of it, as "k of n pins
- * on target" (a refresh then checks and redoes the columns it left outside it). */
-function onTarget(t: Telemetry): string {
-  let on = 0, asked = 0;
-  for (let i = 0; i < t.target_mm.length; i++) {
-    const target = t.target_mm[i];
-    if (!Number.isFinite(target)) continue;
-    asked += 1;
-    if (Math.abs(t.heights_mm[i] - target) <= REFRESH_TOLERANCE_MM) on += 1;
-  }
-  return `${on.toLocaleString("en")} of ${asked.toLocaleString("en")} pins on target`;
-}
-
 /** Seconds as the page says a wait: "12 s", "2 min 5 s". */
 function duration(s: number): string {
   const whole = Math.max(1, Math.round(s));
@@ -449,7 +436,8 @@ function duration(s: number): string {
   return `${Math.floor(whole / 60)} min ${whole % 60} s`;
 }
 
-/** The refresh's state under the schedule: a progress bar and what it does, with the time left. */
+/** The refresh's state under the schedule (a progress bar and what it does, with the time
+ * left) and in the loop-health panel. */
 function showRefresh(r: RefreshProgress): void {
   const box = $("refresh-status");
   box.dataset.state = r.state;
@@ -457,6 +445,7 @@ function showRefresh(r: RefreshProgress): void {
   bar.hidden = r.state !== "refreshing";
   bar.value = r.pins ? r.on_target / r.pins : 0;
   const pins = `${r.on_target.toLocaleString("en")} of ${r.pins.toLocaleString("en")} pins on target`;
+  $("h-busy").textContent = r.state === "idle" ? "idle" : `${r.state} · ${pins}`;
   const text = r.state === "queued" ? "refresh: queued, starting"
     : r.state === "planning" ? "refresh: planning the refresh (the optimising planner's search)…"
     : r.state === "refreshing"
@@ -485,14 +474,7 @@ function showHealth(t: Telemetry): void {
   $("h-overruns").textContent = `${loop.overruns} / ${loop.skipped}`;
   $("h-faults").textContent = String(loop.faults);
   showSupply(t);
-  if (t.refresh) {
-    const r = t.refresh;
-    $("h-busy").textContent = r.state === "idle" ? "idle" : `${r.state} · ${r.on_target.toLocaleString("en")} of ` +
-      `${r.pins.toLocaleString("en")} pins on target`;
-    showRefresh(r);
-  } else {
-    $("h-busy").textContent = t.busy ? `under way · ${onTarget(t)}` : "idle";
-  }
+  showRefresh(t.refresh);
   $("loop-health").classList.toggle("behind", loop.behind);
   const warning = $("loop-warning");
   warning.hidden = !loop.behind;

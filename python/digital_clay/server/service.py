@@ -667,7 +667,7 @@ class DeviceService:
         if self._planning > 0:
             return RefreshProgress(state="planning", on_target=on, pins=pins, elapsed_s=0.0, eta_s=None)
         now = float(snap["time_s"])
-        queued = now < self._refresh_asked_s + 3 * self.device.period_s
+        queued = self._queued(snap)
         if not snap["busy"]:
             self._was_busy = False
             return RefreshProgress(state="queued" if queued else "idle", on_target=on, pins=pins, elapsed_s=0.0,
@@ -680,18 +680,19 @@ class DeviceService:
         if self._refresh_on_at_ask is None and np.array_equal(asked, np.isfinite(self.shape_m.ravel())) and \
                 np.allclose(target[asked], self.shape_m.ravel()[asked], atol=1e-9):
             self._refresh_on_at_ask = on  # the first frame of the new target
-        if self._refresh_on_at_ask is None:
-            return RefreshProgress(state="refreshing", on_target=on, pins=pins,
-                                   elapsed_s=round(max(0.0, now - self._refresh_asked_s), 2), eta_s=None)
         elapsed = max(0.0, now - self._refresh_asked_s)
-        done = on - self._refresh_on_at_ask
+        done = 0 if self._refresh_on_at_ask is None else on - self._refresh_on_at_ask
         eta = (pins - on) * elapsed / done if done > 0 and elapsed >= 0.5 else None
         return RefreshProgress(state="refreshing", on_target=on, pins=pins, elapsed_s=round(elapsed, 2),
                                eta_s=None if eta is None else round(eta, 1))
 
+    def _queued(self, snap: dict) -> bool:
+        """A refresh asked and perhaps not yet taken by the loop (within a few ticks of the ask)."""
+        return snap["time_s"] < self._refresh_asked_s + 3 * self.device.period_s
+
     def _busy(self, snap: dict) -> bool:
-        """A refresh under way, or queued and not yet taken by the loop (a few ticks)."""
-        return bool(snap["busy"]) or snap["time_s"] < self._refresh_asked_s + 3 * self.device.period_s
+        """A refresh under way, or queued and not yet taken by the loop."""
+        return bool(snap["busy"]) or self._queued(snap)
 
     def primitives(self) -> list[PrimitiveSpec]:
         """The library shapes and their options with this device's defaults and ranges."""
