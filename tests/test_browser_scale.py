@@ -268,9 +268,11 @@ def test_stop_all_and_the_end_of_a_drag_act_at_once_under_load(page):
     page.evaluate(HOOK_SENDS_JS)
     box = page.locator("#stop-all").bounding_box()
     start = time.monotonic()
-    with page.expect_request("**/api/stop", timeout=60_000):
-        page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
-    stop_s = time.monotonic() - start
+    with page.expect_response("**/api/stop", timeout=60_000) as answered:
+        with page.expect_request("**/api/stop", timeout=60_000):
+            page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+        stop_s = time.monotonic() - start
+    assert answered.value.ok  # the page's stop done before the mode is set back (else it lands after)
     api(page, "PUT", "/api/mode", {"mode": "display"})
     api(page, "POST", "/api/shape/primitive", {"name": "plane", "params": {"height_mm": 20}})
     page.wait_for_timeout(3000)
