@@ -5,6 +5,7 @@
 #               browser tests included)
 #   make bench  twin throughput against the numpy baseline
 #   make web    build the browser UI into the Python package
+#   make wheel  the installable wheel (abi3, manylinux_2_34 x86-64) and the sdist, in dist/
 #
 # Each target sets up what it needs (.venv, Python dependencies, the Rust extension, the UI
 # bundle, Debian's chromium for the browser tests) and is idempotent: the stamps in .stamps/
@@ -21,7 +22,7 @@ UI_BUNDLE := python/digital_clay/server/static/index.html
 # Root installs system packages itself; anyone else through sudo.
 SUDO := $(shell [ "$$(id -u)" -eq 0 ] || echo sudo)
 
-.PHONY: demo test bench rust-test py-test setup web clean
+.PHONY: demo test bench rust-test py-test setup web wheel clean
 
 $(STAMPS)/venv:
 	@mkdir -p $(STAMPS)
@@ -48,6 +49,14 @@ $(STAMPS)/chromium:
 		DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq chromium; }
 	@touch $@
 
+# One wheel for every CPython >= 3.10 on Linux x86-64 (glibc 2.34+), carrying the extension, the UI
+# bundle and the device files; the sdist builds the same wheel with a Rust toolchain.
+wheel: setup web
+	rm -f dist/digital_clay-*
+	$(VENV)/bin/maturin build --release --out dist
+	$(VENV)/bin/maturin sdist --out dist
+	@ls -l dist
+
 demo: setup web
 	$(VENV)/bin/dclay demo
 
@@ -66,4 +75,4 @@ bench: setup
 	OPENBLAS_NUM_THREADS=1 $(PY) -m digital_clay.bench
 
 clean:
-	rm -rf $(STAMPS) $(VENV) target out web/node_modules python/digital_clay/server/static
+	rm -rf $(STAMPS) $(VENV) target out dist web/node_modules python/digital_clay/server/static

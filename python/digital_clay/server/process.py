@@ -15,18 +15,23 @@ import time
 
 class ServerProcess:
     """``dclay serve --port 0 ARGS`` (a free port) started on entry and stopped with Ctrl-C
-    (SIGINT) on exit; ``url`` is the address it printed, ``output`` what it printed after."""
+    (SIGINT) on exit; ``url`` is the address it printed, ``output`` what it printed after.
+    ``command`` replaces ``dclay serve`` (``["/path/to/dclay", "demo"]``: another installation's
+    command, or the demo)."""
 
-    def __init__(self, *args: str, timeout_s: float = 60.0):
+    def __init__(self, *args: str, timeout_s: float = 60.0, command: tuple[str, ...] | None = None,
+                 cwd: str | None = None):
         self.args = args
         self.timeout_s = timeout_s
+        self.command = command or (sys.executable, "-m", "digital_clay.cli", "serve")
+        self.cwd = cwd
         self.proc: subprocess.Popen | None = None
         self.url = ""
         self.output = ""
 
     def start(self) -> "ServerProcess":
         """Start the server and wait until it is listening."""
-        self.proc = subprocess.Popen([sys.executable, "-m", "digital_clay.cli", "serve", "--port", "0", *self.args],
+        self.proc = subprocess.Popen([*self.command, "--port", "0", *self.args], cwd=self.cwd,
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         deadline = time.monotonic() + self.timeout_s
         while time.monotonic() < deadline:
@@ -37,7 +42,7 @@ class ServerProcess:
                 self.url = line.split("serving", 1)[1].split()[0]
                 return self
         self.proc.kill()
-        raise RuntimeError(f"dclay serve did not start: {self.proc.stdout.read()}")
+        raise RuntimeError(f"{' '.join(self.command)} did not start: {self.proc.stdout.read()}")
 
     def stop(self) -> int:
         """Ctrl-C the server; returns its exit code."""
