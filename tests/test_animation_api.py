@@ -60,7 +60,7 @@ def test_a_looping_animation_stops_on_request_and_on_stop_all(client):
 ])
 def test_bad_animations_are_refused_with_what_is_allowed(client, body, words):
     r = client.post("/api/animation", json=body)
-    assert r.status_code in (400, 422), r.text
+    assert r.status_code == 400, r.text
     assert words in r.text, r.text
     assert client.get("/api/animation").json()["playing"] is False
     assert client.get("/api/state").status_code == 200

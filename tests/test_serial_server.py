@@ -115,7 +115,7 @@ def test_every_endpoint_answers_on_a_serial_device_and_the_finger_is_refused_cle
     status, answer = served.request("GET", "/api/shape.stl?source=measured")
     assert status == 200
     status, answer = served.request("POST", "/api/finger", {"x": 2, "y": 2, "depth_mm": 2.0})
-    assert status == 400 and answer["error"] == "unavailable" and "none on hardware" in answer["message"]
+    assert status == 409 and answer["error"] == "unavailable" and "none on hardware" in answer["message"]
 
 
 def test_a_stalled_host_trips_the_watchdog_and_clear_fault_clears_it(served):

@@ -77,7 +77,7 @@ def test_a_planned_refresh_over_http_reaches_the_shape(client):
 ])
 def test_bad_shapes_are_refused_with_what_is_allowed(client, body, needle):
     r = client.put("/api/shape", json=body)
-    assert r.status_code in (400, 422), r.text
+    assert r.status_code == 400, r.text
     assert needle in r.text
 
 
@@ -85,7 +85,7 @@ def test_nan_heights_are_refused_and_the_shape_is_kept(client, service):
     before = service.shape_m.copy()
     r = client.put("/api/shape", content='{"heights_mm": [NaN' + ", 1.0" * 24 + "]}",
                    headers={"content-type": "application/json"})
-    assert r.status_code in (400, 422) and ("finite" in r.text or "NaN" in r.text or "nan" in r.text), r.text
+    assert r.status_code == 400 and ("finite" in r.text or "NaN" in r.text or "nan" in r.text), r.text
     assert np.array_equal(service.shape_m, before)
 
 
@@ -113,7 +113,7 @@ def test_primitives_and_their_options(client):
     r = client.post("/api/shape/primitive", json={"name": "sphere_cap", "params": {"height": 3}})
     assert r.status_code == 400 and "peak_mm" in r.json()["message"]
     r = client.post("/api/shape/primitive", json={"name": "teapot"})
-    assert r.status_code == 422 and "sphere_cap" in r.text
+    assert r.status_code == 400 and "sphere_cap" in r.json()["message"]
 
 
 def test_uploads_of_images_and_meshes(client, tmp_path):
@@ -362,7 +362,7 @@ def test_the_simulated_finger_presses_and_lifts(client):
     assert f["force_valid"] and abs(np.mean(estimates)) < 0.25, estimates
     for bad in ({"x": 5, "y": 0, "depth_mm": 1}, {"x": 0, "y": 0, "depth_mm": 50}, {"x": 0, "y": 0}):
         r = client.post("/api/finger", json=bad)
-        assert r.status_code in (400, 422), bad
+        assert r.status_code == 400, bad
     assert client.delete("/api/finger").status_code == 200
     frame = wait_for(lambda f: not any(f["contact"]), client, 5.0)
     assert not any(frame["contact"])
@@ -370,9 +370,9 @@ def test_the_simulated_finger_presses_and_lifts(client):
 
 def test_recordings_start_stop_and_download(client, tmp_path):
     assert client.get("/api/recording.parquet").status_code == 404
-    assert client.post("/api/recording/stop").status_code == 400
+    assert client.post("/api/recording/stop").status_code == 409
     assert client.post("/api/recording/start").status_code == 200
-    assert client.post("/api/recording/start").status_code == 400  # one at a time
+    assert client.post("/api/recording/start").status_code == 409  # one at a time
     time.sleep(0.3)
     r = client.post("/api/recording/stop")
     assert r.status_code == 200 and r.json()["result"]["ticks"] > 100
@@ -565,7 +565,7 @@ def test_hello_lists_the_library_shapes_with_their_options(client):
         r = client.post("/api/shape/primitive", json={"name": name, "params": params, "schedule": "column"})
         assert r.status_code == 200, (name, r.text)
     r = client.post("/api/shape/image?schedule=diagonal", content=b"x", headers={"content-type": "image/png"})
-    assert r.status_code == 422
+    assert r.status_code == 400 and "schedule" in r.json()["message"]
 
 
 def test_a_recording_comes_back_as_frames_for_a_replay(client, tmp_path):

@@ -27,6 +27,7 @@ MATURIN = Path(sys.executable).with_name("maturin")
 #: What every wheel must carry besides the Python modules.
 PACKAGE_DATA = ("digital_clay/_core.abi3.so", "digital_clay/server/static/index.html",
                 "digital_clay/server/static/main.js", "digital_clay/server/websocket.schema.json",
+                "digital_clay/server/static/api-docs/swagger-ui-bundle.js",
                 "digital_clay/devices/gt-5x5.toml", "digital_clay/devices/gt-100x100.toml")
 
 #: Run by the installed package's interpreter, in a folder outside the repository.
@@ -126,6 +127,8 @@ def test_the_installed_wheel_serves_the_api_and_the_page(installed, tmp_path, co
         assert "main.js" in page
         with urllib.request.urlopen(served.url.rstrip("/") + "/main.js", timeout=30) as answer:
             assert len(answer.read()) > 100_000
+        with urllib.request.urlopen(served.url.rstrip("/") + "/docs", timeout=30) as answer:
+            assert "swagger-ui-bundle.js" in answer.read().decode()
     assert served.proc.returncode == 0, served.output
 
 

@@ -1,5 +1,7 @@
 // Bundles the UI into the Python package (python/digital_clay/server/static): one script, one
-// stylesheet and the page, all served by the device's own server — nothing from a CDN.
+// stylesheet and the page, all served by the device's own server — nothing from a CDN. The HTTP
+// API's interactive page (/docs) takes Swagger UI's prebuilt script and stylesheet from
+// swagger-ui-dist, into static/api-docs/.
 import { build } from "esbuild";
 import { copyFileSync, mkdirSync } from "node:fs";
 
@@ -16,3 +18,8 @@ await build({
   logLevel: "warning",
 });
 copyFileSync("src/index.html", out + "index.html");
+const apiDocs = out + "api-docs/";
+mkdirSync(apiDocs, { recursive: true });
+for (const file of ["swagger-ui-bundle.js", "swagger-ui.css", "swagger-ui-bundle.js.LICENSE.txt", "LICENSE"]) {
+  copyFileSync(`node_modules/swagger-ui-dist/${file}`, apiDocs + file);
+}

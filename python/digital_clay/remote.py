@@ -70,8 +70,10 @@ class RemoteDevice:
                 detail = json.loads(text)
             except json.JSONDecodeError:
                 detail = {"error": "http", "message": text}
-            message = detail.get("message") or "; ".join(d.get("msg", "") for d in detail.get("detail", []))
-            raise RemoteError(e.code, detail.get("error", "invalid"), message) from None
+            if not isinstance(detail, dict):
+                detail = {"message": text}
+            # Every refusal carries the error body {error, message} (docs/http.md).
+            raise RemoteError(e.code, detail.get("error", "invalid"), detail.get("message") or text) from None
 
     def _json(self, method: str, path: str, body=None, **kw) -> dict:
         return json.loads(self._request(method, path, body, **kw) or b"{}")

@@ -338,8 +338,8 @@ export async function call(method: string, path: string, body?: unknown, content
     data = { message: text };
   }
   if (!response.ok) {
-    const detail = data.message ??
-      (Array.isArray(data.detail) ? data.detail.map((d: any) => `${d.loc?.slice(-1)[0] ?? "value"}: ${d.msg}`).join("; ") : text);
+    // Every refusal carries the error body {error, message}.
+    const detail = data.message ?? text;
     throw new ApiError(String(detail), response.status, data.error ?? "invalid");
   }
   return data;

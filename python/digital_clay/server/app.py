@@ -34,13 +34,16 @@ from urllib.parse import parse_qs
 import numpy as np
 from fastapi import FastAPI, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
-from fastapi.exception_handlers import request_validation_exception_handler
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.openapi.utils import get_openapi
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field, ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from . import protocol as p
+from .contract import errors, openapi_document
 from .service import DeviceService, RequestError, upload_name
 
 STATIC_DIR = Path(__file__).with_name("static")
@@ -82,8 +85,10 @@ class Guard:
     per-client request rate of changing requests."""
 
     def __init__(self, app, token: str | None, allowed_origins: tuple[str, ...] = (),
-                 allowed_hosts: tuple[str, ...] | None = None):
+                 allowed_hosts: tuple[str, ...] | None = None, methods: dict[str, tuple[str, ...]] | None = None):
         self.app = app
+        #: The methods each API path takes (``Allow``); another method is answered 405, OPTIONS 204.
+        self.methods = methods or {}
         self.token = token
         self.allowed_origins = set(allowed_origins)
         self.allowed_hosts = None if allowed_hosts is None else {h.lower() for h in allowed_hosts}
@@ -124,6 +129,14 @@ class Guard:
                                           f"WebSocket from origin {_header(scope, b'origin')!r} refused")
             return await self.app(scope, receive, send)
         method = scope["method"]
+        allowed = self.methods.get(scope["path"])
+        if allowed is not None and method not in allowed:
+            allow = ", ".join((*allowed, "OPTIONS"))
+            if method == "OPTIONS":
+                return await Response(status_code=204, headers={"Allow": allow})(scope, receive, send)
+            response = JSONResponse({"error": "method_not_allowed", "message": f"{method} is not taken at "
+                                     f"{scope['path']}; it takes {allow}"}, status_code=405, headers={"Allow": allow})
+            return await response(scope, receive, send)
         if method not in ("GET", "HEAD", "OPTIONS"):
             if not self.origin_allowed(scope):
                 return await self._refuse(scope, receive, send, 403, "forbidden_origin",
@@ -169,12 +182,12 @@ class Guard:
 
         return wrapped
 
-    async def _refuse(self, scope, receive, send, status: int, error: str, message: str):
+    async def _refuse(self, scope, receive, send, status: int, error: p.ErrorKind, message: str):
         if scope["type"] == "websocket":
             await receive()  # the connect message
             await send({"type": "websocket.close", "code": 1008, "reason": message[:120]})
             return
-        response = JSONResponse({"error": error, "message": message}, status_code=status)
+        response = JSONResponse(p.ErrorBody(error=error, message=message).model_dump(), status_code=status)
         await response(scope, receive, send)
 
 
@@ -241,28 +254,61 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
     app = FastAPI(title="Digital Clay", version=str(p.PROTOCOL_VERSION),
                   description="Drive a Digital Clay pin array: shapes, modes, the simulated finger, "
                               "recordings. Live telemetry and commands: WebSocket /api/ws "
-                              "(schema: /api/websocket.schema.json).",
-                  docs_url=None, redoc_url=None, openapi_url="/api/openapi.json")
+                              "(schema: /api/websocket.schema.json). This document is this device's: its "
+                              "sizes and ranges are the ones the server enforces. Every refusal is a 4xx "
+                              "with the error body {error, message}.",
+                  docs_url=None, redoc_url=None, openapi_url=None)
+
+    def refused(error: p.ErrorKind, message: str, status: int) -> JSONResponse:
+        return JSONResponse(p.ErrorBody(error=error, message=message).model_dump(), status_code=status)
 
     @app.exception_handler(RequestError)
     async def request_error(_request, exc: RequestError):
-        return JSONResponse({"error": exc.kind, "message": str(exc)}, status_code=exc.status)
+        return refused(exc.kind, str(exc), exc.status)
 
     @app.exception_handler(RequestValidationError)
     async def invalid_request(request: Request, exc: RequestValidationError):
-        # A malformed supply setpoint is a 400 that says what is taken, in psi; elsewhere FastAPI's 422.
-        if request.url.path == "/api/supply":
-            return JSONResponse({"error": "invalid", "message": f"{_validation_message(exc)}; {_supply_usage(service)}"},
-                                status_code=400)
-        usage = _haptic_usage(request.url.path)
-        if usage:
-            return JSONResponse({"error": "invalid", "message": f"{_validation_message(exc)}; {usage}"},
-                                status_code=400)
-        return await request_validation_exception_handler(request, exc)
+        # Every malformed request is a 400 with the error body; the supply's and the haptic
+        # level's say what their bodies take.
+        usage = _supply_usage(service) if request.url.path == "/api/supply" else _haptic_usage(request.url.path)
+        message = _validation_message(exc)
+        return refused("invalid", f"{message}; {usage}" if usage else message, 400)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(_request, exc: StarletteHTTPException):
+        # FastAPI's own refusals (a body that is not JSON at all, an unknown path) in the error body.
+        kinds: dict[int, p.ErrorKind] = {400: "malformed", 404: "unavailable", 405: "method_not_allowed"}
+        detail = exc.detail if isinstance(exc.detail, str) else "the request was refused"
+        return refused(kinds.get(exc.status_code, "invalid"), f"{detail[:1].lower()}{detail[1:]}", exc.status_code)
 
     @app.exception_handler(_BodyTooLarge)
     async def too_large(_request, exc: _BodyTooLarge):
-        return JSONResponse({"error": "too_large", "message": str(exc)}, status_code=413)
+        return refused("too_large", str(exc), 413)
+
+    contract: dict = {}
+
+    @app.get("/api/openapi.json", include_in_schema=False)
+    async def openapi():
+        if not contract:
+            generated = get_openapi(title=app.title, version=app.version, description=app.description,
+                                    routes=app.routes)
+            contract.update(openapi_document(generated, service))
+        return JSONResponse(contract)
+
+    @app.get("/docs", include_in_schema=False)
+    async def api_docs():
+        # Swagger UI from the package (static/api-docs, copied there by the UI's build).
+        page = get_swagger_ui_html(openapi_url="/api/openapi.json", title="Digital Clay HTTP API",
+                                   swagger_js_url="/api-docs/swagger-ui-bundle.js",
+                                   swagger_css_url="/api-docs/swagger-ui.css", swagger_favicon_url="data:,")
+        if not (static_dir / "api-docs" / "swagger-ui-bundle.js").is_file():
+            return refused("unavailable", "the API page is not built: run `make web` (npm) in the repository", 503)
+        return HTMLResponse(page.body)
+
+    @app.get("/api/docs", include_in_schema=False)
+    @app.get("/redoc", include_in_schema=False)
+    async def api_docs_elsewhere():
+        return RedirectResponse("/docs")
 
     @app.get("/api/state", response_model=StateResponse, summary="The device, its modes and what it shows")
     async def state():
@@ -274,7 +320,8 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
 
     @app.get("/api/telemetry", response_model=p.TelemetryFrame,
              summary="One telemetry frame: JSON, or binary as on the WebSocket with Accept: application/octet-stream",
-             responses={200: {"content": {"application/octet-stream": {}},
+             responses={**errors(s400="A pin off the device or an observer the device does not have"),
+                        200: {"content": {"application/octet-stream": {}},
                               "description": "JSON (TelemetryFrame), or the WebSocket's binary telemetry message "
                                              "(docs/websocket.md) when the request accepts application/octet-stream"}})
     async def telemetry(request: Request, x: int = Query(0, ge=0), y: int = Query(0, ge=0), observer: str = "ekf"):
@@ -283,16 +330,21 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
             return Response(service.telemetry_binary(pin, observer), media_type="application/octet-stream")
         return service.telemetry(pin, observer)
 
-    @app.put("/api/shape", response_model=Ack, summary="Display a shape (heights in mm, flat row-major)")
+    @app.put("/api/shape", response_model=Ack, summary="Display a shape (heights in mm, flat row-major)",
+             responses=errors(400, 409))
     async def put_shape(body: p.ShapeBody):
         return Ack(result=await _displaying(body.schedule, service.display, [h * 1e-3 for h in body.heights_mm],
                                             body.schedule, body.clip))
 
-    @app.post("/api/shape/primitive", response_model=Ack, summary="Display a library shape")
+    @app.post("/api/shape/primitive", response_model=Ack, summary="Display a library shape",
+              responses=errors(409, s400="An unknown shape or option, an option out of its range, or options that "
+                                         "together leave the stroke (a peak below its base, a wave higher than the "
+                                         "stroke); nothing changes"))
     async def post_primitive(body: p.PrimitiveBody):
         return Ack(result=await _displaying(body.schedule, service.primitive, body.name, body.params, body.schedule))
 
-    @app.put("/api/shape/pin", response_model=Ack, summary="Set one pin's height in the displayed shape")
+    @app.put("/api/shape/pin", response_model=Ack, summary="Set one pin's height in the displayed shape",
+             responses=errors(400, 409))
     async def put_pin(body: p.PinHeightBody):
         return Ack(result=await _displaying(body.schedule, service.set_pin, body.x, body.y, body.height_mm * 1e-3,
                                             body.schedule))
@@ -305,7 +357,9 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
                                          "by default")
 
     @app.post("/api/shape/image", response_model=Ack,
-              summary="Display an image (raw body): dark = low, white = high (invert swaps), transparent = low")
+              summary="Display an image (raw body): dark = low, white = high (invert swaps), transparent = low",
+              responses=errors(409, s400="The body is empty or not an image, or low_mm is not below high_mm "
+                                         "(0 <= low_mm < high_mm <= the stroke); nothing changes"))
     async def post_image(request: Request, invert: bool = False, low_mm: float = low_query,
                          high_mm: float | None = high_query, name: str | None = name_query,
                          schedule: p.Schedule = schedule_query,
@@ -321,7 +375,9 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
         return Ack(result=await _displaying(schedule, service.display, heights, schedule, True))
 
     @app.post("/api/shape/stl", response_model=Ack,
-              summary="Display the top surface of a mesh (raw STL body, mm unless units=m)")
+              summary="Display the top surface of a mesh (raw STL body, mm unless units=m)",
+              responses=errors(409, s400="The body is empty or not an STL mesh that can be read, or low_mm is not "
+                                         "below high_mm (0 <= low_mm < high_mm <= the stroke); nothing changes"))
     async def post_stl(request: Request,
                        units: str = Query("mm", description="Unit of the file's coordinates: mm or m"),
                        fit: str = Query(
@@ -344,7 +400,8 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
         return Ack(result=await _displaying(schedule, service.display, heights, schedule, True))
 
     @app.get("/api/shape.stl", summary="The target or measured surface as a binary STL (mm unless units=m)",
-             response_class=Response)
+             response_class=Response, responses={**errors(400), 200: {"content": {"model/stl": {}},
+                                                                      "description": "A binary STL"}})
     async def get_stl(source: str = "target", units: str = Query("mm", description="mm (default) or m"),
                       filename: str | None = Query(None, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,100}\.stl$",
                                                    description="The name to save the file under (the page "
@@ -362,9 +419,8 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
 
     @app.post("/api/animation", response_model=Ack,
               summary="Play an animation: frames (mm) at a frame rate, through the matrix drive at the rate it allows",
-              responses={400: {"description": "Malformed frames, a frame out of the stroke or not finite, an fps out "
-                                              "of range"},
-                         409: {"description": "The mode is off"}})
+              responses=errors(s400="Malformed frames, a frame out of the stroke or not finite, an fps out of range",
+                               s409="The mode is off, or the device's loop is not running"))
     async def post_animation(body: p.AnimationBody):
         frames = [[v * 1e-3 for v in frame] for frame in body.frames_mm]
         return Ack(result=service.play_animation(frames, body.fps, body.loop, body.schedule))
@@ -377,7 +433,8 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
     async def delete_animation():
         return Ack(result=service.stop_animation())
 
-    @app.put("/api/mode", response_model=Ack, summary="Switch the surface's mode (display or off)")
+    @app.put("/api/mode", response_model=Ack, summary="Switch the surface's mode (display or off)",
+             responses=errors(400, s409="The device's loop is not running"))
     async def put_mode(body: p.ModeBody):
         return Ack(result=service.set_mode(body.mode))
 
@@ -388,16 +445,17 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
 
     @app.put("/api/haptic", response_model=Ack,
              summary="Choose the haptic mode with its parameters (SI, by name; the rest at their defaults)",
-             responses={400: {"description": "Unknown mode or parameter, a value not finite or out of its range, "
-                                             "or a malformed body; the mode in force stays"}})
+             responses=errors(s400="Unknown mode or parameter, a value not finite or out of its range, shaping's "
+                                   "push_speed below its still_speed, or a malformed body; the mode in force stays", s409="The device's loop is not running"))
     async def put_haptic(body: p.HapticBody):
         return Ack(result=service.set_haptic_mode(body.mode, body.params))
 
     @app.put("/api/material", response_model=Ack,
              summary="Give a material with its parameters (SI) to the whole surface or a region of pins",
-             responses={400: {"description": "Unknown material or parameter, a value not finite or out of its "
-                                             "range, a region off the device, or a malformed body; nothing "
-                                             "changes"}})
+             responses=errors(s400="Unknown material or parameter, a value not finite or out of its range, "
+                                   "buckling's residual_force above its buckle_force, a region off the device, or "
+                                   "a malformed body; nothing changes",
+                              s409="The device's loop is not running"))
     async def put_material(body: p.MaterialBody):
         region = None if body.region is None else body.region.model_dump()
         return Ack(result=service.set_material(body.material, body.params, region))
@@ -409,20 +467,22 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
 
     @app.put("/api/supply", response_model=Ack,
              summary="Regulate the supply line's pressure at a setpoint or along a profile (psi gauge) with a controller",
-             responses={400: {"description": "Malformed body, setpoint out of range or not finite, or unknown "
-                                             "controller; the present setpoint stays"},
-                        409: {"description": "The mode is off (the line stays on its regulator)"}})
+             responses=errors(s400="Malformed body, a setpoint out of range or not finite, an unknown controller, "
+                                   "or a profile whose times_s and profile_psi differ in length or whose times "
+                                   "decrease; the present setpoint stays",
+                              s409="The mode is off (the line stays on its regulator), or the loop is not running"))
     async def put_supply(body: p.SupplyBody):
         return Ack(result=service.set_supply(body.psi, body.controller, body.times_s, body.profile_psi))
 
-    @app.delete("/api/supply", response_model=Ack, summary="Stop regulating: the supply line goes back on its regulator")
+    @app.delete("/api/supply", response_model=Ack, summary="Stop regulating: the supply line goes back on its regulator",
+                responses=errors(s409="The device's loop is not running"))
     async def delete_supply():
         return Ack(result=service.release_supply())
 
     @app.post("/api/device/clear-fault", response_model=Ack,
               summary="Clear the latched fault of a device on a serial link (watchdog, emergency stop)",
-              responses={409: {"description": "The device is the twin (it has no device faults), or the loop is not "
-                                              "running"}})
+              responses=errors(s409="The device is the twin (it has no device faults), or the loop is not "
+                                    "running"))
     async def clear_fault():
         asked = service.clear_device_fault()
         # The loop's next command carries the request; the device's frames then say what it did.
@@ -440,7 +500,9 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
         return Ack(result=result)
 
     @app.post("/api/finger", response_model=Ack,
-              summary="Press the simulated fingertip on a pin, to a depth (depth_mm) or with a force (force_n)")
+              summary="Press the simulated fingertip on a pin, to a depth (depth_mm) or with a force (force_n)",
+              responses=errors(400, s409="The device is hardware (there is no simulated finger), or the loop is not "
+                                         "running"))
     async def post_finger(body: p.PressBody):
         return Ack(result=service.press(body.x, body.y, body.depth_mm, body.radius_pins, body.force_n))
 
@@ -459,7 +521,8 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
             await run_in_threadpool(service.keep_recording, ended)
 
     @app.post("/api/recording/start", response_model=Ack,
-              summary="Start recording (at the rate the array allows); it stops at the record limit")
+              summary="Start recording (at the rate the array allows); it stops at the record limit",
+              responses=errors(s409="A recording is already under way"))
     async def start_recording():
         started = service.start_recording()
         task = asyncio.create_task(stop_at_limit(service.recording_stream))
@@ -467,31 +530,35 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
         task.add_done_callback(limit_stops.discard)
         return Ack(result=started)
 
-    @app.post("/api/recording/stop", response_model=Ack, summary="Stop recording; keep it for download")
+    @app.post("/api/recording/stop", response_model=Ack, summary="Stop recording; keep it for download",
+              responses=errors(s409="No recording is under way"))
     async def stop_recording():
         stream = service.stop_recording()
         return Ack(result=await run_in_threadpool(service.keep_recording, stream))
 
     @app.get("/api/recording.parquet", summary="The last finished recording (Parquet, SI units)",
-             response_class=Response)
+             response_class=Response, responses={**errors(s404="No recording has been finished yet"),
+                                                 200: {"content": {"application/vnd.apache.parquet": {}},
+                                                       "description": "The recording (Parquet)"}})
     async def get_recording():
         path = service.last_recording
         if path is None:
-            return JSONResponse({"error": "unavailable", "message": "no recording has been finished yet"},
-                                status_code=404)
+            return refused("unavailable", "no recording has been finished yet", 404)
         return FileResponse(path, media_type="application/vnd.apache.parquet", filename="digital-clay.parquet")
 
-    @app.post("/api/replay", summary="A recording (raw Parquet body) as frames for replay in the UI (mm, N)")
+    @app.post("/api/replay", summary="A recording (raw Parquet body) as frames for replay in the UI (mm, N)",
+              responses=errors(s400="The body is empty, not a Parquet file, not a Digital Clay recording, or one of "
+                                    "another device's size; or rate_hz out of [1, 60]"))
     async def post_replay(request: Request, name: str | None = Query(None, description="The file's own name"),
                           rate_hz: float = Query(30.0, description="Frames per second of recording time, 1–60")):
         return await run_in_threadpool(service.replay, await request.body(), name, rate_hz)
 
-    @app.get("/api/recording/replay", summary="The last finished recording as frames for replay in the UI (mm, N)")
+    @app.get("/api/recording/replay", summary="The last finished recording as frames for replay in the UI (mm, N)",
+             responses=errors(s400="rate_hz out of [1, 60]", s404="No recording has been finished yet"))
     async def get_replay(rate_hz: float = Query(30.0, description="Frames per second of recording time, 1–60")):
         path = service.last_recording
         if path is None:
-            return JSONResponse({"error": "unavailable", "message": "no recording has been finished yet: start and "
-                                 "stop one first"}, status_code=404)
+            return refused("unavailable", "no recording has been finished yet: start and stop one first", 404)
         return await run_in_threadpool(lambda: service.replay(path.read_bytes(), "the last recording", rate_hz))
 
     @app.get("/api/websocket.schema.json", summary="JSON Schema of the WebSocket messages")
@@ -507,10 +574,14 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
     else:
         @app.get("/", include_in_schema=False)
         async def not_built():
-            return JSONResponse({"error": "unavailable", "message": "the browser UI is not built: run `make web` "
-                                 "(npm) in the repository"}, status_code=503)
+            return refused("unavailable", "the browser UI is not built: run `make web` (npm) in the repository", 503)
 
-    return Guard(app, token, allowed_origins, allowed_hosts)
+    methods: dict[str, list[str]] = {}
+    for route in app.routes:
+        if route.path.startswith("/api/") and getattr(route, "methods", None):
+            methods.setdefault(route.path, []).extend(sorted(route.methods))
+    return Guard(app, token, allowed_origins, allowed_hosts,
+                 methods={path: tuple(dict.fromkeys(found)) for path, found in methods.items()})
 
 
 def _supply_usage(service: DeviceService) -> str:

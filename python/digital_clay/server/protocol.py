@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Annotated, Literal, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, TypeAdapter
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictBool, StrictFloat, TypeAdapter
 
 #: Version of the message set; a client can refuse a server it does not understand.
 PROTOCOL_VERSION = 1
@@ -57,14 +57,43 @@ HapticValue = Union[StrictFloat, StrictBool]
 SCHEMA_PATH = Path(__file__).with_name("websocket.schema.json")
 
 
+def _whole(value):
+    """A JSON number that is a whole number (2 or 2.0, as JSON Schema's integer) as an int;
+    anything else (true, "2", 2.5) is left for the strict int to refuse."""
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    return value
+
+
+#: A count or an index: a whole JSON number (2 or 2.0), never true or "2".
+WholeNumber = Annotated[int, BeforeValidator(_whole)]
+
+
 #: How a refresh schedules the columns (see ``Device.display``).
 Schedule = Literal["grouped", "column", "gradual", "approximate-gradual", "planned"]
 
 
-class _Message(BaseModel):
-    """Fields every client message has."""
+#: What a refused request or message was, as the error body and frame name it.
+ErrorKind = Literal["invalid", "unavailable", "unauthorised", "forbidden_host", "forbidden_origin", "rate_limited",
+                    "too_large", "unsupported_media_type", "method_not_allowed", "malformed"]
 
-    model_config = ConfigDict(extra="forbid")
+
+class ErrorBody(BaseModel):
+    """The body of every refused HTTP request (4xx): what kind of refusal, and a message that
+    says what was wrong and what is allowed."""
+
+    error: ErrorKind = Field(..., description="invalid: a parameter or the body is malformed or out of range; "
+                                              "unavailable: not now (mode off, loop stopped, nothing recorded yet); "
+                                              "unauthorised, forbidden_host, forbidden_origin, rate_limited, "
+                                              "too_large, unsupported_media_type, method_not_allowed: the guard's")
+    message: str = Field(..., description="What was wrong and what is allowed, for a person")
+
+
+class _Message(BaseModel):
+    """Fields every client message has. Strict: a number is a JSON number (not true, not "1"),
+    as the schemas say."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
     id: int | str | None = Field(None, description="Echoed in the ack or error that answers this message")
 
 
@@ -107,8 +136,8 @@ class PrimitiveBody(_Message):
 class PinHeightBody(_Message):
     """One pin's height in the displayed shape; the other pins keep theirs."""
 
-    x: int = Field(..., description="Pin column")
-    y: int = Field(..., description="Pin row")
+    x: WholeNumber = Field(..., description="Pin column")
+    y: WholeNumber = Field(..., description="Pin row")
     height_mm: float = Field(..., description="Target height above the bottom stop, mm, within the stroke")
     schedule: Schedule = "grouped"
 
@@ -133,11 +162,11 @@ class HapticBody(_Message):
 class RegionBody(BaseModel):
     """A rectangle of pins: columns x … x + width − 1, rows y … y + height − 1."""
 
-    model_config = ConfigDict(extra="forbid")
-    x: int = Field(..., description="First column")
-    y: int = Field(..., description="First row")
-    width: int = Field(..., description="Columns, at least 1")
-    height: int = Field(..., description="Rows, at least 1")
+    model_config = ConfigDict(extra="forbid", strict=True)
+    x: WholeNumber = Field(..., description="First column")
+    y: WholeNumber = Field(..., description="First row")
+    width: WholeNumber = Field(..., description="Columns, at least 1")
+    height: WholeNumber = Field(..., description="Rows, at least 1")
 
 
 class MaterialBody(_Message):
@@ -157,8 +186,8 @@ class PressBody(_Message):
     hand pushes a fingertip mass through its pad). Give exactly one of ``depth_mm`` and
     ``force_n``."""
 
-    x: int = Field(..., description="Pin column")
-    y: int = Field(..., description="Pin row")
+    x: WholeNumber = Field(..., description="Pin column")
+    y: WholeNumber = Field(..., description="Pin row")
     depth_mm: float | None = Field(None, description="How far the fingertip goes below the pin's top as it was "
                                                      f"when this press began, mm, 0–{MAX_PRESS_DEPTH_MM:g}")
     force_n: float | None = Field(None, description=f"How hard the finger pushes down, N, 0–{MAX_PRESS_FORCE_N:g}, "
@@ -251,8 +280,8 @@ class SubscribeMessage(_Message):
 
     type: Literal["subscribe"]
     rate_hz: float = Field(30.0, description=f"Frames per second, {MIN_RATE_HZ:g}–{MAX_RATE_HZ:g}")
-    x: int = 0
-    y: int = 0
+    x: WholeNumber = 0
+    y: WholeNumber = 0
     observer: str = Field("ekf", description="Force observer whose estimates the frames carry (hello lists them)")
 
 

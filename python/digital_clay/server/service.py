@@ -739,6 +739,9 @@ class DeviceService:
             if not q.min <= value <= q.max:
                 raise RequestError(f"{what}: {label} = {value:g}{unit} is not allowed: it takes [{q.min:g}, "
                                    f"{q.max:g}]{unit} ({key})")
+            if q.step == 1 and value != int(value):
+                raise RequestError(f"{what}: {label} = {value:g} is not allowed: it takes a whole number in "
+                                   f"[{q.min:g}, {q.max:g}] ({key})")
             if key.endswith("_mm"):
                 kw[key[:-3]] = value * 1e-3
             elif key == "seed":
@@ -938,7 +941,7 @@ class DeviceService:
         mass pushed by the hand through its pad; the force is shared by the pins under the
         fingertip). Pressing the same pin again moves the fingertip or changes the force."""
         if not self.info.simulated:
-            raise RequestError("the finger is simulated: there is none on hardware", kind="unavailable")
+            raise RequestError("the finger is simulated: there is none on hardware", kind="unavailable", status=409)
         self.check_pin(x, y)
         self.check_running()
         if (depth_mm is None) == (force_n is None):
@@ -1030,7 +1033,7 @@ class DeviceService:
         (the loop runs on throughout; memory stays at a few chunks whatever the length). The
         server stops it at the limit (:meth:`stop_recording_at_limit`)."""
         if self._recording_since is not None:
-            raise RequestError("a recording is already under way")
+            raise RequestError("a recording is already under way: stop it first", kind="unavailable", status=409)
         self.check_running()
         stamp = time.strftime("%Y%m%d-%H%M%S")
         self._recordings_started += 1  # the file names a recording apart from any other, even in one second
@@ -1048,7 +1051,7 @@ class DeviceService:
         """End the recording (at once: its last chunk is written and its file closed); returns
         the streamed file, to keep for download with :meth:`keep_recording`."""
         if self._recording_since is None:
-            raise RequestError("no recording is under way")
+            raise RequestError("no recording is under way: start one first", kind="unavailable", status=409)
         self.check_running()
         path = self.device.stop_streaming()
         self._recording_since = None
