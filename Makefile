@@ -6,6 +6,7 @@
 #   make bench  twin throughput against the numpy baseline
 #   make web    build the browser UI into the Python package
 #   make wheel  the installable wheel (abi3, manylinux_2_34 x86-64) and the sdist, in dist/
+#   make docs   the documentation site in site/ (open site/index.html); fails on any warning
 #
 # Each target sets up what it needs (.venv, Python dependencies, the Rust extension, the UI
 # bundle, Debian's chromium for the browser tests) and is idempotent: the stamps in .stamps/
@@ -22,7 +23,7 @@ UI_BUNDLE := python/digital_clay/server/static/index.html
 # Root installs system packages itself; anyone else through sudo.
 SUDO := $(shell [ "$$(id -u)" -eq 0 ] || echo sudo)
 
-.PHONY: demo test bench rust-test py-test setup web wheel clean
+.PHONY: demo test bench rust-test py-test setup web wheel docs clean
 
 $(STAMPS)/venv:
 	@mkdir -p $(STAMPS)
@@ -57,6 +58,12 @@ wheel: setup web
 	$(VENV)/bin/maturin sdist --out dist
 	@ls -l dist
 
+# The guides (docs/*.md), the Python API from the docstrings, the CLI, device-file, HTTP and
+# WebSocket references generated from the sources, and the crates' rustdoc under rust/.
+docs: setup
+	RUSTDOCFLAGS="-D warnings" cargo doc --no-deps --workspace --release
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
+
 demo: setup web
 	$(VENV)/bin/dclay demo
 
@@ -75,4 +82,4 @@ bench: setup
 	OPENBLAS_NUM_THREADS=1 $(PY) -m digital_clay.bench
 
 clean:
-	rm -rf $(STAMPS) $(VENV) target out dist web/node_modules python/digital_clay/server/static
+	rm -rf $(STAMPS) $(VENV) target out dist site web/node_modules python/digital_clay/server/static

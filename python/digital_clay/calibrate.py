@@ -228,6 +228,7 @@ class LeakWatch:
         self.watching_from[np.asarray(pins)] = np.inf
 
     def tick(self, time_s: float, heights: np.ndarray) -> None:
+        """Take one tick's heights (m, every pin) at device time ``time_s`` (s)."""
         self.acc_t += time_s
         self.acc_h += heights
         self.count += 1

@@ -1,10 +1,10 @@
 //! The physics twin of a Digital Clay device, split by what it models:
 //!
-//! * [`valve`]: each row valve's PWM, coil delays and spool (event scheduling);
-//! * [`row_channel`]: the matrix drive's row channels (node solve) and the RK4 integration of
+//! * `valve`: each row valve's PWM, coil delays and spool (event scheduling);
+//! * `row_channel`: the matrix drive's row channels (node solve) and the RK4 integration of
 //!   the pins' `(p1, y, v)` between valve events;
 //! * [`clay_core::physics`]: one pin's parameters and equations (shared with the estimators);
-//! * [`sensor`]: the displacement sensors and the line pressure sensor;
+//! * `sensor`: the displacement sensors and the line pressure sensor;
 //! * [`supply`]: the supply line feeding the row valves;
 //! * [`environment`]: what touches the pins (springs, stops, fingers).
 //!

@@ -2,7 +2,7 @@
 //! surface, opens their columns and serves them, and releases them when the touch is over.
 //!
 //! A pin that reached its target (and was not still sinking when its column sealed, see
-//! [`is_settled`]) counts as touched when its smoothed height is more than the
+//! `is_settled`) counts as touched when its smoothed height is more than the
 //! tolerance below the target and, for 5 ticks in a row, either sinking faster than 10 mm/s (a
 //! quick press, seen at once) or pushed down by more than 0.25 N according to the force
 //! estimate (a press at any speed: a sealed pin sinks into its adapter's compliance, ≈2 mm per
@@ -163,8 +163,8 @@ impl HotArea {
 
     /// Open the hot columns (into `open`) and hold their pins at the shape: each row valve
     /// serves the most pushed hot pin of its row. Returns `true` when the touch has been over
-    /// for [`CALM_S`] (every hot pin at the shape and its force estimate, where valid, under
-    /// [`PUSH_OFF_N`]): the area is then released (nothing hot, every column sealed, valves
+    /// for `CALM_S` (every hot pin at the shape and its force estimate, where valid, under
+    /// `PUSH_OFF_N`): the area is then released (nothing hot, every column sealed, valves
     /// closed).
     #[allow(clippy::too_many_arguments)]
     pub fn hold(

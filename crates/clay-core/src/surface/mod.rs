@@ -15,7 +15,7 @@
 //!
 //! A displayed shape keeps: sealed pins sink with the leak, so while nothing touches the
 //! surface, a column whose pins' slow average drifted past `maintain_threshold_m` from their
-//! targets for [`DRIFT_CONFIRM_S`], slower than [`DRIFT_RATE_MAX_M_PER_S`] (a pin sinking
+//! targets for `DRIFT_CONFIRM_S`, slower than `DRIFT_RATE_MAX_M_PER_S` (a pin sinking
 //! faster is being pressed, which is the hot-area processor's), is refreshed on its own (a
 //! maintenance pass of the grouped schedule over the drifted columns only).
 //!
