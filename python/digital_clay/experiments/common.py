@@ -4,11 +4,16 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import matplotlib
 
-matplotlib.use("Agg")  # experiments write files; they never open windows
+# Experiments write files; they never open windows. A backend chosen for the process (a Jupyter
+# kernel's inline one, through MPLBACKEND) is kept, so that importing this does not take a
+# notebook's figures away.
+if not os.environ.get("MPLBACKEND"):
+    matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
