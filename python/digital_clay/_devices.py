@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
+from typing import Any, cast
 
 from . import _core
 
@@ -23,7 +24,7 @@ def device_dirs() -> list[Path]:
     return dirs
 
 
-def device_path(device: str | os.PathLike) -> Path:
+def device_path(device: str | os.PathLike[str]) -> Path:
     """The file of a device given by name (``"gt-5x5"``) or by path."""
     candidate = Path(device)
     if candidate.suffix == ".toml":
@@ -39,13 +40,13 @@ def device_path(device: str | os.PathLike) -> Path:
                      f"(or give the path of a .toml file)")
 
 
-def load_device_text(device: str | os.PathLike) -> tuple[str, str]:
+def load_device_text(device: str | os.PathLike[str]) -> tuple[str, str]:
     """The TOML text of a device and the name to use for it in messages."""
     path = device_path(device)
     return path.read_text(), str(path)
 
 
-def with_overrides(text: str, overrides: dict) -> str:
+def with_overrides(text: str, overrides: dict[str, float]) -> str:
     """Device-file text with some values replaced: ``overrides`` maps dotted keys
     (``"supply_line.damper_air_volume_m3"``) to numbers. Raises ``KeyError`` naming a key the
     file does not have."""
@@ -71,11 +72,11 @@ def with_overrides(text: str, overrides: dict) -> str:
     return "".join(lines)
 
 
-def load_device(device: str | os.PathLike = "gt-5x5") -> dict:
+def load_device(device: str | os.PathLike[str] = "gt-5x5") -> dict[str, Any]:
     """Parse and validate a device file; returns its parameters as a nested dict (SI units).
 
     Raises ``ValueError`` naming the key, the value and the allowed range when the file is
     wrong, and ``FileNotFoundError`` when it is missing.
     """
     text, origin = load_device_text(device)
-    return json.loads(_core.parse_device(text, origin))
+    return cast(dict[str, Any], json.loads(_core.parse_device(text, origin)))

@@ -7,13 +7,29 @@ import math
 import numbers
 import warnings
 from dataclasses import dataclass
-from typing import Sequence
+from typing import TYPE_CHECKING, Any, Sequence, cast
 
 import numpy as np
+import numpy.typing as npt
 
 from . import _core
 from ._devices import load_device, load_device_text
 from .recording import Recording
+
+if TYPE_CHECKING:
+    import os
+    from pathlib import Path
+    from typing import Callable, TypeAlias
+
+    from .calibrate import Calibration
+    from .recording import RecordingStream
+    from .refresh_bound import RowFlow
+
+    # A constant, or a profile ``(times_s, values)`` from now.
+    _Profile: TypeAlias = float | tuple[npt.ArrayLike, npt.ArrayLike]
+    # A target of :meth:`Device.track`: one value per tick, a number, or a callable of the time
+    # since the start (s, vectorised over a numpy array).
+    _Target: TypeAlias = npt.ArrayLike | Callable[[npt.NDArray[np.float64]], float | npt.NDArray[np.float64]]
 
 #: Environments accepted by :meth:`Device.set_environment`.
 ENVIRONMENTS = ("free", "spring", "stop", "finger", "hand")
@@ -28,7 +44,7 @@ GAIN_DEFAULT_KEYS = {"kp": "displacement_kp_per_m", "kv": "velocity_kv_s_per_m",
                      "ff_scale": "feedforward_scale", "duty_limit": "duty_limit"}
 
 
-def default_gains(params: dict) -> dict:
+def default_gains(params: dict[str, Any]) -> dict[str, float]:
     """The default controller gains of a device (its file's ``[control]`` section)."""
     return {gain: float(params["control"][key]) for gain, key in GAIN_DEFAULT_KEYS.items()}
 
@@ -39,7 +55,7 @@ class Reading:
     pressure (Pa gauge) and device time (s)."""
 
     time_s: float
-    heights_m: np.ndarray
+    heights_m: npt.NDArray[np.float64]
     line_pressure_pa: float
 
 
@@ -47,19 +63,19 @@ class Reading:
 class Truth:
     """The twin's true state, arrays of shape ``(rows, cols)`` in SI units."""
 
-    height_m: np.ndarray
-    velocity_m_per_s: np.ndarray
-    p1_pa: np.ndarray
-    p2_pa: np.ndarray
-    contact_force_n: np.ndarray
-    spool_opening: np.ndarray
+    height_m: npt.NDArray[np.float64]
+    velocity_m_per_s: npt.NDArray[np.float64]
+    p1_pa: npt.NDArray[np.float64]
+    p2_pa: npt.NDArray[np.float64]
+    contact_force_n: npt.NDArray[np.float64]
+    spool_opening: npt.NDArray[np.float64]
     #: Supply-line pressure, Pa gauge.
     line_pressure_pa: float = float("nan")
     #: Pressure at the large vent valve's end of its pipe, Pa gauge (its water hammer).
     vent_valve_pressure_pa: float = float("nan")
 
 
-def _finite_number(name: str, value, low: float = -math.inf, high: float = math.inf) -> float:
+def _finite_number(name: str, value: object, low: float = -math.inf, high: float = math.inf) -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise TypeError(f"{name} must be a number, got {type(value).__name__}")
     value = float(value)
@@ -68,12 +84,13 @@ def _finite_number(name: str, value, low: float = -math.inf, high: float = math.
     return value
 
 
-def _profile(name: str, profile) -> tuple[list[float], list[float]]:
+def _profile(name: str, profile: _Profile) -> tuple[list[float], list[float]]:
     """A profile given as a constant or as ``(times_s, values)``."""
     if isinstance(profile, numbers.Real) and not isinstance(profile, bool):
         return [0.0], [_finite_number(name, profile)]
     try:
-        times, values = profile
+        # Not a number, so a pair (mypy cannot tell: to it a float is no numbers.Real).
+        times, values = cast("tuple[npt.ArrayLike, npt.ArrayLike]", profile)
         times = np.asarray(times, dtype=float).ravel()
         values = np.asarray(values, dtype=float).ravel()
     except (TypeError, ValueError):
@@ -100,29 +117,29 @@ class Device:
     3.1). All quantities are SI: m, s, Pa, N; duties are signed fractions.
     """
 
-    def __init__(self, runtime: "_core.DeviceRuntime", params: dict, seed: int):
+    def __init__(self, runtime: "_core.DeviceRuntime", params: dict[str, Any], seed: int):
         """Wrap a runtime of any backend (the twin: :meth:`simulated`) with its device file's
         parameters."""
-        self._mode = {"name": "rigid", "params": {}}
+        self._mode: dict[str, Any] = {"name": "rigid", "params": {}}
         #: The file a recording streams to, while one does.
-        self._stream = None
+        self._stream: RecordingStream | None = None
         self._rt = runtime
         self._params = params
         self._seed = seed
         #: The device file's name or path (what the planned refresh measures its row flows on).
         self._device_file = "gt-5x5"
         #: Those flows, once measured.
-        self._row_flows = None
+        self._row_flows: list[RowFlow] | None = None
         self._gains = [default_gains(params) for _ in range(runtime.rows * runtime.cols)]
         #: API-level events (displays, clipping) kept with the recording's metadata.
-        self._events: list[dict] = []
+        self._events: list[dict[str, Any]] = []
         self._estimator = self.estimators[0] if "lae" not in self.estimators else "lae"
         self._rt.use_estimator(self._estimator)
         self.configure_recording()
 
     @classmethod
     def simulated(cls, rows: int = 1, cols: int = 1, device: str = "gt-5x5", seed: int = 0,
-                  period_s: float | None = None, twin_overrides: dict | None = None,
+                  period_s: float | None = None, twin_overrides: dict[str, float] | None = None,
                   twin: str | None = None) -> "Device":
         """The physics twin of ``device`` (a name in ``devices/`` or a ``.toml`` path) with
         ``rows × cols`` pins; ``seed`` drives the sensor noise.
@@ -204,7 +221,7 @@ class Device:
         if health and health["status"]["watchdog"] and not health["status"]["estop"]:
             self._rt.clear_device_fault()
 
-    def link_health(self) -> dict | None:
+    def link_health(self) -> _core._LinkHealth | None:
         """The serial link's health (``None`` on a simulated device): ``frames``, ``frames_lost``,
         ``crc_errors``, ``malformed``, ``latency_ms`` and ``latency_max_ms`` (a command's send
         to the first sensor frame that says it was applied), ``timeouts``, ``reconnects``, the
@@ -219,7 +236,8 @@ class Device:
 
     # --- calibration ------------------------------------------------------------------------
 
-    def calibrate(self, out=None, show_progress: bool = False, leak_hold_s: float = 20.0):
+    def calibrate(self, out: str | os.PathLike[str] | None = None, show_progress: bool = False,
+                  leak_hold_s: float = 20.0) -> Calibration:
         """Identify every pin of this device (:func:`digital_clay.calibrate.calibrate`: no hand
         work; about 80 s of device time on the 5×5) and return the
         :class:`~digital_clay.calibrate.Calibration`. With ``out`` (a ``.toml`` path) also write
@@ -260,14 +278,14 @@ class Device:
         return self._rt.is_simulated
 
     @property
-    def params(self) -> dict:
+    def params(self) -> dict[str, Any]:
         """The device file's parameters (nested dict, SI units; a copy)."""
-        return json.loads(json.dumps(self._params))
+        return cast(dict[str, Any], json.loads(json.dumps(self._params)))
 
     @property
-    def pin_models(self) -> list[dict]:
+    def pin_models(self) -> list[dict[str, Any]]:
         """Per-pin values that differ between pins (flow gains, friction, leakage, delay)."""
-        return json.loads(self._rt.pin_models_json())
+        return cast(list[dict[str, Any]], json.loads(self._rt.pin_models_json()))
 
     @property
     def seed(self) -> int:
@@ -306,7 +324,7 @@ class Device:
                 raise ValueError(f"column_open needs {self.cols} values (one per column), got {len(opened)}")
             self._rt.set_column_open(opened)
 
-    def play(self, row_duty) -> None:
+    def play(self, row_duty: npt.ArrayLike) -> None:
         """Run one tick per row of ``row_duty`` (shape ``(ticks, rows)``, signed fractions in
         [-1, 1]), applying that row's duties at the start of its tick. Advances virtual time by
         ``ticks × period_s``; the duties of the last tick stay applied."""
@@ -330,13 +348,13 @@ class Device:
         """The estimator whose velocity the closed loops use."""
         return self._estimator
 
-    def gains(self, pin: tuple[int, int]) -> dict:
+    def gains(self, pin: tuple[int, int]) -> dict[str, float]:
         """The controller gains of a pin (SI)."""
         x, y = self._pin(pin)
         return dict(self._gains[x + self.cols * y])
 
-    def track(self, pin: tuple[int, int], displacement=None, velocity=None, seconds: float | None = None,
-              estimator: str | None = None, **gains) -> None:
+    def track(self, pin: tuple[int, int], displacement: _Target | None = None, velocity: _Target | None = None,
+              seconds: float | None = None, estimator: str | None = None, **gains: float) -> None:
         """Control pin ``(x, y)`` in closed loop and advance virtual time.
 
         Give exactly one of ``displacement`` (target height, m; eq. 3.14 P control) or
@@ -355,7 +373,7 @@ class Device:
         unknown = set(gains) - set(GAIN_DEFAULT_KEYS)
         if unknown:
             raise TypeError(f"unknown gain(s) {sorted(unknown)}; gains are {sorted(GAIN_DEFAULT_KEYS)}")
-        targets = self._targets(mode, profile, seconds)
+        targets = self._targets(mode, cast("_Target", profile), seconds)  # one of the two, not None
         if estimator is not None:
             if estimator not in self.estimators:
                 raise ValueError(f"unknown estimator {estimator!r}; known: {', '.join(self.estimators)}")
@@ -377,13 +395,13 @@ class Device:
         x, y = self._pin(pin)
         self._rt.release(x + self.cols * y)
 
-    def _targets(self, mode: str, profile, seconds) -> np.ndarray:
+    def _targets(self, mode: str, profile: _Target, seconds: float | None) -> npt.NDArray[np.float64]:
         if callable(profile) or isinstance(profile, numbers.Real):
             if seconds is None:
                 raise TypeError("a constant or callable target needs seconds=")
             seconds = _finite_number("seconds", seconds, 0.0, 1e6)
             ticks = int(round(seconds / self.period_s))
-            t = np.arange(ticks) * self.period_s
+            t = cast(npt.NDArray[np.float64], np.arange(ticks) * self.period_s)  # numpy's types say "floating"
             if callable(profile):
                 values = np.asarray(profile(t), dtype=float)
                 if values.shape != t.shape:
@@ -399,7 +417,8 @@ class Device:
 
     # --- surface level ---------------------------------------------------------------------
 
-    def display(self, heights, schedule: str = "grouped", clip: bool = False, timeout_s: float | None = None) -> dict:
+    def display(self, heights: npt.ArrayLike, schedule: str = "grouped", clip: bool = False,
+                timeout_s: float | None = None) -> dict[str, Any]:
         """Show a shape: ``heights`` (m, shape ``(rows, cols)``, within ``[0, stroke]``) through
         the matrix drive.
 
@@ -427,7 +446,8 @@ class Device:
         """
         return self._refresh(heights, schedule, clip, timeout_s, warn_if_cut_off=True)
 
-    def _refresh(self, heights, schedule: str, clip: bool, timeout_s: float | None, warn_if_cut_off: bool) -> dict:
+    def _refresh(self, heights: npt.ArrayLike, schedule: str, clip: bool, timeout_s: float | None,
+                 warn_if_cut_off: bool) -> dict[str, Any]:
         """:meth:`display`, warning of a refresh cut off by its timeout if ``warn_if_cut_off``."""
         from .shapes import validate
 
@@ -464,7 +484,7 @@ class Device:
         a time, so a refresh grows with the columns): 250 s on the gt-100x100."""
         return 60.0 + 2.0 * max(0, self.cols - 5)
 
-    def _plan(self, target) -> int:
+    def _plan(self, target: npt.NDArray[np.float64]) -> int:
         """Plan a refresh from the present measured heights to ``target`` and give the plan
         to the loop; returns its number of phases."""
         from . import refresh_bound
@@ -487,7 +507,7 @@ class Device:
         self._rt.set_plan([p["columns"] for p in phases], [p["row_moves_m"] for p in phases])
         return len(phases)
 
-    def play_shapes(self, frames, fps: float, schedule: str = "grouped") -> dict:
+    def play_shapes(self, frames: npt.ArrayLike, fps: float, schedule: str = "grouped") -> dict[str, Any]:
         """Show an animation: ``frames`` (m, shape ``(n, rows, cols)`` or ``(n, rows·cols)``
         row-major; from a folder of images: :func:`digital_clay.shapes.frames_from_images`) at
         ``fps`` frames per second, in virtual time, through the matrix drive at the rate it allows.
@@ -563,15 +583,15 @@ class Device:
         self._rt.end_push()
 
     @property
-    def push_limits(self) -> dict:
+    def push_limits(self) -> dict[str, float]:
         """How a push works here (SI): ``max_force_n``, ``bottom_area_m2``, ``top_load_n``
         (what the line holds on a pin at rest), ``friction_n``, the line's range ``min_pa``
         … ``max_pa``, and ``sealed_stiffness_n_per_m``, a sealed pin's."""
-        return dict(self._rt.push_limits())
+        return cast(dict[str, float], dict(self._rt.push_limits()))  # every limit is a float
 
     # --- haptic level ---------------------------------------------------------------------
 
-    def set_mode(self, name: str, **params) -> None:
+    def set_mode(self, name: str, **params: float | bool) -> None:
         """Choose how touched pins answer a finger: ``"rigid"`` (hold the shape), ``"admittance"``
         (the force estimate drives each pin's material), ``"impedance"`` (force from depth
         through the supply pressure) or ``"shaping"`` (mould by hand). ``params`` are the mode's
@@ -586,11 +606,11 @@ class Device:
         self._events.append({"event": "mode", "time_s": self.time, **self._mode})
 
     @property
-    def mode(self) -> dict:
+    def mode(self) -> dict[str, Any]:
         """The haptic mode in force: ``{"name", "params"}``."""
         return dict(self._mode)
 
-    def set_material(self, name: str, region: tuple[int, int, int, int] | None = None, **params) -> None:
+    def set_material(self, name: str, region: tuple[int, int, int, int] | None = None, **params: float | bool) -> None:
         """Give pins a material, rendered by the admittance mode: ``"elastic"``, ``"viscous"``,
         ``"plastic"``, ``"clay"``, ``"creep"`` or ``"buckling"`` with its parameters by name, SI
         (see :data:`digital_clay.haptics.MATERIALS`). ``region`` is ``(x, y, width, height)`` in
@@ -611,7 +631,7 @@ class Device:
     #: The supply-pressure controllers: the thesis' law (eq. 6.12-6.15) and ours.
     SUPPLY_CONTROLLERS = ("default", "thesis")
 
-    def set_supply_pressure(self, pa, controller: str = "default") -> None:
+    def set_supply_pressure(self, pa: _Profile, controller: str = "default") -> None:
         """Regulate the supply line's pressure: ``pa`` is a setpoint (Pa gauge) or a profile
         ``(times_s, pa)`` from now (linear between points, the last one held). ``controller``
         is ``"default"`` (ours: the line model inverted, fast and robust) or ``"thesis"`` (the
@@ -643,7 +663,7 @@ class Device:
 
     def supply_flow_volumes(self) -> tuple[float, float]:
         """Volumes the simulated inlet and outlet flow valves have passed so far, m³."""
-        return tuple(self._rt.supply_flow_volumes())
+        return cast(tuple[float, float], tuple(self._rt.supply_flow_volumes()))
 
     def release_supply(self) -> None:
         """Stop regulating: the supply line goes back on its regulator (source valve open)."""
@@ -663,8 +683,8 @@ class Device:
         self._rt.set_column_open([False] * self.cols)
         self._events.append({"event": "stop_all", "time_s": self.time})
 
-    def press(self, center: tuple[float, float], radius_pins: float, height, stiffness: float | None = None,
-              damping: float | None = None) -> list[tuple[int, int]]:
+    def press(self, center: tuple[float, float], radius_pins: float, height: _Profile,
+              stiffness: float | None = None, damping: float | None = None) -> list[tuple[int, int]]:
         """Press a flat fingertip on every pin within ``radius_pins`` of ``center`` (pin
         coordinates, may be fractional): each of those pins gets a finger following the tip
         ``height`` (m; a constant or ``(times_s, heights)`` from now). Returns the pins touched;
@@ -679,7 +699,7 @@ class Device:
             self.set_environment(pin=pin, kind="finger", height=height, **kw)
         return pins
 
-    def shape(self) -> np.ndarray:
+    def shape(self) -> npt.NDArray[np.float64]:
         """The measured surface: sensor heights, m, shape ``(rows, cols)``."""
         return self.read().heights_m
 
@@ -692,7 +712,7 @@ class Device:
             raise ValueError(f"heights must be finite and in [0, {stroke}] m")
         self._rt.reset(h.tolist())
 
-    def set_environment(self, pin: tuple[int, int], kind: str, **kw) -> None:
+    def set_environment(self, pin: tuple[int, int], kind: str, **kw: _Profile) -> None:
         """Put something on pin ``(x, y)``.
 
         * ``"free"``: nothing.
@@ -754,7 +774,7 @@ class Device:
                 times, values = _profile("force", kw["force"])
                 self._rt.env_finger_force(x, y, times, values)
 
-    def _pin(self, pin) -> tuple[int, int]:
+    def _pin(self, pin: tuple[int, int]) -> tuple[int, int]:
         try:
             x, y = pin
         except (TypeError, ValueError):
@@ -777,7 +797,7 @@ class Device:
 
     def truth(self) -> Truth:
         """The twin's true state (not available on hardware)."""
-        t = self._rt.truth()
+        t: dict[str, Any] = dict(self._rt.truth())
         line = float(t.pop("line_pressure_pa"))
         vent = float(t.pop("vent_valve_pressure_pa"))
         return Truth(**{k: v.reshape(self.rows, self.cols) for k, v in t.items()},
@@ -788,7 +808,8 @@ class Device:
         runs: use :meth:`start_recording` / :meth:`stop_recording` then."""
         return self._as_recording(self._rt.recording())
 
-    def start_recording(self, seconds: float = 60.0, path=None, chunk_s: float = 1.0) -> None:
+    def start_recording(self, seconds: float = 60.0, path: str | os.PathLike[str] | None = None,
+                        chunk_s: float = 1.0) -> None:
         """Record from the next tick into fresh space for ``seconds`` (later ticks are counted
         as dropped), forgetting what was recorded before. Works while the wall-clock loop runs,
         without pausing it.
@@ -829,8 +850,8 @@ class Device:
         while not self._stream_stop.wait(self._stream_chunk_s):
             self._write_chunk(True)
 
-    def _write_chunk(self, on: bool, stream=None) -> None:
-        stream = stream or self._stream
+    def _write_chunk(self, on: bool, stream: RecordingStream | None = None) -> None:
+        stream = cast("RecordingStream", stream or self._stream)  # called only while a recording streams
         cols = self._rt.swap_recorder(self._chunk_ticks() if on else 0, on)
         dropped = int(cols.pop("dropped_ticks"))
         cols.pop("forgotten_ticks")
@@ -856,7 +877,7 @@ class Device:
 
         return load_recording(self.stop_streaming())
 
-    def stop_streaming(self):
+    def stop_streaming(self) -> Path:
         """Stop a recording streamed to a file (:meth:`start_recording` with ``path``): write its
         last chunk and close the file, without reading it back (a long recording need not fit
         in memory: :func:`digital_clay.recording.stream_to_parquet` converts it a chunk at a
@@ -872,7 +893,7 @@ class Device:
             stream.close()
         return stream.path
 
-    def _as_recording(self, cols: dict) -> Recording:
+    def _as_recording(self, cols: dict[str, Any]) -> Recording:
         dropped = int(cols.pop("dropped_ticks"))
         forgotten = int(cols.pop("forgotten_ticks"))
         every = int(cols.pop("every"))
@@ -887,7 +908,7 @@ class Device:
         self._rt.set_recording(bool(on))
 
     def configure_recording(self, channels: Sequence[str] | None = None, every: int = 1,
-                            window_s: float | None = None, budget_bytes: int = RECORD_BUDGET_BYTES) -> dict:
+                            window_s: float | None = None, budget_bytes: int = RECORD_BUDGET_BYTES) -> dict[str, Any]:
         """Choose what recordings keep, so that their memory stays bounded however long a run
         lasts and however large the array: the controller ``channels`` (names of
         :attr:`signal_names`, all if ``None``; the twin's and sensors' per-pin columns are
@@ -916,7 +937,7 @@ class Device:
         return int(round(seconds / (self.period_s * self.recording_cost["every"])))
 
     @property
-    def recording_cost(self) -> dict:
+    def recording_cost(self) -> dict[str, Any]:
         """What a recording takes with the present :meth:`configure_recording`:
         ``bytes_per_tick`` (one recorded tick, bytes), ``bytes_per_s`` (a second of device time,
         bytes), ``rate_hz`` (recorded ticks per second), ``every``, ``window_s`` (the seconds
@@ -932,14 +953,14 @@ class Device:
         """Forget the recorded ticks."""
         self._rt.clear_recording()
 
-    def counters(self) -> dict:
+    def counters(self) -> dict[str, int]:
         """Loop counters: ticks, supervisor faults, rejected setpoints, overruns, skipped;
         valve activity (``column_switches``: column valves opened or sealed; ``row_valve_ticks``:
         ticks × row valves driving), ``maintenances`` (passes that refreshed the drifted
         columns of a displayed shape), ``hot_areas`` (touches the surface found) and
         ``push_failures`` (pushes ended because the pump was lost or the line did not come to
         the push's pressure within 2 s)."""
-        return dict(self._rt.counters())
+        return cast(dict[str, int], dict(self._rt.counters()))  # every counter is an int
 
     # --- wall clock ---------------------------------------------------------------------
 
@@ -956,10 +977,10 @@ class Device:
         record_seconds = _finite_number("record_seconds", record_seconds, 0.0, 3600.0)
         self._rt.start_realtime(int(round(seconds / self.period_s)), self._recorded_ticks(record_seconds))
 
-    def stop_realtime(self) -> dict:
+    def stop_realtime(self) -> dict[str, float]:
         """Stop the wall-clock loop; returns its timing statistics (period, lateness, busy
         time, overruns), s."""
-        return dict(self._rt.stop_realtime())
+        return cast(dict[str, float], dict(self._rt.stop_realtime()))  # every statistic is a number
 
     @property
     def running(self) -> bool:
@@ -973,7 +994,7 @@ class Device:
         force estimates, hot area)."""
         return list(self._rt.signal_names())
 
-    def snapshot(self) -> dict:
+    def snapshot(self) -> _core._Snapshot:
         """The loop's latest state, safe to call while it runs: ``time_s``, ``heights_m``
         (``(rows, cols)``), ``line_pressure_pa``, ``row_duty``, ``column_open``, ``busy`` (a
         refresh under way) and ``signals``, a dict of ``(rows, cols)`` arrays named as

@@ -10,18 +10,20 @@ from __future__ import annotations
 
 import json
 import math
+from typing import Any, Mapping
 
 from . import _core
 
-_CATALOG = json.loads(_core.haptic_catalog())
+_CATALOG: dict[str, Any] = json.loads(_core.haptic_catalog())
 
 #: Mode name → ``{"doc", "params": [{"name", "unit", "default", "min", "max", "doc"}]}``.
-MODES: dict[str, dict] = {k["name"]: k for k in _CATALOG["modes"]}
+MODES: dict[str, dict[str, Any]] = {k["name"]: k for k in _CATALOG["modes"]}
 #: Material name → the same.
-MATERIALS: dict[str, dict] = {k["name"]: k for k in _CATALOG["materials"]}
+MATERIALS: dict[str, dict[str, Any]] = {k["name"]: k for k in _CATALOG["materials"]}
 
 
-def parameter_values(kind: str, table: dict[str, dict], name: str, params: dict) -> list[float]:
+def parameter_values(kind: str, table: dict[str, dict[str, Any]], name: str,
+                     params: Mapping[str, float]) -> list[float]:
     """The values of ``name``'s parameters in the catalog's order, ``params`` over the
     defaults (booleans as 0/1). Unknown names raise ``ValueError``/``TypeError`` saying what is
     allowed; the ranges are checked by the core, which names the parameter and its range."""
@@ -48,12 +50,13 @@ def parameter_values(kind: str, table: dict[str, dict], name: str, params: dict)
     return values
 
 
-def named(table: dict[str, dict], name: str, values: list[float]) -> dict:
+def named(table: dict[str, dict[str, Any]], name: str, values: list[float]) -> dict[str, float | bool]:
     """``{parameter: value}`` for ``values`` in the catalog's order (flags as bools)."""
     return {p["name"]: (bool(v) if p["unit"] == "flag" else v) for p, v in zip(table[name]["params"], values)}
 
 
-def resistance(mode: str, push_limits: dict, params: dict | None = None) -> dict:
+def resistance(mode: str, push_limits: Mapping[str, float],
+               params: Mapping[str, float] | None = None) -> dict[str, Any]:
     """The largest push a touched pin resists in ``mode`` on a device, from its
     :attr:`~digital_clay.Device.push_limits` (``params``: the mode's, the defaults otherwise).
 

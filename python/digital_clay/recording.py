@@ -7,9 +7,10 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Iterable
+from typing import Any, Generator, Iterable, Mapping
 
 import numpy as np
+import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -38,14 +39,14 @@ class Recording:
     """Recorded ticks. Per-tick columns are 1-D arrays; per-pin columns ``(ticks, pins)`` and
     per-row columns ``(ticks, rows)``. ``meta`` says which device, seed and period."""
 
-    def __init__(self, columns: dict[str, np.ndarray], meta: dict):
+    def __init__(self, columns: dict[str, npt.NDArray[np.float64]], meta: dict[str, Any]):
         self.columns = {k: np.asarray(v) for k, v in columns.items()}
         self.meta = dict(meta)
 
     def __len__(self) -> int:
         return len(self.columns["time_s"])
 
-    def __getitem__(self, name: str) -> np.ndarray:
+    def __getitem__(self, name: str) -> npt.NDArray[np.float64]:
         try:
             return self.columns[name]
         except KeyError:
@@ -54,11 +55,11 @@ class Recording:
     def __repr__(self) -> str:
         return f"Recording({len(self)} ticks, {self.meta.get('device')}, columns={list(self.columns)})"
 
-    def pin(self, name: str, x: int, y: int) -> np.ndarray:
+    def pin(self, name: str, x: int, y: int) -> npt.NDArray[np.float64]:
         """One pin's series of a per-pin column."""
         return self[name][:, x + self.meta["cols"] * y]
 
-    def save(self, path: str | os.PathLike) -> Path:
+    def save(self, path: str | os.PathLike[str]) -> Path:
         """Write as Parquet (per-pin columns as fixed-size lists), with the metadata and units
         in the schema."""
         path = Path(path)
@@ -69,7 +70,7 @@ class Recording:
         return path
 
 
-def _table(columns: dict, metadata: dict) -> pa.Table:
+def _table(columns: Mapping[str, npt.ArrayLike], metadata: dict[str, str]) -> pa.Table:
     """Columns as an Arrow table: per-pin and per-row columns as fixed-size lists, each field
     with its unit."""
     arrays, names = [], []
@@ -84,7 +85,7 @@ def _table(columns: dict, metadata: dict) -> pa.Table:
     return pa.Table.from_arrays(arrays, schema=pa.schema(fields, metadata=metadata))
 
 
-def _columns(table: pa.Table) -> dict[str, np.ndarray]:
+def _columns(table: pa.Table) -> dict[str, npt.NDArray[np.float64]]:
     columns = {}
     for name in table.column_names:
         col = table.column(name).combine_chunks()
@@ -103,7 +104,7 @@ class RecordingStream:
     process killed at any moment leaves both readable up to the last chunk written
     (:func:`load_recording`)."""
 
-    def __init__(self, path: str | os.PathLike, meta: dict):
+    def __init__(self, path: str | os.PathLike[str], meta: dict[str, Any]):
         self.path = Path(path)
         self.events_path = self.path.with_name(self.path.name + ".events.jsonl")
         self.meta = dict(meta)
@@ -113,7 +114,7 @@ class RecordingStream:
         self.chunks = 0
         self.ticks = 0
 
-    def append(self, columns: dict, events: Iterable[dict] = ()) -> None:
+    def append(self, columns: Mapping[str, npt.NDArray[np.float64]], events: Iterable[dict[str, Any]] = ()) -> None:
         """Write one chunk of ticks (and events) and sync both files."""
         for event in events:
             self._events.write(json.dumps(event) + "\n")
@@ -139,7 +140,7 @@ class RecordingStream:
         self._events.close()
 
 
-def _stream_events(path: Path) -> list[dict]:
+def _stream_events(path: Path) -> list[dict[str, Any]]:
     """The events beside a streamed recording (a line cut short by a crash ends them)."""
     events_path = path.with_name(path.name + ".events.jsonl")
     events = []
@@ -152,7 +153,7 @@ def _stream_events(path: Path) -> list[dict]:
     return events
 
 
-def _stream_batches(path: Path):
+def _stream_batches(path: Path) -> tuple[pa.Schema, Generator[pa.RecordBatch, None, int]]:
     """The schema of a streamed recording and a generator of its complete chunks; the
     generator returns (``StopIteration.value``) 1 if the last chunk was cut short by a crash."""
     f = open(path, "rb")
@@ -165,7 +166,7 @@ def _stream_batches(path: Path):
         f.close()
         raise ValueError(f"{path} is not a Digital Clay recording stream (expected format {STREAM_FORMAT!r})")
 
-    def chunks():
+    def chunks() -> Generator[pa.RecordBatch, None, int]:
         with f:
             while True:
                 try:
@@ -178,7 +179,7 @@ def _stream_batches(path: Path):
     return reader.schema, chunks()
 
 
-def stream_to_parquet(src: str | os.PathLike, dst: str | os.PathLike, max_ticks: int | None = None) -> int:
+def stream_to_parquet(src: str | os.PathLike[str], dst: str | os.PathLike[str], max_ticks: int | None = None) -> int:
     """Convert a streamed recording to a Parquet recording (as :meth:`Recording.save` writes,
     its events in the metadata) one chunk at a time — it is read twice, once to count its
     ticks — so that memory stays at a chunk whatever the recording's length. Keeps at most
@@ -224,7 +225,7 @@ def _load_stream(path: Path) -> Recording:
     return Recording(_columns(table), meta)
 
 
-def load_recording(path: str | os.PathLike) -> Recording:
+def load_recording(path: str | os.PathLike[str]) -> Recording:
     """Read a recording written by :meth:`Recording.save` or streamed by
     :class:`RecordingStream` (told apart by their first bytes).
 

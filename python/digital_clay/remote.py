@@ -14,15 +14,17 @@ from __future__ import annotations
 
 import json
 import numbers
+import os
 import tempfile
 import time
 import urllib.error
 import urllib.parse
 import urllib.request
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Iterable, Iterator, cast
 
 import numpy as np
+import numpy.typing as npt
 
 from .recording import Recording, load_recording
 from .server.protocol import decode_server_message, decode_telemetry
@@ -50,20 +52,22 @@ class RemoteDevice:
 
     # --- HTTP ---------------------------------------------------------------------------
 
-    def _request(self, method: str, path: str, body=None, content_type: str = "application/json",
-                 query: dict | None = None, accept: str | None = None) -> bytes:
+    def _request(self, method: str, path: str, body: dict[str, Any] | bytes | None = None,
+                 content_type: str = "application/json", query: dict[str, str | float] | None = None,
+                 accept: str | None = None) -> bytes:
         url = self.url + path + ("?" + urllib.parse.urlencode(query) if query else "")
         headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
         if accept:
             headers["Accept"] = accept
-        data = None
+        data: bytes | None = None
         if body is not None:
-            data = json.dumps(body).encode() if content_type == "application/json" else body
+            # A body of another content type is sent as it is (bytes).
+            data = json.dumps(body).encode() if content_type == "application/json" else cast(bytes, body)
             headers["Content-Type"] = content_type
         request = urllib.request.Request(url, data=data, method=method, headers=headers)
         try:
             with urllib.request.urlopen(request, timeout=self.timeout_s) as response:
-                return response.read()
+                return cast(bytes, response.read())
         except urllib.error.HTTPError as e:
             text = e.read().decode(errors="replace")
             try:
@@ -75,14 +79,15 @@ class RemoteDevice:
             # Every refusal carries the error body {error, message} (docs/http.md).
             raise RemoteError(e.code, detail.get("error", "invalid"), detail.get("message") or text) from None
 
-    def _json(self, method: str, path: str, body=None, **kw) -> dict:
-        return json.loads(self._request(method, path, body, **kw) or b"{}")
+    def _json(self, method: str, path: str, body: dict[str, Any] | None = None, **kw: Any) -> dict[str, Any]:
+        return cast(dict[str, Any], json.loads(self._request(method, path, body, **kw) or b"{}"))
 
-    def state(self) -> dict:
+    def state(self) -> dict[str, Any]:
         """The device, its modes and materials, what it shows and its loop health (as served)."""
         return self._json("GET", "/api/state")
 
-    def display(self, heights_m, schedule: str = "grouped", clip: bool = False) -> np.ndarray:
+    def display(self, heights_m: npt.ArrayLike, schedule: str = "grouped",
+                clip: bool = False) -> npt.NDArray[np.float64]:
         """Show a shape (m, ``(rows, cols)``); returns the displayed targets, m. The refresh runs
         on the device; :meth:`telemetry` shows its progress (``busy``)."""
         heights = np.asarray(heights_m, dtype=float)
@@ -90,27 +95,28 @@ class RemoteDevice:
             raise ValueError(f"heights must have shape ({self.rows}, {self.cols}); got {heights.shape}")
         body = {"heights_mm": (heights.ravel() * 1e3).tolist(), "schedule": schedule, "clip": clip}
         result = self._json("PUT", "/api/shape", body)["result"]
-        return np.array(result["target_mm"]).reshape(self.rows, self.cols) * 1e-3
+        return cast(npt.NDArray[np.float64], np.array(result["target_mm"]).reshape(self.rows, self.cols) * 1e-3)
 
     def set_mode(self, mode: str) -> None:
         """Switch the surface's mode, ``display`` or ``off`` (``state()["modes"]`` lists them)."""
         self._json("PUT", "/api/mode", {"mode": mode})
 
-    def set_haptic_mode(self, name: str, **params) -> dict:
+    def set_haptic_mode(self, name: str, **params: float | bool) -> dict[str, Any]:
         """Render touches with haptic mode ``name`` and its parameters by name, SI (flags as
         bools; ``state()["haptic_modes"]`` lists them with units and ranges); returns the mode
         in force with every parameter."""
-        return self._json("PUT", "/api/haptic", {"mode": name, "params": params})["result"]
+        return cast(dict[str, Any], self._json("PUT", "/api/haptic", {"mode": name, "params": params})["result"])
 
-    def set_material(self, name: str, region: tuple[int, int, int, int] | None = None, **params) -> dict:
+    def set_material(self, name: str, region: tuple[int, int, int, int] | None = None,
+                     **params: float | bool) -> dict[str, Any]:
         """Give the pins of ``region`` (``(x, y, width, height)`` in pins; all by default)
         material ``name`` with its parameters by name, SI (``state()["materials"]`` lists them)."""
         body = {"material": name, "params": params}
         if region is not None:
             body["region"] = dict(zip(("x", "y", "width", "height"), (int(v) for v in region)))
-        return self._json("PUT", "/api/material", body)["result"]
+        return cast(dict[str, Any], self._json("PUT", "/api/material", body)["result"])
 
-    def haptic(self) -> dict:
+    def haptic(self) -> dict[str, Any]:
         """The haptic mode in force, its parameters and the materials by region (SI)."""
         return self._json("GET", "/api/haptic")
 
@@ -130,14 +136,16 @@ class RemoteDevice:
         """Lift the simulated fingertip (a force press lifts, then frees the pins)."""
         self._json("DELETE", "/api/finger")
 
-    def set_supply_pressure(self, pa, controller: str = "default") -> None:
+    def set_supply_pressure(self, pa: float | tuple[Iterable[float], Iterable[float]],
+                            controller: str = "default") -> None:
         """Regulate the supply line at ``pa`` (Pa gauge), or along a profile ``(times_s, pa)``
         from now, with ``controller``, as :meth:`Device.set_supply_pressure` does
         (``state()["supply"]`` lists the controllers and the range, in psi)."""
         if isinstance(pa, numbers.Real) and not isinstance(pa, bool):
-            body = {"psi": float(pa) / PSI}
+            body: dict[str, float | list[float]] = {"psi": float(pa) / PSI}
         else:
-            times, values = pa
+            # Not a number, so a profile (mypy cannot tell: to it a float is no numbers.Real).
+            times, values = cast(tuple[Iterable[float], Iterable[float]], pa)
             body = {"times_s": [float(t) for t in times], "profile_psi": [float(v) / PSI for v in values]}
         self._json("PUT", "/api/supply", {**body, "controller": controller})
 
@@ -145,7 +153,7 @@ class RemoteDevice:
         """Stop regulating: the supply line goes back on its regulator."""
         self._json("DELETE", "/api/supply")
 
-    def telemetry(self, pin: tuple[int, int] = (0, 0)) -> dict:
+    def telemetry(self, pin: tuple[int, int] = (0, 0)) -> dict[str, Any]:
         """One telemetry frame, with pin arrays as ``(rows, cols)`` numpy arrays in SI units, and
         the supply line's ``supply_pa`` and ``supply_target_pa`` (Pa; NaN when not regulating)
         besides ``supply_controller`` and ``supply_lost``. Fetched binary (as the WebSocket
@@ -154,11 +162,11 @@ class RemoteDevice:
                              accept="application/octet-stream")
         return self._si(decode_telemetry(data))
 
-    def shape(self) -> np.ndarray:
+    def shape(self) -> npt.NDArray[np.float64]:
         """The measured surface, m, ``(rows, cols)``."""
-        return self.telemetry()["heights_m"]
+        return cast(npt.NDArray[np.float64], self.telemetry()["heights_m"])
 
-    def save_stl(self, path, source: str = "target", units: str = "mm") -> Path:
+    def save_stl(self, path: str | os.PathLike[str], source: str = "target", units: str = "mm") -> Path:
         """Save the displayed target (or ``source="measured"``) surface as a binary STL, in
         millimetres (``units="m"``: metres; the file's header names the unit)."""
         path = Path(path)
@@ -180,7 +188,7 @@ class RemoteDevice:
     # --- WebSocket ----------------------------------------------------------------------
 
     def stream(self, rate_hz: float = 30.0, pin: tuple[int, int] = (0, 0),
-               seconds: float | None = None) -> Iterator[dict]:
+               seconds: float | None = None) -> Iterator[dict[str, Any]]:
         """Telemetry frames (SI, as :meth:`telemetry`) at ``rate_hz`` from the WebSocket, for
         ``seconds`` (or until the caller stops iterating)."""
         from websockets.sync.client import connect
@@ -198,13 +206,13 @@ class RemoteDevice:
                 if frame["type"] == "telemetry":
                     yield self._si(frame)
 
-    def _si(self, frame: dict) -> dict:
+    def _si(self, frame: dict[str, Any]) -> dict[str, Any]:
         """A decoded telemetry frame (:func:`~digital_clay.server.protocol.decode_telemetry`)
         with its pin arrays as ``(rows, cols)`` arrays in SI units."""
         shape = (self.rows, self.cols)
 
-        def grid(values, scale=1.0):
-            return np.asarray(values, dtype=float).reshape(shape) * scale
+        def grid(values: npt.ArrayLike, scale: float = 1.0) -> npt.NDArray[np.float64]:
+            return cast(npt.NDArray[np.float64], np.asarray(values, dtype=float).reshape(shape) * scale)
 
         out = {k: v for k, v in frame.items() if not isinstance(v, (list, np.ndarray))}
         out["heights_m"] = grid(frame["heights_mm"], 1e-3)

@@ -17,8 +17,10 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
+import numpy.typing as npt
 
 #: Stroke of the gt-5x5 pins, m: the default upper bound of a shape.
 STROKE_M = 0.048
@@ -35,7 +37,7 @@ _BRAILLE = {
 }
 
 
-def _grid(rows: int, cols: int):
+def _grid(rows: int, cols: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     for name, v in (("rows", rows), ("cols", cols)):
         if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
             raise ValueError(f"{name} must be a positive integer, got {v!r}")
@@ -57,7 +59,7 @@ class SavedSurface:
     base: float
 
 
-def saved_surface(path: str | os.PathLike) -> SavedSurface | None:
+def saved_surface(path: str | os.PathLike[str]) -> SavedSurface | None:
     """The units and base a Digital Clay surface was saved with (:func:`to_stl`), or ``None`` for
     any other file (another program's STL, an OBJ, a text STL)."""
     with open(path, "rb") as f:
@@ -77,11 +79,11 @@ def _unit_m(units: str) -> float:
     return STL_UNITS[units]
 
 
-def validate(heights, rows: int | None = None, cols: int | None = None, stroke: float = STROKE_M,
-             clip: bool = False) -> np.ndarray:
+def validate(heights: npt.ArrayLike, rows: int | None = None, cols: int | None = None, stroke: float = STROKE_M,
+             clip: bool = False) -> npt.NDArray[np.float64]:
     """Check a height array: shape, finite, within ``[0, stroke]``. With ``clip=True`` values
     outside the range are clipped instead of rejected (NaN is always rejected)."""
-    h = np.asarray(heights, dtype=float)
+    h: npt.NDArray[np.float64] = np.asarray(heights, dtype=float)
     if h.ndim != 2:
         raise ValueError(f"heights must be a 2-D array (rows, cols); got shape {h.shape}")
     if (rows is not None and h.shape[0] != rows) or (cols is not None and h.shape[1] != cols):
@@ -96,7 +98,8 @@ def validate(heights, rows: int | None = None, cols: int | None = None, stroke: 
     return h
 
 
-def validate_frames(frames, rows: int, cols: int, stroke: float = STROKE_M, max_frames: int | None = None) -> np.ndarray:
+def validate_frames(frames: npt.ArrayLike, rows: int, cols: int, stroke: float = STROKE_M,
+                    max_frames: int | None = None) -> npt.NDArray[np.float64]:
     """An animation's frames as an array of shape ``(n, rows, cols)``, m: each frame checked
     as :func:`validate` checks a shape. Frames may also come flat, ``(n, rows·cols)`` row-major.
     Raises ``ValueError`` saying which frame is wrong and why, or what shape was expected."""
@@ -120,8 +123,8 @@ def validate_frames(frames, rows: int, cols: int, stroke: float = STROKE_M, max_
     return np.stack(checked)
 
 
-def frames_from_images(folder: str | os.PathLike, rows: int, cols: int, low: float = 0.0, high: float = STROKE_M,
-                       invert: bool = False) -> np.ndarray:
+def frames_from_images(folder: str | os.PathLike[str], rows: int, cols: int, low: float = 0.0, high: float = STROKE_M,
+                       invert: bool = False) -> npt.NDArray[np.float64]:
     """Every image of ``folder`` (PNG, JPEG, GIF, BMP, TIFF, WebP), in the order of their file
     names, as the frames of an animation (``(n, rows, cols)``, m), each converted as
     :func:`from_image` converts one. Raises ``FileNotFoundError`` for a missing folder and
@@ -141,13 +144,13 @@ def frames_from_images(folder: str | os.PathLike, rows: int, cols: int, low: flo
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".gif", ".bmp", ".tif", ".tiff", ".webp"})
 
 
-def plane(rows: int, cols: int, height: float = 0.024) -> np.ndarray:
+def plane(rows: int, cols: int, height: float = 0.024) -> npt.NDArray[np.float64]:
     """All pins at one height."""
     _grid(rows, cols)
     return validate(np.full((rows, cols), float(height)))
 
 
-def ramp(rows: int, cols: int, low: float = 0.0, high: float = STROKE_M, axis: str = "x") -> np.ndarray:
+def ramp(rows: int, cols: int, low: float = 0.0, high: float = STROKE_M, axis: str = "x") -> npt.NDArray[np.float64]:
     """A linear ramp from ``low`` at the first column (``axis="x"``) or row (``"y"``) to
     ``high`` at the last."""
     x, y = _grid(rows, cols)
@@ -158,7 +161,7 @@ def ramp(rows: int, cols: int, low: float = 0.0, high: float = STROKE_M, axis: s
 
 
 def sphere_cap(rows: int, cols: int, radius_pins: float | None = None, base: float = 0.008,
-               peak: float = 0.040) -> np.ndarray:
+               peak: float = 0.040) -> npt.NDArray[np.float64]:
     """A spherical cap centred on the grid, ``peak`` high at its centre and ``base`` at
     ``radius_pins`` pins from it (default: half the smaller side), ``base`` outside."""
     x, y = _grid(rows, cols)
@@ -169,7 +172,7 @@ def sphere_cap(rows: int, cols: int, radius_pins: float | None = None, base: flo
     return validate(base + (peak - base) * cap)
 
 
-def saddle(rows: int, cols: int, centre: float = 0.024, amplitude: float = 0.016) -> np.ndarray:
+def saddle(rows: int, cols: int, centre: float = 0.024, amplitude: float = 0.016) -> npt.NDArray[np.float64]:
     """A saddle ``centre + amplitude·(u² − v²)`` over the grid normalised to [−1, 1]."""
     x, y = _grid(rows, cols)
     u = 2 * x / max(cols - 1, 1) - 1
@@ -178,7 +181,7 @@ def saddle(rows: int, cols: int, centre: float = 0.024, amplitude: float = 0.016
 
 
 def wave(rows: int, cols: int, centre: float = 0.024, amplitude: float = 0.015, wavelength_pins: float = 4.0,
-         axis: str = "x") -> np.ndarray:
+         axis: str = "x") -> npt.NDArray[np.float64]:
     """A sine wave along ``axis`` with the given wavelength in pins."""
     x, y = _grid(rows, cols)
     if axis not in ("x", "y"):
@@ -187,19 +190,19 @@ def wave(rows: int, cols: int, centre: float = 0.024, amplitude: float = 0.015, 
     return validate(centre + amplitude * np.sin(2 * np.pi * u / wavelength_pins))
 
 
-def checkerboard(rows: int, cols: int, low: float = 0.010, high: float = 0.035) -> np.ndarray:
+def checkerboard(rows: int, cols: int, low: float = 0.010, high: float = 0.035) -> npt.NDArray[np.float64]:
     """Alternating heights, ``high`` on the pin (0, 0)."""
     x, y = _grid(rows, cols)
     return validate(np.where((x + y) % 2 == 0, high, low))
 
 
-def random(rows: int, cols: int, low: float = 0.005, high: float = 0.043, seed: int = 0) -> np.ndarray:
+def random(rows: int, cols: int, low: float = 0.005, high: float = 0.043, seed: int = 0) -> npt.NDArray[np.float64]:
     """Uniformly random heights (seeded)."""
     _grid(rows, cols)
     return validate(np.random.default_rng(seed).uniform(low, high, (rows, cols)))
 
 
-def braille(text: str, low: float = 0.0, raised: float = 0.010, gap: int = 1) -> np.ndarray:
+def braille(text: str, low: float = 0.0, raised: float = 0.010, gap: int = 1) -> npt.NDArray[np.float64]:
     """Six-dot Braille for ``text`` (a–z and space): one 3×2 cell per character, ``gap``
     pins between cells; rows top to bottom become y from high to low."""
     cells = []
@@ -218,8 +221,8 @@ def braille(text: str, low: float = 0.0, raised: float = 0.010, gap: int = 1) ->
     return validate(low + (raised - low) * grid[::-1])  # top row of the cell at the largest y
 
 
-def from_image(path: str | os.PathLike, rows: int, cols: int, low: float = 0.0, high: float = STROKE_M,
-               invert: bool = False) -> np.ndarray:
+def from_image(path: str | os.PathLike[str], rows: int, cols: int, low: float = 0.0, high: float = STROKE_M,
+               invert: bool = False) -> npt.NDArray[np.float64]:
     """An image as heights: converted to grey, averaged onto the pin grid (box filter), black
     → ``low`` and white → ``high`` (``invert`` swaps them). The image's top edge is the grid's
     last row (largest y).
@@ -256,8 +259,8 @@ def from_image(path: str | os.PathLike, rows: int, cols: int, low: float = 0.0, 
     return validate(low + (high - low) * level)
 
 
-def from_mesh(path: str | os.PathLike, rows: int, cols: int, stroke: float = STROKE_M,
-              scale_to_stroke: bool | None = None, units: str | None = None) -> np.ndarray:
+def from_mesh(path: str | os.PathLike[str], rows: int, cols: int, stroke: float = STROKE_M,
+              scale_to_stroke: bool | None = None, units: str | None = None) -> npt.NDArray[np.float64]:
     """The top surface of a mesh (STL, OBJ, … as trimesh reads them) ray-cast onto the grid
     (vertical rays; see :func:`_highest_hit`).
 
@@ -299,7 +302,8 @@ def from_mesh(path: str | os.PathLike, rows: int, cols: int, stroke: float = STR
     return validate(np.clip(heights, 0, stroke), stroke=stroke)
 
 
-def _highest_hit(triangles: np.ndarray, px: np.ndarray, py: np.ndarray, floor: float) -> np.ndarray:
+def _highest_hit(triangles: npt.NDArray[np.float64], px: npt.NDArray[np.float64], py: npt.NDArray[np.float64],
+                 floor: float) -> npt.NDArray[np.float64]:
     """Highest z at which a vertical line through each (px, py) meets a triangle (``floor`` if
     none): a point-in-triangle test in the xy projection, barycentric interpolation of z."""
     top = np.full(px.shape, floor)
@@ -320,7 +324,8 @@ def _highest_hit(triangles: np.ndarray, px: np.ndarray, py: np.ndarray, floor: f
     return top
 
 
-def to_stl(heights, pitch: float, path: str | os.PathLike, base: float = 0.002, units: str = "mm") -> Path:
+def to_stl(heights: npt.ArrayLike, pitch: float, path: str | os.PathLike[str], base: float = 0.002,
+           units: str = "mm") -> Path:
     """Write the surface as a closed solid (binary STL), the "save the shape as a CAD model" of
     thesis ch. 1: the pin tops as a triangulated surface at ``base + height`` over the pin
     centres (``pitch`` apart), four side walls and a flat bottom at 0; a single pin or a single
@@ -338,7 +343,7 @@ def to_stl(heights, pitch: float, path: str | os.PathLike, base: float = 0.002, 
     # vertices on the block's edge repeats the border pins' heights, so the solid spans
     # cols·pitch × rows·pitch and from_mesh() reads the same heights back.
     h = np.pad(h, 1, mode="edge")
-    rows, cols = h.shape
+    rows, cols = cast(tuple[int, int], h.shape)  # h is 2-D (numpy's types leave it open)
     xs = np.concatenate([[0.0], np.arange(cols - 2) + 0.5, [cols - 2]]) * pitch
     ys = np.concatenate([[0.0], np.arange(rows - 2) + 0.5, [rows - 2]]) * pitch
     x, y = np.meshgrid(xs, ys)
@@ -347,7 +352,7 @@ def to_stl(heights, pitch: float, path: str | os.PathLike, base: float = 0.002, 
     vertices = np.vstack([top, bottom])
     n = h.size
 
-    def idx(r, c, lower=False):
+    def idx(r: int, c: int, lower: bool = False) -> int:
         return r * cols + c + (n if lower else 0)
 
     faces = []

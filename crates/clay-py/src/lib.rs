@@ -1455,9 +1455,8 @@ fn recorder_dict<'py>(py: Python<'py>, rec: &Recorder, rows: usize, cols: usize)
     Ok(d)
 }
 
-/// The compiled core of Digital Clay.
 /// The twin behind the Digital Clay protocol on a pseudo-terminal (`dclay emulate`).
-#[pyclass(name = "Emulator")]
+#[pyclass(name = "Emulator", module = "digital_clay._core")]
 struct PyEmulator {
     inner: Mutex<Option<Emulator>>,
     path: String,
@@ -1623,6 +1622,8 @@ fn link_budget(rows: usize, cols: usize, rate_hz: f64) -> (usize, usize, Vec<Lin
     (up, down, links)
 }
 
+/// The compiled core of Digital Clay: the device runtime (the twin or a serial link), the
+/// emulator, and the offline tools the Python package wraps.
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(parse_device, m)?)?;
