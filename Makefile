@@ -5,7 +5,7 @@
 #               browser tests included)
 #   make bench  twin throughput against the numpy baseline
 #   make web    build the browser UI into the Python package
-#   make wheel  the installable wheel (abi3, manylinux_2_34 x86-64) and the sdist, in dist/
+#   make wheel  the installable wheel (abi3, manylinux2014 x86-64) and the sdist, in dist/
 #   make docs   the documentation site in site/ (open site/index.html); fails on any warning
 #
 # Each target sets up what it needs (.venv, Python dependencies, the Rust extension, the UI
@@ -50,11 +50,13 @@ $(STAMPS)/chromium:
 		DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq chromium; }
 	@touch $@
 
-# One wheel for every CPython >= 3.10 on Linux x86-64 (glibc 2.34+), carrying the extension, the UI
-# bundle and the device files; the sdist builds the same wheel with a Rust toolchain.
+# One wheel for every CPython >= 3.10 on Linux x86-64 with glibc 2.17 or newer (manylinux2014; zig,
+# from the venv, links it against that glibc), carrying the extension, the UI bundle and the
+# device files; the sdist builds the same wheel with a Rust toolchain.
+WHEEL_BUILD := build --release --zig --compatibility manylinux2014
 wheel: setup web
 	rm -f dist/digital_clay-*
-	$(VENV)/bin/maturin build --release --out dist
+	PATH="$(CURDIR)/$(VENV)/bin:$$PATH" $(VENV)/bin/maturin $(WHEEL_BUILD) --out dist
 	$(VENV)/bin/maturin sdist --out dist
 	@ls -l dist
 

@@ -59,7 +59,7 @@ nav:
   - Reference:
       - Python API: reference/python.md
       - Design tools: reference/design.md
-      - Server and protocol models: reference/server.md
+      - Server, protocol and networks: reference/server.md
       - Command line: reference/cli.md
       - Device file: reference/device-file.md
       - HTTP API: reference/http.md

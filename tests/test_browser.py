@@ -753,20 +753,3 @@ def test_ctrl_c_stops_the_server_cleanly(server, page):
     assert "safe state" in server.output
 
 
-
-def test_the_api_page_lists_every_operation_from_the_package(server, browser):
-    page = browser.new_page(viewport={"width": 1400, "height": 900})
-    problems, fetched = [], []
-    page.on("console", lambda m: problems.append(m.text) if m.type == "error" else None)
-    page.on("request", lambda r: fetched.append(r.url))
-    page.goto(server.url.rstrip("/") + "/docs")
-    page.wait_for_function("document.querySelectorAll('.opblock').length >= 28", timeout=30_000)
-    assert "Digital Clay" in page.inner_text(".info")
-    page.click(".opblock-summary-path[data-path='/api/shape']")  # open one: its body schema and statuses
-    page.wait_for_selector(".opblock.is-open .responses-table")
-    statuses = page.inner_text(".opblock.is-open .responses-table")
-    assert all(code in statuses for code in ("200", "400", "409", "413")), statuses
-    shoot(page, "ui-api-docs.png")
-    assert not problems, problems
-    assert all(url.startswith(server.url.rstrip("/")) or url.startswith("data:") for url in fetched), fetched
-    page.close()

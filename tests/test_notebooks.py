@@ -3,6 +3,8 @@ them; a failing cell stops the test with the notebook, the cell's number and its
 
 from __future__ import annotations
 
+import json
+import sys
 from pathlib import Path
 
 import nbformat
@@ -18,10 +20,25 @@ def test_there_is_a_tutorial_for_each_topic():
     assert len(NOTEBOOKS) == 7, [p.name for p in NOTEBOOKS]
 
 
+@pytest.fixture(scope="module")
+def kernel(tmp_path_factory):
+    """A ``python3`` kernel of this interpreter, found before any other of that name (a user's
+    or the system's would run the notebooks outside this environment)."""
+    jupyter = tmp_path_factory.mktemp("jupyter")
+    spec = jupyter / "kernels" / "python3"
+    spec.mkdir(parents=True)
+    (spec / "kernel.json").write_text(json.dumps({
+        "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
+        "display_name": "Python 3 (this environment)", "language": "python"}))
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("JUPYTER_PATH", str(jupyter))
+        yield "python3"
+
+
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
-def test_the_notebook_runs_from_top_to_bottom(path, tmp_path):
+def test_the_notebook_runs_from_top_to_bottom(path, tmp_path, kernel):
     book = nbformat.read(path, as_version=4)
-    client = NotebookClient(book, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}})
+    client = NotebookClient(book, timeout=300, kernel_name=kernel, resources={"metadata": {"path": str(tmp_path)}})
     try:
         client.execute()
     except CellExecutionError as e:

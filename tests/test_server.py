@@ -291,7 +291,7 @@ def test_upload_options_scale_offset_and_invert(client, tmp_path):
         assert r.status_code == 400 and needle in r.json()["message"], (query, r.text)
     r = client.post("/api/shape/stl?fit=maybe", content=stl, headers={"content-type": "model/stl"})
     assert r.status_code == 400 and "fit: auto, true or false" in r.json()["message"], r.text
-    for spelling, scaled in (("1", False), ("False", True), ("off", True), ("yes", False)):
+    for spelling, scaled in (("1", False), ("False", True), ("off", True), ("yes", False), ("True", False)):
         r = client.post(f"/api/shape/stl?fit={spelling}&scale=0.5", content=stl, headers={"content-type": "model/stl"})
         assert r.status_code == 200, (spelling, r.text)
         top = np.array(r.json()["result"]["target_mm"]).reshape(5, 5)[0, 4]

@@ -1,7 +1,9 @@
-"""The package as a user installs it: the wheel built by maturin, installed with pip into a fresh
-virtual environment outside the repository (so that nothing of the checkout is found by
-accident), shows a shape on the twin, serves the API and the page (``dclay serve`` and
-``dclay demo``), and reproduces chapter 3; the sdist builds the same wheel.
+"""The package as a user installs it: the wheel built by maturin (manylinux2014, linked by zig
+against glibc 2.17), installed with pip into a fresh virtual environment outside the
+repository (so that nothing of the checkout is found by accident), shows a shape on the twin,
+serves the API and the page (``dclay serve`` and ``dclay demo``), and reproduces chapter 3; pip
+refuses it on another Python or platform; the sdist carries what the crates embed and builds
+the same wheel.
 
 The wheel's size is written to out/test-artifacts/wheel.json.
 """
@@ -74,7 +76,11 @@ def built(tmp_path_factory):
     if not (REPO / "python/digital_clay/server/static/index.html").is_file():
         pytest.fail("the UI is not built: run `make web` before building the wheel")
     out = tmp_path_factory.mktemp("dist")
-    _run([MATURIN, "build", "--release", "--out", out], cwd=REPO)
+    # As `make wheel` does: zig (from this environment, found through its python) links for glibc 2.17.
+    done = subprocess.run([str(MATURIN), "build", "--release", "--zig", "--compatibility", "manylinux2014", "--out",
+                           str(out)], cwd=REPO, capture_output=True, text=True, timeout=1800,
+                          env={**os.environ, "PATH": f"{MATURIN.parent}{os.pathsep}{os.environ['PATH']}"})
+    assert done.returncode == 0, done.stderr[-3000:]
     _run([MATURIN, "sdist", "--out", out], cwd=REPO)
     return out
 
@@ -91,7 +97,7 @@ def installed(built, tmp_path_factory):
 
 def test_the_wheel_is_one_abi3_manylinux_wheel_with_the_extension_the_page_and_the_device_files(built):
     wheel = _wheel_in(built)
-    assert wheel.name.endswith("-cp310-abi3-manylinux_2_34_x86_64.whl"), wheel.name
+    assert wheel.name.endswith("-cp310-abi3-manylinux2014_x86_64.manylinux_2_17_x86_64.whl"), wheel.name
     names = set(zipfile.ZipFile(wheel).namelist())
     missing = [n for n in PACKAGE_DATA if n not in names]
     assert not missing, f"the wheel lacks {missing}"
@@ -132,6 +138,24 @@ def test_the_installed_wheel_serves_the_api_and_the_page(installed, tmp_path, co
     assert served.proc.returncode == 0, served.output
 
 
+def test_the_sdist_carries_every_file_the_crates_embed(built):
+    """A build from the sdist alone reads what ``include_str!``/``include_bytes!`` name (the
+    build below reuses this checkout's compiled crates, so it would not notice one missing)."""
+    import re
+    import tarfile
+
+    (sdist,) = built.glob("digital_clay-*.tar.gz")
+    with tarfile.open(sdist) as archive:
+        names = {n.split("/", 1)[1] for n in archive.getnames() if "/" in n}
+    wanted = []
+    for source in (REPO / "crates").rglob("*.rs"):
+        for target in re.findall(r'include_(?:str|bytes)!\("([^"]+)"\)', source.read_text()):
+            wanted.append((source.parent / target).resolve().relative_to(REPO).as_posix())
+    assert wanted, "no embedded file found: the search is wrong"
+    missing = [w for w in wanted if w not in names]
+    assert not missing, f"the sdist lacks {missing}"
+
+
 def test_the_sdist_builds_the_same_wheel(built, tmp_path):
     sdists = sorted(built.glob("digital_clay-*.tar.gz"))
     assert len(sdists) == 1, sdists
@@ -149,9 +173,12 @@ def test_the_sdist_builds_the_same_wheel(built, tmp_path):
 
 
 @pytest.mark.parametrize("target, supported", [
-    (("--python-version", "3.13", "--platform", "manylinux_2_34_x86_64"), True),
+    (("--python-version", "3.10", "--platform", "manylinux2014_x86_64"), True),
+    (("--python-version", "3.13", "--platform", "manylinux2014_x86_64"), True),
     (("--python-version", "3.9", "--platform", "manylinux_2_34_x86_64"), False),
-    (("--python-version", "3.12", "--platform", "manylinux_2_28_x86_64"), False),
+    (("--python-version", "3.12", "--platform", "manylinux2010_x86_64"), False),
+    (("--python-version", "3.12", "--platform", "musllinux_1_2_x86_64"), False),
+    (("--python-version", "3.12", "--platform", "manylinux2014_aarch64"), False),
     (("--python-version", "3.12", "--platform", "macosx_11_0_arm64"), False),
     (("--python-version", "3.12", "--platform", "win_amd64"), False),
 ])

@@ -20,6 +20,6 @@ await build({
 copyFileSync("src/index.html", out + "index.html");
 const apiDocs = out + "api-docs/";
 mkdirSync(apiDocs, { recursive: true });
-for (const file of ["swagger-ui-bundle.js", "swagger-ui.css", "swagger-ui-bundle.js.LICENSE.txt", "LICENSE"]) {
+for (const file of ["swagger-ui-bundle.js", "swagger-ui.css", "swagger-ui-bundle.js.LICENSE.txt", "LICENSE", "NOTICE"]) {
   copyFileSync(`node_modules/swagger-ui-dist/${file}`, apiDocs + file);
 }

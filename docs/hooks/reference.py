@@ -24,7 +24,7 @@ RUSTDOC = ROOT / "target" / "doc"
 DOCUMENTED = ("digital_clay", "device", "recording", "shapes", "remote", "haptics", "units", "estimation",
               "calibrate", "refresh_bound", "reference", "_devices", "design.models", "design.identify",
               "design.observers", "design.observer_gains", "design.feedforward", "design.device_file",
-              "server.process", "server.protocol")
+              "server.process", "server.protocol", "server.app", "server.contract", "net.launch", "net.session")
 
 
 def undocumented(package_name: str = "digital_clay", search_path: Path = ROOT / "python",
@@ -100,74 +100,147 @@ def cli_reference() -> str:
 
 # --- the device file -------------------------------------------------------------------------
 
-#: Units by the key's suffix (the device file names every unit in its keys).
-UNIT_SUFFIXES = [("_m_per_s", "m/s"), ("_n_per_m", "N/m"), ("_n_s_per_m", "N s/m"), ("_m3_per_s", "m³/s"),
-                 ("_pa_per_s", "Pa/s"), ("_m2", "m²"), ("_m3", "m³"), ("_pa", "Pa"), ("_hz", "Hz"), ("_s", "s"),
-                 ("_kg", "kg"), ("_n", "N"), ("_m", "m"), ("_psi", "psi"), ("_percent", "%")]
+PARAMS_RS = ROOT / "crates" / "clay-core" / "src" / "params.rs"
 
 
-def _unit(key: str) -> str:
-    for suffix, unit in UNIT_SUFFIXES:
-        if key.endswith(suffix):
-            return unit
-    return ""
-
-
-def _device_keys(path: Path) -> dict[tuple[str, str], tuple[str, str]]:
-    """(section, key) → (value, the comment before and beside it) of one device file."""
-    keys: dict[tuple[str, str], tuple[str, str]] = {}
-    section, comment = "", []
-    for line in path.read_text().splitlines():
+def _rust_structs(source: str) -> dict[str, tuple[str, list[tuple[str, str, str]]]]:
+    """The structs of ``params.rs``: name → (its doc, [(key as the file spells it, Rust type,
+    the field's doc)]), from the source's doc comments and serde renames."""
+    structs: dict[str, tuple[str, list[tuple[str, str, str]]]] = {}
+    doc: list[str] = []
+    rename = None
+    current = None
+    for line in source.splitlines():
         stripped = line.strip()
-        if stripped.startswith("#"):
-            comment.append(stripped.lstrip("# "))
-        elif header := re.match(r"\[\[?([^\]]+)\]\]?", stripped):
-            section, comment = header.group(1), []
-        elif "=" in stripped and section:
-            key, _, rest = stripped.partition("=")
-            value, _, beside = rest.partition(" #")
-            text = " ".join([*comment, beside.strip()]).strip()
-            keys.setdefault((section, key.strip()), (value.strip(), text))
-            comment = []
-        elif not stripped:
-            comment = []
-    return keys
+        if stripped.startswith("///"):
+            doc.append(stripped[3:].strip())
+        elif header := re.match(r"pub struct (\w+) \{", stripped):
+            current = header.group(1)
+            structs[current] = (" ".join(doc), [])
+            doc = []
+        elif current and (renamed := re.match(r'#\[serde\(.*rename = "([^"]+)"', stripped)):
+            rename = renamed.group(1)
+        elif current and (field := re.match(r"pub (\w+): (.+),$", stripped)):
+            structs[current][1].append((rename or field.group(1), field.group(2), " ".join(doc)))
+            doc, rename = [], None
+        elif stripped == "}":
+            current, doc = None, []
+        elif not stripped.startswith("#["):
+            doc = []
+    return structs
+
+
+def _inner_type(rust: str) -> str:
+    """``Option<Vec<RowFlow>>`` → ``RowFlow``."""
+    while (m := re.match(r"(?:Option|Vec)<(.+)>$", rust)):
+        rust = m.group(1)
+    return rust
+
+
+def _device_values(path: Path) -> dict[tuple[str, str], str]:
+    """(section, key) → the value as written, of one device file."""
+    values: dict[tuple[str, str], str] = {}
+    section = ""
+    for line in path.read_text().splitlines():
+        stripped = line.split(" #")[0].strip()
+        if header := re.match(r"\[\[?([^\]]+)\]\]?", stripped):
+            section = header.group(1)
+        elif "=" in stripped and section and not stripped.startswith("#"):
+            key, _, value = stripped.partition("=")
+            values.setdefault((section, key.strip()), value.strip())
+    return values
 
 
 def device_file_reference() -> str:
-    """Every key of the shipped device files, by section, with its unit and each device's value."""
+    """Every key a device file takes, by section, as ``clay_core::params`` defines and documents
+    it (the unit in its doc and in its name), with each shipped device's value. A key without
+    a doc comment fails the build, naming it."""
+    structs = _rust_structs(PARAMS_RS.read_text())
     files = sorted((ROOT / "devices").glob("*.toml"))
-    tables = {path.stem: _device_keys(path) for path in files}
-    order: list[tuple[str, str]] = []
-    for table in tables.values():
-        order += [k for k in table if k not in order]
-    out, section = [], None
-    names = list(tables)
-    for sec, key in order:
-        if sec != section:
-            section = sec
-            out += ["", f"## `[{sec}]`", "", f"| key | unit | {' | '.join(names)} | meaning |",
-                    f"|---|---|{'---|' * len(names)}---|"]
-        values = [tables[n].get((sec, key), ("—", ""))[0].replace("|", "\\|") for n in names]
-        text = next((tables[n][(sec, key)][1] for n in names if tables[n].get((sec, key), ("", ""))[1]), "")
-        out.append(f"| `{key}` | {_unit(key) or '—'} | {' | '.join(f'`{v}`' for v in values)} | "
-                   f"{text.replace('|', '/')} |")
+    values = {path.stem: _device_values(path) for path in files}
+    names = list(values)
+    out: list[str] = []
+    undocumented: list[str] = []
+
+    def table(section: str, struct: str, depth: int) -> None:
+        doc, fields = structs[struct]
+        out.extend(["", f"{'#' * depth} `[{section}]`", "", doc, "",
+                    f"| key | meaning | {' | '.join(names)} |", f"|---|---|{'---|' * len(names)}"])
+        nested = []
+        for key, rust, text in fields:
+            if not text:
+                undocumented.append(f"{section}.{key}")
+            inner = _inner_type(rust)
+            if inner in structs:
+                nested.append((f"{section}.{key}", inner))
+                continue
+            cells = []
+            for name in names:
+                value = values[name].get((section, key), "")
+                cells.append(f"`{value.replace('|', '/')[:40]}`" if value else "—")
+            out.append(f"| `{key}` | {text.replace('|', '/')} | {' | '.join(cells)} |")
+        for sub, inner in nested:
+            table(sub, inner, depth + 1)
+
+    for section, rust, _ in structs["DeviceFile"][1]:
+        table(section, _inner_type(rust), 2)
+    if undocumented:
+        raise PluginError(f"device-file keys without a doc comment in {PARAMS_RS.name}: {', '.join(undocumented)}")
     return "\n".join(out)
 
 
 # --- the HTTP API ----------------------------------------------------------------------------
 
 def _schema_text(schema: dict) -> str:
+    """A schema as a reader says it: ``number (minimum 0, maximum 48)``, ``array of …, 25 items``."""
     if "$ref" in schema:
         return f"`{schema['$ref'].rsplit('/', 1)[-1]}`"
     if "anyOf" in schema:
         return " or ".join(_schema_text(s) for s in schema["anyOf"])
+    if "const" in schema:
+        return f"`{json.dumps(schema['const'])}`"
     if "enum" in schema:
         return "one of " + ", ".join(f"`{v}`" for v in schema["enum"])
     text = schema.get("type", "any")
+    if text == "array":
+        count = ""
+        if "minItems" in schema and schema.get("minItems") == schema.get("maxItems"):
+            count = f", {schema['minItems']} items"
+        elif "minItems" in schema or "maxItems" in schema:
+            count = f", {schema.get('minItems', 0)}–{schema.get('maxItems', '…')} items"
+        return f"array of {_schema_text(schema.get('items', {}))}{count}"
     bounds = [f"{k} {schema[k]:g}" for k in ("minimum", "exclusiveMinimum", "maximum", "exclusiveMaximum")
               if k in schema]
     return f"{text} ({', '.join(bounds)})" if bounds else str(text)
+
+
+def _body_reference(name: str, schemas: dict) -> list[str]:
+    """A request body's fields and, for a body of alternatives, each alternative's."""
+    schema = schemas[name]
+    out = ["| field | takes | meaning |", "|---|---|---|"]
+    required = set(schema.get("required", []))
+    for field, spec in schema.get("properties", {}).items():
+        takes = _schema_text(spec) + (" (required)" if field in required else "")
+        out.append(f"| `{field}` | {takes} | {' '.join(spec.get('description', '').split()).replace('|', '/')} |")
+        if "$ref" in spec or any("$ref" in s for s in spec.get("anyOf", [])):
+            inner = spec.get("$ref") or next(s["$ref"] for s in spec["anyOf"] if "$ref" in s)
+            nested = schemas[inner.rsplit("/", 1)[-1]]
+            for sub, sub_spec in nested.get("properties", {}).items():
+                out.append(f"| `{field}.{sub}` | {_schema_text(sub_spec)} | "
+                           f"{' '.join(sub_spec.get('description', '').split()).replace('|', '/')} |")
+    for alternatives in ("oneOf", "anyOf"):
+        if alternatives in schema:
+            out += ["", "One of:", ""]
+            for branch in schema[alternatives]:
+                parts = []
+                for field, spec in branch.get("properties", {}).items():
+                    if "properties" in spec:  # a params object: its names and ranges
+                        inner = ", ".join(f"`{k}` {_schema_text(v)}" for k, v in spec["properties"].items())
+                        parts.append(f"`{field}`: {{{inner or 'none'}}}")
+                    else:
+                        parts.append(f"`{field}` {_schema_text(spec)}")
+                out.append(f"* {'; '.join(parts)}")
+    return out
 
 
 def http_reference() -> str:
@@ -179,6 +252,7 @@ def http_reference() -> str:
 
     with TestClient(create_app(DeviceService.open("sim", seed=0))) as client:
         document = client.get("/api/openapi.json").json()
+    schemas = document["components"]["schemas"]
     out = []
     for path, operations in document["paths"].items():
         for method, op in operations.items():
@@ -193,7 +267,11 @@ def http_reference() -> str:
             if body:
                 kinds = ", ".join(f"`{t}`" for t in body["content"])
                 schema = next(iter(body["content"].values())).get("schema", {})
-                out += [f"**Body** ({kinds}): {_schema_text(schema)}. {body.get('description', '')}".rstrip(), ""]
+                if "$ref" in schema:
+                    model = schema["$ref"].rsplit("/", 1)[-1]
+                    out += [f"**Body** ({kinds}), `{model}`:", "", *_body_reference(model, schemas), ""]
+                else:
+                    out += [f"**Body** ({kinds}): {body.get('description', 'raw bytes')}", ""]
             out += ["| status | when |", "|---|---|"]
             out += [f"| {code} | {r.get('description', '').replace('|', '/')} |"
                     for code, r in sorted(op["responses"].items())]

@@ -76,7 +76,7 @@ class RemoteDevice:
                 detail = {"error": "http", "message": text}
             if not isinstance(detail, dict):
                 detail = {"message": text}
-            # Every refusal carries the error body {error, message} (docs/http.md).
+            # Every refusal carries the error body {error, message} (docs/reference/http.md).
             raise RemoteError(e.code, detail.get("error", "invalid"), detail.get("message") or text) from None
 
     def _json(self, method: str, path: str, body: dict[str, Any] | None = None, **kw: Any) -> dict[str, Any]:

@@ -49,14 +49,17 @@ class Keys:
 
     @property
     def heights(self) -> str:
+        """Measured heights of every pin (best effort, real-time priority)."""
         return f"{PREFIX}/{self.name}/state/heights"
 
     @property
     def touch(self) -> str:
+        """The touches this device owns (best effort, real-time priority)."""
         return f"{PREFIX}/{self.name}/state/touch"
 
     @property
     def status(self) -> str:
+        """Status, JSON (reliable)."""
         return f"{PREFIX}/{self.name}/state/status"
 
     @property
@@ -66,26 +69,32 @@ class Keys:
 
     @property
     def shape(self) -> str:
+        """Commands: a shape to display (reliable)."""
         return f"{PREFIX}/{self.name}/cmd/shape"
 
     @property
     def mode(self) -> str:
+        """Commands: the surface's mode, display or off (JSON, reliable)."""
         return f"{PREFIX}/{self.name}/cmd/mode"
 
     @property
     def touch_cmd(self) -> str:
+        """Commands: presses to render, a coordinator's (best effort)."""
         return f"{PREFIX}/{self.name}/cmd/touch"
 
     @property
     def capabilities(self) -> str:
+        """Queryable: size, stroke, pitch, period, wire version and keys (JSON)."""
         return f"{PREFIX}/{self.name}/capabilities"
 
     @property
     def stats(self) -> str:
+        """Queryable: receive counters, owned and mirrored touches, latency events (JSON)."""
         return f"{PREFIX}/{self.name}/stats"
 
     @property
     def alive(self) -> str:
+        """Liveliness token while the node runs."""
         return f"{PREFIX}/{self.name}/alive"
 
 

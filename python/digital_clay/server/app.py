@@ -26,13 +26,14 @@ from __future__ import annotations
 import asyncio
 import collections
 import json
+import logging
 import secrets
 import time
 from pathlib import Path
-from urllib.parse import parse_qs
+from urllib.parse import parse_qs, quote
 
 import numpy as np
-from fastapi import FastAPI, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi import FastAPI, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
@@ -47,12 +48,16 @@ from .contract import errors, openapi_document
 from .service import DeviceService, RequestError, upload_name
 
 STATIC_DIR = Path(__file__).with_name("static")
+log = logging.getLogger("digital_clay.server")
 #: Clients whose request rate is tracked at once.
 MAX_CLIENTS_TRACKED = 1024
 UPLOAD_TYPES = ("application/octet-stream", "image/", "model/stl", "application/sla", "application/vnd.ms-pki.stl")
 #: How long a request to clear a device fault waits for the device to report it cleared, s.
 CLEAR_WAIT_S = 0.5
 REPLAY_TYPES = ("application/octet-stream", "application/vnd.apache.parquet", "application/x-parquet")
+#: The spellings of true and false a mesh upload's ``fit`` takes (besides ``auto``).
+FIT_TRUE = ("true", "True", "1", "yes", "on")
+FIT_FALSE = ("false", "False", "0", "no", "off")
 
 
 class TokenBucket:
@@ -103,6 +108,7 @@ class Guard:
         return origin in self.allowed_origins or (host is not None and origin in (f"http://{host}", f"https://{host}"))
 
     def authorised(self, scope) -> bool:
+        """No token asked, or the request carries it (bearer header, else ``?token=``)."""
         if self.token is None:
             return True
         given = None
@@ -130,8 +136,11 @@ class Guard:
             return await self.app(scope, receive, send)
         method = scope["method"]
         allowed = self.methods.get(scope["path"])
+        if allowed is not None and method == "HEAD" and "GET" in allowed:
+            # HEAD is a GET without its body (the routes are GET only).
+            return await self.app({**scope, "method": "GET"}, receive, _without_body(send))
         if allowed is not None and method not in allowed:
-            allow = ", ".join((*allowed, "OPTIONS"))
+            allow = ", ".join((*allowed, *(("HEAD",) if "GET" in allowed else ()), "OPTIONS"))
             if method == "OPTIONS":
                 return await Response(status_code=204, headers={"Allow": allow})(scope, receive, send)
             response = JSONResponse({"error": "method_not_allowed", "message": f"{method} is not taken at "
@@ -191,6 +200,17 @@ class Guard:
         await response(scope, receive, send)
 
 
+def _without_body(send):
+    """``send`` with the response's body left out (the headers, its length included, stay)."""
+
+    async def wrapped(message):
+        if message["type"] == "http.response.body":
+            message = {**message, "body": b""}
+        await send(message)
+
+    return wrapped
+
+
 #: What each upload takes, as a person choosing a file reads it.
 UPLOAD_KINDS = {
     "/api/shape/image": ("image", "is not an image: choose a PNG, JPEG, GIF, BMP, TIFF or WebP file"),
@@ -209,9 +229,12 @@ def _not_a_file(scope) -> str | None:
     return f"{upload_name(name, kind[0])} {kind[1]}"
 
 
-class _BodyTooLarge(Exception):
+class _BodyTooLarge(HTTPException):
+    """A streamed body past its limit. An HTTPException, so that FastAPI's body parser lets it
+    through as it is (any other exception there becomes its 400 "error parsing the body")."""
+
     def __init__(self, limit: int):
-        super().__init__(f"the body is larger than {limit} bytes")
+        super().__init__(413, f"the body is larger than {limit} bytes, the most taken here")
         self.limit = limit
 
 
@@ -275,15 +298,32 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
         return refused("invalid", f"{message}; {usage}" if usage else message, 400)
 
     @app.exception_handler(StarletteHTTPException)
-    async def http_error(_request, exc: StarletteHTTPException):
-        # FastAPI's own refusals (a body that is not JSON at all, an unknown path) in the error body.
-        kinds: dict[int, p.ErrorKind] = {400: "malformed", 404: "unavailable", 405: "method_not_allowed"}
-        detail = exc.detail if isinstance(exc.detail, str) else "the request was refused"
-        return refused(kinds.get(exc.status_code, "invalid"), f"{detail[:1].lower()}{detail[1:]}", exc.status_code)
+    async def http_error(request: Request, exc: StarletteHTTPException):
+        # FastAPI's and Starlette's own refusals (a body that is not JSON at all, an unknown
+        # path, a method a static file does not take) in the error body, their headers kept.
+        path, method = request.url.path, request.method
+        kinds: dict[int, tuple[p.ErrorKind, str]] = {
+            400: ("malformed", "the body is not JSON that can be read: send a JSON object"),
+            404: ("not_found", f"there is nothing at {path}: the API is under /api (GET /api/openapi.json lists "
+                               "it, /docs shows it)"),
+            405: ("method_not_allowed", f"{method} is not taken at {path}"),
+            413: ("too_large", str(exc.detail)),
+        }
+        error, message = kinds.get(exc.status_code, ("invalid", str(exc.detail)))
+        response = refused(error, message, exc.status_code)
+        response.headers.update(exc.headers or {})
+        return response
+
+    @app.exception_handler(Exception)
+    async def internal_error(_request, exc: Exception):
+        # A fault of the server's, not of the request: said in the error body, the server serving on.
+        log.error("request failed", exc_info=exc)
+        return refused("internal", f"the server failed on this request ({exc}); the device is unaffected and "
+                                   "other requests are served", 500)
 
     @app.exception_handler(_BodyTooLarge)
     async def too_large(_request, exc: _BodyTooLarge):
-        return refused("too_large", str(exc), 413)
+        return refused("too_large", str(exc.detail), 413)
 
     contract: dict = {}
 
@@ -292,17 +332,22 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
         if not contract:
             generated = get_openapi(title=app.title, version=app.version, description=app.description,
                                     routes=app.routes)
-            contract.update(openapi_document(generated, service))
+            contract.update(openapi_document(generated, service, token_required=token is not None))
         return JSONResponse(contract)
 
     @app.get("/docs", include_in_schema=False)
-    async def api_docs():
-        # Swagger UI from the package (static/api-docs, copied there by the UI's build).
-        page = get_swagger_ui_html(openapi_url="/api/openapi.json", title="Digital Clay HTTP API",
-                                   swagger_js_url="/api-docs/swagger-ui-bundle.js",
-                                   swagger_css_url="/api-docs/swagger-ui.css", swagger_favicon_url="data:,")
+    async def api_docs(request: Request):
+        # Swagger UI from the package (static/api-docs, copied there by the UI's build), with
+        # nothing from the web (no validator badge); the token the page came with reaches the
+        # document and the files it loads.
         if not (static_dir / "api-docs" / "swagger-ui-bundle.js").is_file():
             return refused("unavailable", "the API page is not built: run `make web` (npm) in the repository", 503)
+        given = request.query_params.get("token")
+        suffix = f"?token={quote(given)}" if given else ""
+        page = get_swagger_ui_html(openapi_url=f"/api/openapi.json{suffix}", title="Digital Clay HTTP API",
+                                   swagger_js_url=f"/api-docs/swagger-ui-bundle.js{suffix}",
+                                   swagger_css_url=f"/api-docs/swagger-ui.css{suffix}", swagger_favicon_url="data:,",
+                                   swagger_ui_parameters={"validatorUrl": None})
         return HTMLResponse(page.body)
 
     @app.get("/api/docs", include_in_schema=False)
@@ -609,16 +654,16 @@ def _haptic_usage(path_or_type: str) -> str | None:
 
 
 def _fit_choice(fit: str) -> bool | str:
-    """The ``fit`` query of a mesh upload: ``"auto"``, or a boolean in any of its usual
-    spellings; anything else is refused naming what is taken."""
-    value = fit.strip().lower()
-    if value == "auto":
+    """The ``fit`` query of a mesh upload: ``"auto"``, or a boolean in one of its usual
+    spellings (:data:`FIT_TRUE`, :data:`FIT_FALSE`, as the API's document lists them); anything
+    else is refused naming what is taken."""
+    if fit == "auto":
         return "auto"
-    if value in ("true", "1", "yes", "on"):
+    if fit in FIT_TRUE:
         return True
-    if value in ("false", "0", "no", "off"):
+    if fit in FIT_FALSE:
         return False
-    raise RequestError(f"fit = {fit!r} is not understood; fit: auto, true or false")
+    raise RequestError(f"fit = {fit!r} is not understood; fit: auto, true or false (also 1/0, yes/no, on/off)")
 
 
 def _seen_seq(raw: str) -> int | None:

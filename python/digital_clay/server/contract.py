@@ -6,14 +6,15 @@ this server enforces on this device, so that a client generated from it, or a fu
 it, sends what the server takes:
 
 * every status an operation answers, each with the one error body (:class:`~.protocol.ErrorBody`):
-  the operation's own (400 invalid, 404 nothing to give, 409 not now), and the guard's (401
+  the operation's own (400 invalid, 404 nothing to give, 409 not now), the guard's (401
   without the token, 403 from another host or origin, and on changing requests 413 too large,
-  415 wrong content type, 429 too many);
+  415 wrong content type, 429 too many) and 500, the server's own failure;
 * the device's sizes and ranges: as many heights as pins, each within the stroke, pins on the
   device, a region that fits, every mode's, material's and library shape's parameters by name
   with their ranges, the supply's setpoints and controllers, the observers;
 * the alternatives a body takes as ``oneOf`` (a press by depth or by force, one setpoint or a
-  profile), and the uploads' raw bodies.
+  profile), the uploads' raw bodies and their content types, the schedules this device takes,
+  and the token's two forms as security schemes.
 
 What JSON Schema cannot say is said in the operation's 400 description: that ``low_mm`` is
 below ``high_mm``, that a profile has as many times as setpoints, that a library shape's
@@ -25,13 +26,17 @@ upload's bytes are an image, an STL or a recording.
 from __future__ import annotations
 
 import copy
+import math
 
+from .. import refresh_bound, shapes
 from .protocol import MAX_PRESS_DEPTH_MM, MAX_PRESS_FORCE_N, SUPPLY_PROFILE_POINTS, ErrorBody
+from .service import DeviceService
 
 #: The guard's refusals (:class:`~.app.Guard`), by status.
 GUARD_ERRORS = {
     401: "The server has a token and the request did not carry it (Authorization: Bearer TOKEN or ?token=)",
     403: "The Host header does not name this server, or the request came from another site's page (Origin)",
+    500: "The server failed on the request (a fault of its own, said in the message); the device is unaffected",
 }
 #: The guard's refusals of a request that changes something.
 CHANGING_ERRORS = {
@@ -43,17 +48,13 @@ CHANGING_ERRORS = {
 DEFAULT_ERRORS = {
     400: "A parameter or the body is malformed or out of range; the message says which and what is allowed. "
          "Nothing changes",
-    404: "There is nothing to give yet",
-    405: "The method is not one this path takes (Allow lists those it does)",
     409: "Not now: the mode is off, the device's loop is not running, or the device is not one that can do this",
 }
-#: The raw bodies of the uploads.
+#: What the uploads' raw bodies are.
 UPLOAD_BODIES = {
-    "/api/shape/image": ("An image file (PNG, JPEG, GIF, BMP, TIFF or WebP)",
-                         ("application/octet-stream", "image/png", "image/jpeg")),
-    "/api/shape/stl": ("An STL mesh, binary or text", ("application/octet-stream", "model/stl")),
-    "/api/replay": ("A recording saved by this server or Device.recording().save (Parquet)",
-                    ("application/octet-stream", "application/vnd.apache.parquet")),
+    "/api/shape/image": "An image file (PNG, JPEG, GIF, BMP, TIFF or WebP)",
+    "/api/shape/stl": "An STL mesh, binary or text",
+    "/api/replay": "A recording saved by this server or Device.recording().save (Parquet)",
 }
 
 
@@ -107,6 +108,14 @@ def _region(rows: int, cols: int) -> dict:
     }
 
 
+def _schedules(service) -> list[str]:
+    """The refresh schedules this device takes: the planned one searches every set of open
+    columns, so only up to ``refresh_bound.MATRIX_BOUND_MAX_COLS`` columns."""
+    from ..device import SCHEDULES
+
+    return [s for s in SCHEDULES if s != "planned" or service.device.cols <= refresh_bound.MATRIX_BOUND_MAX_COLS]
+
+
 def _refine_bodies(schemas: dict, service) -> None:
     rows, cols, pins = service.device.rows, service.device.cols, service.device.pins
     stroke_mm = service.device.params["pin"]["stroke_m"] * 1e3
@@ -121,7 +130,10 @@ def _refine_bodies(schemas: dict, service) -> None:
         {"properties": {"clip": {"const": True}}, "required": ["clip"]},
     ]
 
-    from .service import DeviceService
+    for body in ("ShapeBody", "AnimationBody", "PrimitiveBody", "PinHeightBody"):
+        schedule = schemas[body]["properties"]["schedule"]
+        schedule.pop("$ref", None)
+        schedule.update(type="string", enum=_schedules(service))
 
     animation = schemas["AnimationBody"]["properties"]
     animation["frames_mm"].update(minItems=1, maxItems=DeviceService.MAX_ANIMATION_FRAMES,
@@ -138,7 +150,9 @@ def _refine_bodies(schemas: dict, service) -> None:
         params = {}
         for q in spec.params:
             kind = _integer(int(q.min), int(q.max)) if q.step == 1 else _number(q.min, q.max)
-            params[q.name] = {**kind, "description": f"{q.name}, {q.unit or 'a number'}"}
+            what = {"mm": "a height, mm", "pins": "a length, pins"}.get(q.unit, "a whole number" if q.step == 1
+                                                                        else "a number")
+            params[q.name] = {**kind, "description": what}
         primitive["oneOf"].append({"properties": {"name": {"const": spec.name},
                                                   "params": {"type": "object", "properties": params,
                                                              "additionalProperties": False}}})
@@ -165,7 +179,8 @@ def _refine_bodies(schemas: dict, service) -> None:
     ]
 
     spec = service.supply_spec()
-    setpoint = _number(round(spec.min_psi, 6), round(spec.max_psi, 6))
+    # Rounded inwards: every value the document allows, the server takes.
+    setpoint = _number(math.ceil(spec.min_psi * 1e6) / 1e6, math.floor(spec.max_psi * 1e6) / 1e6)
     supply = schemas["SupplyBody"]
     supply["properties"]["controller"]["enum"] = [c.name for c in spec.controllers]
     supply["oneOf"] = [
@@ -181,10 +196,10 @@ def _refine_bodies(schemas: dict, service) -> None:
 
 
 def _refine_queries(paths: dict, service) -> None:
+    from .app import FIT_FALSE, FIT_TRUE
+
     rows, cols = service.device.rows, service.device.cols
     stroke_mm = service.device.params["pin"]["stroke_m"] * 1e3
-    from .. import shapes
-
     limits = {
         ("/api/telemetry", "x"): _integer(0, cols - 1),
         ("/api/telemetry", "y"): _integer(0, rows - 1),
@@ -192,14 +207,14 @@ def _refine_queries(paths: dict, service) -> None:
         ("/api/shape.stl", "source"): {"type": "string", "enum": ["target", "measured"]},
         ("/api/shape.stl", "units"): {"type": "string", "enum": list(shapes.STL_UNITS)},
         ("/api/shape/stl", "units"): {"type": "string", "enum": list(shapes.STL_UNITS)},
-        ("/api/shape/stl", "fit"): {"type": "string", "enum": ["auto", "true", "false", "1", "0", "yes", "no",
-                                                               "on", "off"]},
+        ("/api/shape/stl", "fit"): {"type": "string", "enum": ["auto", *FIT_TRUE, *FIT_FALSE]},
         ("/api/shape/stl", "scale"): _number(exclusiveMinimum=0.0, high=1e6),
         ("/api/shape/stl", "offset_mm"): _number(-stroke_mm, stroke_mm),
         ("/api/replay", "rate_hz"): _number(1.0, 60.0),
         ("/api/recording/replay", "rate_hz"): _number(1.0, 60.0),
     }
     for path in ("/api/shape/image", "/api/shape/stl"):
+        limits[(path, "schedule")] = {"type": "string", "enum": _schedules(service)}
         limits[(path, "low_mm")] = _number(0.0, exclusiveMaximum=stroke_mm)
         limits[(path, "high_mm")] = {"anyOf": [_number(high=stroke_mm, exclusiveMinimum=0.0), {"type": "null"}]}
     for path, operations in paths.items():
@@ -213,10 +228,22 @@ def _refine_queries(paths: dict, service) -> None:
                     parameter["schema"] = {**limit, **kept}
 
 
-def openapi_document(document: dict, service) -> dict:
-    """FastAPI's ``document`` made exact for ``service``'s device (see the module's doc)."""
+def openapi_document(document: dict, service, token_required: bool = False) -> dict:
+    """FastAPI's ``document`` made exact for ``service``'s device (see the module's doc); with
+    ``token_required``, every operation needs the server's token (a bearer header or the
+    ``token`` query)."""
+    from .app import REPLAY_TYPES, UPLOAD_TYPES
+
     document = copy.deepcopy(document)
-    schemas = document.setdefault("components", {}).setdefault("schemas", {})
+    components = document.setdefault("components", {})
+    schemas = components.setdefault("schemas", {})
+    components["securitySchemes"] = {
+        "bearer": {"type": "http", "scheme": "bearer", "description": "Authorization: Bearer TOKEN"},
+        "token": {"type": "apiKey", "in": "query", "name": "token", "description": "?token=TOKEN (the page, "
+                                                                                    "downloads, the WebSocket)"},
+    }
+    if token_required:
+        document["security"] = [{"bearer": []}, {"token": []}]
     for generic in ("HTTPValidationError", "ValidationError"):
         schemas.pop(generic, None)
     schemas["ErrorBody"] = ErrorBody.model_json_schema(ref_template="#/components/schemas/{model}")
@@ -238,7 +265,9 @@ def openapi_document(document: dict, service) -> dict:
                 if status[0] in "45":
                     response["content"] = error
             if path in UPLOAD_BODIES:
-                what, types = UPLOAD_BODIES[path]
-                operation["requestBody"] = {"required": True, "description": what, "content": {
-                    t: {"schema": {"type": "string", "format": "binary"}} for t in types}}
+                # The content types the guard takes for it ("image/" is any image type).
+                types = REPLAY_TYPES if path == "/api/replay" else UPLOAD_TYPES
+                operation["requestBody"] = {"required": True, "description": UPLOAD_BODIES[path], "content": {
+                    (f"{t}*" if t.endswith("/") else t): {"schema": {"type": "string", "format": "binary"}}
+                    for t in types}}
     return document

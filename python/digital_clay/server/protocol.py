@@ -74,18 +74,21 @@ Schedule = Literal["grouped", "column", "gradual", "approximate-gradual", "plann
 
 
 #: What a refused request or message was, as the error body and frame name it.
-ErrorKind = Literal["invalid", "unavailable", "unauthorised", "forbidden_host", "forbidden_origin", "rate_limited",
-                    "too_large", "unsupported_media_type", "method_not_allowed", "malformed"]
+ErrorKind = Literal["invalid", "malformed", "unavailable", "not_found", "unauthorised", "forbidden_host",
+                    "forbidden_origin", "rate_limited", "too_large", "unsupported_media_type", "method_not_allowed",
+                    "internal"]
 
 
 class ErrorBody(BaseModel):
-    """The body of every refused HTTP request (4xx): what kind of refusal, and a message that
-    says what was wrong and what is allowed."""
+    """The body of every HTTP request that is refused or fails (4xx, 5xx): what kind of
+    refusal, and a message that says what was wrong and what is allowed."""
 
-    error: ErrorKind = Field(..., description="invalid: a parameter or the body is malformed or out of range; "
-                                              "unavailable: not now (mode off, loop stopped, nothing recorded yet); "
-                                              "unauthorised, forbidden_host, forbidden_origin, rate_limited, "
-                                              "too_large, unsupported_media_type, method_not_allowed: the guard's")
+    error: ErrorKind = Field(..., description="invalid: a parameter or the body is out of range or of the wrong "
+                                              "type; malformed: the body is not JSON at all; unavailable: not now "
+                                              "(mode off, loop stopped, nothing recorded yet, a UI not built); "
+                                              "not_found: no such path; unauthorised, forbidden_host, "
+                                              "forbidden_origin, rate_limited, too_large, unsupported_media_type, "
+                                              "method_not_allowed: the guard's rules; internal: the server failed")
     message: str = Field(..., description="What was wrong and what is allowed, for a person")
 
 
@@ -94,7 +97,7 @@ class _Message(BaseModel):
     as the schemas say."""
 
     model_config = ConfigDict(extra="forbid", strict=True)
-    id: int | str | None = Field(None, description="Echoed in the ack or error that answers this message")
+    id: WholeNumber | str | None = Field(None, description="Echoed in the ack or error that answers this message")
 
 
 # --- bodies shared by HTTP and WebSocket ---------------------------------------------------
@@ -309,7 +312,7 @@ class SeenMessage(_Message):
     default needs a round trip under 66 ms."""
 
     type: Literal["seen"]
-    seq: int = Field(..., ge=0, description="The seq of the telemetry frame taken")
+    seq: WholeNumber = Field(..., ge=0, description="The seq of the telemetry frame taken")
 
 
 ClientMessage = Annotated[Union[DisplayMessage, PrimitiveMessage, ModeMessage, HapticMessage, MaterialMessage,
