@@ -173,7 +173,7 @@ def test_every_catalog_parameter_takes_its_documented_minimum_and_maximum(client
     client.put("/api/haptic", json={"mode": "rigid"})
 
 
-def test_the_api_page_shows_every_operation_with_a_token_and_nothing_from_the_web(tmp_path):
+def test_the_page_and_the_api_page_work_with_a_token_and_load_nothing_from_the_web(tmp_path):
     from playwright.sync_api import sync_playwright
 
     from test_browser import CHROMIUM, CHROMIUM_ARGS, require_chromium, shoot
@@ -186,6 +186,12 @@ def test_the_api_page_shows_every_operation_with_a_token_and_nothing_from_the_we
         page.on("console", lambda m: problems.append(m.text) if m.type == "error" else None)
         page.on("request", lambda r: fetched.append(r.url))
         base = served.url.split("?")[0].rstrip("/")
+        # The page itself, opened with its token, loads its files and shows the device.
+        ui = browser.new_page()
+        ui.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+        ui.goto(f"{base}/?token=s3cret")
+        ui.wait_for_function("window.digitalClay && window.digitalClay.latest() !== null", timeout=30_000)
+        ui.close()
         # Swagger UI leaves out its validator badge only on loopback names; it is off here anyway.
         page.goto(f"{base.replace('127.0.0.1', 'localhost')}/docs?token=s3cret")
         page.wait_for_function("document.querySelectorAll('.opblock').length >= 28", timeout=30_000)

@@ -510,6 +510,14 @@ def test_a_token_guards_every_request(service):
                 ws.receive_json()
         with c.websocket_connect("/api/ws?token=s3cret") as ws:
             assert ws.receive_json()["type"] == "hello"
+    # The page opened with the token loads its own files through the cookie it is given; the
+    # API never takes the cookie.
+    with TestClient(create_app(service, token="s3cret")) as c:
+        assert c.get("/main.js").status_code == 401
+        page = c.get("/?token=s3cret")
+        assert page.status_code == 200 and "HttpOnly" in page.headers["set-cookie"]
+        assert c.get("/main.js").status_code == 200
+        assert c.get("/api/state").status_code == 401
 
 
 def test_other_hosts_need_a_token():

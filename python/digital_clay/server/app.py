@@ -3,7 +3,10 @@
 Rules that hold for every request (:class:`Guard`):
 
 * with a token, every request needs it: ``Authorization: Bearer TOKEN`` or ``?token=TOKEN``
-  (a browser cannot set headers on a WebSocket or a download link);
+  (a browser cannot set headers on a WebSocket or a download link). A page opened with
+  ``?token=`` gets it as a same-site, HTTP-only cookie too, which its own files (the script and
+  stylesheet it loads, outside ``/api``) are then taken with; the API never takes the cookie
+  (no request from elsewhere can carry the token by itself);
 * on a loopback address, the ``Host`` header must name this server (127.0.0.1, localhost or
   ::1 with its port), so that a web page whose name was re-pointed at 127.0.0.1 (DNS
   rebinding) cannot pass as the server's own origin;
@@ -78,6 +81,15 @@ class TokenBucket:
         return True
 
 
+#: The cookie that carries the token to the page's own files.
+TOKEN_COOKIE = "dclay_token"
+
+
+def _query_token(scope) -> str | None:
+    """The ``token`` of the request's query, if any."""
+    return parse_qs(scope.get("query_string", b"").decode()).get("token", [None])[0]
+
+
 def _header(scope, name: bytes) -> str | None:
     for key, value in scope.get("headers", []):
         if key == name:
@@ -111,13 +123,32 @@ class Guard:
         """No token asked, or the request carries it (bearer header, else ``?token=``)."""
         if self.token is None:
             return True
-        given = None
         auth = _header(scope, b"authorization")
-        if auth and auth.startswith("Bearer "):
-            given = auth[len("Bearer "):]
-        else:
-            given = parse_qs(scope.get("query_string", b"").decode()).get("token", [None])[0]
-        return given is not None and secrets.compare_digest(given.encode(), self.token.encode())
+        given = auth[len("Bearer "):] if auth and auth.startswith("Bearer ") else _query_token(scope)
+        return self._matches(given)
+
+    def _matches(self, given: str | None) -> bool:
+        return self.token is not None and given is not None and \
+            secrets.compare_digest(given.encode(), self.token.encode())
+
+    def _cookie_token(self, scope) -> bool:
+        """The request carries the token's cookie (set when the page was opened with it)."""
+        for part in (_header(scope, b"cookie") or "").split(";"):
+            name, _, value = part.strip().partition("=")
+            if name == TOKEN_COOKIE and self._matches(value):
+                return True
+        return False
+
+    def _setting_cookie(self, send):
+        """``send`` with the token's cookie added to the response's headers."""
+        cookie = f"{TOKEN_COOKIE}={self.token}; Path=/; HttpOnly; SameSite=Strict".encode("latin-1")
+
+        async def wrapped(message):
+            if message["type"] == "http.response.start":
+                message = {**message, "headers": [*message.get("headers", []), (b"set-cookie", cookie)]}
+            await send(message)
+
+        return wrapped
 
     async def __call__(self, scope, receive, send):
         if scope["type"] not in ("http", "websocket"):
@@ -126,7 +157,10 @@ class Guard:
         if self.allowed_hosts is not None and host not in self.allowed_hosts:
             return await self._refuse(scope, receive, send, 403, "forbidden_host",
                                       f"Host {host!r} is not this server; use one of {sorted(self.allowed_hosts)}")
-        if not self.authorised(scope):
+        page_file = scope["type"] == "http" and not scope["path"].startswith("/api")
+        if self.token is not None and page_file and not self.authorised(scope) and self._cookie_token(scope):
+            pass  # one of the page's own files, fetched by the page that the token opened
+        elif not self.authorised(scope):
             return await self._refuse(scope, receive, send, 401, "unauthorised",
                                       "this server needs its token: Authorization: Bearer TOKEN or ?token=TOKEN")
         if scope["type"] == "websocket":
@@ -136,6 +170,8 @@ class Guard:
             return await self.app(scope, receive, send)
         method = scope["method"]
         allowed = self.methods.get(scope["path"])
+        if self.token is not None and page_file and _query_token(scope) is not None:
+            send = self._setting_cookie(send)
         if allowed is not None and method == "HEAD" and "GET" in allowed:
             # HEAD is a GET without its body (the routes are GET only).
             return await self.app({**scope, "method": "GET"}, receive, _without_body(send))
