@@ -39,11 +39,20 @@ import os
 import re
 import tempfile
 import time as _time
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
+import numpy.typing as npt
 from scipy.stats import linregress
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
+
+    from . import _core
+    from .device import Device
 
 #: Version of the routine, written with each calibration: a file from another version of the
 #: routine is refused (its values were measured differently).
@@ -134,15 +143,15 @@ class Calibration:
     taken: str
     device_time_s: float = 0.0
     wall_time_s: float = 0.0
-    values: dict = field(default_factory=dict)
-    stderr: dict = field(default_factory=dict)
-    row_flow_up_m3_per_s: list = field(default_factory=list)
-    row_flow_down_m3_per_s: list = field(default_factory=list)
-    row_flow_open_pins: list = field(default_factory=list)
-    supply: dict = field(default_factory=dict)
-    faults: list = field(default_factory=list)
+    values: dict[str, list[float]] = field(default_factory=dict)
+    stderr: dict[str, list[float]] = field(default_factory=dict)
+    row_flow_up_m3_per_s: list[list[float]] = field(default_factory=list)
+    row_flow_down_m3_per_s: list[list[float]] = field(default_factory=list)
+    row_flow_open_pins: list[int] = field(default_factory=list)
+    supply: dict[str, float] = field(default_factory=dict)
+    faults: list[PinFault] = field(default_factory=list)
 
-    def feedforward(self) -> dict:
+    def feedforward(self) -> dict[str, list[float]]:
         """The calibrated velocity–duty lines as the device file's ``[feedforward]`` arrays."""
         return {key: self.values[key] for key in FEEDFORWARD_KEYS}
 
@@ -169,11 +178,12 @@ FEEDFORWARD_KEYS = ("up_slope_s_per_m", "up_offset", "down_slope_s_per_m", "down
 
 # --- sampling ------------------------------------------------------------------------------
 
-def _drive(dev, duties, open_columns) -> None:
+def _drive(dev: Device, duties: Iterable[float], open_columns: Iterable[bool]) -> None:
     dev.open_loop(list(map(float, duties)), [bool(c) for c in open_columns])
 
 
-def _sample(dev, seconds: float, until=None, pins=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _sample(dev: Device, seconds: float, until: Callable[[npt.NDArray[np.float64]], bool] | None = None,
+            pins: npt.ArrayLike | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Read the sensors every tick for ``seconds`` (or until ``until(heights)`` is true, on
     every pin's heights): times (s), the heights of ``pins`` (indices; default every pin;
     ticks × pins, m) and line pressures (Pa). ``pins=[]`` keeps no heights (a wait)."""
@@ -216,14 +226,14 @@ class LeakWatch:
         # Per segment and pin: blocks, Σt, Σh, Σt², Σth, Σh² of the block means.
         self.sums = np.zeros((self.SEGMENTS, 6, pins))
 
-    def start(self, pins, now_s: float) -> None:
+    def start(self, pins: npt.ArrayLike, now_s: float) -> None:
         """Watch ``pins`` (indices) from ``LEAK_SKIP_S`` after ``now_s`` (the seal's transient), in
         a new segment."""
         pins = np.asarray(pins)
         self.segment[pins] = np.minimum(self.segment[pins] + 1, self.SEGMENTS - 1)
         self.watching_from[pins] = now_s + LEAK_SKIP_S
 
-    def stop(self, pins) -> None:
+    def stop(self, pins: npt.ArrayLike) -> None:
         """Stop watching ``pins`` (their column is about to move)."""
         self.watching_from[np.asarray(pins)] = np.inf
 
@@ -305,7 +315,7 @@ class _Model:
     pwm_period: float
 
     @classmethod
-    def of(cls, params: dict) -> "_Model":
+    def of(cls, params: dict[str, Any]) -> "_Model":
         p, v, s = params["pin"], params["valve"], params["supply"]
         rest = (s["return_pressure_pa"] * p["top_area_m2"] + p["mass_kg"] * p["gravity_m_per_s2"]) / p["bottom_area_m2"]
         return cls(area=p["bottom_area_m2"], top_area=p["top_area_m2"], rest_pa=rest,
@@ -317,7 +327,7 @@ class _Model:
                    resolution=params["sensor"]["resolution_m"], zero_count=params["sensor"]["zero_count"],
                    nominal_opening_delay=v["opening_delay_s"], pwm_period=1.0 / v["pwm_frequency_hz"])
 
-    def drop_pa(self, flow: np.ndarray, k: float) -> np.ndarray:
+    def drop_pa(self, flow: npt.NDArray[np.float64], k: float) -> npt.NDArray[np.float64]:
         """Pressure lost across the row valve (gain ``k``) at ``flow`` m³/s into one open pin
         (one open pin takes the valve's flow directly): the orifice law with its laminar
         region, ``q = k·Δp/(Δp² + l²)^¼``, solved for ``Δp``."""
@@ -325,12 +335,13 @@ class _Model:
         dp = s * s
         for _ in range(30):
             dp = s * (dp * dp + self.laminar_pa**2) ** 0.25
-        return np.sign(flow) * dp
+        return cast(npt.NDArray[np.float64], np.sign(flow) * dp)
 
 
 # --- the experiments ------------------------------------------------------------------------
 
-def _speeds(t, h, direction: int, window=SPEED_WINDOW_M) -> tuple[np.ndarray, np.ndarray]:
+def _speeds(t: npt.NDArray[np.float64], h: npt.NDArray[np.float64], direction: int,
+            window: tuple[float, float] = SPEED_WINDOW_M) -> tuple[np.ndarray, np.ndarray]:
     """Speed (m/s, ≥ 0) of each pin across ``window`` (m), and its standard error; NaN where
     the pin did not cross it."""
     lo, hi = window
@@ -344,7 +355,8 @@ def _speeds(t, h, direction: int, window=SPEED_WINDOW_M) -> tuple[np.ndarray, np
     return speed, err
 
 
-def _travel(dev, model, rows_on, column, duty, direction):
+def _travel(dev: Device, model: _Model, rows_on: Sequence[int] | npt.NDArray[np.integer[Any]], column: int,
+            duty: float, direction: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Drive the pins of ``column`` in rows ``rows_on`` across the stroke at ``duty``; returns
     the recorded times, the heights of those pins and the line's pressure."""
     duties = np.zeros(dev.rows)
@@ -359,10 +371,10 @@ def _travel(dev, model, rows_on, column, duty, direction):
     # The slowest line duty crosses the stroke in ~1.3 s; a pin in its dead band never does.
     limit = 0.4 + 2.0 * model.stroke / max(0.02, 0.25 * (duty - 0.15))
 
-    start = None
+    start: npt.NDArray[np.float64] | None = None
     ticks = [0]
 
-    def arrived(h):
+    def arrived(h: npt.NDArray[np.float64]) -> bool:
         nonlocal start
         hp = h[pins]
         start = hp.copy() if start is None else start
@@ -382,7 +394,7 @@ def _row_batches(rows: int, flow_per_row: float) -> list[np.ndarray]:
     return [np.arange(start, min(rows, start + size)) for start in range(0, rows, size)]
 
 
-def _column(dev, model, column: int, out: dict, bar) -> None:
+def _column(dev: Device, model: _Model, column: int, out: dict[str, Any], bar: tqdm | None) -> None:
     """Identify the pins of one column (every row, in batches the supply can feed)."""
     rows = dev.rows
     pins = np.arange(rows) * dev.cols + column
@@ -437,7 +449,8 @@ def _column(dev, model, column: int, out: dict, bar) -> None:
             out[f"_{name}_full_speed"][i] = speeds[direction][-1, r]
 
 
-def _friction_stairs(dev, model, batch, column, out) -> None:
+def _friction_stairs(dev: Device, model: _Model, batch: npt.NDArray[np.integer[Any]], column: int,
+                    out: dict[str, Any]) -> None:
     """Lift the batch's pins by the line pressure with their row valves held open, the line
     held at a few levels above the holding pressure: at each level every moving pin's speed
     is the slope of its height over the level. :func:`_analyse_friction` fits them."""
@@ -472,7 +485,7 @@ def _friction_stairs(dev, model, batch, column, out) -> None:
     _drive(dev, np.zeros(rows), opened)
 
 
-def _lift_off(dev, model, batch, column) -> np.ndarray:
+def _lift_off(dev: Device, model: _Model, batch: npt.NDArray[np.integer[Any]], column: int) -> np.ndarray:
     """How long the batch's pins take, from rest on the bottom stop with their chambers vented,
     to rise :data:`LIFT_OFF_M` once their row valves are held open (the mean of
     :data:`LIFT_OFF_REPEATS`): the chamber must fill to the lifting pressure first, through the
@@ -503,7 +516,7 @@ def _lift_off(dev, model, batch, column) -> np.ndarray:
     return np.nanmean(np.array(times), axis=0) if np.isfinite(times).any() else np.full(len(batch), np.nan)
 
 
-def _membranes(dev, model, out, bar) -> None:
+def _membranes(dev: Device, model: _Model, out: dict[str, Any], bar: tqdm | None) -> None:
     """Each pin's membrane from its lift-off time: the same lift-off on a twin of the batch's
     pins with their identified values (their spread off), at the nominal membrane and at a
     softer one; the pin's membrane is where its measured time falls between the two, linear in
@@ -542,7 +555,7 @@ def _membranes(dev, model, out, bar) -> None:
             bar.update(1)
 
 
-def _core_simulated(twin_text: str, rows: int):
+def _core_simulated(twin_text: str, rows: int) -> _core.DeviceRuntime:
     """A ``rows × 1`` twin of ``twin_text`` (independent pins, each its own valve) with the
     same text for its controllers."""
     from . import _core
@@ -550,7 +563,7 @@ def _core_simulated(twin_text: str, rows: int):
     return _core.DeviceRuntime.simulated(twin_text, "calibration reference", rows, 1, 0, None, None)
 
 
-def _analyse_friction(model, out, pins) -> None:
+def _analyse_friction(model: _Model, out: dict[str, Any], pins: Iterable[int]) -> None:
     """``b·v = A1·(p1 − p_lift)`` per pin over its stair levels, with ``p1`` the line's
     pressure less the row valve's and the adapter's drop at the pin's flow (the valve's gain
     as identified, else the nominal one); ``f_c = A1·(p_lift − p_rest)``, ``p_rest`` the
@@ -596,7 +609,7 @@ def _coord(pin_index: int, cols: int) -> tuple[int, int]:
     return pin_index % cols, pin_index // cols
 
 
-def _flow_gains(model, out, pins) -> None:
+def _flow_gains(model: _Model, out: dict[str, Any], pins: Iterable[int]) -> None:
     """Supply and sink flow gains from the speeds with the valve held open: the flow
     ``A1·v`` through ``k·√Δp``, with the chamber's pressure from the pin's identified friction."""
     for i in pins:
@@ -622,7 +635,7 @@ def _flow_gains(model, out, pins) -> None:
             out[f"{name}_discharge_coeff_stderr"][i] = cd * math.hypot(stat, FLOW_GAIN_MODEL_REL)
 
 
-def _leak_from(watch: LeakWatch, model, out) -> None:
+def _leak_from(watch: LeakWatch, model: _Model, out: dict[str, Any]) -> None:
     """Each pin's leak from its drift while parked and sealed: ``A1·v = −L·(p_rest − p_return)``,
     ``p_rest`` the pressure that holds the (weighed) pin."""
     slope, err, watched = watch.drift()
@@ -633,7 +646,7 @@ def _leak_from(watch: LeakWatch, model, out) -> None:
     out["_leak_watched_s"] = watched
 
 
-def _park(dev, model, columns, watch: LeakWatch | None = None) -> None:
+def _park(dev: Device, model: _Model, columns: Iterable[int], watch: LeakWatch | None = None) -> None:
     """The pins of ``columns`` sealed near mid-stroke, a column at a time: down to the bottom,
     up at half duty for the time that takes a nominal pin to :data:`LEAK_HEIGHT_M`, sealed —
     and watched for the leak from then on. Not a displayed shape, so that no maintenance pass
@@ -662,7 +675,7 @@ def _open_counts(cols: int) -> list[int]:
     return sorted({n for n in (1, 2, 4, 8, 16, 32, 64, 128, 256, 512) if n < cols} | {cols})
 
 
-def _row_flows(dev, model, bar) -> tuple[list, list, list]:
+def _row_flows(dev: Device, model: _Model, bar: tqdm | None) -> tuple[list[list[float]], list[list[float]], list[int]]:
     """Each row valve's flow at the duty limit with 1 … N pins open (the first N columns):
     the open pins' summed ``A1·v`` across the speed window."""
     counts = _open_counts(dev.cols)
@@ -690,7 +703,7 @@ def _row_flows(dev, model, bar) -> tuple[list, list, list]:
     return up.tolist(), down.tolist(), counts
 
 
-def _supply_readings(dev) -> dict:
+def _supply_readings(dev: Device) -> dict[str, float]:
     """The regulator's pressure (the line with its source valve open, nothing drawing) and the
     line sensor's reading with the line vented (a true 0 Pa gauge)."""
     dev.release_supply()
@@ -712,7 +725,7 @@ def _supply_readings(dev) -> dict:
             "vented_reading_pa": vented}
 
 
-_NOMINAL_OFFSET: dict = {}
+_NOMINAL_OFFSET: dict[str, float] = {}
 
 
 def _nominal_up_offset(device: str, model: _Model) -> float:
@@ -738,7 +751,7 @@ def _nominal_up_offset(device: str, model: _Model) -> float:
 
 # --- the routine ------------------------------------------------------------------------------
 
-def calibrate(dev, show_progress: bool = False, leak_hold_s: float = LEAK_HOLD_S) -> Calibration:
+def calibrate(dev: Device, show_progress: bool = False, leak_hold_s: float = LEAK_HOLD_S) -> Calibration:
     """Identify every pin of ``dev`` (a :class:`digital_clay.Device` of any backend) and return
     the :class:`Calibration`; ``leak_hold_s`` is how long every pin is held sealed for the leak
     test (the leak's error falls as its power −1.5). The device is left safe whatever happens
@@ -752,8 +765,8 @@ def calibrate(dev, show_progress: bool = False, leak_hold_s: float = LEAK_HOLD_S
         raise ValueError(f"leak_hold_s = {leak_hold_s} is not allowed; it must be in [2, 3600] s")
     model = _Model.of(dev.params)
     pins = dev.pins
-    out: dict = {"_faults": [], "_cols": dev.cols, "_stairs": [[] for _ in range(pins)],
-                 "_nominal_supply_cd": dev.params["valve"]["supply_discharge_coeff"]}
+    out: dict[str, Any] = {"_faults": [], "_cols": dev.cols, "_stairs": [[] for _ in range(pins)],
+                           "_nominal_supply_cd": dev.params["valve"]["supply_discharge_coeff"]}
     for key in PIN_KEYS:
         out[key] = np.full(pins, np.nan)
         out[f"{key}_stderr"] = np.full(pins, np.inf)
@@ -812,7 +825,7 @@ def calibrate(dev, show_progress: bool = False, leak_hold_s: float = LEAK_HOLD_S
                        row_flow_open_pins=open_counts, supply=supply, faults=faults)
 
 
-def _delays(model, out, nominal_offset: float) -> None:
+def _delays(model: _Model, out: dict[str, Any], nominal_offset: float) -> None:
     """Each valve's pull-in delay from its dead band's shift against the nominal pin's: a
     later pull-in shortens every pulse's open time by as much."""
     out["opening_delay_s"][:] = np.clip(model.nominal_opening_delay + (out["up_offset"] - nominal_offset) * model.pwm_period,
@@ -820,7 +833,7 @@ def _delays(model, out, nominal_offset: float) -> None:
     out["opening_delay_s_stderr"][:] = out["up_offset_stderr"] * model.pwm_period
 
 
-def _make_safe(dev) -> None:
+def _make_safe(dev: Device) -> None:
     """Columns sealed, row valves shut, the line back on its regulator."""
     try:
         dev.release_supply()
@@ -832,7 +845,7 @@ def _make_safe(dev) -> None:
 
 # --- the calibrated device file ------------------------------------------------------------------
 
-def _nominal_values(params: dict) -> dict:
+def _nominal_values(params: dict[str, Any]) -> dict[str, float | list[float]]:
     """Each per-pin key's nominal value in the device file (what an unidentified pin keeps)."""
     p, v, s = params["pin"], params["valve"], params["sensor"]
     ff = params.get("feedforward") or {}
@@ -852,7 +865,7 @@ def _nominal_values(params: dict) -> dict:
     }
 
 
-def calibration_block(cal: Calibration, params: dict, source: str) -> str:
+def calibration_block(cal: Calibration, params: dict[str, Any], source: str) -> str:
     """The TOML text of the ``[calibration]`` table of ``cal`` (values out of their range or
     not identified replaced by the nominal ones, their errors ``inf``)."""
     from .design.device_file import toml_array
@@ -884,7 +897,8 @@ def calibration_block(cal: Calibration, params: dict, source: str) -> str:
     return "\n".join(lines)
 
 
-def clean_values(cal: Calibration, key: str, nominal: dict) -> tuple[list, list]:
+def clean_values(cal: Calibration, key: str,
+                 nominal: dict[str, float | list[float]]) -> tuple[list[float], list[float]]:
     """A per-pin key's values and errors as the file holds them: a value not identified (NaN)
     or outside its range (:data:`PIN_KEYS`) is the nominal one, with an infinite error."""
     lo, hi = PIN_KEYS[key]
@@ -899,7 +913,7 @@ def _toml_string(text: str) -> str:
     return text.replace("\\", "\\\\").replace('"', '\\"')
 
 
-def calibrated_text(cal: Calibration, device_text: str, params: dict, source: str) -> str:
+def calibrated_text(cal: Calibration, device_text: str, params: dict[str, Any], source: str) -> str:
     """The device file's text with the calibration in it: its ``[feedforward]`` block replaced
     by the calibrated lines and a ``[calibration]`` block (each between its markers; the rest
     of the file, comments included, as it was)."""
@@ -907,7 +921,7 @@ def calibrated_text(cal: Calibration, device_text: str, params: dict, source: st
     from .design.feedforward import block as feedforward_block
 
     nominal = _nominal_values(params)
-    ff = {key: clean_values(cal, key, nominal)[0] for key in FEEDFORWARD_KEYS}
+    ff: dict[str, Any] = {key: clean_values(cal, key, nominal)[0] for key in FEEDFORWARD_KEYS}
     ff["source"] = f"dclay calibrate, {cal.taken}: velocity-duty lines on the unit ({_toml_string(source)})"
     text = device_text
     for name, body in (("feedforward", feedforward_block(ff)), ("calibration", calibration_block(cal, params, source))):
@@ -919,7 +933,7 @@ def calibrated_text(cal: Calibration, device_text: str, params: dict, source: st
     return text
 
 
-def write_calibrated(cal: Calibration, device: str, out: str | os.PathLike, source: str) -> Path:
+def write_calibrated(cal: Calibration, device: str, out: str | os.PathLike[str], source: str) -> Path:
     """Write the calibrated device file ``out`` (``device``'s file with the calibration in it),
     atomically: a file of the same name is replaced only once the new one is whole and has
     been read back and validated by the loop's own parser."""

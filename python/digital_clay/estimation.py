@@ -4,6 +4,7 @@ heights, with other settings than the loop's, to compare and tune them."""
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
 from . import _core
 from ._devices import load_device_text
@@ -18,7 +19,8 @@ ESTIMATORS = {
 }
 
 
-def estimate_velocity(kind: str, heights, dt: float, duty=None, device: str = "gt-5x5", **options) -> np.ndarray:
+def estimate_velocity(kind: str, heights: npt.ArrayLike, dt: float, duty: npt.ArrayLike | None = None,
+                      device: str = "gt-5x5", **options: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Velocity estimates (m/s) of estimator ``kind`` over ``heights`` (m, shape ``(ticks,)`` or
     ``(ticks, pins)``), sampled every ``dt`` s; ``duty`` (same shape) is the duty applied before
     each sample (only the Kalman filter uses it). Options as in :data:`ESTIMATORS`, SI units;

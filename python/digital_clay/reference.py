@@ -15,10 +15,16 @@ description, not translated from the Rust code paths.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, fields
+from typing import Any, TypeAlias, cast
 
 import numpy as np
+import numpy.typing as npt
 from scipy.integrate import solve_ivp
+
+#: A value of one pin, or an array of them over pins.
+_Values: TypeAlias = float | npt.NDArray[np.float64]
 
 
 @dataclass
@@ -50,7 +56,7 @@ class PinConstants:
     pwm_period: float
 
     @classmethod
-    def from_device(cls, params: dict, pin_model: dict | None = None) -> "PinConstants":
+    def from_device(cls, params: dict[str, Any], pin_model: dict[str, Any] | None = None) -> "PinConstants":
         """The nominal pin of a parsed device file; ``pin_model`` (one entry of
         ``DeviceRuntime.pin_models_json``) replaces the values that differ between pins."""
         pin, valve, fluid, supply = params["pin"], params["valve"], params["fluid"], params["supply"]
@@ -92,9 +98,12 @@ class PinConstants:
     def stacked(self, others: list["PinConstants"]) -> "PinConstants":
         """Arrays over ``[self] + others`` (for the vectorised baseline)."""
         pins = [self, *others]
-        return PinConstants(**{f.name: np.array([getattr(p, f.name) for p in pins]) for f in fields(self)})
+        # The fields are declared as one pin's numbers; here they hold arrays over pins, which the
+        # model's numpy arithmetic takes as it takes the numbers (see :func:`derivatives`).
+        return PinConstants(**{f.name: np.array([getattr(p, f.name) for p in pins])  # type: ignore[arg-type]
+                               for f in fields(self)})
 
-    def rest_pressure(self):
+    def rest_pressure(self) -> float:
         """Bottom pressure that holds the pin at rest without friction, Pa."""
         return (self.ret * self.a2 + self.mass * self.gravity) / self.a1
 
@@ -113,7 +122,7 @@ class LineConstants:
     laminar: float
 
     @classmethod
-    def from_device(cls, params: dict) -> "LineConstants":
+    def from_device(cls, params: dict[str, Any]) -> "LineConstants":
         """The line of a parsed device file."""
         line, fluid = params["supply_line"], params["fluid"]
         root = np.sqrt(2.0 / fluid["density_kg_per_m3"])
@@ -127,19 +136,21 @@ class LineConstants:
             laminar=params["valve"]["laminar_transition_pa"],
         )
 
-    def capacitance(self, p):
+    def capacitance(self, p: float) -> float:
         """Compliance of the line at gauge pressure ``p``, m³/Pa (oil + polytropic air)."""
         absolute = max(p + self.atmosphere, 0.05 * self.atmosphere)
-        air = self.air_volume * (self.atmosphere / absolute) ** (1.0 / self.polytropic)
+        air = self.air_volume * cast(float, (self.atmosphere / absolute) ** (1.0 / self.polytropic))
         return self.oil_capacitance + air / (self.polytropic * absolute)
 
 
-def orifice(dp, laminar):
+def orifice(dp: _Values, laminar: float) -> _Values:
     """``sgn(dp) sqrt|dp|``, laminar below ``laminar`` Pa."""
     return dp / np.sqrt(np.sqrt(dp * dp + laminar * laminar))
 
 
-def derivatives(c: PinConstants, p1, y, v, spool, direction, external_force=0.0, supply=None):
+def derivatives(c: PinConstants, p1: _Values, y: _Values, v: _Values, spool: _Values, direction: _Values,
+                external_force: _Values = 0.0, supply: _Values | None = None
+                ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """Time derivatives of (p1, y, v) — eq. 4.3, 4.4–4.7, 4.11 with 4.13 and 4.34 — with the
     valve fed at ``supply`` Pa (the pin's constant supply if not given).
 
@@ -165,7 +176,8 @@ def derivatives(c: PinConstants, p1, y, v, spool, direction, external_force=0.0,
     return dp1, v_free, np.where(into_stop, 0.0, dv)
 
 
-def valve_segments(duties, tick: float, c: PinConstants, t0: float = 0.0):
+def valve_segments(duties: Iterable[float], tick: float, c: PinConstants,
+                   t0: float = 0.0) -> Iterator[tuple[float, float, bool, float]]:
     """Intervals of constant valve drive for a sequence of per-tick signed duties.
 
     Yields ``(t_start, t_end, spool_driven, direction)``: the PWM comparator (output high while
@@ -175,7 +187,7 @@ def valve_segments(duties, tick: float, c: PinConstants, t0: float = 0.0):
     T = c.pwm_period
     eps = 1e-12
 
-    def phase_of(t):
+    def phase_of(t: float) -> float:
         # Within eps of a carrier period boundary counts as the boundary.
         phase = t - np.floor(t / T) * T
         return 0.0 if (phase >= T - eps or phase < eps) else phase
@@ -208,8 +220,8 @@ def valve_segments(duties, tick: float, c: PinConstants, t0: float = 0.0):
                 driven = high
 
 
-def simulate_reference(c: PinConstants, duties, tick: float, y0: float, rtol: float = 1e-10,
-                       line: LineConstants | None = None):
+def simulate_reference(c: PinConstants, duties: npt.ArrayLike, tick: float, y0: float, rtol: float = 1e-10,
+                       line: LineConstants | None = None) -> dict[str, npt.NDArray[np.float64]]:
     """Integrate one free pin from rest at ``y0`` under per-tick ``duties`` with Radau; with
     ``line``, the pin draws from that supply line (its pressure a fourth state, from the
     regulator's) instead of a constant supply.
@@ -229,10 +241,11 @@ def simulate_reference(c: PinConstants, duties, tick: float, y0: float, rtol: fl
         target = 1.0 if driven else 0.0
         x0 = spool
 
-        def spool_at(t, ta=ta, x0=x0, target=target):
-            return target + (x0 - target) * np.exp(-(t - ta) / c.tau)
+        def spool_at(t: float, ta: float = ta, x0: float = x0, target: float = target) -> float:
+            return cast(float, target + (x0 - target) * np.exp(-(t - ta) / c.tau))
 
-        def rhs(t, s, spool_at=spool_at, direction=direction):
+        def rhs(t: float, s: npt.NDArray[np.float64], spool_at: Callable[[float], float] = spool_at,
+                direction: float = direction) -> npt.NDArray[np.float64]:
             x = spool_at(t)
             dp1, dy, dv = derivatives(c, s[0], s[1], s[2], x, direction, supply=s[3])
             if line is None:
@@ -273,7 +286,7 @@ class NumpyTwin:
         self.direction = np.ones(pins)
         self.time = 0.0
 
-    def step(self, duty) -> None:
+    def step(self, duty: npt.ArrayLike) -> None:
         """Advance one tick under signed per-pin duties."""
         c = self.c
         duty = np.asarray(duty, dtype=float)

@@ -17,10 +17,13 @@ from __future__ import annotations
 
 import os
 import sys
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from .device import Device
 
@@ -83,7 +86,7 @@ def best_row_flow(device: str = "gt-5x5", cols: int = 5, seed: int = 0) -> RowFl
                    open_pins=up.open_pins, pin_area_m2=up.pin_area_m2)
 
 
-def source_flow(params: dict) -> float:
+def source_flow(params: dict[str, Any]) -> float:
     """The most the supply line's source valve passes, m³/s: wide open, the line at the
     pressure that just holds a pin (lower, nothing rises)."""
     line = params["supply_line"]
@@ -92,7 +95,8 @@ def source_flow(params: dict) -> float:
     return float(k * np.sqrt(params["supply"]["supply_pressure_pa"] - line["holding_pressure_pa"]))
 
 
-def volume_bound(start_m, target_m, params: dict, flow: RowFlow) -> dict:
+def volume_bound(start_m: npt.ArrayLike, target_m: npt.ArrayLike, params: dict[str, Any],
+                 flow: RowFlow) -> dict[str, Any]:
     """The least time a refresh from heights ``start_m`` to ``target_m`` (m, ``(rows, cols)``)
     can take on the device of ``params`` whose row valves pass ``flow``: the slowest row's
     volume over its valve's flow, or the whole rise over the supply's source valve, plus one
@@ -113,7 +117,8 @@ def volume_bound(start_m, target_m, params: dict, flow: RowFlow) -> dict:
             "limited_by": "supply line" if supply > rows_s else "row valve"}
 
 
-def valves_for(seconds: float, start_m, target_m, params: dict, flow: RowFlow) -> dict:
+def valves_for(seconds: float, start_m: npt.ArrayLike, target_m: npt.ArrayLike, params: dict[str, Any],
+               flow: RowFlow) -> dict[str, float]:
     """How much larger the row valves' and the supply's source valve's orifices would have to
     be for the volume bound of this refresh to be ``seconds`` (flow taken proportional to the
     orifice area at the same pressures: a first-order answer). Returns both factors and the
@@ -131,7 +136,7 @@ def valves_for(seconds: float, start_m, target_m, params: dict, flow: RowFlow) -
 
 
 @contextmanager
-def _solver_quiet():
+def _solver_quiet() -> Iterator[None]:
     """Keep the solver's own prints off standard output: HiGHS writes a debugging line to the
     process' stdout for some mixed-integer programmes, whatever its display option."""
     sys.stdout.flush()
@@ -151,7 +156,7 @@ def row_flows(device: str = "gt-5x5", cols: int = 5, seed: int = 0) -> list[RowF
     return [row_flow(device, n, seed) for n in range(1, cols + 1)]
 
 
-def calibrated_row_flows(params: dict, rows: int, cols: int) -> list[RowFlow] | None:
+def calibrated_row_flows(params: dict[str, Any], rows: int, cols: int) -> list[RowFlow] | None:
     """The row flows a unit's calibration measured (``dclay calibrate``), as
     :func:`row_flows` gives them — 1, 2, … ``cols`` pins open, each count's median over the
     rows — or ``None`` where the device file has none for this array (not calibrated, another
@@ -175,8 +180,9 @@ MIP_GAP = 0.01
 MATRIX_BOUND_MAX_COLS = 8
 
 
-def matrix_bound(start_m, target_m, params: dict, flows: list[RowFlow], switching_per_phase: bool = False,
-                 phase_overhead_s: float = 0.0, time_limit_s: float = 60.0, column_sets=None) -> dict:
+def matrix_bound(start_m: npt.ArrayLike, target_m: npt.ArrayLike, params: dict[str, Any], flows: list[RowFlow],
+                 switching_per_phase: bool = False, phase_overhead_s: float = 0.0, time_limit_s: float = 60.0,
+                 column_sets: Iterable[Sequence[int]] | None = None) -> dict[str, Any]:
     """The least time a refresh from ``start_m`` to ``target_m`` (m, ``(rows, cols)``) can take
     through the matrix drive itself, not only through its row valves: a tighter bound than
     :func:`volume_bound` where the shape's rows disagree.
@@ -226,10 +232,10 @@ def matrix_bound(start_m, target_m, params: dict, flows: list[RowFlow], switchin
     n_sets = len(sets)
     # Variables: per set its time τ, per set and row the rise p and the fall q of its open pins
     # (the move is p − q), and with switching per phase whether the set is used.
-    tau = lambda k: k  # noqa: E731
-    rise = lambda k, r: n_sets + 2 * (k * rows + r)  # noqa: E731
-    fall = lambda k, r: n_sets + 2 * (k * rows + r) + 1  # noqa: E731
-    used = lambda k: n_sets * (1 + 2 * rows) + k  # noqa: E731
+    tau: Callable[[int], int] = lambda k: k  # noqa: E731
+    rise: Callable[[int, int], int] = lambda k, r: n_sets + 2 * (k * rows + r)  # noqa: E731
+    fall: Callable[[int, int], int] = lambda k, r: n_sets + 2 * (k * rows + r) + 1  # noqa: E731
+    used: Callable[[int], int] = lambda k: n_sets * (1 + 2 * rows) + k  # noqa: E731
     n_vars = n_sets * (1 + 2 * rows) + (n_sets if switching_per_phase else 0)
     entries, lo, hi = [], [], []
     constraint = 0
@@ -275,9 +281,9 @@ def matrix_bound(start_m, target_m, params: dict, flows: list[RowFlow], switchin
     if result.x is None:
         raise RuntimeError(f"the matrix bound's programme found no solution: {result.message}")
     x = result.x
-    phases = [{"columns": list(s), "seconds": float(x[tau(k)]),
-               "row_moves_m": [float(x[rise(k, r)] - x[fall(k, r)]) for r in range(rows)]}
-              for k, s in enumerate(sets) if x[tau(k)] > 1e-9]
+    phases: list[dict[str, Any]] = [{"columns": list(s), "seconds": float(x[tau(k)]),
+                                     "row_moves_m": [float(x[rise(k, r)] - x[fall(k, r)]) for r in range(rows)]}
+                                    for k, s in enumerate(sets) if x[tau(k)] > 1e-9]
     moving = float(sum(p["seconds"] for p in phases))
     # One opening and one sealing, or (per phase) one switching per phase and the last sealing.
     switches = (len(phases) + 1) if switching_per_phase else 2
@@ -294,8 +300,8 @@ def matrix_bound(start_m, target_m, params: dict, flows: list[RowFlow], switchin
 PHASE_OVERHEAD_S = 0.045
 
 
-def plan_refresh(start_m, target_m, params: dict, flows: list[RowFlow], phase_overhead_s: float = PHASE_OVERHEAD_S,
-                 time_limit_s: float = 10.0) -> dict:
+def plan_refresh(start_m: npt.ArrayLike, target_m: npt.ArrayLike, params: dict[str, Any], flows: list[RowFlow],
+                 phase_overhead_s: float = PHASE_OVERHEAD_S, time_limit_s: float = 10.0) -> dict[str, Any]:
     """The plan a ``"planned"`` refresh executes: the best plan of :func:`matrix_bound` (each
     phase charged its switching and ``phase_overhead_s``) over the column sets named below,
     its phases in an order that keeps
@@ -322,7 +328,7 @@ def plan_refresh(start_m, target_m, params: dict, flows: list[RowFlow], phase_ov
                         phase_overhead_s=phase_overhead_s, time_limit_s=time_limit_s, column_sets=sets)
     stroke = params["pin"]["stroke_m"]
     heights, left, ordered = start.copy(), list(plan["phases"]), []
-    def outside(phase) -> float:
+    def outside(phase: dict[str, Any]) -> float:
         moved = heights.copy()
         moved[:, phase["columns"]] += np.asarray(phase["row_moves_m"])[:, None]
         return float(max(0.0, -moved.min(), moved.max() - stroke))
@@ -337,7 +343,8 @@ def plan_refresh(start_m, target_m, params: dict, flows: list[RowFlow], phase_ov
     return {**plan, "phases": ordered}
 
 
-def grouped_ideal(start_m, target_m, params: dict, flows: list[RowFlow]) -> dict:
+def grouped_ideal(start_m: npt.ArrayLike, target_m: npt.ArrayLike, params: dict[str, Any],
+                  flows: list[RowFlow]) -> dict[str, Any]:
     """The time the grouped schedule's own plan would take under :func:`matrix_bound`'s
     idealisations (equal sharing, no approach or settling): its groups (the first column not
     yet placed leads, the columns agreeing with it in every row within half the tolerance

@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
+from typing import Any, SupportsFloat
+
+import numpy.typing as npt
 
 from .._devices import device_path
 
@@ -19,7 +22,7 @@ def end_marker(name: str) -> str:
     return f"# END {name}"
 
 
-def toml_array(values, digits: int = 6) -> str:
+def toml_array(values: SupportsFloat | list[Any] | tuple[Any, ...] | npt.NDArray[Any], digits: int = 6) -> str:
     """A TOML number or array of numbers with ``digits`` significant digits (nested lists
     become nested arrays)."""
     if isinstance(values, (list, tuple)) or hasattr(values, "tolist"):

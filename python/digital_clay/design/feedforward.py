@@ -11,16 +11,17 @@ from __future__ import annotations
 
 import tempfile
 from pathlib import Path
+from typing import Any
 
 from ..experiments import velocity_duty_sweep
 from .device_file import toml_array, write_block
 
 
-def identify(device: str = "gt-5x5", seed: int = 0) -> dict:
+def identify(device: str = "gt-5x5", seed: int = 0) -> dict[str, Any]:
     """Run the sweep on every pin and return the feed-forward arrays (pin-id order, SI)."""
     with tempfile.TemporaryDirectory() as out:
         metrics = velocity_duty_sweep.run(out, seed=seed, show_progress=False, device=device)
-    ff = {"up_slope_s_per_m": [], "up_offset": [], "down_slope_s_per_m": [], "down_offset": []}
+    ff: dict[str, Any] = {"up_slope_s_per_m": [], "up_offset": [], "down_slope_s_per_m": [], "down_offset": []}
     for pin in metrics["pins"]:
         for direction in ("up", "down"):
             fit = pin[direction]
@@ -33,7 +34,7 @@ def identify(device: str = "gt-5x5", seed: int = 0) -> dict:
     return ff
 
 
-def block(ff: dict) -> str:
+def block(ff: dict[str, Any]) -> str:
     """The TOML text of the ``[feedforward]`` table."""
     lines = ["[feedforward]", f'source = "{ff["source"]}"']
     for key in ("up_slope_s_per_m", "up_offset", "down_slope_s_per_m", "down_offset"):
@@ -41,7 +42,7 @@ def block(ff: dict) -> str:
     return "\n".join(lines)
 
 
-def write(ff: dict, device: str = "gt-5x5") -> Path:
+def write(ff: dict[str, Any], device: str = "gt-5x5") -> Path:
     """Replace (or append) the feed-forward block of the device file."""
     return write_block("feedforward", block(ff), device)
 

@@ -10,14 +10,20 @@ nothing.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 import scipy.linalg as sla
 from scipy.optimize import least_squares
 
 from .models import ParameterSet, device_parameters, linearize
 from .models import dead_band as model_dead_band
+
+if TYPE_CHECKING:
+    from ..recording import Recording
 
 #: Parameters that may be fitted.
 FITTABLE = ("kf1", "kp1", "kf2", "kp2", "damping_n_s_per_m", "capacitance1_m3_per_pa", "leakage1_m3_per_pa_s",
@@ -29,15 +35,15 @@ class Identification:
     """Result of :func:`identify`."""
 
     params: ParameterSet
-    fitted: dict
-    initial: dict
+    fitted: dict[str, float]
+    initial: dict[str, float]
     cost_before: float
     cost_after: float
     iterations: int
 
 
-def simulate_velocity(params: ParameterSet, duty, dt: float, force=None, order: int = 3,
-                      dead_band: float = 0.0, saturation: float = 1.0) -> np.ndarray:
+def simulate_velocity(params: ParameterSet, duty: npt.ArrayLike, dt: float, force: npt.ArrayLike | None = None,
+                      order: int = 3, dead_band: float = 0.0, saturation: float = 1.0) -> npt.NDArray[np.float64]:
     """Velocity (m/s) of the linear model with valve under per-sample duty (and optional
     disturbance force, N), zero-order hold at ``dt``. ``dead_band``/``saturation`` (fractions)
     shape the duty first, as the thesis' Simulink model did."""
@@ -60,8 +66,8 @@ def simulate_velocity(params: ParameterSet, duty, dt: float, force=None, order: 
     return out
 
 
-def identify(recording, params=("kf1", "kp1"), start: ParameterSet | None = None, pin: int = 0,
-             velocity_column: str = "velocity_m_per_s", order: int = 3, dead_band: float | None = None,
+def identify(recording: Recording, params: Sequence[str] = ("kf1", "kp1"), start: ParameterSet | None = None,
+             pin: int = 0, velocity_column: str = "velocity_m_per_s", order: int = 3, dead_band: float | None = None,
              max_iterations: int = 200) -> Identification:
     """Fit the parameters named in ``params`` (see :data:`FITTABLE`), starting from ``start``
     (default: the calibrated device, :func:`~digital_clay.design.models.device_parameters`), so
@@ -78,20 +84,19 @@ def identify(recording, params=("kf1", "kp1"), start: ParameterSet | None = None
         start = device_parameters()
     if dead_band is None:
         dead_band = model_dead_band()
-    params = start
     duty = np.asarray(recording["row_duty"])[:, pin]
     measured = np.asarray(recording[velocity_column])[:, pin]
     if not np.all(np.isfinite(measured)):
         raise ValueError(f"recording column {velocity_column!r} has non-finite values")
     dt = float(recording.meta["period_s"])
-    initial = {name: getattr(params, name) for name in fit}
+    initial = {name: getattr(start, name) for name in fit}
     signs = {name: np.sign(v) or 1.0 for name, v in initial.items()}
 
-    def model(logs):
+    def model(logs: npt.NDArray[np.float64]) -> ParameterSet:
         values = {name: signs[name] * np.exp(lv) for name, lv in zip(fit, logs)}
-        return params.with_values(**values)
+        return start.with_values(**values)
 
-    def residual(logs):
+    def residual(logs: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         return (simulate_velocity(model(logs), duty, dt, order=order, dead_band=dead_band) - measured) * 1e3
 
     x0 = np.log(np.abs([initial[n] for n in fit]))

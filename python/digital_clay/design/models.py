@@ -9,6 +9,7 @@ drops ``p2`` (top chamber quasi-static, eq. 4.34) and moves ``A2·p2`` into ``F_
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Any
 
 import control
 import numpy as np
@@ -42,9 +43,10 @@ class ParameterSet:
     supply_pa: float
     return_pa: float
 
-    def with_values(self, **values) -> "ParameterSet":
+    def with_values(self, **values: float) -> "ParameterSet":
         """A copy with some values replaced."""
-        return replace(self, **values)
+        # mypy checks **values against every field, ``name`` (a str) too; the values replaced are numbers.
+        return replace(self, **values)  # type: ignore[arg-type]
 
 
 def thesis_table_4_2(fitted: bool = True) -> ParameterSet:
@@ -62,7 +64,8 @@ def thesis_table_4_2(fitted: bool = True) -> ParameterSet:
     )
 
 
-def device_parameters(device: str = "gt-5x5", speed_m_per_s: float = 0.05, pin_model: dict | None = None) -> ParameterSet:
+def device_parameters(device: str = "gt-5x5", speed_m_per_s: float = 0.05,
+                      pin_model: dict[str, Any] | None = None) -> ParameterSet:
     """The calibrated twin's pin as a linear parameter set, linearised (eq. 4.17–4.20) about
     steady upward motion at ``speed_m_per_s`` with the valve's average opening that gives it.
     ``pin_model`` (an entry of ``Device.pin_models``) selects a pin's own values."""
@@ -116,7 +119,7 @@ def dead_band(device: str = "gt-5x5", pin: int = 0) -> float:
     return ff["up_offset"][pin] if ff else 0.1793
 
 
-def linearize(params: ParameterSet, operating_point: dict | None = None, direction: str = "extend",
+def linearize(params: ParameterSet, operating_point: dict[str, float] | None = None, direction: str = "extend",
               order: int = 3, valve: bool = False) -> control.StateSpace:
     """State-space model of eq. 4.33 (``order=3``) or eq. 4.35 (``order=2``).
 

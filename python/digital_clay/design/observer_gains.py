@@ -12,6 +12,7 @@ twin's top chamber is quasi-static). The PIO's error-dynamics poles are placed a
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -31,7 +32,7 @@ MIN_SPEED = 3e-3
 DIGITS = 12
 
 
-def design(device: str = "gt-5x5", dt: float = 1e-3) -> dict:
+def design(device: str = "gt-5x5", dt: float = 1e-3) -> dict[str, Any]:
     """The observer designs of a device, as the device file's ``[observers]`` values."""
     params = device_parameters(device)
     sys = linearize(params, order=2)
@@ -55,7 +56,7 @@ def design(device: str = "gt-5x5", dt: float = 1e-3) -> dict:
     }
 
 
-def block(values: dict) -> str:
+def block(values: dict[str, Any]) -> str:
     """The TOML text of the ``[observers]`` table."""
     lines = ["[observers]", f'source = "{values["source"]}"']
     for key, value in values.items():

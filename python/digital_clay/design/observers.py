@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import control
 import numpy as np
+import numpy.typing as npt
 import scipy.linalg as sla
 import scipy.signal as sig
 
@@ -27,7 +28,7 @@ class ObserverDesignError(ValueError):
     """A condition of the observer design failed; the message names it."""
 
 
-def _rank(M, scale=True) -> int:
+def _rank(M: npt.ArrayLike, scale: bool = True) -> int:
     """Numerical rank after equilibrating rows and columns (so that units do not decide it):
     rows and columns are scaled alternately towards unit norm, which leaves the rank as it is."""
     M = np.asarray(M, dtype=float)
@@ -41,7 +42,8 @@ def _rank(M, scale=True) -> int:
     return int(np.sum(s > 1e-10 * s[0])) if s.size and s[0] > 0 else 0
 
 
-def _scaled(A, C, poles, time_scale: bool):
+def _scaled(A: npt.NDArray[np.float64], C: npt.NDArray[np.float64], poles: npt.ArrayLike,
+            time_scale: bool) -> tuple[npt.NDArray[np.float64], float]:
     """Balancing similarity S and time scale ω0 for ``(A, C)`` and the desired poles."""
     _, S = sla.matrix_balance(A, permute=False, separate=False)
     mags = np.abs(np.asarray(poles, dtype=complex))
@@ -49,7 +51,8 @@ def _scaled(A, C, poles, time_scale: bool):
     return S, w0
 
 
-def place_observer(A, C, poles, time_scale: bool = True) -> tuple[np.ndarray, dict]:
+def place_observer(A: npt.ArrayLike, C: npt.ArrayLike, poles: npt.ArrayLike, time_scale: bool = True
+                   ) -> tuple[npt.NDArray[np.float64], dict[str, float | npt.NDArray[np.float64]]]:
     """Gain ``L`` with ``eig(A − L C) = poles`` for a single-output pair, by Ackermann's formula
     on the scaled system (module docstring; ``time_scale=False`` for discrete systems). Raises :class:`ObserverDesignError` if the scaled
     pair is not observable or the placed poles are off by more than 1e-6 (relative)."""
@@ -66,9 +69,10 @@ def place_observer(A, C, poles, time_scale: bool = True) -> tuple[np.ndarray, di
     scale = np.maximum(np.abs(wanted), 1e-12 if time_scale else 1.0)
     if np.max(np.abs(placed - wanted) / scale) > 1e-6:
         raise ObserverDesignError(f"pole placement missed: got {placed}, wanted {wanted}")
-    info = {"balancing_diagonal": np.diag(S), "time_scale_rad_s": w0,
-            "observability_condition_raw": float(np.linalg.cond(control.obsv(A, C))),
-            "observability_condition_scaled": float(np.linalg.cond(obs))}
+    info: dict[str, float | npt.NDArray[np.float64]] = {
+        "balancing_diagonal": np.diag(S), "time_scale_rad_s": w0,
+        "observability_condition_raw": float(np.linalg.cond(control.obsv(A, C))),
+        "observability_condition_scaled": float(np.linalg.cond(obs))}
     return L, info
 
 
@@ -99,10 +103,11 @@ class PioDesign:
     observable_dimension: int
     dt: float
     poles: np.ndarray
-    conditioning: dict
+    conditioning: dict[str, float | npt.NDArray[np.float64]]
 
 
-def _split(sys):
+def _split(sys: control.StateSpace) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64],
+                                            npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """A, B (control input), N (disturbance input), C of a model from :func:`linearize`."""
     A, B, C = (np.asarray(m, float) for m in (sys.A, sys.B, sys.C))
     if B.shape[1] != 2 or C.shape[0] != 1:
@@ -110,7 +115,7 @@ def _split(sys):
     return A, B[:, :1], B[:, 1:], C
 
 
-def pio(sys, poles, dt: float = 1e-3, p: float = 1.0) -> PioDesign:
+def pio(sys: control.StateSpace, poles: npt.ArrayLike, dt: float = 1e-3, p: float = 1.0) -> PioDesign:
     """Design the PIO of eq. 5.5 for ``sys`` (from :func:`~digital_clay.design.models.linearize`)
     with the error-dynamics poles ``poles`` (n + 1 of them), then discretise with a zero-order
     hold at ``dt`` (eq. 5.22–5.23).
@@ -156,7 +161,8 @@ def pio(sys, poles, dt: float = 1e-3, p: float = 1.0) -> PioDesign:
                      observable_dimension=dim, dt=dt, poles=poles, conditioning=info)
 
 
-def place_discrete(Phi, C, z_poles) -> tuple[np.ndarray, int]:
+def place_discrete(Phi: npt.NDArray[np.float64], C: npt.NDArray[np.float64],
+                   z_poles: npt.ArrayLike) -> tuple[npt.NDArray[np.float64], int]:
     """Observer gain for a discrete single-output pair whose fast modes vanish within a sample.
 
     The unobservable subspace ``U`` (numerically: the directions the equilibrated observability
@@ -207,7 +213,7 @@ class DobDesign:
     dt: float
 
 
-def _stable_numerator(num) -> tuple[np.ndarray, np.ndarray]:
+def _stable_numerator(num: npt.NDArray[np.float64]) -> tuple[np.ndarray, np.ndarray]:
     """The plant numerator with its zeros outside the unit circle reflected inside (z → 1/z̄),
     scaled to keep its DC value: its inverse is then stable. A zero-order hold puts a sampling
     zero beyond −1 on plants of relative degree ≥ 3; inverting it exactly would diverge."""

@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from typing import IO, cast
 
 
 class ServerProcess:
@@ -25,7 +26,7 @@ class ServerProcess:
         self.timeout_s = timeout_s
         self.command = command or (sys.executable, "-m", "digital_clay.cli", "serve")
         self.cwd = cwd
-        self.proc: subprocess.Popen | None = None
+        self.proc: subprocess.Popen[str] | None = None
         self.url = ""
         self.output = ""
 
@@ -35,14 +36,14 @@ class ServerProcess:
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         deadline = time.monotonic() + self.timeout_s
         while time.monotonic() < deadline:
-            line = self.proc.stdout.readline()
+            line = cast(IO[str], self.proc.stdout).readline()
             if not line:
                 break
             if "serving" in line:
                 self.url = line.split("serving", 1)[1].split()[0]
                 return self
         self.proc.kill()
-        raise RuntimeError(f"{' '.join(self.command)} did not start: {self.proc.stdout.read()}")
+        raise RuntimeError(f"{' '.join(self.command)} did not start: {cast(IO[str], self.proc.stdout).read()}")
 
     def stop(self) -> int:
         """Ctrl-C the server; returns its exit code."""
@@ -51,11 +52,11 @@ class ServerProcess:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
         code = self.proc.wait(timeout=30)
-        self.output = self.proc.stdout.read()
+        self.output = cast(IO[str], self.proc.stdout).read()
         return code
 
     def __enter__(self) -> "ServerProcess":
         return self.start()
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.stop()

@@ -20,7 +20,7 @@ import math
 import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal, Union
+from typing import Annotated, Any, Literal, Union, cast
 
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictBool, StrictFloat, TypeAdapter
@@ -57,7 +57,7 @@ HapticValue = Union[StrictFloat, StrictBool]
 SCHEMA_PATH = Path(__file__).with_name("websocket.schema.json")
 
 
-def _whole(value):
+def _whole(value: object) -> object:
     """A JSON number that is a whole number (2 or 2.0, as JSON Schema's integer) as an int;
     anything else (true, "2", 2.5) is left for the strict int to refuse."""
     if isinstance(value, float) and value.is_integer():
@@ -638,7 +638,7 @@ class AckFrame(BaseModel):
 
     type: Literal["ack"] = "ack"
     id: int | str | None
-    result: dict = Field(default_factory=dict)
+    result: dict[Any, Any] = Field(default_factory=dict)
 
 
 class ErrorFrame(BaseModel):
@@ -779,7 +779,7 @@ def telemetry_bytes(rows: int, cols: int, simulated: bool = True) -> int:
     return TELEMETRY_HEADER.size + rows * cols * sum(np.dtype(a.dtype).itemsize for a in arrays)
 
 
-def _header(data: bytes) -> tuple:
+def _header(data: bytes) -> tuple[bytes, int, int, int, int, int, int, int, int, int]:
     """The header of a binary telemetry message, checked; ``ValueError`` if it is not one."""
     if len(data) < TELEMETRY_HEADER.size:
         raise ValueError(f"a binary telemetry message has a {TELEMETRY_HEADER.size}-byte header; got {len(data)} bytes")
@@ -800,7 +800,7 @@ def trailer_offset(data: bytes) -> int:
     return header_bytes + rows * cols * sum(np.dtype(a.dtype).itemsize for a in PIN_ARRAYS if mask >> a.bit & 1)
 
 
-def decode_telemetry(data: bytes) -> dict:
+def decode_telemetry(data: bytes) -> dict[str, Any]:
     """A binary telemetry message as the JSON frame's fields (see :class:`TelemetryFrame`): the
     trailer's, plus ``rows`` and ``cols`` and every pin array as a flat numpy array in the wire's
     units (``heights_mm``, ``target_mm``: mm; ``velocity_mm_s``; ``force_n``, ``true_force_n``:
@@ -812,7 +812,7 @@ def decode_telemetry(data: bytes) -> dict:
     n = rows * cols
     # Each scale is in millionths of the wire's unit: nm of mm, nm/s of mm/s, µN of N.
     scales = {"height": h_lsb, "velocity": v_lsb, "force": f_lsb}
-    out: dict = {"rows": rows, "cols": cols, "true_force_n": None}
+    out: dict[str, Any] = {"rows": rows, "cols": cols, "true_force_n": None}
     offset = header_bytes
     for spec in PIN_ARRAYS:
         if not mask >> spec.bit & 1:
@@ -842,15 +842,15 @@ def decode_telemetry(data: bytes) -> dict:
     return {**trailer, **out}
 
 
-def decode_server_message(data: str | bytes) -> dict:
+def decode_server_message(data: str | bytes) -> dict[str, Any]:
     """A message the server sent on the WebSocket as a dict: a text message is JSON (hello, ack,
     error, pong), a binary one is telemetry (:func:`decode_telemetry`)."""
     if isinstance(data, str):
-        return json.loads(data)
+        return cast(dict[str, Any], json.loads(data))
     return decode_telemetry(data)
 
 
-def binary_telemetry_schema() -> dict:
+def binary_telemetry_schema() -> dict[str, Any]:
     """The binary telemetry layout as data (for the schema file and clients)."""
     fields = ["magic (4 bytes, b'DCTF')", "version (uint16)", "header_bytes (uint16)", "seq (uint32)", "rows (uint16)",
               "cols (uint16)", "field_mask (uint32: bit k set = PIN_ARRAYS[k] follows)", "height_lsb_nm (uint32)",
@@ -870,7 +870,7 @@ def binary_telemetry_schema() -> dict:
     }
 
 
-def websocket_schema() -> dict:
+def websocket_schema() -> dict[str, Any]:
     """JSON Schema of both directions of the WebSocket."""
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
