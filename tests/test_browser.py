@@ -263,10 +263,16 @@ def test_the_selected_pin_is_outlined_and_keeps_its_colour(page):
     page.wait_for_function("window.digitalClay.latest().pin.x === 2 && window.digitalClay.latest().pin.y === 2",
                            timeout=10_000)
     page.wait_for_timeout(300)
-    # Heights and colours as drawn, read together (one frame).
-    heights, colours = page.evaluate("[window.digitalClay.renderedHeightsMm(), window.digitalClay.renderedColours()]")
-    heights = np.round(heights, 3)
-    same = [i for i in range(25) if i != 12 and heights[i] == heights[12]]
+    # Heights and colours as drawn, read together (one frame), until another pin stands at the
+    # selected one's height (the sensor's noise moves them by a count or two from frame to frame).
+    for _ in range(50):
+        heights, colours = page.evaluate("[window.digitalClay.renderedHeightsMm(), "
+                                         "window.digitalClay.renderedColours()]")
+        heights = np.round(heights, 3)
+        same = [i for i in range(25) if i != 12 and heights[i] == heights[12]]
+        if same:
+            break
+        page.wait_for_timeout(100)
     assert same and all(colours[i] == colours[12] for i in same), (colours, heights)  # no tint on the selected pin
     assert page.evaluate("window.digitalClay.outlinedPin()") == 12
 

@@ -314,8 +314,8 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
                   description="Drive a Digital Clay pin array: shapes, modes, the simulated finger, "
                               "recordings. Live telemetry and commands: WebSocket /api/ws "
                               "(schema: /api/websocket.schema.json). This document is this device's: its "
-                              "sizes and ranges are the ones the server enforces. Every refusal is a 4xx "
-                              "with the error body {error, message}.",
+                              "sizes and ranges are the ones the server enforces. Every refusal (4xx) and failure "
+                              "(5xx) carries the error body {error, message}.",
                   docs_url=None, redoc_url=None, openapi_url=None)
 
     def refused(error: p.ErrorKind, message: str, status: int) -> JSONResponse:
