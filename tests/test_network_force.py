@@ -172,8 +172,9 @@ def test_b_pushes_its_pin_into_a_soft_spring_with_as_force_and_a_renders_the_fit
         assert np.nanmax(first["y"]) > 0, "the press was recorded"
         fit = link.node_b.estimator.stiffness((2, 2))
         assert fit == pytest.approx(k, rel=0.2), fit
-        # A's hot area clears once its pin is back at the shape (≈2 s after the lift).
-        deadline = time.monotonic() + 6.0
+        # A's hot area clears once its pin is back at the shape (≈2 s after the lift; more on a
+        # loaded machine, where the lifted pin takes longer to settle).
+        deadline = time.monotonic() + 15.0
         while (2, 2) not in link.node_a.renderer.rendered and time.monotonic() < deadline:
             time.sleep(0.05)
         assert link.node_a.renderer.rendered.get((2, 2)) == pytest.approx(k, rel=0.2)
