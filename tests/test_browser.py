@@ -330,10 +330,19 @@ def test_not_valid_is_explained_where_it_appears(page):
 
 
 def test_stop_all_switches_off_and_shapes_are_refused_until_display_is_chosen(page):
+    try:
+        _stop_all_and_back(page)
+    finally:  # whatever failed, the tests after this one find the mode they expect
+        page.request.put("/api/mode", data=json.dumps({"mode": "display"}), headers={"content-type": "application/json"})
+        page.wait_for_function("window.digitalClay.latest().mode === 'display'", timeout=10_000)
+
+
+def _stop_all_and_back(page):
     settle(page, [20.0] * 25)
     page.click("#stop-all")
     page.wait_for_function("window.digitalClay.latest().mode === 'off'", timeout=10_000)
-    assert page.locator("#mode-off-hint").is_visible()
+    # The page draws what telemetry says on its next animation frame.
+    page.wait_for_selector("#mode-off-hint", state="visible", timeout=5_000)
     assert page.locator("#show-primitive").is_disabled() and page.locator("#image-file").is_disabled()
     before = np.array(page.evaluate("window.digitalClay.renderedHeightsMm()"))
     r = page.request.put("/api/shape", data=json.dumps({"heights_mm": [35.0] * 25}),
@@ -346,7 +355,8 @@ def test_stop_all_switches_off_and_shapes_are_refused_until_display_is_chosen(pa
     shoot(page, "ui-off.png")
     page.select_option("#mode", "display")
     page.wait_for_function("window.digitalClay.latest().mode === 'display'", timeout=10_000)
-    assert page.locator("#show-primitive").is_enabled() and not page.locator("#mode-off-hint").is_visible()
+    page.wait_for_selector("#mode-off-hint", state="hidden", timeout=5_000)
+    assert page.locator("#show-primitive").is_enabled()
     page.keyboard.press("Escape")  # Esc stops everything too
     page.wait_for_function("window.digitalClay.latest().mode === 'off'", timeout=10_000)
     page.select_option("#mode", "display")

@@ -424,7 +424,9 @@ def test_websocket_telemetry_is_binary_with_16_bit_pin_arrays_and_a_json_trailer
     assert frame["target_mm"].tolist() == [12.3] * PINS  # a count of 2 µm decodes exactly
     assert frame["heights_mm"].dtype == np.float64 and frame["contact"].dtype == bool
     as_json = client.get("/api/telemetry").json()
-    assert np.allclose(frame["heights_mm"], as_json["heights_mm"], atol=1.0)  # another instant, same scale
+    # Another instant, the same scale (a wrong one is off by far more): the pins may be moving
+    # towards the 12.3 mm shape meanwhile, some tens of ms at up to ~50 mm/s.
+    assert np.allclose(frame["heights_mm"], as_json["heights_mm"], atol=3.0)
     # The same frame over HTTP for a client that asks for it binary.
     r = client.get("/api/telemetry?x=1&y=2", headers={"accept": "application/octet-stream"})
     assert r.headers["content-type"] == "application/octet-stream"
