@@ -221,3 +221,36 @@ def test_a_sensor_fault_names_its_pin(served, browser):
     assert "1.50 s" in newest and "rail" in newest and "pin (2, 1)" in newest, newest  # index 7 on 5 columns
     assert page.problems == []
     page.close()
+
+
+def test_pins_that_fail_the_session_check_are_listed_and_drawn_dark(browser):
+    """A device with a stuck sensor (pin 7) and a dead row valve (row 3): the server's session
+    starts with the check, which disables those pins; the page lists each with its reason above
+    the view and draws it dark, and a shape displayed from the page leaves them out."""
+    with emulated_server("--stuck-pin", "7", "--dead-row-valve", "3") as served:
+        frame = served.telemetry()
+        disabled = {(p["x"], p["y"]): p["reason"] for p in frame["disabled_pins"]}
+        assert set(disabled) == {(2, 1)} | {(x, 3) for x in range(5)}, disabled
+        status, state = served.request("GET", "/api/state")
+        assert status == 200 and len(state["disabled_pins"]) == 6
+        page = open_page(browser, served.url)
+        try:
+            warning = page.locator("#disabled-warning")
+            warning.wait_for(state="visible", timeout=10_000)
+            text = warning.inner_text()
+            assert "6 PINS OUT OF SERVICE" in text and "pin (2, 1): its sensor is stuck" in text, text
+            assert "pins (0, 3), (1, 3), (2, 3), (3, 3), (4, 3): row valve 3 does not open" in text, text
+            status, _ = served.request("PUT", "/api/shape", {"heights_mm": [20.0] * 25})
+            assert status == 200
+            target = np.array(served.wait_for(lambda t: not t["busy"] and t["refresh"]["state"] == "idle")["target_mm"],
+                              dtype=object).reshape(5, 5)
+            assert target[1, 2] is None and all(target[3, x] is None for x in range(5))
+            page.wait_for_timeout(500)
+            colours = page.evaluate("window.digitalClay.renderedColours()")
+            dark = {colours[i] for i in (7, 15, 16, 17, 18, 19)}
+            assert dark == {"#2a2d33"}, colours
+            assert "#2a2d33" not in {colours[i] for i in range(25) if i not in (7, 15, 16, 17, 18, 19)}
+            shoot(page, "ui-serial-disabled-pins.png")
+            assert page.problems == []
+        finally:
+            page.close()

@@ -49,7 +49,7 @@ def test_a_streamed_recording_carries_the_faults_a_serial_device_reported(tmp_pa
     text, origin = load_device_text("gt-5x5")
     em = _core.Emulator(text, origin, 1, 2, 0)
     try:
-        dev = dc.Device.serial(em.path, rows=1, cols=2)
+        dev = dc.Device.serial(em.path, rows=1, cols=2, check=False)
         path = tmp_path / "link.arrows"
         dev.start_recording(path=path, chunk_s=0.1)
         em.inject(railed_pin=1)

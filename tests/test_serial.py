@@ -39,7 +39,7 @@ def test_the_sphere_cap_through_the_link_matches_the_twin():
     most a fifth more time."""
     em = emulator()
     try:
-        dev = dc.Device.serial(em.path)
+        dev = dc.Device.serial(em.path, check=False)
         assert not dev.is_simulated and (dev.rows, dev.cols) == (5, 5)
         target = shapes.sphere_cap(5, 5)
         linked = dev.display(target)
@@ -64,7 +64,7 @@ def test_the_sphere_cap_through_the_link_matches_the_twin():
 def test_a_fingertip_on_the_emulated_device_is_found_by_the_host():
     em = emulator()
     try:
-        dev = dc.Device.serial(em.path)
+        dev = dc.Device.serial(em.path, check=False)
         dev.display(np.full((5, 5), 0.02))
         em.press(2, 2, [0.0, 0.3, 1.5], [0.0, 0.6, 0.6])
         dev.start_realtime(5.0)
@@ -93,7 +93,7 @@ def test_bad_ports_say_what_is_wrong():
 def test_injected_faults_are_detected_counted_and_the_watchdog_makes_the_device_safe():
     em = emulator(rows=1, cols=2)
     try:
-        dev = dc.Device.serial(em.path, rows=1, cols=2)
+        dev = dc.Device.serial(em.path, rows=1, cols=2, check=False)
         em.inject(drop_rate=0.05, corrupt_rate=0.05)
         dev.open_loop([0.3], column_open=[True, True])
         dev.run(1.0)
@@ -131,7 +131,7 @@ def test_emulate_and_serve_run_together_and_a_killed_host_leaves_the_device_safe
         assert path.startswith("/dev/"), path
         host = subprocess.Popen([sys.executable, "-c", (
             "import digital_clay as dc, time, sys\n"
-            f"d = dc.Device.serial({path!r})\n"
+            f"d = dc.Device.serial({path!r}, check=False)\n"
             "d.start_realtime(60)\n"
             "print('running', flush=True)\n"
             "time.sleep(60)\n")], stdout=subprocess.PIPE, text=True)
@@ -142,7 +142,7 @@ def test_emulate_and_serve_run_together_and_a_killed_host_leaves_the_device_safe
         time.sleep(0.2)
         # The same emulator still serves a new host (it kept the port), which finds the
         # watchdog's latch, reported, and clears it by resuming.
-        dev = dc.Device.serial(path)
+        dev = dc.Device.serial(path, check=False)
         dev.run(0.05)
         health = dev.link_health()
         assert any(f["fault"].startswith("watchdog") for f in health["faults"]) or health["status"]["watchdog"]
@@ -163,7 +163,7 @@ def test_a_dropped_link_is_reconnected_when_the_port_comes_back(tmp_path):
     link = tmp_path / "ttyClay"
     first = emulator(rows=1, cols=2)
     link.symlink_to(first.path)
-    dev = dc.Device.serial(str(link), rows=1, cols=2, reconnect_s=5.0)
+    dev = dc.Device.serial(str(link), rows=1, cols=2, reconnect_s=5.0, check=False)
     dev.start_realtime(30.0, record_seconds=0.0)
     second = None
     try:

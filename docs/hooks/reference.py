@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[2]
 RUSTDOC = ROOT / "target" / "doc"
 #: The modules of the Python API reference, checked for docstrings.
 DOCUMENTED = ("digital_clay", "device", "recording", "shapes", "remote", "haptics", "units", "estimation",
-              "calibrate", "refresh_bound", "reference", "_devices", "design.models", "design.identify",
+              "calibrate", "check", "refresh_bound", "reference", "_devices", "design.models", "design.identify",
               "design.observers", "design.observer_gains", "design.feedforward", "design.device_file",
               "server.process", "server.protocol", "server.app", "server.contract", "net.launch", "net.session")
 

@@ -295,6 +295,9 @@ class DeviceRuntime:
     def reset_supply(self, pa: float) -> None:
         """Put the supply line at `pa` (Pa gauge) with its flow valves at rest (between runs)."""
 
+    def set_pin_enabled(self, pin: int, enabled: bool) -> None:
+        """Take pin `pin` (row-major) out of service (`enabled=False`) or put it back."""
+
     def stop_all(self) -> None:
         """Every row valve closed, every column sealed, the surface level and every pin idle."""
 
@@ -401,8 +404,10 @@ class Emulator:
         stuck_pin: int | None = None,
         railed_pin: int | None = None,
         pump_lost: bool = False,
+        dead_row_valve: int | None = None,
+        dead_column_valve: int | None = None,
     ) -> None:
-        """Inject faults (replacing earlier ones): frame drop/corrupt fractions, delay and stall (s), stuck/railed pins."""
+        """Inject faults (replacing earlier ones): frame drop/corrupt fractions, delay and stall (s), stuck/railed pins, dead row/column valves."""
 
     def press(self, x: int, y: int, times: _Floats, forces: _Floats) -> None:
         """A hand pressing pin (x, y) of the emulated twin with a force profile (`times` s, `forces` N, down)."""

@@ -204,30 +204,35 @@ def _device(args) -> int:
     return 0
 
 
-def _calibrate(args) -> int:
-    """Identify every pin of a device and write its calibrated device file."""
+def _unit(args, command: str):
+    """The device a calibration or a check runs on: ``serial:PATH`` with its ``--file``, or a
+    twin of ``--device`` (with ``--twin`` and ``--twin-set``). Returns it and its device file."""
     from .device import Device
 
-    out = Path(args.out)
-    if out.suffix != ".toml":
-        raise ValueError(f"--out must name a .toml file, got {args.out}")
     if args.device.startswith("serial:"):
         if args.twin or args.twin_set:
             raise ValueError("--twin and --twin-set are for a simulated device, not serial:PATH")
-        dev = Device.serial(args.device[len("serial:"):], device=args.file)
-        base = args.file
-    else:
-        overrides = {}
-        for item in args.twin_set or []:
-            key, sep, value = item.partition("=")
-            if not sep:
-                raise ValueError(f"--twin-set takes KEY=VALUE (a dotted device-file key), got {item!r}")
-            overrides[key.strip()] = int(value) if value.strip().lstrip("-").isdigit() else float(value)
-        params = load_device(args.device)
-        rows, cols = params["device"]["rows"], params["device"]["cols"]
-        dev = Device.simulated(rows, cols, device=args.device, seed=args.seed, twin=args.twin,
-                               twin_overrides=overrides or None)
-        base = args.device
+        extra = {"check": False} if command == "check" else {}
+        return Device.serial(args.device[len("serial:"):], device=args.file, **extra), args.file
+    overrides = {}
+    for item in args.twin_set or []:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--twin-set takes KEY=VALUE (a dotted device-file key), got {item!r}")
+        overrides[key.strip()] = int(value) if value.strip().lstrip("-").isdigit() else float(value)
+    params = load_device(args.device)
+    rows, cols = params["device"]["rows"], params["device"]["cols"]
+    dev = Device.simulated(rows, cols, device=args.device, seed=args.seed, twin=args.twin,
+                           twin_overrides=overrides or None)
+    return dev, args.device
+
+
+def _calibrate(args) -> int:
+    """Identify every pin of a device and write its calibrated device file."""
+    out = Path(args.out)
+    if out.suffix != ".toml":
+        raise ValueError(f"--out must name a .toml file, got {args.out}")
+    dev, base = _unit(args, "calibrate")
     print(f"dclay calibrate: {dev.rows}x{dev.cols} pins of {base}; every column in turn, then every pin sealed "
           f"{args.leak_hold_s:g} s for the leak", file=sys.stderr, flush=True)
     cal = dev.calibrate(out=out, show_progress=not args.quiet, leak_hold_s=args.leak_hold_s)
@@ -236,6 +241,20 @@ def _calibrate(args) -> int:
     for fault in cal.faults:
         print(f"  pin ({fault.pin[0]}, {fault.pin[1]}) not identified: {fault.reason} (keeps its nominal values)")
     return 0
+
+
+def _check(args) -> int:
+    """Check every pin of a device; exit 1 if one fails."""
+    dev, base = _unit(args, "check")
+    report = dev.check(disable=False, show_progress=not args.quiet)
+    print(report.table())
+    failed = report.failed
+    print(f"dclay check: {dev.rows}x{dev.cols} pins of {base} in {report.device_time_s:.1f} s of device time: "
+          + ("every pin passed" if not failed else f"{len(failed)} failed (a session disables them)"))
+    if args.out:
+        Path(args.out).write_text(json.dumps(report.as_dict(), indent=2))
+        print(f"dclay check: wrote {Path(args.out).resolve()}")
+    return 1 if failed else 0
 
 
 def _emulate(args) -> int:
@@ -254,7 +273,8 @@ def _emulate(args) -> int:
     emulator = _core.Emulator(text, origin, rows, cols, args.seed)
     emulator.inject(drop_rate=args.drop_rate, corrupt_rate=args.corrupt_rate, delay_s=args.delay_ms * 1e-3,
                     stall_s=args.stall_s, stuck_pin=args.stuck_pin, railed_pin=args.railed_pin,
-                    pump_lost=args.pump_lost)
+                    pump_lost=args.pump_lost, dead_row_valve=args.dead_row_valve,
+                    dead_column_valve=args.dead_column_valve)
     print(emulator.path, flush=True)
     print(f"dclay emulate: {params['device']['name']} {rows}x{cols} behind {emulator.path}; "
           f"open it with --device serial:{emulator.path}. Ctrl-C stops.", file=sys.stderr, flush=True)
@@ -414,30 +434,43 @@ def build_parser() -> argparse.ArgumentParser:
     emulate.add_argument("--stuck-pin", type=int, help="a height sensor stuck at its last count (row-major index)")
     emulate.add_argument("--railed-pin", type=int, help="a height sensor at its top rail (row-major index)")
     emulate.add_argument("--pump-lost", action="store_true", help="the pump's pressure lost")
+    emulate.add_argument("--dead-row-valve", type=int, help="a row valve that never opens (row index)")
+    emulate.add_argument("--dead-column-valve", type=int, help="a column valve that never opens (column index)")
     emulate.set_defaults(func=_emulate)
     budget = sub.add_parser("link-budget", help="bytes per tick of the device protocol and what each link carries")
     budget.add_argument("--sizes", type=int, nargs="+", default=[5, 30, 100], help="square array sizes (default 5 30 100)")
     budget.add_argument("--rate", type=float, default=1000.0, help="ticks per second (default 1000)")
     budget.set_defaults(func=_link_budget)
+    chk = sub.add_parser("check", help="check every pin (it moves both ways, its sensor is neither stuck nor "
+                                       "railed, its valve and leak within bounds); exit 1 if one fails")
+    chk.add_argument("--device", default="gt-5x5", help="a device name or .toml path (its twin), or serial:PATH")
+    chk.add_argument("--out", help="also write the report here (.json)")
+    _unit_arguments(chk)
+    chk.set_defaults(func=_check)
     cal = sub.add_parser("calibrate", help="identify every pin of a device (no hand work) and write a device file "
                                            "with its calibration, which the controllers then run on")
     cal.add_argument("--device", required=True, help="a device name or .toml path (its twin), or serial:PATH")
     cal.add_argument("--out", required=True, help="the calibrated device file to write (.toml); replaced only "
                                                   "once the new one is whole")
-    cal.add_argument("--twin", metavar="FILE", help="a device file for the twin alone (a unit off the controllers' "
-                                                    "model)")
-    cal.add_argument("--twin-set", action="append", metavar="KEY=VALUE",
-                     help="change one of the twin's values, e.g. pin.coulomb_friction_n=0.065 (repeatable)")
-    cal.add_argument("--file", default="gt-5x5", help="the device file of a serial:PATH device (default gt-5x5)")
-    cal.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the twin")
+    _unit_arguments(cal)
     cal.add_argument("--leak-hold-s", type=float, default=20.0, help="how long every pin is held sealed for the "
                                                                      "leak test, s (default 20)")
-    cal.add_argument("--quiet", action="store_true", help="no progress bar")
     cal.set_defaults(func=_calibrate)
     device = sub.add_parser("device", help="print a device file's parameters (SI units)")
     device.add_argument("name", nargs="?", default="gt-5x5", help="device name or .toml path")
     device.set_defaults(func=_device)
     return parser
+
+
+def _unit_arguments(parser) -> None:
+    """The options that say which unit a calibration or a check runs on."""
+    parser.add_argument("--twin", metavar="FILE", help="a device file for the twin alone (a unit off the "
+                                                       "controllers' model)")
+    parser.add_argument("--twin-set", action="append", metavar="KEY=VALUE",
+                        help="change one of the twin's values, e.g. pin.coulomb_friction_n=0.065 (repeatable)")
+    parser.add_argument("--file", default="gt-5x5", help="the device file of a serial:PATH device (default gt-5x5)")
+    parser.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the twin")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,6 +22,7 @@ if TYPE_CHECKING:
     from typing import Callable, TypeAlias
 
     from .calibrate import Calibration
+    from .check import CheckReport
     from .recording import RecordingStream
     from .refresh_bound import RowFlow
 
@@ -133,6 +134,10 @@ class Device:
         self._gains = [default_gains(params) for _ in range(runtime.rows * runtime.cols)]
         #: API-level events (displays, clipping) kept with the recording's metadata.
         self._events: list[dict[str, Any]] = []
+        #: Pins out of service, (x, y) → why (:meth:`disable_pin`).
+        self._disabled: dict[tuple[int, int], str] = {}
+        #: The report of the check the session started with (:meth:`serial`), if it ran one.
+        self.check_report: CheckReport | None = None
         self._estimator = self.estimators[0] if "lae" not in self.estimators else "lae"
         self._rt.use_estimator(self._estimator)
         self.configure_recording()
@@ -184,7 +189,7 @@ class Device:
 
     @classmethod
     def serial(cls, path: str, device: str = "gt-5x5", rows: int | None = None, cols: int | None = None,
-               baud: int = 1_000_000, reconnect_s: float = 3.0) -> "Device":
+               baud: int = 1_000_000, reconnect_s: float = 3.0, check: bool = True) -> "Device":
         """A Digital Clay device on serial port ``path`` (USB CDC or UART; ``dclay emulate --pty``
         gives one backed by the twin), in the protocol of ``docs/protocol.md``. ``device`` is its
         device file (calibration, control defaults); ``rows``/``cols`` default to the file's.
@@ -200,7 +205,11 @@ class Device:
         the device's watchdog (20 ms) puts it in its safe state and latches; the next such call
         clears a watchdog latch (an explicit resume) — an emergency stop or a sensor fault stays
         latched until :meth:`clear_device_fault`. For continuous service use
-        :meth:`start_realtime`, which feeds it every tick."""
+        :meth:`start_realtime`, which feeds it every tick.
+
+        With ``check`` (the default) the session starts with :meth:`check` (about 8 s on the
+        5×5): the pins that fail it are disabled, with the reason, before anything is shown;
+        ``check_report`` keeps its report."""
         params = load_device(device)
         rows = params["device"]["rows"] if rows is None else rows
         cols = params["device"]["cols"] if cols is None else cols
@@ -212,6 +221,8 @@ class Device:
                                              _finite_number("reconnect_s", reconnect_s, 0.0, 600.0))
         dev = cls(runtime, params, 0)
         dev._device_file = device
+        if check:
+            dev.check_report = dev.check()
         return dev
 
     def _resume(self) -> None:
@@ -233,6 +244,47 @@ class Device:
         """Clear the latched fault of a device on a serial link (after a watchdog trip or an
         emergency stop); the next command carries the request."""
         self._rt.clear_device_fault()
+
+    # --- pins out of service -----------------------------------------------------------------
+
+    def check(self, disable: bool = True, show_progress: bool = False) -> CheckReport:
+        """Check every pin (:func:`digital_clay.check.check`: each moves both ways, its sensor
+        is neither stuck nor railed, its valve and its leak are within bounds; about 4 s of
+        device time on the 5×5) and return the :class:`~digital_clay.check.CheckReport`. With
+        ``disable`` the pins that fail are disabled (:meth:`disable_pin`, with the reason) and
+        those that pass enabled. The device is left safe."""
+        from .check import check
+
+        return check(self, disable=disable, show_progress=show_progress)
+
+    def disable_pin(self, pin: tuple[int, int], reason: str) -> None:
+        """Take pin ``(x, y)`` out of service, saying why: displays leave it out (and say so),
+        the hot area and the haptic modes ignore it, its force estimate is not valid, closed
+        loops and pushes on it are refused; raw valve commands (:meth:`open_loop`) still reach
+        its row and column. :attr:`disabled_pins`, the server's state and its telemetry list it."""
+        x, y = self._pin(pin)
+        if not isinstance(reason, str) or not reason.strip():
+            raise ValueError("disable_pin needs a reason (a non-empty string): it is shown wherever the pin is")
+        self._rt.set_pin_enabled(x + self.cols * y, False)
+        self._disabled[(x, y)] = reason.strip()
+        self._events.append({"event": "pin_disabled", "time_s": self.time, "pin": [x, y], "reason": reason.strip()})
+
+    def enable_pin(self, pin: tuple[int, int]) -> None:
+        """Put pin ``(x, y)`` back in service (the next display includes it again)."""
+        x, y = self._pin(pin)
+        self._rt.set_pin_enabled(x + self.cols * y, True)
+        if self._disabled.pop((x, y), None) is not None:
+            self._events.append({"event": "pin_enabled", "time_s": self.time, "pin": [x, y]})
+
+    @property
+    def disabled_pins(self) -> dict[tuple[int, int], str]:
+        """The pins out of service, ``(x, y)`` → why."""
+        return dict(self._disabled)
+
+    def _refuse_disabled(self, x: int, y: int, what: str) -> None:
+        if (x, y) in self._disabled:
+            raise ValueError(f"pin ({x}, {y}) is disabled ({self._disabled[(x, y)]}): it takes no {what}; "
+                             "enable_pin() puts it back in service")
 
     # --- calibration ------------------------------------------------------------------------
 
@@ -367,6 +419,7 @@ class Device:
         """
         x, y = self._pin(pin)
         index = x + self.cols * y
+        self._refuse_disabled(x, y, "closed loop")
         if (displacement is None) == (velocity is None):
             raise TypeError("track() needs exactly one of displacement= (m) or velocity= (m/s)")
         mode, profile = ("displacement", displacement) if velocity is None else ("velocity", velocity)
@@ -438,8 +491,10 @@ class Device:
         ``timeout_s`` of device time (by default :meth:`display_timeout_s`, which grows with the
         number of columns), and returns the time it took (s), ``done`` (whether the refresh
         finished: a refresh cut off by the timeout also warns, ``RuntimeWarning``, with how far
-        off the surface is), the displayed targets, the number of clipped pins and the largest
-        error of the measured surface (m). While the wall-clock loop runs
+        off the surface is), the displayed targets, the number of clipped pins, the largest
+        error of the measured surface (m) and ``left_out``, the disabled pins the display
+        leaves where they are (:meth:`disable_pin`; a display that leaves pins out warns,
+        ``RuntimeWarning``, naming them and why). While the wall-clock loop runs
         (:meth:`start_realtime`) the refresh is queued for the loop and the call returns at once
         with ``seconds``, ``done`` and ``max_error_m`` set to ``None``; :meth:`snapshot` shows
         its progress (``busy``).
@@ -458,25 +513,34 @@ class Device:
             raise ValueError(f"schedule must be one of {', '.join(SCHEDULES)}, got {schedule!r}")
         timeout_s = self.display_timeout_s() if timeout_s is None else _finite_number("timeout_s", timeout_s, 0.0, 1e5)
         start = self.time
+        left_out = sorted(self._disabled, key=lambda p: (p[1], p[0]))  # row-major
         event = {"event": "display", "time_s": start, "schedule": schedule, "clip": bool(clip),
-                 "pins_clipped": clipped}
+                 "pins_clipped": clipped, "left_out": [list(p) for p in left_out]}
+        if left_out:
+            warnings.warn("this display leaves out the disabled pins " +
+                          ", ".join(f"({x}, {y}): {self._disabled[(x, y)]}" for x, y in left_out),
+                          RuntimeWarning, stacklevel=3)
         if schedule == "planned":
             event["phases"] = self._plan(target)
         if self.running:
             self._rt.display_queued(target.ravel().tolist(), schedule)
             self._events.append({**event, "seconds": None})
-            return {"seconds": None, "done": None, "target_m": target, "clipped": clipped, "max_error_m": None}
+            return {"seconds": None, "done": None, "target_m": target, "clipped": clipped, "max_error_m": None,
+                    "left_out": left_out}
         self._resume()
         ticks = self._rt.display(target.ravel().tolist(), schedule, int(round(timeout_s / self.period_s)))
         done = not self._rt.snapshot()["busy"]
         self._events.append({**event, "seconds": ticks * self.period_s, "done": done})
-        error = float(np.max(np.abs(self.shape() - target)))
+        served = np.ones((self.rows, self.cols), bool)
+        for x, y in left_out:
+            served[y, x] = False
+        error = float(np.max(np.abs(self.shape() - target)[served], initial=0.0))
         if warn_if_cut_off and not done:
             warnings.warn(f"the refresh did not finish within timeout_s = {timeout_s:g} s of device time: the "
                           f"surface is up to {error * 1e3:.1f} mm off its target; display again with a longer "
                           "timeout_s, or run() on to let it finish", RuntimeWarning, stacklevel=3)
         return {"seconds": ticks * self.period_s, "done": done, "target_m": target, "clipped": clipped,
-                "max_error_m": error}
+                "max_error_m": error, "left_out": left_out}
 
     def display_timeout_s(self) -> float:
         """The default longest refresh of :meth:`display` in virtual time, s: 60 s, and 2 s more
@@ -571,6 +635,7 @@ class Device:
         pressure. A force outside ``[0, push_limits["max_force_n"]]`` or a pin off the device
         raises ``ValueError``."""
         x, y = self._pin(pin)
+        self._refuse_disabled(x, y, "push")
         snap = self.snapshot()
         # Before its first tick the loop has published nothing: no shape is shown either.
         if snap["time_s"] <= 0.0 or np.isnan(snap["signals"]["display_target_m"]).all():

@@ -171,6 +171,15 @@ export interface PinArrays {
   hot_area: Uint8Array;
   /** 1 where the force estimate is valid, else 0. */
   force_valid: Uint8Array;
+  /** 1 where the pin is out of service (a failed check), else 0; absent in a replay. */
+  disabled?: Uint8Array;
+}
+
+/** A pin out of service, with why (a failed check). */
+export interface DisabledPin {
+  x: number;
+  y: number;
+  reason: string;
 }
 
 /** A telemetry frame: the binary message's pin arrays and its JSON trailer. */
@@ -197,6 +206,8 @@ export interface Telemetry extends PinArrays {
   /** The simulated finger: pressing to a depth (depth_mm) or with a force (force_n, N). */
   finger: { pins: number[][]; depth_mm: number | null; force_n: number | null } | null;
   pin: PinDetail;
+  /** Pins out of service, with why. */
+  disabled_pins: DisabledPin[];
   loop: {
     rate_hz: number;
     nominal_rate_hz: number;
@@ -281,8 +292,12 @@ export function decodeTelemetry(buffer: ArrayBuffer): Telemetry {
     valid[i] = (flags[i] >> 2) & 1;
   }
   const trailer = JSON.parse(new TextDecoder().decode(new Uint8Array(buffer, offset)));
+  const disabled = new Uint8Array(n);
+  for (const p of (trailer.disabled_pins ?? []) as DisabledPin[]) {
+    if (p.x >= 0 && p.x < cols && p.y >= 0 && p.y < rows) disabled[p.x + cols * p.y] = 1;
+  }
   return { ...trailer, rows, cols, heights_mm: heights, target_mm: target, velocity_mm_s: velocity, force_n: force,
-           true_force_n: trueForce, contact, hot_area: hot, force_valid: valid };
+           true_force_n: trueForce, contact, hot_area: hot, force_valid: valid, disabled };
 }
 
 /** What the link has received: telemetry messages and their bytes, since it was made. */

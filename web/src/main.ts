@@ -474,6 +474,7 @@ function showHealth(t: Telemetry): void {
   $("h-overruns").textContent = `${loop.overruns} / ${loop.skipped}`;
   $("h-faults").textContent = String(loop.faults);
   showSupply(t);
+  showDisabled(t);
   showRefresh(t.refresh);
   $("loop-health").classList.toggle("behind", loop.behind);
   const warning = $("loop-warning");
@@ -543,6 +544,33 @@ function showSupply(t: Telemetry): void {
       text(` · The supply line is fed but stays at ${t.supply_psi.toFixed(1)} psi, below ${hold} (what holds the pins up): ` +
            "pins cannot rise or hold a shape. Check the pump and the supply line."));
   }
+}
+
+/** List the pins out of service (a failed check) above the view; the view draws them dark. */
+function showDisabled(t: Telemetry): void {
+  const pins = t.disabled_pins ?? [];
+  const warning = $("disabled-warning");
+  const key = pins.map((p) => `${p.x},${p.y}:${p.reason}`).join("|");
+  if (warning.dataset.key === key) return;
+  warning.dataset.key = key;
+  warning.hidden = pins.length === 0;
+  if (!pins.length) {
+    placeAlerts();
+    return;
+  }
+  // One line per reason (a dead row valve takes a whole row out, for one cause).
+  const byReason = new Map<string, string[]>();
+  for (const p of pins) byReason.set(p.reason, [...(byReason.get(p.reason) ?? []), `(${p.x}, ${p.y})`]);
+  const list = document.createElement("ul");
+  list.replaceChildren(...[...byReason].map(([reason, at]) => Object.assign(document.createElement("li"), {
+    textContent: `${at.length > 1 ? "pins" : "pin"} ${at.join(", ")}: ${reason}`,
+  })));
+  warning.replaceChildren(
+    Object.assign(document.createElement("b"), { textContent: `${pins.length} PIN${pins.length > 1 ? "S" : ""} OUT OF SERVICE` }),
+    text(" · drawn dark; displays leave them where they are and touches on them are ignored."),
+    list,
+  );
+  placeAlerts();
 }
 
 /** Keep the readout and the view's tools below the warnings across the top of the view. */

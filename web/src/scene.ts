@@ -33,6 +33,7 @@ export const PALETTE = {
   hot: "#d6336c",
   force: "#e03131",
   outline: "#ffffff",
+  disabled: "#2a2d33",
 };
 
 const lowColour = new THREE.Color(PALETTE.low);
@@ -41,9 +42,12 @@ const idleColour = new THREE.Color(PALETTE.idle);
 const contactColour = new THREE.Color(PALETTE.contact);
 const hotColour = new THREE.Color(PALETTE.hot);
 const forceColour = new THREE.Color(PALETTE.force);
+const disabledColour = new THREE.Color(PALETTE.disabled);
 
 /** Colour of pin `i` in frame `t` when colouring by `by` (`stroke_mm`: the full-stroke height). */
 export function pinColour(t: PinArrays, i: number, by: ColourBy, strokeMm: number, out = new THREE.Color()): THREE.Color {
+  // A pin out of service is dark whatever the colouring: none of its signals is to be trusted.
+  if (t.disabled?.[i]) return out.copy(disabledColour);
   switch (by) {
     case "height":
       return out.lerpColors(lowColour, highColour, Math.min(Math.max(t.heights_mm[i] / strokeMm, 0), 1) || 0);

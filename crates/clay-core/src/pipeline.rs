@@ -17,7 +17,7 @@ use crate::cell::control::ControlStage;
 use crate::cell::estimate::EstimateStage;
 use crate::cell::feedforward::duty_lines;
 use crate::cell::open_loop::OpenLoop;
-use crate::cell::{CellCommand, EstimateCommand};
+use crate::cell::{CellCommand, ControlMode, EstimateCommand};
 use crate::haptic::{HapticCommand, HapticStage};
 use crate::io::{Commands, Sensors};
 use crate::params::DeviceFile;
@@ -35,6 +35,16 @@ pub enum Command {
     StopAll,
     /// The device was put at rest: restart every estimate from the next measured heights.
     Reset,
+    /// Take one pin out of service (a failed check: a stuck or railed sensor, a pin that does
+    /// not move, a leak) or put it back. A disabled pin is left out of displays, never hot,
+    /// has no valid force estimate and takes no closed-loop command; raw valve commands still
+    /// reach it (they drive rows and columns, not pins), so a check can test it again.
+    PinEnabled {
+        /// Pin index (row-major).
+        pin: usize,
+        /// `false` disables it.
+        enabled: bool,
+    },
     /// A command of the cell level's estimate stage.
     Estimate(EstimateCommand),
     /// A command of the cell level's control stage.
@@ -251,6 +261,33 @@ impl Pipeline {
             }
             return Ok(());
         }
+        if let Command::PinEnabled { pin, enabled } = *command {
+            let pin = crate::stage::check_index(pin, self.signals.disabled.len())?;
+            self.signals.disabled[pin] = !enabled;
+            if !enabled {
+                // A closed loop on the pin ends with it (its readings are not trusted).
+                let open_loop = Command::Cell(CellCommand::Track {
+                    pin,
+                    mode: ControlMode::OpenLoop,
+                    target: 0.0,
+                });
+                for s in &mut self.stages {
+                    let _ = s.route(&open_loop);
+                }
+            }
+            return Ok(());
+        }
+        // Closed loops and pushes act on a pin's readings: a disabled pin takes none.
+        let on_pin = match *command {
+            Command::Cell(CellCommand::Track { pin, mode, .. }) if mode != ControlMode::OpenLoop => Some(pin),
+            Command::Surface(SurfaceCommand::Push { pin, .. }) => Some(pin),
+            _ => None,
+        };
+        if let Some(pin) = on_pin {
+            if self.signals.disabled.get(pin) == Some(&true) {
+                return Err(Rejected::Disabled { pin });
+            }
+        }
         if let Command::Cell(CellCommand::RowDuty { .. } | CellCommand::ColumnOpen { .. } | CellCommand::Track { .. }) =
             command
         {
@@ -312,5 +349,39 @@ impl Pipeline {
     /// Ticks the supervisor made safe.
     pub fn faults(&self) -> u64 {
         self.supervisor.faults()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_disabled_pin_takes_no_closed_loop_and_no_push_until_enabled_again() {
+        let file = DeviceFile::gt_5x5();
+        let mut p = Pipeline::for_device(&file, 2, 2, 1e-3);
+        let track = Command::Cell(CellCommand::Track {
+            pin: 3,
+            mode: ControlMode::Displacement,
+            target: 0.01,
+        });
+        assert_eq!(
+            p.accept(&Command::PinEnabled { pin: 4, enabled: false }),
+            Err(Rejected::OutOfBounds { index: 4, len: 4 })
+        );
+        p.accept(&Command::PinEnabled { pin: 3, enabled: false }).unwrap();
+        assert!(p.signals().disabled[3] && !p.signals().disabled[2]);
+        assert_eq!(p.accept(&track), Err(Rejected::Disabled { pin: 3 }));
+        let push = Command::Surface(SurfaceCommand::Push { pin: 3, force_n: 0.5 });
+        assert_eq!(p.accept(&push), Err(Rejected::Disabled { pin: 3 }));
+        // Open loop (what a check drives) is still taken.
+        let open = Command::Cell(CellCommand::Track {
+            pin: 3,
+            mode: ControlMode::OpenLoop,
+            target: 0.0,
+        });
+        assert_eq!(p.accept(&open), Ok(()));
+        p.accept(&Command::PinEnabled { pin: 3, enabled: true }).unwrap();
+        assert_eq!(p.accept(&track), Ok(()));
     }
 }

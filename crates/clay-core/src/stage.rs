@@ -11,6 +11,12 @@ use crate::io::{Commands, Sensors};
 /// Why a stage refused a command.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum Rejected {
+    /// The pin is out of service (disabled after a failed check); enable it first.
+    #[error("pin {pin} is disabled (it failed its check); enable it again to command it")]
+    Disabled {
+        /// The pin's index.
+        pin: usize,
+    },
     /// The index is outside the device.
     #[error("index {index} is outside 0..{len}")]
     OutOfBounds {
@@ -198,6 +204,9 @@ pub struct Signals {
     /// Whether the surface stage ended a push on this tick because it could not go on (the
     /// pump lost, or the line not at the push's pressure in time).
     pub push_failed: bool,
+    /// Pins taken out of service ([`crate::pipeline::Command::PinEnabled`]): every level
+    /// leaves them out (set between ticks, never by a stage).
+    pub disabled: Vec<bool>,
 }
 
 impl Signals {
@@ -226,6 +235,7 @@ impl Signals {
             valves_owned: false,
             maintenance_started: false,
             push_failed: false,
+            disabled: vec![false; pins],
         }
     }
 

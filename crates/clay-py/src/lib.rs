@@ -1011,6 +1011,18 @@ impl DeviceRuntime {
         })
     }
 
+    /// Take pin `pin` (row-major) out of service (`enabled=False`: left out of displays, never
+    /// hot, no valid force, no closed loop) or put it back.
+    fn set_pin_enabled(&self, pin: usize, enabled: bool) -> PyResult<()> {
+        let pins = self.rows * self.cols;
+        if pin >= pins {
+            return Err(PyValueError::new_err(format!(
+                "pin must be an index in 0..{pins}, got {pin}"
+            )));
+        }
+        self.send(Command::PinEnabled { pin, enabled })
+    }
+
     /// Every row valve closed, every column sealed, the surface level and every pin idle.
     fn stop_all(&self) -> PyResult<()> {
         self.send(Command::StopAll)
@@ -1488,8 +1500,9 @@ impl PyEmulator {
 
     /// Inject faults (replacing those injected before): `drop_rate` and `corrupt_rate`
     /// (fractions of outgoing frames), `delay_s` (added to every frame), `stall_s` (send nothing
-    /// for this long from now), `stuck_pin` / `railed_pin` (row-major index), `pump_lost`.
-    #[pyo3(signature = (drop_rate=0.0, corrupt_rate=0.0, delay_s=0.0, stall_s=0.0, stuck_pin=None, railed_pin=None, pump_lost=false))]
+    /// for this long from now), `stuck_pin` / `railed_pin` (row-major index), `pump_lost`,
+    /// `dead_row_valve` / `dead_column_valve` (an index: that valve never opens).
+    #[pyo3(signature = (drop_rate=0.0, corrupt_rate=0.0, delay_s=0.0, stall_s=0.0, stuck_pin=None, railed_pin=None, pump_lost=false, dead_row_valve=None, dead_column_valve=None))]
     #[allow(clippy::too_many_arguments)]
     fn inject(
         &self,
@@ -1500,6 +1513,8 @@ impl PyEmulator {
         stuck_pin: Option<usize>,
         railed_pin: Option<usize>,
         pump_lost: bool,
+        dead_row_valve: Option<usize>,
+        dead_column_valve: Option<usize>,
     ) -> PyResult<()> {
         for (what, v, max) in [
             ("drop_rate", drop_rate, 1.0),
@@ -1514,11 +1529,14 @@ impl PyEmulator {
             }
         }
         let pins = self.rows * self.cols;
-        for (what, pin) in [("stuck_pin", stuck_pin), ("railed_pin", railed_pin)] {
-            if pin.is_some_and(|p| p >= pins) {
-                return Err(PyValueError::new_err(format!(
-                    "{what} must be a pin index in 0..{pins}"
-                )));
+        for (what, index, len, of) in [
+            ("stuck_pin", stuck_pin, pins, "a pin index"),
+            ("railed_pin", railed_pin, pins, "a pin index"),
+            ("dead_row_valve", dead_row_valve, self.rows, "a row index"),
+            ("dead_column_valve", dead_column_valve, self.cols, "a column index"),
+        ] {
+            if index.is_some_and(|i| i >= len) {
+                return Err(PyValueError::new_err(format!("{what} must be {of} in 0..{len}")));
             }
         }
         let guard = self
@@ -1536,6 +1554,8 @@ impl PyEmulator {
             stuck_pin,
             railed_pin,
             pump_lost,
+            dead_row_valve,
+            dead_column_valve,
         });
         Ok(())
     }

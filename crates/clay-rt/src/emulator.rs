@@ -54,6 +54,10 @@ pub struct Injection {
     pub railed_pin: Option<usize>,
     /// The pump's pressure lost.
     pub pump_lost: bool,
+    /// A row valve that never opens, whatever its duty (its row's pins do not move).
+    pub dead_row_valve: Option<usize>,
+    /// A column valve that never opens (its column's pins stay sealed).
+    pub dead_column_valve: Option<usize>,
 }
 
 /// What the emulator has done, for tests and the command line.
@@ -433,13 +437,24 @@ impl Firmware {
         } else {
             self.applied.make_safe();
         }
+        if let Some(duty) = injection.dead_row_valve.and_then(|r| self.applied.row_duty.get_mut(r)) {
+            *duty = 0.0;
+        }
+        if let Some(open) = injection
+            .dead_column_valve
+            .and_then(|c| self.applied.column_open.get_mut(c))
+        {
+            *open = false;
+        }
         self.dev.twin_mut().supply_mut().set_pump_lost(injection.pump_lost);
         let _ = self.dev.write(&self.applied);
         let period = self.dev.twin().tick_period();
         self.dev.advance(period);
         let _ = self.dev.read(&mut self.sensors);
         for (i, c) in self.counts.iter_mut().enumerate() {
-            *c = if injection.stuck_pin == Some(i) {
+            // A sensor stuck before it ever read keeps its first reading (not the count 0,
+            // which is a rail).
+            *c = if injection.stuck_pin == Some(i) && self.last_counts[i] != 0 {
                 self.last_counts[i]
             } else if injection.railed_pin == Some(i) {
                 self.cal.full_scale()

@@ -44,7 +44,7 @@ def latency(seconds: float = 3.0, seed: int = 0) -> dict:
     wall-clock service."""
     em = _emulator(seed)
     try:
-        dev = Device.serial(em.path)
+        dev = Device.serial(em.path, check=False)  # the link's own figures: no pin check first
         dev.display(np.full((5, 5), 0.02))
         dev.start_realtime(seconds + 1.0, record_seconds=0.0)
         samples = []
@@ -68,7 +68,7 @@ def cap_vs_twin(seed: int = 0) -> dict:
     target = shapes.sphere_cap(5, 5)
     em = _emulator(seed)
     try:
-        dev = Device.serial(em.path)
+        dev = Device.serial(em.path, check=False)  # the link's own figures: no pin check first
         linked = dev.display(target)
         linked_surface = dev.shape()
     finally:
@@ -85,7 +85,7 @@ def fault_case(name: str, seed: int = 0) -> dict:
     """A displayed 5×5 served for 1 s on the wall clock with fault ``name`` injected."""
     em = _emulator(seed)
     try:
-        dev = Device.serial(em.path)
+        dev = Device.serial(em.path, check=False)  # the link's own figures: no pin check first
         target = np.full((5, 5), 0.02)
         dev.display(target)
         em.inject(**FAULTS[name])

@@ -296,6 +296,8 @@ class StateResponse(BaseModel):
     loop: p.LoopHealth
     link: p.LinkHealth | None = Field(None, description="The serial link and the device's status flags; null for "
                                                         "the twin")
+    disabled_pins: list[p.DisabledPin] = Field(default_factory=list, description="Pins out of service (a failed "
+                                                                                 "check), with why")
 
 
 def _validation_message(error: ValidationError | RequestValidationError) -> str:
@@ -397,7 +399,8 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
                              materials=service.materials(), mode=service.mode, haptic=service.haptic_state(),
                              material=service.material,
                              shape_mm=(service.shape_m.ravel() * 1e3).round(4).tolist(), supply=service.supply_state(),
-                             loop=service.loop_health(), link=service.link_health())
+                             loop=service.loop_health(), link=service.link_health(),
+                             disabled_pins=service.disabled_pins())
 
     @app.get("/api/telemetry", response_model=p.TelemetryFrame,
              summary="One telemetry frame: JSON, or binary as on the WebSocket with Accept: application/octet-stream",

@@ -590,6 +590,16 @@ class RefreshProgress(BaseModel):
                                                  "progress")
 
 
+class DisabledPin(BaseModel):
+    """A pin out of service: it failed its check (a stuck or railed sensor, a pin that does not
+    move, a valve or a leak out of bounds). Displays leave it out; touches and the haptic modes
+    ignore it."""
+
+    x: int
+    y: int
+    reason: str = Field(..., description="Why it is out of service, as the check found it")
+
+
 class TelemetryTrailer(BaseModel):
     """The device's state without its pin arrays: the JSON trailer of a binary telemetry
     message on the WebSocket (the pin arrays come before it as 16-bit integers, see
@@ -617,6 +627,7 @@ class TelemetryTrailer(BaseModel):
     recording: RecordingState
     link: LinkHealth | None = Field(None, description="The serial link and the device's status flags; null for the "
                                                       "twin")
+    disabled_pins: list[DisabledPin] = Field(default_factory=list, description="Pins out of service, with why")
 
 
 class TelemetryFrame(TelemetryTrailer):

@@ -30,7 +30,7 @@ from .._devices import load_device
 from ..device import Device
 from ..units import PSI
 from .protocol import (LINK_FAULTS_SHOWN, MAX_PRESS_DEPTH_MM, MAX_PRESS_FORCE_N, Choice, DeviceFault, DeviceInfo,
-                       DeviceStatus, FingerState, HapticChoice, HapticInfo, HapticParamSpec, HapticState, LinkHealth,
+                       DeviceStatus, DisabledPin, FingerState, HapticChoice, HapticInfo, HapticParamSpec, HapticState, LinkHealth,
                        LoopHealth, MaterialState, ParamSpec, PinDetail, PrimitiveSpec, RecordingState,
                        RefreshProgress, Region,
                        PinArrays, SupplySpec, SupplyState, TelemetryFrame, TelemetryTrailer, encode_telemetry,
@@ -1230,6 +1230,11 @@ class DeviceService:
             raise RequestError(f"observer {observer!r} is not available; observers: {', '.join(self.observers)}")
         return observer
 
+    def disabled_pins(self) -> list[DisabledPin]:
+        """The pins out of service (:meth:`digital_clay.Device.disable_pin`), with why."""
+        pins = sorted(self.device.disabled_pins.items(), key=lambda item: (item[0][1], item[0][0]))  # row-major
+        return [DisabledPin(x=x, y=y, reason=why) for (x, y), why in pins]
+
     def telemetry_parts(self, pin: tuple[int, int] = (0, 0), observer: str = "ekf") -> tuple[TelemetryTrailer, PinArrays]:
         """The device's state now: everything but the pin arrays (with the details of ``pin``
         and the force estimates of ``observer``, see :attr:`observers`) and every pin's signals
@@ -1288,6 +1293,7 @@ class DeviceService:
                                      rate_hz=round(self.recording_cost["rate_hz"], 3),
                                      bytes_per_s=round(self.recording_cost["bytes_per_s"])),
             link=self.link_health(),
+            disabled_pins=self.disabled_pins(),
         )
         pins = PinArrays(heights_m=heights, target_m=target, velocity_m_per_s=velocity, force_n=force,
                          true_force_n=true_force if simulated else None, contact=contact,

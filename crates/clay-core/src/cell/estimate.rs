@@ -175,8 +175,18 @@ impl Stage for EstimateStage {
             tick.channels.get_mut(force).copy_from_slice(o.force());
             let sealed_ok = o.sees_sealed_pins();
             let flags = tick.channels.get_mut(valid);
-            for ((flag, &ok), &connected) in flags.iter_mut().zip(o.valid()).zip(&signals.connected) {
-                *flag = if ok && (connected || sealed_ok) { 1.0 } else { 0.0 };
+            // A disabled pin's readings are not trusted: no force is valid there.
+            for (((flag, &ok), &connected), &disabled) in flags
+                .iter_mut()
+                .zip(o.valid())
+                .zip(&signals.connected)
+                .zip(&signals.disabled)
+            {
+                *flag = if ok && (connected || sealed_ok) && !disabled {
+                    1.0
+                } else {
+                    0.0
+                };
             }
         }
         // The preferred (last) observer's estimate and flags, as recorded, for the later stages.

@@ -315,6 +315,9 @@ pub struct SurfaceStage {
     push_limits: Option<PushLimits>,
     push: Option<Push>,
     push_channel: ChannelHandle,
+    /// This tick's heights as the stage judges them: the sensors', with each disabled pin on
+    /// its target (sized once; taken and put back every tick).
+    readings: Vec<f64>,
 }
 
 impl SurfaceStage {
@@ -346,6 +349,7 @@ impl SurfaceStage {
             start: vec![0.0; pins],
             pass: 0,
             pass_target: vec![0.0; pins],
+            readings: vec![0.0; pins],
             drift_mean: vec![0.0; pins],
             drift_anchor: vec![0.0; pins],
             drift_rate: vec![f64::INFINITY; pins],
@@ -568,8 +572,9 @@ impl SurfaceStage {
         let showing = self.displayed || self.refresh.phase != Phase::Idle;
         tick.signals.touched = false;
         for i in 0..self.target.len() {
-            let target = if showing { self.target[i] } else { f64::NAN };
-            let hot = self.hot_area.hot[i];
+            let left_out = tick.signals.disabled[i];
+            let target = if showing && !left_out { self.target[i] } else { f64::NAN };
+            let hot = self.hot_area.hot[i] && !left_out;
             tick.channels.get_mut(self.target_channel)[i] = target;
             tick.channels.get_mut(self.hot_channel)[i] = if hot { 1.0 } else { 0.0 };
             tick.channels.get_mut(self.weight_channel)[i] = self.hot_area.weight(i, self.target[i]);
@@ -714,8 +719,29 @@ impl Stage for SurfaceStage {
     }
 
     fn update(&mut self, tick: &mut Tick<'_>) {
-        let sensors = tick.sensors;
-        let heights = &sensors.heights_m;
+        // A disabled pin reads as standing on its target: nothing refreshes, maintains, holds
+        // or touches it. (Its row may still move it while that row serves another pin.)
+        let mut readings = std::mem::take(&mut self.readings);
+        readings.copy_from_slice(&tick.sensors.heights_m);
+        for ((reading, &disabled), &target) in readings.iter_mut().zip(&tick.signals.disabled).zip(&self.target) {
+            if disabled {
+                *reading = target;
+            }
+        }
+        self.update_on(&readings, tick);
+        self.readings = readings;
+    }
+
+    fn busy(&self) -> bool {
+        // A hot area is the user's, not a task to wait for; but a refresh it interrupted is
+        // still to finish (it resumes when the touch ends): a display waits for it.
+        !matches!(self.refresh.phase, Phase::Idle | Phase::Hot) || self.interrupted
+    }
+}
+
+impl SurfaceStage {
+    /// One tick on `heights`, the sensors' heights with the disabled pins on their targets.
+    fn update_on(&mut self, heights: &[f64], tick: &mut Tick<'_>) {
         let s = self.settings;
         tick.signals.valves_owned = false;
         tick.signals.maintenance_started = false;
@@ -781,6 +807,16 @@ impl Stage for SurfaceStage {
             } else {
                 self.pass_target.copy_from_slice(&self.target);
             }
+            for ((pass, &target), &disabled) in self
+                .pass_target
+                .iter_mut()
+                .zip(&self.target)
+                .zip(&tick.signals.disabled)
+            {
+                if disabled {
+                    *pass = target;
+                }
+            }
             self.refresh.skip_columns_on_target(
                 &self.pass_target,
                 &self.hot_area.smoothed,
@@ -838,12 +874,6 @@ impl Stage for SurfaceStage {
         }
         tick.commands.column_open.copy_from_slice(&self.open);
         tick.signals.valves_owned = true;
-    }
-
-    fn busy(&self) -> bool {
-        // A hot area is the user's, not a task to wait for; but a refresh it interrupted is
-        // still to finish (it resumes when the touch ends): a display waits for it.
-        !matches!(self.refresh.phase, Phase::Idle | Phase::Hot) || self.interrupted
     }
 }
 

@@ -124,8 +124,8 @@ pub struct SerialDevice {
     counts: Vec<u16>,
     /// Each pin's last height read off its rails, m.
     last_good: Vec<f64>,
-    /// Whether a railed reading has been logged.
-    railed: bool,
+    /// Per pin, whether a railed reading has been logged (once per pin).
+    railed: Vec<bool>,
     /// Per pin: ticks it has been driven (its row valve open past half duty, its column open)
     /// with its count unchanged, and whether that was logged as a stuck sensor.
     driven_still: Vec<u32>,
@@ -164,7 +164,7 @@ impl SerialDevice {
             rx: vec![0; 1 << 16],
             counts: vec![0; rows * cols],
             last_good: vec![0.0; rows * cols],
-            railed: false,
+            railed: vec![false; rows * cols],
             driven_still: vec![0; rows * cols],
             stuck_logged: vec![false; rows * cols],
             pin_duty: vec![0.0; rows * cols],
@@ -447,13 +447,19 @@ impl Device for SerialDevice {
                 // A count at a rail is no height (a broken wire, a shorted sensor): the pin keeps
                 // its last good reading, and the first such sample is logged.
                 let rail = self.cal.full_scale();
-                for ((h, good), &c) in out.heights_m.iter_mut().zip(&mut self.last_good).zip(&self.counts) {
+                for (i, ((h, good), &c)) in out
+                    .heights_m
+                    .iter_mut()
+                    .zip(&mut self.last_good)
+                    .zip(&self.counts)
+                    .enumerate()
+                {
                     if c == 0 || c == rail {
-                        if !self.railed {
-                            self.railed = true;
+                        if !self.railed[i] {
+                            self.railed[i] = true;
                             let t = self.opened.elapsed().as_secs_f64();
                             self.health
-                                .log(t, "a height reading at its rail: the last good one is used", None);
+                                .log(t, "a height reading at its rail: the last good one is used", Some(i));
                         }
                         self.health.sensor_rejects.fetch_add(1, Ordering::Relaxed);
                         *h = *good;
