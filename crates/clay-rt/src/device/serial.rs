@@ -35,6 +35,11 @@ use std::time::{Duration, Instant};
 pub const HANDSHAKE_TIMEOUT: Duration = Duration::from_millis(1000);
 /// How long a read waits for a sensor frame before it fails.
 pub const READ_TIMEOUT: Duration = Duration::from_millis(50);
+/// A gap between two reads longer than this (the device's default watchdog) is the host away,
+/// not the link: the frames the port's buffer dropped meanwhile are not counted lost.
+pub const HOST_AWAY: Duration = Duration::from_millis(20);
+/// How long after such a gap the reads may take to reach the end of the backlog.
+const BACKLOG_READ: Duration = Duration::from_millis(200);
 /// The watchdog the host asks for, ms.
 pub const WATCHDOG_MS: u16 = 20;
 /// Reconnect attempts at most this often.
@@ -137,6 +142,10 @@ pub struct SerialDevice {
     seq: u32,
     last_device_seq: Option<u32>,
     sent_at: Vec<Option<Instant>>,
+    /// When the host last read the port (or finished the handshake), and until when the gap
+    /// a backlog leaves is taken as the host's absence (see [`HOST_AWAY`]).
+    last_read_at: Option<Instant>,
+    absorb_gap_until: Option<Instant>,
     opened: Instant,
     last_attempt: Option<Instant>,
     capabilities: Option<Capabilities>,
@@ -173,6 +182,8 @@ impl SerialDevice {
             seq: 0,
             last_device_seq: None,
             sent_at: vec![None; SENT_RING],
+            last_read_at: None,
+            absorb_gap_until: None,
             opened: Instant::now(),
             last_attempt: None,
             capabilities: None,
@@ -271,6 +282,8 @@ impl SerialDevice {
         };
         self.send(Kind::Arm, |p| arm.write(p))?;
         self.last_device_seq = None;
+        // Frames pile up from now on: the first read after a long wait drains them uncounted.
+        self.last_read_at = Some(Instant::now());
         Ok(())
     }
 
@@ -384,6 +397,14 @@ impl Device for SerialDevice {
         }
         let deadline = Instant::now() + READ_TIMEOUT;
         let pins = self.rows * self.cols;
+        // A host away longer than the device's watchdog (between calls in virtual time, or
+        // between the handshake and the first tick) let the port's buffer overflow: the device
+        // dropped what did not fit, and the one gap that leaves between the backlog and the
+        // frames after it is the host's absence (a watchdog trip, logged), not the link's loss.
+        if self.last_read_at.is_some_and(|t| t.elapsed() > HOST_AWAY) {
+            self.absorb_gap_until = Some(Instant::now() + BACKLOG_READ);
+        }
+        self.last_read_at = Some(Instant::now());
         loop {
             let mut got: Option<messages::SensorHeader> = None;
             let mut faults: [Option<Fault>; 4] = [None; 4];
@@ -392,9 +413,17 @@ impl Device for SerialDevice {
             // Every frame the device sends takes the next number of its sequence: a gap is a
             // frame lost (counted for every frame that arrived, not only the newest taken).
             let (mut last_seq, mut lost, mut received) = (self.last_device_seq, 0u64, 0u64);
+            let mut absorb = self.absorb_gap_until.is_some_and(|t| Instant::now() < t);
+            let mut absorbed = false;
             let mut note = |seq: u32| {
                 if let Some(last) = last_seq {
-                    lost += (seq.wrapping_sub(last).saturating_sub(1) as u64).min(1 << 20);
+                    let gap = (seq.wrapping_sub(last).saturating_sub(1) as u64).min(1 << 20);
+                    if gap > 0 && absorb {
+                        absorb = false;
+                        absorbed = true;
+                    } else {
+                        lost += gap;
+                    }
                 }
                 last_seq = Some(seq);
             };
@@ -425,6 +454,9 @@ impl Device for SerialDevice {
             });
             // The buffer goes back before any error is passed on: a later read needs it whole.
             self.counts = counts;
+            if absorbed {
+                self.absorb_gap_until = None;
+            }
             pumped?;
             self.last_device_seq = last_seq;
             self.health.lost.fetch_add(lost, Ordering::Relaxed);
