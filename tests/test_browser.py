@@ -439,6 +439,40 @@ def test_an_animation_plays_from_a_set_of_images_in_file_name_order(page):
     page.wait_for_function("document.querySelector('#message').textContent.includes('two or more images')", timeout=5_000)
 
 
+def test_flat_and_undo_put_the_earlier_shapes_back_in_turn(page):
+    """Flat sends every pin to 0 mm; each Undo displays the shape shown before the last
+    display from the page, newest first, and the button says how many are left."""
+    settle(page, [10.0] * 25)
+    page.select_option("#primitive", "ramp")
+    page.fill("#param-low_mm", "10")
+    page.fill("#param-high_mm", "30")
+    page.click("#show-primitive")
+    page.wait_for_function("window.digitalClay.latest().target_mm[4] === 30 && !window.digitalClay.latest().busy",
+                           timeout=20_000)
+    ramp = np.array(latest(page, "target_mm"))
+    undo = page.locator("#shape-undo")
+    before = int(undo.inner_text().split("(")[1].rstrip(")"))
+    page.click("#shape-flat")
+    page.wait_for_function("window.digitalClay.latest().target_mm.every(v => v === 0)", timeout=20_000)
+    assert undo.inner_text() == f"Undo last shape ({before + 1})" and undo.is_enabled()
+    shoot(page, "ui-flat-undo.png")
+    page.click("#shape-undo")
+    page.wait_for_function("window.digitalClay.latest().target_mm[4] === 30", timeout=20_000)
+    assert np.allclose(latest(page, "target_mm"), ramp, atol=1e-3)
+    assert undo.inner_text() == (f"Undo last shape ({before})" if before else "Undo last shape")
+    page.click("#shape-undo")  # the 10 mm plane before the ramp
+    page.wait_for_function("window.digitalClay.latest().target_mm.every(v => v === 10)", timeout=20_000)
+    page.wait_for_function("!window.digitalClay.latest().busy", timeout=20_000)
+    assert page.problems == []
+
+
+def test_the_velocity_plot_names_its_estimator(page):
+    estimator = page.evaluate("window.digitalClay.device().velocity_estimator")
+    assert estimator == "lae"
+    titles = page.locator("#plots .u-title").all_inner_texts()
+    assert "Velocity estimate (LAE), mm/s" in titles, titles
+
+
 def test_one_pin_height_can_be_set(page):
     settle(page, [10.0] * 25)
     page.mouse.click(**page.evaluate("window.digitalClay.pinScreenPosition(3)"))  # pin (3, 0)

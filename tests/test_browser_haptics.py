@@ -252,3 +252,33 @@ def test_a_material_is_given_to_the_selected_pin_and_shown(page):
     page.select_option("#material-region", "all")
     page.click("#material-apply")
     page.wait_for_function("window.digitalClay.latest().haptic.regions.length === 1", timeout=5_000)
+
+
+def test_a_settled_press_reads_its_stiffness_on_the_force_depth_plot(page):
+    """Admittance with a 60 N/m elastic material, the finger pushing 0.3 N: once the pin has
+    settled the plot's status reads the stiffness (force over depth), true and from the
+    estimate, and the readout is what the frames say."""
+    show_plane_calm(page)
+    api(page, "PUT", "/api/material", {"material": "elastic", "params": {"stiffness": 60.0}})
+    api(page, "PUT", "/api/haptic", {"mode": "admittance"})
+    page.wait_for_function("window.digitalClay.latest().haptic.mode === 'admittance'", timeout=5_000)
+    select_pin(page, CENTRE)
+    page.fill("#press-force", "0.3")
+    page.click("#press-toggle")
+    try:
+        page.wait_for_function("window.digitalClay.forcePlot().stiffness !== null", timeout=15_000)
+        page.wait_for_timeout(500)
+        plot = page.evaluate("window.digitalClay.forcePlot()")
+        k = plot["stiffness"]
+        frame = latest(page)
+        depth = frame["pin"]["shape_mm"] - frame["pin"]["height_mm"]
+        assert 2.0 < k["depth_mm"] < 10.0, k  # 0.3 N on 60 N/m: 5 mm
+        assert k["true_n_per_m"] == pytest.approx(frame["pin"]["true_force_n"] / depth * 1e3, rel=0.15), (k, frame["pin"])
+        assert 40 < k["true_n_per_m"] < 90 and 30 < k["estimate_n_per_m"] < 100, k
+        status = page.locator("#fd-status").inner_text()
+        assert "settled:" in status and "N/m true" in status and "N/m from the estimate" in status, status
+        shoot(page, "ui-force-depth-stiffness.png", "#finger-panel")
+    finally:
+        page.click("#press-toggle")
+        page.wait_for_function("window.digitalClay.latest().finger === null", timeout=5_000)
+        api(page, "PUT", "/api/haptic", {"mode": "rigid"})

@@ -17,6 +17,8 @@ export interface DeviceInfo {
   simulated: boolean;
   /** The serial port of a device on a link; null for the twin. */
   port: string | null;
+  /** The velocity estimator telemetry's velocities come from; null when none is carried. */
+  velocity_estimator?: string | null;
 }
 
 export interface ParamSpec {

@@ -23,6 +23,25 @@ interface Point {
   depth: number;
   trueF: number | null;
   est: number;
+  /** Device time, s, and whether the finger was on the pin. */
+  t: number;
+  pressing: boolean;
+}
+
+/** A press is settled when the mean depth of the first and of the second half of its last
+ * {@link SETTLED_S} differ by less than this, mm (single readings step by the sensor's 0.25 mm
+ * count; the page gets some 15–30 frames a second). */
+const SETTLED_MM = 0.2;
+const SETTLED_S = 1.0;
+/** Shallowest settled depth a stiffness is read at, mm (a sensor count is 0.25 mm). */
+const STIFFNESS_MIN_DEPTH_MM = 0.5;
+
+/** The stiffness a settled press shows: its force over its depth (the secant from the shape),
+ * N/m, from the true force (simulation) and from the estimate; null until the press is settled. */
+export interface Stiffness {
+  depth_mm: number;
+  true_n_per_m: number | null;
+  estimate_n_per_m: number;
 }
 
 export class ForceDepthPlot {
@@ -87,7 +106,7 @@ export class ForceDepthPlot {
     this.lastDepth = same || onPin ? p.shape_mm - p.height_mm : null;
     const recording = this.pin !== null && (onPin || (same && this.until !== null && t.time_s <= this.until));
     if (recording) {
-      this.points.push({ depth: p.shape_mm - p.height_mm, trueF: p.true_force_n, est: p.force_n });
+      this.points.push({ depth: p.shape_mm - p.height_mm, trueF: p.true_force_n, est: p.force_n, t: t.time_s, pressing: onPin });
       if (this.points.length > MAX_POINTS) this.points.splice(0, this.points.length - MAX_POINTS);
     }
     this.stale = true;
@@ -99,6 +118,27 @@ export class ForceDepthPlot {
     this.stale = false;
     this.showStatus();
     this.draw();
+  }
+
+  /** The settled press's stiffness ({@link Stiffness}), or null while it moves or is shallow. */
+  stiffness(): Stiffness | null {
+    const pressed = this.points.filter((p) => p.pressing);
+    if (!pressed.length) return null;
+    const end = pressed[pressed.length - 1].t;
+    const recent = pressed.filter((p) => p.t >= end - SETTLED_S);
+    if (recent.length < 8 || end - recent[0].t < 0.8 * SETTLED_S) return null;
+    const depths = recent.map((p) => p.depth);
+    const mean = (v: number[]) => v.reduce((a, b) => a + b, 0) / v.length;
+    const half = Math.floor(depths.length / 2);
+    if (Math.abs(mean(depths.slice(0, half)) - mean(depths.slice(half))) > SETTLED_MM) return null;
+    const depth = mean(depths);
+    if (depth < STIFFNESS_MIN_DEPTH_MM) return null;
+    const trues = recent.flatMap((p) => (p.trueF !== null ? [p.trueF] : []));
+    return {
+      depth_mm: depth,
+      true_n_per_m: trues.length === recent.length ? (mean(trues) / depth) * 1e3 : null,
+      estimate_n_per_m: (mean(recent.map((p) => p.est)) / depth) * 1e3,
+    };
   }
 
   private showLegend(): void {
@@ -120,7 +160,10 @@ export class ForceDepthPlot {
     if (this.pressing && f) {
       const how = f.force_n !== null ? `pushing ${f.force_n.toFixed(2)} N` : `pressed ${(f.depth_mm ?? 0).toFixed(1)} mm`;
       const depth = this.lastDepth !== null ? ` · ${this.lastDepth.toFixed(2)} mm below its shape` : "";
-      text = `PRESSING ${where}: finger ${how}${depth}`;
+      const k = this.stiffness();
+      const stiff = k ? ` · settled: ${k.true_n_per_m !== null ? `${k.true_n_per_m.toFixed(0)} N/m true, ` : ""}` +
+        `${k.estimate_n_per_m.toFixed(0)} N/m from the estimate` : "";
+      text = `PRESSING ${where}: finger ${how}${depth}${stiff}`;
       state = "pressing";
     } else if (this.pin && this.points.length) {
       const depth = this.lastDepth !== null ? `: now ${this.lastDepth.toFixed(2)} mm below its shape` : "";
@@ -245,6 +288,7 @@ export class ForceDepthPlot {
       maxDepth: this.points.length ? Math.max(...this.points.map((p) => p.depth)) : null,
       maxTrueForce: this.points.length ? Math.max(...this.points.map((p) => p.trueF ?? -Infinity)) : null,
       status: this.status.textContent,
+      stiffness: this.stiffness(),
     };
   }
 }

@@ -124,12 +124,58 @@ function displayed(answer: any, subject: string, hint = ""): void {
 
 /** Send a shape (`request` returns the server's answer) and say what came of it: refused (the
  * error under `refused`) or shown ({@link displayed}). */
-async function showShape(request: () => Promise<any>, refused: string, subject: string, hint = ""): Promise<boolean> {
+async function showShape(request: () => Promise<any>, refused: string, subject: string, hint = "",
+                         undoable = true): Promise<boolean> {
+  const before = displayedShape();
   let answer: any = null;
   const ok = await run(async () => { answer = await request(); }, refused);
-  if (ok) displayed(answer, subject, hint);
+  if (ok) {
+    displayed(answer, subject, hint);
+    if (undoable && before) {
+      undoShapes.push(before);
+      if (undoShapes.length > UNDO_DEPTH) undoShapes.shift();
+    }
+    showUndo();
+  }
   return ok;
 }
+
+/** Shapes displayed before the latest displays (mm, flat row-major), newest last: what "Undo
+ * last shape" puts back. */
+const undoShapes: number[][] = [];
+const UNDO_DEPTH = 20;
+
+/** The shape on display now (mm, flat row-major; moulding included), or null when none is. */
+function displayedShape(): number[] | null {
+  const target = latest?.target_mm;
+  if (!target || !target.length || !Array.from(target).every(Number.isFinite)) return null;
+  return Array.from(target, (v) => Math.round(v * 1e4) / 1e4);
+}
+
+function showUndo(): void {
+  const button = $<HTMLButtonElement>("shape-undo");
+  button.disabled = !undoShapes.length;
+  button.textContent = undoShapes.length ? `Undo last shape (${undoShapes.length})` : "Undo last shape";
+}
+
+$("shape-flat").addEventListener("click", () => {
+  if (!device) return;
+  void showShape(() => call("PUT", "/api/shape", { heights_mm: new Array(device!.rows * device!.cols).fill(0), schedule: schedule() }),
+                 "Could not show the flat surface", "the flat surface");
+});
+
+$("shape-undo").addEventListener("click", () => {
+  const shape = undoShapes.pop();
+  showUndo();
+  if (!shape) return;
+  void showShape(() => call("PUT", "/api/shape", { heights_mm: shape, schedule: schedule() }),
+                 "Could not show the shape before", "the shape before", "", false).then((ok) => {
+    if (!ok) {
+      undoShapes.push(shape);
+      showUndo();
+    }
+  });
+});
 
 $("message-close").addEventListener("click", clearMessage);
 
@@ -297,6 +343,7 @@ const link = new Link({
       buildTopView(hello.device.rows, hello.device.cols);
       exposeForTests();
     }
+    plots?.setVelocityEstimator(hello.device.velocity_estimator);
     select(selected);
   },
   telemetry(t) {
@@ -1313,6 +1360,8 @@ function exposeForTests(): void {
                                    frameTimeS: replay.data.time_s[replay.index], heightsMm: replay.data.heights_mm[replay.index] },
     /** The latest frame as the JSON telemetry has it: plain arrays, null where there is no value. */
     latest: () => latest && plainFrame(latest),
+    /** The device as the server's hello described it. */
+    device: () => device,
     /** Telemetry received: frames, bytes, the last frame's size, decoding and showing time (ms). */
     telemetryStats: () => ({ ...link.stats }),
     /** Frames the 3D view has rendered, and the time spent in them, ms. */

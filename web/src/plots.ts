@@ -178,6 +178,13 @@ export class PinPlots {
     }).observe(container);
   }
 
+  /** Name the velocity estimator on its plot (the device's hello says which). */
+  setVelocityEstimator(name: string | null | undefined): void {
+    const c = CHARTS.findIndex((spec) => spec.title === "Velocity estimate");
+    const title = this.charts[c]?.root.querySelector(".u-title");
+    if (title) title.textContent = `Velocity estimate${name ? ` (${name.toUpperCase()})` : ""}, ${CHARTS[c].unit}`;
+  }
+
   /** Forget the history (another pin was selected). */
   clear(): void {
     for (const data of this.data) for (const column of data) column.length = 0;

@@ -336,6 +336,9 @@ class DeviceInfo(BaseModel):
     simulated: bool
     port: str | None = Field(None, description="The serial port of a device on a link (serial:PATH); null for the "
                                                "twin")
+    velocity_estimator: str | None = Field(None, description="The velocity estimator the controllers use, whose "
+                                                             "estimate telemetry's velocities are (difference, abg, "
+                                                             "lae or kalman)")
 
 
 class Choice(BaseModel):

@@ -298,7 +298,8 @@ class DeviceService:
         self.info = DeviceInfo(name=device.params["device"]["name"], rows=device.rows, cols=device.cols,
                                stroke_mm=stroke * 1e3, pin_pitch_mm=device.params["device"]["pin_pitch_m"] * 1e3,
                                period_s=device.period_s, simulated=device.is_simulated,
-                               port=None if device.is_simulated else port)
+                               port=None if device.is_simulated else port,
+                               velocity_estimator=device.estimator if self._velocity_signal else None)
         #: The height scale of binary telemetry, nm per count (the stroke fits in 16 bits).
         self.height_lsb_nm = height_lsb_nm(stroke)
         device.set_recording(False)
