@@ -466,6 +466,24 @@ def test_flat_and_undo_put_the_earlier_shapes_back_in_turn(page):
     assert page.problems == []
 
 
+def test_pin_numbers_name_each_pin_over_its_top(page):
+    settle(page, [20.0] * 25)
+    page.click("#pin-numbers")
+    assert page.locator("#pin-numbers").get_attribute("aria-pressed") == "true"
+    page.wait_for_function("window.digitalClay.pinNumbers().length === 25", timeout=5_000)
+    page.wait_for_timeout(300)
+    labels = page.evaluate("window.digitalClay.pinNumbers()")
+    for i, label in enumerate(labels):
+        assert label["text"] == f"{i % 5}, {i // 5}", label
+        top = page.evaluate(f"window.digitalClay.pinScreenPosition({i})")
+        # Just above the pin's top, where the camera sees it.
+        assert abs(label["x"] - top["x"]) < 4 and 0 < top["y"] - label["y"] < 30, (i, label, top)
+    shoot(page, "ui-pin-numbers.png")
+    page.click("#pin-numbers")
+    page.wait_for_function("window.digitalClay.pinNumbers().length === 0", timeout=5_000)
+    assert page.problems == []
+
+
 def test_the_velocity_plot_names_its_estimator(page):
     estimator = page.evaluate("window.digitalClay.device().velocity_estimator")
     assert estimator == "lae"

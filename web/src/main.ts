@@ -7,7 +7,7 @@ import { ForceDepthPlot } from "./forceplot";
 import { HapticPanel } from "./haptics";
 import { PinPlots } from "./plots";
 import { Color } from "three";
-import { FORCE_FULL_N, PALETTE, PinScene, pinColour, type ColourBy } from "./scene";
+import { FORCE_FULL_N, PALETTE, PIN_NUMBERS_MAX, PinScene, pinColour, type ColourBy } from "./scene";
 
 /** Fingertip depth per pixel of downward drag, mm, and its limit (the server's). */
 const DEPTH_MM_PER_PX = 0.05;
@@ -841,9 +841,13 @@ function showHovered(): void {
     (Number.isFinite(target) ? ` → ${target.toFixed(1)} mm` : "") + (frame.contact[hovered] ? " · contact" : "");
 }
 
+/** Whether the 3D view shows each pin's number (the top view has its own). */
+let pinNumbersOn = false;
+
 function setTopView(on: boolean): void {
   topView = on;
   $("topview").hidden = !on;
+  scene?.showPinNumbers(pinNumbersOn && !on);
   $("toggle-view").textContent = on ? "3D view" : "Top view (mm)";
   const frame = shownFrame();
   if (on && frame) updateTopView(frame);
@@ -960,6 +964,17 @@ $<HTMLInputElement>("replay-file").addEventListener("change", async (e) => {
 
 $("toggle-view").addEventListener("click", () => setTopView(!topView));
 $("paint").addEventListener("change", () => $("topgrid").classList.toggle("painting", $<HTMLInputElement>("paint").checked));
+$("pin-numbers").addEventListener("click", () => {
+  if (!scene) return;
+  pinNumbersOn = !pinNumbersOn;
+  const shown = scene.showPinNumbers(pinNumbersOn && !topView);
+  $("pin-numbers").setAttribute("aria-pressed", String(pinNumbersOn));
+  if (pinNumbersOn && !shown && !topView) {
+    pinNumbersOn = false;
+    $("pin-numbers").setAttribute("aria-pressed", "false");
+    showMessage(`Pin numbers are drawn on arrays of up to ${PIN_NUMBERS_MAX} pins; the top view names the pin under the pointer.`);
+  }
+});
 $("reset-view").addEventListener("click", () => {
   setTopView(false);
   scene?.resetView();
@@ -1362,6 +1377,8 @@ function exposeForTests(): void {
     latest: () => latest && plainFrame(latest),
     /** The device as the server's hello described it. */
     device: () => device,
+    /** The pin numbers drawn over the 3D view, with their page positions. */
+    pinNumbers: () => scene?.pinNumbers() ?? [],
     /** Telemetry received: frames, bytes, the last frame's size, decoding and showing time (ms). */
     telemetryStats: () => ({ ...link.stats }),
     /** Frames the 3D view has rendered, and the time spent in them, ms. */

@@ -73,6 +73,9 @@ export interface PinEvents {
   end(): void;
 }
 
+/** Arrays up to this many pins can show each pin's number in the 3D view. */
+export const PIN_NUMBERS_MAX = 400;
+
 /** Arrays above this many pins are drawn as one merged surface of pin tops (see
  * `SurfacePins`) instead of instanced cylinders. */
 const LARGE_ARRAY_PINS = 2500;
@@ -522,6 +525,8 @@ export class PinScene {
   colourBy: ColourBy = "height";
   /** The pin whose details are shown: outlined, in its own colour. */
   selected = 0;
+  /** Each pin's "(x, y)" over its top, while shown ({@link showPinNumbers}). */
+  private numbers: HTMLElement | null = null;
 
   constructor(private container: HTMLElement, private device: DeviceInfo, private events: PinEvents) {
     const { rows, cols, pin_pitch_mm: pitch, stroke_mm: stroke } = device;
@@ -615,6 +620,7 @@ export class PinScene {
       this.needsRender = false;
       const start = performance.now();
       this.renderer.render(this.scene, this.camera);
+      this.placeNumbers();
       this.rendered.frames += 1;
       this.rendered.ms += performance.now() - start;
     });
@@ -630,6 +636,52 @@ export class PinScene {
    * every pin moved costs the same). */
   invalidate(): void {
     this.needsRender = true;
+  }
+
+  /** Show each pin's "(x, y)" over its top (arrays of up to {@link PIN_NUMBERS_MAX} pins:
+   * beyond, they would cover the view), or hide them. Returns whether they are shown. */
+  showPinNumbers(on: boolean): boolean {
+    if (on && !this.numbers && this.count <= PIN_NUMBERS_MAX) {
+      const layer = document.createElement("div");
+      layer.className = "pin-numbers";
+      const cols = this.device.cols;
+      for (let i = 0; i < this.count; i++) {
+        const label = document.createElement("span");
+        label.textContent = `${i % cols}, ${Math.floor(i / cols)}`;
+        layer.append(label);
+      }
+      this.container.append(layer);
+      this.numbers = layer;
+    } else if (!on && this.numbers) {
+      this.numbers.remove();
+      this.numbers = null;
+    }
+    this.needsRender = true;
+    return this.numbers !== null;
+  }
+
+  /** Put each pin number over its pin's top as the camera sees it now. */
+  private placeNumbers(): void {
+    if (!this.numbers) return;
+    const canvas = this.renderer.domElement.getBoundingClientRect();
+    const box = this.container.getBoundingClientRect();
+    const labels = this.numbers.children;
+    const p = new THREE.Vector3();
+    for (let i = 0; i < labels.length; i++) {
+      p.set(this.baseX[i], this.heights[i] + STUB_MM, this.baseZ[i]).project(this.camera);
+      const x = canvas.left - box.left + ((p.x + 1) / 2) * canvas.width;
+      const y = canvas.top - box.top + ((1 - p.y) / 2) * canvas.height;
+      (labels[i] as HTMLElement).style.transform = `translate(${x.toFixed(1)}px, ${y.toFixed(1)}px) translate(-50%, -130%)`;
+    }
+  }
+
+  /** The pin numbers shown and where, page coordinates of each label's centre (for tests). */
+  pinNumbers(): { text: string; x: number; y: number }[] {
+    if (!this.numbers) return [];
+    return Array.from(this.numbers.children, (el) => {
+      const r = el.getBoundingClientRect();
+      return { text: el.textContent ?? "", x: r.left + r.width / 2, y: r.top + r.height / 2 };
+    });
   }
 
   /** Number of pins drawn. */
