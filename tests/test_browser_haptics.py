@@ -255,17 +255,21 @@ def test_a_material_is_given_to_the_selected_pin_and_shown(page):
 
 
 def test_a_settled_press_reads_its_stiffness_on_the_force_depth_plot(page):
-    """Admittance with a 60 N/m elastic material, the finger pushing 0.3 N: once the pin has
-    settled the plot's status reads the stiffness (force over depth), true and from the
-    estimate, and the readout is what the frames say."""
+    """Admittance with a 60 N/m elastic material, the finger's push ramped to 0.3 N over 1.5 s:
+    once the pin has settled the plot's status reads the stiffness (force over depth), true and
+    from the estimate, and the readout is what the frames say."""
     show_plane_calm(page)
     api(page, "PUT", "/api/material", {"material": "elastic", "params": {"stiffness": 60.0}})
     api(page, "PUT", "/api/haptic", {"mode": "admittance"})
     page.wait_for_function("window.digitalClay.latest().haptic.mode === 'admittance'", timeout=5_000)
     select_pin(page, CENTRE)
     page.fill("#press-force", "0.3")
+    page.fill("#press-ramp", "1.5")  # the push ramps from 0 to 0.3 N over 1.5 s
     page.click("#press-toggle")
     try:
+        page.wait_for_function("window.digitalClay.latest().finger !== null", timeout=5_000)
+        early = latest(page)["pin"]["true_force_n"]
+        assert early < 0.2, early  # still ramping
         page.wait_for_function("window.digitalClay.forcePlot().stiffness !== null", timeout=15_000)
         page.wait_for_timeout(500)
         plot = page.evaluate("window.digitalClay.forcePlot()")
@@ -281,4 +285,5 @@ def test_a_settled_press_reads_its_stiffness_on_the_force_depth_plot(page):
     finally:
         page.click("#press-toggle")
         page.wait_for_function("window.digitalClay.latest().finger === null", timeout=5_000)
+        page.fill("#press-ramp", "0")
         api(page, "PUT", "/api/haptic", {"mode": "rigid"})

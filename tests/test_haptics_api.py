@@ -249,7 +249,26 @@ def test_a_force_press_pushes_with_its_force_and_a_release_lifts_then_frees_the_
     assert service._lifting == {}  # … and the pin is free again
 
 
+def test_a_force_press_ramps_to_its_force_over_ramp_s(client):
+    """A new press with ramp_s = 2 s pushes in a straight line from 0 to its 0.4 N: half of it
+    about a second in, all of it after two."""
+    show_plane(client)
+    put(client, "/api/haptic", {"mode": "rigid"})
+    start = client.get("/api/telemetry").json()["time_s"]
+    assert client.post("/api/finger", json={"x": 2, "y": 2, "force_n": 0.4, "ramp_s": 2.0}).status_code == 200
+    halfway = wait_for(lambda f: f["time_s"] - start > 1.0, client, 5.0)
+    share = (halfway["time_s"] - start) / 2.0
+    assert halfway["true_force_n"][CENTRE] == pytest.approx(0.4 * share, abs=0.08), (halfway["time_s"] - start,
+                                                                                        halfway["true_force_n"][CENTRE])
+    full = wait_for(lambda f: f["time_s"] - start > 2.6, client, 5.0)
+    assert full["true_force_n"][CENTRE] == pytest.approx(0.4, abs=0.03)
+    assert client.delete("/api/finger").status_code == 200
+
+
 @pytest.mark.parametrize("body, needle", [
+    ({"x": 2, "y": 2, "force_n": 0.2, "ramp_s": -1}, "ramp_s = -1"),
+    ({"x": 2, "y": 2, "force_n": 0.2, "ramp_s": 99}, "[0, 30] s"),
+    ({"x": 2, "y": 2, "depth_mm": 1.0, "ramp_s": 1}, "ramp_s is for a force press"),
     ({"x": 2, "y": 2, "force_n": -0.1}, f"[0, {MAX_PRESS_FORCE_N:g}] N"),
     ({"x": 2, "y": 2, "force_n": 10}, f"[0, {MAX_PRESS_FORCE_N:g}] N"),
     ('{"x": 2, "y": 2, "force_n": NaN}', "force_n = nan"),

@@ -82,6 +82,7 @@ function clearMessage(): void {
 /** How each number field of the page is named in messages: its label, and the unit it is in. */
 const FIELDS: Record<string, { name: string; unit: string; digits?: number }> = {
   "pin-height": { name: "height", unit: "mm" },
+  "press-ramp": { name: "ramp", unit: "s" },
   "brush-height": { name: "brush height", unit: "mm" },
   "anim-amplitude": { name: "amplitude", unit: "mm" },
   "anim-fps": { name: "frame rate", unit: "fps" },
@@ -220,10 +221,11 @@ function select(index: number): void {
   link.send({ type: "subscribe", rate_hz: 30, x, y, observer: $<HTMLSelectElement>("observer").value || "ekf" });
 }
 
-function sendPress(): void {
+function sendPress(rampS = 0): void {
   if (!press) return;
   const [x, y] = pinXY(press.index);
-  link.send(press.kind === "force" ? { type: "press", x, y, force_n: press.forceN } : { type: "press", x, y, depth_mm: press.depthMm });
+  link.send(press.kind === "force" ? { type: "press", x, y, force_n: press.forceN, ...(rampS > 0 ? { ramp_s: rampS } : {}) }
+    : { type: "press", x, y, depth_mm: press.depthMm });
   press.sentAt = performance.now();
   press.pending = false;
 }
@@ -239,8 +241,15 @@ function pressesByForce(): boolean {
 }
 
 function startForcePress(index: number): void {
+  let ramp = 0;
+  try {
+    ramp = numberOf("press-ramp");
+  } catch (e) {
+    showMessage(String((e as Error).message ?? e));
+    return;
+  }
   press = { index, kind: "force", depthMm: 0, forceN: sliderForce(), sentAt: 0, pending: true };
-  sendPress();
+  sendPress(ramp);
 }
 
 function lift(): void {

@@ -588,7 +588,7 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
               responses=errors(400, s409="The device is hardware (there is no simulated finger), or the loop is not "
                                          "running"))
     async def post_finger(body: p.PressBody):
-        return Ack(result=service.press(body.x, body.y, body.depth_mm, body.radius_pins, body.force_n))
+        return Ack(result=service.press(body.x, body.y, body.depth_mm, body.radius_pins, body.force_n, body.ramp_s))
 
     @app.delete("/api/finger", response_model=Ack,
                 summary="Lift the simulated fingertip (a force press lifts with a negative force, then frees the pins)")
@@ -846,7 +846,8 @@ async def _dispatch(command, service: DeviceService, subscription: dict) -> dict
         region = None if command.region is None else command.region.model_dump()
         return service.set_material(command.material, command.params, region)
     if isinstance(command, p.PressMessage):
-        return service.press(command.x, command.y, command.depth_mm, command.radius_pins, command.force_n)
+        return service.press(command.x, command.y, command.depth_mm, command.radius_pins, command.force_n,
+                             command.ramp_s)
     if isinstance(command, p.ReleaseMessage):
         return service.release()
     if isinstance(command, p.StopMessage):

@@ -45,6 +45,8 @@ MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 60.0
 #: Deepest fingertip travel of a depth press, mm, and the largest push of a force press, N.
 MAX_PRESS_DEPTH_MM = 20.0
 MAX_PRESS_FORCE_N = 3.0
+#: Longest ramp of a force press, s.
+MAX_PRESS_RAMP_S = 30.0
 #: Points a supply-pressure profile may hold (the supply stage's capacity).
 SUPPLY_PROFILE_POINTS = 16384
 
@@ -197,6 +199,9 @@ class PressBody(_Message):
                                                     "shared by the pins under the fingertip; a release lifts it "
                                                     "with a negative force, then frees the pins")
     radius_pins: float = Field(0.5, description="Fingertip radius, pins (0.5: one pin)")
+    ramp_s: float = Field(0.0, description=f"A force press: how long the push takes to go from the finger's present "
+                                           f"force (0 for a new press) to force_n, s, 0–{MAX_PRESS_RAMP_S:g} "
+                                           "(0: at once)")
 
 
 class SupplyBody(_Message):

@@ -29,7 +29,8 @@ from .. import haptics, shapes
 from .._devices import load_device
 from ..device import Device
 from ..units import PSI
-from .protocol import (LINK_FAULTS_SHOWN, MAX_PRESS_DEPTH_MM, MAX_PRESS_FORCE_N, Choice, DeviceFault, DeviceInfo,
+from .protocol import (LINK_FAULTS_SHOWN, MAX_PRESS_DEPTH_MM, MAX_PRESS_FORCE_N, MAX_PRESS_RAMP_S, Choice,
+                       DeviceFault, DeviceInfo,
                        DeviceStatus, DisabledPin, FingerState, HapticChoice, HapticInfo, HapticParamSpec, HapticState, LinkHealth,
                        LoopHealth, MaterialState, ParamSpec, PinDetail, PrimitiveSpec, RecordingState,
                        RefreshProgress, Region,
@@ -935,12 +936,14 @@ class DeviceService:
     # --- the simulated finger -----------------------------------------------------------
 
     def press(self, x: int, y: int, depth_mm: float | None = None, radius_pins: float = 0.5,
-              force_n: float | None = None) -> dict:
+              force_n: float | None = None, ramp_s: float = 0.0) -> dict:
         """Press the fingertip centred on pin (x, y) (simulation only), either ``depth_mm``
         below the pin's top as it was when the press began (the fingertip goes where it is
         told), or pushing with ``force_n`` N (a human finger, the twin's ``hand``: a fingertip
         mass pushed by the hand through its pad; the force is shared by the pins under the
-        fingertip). Pressing the same pin again moves the fingertip or changes the force."""
+        fingertip), reached over ``ramp_s`` s from the finger's present force (0 for a new
+        press) in a straight line. Pressing the same pin again moves the fingertip or changes
+        the force."""
         if not self.info.simulated:
             raise RequestError("the finger is simulated: there is none on hardware", kind="unavailable", status=409)
         self.check_pin(x, y)
@@ -955,6 +958,10 @@ class DeviceService:
             raise RequestError(f"force_n = {force_n} must be in [0, {MAX_PRESS_FORCE_N:g}] N (pushing down)")
         if not (math.isfinite(radius_pins) and 0.0 <= radius_pins <= 3.0):
             raise RequestError(f"radius_pins = {radius_pins} must be in [0, 3]")
+        if not (math.isfinite(ramp_s) and 0.0 <= ramp_s <= MAX_PRESS_RAMP_S):
+            raise RequestError(f"ramp_s = {ramp_s} must be in [0, {MAX_PRESS_RAMP_S:g}] s (0: the force at once)")
+        if ramp_s > 0.0 and force_n is None:
+            raise RequestError("ramp_s is for a force press (force_n); a depth press goes where it is told at once")
         self._free_lifted()
         by_force = force_n is not None
         finger = self._finger
@@ -973,8 +980,12 @@ class DeviceService:
             # Each change puts a new hand on the pins (its fingertip at rest on them): only a
             # change of force is sent, so repeated presses do not restart it.
             if finger.force_n != force_n:
+                share = 1.0 / len(finger.pins)
+                start = 0.0 if finger.force_n is None else finger.force_n
+                push: float | tuple[list[float], list[float]] = (
+                    ([0.0, ramp_s], [start * share, force_n * share]) if ramp_s > 0.0 else force_n * share)
                 for pin in finger.pins:
-                    self.device.set_environment(pin, "hand", force=force_n / len(finger.pins))
+                    self.device.set_environment(pin, "hand", force=push)
             finger.force_n = float(force_n)
             self._finger = finger
             return {"pins": [list(p) for p in finger.pins], "force_n": finger.force_n}
