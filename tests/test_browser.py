@@ -484,6 +484,22 @@ def test_pin_numbers_name_each_pin_over_its_top(page):
     assert page.problems == []
 
 
+def test_text_is_shown_in_braille_from_the_page(page):
+    page.fill("#braille-text", "ba")
+    page.fill("#braille-raised", "15")
+    page.click("#show-braille")
+    page.wait_for_function("window.digitalClay.latest().target_mm.filter(v => v === 15).length === 3", timeout=20_000)
+    target = np.array(latest(page, "target_mm")).reshape(5, 5)
+    assert {(x, y) for y in range(5) for x in range(5) if target[y, x] == 15} == {(0, 3), (0, 2), (3, 3)}
+    page.fill("#braille-text", "abc")
+    page.click("#show-braille")
+    message = page.locator("#message")
+    message.wait_for(state="visible", timeout=5_000)
+    assert "fits 2" in message.inner_text(), message.inner_text()
+    page.click("#message-close")
+    page.problems[:] = [p for p in page.problems if "status of 400" not in p]
+
+
 def test_the_velocity_plot_names_its_estimator(page):
     estimator = page.evaluate("window.digitalClay.device().velocity_estimator")
     assert estimator == "lae"

@@ -116,6 +116,19 @@ def test_primitives_and_their_options(client):
     assert r.status_code == 400 and "sphere_cap" in r.json()["message"]
 
 
+def test_braille_text_is_displayed_and_bad_text_says_what_fits(client):
+    r = client.post("/api/shape/braille", json={"text": "ab", "raised_mm": 12.0})
+    assert r.status_code == 200, r.text
+    target = np.array(r.json()["result"]["target_mm"]).reshape(5, 5)
+    assert {(x, y) for y in range(5) for x in range(5) if target[y, x] == 12.0} == {(0, 3), (3, 3), (3, 2)}
+    for body, needle in (({"text": "a1"}, "a-z and space"), ({"text": "abc"}, "fits 2"),
+                         ({"text": "a", "raised_mm": 60.0}, "[0, 48] mm"),
+                         ({"text": "a", "raised_mm": 5.0, "low_mm": 5.0}, "must be above low_mm"),
+                         ({"text": ""}, "text")):
+        r = client.post("/api/shape/braille", json=body)
+        assert r.status_code == 400 and needle in r.json()["message"], (body, r.text)
+
+
 def test_uploads_of_images_and_meshes(client, tmp_path):
     img = Image.new("L", (50, 50), 0)
     img.paste(255, (25, 0, 50, 50))  # right half white → right columns high

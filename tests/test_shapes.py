@@ -42,6 +42,18 @@ def test_braille_spells_cells():
         shapes.braille("7")
 
 
+def test_braille_text_is_centred_on_the_device_and_says_how_many_characters_fit():
+    h = shapes.braille_text(5, 5, "ab", raised=0.01, low=0.002)
+    # "a" (dot 1) at the top left of the first cell, "b" (dots 1, 2) in the second, 3 rows from y = 1.
+    raised = {(x, y) for y in range(5) for x in range(5) if h[y, x] == 0.01}
+    assert raised == {(0, 3), (3, 3), (3, 2)}, raised
+    assert np.count_nonzero(h == 0.002) == 22
+    with pytest.raises(ValueError, match="fits 2"):
+        shapes.braille_text(5, 5, "abc")
+    with pytest.raises(ValueError, match="fits 0"):
+        shapes.braille_text(2, 8, "a")
+
+
 @pytest.mark.parametrize("heights, words", [
     (np.zeros(5), "2-D"),
     (np.full((2, 2), np.nan), "NaN"),

@@ -208,7 +208,7 @@ def braille(text: str, low: float = 0.0, raised: float = 0.010, gap: int = 1) ->
     cells = []
     for ch in text.lower():
         if ch not in _BRAILLE:
-            raise ValueError(f"braille() knows a-z and space; {ch!r} is not one of them")
+            raise ValueError(f"Braille has the letters a-z and space here; {ch!r} is not one of them")
         cell = np.zeros((3, 2))
         for dot in _BRAILLE[ch]:
             d = int(dot) - 1
@@ -219,6 +219,23 @@ def braille(text: str, low: float = 0.0, raised: float = 0.010, gap: int = 1) ->
     pad = np.zeros((3, gap))
     grid = np.hstack([np.hstack([c, pad]) for c in cells])[:, : -gap or None]
     return validate(low + (raised - low) * grid[::-1])  # top row of the cell at the largest y
+
+
+def braille_text(rows: int, cols: int, text: str, low: float = 0.0, raised: float = 0.010,
+                 gap: int = 1) -> npt.NDArray[np.float64]:
+    """``text`` in six-dot Braille (:func:`braille`) on a ``rows × cols`` device, centred, the
+    pins around it at ``low``. A text wider or taller than the device raises ``ValueError``
+    saying how many characters fit."""
+    cells = braille(text, low=low, raised=raised, gap=gap)
+    height, width = cells.shape
+    if height > rows or width > cols:
+        fit = (cols + gap) // (2 + gap) if rows >= 3 else 0
+        raise ValueError(f"{len(text)} Braille character{'s' if len(text) != 1 else ''} take {height}×{width} "
+                         f"pins; this {rows}×{cols} device fits {fit} (each 3 rows by 2 columns, {gap} apart)")
+    out = np.full((rows, cols), float(low))
+    y0, x0 = (rows - height + 1) // 2, (cols - width) // 2
+    out[y0:y0 + height, x0:x0 + width] = cells
+    return validate(out)
 
 
 def from_image(path: str | os.PathLike[str], rows: int, cols: int, low: float = 0.0, high: float = STROKE_M,

@@ -83,6 +83,7 @@ function clearMessage(): void {
 const FIELDS: Record<string, { name: string; unit: string; digits?: number }> = {
   "pin-height": { name: "height", unit: "mm" },
   "press-ramp": { name: "ramp", unit: "s" },
+  "braille-raised": { name: "raised dot height", unit: "mm" },
   "brush-height": { name: "brush height", unit: "mm" },
   "anim-amplitude": { name: "amplitude", unit: "mm" },
   "anim-fps": { name: "frame rate", unit: "fps" },
@@ -1034,6 +1035,12 @@ $("primitive").addEventListener("change", showParams);
 function schedule(): string {
   return $<HTMLSelectElement>("schedule").value;
 }
+
+$("show-braille").addEventListener("click", async () => {
+  const text = $<HTMLInputElement>("braille-text").value;
+  await showShape(() => call("POST", "/api/shape/braille", { text, raised_mm: numberOf("braille-raised"), schedule: schedule() }),
+                  `Could not display "${text}" in Braille`, `"${text}" in Braille`);
+});
 
 $("show-primitive").addEventListener("click", async () => {
   const name = $<HTMLSelectElement>("primitive").value;

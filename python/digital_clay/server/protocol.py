@@ -47,6 +47,8 @@ MAX_PRESS_DEPTH_MM = 20.0
 MAX_PRESS_FORCE_N = 3.0
 #: Longest ramp of a force press, s.
 MAX_PRESS_RAMP_S = 30.0
+#: Longest text a Braille display takes (what fits is the device's width's to say).
+BRAILLE_MAX_CHARS = 40
 #: Points a supply-pressure profile may hold (the supply stage's capacity).
 SUPPLY_PROFILE_POINTS = 16384
 
@@ -135,6 +137,16 @@ class PrimitiveBody(_Message):
     name: Literal["plane", "ramp", "sphere_cap", "saddle", "wave", "checkerboard", "random"]
     params: dict[str, float] = Field(default_factory=dict, description="Options of the primitive, in mm for "
                                                                       "heights and pins for lengths")
+    schedule: Schedule = "grouped"
+
+
+class BrailleBody(_Message):
+    """Text in six-dot Braille, centred on the device: each character a cell of 3 rows by 2
+    columns, one column apart (a–z and space)."""
+
+    text: str = Field(..., min_length=1, max_length=BRAILLE_MAX_CHARS, description="The text, a–z and space")
+    raised_mm: float = Field(10.0, description="Height of a raised dot, mm, within the stroke")
+    low_mm: float = Field(0.0, description="Height of every other pin, mm, below raised_mm")
     schedule: Schedule = "grouped"
 
 

@@ -764,6 +764,21 @@ class DeviceService:
             raise RequestError(f"{what}: {message}") from None
         return self.display(heights, schedule=schedule, clip=True)
 
+    def braille(self, text: str, raised_m: float = 0.010, low_m: float = 0.0, schedule: str = "grouped") -> dict:
+        """Display ``text`` in six-dot Braille, centred (:func:`digital_clay.shapes.braille_text`)."""
+        stroke = self.device.params["pin"]["stroke_m"]
+        for name, value in (("raised_mm", raised_m), ("low_mm", low_m)):
+            if not (math.isfinite(value) and 0.0 <= value <= stroke):
+                raise RequestError(f"braille: {name} = {_mm(value)} mm is not allowed: it takes [0, {stroke * 1e3:g}] mm "
+                                   "(the stroke)")
+        if not raised_m > low_m:
+            raise RequestError(f"braille: raised_mm ({_mm(raised_m)} mm) must be above low_mm ({_mm(low_m)} mm)")
+        try:
+            heights = shapes.braille_text(self.device.rows, self.device.cols, text, low=low_m, raised=raised_m)
+        except ValueError as e:
+            raise RequestError(f"braille: {e}") from None
+        return self.display(heights, schedule=schedule)
+
     def set_pin(self, x: int, y: int, height_m: float, schedule: str = "grouped") -> dict:
         """Change one pin of the displayed shape to ``height_m`` (m), the others as they are."""
         self.check_pin(x, y)
