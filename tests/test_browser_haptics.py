@@ -270,11 +270,16 @@ def test_a_settled_press_reads_its_stiffness_on_the_force_depth_plot(page):
         page.wait_for_function("window.digitalClay.latest().finger !== null", timeout=5_000)
         early = latest(page)["pin"]["true_force_n"]
         assert early < 0.2, early  # still ramping
-        page.wait_for_function("window.digitalClay.forcePlot().stiffness !== null", timeout=15_000)
-        page.wait_for_timeout(500)
-        plot = page.evaluate("window.digitalClay.forcePlot()")
-        k = plot["stiffness"]
-        frame = latest(page)
+        # Taken together: the readout and the frame it was read on (a frame later the press may
+        # look unsettled for a moment, by a sensor count).
+        deadline = time.monotonic() + 15.0
+        while True:
+            plot, frame = page.evaluate("[window.digitalClay.forcePlot(), window.digitalClay.latest()]")
+            k = plot["stiffness"]
+            if k is not None or time.monotonic() > deadline:
+                break
+            page.wait_for_timeout(200)
+        assert k is not None, plot
         depth = frame["pin"]["shape_mm"] - frame["pin"]["height_mm"]
         assert 2.0 < k["depth_mm"] < 10.0, k  # 0.3 N on 60 N/m: 5 mm
         assert k["true_n_per_m"] == pytest.approx(frame["pin"]["true_force_n"] / depth * 1e3, rel=0.15), (k, frame["pin"])

@@ -122,8 +122,7 @@ def test_braille_text_is_displayed_and_bad_text_says_what_fits(client):
     target = np.array(r.json()["result"]["target_mm"]).reshape(5, 5)
     assert {(x, y) for y in range(5) for x in range(5) if target[y, x] == 12.0} == {(0, 3), (3, 3), (3, 2)}
     for body, needle in (({"text": "a1"}, "a-z and space"), ({"text": "abc"}, "fits 2"),
-                         ({"text": "a", "raised_mm": 60.0}, "[0, 48] mm"),
-                         ({"text": "a", "raised_mm": 5.0, "low_mm": 5.0}, "must be above low_mm"),
+                         ({"text": "a", "raised_mm": 60.0}, "[0.5, 48] mm"), ({"text": "a", "raised_mm": 0.0}, "[0.5, 48]"),
                          ({"text": ""}, "text")):
         r = client.post("/api/shape/braille", json=body)
         assert r.status_code == 400 and needle in r.json()["message"], (body, r.text)

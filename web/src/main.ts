@@ -800,7 +800,9 @@ function drawTopCanvas(t: PinArrays, by: ColourBy): void {
   const { rows, cols, stroke_mm: stroke } = device!;
   const canvas = $<HTMLCanvasElement>("topcanvas");
   const view = $("view");
-  const cell = Math.max(1, Math.floor(Math.min((view.clientWidth * 0.9) / cols, (view.clientHeight * 0.8) / rows)));
+  // Below the readout and the alerts (the top view's padding keeps them clear), with room for the axis line.
+  const below = view.clientHeight - parseFloat(getComputedStyle($("topview")).paddingTop || "0");
+  const cell = Math.max(1, Math.floor(Math.min((view.clientWidth * 0.9) / cols, (below - 60) / rows)));
   if (canvas.width !== cell * cols || canvas.height !== cell * rows) {
     canvas.width = cell * cols;
     canvas.height = cell * rows;

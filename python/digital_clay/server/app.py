@@ -429,10 +429,10 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
 
     @app.post("/api/shape/braille", response_model=Ack, summary="Display text in six-dot Braille, centred",
               responses=errors(409, s400="A character other than a-z and space, more characters than the device's "
-                                         "width fits, or dot heights outside the stroke; nothing changes"))
+                                         "width fits, or a dot height outside the stroke; nothing changes"))
     async def post_braille(body: p.BrailleBody):
         return Ack(result=await _displaying(body.schedule, service.braille, body.text, body.raised_mm * 1e-3,
-                                            body.low_mm * 1e-3, body.schedule))
+                                            body.schedule))
 
     @app.put("/api/shape/pin", response_model=Ack, summary="Set one pin's height in the displayed shape",
              responses=errors(400, 409))

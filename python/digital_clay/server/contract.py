@@ -29,8 +29,8 @@ import copy
 import math
 
 from .. import refresh_bound, shapes
-from .protocol import MAX_PRESS_DEPTH_MM, MAX_PRESS_FORCE_N, SUPPLY_PROFILE_POINTS, ErrorBody
-from .service import DeviceService
+from .protocol import MAX_PRESS_DEPTH_MM, MAX_PRESS_FORCE_N, MAX_PRESS_RAMP_S, SUPPLY_PROFILE_POINTS, ErrorBody
+from .service import BRAILLE_MIN_RAISED_M, DeviceService
 
 #: The guard's refusals (:class:`~.app.Guard`), by status.
 GUARD_ERRORS = {
@@ -130,7 +130,7 @@ def _refine_bodies(schemas: dict, service) -> None:
         {"properties": {"clip": {"const": True}}, "required": ["clip"]},
     ]
 
-    for body in ("ShapeBody", "AnimationBody", "PrimitiveBody", "PinHeightBody"):
+    for body in ("ShapeBody", "AnimationBody", "PrimitiveBody", "PinHeightBody", "BrailleBody"):
         schedule = schemas[body]["properties"]["schedule"]
         schedule.pop("$ref", None)
         schedule.update(type="string", enum=_schedules(service))
@@ -173,10 +173,17 @@ def _refine_bodies(schemas: dict, service) -> None:
     press["properties"]["radius_pins"].update(_number(0.0, 3.0))
     press["oneOf"] = [
         {"required": ["depth_mm"], "properties": {"depth_mm": _number(0.0, MAX_PRESS_DEPTH_MM),
-                                                  "force_n": {"type": "null"}}},
+                                                  "force_n": {"type": "null"}, "ramp_s": {"const": 0}}},
         {"required": ["force_n"], "properties": {"force_n": _number(0.0, MAX_PRESS_FORCE_N),
-                                                 "depth_mm": {"type": "null"}}},
+                                                 "depth_mm": {"type": "null"},
+                                                 "ramp_s": _number(0.0, MAX_PRESS_RAMP_S)}},
     ]
+
+    # Braille: the letters and the space, as many characters as the device's width fits.
+    braille = schemas["BrailleBody"]["properties"]
+    fits = (cols + 1) // 3 if rows >= 3 else 0
+    braille["text"].update(pattern="^[A-Za-z ]+$", minLength=1, maxLength=max(fits, 1))
+    braille["raised_mm"].update(_number(BRAILLE_MIN_RAISED_M * 1e3, stroke_mm))
 
     spec = service.supply_spec()
     # Rounded inwards: every value the document allows, the server takes.

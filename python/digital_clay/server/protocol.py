@@ -145,8 +145,8 @@ class BrailleBody(_Message):
     columns, one column apart (a–z and space)."""
 
     text: str = Field(..., min_length=1, max_length=BRAILLE_MAX_CHARS, description="The text, a–z and space")
-    raised_mm: float = Field(10.0, description="Height of a raised dot, mm, within the stroke")
-    low_mm: float = Field(0.0, description="Height of every other pin, mm, below raised_mm")
+    raised_mm: float = Field(10.0, description="Height of a raised dot, mm, within the stroke (every other pin at "
+                                               "0 mm)")
     schedule: Schedule = "grouped"
 
 

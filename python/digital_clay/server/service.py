@@ -37,6 +37,9 @@ from .protocol import (LINK_FAULTS_SHOWN, MAX_PRESS_DEPTH_MM, MAX_PRESS_FORCE_N,
                        PinArrays, SupplySpec, SupplyState, TelemetryFrame, TelemetryTrailer, encode_telemetry,
                        height_lsb_nm)
 
+#: Lowest raised Braille dot, m (two of the sensor's 0.25 mm counts: one a finger can feel).
+BRAILLE_MIN_RAISED_M = 0.5e-3
+
 #: Longest wall-clock run of the server's loop, s.
 RUN_SECONDS = 1e7
 
@@ -764,17 +767,16 @@ class DeviceService:
             raise RequestError(f"{what}: {message}") from None
         return self.display(heights, schedule=schedule, clip=True)
 
-    def braille(self, text: str, raised_m: float = 0.010, low_m: float = 0.0, schedule: str = "grouped") -> dict:
-        """Display ``text`` in six-dot Braille, centred (:func:`digital_clay.shapes.braille_text`)."""
+    def braille(self, text: str, raised_m: float = 0.010, schedule: str = "grouped") -> dict:
+        """Display ``text`` in six-dot Braille, centred, its dots ``raised_m`` high and every
+        other pin at 0 (:func:`digital_clay.shapes.braille_text`)."""
         stroke = self.device.params["pin"]["stroke_m"]
-        for name, value in (("raised_mm", raised_m), ("low_mm", low_m)):
-            if not (math.isfinite(value) and 0.0 <= value <= stroke):
-                raise RequestError(f"braille: {name} = {_mm(value)} mm is not allowed: it takes [0, {stroke * 1e3:g}] mm "
-                                   "(the stroke)")
-        if not raised_m > low_m:
-            raise RequestError(f"braille: raised_mm ({_mm(raised_m)} mm) must be above low_mm ({_mm(low_m)} mm)")
+        if not (math.isfinite(raised_m) and BRAILLE_MIN_RAISED_M <= raised_m <= stroke):
+            raise RequestError(f"braille: raised_mm = {_mm(raised_m)} mm is not allowed: a raised dot takes "
+                               f"[{BRAILLE_MIN_RAISED_M * 1e3:g}, {stroke * 1e3:g}] mm (two sensor counts up to the "
+                               "stroke)")
         try:
-            heights = shapes.braille_text(self.device.rows, self.device.cols, text, low=low_m, raised=raised_m)
+            heights = shapes.braille_text(self.device.rows, self.device.cols, text, raised=raised_m)
         except ValueError as e:
             raise RequestError(f"braille: {e}") from None
         return self.display(heights, schedule=schedule)
@@ -1259,7 +1261,9 @@ class DeviceService:
 
     def disabled_pins(self) -> list[DisabledPin]:
         """The pins out of service (:meth:`digital_clay.Device.disable_pin`), with why."""
-        pins = sorted(self.device.disabled_pins.items(), key=lambda item: (item[0][1], item[0][0]))  # row-major
+        # A tiled coordinator's device has none of its own (each tile's server lists its own).
+        disabled = getattr(self.device, "disabled_pins", {})
+        pins = sorted(disabled.items(), key=lambda item: (item[0][1], item[0][0]))  # row-major
         return [DisabledPin(x=x, y=y, reason=why) for (x, y), why in pins]
 
     def telemetry_parts(self, pin: tuple[int, int] = (0, 0), observer: str = "ekf") -> tuple[TelemetryTrailer, PinArrays]:
