@@ -319,8 +319,11 @@ def test_shaping_moulds_a_dent_that_stays_after_the_lift_and_shows_in_the_measur
     show_plane(client, 20.0)
     # A pin held still for hold_s sets; a push faster than push_speed frees it again (back to the
     # shaping height). On a loaded machine the wall-clock loop's late ticks can make the held pin
-    # tremble that fast: a shorter hold sets it again within the 2.5 s.
-    assert put(client, "/api/haptic", {"mode": "shaping", "params": {"hold_s": 0.6}}).status_code == 200
+    # tremble that fast: a shorter hold sets it again within the 2.5 s. The set pin's first sink
+    # under the 0.4 N press is ≈10 mm/s, the default push_speed itself: 6 mm/s frees it however
+    # the press's first ticks fall.
+    assert put(client, "/api/haptic", {"mode": "shaping", "params": {"hold_s": 0.6, "push_speed": 0.006}}
+               ).status_code == 200
     before = client.get("/api/telemetry").json()["loop"]
     trace = press_and_mould(client)
     frame = client.get("/api/telemetry?x=2&y=2").json()
