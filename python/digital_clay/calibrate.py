@@ -174,6 +174,9 @@ PIN_KEYS = {
     "membrane_bulk_modulus_pa": (1e5, 1e9),
 }
 FEEDFORWARD_KEYS = ("up_slope_s_per_m", "up_offset", "down_slope_s_per_m", "down_offset")
+#: The thesis' velocity–duty line (Fig. 3.10, duty % ≈ 0.422·v [mm/s] + 17.93, up and down alike)
+#: as ``[feedforward]`` values: what a pin without lines of its own is taken to follow.
+THESIS_LINE = {"up_slope_s_per_m": 4.22, "up_offset": 0.1793, "down_slope_s_per_m": 4.22, "down_offset": 0.1793}
 
 
 # --- sampling ------------------------------------------------------------------------------
@@ -860,8 +863,7 @@ def _nominal_values(params: dict[str, Any]) -> dict[str, float | list[float]]:
         "leakage_m3_per_pa_s": p["leakage_m3_per_pa_s"],
         "membrane_bulk_modulus_pa": p["membrane_bulk_modulus_pa"],
         # The feed-forward's lines fall back to the file's own, else the thesis' line.
-        **{key: ff.get(key) or default for key, default in (("up_slope_s_per_m", 4.22), ("up_offset", 0.1793),
-                                                             ("down_slope_s_per_m", 4.22), ("down_offset", 0.1793))},
+        **{key: ff.get(key) or default for key, default in THESIS_LINE.items()},
     }
 
 

@@ -59,8 +59,6 @@ LEAK_HOLD_S, LEAK_SETTLE_S = 1.5, 0.2
 #: A sealed pin may drift this many times its model's leak before it is said to leak, and never
 #: less than this many standard errors of its drift's fit.
 LEAK_FACTOR, LEAK_SIGMAS = 20.0, 5.0
-#: The largest flow the check draws from the supply at once, m³/s (as the calibration).
-MAX_BATCH_FLOW_M3_PER_S = 12e-6
 
 
 @dataclass
@@ -129,15 +127,17 @@ class CheckReport:
 def _lines(dev: Device) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Each pin's velocity–duty line (up slope s/m, up offset, down slope, down offset) as the
     controllers have it: the device file's ``[feedforward]``, else the thesis' line."""
+    from .calibrate import FEEDFORWARD_KEYS, THESIS_LINE
+
     ff = dev.params.get("feedforward") or {}
     pins = dev.pins
 
-    def per_pin(key: str, default: float) -> np.ndarray:
+    def per_pin(key: str) -> np.ndarray:
         values = np.asarray(ff.get(key, []), dtype=float)
-        return values[:pins] if values.size >= pins else np.full(pins, default)
+        return values[:pins] if values.size >= pins else np.full(pins, THESIS_LINE[key])
 
-    return (per_pin("up_slope_s_per_m", 4.22), per_pin("up_offset", 0.1793),
-            per_pin("down_slope_s_per_m", 4.22), per_pin("down_offset", 0.1793))
+    up_slope, up_offset, down_slope, down_offset = (per_pin(key) for key in FEEDFORWARD_KEYS)
+    return up_slope, up_offset, down_slope, down_offset
 
 
 def leak_limit_m_per_s(dev: Device) -> np.ndarray:
@@ -174,11 +174,12 @@ def _speed(t: np.ndarray, h: np.ndarray) -> float:
 
 
 def _batches(dev: Device) -> list[np.ndarray]:
-    """Rows in batches whose flow at the test duty the supply can feed together."""
+    """Rows in batches whose flow at the bottom run's duty the supply can feed together (as
+    the calibration batches them)."""
+    from .calibrate import _row_batches
+
     up_slope = float(np.median(_lines(dev)[0]))
-    flow = dev.params["pin"]["bottom_area_m2"] * BOTTOM_DUTY / up_slope
-    size = max(1, int(MAX_BATCH_FLOW_M3_PER_S // max(flow, 1e-12)))
-    return [np.arange(s, min(dev.rows, s + size)) for s in range(0, dev.rows, size)]
+    return _row_batches(dev.rows, dev.params["pin"]["bottom_area_m2"] * BOTTOM_DUTY / up_slope)
 
 
 def check(dev: Device, disable: bool = True, show_progress: bool = False) -> CheckReport:

@@ -249,7 +249,7 @@ class Device:
 
     def check(self, disable: bool = True, show_progress: bool = False) -> CheckReport:
         """Check every pin (:func:`digital_clay.check.check`: each moves both ways, its sensor
-        is neither stuck nor railed, its valve and its leak are within bounds; about 4 s of
+        is neither stuck nor railed, its valve and its leak are within bounds; about 5 s of
         device time on the 5×5) and return the :class:`~digital_clay.check.CheckReport`. With
         ``disable`` the pins that fail are disabled (:meth:`disable_pin`, with the reason) and
         those that pass enabled. The device is left safe."""

@@ -221,6 +221,12 @@ def braille(text: str, low: float = 0.0, raised: float = 0.010, gap: int = 1) ->
     return validate(low + (raised - low) * grid[::-1])  # top row of the cell at the largest y
 
 
+def braille_fits(rows: int, cols: int, gap: int = 1) -> int:
+    """How many Braille characters (cells of 3 rows by 2 columns, ``gap`` apart) a ``rows ×
+    cols`` device shows in one line."""
+    return (cols + gap) // (2 + gap) if rows >= 3 else 0
+
+
 def braille_text(rows: int, cols: int, text: str, low: float = 0.0, raised: float = 0.010,
                  gap: int = 1) -> npt.NDArray[np.float64]:
     """``text`` in six-dot Braille (:func:`braille`) on a ``rows × cols`` device, centred, the
@@ -229,7 +235,7 @@ def braille_text(rows: int, cols: int, text: str, low: float = 0.0, raised: floa
     cells = braille(text, low=low, raised=raised, gap=gap)
     height, width = cells.shape
     if height > rows or width > cols:
-        fit = (cols + gap) // (2 + gap) if rows >= 3 else 0
+        fit = braille_fits(rows, cols, gap)
         raise ValueError(f"{len(text)} Braille character{'s' if len(text) != 1 else ''} take {height}×{width} "
                          f"pins; this {rows}×{cols} device fits {fit} (each 3 rows by 2 columns, {gap} apart)")
     out = np.full((rows, cols), float(low))

@@ -142,6 +142,11 @@ async function showShape(request: () => Promise<any>, refused: string, subject: 
   return ok;
 }
 
+/** Display `heights` (mm, flat row-major) with the schedule chosen; the server's answer. */
+function putShape(heights: number[]): Promise<any> {
+  return call("PUT", "/api/shape", { heights_mm: heights, schedule: schedule() });
+}
+
 /** Shapes displayed before the latest displays (mm, flat row-major), newest last: what "Undo
  * last shape" puts back. */
 const undoShapes: number[][] = [];
@@ -162,7 +167,7 @@ function showUndo(): void {
 
 $("shape-flat").addEventListener("click", () => {
   if (!device) return;
-  void showShape(() => call("PUT", "/api/shape", { heights_mm: new Array(device!.rows * device!.cols).fill(0), schedule: schedule() }),
+  void showShape(() => putShape(new Array(device!.rows * device!.cols).fill(0)),
                  "Could not show the flat surface", "the flat surface");
 });
 
@@ -170,7 +175,7 @@ $("shape-undo").addEventListener("click", () => {
   const shape = undoShapes.pop();
   showUndo();
   if (!shape) return;
-  void showShape(() => call("PUT", "/api/shape", { heights_mm: shape, schedule: schedule() }),
+  void showShape(() => putShape(shape),
                  "Could not show the shape before", "the shape before", "", false).then((ok) => {
     if (!ok) {
       undoShapes.push(shape);
@@ -762,7 +767,7 @@ async function finishPainting(): Promise<void> {
   if (!strokes || !latest) return;
   const now = latest;
   const heights = Array.from(now.target_mm, (t, i) => strokes.get(i) ?? (Number.isFinite(t) ? t : Math.max(now.heights_mm[i], 0)));
-  await showShape(() => call("PUT", "/api/shape", { heights_mm: heights, schedule: schedule() }),
+  await showShape(() => putShape(heights),
                   "Could not display the painted shape", "the painted shape");
 }
 

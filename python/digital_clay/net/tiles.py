@@ -362,6 +362,11 @@ class TiledDevice:
         self._send_presses(tile)
 
     @property
+    def disabled_pins(self) -> dict[tuple[int, int], str]:
+        """Pins out of service: none of the coordinator's own (each tile's server lists its own)."""
+        return {}
+
+    @property
     def mode(self) -> dict:
         """The haptic mode: rigid (each tile renders its own touches)."""
         return {"name": "rigid", "params": {}}

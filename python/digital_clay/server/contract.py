@@ -181,8 +181,7 @@ def _refine_bodies(schemas: dict, service) -> None:
 
     # Braille: the letters and the space, as many characters as the device's width fits.
     braille = schemas["BrailleBody"]["properties"]
-    fits = (cols + 1) // 3 if rows >= 3 else 0
-    braille["text"].update(pattern="^[A-Za-z ]+$", minLength=1, maxLength=max(fits, 1))
+    braille["text"].update(pattern="^[A-Za-z ]+$", minLength=1, maxLength=max(shapes.braille_fits(rows, cols), 1))
     braille["raised_mm"].update(_number(BRAILLE_MIN_RAISED_M * 1e3, stroke_mm))
 
     spec = service.supply_spec()

@@ -30,8 +30,8 @@ from .._devices import load_device
 from ..device import Device
 from ..units import PSI
 from .protocol import (LINK_FAULTS_SHOWN, MAX_PRESS_DEPTH_MM, MAX_PRESS_FORCE_N, MAX_PRESS_RAMP_S, Choice,
-                       DeviceFault, DeviceInfo,
-                       DeviceStatus, DisabledPin, FingerState, HapticChoice, HapticInfo, HapticParamSpec, HapticState, LinkHealth,
+                       DeviceFault, DeviceInfo, DeviceStatus, DisabledPin, FingerState, HapticChoice, HapticInfo,
+                       HapticParamSpec, HapticState, LinkHealth,
                        LoopHealth, MaterialState, ParamSpec, PinDetail, PrimitiveSpec, RecordingState,
                        RefreshProgress, Region,
                        PinArrays, SupplySpec, SupplyState, TelemetryFrame, TelemetryTrailer, encode_telemetry,
@@ -1261,9 +1261,7 @@ class DeviceService:
 
     def disabled_pins(self) -> list[DisabledPin]:
         """The pins out of service (:meth:`digital_clay.Device.disable_pin`), with why."""
-        # A tiled coordinator's device has none of its own (each tile's server lists its own).
-        disabled = getattr(self.device, "disabled_pins", {})
-        pins = sorted(disabled.items(), key=lambda item: (item[0][1], item[0][0]))  # row-major
+        pins = sorted(self.device.disabled_pins.items(), key=lambda item: (item[0][1], item[0][0]))  # row-major
         return [DisabledPin(x=x, y=y, reason=why) for (x, y), why in pins]
 
     def telemetry_parts(self, pin: tuple[int, int] = (0, 0), observer: str = "ekf") -> tuple[TelemetryTrailer, PinArrays]:
