@@ -526,7 +526,10 @@ def test_image_and_mesh_uploads_take_their_options(page, tmp_path):
     page.fill("#image-high", "30")
     page.check("#image-invert")
     page.set_input_files("#image-file", str(tmp_path / "half.png"))
-    page.wait_for_function("window.digitalClay.latest().target_mm[0] === 10", timeout=10_000)
+    # The whole shape, not one pin: the shape before may share a pin's height.
+    page.wait_for_function("(t => t.slice(0, 5).every(h => Math.abs(h - 10) < 0.1) && "
+                           "t.slice(20).every(h => Math.abs(h - 30) < 0.1))(window.digitalClay.latest().target_mm)",
+                           timeout=10_000)
     target = np.array(latest(page, "target_mm")).reshape(5, 5)
     assert np.allclose(target[0], 10.0, atol=0.1) and np.allclose(target[4], 30.0, atol=0.1)
     page.uncheck("#image-invert")

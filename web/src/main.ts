@@ -381,6 +381,9 @@ const link = new Link({
 /** The newest telemetry frame not yet shown, and whether an animation frame is asked for it. */
 let unshown: Telemetry | null = null;
 let showAsked = false;
+/** The live frame last drawn: what the tests' `latest()` reads, so that a state they wait for is
+ * already on the page when the wait ends. */
+let drawn: Telemetry | null = null;
 
 /** Show telemetry once per animation frame, the newest frame only: frames that come faster
  * than the page draws them (10,000 pins on a slow machine) are recorded by the plots but not
@@ -395,6 +398,7 @@ function showWhenDrawn(t: Telemetry): void {
     const frame = unshown;
     unshown = null;
     if (!frame) return;
+    drawn = frame;
     if (!replay) scene?.update(frame);
     plots?.draw();
     fdPlot?.show();
@@ -1396,8 +1400,8 @@ function exposeForTests(): void {
     forcePlot: () => fdPlot?.state() ?? null,
     replayState: () => replay && { time_s: replay.t, index: replay.index, playing: replay.playing,
                                    frameTimeS: replay.data.time_s[replay.index], heightsMm: replay.data.heights_mm[replay.index] },
-    /** The latest frame as the JSON telemetry has it: plain arrays, null where there is no value. */
-    latest: () => latest && plainFrame(latest),
+    /** The live frame last drawn, as the JSON telemetry has it: plain arrays, null where there is no value. */
+    latest: () => drawn && plainFrame(drawn),
     /** The device as the server's hello described it. */
     device: () => device,
     /** The pin numbers drawn over the 3D view, with their page positions. */
