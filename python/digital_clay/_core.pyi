@@ -229,8 +229,15 @@ class DeviceRuntime:
     def run_ticks(self, ticks: int) -> None:
         """Run `ticks` ticks in virtual time (releases the GIL)."""
 
-    def run_ticks_profiled(self, ticks: int) -> tuple[int, float, float, float]:
-        """Run `ticks` ticks in virtual time, timed: returns (ticks, total_s, device_s, pipeline_s), s."""
+    def set_stack_threads(self, threads: int) -> None:
+        """Run the control stack's blocks of rows on `threads` threads (results do not depend on it)."""
+
+    def stack_threads(self) -> int:
+        """Threads the control stack runs on."""
+
+    def run_ticks_profiled(self, ticks: int) -> tuple[int, float, float, float, list[tuple[str, float]]]:
+        """Run `ticks` ticks in virtual time, timed: returns (ticks, total_s, device_s, pipeline_s,
+        stages), s, `stages` the pipeline's time by stage (name, s) in tick order, the supervisor last."""
 
     def run_duty_profile(self, duty: _Floats) -> None:
         """Run one tick per row of flattened (ticks, rows) `duty` (fractions in [-1, 1]), applied before each tick."""

@@ -103,10 +103,11 @@ def _scaled_device(n: int) -> Device:
 
 
 def _profile_ticks(dev: Device, ticks: int) -> dict:
-    ran, total, device, pipeline = dev._rt.run_ticks_profiled(ticks)
+    ran, total, device, pipeline, stages = dev._rt.run_ticks_profiled(ticks)
     pins = dev.pins
     return {"ticks": ran, "twin_ns_per_pin_tick": device / ran / pins * 1e9,
             "stack_ns_per_pin_tick": pipeline / ran / pins * 1e9,
+            "stage_ns_per_pin_tick": {name: s / ran / pins * 1e9 for name, s in stages},
             "total_ns_per_pin_tick": total / ran / pins * 1e9,
             "x_real_time": ran * dev.period_s / total}
 

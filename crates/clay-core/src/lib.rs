@@ -1,5 +1,6 @@
 //! Digital Clay's control stack (cell and surface levels), its pin physics, and the vocabulary
-//! every layer shares. No I/O, no threads, no allocation inside a tick.
+//! every layer shares. No I/O, no allocation inside a tick, and no threads but the fork–join
+//! workers a large array's stages split their pins over.
 //!
 //! * [`params`]: the device file (physical model, sensor model, loop settings, control
 //!   defaults and limits) with its validation, shared by the twin, the runtime and the tools;
@@ -10,7 +11,8 @@
 //! * [`surface`]: the surface level — refresh planner and hot-area processor;
 //! * [`supply`]: the supply level — the supply line's pressure control;
 //! * [`supervisor`]: the last check of every tick;
-//! * [`pipeline`]: the ordered stages of one tick and the commands routed to them.
+//! * [`pipeline`]: the ordered stages of one tick and the commands routed to them;
+//! * [`parallel`]: the fork–join over blocks of rows that a large array's stages run on.
 //!
 //! Units are SI throughout: metres, seconds, pascals, newtons, and duty as a signed fraction.
 //! `docs/architecture.md` in the repository describes how the pieces fit.
@@ -22,6 +24,7 @@
 pub mod cell;
 pub mod haptic;
 pub mod io;
+pub mod parallel;
 pub mod params;
 pub mod physics;
 pub mod pipeline;

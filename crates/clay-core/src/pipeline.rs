@@ -20,12 +20,14 @@ use crate::cell::open_loop::OpenLoop;
 use crate::cell::{CellCommand, ControlMode, EstimateCommand};
 use crate::haptic::{HapticCommand, HapticStage};
 use crate::io::{Commands, Sensors};
+use crate::parallel::{default_threads, ForkJoin};
 use crate::params::DeviceFile;
 use crate::stage::{Channel, Channels, LoopEvent, NoCommand, Rejected, Signals, Stage, Tick};
 use crate::supervisor::Supervisor;
 use crate::supply::{SupplyCommand, SupplyStage};
 use crate::surface::{PushLimits, RefreshSettings, SurfaceCommand, SurfaceStage};
 use std::any::Any;
+use std::time::Instant;
 
 /// A message from the API level to the loop. It crosses the lock-free command queue, so it
 /// stays `Copy` and allocation-free.
@@ -116,6 +118,7 @@ impl Route<SurfaceCommand> for Command {
 
 /// A stage with its command type erased, as the pipeline holds it.
 trait PipelineStage: Send {
+    fn name(&self) -> &'static str;
     fn route(&mut self, command: &Command) -> Option<Result<(), Rejected>>;
     fn on_event(&mut self, event: LoopEvent);
     fn update(&mut self, tick: &mut Tick<'_>);
@@ -128,6 +131,10 @@ where
     S: Stage + 'static,
     Command: Route<S::Command>,
 {
+    fn name(&self) -> &'static str {
+        Stage::name(self)
+    }
+
     fn route(&mut self, command: &Command) -> Option<Result<(), Rejected>> {
         let own: Option<&S::Command> = command.route();
         own.map(|c| self.accept(c))
@@ -158,6 +165,11 @@ pub struct Pipeline {
     channels: Channels,
     signals: Signals,
     supervisor: Supervisor,
+    /// Wall time each stage took over the ticks since profiling was switched on, s (the
+    /// supervisor last); `None` when not profiling (a tick then reads no clock).
+    stage_seconds: Option<Vec<f64>>,
+    /// The threads the stages split their blocks of rows over.
+    pool: ForkJoin,
 }
 
 impl Pipeline {
@@ -171,6 +183,8 @@ impl Pipeline {
             channels: Channels::new(rows * cols),
             signals: Signals::new(rows, cols),
             supervisor: Supervisor::default(),
+            stage_seconds: None,
+            pool: ForkJoin::new(default_threads(rows, cols)),
         }
     }
 
@@ -195,7 +209,7 @@ impl Pipeline {
         p.supervisor = Supervisor::with_pump_watch(file.supply_line.holding_pressure_pa, starved);
         let pins = rows * cols;
         let lines = duty_lines(file, pins);
-        let estimate = EstimateStage::for_device(file, pins, dt, &lines, p.channels_mut());
+        let estimate = EstimateStage::for_device(file, rows, cols, dt, &lines, p.channels_mut());
         p.push(estimate);
         if surface {
             let settings = RefreshSettings::for_device(file, dt);
@@ -231,6 +245,36 @@ impl Pipeline {
         Command: Route<S::Command>,
     {
         self.stages.push(Box::new(stage));
+        if let Some(seconds) = &mut self.stage_seconds {
+            seconds.push(0.0);
+        }
+    }
+
+    /// Run the stages' blocks of rows on `threads` threads from now on (between ticks: it
+    /// starts or stops workers). Results do not depend on it.
+    pub fn set_threads(&mut self, threads: usize) {
+        self.pool = ForkJoin::new(threads);
+    }
+
+    /// Threads the stages' blocks of rows run on.
+    pub fn threads(&self) -> usize {
+        self.pool.threads()
+    }
+
+    /// Start timing every stage's ticks (from zero), or stop (`false`). Between ticks only: it
+    /// allocates.
+    pub fn set_profiling(&mut self, on: bool) {
+        self.stage_seconds = on.then(|| vec![0.0; self.stages.len() + 1]);
+    }
+
+    /// Wall time each stage took since [`Pipeline::set_profiling`], s, by stage name in tick
+    /// order, the supervisor last; empty when not profiling.
+    pub fn stage_profile(&self) -> Vec<(&'static str, f64)> {
+        let Some(seconds) = &self.stage_seconds else {
+            return Vec::new();
+        };
+        let names = self.stages.iter().map(|s| s.name()).chain(["supervisor"]);
+        names.zip(seconds.iter().copied()).collect()
     }
 
     /// Rows of the device.
@@ -317,17 +361,21 @@ impl Pipeline {
     pub fn update(&mut self, sensors: &Sensors, out: &mut Commands) -> bool {
         // A request of the line lasts one tick: whoever wants it asks again.
         self.signals.supply_request_pa = f64::NAN;
-        for stage in &mut self.stages {
+        let mut clock = self.stage_seconds.as_ref().map(|_| Instant::now());
+        for (index, stage) in self.stages.iter_mut().enumerate() {
             let mut tick = Tick {
                 sensors,
                 signals: &mut self.signals,
                 channels: &mut self.channels,
                 commands: out,
+                pool: &self.pool,
             };
             stage.update(&mut tick);
+            lap(&mut clock, &mut self.stage_seconds, index);
         }
         let fault = self.supervisor.check(&mut self.signals, out);
         self.signals.note_applied(out);
+        lap(&mut clock, &mut self.stage_seconds, self.stages.len());
         fault
     }
 
@@ -349,6 +397,15 @@ impl Pipeline {
     /// Ticks the supervisor made safe.
     pub fn faults(&self) -> u64 {
         self.supervisor.faults()
+    }
+}
+
+/// Add the time since `clock` to `seconds[index]` and restart the clock (when profiling).
+fn lap(clock: &mut Option<Instant>, seconds: &mut Option<Vec<f64>>, index: usize) {
+    if let (Some(start), Some(seconds)) = (clock.as_mut(), seconds.as_mut()) {
+        let now = Instant::now();
+        seconds[index] += (now - *start).as_secs_f64();
+        *start = now;
     }
 }
 

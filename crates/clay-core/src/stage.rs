@@ -7,6 +7,7 @@
 //! See `docs/architecture.md` for one tick through the pipeline.
 
 use crate::io::{Commands, Sensors};
+use crate::parallel::ForkJoin;
 
 /// Why a stage refused a command.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
@@ -130,6 +131,22 @@ impl Channels {
     /// The values of a channel, to write.
     pub fn get_mut(&mut self, handle: ChannelHandle) -> &mut [f64] {
         &mut self.channels[handle.0].values
+    }
+
+    /// The values of `N` distinct channels at once, to write (a stage filling several in one
+    /// loop over its pins).
+    ///
+    /// # Panics
+    ///
+    /// If a handle repeats (a stage's handles are fixed when it is built: any test finds it).
+    pub fn get_many_mut<const N: usize>(&mut self, handles: [ChannelHandle; N]) -> [&mut [f64]; N] {
+        let mut found: [Option<&mut [f64]>; N] = [const { None }; N];
+        for (index, channel) in self.channels.iter_mut().enumerate() {
+            if let Some(k) = handles.iter().position(|h| h.0 == index) {
+                found[k] = Some(&mut channel.values);
+            }
+        }
+        found.map(|values| values.expect("distinct channel handles"))
     }
 
     /// Every channel, in registration order.
@@ -264,6 +281,9 @@ pub struct Tick<'a> {
     pub channels: &'a mut Channels,
     /// This tick's commands, written stage by stage.
     pub commands: &'a mut Commands,
+    /// The threads a stage may split its blocks of rows over
+    /// ([`crate::parallel::ForkJoin::for_each_mut`]).
+    pub pool: &'a ForkJoin,
 }
 
 /// One stage of the tick pipeline. `update` runs every tick and must not allocate, lock,

@@ -458,6 +458,10 @@ impl DeviceRuntime {
     }
 }
 
+/// What `run_ticks_profiled` returns: ticks, total, device and pipeline seconds, and the
+/// pipeline's seconds by stage.
+type ProfiledRun = (u64, f64, f64, f64, Vec<(&'static str, f64)>);
+
 #[pymethods]
 impl DeviceRuntime {
     /// A simulated device from device-file text: the twin behind the standard pipeline. With
@@ -662,11 +666,11 @@ impl DeviceRuntime {
     }
 
     /// Run `ticks` ticks in virtual time timing their parts (releases the GIL): returns
-    /// `(ticks, total_s, device_s, pipeline_s)`, the device's part being the twin's sensing
-    /// and integration.
-    fn run_ticks_profiled(&self, py: Python<'_>, ticks: u64) -> PyResult<(u64, f64, f64, f64)> {
+    /// `(ticks, total_s, device_s, pipeline_s, stages)`, the device's part being the twin's
+    /// sensing and integration, `stages` the pipeline's time by stage `(name, s)` in tick order.
+    fn run_ticks_profiled(&self, py: Python<'_>, ticks: u64) -> PyResult<ProfiledRun> {
         let p = self.with_idle(|rt| py.detach(|| rt.run_virtual_profiled(ticks)).map_err(device_error))?;
-        Ok((p.ticks, p.total_s, p.device_s, p.pipeline_s))
+        Ok((p.ticks, p.total_s, p.device_s, p.pipeline_s, p.stages))
     }
 
     /// Run one tick per row of `duty` (flattened `(ticks, rows)`, fractions in [-1, 1]),
@@ -690,6 +694,20 @@ impl DeviceRuntime {
             })
             .map_err(device_error)
         })
+    }
+
+    /// Run the control stack's blocks of rows on `threads` threads (between runs; results do
+    /// not depend on it; an array under 2048 pins is one block, on one thread).
+    fn set_stack_threads(&self, threads: usize) -> PyResult<()> {
+        self.with_idle(|rt| {
+            rt.set_stack_threads(threads.clamp(1, 64));
+            Ok(())
+        })
+    }
+
+    /// Threads the control stack runs on.
+    fn stack_threads(&self) -> PyResult<usize> {
+        self.with_idle(|rt| Ok(rt.pipeline().threads()))
     }
 
     /// Names of the velocity estimators, in bank order.

@@ -254,7 +254,7 @@ pub const SNAPSHOT_PIN_BUDGET: usize = 1024;
 pub const MAX_SNAPSHOT_EVERY: usize = 10;
 
 /// Where the time of [`Runtime::run_virtual_profiled`] went, s.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct TickProfile {
     /// Ticks run.
     pub ticks: u64,
@@ -264,6 +264,8 @@ pub struct TickProfile {
     pub device_s: f64,
     /// In the pipeline: every stage and the supervisor.
     pub pipeline_s: f64,
+    /// The pipeline's time by stage, in tick order, the supervisor last.
+    pub stages: Vec<(&'static str, f64)>,
 }
 
 /// The loop with its device, pipeline, queue, telemetry and recorder.
@@ -376,6 +378,12 @@ impl Runtime {
     /// The pipeline.
     pub fn pipeline(&self) -> &Pipeline {
         &self.pipeline
+    }
+
+    /// Run the stack's blocks of rows on `threads` threads from now on (between runs; the
+    /// results do not depend on it). See [`Pipeline::set_threads`].
+    pub fn set_stack_threads(&mut self, threads: usize) {
+        self.pipeline.set_threads(threads);
     }
 
     /// Set the device-fault policy.
@@ -645,6 +653,7 @@ impl Runtime {
     pub fn run_virtual_profiled(&mut self, ticks: u64) -> Result<TickProfile, DeviceError> {
         self.start()?;
         let mut profile = TickProfile::default();
+        self.pipeline.set_profiling(true);
         let start = Instant::now();
         for _ in 0..ticks {
             let s = self.tick(true, self.period, 0);
@@ -652,10 +661,13 @@ impl Runtime {
             profile.device_s += s.read_s + s.write_s + s.advance_s;
             profile.pipeline_s += s.update_s;
             if let Some(e) = &self.halted {
+                self.pipeline.set_profiling(false);
                 return Err(e.clone());
             }
         }
         profile.total_s = start.elapsed().as_secs_f64();
+        profile.stages = self.pipeline.stage_profile();
+        self.pipeline.set_profiling(false);
         self.publish_snapshot();
         Ok(profile)
     }

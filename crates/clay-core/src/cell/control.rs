@@ -155,15 +155,18 @@ impl Stage for ControlStage {
             };
             self.pin_duty[i] = duty;
         }
+        let [height_out, velocity_out, mode_out] =
+            tick.channels
+                .get_many_mut([self.target_height, self.target_velocity, self.mode_channel]);
         for (i, &mode) in self.mode.iter().enumerate() {
             let (h, v) = match mode {
                 ControlMode::Displacement => (self.target[i], f64::NAN),
                 ControlMode::Velocity => (f64::NAN, self.target[i]),
                 ControlMode::OpenLoop => (f64::NAN, f64::NAN),
             };
-            tick.channels.get_mut(self.target_height)[i] = h;
-            tick.channels.get_mut(self.target_velocity)[i] = v;
-            tick.channels.get_mut(self.mode_channel)[i] = mode as u8 as f64;
+            height_out[i] = h;
+            velocity_out[i] = v;
+            mode_out[i] = mode as u8 as f64;
         }
         if !tick.signals.valves_owned {
             let out = &mut *tick.commands;

@@ -897,6 +897,7 @@ mod tests {
                 signals: &mut signals,
                 channels: &mut channels,
                 commands: &mut commands,
+                pool: &crate::parallel::ForkJoin::serial(),
             };
             stage.update(&mut tick);
         }

@@ -570,18 +570,23 @@ impl SurfaceStage {
     /// Publish the target, the hot area and its weights (channels and signals).
     fn publish(&self, tick: &mut Tick<'_>) {
         let showing = self.displayed || self.refresh.phase != Phase::Idle;
-        tick.signals.touched = false;
+        let signals = &mut *tick.signals;
+        let [target_out, hot_out, weight_out] =
+            tick.channels
+                .get_many_mut([self.target_channel, self.hot_channel, self.weight_channel]);
+        let mut touched = false;
         for i in 0..self.target.len() {
-            let left_out = tick.signals.disabled[i];
+            let left_out = signals.disabled[i];
             let target = if showing && !left_out { self.target[i] } else { f64::NAN };
             let hot = self.hot_area.hot[i] && !left_out;
-            tick.channels.get_mut(self.target_channel)[i] = target;
-            tick.channels.get_mut(self.hot_channel)[i] = if hot { 1.0 } else { 0.0 };
-            tick.channels.get_mut(self.weight_channel)[i] = self.hot_area.weight(i, self.target[i]);
-            tick.signals.display_target[i] = target;
-            tick.signals.hot[i] = hot;
-            tick.signals.touched |= hot;
+            target_out[i] = target;
+            hot_out[i] = if hot { 1.0 } else { 0.0 };
+            weight_out[i] = self.hot_area.weight(i, self.target[i]);
+            signals.display_target[i] = target;
+            signals.hot[i] = hot;
+            touched |= hot;
         }
+        signals.touched = touched;
     }
 
     /// Serve the hot area; when it is released, resume an interrupted refresh or go idle.
@@ -946,6 +951,7 @@ mod tests {
             signals,
             channels,
             commands: &mut commands,
+            pool: &crate::parallel::ForkJoin::serial(),
         };
         s.update(&mut tick);
         let request = tick.signals.supply_request_pa;

@@ -15,7 +15,7 @@ const INV_SMOOTHING_S_PER_M: f64 = 1.0 / 5e-3;
 pub struct EkfModel {
     /// The nominal pin.
     pub pin: PinModel,
-    /// Supply-line pressure now, Pa gauge (the measured line pressure where known).
+    /// Supply-line pressure the filter assumes until the line's is measured, Pa gauge.
     pub supply: f64,
     /// Supply pressure at which the pins' duty lines were identified, Pa gauge: the valve
     /// openings are read from the lines at it.
@@ -99,13 +99,13 @@ impl EkfModel {
     /// 5 mm/s (the filter steps at 0.2 ms, not the twin's 50 µs).
     /// Also returns the smoothed friction's `tanh(v/5 mm/s)` at `s` (0 on a stop), which
     /// [`EkfModel::jacobian`] needs again.
-    fn derivatives_and_friction(&self, s: &[f64; 4], a: f64, dir: f64, c1: f64) -> ([f64; 4], f64) {
+    fn derivatives_and_friction(&self, s: &[f64; 4], a: f64, dir: f64, c1: f64, supply: f64) -> ([f64; 4], f64) {
         let m = &self.pin;
         let [y, v, p1, f] = *s;
         let resting = (y <= 0.0 && v <= 0.0) || (y >= m.stroke && v >= 0.0);
         let v_free = if resting { 0.0 } else { v };
         let q = if dir >= 0.0 {
-            m.k_supply * a * orifice(self.supply - p1, m.laminar)
+            m.k_supply * a * orifice(supply - p1, m.laminar)
         } else {
             -m.k_sink * a * orifice(p1 - m.sink, m.laminar)
         };
@@ -123,14 +123,20 @@ impl EkfModel {
     /// derivatives, columns: the states), on the same branch (resting on a stop or free);
     /// `d` and `friction` are the derivatives and the friction's `tanh` at `s`, already
     /// computed by the caller ([`EkfModel::derivatives_and_friction`]).
-    fn jacobian(&self, s: &[f64; 4], d: &[f64; 4], friction: f64, a: f64, dir: f64, c1: f64) -> [[f64; 4]; 4] {
+    fn jacobian(
+        &self,
+        s: &[f64; 4],
+        d: &[f64; 4],
+        friction: f64,
+        (a, dir, c1, supply): (f64, f64, f64, f64),
+    ) -> [[f64; 4]; 4] {
         let m = &self.pin;
         let [y, v, p1, _] = *s;
         let resting = (y <= 0.0 && v <= 0.0) || (y >= m.stroke && v >= 0.0);
         let dq_dp1 = if a == 0.0 {
             0.0
         } else if dir >= 0.0 {
-            -m.k_supply * a * orifice_slope(self.supply - p1, m.laminar)
+            -m.k_supply * a * orifice_slope(supply - p1, m.laminar)
         } else {
             -m.k_sink * a * orifice_slope(p1 - m.sink, m.laminar)
         };
@@ -185,28 +191,33 @@ fn matmul(a: &[[f64; 4]; 4], b: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
 }
 
 /// One pin's filter: its state `[y, v, p1, F]` and covariance, and what its sealing and its
-/// dormancy keep.
+/// dormancy keep. Laid out in order with what a dormant pin's tick reads first (its flags, its
+/// averaged height and the anchor it is watched against: one cache line), so that a large
+/// array at rest streams a line per pin, not the whole filter.
 #[derive(Debug, Clone, Copy, Default)]
+#[repr(C)]
 struct PinFilter {
-    s: [f64; 4],
-    p: [[f64; 4]; 4],
+    /// Sealed: the measured height averaged over the last ticks (m), and that height when the
+    /// calm began.
+    sealed_mean: f64,
+    anchor: f64,
     /// Whether the pin's adapter was open on the last tick.
     was_connected: bool,
-    /// The pressure the membrane side trapped when the adapter sealed, Pa.
-    trapped: f64,
-    /// Sealed: the measured height averaged over the last ticks (m), the force estimate
-    /// averaged the same way (N), that height and that force when the calm began, and how
-    /// many ticks the calm has lasted (see [`PinFilter::calm_needed`]).
-    sealed_mean: f64,
-    force_mean: f64,
-    anchor: f64,
-    calm_force: f64,
-    calm_ticks: u32,
     /// Sealed settled (seen open, at rest and without a force) while nothing was touched, and
     /// neither touched, nor moving or pushed, nor asleep since.
     sealed_settled: bool,
     /// Whether the filter has run with the adapter open since its last reset.
     seen_open: bool,
+    /// How many ticks the calm has lasted (see [`PinFilter::calm_needed`]).
+    calm_ticks: u32,
+    /// Sealed: the force estimate averaged as the height is (N), and that force when the calm
+    /// began.
+    force_mean: f64,
+    calm_force: f64,
+    /// The pressure the membrane side trapped when the adapter sealed, Pa.
+    trapped: f64,
+    s: [f64; 4],
+    p: [[f64; 4]; 4],
 }
 
 impl PinFilter {
@@ -256,6 +267,13 @@ impl PinFilter {
 pub struct NonlinearKalman {
     /// Each pin's model (one per pin: a calibrated unit's pins differ).
     models: Vec<EkfModel>,
+    /// The model whose chamber (compliances, resting pressure, friction band, sensor variance)
+    /// every pin's update takes: the first pin's, or the device's first when this filter runs
+    /// one block of a larger array (`None` with no pin).
+    chamber: Option<EkfModel>,
+    /// The supply line's pressure every pin's valve sees, Pa gauge: the measured one where
+    /// known, else the models'.
+    supply: f64,
     lines: Vec<DutyLine>,
     dt: f64,
     /// Time the next prediction spans, s: `dt` unless the sensors' clock says otherwise.
@@ -370,7 +388,11 @@ impl NonlinearKalman {
         assert_eq!(models.len(), lines.len(), "one model per duty line");
         let pins = lines.len();
         let q = EKF_PROCESS_NOISE.map(|x| x * x);
+        let chamber = models.first().cloned();
+        let supply = models.first().map_or(0.0, |m| m.supply);
         Self {
+            supply,
+            chamber,
             models,
             lines,
             dt,
@@ -392,6 +414,13 @@ impl NonlinearKalman {
             dormant: vec![false; pins],
             may_sleep: true,
         }
+    }
+
+    /// The same filter with the chamber of `model` on every pin (a block of an array takes the
+    /// array's first pin's, so that the blocks compute what one filter over the array would).
+    pub fn with_chamber_of(mut self, model: &EkfModel) -> Self {
+        self.chamber = Some(model.clone());
+        self
     }
 
     /// The same filter with dormancy on (the default) or off (every pin filtered every tick:
@@ -436,13 +465,14 @@ impl NonlinearKalman {
         let mut x = *s;
         let mut tangent = identity();
         for n in 0..substeps {
-            let (k1, t1) = model.derivatives_and_friction(&x, a, dir, c1);
+            let supply = self.supply;
+            let (k1, t1) = model.derivatives_and_friction(&x, a, dir, c1, supply);
             let mid = [0, 1, 2, 3].map(|j| x[j] + 0.5 * h * k1[j]);
-            let (k2, t2) = model.derivatives_and_friction(&mid, a, dir, c1);
+            let (k2, t2) = model.derivatives_and_friction(&mid, a, dir, c1, supply);
             // d(mid)/dx = I + h/2·J(x); d(next)/dx = I + h·J(mid)·d(mid)/dx.
-            let mut dmid = model.jacobian(&x, &k1, t1, a, dir, c1);
+            let mut dmid = model.jacobian(&x, &k1, t1, (a, dir, c1, supply));
             scale_add_identity(&mut dmid, 0.5 * h);
-            let mut step = matmul(&model.jacobian(&mid, &k2, t2, a, dir, c1), &dmid);
+            let mut step = matmul(&model.jacobian(&mid, &k2, t2, (a, dir, c1, supply)), &dmid);
             scale_add_identity(&mut step, h);
             x = [0, 1, 2, 3].map(|j| x[j] + h * k2[j]);
             let clamped = x[0].clamp(0.0, model.pin.stroke);
@@ -472,14 +502,16 @@ impl NonlinearKalman {
             periods,
             ..
         } = *tick;
+        // Not read before a dormant pin returns: on a large array at rest most pins do, and
+        // their models would cost a cache miss each.
         let model = &self.models[i];
-        // This pin's friction band: the chamber's pressure at rest is known within it.
-        let band = model.pin.coulomb / model.pin.a1;
-        let mut at_rest_variances = tick.at_rest_variances;
-        at_rest_variances[2] = band * band;
         let sealed = !connected;
         if sealed == pin.was_connected {
             if sealed {
+                // This pin's friction band: the chamber's pressure at rest is known within it.
+                let band = model.pin.coulomb / model.pin.a1;
+                let mut at_rest_variances = tick.at_rest_variances;
+                at_rest_variances[2] = band * band;
                 // Seen open, at rest and without a force, nothing touched: the pin is sealed
                 // settled and untouched (as the surface level seals a refreshed pin).
                 let settled = !tick.touched
@@ -648,7 +680,7 @@ impl ForceObserver for NonlinearKalman {
     fn update(&mut self, heights: &[f64], _velocity: &[f64], applied_duty: &[f64], connected: &[bool]) {
         // The chamber's compliances and the resting pressure are the nominal pin's on every
         // pin (the calibration identifies friction, leakage and flows, not the membranes).
-        let Some(first) = self.models.first() else {
+        let Some(first) = &self.chamber else {
             return;
         };
         let m = &first.pin;
@@ -699,9 +731,7 @@ impl ForceObserver for NonlinearKalman {
     }
 
     fn set_supply_pressure(&mut self, pa: f64) {
-        for m in &mut self.models {
-            m.supply = pa;
-        }
+        self.supply = pa;
     }
 
     fn set_hot(&mut self, hot: &[bool]) {
@@ -919,9 +949,9 @@ mod tests {
         let fine = 1e-5;
         for k in 1..=150u64 {
             for _ in 0..100 {
-                let d = model.derivatives_and_friction(&truth, a, 1.0, c1).0;
+                let d = model.derivatives_and_friction(&truth, a, 1.0, c1, model.supply).0;
                 let mid = [0, 1, 2, 3].map(|j| truth[j] + 0.5 * fine * d[j]);
-                let d = model.derivatives_and_friction(&mid, a, 1.0, c1).0;
+                let d = model.derivatives_and_friction(&mid, a, 1.0, c1, model.supply).0;
                 truth = [0, 1, 2, 3].map(|j| truth[j] + fine * d[j]);
             }
             let h = [truth[0]];

@@ -1,0 +1,316 @@
+//! The stack's fork–join: per-pin work of a stage split over a few threads by blocks of rows.
+//!
+//! A large array's stages spend their tick on per-pin loops whose pins are independent. Those
+//! stages keep their state in blocks of consecutive rows ([`row_blocks`]: a fixed split that
+//! depends on the array only, never on the thread count) and hand the blocks to
+//! [`ForkJoin::for_each_mut`]: the calling thread and the workers claim blocks one at a time
+//! until none is left. Each block is computed the same way whichever thread runs it, so results
+//! are bit-identical for any number of threads.
+//!
+//! Made for a real-time tick: the workers are started once, a fork–join allocates nothing and
+//! takes no lock (it publishes the job with atomics, wakes parked workers with
+//! [`std::thread::Thread::unpark`] and waits for the blocks under way by spinning), a worker
+//! slow to wake only takes fewer blocks, and a worker spins for [`WORKER_SPIN`] after each job
+//! before it parks, so that the forks of one tick's stages find it awake. A worker that cannot be started leaves the pool with fewer threads (one thread:
+//! everything on the caller).
+
+use std::ops::Range;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicU64, AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::thread::{self, JoinHandle};
+use std::time::{Duration, Instant};
+
+/// Arrays of at least this many pins keep their per-pin state in several blocks of rows and
+/// run them on several threads; smaller ones on the calling thread (a fork–join costs a few
+/// microseconds, a pin's estimators some tens of nanoseconds).
+pub const PARALLEL_MIN_PINS: usize = 2048;
+
+/// Blocks a large array is split into: a multiple of the common thread counts (1, 2, 4, 8), so
+/// that each thread gets as many equal blocks.
+pub const BLOCKS: usize = 8;
+
+/// How long a worker spins for the next job after finishing one before it parks: longer than
+/// the gap between two stages' forks in one tick, much shorter than a tick.
+pub const WORKER_SPIN: Duration = Duration::from_micros(60);
+
+/// The pins (row-major ranges) of the blocks of consecutive rows a `rows × cols` array is
+/// split into: one block under [`PARALLEL_MIN_PINS`], else [`BLOCKS`] (at most one per row),
+/// as even as the rows allow.
+pub fn row_blocks(rows: usize, cols: usize) -> Vec<Range<usize>> {
+    let blocks = if rows * cols >= PARALLEL_MIN_PINS {
+        BLOCKS.min(rows).max(1)
+    } else {
+        1
+    };
+    (0..blocks)
+        .map(|b| (b * rows / blocks) * cols..((b + 1) * rows / blocks) * cols)
+        .collect()
+}
+
+/// The threads the stack of a `rows × cols` array uses by default: the machine's cores for an
+/// array split into blocks ([`row_blocks`]), else one.
+pub fn default_threads(rows: usize, cols: usize) -> usize {
+    if rows * cols >= PARALLEL_MIN_PINS {
+        thread::available_parallelism().map_or(1, |n| n.get()).min(BLOCKS)
+    } else {
+        1
+    }
+}
+
+/// One fork's job, on the caller's stack: `work(k)` does item `k`; whoever is free claims the
+/// next item.
+struct Job<'a> {
+    work: &'a (dyn Fn(usize) + Sync),
+    items: usize,
+    next: AtomicUsize,
+    done: AtomicUsize,
+    panicked: AtomicBool,
+}
+
+impl Job<'_> {
+    /// Do items until none is left to claim. Each item counts as done even if it panicked (the
+    /// caller panics in turn after the join), so that the join always ends.
+    fn claim(&self) {
+        loop {
+            let k = self.next.fetch_add(1, Ordering::Relaxed);
+            if k >= self.items {
+                return;
+            }
+            if catch_unwind(AssertUnwindSafe(|| (self.work)(k))).is_err() {
+                self.panicked.store(true, Ordering::Relaxed);
+            }
+            self.done.fetch_add(1, Ordering::Release);
+        }
+    }
+}
+
+/// What the caller and the workers share.
+struct Shared {
+    /// The job of the fork under way (null between forks).
+    job: AtomicPtr<Job<'static>>,
+    /// Bumped by every fork: what wakes the workers.
+    generation: AtomicU64,
+    /// Workers that may hold the job's address: the caller waits for none before its job
+    /// leaves the stack.
+    active: AtomicUsize,
+    /// Set on drop: the workers return.
+    stop: AtomicBool,
+}
+
+/// A fixed set of worker threads and the calling thread, sharing the items of a job.
+pub struct ForkJoin {
+    shared: Option<Arc<Shared>>,
+    workers: Vec<JoinHandle<()>>,
+}
+
+impl std::fmt::Debug for ForkJoin {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ForkJoin").field("threads", &self.threads()).finish()
+    }
+}
+
+impl Default for ForkJoin {
+    fn default() -> Self {
+        Self::serial()
+    }
+}
+
+impl ForkJoin {
+    /// Everything on the calling thread.
+    pub const fn serial() -> Self {
+        Self {
+            shared: None,
+            workers: Vec::new(),
+        }
+    }
+
+    /// The calling thread and `threads − 1` workers (fewer if the system will not start them;
+    /// `threads ≤ 1` is [`ForkJoin::serial`]).
+    pub fn new(threads: usize) -> Self {
+        if threads <= 1 {
+            return Self::serial();
+        }
+        let shared = Arc::new(Shared {
+            job: AtomicPtr::new(std::ptr::null_mut()),
+            generation: AtomicU64::new(0),
+            active: AtomicUsize::new(0),
+            stop: AtomicBool::new(false),
+        });
+        let mut workers = Vec::with_capacity(threads - 1);
+        for index in 1..threads {
+            let shared = Arc::clone(&shared);
+            let spawned = thread::Builder::new()
+                .name(format!("clay-stack-{index}"))
+                .spawn(move || work(&shared));
+            match spawned {
+                Ok(handle) => workers.push(handle),
+                Err(_) => break,
+            }
+        }
+        if workers.is_empty() {
+            return Self::serial();
+        }
+        Self {
+            shared: Some(shared),
+            workers,
+        }
+    }
+
+    /// Threads that run a job, the caller's included.
+    pub fn threads(&self) -> usize {
+        self.workers.len() + 1
+    }
+
+    /// Run `work` on every item and return when all are done. The caller claims items from
+    /// the start; a worker joins in as soon as it is awake, so a worker slow to wake delays
+    /// nothing but its own part. Allocation- and lock-free.
+    ///
+    /// # Panics
+    ///
+    /// If `work` panicked on an item (after every item has finished).
+    pub fn for_each_mut<T, F>(&self, items: &mut [T], work: F)
+    where
+        T: Send,
+        F: Fn(&mut T) + Sync,
+    {
+        let Some(shared) = self.shared.as_ref().filter(|_| items.len() > 1) else {
+            items.iter_mut().for_each(work);
+            return;
+        };
+        let base = SendPtr(items.as_mut_ptr());
+        let item = move |k: usize| {
+            let base = &base;
+            // SAFETY: each index is claimed once (`Job::next`), and `items` stays borrowed
+            // mutably until every item is done.
+            work(unsafe { &mut *base.0.add(k) });
+        };
+        let job = Job {
+            work: &item,
+            items: items.len(),
+            next: AtomicUsize::new(0),
+            done: AtomicUsize::new(0),
+            panicked: AtomicBool::new(false),
+        };
+        // The address is published only until the wait below: no worker holds it after.
+        let address = (&job as *const Job<'_>).cast::<Job<'static>>().cast_mut();
+        shared.job.store(address, Ordering::SeqCst);
+        shared.generation.fetch_add(1, Ordering::SeqCst);
+        for w in &self.workers {
+            w.thread().unpark();
+        }
+        job.claim();
+        while job.done.load(Ordering::Acquire) < job.items {
+            std::hint::spin_loop();
+        }
+        // A worker that took the address before this store finds no item left and lets go; one
+        // that comes after finds no job.
+        shared.job.store(std::ptr::null_mut(), Ordering::SeqCst);
+        while shared.active.load(Ordering::SeqCst) != 0 {
+            std::hint::spin_loop();
+        }
+        if job.panicked.load(Ordering::Relaxed) {
+            panic!("an item of a fork–join panicked");
+        }
+    }
+}
+
+impl Drop for ForkJoin {
+    fn drop(&mut self) {
+        if let Some(shared) = &self.shared {
+            shared.stop.store(true, Ordering::SeqCst);
+            for w in &self.workers {
+                w.thread().unpark();
+            }
+        }
+        for w in self.workers.drain(..) {
+            let _ = w.join();
+        }
+    }
+}
+
+/// A raw pointer the items' closure may carry between threads (see [`ForkJoin::for_each_mut`]).
+struct SendPtr<T>(*mut T);
+// SAFETY: the pointer is only dereferenced at indices claimed by one thread (T: Send).
+unsafe impl<T: Send> Sync for SendPtr<T> {}
+unsafe impl<T: Send> Send for SendPtr<T> {}
+
+/// A worker's life: wait for each new fork (spinning for [`WORKER_SPIN`], then parked), claim
+/// items of its job while there are any.
+fn work(shared: &Shared) {
+    let mut seen = 0;
+    loop {
+        let mut idle_since: Option<Instant> = None;
+        let mut spins: u32 = 0;
+        loop {
+            if shared.stop.load(Ordering::Acquire) {
+                return;
+            }
+            let generation = shared.generation.load(Ordering::Acquire);
+            if generation != seen {
+                seen = generation;
+                break;
+            }
+            spins = spins.wrapping_add(1);
+            if spins % 64 != 0 {
+                std::hint::spin_loop();
+                continue;
+            }
+            let since = *idle_since.get_or_insert_with(Instant::now);
+            if since.elapsed() >= WORKER_SPIN {
+                // An unpark after the generation check above makes this return at once.
+                thread::park();
+            }
+        }
+        shared.active.fetch_add(1, Ordering::SeqCst);
+        let job = shared.job.load(Ordering::SeqCst);
+        if !job.is_null() {
+            // SAFETY: the caller keeps its job alive until it sees `active` back at zero,
+            // which it reads only after taking the address away.
+            unsafe { &*job }.claim();
+        }
+        shared.active.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn blocks_cover_the_array_in_order_and_small_arrays_are_one_block() {
+        assert_eq!(row_blocks(5, 5), vec![0..25]);
+        for (rows, cols) in [(100, 100), (64, 64), (11, 300), (3, 1000)] {
+            let blocks = row_blocks(rows, cols);
+            assert_eq!(blocks.len(), BLOCKS.min(rows));
+            assert_eq!(blocks.first().unwrap().start, 0);
+            assert_eq!(blocks.last().unwrap().end, rows * cols);
+            for pair in blocks.windows(2) {
+                assert_eq!(pair[0].end, pair[1].start);
+                assert_eq!(pair[0].len() % cols, 0, "whole rows");
+            }
+        }
+    }
+
+    #[test]
+    fn every_item_is_done_once_on_any_thread_count_and_a_panic_reaches_the_caller() {
+        for threads in [1, 2, 3, 8] {
+            let pool = ForkJoin::new(threads);
+            let mut items: Vec<(usize, u32)> = (0..37).map(|k| (k, 0)).collect();
+            for _ in 0..500 {
+                pool.for_each_mut(&mut items, |(k, count)| {
+                    *count += 1;
+                    *k = k.wrapping_mul(3);
+                });
+            }
+            assert!(items.iter().all(|&(_, c)| c == 500), "{threads} threads");
+            let mut poisoned = vec![false; 9];
+            poisoned[4] = true;
+            let panicked = catch_unwind(AssertUnwindSafe(|| pool.for_each_mut(&mut poisoned, |p| assert!(!*p))));
+            assert!(panicked.is_err(), "{threads} threads: the panic is lost");
+            // The pool still works after a panic.
+            pool.for_each_mut(&mut items, |(_, c)| *c = 0);
+            assert!(items.iter().all(|&(_, c)| c == 0));
+        }
+    }
+}
