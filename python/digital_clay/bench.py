@@ -94,6 +94,58 @@ SCALING_SIZES = (5, 10, 30, 100, 200)
 #: The scaling curve's scenarios (:func:`scenario`).
 SCENARIOS = ("press", "refresh", "refresh-at-rest", "driven")
 
+#: The scenarios the 100×100 targets are set in (and that run on one thread too).
+TARGET_SCENARIOS = ("press", "refresh", "refresh-at-rest")
+
+#: The stack's cost per pin-tick at 100×100 the project aims at, ns (≈3× the copy-bandwidth
+#: floor: what a stack that only reads its inputs and writes its channels would cost, thrice).
+STACK_TARGET_NS = 30.0
+
+
+def targets(r: dict) -> list[dict]:
+    """Each performance target against the scaling run ``r``: what it asks, what was measured,
+    and whether it was met."""
+    found = {(p["pins"], p["scenario"]): p for p in r["points"]}
+    checks = []
+
+    def check(what: str, key: tuple, field: str, bound: float, at_most: bool) -> None:
+        point = found.get(key)
+        if point is None:
+            return
+        value = point[field]
+        checks.append({"target": what, "value": value, "bound": bound,
+                       "met": value <= bound if at_most else value >= bound})
+
+    for kind in TARGET_SCENARIOS:
+        check(f"100x100 {kind}: stack <= {STACK_TARGET_NS:g} ns/pin-tick", (10_000, kind),
+              "stack_ns_per_pin_tick", STACK_TARGET_NS, True)
+        check(f"100x100 {kind}: whole tick >= 1.5x real time", (10_000, kind), "x_real_time", 1.5, False)
+    for kind in TARGET_SCENARIOS:
+        check(f"200x200 {kind}: whole tick >= 0.5x real time", (40_000, kind), "x_real_time", 0.5, False)
+    check("100x100 driven: whole tick >= 0.25x real time", (10_000, "driven"), "x_real_time", 0.25, False)
+    check("5x5 press: whole tick >= 200x real time", (25, "press"), "x_real_time", 200.0, False)
+    return checks
+
+
+def print_targets(r: dict) -> None:
+    """The targets, each met or missed, and the stack by stage at 100×100 on every thread count
+    the run measured."""
+    one = {p["scenario"]: p for p in r.get("one_thread", [])}
+    many = {p["scenario"]: p for p in r["points"] if p["pins"] == 10_000}
+    if one:
+        print("the 100x100 stack by stage, ns per pin-tick (one thread | the default threads):")
+        for kind, p1 in one.items():
+            pn = many[kind]
+            stages = " ".join(f"{name} {p1['stage_ns_per_pin_tick'][name]:.1f}|{ns:.1f}"
+                              for name, ns in pn["stage_ns_per_pin_tick"].items())
+            print(f"  {kind:>15}: stack {p1['stack_ns_per_pin_tick']:.1f} on 1 thread | "
+                  f"{pn['stack_ns_per_pin_tick']:.1f} on {pn['stack_threads']} "
+                  f"({p1['stack_ns_per_pin_tick'] / pn['stack_ns_per_pin_tick']:.2f}x); {stages}")
+    floor = r["bandwidth_floor_ns_per_pin_tick"]
+    print(f"targets (stack target = {STACK_TARGET_NS / floor:.1f}x this machine's {floor:.1f} ns floor):")
+    for t in targets(r):
+        print(f"  {'met   ' if t['met'] else 'MISSED'} {t['target']}: {t['value']:.3g}")
+
 
 def _scaled_device(n: int) -> Device:
     name = {30: "gt-30x30", 100: "gt-100x100"}.get(n, "gt-5x5")
@@ -112,7 +164,7 @@ def _profile_ticks(dev: Device, ticks: int) -> dict:
             "x_real_time": ran * dev.period_s / total}
 
 
-def scenario(n: int, kind: str, ticks: int, full_fidelity: bool = False) -> dict:
+def scenario(n: int, kind: str, ticks: int, full_fidelity: bool = False, threads: int | None = None) -> dict:
     """One point of the scaling curve: an ``n × n`` array in the virtual-time loop (recording
     off), ``ticks`` ticks timed after a set-up:
 
@@ -126,7 +178,8 @@ def scenario(n: int, kind: str, ticks: int, full_fidelity: bool = False) -> dict
     * ``"driven"``: every other column open and every row valve driven at ±50 % (the worst
       case: half the pins on their rows' sub-steps).
 
-    ``full_fidelity`` integrates every pin on its row's sub-steps (the twin's reference)."""
+    ``full_fidelity`` integrates every pin on its row's sub-steps (the twin's reference);
+    ``threads`` sets the control stack's threads (default: the machine's cores from 2048 pins)."""
     from . import shapes
 
     name = {30: "gt-30x30", 100: "gt-100x100"}.get(n, "gt-5x5")
@@ -147,8 +200,11 @@ def scenario(n: int, kind: str, ticks: int, full_fidelity: bool = False) -> dict
             if kind == "refresh-at-rest":
                 dev.run(1.0)
             dev._rt.display_queued(shapes.sphere_cap(n, n).ravel().tolist(), "grouped")
+    if threads is not None:
+        dev.set_stack_threads(threads)
     out = _profile_ticks(dev, ticks)
-    out.update({"rows": n, "cols": n, "pins": n * n, "scenario": kind, "full_fidelity": full_fidelity})
+    out.update({"rows": n, "cols": n, "pins": n * n, "scenario": kind, "full_fidelity": full_fidelity,
+                "stack_threads": dev.stack_threads})
     return out
 
 
@@ -178,12 +234,16 @@ def scaling(sizes=SCALING_SIZES) -> dict:
     fidelity beside it (what the shortcuts buy); the numpy baseline at each size; and the
     floors this machine puts under it (its copy bandwidth against the bytes a tick writes per
     pin)."""
-    points, full, baseline = [], [], []
+    points, full, baseline, one_thread = [], [], [], []
     for n in sizes:
         pins = n * n
         ticks = int(np.clip(4_000_000 // pins, 60, 2000))
         for kind in SCENARIOS:
             points.append(scenario(n, kind, ticks))
+            if n == 100 and kind in TARGET_SCENARIOS:
+                # The same scenario with the stack on one thread, in the same run: what the
+                # second core buys.
+                one_thread.append(scenario(n, kind, ticks, threads=1))
         if n <= 100:
             full.append(scenario(n, "press", max(30, ticks // 10), full_fidelity=True))
         baseline.append({"pins": pins, "numpy_ns_per_pin_tick": numpy_baseline(pins, 5 if pins > 5000 else 20)})
@@ -193,10 +253,12 @@ def scaling(sizes=SCALING_SIZES) -> dict:
     # Every tick writes each per-pin channel once (8 B) and the recorder is off; reading the
     # states back costs as much again.
     bytes_per_pin_tick = 2 * 8 * per_pin_channels
-    return {"points": points, "full_fidelity": full, "numpy": baseline,
+    grid = {"points": points, "full_fidelity": full, "numpy": baseline, "one_thread": one_thread,
             "per_pin_channels": per_pin_channels, "bandwidth_gb_s": bandwidth,
             "bytes_per_pin_tick": bytes_per_pin_tick,
             "bandwidth_floor_ns_per_pin_tick": bytes_per_pin_tick / bandwidth}
+    grid["targets"] = targets(grid)
+    return grid
 
 
 def print_scaling(r: dict) -> None:
@@ -219,6 +281,8 @@ def print_scaling(r: dict) -> None:
             print(f"{p['rows']:>4}x{p['cols']:<3} twin {f['twin_ns_per_pin_tick']:8.1f} ns/pin-tick "
                   f"({f['twin_ns_per_pin_tick'] / p['twin_ns_per_pin_tick']:.1f}x the shortcuts' "
                   f"{p['twin_ns_per_pin_tick']:.1f}), whole tick {f['x_real_time']:.3g} x RT")
+    threads = max(p["stack_threads"] for p in r["points"])
+    print(f"the stack ran on {threads} thread(s) from 2048 pins (one below)")
     print(f"floor: {r['per_pin_channels']} per-pin channels written and read each tick = "
           f"{r['bytes_per_pin_tick']} B/pin-tick at {r['bandwidth_gb_s']:.1f} GB/s copy bandwidth = "
           f"{r['bandwidth_floor_ns_per_pin_tick']:.1f} ns/pin-tick")
@@ -348,6 +412,7 @@ def main(argv=None) -> int:
     if args.scaling_only:
         grid = scaling()
         print_scaling(grid)
+        print_targets(grid)
         path = Path(args.json).with_name("scaling.json")
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(grid, indent=2) + "\n")
@@ -370,6 +435,7 @@ def main(argv=None) -> int:
         print(f"{r['pins']:>5} pins: {r['loop_pin_steps_per_s']:.4g} pin-steps/s, {r['loop_x_real_time']:.4g} x real time")
     grid = scaling()
     print_scaling(grid)
+    print_targets(grid)
     plot_path = Path(args.json).with_name("scaling.png")  # the same plot as --scaling-only
     plot_path.parent.mkdir(parents=True, exist_ok=True)
     plot_scaling(grid, plot_path)

@@ -972,6 +972,20 @@ class Device:
         """Turn recording of ticks on (the default) or off."""
         self._rt.set_recording(bool(on))
 
+    @property
+    def stack_threads(self) -> int:
+        """Threads the control stack's per-pin work runs on: the machine's cores from 2048
+        pins, else one (``docs/performance.md``)."""
+        return self._rt.stack_threads()
+
+    def set_stack_threads(self, threads: int) -> None:
+        """Run the control stack's blocks of rows on ``threads`` threads (1–64; between runs,
+        not on the wall clock). Results are the same bits on any thread count; an array under
+        2048 pins is one block and gains nothing."""
+        if isinstance(threads, bool) or not isinstance(threads, int) or not 1 <= threads <= 64:
+            raise ValueError(f"threads = {threads!r} is not allowed; it must be a whole number in [1, 64]")
+        self._rt.set_stack_threads(threads)
+
     def configure_recording(self, channels: Sequence[str] | None = None, every: int = 1,
                             window_s: float | None = None, budget_bytes: int = RECORD_BUDGET_BYTES) -> dict[str, Any]:
         """Choose what recordings keep, so that their memory stays bounded however long a run

@@ -1,12 +1,13 @@
 //! A tick of the loop allocates nothing: a counting global allocator watches the loop thread
 //! while it runs ticks of the pipeline (every estimator and observer, all control modes, then
 //! the whole stack with the surface level refreshing) over the twin with a finger and a stop,
-//! recording on, while environments change.
+//! recording on, while environments change; and a large array's stack with its fork–join
+//! workers running.
 
 use clay_core::cell::{CellCommand, ControlMode, EstimateCommand, Gains};
 use clay_core::params::DeviceFile;
 use clay_core::surface::{Schedule, SurfaceCommand};
-use clay_core::{Command, PinCoord, Pipeline};
+use clay_core::{Command, Commands, PinCoord, Pipeline, Sensors};
 use clay_rt::{Runtime, SimDevice};
 use clay_twin::{Environment, Profile, Twin};
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -275,4 +276,50 @@ fn haptic_ticks_allocate_nothing() {
     assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), 0, "haptic ticks allocated");
     let twin = rt.simulated().expect("a simulated device").twin();
     assert!(twin.truth().height_m.iter().all(|h| h.is_finite()));
+}
+
+#[test]
+fn a_large_arrays_stack_on_two_threads_allocates_nothing_on_the_loops_thread() {
+    let file = DeviceFile::gt_5x5();
+    let (rows, cols) = (64, 64);
+    let pins = rows * cols;
+    let mut pipeline = Pipeline::for_device(&file, rows, cols, 1e-3);
+    pipeline.set_threads(2);
+    assert_eq!(pipeline.threads(), 2);
+    let mut sensors = Sensors::new(pins);
+    let mut commands = Commands::safe(rows, cols);
+    let heights = |sensors: &mut Sensors, k: usize| {
+        sensors.time_s = k as f64 * 1e-3;
+        for (i, h) in sensors.heights_m.iter_mut().enumerate() {
+            // Moving pins and still ones, on the sensor's 0.25 mm counts.
+            let wave = if i % 7 == 0 {
+                (0.01 * k as f64 + i as f64).sin()
+            } else {
+                0.0
+            };
+            *h = ((0.02 + 0.005 * wave) / 2.5e-4).round() * 2.5e-4;
+        }
+    };
+    for k in 0..200 {
+        heights(&mut sensors, k);
+        pipeline.update(&sensors, &mut commands);
+    }
+    pipeline
+        .accept(&Command::Surface(SurfaceCommand::DisplayTarget {
+            pin: 5,
+            height: 0.03,
+        }))
+        .unwrap();
+    pipeline
+        .accept(&Command::Surface(SurfaceCommand::Refresh {
+            schedule: Schedule::Grouped,
+        }))
+        .unwrap();
+    WATCHING.with(|w| w.set(true));
+    for k in 200..2200 {
+        heights(&mut sensors, k);
+        pipeline.update(&sensors, &mut commands);
+    }
+    WATCHING.with(|w| w.set(false));
+    assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), 0, "ticks allocated");
 }

@@ -1,43 +1,11 @@
-//! The stack of a large array split over threads: the same bits whatever the thread count, and
-//! no allocation on the loop's thread with the workers running.
+//! The stack of a large array split over threads: the same bits whatever the thread count (that
+//! it allocates nothing on the loop's thread with the workers running is in `no_alloc.rs`).
 
 use clay_core::params::DeviceFile;
 use clay_core::surface::{Schedule, SurfaceCommand};
-use clay_core::{Command, Commands, PinCoord, Pipeline, Sensors};
+use clay_core::{Command, PinCoord, Pipeline};
 use clay_rt::{Runtime, SimDevice};
 use clay_twin::{Environment, Profile, Twin};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicUsize, Ordering};
-
-struct Counting;
-
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-thread_local! {
-    static WATCHING: Cell<bool> = const { Cell::new(false) };
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if WATCHING.with(Cell::get) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if WATCHING.with(Cell::get) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
-
 /// A 48×48 array (split into blocks of rows) on the twin: a refresh to a ridge, a hand on one
 /// pin while it runs and after; every channel's bits every 25 ticks, and the commands'.
 fn run(threads: usize) -> Vec<u64> {
@@ -91,49 +59,4 @@ fn a_large_arrays_stack_gives_the_same_bits_on_one_two_and_three_threads() {
             "{threads} threads: {differing} values differ from one thread's"
         );
     }
-}
-
-#[test]
-fn a_large_arrays_stack_on_two_threads_allocates_nothing_on_the_loops_thread() {
-    let file = DeviceFile::gt_5x5();
-    let (rows, cols) = (64, 64);
-    let pins = rows * cols;
-    let mut pipeline = Pipeline::for_device(&file, rows, cols, 1e-3);
-    pipeline.set_threads(2);
-    let mut sensors = Sensors::new(pins);
-    let mut commands = Commands::safe(rows, cols);
-    let heights = |sensors: &mut Sensors, k: usize| {
-        sensors.time_s = k as f64 * 1e-3;
-        for (i, h) in sensors.heights_m.iter_mut().enumerate() {
-            // Moving pins and still ones, on the sensor's 0.25 mm counts.
-            let wave = if i % 7 == 0 {
-                (0.01 * k as f64 + i as f64).sin()
-            } else {
-                0.0
-            };
-            *h = ((0.02 + 0.005 * wave) / 2.5e-4).round() * 2.5e-4;
-        }
-    };
-    for k in 0..200 {
-        heights(&mut sensors, k);
-        pipeline.update(&sensors, &mut commands);
-    }
-    pipeline
-        .accept(&Command::Surface(SurfaceCommand::DisplayTarget {
-            pin: 5,
-            height: 0.03,
-        }))
-        .unwrap();
-    pipeline
-        .accept(&Command::Surface(SurfaceCommand::Refresh {
-            schedule: Schedule::Grouped,
-        }))
-        .unwrap();
-    WATCHING.with(|w| w.set(true));
-    for k in 200..2200 {
-        heights(&mut sensors, k);
-        pipeline.update(&sensors, &mut commands);
-    }
-    WATCHING.with(|w| w.set(false));
-    assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), 0, "ticks allocated");
 }
