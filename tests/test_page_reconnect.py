@@ -20,6 +20,9 @@ def test_the_plots_restart_their_time_axis_on_a_new_server_session():
         page.locator("#overlay").wait_for(state="visible", timeout=15_000)
         restart()
         reconnect_now(page)
+        # The new session's first frames on the page (the old session's last one may still be
+        # the frame drawn when the link comes back).
+        page.wait_for_function(f"window.digitalClay.latest().time_s < {old['last']}", timeout=20_000)
         seq = page.evaluate("window.digitalClay.latest().seq")
         page.wait_for_function(f"window.digitalClay.latest().seq > {seq} + 20", timeout=20_000)
         now = page.evaluate("window.digitalClay.latest().time_s")

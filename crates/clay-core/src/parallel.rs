@@ -14,6 +14,7 @@
 //! before it parks, so that the forks of one tick's stages find it awake. A worker that cannot be started leaves the pool with fewer threads (one thread:
 //! everything on the caller).
 
+use std::marker::PhantomData;
 use std::ops::Range;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicU64, AtomicUsize, Ordering};
@@ -229,6 +230,50 @@ impl Drop for ForkJoin {
     }
 }
 
+/// A slice the items of one fork–join write at disjoint ranges: each block's item its own
+/// block's pins of a channel that the whole array shares.
+pub struct SharedRows<'a, T> {
+    ptr: *mut T,
+    len: usize,
+    _borrow: PhantomData<&'a mut [T]>,
+}
+
+// SAFETY: the elements are reached only through `range_mut`, whose callers promise disjoint
+// ranges; moving `T`s between threads needs `T: Send`.
+unsafe impl<T: Send> Send for SharedRows<'_, T> {}
+unsafe impl<T: Send> Sync for SharedRows<'_, T> {}
+
+impl<'a, T> SharedRows<'a, T> {
+    /// Share `slice` (borrowed mutably for as long as this lives).
+    pub fn new(slice: &'a mut [T]) -> Self {
+        Self {
+            ptr: slice.as_mut_ptr(),
+            len: slice.len(),
+            _borrow: PhantomData,
+        }
+    }
+
+    /// The elements `range`, to write.
+    ///
+    /// # Safety
+    ///
+    /// No other reference to any of these elements may be alive while the returned one is: in
+    /// a fork–join, each item takes only its own block's range.
+    ///
+    /// # Panics
+    ///
+    /// If `range` is not inside the slice.
+    #[allow(clippy::mut_from_ref)]
+    pub unsafe fn range_mut(&self, range: Range<usize>) -> &mut [T] {
+        assert!(
+            range.start <= range.end && range.end <= self.len,
+            "rows outside the slice"
+        );
+        // SAFETY: inside the slice (checked), unaliased (the caller's promise).
+        unsafe { std::slice::from_raw_parts_mut(self.ptr.add(range.start), range.len()) }
+    }
+}
+
 /// A raw pointer the items' closure may carry between threads (see [`ForkJoin::for_each_mut`]).
 struct SendPtr<T>(*mut T);
 // SAFETY: the pointer is only dereferenced at indices claimed by one thread (T: Send).
@@ -290,6 +335,21 @@ mod tests {
                 assert_eq!(pair[0].len() % cols, 0, "whole rows");
             }
         }
+    }
+
+    #[test]
+    fn blocks_write_their_own_rows_of_a_shared_slice() {
+        let pool = ForkJoin::new(2);
+        let mut blocks = row_blocks(64, 64);
+        let mut values = vec![0usize; 64 * 64];
+        let shared = SharedRows::new(&mut values);
+        pool.for_each_mut(&mut blocks, |pins| {
+            // SAFETY: the blocks' ranges are disjoint.
+            for (i, v) in unsafe { shared.range_mut(pins.clone()) }.iter_mut().enumerate() {
+                *v = pins.start + i;
+            }
+        });
+        assert!(values.iter().enumerate().all(|(i, &v)| v == i));
     }
 
     #[test]

@@ -98,6 +98,13 @@ pub struct Channel {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ChannelHandle(usize);
 
+impl ChannelHandle {
+    /// Its place in the registry (registration order).
+    pub(crate) fn index(self) -> usize {
+        self.0
+    }
+}
+
 /// The recorded per-pin channels of a pipeline, registered once when the stages are built.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Channels {
@@ -147,6 +154,12 @@ impl Channels {
             }
         }
         found.map(|values| values.expect("distinct channel handles"))
+    }
+
+    /// `count` channels registered one after another from `first` (a stage's own), to write
+    /// together.
+    pub fn span_mut(&mut self, first: ChannelHandle, count: usize) -> &mut [Channel] {
+        &mut self.channels[first.0..first.0 + count]
     }
 
     /// Every channel, in registration order.

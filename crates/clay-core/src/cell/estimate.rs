@@ -7,7 +7,7 @@ use super::velocity::{
     AlphaBetaGamma, FilteredDifference, KalmanSettings, LowAccelerationEstimator, ModelKalman, VelocityEstimator,
 };
 use super::EstimateCommand;
-use crate::parallel::row_blocks;
+use crate::parallel::{row_blocks, SharedRows};
 use crate::params::DeviceFile;
 use crate::stage::{check_index, ChannelHandle, Channels, LoopEvent, Rejected, Stage, Tick};
 use std::ops::Range;
@@ -25,6 +25,7 @@ struct BankInputs<'a> {
     heights: &'a [f64],
     applied_duty: &'a [f64],
     connected: &'a [bool],
+    disabled: &'a [bool],
     hot: &'a [bool],
     touched: bool,
     line_pressure_pa: f64,
@@ -33,10 +34,40 @@ struct BankInputs<'a> {
     selected: usize,
 }
 
+/// Most channels the stage records: its estimators' velocities, its observers' forces and
+/// validity flags.
+const MAX_CHANNELS: usize = 16;
+
+/// Where every block's bank writes its pins' part of the stage's outputs.
+struct BankOutputs<'a> {
+    /// The stage's channels in registration order: each estimator's velocity, then each
+    /// observer's force and validity flag.
+    channels: [Option<SharedRows<'a, f64>>; MAX_CHANNELS],
+    /// The signals the later stages read: the selected velocity, the preferred observer's
+    /// force and whether it is valid.
+    velocity: SharedRows<'a, f64>,
+    force: SharedRows<'a, f64>,
+    force_valid: SharedRows<'a, bool>,
+}
+
+impl BankOutputs<'_> {
+    /// Channel `k`'s values of `pins`.
+    ///
+    /// # Safety
+    ///
+    /// As [`SharedRows::range_mut`]: only the bank that owns `pins` takes them.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn channel(&self, k: usize, pins: Range<usize>) -> &mut [f64] {
+        let rows = self.channels[k].as_ref().expect("every channel of the stage is shared");
+        // SAFETY: the caller's promise.
+        unsafe { rows.range_mut(pins) }
+    }
+}
+
 impl Bank {
     /// One tick of the block's estimators, then its observers (on the selected estimator's
-    /// velocity).
-    fn update(&mut self, input: &BankInputs<'_>) {
+    /// velocity), each writing its estimates of the block's pins where `out` says.
+    fn update(&mut self, input: &BankInputs<'_>, out: &BankOutputs<'_>) {
         let pins = self.pins.clone();
         let heights = &input.heights[pins.clone()];
         let duty = &input.applied_duty[pins.clone()];
@@ -61,6 +92,42 @@ impl Bank {
             o.set_touched(input.touched);
             o.set_hot(&input.hot[pins.clone()]);
             o.update(heights, velocity, duty, &input.connected[pins.clone()]);
+        }
+        // SAFETY (every `channel` and `range_mut` below): this bank writes only its own pins,
+        // and the banks' pins are disjoint.
+        for (k, e) in self.estimators.iter().enumerate() {
+            unsafe { out.channel(k, pins.clone()) }.copy_from_slice(e.velocity());
+        }
+        unsafe { out.velocity.range_mut(pins.clone()) }.copy_from_slice(velocity);
+        let first_force = self.estimators.len();
+        for (j, o) in self.observers.iter().enumerate() {
+            unsafe { out.channel(first_force + 2 * j, pins.clone()) }.copy_from_slice(o.force());
+            // The linear observers model a pin connected to its row valve: their estimates of
+            // a sealed pin are flagged not valid. The EKF models the sealed adapter too.
+            let sealed_ok = o.sees_sealed_pins();
+            let flags = unsafe { out.channel(first_force + 2 * j + 1, pins.clone()) };
+            // A disabled pin's readings are not trusted: no force is valid there.
+            for (((flag, &ok), &connected), &disabled) in flags
+                .iter_mut()
+                .zip(o.valid())
+                .zip(&input.connected[pins.clone()])
+                .zip(&input.disabled[pins.clone()])
+            {
+                *flag = if ok && (connected || sealed_ok) && !disabled {
+                    1.0
+                } else {
+                    0.0
+                };
+            }
+            // The preferred (last) observer's estimate and flags, as recorded, for the later
+            // stages.
+            if j + 1 == self.observers.len() {
+                unsafe { out.force.range_mut(pins.clone()) }.copy_from_slice(o.force());
+                let valid = unsafe { out.force_valid.range_mut(pins.clone()) };
+                for (v, &recorded) in valid.iter_mut().zip(flags.iter()) {
+                    *v = recorded == 1.0;
+                }
+            }
         }
     }
 }
@@ -106,11 +173,11 @@ impl EstimateStage {
         let first = &banks[0];
         let estimator_names: Vec<&'static str> = first.estimators.iter().map(|e| e.name()).collect();
         let observer_names: Vec<&'static str> = first.observers.iter().map(|o| o.name()).collect();
-        let velocity_channels = estimator_names
+        let velocity_channels: Vec<ChannelHandle> = estimator_names
             .iter()
             .map(|name| channels.register(format!("velocity_estimate_{name}_m_per_s"), 0.0))
             .collect();
-        let force_channels = observer_names
+        let force_channels: Vec<(ChannelHandle, ChannelHandle)> = observer_names
             .iter()
             .map(|name| {
                 (
@@ -119,6 +186,16 @@ impl EstimateStage {
                 )
             })
             .collect();
+        // The banks write the stage's channels as one span (`BankOutputs`).
+        let registered: Vec<usize> = velocity_channels
+            .iter()
+            .chain(force_channels.iter().flat_map(|(f, v)| [f, v]))
+            .map(|h: &ChannelHandle| h.index())
+            .collect();
+        assert!(
+            registered.len() <= MAX_CHANNELS && registered.windows(2).all(|w| w[1] == w[0] + 1),
+            "an estimate stage's channels are registered one after another, at most {MAX_CHANNELS}"
+        );
         Self {
             banks,
             estimator_names,
@@ -142,18 +219,42 @@ impl EstimateStage {
         lines: &[DutyLine],
         channels: &mut Channels,
     ) -> Self {
+        Self::in_blocks(
+            file,
+            Self::kalman_settings(file),
+            row_blocks(rows, cols),
+            dt,
+            lines,
+            channels,
+        )
+    }
+
+    /// The velocity Kalman filter's settings from a device file.
+    fn kalman_settings(file: &DeviceFile) -> KalmanSettings {
         let k = &file.control;
-        let settings = KalmanSettings {
+        KalmanSettings {
             velocity_lag_s: k.kalman_lag_s,
             sensor_noise_m: file.sensor.noise_std_m,
             resolution_m: file.sensor.resolution_m,
             velocity_noise_m_per_s: k.kalman_velocity_noise_m_per_s,
             bias_noise_m_per_s: k.kalman_bias_noise_m_per_s,
             stroke_m: file.pin.stroke_m,
-        };
+        }
+    }
+
+    /// The standard bank, one per block of pins (`blocks`: consecutive, covering the array).
+    fn in_blocks(
+        file: &DeviceFile,
+        settings: KalmanSettings,
+        blocks: Vec<Range<usize>>,
+        dt: f64,
+        lines: &[DutyLine],
+        channels: &mut Channels,
+    ) -> Self {
+        let k = &file.control;
         // Each pin on its own model: a calibrated unit's pins differ.
-        let models = EkfModel::per_pin(file, rows * cols);
-        let banks = row_blocks(rows, cols)
+        let models = EkfModel::per_pin(file, lines.len());
+        let banks = blocks
             .into_iter()
             .map(|range| {
                 let pins = range.len();
@@ -203,6 +304,11 @@ impl EstimateStage {
         self.observer_names.clone()
     }
 
+    /// Channels the stage records.
+    fn channel_count(&self) -> usize {
+        self.velocity_channels.len() + 2 * self.force_channels.len()
+    }
+
     /// The estimator in use.
     pub fn selected(&self) -> usize {
         self.selected
@@ -239,6 +345,7 @@ impl Stage for EstimateStage {
             heights: &tick.sensors.heights_m,
             applied_duty: &signals.applied_duty,
             connected: &signals.connected,
+            disabled: &signals.disabled,
             hot: &signals.hot,
             touched: signals.touched,
             line_pressure_pa: signals.line_pressure_pa,
@@ -246,41 +353,86 @@ impl Stage for EstimateStage {
             reset: self.reset_pending,
             selected: self.selected,
         };
-        tick.pool.for_each_mut(&mut self.banks, |bank| bank.update(&input));
-        self.reset_pending = false;
-        for bank in &self.banks {
-            let pins = bank.pins.clone();
-            for (&handle, est) in self.velocity_channels.iter().zip(&bank.estimators) {
-                tick.channels.get_mut(handle)[pins.clone()].copy_from_slice(est.velocity());
-            }
-            signals.velocity[pins.clone()].copy_from_slice(bank.estimators[self.selected].velocity());
-            // The linear observers model a pin connected to its row valve: their estimates of a
-            // sealed pin are flagged not valid. The EKF models the sealed adapter too.
-            for (&(force, valid), o) in self.force_channels.iter().zip(&bank.observers) {
-                tick.channels.get_mut(force)[pins.clone()].copy_from_slice(o.force());
-                let sealed_ok = o.sees_sealed_pins();
-                let flags = &mut tick.channels.get_mut(valid)[pins.clone()];
-                // A disabled pin's readings are not trusted: no force is valid there.
-                for (((flag, &ok), &connected), &disabled) in flags
-                    .iter_mut()
-                    .zip(o.valid())
-                    .zip(&signals.connected[pins.clone()])
-                    .zip(&signals.disabled[pins.clone()])
-                {
-                    *flag = if ok && (connected || sealed_ok) && !disabled {
-                        1.0
-                    } else {
-                        0.0
-                    };
-                }
-            }
+        let mut channels = [const { None }; MAX_CHANNELS];
+        let span = tick.channels.span_mut(self.velocity_channels[0], self.channel_count());
+        for (shared, channel) in channels.iter_mut().zip(span) {
+            *shared = Some(SharedRows::new(&mut channel.values[..]));
         }
-        // The preferred (last) observer's estimate and flags, as recorded, for the later stages.
-        if let Some(&(force, valid)) = self.force_channels.last() {
-            signals.force.copy_from_slice(tick.channels.get(force));
-            for (flag, &recorded) in signals.force_valid.iter_mut().zip(tick.channels.get(valid)) {
-                *flag = recorded == 1.0;
+        let out = BankOutputs {
+            channels,
+            velocity: SharedRows::new(&mut signals.velocity),
+            force: SharedRows::new(&mut signals.force),
+            force_valid: SharedRows::new(&mut signals.force_valid),
+        };
+        tick.pool
+            .for_each_mut(&mut self.banks, |bank| bank.update(&input, &out));
+        self.reset_pending = false;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cell::feedforward::duty_lines;
+    use crate::io::{Commands, Sensors};
+    use crate::parallel::ForkJoin;
+    use crate::stage::Signals;
+
+    /// Every channel's bits after `ticks` ticks of a stage over a 48×48 array whose pins move,
+    /// seal and open, are driven and pushed in turn.
+    fn run(stage: &mut EstimateStage, channels: &mut Channels, pool: &ForkJoin, ticks: usize) -> Vec<u64> {
+        let (rows, cols) = (48, 48);
+        let mut signals = Signals::new(rows, cols);
+        let mut sensors = Sensors::new(rows * cols);
+        let mut commands = Commands::safe(rows, cols);
+        let mut bits = Vec::new();
+        for k in 0..ticks {
+            sensors.time_s = k as f64 * 1e-3;
+            for i in 0..rows * cols {
+                let phase = 0.002 * (k * (1 + i % 5)) as f64 + i as f64;
+                sensors.heights_m[i] = ((0.02 + 0.004 * phase.sin()) / 2.5e-4).round() * 2.5e-4;
+                signals.applied_duty[i] = if i % 3 == 0 { 0.6 * phase.cos() } else { 0.0 };
+                signals.connected[i] = (i + k / 100) % 4 == 0;
+                signals.hot[i] = i == 700 && k > 300;
             }
+            signals.touched = k > 300;
+            signals.line_pressure_pa = 1.5e5 + 1e3 * (k % 7) as f64;
+            let mut tick = Tick {
+                sensors: &sensors,
+                signals: &mut signals,
+                channels,
+                commands: &mut commands,
+                pool,
+            };
+            stage.update(&mut tick);
+        }
+        for c in channels.as_slice() {
+            bits.extend(c.values.iter().map(|v| v.to_bits()));
+        }
+        bits.extend(signals.velocity.iter().chain(&signals.force).map(|v| v.to_bits()));
+        bits.extend(signals.force_valid.iter().map(|&v| u64::from(v)));
+        bits
+    }
+
+    #[test]
+    fn blocks_of_rows_on_any_thread_count_compute_what_one_bank_over_the_array_does() {
+        let file = DeviceFile::gt_5x5();
+        let (rows, cols, dt) = (48, 48, 1e-3);
+        let lines = duty_lines(&file, rows * cols);
+        let whole = {
+            let mut channels = Channels::new(rows * cols);
+            let settings = EstimateStage::kalman_settings(&file);
+            let one_block = 0..rows * cols;
+            let mut stage = EstimateStage::in_blocks(&file, settings, vec![one_block], dt, &lines, &mut channels);
+            run(&mut stage, &mut channels, &ForkJoin::serial(), 600)
+        };
+        for threads in [1, 2, 3] {
+            let mut channels = Channels::new(rows * cols);
+            let mut stage = EstimateStage::for_device(&file, rows, cols, dt, &lines, &mut channels);
+            assert_eq!(stage.banks.len(), crate::parallel::BLOCKS);
+            let blocks = run(&mut stage, &mut channels, &ForkJoin::new(threads), 600);
+            let differing = whole.iter().zip(&blocks).filter(|(a, b)| a != b).count();
+            assert_eq!((whole.len(), differing), (blocks.len(), 0), "{threads} threads");
         }
     }
 }
