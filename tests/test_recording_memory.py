@@ -31,22 +31,42 @@ def _peak_rss_after(script: str) -> dict:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def test_a_long_virtual_run_on_the_5x5_keeps_its_memory_within_the_budget():
-    # 400 s of device time would record 2.1 GB at every tick; the default budget keeps 1 GiB.
+def test_an_hour_on_the_5x5_keeps_its_memory_within_the_budget():
+    # An hour of device time would record ≈19 GB at every tick; the default budget keeps 1 GiB.
     out = _peak_rss_after(
         "import digital_clay as dc\n"
         "d = dc.Device.simulated(5, 5)\n"
         "import resource\n"
         "base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024\n"
-        "for _ in range(8):\n"
+        "for _ in range(72):\n"
         "    d.run(50.0)\n"
         "cost = d.recording_cost\n"
         "out = {'base': base, 'window_s': cost['window_s'], 'bytes_per_s': cost['bytes_per_s'], 'time': d.time}\n")
-    assert out["time"] == pytest.approx(400.0)
+    assert out["time"] == pytest.approx(3600.0)
     assert out["window_s"] * out["bytes_per_s"] <= RECORD_BUDGET_BYTES
     grown = out["peak_rss"] - out["base"]
     assert grown < RECORD_BUDGET_BYTES + 200 * MIB, f"grew {grown / MIB:.0f} MiB"
-    assert 400.0 * out["bytes_per_s"] > 1.5 * RECORD_BUDGET_BYTES  # without the window it would not fit
+    assert 3600.0 * out["bytes_per_s"] > 10 * RECORD_BUDGET_BYTES  # without the window it would not fit
+
+
+def test_six_windows_on_the_gt_100x100_keep_its_memory_within_the_budget():
+    # A second of the 100×100 at every tick is ≈2 GB; the window keeps what the budget holds
+    # (≈0.5 s). Recording every tick, its virtual time runs at ≈0.06× real time on 2 cores, so
+    # the test runs 3 s (six windows), not a minute: once the window is full the memory stays.
+    out = _peak_rss_after(
+        "import digital_clay as dc\n"
+        "d = dc.Device.simulated(100, 100, device='gt-100x100')\n"
+        "import resource\n"
+        "base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024\n"
+        "for _ in range(6):\n"
+        "    d.run(0.5)\n"
+        "cost = d.recording_cost\n"
+        "out = {'base': base, 'window_s': cost['window_s'], 'bytes_per_s': cost['bytes_per_s'], 'time': d.time}\n")
+    assert out["time"] == pytest.approx(3.0)
+    assert out["window_s"] * out["bytes_per_s"] <= RECORD_BUDGET_BYTES and out["window_s"] < 1.0
+    grown = out["peak_rss"] - out["base"]
+    assert grown < RECORD_BUDGET_BYTES + 300 * MIB, f"grew {grown / MIB:.0f} MiB"
+    assert 3.0 * out["bytes_per_s"] > 5 * RECORD_BUDGET_BYTES  # without the window it would not fit
 
 
 def test_the_window_keeps_the_newest_ticks_and_says_how_many_were_forgotten():
