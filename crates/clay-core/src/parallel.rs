@@ -59,42 +59,67 @@ pub fn default_threads(rows: usize, cols: usize) -> usize {
     }
 }
 
-/// One fork's job, on the caller's stack: `work(k)` does item `k`; whoever is free claims the
-/// next item.
+/// One fork's job, on the caller's stack: `work(k)` does item `k`, and the count of items done.
 struct Job<'a> {
     work: &'a (dyn Fn(usize) + Sync),
-    items: usize,
-    next: AtomicUsize,
     done: AtomicUsize,
     panicked: AtomicBool,
 }
 
 impl Job<'_> {
-    /// Do items until none is left to claim. Each item counts as done even if it panicked (the
-    /// caller panics in turn after the join), so that the join always ends.
-    fn claim(&self) {
-        loop {
-            let k = self.next.fetch_add(1, Ordering::Relaxed);
-            if k >= self.items {
-                return;
-            }
-            if catch_unwind(AssertUnwindSafe(|| (self.work)(k))).is_err() {
-                self.panicked.store(true, Ordering::Relaxed);
-            }
-            self.done.fetch_add(1, Ordering::Release);
+    /// Do item `k` and count it done, even if it panicked (the caller panics in turn after the
+    /// join), so that the join always ends. The panic's payload is forgotten, not dropped: a
+    /// payload whose drop panicked would unwind out of here with the item not counted.
+    fn run(&self, k: usize) {
+        if let Err(payload) = catch_unwind(AssertUnwindSafe(|| (self.work)(k))) {
+            std::mem::forget(payload);
+            self.panicked.store(true, Ordering::Relaxed);
+        }
+        self.done.fetch_add(1, Ordering::Release);
+    }
+}
+
+/// Most items one fork shares out (`Shared::claims` keeps the count in 16 bits); a fork of more
+/// runs on its caller alone.
+const MAX_ITEMS: usize = 0xFFFF;
+
+/// The parts of the claims word.
+fn claims_word(fork: u64, items: usize, next: usize) -> u64 {
+    (fork << 32) | ((items as u64) << 16) | next as u64
+}
+
+/// `(items, next)` of a claims word.
+fn items_and_next(word: u64) -> (usize, usize) {
+    (((word >> 16) & 0xFFFF) as usize, (word & 0xFFFF) as usize)
+}
+
+/// Claim the next item of the fork under way: its index, or `None` when every item is taken.
+/// The fork's number in the word makes a claim on a word of an earlier fork fail.
+fn claim(claims: &AtomicU64) -> Option<usize> {
+    let mut word = claims.load(Ordering::Acquire);
+    loop {
+        let (items, next) = items_and_next(word);
+        if next >= items {
+            return None;
+        }
+        match claims.compare_exchange_weak(word, word + 1, Ordering::AcqRel, Ordering::Acquire) {
+            Ok(_) => return Some(next),
+            Err(now) => word = now,
         }
     }
 }
 
 /// What the caller and the workers share.
 struct Shared {
-    /// The job of the fork under way (null between forks).
+    /// The job of the latest fork. A worker reads it only once it has claimed an item of that
+    /// fork, and the fork's caller keeps the job alive until every item is done: so no worker
+    /// ever reads a job that has left its caller's stack.
     job: AtomicPtr<Job<'static>>,
-    /// Bumped by every fork: what wakes the workers.
-    generation: AtomicU64,
-    /// Workers that may hold the job's address: the caller waits for none before its job
-    /// leaves the stack.
-    active: AtomicUsize,
+    /// The fork under way and its items: `fork << 32 | items << 16 | next unclaimed item`.
+    claims: AtomicU64,
+    /// Whether a fork is under way: a fork from inside an item, or from a second thread, runs
+    /// on its caller alone.
+    busy: AtomicBool,
     /// Set on drop: the workers return.
     stop: AtomicBool,
 }
@@ -134,8 +159,8 @@ impl ForkJoin {
         }
         let shared = Arc::new(Shared {
             job: AtomicPtr::new(std::ptr::null_mut()),
-            generation: AtomicU64::new(0),
-            active: AtomicUsize::new(0),
+            claims: AtomicU64::new(0),
+            busy: AtomicBool::new(false),
             stop: AtomicBool::new(false),
         });
         let mut workers = Vec::with_capacity(threads - 1);
@@ -165,7 +190,9 @@ impl ForkJoin {
 
     /// Run `work` on every item and return when all are done. The caller claims items from
     /// the start; a worker joins in as soon as it is awake, so a worker slow to wake delays
-    /// nothing but its own part. Allocation- and lock-free.
+    /// nothing but its own part, and the caller waits only for items under way. Allocation-
+    /// and lock-free. A fork from inside an item, or while another thread's fork is under way,
+    /// runs on its caller alone.
     ///
     /// # Panics
     ///
@@ -175,41 +202,40 @@ impl ForkJoin {
         T: Send,
         F: Fn(&mut T) + Sync,
     {
-        let Some(shared) = self.shared.as_ref().filter(|_| items.len() > 1) else {
+        let shared = self.shared.as_ref().filter(|_| (2..=MAX_ITEMS).contains(&items.len()));
+        let Some(shared) = shared.filter(|s| !s.busy.swap(true, Ordering::Acquire)) else {
             items.iter_mut().for_each(work);
             return;
         };
+        let count = items.len();
         let base = SendPtr(items.as_mut_ptr());
         let item = move |k: usize| {
             let base = &base;
-            // SAFETY: each index is claimed once (`Job::next`), and `items` stays borrowed
-            // mutably until every item is done.
+            // SAFETY: each index is claimed once (`claim`), and `items` stays borrowed mutably
+            // until every item is done.
             work(unsafe { &mut *base.0.add(k) });
         };
         let job = Job {
             work: &item,
-            items: items.len(),
-            next: AtomicUsize::new(0),
             done: AtomicUsize::new(0),
             panicked: AtomicBool::new(false),
         };
-        // The address is published only until the wait below: no worker holds it after.
+        // Published before the claims that lead a worker to it; it stays on this stack until
+        // every item is done (the wait below).
         let address = (&job as *const Job<'_>).cast::<Job<'static>>().cast_mut();
-        shared.job.store(address, Ordering::SeqCst);
-        shared.generation.fetch_add(1, Ordering::SeqCst);
+        shared.job.store(address, Ordering::Release);
+        let fork = (shared.claims.load(Ordering::Relaxed) >> 32).wrapping_add(1) & 0xFFFF_FFFF;
+        shared.claims.store(claims_word(fork, count, 0), Ordering::Release);
         for w in &self.workers {
             w.thread().unpark();
         }
-        job.claim();
-        while job.done.load(Ordering::Acquire) < job.items {
+        while let Some(k) = claim(&shared.claims) {
+            job.run(k);
+        }
+        while job.done.load(Ordering::Acquire) < count {
             std::hint::spin_loop();
         }
-        // A worker that took the address before this store finds no item left and lets go; one
-        // that comes after finds no job.
-        shared.job.store(std::ptr::null_mut(), Ordering::SeqCst);
-        while shared.active.load(Ordering::SeqCst) != 0 {
-            std::hint::spin_loop();
-        }
+        shared.busy.store(false, Ordering::Release);
         if job.panicked.load(Ordering::Relaxed) {
             panic!("an item of a fork–join panicked");
         }
@@ -280,41 +306,33 @@ struct SendPtr<T>(*mut T);
 unsafe impl<T: Send> Sync for SendPtr<T> {}
 unsafe impl<T: Send> Send for SendPtr<T> {}
 
-/// A worker's life: wait for each new fork (spinning for [`WORKER_SPIN`], then parked), claim
-/// items of its job while there are any.
+/// A worker's life: claim items of the fork under way while there are any; else spin for
+/// [`WORKER_SPIN`], then park until the next fork unparks it.
 fn work(shared: &Shared) {
-    let mut seen = 0;
+    let mut idle_since: Option<Instant> = None;
+    let mut spins: u32 = 0;
     loop {
-        let mut idle_since: Option<Instant> = None;
-        let mut spins: u32 = 0;
-        loop {
-            if shared.stop.load(Ordering::Acquire) {
-                return;
-            }
-            let generation = shared.generation.load(Ordering::Acquire);
-            if generation != seen {
-                seen = generation;
-                break;
-            }
-            spins = spins.wrapping_add(1);
-            if spins % 64 != 0 {
-                std::hint::spin_loop();
-                continue;
-            }
-            let since = *idle_since.get_or_insert_with(Instant::now);
-            if since.elapsed() >= WORKER_SPIN {
-                // An unpark after the generation check above makes this return at once.
-                thread::park();
-            }
+        if shared.stop.load(Ordering::Acquire) {
+            return;
         }
-        shared.active.fetch_add(1, Ordering::SeqCst);
-        let job = shared.job.load(Ordering::SeqCst);
-        if !job.is_null() {
-            // SAFETY: the caller keeps its job alive until it sees `active` back at zero,
-            // which it reads only after taking the address away.
-            unsafe { &*job }.claim();
+        if let Some(k) = claim(&shared.claims) {
+            // SAFETY: item `k` of the latest fork is ours: that fork's caller published its job
+            // before the claims (acquired by the claim) and keeps it alive until `k` is done.
+            let job = unsafe { &*shared.job.load(Ordering::Acquire) };
+            job.run(k);
+            (idle_since, spins) = (None, 0);
+            continue;
         }
-        shared.active.fetch_sub(1, Ordering::SeqCst);
+        spins = spins.wrapping_add(1);
+        if spins % 64 != 0 {
+            std::hint::spin_loop();
+            continue;
+        }
+        let since = *idle_since.get_or_insert_with(Instant::now);
+        if since.elapsed() >= WORKER_SPIN {
+            // An unpark after the claim above makes this return at once.
+            thread::park();
+        }
     }
 }
 
@@ -350,6 +368,27 @@ mod tests {
             }
         });
         assert!(values.iter().enumerate().all(|(i, &v)| v == i));
+    }
+
+    #[test]
+    fn a_fork_inside_an_item_or_from_a_second_thread_runs_on_its_caller() {
+        let pool = ForkJoin::new(2);
+        let mut outer: Vec<Vec<u32>> = vec![vec![0; 5]; 6];
+        pool.for_each_mut(&mut outer, |inner| pool.for_each_mut(inner, |v| *v += 1));
+        assert!(outer.iter().flatten().all(|&v| v == 1));
+        let mut a = vec![0u32; 40];
+        let mut b = vec![0u32; 40];
+        std::thread::scope(|scope| {
+            scope.spawn(|| {
+                for _ in 0..300 {
+                    pool.for_each_mut(&mut a, |v| *v += 1);
+                }
+            });
+            for _ in 0..300 {
+                pool.for_each_mut(&mut b, |v| *v += 1);
+            }
+        });
+        assert!(a.iter().chain(&b).all(|&v| v == 300));
     }
 
     #[test]

@@ -192,8 +192,8 @@ fn matmul(a: &[[f64; 4]; 4], b: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
 
 /// One pin's filter: its state `[y, v, p1, F]` and covariance, and what its sealing and its
 /// dormancy keep. Laid out in order with what a dormant pin's tick reads first (its flags, its
-/// averaged height and the anchor it is watched against: one cache line), so that a large
-/// array at rest streams a line per pin, not the whole filter.
+/// averaged height and the anchor it is watched against: 24 bytes, in one cache line for three
+/// pins in four), so that a large array at rest streams a line per pin, not the whole filter.
 #[derive(Debug, Clone, Copy, Default)]
 #[repr(C)]
 struct PinFilter {
@@ -384,6 +384,8 @@ impl NonlinearKalman {
     }
 
     /// For pins each with its own model and duty line (equal lengths), stepping every `dt` s.
+    /// Every pin's valve sees one supply pressure: the first model's until one is measured
+    /// ([`ForceObserver::set_supply_pressure`]).
     pub fn per_pin(models: Vec<EkfModel>, lines: Vec<DutyLine>, dt: f64) -> Self {
         assert_eq!(models.len(), lines.len(), "one model per duty line");
         let pins = lines.len();
@@ -419,6 +421,7 @@ impl NonlinearKalman {
     /// The same filter with the chamber of `model` on every pin (a block of an array takes the
     /// array's first pin's, so that the blocks compute what one filter over the array would).
     pub fn with_chamber_of(mut self, model: &EkfModel) -> Self {
+        self.supply = model.supply;
         self.chamber = Some(model.clone());
         self
     }
