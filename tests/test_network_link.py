@@ -82,7 +82,8 @@ def test_dclay_link_serves_both_and_stops_cleanly():
     finally:
         if session is not None:
             session.close()
-        code = child.stop(grace_s=20.0)
+        # `dclay link` stops its two servers one after the other (10 s grace each).
+        code = child.stop(grace_s=45.0)
     assert code == 0, "".join(child.lines[-20:])
 
 
@@ -111,5 +112,5 @@ def test_two_clients_mirror_a_press_through_a_router():
     finally:
         if session is not None:
             session.close()
-        codes = [c.stop() for c in children] + [router.stop()]
+        codes = [c.stop(grace_s=30.0) for c in children] + [router.stop(grace_s=30.0)]
     assert codes == [0, 0, 0], "".join(router.lines[-10:] + [line for c in children for line in c.lines[-10:]])

@@ -336,6 +336,10 @@ class DeviceService:
             # they cost nanometres of creep: the loop keeps real time until a shape is shown.
             device.open_loop([0.0] * device.rows, column_open=[False] * device.cols)
             device.run(0.05)
+            # Served, the twin, the server and the page share the machine's cores: the stack
+            # keeps to the loop's thread (on two cores a second stack thread took the page's
+            # frames; docs/performance.md).
+            device.set_stack_threads(1)
         return cls(device, **kw)
 
     # --- lifecycle -----------------------------------------------------------------------
