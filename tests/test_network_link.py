@@ -82,8 +82,7 @@ def test_dclay_link_serves_both_and_stops_cleanly():
     finally:
         if session is not None:
             session.close()
-        # `dclay link` stops its two servers one after the other (10 s grace each).
-        code = child.stop(grace_s=45.0)
+        code = child.stop(grace_s=20.0)
     assert code == 0, "".join(child.lines[-20:])
 
 
@@ -112,5 +111,21 @@ def test_two_clients_mirror_a_press_through_a_router():
     finally:
         if session is not None:
             session.close()
-        codes = [c.stop(grace_s=30.0) for c in children] + [router.stop(grace_s=30.0)]
+        codes = [c.stop() for c in children] + [router.stop()]
     assert codes == [0, 0, 0], "".join(router.lines[-10:] + [line for c in children for line in c.lines[-10:]])
+
+
+def test_a_router_started_by_a_parent_that_ignores_ctrl_c_still_stops_on_it():
+    """A parent ignoring SIGINT passes that on through exec; the launcher takes Ctrl-C's default
+    back in the child, or ``dclay router`` would never stop on :meth:`Child.stop`."""
+    import signal
+
+    from digital_clay.net.launch import Child
+
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        router = Child("router", label="dclay router")
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    router.wait_for("dclay router:", 30)
+    assert router.stop() == 0, "".join(router.lines[-10:])

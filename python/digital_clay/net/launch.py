@@ -26,9 +26,13 @@ def parse_size(text: str, option: str) -> tuple[int, int]:
 
 def _die_with_parent() -> None:
     """In a child before it runs: ask Linux to send it SIGTERM (a clean stop for ``dclay
-    serve``) when its parent dies, so that no tile or served twin outlives a killed parent."""
+    serve``) when its parent dies, so that no tile or served twin outlives a killed parent; and
+    take Ctrl-C's default back. A parent that ignores SIGINT passes that on through exec, and
+    Python then installs no KeyboardInterrupt: ``dclay link`` and ``dclay router`` would never
+    stop on the SIGINT that :meth:`Child.stop` sends."""
     import ctypes
 
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
     PR_SET_PDEATHSIG = 1
     ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
