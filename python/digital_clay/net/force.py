@@ -175,6 +175,11 @@ class EnvironmentEstimator:
         fit = self._fits.get(pin)
         return fit.stiffness if fit else None
 
+    def samples(self, pin: tuple[int, int]) -> int:
+        """How many samples the pin's fit rests on (0 without a fit)."""
+        fit = self._fits.get(pin)
+        return fit.samples if fit else 0
+
 
 class ModelRenderer:
     """The operator's side: which stiffness each pin renders, following the remote model by

@@ -1,0 +1,261 @@
+"""The teleoperation figures: ``python -m digital_clay.teleop.bench [--quick] [--out DIR]``.
+
+For every shipped scene and every link condition (loopback, +20/50/100 ms, 20 % loss), the local
+5×5 twin and the MuJoCo remote run coupled in device time (:class:`~.coupling.Cosimulation`):
+once the remote surface is displayed and every pin has its model, a hand presses every pin
+that has something under it, ramped over 1.5 s to the force that sinks it 3 mm into its
+object (0.2–1.2 N), holds 4 s and lets go. Per pin it measures:
+
+* the **rendered stiffness**: the hand's mean force over the hold's last 2 s over the pin's
+  mean depth below its shape, against the object's stiffness measured by a probe in the scene
+  (:func:`~.scene.probe_stiffness`, the middle pin) — for the rigid block, against the pin's
+  stable maximum (:data:`~.coupling.STABLE_MAX_N_PER_M`);
+* **stability**: the local and the avatar pin's peak-to-peak over the same 2 s, against one
+  sensor count (0.25 mm);
+* the **energy created**: the most the local pin ever gave back beyond what the hand put in
+  (:class:`~.coupling.EnergyMonitor`), against the sensor's resolution at the held force
+  (force × one count);
+* the **latency** from the touch leaving the clay to the avatar pin moving 0.5 mm.
+
+Each figure is given over every pressed pin (min / median / max), on the controllers' own twin
+and on an off-model twin (another spread, friction and leak 30 % up, flows 20 % down). The
+hinged lid's closing under the press and each scene's step rate (scene seconds per wall
+second, against the 1 kHz real time a coupling needs) come last. Writes ``report.md`` and
+``figures.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..device import Device
+from ..experiments.ch7 import RIGID_OFF_MODEL
+from . import coupling, scene as scenes
+
+#: The link conditions: name -> (one-way delay s, loss fraction).
+LINKS = {"loopback": (0.0, 0.0), "+20 ms": (0.02, 0.0), "+50 ms": (0.05, 0.0), "+100 ms": (0.1, 0.0),
+         "20 % loss": (0.0, 0.2)}
+#: The twins: the controllers' own and one off their model.
+TWINS = {"own twin": None, "off-model": RIGID_OFF_MODEL}
+#: How deep each press sinks its pin into its object, m, and the force range it may take, N
+#: (an open column holds ≈0.8 N against the line: the top keeps a margin).
+PRESS_DEPTH_M = 3e-3
+PRESS_FORCE_N = (0.1, 0.5)
+#: The press: ramp, hold, release, s; the figures come from the hold's last HOLD_TAIL_S.
+RAMP_S, HOLD_S, RELEASE_S, HOLD_TAIL_S = 1.5, 4.0, 1.0, 2.0
+#: Between one column's release and the next column's press, s.
+GAP_S = 1.5
+#: Time for the probes, the models and the surface's display before the press, s.
+SETTLE_S = 4.0
+#: One sensor count, m (the stability and energy resolution).
+COUNT_M = 0.25e-3
+#: Within this fraction of the object's stiffness a soft object's rendering meets its target.
+STIFFNESS_TOLERANCE = 0.15
+
+
+def object_stiffness(name: str, effector: scenes.Effector, pin: tuple[int, int] | None = None) -> float:
+    """The object's stiffness under ``pin`` (default the middle one), N/m, by the scene's own
+    probe on a fresh load of the scene."""
+    scene = scenes.load(name, effector)
+    pin = pin if pin is not None else (effector.cols // 2, effector.rows // 2)
+    return scenes.probe_stiffness(scene, pin)["stiffness_n_per_m"]
+
+
+def object_stiffnesses(name: str, effector: scenes.Effector, pins) -> dict[tuple[int, int], float]:
+    """The object's stiffness under each of ``pins``, N/m (infinite where it holds the pin's
+    full force within the probe's first depth: rigid)."""
+    out = {}
+    for p in pins:
+        try:
+            out[p] = object_stiffness(name, effector, p)
+        except scenes.SceneError:
+            out[p] = float("inf")
+    return out
+
+
+def press_every_pin(name: str, delay_s: float = 0.0, loss: float = 0.0, twin_overrides: dict | None = None,
+                    seed: int = 0, columns: tuple[int, ...] | None = None,
+                    objects: dict[tuple[int, int], float] | None = None) -> dict:
+    """Couple a 5×5 twin to scene ``name`` over a link of ``delay_s`` and ``loss`` and press
+    every pin with something under it (of ``columns`` only, if given), a column at a time; the
+    per-pin figures (see the module's doc). ``objects`` is the object's stiffness under each pin
+    (:func:`object_stiffnesses`; probed here if not given)."""
+    dev = Device.simulated(5, 5, seed=seed, twin_overrides=twin_overrides)
+    dev.set_recording(False)
+    site = coupling.RemoteSite(scenes.load(name, scenes.Effector.of(dev.params)))
+    co = coupling.Cosimulation(dev, site, delay_s, loss, seed)
+    co.run(SETTLE_S)
+    while dev.snapshot()["busy"] and co.time_s < 3 * SETTLE_S:  # the surface's display under way
+        co.run(0.1)
+    models = {(m.x, m.y): m.stiffness_n_per_m for m in site.models()}
+    pressed = [p for p in models if site.surface()[p[1], p[0]] > 0.0 and (columns is None or p[0] in columns)]
+    if objects is None:
+        objects = object_stiffnesses(name, scenes.Effector.of(dev.params), pressed)
+    forces = {p: float(np.clip(coupling.render_stiffness(models[p]) * PRESS_DEPTH_M, *PRESS_FORCE_N)) for p in pressed}
+    tail: dict[str, list] = {"force": [], "height": [], "remote": []}
+    rest: dict[tuple[int, int], float] = {}
+    lid: list[float] = []
+    # The matrix drive renders one column at a time (docs/haptics.md), so a column is pressed at once.
+    for column in sorted({x for x, _ in pressed}):
+        for p in (p for p in pressed if p[0] == column):
+            dev.set_environment(p, "hand", force=([0.0, RAMP_S, RAMP_S + HOLD_S, RAMP_S + HOLD_S + RELEASE_S],
+                                                  [0.0, forces[p], forces[p], 0.0]))
+        before = _lid_angle(site)
+        # Each pin's depth is counted from where it stood just before its press.
+        for p in (p for p in pressed if p[0] == column):
+            rest[p] = float(dev.snapshot()["signals"]["true_height_m"][p[1], p[0]])
+        co.run(RAMP_S + HOLD_S - HOLD_TAIL_S)
+
+        def sample(c, column=column):
+            sig = c.device.snapshot()["signals"]
+            for key, value in (("force", sig["contact_force_n"]), ("height", sig["true_height_m"]),
+                               ("remote", c.site.scene.heights())):
+                tail[key].append((column, np.asarray(value)))
+
+        co.run(HOLD_TAIL_S, sample)
+        if before is not None:
+            lid.append(_lid_angle(site) - before)
+        co.run(RELEASE_S + GAP_S)
+        for p in (p for p in pressed if p[0] == column):
+            dev.set_environment(p, "free")
+
+    def series(key: str, column: int) -> np.ndarray:
+        return np.array([v for c, v in tail[key] if c == column])
+
+    created = co.energy.created()
+    per_pin = {}
+    for p in pressed:
+        x, y = p
+        f, h, q = (series(k, x) for k in ("force", "height", "remote"))
+        depth = rest[p] - float(np.mean(h[:, y, x]))
+        half = len(h) // 2
+        latency = (co.moved_at[p] - co.touched_at[p]) if p in co.moved_at and p in co.touched_at else None
+        per_pin[p] = {"force_n": float(np.mean(f[:, y, x])), "depth_m": depth,
+                      "rendered_n_per_m": float(np.mean(f[:, y, x]) / depth) if depth > COUNT_M else float("inf"),
+                      "asked_n_per_m": coupling.render_stiffness(models[p]),
+                      "object_n_per_m": objects.get(p, float("nan")),
+                      "local_pp_m": float(np.ptp(h[:, y, x])), "remote_pp_m": float(np.ptp(q[:, y, x])),
+                      # Bounded: the swing does not grow from the tail's first half to its second.
+                      "bounded": bool(np.ptp(h[half:, y, x]) <= np.ptp(h[:half, y, x]) + COUNT_M
+                                      and np.ptp(q[half:, y, x]) <= np.ptp(q[:half, y, x]) + COUNT_M),
+                      "created_j": float(created[y, x]), "resolution_j": forces[p] * COUNT_M,
+                      "latency_s": latency}
+    return {"pins": per_pin, "lid_closed_rad": max(lid, key=abs) if lid else None}
+
+
+def _lid_angle(site: coupling.RemoteSite) -> float | None:
+    """The hinged lid's angle, rad (None in a scene without one)."""
+    try:
+        return float(site.scene.data.joint("hinge").qpos[0])
+    except KeyError:
+        return None
+
+
+def step_rate(name: str, seconds: float = 2.0) -> float:
+    """Scene seconds stepped per wall second with every pin resting and probing (1 = real time)."""
+    site = coupling.RemoteSite(scenes.load(name, scenes.Effector(5, 5, 0.010, 0.048)))
+    start = time.perf_counter()
+    site.step(seconds)
+    return seconds / (time.perf_counter() - start)
+
+
+def spread(values: list[float]) -> str:
+    """min / median / max of ``values``."""
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
+    if v.size == 0:
+        return "–"
+    return f"{v.min():.3g} / {np.median(v):.3g} / {v.max():.3g}"
+
+
+def run(quick: bool = False, out: Path | None = None) -> dict:
+    """Every scene × link × twin (``quick``: loopback and +100 ms on the own twin only); writes
+    the report to ``out`` if given and returns the figures."""
+    effector = scenes.Effector(5, 5, 0.010, 0.048)
+    links = {k: LINKS[k] for k in ("loopback", "+100 ms")} if quick else LINKS
+    twins = {"own twin": None} if quick else TWINS
+    figures: dict = {"objects": {}, "runs": [], "step_rate": {}}
+    for name in scenes.SCENES:
+        figures["objects"][name] = object_stiffness(name, effector)
+        figures["step_rate"][name] = step_rate(name)
+        under = object_stiffnesses(name, effector, [(x, y) for y in range(effector.rows) for x in range(effector.cols)])
+        for twin, overrides in twins.items():
+            for link, (delay, loss) in links.items():
+                result = press_every_pin(name, delay, loss, overrides, objects=under)
+                figures["runs"].append({"scene": name, "twin": twin, "link": link, **_summary(result, figures["objects"][name], name)})
+                print(f"{name:12s} {twin:9s} {link:10s} " + ", ".join(
+                    f"{k} {v}" for k, v in figures["runs"][-1].items() if k in ("rendered_ratio", "within", "bounded", "created_ratio")),
+                    flush=True)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "figures.json").write_text(json.dumps(figures, indent=1, default=float))
+        (out / "report.md").write_text(report(figures))
+    return figures
+
+
+def _summary(result: dict, object_k: float, name: str) -> dict:
+    pins = result["pins"]
+    target = coupling.STABLE_MAX_N_PER_M if object_k > coupling.STABLE_MAX_N_PER_M else object_k
+    # Each pin against the object under it (or the stable maximum where that is stiffer).
+    ratios = [p["rendered_n_per_m"] / min(p["object_n_per_m"], coupling.STABLE_MAX_N_PER_M) for p in pins.values()]
+    settled = [p["local_pp_m"] <= COUNT_M and p["remote_pp_m"] <= COUNT_M for p in pins.values()]
+    bounded = [p["bounded"] for p in pins.values()]
+    created = [p["created_j"] / p["resolution_j"] for p in pins.values()]
+    latency = [p["latency_s"] for p in pins.values() if p["latency_s"] is not None]
+    soft = object_k <= coupling.STABLE_MAX_N_PER_M
+    within = sum(abs(r - 1.0) <= STIFFNESS_TOLERANCE for r in ratios)
+    return {"pins": len(pins), "target_n_per_m": target,
+            "rendered_ratio": spread(ratios), "within": f"{within}/{len(pins)}",
+            "settled": f"{sum(settled)}/{len(pins)}", "bounded": f"{sum(bounded)}/{len(pins)}",
+            "local_pp_mm": spread([p["local_pp_m"] * 1e3 for p in pins.values()]),
+            "remote_pp_mm": spread([p["remote_pp_m"] * 1e3 for p in pins.values()]),
+            "created_ratio": spread(created), "created_max_j": max((p["created_j"] for p in pins.values()), default=0.0),
+            "latency_ms": spread([v * 1e3 for v in latency]), "latency_pins": len(latency),
+            "lid_closed_deg": (np.degrees(result["lid_closed_rad"]) if result["lid_closed_rad"] is not None else None),
+            "soft": soft, "raw": {f"{x},{y}": v for (x, y), v in pins.items()}}
+
+
+def report(figures: dict) -> str:
+    """The figures as Markdown."""
+    lines = ["# Teleoperation figures", "",
+             "Written by `python -m digital_clay.teleop.bench`. The local 5×5 twin and the MuJoCo scene run coupled "
+             "in device time; every pin with something under it is pressed 3 mm into its object and held.", "",
+             "## The objects (probe in the scene, middle pin) and the scenes' step rate", "",
+             "| scene | stiffness N/m | rendered target N/m | step rate × real time (1 kHz) |", "|---|---|---|---|"]
+    for name, k in figures["objects"].items():
+        target = min(k, coupling.STABLE_MAX_N_PER_M)
+        lines.append(f"| {name} | {k:.0f} | {target:.0f}{' (stable maximum)' if k > target else ''} | "
+                     f"{figures['step_rate'][name]:.1f} |")
+    lines += ["", "## Stiffness, stability, energy and latency, per pin (min / median / max)", "",
+              "Rendered = the hand's force over the depth (from where the pin stood before its press), as a ratio to the "
+              "target; settled = local and avatar pin within one count (0.25 mm) peak to peak while held; bounded = "
+              "neither pin's swing grows by a count from the held tail's first second to its last; energy created = the most the pin gave back beyond "
+              "what the hand put in, as a ratio to the resolution (held force × one count; ≤ 0 is passive); latency = "
+              "from the touch leaving the clay to the avatar pin moving 0.5 mm.", "",
+              "| scene | twin | link | pins | rendered / target | within 15 % | settled | bounded | local p-p mm "
+              "| avatar p-p mm | energy created / resolution | latency ms | lid closed ° |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in figures["runs"]:
+        lid = f"{r['lid_closed_deg']:.1f}" if r["lid_closed_deg"] is not None else "–"
+        lines.append(f"| {r['scene']} | {r['twin']} | {r['link']} | {r['pins']} | {r['rendered_ratio']} | {r['within']} | "
+                     f"{r['settled']} | {r['bounded']} | {r['local_pp_mm']} | {r['remote_pp_mm']} | {r['created_ratio']} | "
+                     f"{r['latency_ms']} | {lid} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    """The command line."""
+    parser = argparse.ArgumentParser(prog="python -m digital_clay.teleop.bench", description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="loopback and +100 ms on the own twin only")
+    parser.add_argument("--out", type=Path, default=Path("out/teleop-bench"), help="where the report goes")
+    args = parser.parse_args(argv)
+    run(args.quick, args.out)
+    print(f"report: {args.out / 'report.md'}")
+
+
+if __name__ == "__main__":
+    main()
