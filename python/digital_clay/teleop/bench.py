@@ -3,8 +3,9 @@
 For every shipped scene and every link condition (loopback, +20/50/100 ms, 20 % loss), the local
 5×5 twin and the MuJoCo remote run coupled in device time (:class:`~.coupling.Cosimulation`):
 once the remote surface is displayed and every pin has its model, a hand presses every pin
-that has something under it, ramped over 1.5 s to the force that sinks it 3 mm into its
-object (0.2–1.2 N), holds 4 s and lets go. Per pin it measures:
+that has something under it, a column at a time (the matrix drive renders one column at once),
+ramped over 1.5 s to the force that sinks it 3 mm into its object (held within 0.35–0.5 N),
+holds 4 s and lets go. Per pin it measures:
 
 * the **rendered stiffness**: the hand's mean force over the hold's last 2 s over the pin's
   mean depth below its shape, against the object's stiffness measured by a probe in the scene
@@ -37,21 +38,25 @@ from ..device import Device
 from ..experiments.ch7 import RIGID_OFF_MODEL
 from . import coupling, scene as scenes
 
-#: The link conditions: name -> (one-way delay s, loss fraction).
-LINKS = {"loopback": (0.0, 0.0), "+20 ms": (0.02, 0.0), "+50 ms": (0.05, 0.0), "+100 ms": (0.1, 0.0),
-         "20 % loss": (0.0, 0.2)}
-#: The twins: the controllers' own and one off their model.
+#: The link conditions: name -> (one-way delay s, loss fraction); "clay alone" renders the same
+#: models with nothing sent to the remote (the baseline).
+LINKS = {"clay alone": (0.0, 0.0), "loopback": (0.0, 0.0), "+20 ms": (0.02, 0.0), "+50 ms": (0.05, 0.0),
+         "+100 ms": (0.1, 0.0), "20 % loss": (0.0, 0.2)}
+#: The twins: the controllers' own and one off their model, and the links each is run over.
 TWINS = {"own twin": None, "off-model": RIGID_OFF_MODEL}
-#: How deep each press sinks its pin into its object, m, and the force range it may take, N
-#: (an open column holds ≈0.8 N against the line: the top keeps a margin).
+TWIN_LINKS = {"own twin": tuple(LINKS), "off-model": ("clay alone", "loopback", "+100 ms")}
+#: How deep each press sinks its pin into its object, m, and the force range it may take, N:
+#: at least what the hot area takes as a touch on a sealed pin (0.25 N by the force estimate,
+#: with a margin for its noise), at most what an open column holds against the line (≈0.8 N)
+#: with a margin.
 PRESS_DEPTH_M = 3e-3
-PRESS_FORCE_N = (0.1, 0.5)
+PRESS_FORCE_N = (0.35, 0.5)
 #: The press: ramp, hold, release, s; the figures come from the hold's last HOLD_TAIL_S.
 RAMP_S, HOLD_S, RELEASE_S, HOLD_TAIL_S = 1.5, 4.0, 1.0, 2.0
 #: Between one column's release and the next column's press, s.
 GAP_S = 1.5
-#: Time for the probes, the models and the surface's display before the press, s.
-SETTLE_S = 4.0
+#: Time for the probes (a sweep of 25 pins takes 10 s), the models and the surface's display before the press, s.
+SETTLE_S = 11.0
 #: One sensor count, m (the stability and energy resolution).
 COUNT_M = 0.25e-3
 #: Within this fraction of the object's stiffness a soft object's rendering meets its target.
@@ -80,18 +85,17 @@ def object_stiffnesses(name: str, effector: scenes.Effector, pins) -> dict[tuple
 
 def press_every_pin(name: str, delay_s: float = 0.0, loss: float = 0.0, twin_overrides: dict | None = None,
                     seed: int = 0, columns: tuple[int, ...] | None = None,
-                    objects: dict[tuple[int, int], float] | None = None) -> dict:
+                    objects: dict[tuple[int, int], float] | None = None, couple: bool = True) -> dict:
     """Couple a 5×5 twin to scene ``name`` over a link of ``delay_s`` and ``loss`` and press
     every pin with something under it (of ``columns`` only, if given), a column at a time; the
     per-pin figures (see the module's doc). ``objects`` is the object's stiffness under each pin
-    (:func:`object_stiffnesses`; probed here if not given)."""
+    (:func:`object_stiffnesses`; probed here if not given). With ``couple`` off the clay renders
+    the same models with no touch going to the remote (the local rendering alone)."""
     dev = Device.simulated(5, 5, seed=seed, twin_overrides=twin_overrides)
     dev.set_recording(False)
     site = coupling.RemoteSite(scenes.load(name, scenes.Effector.of(dev.params)))
-    co = coupling.Cosimulation(dev, site, delay_s, loss, seed)
+    co = coupling.Cosimulation(dev, site, delay_s, loss, seed, couple=couple)
     co.run(SETTLE_S)
-    while dev.snapshot()["busy"] and co.time_s < 3 * SETTLE_S:  # the surface's display under way
-        co.run(0.1)
     models = {(m.x, m.y): m.stiffness_n_per_m for m in site.models()}
     pressed = [p for p in models if site.surface()[p[1], p[0]] > 0.0 and (columns is None or p[0] in columns)]
     if objects is None:
@@ -102,6 +106,7 @@ def press_every_pin(name: str, delay_s: float = 0.0, loss: float = 0.0, twin_ove
     lid: list[float] = []
     # The matrix drive renders one column at a time (docs/haptics.md), so a column is pressed at once.
     for column in sorted({x for x, _ in pressed}):
+        _wait_for_display(co)
         for p in (p for p in pressed if p[0] == column):
             dev.set_environment(p, "hand", force=([0.0, RAMP_S, RAMP_S + HOLD_S, RAMP_S + HOLD_S + RELEASE_S],
                                                   [0.0, forces[p], forces[p], 0.0]))
@@ -148,6 +153,13 @@ def press_every_pin(name: str, delay_s: float = 0.0, loss: float = 0.0, twin_ove
     return {"pins": per_pin, "lid_closed_rad": max(lid, key=abs) if lid else None}
 
 
+def _wait_for_display(co: coupling.Cosimulation, most_s: float = 10.0) -> None:
+    """Run until no display is under way (a press during one is not rendered), at most ``most_s``."""
+    end = co.time_s + most_s
+    while co.device.snapshot()["busy"] and co.time_s < end:
+        co.run(0.1)
+
+
 def _lid_angle(site: coupling.RemoteSite) -> float | None:
     """The hinged lid's angle, rad (None in a scene without one)."""
     try:
@@ -173,10 +185,10 @@ def spread(values: list[float]) -> str:
 
 
 def run(quick: bool = False, out: Path | None = None) -> dict:
-    """Every scene × link × twin (``quick``: loopback and +100 ms on the own twin only); writes
+    """Every scene × link × twin (``quick``: the clay alone, loopback and +100 ms on the own
+    twin only); writes
     the report to ``out`` if given and returns the figures."""
     effector = scenes.Effector(5, 5, 0.010, 0.048)
-    links = {k: LINKS[k] for k in ("loopback", "+100 ms")} if quick else LINKS
     twins = {"own twin": None} if quick else TWINS
     figures: dict = {"objects": {}, "runs": [], "step_rate": {}}
     for name in scenes.SCENES:
@@ -184,8 +196,9 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
         figures["step_rate"][name] = step_rate(name)
         under = object_stiffnesses(name, effector, [(x, y) for y in range(effector.rows) for x in range(effector.cols)])
         for twin, overrides in twins.items():
-            for link, (delay, loss) in links.items():
-                result = press_every_pin(name, delay, loss, overrides, objects=under)
+            for link in (("clay alone", "loopback", "+100 ms") if quick else TWIN_LINKS[twin]):
+                delay, loss = LINKS[link]
+                result = press_every_pin(name, delay, loss, overrides, objects=under, couple=link != "clay alone")
                 figures["runs"].append({"scene": name, "twin": twin, "link": link, **_summary(result, figures["objects"][name], name)})
                 print(f"{name:12s} {twin:9s} {link:10s} " + ", ".join(
                     f"{k} {v}" for k, v in figures["runs"][-1].items() if k in ("rendered_ratio", "within", "bounded", "created_ratio")),
@@ -208,8 +221,12 @@ def _summary(result: dict, object_k: float, name: str) -> dict:
     latency = [p["latency_s"] for p in pins.values() if p["latency_s"] is not None]
     soft = object_k <= coupling.STABLE_MAX_N_PER_M
     within = sum(abs(r - 1.0) <= STIFFNESS_TOLERANCE for r in ratios)
+    # The two halves of the error: the clay's rendering of the model, the remote's model of the object.
+    rendering = [p["rendered_n_per_m"] / p["asked_n_per_m"] for p in pins.values()]
+    modelling = [p["asked_n_per_m"] / min(p["object_n_per_m"], coupling.STABLE_MAX_N_PER_M) for p in pins.values()]
     return {"pins": len(pins), "target_n_per_m": target,
             "rendered_ratio": spread(ratios), "within": f"{within}/{len(pins)}",
+            "rendering_ratio": spread(rendering), "model_ratio": spread(modelling),
             "settled": f"{sum(settled)}/{len(pins)}", "bounded": f"{sum(bounded)}/{len(pins)}",
             "local_pp_mm": spread([p["local_pp_m"] * 1e3 for p in pins.values()]),
             "remote_pp_mm": spread([p["remote_pp_m"] * 1e3 for p in pins.values()]),
@@ -232,16 +249,18 @@ def report(figures: dict) -> str:
                      f"{figures['step_rate'][name]:.1f} |")
     lines += ["", "## Stiffness, stability, energy and latency, per pin (min / median / max)", "",
               "Rendered = the hand's force over the depth (from where the pin stood before its press), as a ratio to the "
-              "target; settled = local and avatar pin within one count (0.25 mm) peak to peak while held; bounded = "
+              "object's stiffness under that pin (probed in the scene; the stable maximum where the object is stiffer), "
+              "split into the clay's rendering of the model it was sent and the remote's model of the object; settled = local and avatar pin within one count (0.25 mm) peak to peak while held; bounded = "
               "neither pin's swing grows by a count from the held tail's first second to its last; energy created = the most the pin gave back beyond "
               "what the hand put in, as a ratio to the resolution (held force × one count; ≤ 0 is passive); latency = "
               "from the touch leaving the clay to the avatar pin moving 0.5 mm.", "",
-              "| scene | twin | link | pins | rendered / target | within 15 % | settled | bounded | local p-p mm "
-              "| avatar p-p mm | energy created / resolution | latency ms | lid closed ° |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "| scene | twin | link | pins | rendered / object | within 15 % | rendered / model | model / object "
+              "| settled | bounded | local p-p mm | avatar p-p mm | energy created / resolution | latency ms | lid closed ° |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in figures["runs"]:
         lid = f"{r['lid_closed_deg']:.1f}" if r["lid_closed_deg"] is not None else "–"
         lines.append(f"| {r['scene']} | {r['twin']} | {r['link']} | {r['pins']} | {r['rendered_ratio']} | {r['within']} | "
+                     f"{r['rendering_ratio']} | {r['model_ratio']} | "
                      f"{r['settled']} | {r['bounded']} | {r['local_pp_mm']} | {r['remote_pp_mm']} | {r['created_ratio']} | "
                      f"{r['latency_ms']} | {lid} |")
     return "\n".join(lines) + "\n"
@@ -250,7 +269,7 @@ def report(figures: dict) -> str:
 def main(argv: list[str] | None = None) -> None:
     """The command line."""
     parser = argparse.ArgumentParser(prog="python -m digital_clay.teleop.bench", description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="loopback and +100 ms on the own twin only")
+    parser.add_argument("--quick", action="store_true", help="the clay alone, loopback and +100 ms on the own twin only")
     parser.add_argument("--out", type=Path, default=Path("out/teleop-bench"), help="where the report goes")
     args = parser.parse_args(argv)
     run(args.quick, args.out)

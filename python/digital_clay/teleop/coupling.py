@@ -45,6 +45,11 @@ PROBE_HALF_PERIOD_S = 0.2
 NO_CONTACT_FRACTION = 0.5
 #: The height step under which a probe counts as rigid, m (the stiffness is then the range's top).
 RIGID_STEP_M = 1e-6
+#: The local display follows the remote surface once it moved by this (m), and stayed within
+#: SURFACE_STILL_M (m) of where it went for SURFACE_STEADY_S (s).
+SURFACE_CHANGE_M = 1e-3
+SURFACE_STILL_M = 0.3e-3
+SURFACE_STEADY_S = 0.5
 #: The coupling's poll and the remote's stepping quantum, s (one loop tick).
 TICK_S = 1e-3
 #: The time constant of the first-order filter on each avatar pin's command, s: a local height
@@ -134,7 +139,8 @@ class RemoteSite:
     def _switch_probe(self) -> None:
         """End the phase under way. One resting pin at a time is probed (its preload raised to
         :data:`PROBE_FORCE_N` for a phase), so that pins on one movable object do not push it
-        together; every other resting pin gives the surface its height at the base preload."""
+        together; at the end of a rest phase every resting pin gives the surface its height
+        at the base preload (during a probe a movable object is pushed)."""
         q, f = self.scene.heights().ravel(), self.scene.forces().ravel()
         n = q.size
         resting = np.ones(n, dtype=bool)
@@ -148,8 +154,9 @@ class RemoteSite:
                 lo, hi = force.STIFFNESS_RANGE_N_PER_M
                 k = (PROBE_FORCE_N - REST_FORCE_N) / step if step > RIGID_STEP_M else hi
                 self.probed_n_per_m[probed] = float(np.clip(k, lo, hi)) if self._contact[probed] else np.nan
-        self.surface_m = np.where(base, q, self.surface_m)
-        self._contact = np.where(base, f >= NO_CONTACT_FRACTION * REST_FORCE_N, self._contact)
+        if probed is None:  # a rest phase: every resting pin at the base preload
+            self.surface_m = np.where(base, q, self.surface_m)
+            self._contact = np.where(base, f >= NO_CONTACT_FRACTION * REST_FORCE_N, self._contact)
         # Between two probes every pin rests a phase at the base preload.
         if probed is None:
             candidates = [i for i in range(n) if resting[i] and self._contact[i]]
@@ -251,15 +258,24 @@ class Operator:
         device.set_material("elastic", stiffness=prior_n_per_m, damping=force.critical_damping(prior_n_per_m))
         self._held: set[tuple[int, int]] = set()
         self.shown: np.ndarray | None = None
+        self._candidate: np.ndarray | None = None
+        self._candidate_since = 0.0
         self.stroke_m = float(device.params["pin"]["stroke_m"])
 
-    def take_surface(self, heights_m: np.ndarray) -> bool:
-        """Display the remote surface if it moved by over a millimetre and no pin is pressed."""
+    def take_surface(self, heights_m: np.ndarray, now_s: float) -> bool:
+        """Display the remote surface once it has moved from the one shown by over
+        :data:`SURFACE_CHANGE_M` and held still (within :data:`SURFACE_STILL_M`) for
+        :data:`SURFACE_STEADY_S`, while no pin is pressed: a probe's nudge of a movable object,
+        or a surface on its way, does not start a refresh (a press during one is not rendered)."""
         h = np.clip(np.asarray(heights_m, dtype=float), 0.0, self.stroke_m)
-        if self._held or (self.shown is not None and np.max(np.abs(h - self.shown)) < 1e-3):
+        if self._candidate is None or np.max(np.abs(h - self._candidate)) > SURFACE_STILL_M:
+            self._candidate, self._candidate_since = h, now_s
+        if self._held or now_s - self._candidate_since < SURFACE_STEADY_S and self.shown is not None:
             return False
-        self.device.display(h)
-        self.shown = h
+        if self.shown is not None and np.max(np.abs(self._candidate - self.shown)) < SURFACE_CHANGE_M:
+            return False
+        self.device.display(self._candidate)
+        self.shown = self._candidate
         return True
 
     def take_models(self, models: list[wire.EnvironmentModel]) -> None:
@@ -295,16 +311,21 @@ class Cosimulation:
     through a :class:`DelayLine` each way (deterministic: the benchmark's and the tests' rig).
     Touches go up every tick; the surface and the models come down every ``model_period_s``.
     The twin's true finger force and pin heights feed an :class:`EnergyMonitor`; the first
-    tick each touch went up and the first its avatar pin moved are kept for the latency."""
+    tick each touch went up and the first its avatar pin moved are kept for the latency.
+    With ``couple`` off no touch goes up: the clay renders the models alone (the baseline that
+    tells the link's part from the local rendering's)."""
 
     def __init__(self, device, site: RemoteSite, delay_s: float = 0.0, loss: float = 0.0, seed: int = 0,
-                 model_period_s: float = 0.02, prior_n_per_m: float = 100.0):
+                 model_period_s: float = 0.02, prior_n_per_m: float = 100.0, couple: bool = True):
         self.device, self.site = device, site
         self.operator = Operator(device, prior_n_per_m)
         self.up = DelayLine(delay_s, loss, seed)
         self.down = DelayLine(delay_s, loss, seed + 1)
         self.energy = EnergyMonitor((device.rows, device.cols))
         self.model_period_s = float(model_period_s)
+        self.couple = bool(couple)
+        #: Touched pin -> its avatar's height when the touch reached the remote, m.
+        self._reached: dict[tuple[int, int], float] = {}
         self._next_model = 0.0
         self.time_s = 0.0
         #: Pin -> device time its touch first went up, and time its avatar pin first moved, s.
@@ -322,7 +343,8 @@ class Cosimulation:
             touches = self.operator.poll()
             for touch in touches:
                 self.touched_at.setdefault((touch.x, touch.y), t)
-            self.up.put(t, touches)
+            if self.couple:
+                self.up.put(t, touches)
             for sent in self.up.take(t):
                 self.site.take_touches(sent)
             self.site.step(TICK_S)
@@ -332,17 +354,19 @@ class Cosimulation:
                 self.down.put(t, (self.site.surface(), self.site.models()))
             for surface, models in self.down.take(t):
                 self.operator.take_models(models)
-                self.operator.take_surface(surface)
+                self.operator.take_surface(surface, t)
             sig = self.device.snapshot()["signals"]
             self.energy.add(np.asarray(sig["contact_force_n"]), np.asarray(sig["true_height_m"]))
             if each_tick is not None:
                 each_tick(self)
 
     def _watch_moves(self, t: float) -> None:
-        """Note the first tick each touched pin's avatar moved half a millimetre from its start."""
+        """Note the first tick each touched pin's avatar moved half a millimetre down from where
+        it was when its touch reached the remote."""
         from ..net.node import MOVED_DEPTH_M
 
         q = self.site.scene.heights()
-        for pin, start in self.site.touch_starts().items():
+        for pin in self.site.touch_starts():
+            start = self._reached.setdefault(pin, float(q[pin[1], pin[0]]))
             if pin not in self.moved_at and start - q[pin[1], pin[0]] > MOVED_DEPTH_M:
                 self.moved_at[pin] = t
