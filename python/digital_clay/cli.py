@@ -124,6 +124,53 @@ def _link(args) -> int:
                     remote_spring=args.remote_spring if args.force else None)
 
 
+def _teleop_remote(args) -> int:
+    from .net.launch import parse_size
+    from .net.session import NetConfig
+    from .teleop.remote import run_remote
+
+    size = parse_size(args.size, "--size") if args.size else None
+    config = NetConfig(mode=args.zenoh_mode, listen=list(args.listen or []), connect=list(args.connect or []))
+    return run_remote(args.scene, args.name, args.operator, args.device, size, config, args.delay_ms * 1e-3, args.loss)
+
+
+def _teleop(args) -> int:
+    from .net.launch import Child
+    from .net.node import LinkShim
+    from .net.session import NetConfig, check_name, free_endpoint
+    from .server import STATIC_DIR, serve
+    from .teleop.operator import TeleopLink
+    from .teleop.scene import scene_path
+
+    check_name(args.name), check_name(args.remote_name)
+    scene_path(args.scene)  # an unknown scene is refused before anything starts
+    if not (STATIC_DIR / "index.html").is_file():
+        _build_ui(STATIC_DIR)
+    remote = None
+    if args.remote_host:
+        config = NetConfig(mode="client", connect=[args.remote_host])
+    else:
+        endpoint = free_endpoint()
+        config = NetConfig(connect=[endpoint])
+        shim = ["--delay-ms", str(args.delay_ms), "--loss", str(args.loss)]
+        remote = Child("teleop-remote", args.scene, "--name", args.remote_name, "--operator", args.name,
+                       "--listen", endpoint, "--device", args.remote_device, *shim, label="dclay teleop-remote")
+        remote.wait_for("dclay teleop-remote:", timeout_s=60.0)
+    link = TeleopLink(args.remote_name, args.name, config,
+                      shim=LinkShim(args.delay_ms * 1e-3, args.loss, args.seed) if (args.delay_ms or args.loss) else None)
+    try:
+        serve(device=args.device, port=args.port, seed=args.seed, attach=link.attach,
+              on_ready=lambda url: print(f"Digital Clay is serving {url}  (teleoperating {args.scene} through "
+                                         f"{args.remote_name}; Ctrl-C stops)", flush=True))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        if remote is not None:
+            remote.stop()
+    print("dclay: stopped; the device was left in its safe state", flush=True)
+    return 0
+
+
 def _router(args) -> int:
     import threading
 
@@ -373,6 +420,37 @@ def build_parser() -> argparse.ArgumentParser:
     link.add_argument("--remote-spring", type=float, default=200.0,
                       help="with --force: the spring on B's twin, N/m, engaged at 20 mm (default 200)")
     link.set_defaults(func=_link)
+    teleop = sub.add_parser("teleop", help="the clay as the haptic interface of a simulated manipulator: the twin "
+                                           "(or a device), a MuJoCo remote and the UI (until Ctrl-C)")
+    teleop.add_argument("scene", help="a shipped scene (soft-block, rigid-block, soft-sphere, hinged-lid) or an MJCF "
+                                      "file (docs/teleoperation.md)")
+    teleop.add_argument("--device", default="sim", help="the local device: sim (the gt-5x5 twin) or serial:PATH")
+    teleop.add_argument("--remote-device", default="gt-5x5",
+                        help="the device file whose pitch and stroke the avatar pins take (default gt-5x5)")
+    teleop.add_argument("--port", type=int, default=8765, help="HTTP port of the UI (default 8765)")
+    teleop.add_argument("--name", default="clay", help="the clay's name on Zenoh (default clay)")
+    teleop.add_argument("--remote-name", default="remote", help="the remote's name on Zenoh (default remote)")
+    teleop.add_argument("--remote-host", metavar="ENDPOINT",
+                        help="the remote runs elsewhere (dclay teleop-remote there): reach it through the Zenoh "
+                             "router at ENDPOINT, e.g. tcp/10.0.0.2:7447")
+    teleop.add_argument("--delay-ms", type=float, default=0.0, help="shim delay on what each side receives, ms")
+    teleop.add_argument("--loss", type=float, default=0.0, help="shim loss on what each side receives, fraction")
+    teleop.add_argument("--seed", type=int, default=0)
+    teleop.set_defaults(func=_teleop)
+    remote = sub.add_parser("teleop-remote", help="a MuJoCo scene as the remote site of a teleoperated clay "
+                                                  "(until Ctrl-C)")
+    remote.add_argument("scene", help="a shipped scene or an MJCF file")
+    remote.add_argument("--name", default="remote", help="this remote's name on Zenoh (default remote)")
+    remote.add_argument("--operator", default="clay", help="the clay it is coupled to (default clay)")
+    remote.add_argument("--device", default="gt-5x5", help="the clay's device file: the pins' pitch and stroke")
+    remote.add_argument("--size", help="the clay's array, ROWSxCOLS (default the device file's)")
+    remote.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on")
+    remote.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to")
+    remote.add_argument("--zenoh-mode", default="peer", choices=("peer", "client"),
+                        help="peer (default) or client (through a router: --connect ROUTER)")
+    remote.add_argument("--delay-ms", type=float, default=0.0, help="shim delay on what it receives, ms")
+    remote.add_argument("--loss", type=float, default=0.0, help="shim loss on what it receives, fraction")
+    remote.set_defaults(func=_teleop_remote)
     router = sub.add_parser("router", help="a Zenoh router for devices in client mode (until Ctrl-C)")
     router.add_argument("--listen", action="append", metavar="ENDPOINT",
                         help="endpoint to route on, e.g. tcp/127.0.0.1:7447 (repeatable; default: a free loopback port)")

@@ -113,7 +113,8 @@ class NetNode:
 
     The force half (:mod:`.force`): ``probe`` renders the mirrored peers' lead touch by pushing
     its pin into its environment with the touch's force and publishes the fitted model; ``render_from`` names peers
-    whose model this node renders by admittance, starting from ``prior_stiffness`` (N/m);
+    whose model this node renders by admittance, starting from ``prior_stiffness`` (N/m) and
+    never stiffer than ``render_ceiling`` (N/m, if given);
     ``environment_spring`` ``(stiffness N/m, engage height m)`` puts that spring on every pin
     of the twin when the node starts (the remote environment to feel)."""
 
@@ -121,7 +122,7 @@ class NetNode:
                  heights_hz: float = 30.0, status_hz: float = 5.0, poll_hz: float = 200.0,
                  shim: LinkShim | None = None, peer_timeout_s: float = 1.0, probe: bool = False,
                  render_from: tuple[str, ...] = (), prior_stiffness: float = 100.0,
-                 environment_spring: tuple[float, float] | None = None):
+                 environment_spring: tuple[float, float] | None = None, render_ceiling: float | None = None):
         for label, rate, high in (("heights_hz", heights_hz, 200.0), ("status_hz", status_hz, 50.0),
                                   ("poll_hz", poll_hz, 1000.0)):
             if not (np.isfinite(rate) and 0.1 <= rate <= high):
@@ -177,7 +178,7 @@ class NetNode:
         self.environment_spring = environment_spring
         self.estimator = (force.EnvironmentEstimator(dev.params["pin"]["coulomb_friction_n"], dev.params["pin"]["stroke_m"])
                           if self.probe else None)
-        self.renderer = force.ModelRenderer(prior_stiffness) if self.render_from else None
+        self.renderer = force.ModelRenderer(prior_stiffness, render_ceiling) if self.render_from else None
         self._render_lock = threading.Lock()
         #: Probing: the pin pushed and the force asked now (N), or None; the force the lead
         #: touch asks (the ramp's end), and the ramp's timer.
@@ -222,6 +223,21 @@ class NetNode:
                 self.service.set_material("elastic", {"stiffness": k, "damping": force.critical_damping(k)})
         except (ValueError, TypeError) as e:
             self.counters.count("rejected", f"force rendering set-up: {e}")
+
+    @property
+    def session(self):
+        """The node's Zenoh session while it runs (None once closed): a companion declares its
+        own keys on it."""
+        return self._session
+
+    def restore_rendering(self) -> None:
+        """On the event loop: the operator's rendering again (admittance, the prior, then every
+        pin's rendered model), after the haptic mode was changed under the node."""
+        self._setup_force()
+        if self.renderer is not None:
+            with self._render_lock:
+                rendered = dict(self.renderer.rendered)
+            self._set_stiffness(rendered)
 
     def _declare(self, session) -> None:
         """Declare the publishers, subscribers, queryables and the liveliness token."""

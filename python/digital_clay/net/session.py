@@ -9,6 +9,8 @@ Keys, per device ``NAME`` (a single key chunk: letters, digits, ``-`` and ``_``)
     clay/NAME/cmd/shape       a shape to display (SHAPE)       reliable, interactive-high priority, block
     clay/NAME/cmd/mode        the surface's mode (JSON)        reliable, interactive-high priority, block
     clay/NAME/cmd/touch       presses to render (TOUCH)        best effort, real-time priority, express, drop
+    clay/NAME/state/scene     a teleoperation remote's scene (JSON)  best effort, data priority, drop
+    clay/NAME/cmd/carriage    move a remote's carriage (JSON)  reliable, interactive-high priority, block
     clay/NAME/capabilities    queryable: rows, cols, stroke, pitch, keys (JSON)
     clay/NAME/stats           queryable: the node's counters and latency events (JSON)
     clay/NAME/alive           liveliness token while the node runs
@@ -83,6 +85,16 @@ class Keys:
         return f"{PREFIX}/{self.name}/cmd/touch"
 
     @property
+    def scene(self) -> str:
+        """A teleoperation remote's scene: poses, its pins' heights and forces (JSON, best effort)."""
+        return f"{PREFIX}/{self.name}/state/scene"
+
+    @property
+    def carriage_cmd(self) -> str:
+        """Commands: move a teleoperation remote's carriage (JSON, reliable)."""
+        return f"{PREFIX}/{self.name}/cmd/carriage"
+
+    @property
     def capabilities(self) -> str:
         """Queryable: size, stroke, pitch, period, wire version and keys (JSON)."""
         return f"{PREFIX}/{self.name}/capabilities"
@@ -107,6 +119,8 @@ QOS = {
     "cmd/shape": {"reliable": True, "priority": "INTERACTIVE_HIGH", "express": False, "congestion": "BLOCK"},
     "cmd/mode": {"reliable": True, "priority": "INTERACTIVE_HIGH", "express": False, "congestion": "BLOCK"},
     "cmd/touch": {"reliable": False, "priority": "REAL_TIME", "express": True, "congestion": "DROP"},
+    "state/scene": {"reliable": False, "priority": "DATA", "express": False, "congestion": "DROP"},
+    "cmd/carriage": {"reliable": True, "priority": "INTERACTIVE_HIGH", "express": False, "congestion": "BLOCK"},
 }
 
 

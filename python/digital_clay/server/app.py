@@ -308,6 +308,26 @@ def _validation_message(error: ValidationError | RequestValidationError) -> str:
     return "; ".join(parts)
 
 
+def _teleop_state(state: dict) -> dict:
+    """A :meth:`TeleopLink.state` in the API's units (mm at the edge)."""
+    caps = state.get("capabilities") or {}
+    scene = state.get("scene")
+    out = {k: state[k] for k in ("remote", "connected", "message", "lost_for_s", "losses")}
+    out["scene_name"] = caps.get("scene")
+    out["carriage_range_mm"] = ([[v * 1e3 for v in r] for r in caps["carriage_range_m"]]
+                                if "carriage_range_m" in caps else None)
+    if scene is not None:
+        out["scene"] = {"time_s": scene["time_s"], "carriage_mm": [v * 1e3 for v in scene["carriage_m"]],
+                        "poses": {g: [v * 1e3 for v in pose[:3]] + list(pose[3:]) for g, pose in scene["poses"].items()},
+                        "heights_mm": [v * 1e3 for v in scene["heights_m"]], "forces_n": scene["forces_n"],
+                        "touched": scene["touched"]}
+    models = state.get("rendered_n_per_m")
+    out["rendered_n_per_m"] = [k for row in models for k in row] if models is not None else None
+    status = state.get("remote_status") or {}
+    out["real_time_factor"] = status.get("real_time_factor")
+    return out
+
+
 def create_app(service: DeviceService, token: str | None = None, allowed_origins: tuple[str, ...] = (),
                allowed_hosts: tuple[str, ...] | None = None, static_dir: Path = STATIC_DIR) -> Guard:
     """The ASGI application: the API under ``/api``, the UI at ``/``. ``allowed_hosts`` (``None``:
@@ -589,6 +609,38 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
             result["message"] = ("the device still reports a latched fault: an emergency stop stays latched until it "
                                  "is released, and a fault whose cause remains latches again")
         return Ack(result=result)
+
+    def teleop_link():
+        link = service.teleop
+        if link is None:
+            raise RequestError("this server is not teleoperating: start it with dclay teleop SCENE", "not_found", 404)
+        return link
+
+    @app.get("/api/teleop", response_model=p.TeleopState,
+             summary="The teleoperation link and the remote scene (dclay teleop)",
+             responses=errors(s404="The server is not teleoperating"))
+    async def get_teleop():
+        return p.TeleopState(**_teleop_state(teleop_link().state()))
+
+    @app.get("/api/teleop/geometry", response_model=list[p.TeleopGeom],
+             summary="The remote scene's shapes, to draw with the poses of GET /api/teleop",
+             responses=errors(s404="The server is not teleoperating", s409="The remote has not answered yet"))
+    async def get_teleop_geometry():
+        caps = teleop_link().capabilities
+        if caps is None:
+            raise RequestError("the remote has not answered yet", "unavailable", 409)
+        return [p.TeleopGeom(id=g["id"], name=g["name"], type=g["type"], size_mm=[v * 1e3 for v in g["size"]],
+                             rgba=g["rgba"]) for g in caps["geometry"]]
+
+    @app.put("/api/teleop/carriage", response_model=Ack, summary="Move the remote's carriage (mm)",
+             responses=errors(400, s404="The server is not teleoperating"))
+    async def put_carriage(body: p.CarriageBody):
+        link = teleop_link()
+        try:
+            link.move_carriage(body.x_mm * 1e-3, body.y_mm * 1e-3, body.z_mm * 1e-3)
+        except ValueError as e:
+            raise RequestError(str(e)) from None
+        return Ack(result={"carriage_mm": [body.x_mm, body.y_mm, body.z_mm]})
 
     @app.post("/api/finger", response_model=Ack,
               summary="Press the simulated fingertip on a pin, to a depth (depth_mm) or with a force (force_n)",

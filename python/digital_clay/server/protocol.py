@@ -919,3 +919,54 @@ def write_schema(path: Path = SCHEMA_PATH) -> Path:
     path.write_text(json.dumps(websocket_schema(), indent=2, sort_keys=True) + "\n")
     return path
 
+
+
+# --- teleoperation (dclay teleop) ----------------------------------------------------------
+
+
+class CarriageBody(_Message):
+    """Move the remote manipulator's carriage (``dclay teleop``): where its frame goes in the
+    scene, mm; each coordinate within the scene's range (``GET /api/teleop``)."""
+
+    x_mm: float = Field(..., description="Along the pins' columns, mm")
+    y_mm: float = Field(..., description="Along the pins' rows, mm")
+    z_mm: float = Field(..., description="Height of the pins' bases above the floor, mm")
+
+
+class TeleopGeom(BaseModel):
+    """One drawn shape of the remote scene; its pose comes with the scene state."""
+
+    id: int = Field(..., description="The geom's number: the key of its pose in TeleopScene.poses")
+    name: str
+    type: Literal["box", "sphere", "cylinder", "capsule", "plane", "ellipsoid"]
+    size_mm: list[float] = Field(..., description="MuJoCo's half-sizes (box: half-extents; sphere: radius; "
+                                                  "cylinder and capsule: radius, half-length), mm")
+    rgba: list[float] = Field(..., description="Colour, each 0–1")
+
+
+class TeleopScene(BaseModel):
+    """The remote scene now: the carriage, every drawn geom's pose, the avatar pins."""
+
+    time_s: float = Field(..., description="The scene's time, s")
+    carriage_mm: list[float] = Field(..., description="[x, y, z] of the carriage, mm")
+    poses: dict[str, list[float]] = Field(..., description="Geom id -> [x mm, y mm, z mm, qw, qx, qy, qz]")
+    heights_mm: list[float] = Field(..., description="Each avatar pin's height (0 fully out, the stroke in), mm, "
+                                                     "row-major")
+    forces_n: list[float] = Field(..., description="The force on each avatar pin's tip, N, row-major")
+    touched: list[list[int]] = Field(..., description="[x, y] of each avatar pin driven by a touch of the clay")
+
+
+class TeleopState(BaseModel):
+    """The teleoperation link and the remote scene (``dclay teleop``)."""
+
+    remote: str = Field(..., description="The remote's name on Zenoh")
+    connected: bool = Field(..., description="The remote is heard; while false the clay is held rigid")
+    message: str = Field(..., description="Why the link is down (empty while connected)")
+    lost_for_s: float = Field(..., description="How long the link has been down, s (0 while connected)")
+    losses: int = Field(..., description="Times the link was lost")
+    scene_name: str | None = Field(None, description="The remote's scene")
+    carriage_range_mm: list[list[float]] | None = Field(None, description="[[x min, max], [y …], [z …]], mm")
+    scene: TeleopScene | None = Field(None, description="The scene now (null until heard)")
+    rendered_n_per_m: list[float] | None = Field(None, description="The stiffness each clay pin renders, N/m, "
+                                                                   "row-major")
+    real_time_factor: float | None = Field(None, description="Scene seconds per wall second at the remote")

@@ -246,6 +246,8 @@ class DeviceService:
         if not math.isfinite(record_limit_s) or not 1.0 <= record_limit_s <= 3600.0:
             raise ValueError(f"record_limit_s = {record_limit_s} must be in [1, 3600] s")
         self.device = device
+        #: The teleoperation link beside this device (:class:`digital_clay.teleop.operator.TeleopLink`), if any.
+        self.teleop = None
         #: Where recordings stream as they are taken (a crash or a kill leaves them readable).
         self.record_dir = Path(record_dir) if record_dir else Path(tempfile.mkdtemp(prefix="dclay-recordings-"))
         #: Whether the operator chose the folder (``--record-dir``): only then is its path told to clients.

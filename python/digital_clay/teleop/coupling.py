@@ -247,41 +247,57 @@ class EnergyMonitor:
         return -self.least_j
 
 
+class SurfaceFollower:
+    """When the local clay should display the remote surface again: once it has moved from the
+    one shown by over :data:`SURFACE_CHANGE_M` and held still (within :data:`SURFACE_STILL_M`)
+    for :data:`SURFACE_STEADY_S`, while no pin is pressed. A probe's nudge of a movable object,
+    or a surface on its way, so starts no refresh (a press during one is not rendered)."""
+
+    def __init__(self, stroke_m: float):
+        self.stroke_m = float(stroke_m)
+        #: The surface displayed last, m, or None.
+        self.shown: np.ndarray | None = None
+        self._candidate: np.ndarray | None = None
+        self._since = 0.0
+
+    def update(self, heights_m: np.ndarray, now_s: float, pressed: bool) -> np.ndarray | None:
+        """The remote surface ``heights_m`` (m) at ``now_s`` (s); the shape to display now
+        (clipped to the stroke), or None."""
+        h = np.clip(np.nan_to_num(np.asarray(heights_m, dtype=float), nan=0.0), 0.0, self.stroke_m)
+        if self._candidate is None or self._candidate.shape != h.shape or \
+                np.max(np.abs(h - self._candidate)) > SURFACE_STILL_M:
+            self._candidate, self._since = h, now_s
+        if pressed or (self.shown is not None and now_s - self._since < SURFACE_STEADY_S):
+            return None
+        if self.shown is not None and np.max(np.abs(self._candidate - self.shown)) < SURFACE_CHANGE_M:
+            return None
+        self.shown = self._candidate
+        return self.shown
+
+
 class Operator:
     """The local end, on a :class:`~digital_clay.device.Device` stepped by the caller: it
     displays the remote surface, renders the models, and says which pins are touched."""
 
     def __init__(self, device, prior_n_per_m: float = 100.0):
         self.device = device
-        self.renderer = force.ModelRenderer(prior_n_per_m)
+        self.renderer = force.ModelRenderer(prior_n_per_m, STABLE_MAX_N_PER_M)
         device.set_mode("admittance", passivity=True)
         device.set_material("elastic", stiffness=prior_n_per_m, damping=force.critical_damping(prior_n_per_m))
         self._held: set[tuple[int, int]] = set()
-        self.shown: np.ndarray | None = None
-        self._candidate: np.ndarray | None = None
-        self._candidate_since = 0.0
-        self.stroke_m = float(device.params["pin"]["stroke_m"])
+        self.follower = SurfaceFollower(float(device.params["pin"]["stroke_m"]))
 
     def take_surface(self, heights_m: np.ndarray, now_s: float) -> bool:
-        """Display the remote surface once it has moved from the one shown by over
-        :data:`SURFACE_CHANGE_M` and held still (within :data:`SURFACE_STILL_M`) for
-        :data:`SURFACE_STEADY_S`, while no pin is pressed: a probe's nudge of a movable object,
-        or a surface on its way, does not start a refresh (a press during one is not rendered)."""
-        h = np.clip(np.asarray(heights_m, dtype=float), 0.0, self.stroke_m)
-        if self._candidate is None or np.max(np.abs(h - self._candidate)) > SURFACE_STILL_M:
-            self._candidate, self._candidate_since = h, now_s
-        if self._held or now_s - self._candidate_since < SURFACE_STEADY_S and self.shown is not None:
+        """Display the remote surface when :class:`SurfaceFollower` says it is due."""
+        shape = self.follower.update(heights_m, now_s, bool(self._held))
+        if shape is None:
             return False
-        if self.shown is not None and np.max(np.abs(self._candidate - self.shown)) < SURFACE_CHANGE_M:
-            return False
-        self.device.display(self._candidate)
-        self.shown = self._candidate
+        self.device.display(shape)
         return True
 
     def take_models(self, models: list[wire.EnvironmentModel]) -> None:
-        """The remote's models, capped at what the pins render stably."""
-        self.renderer.take([wire.EnvironmentModel(m.x, m.y, render_stiffness(m.stiffness_n_per_m), m.contact_m,
-                                                  m.rms_n, m.samples) for m in models])
+        """The remote's models (the renderer caps them at what the pins render stably)."""
+        self.renderer.take(models)
 
     def poll(self) -> list[wire.Touch]:
         """Read the device: render due model changes and return the touched pins."""

@@ -1,0 +1,245 @@
+"""The operator's end on Zenoh, beside a served clay (``dclay teleop``; ``docs/teleoperation.md``).
+
+:class:`TeleopLink` is an ``attach`` hook of :func:`digital_clay.server.serve`. It puts the
+clay on Zenoh with a :class:`~digital_clay.net.node.NetNode` that publishes the clay's touches
+and renders the remote's models by admittance (capped at
+:data:`~.coupling.STABLE_MAX_N_PER_M`), and beside it:
+
+* displays the remote surface (``state/heights``) when :class:`~.coupling.SurfaceFollower`
+  says so;
+* keeps the remote's scene (``state/scene``) and geometry (its ``capabilities``) for the page;
+* moves the remote's carriage (``cmd/carriage``), refusing a position out of the scene's range;
+* watches the remote: silent for :data:`LOST_AFTER_S`, or its liveliness token gone, the link
+  is *lost* — the clay goes rigid (the surface holds its shape, a touched pin holds) and stops
+  following; when the remote is heard again the rendering comes back.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+
+from ..net import wire
+from ..net.launch import query
+from ..net.node import LinkShim, NetNode
+from ..net.session import Keys, NetConfig
+from . import coupling
+
+#: The remote counts as lost once silent this long, s (its surface comes at 30 Hz).
+LOST_AFTER_S = 0.3
+#: How often the watchdog looks, s.
+WATCH_S = 0.05
+
+
+class TeleopLink:
+    """The local clay ``name`` coupled to remote ``remote`` over ``config``; ``shim`` delays and
+    drops what the clay receives (as for any node)."""
+
+    def __init__(self, remote: str = "remote", name: str = "clay", config: NetConfig | None = None,
+                 shim: LinkShim | None = None, prior_n_per_m: float = 100.0):
+        self.remote = Keys(remote)
+        self.name = Keys(name).name
+        if self.remote.name == self.name:
+            raise ValueError(f"the clay and its remote cannot both be named {name!r}")
+        self.config = config or NetConfig()
+        self.shim = shim
+        self.prior_n_per_m = prior_n_per_m
+        self.node: NetNode | None = None
+        self.service = None
+        self._loop = None
+        self._declared: list = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.counters = wire.Counters()
+        self.follower: coupling.SurfaceFollower | None = None
+        #: The remote's capabilities (size, scene, geometry, carriage range), once answered.
+        self.capabilities: dict | None = None
+        self.scene: dict | None = None
+        self.remote_status: dict | None = None
+        self._heard = -np.inf
+        self._alive = False
+        self.lost = True
+        self.lost_since = time.monotonic()
+        self.losses = 0
+        self.message = "waiting for the remote"
+
+    # --- lifecycle -----------------------------------------------------------------------------
+
+    def attach(self, service, loop):
+        """Start on the server's event loop; returns :meth:`close`."""
+        self.service, self._loop = service, loop
+        self.follower = coupling.SurfaceFollower(service.device.params["pin"]["stroke_m"])
+        self.node = NetNode(service, self.name, self.config, render_from=(self.remote.name,),
+                            prior_stiffness=self.prior_n_per_m, render_ceiling=coupling.STABLE_MAX_N_PER_M,
+                            shim=self.shim).start(loop)
+        session = self.node.session
+        r = self.remote
+        self._declared.append(session.declare_subscriber(r.heights, self._on_heights))
+        self._declared.append(session.declare_subscriber(r.scene, self._on_scene))
+        self._declared.append(session.declare_subscriber(r.status, self._on_status))
+        self._declared.append(session.liveliness().declare_subscriber(r.alive, self._on_alive, history=True))
+        service.teleop = self
+        # Until the remote is heard the clay holds its shape.
+        loop.call_soon_threadsafe(self._go_rigid)
+        self._thread = threading.Thread(target=self._watch, name="teleop-watch", daemon=True)
+        self._thread.start()
+        return self.close
+
+    def close(self) -> None:
+        """Leave the network (the node's session closes with it)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        for d in self._declared:
+            try:
+                d.undeclare()
+            except Exception:  # noqa: BLE001 - the session may be closing under us
+                pass
+        self._declared.clear()
+        if self.node is not None:
+            self.node.close()
+        if self.service is not None:
+            self.service.teleop = None
+
+    # --- what arrives (Zenoh's threads) ------------------------------------------------------
+
+    def _heard_now(self) -> None:
+        with self._lock:
+            self._heard = time.monotonic()
+
+    def _on_heights(self, sample) -> None:
+        message = self.counters.take(str(sample.key_expr), sample.payload.to_bytes(), wire.KIND_HEIGHTS)
+        if message is None or (self.shim is not None and self.shim.drops()):
+            return
+        self._heard_now()
+        heights = message.body.heights_m
+        dev = self.service.device
+        if heights.shape != (dev.rows, dev.cols):
+            self.counters.count("rejected", f"{self.remote.heights}: {heights.shape[1]}×{heights.shape[0]} heights "
+                                            f"for this {dev.cols}×{dev.rows} clay")
+            return
+        if self.lost:
+            return
+        snap = dev.snapshot()
+        pressed = bool((snap["signals"]["hot_area"] > 0.5).any())
+        shape = self.follower.update(heights, time.monotonic(), pressed)
+        if shape is not None:
+            self._later(self._display, shape)
+
+    def _on_scene(self, sample) -> None:
+        message = self.counters.take(str(sample.key_expr), sample.payload.to_bytes(), wire.KIND_STATUS)
+        if message is None:
+            return
+        self._heard_now()
+        with self._lock:
+            self.scene = message.body
+
+    def _on_status(self, sample) -> None:
+        message = self.counters.take(str(sample.key_expr), sample.payload.to_bytes(), wire.KIND_STATUS)
+        if message is not None:
+            with self._lock:
+                self.remote_status = message.body
+
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        self._alive = sample.kind == zenoh.SampleKind.PUT
+        if self._alive:
+            self._heard_now()
+
+    def _later(self, fn, *args) -> None:
+        loop = self._loop
+        if loop is None or loop.is_closed():
+            return
+        delay = self.shim.delay_s if self.shim is not None else 0.0
+        if delay > 0:
+            loop.call_soon_threadsafe(loop.call_later, delay, fn, *args)
+        else:
+            loop.call_soon_threadsafe(fn, *args)
+
+    # --- on the event loop -------------------------------------------------------------------
+
+    def _display(self, shape: np.ndarray) -> None:
+        try:
+            self.service.display(shape, clip=True)
+        except (ValueError, TypeError) as e:
+            self.counters.count("rejected", f"displaying the remote surface: {e}")
+
+    def _go_rigid(self) -> None:
+        try:
+            self.service.set_haptic_mode("rigid")
+        except (ValueError, TypeError) as e:
+            self.counters.count("rejected", f"holding the clay rigid: {e}")
+
+    def _come_back(self) -> None:
+        if self.node is not None:
+            self.node.restore_rendering()
+        if self.follower is not None:
+            self.follower.shown = None  # show the remote's surface afresh
+
+    # --- the watchdog ------------------------------------------------------------------------
+
+    def _watch(self) -> None:
+        while not self._stop.wait(WATCH_S):
+            now = time.monotonic()
+            with self._lock:
+                silent = now - self._heard
+            heard = silent < LOST_AFTER_S and self._alive
+            if heard and self.capabilities is None:
+                self._ask_capabilities()
+            if self.lost and heard and self.capabilities is not None:
+                self.lost, self.message = False, ""
+                self._later(self._come_back)
+            elif not self.lost and not heard:
+                self.lost, self.lost_since, self.losses = True, now, self.losses + 1
+                self.message = (f"the remote {self.remote.name!r} stopped" if not self._alive else
+                                f"nothing from the remote {self.remote.name!r} for {silent:.1f} s")
+                self._loop.call_soon_threadsafe(self._go_rigid)
+
+    def _ask_capabilities(self) -> None:
+        session = self.node.session if self.node is not None else None
+        if session is None:
+            return
+        caps = query(session, self.remote.capabilities, timeout_s=1.0)
+        if caps is None:
+            return
+        dev = self.service.device
+        if (caps.get("rows"), caps.get("cols")) != (dev.rows, dev.cols):
+            self.message = (f"the remote {self.remote.name!r} has {caps.get('cols')}×{caps.get('rows')} avatar pins; "
+                            f"this clay has {dev.cols}×{dev.rows}")
+            return
+        self.capabilities = caps
+
+    # --- the API -------------------------------------------------------------------------------
+
+    def move_carriage(self, x_m: float, y_m: float, z_m: float) -> None:
+        """Move the remote's carriage to ``(x, y, z)`` m; a position out of the scene's range, or
+        no remote yet, raises ``ValueError`` saying which."""
+        caps = self.capabilities
+        if caps is None or self.node is None or self.node.session is None:
+            raise ValueError(f"the remote {self.remote.name!r} has not answered yet: there is no carriage to move")
+        for axis, v, (lo, hi) in zip("xyz", (x_m, y_m, z_m), caps["carriage_range_m"]):
+            if not (np.isfinite(v) and lo <= v <= hi):
+                raise ValueError(f"carriage {axis} = {v * 1e3:g} mm is outside the scene's range "
+                                 f"[{lo * 1e3:g}, {hi * 1e3:g}] mm")
+        self.node.session.put(self.remote.carriage_cmd, json.dumps({"x": x_m, "y": y_m, "z": z_m}))
+
+    def state(self) -> dict:
+        """The link and the remote scene now (SI): ``connected``, ``message``, the lost time, the
+        scene (poses, the avatar pins' heights and forces, the carriage), each pin's model."""
+        with self._lock:
+            scene, status, silent = self.scene, self.remote_status, time.monotonic() - self._heard
+        models = None
+        if self.node is not None and self.node.renderer is not None:
+            r = self.node.renderer
+            dev = self.service.device
+            models = [[r.rendered.get((x, y), r.prior) for x in range(dev.cols)] for y in range(dev.rows)]
+        return {"remote": self.remote.name, "connected": not self.lost, "message": self.message,
+                "silent_s": float(silent) if np.isfinite(silent) else None,
+                "lost_for_s": (time.monotonic() - self.lost_since) if self.lost else 0.0, "losses": self.losses,
+                "scene": scene, "remote_status": status, "rendered_n_per_m": models,
+                "capabilities": self.capabilities, "counters": self.counters.as_dict()}
