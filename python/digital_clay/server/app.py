@@ -632,6 +632,12 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
         return [p.TeleopGeom(id=g["id"], name=g["name"], type=g["type"], size_mm=[v * 1e3 for v in g["size"]],
                              rgba=g["rgba"]) for g in caps["geometry"]]
 
+    @app.get("/api/teleop/events", summary="Latency events of both ends, wall clock ns (touch_start, remote_moved, "
+                                           "remote_pressing, force_heard)",
+             responses=errors(s404="The server is not teleoperating"))
+    async def get_teleop_events():
+        return await asyncio.to_thread(teleop_link().latency_events)
+
     @app.put("/api/teleop/carriage", response_model=Ack, summary="Move the remote's carriage (mm)",
              responses=errors(400, s404="The server is not teleoperating"))
     async def put_carriage(body: p.CarriageBody):

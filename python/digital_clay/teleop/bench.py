@@ -140,7 +140,7 @@ def press_every_pin(name: str, delay_s: float = 0.0, loss: float = 0.0, twin_ove
         depth = rest[p] - float(np.mean(h[:, y, x]))
         half = len(h) // 2
         latency = (co.moved_at[p] - co.touched_at[p]) if p in co.moved_at and p in co.touched_at else None
-        per_pin[p] = {"force_n": float(np.mean(f[:, y, x])), "depth_m": depth,
+        per_pin[p] = {"taken": p in co.touched_at, "force_n": float(np.mean(f[:, y, x])), "depth_m": depth,
                       "rendered_n_per_m": float(np.mean(f[:, y, x]) / depth) if depth > COUNT_M else float("inf"),
                       "asked_n_per_m": coupling.render_stiffness(models[p]),
                       "object_n_per_m": objects.get(p, float("nan")),
@@ -150,7 +150,8 @@ def press_every_pin(name: str, delay_s: float = 0.0, loss: float = 0.0, twin_ove
                                       and np.ptp(q[half:, y, x]) <= np.ptp(q[:half, y, x]) + COUNT_M),
                       "created_j": float(created[y, x]), "resolution_j": forces[p] * COUNT_M,
                       "latency_s": latency}
-    return {"pins": per_pin, "lid_closed_rad": max(lid, key=abs) if lid else None}
+    return {"pins": per_pin, "lid_closed_rad": max(lid, key=abs) if lid else None,
+            "displays": len(co.operator.displays)}
 
 
 def _wait_for_display(co: coupling.Cosimulation, most_s: float = 10.0) -> None:
@@ -166,6 +167,94 @@ def _lid_angle(site: coupling.RemoteSite) -> float | None:
         return float(site.scene.data.joint("hinge").qpos[0])
     except KeyError:
         return None
+
+
+#: The served latency runs: presses per link condition, the force, how long each is held and
+#: the rest after it, s.
+SERVED_PRESSES = 6
+SERVED_FORCE_N = 0.45
+SERVED_HOLD_S, SERVED_REST_S = 2.0, 2.5
+
+
+def served_latency(delay_ms: float = 0.0, loss: float = 0.0, presses: int = SERVED_PRESSES,
+                   scene: str = "soft-block") -> dict:
+    """``dclay teleop SCENE`` started as a user would (the clay served on the wall clock, the
+    remote its own process, Zenoh on loopback, the shim's delay and loss on what each end
+    receives), pressed ``presses`` times through the HTTP API with a force; per press, the wall
+    clock from the clay's touch starting to the avatar pin moving 0.5 mm, and to the clay
+    hearing the avatar's force over 0.1 N; also from the remote sensing that force to the clay
+    hearing it. Returns each series in ms."""
+    from ..net.launch import Child
+
+    child = Child("teleop", scene, "--port", "0", "--delay-ms", str(delay_ms), "--loss", str(loss),
+                  label="dclay teleop")
+    try:
+        child.wait_for("Digital Clay is serving", timeout_s=90.0)
+        http = _Http(child.url)
+        deadline = time.monotonic() + 60.0
+        while not http.call("GET", "/api/teleop").get("connected"):
+            if time.monotonic() > deadline:
+                raise RuntimeError("the remote was not heard within 60 s")
+            time.sleep(0.2)
+        _wait_idle(http)
+        for i in range(presses):
+            pin = (1 + i % 3, 1 + (i // 3) % 3)
+            http.call("POST", "/api/finger", {"x": pin[0], "y": pin[1], "force_n": SERVED_FORCE_N, "ramp_s": 0.1})
+            time.sleep(SERVED_HOLD_S)
+            http.call("DELETE", "/api/finger")
+            time.sleep(SERVED_REST_S)
+            _wait_idle(http)
+        events = http.call("GET", "/api/teleop/events")
+    finally:
+        child.stop(grace_s=20.0)
+    return _latencies(events)
+
+
+class _Http:
+    """JSON over HTTP to a served clay (the standard library's client: the benchmark needs no more)."""
+
+    def __init__(self, url: str):
+        self.base = url.split("?")[0].rstrip("/")
+
+    def call(self, method: str, path: str, body: dict | None = None):
+        """``method`` ``path`` with a JSON ``body``; the JSON answer."""
+        import urllib.request
+
+        data = json.dumps(body).encode() if body is not None else None
+        request = urllib.request.Request(self.base + path, data=data, method=method,
+                                         headers={"content-type": "application/json"} if data else {})
+        with urllib.request.urlopen(request, timeout=10.0) as reply:
+            return json.loads(reply.read() or b"null")
+
+
+def _wait_idle(http, most_s: float = 20.0) -> None:
+    """Wait until the served clay's display is not under way."""
+    end = time.monotonic() + most_s
+    while http.call("GET", "/api/telemetry").get("busy") and time.monotonic() < end:
+        time.sleep(0.1)
+
+
+def _latencies(events: dict) -> dict:
+    """Pair each touch start with the remote's next events on that pin (ms)."""
+    starts = [e for e in events["clay"] if e["event"] == "touch_start"]
+    out: dict[str, list[float]] = {"press_to_moved_ms": [], "press_to_force_heard_ms": [], "force_to_heard_ms": []}
+
+    def next_after(kind: str, pin, t_ns: int, source: list) -> int | None:
+        later = [e["t_ns"] for e in source if e["event"] == kind and e["pin"] == pin and e["t_ns"] >= t_ns]
+        return min(later) if later else None
+
+    for s in starts:
+        moved = next_after("remote_moved", s["pin"], s["t_ns"], events["remote"])
+        pressing = next_after("remote_pressing", s["pin"], s["t_ns"], events["remote"])
+        heard = next_after("force_heard", s["pin"], s["t_ns"], events["clay"])
+        if moved is not None:
+            out["press_to_moved_ms"].append((moved - s["t_ns"]) / 1e6)
+        if heard is not None:
+            out["press_to_force_heard_ms"].append((heard - s["t_ns"]) / 1e6)
+        if heard is not None and pressing is not None and heard >= pressing:
+            out["force_to_heard_ms"].append((heard - pressing) / 1e6)
+    out["presses"] = len(starts)
+    return out
 
 
 def step_rate(name: str, seconds: float = 2.0) -> float:
@@ -203,6 +292,14 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
                 print(f"{name:12s} {twin:9s} {link:10s} " + ", ".join(
                     f"{k} {v}" for k, v in figures["runs"][-1].items() if k in ("rendered_ratio", "within", "bounded", "created_ratio")),
                     flush=True)
+    figures["latency"] = {}
+    for link in ("loopback", "+20 ms", "+50 ms", "+100 ms", "20 % loss"):
+        if quick and link not in ("loopback", "+100 ms"):
+            continue
+        delay, loss = LINKS[link]
+        figures["latency"][link] = served_latency(delay * 1e3, loss, presses=3 if quick else SERVED_PRESSES)
+        print(f"served {link:10s} " + ", ".join(f"{k} {spread(v)}" for k, v in figures["latency"][link].items()
+                                               if isinstance(v, list)), flush=True)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "figures.json").write_text(json.dumps(figures, indent=1, default=float))
@@ -211,13 +308,17 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
 
 
 def _summary(result: dict, object_k: float, name: str) -> dict:
-    pins = result["pins"]
+    every = result["pins"]
+    # The stiffness and stability figures are of the presses the clay took as touches; a press
+    # it did not take is held by the display (the hot area's limits, docs/haptics.md) and is
+    # counted apart. The energy is every pressed pin's.
+    pins = {p: v for p, v in every.items() if v["taken"]}
     target = coupling.STABLE_MAX_N_PER_M if object_k > coupling.STABLE_MAX_N_PER_M else object_k
     # Each pin against the object under it (or the stable maximum where that is stiffer).
     ratios = [p["rendered_n_per_m"] / min(p["object_n_per_m"], coupling.STABLE_MAX_N_PER_M) for p in pins.values()]
     settled = [p["local_pp_m"] <= COUNT_M and p["remote_pp_m"] <= COUNT_M for p in pins.values()]
     bounded = [p["bounded"] for p in pins.values()]
-    created = [p["created_j"] / p["resolution_j"] for p in pins.values()]
+    created = [p["created_j"] / p["resolution_j"] for p in every.values()]
     latency = [p["latency_s"] for p in pins.values() if p["latency_s"] is not None]
     soft = object_k <= coupling.STABLE_MAX_N_PER_M
     within = sum(abs(r - 1.0) <= STIFFNESS_TOLERANCE for r in ratios)
@@ -230,7 +331,8 @@ def _summary(result: dict, object_k: float, name: str) -> dict:
             "settled": f"{sum(settled)}/{len(pins)}", "bounded": f"{sum(bounded)}/{len(pins)}",
             "local_pp_mm": spread([p["local_pp_m"] * 1e3 for p in pins.values()]),
             "remote_pp_mm": spread([p["remote_pp_m"] * 1e3 for p in pins.values()]),
-            "created_ratio": spread(created), "created_max_j": max((p["created_j"] for p in pins.values()), default=0.0),
+            "created_ratio": spread(created), "created_max_j": max((p["created_j"] for p in every.values()), default=0.0),
+            "pressed": len(every), "displays": result.get("displays", 0),
             "latency_ms": spread([v * 1e3 for v in latency]), "latency_pins": len(latency),
             "lid_closed_deg": (np.degrees(result["lid_closed_rad"]) if result["lid_closed_rad"] is not None else None),
             "soft": soft, "raw": {f"{x},{y}": v for (x, y), v in pins.items()}}
@@ -248,21 +350,37 @@ def report(figures: dict) -> str:
         lines.append(f"| {name} | {k:.0f} | {target:.0f}{' (stable maximum)' if k > target else ''} | "
                      f"{figures['step_rate'][name]:.1f} |")
     lines += ["", "## Stiffness, stability, energy and latency, per pin (min / median / max)", "",
-              "Rendered = the hand's force over the depth (from where the pin stood before its press), as a ratio to the "
-              "object's stiffness under that pin (probed in the scene; the stable maximum where the object is stiffer), "
-              "split into the clay's rendering of the model it was sent and the remote's model of the object; settled = local and avatar pin within one count (0.25 mm) peak to peak while held; bounded = "
-              "neither pin's swing grows by a count from the held tail's first second to its last; energy created = the most the pin gave back beyond "
-              "what the hand put in, as a ratio to the resolution (held force × one count; ≤ 0 is passive); latency = "
-              "from the touch leaving the clay to the avatar pin moving 0.5 mm.", "",
-              "| scene | twin | link | pins | rendered / object | within 15 % | rendered / model | model / object "
+              "Rendered = the hand's force over the depth (from where the pin stood before its press), as a ratio "
+              "to the object's stiffness under that pin (probed in the scene; the stable maximum where the object is "
+              "stiffer), split into the clay's rendering of the model it was sent and the remote's model of the "
+              "object, over the presses the clay took as touches (taken / pressed; a press not taken is held by the "
+              "display). Settled = local and avatar pin within one count (0.25 mm) peak to peak while held; bounded "
+              "= neither pin's swing grows by a count from the held tail's first second to its last. Energy created "
+              "= the most a pin gave back beyond what the hand put in, over every pressed pin, as a ratio to the "
+              "resolution (held force × one count; ≤ 0 is passive). Latency = from the touch leaving the clay to the "
+              "avatar pin moving 0.5 mm.", "",
+              "| scene | twin | link | taken / pressed | rendered / object | within 15 % | rendered / model | model / object "
               "| settled | bounded | local p-p mm | avatar p-p mm | energy created / resolution | latency ms | lid closed ° |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in figures["runs"]:
         lid = f"{r['lid_closed_deg']:.1f}" if r["lid_closed_deg"] is not None else "–"
-        lines.append(f"| {r['scene']} | {r['twin']} | {r['link']} | {r['pins']} | {r['rendered_ratio']} | {r['within']} | "
+        lines.append(f"| {r['scene']} | {r['twin']} | {r['link']} | {r['pins']}/{r.get('pressed', r['pins'])} | "
+                     f"{r['rendered_ratio']} | {r['within']} | "
                      f"{r['rendering_ratio']} | {r['model_ratio']} | "
                      f"{r['settled']} | {r['bounded']} | {r['local_pp_mm']} | {r['remote_pp_mm']} | {r['created_ratio']} | "
                      f"{r['latency_ms']} | {lid} |")
+    if figures.get("latency"):
+        lines += ["", "## End-to-end latency on the wall clock (dclay teleop, Zenoh on loopback; min / median / max, ms)",
+                  "", "The clay served and the remote its own process, as `dclay teleop` starts them, the shim's delay "
+                  "and loss on what each end receives; presses of 0.45 N through the HTTP API. Press → avatar moved: "
+                  "the clay's touch starting to the avatar pin moving 0.5 mm; press → force at the clay: to the clay "
+                  "hearing the avatar's force over 0.1 N; force → clay: from the remote sensing it to the clay hearing "
+                  "it. The clay's own rendering needs no round trip: it renders the model it holds at once.", "",
+                  "| link | presses | press → avatar moved | press → force at the clay | force → clay |",
+                  "|---|---|---|---|---|"]
+        for link, lat in figures["latency"].items():
+            lines.append(f"| {link} | {lat['presses']} | {spread(lat['press_to_moved_ms'])} | "
+                         f"{spread(lat['press_to_force_heard_ms'])} | {spread(lat['force_to_heard_ms'])} |")
     return "\n".join(lines) + "\n"
 
 

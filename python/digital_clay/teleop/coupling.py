@@ -286,6 +286,8 @@ class Operator:
         device.set_material("elastic", stiffness=prior_n_per_m, damping=force.critical_damping(prior_n_per_m))
         self._held: set[tuple[int, int]] = set()
         self.follower = SurfaceFollower(float(device.params["pin"]["stroke_m"]))
+        #: When (device time, s) the remote surface was displayed.
+        self.displays: list[float] = []
 
     def take_surface(self, heights_m: np.ndarray, now_s: float) -> bool:
         """Display the remote surface when :class:`SurfaceFollower` says it is due."""
@@ -293,6 +295,7 @@ class Operator:
         if shape is None:
             return False
         self.device.display(shape)
+        self.displays.append(now_s)
         return True
 
     def take_models(self, models: list[wire.EnvironmentModel]) -> None:

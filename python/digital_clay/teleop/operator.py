@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections import deque
 
 import numpy as np
 
@@ -32,6 +33,8 @@ from . import coupling
 LOST_AFTER_S = 0.3
 #: How often the watchdog looks, s.
 WATCH_S = 0.05
+#: A remote pin's force over this, N, in a scene state is logged once per touch (latency events).
+FORCE_EVENT_N = 0.1
 
 
 class TeleopLink:
@@ -66,6 +69,9 @@ class TeleopLink:
         self.lost_since = time.monotonic()
         self.losses = 0
         self.message = "waiting for the remote"
+        #: Latency events (wall clock ns): ``force_heard``, a touched avatar pin's force first in a scene state.
+        self.events: deque = deque(maxlen=400)
+        self._pressing: set[tuple[int, int]] = set()
 
     # --- lifecycle -----------------------------------------------------------------------------
 
@@ -113,30 +119,13 @@ class TeleopLink:
 
     def _on_heights(self, sample) -> None:
         message = self.counters.take(str(sample.key_expr), sample.payload.to_bytes(), wire.KIND_HEIGHTS)
-        if message is None or (self.shim is not None and self.shim.drops()):
-            return
-        self._heard_now()
-        heights = message.body.heights_m
-        dev = self.service.device
-        if heights.shape != (dev.rows, dev.cols):
-            self.counters.count("rejected", f"{self.remote.heights}: {heights.shape[1]}×{heights.shape[0]} heights "
-                                            f"for this {dev.cols}×{dev.rows} clay")
-            return
-        if self.lost:
-            return
-        snap = dev.snapshot()
-        pressed = bool((snap["signals"]["hot_area"] > 0.5).any())
-        shape = self.follower.update(heights, time.monotonic(), pressed)
-        if shape is not None:
-            self._later(self._display, shape)
+        if message is not None and not (self.shim is not None and self.shim.drops()):
+            self._later(self._take_heights, message.body.heights_m)
 
     def _on_scene(self, sample) -> None:
         message = self.counters.take(str(sample.key_expr), sample.payload.to_bytes(), wire.KIND_STATUS)
-        if message is None:
-            return
-        self._heard_now()
-        with self._lock:
-            self.scene = message.body
+        if message is not None and not (self.shim is not None and self.shim.drops()):
+            self._later(self._take_scene, message.body)
 
     def _on_status(self, sample) -> None:
         message = self.counters.take(str(sample.key_expr), sample.payload.to_bytes(), wire.KIND_STATUS)
@@ -162,6 +151,40 @@ class TeleopLink:
             loop.call_soon_threadsafe(fn, *args)
 
     # --- on the event loop -------------------------------------------------------------------
+
+    def _take_heights(self, heights: np.ndarray) -> None:
+        """The remote surface, arrived (after the shim): displayed when the follower says so."""
+        self._heard_now()
+        dev = self.service.device
+        if heights.shape != (dev.rows, dev.cols):
+            self.counters.count("rejected", f"{self.remote.heights}: {heights.shape[1]}×{heights.shape[0]} heights "
+                                            f"for this {dev.cols}×{dev.rows} clay")
+            return
+        if self.lost:
+            return
+        pressed = bool((dev.snapshot()["signals"]["hot_area"] > 0.5).any())
+        shape = self.follower.update(heights, time.monotonic(), pressed)
+        if shape is not None:
+            self._display(shape)
+
+    def _take_scene(self, body: dict) -> None:
+        """The remote scene, arrived (after the shim): kept for the page; a touched avatar pin's
+        first force over :data:`FORCE_EVENT_N` is logged."""
+        self._heard_now()
+        with self._lock:
+            self.scene = body
+        try:
+            cols = self.service.device.cols
+            touched = {(int(x), int(y)) for x, y in body["touched"]}
+            forces = body["forces_n"]
+        except (KeyError, TypeError, ValueError):
+            return
+        self._pressing &= touched
+        for x, y in touched - self._pressing:
+            if 0 <= y * cols + x < len(forces) and forces[y * cols + x] > FORCE_EVENT_N:
+                self._pressing.add((x, y))
+                self.events.append({"event": "force_heard", "pin": [x, y], "t_ns": time.time_ns(),
+                                    "force_n": float(forces[y * cols + x])})
 
     def _display(self, shape: np.ndarray) -> None:
         try:
@@ -227,6 +250,16 @@ class TeleopLink:
                 raise ValueError(f"carriage {axis} = {v * 1e3:g} mm is outside the scene's range "
                                  f"[{lo * 1e3:g}, {hi * 1e3:g}] mm")
         self.node.session.put(self.remote.carriage_cmd, json.dumps({"x": x_m, "y": y_m, "z": z_m}))
+
+    def latency_events(self) -> dict:
+        """The latency events (wall clock ns) of both ends: the clay's (``touch_start`` from its
+        node, ``force_heard`` from this link) and the remote's (``remote_moved``,
+        ``remote_pressing``; asked over Zenoh, empty if it does not answer within 1 s)."""
+        clay = list(self.node.stats()["events"]) if self.node is not None else []
+        clay += list(self.events)
+        session = self.node.session if self.node is not None else None
+        answer = query(session, self.remote.stats, timeout_s=1.0) if session is not None else None
+        return {"clay": clay, "remote": (answer or {}).get("events", [])}
 
     def state(self) -> dict:
         """The link and the remote scene now (SI): ``connected``, ``message``, the lost time, the

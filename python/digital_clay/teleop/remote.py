@@ -24,6 +24,7 @@ import json
 import random
 import threading
 import time
+from collections import deque
 
 import numpy as np
 
@@ -33,6 +34,12 @@ from . import coupling, scene as scenes
 
 #: The most scene time stepped at one wake-up to catch up with the wall clock, s.
 MAX_CATCH_UP_S = 0.05
+#: A touched avatar pin counts as moved this far down from where its touch found it, m, and
+#: as pressing once its force is over this, N (latency events).
+MOVED_M = 0.5e-3
+FORCE_EVENT_N = 0.1
+#: Latency events kept for the stats query.
+EVENTS_KEPT = 400
 #: The rates the surface, the scene and the status go out at, Hz, and the models' period, s.
 HEIGHTS_HZ = 30.0
 SCENE_HZ = 30.0
@@ -70,6 +77,11 @@ class RemoteNode:
         self.lsb_nm = wire.height_lsb_nm(eff.stroke_m)
         self.geometry = site.scene.geometry()
         self._geom_ids = [g["id"] for g in self.geometry]
+        #: Latency events (wall clock ns): ``remote_moved`` and ``remote_pressing`` per touch.
+        self.events: deque = deque(maxlen=EVENTS_KEPT)
+        self._events_lock = threading.Lock()
+        #: Touched pin -> (its height when its touch arrived, m; moved logged; pressing logged).
+        self._watched: dict[tuple[int, int], list] = {}
         #: Scene seconds stepped per wall second, over the last status period.
         self.real_time_factor = 0.0
         self.late_ticks = 0
@@ -86,6 +98,7 @@ class RemoteNode:
             self._declared.append(session.declare_subscriber(self.operator.touch, self._on_touch))
             self._declared.append(session.declare_subscriber(k.carriage_cmd, self._on_carriage))
             self._declared.append(session.declare_queryable(k.capabilities, self._on_capabilities))
+            self._declared.append(session.declare_queryable(k.stats, self._on_stats))
             self._declared.append(session.liveliness().declare_token(k.alive))
         except BaseException:
             self.close()
@@ -118,6 +131,31 @@ class RemoteNode:
 
     def _on_capabilities(self, query) -> None:
         query.reply(query.key_expr, wire.encode_json(wire.KIND_CAPABILITIES, self.epoch, 0, self.capabilities()))
+
+    def _on_stats(self, query) -> None:
+        with self._events_lock:
+            events = list(self.events)
+        body = {"name": self.keys.name, "counters": self.counters.as_dict(), "events": events}
+        query.reply(query.key_expr, wire.encode_json(wire.KIND_STATUS, self.epoch, 0, body))
+
+    def _watch_touches(self) -> None:
+        """Log the first moment each touched pin moved, and pressed, after its touch arrived."""
+        touched = self.site.touch_starts()
+        for pin in list(self._watched):
+            if pin not in touched:
+                del self._watched[pin]
+        if not touched:
+            return
+        q, f = self.site.scene.heights(), self.site.scene.forces()
+        for (x, y) in touched:
+            w = self._watched.setdefault((x, y), [float(q[y, x]), False, False])
+            for i, event, due in ((1, "remote_moved", w[0] - q[y, x] > MOVED_M),
+                                  (2, "remote_pressing", f[y, x] > FORCE_EVENT_N)):
+                if due and not w[i]:
+                    w[i] = True
+                    with self._events_lock:
+                        self.events.append({"event": event, "pin": [x, y], "t_ns": time.time_ns(),
+                                            "force_n": float(f[y, x])})
 
     def capabilities(self) -> dict:
         """The effector's size, the scene and its geometry, the carriage's range, the keys."""
@@ -166,6 +204,7 @@ class RemoteNode:
                 ticks = int(behind / coupling.TICK_S)
                 if ticks > 0:
                     self.site.step(ticks * coupling.TICK_S)
+                    self._watch_touches()
                 self._publish(now, next_heights, next_scene, next_model)
                 if now >= next_heights:
                     next_heights = now + 1.0 / HEIGHTS_HZ
