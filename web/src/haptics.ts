@@ -243,6 +243,7 @@ export class HapticPanel {
   }
 
   private showRegions(t: Telemetry): void {
+    const REGIONS_LISTED = 4;
     const cols = Number($<HTMLInputElement>("region-w").max), rows = Number($<HTMLInputElement>("region-h").max);
     const parts = t.haptic.regions.map((r) => {
       const g = r.region;
@@ -250,8 +251,13 @@ export class HapticPanel {
         : g.width === 1 && g.height === 1 ? `pin (${g.x}, ${g.y})` : `(${g.x}, ${g.y}) ${g.width}×${g.height}`;
       return `${r.material} ${where}`;
     });
+    // Many regions (a remote's model gives each pin its own) are told by material, not one by one.
+    const counts = new Map<string, number>();
+    for (const r of t.haptic.regions) counts.set(r.material, (counts.get(r.material) ?? 0) + 1);
+    const told = parts.length <= REGIONS_LISTED ? parts.join(", then ")
+      : [...counts].map(([m, n]) => `${m} in ${n} regions`).join(", ") + " (hover for each)";
     const el = $("material-now");
-    el.textContent = `On the surface: ${parts.join(", then ")} · pin (${t.pin.x}, ${t.pin.y}): ${t.pin.material}`;
+    el.textContent = `On the surface: ${told} · pin (${t.pin.x}, ${t.pin.y}): ${t.pin.material}`;
     el.title = t.haptic.regions.map((r) => `${r.material} at (${r.region.x}, ${r.region.y}) ${r.region.width}×${r.region.height}: ` +
       describeParams(this.spec("material", r.material), r.params)).join("\n");
   }

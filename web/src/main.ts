@@ -6,6 +6,7 @@ import { readNumber } from "./fields";
 import { ForceDepthPlot } from "./forceplot";
 import { HapticPanel } from "./haptics";
 import { PinPlots } from "./plots";
+import { TeleopPanel } from "./teleop";
 import { Color } from "three";
 import { FORCE_FULL_N, PALETTE, PIN_NUMBERS_MAX, PinScene, pinColour, type ColourBy } from "./scene";
 
@@ -28,6 +29,7 @@ let selected = 0;
  * in the other haptic modes, or the finger panel's Press). */
 let press: { index: number; kind: "depth" | "force"; depthMm: number; forceN: number; sentAt: number; pending: boolean } | null = null;
 let fdPlot: ForceDepthPlot | null = null;
+let teleop: TeleopPanel | null = null;
 let modeChoices: { name: string; description: string }[] = [];
 /** The server session the page last said hello to (a new one restarts the device's clock). */
 let session: string | null = null;
@@ -356,6 +358,8 @@ const link = new Link({
       plots = new PinPlots($("plots"));
       fdPlot = new ForceDepthPlot($("fd-plot"));
       buildTopView(hello.device.rows, hello.device.cols);
+      teleop = new TeleopPanel({ selected: () => pinXY(selected), message: (text) => showMessage(text) });
+      void teleop.start(hello.device.rows, hello.device.cols).catch(() => undefined);
       exposeForTests();
     }
     plots?.setVelocityEstimator(hello.device.velocity_estimator);
@@ -1412,5 +1416,7 @@ function exposeForTests(): void {
     renderStats: () => scene?.renderStats() ?? { frames: 0, ms: 0, calls: 0 },
     /** Render the next frame whether or not anything changed. */
     invalidate: () => scene?.invalidate(),
+    /** The remote manipulator's panel: the state drawn and each avatar pin's drawn height (mm). */
+    teleop: () => teleop?.testState() ?? null,
   };
 }

@@ -38,8 +38,9 @@ MAX_TIMESTEP_S = 1e-3
 CARRIAGE_RANGE_M = ((-0.1, 0.1), (-0.1, 0.1), (0.0, 0.25))
 #: An avatar pin's moving mass, kg (its weight is compensated by its servo).
 PIN_MASS_KG = 0.005
-#: An avatar pin's length below the carriage when fully extended beyond its stroke, m.
-PIN_LENGTH_M = 0.06
+#: An avatar pin's length beyond its stroke, m: a retracted pin stays this far inside the
+#: carriage's housing (which is as tall as a pin).
+PIN_OVERLAP_M = 0.01
 #: The servo's stiffness, N/m, and damping, N·s/m (critically damped on the pin's mass).
 SERVO_STIFFNESS_N_PER_M = 2000.0
 SERVO_DAMPING_N_S_PER_M = 2.0 * float(np.sqrt(SERVO_STIFFNESS_N_PER_M * PIN_MASS_KG))
@@ -121,10 +122,11 @@ def _add_effector(root: ET.Element, eff: Effector, home_m: tuple[float, float, f
     if world is None:
         raise SceneError("the scene has no <worldbody>")
     carriage = ET.SubElement(world, "body", name="carriage", mocap="true", pos=" ".join(f"{v:.6g}" for v in home_m))
-    housing = [eff.cols * eff.pitch_m / 2.0, eff.rows * eff.pitch_m / 2.0, 0.005]
+    length = eff.stroke_m + PIN_OVERLAP_M
+    housing = [eff.cols * eff.pitch_m / 2.0, eff.rows * eff.pitch_m / 2.0, length / 2.0]
     ET.SubElement(carriage, "geom", name="carriage_housing", type="box", size=" ".join(f"{v:.6g}" for v in housing),
-                  pos="0 0 0.005", contype="0", conaffinity="0", group=str(EFFECTOR_GROUP),
-                  rgba="0.3 0.3 0.35 0.6")
+                  pos=f"0 0 {length / 2.0:.6g}", contype="0", conaffinity="0", group=str(EFFECTOR_GROUP),
+                  rgba="0.3 0.3 0.35 0.45")
     actuators = root.find("actuator")
     if actuators is None:
         actuators = ET.SubElement(root, "actuator")
@@ -132,7 +134,7 @@ def _add_effector(root: ET.Element, eff: Effector, home_m: tuple[float, float, f
     if sensors is None:
         sensors = ET.SubElement(root, "sensor")
     ox, oy = eff.offsets()
-    half = PIN_LENGTH_M / 2.0
+    half = length / 2.0
     for y in range(eff.rows):
         for x in range(eff.cols):
             name = pin_name(x, y)
@@ -247,8 +249,10 @@ class RemoteScene:
         return self._qpos.size
 
     def heights(self) -> np.ndarray:
-        """Every avatar pin's height, m, ``(rows, cols)`` (0 fully extended, a stroke retracted)."""
-        return self.data.qpos[self._qpos].reshape(self.effector.rows, self.effector.cols).copy()
+        """Every avatar pin's height, m, ``(rows, cols)`` (0 fully extended, a stroke retracted;
+        the joint limit's soft give is clipped off)."""
+        q = self.data.qpos[self._qpos].reshape(self.effector.rows, self.effector.cols)
+        return np.clip(q, 0.0, self.effector.stroke_m)
 
     def forces(self) -> np.ndarray:
         """The normal force on every pin's tip, N, ``(rows, cols)``."""
