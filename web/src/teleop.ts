@@ -1,14 +1,14 @@
 // The remote manipulator's panel (dclay teleop): the MuJoCo scene drawn from its geometry and the
 // poses the server relays (no rendering on the server), the link's state, the carriage's
 // controls, and each avatar pin's force — a grid of every pin and a plot of the selected one's.
-// Hidden on a server that is not teleoperating (GET /api/teleop answers 404).
+// Hidden on a server that is not teleoperating (GET /api/teleop answers active: false).
 //
 // The scene is drawn in MuJoCo's own frame (z up, mm) inside a group turned so that its z is
 // three.js' y; poses (position mm, quaternion w x y z) are applied as they come.
 
 import * as THREE from "three";
 import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
-import { ApiError, apiUrl, call } from "./api";
+import { apiUrl, call } from "./api";
 import { axisRange, decimals, ticks } from "./plots";
 
 /** How often the panel asks for the scene, ms. */
@@ -38,7 +38,8 @@ export interface TeleopScene {
 }
 
 export interface TeleopState {
-  remote: string;
+  active: boolean;
+  remote: string | null;
   connected: boolean;
   message: string;
   lost_for_s: number;
@@ -121,13 +122,8 @@ export class TeleopPanel {
   async start(rows: number, cols: number): Promise<void> {
     this.rows = rows;
     this.cols = cols;
-    let state: TeleopState;
-    try {
-      state = await call("GET", apiUrl("/api/teleop"));
-    } catch (e) {
-      if (e instanceof ApiError && e.status === 404) return; // not teleoperating: the panel stays hidden
-      throw e;
-    }
+    const state: TeleopState = await call("GET", apiUrl("/api/teleop"));
+    if (!state.active) return; // not teleoperating: the panel stays hidden
     $("teleop").hidden = false;
     this.build();
     this.show(state);

@@ -617,10 +617,12 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
         return link
 
     @app.get("/api/teleop", response_model=p.TeleopState,
-             summary="The teleoperation link and the remote scene (dclay teleop)",
-             responses=errors(s404="The server is not teleoperating"))
+             summary="The teleoperation link and the remote scene (dclay teleop; active false on another server)")
     async def get_teleop():
-        return p.TeleopState(**_teleop_state(teleop_link().state()))
+        if service.teleop is None:
+            return p.TeleopState(active=False, message="this server is not teleoperating: start it with dclay teleop "
+                                                       "SCENE")
+        return p.TeleopState(active=True, **_teleop_state(service.teleop.state()))
 
     @app.get("/api/teleop/geometry", response_model=list[p.TeleopGeom],
              summary="The remote scene's shapes, to draw with the poses of GET /api/teleop",

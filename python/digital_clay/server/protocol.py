@@ -957,13 +957,15 @@ class TeleopScene(BaseModel):
 
 
 class TeleopState(BaseModel):
-    """The teleoperation link and the remote scene (``dclay teleop``)."""
+    """The teleoperation link and the remote scene (``dclay teleop``); on a server that is not
+    teleoperating only ``active`` (false) and ``message`` say so."""
 
-    remote: str = Field(..., description="The remote's name on Zenoh")
-    connected: bool = Field(..., description="The remote is heard; while false the clay is held rigid")
-    message: str = Field(..., description="Why the link is down (empty while connected)")
-    lost_for_s: float = Field(..., description="How long the link has been down, s (0 while connected)")
-    losses: int = Field(..., description="Times the link was lost")
+    active: bool = Field(..., description="The server teleoperates a remote (dclay teleop)")
+    remote: str | None = Field(None, description="The remote's name on Zenoh")
+    connected: bool = Field(False, description="The remote is heard; while false the clay is held rigid")
+    message: str = Field("", description="Why the link is down (empty while connected)")
+    lost_for_s: float = Field(0.0, description="How long the link has been down, s (0 while connected)")
+    losses: int = Field(0, description="Times the link was lost")
     scene_name: str | None = Field(None, description="The remote's scene")
     carriage_range_mm: list[list[float]] | None = Field(None, description="[[x min, max], [y …], [z …]], mm")
     scene: TeleopScene | None = Field(None, description="The scene now (null until heard)")
