@@ -31,10 +31,9 @@ def test_every_shipped_scene_loads_with_its_pins_resting_on_the_surface(name):
     assert h.shape == f.shape == (5, 5) and np.isfinite(h).all() and np.isfinite(f).all()
     assert ((h >= 0.0) & (h <= EFFECTOR.stroke_m)).all()
     touching = f > 0.5 * scenes.REST_FORCE_N
-    # Every pin over the object rests on it with its preload: the sensor reads the normal force,
-    # the preload over the cosine of the slope under the pin (up to 2× on the sphere's flanks).
+    # Every pin over the object rests on it with its preload (the axial force, on slopes too).
     assert touching.sum() >= 21
-    assert (f[touching] >= 0.8 * scenes.REST_FORCE_N).all() and (f[touching] <= 2.0 * scenes.REST_FORCE_N).all()
+    assert np.allclose(f[touching], scenes.REST_FORCE_N, rtol=0.05)
     kinds = {g["type"] for g in sc.geometry()}
     assert {"plane", "cylinder"} <= kinds
 

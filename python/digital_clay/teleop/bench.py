@@ -101,7 +101,7 @@ def press_every_pin(name: str, delay_s: float = 0.0, loss: float = 0.0, twin_ove
     if objects is None:
         objects = object_stiffnesses(name, scenes.Effector.of(dev.params), pressed)
     forces = {p: float(np.clip(coupling.render_stiffness(models[p]) * PRESS_DEPTH_M, *PRESS_FORCE_N)) for p in pressed}
-    tail: dict[str, list] = {"force": [], "height": [], "remote": []}
+    tail: dict[str, list] = {"force": [], "height": [], "remote": [], "remote_force": []}
     rest: dict[tuple[int, int], float] = {}
     lid: list[float] = []
     # The matrix drive renders one column at a time (docs/haptics.md), so a column is pressed at once.
@@ -119,7 +119,7 @@ def press_every_pin(name: str, delay_s: float = 0.0, loss: float = 0.0, twin_ove
         def sample(c, column=column):
             sig = c.device.snapshot()["signals"]
             for key, value in (("force", sig["contact_force_n"]), ("height", sig["true_height_m"]),
-                               ("remote", c.site.scene.heights())):
+                               ("remote", c.site.scene.heights()), ("remote_force", c.site.forces())):
                 tail[key].append((column, np.asarray(value)))
 
         co.run(HOLD_TAIL_S, sample)
@@ -136,11 +136,13 @@ def press_every_pin(name: str, delay_s: float = 0.0, loss: float = 0.0, twin_ove
     per_pin = {}
     for p in pressed:
         x, y = p
-        f, h, q = (series(k, x) for k in ("force", "height", "remote"))
+        f, h, q, fr = (series(k, x) for k in ("force", "height", "remote", "remote_force"))
         depth = rest[p] - float(np.mean(h[:, y, x]))
         half = len(h) // 2
         latency = (co.moved_at[p] - co.touched_at[p]) if p in co.moved_at and p in co.touched_at else None
         per_pin[p] = {"taken": p in co.touched_at, "force_n": float(np.mean(f[:, y, x])), "depth_m": depth,
+                      # Transparency: what the avatar pushes the object with over what the hand pushes.
+                      "remote_force_n": float(np.mean(fr[:, y, x])),
                       "rendered_n_per_m": float(np.mean(f[:, y, x]) / depth) if depth > COUNT_M else float("inf"),
                       "asked_n_per_m": coupling.render_stiffness(models[p]),
                       "object_n_per_m": objects.get(p, float("nan")),
@@ -324,10 +326,12 @@ def _summary(result: dict, object_k: float, name: str) -> dict:
     within = sum(abs(r - 1.0) <= STIFFNESS_TOLERANCE for r in ratios)
     # The two halves of the error: the clay's rendering of the model, the remote's model of the object.
     rendering = [p["rendered_n_per_m"] / p["asked_n_per_m"] for p in pins.values()]
+    transparency = [p["remote_force_n"] / p["force_n"] for p in pins.values() if p["force_n"] > 0]
     modelling = [p["asked_n_per_m"] / min(p["object_n_per_m"], coupling.STABLE_MAX_N_PER_M) for p in pins.values()]
     return {"pins": len(pins), "target_n_per_m": target,
             "rendered_ratio": spread(ratios), "within": f"{within}/{len(pins)}",
             "rendering_ratio": spread(rendering), "model_ratio": spread(modelling),
+            "transparency": spread(transparency),
             "settled": f"{sum(settled)}/{len(pins)}", "bounded": f"{sum(bounded)}/{len(pins)}",
             "local_pp_mm": spread([p["local_pp_m"] * 1e3 for p in pins.values()]),
             "remote_pp_mm": spread([p["remote_pp_m"] * 1e3 for p in pins.values()]),
@@ -354,19 +358,22 @@ def report(figures: dict) -> str:
               "to the object's stiffness under that pin (probed in the scene; the stable maximum where the object is "
               "stiffer), split into the clay's rendering of the model it was sent and the remote's model of the "
               "object, over the presses the clay took as touches (taken / pressed; a press not taken is held by the "
-              "display). Settled = local and avatar pin within one count (0.25 mm) peak to peak while held; bounded "
+              "display). Avatar force / hand force: what the avatar pin pushes the object with over what the hand "
+              "pushes the clay's pin with, held (1: transparent; the clay rendering soft sinks the pin further and "
+              "the avatar with it). Settled = local and avatar pin within one count (0.25 mm) peak to peak while held; bounded "
               "= neither pin's swing grows by a count from the held tail's first second to its last. Energy created "
               "= the most a pin gave back beyond what the hand put in, over every pressed pin, as a ratio to the "
               "resolution (held force × one count; ≤ 0 is passive). Latency = from the touch leaving the clay to the "
               "avatar pin moving 0.5 mm.", "",
               "| scene | twin | link | taken / pressed | rendered / object | within 15 % | rendered / model | model / object "
-              "| settled | bounded | local p-p mm | avatar p-p mm | energy created / resolution | latency ms | lid closed ° |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "| avatar force / hand force | settled | bounded | local p-p mm | avatar p-p mm "
+              "| energy created / resolution | latency ms | lid closed ° |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in figures["runs"]:
         lid = f"{r['lid_closed_deg']:.1f}" if r["lid_closed_deg"] is not None else "–"
         lines.append(f"| {r['scene']} | {r['twin']} | {r['link']} | {r['pins']}/{r.get('pressed', r['pins'])} | "
                      f"{r['rendered_ratio']} | {r['within']} | "
-                     f"{r['rendering_ratio']} | {r['model_ratio']} | "
+                     f"{r['rendering_ratio']} | {r['model_ratio']} | {r['transparency']} | "
                      f"{r['settled']} | {r['bounded']} | {r['local_pp_mm']} | {r['remote_pp_mm']} | {r['created_ratio']} | "
                      f"{r['latency_ms']} | {lid} |")
     if figures.get("latency"):

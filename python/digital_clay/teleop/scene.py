@@ -6,8 +6,9 @@ operator moves in x, y and z (a mocap body), carrying one prismatic **avatar pin
 pin, with the local device's rows, columns, pitch and stroke. Avatar pin ``(x, y)`` (column
 ``x``, row ``y``, as the device counts them) is body ``pin_Y_X`` on slide joint ``pin_Y_X``
 (axis +z, position 0 at full extension, ``stroke`` fully retracted: the local pin's height),
-driven by motor actuator ``pin_Y_X``, with touch sensor ``pin_Y_X_force`` on site
-``pin_Y_X_tip`` (the normal force on its tip, N). Row ``y`` grows along +y and column ``x``
+driven by actuator ``pin_Y_X`` (its gains are set per pin: a servo or a preload). A pin's
+force is the axial (vertical) force its contacts put on its body, N — what a load cell in the
+pin would read at rest, and what the clay's pin renders. Row ``y`` grows along +y and column ``x``
 along +x, centred on the carriage. A user's MJCF that defines these names itself is used as it
 is, once its pin count and stroke match the device's.
 
@@ -54,8 +55,6 @@ REST_DAMPING_N_S_PER_M = 0.3
 #: friction, so the shipped objects are given as little): a pin on a slope or on a turning lid
 #: slides rather than sticks, and its probe measures the object, not the friction.
 PIN_FRICTION = 0.05
-#: Half the height of the tip's sensing site, m (it senses contacts penetrating up to twice this).
-TIP_SITE_HALF_HEIGHT_M = 0.01
 #: The geom group of the effector's geoms (left out of the rays that find the object's top).
 EFFECTOR_GROUP = 3
 #: How long a loaded scene lets its pins come down onto the surface, s.
@@ -117,7 +116,7 @@ def scene_path(scene: str | Path) -> Path:
 
 
 def _add_effector(root: ET.Element, eff: Effector, home_m: tuple[float, float, float]) -> None:
-    """Add the carriage, its pins, their motors and force sensors to the MJCF tree ``root``."""
+    """Add the carriage, its pins and their actuators to the MJCF tree ``root``."""
     world = root.find("worldbody")
     if world is None:
         raise SceneError("the scene has no <worldbody>")
@@ -130,9 +129,6 @@ def _add_effector(root: ET.Element, eff: Effector, home_m: tuple[float, float, f
     actuators = root.find("actuator")
     if actuators is None:
         actuators = ET.SubElement(root, "actuator")
-    sensors = root.find("sensor")
-    if sensors is None:
-        sensors = ET.SubElement(root, "sensor")
     ox, oy = eff.offsets()
     half = length / 2.0
     for y in range(eff.rows):
@@ -146,16 +142,11 @@ def _add_effector(root: ET.Element, eff: Effector, home_m: tuple[float, float, f
                           size=f"{eff.pin_radius_m:.6g} {half:.6g}", pos=f"0 0 {half:.6g}",
                           mass=f"{PIN_MASS_KG:.6g}", rgba="0.8 0.8 0.85 1", friction=f"{PIN_FRICTION:g} 0.005 0.0001",
                           group=str(EFFECTOR_GROUP))
-            # The touch sensor counts the contacts inside its site; a soft contact's point lies
-            # half its penetration above the tip, so the site reaches well into the pin.
-            ET.SubElement(body, "site", name=f"{name}_tip", type="cylinder",
-                          size=f"{eff.pin_radius_m * 1.05:.6g} {TIP_SITE_HALF_HEIGHT_M:g}", pos="0 0 0")
             # A PD servo in MuJoCo itself (force = gain·ctrl + bias₀ + bias₁·q + bias₂·q̇), so the
             # scene steps without Python in between; RemoteScene sets the gains per pin.
             ET.SubElement(actuators, "general", name=name, joint=name, gaintype="fixed", biastype="affine",
                           gainprm="0", biasprm="0 0 0", forcelimited="true",
                           forcerange=f"{-MAX_FORCE_N:.6g} {MAX_FORCE_N:.6g}")
-            ET.SubElement(sensors, "touch", name=f"{name}_force", site=f"{name}_tip")
 
 
 def _numeric(model, name: str, size: int) -> np.ndarray | None:
@@ -183,29 +174,30 @@ class RemoteScene:
         self.name = name
         rows, cols = effector.rows, effector.cols
         ids = np.empty((rows, cols), dtype=int)
-        sensor = np.empty((rows, cols), dtype=int)
         actuator = np.empty((rows, cols), dtype=int)
         for y in range(rows):
             for x in range(cols):
                 n = pin_name(x, y)
                 j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)
                 a = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n)
-                s = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, f"{n}_force")
-                if min(j, a, s) < 0:
-                    missing = [what for what, i in (("joint", j), ("actuator", a), ("sensor", s)) if i < 0]
+                if min(j, a) < 0:
+                    missing = [what for what, i in (("joint", j), ("actuator", a)) if i < 0]
                     raise SceneError(f"the scene's effector has no {' or '.join(missing)} for pin ({x}, {y}) "
-                                     f"(named {n!r}{', ' + repr(n + '_force') if s < 0 else ''})")
+                                     f"(named {n!r})")
                 if model.jnt_type[j] != mujoco.mjtJoint.mjJNT_SLIDE:
                     raise SceneError(f"joint {n!r} must be a slide joint")
                 lo, hi = model.jnt_range[j]
                 if not (model.jnt_limited[j] and abs(lo) < 1e-9 and abs(hi - effector.stroke_m) < 1e-6):
                     raise SceneError(f"joint {n!r} travels [{lo:g}, {hi:g}] m; the device's pins travel "
                                      f"[0, {effector.stroke_m:g}] m")
-                ids[y, x], actuator[y, x], sensor[y, x] = j, a, s
+                ids[y, x], actuator[y, x] = j, a
         self._qpos = model.jnt_qposadr[ids].ravel()
         self._qvel = model.jnt_dofadr[ids].ravel()
         self._ctrl = actuator.ravel()
-        self._force = model.sensor_adr[sensor].ravel()
+        #: Each body's avatar pin (flat index), -1 for the rest: a contact's geom names its pin.
+        self._pin_of_body = np.full(model.nbody, -1, dtype=int)
+        self._pin_of_body[model.jnt_bodyid[ids.ravel()]] = np.arange(rows * cols)
+        self._force_out = np.zeros(6)
         carriage = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "carriage")
         if carriage < 0 or model.body_mocapid[carriage] < 0:
             raise SceneError("the scene's effector needs a mocap body named 'carriage'")
@@ -255,8 +247,36 @@ class RemoteScene:
         return np.clip(q, 0.0, self.effector.stroke_m)
 
     def forces(self) -> np.ndarray:
-        """The normal force on every pin's tip, N, ``(rows, cols)``."""
-        return self.data.sensordata[self._force].reshape(self.effector.rows, self.effector.cols).copy()
+        """The axial force on every pin, N, ``(rows, cols)``: the vertical part of every contact
+        force on the pin's body (up, positive), summed. On a slope it is less than the normal
+        force, by the slope's cosine: it is the force the pin's axis carries."""
+        m, d = self.model, self.data
+        out = np.zeros(self.pins)
+        n = d.ncon
+        if n == 0:
+            return out.reshape(self.effector.rows, self.effector.cols)
+        con = d.contact
+        b1, b2 = self._pin_of_body[m.geom_bodyid[con.geom1[:n]]], self._pin_of_body[m.geom_bodyid[con.geom2[:n]]]
+        pin = np.where(b1 >= 0, b1, b2)
+        keep = (pin >= 0) & ~((b1 >= 0) & (b2 >= 0)) & (con.efc_address[:n] >= 0)
+        if not keep.any():
+            return out.reshape(self.effector.rows, self.effector.cols)
+        idx = np.flatnonzero(keep)
+        force = np.zeros((idx.size, 3))
+        if m.opt.cone == self.mujoco.mjtCone.mjCONE_ELLIPTIC:
+            # An elliptic cone's constraint rows are the force in the contact's frame.
+            adr, dim = con.efc_address[idx], con.dim[idx]
+            for axis in range(3):
+                force[:, axis] = np.where(dim > axis, d.efc_force[adr + np.minimum(axis, dim - 1)], 0.0)
+        else:
+            for row, i in enumerate(idx):
+                self.mujoco.mj_contactForce(m, d, int(i), self._force_out)
+                force[row] = self._force_out[:3]
+        # The frame's rows are the contact's axes (normal first): the world z of the force.
+        frames = con.frame[idx].reshape(-1, 3, 3)
+        world_z = np.einsum("ka,ka->k", frames[:, :, 2], force)
+        np.add.at(out, pin[idx], np.abs(world_z))
+        return out.reshape(self.effector.rows, self.effector.cols)
 
     def speeds(self) -> np.ndarray:
         """Every pin's speed, m/s (positive up), ``(rows, cols)``."""
