@@ -52,6 +52,7 @@ nav:
       - Haptics: haptics.md
       - Supply line: supply.md
       - Networks: network.md
+      - Teleoperation: teleoperation.md
       - Device protocol: protocol.md
       - WebSocket: websocket.md
       - Performance: performance.md

@@ -243,7 +243,9 @@ def test_a_lost_operator_lets_the_avatar_pins_rest_again():
     site.step(0.5)
     assert site.scene.heights()[2, 2] < rest - 3e-3 and site.forces()[2, 2] > 0.5
     site.take_touches([])
-    site.step(0.5)
+    for _ in range(50):  # on its way back, the pin never gives the surface a pressed height
+        site.step(0.01)
+        assert site.surface()[2, 2] == pytest.approx(rest, abs=0.3e-3)
     assert site.scene.heights()[2, 2] == pytest.approx(rest, abs=0.3e-3)
 
 

@@ -86,6 +86,8 @@ class RemoteSite:
         #: object is the "up into the environment" it fits (force rising with its coordinate).
         self.estimator = force.EnvironmentEstimator(0.0)
         self._fitted: dict[int, tuple[float, int]] = {}
+        #: Pins released during the phase under way: still on their way back, not the surface yet.
+        self._settling: set[int] = set()
         #: Each pin's commanded height as asked and as filtered, m, flat (NaN: resting).
         self._target = np.full(n, np.nan)
         self._filtered = np.full(n, np.nan)
@@ -105,11 +107,13 @@ class RemoteSite:
             command[i] = start - max(t.depth_m, 0.0)
         for i in set(self._touched) - set(now):
             self._refit(i)
+            self._settling.add(i)
         self._touched = now
         # A new touch's filter starts where its pin is.
         self._filtered = np.where(np.isnan(self._filtered), self.scene.heights().ravel(), self._filtered)
         self._target = command
         self._filtered = np.where(np.isnan(command), np.nan, self._filtered)
+        self.scene.command(self._filtered)  # a released pin rests at once
 
     def _refit(self, i: int) -> None:
         pin = (i % self.cols, i // self.cols)
@@ -145,11 +149,15 @@ class RemoteSite:
         n = q.size
         resting = np.ones(n, dtype=bool)
         resting[list(self._touched)] = False
-        probed = self._probed_pin
+        # A pin let go during this phase is still on its way back: neither surface nor probe.
         base = resting.copy()
+        base[list(self._settling)] = False
+        self._settling.clear()
+        probed = self._probed_pin
         if probed is not None:
+            probing_held = base[probed]
             base[probed] = False
-            if resting[probed]:
+            if probing_held:
                 step = self.surface_m[probed] - q[probed]
                 lo, hi = force.STIFFNESS_RANGE_N_PER_M
                 k = (PROBE_FORCE_N - REST_FORCE_N) / step if step > RIGID_STEP_M else hi
