@@ -78,9 +78,14 @@ def test_pressing_the_lid_closes_it():
     assert float(hinge.qpos[0]) == pytest.approx(open_angle, abs=0.05)  # and it opens again
 
 
-def test_the_carriage_moves_within_the_range_and_refuses_beyond_it_with_the_range():
+def test_the_carriage_moves_within_the_range_at_its_speed_and_refuses_beyond_it_with_the_range():
     sc = scenes.load("soft-block", EFFECTOR)
+    start = np.array(sc.carriage_m)
     sc.move_carriage(0.01, -0.02, 0.07)
+    sc.step(0.1)  # on its way, at 50 mm/s
+    moved = float(np.linalg.norm(np.array(sc.carriage_m) - start))
+    assert moved == pytest.approx(0.1 * scenes.CARRIAGE_SPEED_M_PER_S, rel=0.05)
+    sc.step(1.0)
     assert sc.carriage_m == pytest.approx((0.01, -0.02, 0.07))
     with pytest.raises(scenes.SceneError, match=r"carriage x = 0.5 m is outside the scene's range \[-0.1, 0.1\] m"):
         sc.move_carriage(0.5, 0.0, 0.07)

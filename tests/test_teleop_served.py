@@ -96,8 +96,9 @@ def test_a_press_on_the_clay_drives_its_avatar_pin_into_the_block(teleop):
     assert status == 200
     try:
         i = 1 * 5 + 3
-        pressed = wait(lambda: (s := call(teleop.url, "GET", "/api/teleop")[1]["scene"])["forces_n"][i] > 0.2 and s)
-        assert [3, 1] in pressed["touched"]
+        # (A resting pin being probed pushes 0.3 N too: the press is the touch.)
+        pressed = wait(lambda: (s := call(teleop.url, "GET", "/api/teleop")[1]["scene"])["forces_n"][i] > 0.2
+                       and [3, 1] in s["touched"] and s)
         assert pressed["heights_mm"][i] < before["heights_mm"][i] - 1.0
         events = call(teleop.url, "GET", "/api/teleop/events")[1]
         kinds = {e["event"] for e in events["clay"]} | {e["event"] for e in events["remote"]}

@@ -30,7 +30,9 @@ MATURIN = Path(sys.executable).with_name("maturin")
 PACKAGE_DATA = ("digital_clay/_core.abi3.so", "digital_clay/server/static/index.html",
                 "digital_clay/server/static/main.js", "digital_clay/server/websocket.schema.json",
                 "digital_clay/server/static/api-docs/swagger-ui-bundle.js",
-                "digital_clay/devices/gt-5x5.toml", "digital_clay/devices/gt-100x100.toml")
+                "digital_clay/devices/gt-5x5.toml", "digital_clay/devices/gt-100x100.toml",
+                *(f"digital_clay/teleop/scenes/{name}.xml" for name in ("soft_block", "rigid_block", "soft_sphere",
+                                                                           "hinged_lid")))
 
 #: Run by the installed package's interpreter, in a folder outside the repository.
 SMOKE = """
@@ -47,6 +49,11 @@ dev.display(target)
 error = float(np.max(np.abs(dev.shape() - target)))
 assert error < 1.5e-3, f"the sphere cap is shown within {error * 1e3:.2f} mm"
 print("shape error mm", round(error * 1e3, 3))
+# The teleoperation remote's shipped scenes load from the installed package, with MuJoCo.
+from digital_clay.teleop import scene
+remote = scene.load("hinged-lid", scene.Effector.of(dev.params))
+assert remote.pins == 25 and float(remote.forces().max()) > 0.0
+print("remote scene", remote.name)
 """
 
 
@@ -112,7 +119,7 @@ def test_the_wheel_is_one_abi3_manylinux_wheel_with_the_extension_the_page_and_t
 
 def test_the_installed_wheel_shows_a_shape_on_the_twin(installed, tmp_path):
     done = _run([installed / "bin/python", "-c", SMOKE], cwd=tmp_path)
-    assert "shape error mm" in done.stdout
+    assert "shape error mm" in done.stdout and "remote scene hinged_lid" in done.stdout
 
 
 def test_the_installed_wheel_reproduces_chapter_3(installed, tmp_path):

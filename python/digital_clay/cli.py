@@ -135,15 +135,26 @@ def _teleop_remote(args) -> int:
 
 
 def _teleop(args) -> int:
+    import threading
+
     from .net.launch import Child
     from .net.node import LinkShim
     from .net.session import NetConfig, check_name, free_endpoint
     from .server import STATIC_DIR, serve
+    from .teleop import scene as scenes
     from .teleop.operator import TeleopLink
-    from .teleop.scene import scene_path
 
     check_name(args.name), check_name(args.remote_name)
-    scene_path(args.scene)  # an unknown scene is refused before anything starts
+    if args.name == args.remote_name:
+        raise ValueError(f"--name and --remote-name are both {args.name!r}: the clay and its remote need two names")
+    shim = LinkShim(args.delay_ms * 1e-3, args.loss, args.seed) if (args.delay_ms or args.loss) else None
+    # The effector follows the clay's device file: a device name, else the default (sim, serial).
+    remote_device = args.remote_device or (args.device if not args.device.startswith(("sim", "serial:")) else "gt-5x5")
+    if not args.remote_host:
+        # A scene that cannot load is refused here, with its reason, before anything starts.
+        from .device import Device
+
+        scenes.load(args.scene, scenes.Effector.of(Device.simulated(1, 1, device=remote_device).params))
     if not (STATIC_DIR / "index.html").is_file():
         _build_ui(STATIC_DIR)
     remote = None
@@ -152,12 +163,23 @@ def _teleop(args) -> int:
     else:
         endpoint = free_endpoint()
         config = NetConfig(connect=[endpoint])
-        shim = ["--delay-ms", str(args.delay_ms), "--loss", str(args.loss)]
         remote = Child("teleop-remote", args.scene, "--name", args.remote_name, "--operator", args.name,
-                       "--listen", endpoint, "--device", args.remote_device, *shim, label="dclay teleop-remote")
-        remote.wait_for("dclay teleop-remote:", timeout_s=60.0)
-    link = TeleopLink(args.remote_name, args.name, config,
-                      shim=LinkShim(args.delay_ms * 1e-3, args.loss, args.seed) if (args.delay_ms or args.loss) else None)
+                       "--listen", endpoint, "--device", remote_device, "--delay-ms", str(args.delay_ms),
+                       "--loss", str(args.loss), label="dclay teleop-remote")
+        try:
+            remote.wait_for("dclay teleop-remote:", timeout_s=60.0)
+        except RuntimeError as e:
+            print(f"dclay teleop: the remote did not start: {e}", file=sys.stderr)
+            return 2
+
+        def report_exit():
+            code = remote.proc.wait()
+            if code not in (0, -2, 130):
+                print(f"dclay teleop: the remote stopped (exit {code}); its last output:\n"
+                      + "".join(remote.lines[-20:]), file=sys.stderr, flush=True)
+
+        threading.Thread(target=report_exit, daemon=True).start()
+    link = TeleopLink(args.remote_name, args.name, config, shim=shim)
     try:
         serve(device=args.device, port=args.port, seed=args.seed, attach=link.attach,
               on_ready=lambda url: print(f"Digital Clay is serving {url}  (teleoperating {args.scene} through "
@@ -425,8 +447,9 @@ def build_parser() -> argparse.ArgumentParser:
     teleop.add_argument("scene", help="a shipped scene (soft-block, rigid-block, soft-sphere, hinged-lid) or an MJCF "
                                       "file (docs/teleoperation.md)")
     teleop.add_argument("--device", default="sim", help="the local device: sim (the gt-5x5 twin) or serial:PATH")
-    teleop.add_argument("--remote-device", default="gt-5x5",
-                        help="the device file whose pitch and stroke the avatar pins take (default gt-5x5)")
+    teleop.add_argument("--remote-device", default=None,
+                        help="the device file whose size, pitch and stroke the avatar pins take (default: --device's "
+                             "if it names one, else gt-5x5)")
     teleop.add_argument("--port", type=int, default=8765, help="HTTP port of the UI (default 8765)")
     teleop.add_argument("--name", default="clay", help="the clay's name on Zenoh (default clay)")
     teleop.add_argument("--remote-name", default="remote", help="the remote's name on Zenoh (default remote)")

@@ -26,6 +26,8 @@ export interface TeleopGeom {
   type: "box" | "sphere" | "cylinder" | "capsule" | "plane" | "ellipsoid";
   size_mm: number[];
   rgba: number[];
+  /** The avatar pin the shape belongs to, [x, y], or null. */
+  pin: number[] | null;
 }
 
 export interface TeleopScene {
@@ -62,12 +64,6 @@ const $ = (id: string) => document.getElementById(id) as HTMLElement;
 const idle = new THREE.Color("#c9ced6");
 const pressing = new THREE.Color("#e03131");
 
-/** The pin of an avatar pin's geom name (`pin_Y_X_geom`), or null. */
-function avatarPin(name: string): [number, number] | null {
-  const m = /^pin_(\d+)_(\d+)_geom$/.exec(name);
-  return m ? [Number(m[2]), Number(m[1])] : null;
-}
-
 function meshOf(g: TeleopGeom): THREE.Mesh {
   const [a, b, c] = g.size_mm;
   let geometry: THREE.BufferGeometry;
@@ -90,6 +86,8 @@ function meshOf(g: TeleopGeom): THREE.Mesh {
     case "plane":
       geometry = new THREE.PlaneGeometry(2 * a, 2 * b);
       break;
+    default:
+      geometry = new THREE.BufferGeometry(); // a type this page does not draw
   }
   const [r, gr, bl, alpha] = g.rgba;
   const material = new THREE.MeshStandardMaterial({ color: new THREE.Color(r, gr, bl), transparent: alpha < 1,
@@ -115,6 +113,9 @@ export class TeleopPanel {
   private grid = document.createElement("table");
   private timer: number | null = null;
   private framed = false;
+  /** The scene the meshes are of, and whether its geometry is being asked. */
+  private sceneName: string | null = null;
+  private loading = false;
 
   constructor(private hooks: TeleopHooks) {}
 
@@ -125,9 +126,9 @@ export class TeleopPanel {
     const state: TeleopState = await call("GET", apiUrl("/api/teleop"));
     if (!state.active) return; // not teleoperating: the panel stays hidden
     $("teleop").hidden = false;
+    this.timer = window.setInterval(() => this.poll(), POLL_MS);
     this.build();
     this.show(state);
-    this.timer = window.setInterval(() => this.poll(), POLL_MS);
   }
 
   private build(): void {
@@ -172,31 +173,47 @@ export class TeleopPanel {
   }
 
   private async loadGeometry(): Promise<void> {
+    if (this.loading) return;
+    this.loading = true;
     let geoms: TeleopGeom[];
     try {
       geoms = await call("GET", apiUrl("/api/teleop/geometry"));
     } catch {
+      this.loading = false;
       window.setTimeout(() => void this.loadGeometry(), 1000); // the remote has not answered yet
       return;
     }
+    this.loading = false;
+    this.sceneName = this.state?.scene_name ?? null;
     for (const g of geoms) {
       const mesh = meshOf(g);
       this.world.add(mesh);
-      this.meshes.set(g.id, { mesh, pin: avatarPin(g.name) });
+      this.meshes.set(g.id, { mesh, pin: g.pin ? [g.pin[0], g.pin[1]] : null });
     }
     if (this.state) this.place(this.state);
   }
 
   private async poll(): Promise<void> {
+    let state: TeleopState;
     try {
-      this.show(await call("GET", apiUrl("/api/teleop")));
+      state = await call("GET", apiUrl("/api/teleop"));
     } catch {
       this.showLink(null);
+      return;
     }
+    this.show(state);
   }
 
   private show(state: TeleopState): void {
     this.state = state;
+    if (state.scene_name && this.sceneName !== null && state.scene_name !== this.sceneName) {
+      // Another scene behind the same name: draw it afresh.
+      for (const { mesh } of this.meshes.values()) this.world.remove(mesh);
+      this.meshes.clear();
+      this.framed = false;
+      this.sceneName = null;
+      void this.loadGeometry();
+    }
     this.showLink(state);
     $("tp-scene").textContent = state.scene_name ?? "…";
     const range = state.carriage_range_mm;
@@ -270,7 +287,7 @@ export class TeleopPanel {
     while (this.series.length && this.series[0].t < scene.time_s - PLOT_S) this.series.shift();
     const now = this.series[this.series.length - 1];
     const avatar = scene.heights_mm[pin[1] * this.cols + pin[0]];
-    this.plotStatus.textContent = now ? `avatar pin (${pin[0]}, ${pin[1]}): ${now.f.toFixed(2)} N at `
+    this.plotStatus.textContent = now && avatar !== undefined ? `avatar pin (${pin[0]}, ${pin[1]}): ${now.f.toFixed(2)} N at `
       + `${avatar.toFixed(1)} mm (heights as the clay counts them)` : "";
     this.drawPlot();
   }

@@ -632,7 +632,7 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
         if caps is None:
             raise RequestError("the remote has not answered yet", "unavailable", 409)
         return [p.TeleopGeom(id=g["id"], name=g["name"], type=g["type"], size_mm=[v * 1e3 for v in g["size"]],
-                             rgba=g["rgba"]) for g in caps["geometry"]]
+                             rgba=g["rgba"], pin=g.get("pin")) for g in caps["geometry"]]
 
     @app.get("/api/teleop/events", summary="Latency events of both ends, wall clock ns (touch_start, remote_moved, "
                                            "remote_pressing, force_heard)",

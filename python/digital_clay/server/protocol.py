@@ -942,6 +942,7 @@ class TeleopGeom(BaseModel):
     size_mm: list[float] = Field(..., description="MuJoCo's half-sizes (box: half-extents; sphere: radius; "
                                                   "cylinder and capsule: radius, half-length), mm")
     rgba: list[float] = Field(..., description="Colour, each 0–1")
+    pin: list[int] | None = Field(None, description="[x, y] of the avatar pin the shape belongs to, if any")
 
 
 class TeleopScene(BaseModel):

@@ -26,7 +26,7 @@ import numpy as np
 from ..net import wire
 from ..net.launch import query
 from ..net.node import LinkShim, NetNode
-from ..net.session import Keys, NetConfig
+from ..net.session import Keys, NetConfig, publisher
 from . import coupling
 
 #: The remote counts as lost once silent this long, s (its surface comes at 30 Hz).
@@ -54,6 +54,7 @@ class TeleopLink:
         self.service = None
         self._loop = None
         self._declared: list = []
+        self._carriage_pub = None
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -168,23 +169,31 @@ class TeleopLink:
             self._display(shape)
 
     def _take_scene(self, body: dict) -> None:
-        """The remote scene, arrived (after the shim): kept for the page; a touched avatar pin's
-        first force over :data:`FORCE_EVENT_N` is logged."""
+        """The remote scene, arrived (after the shim): kept for the page once it has every field
+        at this clay's size (else counted as malformed); a touched avatar pin's first force over
+        :data:`FORCE_EVENT_N` is logged."""
+        n = self.service.device.rows * self.service.device.cols
+        try:
+            touched = {(int(x), int(y)) for x, y in body["touched"]}
+            forces = [float(f) for f in body["forces_n"]]
+            ok = (len(forces) == len(body["heights_m"]) == n and len(body["carriage_m"]) == 3
+                  and isinstance(body["poses"], dict) and isinstance(body["time_s"], (int, float)))
+        except (KeyError, TypeError, ValueError):
+            ok = False
+        if not ok:
+            self.counters.count("malformed", f"{self.remote.scene}: a scene state needs time_s, carriage_m, poses, "
+                                             f"touched and {n} heights_m and forces_n")
+            return
         self._heard_now()
         with self._lock:
             self.scene = body
-        try:
-            cols = self.service.device.cols
-            touched = {(int(x), int(y)) for x, y in body["touched"]}
-            forces = body["forces_n"]
-        except (KeyError, TypeError, ValueError):
-            return
+        cols = self.service.device.cols
         self._pressing &= touched
         for x, y in touched - self._pressing:
-            if 0 <= y * cols + x < len(forces) and forces[y * cols + x] > FORCE_EVENT_N:
+            if 0 <= y * cols + x < n and forces[y * cols + x] > FORCE_EVENT_N:
                 self._pressing.add((x, y))
                 self.events.append({"event": "force_heard", "pin": [x, y], "t_ns": time.time_ns(),
-                                    "force_n": float(forces[y * cols + x])})
+                                    "force_n": forces[y * cols + x]})
 
     def _display(self, shape: np.ndarray) -> None:
         try:
@@ -199,29 +208,47 @@ class TeleopLink:
             self.counters.count("rejected", f"holding the clay rigid: {e}")
 
     def _come_back(self) -> None:
+        """The remote is heard again: once no pin is pressed (a model reaches a pin only at zero
+        stored energy), the rendering comes back and the surface is shown afresh."""
+        if self.lost or self._loop is None or self._loop.is_closed():
+            return
+        if bool((self.service.device.snapshot()["signals"]["hot_area"] > 0.5).any()):
+            self._loop.call_later(WATCH_S, self._come_back)
+            return
         if self.node is not None:
             self.node.restore_rendering()
         if self.follower is not None:
-            self.follower.shown = None  # show the remote's surface afresh
+            self.follower.shown = None
 
     # --- the watchdog ------------------------------------------------------------------------
 
     def _watch(self) -> None:
         while not self._stop.wait(WATCH_S):
-            now = time.monotonic()
-            with self._lock:
-                silent = now - self._heard
-            heard = silent < LOST_AFTER_S and self._alive
-            if heard and self.capabilities is None:
-                self._ask_capabilities()
-            if self.lost and heard and self.capabilities is not None:
-                self.lost, self.message = False, ""
-                self._later(self._come_back)
-            elif not self.lost and not heard:
-                self.lost, self.lost_since, self.losses = True, now, self.losses + 1
-                self.message = (f"the remote {self.remote.name!r} stopped" if not self._alive else
-                                f"nothing from the remote {self.remote.name!r} for {silent:.1f} s")
-                self._loop.call_soon_threadsafe(self._go_rigid)
+            try:
+                self._watch_once()
+            except Exception as e:  # noqa: BLE001 - the watchdog must outlive one bad look
+                self.counters.count("send_errors", f"teleop watchdog: {e}")
+
+    def _watch_once(self) -> None:
+        now = time.monotonic()
+        with self._lock:
+            silent = now - self._heard
+        heard = silent < LOST_AFTER_S and self._alive
+        if heard and self.capabilities is None:
+            self._ask_capabilities()
+        loop = self._loop
+        if loop is None or loop.is_closed():
+            return
+        if self.lost and heard and self.capabilities is not None:
+            self.lost, self.message = False, ""
+            loop.call_soon_threadsafe(self._come_back)
+        elif not self.lost and not heard:
+            self.lost, self.lost_since, self.losses = True, now, self.losses + 1
+            self.message = (f"the remote {self.remote.name!r} stopped" if not self._alive else
+                            f"nothing from the remote {self.remote.name!r} for {silent:.1f} s")
+            # A remote that comes back may be another scene or size: asked again then.
+            self.capabilities = None
+            loop.call_soon_threadsafe(self._go_rigid)
 
     def _ask_capabilities(self) -> None:
         session = self.node.session if self.node is not None else None
@@ -235,6 +262,14 @@ class TeleopLink:
             self.message = (f"the remote {self.remote.name!r} has {caps.get('cols')}×{caps.get('rows')} avatar pins; "
                             f"this clay has {dev.cols}×{dev.rows}")
             return
+        for key, ours, label in (("pitch_m", dev.params["device"]["pin_pitch_m"], "pitch"),
+                                 ("stroke_m", dev.params["pin"]["stroke_m"], "stroke")):
+            theirs = caps.get(key)
+            if not isinstance(theirs, (int, float)) or abs(theirs - ours) > 1e-6:
+                self.message = (f"the remote {self.remote.name!r}'s avatar pins have a {label} of "
+                                f"{theirs * 1e3 if isinstance(theirs, (int, float)) else theirs} mm; "
+                                f"this clay's pins {ours * 1e3:g} mm")
+                return
         self.capabilities = caps
 
     # --- the API -------------------------------------------------------------------------------
@@ -249,7 +284,10 @@ class TeleopLink:
             if not (np.isfinite(v) and lo <= v <= hi):
                 raise ValueError(f"carriage {axis} = {v * 1e3:g} mm is outside the scene's range "
                                  f"[{lo * 1e3:g}, {hi * 1e3:g}] mm")
-        self.node.session.put(self.remote.carriage_cmd, json.dumps({"x": x_m, "y": y_m, "z": z_m}))
+        if self._carriage_pub is None:
+            self._carriage_pub = publisher(self.node.session, self.remote.carriage_cmd)
+            self._declared.append(self._carriage_pub)
+        self._carriage_pub.put(json.dumps({"x": x_m, "y": y_m, "z": z_m}))
 
     def latency_events(self) -> dict:
         """The latency events (wall clock ns) of both ends: the clay's (``touch_start`` from its

@@ -20,6 +20,7 @@ SI throughout: m, N, s.
 
 from __future__ import annotations
 
+import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from importlib import resources
@@ -59,6 +60,13 @@ PIN_FRICTION = 0.05
 EFFECTOR_GROUP = 3
 #: How long a loaded scene lets its pins come down onto the surface, s.
 SETTLE_S = 1.5
+
+
+#: An avatar pin's joint name: ``pin_Y_X``.
+_PIN_NAME = re.compile(r"^pin_(\d+)_(\d+)$")
+#: The fastest the carriage moves to where it is sent, m/s (a jump would drive the pins into
+#: whatever is under them at once).
+CARRIAGE_SPEED_M_PER_S = 0.05
 
 
 class SceneError(ValueError):
@@ -186,6 +194,17 @@ class RemoteScene:
                                      f"(named {n!r})")
                 if model.jnt_type[j] != mujoco.mjtJoint.mjJNT_SLIDE:
                     raise SceneError(f"joint {n!r} must be a slide joint")
+                axis = model.jnt_axis[j]
+                if not np.allclose(axis, (0.0, 0.0, 1.0), atol=1e-6):
+                    raise SceneError(f"joint {n!r} slides along {np.round(axis, 3).tolist()}; an avatar pin slides "
+                                     "along +z of its carriage")
+                if (model.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT or model.actuator_trnid[a][0] != j
+                        or model.actuator_gaintype[a] != mujoco.mjtGain.mjGAIN_FIXED
+                        or model.actuator_biastype[a] != mujoco.mjtBias.mjBIAS_AFFINE
+                        or model.actuator_dyntype[a] != mujoco.mjtDyn.mjDYN_NONE
+                        or abs(model.actuator_gear[a][0] - 1.0) > 1e-9):
+                    raise SceneError(f"actuator {n!r} must be a <general> on joint {n!r} with gaintype fixed, "
+                                     "biastype affine, no dynamics and gear 1 (its gains are set per pin)")
                 lo, hi = model.jnt_range[j]
                 if not (model.jnt_limited[j] and abs(lo) < 1e-9 and abs(hi - effector.stroke_m) < 1e-6):
                     raise SceneError(f"joint {n!r} travels [{lo:g}, {hi:g}] m; the device's pins travel "
@@ -202,6 +221,9 @@ class RemoteScene:
         if carriage < 0 or model.body_mocapid[carriage] < 0:
             raise SceneError("the scene's effector needs a mocap body named 'carriage'")
         self._mocap = int(model.body_mocapid[carriage])
+        self._carriage_body = carriage
+        #: Where the carriage is going, m.
+        self.carriage_goal_m = np.array(self.data.mocap_pos[self._mocap], dtype=float)
         rng = _numeric(model, "carriage_range", 6)
         self.carriage_range = (tuple((float(rng[2 * i]), float(rng[2 * i + 1])) for i in range(3))
                                if rng is not None else CARRIAGE_RANGE_M)
@@ -225,13 +247,18 @@ class RemoteScene:
         x, y, z = self.data.mocap_pos[self._mocap]
         return float(x), float(y), float(z)
 
-    def move_carriage(self, x: float, y: float, z: float) -> None:
-        """Put the carriage at ``(x, y, z)`` m; a position outside the scene's range is refused
-        with the range."""
+    def move_carriage(self, x: float, y: float, z: float, at_once: bool = False) -> None:
+        """Send the carriage to ``(x, y, z)`` m: it goes there in a straight line at
+        :data:`CARRIAGE_SPEED_M_PER_S` as the scene steps (``at_once``: there now). A position
+        outside the scene's range is refused with the range."""
         for axis, v, (lo, hi) in zip("xyz", (x, y, z), self.carriage_range):
             if not (np.isfinite(v) and lo <= v <= hi):
                 raise SceneError(f"carriage {axis} = {v} m is outside the scene's range [{lo:g}, {hi:g}] m")
-        self.data.mocap_pos[self._mocap] = (x, y, z)
+        self.carriage_goal_m = np.array([x, y, z], dtype=float)
+        if at_once:
+            self.data.mocap_pos[self._mocap] = self.carriage_goal_m
+            # MuJoCo's reset (after an instability) puts a mocap body back where its model has it.
+            self.model.body_pos[self._carriage_body] = self.carriage_goal_m
 
     # --- the pins --------------------------------------------------------------------------
 
@@ -305,9 +332,25 @@ class RemoteScene:
         self.data.ctrl[a] = np.where(rest, 0.0, self.command_m)
 
     def step(self, seconds: float) -> None:
-        """Advance the scene ``seconds`` (whole integration steps)."""
+        """Advance the scene ``seconds`` (whole integration steps), the carriage on its way."""
         steps = max(1, int(round(seconds / self.model.opt.timestep)))
-        self.mujoco.mj_step(self.model, self.data, nstep=steps)
+        pos = self.data.mocap_pos[self._mocap]
+        if not np.array_equal(pos, self.carriage_goal_m):
+            # On its way: a millimetre-sized leg at a time, so the pins follow it.
+            dt = self.model.opt.timestep
+            per_leg = max(1, int(round(1e-3 / dt)))
+            while steps > 0:
+                n = min(per_leg, steps)
+                gap = self.carriage_goal_m - pos
+                reach = CARRIAGE_SPEED_M_PER_S * n * dt
+                distance = float(np.linalg.norm(gap))
+                pos[:] = self.carriage_goal_m if distance <= reach else pos + gap * (reach / distance)
+                self.mujoco.mj_step(self.model, self.data, nstep=n)
+                steps -= n
+                if np.array_equal(pos, self.carriage_goal_m):
+                    break
+        if steps > 0:
+            self.mujoco.mj_step(self.model, self.data, nstep=steps)
 
     @property
     def time_s(self) -> float:
@@ -317,8 +360,10 @@ class RemoteScene:
     # --- what the UI draws ---------------------------------------------------------------------
 
     def geometry(self) -> list[dict]:
-        """Every visible geom: name, type (box, sphere, cylinder, capsule, plane), size (MuJoCo's
-        half-sizes, m) and colour (RGBA 0–1); with :meth:`poses` a client can draw the scene."""
+        """Every drawable geom: name, type (box, sphere, cylinder, capsule, plane, ellipsoid), size
+        (MuJoCo's half-sizes, m), colour (RGBA 0–1, its material's if it has one) and the avatar
+        pin ``[x, y]`` it belongs to (or None); with :meth:`poses` a client can draw the scene.
+        Meshes and height fields are left out."""
         m, mj = self.model, self.mujoco
         kinds = {mj.mjtGeom.mjGEOM_BOX: "box", mj.mjtGeom.mjGEOM_SPHERE: "sphere",
                  mj.mjtGeom.mjGEOM_CYLINDER: "cylinder", mj.mjtGeom.mjGEOM_CAPSULE: "capsule",
@@ -326,10 +371,17 @@ class RemoteScene:
         out = []
         for g in range(m.ngeom):
             kind = kinds.get(int(m.geom_type[g]))
-            if kind is None or m.geom_rgba[g][3] == 0.0:
-                continue
+            rgba = m.mat_rgba[m.geom_matid[g]] if m.geom_matid[g] >= 0 else m.geom_rgba[g]
+            if kind is None or rgba[3] == 0.0:
+                continue  # meshes and height fields are not drawn
+            size = [float(v) for v in m.geom_size[g]]
+            if kind == "plane":  # an infinite plane (size 0) is drawn as a floor of the carriage's range
+                span = max(abs(v) for r in self.carriage_range[:2] for v in r) + 0.05
+                size = [v if v > 0 else span for v in size]
+            pin = int(self._pin_of_body[m.geom_bodyid[g]])
             out.append({"id": g, "name": mj.mj_id2name(m, mj.mjtObj.mjOBJ_GEOM, g) or f"geom{g}", "type": kind,
-                        "size": [float(v) for v in m.geom_size[g]], "rgba": [float(v) for v in m.geom_rgba[g]]})
+                        "size": size, "rgba": [float(v) for v in rgba],
+                        "pin": [pin % self.effector.cols, pin // self.effector.cols] if pin >= 0 else None})
         return out
 
     def poses(self, ids: list[int]) -> np.ndarray:
@@ -344,8 +396,8 @@ class RemoteScene:
 
 def load(scene: str | Path, effector: Effector, home_m: tuple[float, float, float] | None = None) -> RemoteScene:
     """Load ``scene`` (a shipped name or an MJCF path) for ``effector``. The carriage starts at
-    ``home_m`` or the scene's ``carriage_home`` numeric (three values, m) or centred 5 mm above
-    the stroke's middle over the object's top. A malformed file raises :class:`SceneError` with
+    ``home_m`` or the scene's ``carriage_home`` numeric (three values, m) or centred, a pin at
+    mid-stroke 5 mm above the object's top. A malformed file raises :class:`SceneError` with
     MuJoCo's message; an effector that does not match the device is refused with both sizes."""
     import mujoco
 
@@ -381,22 +433,23 @@ def load(scene: str | Path, effector: Effector, home_m: tuple[float, float, floa
         raise SceneError(f"scene {path.name}: timestep {model.opt.timestep:g} s; at most {MAX_TIMESTEP_S:g} s is allowed")
     if has_own:
         count = sum(1 for j in range(model.njnt)
-                    if (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or "").startswith("pin_"))
+                    if _PIN_NAME.match(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or ""))
         if count != effector.rows * effector.cols:
             raise SceneError(f"scene {path.name} has {count} avatar pins; this device has "
                              f"{effector.rows * effector.cols} ({effector.cols}×{effector.rows})")
     out = RemoteScene(model, effector, path.stem)
     home = home_m or (tuple(float(v) for v in h) if (h := _numeric(model, "carriage_home", 3)) is not None
                       else _default_home(out))
-    out.move_carriage(*home)
+    out.move_carriage(*home, at_once=True)
     mujoco.mj_forward(model, out.data)
     out.step(SETTLE_S)
     return out
 
 
 def _default_home(scene: RemoteScene) -> tuple[float, float, float]:
-    """Centred, with the stroke's middle 5 mm into the tallest object under the pins (found by
-    casting a ray down at every pin)."""
+    """Centred, high enough that a pin at mid-stroke stops 5 mm above the tallest object under
+    the pins (found by casting a ray down at every pin): resting, the pins reach down onto it
+    just past mid-stroke."""
     mj, m, d = scene.mujoco, scene.model, scene.data
     ox, oy = scene.effector.offsets()
     top = 0.0
