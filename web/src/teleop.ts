@@ -261,7 +261,7 @@ export class TeleopPanel {
       const c = scene.carriage_mm;
       // Look at the pins' tips from the front, a little above, in three.js' frame.
       const target = new THREE.Vector3(c[0], c[2] - 45, -c[1]);
-      this.camera.position.set(c[0] + 110, c[2] + 50, -c[1] + 230);
+      this.camera.position.set(c[0] + 70, c[2] + 25, -c[1] + 150);
       this.controls?.target.copy(target);
       this.controls?.update();
       this.framed = true;
