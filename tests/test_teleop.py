@@ -276,3 +276,10 @@ def test_the_operator_displays_the_remote_surface_and_renders_its_models():
     assert rendered and all(v <= coupling.STABLE_MAX_N_PER_M for v in rendered.values())
     # The flanks are softer than the top.
     assert rendered[(2, 0)] < rendered[(2, 2)]
+
+
+def test_a_probe_over_nothing_says_so_and_one_on_the_rigid_block_reads_it_stiff():
+    with pytest.raises(scenes.SceneError, match=r"pin \(0, 0\): nothing under it holds it"):
+        scenes.probe_stiffness(scenes.load("soft-sphere", EFFECTOR), (0, 0))
+    probe = scenes.probe_stiffness(scenes.load("rigid-block", EFFECTOR), (2, 2), depths_m=(1e-3, 2e-3, 3e-3))
+    assert probe["stiffness_n_per_m"] == float("inf")  # it holds the pin's 2 N within 1 mm

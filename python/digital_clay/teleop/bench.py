@@ -73,13 +73,13 @@ def object_stiffness(name: str, effector: scenes.Effector, pin: tuple[int, int] 
 
 def object_stiffnesses(name: str, effector: scenes.Effector, pins) -> dict[tuple[int, int], float]:
     """The object's stiffness under each of ``pins``, N/m (infinite where it holds the pin's
-    full force within the probe's first depth: rigid)."""
+    full force within the probe's first depths; NaN where nothing is under the pin)."""
     out = {}
     for p in pins:
         try:
             out[p] = object_stiffness(name, effector, p)
         except scenes.SceneError:
-            out[p] = float("inf")
+            out[p] = float("nan")
     return out
 
 

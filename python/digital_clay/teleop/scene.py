@@ -468,7 +468,9 @@ def probe_stiffness(scene: RemoteScene, pin: tuple[int, int], depths_m: tuple[fl
     """The object's effective stiffness under avatar pin ``pin``, measured in the scene: the pin
     rests on the surface, then is driven ``depths_m`` below where it rested, each held
     ``settle_s``; the stiffness is the slope of the tip's force against its height (least
-    squares, over the samples below the servo's force cap), N/m. Returns the stiffness, the fit's R², the samples and the surface height. The
+    squares, over the samples below the servo's force cap), N/m — infinite if the object holds
+    the pin's full force within the first depths. Returns the stiffness, the fit's R², the
+    samples and the surface height; a pin with nothing under it raises :class:`SceneError`. The
     scene is left with every pin resting."""
     x, y = pin
     i = y * scene.effector.cols + x
@@ -487,14 +489,16 @@ def probe_stiffness(scene: RemoteScene, pin: tuple[int, int], depths_m: tuple[fl
     scene.command(rest)
     scene.step(settle_s)
     h, f = np.array(heights), np.array(forces)
+    if not (f > 2 * REST_FORCE_N).any():
+        raise SceneError(f"pin {pin}: nothing under it holds it (no force driven {depths_m[-1] * 1e3:g} mm down)")
+    out = {"surface_m": surface, "heights_m": heights, "forces_n": forces}
     # A sample at the servo's force cap says only that the object holds more.
     keep = f < 0.9 * MAX_FORCE_N
-    if keep.sum() < 2:
-        raise SceneError(f"pin {pin}: the object holds the pin's full {MAX_FORCE_N:g} N within "
-                         f"{depths_m[0] * 1e3:g} mm; probe with smaller depths")
+    if keep.sum() < 2 or np.ptp(h[keep]) < 1e-9:
+        # The object holds the pin's full force within the first depths: stiffer than the probe tells.
+        return {**out, "stiffness_n_per_m": float("inf"), "r2": float("nan")}
     h, f = h[keep], f[keep]
     slope, intercept = np.polyfit(h, f, 1)
     residual = f - (slope * h + intercept)
     r2 = 1.0 - float(np.sum(residual ** 2) / max(np.sum((f - f.mean()) ** 2), 1e-30))
-    return {"stiffness_n_per_m": float(-slope), "r2": r2, "surface_m": surface,
-            "heights_m": heights, "forces_n": forces}
+    return {**out, "stiffness_n_per_m": float(-slope), "r2": r2}
