@@ -32,3 +32,27 @@ def test_the_stack_threads_are_chosen_by_the_array_and_bad_counts_are_refused():
             small.set_stack_threads(bad)
     small.set_stack_threads(2)
     assert small.stack_threads == 2
+
+
+def test_the_readme_s_scaling_block_is_written_from_the_run_and_a_readme_without_one_is_refused(tmp_path):
+    import pytest
+
+    points = [{**_point(10_000, kind, 40.0, 1.1), "rows": 100, "cols": 100, "twin_ns_per_pin_tick": 50.0,
+               "total_ns_per_pin_tick": 90.0, "stack_threads": 2} for kind in bench.TARGET_SCENARIOS]
+    run = {"points": points, "one_thread": [{**points[0], "stack_ns_per_pin_tick": 55.0}],
+           "bandwidth_floor_ns_per_pin_tick": 11.0, "per_pin_channels": 21, "bytes_per_pin_tick": 336,
+           "bandwidth_gb_s": 30.5}
+    block = bench.scaling_markdown(run)
+    assert "| 100×100 | press | 50.0 | 40.0 | 90.0 | 1.1 | 2 |" in block
+    assert "one thread in the same run: press 55.0 ns" in block and "= 11.0 ns per pin-tick" in block
+    assert "**missed**: 100x100 press: stack <= 30 ns/pin-tick — measured 40" in block
+    readme = tmp_path / "README.md"
+    readme.write_text(f"before\n{bench.README_BEGIN}\nold table\n{bench.README_END}\nafter\n")
+    bench.write_readme_block(readme, block)
+    text = readme.read_text()
+    assert text.startswith("before\n") and text.endswith("after\n") and "old table" not in text and block in text
+    bare = tmp_path / "BARE.md"
+    bare.write_text("no block\n")
+    with pytest.raises(ValueError, match="has no scaling block"):
+        bench.write_readme_block(bare, block)
+    assert bare.read_text() == "no block\n"

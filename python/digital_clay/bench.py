@@ -147,6 +147,46 @@ def print_targets(r: dict) -> None:
         print(f"  {'met   ' if t['met'] else 'MISSED'} {t['target']}: {t['value']:.3g}")
 
 
+#: The README's scaling block lies between these lines; ``--readme`` rewrites it from the run.
+README_BEGIN = "<!-- scaling: written by python -m digital_clay.bench --scaling-only --readme README.md -->"
+README_END = "<!-- scaling: end -->"
+
+
+def scaling_markdown(r: dict) -> str:
+    """The scaling run ``r`` as Markdown: every point (twin, stack and whole tick in ns per
+    pin-tick, × real time, the stack's threads), the memory floor, and each target met or
+    missed — what the README shows, from one run."""
+    lines = ["| array | scenario | twin ns | stack ns | whole tick ns | × real time | stack threads |",
+             "|---|---|---|---|---|---|---|"]
+    for p in r["points"]:
+        lines.append(f"| {p['rows']}×{p['cols']} | {p['scenario']} | {p['twin_ns_per_pin_tick']:.1f} | "
+                     f"{p['stack_ns_per_pin_tick']:.1f} | {p['total_ns_per_pin_tick']:.1f} | {p['x_real_time']:.3g} | "
+                     f"{p['stack_threads']} |")
+    one = {q["scenario"]: q for q in r.get("one_thread", [])}
+    if one:
+        lines += ["", "The 100×100 stack on one thread in the same run: " + ", ".join(
+            f"{kind} {q['stack_ns_per_pin_tick']:.1f} ns" for kind, q in one.items()) + "."]
+    floor = r["bandwidth_floor_ns_per_pin_tick"]
+    lines += ["", f"Floor: {r['per_pin_channels']} per-pin channels written and read each tick, "
+                  f"{r['bytes_per_pin_tick']} B per pin-tick at this machine's {r['bandwidth_gb_s']:.1f} GB/s copy "
+                  f"bandwidth = {floor:.1f} ns per pin-tick (the stack's target, {STACK_TARGET_NS:g} ns, is "
+                  f"{STACK_TARGET_NS / floor:.1f}× it).", "", "Targets:", ""]
+    for t in targets(r):
+        lines.append(f"* {'met' if t['met'] else '**missed**'}: {t['target']} — measured {t['value']:.3g}")
+    return "\n".join(lines) + "\n"
+
+
+def write_readme_block(path: Path, block: str) -> None:
+    """Replace the scaling block of the README at ``path`` (between :data:`README_BEGIN` and
+    :data:`README_END`) with ``block``; a README without the markers is refused, unchanged."""
+    text = path.read_text()
+    if README_BEGIN not in text or README_END not in text:
+        raise ValueError(f"{path} has no scaling block: put {README_BEGIN!r} and {README_END!r} around it")
+    head, rest = text.split(README_BEGIN, 1)
+    _, tail = rest.split(README_END, 1)
+    path.write_text(f"{head}{README_BEGIN}\n{block}{README_END}{tail}")
+
+
 def _scaled_device(n: int) -> Device:
     name = {30: "gt-30x30", 100: "gt-100x100"}.get(n, "gt-5x5")
     dev = Device.simulated(rows=n, cols=n, device=name, seed=0)
@@ -404,7 +444,10 @@ def main(argv=None) -> int:
     parser.add_argument("--websocket-only", action="store_true",
                         help="only the WebSocket part: telemetry rates and bytes per frame at 5x5 and 100x100")
     parser.add_argument("--scaling-only", action="store_true",
-                        help="only the scaling curve: ns per pin-tick from 5x5 to 200x200 (table, plot, JSON)")
+                        help="only the scaling curve: ns per pin-tick from 5x5 to 200x200 (table, plot, JSON, "
+                             "Markdown)")
+    parser.add_argument("--readme", metavar="PATH",
+                        help="with --scaling-only: rewrite the scaling block of this README from the run")
     args = parser.parse_args(argv)
     if args.websocket_only:
         print_websocket(websocket_rates(args.jitter_seconds))
@@ -417,7 +460,12 @@ def main(argv=None) -> int:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(grid, indent=2) + "\n")
         plot_scaling(grid, path.with_suffix(".png"))
-        print(f"wrote {path} and {path.with_suffix('.png')}")
+        block = scaling_markdown(grid)
+        path.with_suffix(".md").write_text(block)
+        print(f"wrote {path}, {path.with_suffix('.png')} and {path.with_suffix('.md')}")
+        if args.readme:
+            write_readme_block(Path(args.readme), block)
+            print(f"rewrote the scaling block of {args.readme}")
         return 0
     results = [
         measure(1, args.seconds, 0.5),
