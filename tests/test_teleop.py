@@ -171,14 +171,15 @@ def test_a_spring_creates_no_energy_on_any_path_and_a_stiffening_one_does(depths
 @settings(max_examples=80, deadline=None)
 @given(st.lists(st.tuples(st.booleans(), st.floats(1.0, 3000.0)), min_size=1, max_size=40))
 def test_a_model_reaches_a_pin_only_while_nothing_is_pressed_and_never_above_the_ceiling(steps):
-    r = force.ModelRenderer(100.0, coupling.STABLE_MAX_N_PER_M)
+    ceiling = coupling.ceilings(Device.simulated(1, 1))
+    r = force.ModelRenderer(100.0, ceiling)
     for pressed, k in steps:
         before = dict(r.rendered)
         r.take([wire.EnvironmentModel(0, 0, k, 0.0, 0.0, 2)])
         changes = r.step(pressed)
         if pressed:
             assert changes == {} and r.rendered == before
-        assert all(v <= coupling.STABLE_MAX_N_PER_M for v in r.rendered.values())
+        assert all(v <= ceiling[p] for p, v in r.rendered.items())
 
 
 def test_the_delay_line_delays_and_drops_as_asked():
@@ -273,7 +274,8 @@ def test_the_operator_displays_the_remote_surface_and_renders_its_models():
     assert np.allclose(shown, surface, atol=1.2e-3)  # the dome, within the follower's threshold
     assert shown[2, 2] > shown[0, 2] + 5e-3
     rendered = co.operator.renderer.rendered
-    assert rendered and all(v <= coupling.STABLE_MAX_N_PER_M for v in rendered.values())
+    limit = co.operator.stable_max
+    assert rendered and all(v <= limit[y, x] for (x, y), v in rendered.items())
     # The flanks are softer than the top.
     assert rendered[(2, 0)] < rendered[(2, 2)]
 

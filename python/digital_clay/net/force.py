@@ -184,20 +184,26 @@ class EnvironmentEstimator:
 class ModelRenderer:
     """The operator's side: which stiffness each pin renders, following the remote model by
     the energy-consistent rule: changes only while nothing is pressed. ``prior_n_per_m`` is
-    what a pin renders before any model; ``ceiling_n_per_m`` the stiffest it renders.
+    what a pin renders before any model; ``ceiling_n_per_m`` the stiffest it renders (one for
+    every pin, or ``{pin: N/m}``).
 
     :meth:`step` is called at the node's poll and returns the changes to make, ``{pin:
     stiffness}``; the caller gives each pin's elastic material that stiffness (critically
     damped for the admittance body)."""
 
-    def __init__(self, prior_n_per_m: float = 100.0, ceiling_n_per_m: float | None = None):
+    def __init__(self, prior_n_per_m: float = 100.0,
+                 ceiling_n_per_m: "float | dict[tuple[int, int], float] | None" = None):
         lo, hi = STIFFNESS_RANGE_N_PER_M
         if not (np.isfinite(prior_n_per_m) and lo <= prior_n_per_m <= hi):
             raise ValueError(f"prior stiffness {prior_n_per_m} N/m must be in [{lo:g}, {hi:g}] N/m")
-        if ceiling_n_per_m is not None and not (np.isfinite(ceiling_n_per_m) and lo <= ceiling_n_per_m <= hi):
-            raise ValueError(f"stiffness ceiling {ceiling_n_per_m} N/m must be in [{lo:g}, {hi:g}] N/m")
+        ceilings = ceiling_n_per_m.values() if isinstance(ceiling_n_per_m, dict) else (
+            [] if ceiling_n_per_m is None else [ceiling_n_per_m])
+        for c in ceilings:
+            if not (np.isfinite(c) and lo <= c <= hi):
+                raise ValueError(f"stiffness ceiling {c} N/m must be in [{lo:g}, {hi:g}] N/m")
         self.prior = float(prior_n_per_m)
-        #: The stiffest a pin renders, N/m (a stiffer model is rendered at this), or None.
+        #: The stiffest a pin renders, N/m (a stiffer model is rendered at this): one for every
+        #: pin, one per pin (``{pin: N/m}``), or None.
         self.ceiling = ceiling_n_per_m
         #: Pin → the remote model's stiffness, N/m.
         self.target: dict[tuple[int, int], float] = {}
@@ -207,10 +213,12 @@ class ModelRenderer:
         self.deferred = 0
 
     def take(self, models: list[wire.EnvironmentModel]) -> None:
-        """A new remote model (checked already), capped at the ceiling."""
+        """A new remote model (checked already), capped at the pin's ceiling."""
         for m in models:
+            pin = (m.x, m.y)
+            ceiling = self.ceiling.get(pin) if isinstance(self.ceiling, dict) else self.ceiling
             k = float(m.stiffness_n_per_m)
-            self.target[(m.x, m.y)] = min(k, self.ceiling) if self.ceiling is not None else k
+            self.target[pin] = min(k, ceiling) if ceiling is not None else k
 
     def pending(self) -> dict[tuple[int, int], float]:
         """The model changes not rendered yet, ``{pin: stiffness}``."""

@@ -114,7 +114,7 @@ class NetNode:
     The force half (:mod:`.force`): ``probe`` renders the mirrored peers' lead touch by pushing
     its pin into its environment with the touch's force and publishes the fitted model; ``render_from`` names peers
     whose model this node renders by admittance, starting from ``prior_stiffness`` (N/m) and
-    never stiffer than ``render_ceiling`` (N/m, if given);
+    never stiffer than ``render_ceiling`` (N/m for every pin, or ``{pin: N/m}``, if given);
     ``environment_spring`` ``(stiffness N/m, engage height m)`` puts that spring on every pin
     of the twin when the node starts (the remote environment to feel)."""
 
@@ -122,7 +122,8 @@ class NetNode:
                  heights_hz: float = 30.0, status_hz: float = 5.0, poll_hz: float = 200.0,
                  shim: LinkShim | None = None, peer_timeout_s: float = 1.0, probe: bool = False,
                  render_from: tuple[str, ...] = (), prior_stiffness: float = 100.0,
-                 environment_spring: tuple[float, float] | None = None, render_ceiling: float | None = None):
+                 environment_spring: tuple[float, float] | None = None,
+                 render_ceiling: float | dict[tuple[int, int], float] | None = None):
         for label, rate, high in (("heights_hz", heights_hz, 200.0), ("status_hz", status_hz, 50.0),
                                   ("poll_hz", poll_hz, 1000.0)):
             if not (np.isfinite(rate) and 0.1 <= rate <= high):

@@ -10,7 +10,7 @@ holds 4 s and lets go. Per pin it measures:
 * the **rendered stiffness**: the hand's mean force over the hold's last 2 s over the pin's
   mean depth below its shape, against the object's stiffness measured by a probe in the scene
   (:func:`~.scene.probe_stiffness`, the middle pin) — for the rigid block, against the pin's
-  stable maximum (:data:`~.coupling.STABLE_MAX_N_PER_M`);
+  stable maximum (:func:`~.coupling.stable_maximum`, each pin's own);
 * **stability**: the local and the avatar pin's peak-to-peak over the same 2 s, against one
   sensor count (0.25 mm);
 * the **energy created**: the most the local pin ever gave back beyond what the hand put in
@@ -100,7 +100,8 @@ def press_every_pin(name: str, delay_s: float = 0.0, loss: float = 0.0, twin_ove
     pressed = [p for p in models if site.surface()[p[1], p[0]] > 0.0 and (columns is None or p[0] in columns)]
     if objects is None:
         objects = object_stiffnesses(name, scenes.Effector.of(dev.params), pressed)
-    forces = {p: float(np.clip(coupling.render_stiffness(models[p]) * PRESS_DEPTH_M, *PRESS_FORCE_N)) for p in pressed}
+    ceiling = co.operator.stable_max
+    forces = {p: float(np.clip(min(models[p], ceiling[p[1], p[0]]) * PRESS_DEPTH_M, *PRESS_FORCE_N)) for p in pressed}
     tail: dict[str, list] = {"force": [], "height": [], "remote": [], "remote_force": []}
     rest: dict[tuple[int, int], float] = {}
     lid: list[float] = []
@@ -144,8 +145,9 @@ def press_every_pin(name: str, delay_s: float = 0.0, loss: float = 0.0, twin_ove
                       # Transparency: what the avatar pushes the object with over what the hand pushes.
                       "remote_force_n": float(np.mean(fr[:, y, x])),
                       "rendered_n_per_m": float(np.mean(f[:, y, x]) / depth) if depth > COUNT_M else float("inf"),
-                      "asked_n_per_m": coupling.render_stiffness(models[p]),
+                      "asked_n_per_m": co.operator.renderer.rendered.get(p, co.operator.renderer.prior),
                       "object_n_per_m": objects.get(p, float("nan")),
+                      "stable_max_n_per_m": float(ceiling[y, x]),
                       "local_pp_m": float(np.ptp(h[:, y, x])), "remote_pp_m": float(np.ptp(q[:, y, x])),
                       # Bounded: the swing does not grow from the tail's first half to its second.
                       "bounded": bool(np.ptp(h[half:, y, x]) <= np.ptp(h[:half, y, x]) + COUNT_M
@@ -315,20 +317,23 @@ def _summary(result: dict, object_k: float, name: str) -> dict:
     # it did not take is held by the display (the hot area's limits, docs/haptics.md) and is
     # counted apart. The energy is every pressed pin's.
     pins = {p: v for p, v in every.items() if v["taken"]}
-    target = coupling.STABLE_MAX_N_PER_M if object_k > coupling.STABLE_MAX_N_PER_M else object_k
-    # Each pin against the object under it (or the stable maximum where that is stiffer).
-    ratios = [p["rendered_n_per_m"] / min(p["object_n_per_m"], coupling.STABLE_MAX_N_PER_M) for p in pins.values()]
+    # Each pin against the object under it, or its stable maximum where the object is stiffer.
+    def target(p: dict) -> float:
+        return min(p["object_n_per_m"], p["stable_max_n_per_m"])
+
+    ratios = [p["rendered_n_per_m"] / target(p) for p in pins.values()]
     settled = [p["local_pp_m"] <= COUNT_M and p["remote_pp_m"] <= COUNT_M for p in pins.values()]
     bounded = [p["bounded"] for p in pins.values()]
     created = [p["created_j"] / p["resolution_j"] for p in every.values()]
     latency = [p["latency_s"] for p in pins.values() if p["latency_s"] is not None]
-    soft = object_k <= coupling.STABLE_MAX_N_PER_M
+    soft = all(p["object_n_per_m"] <= p["stable_max_n_per_m"] for p in pins.values())
     within = sum(abs(r - 1.0) <= STIFFNESS_TOLERANCE for r in ratios)
     # The two halves of the error: the clay's rendering of the model, the remote's model of the object.
     rendering = [p["rendered_n_per_m"] / p["asked_n_per_m"] for p in pins.values()]
     transparency = [p["remote_force_n"] / p["force_n"] for p in pins.values() if p["force_n"] > 0]
-    modelling = [p["asked_n_per_m"] / min(p["object_n_per_m"], coupling.STABLE_MAX_N_PER_M) for p in pins.values()]
-    return {"pins": len(pins), "target_n_per_m": target,
+    modelling = [p["asked_n_per_m"] / target(p) for p in pins.values()]
+    return {"pins": len(pins),
+            "stable_max_n_per_m": spread([p["stable_max_n_per_m"] for p in every.values()]),
             "rendered_ratio": spread(ratios), "within": f"{within}/{len(pins)}",
             "rendering_ratio": spread(rendering), "model_ratio": spread(modelling),
             "transparency": spread(transparency),
@@ -348,15 +353,17 @@ def report(figures: dict) -> str:
              "Written by `python -m digital_clay.teleop.bench`. The local 5×5 twin and the MuJoCo scene run coupled "
              "in device time; every pin with something under it is pressed 3 mm into its object and held.", "",
              "## The objects (probe in the scene, middle pin) and the scenes' step rate", "",
-             "| scene | stiffness N/m | rendered target N/m | step rate × real time (1 kHz) |", "|---|---|---|---|"]
+             "| scene | stiffness N/m | step rate × real time (1 kHz) |", "|---|---|---|"]
     for name, k in figures["objects"].items():
-        target = min(k, coupling.STABLE_MAX_N_PER_M)
-        lines.append(f"| {name} | {k:.0f} | {target:.0f}{' (stable maximum)' if k > target else ''} | "
-                     f"{figures['step_rate'][name]:.1f} |")
+        lines.append(f"| {name} | {k:.0f} | {figures['step_rate'][name]:.1f} |")
+    maxima = [r["stable_max_n_per_m"] for r in figures["runs"] if r["twin"] == "own twin"][:1]
+    if maxima:
+        lines += ["", f"Each pin's stable maximum, 2·f_c/Δ of its own friction (min / median / max): {maxima[0]} N/m; "
+                      "an object stiffer than that under a pin is rendered at it."]
     lines += ["", "## Stiffness, stability, energy and latency, per pin (min / median / max)", "",
               "Rendered = the hand's force over the depth (from where the pin stood before its press), as a ratio "
-              "to the object's stiffness under that pin (probed in the scene; the stable maximum where the object is "
-              "stiffer), split into the clay's rendering of the model it was sent and the remote's model of the "
+              "to the object's stiffness under that pin (probed in the scene; the pin's stable maximum where the object "
+              "is stiffer), split into the clay's rendering of the model it was sent and the remote's model of the "
               "object, over the presses the clay took as touches (taken / pressed; a press not taken is held by the "
               "display). Avatar force / hand force: what the avatar pin pushes the object with over what the hand "
               "pushes the clay's pin with, held (1: transparent; the clay rendering soft sinks the pin further and "

@@ -12,7 +12,7 @@ The coupling is model-mediated, as the clay-to-clay force link is (:mod:`digital
   refine that into a fit over the pressed range. Each pin's model (a spring, N/m) is sent, not its force.
 * **the local rendering.** The clay renders each pin's model by admittance (an elastic material
   per pin, the core's passivity controller on), capped at what the pin renders stably
-  (:data:`STABLE_MAX_N_PER_M`). A model reaches a pin only while no pin is pressed
+  (:func:`stable_maximum`). A model reaches a pin only while no pin is pressed
   (:class:`~digital_clay.net.force.ModelRenderer`): a released pin stores no energy, so the change
   injects none.
 
@@ -33,9 +33,9 @@ import numpy as np
 from ..net import force, wire
 from .scene import REST_FORCE_N, RemoteScene
 
-#: The stiffest spring a pin renders by admittance and stays stable, N/m: the admittance
-#: mode's Z-width (stable to 1000 N/m with damping ≥ 1 N·s/m, ``docs/haptics.md``). A rigid
-#: remote object is rendered at this.
+#: The stiffest spring any pin is asked to render, N/m (the admittance mode's Z-width: it stays
+#: stable to 1000 N/m with damping, ``docs/haptics.md``); each pin's own maximum is lower
+#: (:func:`stable_maximum`).
 STABLE_MAX_N_PER_M = 1000.0
 #: The preload a probed pin is raised to, N, and how long each phase lasts (a probe, then a
 #: rest of every pin), s: a full sweep of 25 pins takes 50 phases.
@@ -57,9 +57,21 @@ TICK_S = 1e-3
 COMMAND_FILTER_S = 0.01
 
 
-def render_stiffness(k: float) -> float:
-    """What a pin renders for a remote stiffness ``k`` (N/m): ``k``, capped at the stable maximum."""
-    return float(min(k, STABLE_MAX_N_PER_M))
+def stable_maximum(device) -> np.ndarray:
+    """Each pin of ``device``'s stable maximum, N/m, ``(rows, cols)``: the bound of a stiffness rendered from
+    a quantised position, ``2·f_c/Δ`` (its own Coulomb friction ``f_c`` over one sensor count
+    ``Δ``; ≈430 N/m on the gt-5x5's pins), within :data:`STABLE_MAX_N_PER_M`. Above it the
+    clay's admittance stays bounded but gives back more than it took by a few counts' worth of
+    energy (``docs/teleoperation.md``); at it, it renders the spring within its own accuracy."""
+    count = float(device.params["sensor"]["resolution_m"])
+    friction = np.array([m["coulomb"] for m in device.pin_models], dtype=float).reshape(device.rows, device.cols)
+    return np.minimum(2.0 * friction / count, STABLE_MAX_N_PER_M)
+
+
+def ceilings(device) -> dict[tuple[int, int], float]:
+    """:func:`stable_maximum` as ``{(x, y): N/m}``, the form the model renderer takes."""
+    k = stable_maximum(device)
+    return {(x, y): float(k[y, x]) for y in range(k.shape[0]) for x in range(k.shape[1])}
 
 
 class RemoteSite:
@@ -289,7 +301,9 @@ class Operator:
 
     def __init__(self, device, prior_n_per_m: float = 100.0):
         self.device = device
-        self.renderer = force.ModelRenderer(prior_n_per_m, STABLE_MAX_N_PER_M)
+        #: Each pin's stable maximum, N/m (row, column).
+        self.stable_max = stable_maximum(device)
+        self.renderer = force.ModelRenderer(prior_n_per_m, ceilings(device))
         device.set_mode("admittance", passivity=True)
         device.set_material("elastic", stiffness=prior_n_per_m, damping=force.critical_damping(prior_n_per_m))
         self._held: set[tuple[int, int]] = set()

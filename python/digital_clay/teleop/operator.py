@@ -3,7 +3,7 @@
 :class:`TeleopLink` is an ``attach`` hook of :func:`digital_clay.server.serve`. It puts the
 clay on Zenoh with a :class:`~digital_clay.net.node.NetNode` that publishes the clay's touches
 and renders the remote's models by admittance (capped at
-:data:`~.coupling.STABLE_MAX_N_PER_M`), and beside it:
+:func:`~.coupling.stable_maximum`, each pin's own), and beside it:
 
 * displays the remote surface (``state/heights``) when :class:`~.coupling.SurfaceFollower`
   says so;
@@ -81,7 +81,8 @@ class TeleopLink:
         self.service, self._loop = service, loop
         self.follower = coupling.SurfaceFollower(service.device.params["pin"]["stroke_m"])
         self.node = NetNode(service, self.name, self.config, render_from=(self.remote.name,),
-                            prior_stiffness=self.prior_n_per_m, render_ceiling=coupling.STABLE_MAX_N_PER_M,
+                            prior_stiffness=self.prior_n_per_m,
+                            render_ceiling=coupling.ceilings(service.device),
                             shim=self.shim).start(loop)
         session = self.node.session
         r = self.remote
