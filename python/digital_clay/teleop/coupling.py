@@ -64,7 +64,11 @@ def stable_maximum(device) -> np.ndarray:
     clay's admittance stays bounded but gives back more than it took by a few counts' worth of
     energy (``docs/teleoperation.md``); at it, it renders the spring within its own accuracy."""
     count = float(device.params["sensor"]["resolution_m"])
-    friction = np.array([m["coulomb"] for m in device.pin_models], dtype=float).reshape(device.rows, device.cols)
+    models = device.pin_models
+    if len(models) == device.rows * device.cols:
+        friction = np.array([m["coulomb"] for m in models], dtype=float).reshape(device.rows, device.cols)
+    else:  # a device without per-pin models (a serial link): the device file's nominal pin
+        friction = np.full((device.rows, device.cols), float(device.params["pin"]["coulomb_friction_n"]))
     return np.minimum(2.0 * friction / count, STABLE_MAX_N_PER_M)
 
 
