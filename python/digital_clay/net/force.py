@@ -80,10 +80,10 @@ def check_model(m: wire.EnvironmentModel, rows: int, cols: int) -> str | None:
     return None
 
 
-def critical_damping(k: float, mass: float = BODY_MASS_KG) -> float:
-    """The damping, N·s/m, that makes the admittance body of ``mass`` kg on a spring of ``k``
-    N/m critically damped."""
-    return float(2.0 * np.sqrt(k * mass))
+def critical_damping(k: float, mass: float = BODY_MASS_KG, ratio: float = 1.0) -> float:
+    """The damping, N·s/m, that gives the admittance body of ``mass`` kg on a spring of ``k``
+    N/m the damping ``ratio`` (1: critically damped)."""
+    return float(2.0 * ratio * np.sqrt(k * mass))
 
 
 @dataclass

@@ -114,7 +114,8 @@ class NetNode:
     The force half (:mod:`.force`): ``probe`` renders the mirrored peers' lead touch by pushing
     its pin into its environment with the touch's force and publishes the fitted model; ``render_from`` names peers
     whose model this node renders by admittance, starting from ``prior_stiffness`` (N/m) and
-    never stiffer than ``render_ceiling`` (N/m for every pin, or ``{pin: N/m}``, if given);
+    never stiffer than ``render_ceiling`` (N/m for every pin, or ``{pin: N/m}``, if given), each
+    spring damped at ``render_damping_ratio`` (1: critically, for the admittance body);
     ``environment_spring`` ``(stiffness N/m, engage height m)`` puts that spring on every pin
     of the twin when the node starts (the remote environment to feel)."""
 
@@ -123,7 +124,8 @@ class NetNode:
                  shim: LinkShim | None = None, peer_timeout_s: float = 1.0, probe: bool = False,
                  render_from: tuple[str, ...] = (), prior_stiffness: float = 100.0,
                  environment_spring: tuple[float, float] | None = None,
-                 render_ceiling: float | dict[tuple[int, int], float] | None = None):
+                 render_ceiling: float | dict[tuple[int, int], float] | None = None,
+                 render_damping_ratio: float = 1.0):
         for label, rate, high in (("heights_hz", heights_hz, 200.0), ("status_hz", status_hz, 50.0),
                                   ("poll_hz", poll_hz, 1000.0)):
             if not (np.isfinite(rate) and 0.1 <= rate <= high):
@@ -180,6 +182,9 @@ class NetNode:
         self.estimator = (force.EnvironmentEstimator(dev.params["pin"]["coulomb_friction_n"], dev.params["pin"]["stroke_m"])
                           if self.probe else None)
         self.renderer = force.ModelRenderer(prior_stiffness, render_ceiling) if self.render_from else None
+        if not (np.isfinite(render_damping_ratio) and 0.1 <= render_damping_ratio <= 10.0):
+            raise ValueError(f"render_damping_ratio = {render_damping_ratio} must be in [0.1, 10]")
+        self.render_damping_ratio = float(render_damping_ratio)
         self._render_lock = threading.Lock()
         #: Probing: the pin pushed and the force asked now (N), or None; the force the lead
         #: touch asks (the ramp's end), and the ramp's timer.
@@ -221,7 +226,8 @@ class NetNode:
             if self.renderer is not None:
                 self.service.set_haptic_mode("admittance", {"passivity": True})
                 k = self.renderer.prior
-                self.service.set_material("elastic", {"stiffness": k, "damping": force.critical_damping(k)})
+                self.service.set_material("elastic", {"stiffness": k, "damping": force.critical_damping(
+                    k, ratio=self.render_damping_ratio)})
         except (ValueError, TypeError) as e:
             self.counters.count("rejected", f"force rendering set-up: {e}")
 
@@ -532,7 +538,8 @@ class NetNode:
         """On the event loop: give each pin its elastic material's new stiffness."""
         for (x, y), k in changes.items():
             try:
-                self.service.set_material("elastic", {"stiffness": k, "damping": force.critical_damping(k)},
+                self.service.set_material("elastic", {"stiffness": k, "damping": force.critical_damping(
+                    k, ratio=self.render_damping_ratio)},
                                           region={"x": x, "y": y, "width": 1, "height": 1})
             except (ValueError, TypeError) as e:
                 self.counters.count("rejected", f"rendering pin ({x}, {y}) at {k:g} N/m: {e}")

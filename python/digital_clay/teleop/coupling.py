@@ -11,7 +11,7 @@ The coupling is model-mediated, as the clay-to-clay force link is (:mod:`digital
   raised for a moment; stiffness = force step / height step), and a touched pin's samples
   refine that into a fit over the pressed range. Each pin's model (a spring, N/m) is sent, not its force.
 * **the local rendering.** The clay renders each pin's model by admittance (an elastic material
-  per pin, the core's passivity controller on), capped at what the pin renders stably
+  per pin damped at :data:`RENDER_DAMPING_RATIO`, the core's passivity controller on), capped at what the pin renders stably
   (:func:`stable_maximum`). A model reaches a pin only while no pin is pressed
   (:class:`~digital_clay.net.force.ModelRenderer`): a released pin stores no energy, so the change
   injects none.
@@ -37,6 +37,11 @@ from .scene import REST_FORCE_N, RemoteScene
 #: stable to 1000 N/m with damping, ``docs/haptics.md``); each pin's own maximum is lower
 #: (:func:`stable_maximum`).
 STABLE_MAX_N_PER_M = 1000.0
+#: The damping ratio of each pin's rendered spring (its admittance body): a critically damped
+#: soft spring (the sphere's flanks, ≈30 N/m) trembles by over a millimetre under a steady hand,
+#: driven by the force estimate's noise, and gave back 20–25× the one-count energy it took; at
+#: three times critical, none (``docs/teleoperation.md``).
+RENDER_DAMPING_RATIO = 3.0
 #: The preload a probed pin is raised to, N, and how long each phase lasts (a probe, then a
 #: rest of every pin), s: a full sweep of 25 pins takes 50 phases.
 PROBE_FORCE_N = 0.3
@@ -309,7 +314,8 @@ class Operator:
         self.stable_max = stable_maximum(device)
         self.renderer = force.ModelRenderer(prior_n_per_m, ceilings(device))
         device.set_mode("admittance", passivity=True)
-        device.set_material("elastic", stiffness=prior_n_per_m, damping=force.critical_damping(prior_n_per_m))
+        device.set_material("elastic", stiffness=prior_n_per_m,
+                            damping=force.critical_damping(prior_n_per_m, ratio=RENDER_DAMPING_RATIO))
         self._held: set[tuple[int, int]] = set()
         self.follower = SurfaceFollower(float(device.params["pin"]["stroke_m"]))
         #: When (device time, s) the remote surface was displayed.
@@ -347,7 +353,8 @@ class Operator:
             else:
                 self._held.discard(pin)
         for (x, y), k in self.renderer.step(bool(hot.any()) or bool(self._held)).items():
-            self.device.set_material("elastic", region=(x, y, 1, 1), stiffness=k, damping=force.critical_damping(k))
+            self.device.set_material("elastic", region=(x, y, 1, 1), stiffness=k,
+                                     damping=force.critical_damping(k, ratio=RENDER_DAMPING_RATIO))
         return touches
 
 

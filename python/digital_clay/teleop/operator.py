@@ -83,6 +83,7 @@ class TeleopLink:
         self.node = NetNode(service, self.name, self.config, render_from=(self.remote.name,),
                             prior_stiffness=self.prior_n_per_m,
                             render_ceiling=coupling.ceilings(service.device),
+                            render_damping_ratio=coupling.RENDER_DAMPING_RATIO,
                             shim=self.shim).start(loop)
         session = self.node.session
         r = self.remote
