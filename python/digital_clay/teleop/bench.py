@@ -57,6 +57,8 @@ RAMP_S, HOLD_S, RELEASE_S, HOLD_TAIL_S = 1.5, 4.0, 1.0, 2.0
 GAP_S = 1.5
 #: Time for the probes (a sweep of 25 pins takes 10 s), the models and the surface's display before the press, s.
 SETTLE_S = 11.0
+#: A held pin lower than this is on its bottom stop, m.
+BOTTOM_BAND_M = 1e-3
 #: One sensor count, m (the stability and energy resolution).
 COUNT_M = 0.25e-3
 #: Within this fraction of the object's stiffness a soft object's rendering meets its target.
@@ -141,7 +143,10 @@ def press_every_pin(name: str, delay_s: float = 0.0, loss: float = 0.0, twin_ove
         depth = rest[p] - float(np.mean(h[:, y, x]))
         half = len(h) // 2
         latency = (co.moved_at[p] - co.touched_at[p]) if p in co.moved_at and p in co.touched_at else None
+        held = float(np.mean(h[:, y, x]))
         per_pin[p] = {"taken": p in co.touched_at, "force_n": float(np.mean(f[:, y, x])), "depth_m": depth,
+                      # A press that took the pin to its bottom stop renders the stop, not the object.
+                      "bottomed": held < BOTTOM_BAND_M, "held_height_m": held,
                       # Transparency: what the avatar pushes the object with over what the hand pushes.
                       "remote_force_n": float(np.mean(fr[:, y, x])),
                       "rendered_n_per_m": float(np.mean(f[:, y, x]) / depth) if depth > COUNT_M else float("inf"),
@@ -277,14 +282,14 @@ def spread(values: list[float]) -> str:
     return f"{v.min():.3g} / {np.median(v):.3g} / {v.max():.3g}"
 
 
-def run(quick: bool = False, out: Path | None = None) -> dict:
+def run(quick: bool = False, out: Path | None = None, scene_names: tuple[str, ...] | None = None) -> dict:
     """Every scene × link × twin (``quick``: the clay alone, loopback and +100 ms on the own
-    twin only); writes
+    twin only; ``scene_names``: those scenes only); writes
     the report to ``out`` if given and returns the figures."""
     effector = scenes.Effector(5, 5, 0.010, 0.048)
     twins = {"own twin": None} if quick else TWINS
     figures: dict = {"objects": {}, "runs": [], "step_rate": {}}
-    for name in scenes.SCENES:
+    for name in scene_names or tuple(scenes.SCENES):
         figures["objects"][name] = object_stiffness(name, effector)
         figures["step_rate"][name] = step_rate(name)
         under = object_stiffnesses(name, effector, [(x, y) for y in range(effector.rows) for x in range(effector.cols)])
@@ -313,10 +318,11 @@ def run(quick: bool = False, out: Path | None = None) -> dict:
 
 def _summary(result: dict, object_k: float, name: str) -> dict:
     every = result["pins"]
-    # The stiffness and stability figures are of the presses the clay took as touches; a press
-    # it did not take is held by the display (the hot area's limits, docs/haptics.md) and is
-    # counted apart. The energy is every pressed pin's.
-    pins = {p: v for p, v in every.items() if v["taken"]}
+    # The stiffness and stability figures are of the presses the clay took as touches and that
+    # stayed off the bottom stop; a press it did not take is held by the display (the hot area's
+    # limits, docs/haptics.md), one that reached the stop renders the stop: both are counted
+    # apart. The energy is every pressed pin's.
+    pins = {p: v for p, v in every.items() if v["taken"] and not v.get("bottomed", False)}
     # Each pin against the object under it, or its stable maximum where the object is stiffer.
     def target(p: dict) -> float:
         return min(p["object_n_per_m"], p["stable_max_n_per_m"])
@@ -342,6 +348,7 @@ def _summary(result: dict, object_k: float, name: str) -> dict:
             "remote_pp_mm": spread([p["remote_pp_m"] * 1e3 for p in pins.values()]),
             "created_ratio": spread(created), "created_max_j": max((p["created_j"] for p in every.values()), default=0.0),
             "pressed": len(every), "displays": result.get("displays", 0),
+            "bottomed": sum(bool(v.get("bottomed")) for v in every.values()),
             "latency_ms": spread([v * 1e3 for v in latency]), "latency_pins": len(latency),
             "lid_closed_deg": (np.degrees(result["lid_closed_rad"]) if result["lid_closed_rad"] is not None else None),
             "soft": soft, "raw": {f"{x},{y}": v for (x, y), v in pins.items()}}
@@ -364,22 +371,23 @@ def report(figures: dict) -> str:
               "Rendered = the hand's force over the depth (from where the pin stood before its press), as a ratio "
               "to the object's stiffness under that pin (probed in the scene; the pin's stable maximum where the object "
               "is stiffer), split into the clay's rendering of the model it was sent and the remote's model of the "
-              "object, over the presses the clay took as touches (taken / pressed; a press not taken is held by the "
-              "display). Avatar force / hand force: what the avatar pin pushes the object with over what the hand "
+              "object, over the presses the clay took as touches and that stayed off the bottom stop (counted / "
+              "pressed; a press not taken is held by the display, one on the stop renders the stop: their count is "
+              "in the bottom column). Avatar force / hand force: what the avatar pin pushes the object with over what the hand "
               "pushes the clay's pin with, held (1: transparent; the clay rendering soft sinks the pin further and "
               "the avatar with it). Settled = local and avatar pin within one count (0.25 mm) peak to peak while held; bounded "
               "= neither pin's swing grows by a count from the held tail's first second to its last. Energy created "
               "= the most a pin gave back beyond what the hand put in, over every pressed pin, as a ratio to the "
               "resolution (held force × one count; ≤ 0 is passive). Latency = from the touch leaving the clay to the "
               "avatar pin moving 0.5 mm.", "",
-              "| scene | twin | link | taken / pressed | rendered / object | within 15 % | rendered / model | model / object "
+              "| scene | twin | link | counted / pressed | on the bottom stop | rendered / object | within 15 % | rendered / model | model / object "
               "| avatar force / hand force | settled | bounded | local p-p mm | avatar p-p mm "
               "| energy created / resolution | latency ms | lid closed ° |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in figures["runs"]:
         lid = f"{r['lid_closed_deg']:.1f}" if r["lid_closed_deg"] is not None else "–"
         lines.append(f"| {r['scene']} | {r['twin']} | {r['link']} | {r['pins']}/{r.get('pressed', r['pins'])} | "
-                     f"{r['rendered_ratio']} | {r['within']} | "
+                     f"{r.get('bottomed', '–')} | {r['rendered_ratio']} | {r['within']} | "
                      f"{r['rendering_ratio']} | {r['model_ratio']} | {r['transparency']} | "
                      f"{r['settled']} | {r['bounded']} | {r['local_pp_mm']} | {r['remote_pp_mm']} | {r['created_ratio']} | "
                      f"{r['latency_ms']} | {lid} |")
@@ -403,8 +411,10 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m digital_clay.teleop.bench", description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="the clay alone, loopback and +100 ms on the own twin only")
     parser.add_argument("--out", type=Path, default=Path("out/teleop-bench"), help="where the report goes")
+    parser.add_argument("--scene", action="append", choices=list(scenes.SCENES), dest="scenes",
+                        help="only this scene (repeatable; default every shipped scene)")
     args = parser.parse_args(argv)
-    run(args.quick, args.out)
+    run(args.quick, args.out, tuple(args.scenes) if args.scenes else None)
     print(f"report: {args.out / 'report.md'}")
 
 
