@@ -106,6 +106,7 @@ def press_every_pin(name: str, delay_s: float = 0.0, loss: float = 0.0, twin_ove
     forces = {p: float(np.clip(min(models[p], ceiling[p[1], p[0]]) * PRESS_DEPTH_M, *PRESS_FORCE_N)) for p in pressed}
     tail: dict[str, list] = {"force": [], "height": [], "remote": [], "remote_force": []}
     rest: dict[tuple[int, int], float] = {}
+    asked: dict[tuple[int, int], float] = {}
     lid: list[float] = []
     # The matrix drive renders one column at a time (docs/haptics.md), so a column is pressed at once.
     for column in sorted({x for x, _ in pressed}):
@@ -114,9 +115,11 @@ def press_every_pin(name: str, delay_s: float = 0.0, loss: float = 0.0, twin_ove
             dev.set_environment(p, "hand", force=([0.0, RAMP_S, RAMP_S + HOLD_S, RAMP_S + HOLD_S + RELEASE_S],
                                                   [0.0, forces[p], forces[p], 0.0]))
         before = _lid_angle(site)
-        # Each pin's depth is counted from where it stood just before its press.
+        # Each pin's depth is counted from where it stood just before its press, and its model
+        # is the one it renders then (a touch's fit may change it after the release).
         for p in (p for p in pressed if p[0] == column):
             rest[p] = float(dev.snapshot()["signals"]["true_height_m"][p[1], p[0]])
+            asked[p] = co.operator.renderer.rendered.get(p, co.operator.renderer.prior)
         co.run(RAMP_S + HOLD_S - HOLD_TAIL_S)
 
         def sample(c, column=column):
@@ -150,7 +153,7 @@ def press_every_pin(name: str, delay_s: float = 0.0, loss: float = 0.0, twin_ove
                       # Transparency: what the avatar pushes the object with over what the hand pushes.
                       "remote_force_n": float(np.mean(fr[:, y, x])),
                       "rendered_n_per_m": float(np.mean(f[:, y, x]) / depth) if depth > COUNT_M else float("inf"),
-                      "asked_n_per_m": co.operator.renderer.rendered.get(p, co.operator.renderer.prior),
+                      "asked_n_per_m": asked[p],
                       "object_n_per_m": objects.get(p, float("nan")),
                       "stable_max_n_per_m": float(ceiling[y, x]),
                       "local_pp_m": float(np.ptp(h[:, y, x])), "remote_pp_m": float(np.ptp(q[:, y, x])),
