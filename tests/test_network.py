@@ -65,12 +65,18 @@ def test_foreign_version_and_stale_are_counted():
     assert (d["foreign_version"], d["stale"], d["gaps"], d["received"]) == (1, 1, 2, 3)
 
 
-def test_qos_keeps_reliable_traffic_off_the_real_time_priority():
+def test_qos_keeps_reliable_traffic_off_every_best_effort_priority():
+    # Reliable traffic never shares a priority with best-effort traffic, so a blocking publisher
+    # cannot hold the state back; best effort never blocks.
+    best_effort = {q["priority"] for q in QOS.values() if not q["reliable"]}
     for key, q in QOS.items():
         if key.startswith("state/heights") or key in ("state/touch", "cmd/touch"):
             assert (q["reliable"], q["priority"], q["express"], q["congestion"]) == (False, "REAL_TIME", True, "DROP")
+        elif q["reliable"]:
+            assert q["priority"] not in best_effort and q["congestion"] == "BLOCK", key
         else:
-            assert q["reliable"] and q["priority"] != "REAL_TIME" and q["congestion"] == "BLOCK"
+            assert q["congestion"] == "DROP" and q["priority"] != "REAL_TIME", key
+    assert QOS["state/scene"]["reliable"] is False  # a teleoperation remote's scene: the newest is what counts
 
 
 def test_bad_names_and_endpoints_are_refused():

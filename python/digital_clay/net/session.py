@@ -9,7 +9,7 @@ Keys, per device ``NAME`` (a single key chunk: letters, digits, ``-`` and ``_``)
     clay/NAME/cmd/shape       a shape to display (SHAPE)       reliable, interactive-high priority, block
     clay/NAME/cmd/mode        the surface's mode (JSON)        reliable, interactive-high priority, block
     clay/NAME/cmd/touch       presses to render (TOUCH)        best effort, real-time priority, express, drop
-    clay/NAME/state/scene     a teleoperation remote's scene (JSON)  best effort, data priority, drop
+    clay/NAME/state/scene     a teleoperation remote's scene (JSON)  best effort, data-low priority, drop
     clay/NAME/cmd/carriage    move a remote's carriage (JSON)  reliable, interactive-high priority, block
     clay/NAME/capabilities    queryable: rows, cols, stroke, pitch, keys (JSON)
     clay/NAME/stats           queryable: the node's counters and latency events (JSON)
@@ -119,7 +119,7 @@ QOS = {
     "cmd/shape": {"reliable": True, "priority": "INTERACTIVE_HIGH", "express": False, "congestion": "BLOCK"},
     "cmd/mode": {"reliable": True, "priority": "INTERACTIVE_HIGH", "express": False, "congestion": "BLOCK"},
     "cmd/touch": {"reliable": False, "priority": "REAL_TIME", "express": True, "congestion": "DROP"},
-    "state/scene": {"reliable": False, "priority": "DATA", "express": False, "congestion": "DROP"},
+    "state/scene": {"reliable": False, "priority": "DATA_LOW", "express": False, "congestion": "DROP"},
     "cmd/carriage": {"reliable": True, "priority": "INTERACTIVE_HIGH", "express": False, "congestion": "BLOCK"},
 }
 
