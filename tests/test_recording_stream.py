@@ -34,11 +34,12 @@ def test_a_recording_killed_mid_run_reads_back_up_to_its_last_chunk(tmp_path):
     rec = load_recording(path)
     t = rec["time_s"]
     # At most the last chunk (0.25 s) and the one being written are missing, and no tick is
-    # missing inside: the wall-clock loop may skip periods under load, but each skip is
-    # counted in the `skipped` column of the tick after it, so every step is explained.
+    # missing inside: the wall-clock loop may skip periods under load, and each skip is counted
+    # in the `skipped` column of the tick that advanced the twin over it (the tick after the
+    # late one, whose own time is read before that advance), so every step is explained.
     assert t[-1] - t[0] >= ran - 0.25 - 0.35, (t[-1] - t[0], ran)
     period = rec.meta["period_s"]
-    np.testing.assert_allclose(np.diff(t), period * (1 + rec["skipped"][1:]), atol=1e-9)
+    np.testing.assert_allclose(np.diff(t), period * (1 + rec["skipped"][:-1]), atol=1e-9)
     assert rec.meta["chunks_lost"] <= 1
     events = [e["event"] for e in rec.meta["events"]]
     assert "display" in events and "chunk" in events
