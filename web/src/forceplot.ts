@@ -33,6 +33,10 @@ interface Point {
  * count; the page gets some 15–30 frames a second). */
 const SETTLED_MM = 0.2;
 const SETTLED_S = 1.0;
+/** …and its force (the true one where the twin gives it, else the estimate) by less than this,
+ * N: a push still ramping up may hold a sealed pin still for a second, at a depth that says
+ * nothing of the material. */
+const SETTLED_N = 0.05;
 /** Shallowest settled depth a stiffness is read at, mm (a sensor count is 0.25 mm). */
 const STIFFNESS_MIN_DEPTH_MM = 0.5;
 
@@ -131,6 +135,9 @@ export class ForceDepthPlot {
     const mean = (v: number[]) => v.reduce((a, b) => a + b, 0) / v.length;
     const half = Math.floor(depths.length / 2);
     if (Math.abs(mean(depths.slice(0, half)) - mean(depths.slice(half))) > SETTLED_MM) return null;
+    const known = recent.every((p) => p.trueF !== null);
+    const pushes = recent.map((p) => (known ? p.trueF! : p.est));
+    if (Math.abs(mean(pushes.slice(0, half)) - mean(pushes.slice(half))) > SETTLED_N) return null;
     const depth = mean(depths);
     if (depth < STIFFNESS_MIN_DEPTH_MM) return null;
     const trues = recent.flatMap((p) => (p.trueF !== null ? [p.trueF] : []));
