@@ -72,7 +72,6 @@ class RemoteNode:
         self._lock = threading.Lock()
         self._touches: list[wire.Touch] = []
         self._touch_heard = -np.inf
-        self._carriage: tuple[float, float, float] | None = None
         eff = site.scene.effector
         self.lsb_nm = wire.height_lsb_nm(eff.stroke_m)
         self.geometry = site.scene.geometry()
