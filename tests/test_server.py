@@ -453,7 +453,8 @@ def test_binary_telemetry_clips_and_marks_missing_values():
     pins = protocol.PinArrays(heights_m=np.array([-0.00025, 0.1, np.nan]), target_m=np.array([np.nan, 0.048, 0.0]),
                               velocity_m_per_s=np.array([0.0, -5.0, 0.001]), force_n=np.array([0.5, 40.0, -0.001]),
                               true_force_n=None, contact=np.array([True, False, False]),
-                              hot_area=np.array([False, True, False]), force_valid=np.array([False, False, True]))
+                              hot_area=np.array([False, True, False]), force_valid=np.array([False, False, True]),
+                              touch_sensed=np.array([True, True, False]))
     trailer = protocol.TelemetryTrailer.model_construct(seq=7)
     data = protocol.encode_telemetry(trailer, 1, 3, pins, protocol.height_lsb_nm(0.048))
     assert len(data) == protocol.telemetry_bytes(1, 3, simulated=False) + len(trailer.model_dump_json())
@@ -463,6 +464,7 @@ def test_binary_telemetry_clips_and_marks_missing_values():
     assert frame["velocity_mm_s"].tolist() == [0.0, -655.34, 1.0] and frame["force_n"].tolist() == [0.5, 32.767, -0.001]
     assert frame["true_force_n"] is None and frame["contact"].tolist() == [True, False, False]
     assert frame["hot_area"].tolist() == [False, True, False] and frame["force_valid"].tolist() == [False, False, True]
+    assert frame["touch_sensed"].tolist() == [True, True, False]
     with pytest.raises(ValueError, match="does not fit"):
         protocol.height_lsb_nm(10.0)
 

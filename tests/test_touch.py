@@ -57,3 +57,57 @@ def test_a_press_is_a_touch_at_any_speed_and_the_surface_comes_back(speed_mm_s):
     # sealed adapter's spring (≈2 N at 6 mm).
     assert rec["contact_force_n"][held, 0] < 1.0
     assert np.all(np.abs(dev.truth().height_m - 0.024) <= 0.5e-3), dev.truth().height_m
+
+
+@pytest.mark.parametrize("mode, unit", [("rigid", "own twin"), ("rigid", "off-model"), ("admittance", "off-model")])
+def test_a_light_steady_press_on_a_sealed_pin_is_sensed_within_100_ms_on_every_pin(mode, unit):
+    """0.15 N, under the hot area's 0.25 N force rule and sinking a sealed pin only ≈0.3 mm (inside
+    the tolerance): sensed on all 25 pins within 100 ms, on the own twin and on a unit off the
+    controllers' model. Rigid keeps the pins sealed and the drift maintenance leaves them where
+    the finger holds them (before, no pin was ever taken as touched and the maintenance lifted
+    the pressed pin back); admittance takes each into the hot area."""
+    from digital_clay.experiments import ch7
+
+    r = ch7.light_touch_every_pin(mode, seed=0, twin_overrides=None if unit == "own twin" else ch7.RIGID_OFF_MODEL)
+    assert r["sensed"] == 25 and r["within_100_ms"] == 25, r
+    if mode == "rigid":
+        assert r["hot"] <= 2, r
+        assert r["lifted_while_pressed_m"]["max"] < 0.1e-3, r
+    else:
+        assert r["hot"] == 25, r
+
+
+def test_no_touch_is_sensed_on_an_untouched_surface_even_on_a_leaky_unit():
+    """A minute of a displayed plane with no finger, on a unit whose pins leak ten times the
+    device file's (its drift maintenance runs every few seconds): nothing is sensed."""
+    base = Device.simulated().params
+    dev = Device.simulated(5, 5, seed=3, twin_overrides={
+        "pin.leakage_m3_per_pa_s": 10 * base["pin"]["leakage_m3_per_pa_s"]})
+    dev.display(np.full((5, 5), 0.02))
+    dev.configure_recording(channels=["touch_sensed", "hot_area"], window_s=61.0)
+    dev.clear_recording()
+    dev.run(60.0)
+    rec = dev.recording()
+    assert dev.counters()["maintenances"] > 5
+    assert not (rec["touch_sensed"] > 0.5).any() and not (rec["hot_area"] > 0.5).any()
+
+
+def test_a_long_light_press_on_a_leaky_unit_never_drains_the_pressed_pin():
+    """0.2 N held 20 s in the rigid mode on a unit leaking ten times the device file's: the long
+    touch holds the drift maintenance off, the other pins sink a little, and their force
+    estimates read a phantom push. That phantom opened more columns, and through their shared
+    row channel the pressed pin drained into a neighbour and fell to its bottom stop within
+    the 20 s. A push by force now has to sink its pin as a finger does first."""
+    base = Device.simulated().params
+    dev = Device.simulated(5, 5, seed=0, twin_overrides={
+        "pin.leakage_m3_per_pa_s": 10 * base["pin"]["leakage_m3_per_pa_s"]})
+    dev.display(np.full((5, 5), 0.02))
+    dev.set_mode("rigid")
+    dev.run(1.0)
+    dev.clear_recording()
+    dev.set_environment((2, 2), "hand", force=([0.0, 0.05], [0.0, 0.2]))
+    dev.run(20.0)
+    rec = dev.recording()
+    assert rec["true_height_m"][:, 12].min() > 0.018, rec["true_height_m"][:, 12].min()
+    others = np.delete(rec["hot_area"] > 0.5, 12, axis=1)
+    assert not others.any(), np.flatnonzero(others.any(axis=0))

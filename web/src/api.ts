@@ -173,6 +173,9 @@ export interface PinArrays {
   hot_area: Uint8Array;
   /** 1 where the force estimate is valid, else 0. */
   force_valid: Uint8Array;
+  /** 1 where the surface level takes a finger to be on the pin (the hot area, or a light touch on
+   *  a pin it keeps sealed), else 0; absent in a replay. */
+  touch_sensed?: Uint8Array;
   /** 1 where the pin is out of service (a failed check), else 0; absent in a replay. */
   disabled?: Uint8Array;
 }
@@ -287,11 +290,12 @@ export function decodeTelemetry(buffer: ArrayBuffer): Telemetry {
   need(n, "flags");
   const flags = new Uint8Array(buffer, offset, n);
   offset += n;
-  const contact = new Uint8Array(n), hot = new Uint8Array(n), valid = new Uint8Array(n);
+  const contact = new Uint8Array(n), hot = new Uint8Array(n), valid = new Uint8Array(n), sensed = new Uint8Array(n);
   for (let i = 0; i < n; i++) {
     contact[i] = flags[i] & 1;
     hot[i] = (flags[i] >> 1) & 1;
     valid[i] = (flags[i] >> 2) & 1;
+    sensed[i] = (flags[i] >> 3) & 1;
   }
   const trailer = JSON.parse(new TextDecoder().decode(new Uint8Array(buffer, offset)));
   const disabled = new Uint8Array(n);
@@ -299,7 +303,7 @@ export function decodeTelemetry(buffer: ArrayBuffer): Telemetry {
     if (p.x >= 0 && p.x < cols && p.y >= 0 && p.y < rows) disabled[p.x + cols * p.y] = 1;
   }
   return { ...trailer, rows, cols, heights_mm: heights, target_mm: target, velocity_mm_s: velocity, force_n: force,
-           true_force_n: trueForce, contact, hot_area: hot, force_valid: valid, disabled };
+           true_force_n: trueForce, contact, hot_area: hot, force_valid: valid, touch_sensed: sensed, disabled };
 }
 
 /** What the link has received: telemetry messages and their bytes, since it was made. */

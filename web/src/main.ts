@@ -456,7 +456,8 @@ function showTelemetry(t: Telemetry): void {
     `pin (${p.x}, ${p.y})   height ${fmt(p.height_mm)} mm   target ${fmt(p.target_mm)} mm`,
     `force estimate (${t.observer.toUpperCase()}) ${fmt(p.force_n)} N${p.force_valid ? "" : " (not valid)"}` +
       (p.true_force_n !== null ? `   true ${fmt(p.true_force_n)} N` : ""),
-    (touching ? "CONTACT" : "no contact") + (t.hot_area[i] ? "   hot area" : ""),
+    (touching ? "CONTACT" : "no contact") +
+      (t.hot_area[i] ? "   hot area" : t.touch_sensed?.[i] ? "   light touch sensed (pin kept sealed)" : ""),
   ];
   if (p.haptic_target_mm !== null) {
     lines.push(`haptic (${t.haptic.mode}): renders ${fmt(p.haptic_target_mm)} mm, takes ${fmt(p.haptic_force_n)} N`);

@@ -410,6 +410,52 @@ def rigid_every_pin(seed: int = 0, twin_overrides=None) -> dict:
             "sealed_stiffness_n_per_m": dev.push_limits["sealed_stiffness_n_per_m"]}
 
 
+#: The light touch: a hand's steady push, N, reached in :data:`LIGHT_RAMP_S` and held
+#: :data:`LIGHT_HOLD_S` on each pin of a 5×5 plane, with :data:`LIGHT_FREE_S` between pins.
+LIGHT_PUSH_N = 0.15
+LIGHT_RAMP_S = 0.02
+LIGHT_HOLD_S = 3.0
+LIGHT_FREE_S = 2.0
+
+
+def light_touch_every_pin(mode: str = "rigid", seed: int = 0, twin_overrides=None) -> dict:
+    """A light steady press (:data:`LIGHT_PUSH_N`) on every pin of a 5×5 plane at 20 mm, one pin
+    at a time, in ``mode``. Returns over the pins: how long from the push's start until the
+    surface sensed the touch (``touch_sensed``), s, and how many pins it sensed at all; how
+    many joined the hot area (the modes that render a force law take a light touch into it;
+    rigid and shaping keep the pin sealed); and, over the pins kept sealed, how far the drift
+    maintenance moved a pressed pin up while the finger stayed on it, m (its highest true
+    height after the first 0.2 s of the press above its height at 0.2 s; a hot pin is the
+    mode's to move)."""
+    dev = Device.simulated(5, 5, seed=seed, twin_overrides=twin_overrides)
+    dev.display(np.full((5, 5), 0.02))
+    dev.set_mode(mode)
+    dev.run(1.5)
+    sensed_after, lifted = np.full((5, 5), np.inf), np.full((5, 5), np.nan)
+    hot = 0
+    for y in range(5):
+        for x in range(5):
+            i = y * 5 + x
+            dev.clear_recording()
+            dev.set_environment((x, y), "hand", force=([0.0, LIGHT_RAMP_S], [0.0, LIGHT_PUSH_N]))
+            dev.run(LIGHT_HOLD_S)
+            rec = dev.recording()
+            t = rec["time_s"] - rec["time_s"][0]
+            sensed = rec["touch_sensed"][:, i] > 0.5
+            if sensed.any():
+                sensed_after[y, x] = t[int(np.argmax(sensed))]
+            in_hot_area = bool((rec["hot_area"][:, i] > 0.5).any())
+            hot += in_hot_area
+            if not in_hot_area:
+                h = rec["true_height_m"][t >= 0.2, i]
+                lifted[y, x] = max(0.0, float(h.max() - h[0]))
+            dev.set_environment((x, y), "free")
+            dev.run(LIGHT_FREE_S)
+    return {"sensed_after_s": spread(sensed_after), "sensed": int(np.isfinite(sensed_after).sum()),
+            "within_100_ms": int(np.sum(sensed_after <= 0.1)), "hot": hot,
+            "lifted_while_pressed_m": spread(lifted)}
+
+
 def _plot_admittance(folder, runs):
     fig, axes = plt.subplots(2, 2, figsize=(11, 6.5))
     for col, k in enumerate((15.0, 60.0)):
@@ -519,6 +565,9 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     gallery = {name: material(name, seed) for name in GALLERY}
     coupled = material("elastic", seed, coupling=0.5)
     rigid = {"own twin": rigid_every_pin(seed), "off-model": rigid_every_pin(seed, RIGID_OFF_MODEL)}
+    light = {f"{mode}, {unit}": light_touch_every_pin(mode, seed, overrides)
+             for mode in ("rigid", "admittance") for unit, overrides in (("own twin", None),
+                                                                         ("off-model", RIGID_OFF_MODEL))}
     bar.update()
     bar.close()
     grid = z_width(seed, show_progress)
@@ -550,6 +599,7 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
         "materials": {name: strip(r) for name, r in gallery.items()},
         "elastic_coupled_0_5": strip(coupled),
         "rigid": rigid,
+        "light_touch": light,
         "z_width": {label: [[c for c in row] for row in rows] for label, rows in grid.items()},
         "z_width_summary": z_summary,
         "model_error": errors,
@@ -664,6 +714,20 @@ A sealed column would resist any push, at {_f(rigid["own twin"]["sealed_stiffnes
 oil and the sealed adapter), but the rigid mode does not seal under a finger: the device has no sensor of the
 chamber's pressure, and the force estimate of a sealed pin cannot see a push it was sealed under, so a seal
 could not tell when to let go (see docs/haptics.md).
+
+## Light touch
+
+Every pin of a 5×5 plane at 20 mm pressed by a hand with a steady {LIGHT_PUSH_N:g} N (reached in
+{LIGHT_RAMP_S * 1e3:g} ms, held {LIGHT_HOLD_S:g} s), one pin at a time: lighter than the hot area's own force rule (0.25 N),
+it sinks a sealed pin ≈0.3 mm, inside the refresh tolerance. The surface senses it against the pin's own rest
+reading (its force estimate's bias and its height); the rigid mode keeps the pin sealed, admittance takes it
+into the hot area. "Lifted" is how far the drift maintenance moved a pressed pin up under the finger, over the
+pins kept sealed. Over the pins, min / median / max:
+
+{markdown_table(["mode, unit", "sensed after [ms]", "sensed [pins]", "within 100 ms [pins]", "in the hot area [pins]",
+                 "lifted while sealed under the finger [mm]"],
+                [[k, min_median_max(r["sensed_after_s"], 1e3), r["sensed"], r["within_100_ms"], r["hot"],
+                  min_median_max(r["lifted_while_pressed_m"], 1e3)] for k, r in light.items()])}
 
 ## Z-width
 

@@ -660,8 +660,11 @@ class TelemetryFrame(TelemetryTrailer):
     velocity_mm_s: list[float]
     force_n: list[float] = Field(..., description="Force estimates of the subscribed observer, N")
     true_force_n: list[float] | None = Field(..., description="True contact forces (simulation), N")
-    contact: list[bool]
+    contact: list[bool] = Field(..., description="In contact: the twin's true contact in simulation, the "
+                                "surface's judgement (``touch_sensed``) on hardware")
     hot_area: list[bool]
+    touch_sensed: list[bool] = Field(..., description="A finger taken to be on the pin by the surface level: "
+                                     "the hot area, or a light touch on a pin kept sealed")
 
 
 class AckFrame(BaseModel):
@@ -718,7 +721,7 @@ FORCE_LSB_UN = 1_000
 #: the bottom stop stays negative).
 HEIGHT_LSB_CHOICES_NM = (1_000, 2_000, 5_000, 10_000, 20_000, 50_000, 100_000)
 #: Bits of the per-pin flags byte.
-FLAG_CONTACT, FLAG_HOT_AREA, FLAG_FORCE_VALID = 1, 2, 4
+FLAG_CONTACT, FLAG_HOT_AREA, FLAG_FORCE_VALID, FLAG_TOUCH_SENSED = 1, 2, 4, 8
 
 
 @dataclass(frozen=True)
@@ -760,6 +763,7 @@ class PinArrays:
     contact: np.ndarray
     hot_area: np.ndarray
     force_valid: np.ndarray
+    touch_sensed: np.ndarray
 
 
 def height_lsb_nm(stroke_m: float) -> int:
@@ -794,7 +798,8 @@ def encode_telemetry(trailer: TelemetryTrailer, rows: int, cols: int, pins: PinA
         parts.append(_counts(pins.true_force_n, FORCE_LSB_UN * 1e-6))
         mask |= 1 << 4
     flags = (np.asarray(pins.contact, bool) * FLAG_CONTACT | np.asarray(pins.hot_area, bool) * FLAG_HOT_AREA
-             | np.asarray(pins.force_valid, bool) * FLAG_FORCE_VALID).astype("u1")
+             | np.asarray(pins.force_valid, bool) * FLAG_FORCE_VALID
+             | np.asarray(pins.touch_sensed, bool) * FLAG_TOUCH_SENSED).astype("u1")
     parts.append(flags)
     mask |= 1 << 5
     if any(len(a) != n for a in parts):
@@ -836,7 +841,7 @@ def decode_telemetry(data: bytes) -> dict[str, Any]:
     trailer's, plus ``rows`` and ``cols`` and every pin array as a flat numpy array in the wire's
     units (``heights_mm``, ``target_mm``: mm; ``velocity_mm_s``; ``force_n``, ``true_force_n``:
     N, None if absent; NaN where there is no value) and ``contact``, ``hot_area``,
-    ``force_valid`` as booleans. Raises ``ValueError`` saying what is wrong with a message that
+    ``force_valid``, ``touch_sensed`` as booleans. Raises ``ValueError`` saying what is wrong with a message that
     is not one."""
     data = bytes(data)
     _, _, header_bytes, seq, rows, cols, mask, h_lsb, v_lsb, f_lsb = _header(data)
@@ -859,6 +864,7 @@ def decode_telemetry(data: bytes) -> dict[str, Any]:
             out["contact"] = (raw & FLAG_CONTACT) > 0
             out["hot_area"] = (raw & FLAG_HOT_AREA) > 0
             out["force_valid"] = (raw & FLAG_FORCE_VALID) > 0
+            out["touch_sensed"] = (raw & FLAG_TOUCH_SENSED) > 0
             continue
         # An integer count times an integer scale, divided once: 12 mm decodes as exactly 12.0.
         values = raw.astype(np.float64) * scales[spec.scale] / 1e6

@@ -73,9 +73,9 @@ PRIMITIVE_PARAMS = {
     "plane": ("height_mm",),
 }
 
-#: Contact threshold on the true contact force (simulation) and on the force estimate, N.
+#: Contact threshold on the true contact force (simulation), N. On hardware a pin is in contact
+#: where the surface level senses a touch.
 CONTACT_TRUE_N = 0.02
-CONTACT_ESTIMATE_N = 0.15
 
 #: Wall-clock window over which the loop's recent overruns and skipped periods are counted, s.
 LOOP_WINDOW_S = 5.0
@@ -1287,7 +1287,9 @@ class DeviceService:
         valid = sig[f"force_valid_{observer}"].ravel() > 0.5  # false on sealed pins too
         true_force = sig["contact_force_n"].ravel()
         simulated = bool(np.all(np.isfinite(true_force)))
-        contact = true_force > CONTACT_TRUE_N if simulated else (valid & (force > CONTACT_ESTIMATE_N))
+        # The surface level's judgement (a device without one: its hot area).
+        touch_sensed = sig.get("touch_sensed", sig["hot_area"]).ravel() > 0.5
+        contact = true_force > CONTACT_TRUE_N if simulated else touch_sensed
         x, y = pin
         i = x + self.device.cols * y
         supply_target, supply_controller, supply_lost = self._supply_now(snap)
@@ -1332,7 +1334,7 @@ class DeviceService:
         )
         pins = PinArrays(heights_m=heights, target_m=target, velocity_m_per_s=velocity, force_n=force,
                          true_force_n=true_force if simulated else None, contact=contact,
-                         hot_area=sig["hot_area"].ravel() > 0.5, force_valid=valid)
+                         hot_area=sig["hot_area"].ravel() > 0.5, force_valid=valid, touch_sensed=touch_sensed)
         return trailer, pins
 
     def telemetry(self, pin: tuple[int, int] = (0, 0), observer: str = "ekf") -> TelemetryFrame:
@@ -1348,6 +1350,7 @@ class DeviceService:
             true_force_n=None if pins.true_force_n is None else pins.true_force_n.round(4).tolist(),
             contact=pins.contact.tolist(),
             hot_area=pins.hot_area.tolist(),
+            touch_sensed=pins.touch_sensed.tolist(),
         )
 
     def telemetry_binary(self, pin: tuple[int, int] = (0, 0), observer: str = "ekf") -> bytes:

@@ -10,6 +10,21 @@
 //! each row valve serves the most pushed hot pin of its row and holds it at the shape (the
 //! haptic level will shape this response); the area is released when every hot pin has been
 //! back within 70 % of the tolerance, with its force estimate under 0.12 N, for 300 ms.
+//!
+//! A lighter press than that rests on a sealed pin without sinking it past the tolerance
+//! (0.15 N sinks it ≈0.3 mm into its adapter). Each sealed, untouched pin keeps a slow *rest
+//! reading* of its own force estimate and height (the estimate's bias differs from pin to pin
+//! by up to ±0.05 N); a pin that sank [`LIGHT_SINK_M`] below its rest height with its estimate
+//! [`LIGHT_ON_N`] above its rest reading, for [`LIGHT_ON_S`], carries a *light touch*. A
+//! light touch is reported (`touch_sensed`), keeps the drift maintenance off its column, and
+//! joins the hot area only where the haptic mode renders a force law (admittance, impedance):
+//! the rigid and shaping modes keep a lightly touched pin sealed, which is stiffer than the
+//! open column's hold. Where a pin's rest reading counts, the force rule above also asks for a
+//! light touch first: a pin that the leak let sink while a long touch held its drift
+//! maintenance off reads a phantom force, and opening its column let a held pin of its row
+//! drain into it. (The force itself stays absolute: judged against the rest reading, a biased
+//! pin was handed to the hold later, deeper in its adapter, and gave way on the handover at
+//! half the push the rigid mode resists.)
 
 use super::{dead_band_offset, RefreshSettings};
 use crate::cell::feedforward::DutyLine;
@@ -26,6 +41,31 @@ const PUSH_OFF_N: f64 = 0.12;
 const PUSHED_TICKS: u32 = 5;
 /// How long a hot area must be calm before it is released, s.
 const CALM_S: f64 = 0.3;
+/// Sink below the pin's rest height that marks a light touch, m: a finger compresses the
+/// sealed adapter (0.15 N sinks a pin ≈0.3 mm within 20 ms), the leak's drift is followed by
+/// the rest height and never stands this far below it.
+const LIGHT_SINK_M: f64 = 0.15e-3;
+/// Force estimate above the pin's rest reading that must come with the sink, N: a sink that
+/// carries no force is a fault's (a leaking adapter), not a finger's. (The estimate of a sealed
+/// pin rises over ≈100 ms and reads a light push low; its noise at rest is under 0.01 N RMS.)
+const LIGHT_ON_N: f64 = 0.04;
+/// Force estimate above the rest reading under which a light touch is let go, N (or the sink
+/// back under half of [`LIGHT_SINK_M`]).
+const LIGHT_OFF_N: f64 = 0.02;
+/// How long a pin must look lightly pressed before it is taken as touched, s.
+const LIGHT_ON_S: f64 = 0.02;
+/// How long a light touch must look let go before it ends, s.
+const LIGHT_OFF_S: f64 = 0.1;
+/// Time constant of the rest reading, s: slow against a press (which rises in tens of ms),
+/// fast against the leak's drift (a few µm/s lag it by a few µm).
+const REST_TAU_S: f64 = 1.0;
+/// The rest reading stands still for at most this long while a sink may be a press starting,
+/// s: a finger's sink grows to [`LIGHT_SINK_M`] well within it, the leak's drift (which a
+/// paused maintenance lets run) does not.
+const REST_HOLD_S: f64 = 0.2;
+/// A rest reading counts once its pin has been sealed and untouched this long, s (the
+/// estimate settles after its column seals).
+const REST_PRIME_S: f64 = 0.5;
 
 /// Whether a pin whose smoothed height is `smoothed` (m), changing at `sink_rate` (m/s), is on
 /// its `target` within `tolerance` and not sinking as a touch would sink it: only such a pin
@@ -53,6 +93,20 @@ pub struct HotArea {
     pub(super) settled_pin: Vec<bool>,
     /// Pins in the hot area.
     pub(super) hot: Vec<bool>,
+    /// Rest reading of each sealed, untouched pin: its force estimate, N, and smoothed height,
+    /// m; and the ticks it has been followed since the pin was last open, pushed or unread
+    /// (counted from [`REST_PRIME_S`] on).
+    rest_force: Vec<f64>,
+    rest_height: Vec<f64>,
+    rest_ticks: Vec<u32>,
+    /// Whether each pin's rest reading counts (followed for [`REST_PRIME_S`]).
+    rest_primed: Vec<bool>,
+    /// Ticks each pin's rest reading has stood still for a sink that may be a press starting.
+    rest_held_ticks: Vec<u32>,
+    /// Pins carrying a light touch, and the ticks each has looked pressed (or let go, once
+    /// touched).
+    pub(super) light: Vec<bool>,
+    light_ticks: Vec<u32>,
     /// Ticks since the hot area last looked untouched.
     calm_ticks: u64,
     /// Hot areas detected.
@@ -69,6 +123,13 @@ impl HotArea {
             pushed_ticks: vec![0; pins],
             settled_pin: vec![false; pins],
             hot: vec![false; pins],
+            rest_force: vec![0.0; pins],
+            rest_height: vec![0.0; pins],
+            rest_ticks: vec![0; pins],
+            rest_primed: vec![false; pins],
+            rest_held_ticks: vec![0; pins],
+            light: vec![false; pins],
+            light_ticks: vec![0; pins],
             calm_ticks: 0,
             touches: 0,
         }
@@ -86,10 +147,66 @@ impl HotArea {
         }
     }
 
-    /// Forget every touch (a new refresh, a stop, direct control).
+    /// Forget every touch (a new refresh, a stop, direct control); the pins' rest readings
+    /// start over (they move).
     pub fn clear(&mut self) {
         self.hot.fill(false);
         self.pushed_ticks.fill(0);
+        self.light.fill(false);
+        self.light_ticks.fill(0);
+        self.rest_ticks.fill(0);
+        self.rest_primed.fill(false);
+    }
+
+    /// Follow each sealed, untouched pin's rest reading and judge light touches, with the force
+    /// estimates (N, pushing down), their validity and whether each pin's column was open on
+    /// the last tick. A pin that was open, in the hot area or without a valid estimate has no
+    /// light touch and starts its rest reading over.
+    pub fn watch_light(&mut self, force: &[f64], force_valid: &[bool], connected: &[bool], dt: f64) {
+        let on_ticks = (LIGHT_ON_S / dt).ceil() as u32;
+        let off_ticks = (LIGHT_OFF_S / dt).ceil() as u32;
+        for i in 0..self.light.len() {
+            if connected[i] || self.hot[i] || !force_valid[i] {
+                self.light[i] = false;
+                self.light_ticks[i] = 0;
+                self.rest_ticks[i] = 0;
+                self.rest_primed[i] = false;
+                continue;
+            }
+            let primed = self.rest_ticks[i] as f64 * dt >= REST_PRIME_S;
+            self.rest_primed[i] = primed;
+            let excess = force[i] - self.rest_force[i];
+            if primed {
+                let sink = self.rest_height[i] - self.smoothed[i];
+                let changing = if self.light[i] {
+                    excess < LIGHT_OFF_N || sink < 0.5 * LIGHT_SINK_M
+                } else {
+                    excess > LIGHT_ON_N && sink > LIGHT_SINK_M
+                };
+                self.light_ticks[i] = if changing { self.light_ticks[i] + 1 } else { 0 };
+                if self.light_ticks[i] >= if self.light[i] { off_ticks } else { on_ticks } {
+                    self.light[i] = !self.light[i];
+                    self.light_ticks[i] = 0;
+                }
+            }
+            // The reading stands still under a touch and, for a while, when a press may be
+            // starting.
+            let starting = primed && self.rest_height[i] - self.smoothed[i] > 0.5 * LIGHT_SINK_M;
+            self.rest_held_ticks[i] = if starting { self.rest_held_ticks[i] + 1 } else { 0 };
+            let holding = starting && (self.rest_held_ticks[i] as f64) * dt < REST_HOLD_S;
+            if !self.light[i] && !holding {
+                let n = self.rest_ticks[i];
+                let a = (1.0 / (n as f64 + 1.0)).max(dt / REST_TAU_S);
+                self.rest_force[i] += a * (force[i] - self.rest_force[i]);
+                self.rest_height[i] += a * (self.smoothed[i] - self.rest_height[i]);
+                self.rest_ticks[i] = n.saturating_add(1);
+            }
+        }
+    }
+
+    /// Whether a finger is taken to be on pin `i`: in the hot area or a light touch.
+    pub fn touch_sensed(&self, i: usize) -> bool {
+        self.hot[i] || self.light[i]
     }
 
     /// Start a new hot area (counts a touch and restarts the calm timer).
@@ -116,14 +233,29 @@ impl HotArea {
     }
 
     /// Watch a displayed, idle surface for touches, with the force estimates (N, pushing down)
-    /// and their validity. Returns whether a hot area is (still) active.
-    pub fn watch(&mut self, target: &[f64], tolerance: f64, force: &[f64], force_valid: &[bool]) -> bool {
+    /// and their validity; a light touch joins the hot area when
+    /// `light_renders` (see the module's doc). Returns whether a hot area is (still) active.
+    pub fn watch(
+        &mut self,
+        target: &[f64],
+        tolerance: f64,
+        force: &[f64],
+        force_valid: &[bool],
+        light_renders: bool,
+    ) -> bool {
         let mut any = false;
         for i in 0..target.len() {
             self.settle_if_rested(i, target[i], tolerance);
             let below = target[i] - self.smoothed[i];
             let sinking = self.sink_rate[i] < -SINK_RATE;
-            let pressing = force_valid[i] && force[i] > PUSH_ON_N;
+            // Where the rest reading counts, a push by force is one that sank the pin as a
+            // finger does (a light touch first): a pin the leak let sink under its drift
+            // maintenance (paused while a hot area is held) reads a phantom force of its own.
+            let pressing = force_valid[i] && force[i] > PUSH_ON_N && (self.light[i] || !self.rest_primed[i]);
+            if light_renders && self.light[i] && self.settled_pin[i] && !self.hot[i] {
+                self.hot[i] = true;
+                self.light[i] = false;
+            }
             if below > tolerance && (sinking || pressing || self.hot[i]) {
                 self.pushed_ticks[i] = self.pushed_ticks[i].saturating_add(1);
             } else if below <= 0.7 * tolerance {
@@ -268,7 +400,7 @@ mod tests {
             let h0 = (0.02 - 0.02 * k as f64 * 1e-3).max(0.015);
             let h1 = 0.02 + if k % 2 == 0 { 0.25e-3 } else { 0.0 };
             area.observe(&[h0, h1], 1e-3);
-            hot |= area.watch(&target, 0.5e-3, &[0.0; 2], &[true; 2]);
+            hot |= area.watch(&target, 0.5e-3, &[0.0; 2], &[true; 2], false);
         }
         assert!(hot && area.hot[0], "the pushed pin is taken as touched");
         assert!(!area.hot[1], "one sensor count of noise is no touch");
@@ -287,7 +419,7 @@ mod tests {
         for k in 0..4000 {
             let h = 0.02 - (0.5e-3 * k as f64 * 1e-3).min(2e-3);
             area.observe(&[h, h], 1e-3);
-            hot |= area.watch(&target, 0.5e-3, &[0.6, 0.05], &[true; 2]);
+            hot |= area.watch(&target, 0.5e-3, &[0.6, 0.05], &[true; 2], false);
         }
         assert!(hot && area.hot[0], "the slow push is a touch");
         assert!(!area.hot[1], "a sink without force is no touch");
@@ -297,8 +429,74 @@ mod tests {
         for k in 0..4000 {
             let h = 0.02 - (0.5e-3 * k as f64 * 1e-3).min(2e-3);
             blind.observe(&[h], 1e-3);
-            assert!(!blind.watch(&[0.02], 0.5e-3, &[0.6], &[false]));
+            assert!(!blind.watch(&[0.02], 0.5e-3, &[0.6], &[false], false));
         }
+    }
+
+    /// Pins 0 and 1 sealed and settled at 20 mm for 1 s with their estimates' own biases (pin 1
+    /// reads 0.05 N with no finger); then `ticks` ticks of `step(k)` (heights, estimates).
+    fn light_run(ticks: usize, renders: bool, step: impl Fn(usize) -> ([f64; 2], [f64; 2])) -> (HotArea, Vec<usize>) {
+        let target = [0.02, 0.02];
+        let mut area = HotArea::new(2);
+        area.settled_pin.fill(true);
+        let sealed = [false; 2];
+        feed(&mut area, 200, |_| target);
+        for _ in 0..1000 {
+            area.observe(&target, 1e-3);
+            area.watch_light(&[-0.03, 0.05], &[true; 2], &sealed, 1e-3);
+            area.watch(&target, 0.5e-3, &[-0.03, 0.05], &[true; 2], renders);
+        }
+        let mut sensed_at = vec![usize::MAX; 2];
+        for k in 0..ticks {
+            let (h, f) = step(k);
+            area.observe(&h, 1e-3);
+            area.watch_light(&f, &[true; 2], &sealed, 1e-3);
+            area.watch(&target, 0.5e-3, &f, &[true; 2], renders);
+            for (i, at) in sensed_at.iter_mut().enumerate() {
+                if area.touch_sensed(i) && *at == usize::MAX {
+                    *at = k;
+                }
+            }
+        }
+        (area, sensed_at)
+    }
+
+    #[test]
+    fn a_light_press_on_a_sealed_pin_is_sensed_against_its_own_rest_reading() {
+        // Pin 0: a finger sinks it 0.3 mm (two sensor counts' worth, dithered) and its estimate
+        // rises from its −0.03 N bias to 0.09 N over 50 ms. Pin 1: the estimate jumps by 0.2 N
+        // with no sink (no finger), then its height sinks with no force (a fault).
+        let (area, at) = light_run(400, false, |k| {
+            let sink = if k < 10 { 0.03e-3 * k as f64 } else { 0.3e-3 };
+            let h0 = 0.02 - sink + if k % 3 == 0 { 0.25e-3 } else { 0.0 } - 0.083e-3;
+            let f0 = -0.03 + 0.12 * (k as f64 / 50.0).min(1.0);
+            let (h1, f1) = if k < 200 { (0.02, 0.25) } else { (0.0197, 0.05) };
+            ([h0, h1], [f0, f1])
+        });
+        assert!(at[0] < 100, "sensed after {} ms", at[0]);
+        assert!(area.light[0] && !area.hot[0], "a light touch keeps its pin sealed");
+        assert!(
+            !area.touch_sensed(1),
+            "neither a force without a sink nor a sink without force"
+        );
+        // Where the mode renders, the light touch joins the hot area.
+        let (area, _) = light_run(200, true, |k| {
+            ([0.02 - 0.3e-3 * (k as f64 / 10.0).min(1.0), 0.02], [0.1, 0.05])
+        });
+        assert!(area.hot[0] && !area.hot[1]);
+    }
+
+    #[test]
+    fn a_light_touch_ends_when_let_go_and_the_leak_drift_is_none() {
+        // Pressed for 300 ms, then let go; both pins drift down with the leak at 5 µm/s meanwhile.
+        let (area, at) = light_run(3000, false, |k| {
+            let drift = 5e-6 * k as f64 * 1e-3;
+            let pressed = (100..400).contains(&k);
+            let h0 = 0.02 - drift - if pressed { 0.3e-3 } else { 0.0 };
+            ([h0, 0.02 - drift], [if pressed { 0.12 } else { -0.03 }, 0.05])
+        });
+        assert!(at[0] < 200 && at[1] == usize::MAX, "{at:?}");
+        assert!(!area.light[0], "let go: the light touch is over");
     }
 
     #[test]
@@ -311,7 +509,7 @@ mod tests {
         for k in 0..100 {
             let h = (0.017 - 0.02 * k as f64 * 1e-3).max(0.012);
             area.observe(&[h, h], 1e-3);
-            assert!(!area.watch(&target, 0.5e-3, &[1.0; 2], &[true; 2]));
+            assert!(!area.watch(&target, 0.5e-3, &[1.0; 2], &[true; 2], false));
         }
     }
 

@@ -308,6 +308,9 @@ pub struct SurfaceStage {
     /// `hot_area_weight_m` (how far each hot pin is pushed, for the centroid).
     target_channel: ChannelHandle,
     hot_channel: ChannelHandle,
+    /// `touch_sensed`: 1 where the stage takes a finger to be on the pin (the hot area or a
+    /// light touch on a sealed pin).
+    touch_channel: ChannelHandle,
     weight_channel: ChannelHandle,
     /// How a push asks the line (none: pushes are not taken), the push in progress, and
     /// `push_force_n` (the line's force on the pushed pin beyond what holds it, N, once its
@@ -359,6 +362,7 @@ impl SurfaceStage {
             maintenances: 0,
             target_channel: channels.register("display_target_m", f64::NAN),
             hot_channel: channels.register("hot_area", 0.0),
+            touch_channel: channels.register("touch_sensed", 0.0),
             weight_channel: channels.register("hot_area_weight_m", 0.0),
             push_limits: None,
             push: None,
@@ -549,11 +553,14 @@ impl SurfaceStage {
         }
         let mut any = false;
         for c in 0..self.cols {
-            let off = (0..self.rows).any(|r| {
-                let i = r * self.cols + c;
-                (self.drift_mean[i] - self.target[i]).abs() > s.maintain_threshold_m
-                    && self.drift_rate[i].abs() < DRIFT_RATE_MAX_M_PER_S
-            });
+            // A column with a finger on it is left alone: the finger's sink is no drift.
+            let touched = (0..self.rows).any(|r| self.hot_area.touch_sensed(r * self.cols + c));
+            let off = !touched
+                && (0..self.rows).any(|r| {
+                    let i = r * self.cols + c;
+                    (self.drift_mean[i] - self.target[i]).abs() > s.maintain_threshold_m
+                        && self.drift_rate[i].abs() < DRIFT_RATE_MAX_M_PER_S
+                });
             self.drifted[c] = off;
             any |= off;
         }
@@ -571,9 +578,12 @@ impl SurfaceStage {
     fn publish(&self, tick: &mut Tick<'_>) {
         let showing = self.displayed || self.refresh.phase != Phase::Idle;
         let signals = &mut *tick.signals;
-        let [target_out, hot_out, weight_out] =
-            tick.channels
-                .get_many_mut([self.target_channel, self.hot_channel, self.weight_channel]);
+        let [target_out, hot_out, touch_out, weight_out] = tick.channels.get_many_mut([
+            self.target_channel,
+            self.hot_channel,
+            self.touch_channel,
+            self.weight_channel,
+        ]);
         let mut touched = false;
         for i in 0..self.target.len() {
             let left_out = signals.disabled[i];
@@ -581,6 +591,11 @@ impl SurfaceStage {
             let hot = self.hot_area.hot[i] && !left_out;
             target_out[i] = target;
             hot_out[i] = if hot { 1.0 } else { 0.0 };
+            touch_out[i] = if self.hot_area.touch_sensed(i) && !left_out {
+                1.0
+            } else {
+                0.0
+            };
             weight_out[i] = self.hot_area.weight(i, self.target[i]);
             signals.display_target[i] = target;
             signals.hot[i] = hot;
@@ -759,8 +774,13 @@ impl SurfaceStage {
             }
         }
         self.hot_area.observe(heights, s.dt);
-        self.publish(tick);
         let phase = self.refresh.phase;
+        if phase != Phase::Idle || self.displayed {
+            let signals = &*tick.signals;
+            self.hot_area
+                .watch_light(&signals.force, &signals.force_valid, &signals.connected, s.dt);
+        }
+        self.publish(tick);
         if phase == Phase::Idle && !self.displayed {
             return;
         }
@@ -779,7 +799,11 @@ impl SurfaceStage {
         }
         if phase == Phase::Idle || phase == Phase::Hot {
             let (force, valid) = (&tick.signals.force, &tick.signals.force_valid);
-            if self.hot_area.watch(&self.target, s.tolerance_m, force, valid) {
+            let light_renders = tick.signals.light_touch_renders;
+            if self
+                .hot_area
+                .watch(&self.target, s.tolerance_m, force, valid, light_renders)
+            {
                 if phase != Phase::Hot {
                     self.hot_area.begin();
                     self.refresh.phase = Phase::Hot;
