@@ -51,6 +51,37 @@ TOUCH_END_DEPTH_M = 0.5e-3
 #: A released mirrored pin still this far below its shape (m) stays masked up to this long
 #: after its hold-off, s (it is not this node's touch while it rises back).
 MASK_MAX_S = 5.0
+
+
+def touch_depths(snap: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Each pin's depth below its shape from a device snapshot, m (0 where no shape is shown),
+    and whether the surface holds it in its hot area. A hot pin's depth is the surface's own
+    smoothed one (``hot_area_weight_m``): a pin hovering near :data:`TOUCH_DEPTH_M`, as a light
+    touch rendered from its first 0.15 N does, must not start and end a touch on one sensor
+    count of noise. Elsewhere (and on a device without that channel) it is the measured depth."""
+    sig = snap["signals"]
+    depth = sig["display_target_m"] - snap["heights_m"]
+    depth = np.where(np.isfinite(depth), depth, 0.0)
+    hot = sig["hot_area"] > 0.5
+    smoothed = sig.get("hot_area_weight_m")
+    if smoothed is not None:
+        depth = np.where(hot, smoothed, depth)
+    return depth, hot
+
+
+def touched_pins(depth: np.ndarray, hot: np.ndarray, held, idle: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The touch rule: a touch starts on a pin more than :data:`TOUCH_DEPTH_M` deep that is in
+    the hot area (or anywhere while the surface is ``idle``: no refresh runs) and goes on while
+    its pin in ``held`` (``(x, y)`` pins touched until now) is more than
+    :data:`TOUCH_END_DEPTH_M` deep. Returns the touched pins and where a touch would go on, as
+    boolean grids."""
+    goes_on = depth > TOUCH_END_DEPTH_M
+    touched = (depth > TOUCH_DEPTH_M) & (hot | idle)
+    for (x, y) in held:
+        touched[y, x] |= goes_on[y, x]
+    return touched, goes_on
+
+
 #: Depth changes smaller than this (m) do not make a new touch payload.
 TOUCH_RESOLUTION_M = 0.1e-3
 #: While touches are held (and once after the last is released) the set is resent this often, s.
@@ -339,15 +370,8 @@ class NetNode:
         """Update the touches this node owns from the snapshot; True if the set or a depth
         changed, None if the last touch was just released."""
         sig = snap["signals"]
-        depth = sig["display_target_m"] - snap["heights_m"]
-        finite = np.isfinite(depth)
-        depth = np.where(finite, depth, 0.0)
-        hot = sig["hot_area"] > 0.5
-        starts = (depth > TOUCH_DEPTH_M) & (hot | (not snap["busy"]))
-        goes_on = depth > TOUCH_END_DEPTH_M
-        touched = starts.copy()
-        for (x, y) in self._owned:
-            touched[y, x] |= goes_on[y, x]
+        depth, hot = touch_depths(snap)
+        touched, goes_on = touched_pins(depth, hot, self._owned, idle=not snap["busy"])
         force = sig["force_estimate_ekf_n"]
         with self._mirror_lock:
             masked = {p for p, until in self._masked.items()

@@ -336,22 +336,17 @@ class Operator:
 
     def poll(self) -> list[wire.Touch]:
         """Read the device: render due model changes and return the touched pins."""
-        from ..net.node import TOUCH_DEPTH_M, TOUCH_END_DEPTH_M
+        from ..net.node import touch_depths, touched_pins
 
         snap = self.device.snapshot()
         sig = snap["signals"]
-        depth = sig["display_target_m"] - snap["heights_m"]
-        hot = sig["hot_area"] > 0.5
-        touches = []
-        for y, x in zip(*np.nonzero(np.isfinite(depth))):
-            pin = (int(x), int(y))
-            d = float(depth[y, x])
-            held = pin in self._held
-            if (held and d > TOUCH_END_DEPTH_M) or (not held and hot[y, x] and d > TOUCH_DEPTH_M):
-                self._held.add(pin)
-                touches.append(wire.Touch(pin[0], pin[1], d, float(sig["force_estimate_ekf_n"][y, x])))
-            else:
-                self._held.discard(pin)
+        depth, hot = touch_depths(snap)
+        # Only the hot area starts a touch here: the co-simulation presses a displayed surface.
+        touched, _ = touched_pins(depth, hot, self._held, idle=False)
+        shown = np.isfinite(sig["display_target_m"])
+        self._held = {(int(x), int(y)) for y, x in zip(*np.nonzero(touched & shown))}
+        touches = [wire.Touch(x, y, float(depth[y, x]), float(sig["force_estimate_ekf_n"][y, x]))
+                   for (x, y) in sorted(self._held, key=lambda p: (p[1], p[0]))]
         for (x, y), k in self.renderer.step(bool(hot.any()) or bool(self._held)).items():
             self.device.set_material("elastic", region=(x, y, 1, 1), stiffness=k,
                                      damping=force.critical_damping(k, ratio=RENDER_DAMPING_RATIO))

@@ -14,8 +14,8 @@
 //! A lighter press than that rests on a sealed pin without sinking it past the tolerance
 //! (0.15 N sinks it ≈0.3 mm into its adapter). Each sealed, untouched pin keeps a slow *rest
 //! reading* of its own force estimate and height (the estimate's bias differs from pin to pin
-//! by up to ±0.05 N); a pin that sank [`LIGHT_SINK_M`] below its rest height with its estimate
-//! [`LIGHT_ON_N`] above its rest reading, for [`LIGHT_ON_S`], carries a *light touch*. A
+//! by up to ±0.05 N); a pin that sank 0.15 mm below its rest height with its estimate 0.04 N
+//! above its rest reading, for 20 ms, carries a *light touch*. A
 //! light touch is reported (`touch_sensed`), keeps the drift maintenance off its column, and
 //! joins the hot area only where the haptic mode renders a force law (admittance, impedance):
 //! the rigid and shaping modes keep a lightly touched pin sealed, which is stiffer than the
