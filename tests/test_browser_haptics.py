@@ -292,3 +292,23 @@ def test_a_settled_press_reads_its_stiffness_on_the_force_depth_plot(page):
         page.wait_for_function("window.digitalClay.latest().finger === null", timeout=5_000)
         page.fill("#press-ramp", "0")
         api(page, "PUT", "/api/haptic", {"mode": "rigid"})
+
+
+def test_a_light_press_in_rigid_is_sensed_and_shown_with_the_pin_kept_sealed(page):
+    """0.15 N on a sealed pin of the plane in the rigid mode: the surface senses the touch (the
+    frame's touch_sensed) without taking the pin into the hot area, and the selected pin's
+    readout says so; the lift ends it."""
+    api(page, "PUT", "/api/haptic", {"mode": "rigid"})
+    page.wait_for_function("window.digitalClay.latest().haptic.mode === 'rigid'", timeout=5_000)
+    show_plane_calm(page)
+    select_pin(page, CENTRE)
+    page.wait_for_timeout(1000)  # the pin's rest reading counts after 0.5 s sealed
+    api(page, "POST", "/api/finger", {"x": 2, "y": 2, "force_n": 0.15})
+    page.wait_for_function(f"window.digitalClay.latest().touch_sensed[{CENTRE}] === 1", timeout=5_000)
+    page.wait_for_function("document.getElementById('readout').innerText.includes('light touch sensed')",
+                           timeout=5_000)
+    frame = latest(page)
+    assert frame["hot_area"][CENTRE] == 0, "kept sealed: not in the hot area"
+    shoot(page, "ui-light-touch.png")
+    api(page, "DELETE", "/api/finger")
+    page.wait_for_function(f"window.digitalClay.latest().touch_sensed[{CENTRE}] === 0", timeout=10_000)
