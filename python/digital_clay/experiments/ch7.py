@@ -369,6 +369,19 @@ def model_error(seed: int = 0, show_progress: bool = True) -> list[dict]:
 #: flows 20 % less than the controllers' device file says.
 RIGID_OFF_MODEL = {"spread.seed": 99, "pin.coulomb_friction_n": 0.065, "pin.leakage_m3_per_pa_s": 3.9e-15,
                    "valve.supply_discharge_coeff": 0.14, "valve.sink_discharge_coeff": 0.165}
+#: Units off the controllers' model for the light-touch figures (besides
+#: :data:`RIGID_OFF_MODEL`): other spreads, the sealed adapter, friction, leak, membrane and
+#: flows off by up to ±30 %.
+LIGHT_OFF_MODELS = {
+    "spread 7, adapter +30 %, friction −30 %": {"spread.seed": 7, "adapter.sealed_bulk_modulus_pa": 3.9e7,
+                                                "pin.coulomb_friction_n": 0.035},
+    "spread 11, adapter −30 %, friction and leak +30 %": {"spread.seed": 11, "adapter.sealed_bulk_modulus_pa": 2.1e7,
+                                                          "pin.coulomb_friction_n": 0.065,
+                                                          "pin.leakage_m3_per_pa_s": 3.9e-15},
+    "spread 23, membrane and flows −30 %": {"spread.seed": 23, "pin.membrane_bulk_modulus_pa": 4.9e6,
+                                            "valve.supply_discharge_coeff": 0.1225,
+                                            "valve.sink_discharge_coeff": 0.1442},
+}
 #: The rigid figures' press: a hand's push ramped to this over :data:`RIGID_RAMP_S`, N.
 RIGID_PEAK_N = 1.5
 RIGID_RAMP_S = 3.0
@@ -411,16 +424,19 @@ def rigid_every_pin(seed: int = 0, twin_overrides=None) -> dict:
 
 
 #: The light touch: a hand's steady push, N, reached in :data:`LIGHT_RAMP_S` and held
-#: :data:`LIGHT_HOLD_S` on each pin of a 5×5 plane, with :data:`LIGHT_FREE_S` between pins.
+#: :data:`LIGHT_HOLD_S` on each pin of a 5×5 plane; between pins the surface is left at rest
+#: (no hot area, no refresh or maintenance, no column switched) for :data:`LIGHT_FREE_S`, waiting
+#: at most :data:`LIGHT_CALM_MAX_S` (a pin's rest reading counts 0.5 s after its column sealed).
 LIGHT_PUSH_N = 0.15
 LIGHT_RAMP_S = 0.02
 LIGHT_HOLD_S = 3.0
-LIGHT_FREE_S = 2.0
+LIGHT_FREE_S = 1.0
+LIGHT_CALM_MAX_S = 10.0
 
 
 def light_touch_every_pin(mode: str = "rigid", seed: int = 0, twin_overrides=None) -> dict:
     """A light steady press (:data:`LIGHT_PUSH_N`) on every pin of a 5×5 plane at 20 mm, one pin
-    at a time, in ``mode``. Returns over the pins: how long from the push's start until the
+    at a time, in ``mode``, each on a surface at rest. Returns over the pins: how long from the push's start until the
     surface sensed the touch (``touch_sensed``), s, and how many pins it sensed at all; how
     many joined the hot area (the modes that render a force law take a light touch into it;
     rigid and shaping keep the pin sealed); and, over the pins kept sealed, how far the drift
@@ -450,7 +466,14 @@ def light_touch_every_pin(mode: str = "rigid", seed: int = 0, twin_overrides=Non
                 h = rec["true_height_m"][t >= 0.2, i]
                 lifted[y, x] = max(0.0, float(h.max() - h[0]))
             dev.set_environment((x, y), "free")
-            dev.run(LIGHT_FREE_S)
+            quiet, switches = 0.0, dev.counters()["column_switches"]
+            for _ in range(int(LIGHT_CALM_MAX_S / 0.1)):
+                dev.run(0.1)
+                snap, now = dev.snapshot(), dev.counters()["column_switches"]
+                calm = not snap["busy"] and not (snap["signals"]["hot_area"] > 0.5).any() and now == switches
+                quiet, switches = (quiet + 0.1 if calm else 0.0), now
+                if quiet >= LIGHT_FREE_S - 1e-9:
+                    break
     return {"sensed_after_s": spread(sensed_after), "sensed": int(np.isfinite(sensed_after).sum()),
             "within_100_ms": int(np.sum(sensed_after <= 0.1)), "hot": hot,
             "lifted_while_pressed_m": spread(lifted)}
@@ -565,9 +588,9 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     gallery = {name: material(name, seed) for name in GALLERY}
     coupled = material("elastic", seed, coupling=0.5)
     rigid = {"own twin": rigid_every_pin(seed), "off-model": rigid_every_pin(seed, RIGID_OFF_MODEL)}
+    light_units = {"own twin": None, "off-model (rigid's)": RIGID_OFF_MODEL, **LIGHT_OFF_MODELS}
     light = {f"{mode}, {unit}": light_touch_every_pin(mode, seed, overrides)
-             for mode in ("rigid", "admittance") for unit, overrides in (("own twin", None),
-                                                                         ("off-model", RIGID_OFF_MODEL))}
+             for mode in ("rigid", "admittance") for unit, overrides in light_units.items()}
     bar.update()
     bar.close()
     grid = z_width(seed, show_progress)

@@ -15,7 +15,7 @@
 //! (0.15 N sinks it ≈0.3 mm into its adapter). Each sealed, untouched pin keeps a slow *rest
 //! reading* of its own force estimate and height (the estimate's bias differs from pin to pin
 //! by up to ±0.05 N); a pin that sank 0.15 mm below its rest height with its estimate 0.04 N
-//! above its rest reading, for 20 ms, carries a *light touch*. A
+//! above its rest reading, for 12 ms, carries a *light touch*. A
 //! light touch is reported (`touch_sensed`), keeps the drift maintenance off its column, and
 //! joins the hot area only where the haptic mode renders a force law (admittance, impedance):
 //! the rigid and shaping modes keep a lightly touched pin sealed, which is stiffer than the
@@ -52,8 +52,15 @@ const LIGHT_ON_N: f64 = 0.04;
 /// Force estimate above the rest reading under which a light touch is let go, N (or the sink
 /// back under half of [`LIGHT_SINK_M`]).
 const LIGHT_OFF_N: f64 = 0.02;
+/// Each tick judges the light touches and follows the rest readings of one pin in this many,
+/// in turn: the 1 s reading and the 20 ms decisions need no more, and the pass costs a quarter
+/// (a few ns per pin-tick at 100×100 on every tick).
+const LIGHT_STRIDE: usize = 4;
+/// Time constant of the further average of the smoothed height a light touch is judged on, s:
+/// a sink needs tens of ms to show through it, the estimate as long to rise.
+const LIGHT_HEIGHT_S: f64 = 0.02;
 /// How long a pin must look lightly pressed before it is taken as touched, s.
-const LIGHT_ON_S: f64 = 0.02;
+const LIGHT_ON_S: f64 = 0.012;
 /// How long a light touch must look let go before it ends, s.
 const LIGHT_OFF_S: f64 = 0.1;
 /// Time constant of the rest reading, s: slow against a press (which rises in tens of ms),
@@ -94,17 +101,21 @@ pub struct HotArea {
     /// Pins in the hot area.
     pub(super) hot: Vec<bool>,
     /// Rest reading of each sealed, untouched pin: its force estimate, N, and smoothed height,
-    /// m; and the ticks it has been followed since the pin was last open, pushed or unread
-    /// (counted from [`REST_PRIME_S`] on).
+    /// m; and the judgements it has been followed since the pin was last open, pushed or
+    /// unread (it counts from [`REST_PRIME_S`] on).
     rest_force: Vec<f64>,
     rest_height: Vec<f64>,
     rest_ticks: Vec<u32>,
+    /// The smoothed height averaged further, m: what a light touch's sink is judged on.
+    light_height: Vec<f64>,
     /// Whether each pin's rest reading counts (followed for [`REST_PRIME_S`]).
     rest_primed: Vec<bool>,
-    /// Ticks each pin's rest reading has stood still for a sink that may be a press starting.
+    /// Judgements each pin's rest reading has stood still for a sink that may be a press starting.
     rest_held_ticks: Vec<u32>,
-    /// Pins carrying a light touch, and the ticks each has looked pressed (or let go, once
-    /// touched).
+    /// Which pins of every [`LIGHT_STRIDE`] the next call of `watch_light` judges.
+    light_phase: usize,
+    /// Pins carrying a light touch, and the judgements each has looked pressed (or let go,
+    /// once touched).
     pub(super) light: Vec<bool>,
     light_ticks: Vec<u32>,
     /// Ticks since the hot area last looked untouched.
@@ -126,8 +137,10 @@ impl HotArea {
             rest_force: vec![0.0; pins],
             rest_height: vec![0.0; pins],
             rest_ticks: vec![0; pins],
+            light_height: vec![0.0; pins],
             rest_primed: vec![false; pins],
             rest_held_ticks: vec![0; pins],
+            light_phase: 0,
             light: vec![false; pins],
             light_ticks: vec![0; pins],
             calm_ticks: 0,
@@ -160,12 +173,31 @@ impl HotArea {
 
     /// Follow each sealed, untouched pin's rest reading and judge light touches, with the force
     /// estimates (N, pushing down), their validity and whether each pin's column was open on
-    /// the last tick. A pin that was open, in the hot area or without a valid estimate has no
-    /// light touch and starts its rest reading over.
+    /// the last tick, at loop period `dt`. A pin that was open, in the hot area or without a
+    /// valid estimate has no light touch and starts its rest reading over. Each call judges
+    /// one pin in [`LIGHT_STRIDE`], in turn.
     pub fn watch_light(&mut self, force: &[f64], force_valid: &[bool], connected: &[bool], dt: f64) {
-        let on_ticks = (LIGHT_ON_S / dt).ceil() as u32;
-        let off_ticks = (LIGHT_OFF_S / dt).ceil() as u32;
-        for i in 0..self.light.len() {
+        let step = dt * LIGHT_STRIDE as f64;
+        let count = |seconds: f64| (seconds / step).ceil() as u32;
+        let (on, off, prime, hold) = (
+            count(LIGHT_ON_S),
+            count(LIGHT_OFF_S),
+            count(REST_PRIME_S),
+            count(REST_HOLD_S),
+        );
+        let slowest = step / REST_TAU_S;
+        let light_a = 1.0 - (-step / LIGHT_HEIGHT_S).exp();
+        let first = self.light_phase;
+        self.light_phase = (first + 1) % LIGHT_STRIDE;
+        for i in (first..self.light.len()).step_by(LIGHT_STRIDE) {
+            // The height the light touch is judged on: the smoothed height averaged over
+            // [`LIGHT_HEIGHT_S`] more, which halves its noise (a 0.15 mm sink is then 7 σ).
+            // A new rest reading starts it from the smoothed height.
+            if self.rest_ticks[i] == 0 {
+                self.light_height[i] = self.smoothed[i];
+            } else {
+                self.light_height[i] += light_a * (self.smoothed[i] - self.light_height[i]);
+            }
             if connected[i] || self.hot[i] || !force_valid[i] {
                 self.light[i] = false;
                 self.light_ticks[i] = 0;
@@ -173,32 +205,36 @@ impl HotArea {
                 self.rest_primed[i] = false;
                 continue;
             }
-            let primed = self.rest_ticks[i] as f64 * dt >= REST_PRIME_S;
+            let primed = self.rest_ticks[i] >= prime;
             self.rest_primed[i] = primed;
             let excess = force[i] - self.rest_force[i];
+            let sink = self.rest_height[i] - self.light_height[i];
             if primed {
-                let sink = self.rest_height[i] - self.smoothed[i];
                 let changing = if self.light[i] {
                     excess < LIGHT_OFF_N || sink < 0.5 * LIGHT_SINK_M
                 } else {
                     excess > LIGHT_ON_N && sink > LIGHT_SINK_M
                 };
                 self.light_ticks[i] = if changing { self.light_ticks[i] + 1 } else { 0 };
-                if self.light_ticks[i] >= if self.light[i] { off_ticks } else { on_ticks } {
+                if self.light_ticks[i] >= if self.light[i] { off } else { on } {
                     self.light[i] = !self.light[i];
                     self.light_ticks[i] = 0;
                 }
             }
             // The reading stands still under a touch and, for a while, when a press may be
             // starting.
-            let starting = primed && self.rest_height[i] - self.smoothed[i] > 0.5 * LIGHT_SINK_M;
+            let starting = primed && sink > 0.5 * LIGHT_SINK_M;
             self.rest_held_ticks[i] = if starting { self.rest_held_ticks[i] + 1 } else { 0 };
-            let holding = starting && (self.rest_held_ticks[i] as f64) * dt < REST_HOLD_S;
-            if !self.light[i] && !holding {
+            if !(self.light[i] || starting && self.rest_held_ticks[i] < hold) {
                 let n = self.rest_ticks[i];
-                let a = (1.0 / (n as f64 + 1.0)).max(dt / REST_TAU_S);
+                // The mean of the readings so far, then the slow average.
+                let a = if (n as f64) * slowest < 1.0 {
+                    1.0 / (n as f64 + 1.0)
+                } else {
+                    slowest
+                };
                 self.rest_force[i] += a * (force[i] - self.rest_force[i]);
-                self.rest_height[i] += a * (self.smoothed[i] - self.rest_height[i]);
+                self.rest_height[i] += a * (self.light_height[i] - self.rest_height[i]);
                 self.rest_ticks[i] = n.saturating_add(1);
             }
         }
