@@ -213,9 +213,10 @@ def _router(args) -> int:
 
 
 def _tiles(args) -> int:
-    from .net.launch import parse_size, run_tiles
+    from .net.launch import parse_size
+    from .net.tiles import serve_tiles
 
-    return run_tiles(args.name, parse_size(args.grid, "--grid"), parse_size(args.tile, "--tile"), port=args.port,
+    return serve_tiles(args.name, parse_size(args.grid, "--grid"), parse_size(args.tile, "--tile"), port=args.port,
                      endpoint=args.endpoint, dead_after_s=args.dead_after_s, spawn=not args.no_spawn)
 
 

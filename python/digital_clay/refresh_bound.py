@@ -25,7 +25,6 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from .device import Device
 
 #: Seconds of the flow measurement: the first part is the pins' acceleration, not counted.
 _SETTLE_S, _MEASURE_S = 0.05, 0.1
@@ -56,6 +55,8 @@ def row_flow(device: str = "gt-5x5", open_pins: int = 5, seed: int = 0) -> RowFl
     """Measure a row valve's flow at the duty limit on the twin of ``device``: one row of
     ``open_pins`` pins, every column open, the pins starting at mid-stroke, the valve held at
     ±duty limit; the pins' summed speed after the acceleration times their area."""
+    from .device import Device  # the device plans its refreshes with this module
+
     dev = Device.simulated(rows=1, cols=open_pins, device=device, seed=seed)
     params = dev.params
     area, stroke = params["pin"]["bottom_area_m2"], params["pin"]["stroke_m"]

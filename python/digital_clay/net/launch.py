@@ -185,12 +185,3 @@ def run_link(a: str, b: str, device: str = "sim", ports: tuple[int, int] = (8765
     finally:
         second.stop()
         first.stop()
-
-
-def run_tiles(name: str, grid: tuple[int, int], tile: tuple[int, int], port: int = 8765, endpoint: str | None = None,
-              dead_after_s: float = 0.5, spawn: bool = True) -> int:
-    """``dclay tiles``: start the tiles (unless ``spawn`` is false) and serve the coordinator's
-    UI over the whole array until Ctrl-C."""
-    from .tiles import serve_tiles
-
-    return serve_tiles(name, grid, tile, port=port, endpoint=endpoint, dead_after_s=dead_after_s, spawn=spawn)
