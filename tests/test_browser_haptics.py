@@ -304,11 +304,11 @@ def test_a_light_press_in_rigid_is_sensed_and_shown_with_the_pin_kept_sealed(pag
     select_pin(page, CENTRE)
     page.wait_for_timeout(1000)  # the pin's rest reading counts after 0.5 s sealed
     api(page, "POST", "/api/finger", {"x": 2, "y": 2, "force_n": 0.15})
-    page.wait_for_function(f"window.digitalClay.latest().touch_sensed[{CENTRE}] === 1", timeout=5_000)
+    page.wait_for_function(f"window.digitalClay.latest().touch_sensed[{CENTRE}] === true", timeout=5_000)
     page.wait_for_function("document.getElementById('readout').innerText.includes('light touch sensed')",
                            timeout=5_000)
     frame = latest(page)
-    assert frame["hot_area"][CENTRE] == 0, "kept sealed: not in the hot area"
+    assert frame["hot_area"][CENTRE] is False, "kept sealed: not in the hot area"
     shoot(page, "ui-light-touch.png")
     api(page, "DELETE", "/api/finger")
-    page.wait_for_function(f"window.digitalClay.latest().touch_sensed[{CENTRE}] === 0", timeout=10_000)
+    page.wait_for_function(f"window.digitalClay.latest().touch_sensed[{CENTRE}] === false", timeout=10_000)

@@ -111,3 +111,36 @@ def test_a_long_light_press_on_a_leaky_unit_never_drains_the_pressed_pin():
     assert rec["true_height_m"][:, 12].min() > 0.018, rec["true_height_m"][:, 12].min()
     others = np.delete(rec["hot_area"] > 0.5, 12, axis=1)
     assert not others.any(), np.flatnonzero(others.any(axis=0))
+
+
+@pytest.mark.parametrize("leak_factor, push_n", [(10.0, 0.2), (1.0, 0.15)])
+def test_a_slow_press_is_sensed_early_left_alone_and_ended_by_the_lift_after_a_long_hold(leak_factor, push_n):
+    """A push growing over 4 s (the pin sinks ≈0.1 mm/s into its adapter, as slowly as the leak
+    drifts on a unit leaking ten times the device file's), then held 30 s, in the rigid mode:
+    it is sensed before the push reaches 0.1 N, the drift maintenance never lifts the pin while
+    the light touch lasts (the rigid hold, which takes it by the 0.25 N rule, holds it at the
+    shape), and the lift after the long hold ends the touch within a second (the pin springs
+    back by its adapter's compression, whatever the leak took meanwhile)."""
+    base = Device.simulated().params
+    dev = Device.simulated(5, 5, seed=0, twin_overrides={
+        "pin.leakage_m3_per_pa_s": leak_factor * base["pin"]["leakage_m3_per_pa_s"]})
+    dev.display(np.full((5, 5), 0.02))
+    dev.set_mode("rigid")
+    dev.run(1.5)
+    dev.configure_recording(channels=["touch_sensed", "hot_area"], window_s=40.0)
+    dev.clear_recording()
+    dev.set_environment((2, 2), "hand", force=([0.0, 4.0], [0.0, push_n]))
+    dev.run(34.0)
+    rec = dev.recording()
+    sensed, hot = rec["touch_sensed"][:, 12] > 0.5, rec["hot_area"][:, 12] > 0.5
+    assert sensed.any(), "the slow press was never sensed"
+    first = int(np.argmax(sensed))
+    assert rec["contact_force_n"][first, 12] < 0.1, rec["contact_force_n"][first, 12]
+    assert sensed[first:].all(), "the touch was let go while the finger stayed"
+    light = slice(first, int(np.argmax(hot)) if hot.any() else None)
+    h = rec["true_height_m"][light, 12]
+    assert h.max() - h[0] < 0.1e-3, "the maintenance lifted the pin under the finger"
+    dev.set_environment((2, 2), "free")
+    dev.clear_recording()
+    dev.run(1.0)
+    assert not (dev.recording()["touch_sensed"][-200:, 12] > 0.5).any(), "the lift did not end the touch"

@@ -224,6 +224,8 @@ class RemoteDevice:
         out["hot_area"] = grid(frame["hot_area"]).astype(bool)
         if "force_valid" in frame:  # binary frames carry it per pin
             out["force_valid"] = grid(frame["force_valid"]).astype(bool)
+        if "touch_sensed" in frame:
+            out["touch_sensed"] = grid(frame["touch_sensed"]).astype(bool)
         out["supply_pa"] = frame["supply_psi"] * PSI
         target = frame.get("supply_target_psi")
         out["supply_target_pa"] = float("nan") if target is None else target * PSI

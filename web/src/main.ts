@@ -61,7 +61,7 @@ function replayFrames(r: Replay): PinArrays[] {
       heights_mm: Float64Array.from(r.heights_mm[k]), target_mm: Float64Array.from(r.target_mm[k], (v) => v ?? NaN),
       velocity_mm_s: new Float64Array(force.length), force_n: force, true_force_n: force,
       contact: Uint8Array.from(r.contact[k], Number), hot_area: Uint8Array.from(r.hot_area[k], Number),
-      force_valid: new Uint8Array(force.length),
+      force_valid: new Uint8Array(force.length), touch_sensed: new Uint8Array(force.length),
     };
   });
 }
@@ -1385,7 +1385,8 @@ function plainFrame(t: Telemetry): Record<string, unknown> {
     a && Array.from(a, (v) => (bool ? v === 1 : Number.isFinite(v) ? v : null));
   return { ...t, heights_mm: plain(t.heights_mm), target_mm: plain(t.target_mm), velocity_mm_s: plain(t.velocity_mm_s),
            force_n: plain(t.force_n), true_force_n: plain(t.true_force_n), contact: plain(t.contact, true),
-           hot_area: plain(t.hot_area, true), force_valid: plain(t.force_valid, true) };
+           hot_area: plain(t.hot_area, true), force_valid: plain(t.force_valid, true),
+           touch_sensed: plain(t.touch_sensed ?? null, true) };
 }
 
 /** Hooks for the browser tests: what is drawn, where a pin is on screen. */

@@ -745,7 +745,8 @@ PIN_ARRAYS = (
                                                 "-32768: none"),
     PinArraySpec(4, "true_force_n", "<i2", "force", "The twin's true contact force (simulation only; absent on "
                                                      "hardware)"),
-    PinArraySpec(5, "flags", "u1", None, "bit 0: contact, bit 1: hot area, bit 2: force estimate valid"),
+    PinArraySpec(5, "flags", "u1", None, "bit 0: contact, bit 1: hot area, bit 2: force estimate valid, "
+                                          "bit 3: touch sensed (the hot area or a light touch on a sealed pin)"),
 )
 
 

@@ -5,7 +5,7 @@
 //! `is_settled`) counts as touched when its smoothed height is more than the
 //! tolerance below the target and, for 5 ticks in a row, either sinking faster than 10 mm/s (a
 //! quick press, seen at once) or pushed down by more than 0.25 N according to the force
-//! estimate (a press at any speed: a sealed pin sinks into its adapter's compliance, ≈2 mm per
+//! estimate (a slower press: a sealed pin sinks into its adapter's compliance, ≈2 mm per
 //! newton, while the leak's drift of a few µm/s carries no force). While a hot area is active,
 //! each row valve serves the most pushed hot pin of its row and holds it at the shape (the
 //! haptic level will shape this response); the area is released when every hot pin has been
@@ -15,7 +15,8 @@
 //! (0.15 N sinks it ≈0.3 mm into its adapter). Each sealed, untouched pin keeps a slow *rest
 //! reading* of its own force estimate and height (the estimate's bias differs from pin to pin
 //! by up to ±0.05 N); a pin that sank 0.15 mm below its rest height with its estimate 0.04 N
-//! above its rest reading, for 12 ms, carries a *light touch*. A
+//! above its rest reading, for 12 ms, carries a *light touch* (until its push falls back, or
+//! the pin rises back, for 100 ms). A
 //! light touch is reported (`touch_sensed`), keeps the drift maintenance off its column, and
 //! joins the hot area only where the haptic mode renders a force law (admittance, impedance):
 //! the rigid and shaping modes keep a lightly touched pin sealed, which is stiffer than the
@@ -59,6 +60,10 @@ const LIGHT_STRIDE: usize = 4;
 /// Time constant of the further average of the smoothed height a light touch is judged on, s:
 /// a sink needs tens of ms to show through it, the estimate as long to rise.
 const LIGHT_HEIGHT_S: f64 = 0.02;
+/// A lightly touched pin that rose this far from the deepest it sank to is let go, m: a
+/// finger's lift gives back the adapter's compression (0.3 mm at 0.15 N, at least the 0.15 mm
+/// a light touch needs), which the leak's loss under a long press does not hide.
+const LIGHT_RISE_M: f64 = 0.12e-3;
 /// How long a pin must look lightly pressed before it is taken as touched, s.
 const LIGHT_ON_S: f64 = 0.012;
 /// How long a light touch must look let go before it ends, s.
@@ -114,6 +119,8 @@ pub struct HotArea {
     rest_held_ticks: Vec<u32>,
     /// Which pins of every [`LIGHT_STRIDE`] the next call of `watch_light` judges.
     light_phase: usize,
+    /// The deepest sink below the rest height of each light touch, m.
+    light_peak: Vec<f64>,
     /// Pins carrying a light touch, and the judgements each has looked pressed (or let go,
     /// once touched).
     pub(super) light: Vec<bool>,
@@ -141,6 +148,7 @@ impl HotArea {
             rest_primed: vec![false; pins],
             rest_held_ticks: vec![0; pins],
             light_phase: 0,
+            light_peak: vec![0.0; pins],
             light: vec![false; pins],
             light_ticks: vec![0; pins],
             calm_ticks: 0,
@@ -175,7 +183,7 @@ impl HotArea {
     /// estimates (N, pushing down), their validity and whether each pin's column was open on
     /// the last tick, at loop period `dt`. A pin that was open, in the hot area or without a
     /// valid estimate has no light touch and starts its rest reading over. Each call judges
-    /// one pin in [`LIGHT_STRIDE`], in turn.
+    /// one pin in four, in turn.
     pub fn watch_light(&mut self, force: &[f64], force_valid: &[bool], connected: &[bool], dt: f64) {
         let step = dt * LIGHT_STRIDE as f64;
         let count = |seconds: f64| (seconds / step).ceil() as u32;
@@ -211,21 +219,38 @@ impl HotArea {
             let sink = self.rest_height[i] - self.light_height[i];
             if primed {
                 let changing = if self.light[i] {
-                    excess < LIGHT_OFF_N || sink < 0.5 * LIGHT_SINK_M
+                    // Let go: the push is gone, or the pin rose back (the adapter's compression
+                    // springs back when the finger lifts, whatever the leak took meanwhile).
+                    excess < LIGHT_OFF_N || sink < 0.5 * LIGHT_SINK_M || self.light_peak[i] - sink > LIGHT_RISE_M
                 } else {
                     excess > LIGHT_ON_N && sink > LIGHT_SINK_M
                 };
-                self.light_ticks[i] = if changing { self.light_ticks[i] + 1 } else { 0 };
-                if self.light_ticks[i] >= if self.light[i] { off } else { on } {
+                self.light_ticks[i] = if changing {
+                    self.light_ticks[i].saturating_add(1)
+                } else {
+                    0
+                };
+                // The condition held over the whole span: at its first judgement and `on`
+                // (or `off`) strides later.
+                if self.light_ticks[i] > if self.light[i] { off } else { on } {
                     self.light[i] = !self.light[i];
                     self.light_ticks[i] = 0;
+                    self.light_peak[i] = sink;
+                }
+                if self.light[i] {
+                    self.light_peak[i] = self.light_peak[i].max(sink);
                 }
             }
-            // The reading stands still under a touch and, for a while, when a press may be
-            // starting.
+            // The reading stands still under a touch and, when a press may be starting, for
+            // a while or for as long as the estimate shows a push (a slow press).
             let starting = primed && sink > 0.5 * LIGHT_SINK_M;
-            self.rest_held_ticks[i] = if starting { self.rest_held_ticks[i] + 1 } else { 0 };
-            if !(self.light[i] || starting && self.rest_held_ticks[i] < hold) {
+            self.rest_held_ticks[i] = if starting {
+                self.rest_held_ticks[i].saturating_add(1)
+            } else {
+                0
+            };
+            let holding = starting && (self.rest_held_ticks[i] < hold || excess > LIGHT_ON_N);
+            if !(self.light[i] || holding) {
                 let n = self.rest_ticks[i];
                 // The mean of the readings so far, then the slow average.
                 let a = if (n as f64) * slowest < 1.0 {
@@ -398,7 +423,10 @@ impl HotArea {
         }
         self.calm_ticks = if calm { self.calm_ticks + 1 } else { 0 };
         if self.calm_ticks as f64 * s.dt >= CALM_S {
-            self.clear();
+            // Only the hot area ends: the rest readings of the pins that stayed sealed still
+            // count (a finger landing in the next 0.5 s would be taken into a new one).
+            self.hot.fill(false);
+            self.pushed_ticks.fill(0);
             open.fill(false);
             out.row_duty.fill(0.0);
             self.calm_ticks = 0;

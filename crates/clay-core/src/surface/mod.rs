@@ -553,14 +553,13 @@ impl SurfaceStage {
         }
         let mut any = false;
         for c in 0..self.cols {
+            let drifted = (0..self.rows).any(|r| {
+                let i = r * self.cols + c;
+                (self.drift_mean[i] - self.target[i]).abs() > s.maintain_threshold_m
+                    && self.drift_rate[i].abs() < DRIFT_RATE_MAX_M_PER_S
+            });
             // A column with a finger on it is left alone: the finger's sink is no drift.
-            let touched = (0..self.rows).any(|r| self.hot_area.touch_sensed(r * self.cols + c));
-            let off = !touched
-                && (0..self.rows).any(|r| {
-                    let i = r * self.cols + c;
-                    (self.drift_mean[i] - self.target[i]).abs() > s.maintain_threshold_m
-                        && self.drift_rate[i].abs() < DRIFT_RATE_MAX_M_PER_S
-                });
+            let off = drifted && !(0..self.rows).any(|r| self.hot_area.touch_sensed(r * self.cols + c));
             self.drifted[c] = off;
             any |= off;
         }
