@@ -63,18 +63,15 @@ def test_a_press_is_a_touch_at_any_speed_and_the_surface_comes_back(speed_mm_s):
 def test_a_light_steady_press_on_a_sealed_pin_is_sensed_within_100_ms_on_every_pin(mode, unit):
     """0.15 N, under the hot area's 0.25 N force rule and sinking a sealed pin only ≈0.3 mm (inside
     the tolerance): sensed on all 25 pins within 100 ms, on the own twin and on a unit off the
-    controllers' model. Rigid keeps the pins sealed and the drift maintenance leaves them where
-    the finger holds them (before, no pin was ever taken as touched and the maintenance lifted
-    the pressed pin back); admittance takes each into the hot area."""
+    controllers' model, in any mode. The pins stay sealed and the drift maintenance leaves them
+    where the finger holds them (before, no pin was ever taken as touched and the maintenance
+    lifted the pressed pin back)."""
     from digital_clay.experiments import ch7
 
     r = ch7.light_touch_every_pin(mode, seed=0, twin_overrides=None if unit == "own twin" else ch7.RIGID_OFF_MODEL)
     assert r["sensed"] == 25 and r["within_100_ms"] == 25, r
-    if mode == "rigid":
-        assert r["hot"] <= 2, r
-        assert r["lifted_while_pressed_m"]["max"] < 0.1e-3, r
-    else:
-        assert r["hot"] == 25, r
+    assert r["hot"] <= 2, r
+    assert r["lifted_while_pressed_m"]["max"] < 0.1e-3, r
 
 
 def test_no_touch_is_sensed_on_an_untouched_surface_even_on_a_leaky_unit():

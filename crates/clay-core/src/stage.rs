@@ -198,10 +198,6 @@ pub struct Signals {
     /// Whether any pin is in the hot area: the array is touched (published with
     /// [`Signals::hot`]).
     pub touched: bool,
-    /// Whether a light touch on a sealed pin joins the hot area (set by the haptic stage: its
-    /// mode renders a force law) or is only reported, the pin kept sealed (no haptic stage,
-    /// rigid, shaping); the surface stage reads it on the next tick.
-    pub light_touch_renders: bool,
     /// The surface's target height of each pin, m; NaN where no shape is shown.
     pub display_target: Vec<f64>,
     /// The supply line's pressure as the supply stage filtered it, Pa gauge (NaN without a
@@ -257,7 +253,6 @@ impl Signals {
             force_valid: vec![false; pins],
             hot: vec![false; pins],
             touched: false,
-            light_touch_renders: false,
             display_target: vec![f64::NAN; pins],
             line_pressure_pa: f64::NAN,
             supply_target_pa: f64::NAN,

@@ -438,8 +438,8 @@ def light_touch_every_pin(mode: str = "rigid", seed: int = 0, twin_overrides=Non
     """A light steady press (:data:`LIGHT_PUSH_N`) on every pin of a 5×5 plane at 20 mm, one pin
     at a time, in ``mode``, each on a surface at rest. Returns over the pins: how long from the push's start until the
     surface sensed the touch (``touch_sensed``), s, and how many pins it sensed at all; how
-    many joined the hot area (the modes that render a force law take a light touch into it;
-    rigid and shaping keep the pin sealed); and, over the pins kept sealed, how far the drift
+    many joined the hot area (a light touch keeps its pin sealed in every mode; a pin joins by
+    the hot area's own rules); and, over the pins kept sealed, how far the drift
     maintenance moved a pressed pin up while the finger stayed on it, m (its highest true
     height after the first 0.2 s of the press above its height at 0.2 s; a hot pin is the
     mode's to move)."""
@@ -589,8 +589,7 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     coupled = material("elastic", seed, coupling=0.5)
     rigid = {"own twin": rigid_every_pin(seed), "off-model": rigid_every_pin(seed, RIGID_OFF_MODEL)}
     light_units = {"own twin": None, "off-model (rigid's)": RIGID_OFF_MODEL, **LIGHT_OFF_MODELS}
-    light = {f"{mode}, {unit}": light_touch_every_pin(mode, seed, overrides)
-             for mode in ("rigid", "admittance") for unit, overrides in light_units.items()}
+    light = {f"rigid, {unit}": light_touch_every_pin("rigid", seed, overrides) for unit, overrides in light_units.items()}
     bar.update()
     bar.close()
     grid = z_width(seed, show_progress)
@@ -743,8 +742,7 @@ could not tell when to let go (see docs/haptics.md).
 Every pin of a 5×5 plane at 20 mm pressed by a hand with a steady {LIGHT_PUSH_N:g} N (reached in
 {LIGHT_RAMP_S * 1e3:g} ms, held {LIGHT_HOLD_S:g} s), one pin at a time: lighter than the hot area's own force rule (0.25 N),
 it sinks a sealed pin ≈0.3 mm, inside the refresh tolerance. The surface senses it against the pin's own rest
-reading (its force estimate's bias and its height); the rigid mode keeps the pin sealed, admittance takes it
-into the hot area. "Lifted" is how far the drift maintenance moved a pressed pin up under the finger, over the
+reading (its force estimate's bias and its height) and keeps the pin sealed, in every mode. "Lifted" is how far the drift maintenance moved a pressed pin up under the finger, over the
 pins kept sealed. Over the pins, min / median / max:
 
 {markdown_table(["mode, unit", "sensed after [ms]", "sensed [pins]", "within 100 ms [pins]", "in the hot area [pins]",

@@ -756,8 +756,6 @@ impl Stage for HapticStage {
 
     fn update(&mut self, tick: &mut Tick<'_>) {
         self.take_clock(tick.sensors.time_s);
-        tick.signals.light_touch_renders =
-            matches!(self.mode, ModeSpec::Admittance { .. } | ModeSpec::Impedance { .. });
         tick.signals.moulded_target.fill(f64::NAN);
         tick.channels.get_mut(self.target_channel).fill(f64::NAN);
         if self.mode == ModeSpec::Rigid || !tick.signals.touched || !tick.signals.valves_owned {

@@ -16,12 +16,12 @@
 //! reading* of its own force estimate and height (the estimate's bias differs from pin to pin
 //! by up to ±0.05 N); a pin that sank 0.15 mm below its rest height with its estimate 0.04 N
 //! above its rest reading, for 12 ms, carries a *light touch* (until its push falls back, or
-//! the pin rises back, for 100 ms). A
-//! light touch is reported (`touch_sensed`), keeps the drift maintenance off its column, and
-//! joins the hot area only where the haptic mode renders a force law (admittance, impedance):
-//! the rigid and shaping modes keep a lightly touched pin sealed, which is stiffer than the
-//! open column's hold. Where a pin's rest reading counts, the force rule above also asks for a
-//! light touch first: a pin that the leak let sink while a long touch held its drift
+//! the pin rises back, for 100 ms). A light touch is reported (`touch_sensed`) and keeps the
+//! drift maintenance off its column; the pin stays sealed, and joins the hot area by the rules
+//! above. (Taken into the hot area at once, in admittance, it began the rendering at the sunk
+//! height on a column just opened, and the springs rendered 12–19 % off where they had been
+//! within 5 %.) Where a pin's rest reading counts, the force rule above also asks for a light
+//! touch first: a pin that the leak let sink while a long touch held its drift
 //! maintenance off reads a phantom force, and opening its column let a held pin of its row
 //! drain into it. (The force itself stays absolute: judged against the rest reading, a biased
 //! pin was handed to the hold later, deeper in its adapter, and gave way on the handover at
@@ -294,16 +294,8 @@ impl HotArea {
     }
 
     /// Watch a displayed, idle surface for touches, with the force estimates (N, pushing down)
-    /// and their validity; a light touch joins the hot area when
-    /// `light_renders` (see the module's doc). Returns whether a hot area is (still) active.
-    pub fn watch(
-        &mut self,
-        target: &[f64],
-        tolerance: f64,
-        force: &[f64],
-        force_valid: &[bool],
-        light_renders: bool,
-    ) -> bool {
+    /// and their validity. Returns whether a hot area is (still) active.
+    pub fn watch(&mut self, target: &[f64], tolerance: f64, force: &[f64], force_valid: &[bool]) -> bool {
         let mut any = false;
         for i in 0..target.len() {
             self.settle_if_rested(i, target[i], tolerance);
@@ -313,10 +305,6 @@ impl HotArea {
             // finger does (a light touch first): a pin the leak let sink under its drift
             // maintenance (paused while a hot area is held) reads a phantom force of its own.
             let pressing = force_valid[i] && force[i] > PUSH_ON_N && (self.light[i] || !self.rest_primed[i]);
-            if light_renders && self.light[i] && self.settled_pin[i] && !self.hot[i] {
-                self.hot[i] = true;
-                self.light[i] = false;
-            }
             if below > tolerance && (sinking || pressing || self.hot[i]) {
                 self.pushed_ticks[i] = self.pushed_ticks[i].saturating_add(1);
             } else if below <= 0.7 * tolerance {
@@ -464,7 +452,7 @@ mod tests {
             let h0 = (0.02 - 0.02 * k as f64 * 1e-3).max(0.015);
             let h1 = 0.02 + if k % 2 == 0 { 0.25e-3 } else { 0.0 };
             area.observe(&[h0, h1], 1e-3);
-            hot |= area.watch(&target, 0.5e-3, &[0.0; 2], &[true; 2], false);
+            hot |= area.watch(&target, 0.5e-3, &[0.0; 2], &[true; 2]);
         }
         assert!(hot && area.hot[0], "the pushed pin is taken as touched");
         assert!(!area.hot[1], "one sensor count of noise is no touch");
@@ -483,7 +471,7 @@ mod tests {
         for k in 0..4000 {
             let h = 0.02 - (0.5e-3 * k as f64 * 1e-3).min(2e-3);
             area.observe(&[h, h], 1e-3);
-            hot |= area.watch(&target, 0.5e-3, &[0.6, 0.05], &[true; 2], false);
+            hot |= area.watch(&target, 0.5e-3, &[0.6, 0.05], &[true; 2]);
         }
         assert!(hot && area.hot[0], "the slow push is a touch");
         assert!(!area.hot[1], "a sink without force is no touch");
@@ -493,13 +481,13 @@ mod tests {
         for k in 0..4000 {
             let h = 0.02 - (0.5e-3 * k as f64 * 1e-3).min(2e-3);
             blind.observe(&[h], 1e-3);
-            assert!(!blind.watch(&[0.02], 0.5e-3, &[0.6], &[false], false));
+            assert!(!blind.watch(&[0.02], 0.5e-3, &[0.6], &[false]));
         }
     }
 
     /// Pins 0 and 1 sealed and settled at 20 mm for 1 s with their estimates' own biases (pin 1
     /// reads 0.05 N with no finger); then `ticks` ticks of `step(k)` (heights, estimates).
-    fn light_run(ticks: usize, renders: bool, step: impl Fn(usize) -> ([f64; 2], [f64; 2])) -> (HotArea, Vec<usize>) {
+    fn light_run(ticks: usize, step: impl Fn(usize) -> ([f64; 2], [f64; 2])) -> (HotArea, Vec<usize>) {
         let target = [0.02, 0.02];
         let mut area = HotArea::new(2);
         area.settled_pin.fill(true);
@@ -508,14 +496,14 @@ mod tests {
         for _ in 0..1000 {
             area.observe(&target, 1e-3);
             area.watch_light(&[-0.03, 0.05], &[true; 2], &sealed, 1e-3);
-            area.watch(&target, 0.5e-3, &[-0.03, 0.05], &[true; 2], renders);
+            area.watch(&target, 0.5e-3, &[-0.03, 0.05], &[true; 2]);
         }
         let mut sensed_at = vec![usize::MAX; 2];
         for k in 0..ticks {
             let (h, f) = step(k);
             area.observe(&h, 1e-3);
             area.watch_light(&f, &[true; 2], &sealed, 1e-3);
-            area.watch(&target, 0.5e-3, &f, &[true; 2], renders);
+            area.watch(&target, 0.5e-3, &f, &[true; 2]);
             for (i, at) in sensed_at.iter_mut().enumerate() {
                 if area.touch_sensed(i) && *at == usize::MAX {
                     *at = k;
@@ -530,7 +518,7 @@ mod tests {
         // Pin 0: a finger sinks it 0.3 mm (two sensor counts' worth, dithered) and its estimate
         // rises from its −0.03 N bias to 0.09 N over 50 ms. Pin 1: the estimate jumps by 0.2 N
         // with no sink (no finger), then its height sinks with no force (a fault).
-        let (area, at) = light_run(400, false, |k| {
+        let (area, at) = light_run(400, |k| {
             let sink = if k < 10 { 0.03e-3 * k as f64 } else { 0.3e-3 };
             let h0 = 0.02 - sink + if k % 3 == 0 { 0.25e-3 } else { 0.0 } - 0.083e-3;
             let f0 = -0.03 + 0.12 * (k as f64 / 50.0).min(1.0);
@@ -543,17 +531,12 @@ mod tests {
             !area.touch_sensed(1),
             "neither a force without a sink nor a sink without force"
         );
-        // Where the mode renders, the light touch joins the hot area.
-        let (area, _) = light_run(200, true, |k| {
-            ([0.02 - 0.3e-3 * (k as f64 / 10.0).min(1.0), 0.02], [0.1, 0.05])
-        });
-        assert!(area.hot[0] && !area.hot[1]);
     }
 
     #[test]
     fn a_light_touch_ends_when_let_go_and_the_leak_drift_is_none() {
         // Pressed for 300 ms, then let go; both pins drift down with the leak at 5 µm/s meanwhile.
-        let (area, at) = light_run(3000, false, |k| {
+        let (area, at) = light_run(3000, |k| {
             let drift = 5e-6 * k as f64 * 1e-3;
             let pressed = (100..400).contains(&k);
             let h0 = 0.02 - drift - if pressed { 0.3e-3 } else { 0.0 };
@@ -573,7 +556,7 @@ mod tests {
         for k in 0..100 {
             let h = (0.017 - 0.02 * k as f64 * 1e-3).max(0.012);
             area.observe(&[h, h], 1e-3);
-            assert!(!area.watch(&target, 0.5e-3, &[1.0; 2], &[true; 2], false));
+            assert!(!area.watch(&target, 0.5e-3, &[1.0; 2], &[true; 2]));
         }
     }
 

@@ -798,11 +798,7 @@ impl SurfaceStage {
         }
         if phase == Phase::Idle || phase == Phase::Hot {
             let (force, valid) = (&tick.signals.force, &tick.signals.force_valid);
-            let light_renders = tick.signals.light_touch_renders;
-            if self
-                .hot_area
-                .watch(&self.target, s.tolerance_m, force, valid, light_renders)
-            {
+            if self.hot_area.watch(&self.target, s.tolerance_m, force, valid) {
                 if phase != Phase::Hot {
                     self.hot_area.begin();
                     self.refresh.phase = Phase::Hot;
