@@ -185,7 +185,10 @@ impl HotArea {
     /// valid estimate has no light touch and starts its rest reading over. Each call judges
     /// one pin in four, in turn.
     pub fn watch_light(&mut self, force: &[f64], force_valid: &[bool], connected: &[bool], dt: f64) {
-        let step = dt * LIGHT_STRIDE as f64;
+        // A large array (past 2,500 pins) judges fewer pins per tick: the pass's cost grows with
+        // the array, the loop's budget does not (16 ms per pin at 100×100).
+        let stride = (LIGHT_STRIDE * self.light.len() / 2500).clamp(LIGHT_STRIDE, 4 * LIGHT_STRIDE);
+        let step = dt * stride as f64;
         let count = |seconds: f64| (seconds / step).ceil() as u32;
         let (on, off, prime, hold) = (
             count(LIGHT_ON_S),
@@ -196,8 +199,8 @@ impl HotArea {
         let slowest = step / REST_TAU_S;
         let light_a = 1.0 - (-step / LIGHT_HEIGHT_S).exp();
         let first = self.light_phase;
-        self.light_phase = (first + 1) % LIGHT_STRIDE;
-        for i in (first..self.light.len()).step_by(LIGHT_STRIDE) {
+        self.light_phase = (first + 1) % stride;
+        for i in (first..self.light.len()).step_by(stride) {
             // The height the light touch is judged on: the smoothed height averaged over
             // [`LIGHT_HEIGHT_S`] more, which halves its noise (a 0.15 mm sink is then 7 σ).
             // A new rest reading starts it from the smoothed height.
