@@ -53,8 +53,8 @@ const LIGHT_ON_N: f64 = 0.04;
 /// Force estimate above the rest reading under which a light touch is let go, N (or the sink
 /// back under half of [`LIGHT_SINK_M`]).
 const LIGHT_OFF_N: f64 = 0.02;
-/// Each tick judges the light touches and follows the rest readings of one pin in this many,
-/// in turn: the 1 s reading and the 20 ms decisions need no more, and the pass costs a quarter
+/// Each tick judges the light touches and follows the rest readings of one pin in this many
+/// (up to four times as many past 2,500 pins), in turn: the 1 s reading and the 20 ms decisions need no more, and the pass costs a quarter
 /// (a few ns per pin-tick at 100×100 on every tick).
 const LIGHT_STRIDE: usize = 4;
 /// Time constant of the further average of the smoothed height a light touch is judged on, s:
@@ -183,7 +183,7 @@ impl HotArea {
     /// estimates (N, pushing down), their validity and whether each pin's column was open on
     /// the last tick, at loop period `dt`. A pin that was open, in the hot area or without a
     /// valid estimate has no light touch and starts its rest reading over. Each call judges
-    /// one pin in four, in turn.
+    /// one pin in four (up to sixteen on a large array), in turn.
     pub fn watch_light(&mut self, force: &[f64], force_valid: &[bool], connected: &[bool], dt: f64) {
         // A large array (past 2,500 pins) judges fewer pins per tick: the pass's cost grows with
         // the array, the loop's budget does not (16 ms per pin at 100×100).
