@@ -305,6 +305,14 @@ class DeviceRuntime:
     def set_pin_enabled(self, pin: int, enabled: bool) -> None:
         """Take pin `pin` (row-major) out of service (`enabled=False`) or put it back."""
 
+    def tracking_bands(self) -> dict[str, dict[str, NDArray[np.float64]]]:
+        """Per tracked quantity (friction_n, leakage_m3_per_pa_s, sensor_zero_count) the
+        calibrated value and the band's half width of every pin."""
+
+    def recalibrate_pin(self, pin: int, coulomb_n: float = ..., leakage_m3_per_pa_s: float = ...,
+                        sensor_zero_count: float = ..., check_only: bool = False) -> None:
+        """Give pin `pin` new model values while the device runs (NaN: unchanged); checked first."""
+
     def stop_all(self) -> None:
         """Every row valve closed, every column sealed, the surface level and every pin idle."""
 

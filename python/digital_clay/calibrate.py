@@ -404,6 +404,9 @@ def _column(dev: Device, model: _Model, column: int, out: dict[str, Any], bar: t
     full_flow = model.area * 0.2  # a pin at full duty, ~0.2 m/s
     batches = _row_batches(rows, full_flow)
     duties = [*LINE_DUTIES, 1.0]
+    # The readings are taken from each pin's zero as the loop holds it now (a calibrated unit's
+    # own, moved by any recalibration in use): a count is that zero plus the reading.
+    zero = np.asarray(dev._rt.tracking_bands()["sensor_zero_count"]["value"])[pins]
     speeds = {d: np.full((len(duties), rows), np.nan) for d in (+1, -1)}
     speed_err = {d: np.full((len(duties), rows), np.inf) for d in (+1, -1)}
     line_at = {d: np.full(len(duties), np.nan) for d in (+1, -1)}
@@ -412,7 +415,7 @@ def _column(dev: Device, model: _Model, column: int, out: dict[str, Any], bar: t
         _drive(dev, np.where(np.isin(np.arange(rows), batch), -0.9, 0.0), np.arange(dev.cols) == column)
         t, h, _ = _sample(dev, 0.6, pins=pins[batch])
         bottom = h[-150:].mean(axis=0)
-        out["sensor_zero_count"][pins[batch]] = model.zero_count + bottom / model.resolution
+        out["sensor_zero_count"][pins[batch]] = zero[batch] + bottom / model.resolution
         out["sensor_zero_count_stderr"][pins[batch]] = h[-150:].std(axis=0) / model.resolution / math.sqrt(150)
         for k, duty in enumerate(duties):
             for direction in (+1, -1):
@@ -428,7 +431,7 @@ def _column(dev: Device, model: _Model, column: int, out: dict[str, Any], bar: t
                     # Held on the top stop: the sensor's span.
                     _drive(dev, np.where(np.isin(np.arange(rows), batch), 0.9, 0.0), np.arange(dev.cols) == column)
                     _, ht, _ = _sample(dev, 0.15, pins=pins[batch])
-                    out["sensor_top_count"][pins[batch]] = model.zero_count + ht[-100:].mean(axis=0) / model.resolution
+                    out["sensor_top_count"][pins[batch]] = zero[batch] + ht[-100:].mean(axis=0) / model.resolution
                     out["sensor_top_count_stderr"][pins[batch]] = ht[-100:].std(axis=0) / model.resolution / 10.0
                 if bar is not None:
                     bar.update(1)

@@ -108,7 +108,7 @@ def _serve(args) -> int:
     try:
         serve(device=args.device, host=args.host, port=args.port, token=args.token, allowed_origins=origins,
               record_limit_s=args.record_limit, seed=args.seed, record_dir=args.record_dir,
-              rows=args.rows, cols=args.cols, attach=attach,
+              rows=args.rows, cols=args.cols, attach=attach, twin=args.twin,
               on_ready=lambda url: print(f"Digital Clay is serving {url}  (Ctrl-C stops)", flush=True))
     except KeyboardInterrupt:
         pass  # the server has shut down and the loop has stopped (serve's finally) before this
@@ -223,7 +223,7 @@ def _tiles(args) -> int:
 def _demo(args) -> int:
     if not args.scenario:
         args.device, args.host, args.token, args.allow_origin, args.record_limit = "sim", "127.0.0.1", None, (), 60.0
-        args.record_dir = args.rows = args.cols = args.net_name = None
+        args.record_dir = args.rows = args.cols = args.net_name = args.twin = None
         args.listen = args.connect = args.mirror = args.link_delay_ms = args.link_loss = None
         args.remote_environment, args.render_environment, args.environment_spring = False, None, None
         return _serve(args)
@@ -401,6 +401,8 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--record-dir", help="where recordings stream to disk as they are taken (default: a new "
                                             "temporary folder)")
     serve.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the twin")
+    serve.add_argument("--twin", metavar="FILE", help="a device file of the twin's own (e.g. the unit a calibrated "
+                                                      "--device file was taken on); default: --device's")
     serve.add_argument("--rows", type=int, help="rows of the twin (default: the device file's)")
     serve.add_argument("--cols", type=int, help="columns of the twin (default: the device file's)")
     net = serve.add_argument_group("Zenoh (docs/network.md)")

@@ -25,6 +25,7 @@ if TYPE_CHECKING:
     from .check import CheckReport
     from .recording import RecordingStream
     from .refresh_bound import RowFlow
+    from .tracking import ModelTracking
 
     # A constant, or a profile ``(times_s, values)`` from now.
     _Profile: TypeAlias = float | tuple[npt.ArrayLike, npt.ArrayLike]
@@ -305,6 +306,61 @@ class Device:
             write_calibrated(result, self._device_file, out, source)
         self._events.append({"event": "calibrate", "time_s": self.time, "faults": len(result.faults)})
         return result
+
+    # --- the model followed in use ---------------------------------------------------------
+
+    def model_tracking(self, snapshot: _core._Snapshot | None = None) -> ModelTracking:
+        """Every pin's friction, leakage and sensor zero as the loop measured them in ordinary
+        use, against the band of this unit's calibration
+        (:class:`~digital_clay.tracking.ModelTracking`; docs/calibration.md, "Following the unit
+        in use"). Readable while the loop runs on the wall clock; ``snapshot`` (one
+        :meth:`snapshot` already taken) saves reading another. On a unit with no calibration
+        the values are tracked and nothing is judged."""
+        from . import tracking
+
+        return tracking.read(snapshot if snapshot is not None else self._rt.snapshot(), self._rt.tracking_bands(),
+                             self.rows, self.cols, self._params.get("calibration") is not None)
+
+    def recalibrate_pins(self, pins: Sequence[tuple[int, int]] | None = None,
+                         quantities: str = "drifted") -> dict[tuple[int, int], dict[str, float]]:
+        """Give pins the values the loop measured of them, while the device runs: their force
+        observers' friction and leakage and the zero their readings are taken from change at
+        once, and their tracking starts again from the new values. ``pins`` defaults to every
+        pin that drifted (:meth:`model_tracking`); ``quantities`` is ``"drifted"`` (only what
+        left its band) or ``"measured"`` (every quantity measured on those pins). Returns what
+        each pin took (name → value, SI or counts). Nothing else moves: the shape stays on
+        display and the other pins keep their models. The device file is not rewritten:
+        ``calibrate(out=...)`` takes a full calibration."""
+        if quantities not in ("drifted", "measured"):
+            raise ValueError(f"quantities must be 'drifted' or 'measured', got {quantities!r}")
+        now = self.model_tracking()
+        chosen = list(now.drifted_pins) if pins is None else [self._pin(p) for p in pins]
+        taken: dict[tuple[int, int], dict[str, float]] = {}
+        for x, y in chosen:
+            values = {}
+            for name, q in now.quantities.items():
+                tracked = float(q.tracked[y, x])
+                if math.isfinite(tracked) and (quantities == "measured" or q.drifted[y, x]):
+                    values[name] = tracked
+            if values:
+                taken[(x, y)] = values
+
+        def send(x: int, y: int, values: dict[str, float], check_only: bool) -> None:
+            self._rt.recalibrate_pin(x + self.cols * y, coulomb_n=values.get("friction", math.nan),
+                                     leakage_m3_per_pa_s=values.get("leakage", math.nan),
+                                     sensor_zero_count=values.get("sensor zero", math.nan), check_only=check_only)
+
+        # Every pin's values are checked before any is sent: a refused one changes no pin.
+        for (x, y), values in taken.items():
+            try:
+                send(x, y, values, check_only=True)
+            except ValueError as e:
+                raise ValueError(f"pin ({x}, {y}): its tracked {e}: the model it runs is off in a way this value "
+                                 "does not capture; calibrate the unit (dclay calibrate)") from None
+        for (x, y), values in taken.items():
+            send(x, y, values, check_only=False)
+            self._events.append({"event": "pin_recalibrated", "time_s": self.time, "pin": [x, y], "values": values})
+        return taken
 
     # --- shape and parameters -------------------------------------------------------------
 

@@ -187,6 +187,16 @@ export interface DisabledPin {
   reason: string;
 }
 
+/** A pin whose model, measured in use, left its calibrated band. */
+export interface DriftedPin {
+  x: number;
+  y: number;
+  /** What drifted: leakage, friction, sensor zero. */
+  quantities: string[];
+  /** Each drifted value against its band, in words. */
+  message: string;
+}
+
 /** A telemetry frame: the binary message's pin arrays and its JSON trailer. */
 export interface Telemetry extends PinArrays {
   type: "telemetry";
@@ -213,6 +223,8 @@ export interface Telemetry extends PinArrays {
   pin: PinDetail;
   /** Pins out of service, with why. */
   disabled_pins: DisabledPin[];
+  /** Pins whose model left its calibrated band in use. */
+  drifted_pins?: DriftedPin[];
   loop: {
     rate_hz: number;
     nominal_rate_hz: number;

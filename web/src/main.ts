@@ -459,6 +459,8 @@ function showTelemetry(t: Telemetry): void {
     (touching ? "CONTACT" : "no contact") +
       (t.hot_area[i] ? "   hot area" : t.touch_sensed?.[i] ? "   light touch sensed (pin kept sealed)" : ""),
   ];
+  const drifted = t.drifted_pins?.find((d) => d.x === p.x && d.y === p.y);
+  if (drifted) lines.push(`off its calibration: ${drifted.message}`);
   if (p.haptic_target_mm !== null) {
     lines.push(`haptic (${t.haptic.mode}): renders ${fmt(p.haptic_target_mm)} mm, takes ${fmt(p.haptic_force_n)} N`);
   }
@@ -546,6 +548,7 @@ function showHealth(t: Telemetry): void {
   $("h-faults").textContent = String(loop.faults);
   showSupply(t);
   showDisabled(t);
+  showDrifted(t);
   showRefresh(t.refresh);
   $("loop-health").classList.toggle("behind", loop.behind);
   const warning = $("loop-warning");
@@ -641,6 +644,36 @@ function showDisabled(t: Telemetry): void {
     text(" · drawn dark; displays leave them where they are and touches on them are ignored."),
     list,
   );
+  placeAlerts();
+}
+
+/** List the pins whose model drifted from its calibration in use, with a way to recalibrate
+ *  them from what was measured (the device keeps running). */
+function showDrifted(t: Telemetry): void {
+  const pins = t.drifted_pins ?? [];
+  const notice = $("drift-warning");
+  const key = pins.map((p) => `${p.x},${p.y}:${p.message}`).join("|");
+  if (notice.dataset.key === key) return;
+  notice.dataset.key = key;
+  notice.hidden = pins.length === 0;
+  if (pins.length) {
+    const list = document.createElement("ul");
+    list.replaceChildren(...pins.map((p) => Object.assign(document.createElement("li"), {
+      textContent: `pin (${p.x}, ${p.y}): ${p.message}`,
+    })));
+    const button = Object.assign(document.createElement("button"), {
+      id: "drift-recalibrate", textContent: "Recalibrate from use",
+      title: "Give these pins the values measured in use; the shape stays on display",
+    });
+    button.addEventListener("click", async () => {
+      const done = await run(() => call("POST", "/api/pins/recalibrate", {}), "Could not recalibrate the pins");
+      if (done) showMessage("Recalibrated from what was measured in use; the pins are followed again from their new values.", true);
+    });
+    notice.replaceChildren(
+      Object.assign(document.createElement("b"), { textContent: `${pins.length} PIN${pins.length > 1 ? "S OFF THEIR" : " OFF ITS"} CALIBRATION` }),
+      text(" · measured in use: "), button, list,
+    );
+  }
   placeAlerts();
 }
 
@@ -1400,6 +1433,8 @@ function exposeForTests(): void {
     outlinedPin: () => scene?.outlinedPin() ?? null,
     cameraView: () => scene?.cameraView() ?? [],
     selectedPin: () => selected,
+    /** Select pin (x, y), as a click on it does. */
+    selectPin: (x: number, y: number) => select(x + (device?.cols ?? 1) * y),
     plotAxes: () => plots?.axes() ?? [],
     plotLatest: () => plots?.latest() ?? {},
     plotTime: () => plots?.time() ?? null,

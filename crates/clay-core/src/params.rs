@@ -390,6 +390,9 @@ pub struct PinOverride {
     pub leakage_m3_per_pa_s: Option<f64>,
     /// Replaces `valve.opening_delay_s`.
     pub opening_delay_s: Option<f64>,
+    /// The pin's sensor reading on its bottom stop, counts (replaces `sensor.zero_count` for
+    /// this pin; the twin's truth: a unit whose sensors do not all read the file's zero).
+    pub sensor_zero_count: Option<f64>,
 }
 
 /// Per-pin velocity–duty lines `|u| = slope·|v| + offset` for the velocity feed-forward
@@ -493,6 +496,50 @@ pub struct Calibration {
 type CalibrationArray<'a> = (&'static str, &'a Vec<f64>, &'a Vec<f64>, f64, f64);
 
 impl Calibration {
+    /// A calibration of the first `pins` pins that found the device file's nominal values,
+    /// each known to 1 % (tests build on it).
+    #[cfg(test)]
+    pub(crate) fn nominal_for_tests(file: &DeviceFile, pins: usize) -> Self {
+        let each = |v: f64| vec![v; pins];
+        let err = |v: f64| vec![0.01 * v.abs(); pins];
+        let (p, v) = (&file.pin, &file.valve);
+        let top = file.sensor.zero_count + p.stroke_m / file.sensor.resolution_m;
+        Self {
+            taken: "2026-01-01T00:00:00Z".into(),
+            routine_version: CALIBRATION_ROUTINE_VERSION,
+            source: "tests".into(),
+            rows: file.device.rows,
+            cols: file.device.cols,
+            device_time_s: 0.0,
+            wall_time_s: 0.0,
+            sensor_zero_count: each(file.sensor.zero_count),
+            sensor_zero_count_stderr: each(0.03),
+            sensor_top_count: each(top),
+            sensor_top_count_stderr: each(0.03),
+            supply_discharge_coeff: each(v.supply_discharge_coeff),
+            supply_discharge_coeff_stderr: err(v.supply_discharge_coeff),
+            sink_discharge_coeff: each(v.sink_discharge_coeff),
+            sink_discharge_coeff_stderr: err(v.sink_discharge_coeff),
+            opening_delay_s: each(v.opening_delay_s),
+            opening_delay_s_stderr: err(v.opening_delay_s),
+            coulomb_friction_n: each(p.coulomb_friction_n),
+            coulomb_friction_n_stderr: err(p.coulomb_friction_n),
+            viscous_damping_n_s_per_m: each(p.viscous_damping_n_s_per_m),
+            viscous_damping_n_s_per_m_stderr: err(p.viscous_damping_n_s_per_m),
+            leakage_m3_per_pa_s: each(p.leakage_m3_per_pa_s),
+            leakage_m3_per_pa_s_stderr: err(p.leakage_m3_per_pa_s),
+            membrane_bulk_modulus_pa: each(p.membrane_bulk_modulus_pa),
+            membrane_bulk_modulus_pa_stderr: err(p.membrane_bulk_modulus_pa),
+            row_flow_open_pins: vec![1],
+            row_flow_up_m3_per_s: vec![vec![1e-5]; file.device.rows],
+            row_flow_down_m3_per_s: vec![vec![1e-5]; file.device.rows],
+            regulator_pressure_pa: file.supply.supply_pressure_pa,
+            line_vented_reading_pa: 0.0,
+            faulty_pins: Vec::new(),
+            faults: Vec::new(),
+        }
+    }
+
     /// The per-pin arrays with their keys and allowed ranges.
     fn arrays(&self) -> [CalibrationArray<'_>; 9] {
         [
@@ -1211,6 +1258,7 @@ impl DeviceFile {
                 ("viscous_damping_n_s_per_m", o.viscous_damping_n_s_per_m, 0.0, 1e3),
                 ("leakage_m3_per_pa_s", o.leakage_m3_per_pa_s, 0.0, 1e-9),
                 ("opening_delay_s", o.opening_delay_s, 0.0, period),
+                ("sensor_zero_count", o.sensor_zero_count, 0.0, full_scale),
             ];
             for (name, value, min, max) in checks {
                 if let Some(value) = value {

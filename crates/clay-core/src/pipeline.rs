@@ -4,7 +4,7 @@
 //! stages published, publishes its own, writes its part of the [`Commands`] and its recorded
 //! channels; the [`Supervisor`] then checks the commands; finally the commands actually sent
 //! are noted in the signals for the next tick's estimators. The standard order is
-//! estimate → surface → (haptic) → control → (supply) → supervisor
+//! estimate → surface → (haptic) → tracking → control → (supply) → supervisor
 //! ([`Pipeline::for_device`]). A new stage is a type implementing [`Stage`] in its own module
 //! plus one [`Pipeline::push`]; a new level's commands are one variant of [`Command`] and one
 //! [`Route`] impl here.
@@ -17,6 +17,7 @@ use crate::cell::control::ControlStage;
 use crate::cell::estimate::EstimateStage;
 use crate::cell::feedforward::duty_lines;
 use crate::cell::open_loop::OpenLoop;
+use crate::cell::tracking::{PinRecalibration, TrackingStage};
 use crate::cell::{CellCommand, ControlMode, EstimateCommand};
 use crate::haptic::{HapticCommand, HapticStage};
 use crate::io::{Commands, Sensors};
@@ -47,6 +48,9 @@ pub enum Command {
         /// `false` disables it.
         enabled: bool,
     },
+    /// New values for one pin's model, taken while the device runs: every stage that models
+    /// the pin takes them, and the readings move onto a new sensor zero at once.
+    RecalibratePin(PinRecalibration),
     /// A command of the cell level's estimate stage.
     Estimate(EstimateCommand),
     /// A command of the cell level's control stage.
@@ -121,6 +125,7 @@ trait PipelineStage: Send {
     fn name(&self) -> &'static str;
     fn route(&mut self, command: &Command) -> Option<Result<(), Rejected>>;
     fn on_event(&mut self, event: LoopEvent);
+    fn on_recalibrate(&mut self, values: &PinRecalibration);
     fn update(&mut self, tick: &mut Tick<'_>);
     fn busy(&self) -> bool;
     fn as_any(&self) -> &dyn Any;
@@ -142,6 +147,10 @@ where
 
     fn on_event(&mut self, event: LoopEvent) {
         Stage::on_event(self, event)
+    }
+
+    fn on_recalibrate(&mut self, values: &PinRecalibration) {
+        Stage::on_recalibrate(self, values)
     }
 
     fn update(&mut self, tick: &mut Tick<'_>) {
@@ -170,6 +179,15 @@ pub struct Pipeline {
     stage_seconds: Option<Vec<f64>>,
     /// The threads the stages split their blocks of rows over.
     pool: ForkJoin,
+    /// Each pin's calibrated sensor zero less the device file's, m: subtracted from every
+    /// reading before a stage sees it (sized once for a device file's pipeline; empty for one
+    /// built stage by stage, which knows no sensor).
+    zero_shift_m: Vec<f64>,
+    /// Whether any shift is not zero (else the readings are left as they are).
+    zero_shifted: bool,
+    /// The device file's sensor zero (counts), its resolution (m per count) and the ADC's
+    /// largest count: a recalibrated zero becomes a shift with them (`None`: no device file).
+    sensor_zero: Option<(f64, f64, f64)>,
 }
 
 impl Pipeline {
@@ -185,19 +203,21 @@ impl Pipeline {
             supervisor: Supervisor::default(),
             stage_seconds: None,
             pool: ForkJoin::new(default_threads(rows, cols)),
+            zero_shift_m: Vec::new(),
+            zero_shifted: false,
+            sensor_zero: None,
         }
     }
 
-    /// The standard stack of a device file: estimate → surface → haptic → control → supply →
-    /// supervisor, with
-    /// the file's estimators, observers, feed-forward lines and `[control]` settings. Pin `i`
+    /// The standard stack of a device file: estimate → surface → haptic → tracking → control →
+    /// supply → supervisor, with the file's estimators, observers, feed-forward lines and `[control]` settings. Pin `i`
     /// takes the parameters of the device's pin `i`. The bindings, the tests and the
     /// experiments all build their loop here.
     pub fn for_device(file: &DeviceFile, rows: usize, cols: usize, dt: f64) -> Self {
         Self::standard(file, rows, cols, dt, true)
     }
 
-    /// The cell level alone (estimate → control → supply → supervisor): pins under per-pin
+    /// The cell level alone (estimate → tracking → control → supply → supervisor): pins under per-pin
     /// control with no surface level above them.
     pub fn cell_only(file: &DeviceFile, rows: usize, cols: usize, dt: f64) -> Self {
         Self::standard(file, rows, cols, dt, false)
@@ -205,6 +225,18 @@ impl Pipeline {
 
     fn standard(file: &DeviceFile, rows: usize, cols: usize, dt: f64, surface: bool) -> Self {
         let mut p = Self::new(rows, cols);
+        let full_scale = ((1u64 << file.sensor.adc_bits) - 1) as f64;
+        p.sensor_zero = Some((file.sensor.zero_count, file.sensor.resolution_m, full_scale));
+        let zero = file.sensor.zero_count;
+        let calibrated = file.calibration.as_ref().map(|c| &c.sensor_zero_count);
+        let shift = |i: usize| {
+            calibrated
+                .and_then(|z| z.get(i))
+                .map_or(0.0, |z| (z - zero) * file.sensor.resolution_m)
+        };
+        // Sized now, so that a zero recalibrated while the loop runs never allocates.
+        p.zero_shift_m = (0..rows * cols).map(shift).collect();
+        p.zero_shifted = p.zero_shift_m.iter().any(|&s| s != 0.0);
         let starved = (file.supply_control.pump_loss_after_s / dt).ceil() as u64;
         p.supervisor = Supervisor::with_pump_watch(file.supply_line.holding_pressure_pa, starved);
         let pins = rows * cols;
@@ -219,6 +251,9 @@ impl Pipeline {
             let haptic = HapticStage::new(file, rows, cols, dt, lines.clone(), p.channels_mut());
             p.push(haptic);
         }
+        // After the surface and haptic stages: it reads the touches they found this tick.
+        let tracking = TrackingStage::new(file, pins, dt, p.channels_mut());
+        p.push(tracking);
         let control = ControlStage::new(file, rows, cols, lines.clone(), p.channels_mut());
         p.push(control);
         p.push(SupplyStage::for_device(file, rows, cols, &lines, dt));
@@ -287,6 +322,24 @@ impl Pipeline {
         self.cols
     }
 
+    /// Put `sensors`' heights on each pin's calibrated zero (the device reads them on the
+    /// device file's): the runtime calls it on every sample before [`Pipeline::update`].
+    /// Allocation-free; nothing to do on a unit with no calibration.
+    pub fn correct_readings(&self, sensors: &mut Sensors) {
+        if !self.zero_shifted {
+            return;
+        }
+        for (h, shift) in sensors.heights_m.iter_mut().zip(&self.zero_shift_m) {
+            *h -= shift;
+        }
+    }
+
+    /// Each pin's calibrated zero less the device file's, m (empty: a pipeline with no device
+    /// file).
+    pub fn sensor_zero_shift_m(&self) -> &[f64] {
+        &self.zero_shift_m
+    }
+
     /// The first stage of type `S`, if there is one (for setup code and tests).
     pub fn stage<S: 'static>(&self) -> Option<&S> {
         self.stages.iter().find_map(|s| s.as_any().downcast_ref::<S>())
@@ -302,6 +355,24 @@ impl Pipeline {
         if let Some(event) = event {
             for s in &mut self.stages {
                 s.on_event(event);
+            }
+            return Ok(());
+        }
+        if let Command::RecalibratePin(values) = *command {
+            crate::stage::check_index(values.pin, self.signals.disabled.len())?;
+            let full_scale = self.sensor_zero.map_or(f64::INFINITY, |z| z.2);
+            values.check(full_scale)?;
+            if values.is_empty() {
+                return Ok(());
+            }
+            if values.sensor_zero_count.is_finite() {
+                // A pipeline built without a device file has no sensor to move the zero of.
+                let (zero, resolution, _) = self.sensor_zero.ok_or(Rejected::Unsupported)?;
+                self.zero_shift_m[values.pin] = (values.sensor_zero_count - zero) * resolution;
+                self.zero_shifted = true;
+            }
+            for s in &mut self.stages {
+                s.on_recalibrate(&values);
             }
             return Ok(());
         }

@@ -198,6 +198,9 @@ pub struct Signals {
     /// Whether any pin is in the hot area: the array is touched (published with
     /// [`Signals::hot`]).
     pub touched: bool,
+    /// Pins the surface stage takes a finger to be on: the hot area's and the light touches'
+    /// (published with [`Signals::hot`]).
+    pub touch_sensed: Vec<bool>,
     /// The surface's target height of each pin, m; NaN where no shape is shown.
     pub display_target: Vec<f64>,
     /// The supply line's pressure as the supply stage filtered it, Pa gauge (NaN without a
@@ -253,6 +256,7 @@ impl Signals {
             force_valid: vec![false; pins],
             hot: vec![false; pins],
             touched: false,
+            touch_sensed: vec![false; pins],
             display_target: vec![f64::NAN; pins],
             line_pressure_pa: f64::NAN,
             supply_target_pa: f64::NAN,
@@ -311,6 +315,9 @@ pub trait Stage: Send {
     fn accept(&mut self, command: &Self::Command) -> Result<(), Rejected>;
     /// Hear a loop-wide event.
     fn on_event(&mut self, _event: LoopEvent) {}
+    /// Take new values for one pin's model ([`crate::pipeline::Command::RecalibratePin`]):
+    /// a stage that holds a model of the pin updates it (between ticks).
+    fn on_recalibrate(&mut self, _values: &crate::cell::tracking::PinRecalibration) {}
     /// This tick: read the sensors and earlier stages' signals, publish, write commands.
     fn update(&mut self, tick: &mut Tick<'_>);
     /// Whether the stage is in the middle of a task (a surface refresh) that the API level may

@@ -4,6 +4,7 @@
 //! names here are the package's private interface. Every array crosses as numpy, in SI units.
 
 use clay_core::cell::estimate::EstimateStage;
+use clay_core::cell::tracking::{Bands, PinRecalibration};
 use clay_core::cell::{check_target, CellCommand, ControlMode, EstimateCommand, Gains};
 use clay_core::haptic::catalog::{Kind, MATERIALS, MODES};
 use clay_core::haptic::material::MaterialSpec;
@@ -234,6 +235,11 @@ struct DeviceRuntime {
     supply_limits: ProfileLimits,
     /// How a push turns a force into the line's pressure.
     push_limits: PushLimits,
+    /// The bands the tracking stage judges each pin's model against (moved by
+    /// [`DeviceRuntime::recalibrate_pin`] as the stage's are).
+    bands: Mutex<Bands>,
+    /// The ADC's largest height count.
+    full_scale_counts: f64,
     sender: CommandSender,
     /// The twin's environment queue, on a simulated device.
     environments: Option<EnvironmentSender>,
@@ -287,6 +293,11 @@ impl DeviceRuntime {
             stroke_m: file.pin.stroke_m,
             supply_limits: ProfileLimits::for_device(file),
             push_limits: PushLimits::for_device(file),
+            bands: Mutex::new(Bands::for_device(
+                file,
+                runtime.device().rows() * runtime.device().cols(),
+            )),
+            full_scale_counts: ((1u64 << file.sensor.adc_bits) - 1) as f64,
             environments,
             link: None,
             link_faults: Mutex::new(Vec::new()),
@@ -1041,6 +1052,65 @@ impl DeviceRuntime {
         self.send(Command::PinEnabled { pin, enabled })
     }
 
+    /// The band each pin's tracked model is judged against: per quantity (`friction_n`,
+    /// `leakage_m3_per_pa_s`, `sensor_zero_count`) the calibrated value and the band's half
+    /// width (infinite on a unit with no calibration), as numpy arrays.
+    fn tracking_bands<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        let b = self
+            .bands
+            .lock()
+            .map_err(|_| PyRuntimeError::new_err("the bands' lock is poisoned"))?;
+        for (name, band) in [
+            ("friction_n", &b.friction_n),
+            ("leakage_m3_per_pa_s", &b.leakage_m3_per_pa_s),
+            ("sensor_zero_count", &b.sensor_zero_count),
+        ] {
+            let entry = PyDict::new(py);
+            entry.set_item("value", PyArray1::from_slice(py, &band.value))?;
+            entry.set_item("half_width", PyArray1::from_slice(py, &band.half_width))?;
+            d.set_item(name, entry)?;
+        }
+        Ok(d)
+    }
+
+    /// Give pin `pin` (row-major) new model values while the device runs (NaN: unchanged):
+    /// Coulomb friction (N), leakage (m³/(Pa·s)), the sensor's reading on the bottom stop
+    /// (counts). Each is checked against its physical range here; `check_only` sends nothing.
+    #[pyo3(signature = (pin, coulomb_n=f64::NAN, leakage_m3_per_pa_s=f64::NAN, sensor_zero_count=f64::NAN, check_only=false))]
+    fn recalibrate_pin(
+        &self,
+        pin: usize,
+        coulomb_n: f64,
+        leakage_m3_per_pa_s: f64,
+        sensor_zero_count: f64,
+        check_only: bool,
+    ) -> PyResult<()> {
+        self.check_pin(pin)?;
+        let values = PinRecalibration {
+            pin,
+            coulomb_n,
+            leakage_m3_per_pa_s,
+            sensor_zero_count,
+        };
+        values
+            .check(self.full_scale_counts)
+            .map_err(|e| PyValueError::new_err(e.to_string()))?;
+        if values.is_empty() {
+            return Err(PyValueError::new_err(
+                "a recalibration needs at least one of coulomb_n, leakage_m3_per_pa_s, sensor_zero_count",
+            ));
+        }
+        if check_only {
+            return Ok(());
+        }
+        self.send(Command::RecalibratePin(values))?;
+        if let Ok(mut bands) = self.bands.lock() {
+            bands.apply(&values);
+        }
+        Ok(())
+    }
+
     /// Every row valve closed, every column sealed, the surface level and every pin idle.
     fn stop_all(&self) -> PyResult<()> {
         self.send(Command::StopAll)
@@ -1084,10 +1154,15 @@ impl DeviceRuntime {
         Ok(())
     }
 
-    /// Sample the sensors now, outside the loop (advances nothing).
+    /// Sample the sensors now, outside the loop (advances nothing), on each pin's calibrated
+    /// zero as the loop reads them.
     fn sample<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let mut sensors = clay_core::Sensors::new(self.rows * self.cols);
-        self.with_idle(|rt| rt.device_mut().read(&mut sensors).map_err(device_error))?;
+        self.with_idle(|rt| {
+            rt.device_mut().read(&mut sensors).map_err(device_error)?;
+            rt.pipeline().correct_readings(&mut sensors);
+            Ok(())
+        })?;
         let d = PyDict::new(py);
         d.set_item("time_s", sensors.time_s)?;
         d.set_item("heights_m", PyArray1::from_vec(py, sensors.heights_m))?;

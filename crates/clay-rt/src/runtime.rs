@@ -311,7 +311,7 @@ impl Runtime {
         let names = || pipeline.channels().iter().map(|c| c.name.clone());
         let recorder = Recorder::with_layout(pins, rows, &RecordLayout::all(names()), 0);
         let snapshot = Snapshot::new(pins, rows, cols, names());
-        Self {
+        let runtime = Self {
             device: Box::new(device),
             pipeline,
             sensors: Sensors::new(pins),
@@ -333,7 +333,10 @@ impl Runtime {
             halted: None,
             last_column_open: vec![false; cols],
             was_hot: false,
-        }
+        };
+        // The channels' first values (NaN where nothing is known yet), before any tick.
+        runtime.publish_snapshot();
+        runtime
     }
 
     /// Count this tick's valve activity: column valves that switched, row valves driving.
@@ -525,6 +528,8 @@ impl Runtime {
             }
         };
         let fault = if read_ok {
+            // After the commands: a zero recalibrated now holds from this very sample.
+            self.pipeline.correct_readings(&mut self.sensors);
             let fault = self.pipeline.update(&self.sensors, &mut self.commands);
             if fault {
                 self.counters.faults.fetch_add(1, Ordering::Relaxed);

@@ -11,6 +11,8 @@ use clay_core::{Command, Commands, PinCoord, Pipeline, Sensors};
 use clay_rt::{Runtime, SimDevice};
 use clay_twin::{Environment, Profile, Twin};
 use std::alloc::{GlobalAlloc, Layout, System};
+
+mod common;
 use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
@@ -200,6 +202,35 @@ fn refresh_ticks_allocate_nothing() {
     }
     WATCHING.with(|w| w.set(false));
     assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), 0, "refresh ticks allocated");
+}
+
+#[test]
+fn tracking_and_recalibrations_in_the_loop_allocate_nothing() {
+    use clay_core::cell::tracking::PinRecalibration;
+    let file = DeviceFile::gt_5x5();
+    let twin = Twin::new(&file, 3, 3, 9).unwrap();
+    let mut rt = Runtime::new(SimDevice::new(twin), Pipeline::for_device(&file, 3, 3, 1e-3), 1e-3);
+    rt.set_recording(false);
+    let sender = rt.sender();
+    let display = |height: f64| common::queue_display(&sender, [height; 9]);
+    // Past the tracking's warm-up, then refreshes (friction), a shape held sealed past a leak
+    // window, the bottom stops (zero episodes), and recalibrations of every kind in between.
+    rt.run_virtual(1200).unwrap();
+    WATCHING.with(|w| w.set(true));
+    for (k, height) in [0.02, 0.035, 0.0, 0.025].into_iter().enumerate() {
+        display(height);
+        let pin = 2 * k;
+        let values = PinRecalibration {
+            pin,
+            coulomb_n: 0.06,
+            leakage_m3_per_pa_s: 4e-15,
+            sensor_zero_count: file.sensor.zero_count + 1.0,
+        };
+        sender.send(Command::RecalibratePin(values)).unwrap();
+        rt.run_virtual(if height == 0.025 { 14_000 } else { 1500 }).unwrap();
+    }
+    WATCHING.with(|w| w.set(false));
+    assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), 0, "tracking ticks allocated");
 }
 
 #[test]

@@ -2,14 +2,15 @@
 //! pseudo-terminal) and the host's `SerialDevice` with the whole control stack.
 
 use clay_core::params::DeviceFile;
-use clay_core::surface::{Schedule, SurfaceCommand};
-use clay_core::{Command, Pipeline};
+use clay_core::Pipeline;
 use clay_rt::device::{Device, SerialDevice};
 use clay_rt::emulator::{Emulator, Injection};
 use clay_rt::{Runtime, SimDevice};
 use clay_twin::Twin;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
+
+mod common;
 
 const ROWS: usize = 3;
 const COLS: usize = 3;
@@ -24,17 +25,7 @@ fn cap() -> Vec<f64> {
 }
 
 fn display(rt: &mut Runtime, heights: &[f64]) -> u64 {
-    let sender = rt.sender();
-    for (pin, &height) in heights.iter().enumerate() {
-        sender
-            .send(Command::Surface(SurfaceCommand::DisplayTarget { pin, height }))
-            .unwrap();
-    }
-    sender
-        .send(Command::Surface(SurfaceCommand::Refresh {
-            schedule: Schedule::Grouped,
-        }))
-        .unwrap();
+    common::queue_display(&rt.sender(), heights.iter().copied());
     rt.run_until_idle(10_000).unwrap()
 }
 

@@ -2,10 +2,11 @@
 //! it allocates nothing on the loop's thread with the workers running is in `no_alloc.rs`).
 
 use clay_core::params::DeviceFile;
-use clay_core::surface::{Schedule, SurfaceCommand};
-use clay_core::{Command, PinCoord, Pipeline};
+use clay_core::{PinCoord, Pipeline};
 use clay_rt::{Runtime, SimDevice};
 use clay_twin::{Environment, Profile, Twin};
+
+mod common;
 /// A 48×48 array (split into blocks of rows) on the twin: a refresh to a ridge, a hand on one
 /// pin while it runs and after; every channel's bits every 25 ticks, and the commands'.
 fn run(threads: usize) -> Vec<u64> {
@@ -21,17 +22,8 @@ fn run(threads: usize) -> Vec<u64> {
     let mut rt = Runtime::new(SimDevice::new(twin), pipeline, 1e-3);
     rt.set_recording(false);
     let sender = rt.sender();
-    for pin in 0..rows * cols {
-        let height = 0.01 + 0.01 * ((pin % cols) as f64 / cols as f64);
-        sender
-            .send(Command::Surface(SurfaceCommand::DisplayTarget { pin, height }))
-            .unwrap();
-    }
-    sender
-        .send(Command::Surface(SurfaceCommand::Refresh {
-            schedule: Schedule::Grouped,
-        }))
-        .unwrap();
+    let ridge = (0..rows * cols).map(|pin| 0.01 + 0.01 * ((pin % cols) as f64 / cols as f64));
+    common::queue_display(&sender, ridge);
     let mut bits = Vec::new();
     for _ in 0..24 {
         rt.run_virtual(25).unwrap();

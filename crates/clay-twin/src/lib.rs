@@ -228,7 +228,7 @@ impl Twin {
             time: 0.0,
             tick: file.loop_.tick_period_s,
             substeps: file.loop_.twin_substeps_per_tick,
-            sensors: sensor::Sensors::new(file, seed),
+            sensors: sensor::Sensors::new(file, (0..n).map(|i| (i % device_cols, i / device_cols)), seed),
             supply: Supply::new(file),
         };
         twin.reset_all(0.0);

@@ -10,7 +10,10 @@ use rand_pcg::Pcg64;
 #[derive(Debug, Clone)]
 pub(crate) struct Sensors {
     resolution: f64,
+    /// The zero the readings are converted with (the device file's).
     zero_count: f64,
+    /// Each pin's true reading on its bottom stop, counts (the file's zero unless overridden).
+    pin_zero_count: Vec<f64>,
     full_scale: f64,
     noise: f64,
     /// Line sensor: output at 0 Pa (V), V per Pa, ADC volts per count, count range, noise (V).
@@ -26,11 +29,19 @@ pub(crate) struct Sensors {
 }
 
 impl Sensors {
-    /// The sensors of a device file; `seed` drives the noise.
-    pub fn new(file: &DeviceFile, seed: u64) -> Self {
+    /// The sensors of a device file's pins `pin_ids` (each pin's id in the file, for its
+    /// override); `seed` drives the noise.
+    pub fn new(file: &DeviceFile, pin_ids: impl Iterator<Item = (usize, usize)>, seed: u64) -> Self {
         Self {
             resolution: file.sensor.resolution_m,
             zero_count: file.sensor.zero_count,
+            pin_zero_count: pin_ids
+                .map(|(x, y)| {
+                    file.override_for(x, y)
+                        .and_then(|o| o.sensor_zero_count)
+                        .unwrap_or(file.sensor.zero_count)
+                })
+                .collect(),
             full_scale: ((1u64 << file.sensor.adc_bits) - 1) as f64,
             noise: file.sensor.noise_std_m,
             line_offset: file.supply_line.sensor_offset_v,
@@ -58,12 +69,10 @@ impl Sensors {
     /// of the true `line_pressure` (Pa): the sensor's voltage with its noise through the ADC,
     /// converted back to Pa with the calibration. Allocation-free.
     pub fn sample(&mut self, heights: &[f64], line_pressure: f64, out: &mut [f64]) -> f64 {
-        for (h, &truth) in out.iter_mut().zip(heights) {
+        for ((h, &truth), &zero) in out.iter_mut().zip(heights).zip(&self.pin_zero_count) {
             let z: f64 = StandardNormal.sample(&mut self.rng);
             let analogue = truth + self.noise * z;
-            let count = (self.zero_count + analogue / self.resolution)
-                .round()
-                .clamp(0.0, self.full_scale);
+            let count = (zero + analogue / self.resolution).round().clamp(0.0, self.full_scale);
             *h = (count - self.zero_count) * self.resolution;
         }
         let z: f64 = StandardNormal.sample(&mut self.rng);

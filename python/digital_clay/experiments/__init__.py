@@ -9,6 +9,8 @@ Registered experiments (``dclay run NAME --out DIR``):
 * ``calibration`` — the twin's calibration table against the thesis (docs/calibration.md);
 * ``press`` — a fingertip pressing a displayed surface: sink, push-back force and the force
   observers' estimates (what the browser UI's drag shows);
+* ``unit-calibration`` — every pin's figures on off-model twins before and after calibrating;
+* ``model-tracking`` — a calibrated unit that changes, and what the tracking in use finds;
 * ``link`` — the hardware link through the emulator: latency, jitter, the sphere cap against the
   twin, and what each injected fault does (``docs/protocol.md``).
 """
@@ -23,7 +25,7 @@ from typing import Callable
 #: :mod:`digital_clay.reproduce`) live here under the same rule.
 EXPERIMENTS: dict[str, str] = {name: name.replace("-", "_")
                                for name in ("velocity-duty-sweep", "step", "calibration", "press", "link",
-                                                "unit-calibration")}
+                                                "unit-calibration", "model-tracking")}
 
 
 def get(name: str) -> Callable:

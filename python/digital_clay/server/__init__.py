@@ -29,7 +29,7 @@ def is_loopback(host: str) -> bool:
 def serve(device: str = "sim", host: str = "127.0.0.1", port: int = 8765, token: str | None = None,
           allowed_origins: tuple[str, ...] = (), record_limit_s: float = 60.0, seed: int = 0,
           rows: int | None = None, cols: int | None = None, on_ready=None, record_dir: str | None = None,
-          attach=None, service: DeviceService | None = None) -> None:
+          attach=None, service: DeviceService | None = None, twin: str | None = None) -> None:
     """Run the server until interrupted (Ctrl-C / SIGTERM), then stop the loop with the device
     in its safe state. ``device`` is ``sim``, a device name (``gt-100x100``) or
     ``serial:PATH`` (see :meth:`DeviceService.open`; ``rows``/``cols`` default to its device
@@ -37,7 +37,8 @@ def serve(device: str = "sim", host: str = "127.0.0.1", port: int = 8765, token:
     ``on_ready(url)`` is called once it is listening. ``attach(service, loop)``, if given, is
     called on the server's event loop before it listens (e.g. to put the device on Zenoh,
     :mod:`digital_clay.net`) and returns a callable called at shutdown. ``service`` serves an
-    existing :class:`DeviceService` instead of opening ``device``."""
+    existing :class:`DeviceService` instead of opening ``device``; ``twin`` gives a simulated
+    device's twin a device file of its own."""
     import uvicorn
 
     if not is_loopback(host) and not token:
@@ -53,7 +54,7 @@ def serve(device: str = "sim", host: str = "127.0.0.1", port: int = 8765, token:
             port = s.getsockname()[1]
     if service is None:
         service = DeviceService.open(device, rows=rows, cols=cols, seed=seed, record_limit_s=record_limit_s,
-                                     record_dir=record_dir)
+                                     record_dir=record_dir, twin=twin)
     hosts = None
     if is_loopback(host):
         names = {host if ":" not in host else f"[{host}]", "127.0.0.1", "localhost", "[::1]"}

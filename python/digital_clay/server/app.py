@@ -298,6 +298,8 @@ class StateResponse(BaseModel):
                                                         "the twin")
     disabled_pins: list[p.DisabledPin] = Field(default_factory=list, description="Pins out of service (a failed "
                                                                                  "check), with why")
+    drifted_pins: list[p.DriftedPin] = Field(default_factory=list, description="Pins whose model left its "
+                                                                               "calibrated band in use")
 
 
 def _validation_message(error: ValidationError | RequestValidationError) -> str:
@@ -420,7 +422,7 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
                              material=service.material,
                              shape_mm=(service.shape_m.ravel() * 1e3).round(4).tolist(), supply=service.supply_state(),
                              loop=service.loop_health(), link=service.link_health(),
-                             disabled_pins=service.disabled_pins())
+                             disabled_pins=service.disabled_pins(), drifted_pins=service.drifted_pins())
 
     @app.get("/api/telemetry", response_model=p.TelemetryFrame,
              summary="One telemetry frame: JSON, or binary as on the WebSocket with Accept: application/octet-stream",
@@ -589,6 +591,15 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
                 responses=errors(s409="The device's loop is not running"))
     async def delete_supply():
         return Ack(result=service.release_supply())
+
+    @app.post("/api/pins/recalibrate", response_model=Ack,
+              summary="Give pins what the loop measured of their model in use (the drifted ones by default), "
+                      "while the device runs",
+              responses=errors(s404="A pin outside the device",
+                               s409="A measured value outside what a pin can have (nothing is changed)"))
+    async def recalibrate_pins(body: p.RecalibrateRequest):
+        pins = None if body.pins is None else [(pin.x, pin.y) for pin in body.pins]
+        return Ack(result=service.recalibrate_pins(pins, body.quantities))
 
     @app.post("/api/device/clear-fault", response_model=Ack,
               summary="Clear the latched fault of a device on a serial link (watchdog, emergency stop)",

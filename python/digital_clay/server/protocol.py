@@ -610,6 +610,17 @@ class RefreshProgress(BaseModel):
                                                  "progress")
 
 
+class DriftedPin(BaseModel):
+    """A pin whose model, as the loop measured it in use, left the band of its calibration:
+    its leak, its friction or its sensor's zero is no longer what the controllers run
+    (``POST /api/pins/recalibrate`` gives it what was measured, while the device runs)."""
+
+    x: int
+    y: int
+    quantities: list[str] = Field(..., description="What drifted: leakage, friction, sensor zero")
+    message: str = Field(..., description="Each drifted value against its calibrated band, in words")
+
+
 class DisabledPin(BaseModel):
     """A pin out of service: it failed its check (a stuck or railed sensor, a pin that does not
     move, a valve or a leak out of bounds). Displays leave it out; touches and the haptic modes
@@ -648,6 +659,8 @@ class TelemetryTrailer(BaseModel):
     link: LinkHealth | None = Field(None, description="The serial link and the device's status flags; null for the "
                                                       "twin")
     disabled_pins: list[DisabledPin] = Field(default_factory=list, description="Pins out of service, with why")
+    drifted_pins: list[DriftedPin] = Field(default_factory=list, description="Pins whose model left its "
+                                                                             "calibrated band in use, with what")
 
 
 class TelemetryFrame(TelemetryTrailer):
@@ -665,6 +678,25 @@ class TelemetryFrame(TelemetryTrailer):
     hot_area: list[bool]
     touch_sensed: list[bool] = Field(..., description="A finger taken to be on the pin by the surface level: "
                                      "the hot area, or a light touch on a pin kept sealed")
+
+
+class PinRef(BaseModel):
+    """One pin, by its column and row (whole JSON numbers, never true or "2")."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    x: WholeNumber = Field(..., ge=0, description="Pin column")
+    y: WholeNumber = Field(..., ge=0, description="Pin row")
+
+
+class RecalibrateRequest(BaseModel):
+    """Which pins to give what the loop measured of them (``POST /api/pins/recalibrate``)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    pins: list[PinRef] | None = Field(None, description="Pins; null: every pin that drifted")
+    quantities: Literal["drifted", "measured"] = Field("drifted", description="Only what left its band, or "
+                                                                              "everything measured on those pins")
 
 
 class AckFrame(BaseModel):

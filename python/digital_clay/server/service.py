@@ -30,7 +30,7 @@ from .._devices import load_device
 from ..device import Device
 from ..units import PSI
 from .protocol import (LINK_FAULTS_SHOWN, MAX_PRESS_DEPTH_MM, MAX_PRESS_FORCE_N, MAX_PRESS_RAMP_S, Choice,
-                       DeviceFault, DeviceInfo, DeviceStatus, DisabledPin, FingerState, HapticChoice, HapticInfo,
+                       DeviceFault, DeviceInfo, DeviceStatus, DisabledPin, DriftedPin, FingerState, HapticChoice, HapticInfo,
                        HapticParamSpec, HapticState, LinkHealth,
                        LoopHealth, MaterialState, ParamSpec, PinDetail, PrimitiveSpec, RecordingState,
                        RefreshProgress, Region,
@@ -312,10 +312,14 @@ class DeviceService:
 
     @classmethod
     def open(cls, spec: str = "sim", rows: int | None = None, cols: int | None = None, seed: int = 0,
-             **kw) -> "DeviceService":
+             twin: str | None = None, **kw) -> "DeviceService":
         """A service over the device named by ``spec``: ``sim`` (the twin of the gt-5x5), the
         name of a device file (``gt-100x100``, or a ``.toml`` path; its twin, of the file's size)
-        or ``serial:PATH`` (hardware). ``rows``/``cols`` default to the device file's."""
+        or ``serial:PATH`` (hardware). ``rows``/``cols`` default to the device file's. ``twin``
+        (a device name or ``.toml`` path) gives the twin a file of its own: the controllers run
+        ``spec``'s (e.g. a calibration), the twin the unit it was taken on."""
+        if twin is not None and spec.startswith("serial:"):
+            raise ValueError("--twin is for a simulated device, not serial:PATH")
         if spec.startswith("serial:"):
             path = spec[len("serial:"):]
             if not path:
@@ -331,7 +335,11 @@ class DeviceService:
         except (ValueError, FileNotFoundError) as e:
             raise ValueError(f"--device {spec!r} is not understood: {e}; use sim or serial:PATH, or a device "
                              "name (devices/NAME.toml)") from None
-        device = Device.simulated(rows=rows or size["rows"], cols=cols or size["cols"], device=name, seed=seed)
+        try:
+            device = Device.simulated(rows=rows or size["rows"], cols=cols or size["cols"], device=name, seed=seed,
+                                      twin=twin)
+        except (ValueError, FileNotFoundError) as e:
+            raise ValueError(f"--twin {twin!r} is not understood: {e}") from None
         if device.pins >= LARGE_ARRAY_PINS:
             # A fresh twin's pins sit on open adapters, every row sharing its channel, which
             # the twin integrates at full fidelity (≈25 ms a tick at 100×100). Sealed, at rest,
@@ -1270,6 +1278,37 @@ class DeviceService:
         pins = sorted(self.device.disabled_pins.items(), key=lambda item: (item[0][1], item[0][0]))  # row-major
         return [DisabledPin(x=x, y=y, reason=why) for (x, y), why in pins]
 
+    def drifted_pins(self, snapshot: dict | None = None) -> list[DriftedPin]:
+        """The pins whose tracked model left its calibrated band
+        (:meth:`digital_clay.Device.model_tracking`), row-major, with what and in words; from
+        ``snapshot`` (the loop's, already read) if given."""
+        if not hasattr(self.device, "model_tracking"):
+            return []  # a coordinator of tiles: each tile's own server follows its pins
+        if snapshot is not None and not np.any(snapshot["signals"].get("model_drift", 0)):
+            return []
+        tracking = self.device.model_tracking(snapshot)
+        return [DriftedPin(x=x, y=y, quantities=names, message=tracking.message(x, y))
+                for (x, y), names in tracking.drifted_pins.items()]
+
+    def recalibrate_pins(self, pins: list[tuple[int, int]] | None, quantities: str) -> dict:
+        """Give pins what the loop measured of them, while the device runs
+        (:meth:`digital_clay.Device.recalibrate_pins`): the drifted ones by default. A pin
+        outside the device is not found (404); a measured value outside what a pin can have
+        changes no pin (409)."""
+        rows, cols = self.device.rows, self.device.cols
+        for x, y in pins or []:
+            if not (0 <= x < cols and 0 <= y < rows):
+                raise RequestError(f"pin ({x}, {y}) is outside the device: 0 <= x < {cols}, 0 <= y < {rows}",
+                                   kind="not_found", status=404)
+        try:
+            taken = self.device.recalibrate_pins(pins, quantities=quantities)
+        except ValueError as e:
+            raise RequestError(str(e), kind="unavailable", status=409) from None
+        return {"recalibrated": [{"x": x, "y": y, "values": values} for (x, y), values in taken.items()],
+                "message": (f"{len(taken)} pin{'s' if len(taken) != 1 else ''} recalibrated from what was "
+                            "measured in use" if taken else "nothing to recalibrate: no pin asked has a "
+                            "measured value" + (" that left its band" if quantities == "drifted" else ""))}
+
     def telemetry_parts(self, pin: tuple[int, int] = (0, 0), observer: str = "ekf") -> tuple[TelemetryTrailer, PinArrays]:
         """The device's state now: everything but the pin arrays (with the details of ``pin``
         and the force estimates of ``observer``, see :attr:`observers`) and every pin's signals
@@ -1331,6 +1370,7 @@ class DeviceService:
                                      bytes_per_s=round(self.recording_cost["bytes_per_s"])),
             link=self.link_health(),
             disabled_pins=self.disabled_pins(),
+            drifted_pins=self.drifted_pins(snap),
         )
         pins = PinArrays(heights_m=heights, target_m=target, velocity_m_per_s=velocity, force_n=force,
                          true_force_n=true_force if simulated else None, contact=contact,

@@ -3,6 +3,7 @@
 
 use super::feedforward::DutyLine;
 use super::force::{Dob, EkfModel, ForceObserver, NonlinearKalman, Pio, Validity};
+use super::tracking::PinRecalibration;
 use super::velocity::{
     AlphaBetaGamma, FilteredDifference, KalmanSettings, LowAccelerationEstimator, ModelKalman, VelocityEstimator,
 };
@@ -334,6 +335,15 @@ impl Stage for EstimateStage {
     fn on_event(&mut self, event: LoopEvent) {
         if event == LoopEvent::Reset {
             self.reset_pending = true;
+        }
+    }
+
+    fn on_recalibrate(&mut self, r: &PinRecalibration) {
+        if let Some(bank) = self.banks.iter_mut().find(|b| b.pins.contains(&r.pin)) {
+            let local = r.pin - bank.pins.start;
+            for o in &mut bank.observers {
+                o.recalibrate_pin(local, r.coulomb_n, r.leakage_m3_per_pa_s);
+            }
         }
     }
 

@@ -7,6 +7,8 @@
 //!   tick and publishes the velocity and force the later stages use;
 //! * [`control`]: the control stage — open-loop duty, displacement P (eq. 3.14) and velocity
 //!   feed-forward + P + D (eq. 3.15) per pin;
+//! * [`tracking`]: the tracking stage — each pin's friction, leakage and sensor zero
+//!   re-estimated in use and judged against its calibration's band;
 //! * [`open_loop`]: a stage that passes raw duties straight to the valves (experiments, tests).
 
 pub mod control;
@@ -14,6 +16,7 @@ pub mod estimate;
 pub mod feedforward;
 pub mod force;
 pub mod open_loop;
+pub mod tracking;
 pub mod velocity;
 
 use crate::params::ControlParams;

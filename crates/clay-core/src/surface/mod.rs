@@ -590,11 +590,9 @@ impl SurfaceStage {
             let hot = self.hot_area.hot[i] && !left_out;
             target_out[i] = target;
             hot_out[i] = if hot { 1.0 } else { 0.0 };
-            touch_out[i] = if self.hot_area.touch_sensed(i) && !left_out {
-                1.0
-            } else {
-                0.0
-            };
+            let sensed = self.hot_area.touch_sensed(i) && !left_out;
+            touch_out[i] = if sensed { 1.0 } else { 0.0 };
+            signals.touch_sensed[i] = sensed;
             weight_out[i] = self.hot_area.weight(i, self.target[i]);
             signals.display_target[i] = target;
             signals.hot[i] = hot;

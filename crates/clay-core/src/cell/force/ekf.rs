@@ -663,6 +663,17 @@ impl ForceObserver for NonlinearKalman {
         "ekf"
     }
 
+    fn recalibrate_pin(&mut self, pin: usize, coulomb_n: f64, leakage_m3_per_pa_s: f64) {
+        if let Some(model) = self.models.get_mut(pin) {
+            if coulomb_n.is_finite() {
+                model.pin.coulomb = coulomb_n;
+            }
+            if leakage_m3_per_pa_s.is_finite() {
+                model.pin.leakage = leakage_m3_per_pa_s;
+            }
+        }
+    }
+
     fn reset(&mut self, heights: &[f64]) {
         for (i, &h) in heights.iter().enumerate() {
             let rest = self.models[i].pin.rest_pressure();

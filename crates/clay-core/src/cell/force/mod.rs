@@ -52,6 +52,9 @@ pub trait ForceObserver: Send {
     /// Which pins were in the hot area on the last tick (called before each update), for
     /// methods that treat a touched pin's estimate apart.
     fn set_hot(&mut self, _hot: &[bool]) {}
+    /// New friction (N) and leakage (m³/(Pa·s)) for pin `pin` of this observer's pins (NaN:
+    /// unchanged), for methods that model each pin's own.
+    fn recalibrate_pin(&mut self, _pin: usize, _coulomb_n: f64, _leakage_m3_per_pa_s: f64) {}
     /// Whether the method models a sealed pin (adapter closed); if not, its estimates of
     /// sealed pins are flagged not valid.
     fn sees_sealed_pins(&self) -> bool {
