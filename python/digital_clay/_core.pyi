@@ -223,8 +223,9 @@ class DeviceRuntime:
     def time_s(self) -> float:
         """Device time, s (while the wall-clock loop runs: the time of its latest tick)."""
 
-    def pin_models_json(self) -> str:
-        """Per-pin resolved parameters that differ between pins (SI), as JSON text ("[]" on hardware)."""
+    def pin_models(self) -> list[dict[str, float]]:
+        """Each pin's resolved parameters that differ between pins (SI), row-major: ``k_supply``,
+        ``k_sink``, ``coulomb``, ``viscous``, ``leakage``, ``opening_delay`` (empty on hardware)."""
 
     def run_ticks(self, ticks: int) -> None:
         """Run `ticks` ticks in virtual time (releases the GIL)."""

@@ -391,9 +391,9 @@ class Device:
         return cast(dict[str, Any], json.loads(json.dumps(self._params)))
 
     @property
-    def pin_models(self) -> list[dict[str, Any]]:
+    def pin_models(self) -> list[dict[str, float]]:
         """Per-pin values that differ between pins (flow gains, friction, leakage, delay)."""
-        return cast(list[dict[str, Any]], json.loads(self._rt.pin_models_json()))
+        return list(self._rt.pin_models())
 
     @property
     def seed(self) -> int:

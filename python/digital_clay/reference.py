@@ -58,7 +58,7 @@ class PinConstants:
     @classmethod
     def from_device(cls, params: dict[str, Any], pin_model: dict[str, Any] | None = None) -> "PinConstants":
         """The nominal pin of a parsed device file; ``pin_model`` (one entry of
-        ``DeviceRuntime.pin_models_json``) replaces the values that differ between pins."""
+        ``Device.pin_models``) replaces the values that differ between pins."""
         pin, valve, fluid, supply = params["pin"], params["valve"], params["fluid"], params["supply"]
         root = np.sqrt(2.0 / fluid["density_kg_per_m3"])
         c = cls(
