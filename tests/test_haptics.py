@@ -145,14 +145,15 @@ def test_new_parameters_of_a_pressed_pins_material_keep_the_touch_and_take_effec
     assert np.max(y) < ch7.REST_M - 0.5 * stiff, "the touch was kept: the pin never sprang back to the shape"
 
 
-def test_rigid_holds_every_pin_up_to_about_the_push_it_states_and_each_comes_back():
-    """The push the rigid mode states it resists (the line's pressure on the piston) against
-    where every pin of a 5×5 gives way under a slowly growing push, on the own twin: the median
-    within 15 % of it (the hold's lag lets some pins give way earlier, which the figure shows),
-    and every pin back at the shape after the lift."""
-    r = ch7.rigid_every_pin(seed=0)
-    assert 0.85 <= r["gives_way_over_stated"]["median"] <= 1.15, r
-    assert r["gives_way_over_stated"]["max"] <= 1.2, r
+@pytest.mark.parametrize("unit", ["own twin", "off-model"])
+def test_rigid_seals_a_pin_under_a_push_the_line_cannot_hold_and_each_comes_back(unit):
+    """Every pin of a 5×5 under a slowly growing push to 1.5 N, on the own twin and on an
+    off-model unit: the hold keeps the shape up to the line's push (0.84 N) and seals the pin
+    beyond it, so the median pin is not 2 mm down before 1.3× that push (with the open hold
+    alone it gave way at 1.05× on the own twin, 0.53× on the off-model unit, sinking to the
+    bottom stop); every pin back at the shape after the lift."""
+    r = ch7.rigid_every_pin(seed=0, twin_overrides=None if unit == "own twin" else ch7.RIGID_OFF_MODEL)
+    assert r["gives_way_over_stated"]["median"] >= 1.3, r
     assert r["off_shape_after_m"]["max"] <= 0.5e-3, r
 
 

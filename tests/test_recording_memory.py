@@ -49,24 +49,29 @@ def test_an_hour_on_the_5x5_keeps_its_memory_within_the_budget():
     assert 3600.0 * out["bytes_per_s"] > 10 * RECORD_BUDGET_BYTES  # without the window it would not fit
 
 
-def test_six_windows_on_the_gt_100x100_keep_its_memory_within_the_budget():
-    # A second of the 100×100 at every tick is ≈2 GB; the window keeps what the budget holds
-    # (≈0.5 s). Recording every tick, its virtual time runs at ≈0.06× real time on 2 cores, so
-    # the test runs 3 s (six windows), not a minute: once the window is full the memory stays.
+def test_a_minute_on_the_gt_100x100_keeps_its_memory_within_the_budget():
+    # A second of the 100×100 at every tick is ≈2.5 GB (a minute would be ≈150 GB); the window
+    # keeps what the budget holds (≈0.4 s). The minute runs with a flat shape on display, as a
+    # user's first display leaves it: a fresh device has every column open with its pins on the
+    # bottom stop, which the twin and the estimators integrate in full (≈0.04× real time).
     out = _peak_rss_after(
-        "import digital_clay as dc\n"
+        "import digital_clay as dc, numpy as np\n"
         "d = dc.Device.simulated(100, 100, device='gt-100x100')\n"
+        "d.reset(0.01)\n"
+        "d.display(np.full((100, 100), 0.01))\n"
         "import resource\n"
         "base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024\n"
-        "for _ in range(6):\n"
-        "    d.run(0.5)\n"
+        "start = d.time\n"
+        "for _ in range(12):\n"
+        "    d.run(5.0)\n"
         "cost = d.recording_cost\n"
-        "out = {'base': base, 'window_s': cost['window_s'], 'bytes_per_s': cost['bytes_per_s'], 'time': d.time}\n")
-    assert out["time"] == pytest.approx(3.0)
+        "out = {'base': base, 'window_s': cost['window_s'], 'bytes_per_s': cost['bytes_per_s'],\n"
+        "       'ran_s': d.time - start}\n")
+    assert out["ran_s"] == pytest.approx(60.0)
     assert out["window_s"] * out["bytes_per_s"] <= RECORD_BUDGET_BYTES and out["window_s"] < 1.0
     grown = out["peak_rss"] - out["base"]
     assert grown < RECORD_BUDGET_BYTES + 300 * MIB, f"grew {grown / MIB:.0f} MiB"
-    assert 3.0 * out["bytes_per_s"] > 5 * RECORD_BUDGET_BYTES  # without the window it would not fit
+    assert 60.0 * out["bytes_per_s"] > 100 * RECORD_BUDGET_BYTES  # without the window it would not fit
 
 
 def test_the_window_keeps_the_newest_ticks_and_says_how_many_were_forgotten():

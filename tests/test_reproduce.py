@@ -134,5 +134,5 @@ def test_reproduce_ch7_haptics(tmp_path):
     assert len(metrics["model_error"]) == 9
     # Rigid: where every pin gives way against the push the mode states, and back after.
     rigid = metrics["rigid"]["own twin"]
-    assert "## Rigid" in report and 0.85 <= rigid["gives_way_over_stated"]["median"] <= 1.15
+    assert "## Rigid" in report and rigid["gives_way_over_stated"]["median"] >= 1.3
     assert rigid["off_shape_after_m"]["max"] <= 0.5e-3

@@ -64,7 +64,9 @@ def resistance(mode: str, push_limits: Mapping[str, float],
     same in words for the UI. Every mode holds or drives a touched pin through its row valve
     with the column open, so it resists at most the line's pressure on the piston, less the
     load that holds the pin at rest, plus its friction (which opposes the sinking); impedance
-    at its largest pressure, the others at the line's."""
+    at its largest pressure, the others at the line's. Rigid holds the shape up to that push
+    and seals the pin under a harder one: it then sinks into the sealed adapter
+    (``push_limits["sealed_stiffness_n_per_m"]``) instead of giving way."""
     from .units import PSI
 
     if mode not in MODES:
@@ -77,6 +79,10 @@ def resistance(mode: str, push_limits: Mapping[str, float],
     whose = f"{source} {pressure / PSI:.0f} psi on the piston"
     if mode == "shaping":
         text = f"A set pin is firm up to {force:.2f} N per pin ({whose}); a quick push frees it to be moulded."
+    elif mode == "rigid":
+        per_newton = 1e3 / push_limits["sealed_stiffness_n_per_m"]
+        text = (f"Holds the shape up to {force:.2f} N per pin ({whose}); a harder push seals the pin under the "
+                f"finger, which then sinks {per_newton:.1f} mm per newton more until the finger lifts.")
     else:
         what = {"rigid": "Holds the shape", "admittance": "Renders the material", "impedance": "Renders its spring"}[mode]
         text = f"{what} up to {force:.2f} N per pin ({whose}); a harder push sinks the pin."

@@ -240,6 +240,10 @@ pub struct Signals {
     /// Pins taken out of service ([`crate::pipeline::Command::PinEnabled`]): every level
     /// leaves them out (set between ticks, never by a stage).
     pub disabled: Vec<bool>,
+    /// Whether the haptic mode in force asks the surface's hold to seal a hot pin the line
+    /// cannot hold (the rigid mode; published by the haptic stage, from the last tick for the
+    /// surface stage).
+    pub seal_overpushed: bool,
 }
 
 impl Signals {
@@ -270,6 +274,7 @@ impl Signals {
             maintenance_started: false,
             push_failed: false,
             disabled: vec![false; pins],
+            seal_overpushed: false,
         }
     }
 

@@ -587,7 +587,8 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     mould = moulding(folder, seed)
     gallery = {name: material(name, seed) for name in GALLERY}
     coupled = material("elastic", seed, coupling=0.5)
-    rigid = {"own twin": rigid_every_pin(seed), "off-model": rigid_every_pin(seed, RIGID_OFF_MODEL)}
+    rigid = {"own twin": rigid_every_pin(seed), "off-model": rigid_every_pin(seed, RIGID_OFF_MODEL),
+             **{unit: rigid_every_pin(seed, overrides) for unit, overrides in LIGHT_OFF_MODELS.items()}}
     light_units = {"own twin": None, "off-model (rigid's)": RIGID_OFF_MODEL, **LIGHT_OFF_MODELS}
     light = {f"rigid, {unit}": light_touch_every_pin("rigid", seed, overrides) for unit, overrides in light_units.items()}
     bar.update()
@@ -722,9 +723,11 @@ is still creeping back):
 
 Every pin of a 5×5 plane at 30 mm pressed by a hand, one at a time, its push ramped to {RIGID_PEAK_N:g} N over
 {RIGID_RAMP_S:g} s, then let go for 2 s. The hold keeps a touched pin at the shape through its row valve, as far as
-the line's pressure on the piston holds: the mode states {_f(rigid["own twin"]["stated_n"])} N. "Gives way" is the
-push at which the pin was first {RIGID_GIVEN_WAY_M * 1e3:g} mm below its shape. Over the pins, min / median / max
-(the off-model unit: another spread, friction and leak +30 %, flows −20 %):
+the line's pressure on the piston holds: the mode states {_f(rigid["own twin"]["stated_n"])} N. A harder push seals the
+pin under the finger: it then sinks into the sealed adapter, {_f(rigid["own twin"]["sealed_stiffness_n_per_m"])} N/m,
+instead of giving way, until the finger lifts (the pin rises as the adapter gives back its compression). "Gives way"
+is the push at which the pin was first {RIGID_GIVEN_WAY_M * 1e3:g} mm below its shape. Over the pins, min / median /
+max (the off-model units: another spread, friction and leak +30 %, flows −20 %; and those of the light touch below):
 
 {markdown_table(["unit", "gives way at [N]", "over the stated push", f"held to {RIGID_PEAK_N:g} N [pins]",
                  "depth at half the stated push [mm]", "off the shape after [mm]"],
@@ -732,10 +735,9 @@ push at which the pin was first {RIGID_GIVEN_WAY_M * 1e3:g} mm below its shape. 
                   r["held_to_peak"], min_median_max(r["depth_at_half_m"], 1e3),
                   min_median_max(r["off_shape_after_m"], 1e3)] for unit, r in rigid.items()])}
 
-A sealed column would resist any push, at {_f(rigid["own twin"]["sealed_stiffness_n_per_m"])} N/m (the trapped
-oil and the sealed adapter), but the rigid mode does not seal under a finger: the device has no sensor of the
-chamber's pressure, and the force estimate of a sealed pin cannot see a push it was sealed under, so a seal
-could not tell when to let go (see docs/haptics.md).
+A pin that gives way under the stated push does so where the hot area opens its column: the open adapter's
+membrane takes 1.5–2.5 mm of a 0.3–0.4 N push before the row valve lifts the pin back (most pins of the units with
+slower flows or a softer membrane); the seal beyond the stated push does not change that.
 
 ## Light touch
 

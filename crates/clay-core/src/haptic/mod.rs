@@ -5,7 +5,8 @@
 //!
 //! * [`ModeSpec::Rigid`] — the surface holds its shape (the surface stage's own hold; this stage
 //!   stays out of the way): each touched pin is held at the shape by its row valve, up to what
-//!   the line's pressure on its piston holds.
+//!   the line's pressure on its piston holds; a push beyond that seals the pin's column under
+//!   the finger (the sealed adapter's stiffness, at any force) until the finger lifts.
 //! * [`ModeSpec::Admittance`] (7.2.1) — the force estimate drives each pin's virtual body
 //!   ([`material`]) every tick and the row valve tracks the body's height and speed. The
 //!   thesis' scheme, which held a velocity command for a computed time while its loop slept,
@@ -758,6 +759,7 @@ impl Stage for HapticStage {
         self.take_clock(tick.sensors.time_s);
         tick.signals.moulded_target.fill(f64::NAN);
         tick.channels.get_mut(self.target_channel).fill(f64::NAN);
+        tick.signals.seal_overpushed = self.mode == ModeSpec::Rigid;
         if self.mode == ModeSpec::Rigid || !tick.signals.touched || !tick.signals.valves_owned {
             if self.episode {
                 self.end_episode();

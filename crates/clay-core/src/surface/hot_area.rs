@@ -11,6 +11,18 @@
 //! haptic level will shape this response); the area is released when every hot pin has been
 //! back within 70 % of the tolerance, with its force estimate under 0.12 N, for 300 ms.
 //!
+//! In the rigid mode the hold is stiffest both ways the matrix drive allows. Open, the row valve
+//! holds a pin at the shape to the sensor's resolution, but only up to what the line's pressure
+//! on the piston holds (≈0.84 N on the gt-5x5); a harder push drives the pin's oil back into
+//! the line and the pin sinks to the bottom. Sealed, the trapped oil holds any push with the
+//! sealed adapter's stiffness (≈480 N/m). So a hot pin the line is losing (its force estimate
+//! over [`SEAL_FRACTION`] of what the line holds, sinking, off the shape by the tolerance, for
+//! [`SEAL_TICKS`]) has its column sealed under the finger. It is let go when the finger lifts:
+//! the pin then rises as the adapter gives back its compression, which the pin's height shows
+//! whatever the sealed estimate reads (a push sealed in is not observable, and a leak reads as
+//! one); [`RELEASE_RISE_M`] above the deepest it sank to after [`SEAL_SETTLE_S`], the column
+//! opens again and the line brings the pin back (or, still pushed too hard, it is sealed again).
+//!
 //! A lighter press than that rests on a sealed pin without sinking it past the tolerance
 //! (0.15 N sinks it ≈0.3 mm into its adapter). Each sealed, untouched pin keeps a slow *rest
 //! reading* of its own force estimate and height (the estimate's bias differs from pin to pin
@@ -40,6 +52,20 @@ const PUSH_ON_N: f64 = 0.25;
 const PUSH_OFF_N: f64 = 0.12;
 /// Ticks a pin must look pushed before it is taken as touched.
 const PUSHED_TICKS: u32 = 5;
+/// A hot pin whose force estimate is over this fraction of what the line holds is being lost
+/// by the open hold (rigid): the estimate reads a push of the line's size within ≈10 %.
+pub const SEAL_FRACTION: f64 = 0.8;
+/// Ticks a hot pin must look lost by the open hold before its column is sealed under it.
+pub const SEAL_TICKS: u32 = 10;
+/// A pin sealed under a push has settled (the seal's transient rebound over) after this, s.
+pub const SEAL_SETTLE_S: f64 = 0.1;
+/// A pin sealed under a push that rose this far above the deepest it sank to since it settled
+/// is let go, m: a finger's lift gives back the adapter's compression (≥ 1.7 mm once a push
+/// passed what the line holds; 0.3 mm is 0.15 N less push), the leak only sinks it.
+pub const RELEASE_RISE_M: f64 = 0.3e-3;
+/// A pin sealed under a push is opened once it rose past [`RELEASE_RISE_M`] and rises slower
+/// than this, m/s (its adapter has given back the compression).
+const RISEN_RATE: f64 = 2e-3;
 /// How long a hot area must be calm before it is released, s.
 const CALM_S: f64 = 0.3;
 /// Sink below the pin's rest height that marks a light touch, m: a finger compresses the
@@ -127,6 +153,18 @@ pub struct HotArea {
     light_ticks: Vec<u32>,
     /// Ticks since the hot area last looked untouched.
     calm_ticks: u64,
+    /// Ticks each hot pin has been sealed under a push (rigid; 0: not sealed), …
+    pub(super) sealed_ticks: Vec<u32>,
+    /// … the deepest smoothed height it sank to since it settled, m, …
+    sealed_deepest: Vec<f64>,
+    /// … the ticks each open hot pin has looked lost by the open hold, …
+    losing_ticks: Vec<u32>,
+    /// … and the pins let go from such a seal and not pushed off the shape since: the finger
+    /// is known to have lifted, so their force estimate (which the seal's episode leaves biased
+    /// by up to ≈0.2 N) no longer holds the hot area.
+    /// Ticks since the release (0: not lifted).
+    lifted: Vec<u32>,
+
     /// Hot areas detected.
     pub(super) touches: u64,
 }
@@ -152,6 +190,11 @@ impl HotArea {
             light: vec![false; pins],
             light_ticks: vec![0; pins],
             calm_ticks: 0,
+            sealed_ticks: vec![0; pins],
+            sealed_deepest: vec![0.0; pins],
+            losing_ticks: vec![0; pins],
+            lifted: vec![0; pins],
+
             touches: 0,
         }
     }
@@ -171,8 +214,7 @@ impl HotArea {
     /// Forget every touch (a new refresh, a stop, direct control); the pins' rest readings
     /// start over (they move).
     pub fn clear(&mut self) {
-        self.hot.fill(false);
-        self.pushed_ticks.fill(0);
+        self.end_hot_area();
         self.light.fill(false);
         self.light_ticks.fill(0);
         self.rest_ticks.fill(0);
@@ -345,11 +387,84 @@ impl HotArea {
         touched
     }
 
+    /// End the hot area: nothing hot, nothing sealed under a push.
+    fn end_hot_area(&mut self) {
+        self.hot.fill(false);
+        self.pushed_ticks.fill(0);
+        self.sealed_ticks.fill(0);
+        self.losing_ticks.fill(0);
+        self.lifted.fill(0);
+    }
+
+    /// Whether pin `i` is sealed under a push the line cannot hold (rigid).
+    pub fn sealed_under_push(&self, i: usize) -> bool {
+        self.sealed_ticks[i] > 0
+    }
+
+    /// Rigid: seal the hot pins the open hold is losing, let go those whose finger lifted (see
+    /// the module's docs). `line_holds_n` is the push the line holds on a pin, N; `target`,
+    /// `force` and `force_valid` as in [`HotArea::hold`].
+    fn seal_overpushed(
+        &mut self,
+        target: &[f64],
+        force: &[f64],
+        force_valid: &[bool],
+        line_holds_n: f64,
+        s: &RefreshSettings,
+    ) {
+        let settle = (SEAL_SETTLE_S / s.dt).ceil() as u32;
+        for i in 0..self.hot.len() {
+            if !self.hot[i] {
+                self.sealed_ticks[i] = 0;
+                self.losing_ticks[i] = 0;
+                self.lifted[i] = 0;
+                continue;
+            }
+            let height = self.smoothed[i];
+            if self.lifted[i] > 0 {
+                // Pushed again, once the release's bounce (the line lifting the pin back,
+                // ±1 mm for ≈0.2 s) is over.
+                let bounced = self.lifted[i] > settle * 2;
+                self.lifted[i] = if bounced && target[i] - height > s.tolerance_m {
+                    0
+                } else {
+                    self.lifted[i].saturating_add(1)
+                };
+            }
+            if self.sealed_ticks[i] > 0 {
+                self.sealed_ticks[i] = self.sealed_ticks[i].saturating_add(1);
+                if self.sealed_ticks[i] <= settle {
+                    self.sealed_deepest[i] = height;
+                } else {
+                    self.sealed_deepest[i] = self.sealed_deepest[i].min(height);
+                    // Opened mid-rebound the line would add to the adapter's spring: the rise
+                    // must be over first.
+                    if height - self.sealed_deepest[i] > RELEASE_RISE_M && self.sink_rate[i] < RISEN_RATE {
+                        self.sealed_ticks[i] = 0; // the finger lifted: the line brings it back
+                        self.lifted[i] = 1;
+                    }
+                }
+                continue;
+            }
+            let losing = force_valid[i]
+                && force[i] > SEAL_FRACTION * line_holds_n
+                && target[i] - height > s.tolerance_m
+                && self.sink_rate[i] < 0.0;
+            self.losing_ticks[i] = if losing { self.losing_ticks[i] + 1 } else { 0 };
+            if self.losing_ticks[i] >= SEAL_TICKS {
+                self.losing_ticks[i] = 0;
+                self.sealed_ticks[i] = 1;
+            }
+        }
+    }
+
     /// Open the hot columns (into `open`) and hold their pins at the shape: each row valve
-    /// serves the most pushed hot pin of its row. Returns `true` when the touch has been over
-    /// for `CALM_S` (every hot pin at the shape and its force estimate, where valid, under
-    /// `PUSH_OFF_N`): the area is then released (nothing hot, every column sealed, valves
-    /// closed).
+    /// serves the most pushed hot pin of its row on an open column. With `line_holds_n` (the
+    /// rigid mode: the push the line holds on a pin, N), a hot pin the line cannot hold is
+    /// sealed under the finger, its whole column with it. Returns `true` when the touch has
+    /// been over for `CALM_S` (every hot pin at the shape and its force estimate, where valid,
+    /// under `PUSH_OFF_N`): the area is then released (nothing hot, every column sealed,
+    /// valves closed).
     #[allow(clippy::too_many_arguments)]
     pub fn hold(
         &mut self,
@@ -359,26 +474,44 @@ impl HotArea {
         s: &RefreshSettings,
         force: &[f64],
         force_valid: &[bool],
+        line_holds_n: Option<f64>,
         open: &mut [bool],
         out: &mut Commands,
     ) -> bool {
         let cols = open.len();
         let rows = out.row_duty.len();
+        match line_holds_n {
+            Some(holds) => self.seal_overpushed(target, force, force_valid, holds, s),
+            None => {
+                self.sealed_ticks.fill(0);
+                self.lifted.fill(0);
+            }
+        }
         open.fill(false);
         for i in 0..self.hot.len() {
             if self.hot[i] {
                 open[i % cols] = true;
             }
         }
+        for i in 0..self.hot.len() {
+            if self.sealed_ticks[i] > 0 {
+                open[i % cols] = false;
+            }
+        }
         let mut calm = true;
         for r in 0..rows {
             let mut lead = None;
             let mut worst = 0.0;
+            let mut worst_open = 0.0;
             for c in 0..cols {
                 let i = r * cols + c;
-                if self.hot[i] && (target[i] - self.smoothed[i]).abs() >= worst {
-                    worst = (target[i] - self.smoothed[i]).abs();
-                    lead = Some(i);
+                let off = (target[i] - self.smoothed[i]).abs();
+                if self.hot[i] {
+                    worst = f64::max(worst, off);
+                    if open[c] && off >= worst_open {
+                        worst_open = off;
+                        lead = Some(i);
+                    }
                 }
             }
             // Every open pin of the row shares its channel: stop lifting once any of them
@@ -406,7 +539,7 @@ impl HotArea {
             }
             let held = (0..cols).any(|c| {
                 let i = r * cols + c;
-                self.hot[i] && force_valid[i] && force[i] > PUSH_OFF_N
+                self.hot[i] && self.lifted[i] == 0 && force_valid[i] && force[i] > PUSH_OFF_N
             });
             if held {
                 calm = false;
@@ -416,8 +549,7 @@ impl HotArea {
         if self.calm_ticks as f64 * s.dt >= CALM_S {
             // Only the hot area ends: the rest readings of the pins that stayed sealed still
             // count (a finger landing in the next 0.5 s would be taken into a new one).
-            self.hot.fill(false);
-            self.pushed_ticks.fill(0);
+            self.end_hot_area();
             open.fill(false);
             out.row_duty.fill(0.0);
             self.calm_ticks = 0;
@@ -613,6 +745,82 @@ mod tests {
     }
 
     #[test]
+    fn rigid_seals_a_pin_the_line_cannot_hold_and_lets_it_go_when_the_finger_lifts() {
+        let s = settings();
+        let target = [0.02, 0.02];
+        let mut area = HotArea::new(2);
+        area.hot[1] = true;
+        let mut out = Commands::safe(1, 2);
+        let mut open = [false; 2];
+        let lines = [THESIS_DUTY_LINE; 2];
+        let valid = [true; 2];
+        let holds = Some(0.84);
+        let hold = |area: &mut HotArea, h: f64, force: f64, open: &mut [bool; 2], out: &mut Commands| {
+            area.observe(&[0.02, h], s.dt);
+            area.hold(&[0.02, h], &target, &lines, &s, &[0.0, force], &valid, holds, open, out);
+        };
+        // A push the line holds, the pin at the shape: held open.
+        for _ in 0..100 {
+            hold(&mut area, 0.02, 0.6, &mut open, &mut out);
+        }
+        assert_eq!(open, [false, true]);
+        // Past what the line holds, sinking: sealed within the tolerance and a few ticks more.
+        let mut h = 0.02;
+        let mut sealed_at = None;
+        for k in 0..200 {
+            h -= 20e-6;
+            hold(&mut area, h, 1.0, &mut open, &mut out);
+            if !open[1] && sealed_at.is_none() {
+                sealed_at = Some(k);
+            }
+        }
+        assert!(
+            area.sealed_under_push(1),
+            "a pin the line is losing is sealed under the finger"
+        );
+        assert_eq!(open, [false, false]);
+        let sealed_at = sealed_at.unwrap() as f64 * 20e-6;
+        assert!(sealed_at < 2.0 * s.tolerance_m, "sealed {sealed_at} m below the shape");
+        // Sealed and still pushed: the leak lets it creep down, the seal stays.
+        for _ in 0..2000 {
+            h -= 1e-8;
+            hold(&mut area, h, 1.0, &mut open, &mut out);
+        }
+        assert!(area.sealed_under_push(1) && !open[1], "a steady push keeps the seal");
+        // The finger lifts: the adapter gives back its compression and, the rise over, the
+        // column opens again.
+        let mut opened = false;
+        for _ in 0..400 {
+            h += 20e-6;
+            hold(&mut area, h.min(0.02), 0.0, &mut open, &mut out);
+            opened |= open[1];
+        }
+        assert!(
+            opened && !area.sealed_under_push(1),
+            "a rise past the release is let go"
+        );
+        // Without the rigid mode's limit nothing is ever sealed.
+        let mut other = HotArea::new(2);
+        other.hot[1] = true;
+        for k in 0..300 {
+            let h = 0.02 - 20e-6 * k as f64;
+            other.observe(&[0.02, h], s.dt);
+            other.hold(
+                &[0.02, h],
+                &target,
+                &lines,
+                &s,
+                &[0.0, 1.0],
+                &valid,
+                None,
+                &mut open,
+                &mut out,
+            );
+            assert!(open[1]);
+        }
+    }
+
+    #[test]
     fn holding_serves_the_hot_column_and_releases_when_calm() {
         let s = settings();
         let target = [0.02, 0.02];
@@ -630,6 +838,7 @@ mod tests {
             &s,
             &no_force,
             &valid,
+            None,
             &mut open,
             &mut out
         ));
@@ -642,11 +851,18 @@ mod tests {
         // Back at the shape but still pressed: held, however long.
         feed(&mut area, 200, |_| target);
         let pressed = [0.0, 0.5];
-        let held = (0..500).all(|_| !area.hold(&target, &target, &lines, &s, &pressed, &valid, &mut open, &mut out));
+        let held = (0..500).all(|_| {
+            !area.hold(
+                &target, &target, &lines, &s, &pressed, &valid, None, &mut open, &mut out,
+            )
+        });
         assert!(held, "a pin held at the shape against a push stays hot");
         // Let go: released after 300 ms of calm.
-        let released =
-            (0..400).any(|_| area.hold(&target, &target, &lines, &s, &no_force, &valid, &mut open, &mut out));
+        let released = (0..400).any(|_| {
+            area.hold(
+                &target, &target, &lines, &s, &no_force, &valid, None, &mut open, &mut out,
+            )
+        });
         assert!(released);
         assert_eq!(open, [false, false]);
         assert!(area.hot.iter().all(|&h| !h));

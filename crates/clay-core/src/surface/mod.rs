@@ -312,6 +312,9 @@ pub struct SurfaceStage {
     /// light touch on a sealed pin).
     touch_channel: ChannelHandle,
     weight_channel: ChannelHandle,
+    /// `sealed_under_push`: 1 where the rigid mode's hold keeps a hot pin sealed under a push
+    /// the line cannot hold.
+    sealed_channel: ChannelHandle,
     /// How a push asks the line (none: pushes are not taken), the push in progress, and
     /// `push_force_n` (the line's force on the pushed pin beyond what holds it, N, once its
     /// row valve is open; NaN elsewhere and otherwise).
@@ -363,6 +366,7 @@ impl SurfaceStage {
             target_channel: channels.register("display_target_m", f64::NAN),
             hot_channel: channels.register("hot_area", 0.0),
             touch_channel: channels.register("touch_sensed", 0.0),
+            sealed_channel: channels.register("sealed_under_push", 0.0),
             weight_channel: channels.register("hot_area_weight_m", 0.0),
             push_limits: None,
             push: None,
@@ -577,11 +581,12 @@ impl SurfaceStage {
     fn publish(&self, tick: &mut Tick<'_>) {
         let showing = self.displayed || self.refresh.phase != Phase::Idle;
         let signals = &mut *tick.signals;
-        let [target_out, hot_out, touch_out, weight_out] = tick.channels.get_many_mut([
+        let [target_out, hot_out, touch_out, weight_out, sealed_out] = tick.channels.get_many_mut([
             self.target_channel,
             self.hot_channel,
             self.touch_channel,
             self.weight_channel,
+            self.sealed_channel,
         ]);
         let mut touched = false;
         for i in 0..self.target.len() {
@@ -596,6 +601,11 @@ impl SurfaceStage {
             weight_out[i] = self.hot_area.weight(i, self.target[i]);
             signals.display_target[i] = target;
             signals.hot[i] = hot;
+            sealed_out[i] = if hot && self.hot_area.sealed_under_push(i) {
+                1.0
+            } else {
+                0.0
+            };
             touched |= hot;
         }
         signals.touched = touched;
@@ -606,6 +616,16 @@ impl SurfaceStage {
         let out = &mut *tick.commands;
         let signals = &*tick.signals;
         out.row_duty.fill(0.0);
+        // Rigid: what the line holds on a pin, at its pressure (its full pressure before the
+        // supply stage has measured it).
+        let line_holds_n = match (signals.seal_overpushed, self.push_limits) {
+            (true, Some(limits)) => {
+                let line = signals.line_pressure_pa;
+                let line = if line.is_finite() { line } else { limits.max_pa };
+                Some(limits.force_at(line) + limits.friction_n)
+            }
+            _ => None,
+        };
         let released = self.hot_area.hold(
             heights,
             &self.target,
@@ -613,6 +633,7 @@ impl SurfaceStage {
             &self.settings,
             &signals.force,
             &signals.force_valid,
+            line_holds_n,
             &mut self.open,
             out,
         );
