@@ -82,11 +82,12 @@ def test_a_fingertip_on_the_displayed_surface_is_held_and_its_force_read(tmp_pat
     m = press.run(tmp_path, seed=0, show_progress=False, depths_m=(0.5e-3, 2e-3, 4e-3))
     light, medium, deep = m["presses"]
     assert not light["hot_area"] and medium["hot_area"] and deep["hot_area"]
-    # Held at the duty limit, the pin pushes back with what its hydraulics give (≈0.8 N) and
-    # gives way beyond; the EKF reads that force, the pin returns to the shape after the lift.
+    # Held at the duty limit, the pin pushes back with what its hydraulics give (≈0.8 N); the
+    # fingertip holds it deeper, so the rigid hold seals it under the finger. The EKF reads
+    # that force (a sealed pin's within 0.1 N), the pin returns to the shape after the lift.
     for p in (medium, deep):
         assert 0.6 < p["true_force_n"] < 1.0
-        assert abs(p["ekf_n"] - p["true_force_n"]) < 0.05
+        assert abs(p["ekf_n"] - p["true_force_n"]) < 0.1
         assert p["back_within_mm"] < 0.3
     assert light["sink_mm"] < medium["sink_mm"] < deep["sink_mm"]
     assert (tmp_path / "press.png").stat().st_size > 20_000

@@ -53,9 +53,11 @@ def test_a_press_is_a_touch_at_any_speed_and_the_surface_comes_back(speed_mm_s):
     rec = dev.recording()
     assert rec["hot_area"][:, 0].max() == 1.0, "the press was taken as a touch"
     held = int((down + 1.0) / dev.period_s)
-    # Served by its row valve, the pin pushes back what the supply gives (≈0.79 N), not the
-    # sealed adapter's spring (≈2 N at 6 mm).
-    assert rec["contact_force_n"][held, 0] < 1.0
+    # The row valve pushes back what the line's pressure gives (≈0.84 N); a fingertip held
+    # deeper than the line can lift it back is met by the rigid hold's seal (the sealed
+    # adapter's spring, ≈480 N/m) while it presses the pin down.
+    assert rec["contact_force_n"][held, 0] > 0.7
+    assert rec["sealed_under_push"][:, 0].max() == 1.0
     assert np.all(np.abs(dev.truth().height_m - 0.024) <= 0.5e-3), dev.truth().height_m
 
 

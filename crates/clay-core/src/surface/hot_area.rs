@@ -22,6 +22,8 @@
 //! whatever the sealed estimate reads (a push sealed in is not observable, and a leak reads as
 //! one); [`RELEASE_RISE_M`] above the deepest it sank to after [`SEAL_SETTLE_S`], the column
 //! opens again and the line brings the pin back (or, still pushed too hard, it is sealed again).
+//! A fingertip held at a depth that the leak let the pin sink away from makes no rise: a sealed
+//! pin [`PROBE_SINK_M`] below where it settled, its estimate no higher, is opened as well.
 //!
 //! A lighter press than that rests on a sealed pin without sinking it past the tolerance
 //! (0.15 N sinks it ≈0.3 mm into its adapter). Each sealed, untouched pin keeps a slow *rest
@@ -55,14 +57,22 @@ const PUSHED_TICKS: u32 = 5;
 /// A hot pin whose force estimate is over this fraction of what the line holds is being lost
 /// by the open hold (rigid): the estimate reads a push of the line's size within ≈10 %.
 pub const SEAL_FRACTION: f64 = 0.8;
-/// Ticks a hot pin must look lost by the open hold before its column is sealed under it.
-pub const SEAL_TICKS: u32 = 10;
+/// Ticks a hot pin must look lost by the open hold before its column is sealed under it: a
+/// quick press's dip into the open adapter's membrane (tens of ms) is no loss, and sealed in it
+/// a pin stays below a fingertip that pressed it there.
+pub const SEAL_TICKS: u32 = 50;
 /// A pin sealed under a push has settled (the seal's transient rebound over) after this, s.
 pub const SEAL_SETTLE_S: f64 = 0.1;
 /// A pin sealed under a push that rose this far above the deepest it sank to since it settled
 /// is let go, m: a finger's lift gives back the adapter's compression (≥ 1.7 mm once a push
 /// passed what the line holds; 0.3 mm is 0.15 N less push), the leak only sinks it.
 pub const RELEASE_RISE_M: f64 = 0.3e-3;
+/// A pin sealed under a push that sank this far below where it settled, its force estimate no
+/// higher than then, is opened, m: a finger that the leak let the pin sink away from makes no
+/// rise (a fingertip held at a depth loses it within a few tenths of a millimetre), and the
+/// open hold then finds out; a push still beyond the line seals it again within
+/// [`SEAL_TICKS`]. (A growing push sinks the sealed pin too, but its estimate grows with it.)
+pub const PROBE_SINK_M: f64 = 0.25e-3;
 /// A pin sealed under a push is opened once it rose past [`RELEASE_RISE_M`] and rises slower
 /// than this, m/s (its adapter has given back the compression).
 const RISEN_RATE: f64 = 2e-3;
@@ -155,8 +165,12 @@ pub struct HotArea {
     calm_ticks: u64,
     /// Ticks each hot pin has been sealed under a push (rigid; 0: not sealed), …
     pub(super) sealed_ticks: Vec<u32>,
-    /// … the deepest smoothed height it sank to since it settled, m, …
+    /// … the deepest smoothed height it sank to since it settled and the height it settled at,
+    /// m, …
     sealed_deepest: Vec<f64>,
+    sealed_settled: Vec<f64>,
+    /// … its force estimate when it settled, N, …
+    sealed_force: Vec<f64>,
     /// … the ticks each open hot pin has looked lost by the open hold, …
     losing_ticks: Vec<u32>,
     /// … and the pins let go from such a seal and not pushed off the shape since: the finger
@@ -192,6 +206,8 @@ impl HotArea {
             calm_ticks: 0,
             sealed_ticks: vec![0; pins],
             sealed_deepest: vec![0.0; pins],
+            sealed_settled: vec![0.0; pins],
+            sealed_force: vec![0.0; pins],
             losing_ticks: vec![0; pins],
             lifted: vec![0; pins],
 
@@ -435,11 +451,18 @@ impl HotArea {
                 self.sealed_ticks[i] = self.sealed_ticks[i].saturating_add(1);
                 if self.sealed_ticks[i] <= settle {
                     self.sealed_deepest[i] = height;
+                    self.sealed_settled[i] = height;
+                    self.sealed_force[i] = force[i];
                 } else {
                     self.sealed_deepest[i] = self.sealed_deepest[i].min(height);
                     // Opened mid-rebound the line would add to the adapter's spring: the rise
                     // must be over first.
-                    if height - self.sealed_deepest[i] > RELEASE_RISE_M && self.sink_rate[i] < RISEN_RATE {
+                    let risen = height - self.sealed_deepest[i] > RELEASE_RISE_M && self.sink_rate[i] < RISEN_RATE;
+                    // Sunk with no more push than it was sealed under (or none read): the leak,
+                    // not a finger.
+                    let pushed_harder = force[i] > self.sealed_force[i];
+                    let sunk = self.sealed_settled[i] - height > PROBE_SINK_M && !pushed_harder;
+                    if risen || sunk {
                         self.sealed_ticks[i] = 0; // the finger lifted: the line brings it back
                         self.lifted[i] = 1;
                     }
@@ -764,11 +787,11 @@ mod tests {
             hold(&mut area, 0.02, 0.6, &mut open, &mut out);
         }
         assert_eq!(open, [false, true]);
-        // Past what the line holds, sinking: sealed within the tolerance and a few ticks more.
+        // Past what the line holds, sinking: sealed within the tolerance and 50 ms more.
         let mut h = 0.02;
         let mut sealed_at = None;
-        for k in 0..200 {
-            h -= 20e-6;
+        for k in 0..400 {
+            h -= 5e-6;
             hold(&mut area, h, 1.0, &mut open, &mut out);
             if !open[1] && sealed_at.is_none() {
                 sealed_at = Some(k);
@@ -779,7 +802,7 @@ mod tests {
             "a pin the line is losing is sealed under the finger"
         );
         assert_eq!(open, [false, false]);
-        let sealed_at = sealed_at.unwrap() as f64 * 20e-6;
+        let sealed_at = sealed_at.unwrap() as f64 * 5e-6;
         assert!(sealed_at < 2.0 * s.tolerance_m, "sealed {sealed_at} m below the shape");
         // Sealed and still pushed: the leak lets it creep down, the seal stays.
         for _ in 0..2000 {
