@@ -500,6 +500,31 @@ def test_text_is_shown_in_braille_from_the_page(page):
     page.problems[:] = [p for p in page.problems if "status of 400" not in p]
 
 
+def test_heights_off_the_stroke_are_refused_or_clipped_by_the_shape_panel_s_option(page):
+    """Every source of a shape follows one rule: heights outside the stroke are refused, saying
+    how to clip them, or clipped and counted once "clip heights to the stroke" is ticked."""
+    page.select_option("#primitive", "wave")
+    page.fill("#primitive-params input[data-param='centre_mm']", "40")
+    page.fill("#primitive-params input[data-param='amplitude_mm']", "20")
+    page.click("#show-primitive")
+    message = page.locator("#message")
+    message.wait_for(state="visible", timeout=10_000)
+    text = message.inner_text()
+    assert "outside the stroke" in text and 'Tick "clip heights to the stroke"' in text, text
+    page.click("#message-close")
+    page.check("#clip-stroke")
+    page.click("#show-primitive")
+    page.wait_for_function("Math.max(...window.digitalClay.latest().target_mm) === 48", timeout=10_000)
+    message.wait_for(state="visible", timeout=10_000)
+    assert "clipped to the stroke" in message.inner_text(), message.inner_text()
+    page.locator("#clip-stroke").scroll_into_view_if_needed()
+    shoot(page, "ui-clip-to-stroke.png")
+    page.click("#message-close")
+    page.uncheck("#clip-stroke")
+    page.select_option("#primitive", "sphere_cap")
+    page.problems[:] = [p for p in page.problems if "status of 400" not in p]
+
+
 def test_the_velocity_plot_names_its_estimator(page):
     estimator = page.evaluate("window.digitalClay.device().velocity_estimator")
     assert estimator == "lae"

@@ -116,6 +116,27 @@ def test_primitives_and_their_options(client):
     assert r.status_code == 400 and "sphere_cap" in r.json()["message"]
 
 
+def test_every_source_of_a_shape_refuses_heights_off_the_stroke_or_clips_them_when_asked(client, service):
+    # A library shape whose options together leave the stroke (a 40 mm wave ±20 mm) and a mesh
+    # scaled past it: refused by default (the shape kept), clipped and counted with clip.
+    before = service.shape_m.copy()
+    wave = {"name": "wave", "params": {"centre_mm": 40.0, "amplitude_mm": 20.0}}
+    r = client.post("/api/shape/primitive", json=wave)
+    assert r.status_code == 400 and "outside the stroke" in r.json()["message"], r.text
+    assert np.array_equal(service.shape_m, before)
+    r = client.post("/api/shape/primitive", json={**wave, "clip": True})
+    assert r.status_code == 200, r.text
+    result = r.json()["result"]
+    assert 0 < result["clipped"] < PINS and max(result["target_mm"]) == pytest.approx(48.0), result
+    client.put("/api/shape", json={"heights_mm": [20.0] * PINS})
+    stl = client.get("/api/shape.stl").content
+    scaled = "/api/shape/stl?fit=false&scale=10"
+    r = client.post(scaled + "&clip=false", content=stl, headers={"content-type": "model/stl"})
+    assert r.status_code == 400 and "outside the stroke" in r.json()["message"], r.text
+    r = client.post(scaled, content=stl, headers={"content-type": "model/stl"})
+    assert r.status_code == 200 and r.json()["result"]["clipped"] == PINS, r.text
+
+
 def test_braille_text_is_displayed_and_bad_text_says_what_fits(client):
     r = client.post("/api/shape/braille", json={"text": "ab", "raised_mm": 12.0})
     assert r.status_code == 200, r.text

@@ -62,11 +62,11 @@ def resistance(mode: str, push_limits: Mapping[str, float],
 
     Returns ``{"max_force_n", "text"}``: the push beyond which the pin gives way, N, and the
     same in words for the UI. Every mode holds or drives a touched pin through its row valve
-    with the column open, so it resists at most the line's pressure on the piston, less the
+    with the column open, so it holds the pin up to the line's pressure on the piston, less the
     load that holds the pin at rest, plus its friction (which opposes the sinking); impedance
-    at its largest pressure, the others at the line's. Rigid holds the shape up to that push
-    and seals the pin under a harder one: it then sinks into the sealed adapter
-    (``push_limits["sealed_stiffness_n_per_m"]``) instead of giving way."""
+    at its largest pressure, the others at the line's. Beyond it the pin gives way, except in
+    rigid, which seals the pin under the harder push: it then sinks into the sealed adapter
+    (``push_limits["sealed_stiffness_n_per_m"]``)."""
     from .units import PSI
 
     if mode not in MODES:
@@ -84,6 +84,6 @@ def resistance(mode: str, push_limits: Mapping[str, float],
         text = (f"Holds the shape up to {force:.2f} N per pin ({whose}); a harder push seals the pin under the "
                 f"finger, which then sinks {per_newton:.1f} mm per newton more until the finger lifts.")
     else:
-        what = {"rigid": "Holds the shape", "admittance": "Renders the material", "impedance": "Renders its spring"}[mode]
+        what = {"admittance": "Renders the material", "impedance": "Renders its spring"}[mode]
         text = f"{what} up to {force:.2f} N per pin ({whose}); a harder push sinks the pin."
     return {"max_force_n": force, "text": text}

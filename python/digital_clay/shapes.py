@@ -2,7 +2,8 @@
 
 Every shape is an array of target heights in metres, shape ``(rows, cols)``, indexed
 ``[y, x]`` with ``(0, 0)`` the lower-left pin seen from the top-front (thesis Fig. 3.1), and
-within ``[0, stroke]``. ``pitch`` is the distance between neighbouring pin centres, m.
+within ``[0, stroke]``: the library's primitives refuse options that together leave it, or
+clip them to it with ``clip=True``. ``pitch`` is the distance between neighbouring pin centres, m.
 
 STL files are in millimetres by default (what slicers and CAD tools assume of a unitless STL):
 :func:`to_stl` writes millimetres and says so in the file's header, :func:`from_mesh` reads
@@ -17,13 +18,17 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import cast
+from typing import Literal, cast
 
 import numpy as np
 import numpy.typing as npt
 
 #: Stroke of the gt-5x5 pins, m: the default upper bound of a shape.
 STROKE_M = 0.048
+
+#: What a shape does with heights outside the stroke: refuse them (False), clip them (True), or
+#: keep them for the caller to clip and count ("raw").
+Clip = bool | Literal["raw"]
 
 #: Units a mesh file's coordinates may be in, and the size of one unit in metres.
 STL_UNITS = {"mm": 1e-3, "m": 1.0}
@@ -80,9 +85,10 @@ def _unit_m(units: str) -> float:
 
 
 def validate(heights: npt.ArrayLike, rows: int | None = None, cols: int | None = None, stroke: float = STROKE_M,
-             clip: bool = False) -> npt.NDArray[np.float64]:
+             clip: Clip = False) -> npt.NDArray[np.float64]:
     """Check a height array: shape, finite, within ``[0, stroke]``. With ``clip=True`` values
-    outside the range are clipped instead of rejected (NaN is always rejected)."""
+    outside the range are clipped instead of rejected, with ``clip="raw"`` they are kept (for a
+    caller that clips them itself and says how many); NaN is always rejected."""
     h: npt.NDArray[np.float64] = np.asarray(heights, dtype=float)
     if h.ndim != 2:
         raise ValueError(f"heights must be a 2-D array (rows, cols); got shape {h.shape}")
@@ -90,6 +96,8 @@ def validate(heights: npt.ArrayLike, rows: int | None = None, cols: int | None =
         raise ValueError(f"heights must have shape ({rows}, {cols}); got {h.shape}")
     if not np.all(np.isfinite(h)):
         raise ValueError("heights contain NaN or infinite values; every height must be a finite number of metres")
+    if clip == "raw":
+        return h
     if clip:
         return np.clip(h, 0.0, stroke)
     if h.min() < 0 or h.max() > stroke:
@@ -144,24 +152,24 @@ def frames_from_images(folder: str | os.PathLike[str], rows: int, cols: int, low
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".gif", ".bmp", ".tif", ".tiff", ".webp"})
 
 
-def plane(rows: int, cols: int, height: float = 0.024) -> npt.NDArray[np.float64]:
+def plane(rows: int, cols: int, height: float = 0.024, clip: Clip = False) -> npt.NDArray[np.float64]:
     """All pins at one height."""
     _grid(rows, cols)
-    return validate(np.full((rows, cols), float(height)))
+    return validate(np.full((rows, cols), float(height)), clip=clip)
 
 
-def ramp(rows: int, cols: int, low: float = 0.0, high: float = STROKE_M, axis: str = "x") -> npt.NDArray[np.float64]:
+def ramp(rows: int, cols: int, low: float = 0.0, high: float = STROKE_M, axis: str = "x", clip: Clip = False) -> npt.NDArray[np.float64]:
     """A linear ramp from ``low`` at the first column (``axis="x"``) or row (``"y"``) to
     ``high`` at the last."""
     x, y = _grid(rows, cols)
     if axis not in ("x", "y"):
         raise ValueError(f"axis must be 'x' or 'y', got {axis!r}")
     u = x / max(cols - 1, 1) if axis == "x" else y / max(rows - 1, 1)
-    return validate(low + (high - low) * u)
+    return validate(low + (high - low) * u, clip=clip)
 
 
 def sphere_cap(rows: int, cols: int, radius_pins: float | None = None, base: float = 0.008,
-               peak: float = 0.040) -> npt.NDArray[np.float64]:
+               peak: float = 0.040, clip: Clip = False) -> npt.NDArray[np.float64]:
     """A spherical cap centred on the grid, ``peak`` high at its centre and ``base`` at
     ``radius_pins`` pins from it (default: half the smaller side), ``base`` outside."""
     x, y = _grid(rows, cols)
@@ -169,37 +177,37 @@ def sphere_cap(rows: int, cols: int, radius_pins: float | None = None, base: flo
     r0 = radius_pins if radius_pins is not None else max(min(rows, cols) / 2, 1.0)
     d2 = ((x - cx) ** 2 + (y - cy) ** 2) / r0**2
     cap = np.sqrt(np.clip(1 - d2, 0, None))
-    return validate(base + (peak - base) * cap)
+    return validate(base + (peak - base) * cap, clip=clip)
 
 
-def saddle(rows: int, cols: int, centre: float = 0.024, amplitude: float = 0.016) -> npt.NDArray[np.float64]:
+def saddle(rows: int, cols: int, centre: float = 0.024, amplitude: float = 0.016, clip: Clip = False) -> npt.NDArray[np.float64]:
     """A saddle ``centre + amplitude·(u² − v²)`` over the grid normalised to [−1, 1]."""
     x, y = _grid(rows, cols)
     u = 2 * x / max(cols - 1, 1) - 1
     v = 2 * y / max(rows - 1, 1) - 1
-    return validate(centre + amplitude * (u**2 - v**2))
+    return validate(centre + amplitude * (u**2 - v**2), clip=clip)
 
 
 def wave(rows: int, cols: int, centre: float = 0.024, amplitude: float = 0.015, wavelength_pins: float = 4.0,
-         axis: str = "x") -> npt.NDArray[np.float64]:
+         axis: str = "x", clip: Clip = False) -> npt.NDArray[np.float64]:
     """A sine wave along ``axis`` with the given wavelength in pins."""
     x, y = _grid(rows, cols)
     if axis not in ("x", "y"):
         raise ValueError(f"axis must be 'x' or 'y', got {axis!r}")
     u = x if axis == "x" else y
-    return validate(centre + amplitude * np.sin(2 * np.pi * u / wavelength_pins))
+    return validate(centre + amplitude * np.sin(2 * np.pi * u / wavelength_pins), clip=clip)
 
 
-def checkerboard(rows: int, cols: int, low: float = 0.010, high: float = 0.035) -> npt.NDArray[np.float64]:
+def checkerboard(rows: int, cols: int, low: float = 0.010, high: float = 0.035, clip: Clip = False) -> npt.NDArray[np.float64]:
     """Alternating heights, ``high`` on the pin (0, 0)."""
     x, y = _grid(rows, cols)
-    return validate(np.where((x + y) % 2 == 0, high, low))
+    return validate(np.where((x + y) % 2 == 0, high, low), clip=clip)
 
 
-def random(rows: int, cols: int, low: float = 0.005, high: float = 0.043, seed: int = 0) -> npt.NDArray[np.float64]:
+def random(rows: int, cols: int, low: float = 0.005, high: float = 0.043, seed: int = 0, clip: Clip = False) -> npt.NDArray[np.float64]:
     """Uniformly random heights (seeded)."""
     _grid(rows, cols)
-    return validate(np.random.default_rng(seed).uniform(low, high, (rows, cols)))
+    return validate(np.random.default_rng(seed).uniform(low, high, (rows, cols)), clip=clip)
 
 
 def braille(text: str, low: float = 0.0, raised: float = 0.010, gap: int = 1) -> npt.NDArray[np.float64]:

@@ -132,7 +132,15 @@ async function showShape(request: () => Promise<any>, refused: string, subject: 
                          undoable = true): Promise<boolean> {
   const before = displayedShape();
   let answer: any = null;
-  const ok = await run(async () => { answer = await request(); }, refused);
+  const ok = await run(async () => {
+    try {
+      answer = await request();
+    } catch (e) {
+      const message = String((e as Error).message ?? e);
+      // Heights outside the stroke are refused while the option is off: say how to clip them.
+      throw new Error(!clipping() && /outside the stroke/.test(message) ? `${message}. ${CLIP_HINT}` : message);
+    }
+  }, refused);
   if (ok) {
     displayed(answer, subject, hint);
     if (undoable && before) {
@@ -146,8 +154,17 @@ async function showShape(request: () => Promise<any>, refused: string, subject: 
 
 /** Display `heights` (mm, flat row-major) with the schedule chosen; the server's answer. */
 function putShape(heights: number[]): Promise<any> {
-  return call("PUT", "/api/shape", { heights_mm: heights, schedule: schedule() });
+  return call("PUT", "/api/shape", { heights_mm: heights, schedule: schedule(), clip: clipping() });
 }
+
+/** Whether heights outside the stroke are clipped to it (the shape panel's option, the same for
+ * every source that can leave the stroke) rather than refused. */
+function clipping(): boolean {
+  return $<HTMLInputElement>("clip-stroke").checked;
+}
+
+/** How a refusal for heights outside the stroke goes on, while the page refuses them. */
+const CLIP_HINT = 'Tick "clip heights to the stroke" to display it clipped.';
 
 /** Shapes displayed before the latest displays (mm, flat row-major), newest last: what "Undo
  * last shape" puts back. */
@@ -1101,7 +1118,7 @@ $("show-primitive").addEventListener("click", async () => {
       const p = spec?.params.find((q) => q.name === input.dataset.param);
       params[input.dataset.param!] = readNumber(input, p ? paramLabel(p) : input.dataset.param!, p?.unit ?? "");
     }
-    return call("POST", "/api/shape/primitive", { name, params, schedule: schedule() });
+    return call("POST", "/api/shape/primitive", { name, params, schedule: schedule(), clip: clipping() });
   }, `Could not display ${what}`, what);
 });
 
@@ -1214,7 +1231,7 @@ $("stl-heights").addEventListener("change", () => {
 });
 
 function uploadQuery(kind: "image" | "stl", file: File): Record<string, string> {
-  const q: Record<string, string> = { name: file.name, schedule: schedule() };
+  const q: Record<string, string> = { name: file.name, schedule: schedule(), clip: String(clipping()) };
   if (kind === "image") {
     const [low, high] = ordered("image-low", "image-high");
     Object.assign(q, { low_mm: String(low), high_mm: String(high), invert: String($<HTMLInputElement>("image-invert").checked) });

@@ -736,8 +736,9 @@ max (the off-model units: another spread, friction and leak +30 %, flows −20 %
                   min_median_max(r["off_shape_after_m"], 1e3)] for unit, r in rigid.items()])}
 
 A pin that gives way under the stated push does so where the hot area opens its column: the open adapter's
-membrane takes 1.5–2.5 mm of a 0.3–0.4 N push before the row valve lifts the pin back (most pins of the units with
-slower flows or a softer membrane); the seal beyond the stated push does not change that.
+membrane takes a further 1–2.5 mm of a 0.3–0.4 N push before the row valve lifts the pin back (most pins of the units
+with a stiffer sealed adapter or a softer membrane and slower flows); the seal beyond the stated push does not
+change that.
 
 ## Light touch
 

@@ -447,7 +447,8 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
                                          "together leave the stroke (a peak below its base, a wave higher than the "
                                          "stroke); nothing changes"))
     async def post_primitive(body: p.PrimitiveBody):
-        return Ack(result=await _displaying(body.schedule, service.primitive, body.name, body.params, body.schedule))
+        return Ack(result=await _displaying(body.schedule, service.primitive, body.name, body.params, body.schedule,
+                                            body.clip))
 
     @app.post("/api/shape/braille", response_model=Ack, summary="Display text in six-dot Braille, centred",
               responses=errors(409, s400="A character other than a-z and space, more characters than the device's "
@@ -504,13 +505,15 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
                        scale: float = Query(1.0, description="Height factor without fit"),
                        offset_mm: float = Query(0.0, description="Height added without fit, mm"),
                        name: str | None = name_query,
-                       schedule: p.Schedule = schedule_query):
+                       schedule: p.Schedule = schedule_query,
+                       clip: bool = Query(True, description="Clip heights outside the stroke to it (the answer's "
+                                                           "clipped says how many pins); false refuses them")):
         service.check_display()
         heights = await run_in_threadpool(lambda data: service.read_upload(
             "stl", data, name, invert=invert, low_mm=low_mm, high_mm=high_mm, units=units,
             fit=_fit_choice(fit), scale=scale,
             offset_mm=offset_mm), await request.body())
-        return Ack(result=await _displaying(schedule, service.display, heights, schedule, True))
+        return Ack(result=await _displaying(schedule, service.display, heights, schedule, clip))
 
     @app.get("/api/shape.stl", summary="The target or measured surface as a binary STL (mm unless units=m)",
              response_class=Response, responses={**errors(400), 200: {"content": {"model/stl": {}},

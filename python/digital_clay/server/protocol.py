@@ -138,6 +138,8 @@ class PrimitiveBody(_Message):
     params: dict[str, float] = Field(default_factory=dict, description="Options of the primitive, in mm for "
                                                                       "heights and pins for lengths")
     schedule: Schedule = "grouped"
+    clip: bool = Field(False, description="clip heights the options put outside the stroke instead of refusing "
+                                          "them (the answer's clipped says how many pins)")
 
 
 class BrailleBody(_Message):

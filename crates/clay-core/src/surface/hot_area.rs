@@ -17,7 +17,7 @@
 //! the line and the pin sinks to the bottom. Sealed, the trapped oil holds any push with the
 //! sealed adapter's stiffness (≈480 N/m). So a hot pin the line is losing (its force estimate
 //! over [`SEAL_FRACTION`] of what the line holds, sinking, off the shape by the tolerance, for
-//! [`SEAL_TICKS`]) has its column sealed under the finger. It is let go when the finger lifts:
+//! [`SEAL_S`]) has its column sealed under the finger. It is let go when the finger lifts:
 //! the pin then rises as the adapter gives back its compression, which the pin's height shows
 //! whatever the sealed estimate reads (a push sealed in is not observable, and a leak reads as
 //! one); [`RELEASE_RISE_M`] above the deepest it sank to after [`SEAL_SETTLE_S`], the column
@@ -57,10 +57,17 @@ const PUSHED_TICKS: u32 = 5;
 /// A hot pin whose force estimate is over this fraction of what the line holds is being lost
 /// by the open hold (rigid): the estimate reads a push of the line's size within ≈10 %.
 pub const SEAL_FRACTION: f64 = 0.8;
-/// Ticks a hot pin must look lost by the open hold before its column is sealed under it: a
-/// quick press's dip into the open adapter's membrane (tens of ms) is no loss, and sealed in it
-/// a pin stays below a fingertip that pressed it there.
-pub const SEAL_TICKS: u32 = 50;
+/// How long a hot pin must look lost by the open hold before its column is sealed under it, s:
+/// a quick press's dip into the open adapter's membrane (tens of ms) is no loss, and sealed in
+/// it a pin stays below a fingertip that pressed it there.
+pub const SEAL_S: f64 = 0.05;
+/// The force estimate's noise on a sealed pin, N: a reading within this of the one the pin
+/// settled with is no weaker push.
+const SEALED_FORCE_NOISE_N: f64 = 0.03;
+/// A pin let go from a seal under a push has its estimate ignored by the hot area's release
+/// below this, N: the seal's episode leaves it 0.1–0.4 N high for seconds; a push above it is
+/// a finger's.
+const LIFTED_BIAS_N: f64 = 0.45;
 /// A pin sealed under a push has settled (the seal's transient rebound over) after this, s.
 pub const SEAL_SETTLE_S: f64 = 0.1;
 /// A pin sealed under a push that rose this far above the deepest it sank to since it settled
@@ -70,8 +77,7 @@ pub const RELEASE_RISE_M: f64 = 0.3e-3;
 /// A pin sealed under a push that sank this far below where it settled, its force estimate no
 /// higher than then, is opened, m: a finger that the leak let the pin sink away from makes no
 /// rise (a fingertip held at a depth loses it within a few tenths of a millimetre), and the
-/// open hold then finds out; a push still beyond the line seals it again within
-/// [`SEAL_TICKS`]. (A growing push sinks the sealed pin too, but its estimate grows with it.)
+/// open hold then finds out; a push still beyond the line seals it again within [`SEAL_S`]. (A growing push sinks the sealed pin too, but its estimate grows with it.)
 pub const PROBE_SINK_M: f64 = 0.25e-3;
 /// A pin sealed under a push is opened once it rose past [`RELEASE_RISE_M`] and rises slower
 /// than this, m/s (its adapter has given back the compression).
@@ -173,12 +179,10 @@ pub struct HotArea {
     sealed_force: Vec<f64>,
     /// … the ticks each open hot pin has looked lost by the open hold, …
     losing_ticks: Vec<u32>,
-    /// … and the pins let go from such a seal and not pushed off the shape since: the finger
-    /// is known to have lifted, so their force estimate (which the seal's episode leaves biased
-    /// by up to ≈0.2 N) no longer holds the hot area.
-    /// Ticks since the release (0: not lifted).
+    /// … and the ticks since each pin was let go from such a seal (0: it was not, or it was
+    /// pushed off the shape since): its force estimate, which the seal's episode leaves biased,
+    /// holds the hot area only above [`LIFTED_BIAS_N`].
     lifted: Vec<u32>,
-
     /// Hot areas detected.
     pub(super) touches: u64,
 }
@@ -210,7 +214,6 @@ impl HotArea {
             sealed_force: vec![0.0; pins],
             losing_ticks: vec![0; pins],
             lifted: vec![0; pins],
-
             touches: 0,
         }
     }
@@ -429,6 +432,7 @@ impl HotArea {
         s: &RefreshSettings,
     ) {
         let settle = (SEAL_SETTLE_S / s.dt).ceil() as u32;
+        let seal_ticks = (SEAL_S / s.dt).ceil() as u32;
         for i in 0..self.hot.len() {
             if !self.hot[i] {
                 self.sealed_ticks[i] = 0;
@@ -449,23 +453,30 @@ impl HotArea {
             }
             if self.sealed_ticks[i] > 0 {
                 self.sealed_ticks[i] = self.sealed_ticks[i].saturating_add(1);
+                // Back above its shape while sealed: nothing pushes it (a finger cannot push a
+                // pin up; a lifted one springs past its shape), even within the settling.
+                let unpushed = height > target[i];
+                let mut released = unpushed;
                 if self.sealed_ticks[i] <= settle {
                     self.sealed_deepest[i] = height;
                     self.sealed_settled[i] = height;
-                    self.sealed_force[i] = force[i];
+                    self.sealed_force[i] = if force_valid[i] { force[i] } else { f64::NAN };
                 } else {
                     self.sealed_deepest[i] = self.sealed_deepest[i].min(height);
                     // Opened mid-rebound the line would add to the adapter's spring: the rise
                     // must be over first.
                     let risen = height - self.sealed_deepest[i] > RELEASE_RISE_M && self.sink_rate[i] < RISEN_RATE;
-                    // Sunk with no more push than it was sealed under (or none read): the leak,
-                    // not a finger.
-                    let pushed_harder = force[i] > self.sealed_force[i];
+                    // Sunk with no more push read than it was sealed under (within the
+                    // estimate's noise; or none read): the leak, not a finger.
+                    let pushed_harder = force_valid[i] && force[i] > self.sealed_force[i] - SEALED_FORCE_NOISE_N;
                     let sunk = self.sealed_settled[i] - height > PROBE_SINK_M && !pushed_harder;
-                    if risen || sunk {
-                        self.sealed_ticks[i] = 0; // the finger lifted: the line brings it back
-                        self.lifted[i] = 1;
-                    }
+                    released |= risen || sunk;
+                }
+                if released {
+                    // The push eased off or went (or nothing says it is there): the line brings
+                    // the pin back, and a push still beyond it seals it again.
+                    self.sealed_ticks[i] = 0;
+                    self.lifted[i] = 1;
                 }
                 continue;
             }
@@ -474,7 +485,7 @@ impl HotArea {
                 && target[i] - height > s.tolerance_m
                 && self.sink_rate[i] < 0.0;
             self.losing_ticks[i] = if losing { self.losing_ticks[i] + 1 } else { 0 };
-            if self.losing_ticks[i] >= SEAL_TICKS {
+            if self.losing_ticks[i] >= seal_ticks {
                 self.losing_ticks[i] = 0;
                 self.sealed_ticks[i] = 1;
             }
@@ -486,8 +497,8 @@ impl HotArea {
     /// rigid mode: the push the line holds on a pin, N), a hot pin the line cannot hold is
     /// sealed under the finger, its whole column with it. Returns `true` when the touch has
     /// been over for `CALM_S` (every hot pin at the shape and its force estimate, where valid,
-    /// under `PUSH_OFF_N`): the area is then released (nothing hot, every column sealed,
-    /// valves closed).
+    /// under `PUSH_OFF_N`; a pin let go from such a seal, under [`LIFTED_BIAS_N`]): the area is
+    /// then released (nothing hot, every column sealed, valves closed).
     #[allow(clippy::too_many_arguments)]
     pub fn hold(
         &mut self,
@@ -507,6 +518,7 @@ impl HotArea {
             Some(holds) => self.seal_overpushed(target, force, force_valid, holds, s),
             None => {
                 self.sealed_ticks.fill(0);
+                self.losing_ticks.fill(0);
                 self.lifted.fill(0);
             }
         }
@@ -562,7 +574,8 @@ impl HotArea {
             }
             let held = (0..cols).any(|c| {
                 let i = r * cols + c;
-                self.hot[i] && self.lifted[i] == 0 && force_valid[i] && force[i] > PUSH_OFF_N
+                let ignored = self.lifted[i] > 0 && force[i] < LIFTED_BIAS_N;
+                self.hot[i] && !ignored && force_valid[i] && force[i] > PUSH_OFF_N
             });
             if held {
                 calm = false;
@@ -821,6 +834,42 @@ mod tests {
         assert!(
             opened && !area.sealed_under_push(1),
             "a rise past the release is let go"
+        );
+        // A fresh seal: pushed on at 1 N, the leak sinks it away from a fingertip held at a depth
+        // (its estimate falls): opened. The same sink under a growing push keeps the seal.
+        let seal = |area: &mut HotArea, open: &mut [bool; 2], out: &mut Commands| {
+            area.end_hot_area();
+            area.hot[1] = true;
+            let mut h = 0.02;
+            for _ in 0..400 {
+                h -= 5e-6;
+                hold(area, h, 1.0, open, out);
+            }
+            assert!(area.sealed_under_push(1));
+            h
+        };
+        for (growing, kept) in [(false, false), (true, true)] {
+            let mut h = seal(&mut area, &mut open, &mut out);
+            let mut stayed = true;
+            for k in 0..500 {
+                h -= 1e-6;
+                let force = if growing { 1.0 + 1e-3 * k as f64 } else { 0.9 };
+                hold(&mut area, h, force, &mut open, &mut out);
+                stayed &= area.sealed_under_push(1);
+            }
+            assert_eq!(stayed, kept, "a sink by the leak is let go, a growing push is not");
+        }
+        // Lifted within the seal's settling, the pin springs back to the shape: let go at once.
+        seal(&mut area, &mut open, &mut out);
+        area.end_hot_area();
+        area.hot[1] = true;
+        area.sealed_ticks[1] = 1;
+        for _ in 0..50 {
+            hold(&mut area, 0.02, 0.0, &mut open, &mut out);
+        }
+        assert!(
+            !area.sealed_under_push(1),
+            "a pin back at its shape is pushed by nothing"
         );
         // Without the rigid mode's limit nothing is ever sealed.
         let mut other = HotArea::new(2);

@@ -82,8 +82,10 @@ class ShapeService:
             specs.append(PrimitiveSpec(name=name, params=params))
         return specs
 
-    def primitive(self, name: str, params: dict[str, float], schedule: str = "grouped") -> dict:
-        """Display a library shape; heights in mm and lengths in pins (see :meth:`primitives`)."""
+    def primitive(self, name: str, params: dict[str, float], schedule: str = "grouped", clip: bool = False) -> dict:
+        """Display a library shape; heights in mm and lengths in pins (see :meth:`primitives`).
+        Options that together leave the stroke are refused, or with ``clip`` clipped to it (the
+        answer's ``clipped`` says how many pins)."""
         rows, cols = self.device.rows, self.device.cols
         if name not in PRIMITIVE_PARAMS:
             raise RequestError(f"primitive {name!r} is not in the library; primitives: {', '.join(PRIMITIVE_PARAMS)}")
@@ -114,7 +116,7 @@ class ShapeService:
             else:
                 kw[key] = value
         try:
-            heights = getattr(shapes, name)(rows, cols, **kw)
+            heights = getattr(shapes, name)(rows, cols, clip="raw" if clip else False, **kw)
         except (ValueError, TypeError) as e:
             message = str(e)
             reach = _SHAPE_RANGE.search(message)
