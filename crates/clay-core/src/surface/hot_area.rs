@@ -859,14 +859,23 @@ mod tests {
             }
             assert_eq!(stayed, kept, "a sink by the leak is let go, a growing push is not");
         }
-        // Lifted within the seal's settling, the pin springs back to the shape: let go at once.
-        seal(&mut area, &mut open, &mut out);
+        // Lifted within the seal's settling, the pin springs back past its shape: let go then,
+        // not after the settling.
+        let h = seal(&mut area, &mut open, &mut out);
         area.end_hot_area();
         area.hot[1] = true;
         area.sealed_ticks[1] = 1;
-        for _ in 0..50 {
-            hold(&mut area, 0.02, 0.0, &mut open, &mut out);
+        let mut let_go_at = None;
+        for k in 0..50 {
+            hold(&mut area, if k < 10 { h } else { 0.0205 }, 0.0, &mut open, &mut out);
+            if let_go_at.is_none() && !area.sealed_under_push(1) {
+                let_go_at = Some(k);
+            }
         }
+        assert!(
+            let_go_at.is_some(),
+            "a pin lifted past its shape within the settling is let go"
+        );
         assert!(
             !area.sealed_under_push(1),
             "a pin back at its shape is pushed by nothing"
