@@ -497,7 +497,7 @@ impl HotArea {
     /// rigid mode: the push the line holds on a pin, N), a hot pin the line cannot hold is
     /// sealed under the finger, its whole column with it. Returns `true` when the touch has
     /// been over for `CALM_S` (every hot pin at the shape and its force estimate, where valid,
-    /// under `PUSH_OFF_N`; a pin let go from such a seal, under [`LIFTED_BIAS_N`]): the area is
+    /// under `PUSH_OFF_N`; a pin let go from such a seal, under `LIFTED_BIAS_N`): the area is
     /// then released (nothing hot, every column sealed, valves closed).
     #[allow(clippy::too_many_arguments)]
     pub fn hold(
