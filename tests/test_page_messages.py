@@ -159,18 +159,27 @@ def test_haptic_parameters_out_of_range_are_refused_in_the_units_shown(page):
 # --- item: clipped shapes say so --------------------------------------------------------------------
 
 
-def test_a_clipped_upload_says_how_many_pins_were_clipped(page):
+def test_an_upload_off_the_stroke_is_refused_or_clipped_and_says_how_many_pins(page):
     put_shape(page, [10.0] * 25)
     _dismiss(page)
     stl = shapes.to_stl(np.full((5, 5), 0.020), pitch=0.010, path=_tmp_stl())  # a 22 mm block, in mm
     page.select_option("#stl-units", "m")  # read as metres: 20 m tall
     page.select_option("#stl-heights", "scale")
-    page.set_input_files("#stl-file", files=[{"name": "block.stl", "mimeType": "model/stl", "buffer": stl.read_bytes()}])
+    upload = {"name": "block.stl", "mimeType": "model/stl", "buffer": stl.read_bytes()}
+    page.set_input_files("#stl-file", files=[upload])
+    # Refused by default, saying which pins and how to clip them; the shape is kept.
+    text = _message(page)
+    assert "block.stl" in text and "25 of 25 pins are outside it" in text and "clip heights to the stroke" in text, text
+    assert latest(page, "target_mm") == [10.0] * 25
+    _dismiss(page)
+    page.check("#clip-stroke")
+    page.set_input_files("#stl-file", files=[upload])
     text = _message(page)
     assert "block.stl" in text and "25 of 25 pins" in text and "clipped" in text and "0–48 mm" in text, text
     page.wait_for_function("window.digitalClay.latest().target_mm.every((t) => t === 48)", timeout=30_000)
     shoot(page, "ui-clipped.png")
     _dismiss(page)
+    page.uncheck("#clip-stroke")
     page.select_option("#stl-units", "mm")
     page.select_option("#stl-heights", "auto")
     # A shape that fits says nothing (a saved surface: at its own 20 mm).
