@@ -183,6 +183,9 @@ pub struct HotArea {
     /// pushed off the shape since): its force estimate, which the seal's episode leaves biased,
     /// holds the hot area only above [`LIFTED_BIAS_N`].
     lifted: Vec<u32>,
+    /// Whether the seal state above may hold anything (the rigid mode has served this hot
+    /// area since it was last cleared).
+    sealing: bool,
     /// Hot areas detected.
     pub(super) touches: u64,
 }
@@ -214,6 +217,7 @@ impl HotArea {
             sealed_force: vec![0.0; pins],
             losing_ticks: vec![0; pins],
             lifted: vec![0; pins],
+            sealing: false,
             touches: 0,
         }
     }
@@ -413,6 +417,7 @@ impl HotArea {
         self.sealed_ticks.fill(0);
         self.losing_ticks.fill(0);
         self.lifted.fill(0);
+        self.sealing = false;
     }
 
     /// Whether pin `i` is sealed under a push the line cannot hold (rigid).
@@ -515,12 +520,18 @@ impl HotArea {
         let cols = open.len();
         let rows = out.row_duty.len();
         match line_holds_n {
-            Some(holds) => self.seal_overpushed(target, force, force_valid, holds, s),
-            None => {
+            Some(holds) => {
+                self.sealing = true;
+                self.seal_overpushed(target, force, force_valid, holds, s);
+            }
+            // Left the rigid mode within a hot area: its seal state goes, once (not every tick).
+            None if self.sealing => {
+                self.sealing = false;
                 self.sealed_ticks.fill(0);
                 self.losing_ticks.fill(0);
                 self.lifted.fill(0);
             }
+            None => {}
         }
         open.fill(false);
         for i in 0..self.hot.len() {
