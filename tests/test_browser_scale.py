@@ -35,10 +35,11 @@ RENDER_FPS_FLOOR_100 = 7.0
 RENDER_FPS_FLOOR_5 = 1.0
 #: Telemetry frames per second the page must take in of the 30 it subscribes to (measured
 #: 17–40 at 100×100 over 5 s windows, where the page's rendering shares its thread with its message
-#: handling; at 5×5 16.6–30: the page takes a frame per animation frame, and headless Chromium's
-#: animation frames slow down on a loaded machine). Like the page's, the 5×5 floor is about half
-#: the lowest measured.
-TELEMETRY_FPS_FLOOR_100 = 10.0
+#: handling, and 9.9 once, with 12.8 animation frames/s, on a machine loaded by the rest of the
+#: test suite; at 5×5 16.6–30: the page takes a frame per animation frame, and headless
+#: Chromium's animation frames slow down on a loaded machine). The floors are about half the
+#: lowest measured.
+TELEMETRY_FPS_FLOOR_100 = 5.0
 TELEMETRY_FPS_FLOOR = 9.0
 #: Device time the loop must run for a test to ask the pins to have moved, s.
 MOVE_DEVICE_S = 2.0

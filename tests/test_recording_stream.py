@@ -36,10 +36,12 @@ def test_a_recording_killed_mid_run_reads_back_up_to_its_last_chunk(tmp_path):
     # At most the last chunk (0.25 s) and the one being written are missing, and no tick is
     # missing inside: the wall-clock loop may skip periods under load, and each skip is counted
     # in the `skipped` column of the tick that advanced the twin over it (the tick after the
-    # late one, whose own time is read before that advance), so every step is explained.
+    # late one, whose own time is read before that advance), so every step is explained: the
+    # twin covers the skipped periods, up to its catch-up limit (beyond it, slow motion).
     assert t[-1] - t[0] >= ran - 0.25 - 0.35, (t[-1] - t[0], ran)
     period = rec.meta["period_s"]
-    np.testing.assert_allclose(np.diff(t), period * (1 + rec["skipped"][:-1]), atol=1e-9)
+    covered = np.minimum(1 + rec["skipped"][:-1], _core.MAX_CATCH_UP_TICKS)
+    np.testing.assert_allclose(np.diff(t), period * covered, atol=1e-9)
     assert rec.meta["chunks_lost"] <= 1
     events = [e["event"] for e in rec.meta["events"]]
     assert "display" in events and "chunk" in events

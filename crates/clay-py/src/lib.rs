@@ -47,5 +47,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<runtime::DeviceRuntime>()?;
     m.add_class::<link::PyEmulator>()?;
     m.add_function(wrap_pyfunction!(link::link_budget, m)?)?;
+    // How far a late wall-clock loop lets the twin catch up: a recording's `skipped` column
+    // counts the periods skipped, the twin's time covers at most this many ticks of them.
+    m.add("MAX_CATCH_UP_TICKS", clay_rt::device::MAX_CATCH_UP_TICKS)?;
     Ok(())
 }
