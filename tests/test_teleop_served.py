@@ -61,6 +61,11 @@ def teleop():
                                     "--remote-name", REMOTE), timeout_s=120.0).start()
     try:
         wait(lambda: call(server.url, "GET", "/api/teleop")[1].get("connected"), 60.0)
+        # The remote's surface shown on the clay and the refresh over: a press held from
+        # before a column is sealed is trapped with it, and the clay cannot tell it from the
+        # pin's rest until it moves (docs/haptics.md), so the tests press a displayed clay.
+        wait(lambda: (tm := call(server.url, "GET", "/api/telemetry")[1])["refresh"]["state"] == "idle"
+             and all(t is not None for t in tm["target_mm"]), 60.0)
         yield server
     finally:
         server.stop()
@@ -96,10 +101,21 @@ def test_a_press_on_the_clay_drives_its_avatar_pin_into_the_block(teleop):
     assert status == 200
     try:
         i = 1 * 5 + 3
-        # (A resting pin being probed pushes 0.3 N too: the press is the touch.)
-        pressed = wait(lambda: (s := call(teleop.url, "GET", "/api/teleop")[1]["scene"])["forces_n"][i] > 0.2
-                       and [3, 1] in s["touched"] and s)
-        assert pressed["heights_mm"][i] < before["heights_mm"][i] - 1.0
+        # (A resting pin being probed pushes 0.3 N too, before the avatar moves: the press is
+        # the touch and the avatar pin going 1 mm into the block.)
+        seen = []
+
+        def pressed():
+            scene = call(teleop.url, "GET", "/api/teleop")[1]["scene"]
+            seen.append((scene["forces_n"][i], scene["heights_mm"][i]))
+            return (scene["forces_n"][i] > 0.2 and [3, 1] in scene["touched"]
+                    and scene["heights_mm"][i] < before["heights_mm"][i] - 1.0)
+
+        try:
+            wait(pressed)
+        except AssertionError:
+            raise AssertionError(f"avatar pin from {before['heights_mm'][i]:.2f} mm, "
+                                 f"(force N, height mm) last seen {seen[-5:]}") from None
         events = call(teleop.url, "GET", "/api/teleop/events")[1]
         kinds = {e["event"] for e in events["clay"]} | {e["event"] for e in events["remote"]}
         assert {"touch_start", "remote_moved", "remote_pressing", "force_heard"} <= kinds
