@@ -20,6 +20,18 @@ def test_targets_are_met_or_missed_on_their_own_figures():
     assert not any(name.startswith("200x200") for name in checks)
 
 
+def test_the_press_by_depth_is_judged_against_the_hand_s_press_of_the_same_run():
+    hand = {**_point(25, "press", 100.0, 150.0), "total_ns_per_pin_tick": 600.0}
+    depth = {**_point(25, "press-by-depth", 100.0, 140.0), "total_ns_per_pin_tick": 700.0}
+    name = f"5x5 press by depth: whole tick <= {bench.DEPTH_PRESS_TARGET:g}x the hand's press"
+    check = {t["target"]: t for t in bench.targets({"points": [hand], "press_by_depth": [depth]})}[name]
+    assert check["met"] and abs(check["value"] - 700 / 600) < 1e-12
+    depth["total_ns_per_pin_tick"] = 600.0 * bench.DEPTH_PRESS_TARGET * 1.01
+    assert not {t["target"]: t for t in bench.targets({"points": [hand], "press_by_depth": [depth]})}[name]["met"]
+    # Without the hand's press in the run there is nothing to judge it by.
+    assert name not in {t["target"] for t in bench.targets({"points": [], "press_by_depth": [depth]})}
+
+
 def test_the_stack_threads_are_chosen_by_the_array_and_bad_counts_are_refused():
     import pytest
 

@@ -101,6 +101,15 @@ TARGET_SCENARIOS = ("press", "refresh", "refresh-at-rest")
 #: floor: what a stack that only reads its inputs and writes its channels would cost, thrice).
 STACK_TARGET_NS = 30.0
 
+#: A press by a fingertip's depth (the page's drag, ``Device.press``) may cost at most this
+#: times a hand's press of the same pin, whole tick against whole tick in one run: the same
+#: pad on the same integration (crates/clay-twin/tests/fidelity.rs checks both against the
+#: full integration).
+DEPTH_PRESS_TARGET = 1.25
+
+#: The array sizes the press by depth is measured at (beside the hand's press).
+DEPTH_PRESS_SIZES = (5, 100)
+
 
 def targets(r: dict) -> list[dict]:
     """Each performance target against the scaling run ``r``: what it asks, what was measured,
@@ -124,6 +133,12 @@ def targets(r: dict) -> list[dict]:
         check(f"200x200 {kind}: whole tick >= 0.5x real time", (40_000, kind), "x_real_time", 0.5, False)
     check("100x100 driven: whole tick >= 0.25x real time", (10_000, "driven"), "x_real_time", 0.25, False)
     check("5x5 press: whole tick >= 200x real time", (25, "press"), "x_real_time", 200.0, False)
+    hand = found.get((25, "press"))
+    for point in r.get("press_by_depth", []):
+        if point["pins"] == 25 and hand is not None:
+            ratio = point["total_ns_per_pin_tick"] / hand["total_ns_per_pin_tick"]
+            checks.append({"target": f"5x5 press by depth: whole tick <= {DEPTH_PRESS_TARGET:g}x the hand's press",
+                           "value": ratio, "bound": DEPTH_PRESS_TARGET, "met": ratio <= DEPTH_PRESS_TARGET})
     return checks
 
 
@@ -166,6 +181,13 @@ def scaling_markdown(r: dict) -> str:
     if one:
         lines += ["", "The 100×100 stack on one thread in the same run: " + ", ".join(
             f"{kind} {q['stack_ns_per_pin_tick']:.1f} ns" for kind, q in one.items()) + "."]
+    hands = {q["pins"]: q for q in r["points"] if q["scenario"] == "press"}
+    depth = [q for q in r.get("press_by_depth", []) if q["pins"] in hands]
+    if depth:
+        lines += ["", "A press by a fingertip's depth (the page's drag) in the same run, whole tick: " + ", ".join(
+            f"{q['rows']}×{q['cols']} {q['total_ns_per_pin_tick']:.1f} ns "
+            f"({q['total_ns_per_pin_tick'] / hands[q['pins']]['total_ns_per_pin_tick']:.2f}× the hand's press)"
+            for q in depth) + "."]
     floor = r["bandwidth_floor_ns_per_pin_tick"]
     lines += ["", f"Floor: {r['per_pin_channels']} per-pin channels written and read each tick, "
                   f"{r['bytes_per_pin_tick']} B per pin-tick at this machine's {r['bandwidth_gb_s']:.1f} GB/s copy "
@@ -215,6 +237,8 @@ def scenario(n: int, kind: str, ticks: int, full_fidelity: bool = False, threads
       restarted at its seal and is still converging: the worst start of a refresh);
     * ``"refresh-at-rest"``: the same after the flat shape has rested for a second (the filters
       of the settled pins asleep), the common case of a new shape on a device at rest;
+    * ``"press-by-depth"``: as ``"press"`` with a fingertip driven by its height instead
+      of a hand (the page's drag): 3 mm into the centre pin over 0.2 s, then held;
     * ``"driven"``: every other column open and every row valve driven at ±50 % (the worst
       case: half the pins on their rows' sub-steps).
 
@@ -235,6 +259,10 @@ def scenario(n: int, kind: str, ticks: int, full_fidelity: bool = False, threads
         if kind == "press":
             dev.run(1.0)
             dev.set_environment((n // 2, n // 2), "hand", force=0.5)
+            dev.run(0.2)
+        elif kind == "press-by-depth":
+            dev.run(1.0)
+            dev.press((n // 2, n // 2), 0.5, ([0.0, 0.2], [0.01, 0.007]))
             dev.run(0.2)
         else:
             if kind == "refresh-at-rest":
@@ -274,12 +302,14 @@ def scaling(sizes=SCALING_SIZES) -> dict:
     fidelity beside it (what the shortcuts buy); the numpy baseline at each size; and the
     floors this machine puts under it (its copy bandwidth against the bytes a tick writes per
     pin)."""
-    points, full, baseline, one_thread = [], [], [], []
+    points, full, baseline, one_thread, by_depth = [], [], [], [], []
     for n in sizes:
         pins = n * n
         ticks = int(np.clip(4_000_000 // pins, 60, 2000))
         for kind in SCENARIOS:
             points.append(scenario(n, kind, ticks))
+            if kind == "press" and n in DEPTH_PRESS_SIZES:
+                by_depth.append(scenario(n, "press-by-depth", ticks))
             if n == 100 and kind in TARGET_SCENARIOS:
                 # The same scenario with the stack on one thread, in the same run: what the
                 # second core buys.
@@ -294,6 +324,7 @@ def scaling(sizes=SCALING_SIZES) -> dict:
     # states back costs as much again.
     bytes_per_pin_tick = 2 * 8 * per_pin_channels
     grid = {"points": points, "full_fidelity": full, "numpy": baseline, "one_thread": one_thread,
+            "press_by_depth": by_depth,
             "per_pin_channels": per_pin_channels, "bandwidth_gb_s": bandwidth,
             "bytes_per_pin_tick": bytes_per_pin_tick,
             "bandwidth_floor_ns_per_pin_tick": bytes_per_pin_tick / bandwidth}
@@ -321,6 +352,15 @@ def print_scaling(r: dict) -> None:
             print(f"{p['rows']:>4}x{p['cols']:<3} twin {f['twin_ns_per_pin_tick']:8.1f} ns/pin-tick "
                   f"({f['twin_ns_per_pin_tick'] / p['twin_ns_per_pin_tick']:.1f}x the shortcuts' "
                   f"{p['twin_ns_per_pin_tick']:.1f}), whole tick {f['x_real_time']:.3g} x RT")
+    hands = {p["pins"]: p for p in r["points"] if p["scenario"] == "press"}
+    if r.get("press_by_depth"):
+        print("a press by a fingertip's depth (the page's drag) beside the hand's press, whole tick:")
+    for p in r.get("press_by_depth", []):
+        hand = hands[p["pins"]]
+        print(f"{p['rows']:>4}x{p['cols']:<3} by depth {p['total_ns_per_pin_tick']:8.1f} ns/pin-tick "
+              f"({p['total_ns_per_pin_tick'] * p['pins'] / 1e3:.1f} us a tick), hand "
+              f"{hand['total_ns_per_pin_tick']:8.1f}: "
+              f"{p['total_ns_per_pin_tick'] / hand['total_ns_per_pin_tick']:.2f}x the hand's")
     threads = max(p["stack_threads"] for p in r["points"])
     print(f"the stack ran on {threads} thread(s) from 2048 pins (one below)")
     print(f"floor: {r['per_pin_channels']} per-pin channels written and read each tick = "

@@ -99,7 +99,38 @@ fn a_press_on_a_displayed_shape_stays_within_a_micrometre_and_a_millinewton() {
     assert!(gap.height_m < 1e-6 && gap.force_n < 1e-3, "{gap:?}");
 }
 
-/// The refresh and the press with 10 sub-steps on the driven pins instead of 20: prints the
+/// A fingertip driven by its height (the page's drag, `Device.press`) takes pin (2, 1) 4 mm
+/// down in 0.2 s from tick 2500, holds it there a second and lifts off: its pad (the device
+/// file's 2000 N/m) is as stiff as the hand's, and the same integration must follow it.
+fn pressing_by_depth(k: usize, twin: &mut Twin) {
+    let pin = PinCoord { x: 2, y: 1 };
+    if k == 2500 {
+        let top = sphere_cap(2, 1);
+        let tip = Profile::new(
+            vec![0.0, 0.2, 1.2, 1.3],
+            vec![top, top - 0.004, top - 0.004, top + 0.002],
+        )
+        .unwrap();
+        let finger = Environment::FingerPosition {
+            height: tip,
+            stiffness: 2000.0,
+            damping: 2.0,
+            start: 0.0,
+        };
+        twin.set_environment(pin, finger).unwrap();
+    }
+    if k == 3900 {
+        twin.set_environment(pin, Environment::Free).unwrap();
+    }
+}
+
+#[test]
+fn a_press_by_a_fingertips_depth_stays_within_a_micrometre_and_a_millinewton() {
+    let gap = compare(5000, sphere_cap, pressing_by_depth, None);
+    assert!(gap.height_m < 1e-6 && gap.force_n < 1e-3, "{gap:?}");
+}
+
+/// The refresh and the presses with 10 sub-steps on the driven pins instead of 20: prints the
 /// gaps (`cargo test --release -p clay-twin --test fidelity -- --ignored --nocapture`); they
 /// miss the 1 µm bound, which is why driven pins keep 20.
 #[test]
@@ -107,8 +138,9 @@ fn a_press_on_a_displayed_shape_stays_within_a_micrometre_and_a_millinewton() {
 fn fewer_sub_steps_on_the_driven_pins_miss_the_bound() {
     let refresh = compare(3000, sphere_cap, |_, _| {}, Some(10));
     let pressed = compare(5000, sphere_cap, pressing, Some(10));
-    println!("10 sub-steps: refresh {refresh:?}, press {pressed:?}");
-    assert!(refresh.height_m > 1e-6 || pressed.height_m > 1e-6);
+    let by_depth = compare(5000, sphere_cap, pressing_by_depth, Some(10));
+    println!("10 sub-steps: refresh {refresh:?}, press {pressed:?}, by depth {by_depth:?}");
+    assert!(refresh.height_m > 1e-6 || pressed.height_m > 1e-6 || by_depth.height_m > 1e-6);
 }
 
 /// A 64×64 twin (advanced in parallel blocks) under a refresh-like drive: every column open in
