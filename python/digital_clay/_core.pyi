@@ -6,7 +6,12 @@ from typing import Any, TypeAlias, TypedDict, final
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["parse_device", "haptic_catalog", "estimate_offline", "DeviceRuntime", "Emulator", "link_budget"]
+__all__ = ["parse_device", "haptic_catalog", "estimate_offline", "DeviceRuntime", "Emulator", "link_budget",
+           "MAX_CATCH_UP_TICKS"]
+
+#: The most ticks a simulated device integrates at once to cover the periods a late wall-clock
+#: loop skipped (beyond them its time falls behind the wall clock).
+MAX_CATCH_UP_TICKS: int
 
 # What a `Vec<f64>` argument accepts: any sequence of numbers, or a numpy array (not a str).
 _Floats: TypeAlias = Sequence[float] | NDArray[np.float64]
