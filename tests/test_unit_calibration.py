@@ -186,3 +186,92 @@ def test_the_planned_refresh_plans_on_the_units_own_row_flows(calibrated):
         assert result["max_error_m"] <= 0.75e-3 + 1e-12
         times.append(result["seconds"])
     assert times[0] <= 1.25 * times[1], times
+
+
+def test_the_routine_reports_its_device_time_by_stage(calibrated):
+    _, cal, _ = calibrated
+    stages = cal.stage_device_s
+    assert set(stages) == {"row_flows", "park", "columns", "leak_wait", "supply"}
+    # The membranes are matched on reference twins: every second of device time is a stage's
+    # (but a tick of the safe state at the end).
+    assert sum(stages.values()) == pytest.approx(cal.device_time_s, abs=2e-3)
+    assert stages["columns"] > stages["row_flows"] > 0
+
+
+def test_slow_runs_take_many_rows_at_once_and_fast_runs_few():
+    model = calibration._Model.of(Device.simulated(1, 1).params)
+    sizes = {duty: len(calibration._up_batches(100, model, duty)[0]) for duty in (0.2, 0.25, 0.4, 0.7, 1.0)}
+    assert sizes[0.2] > sizes[0.25] > sizes[0.4] > sizes[0.7] >= sizes[1.0] >= 1, sizes
+    for duty, size in sizes.items():
+        # A batch stays within the source's flow for a pin running at the nominal line's speed.
+        nominal = (duty - calibration.THESIS_LINE["up_offset"]) / calibration.THESIS_LINE["up_slope_s_per_m"]
+        assert size * model.area * min(nominal, calibration.FULL_SPEED_M_PER_S) <= calibration.MAX_BATCH_FLOW_M3_PER_S
+
+
+def test_a_column_of_many_rows_costs_a_few_times_a_column_of_five():
+    # Device time of a column's turn: 5 rows run in one batch; 40 rows run their slow duties in
+    # one or two batches and only their fast ones in six, so 2.3× the five's (batches of the
+    # supply's full flow for every run took 5.4× for the whole routine, 164 s against 30).
+    def column_s(rows: int) -> float:
+        dev = Device.simulated(rows, 1, device="gt-100x100", seed=0)
+        return dev.calibrate(leak_hold_s=2.0).stage_device_s["columns"]
+
+    five, forty = column_s(5), column_s(40)
+    assert forty < 3.0 * five, (five, forty)
+
+
+def test_a_row_flow_is_the_open_pins_summed_rise_while_every_one_is_clear_of_the_stops():
+    # Two open pins share a valve's 1.2 mL/s; the faster reaches the top at 1 s, after which the
+    # other takes the whole flow: the flow is the summed rise before that, not the sum of each
+    # pin's own speed (which would count the second pin's speed-up).
+    area, t = 8e-6, np.arange(0, 1.6, 1e-3)
+    q = 1.2e-6
+    fast = np.minimum(0.001 + 0.6 * q / area * t, 0.046)
+    at_top = np.searchsorted(fast, 0.046)
+    slow = 0.001 + np.cumsum(np.where(np.arange(t.size) < at_top, 0.4 * q, q) / area * 1e-3)
+    h = np.stack([fast, slow], axis=1)[:, None, :]
+    flows = calibration._summed_flows(t, h, area, (0.003, 0.045))
+    assert flows[0] == pytest.approx(q, rel=1e-3)
+    # A pin that never leaves the bottom leaves no common stretch: no flow rather than a wrong one.
+    stuck = np.stack([fast, np.full_like(t, 0.0005)], axis=1)[:, None, :]
+    assert np.isnan(calibration._summed_flows(t, stuck, area, (0.003, 0.045))[0])
+
+
+def test_a_friction_a_little_below_zero_is_zero_and_one_far_below_is_a_fault():
+    model = calibration._Model.of(Device.simulated(1, 1).params)
+    pins = 2
+    out = {"_faults": [], "_cols": 2, "_nominal_supply_cd": 0.2, "supply_discharge_coeff": np.full(pins, np.nan)}
+    for key in ("coulomb_friction_n", "viscous_damping_n_s_per_m"):
+        out[key], out[f"{key}_stderr"] = np.full(pins, np.nan), np.full(pins, np.inf)
+    b = 1.0
+    k = 0.2 * model.orifice_k_per_cd
+
+    def stairs(friction: float, noise: float) -> list[tuple[float, float, float]]:
+        # Speeds of a pin of this friction at three line pressures, b·v = A1·(p1 − p_lift).
+        p_lift = model.rest_pa + friction / model.area
+        rows = []
+        for j, p in enumerate(p_lift + np.array([3e3, 6e3, 9e3])):
+            v = model.area * (p - p_lift) / b  # the valve's drop is added back below
+            rows.append((float(p + model.drop_pa(np.array(model.area * v), k)), v * (1 + noise * (-1) ** j), 1e-5))
+        return rows
+
+    out["_stairs"] = [stairs(-0.002, 0.002), stairs(-0.5, 0.0)]
+    calibration._analyse_friction(model, out, range(pins))
+    assert out["coulomb_friction_n"][0] == 0.0 and math.isfinite(out["coulomb_friction_n_stderr"][0])
+    assert [f.pin for f in out["_faults"]] == [(1, 0)] and "below zero" in out["_faults"][0].reason
+
+
+def test_the_calibration_time_report_states_each_total_against_its_target():
+    from digital_clay.experiments import calibration_time
+
+    stages = {"row_flows": 11.4, "park": 7.2, "columns": 77.1, "leak_wait": 0.0, "supply": 1.6}
+    metrics = {"seed": 0, "targets_s": calibration_time.TARGET_S, "row_flow_batches": 15,
+               "gt-5x5": {"device_time_s": 97.3, "wall_time_s": 6.0, "stages": stages},
+               "column_of_100_rows": {"wall_time_s": 19.0, "stages": {**stages, "columns": 70.4, "park": 6.5}},
+               "row_flow_slice": {"rows": 7, "cols": 100, "device_time_s": 56.0},
+               "gt-100x100": {"row_flows_at_most_s": 840.0, "per_column_s": 76.9, "columns": 100,
+                              "supply_s": 1.6, "total_at_most_s": 840.0 + 7690.0 + 1.6}}
+    text = calibration_time.report(metrics)
+    assert "| gt-5x5 (measured) | 97 s | 60 s | 1.62 |" in text
+    assert "| gt-100x100 (at most, from its parts) | 2.37 h | 30.0 min | 4.74 |" in text
+    assert "| columns | 77.1 | 70.4 |" in text

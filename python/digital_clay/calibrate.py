@@ -64,13 +64,25 @@ ROUTINE_VERSION = 1
 #: ~3 points). 0.9 gives the top stop; 1.0, the valve held open, the flow gains.
 LINE_DUTIES = (0.2, 0.22, 0.25, 0.4, 0.55, 0.7, 0.9)
 LINE_FIT_MAX_DUTY = 0.7
-#: The slowest duties (~10 mm/s) are timed over the lower part of the window only.
-TOE_MAX_DUTY = 0.22
-TOE_WINDOW_M = (0.010, 0.020)
+#: The slow duties are timed over the start of the window only: the stretch a nominal pin
+#: crosses in this long, s (≈1000 samples; the speed's statistical error is then a small
+#: fraction of a per cent), but at least :data:`SLOW_WINDOW_MIN_M` (24 sensor counts).
+SLOW_WINDOW_S = 0.6
+SLOW_WINDOW_MIN_M = 0.006
 #: Slow runs stop this far past the speed window instead of at the stop, m (time saved; the
 #: next run's pins start that far outside the window, enough to be at speed when slow).
 SLOW_RUN_MARGIN_M = 0.0015
 SLOW_RUN_MAX_DUTY = 0.4
+#: The pull-in delay's model term, relative: the dead band's shift against the nominal pin's
+#: carries the pin's other differences too (its friction and flow gains move the toe a
+#: little); the off-model units read the delay within 1–3.5 % of the truth.
+DELAY_MODEL_REL = 0.03
+#: A pin this far from a stop (m) is clear of it.
+STOP_CLEARANCE_M = 0.003
+#: Duty a pin is brought up to the first slow run's window at (≈0.07 m/s), for at most this
+#: long, s (a pin that does not get there starts its run from where it is).
+APPROACH_DUTY = 0.5
+APPROACH_LIMIT_S = 1.0
 #: Window of the stroke over which a speed is measured, m (clear of both stops).
 SPEED_WINDOW_M = (0.010, 0.038)
 #: The friction test's line pressures: the holding pressure and levels this far apart above
@@ -116,6 +128,20 @@ LEAK_HEIGHT_M = 0.024
 #: Largest flow through the supply line's source valve the routine asks at once, m³/s: rows
 #: are driven in batches below it so that the line stays at the regulator's pressure.
 MAX_BATCH_FLOW_M3_PER_S = 12e-6
+#: A pin's speed at full duty, m/s (a nominal pin's is ≈0.19): the most a batch is sized on.
+FULL_SPEED_M_PER_S = 0.2
+#: A batch running up is sized on a pin faster than the nominal line says: its dead band this
+#: much lower (the off-model units' pins lie within 0.03 of it)…
+BATCH_OFFSET_MARGIN = 0.05
+#: …and its speed this many times the line's (flows up to 30 % off).
+BATCH_SPEED_MARGIN = 1.3
+#: The fastest a pin rises in the friction test, m/s (≈0.06 on the gt-5x5 at its highest
+#: level; 30 % more for a unit of weaker friction)…
+STAIR_SPEED_M_PER_S = 0.08
+#: …and the flow the line's pressure control holds its levels at, m³/s: near the holding
+#: pressure it throttles its inlet, and 18 pins rising at ≈0.05 m/s (7 mL/s) held a 100×1
+#: twin's line at one pressure whatever its setpoint. 7 pins (≈3 mL/s) hold the levels.
+STAIR_BATCH_FLOW_M3_PER_S = 4.5e-6
 
 
 #: Twin overrides that take the pin-to-pin spread away: the device file's nominal pin (the
@@ -150,6 +176,10 @@ class Calibration:
     row_flow_open_pins: list[int] = field(default_factory=list)
     supply: dict[str, float] = field(default_factory=dict)
     faults: list[PinFault] = field(default_factory=list)
+    #: Device time each stage took, s: ``row_flows``, ``park`` (every parking, the first
+    #: included), ``columns`` (every column's turn), ``leak_wait`` (what the leak test still
+    #: needed after the last column) and ``supply``.
+    stage_device_s: dict[str, float] = field(default_factory=dict)
 
     def feedforward(self) -> dict[str, list[float]]:
         """The calibrated velocity–duty lines as the device file's ``[feedforward]`` arrays."""
@@ -343,6 +373,21 @@ class _Model:
 
 # --- the experiments ------------------------------------------------------------------------
 
+def _window_for(speed: float, start: float = SPEED_WINDOW_M[0]) -> tuple[float, float]:
+    """The stretch of the stroke a run is timed across, m: from ``start``, as long as a pin at
+    ``speed`` (m/s, expected) crosses in :data:`SLOW_WINDOW_S`, within
+    [:data:`SLOW_WINDOW_MIN_M`, the top of the speed window]."""
+    return start, start + min(max(speed * SLOW_WINDOW_S, SLOW_WINDOW_MIN_M), SPEED_WINDOW_M[1] - start)
+
+
+def _window(duty: float) -> tuple[float, float]:
+    """The stretch of the stroke a run at ``duty`` is timed across, m: the speed window, or
+    for a slow run its start, as long as a nominal pin crosses in :data:`SLOW_WINDOW_S`."""
+    if duty > SLOW_RUN_MAX_DUTY:
+        return SPEED_WINDOW_M
+    return _window_for(max(duty - THESIS_LINE["up_offset"], 0.0) / THESIS_LINE["up_slope_s_per_m"])
+
+
 def _speeds(t: npt.NDArray[np.float64], h: npt.NDArray[np.float64], direction: int,
             window: tuple[float, float] = SPEED_WINDOW_M) -> tuple[np.ndarray, np.ndarray]:
     """Speed (m/s, ≥ 0) of each pin across ``window`` (m), and its standard error; NaN where
@@ -368,7 +413,7 @@ def _travel(dev: Device, model: _Model, rows_on: Sequence[int] | npt.NDArray[np.
     _drive(dev, duties, opened)
     pins = np.asarray(rows_on) * dev.cols + column
     end = model.stroke - 0.003 if direction > 0 else 0.003
-    window = TOE_WINDOW_M if duty <= TOE_MAX_DUTY else SPEED_WINDOW_M
+    window = _window(duty)
     if duty <= SLOW_RUN_MAX_DUTY:
         end = window[1] + SLOW_RUN_MARGIN_M if direction > 0 else window[0] - SLOW_RUN_MARGIN_M
     # The slowest line duty crosses the stroke in ~1.3 s; a pin in its dead band never does.
@@ -391,52 +436,95 @@ def _travel(dev: Device, model: _Model, rows_on: Sequence[int] | npt.NDArray[np.
     return t, h, line
 
 
-def _row_batches(rows: int, flow_per_row: float) -> list[np.ndarray]:
-    """Rows in batches whose flow together stays under :data:`MAX_BATCH_FLOW_M3_PER_S`."""
-    size = max(1, int(MAX_BATCH_FLOW_M3_PER_S // max(flow_per_row, 1e-12)))
+def _approach(dev: Device, model: _Model, column: int, height: float) -> None:
+    """Raise the pins of ``column`` from below ``height`` (m) to it at :data:`APPROACH_DUTY`,
+    in batches the supply feeds, each row's valve shut as its pin gets there (a slow run then
+    starts short of its window rather than at the stop)."""
+    rows = dev.rows
+    pins = np.arange(rows) * dev.cols + column
+    opened = np.arange(dev.cols) == column
+    for batch in _up_batches(rows, model, APPROACH_DUTY):
+        on = np.zeros(rows, bool)
+        on[batch] = dev.read().heights_m.ravel()[pins[batch]] < height
+        deadline = dev.time + APPROACH_LIMIT_S
+        while on.any() and dev.time < deadline:
+            _drive(dev, np.where(on, APPROACH_DUTY, 0.0), opened)
+            _, h, _ = _sample(dev, 0.002, pins=pins)
+            on &= h[-1] < height
+        _drive(dev, np.zeros(rows), opened)
+
+
+def _row_batches(rows: int, flow_per_row: float, max_flow: float = MAX_BATCH_FLOW_M3_PER_S) -> list[np.ndarray]:
+    """Rows in batches whose flow together stays under ``max_flow`` (m³/s)."""
+    size = max(1, int(max_flow // max(flow_per_row, 1e-12)))
     return [np.arange(start, min(rows, start + size)) for start in range(0, rows, size)]
 
 
+def _up_flow(model: _Model, duty: float) -> float:
+    """The flow a pin draws from the supply running up at ``duty``, m³/s, as a batch is sized
+    on it: the nominal velocity–duty line's speed for a pin faster than nominal (its dead band
+    :data:`BATCH_OFFSET_MARGIN` lower, its speed :data:`BATCH_SPEED_MARGIN` times higher),
+    at most a pin's full speed."""
+    line = THESIS_LINE
+    speed = (duty - line["up_offset"] + BATCH_OFFSET_MARGIN) / line["up_slope_s_per_m"] * BATCH_SPEED_MARGIN
+    return model.area * min(max(speed, 0.0), FULL_SPEED_M_PER_S)
+
+
+def _up_batches(rows: int, model: _Model, duty: float) -> list[np.ndarray]:
+    """Rows in batches that can run up at ``duty`` together (:func:`_up_flow`). A run down
+    draws nothing from the supply (the row valves vent to the sink) and takes every row."""
+    return _row_batches(rows, _up_flow(model, duty))
+
+
 def _column(dev: Device, model: _Model, column: int, out: dict[str, Any], bar: tqdm | None) -> None:
-    """Identify the pins of one column (every row, in batches the supply can feed)."""
+    """Identify the pins of one column, every row in parallel as far as the supply feeds them:
+    a run up draws its rows' flow from the supply, so the rows run up in batches sized on that
+    run's flow (:func:`_up_batches`: the slow runs take many rows at once, the fast ones a few);
+    the zero and every run down vent to the sink and take every row at once."""
     rows = dev.rows
-    pins = np.arange(rows) * dev.cols + column
-    full_flow = model.area * 0.2  # a pin at full duty, ~0.2 m/s
-    batches = _row_batches(rows, full_flow)
+    everyone = np.arange(rows)
+    pins = everyone * dev.cols + column
+    opened = np.arange(dev.cols) == column
     duties = [*LINE_DUTIES, 1.0]
     # The readings are taken from each pin's zero as the loop holds it now (a calibrated unit's
     # own, moved by any recalibration in use): a count is that zero plus the reading.
     zero = np.asarray(dev._rt.tracking_bands()["sensor_zero_count"]["value"])[pins]
     speeds = {d: np.full((len(duties), rows), np.nan) for d in (+1, -1)}
     speed_err = {d: np.full((len(duties), rows), np.inf) for d in (+1, -1)}
-    line_at = {d: np.full(len(duties), np.nan) for d in (+1, -1)}
-    for batch in batches:
-        # Every pin of the batch to the bottom: its sensor's zero.
-        _drive(dev, np.where(np.isin(np.arange(rows), batch), -0.9, 0.0), np.arange(dev.cols) == column)
-        t, h, _ = _sample(dev, 0.6, pins=pins[batch])
-        bottom = h[-150:].mean(axis=0)
-        out["sensor_zero_count"][pins[batch]] = zero[batch] + bottom / model.resolution
-        out["sensor_zero_count_stderr"][pins[batch]] = h[-150:].std(axis=0) / model.resolution / math.sqrt(150)
-        for k, duty in enumerate(duties):
-            for direction in (+1, -1):
-                t, h, line = _travel(dev, model, batch, column, duty, direction)
-                s, e = _speeds(t, h, direction, TOE_WINDOW_M if duty <= TOE_MAX_DUTY else SPEED_WINDOW_M)
-                speeds[direction][k, batch], speed_err[direction][k, batch] = s, e
-                if direction > 0 and duty == 1.0:
-                    # The line sags under the batch's full flow: the valve's drop is from what
-                    # the line measured while the pins crossed the window.
-                    inside = np.any((h >= SPEED_WINDOW_M[0]) & (h <= SPEED_WINDOW_M[1]), axis=1)
-                    out["_full_line_pa"][pins[batch]] = line[inside].mean() if inside.any() else model.supply_pa
-                if direction > 0 and duty == 0.9:
-                    # Held on the top stop: the sensor's span.
-                    _drive(dev, np.where(np.isin(np.arange(rows), batch), 0.9, 0.0), np.arange(dev.cols) == column)
-                    _, ht, _ = _sample(dev, 0.15, pins=pins[batch])
-                    out["sensor_top_count"][pins[batch]] = zero[batch] + ht[-100:].mean(axis=0) / model.resolution
-                    out["sensor_top_count_stderr"][pins[batch]] = ht[-100:].std(axis=0) / model.resolution / 10.0
-                if bar is not None:
-                    bar.update(1)
-        _friction_stairs(dev, model, batch, column, out)
-        out["_lift_off_s"][pins[batch]] = _lift_off(dev, model, batch, column)
+    # Every pin to the bottom: its sensor's zero.
+    _drive(dev, np.full(rows, -0.9), opened)
+    t, h, _ = _sample(dev, 0.6, pins=pins)
+    bottom = h[-150:].mean(axis=0)
+    out["sensor_zero_count"][pins] = zero + bottom / model.resolution
+    out["sensor_zero_count_stderr"][pins] = h[-150:].std(axis=0) / model.resolution / math.sqrt(150)
+    for k, duty in enumerate(duties):
+        window = _window(duty)
+        if k == 0:
+            # From the bottom stop to just short of the first window, faster than its run.
+            _approach(dev, model, column, window[0] - SLOW_RUN_MARGIN_M)
+        for batch in _up_batches(rows, model, duty):
+            t, h, line = _travel(dev, model, batch, column, duty, +1)
+            speeds[+1][k, batch], speed_err[+1][k, batch] = _speeds(t, h, +1, window)
+            if duty == 1.0:
+                # The line sags under the batch's full flow: the valve's drop is from what
+                # the line measured while the pins crossed the window.
+                inside = np.any((h >= SPEED_WINDOW_M[0]) & (h <= SPEED_WINDOW_M[1]), axis=1)
+                out["_full_line_pa"][pins[batch]] = line[inside].mean() if inside.any() else model.supply_pa
+            if duty == 0.9:
+                # Held on the top stop: the sensor's span.
+                _drive(dev, np.where(np.isin(everyone, batch), 0.9, 0.0), opened)
+                _, ht, _ = _sample(dev, 0.15, pins=pins[batch])
+                _drive(dev, np.zeros(rows), opened)
+                out["sensor_top_count"][pins[batch]] = zero[batch] + ht[-100:].mean(axis=0) / model.resolution
+                out["sensor_top_count_stderr"][pins[batch]] = ht[-100:].std(axis=0) / model.resolution / 10.0
+        if bar is not None:
+            bar.update(1)
+        t, h, _ = _travel(dev, model, everyone, column, duty, -1)
+        speeds[-1][k], speed_err[-1][k] = _speeds(t, h, -1, window)
+        if bar is not None:
+            bar.update(1)
+    _friction_stairs(dev, model, column, out)
+    out["_lift_off_s"][pins] = _lift_off(dev, model, column)
     for r in range(rows):
         i = pins[r]
         for direction, name in ((+1, "up"), (-1, "down")):
@@ -455,71 +543,80 @@ def _column(dev: Device, model: _Model, column: int, out: dict[str, Any], bar: t
             out[f"_{name}_full_speed"][i] = speeds[direction][-1, r]
 
 
-def _friction_stairs(dev: Device, model: _Model, batch: npt.NDArray[np.integer[Any]], column: int,
-                    out: dict[str, Any]) -> None:
-    """Lift the batch's pins by the line pressure with their row valves held open, the line
+def _friction_stairs(dev: Device, model: _Model, column: int, out: dict[str, Any]) -> None:
+    """Lift the column's pins by the line pressure with their row valves held open, the line
     held at a few levels above the holding pressure: at each level every moving pin's speed
-    is the slope of its height over the level. :func:`_analyse_friction` fits them."""
+    is the slope of its height over the level. :func:`_analyse_friction` fits them. The rows
+    rise in batches whose flow the line holds its levels at (:data:`STAIR_BATCH_FLOW_M3_PER_S`); a
+    batch's valves are shut once its stairs are done, so the next batch's line levels do not
+    reach it."""
     rows = dev.rows
+    everyone = np.arange(rows)
     opened = np.arange(dev.cols) == column
-    on = np.isin(np.arange(rows), batch)
-    pins = np.asarray(batch) * dev.cols + column
-    _drive(dev, np.where(on, -0.9, 0.0), opened)
+    _drive(dev, np.full(rows, -0.9), opened)
     _sample(dev, 0.4, pins=[])
     _drive(dev, np.zeros(rows), opened)
-    dev.set_supply_pressure(model.holding_pa)
-    _sample(dev, 0.3, pins=[])
-    _drive(dev, np.where(on, 1.0, 0.0), opened)
-    for level in range(STAIR_LEVELS):
-        dev.set_supply_pressure(model.holding_pa + level * STAIR_STEP_PA)
-        _sample(dev, STAIR_SETTLE_S, pins=[])
-        t, h, line = _sample(dev, STAIR_HOLD_S, pins=pins)
-        p = float(line.mean())
-        for j, i in enumerate(pins):
-            hp = h[:, j]
-            inside = (hp > 0.003) & (hp < model.stroke - 0.003)
-            if inside.sum() < 50:
-                continue
-            v, err = _slope(t[inside], hp[inside])
-            if v > FRICTION_MIN_SPEED_M_PER_S:
-                out["_stairs"][i].append((p, v, err))
-        if np.all(h[-1] >= model.stroke - 0.003):
-            break
+    # Each batch takes the levels upwards from the holding pressure (taken downwards, the line
+    # lags each step down and the friction read twice as far off).
+    for batch in _row_batches(rows, model.area * STAIR_SPEED_M_PER_S, STAIR_BATCH_FLOW_M3_PER_S):
+        pins = np.asarray(batch) * dev.cols + column
+        dev.set_supply_pressure(model.holding_pa)
+        _sample(dev, 0.3, pins=[])
+        _drive(dev, np.where(np.isin(everyone, batch), 1.0, 0.0), opened)
+        for level in range(STAIR_LEVELS):
+            dev.set_supply_pressure(model.holding_pa + level * STAIR_STEP_PA)
+            _sample(dev, STAIR_SETTLE_S, pins=[])
+            t, h, line = _sample(dev, STAIR_HOLD_S, pins=pins)
+            p = float(line.mean())
+            for j, i in enumerate(pins):
+                hp = h[:, j]
+                inside = (hp > 0.003) & (hp < model.stroke - 0.003)
+                if inside.sum() < 50:
+                    continue
+                v, err = _slope(t[inside], hp[inside])
+                if v > FRICTION_MIN_SPEED_M_PER_S:
+                    out["_stairs"][i].append((p, v, err))
+            if np.all(h[-1] >= model.stroke - 0.003):
+                break
+        _drive(dev, np.zeros(rows), opened)
     dev.release_supply()
-    _drive(dev, np.where(on, -0.9, 0.0), opened)
+    _drive(dev, np.full(rows, -0.9), opened)
     _sample(dev, 0.4, pins=[])
     _drive(dev, np.zeros(rows), opened)
 
 
-def _lift_off(dev: Device, model: _Model, batch: npt.NDArray[np.integer[Any]], column: int) -> np.ndarray:
-    """How long the batch's pins take, from rest on the bottom stop with their chambers vented,
-    to rise :data:`LIFT_OFF_M` once their row valves are held open (the mean of
+def _lift_off(dev: Device, model: _Model, column: int) -> np.ndarray:
+    """How long each pin of ``column`` takes, from rest on the bottom stop with its chamber
+    vented, to rise :data:`LIFT_OFF_M` once its row valve is held open (the mean of
     :data:`LIFT_OFF_REPEATS`): the chamber must fill to the lifting pressure first, through the
-    valve, into the open membrane's compliance. NaN where a pin did not rise."""
+    valve, into the open membrane's compliance. The rows lift in batches the supply feeds at
+    full flow while the others keep venting. NaN where a pin did not rise."""
     rows = dev.rows
+    everyone = np.arange(rows)
     opened = np.arange(dev.cols) == column
-    on = np.isin(np.arange(rows), batch)
-    pins = np.asarray(batch) * dev.cols + column
+    vent = np.full(rows, -1.0)
     times = []
     for _ in range(LIFT_OFF_REPEATS):
-        _drive(dev, np.where(on, -1.0, 0.0), opened)
+        _drive(dev, vent, opened)
         _sample(dev, 0.5, pins=[])
-        _drive(dev, np.where(on, 1.0, 0.0), opened)
-        start = dev.time
-        t, h, _ = _sample(dev, 0.12, pins=pins)
-        crossed = np.full(len(batch), np.nan)
-        for j in range(len(batch)):
-            above = np.flatnonzero(h[:, j] >= LIFT_OFF_M)
-            if above.size and above[0] > 0:
-                k = above[0]
-                # Linear between the samples either side of the threshold.
-                f = (LIFT_OFF_M - h[k - 1, j]) / max(h[k, j] - h[k - 1, j], 1e-9)
-                crossed[j] = t[k - 1] + f * (t[k] - t[k - 1]) - start
+        crossed = np.full(rows, np.nan)
+        for batch in _row_batches(rows, model.area * FULL_SPEED_M_PER_S):
+            _drive(dev, np.where(np.isin(everyone, batch), 1.0, -1.0), opened)
+            start = dev.time
+            t, h, _ = _sample(dev, 0.12, pins=np.asarray(batch) * dev.cols + column)
+            _drive(dev, vent, opened)
+            for j, r in enumerate(batch):
+                above = np.flatnonzero(h[:, j] >= LIFT_OFF_M)
+                if above.size and above[0] > 0:
+                    k = above[0]
+                    # Linear between the samples either side of the threshold.
+                    f = (LIFT_OFF_M - h[k - 1, j]) / max(h[k, j] - h[k - 1, j], 1e-9)
+                    crossed[r] = t[k - 1] + f * (t[k] - t[k - 1]) - start
         times.append(crossed)
-    _drive(dev, np.where(on, -0.9, 0.0), opened)
+    _drive(dev, np.full(rows, -0.9), opened)
     _sample(dev, 0.4, pins=[])
     _drive(dev, np.zeros(rows), opened)
-    return np.nanmean(np.array(times), axis=0) if np.isfinite(times).any() else np.full(len(batch), np.nan)
+    return np.nanmean(np.array(times), axis=0) if np.isfinite(times).any() else np.full(rows, np.nan)
 
 
 def _membranes(dev: Device, model: _Model, out: dict[str, Any], bar: tqdm | None) -> None:
@@ -535,7 +632,7 @@ def _membranes(dev: Device, model: _Model, out: dict[str, Any], bar: tqdm | None
     nominal = dev.params["pin"]["membrane_bulk_modulus_pa"]
     softer = MEMBRANE_PROBE_FACTOR * nominal
     for column in range(dev.cols):
-        for batch in _row_batches(dev.rows, model.area * 0.2):
+        for batch in _row_batches(dev.rows, model.area * FULL_SPEED_M_PER_S):
             pins = np.asarray(batch) * dev.cols + column
             ref = {}
             for beta in (nominal, softer):
@@ -547,7 +644,7 @@ def _membranes(dev: Device, model: _Model, out: dict[str, Any], bar: tqdm | None
                          "viscous_damping_n_s_per_m", "opening_delay_s") if np.isfinite(out[key][i]))
                 probe = Device(_core_simulated(twin, len(batch)), dev.params, 0)
                 probe.set_recording(False)
-                ref[beta] = _lift_off(probe, model, np.arange(len(batch)), 0)
+                ref[beta] = _lift_off(probe, model, 0)
             t_nom, t_soft, t_meas = ref[nominal], ref[softer], out["_lift_off_s"][pins]
             slope = (t_soft - t_nom) / (1.0 / softer - 1.0 / nominal)
             compliance = 1.0 / nominal + (t_meas - t_nom) / slope
@@ -605,10 +702,17 @@ def _analyse_friction(model: _Model, out: dict[str, Any], pins: Iterable[int]) -
         var_lift = float(grad @ cov @ grad) + LINE_SENSOR_PA**2 + (VALVE_DROP_REL * drop.mean()) ** 2
         tilt = VALVE_DROP_REL * np.ptp(drop) / max(np.ptp(p1), 1.0)
         var_b = (model.area / a**2) ** 2 * cov[0, 0] + (b * tilt) ** 2
+        friction = (p_lift - model.rest_pa) * model.area
+        friction_err = math.sqrt(max(var_lift, 0.0)) * model.area
+        if friction < -3.0 * friction_err:
+            out["_faults"].append(PinFault(_coord(i, out["_cols"]), f"its friction fitted {friction * 1e3:.1f} mN, "
+                                                                    f"below zero by more than three standard errors"))
+            continue
         out["viscous_damping_n_s_per_m"][i] = b
         out["viscous_damping_n_s_per_m_stderr"][i] = math.sqrt(var_b)
-        out["coulomb_friction_n"][i] = (p_lift - model.rest_pa) * model.area
-        out["coulomb_friction_n_stderr"][i] = math.sqrt(max(var_lift, 0.0)) * model.area
+        # A pin of little friction can fit a little below zero: it is zero within its error.
+        out["coulomb_friction_n"][i] = max(friction, 0.0)
+        out["coulomb_friction_n_stderr"][i] = friction_err
 
 
 def _coord(pin_index: int, cols: int) -> tuple[int, int]:
@@ -661,11 +765,11 @@ def _park(dev: Device, model: _Model, columns: Iterable[int], watch: LeakWatch |
     rise_s = LEAK_HEIGHT_M / ((0.5 - 0.18) / 4.2)
     for column in columns:
         opened = np.arange(dev.cols) == column
-        for batch in _row_batches(dev.rows, model.area * 0.2):
-            on = np.isin(np.arange(dev.rows), batch)
-            _drive(dev, np.where(on, -0.9, 0.0), opened)
-            _sample(dev, 0.4, pins=[])
-            _drive(dev, np.where(on, 0.5, 0.0), opened)
+        _drive(dev, np.full(dev.rows, -0.9), opened)
+        _sample(dev, 0.4, pins=[])
+        _drive(dev, np.zeros(dev.rows), opened)
+        for batch in _up_batches(dev.rows, model, 0.5):
+            _drive(dev, np.where(np.isin(np.arange(dev.rows), batch), 0.5, 0.0), opened)
             _sample(dev, rise_s, pins=[])
             _drive(dev, np.zeros(dev.rows), opened)
         _drive(dev, np.zeros(dev.rows), closed)
@@ -681,28 +785,61 @@ def _open_counts(cols: int) -> list[int]:
     return sorted({n for n in (1, 2, 4, 8, 16, 32, 64, 128, 256, 512) if n < cols} | {cols})
 
 
+def _summed_flows(t: npt.NDArray[np.float64], h: npt.NDArray[np.float64], area: float,
+                  clear: tuple[float, float]) -> npt.NDArray[np.float64]:
+    """Each row's flow, m³/s, from ``h`` (ticks × rows × its open pins, m): the slope of the
+    open pins' summed height while every one of them is within ``clear`` (m), times the
+    piston's area — the valve's flow however it splits between the pins (each pin's own speed
+    over a window of its own would count a pin speeding up once another has stopped). The
+    first fifth of that stretch is left out (the flow settling after the start); NaN where it
+    is shorter than 40 ticks."""
+    flows = np.full(h.shape[1], np.nan)
+    for r in range(h.shape[1]):
+        inside = np.flatnonzero(np.all((h[:, r] > clear[0]) & (h[:, r] < clear[1]), axis=1))
+        if inside.size >= 40:
+            kept = inside[inside.size // 5:]
+            speed, _ = _slope(t[kept], h[kept, r].sum(axis=1))
+            flows[r] = abs(speed) * area
+    return flows
+
+
 def _row_flows(dev: Device, model: _Model, bar: tqdm | None) -> tuple[list[list[float]], list[list[float]], list[int]]:
     """Each row valve's flow at the duty limit with 1 … N pins open (the first N columns):
-    the open pins' summed ``A1·v`` across the speed window."""
+    the open pins' summed ``A1·v``. The rows run up in batches the supply feeds at full flow,
+    and down (to the sink) all at once."""
     counts = _open_counts(dev.cols)
     up = np.full((dev.rows, len(counts)), np.nan)
     down = np.full((dev.rows, len(counts)), np.nan)
     limit = dev.params["control"]["duty_limit"]
+    everyone = np.arange(dev.rows)
+
+    def run(rows_on: np.ndarray, n_open: int, direction: int, opened: np.ndarray) -> np.ndarray:
+        """The rows' flows with their open pins driven at the duty limit (:func:`_summed_flows`).
+        Up from the bottom until every pin is :data:`SLOW_WINDOW_S` of its expected speed (the
+        valve's flow shared) clear of the stop, at most to the top; down until the first pin
+        is back near the bottom."""
+        _drive(dev, np.where(np.isin(everyone, rows_on), direction * limit, 0.0), opened)
+        pins = (rows_on[:, None] * dev.cols + np.arange(n_open)[None, :]).ravel()
+        expected = FULL_SPEED_M_PER_S / n_open
+        clear = (STOP_CLEARANCE_M, model.stroke - STOP_CLEARANCE_M)
+        end = min(clear[0] + max(expected * SLOW_WINDOW_S, SLOW_WINDOW_MIN_M) + SLOW_RUN_MARGIN_M, clear[1])
+
+        def done(heights: npt.NDArray[np.float64]) -> bool:
+            ours = heights[pins]
+            return bool(np.all(ours >= end) if direction > 0 else np.any(ours <= clear[0]))
+
+        # Twice the time a pin at the expected speed takes to cross the whole stroke.
+        t, h, _ = _sample(dev, 0.4 + 2.0 * model.stroke / expected, pins=pins, until=done)
+        _drive(dev, np.zeros(dev.rows), opened)
+        return _summed_flows(t, h.reshape(len(t), len(rows_on), n_open), model.area, clear)
     for k, n_open in enumerate(counts):
         opened = np.arange(dev.cols) < n_open
-        for batch in _row_batches(dev.rows, model.area * 0.2):
-            on = np.isin(np.arange(dev.rows), batch)
-            for direction, table in ((+1, up), (-1, down)):
-                _drive(dev, np.where(on, -direction * 0.9, 0.0), opened)
-                _sample(dev, 0.8 if n_open > 2 else 0.5, pins=[])
-                _drive(dev, np.where(on, direction * limit, 0.0), opened)
-                pins = (batch[:, None] * dev.cols + np.arange(n_open)[None, :]).ravel()
-                end = model.stroke - 0.003 if direction > 0 else 0.003
-                t, h, _ = _sample(dev, 0.4 + 0.06 * n_open * model.stroke / 0.048 * 4, pins=pins,
-                                  until=lambda hh: bool(np.all(hh[pins] >= end) if direction > 0 else np.all(hh[pins] <= end)))
-                s, _ = _speeds(t, h, direction)
-                per_row = np.nan_to_num(s.reshape(len(batch), n_open)).sum(axis=1) * model.area
-                table[batch, k] = per_row
+        _drive(dev, np.full(dev.rows, -0.9), opened)
+        _sample(dev, 0.8 if n_open > 2 else 0.5, pins=[])
+        for batch in _row_batches(dev.rows, model.area * FULL_SPEED_M_PER_S):
+            up[batch, k] = run(batch, n_open, +1, opened)
+        # Every row's pins are clear of the bottom now, at rest: down together.
+        down[:, k] = run(everyone, n_open, -1, opened)
         if bar is not None:
             bar.update(1)
     _drive(dev, np.zeros(dev.rows), np.zeros(dev.cols, bool))
@@ -747,8 +884,9 @@ def _nominal_up_offset(device: str, model: _Model) -> float:
     for duty in LINE_DUTIES:
         probe.open_loop([-0.9])
         _sample(probe, 0.5, pins=[])
+        _approach(probe, model, 0, _window(duty)[0] - SLOW_RUN_MARGIN_M)
         t, h, _ = _travel(probe, model, [0], 0, duty, +1)
-        speeds.append(_speeds(t, h, +1, TOE_WINDOW_M if duty <= TOE_MAX_DUTY else SPEED_WINDOW_M)[0][0])
+        speeds.append(_speeds(t, h, +1, _window(duty))[0][0])
     fitted = np.asarray(LINE_DUTIES) <= LINE_FIT_MAX_DUTY
     _, offset, _ = _line_fit(np.asarray(speeds)[fitted], np.asarray(LINE_DUTIES)[fitted])
     _NOMINAL_OFFSET[device] = offset
@@ -787,21 +925,30 @@ def calibrate(dev: Device, show_progress: bool = False, leak_hold_s: float = LEA
         dev.set_recording(False)
         # The row flows move every column; then every pin is parked and sealed, and drifts
         # with its leak while the columns take their turns (each parked again after its own).
-        up, down, open_counts = _row_flows(dev, model, bar)
+        stages = dict.fromkeys(("row_flows", "park", "columns", "leak_wait", "supply"), 0.0)
+
+        def timed(stage: str, step: Callable[[], Any]) -> Any:
+            began = dev.time
+            try:
+                return step()
+            finally:
+                stages[stage] += dev.time - began
+
+        up, down, open_counts = timed("row_flows", lambda: _row_flows(dev, model, bar))
         watch = _WATCHES[id(dev)] = LeakWatch(pins, dev.period_s)
-        _park(dev, model, range(dev.cols), watch)
+        timed("park", lambda: _park(dev, model, range(dev.cols), watch))
         for column in range(dev.cols):
             column_pins = np.arange(dev.rows) * dev.cols + column
             watch.stop(column_pins)
-            _column(dev, model, column, out, bar)
-            _park(dev, model, [column], watch)
+            timed("columns", lambda: _column(dev, model, column, out, bar))
+            timed("park", lambda: _park(dev, model, [column], watch))
         # Every pin watched for at least ``leak_hold_s`` (the last column's only since the
         # first park), then the supply's own readings (the sealed pins feel nothing of them).
         watched = watch.drift()[2]
         remaining = leak_hold_s - float(np.min(watched))
         if remaining > 0:
-            _sample(dev, remaining + LeakWatch.BLOCK_S, pins=[])
-        supply = _supply_readings(dev)
+            timed("leak_wait", lambda: _sample(dev, remaining + LeakWatch.BLOCK_S, pins=[]))
+        supply = timed("supply", lambda: _supply_readings(dev))
         _leak_from(watch, model, out)
         every = np.arange(pins)
         # The friction's chamber pressure needs the valve's gain and the gain's needs the
@@ -828,7 +975,7 @@ def calibrate(dev: Device, show_progress: bool = False, leak_hold_s: float = LEA
                        values={k: out[k].tolist() for k in PIN_KEYS},
                        stderr={k: out[f"{k}_stderr"].tolist() for k in PIN_KEYS},
                        row_flow_up_m3_per_s=up, row_flow_down_m3_per_s=down,
-                       row_flow_open_pins=open_counts, supply=supply, faults=faults)
+                       row_flow_open_pins=open_counts, supply=supply, faults=faults, stage_device_s=stages)
 
 
 def _delays(model: _Model, out: dict[str, Any], nominal_offset: float) -> None:
@@ -836,7 +983,8 @@ def _delays(model: _Model, out: dict[str, Any], nominal_offset: float) -> None:
     later pull-in shortens every pulse's open time by as much."""
     out["opening_delay_s"][:] = np.clip(model.nominal_opening_delay + (out["up_offset"] - nominal_offset) * model.pwm_period,
                                         0.0, model.pwm_period)
-    out["opening_delay_s_stderr"][:] = out["up_offset_stderr"] * model.pwm_period
+    delay = out["opening_delay_s"]
+    out["opening_delay_s_stderr"][:] = np.hypot(out["up_offset_stderr"] * model.pwm_period, DELAY_MODEL_REL * delay)
 
 
 def _make_safe(dev: Device) -> None:

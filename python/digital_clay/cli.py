@@ -308,6 +308,8 @@ def _calibrate(args) -> int:
     cal = dev.calibrate(out=out, show_progress=not args.quiet, leak_hold_s=args.leak_hold_s)
     print(f"dclay calibrate: wrote {out.resolve()} in {cal.device_time_s:.1f} s of device time, "
           f"{cal.wall_time_s:.1f} s wall time")
+    print("  device time by stage: " + ", ".join(f"{name.replace('_', ' ')} {s:.1f} s"
+                                                 for name, s in cal.stage_device_s.items()))
     for fault in cal.faults:
         print(f"  pin ({fault.pin[0]}, {fault.pin[1]}) not identified: {fault.reason} (keeps its nominal values)")
     return 0

@@ -11,6 +11,7 @@ Registered experiments (``dclay run NAME --out DIR``):
   observers' estimates (what the browser UI's drag shows);
 * ``unit-calibration`` — every pin's figures on off-model twins before and after calibrating;
 * ``model-tracking`` — a calibrated unit that changes, and what the tracking in use finds;
+* ``calibration-time`` — how long calibrating takes in device time, the gt-5x5 and the gt-100x100;
 * ``link`` — the hardware link through the emulator: latency, jitter, the sphere cap against the
   twin, and what each injected fault does (``docs/protocol.md``).
 """
@@ -25,7 +26,7 @@ from typing import Callable
 #: :mod:`digital_clay.reproduce`) live here under the same rule.
 EXPERIMENTS: dict[str, str] = {name: name.replace("-", "_")
                                for name in ("velocity-duty-sweep", "step", "calibration", "press", "link",
-                                                "unit-calibration", "model-tracking")}
+                                                "unit-calibration", "model-tracking", "calibration-time")}
 
 
 def get(name: str) -> Callable:
