@@ -178,14 +178,18 @@ def test_the_planned_refresh_plans_on_the_units_own_row_flows(calibrated):
     assert refresh_bound.calibrated_row_flows(params, 4, 5) is None
     assert refresh_bound.calibrated_row_flows(load_device("gt-5x5"), 5, 5) is None
     # A planned refresh on the unit's own flows ends on the shape (the grouped correction's
-    # tolerance, a count beside) about as fast as one planned on the model's.
-    times = []
+    # tolerance, a count beside) about as fast as one planned on the model's. One refresh's
+    # time moves with the sensor's noise (1.7–2.3 s over five noise seeds on either file): the
+    # medians over five are compared.
+    times = {}
     for device in (str(path), "gt-5x5"):
-        unit = Device.simulated(5, 5, device=device, twin="gt-5x5", twin_overrides=OFF_MODEL)
-        result = unit.display(shapes.sphere_cap(5, 5), schedule="planned")
-        assert result["max_error_m"] <= 0.75e-3 + 1e-12
-        times.append(result["seconds"])
-    assert times[0] <= 1.25 * times[1], times
+        times[device] = []
+        for seed in range(5):
+            unit = Device.simulated(5, 5, device=device, twin="gt-5x5", twin_overrides=OFF_MODEL, seed=seed)
+            result = unit.display(shapes.sphere_cap(5, 5), schedule="planned")
+            assert result["max_error_m"] <= 0.75e-3 + 1e-12
+            times[device].append(result["seconds"])
+    assert np.median(times[str(path)]) <= 1.2 * np.median(times["gt-5x5"]), times
 
 
 def test_the_routine_reports_its_device_time_by_stage(calibrated):
@@ -210,31 +214,32 @@ def test_slow_runs_take_many_rows_at_once_and_fast_runs_few():
 
 def test_a_column_of_many_rows_costs_a_few_times_a_column_of_five():
     # Device time of a column's turn: 5 rows run in one batch; 40 rows run their slow duties in
-    # one or two batches and only their fast ones in six, so 2.3× the five's (batches of the
+    # one or two batches and only their fast ones in six, so 2.0× the five's (batches of the
     # supply's full flow for every run took 5.4× for the whole routine, 164 s against 30).
     def column_s(rows: int) -> float:
         dev = Device.simulated(rows, 1, device="gt-100x100", seed=0)
         return dev.calibrate(leak_hold_s=2.0).stage_device_s["columns"]
 
     five, forty = column_s(5), column_s(40)
-    assert forty < 3.0 * five, (five, forty)
+    assert forty < 2.5 * five, (five, forty)
 
 
-def test_a_row_flow_is_the_open_pins_summed_rise_while_every_one_is_clear_of_the_stops():
-    # Two open pins share a valve's 1.2 mL/s; the faster reaches the top at 1 s, after which the
-    # other takes the whole flow: the flow is the summed rise before that, not the sum of each
-    # pin's own speed (which would count the second pin's speed-up).
-    area, t = 8e-6, np.arange(0, 1.6, 1e-3)
-    q = 1.2e-6
-    fast = np.minimum(0.001 + 0.6 * q / area * t, 0.046)
+def test_a_row_flow_is_the_slope_of_its_open_pins_summed_rise():
+    # Two open pins share a valve's 1.2 mL/s, 60 % and 40 %, until the first reaches the top
+    # stop; the other then takes the whole flow. The flow is the summed rise's slope (the
+    # same throughout), not the sum of each pin's own speed over its own stretch (which would
+    # count the second pin's speed-up: 1.6 times the flow).
+    area, dt, q = 8e-6, 1e-3, 1.2e-6
+    t = np.arange(0, 2.0, dt)
+    fast = np.minimum(0.6 * q / area * t, 0.046)
     at_top = np.searchsorted(fast, 0.046)
-    slow = 0.001 + np.cumsum(np.where(np.arange(t.size) < at_top, 0.4 * q, q) / area * 1e-3)
+    slow = np.cumsum(np.where(np.arange(t.size) < at_top, 0.4 * q, q) / area * dt)
+    slow = np.minimum(slow, 0.046)
     h = np.stack([fast, slow], axis=1)[:, None, :]
-    flows = calibration._summed_flows(t, h, area, (0.003, 0.045))
-    assert flows[0] == pytest.approx(q, rel=1e-3)
-    # A pin that never leaves the bottom leaves no common stretch: no flow rather than a wrong one.
-    stuck = np.stack([fast, np.full_like(t, 0.0005)], axis=1)[:, None, :]
-    assert np.isnan(calibration._summed_flows(t, stuck, area, (0.003, 0.045))[0])
+    assert calibration._summed_flows(t, h, area)[0] == pytest.approx(q, rel=2e-3)
+    # A row whose pins did not move leaves no flow rather than a wrong one.
+    still = np.full((t.size, 1, 2), 0.0005)
+    assert np.isnan(calibration._summed_flows(t, still, area)[0])
 
 
 def test_a_friction_a_little_below_zero_is_zero_and_one_far_below_is_a_fault():

@@ -64,25 +64,25 @@ ROUTINE_VERSION = 1
 #: ~3 points). 0.9 gives the top stop; 1.0, the valve held open, the flow gains.
 LINE_DUTIES = (0.2, 0.22, 0.25, 0.4, 0.55, 0.7, 0.9)
 LINE_FIT_MAX_DUTY = 0.7
-#: The slow duties are timed over the start of the window only: the stretch a nominal pin
-#: crosses in this long, s (≈1000 samples; the speed's statistical error is then a small
-#: fraction of a per cent), but at least :data:`SLOW_WINDOW_MIN_M` (24 sensor counts).
-SLOW_WINDOW_S = 0.6
-SLOW_WINDOW_MIN_M = 0.006
+#: The slowest duties (~10 mm/s) are timed over the lower part of the window only. (Shorter
+#: stretches reached at speed saved a third of a column's time but read the dead band of a
+#: unit with a 20 % longer pull-in 2–3 % off, and its admittance 5 N/m stiff.)
+TOE_MAX_DUTY = 0.22
+TOE_WINDOW_M = (0.010, 0.020)
 #: Slow runs stop this far past the speed window instead of at the stop, m (time saved; the
 #: next run's pins start that far outside the window, enough to be at speed when slow).
 SLOW_RUN_MARGIN_M = 0.0015
 SLOW_RUN_MAX_DUTY = 0.4
 #: The pull-in delay's model term, relative: the dead band's shift against the nominal pin's
 #: carries the pin's other differences too (its friction and flow gains move the toe a
-#: little); the off-model units read the delay within 1–3.5 % of the truth.
+#: little); the off-model units read the delay within 0.5–6.5 % of the truth.
 DELAY_MODEL_REL = 0.03
-#: A pin this far from a stop (m) is clear of it.
-STOP_CLEARANCE_M = 0.003
-#: Duty a pin is brought up to the first slow run's window at (≈0.07 m/s), for at most this
-#: long, s (a pin that does not get there starts its run from where it is).
-APPROACH_DUTY = 0.5
-APPROACH_LIMIT_S = 1.0
+#: A row flow is measured while the row's open pins rise this far (m, summed over them: 0.3 s
+#: of one pin's full speed, with its valve's flow shared or not), for at most
+#: ``ROW_FLOW_LIMIT_S``; its slope is taken over this middle part of the change (fractions).
+ROW_FLOW_RISE_M = 0.06
+ROW_FLOW_LIMIT_S = 3.0
+ROW_FLOW_MIDDLE = (0.2, 0.8)
 #: Window of the stroke over which a speed is measured, m (clear of both stops).
 SPEED_WINDOW_M = (0.010, 0.038)
 #: The friction test's line pressures: the holding pressure and levels this far apart above
@@ -373,19 +373,9 @@ class _Model:
 
 # --- the experiments ------------------------------------------------------------------------
 
-def _window_for(speed: float, start: float = SPEED_WINDOW_M[0]) -> tuple[float, float]:
-    """The stretch of the stroke a run is timed across, m: from ``start``, as long as a pin at
-    ``speed`` (m/s, expected) crosses in :data:`SLOW_WINDOW_S`, within
-    [:data:`SLOW_WINDOW_MIN_M`, the top of the speed window]."""
-    return start, start + min(max(speed * SLOW_WINDOW_S, SLOW_WINDOW_MIN_M), SPEED_WINDOW_M[1] - start)
-
-
 def _window(duty: float) -> tuple[float, float]:
-    """The stretch of the stroke a run at ``duty`` is timed across, m: the speed window, or
-    for a slow run its start, as long as a nominal pin crosses in :data:`SLOW_WINDOW_S`."""
-    if duty > SLOW_RUN_MAX_DUTY:
-        return SPEED_WINDOW_M
-    return _window_for(max(duty - THESIS_LINE["up_offset"], 0.0) / THESIS_LINE["up_slope_s_per_m"])
+    """The stretch of the stroke a run at ``duty`` is timed across, m."""
+    return TOE_WINDOW_M if duty <= TOE_MAX_DUTY else SPEED_WINDOW_M
 
 
 def _speeds(t: npt.NDArray[np.float64], h: npt.NDArray[np.float64], direction: int,
@@ -436,24 +426,6 @@ def _travel(dev: Device, model: _Model, rows_on: Sequence[int] | npt.NDArray[np.
     return t, h, line
 
 
-def _approach(dev: Device, model: _Model, column: int, height: float) -> None:
-    """Raise the pins of ``column`` from below ``height`` (m) to it at :data:`APPROACH_DUTY`,
-    in batches the supply feeds, each row's valve shut as its pin gets there (a slow run then
-    starts short of its window rather than at the stop)."""
-    rows = dev.rows
-    pins = np.arange(rows) * dev.cols + column
-    opened = np.arange(dev.cols) == column
-    for batch in _up_batches(rows, model, APPROACH_DUTY):
-        on = np.zeros(rows, bool)
-        on[batch] = dev.read().heights_m.ravel()[pins[batch]] < height
-        deadline = dev.time + APPROACH_LIMIT_S
-        while on.any() and dev.time < deadline:
-            _drive(dev, np.where(on, APPROACH_DUTY, 0.0), opened)
-            _, h, _ = _sample(dev, 0.002, pins=pins)
-            on &= h[-1] < height
-        _drive(dev, np.zeros(rows), opened)
-
-
 def _row_batches(rows: int, flow_per_row: float, max_flow: float = MAX_BATCH_FLOW_M3_PER_S) -> list[np.ndarray]:
     """Rows in batches whose flow together stays under ``max_flow`` (m³/s)."""
     size = max(1, int(max_flow // max(flow_per_row, 1e-12)))
@@ -499,9 +471,6 @@ def _column(dev: Device, model: _Model, column: int, out: dict[str, Any], bar: t
     out["sensor_zero_count_stderr"][pins] = h[-150:].std(axis=0) / model.resolution / math.sqrt(150)
     for k, duty in enumerate(duties):
         window = _window(duty)
-        if k == 0:
-            # From the bottom stop to just short of the first window, faster than its run.
-            _approach(dev, model, column, window[0] - SLOW_RUN_MARGIN_M)
         for batch in _up_batches(rows, model, duty):
             t, h, line = _travel(dev, model, batch, column, duty, +1)
             speeds[+1][k, batch], speed_err[+1][k, batch] = _speeds(t, h, +1, window)
@@ -785,20 +754,24 @@ def _open_counts(cols: int) -> list[int]:
     return sorted({n for n in (1, 2, 4, 8, 16, 32, 64, 128, 256, 512) if n < cols} | {cols})
 
 
-def _summed_flows(t: npt.NDArray[np.float64], h: npt.NDArray[np.float64], area: float,
-                  clear: tuple[float, float]) -> npt.NDArray[np.float64]:
+def _summed_flows(t: npt.NDArray[np.float64], h: npt.NDArray[np.float64], area: float) -> npt.NDArray[np.float64]:
     """Each row's flow, m³/s, from ``h`` (ticks × rows × its open pins, m): the slope of the
-    open pins' summed height while every one of them is within ``clear`` (m), times the
-    piston's area — the valve's flow however it splits between the pins (each pin's own speed
-    over a window of its own would count a pin speeding up once another has stopped). The
-    first fifth of that stretch is left out (the flow settling after the start); NaN where it
-    is shorter than 40 ticks."""
+    open pins' summed height over the middle of its change (from :data:`ROW_FLOW_MIDDLE`'s
+    first fraction of it to its second), times the piston's area — the valve's flow however it
+    splits. Pins that share a valve do not move together: the least loaded takes the flow
+    first, the next once it stops, so neither one pin's speed nor a stretch with every pin
+    moving measures it. NaN where the sum moved less than a millimetre or the middle is
+    shorter than 20 ticks."""
     flows = np.full(h.shape[1], np.nan)
     for r in range(h.shape[1]):
-        inside = np.flatnonzero(np.all((h[:, r] > clear[0]) & (h[:, r] < clear[1]), axis=1))
-        if inside.size >= 40:
-            kept = inside[inside.size // 5:]
-            speed, _ = _slope(t[kept], h[kept, r].sum(axis=1))
+        total = h[:, r].sum(axis=1)
+        change = total[-1] - total[0]
+        if abs(change) < 1e-3:
+            continue
+        done = (total - total[0]) / change
+        kept = np.flatnonzero((done >= ROW_FLOW_MIDDLE[0]) & (done <= ROW_FLOW_MIDDLE[1]))
+        if kept.size >= 20:
+            speed, _ = _slope(t[kept], total[kept])
             flows[r] = abs(speed) * area
     return flows
 
@@ -813,35 +786,41 @@ def _row_flows(dev: Device, model: _Model, bar: tqdm | None) -> tuple[list[list[
     limit = dev.params["control"]["duty_limit"]
     everyone = np.arange(dev.rows)
 
-    def run(rows_on: np.ndarray, n_open: int, direction: int, opened: np.ndarray) -> np.ndarray:
-        """The rows' flows with their open pins driven at the duty limit (:func:`_summed_flows`).
-        Up from the bottom until every pin is :data:`SLOW_WINDOW_S` of its expected speed (the
-        valve's flow shared) clear of the stop, at most to the top; down until the first pin
-        is back near the bottom."""
+    def run(rows_on: np.ndarray, n_open: int, direction: int, opened: np.ndarray,
+            distance: npt.NDArray[np.float64]) -> tuple[np.ndarray, np.ndarray]:
+        """The rows' flows with their open pins driven at the duty limit (:func:`_summed_flows`)
+        until each row's pins moved ``distance`` (m, summed; per row) or stopped; returns the
+        flows and how far each row's pins moved."""
         _drive(dev, np.where(np.isin(everyone, rows_on), direction * limit, 0.0), opened)
         pins = (rows_on[:, None] * dev.cols + np.arange(n_open)[None, :]).ravel()
-        expected = FULL_SPEED_M_PER_S / n_open
-        clear = (STOP_CLEARANCE_M, model.stroke - STOP_CLEARANCE_M)
-        end = min(clear[0] + max(expected * SLOW_WINDOW_S, SLOW_WINDOW_MIN_M) + SLOW_RUN_MARGIN_M, clear[1])
+        start: list[npt.NDArray[np.float64]] = []
 
-        def done(heights: npt.NDArray[np.float64]) -> bool:
-            ours = heights[pins]
-            return bool(np.all(ours >= end) if direction > 0 else np.any(ours <= clear[0]))
+        def moved(heights: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+            total = heights[pins].reshape(len(rows_on), n_open).sum(axis=1)
+            if not start:
+                start.append(total)
+            return cast(npt.NDArray[np.float64], direction * (total - start[0]))
 
-        # Twice the time a pin at the expected speed takes to cross the whole stroke.
-        t, h, _ = _sample(dev, 0.4 + 2.0 * model.stroke / expected, pins=pins, until=done)
+        t, h, _ = _sample(dev, ROW_FLOW_LIMIT_S, pins=pins, until=lambda hh: bool(np.all(moved(hh) >= distance)))
         _drive(dev, np.zeros(dev.rows), opened)
-        return _summed_flows(t, h.reshape(len(t), len(rows_on), n_open), model.area, clear)
+        h = h.reshape(len(t), len(rows_on), n_open)
+        return _summed_flows(t, h, model.area), direction * (h[-1].sum(axis=1) - h[0].sum(axis=1))
     for k, n_open in enumerate(counts):
         opened = np.arange(dev.cols) < n_open
         _drive(dev, np.full(dev.rows, -0.9), opened)
         _sample(dev, 0.8 if n_open > 2 else 0.5, pins=[])
+        rose = np.zeros(dev.rows)
+        # (Short of the top stop with one pin open.)
+        rise = min(ROW_FLOW_RISE_M, n_open * (model.stroke - 0.006))
         for batch in _row_batches(dev.rows, model.area * FULL_SPEED_M_PER_S):
-            up[batch, k] = run(batch, n_open, +1, opened)
-        # Every row's pins are clear of the bottom now, at rest: down together.
-        down[:, k] = run(everyone, n_open, -1, opened)
+            up[batch, k], rose[batch] = run(batch, n_open, +1, opened, np.full(len(batch), rise))
+        # Down together (to the sink), each row as far as its pins rose.
+        down[:, k], _ = run(everyone, n_open, -1, opened, 0.9 * rose)
         if bar is not None:
             bar.update(1)
+    # Every pin back on the bottom stop before the columns are sealed.
+    _drive(dev, np.full(dev.rows, -0.9), np.arange(dev.cols) < counts[-1])
+    _sample(dev, 0.8, pins=[])
     _drive(dev, np.zeros(dev.rows), np.zeros(dev.cols, bool))
     return up.tolist(), down.tolist(), counts
 
@@ -884,7 +863,6 @@ def _nominal_up_offset(device: str, model: _Model) -> float:
     for duty in LINE_DUTIES:
         probe.open_loop([-0.9])
         _sample(probe, 0.5, pins=[])
-        _approach(probe, model, 0, _window(duty)[0] - SLOW_RUN_MARGIN_M)
         t, h, _ = _travel(probe, model, [0], 0, duty, +1)
         speeds.append(_speeds(t, h, +1, _window(duty))[0][0])
     fitted = np.asarray(LINE_DUTIES) <= LINE_FIT_MAX_DUTY
