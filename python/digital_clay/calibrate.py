@@ -585,7 +585,11 @@ def _lift_off(dev: Device, model: _Model, column: int) -> np.ndarray:
     _drive(dev, np.full(rows, -0.9), opened)
     _sample(dev, 0.4, pins=[])
     _drive(dev, np.zeros(rows), opened)
-    return np.nanmean(np.array(times), axis=0) if np.isfinite(times).any() else np.full(rows, np.nan)
+    stacked = np.array(times)
+    rose = np.isfinite(stacked).any(axis=0)
+    mean = np.full(rows, np.nan)
+    mean[rose] = np.nanmean(stacked[:, rose], axis=0)
+    return mean
 
 
 def _membranes(dev: Device, model: _Model, out: dict[str, Any], bar: tqdm | None) -> None:
