@@ -111,6 +111,14 @@ DEPTH_PRESS_TARGET = 1.25
 DEPTH_PRESS_SIZES = (5, 100)
 
 
+def depth_presses(r: dict) -> list[tuple[dict, dict, float]]:
+    """Each press by depth of the run ``r`` with the hand's press at its size and the ratio
+    of their whole ticks (depth / hand); sizes without a hand's press are left out."""
+    hands = {p["pins"]: p for p in r["points"] if p["scenario"] == "press"}
+    return [(p, hands[p["pins"]], p["total_ns_per_pin_tick"] / hands[p["pins"]]["total_ns_per_pin_tick"])
+            for p in r.get("press_by_depth", []) if p["pins"] in hands]
+
+
 def targets(r: dict) -> list[dict]:
     """Each performance target against the scaling run ``r``: what it asks, what was measured,
     and whether it was met."""
@@ -133,10 +141,8 @@ def targets(r: dict) -> list[dict]:
         check(f"200x200 {kind}: whole tick >= 0.5x real time", (40_000, kind), "x_real_time", 0.5, False)
     check("100x100 driven: whole tick >= 0.25x real time", (10_000, "driven"), "x_real_time", 0.25, False)
     check("5x5 press: whole tick >= 200x real time", (25, "press"), "x_real_time", 200.0, False)
-    hand = found.get((25, "press"))
-    for point in r.get("press_by_depth", []):
-        if point["pins"] == 25 and hand is not None:
-            ratio = point["total_ns_per_pin_tick"] / hand["total_ns_per_pin_tick"]
+    for point, _, ratio in depth_presses(r):
+        if point["pins"] == 25:
             checks.append({"target": f"5x5 press by depth: whole tick <= {DEPTH_PRESS_TARGET:g}x the hand's press",
                            "value": ratio, "bound": DEPTH_PRESS_TARGET, "met": ratio <= DEPTH_PRESS_TARGET})
     return checks
@@ -181,13 +187,11 @@ def scaling_markdown(r: dict) -> str:
     if one:
         lines += ["", "The 100×100 stack on one thread in the same run: " + ", ".join(
             f"{kind} {q['stack_ns_per_pin_tick']:.1f} ns" for kind, q in one.items()) + "."]
-    hands = {q["pins"]: q for q in r["points"] if q["scenario"] == "press"}
-    depth = [q for q in r.get("press_by_depth", []) if q["pins"] in hands]
+    depth = depth_presses(r)
     if depth:
         lines += ["", "A press by a fingertip's depth (the page's drag) in the same run, whole tick: " + ", ".join(
-            f"{q['rows']}×{q['cols']} {q['total_ns_per_pin_tick']:.1f} ns "
-            f"({q['total_ns_per_pin_tick'] / hands[q['pins']]['total_ns_per_pin_tick']:.2f}× the hand's press)"
-            for q in depth) + "."]
+            f"{q['rows']}×{q['cols']} {q['total_ns_per_pin_tick']:.1f} ns ({ratio:.2f}× the hand's press)"
+            for q, _, ratio in depth) + "."]
     floor = r["bandwidth_floor_ns_per_pin_tick"]
     lines += ["", f"Floor: {r['per_pin_channels']} per-pin channels written and read each tick, "
                   f"{r['bytes_per_pin_tick']} B per pin-tick at this machine's {r['bandwidth_gb_s']:.1f} GB/s copy "
@@ -352,15 +356,13 @@ def print_scaling(r: dict) -> None:
             print(f"{p['rows']:>4}x{p['cols']:<3} twin {f['twin_ns_per_pin_tick']:8.1f} ns/pin-tick "
                   f"({f['twin_ns_per_pin_tick'] / p['twin_ns_per_pin_tick']:.1f}x the shortcuts' "
                   f"{p['twin_ns_per_pin_tick']:.1f}), whole tick {f['x_real_time']:.3g} x RT")
-    hands = {p["pins"]: p for p in r["points"] if p["scenario"] == "press"}
-    if r.get("press_by_depth"):
+    depth = depth_presses(r)
+    if depth:
         print("a press by a fingertip's depth (the page's drag) beside the hand's press, whole tick:")
-    for p in r.get("press_by_depth", []):
-        hand = hands[p["pins"]]
+    for p, hand, ratio in depth:
         print(f"{p['rows']:>4}x{p['cols']:<3} by depth {p['total_ns_per_pin_tick']:8.1f} ns/pin-tick "
               f"({p['total_ns_per_pin_tick'] * p['pins'] / 1e3:.1f} us a tick), hand "
-              f"{hand['total_ns_per_pin_tick']:8.1f}: "
-              f"{p['total_ns_per_pin_tick'] / hand['total_ns_per_pin_tick']:.2f}x the hand's")
+              f"{hand['total_ns_per_pin_tick']:8.1f}: {ratio:.2f}x the hand's")
     threads = max(p["stack_threads"] for p in r["points"])
     print(f"the stack ran on {threads} thread(s) from 2048 pins (one below)")
     print(f"floor: {r['per_pin_channels']} per-pin channels written and read each tick = "

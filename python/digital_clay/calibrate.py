@@ -215,6 +215,19 @@ def _drive(dev: Device, duties: Iterable[float], open_columns: Iterable[bool]) -
     dev.open_loop(list(map(float, duties)), [bool(c) for c in open_columns])
 
 
+def _batch_duties(rows: int, batch: npt.ArrayLike, duty: float, others: float = 0.0) -> npt.NDArray[np.float64]:
+    """Row duties: ``duty`` on the rows of ``batch``, ``others`` on the rest."""
+    return np.where(np.isin(np.arange(rows), batch), duty, others)
+
+
+def _to_bottom(dev: Device, opened: npt.NDArray[np.bool_], seconds: float = 0.4) -> None:
+    """Every row's open pins down to the bottom stop (a run to the sink: every row at once),
+    then every row valve shut."""
+    _drive(dev, np.full(dev.rows, -0.9), opened)
+    _sample(dev, seconds, pins=[])
+    _drive(dev, np.zeros(dev.rows), opened)
+
+
 def _sample(dev: Device, seconds: float, until: Callable[[npt.NDArray[np.float64]], bool] | None = None,
             pins: npt.ArrayLike | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Read the sensors every tick for ``seconds`` (or until ``until(heights)`` is true, on
@@ -481,7 +494,7 @@ def _column(dev: Device, model: _Model, column: int, out: dict[str, Any], bar: t
                 out["_full_line_pa"][pins[batch]] = line[inside].mean() if inside.any() else model.supply_pa
             if duty == 0.9:
                 # Held on the top stop: the sensor's span.
-                _drive(dev, np.where(np.isin(everyone, batch), 0.9, 0.0), opened)
+                _drive(dev, _batch_duties(rows, batch, 0.9), opened)
                 _, ht, _ = _sample(dev, 0.15, pins=pins[batch])
                 _drive(dev, np.zeros(rows), opened)
                 out["sensor_top_count"][pins[batch]] = zero[batch] + ht[-100:].mean(axis=0) / model.resolution
@@ -520,18 +533,15 @@ def _friction_stairs(dev: Device, model: _Model, column: int, out: dict[str, Any
     batch's valves are shut once its stairs are done, so the next batch's line levels do not
     reach it."""
     rows = dev.rows
-    everyone = np.arange(rows)
     opened = np.arange(dev.cols) == column
-    _drive(dev, np.full(rows, -0.9), opened)
-    _sample(dev, 0.4, pins=[])
-    _drive(dev, np.zeros(rows), opened)
+    _to_bottom(dev, opened)
     # Each batch takes the levels upwards from the holding pressure (taken downwards, the line
     # lags each step down and the friction read twice as far off).
     for batch in _row_batches(rows, model.area * STAIR_SPEED_M_PER_S, STAIR_BATCH_FLOW_M3_PER_S):
         pins = np.asarray(batch) * dev.cols + column
         dev.set_supply_pressure(model.holding_pa)
         _sample(dev, 0.3, pins=[])
-        _drive(dev, np.where(np.isin(everyone, batch), 1.0, 0.0), opened)
+        _drive(dev, _batch_duties(rows, batch, 1.0), opened)
         for level in range(STAIR_LEVELS):
             dev.set_supply_pressure(model.holding_pa + level * STAIR_STEP_PA)
             _sample(dev, STAIR_SETTLE_S, pins=[])
@@ -549,9 +559,7 @@ def _friction_stairs(dev: Device, model: _Model, column: int, out: dict[str, Any
                 break
         _drive(dev, np.zeros(rows), opened)
     dev.release_supply()
-    _drive(dev, np.full(rows, -0.9), opened)
-    _sample(dev, 0.4, pins=[])
-    _drive(dev, np.zeros(rows), opened)
+    _to_bottom(dev, opened)
 
 
 def _lift_off(dev: Device, model: _Model, column: int) -> np.ndarray:
@@ -561,7 +569,6 @@ def _lift_off(dev: Device, model: _Model, column: int) -> np.ndarray:
     valve, into the open membrane's compliance. The rows lift in batches the supply feeds at
     full flow while the others keep venting. NaN where a pin did not rise."""
     rows = dev.rows
-    everyone = np.arange(rows)
     opened = np.arange(dev.cols) == column
     vent = np.full(rows, -1.0)
     times = []
@@ -570,7 +577,7 @@ def _lift_off(dev: Device, model: _Model, column: int) -> np.ndarray:
         _sample(dev, 0.5, pins=[])
         crossed = np.full(rows, np.nan)
         for batch in _row_batches(rows, model.area * FULL_SPEED_M_PER_S):
-            _drive(dev, np.where(np.isin(everyone, batch), 1.0, -1.0), opened)
+            _drive(dev, _batch_duties(rows, batch, 1.0, -1.0), opened)
             start = dev.time
             t, h, _ = _sample(dev, 0.12, pins=np.asarray(batch) * dev.cols + column)
             _drive(dev, vent, opened)
@@ -582,9 +589,7 @@ def _lift_off(dev: Device, model: _Model, column: int) -> np.ndarray:
                     f = (LIFT_OFF_M - h[k - 1, j]) / max(h[k, j] - h[k - 1, j], 1e-9)
                     crossed[r] = t[k - 1] + f * (t[k] - t[k - 1]) - start
         times.append(crossed)
-    _drive(dev, np.full(rows, -0.9), opened)
-    _sample(dev, 0.4, pins=[])
-    _drive(dev, np.zeros(rows), opened)
+    _to_bottom(dev, opened)
     stacked = np.array(times)
     rose = np.isfinite(stacked).any(axis=0)
     mean = np.full(rows, np.nan)
@@ -738,11 +743,9 @@ def _park(dev: Device, model: _Model, columns: Iterable[int], watch: LeakWatch |
     rise_s = LEAK_HEIGHT_M / ((0.5 - 0.18) / 4.2)
     for column in columns:
         opened = np.arange(dev.cols) == column
-        _drive(dev, np.full(dev.rows, -0.9), opened)
-        _sample(dev, 0.4, pins=[])
-        _drive(dev, np.zeros(dev.rows), opened)
+        _to_bottom(dev, opened)
         for batch in _up_batches(dev.rows, model, 0.5):
-            _drive(dev, np.where(np.isin(np.arange(dev.rows), batch), 0.5, 0.0), opened)
+            _drive(dev, _batch_duties(dev.rows, batch, 0.5), opened)
             _sample(dev, rise_s, pins=[])
             _drive(dev, np.zeros(dev.rows), opened)
         _drive(dev, np.zeros(dev.rows), closed)
@@ -795,15 +798,15 @@ def _row_flows(dev: Device, model: _Model, bar: tqdm | None) -> tuple[list[list[
         """The rows' flows with their open pins driven at the duty limit (:func:`_summed_flows`)
         until each row's pins moved ``distance`` (m, summed; per row) or stopped; returns the
         flows and how far each row's pins moved."""
-        _drive(dev, np.where(np.isin(everyone, rows_on), direction * limit, 0.0), opened)
+        _drive(dev, _batch_duties(dev.rows, rows_on, direction * limit), opened)
         pins = (rows_on[:, None] * dev.cols + np.arange(n_open)[None, :]).ravel()
-        start: list[npt.NDArray[np.float64]] = []
+        start: npt.NDArray[np.float64] | None = None
 
         def moved(heights: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+            nonlocal start
             total = heights[pins].reshape(len(rows_on), n_open).sum(axis=1)
-            if not start:
-                start.append(total)
-            return cast(npt.NDArray[np.float64], direction * (total - start[0]))
+            start = total if start is None else start
+            return cast(npt.NDArray[np.float64], direction * (total - start))
 
         t, h, _ = _sample(dev, ROW_FLOW_LIMIT_S, pins=pins, until=lambda hh: bool(np.all(moved(hh) >= distance)))
         _drive(dev, np.zeros(dev.rows), opened)
@@ -823,8 +826,7 @@ def _row_flows(dev: Device, model: _Model, bar: tqdm | None) -> tuple[list[list[
         if bar is not None:
             bar.update(1)
     # Every pin back on the bottom stop before the columns are sealed.
-    _drive(dev, np.full(dev.rows, -0.9), np.arange(dev.cols) < counts[-1])
-    _sample(dev, 0.8, pins=[])
+    _to_bottom(dev, np.arange(dev.cols) < counts[-1], 0.8)
     _drive(dev, np.zeros(dev.rows), np.zeros(dev.cols, bool))
     return up.tolist(), down.tolist(), counts
 

@@ -66,7 +66,8 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     return metrics
 
 
-def _minutes(seconds: float) -> str:
+def _duration(seconds: float) -> str:
+    """``seconds`` in s, min or h, whichever reads best."""
     return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min" if seconds < 7200 else f"{seconds / 3600:.2f} h"
 
 
@@ -76,10 +77,10 @@ def report(metrics: dict) -> str:
     stage_rows = [[name.replace("_", " "), f"{small['stages'][name]:.1f}", f"{column['stages'][name]:.1f}"]
                   for name in small["stages"]]
     targets = metrics["targets_s"]
-    totals = [["gt-5x5 (measured)", _minutes(small["device_time_s"]), _minutes(targets["gt-5x5"]),
+    totals = [["gt-5x5 (measured)", _duration(small["device_time_s"]), _duration(targets["gt-5x5"]),
                f"{small['device_time_s'] / targets['gt-5x5']:.2f}"],
-              ["gt-100x100 (at most, from its parts)", _minutes(large["total_at_most_s"]),
-               _minutes(targets["gt-100x100"]), f"{large['total_at_most_s'] / targets['gt-100x100']:.2f}"]]
+              ["gt-100x100 (at most, from its parts)", _duration(large["total_at_most_s"]),
+               _duration(targets["gt-100x100"]), f"{large['total_at_most_s'] / targets['gt-100x100']:.2f}"]]
     flows = metrics["row_flow_slice"]
     return f"""# How long calibrating a unit takes
 
@@ -94,11 +95,11 @@ its row flows are those of one open pin only):
 
 {markdown_table(["stage", "gt-5x5", "100×1"], stage_rows)}
 
-The gt-100x100: {large['columns']} columns of {_minutes(large['per_column_s'])} each (a column's
+The gt-100x100: {large['columns']} columns of {_duration(large['per_column_s'])} each (a column's
 turn and its two parkings, as measured on the 100×1), the row flows at most
-{_minutes(large['row_flows_at_most_s'])} ({flows['rows']}×{flows['cols']} slice,
+{_duration(large['row_flows_at_most_s'])} ({flows['rows']}×{flows['cols']} slice,
 {flows['device_time_s']:.0f} s, × {metrics['row_flow_batches']} batches of rows) and the supply's
-readings: at most {_minutes(large['total_at_most_s'])}. The leak test needs no time of its own
+readings: at most {_duration(large['total_at_most_s'])}. The leak test needs no time of its own
 there (every pin is watched far longer than its {routine.LEAK_HOLD_S:g} s while the columns
 take their turns).
 """
