@@ -208,6 +208,8 @@ struct PinFilter {
     sealed_settled: bool,
     /// Whether the filter has run with the adapter open since its last reset.
     seen_open: bool,
+    /// Woken from dormancy by its averaged height's move, and neither moving nor pushed since.
+    woke_calm: bool,
     /// How many ticks the calm has lasted (see [`PinFilter::calm_needed`]).
     calm_ticks: u32,
     /// Sealed: the force estimate averaged as the height is (N), and that force when the calm
@@ -222,9 +224,10 @@ struct PinFilter {
 
 impl PinFilter {
     /// The calm, in ticks, after which the sealed filter sleeps: [`SETTLED_SEAL_CALM_TICKS`]
-    /// for a pin sealed settled, else [`DORMANT_AFTER_TICKS`].
+    /// for a pin sealed settled, or woken by its average's move and calm since, else
+    /// [`DORMANT_AFTER_TICKS`].
     fn calm_needed(&self) -> u32 {
-        if self.sealed_settled {
+        if self.sealed_settled || self.woke_calm {
             SETTLED_SEAL_CALM_TICKS
         } else {
             DORMANT_AFTER_TICKS
@@ -308,7 +311,9 @@ pub struct NonlinearKalman {
 pub const DORMANT_AFTER_TICKS: u32 = 500;
 
 /// The calm, in ticks, after which the filter of a pin sealed settled and untouched (seen at
-/// rest and without a force while open) sleeps: the averaged height's time constant.
+/// rest and without a force while open), or woken from dormancy by its averaged height's move
+/// and neither moving nor pushed since (the leak's creep, touch or not), sleeps: the averaged
+/// height's time constant.
 pub const SETTLED_SEAL_CALM_TICKS: u32 = 128;
 
 /// Ticks after the last touched tick during which the array still counts as touched.
@@ -549,6 +554,7 @@ impl NonlinearKalman {
                 // settle (started from the filter's height, not one noisy reading), not after
                 // the full calm a pin sealed moving or pushed needs.
                 pin.sealed_settled = settled;
+                pin.woke_calm = false;
                 pin.calm_ticks = 0;
                 let watched = if settled { filtered_height } else { height };
                 pin.calm_force = push;
@@ -572,6 +578,10 @@ impl NonlinearKalman {
                     return;
                 }
                 *dormant = false;
+                // Most wakes are the leak's creep (every ≈15 s): a filter that finds no motion
+                // and no force sleeps again after the average's own time, touch or not (a pin
+                // sealed moving or pushed needs the full calm, which a push restarts).
+                pin.woke_calm = true;
                 pin.calm_ticks = 0;
                 pin.calm_force = pin.force_mean;
                 pin.anchor = pin.sealed_mean;
@@ -647,6 +657,7 @@ impl NonlinearKalman {
                 // height leaving the anchor alone is the average still settling.)
                 let still = pin.s[1].abs() < SETTLED_SEAL_SPEED_M_PER_S && pin.force_mean.abs() < DORMANT_FORCE_N;
                 pin.sealed_settled &= still;
+                pin.woke_calm &= still;
                 pin.calm_ticks = 0;
                 pin.calm_force = pin.force_mean;
                 pin.anchor = pin.sealed_mean;
@@ -654,6 +665,7 @@ impl NonlinearKalman {
             // The anchor stays where the calm began: the average has not left it since.
             *dormant = self.may_sleep && pin.calm_ticks >= pin.calm_needed();
             pin.sealed_settled &= !*dormant;
+            pin.woke_calm &= !*dormant;
         }
     }
 }
@@ -684,6 +696,7 @@ impl ForceObserver for NonlinearKalman {
             f.was_connected = true;
             f.calm_ticks = 0;
             f.sealed_settled = false;
+            f.woke_calm = false;
             f.seen_open = false;
         }
         self.force.fill(0.0);
@@ -937,6 +950,60 @@ mod tests {
         assert!(
             touched >= DORMANT_AFTER_TICKS - 1,
             "sealed settled during a touch, asleep after {touched} ticks"
+        );
+    }
+
+    #[test]
+    fn a_dormant_pin_woken_by_the_leaks_creep_sleeps_again_after_the_averages_time_even_during_a_touch() {
+        let file = DeviceFile::gt_5x5();
+        let lines = vec![crate::cell::feedforward::THESIS_DUTY_LINE];
+        let new =
+            |sleep: bool| NonlinearKalman::new(EkfModel::from_file(&file), lines.clone(), 1e-3).with_dormancy(sleep);
+        let (mut sleepy, mut awake) = (new(true), new(false));
+        let h0 = 0.020;
+        for f in [&mut sleepy, &mut awake] {
+            f.reset(&[h0]);
+        }
+        // Another pin of the array touched throughout; this one sealed from 0.3 s on, its
+        // height creeping down 4 µm/s (a leak past the model's): a wake every ≈12 s.
+        let (mut wakes, mut longest_awake, mut awake_for, mut worst) = (0, 0u32, 0u32, 0.0f64);
+        for k in 0..40_000u64 {
+            let t = k as f64 * 1e-3;
+            let connected = t < 0.3;
+            let h = [reading(h0 - 4e-6 * (t - 0.3).max(0.0), k)];
+            let was = sleepy.dormant()[0];
+            for f in [&mut sleepy, &mut awake] {
+                f.set_touched(true);
+                f.update(&h, &[0.0], &[0.0], &[connected]);
+            }
+            let now = sleepy.dormant()[0];
+            if was && !now {
+                wakes += 1;
+                awake_for = 0;
+            }
+            if !now && wakes > 0 {
+                awake_for += 1;
+                longest_awake = longest_awake.max(awake_for);
+            }
+            if t > 1.0 {
+                worst = worst.max((sleepy.force()[0] - awake.force()[0]).abs());
+            }
+        }
+        assert!(
+            (2..=5).contains(&wakes),
+            "the creep woke the filter {wakes} times in 40 s"
+        );
+        // Each wake lasts about the averaged height's time (the estimate settles on the sink,
+        // then calms), not the full calm a push needs.
+        assert!(
+            longest_awake < DORMANT_AFTER_TICKS / 2 + SETTLED_SEAL_CALM_TICKS,
+            "woken by the creep, awake for {longest_awake} ticks"
+        );
+        // Asleep, the estimate stands where it was while the awake filter follows the creep as
+        // a push (0.05 mm on ≈480 N/m is 24 mN): the bound of the press test above.
+        assert!(
+            worst < 0.06,
+            "dormant and awake filters differ by {worst} N under the creep"
         );
     }
 
