@@ -798,11 +798,12 @@ impl SurfaceStage {
             self.hot_area
                 .watch_light(&signals.force, &signals.force_valid, &signals.connected, s.dt);
         }
-        self.publish(tick);
         if phase == Phase::Idle && !self.displayed {
+            self.publish(tick);
             return;
         }
         if phase == Phase::Idle && self.push.is_some() {
+            self.publish(tick);
             if self.push_cannot_go_on(tick) {
                 // This tick holds; from the next the pushed column is refreshed back.
                 self.end_push();
@@ -822,17 +823,22 @@ impl SurfaceStage {
                     self.hot_area.begin();
                     self.refresh.phase = Phase::Hot;
                 }
+                // Published once, after the hold (nothing before it reads what is published).
                 self.hold(heights, tick);
                 self.publish(tick);
                 self.watch_drift(heights, false);
                 return;
             }
+            // No pin is hot (the watch never cools one): what it changed publishes nothing.
+            self.publish(tick);
             let maintain = phase == Phase::Idle && self.watch_drift(heights, true);
             tick.signals.maintenance_started = maintain;
             if phase == Phase::Idle && !maintain {
                 self.seal(tick);
                 return;
             }
+        } else {
+            self.publish(tick);
         }
         if self.refresh.phase != Phase::Idle {
             self.watch_drift(heights, false);
