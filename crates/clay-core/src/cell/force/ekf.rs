@@ -190,19 +190,23 @@ fn matmul(a: &[[f64; 4]; 4], b: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
     out
 }
 
-/// One pin's filter: its state `[y, v, p1, F]` and covariance, and what its sealing and its
-/// dormancy keep. Laid out in order with what a dormant pin's tick reads first (its flags, its
-/// averaged height and the anchor it is watched against: 24 bytes, in one cache line for three
-/// pins in four), so that a large array at rest streams a line per pin, not the whole filter.
+/// What a dormant pin's tick reads and writes, kept apart from its filter: 24 bytes a pin in
+/// one array, so that a large array at rest streams those (under half a cache line a pin), not
+/// a line of every pin's filter.
 #[derive(Debug, Clone, Copy, Default)]
-#[repr(C)]
-struct PinFilter {
+struct SealWatch {
     /// Sealed: the measured height averaged over the last ticks (m), and that height when the
     /// calm began.
     sealed_mean: f64,
     anchor: f64,
     /// Whether the pin's adapter was open on the last tick.
     was_connected: bool,
+}
+
+/// One pin's filter: its state `[y, v, p1, F]` and covariance, and what its sealing and its
+/// dormancy keep (besides its [`SealWatch`]).
+#[derive(Debug, Clone, Copy, Default)]
+struct PinFilter {
     /// Sealed settled (seen open, at rest and without a force) while nothing was touched, and
     /// neither touched, nor moving or pushed, nor asleep since.
     sealed_settled: bool,
@@ -284,6 +288,7 @@ pub struct NonlinearKalman {
     substeps: u32,
     q: [f64; 4],
     filters: Vec<PinFilter>,
+    watches: Vec<SealWatch>,
     force: Vec<f64>,
     valid: Vec<bool>,
     /// Whether each pin's filter is dormant (see [`DORMANT_AFTER_TICKS`]).
@@ -409,10 +414,11 @@ impl NonlinearKalman {
             hot: vec![false; pins],
             substeps: 5,
             q,
-            filters: vec![
-                PinFilter {
+            filters: vec![PinFilter::default(); pins],
+            watches: vec![
+                SealWatch {
                     was_connected: true,
-                    ..PinFilter::default()
+                    ..SealWatch::default()
                 };
                 pins
             ],
@@ -498,7 +504,7 @@ impl NonlinearKalman {
     fn update_pin(
         &self,
         i: usize,
-        pin: &mut PinFilter,
+        (pin, watch): (&mut PinFilter, &mut SealWatch),
         (force, valid, dormant): (&mut f64, &mut bool, &mut bool),
         (height, duty, connected): (f64, f64, bool),
         tick: &TickConstants,
@@ -514,7 +520,7 @@ impl NonlinearKalman {
         // their models would cost a cache miss each.
         let model = &self.models[i];
         let sealed = !connected;
-        if sealed == pin.was_connected {
+        if sealed == watch.was_connected {
             if sealed {
                 // This pin's friction band: the chamber's pressure at rest is known within it.
                 let band = model.pin.coulomb / model.pin.a1;
@@ -559,22 +565,20 @@ impl NonlinearKalman {
                 let watched = if settled { filtered_height } else { height };
                 pin.calm_force = push;
                 pin.force_mean = push;
-                pin.sealed_mean = watched;
-                pin.anchor = watched;
+                watch.sealed_mean = watched;
+                watch.anchor = watched;
             } else {
                 // Opening mixes the two volumes again, conserving oil (as the twin does).
                 pin.s[2] = (c_sealed * pin.s[2] + (c_open - c_sealed) * pin.trapped) / c_open;
             }
-            pin.was_connected = !sealed;
+            watch.was_connected = !sealed;
             *dormant = false;
         }
-        pin.seen_open |= !sealed;
         if sealed {
-            // A touch anywhere: the full calm from here on.
-            pin.sealed_settled &= !tick.touched;
-            pin.sealed_mean += SEALED_MEAN_WEIGHT * (height - pin.sealed_mean);
+            watch.sealed_mean += SEALED_MEAN_WEIGHT * (height - watch.sealed_mean);
             if *dormant {
-                if (pin.sealed_mean - pin.anchor).abs() < WAKE_M {
+                // Asleep, the filter itself is not read (its flags stand: sealed, not settled).
+                if (watch.sealed_mean - watch.anchor).abs() < WAKE_M {
                     return;
                 }
                 *dormant = false;
@@ -584,9 +588,12 @@ impl NonlinearKalman {
                 pin.woke_calm = true;
                 pin.calm_ticks = 0;
                 pin.calm_force = pin.force_mean;
-                pin.anchor = pin.sealed_mean;
+                watch.anchor = watch.sealed_mean;
             }
         }
+        pin.seen_open |= !sealed;
+        // A touch anywhere: the full calm from here on.
+        pin.sealed_settled &= !(sealed && tick.touched);
         let u = duty;
         let a = model.opening(u, &self.lines[i]);
         let dir = if u < 0.0 { -1.0 } else { 1.0 };
@@ -649,7 +656,7 @@ impl NonlinearKalman {
                 && (on_stop
                     || ((pin.force_mean - pin.calm_force).abs() < CALM_FORCE_N
                         && pin.force_mean.abs() < DORMANT_FORCE_N))
-                && (pin.sealed_mean - pin.anchor).abs() < 0.5 * WAKE_M;
+                && (watch.sealed_mean - watch.anchor).abs() < 0.5 * WAKE_M;
             if calm {
                 pin.calm_ticks += 1;
             } else {
@@ -660,7 +667,7 @@ impl NonlinearKalman {
                 pin.woke_calm &= still;
                 pin.calm_ticks = 0;
                 pin.calm_force = pin.force_mean;
-                pin.anchor = pin.sealed_mean;
+                watch.anchor = watch.sealed_mean;
             }
             // The anchor stays where the calm began: the average has not left it since.
             *dormant = self.may_sleep && pin.calm_ticks >= pin.calm_needed();
@@ -692,8 +699,10 @@ impl ForceObserver for NonlinearKalman {
             self.restart(i, h, rest);
             self.filters[i].trapped = rest;
         }
+        for w in &mut self.watches {
+            w.was_connected = true;
+        }
         for f in &mut self.filters {
-            f.was_connected = true;
             f.calm_ticks = 0;
             f.sealed_settled = false;
             f.woke_calm = false;
@@ -728,21 +737,23 @@ impl ForceObserver for NonlinearKalman {
         };
         // Borrowed out for the update (moves, no allocation) and put back after, so that the
         // settings can be read while each pin's filter changes.
-        let mut filters = std::mem::take(&mut self.filters);
+        let (mut filters, mut watches) = (std::mem::take(&mut self.filters), std::mem::take(&mut self.watches));
         let (mut force, mut valid, mut dormant) = (
             std::mem::take(&mut self.force),
             std::mem::take(&mut self.valid),
             std::mem::take(&mut self.dormant),
         );
-        for (i, pin) in filters.iter_mut().enumerate() {
+        for (i, (pin, watch)) in filters.iter_mut().zip(watches.iter_mut()).enumerate() {
             let reading = (
                 heights[i],
                 applied_duty.get(i).copied().unwrap_or(0.0),
                 connected.get(i).copied().unwrap_or(true),
             );
-            self.update_pin(i, pin, (&mut force[i], &mut valid[i], &mut dormant[i]), reading, &tick);
+            let outputs = (&mut force[i], &mut valid[i], &mut dormant[i]);
+            self.update_pin(i, (pin, watch), outputs, reading, &tick);
         }
-        (self.filters, self.force, self.valid, self.dormant) = (filters, force, valid, dormant);
+        (self.filters, self.watches) = (filters, watches);
+        (self.force, self.valid, self.dormant) = (force, valid, dormant);
     }
 
     fn force(&self) -> &[f64] {

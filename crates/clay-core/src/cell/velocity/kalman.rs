@@ -33,6 +33,9 @@ pub struct ModelKalman {
     r: f64,
     stroke: f64,
     lines: Vec<DutyLine>,
+    /// Whether every pin's line gives no speed at zero duty: a pin given none (a sealed one)
+    /// then needs no read of its line.
+    still_at_zero_duty: bool,
     s: Vec<[f64; 3]>,
     /// The covariance, one for every pin: the filter is linear and time-invariant (the duty
     /// enters the state, not the covariance) and every pin starts from the same one, so the
@@ -52,6 +55,7 @@ impl ModelKalman {
             q: [1e-12, k.velocity_noise_m_per_s.powi(2), k.bias_noise_m_per_s.powi(2)],
             r: k.sensor_noise_m.powi(2) + k.resolution_m.powi(2) / 12.0,
             stroke: k.stroke_m,
+            still_at_zero_duty: lines.iter().all(|l| l.velocity(0.0) == 0.0),
             lines,
             s: vec![[0.0; 3]; pins],
             p: [[0.0; 3]; 3],
@@ -110,7 +114,12 @@ impl VelocityEstimator for ModelKalman {
         for i in 0..heights.len() {
             let [x, v, d] = self.s[i];
             let u = applied_duty.get(i).copied().unwrap_or(0.0);
-            let mut drive = self.lines[i].velocity(u) + d;
+            let speed = if u == 0.0 && self.still_at_zero_duty {
+                0.0
+            } else {
+                self.lines[i].velocity(u)
+            };
+            let mut drive = speed + d;
             // At an end stop the pin cannot move further into it, whatever the duty says.
             if (x <= 0.0 && drive < 0.0) || (x >= self.stroke && drive > 0.0) {
                 drive = 0.0;
