@@ -135,8 +135,6 @@ pub struct HotArea {
     /// Exponential average of the measured heights (τ ≈ 10 ticks): touches and settling are
     /// judged on it, not on single quantised, noisy samples.
     pub(super) smoothed: Vec<f64>,
-    /// Its value one tick earlier.
-    smoothed_last: Vec<f64>,
     /// Exponential average (τ ≈ 20 ticks) of the smoothed height's rate of change, m/s: a touch
     /// sinks a pin at ≥ 10 mm/s, the sensor noise and the leak drift do not.
     pub(super) sink_rate: Vec<f64>,
@@ -186,6 +184,9 @@ pub struct HotArea {
     /// Whether the seal state above may hold anything (the rigid mode has served this hot
     /// area since it was last cleared).
     sealing: bool,
+    /// The columns with a hot pin, ascending (the hold's scratch: capacity for every pin, so
+    /// that it never allocates).
+    hot_columns: Vec<usize>,
     /// Hot areas detected.
     pub(super) touches: u64,
 }
@@ -195,7 +196,6 @@ impl HotArea {
     pub fn new(pins: usize) -> Self {
         Self {
             smoothed: vec![0.0; pins],
-            smoothed_last: vec![0.0; pins],
             sink_rate: vec![0.0; pins],
             pushed_ticks: vec![0; pins],
             settled_pin: vec![false; pins],
@@ -218,18 +218,18 @@ impl HotArea {
             losing_ticks: vec![0; pins],
             lifted: vec![0; pins],
             sealing: false,
+            hot_columns: Vec::with_capacity(pins),
             touches: 0,
         }
     }
 
     /// Take this tick's measured heights into the smoothed heights and sink rates.
     pub fn observe(&mut self, heights: &[f64], dt: f64) {
-        self.smoothed_last.copy_from_slice(&self.smoothed);
-        for (m, &h) in self.smoothed.iter_mut().zip(heights) {
-            *m += 0.1 * (h - *m);
-        }
-        for i in 0..self.sink_rate.len() {
-            let rate = (self.smoothed[i] - self.smoothed_last[i]) / dt;
+        for i in 0..self.smoothed.len() {
+            let last = self.smoothed[i];
+            let now = last + 0.1 * (heights[i] - last);
+            self.smoothed[i] = now;
+            let rate = (now - last) / dt;
             self.sink_rate[i] += 0.05 * (rate - self.sink_rate[i]);
         }
     }
@@ -372,10 +372,11 @@ impl HotArea {
             // Where the rest reading counts, a push by force is one that sank the pin as a
             // finger does (a light touch first): a pin the leak let sink under its drift
             // maintenance (paused while a hot area is held) reads a phantom force of its own.
-            let pressing = force_valid[i] && force[i] > PUSH_ON_N && (self.light[i] || !self.rest_primed[i]);
-            if below > tolerance && (sinking || pressing || self.hot[i]) {
+            // (Judged only on a pin below its shape: most are not, and their forces go unread.)
+            let pressing = || force_valid[i] && force[i] > PUSH_ON_N && (self.light[i] || !self.rest_primed[i]);
+            if below > tolerance && (sinking || self.hot[i] || pressing()) {
                 self.pushed_ticks[i] = self.pushed_ticks[i].saturating_add(1);
-            } else if below <= 0.7 * tolerance {
+            } else if below <= 0.7 * tolerance && self.pushed_ticks[i] != 0 {
                 self.pushed_ticks[i] = 0;
             }
             if self.pushed_ticks[i] >= PUSHED_TICKS && !self.hot[i] && self.settled_pin[i] {
@@ -440,9 +441,12 @@ impl HotArea {
         let seal_ticks = (SEAL_S / s.dt).ceil() as u32;
         for i in 0..self.hot.len() {
             if !self.hot[i] {
-                self.sealed_ticks[i] = 0;
-                self.losing_ticks[i] = 0;
-                self.lifted[i] = 0;
+                // Read, not written, on the many pins already clear.
+                if self.sealed_ticks[i] != 0 || self.losing_ticks[i] != 0 || self.lifted[i] != 0 {
+                    self.sealed_ticks[i] = 0;
+                    self.losing_ticks[i] = 0;
+                    self.lifted[i] = 0;
+                }
                 continue;
             }
             let height = self.smoothed[i];
@@ -539,9 +543,12 @@ impl HotArea {
                 open[i % cols] = true;
             }
         }
-        for i in 0..self.hot.len() {
-            if self.sealed_ticks[i] > 0 {
-                open[i % cols] = false;
+        // Only the hot columns hold hot pins and open ones: the rows are judged on them.
+        self.hot_columns.clear();
+        self.hot_columns.extend((0..cols).filter(|&c| open[c]));
+        for &c in &self.hot_columns {
+            if (0..rows).any(|r| self.sealed_ticks[r * cols + c] > 0) {
+                open[c] = false;
             }
         }
         let mut calm = true;
@@ -549,7 +556,7 @@ impl HotArea {
             let mut lead = None;
             let mut worst = 0.0;
             let mut worst_open = 0.0;
-            for c in 0..cols {
+            for &c in &self.hot_columns {
                 let i = r * cols + c;
                 let off = (target[i] - self.smoothed[i]).abs();
                 if self.hot[i] {
@@ -562,7 +569,7 @@ impl HotArea {
             }
             // Every open pin of the row shares its channel: stop lifting once any of them
             // would be lifted past its own target.
-            let overfull = (0..cols).any(|c| {
+            let overfull = self.hot_columns.iter().any(|&c| {
                 let i = r * cols + c;
                 open[c] && self.smoothed[i] - target[i] > 0.5 * s.tolerance_m
             });
@@ -583,7 +590,7 @@ impl HotArea {
             if worst > 0.7 * s.tolerance_m {
                 calm = false;
             }
-            let held = (0..cols).any(|c| {
+            let held = self.hot_columns.iter().any(|&c| {
                 let i = r * cols + c;
                 let ignored = self.lifted[i] > 0 && force[i] < LIFTED_BIAS_N;
                 self.hot[i] && !ignored && force_valid[i] && force[i] > PUSH_OFF_N
