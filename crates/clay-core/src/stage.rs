@@ -280,15 +280,16 @@ impl Signals {
 
     /// Note the commands finally sent this tick, for the next tick's estimators. No allocation.
     pub fn note_applied(&mut self, commands: &Commands) {
-        let cols = self.cols;
-        for (i, (applied, connected)) in self.applied_duty.iter_mut().zip(&mut self.connected).enumerate() {
-            let open = commands.column_open.get(i % cols).copied().unwrap_or(false);
-            *applied = if open {
-                commands.row_duty.get(i / cols).copied().unwrap_or(0.0)
-            } else {
-                0.0
-            };
-            *connected = open;
+        let cols = self.cols.max(1);
+        // Row by row: no division per pin.
+        let rows = self.applied_duty.chunks_mut(cols).zip(self.connected.chunks_mut(cols));
+        for (r, (applied_row, connected_row)) in rows.enumerate() {
+            let duty = commands.row_duty.get(r).copied().unwrap_or(0.0);
+            for (c, (applied, connected)) in applied_row.iter_mut().zip(connected_row).enumerate() {
+                let open = commands.column_open.get(c).copied().unwrap_or(false);
+                *applied = if open { duty } else { 0.0 };
+                *connected = open;
+            }
         }
     }
 }
