@@ -417,6 +417,39 @@ def test_recordings_start_stop_and_download(client, tmp_path):
     assert wait_for(lambda f: f["loop"]["running"], client)["loop"]["running"]  # the loop runs on
 
 
+def test_a_download_under_way_survives_the_next_recording_and_a_lost_file_is_a_clear_404(client, service, tmp_path):
+    """Keeping a new recording removes the last one's file (in the server's temporary folder):
+    a download that opened it before ends whole, the next download gets the new one, and a
+    recording file removed by anything else is refused with a message, not a server error."""
+    def record() -> int:
+        assert client.post("/api/recording/start").status_code == 200
+        time.sleep(0.3)
+        r = client.post("/api/recording/stop")
+        assert r.status_code == 200
+        return r.json()["result"]["ticks"]
+
+    first_ticks = record()
+    first = service.last_recording
+    opened = service.open_last_recording()  # a download of the first, under way
+    second_ticks = record()
+    assert not first.exists() and service.last_recording != first
+    (tmp_path / "first.parquet").write_bytes(opened.read())
+    opened.close()
+    assert len(load_recording(tmp_path / "first.parquet")) == first_ticks
+    r = client.get("/api/recording.parquet")
+    assert r.status_code == 200 and r.headers["content-disposition"] == 'attachment; filename="digital-clay.parquet"'
+    (tmp_path / "second.parquet").write_bytes(r.content)
+    assert len(load_recording(tmp_path / "second.parquet")) == second_ticks
+    assert int(r.headers["content-length"]) == len(r.content)
+    service.last_recording.unlink()
+    for path in ("/api/recording.parquet", "/api/recording/replay"):
+        r = client.get(path)
+        assert r.status_code == 404 and "is gone" in r.json()["message"] and "record again" in r.json()["message"], r.text
+    assert client.get("/api/state").status_code == 200  # still serving
+    record()
+    assert client.get("/api/recording/replay").status_code == 200
+
+
 def test_the_websocket_streams_and_takes_commands(client):
     with client.websocket_connect("/api/ws") as ws:
         hello = ws.receive_json()

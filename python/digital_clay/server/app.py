@@ -30,6 +30,7 @@ import asyncio
 import collections
 import json
 import logging
+import os
 import secrets
 import time
 from pathlib import Path
@@ -41,7 +42,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
+from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Response, StreamingResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -706,10 +707,19 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
                                                  200: {"content": {"application/vnd.apache.parquet": {}},
                                                        "description": "The recording (Parquet)"}})
     async def get_recording():
-        path = service.last_recording
-        if path is None:
+        handle = service.open_last_recording()
+        if handle is None:
             return refused("unavailable", "no recording has been finished yet", 404)
-        return FileResponse(path, media_type="application/vnd.apache.parquet", filename="digital-clay.parquet")
+        size = os.fstat(handle.fileno()).st_size
+
+        def chunks():
+            with handle:
+                while chunk := handle.read(1 << 20):
+                    yield chunk
+
+        return StreamingResponse(chunks(), media_type="application/vnd.apache.parquet",
+                                 headers={"content-length": str(size),
+                                          "content-disposition": 'attachment; filename="digital-clay.parquet"'})
 
     @app.post("/api/replay", summary="A recording (raw Parquet body) as frames for replay in the UI (mm, N)",
               responses=errors(s400="The body is empty, not a Parquet file, not a Digital Clay recording, or one of "
@@ -721,10 +731,15 @@ def create_app(service: DeviceService, token: str | None = None, allowed_origins
     @app.get("/api/recording/replay", summary="The last finished recording as frames for replay in the UI (mm, N)",
              responses=errors(s400="rate_hz out of [1, 60]", s404="No recording has been finished yet"))
     async def get_replay(rate_hz: float = Query(30.0, description="Frames per second of recording time, 1–60")):
-        path = service.last_recording
-        if path is None:
+        handle = service.open_last_recording()
+        if handle is None:
             return refused("unavailable", "no recording has been finished yet: start and stop one first", 404)
-        return await run_in_threadpool(lambda: service.replay(path.read_bytes(), "the last recording", rate_hz))
+
+        def replay():
+            with handle:
+                return service.replay(handle.read(), "the last recording", rate_hz)
+
+        return await run_in_threadpool(replay)
 
     @app.get("/api/websocket.schema.json", summary="JSON Schema of the WebSocket messages")
     async def ws_schema():

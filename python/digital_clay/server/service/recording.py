@@ -16,6 +16,7 @@ import math
 import tempfile
 import time
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -100,12 +101,14 @@ class RecordingService:
         limit = int(round(self.record_limit_s * cost["rate_hz"]))
         out = stream.with_suffix(".parquet")
         ticks = stream_to_parquet(stream, out, max_ticks=limit)
+        # The new file is the one to download before the old one goes: a download asked for
+        # meanwhile finds one of them (see :meth:`open_last_recording`).
+        previous, self._last_recording = self._last_recording, out
+        self._last_recording_s = ticks / cost["rate_hz"]
         if not self._record_dir_chosen:
-            for leftover in (stream, stream.with_name(stream.name + ".events.jsonl"), self._last_recording):
+            for leftover in (stream, stream.with_name(stream.name + ".events.jsonl"), previous):
                 if leftover is not None and leftover != out:
                     leftover.unlink(missing_ok=True)
-        self._last_recording = out
-        self._last_recording_s = ticks / cost["rate_hz"]
         return {"ticks": ticks, "bytes": out.stat().st_size}
 
     def replay(self, data: bytes, name: str | None = None, rate_hz: float = 30.0) -> dict:
@@ -190,3 +193,21 @@ class RecordingService:
     def last_recording(self) -> Path | None:
         """The last finished recording's Parquet file, if any."""
         return self._last_recording
+
+    def open_last_recording(self) -> BinaryIO | None:
+        """The last finished recording's Parquet file, open for reading (``None`` if there is
+        none yet). A recording kept meanwhile may remove the file it found: it then opens the
+        newer one (an open file stays readable after its removal, so a download under way
+        ends whole). A file removed by anything else is a ``RequestError`` (404)."""
+        for _ in range(3):
+            path = self._last_recording
+            if path is None:
+                return None
+            try:
+                return path.open("rb")
+            except FileNotFoundError:
+                if self._last_recording == path:
+                    raise RequestError(f"the last recording's file {path.name} is gone from {path.parent}: "
+                                       "record again", kind="unavailable", status=404) from None
+        raise RequestError("the last recording was replaced while it was being opened: ask again",
+                           kind="unavailable", status=404)
