@@ -325,3 +325,40 @@ def test_a_refresh_shows_its_state_progress_and_time_left_at_once(page):
     page.screenshot(path=str(ARTIFACTS / "ui-100x100-refresh-progress.png"))
     api(page, "POST", "/api/stop")
     api(page, "PUT", "/api/mode", {"mode": "display"})
+
+
+#: The served 100×100's tick rate with this page open and a press under way must stay above
+#: this, Hz. The goal is the nominal 1000 Hz with at most 1 % of the periods skipped; on this
+#: 2-core machine the page's software WebGL takes a core of its own, and the loop measured
+#: 725–860 Hz, with 18–22 % of the periods skipped (docs/performance.md). The floor is about half
+#: of that, so that a machine loaded
+#: by the rest of the suite does not fail it; a loop that collapses (as it did to ≈25 Hz before
+#: a large array started sealed) does.
+LOOP_RATE_FLOOR_HZ = 350.0
+
+
+def test_the_loop_keeps_its_rate_with_the_page_open_and_a_press_under_way(page):
+    """The served loop's health (``/api/state``'s ``loop``: the tick rate over the last second,
+    the periods skipped and the ticks started late over the last 5 s) with this page open, a
+    shape displayed (its refresh over: a refresh drives its open columns' pins on the twin's
+    sub-steps, the "driven" case of the benchmark) and a hand's 0.5 N on the centre pin; printed,
+    and held to a floor."""
+    api(page, "PUT", "/api/mode", {"mode": "display"})
+    centre = COLS // 2 + COLS * (ROWS // 2)
+    patch = [20.0 if abs(i % COLS - COLS // 2) < 5 and abs(i // COLS - ROWS // 2) < 5 else 0.0 for i in range(PINS)]
+    api(page, "PUT", "/api/shape", {"heights_mm": patch})
+    page.wait_for_function(f"Math.abs(window.digitalClay.latest().target_mm[{centre}] - 20) < 0.01 && "
+                           "!window.digitalClay.latest().busy", timeout=180_000)
+    page.wait_for_timeout(2000)  # the sealed pins' filters asleep again
+    api(page, "POST", "/api/finger", {"x": COLS // 2, "y": ROWS // 2, "force_n": 0.5})
+    try:
+        page.wait_for_timeout(6000)  # the loop's 5 s window all under the press
+        loop = api(page, "GET", "/api/state")["loop"]
+    finally:
+        api(page, "DELETE", "/api/finger")
+    window_ticks = max(loop["rate_hz"] * loop["window_s"], 1.0)
+    print(f"\n100x100 served, page open, 0.5 N pressed: {loop['rate_hz']:.0f} ticks/s of 1000, "
+          f"{loop['skipped_recent']} periods skipped and {loop['overruns_recent']} ticks late in the last "
+          f"{loop['window_s']:.1f} s (≈{100 * loop['skipped_recent'] / (window_ticks + loop['skipped_recent']):.0f} % "
+          "of the periods skipped)")
+    assert loop["rate_hz"] >= LOOP_RATE_FLOOR_HZ, loop
