@@ -84,55 +84,37 @@ impl PyEmulator {
                 return Err(PyValueError::new_err(format!("{what} must be {of} in 0..{len}")));
             }
         }
-        let guard = self
-            .inner
-            .lock()
-            .map_err(|_| PyRuntimeError::new_err("emulator lock poisoned"))?;
-        let emulator = guard
-            .as_ref()
-            .ok_or_else(|| PyRuntimeError::new_err("the emulator is stopped"))?;
-        emulator.inject(Injection {
-            drop_rate,
-            corrupt_rate,
-            delay_s,
-            stall_s,
-            stuck_pin,
-            railed_pin,
-            pump_lost,
-            dead_row_valve,
-            dead_column_valve,
-        });
-        Ok(())
+        self.with_running(|emulator| {
+            emulator.inject(Injection {
+                drop_rate,
+                corrupt_rate,
+                delay_s,
+                stall_s,
+                stuck_pin,
+                railed_pin,
+                pump_lost,
+                dead_row_valve,
+                dead_column_valve,
+            });
+            Ok(())
+        })
     }
 
     /// A hand pressing pin (x, y) of the emulated twin with a force profile (N, down).
     fn press(&self, x: usize, y: usize, times: Vec<f64>, forces: Vec<f64>) -> PyResult<()> {
         let force = Profile::new(times, forces).map_err(value_error)?;
-        let guard = self
-            .inner
-            .lock()
-            .map_err(|_| PyRuntimeError::new_err("emulator lock poisoned"))?;
-        let emulator = guard
-            .as_ref()
-            .ok_or_else(|| PyRuntimeError::new_err("the emulator is stopped"))?;
-        let hand = Environment::hand(force);
-        emulator
-            .environments()
-            .send(PinCoord { x, y }, hand)
-            .map_err(PyValueError::new_err)
+        self.with_running(|emulator| {
+            emulator
+                .environments()
+                .send(PinCoord { x, y }, Environment::hand(force))
+                .map_err(PyValueError::new_err)
+        })
     }
 
     /// What the emulator has done: ticks, commands applied, refused frames, frames sent /
     /// dropped / corrupted, armed, the latched fault, watchdog trips, whether it is safe.
     fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let guard = self
-            .inner
-            .lock()
-            .map_err(|_| PyRuntimeError::new_err("emulator lock poisoned"))?;
-        let emulator = guard
-            .as_ref()
-            .ok_or_else(|| PyRuntimeError::new_err("the emulator is stopped"))?;
-        let s = emulator.stats();
+        let s = self.with_running(|emulator| Ok(emulator.stats()))?;
         let d = PyDict::new(py);
         d.set_item("ticks", s.ticks)?;
         d.set_item("commands", s.commands)?;
@@ -151,14 +133,28 @@ impl PyEmulator {
 
     /// Stop the emulator and close its pseudo-terminal.
     fn stop(&self) -> PyResult<()> {
-        let mut guard = self
-            .inner
-            .lock()
-            .map_err(|_| PyRuntimeError::new_err("emulator lock poisoned"))?;
-        if let Some(mut e) = guard.take() {
+        if let Some(mut e) = self.locked()?.take() {
             e.stop();
         }
         Ok(())
+    }
+}
+
+impl PyEmulator {
+    /// The emulator's slot, locked.
+    fn locked(&self) -> PyResult<std::sync::MutexGuard<'_, Option<Emulator>>> {
+        self.inner
+            .lock()
+            .map_err(|_| PyRuntimeError::new_err("emulator lock poisoned"))
+    }
+
+    /// `f` on the running emulator; an error if it was stopped.
+    fn with_running<T>(&self, f: impl FnOnce(&Emulator) -> PyResult<T>) -> PyResult<T> {
+        let guard = self.locked()?;
+        let emulator = guard
+            .as_ref()
+            .ok_or_else(|| PyRuntimeError::new_err("the emulator is stopped"))?;
+        f(emulator)
     }
 }
 
