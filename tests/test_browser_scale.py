@@ -41,6 +41,9 @@ RENDER_FPS_FLOOR_5 = 1.0
 #: lowest measured.
 TELEMETRY_FPS_FLOOR_100 = 5.0
 TELEMETRY_FPS_FLOOR = 9.0
+#: A shape to press into: a 10×10 patch 20 mm up around the centre pin (ten columns refresh
+#: together), mm.
+PATCH_MM = [20.0 if abs(i % COLS - COLS // 2) < 5 and abs(i // COLS - ROWS // 2) < 5 else 0.0 for i in range(PINS)]
 #: Device time the loop must run for a test to ask the pins to have moved, s.
 MOVE_DEVICE_S = 2.0
 
@@ -166,9 +169,8 @@ def test_a_pin_is_picked_and_pressed_at_100x100(page):
                            f"window.digitalClay.latest().pin.y === {ROWS // 2}", timeout=30_000)
     assert page.evaluate("window.digitalClay.outlinedPin()") == centre
     since = device_time(page)
-    # A pin to press into: a 10×10 patch 20 mm up around it (ten columns refresh together).
-    patch = [20.0 if abs(i % COLS - COLS // 2) < 5 and abs(i // COLS - ROWS // 2) < 5 else 0.0 for i in range(PINS)]
-    api(page, "PUT", "/api/shape", {"heights_mm": patch})
+    # A pin to press into (PATCH_MM).
+    api(page, "PUT", "/api/shape", {"heights_mm": PATCH_MM})
     wait_moved(page, f"window.digitalClay.latest().heights_mm[{centre}] > 15", since, "the pins did not rise yet",
                wall_s=120.0)
     # The patch's refresh over and the view drawing what the telemetry says: a pin a few
@@ -345,8 +347,7 @@ def test_the_loop_keeps_its_rate_with_the_page_open_and_a_press_under_way(page):
     and held to a floor."""
     api(page, "PUT", "/api/mode", {"mode": "display"})
     centre = COLS // 2 + COLS * (ROWS // 2)
-    patch = [20.0 if abs(i % COLS - COLS // 2) < 5 and abs(i // COLS - ROWS // 2) < 5 else 0.0 for i in range(PINS)]
-    api(page, "PUT", "/api/shape", {"heights_mm": patch})
+    api(page, "PUT", "/api/shape", {"heights_mm": PATCH_MM})
     page.wait_for_function(f"Math.abs(window.digitalClay.latest().target_mm[{centre}] - 20) < 0.01 && "
                            "!window.digitalClay.latest().busy", timeout=180_000)
     page.wait_for_timeout(2000)  # the sealed pins' filters asleep again

@@ -851,17 +851,22 @@ mod tests {
         ((h + noise) / 0.25e-3).round() * 0.25e-3
     }
 
-    #[test]
-    fn a_settled_sealed_pin_sleeps_through_noise_and_wakes_to_a_press_as_an_awake_filter_sees_it() {
+    /// One gt-5x5 pin's filter that may sleep and one that never does, both reset at `h0`.
+    fn sleepy_and_awake(h0: f64) -> (NonlinearKalman, NonlinearKalman) {
         let file = DeviceFile::gt_5x5();
         let lines = vec![crate::cell::feedforward::THESIS_DUTY_LINE];
-        let new =
-            |sleep: bool| NonlinearKalman::new(EkfModel::from_file(&file), lines.clone(), 1e-3).with_dormancy(sleep);
-        let (mut sleepy, mut awake) = (new(true), new(false));
-        let h0 = 0.020;
-        for f in [&mut sleepy, &mut awake] {
+        let new = |sleep: bool| {
+            let mut f = NonlinearKalman::new(EkfModel::from_file(&file), lines.clone(), 1e-3).with_dormancy(sleep);
             f.reset(&[h0]);
-        }
+            f
+        };
+        (new(true), new(false))
+    }
+
+    #[test]
+    fn a_settled_sealed_pin_sleeps_through_noise_and_wakes_to_a_press_as_an_awake_filter_sees_it() {
+        let h0 = 0.020;
+        let (mut sleepy, mut awake) = sleepy_and_awake(h0);
         let (mut wakes, mut asleep, mut woke_to_press) = (0, 0, None);
         let (mut worst, mut hold_sum, mut hold_sq, mut hold_n): (f64, f64, f64, f64) = (0.0, 0.0, 0.0, 0.0);
         for k in 0..12_000u64 {
@@ -966,15 +971,8 @@ mod tests {
 
     #[test]
     fn a_dormant_pin_woken_by_the_leaks_creep_sleeps_again_after_the_averages_time_even_during_a_touch() {
-        let file = DeviceFile::gt_5x5();
-        let lines = vec![crate::cell::feedforward::THESIS_DUTY_LINE];
-        let new =
-            |sleep: bool| NonlinearKalman::new(EkfModel::from_file(&file), lines.clone(), 1e-3).with_dormancy(sleep);
-        let (mut sleepy, mut awake) = (new(true), new(false));
         let h0 = 0.020;
-        for f in [&mut sleepy, &mut awake] {
-            f.reset(&[h0]);
-        }
+        let (mut sleepy, mut awake) = sleepy_and_awake(h0);
         // Another pin of the array touched throughout; this one sealed from 0.3 s on, its
         // height creeping down 4 µm/s (a leak past the model's): a wake every ≈12 s.
         let (mut wakes, mut longest_awake, mut awake_for, mut worst) = (0, 0u32, 0u32, 0.0f64);
