@@ -48,6 +48,53 @@ def test_a_recording_killed_mid_run_reads_back_up_to_its_last_chunk(tmp_path):
     assert rec["sensor_height_m"].shape[1] == 9
 
 
+def test_a_disk_slow_to_sync_delays_the_file_and_loses_no_tick(tmp_path, monkeypatch):
+    # A sync slower than a chunk (0.35 s against 0.25 s) once filled the loop's recorder while
+    # the one thread that swapped it also waited on the disk, and hundreds of ticks a chunk were
+    # dropped: the swap now runs on its own grid and the writes queue behind it.
+    import digital_clay.recording as recording_module
+
+    sync = recording_module.os.fsync
+
+    def slow_sync(fd):
+        time.sleep(0.35)
+        sync(fd)
+
+    monkeypatch.setattr(recording_module.os, "fsync", slow_sync)
+    dev = dc.Device.simulated(rows=3, cols=3)
+    dev.start_realtime(30, record_seconds=0)
+    try:
+        dev.start_recording(path=tmp_path / "slow.arrows", chunk_s=0.25)
+        time.sleep(2.0)
+        rec = dev.stop_recording()
+    finally:
+        dev.stop_realtime()
+    chunks = [e for e in rec.meta["events"] if e["event"] == "chunk"]
+    assert sum(c["dropped_ticks"] for c in chunks) == 0, chunks
+    assert len(chunks) >= 7 and rec.meta["chunks_lost"] == 0
+    covered = np.minimum(1 + rec["skipped"][:-1], _core.MAX_CATCH_UP_TICKS)
+    np.testing.assert_allclose(np.diff(rec["time_s"]), rec.meta["period_s"] * covered, atol=1e-9)
+
+
+def test_a_stream_that_cannot_be_written_says_so_when_stopped_and_the_device_carries_on(tmp_path, monkeypatch):
+    from digital_clay.recording import RecordingStream
+
+    def full_disk(self, columns, events=()):
+        raise OSError(28, "No space left on device")
+
+    dev = dc.Device.simulated(rows=2, cols=2)
+    dev.start_recording(path=tmp_path / "full.arrows", chunk_s=0.05)
+    monkeypatch.setattr(RecordingStream, "append", full_disk)
+    dev.run(0.2)
+    time.sleep(0.2)
+    with pytest.raises(OSError, match=r"full\.arrows could not be written .*No space left"):
+        dev.stop_recording()
+    monkeypatch.undo()
+    dev.start_recording(path=tmp_path / "next.arrows", chunk_s=0.05)
+    dev.run(0.1)
+    assert len(dev.stop_recording()) == 100
+
+
 def test_a_streamed_recording_carries_the_faults_a_serial_device_reported(tmp_path):
     text, origin = load_device_text("gt-5x5")
     em = _core.Emulator(text, origin, 1, 2, 0)

@@ -108,6 +108,11 @@ def _profile(name: str, profile: _Profile) -> tuple[list[float], list[float]]:
 #: ticks are counted as dropped). :meth:`Device.configure_recording` changes it.
 RECORD_BUDGET_BYTES = 1 << 30
 
+#: Chunks of a streamed recording that may wait in memory for the disk (each synced as it is
+#: written, which a loaded disk can take longer than a chunk over). Beyond them the swap waits
+#: for the writer, and the loop's recorder drops the ticks it has no room for, counted.
+STREAM_PENDING_CHUNKS = 8
+
 #: The refresh schedules :meth:`Device.display` takes.
 SCHEDULES = ("grouped", "column", "gradual", "approximate-gradual", "planned")
 
@@ -937,17 +942,20 @@ class Device:
 
         With ``path``, the recording streams to that file as it is taken instead: every
         ``chunk_s`` the loop's recorder is swapped (at a tick boundary, no tick lost) and the
-        chunk written and synced to disk, with the run's events (and a serial device's faults)
-        beside it (:class:`digital_clay.recording.RecordingStream`), until
-        :meth:`stop_recording`; a process killed mid-run leaves a file that
-        :func:`digital_clay.load_recording` reads with at most the last chunk missing. In
-        virtual time a chunk is written between calls that advance time."""
+        chunk written and synced to disk by a thread of its own, with the run's events (and a
+        serial device's faults) beside it (:class:`digital_clay.recording.RecordingStream`),
+        until :meth:`stop_recording`; a process killed mid-run leaves a file that
+        :func:`digital_clay.load_recording` reads with at most the chunks not yet synced missing
+        (the last one; more only while the disk is slower to sync than a chunk, up to
+        :data:`STREAM_PENDING_CHUNKS`). A write that fails is raised by :meth:`stop_recording`.
+        In virtual time a chunk is written between calls that advance time."""
         if self._stream is not None:
             raise RuntimeError(f"a recording is already streaming to {self._stream.path}; stop it first")
         if path is None:
             seconds = _finite_number("seconds", seconds, 0.0, 3600.0)
             self._rt.swap_recorder(self._recorded_ticks(seconds), True)
             return
+        import queue
         import threading
 
         from .recording import RecordingStream
@@ -959,20 +967,46 @@ class Device:
         self._stream_chunk_s = chunk_s
         self._stream_events = len(self._events)
         self._stream_stop = threading.Event()
+        self._stream_pending: queue.Queue[tuple[dict[str, Any], list[dict[str, Any]]] | None] = \
+            queue.Queue(STREAM_PENDING_CHUNKS)
+        self._stream_error: BaseException | None = None
         self._rt.swap_recorder(self._chunk_ticks(), True)
-        self._stream_thread = threading.Thread(target=self._stream_loop, name="recording-stream", daemon=True)
+        # Two threads: one swaps the loop's recorder on a fixed grid, the other writes and syncs,
+        # so that a disk slow to sync delays the file, never the swap (the recorder's room for
+        # three chunks would otherwise fill, and the ticks beyond it be dropped).
+        self._stream_thread = threading.Thread(target=self._stream_loop, name="recording-swap", daemon=True)
+        self._stream_writer = threading.Thread(target=self._stream_write_loop, args=(self._stream,),
+                                               name="recording-write", daemon=True)
+        self._stream_writer.start()
         self._stream_thread.start()
 
     def _chunk_ticks(self) -> int:
-        # Room for three chunks: the writer may be late by a chunk or two.
+        # Room for three chunks: the swap may be late by a chunk or two.
         return self._recorded_ticks(3 * self._stream_chunk_s)
 
     def _stream_loop(self) -> None:
-        while not self._stream_stop.wait(self._stream_chunk_s):
-            self._write_chunk(True)
+        import time
 
-    def _write_chunk(self, on: bool, stream: RecordingStream | None = None) -> None:
-        stream = cast("RecordingStream", stream or self._stream)  # called only while a recording streams
+        due = time.monotonic()
+        while True:
+            # On the grid, unless a stall put the swap behind it: then from now.
+            due = max(due + self._stream_chunk_s, time.monotonic())
+            if self._stream_stop.wait(due - time.monotonic()):
+                return
+            self._stream_pending.put(self._take_chunk(True))
+
+    def _stream_write_loop(self, stream: RecordingStream) -> None:
+        while (chunk := self._stream_pending.get()) is not None:
+            if self._stream_error is not None:
+                continue  # the file is broken: drain, so that the swaps never wait
+            try:
+                stream.append(*chunk)
+            except Exception as e:  # noqa: BLE001 - reported by stop_streaming
+                self._stream_error = e
+
+    def _take_chunk(self, on: bool) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+        """Swap the loop's recorder for a fresh one (``on``: that records) and return what it
+        recorded with the events since the last chunk."""
         cols = self._rt.swap_recorder(self._chunk_ticks() if on else 0, on)
         dropped = int(cols.pop("dropped_ticks"))
         cols.pop("forgotten_ticks")
@@ -986,7 +1020,7 @@ class Device:
             self._stream_faults = len(health["faults"])
         events.append({"event": "chunk", "ticks": int(len(cols["time_s"])), "dropped_ticks": dropped,
                        "counters": self.counters()})
-        stream.append(cols, events)
+        return cols, events
 
     def stop_recording(self) -> Recording:
         """Stop recording and return what was recorded (since :meth:`start_recording`, or
@@ -1009,9 +1043,14 @@ class Device:
         self._stream_thread.join()
         stream, self._stream = self._stream, None
         try:
-            self._write_chunk(False, stream)
+            self._stream_pending.put(self._take_chunk(False))
         finally:
+            self._stream_pending.put(None)
+            self._stream_writer.join()
             stream.close()
+        if self._stream_error is not None:
+            raise OSError(f"the recording streaming to {stream.path} could not be written "
+                          f"({self._stream_error}); what was written before reads back") from self._stream_error
         return stream.path
 
     def _as_recording(self, cols: dict[str, Any]) -> Recording:
