@@ -146,18 +146,6 @@ impl Supply {
         self.outlet.reset(time);
     }
 
-    /// Net flow into the line at pressure `p` with flow-valve lifts `inlet_lift`,
-    /// `outlet_lift` and source valve lift `source`, m³/s, less the rows' draw and `vented`,
-    /// what leaves towards the vent valve.
-    fn net_flow(&self, p: f64, inlet_lift: f64, outlet_lift: f64, source: f64, vented: f64, rows: f64) -> f64 {
-        let m = &self.model;
-        let pump = self.pump_pressure();
-        let q_in = m.inlet_flow(pump, p, m.open_fraction(inlet_lift));
-        let q_out = m.outlet_flow(p, m.open_fraction(outlet_lift));
-        let q_source = valve_orifice_flow(m.k_source, source, pump - p, m.laminar);
-        q_in + q_source - q_out - vented - rows
-    }
-
     /// Flow through the vent valve at lift `vent` with `p` Pa on its line side, m³/s.
     fn vent_flow(&self, p: f64, vent: f64) -> f64 {
         valve_orifice_flow(self.model.k_source, vent, p - self.model.vent, self.model.laminar)
@@ -254,64 +242,77 @@ impl Supply {
                 target + (x0 - target) * (-dt / tau).exp()
             }
         };
+        let m = &self.model;
+        let pump = self.pump_pressure();
+        // The valves at the step's start, middle and end (RK4's three times), each taken once:
+        // their exponentials were most of the line's cost, evaluated afresh at every stage.
+        let valves_at = |dt: f64| ValvesAt {
+            inlet: self.inlet.lift_after(dt),
+            outlet: self.outlet.lift_after(dt),
+            source: first_order(s0, source_target, dt),
+            vent: first_order(v0, vent_target, dt),
+        };
+        let (start, middle, end) = (valves_at(0.0), valves_at(0.5 * h), valves_at(h));
         let moving = pipe.filter(|_| self.pipe_moving);
-        // Rates of (line pressure, column flow, valve-end pressure).
-        let rate = |x: [f64; 3], dt: f64| -> [f64; 3] {
+        let flows = |p: f64, at: &ValvesAt| {
+            (
+                m.inlet_flow(pump, p, m.open_fraction(at.inlet)),
+                m.outlet_flow(p, m.open_fraction(at.outlet)),
+            )
+        };
+        // Rates of (line pressure, column flow, valve-end pressure), given the flow valves'
+        // flows at that pressure.
+        let rate = |x: [f64; 3], at: &ValvesAt, (q_in, q_out): (f64, f64)| -> [f64; 3] {
             let (p, q, pv) = (x[0], x[1], x[2]);
-            let vent = first_order(v0, vent_target, dt);
             let (vented, line_c) = match moving {
-                Some(pipe) => (q, self.model.capacitance(p) - pipe.capacitance),
-                None => (self.vent_flow(p, vent), self.model.capacitance(p)),
+                Some(pipe) => (q, m.capacitance(p) - pipe.capacitance),
+                None => (self.vent_flow(p, at.vent), m.capacitance(p)),
             };
-            let q_net = self.net_flow(
-                p,
-                self.inlet.lift_after(dt),
-                self.outlet.lift_after(dt),
-                first_order(s0, source_target, dt),
-                vented,
-                row_flow,
-            );
+            let q_source = valve_orifice_flow(m.k_source, at.source, pump - p, m.laminar);
+            let q_net = q_in + q_source - q_out - vented - row_flow;
             match moving {
                 Some(pipe) => [
                     q_net / line_c,
                     (p - pv - pipe.resistance * q) / pipe.inertance,
-                    (q - self.vent_flow(pv, vent)) / pipe.capacitance,
+                    (q - self.vent_flow(pv, at.vent)) / pipe.capacitance,
                 ],
                 None => [q_net / line_c, 0.0, 0.0],
             }
         };
+        let stage = |x: [f64; 3], at: &ValvesAt| rate(x, at, flows(x[0], at));
         let axpy = |x: [f64; 3], a: f64, k: [f64; 3]| [x[0] + a * k[0], x[1] + a * k[1], x[2] + a * k[2]];
         let x = [self.pressure, self.pipe_flow, self.valve_end_pressure];
-        let pump = self.pump_pressure();
-        let m = &self.model;
-        let flows = |p: f64, dt: f64| {
-            (
-                m.inlet_flow(pump, p, m.open_fraction(self.inlet.lift_after(dt))),
-                m.outlet_flow(p, m.open_fraction(self.outlet.lift_after(dt))),
-            )
-        };
-        let (in0, out0) = flows(x[0], 0.0);
-        let k1 = rate(x, 0.0);
-        let k2 = rate(axpy(x, 0.5 * h, k1), 0.5 * h);
-        let k3 = rate(axpy(x, 0.5 * h, k2), 0.5 * h);
-        let k4 = rate(axpy(x, h, k3), h);
+        let (in0, out0) = flows(x[0], &start);
+        let k1 = rate(x, &start, (in0, out0));
+        let k2 = stage(axpy(x, 0.5 * h, k1), &middle);
+        let k3 = stage(axpy(x, 0.5 * h, k2), &middle);
+        let k4 = stage(axpy(x, h, k3), &end);
         let next = |i: usize| x[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
         // The line cannot be pulled below the oil's vapour pressure (it cavitates first).
-        let floor = self.model.vapour;
-        self.pressure = next(0).max(floor);
+        let floor = m.vapour;
+        let pressure = next(0).max(floor);
+        // The flow meters of the bench tests (trapezoid over the step).
+        let (in1, out1) = flows(pressure, &end);
+        self.pressure = pressure;
         if moving.is_some() {
             self.pipe_flow = next(1);
             self.valve_end_pressure = next(2).max(floor);
         }
-        // The flow meters of the bench tests (trapezoid over the step).
-        let (in1, out1) = flows(self.pressure, h);
         self.inlet_volume += 0.5 * h * (in0 + in1);
         self.outlet_volume += 0.5 * h * (out0 + out1);
-        self.inlet.lift = self.inlet.lift_after(h);
-        self.outlet.lift = self.outlet.lift_after(h);
-        self.source_lift = first_order(s0, source_target, h);
-        self.vent_lift = first_order(v0, vent_target, h);
+        self.inlet.lift = end.inlet;
+        self.outlet.lift = end.outlet;
+        self.source_lift = end.source;
+        self.vent_lift = end.vent;
     }
+}
+
+/// The spool lifts of the flow, source and vent valves at one time within a step.
+struct ValvesAt {
+    inlet: f64,
+    outlet: f64,
+    source: f64,
+    vent: f64,
 }
 
 #[cfg(test)]
