@@ -54,7 +54,8 @@ impl RowScratch {
     }
 
     /// Integrate a row's pins over `h` s from `ta`, with no valve event in between (one RK4
-    /// step; the spool lift `lift_at(dt)` is exact; the row channel is solved at every stage).
+    /// step; the spool lifts `lifts` at the step's start, middle and end are exact; the row
+    /// channel is solved at every stage).
     /// Returns the volume the row valve drew from the supply line over the step, m³ (0 while
     /// it is switched to the sink).
     /// `pressure` is the row channel's (warm start in, solution out), `g` the conductance of
@@ -69,7 +70,7 @@ impl RowScratch {
         drive: ValveDrive,
         ta: f64,
         h: f64,
-        lift_at: impl Fn(f64) -> f64,
+        lifts: [f64; 3],
     ) -> f64 {
         let n = members.len();
         let scratch = &mut self.scratch[..n];
@@ -83,7 +84,13 @@ impl RowScratch {
         }
         let mut drawn = 0.0;
         // Classical RK4: stage k evaluates at start + c_k·h·k_{k−1}.
-        for (stage, (c, weight)) in [(0.0, 1.0), (0.5, 2.0), (0.5, 2.0), (1.0, 1.0)].into_iter().enumerate() {
+        let stages = [
+            (0.0, 1.0, lifts[0]),
+            (0.5, 2.0, lifts[1]),
+            (0.5, 2.0, lifts[1]),
+            (1.0, 1.0, lifts[2]),
+        ];
+        for (stage, (c, weight, lift)) in stages.into_iter().enumerate() {
             let state = |s: &[f64; 15], n: usize| {
                 if stage == 0 {
                     s[n]
@@ -101,7 +108,7 @@ impl RowScratch {
                 drive,
                 row.adapter_open,
                 members,
-                lift_at(c * h),
+                lift,
                 p_stage,
                 q_stage,
             );

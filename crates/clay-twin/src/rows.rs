@@ -200,16 +200,15 @@ impl<'a> Block<'a> {
             velocity: &mut self.velocity[span],
         };
         let h = tb - ta;
+        // The spool at the step's start, middle and end (RK4's three times), each taken once.
+        let lifts = [valve.lift_after(0.0), valve.lift_after(0.5 * h), valve.lift_after(h)];
         let drawn = if s.members.is_empty() {
             0.0
         } else {
             let pressure = &mut self.channel_pressure[r];
-            scratch.integrate(pressure, s.conductance, row, s.members, drive, ta, h, |dt| {
-                valve.lift_after(dt)
-            })
+            scratch.integrate(pressure, s.conductance, row, s.members, drive, ta, h, lifts)
         };
-        let lift = self.valves[r].lift_after(h);
-        self.valves[r].lift = lift;
+        self.valves[r].lift = lifts[2];
         drawn
     }
 
