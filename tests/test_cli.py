@@ -46,11 +46,14 @@ def test_device_prints_parameters():
     (["run", "nope", "--out", "x"], 2, "invalid choice"),
     (["run", "step"], 2, "--out"),
     (["device", "no-such-device"], 2, "unknown device"),
+    (["check", "--twin-set", "pin.nonexistent=3"], 2, "no key 'pin.nonexistent' to override; [pin] has stroke_m"),
+    (["calibrate", "--device", "gt-5x5", "--out", "u.toml", "--twin-set", "pump.x=1"], 2, "it has no section [pump]; its sections are"),
+    (["check", "--device", "serial:/dev/nonexistent"], 2, "--device serial:/dev/nonexistent: "),
 ])
 def test_bad_command_lines(args, code, words):
     result = dclay(*args, check=False)
     assert result.returncode == code
-    assert words in result.stderr
+    assert words in result.stderr and "Traceback" not in result.stderr, result.stderr
 
 
 @pytest.mark.parametrize("args, needle", [
@@ -59,6 +62,8 @@ def test_bad_command_lines(args, code, words):
     (("serve", "--device", "usb"), "sim or serial:PATH"),
     (("serve", "--port", "70000"), "--port"),
     (("serve", "--record-limit", "0"), "record_limit_s"),
+    (("serve", "--rows", "0"), "--rows 0 is not allowed: it must be at least 1"),
+    (("serve", "--cols", "-2"), "--cols -2 is not allowed"),
 ])
 def test_serve_refuses_what_it_cannot_do_safely(args, needle):
     result = dclay(*args, check=False)

@@ -81,6 +81,13 @@ def test_bad_shapes_are_refused_with_what_is_allowed(client, body, needle):
     assert needle in r.text
 
 
+def test_a_body_that_is_not_json_is_refused_in_words(client, service):
+    before = service.shape_m.copy()
+    r = client.put("/api/shape", content='{"heights_mm": [1, 2,', headers={"content-type": "application/json"})
+    assert r.status_code == 400 and r.json()["message"].startswith("the body is not valid JSON ("), r.text
+    assert "body." not in r.json()["message"] and np.array_equal(service.shape_m, before)
+
+
 def test_nan_heights_are_refused_and_the_shape_is_kept(client, service):
     before = service.shape_m.copy()
     r = client.put("/api/shape", content='{"heights_mm": [NaN' + ", 1.0" * 24 + "]}",
@@ -525,7 +532,8 @@ def test_binary_telemetry_clips_and_marks_missing_values():
 
 @pytest.mark.parametrize("raw, error, needle", [
     ("{not json", "malformed", "not JSON"),
-    ('{"type": "dance"}', "invalid", "dance"),
+    ('{"type": "dance"}', "invalid", "type 'dance' is not a message this server takes; the types are 'display'"),
+    ('{"id": 4}', "invalid", "the message has no 'type' field"),
     ('{"type": "display", "heights_mm": [1, 2]}', "invalid", "needs 25 heights"),
     ('{"type": "press", "x": 9, "y": 0, "depth_mm": 1}', "invalid", "outside the device"),
     ('{"type": "subscribe", "rate_hz": 500}', "invalid", "rate_hz"),

@@ -55,9 +55,10 @@ def test_a_full_refresh_keeps_the_line_within_one_psi():
 
 
 @pytest.mark.parametrize("setpoint, error, words", [
-    (float("nan"), ValueError, "supply pressure setpoint (Pa)"),
-    (50e3, ValueError, "supply pressure setpoint (Pa) = 50000"),
-    (300e3, ValueError, "must be finite and in [82700, 172400]"),
+    (float("nan"), ValueError, "supply pressure setpoint nan Pa"),
+    (50e3, ValueError, "supply pressure setpoint 50000 Pa (7.3 psi) is not allowed"),
+    (300e3, ValueError, "must be in [82700, 172400] Pa (12.0 to 25.0 psi)"),
+    (([0.0, 1.0], [100e3, 300e3]), ValueError, "must be finite and in [82700, 172400]"),
     (([0.0, 1.0], [100e3]), ValueError, "equal length"),
     (([0.0, 1.0, 0.5], [100e3, 110e3, 120e3]), ValueError, "non-decreasing"),
     ("high", TypeError, "a pair (times_s, values)"),

@@ -68,8 +68,27 @@ def with_overrides(text: str, overrides: dict[str, float]) -> str:
                 done = True
                 break
         if not done:
-            raise KeyError(f"the device file has no key {dotted!r} to override")
+            raise KeyError(f"the device file has no key {dotted!r} to override; {_keys_of(lines, section)}")
     return "".join(lines)
+
+
+def _keys_of(lines: list[str], section: str) -> str:
+    """What a device file's ``section`` holds (its keys), or which sections it has, in words."""
+    import re
+
+    current, keys, sections = "", [], []
+    for line in lines:
+        header = re.match(r"\s*\[([^\]]+)\]", line)
+        if header:
+            current = header.group(1).strip()
+            sections.append(current)
+            continue
+        key = re.match(r"\s*([A-Za-z_][A-Za-z0-9_]*)\s*=", line)
+        if key and current == section:
+            keys.append(key.group(1))
+    if keys:
+        return f"[{section}] has " + ", ".join(keys)
+    return f"it has no section [{section}]; its sections are " + ", ".join(dict.fromkeys(sections))
 
 
 def load_device(device: str | os.PathLike[str] = "gt-5x5") -> dict[str, Any]:

@@ -283,7 +283,10 @@ def _unit(args, command: str):
         if args.twin or args.twin_set:
             raise ValueError("--twin and --twin-set are for a simulated device, not serial:PATH")
         extra = {"check": False} if command == "check" else {}
-        return Device.serial(args.device[len("serial:"):], device=args.file, **extra), args.file
+        try:
+            return Device.serial(args.device[len("serial:"):], device=args.file, **extra), args.file
+        except RuntimeError as e:  # the port is missing, busy or silent
+            raise ValueError(f"--device {args.device}: {e}") from None
     overrides = {}
     for item in args.twin_set or []:
         key, sep, value = item.partition("=")
@@ -292,8 +295,11 @@ def _unit(args, command: str):
         overrides[key.strip()] = int(value) if value.strip().lstrip("-").isdigit() else float(value)
     params = load_device(args.device)
     rows, cols = params["device"]["rows"], params["device"]["cols"]
-    dev = Device.simulated(rows, cols, device=args.device, seed=args.seed, twin=args.twin,
-                           twin_overrides=overrides or None)
+    try:
+        dev = Device.simulated(rows, cols, device=args.device, seed=args.seed, twin=args.twin,
+                               twin_overrides=overrides or None)
+    except KeyError as e:  # an override's key the file does not have
+        raise ValueError(f"--twin-set: {e.args[0]}") from None
     return dev, args.device
 
 

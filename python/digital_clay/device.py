@@ -770,7 +770,13 @@ class Device:
         if controller not in self.SUPPLY_CONTROLLERS:
             raise ValueError(f"controller must be one of {', '.join(self.SUPPLY_CONTROLLERS)}, got {controller!r}")
         if isinstance(pa, numbers.Real) and not isinstance(pa, bool):
-            times, values = [0.0], [float(pa)]  # the loop checks the value (NaN included)
+            from .units import PSI
+
+            lo, hi = self._params["supply_line"]["holding_pressure_pa"], self._params["supply"]["supply_pressure_pa"]
+            if not lo <= pa <= hi:  # NaN included
+                raise ValueError(f"supply pressure setpoint {float(pa):.6g} Pa ({pa / PSI:.1f} psi) is not allowed; it "
+                                 f"must be in [{lo:.6g}, {hi:.6g}] Pa ({lo / PSI:.1f} to {hi / PSI:.1f} psi)")
+            times, values = [0.0], [float(pa)]
         else:
             times, values = _profile("supply pressure (Pa)", pa)
         self._rt.set_supply_profile(times, values, controller)

@@ -810,6 +810,22 @@ impl Checker<'_> {
     }
 }
 
+/// A parser message with the Rust types it names said in words (`expected usize` reads
+/// "expected a whole number, 0 or more"), for the person who wrote the file.
+fn in_words(message: &str) -> String {
+    const TYPES: [(&str, &str); 6] = [
+        ("expected usize", "expected a whole number, 0 or more"),
+        ("expected u32", "expected a whole number, 0 or more"),
+        ("expected u64", "expected a whole number, 0 or more"),
+        ("expected i64", "expected a whole number"),
+        ("expected f64", "expected a number"),
+        ("expected a boolean", "expected true or false"),
+    ];
+    TYPES
+        .iter()
+        .fold(message.to_string(), |text, (rust, words)| text.replace(rust, words))
+}
+
 impl DeviceFile {
     /// The reference 5×5 device ([`GT_5X5_TOML`]).
     pub fn gt_5x5() -> Self {
@@ -820,7 +836,7 @@ impl DeviceFile {
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ParamError> {
         let file: DeviceFile = toml::from_str(text).map_err(|e| ParamError::Parse {
             origin: origin.to_string(),
-            message: e.to_string().trim_end().to_string(),
+            message: in_words(e.to_string().trim_end()),
         })?;
         file.validate(origin)?;
         Ok(file)
@@ -1379,6 +1395,22 @@ mod tests {
         let text = with(GT_5X5, "mass_kg = 0.01445", "");
         let err = DeviceFile::from_toml_str(&text, "test").unwrap_err().to_string();
         assert!(err.contains("mass_kg"), "{err}");
+    }
+
+    #[test]
+    fn a_value_of_the_wrong_type_is_said_in_words_not_in_rust_types() {
+        for (from, to, words) in [
+            ("rows = 5", "rows = -3", "expected a whole number, 0 or more"),
+            ("mass_kg = 0.01445", "mass_kg = \"fast\"", "expected a number"),
+        ] {
+            let err = DeviceFile::from_toml_str(&with(GT_5X5, from, to), "test")
+                .unwrap_err()
+                .to_string();
+            assert!(
+                err.contains(words) && !err.contains("usize") && !err.contains("f64"),
+                "{err}"
+            );
+        }
     }
 
     #[test]

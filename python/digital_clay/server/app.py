@@ -304,8 +304,22 @@ class StateResponse(BaseModel):
 
 
 def _validation_message(error: ValidationError | RequestValidationError) -> str:
+    """What is wrong with a request or a message, in words: the field and what it must be."""
     parts = []
     for e in error.errors()[:5]:
+        ctx = e.get("ctx") or {}
+        if e["type"] == "json_invalid":
+            at = e["loc"][-1] if e["loc"] and isinstance(e["loc"][-1], int) else None
+            parts.append(f"the body is not valid JSON ({ctx.get('error', 'unreadable')}"
+                         + (f" at character {at})" if at is not None else ")"))
+            continue
+        if e["type"] == "union_tag_invalid":
+            parts.append(f"type {ctx.get('tag')!r} is not a message this server takes; the types are "
+                         f"{ctx.get('expected_tags')}")
+            continue
+        if e["type"] == "union_tag_not_found":
+            parts.append(f"the message has no {ctx.get('discriminator', 'type')} field: say which message it is")
+            continue
         where = ".".join(str(x) for x in e["loc"]) or "message"
         parts.append(f"{where}: {e['msg']}")
     return "; ".join(parts)

@@ -154,6 +154,10 @@ class DeviceService(RuntimeService, LinkService, SurfaceService, ShapeService, H
         ``spec``'s (e.g. a calibration), the twin the unit it was taken on."""
         if twin is not None and spec.startswith("serial:"):
             raise ValueError("--twin is for a simulated device, not serial:PATH")
+        for flag, n in (("--rows", rows), ("--cols", cols)):
+            if n is not None and n < 1:
+                raise ValueError(f"{flag} {n} is not allowed: it must be at least 1 (leave it out for the device "
+                                 "file's size)")
         if spec.startswith("serial:"):
             path = spec[len("serial:"):]
             if not path:
@@ -167,12 +171,17 @@ class DeviceService(RuntimeService, LinkService, SurfaceService, ShapeService, H
         try:
             size = load_device(name)["device"]
         except (ValueError, FileNotFoundError) as e:
-            raise ValueError(f"--device {spec!r} is not understood: {e}; use sim or serial:PATH, or a device "
-                             "name (devices/NAME.toml)") from None
+            # A file that was found and read says what is wrong in it; anything else may be a
+            # misspelt name or path.
+            found = Path(name).suffix == ".toml" and Path(name).is_file()
+            hint = "" if found else "; use sim or serial:PATH, or a device name (devices/NAME.toml)"
+            raise ValueError(f"--device {spec!r} is not understood: {e}{hint}") from None
         try:
             device = Device.simulated(rows=rows or size["rows"], cols=cols or size["cols"], device=name, seed=seed,
                                       twin=twin)
         except (ValueError, FileNotFoundError) as e:
+            if twin is None:
+                raise ValueError(f"--device {spec!r}: {e}") from None
             raise ValueError(f"--twin {twin!r} is not understood: {e}") from None
         if device.pins >= LARGE_ARRAY_PINS:
             # A fresh twin's pins sit on open adapters, every row sharing its channel, which

@@ -134,13 +134,13 @@ class ShapeService:
         other pin at 0 (:func:`digital_clay.shapes.braille_text`)."""
         stroke = self.device.params["pin"]["stroke_m"]
         if not (math.isfinite(raised_m) and BRAILLE_MIN_RAISED_M <= raised_m <= stroke):
-            raise RequestError(f"braille: raised_mm = {_mm(raised_m)} mm is not allowed: a raised dot takes "
+            raise RequestError(f"raised_mm = {_mm(raised_m)} mm is not allowed: a raised dot takes "
                                f"[{BRAILLE_MIN_RAISED_M * 1e3:g}, {stroke * 1e3:g}] mm (two sensor counts up to the "
                                "stroke)")
         try:
             heights = shapes.braille_text(self.device.rows, self.device.cols, text, raised=raised_m)
         except ValueError as e:
-            raise RequestError(f"braille: {e}") from None
+            raise RequestError(str(e)) from None
         return self.display(heights, schedule=schedule)
 
     def set_pin(self, x: int, y: int, height_m: float, schedule: str = "grouped") -> dict:
