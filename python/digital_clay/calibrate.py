@@ -904,7 +904,8 @@ def calibrate(dev: Device, show_progress: bool = False, leak_hold_s: float = LEA
     out["_lift_off_s"] = np.full(pins, np.nan)
     start_wall, start_time = _time.perf_counter(), dev.time
     row_flow_counts = len(_open_counts(dev.cols))
-    bar = progress(dev.cols * 2 * (len(LINE_DUTIES) + 1) + row_flow_counts + 20, "calibrate", show_progress)
+    # Steps: each column's runs up and down, each row-flow count, each column's membranes.
+    bar = progress(dev.cols * (2 * (len(LINE_DUTIES) + 1) + 1) + row_flow_counts, "calibrate", show_progress)
     try:
         dev.set_recording(False)
         # The row flows move every column; then every pin is parked and sealed, and drifts
