@@ -478,7 +478,16 @@ def test_pin_numbers_name_each_pin_over_its_top(page):
         top = page.evaluate(f"window.digitalClay.pinScreenPosition({i})")
         # Just above the pin's top, where the camera sees it.
         assert abs(label["x"] - top["x"]) < 4 and 0 < top["y"] - label["y"] < 30, (i, label, top)
+    assert not any(label["behind"] for label in labels), labels  # a plane hides no pin's top
     shoot(page, "ui-pin-numbers.png")
+    # A wall along the front row (y = 0, nearest the camera) hides the low pins behind it: their
+    # numbers are dimmed (drawn over the canvas, nothing else would), the wall's stay bright.
+    settle(page, [45.0] * 5 + [2.0] * 20)
+    page.wait_for_timeout(300)
+    labels = page.evaluate("window.digitalClay.pinNumbers()")
+    assert not any(label["behind"] for label in labels[:5]), labels[:5]
+    assert sum(label["behind"] for label in labels[5:10]) >= 3, labels[5:10]
+    shoot(page, "ui-pin-numbers-behind.png")
     page.click("#pin-numbers")
     page.wait_for_function("window.digitalClay.pinNumbers().length === 0", timeout=5_000)
     assert page.problems == []

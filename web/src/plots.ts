@@ -156,8 +156,13 @@ export class PinPlots {
           y: { range: (_u, lo, hi) => axisRange(lo, hi, spec.minSpan, spec.floor) },
         },
         axes: [
-          { stroke: "#aab", grid: { stroke: "#2a2f38" }, label: last ? "device time, s" : undefined,
-            size: last ? 44 : 28, labelSize: 18 },
+          // Every time axis says its unit on its ticks; the last plot names the clock too.
+          { stroke: "#aab", grid: { stroke: "#2a2f38" }, label: last ? "device time" : undefined,
+            size: last ? 44 : 28, labelSize: 18,
+            values: (_u, splits) => {
+              const d = splits.length > 1 ? decimals(splits[1] - splits[0]) : 0;
+              return splits.map((v) => `${v.toFixed(d)} s`);
+            } },
           { stroke: "#aab", grid: { stroke: "#2a2f38" }, size: 58, label: spec.unit, labelSize: 16, gap: 4,
             splits: (_u, _i, min, max) => ticks(min, max),
             values: (_u, splits) => {

@@ -667,20 +667,34 @@ export class PinScene {
     const box = this.container.getBoundingClientRect();
     const labels = this.numbers.children;
     const p = new THREE.Vector3();
+    const eye = this.camera.position;
+    const towards = new THREE.Vector3();
+    // A pin whose top another pin hides from the camera has its number dimmed and put behind
+    // the visible ones' (the labels are drawn over the canvas, so nothing hides them).
+    const body = this.device.pin_pitch_mm * 0.36;
     for (let i = 0; i < labels.length; i++) {
-      p.set(this.baseX[i], this.heights[i] + STUB_MM, this.baseZ[i]).project(this.camera);
+      p.set(this.baseX[i], this.heights[i] + STUB_MM, this.baseZ[i]);
+      towards.subVectors(p, eye);
+      const distance = towards.length();
+      const hit = this.firstPinAlong(eye, towards.divideScalar(distance), body);
+      const hidden = hit.index !== null && hit.index !== i && hit.at < distance - 0.5;
+      p.project(this.camera);
       const x = canvas.left - box.left + ((p.x + 1) / 2) * canvas.width;
       const y = canvas.top - box.top + ((1 - p.y) / 2) * canvas.height;
-      (labels[i] as HTMLElement).style.transform = `translate(${x.toFixed(1)}px, ${y.toFixed(1)}px) translate(-50%, -130%)`;
+      const label = labels[i] as HTMLElement;
+      label.style.transform = `translate(${x.toFixed(1)}px, ${y.toFixed(1)}px) translate(-50%, -130%)`;
+      label.classList.toggle("behind", hidden);
     }
   }
 
-  /** The pin numbers shown and where, page coordinates of each label's centre (for tests). */
-  pinNumbers(): { text: string; x: number; y: number }[] {
+  /** The pin numbers shown and where, page coordinates of each label's centre, and whether
+   * its pin's top is hidden behind another pin (for tests). */
+  pinNumbers(): { text: string; x: number; y: number; behind: boolean }[] {
     if (!this.numbers) return [];
     return Array.from(this.numbers.children, (el) => {
       const r = el.getBoundingClientRect();
-      return { text: el.textContent ?? "", x: r.left + r.width / 2, y: r.top + r.height / 2 };
+      return { text: el.textContent ?? "", x: r.left + r.width / 2, y: r.top + r.height / 2,
+               behind: el.classList.contains("behind") };
     });
   }
 
@@ -773,13 +787,19 @@ export class PinScene {
 
   /** The pin under the pointer: the nearest whose cell (a pin owns its square of the grid, so
    * there are no gaps to miss on a dense array), from the plate to the pin's top, the pointer's
-   * ray enters; null if none. O(pins) arithmetic (a slab test per pin), no triangles. */
+   * ray enters; null if none. */
   private pick(e: PointerEvent): number | null {
     const rect = this.renderer.domElement.getBoundingClientRect();
     this.ndc.set(((e.clientX - rect.left) / rect.width) * 2 - 1, -((e.clientY - rect.top) / rect.height) * 2 + 1);
     this.raycaster.setFromCamera(this.ndc, this.camera);
-    const { origin: o, direction: d } = this.raycaster.ray;
-    const r = this.device.pin_pitch_mm * 0.5;
+    const { origin, direction } = this.raycaster.ray;
+    return this.firstPinAlong(origin, direction, this.device.pin_pitch_mm * 0.5).index;
+  }
+
+  /** The first pin a ray from `o` along `d` (unit) enters, each pin a box of half-width `r`
+   * from the plate to its top, and how far along the ray (mm); index null if none. O(pins)
+   * arithmetic (a slab test per pin), no triangles. */
+  private firstPinAlong(o: THREE.Vector3, d: THREE.Vector3, r: number): { index: number | null; at: number } {
     // Where the ray is within [lo, hi] along one axis: [enter, leave] in ray lengths.
     const slab = (origin: number, dir: number, lo: number, hi: number): [number, number] => {
       if (dir === 0) return origin >= lo && origin <= hi ? [-Infinity, Infinity] : [Infinity, -Infinity];
@@ -798,7 +818,7 @@ export class PinScene {
         best = i;
       }
     }
-    return best;
+    return { index: best, at: nearest };
   }
 
   // On a pin, a pointer that lets go within CLICK_SLOP_PX selects the pin; one that goes
