@@ -857,6 +857,9 @@ export class PinScene {
     if (w === 0 || h === 0) return;
     this.renderer.setSize(w, h, false);
     this.camera.aspect = w / h;
+    // The array is framed by the vertical field of view: a view narrower than it is tall widens
+    // the field in proportion, so the array still fits across it.
+    this.camera.zoom = Math.min(1, w / h);
     this.camera.updateProjectionMatrix();
     this.needsRender = true;
   }
