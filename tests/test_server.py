@@ -565,6 +565,19 @@ def test_websocket_size_and_rate_limits(client):
         assert any(receive_until(ws, "pong")["id"] == "still" for _ in range(50))
 
 
+def test_too_many_requests_are_told_when_to_retry_and_the_server_keeps_serving(service, monkeypatch):
+    # A slow limit (2 requests/s, 5 at once) that a test client outruns.
+    monkeypatch.setattr(protocol, "RATE_PER_S", 2.0)
+    monkeypatch.setattr(protocol, "RATE_BURST", 5.0)
+    with TestClient(create_app(service)) as c:
+        # Garbage bodies: each is refused by the limit or, within it, as invalid (no effect).
+        answers = [c.put("/api/shape", json={"heights_mm": "x"}) for _ in range(12)]
+        limited = [r for r in answers if r.status_code == 429]
+        assert len(limited) >= 5 and all(r.json()["error"] == "rate_limited" for r in limited)
+        assert all(int(r.headers["Retry-After"]) >= 1 for r in limited), limited[0].headers
+        assert c.get("/api/state").status_code == 200  # reading is never limited
+
+
 def test_websocket_origin_is_checked(client):
     with client.websocket_connect("/api/ws", headers={"origin": "http://testserver"}) as ws:
         assert ws.receive_json()["type"] == "hello"

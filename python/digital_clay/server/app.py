@@ -30,6 +30,7 @@ import asyncio
 import collections
 import json
 import logging
+import math
 import os
 import secrets
 import time
@@ -80,6 +81,10 @@ class TokenBucket:
             return False
         self.level -= 1.0
         return True
+
+    def wait_s(self) -> float:
+        """Seconds until the next token (0 if one is there)."""
+        return max(0.0, (1.0 - self.level) / self.rate)
 
 
 #: The cookie that carries the token to the page's own files.
@@ -192,8 +197,10 @@ class Guard:
                 self.buckets.clear()  # forget idle clients rather than grow without bound
             bucket = self.buckets.setdefault(client, TokenBucket(p.RATE_PER_S, p.RATE_BURST))
             if not bucket.take():
+                # Retry-After takes whole seconds: the next token comes sooner, so at least 1.
+                retry = {"Retry-After": str(max(1, math.ceil(bucket.wait_s())))}
                 return await self._refuse(scope, receive, send, 429, "rate_limited",
-                                          f"more than {p.RATE_PER_S:g} requests/s; slow down")
+                                          f"more than {p.RATE_PER_S:g} requests/s; slow down", retry)
             replay = scope["path"] == "/api/replay"
             upload = replay or scope["path"] in ("/api/shape/image", "/api/shape/stl")
             limit = p.MAX_REPLAY_BYTES if replay else p.MAX_UPLOAD_BYTES if upload else p.MAX_JSON_BYTES
@@ -228,12 +235,14 @@ class Guard:
 
         return wrapped
 
-    async def _refuse(self, scope, receive, send, status: int, error: p.ErrorKind, message: str):
+    async def _refuse(self, scope, receive, send, status: int, error: p.ErrorKind, message: str,
+                      headers: dict[str, str] | None = None):
         if scope["type"] == "websocket":
             await receive()  # the connect message
             await send({"type": "websocket.close", "code": 1008, "reason": message[:120]})
             return
-        response = JSONResponse(p.ErrorBody(error=error, message=message).model_dump(), status_code=status)
+        response = JSONResponse(p.ErrorBody(error=error, message=message).model_dump(), status_code=status,
+                                headers=headers)
         await response(scope, receive, send)
 
 

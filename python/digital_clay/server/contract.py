@@ -42,7 +42,7 @@ GUARD_ERRORS = {
 CHANGING_ERRORS = {
     413: "The body is larger than this operation takes",
     415: "The body's content type is not one this operation takes",
-    429: "More requests per second than a client may send; slow down",
+    429: "More requests per second than a client may send; the Retry-After header says in how many seconds to try again",
 }
 #: What an operation's own statuses mean when the route does not say more.
 DEFAULT_ERRORS = {
