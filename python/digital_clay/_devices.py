@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, cast
 
@@ -49,46 +51,42 @@ def load_device_text(device: str | os.PathLike[str]) -> tuple[str, str]:
 def with_overrides(text: str, overrides: dict[str, float]) -> str:
     """Device-file text with some values replaced: ``overrides`` maps dotted keys
     (``"supply_line.damper_air_volume_m3"``) to numbers. Raises ``KeyError`` naming a key the
-    file does not have."""
-    import re
-
+    file does not have, with what its section (or the file) has."""
     lines = text.splitlines(keepends=True)
     for dotted, value in overrides.items():
         section, _, key = dotted.rpartition(".")
-        current, done = "", False
-        for i, line in enumerate(lines):
-            header = re.match(r"\s*\[([^\]]+)\]", line)
-            if header:
-                current = header.group(1).strip()
-                continue
-            if current == section and re.match(rf"\s*{re.escape(key)}\s*=", line):
-                number = value if isinstance(value, int) and not isinstance(value, bool) else float(value)
-                comment = line[line.index("#"):] if "#" in line else ""
-                lines[i] = f"{key} = {number!r}  {comment}" if comment else f"{key} = {number!r}\n"
-                done = True
-                break
-        if not done:
+        found = next((i for i, s, k in _keyed_lines(lines) if s == section and k == key), None)
+        if found is None:
             raise KeyError(f"the device file has no key {dotted!r} to override; {_keys_of(lines, section)}")
+        line = lines[found]
+        number = value if isinstance(value, int) and not isinstance(value, bool) else float(value)
+        comment = line[line.index("#"):] if "#" in line else ""
+        lines[found] = f"{key} = {number!r}  {comment}" if comment else f"{key} = {number!r}\n"
     return "".join(lines)
+
+
+_SECTION_LINE = re.compile(r"\s*\[([^\]]+)\]")
+_KEY_LINE = re.compile(r"\s*([A-Za-z0-9_-]+)\s*=")
+
+
+def _keyed_lines(lines: list[str]) -> Iterator[tuple[int, str, str]]:
+    """``(index, section, key)`` of each ``key = value`` line of a device file's lines."""
+    section = ""
+    for i, line in enumerate(lines):
+        header = _SECTION_LINE.match(line)
+        if header:
+            section = header.group(1).strip()
+        elif key := _KEY_LINE.match(line):
+            yield i, section, key.group(1)
 
 
 def _keys_of(lines: list[str], section: str) -> str:
     """What a device file's ``section`` holds (its keys), or which sections it has, in words."""
-    import re
-
-    current, keys, sections = "", [], []
-    for line in lines:
-        header = re.match(r"\s*\[([^\]]+)\]", line)
-        if header:
-            current = header.group(1).strip()
-            sections.append(current)
-            continue
-        key = re.match(r"\s*([A-Za-z_][A-Za-z0-9_]*)\s*=", line)
-        if key and current == section:
-            keys.append(key.group(1))
+    keyed = list(_keyed_lines(lines))
+    keys = [k for _, s, k in keyed if s == section]
     if keys:
         return f"[{section}] has " + ", ".join(keys)
-    return f"it has no section [{section}]; its sections are " + ", ".join(dict.fromkeys(sections))
+    return f"it has no section [{section}]; its sections are " + ", ".join(dict.fromkeys(s for _, s, _ in keyed))
 
 
 def load_device(device: str | os.PathLike[str] = "gt-5x5") -> dict[str, Any]:

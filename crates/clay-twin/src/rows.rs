@@ -200,15 +200,16 @@ impl<'a> Block<'a> {
             velocity: &mut self.velocity[span],
         };
         let h = tb - ta;
-        // The spool at the step's start, middle and end (RK4's three times), each taken once.
-        let lifts = [valve.lift_after(0.0), valve.lift_after(0.5 * h), valve.lift_after(h)];
+        let end = valve.lift_after(h);
         let drawn = if s.members.is_empty() {
             0.0
         } else {
+            // The spool at the step's start, middle and end (RK4's three times), each taken once.
+            let lifts = [valve.lift_after(0.0), valve.lift_after(0.5 * h), end];
             let pressure = &mut self.channel_pressure[r];
             scratch.integrate(pressure, s.conductance, row, s.members, drive, ta, h, lifts)
         };
-        self.valves[r].lift = lifts[2];
+        self.valves[r].lift = end;
         drawn
     }
 
