@@ -200,6 +200,35 @@ def test_shaping_keeps_a_dent_held_still_down_to_the_bottom_stop_when_the_hand_l
     assert abs(target - kept) <= 0.5e-3, (target, kept)
 
 
+@pytest.mark.parametrize("seed", range(16))
+def test_a_hand_that_holds_on_after_its_pin_set_keeps_it_set_and_a_harder_push_frees_it(seed):
+    """The served dent test's press: 0.4 N for 0.3 s frees the pin, 0.25 N held sets it, and the
+    hand goes on holding. The set pin trembles under the held push; on 3 noise seeds in 12 that
+    tremble reached the freeing speed and the pin was freed again, so where the dent ended hung
+    on when the hand lifted. Only a push harder than the hold frees it."""
+    dev = dc.Device.simulated(rows=5, cols=5, seed=seed)
+    dev.display(np.full((5, 5), 0.020))
+    dev.set_mode("shaping", hold_s=0.6, push_speed=0.006)
+    dev.run(0.5)
+    targets = []
+
+    def hold(force_n, seconds):
+        dev.set_environment((2, 2), "hand", force=force_n)
+        for _ in range(round(seconds / 0.01)):
+            dev.run(0.01)
+            targets.append(dev.snapshot()["signals"]["display_target_m"][2, 2])
+
+    hold(0.4, 0.3)
+    hold(0.25, 2.5)
+    held = np.array(targets)
+    changes = np.flatnonzero(np.abs(np.diff(held)) > 1e-6)
+    assert len(changes) == 1 and held[-1] < 0.015, f"the dent's target moved at {changes * 0.01} s: {held[changes + 1]}"
+    hold(0.5, 0.3)  # 0.25 N harder: freed, back on its soft spring towards the shaping height
+    assert targets[-1] == pytest.approx(0.020), targets[-1]
+    hold(0.4, 2.5)
+    assert targets[-1] < held[-1] - 3e-3, (held[-1], targets[-1])  # and set again, deeper
+
+
 def test_a_finger_keeps_its_force_estimate_while_its_column_waits_for_the_focus():
     """Admittance renders one column at a time: a harder finger on the next column takes the
     focus and seals the first finger's column with its push on it. The force estimate must not

@@ -170,9 +170,10 @@ const STILL_WINDOW_S: f64 = 0.5;
 const MAX_STEP_PERIODS: f64 = 3.0;
 /// After a pin is set, pushes are not taken as freeing it for this long, s.
 const SET_REFRACTORY_S: f64 = 0.3;
-/// Force estimate, raw and filtered, over which a set pin in shaping is being pushed, N: a
-/// finger's quick push (0.3–0.5 N) is well over it, the estimate of a pin rebounding as the
-/// finger lifts is not.
+/// Force estimate, raw and filtered, by which a push on a set pin in shaping must exceed the
+/// lightest since the pin set to free it, N: a finger's quick push (0.3–0.5 N) is well over it,
+/// the estimate of a pin rebounding as the finger lifts is not, nor the wander of a hand that
+/// goes on holding the pin it set.
 const FREEING_FORCE_N: f64 = 0.15;
 /// Stiffness of a set pin in shaping, N/m: firm, but a quick push still moves it.
 const SET_STIFFNESS: f64 = 300.0;
@@ -220,6 +221,9 @@ pub struct HapticStage {
     /// [`STILL_WINDOW_S`], m/s.
     still_s: Vec<f64>,
     slow_rate: Vec<f64>,
+    /// The lightest filtered push on each set pin since it set, N: the hand that held it still
+    /// while it set may go on holding it, and only a push harder than that frees it.
+    hold_force: Vec<f64>,
     /// The column whose pins are rendered, and the time left before it opens, s.
     focus: Option<usize>,
     switch_left_s: f64,
@@ -275,6 +279,7 @@ impl HapticStage {
             shaping: vec![Shaping::Set; pins],
             still_s: vec![0.0; pins],
             slow_rate: vec![0.0; pins],
+            hold_force: vec![0.0; pins],
             focus: None,
             switch_left_s: 0.0,
             impedance_lead: None,
@@ -328,6 +333,7 @@ impl HapticStage {
         self.hold_left.fill(0.0);
         self.shaping.fill(Shaping::Set);
         self.still_s.fill(0.0);
+        self.hold_force.fill(0.0);
         self.pressure_filter = [f64::NAN; 2];
         self.focus = None;
         self.switch_left_s = 0.0;
@@ -583,9 +589,14 @@ impl HapticStage {
                     // not by the pin settling into the finger's force just after it was set,
                     // nor by its own rebound when the finger lifts (the valve pulling it back
                     // down is as quick as a push): a push is there only while the force says so.
+                    // A hand that goes on holding the pin after it set trembles it (the set
+                    // spring's response to the push's wander can reach the freeing speed): only
+                    // a push harder than the lightest since the pin set, by the freeing force, is
+                    // a push to free it.
                     self.still_s[i] += dt;
-                    let pushing =
-                        signals.force_valid[i] && signals.force[i] > FREEING_FORCE_N && self.force[i] > FREEING_FORCE_N;
+                    self.hold_force[i] = self.hold_force[i].min(self.force[i].max(0.0));
+                    let harder = self.hold_force[i] + FREEING_FORCE_N;
+                    let pushing = signals.force_valid[i] && signals.force[i] > harder && self.force[i] > harder;
                     let pushed = pushing && v < -push_speed && self.rest[i] - self.smoothed[i] > 2.0 * tolerance;
                     if pushed && self.still_s[i] > SET_REFRACTORY_S {
                         self.shaping[i] = Shaping::Compliant;
@@ -613,6 +624,7 @@ impl HapticStage {
                         self.bodies.v[i] = 0.0;
                         self.shaping[i] = Shaping::Set;
                         self.still_s[i] = 0.0;
+                        self.hold_force[i] = self.force[i].max(0.0);
                     }
                 }
             }
