@@ -204,6 +204,11 @@ def test_shaping_moulds_a_dent_with_the_force_press_drawn_against_depth_and_save
 
     assert top(15.0, 15.0) - top(25.0, 25.0) > 4.0  # mm: pin (2, 2)'s dent against pin (1, 1)
     api(page, "PUT", "/api/haptic", {"mode": "rigid"})
+    # Stopped, nothing is on display: the plot no longer measures a depth below a shape.
+    page.click("#stop-all")
+    page.wait_for_function("window.digitalClay.latest().mode === 'off' && "
+                           "window.digitalClay.forcePlot().status.includes('no shape on display')", timeout=10_000)
+    assert "below its shape" not in page.evaluate("window.digitalClay.forcePlot()")["status"]
 
 
 def test_a_drag_presses_with_the_sliders_force_in_a_haptic_mode_and_to_a_depth_in_rigid(page):

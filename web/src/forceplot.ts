@@ -65,6 +65,7 @@ export class ForceDepthPlot {
   private xTicks: string[] = [];
   private yTicks: string[] = [];
   private lastDepth: number | null = null;
+  private displayed = true;
 
   constructor(private container: HTMLElement) {
     const title = document.createElement("div");
@@ -107,8 +108,10 @@ export class ForceDepthPlot {
       this.pressing = false;
       this.until = t.time_s + AFTER_LIFT_S;
     }
-    this.lastDepth = same || onPin ? p.shape_mm - p.height_mm : null;
-    const recording = this.pin !== null && (onPin || (same && this.until !== null && t.time_s <= this.until));
+    // With no shape on display (the device stopped) there is no shape to be below.
+    this.displayed = p.target_mm !== null;
+    this.lastDepth = (same || onPin) && this.displayed ? p.shape_mm - p.height_mm : null;
+    const recording = this.displayed && this.pin !== null && (onPin || (same && this.until !== null && t.time_s <= this.until));
     if (recording) {
       this.points.push({ depth: p.shape_mm - p.height_mm, trueF: p.true_force_n, est: p.force_n, t: t.time_s, pressing: onPin });
       if (this.points.length > MAX_POINTS) this.points.splice(0, this.points.length - MAX_POINTS);
@@ -159,6 +162,11 @@ export class ForceDepthPlot {
     }));
   }
 
+  /** What the status says in place of the depth when no shape is on display. */
+  private noShape(separator: string): string {
+    return this.displayed ? "" : `${separator}no shape on display`;
+  }
+
   private showStatus(): void {
     const f = this.finger;
     const where = this.pin ? `pin (${this.pin[0]}, ${this.pin[1]})` : "";
@@ -166,14 +174,14 @@ export class ForceDepthPlot {
     let state: string;
     if (this.pressing && f) {
       const how = f.force_n !== null ? `pushing ${f.force_n.toFixed(2)} N` : `pressed ${(f.depth_mm ?? 0).toFixed(1)} mm`;
-      const depth = this.lastDepth !== null ? ` · ${this.lastDepth.toFixed(2)} mm below its shape` : "";
+      const depth = this.lastDepth !== null ? ` · ${this.lastDepth.toFixed(2)} mm below its shape` : this.noShape(" · ");
       const k = this.stiffness();
       const stiff = k ? ` · settled: ${k.true_n_per_m !== null ? `${k.true_n_per_m.toFixed(0)} N/m true, ` : ""}` +
         `${k.estimate_n_per_m.toFixed(0)} N/m from the estimate` : "";
       text = `PRESSING ${where}: finger ${how}${depth}${stiff}`;
       state = "pressing";
     } else if (this.pin && this.points.length) {
-      const depth = this.lastDepth !== null ? `: now ${this.lastDepth.toFixed(2)} mm below its shape` : "";
+      const depth = this.lastDepth !== null ? `: now ${this.lastDepth.toFixed(2)} mm below its shape` : this.noShape(", ");
       text = `lifted from ${where}${depth} (the last press: ${this.points.length} samples)`;
       state = "lifted";
     } else {
