@@ -36,12 +36,18 @@ def test_each_identified_value_is_near_the_twins_truth_within_its_stated_error(c
     bounds = {"coulomb_friction_n": (0.08, 0.3), "viscous_damping_n_s_per_m": (0.1, 0.35),
               "leakage_m3_per_pa_s": (0.06, 0.15), "opening_delay_s": (0.04, 0.1),
               "supply_discharge_coeff": (0.04, 0.1), "sink_discharge_coeff": (0.04, 0.1),
-              "membrane_bulk_modulus_pa": (0.15, 0.3)}
+              "membrane_bulk_modulus_pa": (0.05, 0.15)}
     for key, (median, worst) in bounds.items():
         rel = acc[key]["relative_error"]
         assert rel["median"] <= median and rel["max"] <= worst, (key, rel)
         # The stated standard errors are honest: most pins within two of them of the truth.
         assert acc[key]["within_2_stderr"] >= 21, (key, acc[key])
+    # The membranes are matched a column's rows at a time on a reference twin of those pins: every
+    # row as well as the first (the reference's pins past the first once ran on nominal values,
+    # and rows 1-4 read 7-11 % off in the median against the first row's 2 %).
+    membrane = np.abs(np.asarray(cal.values["membrane_bulk_modulus_pa"])
+                      / OFF_MODEL.get("pin.membrane_bulk_modulus_pa", dev.params["pin"]["membrane_bulk_modulus_pa"]) - 1)
+    assert np.all(np.median(membrane.reshape(dev.rows, dev.cols), axis=1) <= 0.06), membrane.reshape(dev.rows, dev.cols)
 
 
 def test_sensor_stops_and_duty_lines_are_measured(calibrated):

@@ -120,8 +120,9 @@ LIFT_OFF_REPEATS = 2
 LIFT_OFF_TIMING_S = 1e-3
 MEMBRANE_PROBE_FACTOR = 0.6
 #: The membrane's model term, relative: the reference twin is the pin's model with its
-#: identified values, not the pin; on the off-model twins it reads the membrane 5–15 % soft
-#: (docs/calibration.md), stated as part of the standard error.
+#: identified values, not the pin; on the off-model twins the membrane reads within 1–3 %
+#: (median) and 7–19 % (worst pin) of the truth (docs/calibration.md), stated as part of the
+#: standard error.
 MEMBRANE_MODEL_REL = 0.12
 #: Height the leak test parks the pins at, m (a nominal pin's; each pin parks near it).
 LEAK_HEIGHT_M = 0.024
@@ -609,6 +610,7 @@ def _membranes(dev: Device, model: _Model, out: dict[str, Any], bar: tqdm | None
     text, _ = load_device_text(dev._device_file)
     nominal = dev.params["pin"]["membrane_bulk_modulus_pa"]
     softer = MEMBRANE_PROBE_FACTOR * nominal
+    file_cols = dev.params["device"]["cols"]
     for column in range(dev.cols):
         for batch in _row_batches(dev.rows, model.area * FULL_SPEED_M_PER_S):
             pins = np.asarray(batch) * dev.cols + column
@@ -616,7 +618,9 @@ def _membranes(dev: Device, model: _Model, out: dict[str, Any], bar: tqdm | None
             for beta in (nominal, softer):
                 twin = with_overrides(text, {**NO_SPREAD, "pin.membrane_bulk_modulus_pa": beta})
                 for j, i in enumerate(pins):
-                    twin += f"\n[[pin_override]]\npin = [0, {j}]\n" + "".join(
+                    # The reference's pin j takes the file's pin with the same index (a twin
+                    # smaller than its file has the file's first pins), not the file's (0, j).
+                    twin += f"\n[[pin_override]]\npin = [{j % file_cols}, {j // file_cols}]\n" + "".join(
                         f"{key} = {float(out[key][i])!r}\n" for key in
                         ("supply_discharge_coeff", "sink_discharge_coeff", "coulomb_friction_n",
                          "viscous_damping_n_s_per_m", "opening_delay_s") if np.isfinite(out[key][i]))
