@@ -121,9 +121,10 @@ LIFT_OFF_TIMING_S = 1e-3
 MEMBRANE_PROBE_FACTOR = 0.6
 #: The membrane's model term, relative: the reference twin is the pin's model with its
 #: identified values, not the pin; on the off-model twins the membrane reads within 1–3 %
-#: (median) and 7–19 % (worst pin) of the truth (docs/calibration.md), stated as part of the
-#: standard error.
-MEMBRANE_MODEL_REL = 0.12
+#: (median) and 7–19 % (worst pin) of the truth (docs/calibration.md). With the lift-off's own
+#: 3–5 % it puts 24–25 of 25 pins within two stated errors on each of four units and three
+#: noise seeds.
+MEMBRANE_MODEL_REL = 0.06
 #: Height the leak test parks the pins at, m (a nominal pin's; each pin parks near it).
 LEAK_HEIGHT_M = 0.024
 #: Largest flow through the supply line's source valve the routine asks at once, m³/s: rows
