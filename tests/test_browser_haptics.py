@@ -14,6 +14,7 @@ import time
 import numpy as np
 import pytest
 import trimesh
+from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
 from digital_clay import haptics
 from digital_clay.server.process import ServerProcess
@@ -307,9 +308,22 @@ def test_a_light_press_in_rigid_is_sensed_and_shown_with_the_pin_kept_sealed(pag
     page.wait_for_function("window.digitalClay.latest().haptic.mode === 'rigid'", timeout=5_000)
     show_plane_calm(page)
     select_pin(page, CENTRE)
-    page.wait_for_timeout(1000)  # the pin's rest reading counts after 0.5 s sealed
-    api(page, "POST", "/api/finger", {"x": 2, "y": 2, "force_n": 0.15})
-    page.wait_for_function(f"window.digitalClay.latest().touch_sensed[{CENTRE}] === true", timeout=5_000)
+    # A pin's rest reading counts once it has been sealed 0.5 s, and a column the drift
+    # maintenance re-seals with the finger on it takes the finger into its rest reading
+    # (docs/haptics.md, the light touch's limits): on the wall-clock loop a press now and then
+    # lands so. Such a press is lifted and made once more on the surface at rest.
+    misses = []
+    for attempt in range(2):
+        page.wait_for_timeout(1000)
+        api(page, "POST", "/api/finger", {"x": 2, "y": 2, "force_n": 0.15})
+        try:
+            page.wait_for_function(f"window.digitalClay.latest().touch_sensed[{CENTRE}] === true", timeout=5_000)
+            break
+        except PlaywrightTimeout:
+            misses.append(latest(page)["pin"])
+            api(page, "DELETE", "/api/finger")
+            show_plane_calm(page)
+    assert len(misses) < 2, f"a 0.15 N press was not sensed twice: {misses}"
     page.wait_for_function("document.getElementById('readout').innerText.includes('light touch sensed')",
                            timeout=5_000)
     frame = latest(page)

@@ -363,6 +363,13 @@ impl PinModel {
         -(if direction >= 0.0 { self.k_supply } else { self.k_sink }) * area * orifice_slope(dp, self.laminar)
     }
 
+    /// The same pin with the open bottom chamber's compliance `c1_open`, m³/Pa.
+    pub fn with_c1_open(mut self, c1_open: f64) -> Self {
+        self.c1_open = c1_open;
+        self.inv_c1_open = 1.0 / c1_open;
+        self
+    }
+
     /// `1/c1` for a bottom-chamber compliance `c1` (the open or the sealed one, precomputed;
     /// any other divided out).
     #[inline]

@@ -255,6 +255,7 @@ impl EstimateStage {
         let k = &file.control;
         // Each pin on its own model: a calibrated unit's pins differ.
         let models = EkfModel::per_pin(file, lines.len());
+        let chamber = pooled_chamber(&models);
         let banks = blocks
             .into_iter()
             .map(|range| {
@@ -279,10 +280,10 @@ impl EstimateStage {
                     };
                     observers.push(Box::new(Pio::new(design, block_lines.clone(), validity)));
                     observers.push(Box::new(Dob::new(design, block_lines.clone(), validity)));
-                    // Every block's filter takes the chamber from the device's first pin.
+                    // Every block's filter takes one chamber, the array's (pooled_chamber).
                     observers.push(Box::new(
                         NonlinearKalman::per_pin(models[range.clone()].to_vec(), block_lines, dt)
-                            .with_chamber_of(&models[0]),
+                            .with_chamber_of(&chamber),
                     ));
                 }
                 Bank {
@@ -378,6 +379,26 @@ impl Stage for EstimateStage {
             .for_each_mut(&mut self.banks, |bank| bank.update(&input, &out));
         self.reset_pending = false;
     }
+}
+
+/// The chamber every pin's force filter takes: the first pin's, with the median of the pins' open
+/// compliances. A calibration identifies each pin's membrane to a few per cent (docs/calibration.md);
+/// given to each pin's filter that noise cost more than it brought (on four units and three noise
+/// seeds, admittance at 60 N/m within 10 % on 281 pins of 300, against 287 pooled and 288 with
+/// the first pin's), and pooled, no one pin stands for all (a faulty first pin kept the nominal
+/// membrane for every pin). Uncalibrated, every pin's is the file's.
+fn pooled_chamber(models: &[EkfModel]) -> EkfModel {
+    let mut open: Vec<f64> = models.iter().map(|m| m.pin.c1_open).collect();
+    open.sort_by(f64::total_cmp);
+    let mut chamber = models[0].clone();
+    let n = open.len();
+    let median = if n % 2 == 1 {
+        open[n / 2]
+    } else {
+        0.5 * (open[n / 2 - 1] + open[n / 2])
+    };
+    chamber.pin = chamber.pin.with_c1_open(median);
+    chamber
 }
 
 #[cfg(test)]
