@@ -210,6 +210,13 @@ def test_shaping_moulds_a_dent_with_the_force_press_drawn_against_depth_and_save
     page.wait_for_function("window.digitalClay.latest().mode === 'off' && "
                            "window.digitalClay.forcePlot().status.includes('no shape on display')", timeout=10_000)
     assert "below its shape" not in page.evaluate("window.digitalClay.forcePlot()")["status"]
+    points = page.evaluate("window.digitalClay.forcePlot()")["points"]
+    api(page, "POST", "/api/finger", {"x": 2, "y": 2, "force_n": 0.2})  # pressed while stopped
+    page.wait_for_function("window.digitalClay.forcePlot().status.includes('no depth to measure')", timeout=10_000)
+    api(page, "DELETE", "/api/finger")
+    page.wait_for_function("window.digitalClay.latest().finger === null && "
+                           "window.digitalClay.forcePlot().status.startsWith('lifted from pin (2, 2)')", timeout=10_000)
+    assert page.evaluate("window.digitalClay.forcePlot()")["points"] == points  # the moulding's record kept
 
 
 def test_a_drag_presses_with_the_sliders_force_in_a_haptic_mode_and_to_a_depth_in_rigid(page):

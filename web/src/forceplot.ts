@@ -65,7 +65,11 @@ export class ForceDepthPlot {
   private xTicks: string[] = [];
   private yTicks: string[] = [];
   private lastDepth: number | null = null;
+  /** Whether a shape is on display (the device not stopped). */
   private displayed = true;
+  /** Whether the finger presses the selected pin with no shape on display. */
+  private pressingUnrecorded = false;
+  private selected: [number, number] | null = null;
 
   constructor(private container: HTMLElement) {
     const title = document.createElement("div");
@@ -97,19 +101,23 @@ export class ForceDepthPlot {
     const f = t.finger;
     this.finger = f;
     this.observer = t.observer;
+    // With the device stopped no shape is on display: there is nothing to be below, so nothing
+    // is recorded (the last record stays), and a shape shown again starts a new one.
+    const wasDisplayed = this.displayed;
+    this.displayed = t.mode !== "off";
     const onPin = f !== null && f.pins[0][0] === p.x && f.pins[0][1] === p.y;
+    this.pressingUnrecorded = onPin && !this.displayed;
+    this.selected = [p.x, p.y];
     const same = this.pin !== null && this.pin[0] === p.x && this.pin[1] === p.y;
-    if (onPin && (!this.pressing || !same)) {
+    if (onPin && this.displayed && (!this.pressing || !same || !wasDisplayed)) {
       this.points = [];
       this.pin = [p.x, p.y];
       this.pressing = true;
       this.until = null;
-    } else if (!onPin && this.pressing) {
+    } else if (this.pressing && (!onPin || !this.displayed)) {
       this.pressing = false;
       this.until = t.time_s + AFTER_LIFT_S;
     }
-    // With no shape on display (the device stopped) there is no shape to be below.
-    this.displayed = p.target_mm !== null;
     this.lastDepth = (same || onPin) && this.displayed ? p.shape_mm - p.height_mm : null;
     const recording = this.displayed && this.pin !== null && (onPin || (same && this.until !== null && t.time_s <= this.until));
     if (recording) {
@@ -172,9 +180,12 @@ export class ForceDepthPlot {
     const where = this.pin ? `pin (${this.pin[0]}, ${this.pin[1]})` : "";
     let text: string;
     let state: string;
-    if (this.pressing && f) {
+    if (this.pressingUnrecorded && f && this.selected) {
+      text = `pressing pin (${this.selected[0]}, ${this.selected[1]}) with no shape on display: no depth to measure`;
+      state = "pressing";
+    } else if (this.pressing && f) {
       const how = f.force_n !== null ? `pushing ${f.force_n.toFixed(2)} N` : `pressed ${(f.depth_mm ?? 0).toFixed(1)} mm`;
-      const depth = this.lastDepth !== null ? ` · ${this.lastDepth.toFixed(2)} mm below its shape` : this.noShape(" · ");
+      const depth = this.lastDepth !== null ? ` · ${this.lastDepth.toFixed(2)} mm below its shape` : "";
       const k = this.stiffness();
       const stiff = k ? ` · settled: ${k.true_n_per_m !== null ? `${k.true_n_per_m.toFixed(0)} N/m true, ` : ""}` +
         `${k.estimate_n_per_m.toFixed(0)} N/m from the estimate` : "";

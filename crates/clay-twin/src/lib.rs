@@ -171,7 +171,9 @@ impl Twin {
     /// Pins differ as the device file says (spread and overrides). Row valve `r` feeds the row
     /// channel of the pins `(x, r)`; column valve `x` opens or seals their control adapters.
     /// With one column each row valve drives one pin (independent pins). A pin takes the
-    /// parameters of the physical pin with its index; a row valve those of its pin `(0, r)`.
+    /// parameters of the file's pin with its index (pin `i` of a twin smaller than its file is
+    /// the file's pin `(i % file cols, i / file cols)`); a row valve those of its first pin, the
+    /// twin's pin `(0, r)`, index `r·cols`.
     pub fn new(file: &DeviceFile, rows: usize, cols: usize, seed: u64) -> Result<Self, TwinError> {
         if rows == 0 || cols == 0 || rows * cols > 1_000_000 {
             return Err(TwinError::Shape(format!(

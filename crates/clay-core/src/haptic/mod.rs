@@ -17,8 +17,9 @@
 //!   line pressure on the piston. The line is one for every row, so only one stiffness can be
 //!   rendered this way at a time: hot pins of other rows are rendered by admittance with the
 //!   same stiffness and damping.
-//! * [`ModeSpec::Shaping`] (7.2.3) — a pin pushed faster than `push_speed` goes compliant (a
-//!   soft admittance spring towards the shaping height); held still below `still_speed` for
+//! * [`ModeSpec::Shaping`] (7.2.3) — a pin pushed faster than `push_speed`, by a push harder
+//!   than the one that held it when it set, goes compliant (a soft admittance spring towards the
+//!   shaping height); held still below `still_speed` for
 //!   `hold_s` it takes its height as its new rest height, which the surface adopts as the shape.
 //!   Each row valve renders its own pin, so every finger on the array moulds at once.
 //!
@@ -171,9 +172,9 @@ const MAX_STEP_PERIODS: f64 = 3.0;
 /// After a pin is set, pushes are not taken as freeing it for this long, s.
 const SET_REFRACTORY_S: f64 = 0.3;
 /// Force estimate, raw and filtered, by which a push on a set pin in shaping must exceed the
-/// lightest since the pin set to free it, N: a finger's quick push (0.3–0.5 N) is well over it,
-/// the estimate of a pin rebounding as the finger lifts is not, nor the wander of a hand that
-/// goes on holding the pin it set.
+/// lightest since the pin set to free it, N: a finger's quick push (0.3–0.5 N) on a pin it does
+/// not hold is well over it, the estimate of a pin rebounding as the finger lifts is not, nor
+/// the wander of a hand that goes on holding the pin it set (which must push 0.15 N harder).
 const FREEING_FORCE_N: f64 = 0.15;
 /// Stiffness of a set pin in shaping, N/m: firm, but a quick push still moves it.
 const SET_STIFFNESS: f64 = 300.0;
@@ -221,8 +222,9 @@ pub struct HapticStage {
     /// [`STILL_WINDOW_S`], m/s.
     still_s: Vec<f64>,
     slow_rate: Vec<f64>,
-    /// The lightest filtered push on each set pin since it set, N: the hand that held it still
-    /// while it set may go on holding it, and only a push harder than that frees it.
+    /// The lightest valid filtered push on each set pin since it set, N (0 for the pins set at the
+    /// touch's start): the hand that held it still while it set may go on holding it, and only a
+    /// push harder than that frees it. Only the hot pins that shaping judges follow it.
     hold_force: Vec<f64>,
     /// The column whose pins are rendered, and the time left before it opens, s.
     focus: Option<usize>,
@@ -594,7 +596,10 @@ impl HapticStage {
                     // a push harder than the lightest since the pin set, by the freeing force, is
                     // a push to free it.
                     self.still_s[i] += dt;
-                    self.hold_force[i] = self.hold_force[i].min(self.force[i].max(0.0));
+                    // Not while the estimate fades on an end stop: that is no lighter push.
+                    if signals.force_valid[i] {
+                        self.hold_force[i] = self.hold_force[i].min(self.force[i].max(0.0));
+                    }
                     let harder = self.hold_force[i] + FREEING_FORCE_N;
                     let pushing = signals.force_valid[i] && signals.force[i] > harder && self.force[i] > harder;
                     let pushed = pushing && v < -push_speed && self.rest[i] - self.smoothed[i] > 2.0 * tolerance;
