@@ -120,7 +120,7 @@ LIFT_OFF_REPEATS = 2
 LIFT_OFF_TIMING_S = 1e-3
 MEMBRANE_PROBE_FACTOR = 0.6
 #: The membrane's model term, relative: the reference twin is the pin's model with its
-#: identified values, not the pin; on the off-model twins the membrane reads within 1–3 %
+#: identified values, not the pin; on the off-model twins the membrane reads within 1–3.5 %
 #: (median) and 7–19 % (worst pin) of the truth (docs/calibration.md). With the lift-off's own
 #: 3–5 % it puts 24–25 of 25 pins within two stated errors on each of four units and three
 #: noise seeds.
