@@ -67,9 +67,8 @@ export class ForceDepthPlot {
   private lastDepth: number | null = null;
   /** Whether a shape is on display (the device not stopped). */
   private displayed = true;
-  /** Whether the finger presses the selected pin with no shape on display. */
-  private pressingUnrecorded = false;
-  private selected: [number, number] | null = null;
+  /** The selected pin while the finger presses it with no shape on display, else null. */
+  private unrecordedPress: [number, number] | null = null;
 
   constructor(private container: HTMLElement) {
     const title = document.createElement("div");
@@ -106,8 +105,7 @@ export class ForceDepthPlot {
     const wasDisplayed = this.displayed;
     this.displayed = t.mode !== "off";
     const onPin = f !== null && f.pins[0][0] === p.x && f.pins[0][1] === p.y;
-    this.pressingUnrecorded = onPin && !this.displayed;
-    this.selected = [p.x, p.y];
+    this.unrecordedPress = onPin && !this.displayed ? [p.x, p.y] : null;
     const same = this.pin !== null && this.pin[0] === p.x && this.pin[1] === p.y;
     if (onPin && this.displayed && (!this.pressing || !same || !wasDisplayed)) {
       this.points = [];
@@ -170,18 +168,14 @@ export class ForceDepthPlot {
     }));
   }
 
-  /** What the status says in place of the depth when no shape is on display. */
-  private noShape(separator: string): string {
-    return this.displayed ? "" : `${separator}no shape on display`;
-  }
-
   private showStatus(): void {
     const f = this.finger;
     const where = this.pin ? `pin (${this.pin[0]}, ${this.pin[1]})` : "";
     let text: string;
     let state: string;
-    if (this.pressingUnrecorded && f && this.selected) {
-      text = `pressing pin (${this.selected[0]}, ${this.selected[1]}) with no shape on display: no depth to measure`;
+    if (this.unrecordedPress) {
+      const [x, y] = this.unrecordedPress;
+      text = `pressing pin (${x}, ${y}) with no shape on display: no depth to measure`;
       state = "pressing";
     } else if (this.pressing && f) {
       const how = f.force_n !== null ? `pushing ${f.force_n.toFixed(2)} N` : `pressed ${(f.depth_mm ?? 0).toFixed(1)} mm`;
@@ -192,7 +186,8 @@ export class ForceDepthPlot {
       text = `PRESSING ${where}: finger ${how}${depth}${stiff}`;
       state = "pressing";
     } else if (this.pin && this.points.length) {
-      const depth = this.lastDepth !== null ? `: now ${this.lastDepth.toFixed(2)} mm below its shape` : this.noShape(", ");
+      const depth = this.lastDepth !== null ? `: now ${this.lastDepth.toFixed(2)} mm below its shape`
+        : this.displayed ? "" : ", no shape on display";
       text = `lifted from ${where}${depth} (the last press: ${this.points.length} samples)`;
       state = "lifted";
     } else {
