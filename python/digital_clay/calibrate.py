@@ -120,9 +120,9 @@ LIFT_OFF_REPEATS = 2
 LIFT_OFF_TIMING_S = 1e-3
 MEMBRANE_PROBE_FACTOR = 0.6
 #: The membrane's model term, relative: the reference twin is the pin's model with its
-#: identified values, not the pin; on the off-model twins the membrane reads within 1–3.5 %
-#: (median) and 7–19 % (worst pin) of the truth (docs/calibration.md). With the lift-off's own
-#: 3–5 % it puts 24–25 of 25 pins within two stated errors on each of four units and three
+#: identified values, not the pin; on the off-model twins the membrane reads within 2.3–3.5 %
+#: (median) and 5–14 % (worst pin) of the truth (docs/calibration.md). With the lift-off's own
+#: 3–5 % it puts 25 of 25 pins within two stated errors on each of four units and three
 #: noise seeds.
 MEMBRANE_MODEL_REL = 0.06
 #: Height the leak test parks the pins at, m (a nominal pin's; each pin parks near it).
@@ -182,6 +182,14 @@ class Calibration:
     #: included), ``columns`` (every column's turn), ``leak_wait`` (what the leak test still
     #: needed after the last column) and ``supply``.
     stage_device_s: dict[str, float] = field(default_factory=dict)
+    #: Device time the line runs spent measuring, s: each run's (and each batch's) slowest
+    #: pin crossing its speed window. The part of the ``columns`` stage that the runs'
+    #: scheduling cannot shorten (the rest is getting the pins to their windows and the
+    #: other tests).
+    window_device_s: float = 0.0
+    #: Volume the line runs up drew from the supply, m³ (the pins' summed rise times their
+    #: area): with :data:`MAX_BATCH_FLOW_M3_PER_S`, what bounds the runs up of a large array.
+    line_runs_volume_m3: float = 0.0
 
     def feedforward(self) -> dict[str, list[float]]:
         """The calibrated velocity–duty lines as the device file's ``[feedforward]`` arrays."""
@@ -410,13 +418,17 @@ def _speeds(t: npt.NDArray[np.float64], h: npt.NDArray[np.float64], direction: i
 
 def _travel(dev: Device, model: _Model, rows_on: Sequence[int] | npt.NDArray[np.integer[Any]], column: int,
             duty: float, direction: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Drive the pins of ``column`` in rows ``rows_on`` across the stroke at ``duty``; returns
-    the recorded times, the heights of those pins and the line's pressure."""
+    """Drive the pins of ``column`` in rows ``rows_on`` across the stroke at ``duty``, each
+    row's valve shut as soon as its pin is past the run's end (the run lasts as long as its
+    slowest pin, and the others do not overshoot into the next run's way); returns the
+    recorded times, the heights of those pins and the line's pressure."""
+    rows_on = np.asarray(rows_on, dtype=int)
     duties = np.zeros(dev.rows)
     duties[rows_on] = direction * duty
     opened = np.arange(dev.cols) == column
     _drive(dev, duties, opened)
-    pins = np.asarray(rows_on) * dev.cols + column
+    pins = rows_on * dev.cols + column
+    moving = np.ones(pins.size, bool)
     end = model.stroke - 0.003 if direction > 0 else 0.003
     window = _window(duty)
     if duty <= SLOW_RUN_MAX_DUTY:
@@ -432,9 +444,15 @@ def _travel(dev: Device, model: _Model, rows_on: Sequence[int] | npt.NDArray[np.
         hp = h[pins]
         start = hp.copy() if start is None else start
         ticks[0] += 10
-        # Pins that have not moved a millimetre in 0.8 s are in their dead band.
-        stalled = ticks[0] * dev.period_s >= 0.8 and bool(np.all(np.abs(hp - start) < 1e-3))
-        return stalled or bool(np.all(hp >= end) if direction > 0 else np.all(hp <= end))
+        done = moving & ((hp >= end) if direction > 0 else (hp <= end))
+        if done.any():
+            moving[done] = False
+            duties[rows_on[done]] = 0.0
+            _drive(dev, duties, opened)
+        # Pins that have not moved a millimetre in 0.8 s are in their dead band (a pin just
+        # past it can take that long to start: only when none of them has moved).
+        stalled = ticks[0] * dev.period_s >= 0.8 and bool(np.all(np.abs(hp - start)[moving] < 1e-3))
+        return stalled or not moving.any()
 
     t, h, line = _sample(dev, min(limit, 4.0), until=arrived, pins=pins)
     _drive(dev, np.zeros(dev.rows), opened)
@@ -463,38 +481,37 @@ def _up_batches(rows: int, model: _Model, duty: float) -> list[np.ndarray]:
     return _row_batches(rows, _up_flow(model, duty))
 
 
-def _column(dev: Device, model: _Model, column: int, out: dict[str, Any], bar: tqdm | None) -> None:
-    """Identify the pins of one column, every row in parallel as far as the supply feeds them:
-    a run up draws its rows' flow from the supply, so the rows run up in batches sized on that
-    run's flow (:func:`_up_batches`: the slow runs take many rows at once, the fast ones a few);
-    the zero and every run down vent to the sink and take every row at once."""
+def _line_runs(dev: Device, model: _Model, column: int, out: dict[str, Any] | None,
+               zero: npt.NDArray[np.float64] | None, bar: tqdm | None) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+    """The runs up and down of ``column``'s pins (from the bottom stop) at every line duty:
+    each pin's speed and its standard error by direction (±1), duties × rows, in the order of
+    :data:`LINE_DUTIES` then 1.0. With ``out`` (and the pins' ``zero`` counts) it also takes
+    the sensor's top count on the 0.9 run and the line's pressure under the full-open run."""
     rows = dev.rows
     everyone = np.arange(rows)
     pins = everyone * dev.cols + column
     opened = np.arange(dev.cols) == column
     duties = [*LINE_DUTIES, 1.0]
-    # The readings are taken from each pin's zero as the loop holds it now (a calibrated unit's
-    # own, moved by any recalibration in use): a count is that zero plus the reading.
-    zero = np.asarray(dev._rt.tracking_bands()["sensor_zero_count"]["value"])[pins]
     speeds = {d: np.full((len(duties), rows), np.nan) for d in (+1, -1)}
     speed_err = {d: np.full((len(duties), rows), np.inf) for d in (+1, -1)}
-    # Every pin to the bottom: its sensor's zero.
-    _drive(dev, np.full(rows, -0.9), opened)
-    t, h, _ = _sample(dev, 0.6, pins=pins)
-    bottom = h[-150:].mean(axis=0)
-    out["sensor_zero_count"][pins] = zero + bottom / model.resolution
-    out["sensor_zero_count_stderr"][pins] = h[-150:].std(axis=0) / model.resolution / math.sqrt(150)
+    windows_s = volume_m3 = 0.0
+    # In the duties' order: the slowest starts from the bottom stop, the others where the run
+    # before left them. (The slowest started below its window instead, a pin that cannot start
+    # from rest on the stop at its duty would run at it just past its dead band and bend its
+    # line: docs/calibration.md, "At scale".)
     for k, duty in enumerate(duties):
         window = _window(duty)
         for batch in _up_batches(rows, model, duty):
             t, h, line = _travel(dev, model, batch, column, duty, +1)
             speeds[+1][k, batch], speed_err[+1][k, batch] = _speeds(t, h, +1, window)
-            if duty == 1.0:
+            windows_s += _window_time(speeds[+1][k, batch], window)
+            volume_m3 += model.area * float(np.sum(np.maximum(h[-1] - h[0], 0.0)))
+            if out is not None and duty == 1.0:
                 # The line sags under the batch's full flow: the valve's drop is from what
                 # the line measured while the pins crossed the window.
                 inside = np.any((h >= SPEED_WINDOW_M[0]) & (h <= SPEED_WINDOW_M[1]), axis=1)
                 out["_full_line_pa"][pins[batch]] = line[inside].mean() if inside.any() else model.supply_pa
-            if duty == 0.9:
+            if out is not None and zero is not None and duty == 0.9:
                 # Held on the top stop: the sensor's span.
                 _drive(dev, _batch_duties(rows, batch, 0.9), opened)
                 _, ht, _ = _sample(dev, 0.15, pins=pins[batch])
@@ -505,8 +522,41 @@ def _column(dev: Device, model: _Model, column: int, out: dict[str, Any], bar: t
             bar.update(1)
         t, h, _ = _travel(dev, model, everyone, column, duty, -1)
         speeds[-1][k], speed_err[-1][k] = _speeds(t, h, -1, window)
+        windows_s += _window_time(speeds[-1][k], window)
         if bar is not None:
             bar.update(1)
+    if out is not None:
+        out["_window_s"] += windows_s
+        out["_line_runs_m3"] += volume_m3
+    return speeds, speed_err
+
+
+def _window_time(speeds: npt.NDArray[np.float64], window: tuple[float, float]) -> float:
+    """How long the slowest of pins running at ``speeds`` (m/s, NaN for a pin that did not
+    cross) takes across ``window``, s; 0 if none crossed."""
+    crossed = speeds[np.isfinite(speeds) & (speeds > 0)]
+    return float((window[1] - window[0]) / crossed.min()) if crossed.size else 0.0
+
+
+def _column(dev: Device, model: _Model, column: int, out: dict[str, Any], bar: tqdm | None) -> None:
+    """Identify the pins of one column, every row in parallel as far as the supply feeds them:
+    a run up draws its rows' flow from the supply, so the rows run up in batches sized on that
+    run's flow (:func:`_up_batches`: the slow runs take many rows at once, the fast ones a few);
+    the zero and every run down vent to the sink and take every row at once."""
+    rows = dev.rows
+    everyone = np.arange(rows)
+    pins = everyone * dev.cols + column
+    opened = np.arange(dev.cols) == column
+    # The readings are taken from each pin's zero as the loop holds it now (a calibrated unit's
+    # own, moved by any recalibration in use): a count is that zero plus the reading.
+    zero = np.asarray(dev._rt.tracking_bands()["sensor_zero_count"]["value"])[pins]
+    # Every pin to the bottom: its sensor's zero.
+    _drive(dev, np.full(rows, -0.9), opened)
+    t, h, _ = _sample(dev, 0.6, pins=pins)
+    bottom = h[-150:].mean(axis=0)
+    out["sensor_zero_count"][pins] = zero + bottom / model.resolution
+    out["sensor_zero_count_stderr"][pins] = h[-150:].std(axis=0) / model.resolution / math.sqrt(150)
+    speeds, speed_err = _line_runs(dev, model, column, out, zero, bar)
     _friction_stairs(dev, model, column, out)
     out["_lift_off_s"][pins] = _lift_off(dev, model, column)
     for r in range(rows):
@@ -533,7 +583,7 @@ def _friction_stairs(dev: Device, model: _Model, column: int, out: dict[str, Any
     is the slope of its height over the level. :func:`_analyse_friction` fits them. The rows
     rise in batches whose flow the line holds its levels at (:data:`STAIR_BATCH_FLOW_M3_PER_S`); a
     batch's valves are shut once its stairs are done, so the next batch's line levels do not
-    reach it."""
+    reach it. The pins are left where they rose to (the lift-off test after it vents them)."""
     rows = dev.rows
     opened = np.arange(dev.cols) == column
     _to_bottom(dev, opened)
@@ -561,7 +611,6 @@ def _friction_stairs(dev: Device, model: _Model, column: int, out: dict[str, Any
                 break
         _drive(dev, np.zeros(rows), opened)
     dev.release_supply()
-    _to_bottom(dev, opened)
 
 
 def _lift_off(dev: Device, model: _Model, column: int) -> np.ndarray:
@@ -569,7 +618,8 @@ def _lift_off(dev: Device, model: _Model, column: int) -> np.ndarray:
     vented, to rise :data:`LIFT_OFF_M` once its row valve is held open (the mean of
     :data:`LIFT_OFF_REPEATS`): the chamber must fill to the lifting pressure first, through the
     valve, into the open membrane's compliance. The rows lift in batches the supply feeds at
-    full flow while the others keep venting. NaN where a pin did not rise."""
+    full flow while the others keep venting. NaN where a pin did not rise. The rows are left
+    venting (wherever the pins were before, the first wait takes them down)."""
     rows = dev.rows
     opened = np.arange(dev.cols) == column
     vent = np.full(rows, -1.0)
@@ -591,7 +641,6 @@ def _lift_off(dev: Device, model: _Model, column: int) -> np.ndarray:
                     f = (LIFT_OFF_M - h[k - 1, j]) / max(h[k, j] - h[k - 1, j], 1e-9)
                     crossed[r] = t[k - 1] + f * (t[k] - t[k - 1]) - start
         times.append(crossed)
-    _to_bottom(dev, opened)
     stacked = np.array(times)
     rose = np.isfinite(stacked).any(axis=0)
     mean = np.full(rows, np.nan)
@@ -870,14 +919,11 @@ def _nominal_up_offset(device: str, model: _Model) -> float:
 
     probe = Device.simulated(1, 1, device=device, seed=0, twin_overrides=NO_SPREAD)
     probe.set_recording(False)
-    speeds = []
-    for duty in LINE_DUTIES:
-        probe.open_loop([-0.9])
-        _sample(probe, 0.5, pins=[])
-        t, h, _ = _travel(probe, model, [0], 0, duty, +1)
-        speeds.append(_speeds(t, h, +1, _window(duty))[0][0])
+    # The same runs as a column's, from the bottom stop as they start there.
+    _to_bottom(probe, np.ones(1, bool), 0.6)
+    speeds = _line_runs(probe, model, 0, None, None, None)[0][+1][:len(LINE_DUTIES), 0]
     fitted = np.asarray(LINE_DUTIES) <= LINE_FIT_MAX_DUTY
-    _, offset, _ = _line_fit(np.asarray(speeds)[fitted], np.asarray(LINE_DUTIES)[fitted])
+    _, offset, _ = _line_fit(speeds[fitted], np.asarray(LINE_DUTIES)[fitted])
     _NOMINAL_OFFSET[device] = offset
     return offset
 
@@ -907,6 +953,7 @@ def calibrate(dev: Device, show_progress: bool = False, leak_hold_s: float = LEA
     out["_down_full_speed"] = np.full(pins, np.nan)
     out["_full_line_pa"] = np.full(pins, model.supply_pa)
     out["_lift_off_s"] = np.full(pins, np.nan)
+    out["_window_s"] = out["_line_runs_m3"] = 0.0
     start_wall, start_time = _time.perf_counter(), dev.time
     row_flow_counts = len(_open_counts(dev.cols))
     # Steps: each column's runs up and down, each row-flow count, each column's membranes.
@@ -965,7 +1012,8 @@ def calibrate(dev: Device, show_progress: bool = False, leak_hold_s: float = LEA
                        values={k: out[k].tolist() for k in PIN_KEYS},
                        stderr={k: out[f"{k}_stderr"].tolist() for k in PIN_KEYS},
                        row_flow_up_m3_per_s=up, row_flow_down_m3_per_s=down,
-                       row_flow_open_pins=open_counts, supply=supply, faults=faults, stage_device_s=stages)
+                       row_flow_open_pins=open_counts, supply=supply, faults=faults, stage_device_s=stages,
+                       window_device_s=out["_window_s"], line_runs_volume_m3=out["_line_runs_m3"])
 
 
 def _delays(model: _Model, out: dict[str, Any], nominal_offset: float) -> None:

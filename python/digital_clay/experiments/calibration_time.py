@@ -27,7 +27,8 @@ def _full(device: str, rows: int, cols: int, seed: int) -> dict:
     dev = Device.simulated(rows, cols, device=device, seed=seed)
     cal = dev.calibrate()
     return {"device_time_s": cal.device_time_s, "wall_time_s": cal.wall_time_s,
-            "stages": cal.stage_device_s, "faults": len(cal.faults)}
+            "stages": cal.stage_device_s, "window_s": cal.window_device_s,
+            "line_runs_volume_m3": cal.line_runs_volume_m3, "faults": len(cal.faults)}
 
 
 def _row_flow_slice(device: str, rows: int, cols: int, seed: int) -> dict:
@@ -59,6 +60,8 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
              "per_column_s": per_column, "columns": cols,
              "supply_s": stages["supply"]}
     large["total_at_most_s"] = large["row_flows_at_most_s"] + cols * per_column + large["supply_s"]
+    # The runs up draw their volume through the source at no more than the routine's flow.
+    large["line_runs_up_at_least_s"] = cols * column["line_runs_volume_m3"] / routine.MAX_BATCH_FLOW_M3_PER_S
     metrics = {"experiment": "calibration-time", "seed": seed, "gt-5x5": small, "column_of_100_rows": column,
                "row_flow_slice": flows, "row_flow_batches": batches, "gt-100x100": large, "targets_s": TARGET_S}
     write_metrics(folder, metrics)
@@ -69,6 +72,11 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
 def _duration(seconds: float) -> str:
     """``seconds`` in s, min or h, whichever reads best."""
     return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min" if seconds < 7200 else f"{seconds / 3600:.2f} h"
+
+
+def _ratio(part: float, whole: float) -> str:
+    """``part / whole`` as "N.NN×" ("–" for no whole)."""
+    return f"{part / whole:.2f}×" if whole > 0 else "–"
 
 
 def report(metrics: dict) -> str:
@@ -94,6 +102,15 @@ column of 100 rows in full (a 100×1 twin of the gt-100x100, {column['wall_time_
 its row flows are those of one open pin only):
 
 {markdown_table(["stage", "gt-5x5", "100×1"], stage_rows)}
+
+The line runs' own measuring (each run's slowest pin crossing its speed window: what no
+scheduling of the runs shortens) is {small['window_s']:.1f} s of the gt-5x5's {small['stages']['columns']:.1f} s of
+columns ({_ratio(small['stages']['columns'], small['window_s'])} it) and {column['window_s']:.1f} s of the 100-row
+column's {column['stages']['columns']:.1f} s ({_ratio(column['stages']['columns'], column['window_s'])}); the rest takes
+the pins to their windows and back and runs the friction, lift-off and zero tests. A 100-row
+column's runs up draw {column['line_runs_volume_m3'] * 1e6:.0f} mL from the supply: at the routine's
+{routine.MAX_BATCH_FLOW_M3_PER_S * 1e6:g} mL/s the gt-100x100's take at least {_duration(large['line_runs_up_at_least_s'])}
+whatever their schedule.
 
 The gt-100x100: {large['columns']} columns of {_duration(large['per_column_s'])} each (a column's
 turn and its two parkings, as measured on the 100×1), the row flows at most
