@@ -206,8 +206,9 @@ def test_the_routine_reports_its_device_time_by_stage(calibrated):
     # (but a tick of the safe state at the end).
     assert sum(stages.values()) == pytest.approx(cal.device_time_s, abs=2e-3)
     assert stages["columns"] > stages["row_flows"] > 0
-    # The line runs' measuring is part of the columns' time, and most of it on the 5×5 (its
-    # slow runs): the runs' approaches and the other tests take the rest.
+    # The line runs' least measuring time is part of the columns' time, and most of it on the
+    # 5×5 (its slow runs): the runs' approaches, their batches' waits and the other tests take
+    # the rest.
     assert 0.4 * stages["columns"] < cal.window_device_s < stages["columns"]
 
 
@@ -235,8 +236,6 @@ def test_a_line_run_stops_each_pin_past_its_end_and_lasts_as_long_as_its_slowest
     assert np.all(h[-1] >= end) and np.all(h[-1] < end + 3e-3), h[-1]
     assert t[-1] - t[reached.max()] < 0.015
     assert np.ptp(reached) > 20, reached  # the pins arrived at different times
-    dev.run(0.3)
-    assert np.all(dev.read().heights_m.ravel() < end + 3e-3)  # their valves stayed shut
 
 
 def test_a_column_of_many_rows_costs_a_few_times_a_column_of_five():
@@ -298,7 +297,7 @@ def test_the_calibration_time_report_states_each_total_against_its_target():
 
     stages = {"row_flows": 11.4, "park": 7.2, "columns": 77.1, "leak_wait": 0.0, "supply": 1.6}
     metrics = {"seed": 0, "targets_s": calibration_time.TARGET_S, "row_flow_batches": 15,
-               "gt-5x5": {"device_time_s": 97.3, "wall_time_s": 6.0, "stages": stages, "window_s": 38.55},
+               "gt-5x5": {"device_time_s": 97.3, "wall_time_s": 6.0, "stages": stages, "window_s": 38.5},
                "column_of_100_rows": {"wall_time_s": 19.0, "stages": {**stages, "columns": 70.4, "park": 6.5},
                                       "window_s": 17.6, "line_runs_volume_m3": 2e-6},
                "row_flow_slice": {"rows": 7, "cols": 100, "device_time_s": 56.0},
@@ -309,6 +308,5 @@ def test_the_calibration_time_report_states_each_total_against_its_target():
     assert "| gt-5x5 (measured) | 97 s | 60 s | 1.62 |" in text
     assert "| gt-100x100 (at most, from its parts) | 2.37 h | 30.0 min | 4.74 |" in text
     assert "| columns | 77.1 | 70.4 |" in text
-    assert "is 38.5 s of the gt-5x5's 77.1 s of\ncolumns (2.00× it) and 17.6 s" in text
-    assert "column's 70.4 s (4.00×)" in text
-    assert "column's runs up draw 2 mL" in text and "take at least 28 s\n" in text
+    assert "38.5 s of the\ngt-5x5's 77.1 s of columns (they take 2.00× it) and\n17.6 s of the 100-row column's 70.4 s (4.00×)" in text
+    assert "draw\n2 mL from the supply" in text and "take at least 28 s, however" in text

@@ -75,7 +75,8 @@ SLOW_RUN_MARGIN_M = 0.0015
 SLOW_RUN_MAX_DUTY = 0.4
 #: The pull-in delay's model term, relative: the dead band's shift against the nominal pin's
 #: carries the pin's other differences too (its friction and flow gains move the toe a
-#: little); the off-model units read the delay within 0.5–6.5 % of the truth.
+#: little); the off-model units read the delay within 0.6–3.6 % (median) and 2–5 % (worst pin)
+#: of the truth.
 DELAY_MODEL_REL = 0.03
 #: A row flow is measured while the row's open pins rise this far (m, summed over them: 0.3 s
 #: of one pin's full speed, with its valve's flow shared or not), for at most
@@ -182,10 +183,11 @@ class Calibration:
     #: included), ``columns`` (every column's turn), ``leak_wait`` (what the leak test still
     #: needed after the last column) and ``supply``.
     stage_device_s: dict[str, float] = field(default_factory=dict)
-    #: Device time the line runs spent measuring, s: each run's (and each batch's) slowest
-    #: pin crossing its speed window. The part of the ``columns`` stage that the runs'
-    #: scheduling cannot shorten (the rest is getting the pins to their windows and the
-    #: other tests).
+    #: Device time the line runs' measuring needs at the least, s: in each column, the pin
+    #: whose runs take longest to cross their speed windows (summed over its runs), summed
+    #: over the columns. No schedule of the runs goes under it (not even every row running
+    #: its own runs as soon as its pin is done); the rest of the ``columns`` stage takes the
+    #: pins to their windows, waits for each batch's slowest pin and runs the other tests.
     window_device_s: float = 0.0
     #: Volume the line runs up drew from the supply, m³ (the pins' summed rise times their
     #: area): with :data:`MAX_BATCH_FLOW_M3_PER_S`, what bounds the runs up of a large array.
@@ -419,9 +421,10 @@ def _speeds(t: npt.NDArray[np.float64], h: npt.NDArray[np.float64], direction: i
 def _travel(dev: Device, model: _Model, rows_on: Sequence[int] | npt.NDArray[np.integer[Any]], column: int,
             duty: float, direction: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Drive the pins of ``column`` in rows ``rows_on`` across the stroke at ``duty``, each
-    row's valve shut as soon as its pin is past the run's end (the run lasts as long as its
-    slowest pin, and the others do not overshoot into the next run's way); returns the
-    recorded times, the heights of those pins and the line's pressure."""
+    row's valve shut as soon as its pin is past the run's end: the run lasts as long as its
+    slowest pin, and the faster ones wait at the end instead of running on to the stop (where
+    the run back would have to start). Returns the recorded times, the heights of those pins
+    and the line's pressure."""
     rows_on = np.asarray(rows_on, dtype=int)
     duties = np.zeros(dev.rows)
     duties[rows_on] = direction * duty
@@ -483,10 +486,12 @@ def _up_batches(rows: int, model: _Model, duty: float) -> list[np.ndarray]:
 
 def _line_runs(dev: Device, model: _Model, column: int, out: dict[str, Any] | None,
                zero: npt.NDArray[np.float64] | None, bar: tqdm | None) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
-    """The runs up and down of ``column``'s pins (from the bottom stop) at every line duty:
-    each pin's speed and its standard error by direction (±1), duties × rows, in the order of
-    :data:`LINE_DUTIES` then 1.0. With ``out`` (and the pins' ``zero`` counts) it also takes
-    the sensor's top count on the 0.9 run and the line's pressure under the full-open run."""
+    """The runs up and down of ``column``'s pins at every line duty, the pins on the bottom
+    stop to begin with: each pin's speed and its standard error by direction (±1), duties ×
+    rows, in the order of :data:`LINE_DUTIES` then 1.0. With ``out`` (and the pins' ``zero``
+    counts) it also takes the sensor's top count on the 0.9 run, the line's pressure under the
+    full-open run, the measuring's least time (:attr:`Calibration.window_device_s`) and the
+    volume the runs up draw."""
     rows = dev.rows
     everyone = np.arange(rows)
     pins = everyone * dev.cols + column
@@ -494,17 +499,18 @@ def _line_runs(dev: Device, model: _Model, column: int, out: dict[str, Any] | No
     duties = [*LINE_DUTIES, 1.0]
     speeds = {d: np.full((len(duties), rows), np.nan) for d in (+1, -1)}
     speed_err = {d: np.full((len(duties), rows), np.inf) for d in (+1, -1)}
-    windows_s = volume_m3 = 0.0
+    own_window_s = np.zeros(rows)
+    volume_m3 = 0.0
     # In the duties' order: the slowest starts from the bottom stop, the others where the run
-    # before left them. (The slowest started below its window instead, a pin that cannot start
-    # from rest on the stop at its duty would run at it just past its dead band and bend its
-    # line: docs/calibration.md, "At scale".)
+    # before left them. (Tried and left out: the slowest started below its window too. A pin
+    # that cannot start from rest on the stop at that duty then runs at it just past its dead
+    # band, and the point bends its line: docs/calibration.md, "At scale".)
     for k, duty in enumerate(duties):
         window = _window(duty)
         for batch in _up_batches(rows, model, duty):
             t, h, line = _travel(dev, model, batch, column, duty, +1)
             speeds[+1][k, batch], speed_err[+1][k, batch] = _speeds(t, h, +1, window)
-            windows_s += _window_time(speeds[+1][k, batch], window)
+            own_window_s[batch] += _window_times(speeds[+1][k, batch], window)
             volume_m3 += model.area * float(np.sum(np.maximum(h[-1] - h[0], 0.0)))
             if out is not None and duty == 1.0:
                 # The line sags under the batch's full flow: the valve's drop is from what
@@ -522,20 +528,20 @@ def _line_runs(dev: Device, model: _Model, column: int, out: dict[str, Any] | No
             bar.update(1)
         t, h, _ = _travel(dev, model, everyone, column, duty, -1)
         speeds[-1][k], speed_err[-1][k] = _speeds(t, h, -1, window)
-        windows_s += _window_time(speeds[-1][k], window)
+        own_window_s += _window_times(speeds[-1][k], window)
         if bar is not None:
             bar.update(1)
     if out is not None:
-        out["_window_s"] += windows_s
+        out["_window_s"] += float(own_window_s.max())
         out["_line_runs_m3"] += volume_m3
     return speeds, speed_err
 
 
-def _window_time(speeds: npt.NDArray[np.float64], window: tuple[float, float]) -> float:
-    """How long the slowest of pins running at ``speeds`` (m/s, NaN for a pin that did not
-    cross) takes across ``window``, s; 0 if none crossed."""
-    crossed = speeds[np.isfinite(speeds) & (speeds > 0)]
-    return float((window[1] - window[0]) / crossed.min()) if crossed.size else 0.0
+def _window_times(speeds: npt.NDArray[np.float64], window: tuple[float, float]) -> npt.NDArray[np.float64]:
+    """How long each pin running at ``speeds`` (m/s) takes across ``window``, s; 0 for a pin
+    that did not cross it (NaN)."""
+    crossed = np.isfinite(speeds) & (speeds > 0)
+    return np.where(crossed, (window[1] - window[0]) / np.where(crossed, speeds, 1.0), 0.0)
 
 
 def _column(dev: Device, model: _Model, column: int, out: dict[str, Any], bar: tqdm | None) -> None:
@@ -907,24 +913,31 @@ def _supply_readings(dev: Device) -> dict[str, float]:
             "vented_reading_pa": vented}
 
 
-_NOMINAL_OFFSET: dict[str, float] = {}
+_NOMINAL_OFFSET: dict[tuple[str, int], float] = {}
 
 
-def _nominal_up_offset(device: str, model: _Model) -> float:
-    """The dead band (up line's offset) of the device file's nominal pin (no spread),
-    measured once on its twin: the reference against which a pin's offset gives its delay."""
-    if device in _NOMINAL_OFFSET:
-        return _NOMINAL_OFFSET[device]
+def _nominal_up_offset(device: str, model: _Model, rows: int) -> float:
+    """The dead band (up line's offset) of the device file's nominal pin (no spread), the
+    reference against which a pin's offset gives its delay: measured once per device and
+    number of rows, on a column of nominal pins run as a column of the unit is (the same runs
+    and batches, so the same sag of the line under them); the median over its rows."""
+    key = (device, rows)
+    if key in _NOMINAL_OFFSET:
+        return _NOMINAL_OFFSET[key]
     from .device import Device
 
-    probe = Device.simulated(1, 1, device=device, seed=0, twin_overrides=NO_SPREAD)
+    probe = Device.simulated(rows, 1, device=device, seed=0, twin_overrides=NO_SPREAD)
     probe.set_recording(False)
-    # The same runs as a column's, from the bottom stop as they start there.
     _to_bottom(probe, np.ones(1, bool), 0.6)
-    speeds = _line_runs(probe, model, 0, None, None, None)[0][+1][:len(LINE_DUTIES), 0]
+    speeds = _line_runs(probe, model, 0, None, None, None)[0][+1][:len(LINE_DUTIES)]
     fitted = np.asarray(LINE_DUTIES) <= LINE_FIT_MAX_DUTY
-    _, offset, _ = _line_fit(speeds[fitted], np.asarray(LINE_DUTIES)[fitted])
-    _NOMINAL_OFFSET[device] = offset
+    offsets = []
+    for r in range(rows):
+        ok = np.isfinite(speeds[:, r]) & fitted
+        if ok.sum() >= 3:
+            offsets.append(_line_fit(speeds[ok, r], np.asarray(LINE_DUTIES)[ok])[1])
+    offset = float(np.median(offsets)) if offsets else THESIS_LINE["up_offset"]
+    _NOMINAL_OFFSET[key] = offset
     return offset
 
 
@@ -993,7 +1006,7 @@ def calibrate(dev: Device, show_progress: bool = False, leak_hold_s: float = LEA
         for _ in range(2):
             _analyse_friction(model, out, every)
             _flow_gains(model, out, every)
-        _delays(model, out, _nominal_up_offset(dev._device_file, model))
+        _delays(model, out, _nominal_up_offset(dev._device_file, model, dev.rows))
         _membranes(dev, model, out, bar)
     finally:
         _WATCHES.pop(id(dev), None)

@@ -74,9 +74,9 @@ def _duration(seconds: float) -> str:
     return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min" if seconds < 7200 else f"{seconds / 3600:.2f} h"
 
 
-def _ratio(part: float, whole: float) -> str:
-    """``part / whole`` as "N.NN×" ("–" for no whole)."""
-    return f"{part / whole:.2f}×" if whole > 0 else "–"
+def _ratio(numerator: float, denominator: float) -> str:
+    """``numerator / denominator`` as "N.NN×" ("–" for no denominator)."""
+    return f"{numerator / denominator:.2f}×" if denominator > 0 else "–"
 
 
 def report(metrics: dict) -> str:
@@ -103,14 +103,14 @@ its row flows are those of one open pin only):
 
 {markdown_table(["stage", "gt-5x5", "100×1"], stage_rows)}
 
-The line runs' own measuring (each run's slowest pin crossing its speed window: what no
-scheduling of the runs shortens) is {small['window_s']:.1f} s of the gt-5x5's {small['stages']['columns']:.1f} s of
-columns ({_ratio(small['stages']['columns'], small['window_s'])} it) and {column['window_s']:.1f} s of the 100-row
-column's {column['stages']['columns']:.1f} s ({_ratio(column['stages']['columns'], column['window_s'])}); the rest takes
-the pins to their windows and back and runs the friction, lift-off and zero tests. A 100-row
-column's runs up draw {column['line_runs_volume_m3'] * 1e6:.0f} mL from the supply: at the routine's
-{routine.MAX_BATCH_FLOW_M3_PER_S * 1e6:g} mL/s the gt-100x100's take at least {_duration(large['line_runs_up_at_least_s'])}
-whatever their schedule.
+The line runs' measuring needs at the least (in each column, the pin whose runs take longest
+to cross their speed windows; no schedule of the runs goes under it) {small['window_s']:.1f} s of the
+gt-5x5's {small['stages']['columns']:.1f} s of columns (they take {_ratio(small['stages']['columns'], small['window_s'])} it) and
+{column['window_s']:.1f} s of the 100-row column's {column['stages']['columns']:.1f} s ({_ratio(column['stages']['columns'], column['window_s'])}); the rest takes the
+pins to their windows and back, waits for each batch's slowest pin and runs the friction,
+lift-off and zero tests. A 100-row column's runs up, as they run, draw
+{column['line_runs_volume_m3'] * 1e6:.0f} mL from the supply: at the routine's {routine.MAX_BATCH_FLOW_M3_PER_S * 1e6:g} mL/s the
+gt-100x100's take at least {_duration(large['line_runs_up_at_least_s'])}, however they are scheduled.
 
 The gt-100x100: {large['columns']} columns of {_duration(large['per_column_s'])} each (a column's
 turn and its two parkings, as measured on the 100×1), the row flows at most

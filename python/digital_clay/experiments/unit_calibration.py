@@ -14,7 +14,9 @@ Per unit and per pin (all 25, each pressed alone on a flat 30 mm surface by a ha
 * admittance, an elastic material of 60 N/m, a 0.6 N press: the rendered stiffness held;
 * the EKF's force error under that admittance press (RMS against the true force);
 
-per unit: the time of the sphere-cap refresh; and the calibration's own accuracy, each
+per unit: the time of the sphere-cap refresh, and its median over five noise seeds on the
+matched twin (the controllers on the unit's own nominal values), before and after; and the
+calibration's own accuracy, each
 identified value against the twin's true one in units of its stated standard error.
 Each figure is reported as min / median / max over the pins.
 """
@@ -27,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import shapes
+from .._devices import load_device_text, with_overrides
 from ..device import Device
 from .ch7 import REST_M, _press, critical_damping, holding_force, press_profile, stiffness_fit
 from .common import markdown_table, min_median_max, out_dir, progress, spread, write_metrics
@@ -95,6 +98,21 @@ def _per_pin(dev: Device, mode: str) -> list[dict]:
             dev.run(0.5)
     dev.set_mode("rigid")
     return results
+
+
+#: Noise seeds the sphere cap's refresh is timed over for the refresh comparison: one refresh's
+#: time moves by 0.1–0.4 s with the noise.
+REFRESH_SEEDS = range(5)
+#: Target of the refresh after calibrating: within this of the matched twin's (the controllers
+#: on the unit's own nominal values, the twin's device file).
+REFRESH_TOLERANCE = 0.10
+
+
+def _refresh_median_s(device: str, overrides: dict) -> float:
+    """Median over :data:`REFRESH_SEEDS` of the sphere cap's refresh time, s, on the unit with
+    the controllers on ``device``."""
+    return float(np.median([_unit(device, overrides, s).display(shapes.sphere_cap(5, 5))["seconds"]
+                            for s in REFRESH_SEEDS]))
 
 
 def _figures(device: str, overrides: dict, seed: int) -> dict:
@@ -168,7 +186,16 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
         bar.update(1)
         after = _figures(str(path), overrides, seed)
         bar.update(1)
+        # The matched model: the controllers on the twin's own file (its nominal values; the
+        # pins' spread is what only a calibration gives them).
+        matched = Path(folder) / f"matched-{slug}.toml"
+        matched.write_text(with_overrides(load_device_text("gt-5x5")[0], overrides) if overrides
+                           else load_device_text("gt-5x5")[0])
+        before["sphere_cap_refresh_median_s"] = _refresh_median_s("gt-5x5", overrides)
+        after["sphere_cap_refresh_median_s"] = _refresh_median_s(str(path), overrides)
+        matched_s = _refresh_median_s(str(matched), overrides)
         units[name] = {"overrides": overrides, "before": before, "after": after,
+                       "matched_sphere_cap_refresh_median_s": matched_s,
                        "calibration": {"device_time_s": cal.device_time_s, "wall_time_s": cal.wall_time_s,
                                        "faults": [f"pin {f.pin}: {f.reason}" for f in cal.faults],
                                        "accuracy": accuracy(cal, dev, overrides), "file": path.name}}
@@ -176,7 +203,7 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
     metrics = {"experiment": "unit-calibration", "seed": seed, "units": units,
                "targets": {"impedance_k_n_per_m": IMPEDANCE_K, "impedance_tolerance": IMPEDANCE_TOLERANCE,
                            "oscillation_limit_mm": OSCILLATION_LIMIT_M * 1e3, "admittance_k_n_per_m": ADMITTANCE_K,
-                           "admittance_tolerance": ADMITTANCE_TOLERANCE}}
+                           "admittance_tolerance": ADMITTANCE_TOLERANCE, "refresh_tolerance": REFRESH_TOLERANCE}}
     write_metrics(folder, metrics)
     (folder / "report.md").write_text(report(metrics))
     return metrics
@@ -198,6 +225,12 @@ def report(metrics: dict) -> str:
         for key, a in u["calibration"]["accuracy"].items():
             acc_rows.append([name if key == "coulomb_friction_n" else "", key, min_median_max(a["relative_error"], 100, 2),
                              min_median_max(a["error_in_stderr"], 1, 2), f"{a['within_2_stderr']}/25"])
+    refresh = []
+    for name, u in metrics["units"].items():
+        m = u["matched_sphere_cap_refresh_median_s"]
+        b, a = u["before"]["sphere_cap_refresh_median_s"], u["after"]["sphere_cap_refresh_median_s"]
+        refresh.append([name, f"{m:.3f}", f"{b:.3f}", f"{a:.3f}", f"{a / m:.3f}",
+                        "yes" if a <= (1 + metrics["targets"]["refresh_tolerance"]) * m else "no"])
     times = [[name, f"{u['calibration']['device_time_s']:.1f}", f"{u['calibration']['wall_time_s']:.1f}",
               "; ".join(u["calibration"]["faults"]) or "none"] for name, u in metrics["units"].items()]
     t = metrics["targets"]
@@ -219,6 +252,13 @@ Targets: impedance at {t['impedance_k_n_per_m']:g} N/m within {t['impedance_tole
 {markdown_table(["unit", "model", "sphere cap [s]", "impedance k held [N/m]", "oscillation p-p [mm]",
                  "impedance pins within", "admittance k held [N/m]", "admittance pins within",
                  "EKF error [N RMS]", "presses flagged as a lost pump"], rows)}
+
+The sphere cap's refresh on each unit, median of the noise seeds {REFRESH_SEEDS.start}–{REFRESH_SEEDS.stop - 1} (one refresh's
+time moves with the noise): on the matched twin (the controllers on the unit's own nominal
+values, `matched-*.toml`; not its pins' spread), before and after calibrating. Target: after
+within {t['refresh_tolerance']:.0%} of matched.
+
+{markdown_table(["unit", "matched [s]", "before [s]", "after [s]", "after / matched", "within"], refresh)}
 
 ## The calibration's accuracy against the twin's truth
 
