@@ -316,8 +316,8 @@ def _calibrate(args) -> int:
           f"{cal.wall_time_s:.1f} s wall time")
     print("  device time by stage: " + ", ".join(f"{name.replace('_', ' ')} {s:.1f} s"
                                                  for name, s in cal.stage_device_s.items()))
-    print(f"  of the columns' {cal.stage_device_s['columns']:.1f} s, {cal.window_device_s:.1f} s measuring "
-          "(the slowest pin of each line run crossing its speed window)")
+    print(f"  of the columns' {cal.stage_device_s['columns']:.1f} s, the line runs' measuring needs at least "
+          f"{cal.window_device_s:.1f} s (each column's slowest pin across its speed windows)")
     for fault in cal.faults:
         print(f"  pin ({fault.pin[0]}, {fault.pin[1]}) not identified: {fault.reason} (keeps its nominal values)")
     return 0
