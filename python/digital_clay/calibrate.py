@@ -544,6 +544,19 @@ def _window_times(speeds: npt.NDArray[np.float64], window: tuple[float, float]) 
     return np.where(crossed, (window[1] - window[0]) / np.where(crossed, speeds, 1.0), 0.0)
 
 
+#: Which of :data:`LINE_DUTIES` a duty line is fitted on.
+_FITTED = np.asarray(LINE_DUTIES) <= LINE_FIT_MAX_DUTY
+
+
+def _fit_duty_line(speeds: npt.NDArray[np.float64]) -> tuple[tuple[float, float, np.ndarray] | None, int]:
+    """A pin's duty line ``|u| = slope·|v| + offset`` fitted on its speeds at :data:`LINE_DUTIES`
+    (m/s, NaN where it did not cross): ``(slope, offset, covariance)``, or None with fewer than
+    three fitted duties crossed; and how many were."""
+    ok = np.isfinite(speeds) & _FITTED
+    crossed = int(ok.sum())
+    return (_line_fit(speeds[ok], np.asarray(LINE_DUTIES)[ok]) if crossed >= 3 else None), crossed
+
+
 def _column(dev: Device, model: _Model, column: int, out: dict[str, Any], bar: tqdm | None) -> None:
     """Identify the pins of one column, every row in parallel as far as the supply feeds them:
     a run up draws its rows' flow from the supply, so the rows run up in batches sized on that
@@ -568,15 +581,12 @@ def _column(dev: Device, model: _Model, column: int, out: dict[str, Any], bar: t
     for r in range(rows):
         i = pins[r]
         for direction, name in ((+1, "up"), (-1, "down")):
-            fitted = np.asarray(LINE_DUTIES) <= LINE_FIT_MAX_DUTY
-            v, e = speeds[direction][:len(LINE_DUTIES), r], speed_err[direction][:len(LINE_DUTIES), r]
-            ok = np.isfinite(v) & fitted
-            if ok.sum() < 3:
-                out["_faults"].append(PinFault((column, r), f"did not cross its stroke {name} at {int(ok.sum())} of "
-                                                            f"{int(fitted.sum())} duties"))
+            fit, crossed = _fit_duty_line(speeds[direction][:len(LINE_DUTIES), r])
+            if fit is None:
+                out["_faults"].append(PinFault((column, r), f"did not cross its stroke {name} at {crossed} of "
+                                                            f"{int(_FITTED.sum())} duties"))
                 continue
-            # |u| = slope·|v| + offset, fitted on the measured speeds.
-            a, b, cov = _line_fit(v[ok], np.asarray(LINE_DUTIES)[ok])
+            a, b, cov = fit
             out[f"{name}_slope_s_per_m"][i], out[f"{name}_offset"][i] = a, b
             out[f"{name}_slope_s_per_m_stderr"][i] = math.sqrt(cov[0, 0])
             out[f"{name}_offset_stderr"][i] = math.sqrt(cov[1, 1])
@@ -930,12 +940,8 @@ def _nominal_up_offset(device: str, model: _Model, rows: int) -> float:
     probe.set_recording(False)
     _to_bottom(probe, np.ones(1, bool), 0.6)
     speeds = _line_runs(probe, model, 0, None, None, None)[0][+1][:len(LINE_DUTIES)]
-    fitted = np.asarray(LINE_DUTIES) <= LINE_FIT_MAX_DUTY
-    offsets = []
-    for r in range(rows):
-        ok = np.isfinite(speeds[:, r]) & fitted
-        if ok.sum() >= 3:
-            offsets.append(_line_fit(speeds[ok, r], np.asarray(LINE_DUTIES)[ok])[1])
+    fits = (_fit_duty_line(speeds[:, r])[0] for r in range(rows))
+    offsets = [fit[1] for fit in fits if fit is not None]
     offset = float(np.median(offsets)) if offsets else THESIS_LINE["up_offset"]
     _NOMINAL_OFFSET[key] = offset
     return offset

@@ -189,8 +189,8 @@ def run(out, seed: int = 0, show_progress: bool = True) -> dict:
         # The matched model: the controllers on the twin's own file (its nominal values; the
         # pins' spread is what only a calibration gives them).
         matched = Path(folder) / f"matched-{slug}.toml"
-        matched.write_text(with_overrides(load_device_text("gt-5x5")[0], overrides) if overrides
-                           else load_device_text("gt-5x5")[0])
+        text = load_device_text("gt-5x5")[0]
+        matched.write_text(with_overrides(text, overrides) if overrides else text)
         before["sphere_cap_refresh_median_s"] = _refresh_median_s("gt-5x5", overrides)
         after["sphere_cap_refresh_median_s"] = _refresh_median_s(str(path), overrides)
         matched_s = _refresh_median_s(str(matched), overrides)
