@@ -181,3 +181,23 @@ def test_b_pushes_its_pin_into_a_soft_spring_with_as_force_and_a_renders_the_fit
         second = link.press(0.4)
     held = force_metrics(second, k)["held_n_per_m"]
     assert held == pytest.approx(k, rel=0.25), held
+
+
+def test_b_stops_sampling_its_pin_once_the_touch_eases_off_and_keeps_the_fit_of_the_press():
+    """A's hand presses 0.4 N, then eases to 0.1 N and stays: B's push ramps down and its pin
+    rests low, where its friction is not known. B takes no sample from then on, so the model it
+    publishes stays the one of the press (before, those samples refilled the window and pulled
+    the fit)."""
+    from digital_clay.net.bench import FORCE_PIN, ForceLink
+
+    with ForceLink(60.0, names=("fe-a", "fe-b")) as link:
+        dev = link.a.device
+        link.call(dev.set_environment, FORCE_PIN, "hand", force=([0.0, 1.0, 3.0, 3.2], [0.0, 0.4, 0.4, 0.1]))
+        time.sleep(3.4)
+        est = link.node_b.estimator
+        fit, samples = est.stiffness(FORCE_PIN), est.samples(FORCE_PIN)
+        assert fit is not None, "B fitted the press"
+        time.sleep(3.0)  # B's push has ramped down to 0.1 N and its pin rests there
+        assert link.node_b._pushing is not None, "the eased touch is still pushed"
+        assert (est.stiffness(FORCE_PIN), est.samples(FORCE_PIN)) == (fit, samples)
+        link.call(dev.set_environment, FORCE_PIN, "free")

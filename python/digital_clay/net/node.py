@@ -97,6 +97,9 @@ MOVED_DEPTH_M = 0.5e-3
 EVENTS_KEPT = 400
 #: A probing node changes its push once the touch's force moved this far from the pushed one, N.
 PUSH_STEP_N = 0.01
+#: A push whose touch asks less than this fraction of the most it asked is a release (its
+#: pin is no longer sampled for the environment's model).
+RELEASE_FRACTION = 0.5
 #: …moving the pushed force towards the touch's at most this fast, N/s, every PUSH_TICK_S: the
 #: pin then rises into the environment quasi-statically (0.4 N/s is 7 mm/s into 60 N/m), so
 #: that every height it passes is a sample of the environment's law, not one jump to the hold.
@@ -224,6 +227,10 @@ class NetNode:
         self._push_timer = None
         self._push_sent = -np.inf
         self._push_failures = 0
+        #: The push's largest goal so far (N), and whether its goal has since fallen below
+        #: :data:`RELEASE_FRACTION` of it: the touch is being lifted and the pin is not sampled.
+        self._push_peak = 0.0
+        self._push_releasing = False
         self._models: list[wire.EnvironmentModel] = []
 
     # --- lifecycle -----------------------------------------------------------------------
@@ -402,9 +409,15 @@ class NetNode:
 
     def _sample(self, snap: dict) -> None:
         """Feed the estimator the pushed pin: its height, the line's force on it (NaN until its
-        row valve is open to the line) and its speed."""
+        row valve is open to the line) and its speed, until the touch is lifted.
+
+        The release is not sampled: the pin first stays where it is while the pushed force
+        falls through the friction band, then sinks back and rests again, low, for as long as
+        the lifted touch takes to be withdrawn. At rest its friction is anything within the band
+        (static on a device, next to none on a twin's creeping pin), and on a loaded machine
+        those samples filled the window and pulled a 60 N/m fit made at the press to 40–47."""
         pushing = self._pushing
-        if pushing is None:
+        if pushing is None or self._push_releasing:
             return
         (x, y), _f = pushing
         sig = snap["signals"]
@@ -693,9 +706,13 @@ class NetNode:
         if self._pushing is None or self._pushing[0] != pin:
             self.estimator.start(pin)
             self._push_failures = self.service.device.counters()["push_failures"]
+            self._push_peak = 0.0
         elif self._push_goal is None:
             return  # the device gave this push up (see _push_step): not again for this touch
-        self._push_goal = (pin, float(np.clip(force_n, 0.0, self.service.device.push_limits["max_force_n"])))
+        goal = float(np.clip(force_n, 0.0, self.service.device.push_limits["max_force_n"]))
+        self._push_peak = max(self._push_peak, goal)
+        self._push_releasing = goal < RELEASE_FRACTION * self._push_peak
+        self._push_goal = (pin, goal)
         if self._push_timer is None:
             self._push_timer = self._loop.call_soon(self._push_step)
 
