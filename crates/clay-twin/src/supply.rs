@@ -60,6 +60,12 @@ pub struct Supply {
     pipe_flow: f64,
     /// Pressure at the vent valve's end of the pipe, Pa gauge.
     valve_end_pressure: f64,
+    /// Every RK4 stage evaluated even on a settled line (the reference the shortcut is
+    /// checked against), and how many steps took the shortcut.
+    #[cfg(test)]
+    every_stage: bool,
+    #[cfg(test)]
+    settled_steps: usize,
 }
 
 /// Longest step of the line while the vent pipe's column moves, s.
@@ -101,6 +107,10 @@ impl Supply {
             pipe_moving: false,
             pipe_flow: 0.0,
             valve_end_pressure: 0.0,
+            #[cfg(test)]
+            every_stage: false,
+            #[cfg(test)]
+            settled_steps: 0,
         }
     }
 
@@ -284,15 +294,41 @@ impl Supply {
         let x = [self.pressure, self.pipe_flow, self.valve_end_pressure];
         let (in0, out0) = flows(x[0], &start);
         let k1 = rate(x, &start, (in0, out0));
-        let k2 = stage(axpy(x, 0.5 * h, k1), &middle);
-        let k3 = stage(axpy(x, 0.5 * h, k2), &middle);
-        let k4 = stage(axpy(x, h, k3), &end);
+        // A settled line (every valve at rest, so the three times' valves are one, and a rate
+        // too small to move the pressure by a rounding step): each later stage would evaluate
+        // the same state with the same valves, so it is k1 exactly, and so are the meters'
+        // flows at the end. The same numbers, without three stages' capacitance and orifices.
+        #[cfg(test)]
+        let shortcut = !self.every_stage;
+        #[cfg(not(test))]
+        let shortcut = true;
+        let settled = shortcut
+            && moving.is_none()
+            && start == middle
+            && start == end
+            && axpy(x, 0.5 * h, k1) == x
+            && axpy(x, h, k1) == x;
+        let (k2, k3, k4) = if settled {
+            (k1, k1, k1)
+        } else {
+            let k2 = stage(axpy(x, 0.5 * h, k1), &middle);
+            let k3 = stage(axpy(x, 0.5 * h, k2), &middle);
+            (k2, k3, stage(axpy(x, h, k3), &end))
+        };
         let next = |i: usize| x[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
         // The line cannot be pulled below the oil's vapour pressure (it cavitates first).
         let floor = m.vapour;
         let pressure = next(0).max(floor);
         // The flow meters of the bench tests (trapezoid over the step).
-        let (in1, out1) = flows(pressure, &end);
+        let (in1, out1) = if settled && pressure == x[0] {
+            (in0, out0)
+        } else {
+            flows(pressure, &end)
+        };
+        #[cfg(test)]
+        if settled {
+            self.settled_steps += 1;
+        }
         self.pressure = pressure;
         if moving.is_some() {
             self.pipe_flow = next(1);
@@ -308,6 +344,7 @@ impl Supply {
 }
 
 /// The spool lifts of the flow, source and vent valves at one time within a step.
+#[derive(PartialEq)]
 struct ValvesAt {
     inlet: f64,
     outlet: f64,
@@ -346,6 +383,46 @@ mod tests {
         c.supply_source_open = source;
         c.supply_vent_open = vent;
         c
+    }
+
+    #[test]
+    fn a_settled_line_steps_to_the_bit_as_with_every_stage_evaluated() {
+        // At rest on the regulator, a row drawing, the flow valves pulsing, the vent opened
+        // and shut, at rest again: the shortcut's line is the full computation's, pressure and
+        // meters, after every sub-step, and the shortcut is taken in the rests.
+        let file = DeviceFile::gt_5x5();
+        let phase = |tick: usize| {
+            let mut c = large_valves(tick < 400 || tick >= 700, (400..500).contains(&tick));
+            if (500..600).contains(&tick) {
+                c.supply_inlet_duty = 0.6;
+                c.supply_outlet_duty = 0.3;
+            }
+            c
+        };
+        let row_flow = |tick: usize| if (150..250).contains(&tick) { 2e-6 } else { 0.0 };
+        let (mut fast, mut full) = (Supply::new(&file), Supply::new(&file));
+        full.every_stage = true;
+        let h = 5e-5;
+        for tick in 0..1500 {
+            let t0 = tick as f64 * 1e-3;
+            for s in [&mut fast, &mut full] {
+                s.command(&phase(tick), t0);
+            }
+            for k in 0..20 {
+                let (ta, tb) = (t0 + k as f64 * h, t0 + (k + 1) as f64 * h);
+                fast.advance(ta, tb, row_flow(tick));
+                full.advance(ta, tb, row_flow(tick));
+                assert_eq!(fast.pressure().to_bits(), full.pressure().to_bits(), "tick {tick}");
+                assert_eq!(fast.valve_end_pressure().to_bits(), full.valve_end_pressure().to_bits());
+                assert_eq!(fast.flow_volumes(), full.flow_volumes(), "tick {tick}");
+            }
+        }
+        assert_eq!(full.settled_steps, 0);
+        assert!(
+            fast.settled_steps > 5_000,
+            "the shortcut taken {} times",
+            fast.settled_steps
+        );
     }
 
     #[test]
