@@ -392,7 +392,7 @@ mod tests {
         // meters, after every sub-step, and the shortcut is taken in the rests.
         let file = DeviceFile::gt_5x5();
         let phase = |tick: usize| {
-            let mut c = large_valves(tick < 400 || tick >= 700, (400..500).contains(&tick));
+            let mut c = large_valves(!(400..700).contains(&tick), (400..500).contains(&tick));
             if (500..600).contains(&tick) {
                 c.supply_inlet_duty = 0.6;
                 c.supply_outlet_duty = 0.3;
