@@ -61,11 +61,14 @@ pub struct Supply {
     /// Pressure at the vent valve's end of the pipe, Pa gauge.
     valve_end_pressure: f64,
     /// Every RK4 stage evaluated even on a settled line (the reference the shortcut is
-    /// checked against), and how many steps took the shortcut.
+    /// checked against), how many steps took the shortcut, and how many of those with a
+    /// rate that is not zero (the line a rounding step from rest).
     #[cfg(test)]
     every_stage: bool,
     #[cfg(test)]
     settled_steps: usize,
+    #[cfg(test)]
+    settled_moving_steps: usize,
 }
 
 /// Longest step of the line while the vent pipe's column moves, s.
@@ -111,6 +114,8 @@ impl Supply {
             every_stage: false,
             #[cfg(test)]
             settled_steps: 0,
+            #[cfg(test)]
+            settled_moving_steps: 0,
         }
     }
 
@@ -256,20 +261,20 @@ impl Supply {
         let pump = self.pump_pressure();
         // The valves at the step's start, middle and end (RK4's three times), each taken once:
         // their exponentials were most of the line's cost, evaluated afresh at every stage.
-        let valves_at = |dt: f64| ValvesAt {
-            inlet: self.inlet.lift_after(dt),
-            outlet: self.outlet.lift_after(dt),
-            source: first_order(s0, source_target, dt),
-            vent: first_order(v0, vent_target, dt),
+        let valves_at = |dt: f64| {
+            let (inlet, outlet) = (self.inlet.lift_after(dt), self.outlet.lift_after(dt));
+            ValvesAt {
+                inlet,
+                outlet,
+                inlet_open: m.open_fraction(inlet),
+                outlet_open: m.open_fraction(outlet),
+                source: first_order(s0, source_target, dt),
+                vent: first_order(v0, vent_target, dt),
+            }
         };
         let (start, middle, end) = (valves_at(0.0), valves_at(0.5 * h), valves_at(h));
         let moving = pipe.filter(|_| self.pipe_moving);
-        let flows = |p: f64, at: &ValvesAt| {
-            (
-                m.inlet_flow(pump, p, m.open_fraction(at.inlet)),
-                m.outlet_flow(p, m.open_fraction(at.outlet)),
-            )
-        };
+        let flows = |p: f64, at: &ValvesAt| (m.inlet_flow(pump, p, at.inlet_open), m.outlet_flow(p, at.outlet_open));
         // Rates of (line pressure, column flow, valve-end pressure), given the flow valves'
         // flows at that pressure.
         let rate = |x: [f64; 3], at: &ValvesAt, (q_in, q_out): (f64, f64)| -> [f64; 3] {
@@ -294,18 +299,19 @@ impl Supply {
         let x = [self.pressure, self.pipe_flow, self.valve_end_pressure];
         let (in0, out0) = flows(x[0], &start);
         let k1 = rate(x, &start, (in0, out0));
-        // A settled line (every valve at rest, so the three times' valves are one, and a rate
+        // A settled line (the valves pass the same at the step's three times, and the rate is
         // too small to move the pressure by a rounding step): each later stage would evaluate
         // the same state with the same valves, so it is k1 exactly, and so are the meters'
         // flows at the end. The same numbers, without three stages' capacitance and orifices.
+        // A flow valve's spool closing under its overlap passes nothing long before it stops.
         #[cfg(test)]
         let shortcut = !self.every_stage;
         #[cfg(not(test))]
         let shortcut = true;
         let settled = shortcut
             && moving.is_none()
-            && start == middle
-            && start == end
+            && start.passes_as(&middle)
+            && start.passes_as(&end)
             && axpy(x, 0.5 * h, k1) == x
             && axpy(x, h, k1) == x;
         let (k2, k3, k4) = if settled {
@@ -328,6 +334,7 @@ impl Supply {
         #[cfg(test)]
         if settled {
             self.settled_steps += 1;
+            self.settled_moving_steps += usize::from(k1[0] != 0.0);
         }
         self.pressure = pressure;
         if moving.is_some() {
@@ -343,13 +350,26 @@ impl Supply {
     }
 }
 
-/// The spool lifts of the flow, source and vent valves at one time within a step.
-#[derive(PartialEq)]
+/// The spool lifts of the flow, source and vent valves at one time within a step, and the
+/// flow valves' open fractions.
 struct ValvesAt {
     inlet: f64,
     outlet: f64,
+    inlet_open: f64,
+    outlet_open: f64,
     source: f64,
     vent: f64,
+}
+
+impl ValvesAt {
+    /// Whether the line's rates at `other` are those at `self` for any state: the same open
+    /// fractions and the same source and vent lifts (all that the rates read of the valves).
+    fn passes_as(&self, other: &ValvesAt) -> bool {
+        self.inlet_open == other.inlet_open
+            && self.outlet_open == other.outlet_open
+            && self.source == other.source
+            && self.vent == other.vent
+    }
 }
 
 #[cfg(test)]
@@ -422,6 +442,12 @@ mod tests {
             fast.settled_steps > 5_000,
             "the shortcut taken {} times",
             fast.settled_steps
+        );
+        // …and not only on a line exactly at the regulator's pressure (a rate of zero).
+        assert!(
+            fast.settled_moving_steps > 100,
+            "the shortcut taken with a rate {} times",
+            fast.settled_moving_steps
         );
     }
 
