@@ -185,19 +185,32 @@ def test_b_pushes_its_pin_into_a_soft_spring_with_as_force_and_a_renders_the_fit
 
 def test_b_stops_sampling_its_pin_once_the_touch_eases_off_and_keeps_the_fit_of_the_press():
     """A's hand presses 0.4 N, then eases to 0.1 N and stays: B's push ramps down and its pin
-    rests low, where its friction is not known. B takes no sample from then on, so the model it
-    publishes stays the one of the press (before, those samples refilled the window and pulled
-    the fit)."""
+    rests low, where its friction is not known. From the moment B's push has come down, B takes
+    no sample (its window stays as it was) and the model it publishes stays the press's, within
+    20 % of the spring (before, those samples refilled the window and pulled the fit)."""
     from digital_clay.net.bench import FORCE_PIN, ForceLink
+    from digital_clay.net.node import FIT_S
 
     with ForceLink(60.0, names=("fe-a", "fe-b")) as link:
         dev = link.a.device
         link.call(dev.set_environment, FORCE_PIN, "hand", force=([0.0, 1.0, 3.0, 3.2], [0.0, 0.4, 0.4, 0.1]))
-        time.sleep(3.4)
-        est = link.node_b.estimator
-        fit, samples = est.stiffness(FORCE_PIN), est.samples(FORCE_PIN)
-        assert fit is not None, "B fitted the press"
-        time.sleep(3.0)  # B's push has ramped down to 0.1 N and its pin rests there
-        assert link.node_b._pushing is not None, "the eased touch is still pushed"
-        assert (est.stiffness(FORCE_PIN), est.samples(FORCE_PIN)) == (fit, samples)
+        est, node_b = link.node_b.estimator, link.node_b
+        # Until B's ramped push has come up with the press and down past half its peak with
+        # the easing (later on a loaded machine).
+        deadline = time.monotonic() + 15.0
+        for above, force in ((True, 0.3), (False, 0.15)):
+            while time.monotonic() < deadline:
+                pushing = node_b._pushing
+                if pushing is not None and (pushing[1] >= force) == above:
+                    break
+                time.sleep(0.02)
+            else:
+                pytest.fail(f"B's push did not follow the touch past {force} N: {node_b._pushing}")
+        time.sleep(2 * FIT_S)  # the last refit of what was sampled
+        fit, window = est.stiffness(FORCE_PIN), est.window(FORCE_PIN)
+        assert fit == pytest.approx(60.0, rel=0.2), fit
+        time.sleep(2.5)  # the pin rests at the eased push
+        assert node_b._pushing is not None, "the eased touch is still pushed"
+        assert est.window(FORCE_PIN) == window, "B sampled its pin after the touch eased off"
+        assert est.stiffness(FORCE_PIN) == fit
         link.call(dev.set_environment, FORCE_PIN, "free")

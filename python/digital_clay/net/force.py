@@ -180,6 +180,11 @@ class EnvironmentEstimator:
         fit = self._fits.get(pin)
         return fit.samples if fit else 0
 
+    def window(self, pin: tuple[int, int]) -> list[tuple[float, float]]:
+        """The pin's samples in the window now, oldest first: (height m, force on the
+        environment N), whether or not a fit was made of them."""
+        return list(self._samples.get(pin, ()))
+
 
 class ModelRenderer:
     """The operator's side: which stiffness each pin renders, following the remote model by

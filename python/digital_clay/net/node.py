@@ -227,8 +227,9 @@ class NetNode:
         self._push_timer = None
         self._push_sent = -np.inf
         self._push_failures = 0
-        #: The push's largest goal so far (N), and whether its goal has since fallen below
-        #: :data:`RELEASE_FRACTION` of it: the touch is being lifted and the pin is not sampled.
+        #: The most force this push has pushed so far (N, the ramp's: a spike of the touch's
+        #: estimate does not raise it), and whether the touch asks less than
+        #: :data:`RELEASE_FRACTION` of it now: it is being lifted, and the pin is not sampled.
         self._push_peak = 0.0
         self._push_releasing = False
         self._models: list[wire.EnvironmentModel] = []
@@ -409,7 +410,7 @@ class NetNode:
 
     def _sample(self, snap: dict) -> None:
         """Feed the estimator the pushed pin: its height, the line's force on it (NaN until its
-        row valve is open to the line) and its speed, until the touch is lifted.
+        row valve is open to the line) and its speed, except while the touch is being lifted.
 
         The release is not sampled: the pin first stays where it is while the pushed force
         falls through the friction band, then sinks back and rests again, low, for as long as
@@ -693,6 +694,7 @@ class NetNode:
         none. Called under the mirror lock, which the ramp's step takes: the step is scheduled."""
         if pin is None:
             self._push_goal = None
+            self._push_releasing = False
             if self._pushing is not None:
                 self._pushing = None
                 try:
@@ -710,7 +712,6 @@ class NetNode:
         elif self._push_goal is None:
             return  # the device gave this push up (see _push_step): not again for this touch
         goal = float(np.clip(force_n, 0.0, self.service.device.push_limits["max_force_n"]))
-        self._push_peak = max(self._push_peak, goal)
         self._push_releasing = goal < RELEASE_FRACTION * self._push_peak
         self._push_goal = (pin, goal)
         if self._push_timer is None:
@@ -749,6 +750,7 @@ class NetNode:
                     self.counters.count("rejected", f"probing the environment: {e}")
                 else:
                     self._pushing = (pin, f)
+                    self._push_peak = max(self._push_peak, f)
                     self._push_sent = now
             self._push_timer = self._loop.call_later(PUSH_TICK_S, self._push_step)
 
