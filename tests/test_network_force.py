@@ -184,7 +184,7 @@ def test_b_pushes_its_pin_into_a_soft_spring_with_as_force_and_a_renders_the_fit
 
 
 def test_b_stops_sampling_its_pin_once_the_touch_eases_off_and_keeps_the_fit_of_the_press():
-    """A's hand presses 0.4 N, then eases to 0.1 N and stays: B's push ramps down and its pin
+    """A's hand presses 0.5 N, then eases to 0.2 N and stays: B's push ramps down and its pin
     rests low, where its friction is not known. From the moment B's push has come down, B takes
     no sample (its window stays as it was) and the model it publishes stays the press's, within
     20 % of the spring (before, those samples refilled the window and pulled the fit)."""
@@ -193,12 +193,12 @@ def test_b_stops_sampling_its_pin_once_the_touch_eases_off_and_keeps_the_fit_of_
 
     with ForceLink(60.0, names=("fe-a", "fe-b")) as link:
         dev = link.a.device
-        link.call(dev.set_environment, FORCE_PIN, "hand", force=([0.0, 1.0, 3.0, 3.2], [0.0, 0.4, 0.4, 0.1]))
+        link.call(dev.set_environment, FORCE_PIN, "hand", force=([0.0, 1.0, 3.0, 3.2], [0.0, 0.5, 0.5, 0.2]))
         est, node_b = link.node_b.estimator, link.node_b
         # Until B's ramped push has come up with the press and down past half its peak with
         # the easing (later on a loaded machine).
         deadline = time.monotonic() + 15.0
-        for above, force in ((True, 0.3), (False, 0.15)):
+        for above, force in ((True, 0.4), (False, 0.24)):
             while time.monotonic() < deadline:
                 pushing = node_b._pushing
                 if pushing is not None and (pushing[1] >= force) == above:

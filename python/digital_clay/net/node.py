@@ -228,8 +228,9 @@ class NetNode:
         self._push_sent = -np.inf
         self._push_failures = 0
         #: The most force this push has pushed so far (N, the ramp's: a spike of the touch's
-        #: estimate does not raise it), and whether the touch asks less than
-        #: :data:`RELEASE_FRACTION` of it now: it is being lifted, and the pin is not sampled.
+        #: estimate does not raise it), and whether the touch has asked less than
+        #: :data:`RELEASE_FRACTION` of it since: it is being lifted, and the pin is not sampled
+        #: again until a new push.
         self._push_peak = 0.0
         self._push_releasing = False
         self._models: list[wire.EnvironmentModel] = []
@@ -709,10 +710,13 @@ class NetNode:
             self.estimator.start(pin)
             self._push_failures = self.service.device.counters()["push_failures"]
             self._push_peak = 0.0
+            self._push_releasing = False
         elif self._push_goal is None:
             return  # the device gave this push up (see _push_step): not again for this touch
         goal = float(np.clip(force_n, 0.0, self.service.device.push_limits["max_force_n"]))
-        self._push_releasing = goal < RELEASE_FRACTION * self._push_peak
+        # Latched for the rest of the push: a touch held near the threshold would otherwise
+        # let its estimate's noise sample the resting pin again.
+        self._push_releasing = self._push_releasing or goal < RELEASE_FRACTION * self._push_peak
         self._push_goal = (pin, goal)
         if self._push_timer is None:
             self._push_timer = self._loop.call_soon(self._push_step)
