@@ -97,8 +97,8 @@ MOVED_DEPTH_M = 0.5e-3
 EVENTS_KEPT = 400
 #: A probing node changes its push once the touch's force moved this far from the pushed one, N.
 PUSH_STEP_N = 0.01
-#: A push whose touch asks less than this fraction of the most it asked is a release (its
-#: pin is no longer sampled for the environment's model).
+#: A push whose touch asks less than this fraction of the most force the push has pushed is
+#: a release: its pin is not sampled for the environment's model again until a new push.
 RELEASE_FRACTION = 0.5
 #: …moving the pushed force towards the touch's at most this fast, N/s, every PUSH_TICK_S: the
 #: pin then rises into the environment quasi-statically (0.4 N/s is 7 mm/s into 60 N/m), so
