@@ -161,31 +161,83 @@ impl EkfModel {
     }
 }
 
-fn identity() -> [[f64; 4]; 4] {
-    let mut m = [[0.0; 4]; 4];
-    for (k, row) in m.iter_mut().enumerate() {
-        row[k] = 1.0;
-    }
-    m
-}
+/// A 4×4 matrix of the propagation, rows and columns in the state's order `[y, v, p1, F]`.
+type Mat4 = [[f64; 4]; 4];
 
-/// `m ← I + h·m`.
-fn scale_add_identity(m: &mut [[f64; 4]; 4], h: f64) {
-    for (k, row) in m.iter_mut().enumerate() {
-        for x in row.iter_mut() {
+// The propagation's products skip the entries the model makes zero whatever the state, and
+// so cost a third of dense ones. Nothing the model computes depends on the height (the
+// friction's argument is the speed, the stops are branches) and the force is a random walk:
+// every Jacobian has column 0 and row 3 zero, and `y` depends only on `v` (row 0 is
+// `[0, j01, 0, 0]`) and `p1` not on `F` (`j23 = 0`). A sub-step's tangent `I + h·J(mid)·D`
+// and their products then have rows 1–3 zero in column 0 and row 3 the identity's (row 0 is
+// full: a clamp at a stop zeroes it). Each product sums the entries it keeps in the dense
+// product's order, so it is the dense product bit for bit (but for the sign of a zero sum).
+
+/// `D = I + h·J` of a Jacobian `J` ([`EkfModel::jacobian`]).
+fn identity_plus(j: &Mat4, h: f64) -> Mat4 {
+    let mut d = *j;
+    for row in &mut d[..3] {
+        for x in &mut row[1..] {
             *x *= h;
         }
+    }
+    for (k, row) in d.iter_mut().enumerate() {
         row[k] += 1.0;
     }
+    d
 }
 
-/// `a·b` of 4×4 matrices.
-fn matmul(a: &[[f64; 4]; 4], b: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
+/// `J·D` of a Jacobian `J` and a `D = I + (h/2)·J'` of another.
+fn jacobian_times(j: &Mat4, d: &Mat4) -> Mat4 {
     let mut out = [[0.0; 4]; 4];
-    for r in 0..4 {
-        for c in 0..4 {
-            out[r][c] = a[r][0] * b[0][c] + a[r][1] * b[1][c] + a[r][2] * b[2][c] + a[r][3] * b[3][c];
+    for c in 1..3 {
+        out[0][c] = j[0][1] * d[1][c];
+        out[1][c] = j[1][1] * d[1][c] + j[1][2] * d[2][c];
+        out[2][c] = j[2][1] * d[1][c] + j[2][2] * d[2][c];
+    }
+    out[0][3] = j[0][1] * d[1][3];
+    out[1][3] = j[1][1] * d[1][3] + j[1][3] * d[3][3];
+    out[2][3] = j[2][1] * d[1][3];
+    out
+}
+
+/// `a·b` of two tangents (rows 1–3 zero in column 0, row 3 the identity's).
+fn tangent_times(a: &Mat4, b: &Mat4) -> Mat4 {
+    let mut out = [[0.0; 4]; 4];
+    out[0][0] = a[0][0] * b[0][0];
+    for c in 1..3 {
+        out[0][c] = a[0][0] * b[0][c] + a[0][1] * b[1][c] + a[0][2] * b[2][c];
+        for r in 1..3 {
+            out[r][c] = a[r][1] * b[1][c] + a[r][2] * b[2][c];
         }
+    }
+    out[0][3] = a[0][0] * b[0][3] + a[0][1] * b[1][3] + a[0][2] * b[2][3] + a[0][3] * b[3][3];
+    for r in 1..3 {
+        out[r][3] = a[r][1] * b[1][3] + a[r][2] * b[2][3] + a[r][3] * b[3][3];
+    }
+    out[3][3] = 1.0;
+    out
+}
+
+/// `F·P·Fᵀ` of a tangent `F` and a symmetric `P`: the upper triangle, mirrored.
+fn congruence(f: &Mat4, p: &Mat4) -> Mat4 {
+    let mut fp = [[0.0; 4]; 4];
+    for c in 0..4 {
+        fp[0][c] = f[0][0] * p[0][c] + f[0][1] * p[1][c] + f[0][2] * p[2][c] + f[0][3] * p[3][c];
+        for r in 1..3 {
+            fp[r][c] = f[r][1] * p[1][c] + f[r][2] * p[2][c] + f[r][3] * p[3][c];
+        }
+        fp[3][c] = p[3][c];
+    }
+    let mut out = [[0.0; 4]; 4];
+    out[0][0] = fp[0][0] * f[0][0] + fp[0][1] * f[0][1] + fp[0][2] * f[0][2] + fp[0][3] * f[0][3];
+    for r in 0..4 {
+        for c in r.max(1)..3 {
+            out[r][c] = fp[r][1] * f[c][1] + fp[r][2] * f[c][2] + fp[r][3] * f[c][3];
+            out[c][r] = out[r][c];
+        }
+        out[r][3] = fp[r][3];
+        out[3][r] = out[r][3];
     }
     out
 }
@@ -477,24 +529,25 @@ impl NonlinearKalman {
         };
         let h = self.elapsed / substeps as f64;
         let mut x = *s;
-        let mut tangent = identity();
+        let mut tangent = [[0.0; 4]; 4];
         for n in 0..substeps {
             let supply = self.supply;
             let (k1, t1) = model.derivatives_and_friction(&x, a, dir, c1, supply);
             let mid = [0, 1, 2, 3].map(|j| x[j] + 0.5 * h * k1[j]);
             let (k2, t2) = model.derivatives_and_friction(&mid, a, dir, c1, supply);
             // d(mid)/dx = I + h/2·J(x); d(next)/dx = I + h·J(mid)·d(mid)/dx.
-            let mut dmid = model.jacobian(&x, &k1, t1, (a, dir, c1, supply));
-            scale_add_identity(&mut dmid, 0.5 * h);
-            let mut step = matmul(&model.jacobian(&mid, &k2, t2, (a, dir, c1, supply)), &dmid);
-            scale_add_identity(&mut step, h);
+            let dmid = identity_plus(&model.jacobian(&x, &k1, t1, (a, dir, c1, supply)), 0.5 * h);
+            let mut step = identity_plus(
+                &jacobian_times(&model.jacobian(&mid, &k2, t2, (a, dir, c1, supply)), &dmid),
+                h,
+            );
             x = [0, 1, 2, 3].map(|j| x[j] + h * k2[j]);
             let clamped = x[0].clamp(0.0, model.pin.stroke);
             if clamped != x[0] {
                 step[0] = [0.0; 4];
             }
             x[0] = clamped;
-            tangent = if n == 0 { step } else { matmul(&step, &tangent) };
+            tangent = if n == 0 { step } else { tangent_times(&step, &tangent) };
         }
         (x, tangent)
     }
@@ -600,14 +653,8 @@ impl NonlinearKalman {
         let c1 = if sealed { c_sealed } else { c_open };
         let (pred, f) = self.propagate(model, &pin.s, a, dir, c1);
         // P⁻ = F·P·Fᵀ + Q.
-        let fp = matmul(&f, &pin.p);
-        // Symmetric: the upper triangle, mirrored.
-        let mut pp = [[0.0; 4]; 4];
+        let mut pp = congruence(&f, &pin.p);
         for r in 0..4 {
-            for c in r..4 {
-                pp[r][c] = fp[r][0] * f[c][0] + fp[r][1] * f[c][1] + fp[r][2] * f[c][2] + fp[r][3] * f[c][3];
-                pp[c][r] = pp[r][c];
-            }
             pp[r][r] += self.q[r] * periods;
         }
         // With no flow in (valve closed or adapter sealed) the chamber's oil is known but
@@ -835,6 +882,115 @@ mod tests {
                         "state {state:?}: d x{r} / d x{c}: tangent {} vs finite difference {fd}",
                         f[r][c]
                     );
+                }
+            }
+        }
+    }
+
+    /// Dense `a·b`, the reference of the propagation's products.
+    fn dense(a: &Mat4, b: &Mat4) -> Mat4 {
+        let mut out = [[0.0; 4]; 4];
+        for r in 0..4 {
+            for c in 0..4 {
+                out[r][c] = a[r][0] * b[0][c] + a[r][1] * b[1][c] + a[r][2] * b[2][c] + a[r][3] * b[3][c];
+            }
+        }
+        out
+    }
+
+    fn transpose(a: &Mat4) -> Mat4 {
+        let mut t = [[0.0; 4]; 4];
+        for r in 0..4 {
+            for c in 0..4 {
+                t[c][r] = a[r][c];
+            }
+        }
+        t
+    }
+
+    /// The Jacobians the model gives on and off the stops, valve open either way and shut,
+    /// have the pattern the products rely on, and the products equal the dense ones (`==`:
+    /// but for the sign of a zero, bit for bit), for a tick's chain of sub-steps with a clamp
+    /// at a stop in it.
+    #[test]
+    fn the_propagations_products_are_the_dense_ones() {
+        let file = DeviceFile::gt_5x5();
+        let model = EkfModel::from_file(&file);
+        let m = &model.pin;
+        let mut seed = 0x2545_F491_4F6C_DD1Du64;
+        let mut uniform = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let h = 2e-4;
+        for case in 0..400 {
+            let y = match case % 4 {
+                0 => 0.0,
+                1 => m.stroke,
+                _ => uniform() * m.stroke,
+            };
+            let s = [
+                y,
+                (uniform() - 0.5) * 0.2,
+                40e3 + uniform() * 80e3,
+                (uniform() - 0.5) * 2.0,
+            ];
+            let (a, dir) = (
+                if case % 3 == 0 { 0.0 } else { uniform() },
+                if case % 2 == 0 { 1.0 } else { -1.0 },
+            );
+            let c1 = if case % 5 == 0 { m.c1_sealed } else { m.c1_open };
+            let supply = 100e3 + uniform() * 60e3;
+            let (d, t) = model.derivatives_and_friction(&s, a, dir, c1, supply);
+            let j = model.jacobian(&s, &d, t, (a, dir, c1, supply));
+            for k in 0..4 {
+                assert_eq!((j[k][0], j[3][k]), (0.0, 0.0), "case {case}: {j:?}");
+            }
+            assert_eq!((j[0][2], j[0][3], j[2][3]), (0.0, 0.0, 0.0), "case {case}: {j:?}");
+            let mut reference = j;
+            for (k, row) in reference.iter_mut().enumerate() {
+                for x in row.iter_mut() {
+                    *x *= 0.5 * h;
+                }
+                row[k] += 1.0;
+            }
+            let dmid = identity_plus(&j, 0.5 * h);
+            assert_eq!(dmid, reference, "case {case}");
+            let mut step = identity_plus(&jacobian_times(&j, &dmid), h);
+            let mut reference = dense(&j, &dmid);
+            for (k, row) in reference.iter_mut().enumerate() {
+                for x in row.iter_mut() {
+                    *x *= h;
+                }
+                row[k] += 1.0;
+            }
+            assert_eq!(step, reference, "case {case}");
+            // A chain of three sub-steps, the second clamped at a stop.
+            let mut chain = step;
+            let mut chain_dense = step;
+            for n in 1..3 {
+                if n == 1 && case % 2 == 0 {
+                    step[0] = [0.0; 4];
+                }
+                chain = tangent_times(&step, &chain);
+                chain_dense = dense(&step, &chain_dense);
+                assert_eq!(chain, chain_dense, "case {case}, sub-step {n}");
+            }
+            let mut p = [[0.0; 4]; 4];
+            for r in 0..4 {
+                for c in r..4 {
+                    p[r][c] = (uniform() - 0.5) * 1e-3 + if r == c { 1e-2 } else { 0.0 };
+                    p[c][r] = p[r][c];
+                }
+            }
+            let full = dense(&dense(&chain, &p), &transpose(&chain));
+            let upper = congruence(&chain, &p);
+            for r in 0..4 {
+                for c in r..4 {
+                    assert_eq!(upper[r][c], full[r][c], "case {case}: F·P·Fᵀ at ({r}, {c})");
+                    assert_eq!(upper[c][r], upper[r][c], "case {case}: symmetric at ({r}, {c})");
                 }
             }
         }
