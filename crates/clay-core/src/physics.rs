@@ -152,6 +152,15 @@ pub fn orifice_slope(dp: f64, laminar: f64) -> f64 {
     (0.5 * dp * dp + l2) / (s * s.sqrt().sqrt())
 }
 
+/// [`orifice`] and [`orifice_slope`] at one `dp`, sharing their root: bit for bit the two.
+#[inline]
+pub fn orifice_and_slope(dp: f64, laminar: f64) -> (f64, f64) {
+    let l2 = laminar * laminar;
+    let s = dp * dp + l2;
+    let root = s.sqrt().sqrt();
+    (dp / root, (0.5 * dp * dp + l2) / (s * root))
+}
+
 /// Flow through a valve passing `k` (m³/(s·√Pa)) fully open at `opening` (0–1) across `dp` Pa:
 /// `k·opening·orifice(dp)`, and no square root for a shut valve (most valves, most of the time).
 #[inline]
@@ -543,6 +552,21 @@ impl SupplyLineModel {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn the_orifice_and_its_slope_together_are_each_alone_bit_for_bit() {
+        for laminar in [0.0, 50.0, 2e3] {
+            for k in -3000..=3000 {
+                let dp = k as f64 * 57.3 + 0.01 * (k as f64).sin();
+                let (flow, slope) = super::orifice_and_slope(dp, laminar);
+                if laminar == 0.0 && dp == 0.0 {
+                    continue;
+                }
+                assert_eq!(flow.to_bits(), super::orifice(dp, laminar).to_bits(), "dp = {dp}");
+                assert_eq!(slope.to_bits(), super::orifice_slope(dp, laminar).to_bits(), "dp = {dp}");
+            }
+        }
+    }
+
     #[test]
     fn fast_tanh_matches_the_library_tanh() {
         for k in -4000..=4000 {

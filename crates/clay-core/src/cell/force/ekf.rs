@@ -3,7 +3,7 @@
 use super::ForceObserver;
 use crate::cell::feedforward::DutyLine;
 use crate::params::DeviceFile;
-use crate::physics::{fast_tanh, orifice, orifice_slope, PinModel};
+use crate::physics::{fast_tanh, orifice, orifice_and_slope, PinModel};
 
 /// The filter's Coulomb friction is smoothed over 5 mm/s (the twin's is sharper): the
 /// reciprocal of that speed, s/m.
@@ -97,17 +97,24 @@ impl EkfModel {
     /// chamber's capacitance `c1` (adapter open or sealed). Reduced from the twin's equations:
     /// the top chamber at the return pressure, leakage to it, Coulomb friction smoothed over
     /// 5 mm/s (the filter steps at 0.2 ms, not the twin's 50 µs).
-    /// Also returns the smoothed friction's `tanh(v/5 mm/s)` at `s` (0 on a stop), which
-    /// [`EkfModel::jacobian`] needs again.
-    fn derivatives_and_friction(&self, s: &[f64; 4], a: f64, dir: f64, c1: f64, supply: f64) -> ([f64; 4], f64) {
+    /// Also returns what [`EkfModel::jacobian`] needs of `s` again ([`AtState`]).
+    fn derivatives_and_local(&self, s: &[f64; 4], a: f64, dir: f64, c1: f64, supply: f64) -> ([f64; 4], AtState) {
         let m = &self.pin;
         let [y, v, p1, f] = *s;
         let resting = (y <= 0.0 && v <= 0.0) || (y >= m.stroke && v >= 0.0);
         let v_free = if resting { 0.0 } else { v };
-        let q = if dir >= 0.0 {
-            m.k_supply * a * orifice(supply - p1, m.laminar)
-        } else {
-            -m.k_sink * a * orifice(p1 - m.sink, m.laminar)
+        // The flow and its slope share the orifice's root; a shut valve has no slope.
+        let (q, flow_slope) = match (dir >= 0.0, a == 0.0) {
+            (true, true) => (m.k_supply * a * orifice(supply - p1, m.laminar), 0.0),
+            (false, true) => (-m.k_sink * a * orifice(p1 - m.sink, m.laminar), 0.0),
+            (true, false) => {
+                let (flow, slope) = orifice_and_slope(supply - p1, m.laminar);
+                (m.k_supply * a * flow, -m.k_supply * a * slope)
+            }
+            (false, false) => {
+                let (flow, slope) = orifice_and_slope(p1 - m.sink, m.laminar);
+                (-m.k_sink * a * flow, -m.k_sink * a * slope)
+            }
         };
         let dp1 = (q - m.a1 * v_free - m.leakage * (p1 - m.ret)) * m.inv_c1(c1);
         let friction = fast_tanh(v_free * INV_SMOOTHING_S_PER_M);
@@ -116,30 +123,19 @@ impl EkfModel {
         if (y <= 0.0 && v <= 0.0 && dv < 0.0) || (y >= m.stroke && v >= 0.0 && dv > 0.0) {
             dv = 0.0;
         }
-        ([v_free, dv, dp1, 0.0], friction)
+        ([v_free, dv, dp1, 0.0], AtState { friction, flow_slope })
     }
 
-    /// The Jacobian of [`EkfModel::derivatives_and_friction`] with respect to `[y, v, p1, F]` (rows: the
-    /// derivatives, columns: the states), on the same branch (resting on a stop or free);
-    /// `d` and `friction` are the derivatives and the friction's `tanh` at `s`, already
-    /// computed by the caller ([`EkfModel::derivatives_and_friction`]).
-    fn jacobian(
-        &self,
-        s: &[f64; 4],
-        d: &[f64; 4],
-        friction: f64,
-        (a, dir, c1, supply): (f64, f64, f64, f64),
-    ) -> [[f64; 4]; 4] {
+    /// The Jacobian of [`EkfModel::derivatives_and_local`] with respect to `[y, v, p1, F]`
+    /// (rows: the derivatives, columns: the states), on the same branch (resting on a stop or
+    /// free); `d` and `at` are the derivatives at `s` and what they left for it, already
+    /// computed by the caller ([`EkfModel::derivatives_and_local`]), `c1` the chamber's
+    /// capacitance they were taken with.
+    fn jacobian(&self, s: &[f64; 4], d: &[f64; 4], at: AtState, c1: f64) -> [[f64; 4]; 4] {
         let m = &self.pin;
-        let [y, v, p1, _] = *s;
+        let [y, v, _, _] = *s;
         let resting = (y <= 0.0 && v <= 0.0) || (y >= m.stroke && v >= 0.0);
-        let dq_dp1 = if a == 0.0 {
-            0.0
-        } else if dir >= 0.0 {
-            -m.k_supply * a * orifice_slope(supply - p1, m.laminar)
-        } else {
-            -m.k_sink * a * orifice_slope(p1 - m.sink, m.laminar)
-        };
+        let (dq_dp1, friction) = (at.flow_slope, at.friction);
         // Multiplied by the reciprocals: this runs twice a sub-step for every pin awake.
         let (inv_c1, inv_mass) = (m.inv_c1(c1), m.inv_mass);
         let mut j = [[0.0; 4]; 4];
@@ -159,6 +155,15 @@ impl EkfModel {
         }
         j
     }
+}
+
+/// What the derivatives at a state leave for its Jacobian.
+#[derive(Debug, Clone, Copy)]
+struct AtState {
+    /// The smoothed friction's `tanh(v/5 mm/s)` (0 on a stop).
+    friction: f64,
+    /// The valve's flow's slope in `p1`, m³/(s·Pa) (0 with the valve shut).
+    flow_slope: f64,
 }
 
 /// A 4×4 matrix of the propagation, rows and columns in the state's order `[y, v, p1, F]`.
@@ -532,15 +537,12 @@ impl NonlinearKalman {
         let mut tangent = [[0.0; 4]; 4];
         for n in 0..substeps {
             let supply = self.supply;
-            let (k1, t1) = model.derivatives_and_friction(&x, a, dir, c1, supply);
+            let (k1, at1) = model.derivatives_and_local(&x, a, dir, c1, supply);
             let mid = [0, 1, 2, 3].map(|j| x[j] + 0.5 * h * k1[j]);
-            let (k2, t2) = model.derivatives_and_friction(&mid, a, dir, c1, supply);
+            let (k2, at2) = model.derivatives_and_local(&mid, a, dir, c1, supply);
             // d(mid)/dx = I + h/2·J(x); d(next)/dx = I + h·J(mid)·d(mid)/dx.
-            let dmid = identity_plus(&model.jacobian(&x, &k1, t1, (a, dir, c1, supply)), 0.5 * h);
-            let mut step = identity_plus(
-                &jacobian_times(&model.jacobian(&mid, &k2, t2, (a, dir, c1, supply)), &dmid),
-                h,
-            );
+            let dmid = identity_plus(&model.jacobian(&x, &k1, at1, c1), 0.5 * h);
+            let mut step = identity_plus(&jacobian_times(&model.jacobian(&mid, &k2, at2, c1), &dmid), h);
             x = [0, 1, 2, 3].map(|j| x[j] + h * k2[j]);
             let clamped = x[0].clamp(0.0, model.pin.stroke);
             if clamped != x[0] {
@@ -943,8 +945,8 @@ mod tests {
             );
             let c1 = if case % 5 == 0 { m.c1_sealed } else { m.c1_open };
             let supply = 100e3 + uniform() * 60e3;
-            let (d, t) = model.derivatives_and_friction(&s, a, dir, c1, supply);
-            let j = model.jacobian(&s, &d, t, (a, dir, c1, supply));
+            let (d, at) = model.derivatives_and_local(&s, a, dir, c1, supply);
+            let j = model.jacobian(&s, &d, at, c1);
             for k in 0..4 {
                 assert_eq!((j[k][0], j[3][k]), (0.0, 0.0), "case {case}: {j:?}");
             }
@@ -1195,9 +1197,9 @@ mod tests {
         let fine = 1e-5;
         for k in 1..=150u64 {
             for _ in 0..100 {
-                let d = model.derivatives_and_friction(&truth, a, 1.0, c1, model.supply).0;
+                let d = model.derivatives_and_local(&truth, a, 1.0, c1, model.supply).0;
                 let mid = [0, 1, 2, 3].map(|j| truth[j] + 0.5 * fine * d[j]);
-                let d = model.derivatives_and_friction(&mid, a, 1.0, c1, model.supply).0;
+                let d = model.derivatives_and_local(&mid, a, 1.0, c1, model.supply).0;
                 truth = [0, 1, 2, 3].map(|j| truth[j] + fine * d[j]);
             }
             let h = [truth[0]];
