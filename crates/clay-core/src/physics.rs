@@ -133,6 +133,10 @@ pub fn fast_tanh(x: f64) -> f64 {
     if x.abs() >= 20.0 {
         return x.signum();
     }
+    if x == 0.0 {
+        // A pin at rest (on a stop, or not yet moving): the formula's +0 without its exponential.
+        return 0.0;
+    }
     1.0 - 2.0 / ((2.0 * x).exp() + 1.0)
 }
 
@@ -562,7 +566,11 @@ mod tests {
                     continue;
                 }
                 assert_eq!(flow.to_bits(), super::orifice(dp, laminar).to_bits(), "dp = {dp}");
-                assert_eq!(slope.to_bits(), super::orifice_slope(dp, laminar).to_bits(), "dp = {dp}");
+                assert_eq!(
+                    slope.to_bits(),
+                    super::orifice_slope(dp, laminar).to_bits(),
+                    "dp = {dp}"
+                );
             }
         }
     }

@@ -253,6 +253,9 @@ impl Supply {
         let first_order = |x0: f64, target: f64, dt: f64| {
             if x0 == target {
                 target
+            } else if dt == 0.0 {
+                // exp(−0) is 1 exactly.
+                target + (x0 - target)
             } else {
                 target + (x0 - target) * (-dt / tau).exp()
             }

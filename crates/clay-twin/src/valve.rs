@@ -195,6 +195,10 @@ impl PwmValve {
             // At rest at its end (most valves, most of the time): no exponential to take.
             return target;
         }
+        if dt == 0.0 {
+            // exp(−0) is 1 exactly: the same sum without the exponential.
+            return target + (self.lift - target);
+        }
         target + (self.lift - target) * (-dt / self.tau_spool).exp()
     }
 }
