@@ -49,6 +49,10 @@ def test_device_prints_parameters():
     (["check", "--twin-set", "pin.nonexistent=3"], 2, "no key 'pin.nonexistent' to override; [pin] has stroke_m"),
     (["calibrate", "--device", "gt-5x5", "--out", "u.toml", "--twin-set", "pump.x=1"], 2, "it has no section [pump]; its sections are"),
     (["check", "--device", "serial:/dev/nonexistent"], 2, "--device serial:/dev/nonexistent: "),
+    (["check", "--twin-set", "pin.coulomb_friction_n=abc"], 2, "--twin-set pin.coulomb_friction_n: 'abc' is not a number"),
+    (["check", "--twin-set", "stroke_m=0.05"], 2, "a key is named with its section, as SECTION.KEY; the sections are device,"),
+    # A value out of range is blamed on the override, not on the device file.
+    (["check", "--twin-set", "pin.coulomb_friction_n=-1"], 2, "with the twin's overrides pin.coulomb_friction_n = -1: "),
 ])
 def test_bad_command_lines(args, code, words):
     result = dclay(*args, check=False)

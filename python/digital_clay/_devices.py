@@ -86,7 +86,10 @@ def _keys_of(lines: list[str], section: str) -> str:
     keys = [k for _, s, k in keyed if s == section]
     if keys:
         return f"[{section}] has " + ", ".join(keys)
-    return f"it has no section [{section}]; its sections are " + ", ".join(dict.fromkeys(s for _, s, _ in keyed))
+    sections = ", ".join(s for s in dict.fromkeys(s for _, s, _ in keyed) if s)
+    if not section:
+        return f"a key is named with its section, as SECTION.KEY; the sections are {sections}"
+    return f"it has no section [{section}]; its sections are {sections}"
 
 
 def load_device(device: str | os.PathLike[str] = "gt-5x5") -> dict[str, Any]:

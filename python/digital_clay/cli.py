@@ -292,7 +292,11 @@ def _unit(args, command: str):
         key, sep, value = item.partition("=")
         if not sep:
             raise ValueError(f"--twin-set takes KEY=VALUE (a dotted device-file key), got {item!r}")
-        overrides[key.strip()] = int(value) if value.strip().lstrip("-").isdigit() else float(value)
+        try:
+            number = int(value) if value.strip().lstrip("-").isdigit() else float(value)
+        except ValueError:
+            raise ValueError(f"--twin-set {key.strip()}: {value.strip()!r} is not a number") from None
+        overrides[key.strip()] = number
     params = load_device(args.device)
     rows, cols = params["device"]["rows"], params["device"]["cols"]
     try:

@@ -82,7 +82,11 @@ def _finite_number(name: str, value: object, low: float = -math.inf, high: float
         raise TypeError(f"{name} must be a number, got {type(value).__name__}")
     value = float(value)
     if not math.isfinite(value) or not (low <= value <= high):
-        raise ValueError(f"{name} = {value} is not allowed; it must be finite and in [{low}, {high}]")
+        if math.isinf(low) and math.isinf(high):
+            allowed = "a finite number"
+        else:
+            allowed = f"finite and in [{low:.6g}, {high:.6g}]"
+        raise ValueError(f"{name} = {value:.6g} is not allowed; it must be {allowed}")
     return value
 
 
@@ -180,15 +184,19 @@ class Device:
             period_s = _finite_number("period_s", period_s, 1e-5, 0.01)
         text, origin = load_device_text(device)
         params = load_device(device)
-        twin_text = None
+        twin_text, twin_origin = None, None
         if twin is not None:
-            twin_text, _ = load_device_text(twin)
+            twin_text, twin_origin = load_device_text(twin)
             load_device(twin)  # a bad twin file is refused naming it
         if twin_overrides:
             from ._devices import with_overrides
 
             twin_text = with_overrides(text if twin_text is None else twin_text, twin_overrides)
-        runtime = _core.DeviceRuntime.simulated(text, origin, int(rows), int(cols), int(seed), period_s, twin_text)
+            # A value out of range is the override's, not the file's: the message names it.
+            changed = ", ".join(f"{key} = {value!r}" for key, value in twin_overrides.items())
+            twin_origin = f"{twin_origin or origin} with the twin's overrides {changed}"
+        runtime = _core.DeviceRuntime.simulated(text, origin, int(rows), int(cols), int(seed), period_s, twin_text,
+                                                twin_origin)
         dev = cls(runtime, params, int(seed))
         dev._device_file = device
         return dev

@@ -45,7 +45,7 @@ def parameter_values(kind: str, table: dict[str, dict[str, Any]], name: str,
             raise ValueError(f"{kind} {name!r}: {p['name']} must be a number ({p['unit']}), got {v!r}") from None
         if not math.isfinite(v):
             raise ValueError(f"{kind} {name!r}: {p['name']} = {v} is not allowed; it must be finite and in "
-                             f"[{p['min']}, {p['max']}] {p['unit']}")
+                             f"[{p['min']:.6g}, {p['max']:.6g}] {p['unit']}")
         values.append(v)
     return values
 

@@ -89,7 +89,14 @@ def validate(heights: npt.ArrayLike, rows: int | None = None, cols: int | None =
     """Check a height array: shape, finite, within ``[0, stroke]``. With ``clip=True`` values
     outside the range are clipped instead of rejected, with ``clip="raw"`` they are kept (for a
     caller that clips them itself and says how many); NaN is always rejected."""
-    h: npt.NDArray[np.float64] = np.asarray(heights, dtype=float)
+    shape_text = f"({rows}, {cols})" if rows is not None and cols is not None else "(rows, cols)"
+    try:
+        h: npt.NDArray[np.float64] = np.asarray(heights, dtype=float)
+    except (TypeError, ValueError):
+        # A name ("sphere"), a ragged list, None: say what a shape is, not how numpy failed.
+        raise ValueError(f"heights must be an array of numbers (m) of shape {shape_text}; got "
+                         f"{type(heights).__name__} {str(heights)[:40]!r} (digital_clay.shapes makes named ones, "
+                         "e.g. shapes.sphere_cap(rows, cols))") from None
     if h.ndim != 2:
         raise ValueError(f"heights must be a 2-D array (rows, cols); got shape {h.shape}")
     if (rows is not None and h.shape[0] != rows) or (cols is not None and h.shape[1] != cols):

@@ -37,7 +37,7 @@ pub enum Rejected {
     #[error("a planned refresh needs its phases first (none was given since the last refresh)")]
     NoPlan,
     /// The value is NaN, infinite or outside its range.
-    #[error("{what} = {value} is not allowed; it must be finite and in [{min}, {max}]")]
+    #[error("{what} = {value} is not allowed; it must be finite and in [{}, {}]", short(*.min), short(*.max))]
     OutOfRange {
         /// What the value is, with its unit.
         what: &'static str,
@@ -48,6 +48,28 @@ pub enum Rejected {
         /// Largest allowed.
         max: f64,
     },
+}
+
+/// A bound as a person reads it: six significant digits, no trailing zeros (a limit derived
+/// from the device file, 0.7217806999999998 N, reads 0.721781).
+fn short(x: f64) -> String {
+    if x == 0.0 || !x.is_finite() {
+        return format!("{x}");
+    }
+    let magnitude = x.abs().log10().floor();
+    if !(-4.0..15.0).contains(&magnitude) {
+        let text = format!("{x:.5e}");
+        let (mantissa, exponent) = text.split_once('e').unwrap_or((&text, "0"));
+        let mantissa = mantissa.trim_end_matches('0').trim_end_matches('.');
+        return format!("{mantissa}e{exponent}");
+    }
+    let decimals = (5.0 - magnitude).max(0.0) as usize;
+    let text = format!("{x:.decimals$}");
+    if text.contains('.') {
+        text.trim_end_matches('0').trim_end_matches('.').to_owned()
+    } else {
+        text
+    }
 }
 
 /// `value` if it is finite and in `[min, max]`, else the rejection that names `what`.
@@ -330,5 +352,24 @@ pub trait Stage: Send {
     /// want to wait for.
     fn busy(&self) -> bool {
         false
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_rejection_reads_its_bounds_as_a_person_would() {
+        let text = |min: f64, max: f64| finite_in("push force (N)", f64::NAN, min, max).unwrap_err().to_string();
+        assert_eq!(
+            text(0.0, 0.7217806999999998),
+            "push force (N) = NaN is not allowed; it must be finite and in [0, 0.721781]"
+        );
+        assert!(text(1.0, 3000.0).ends_with("[1, 3000]"), "{}", text(1.0, 3000.0));
+        assert!(text(0.0, 0.048).ends_with("[0, 0.048]"));
+        assert!(text(-1.0, 1.0).ends_with("[-1, 1]"));
+        assert!(text(82700.0, 172400.0).ends_with("[82700, 172400]"));
+        assert!(text(2.5e-6, 1e20).ends_with("[2.5e-6, 1e20]"), "{}", text(2.5e-6, 1e20));
     }
 }

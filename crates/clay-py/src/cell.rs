@@ -27,10 +27,14 @@ impl DeviceRuntime {
             .enumerate()
             .find(|(_, d)| !(d.is_finite() && d.abs() <= 1.0))
         {
+            // One tick's duties are named by row alone.
+            let at = if duty.len() == rows {
+                format!("row_duty[{i}]")
+            } else {
+                format!("row_duty[tick {}, row {}]", i / rows, i % rows)
+            };
             return Err(PyValueError::new_err(format!(
-                "row_duty[{}, {}] = {d} is not allowed: duties are fractions in [-1, 1]",
-                i / rows,
-                i % rows
+                "{at} = {d} is not allowed: duties are fractions in [-1, 1]"
             )));
         }
         Ok(())

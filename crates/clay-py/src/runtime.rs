@@ -218,9 +218,11 @@ impl DeviceRuntime {
 impl DeviceRuntime {
     /// A simulated device from device-file text: the twin behind the standard pipeline. With
     /// `twin_toml`, the twin is built from that file instead (the controllers keep theirs), to
-    /// run the controllers against a plant their model does not match.
+    /// run the controllers against a plant their model does not match; `twin_origin` names
+    /// that file in messages (by default `origin` with "(twin)").
     #[staticmethod]
-    #[pyo3(signature = (device_toml, origin, rows, cols, seed, period_s=None, twin_toml=None))]
+    #[pyo3(signature = (device_toml, origin, rows, cols, seed, period_s=None, twin_toml=None, twin_origin=None))]
+    #[allow(clippy::too_many_arguments)]
     fn simulated(
         device_toml: &str,
         origin: &str,
@@ -229,10 +231,14 @@ impl DeviceRuntime {
         seed: u64,
         period_s: Option<f64>,
         twin_toml: Option<&str>,
+        twin_origin: Option<&str>,
     ) -> PyResult<Self> {
         let file = DeviceFile::from_toml_str(device_toml, origin).map_err(value_error)?;
         let plant = match twin_toml {
-            Some(text) => DeviceFile::from_toml_str(text, &format!("{origin} (twin)")).map_err(value_error)?,
+            Some(text) => {
+                let name = twin_origin.map_or_else(|| format!("{origin} (twin)"), str::to_owned);
+                DeviceFile::from_toml_str(text, &name).map_err(value_error)?
+            }
             None => file.clone(),
         };
         let mut twin = Twin::new(&plant, rows, cols, seed).map_err(value_error)?;
