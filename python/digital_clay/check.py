@@ -121,6 +121,8 @@ class CheckReport:
             lines.append(f"{str(p.pin):>8} {p.rise_m * 1e3:8.1f} {p.fall_m * 1e3:8.1f} {p.up_speed_ratio:8.0%} "
                          f"{p.down_speed_ratio:10.0%} {p.drift_m_per_s * 1e6:11.1f} "
                          f"{p.leak_limit_m_per_s * 1e6:11.1f}  {'; '.join(p.reasons) or 'ok'}")
+        lines.append("(up and down speed: the speed measured, in % of what the pin's velocity–duty line gives at "
+                     "the check's duty)")
         return "\n".join(lines)
 
 

@@ -313,13 +313,15 @@ def _calibrate(args) -> int:
     if out.suffix != ".toml":
         raise ValueError(f"--out must name a .toml file, got {args.out}")
     dev, base = _unit(args, "calibrate")
-    print(f"dclay calibrate: {dev.rows}x{dev.cols} pins of {base}; every column in turn, then every pin sealed "
-          f"{args.leak_hold_s:g} s for the leak", file=sys.stderr, flush=True)
+    print(f"dclay calibrate: {dev.rows}x{dev.cols} pins of {base}; every column in turn, every pin sealed "
+          f"{args.leak_hold_s:g} s for the leak (parked pins are watched while the others run)",
+          file=sys.stderr, flush=True)
     cal = dev.calibrate(out=out, show_progress=not args.quiet, leak_hold_s=args.leak_hold_s)
     print(f"dclay calibrate: wrote {out.resolve()} in {cal.device_time_s:.1f} s of device time, "
           f"{cal.wall_time_s:.1f} s wall time")
     print("  device time by stage: " + ", ".join(f"{name.replace('_', ' ')} {s:.1f} s"
-                                                 for name, s in cal.stage_device_s.items()))
+                                                 for name, s in cal.stage_device_s.items())
+          + " (leak wait: what the leak test still needed after the last column)")
     print(f"  of the columns' {cal.stage_device_s['columns']:.1f} s, the line runs' measuring needs at least "
           f"{cal.window_device_s:.1f} s (each column's slowest pin across its speed windows)")
     for fault in cal.faults:
@@ -475,7 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "router at ENDPOINT, e.g. tcp/10.0.0.2:7447")
     teleop.add_argument("--delay-ms", type=float, default=0.0, help="shim delay on what each side receives, ms")
     teleop.add_argument("--loss", type=float, default=0.0, help="shim loss on what each side receives, fraction")
-    teleop.add_argument("--seed", type=int, default=0)
+    teleop.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the twin (default 0)")
     teleop.set_defaults(func=_teleop)
     remote = sub.add_parser("teleop-remote", help="a MuJoCo scene as the remote site of a teleoperated clay "
                                                   "(until Ctrl-C)")
@@ -511,15 +513,15 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--port", type=int, default=8765, help="port of the UI (default 8765)")
     demo.add_argument("--scenario", action="store_true", help="run the scripted scenario: plots and a recording")
     demo.add_argument("--out", default="out/demo", help="output folder of --scenario (default out/demo)")
-    demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--quiet", action="store_true")
+    demo.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the twin (default 0)")
+    demo.add_argument("--quiet", action="store_true", help="no progress bars (--scenario)")
     demo.set_defaults(func=_demo)
     design = sub.add_parser("design", help="offline design tools that write into the device file")
     design.add_argument("what", choices=["feedforward", "observers", "grid"],
                         help="feedforward: identify eq. 3.15's a1, a2 per pin; observers: PIO and DOB gains; "
                              "grid: a device file for another array size with the same pins")
     design.add_argument("--device", default="gt-5x5", help="device name or .toml path")
-    design.add_argument("--seed", type=int, default=0)
+    design.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the twin (default 0)")
     design.add_argument("--from", dest="source", default="gt-5x5", help="grid: the device whose pins to use")
     design.add_argument("--rows", type=int, help="grid: rows of the new device")
     design.add_argument("--cols", type=int, help="grid: columns of the new device")
@@ -533,8 +535,8 @@ def build_parser() -> argparse.ArgumentParser:
     reproduce.add_argument("--out", required=True)
     reproduce.add_argument("--quick", action="store_true",
                            help="leave out the longest runs (ch7-surface: the 100x100 refresh, some 2 min)")
-    reproduce.add_argument("--seed", type=int, default=0)
-    reproduce.add_argument("--quiet", action="store_true")
+    reproduce.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the twins (default 0)")
+    reproduce.add_argument("--quiet", action="store_true", help="no progress bars")
     reproduce.set_defaults(func=_reproduce)
     schema = sub.add_parser("schema", help="rewrite the WebSocket schema from the protocol's models")
     schema.set_defaults(func=_schema)
