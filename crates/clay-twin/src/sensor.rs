@@ -6,29 +6,6 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg64;
 
-/// `x.round()` (half away from zero) bit for bit, without the library call the baseline
-/// x86-64 target makes of it: the sensor rounds every pin's reading every tick.
-#[inline]
-fn round_half_away(x: f64) -> f64 {
-    // Under 2^52 the part toward zero is exact in an i64 and the fraction exact in an f64;
-    // above it every f64 is whole (and NaN and the infinities round to themselves).
-    if x.abs() < 4_503_599_627_370_496.0 {
-        let whole = x as i64 as f64;
-        let fraction = x - whole;
-        let rounded = if fraction >= 0.5 {
-            whole + 1.0
-        } else if fraction <= -0.5 {
-            whole - 1.0
-        } else {
-            whole
-        };
-        // round(−0.3) is −0.
-        rounded.copysign(x)
-    } else {
-        x
-    }
-}
-
 /// Sensor models and their noise source.
 #[derive(Debug, Clone)]
 pub(crate) struct Sensors {
@@ -95,7 +72,7 @@ impl Sensors {
         for ((h, &truth), &zero) in out.iter_mut().zip(heights).zip(&self.pin_zero_count) {
             let z: f64 = StandardNormal.sample(&mut self.rng);
             let analogue = truth + self.noise * z;
-            let count = round_half_away(zero + analogue / self.resolution).clamp(0.0, self.full_scale);
+            let count = (zero + analogue / self.resolution).round().clamp(0.0, self.full_scale);
             *h = (count - self.zero_count) * self.resolution;
         }
         let z: f64 = StandardNormal.sample(&mut self.rng);
@@ -104,47 +81,5 @@ impl Sensors {
             .round()
             .clamp(0.0, self.line_full_scale);
         (count * self.line_volts_per_count - self.line_offset) / self.line_slope
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::round_half_away;
-
-    #[test]
-    fn the_readings_rounding_is_the_librarys_bit_for_bit() {
-        let mut values = vec![
-            0.0,
-            -0.0,
-            0.5,
-            -0.5,
-            1.5,
-            2.5,
-            -2.5,
-            0.49999999999999994,
-            -0.49999999999999994,
-            4_503_599_627_370_495.5,
-            4_503_599_627_370_496.0,
-            9.1e18,
-            -9.3e18,
-            1e300,
-            f64::MAX,
-            f64::MIN_POSITIVE,
-            f64::INFINITY,
-            f64::NEG_INFINITY,
-        ];
-        let mut x = 0x9E37_79B9_7F4A_7C15u64;
-        for _ in 0..100_000 {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            let u = (x >> 11) as f64 / (1u64 << 53) as f64;
-            values.push((u - 0.3) * 9000.0);
-            values.push(((u - 0.5) * 8000.0).round() + 0.5);
-        }
-        for v in values {
-            assert_eq!(round_half_away(v).to_bits(), v.round().to_bits(), "round({v:e})");
-        }
-        assert!(round_half_away(f64::NAN).is_nan());
     }
 }
