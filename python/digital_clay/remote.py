@@ -13,6 +13,7 @@ SI units here as in :class:`~digital_clay.Device` (m, N, Pa); the wire speaks mm
 from __future__ import annotations
 
 import json
+import math
 import numbers
 import os
 import tempfile
@@ -86,15 +87,28 @@ class RemoteDevice:
         """The device, its modes and materials, what it shows and its loop health (as served)."""
         return self._json("GET", "/api/state")
 
-    def display(self, heights_m: npt.ArrayLike, schedule: str = "grouped",
-                clip: bool = False) -> npt.NDArray[np.float64]:
+    def display(self, heights_m: npt.ArrayLike, schedule: str = "grouped", clip: bool = False,
+                wait_s: float | None = None) -> npt.NDArray[np.float64]:
         """Show a shape (m, ``(rows, cols)``); returns the displayed targets, m. The refresh runs
-        on the device; :meth:`telemetry` shows its progress (``busy``)."""
+        on the device; :meth:`telemetry` shows its progress (``busy``). With ``wait_s`` the call
+        returns once the refresh is over (as :meth:`Device.display` does), waiting at most that
+        many seconds of wall time: a refresh still running then raises ``TimeoutError`` (and
+        goes on)."""
         heights = np.asarray(heights_m, dtype=float)
         if heights.shape != (self.rows, self.cols):
             raise ValueError(f"heights must have shape ({self.rows}, {self.cols}); got {heights.shape}")
+        if wait_s is not None and not (isinstance(wait_s, numbers.Real) and 0 <= wait_s < math.inf):
+            raise ValueError(f"wait_s must be a finite number of seconds, at least 0; got {wait_s!r}")
         body = {"heights_mm": (heights.ravel() * 1e3).tolist(), "schedule": schedule, "clip": clip}
         result = self._json("PUT", "/api/shape", body)["result"]
+        if wait_s is not None:
+            # The server reports a refresh asked for as busy until the loop has taken and done it.
+            deadline = time.monotonic() + wait_s
+            while self.telemetry()["busy"]:
+                if time.monotonic() >= deadline:
+                    raise TimeoutError(f"the refresh was still running after {wait_s:g} s (it goes on; "
+                                       "telemetry()['busy'] says when it is over)")
+                time.sleep(0.05)
         return cast(npt.NDArray[np.float64], np.array(result["target_mm"]).reshape(self.rows, self.cols) * 1e-3)
 
     def set_mode(self, mode: str) -> None:
