@@ -68,6 +68,8 @@ def test_environments(pin):
     (lambda d: d.open_loop(row_duty=[float("nan")]), ValueError, "[-1, 1]"),
     (lambda d: d.open_loop(row_duty=[1.5]), ValueError, "row_duty[0] = 1.5 is not allowed"),
     (lambda d: d.display("sphere"), ValueError, "heights must be an array of numbers (m) of shape (1, 1); got str"),
+    (lambda d: d.display(None), ValueError, "heights must be an array of numbers (m) of shape (1, 1); got NoneType"),
+    (lambda d: d.run(1e6 + 0.4), ValueError, "seconds = 1000000.4 is not allowed"),
     (lambda d: d.set_environment(pin=(0, 0), kind="stop", height=float("nan")), ValueError,
      "height = nan is not allowed; it must be a finite number"),
     (lambda d: d.run(-1), ValueError, "seconds"),
@@ -239,3 +241,14 @@ def test_the_matrix_drive_moves_only_the_open_columns():
     assert h.shape == (5, 5)
     assert np.all(h[:, 2] > 0.02)  # column x = 2 rose
     assert np.all(np.abs(np.delete(h, 2, axis=1) - 0.01) < 2e-4)  # the sealed ones held
+
+
+@pytest.mark.parametrize("x, up, text", [
+    (0.7217806999999998, False, "0.72178"), (0.29, False, "0.29"), (3000.0, False, "3000"), (1.0, True, "1"),
+    (0.1234567, True, "0.123457"), (-0.7217806999999998, True, "-0.72178"), (1e-5, True, "1e-05"),
+])
+def test_a_bound_reads_rounded_into_its_range(x, up, text):
+    from digital_clay.units import bound_text
+
+    assert bound_text(x, up) == text
+    assert (float(text) >= x) if up else (float(text) <= x)

@@ -187,8 +187,10 @@ class DeviceRuntime:
         seed: int,
         period_s: float | None = None,
         twin_toml: str | None = None,
+        twin_origin: str | None = None,
     ) -> DeviceRuntime:
-        """A simulated rows × cols device (twin behind the standard pipeline), loop period `period_s` s."""
+        """A simulated rows × cols device (twin behind the standard pipeline), loop period `period_s` s;
+        `twin_toml` a twin's own device file, named `twin_origin` in messages."""
 
     @staticmethod
     def serial(

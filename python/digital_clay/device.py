@@ -15,6 +15,7 @@ import numpy.typing as npt
 from . import _core
 from ._devices import load_device, load_device_text
 from .recording import Recording
+from .units import bound_text
 
 if TYPE_CHECKING:
     import os
@@ -85,9 +86,10 @@ def _finite_number(name: str, value: object, low: float = -math.inf, high: float
         if math.isinf(low) and math.isinf(high):
             allowed = "a finite number"
         else:
-            allowed = f"finite and in [{low:.6g}, {high:.6g}]"
-        raise ValueError(f"{name} = {value:.6g} is not allowed; it must be {allowed}")
+            allowed = f"finite and in [{bound_text(low, up=True)}, {bound_text(high, up=False)}]"
+        raise ValueError(f"{name} = {value!r} is not allowed; it must be {allowed}")
     return value
+
 
 
 def _profile(name: str, profile: _Profile) -> tuple[list[float], list[float]]:
@@ -193,7 +195,9 @@ class Device:
 
             twin_text = with_overrides(text if twin_text is None else twin_text, twin_overrides)
             # A value out of range is the override's, not the file's: the message names it.
-            changed = ", ".join(f"{key} = {value!r}" for key, value in twin_overrides.items())
+            named = [f"{key} = {float(value):g}" for key, value in list(twin_overrides.items())[:4]]
+            more = len(twin_overrides) - len(named)
+            changed = ", ".join(named) + (f" and {more} more" if more > 0 else "")
             twin_origin = f"{twin_origin or origin} with the twin's overrides {changed}"
         runtime = _core.DeviceRuntime.simulated(text, origin, int(rows), int(cols), int(seed), period_s, twin_text,
                                                 twin_origin)

@@ -13,6 +13,7 @@ import math
 from typing import Any, Mapping
 
 from . import _core
+from .units import bound_text
 
 _CATALOG: dict[str, Any] = json.loads(_core.haptic_catalog())
 
@@ -45,7 +46,7 @@ def parameter_values(kind: str, table: dict[str, dict[str, Any]], name: str,
             raise ValueError(f"{kind} {name!r}: {p['name']} must be a number ({p['unit']}), got {v!r}") from None
         if not math.isfinite(v):
             raise ValueError(f"{kind} {name!r}: {p['name']} = {v} is not allowed; it must be finite and in "
-                             f"[{p['min']:.6g}, {p['max']:.6g}] {p['unit']}")
+                             f"[{bound_text(p['min'], up=True)}, {bound_text(p['max'], up=False)}] {p['unit']}")
         values.append(v)
     return values
 

@@ -97,7 +97,8 @@ class RemoteDevice:
         heights = np.asarray(heights_m, dtype=float)
         if heights.shape != (self.rows, self.cols):
             raise ValueError(f"heights must have shape ({self.rows}, {self.cols}); got {heights.shape}")
-        if wait_s is not None and not (isinstance(wait_s, numbers.Real) and 0 <= wait_s < math.inf):
+        if wait_s is not None and (isinstance(wait_s, bool) or not (isinstance(wait_s, numbers.Real)
+                                                                    and 0 <= wait_s < math.inf)):
             raise ValueError(f"wait_s must be a finite number of seconds, at least 0; got {wait_s!r}")
         body = {"heights_mm": (heights.ravel() * 1e3).tolist(), "schedule": schedule, "clip": clip}
         result = self._json("PUT", "/api/shape", body)["result"]

@@ -91,6 +91,8 @@ def validate(heights: npt.ArrayLike, rows: int | None = None, cols: int | None =
     caller that clips them itself and says how many); NaN is always rejected."""
     shape_text = f"({rows}, {cols})" if rows is not None and cols is not None else "(rows, cols)"
     try:
+        if heights is None:
+            raise TypeError("no heights")
         h: npt.NDArray[np.float64] = np.asarray(heights, dtype=float)
     except (TypeError, ValueError):
         # A name ("sphere"), a ragged list, None: say what a shape is, not how numpy failed.

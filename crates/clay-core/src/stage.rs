@@ -37,7 +37,7 @@ pub enum Rejected {
     #[error("a planned refresh needs its phases first (none was given since the last refresh)")]
     NoPlan,
     /// The value is NaN, infinite or outside its range.
-    #[error("{what} = {value} is not allowed; it must be finite and in [{}, {}]", short(*.min), short(*.max))]
+    #[error("{what} = {value} is not allowed; it must be finite and in [{}, {}]", short(*.min, true), short(*.max, false))]
     OutOfRange {
         /// What the value is, with its unit.
         what: &'static str,
@@ -50,25 +50,44 @@ pub enum Rejected {
     },
 }
 
-/// A bound as a person reads it: six significant digits, no trailing zeros (a limit derived
-/// from the device file, 0.7217806999999998 N, reads 0.721781).
-fn short(x: f64) -> String {
+/// A bound as a person reads it: six significant digits, no trailing zeros, rounded into the
+/// allowed range (a lower bound `up`, an upper one down) so that no value it shows as allowed
+/// is refused (a limit derived from the device file, 0.7217806999999998 N, reads 0.72178).
+fn short(x: f64, up: bool) -> String {
     if x == 0.0 || !x.is_finite() {
         return format!("{x}");
     }
+    let inside = |text: &str| {
+        text.parse::<f64>()
+            .is_ok_and(|shown| if up { shown >= x } else { shown <= x })
+    };
     let magnitude = x.abs().log10().floor();
-    if !(-4.0..15.0).contains(&magnitude) {
-        let text = format!("{x:.5e}");
-        let (mantissa, exponent) = text.split_once('e').unwrap_or((&text, "0"));
-        let mantissa = mantissa.trim_end_matches('0').trim_end_matches('.');
-        return format!("{mantissa}e{exponent}");
+    let six = |v: f64| {
+        if (-4.0..15.0).contains(&magnitude) {
+            let decimals = (5.0 - magnitude).max(0.0) as usize;
+            let text = format!("{v:.decimals$}");
+            if text.contains('.') {
+                text.trim_end_matches('0').trim_end_matches('.').to_owned()
+            } else {
+                text
+            }
+        } else {
+            let text = format!("{v:.5e}");
+            let (mantissa, exponent) = text.split_once('e').unwrap_or((&text, "0"));
+            let mantissa = mantissa.trim_end_matches('0').trim_end_matches('.');
+            format!("{mantissa}e{exponent}")
+        }
+    };
+    let nearest = six(x);
+    if inside(&nearest) {
+        return nearest;
     }
-    let decimals = (5.0 - magnitude).max(0.0) as usize;
-    let text = format!("{x:.decimals$}");
-    if text.contains('.') {
-        text.trim_end_matches('0').trim_end_matches('.').to_owned()
+    let scale = 10f64.powf(5.0 - magnitude);
+    let inward = six(if up { (x * scale).ceil() } else { (x * scale).floor() } / scale);
+    if inside(&inward) {
+        inward
     } else {
-        text
+        format!("{x}")
     }
 }
 
@@ -364,12 +383,16 @@ mod tests {
         let text = |min: f64, max: f64| finite_in("push force (N)", f64::NAN, min, max).unwrap_err().to_string();
         assert_eq!(
             text(0.0, 0.7217806999999998),
-            "push force (N) = NaN is not allowed; it must be finite and in [0, 0.721781]"
+            "push force (N) = NaN is not allowed; it must be finite and in [0, 0.72178]"
         );
         assert!(text(1.0, 3000.0).ends_with("[1, 3000]"), "{}", text(1.0, 3000.0));
         assert!(text(0.0, 0.048).ends_with("[0, 0.048]"));
         assert!(text(-1.0, 1.0).ends_with("[-1, 1]"));
         assert!(text(82700.0, 172400.0).ends_with("[82700, 172400]"));
         assert!(text(2.5e-6, 1e20).ends_with("[2.5e-6, 1e20]"), "{}", text(2.5e-6, 1e20));
+        // Rounded inward: the shown range holds only allowed values.
+        assert!(text(0.1234567, 0.2345678).ends_with("[0.123457, 0.234567]"));
+        assert!(text(-0.7217806999999998, 0.29).ends_with("[-0.72178, 0.29]"));
+        assert!(text(1.0000004e-5, 1.2345678e20).ends_with("[1.00001e-5, 1.23456e20]"));
     }
 }

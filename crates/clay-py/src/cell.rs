@@ -13,8 +13,9 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 impl DeviceRuntime {
-    /// A flattened `(ticks, rows)` duty profile: whole ticks, every value a fraction in [-1, 1].
-    pub(crate) fn check_duty_profile(&self, duty: &[f64]) -> PyResult<()> {
+    /// A flattened `(ticks, rows)` duty profile: whole ticks, every value a fraction in [-1, 1]
+    /// (`one_tick`: the duties of one tick, named by row alone in the message).
+    pub(crate) fn check_duty_profile(&self, duty: &[f64], one_tick: bool) -> PyResult<()> {
         let rows = self.rows;
         if duty.len() % rows != 0 {
             return Err(PyValueError::new_err(format!(
@@ -27,11 +28,11 @@ impl DeviceRuntime {
             .enumerate()
             .find(|(_, d)| !(d.is_finite() && d.abs() <= 1.0))
         {
-            // One tick's duties are named by row alone.
-            let at = if duty.len() == rows {
+            // As the caller's array is indexed.
+            let at = if one_tick {
                 format!("row_duty[{i}]")
             } else {
-                format!("row_duty[tick {}, row {}]", i / rows, i % rows)
+                format!("row_duty[{}, {}]", i / rows, i % rows)
             };
             return Err(PyValueError::new_err(format!(
                 "{at} = {d} is not allowed: duties are fractions in [-1, 1]"
@@ -46,7 +47,7 @@ impl DeviceRuntime {
     /// Run one tick per row of `duty` (flattened `(ticks, rows)`, fractions in [-1, 1]),
     /// applying that row of duties before the tick (releases the GIL).
     fn run_duty_profile(&self, py: Python<'_>, duty: Vec<f64>) -> PyResult<()> {
-        self.check_duty_profile(&duty)?;
+        self.check_duty_profile(&duty, false)?;
         let rows = self.rows;
         let sender = self.sender.clone();
         self.with_idle(|rt| {
@@ -140,7 +141,7 @@ impl DeviceRuntime {
     /// Step the twin alone, bypassing the loop and its controller, one tick per row of `duty`
     /// (flattened `(ticks, rows)`): what the benchmark measures as twin throughput.
     fn step_twin_only(&self, py: Python<'_>, duty: Vec<f64>) -> PyResult<()> {
-        self.check_duty_profile(&duty)?;
+        self.check_duty_profile(&duty, false)?;
         let rows = self.rows;
         let mut commands = clay_core::Commands::safe(rows, self.cols);
         commands.column_open.fill(true);
@@ -240,7 +241,7 @@ impl DeviceRuntime {
             )));
         }
         // One tick's worth of duties: the same value rules as a profile.
-        self.check_duty_profile(&duty)?;
+        self.check_duty_profile(&duty, true)?;
         let sender = &self.sender;
         for (row, &duty) in duty.iter().enumerate() {
             sender
