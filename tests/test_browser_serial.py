@@ -194,7 +194,8 @@ def test_a_stalled_host_latches_the_watchdog_in_red_until_clear_fault(served, pa
     page.wait_for_function("document.getElementById('device-link').dataset.latched === 'false'", timeout=10_000)
     warning.wait_for(state="hidden", timeout=5_000)
     assert chip.inner_text() == "no fault" and page.locator(".flag[data-flag=armed]").inner_text() == "armed"
-    assert page.locator("#clear-fault-state").inner_text() == "cleared"
+    # The answer to the clear and the telemetry frames race: wait for the note.
+    page.wait_for_function("document.getElementById('clear-fault-state').textContent === 'cleared'", timeout=5_000)
     # The device obeys again: a new shape reaches it.
     rendered = display(served, page, lambda: page.request.put(
         "/api/shape", data=json.dumps({"heights_mm": [20.0] * 25}), headers={"content-type": "application/json"}),

@@ -32,6 +32,8 @@ export class LinkPanel {
   private port: string | null = null;
   private offline = false;
   private clearing = false;
+  /** Whether the last frame said the fault was latched (a new latch clears the "cleared" note). */
+  private latched = false;
   private rate: { time_s: number; frames: number; perSecond: number | null } | null = null;
   private flags = new Map<keyof DeviceStatus, HTMLElement>();
   /** The chip that says no frames come: the flags beside it are then only the last ones heard. */
@@ -173,7 +175,11 @@ export class LinkPanel {
     const button = $("clear-fault") as HTMLButtonElement;
     const something = s.fault_latched || s.watchdog || s.estop || s.sensor_fault;
     button.classList.toggle("urgent", s.fault_latched);
-    if (s.fault_latched && $("clear-fault-state").textContent === "cleared") $("clear-fault-state").textContent = "";
+    // Only a new latch takes the note back: a frame sent before the clear still says latched.
+    if (s.fault_latched && !this.latched && $("clear-fault-state").textContent === "cleared") {
+      $("clear-fault-state").textContent = "";
+    }
+    this.latched = s.fault_latched;
     button.title = !link.receiving ? "No frames from the device: nothing would carry the request"
       : something ? "Ask the device to clear its latched fault and leave its safe state"
       : "Nothing is latched; this asks the device to clear a latched fault";
