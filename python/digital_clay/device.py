@@ -91,7 +91,6 @@ def _finite_number(name: str, value: object, low: float = -math.inf, high: float
     return value
 
 
-
 def _profile(name: str, profile: _Profile) -> tuple[list[float], list[float]]:
     """A profile given as a constant or as ``(times_s, values)``."""
     if isinstance(profile, numbers.Real) and not isinstance(profile, bool):
